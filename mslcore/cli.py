@@ -1,0 +1,232 @@
+"""The ``mslnet`` command line: detect, train, bench, eval, plus the subcommands of installed
+packages (``serve``, ``worker``) found through the ``mslnet.commands`` entry-point group.
+
+Imports stay lazy so ``mslnet --help`` answers fast; torch loads only when a model is needed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+OUTPUT_FORMATS = ("ply", "json", "npz", "las", "laz")
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return value
+
+
+def _probability(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a value in [0, 1], got {text}")
+    return value
+
+
+def _add_detect(sub) -> None:
+    p = sub.add_parser("detect", help="label the sharp-edge points of point clouds",
+                       description="Label every point of each input as sharp or not. Inputs: PLY, "
+                       "XYZ/TXT/CSV, NPY/NPZ, OBJ/OFF/STL meshes, LAS/LAZ.")
+    p.add_argument("inputs", nargs="+", type=Path, metavar="IN")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("-o", "--output", type=Path, help="output file (one input); its extension picks the format")
+    where.add_argument("--out-dir", type=Path, help="folder for one output per input, named IN.<format>")
+    p.add_argument("--format", choices=OUTPUT_FORMATS, help="output format (default: from -o, else ply)")
+    p.add_argument("--threshold", type=_probability, help="sharp if probability >= T (default: the model card's)")
+    p.add_argument("--normals", choices=("auto", "robust", "pca", "input"), default="auto",
+                   help="normal estimation (default auto: the input's normals if present, else robust)")
+    p.add_argument("--target-points", type=_positive_int, default=None,
+                   help="simplify larger clouds to about this many points first (default 100000)")
+    p.add_argument("--mesh-sampling", choices=("vertices", "surface"), default="vertices",
+                   help="for mesh inputs: take the vertices or sample the surface")
+    p.add_argument("--ascii", action="store_true", help="write ascii PLY instead of binary")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    p.add_argument("--model", type=Path, help="a checkpoint from `mslnet train` (default: the shipped model)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+    p.set_defaults(func=_run_detect)
+
+
+def _output_path(args, source: Path) -> Path:
+    if args.output is not None:
+        return args.output
+    return args.out_dir / f"{source.stem}.{args.format or 'ply'}"
+
+
+def _run_detect(args) -> int:
+    from mslcore import io
+    from mslcore.config import DetectConfig
+    from mslcore.errors import InputError
+
+    if args.output is not None and len(args.inputs) > 1:
+        return _fail("-o takes one input; use --out-dir for several", EXIT_BAD_INPUT)
+    try:
+        changes = {"normals": args.normals, "device": args.device, "threshold": args.threshold,
+                   "model_path": str(args.model) if args.model else None}
+        if args.target_points:
+            changes["target_points"] = args.target_points
+        config = DetectConfig(**changes)
+        from mslcore.model import load_model
+        from mslcore.pipeline import detect
+
+        model = load_model(config.model_path, config.device)
+    except (ValueError, FileNotFoundError) as exc:
+        return _fail(str(exc), EXIT_BAD_INPUT)
+    if args.out_dir is not None:
+        args.out_dir.mkdir(parents=True, exist_ok=True)
+    status = EXIT_OK
+    for source in args.inputs:
+        target = _output_path(args, source)
+        try:
+            fmt = args.format or io.output_format_for(target)
+            cloud = io.read_cloud(source, mesh_sampling=args.mesh_sampling)
+            with _ProgressBar(source.name, disable=args.quiet) as bar:
+                result = detect(cloud.points, cloud.normals, config=config, progress=bar.update, model=model)
+            io.write_detection(target, cloud, result, format=fmt, ascii=args.ascii)
+        except InputError as exc:
+            _fail(f"{source}: {exc}", EXIT_BAD_INPUT)
+            status = EXIT_BAD_INPUT
+            continue
+        if not args.quiet:
+            total = sum(result.timings.values())
+            print(f"{source} -> {target}: {result.n_sharp} of {result.n_points} points sharp "
+                  f"(threshold {result.threshold:.3f}, {total:.2f} s)", file=sys.stderr)
+    return status
+
+
+class _ProgressBar:
+    """A tqdm bar over pipeline stages, shown only when a cloud takes more than a moment."""
+
+    def __init__(self, name: str, disable: bool) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=1000, desc=name, unit="‰", delay=0.7, disable=disable, file=sys.stderr,
+                        bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}")
+
+    def update(self, stage: str, fraction: float) -> None:
+        from mslcore.pipeline import STAGES
+
+        done = (STAGES.index(stage) + fraction) / len(STAGES) if stage in STAGES else 0.0
+        self.bar.n = int(done * 1000)
+        self.bar.set_postfix_str(stage, refresh=False)
+        self.bar.refresh()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bar.close()
+
+
+def _add_train(sub) -> None:
+    from mslcore.config import FEATURES
+
+    p = sub.add_parser("train", help="train MSL-Net on generated CAD shapes",
+                       description="Generate labeled CAD shapes, train, choose the threshold on "
+                       "validation shapes and write a checkpoint plus its JSON model card.")
+    p.add_argument("-o", "--output", type=Path, default=Path("mslnet-model.pt"))
+    p.add_argument("--shapes", type=_positive_int, default=240, help="training shapes (default 240)")
+    p.add_argument("--epochs", type=_positive_int, default=60)
+    p.add_argument("--patience", type=_positive_int, default=8, help="early-stopping patience, epochs")
+    p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (the paper's 1e-4)")
+    p.add_argument("--batch-size", type=_positive_int, default=512)
+    p.add_argument("--hard-negatives", type=float, default=0.3, help="share of negatives 1-3 h from an edge")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--normals", choices=("robust", "pca"), default="robust")
+    p.add_argument("--neighbourhood", choices=("din", "knn"), default="din")
+    p.add_argument("--serialization", choices=("distance", "value"), default="distance")
+    p.add_argument("--features", default="cnc,distance,level", help=f"comma list from {FEATURES}")
+    p.add_argument("--scales", default="40,64,96", help="neighbourhood sizes, comma separated")
+    p.add_argument("--workers", type=_positive_int, default=2, help="shape-generation processes")
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.set_defaults(func=_run_train)
+
+
+def _run_train(args) -> int:
+    from mslcore.config import DetectConfig, TrainConfig
+    from mslcore.train import train_model
+
+    try:
+        config = DetectConfig(normals=args.normals, neighbourhood=args.neighbourhood,
+                              serialization=args.serialization,
+                              features=tuple(f.strip() for f in args.features.split(",")),
+                              scales=tuple(int(s) for s in args.scales.split(",")))
+        train = TrainConfig(n_shapes=args.shapes, max_epochs=args.epochs, patience=args.patience,
+                            learning_rate=args.lr, batch_size=args.batch_size,
+                            hard_negative_fraction=args.hard_negatives, seed=args.seed)
+    except ValueError as exc:
+        return _fail(str(exc), EXIT_BAD_INPUT)
+    card = train_model(args.output, config=config, train=train, workers=args.workers, quiet=args.quiet)
+    print(f"wrote {args.output} (threshold {card['threshold']}, validation mean F1 "
+          f"{card['validation']['mean_f1_at_threshold']})", file=sys.stderr)
+    return EXIT_OK
+
+
+def _add_bench(sub) -> None:
+    p = sub.add_parser("bench", help="time the pipeline from file to labeled file",
+                       description="Time detect end to end and per stage on generated clouds.")
+    p.add_argument("--sizes", default="10000,25000,50000,100000", help="comma-separated point counts")
+    p.add_argument("--repeats", type=_positive_int, default=3)
+    p.add_argument("--json", type=Path, help="also write the results here")
+    p.set_defaults(func=_run_bench)
+
+
+def _run_bench(args) -> int:
+    from mslcore.benchmark import format_table, run_speed_benchmark
+
+    results = run_speed_benchmark([int(s) for s in args.sizes.split(",")], repeats=args.repeats)
+    print(format_table(results))
+    if args.json:
+        import json
+
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+    return EXIT_OK
+
+
+def _fail(message: str, code: int) -> int:
+    print(f"mslnet: error: {message}", file=sys.stderr)
+    return code
+
+
+def _plugins(sub) -> None:
+    """Subcommands contributed by other installed packages (the service and the worker)."""
+    from importlib.metadata import entry_points
+
+    for entry in entry_points(group="mslnet.commands"):
+        try:
+            entry.load()(sub)
+        except ImportError:  # a plugin whose extra dependencies are missing stays out of the way
+            continue
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from mslcore import __version__
+
+    parser = argparse.ArgumentParser(prog="mslnet", description="Sharp-feature detection for point clouds (MSL-Net).")
+    parser.add_argument("--version", action="version", version=f"mslnet {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_detect(sub)
+    _add_train(sub)
+    _add_bench(sub)
+    _plugins(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return _fail("interrupted", 130)
+    except MemoryError:
+        return _fail("out of memory; lower --target-points or split the cloud", EXIT_FAILED)
+    except Exception as exc:  # the last line of defence: one line, never a traceback
+        return _fail(f"unexpected {type(exc).__name__}: {exc}", EXIT_FAILED)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,97 @@
+"""Algorithm parameters: one frozen dataclass, recorded in every checkpoint.
+
+Deployment settings (broker, storage, limits) live in ``worker/settings.py``, not here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+NORMALS_METHODS = ("auto", "robust", "pca", "input")
+NEIGHBOURHOODS = ("din", "knn")
+SERIALIZATIONS = ("distance", "value")
+FEATURES = ("cnc", "distance", "level")
+
+
+@dataclass(frozen=True)
+class DetectConfig:
+    """Everything that changes what ``detect`` computes.
+
+    scales : neighbourhood sizes, one network channel each (the paper's 40/64/96).
+    graph_k : neighbours per point in the Laplace graph (the paper's k = 6).
+    target_points : isotropic simplification target; clouds with fewer points are kept whole.
+    normals : "auto" (the input's normals when it has them, else robust), "robust" (patch
+        selection, edge-preserving), "pca", or "input" (given normals, required).
+    normal_k : neighbours of the PCA fit (and candidate patch centres of the robust method).
+    neighbourhood : "din" (wavefront over the graph) or "knn" (Euclidean, for ablation).
+    serialization : order of a neighbourhood's entries: by "distance" to the centre or by "value".
+    features : per-neighbour channels: "cnc" (|cos| of normals, the paper), "distance"
+        (to the centre, in units of the mean graph edge), "level" (wavefront index).
+    threshold : probability above which a point is sharp; None takes the model card's value.
+    """
+
+    scales: tuple[int, ...] = (40, 64, 96)
+    graph_k: int = 6
+    target_points: int = 100_000
+    normals: str = "auto"
+    normal_k: int = 16
+    neighbourhood: str = "din"
+    serialization: str = "distance"
+    features: tuple[str, ...] = ("cnc", "distance", "level")
+    threshold: float | None = None
+    device: str = "cpu"
+    seed: int = 0
+    model_path: str | None = None
+
+    def __post_init__(self) -> None:
+        if not self.scales or any(s < 2 for s in self.scales):
+            raise ValueError(f"scales must be neighbourhood sizes >= 2, got {self.scales}")
+        if self.graph_k < 2:
+            raise ValueError(f"graph_k must be >= 2, got {self.graph_k}")
+        if self.target_points < 16:
+            raise ValueError(f"target_points must be >= 16, got {self.target_points}")
+        if self.normals not in NORMALS_METHODS:
+            raise ValueError(f"normals must be one of {NORMALS_METHODS}, got {self.normals!r}")
+        if self.neighbourhood not in NEIGHBOURHOODS:
+            raise ValueError(f"neighbourhood must be one of {NEIGHBOURHOODS}, got {self.neighbourhood!r}")
+        if self.serialization not in SERIALIZATIONS:
+            raise ValueError(f"serialization must be one of {SERIALIZATIONS}, got {self.serialization!r}")
+        bad = [f for f in self.features if f not in FEATURES]
+        if not self.features or bad or self.features[0] != "cnc":
+            raise ValueError(f"features must start with 'cnc' and be drawn from {FEATURES}, got {self.features}")
+        if self.threshold is not None and not 0.0 <= self.threshold <= 1.0:
+            raise ValueError(f"threshold must lie in [0, 1], got {self.threshold}")
+        if self.device not in ("cpu", "cuda"):
+            raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> DetectConfig:
+        known = {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
+        for key in ("scales", "features"):
+            if key in known:
+                known[key] = tuple(known[key])
+        return cls(**known)
+
+    def with_(self, **changes) -> DetectConfig:
+        return replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyper-parameters of ``mslnet train`` (Section IV-A: Adam, lr 1e-4, cross-entropy)."""
+
+    n_shapes: int = 240
+    points_per_shape: int = 20_000
+    noise_levels: tuple[float, ...] = (0.0, 0.0, 0.0006, 0.0012, 0.002, 0.003)
+    negatives_per_positive: float = 1.5
+    hard_negative_fraction: float = 0.3
+    validation_fraction: float = 0.15
+    learning_rate: float = 1e-4
+    batch_size: int = 512
+    max_epochs: int = 60
+    patience: int = 8
+    seed: int = 1
+    hidden: tuple[int, ...] = (128, 64, 32)

@@ -1,0 +1,91 @@
+"""CNC descriptors (Eqs. 6-8): |cos| of normal angles over each neighbourhood, serialised.
+
+Beside the paper's CNC, each neighbour can carry its distance to the centre (in units of the
+cloud's mean graph edge) and its wavefront level: cheap, scale-free channels that tell the
+network where on the patch each normal sits.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from mslcore.config import FEATURES
+from mslcore.din import Neighbourhood
+
+
+@nb.njit(cache=True, parallel=True)
+def _descriptor_kernel(points, normals, indices, levels, unit, by_value, channels):
+    n, s = indices.shape
+    n_channels = channels.shape[0]
+    out = np.empty((n, s, n_channels), dtype=np.float32)
+    n_blocks = min(n, 64)
+    block = (n + n_blocks - 1) // n_blocks
+    for b in nb.prange(n_blocks):
+        dist = np.empty(s, dtype=np.float64)
+        cnc = np.empty(s, dtype=np.float64)
+        sorted_key = np.empty(s, dtype=np.float64)
+        order = np.empty(s, dtype=np.int64)
+        for i in range(b * block, min(n, (b + 1) * block)):
+            for t in range(s):
+                j = indices[i, t]
+                dx = points[j, 0] - points[i, 0]
+                dy = points[j, 1] - points[i, 1]
+                dz = points[j, 2] - points[i, 2]
+                dist[t] = np.sqrt(dx * dx + dy * dy + dz * dz) / unit
+                c = normals[i, 0] * normals[j, 0] + normals[i, 1] * normals[j, 1]
+                c += normals[i, 2] * normals[j, 2]
+                cnc[t] = min(abs(c), 1.0)
+                key = -cnc[t] if by_value else dist[t]
+                # insertion sort: wavefront order is nearly distance order, so this is ~linear
+                q = t
+                while q > 0 and sorted_key[q - 1] > key:
+                    sorted_key[q] = sorted_key[q - 1]
+                    order[q] = order[q - 1]
+                    q -= 1
+                sorted_key[q] = key
+                order[q] = t
+            for t in range(s):
+                q = order[t]
+                for c in range(n_channels):
+                    ch = channels[c]
+                    if ch == 0:
+                        out[i, t, c] = cnc[q]
+                    elif ch == 1:
+                        out[i, t, c] = dist[q]
+                    else:
+                        out[i, t, c] = levels[i, q]
+    return out
+
+
+def cnc_descriptors(
+    points: np.ndarray,
+    normals: np.ndarray,
+    neighbourhood: Neighbourhood,
+    *,
+    unit: float,
+    serialization: str = "distance",
+    features: tuple[str, ...] = ("cnc",),
+) -> np.ndarray:
+    """Per-point descriptor over one neighbourhood scale.
+
+    points : (n, 3) float; normals : (n, 3) unit, unoriented; neighbourhood : size s.
+    unit : length that distances are divided by (e.g. the mean graph edge length).
+    serialization : "distance" sorts entries by Euclidean distance to the centre (the paper's
+        default), "value" by CNC, largest first.
+    Returns (n, s, c) float32 with the channels of ``features`` in order.
+    """
+    if serialization not in ("distance", "value"):
+        raise ValueError(f"serialization must be 'distance' or 'value', got {serialization!r}")
+    if unit <= 0:
+        raise ValueError(f"unit must be positive, got {unit}")
+    channels = np.asarray([FEATURES.index(f) for f in features], dtype=np.int64)
+    return _descriptor_kernel(
+        np.ascontiguousarray(points, dtype=np.float64),
+        np.ascontiguousarray(normals, dtype=np.float64),
+        np.ascontiguousarray(neighbourhood.indices),
+        np.ascontiguousarray(neighbourhood.levels),
+        float(unit),
+        serialization == "value",
+        channels,
+    )

@@ -1,0 +1,161 @@
+"""Discrete intrinsic neighbours (Eq. 3, Algorithm 1) and plain k-NN neighbourhoods.
+
+A DIN neighbourhood of size s grows breadth-first over the Laplace graph, one wavefront at a time,
+until it holds at least s points (the centre excluded); the last wavefront is then thinned at
+random to exactly s. Random choices come from a hash of (seed, centre, candidate), so results are
+reproducible whatever the thread count.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numba as nb
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+
+class Neighbourhood(NamedTuple):
+    """Fixed-size neighbourhoods of every point, one per scale.
+
+    indices : (n, s) int32 neighbour indices (the centre excluded).
+    levels : (n, s) int8 wavefront of each neighbour (1 = direct graph neighbour; 0 for k-NN).
+    padded : (n,) bool, True where the point's connected component holds fewer than s other
+        points; its found neighbours are then repeated cyclically to fill the s slots.
+    """
+
+    indices: np.ndarray
+    levels: np.ndarray
+    padded: np.ndarray
+
+
+@nb.njit(cache=True, inline="always")
+def _mix(a: np.uint64) -> np.uint64:
+    """splitmix64 finaliser: a well-spread 64-bit hash."""
+    a = (a ^ (a >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    a = (a ^ (a >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return a ^ (a >> np.uint64(31))
+
+
+@nb.njit(cache=True, parallel=True)
+def _din_kernel(indptr, indices, scales, seed, n_blocks):
+    n = indptr.shape[0] - 1
+    n_scales = scales.shape[0]
+    max_scale = scales.max()
+    cap = 8 * max_scale + 64
+    total = scales.sum()
+    out_idx = np.empty((n, total), dtype=np.int32)
+    out_lvl = np.empty((n, total), dtype=np.int8)
+    padded = np.zeros(n, dtype=np.bool_)
+    block = (n + n_blocks - 1) // n_blocks
+    for b in nb.prange(n_blocks):
+        stamp = np.full(n, -1, dtype=np.int64)
+        order = np.empty(cap, dtype=np.int32)
+        level = np.empty(cap, dtype=np.int8)
+        level_end = np.empty(cap, dtype=np.int64)
+        for i in range(b * block, min(n, (b + 1) * block)):
+            # breadth-first wavefronts; order[0] is the centre
+            stamp[i] = i
+            order[0] = i
+            level[0] = 0
+            count = 1
+            start = 0
+            n_levels = 0
+            while count - 1 < max_scale and start < count:
+                end = count
+                lv = level[start] + 1
+                for q in range(start, end):
+                    u = order[q]
+                    for e in range(indptr[u], indptr[u + 1]):
+                        v = indices[e]
+                        if stamp[v] != i and count < cap:
+                            stamp[v] = i
+                            order[count] = v
+                            level[count] = min(lv, 127)
+                            count += 1
+                level_end[n_levels] = count
+                n_levels += 1
+                start = end
+            found = count - 1
+            col = 0
+            for si in range(n_scales):
+                s = scales[si]
+                if found < s:
+                    padded[i] = True
+                    for t in range(s):
+                        q = 1 + (t % found) if found > 0 else 0
+                        out_idx[i, col + t] = order[q]
+                        out_lvl[i, col + t] = level[q]
+                else:
+                    # first wavefront whose end reaches s (+1 for the centre)
+                    lv = 0
+                    while level_end[lv] - 1 < s:
+                        lv += 1
+                    first = level_end[lv - 1] if lv > 0 else 1
+                    last = level_end[lv]
+                    inner = first - 1
+                    # thin the last wavefront: a partial Fisher-Yates shuffle of its slots
+                    m = last - first
+                    need = s - inner
+                    h = _mix(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(i))
+                    for t in range(need):
+                        h = _mix(h + np.uint64(t))
+                        j = first + t + np.int64(h % np.uint64(m - t))
+                        tmp_o = order[first + t]
+                        order[first + t] = order[j]
+                        order[j] = tmp_o
+                        tmp_l = level[first + t]
+                        level[first + t] = level[j]
+                        level[j] = tmp_l
+                    for t in range(s):
+                        out_idx[i, col + t] = order[1 + t]
+                        out_lvl[i, col + t] = level[1 + t]
+                col += s
+    return out_idx, out_lvl, padded
+
+
+def din_neighbourhoods(
+    adjacency: sp.csr_matrix, scales: tuple[int, ...] = (40, 64, 96), *, seed: int = 0
+) -> list[Neighbourhood]:
+    """DIN neighbourhoods of every point at each scale, by wavefront expansion (Eq. 3).
+
+    adjacency : (n, n) sparse symmetric graph (e.g. ``laplace_graph(points).adjacency``).
+    scales : neighbourhood sizes, centre excluded.
+    seed : seeds the random thinning of the last wavefront.
+
+    Points whose connected component holds fewer than s other points are padded by repeating
+    their found neighbours cyclically (``padded`` marks them), so every row has exactly s entries.
+    """
+    if any(s < 1 for s in scales):
+        raise ValueError(f"scales must be positive, got {scales}")
+    csr = sp.csr_matrix(adjacency)
+    if csr.shape[0] != csr.shape[1]:
+        raise ValueError(f"adjacency must be square, got {csr.shape}")
+    scale_arr = np.asarray(scales, dtype=np.int64)
+    n_blocks = max(1, min(64, csr.shape[0] // 256))
+    idx, lvl, padded = _din_kernel(
+        csr.indptr.astype(np.int64), csr.indices.astype(np.int32), scale_arr, int(seed), n_blocks
+    )
+    result, col = [], 0
+    for s in scales:
+        result.append(Neighbourhood(idx[:, col : col + s], lvl[:, col : col + s], padded))
+        col += s
+    return result
+
+
+def knn_neighbourhoods(
+    points: np.ndarray, scales: tuple[int, ...] = (40, 64, 96), *, tree: cKDTree | None = None
+) -> list[Neighbourhood]:
+    """Euclidean k-NN neighbourhoods at each scale (the ablation of Table X); levels are 0."""
+    points = np.asarray(points, dtype=np.float64)
+    tree = cKDTree(points) if tree is None else tree
+    k = min(max(scales) + 1, len(points))
+    _, idx = tree.query(points, k=k, workers=-1)
+    idx = idx[:, 1:].astype(np.int32)
+    none_padded = np.zeros(len(points), dtype=bool)
+    result = []
+    for s in scales:
+        cols = np.arange(s) % idx.shape[1]
+        result.append(Neighbourhood(idx[:, cols], np.zeros((len(points), s), np.int8), none_padded))
+    return result

@@ -1,0 +1,167 @@
+"""MSL-Net (Section III-D, Fig. 6): one MLP channel per scale, weighted average pooling, softmax.
+
+Checkpoints hold a ``state_dict``, the architecture, the ``DetectConfig`` the features were made
+with and a model card; never a pickled module.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from mslcore.config import DetectConfig
+
+WEIGHTS_DIR = Path(__file__).with_name("weights")
+DEFAULT_MODEL = WEIGHTS_DIR / "mslnet-default.pt"
+
+
+def _mlp(sizes: list[int], dropout: float = 0.0) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for a, b in zip(sizes[:-1], sizes[1:]):
+        layers += [nn.Linear(a, b), nn.ReLU()]
+        if dropout:
+            layers.append(nn.Dropout(dropout))
+    return nn.Sequential(*layers)
+
+
+class MSLNet(nn.Module):
+    """Multi-scale Laplace network.
+
+    scales : neighbourhood sizes (one channel each); n_features : channels per neighbour.
+    hidden : widths of each channel's MLP after the first (expanding) layer; embed : the width of
+    the reduced vector each channel ends in. The three vectors are pooled by a learned weighted
+    average (softmax weights), then a two-way classifier gives logits.
+    Inputs are standardised by buffers ``mean``/``std`` fitted on the training set.
+    """
+
+    def __init__(
+        self,
+        scales: tuple[int, ...] = (40, 64, 96),
+        n_features: int = 3,
+        hidden: tuple[int, ...] = (128, 64, 32),
+        embed: int = 16,
+    ) -> None:
+        super().__init__()
+        if not scales or n_features < 1 or embed < 1:
+            raise ValueError(f"bad architecture: scales={scales}, n_features={n_features}, embed={embed}")
+        self.scales, self.n_features = tuple(scales), int(n_features)
+        self.hidden, self.embed = tuple(hidden), int(embed)
+        self.branches = nn.ModuleList(
+            _mlp([s * n_features, *hidden, embed]) for s in self.scales
+        )
+        self.pool_weights = nn.Parameter(torch.zeros(len(self.scales)))
+        self.classifier = nn.Linear(embed, 2)
+        width = sum(self.scales) * n_features
+        self.register_buffer("mean", torch.zeros(width))
+        self.register_buffer("std", torch.ones(width))
+
+    def architecture(self) -> dict:
+        return {"scales": list(self.scales), "n_features": self.n_features,
+                "hidden": list(self.hidden), "embed": self.embed}
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x : (b, sum(scales) * n_features) descriptors, scales concatenated -> (b, 2) logits."""
+        x = (x - self.mean) / self.std
+        parts = torch.split(x, [s * self.n_features for s in self.scales], dim=1)
+        vectors = torch.stack([b(p) for b, p in zip(self.branches, parts)], dim=1)  # (b, f, embed)
+        weights = torch.softmax(self.pool_weights, dim=0)
+        pooled = (vectors * weights[None, :, None]).sum(dim=1)
+        return self.classifier(pooled)
+
+
+class LoadedModel:
+    """A network with the config its features need, its card, and a batched ``predict``."""
+
+    def __init__(self, net: MSLNet, config: DetectConfig, card: dict, device: str = "cpu") -> None:
+        self.net = net.to(device).eval()
+        self.config = config
+        self.card = card
+        self.device = device
+
+    @property
+    def threshold(self) -> float:
+        return float(self.card.get("threshold", 0.6))
+
+    @property
+    def info(self) -> dict[str, str]:
+        return {"name": str(self.card.get("name", "mslnet")), "version": str(self.card.get("version", "0"))}
+
+    @torch.inference_mode()
+    def predict(self, descriptors: np.ndarray, *, batch_size: int = 32768, progress=None) -> np.ndarray:
+        """descriptors : (n, width) float32 -> (n,) float32 probability of the sharp class."""
+        n = len(descriptors)
+        out = np.empty(n, dtype=np.float32)
+        for start in range(0, n, batch_size):
+            batch = torch.from_numpy(descriptors[start : start + batch_size]).to(self.device)
+            out[start : start + batch_size] = torch.softmax(self.net(batch), dim=1)[:, 1].cpu().numpy()
+            if progress is not None:
+                progress(min(1.0, (start + batch_size) / n))
+        return out
+
+
+def save_model(path: str | Path, net: MSLNet, config: DetectConfig, card: dict) -> None:
+    """Write state_dict + architecture + feature config + card (atomic)."""
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save({"state_dict": net.state_dict(), "architecture": net.architecture(),
+                "config": config.to_dict(), "card": card}, tmp)
+    tmp.replace(path)
+    path.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
+
+
+@lru_cache(maxsize=4)
+def load_model(path: str | None = None, device: str = "cpu") -> LoadedModel:
+    """Load a checkpoint (the shipped default when ``path`` is None); cached per (path, device)."""
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' was asked for but no CUDA device is available; use --device cpu")
+    file = Path(path) if path else DEFAULT_MODEL
+    if not file.is_file():
+        raise FileNotFoundError(f"model file not found: {file}")
+    try:
+        ckpt = torch.load(file, map_location=device, weights_only=True)
+        arch = ckpt["architecture"]
+        net = MSLNet(tuple(arch["scales"]), arch["n_features"], tuple(arch["hidden"]), arch["embed"])
+        net.load_state_dict(ckpt["state_dict"])
+    except (KeyError, RuntimeError, EOFError, ValueError) as exc:
+        raise ValueError(f"{file} is not an mslnet checkpoint ({exc})") from exc
+    return LoadedModel(net, DetectConfig.from_dict(ckpt["config"]), ckpt.get("card", {}), device)
+
+
+class OfficialMSLNet:
+    """The authors' published per-scale networks (Keras arrays, y = x @ K + b), for comparison.
+
+    weights_dir : folder of NH40.npz, NH64.npz, NH96.npz, avg_*.npz as converted in
+    ``shared/data/mslnet_official/weights_npz`` (reference only; never shipped).
+    """
+
+    def __init__(self, weights_dir: str | Path, avg: str = "avg_normal0085") -> None:
+        weights_dir = Path(weights_dir)
+        self.layers = {}
+        for s in (40, 64, 96):
+            arrays = np.load(next(weights_dir.glob(f"NH{s}_*.npz")))
+            n_dense = sum(k.endswith("_kernel") for k in arrays)
+            self.layers[s] = [(arrays[f"dense{i}_kernel"], arrays[f"dense{i}_bias"]) for i in range(n_dense)]
+        avg_arrays = np.load(weights_dir / f"{avg}.npz")
+        kern = [k for k in avg_arrays if k.endswith("_kernel")][0]
+        bias = kern.replace("_kernel", "_bias")
+        self.avg = (avg_arrays[kern], avg_arrays[bias] if bias in avg_arrays else None)
+
+    @staticmethod
+    def _dense_stack(x: np.ndarray, layers) -> np.ndarray:
+        for i, (kernel, bias) in enumerate(layers):
+            x = x @ kernel + (0.0 if bias is None else bias)
+            x = np.maximum(x, 0.0) if i < len(layers) - 1 else 1.0 / (1.0 + np.exp(-x))
+        return x
+
+    def predict(self, descriptors: dict[int, np.ndarray]) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+        """descriptors : {scale: (n, scale) CNC} -> (pooled probability (n,), per-scale probabilities)."""
+        per_scale = {s: self._dense_stack(descriptors[s], self.layers[s])[:, 0] for s in (40, 64, 96)}
+        stacked = np.stack([per_scale[s] for s in (40, 64, 96)], axis=1)
+        kernel, bias = self.avg
+        pooled = self._dense_stack(stacked, [(kernel, bias)])[:, 0]
+        return pooled, per_scale

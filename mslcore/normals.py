@@ -1,0 +1,327 @@
+"""Unoriented normals: PCA [40] and a robust multi-scale patch selection in the spirit of MFPS [32].
+
+Both start from the same local frames, computed once: for every point and every patch size s, the
+centroid, covariance and eigen-decomposition of its s nearest neighbours. PCA keeps the point's own
+frame. The robust method looks at the patches of the point's neighbours (shifted patches, at every
+scale) and takes the normal of the one that explains the point best: the smallest
+``(lambda_0 + d^2) / (lambda_0 + lambda_1 + lambda_2)``, where ``lambda_0`` is the patch's residual
+variance and ``d`` the distance from the point to the patch's plane. Near a sharp edge the patches
+that straddle it fit badly and the clean patches of the other face pass far from the point, so the
+point takes a clean patch of its own face; under noise its own patch is always a candidate.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+from scipy.spatial import cKDTree
+
+from mslcore.config import NORMALS_METHODS
+from mslcore.errors import InputError
+
+__all__ = ["estimate_normals", "pca_normals", "robust_normals"]
+
+
+def pca_normals(
+    points: np.ndarray, *, k: int = 16, neighbours: np.ndarray | None = None
+) -> np.ndarray:
+    """Normals as the least-variance direction of each point's k nearest neighbours.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    k : int
+        Neighbourhood size (the point itself included), at least 3.
+    neighbours : (n, >=k) int, optional
+        Precomputed nearest-neighbour indices, nearest first (as ``cKDTree.query`` gives them);
+        only the first ``k`` columns are used.
+
+    Returns
+    -------
+    (n, 3) float32 unit normals, unoriented.
+    """
+    points = _validate_points(points, k)
+
+    def compute(points, neighbours):
+        _, covariances = _patch_moments(points, neighbours, np.array([k], dtype=np.int64))
+        _, vectors = np.linalg.eigh(covariances[0])
+        return vectors[:, :, 0]
+
+    return _unit(_in_spatial_order(points, k, neighbours, compute))
+
+
+def robust_normals(
+    points: np.ndarray,
+    *,
+    k: int = 16,
+    scales: tuple[int, ...] = (12, 24),
+    rounds: int = 2,
+    neighbours: np.ndarray | None = None,
+) -> np.ndarray:
+    """Normals that do not smear across sharp edges (multi-scale fitting with patch selection).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    k : int
+        Candidate patches per point: the patches centred at the point's k nearest neighbours
+        (itself included), at every scale.
+    scales : tuple of int
+        Patch sizes (number of points of a patch), each at least 3.
+    rounds : int
+        Selection rounds; from the second on, the patches the neighbours chose are candidates
+        too, so a point close to an edge reaches clean patches further inside its face.
+    neighbours : (n, >=max(k, *scales)) int, optional
+        Precomputed nearest-neighbour indices, nearest first.
+
+    Returns
+    -------
+    (n, 3) float32 unit normals, unoriented.
+    """
+    scales = tuple(sorted({int(s) for s in scales}))
+    if not scales or scales[0] < 3:
+        raise ValueError(f"scales must be patch sizes >= 3, got {scales!r}")
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    if rounds < 1:
+        raise ValueError(f"rounds must be >= 1, got {rounds}")
+    width = max(k, scales[-1])
+    points = _validate_points(points, width)
+    sizes = np.array(scales, dtype=np.int64)
+
+    def compute(points, neighbours):
+        n = len(points)
+        centroids, covariances = _patch_moments(points, neighbours, sizes)
+        values, vectors = np.linalg.eigh(covariances.reshape(-1, 3, 3))
+        values = values.reshape(len(sizes), n, 3)
+        frames = np.ascontiguousarray(vectors[:, :, 0].reshape(len(sizes), n, 3))
+        candidates = np.ascontiguousarray(neighbours[:, :k])
+        scale = np.full(n, -1, dtype=np.int64)
+        centre = np.full(n, -1, dtype=np.int64)
+        for _ in range(rounds):
+            scale, centre = _select_patches(
+                points, candidates, centroids, frames, values, scale, centre
+            )
+        return frames[scale, centre]
+
+    return _unit(_in_spatial_order(points, width, neighbours, compute))
+
+
+def estimate_normals(
+    points: np.ndarray,
+    *,
+    method: str = "robust",
+    k: int = 16,
+    normals: np.ndarray | None = None,
+) -> np.ndarray:
+    """Unoriented unit normals by the named method.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    method : {"auto", "robust", "pca", "input"}
+        "input" checks and normalises the given ``normals``; "auto" is "input" when normals
+        are given, else "robust".
+    k : int
+        Neighbourhood size of the PCA fit, or candidate patches of the robust method.
+    normals : (n, 3) float, optional
+        Required for ``method="input"``; ignored otherwise.
+
+    Returns
+    -------
+    (n, 3) float32 unit normals.
+    """
+    if method == "auto":
+        method = "robust" if normals is None else "input"
+    if method == "robust":
+        return robust_normals(points, k=k)
+    if method == "pca":
+        return pca_normals(points, k=k)
+    if method != "input":
+        raise ValueError(f"method must be one of {NORMALS_METHODS}, got {method!r}")
+    points = _validate_points(points, 1)
+    if normals is None:
+        raise InputError('method="input" needs normals, none were given', code="missing_normals")
+    normals = np.asarray(normals)
+    if normals.shape != points.shape:
+        raise InputError(
+            f"normals must have the shape of points {points.shape}, got {normals.shape}",
+            code="bad_normals",
+        )
+    if not np.issubdtype(normals.dtype, np.number) or np.issubdtype(
+        normals.dtype, np.complexfloating
+    ):
+        raise InputError(
+            f"normals must be real numbers, got dtype {normals.dtype}", code="bad_normals"
+        )
+    normals = normals.astype(np.float64)
+    if not np.isfinite(normals).all():
+        raise InputError("normals contain NaN or infinite values", code="bad_normals")
+    length = np.linalg.norm(normals, axis=1)
+    if (length <= 1e-12).any():
+        raise InputError(
+            f"{int((length <= 1e-12).sum())} normals have zero length", code="bad_normals"
+        )
+    return (normals / length[:, None]).astype(np.float32)
+
+
+def _validate_points(points: np.ndarray, k: int) -> np.ndarray:
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"points must have shape (n, 3), got {points.shape}", code="bad_shape")
+    if not np.issubdtype(points.dtype, np.number) or np.issubdtype(
+        points.dtype, np.complexfloating
+    ):
+        raise InputError(f"points must be real numbers, got dtype {points.dtype}", code="bad_dtype")
+    if int(k) != k or k < 1:
+        raise ValueError(f"k must be a positive integer, got {k!r}")
+    if len(points) < max(k, 3):
+        raise InputError(
+            f"need at least {max(k, 3)} points for neighbourhoods of {k}, got {len(points)}",
+            code="too_few_points",
+        )
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    if not np.isfinite(points).all():
+        raise InputError("points contain NaN or infinite coordinates", code="non_finite")
+    return points
+
+
+def _neighbours(points: np.ndarray, k: int, neighbours: np.ndarray | None) -> np.ndarray:
+    """(n, k) int64 nearest-neighbour indices, nearest first; checks given ones."""
+    if k < 3:
+        raise ValueError(f"neighbourhoods need at least 3 points, got k={k}")
+    if neighbours is None:
+        _, neighbours = cKDTree(points).query(points, k=k, workers=-1)
+        return np.ascontiguousarray(neighbours, dtype=np.int64)
+    neighbours = np.asarray(neighbours)
+    if neighbours.ndim != 2 or len(neighbours) != len(points) or neighbours.shape[1] < k:
+        raise ValueError(
+            f"neighbours must have shape ({len(points)}, >={k}), got {neighbours.shape}"
+        )
+    if not np.issubdtype(neighbours.dtype, np.integer):
+        raise ValueError(f"neighbours must be integer indices, got dtype {neighbours.dtype}")
+    neighbours = np.ascontiguousarray(neighbours[:, :k], dtype=np.int64)
+    if neighbours.min() < 0 or neighbours.max() >= len(points):
+        raise ValueError(f"neighbours must index points, in 0..{len(points) - 1}")
+    return neighbours
+
+
+def _in_spatial_order(points, width, neighbours, compute) -> np.ndarray:
+    """``compute(points, neighbours)``, run on the points in k-d tree leaf order when the
+    neighbours must be found: nearby points then lie nearby in memory, which makes the k-NN query
+    and the kernels several times faster on large clouds. Answers in input order."""
+    if neighbours is not None:
+        return compute(points, _neighbours(points, width, neighbours))
+    order = cKDTree(points).indices
+    local = points[order]
+    result = compute(local, _neighbours(local, width, None))
+    answer = np.empty_like(result)
+    answer[order] = result
+    return answer
+
+
+def _unit(vectors: np.ndarray) -> np.ndarray:
+    length = np.linalg.norm(vectors, axis=1, keepdims=True)
+    return (vectors / np.where(length > 0, length, 1.0)).astype(np.float32)
+
+
+@njit(cache=True, parallel=True)
+def _patch_moments(points, neighbours, sizes):
+    """Centroids (S, n, 3) and covariances (S, n, 3, 3) of the first ``sizes[s]`` neighbours."""
+    n = len(points)
+    count = len(sizes)
+    centroids = np.empty((count, n, 3))
+    covariances = np.empty((count, n, 3, 3))
+    for i in prange(n):
+        ox, oy, oz = points[i, 0], points[i, 1], points[i, 2]
+        sx = sy = sz = 0.0
+        sxx = sxy = sxz = syy = syz = szz = 0.0
+        s = 0
+        for c in range(sizes[count - 1]):
+            j = neighbours[i, c]
+            x = points[j, 0] - ox  # relative to the point: no cancellation in the moments
+            y = points[j, 1] - oy
+            z = points[j, 2] - oz
+            sx += x
+            sy += y
+            sz += z
+            sxx += x * x
+            sxy += x * y
+            sxz += x * z
+            syy += y * y
+            syz += y * z
+            szz += z * z
+            if c + 1 == sizes[s]:
+                m = c + 1.0
+                mx, my, mz = sx / m, sy / m, sz / m
+                centroids[s, i, 0] = ox + mx
+                centroids[s, i, 1] = oy + my
+                centroids[s, i, 2] = oz + mz
+                cxx = sxx / m - mx * mx
+                cxy = sxy / m - mx * my
+                cxz = sxz / m - mx * mz
+                cyy = syy / m - my * my
+                cyz = syz / m - my * mz
+                czz = szz / m - mz * mz
+                covariances[s, i, 0, 0] = cxx
+                covariances[s, i, 0, 1] = cxy
+                covariances[s, i, 0, 2] = cxz
+                covariances[s, i, 1, 0] = cxy
+                covariances[s, i, 1, 1] = cyy
+                covariances[s, i, 1, 2] = cyz
+                covariances[s, i, 2, 0] = cxz
+                covariances[s, i, 2, 1] = cyz
+                covariances[s, i, 2, 2] = czz
+                s += 1
+    return centroids, covariances
+
+
+@njit(cache=True, inline="always")
+def _score(points, i, s, j, centroids, frames, values):
+    """(lambda_0 + d^2) / trace of patch (s, j) at point i; inf for a degenerate patch."""
+    trace = values[s, j, 0] + values[s, j, 1] + values[s, j, 2]
+    if not trace > 0.0:
+        return np.inf
+    d = (
+        (points[i, 0] - centroids[s, j, 0]) * frames[s, j, 0]
+        + (points[i, 1] - centroids[s, j, 1]) * frames[s, j, 1]
+        + (points[i, 2] - centroids[s, j, 2]) * frames[s, j, 2]
+    )
+    return (max(values[s, j, 0], 0.0) + d * d) / trace
+
+
+@njit(cache=True, parallel=True)
+def _select_patches(points, candidates, centroids, frames, values, previous_scale, previous_centre):
+    """For every point, the candidate patch (scale, centre) that explains it best.
+
+    candidates : (n, k) patch centres per point; centroids, frames : (S, n, 3); values : (S, n, 3)
+    eigenvalues, ascending. previous_scale, previous_centre : (n,) the patches chosen in an earlier
+    round (or -1): the patch a neighbour chose is a candidate too, which widens the reach.
+    """
+    n = len(points)
+    count = centroids.shape[0]
+    scale = np.empty(n, dtype=np.int64)
+    centre = np.empty(n, dtype=np.int64)
+    for i in prange(n):
+        best = np.inf
+        best_s = 0
+        best_j = candidates[i, 0]
+        for c in range(candidates.shape[1]):
+            j = candidates[i, c]
+            for s in range(count):
+                score = _score(points, i, s, j, centroids, frames, values)
+                if score < best:
+                    best = score
+                    best_s = s
+                    best_j = j
+            if previous_centre[j] >= 0:
+                s = previous_scale[j]
+                q = previous_centre[j]
+                score = _score(points, i, s, q, centroids, frames, values)
+                if score < best:
+                    best = score
+                    best_s = s
+                    best_j = q
+        scale[i] = best_s
+        centre[i] = best_j
+    return scale, centre

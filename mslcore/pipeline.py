@@ -1,0 +1,195 @@
+"""The one pipeline: simplify -> graph -> neighbourhoods -> normals -> descriptors -> network.
+
+``detect`` is shared by the CLI, the worker, training (through ``compute_features``) and tests,
+so training and inference cannot drift apart.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from mslcore.config import DetectConfig
+from mslcore.descriptors import cnc_descriptors
+from mslcore.din import din_neighbourhoods, knn_neighbourhoods
+from mslcore.errors import InputError
+from mslcore.graph import laplace_graph
+from mslcore.io import validate_points
+from mslcore.normals import estimate_normals
+from mslcore.result import Detection
+from mslcore.simplify import simplify
+
+Progress = Callable[[str, float], None]
+STAGES = ("simplify", "graph", "neighbourhoods", "normals", "descriptors", "inference", "map_back")
+# Fields that change what the network sees: they always come from the model's checkpoint.
+FEATURE_FIELDS = ("scales", "graph_k", "neighbourhood", "serialization", "features", "normal_k")
+
+
+class Features(NamedTuple):
+    """Network inputs of a cloud.
+
+    descriptors : (n, sum(scales) * len(features)) float32, scales concatenated.
+    normals : (n, 3) float32 unit normals used for the CNC.
+    padded : (n,) bool, points whose graph component was smaller than the largest scale.
+    """
+
+    descriptors: np.ndarray
+    normals: np.ndarray
+    padded: np.ndarray
+
+
+class _Stages:
+    """Times stages and reports progress as (stage, fraction of that stage)."""
+
+    def __init__(self, progress: Progress | None) -> None:
+        self.progress = progress
+        self.timings: dict[str, float] = {}
+        self._stage, self._start = None, 0.0
+
+    def begin(self, stage: str) -> None:
+        self.end()
+        self._stage, self._start = stage, time.perf_counter()
+        self.report(0.0)
+
+    def report(self, fraction: float) -> None:
+        if self.progress is not None and self._stage is not None:
+            self.progress(self._stage, float(fraction))
+
+    def end(self) -> None:
+        if self._stage is not None:
+            self.timings[self._stage] = time.perf_counter() - self._start
+            self.report(1.0)
+            self._stage = None
+
+
+def spatial_order(points: np.ndarray) -> np.ndarray:
+    """A Morton (Z-order) permutation: nearby points get nearby indices, so graph walks stay in cache."""
+    span = np.ptp(points, axis=0).max()
+    cells = ((points - points.min(axis=0)) / (span if span > 0 else 1.0) * 1023).astype(np.uint64)
+    code = np.zeros(len(points), dtype=np.uint64)
+    for bit in range(10):
+        for axis in range(3):
+            code |= ((cells[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
+    return np.argsort(code, kind="stable")
+
+
+def compute_features(
+    points: np.ndarray,
+    normals: np.ndarray | None = None,
+    *,
+    config: DetectConfig = DetectConfig(),
+    stages: _Stages | None = None,
+) -> Features:
+    """Descriptors of every point of an (already simplified) cloud, as the network expects them.
+
+    The work runs on a spatially sorted copy (cache-friendly graph walks); results come back in
+    the order of ``points``.
+    """
+    stages = stages or _Stages(None)
+    order = spatial_order(points)
+    points = points[order]
+    normals = None if normals is None else normals[order]
+    tree = cKDTree(points)
+    stages.begin("graph")
+    graph = laplace_graph(points, k=config.graph_k, tree=tree)
+    stages.begin("neighbourhoods")
+    if config.neighbourhood == "din":
+        neighbourhoods = din_neighbourhoods(graph.adjacency, config.scales, seed=config.seed)
+    else:
+        neighbourhoods = knn_neighbourhoods(points, config.scales, tree=tree)
+    stages.begin("normals")
+    unit_normals = estimate_normals(points, method=config.normals, k=config.normal_k, normals=normals)
+    stages.begin("descriptors")
+    blocks = []
+    for i, hood in enumerate(neighbourhoods):
+        block = cnc_descriptors(points, unit_normals, hood, unit=graph.edge_length,
+                                serialization=config.serialization, features=config.features)
+        blocks.append(block.reshape(len(points), -1))
+        stages.report((i + 1) / len(neighbourhoods))
+    stages.end()
+    back = np.empty_like(order)
+    back[order] = np.arange(len(order))
+    descriptors = np.concatenate(blocks, axis=1)[back]
+    return Features(descriptors, unit_normals.astype(np.float32)[back], neighbourhoods[0].padded[back])
+
+
+def detect(
+    points: np.ndarray,
+    normals: np.ndarray | None = None,
+    config: DetectConfig | None = None,
+    progress: Progress | None = None,
+    model=None,
+) -> Detection:
+    """Probability and label of lying on a sharp edge, for every input point in input order.
+
+    points : (n, 3) float; normals : optional (n, 3), used when ``config.normals == "input"``.
+    config : runtime settings (threshold, normals method, simplification target, device);
+        the feature settings (scales, neighbourhood, serialization, features) come from the model.
+    progress : called as progress(stage, fraction); an exception it raises aborts the run
+        (the worker cancels jobs that way).
+    model : a ``LoadedModel``; the shipped default (or ``config.model_path``) when None.
+    """
+    from mslcore.model import load_model  # torch loads here, not at import
+
+    config = config or DetectConfig()
+    points = validate_points(points)
+    if normals is not None:
+        normals = np.asarray(normals, dtype=np.float64)
+        if normals.shape != points.shape:
+            raise InputError(f"normals must match points {points.shape}, got {normals.shape}", "bad_shape")
+    if config.normals == "input" and normals is None:
+        raise InputError("normals='input' needs normals in the input; use --normals robust or pca", "missing_normals")
+    model = model or load_model(config.model_path, config.device)
+    config = config.with_(**{f: getattr(model.config, f) for f in FEATURE_FIELDS})
+    threshold = model.threshold if config.threshold is None else config.threshold
+
+    stages = _Stages(progress)
+    stages.begin("simplify")
+    kept = simplify(points, target_points=config.target_points, seed=config.seed)
+    sub_points = points[kept.indices]
+    if len(sub_points) <= max(config.scales):
+        raise InputError(f"need more than {max(config.scales)} points after simplification, got {len(sub_points)}",
+                         "too_few_points")
+    features = compute_features(
+        sub_points, None if normals is None else normals[kept.indices],
+        config=config, stages=stages)
+    stages.begin("inference")
+    sharpness_sub = model.predict(features.descriptors, progress=stages.report)
+    stages.begin("map_back")
+    sharpness = sharpness_sub[kept.representative]
+    result = Detection(points=points, normals=features.normals[kept.representative], sharpness=sharpness,
+                       labels=sharpness >= threshold, threshold=float(threshold),
+                       model=model.info, kept_indices=kept.indices)
+    stages.end()
+    result.timings = stages.timings
+    return result
+
+
+def detect_file(
+    input_path: str | Path,
+    output_path: str | Path | None = None,
+    *,
+    output_format: str | None = None,
+    config: DetectConfig | None = None,
+    progress: Progress | None = None,
+    model=None,
+    mesh_sampling: str = "vertices",
+) -> Detection:
+    """Read a cloud, detect, and write the labeled result (when ``output_path`` is given)."""
+    from mslcore import io
+
+    start = time.perf_counter()
+    cloud = io.read_cloud(input_path, mesh_sampling=mesh_sampling)
+    read_s = time.perf_counter() - start
+    result = detect(cloud.points, cloud.normals, config=config, progress=progress, model=model)
+    result.timings = {"read": read_s, **result.timings}
+    if output_path is not None:
+        start = time.perf_counter()
+        io.write_detection(output_path, cloud, result, format=output_format)
+        result.timings["write"] = time.perf_counter() - start
+    return result

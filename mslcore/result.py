@@ -1,0 +1,39 @@
+"""Named results shared by the pipeline, the writers and the service."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Detection:
+    """What ``detect`` answers, for every input point in input order.
+
+    points : (n, 3) float64 input coordinates.
+    normals : (n, 3) float32 unit normals (unoriented), from the representative of each point.
+    sharpness : (n,) float32 probability of lying on a sharp edge, in [0, 1].
+    labels : (n,) bool, ``sharpness >= threshold``.
+    threshold : the threshold used.
+    timings : seconds per stage, in pipeline order.
+    model : {"name", "version"} of the network used.
+    kept_indices : (m,) int64 indices of the points the network saw (after simplification).
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    sharpness: np.ndarray
+    labels: np.ndarray
+    threshold: float
+    timings: dict[str, float] = field(default_factory=dict)
+    model: dict[str, str] = field(default_factory=dict)
+    kept_indices: np.ndarray | None = None
+
+    @property
+    def n_points(self) -> int:
+        return int(len(self.points))
+
+    @property
+    def n_sharp(self) -> int:
+        return int(np.count_nonzero(self.labels))

@@ -1,0 +1,208 @@
+"""Training (Section IV-A): balanced samples from generated CAD shapes, Adam, cross-entropy.
+
+Features come from ``pipeline.compute_features``, the code inference runs. Validation uses
+separate generator seeds; the shipped threshold is the one that maximises mean F1 over whole
+validation clouds (not the balanced samples, whose class ratio is not the real one).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+import zlib
+from collections.abc import Callable, Iterable
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from torch import nn
+from tqdm import tqdm
+
+from mslcore import __version__
+from mslcore.config import DetectConfig, TrainConfig
+from mslcore.metrics import f1_score
+from mslcore.model import LoadedModel, MSLNet, save_model
+from mslcore.pipeline import compute_features
+from mslcore.synthetic import (
+    SAMPLINGS,
+    TRAINING_SEEDS,
+    VALIDATION_SEEDS,
+    LabeledCloud,
+    generate_clouds,
+)
+
+SIZES = (6_000, 30_000)  # points per training shape, drawn per shape
+
+
+def balanced_sample(cloud: LabeledCloud, rng: np.random.Generator, *, negatives_per_positive: float,
+                    hard_fraction: float, max_positives: int = 600) -> np.ndarray:
+    """Indices: sharp points (capped) plus non-sharp ones, a share of them 1-3 h from an edge."""
+    labels = cloud.labels
+    positives = np.flatnonzero(labels)
+    negatives = np.flatnonzero(~labels)
+    if len(positives) > max_positives:
+        positives = rng.choice(positives, max_positives, replace=False)
+    n_neg = int(max(len(positives), 200) * negatives_per_positive)
+    hard = np.empty(0, dtype=np.int64)
+    if len(positives) and hard_fraction > 0:
+        dist, _ = cKDTree(cloud.clean_points[labels]).query(cloud.clean_points[negatives], k=1)
+        near = negatives[dist <= 3.0 * cloud.spacing]
+        hard = rng.choice(near, min(len(near), int(n_neg * hard_fraction)), replace=False)
+    rest = np.setdiff1d(negatives, hard, assume_unique=True)
+    easy = rng.choice(rest, min(len(rest), n_neg - len(hard)), replace=False)
+    return np.concatenate([positives, hard, easy])
+
+
+def _training_clouds(seeds: Iterable[int], train: TrainConfig, workers: int):
+    """Shapes with varied sampling, density and noise (noise level chosen per seed)."""
+    seeds = list(seeds)
+    for k, sampling in enumerate(SAMPLINGS):
+        for cloud in generate_clouds(seeds[k :: len(SAMPLINGS)], n_points=SIZES, sampling=sampling,
+                                     workers=workers):
+            rng = np.random.default_rng(zlib.crc32(cloud.name.encode()))
+            noise = train.noise_levels[rng.integers(len(train.noise_levels))]
+            if noise:
+                noisy = cloud.clean_points + rng.normal(scale=noise, size=cloud.clean_points.shape)
+                cloud = cloud._replace(points=noisy)
+            yield cloud
+
+
+def build_dataset(clouds: Iterable[LabeledCloud], config: DetectConfig, train: TrainConfig, *,
+                  rng: np.random.Generator, keep_whole: bool = False, progress: Callable | None = None):
+    """Descriptors and labels of balanced samples (or of every point when ``keep_whole``)."""
+    xs, ys, groups = [], [], []
+    for g, cloud in enumerate(clouds):
+        feats = compute_features(cloud.points, config=config).descriptors
+        if keep_whole:
+            pick = np.arange(len(cloud.points))
+        else:
+            pick = balanced_sample(cloud, rng, negatives_per_positive=train.negatives_per_positive,
+                                   hard_fraction=train.hard_negative_fraction)
+        xs.append(feats[pick])
+        ys.append(cloud.labels[pick].astype(np.int64))
+        groups.append(np.full(len(pick), g, dtype=np.int32))
+        if progress:
+            progress()
+    return np.concatenate(xs), np.concatenate(ys), np.concatenate(groups)
+
+
+def choose_threshold(probabilities: np.ndarray, labels: np.ndarray, groups: np.ndarray) -> tuple[float, float]:
+    """The threshold in [0.05, 0.95] that maximises mean per-cloud F1; returns (threshold, F1)."""
+    best = (0.5, -1.0)
+    for t in np.round(np.arange(0.05, 0.951, 0.025), 3):
+        pred = probabilities >= t
+        f1 = np.mean([f1_score(labels[groups == g] == 1, pred[groups == g]) for g in np.unique(groups)])
+        if f1 > best[1]:
+            best = (float(t), float(f1))
+    return best
+
+
+def _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rng, quiet) -> dict:
+    """Training and validation arrays, from the cache when the same data was built before."""
+    key = json.dumps([config.to_dict(), [train.noise_levels, train.negatives_per_positive,
+                      train.hard_negative_fraction, train.seed], train_seeds.start, train_seeds.stop,
+                      val_seeds.start, val_seeds.stop, SIZES], sort_keys=True, default=list)
+    cached = Path(cache_dir) / f"data-{hashlib.sha1(key.encode()).hexdigest()[:16]}.npz" if cache_dir else None
+    if cached is not None and cached.is_file():
+        with np.load(cached) as stored:
+            return dict(stored)
+    bar = tqdm(total=len(train_seeds) + len(val_seeds), desc="features", unit="shape", disable=quiet)
+    x, y, _ = build_dataset(_training_clouds(train_seeds, train, workers), config, train, rng=rng,
+                            progress=bar.update)
+    xv, yv, gv = build_dataset(_training_clouds(val_seeds, train, workers), config, train, rng=rng,
+                               keep_whole=True, progress=bar.update)
+    bar.close()
+    data = {"x": x, "y": y, "xv": xv, "yv": yv, "gv": gv}
+    if cached is not None:
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(cached, **data)
+    return data
+
+
+def train_model(
+    output: str | Path,
+    *,
+    config: DetectConfig = DetectConfig(),
+    train: TrainConfig = TrainConfig(),
+    workers: int = 2,
+    quiet: bool = False,
+    cache_dir: str | Path | None = None,
+) -> dict:
+    """Generate data, train MSL-Net, pick the threshold on validation clouds, save; returns the card.
+
+    cache_dir : where to keep the computed training arrays, keyed by everything they depend on,
+        so a second run with other optimiser settings skips data generation.
+    """
+    start = time.time()
+    torch.manual_seed(train.seed)
+    rng = np.random.default_rng(train.seed)
+    n_val = max(4, int(round(train.n_shapes * train.validation_fraction)))
+    train_seeds = range(TRAINING_SEEDS.start + train.seed * 10_000, TRAINING_SEEDS.start + train.seed * 10_000
+                        + train.n_shapes)
+    val_seeds = range(VALIDATION_SEEDS.start + train.seed * 1_000, VALIDATION_SEEDS.start + train.seed * 1_000 + n_val)
+    data = _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rng, quiet)
+    x, y, xv, yv, gv = (data[k] for k in ("x", "y", "xv", "yv", "gv"))
+    feature_s = time.time() - start
+
+    arch = dict(scales=config.scales, n_features=len(config.features), hidden=train.hidden)
+    net = MSLNet(**arch)
+    net.mean.copy_(torch.from_numpy(x.mean(axis=0)))
+    net.std.copy_(torch.from_numpy(x.std(axis=0) + 1e-3))
+    # the validation loss is measured on a balanced subsample of the whole validation clouds
+    vsel = np.concatenate([np.flatnonzero(yv == 1), rng.choice(np.flatnonzero(yv == 0),
+                          min(int((yv == 0).sum()), int((yv == 1).sum() * train.negatives_per_positive) + 1),
+                          replace=False)])
+    xt, yt = torch.from_numpy(x), torch.from_numpy(y)
+    xvb, yvb = torch.from_numpy(xv[vsel]), torch.from_numpy(yv[vsel])
+    optimiser = torch.optim.Adam(net.parameters(), lr=train.learning_rate)
+    loss_fn = nn.CrossEntropyLoss()
+    best_loss, best_state, stale, history = float("inf"), None, 0, []
+    epochs = tqdm(range(train.max_epochs), desc="training", unit="epoch", disable=quiet)
+    for epoch in epochs:
+        net.train()
+        perm = torch.randperm(len(xt))
+        total = 0.0
+        for b in range(0, len(perm), train.batch_size):
+            idx = perm[b : b + train.batch_size]
+            optimiser.zero_grad()
+            loss = loss_fn(net(xt[idx]), yt[idx])
+            loss.backward()
+            optimiser.step()
+            total += float(loss.detach()) * len(idx)
+        net.eval()
+        with torch.inference_mode():
+            val_loss = float(loss_fn(net(xvb), yvb))
+        history.append({"epoch": epoch + 1, "train_loss": total / len(perm), "val_loss": val_loss})
+        epochs.set_postfix(train=f"{total / len(perm):.4f}", val=f"{val_loss:.4f}")
+        if val_loss < best_loss - 1e-4:
+            best_loss, stale = val_loss, 0
+            best_state = {k: v.clone() for k, v in net.state_dict().items()}
+        else:
+            stale += 1
+            if stale >= train.patience:
+                break
+    net.load_state_dict(best_state)
+    probabilities = LoadedModel(net, config, {}).predict(xv)
+    threshold, val_f1 = choose_threshold(probabilities, yv, gv)
+    card = {
+        "name": "mslnet-default",
+        "version": __version__,
+        "threshold": threshold,
+        "data": f"{train.n_shapes} generated CAD shapes (mslcore.synthetic, seeds {train_seeds.start}-"
+                f"{train_seeds.stop - 1}), samplings {list(SAMPLINGS)}, noise levels {list(train.noise_levels)}, "
+                f"{SIZES[0]}-{SIZES[1]} points; {len(x)} balanced samples",
+        "validation": {"shapes": n_val, "seeds": f"{val_seeds.start}-{val_seeds.stop - 1}",
+                       "mean_f1_at_threshold": round(val_f1, 4), "loss": round(best_loss, 5)},
+        "training": {**{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(train).items()},
+                     "epochs_run": len(history), "feature_seconds": round(feature_s, 1),
+                     "total_seconds": round(time.time() - start, 1)},
+        "config": config.to_dict(),
+        "history": history,
+    }
+    save_model(output, net, config, card)
+    return card
+
+

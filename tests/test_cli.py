@@ -1,0 +1,86 @@
+"""The mslnet command line, run as users run it: a subprocess on real files."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from plyfile import PlyData
+
+from mslcore.metrics import f1_score
+from mslcore.synthetic import TEST_SETS, make_cloud
+
+
+def mslnet(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "mslcore.cli", *map(str, args)],
+                          capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def shape(tmp_path_factory):
+    cloud = make_cloud(TEST_SETS["clean"]["seeds"][5], n_points=10_000)
+    folder = tmp_path_factory.mktemp("cli")
+    path = folder / "part.xyz"
+    np.savetxt(path, cloud.points, fmt="%.6f")
+    return cloud, path
+
+
+def test_detect_writes_a_labeled_ply_that_matches_ground_truth(shape, tmp_path):
+    cloud, source = shape
+    target = tmp_path / "part.ply"
+    run = mslnet("detect", source, "-o", target, "--quiet")
+    assert run.returncode == 0, run.stderr
+    vertex = PlyData.read(str(target))["vertex"]
+    assert vertex.count == len(cloud.points)
+    names = [p.name for p in vertex.properties]
+    assert names[:3] == ["x", "y", "z"] and {"nx", "ny", "nz", "sharp", "sharpness"} <= set(names)
+    np.testing.assert_allclose(np.column_stack([vertex["x"], vertex["y"], vertex["z"]]), cloud.points, atol=1e-5)
+    assert f1_score(cloud.labels, vertex["sharp"] == 1) > 0.7
+
+
+def test_out_dir_takes_many_inputs_and_a_format(shape, tmp_path):
+    cloud, source = shape
+    second = tmp_path / "copy.npy"
+    np.save(second, cloud.points)
+    run = mslnet("detect", source, second, "--out-dir", tmp_path / "out", "--format", "json")
+    assert run.returncode == 0, run.stderr
+    for stem in ("part", "copy"):
+        summary = json.loads((tmp_path / "out" / f"{stem}.json").read_text())
+        assert summary["n_points"] == len(cloud.points)
+        assert summary["n_sharp"] == len(summary["sharp_indices"]) > 0
+    assert "sharp" in run.stderr  # the per-file summary line
+
+
+@pytest.mark.parametrize(
+    "content",
+    [b"ply\nformat binary_little_endian 1.0\nelement vertex 1000\nproperty float x\n"
+     b"property float y\nproperty float z\nend_header\n" + b"\x00" * 100,
+     b"1 2 3\nnan 4 5\n6 7 8\n" * 10,
+     b"0 0 0\n1 1 1\n2 2 2\n",
+     b"\x89garbage\x00\x01"],
+    ids=["truncated-ply", "nan", "three-points", "garbage"],
+)
+def test_bad_input_exits_2_with_one_line_and_no_traceback(tmp_path, content):
+    source = tmp_path / "bad.ply" if content.startswith(b"ply") else tmp_path / "bad.xyz"
+    source.write_bytes(content)
+    run = mslnet("detect", source, "-o", tmp_path / "out.ply")
+    assert run.returncode == 2
+    assert "Traceback" not in run.stderr
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mslnet: error:")
+    assert not (tmp_path / "out.ply").exists()
+
+
+def test_missing_file_and_bad_model_are_bad_input(tmp_path):
+    run = mslnet("detect", tmp_path / "nope.ply", "-o", tmp_path / "o.ply")
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    run = mslnet("detect", tmp_path / "nope.ply", "-o", tmp_path / "o.ply", "--model", tmp_path / "m.pt")
+    assert run.returncode == 2 and "model file not found" in run.stderr
+
+
+def test_help_is_fast_because_torch_loads_lazily():
+    code = "import sys; from mslcore.cli import build_parser; build_parser(); print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+    assert mslnet("--help").returncode == 0

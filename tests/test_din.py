@@ -1,0 +1,109 @@
+"""DIN and the Laplace graph on shapes with known geometry."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from mslcore.din import din_neighbourhoods, knn_neighbourhoods
+from mslcore.graph import laplace_graph
+
+
+def grid_plane(n_side: int, z: float = 0.0, spacing: float = 1.0) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(n_side), np.arange(n_side))
+    jitter = np.random.default_rng(0).normal(scale=0.05, size=(n_side * n_side, 2))
+    xy = np.column_stack([u.ravel(), v.ravel()]) + jitter
+    return np.column_stack([xy * spacing, np.full(len(xy), z)])
+
+
+def cube_surface(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(-0.5, 0.5, (n, 3))
+    axis = rng.integers(0, 3, n)
+    points[np.arange(n), axis] = rng.choice([-0.5, 0.5], n)
+    return points
+
+
+def test_graph_is_symmetric_with_at_least_k_neighbours():
+    graph = laplace_graph(cube_surface(3000), k=6)
+    adjacency = graph.adjacency
+    assert (adjacency != adjacency.T).nnz == 0
+    degree = np.diff(adjacency.indptr)
+    assert degree.min() >= 6
+    assert adjacency.diagonal().sum() == 0
+    assert graph.edge_length > 0
+
+
+def test_graph_refuses_too_few_points():
+    with pytest.raises(ValueError, match="more than k"):
+        laplace_graph(np.random.default_rng(0).random((5, 3)), k=6)
+
+
+def test_din_sizes_exact_unique_and_exclude_centre():
+    graph = laplace_graph(cube_surface(4000), k=6)
+    hoods = din_neighbourhoods(graph.adjacency, (40, 64, 96), seed=3)
+    centre = np.arange(4000)[:, None]
+    for hood, s in zip(hoods, (40, 64, 96)):
+        assert hood.indices.shape == (4000, s)
+        ordered = np.sort(hood.indices, axis=1)
+        assert not (ordered[:, 1:] == ordered[:, :-1]).any()
+        assert not (hood.indices == centre).any()
+        assert not hood.padded.any()
+
+
+def test_ring_levels_grow_with_scale_on_a_cube():
+    graph = laplace_graph(cube_surface(6000), k=6)
+    hoods = din_neighbourhoods(graph.adjacency, (40, 64, 96))
+    reach = [hood.levels.max(axis=1).mean() for hood in hoods]
+    assert reach[0] < reach[1] < reach[2]
+    assert hoods[0].levels.min() == 1
+
+
+def test_din_is_reproducible_and_seeded():
+    graph = laplace_graph(cube_surface(3000), k=6)
+    a = din_neighbourhoods(graph.adjacency, (40,), seed=1)[0].indices
+    b = din_neighbourhoods(graph.adjacency, (40,), seed=1)[0].indices
+    c = din_neighbourhoods(graph.adjacency, (40,), seed=2)[0].indices
+    assert (a == b).all()
+    assert not (np.sort(a, 1) == np.sort(c, 1)).all()
+
+
+def test_din_is_a_union_of_whole_wavefronts_plus_part_of_the_next():
+    graph = laplace_graph(grid_plane(40), k=6)
+    hood = din_neighbourhoods(graph.adjacency, (40,))[0]
+    # BFS distances from point 820 (mid plane) over the graph
+    levels = sp.csgraph.shortest_path(graph.adjacency, indices=[820], unweighted=True)[0]
+    chosen = levels[hood.indices[820]]
+    assert (chosen == hood.levels[820]).all()
+    last = chosen.max()
+    assert np.count_nonzero(levels[(levels > 0)] < last) == np.count_nonzero(chosen < last)
+
+
+def test_small_components_are_padded_cyclically():
+    rng = np.random.default_rng(0)
+    blob = rng.normal(size=(30, 3)) * 0.01 + 100.0  # a far-away 30-point component
+    points = np.vstack([cube_surface(2000), blob])
+    graph = laplace_graph(points, k=6)
+    hood = din_neighbourhoods(graph.adjacency, (40,))[0]
+    assert hood.padded[-30:].all()
+    assert not hood.padded[:2000].any()
+    assert np.isin(hood.indices[-1], np.arange(2000, 2030)).all()
+
+
+def test_din_stays_on_its_plate_where_knn_jumps_the_gap():
+    top, bottom = grid_plane(60, z=0.0), grid_plane(60, z=1.5)  # gap 1.5 spacings
+    points = np.vstack([top, bottom])
+    graph = laplace_graph(points, k=6)
+    din = din_neighbourhoods(graph.adjacency, (96,))[0].indices
+    knn = knn_neighbourhoods(points, (96,))[0].indices
+    centre = np.arange(len(top))
+    din_cross = np.mean(din[centre] >= len(top))
+    knn_cross = np.mean(knn[centre] >= len(top))
+    assert knn_cross > 0.3
+    assert din_cross < 0.25 * knn_cross
+
+
+def test_knn_neighbourhoods_are_nearest_first():
+    points = cube_surface(2000)
+    hood = knn_neighbourhoods(points, (40,))[0]
+    dist = np.linalg.norm(points[hood.indices] - points[:, None], axis=2)
+    assert (np.diff(dist, axis=1) >= -1e-12).all()

@@ -1,0 +1,84 @@
+"""The network module, the shipped model, and the reproduction of the authors' published output."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from mslcore.config import DetectConfig
+from mslcore.descriptors import cnc_descriptors
+from mslcore.din import din_neighbourhoods
+from mslcore.graph import laplace_graph
+from mslcore.model import DEFAULT_MODEL, MSLNet, OfficialMSLNet, load_model, save_model
+
+OFFICIAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "mslnet_official"
+
+
+def test_network_shapes_and_pooling_weights():
+    net = MSLNet(scales=(8, 16), n_features=2, hidden=(32, 16), embed=4)
+    logits = net(torch.zeros(5, (8 + 16) * 2))
+    assert logits.shape == (5, 2)
+    assert net.pool_weights.shape == (2,)
+    with pytest.raises(ValueError):
+        MSLNet(scales=(), n_features=1)
+
+
+def test_checkpoint_round_trip(tmp_path):
+    net = MSLNet(scales=(8,), n_features=1, hidden=(8,), embed=4)
+    path = tmp_path / "m.pt"
+    save_model(path, net, DetectConfig(scales=(8,), features=("cnc",)), {"name": "t", "threshold": 0.4})
+    loaded = load_model(str(path))
+    assert loaded.threshold == 0.4
+    assert loaded.config.scales == (8,)
+    x = np.random.default_rng(0).random((3, 8)).astype(np.float32)
+    expected = torch.softmax(net.eval()(torch.from_numpy(x)), 1)[:, 1].detach().numpy()
+    np.testing.assert_allclose(loaded.predict(x), expected, rtol=1e-5)
+    assert (tmp_path / "m.json").is_file()
+
+
+def test_load_model_rejects_a_file_that_is_not_a_checkpoint(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not an mslnet checkpoint"):
+        load_model(str(bad))
+    with pytest.raises(FileNotFoundError):
+        load_model(str(tmp_path / "missing.pt"))
+
+
+def test_shipped_model_is_trained_and_documented():
+    assert DEFAULT_MODEL.is_file(), "the trained weights ship in the package"
+    assert DEFAULT_MODEL.stat().st_size < 5_000_000
+    model = load_model()
+    card = model.card
+    assert 0.05 <= model.threshold <= 0.95
+    assert card["validation"]["mean_f1_at_threshold"] > 0.7
+    assert "data" in card and "training" in card
+    # not a random initialisation: the pooling weights and input statistics were learned
+    assert not torch.allclose(model.net.std, torch.ones_like(model.net.std))
+
+
+@pytest.mark.skipif(not OFFICIAL.is_dir(), reason="needs ../shared/data/mslnet_official")
+def test_our_din_cnc_through_the_authors_weights_reproduces_their_output():
+    """Features check: their published weights on our DIN + CNC agree with their block output."""
+    data = np.loadtxt(OFFICIAL / "block_sample" / "block_xyz_mfps_normals.txt")
+    points, normals = data[:, :3], data[:, 3:]
+    edge = np.loadtxt(OFFICIAL / "block_sample" / "block_official_output_edge_points.txt")[:, :3]
+    reference = np.zeros(len(points), bool)
+    reference[cKDTree(points).query(edge)[1]] = True
+    graph = laplace_graph(points)
+    hoods = din_neighbourhoods(graph.adjacency, (40, 64, 96))
+    descriptors = {}
+    for s, hood in zip((40, 64, 96), hoods):
+        x = cnc_descriptors(points, normals, hood, unit=graph.edge_length)[..., 0]
+        lo, hi = x.min(0), x.max(0)  # their per-column min-max scaling over the cloud
+        descriptors[s] = (x - lo) / np.where(hi > lo, hi - lo, 1.0)
+    pooled, _ = OfficialMSLNet(OFFICIAL / "weights_npz").predict(descriptors)
+    predicted = pooled >= 0.6
+    tp = np.count_nonzero(predicted & reference)
+    precision, recall = tp / predicted.sum(), tp / reference.sum()
+    # measured: precision 0.70, recall 0.92 (their output came from another, single-scale
+    # model plus a post-filter, so exact agreement is not expected)
+    assert recall > 0.85
+    assert precision > 0.6

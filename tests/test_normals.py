@@ -1,0 +1,184 @@
+"""Normals: PCA and robust patch selection on shapes with analytic normals."""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from mslcore.errors import InputError
+from mslcore.normals import estimate_normals, pca_normals, robust_normals
+
+METHODS = [pca_normals, robust_normals]
+
+
+def plane(n: int, *, noise: float = 0.0, seed: int = 0) -> np.ndarray:
+    """Unit square in z=0, optionally with Gaussian noise of that standard deviation."""
+    rng = np.random.default_rng(seed)
+    points = np.column_stack([rng.random(n), rng.random(n), np.zeros(n)])
+    return points + rng.normal(scale=noise, size=points.shape)
+
+
+def sphere(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    points = rng.normal(size=(n, 3))
+    return points / np.linalg.norm(points, axis=1, keepdims=True)
+
+
+def cube(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Uniform sample of the surface of [-1, 1]^3: points, face normals, distance to an edge."""
+    rng = np.random.default_rng(seed)
+    face = rng.integers(0, 6, n)
+    axis, sign = face // 2, np.where(face % 2 == 0, 1.0, -1.0)
+    uv = rng.uniform(-1.0, 1.0, (n, 2))
+    points = np.empty((n, 3))
+    face_normals = np.zeros((n, 3))
+    rows = np.arange(n)
+    points[rows, axis] = sign
+    points[rows, (axis + 1) % 3] = uv[:, 0]
+    points[rows, (axis + 2) % 3] = uv[:, 1]
+    face_normals[rows, axis] = sign
+    return points, face_normals, 1.0 - np.abs(uv).max(axis=1)
+
+
+def abs_cos(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.abs(np.sum(a * b, axis=1))
+
+
+def check_unit(normals: np.ndarray, n: int) -> None:
+    assert normals.shape == (n, 3) and normals.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-5)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_plane(method):
+    normals = method(plane(2_000))
+    check_unit(normals, 2_000)
+    assert abs_cos(normals, np.array([[0.0, 0.0, 1.0]])).min() > 0.9999
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_noisy_plane(method):
+    points = plane(5_000, noise=0.002)  # spacing ~0.014: noise ~15 % of it
+    normals = method(points)
+    check_unit(normals, 5_000)
+    cos = abs_cos(normals, np.array([[0.0, 0.0, 1.0]]))
+    assert np.median(cos) > 0.99
+    assert (cos > 0.95).mean() > 0.97
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_sphere_normals_are_radial(method):
+    points = sphere(5_000)
+    normals = method(points)
+    check_unit(normals, 5_000)
+    assert abs_cos(normals, points).min() > 0.99
+
+
+@pytest.fixture(scope="module")
+def cube_cloud():
+    points, face_normals, edge_distance = cube(20_000)
+    spacing = np.sqrt(24.0 / len(points))  # surface area / points
+    return points, face_normals, edge_distance < 1.5 * spacing
+
+
+def test_robust_normals_stay_on_their_face_near_edges(cube_cloud):
+    points, face_normals, near_edge = cube_cloud
+    assert near_edge.sum() > 1_000
+    robust = abs_cos(robust_normals(points), face_normals)
+    pca = abs_cos(pca_normals(points), face_normals)
+    assert (robust[near_edge] > 0.95).mean() >= 0.9
+    assert (robust[near_edge] > 0.95).mean() > (pca[near_edge] > 0.95).mean() + 0.3
+    assert robust[near_edge].mean() > pca[near_edge].mean() + 0.05
+    assert (robust[~near_edge] > 0.99).mean() > 0.99  # and the faces stay flat
+
+
+def test_second_round_reaches_further(cube_cloud):
+    points, face_normals, near_edge = cube_cloud
+    one = abs_cos(robust_normals(points, rounds=1), face_normals)[near_edge]
+    two = abs_cos(robust_normals(points, rounds=2), face_normals)[near_edge]
+    assert (two > 0.95).mean() >= (one > 0.95).mean()
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_invariant_to_point_order(method):
+    points, _, _ = cube(4_000, seed=1)
+    order = np.random.default_rng(5).permutation(len(points))
+    normals = method(points)
+    shuffled = method(points[order])
+    assert (abs_cos(normals[order], shuffled) > 0.9999).mean() > 0.99
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_normals_rotate_with_the_cloud(method):
+    points, _, _ = cube(4_000, seed=2)
+    rotation = Rotation.from_rotvec([0.3, -1.1, 0.7]).as_matrix()
+    normals = method(points)
+    rotated = method(points @ rotation.T + np.array([5.0, -2.0, 1.0]))
+    assert (abs_cos(normals @ rotation.T, rotated) > 0.9999).mean() > 0.99
+
+
+def test_precomputed_neighbours_give_the_same_result():
+    points = sphere(3_000, seed=3)
+    _, neighbours = cKDTree(points).query(points, k=32)
+    np.testing.assert_array_equal(
+        pca_normals(points, neighbours=neighbours), pca_normals(points, k=16)
+    )
+    np.testing.assert_array_equal(
+        robust_normals(points, neighbours=neighbours), robust_normals(points)
+    )
+    with pytest.raises(ValueError):
+        pca_normals(points, neighbours=neighbours[:, :8])
+    with pytest.raises(ValueError):
+        pca_normals(points, neighbours=neighbours + len(points))
+
+
+def test_estimate_normals_dispatches():
+    points = sphere(1_000, seed=4)
+    np.testing.assert_array_equal(estimate_normals(points, method="pca"), pca_normals(points))
+    np.testing.assert_array_equal(estimate_normals(points), robust_normals(points))
+    with pytest.raises(ValueError, match="method"):
+        estimate_normals(points, method="mfps")
+
+
+def test_input_normals_are_checked_and_normalised():
+    points = sphere(500, seed=5)
+    given = points * 3.0
+    normals = estimate_normals(points, method="input", normals=given)
+    check_unit(normals, 500)
+    np.testing.assert_allclose(normals, points, atol=1e-6)
+    bad = given.copy()
+    bad[7] = 0.0
+    with pytest.raises(InputError, match="zero"):
+        estimate_normals(points, method="input", normals=bad)
+    bad[7] = np.nan
+    with pytest.raises(InputError):
+        estimate_normals(points, method="input", normals=bad)
+    with pytest.raises(InputError, match="needs normals"):
+        estimate_normals(points, method="input")
+    with pytest.raises(InputError, match="shape"):
+        estimate_normals(points, method="input", normals=given[:, :2])
+    with pytest.raises(InputError, match="shape"):
+        estimate_normals(points, method="input", normals=given[:-1])
+
+
+@pytest.mark.parametrize(
+    ("points", "kwargs", "error"),
+    [
+        (np.zeros((50, 2)), {}, InputError),
+        (np.zeros((10, 3)), {}, InputError),  # fewer points than the neighbourhood
+        (np.full((50, 3), np.inf), {}, InputError),
+        (np.zeros((50, 3)), {"k": 0}, ValueError),
+        (np.zeros((50, 3)), {"k": 2}, ValueError),
+    ],
+)
+def test_validation(points, kwargs, error):
+    with pytest.raises(error):
+        pca_normals(points, **kwargs)
+
+
+def test_robust_validation():
+    points = sphere(200)
+    with pytest.raises(ValueError, match="scales"):
+        robust_normals(points, scales=(2, 8))
+    with pytest.raises(ValueError, match="rounds"):
+        robust_normals(points, rounds=0)

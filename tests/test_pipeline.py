@@ -1,0 +1,103 @@
+"""detect end to end on generated shapes with exact ground truth."""
+
+import numpy as np
+import pytest
+
+from mslcore import DetectConfig, InputError, detect
+from mslcore.metrics import f1_score
+from mslcore.synthetic import TEST_SETS, make_cloud
+
+SEED = TEST_SETS["clean"]["seeds"][3]
+
+
+@pytest.fixture(scope="module")
+def cloud():
+    return make_cloud(SEED, n_points=12_000)
+
+
+@pytest.fixture(scope="module")
+def detection(cloud):
+    return detect(cloud.points)
+
+
+def test_detect_finds_the_edges_of_a_generated_part(cloud, detection):
+    assert detection.n_points == len(cloud.points)
+    assert detection.sharpness.dtype == np.float32
+    assert ((detection.sharpness >= 0) & (detection.sharpness <= 1)).all()
+    np.testing.assert_array_equal(detection.labels, detection.sharpness >= detection.threshold)
+    f1 = f1_score(cloud.labels, detection.labels)
+    assert f1 > 0.7, f1
+    everything = f1_score(cloud.labels, np.ones(len(cloud.labels), bool))
+    assert f1 > 2 * everything
+    np.testing.assert_allclose(np.linalg.norm(detection.normals, axis=1), 1.0, atol=1e-4)
+    assert set(detection.timings) >= {"simplify", "graph", "neighbourhoods", "normals", "descriptors", "inference"}
+
+
+def test_labels_follow_the_input_order(cloud, detection):
+    perm = np.random.default_rng(1).permutation(len(cloud.points))
+    shuffled = detect(cloud.points[perm])
+    agree = np.mean(shuffled.labels == detection.labels[perm])
+    assert agree > 0.97, agree
+
+
+def test_simplified_clouds_map_back_to_every_input_point(cloud):
+    result = detect(cloud.points, config=DetectConfig(target_points=4000))
+    assert result.n_points == len(cloud.points)
+    assert 3000 < len(result.kept_indices) < 5000
+    assert f1_score(cloud.labels, result.labels) > 0.5
+    # kept points carry their own value; the rest copy a nearby kept point's value
+    from scipy.spatial import cKDTree
+
+    kept = result.kept_indices
+    _, nearest = cKDTree(cloud.points[kept]).query(cloud.points)
+    np.testing.assert_array_equal(result.sharpness, result.sharpness[kept][nearest])
+
+
+def test_threshold_and_normals_options(cloud):
+    low = detect(cloud.points, config=DetectConfig(threshold=0.2))
+    high = detect(cloud.points, config=DetectConfig(threshold=0.9))
+    assert low.n_sharp > high.n_sharp
+    given = detect(cloud.points, cloud.normals, config=DetectConfig(normals="input"))
+    assert f1_score(cloud.labels, given.labels) > 0.7
+    pca = detect(cloud.points, config=DetectConfig(normals="pca"))
+    assert pca.n_points == len(cloud.points)
+
+
+def test_progress_reports_stages_in_order_and_can_abort(cloud):
+    seen = []
+    detect(cloud.points, progress=lambda stage, fraction: seen.append((stage, fraction)))
+    stages = list(dict.fromkeys(s for s, _ in seen))
+    assert stages == ["simplify", "graph", "neighbourhoods", "normals", "descriptors", "inference", "map_back"]
+    assert all(0.0 <= f <= 1.0 for _, f in seen)
+
+    class Stop(Exception):
+        pass
+
+    def cancel(stage, fraction):
+        if stage == "normals":
+            raise Stop
+
+    with pytest.raises(Stop):
+        detect(cloud.points, progress=cancel)
+
+
+@pytest.mark.parametrize(
+    ("points", "code"),
+    [
+        (np.zeros((3, 3)), "too_few_points"),
+        (np.full((100, 3), np.nan), "non_finite"),
+        (np.ones((100, 3)), "degenerate"),
+        (np.outer(np.arange(100.0), [1.0, 2.0, 3.0]) + 5.0, "degenerate"),
+        (np.zeros((100, 2)), "bad_shape"),
+    ],
+)
+def test_bad_clouds_raise_one_clear_input_error(points, code):
+    with pytest.raises(InputError) as info:
+        detect(points)
+    assert info.value.code == code
+    assert "\n" not in str(info.value)
+
+
+def test_input_normals_are_required_when_asked_for(cloud):
+    with pytest.raises(InputError, match="normals"):
+        detect(cloud.points, config=DetectConfig(normals="input"))
