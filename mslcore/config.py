@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, replace
 NORMALS_METHODS = ("auto", "robust", "pca", "input")
 NEIGHBOURHOODS = ("din", "knn")
 SERIALIZATIONS = ("distance", "value")
-FEATURES = ("cnc", "distance", "level")
+FEATURES = ("cnc", "distance", "level", "height")
 
 
 @dataclass(frozen=True)
@@ -26,7 +26,8 @@ class DetectConfig:
     neighbourhood : "din" (wavefront over the graph) or "knn" (Euclidean, for ablation).
     serialization : order of a neighbourhood's entries: by "distance" to the centre or by "value".
     features : per-neighbour channels: "cnc" (|cos| of normals, the paper), "distance"
-        (to the centre, in units of the mean graph edge), "level" (wavefront index).
+        (to the centre, in units of the mean graph edge), "level" (wavefront index), "height"
+        (|offset along the centre's normal|, same unit: the shape of the patch itself).
     threshold : probability above which a point is sharp; None takes the model card's value.
     """
 

@@ -1,8 +1,9 @@
 """CNC descriptors (Eqs. 6-8): |cos| of normal angles over each neighbourhood, serialised.
 
 Beside the paper's CNC, each neighbour can carry its distance to the centre (in units of the
-cloud's mean graph edge) and its wavefront level: cheap, scale-free channels that tell the
-network where on the patch each normal sits.
+cloud's mean graph edge), its wavefront level and its height above the centre's tangent plane:
+cheap, scale-free channels that tell the network where on the patch each normal sits and how
+the patch itself bends.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ def _descriptor_kernel(points, normals, indices, levels, unit, by_value, channel
     for b in nb.prange(n_blocks):
         dist = np.empty(s, dtype=np.float64)
         cnc = np.empty(s, dtype=np.float64)
+        height = np.empty(s, dtype=np.float64)
         sorted_key = np.empty(s, dtype=np.float64)
         order = np.empty(s, dtype=np.int64)
         for i in range(b * block, min(n, (b + 1) * block)):
@@ -33,6 +35,7 @@ def _descriptor_kernel(points, normals, indices, levels, unit, by_value, channel
                 dy = points[j, 1] - points[i, 1]
                 dz = points[j, 2] - points[i, 2]
                 dist[t] = np.sqrt(dx * dx + dy * dy + dz * dz) / unit
+                height[t] = abs(dx * normals[i, 0] + dy * normals[i, 1] + dz * normals[i, 2]) / unit
                 c = normals[i, 0] * normals[j, 0] + normals[i, 1] * normals[j, 1]
                 c += normals[i, 2] * normals[j, 2]
                 cnc[t] = min(abs(c), 1.0)
@@ -53,8 +56,10 @@ def _descriptor_kernel(points, normals, indices, levels, unit, by_value, channel
                         out[i, t, c] = cnc[q]
                     elif ch == 1:
                         out[i, t, c] = dist[q]
-                    else:
+                    elif ch == 2:
                         out[i, t, c] = levels[i, q]
+                    else:
+                        out[i, t, c] = height[q]
     return out
 
 

@@ -127,8 +127,9 @@ def load_model(path: str | None = None, device: str = "cpu") -> LoadedModel:
         arch = ckpt["architecture"]
         net = MSLNet(tuple(arch["scales"]), arch["n_features"], tuple(arch["hidden"]), arch["embed"])
         net.load_state_dict(ckpt["state_dict"])
-    except (KeyError, RuntimeError, EOFError, ValueError) as exc:
-        raise ValueError(f"{file} is not an mslnet checkpoint ({exc})") from exc
+    except Exception as exc:  # torch.load raises many types for a foreign file
+        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"{file} is not an mslnet checkpoint ({first_line})") from None
     return LoadedModel(net, DetectConfig.from_dict(ckpt["config"]), ckpt.get("card", {}), device)
 
 

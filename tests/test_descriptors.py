@@ -64,3 +64,15 @@ def test_levels_channel_matches_the_neighbourhood():
     hood = din_neighbourhoods(graph.adjacency, (40,))[0]
     desc = cnc_descriptors(points, normals, hood, unit=graph.edge_length, features=("cnc", "level"))
     np.testing.assert_array_equal(np.sort(desc[..., 1], 1), np.sort(hood.levels, 1))
+
+
+def test_height_is_zero_on_a_plane_and_grows_across_an_edge():
+    points, normals = folded_sheet()
+    graph = laplace_graph(points)
+    hood = din_neighbourhoods(graph.adjacency, (64,))[0]
+    desc = cnc_descriptors(points, normals, hood, unit=graph.edge_length, features=("cnc", "height"))
+    far = np.abs(points[:, 0]) + np.abs(points[:, 2]) > 0.3
+    np.testing.assert_allclose(desc[far][..., 1], 0.0, atol=1e-9)
+    on_edge = np.abs(points[:, 0]) + np.abs(points[:, 2]) < 0.025
+    other_face = desc[on_edge][..., 0] < 0.5
+    assert desc[on_edge][..., 1][other_face].mean() > 1.0

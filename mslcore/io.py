@@ -1,0 +1,930 @@
+"""Point clouds in, labeled files out: PLY, XYZ-like text, NPY/NPZ, OBJ/OFF/STL meshes, LAS/LAZ.
+
+Reading validates at the door: every problem with a file or its points raises one ``InputError``
+with a one-line message and a machine-readable ``code`` ("not_found", "empty", "unknown_format",
+"unreadable", "truncated", "bad_shape", "too_large", "no_faces", "non_finite", "too_few_points",
+"degenerate"); no other exception type leaves ``read_cloud``. Writing follows the output contract
+of DESIGN.md section 4 and is atomic (a temporary file in the target directory, then
+``os.replace``).
+
+This module imports no torch: the API process uses it to validate uploads.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import re
+import tempfile
+import warnings
+import zipfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, NamedTuple
+
+import numpy as np
+
+import mslcore
+from mslcore.errors import InputError
+from mslcore.result import Detection
+
+#: the smallest cloud the pipeline accepts.
+MIN_POINTS = 16
+#: the largest cloud a file may declare; beyond it a file is refused before it is read.
+MAX_POINTS = 100_000_000
+
+INPUT_FORMATS = ("ply", "xyz", "npy", "npz", "mesh", "las", "laz")
+OUTPUT_FORMATS = ("ply", "json", "npz", "las", "laz")
+MESH_SAMPLINGS = ("vertices", "surface")
+VIEWERS = ("cloudcompare", "meshlab")
+
+#: LAS classification given to sharp points in point formats 6-10: the first "user definable"
+#: class of LAS 1.4 R15 (64-255). Non-sharp points keep their own class.
+LAS_SHARP_CLASS = 64
+#: Point formats 0-5 hold 5-bit classes with no user-definable range: sharp points get 31, the
+#: largest value the field holds, unless ``sharp_class`` says otherwise.
+LAS_SHARP_CLASS_LEGACY = 31
+
+#: file-name extension -> input format (and, for meshes, the trimesh file type).
+EXTENSIONS = {
+    ".ply": "ply",
+    ".xyz": "xyz",
+    ".txt": "xyz",
+    ".csv": "xyz",
+    ".pts": "xyz",
+    ".asc": "xyz",
+    ".npy": "npy",
+    ".npz": "npz",
+    ".obj": "mesh",
+    ".off": "mesh",
+    ".stl": "mesh",
+    ".las": "las",
+    ".laz": "laz",
+}
+_FORMAT_ALIASES = {"txt": "xyz", "csv": "xyz", "pts": "xyz", "asc": "xyz"}
+_MESH_TYPES = ("obj", "off", "stl")
+_OBJ_KEYWORDS = {b"v", b"vn", b"vt", b"vp", b"f", b"l", b"o", b"g", b"s", b"mtllib", b"usemtl"}
+_OUTPUT_EXTENSIONS = {".ply": "ply", ".json": "json", ".npz": "npz", ".las": "las", ".laz": "laz"}
+
+_NORMAL_NAMES = ("nx", "ny", "nz")
+# names the PLY writer sets itself; input properties of these names are replaced, not repeated.
+_WRITTEN_NAMES = {
+    "x",
+    "y",
+    "z",
+    "nx",
+    "ny",
+    "nz",
+    "sharp",
+    "sharpness",
+    "scalar_sharpness",
+    "quality",
+}
+_PLY_TYPES = {
+    "i1": "char",
+    "u1": "uchar",
+    "i2": "short",
+    "u2": "ushort",
+    "i4": "int",
+    "u4": "uint",
+    "f4": "float",
+    "f8": "double",
+}
+_PLY_SIZES = {
+    **{name: int(name[-1]) for name in _PLY_TYPES},
+    **{"char": 1, "uchar": 1, "short": 2, "ushort": 2, "int": 4, "uint": 4, "float": 4},
+    **{"double": 8, "int8": 1, "uint8": 1, "int16": 2, "uint16": 2, "int32": 4, "uint32": 4},
+    **{"float32": 4, "float64": 8},
+}
+_FILLED = np.ones(256, dtype=bool)  # byte -> not whitespace
+_FILLED[[ord(c) for c in " \t\r\n\v\f"]] = False
+
+
+class PointCloud(NamedTuple):
+    """A cloud as read from a file.
+
+    points : (n, 3) float64 coordinates, finite, in file order.
+    normals : (n, 3) float32 normals given by the file (not renormalised), or None.
+    properties : the file's other per-point values, name -> (n,) array in its own dtype, in file
+        order (PLY vertex properties, LAS dimensions, extra text columns).
+    format : the input format, one of ``INPUT_FORMATS``.
+    las : for LAS/LAZ input, the ``laspy.LasData`` read, so the writer keeps its point format,
+        scale, offset and every dimension; None otherwise.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray | None
+    properties: dict[str, np.ndarray]
+    format: str
+    las: object | None = None
+
+    @property
+    def n_points(self) -> int:
+        return int(len(self.points))
+
+
+# ----------------------------------------------------------------------------------- validation
+
+
+def validate_points(points) -> np.ndarray:
+    """Check a cloud's coordinates and return them as a contiguous (n, 3) float64 array.
+
+    points : (n, 3) array_like of numbers.
+
+    Raises ``InputError`` with code "bad_shape" (not (n, 3) numbers), "non_finite" (NaN or inf),
+    "too_few_points" (fewer than ``MIN_POINTS``) or "degenerate" (all points equal or collinear).
+    """
+    try:
+        points = np.asarray(points)
+    except Exception as error:  # ragged lists and other non-arrays
+        raise InputError(
+            f"points are not an array of numbers ({_one_line(error)})", "bad_shape"
+        ) from None
+    if points.dtype.kind not in "biuf" or points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(
+            f"points must be an (n, 3) array of numbers, got shape {points.shape} of {points.dtype}",
+            "bad_shape",
+        )
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    if not np.isfinite(points).all():
+        bad = int(np.count_nonzero(~np.isfinite(points).all(axis=1)))
+        raise InputError(
+            f"{bad} points have NaN or infinite coordinates; remove them and retry", "non_finite"
+        )
+    if len(points) < MIN_POINTS:
+        raise InputError(
+            f"the cloud has {len(points)} points; at least {MIN_POINTS} are needed",
+            "too_few_points",
+        )
+    extent = np.ptp(points, axis=0)
+    if not extent.any():
+        raise InputError("all points coincide (zero extent); a cloud needs a surface", "degenerate")
+    centred = (points - points.mean(axis=0)) / extent.max()
+    variance = np.linalg.eigvalsh(centred.T @ centred / len(points))  # ascending
+    if variance[1] <= 1e-12 * variance[2]:  # spread across the line below 1e-6 of its length
+        raise InputError("all points lie on one line; a cloud needs a surface", "degenerate")
+    return points
+
+
+def _validate_normals(normals, n: int) -> np.ndarray | None:
+    if normals is None:
+        return None
+    normals = np.asarray(normals)
+    if normals.dtype.kind not in "biuf" or normals.shape != (n, 3):
+        raise InputError(
+            f"normals must be an ({n}, 3) array of numbers, got shape {normals.shape}", "bad_shape"
+        )
+    with np.errstate(over="ignore", invalid="ignore"):  # out-of-range values become inf
+        normals = np.ascontiguousarray(normals, dtype=np.float32)
+    if not np.isfinite(normals).all():
+        raise InputError(
+            "some normals are NaN or infinite; fix them or leave the normals out", "non_finite"
+        )
+    return normals
+
+
+def _one_line(error: BaseException) -> str:
+    text = " ".join(str(error).split()) or type(error).__name__
+    return text[:200]
+
+
+def _check_count(count: int, what: str = "the file") -> None:
+    if count > MAX_POINTS:
+        raise InputError(
+            f"{what} declares {count} points; at most {MAX_POINTS} are accepted", "too_large"
+        )
+
+
+# -------------------------------------------------------------------------------------- formats
+
+
+def detect_format(path) -> str:
+    """The input format of a file: from its extension, else from its first bytes.
+
+    path : str or os.PathLike.
+
+    Returns one of ``INPUT_FORMATS``. Raises ``InputError`` "unknown_format" when neither the
+    extension nor the content is recognised, "not_found" when content must be sniffed from a
+    file that does not exist.
+    """
+    path = Path(path)
+    by_extension = EXTENSIONS.get(path.suffix.lower())
+    if by_extension is not None:
+        return by_extension
+    head = _head(path)
+    sniffed = _sniff(head)
+    if sniffed is None:
+        raise InputError(
+            f"cannot tell the format of {path.name!r}: use an extension among "
+            f"{', '.join(sorted(EXTENSIONS))} or pass format=",
+            "unknown_format",
+        )
+    return sniffed
+
+
+def _head(path: Path, size: int = 4096) -> bytes:
+    if not path.is_file():
+        raise InputError(f"no such file: {path.name!r}", "not_found")
+    try:
+        with open(path, "rb") as stream:
+            head = stream.read(size)
+    except OSError as error:
+        raise InputError(f"cannot open {path.name!r}: {_one_line(error)}", "unreadable") from None
+    if not head:
+        raise InputError(f"{path.name!r} is empty", "empty")
+    return head
+
+
+def _sniff(head: bytes) -> str | None:
+    if head.startswith((b"ply\n", b"ply\r\n")):
+        return "ply"
+    if head.startswith(b"LASF"):
+        # point data format id at byte 104: bits 6-7 set mean LAZ-compressed
+        return "laz" if len(head) > 104 and head[104] & 0xC0 else "las"
+    if head.startswith(b"\x93NUMPY"):
+        return "npy"
+    if head.startswith(b"PK\x03\x04"):
+        return "npz"
+    if _mesh_type(head) is not None:
+        return "mesh"
+    try:
+        text = head.decode("ascii")
+    except UnicodeDecodeError:
+        return None
+    lines = [line for line in text.splitlines()[:-1] or text.splitlines() if line.strip()]
+    if any(_numbers(line) is not None and len(_numbers(line)) >= 3 for line in lines[:6]):
+        return "xyz"
+    return None
+
+
+def _mesh_type(head: bytes) -> str | None:
+    if head.startswith((b"OFF", b"NOFF", b"COFF")):
+        return "off"
+    if head.startswith(b"solid ") and b"facet" in head:
+        return "stl"  # binary STL has no magic: it needs its extension
+    lines = [line.strip() for line in head.splitlines()[:-1]]
+    lines = [line for line in lines if line and not line.startswith(b"#")]
+    if lines and all(line.split()[0] in _OBJ_KEYWORDS for line in lines):
+        return "obj" if any(line.startswith(b"v ") for line in lines) else None
+    return None
+
+
+def _is_laz(path: Path) -> bool:
+    """Whether a LAS file's point records are LAZ-compressed (point format id bit 6 or 7)."""
+    with open(path, "rb") as stream:
+        head = stream.read(105)
+    return len(head) > 104 and bool(head[104] & 0xC0)
+
+
+def _numbers(line: str) -> list[float] | None:
+    tokens = line.replace(",", " ").replace(";", " ").split()
+    try:
+        return [float(token) for token in tokens]
+    except ValueError:
+        return None
+
+
+def output_format_for(path, default: str = "ply") -> str:
+    """The output format of a path, from its extension (.ply .json .npz .las .laz).
+
+    Returns ``default`` when the path has no extension. Raises ``InputError``
+    "unsupported_output" for any other extension.
+    """
+    suffix = Path(path).suffix.lower()
+    if not suffix:
+        if default not in OUTPUT_FORMATS:
+            raise InputError(
+                f"unknown output format {default!r}; use one of {OUTPUT_FORMATS}",
+                "unsupported_output",
+            )
+        return default
+    if suffix not in _OUTPUT_EXTENSIONS:
+        raise InputError(
+            f"cannot write {suffix!r} files; use one of {', '.join(_OUTPUT_EXTENSIONS)}",
+            "unsupported_output",
+        )
+    return _OUTPUT_EXTENSIONS[suffix]
+
+
+# -------------------------------------------------------------------------------------- reading
+
+
+def read_cloud(
+    path,
+    *,
+    format: str | None = None,
+    mesh_sampling: str = "vertices",
+    mesh_points: int = 100_000,
+    seed: int = 0,
+) -> PointCloud:
+    """Read a point cloud (or a mesh as one) and validate it.
+
+    path : str or os.PathLike of a PLY, XYZ/TXT/CSV/PTS, NPY, NPZ, OBJ/OFF/STL, LAS or LAZ file.
+    format : one of ``INPUT_FORMATS`` (or "txt", "csv", "pts", "obj", "off", "stl"); None
+        detects it (``detect_format``).
+    mesh_sampling : for meshes (and PLY files with faces), "vertices" takes the vertices in file
+        order without normals; "surface" samples ``mesh_points`` points uniformly on the faces,
+        seeded by ``seed``, with the sampled faces' normals. A PLY file without faces is read as a
+        cloud either way.
+
+    Text files hold 3 (x y z) or 6 (x y z nx ny nz) numbers a row, separated by blanks, commas or
+    semicolons, after at most a few header lines; other column counts keep columns 3.. as
+    properties (named from the header when it names every column). NPY holds an (n, 3) or (n, 6)
+    array, NPZ arrays ``points`` and optionally ``normals``.
+
+    Returns a ``PointCloud``; raises ``InputError`` for every problem (see the module docstring).
+    """
+    if mesh_sampling not in MESH_SAMPLINGS:
+        raise InputError(
+            f"mesh_sampling must be one of {MESH_SAMPLINGS}, got {mesh_sampling!r}", "bad_option"
+        )
+    if not MIN_POINTS <= int(mesh_points) <= MAX_POINTS:
+        raise InputError(
+            f"mesh_points must lie in [{MIN_POINTS}, {MAX_POINTS}], got {mesh_points}", "bad_option"
+        )
+    path = Path(path)
+    _head(path)
+    mesh_type = None
+    if format is None:
+        format = detect_format(path)
+    else:
+        format = _FORMAT_ALIASES.get(format.lower(), format.lower())
+        if format in _MESH_TYPES:
+            format, mesh_type = "mesh", format
+        if format not in INPUT_FORMATS:
+            raise InputError(
+                f"unknown input format {format!r}; use one of {INPUT_FORMATS}", "unknown_format"
+            )
+    if format == "mesh" and mesh_type is None:
+        suffix = path.suffix.lower().lstrip(".")
+        mesh_type = suffix if suffix in _MESH_TYPES else _mesh_type(_head(path))
+        if mesh_type is None:
+            raise InputError(
+                f"cannot tell the mesh type of {path.name!r}; name it .obj, .off or .stl",
+                "unknown_format",
+            )
+    try:
+        if format == "ply":
+            cloud = _read_ply(path, mesh_sampling, int(mesh_points), seed)
+        elif format == "xyz":
+            cloud = _read_xyz(path)
+        elif format == "npy":
+            cloud = _read_npy(path)
+        elif format == "npz":
+            cloud = _read_npz(path)
+        elif format == "mesh":
+            cloud = _read_mesh(path, mesh_type, mesh_sampling, int(mesh_points), seed)
+        else:
+            cloud = _read_las(path, format)
+    except InputError:
+        raise
+    except MemoryError:
+        raise InputError(f"{path.name!r} is too large to read into memory", "too_large") from None
+    except Exception as error:  # plyfile, trimesh, laspy, zipfile and numpy parse errors
+        raise InputError(
+            f"cannot read {path.name!r} as {format}: {_one_line(error)}", "unreadable"
+        ) from None
+    points = validate_points(cloud.points)
+    normals = _validate_normals(cloud.normals, len(points))
+    return cloud._replace(points=points, normals=normals)
+
+
+def _split_normals(table: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None, dict]:
+    points = np.column_stack([table["x"], table["y"], table["z"]]).astype(np.float64)
+    normals = None
+    if all(name in table for name in _NORMAL_NAMES):
+        normals = np.column_stack([table[name] for name in _NORMAL_NAMES])
+    skip = {"x", "y", "z", *(_NORMAL_NAMES if normals is not None else ())}
+    return points, normals, {name: values for name, values in table.items() if name not in skip}
+
+
+def _ply_header(path: Path) -> tuple[str, list[tuple[str, int, int]], int]:
+    """Parse a PLY header: (format, [(element, count, smallest row bytes)], header bytes)."""
+    with open(path, "rb") as stream:
+        head = stream.read(1 << 20)
+    end = head.find(b"end_header")
+    if end < 0:
+        raise InputError(
+            f"{path.name!r} is not a PLY file: no end_header in its first MiB", "unreadable"
+        )
+    end = head.index(b"\n", end) + 1 if b"\n" in head[end:] else len(head)
+    encoding, elements = None, []
+    for raw in head[:end].decode("ascii", "replace").splitlines():
+        words = raw.split()
+        if not words:
+            continue
+        if words[0] == "format" and len(words) > 1:
+            encoding = words[1]
+        elif words[0] == "element" and len(words) == 3:
+            if not words[2].isdigit():
+                raise InputError(f"{path.name!r}: bad element count {words[2]!r}", "unreadable")
+            elements.append([words[1], int(words[2]), 0])
+        elif words[0] == "property" and elements and len(words) >= 3:
+            kind = words[2] if words[1] == "list" else words[1]
+            size = _PLY_SIZES.get(kind, 1)
+            elements[-1][2] += 2 if encoding == "ascii" else size
+    if encoding not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise InputError(f"{path.name!r}: unknown PLY format {encoding!r}", "unreadable")
+    return encoding, [tuple(element) for element in elements], end
+
+
+def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> PointCloud:
+    from plyfile import PlyData
+
+    encoding, elements, header_bytes = _ply_header(path)
+    counts = {name: count for name, count, _ in elements}
+    if "vertex" not in counts:
+        raise InputError(f"{path.name!r} has no vertex element", "unreadable")
+    _check_count(counts["vertex"], repr(path.name))
+    needed = header_bytes + sum(count * row for _, count, row in elements)
+    if needed > path.stat().st_size + (1 if encoding == "ascii" else 0):
+        raise InputError(
+            f"{path.name!r} is truncated: its header promises more data than it holds", "truncated"
+        )
+    if mesh_sampling == "surface" and counts.get("face", 0) > 0:
+        return _read_mesh(path, "ply", mesh_sampling, mesh_points, seed)
+    vertex = PlyData.read(str(path))["vertex"].data
+    names = vertex.dtype.names or ()
+    if not all(name in names for name in "xyz"):
+        raise InputError(
+            f"{path.name!r}: the vertex element has no x, y, z properties", "bad_shape"
+        )
+    table = {name: np.array(vertex[name]) for name in names if vertex.dtype[name].kind in "biuf"}
+    points, normals, properties = _split_normals(table)
+    return PointCloud(points, normals, properties, "ply")
+
+
+def _read_xyz(path: Path) -> PointCloud:
+    data = path.read_bytes()
+    lines = data[: 1 << 16].splitlines()
+    header_lines, names = 0, None
+    for line in lines[:8]:
+        numbers = _numbers(line.decode("ascii", "replace"))
+        if numbers is not None and len(numbers) >= 3:
+            break
+        header_lines += 1
+        if line.strip():
+            names = (
+                line.decode("ascii", "replace")
+                .lstrip("#/ ")
+                .replace(",", " ")
+                .replace(";", " ")
+                .split()
+            )
+    else:
+        raise InputError(
+            f"{path.name!r}: no row of at least 3 numbers in its first lines", "unreadable"
+        )
+    columns = len(numbers)
+    body_start = 0
+    for _ in range(header_lines):
+        body_start = data.index(b"\n", body_start) + 1
+    body = data[body_start:].replace(b",", b" ").replace(b";", b" ")
+    if b"#" in body or b"//" in body:  # comment lines (or trailing comments) after the header
+        body = re.sub(rb"(#|//)[^\n]*", b"", body)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        try:
+            values = np.fromstring(body, dtype=np.float64, sep=" ")
+        except (ValueError, DeprecationWarning):
+            raise InputError(
+                f"{path.name!r}: a value is not a number (only numbers may follow the header)",
+                "unreadable",
+            ) from None
+    lengths = _row_lengths(body)
+    if values.size != lengths.sum() or not (lengths == columns).all():
+        bad = int(np.count_nonzero(lengths != columns))
+        raise InputError(
+            f"{path.name!r}: {bad} rows do not hold {columns} numbers like the first", "bad_shape"
+        )
+    table = values.reshape(len(lengths), columns)
+    return _table_columns(table, names if names is not None and len(names) == columns else None)
+
+
+def _table_columns(table: np.ndarray, names: list[str] | None) -> PointCloud:
+    """Split a text table into points, normals and properties, by header names or by position.
+
+    With a header naming x, y, z those columns are the points and nx ny nz (or normal_x ...) the
+    normals, wherever they stand. Without: columns 0-2 are the points, and columns 3-5 of a
+    6-column table are normals when they have unit length; other columns are properties.
+    """
+    columns = table.shape[1]
+    index = (
+        {} if names is None else {name.lower(): i for i, name in reversed(list(enumerate(names)))}
+    )
+    if all(axis in index for axis in "xyz"):
+        xyz = [index[axis] for axis in "xyz"]
+        normal_names = next(
+            (
+                triple
+                for triple in (_NORMAL_NAMES, ("normal_x", "normal_y", "normal_z"))
+                if all(name in index for name in triple)
+            ),
+            None,
+        )
+        normal = [index[name] for name in normal_names] if normal_names else []
+    else:
+        names, xyz = None, [0, 1, 2]
+        normal = [3, 4, 5] if columns == 6 and _looks_like_normals(table[:, 3:]) else []
+    used = set(xyz) | set(normal)
+    extra = {
+        (names[i] if names else f"field_{i}"): np.ascontiguousarray(table[:, i])
+        for i in range(columns)
+        if i not in used
+    }
+    normals = table[:, normal] if normal else None
+    return PointCloud(table[:, xyz], normals, extra, "xyz")
+
+
+def _row_lengths(body: bytes) -> np.ndarray:
+    """Numbers (blank-separated tokens) on each non-blank line, without a Python loop over lines."""
+    chars = np.frombuffer(body, dtype=np.uint8)
+    if chars.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    filled = _FILLED[chars]
+    starts = np.flatnonzero(filled[1:] & ~filled[:-1]) + 1
+    if filled[0]:
+        starts = np.concatenate([[0], starts])
+    breaks = np.searchsorted(starts, np.flatnonzero(chars == 10))
+    counts = np.diff(np.concatenate([[0], breaks, [len(starts)]]))
+    return counts[counts > 0]
+
+
+def _looks_like_normals(columns: np.ndarray) -> bool:
+    length = np.linalg.norm(columns, axis=1)
+    return bool(np.mean((np.abs(length - 1.0) < 0.05) | (length == 0.0)) >= 0.9)
+
+
+def _table_cloud(array: np.ndarray, fmt: str, what: str) -> PointCloud:
+    if array.ndim != 2 or array.shape[1] not in (3, 6):
+        raise InputError(
+            f"{what} must be an (n, 3) or (n, 6) array, got shape {array.shape}", "bad_shape"
+        )
+    normals = array[:, 3:6] if array.shape[1] == 6 else None
+    return PointCloud(array[:, :3], normals, {}, fmt)
+
+
+def _load_npy(open_stream: Callable[[], IO[bytes]], what: str) -> np.ndarray:
+    """Read one .npy stream after checking its header (shape, dtype), so no size surprises."""
+    with open_stream() as stream:
+        version = np.lib.format.read_magic(stream)
+        reader = (
+            np.lib.format.read_array_header_1_0
+            if version == (1, 0)
+            else np.lib.format.read_array_header_2_0
+        )
+        shape, _, dtype = reader(stream)
+    if dtype.kind not in "biuf" or len(shape) != 2 or shape[1] not in (3, 6):
+        raise InputError(
+            f"{what} must be an (n, 3) or (n, 6) array of numbers, got {shape} of {dtype}",
+            "bad_shape",
+        )
+    _check_count(shape[0], what)
+    with open_stream() as stream:
+        return np.lib.format.read_array(stream, allow_pickle=False)
+
+
+def _read_npy(path: Path) -> PointCloud:
+    array = _load_npy(lambda: open(path, "rb"), repr(path.name))
+    return _table_cloud(array, "npy", repr(path.name))
+
+
+def _read_npz(path: Path) -> PointCloud:
+    with zipfile.ZipFile(path) as archive:
+        members = set(archive.namelist())
+        if "points.npy" not in members:
+            raise InputError(
+                f"{path.name!r} has no 'points' array (found {sorted(members)[:5]})", "bad_shape"
+            )
+        points = _load_npy(lambda: archive.open("points.npy"), "'points'")
+        normals = (
+            _load_npy(lambda: archive.open("normals.npy"), "'normals'")
+            if "normals.npy" in members
+            else None
+        )
+    if points.shape[1] != 3:
+        raise InputError(f"'points' must be an (n, 3) array, got shape {points.shape}", "bad_shape")
+    return PointCloud(points, normals, {}, "npz")
+
+
+def _read_mesh(
+    path: Path, mesh_type: str, mesh_sampling: str, mesh_points: int, seed: int
+) -> PointCloud:
+    import trimesh
+
+    options = {"maintain_order": True} if mesh_type == "obj" else {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        loaded = trimesh.load(str(path), file_type=mesh_type, process=mesh_type == "stl", **options)
+    if isinstance(loaded, trimesh.Scene):
+        parts = list(loaded.geometry.values())
+        if not parts:
+            raise InputError(f"{path.name!r} holds no geometry", "empty")
+        loaded = trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
+    faces = getattr(loaded, "faces", None)
+    has_faces = faces is not None and len(faces) > 0
+    if mesh_sampling == "vertices":
+        vertices = np.asarray(loaded.vertices, dtype=np.float64)
+        return PointCloud(
+            vertices.reshape(-1, 3), None, {}, "mesh" if mesh_type != "ply" else "ply"
+        )
+    if not has_faces:
+        raise InputError(
+            f"{path.name!r} has no faces to sample; use mesh_sampling='vertices'", "no_faces"
+        )
+    if not loaded.area > 0:
+        raise InputError(f"{path.name!r}: the mesh has zero area; nothing to sample", "degenerate")
+    points, face_index = trimesh.sample.sample_surface(loaded, mesh_points, seed=seed)
+    normals = np.asarray(loaded.face_normals[face_index], dtype=np.float32)
+    return PointCloud(
+        np.asarray(points, dtype=np.float64), normals, {}, "mesh" if mesh_type != "ply" else "ply"
+    )
+
+
+def _check_laz_chunks(path: Path, header, count: int) -> None:
+    """Refuse a LAZ file whose chunk table is out of place or lists absurdly many chunks.
+
+    lazrs allocates the table before reading it and aborts the process (no exception) when that
+    fails, so a corrupted count must be caught here.
+    """
+    size = path.stat().st_size
+    with open(path, "rb") as stream:
+        stream.seek(header.offset_to_point_data)
+        table = int.from_bytes(stream.read(8), "little", signed=True)
+        if table == -1:  # written at the end of the file by writers that cannot seek back
+            stream.seek(max(size - 8, 0))
+            table = int.from_bytes(stream.read(8), "little", signed=True)
+        if not header.offset_to_point_data + 8 <= table <= size - 8:
+            raise InputError(
+                f"{path.name!r} is truncated or corrupt: its LAZ chunk table is missing",
+                "truncated",
+            )
+        stream.seek(table + 4)
+        chunks = int.from_bytes(stream.read(4), "little")
+    if chunks > min(count + 1, size):
+        raise InputError(
+            f"{path.name!r} is corrupt: its LAZ chunk table lists {chunks} chunks", "unreadable"
+        )
+    for vlr in header.vlrs:
+        if (
+            getattr(vlr, "user_id", "") == "laszip encoded"
+            and len(getattr(vlr, "record_data", b"")) >= 16
+        ):
+            chunk_size = int.from_bytes(vlr.record_data[12:16], "little")
+            if chunk_size != 0xFFFFFFFF and chunk_size > 1 << 24:
+                raise InputError(
+                    f"{path.name!r} is corrupt: LAZ chunks of {chunk_size} points", "unreadable"
+                )
+
+
+def _read_las(path: Path, fmt: str) -> PointCloud:
+    import laspy
+
+    compressed = _is_laz(path)
+    backend = laspy.LazBackend.Lazrs if compressed else None
+    with laspy.open(str(path), laz_backend=backend) as reader:
+        header = reader.header
+        count = int(header.point_count)
+        _check_count(count, repr(path.name))
+        if compressed:
+            _check_laz_chunks(path, header, count)
+        if not compressed:
+            needed = header.offset_to_point_data + count * header.point_format.size
+            if needed > path.stat().st_size:
+                raise InputError(
+                    f"{path.name!r} is truncated: its header promises {count} points", "truncated"
+                )
+        las = reader.read()
+    if len(las.points) != count:
+        raise InputError(
+            f"{path.name!r} is truncated: {len(las.points)} of {count} points read", "truncated"
+        )
+    points = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)]).astype(
+        np.float64
+    )
+    properties = {}
+    for name in las.point_format.dimension_names:
+        if name in ("X", "Y", "Z"):
+            continue
+        values = np.asarray(las[name])
+        if values.ndim == 1:
+            properties[name] = values.astype(np.uint8) if values.dtype == bool else values
+    normals = None
+    for names in (
+        _NORMAL_NAMES,
+        ("NormalX", "NormalY", "NormalZ"),
+        ("normal_x", "normal_y", "normal_z"),
+    ):
+        if all(name in properties for name in names):
+            normals = np.column_stack([properties.pop(name) for name in names]).astype(np.float32)
+            break
+    return PointCloud(points, normals, properties, fmt, las)
+
+
+# -------------------------------------------------------------------------------------- writing
+
+
+def write_detection(
+    path,
+    cloud: PointCloud,
+    detection: Detection,
+    *,
+    format: str | None = None,
+    ascii: bool = False,
+    include_sharpness: bool = True,
+    viewer: str | None = None,
+    sharp_class: int | None = None,
+) -> None:
+    """Write a detection for every point of ``cloud``, atomically (DESIGN.md section 4).
+
+    path : str or os.PathLike; its extension gives the format unless ``format`` is given
+        (``output_format_for``).
+    cloud : the ``PointCloud`` read (its properties, and for LAS its records, are kept).
+    detection : the ``Detection`` for ``cloud``, one entry per point in input order.
+    format : "ply", "json", "npz", "las" or "laz".
+    ascii : PLY only: ascii instead of binary little-endian.
+    include_sharpness : JSON only: add the per-point ``sharpness`` list (4 decimals).
+    viewer : PLY only: "cloudcompare" adds ``scalar_sharpness`` (a scalar field there), "meshlab"
+        adds ``quality`` (the one per-vertex scalar MeshLab reads); None adds neither.
+    sharp_class : LAS/LAZ only: the classification of sharp points; None takes
+        ``LAS_SHARP_CLASS`` (64, user definable in LAS 1.4) for point formats 6-10 and
+        ``LAS_SHARP_CLASS_LEGACY`` (31) for formats 0-5. Non-sharp points keep their class.
+
+    PLY: x y z (float32 when lossless, else float64), the input's other properties in input order,
+    then ``nx ny nz`` float32 (the detection's normals), ``sharp`` uchar 0/1 and ``sharpness``
+    float32. JSON: n_points, n_sharp, threshold, sharp_indices, sharpness, timings, model,
+    mslnet_version. NPZ: points, normals, sharp (uint8), sharpness (float32). LAS/LAZ (LAS input
+    only): the input's records, point format, scale and offset, plus a float32 extra-bytes
+    dimension ``sharpness``.
+
+    Raises ``InputError`` "unsupported_output" for an unknown format, or LAS output without LAS
+    input; ``ValueError`` when ``detection`` does not match ``cloud``.
+    """
+    fmt = output_format_for(path) if format is None else format.lower()
+    if fmt not in OUTPUT_FORMATS:
+        raise InputError(f"cannot write {fmt!r}; use one of {OUTPUT_FORMATS}", "unsupported_output")
+    if viewer is not None and viewer not in VIEWERS:
+        raise InputError(f"viewer must be one of {VIEWERS} or None, got {viewer!r}", "bad_option")
+    if fmt in ("las", "laz") and cloud.las is None:
+        raise InputError(
+            f"{fmt.upper()} output needs LAS/LAZ input (this one was {cloud.format}); write ply, json or npz",
+            "unsupported_output",
+        )
+    if detection.n_points != cloud.n_points:
+        raise ValueError(
+            f"the detection has {detection.n_points} points but the cloud {cloud.n_points}"
+        )
+    if fmt == "ply":
+        _write_atomically(path, lambda stream: _write_ply(stream, cloud, detection, ascii, viewer))
+    elif fmt == "json":
+        summary = detection_summary(detection, include_sharpness=include_sharpness)
+        text = json.dumps(summary, allow_nan=False, separators=(",", ":")).encode()
+        _write_atomically(path, lambda stream: stream.write(text))
+    elif fmt == "npz":
+        _write_atomically(path, lambda stream: _write_npz(stream, detection))
+    else:
+        las = _labeled_las(cloud.las, detection, sharp_class)
+        _write_atomically(path, lambda stream: las.write(stream, do_compress=fmt == "laz"))
+
+
+def detection_summary(detection: Detection, *, include_sharpness: bool = True) -> dict:
+    """The JSON document of a detection (DESIGN.md section 4), as a dict of plain Python values."""
+    summary = {
+        "n_points": detection.n_points,
+        "n_sharp": detection.n_sharp,
+        "threshold": float(detection.threshold),
+        "sharp_indices": np.flatnonzero(detection.labels).tolist(),
+    }
+    if include_sharpness:
+        summary["sharpness"] = np.round(
+            np.asarray(detection.sharpness, dtype=np.float64), 4
+        ).tolist()
+    summary["timings"] = {
+        str(stage): float(seconds) for stage, seconds in detection.timings.items()
+    }
+    summary["model"] = {str(key): str(value) for key, value in detection.model.items()}
+    summary["mslnet_version"] = mslcore.__version__
+    return summary
+
+
+def _write_atomically(path, write: Callable[[IO[bytes]], object]) -> None:
+    path = Path(path)
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            write(stream)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.chmod(temporary, 0o644)
+        os.replace(temporary, path)
+    except BaseException:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+        raise
+
+
+def ply_vertex_array(
+    cloud: PointCloud, detection: Detection, viewer: str | None = None
+) -> np.ndarray:
+    """The PLY vertex records of a detection: (n,) structured little-endian array, in file order."""
+    points = np.asarray(detection.points if cloud is None else cloud.points, dtype=np.float64)
+    as_float32 = points.astype(np.float32)
+    xyz = as_float32 if np.array_equal(as_float32, points) else points
+    columns: list[tuple[str, np.ndarray]] = [(axis, xyz[:, i]) for i, axis in enumerate("xyz")]
+    for name, values in cloud.properties.items():
+        if name not in _WRITTEN_NAMES and np.ndim(values) == 1:
+            columns.append((name, _ply_values(np.asarray(values))))
+    normals = np.asarray(detection.normals, dtype=np.float32)
+    columns += [(axis, normals[:, i]) for i, axis in enumerate(_NORMAL_NAMES)]
+    sharpness = np.asarray(detection.sharpness, dtype=np.float32)
+    columns.append(("sharp", np.asarray(detection.labels).astype(np.uint8)))
+    columns.append(("sharpness", sharpness))
+    if viewer == "cloudcompare":
+        columns.append(("scalar_sharpness", sharpness))
+    elif viewer == "meshlab":
+        columns.append(("quality", sharpness))
+    dtype = np.dtype([(name, values.dtype.newbyteorder("<")) for name, values in columns])
+    records = np.empty(len(points), dtype=dtype)
+    for name, values in columns:
+        records[name] = values
+    return records
+
+
+def _ply_values(values: np.ndarray) -> np.ndarray:
+    """Cast a property to a type PLY has (bool -> uint8, 64-bit ints -> int32 or float64)."""
+    if values.dtype == bool:
+        return values.astype(np.uint8)
+    if values.dtype.kind in "iu" and values.dtype.itemsize == 8:
+        if values.size == 0 or (values.min() >= -(2**31) and values.max() < 2**31):
+            return values.astype(np.int32)
+        return values.astype(np.float64)
+    if values.dtype.kind == "f" and values.dtype.itemsize == 2:
+        return values.astype(np.float32)
+    return values
+
+
+def _write_ply(
+    stream: IO[bytes], cloud: PointCloud, detection: Detection, ascii: bool, viewer
+) -> None:
+    records = ply_vertex_array(cloud, detection, viewer)
+    model = " ".join(f"{key}={value}" for key, value in detection.model.items())
+    lines = [
+        "ply",
+        "format ascii 1.0" if ascii else "format binary_little_endian 1.0",
+        f"comment mslnet {mslcore.__version__} {model} threshold={detection.threshold:g}".replace(
+            "\n", " "
+        ),
+        f"element vertex {len(records)}",
+    ]
+    lines += [
+        f"property {_PLY_TYPES[records.dtype[name].str[1:]]} {name}" for name in records.dtype.names
+    ]
+    lines.append("end_header")
+    stream.write(("\n".join(lines) + "\n").encode("ascii", "replace"))
+    if not ascii:
+        stream.write(records.tobytes())
+        return
+    formats = []
+    for name in records.dtype.names:
+        kind = records.dtype[name]
+        formats.append("%d" if kind.kind in "iu" else "%.9g" if kind.itemsize == 4 else "%.17g")
+    np.savetxt(stream, records, fmt=formats, delimiter=" ")
+
+
+def _write_npz(stream: IO[bytes], detection: Detection) -> None:
+    np.savez(
+        stream,
+        points=np.asarray(detection.points, dtype=np.float64),
+        normals=np.asarray(detection.normals, dtype=np.float32),
+        sharp=np.asarray(detection.labels).astype(np.uint8),
+        sharpness=np.asarray(detection.sharpness, dtype=np.float32),
+    )
+
+
+def _labeled_las(source, detection: Detection, sharp_class: int | None):
+    """A copy of the input LasData with ``sharpness`` (extra bytes) and sharp classification."""
+    import laspy
+
+    legacy = source.header.point_format.id < 6
+    largest = 31 if legacy else 255
+    if sharp_class is None:
+        sharp_class = LAS_SHARP_CLASS_LEGACY if legacy else LAS_SHARP_CLASS
+    if not 0 <= int(sharp_class) <= largest:
+        raise InputError(
+            f"sharp_class must lie in [0, {largest}] for LAS point format {source.header.point_format.id}",
+            "bad_option",
+        )
+    las = laspy.LasData(header=copy.deepcopy(source.header), points=source.points.copy())
+    if "sharpness" not in las.point_format.dimension_names:
+        las.add_extra_dim(
+            laspy.ExtraBytesParams(
+                name="sharpness", type=np.float32, description="MSL-Net sharpness"
+            )
+        )
+    las["sharpness"] = np.asarray(detection.sharpness, dtype=np.float32)
+    labels = np.asarray(detection.labels, dtype=bool)
+    classification = np.asarray(las.classification).copy()
+    classification[labels] = sharp_class
+    las.classification = classification
+    return las
