@@ -71,7 +71,7 @@ def _run_detect(args) -> int:
             changes["target_points"] = args.target_points
         config = DetectConfig(**changes)
         from mslcore.model import load_model
-        from mslcore.pipeline import detect
+        from mslcore.pipeline import detect_file
 
         model = load_model(config.model_path, config.device)
     except (ValueError, FileNotFoundError) as exc:
@@ -83,10 +83,9 @@ def _run_detect(args) -> int:
         target = _output_path(args, source)
         try:
             fmt = args.format or io.output_format_for(target)
-            cloud = io.read_cloud(source, mesh_sampling=args.mesh_sampling)
             with _ProgressBar(source.name, disable=args.quiet) as bar:
-                result = detect(cloud.points, cloud.normals, config=config, progress=bar.update, model=model)
-            io.write_detection(target, cloud, result, format=fmt, ascii=args.ascii)
+                result = detect_file(source, target, output_format=fmt, config=config, progress=bar.update,
+                                     model=model, mesh_sampling=args.mesh_sampling, ascii=args.ascii)
         except InputError as exc:
             _fail(f"{source}: {exc}", EXIT_BAD_INPUT)
             status = EXIT_BAD_INPUT

@@ -179,6 +179,7 @@ def detect_file(
     progress: Progress | None = None,
     model=None,
     mesh_sampling: str = "vertices",
+    ascii: bool = False,
 ) -> Detection:
     """Read a cloud, detect, and write the labeled result (when ``output_path`` is given)."""
     from mslcore import io
@@ -190,6 +191,6 @@ def detect_file(
     result.timings = {"read": read_s, **result.timings}
     if output_path is not None:
         start = time.perf_counter()
-        io.write_detection(output_path, cloud, result, format=output_format)
+        io.write_detection(output_path, cloud, result, format=output_format, ascii=ascii)
         result.timings["write"] = time.perf_counter() - start
     return result

@@ -1,0 +1,147 @@
+"""The FastAPI application: ``create_app(settings)``; ``uvicorn service.app:create_app --factory``."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import time
+from importlib import resources
+from pathlib import Path
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import FileResponse, JSONResponse
+from starlette.concurrency import run_in_threadpool
+
+import mslcore
+from service import housekeeping
+from service.errors import install_error_handlers
+from service.jobs import JobService
+from service.metrics import Metrics
+from service.routes import router, v1
+from worker.client import QueueClient
+from worker.jobs import LocalStorage
+from worker.settings import Settings, get_settings
+
+log = logging.getLogger("mslnet.service")
+STATIC_DIR = Path(__file__).with_name("static")
+
+DESCRIPTION = """Sharp-feature detection on point clouds (MSL-Net) as a job service.
+
+Submit a cloud with `POST /v1/jobs`, poll `GET /v1/jobs/{id}`, download `GET /v1/jobs/{id}/result`.
+Small clouds: `POST /v1/detect` answers the result directly. Errors are always
+`{"error": {"code", "message"}}`. When the server has API keys configured, send
+`Authorization: Bearer <key>` (or `X-API-Key`); without keys the API is open.
+"""
+
+
+def model_card(settings: Settings) -> dict[str, str]:
+    """The model's name and version from its card (JSON next to the checkpoint), torch-free."""
+    candidates = []
+    if settings.model_path:
+        candidates.append(Path(settings.model_path).with_suffix(".json"))
+    with contextlib.suppress(Exception):
+        candidates += sorted(Path(str(resources.files("mslcore") / "weights")).glob("*.json"))
+    for path in candidates:
+        with contextlib.suppress(OSError, ValueError):
+            card = json.loads(path.read_text())
+            if isinstance(card, dict) and "name" in card:
+                return {"name": str(card["name"]), "version": str(card.get("version", "0"))}
+    return {"name": "unknown", "version": "unknown"}
+
+
+class RequestMetrics:
+    """ASGI middleware counting requests per route template, status and latency."""
+
+    def __init__(self, app, metrics: Metrics) -> None:
+        self.app, self.metrics = app, metrics
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        start, status = time.perf_counter(), [500]
+
+        async def send_status(message):
+            if message["type"] == "http.response.start":
+                status[0] = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_status)
+        finally:
+            route = scope.get("route")
+            template = getattr(route, "path", None) or "unmatched"
+            self.metrics.observe_request(
+                scope["method"], template, status[0], time.perf_counter() - start
+            )
+
+
+async def _housekeeping_loop(app: FastAPI) -> None:
+    settings = app.state.settings
+    while True:
+        try:
+            await run_in_threadpool(
+                housekeeping.sweep, settings, app.state.storage, None, app.state.queue.submit
+            )
+        except Exception:
+            log.exception("housekeeping failed")
+        await asyncio.sleep(settings.housekeeping_interval)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    storage = LocalStorage(settings.data_dir)
+    queue = QueueClient(settings)
+    metrics = Metrics(storage)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        task = asyncio.create_task(_housekeeping_loop(app))
+        try:
+            yield
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+
+    app = FastAPI(
+        title="mslnet", version=mslcore.__version__, description=DESCRIPTION, lifespan=lifespan
+    )
+    app.state.settings, app.state.storage, app.state.queue = settings, storage, queue
+    app.state.jobs, app.state.metrics = JobService(settings, storage, queue), metrics
+    app.state.model_card = model_card(settings)
+    install_error_handlers(app)
+    app.include_router(router)
+    app.include_router(v1)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["*"],
+            allow_headers=["*"],
+            expose_headers=["Location", "Retry-After", "X-Mslnet-Job"],
+        )
+    app.add_middleware(RequestMetrics, metrics=metrics)
+
+    @app.get("/", include_in_schema=False)
+    def index():
+        page = STATIC_DIR / "index.html"
+        if page.is_file():
+            return FileResponse(page)
+        return JSONResponse(
+            {
+                "service": "mslnet",
+                "version": mslcore.__version__,
+                "docs": "/docs",
+                "jobs": "/v1/jobs",
+                "info": "/v1/info",
+            }
+        )
+
+    if STATIC_DIR.is_dir():
+        from fastapi.staticfiles import StaticFiles
+
+        app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    return app

@@ -1,0 +1,226 @@
+"""``mslnet serve``: the API and its workers on one machine, with nothing else installed.
+
+The embedded default (no ``MSLNET_BROKER_URL``): when ``redis-server`` is on PATH, ``serve``
+starts one itself on a free loopback port (append-only file under ``MSLNET_DATA_DIR/redis``, so
+queued jobs survive a restart) and stops it on exit. Otherwise it falls back to kombu's filesystem
+transport (messages as files under ``MSLNET_DATA_DIR/queue``).
+
+Why Redis first: it is the broker every multi-machine deployment uses, so the one-machine set-up
+runs exactly the code path of production (acks_late redelivery after a crashed worker, visibility
+timeout, the same readiness checks); the filesystem transport polls, has no redelivery of
+unacknowledged messages, and works only where API and workers share a disk, which is fine for a
+laptop but is the fallback, not the default. ``--broker`` forces either.
+
+With ``MSLNET_BROKER_URL=redis://...`` set, ``serve`` starts no broker and uses that one, and more
+``mslnet worker`` processes on other machines can share the queue and ``MSLNET_DATA_DIR``.
+
+The command supervises its children (broker, worker, API), each in its own session so that Ctrl-C
+reaches only the supervisor, which stops them in order (API, worker, broker); on Linux the children
+are also told to exit if the supervisor dies (``PR_SET_PDEATHSIG``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+STOP_TIMEOUT = 15.0
+
+
+def _free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket() as sock:
+        sock.bind((host, 0))
+        return sock.getsockname()[1]
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def _spawn(argv: list[str], env: dict[str, str], log_path=None) -> subprocess.Popen:
+    output = open(log_path, "ab") if log_path else None  # noqa: SIM115
+    return subprocess.Popen(
+        argv,
+        env=env,
+        start_new_session=True,
+        stdout=output,
+        stderr=output,
+        preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+    )
+
+
+def _stop(process: subprocess.Popen | None, name: str, timeout: float = STOP_TIMEOUT) -> None:
+    if process is None or process.poll() is not None:
+        return
+    process.send_signal(signal.SIGTERM)
+    try:
+        process.wait(timeout)
+    except subprocess.TimeoutExpired:
+        print(f"mslnet serve: {name} did not stop in {timeout:g} s; killing it", flush=True)
+        process.kill()
+        process.wait(5)
+
+
+def _wait_for_redis(port: int, process: subprocess.Popen, timeout: float = 15.0) -> None:
+    import redis
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise RuntimeError(f"redis-server exited with status {process.returncode}")
+        try:
+            if redis.Redis(host="127.0.0.1", port=port, socket_connect_timeout=0.3).ping():
+                return
+        except redis.RedisError:
+            time.sleep(0.1)
+    raise RuntimeError(f"redis-server did not answer within {timeout:g} s")
+
+
+def start_broker(choice: str, data_dir) -> tuple[str, subprocess.Popen | None]:
+    """(broker URL, the redis-server process or None) for the embedded default."""
+    redis_server = shutil.which("redis-server")
+    if choice == "redis" and redis_server is None:
+        raise RuntimeError("--broker redis: redis-server is not on PATH")
+    if choice == "filesystem" or redis_server is None:
+        return "filesystem://", None
+    port = _free_port()
+    folder = data_dir / "redis"
+    folder.mkdir(parents=True, exist_ok=True)
+    process = _spawn(
+        [
+            redis_server,
+            "--bind",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--protected-mode",
+            "yes",
+            "--dir",
+            str(folder),
+            "--appendonly",
+            "yes",
+            "--save",
+            "",
+            "--loglevel",
+            "warning",
+        ],
+        dict(os.environ),
+        folder / "redis.log",
+    )
+    try:
+        _wait_for_redis(port, process)
+    except RuntimeError:
+        _stop(process, "redis-server")
+        raise
+    return f"redis://127.0.0.1:{port}/0", process
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    from worker.settings import get_settings
+
+    settings = get_settings()
+    data_dir = settings.data_dir
+    data_dir.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "MSLNET_DATA_DIR": str(data_dir)}
+    stop = threading.Event()
+    exit_code = [0]
+
+    def _on_signal(signum, _frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    broker_process = worker = api = None
+    try:
+        if settings.broker_url:
+            broker = settings.broker_url
+        else:
+            broker, broker_process = start_broker(args.broker, data_dir)
+        env["MSLNET_BROKER_URL"] = broker
+        worker = _spawn([sys.executable, "-m", "worker", "--concurrency", str(args.workers)], env)
+        api = _spawn(
+            [
+                sys.executable,
+                "-m",
+                "uvicorn",
+                "service.app:create_app",
+                "--factory",
+                "--host",
+                args.host,
+                "--port",
+                str(args.port),
+                "--log-level",
+                "warning",
+            ],
+            env,
+        )
+        shown = broker.split("@")[-1]
+        print(
+            f"mslnet serve: http://{args.host}:{args.port} (docs at /docs); broker {shown}; "
+            f"{args.workers} worker process(es); data in {data_dir}",
+            flush=True,
+        )
+        children = {"API": api, "worker": worker, "redis-server": broker_process}
+        while not stop.wait(0.5):
+            for name, process in children.items():
+                if process is not None and process.poll() is not None:
+                    print(
+                        f"mslnet serve: the {name} exited ({process.returncode}); stopping",
+                        flush=True,
+                    )
+                    exit_code[0] = 1
+                    stop.set()
+    except RuntimeError as exc:
+        print(f"mslnet serve: {exc}", flush=True)
+        exit_code[0] = 1
+    finally:
+        _stop(api, "API")
+        _stop(worker, "worker", timeout=30.0)
+        _stop(broker_process, "redis-server")
+    return exit_code[0]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--host", default="127.0.0.1", help="address of the API (default 127.0.0.1)"
+    )
+    parser.add_argument("--port", type=int, default=8000, help="port of the API (default 8000)")
+    parser.add_argument(
+        "--workers", type=int, default=1, help="detection jobs run at once (default 1)"
+    )
+    parser.add_argument(
+        "--broker",
+        choices=("auto", "redis", "filesystem"),
+        default="auto",
+        help="embedded broker when MSLNET_BROKER_URL is unset: auto (redis-server "
+        "if on PATH, else filesystem), redis, or filesystem",
+    )
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "serve",
+        help="run the job API with its workers on this machine",
+        description="Run the HTTP job API and detection workers on this machine. Without "
+        "MSLNET_BROKER_URL it starts its own broker (redis-server when on PATH, else a filesystem "
+        "queue under MSLNET_DATA_DIR). Ctrl-C or SIGTERM stops everything it started.",
+    )
+    add_arguments(parser)
+    parser.set_defaults(func=run_serve)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="mslnet serve")
+    add_arguments(parser)
+    return run_serve(parser.parse_args(argv))

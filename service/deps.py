@@ -1,0 +1,48 @@
+"""Overridable dependencies of the routes (``Annotated`` aliases, DESIGN.md §8 example 10)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Request
+
+from service.auth import check_api_key
+from service.jobs import JobService
+from service.metrics import Metrics
+from worker.client import QueueClient
+from worker.jobs import LocalStorage
+from worker.settings import Settings
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_jobs(request: Request) -> JobService:
+    return request.app.state.jobs
+
+
+def get_storage(request: Request) -> LocalStorage:
+    return request.app.state.storage
+
+
+def get_queue(request: Request) -> QueueClient:
+    return request.app.state.queue
+
+
+def get_metrics(request: Request) -> Metrics:
+    return request.app.state.metrics
+
+
+def require_api_key(
+    request: Request, settings: Annotated[Settings, Depends(get_settings)]
+) -> str | None:
+    return check_api_key(request, settings.api_keys)
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+JobsDep = Annotated[JobService, Depends(get_jobs)]
+StorageDep = Annotated[LocalStorage, Depends(get_storage)]
+QueueDep = Annotated[QueueClient, Depends(get_queue)]
+MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+ApiKey = Annotated[str | None, Depends(require_api_key)]

@@ -1,0 +1,234 @@
+"""What the routes do with jobs: submit (stream, validate, record, queue), read, cancel, delete.
+
+Routes stay thin; this class holds the rules, on the settings, storage and queue it is given.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import time
+from pathlib import Path
+
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+
+from mslcore import io
+from mslcore.errors import InputError
+from service.errors import ApiError, from_input_error
+from service.schemas import JobParametersIn
+from service.uploads import receive_upload
+from worker import callbacks
+from worker.client import BrokerUnavailable, QueueClient
+from worker.jobs import STATES, JobParameters, JobRecord, LocalStorage, new_job_id
+from worker.settings import Settings
+
+PARAMETER_NAMES = tuple(JobParametersIn.model_fields)
+ACCEPT_FORMATS = {
+    "application/json": "json",
+    "application/x-ply": "ply",
+    "application/ply": "ply",
+    "application/x-npz": "npz",
+    "application/vnd.las": "las",
+    "application/vnd.laszip": "laz",
+}
+MEDIA_TYPES = {
+    "ply": "application/octet-stream",
+    "json": "application/json",
+    "npz": "application/octet-stream",
+    "las": "application/vnd.las",
+    "laz": "application/vnd.laszip",
+}
+
+
+def _parameters(values: dict[str, str]) -> JobParametersIn:
+    try:
+        return JobParametersIn(
+            **{k: v for k, v in values.items() if k in PARAMETER_NAMES and v != ""}
+        )
+    except ValidationError as exc:
+        parts = [f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()[:5]]
+        raise ApiError(422, "invalid_parameter", "; ".join(parts)) from None
+
+
+def not_found(job_id: str) -> ApiError:
+    return ApiError(404, "not_found", f"no job {job_id!r}")
+
+
+class JobService:
+    def __init__(self, settings: Settings, storage: LocalStorage, queue: QueueClient) -> None:
+        self.settings, self.storage, self.queue = settings, storage, queue
+        self._queued_count, self._queued_at = 0, 0.0
+
+    # -- submitting ----------------------------------------------------------------------------
+    def queued_count(self) -> int:
+        now = time.monotonic()
+        if now - self._queued_at > 1.0:
+            self._queued_count = sum(1 for r in self.storage.list() if r.state == "queued")
+            self._queued_at = now
+        return self._queued_count
+
+    def _check_capacity(self) -> None:
+        if self.queued_count() >= self.settings.max_queued:
+            raise ApiError(
+                429,
+                "queue_full",
+                f"{self.settings.max_queued} jobs are waiting already; retry later",
+                headers={"Retry-After": "10"},
+            )
+
+    def _inspect(self, path: Path, params: JobParametersIn, max_points: int) -> tuple[str, int]:
+        """Validate the uploaded cloud (format, point count, finite); returns (format, n_points)."""
+        cloud = io.read_cloud(path)
+        if cloud.n_points > max_points:
+            raise InputError(
+                f"the cloud holds {cloud.n_points} points; this endpoint takes at most "
+                f"{max_points}",
+                "too_many_points",
+            )
+        if params.normals == "input" and cloud.normals is None:
+            raise InputError("normals='input' needs normals in the file (nx ny nz)", "no_normals")
+        if params.output_format in ("las", "laz") and cloud.format not in ("las", "laz"):
+            raise InputError(
+                f"output_format={params.output_format!r} needs a LAS/LAZ input",
+                "unsupported_output",
+            )
+        return cloud.format, cloud.n_points
+
+    async def submit(
+        self,
+        request,
+        idempotency_key: str | None,
+        api_key: str | None,
+        max_points: int | None = None,
+    ) -> tuple[JobRecord, bool]:
+        """Receive, validate, record and queue a job; returns (record, created)."""
+        key = f"{api_key or ''}\n{idempotency_key}" if idempotency_key else None
+        if key and (existing := self.storage.job_for_key(key)) is not None:
+            return existing, False
+        _parameters(dict(request.query_params))  # fail fast on bad query parameters
+        self._check_capacity()
+        part = self.storage.new_upload_path()
+        upload = await receive_upload(request, part, self.settings.max_upload_bytes)
+        path = part.with_name(part.stem + upload.suffix)
+        os.replace(part, path)
+        try:
+            params = _parameters({**dict(request.query_params), **upload.fields})
+            if params.callback_url and (
+                why := callbacks.refusal(params.callback_url, self.settings.callback_allowed_hosts)
+            ):
+                raise ApiError(422, "callback_not_allowed", why)
+            try:
+                fmt, n_points = await run_in_threadpool(
+                    self._inspect, path, params, max_points or self.settings.max_points
+                )
+            except InputError as exc:
+                raise from_input_error(exc) from None
+            record = JobRecord(
+                id=new_job_id(),
+                name=params.name,
+                created_at=time.time(),
+                n_points=n_points,
+                parameters=JobParameters(**params.model_dump(exclude={"name", "callback_url"})),
+                input_format=fmt,
+                input_filename=Path(upload.filename).name[:200],
+                input_file="input" + upload.suffix,
+                input_bytes=upload.size,
+                callback_url=params.callback_url,
+            )
+            self.storage.create(record, path)
+        finally:
+            path.unlink(missing_ok=True)
+        if key and (owner := self.storage.claim_key(key, record.id)) != record.id:
+            self.storage.delete(record.id)  # a concurrent retry won the key
+            return self.storage.read(owner) or record, False
+        try:
+            await run_in_threadpool(self.queue.submit, record.id)
+        except BrokerUnavailable as exc:
+            self.storage.delete(record.id)
+            raise ApiError(
+                503, "queue_unavailable", str(exc), headers={"Retry-After": "5"}
+            ) from None
+        self._queued_count += 1
+        return record, True
+
+    # -- reading -------------------------------------------------------------------------------
+    def get(self, job_id: str) -> JobRecord:
+        record = self.storage.read(job_id)
+        if record is None:
+            raise not_found(job_id)
+        return record
+
+    def list(self, state: str | None, limit: int, offset: int) -> tuple[list[JobRecord], int]:
+        if state is not None and state not in STATES:
+            raise ApiError(422, "invalid_parameter", f"state must be one of {', '.join(STATES)}")
+        records = [r for r in self.storage.list() if state is None or r.state == state]
+        return records[offset : offset + limit], len(records)
+
+    def result(self, job_id: str, fmt: str | None, accept: str | None) -> tuple[Path, str, str]:
+        """(path, media type, download name) of a finished job's result."""
+        record = self.get(job_id)
+        if record.state == "expired":
+            raise ApiError(410, "expired", f"the results of job {job_id} expired and were deleted")
+        if record.state != "succeeded":
+            raise ApiError(
+                409,
+                "not_finished" if not record.finished else f"job_{record.state}",
+                f"job {job_id} is {record.state}; results exist once it has succeeded",
+            )
+        fmt = fmt or self._format_from_accept(accept) or record.parameters.output_format
+        if fmt not in record.results:
+            raise ApiError(
+                404,
+                "format_unavailable",
+                f"no {fmt} result for job {job_id}; available: {', '.join(record.results)}",
+            )
+        stem = Path(record.name or record.input_filename or job_id).stem or job_id
+        return self.storage.result_path(job_id, fmt), MEDIA_TYPES[fmt], f"{stem}.sharp.{fmt}"
+
+    @staticmethod
+    def _format_from_accept(accept: str | None) -> str | None:
+        for item in (accept or "").split(","):
+            media = item.split(";")[0].strip().lower()
+            if media in ACCEPT_FORMATS:
+                return ACCEPT_FORMATS[media]
+        return None
+
+    async def wait(self, job_id: str, timeout: float) -> JobRecord:
+        """The record once the job has finished, or as it is after ``timeout`` seconds."""
+        deadline = time.monotonic() + timeout
+        delay = 0.05
+        while True:
+            record = self.get(job_id)
+            if record.finished or time.monotonic() >= deadline:
+                return record
+            await asyncio.sleep(min(delay, max(0.0, deadline - time.monotonic())))
+            delay = min(delay * 1.5, 0.5)
+
+    # -- changing ------------------------------------------------------------------------------
+    def cancel(self, job_id: str) -> JobRecord:
+        self.get(job_id)
+        self.storage.request_cancel(job_id)
+
+        def change(record: JobRecord) -> JobRecord | None:
+            if record.finished:
+                return None
+            record.cancel_requested = True
+            if record.state == "queued":  # the worker will skip it; nothing runs
+                now = time.time()
+                record.state, record.finished_at = "cancelled", now
+                record.expires_at = now + self.settings.result_ttl
+            return record
+
+        record = self.storage.update(job_id, change)
+        if record is None:
+            raise not_found(job_id)
+        if record.finished and not record.cancel_requested:
+            raise ApiError(409, "already_finished", f"job {job_id} has already {record.state}")
+        return record
+
+    def delete(self, job_id: str) -> None:
+        record = self.get(job_id)
+        if not record.finished:
+            self.storage.request_cancel(job_id)
+        self.storage.delete(job_id)

@@ -1,0 +1,211 @@
+"""The HTTP routes (DESIGN.md §5). Each is a few lines; the rules live in ``service.jobs``."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Header, Query, Request, Response
+from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from starlette.concurrency import run_in_threadpool
+
+import mslcore
+from mslcore import io
+from service.deps import ApiKey, JobsDep, MetricsDep, QueueDep, SettingsDep, StorageDep
+from service.errors import ApiError
+from service.schemas import ErrorBody, Health, Info, Job, JobList, JobParametersIn, Readiness
+from worker.jobs import public_record
+
+ResultFormat = Literal["ply", "json", "npz", "las", "laz"]
+ERRORS = {s: {"model": ErrorBody} for s in (400, 401, 404, 409, 410, 413, 415, 422, 429, 503)}
+UPLOAD_BODY = {
+    "requestBody": {
+        "required": True,
+        "description": "The point cloud: multipart/form-data with a `file` field (other fields: the "
+        "parameters), or the raw file with its content type (`?filename=` gives its extension).",
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {
+                        "file": {"type": "string", "format": "binary"},
+                        **JobParametersIn.model_json_schema()["properties"],
+                    },
+                }
+            },
+            "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+        },
+    }
+}
+
+router = APIRouter()
+v1 = APIRouter(prefix="/v1", responses=ERRORS)
+
+
+@v1.post(
+    "/jobs", status_code=202, response_model=Job, openapi_extra=UPLOAD_BODY, summary="Submit a job"
+)
+async def create_job(
+    request: Request,
+    response: Response,
+    jobs: JobsDep,
+    api_key: ApiKey,
+    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+):
+    """Upload a cloud and queue its detection; parameters as form fields or query parameters
+    (threshold, normals, target_points, output_format, name, callback_url)."""
+    record, _ = await jobs.submit(request, idempotency_key, api_key)
+    response.headers["Location"] = f"/v1/jobs/{record.id}"
+    return public_record(record)
+
+
+@v1.get("/jobs", response_model=JobList, summary="List jobs, newest first")
+def list_jobs(
+    jobs: JobsDep,
+    api_key: ApiKey,
+    state: str | None = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
+):
+    records, total = jobs.list(state, limit, offset)
+    more = offset + len(records) < total
+    query = f"limit={limit}&offset={offset + limit}" + (f"&state={state}" if state else "")
+    return {
+        "jobs": [public_record(r) for r in records],
+        "total": total,
+        "limit": limit,
+        "offset": offset,
+        "next": f"/v1/jobs?{query}" if more else None,
+    }
+
+
+@v1.get("/jobs/{job_id}", response_model=Job, summary="A job's state, progress and results")
+def get_job(job_id: str, jobs: JobsDep, api_key: ApiKey):
+    return public_record(jobs.get(job_id))
+
+
+@v1.get(
+    "/jobs/{job_id}/result",
+    summary="Download a finished job's labeled cloud",
+    response_class=FileResponse,
+    responses={200: {"content": {"application/octet-stream": {}}}},
+)
+def get_result(
+    job_id: str,
+    jobs: JobsDep,
+    api_key: ApiKey,
+    format: ResultFormat | None = None,
+    accept: Annotated[str | None, Header()] = None,
+):
+    path, media_type, filename = jobs.result(job_id, format, accept)
+    return FileResponse(path, media_type=media_type, filename=filename)
+
+
+@v1.post(
+    "/jobs/{job_id}/cancel",
+    status_code=202,
+    response_model=Job,
+    summary="Cancel a queued or running job",
+)
+def cancel_job(job_id: str, jobs: JobsDep, api_key: ApiKey):
+    return public_record(jobs.cancel(job_id))
+
+
+@v1.delete("/jobs/{job_id}", status_code=204, summary="Cancel a job if needed and delete its files")
+def delete_job(job_id: str, jobs: JobsDep, api_key: ApiKey):
+    jobs.delete(job_id)
+    return Response(status_code=204)
+
+
+@v1.post(
+    "/detect",
+    summary="Detect on a small cloud and answer the result directly",
+    openapi_extra=UPLOAD_BODY,
+    responses={200: {"content": {"application/octet-stream": {}}}, 202: {"model": Job}},
+)
+async def detect_now(
+    request: Request,
+    jobs: JobsDep,
+    settings: SettingsDep,
+    api_key: ApiKey,
+    format: ResultFormat | None = None,
+    accept: Annotated[str | None, Header()] = None,
+):
+    """Like ``POST /v1/jobs`` for clouds up to ``MSLNET_DETECT_MAX_POINTS``; waits up to
+    ``MSLNET_DETECT_WAIT`` s for the result, else answers 202 with the job (poll it)."""
+    record, _ = await jobs.submit(request, None, api_key, max_points=settings.detect_max_points)
+    record = await jobs.wait(record.id, settings.detect_wait)
+    if record.state in ("queued", "running"):
+        return JSONResponse(
+            public_record(record), status_code=202, headers={"Location": f"/v1/jobs/{record.id}"}
+        )
+    if record.state == "failed" and record.error is not None:
+        raise ApiError(
+            422 if record.error.code not in ("internal", "worker_lost", "timeout") else 500,
+            record.error.code,
+            record.error.message,
+        )
+    path, media_type, filename = jobs.result(record.id, format, accept)
+    return FileResponse(
+        path, media_type=media_type, filename=filename, headers={"X-Mslnet-Job": record.id}
+    )
+
+
+@v1.get("/info", response_model=Info, summary="Formats, limits and model of this server")
+def info(request: Request, settings: SettingsDep):
+    return {
+        "version": mslcore.__version__,
+        "input_formats": list(io.INPUT_FORMATS),
+        "output_formats": list(io.OUTPUT_FORMATS),
+        "model": request.app.state.model_card,
+        "limits": {
+            "max_upload_bytes": settings.max_upload_bytes,
+            "max_points": settings.max_points,
+            "detect_max_points": settings.detect_max_points,
+            "detect_wait": settings.detect_wait,
+            "result_ttl": settings.result_ttl,
+            "max_queued": settings.max_queued,
+        },
+        "auth_required": bool(settings.api_keys),
+        "callbacks_enabled": bool(settings.callback_allowed_hosts),
+    }
+
+
+@router.get("/healthz", response_model=Health, summary="The process is alive")
+def healthz():
+    return {"status": "ok"}
+
+
+@router.get(
+    "/readyz",
+    response_model=Readiness,
+    responses={503: {"model": ErrorBody}},
+    summary="Broker and storage reachable, a worker alive",
+)
+async def readyz(settings: SettingsDep, storage: StorageDep, queue: QueueDep):
+    broker_ok, detail = await run_in_threadpool(queue.broker_ok)
+    workers = storage.live_workers(3 * settings.heartbeat_interval + 1)
+    checks = {
+        "broker": {"ok": broker_ok, "detail": detail},
+        "storage": {"ok": storage.writable(), "detail": str(storage.root)},
+        "workers": {"ok": bool(workers), "detail": f"{len(workers)} live"},
+    }
+    failing = [name for name, check in checks.items() if not check["ok"]]
+    if not failing:
+        return {"status": "ready", "checks": checks}
+    message = "; ".join(f"{name}: {checks[name]['detail']}" for name in failing)
+    return JSONResponse(
+        {
+            "status": "not_ready",
+            "checks": checks,
+            "error": {"code": "not_ready", "message": message},
+        },
+        status_code=503,
+    )
+
+
+@router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics")
+async def metrics(metrics: MetricsDep):
+    await run_in_threadpool(metrics.refresh)
+    return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)

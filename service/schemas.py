@@ -1,0 +1,117 @@
+"""Request and response models of the HTTP API (they document ``/docs``)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+State = Literal["queued", "running", "succeeded", "failed", "cancelled", "expired"]
+NormalsMethod = Literal["robust", "pca", "input"]
+OutputFormat = Literal["ply", "json", "npz", "las", "laz"]
+
+
+class ErrorDetail(BaseModel):
+    code: str = Field(description="machine-readable reason, e.g. 'too_few_points', 'not_found'")
+    message: str = Field(description="one human-readable line saying what was wrong")
+
+
+class ErrorBody(BaseModel):
+    """Every error answer has this shape."""
+
+    error: ErrorDetail
+
+
+class JobParametersIn(BaseModel):
+    """Detection parameters of a job (form fields or query parameters of ``POST /v1/jobs``)."""
+
+    threshold: float | None = Field(
+        None,
+        ge=0.0,
+        le=1.0,
+        description="probability above which a point is sharp; default: the model's",
+    )
+    normals: NormalsMethod | None = Field(
+        None,
+        description="normal estimation: robust (default), pca, or input (the file's own normals)",
+    )
+    target_points: int | None = Field(
+        None, ge=16, le=100_000_000, description="isotropic simplification target (default 100000)"
+    )
+    output_format: OutputFormat = Field(
+        "ply",
+        description="the default format of the result "
+        "(ply, json and npz are always produced; las/laz need LAS input)",
+    )
+    name: str | None = Field(None, max_length=200, description="a client label for the job")
+    callback_url: str | None = Field(
+        None,
+        max_length=2000,
+        description="POSTed the job record when the job ends "
+        "(host must be allow-listed by the server)",
+    )
+
+
+class JobParameters(BaseModel):
+    threshold: float | None
+    normals: str | None
+    target_points: int | None
+    output_format: str
+
+
+class JobInput(BaseModel):
+    filename: str
+    format: str
+    bytes: int
+
+
+class Job(BaseModel):
+    """A job record (DESIGN.md §5). Times are ISO 8601 UTC."""
+
+    id: str
+    name: str | None
+    state: State
+    stage: str | None = Field(
+        description="the pipeline stage running now (read, simplify, graph, ...)"
+    )
+    progress: float = Field(ge=0.0, le=1.0, description="overall fraction done")
+    n_points: int | None
+    n_sharp: int | None
+    timings: dict[str, float] = Field(description="seconds per stage")
+    error: ErrorDetail | None
+    created_at: str | None
+    started_at: str | None
+    finished_at: str | None
+    expires_at: str | None = Field(description="when the results are deleted")
+    parameters: JobParameters
+    input: JobInput
+    attempts: int = Field(description="deliveries to a worker (more than 1 after a worker crash)")
+    callback_state: str | None
+    links: dict[str, str]
+
+
+class JobList(BaseModel):
+    jobs: list[Job]
+    total: int
+    limit: int
+    offset: int
+    next: str | None = Field(description="the next page, when there is one")
+
+
+class Health(BaseModel):
+    status: str
+
+
+class Readiness(BaseModel):
+    status: Literal["ready", "not_ready"]
+    checks: dict[str, dict]
+
+
+class Info(BaseModel):
+    version: str
+    input_formats: list[str]
+    output_formats: list[str]
+    limits: dict[str, float]
+    model: dict[str, str]
+    auth_required: bool
+    callbacks_enabled: bool

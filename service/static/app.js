@@ -1,0 +1,516 @@
+// mslnet dashboard: submit clouds, watch jobs, look at the sharp points in 3D.
+// Plain ES module, no build step. Talks only to the API that serves it (DESIGN.md §5).
+import * as THREE from 'three';
+import { OrbitControls } from '/static/vendor/three/OrbitControls.js';
+
+const $ = (selector) => document.querySelector(selector);
+const KEY_STORAGE = 'mslnet.apiKey';
+const ACTIVE = new Set(['queued', 'running']);
+const POLL_ACTIVE_MS = 1000, POLL_IDLE_MS = 5000;
+
+const state = {
+  info: null,          // GET /v1/info
+  jobs: new Map(),     // id -> job record, as last listed
+  openId: null,        // the job in the viewer
+  pollTimer: null,
+  authBlocked: false,  // stop calling the API until the key changes
+};
+
+// ---------------------------------------------------------------------------------------- API
+class ApiError extends Error {
+  constructor(status, code, message) { super(message); this.status = status; this.code = code; }
+}
+
+function authHeaders() {
+  const key = localStorage.getItem(KEY_STORAGE);
+  return key ? { Authorization: `Bearer ${key}` } : {};
+}
+
+async function api(path, options = {}) {
+  const response = await fetch(path, { ...options, headers: { ...authHeaders(), ...options.headers } });
+  if (!response.ok) throw await errorOf(response);
+  return response;
+}
+
+async function errorOf(response) {
+  let code = `http_${response.status}`, message = response.statusText || 'request failed';
+  try {
+    const body = await response.json();
+    if (body && body.error) ({ code, message } = body.error);
+  } catch { /* not JSON */ }
+  return new ApiError(response.status, code, message);
+}
+
+function notify(message, kind = 'error') {
+  const box = $('#notice');
+  box.textContent = message;
+  box.className = kind;
+  box.hidden = !message;
+}
+
+function handleAuth(error) {
+  if (error instanceof ApiError && error.status === 401) {
+    state.authBlocked = true;
+    $('#auth-state').textContent = error.message;
+    return true;
+  }
+  return false;
+}
+
+// ----------------------------------------------------------------------------------- job list
+async function refresh() {
+  clearTimeout(state.pollTimer);
+  if (state.authBlocked) return;
+  try {
+    const list = await (await api('/v1/jobs?limit=200')).json();
+    const jobs = new Map(list.jobs.map((job) => [job.id, job]));
+    if (state.openId && !jobs.has(state.openId) && list.total > list.jobs.length) {
+      const more = await fetchJob(state.openId);  // beyond the first page
+      if (more) jobs.set(more.id, more);
+    }
+    state.jobs = jobs;
+    $('#auth-state').textContent = '';
+    $('#jobs-total').textContent = list.total ? `(${list.total})` : '';
+    renderJobs();
+    if (state.openId && !jobs.has(state.openId)) {
+      closeViewer();
+      notify('The job shown in the viewer was deleted.', 'info');
+    }
+  } catch (error) {
+    if (handleAuth(error)) return;
+    notify(`Cannot list jobs: ${error.message}`);
+  }
+  const busy = [...state.jobs.values()].some((job) => ACTIVE.has(job.state));
+  state.pollTimer = setTimeout(refresh, busy ? POLL_ACTIVE_MS : POLL_IDLE_MS);
+}
+
+async function fetchJob(id) {
+  // Only for a job beyond the listed page; a 404 here means it was deleted.
+  try { return await (await api(`/v1/jobs/${id}`)).json(); } catch { return null; }
+}
+
+function duration(job) {
+  const start = Date.parse(job.started_at || job.created_at);
+  const end = job.finished_at ? Date.parse(job.finished_at) : Date.now();
+  if (Number.isNaN(start)) return '';
+  const s = Math.max(0, (end - start) / 1000);
+  return s < 60 ? `${s.toFixed(1)} s` : `${Math.floor(s / 60)} min ${Math.round(s % 60)} s`;
+}
+
+function renderJobs() {
+  const body = $('#job-rows');
+  const seen = new Set();
+  let previous = null;
+  for (const job of state.jobs.values()) {  // newest first, as listed
+    seen.add(job.id);
+    let row = body.querySelector(`tr[data-job-id="${job.id}"]`);
+    if (!row) row = newRow(job.id);
+    updateRow(row, job);
+    const next = previous ? previous.nextSibling : body.firstChild;
+    if (row !== next) body.insertBefore(row, next);
+    previous = row;
+  }
+  for (const row of [...body.querySelectorAll('tr[data-job-id]')]) {
+    if (!seen.has(row.dataset.jobId)) row.remove();
+  }
+  $('#jobs-empty').hidden = state.jobs.size > 0;
+}
+
+function newRow(id) {
+  const row = document.createElement('tr');
+  row.dataset.jobId = id;
+  row.innerHTML = `<td class="name"><span class="label"></span><span class="error"></span></td>
+    <td class="points"></td><td class="state"></td><td class="stage"></td>
+    <td><progress max="1" value="0"></progress></td><td class="duration"></td>
+    <td class="actions"><button type="button" class="view">view</button>
+      <button type="button" class="cancel">cancel</button>
+      <button type="button" class="delete">delete</button></td>`;
+  row.querySelector('.view').addEventListener('click', () => openViewer(id));
+  row.querySelector('.cancel').addEventListener('click', () => act(id, 'cancel'));
+  const del = row.querySelector('.delete');
+  del.addEventListener('click', () => {  // two clicks: "delete", then "sure?"
+    if (del.dataset.armed) { act(id, 'delete'); return; }
+    del.dataset.armed = '1';
+    del.textContent = 'sure?';
+    setTimeout(() => { delete del.dataset.armed; del.textContent = 'delete'; }, 3000);
+  });
+  return row;
+}
+
+function updateRow(row, job) {
+  const set = (selector, text) => { const cell = row.querySelector(selector); if (cell.textContent !== text) cell.textContent = text; };
+  row.className = `state-${job.state}${job.id === state.openId ? ' open' : ''}`;
+  row.dataset.name = job.name || job.input.filename;
+  set('.label', job.name || job.input.filename);
+  set('.error', job.error ? `${job.error.code}: ${job.error.message}` : '');
+  const sharp = job.n_sharp == null ? '' : `, ${job.n_sharp.toLocaleString()} sharp`;
+  set('.points', job.n_points == null ? '' : `${job.n_points.toLocaleString()}${sharp}`);
+  set('.state', job.state);
+  set('.stage', ACTIVE.has(job.state) ? job.stage || '' : '');
+  set('.duration', duration(job));
+  row.querySelector('progress').value = job.state === 'succeeded' ? 1 : job.progress;
+  row.querySelector('.view').hidden = job.state !== 'succeeded';
+  row.querySelector('.cancel').hidden = !ACTIVE.has(job.state);
+}
+
+async function act(id, what) {
+  try {
+    await api(what === 'delete' ? `/v1/jobs/${id}` : `/v1/jobs/${id}/cancel`,
+      { method: what === 'delete' ? 'DELETE' : 'POST' });
+  } catch (error) {
+    if (!handleAuth(error)) notify(`Cannot ${what} the job: ${error.message}`);
+  }
+  refresh();
+}
+
+// ------------------------------------------------------------------------------------- upload
+function upload(file) {
+  const form = new FormData($('#upload-form'));
+  for (const [name, value] of [...form.entries()]) if (value === '') form.delete(name);
+  form.set('name', file.name);
+  form.set('file', file, file.name);
+  const row = document.createElement('tr');
+  row.className = 'uploading';
+  row.innerHTML = '<td class="name"></td><td></td><td class="state">uploading</td><td></td>' +
+    '<td><progress max="1" value="0"></progress></td><td></td><td></td>';
+  row.querySelector('.name').textContent = file.name;
+  $('#job-rows').prepend(row);
+  $('#jobs-empty').hidden = true;
+
+  const xhr = new XMLHttpRequest();  // XHR for its upload progress events
+  xhr.open('POST', '/v1/jobs');
+  for (const [name, value] of Object.entries(authHeaders())) xhr.setRequestHeader(name, value);
+  xhr.upload.onprogress = (event) => {
+    if (event.lengthComputable) row.querySelector('progress').value = event.loaded / event.total;
+  };
+  xhr.onload = () => {
+    row.remove();
+    if (xhr.status === 202) { refresh(); return; }
+    let message = `HTTP ${xhr.status}`;
+    try { message = JSON.parse(xhr.responseText).error.message; } catch { /* keep the status */ }
+    if (xhr.status === 401) state.authBlocked = true;
+    notify(`${file.name} was refused: ${message}`);
+  };
+  xhr.onerror = () => { row.remove(); notify(`${file.name}: upload failed (network error)`); };
+  xhr.send(form);
+}
+
+function setupUpload() {
+  const input = $('#file-input'), drop = $('#drop');
+  input.addEventListener('change', () => {
+    for (const file of input.files) upload(file);
+    input.value = '';
+  });
+  for (const type of ['dragenter', 'dragover']) {
+    drop.addEventListener(type, (event) => { event.preventDefault(); drop.classList.add('over'); });
+  }
+  drop.addEventListener('dragleave', () => drop.classList.remove('over'));
+  drop.addEventListener('drop', (event) => {
+    event.preventDefault();
+    drop.classList.remove('over');
+    for (const file of event.dataTransfer.files) upload(file);
+  });
+}
+
+// --------------------------------------------------------------------------------- PLY reader
+const PLY_TYPES = {
+  char: [1, 'getInt8'], int8: [1, 'getInt8'], uchar: [1, 'getUint8'], uint8: [1, 'getUint8'],
+  short: [2, 'getInt16'], int16: [2, 'getInt16'], ushort: [2, 'getUint16'], uint16: [2, 'getUint16'],
+  int: [4, 'getInt32'], int32: [4, 'getInt32'], uint: [4, 'getUint32'], uint32: [4, 'getUint32'],
+  float: [4, 'getFloat32'], float32: [4, 'getFloat32'], double: [8, 'getFloat64'], float64: [8, 'getFloat64'],
+};
+
+/** The service's binary PLY -> { count, positions (centred Float32Array), sharpness, threshold }. */
+export function parsePly(buffer) {
+  const head = new TextDecoder('latin1').decode(new Uint8Array(buffer, 0, Math.min(buffer.byteLength, 1 << 16)));
+  const end = head.indexOf('end_header');
+  if (!head.startsWith('ply') || end < 0) throw new Error('not a PLY file');
+  const lines = head.slice(0, end).split(/\r?\n/);
+  if (!lines.includes('format binary_little_endian 1.0')) throw new Error('not a binary little-endian PLY');
+  const props = {};
+  let count = 0, stride = 0, inVertex = false, threshold = null;
+  for (const line of lines) {
+    const words = line.trim().split(/\s+/);
+    if (words[0] === 'comment') {
+      const match = /threshold=([0-9.eE+-]+)/.exec(line);
+      if (match) threshold = Number(match[1]);
+    } else if (words[0] === 'element') {
+      if (inVertex || (words[1] !== 'vertex' && count === 0 && stride === 0 && words[2] !== '0')) {
+        if (words[1] !== 'vertex') break;  // elements after the vertices are not needed
+      }
+      inVertex = words[1] === 'vertex';
+      if (inVertex) count = Number(words[2]);
+    } else if (words[0] === 'property' && inVertex) {
+      const type = PLY_TYPES[words[1]];
+      if (!type) throw new Error(`unsupported PLY property: ${line}`);
+      props[words[2]] = { offset: stride, getter: type[1] };
+      stride += type[0];
+    }
+  }
+  for (const name of ['x', 'y', 'z', 'sharpness']) if (!props[name]) throw new Error(`PLY has no ${name}`);
+  const start = head.indexOf('\n', end) + 1;
+  if (start + count * stride > buffer.byteLength) throw new Error('PLY is truncated');
+  const view = new DataView(buffer, start);
+  const positions = new Float32Array(3 * count), sharpness = new Float32Array(count);
+  const [x, y, z, s] = ['x', 'y', 'z', 'sharpness'].map((name) => props[name]);
+  const read = (p, at) => view[p.getter](at + p.offset, true);
+  // Subtract the first point in double precision: survey coordinates lose nothing in float32.
+  const ox = count ? read(x, 0) : 0, oy = count ? read(y, 0) : 0, oz = count ? read(z, 0) : 0;
+  for (let i = 0, at = 0; i < count; i++, at += stride) {
+    positions[3 * i] = read(x, at) - ox;
+    positions[3 * i + 1] = read(y, at) - oy;
+    positions[3 * i + 2] = read(z, at) - oz;
+    sharpness[i] = read(s, at);
+  }
+  return { count, positions, sharpness, threshold };
+}
+
+// ------------------------------------------------------------------------------------- viewer
+// Colours by sharpness: blues below the threshold, orange to red at and above it.
+const COLD = [[0.16, 0.24, 0.45], [0.56, 0.70, 0.86]];
+const HOT = [[1.0, 0.62, 0.0], [0.95, 0.08, 0.08]];
+
+function colourOf(value, threshold) {
+  const [a, b] = value >= threshold ? HOT : COLD;
+  const t = value >= threshold ? (value - threshold) / Math.max(1 - threshold, 1e-6) : value / Math.max(threshold, 1e-6);
+  return a.map((c, i) => c + (b[i] - c) * Math.min(Math.max(t, 0), 1));
+}
+
+const VERTEX_SHADER = `
+  attribute float sharpness;
+  uniform float threshold, pointSize, onlySharp;
+  varying float vSharpness;
+  void main() {
+    vSharpness = sharpness;
+    gl_PointSize = pointSize;
+    gl_Position = (onlySharp > 0.5 && sharpness < threshold)
+      ? vec4(2.0, 2.0, 2.0, 1.0)  // outside the clip volume: not drawn
+      : projectionMatrix * modelViewMatrix * vec4(position, 1.0);
+  }`;
+const glsl = (c) => `vec3(${c.map((v) => v.toFixed(3)).join(', ')})`;
+const FRAGMENT_SHADER = `
+  uniform float threshold;
+  varying float vSharpness;
+  void main() {
+    vec3 colour = vSharpness >= threshold
+      ? mix(${glsl(HOT[0])}, ${glsl(HOT[1])}, clamp((vSharpness - threshold) / max(1.0 - threshold, 1e-6), 0.0, 1.0))
+      : mix(${glsl(COLD[0])}, ${glsl(COLD[1])}, clamp(vSharpness / max(threshold, 1e-6), 0.0, 1.0));
+    gl_FragColor = vec4(colour, 1.0);
+  }`;
+
+const view = { renderer: null, scene: null, camera: null, controls: null, points: null, cloud: null, frame: 0, loading: 0 };
+
+function setupRenderer() {
+  if (view.renderer) return;
+  const canvas = $('#canvas');
+  view.renderer = new THREE.WebGLRenderer({ canvas, antialias: false });
+  view.renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
+  view.renderer.setClearColor(0x101318);
+  view.scene = new THREE.Scene();
+  view.camera = new THREE.PerspectiveCamera(50, 1, 0.01, 100);
+  view.controls = new OrbitControls(view.camera, canvas);  // left: orbit, wheel: zoom, right: pan
+  view.controls.addEventListener('change', requestRender);
+  new ResizeObserver(resize).observe($('#canvas-box'));
+}
+
+function resize() {
+  const box = $('#canvas-box');
+  if (!box.clientWidth || !box.clientHeight) return;
+  view.renderer.setSize(box.clientWidth, box.clientHeight, false);
+  view.camera.aspect = box.clientWidth / box.clientHeight;
+  view.camera.updateProjectionMatrix();
+  requestRender();
+}
+
+function requestRender() {
+  if (view.frame) return;
+  view.frame = requestAnimationFrame(() => {
+    view.frame = 0;
+    view.renderer.render(view.scene, view.camera);
+    $('#canvas').dataset.rendered = String(Number($('#canvas').dataset.rendered || 0) + 1);
+  });
+}
+
+function showCloud(cloud) {
+  if (view.points) {
+    view.scene.remove(view.points);
+    view.points.geometry.dispose();
+    view.points.material.dispose();
+  }
+  const geometry = new THREE.BufferGeometry();
+  geometry.setAttribute('position', new THREE.BufferAttribute(cloud.positions, 3));
+  geometry.setAttribute('sharpness', new THREE.BufferAttribute(cloud.sharpness, 1));
+  geometry.computeBoundingBox();
+  const centre = geometry.boundingBox.getCenter(new THREE.Vector3());
+  geometry.translate(-centre.x, -centre.y, -centre.z);
+  geometry.computeBoundingSphere();
+  const material = new THREE.ShaderMaterial({
+    vertexShader: VERTEX_SHADER,
+    fragmentShader: FRAGMENT_SHADER,
+    uniforms: { threshold: { value: 0.5 }, pointSize: { value: 3 }, onlySharp: { value: 0 } },
+  });
+  view.points = new THREE.Points(geometry, material);  // one draw call for the whole cloud
+  view.cloud = cloud;
+  view.scene.add(view.points);
+
+  const radius = geometry.boundingSphere.radius || 1;
+  view.camera.near = radius / 100;
+  view.camera.far = radius * 100;
+  view.camera.position.set(radius * 1.6, radius * 1.2, radius * 2.0);
+  view.camera.updateProjectionMatrix();
+  view.controls.target.set(0, 0, 0);
+  view.controls.update();
+
+  $('#threshold').value = cloud.threshold ?? 0.5;
+  applyControls();
+  resize();
+}
+
+function applyControls() {
+  if (!view.points) return;
+  const threshold = Number($('#threshold').value);
+  const uniforms = view.points.material.uniforms;
+  uniforms.threshold.value = threshold;
+  uniforms.onlySharp.value = $('#only-sharp').checked ? 1 : 0;
+  uniforms.pointSize.value = Number($('#point-size').value) * view.renderer.getPixelRatio();
+  let sharp = 0;
+  const values = view.cloud.sharpness;
+  for (let i = 0; i < values.length; i++) if (values[i] >= threshold) sharp++;
+  $('#threshold-value').textContent = threshold.toFixed(2);
+  const count = $('#sharp-count');
+  count.dataset.count = sharp;
+  count.textContent = `${sharp.toLocaleString()} of ${values.length.toLocaleString()} points sharp`;
+  drawColourBar(threshold);
+  requestRender();
+}
+
+function drawColourBar(threshold) {
+  const canvas = $('#colorbar'), g = canvas.getContext('2d');
+  for (let x = 0; x < canvas.width; x++) {
+    const [r, gr, b] = colourOf(x / (canvas.width - 1), threshold);
+    g.fillStyle = `rgb(${r * 255 | 0},${gr * 255 | 0},${b * 255 | 0})`;
+    g.fillRect(x, 0, 1, canvas.height);
+  }
+  const at = Math.round(threshold * (canvas.width - 1));
+  g.fillStyle = '#fff';
+  g.fillRect(at - 1, 0, 3, canvas.height);
+  g.fillStyle = '#000';
+  g.fillRect(at, 0, 1, canvas.height);
+  canvas.title = `threshold ${threshold.toFixed(2)}`;
+}
+
+async function openViewer(id) {
+  const job = state.jobs.get(id);
+  if (!job || job.state !== 'succeeded') return;
+  state.openId = id;
+  history.replaceState(null, '', `#job=${id}`);
+  renderJobs();
+  $('#viewer').hidden = false;
+  $('#viewer-title').textContent = job.name || job.input.filename;
+  $('#viewer-status').textContent = 'loading…';
+  $('#curl').value = curlCommand(job);
+  const ticket = ++view.loading;
+  try {
+    setupRenderer();
+    const buffer = await (await api(`/v1/jobs/${id}/result?format=ply`)).arrayBuffer();
+    if (ticket !== view.loading) return;  // another job was opened meanwhile
+    const cloud = parsePly(buffer);
+    showCloud(cloud);
+    $('#viewer-status').textContent = `${cloud.count.toLocaleString()} points`;
+    $('#viewer').scrollIntoView({ block: 'nearest' });
+  } catch (error) {
+    if (ticket !== view.loading) return;
+    if (handleAuth(error)) return;
+    $('#viewer-status').textContent = `cannot show this job: ${error.message}`;
+  }
+}
+
+function closeViewer() {
+  state.openId = null;
+  view.loading++;
+  $('#viewer').hidden = true;
+  history.replaceState(null, '', location.pathname + location.search);
+  renderJobs();
+}
+
+function curlCommand(job) {
+  const stem = (job.name || job.input.filename || job.id).replace(/\.[^.]*$/, '').replace(/[^\w.-]+/g, '_');
+  const auth = state.info && state.info.auth_required ? '-H "Authorization: Bearer $MSLNET_API_KEY" ' : '';
+  return `curl -fsS ${auth}-o ${stem}.sharp.ply "${location.origin}/v1/jobs/${job.id}/result?format=ply"`;
+}
+
+async function download(format) {
+  const id = state.openId;
+  if (!id) return;
+  try {
+    const response = await api(`/v1/jobs/${id}/result?format=${format}`);
+    const disposition = response.headers.get('content-disposition') || '';
+    const match = /filename\*?=(?:UTF-8'')?"?([^";]+)"?/i.exec(disposition);
+    const link = document.createElement('a');
+    link.href = URL.createObjectURL(await response.blob());
+    link.download = match ? decodeURIComponent(match[1]) : `${id}.sharp.${format}`;
+    document.body.append(link);
+    link.click();
+    link.remove();
+    setTimeout(() => URL.revokeObjectURL(link.href), 60_000);
+  } catch (error) {
+    if (!handleAuth(error)) notify(`Cannot download ${format.toUpperCase()}: ${error.message}`);
+  }
+}
+
+async function copyCurl() {
+  const field = $('#curl');
+  try {
+    await navigator.clipboard.writeText(field.value);
+  } catch {  // no clipboard API outside secure contexts: select it for Ctrl+C
+    field.select();
+    document.execCommand('copy');
+  }
+  $('#copy-curl').textContent = 'copied';
+  setTimeout(() => { $('#copy-curl').textContent = 'copy'; }, 1500);
+}
+
+function setupViewer() {
+  for (const id of ['#threshold', '#only-sharp', '#point-size']) $(id).addEventListener('input', applyControls);
+  $('#viewer-close').addEventListener('click', closeViewer);
+  $('#copy-curl').addEventListener('click', copyCurl);
+  for (const button of document.querySelectorAll('button[data-format]')) {
+    button.addEventListener('click', () => download(button.dataset.format));
+  }
+}
+
+// --------------------------------------------------------------------------------------- start
+async function start() {
+  setupUpload();
+  setupViewer();
+  const keyField = $('#api-key');
+  keyField.value = localStorage.getItem(KEY_STORAGE) || '';
+  keyField.addEventListener('change', () => {
+    const key = keyField.value.trim();
+    if (key) localStorage.setItem(KEY_STORAGE, key); else localStorage.removeItem(KEY_STORAGE);
+    state.authBlocked = false;
+    notify('');
+    refresh();
+  });
+  try {
+    state.info = await (await fetch('/v1/info')).json();
+    $('#version').textContent = state.info.version;
+    $('#model').textContent = `model ${state.info.model.name} ${state.info.model.version}`;
+    $('#formats').textContent = `formats: ${state.info.input_formats.join(', ')}; up to ` +
+      `${Math.round(state.info.limits.max_upload_bytes / 2 ** 20)} MiB, ` +
+      `${state.info.limits.max_points.toLocaleString()} points`;
+  } catch (error) {
+    notify(`Cannot reach the API: ${error.message}`);
+  }
+  if (state.info && state.info.auth_required && !localStorage.getItem(KEY_STORAGE)) {
+    state.authBlocked = true;
+    $('#auth-state').textContent = 'this server needs an API key';
+    keyField.focus();
+  }
+  document.addEventListener('visibilitychange', () => { if (!document.hidden) refresh(); });
+  await refresh();
+  const wanted = /^#job=([0-9a-f]+)$/.exec(location.hash);
+  if (wanted && state.jobs.has(wanted[1])) openViewer(wanted[1]);
+}
+
+start();

@@ -1,0 +1,215 @@
+"""Receive an upload: stream it to storage in chunks under a size cap, then validate the cloud.
+
+Starlette does not cap request bodies, and ``UploadFile`` spools the whole body before a route
+runs, so routes that take clouds read ``request.stream()`` themselves: a multipart body (field
+``file``, other fields are parameters) or a raw body with a point-cloud content type.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from fastapi import Request
+from python_multipart.multipart import MultipartParser, parse_options_header
+
+from mslcore import io
+from service.errors import ApiError
+
+MAX_FIELD_BYTES = 64 * 1024
+DRAIN_BYTES = 8 * 1024 * 1024  # read (and drop) this much past the cap so clients see the 413
+# raw-body content types -> the file suffix that tells the reader the format ("" = sniff it)
+RAW_TYPES = {
+    "application/octet-stream": "",
+    "application/x-ply": ".ply",
+    "application/ply": ".ply",
+    "model/ply": ".ply",
+    "text/plain": "",
+    "text/csv": ".csv",
+    "application/x-xyz": ".xyz",
+    "chemical/x-xyz": ".xyz",
+    "application/x-npy": ".npy",
+    "application/x-npz": ".npz",
+    "application/zip": ".npz",
+    "application/vnd.las": ".las",
+    "application/vnd.laszip": ".laz",
+    "model/obj": ".obj",
+    "model/stl": ".stl",
+    "application/x-off": ".off",
+}
+
+
+@dataclass
+class Upload:
+    path: Path
+    filename: str
+    suffix: str
+    size: int
+    fields: dict[str, str] = field(default_factory=dict)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def _too_large(limit: int) -> ApiError:
+    return ApiError(413, "too_large", f"the upload exceeds the limit of {limit} bytes")
+
+
+def _suffix_of(filename: str) -> str:
+    suffix = Path(filename).suffix.lower()
+    return suffix if suffix in io.EXTENSIONS else ""
+
+
+class _MultipartSink:
+    """Callbacks of the streaming multipart parser: the ``file`` part goes to disk, fields to memory."""
+
+    def __init__(self, path: Path, limit: int) -> None:
+        self.path, self.limit = path, limit
+        self.file = None
+        self.filename: str | None = None
+        self.size = 0
+        self.fields: dict[str, str] = {}
+        self._header_field = b""
+        self._header_value = b""
+        self._headers: dict[bytes, bytes] = {}
+        self._name: str | None = None
+        self._value = bytearray()
+        self._in_file = False
+
+    def callbacks(self) -> dict:
+        return {
+            "on_part_begin": self.on_part_begin,
+            "on_header_field": lambda d, s, e: setattr(
+                self, "_header_field", self._header_field + d[s:e]
+            ),
+            "on_header_value": lambda d, s, e: setattr(
+                self, "_header_value", self._header_value + d[s:e]
+            ),
+            "on_header_end": self.on_header_end,
+            "on_headers_finished": self.on_headers_finished,
+            "on_part_data": self.on_part_data,
+            "on_part_end": self.on_part_end,
+        }
+
+    def on_part_begin(self) -> None:
+        self._headers, self._name, self._value, self._in_file = {}, None, bytearray(), False
+
+    def on_header_end(self) -> None:
+        self._headers[self._header_field.lower()] = self._header_value
+        self._header_field, self._header_value = b"", b""
+
+    def on_headers_finished(self) -> None:
+        _, options = parse_options_header(self._headers.get(b"content-disposition", b""))
+        self._name = options.get(b"name", b"").decode("utf-8", "replace")
+        if self._name == "file":
+            if self.file is not None:
+                raise ApiError(400, "bad_multipart", "send one file per job (field 'file')")
+            self.filename = options.get(b"filename", b"upload").decode("utf-8", "replace")
+            self.file = open(self.path, "wb")  # noqa: SIM115 (closed in on_part_end / close)
+            self._in_file = True
+
+    def on_part_data(self, data: bytes, start: int, end: int) -> None:
+        if self._in_file:
+            self.size += end - start
+            if self.size > self.limit:
+                raise _TooLarge()
+            self.file.write(data[start:end])
+        else:
+            self._value += data[start:end]
+            if len(self._value) > MAX_FIELD_BYTES:
+                raise ApiError(413, "too_large", f"form field {self._name!r} is too long")
+
+    def on_part_end(self) -> None:
+        if self._in_file:
+            self.file.close()
+            self._in_file = False
+        elif self._name:
+            self.fields[self._name] = self._value.decode("utf-8", "replace")
+
+    def close(self) -> None:
+        if self.file is not None and not self.file.closed:
+            self.file.close()
+
+
+async def _drain(request: Request) -> None:
+    drained = 0
+    with contextlib.suppress(Exception):
+        async for chunk in request.stream():
+            drained += len(chunk)
+            if drained > DRAIN_BYTES:
+                break
+
+
+async def receive_upload(request: Request, path: Path, limit: int) -> Upload:
+    """Stream the request body's cloud to ``path`` (at most ``limit`` bytes); raises ApiError."""
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit + MAX_FIELD_BYTES:
+        raise _too_large(limit)
+    content_type, options = parse_options_header(request.headers.get("content-type", ""))
+    content_type = content_type.decode("latin-1").lower()
+    try:
+        if content_type == "multipart/form-data":
+            upload = await _receive_multipart(request, path, limit, options.get(b"boundary"))
+        elif content_type in RAW_TYPES:
+            upload = await _receive_raw(request, path, limit, content_type)
+        else:
+            shown = content_type or "none"
+            raise ApiError(
+                415,
+                "unsupported_media_type",
+                f"content type {shown!r} is not a point cloud: send multipart/form-data with a "
+                f"'file' field, or a raw body as one of {', '.join(sorted(RAW_TYPES))}",
+            )
+    except _TooLarge:
+        path.unlink(missing_ok=True)
+        await _drain(request)
+        raise _too_large(limit) from None
+    except BaseException:
+        path.unlink(missing_ok=True)
+        raise
+    if upload.size == 0:
+        path.unlink(missing_ok=True)
+        raise ApiError(400, "empty_body", "the upload is empty: send a point-cloud file")
+    return upload
+
+
+async def _receive_raw(request: Request, path: Path, limit: int, content_type: str) -> Upload:
+    filename = request.query_params.get("filename") or "upload"
+    suffix = _suffix_of(filename) or RAW_TYPES[content_type]
+    size = 0
+    with open(path, "wb") as handle:
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size > limit:
+                raise _TooLarge()
+            handle.write(chunk)
+    return Upload(path, filename, suffix, size)
+
+
+async def _receive_multipart(
+    request: Request, path: Path, limit: int, boundary: bytes | None
+) -> Upload:
+    if not boundary:
+        raise ApiError(400, "bad_multipart", "multipart/form-data without a boundary")
+    sink = _MultipartSink(path, limit)
+    parser = MultipartParser(boundary, sink.callbacks())
+    try:
+        async for chunk in request.stream():
+            parser.write(chunk)
+        parser.finalize()
+    except (ApiError, _TooLarge):
+        raise
+    except Exception as exc:  # the parser's own errors: a malformed body
+        raise ApiError(400, "bad_multipart", f"malformed multipart body: {exc}") from exc
+    finally:
+        sink.close()
+    if sink.file is None:
+        if sink.fields or os.path.exists(path):
+            raise ApiError(400, "missing_file", "the multipart body has no 'file' field")
+        raise ApiError(400, "empty_body", "the upload is empty: send a point-cloud file")
+    return Upload(
+        path, sink.filename or "upload", _suffix_of(sink.filename or ""), sink.size, sink.fields
+    )

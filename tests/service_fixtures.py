@@ -1,0 +1,254 @@
+"""Helpers of the service and worker tests: real processes on loopback, small generated clouds."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from worker.settings import Settings
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def wait_until(predicate, timeout: float, interval: float = 0.05, what: str = "condition"):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+class RedisServer:
+    """A real ``redis-server`` on a free loopback port, no persistence."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.port = free_port()
+        self.workdir = workdir
+        self.process: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return f"redis://127.0.0.1:{self.port}/0"
+
+    def start(self) -> None:
+        self.process = subprocess.Popen(
+            [
+                "redis-server",
+                "--port",
+                str(self.port),
+                "--bind",
+                "127.0.0.1",
+                "--save",
+                "",
+                "--appendonly",
+                "no",
+                "--dir",
+                str(self.workdir),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        wait_until(self.ping, 10, what="redis-server to answer")
+
+    def ping(self) -> bool:
+        import redis
+
+        try:
+            return bool(redis.Redis(port=self.port, socket_connect_timeout=0.2).ping())
+        except redis.RedisError:
+            return False
+
+    def stop(self) -> None:
+        if self.process is not None:
+            self.process.terminate()
+            try:
+                self.process.wait(10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(5)
+            self.process = None
+
+
+def settings_env(settings: Settings) -> dict[str, str]:
+    env = dict(os.environ)
+    for name, value in settings.model_dump().items():
+        key = f"MSLNET_{name.upper()}"
+        if value is None:
+            env.pop(key, None)
+        elif isinstance(value, list):
+            env[key] = ",".join(value)
+        else:
+            env[key] = str(value)
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+class WorkerProcess:
+    """``python -m worker`` (the same code as ``mslnet worker``) as a real subprocess."""
+
+    def __init__(self, settings: Settings, log_path: Path, concurrency: int = 1) -> None:
+        self.settings, self.log_path, self.concurrency = settings, log_path, concurrency
+        self.process: subprocess.Popen | None = None
+
+    def start(self, timeout: float = 90) -> None:
+        self._log = open(self.log_path, "ab")  # noqa: SIM115
+        self.process = subprocess.Popen(
+            [
+                "nice",
+                "-n",
+                "10",
+                sys.executable,
+                "-m",
+                "worker",
+                "--concurrency",
+                str(self.concurrency),
+            ],
+            env=settings_env(self.settings),
+            cwd=REPO,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+        )
+        workers = self.settings.data_dir / "workers"
+
+        def ready():
+            if self.process.poll() is not None:
+                raise AssertionError(
+                    f"worker exited ({self.process.returncode}):\n{self.log_tail()}"
+                )
+            return (
+                any(p.stat().st_mtime > time.time() - 5 for p in workers.glob("*.json"))
+                if workers.is_dir()
+                else False
+            )
+
+        wait_until(ready, timeout, interval=0.2, what="the worker's first heartbeat")
+
+    def log_tail(self, n: int = 4000) -> str:
+        with contextlib.suppress(OSError):
+            return self.log_path.read_text(errors="replace")[-n:]
+        return ""
+
+    def stop(self) -> None:
+        if self.process is None:
+            return
+        self.process.send_signal(signal.SIGTERM)
+        try:
+            self.process.wait(20)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait(5)
+        self._log.close()
+        self.process = None
+
+
+class ApiServer:
+    """The real FastAPI app under uvicorn on a loopback port, in a thread of the test process."""
+
+    def __init__(self, settings: Settings) -> None:
+        import uvicorn
+
+        from service.app import create_app
+
+        self.port = free_port()
+        self.app = create_app(settings)
+        config = uvicorn.Config(
+            self.app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on"
+        )
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self) -> None:
+        self.thread.start()
+        wait_until(lambda: self.server.started, 20, what="uvicorn to start")
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(10)
+
+
+# -- clouds --------------------------------------------------------------------------------------
+def cube_points(n: int, seed: int = 0) -> np.ndarray:
+    """(n, 3) points sampled uniformly on the surface of the unit cube."""
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(-0.5, 0.5, size=(n, 3))
+    axis = rng.integers(0, 3, size=n)
+    points[np.arange(n), axis] = rng.choice([-0.5, 0.5], size=n)
+    return points
+
+
+def ply_bytes(points: np.ndarray, *, ascii: bool = False, extra: dict | None = None) -> bytes:
+    """A PLY file of ``points`` (float32 x y z, plus float32 ``extra`` properties)."""
+    extra = extra or {}
+    names = ["x", "y", "z", *extra]
+    header = [
+        "ply",
+        "format ascii 1.0" if ascii else "format binary_little_endian 1.0",
+        f"element vertex {len(points)}",
+        *[f"property float {name}" for name in names],
+        "end_header",
+    ]
+    columns = [points[:, 0], points[:, 1], points[:, 2], *extra.values()]
+    table = np.column_stack(columns).astype("<f4")
+    head = ("\n".join(header) + "\n").encode()
+    if ascii:
+        return head + "\n".join(" ".join(f"{v:.6f}" for v in row) for row in table).encode() + b"\n"
+    return head + table.tobytes()
+
+
+def read_ply_table(data: bytes) -> tuple[list[tuple[str, str]], np.ndarray]:
+    """Parse a binary little-endian PLY's vertex element (what the service returns)."""
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode().splitlines()
+    assert "format binary_little_endian 1.0" in header
+    types = {
+        "float": "<f4",
+        "float32": "<f4",
+        "double": "<f8",
+        "float64": "<f8",
+        "uchar": "u1",
+        "uint8": "u1",
+        "int": "<i4",
+        "int32": "<i4",
+        "uint": "<u4",
+        "short": "<i2",
+        "ushort": "<u2",
+    }
+    props = [(line.split()[2], line.split()[1]) for line in header if line.startswith("property")]
+    count = next(int(line.split()[2]) for line in header if line.startswith("element vertex"))
+    dtype = np.dtype([(name, types[kind]) for name, kind in props])
+    return props, np.frombuffer(data[end:], dtype=dtype, count=count)
+
+
+def wait_for_job(
+    client: httpx.Client,
+    job_id: str,
+    states=("succeeded", "failed", "cancelled", "expired"),
+    timeout: float = 90,
+) -> dict:
+    def done():
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        return job if job["state"] in states else None
+
+    return wait_until(done, timeout, interval=0.1, what=f"job {job_id} to reach {states}")

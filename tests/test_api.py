@@ -1,0 +1,262 @@
+"""The job API end to end over real HTTP, with a real Redis and a real worker process."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from tests.service_fixtures import cube_points, ply_bytes, read_ply_table, wait_for_job
+
+
+def submit(client, data: bytes, filename="cube.ply", **params):
+    return client.post(
+        "/v1/jobs",
+        files={"file": (filename, data, "application/octet-stream")},
+        data={k: str(v) for k, v in params.items()},
+    )
+
+
+def test_submit_poll_download(client):
+    points = cube_points(3000, seed=1)
+    response = submit(client, ply_bytes(points), name="cube")
+    assert response.status_code == 202, response.text
+    job = response.json()
+    assert response.headers["location"] == f"/v1/jobs/{job['id']}"
+    assert job["state"] in ("queued", "running") and job["name"] == "cube"
+    job = wait_for_job(client, job["id"])
+    assert job["state"] == "succeeded", job
+    assert job["n_points"] == 3000 and 0 <= job["n_sharp"] <= 3000
+    assert {"read", "simplify", "inference", "write"} <= set(job["timings"])
+    assert job["progress"] == 1.0 and job["finished_at"] and job["expires_at"]
+
+    ply = client.get(job["links"]["result_ply"])
+    assert ply.status_code == 200
+    props, table = read_ply_table(ply.content)
+    assert len(table) == 3000
+    assert {"x", "y", "z", "nx", "ny", "nz", "sharp", "sharpness"} <= {p for p, _ in props}
+    np.testing.assert_allclose(table["x"], points[:, 0].astype(np.float32))
+    assert int(table["sharp"].sum()) == job["n_sharp"]
+
+    summary = client.get(
+        f"/v1/jobs/{job['id']}/result", headers={"Accept": "application/json"}
+    ).json()
+    assert summary["n_points"] == 3000 and len(summary["sharp_indices"]) == job["n_sharp"]
+    assert np.array_equal(np.flatnonzero(table["sharp"]), summary["sharp_indices"])
+    json.dumps(summary)
+
+
+def raw(client, body, content_type="application/octet-stream", **kwargs):
+    return client.post("/v1/jobs", content=body, headers={"Content-Type": content_type}, **kwargs)
+
+
+def assert_error(response, status: int, code: str | None = None):
+    assert response.status_code == status, response.text
+    error = response.json()["error"]
+    assert set(error) == {"code", "message"} and error["message"]
+    if code is not None:
+        assert error["code"] == code, error
+    return error
+
+
+def test_raw_body_upload_and_list(client):
+    points = cube_points(2000, seed=2)
+    response = raw(
+        client, ply_bytes(points, ascii=True), "application/x-ply", params={"name": "raw-cube"}
+    )
+    assert response.status_code == 202, response.text
+    job = wait_for_job(client, response.json()["id"])
+    assert job["state"] == "succeeded" and job["input"]["format"] == "ply"
+    npz = client.get(f"/v1/jobs/{job['id']}/result", params={"format": "npz"})
+    import io as stdio
+
+    arrays = np.load(stdio.BytesIO(npz.content))
+    assert arrays["points"].shape == (2000, 3) and arrays["sharp"].shape == (2000,)
+
+    page = client.get("/v1/jobs", params={"state": "succeeded", "limit": 1}).json()
+    assert page["total"] >= 1 and len(page["jobs"]) == 1 and page["jobs"][0]["state"] == "succeeded"
+    if page["total"] > 1:
+        assert page["next"] and client.get(page["next"]).json()["offset"] == 1
+    assert_error(client.get("/v1/jobs", params={"state": "bogus"}), 422, "invalid_parameter")
+
+
+def test_bad_input_is_refused_and_service_keeps_serving(client, stack):
+    good = ply_bytes(cube_points(500))
+    cases = [
+        (submit(client, good[:-700]), 400, "truncated"),
+        (raw(client, good, "image/png"), 415, "unsupported_media_type"),
+        (raw(client, b""), 400, "empty_body"),
+        (submit(client, b""), 400, "empty_body"),
+        (submit(client, b"\x00\x01garbage" * 10, filename="blob.bin"), 415, "unknown_format"),
+        (
+            submit(client, ply_bytes(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.0]]))),
+            422,
+            "too_few_points",
+        ),
+        (submit(client, good, threshold=2), 422, "invalid_parameter"),
+        (submit(client, good, normals="magic"), 422, "invalid_parameter"),
+        (submit(client, good, normals="input"), 422, "no_normals"),
+        (submit(client, good, output_format="las"), 422, "unsupported_output"),
+        (submit(client, good, callback_url="http://10.0.0.1/hook"), 422, "callback_not_allowed"),
+        (client.post("/v1/jobs", data={"name": "no file"}), 415, None),
+    ]
+    nan = cube_points(500)
+    nan[7, 1] = np.nan
+    cases.append((submit(client, ply_bytes(nan)), 422, "non_finite"))
+    for response, status, code in cases:
+        assert_error(response, status, code)
+    before = {p.name for p in (stack.storage_root / "jobs").iterdir()}
+    assert not list((stack.storage_root / "uploads").iterdir()), "refused uploads must not linger"
+    # the service still serves, and none of the refused uploads became a job
+    assert client.get("/healthz").json() == {"status": "ok"}
+    assert {p.name for p in (stack.storage_root / "jobs").iterdir()} == before
+
+
+def test_upload_over_the_limit_is_413(client, stack):
+    limit = stack.settings.max_upload_bytes
+    big = b"ply\n" + b"0" * (limit + 1024)
+    assert_error(submit(client, big), 413, "too_large")
+
+    def chunks():  # no Content-Length: the cap applies while streaming
+        for _ in range(limit // 65536 + 2):
+            yield b"1 2 3\n" * 10923
+
+    assert_error(raw(client, chunks(), "text/plain"), 413, "too_large")
+    assert not list((stack.storage_root / "uploads").iterdir())
+    assert client.get("/healthz").status_code == 200
+
+
+def test_unknown_job_result_before_completion_and_auth(client, stack):
+    assert_error(client.get("/v1/jobs/0123456789abcdef0123456789abcdef"), 404, "not_found")
+    assert_error(client.get("/v1/jobs/../../etc/passwd"), 404)
+    assert_error(client.get("/v1/jobs/nonsense/result"), 404, "not_found")
+    assert_error(client.post("/v1/jobs/0123456789abcdef0123456789abcdef/cancel"), 404, "not_found")
+
+    import httpx
+
+    with httpx.Client(base_url=stack.api.url, timeout=10) as anonymous:
+        assert_error(anonymous.get("/v1/jobs"), 401, "unauthorized")
+        assert_error(anonymous.get("/v1/jobs", headers={"X-API-Key": "wrong"}), 401, "unauthorized")
+        assert anonymous.get("/v1/jobs", headers={"X-API-Key": "test-key-123"}).status_code == 200
+        assert anonymous.get("/healthz").status_code == 200  # probes stay open
+
+    # a big job: its result is asked for before it can have finished
+    job = submit(client, ply_bytes(cube_points(60_000, seed=3))).json()
+    assert_error(client.get(f"/v1/jobs/{job['id']}/result"), 409, "not_finished")
+    cancelled = client.post(f"/v1/jobs/{job['id']}/cancel")
+    assert cancelled.status_code == 202
+    final = wait_for_job(client, job["id"])
+    assert final["state"] == "cancelled"
+    assert_error(client.get(f"/v1/jobs/{job['id']}/result"), 409, "job_cancelled")
+    again = client.post(f"/v1/jobs/{job['id']}/cancel")  # cancelling twice is harmless
+    assert again.status_code == 202 and again.json()["state"] == "cancelled"
+
+
+def test_idempotency_key_returns_the_same_job(client, stack):
+    body = ply_bytes(cube_points(800, seed=4))
+    first = client.post(
+        "/v1/jobs", files={"file": ("a.ply", body)}, headers={"Idempotency-Key": "retry-me-1"}
+    )
+    second = client.post(
+        "/v1/jobs", files={"file": ("a.ply", body)}, headers={"Idempotency-Key": "retry-me-1"}
+    )
+    assert first.status_code == second.status_code == 202
+    assert first.json()["id"] == second.json()["id"]
+    assert second.headers["location"] == f"/v1/jobs/{first.json()['id']}"
+    other = client.post(
+        "/v1/jobs", files={"file": ("a.ply", body)}, headers={"Idempotency-Key": "another"}
+    )
+    assert other.json()["id"] != first.json()["id"]
+    wait_for_job(client, other.json()["id"])
+
+
+def test_detect_answers_the_result_directly(client):
+    body = ply_bytes(cube_points(1500, seed=5))
+    response = client.post("/v1/detect", files={"file": ("c.ply", body)}, params={"format": "json"})
+    assert response.status_code == 200, response.text
+    summary = response.json()
+    assert summary["n_points"] == 1500 and "sharp_indices" in summary
+    job_id = response.headers["x-mslnet-job"]
+    assert client.get(f"/v1/jobs/{job_id}").json()["state"] == "succeeded"
+
+    ply = client.post("/v1/detect", content=body, headers={"Content-Type": "application/x-ply"})
+    assert ply.status_code == 200 and ply.content.startswith(b"ply")
+    assert len(read_ply_table(ply.content)[1]) == 1500
+
+    too_big = client.post("/v1/detect", files={"file": ("c.ply", ply_bytes(cube_points(25_000)))})
+    assert_error(too_big, 422, "too_many_points")
+
+
+def test_probes_metrics_info_and_docs(client):
+    ready = client.get("/readyz")
+    assert ready.status_code == 200, ready.text
+    assert ready.json()["status"] == "ready"
+    info = client.get("/v1/info").json()
+    assert info["auth_required"] is True and "ply" in info["input_formats"]
+    assert info["limits"]["max_upload_bytes"] == 4 * 1024 * 1024
+    text = client.get("/metrics").text
+    assert "mslnet_http_requests_total" in text
+    assert 'mslnet_job_stage_seconds_count{stage="inference"}' in text
+    assert "mslnet_queue_depth" in text
+    assert client.get("/docs").status_code == 200
+    schema = client.get("/openapi.json").json()
+    assert {"Job", "JobList", "ErrorBody"} <= set(schema["components"]["schemas"])
+    assert "multipart/form-data" in schema["paths"]["/v1/jobs"]["post"]["requestBody"]["content"]
+    assert_error(client.get("/no/such/route"), 404, "not_found")
+
+
+def test_delete_removes_job_and_files(client, stack):
+    job = submit(client, ply_bytes(cube_points(600, seed=6))).json()
+    wait_for_job(client, job["id"])
+    folder = stack.storage_root / "jobs" / job["id"]
+    assert (folder / "result.ply").is_file()
+    assert_error(client.post(f"/v1/jobs/{job['id']}/cancel"), 409, "already_finished")
+    assert client.delete(f"/v1/jobs/{job['id']}").status_code == 204
+    assert not folder.exists()
+    assert_error(client.get(f"/v1/jobs/{job['id']}"), 404, "not_found")
+
+
+def test_open_api_cors_and_back_pressure(stack):
+    """A second API on the same broker and storage: no keys (open), CORS on, no queue room."""
+    import httpx
+
+    from tests.service_fixtures import ApiServer
+
+    settings = stack.settings.model_copy(
+        update={"api_keys": [], "cors_origins": ["http://dash.example"], "max_queued": 0}
+    )
+    api = ApiServer(settings)
+    api.start()
+    try:
+        with httpx.Client(base_url=api.url, timeout=30) as anonymous:
+            assert anonymous.get("/v1/jobs").status_code == 200  # no keys configured: open
+            assert anonymous.get("/v1/info").json()["auth_required"] is False
+            preflight = anonymous.options(
+                "/v1/jobs",
+                headers={"Origin": "http://dash.example", "Access-Control-Request-Method": "POST"},
+            )
+            assert preflight.headers["access-control-allow-origin"] == "http://dash.example"
+            full = anonymous.post(
+                "/v1/jobs", files={"file": ("c.ply", ply_bytes(cube_points(300)))}
+            )
+            assert_error(full, 429, "queue_full")
+            assert full.headers["retry-after"]
+    finally:
+        api.stop()
+
+
+def test_the_api_process_never_imports_torch(tmp_path):
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from worker.settings import Settings\n"
+        "from service.app import create_app\n"
+        f"app = create_app(Settings(data_dir={str(tmp_path)!r}, broker_url='redis://127.0.0.1:1/0'))\n"
+        "app.openapi()\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] == 'torch' or m in ('mslcore.model', 'mslcore.pipeline'))\n"
+        "assert not bad, bad\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr

@@ -1,0 +1,89 @@
+"""``mslnet serve``, the embedded default: one command, no broker configured, stops cleanly."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.service_fixtures import REPO, cube_points, free_port, ply_bytes, wait_for_job, wait_until
+
+
+def processes_with(marker: str) -> list[int]:
+    """Pids of live processes whose environment holds ``marker``."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            if marker.encode() in (entry / "environ").read_bytes():
+                status = (entry / "status").read_text()
+                if "\nState:\tZ" not in status:
+                    found.append(int(entry.name))
+        except OSError:
+            continue
+    return found
+
+
+@pytest.mark.parametrize("broker", ["auto", "filesystem"])
+def test_serve_runs_a_job_and_stops_with_its_children(tmp_path, model_path, broker):
+    data_dir = tmp_path / f"serve-{broker}"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MSLNET_")}
+    env.update(
+        MSLNET_DATA_DIR=str(data_dir), MSLNET_HEARTBEAT_INTERVAL="0.5", MSLNET_TORCH_THREADS="1"
+    )
+    if model_path:
+        env["MSLNET_MODEL_PATH"] = model_path
+    port = free_port()
+    log = open(tmp_path / "serve.log", "wb")  # noqa: SIM115
+    process = subprocess.Popen(
+        [
+            "nice",
+            "-n",
+            "10",
+            sys.executable,
+            "-m",
+            "service",
+            "--port",
+            str(port),
+            "--broker",
+            broker,
+        ],
+        env=env,
+        cwd=REPO,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    marker = f"MSLNET_DATA_DIR={data_dir}"
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
+
+            def ready():
+                assert process.poll() is None, (tmp_path / "serve.log").read_text()
+                try:
+                    return client.get("/readyz").status_code == 200
+                except httpx.HTTPError:
+                    return False
+
+            wait_until(ready, 90, interval=0.3, what="mslnet serve to be ready")
+            if broker == "auto":
+                assert any((data_dir / "redis").iterdir()), "serve should have started redis-server"
+            response = client.post(
+                "/v1/jobs", files={"file": ("c.ply", ply_bytes(cube_points(1200)))}
+            )
+            assert response.status_code == 202, response.text
+            job = wait_for_job(client, response.json()["id"], timeout=90)
+            assert job["state"] == "succeeded", job
+            assert client.get(job["links"]["result_ply"]).content.startswith(b"ply")
+        assert len(processes_with(marker)) >= 3  # supervisor, worker (+ its pool), API
+    finally:
+        process.send_signal(signal.SIGTERM)
+        code = process.wait(60)
+        log.close()
+    assert code == 0, (tmp_path / "serve.log").read_text()
+    wait_until(lambda: not processes_with(marker), 20, what="serve's children to exit")

@@ -1,0 +1,185 @@
+"""The worker through the real stack: cancellation, callbacks, expiry, stale jobs, accuracy."""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, HTTPServer
+
+import numpy as np
+import pytest
+
+from service import housekeeping
+from tests.service_fixtures import cube_points, ply_bytes, read_ply_table, wait_for_job, wait_until
+from worker.jobs import JobRecord, LocalStorage
+from worker.settings import Settings
+
+
+def submit(client, points, **params):
+    response = client.post(
+        "/v1/jobs",
+        files={"file": ("cloud.ply", ply_bytes(points))},
+        data={k: str(v) for k, v in params.items()},
+    )
+    assert response.status_code == 202, response.text
+    return response.json()
+
+
+def test_cancel_running_and_queued_jobs(client, stack):
+    running = submit(client, cube_points(60_000, seed=10))
+    queued = submit(client, cube_points(1000, seed=11))
+    wait_until(
+        lambda: (
+            client.get(f"/v1/jobs/{running['id']}").json()["stage"]
+            in ("graph", "neighbourhoods", "normals", "descriptors")
+        ),
+        60,
+        what="the big job to be mid-pipeline",
+    )
+    # the small job waits behind the running one (one worker process): cancelled at once
+    answer = client.post(f"/v1/jobs/{queued['id']}/cancel").json()
+    assert answer["state"] == "cancelled"
+    answer = client.post(f"/v1/jobs/{running['id']}/cancel").json()
+    assert answer["state"] == "running"  # the worker stops at its next check
+    final = wait_for_job(client, running["id"], timeout=60)
+    assert final["state"] == "cancelled" and final["finished_at"]
+    assert not list((stack.storage_root / "jobs" / running["id"]).glob("result.*"))
+    # the queued job's message still reaches the worker, which skips it
+    time.sleep(1.0)
+    assert client.get(f"/v1/jobs/{queued['id']}").json()["state"] == "cancelled"
+    after = submit(client, cube_points(800, seed=12))
+    assert wait_for_job(client, after["id"])["state"] == "succeeded"
+
+
+class _Hook(BaseHTTPRequestHandler):
+    received: list = []
+    fail_first = 0
+
+    def do_POST(self):  # noqa: N802
+        body = self.rfile.read(int(self.headers["Content-Length"]))
+        type(self).received.append((dict(self.headers), body))
+        status = 500 if len(type(self).received) <= type(self).fail_first else 204
+        self.send_response(status)
+        self.end_headers()
+
+    def log_message(self, *args):
+        pass
+
+
+def test_callback_is_signed_retried_and_allow_listed(client, stack):
+    _Hook.received, _Hook.fail_first = [], 1
+    server = HTTPServer(("127.0.0.1", 0), _Hook)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{server.server_port}/hook"
+        job = submit(client, cube_points(1000, seed=13), callback_url=url)
+        wait_for_job(client, job["id"])
+        final = wait_until(
+            lambda: (
+                (j := client.get(f"/v1/jobs/{job['id']}").json())["callback_state"] == "delivered"
+                and j
+            ),
+            30,
+            what="the callback to be delivered",
+        )
+        assert len(_Hook.received) == 2  # one failure (500), then the retry
+        headers, body = _Hook.received[-1]
+        stamp = headers["X-Mslnet-Timestamp"]
+        expected = hmac.new(
+            b"test-secret", stamp.encode() + b"." + body, hashlib.sha256
+        ).hexdigest()
+        assert headers["X-Mslnet-Signature"] == f"sha256={expected}"
+        payload = json.loads(body)
+        assert payload["id"] == job["id"] and payload["state"] == "succeeded"
+        assert payload["n_points"] == final["n_points"] == 1000
+    finally:
+        server.shutdown()
+    refused = client.post(
+        "/v1/jobs",
+        files={"file": ("c.ply", ply_bytes(cube_points(100)))},
+        data={"callback_url": "http://localhost:9/hook"},
+    )
+    assert refused.status_code == 422 and refused.json()["error"]["code"] == "callback_not_allowed"
+
+
+def test_expiry_and_stale_jobs(client, stack):
+    job = submit(client, cube_points(700, seed=14))
+    job = wait_for_job(client, job["id"])
+    storage = LocalStorage(stack.settings.data_dir)
+    # a job whose worker vanished without a trace (its heartbeat stopped long ago)
+    lost = JobRecord(
+        id="f" * 32,
+        state="running",
+        created_at=time.time() - 600,
+        started_at=time.time() - 600,
+        heartbeat_at=time.time() - 600,
+        worker="elsewhere:1",
+        input_format="ply",
+        input_filename="x.ply",
+    )
+    stack.storage_root.joinpath("jobs", lost.id).mkdir()
+    stack.storage_root.joinpath("jobs", lost.id, "job.json").write_text(lost.model_dump_json())
+    later = time.time() + stack.settings.result_ttl + 1
+    counts = housekeeping.sweep(stack.settings, storage, now=later)
+    assert counts["expired"] >= 1 and counts["lost"] == 1
+    record = client.get(f"/v1/jobs/{lost.id}").json()
+    assert record["state"] == "failed" and record["error"]["code"] == "worker_lost"
+    assert client.get(f"/v1/jobs/{job['id']}").json()["state"] == "expired"
+    gone = client.get(f"/v1/jobs/{job['id']}/result")
+    assert gone.status_code == 410 and gone.json()["error"]["code"] == "expired"
+    assert not list((stack.storage_root / "jobs" / job["id"]).glob("result.*"))
+    housekeeping.sweep(stack.settings, storage, now=later + 3 * stack.settings.result_ttl)
+    assert client.get(f"/v1/jobs/{job['id']}").status_code == 404
+
+
+def test_settings_refuse_a_visibility_timeout_below_the_hard_limit():
+    with pytest.raises(ValueError, match="visibility_timeout"):
+        Settings(task_time_limit=3600, visibility_timeout=600)
+    assert Settings(api_keys="a, b,,c").api_keys == ["a", "b", "c"]
+
+
+def test_end_to_end_labels_match_ground_truth(client, model_path):
+    if model_path is not None:
+        pytest.skip(
+            "no shipped model (mslcore/weights/mslnet-default.pt): the F1 floor needs a trained model"
+        )
+    from mslcore.synthetic import make_cloud
+
+    cloud = make_cloud(3, n_points=8000)
+    job = submit(client, cloud.points)
+    job = wait_for_job(client, job["id"])
+    assert job["state"] == "succeeded", job
+    _, table = read_ply_table(client.get(job["links"]["result_ply"]).content)
+    assert len(table) == len(cloud.points)
+    predicted = table["sharp"].astype(bool)
+    tp = np.sum(predicted & cloud.labels)
+    f1 = 2 * tp / max(1, predicted.sum() + cloud.labels.sum())
+    assert f1 > 0.5, f"F1 {f1:.3f}"
+
+
+def test_worker_container_healthcheck(stack, tmp_path):
+    import subprocess
+    import sys
+
+    from tests.service_fixtures import settings_env
+
+    ok = subprocess.run(
+        [sys.executable, "-m", "worker.healthcheck"],
+        env=settings_env(stack.settings),
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+    empty = stack.settings.model_copy(update={"data_dir": tmp_path})
+    bad = subprocess.run(
+        [sys.executable, "-m", "worker.healthcheck"],
+        env=settings_env(empty),
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert bad.returncode == 1

@@ -1,0 +1,71 @@
+"""The Celery application, configured for long torch jobs (DESIGN.md §6).
+
+- ``acks_late`` + ``reject_on_worker_lost``: a job whose worker process dies is redelivered
+  (``MSLNET_MAX_ATTEMPTS`` bounds how often) instead of being lost.
+- prefetch 1: a worker holds one job per process, never a backlog another worker could run.
+- Redis' ``visibility_timeout`` above the hard time limit, so running jobs are not redelivered.
+- ``worker_max_tasks_per_child`` / ``worker_max_memory_per_child`` bound memory growth.
+- No result backend: our job record (``worker.jobs``) is the truth about a job.
+"""
+
+from __future__ import annotations
+
+from celery import Celery
+
+from worker.settings import Settings
+
+DETECT_TASK = "mslnet.detect"
+CALLBACK_TASK = "mslnet.callback"
+
+
+def filesystem_transport_options(settings: Settings) -> dict:
+    folder = settings.data_dir / "queue"
+    (folder / "processed").mkdir(parents=True, exist_ok=True)
+    return {
+        "data_folder_in": str(folder),
+        "data_folder_out": str(folder),
+        "processed_folder": str(folder / "processed"),
+        "control_folder": str(folder / "control"),  # else kombu writes ./control in the cwd
+        "store_processed": False,
+    }
+
+
+def create_celery(settings: Settings) -> Celery:
+    """A Celery app for ``settings``; the worker registers tasks on it (``worker.tasks``)."""
+    broker = settings.require_broker()
+    app = Celery("mslnet", broker=broker, set_as_current=False)
+    if broker.startswith("filesystem"):
+        transport_options = filesystem_transport_options(settings)
+    else:
+        transport_options = {
+            "visibility_timeout": settings.visibility_timeout,
+            "socket_connect_timeout": settings.publish_timeout,
+            "socket_timeout": max(settings.publish_timeout, 10.0),
+            "retry_on_timeout": True,
+        }
+    app.conf.update(
+        task_default_queue=settings.queue,
+        task_acks_late=True,
+        task_reject_on_worker_lost=True,
+        task_acks_on_failure_or_timeout=True,
+        task_ignore_result=True,
+        task_track_started=False,
+        task_soft_time_limit=settings.task_soft_time_limit,
+        task_time_limit=settings.task_time_limit,
+        task_serializer="json",
+        accept_content=["json"],
+        worker_prefetch_multiplier=1,
+        worker_concurrency=settings.worker_concurrency,
+        worker_max_tasks_per_child=settings.max_tasks_per_child or None,
+        worker_max_memory_per_child=(settings.max_memory_per_child_mb * 1024) or None,
+        worker_hijack_root_logger=False,
+        worker_send_task_events=False,
+        worker_cancel_long_running_tasks_on_connection_loss=False,
+        broker_transport_options=transport_options,
+        broker_connection_retry_on_startup=True,
+        broker_connection_timeout=settings.publish_timeout,
+        broker_pool_limit=4,
+        result_backend=None,
+        enable_utc=True,
+    )
+    return app

@@ -1,0 +1,84 @@
+"""Start a worker: the Celery app, its tasks, per-process set-up (torch threads, model) and heartbeats."""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+
+from celery import signals
+
+from worker.app import create_celery
+from worker.jobs import LocalStorage
+from worker.settings import Settings
+from worker.tasks import register_tasks
+
+log = logging.getLogger("mslnet.worker")
+
+
+def torch_threads(settings: Settings, concurrency: int) -> int:
+    """Threads per job: the setting, else CPU cores shared among the concurrent jobs."""
+    if settings.torch_threads > 0:
+        return settings.torch_threads
+    cores = (
+        len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    )
+    return max(1, cores // max(1, concurrency))
+
+
+def run_worker(settings: Settings, concurrency: int | None = None, loglevel: str = "INFO") -> int:
+    """Run a Celery worker for ``settings`` until it is stopped (SIGTERM: warm shutdown)."""
+    concurrency = concurrency or settings.worker_concurrency
+    threads = torch_threads(settings, concurrency)
+    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(name, str(threads))
+    storage = LocalStorage(settings.data_dir)
+    app = create_celery(settings)
+    register_tasks(app, settings, storage)
+    node = f"mslnet-{os.getpid()}@{socket.gethostname()}"
+    stop = threading.Event()
+
+    @signals.worker_process_init.connect(weak=False)
+    def _child_init(**_):
+        # after fork, once per process: torch threads, then the model (cached by load_model)
+        import torch
+
+        torch.set_num_threads(threads)
+        try:
+            from mslcore.model import load_model
+
+            load_model(settings.model_path, settings.device)
+        except Exception as exc:  # reported per job by the runner; the worker stays up
+            log.error("could not preload the model: %s", exc)
+
+    def _beat():
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "concurrency": concurrency}
+        while True:
+            try:
+                storage.write_heartbeat(node, info)
+            except OSError:
+                pass
+            if stop.wait(settings.heartbeat_interval):
+                return
+
+    @signals.worker_ready.connect(weak=False)
+    def _ready(**_):
+        threading.Thread(target=_beat, name="mslnet-heartbeat", daemon=True).start()
+
+    @signals.worker_shutdown.connect(weak=False)
+    def _shutdown(**_):
+        stop.set()
+
+    argv = [
+        "worker",
+        f"--concurrency={concurrency}",
+        f"--queues={settings.queue}",
+        f"--loglevel={loglevel}",
+        f"--hostname={node}",
+        "--without-gossip",
+        "--without-mingle",
+        "--pool=prefork",
+    ]
+    app.worker_main(argv)
+    return 0

@@ -1,0 +1,293 @@
+"""Run one job: claim its record, read, detect, write the results, record how it ended.
+
+The Celery task (``worker.tasks``) is a thin wrapper around ``JobRunner.run``; everything here is
+plain Python on a ``Storage`` and can run without a broker.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import time
+import traceback
+from collections.abc import Callable
+
+from mslcore import io
+from mslcore.config import DetectConfig
+from mslcore.errors import InputError
+from worker.jobs import JobError, JobRecord, LocalStorage
+from worker.settings import Settings
+
+log = logging.getLogger("mslnet.worker")
+
+# Rough share of a job's time per stage, for an overall progress fraction.
+STAGE_WEIGHTS = {
+    "read": 0.04,
+    "simplify": 0.04,
+    "graph": 0.08,
+    "neighbourhoods": 0.22,
+    "normals": 0.22,
+    "descriptors": 0.16,
+    "inference": 0.14,
+    "map_back": 0.02,
+    "write": 0.08,
+}
+RESULT_FORMATS_ALWAYS = ("json", "npz", "ply")
+
+
+class JobCancelled(Exception):
+    """Raised from the progress callback once a cancel was requested (aborts ``detect``)."""
+
+
+def worker_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class _Progress:
+    """The progress callback: records stage and overall fraction, checks the cancel flag."""
+
+    def __init__(self, runner: JobRunner, job_id: str, me: str) -> None:
+        self.runner, self.job_id, self.me = runner, job_id, me
+        self.stage: str | None = None
+        self.done = 0.0  # weight of finished stages
+        self.last_write = 0.0
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        storage = self.runner.storage
+        if storage.cancel_requested(self.job_id):
+            raise JobCancelled()
+        now = time.monotonic()
+        changed = stage != self.stage
+        if changed and self.stage is not None:
+            self.done += STAGE_WEIGHTS.get(self.stage, 0.02)
+        self.stage = stage
+        if not changed and fraction < 1.0 and now - self.last_write < 0.25:
+            return
+        self.last_write = now
+        overall = min(
+            0.99, self.done + STAGE_WEIGHTS.get(stage, 0.02) * max(0.0, min(1.0, fraction))
+        )
+
+        def change(record: JobRecord) -> JobRecord | None:
+            if record.state != "running" or record.worker != self.me:
+                return None
+            record.stage, record.progress, record.heartbeat_at = (
+                stage,
+                round(overall, 4),
+                time.time(),
+            )
+            return record
+
+        storage.update(self.job_id, change)
+
+
+class JobRunner:
+    """Executes jobs from ``storage`` with ``settings``; ``notify(job_id)`` queues its callback."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        storage: LocalStorage,
+        notify: Callable[[str], None] | None = None,
+        timeout_errors: tuple[type[BaseException], ...] = (),
+    ) -> None:
+        self.settings = settings
+        self.storage = storage
+        self.notify = notify
+        self.timeout_errors = timeout_errors
+
+    # -- claiming ------------------------------------------------------------------------------
+    def _owner_alive(self, record: JobRecord) -> bool:
+        if not record.worker:
+            return False
+        host, _, pid = record.worker.rpartition(":")
+        if host == socket.gethostname():
+            return pid.isdigit() and int(pid) != os.getpid() and _pid_alive(int(pid))
+        # another machine: alive while its heartbeat is fresh (wait a few intervals to see)
+        deadline = time.monotonic() + 3 * self.settings.heartbeat_interval + 1
+        while time.monotonic() < deadline:
+            current = self.storage.read(record.id)
+            if current is None or current.state != "running":
+                return False
+            if time.time() - (current.heartbeat_at or 0) > 3 * self.settings.heartbeat_interval:
+                return False
+            time.sleep(self.settings.heartbeat_interval)
+        return True
+
+    def claim(self, job_id: str, me: str) -> JobRecord | None:
+        """Move a job to ``running`` for ``me``; None when there is nothing to run."""
+        record = self.storage.read(job_id)
+        if record is None or record.finished:
+            return None
+        if record.state == "running" and self._owner_alive(record):
+            log.warning(
+                "job %s is already running on %s; skipping this delivery", job_id, record.worker
+            )
+            return None
+
+        def change(record: JobRecord) -> JobRecord | None:
+            if record.finished:
+                return None
+            now = time.time()
+            record.attempts += 1
+            if record.attempts > self.settings.max_attempts:
+                return self._ended(
+                    record,
+                    "failed",
+                    JobError(
+                        code="worker_lost",
+                        message=f"the worker running this job stopped {record.attempts - 1} times "
+                        f"(last on {record.worker}); giving up",
+                    ),
+                )
+            if self.storage.cancel_requested(job_id):
+                return self._ended(record, "cancelled")
+            record.state, record.worker = "running", me
+            record.started_at, record.heartbeat_at = now, now
+            record.stage, record.progress, record.error = None, 0.0, None
+            return record
+
+        updated = self.storage.update(job_id, change)
+        if updated is None or updated.state != "running" or updated.worker != me:
+            if updated is not None and updated.finished:
+                self._notify(updated)
+            return None
+        return updated
+
+    def _ended(self, record: JobRecord, state: str, error: JobError | None = None) -> JobRecord:
+        now = time.time()
+        record.state, record.error = state, error
+        record.finished_at = now
+        record.expires_at = now + self.settings.result_ttl
+        if state == "succeeded":
+            record.progress, record.stage = 1.0, None
+        if record.callback_url:
+            record.callback_state = "pending"
+        return record
+
+    def _finish(
+        self, job_id: str, me: str, state: str, error: JobError | None = None, **fields
+    ) -> None:
+        def change(record: JobRecord) -> JobRecord | None:
+            if record.state != "running" or record.worker != me:
+                return None
+            for key, value in fields.items():
+                setattr(record, key, value)
+            return self._ended(record, state, error)
+
+        updated = self.storage.update(job_id, change)
+        if updated is not None and updated.state == state:
+            self._notify(updated)
+
+    def _notify(self, record: JobRecord) -> None:
+        if record.callback_url and self.notify is not None:
+            try:
+                self.notify(record.id)
+            except Exception:  # the job's outcome stands even when the callback can't be queued
+                log.exception("could not queue the callback of job %s", record.id)
+
+    # -- running -------------------------------------------------------------------------------
+    def _heartbeat(self, job_id: str, me: str, stop: threading.Event) -> None:
+        def change(record: JobRecord) -> JobRecord | None:
+            if record.state != "running" or record.worker != me:
+                return None
+            record.heartbeat_at = time.time()
+            return record
+
+        while not stop.wait(self.settings.heartbeat_interval):
+            try:
+                self.storage.update(job_id, change)
+            except Exception:  # storage hiccups must not kill the job
+                log.exception("heartbeat of job %s failed", job_id)
+
+    def config_for(self, record: JobRecord) -> DetectConfig:
+        config = DetectConfig(device=self.settings.device, model_path=self.settings.model_path)
+        changes = {
+            k: v
+            for k, v in record.parameters.model_dump().items()
+            if k in ("threshold", "normals", "target_points") and v is not None
+        }
+        return config.with_(**changes)
+
+    def run(self, job_id: str, me: str | None = None) -> None:
+        """Run a job if it is still to be run (idempotent: repeated deliveries are harmless)."""
+        me = me or worker_name()
+        record = self.claim(job_id, me)
+        if record is None:
+            return
+        stop = threading.Event()
+        beat = threading.Thread(target=self._heartbeat, args=(job_id, me, stop), daemon=True)
+        beat.start()
+        try:
+            self._run(record, me)
+        except JobCancelled:
+            self._finish(job_id, me, "cancelled")
+        except InputError as error:
+            self._finish(job_id, me, "failed", JobError(code=error.code, message=str(error)))
+        except self.timeout_errors:
+            self._finish(
+                job_id,
+                me,
+                "failed",
+                JobError(
+                    code="timeout",
+                    message=f"the job ran past the time limit of {self.settings.task_soft_time_limit:g} s",
+                ),
+            )
+        except Exception as error:
+            log.error("job %s failed:\n%s", job_id, traceback.format_exc())
+            self._finish(
+                job_id,
+                me,
+                "failed",
+                JobError(code="internal", message=f"{type(error).__name__}: {error}"[:500]),
+            )
+        finally:
+            stop.set()
+
+    def _run(self, record: JobRecord, me: str) -> None:
+        from mslcore.pipeline import detect  # torch stays out of processes that never run a job
+
+        progress = _Progress(self, record.id, me)
+        progress("read", 0.0)
+        start = time.perf_counter()
+        cloud = io.read_cloud(self.storage.input_path(record))
+        read_s = time.perf_counter() - start
+        detection = detect(
+            cloud.points, cloud.normals, config=self.config_for(record), progress=progress
+        )
+        progress("write", 0.0)
+        start = time.perf_counter()
+        formats = list(RESULT_FORMATS_ALWAYS)
+        if record.parameters.output_format not in formats:
+            formats.append(record.parameters.output_format)
+        timings = {"read": read_s, **detection.timings}
+        detection.timings = timings
+        for fmt in formats:
+            io.write_detection(
+                self.storage.result_path(record.id, fmt), cloud, detection, format=fmt
+            )
+        timings["write"] = time.perf_counter() - start
+        if self.storage.cancel_requested(record.id):
+            raise JobCancelled()
+        self._finish(
+            record.id,
+            me,
+            "succeeded",
+            n_points=detection.n_points,
+            n_sharp=detection.n_sharp,
+            timings={k: round(v, 4) for k, v in timings.items()},
+            results=formats,
+        )

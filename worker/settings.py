@@ -1,0 +1,130 @@
+"""Deployment settings: one pydantic-settings class, read once (``get_settings``), passed down.
+
+Every variable is read from the environment with the prefix ``MSLNET_`` (or from a ``.env`` file in
+the working directory). Lists are comma-separated. Durations are seconds.
+
+| Variable | Default | Meaning |
+|---|---|---|
+| `MSLNET_DATA_DIR` | `$XDG_DATA_HOME/mslnet` (`~/.local/share/mslnet`) | Storage root: job records, inputs, results, worker heartbeats. Shared by API and workers (a shared volume across machines). |
+| `MSLNET_BROKER_URL` | *(unset)* | Celery broker, e.g. `redis://redis:6379/0`. Unset: `mslnet serve` starts its own `redis-server` (or falls back to kombu's filesystem transport); `mslnet worker` and the API then require it. |
+| `MSLNET_QUEUE` | `mslnet` | Name of the Celery queue the jobs go through. |
+| `MSLNET_API_KEYS` | *(empty)* | Accepted API keys (`Authorization: Bearer <key>` or `X-API-Key`). Empty = the API is open to anyone who can reach it. |
+| `MSLNET_MAX_UPLOAD_BYTES` | `536870912` (512 MiB) | Largest accepted upload; larger bodies are cut off with 413. |
+| `MSLNET_MAX_POINTS` | `20000000` | Largest accepted point count (422 above it). |
+| `MSLNET_MAX_QUEUED` | `1000` | Jobs allowed in `queued` at once; more answer 429 with `Retry-After`. |
+| `MSLNET_DETECT_MAX_POINTS` | `200000` | Largest cloud `POST /v1/detect` accepts (bigger clouds: use `/v1/jobs`). |
+| `MSLNET_DETECT_WAIT` | `30` | How long `POST /v1/detect` waits for the result before answering 202 with the job. |
+| `MSLNET_RESULT_TTL` | `86400` | Seconds a finished job and its files are kept; then files are deleted and the job reads `expired` (410) for one more TTL, then it is gone (404). |
+| `MSLNET_CORS_ORIGINS` | *(empty)* | Origins allowed by CORS (e.g. `http://localhost:3000`); `*` allows all; empty = no CORS headers. |
+| `MSLNET_CALLBACK_ALLOWED_HOSTS` | *(empty)* | Host names (or `host:port`) a job's `callback_url` may point to. Empty = callbacks refused (422). |
+| `MSLNET_CALLBACK_SECRET` | *(empty)* | HMAC-SHA256 key for the `X-Mslnet-Signature` header of callbacks (`sha256=<hex>` of `"<timestamp>.<body>"`). |
+| `MSLNET_CALLBACK_RETRIES` | `5` | Delivery attempts of a callback after the first; backoff doubles from 1 s. |
+| `MSLNET_CALLBACK_TIMEOUT` | `10` | Seconds per callback attempt. |
+| `MSLNET_TASK_SOFT_TIME_LIMIT` | `3300` | Seconds after which a job is stopped and marked failed (`timeout`). |
+| `MSLNET_TASK_TIME_LIMIT` | `3600` | Hard limit: the worker process running the job is killed. |
+| `MSLNET_VISIBILITY_TIMEOUT` | `7200` | Redis redelivers an unacknowledged job after this long; kept above the hard limit. |
+| `MSLNET_MAX_ATTEMPTS` | `2` | Deliveries of one job (after a worker crash) before it is marked failed (`worker_lost`). |
+| `MSLNET_STALE_AFTER` | `120` | A `running` job whose worker has not updated it for this long is marked failed (`worker_lost`). |
+| `MSLNET_HEARTBEAT_INTERVAL` | `5` | Seconds between worker heartbeats (job records and `workers/`). |
+| `MSLNET_WORKER_CONCURRENCY` | `1` | Jobs one `mslnet worker` runs at once (prefork processes). |
+| `MSLNET_TORCH_THREADS` | `0` | torch threads per job; 0 = CPU cores ÷ concurrency. |
+| `MSLNET_MAX_TASKS_PER_CHILD` | `50` | A worker process is replaced after this many jobs (bounds memory growth). |
+| `MSLNET_MAX_MEMORY_PER_CHILD_MB` | `0` | Replace a worker process after a job once its resident memory exceeds this (0 = off). |
+| `MSLNET_DEVICE` | `cpu` | torch device of the detection (`cpu` or `cuda`). |
+| `MSLNET_MODEL_PATH` | *(unset)* | A model checkpoint to use instead of the shipped one. |
+| `MSLNET_PUBLISH_TIMEOUT` | `3` | Seconds the API tries to reach the broker before answering 503 with `Retry-After`. |
+| `MSLNET_HOUSEKEEPING_INTERVAL` | `30` | Seconds between the API's sweeps (expiry, stale jobs). |
+"""
+
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+
+def default_data_dir() -> Path:
+    base = os.environ.get("XDG_DATA_HOME") or os.path.join(
+        os.path.expanduser("~"), ".local", "share"
+    )
+    return Path(base) / "mslnet"
+
+
+CommaList = Annotated[list[str], NoDecode]
+
+
+class Settings(BaseSettings):
+    """Deployment settings of the API and the workers (see the module docstring for the table)."""
+
+    model_config = SettingsConfigDict(env_prefix="MSLNET_", env_file=".env", extra="ignore")
+
+    data_dir: Path = Field(default_factory=default_data_dir)
+    broker_url: str | None = None
+    queue: str = "mslnet"
+
+    api_keys: CommaList = Field(default_factory=list)
+    max_upload_bytes: int = 512 * 1024 * 1024
+    max_points: int = 20_000_000
+    max_queued: int = 1000
+    detect_max_points: int = 200_000
+    detect_wait: float = 30.0
+    result_ttl: float = 86_400.0
+    cors_origins: CommaList = Field(default_factory=list)
+
+    callback_allowed_hosts: CommaList = Field(default_factory=list)
+    callback_secret: str = ""
+    callback_retries: int = 5
+    callback_timeout: float = 10.0
+
+    task_soft_time_limit: float = 3300.0
+    task_time_limit: float = 3600.0
+    visibility_timeout: float = 7200.0
+    max_attempts: int = 2
+    stale_after: float = 120.0
+    heartbeat_interval: float = 5.0
+    worker_concurrency: int = 1
+    torch_threads: int = 0
+    max_tasks_per_child: int = 50
+    max_memory_per_child_mb: int = 0
+    device: str = "cpu"
+    model_path: str | None = None
+
+    publish_timeout: float = 3.0
+    housekeeping_interval: float = 30.0
+
+    @field_validator("api_keys", "cors_origins", "callback_allowed_hosts", mode="before")
+    @classmethod
+    def _split_commas(cls, value):
+        if isinstance(value, str):
+            return [item.strip() for item in value.split(",") if item.strip()]
+        return value
+
+    @field_validator("visibility_timeout")
+    @classmethod
+    def _above_hard_limit(cls, value, info):
+        hard = info.data.get("task_time_limit", 0.0)
+        if value <= hard:
+            raise ValueError(
+                f"visibility_timeout ({value}) must exceed task_time_limit ({hard}), "
+                "or Redis redelivers jobs that are still running"
+            )
+        return value
+
+    def require_broker(self) -> str:
+        """The broker URL, or a one-line error saying how to configure it."""
+        if not self.broker_url:
+            raise RuntimeError(
+                "MSLNET_BROKER_URL is not set: point it at Redis (redis://host:6379/0), "
+                "or use `mslnet serve`, which starts its own broker"
+            )
+        return self.broker_url
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process' settings, read from the environment once."""
+    return Settings()

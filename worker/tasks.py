@@ -1,0 +1,57 @@
+"""The Celery tasks: thin, idempotent, carrying job ids only (DESIGN.md §8, example 11).
+
+``register_tasks`` binds them to an app with the settings and storage they use; the logic lives in
+``worker.runner`` (jobs) and ``worker.callbacks`` (deliveries).
+"""
+
+from __future__ import annotations
+
+import logging
+
+from celery import Celery
+from celery.exceptions import SoftTimeLimitExceeded
+
+from worker import callbacks
+from worker.app import CALLBACK_TASK, DETECT_TASK
+from worker.jobs import JobRecord, LocalStorage
+from worker.runner import JobRunner, worker_name
+from worker.settings import Settings
+
+log = logging.getLogger("mslnet.worker")
+
+
+def register_tasks(app: Celery, settings: Settings, storage: LocalStorage) -> JobRunner:
+    def notify(job_id: str) -> None:
+        app.send_task(CALLBACK_TASK, args=[job_id], queue=settings.queue)
+
+    runner = JobRunner(settings, storage, notify=notify, timeout_errors=(SoftTimeLimitExceeded,))
+
+    @app.task(name=DETECT_TASK, acks_late=True, reject_on_worker_lost=True)
+    def detect_job(job_id: str) -> None:
+        runner.run(job_id, worker_name())
+
+    @app.task(name=CALLBACK_TASK, bind=True, acks_late=True, max_retries=settings.callback_retries)
+    def deliver_callback(self, job_id: str) -> None:
+        record = storage.read(job_id)
+        if record is None or not record.callback_url:
+            return
+        try:
+            callbacks.deliver(record, settings)
+        except callbacks.DeliveryError as exc:
+            attempt = self.request.retries + 1
+            if self.request.retries >= settings.callback_retries:
+                _set_callback_state(storage, job_id, f"failed after {attempt} attempts: {exc}")
+                return
+            _set_callback_state(storage, job_id, f"retrying (attempt {attempt}: {exc})")
+            raise self.retry(countdown=min(2.0**self.request.retries, 300.0), exc=exc) from exc
+        _set_callback_state(storage, job_id, "delivered")
+
+    return runner
+
+
+def _set_callback_state(storage: LocalStorage, job_id: str, state: str) -> None:
+    def change(record: JobRecord) -> JobRecord:
+        record.callback_state = state[:300]
+        return record
+
+    storage.update(job_id, change)
