@@ -6,6 +6,7 @@ with and a model card; never a pickled module.
 
 from __future__ import annotations
 
+import copy
 import json
 from functools import lru_cache
 from pathlib import Path
@@ -64,9 +65,26 @@ class MSLNet(nn.Module):
         return {"scales": list(self.scales), "n_features": self.n_features,
                 "hidden": list(self.hidden), "embed": self.embed}
 
+    @torch.no_grad()
+    def fold_standardisation(self) -> MSLNet:
+        """Fold the input standardisation into each channel's first layer (faster inference)."""
+        offset = 0
+        for branch, s in zip(self.branches, self.scales):
+            width = s * self.n_features
+            first = branch[0]
+            mean, std = self.mean[offset : offset + width], self.std[offset : offset + width]
+            first.weight /= std
+            first.bias -= first.weight @ mean
+            offset += width
+        self.mean.zero_()
+        self.std.fill_(1.0)
+        self.folded = True
+        return self
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x : (b, sum(scales) * n_features) descriptors, scales concatenated -> (b, 2) logits."""
-        x = (x - self.mean) / self.std
+        if not getattr(self, "folded", False):
+            x = (x - self.mean) / self.std
         parts = torch.split(x, [s * self.n_features for s in self.scales], dim=1)
         vectors = torch.stack([b(p) for b, p in zip(self.branches, parts)], dim=1)  # (b, f, embed)
         weights = torch.softmax(self.pool_weights, dim=0)
@@ -78,7 +96,7 @@ class LoadedModel:
     """A network with the config its features need, its card, and a batched ``predict``."""
 
     def __init__(self, net: MSLNet, config: DetectConfig, card: dict, device: str = "cpu") -> None:
-        self.net = net.to(device).eval()
+        self.net = copy.deepcopy(net).fold_standardisation().to(device).eval()
         self.config = config
         self.card = card
         self.device = device

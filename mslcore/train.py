@@ -23,7 +23,6 @@ from tqdm import tqdm
 
 from mslcore import __version__
 from mslcore.config import DetectConfig, TrainConfig
-from mslcore.metrics import f1_score
 from mslcore.model import LoadedModel, MSLNet, save_model
 from mslcore.pipeline import compute_features
 from mslcore.synthetic import (
@@ -91,10 +90,17 @@ def build_dataset(clouds: Iterable[LabeledCloud], config: DetectConfig, train: T
 
 def choose_threshold(probabilities: np.ndarray, labels: np.ndarray, groups: np.ndarray) -> tuple[float, float]:
     """The threshold in [0.05, 0.95] that maximises mean per-cloud F1; returns (threshold, F1)."""
+    _, group = np.unique(groups, return_inverse=True)
+    n_groups = group.max() + 1
+    truth = labels == 1
+    positives = np.bincount(group, weights=truth, minlength=n_groups)
     best = (0.5, -1.0)
     for t in np.round(np.arange(0.05, 0.951, 0.025), 3):
-        pred = probabilities >= t
-        f1 = np.mean([f1_score(labels[groups == g] == 1, pred[groups == g]) for g in np.unique(groups)])
+        predicted = probabilities >= t
+        tp = np.bincount(group, weights=predicted & truth, minlength=n_groups)
+        found = np.bincount(group, weights=predicted, minlength=n_groups)
+        denom = positives + found
+        f1 = np.where(denom > 0, 2 * tp / np.maximum(denom, 1), 1.0).mean()
         if f1 > best[1]:
             best = (float(t), float(f1))
     return best
@@ -151,15 +157,11 @@ def train_model(
     net = MSLNet(**arch)
     net.mean.copy_(torch.from_numpy(x.mean(axis=0)))
     net.std.copy_(torch.from_numpy(x.std(axis=0) + 1e-3))
-    # the validation loss is measured on a balanced subsample of the whole validation clouds
-    vsel = np.concatenate([np.flatnonzero(yv == 1), rng.choice(np.flatnonzero(yv == 0),
-                          min(int((yv == 0).sum()), int((yv == 1).sum() * train.negatives_per_positive) + 1),
-                          replace=False)])
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
-    xvb, yvb = torch.from_numpy(xv[vsel]), torch.from_numpy(yv[vsel])
     optimiser = torch.optim.Adam(net.parameters(), lr=train.learning_rate)
+    schedule = torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, mode="max", factor=0.5, patience=2)
     loss_fn = nn.CrossEntropyLoss()
-    best_loss, best_state, stale, history = float("inf"), None, 0, []
+    best_f1, best_state, threshold, stale, history = -1.0, None, 0.5, 0, []
     epochs = tqdm(range(train.max_epochs), desc="training", unit="epoch", disable=quiet)
     for epoch in epochs:
         net.train()
@@ -172,21 +174,21 @@ def train_model(
             loss.backward()
             optimiser.step()
             total += float(loss.detach()) * len(idx)
+        # early stopping on what users get: mean F1 over whole validation clouds at the best threshold
         net.eval()
-        with torch.inference_mode():
-            val_loss = float(loss_fn(net(xvb), yvb))
-        history.append({"epoch": epoch + 1, "train_loss": total / len(perm), "val_loss": val_loss})
-        epochs.set_postfix(train=f"{total / len(perm):.4f}", val=f"{val_loss:.4f}")
-        if val_loss < best_loss - 1e-4:
-            best_loss, stale = val_loss, 0
+        epoch_threshold, val_f1 = choose_threshold(LoadedModel(net, config, {}).predict(xv), yv, gv)
+        schedule.step(val_f1)
+        history.append({"epoch": epoch + 1, "train_loss": round(total / len(perm), 5),
+                        "val_f1": round(val_f1, 4), "threshold": epoch_threshold})
+        epochs.set_postfix(loss=f"{total / len(perm):.4f}", val_f1=f"{val_f1:.4f}")
+        if val_f1 > best_f1 + 1e-4:
+            best_f1, threshold, stale = val_f1, epoch_threshold, 0
             best_state = {k: v.clone() for k, v in net.state_dict().items()}
         else:
             stale += 1
             if stale >= train.patience:
                 break
     net.load_state_dict(best_state)
-    probabilities = LoadedModel(net, config, {}).predict(xv)
-    threshold, val_f1 = choose_threshold(probabilities, yv, gv)
     card = {
         "name": "mslnet-default",
         "version": __version__,
@@ -195,7 +197,7 @@ def train_model(
                 f"{train_seeds.stop - 1}), samplings {list(SAMPLINGS)}, noise levels {list(train.noise_levels)}, "
                 f"{SIZES[0]}-{SIZES[1]} points; {len(x)} balanced samples",
         "validation": {"shapes": n_val, "seeds": f"{val_seeds.start}-{val_seeds.stop - 1}",
-                       "mean_f1_at_threshold": round(val_f1, 4), "loss": round(best_loss, 5)},
+                       "mean_f1_at_threshold": round(best_f1, 4)},
         "training": {**{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(train).items()},
                      "epochs_run": len(history), "feature_seconds": round(feature_s, 1),
                      "total_seconds": round(time.time() - start, 1)},

@@ -55,8 +55,9 @@ def test_shipped_model_is_trained_and_documented():
     assert 0.05 <= model.threshold <= 0.95
     assert card["validation"]["mean_f1_at_threshold"] > 0.7
     assert "data" in card and "training" in card
-    # not a random initialisation: the pooling weights and input statistics were learned
-    assert not torch.allclose(model.net.std, torch.ones_like(model.net.std))
+    # not a random initialisation: the input statistics were fitted on training data
+    stored = torch.load(DEFAULT_MODEL, weights_only=True)["state_dict"]
+    assert not torch.allclose(stored["std"], torch.ones_like(stored["std"]))
 
 
 @pytest.mark.skipif(not OFFICIAL.is_dir(), reason="needs ../shared/data/mslnet_official")
