@@ -45,6 +45,8 @@ def _add_detect(sub) -> None:
     p.add_argument("--mesh-sampling", choices=("vertices", "surface"), default="vertices",
                    help="for mesh inputs: take the vertices or sample the surface")
     p.add_argument("--ascii", action="store_true", help="write ascii PLY instead of binary")
+    p.add_argument("--viewer", choices=("cloudcompare", "meshlab"),
+                   help="also write sharpness under the name a viewer picks up (scalar_sharpness / quality)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument("--model", type=Path, help="a checkpoint from `mslnet train` (default: the shipped model)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
@@ -85,7 +87,8 @@ def _run_detect(args) -> int:
             fmt = args.format or io.output_format_for(target)
             with _ProgressBar(source.name, disable=args.quiet) as bar:
                 result = detect_file(source, target, output_format=fmt, config=config, progress=bar.update,
-                                     model=model, mesh_sampling=args.mesh_sampling, ascii=args.ascii)
+                                     model=model, mesh_sampling=args.mesh_sampling, ascii=args.ascii,
+                                     viewer=args.viewer)
         except InputError as exc:
             _fail(f"{source}: {exc}", EXIT_BAD_INPUT)
             status = EXIT_BAD_INPUT
@@ -103,15 +106,16 @@ class _ProgressBar:
     def __init__(self, name: str, disable: bool) -> None:
         from tqdm import tqdm
 
-        self.bar = tqdm(total=1000, desc=name, unit="‰", delay=0.7, disable=disable, file=sys.stderr,
-                        bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}")
+        self.name = name
+        self.bar = tqdm(total=1000, desc=name, delay=0.7, disable=disable, file=sys.stderr,
+                        bar_format="{desc} {percentage:3.0f}%|{bar}| {elapsed}")
 
     def update(self, stage: str, fraction: float) -> None:
         from mslcore.pipeline import STAGES
 
         done = (STAGES.index(stage) + fraction) / len(STAGES) if stage in STAGES else 0.0
         self.bar.n = int(done * 1000)
-        self.bar.set_postfix_str(stage, refresh=False)
+        self.bar.set_description_str(f"{self.name} [{stage:<14}]", refresh=False)
         self.bar.refresh()
 
     def __enter__(self):

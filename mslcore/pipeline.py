@@ -180,6 +180,7 @@ def detect_file(
     model=None,
     mesh_sampling: str = "vertices",
     ascii: bool = False,
+    viewer: str | None = None,
 ) -> Detection:
     """Read a cloud, detect, and write the labeled result (when ``output_path`` is given)."""
     from mslcore import io
@@ -191,6 +192,6 @@ def detect_file(
     result.timings = {"read": read_s, **result.timings}
     if output_path is not None:
         start = time.perf_counter()
-        io.write_detection(output_path, cloud, result, format=output_format, ascii=ascii)
+        io.write_detection(output_path, cloud, result, format=output_format, ascii=ascii, viewer=viewer)
         result.timings["write"] = time.perf_counter() - start
     return result

@@ -13,6 +13,8 @@ const state = {
   jobs: new Map(),     // id -> job record, as last listed
   openId: null,        // the job in the viewer
   pollTimer: null,
+  refreshing: false, again: false, listFailed: false,
+  wantedId: null,      // the job in the URL (#job=<id>) to reopen after a reload
   authBlocked: false,  // stop calling the API until the key changes
 };
 
@@ -59,8 +61,10 @@ function handleAuth(error) {
 
 // ----------------------------------------------------------------------------------- job list
 async function refresh() {
+  if (state.refreshing) { state.again = true; return; }  // one poll chain at a time
   clearTimeout(state.pollTimer);
   if (state.authBlocked) return;
+  state.refreshing = true;
   try {
     const list = await (await api('/v1/jobs?limit=200')).json();
     const jobs = new Map(list.jobs.map((job) => [job.id, job]));
@@ -69,6 +73,7 @@ async function refresh() {
       if (more) jobs.set(more.id, more);
     }
     state.jobs = jobs;
+    if (state.listFailed) { state.listFailed = false; notify(''); }
     $('#auth-state').textContent = '';
     $('#jobs-total').textContent = list.total ? `(${list.total})` : '';
     renderJobs();
@@ -76,10 +81,16 @@ async function refresh() {
       closeViewer();
       notify('The job shown in the viewer was deleted.', 'info');
     }
+    if (state.wantedId && jobs.get(state.wantedId)?.state === 'succeeded') openViewer(state.wantedId);
+    state.wantedId = null;
   } catch (error) {
     if (handleAuth(error)) return;
+    state.listFailed = true;
     notify(`Cannot list jobs: ${error.message}`);
+  } finally {
+    state.refreshing = false;
   }
+  if (state.again) { state.again = false; return refresh(); }
   const busy = [...state.jobs.values()].some((job) => ACTIVE.has(job.state));
   state.pollTimer = setTimeout(refresh, busy ? POLL_ACTIVE_MS : POLL_IDLE_MS);
 }
@@ -235,9 +246,8 @@ export function parsePly(buffer) {
       const match = /threshold=([0-9.eE+-]+)/.exec(line);
       if (match) threshold = Number(match[1]);
     } else if (words[0] === 'element') {
-      if (inVertex || (words[1] !== 'vertex' && count === 0 && stride === 0 && words[2] !== '0')) {
-        if (words[1] !== 'vertex') break;  // elements after the vertices are not needed
-      }
+      if (inVertex) break;  // elements after the vertices are not needed
+      if (words[1] !== 'vertex' && words[2] !== '0') throw new Error('PLY elements before the vertices');
       inVertex = words[1] === 'vertex';
       if (inVertex) count = Number(words[2]);
     } else if (words[0] === 'property' && inVertex) {
@@ -298,7 +308,7 @@ const FRAGMENT_SHADER = `
     gl_FragColor = vec4(colour, 1.0);
   }`;
 
-const view = { renderer: null, scene: null, camera: null, controls: null, points: null, cloud: null, frame: 0, loading: 0 };
+export const view = { renderer: null, scene: null, camera: null, controls: null, points: null, cloud: null, frame: 0, loading: 0 };
 
 function setupRenderer() {
   if (view.renderer) return;
@@ -331,7 +341,9 @@ function requestRender() {
   });
 }
 
-function showCloud(cloud) {
+/** Draw a parsed cloud (``parsePly``) in the viewer: one THREE.Points, one draw call. */
+export function showCloud(cloud) {
+  setupRenderer();
   if (view.points) {
     view.scene.remove(view.points);
     view.points.geometry.dispose();
@@ -356,7 +368,7 @@ function showCloud(cloud) {
   const radius = geometry.boundingSphere.radius || 1;
   view.camera.near = radius / 100;
   view.camera.far = radius * 100;
-  view.camera.position.set(radius * 1.6, radius * 1.2, radius * 2.0);
+  view.camera.position.set(radius * 1.3, radius * 1.0, radius * 1.6);
   view.camera.updateProjectionMatrix();
   view.controls.target.set(0, 0, 0);
   view.controls.update();
@@ -376,7 +388,7 @@ function applyControls() {
   let sharp = 0;
   const values = view.cloud.sharpness;
   for (let i = 0; i < values.length; i++) if (values[i] >= threshold) sharp++;
-  $('#threshold-value').textContent = threshold.toFixed(2);
+  $('#threshold-value').textContent = threshold.toFixed(3);
   const count = $('#sharp-count');
   count.dataset.count = sharp;
   count.textContent = `${sharp.toLocaleString()} of ${values.length.toLocaleString()} points sharp`;
@@ -411,7 +423,6 @@ async function openViewer(id) {
   $('#curl').value = curlCommand(job);
   const ticket = ++view.loading;
   try {
-    setupRenderer();
     const buffer = await (await api(`/v1/jobs/${id}/result?format=ply`)).arrayBuffer();
     if (ticket !== view.loading) return;  // another job was opened meanwhile
     const cloud = parsePly(buffer);
@@ -508,9 +519,9 @@ async function start() {
     keyField.focus();
   }
   document.addEventListener('visibilitychange', () => { if (!document.hidden) refresh(); });
-  await refresh();
   const wanted = /^#job=([0-9a-f]+)$/.exec(location.hash);
-  if (wanted && state.jobs.has(wanted[1])) openViewer(wanted[1]);
+  state.wantedId = wanted ? wanted[1] : null;  // reopened once the jobs are listed
+  refresh();
 }
 
 start();

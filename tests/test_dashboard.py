@@ -1,0 +1,289 @@
+"""The web dashboard (``service/static``) in a real browser: Debian's headless Chromium driven by
+Playwright, against the real API, worker and Redis of the ``stack`` fixture, with API keys on.
+
+Set ``MSLNET_UPDATE_SCREENSHOT=1`` to rewrite ``docs/dashboard.png`` (the README's picture).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+CHROMIUM = Path("/usr/bin/chromium")
+if not CHROMIUM.is_file():
+    pytest.skip(
+        "no /usr/bin/chromium: install Debian's chromium and chromium-driver to run the browser tests",
+        allow_module_level=True,
+    )
+
+from PIL import Image  # noqa: E402
+from playwright.sync_api import Page, expect, sync_playwright  # noqa: E402
+
+from mslcore.synthetic import make_cloud  # noqa: E402
+from tests.conftest import TEST_API_KEY  # noqa: E402
+from tests.service_fixtures import ply_bytes, read_ply_table, wait_for_job  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+BACKGROUND = np.array([0x10, 0x13, 0x18])  # the viewer's clear colour
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        yield browser
+        browser.close()
+
+
+@pytest.fixture()
+def page(browser, stack):
+    """A fresh browser profile on the dashboard, its API key typed in; collects console errors."""
+    context = browser.new_context(viewport={"width": 1200, "height": 860}, accept_downloads=True)
+    page = context.new_page()
+    page.errors = []
+    page.on("console", lambda m: page.errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda error: page.errors.append(f"uncaught: {error}"))
+    page.goto(stack.api.url + "/")
+    expect(page.locator("#auth-state")).to_contain_text("API key")
+    page.fill("#api-key", TEST_API_KEY)
+    page.press("#api-key", "Enter")
+    expect(page.locator("#auth-state")).to_have_text("")
+    yield page
+    context.close()
+
+
+def no_console_errors(page: Page) -> None:
+    assert page.errors == [], f"console errors: {page.errors}"
+
+
+def upload(page: Page, name: str, data: bytes):
+    page.set_input_files(
+        "#file-input",
+        files=[{"name": name, "mimeType": "application/octet-stream", "buffer": data}],
+    )
+    return page.locator(f'tr[data-name="{name}"]')
+
+
+def pixels(png: bytes) -> tuple[float, float]:
+    """(fraction of drawn pixels, fraction of sharp-coloured ones: orange to red) of a screenshot."""
+    image = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    drawn = np.abs(image - BACKGROUND).sum(axis=-1) > 40
+    sharp = (image[..., 0] > 200) & (image[..., 2] < 90) & (image[..., 0] - image[..., 2] > 150)
+    return float(drawn.mean()), float(sharp.mean())
+
+
+def canvas_shot(page: Page) -> bytes:
+    """A screenshot of the canvas once the frame requested by the last change has been drawn."""
+    page.evaluate(
+        "() => new Promise(done => requestAnimationFrame(() => requestAnimationFrame(done)))"
+    )
+    return page.locator("#canvas").screenshot()
+
+
+def expect_sharp_count(page: Page, count: int) -> None:
+    expect(page.locator("#sharp-count")).to_have_attribute("data-count", str(count))
+
+
+def sharp_count(page: Page) -> int:
+    return int(page.locator("#sharp-count").get_attribute("data-count"))
+
+
+def test_upload_watch_view_threshold_and_download(page, stack, tmp_path):
+    cloud = make_cloud(3, n_points=10_000)
+    row = upload(page, "shape-3.ply", ply_bytes(cloud.points))
+
+    # the progress bar climbs to done while the page polls (no reload)
+    seen, deadline = [], time.monotonic() + 90
+    while time.monotonic() < deadline:
+        state = row.locator(".state").text_content(timeout=10_000)
+        seen.append((state, row.locator("progress").evaluate("bar => bar.value")))
+        if state in ("succeeded", "failed"):
+            break
+        time.sleep(0.1)
+    assert seen[-1] == ("succeeded", 1), seen
+    assert seen[0][0] in ("queued", "running"), f"the page showed no live state: {seen}"
+    assert [p for _, p in seen] == sorted(p for _, p in seen), f"progress went back: {seen}"
+    job_id = row.get_attribute("data-job-id")
+    job = stack.client.get(f"/v1/jobs/{job_id}").json()
+    assert job["name"] == "shape-3.ply" and job["n_points"] == len(cloud.points)
+    expect(row.locator(".points")).to_contain_text(f"{job['n_sharp']:,} sharp")
+
+    row.locator("button.view").click()
+    expect(page.locator("#viewer-status")).to_have_text(f"{len(cloud.points):,} points")
+    # the client counts sharp points from the probabilities at the model's threshold: as the server
+    assert job["n_sharp"] > 0
+    expect_sharp_count(page, job["n_sharp"])
+    slider = page.locator("#threshold")
+    model_threshold = slider.input_value()
+    drawn, sharp = pixels(canvas_shot(page))
+    assert drawn > 0.02, f"the canvas looks blank ({drawn:.4f} of pixels drawn)"
+    assert sharp > 0.0005, f"no sharp colour on the canvas ({sharp:.5f})"
+    page.evaluate("window.scrollTo(0, 0)")
+    shot = page.screenshot(path=str(tmp_path / "dashboard.png"), full_page=True)  # the artifact
+    print(f"dashboard screenshot: {tmp_path / 'dashboard.png'}")
+    if os.environ.get("MSLNET_UPDATE_SCREENSHOT"):
+        (REPO / "docs" / "dashboard.png").write_bytes(shot)
+
+    # the threshold slider recolours on the client and the shown count follows
+    slider.focus()
+    slider.press("Home")  # threshold 0: every point is sharp
+    expect_sharp_count(page, len(cloud.points))
+    drawn_all, sharp_all = pixels(canvas_shot(page))
+    assert sharp_all > sharp * 1.5 and sharp_all > 0.5 * drawn_all
+    slider.press("End")  # threshold 1
+    expect(page.locator("#threshold-value")).to_have_text("1.000")
+    assert sharp_count(page) < job["n_sharp"]
+    for _ in range(20):
+        slider.press("ArrowLeft")
+    expect(page.locator("#threshold-value")).to_have_text("0.980")
+    expect_sharp_count(page, int((cloud_sharpness(stack, job_id) >= 0.98).sum()))
+
+    # only sharp points, bigger points
+    slider.evaluate(
+        "(el, value) => { el.value = value; el.dispatchEvent(new Event('input')); }",
+        model_threshold,
+    )
+    expect_sharp_count(page, job["n_sharp"])
+    page.check("#only-sharp")
+    drawn_only, sharp_only = pixels(canvas_shot(page))
+    assert drawn_only < drawn and sharp_only > 0
+    page.locator("#point-size").evaluate(
+        "el => { el.value = el.max; el.dispatchEvent(new Event('input')); }"
+    )
+    assert pixels(canvas_shot(page))[0] > drawn_only
+
+    # downloads: the PLY holds every input point, labelled as the job says
+    with page.expect_download() as info:
+        page.click('button[data-format="ply"]')
+    download = info.value
+    assert download.suggested_filename == "shape-3.sharp.ply"
+    _, table = read_ply_table(Path(download.path()).read_bytes())
+    assert len(table) == len(cloud.points) == job["n_points"]
+    assert int(table["sharp"].sum()) == job["n_sharp"]
+    with page.expect_download() as info:
+        page.click('button[data-format="json"]')
+    assert info.value.suggested_filename == "shape-3.sharp.json"
+    curl = page.locator("#curl").input_value()
+    assert f"/v1/jobs/{job_id}/result?format=ply" in curl and "$MSLNET_API_KEY" in curl
+    assert TEST_API_KEY not in curl
+
+    # a reload keeps the key (local storage), the job list and the open viewer (#job=<id>)
+    page.reload()
+    expect(page.locator(f'tr[data-job-id="{job_id}"] .state')).to_have_text("succeeded")
+    expect(page.locator("#viewer-status")).to_have_text(f"{len(cloud.points):,} points")
+    assert page.locator("#api-key").input_value() == TEST_API_KEY
+    no_console_errors(page)
+
+
+def cloud_sharpness(stack, job_id: str) -> np.ndarray:
+    _, table = read_ply_table(stack.client.get(f"/v1/jobs/{job_id}/result?format=ply").content)
+    return table["sharpness"]
+
+
+def test_failed_job_shows_its_reason(page, stack):
+    # 60 points pass the upload checks but are too few for the network's neighbourhoods
+    # (dropped on the page this time, not picked with the file input)
+    points = np.random.default_rng(5).normal(size=(60, 3))
+    dropped = page.evaluate_handle(
+        "bytes => { const files = new DataTransfer();"
+        " files.items.add(new File([new Uint8Array(bytes)], 'tiny.ply')); return files; }",
+        list(ply_bytes(points)),
+    )
+    page.dispatch_event("#drop", "drop", {"dataTransfer": dropped})
+    row = page.locator('tr[data-name="tiny.ply"]')
+    expect(row.locator(".state")).to_have_text("failed", timeout=60_000)
+    job = stack.client.get(f"/v1/jobs/{row.get_attribute('data-job-id')}").json()
+    assert job["state"] == "failed"
+    expect(row.locator(".error")).to_have_text(f"{job['error']['code']}: {job['error']['message']}")
+    assert row.locator("button.view").is_hidden()
+    no_console_errors(page)
+
+
+def test_deleted_jobs_disappear(page, stack):
+    ids = []
+    for seed in (11, 12):
+        data = ply_bytes(make_cloud(seed, n_points=1500).points)
+        response = stack.client.post("/v1/jobs", files={"file": (f"del-{seed}.ply", data)})
+        assert response.status_code == 202, response.text
+        ids.append(response.json()["id"])
+    for job_id in ids:
+        assert wait_for_job(stack.client, job_id)["state"] == "succeeded"
+    rows = [page.locator(f'tr[data-job-id="{job_id}"]') for job_id in ids]
+    expect(rows[1].locator(".state")).to_have_text("succeeded", timeout=10_000)
+
+    # deleted from the page (two clicks: "delete", then "sure?")
+    rows[0].locator("button.delete").click()
+    rows[0].locator("button.delete", has_text="sure?").click()
+    expect(rows[0]).to_have_count(0)
+    assert stack.client.get(f"/v1/jobs/{ids[0]}").status_code == 404
+
+    # deleted by someone else while it is open in the viewer
+    rows[1].locator("button.view").click()
+    expect(page.locator("#viewer-status")).to_have_text("1,500 points")
+    assert stack.client.delete(f"/v1/jobs/{ids[1]}").status_code == 204
+    expect(rows[1]).to_have_count(0, timeout=10_000)
+    expect(page.locator("#viewer")).to_be_hidden()
+    expect(page.locator("#notice")).to_contain_text("deleted")
+    no_console_errors(page)
+
+
+MILLION_POINTS = """async (n) => {
+  const app = await import('/static/app.js');  // the page's own module instance
+  const header = 'ply\\nformat binary_little_endian 1.0\\ncomment mslnet threshold=0.65\\n' +
+    `element vertex ${n}\\nproperty float x\\nproperty float y\\nproperty float z\\n` +
+    'property float nx\\nproperty float ny\\nproperty float nz\\nproperty uchar sharp\\n' +
+    'property float sharpness\\nend_header\\n';
+  const head = new TextEncoder().encode(header), stride = 29;
+  const buffer = new ArrayBuffer(head.length + n * stride), data = new DataView(buffer, head.length);
+  new Uint8Array(buffer).set(head);
+  for (let i = 0, at = 0; i < n; i++, at += stride) {  // a sphere, sharp around its equator
+    const z = 2 * ((i * 0.618034) % 1) - 1, phi = i * 2.399963, r = Math.sqrt(1 - z * z);
+    data.setFloat32(at, r * Math.cos(phi), true);
+    data.setFloat32(at + 4, r * Math.sin(phi), true);
+    data.setFloat32(at + 8, z, true);
+    data.setFloat32(at + 25, Math.max(0, 1 - 8 * Math.abs(z)), true);
+  }
+  let t = performance.now();
+  const cloud = app.parsePly(buffer);
+  const parse = performance.now() - t;
+  document.querySelector('#viewer').hidden = false;
+  app.showCloud(cloud);
+  const gl = app.view.renderer.getContext(), pixel = new Uint8Array(4), frames = [];
+  for (let k = 0; k < 5; k++) {
+    t = performance.now();
+    app.view.camera.position.applyAxisAngle(app.view.camera.up, 0.2);
+    app.view.camera.lookAt(0, 0, 0);
+    app.view.renderer.render(app.view.scene, app.view.camera);
+    gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, pixel);  // waits for the frame
+    frames.push(performance.now() - t);
+  }
+  const t2 = performance.now();
+  document.querySelector('#threshold').value = 0.3;
+  document.querySelector('#threshold').dispatchEvent(new Event('input'));
+  return { parse, frames, recolour: performance.now() - t2, calls: app.view.renderer.info.render.calls,
+           count: cloud.count, shown: document.querySelector('#sharp-count').dataset.count };
+}"""
+
+
+def test_a_million_points_parse_and_draw_in_one_call(page):
+    result = page.evaluate(MILLION_POINTS, 1_000_000)
+    print(f"1M points: parse {result['parse']:.0f} ms, frames {result['frames']} ms (software GL)")
+    assert result["count"] == 1_000_000 and result["calls"] == 1
+    assert int(result["shown"]) > 0
+    assert result["parse"] < 3000 and result["recolour"] < 500
+    no_console_errors(page)
