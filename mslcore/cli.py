@@ -139,10 +139,14 @@ def _add_train(sub) -> None:
     p.add_argument("--batch-size", type=_positive_int, default=512)
     p.add_argument("--hard-negatives", type=float, default=0.3, help="share of negatives 1-3 h from an edge")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--validation-shapes", type=_positive_int, default=40,
+                   help="whole validation clouds (separate seeds) for early stopping and the threshold")
+    p.add_argument("--hidden", default="128,64,32", help="widths of each channel's MLP layers")
+    p.add_argument("--cache", type=Path, help="keep computed training arrays here for reuse")
     p.add_argument("--normals", choices=("robust", "pca"), default="robust")
     p.add_argument("--neighbourhood", choices=("din", "knn"), default="din")
     p.add_argument("--serialization", choices=("distance", "value"), default="distance")
-    p.add_argument("--features", default="cnc,distance,level", help=f"comma list from {FEATURES}")
+    p.add_argument("--features", default="cnc,distance,level,height", help=f"comma list from {FEATURES}")
     p.add_argument("--scales", default="40,64,96", help="neighbourhood sizes, comma separated")
     p.add_argument("--workers", type=_positive_int, default=2, help="shape-generation processes")
     p.add_argument("-q", "--quiet", action="store_true")
@@ -160,10 +164,13 @@ def _run_train(args) -> int:
                               scales=tuple(int(s) for s in args.scales.split(",")))
         train = TrainConfig(n_shapes=args.shapes, max_epochs=args.epochs, patience=args.patience,
                             learning_rate=args.lr, batch_size=args.batch_size,
-                            hard_negative_fraction=args.hard_negatives, seed=args.seed)
+                            hard_negative_fraction=args.hard_negatives, seed=args.seed,
+                            validation_shapes=args.validation_shapes,
+                            hidden=tuple(int(h) for h in args.hidden.split(",")))
     except ValueError as exc:
         return _fail(str(exc), EXIT_BAD_INPUT)
-    card = train_model(args.output, config=config, train=train, workers=args.workers, quiet=args.quiet)
+    card = train_model(args.output, config=config, train=train, workers=args.workers, quiet=args.quiet,
+                       cache_dir=args.cache, command=" ".join(["mslnet", *sys.argv[1:]]))
     print(f"wrote {args.output} (threshold {card['threshold']}, validation mean F1 "
           f"{card['validation']['mean_f1_at_threshold']})", file=sys.stderr)
     return EXIT_OK
@@ -215,6 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_detect(sub)
     _add_train(sub)
     _add_bench(sub)
+    from mslcore.evaluate import add_eval_command
+
+    add_eval_command(sub)
     _plugins(sub)
     return parser
 

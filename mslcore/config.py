@@ -28,6 +28,7 @@ class DetectConfig:
     features : per-neighbour channels: "cnc" (|cos| of normals, the paper), "distance"
         (to the centre, in units of the mean graph edge), "level" (wavefront index), "height"
         (|offset along the centre's normal|, same unit: the shape of the patch itself).
+    eigenvalues : append each neighbourhood's normalised covariance eigenvalues to its channel.
     threshold : probability above which a point is sharp; None takes the model card's value.
     """
 
@@ -38,7 +39,8 @@ class DetectConfig:
     normal_k: int = 16
     neighbourhood: str = "din"
     serialization: str = "distance"
-    features: tuple[str, ...] = ("cnc", "distance", "level")
+    features: tuple[str, ...] = ("cnc", "distance", "level", "height")
+    eigenvalues: bool = True
     threshold: float | None = None
     device: str = "cpu"
     seed: int = 0
@@ -89,7 +91,7 @@ class TrainConfig:
     noise_levels: tuple[float, ...] = (0.0, 0.0, 0.0006, 0.0012, 0.002, 0.003)
     negatives_per_positive: float = 1.5
     hard_negative_fraction: float = 0.3
-    validation_fraction: float = 0.15
+    validation_shapes: int = 40
     learning_rate: float = 1e-4
     batch_size: int = 512
     max_epochs: int = 60

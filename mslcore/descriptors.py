@@ -94,3 +94,64 @@ def cnc_descriptors(
         serialization == "value",
         channels,
     )
+
+
+@nb.njit(cache=True, inline="always")
+def _sym3_eigenvalues(a00, a01, a02, a11, a12, a22):
+    """Ascending eigenvalues of a symmetric 3x3 matrix (closed form, Smith 1961)."""
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    q = (a00 + a11 + a22) / 3.0
+    if p1 <= 1e-30 * (q * q + 1e-300):
+        e = np.array([a00, a11, a22])
+        e.sort()
+        return e[0], e[1], e[2]
+    p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1
+    p = np.sqrt(p2 / 6.0)
+    b00, b11, b22 = (a00 - q) / p, (a11 - q) / p, (a22 - q) / p
+    b01, b02, b12 = a01 / p, a02 / p, a12 / p
+    r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
+    r = min(1.0, max(-1.0, r))
+    phi = np.arccos(r) / 3.0
+    e2 = q + 2.0 * p * np.cos(phi)
+    e0 = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    return e0, 3.0 * q - e0 - e2, e2
+
+
+@nb.njit(cache=True, parallel=True)
+def _eigen_kernel(points, indices):
+    n, s = indices.shape
+    out = np.empty((n, 2), dtype=np.float32)
+    for i in nb.prange(n):
+        mx, my, mz = points[i, 0], points[i, 1], points[i, 2]
+        for t in range(s):
+            j = indices[i, t]
+            mx += points[j, 0]
+            my += points[j, 1]
+            mz += points[j, 2]
+        m = s + 1.0
+        mx, my, mz = mx / m, my / m, mz / m
+        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
+        for t in range(s + 1):
+            q = np.int64(i) if t == s else np.int64(indices[i, t])
+            dx, dy, dz = points[q, 0] - mx, points[q, 1] - my, points[q, 2] - mz
+            c00 += dx * dx
+            c01 += dx * dy
+            c02 += dx * dz
+            c11 += dy * dy
+            c12 += dy * dz
+            c22 += dz * dz
+        e0, e1, e2 = _sym3_eigenvalues(c00, c01, c02, c11, c12, c22)
+        total = max(e0 + e1 + e2, 1e-300)
+        out[i, 0] = max(e0, 0.0) / total
+        out[i, 1] = max(e1, 0.0) / total
+    return out
+
+
+def neighbourhood_eigenvalues(points: np.ndarray, neighbourhood: Neighbourhood) -> np.ndarray:
+    """(λ0, λ1) / (λ0 + λ1 + λ2) of each neighbourhood's covariance (centre included), ascending.
+
+    λ0/Σ is the surface variation (0 on a plane, up to 1/3 at a corner); λ1/Σ tells an edge
+    (one spread direction fewer) from a corner. Returns (n, 2) float32.
+    """
+    return _eigen_kernel(np.ascontiguousarray(points, dtype=np.float64),
+                         np.ascontiguousarray(neighbourhood.indices))

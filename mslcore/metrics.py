@@ -6,7 +6,6 @@ Precision and recall are named correctly here: the paper's "Recall" (Eq. 14) is 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 
 def confusion(labels: np.ndarray, predicted: np.ndarray) -> tuple[int, int, int, int]:
@@ -19,9 +18,12 @@ def confusion(labels: np.ndarray, predicted: np.ndarray) -> tuple[int, int, int,
 
 
 def f1_score(labels: np.ndarray, predicted: np.ndarray) -> float:
-    """F1 of the sharp class; 1.0 when there is nothing to find and nothing was found."""
+    """F1 of the sharp class; NaN when there is nothing to find and nothing was found.
+
+    (Scoring such a cloud 1.0 would let set means reward methods that predict nothing.)
+    """
     tp, fp, _, fn = confusion(labels, predicted)
-    return 2.0 * tp / (2 * tp + fp + fn) if (tp + fp + fn) else 1.0
+    return 2.0 * tp / (2 * tp + fp + fn) if (tp + fp + fn) else float("nan")
 
 
 def mcc(labels: np.ndarray, predicted: np.ndarray) -> float:
@@ -49,6 +51,8 @@ def distance_metrics(points: np.ndarray, labels: np.ndarray, predicted: np.ndarr
     D_P: mean distance of predicted sharp points to the nearest true one; D_G the converse.
     NaN where a side is empty.
     """
+    from scipy.spatial import cKDTree
+
     points = np.asarray(points, dtype=np.float64)
     diagonal = float(np.linalg.norm(np.ptp(points, axis=0))) or 1.0
     truth, found = points[np.asarray(labels, bool)], points[np.asarray(predicted, bool)]

@@ -46,31 +46,29 @@ class MSLNet(nn.Module):
         n_features: int = 3,
         hidden: tuple[int, ...] = (128, 64, 32),
         embed: int = 16,
+        n_extra: int = 0,
     ) -> None:
         super().__init__()
         if not scales or n_features < 1 or embed < 1:
             raise ValueError(f"bad architecture: scales={scales}, n_features={n_features}, embed={embed}")
         self.scales, self.n_features = tuple(scales), int(n_features)
-        self.hidden, self.embed = tuple(hidden), int(embed)
-        self.branches = nn.ModuleList(
-            _mlp([s * n_features, *hidden, embed]) for s in self.scales
-        )
+        self.hidden, self.embed, self.n_extra = tuple(hidden), int(embed), int(n_extra)
+        self.widths = [s * n_features + self.n_extra for s in self.scales]
+        self.branches = nn.ModuleList(_mlp([w, *hidden, embed]) for w in self.widths)
         self.pool_weights = nn.Parameter(torch.zeros(len(self.scales)))
         self.classifier = nn.Linear(embed, 2)
-        width = sum(self.scales) * n_features
-        self.register_buffer("mean", torch.zeros(width))
-        self.register_buffer("std", torch.ones(width))
+        self.register_buffer("mean", torch.zeros(sum(self.widths)))
+        self.register_buffer("std", torch.ones(sum(self.widths)))
 
     def architecture(self) -> dict:
         return {"scales": list(self.scales), "n_features": self.n_features,
-                "hidden": list(self.hidden), "embed": self.embed}
+                "hidden": list(self.hidden), "embed": self.embed, "n_extra": self.n_extra}
 
     @torch.no_grad()
     def fold_standardisation(self) -> MSLNet:
         """Fold the input standardisation into each channel's first layer (faster inference)."""
         offset = 0
-        for branch, s in zip(self.branches, self.scales):
-            width = s * self.n_features
+        for branch, width in zip(self.branches, self.widths):
             first = branch[0]
             mean, std = self.mean[offset : offset + width], self.std[offset : offset + width]
             first.weight /= std
@@ -82,10 +80,10 @@ class MSLNet(nn.Module):
         return self
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x : (b, sum(scales) * n_features) descriptors, scales concatenated -> (b, 2) logits."""
+        """x : (b, sum(widths)) descriptors, scales concatenated -> (b, 2) logits."""
         if not getattr(self, "folded", False):
             x = (x - self.mean) / self.std
-        parts = torch.split(x, [s * self.n_features for s in self.scales], dim=1)
+        parts = torch.split(x, self.widths, dim=1)
         vectors = torch.stack([b(p) for b, p in zip(self.branches, parts)], dim=1)  # (b, f, embed)
         weights = torch.softmax(self.pool_weights, dim=0)
         pooled = (vectors * weights[None, :, None]).sum(dim=1)
@@ -143,12 +141,15 @@ def load_model(path: str | None = None, device: str = "cpu") -> LoadedModel:
     try:
         ckpt = torch.load(file, map_location=device, weights_only=True)
         arch = ckpt["architecture"]
-        net = MSLNet(tuple(arch["scales"]), arch["n_features"], tuple(arch["hidden"]), arch["embed"])
+        net = MSLNet(tuple(arch["scales"]), arch["n_features"], tuple(arch["hidden"]), arch["embed"],
+                     arch.get("n_extra", 0))
         net.load_state_dict(ckpt["state_dict"])
     except Exception as exc:  # torch.load raises many types for a foreign file
         first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"{file} is not an mslnet checkpoint ({first_line})") from None
-    return LoadedModel(net, DetectConfig.from_dict(ckpt["config"]), ckpt.get("card", {}), device)
+    # the architecture, not a config default, says whether eigenvalue inputs exist
+    config = DetectConfig.from_dict(ckpt["config"]).with_(eigenvalues=net.n_extra > 0)
+    return LoadedModel(net, config, ckpt.get("card", {}), device)
 
 
 class OfficialMSLNet:

@@ -15,7 +15,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mslcore.config import DetectConfig
-from mslcore.descriptors import cnc_descriptors
+from mslcore.descriptors import cnc_descriptors, neighbourhood_eigenvalues
 from mslcore.din import din_neighbourhoods, knn_neighbourhoods
 from mslcore.errors import InputError
 from mslcore.graph import laplace_graph
@@ -27,13 +27,14 @@ from mslcore.simplify import simplify
 Progress = Callable[[str, float], None]
 STAGES = ("simplify", "graph", "neighbourhoods", "normals", "descriptors", "inference", "map_back")
 # Fields that change what the network sees: they always come from the model's checkpoint.
-FEATURE_FIELDS = ("scales", "graph_k", "neighbourhood", "serialization", "features", "normal_k")
+FEATURE_FIELDS = ("scales", "graph_k", "neighbourhood", "serialization", "features", "eigenvalues", "normal_k")
 
 
 class Features(NamedTuple):
     """Network inputs of a cloud.
 
-    descriptors : (n, sum(scales) * len(features)) float32, scales concatenated.
+    descriptors : (n, width) float32: per scale, its s x len(features) neighbour values, then
+        (with ``eigenvalues``) its two eigenvalue ratios; scales concatenated.
     normals : (n, 3) float32 unit normals used for the CNC.
     padded : (n,) bool, points whose graph component was smaller than the largest scale.
     """
@@ -110,6 +111,8 @@ def compute_features(
         block = cnc_descriptors(points, unit_normals, hood, unit=graph.edge_length,
                                 serialization=config.serialization, features=config.features)
         blocks.append(block.reshape(len(points), -1))
+        if config.eigenvalues:
+            blocks.append(neighbourhood_eigenvalues(points, hood))
         stages.report((i + 1) / len(neighbourhoods))
     stages.end()
     back = np.empty_like(order)

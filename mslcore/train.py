@@ -136,6 +136,7 @@ def train_model(
     workers: int = 2,
     quiet: bool = False,
     cache_dir: str | Path | None = None,
+    command: str | None = None,
 ) -> dict:
     """Generate data, train MSL-Net, pick the threshold on validation clouds, save; returns the card.
 
@@ -145,7 +146,7 @@ def train_model(
     start = time.time()
     torch.manual_seed(train.seed)
     rng = np.random.default_rng(train.seed)
-    n_val = max(4, int(round(train.n_shapes * train.validation_fraction)))
+    n_val = train.validation_shapes
     train_seeds = range(TRAINING_SEEDS.start + train.seed * 10_000, TRAINING_SEEDS.start + train.seed * 10_000
                         + train.n_shapes)
     val_seeds = range(VALIDATION_SEEDS.start + train.seed * 1_000, VALIDATION_SEEDS.start + train.seed * 1_000 + n_val)
@@ -153,7 +154,8 @@ def train_model(
     x, y, xv, yv, gv = (data[k] for k in ("x", "y", "xv", "yv", "gv"))
     feature_s = time.time() - start
 
-    arch = dict(scales=config.scales, n_features=len(config.features), hidden=train.hidden)
+    arch = dict(scales=config.scales, n_features=len(config.features), hidden=train.hidden,
+                n_extra=2 if config.eigenvalues else 0)
     net = MSLNet(**arch)
     net.mean.copy_(torch.from_numpy(x.mean(axis=0)))
     net.std.copy_(torch.from_numpy(x.std(axis=0) + 1e-3))
@@ -193,6 +195,7 @@ def train_model(
         "name": "mslnet-default",
         "version": __version__,
         "threshold": threshold,
+        "command": command,
         "data": f"{train.n_shapes} generated CAD shapes (mslcore.synthetic, seeds {train_seeds.start}-"
                 f"{train_seeds.stop - 1}), samplings {list(SAMPLINGS)}, noise levels {list(train.noise_levels)}, "
                 f"{SIZES[0]}-{SIZES[1]} points; {len(x)} balanced samples",

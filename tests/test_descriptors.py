@@ -76,3 +76,17 @@ def test_height_is_zero_on_a_plane_and_grows_across_an_edge():
     on_edge = np.abs(points[:, 0]) + np.abs(points[:, 2]) < 0.025
     other_face = desc[on_edge][..., 0] < 0.5
     assert desc[on_edge][..., 1][other_face].mean() > 1.0
+
+
+def test_neighbourhood_eigenvalues_flat_on_a_plane_and_raised_on_an_edge():
+    from mslcore.descriptors import neighbourhood_eigenvalues
+
+    points, _ = folded_sheet()
+    graph = laplace_graph(points)
+    hood = din_neighbourhoods(graph.adjacency, (40,))[0]
+    ratios = neighbourhood_eigenvalues(points, hood)
+    far = np.abs(points[:, 0]) + np.abs(points[:, 2]) > 0.3
+    on_edge = np.abs(points[:, 0]) + np.abs(points[:, 2]) < 0.025
+    assert ratios[far, 0].max() < 1e-6
+    assert ratios[on_edge, 0].mean() > 0.02
+    assert (ratios[:, 0] <= ratios[:, 1] + 1e-7).all()
