@@ -14,18 +14,7 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
-from mslcore import io
-from mslcore.benchmark import benchmark_cloud, format_table, run_speed_benchmark
-from mslcore.result import Detection
-
-
-def write_cloud(path: Path, n: int) -> None:
-    points = benchmark_cloud(n)
-    zeros = np.zeros(n, np.float32)
-    io.write_detection(path, io.PointCloud(points, None, {}, "ply"),
-                       Detection(points, np.zeros((n, 3), np.float32), zeros, zeros > 0, 0.5))
+from mslcore.benchmark import format_table, run_speed_benchmark, write_benchmark_ply
 
 
 def cli_seconds(source: Path, target: Path, repeats: int) -> float:
@@ -48,8 +37,8 @@ def main() -> None:
     print(format_table(run_speed_benchmark(sizes, repeats=args.repeats)))
     with tempfile.TemporaryDirectory() as tmp:
         small, big = Path(tmp, "small.ply"), Path(tmp, "big.ply")
-        write_cloud(small, 2_000)
-        write_cloud(big, args.cli_size)
+        write_benchmark_ply(small, 2_000)
+        write_benchmark_ply(big, args.cli_size)
         base = cli_seconds(small, Path(tmp, "o1.ply"), args.repeats)
         full = cli_seconds(big, Path(tmp, "o2.ply"), args.repeats)
     print(f"\nCLI file to file, {args.cli_size:,} points: {full:.2f} s; 2,000 points: {base:.2f} s; "

@@ -30,22 +30,28 @@ def benchmark_cloud(n_points: int, seed: int = 7) -> np.ndarray:
     return np.asarray(points, dtype=np.float64)
 
 
+def write_benchmark_ply(path: Path, n_points: int) -> None:
+    """A binary PLY of ``benchmark_cloud(n_points)``: coordinates only, as scanners deliver them."""
+    from plyfile import PlyData, PlyElement
+
+    points = benchmark_cloud(n_points)
+    vertex = np.empty(n_points, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+    vertex["x"], vertex["y"], vertex["z"] = points.T
+    PlyData([PlyElement.describe(vertex, "vertex")]).write(str(path))
+
+
 def measure_one(n_points: int, repeats: int = 3) -> dict:
     """Time detect_file on an n-point PLY (median of repeats) and a cKDTree k=7 query."""
     from scipy.spatial import cKDTree
 
-    from mslcore import io
     from mslcore.model import load_model
     from mslcore.pipeline import detect_file
-    from mslcore.result import Detection
 
     model = load_model()
     points = benchmark_cloud(n_points)
     with tempfile.TemporaryDirectory() as tmp:
         source, target = Path(tmp, "in.ply"), Path(tmp, "out.ply")
-        blank = np.zeros(n_points, np.float32)
-        io.write_detection(source, io.PointCloud(points, None, {}, "ply"),
-                           Detection(points, np.zeros((n_points, 3), np.float32), blank, blank > 0, 0.5))
+        write_benchmark_ply(source, n_points)
         runs, stages = [], []
         for _ in range(repeats):
             start = time.perf_counter()

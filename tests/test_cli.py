@@ -84,3 +84,26 @@ def test_help_is_fast_because_torch_loads_lazily():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
     assert mslnet("--help").returncode == 0
+
+
+def test_train_writes_a_checkpoint_and_card_that_detect_can_use(tmp_path, shape):
+    cloud, source = shape
+    model = tmp_path / "tiny.pt"
+    run = mslnet("train", "-o", model, "--shapes", 6, "--epochs", 2, "--validation-shapes", 2,
+                 "--hidden", "16,8", "--lr", "2e-3", "--quiet")
+    assert run.returncode == 0, run.stderr
+    card = json.loads(model.with_suffix(".json").read_text())
+    assert card["command"].startswith("mslnet train")
+    assert 0.0 < card["threshold"] < 1.0 and len(card["history"]) >= 1
+    run = mslnet("detect", source, "-o", tmp_path / "o.npz", "--model", model, "--quiet")
+    assert run.returncode == 0, run.stderr
+    assert len(np.load(tmp_path / "o.npz")["sharp"]) == len(cloud.points)
+
+
+def test_bench_reports_stage_times_and_the_kdtree_ratio(tmp_path):
+    run = mslnet("bench", "--sizes", "3000", "--repeats", 1, "--json", tmp_path / "b.json")
+    assert run.returncode == 0, run.stderr
+    result = json.loads((tmp_path / "b.json").read_text())[0]
+    assert result["n_points"] == 3000 and result["ratio_to_kdtree"] > 1
+    assert {"read", "graph", "inference", "write"} <= set(result["stages"])
+    assert "| points |" in run.stdout
