@@ -26,7 +26,7 @@ from typing import IO, NamedTuple
 import numpy as np
 
 import mslcore
-from mslcore.errors import InputError
+from mslcore.errors import InputError, as_points
 from mslcore.result import Detection
 
 #: the smallest cloud the pipeline accepts.
@@ -135,28 +135,7 @@ def validate_points(points) -> np.ndarray:
     Raises ``InputError`` with code "bad_shape" (not (n, 3) numbers), "non_finite" (NaN or inf),
     "too_few_points" (fewer than ``MIN_POINTS``) or "degenerate" (all points equal or collinear).
     """
-    try:
-        points = np.asarray(points)
-    except Exception as error:  # ragged lists and other non-arrays
-        raise InputError(
-            f"points are not an array of numbers ({_one_line(error)})", "bad_shape"
-        ) from None
-    if points.dtype.kind not in "biuf" or points.ndim != 2 or points.shape[1] != 3:
-        raise InputError(
-            f"points must be an (n, 3) array of numbers, got shape {points.shape} of {points.dtype}",
-            "bad_shape",
-        )
-    points = np.ascontiguousarray(points, dtype=np.float64)
-    if not np.isfinite(points).all():
-        bad = int(np.count_nonzero(~np.isfinite(points).all(axis=1)))
-        raise InputError(
-            f"{bad} points have NaN or infinite coordinates; remove them and retry", "non_finite"
-        )
-    if len(points) < MIN_POINTS:
-        raise InputError(
-            f"the cloud has {len(points)} points; at least {MIN_POINTS} are needed",
-            "too_few_points",
-        )
+    points = as_points(points, min_points=MIN_POINTS)
     extent = np.ptp(points, axis=0)
     if not extent.any():
         raise InputError("all points coincide (zero extent); a cloud needs a surface", "degenerate")

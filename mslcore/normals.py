@@ -17,7 +17,7 @@ from numba import njit, prange
 from scipy.spatial import cKDTree
 
 from mslcore.config import NORMALS_METHODS
-from mslcore.errors import InputError
+from mslcore.errors import InputError, as_points
 
 __all__ = ["estimate_normals", "pca_normals", "robust_normals"]
 
@@ -166,24 +166,9 @@ def estimate_normals(
 
 
 def _validate_points(points: np.ndarray, k: int) -> np.ndarray:
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise InputError(f"points must have shape (n, 3), got {points.shape}", code="bad_shape")
-    if not np.issubdtype(points.dtype, np.number) or np.issubdtype(
-        points.dtype, np.complexfloating
-    ):
-        raise InputError(f"points must be real numbers, got dtype {points.dtype}", code="bad_dtype")
     if int(k) != k or k < 1:
         raise ValueError(f"k must be a positive integer, got {k!r}")
-    if len(points) < max(k, 3):
-        raise InputError(
-            f"need at least {max(k, 3)} points for neighbourhoods of {k}, got {len(points)}",
-            code="too_few_points",
-        )
-    points = np.ascontiguousarray(points, dtype=np.float64)
-    if not np.isfinite(points).all():
-        raise InputError("points contain NaN or infinite coordinates", code="non_finite")
-    return points
+    return as_points(points, min_points=max(int(k), 3))
 
 
 def _neighbours(points: np.ndarray, k: int, neighbours: np.ndarray | None) -> np.ndarray:

@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit, prange
 from scipy.spatial import cKDTree
 
-from mslcore.errors import InputError
+from mslcore.errors import as_points
 
 __all__ = ["Simplification", "simplify"]
 
@@ -72,18 +72,7 @@ def simplify(
         Never more points than the input: ``m <= n`` (and fewer than the target when the cloud
         has fewer well separated positions, e.g. coincident points).
     """
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise InputError(f"points must have shape (n, 3), got {points.shape}", code="bad_shape")
-    if not np.issubdtype(points.dtype, np.number) or np.issubdtype(
-        points.dtype, np.complexfloating
-    ):
-        raise InputError(f"points must be real numbers, got dtype {points.dtype}", code="bad_dtype")
-    if len(points) == 0:
-        raise InputError("points is empty", code="too_few_points")
-    points = np.ascontiguousarray(points, dtype=np.float64)
-    if not np.isfinite(points).all():
-        raise InputError("points contain NaN or infinite coordinates", code="non_finite")
+    points = as_points(points)
     if target_points is not None:
         if int(target_points) != target_points or target_points < 16:
             raise ValueError(f"target_points must be an integer >= 16, got {target_points!r}")
