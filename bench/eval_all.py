@@ -29,11 +29,12 @@ VARIANTS: dict[str, dict] = {
     "single-64": {"scales": (64,)},
     "single-96": {"scales": (96,)},
     "value-serialisation": {"serialization": "value"},
-    "cnc-only": {"features": ("cnc",)},
+    "no-eigenvalues": {"eigenvalues": False},
+    "faithful": {"features": ("cnc",), "eigenvalues": False},
 }
 """Ablation name -> changes to ``DetectConfig()``: PCA vs robust normals, k-NN vs DIN, single
-scale vs multi-scale, value vs distance serialisation (the paper's CNC order), and the paper's
-CNC-only input vs ours with distance and wavefront level."""
+scale vs multi-scale, value vs distance serialisation (the paper's CNC order), without the
+neighbourhood eigenvalue inputs, and the paper's input alone (CNC only: "faithful")."""
 
 
 def _default_cache() -> Path:

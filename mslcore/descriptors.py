@@ -13,6 +13,7 @@ import numpy as np
 
 from mslcore.config import FEATURES
 from mslcore.din import Neighbourhood
+from mslcore.normals import sym3_eigenvalues
 
 
 @nb.njit(cache=True, parallel=True)
@@ -96,27 +97,6 @@ def cnc_descriptors(
     )
 
 
-@nb.njit(cache=True, inline="always")
-def _sym3_eigenvalues(a00, a01, a02, a11, a12, a22):
-    """Ascending eigenvalues of a symmetric 3x3 matrix (closed form, Smith 1961)."""
-    p1 = a01 * a01 + a02 * a02 + a12 * a12
-    q = (a00 + a11 + a22) / 3.0
-    if p1 <= 1e-30 * (q * q + 1e-300):
-        e = np.array([a00, a11, a22])
-        e.sort()
-        return e[0], e[1], e[2]
-    p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1
-    p = np.sqrt(p2 / 6.0)
-    b00, b11, b22 = (a00 - q) / p, (a11 - q) / p, (a22 - q) / p
-    b01, b02, b12 = a01 / p, a02 / p, a12 / p
-    r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
-    r = min(1.0, max(-1.0, r))
-    phi = np.arccos(r) / 3.0
-    e2 = q + 2.0 * p * np.cos(phi)
-    e0 = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
-    return e0, 3.0 * q - e0 - e2, e2
-
-
 @nb.njit(cache=True, parallel=True)
 def _eigen_kernel(points, indices):
     n, s = indices.shape
@@ -140,7 +120,7 @@ def _eigen_kernel(points, indices):
             c11 += dy * dy
             c12 += dy * dz
             c22 += dz * dz
-        e0, e1, e2 = _sym3_eigenvalues(c00, c01, c02, c11, c12, c22)
+        e0, e1, e2 = sym3_eigenvalues(c00, c01, c02, c11, c12, c22)
         total = max(e0 + e1 + e2, 1e-300)
         out[i, 0] = max(e0, 0.0) / total
         out[i, 1] = max(e1, 0.0) / total

@@ -20,10 +20,14 @@ class LaplaceGraph(NamedTuple):
     edge_length: float
 
 
-def laplace_graph(points: np.ndarray, *, k: int = 6, tree: cKDTree | None = None) -> LaplaceGraph:
+def laplace_graph(
+    points: np.ndarray, *, k: int = 6, knn: tuple[np.ndarray, np.ndarray] | None = None
+) -> LaplaceGraph:
     """Connect each point to its k nearest neighbours and symmetrise (i~j if either lists the other).
 
     points : (n, 3) float, n > k.
+    knn : optional (distances, indices), each (n, >k), of a k-d tree query that put every
+        point first in its own row (``cKDTree.query`` does); computed when not given.
     """
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
@@ -31,9 +35,9 @@ def laplace_graph(points: np.ndarray, *, k: int = 6, tree: cKDTree | None = None
     n = len(points)
     if n <= k:
         raise ValueError(f"need more than k={k} points for a {k}-NN graph, got {n}")
-    tree = cKDTree(points) if tree is None else tree
-    dist, idx = tree.query(points, k=k + 1, workers=-1)
-    dist, idx = dist[:, 1:], idx[:, 1:]
+    if knn is None:
+        knn = cKDTree(points).query(points, k=k + 1, workers=-1)
+    dist, idx = knn[0][:, 1 : k + 1], knn[1][:, 1 : k + 1]
     rows = np.repeat(np.arange(n), k)
     directed = sp.csr_matrix((dist.ravel(), (rows, idx.ravel())), shape=(n, n))
     adjacency = directed.maximum(directed.T).tocsr()

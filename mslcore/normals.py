@@ -44,8 +44,7 @@ def pca_normals(
 
     def compute(points, neighbours):
         _, covariances = _patch_moments(points, neighbours, np.array([k], dtype=np.int64))
-        _, vectors = np.linalg.eigh(covariances[0])
-        return vectors[:, :, 0]
+        return _eigen_frames(covariances[0])[1]
 
     return _unit(_in_spatial_order(points, k, neighbours, compute))
 
@@ -92,9 +91,9 @@ def robust_normals(
     def compute(points, neighbours):
         n = len(points)
         centroids, covariances = _patch_moments(points, neighbours, sizes)
-        values, vectors = np.linalg.eigh(covariances.reshape(-1, 3, 3))
+        values, vectors = _eigen_frames(covariances.reshape(-1, 3, 3))
         values = values.reshape(len(sizes), n, 3)
-        frames = np.ascontiguousarray(vectors[:, :, 0].reshape(len(sizes), n, 3))
+        frames = np.ascontiguousarray(vectors.reshape(len(sizes), n, 3))
         candidates = np.ascontiguousarray(neighbours[:, :k])
         scale = np.full(n, -1, dtype=np.int64)
         centre = np.full(n, -1, dtype=np.int64)
@@ -113,6 +112,7 @@ def estimate_normals(
     method: str = "robust",
     k: int = 16,
     normals: np.ndarray | None = None,
+    neighbours: np.ndarray | None = None,
 ) -> np.ndarray:
     """Unoriented unit normals by the named method.
 
@@ -126,6 +126,8 @@ def estimate_normals(
         Neighbourhood size of the PCA fit, or candidate patches of the robust method.
     normals : (n, 3) float, optional
         Required for ``method="input"``; ignored otherwise.
+    neighbours : (n, >=24) int, optional
+        Precomputed nearest-neighbour indices (self first), e.g. shared with the graph.
 
     Returns
     -------
@@ -134,9 +136,9 @@ def estimate_normals(
     if method == "auto":
         method = "robust" if normals is None else "input"
     if method == "robust":
-        return robust_normals(points, k=k)
+        return robust_normals(points, k=k, neighbours=neighbours)
     if method == "pca":
-        return pca_normals(points, k=k)
+        return pca_normals(points, k=k, neighbours=neighbours)
     if method != "input":
         raise ValueError(f"method must be one of {NORMALS_METHODS}, got {method!r}")
     points = _validate_points(points, 1)
@@ -169,6 +171,56 @@ def _validate_points(points: np.ndarray, k: int) -> np.ndarray:
     if int(k) != k or k < 1:
         raise ValueError(f"k must be a positive integer, got {k!r}")
     return as_points(points, min_points=max(int(k), 3))
+
+
+@njit(cache=True)
+def sym3_eigenvalues(a00, a01, a02, a11, a12, a22):
+    """Ascending eigenvalues of a symmetric 3x3 matrix (closed form, Smith 1961)."""
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    q = (a00 + a11 + a22) / 3.0
+    if p1 <= 1e-30 * (q * q + 1e-300):
+        e = np.array([a00, a11, a22])
+        e.sort()
+        return e[0], e[1], e[2]
+    p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1
+    p = np.sqrt(p2 / 6.0)
+    b00, b11, b22 = (a00 - q) / p, (a11 - q) / p, (a22 - q) / p
+    b01, b02, b12 = a01 / p, a02 / p, a12 / p
+    r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
+    r = min(1.0, max(-1.0, r))
+    phi = np.arccos(r) / 3.0
+    e2 = q + 2.0 * p * np.cos(phi)
+    e0 = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    return e0, 3.0 * q - e0 - e2, e2
+
+
+@njit(cache=True, parallel=True)
+def _eigen_frames(covariances):
+    """Ascending eigenvalues (m, 3) and unit eigenvectors of the smallest (m, 3) of symmetric
+    3x3 matrices, in closed form (several times faster than a batched LAPACK eigh)."""
+    m = covariances.shape[0]
+    values = np.empty((m, 3))
+    vectors = np.empty((m, 3))
+    for i in prange(m):
+        a = covariances[i]
+        e0, e1, e2 = sym3_eigenvalues(a[0, 0], a[0, 1], a[0, 2], a[1, 1], a[1, 2], a[2, 2])
+        values[i, 0], values[i, 1], values[i, 2] = e0, e1, e2
+        # the null vector of (A - e0 I): the largest cross product of two of its rows
+        r0 = np.array([a[0, 0] - e0, a[0, 1], a[0, 2]])
+        r1 = np.array([a[0, 1], a[1, 1] - e0, a[1, 2]])
+        r2 = np.array([a[0, 2], a[1, 2], a[2, 2] - e0])
+        best = np.zeros(3)
+        best_norm = -1.0
+        for u, v in ((r0, r1), (r0, r2), (r1, r2)):
+            c = np.array([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
+            norm = c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
+            if norm > best_norm:
+                best, best_norm = c, norm
+        if best_norm <= 1e-300:  # isotropic or degenerate: any direction is as good
+            best = np.array([0.0, 0.0, 1.0])
+            best_norm = 1.0
+        vectors[i] = best / np.sqrt(best_norm)
+    return values, vectors
 
 
 def _neighbours(points: np.ndarray, k: int, neighbours: np.ndarray | None) -> np.ndarray:

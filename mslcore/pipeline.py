@@ -25,6 +25,7 @@ from mslcore.result import Detection
 from mslcore.simplify import simplify
 
 Progress = Callable[[str, float], None]
+NORMAL_NEIGHBOURS = 24  # the largest patch of the robust normals (normals.robust_normals scales)
 STAGES = ("simplify", "graph", "neighbourhoods", "normals", "descriptors", "inference", "map_back")
 # Fields that change what the network sees: they always come from the model's checkpoint.
 FEATURE_FIELDS = ("scales", "graph_k", "neighbourhood", "serialization", "features", "eigenvalues", "normal_k")
@@ -97,14 +98,18 @@ def compute_features(
     normals = None if normals is None else normals[order]
     tree = cKDTree(points)
     stages.begin("graph")
-    graph = laplace_graph(points, k=config.graph_k, tree=tree)
+    # one k-NN query serves the graph and the normals
+    width = max(NORMAL_NEIGHBOURS, config.normal_k, config.graph_k + 1)
+    knn = tree.query(points, k=min(len(points), width), workers=-1)
+    graph = laplace_graph(points, k=config.graph_k, knn=knn)
     stages.begin("neighbourhoods")
     if config.neighbourhood == "din":
         neighbourhoods = din_neighbourhoods(graph.adjacency, config.scales, seed=config.seed)
     else:
         neighbourhoods = knn_neighbourhoods(points, config.scales, tree=tree)
     stages.begin("normals")
-    unit_normals = estimate_normals(points, method=config.normals, k=config.normal_k, normals=normals)
+    unit_normals = estimate_normals(points, method=config.normals, k=config.normal_k, normals=normals,
+                                    neighbours=knn[1])
     stages.begin("descriptors")
     blocks = []
     for i, hood in enumerate(neighbourhoods):
