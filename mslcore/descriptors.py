@@ -17,10 +17,9 @@ from mslcore.normals import sym3_eigenvalues
 
 
 @nb.njit(cache=True, parallel=True)
-def _descriptor_kernel(points, normals, indices, levels, unit, by_value, channels):
+def _descriptor_kernel(points, normals, indices, levels, unit, by_value, channels, out):
     n, s = indices.shape
     n_channels = channels.shape[0]
-    out = np.empty((n, s, n_channels), dtype=np.float32)
     n_blocks = min(n, 64)
     block = (n + n_blocks - 1) // n_blocks
     for b in nb.prange(n_blocks):
@@ -72,6 +71,7 @@ def cnc_descriptors(
     unit: float,
     serialization: str = "distance",
     features: tuple[str, ...] = ("cnc",),
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
     """Per-point descriptor over one neighbourhood scale.
 
@@ -79,6 +79,7 @@ def cnc_descriptors(
     unit : length that distances are divided by (e.g. the mean graph edge length).
     serialization : "distance" sorts entries by Euclidean distance to the centre (the paper's
         default), "value" by CNC, largest first.
+    out : optional (n, s, c) float32 array (a view into a larger matrix is fine) to fill.
     Returns (n, s, c) float32 with the channels of ``features`` in order.
     """
     if serialization not in ("distance", "value"):
@@ -86,7 +87,12 @@ def cnc_descriptors(
     if unit <= 0:
         raise ValueError(f"unit must be positive, got {unit}")
     channels = np.asarray([FEATURES.index(f) for f in features], dtype=np.int64)
-    return _descriptor_kernel(
+    n, s = neighbourhood.indices.shape
+    if out is None:
+        out = np.empty((n, s, len(channels)), dtype=np.float32)
+    elif out.shape != (n, s, len(channels)) or out.dtype != np.float32:
+        raise ValueError(f"out must be ({n}, {s}, {len(channels)}) float32, got {out.shape} {out.dtype}")
+    _descriptor_kernel(
         np.ascontiguousarray(points, dtype=np.float64),
         np.ascontiguousarray(normals, dtype=np.float64),
         np.ascontiguousarray(neighbourhood.indices),
@@ -94,7 +100,9 @@ def cnc_descriptors(
         float(unit),
         serialization == "value",
         channels,
+        out,
     )
+    return out
 
 
 @nb.njit(cache=True, parallel=True)

@@ -32,17 +32,20 @@ FEATURE_FIELDS = ("scales", "graph_k", "neighbourhood", "serialization", "featur
 
 
 class Features(NamedTuple):
-    """Network inputs of a cloud.
+    """Network inputs of a cloud, in a spatial (cache-friendly) order of its points.
 
     descriptors : (n, width) float32: per scale, its s x len(features) neighbour values, then
         (with ``eigenvalues``) its two eigenvalue ratios; scales concatenated.
     normals : (n, 3) float32 unit normals used for the CNC.
     padded : (n,) bool, points whose graph component was smaller than the largest scale.
+    order : (n,) int64: row i of every array above belongs to ``points[order[i]]``.
+        (Reordering the small outputs back is far cheaper than reordering the descriptors.)
     """
 
     descriptors: np.ndarray
     normals: np.ndarray
     padded: np.ndarray
+    order: np.ndarray
 
 
 class _Stages:
@@ -89,8 +92,8 @@ def compute_features(
 ) -> Features:
     """Descriptors of every point of an (already simplified) cloud, as the network expects them.
 
-    The work runs on a spatially sorted copy (cache-friendly graph walks); results come back in
-    the order of ``points``.
+    The work runs on a spatially sorted copy (cache-friendly graph walks); ``Features.order``
+    says which point each row belongs to.
     """
     stages = stages or _Stages(None)
     order = spatial_order(points)
@@ -111,19 +114,20 @@ def compute_features(
     unit_normals = estimate_normals(points, method=config.normals, k=config.normal_k, normals=normals,
                                     neighbours=knn[1])
     stages.begin("descriptors")
-    blocks = []
-    for i, hood in enumerate(neighbourhoods):
-        block = cnc_descriptors(points, unit_normals, hood, unit=graph.edge_length,
-                                serialization=config.serialization, features=config.features)
-        blocks.append(block.reshape(len(points), -1))
-        if config.eigenvalues:
-            blocks.append(neighbourhood_eigenvalues(points, hood))
+    n, n_channels, n_extra = len(points), len(config.features), 2 if config.eigenvalues else 0
+    descriptors = np.empty((n, sum(s * n_channels + n_extra for s in config.scales)), dtype=np.float32)
+    start = 0
+    for i, (s, hood) in enumerate(zip(config.scales, neighbourhoods)):
+        cnc_descriptors(points, unit_normals, hood, unit=graph.edge_length, serialization=config.serialization,
+                        features=config.features,
+                        out=descriptors[:, start : start + s * n_channels].reshape(n, s, n_channels))
+        start += s * n_channels
+        if n_extra:
+            descriptors[:, start : start + n_extra] = neighbourhood_eigenvalues(points, hood)
+            start += n_extra
         stages.report((i + 1) / len(neighbourhoods))
     stages.end()
-    back = np.empty_like(order)
-    back[order] = np.arange(len(order))
-    descriptors = np.concatenate(blocks, axis=1)[back]
-    return Features(descriptors, unit_normals.astype(np.float32)[back], neighbourhoods[0].padded[back])
+    return Features(descriptors, unit_normals.astype(np.float32), neighbourhoods[0].padded, order)
 
 
 def detect(
@@ -167,10 +171,14 @@ def detect(
         sub_points, None if normals is None else normals[kept.indices],
         config=config, stages=stages)
     stages.begin("inference")
-    sharpness_sub = model.predict(features.descriptors, progress=stages.report)
+    predicted = model.predict(features.descriptors, progress=stages.report)
     stages.begin("map_back")
-    sharpness = sharpness_sub[kept.representative]
-    result = Detection(points=points, normals=features.normals[kept.representative], sharpness=sharpness,
+    # kept point j -> its row in the features, then every input point -> its representative's row
+    row = np.empty(len(features.order), dtype=np.int64)
+    row[features.order] = np.arange(len(features.order))
+    row = row[kept.representative]
+    sharpness = predicted[row]
+    result = Detection(points=points, normals=features.normals[row], sharpness=sharpness,
                        labels=sharpness >= threshold, threshold=float(threshold),
                        model=model.info, kept_indices=kept.indices)
     stages.end()

@@ -74,13 +74,17 @@ def build_dataset(clouds: Iterable[LabeledCloud], config: DetectConfig, train: T
     """Descriptors and labels of balanced samples (or of every point when ``keep_whole``)."""
     xs, ys, groups = [], [], []
     for g, cloud in enumerate(clouds):
-        feats = compute_features(cloud.points, config=config).descriptors
+        feats = compute_features(cloud.points, config=config)
         if keep_whole:
-            pick = np.arange(len(cloud.points))
+            pick = feats.order  # every row, each with its own point's label
+            rows = np.arange(len(pick))
         else:
             pick = balanced_sample(cloud, rng, negatives_per_positive=train.negatives_per_positive,
                                    hard_fraction=train.hard_negative_fraction)
-        xs.append(feats[pick])
+            position = np.empty_like(feats.order)
+            position[feats.order] = np.arange(len(feats.order))
+            rows = position[pick]
+        xs.append(feats.descriptors[rows])
         ys.append(cloud.labels[pick].astype(np.int64))
         groups.append(np.full(len(pick), g, dtype=np.int32))
         if progress:
