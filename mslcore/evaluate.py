@@ -160,19 +160,19 @@ def synthetic_clouds(
     name: str, *, n_shapes: int | None, n_points: int | None = None, workers: int = 1
 ) -> Iterator[EvalCloud]:
     """A generated test set (``TEST_SETS[name]``); ``n_points`` overrides its size (``--quick``)."""
-    from mslcore.synthetic import TEST_SETS, generate_clouds
+    from mslcore.synthetic import TEST_SETS
 
     spec = TEST_SETS[name]
-    seeds = list(spec["seeds"])[:n_shapes]
-    for cloud in generate_clouds(
-        seeds,
-        n_points=n_points or spec["n_points"],
-        sampling=spec["sampling"],
-        noise=spec["noise"],
-        workers=workers,
-        skip_failed=True,
-    ):
+    for cloud in _spec_clouds(spec, list(spec["seeds"])[:n_shapes], n_points, workers):
         yield EvalCloud(cloud.name, cloud.points, cloud.labels, {})
+
+
+def _spec_clouds(spec: dict, seeds, n_points: int | None, workers: int):
+    """Generated clouds of a ``TEST_SETS`` spec on the given seeds (a failed shape is skipped)."""
+    from mslcore.synthetic import generate_clouds
+
+    return generate_clouds(seeds, n_points=n_points or spec["n_points"], sampling=spec["sampling"],
+                           noise=spec["noise"], workers=workers, skip_failed=True)
 
 
 def validation_clouds(
@@ -183,7 +183,7 @@ def validation_clouds(
     ``condition`` is a ``TEST_SETS`` name, or ``"mixed"``: the clean, noise012, sparse and
     nonuniform specs in turn (for the real sets, whose conditions are unknown).
     """
-    from mslcore.synthetic import TEST_SETS, VALIDATION_SEEDS, generate_clouds
+    from mslcore.synthetic import TEST_SETS, VALIDATION_SEEDS
 
     names = ("clean", "noise012", "sparse", "nonuniform") if condition == "mixed" else (condition,)
     start = VALIDATION_SEEDS.start + CALIBRATION_OFFSET
@@ -192,15 +192,7 @@ def validation_clouds(
         spec = TEST_SETS[name]
         count = max(1, -(-n_shapes // len(names)))
         seeds = range(start + 1_000 * i, start + 1_000 * i + count)
-        for cloud in generate_clouds(
-            seeds,
-            n_points=n_points or spec["n_points"],
-            sampling=spec["sampling"],
-            noise=spec["noise"],
-            workers=workers,
-            skip_failed=True,
-        ):
-            clouds.append((cloud.points, cloud.labels))
+        clouds += [(cloud.points, cloud.labels) for cloud in _spec_clouds(spec, seeds, n_points, workers)]
     return clouds
 
 
