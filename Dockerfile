@@ -18,6 +18,8 @@ COPY mslcore ./mslcore
 COPY service ./service
 COPY worker ./worker
 RUN pip install . \
+    # compile the numba kernels once, into the image (a cold start would otherwise JIT them)
+    && python -c "import numpy as np, mslcore; p = np.random.default_rng(0).random((3000, 3)); p[:, 2] = 0; mslcore.detect(p)" \
     && useradd --create-home --uid 10001 --shell /usr/sbin/nologin mslnet \
     && mkdir -p /data \
     && chown mslnet:mslnet /data
