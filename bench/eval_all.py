@@ -103,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
     if args.tiny:
         train = TrainConfig(
-            n_shapes=6, max_epochs=1, patience=1, learning_rate=2e-3, batch_size=1024
+            n_shapes=6, max_epochs=1, patience=1, learning_rate=2e-3, batch_size=1024,
+            validation_shapes=2,
         )
     else:
         train = TrainConfig(
@@ -112,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
             patience=4,
             learning_rate=2e-3,
             batch_size=1024,
+            validation_shapes=16,
         )
     paths = train_variants(names, args.cache, train, workers=args.workers, quiet=args.tiny)
 

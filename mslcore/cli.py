@@ -146,7 +146,7 @@ def _add_train(sub) -> None:
     p.add_argument("--normals", choices=("robust", "pca"), default="robust")
     p.add_argument("--neighbourhood", choices=("din", "knn"), default="din")
     p.add_argument("--serialization", choices=("distance", "value"), default="distance")
-    p.add_argument("--features", default="cnc,distance,level,height", help=f"comma list from {FEATURES}")
+    p.add_argument("--features", default="cnc,distance,level,height,cnc_smooth", help=f"comma list from {FEATURES}")
     p.add_argument("--scales", default="40,64,96", help="neighbourhood sizes, comma separated")
     p.add_argument("--workers", type=_positive_int, default=2, help="shape-generation processes")
     p.add_argument("-q", "--quiet", action="store_true")

@@ -10,7 +10,8 @@ from dataclasses import asdict, dataclass, replace
 NORMALS_METHODS = ("auto", "robust", "pca", "input")
 NEIGHBOURHOODS = ("din", "knn")
 SERIALIZATIONS = ("distance", "value")
-FEATURES = ("cnc", "distance", "level", "height")
+FEATURES = ("cnc", "distance", "level", "height", "cnc_smooth")
+SMOOTH_NORMAL_K = 32  # neighbours of the PCA normals behind "cnc_smooth"
 
 
 @dataclass(frozen=True)
@@ -27,7 +28,9 @@ class DetectConfig:
     serialization : order of a neighbourhood's entries: by "distance" to the centre or by "value".
     features : per-neighbour channels: "cnc" (|cos| of normals, the paper), "distance"
         (to the centre, in units of the mean graph edge), "level" (wavefront index), "height"
-        (|offset along the centre's normal|, same unit: the shape of the patch itself).
+        (|offset along the centre's normal|, same unit: the shape of the patch itself),
+        "cnc_smooth" (|cos| of PCA normals over SMOOTH_NORMAL_K neighbours: blurred at edges
+        but steadier under noise, so the network can weigh the two normal scales).
     eigenvalues : append each neighbourhood's normalised covariance eigenvalues to its channel.
     threshold : probability above which a point is sharp; None takes the model card's value.
     """
@@ -39,7 +42,7 @@ class DetectConfig:
     normal_k: int = 16
     neighbourhood: str = "din"
     serialization: str = "distance"
-    features: tuple[str, ...] = ("cnc", "distance", "level", "height")
+    features: tuple[str, ...] = ("cnc", "distance", "level", "height", "cnc_smooth")
     eigenvalues: bool = True
     threshold: float | None = None
     device: str = "cpu"

@@ -17,7 +17,7 @@ from mslcore.normals import sym3_eigenvalues
 
 
 @nb.njit(cache=True, parallel=True)
-def _descriptor_kernel(points, normals, indices, levels, unit, by_value, channels, out):
+def _descriptor_kernel(points, normals, smooth, indices, levels, unit, by_value, channels, out):
     n, s = indices.shape
     n_channels = channels.shape[0]
     n_blocks = min(n, 64)
@@ -26,6 +26,7 @@ def _descriptor_kernel(points, normals, indices, levels, unit, by_value, channel
         dist = np.empty(s, dtype=np.float64)
         cnc = np.empty(s, dtype=np.float64)
         height = np.empty(s, dtype=np.float64)
+        cnc_smooth = np.empty(s, dtype=np.float64)
         sorted_key = np.empty(s, dtype=np.float64)
         order = np.empty(s, dtype=np.int64)
         for i in range(b * block, min(n, (b + 1) * block)):
@@ -39,6 +40,8 @@ def _descriptor_kernel(points, normals, indices, levels, unit, by_value, channel
                 c = normals[i, 0] * normals[j, 0] + normals[i, 1] * normals[j, 1]
                 c += normals[i, 2] * normals[j, 2]
                 cnc[t] = min(abs(c), 1.0)
+                c = smooth[i, 0] * smooth[j, 0] + smooth[i, 1] * smooth[j, 1] + smooth[i, 2] * smooth[j, 2]
+                cnc_smooth[t] = min(abs(c), 1.0)
                 key = -cnc[t] if by_value else dist[t]
                 # insertion sort: wavefront order is nearly distance order, so this is ~linear
                 q = t
@@ -58,8 +61,10 @@ def _descriptor_kernel(points, normals, indices, levels, unit, by_value, channel
                         out[i, t, c] = dist[q]
                     elif ch == 2:
                         out[i, t, c] = levels[i, q]
-                    else:
+                    elif ch == 3:
                         out[i, t, c] = height[q]
+                    else:
+                        out[i, t, c] = cnc_smooth[q]
     return out
 
 
@@ -71,6 +76,7 @@ def cnc_descriptors(
     unit: float,
     serialization: str = "distance",
     features: tuple[str, ...] = ("cnc",),
+    smooth_normals: np.ndarray | None = None,
     out: np.ndarray | None = None,
 ) -> np.ndarray:
     """Per-point descriptor over one neighbourhood scale.
@@ -79,6 +85,7 @@ def cnc_descriptors(
     unit : length that distances are divided by (e.g. the mean graph edge length).
     serialization : "distance" sorts entries by Euclidean distance to the centre (the paper's
         default), "value" by CNC, largest first.
+    smooth_normals : (n, 3) unit normals of a larger scale, needed for the "cnc_smooth" channel.
     out : optional (n, s, c) float32 array (a view into a larger matrix is fine) to fill.
     Returns (n, s, c) float32 with the channels of ``features`` in order.
     """
@@ -87,6 +94,9 @@ def cnc_descriptors(
     if unit <= 0:
         raise ValueError(f"unit must be positive, got {unit}")
     channels = np.asarray([FEATURES.index(f) for f in features], dtype=np.int64)
+    if "cnc_smooth" in features and smooth_normals is None:
+        raise ValueError("the 'cnc_smooth' channel needs smooth_normals")
+    smooth = normals if smooth_normals is None else smooth_normals
     n, s = neighbourhood.indices.shape
     if out is None:
         out = np.empty((n, s, len(channels)), dtype=np.float32)
@@ -95,6 +105,7 @@ def cnc_descriptors(
     _descriptor_kernel(
         np.ascontiguousarray(points, dtype=np.float64),
         np.ascontiguousarray(normals, dtype=np.float64),
+        np.ascontiguousarray(smooth, dtype=np.float64),
         np.ascontiguousarray(neighbourhood.indices),
         np.ascontiguousarray(neighbourhood.levels),
         float(unit),

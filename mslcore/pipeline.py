@@ -14,13 +14,13 @@ from typing import NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mslcore.config import DetectConfig
+from mslcore.config import SMOOTH_NORMAL_K, DetectConfig
 from mslcore.descriptors import cnc_descriptors, neighbourhood_eigenvalues
 from mslcore.din import din_neighbourhoods, knn_neighbourhoods
 from mslcore.errors import InputError
 from mslcore.graph import laplace_graph
 from mslcore.io import validate_points
-from mslcore.normals import estimate_normals
+from mslcore.normals import estimate_normals, pca_normals
 from mslcore.result import Detection
 from mslcore.simplify import simplify
 
@@ -102,7 +102,8 @@ def compute_features(
     tree = cKDTree(points)
     stages.begin("graph")
     # one k-NN query serves the graph and the normals
-    width = max(NORMAL_NEIGHBOURS, config.normal_k, config.graph_k + 1)
+    smooth = "cnc_smooth" in config.features
+    width = max(NORMAL_NEIGHBOURS, config.normal_k, config.graph_k + 1, SMOOTH_NORMAL_K if smooth else 0)
     knn = tree.query(points, k=min(len(points), width), workers=-1)
     graph = laplace_graph(points, k=config.graph_k, knn=knn)
     stages.begin("neighbourhoods")
@@ -113,13 +114,14 @@ def compute_features(
     stages.begin("normals")
     unit_normals = estimate_normals(points, method=config.normals, k=config.normal_k, normals=normals,
                                     neighbours=knn[1])
+    smooth_normals = pca_normals(points, k=SMOOTH_NORMAL_K, neighbours=knn[1]) if smooth else None
     stages.begin("descriptors")
     n, n_channels, n_extra = len(points), len(config.features), 2 if config.eigenvalues else 0
     descriptors = np.empty((n, sum(s * n_channels + n_extra for s in config.scales)), dtype=np.float32)
     start = 0
     for i, (s, hood) in enumerate(zip(config.scales, neighbourhoods)):
         cnc_descriptors(points, unit_normals, hood, unit=graph.edge_length, serialization=config.serialization,
-                        features=config.features,
+                        features=config.features, smooth_normals=smooth_normals,
                         out=descriptors[:, start : start + s * n_channels].reshape(n, s, n_channels))
         start += s * n_channels
         if n_extra:

@@ -110,6 +110,35 @@ def choose_threshold(probabilities: np.ndarray, labels: np.ndarray, groups: np.n
     return best
 
 
+def calibrate_logits(net: MSLNet, x: np.ndarray, y: np.ndarray) -> dict:
+    """Platt scaling, folded into the classifier: sharp-vs-not logit d becomes a*d + b.
+
+    a and b minimise the cross-entropy on (x, y); the classifier's rows are rewritten so the
+    saved network outputs calibrated probabilities with no extra step at inference.
+    """
+    with torch.no_grad():  # not inference_mode: d takes part in the fit below
+        logits = LoadedModel(net, DetectConfig(), {}).net(torch.from_numpy(x))
+        d = (logits[:, 1] - logits[:, 0]).double()
+    target = torch.from_numpy(y == 1).double()
+    ab = torch.tensor([1.0, 0.0], dtype=torch.float64, requires_grad=True)
+    optimiser = torch.optim.LBFGS([ab], max_iter=100, line_search_fn="strong_wolfe")
+
+    def closure():
+        optimiser.zero_grad()
+        loss = nn.functional.binary_cross_entropy_with_logits(ab[0] * d + ab[1], target)
+        loss.backward()
+        return loss
+
+    optimiser.step(closure)
+    a, b = (float(v) for v in ab.detach())
+    with torch.no_grad():  # l1' - l0' = a (l1 - l0) + b
+        layer = net.classifier
+        layer.weight.mul_(a)
+        layer.bias.mul_(a)
+        layer.bias[1] += b
+    return {"method": "platt, folded into the classifier", "a": round(a, 5), "b": round(b, 5)}
+
+
 def _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rng, quiet) -> dict:
     """Training and validation arrays, from the cache when the same data was built before."""
     key = json.dumps([config.to_dict(), [train.noise_levels, train.negatives_per_positive,
@@ -195,6 +224,10 @@ def train_model(
             if stale >= train.patience:
                 break
     net.load_state_dict(best_state)
+    # training saw balanced classes, real clouds are ~10 % sharp: recalibrate on the validation
+    # clouds so the probability means what it says, then choose the threshold on that scale
+    calibration = calibrate_logits(net, xv, yv)
+    threshold, best_f1 = choose_threshold(LoadedModel(net, config, {}).predict(xv), yv, gv)
     card = {
         "name": "mslnet-default",
         "version": __version__,
@@ -204,7 +237,8 @@ def train_model(
                 f"{train_seeds.stop - 1}), samplings {list(SAMPLINGS)}, noise levels {list(train.noise_levels)}, "
                 f"{SIZES[0]}-{SIZES[1]} points; {len(x)} balanced samples",
         "validation": {"shapes": n_val, "seeds": f"{val_seeds.start}-{val_seeds.stop - 1}",
-                       "mean_f1_at_threshold": round(best_f1, 4)},
+                       "mean_f1_at_threshold": round(best_f1, 4),
+                       "calibration": calibration},
         "training": {**{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(train).items()},
                      "epochs_run": len(history), "feature_seconds": round(feature_s, 1),
                      "total_seconds": round(time.time() - start, 1)},

@@ -90,3 +90,18 @@ def test_neighbourhood_eigenvalues_flat_on_a_plane_and_raised_on_an_edge():
     assert ratios[far, 0].max() < 1e-6
     assert ratios[on_edge, 0].mean() > 0.02
     assert (ratios[:, 0] <= ratios[:, 1] + 1e-7).all()
+
+
+def test_smooth_cnc_channel_uses_the_second_normals_and_is_required():
+    import pytest
+
+    points, normals = folded_sheet()
+    graph = laplace_graph(points)
+    hood = din_neighbourhoods(graph.adjacency, (40,))[0]
+    flat = np.tile([0, 0, 1.0], (len(points), 1))
+    desc = cnc_descriptors(points, normals, hood, unit=graph.edge_length, features=("cnc", "cnc_smooth"),
+                           smooth_normals=flat)
+    np.testing.assert_allclose(desc[..., 1], 1.0)  # every smooth normal agrees with every other
+    assert desc[..., 0].min() < 0.01  # the sharp normals do not
+    with pytest.raises(ValueError, match="smooth_normals"):
+        cnc_descriptors(points, normals, hood, unit=graph.edge_length, features=("cnc", "cnc_smooth"))

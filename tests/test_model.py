@@ -83,3 +83,27 @@ def test_our_din_cnc_through_the_authors_weights_reproduces_their_output():
     # model plus a post-filter, so exact agreement is not expected)
     assert recall > 0.85
     assert precision > 0.6
+
+
+def test_platt_calibration_is_folded_into_the_classifier():
+    from mslcore.train import calibrate_logits
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(4000, 8)).astype(np.float32)
+    y = (x[:, 0] + 0.5 * rng.normal(size=4000) > 1.2).astype(np.int64)  # ~12 % positives
+    net = MSLNet(scales=(8,), n_features=1, hidden=(8,), embed=4)
+    torch.manual_seed(0)
+    optimiser = torch.optim.Adam(net.parameters(), lr=1e-2)
+    balanced = np.concatenate([np.flatnonzero(y == 1), np.flatnonzero(y == 0)[: (y == 1).sum()]])
+    for _ in range(200):  # train on balanced classes, as mslnet train does
+        optimiser.zero_grad()
+        loss = torch.nn.functional.cross_entropy(net(torch.from_numpy(x[balanced])), torch.from_numpy(y[balanced]))
+        loss.backward()
+        optimiser.step()
+    from mslcore.model import LoadedModel
+
+    before = LoadedModel(net, DetectConfig(), {}).predict(x).mean()
+    info = calibrate_logits(net, x, y)
+    after = LoadedModel(net, DetectConfig(), {}).predict(x).mean()
+    assert abs(after - y.mean()) < 0.02 < abs(before - y.mean())
+    assert info["a"] > 0
