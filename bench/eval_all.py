@@ -103,7 +103,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
     if args.tiny:
         train = TrainConfig(
-            n_shapes=6, max_epochs=1, patience=1, learning_rate=2e-3, batch_size=1024,
+            n_shapes=6,
+            max_epochs=1,
+            patience=1,
+            learning_rate=2e-3,
+            batch_size=1024,
             validation_shapes=2,
         )
     else:

@@ -21,8 +21,10 @@ def cli_seconds(source: Path, target: Path, repeats: int) -> float:
     runs = []
     for _ in range(repeats):
         start = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "mslcore.cli", "detect", str(source), "-o", str(target), "-q"],
-                       check=True)
+        subprocess.run(
+            [sys.executable, "-m", "mslcore.cli", "detect", str(source), "-o", str(target), "-q"],
+            check=True,
+        )
         runs.append(time.perf_counter() - start)
     return statistics.median(runs)
 
@@ -41,8 +43,10 @@ def main() -> None:
         write_benchmark_ply(big, args.cli_size)
         base = cli_seconds(small, Path(tmp, "o1.ply"), args.repeats)
         full = cli_seconds(big, Path(tmp, "o2.ply"), args.repeats)
-    print(f"\nCLI file to file, {args.cli_size:,} points: {full:.2f} s; 2,000 points: {base:.2f} s; "
-          f"net of start-up and model load: {full - base:.2f} s")
+    print(
+        f"\nCLI file to file, {args.cli_size:,} points: {full:.2f} s; 2,000 points: {base:.2f} s; "
+        f"net of start-up and model load: {full - base:.2f} s"
+    )
 
 
 if __name__ == "__main__":

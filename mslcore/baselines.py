@@ -18,6 +18,8 @@ from typing import NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
+from mslcore.errors import as_points
+
 __all__ = [
     "Calibration",
     "best_threshold",
@@ -42,14 +44,7 @@ def _cache_dir() -> Path:
 
 
 def _check_points(points: np.ndarray, k: int = 3) -> np.ndarray:
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must be (n, 3), got {points.shape}")
-    if len(points) <= k:
-        raise ValueError(f"need more than {k} points, got {len(points)}")
-    if not np.isfinite(points).all():
-        raise ValueError("points contain NaN or infinite coordinates")
-    return points
+    return as_points(points, min_points=k + 1)
 
 
 def nominal_spacing(points: np.ndarray, *, k: int = 16) -> float:

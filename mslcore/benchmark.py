@@ -79,8 +79,12 @@ def run_speed_benchmark(sizes: list[int], repeats: int = 3) -> list[dict]:
     """measure_one for each size, each in its own child process."""
     results = []
     for n in sizes:
-        out = subprocess.run([sys.executable, "-m", "mslcore.benchmark", str(n), str(repeats)],
-                             check=True, capture_output=True, text=True)
+        out = subprocess.run(
+            [sys.executable, "-m", "mslcore.benchmark", str(n), str(repeats)],
+            check=True,
+            capture_output=True,
+            text=True,
+        )
         results.append(json.loads(out.stdout.strip().splitlines()[-1]))
     return results
 
@@ -91,8 +95,14 @@ def format_table(results: list[dict]) -> str:
     head = ["points", "total s", *stages, "kdtree k=7 s", "ratio", "peak MB"]
     rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in results:
-        cells = [f"{r['n_points']:,}", f"{r['seconds']:.3f}", *(f"{r['stages'][s]:.3f}" for s in stages),
-                 f"{r['kdtree_k7_seconds']:.3f}", f"{r['ratio_to_kdtree']:.1f}", f"{r['peak_rss_mb']:.0f}"]
+        cells = [
+            f"{r['n_points']:,}",
+            f"{r['seconds']:.3f}",
+            *(f"{r['stages'][s]:.3f}" for s in stages),
+            f"{r['kdtree_k7_seconds']:.3f}",
+            f"{r['ratio_to_kdtree']:.1f}",
+            f"{r['peak_rss_mb']:.0f}",
+        ]
         rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows)
 

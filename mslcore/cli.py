@@ -29,26 +29,56 @@ def _probability(text: str) -> float:
 
 
 def _add_detect(sub) -> None:
-    p = sub.add_parser("detect", help="label the sharp-edge points of point clouds",
-                       description="Label every point of each input as sharp or not. Inputs: PLY, "
-                       "XYZ/TXT/CSV, NPY/NPZ, OBJ/OFF/STL meshes, LAS/LAZ.")
+    p = sub.add_parser(
+        "detect",
+        help="label the sharp-edge points of point clouds",
+        description="Label every point of each input as sharp or not. Inputs: PLY, "
+        "XYZ/TXT/CSV, NPY/NPZ, OBJ/OFF/STL meshes, LAS/LAZ.",
+    )
     p.add_argument("inputs", nargs="+", type=Path, metavar="IN")
     where = p.add_mutually_exclusive_group(required=True)
-    where.add_argument("-o", "--output", type=Path, help="output file (one input); its extension picks the format")
-    where.add_argument("--out-dir", type=Path, help="folder for one output per input, named IN.<format>")
-    p.add_argument("--format", choices=OUTPUT_FORMATS, help="output format (default: from -o, else ply)")
-    p.add_argument("--threshold", type=_probability, help="sharp if probability >= T (default: the model card's)")
-    p.add_argument("--normals", choices=("auto", "robust", "pca", "input"), default="auto",
-                   help="normal estimation (default auto: the input's normals if present, else robust)")
-    p.add_argument("--target-points", type=_positive_int, default=None,
-                   help="simplify larger clouds to about this many points first (default 100000)")
-    p.add_argument("--mesh-sampling", choices=("vertices", "surface"), default="vertices",
-                   help="for mesh inputs: take the vertices or sample the surface")
+    where.add_argument(
+        "-o", "--output", type=Path, help="output file (one input); its extension picks the format"
+    )
+    where.add_argument(
+        "--out-dir", type=Path, help="folder for one output per input, named IN.<format>"
+    )
+    p.add_argument(
+        "--format", choices=OUTPUT_FORMATS, help="output format (default: from -o, else ply)"
+    )
+    p.add_argument(
+        "--threshold",
+        type=_probability,
+        help="sharp if probability >= T (default: the model card's)",
+    )
+    p.add_argument(
+        "--normals",
+        choices=("auto", "robust", "pca", "input"),
+        default="auto",
+        help="normal estimation (default auto: the input's normals if present, else robust)",
+    )
+    p.add_argument(
+        "--target-points",
+        type=_positive_int,
+        default=None,
+        help="simplify larger clouds to about this many points first (default 100000)",
+    )
+    p.add_argument(
+        "--mesh-sampling",
+        choices=("vertices", "surface"),
+        default="vertices",
+        help="for mesh inputs: take the vertices or sample the surface",
+    )
     p.add_argument("--ascii", action="store_true", help="write ascii PLY instead of binary")
-    p.add_argument("--viewer", choices=("cloudcompare", "meshlab"),
-                   help="also write sharpness under the name a viewer picks up (scalar_sharpness / quality)")
+    p.add_argument(
+        "--viewer",
+        choices=("cloudcompare", "meshlab"),
+        help="also write sharpness under the name a viewer picks up (scalar_sharpness / quality)",
+    )
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    p.add_argument("--model", type=Path, help="a checkpoint from `mslnet train` (default: the shipped model)")
+    p.add_argument(
+        "--model", type=Path, help="a checkpoint from `mslnet train` (default: the shipped model)"
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
     p.set_defaults(func=_run_detect)
 
@@ -67,8 +97,12 @@ def _run_detect(args) -> int:
     if args.output is not None and len(args.inputs) > 1:
         return _fail("-o takes one input; use --out-dir for several", EXIT_BAD_INPUT)
     try:
-        changes = {"normals": args.normals, "device": args.device, "threshold": args.threshold,
-                   "model_path": str(args.model) if args.model else None}
+        changes = {
+            "normals": args.normals,
+            "device": args.device,
+            "threshold": args.threshold,
+            "model_path": str(args.model) if args.model else None,
+        }
         if args.target_points:
             changes["target_points"] = args.target_points
         config = DetectConfig(**changes)
@@ -86,17 +120,28 @@ def _run_detect(args) -> int:
         try:
             fmt = args.format or io.output_format_for(target)
             with _ProgressBar(source.name, disable=args.quiet) as bar:
-                result = detect_file(source, target, output_format=fmt, config=config, progress=bar.update,
-                                     model=model, mesh_sampling=args.mesh_sampling, ascii=args.ascii,
-                                     viewer=args.viewer)
+                result = detect_file(
+                    source,
+                    target,
+                    output_format=fmt,
+                    config=config,
+                    progress=bar.update,
+                    model=model,
+                    mesh_sampling=args.mesh_sampling,
+                    ascii=args.ascii,
+                    viewer=args.viewer,
+                )
         except InputError as exc:
             _fail(f"{source}: {exc}", EXIT_BAD_INPUT)
             status = EXIT_BAD_INPUT
             continue
         if not args.quiet:
             total = sum(result.timings.values())
-            print(f"{source} -> {target}: {result.n_sharp} of {result.n_points} points sharp "
-                  f"(threshold {result.threshold:.3f}, {total:.2f} s)", file=sys.stderr)
+            print(
+                f"{source} -> {target}: {result.n_sharp} of {result.n_points} points sharp "
+                f"(threshold {result.threshold:.3f}, {total:.2f} s)",
+                file=sys.stderr,
+            )
     return status
 
 
@@ -107,8 +152,14 @@ class _ProgressBar:
         from tqdm import tqdm
 
         self.name = name
-        self.bar = tqdm(total=1000, desc=name, delay=0.7, disable=disable, file=sys.stderr,
-                        bar_format="{desc} {percentage:3.0f}%|{bar}| {elapsed}")
+        self.bar = tqdm(
+            total=1000,
+            desc=name,
+            delay=0.7,
+            disable=disable,
+            file=sys.stderr,
+            bar_format="{desc} {percentage:3.0f}%|{bar}| {elapsed}",
+        )
 
     def update(self, stage: str, fraction: float) -> None:
         from mslcore.pipeline import STAGES
@@ -128,25 +179,42 @@ class _ProgressBar:
 def _add_train(sub) -> None:
     from mslcore.config import FEATURES
 
-    p = sub.add_parser("train", help="train MSL-Net on generated CAD shapes",
-                       description="Generate labeled CAD shapes, train, choose the threshold on "
-                       "validation shapes and write a checkpoint plus its JSON model card.")
+    p = sub.add_parser(
+        "train",
+        help="train MSL-Net on generated CAD shapes",
+        description="Generate labeled CAD shapes, train, choose the threshold on "
+        "validation shapes and write a checkpoint plus its JSON model card.",
+    )
     p.add_argument("-o", "--output", type=Path, default=Path("mslnet-model.pt"))
-    p.add_argument("--shapes", type=_positive_int, default=240, help="training shapes (default 240)")
+    p.add_argument(
+        "--shapes", type=_positive_int, default=240, help="training shapes (default 240)"
+    )
     p.add_argument("--epochs", type=_positive_int, default=60)
-    p.add_argument("--patience", type=_positive_int, default=8, help="early-stopping patience, epochs")
+    p.add_argument(
+        "--patience", type=_positive_int, default=8, help="early-stopping patience, epochs"
+    )
     p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (the paper's 1e-4)")
     p.add_argument("--batch-size", type=_positive_int, default=512)
-    p.add_argument("--hard-negatives", type=float, default=0.3, help="share of negatives 1-3 h from an edge")
+    p.add_argument(
+        "--hard-negatives", type=float, default=0.3, help="share of negatives 1-3 h from an edge"
+    )
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--validation-shapes", type=_positive_int, default=40,
-                   help="whole validation clouds (separate seeds) for early stopping and the threshold")
+    p.add_argument(
+        "--validation-shapes",
+        type=_positive_int,
+        default=40,
+        help="whole validation clouds (separate seeds) for early stopping and the threshold",
+    )
     p.add_argument("--hidden", default="128,64,32", help="widths of each channel's MLP layers")
     p.add_argument("--cache", type=Path, help="keep computed training arrays here for reuse")
     p.add_argument("--normals", choices=("robust", "pca"), default="robust")
     p.add_argument("--neighbourhood", choices=("din", "knn"), default="din")
     p.add_argument("--serialization", choices=("distance", "value"), default="distance")
-    p.add_argument("--features", default="cnc,distance,level,height,cnc_smooth", help=f"comma list from {FEATURES}")
+    p.add_argument(
+        "--features",
+        default="cnc,distance,level,height,cnc_smooth",
+        help=f"comma list from {FEATURES}",
+    )
     p.add_argument("--scales", default="40,64,96", help="neighbourhood sizes, comma separated")
     p.add_argument("--workers", type=_positive_int, default=2, help="shape-generation processes")
     p.add_argument("-q", "--quiet", action="store_true")
@@ -158,28 +226,52 @@ def _run_train(args) -> int:
     from mslcore.train import train_model
 
     try:
-        config = DetectConfig(normals=args.normals, neighbourhood=args.neighbourhood,
-                              serialization=args.serialization,
-                              features=tuple(f.strip() for f in args.features.split(",")),
-                              scales=tuple(int(s) for s in args.scales.split(",")))
-        train = TrainConfig(n_shapes=args.shapes, max_epochs=args.epochs, patience=args.patience,
-                            learning_rate=args.lr, batch_size=args.batch_size,
-                            hard_negative_fraction=args.hard_negatives, seed=args.seed,
-                            validation_shapes=args.validation_shapes,
-                            hidden=tuple(int(h) for h in args.hidden.split(",")))
+        config = DetectConfig(
+            normals=args.normals,
+            neighbourhood=args.neighbourhood,
+            serialization=args.serialization,
+            features=tuple(f.strip() for f in args.features.split(",")),
+            scales=tuple(int(s) for s in args.scales.split(",")),
+        )
+        train = TrainConfig(
+            n_shapes=args.shapes,
+            max_epochs=args.epochs,
+            patience=args.patience,
+            learning_rate=args.lr,
+            batch_size=args.batch_size,
+            hard_negative_fraction=args.hard_negatives,
+            seed=args.seed,
+            validation_shapes=args.validation_shapes,
+            hidden=tuple(int(h) for h in args.hidden.split(",")),
+        )
     except ValueError as exc:
         return _fail(str(exc), EXIT_BAD_INPUT)
-    card = train_model(args.output, config=config, train=train, workers=args.workers, quiet=args.quiet,
-                       cache_dir=args.cache, command=" ".join(["mslnet", *sys.argv[1:]]))
-    print(f"wrote {args.output} (threshold {card['threshold']}, validation mean F1 "
-          f"{card['validation']['mean_f1_at_threshold']})", file=sys.stderr)
+    card = train_model(
+        args.output,
+        config=config,
+        train=train,
+        workers=args.workers,
+        quiet=args.quiet,
+        cache_dir=args.cache,
+        command=" ".join(["mslnet", *sys.argv[1:]]),
+    )
+    print(
+        f"wrote {args.output} (threshold {card['threshold']}, validation mean F1 "
+        f"{card['validation']['mean_f1_at_threshold']})",
+        file=sys.stderr,
+    )
     return EXIT_OK
 
 
 def _add_bench(sub) -> None:
-    p = sub.add_parser("bench", help="time the pipeline from file to labeled file",
-                       description="Time detect end to end and per stage on generated clouds.")
-    p.add_argument("--sizes", default="10000,25000,50000,100000", help="comma-separated point counts")
+    p = sub.add_parser(
+        "bench",
+        help="time the pipeline from file to labeled file",
+        description="Time detect end to end and per stage on generated clouds.",
+    )
+    p.add_argument(
+        "--sizes", default="10000,25000,50000,100000", help="comma-separated point counts"
+    )
     p.add_argument("--repeats", type=_positive_int, default=3)
     p.add_argument("--json", type=Path, help="also write the results here")
     p.set_defaults(func=_run_bench)
@@ -216,7 +308,9 @@ def _plugins(sub) -> None:
 def build_parser() -> argparse.ArgumentParser:
     from mslcore import __version__
 
-    parser = argparse.ArgumentParser(prog="mslnet", description="Sharp-feature detection for point clouds (MSL-Net).")
+    parser = argparse.ArgumentParser(
+        prog="mslnet", description="Sharp-feature detection for point clouds (MSL-Net)."
+    )
     parser.add_argument("--version", action="version", version=f"mslnet {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_detect(sub)

@@ -59,12 +59,18 @@ class DetectConfig:
         if self.normals not in NORMALS_METHODS:
             raise ValueError(f"normals must be one of {NORMALS_METHODS}, got {self.normals!r}")
         if self.neighbourhood not in NEIGHBOURHOODS:
-            raise ValueError(f"neighbourhood must be one of {NEIGHBOURHOODS}, got {self.neighbourhood!r}")
+            raise ValueError(
+                f"neighbourhood must be one of {NEIGHBOURHOODS}, got {self.neighbourhood!r}"
+            )
         if self.serialization not in SERIALIZATIONS:
-            raise ValueError(f"serialization must be one of {SERIALIZATIONS}, got {self.serialization!r}")
+            raise ValueError(
+                f"serialization must be one of {SERIALIZATIONS}, got {self.serialization!r}"
+            )
         bad = [f for f in self.features if f not in FEATURES]
         if not self.features or bad or self.features[0] != "cnc":
-            raise ValueError(f"features must start with 'cnc' and be drawn from {FEATURES}, got {self.features}")
+            raise ValueError(
+                f"features must start with 'cnc' and be drawn from {FEATURES}, got {self.features}"
+            )
         if self.threshold is not None and not 0.0 <= self.threshold <= 1.0:
             raise ValueError(f"threshold must lie in [0, 1], got {self.threshold}")
         if self.device not in ("cpu", "cuda"):

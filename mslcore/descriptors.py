@@ -40,7 +40,11 @@ def _descriptor_kernel(points, normals, smooth, indices, levels, unit, by_value,
                 c = normals[i, 0] * normals[j, 0] + normals[i, 1] * normals[j, 1]
                 c += normals[i, 2] * normals[j, 2]
                 cnc[t] = min(abs(c), 1.0)
-                c = smooth[i, 0] * smooth[j, 0] + smooth[i, 1] * smooth[j, 1] + smooth[i, 2] * smooth[j, 2]
+                c = (
+                    smooth[i, 0] * smooth[j, 0]
+                    + smooth[i, 1] * smooth[j, 1]
+                    + smooth[i, 2] * smooth[j, 2]
+                )
                 cnc_smooth[t] = min(abs(c), 1.0)
                 key = -cnc[t] if by_value else dist[t]
                 # insertion sort: wavefront order is nearly distance order, so this is ~linear
@@ -101,7 +105,9 @@ def cnc_descriptors(
     if out is None:
         out = np.empty((n, s, len(channels)), dtype=np.float32)
     elif out.shape != (n, s, len(channels)) or out.dtype != np.float32:
-        raise ValueError(f"out must be ({n}, {s}, {len(channels)}) float32, got {out.shape} {out.dtype}")
+        raise ValueError(
+            f"out must be ({n}, {s}, {len(channels)}) float32, got {out.shape} {out.dtype}"
+        )
     _descriptor_kernel(
         np.ascontiguousarray(points, dtype=np.float64),
         np.ascontiguousarray(normals, dtype=np.float64),
@@ -152,5 +158,6 @@ def neighbourhood_eigenvalues(points: np.ndarray, neighbourhood: Neighbourhood) 
     λ0/Σ is the surface variation (0 on a plane, up to 1/3 at a corner); λ1/Σ tells an edge
     (one spread direction fewer) from a corner. Returns (n, 2) float32.
     """
-    return _eigen_kernel(np.ascontiguousarray(points, dtype=np.float64),
-                         np.ascontiguousarray(neighbourhood.indices))
+    return _eigen_kernel(
+        np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(neighbourhood.indices)
+    )

@@ -25,16 +25,24 @@ def as_points(points, *, min_points: int = 1) -> np.ndarray:
     try:
         points = np.asarray(points)
     except Exception as error:  # ragged lists and other non-arrays
-        raise InputError(f"points are not an array of numbers ({type(error).__name__})", "bad_shape") from None
+        raise InputError(
+            f"points are not an array of numbers ({type(error).__name__})", "bad_shape"
+        ) from None
     if points.dtype.kind not in "biuf" or points.ndim != 2 or points.shape[1] != 3:
-        raise InputError(f"points must be an (n, 3) array of numbers, got shape {points.shape} of "
-                         f"{points.dtype}", "bad_shape")
+        raise InputError(
+            f"points must be an (n, 3) array of numbers, got shape {points.shape} of "
+            f"{points.dtype}",
+            "bad_shape",
+        )
     if len(points) < min_points:
-        raise InputError(f"the cloud has {len(points)} points; at least {min_points} are needed",
-                         "too_few_points")
+        raise InputError(
+            f"the cloud has {len(points)} points; at least {min_points} are needed",
+            "too_few_points",
+        )
     points = np.ascontiguousarray(points, dtype=np.float64)
     if not np.isfinite(points).all():
         bad = int(np.count_nonzero(~np.isfinite(points).all(axis=1)))
-        raise InputError(f"{bad} points have NaN or infinite coordinates; remove them and retry",
-                         "non_finite")
+        raise InputError(
+            f"{bad} points have NaN or infinite coordinates; remove them and retry", "non_finite"
+        )
     return points

@@ -171,8 +171,14 @@ def _spec_clouds(spec: dict, seeds, n_points: int | None, workers: int):
     """Generated clouds of a ``TEST_SETS`` spec on the given seeds (a failed shape is skipped)."""
     from mslcore.synthetic import generate_clouds
 
-    return generate_clouds(seeds, n_points=n_points or spec["n_points"], sampling=spec["sampling"],
-                           noise=spec["noise"], workers=workers, skip_failed=True)
+    return generate_clouds(
+        seeds,
+        n_points=n_points or spec["n_points"],
+        sampling=spec["sampling"],
+        noise=spec["noise"],
+        workers=workers,
+        skip_failed=True,
+    )
 
 
 def validation_clouds(
@@ -192,7 +198,9 @@ def validation_clouds(
         spec = TEST_SETS[name]
         count = max(1, -(-n_shapes // len(names)))
         seeds = range(start + 1_000 * i, start + 1_000 * i + count)
-        clouds += [(cloud.points, cloud.labels) for cloud in _spec_clouds(spec, seeds, n_points, workers)]
+        clouds += [
+            (cloud.points, cloud.labels) for cloud in _spec_clouds(spec, seeds, n_points, workers)
+        ]
     return clouds
 
 

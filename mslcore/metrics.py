@@ -45,7 +45,9 @@ def roc_auc(labels: np.ndarray, scores: np.ndarray) -> float:
     return float((ranks[labels].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
-def distance_metrics(points: np.ndarray, labels: np.ndarray, predicted: np.ndarray) -> tuple[float, float, float]:
+def distance_metrics(
+    points: np.ndarray, labels: np.ndarray, predicted: np.ndarray
+) -> tuple[float, float, float]:
     """(D_P, D_G, D_mean) of Eqs. 10-12, in units of the cloud's bounding-box diagonal.
 
     D_P: mean distance of predicted sharp points to the nearest true one; D_G the converse.
@@ -63,18 +65,23 @@ def distance_metrics(points: np.ndarray, labels: np.ndarray, predicted: np.ndarr
     return d_p, d_g, (d_p + d_g) / 2.0
 
 
-def cloud_metrics(points: np.ndarray, labels: np.ndarray, scores: np.ndarray, threshold: float) -> dict:
+def cloud_metrics(
+    points: np.ndarray, labels: np.ndarray, scores: np.ndarray, threshold: float
+) -> dict:
     """Every metric of one cloud at a threshold (Table II columns plus F1, MCC, AUC)."""
     predicted = np.asarray(scores) >= threshold
     tp, fp, tn, fn = confusion(labels, predicted)
     d_p, d_g, d_mean = distance_metrics(points, labels, predicted)
     n = tp + fp + tn + fn
     return {
-        "D_P": d_p, "D_G": d_g, "D_mean": d_mean,
+        "D_P": d_p,
+        "D_G": d_g,
+        "D_mean": d_mean,
         "accuracy": (tp + tn) / n if n else float("nan"),
         "precision": tp / (tp + fp) if tp + fp else float("nan"),
         "recall": tp / (tp + fn) if tp + fn else float("nan"),
         "FPR": fp / (fp + tn) if fp + tn else float("nan"),
-        "F1": f1_score(labels, predicted), "MCC": mcc(labels, predicted),
+        "F1": f1_score(labels, predicted),
+        "MCC": mcc(labels, predicted),
         "AUC": roc_auc(labels, scores),
     }

@@ -50,7 +50,9 @@ class MSLNet(nn.Module):
     ) -> None:
         super().__init__()
         if not scales or n_features < 1 or embed < 1:
-            raise ValueError(f"bad architecture: scales={scales}, n_features={n_features}, embed={embed}")
+            raise ValueError(
+                f"bad architecture: scales={scales}, n_features={n_features}, embed={embed}"
+            )
         self.scales, self.n_features = tuple(scales), int(n_features)
         self.hidden, self.embed, self.n_extra = tuple(hidden), int(embed), int(n_extra)
         self.widths = [s * n_features + self.n_extra for s in self.scales]
@@ -61,8 +63,13 @@ class MSLNet(nn.Module):
         self.register_buffer("std", torch.ones(sum(self.widths)))
 
     def architecture(self) -> dict:
-        return {"scales": list(self.scales), "n_features": self.n_features,
-                "hidden": list(self.hidden), "embed": self.embed, "n_extra": self.n_extra}
+        return {
+            "scales": list(self.scales),
+            "n_features": self.n_features,
+            "hidden": list(self.hidden),
+            "embed": self.embed,
+            "n_extra": self.n_extra,
+        }
 
     @torch.no_grad()
     def fold_standardisation(self) -> MSLNet:
@@ -105,16 +112,23 @@ class LoadedModel:
 
     @property
     def info(self) -> dict[str, str]:
-        return {"name": str(self.card.get("name", "mslnet")), "version": str(self.card.get("version", "0"))}
+        return {
+            "name": str(self.card.get("name", "mslnet")),
+            "version": str(self.card.get("version", "0")),
+        }
 
     @torch.inference_mode()
-    def predict(self, descriptors: np.ndarray, *, batch_size: int = 32768, progress=None) -> np.ndarray:
+    def predict(
+        self, descriptors: np.ndarray, *, batch_size: int = 32768, progress=None
+    ) -> np.ndarray:
         """descriptors : (n, width) float32 -> (n,) float32 probability of the sharp class."""
         n = len(descriptors)
         out = np.empty(n, dtype=np.float32)
         for start in range(0, n, batch_size):
             batch = torch.from_numpy(descriptors[start : start + batch_size]).to(self.device)
-            out[start : start + batch_size] = torch.softmax(self.net(batch), dim=1)[:, 1].cpu().numpy()
+            out[start : start + batch_size] = (
+                torch.softmax(self.net(batch), dim=1)[:, 1].cpu().numpy()
+            )
             if progress is not None:
                 progress(min(1.0, (start + batch_size) / n))
         return out
@@ -124,8 +138,15 @@ def save_model(path: str | Path, net: MSLNet, config: DetectConfig, card: dict) 
     """Write state_dict + architecture + feature config + card (atomic)."""
     path = Path(path)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save({"state_dict": net.state_dict(), "architecture": net.architecture(),
-                "config": config.to_dict(), "card": card}, tmp)
+    torch.save(
+        {
+            "state_dict": net.state_dict(),
+            "architecture": net.architecture(),
+            "config": config.to_dict(),
+            "card": card,
+        },
+        tmp,
+    )
     tmp.replace(path)
     path.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
 
@@ -134,15 +155,22 @@ def save_model(path: str | Path, net: MSLNet, config: DetectConfig, card: dict) 
 def load_model(path: str | None = None, device: str = "cpu") -> LoadedModel:
     """Load a checkpoint (the shipped default when ``path`` is None); cached per (path, device)."""
     if device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device 'cuda' was asked for but no CUDA device is available; use --device cpu")
+        raise ValueError(
+            "device 'cuda' was asked for but no CUDA device is available; use --device cpu"
+        )
     file = Path(path) if path else DEFAULT_MODEL
     if not file.is_file():
         raise FileNotFoundError(f"model file not found: {file}")
     try:
         ckpt = torch.load(file, map_location=device, weights_only=True)
         arch = ckpt["architecture"]
-        net = MSLNet(tuple(arch["scales"]), arch["n_features"], tuple(arch["hidden"]), arch["embed"],
-                     arch.get("n_extra", 0))
+        net = MSLNet(
+            tuple(arch["scales"]),
+            arch["n_features"],
+            tuple(arch["hidden"]),
+            arch["embed"],
+            arch.get("n_extra", 0),
+        )
         net.load_state_dict(ckpt["state_dict"])
     except Exception as exc:  # torch.load raises many types for a foreign file
         first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
@@ -165,7 +193,9 @@ class OfficialMSLNet:
         for s in (40, 64, 96):
             arrays = np.load(next(weights_dir.glob(f"NH{s}_*.npz")))
             n_dense = sum(k.endswith("_kernel") for k in arrays)
-            self.layers[s] = [(arrays[f"dense{i}_kernel"], arrays[f"dense{i}_bias"]) for i in range(n_dense)]
+            self.layers[s] = [
+                (arrays[f"dense{i}_kernel"], arrays[f"dense{i}_bias"]) for i in range(n_dense)
+            ]
         avg_arrays = np.load(weights_dir / f"{avg}.npz")
         kern = [k for k in avg_arrays if k.endswith("_kernel")][0]
         bias = kern.replace("_kernel", "_bias")
@@ -178,9 +208,13 @@ class OfficialMSLNet:
             x = np.maximum(x, 0.0) if i < len(layers) - 1 else 1.0 / (1.0 + np.exp(-x))
         return x
 
-    def predict(self, descriptors: dict[int, np.ndarray]) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+    def predict(
+        self, descriptors: dict[int, np.ndarray]
+    ) -> tuple[np.ndarray, dict[int, np.ndarray]]:
         """descriptors : {scale: (n, scale) CNC} -> (pooled probability (n,), per-scale probabilities)."""
-        per_scale = {s: self._dense_stack(descriptors[s], self.layers[s])[:, 0] for s in (40, 64, 96)}
+        per_scale = {
+            s: self._dense_stack(descriptors[s], self.layers[s])[:, 0] for s in (40, 64, 96)
+        }
         stacked = np.stack([per_scale[s] for s in (40, 64, 96)], axis=1)
         kernel, bias = self.avg
         pooled = self._dense_stack(stacked, [(kernel, bias)])[:, 0]

@@ -186,7 +186,11 @@ def sym3_eigenvalues(a00, a01, a02, a11, a12, a22):
     p = np.sqrt(p2 / 6.0)
     b00, b11, b22 = (a00 - q) / p, (a11 - q) / p, (a22 - q) / p
     b01, b02, b12 = a01 / p, a02 / p, a12 / p
-    r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
+    r = 0.5 * (
+        b00 * (b11 * b22 - b12 * b12)
+        - b01 * (b01 * b22 - b12 * b02)
+        + b02 * (b01 * b12 - b11 * b02)
+    )
     r = min(1.0, max(-1.0, r))
     phi = np.arccos(r) / 3.0
     e2 = q + 2.0 * p * np.cos(phi)
@@ -212,7 +216,9 @@ def _eigen_frames(covariances):
         best = np.zeros(3)
         best_norm = -1.0
         for u, v in ((r0, r1), (r0, r2), (r1, r2)):
-            c = np.array([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
+            c = np.array(
+                [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
+            )
             norm = c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
             if norm > best_norm:
                 best, best_norm = c, norm

@@ -28,7 +28,15 @@ Progress = Callable[[str, float], None]
 NORMAL_NEIGHBOURS = 24  # the largest patch of the robust normals (normals.robust_normals scales)
 STAGES = ("simplify", "graph", "neighbourhoods", "normals", "descriptors", "inference", "map_back")
 # Fields that change what the network sees: they always come from the model's checkpoint.
-FEATURE_FIELDS = ("scales", "graph_k", "neighbourhood", "serialization", "features", "eigenvalues", "normal_k")
+FEATURE_FIELDS = (
+    "scales",
+    "graph_k",
+    "neighbourhood",
+    "serialization",
+    "features",
+    "eigenvalues",
+    "normal_k",
+)
 
 
 class Features(NamedTuple):
@@ -103,7 +111,9 @@ def compute_features(
     stages.begin("graph")
     # one k-NN query serves the graph and the normals
     smooth = "cnc_smooth" in config.features
-    width = max(NORMAL_NEIGHBOURS, config.normal_k, config.graph_k + 1, SMOOTH_NORMAL_K if smooth else 0)
+    width = max(
+        NORMAL_NEIGHBOURS, config.normal_k, config.graph_k + 1, SMOOTH_NORMAL_K if smooth else 0
+    )
     knn = tree.query(points, k=min(len(points), width), workers=-1)
     graph = laplace_graph(points, k=config.graph_k, knn=knn)
     stages.begin("neighbourhoods")
@@ -112,17 +122,27 @@ def compute_features(
     else:
         neighbourhoods = knn_neighbourhoods(points, config.scales, tree=tree)
     stages.begin("normals")
-    unit_normals = estimate_normals(points, method=config.normals, k=config.normal_k, normals=normals,
-                                    neighbours=knn[1])
+    unit_normals = estimate_normals(
+        points, method=config.normals, k=config.normal_k, normals=normals, neighbours=knn[1]
+    )
     smooth_normals = pca_normals(points, k=SMOOTH_NORMAL_K, neighbours=knn[1]) if smooth else None
     stages.begin("descriptors")
     n, n_channels, n_extra = len(points), len(config.features), 2 if config.eigenvalues else 0
-    descriptors = np.empty((n, sum(s * n_channels + n_extra for s in config.scales)), dtype=np.float32)
+    descriptors = np.empty(
+        (n, sum(s * n_channels + n_extra for s in config.scales)), dtype=np.float32
+    )
     start = 0
     for i, (s, hood) in enumerate(zip(config.scales, neighbourhoods)):
-        cnc_descriptors(points, unit_normals, hood, unit=graph.edge_length, serialization=config.serialization,
-                        features=config.features, smooth_normals=smooth_normals,
-                        out=descriptors[:, start : start + s * n_channels].reshape(n, s, n_channels))
+        cnc_descriptors(
+            points,
+            unit_normals,
+            hood,
+            unit=graph.edge_length,
+            serialization=config.serialization,
+            features=config.features,
+            smooth_normals=smooth_normals,
+            out=descriptors[:, start : start + s * n_channels].reshape(n, s, n_channels),
+        )
         start += s * n_channels
         if n_extra:
             descriptors[:, start : start + n_extra] = neighbourhood_eigenvalues(points, hood)
@@ -155,9 +175,14 @@ def detect(
     if normals is not None:
         normals = np.asarray(normals, dtype=np.float64)
         if normals.shape != points.shape:
-            raise InputError(f"normals must match points {points.shape}, got {normals.shape}", "bad_shape")
+            raise InputError(
+                f"normals must match points {points.shape}, got {normals.shape}", "bad_shape"
+            )
     if config.normals == "input" and normals is None:
-        raise InputError("normals='input' needs normals in the input; use --normals robust or pca", "missing_normals")
+        raise InputError(
+            "normals='input' needs normals in the input; use --normals robust or pca",
+            "missing_normals",
+        )
     model = model or load_model(config.model_path, config.device)
     config = config.with_(**{f: getattr(model.config, f) for f in FEATURE_FIELDS})
     threshold = model.threshold if config.threshold is None else config.threshold
@@ -167,11 +192,13 @@ def detect(
     kept = simplify(points, target_points=config.target_points, seed=config.seed)
     sub_points = points[kept.indices]
     if len(sub_points) <= max(config.scales):
-        raise InputError(f"need more than {max(config.scales)} points after simplification, got {len(sub_points)}",
-                         "too_few_points")
+        raise InputError(
+            f"need more than {max(config.scales)} points after simplification, got {len(sub_points)}",
+            "too_few_points",
+        )
     features = compute_features(
-        sub_points, None if normals is None else normals[kept.indices],
-        config=config, stages=stages)
+        sub_points, None if normals is None else normals[kept.indices], config=config, stages=stages
+    )
     stages.begin("inference")
     predicted = model.predict(features.descriptors, progress=stages.report)
     stages.begin("map_back")
@@ -180,9 +207,15 @@ def detect(
     row[features.order] = np.arange(len(features.order))
     row = row[kept.representative]
     sharpness = predicted[row]
-    result = Detection(points=points, normals=features.normals[row], sharpness=sharpness,
-                       labels=sharpness >= threshold, threshold=float(threshold),
-                       model=model.info, kept_indices=kept.indices)
+    result = Detection(
+        points=points,
+        normals=features.normals[row],
+        sharpness=sharpness,
+        labels=sharpness >= threshold,
+        threshold=float(threshold),
+        model=model.info,
+        kept_indices=kept.indices,
+    )
     stages.end()
     result.timings = stages.timings
     return result
@@ -210,6 +243,8 @@ def detect_file(
     result.timings = {"read": read_s, **result.timings}
     if output_path is not None:
         start = time.perf_counter()
-        io.write_detection(output_path, cloud, result, format=output_format, ascii=ascii, viewer=viewer)
+        io.write_detection(
+            output_path, cloud, result, format=output_format, ascii=ascii, viewer=viewer
+        )
         result.timings["write"] = time.perf_counter() - start
     return result

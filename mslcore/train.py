@@ -36,8 +36,14 @@ from mslcore.synthetic import (
 SIZES = (6_000, 30_000)  # points per training shape, drawn per shape
 
 
-def balanced_sample(cloud: LabeledCloud, rng: np.random.Generator, *, negatives_per_positive: float,
-                    hard_fraction: float, max_positives: int = 600) -> np.ndarray:
+def balanced_sample(
+    cloud: LabeledCloud,
+    rng: np.random.Generator,
+    *,
+    negatives_per_positive: float,
+    hard_fraction: float,
+    max_positives: int = 600,
+) -> np.ndarray:
     """Indices: sharp points (capped) plus non-sharp ones, a share of them 1-3 h from an edge."""
     labels = cloud.labels
     positives = np.flatnonzero(labels)
@@ -59,8 +65,9 @@ def _training_clouds(seeds: Iterable[int], train: TrainConfig, workers: int):
     """Shapes with varied sampling, density and noise (noise level chosen per seed)."""
     seeds = list(seeds)
     for k, sampling in enumerate(SAMPLINGS):
-        for cloud in generate_clouds(seeds[k :: len(SAMPLINGS)], n_points=SIZES, sampling=sampling,
-                                     workers=workers):
+        for cloud in generate_clouds(
+            seeds[k :: len(SAMPLINGS)], n_points=SIZES, sampling=sampling, workers=workers
+        ):
             rng = np.random.default_rng(zlib.crc32(cloud.name.encode()))
             noise = train.noise_levels[rng.integers(len(train.noise_levels))]
             if noise:
@@ -69,8 +76,15 @@ def _training_clouds(seeds: Iterable[int], train: TrainConfig, workers: int):
             yield cloud
 
 
-def build_dataset(clouds: Iterable[LabeledCloud], config: DetectConfig, train: TrainConfig, *,
-                  rng: np.random.Generator, keep_whole: bool = False, progress: Callable | None = None):
+def build_dataset(
+    clouds: Iterable[LabeledCloud],
+    config: DetectConfig,
+    train: TrainConfig,
+    *,
+    rng: np.random.Generator,
+    keep_whole: bool = False,
+    progress: Callable | None = None,
+):
     """Descriptors and labels of balanced samples (or of every point when ``keep_whole``)."""
     xs, ys, groups = [], [], []
     for g, cloud in enumerate(clouds):
@@ -79,8 +93,12 @@ def build_dataset(clouds: Iterable[LabeledCloud], config: DetectConfig, train: T
             pick = feats.order  # every row, each with its own point's label
             rows = np.arange(len(pick))
         else:
-            pick = balanced_sample(cloud, rng, negatives_per_positive=train.negatives_per_positive,
-                                   hard_fraction=train.hard_negative_fraction)
+            pick = balanced_sample(
+                cloud,
+                rng,
+                negatives_per_positive=train.negatives_per_positive,
+                hard_fraction=train.hard_negative_fraction,
+            )
             position = np.empty_like(feats.order)
             position[feats.order] = np.arange(len(feats.order))
             rows = position[pick]
@@ -92,7 +110,9 @@ def build_dataset(clouds: Iterable[LabeledCloud], config: DetectConfig, train: T
     return np.concatenate(xs), np.concatenate(ys), np.concatenate(groups)
 
 
-def choose_threshold(probabilities: np.ndarray, labels: np.ndarray, groups: np.ndarray) -> tuple[float, float]:
+def choose_threshold(
+    probabilities: np.ndarray, labels: np.ndarray, groups: np.ndarray
+) -> tuple[float, float]:
     """The threshold in [0.05, 0.95] that maximises mean per-cloud F1; returns (threshold, F1)."""
     _, group = np.unique(groups, return_inverse=True)
     n_groups = group.max() + 1
@@ -141,18 +161,46 @@ def calibrate_logits(net: MSLNet, x: np.ndarray, y: np.ndarray) -> dict:
 
 def _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rng, quiet) -> dict:
     """Training and validation arrays, from the cache when the same data was built before."""
-    key = json.dumps([config.to_dict(), [train.noise_levels, train.negatives_per_positive,
-                      train.hard_negative_fraction, train.seed], train_seeds.start, train_seeds.stop,
-                      val_seeds.start, val_seeds.stop, SIZES], sort_keys=True, default=list)
-    cached = Path(cache_dir) / f"data-{hashlib.sha1(key.encode()).hexdigest()[:16]}.npz" if cache_dir else None
+    key = json.dumps(
+        [
+            config.to_dict(),
+            [
+                train.noise_levels,
+                train.negatives_per_positive,
+                train.hard_negative_fraction,
+                train.seed,
+            ],
+            train_seeds.start,
+            train_seeds.stop,
+            val_seeds.start,
+            val_seeds.stop,
+            SIZES,
+        ],
+        sort_keys=True,
+        default=list,
+    )
+    cached = (
+        Path(cache_dir) / f"data-{hashlib.sha1(key.encode()).hexdigest()[:16]}.npz"
+        if cache_dir
+        else None
+    )
     if cached is not None and cached.is_file():
         with np.load(cached) as stored:
             return dict(stored)
-    bar = tqdm(total=len(train_seeds) + len(val_seeds), desc="features", unit="shape", disable=quiet)
-    x, y, _ = build_dataset(_training_clouds(train_seeds, train, workers), config, train, rng=rng,
-                            progress=bar.update)
-    xv, yv, gv = build_dataset(_training_clouds(val_seeds, train, workers), config, train, rng=rng,
-                               keep_whole=True, progress=bar.update)
+    bar = tqdm(
+        total=len(train_seeds) + len(val_seeds), desc="features", unit="shape", disable=quiet
+    )
+    x, y, _ = build_dataset(
+        _training_clouds(train_seeds, train, workers), config, train, rng=rng, progress=bar.update
+    )
+    xv, yv, gv = build_dataset(
+        _training_clouds(val_seeds, train, workers),
+        config,
+        train,
+        rng=rng,
+        keep_whole=True,
+        progress=bar.update,
+    )
     bar.close()
     data = {"x": x, "y": y, "xv": xv, "yv": yv, "gv": gv}
     if cached is not None:
@@ -180,21 +228,32 @@ def train_model(
     torch.manual_seed(train.seed)
     rng = np.random.default_rng(train.seed)
     n_val = train.validation_shapes
-    train_seeds = range(TRAINING_SEEDS.start + train.seed * 10_000, TRAINING_SEEDS.start + train.seed * 10_000
-                        + train.n_shapes)
-    val_seeds = range(VALIDATION_SEEDS.start + train.seed * 1_000, VALIDATION_SEEDS.start + train.seed * 1_000 + n_val)
+    train_seeds = range(
+        TRAINING_SEEDS.start + train.seed * 10_000,
+        TRAINING_SEEDS.start + train.seed * 10_000 + train.n_shapes,
+    )
+    val_seeds = range(
+        VALIDATION_SEEDS.start + train.seed * 1_000,
+        VALIDATION_SEEDS.start + train.seed * 1_000 + n_val,
+    )
     data = _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rng, quiet)
     x, y, xv, yv, gv = (data[k] for k in ("x", "y", "xv", "yv", "gv"))
     feature_s = time.time() - start
 
-    arch = dict(scales=config.scales, n_features=len(config.features), hidden=train.hidden,
-                n_extra=2 if config.eigenvalues else 0)
+    arch = dict(
+        scales=config.scales,
+        n_features=len(config.features),
+        hidden=train.hidden,
+        n_extra=2 if config.eigenvalues else 0,
+    )
     net = MSLNet(**arch)
     net.mean.copy_(torch.from_numpy(x.mean(axis=0)))
     net.std.copy_(torch.from_numpy(x.std(axis=0) + 1e-3))
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
     optimiser = torch.optim.Adam(net.parameters(), lr=train.learning_rate)
-    schedule = torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, mode="max", factor=0.5, patience=2)
+    schedule = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        optimiser, mode="max", factor=0.5, patience=2
+    )
     loss_fn = nn.CrossEntropyLoss()
     best_f1, best_state, threshold, stale, history = -1.0, None, 0.5, 0, []
     epochs = tqdm(range(train.max_epochs), desc="training", unit="epoch", disable=quiet)
@@ -213,8 +272,14 @@ def train_model(
         net.eval()
         epoch_threshold, val_f1 = choose_threshold(LoadedModel(net, config, {}).predict(xv), yv, gv)
         schedule.step(val_f1)
-        history.append({"epoch": epoch + 1, "train_loss": round(total / len(perm), 5),
-                        "val_f1": round(val_f1, 4), "threshold": epoch_threshold})
+        history.append(
+            {
+                "epoch": epoch + 1,
+                "train_loss": round(total / len(perm), 5),
+                "val_f1": round(val_f1, 4),
+                "threshold": epoch_threshold,
+            }
+        )
         epochs.set_postfix(loss=f"{total / len(perm):.4f}", val_f1=f"{val_f1:.4f}")
         if val_f1 > best_f1 + 1e-4:
             best_f1, threshold, stale = val_f1, epoch_threshold, 0
@@ -234,18 +299,22 @@ def train_model(
         "threshold": threshold,
         "command": command,
         "data": f"{train.n_shapes} generated CAD shapes (mslcore.synthetic, seeds {train_seeds.start}-"
-                f"{train_seeds.stop - 1}), samplings {list(SAMPLINGS)}, noise levels {list(train.noise_levels)}, "
-                f"{SIZES[0]}-{SIZES[1]} points; {len(x)} balanced samples",
-        "validation": {"shapes": n_val, "seeds": f"{val_seeds.start}-{val_seeds.stop - 1}",
-                       "mean_f1_at_threshold": round(best_f1, 4),
-                       "calibration": calibration},
-        "training": {**{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(train).items()},
-                     "epochs_run": len(history), "feature_seconds": round(feature_s, 1),
-                     "total_seconds": round(time.time() - start, 1)},
+        f"{train_seeds.stop - 1}), samplings {list(SAMPLINGS)}, noise levels {list(train.noise_levels)}, "
+        f"{SIZES[0]}-{SIZES[1]} points; {len(x)} balanced samples",
+        "validation": {
+            "shapes": n_val,
+            "seeds": f"{val_seeds.start}-{val_seeds.stop - 1}",
+            "mean_f1_at_threshold": round(best_f1, 4),
+            "calibration": calibration,
+        },
+        "training": {
+            **{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(train).items()},
+            "epochs_run": len(history),
+            "feature_seconds": round(feature_s, 1),
+            "total_seconds": round(time.time() - start, 1),
+        },
         "config": config.to_dict(),
         "history": history,
     }
     save_model(output, net, config, card)
     return card
-
-

@@ -13,8 +13,13 @@ from mslcore.synthetic import TEST_SETS, make_cloud
 
 
 def mslnet(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "mslcore.cli", *map(str, args)],
-                          capture_output=True, text=True, cwd=cwd, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "mslcore.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=300,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +40,9 @@ def test_detect_writes_a_labeled_ply_that_matches_ground_truth(shape, tmp_path):
     assert vertex.count == len(cloud.points)
     names = [p.name for p in vertex.properties]
     assert names[:3] == ["x", "y", "z"] and {"nx", "ny", "nz", "sharp", "sharpness"} <= set(names)
-    np.testing.assert_allclose(np.column_stack([vertex["x"], vertex["y"], vertex["z"]]), cloud.points, atol=1e-5)
+    np.testing.assert_allclose(
+        np.column_stack([vertex["x"], vertex["y"], vertex["z"]]), cloud.points, atol=1e-5
+    )
     assert f1_score(cloud.labels, vertex["sharp"] == 1) > 0.7
 
 
@@ -54,11 +61,13 @@ def test_out_dir_takes_many_inputs_and_a_format(shape, tmp_path):
 
 @pytest.mark.parametrize(
     "content",
-    [b"ply\nformat binary_little_endian 1.0\nelement vertex 1000\nproperty float x\n"
-     b"property float y\nproperty float z\nend_header\n" + b"\x00" * 100,
-     b"1 2 3\nnan 4 5\n6 7 8\n" * 10,
-     b"0 0 0\n1 1 1\n2 2 2\n",
-     b"\x89garbage\x00\x01"],
+    [
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 1000\nproperty float x\n"
+        b"property float y\nproperty float z\nend_header\n" + b"\x00" * 100,
+        b"1 2 3\nnan 4 5\n6 7 8\n" * 10,
+        b"0 0 0\n1 1 1\n2 2 2\n",
+        b"\x89garbage\x00\x01",
+    ],
     ids=["truncated-ply", "nan", "three-points", "garbage"],
 )
 def test_bad_input_exits_2_with_one_line_and_no_traceback(tmp_path, content):
@@ -75,7 +84,9 @@ def test_bad_input_exits_2_with_one_line_and_no_traceback(tmp_path, content):
 def test_missing_file_and_bad_model_are_bad_input(tmp_path):
     run = mslnet("detect", tmp_path / "nope.ply", "-o", tmp_path / "o.ply")
     assert run.returncode == 2 and "Traceback" not in run.stderr
-    run = mslnet("detect", tmp_path / "nope.ply", "-o", tmp_path / "o.ply", "--model", tmp_path / "m.pt")
+    run = mslnet(
+        "detect", tmp_path / "nope.ply", "-o", tmp_path / "o.ply", "--model", tmp_path / "m.pt"
+    )
     assert run.returncode == 2 and "model file not found" in run.stderr
 
 
@@ -89,8 +100,22 @@ def test_help_is_fast_because_torch_loads_lazily():
 def test_train_writes_a_checkpoint_and_card_that_detect_can_use(tmp_path, shape):
     cloud, source = shape
     model = tmp_path / "tiny.pt"
-    run = mslnet("train", "-o", model, "--shapes", 6, "--epochs", 2, "--validation-shapes", 2,
-                 "--hidden", "16,8", "--lr", "2e-3", "--quiet")
+    run = mslnet(
+        "train",
+        "-o",
+        model,
+        "--shapes",
+        6,
+        "--epochs",
+        2,
+        "--validation-shapes",
+        2,
+        "--hidden",
+        "16,8",
+        "--lr",
+        "2e-3",
+        "--quiet",
+    )
     assert run.returncode == 0, run.stderr
     card = json.loads(model.with_suffix(".json").read_text())
     assert card["command"].startswith("mslnet train")

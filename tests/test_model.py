@@ -28,7 +28,9 @@ def test_network_shapes_and_pooling_weights():
 def test_checkpoint_round_trip(tmp_path):
     net = MSLNet(scales=(8,), n_features=1, hidden=(8,), embed=4)
     path = tmp_path / "m.pt"
-    save_model(path, net, DetectConfig(scales=(8,), features=("cnc",)), {"name": "t", "threshold": 0.4})
+    save_model(
+        path, net, DetectConfig(scales=(8,), features=("cnc",)), {"name": "t", "threshold": 0.4}
+    )
     loaded = load_model(str(path))
     assert loaded.threshold == 0.4
     assert loaded.config.scales == (8,)
@@ -97,7 +99,9 @@ def test_platt_calibration_is_folded_into_the_classifier():
     balanced = np.concatenate([np.flatnonzero(y == 1), np.flatnonzero(y == 0)[: (y == 1).sum()]])
     for _ in range(200):  # train on balanced classes, as mslnet train does
         optimiser.zero_grad()
-        loss = torch.nn.functional.cross_entropy(net(torch.from_numpy(x[balanced])), torch.from_numpy(y[balanced]))
+        loss = torch.nn.functional.cross_entropy(
+            net(torch.from_numpy(x[balanced])), torch.from_numpy(y[balanced])
+        )
         loss.backward()
         optimiser.step()
     from mslcore.model import LoadedModel

@@ -30,7 +30,14 @@ def test_detect_finds_the_edges_of_a_generated_part(cloud, detection):
     everything = f1_score(cloud.labels, np.ones(len(cloud.labels), bool))
     assert f1 > 2 * everything
     np.testing.assert_allclose(np.linalg.norm(detection.normals, axis=1), 1.0, atol=1e-4)
-    assert set(detection.timings) >= {"simplify", "graph", "neighbourhoods", "normals", "descriptors", "inference"}
+    assert set(detection.timings) >= {
+        "simplify",
+        "graph",
+        "neighbourhoods",
+        "normals",
+        "descriptors",
+        "inference",
+    }
 
 
 def test_labels_follow_the_input_order(cloud, detection):
@@ -67,7 +74,15 @@ def test_progress_reports_stages_in_order_and_can_abort(cloud):
     seen = []
     detect(cloud.points, progress=lambda stage, fraction: seen.append((stage, fraction)))
     stages = list(dict.fromkeys(s for s, _ in seen))
-    assert stages == ["simplify", "graph", "neighbourhoods", "normals", "descriptors", "inference", "map_back"]
+    assert stages == [
+        "simplify",
+        "graph",
+        "neighbourhoods",
+        "normals",
+        "descriptors",
+        "inference",
+        "map_back",
+    ]
     assert all(0.0 <= f <= 1.0 for _, f in seen)
 
     class Stop(Exception):
