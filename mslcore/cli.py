@@ -135,6 +135,10 @@ def _run_detect(args) -> int:
             _fail(f"{source}: {exc}", EXIT_BAD_INPUT)
             status = EXIT_BAD_INPUT
             continue
+        except OSError as exc:  # e.g. the output folder does not exist or is read-only
+            _fail(f"cannot write {target}: {exc.strerror or exc}", EXIT_BAD_INPUT)
+            status = EXIT_BAD_INPUT
+            continue
         if not args.quiet:
             total = sum(result.timings.values())
             print(

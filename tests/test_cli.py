@@ -90,6 +90,12 @@ def test_missing_file_and_bad_model_are_bad_input(tmp_path):
     assert run.returncode == 2 and "model file not found" in run.stderr
 
 
+def test_an_unwritable_output_is_a_clear_error(shape, tmp_path):
+    _, source = shape
+    run = mslnet("detect", source, "-o", tmp_path / "missing" / "out.ply", "-q")
+    assert run.returncode == 2 and "cannot write" in run.stderr and "Traceback" not in run.stderr
+
+
 def test_help_is_fast_because_torch_loads_lazily():
     code = "import sys; from mslcore.cli import build_parser; build_parser(); print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
