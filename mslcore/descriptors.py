@@ -17,7 +17,9 @@ from mslcore.normals import sym3_eigenvalues
 
 
 @nb.njit(cache=True, parallel=True)
-def _descriptor_kernel(points, normals, smooth, indices, levels, unit, by_value, channels, out):
+def _descriptor_kernel(
+    points, normals, smooth, indices, levels, unit, by_value, channels, out, offset
+):
     n, s = indices.shape
     n_channels = channels.shape[0]
     n_blocks = min(n, 64)
@@ -30,20 +32,21 @@ def _descriptor_kernel(points, normals, smooth, indices, levels, unit, by_value,
         sorted_key = np.empty(s, dtype=np.float64)
         order = np.empty(s, dtype=np.int64)
         for i in range(b * block, min(n, (b + 1) * block)):
+            p = offset + i  # the centre point of row i
             for t in range(s):
                 j = indices[i, t]
-                dx = points[j, 0] - points[i, 0]
-                dy = points[j, 1] - points[i, 1]
-                dz = points[j, 2] - points[i, 2]
+                dx = points[j, 0] - points[p, 0]
+                dy = points[j, 1] - points[p, 1]
+                dz = points[j, 2] - points[p, 2]
                 dist[t] = np.sqrt(dx * dx + dy * dy + dz * dz) / unit
-                height[t] = abs(dx * normals[i, 0] + dy * normals[i, 1] + dz * normals[i, 2]) / unit
-                c = normals[i, 0] * normals[j, 0] + normals[i, 1] * normals[j, 1]
-                c += normals[i, 2] * normals[j, 2]
+                height[t] = abs(dx * normals[p, 0] + dy * normals[p, 1] + dz * normals[p, 2]) / unit
+                c = normals[p, 0] * normals[j, 0] + normals[p, 1] * normals[j, 1]
+                c += normals[p, 2] * normals[j, 2]
                 cnc[t] = min(abs(c), 1.0)
                 c = (
-                    smooth[i, 0] * smooth[j, 0]
-                    + smooth[i, 1] * smooth[j, 1]
-                    + smooth[i, 2] * smooth[j, 2]
+                    smooth[p, 0] * smooth[j, 0]
+                    + smooth[p, 1] * smooth[j, 1]
+                    + smooth[p, 2] * smooth[j, 2]
                 )
                 cnc_smooth[t] = min(abs(c), 1.0)
                 key = -cnc[t] if by_value else dist[t]
@@ -82,6 +85,7 @@ def cnc_descriptors(
     features: tuple[str, ...] = ("cnc",),
     smooth_normals: np.ndarray | None = None,
     out: np.ndarray | None = None,
+    rows: slice = slice(None),
 ) -> np.ndarray:
     """Per-point descriptor over one neighbourhood scale.
 
@@ -90,7 +94,9 @@ def cnc_descriptors(
     serialization : "distance" sorts entries by Euclidean distance to the centre (the paper's
         default), "value" by CNC, largest first.
     smooth_normals : (n, 3) unit normals of a larger scale, needed for the "cnc_smooth" channel.
-    out : optional (n, s, c) float32 array (a view into a larger matrix is fine) to fill.
+    out : optional (m, s, c) float32 array (a view into a larger matrix is fine) to fill.
+    rows : the centre points to describe, a contiguous slice of 0..n (all by default), so a
+        large cloud can be described and classified chunk by chunk.
     Returns (n, s, c) float32 with the channels of ``features`` in order.
     """
     if serialization not in ("distance", "value"):
@@ -101,7 +107,8 @@ def cnc_descriptors(
     if "cnc_smooth" in features and smooth_normals is None:
         raise ValueError("the 'cnc_smooth' channel needs smooth_normals")
     smooth = normals if smooth_normals is None else smooth_normals
-    n, s = neighbourhood.indices.shape
+    start, stop, _ = rows.indices(len(neighbourhood.indices))
+    n, s = stop - start, neighbourhood.indices.shape[1]
     if out is None:
         out = np.empty((n, s, len(channels)), dtype=np.float32)
     elif out.shape != (n, s, len(channels)) or out.dtype != np.float32:
@@ -112,22 +119,24 @@ def cnc_descriptors(
         np.ascontiguousarray(points, dtype=np.float64),
         np.ascontiguousarray(normals, dtype=np.float64),
         np.ascontiguousarray(smooth, dtype=np.float64),
-        np.ascontiguousarray(neighbourhood.indices),
-        np.ascontiguousarray(neighbourhood.levels),
+        np.ascontiguousarray(neighbourhood.indices[start:stop]),
+        np.ascontiguousarray(neighbourhood.levels[start:stop]),
         float(unit),
         serialization == "value",
         channels,
         out,
+        start,
     )
     return out
 
 
 @nb.njit(cache=True, parallel=True)
-def _eigen_kernel(points, indices):
+def _eigen_kernel(points, indices, offset):
     n, s = indices.shape
     out = np.empty((n, 2), dtype=np.float32)
     for i in nb.prange(n):
-        mx, my, mz = points[i, 0], points[i, 1], points[i, 2]
+        p = offset + i
+        mx, my, mz = points[p, 0], points[p, 1], points[p, 2]
         for t in range(s):
             j = indices[i, t]
             mx += points[j, 0]
@@ -137,7 +146,7 @@ def _eigen_kernel(points, indices):
         mx, my, mz = mx / m, my / m, mz / m
         c00 = c01 = c02 = c11 = c12 = c22 = 0.0
         for t in range(s + 1):
-            q = np.int64(i) if t == s else np.int64(indices[i, t])
+            q = np.int64(p) if t == s else np.int64(indices[i, t])
             dx, dy, dz = points[q, 0] - mx, points[q, 1] - my, points[q, 2] - mz
             c00 += dx * dx
             c01 += dx * dy
@@ -152,12 +161,16 @@ def _eigen_kernel(points, indices):
     return out
 
 
-def neighbourhood_eigenvalues(points: np.ndarray, neighbourhood: Neighbourhood) -> np.ndarray:
+def neighbourhood_eigenvalues(
+    points: np.ndarray, neighbourhood: Neighbourhood, rows: slice = slice(None)
+) -> np.ndarray:
     """(λ0, λ1) / (λ0 + λ1 + λ2) of each neighbourhood's covariance (centre included), ascending.
 
     λ0/Σ is the surface variation (0 on a plane, up to 1/3 at a corner); λ1/Σ tells an edge
     (one spread direction fewer) from a corner. Returns (n, 2) float32.
     """
     return _eigen_kernel(
-        np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(neighbourhood.indices)
+        np.ascontiguousarray(points, dtype=np.float64),
+        np.ascontiguousarray(neighbourhood.indices[rows]),
+        rows.indices(len(neighbourhood.indices))[0],
     )

@@ -9,7 +9,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -25,6 +24,7 @@ from mslcore.result import Detection
 from mslcore.simplify import simplify
 
 Progress = Callable[[str, float], None]
+CHUNK_ROWS = 16_384  # descriptor rows per inference batch (~65 MB at the default width)
 NORMAL_NEIGHBOURS = 24  # the largest patch of the robust normals (normals.robust_normals scales)
 STAGES = ("simplify", "graph", "neighbourhoods", "normals", "descriptors", "inference", "map_back")
 # Fields that change what the network sees: they always come from the model's checkpoint.
@@ -39,21 +39,60 @@ FEATURE_FIELDS = (
 )
 
 
-class Features(NamedTuple):
+class Features:
     """Network inputs of a cloud, in a spatial (cache-friendly) order of its points.
 
-    descriptors : (n, width) float32: per scale, its s x len(features) neighbour values, then
-        (with ``eigenvalues``) its two eigenvalue ratios; scales concatenated.
-    normals : (n, 3) float32 unit normals used for the CNC.
-    padded : (n,) bool, points whose graph component was smaller than the largest scale.
-    order : (n,) int64: row i of every array above belongs to ``points[order[i]]``.
-        (Reordering the small outputs back is far cheaper than reordering the descriptors.)
+    Row i belongs to ``points[order[i]]``: reordering the small outputs back is far cheaper than
+    reordering the descriptors. ``describe(rows)`` computes the descriptor rows of a slice, so
+    inference can go chunk by chunk and never hold the whole (n, width) matrix;
+    ``descriptors`` is every row at once (training).
+
+    Per scale, a row holds its s x len(features) neighbour values, then (with ``eigenvalues``)
+    the neighbourhood's two eigenvalue ratios; scales concatenated.
     """
 
-    descriptors: np.ndarray
-    normals: np.ndarray
-    padded: np.ndarray
-    order: np.ndarray
+    def __init__(self, points, normals, smooth_normals, neighbourhoods, edge_length, order, config):
+        self.points, self.normals, self.smooth_normals = points, normals, smooth_normals
+        self.neighbourhoods, self.edge_length = neighbourhoods, edge_length
+        self.order, self.config = order, config
+        self.n_extra = 2 if config.eigenvalues else 0
+        self.width = sum(s * len(config.features) + self.n_extra for s in config.scales)
+
+    @property
+    def padded(self) -> np.ndarray:
+        """(n,) bool, points whose graph component was smaller than the largest scale."""
+        return self.neighbourhoods[0].padded
+
+    @property
+    def descriptors(self) -> np.ndarray:
+        return self.describe(slice(0, len(self.order)))
+
+    def describe(self, rows: slice) -> np.ndarray:
+        """(rows, width) float32 descriptors of a contiguous slice of rows."""
+        start, stop, _ = rows.indices(len(self.order))
+        n, n_channels = stop - start, len(self.config.features)
+        out = np.empty((n, self.width), dtype=np.float32)
+        column = 0
+        for s, hood in zip(self.config.scales, self.neighbourhoods):
+            block = out[:, column : column + s * n_channels].reshape(n, s, n_channels)
+            cnc_descriptors(
+                self.points,
+                self.normals,
+                hood,
+                unit=self.edge_length,
+                serialization=self.config.serialization,
+                features=self.config.features,
+                smooth_normals=self.smooth_normals,
+                out=block,
+                rows=slice(start, stop),
+            )
+            column += s * n_channels
+            if self.n_extra:
+                out[:, column : column + self.n_extra] = neighbourhood_eigenvalues(
+                    self.points, hood, slice(start, stop)
+                )
+                column += self.n_extra
+        return out
 
 
 class _Stages:
@@ -72,6 +111,12 @@ class _Stages:
     def report(self, fraction: float) -> None:
         if self.progress is not None and self._stage is not None:
             self.progress(self._stage, float(fraction))
+
+    def record(self, stage: str, seconds: float) -> None:
+        """A stage timed by the caller (stages that run interleaved, chunk by chunk)."""
+        self.timings[stage] = seconds
+        if self.progress is not None:
+            self.progress(stage, 1.0)
 
     def end(self) -> None:
         if self._stage is not None:
@@ -98,7 +143,7 @@ def compute_features(
     config: DetectConfig = DetectConfig(),
     stages: _Stages | None = None,
 ) -> Features:
-    """Descriptors of every point of an (already simplified) cloud, as the network expects them.
+    """Graph, neighbourhoods and normals of an (already simplified) cloud, ready to describe.
 
     The work runs on a spatially sorted copy (cache-friendly graph walks); ``Features.order``
     says which point each row belongs to.
@@ -126,30 +171,16 @@ def compute_features(
         points, method=config.normals, k=config.normal_k, normals=normals, neighbours=knn[1]
     )
     smooth_normals = pca_normals(points, k=SMOOTH_NORMAL_K, neighbours=knn[1]) if smooth else None
-    stages.begin("descriptors")
-    n, n_channels, n_extra = len(points), len(config.features), 2 if config.eigenvalues else 0
-    descriptors = np.empty(
-        (n, sum(s * n_channels + n_extra for s in config.scales)), dtype=np.float32
-    )
-    start = 0
-    for i, (s, hood) in enumerate(zip(config.scales, neighbourhoods)):
-        cnc_descriptors(
-            points,
-            unit_normals,
-            hood,
-            unit=graph.edge_length,
-            serialization=config.serialization,
-            features=config.features,
-            smooth_normals=smooth_normals,
-            out=descriptors[:, start : start + s * n_channels].reshape(n, s, n_channels),
-        )
-        start += s * n_channels
-        if n_extra:
-            descriptors[:, start : start + n_extra] = neighbourhood_eigenvalues(points, hood)
-            start += n_extra
-        stages.report((i + 1) / len(neighbourhoods))
     stages.end()
-    return Features(descriptors, unit_normals.astype(np.float32), neighbourhoods[0].padded, order)
+    return Features(
+        points,
+        unit_normals.astype(np.float64),
+        smooth_normals,
+        neighbourhoods,
+        graph.edge_length,
+        order,
+        config,
+    )
 
 
 def detect(
@@ -199,8 +230,22 @@ def detect(
     features = compute_features(
         sub_points, None if normals is None else normals[kept.indices], config=config, stages=stages
     )
-    stages.begin("inference")
-    predicted = model.predict(features.descriptors, progress=stages.report)
+    # descriptors and inference go chunk by chunk: the rows stay in cache, memory stays flat
+    stages.begin("descriptors")
+    n, spent = len(features.order), {"descriptors": 0.0, "inference": 0.0}
+    predicted = np.empty(n, dtype=np.float32)
+    for start in range(0, n, CHUNK_ROWS):
+        rows = slice(start, min(n, start + CHUNK_ROWS))
+        tick = time.perf_counter()
+        block = features.describe(rows)
+        tock = time.perf_counter()
+        predicted[rows] = model.predict(block)
+        spent["descriptors"] += tock - tick
+        spent["inference"] += time.perf_counter() - tock
+        stages.report(rows.stop / n)
+    stages.end()
+    for stage, seconds in spent.items():
+        stages.record(stage, seconds)
     stages.begin("map_back")
     # kept point j -> its row in the features, then every input point -> its representative's row
     row = np.empty(len(features.order), dtype=np.int64)
@@ -209,7 +254,7 @@ def detect(
     sharpness = predicted[row]
     result = Detection(
         points=points,
-        normals=features.normals[row],
+        normals=features.normals[row].astype(np.float32),
         sharpness=sharpness,
         labels=sharpness >= threshold,
         threshold=float(threshold),
