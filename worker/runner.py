@@ -22,17 +22,19 @@ from worker.settings import Settings
 
 log = logging.getLogger("mslnet.worker")
 
-# Rough share of a job's time per stage, for an overall progress fraction.
+# Share of a job's time per stage (measured at 100k points, BENCHMARKS.md), for an overall
+# progress fraction. "descriptors" reports the chunked descriptor + inference loop, so it
+# carries the inference time too; "inference" then only closes.
 STAGE_WEIGHTS = {
-    "read": 0.04,
-    "simplify": 0.04,
-    "graph": 0.08,
-    "neighbourhoods": 0.22,
-    "normals": 0.22,
-    "descriptors": 0.16,
-    "inference": 0.14,
-    "map_back": 0.02,
-    "write": 0.08,
+    "read": 0.02,
+    "simplify": 0.03,
+    "graph": 0.14,
+    "neighbourhoods": 0.11,
+    "normals": 0.07,
+    "descriptors": 0.58,
+    "inference": 0.01,
+    "map_back": 0.01,
+    "write": 0.03,
 }
 RESULT_FORMATS_ALWAYS = ("json", "npz", "ply")
 
