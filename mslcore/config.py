@@ -12,6 +12,8 @@ NEIGHBOURHOODS = ("din", "knn")
 SERIALIZATIONS = ("distance", "value")
 FEATURES = ("cnc", "distance", "level", "height", "cnc_smooth")
 SMOOTH_NORMAL_K = 32  # neighbours of the PCA normals behind "cnc_smooth"
+BANDS = ("standard", "thin")
+THIN_BAND = 0.5  # the "thin" output's band: within 0.5 h of a sharp curve (BENCHMARK's is 1.0 h)
 
 
 @dataclass(frozen=True)
@@ -32,7 +34,11 @@ class DetectConfig:
         "cnc_smooth" (|cos| of PCA normals over SMOOTH_NORMAL_K neighbours: blurred at edges
         but steadier under noise, so the network can weigh the two normal scales).
     eigenvalues : append each neighbourhood's normalised covariance eigenvalues to its channel.
-    threshold : probability above which a point is sharp; None takes the model card's value.
+    band : which output labels the points: "standard" (within 1 h of a sharp curve, the
+        BENCHMARK.md rule: a band about 2 h wide) or "thin" (within THIN_BAND h: about one point
+        wide, the convention of PCEDNet's labeled sets); a second head of the same network.
+    threshold : probability above which a point is sharp; None takes the model card's value
+        for the band.
     """
 
     scales: tuple[int, ...] = (40, 64, 96)
@@ -44,6 +50,7 @@ class DetectConfig:
     serialization: str = "distance"
     features: tuple[str, ...] = ("cnc", "distance", "level", "height", "cnc_smooth")
     eigenvalues: bool = True
+    band: str = "standard"
     threshold: float | None = None
     device: str = "cpu"
     seed: int = 0
@@ -71,6 +78,8 @@ class DetectConfig:
             raise ValueError(
                 f"features must start with 'cnc' and be drawn from {FEATURES}, got {self.features}"
             )
+        if self.band not in BANDS:
+            raise ValueError(f"band must be one of {BANDS}, got {self.band!r}")
         if self.threshold is not None and not 0.0 <= self.threshold <= 1.0:
             raise ValueError(f"threshold must lie in [0, 1], got {self.threshold}")
         if self.device not in ("cpu", "cuda"):

@@ -36,7 +36,8 @@ class MSLNet(nn.Module):
     scales : neighbourhood sizes (one channel each); n_features : channels per neighbour.
     hidden : widths of each channel's MLP after the first (expanding) layer; embed : the width of
     the reduced vector each channel ends in. The three vectors are pooled by a learned weighted
-    average (softmax weights), then a two-way classifier gives logits.
+    average (softmax weights), then a two-way classifier gives logits. thin_head : a third
+    logit, from the same pooled vector, for the thin band (``DetectConfig.band == "thin"``).
     Inputs are standardised by buffers ``mean``/``std`` fitted on the training set.
     """
 
@@ -47,6 +48,7 @@ class MSLNet(nn.Module):
         hidden: tuple[int, ...] = (128, 64, 32),
         embed: int = 16,
         n_extra: int = 0,
+        thin_head: bool = False,
     ) -> None:
         super().__init__()
         if not scales or n_features < 1 or embed < 1:
@@ -59,6 +61,7 @@ class MSLNet(nn.Module):
         self.branches = nn.ModuleList(_mlp([w, *hidden, embed]) for w in self.widths)
         self.pool_weights = nn.Parameter(torch.zeros(len(self.scales)))
         self.classifier = nn.Linear(embed, 2)
+        self.thin = nn.Linear(embed, 1) if thin_head else None
         self.register_buffer("mean", torch.zeros(sum(self.widths)))
         self.register_buffer("std", torch.ones(sum(self.widths)))
 
@@ -69,6 +72,7 @@ class MSLNet(nn.Module):
             "hidden": list(self.hidden),
             "embed": self.embed,
             "n_extra": self.n_extra,
+            "thin_head": self.thin is not None,
         }
 
     @torch.no_grad()
@@ -87,14 +91,16 @@ class MSLNet(nn.Module):
         return self
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x : (b, sum(widths)) descriptors, scales concatenated -> (b, 2) logits."""
+        """x : (b, sum(widths)) descriptors, scales concatenated -> (b, 2) logits (not sharp,
+        sharp), plus a third column, the thin band's logit, with ``thin_head``."""
         if not getattr(self, "folded", False):
             x = (x - self.mean) / self.std
         parts = torch.split(x, self.widths, dim=1)
         vectors = torch.stack([b(p) for b, p in zip(self.branches, parts)], dim=1)  # (b, f, embed)
         weights = torch.softmax(self.pool_weights, dim=0)
         pooled = (vectors * weights[None, :, None]).sum(dim=1)
-        return self.classifier(pooled)
+        logits = self.classifier(pooled)
+        return logits if self.thin is None else torch.cat([logits, self.thin(pooled)], dim=1)
 
 
 class LoadedModel:
@@ -111,6 +117,25 @@ class LoadedModel:
         return float(self.card.get("threshold", 0.6))
 
     @property
+    def has_thin(self) -> bool:
+        return self.net.thin is not None
+
+    def threshold_for(self, band: str) -> float:
+        """The model card's threshold of a band's output."""
+        if band == "thin":
+            self.require(band)
+            return float(self.card.get("thin", {}).get("threshold", 0.5))
+        return self.threshold
+
+    def require(self, band: str) -> None:
+        """Raise ValueError when the network has no output for ``band``."""
+        if band == "thin" and not self.has_thin:
+            raise ValueError(
+                f"model {self.info['name']} {self.info['version']} has no thin-band output; "
+                "use band 'standard' or a model trained with one"
+            )
+
+    @property
     def info(self) -> dict[str, str]:
         return {
             "name": str(self.card.get("name", "mslnet")),
@@ -119,16 +144,26 @@ class LoadedModel:
 
     @torch.inference_mode()
     def predict(
-        self, descriptors: np.ndarray, *, batch_size: int = 32768, progress=None
+        self,
+        descriptors: np.ndarray,
+        *,
+        band: str = "standard",
+        batch_size: int = 32768,
+        progress=None,
     ) -> np.ndarray:
-        """descriptors : (n, width) float32 -> (n,) float32 probability of the sharp class."""
+        """descriptors : (n, width) float32 -> (n,) float32 probability of the sharp class
+        (of the thin band with ``band="thin"``)."""
+        self.require(band)
         n = len(descriptors)
         out = np.empty(n, dtype=np.float32)
         for start in range(0, n, batch_size):
             batch = torch.from_numpy(descriptors[start : start + batch_size]).to(self.device)
-            out[start : start + batch_size] = (
-                torch.softmax(self.net(batch), dim=1)[:, 1].cpu().numpy()
-            )
+            logits = self.net(batch)
+            if band == "thin":
+                p = torch.sigmoid(logits[:, 2])
+            else:
+                p = torch.softmax(logits[:, :2], dim=1)[:, 1]
+            out[start : start + batch_size] = p.cpu().numpy()
             if progress is not None:
                 progress(min(1.0, (start + batch_size) / n))
         return out
@@ -170,6 +205,7 @@ def load_model(path: str | None = None, device: str = "cpu") -> LoadedModel:
             tuple(arch["hidden"]),
             arch["embed"],
             arch.get("n_extra", 0),
+            arch.get("thin_head", False),
         )
         net.load_state_dict(ckpt["state_dict"])
     except Exception as exc:  # torch.load raises many types for a foreign file

@@ -193,7 +193,7 @@ def detect(
     """Probability and label of lying on a sharp edge, for every input point in input order.
 
     points : (n, 3) float; normals : optional (n, 3), used when ``config.normals == "input"``.
-    config : runtime settings (threshold, normals method, simplification target, device);
+    config : runtime settings (band, threshold, normals method, simplification target, device);
         the feature settings (scales, neighbourhood, serialization, features) come from the model.
     progress : called as progress(stage, fraction); an exception it raises aborts the run
         (the worker cancels jobs that way).
@@ -216,7 +216,11 @@ def detect(
         )
     model = model or load_model(config.model_path, config.device)
     config = config.with_(**{f: getattr(model.config, f) for f in FEATURE_FIELDS})
-    threshold = model.threshold if config.threshold is None else config.threshold
+    try:
+        model.require(config.band)
+    except ValueError as exc:
+        raise InputError(str(exc), "no_thin_band") from None
+    threshold = model.threshold_for(config.band) if config.threshold is None else config.threshold
 
     stages = _Stages(progress)
     stages.begin("simplify")
@@ -239,7 +243,7 @@ def detect(
         tick = time.perf_counter()
         block = features.describe(rows)
         tock = time.perf_counter()
-        predicted[rows] = model.predict(block)
+        predicted[rows] = model.predict(block, band=config.band)
         spent["descriptors"] += tock - tick
         spent["inference"] += time.perf_counter() - tock
         stages.report(rows.stop / n)

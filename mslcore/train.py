@@ -22,7 +22,7 @@ from torch import nn
 from tqdm import tqdm
 
 from mslcore import __version__
-from mslcore.config import DetectConfig, TrainConfig
+from mslcore.config import THIN_BAND, DetectConfig, TrainConfig
 from mslcore.model import LoadedModel, MSLNet, save_model
 from mslcore.pipeline import compute_features
 from mslcore.synthetic import (
@@ -31,6 +31,7 @@ from mslcore.synthetic import (
     VALIDATION_SEEDS,
     LabeledCloud,
     generate_clouds,
+    sharp_labels,
 )
 
 SIZES = (6_000, 30_000)  # points per training shape, drawn per shape
@@ -85,8 +86,9 @@ def build_dataset(
     keep_whole: bool = False,
     progress: Callable | None = None,
 ):
-    """Descriptors and labels of balanced samples (or of every point when ``keep_whole``)."""
-    xs, ys, groups = [], [], []
+    """Descriptors, labels, thin-band labels and cloud index of balanced samples (or of every
+    point when ``keep_whole``)."""
+    xs, ys, thins, groups = [], [], [], []
     for g, cloud in enumerate(clouds):
         feats = compute_features(cloud.points, config=config)
         if keep_whole:
@@ -104,10 +106,14 @@ def build_dataset(
             rows = position[pick]
         xs.append(feats.descriptors[rows])
         ys.append(cloud.labels[pick].astype(np.int64))
+        thin = sharp_labels(
+            cloud.clean_points[pick], cloud.sharp_segments, cloud.spacing, band=THIN_BAND
+        )
+        thins.append(thin.astype(np.float32))
         groups.append(np.full(len(pick), g, dtype=np.int32))
         if progress:
             progress()
-    return np.concatenate(xs), np.concatenate(ys), np.concatenate(groups)
+    return tuple(np.concatenate(a) for a in (xs, ys, thins, groups))
 
 
 def choose_threshold(
@@ -130,15 +136,16 @@ def choose_threshold(
     return best
 
 
-def calibrate_logits(net: MSLNet, x: np.ndarray, y: np.ndarray) -> dict:
-    """Platt scaling, folded into the classifier: sharp-vs-not logit d becomes a*d + b.
+def calibrate_logits(net: MSLNet, x: np.ndarray, y: np.ndarray, *, band: str = "standard") -> dict:
+    """Platt scaling, folded into the network: a band's logit d becomes a*d + b.
 
-    a and b minimise the cross-entropy on (x, y); the classifier's rows are rewritten so the
-    saved network outputs calibrated probabilities with no extra step at inference.
+    d is the sharp-vs-not logit difference (``band="thin"``: the thin head's logit); a and b
+    minimise the cross-entropy on (x, y); the output layer is rewritten so the saved network
+    gives calibrated probabilities with no extra step at inference.
     """
     with torch.no_grad():  # not inference_mode: d takes part in the fit below
         logits = LoadedModel(net, DetectConfig(), {}).net(torch.from_numpy(x))
-        d = (logits[:, 1] - logits[:, 0]).double()
+        d = (logits[:, 2] if band == "thin" else logits[:, 1] - logits[:, 0]).double()
     target = torch.from_numpy(y == 1).double()
     ab = torch.tensor([1.0, 0.0], dtype=torch.float64, requires_grad=True)
     optimiser = torch.optim.LBFGS([ab], max_iter=100, line_search_fn="strong_wolfe")
@@ -152,10 +159,10 @@ def calibrate_logits(net: MSLNet, x: np.ndarray, y: np.ndarray) -> dict:
     optimiser.step(closure)
     a, b = (float(v) for v in ab.detach())
     with torch.no_grad():  # l1' - l0' = a (l1 - l0) + b
-        layer = net.classifier
+        layer = net.thin if band == "thin" else net.classifier
         layer.weight.mul_(a)
         layer.bias.mul_(a)
-        layer.bias[1] += b
+        layer.bias[-1] += b
     return {"method": "platt, folded into the classifier", "a": round(a, 5), "b": round(b, 5)}
 
 
@@ -170,6 +177,7 @@ def _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rn
                 train.hard_negative_fraction,
                 train.seed,
             ],
+            THIN_BAND,
             train_seeds.start,
             train_seeds.stop,
             val_seeds.start,
@@ -190,10 +198,10 @@ def _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rn
     bar = tqdm(
         total=len(train_seeds) + len(val_seeds), desc="features", unit="shape", disable=quiet
     )
-    x, y, _ = build_dataset(
+    x, y, yt, _ = build_dataset(
         _training_clouds(train_seeds, train, workers), config, train, rng=rng, progress=bar.update
     )
-    xv, yv, gv = build_dataset(
+    xv, yv, ytv, gv = build_dataset(
         _training_clouds(val_seeds, train, workers),
         config,
         train,
@@ -202,7 +210,7 @@ def _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rn
         progress=bar.update,
     )
     bar.close()
-    data = {"x": x, "y": y, "xv": xv, "yv": yv, "gv": gv}
+    data = {"x": x, "y": y, "yt": yt, "xv": xv, "yv": yv, "ytv": ytv, "gv": gv}
     if cached is not None:
         cached.parent.mkdir(parents=True, exist_ok=True)
         np.savez(cached, **data)
@@ -237,7 +245,7 @@ def train_model(
         VALIDATION_SEEDS.start + train.seed * 1_000 + n_val,
     )
     data = _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rng, quiet)
-    x, y, xv, yv, gv = (data[k] for k in ("x", "y", "xv", "yv", "gv"))
+    x, y, y_thin, xv, yv, yv_thin, gv = (data[k] for k in ("x", "y", "yt", "xv", "yv", "ytv", "gv"))
     feature_s = time.time() - start
 
     arch = dict(
@@ -245,16 +253,17 @@ def train_model(
         n_features=len(config.features),
         hidden=train.hidden,
         n_extra=2 if config.eigenvalues else 0,
+        thin_head=True,
     )
     net = MSLNet(**arch)
     net.mean.copy_(torch.from_numpy(x.mean(axis=0)))
     net.std.copy_(torch.from_numpy(x.std(axis=0) + 1e-3))
-    xt, yt = torch.from_numpy(x), torch.from_numpy(y)
+    xt, yt, yt_thin = torch.from_numpy(x), torch.from_numpy(y), torch.from_numpy(y_thin)
     optimiser = torch.optim.Adam(net.parameters(), lr=train.learning_rate)
     schedule = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimiser, mode="max", factor=0.5, patience=2
     )
-    loss_fn = nn.CrossEntropyLoss()
+    loss_fn, thin_loss_fn = nn.CrossEntropyLoss(), nn.BCEWithLogitsLoss()
     best_f1, best_state, threshold, stale, history = -1.0, None, 0.5, 0, []
     epochs = tqdm(range(train.max_epochs), desc="training", unit="epoch", disable=quiet)
     for epoch in epochs:
@@ -264,7 +273,8 @@ def train_model(
         for b in range(0, len(perm), train.batch_size):
             idx = perm[b : b + train.batch_size]
             optimiser.zero_grad()
-            loss = loss_fn(net(xt[idx]), yt[idx])
+            out = net(xt[idx])
+            loss = loss_fn(out[:, :2], yt[idx]) + thin_loss_fn(out[:, 2], yt_thin[idx])
             loss.backward()
             optimiser.step()
             total += float(loss.detach()) * len(idx)
@@ -293,6 +303,10 @@ def train_model(
     # clouds so the probability means what it says, then choose the threshold on that scale
     calibration = calibrate_logits(net, xv, yv)
     threshold, best_f1 = choose_threshold(LoadedModel(net, config, {}).predict(xv), yv, gv)
+    thin_calibration = calibrate_logits(net, xv, yv_thin, band="thin")
+    thin_threshold, thin_f1 = choose_threshold(
+        LoadedModel(net, config, {}).predict(xv, band="thin"), yv_thin, gv
+    )
     card = {
         "name": "mslnet-default",
         "version": __version__,
@@ -306,6 +320,12 @@ def train_model(
             "seeds": f"{val_seeds.start}-{val_seeds.stop - 1}",
             "mean_f1_at_threshold": round(best_f1, 4),
             "calibration": calibration,
+        },
+        "thin": {
+            "band": THIN_BAND,
+            "threshold": thin_threshold,
+            "validation_mean_f1_at_threshold": round(thin_f1, 4),
+            "calibration": thin_calibration,
         },
         "training": {
             **{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(train).items()},
