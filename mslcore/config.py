@@ -34,6 +34,9 @@ class DetectConfig:
         "cnc_smooth" (|cos| of PCA normals over SMOOTH_NORMAL_K neighbours: blurred at edges
         but steadier under noise, so the network can weigh the two normal scales).
     eigenvalues : append each neighbourhood's normalised covariance eigenvalues to its channel.
+    roughness : append the cloud's roughness (a low percentile over its points of the smallest
+        scale's sqrt(lambda_0 / sum lambda), a scale-free noise level) to every channel, so the
+        network knows how far to trust the normals it reads.
     band : which output labels the points: "standard" (within 1 h of a sharp curve, the
         BENCHMARK.md rule: a band about 2 h wide) or "thin" (within THIN_BAND h: about one point
         wide, the convention of PCEDNet's labeled sets); a second head of the same network.
@@ -50,6 +53,7 @@ class DetectConfig:
     serialization: str = "distance"
     features: tuple[str, ...] = ("cnc", "distance", "level", "height", "cnc_smooth")
     eigenvalues: bool = True
+    roughness: bool = False
     band: str = "standard"
     threshold: float | None = None
     device: str = "cpu"
@@ -84,6 +88,11 @@ class DetectConfig:
             raise ValueError(f"threshold must lie in [0, 1], got {self.threshold}")
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
+
+    @property
+    def extra_width(self) -> int:
+        """Per-scale network inputs after the neighbour channels: eigenvalue ratios, roughness."""
+        return 2 * bool(self.eigenvalues) + bool(self.roughness)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -211,8 +211,12 @@ def load_model(path: str | None = None, device: str = "cpu") -> LoadedModel:
     except Exception as exc:  # torch.load raises many types for a foreign file
         first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"{file} is not an mslnet checkpoint ({first_line})") from None
-    # the architecture, not a config default, says whether eigenvalue inputs exist
-    config = DetectConfig.from_dict(ckpt["config"]).with_(eigenvalues=net.n_extra > 0)
+    config = DetectConfig.from_dict(ckpt["config"])
+    if config.extra_width != net.n_extra:
+        raise ValueError(
+            f"{file}: its config asks for {config.extra_width} extra inputs per scale, "
+            f"its network takes {net.n_extra}"
+        )
     return LoadedModel(net, config, ckpt.get("card", {}), device)
 
 

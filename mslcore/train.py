@@ -252,7 +252,7 @@ def train_model(
         scales=config.scales,
         n_features=len(config.features),
         hidden=train.hidden,
-        n_extra=2 if config.eigenvalues else 0,
+        n_extra=config.extra_width,
         thin_head=True,
     )
     net = MSLNet(**arch)
