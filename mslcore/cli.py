@@ -29,6 +29,8 @@ def _probability(text: str) -> float:
 
 
 def _add_detect(sub) -> None:
+    from mslcore.config import BANDS
+
     p = sub.add_parser(
         "detect",
         help="label the sharp-edge points of point clouds",
@@ -49,7 +51,15 @@ def _add_detect(sub) -> None:
     p.add_argument(
         "--threshold",
         type=_probability,
-        help="sharp if probability >= T (default: the model card's)",
+        help="sharp if probability >= T (default: the model card's, for the band)",
+    )
+    p.add_argument(
+        "--band",
+        choices=BANDS,
+        default="standard",
+        help="which output labels the points: standard (within 1 h of a sharp curve, a band "
+        "about 2 h wide; the default) or thin (within 0.5 h, about one point wide: for "
+        "one-point-wide labels such as PCEDNet's, or for tracing curves)",
     )
     p.add_argument(
         "--normals",
@@ -101,6 +111,7 @@ def _run_detect(args) -> int:
             "normals": args.normals,
             "device": args.device,
             "threshold": args.threshold,
+            "band": args.band,
             "model_path": str(args.model) if args.model else None,
         }
         if args.target_points:
@@ -110,6 +121,7 @@ def _run_detect(args) -> int:
         from mslcore.pipeline import detect_file
 
         model = load_model(config.model_path, config.device)
+        model.require(config.band)  # a model without a thin head: one line, before any input
     except (ValueError, FileNotFoundError) as exc:
         return _fail(str(exc), EXIT_BAD_INPUT)
     if args.out_dir is not None:

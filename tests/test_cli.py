@@ -90,6 +90,36 @@ def test_missing_file_and_bad_model_are_bad_input(tmp_path):
     assert run.returncode == 2 and "model file not found" in run.stderr
 
 
+def test_thin_band_labels_fewer_points_than_standard(shape, tmp_path):
+    _, source = shape
+    counts = {}
+    for band in ("standard", "thin"):
+        run = mslnet("detect", source, "-o", tmp_path / f"{band}.json", "--band", band, "-q")
+        assert run.returncode == 0, run.stderr
+        counts[band] = json.loads((tmp_path / f"{band}.json").read_text())["n_sharp"]
+    assert 0 < counts["thin"] < counts["standard"], counts
+
+
+def test_thin_band_of_a_model_without_one_is_bad_input(shape, tmp_path):
+    import torch
+
+    from mslcore.config import DetectConfig
+    from mslcore.model import MSLNet, save_model
+
+    _, source = shape
+    torch.manual_seed(0)
+    config = DetectConfig()
+    model = tmp_path / "standard-only.pt"
+    net = MSLNet(config.scales, len(config.features), n_extra=2, thin_head=False)
+    save_model(model, net, config, {"name": "standard-only", "version": "0", "threshold": 0.5})
+    run = mslnet("detect", source, "-o", tmp_path / "o.ply", "--band", "thin", "--model", model)
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no thin-band output" in lines[0], run.stderr
+    assert not (tmp_path / "o.ply").exists()
+    assert mslnet("detect", source, "-o", tmp_path / "o.ply", "--band", "wide").returncode == 2
+
+
 def test_an_unwritable_output_is_a_clear_error(shape, tmp_path):
     _, source = shape
     run = mslnet("detect", source, "-o", tmp_path / "missing" / "out.ply", "-q")

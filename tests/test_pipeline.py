@@ -70,6 +70,33 @@ def test_threshold_and_normals_options(cloud):
     assert pca.n_points == len(cloud.points)
 
 
+def test_thin_band_labels_a_smaller_set_inside_the_standard_one(cloud, detection):
+    from mslcore.model import load_model
+
+    thin = detect(cloud.points, config=DetectConfig(band="thin"))
+    assert thin.threshold == load_model().threshold_for("thin")
+    assert 0 < thin.n_sharp < 0.8 * detection.n_sharp, (thin.n_sharp, detection.n_sharp)
+    assert np.count_nonzero(thin.labels & detection.labels) >= 0.9 * thin.n_sharp
+    # a given threshold applies to the chosen band's probabilities
+    strict = detect(cloud.points, config=DetectConfig(band="thin", threshold=0.9))
+    np.testing.assert_array_equal(strict.sharpness, thin.sharpness)
+    assert strict.threshold == 0.9 and strict.n_sharp < thin.n_sharp
+
+
+def test_thin_band_of_a_model_without_one_is_an_input_error(cloud):
+    from mslcore.model import LoadedModel, MSLNet, load_model
+    from mslcore.pipeline import detect as detect_with  # takes a model
+
+    shipped = load_model()
+    config = shipped.config
+    net = MSLNet(config.scales, len(config.features), n_extra=shipped.net.n_extra)
+    standard_only = LoadedModel(net, config, {"name": "standard-only", "threshold": 0.5})
+    assert detect_with(cloud.points[:2000], model=standard_only).n_points == 2000
+    with pytest.raises(InputError) as info:
+        detect_with(cloud.points, config=DetectConfig(band="thin"), model=standard_only)
+    assert info.value.code == "no_thin_band" and "\n" not in str(info.value)
+
+
 def test_progress_reports_stages_in_order_and_can_abort(cloud):
     seen = []
     detect(cloud.points, progress=lambda stage, fraction: seen.append((stage, fraction)))
