@@ -8,6 +8,7 @@ from pydantic import BaseModel, Field
 
 State = Literal["queued", "running", "succeeded", "failed", "cancelled", "expired"]
 NormalsMethod = Literal["robust", "pca", "input"]
+Band = Literal["standard", "thin"]
 OutputFormat = Literal["ply", "json", "npz", "las", "laz"]
 
 
@@ -29,7 +30,14 @@ class JobParametersIn(BaseModel):
         None,
         ge=0.0,
         le=1.0,
-        description="probability above which a point is sharp; default: the model's",
+        description="probability above which a point is sharp, for the chosen band; "
+        "default: the model's",
+    )
+    band: Band | None = Field(
+        None,
+        description="which output labels the points: standard (default; within 1 h of a sharp "
+        "curve, a band about 2 h wide) or thin (within 0.5 h, about one point wide: for "
+        "one-point-wide labels such as PCEDNet's, or for tracing curves)",
     )
     normals: NormalsMethod | None = Field(
         None,
@@ -54,6 +62,7 @@ class JobParametersIn(BaseModel):
 
 class JobParameters(BaseModel):
     threshold: float | None
+    band: str | None
     normals: str | None
     target_points: int | None
     output_format: str

@@ -31,9 +31,10 @@ def model_path(tmp_path_factory) -> str | None:
 
     torch.manual_seed(0)
     config = DetectConfig()
-    net = MSLNet(config.scales, len(config.features))
+    net = MSLNet(config.scales, len(config.features), thin_head=True)
     path = tmp_path_factory.mktemp("model") / "untrained.pt"
-    save_model(path, net, config, {"name": "untrained-test", "version": "0", "threshold": 0.5})
+    card = {"name": "untrained-test", "version": "0", "threshold": 0.5, "thin": {"threshold": 0.5}}
+    save_model(path, net, config, card)
     return str(path)
 
 

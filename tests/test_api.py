@@ -46,6 +46,19 @@ def test_submit_poll_download(client):
     json.dumps(summary)
 
 
+def test_thin_band_job_is_recorded_and_labels_fewer_points(client):
+    data = ply_bytes(cube_points(3000, seed=3))
+    standard = submit(client, data, name="standard")
+    thin = submit(client, data, name="thin", band="thin")
+    assert standard.status_code == thin.status_code == 202, thin.text
+    assert thin.json()["parameters"]["band"] == "thin"
+    assert standard.json()["parameters"]["band"] is None  # the default: standard
+    standard, thin = (wait_for_job(client, r.json()["id"]) for r in (standard, thin))
+    assert standard["state"] == thin["state"] == "succeeded", thin
+    assert client.get(f"/v1/jobs/{thin['id']}").json()["parameters"]["band"] == "thin"
+    assert 0 < thin["n_sharp"] < standard["n_sharp"]
+
+
 def raw(client, body, content_type="application/octet-stream", **kwargs):
     return client.post("/v1/jobs", content=body, headers={"Content-Type": content_type}, **kwargs)
 
@@ -95,6 +108,8 @@ def test_bad_input_is_refused_and_service_keeps_serving(client, stack):
         ),
         (submit(client, good, threshold=2), 422, "invalid_parameter"),
         (submit(client, good, normals="magic"), 422, "invalid_parameter"),
+        (submit(client, good, band="bogus"), 422, "invalid_parameter"),
+        (raw(client, good, params={"band": "bogus"}), 422, "invalid_parameter"),
         (submit(client, good, normals="input"), 422, "no_normals"),
         (submit(client, good, output_format="las"), 422, "unsupported_output"),
         (submit(client, good, callback_url="http://10.0.0.1/hook"), 422, "callback_not_allowed"),
