@@ -214,6 +214,19 @@ def test_failed_job_shows_its_reason(page, stack):
     no_console_errors(page)
 
 
+def test_the_band_select_goes_with_the_upload(page, stack):
+    page.select_option('select[name="band"]', "thin")
+    row = upload(page, "thin-4.ply", ply_bytes(make_cloud(4, n_points=3000).points))
+    expect(row.locator(".state")).to_have_text("succeeded", timeout=90_000)
+    job = stack.client.get(f"/v1/jobs/{row.get_attribute('data-job-id')}").json()
+    assert job["parameters"]["band"] == "thin" and job["n_sharp"] > 0
+    expect(row.locator(".points")).to_contain_text(f"{job['n_sharp']:,} sharp (thin)")
+    # the viewer starts at the threshold the job used: the thin band's
+    row.locator("button.view").click()
+    expect_sharp_count(page, job["n_sharp"])
+    no_console_errors(page)
+
+
 def test_deleted_jobs_disappear(page, stack):
     ids = []
     for seed in (11, 12):

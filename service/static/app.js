@@ -154,7 +154,8 @@ function updateRow(row, job) {
   row.dataset.name = job.name || job.input.filename;
   set('.label', job.name || job.input.filename);
   set('.error', job.error ? `${job.error.code}: ${job.error.message}` : '');
-  const sharp = job.n_sharp == null ? '' : `, ${job.n_sharp.toLocaleString()} sharp`;
+  const band = job.parameters.band === 'thin' ? ' (thin)' : '';
+  const sharp = job.n_sharp == null ? '' : `, ${job.n_sharp.toLocaleString()} sharp${band}`;
   set('.points', job.n_points == null ? '' : `${job.n_points.toLocaleString()}${sharp}`);
   set('.state', job.state);
   set('.stage', ACTIVE.has(job.state) ? job.stage || '' : '');
