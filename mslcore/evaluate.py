@@ -2,7 +2,7 @@
 
 Sets: the generated ones (``mslcore.synthetic.TEST_SETS``, fixed seeds) and the labeled real
 models of ``../shared/data`` (``mslcore.datasets``). Methods: our model(s) at the model card's
-threshold, PCA surface variation and CGAL's VCM (parameter and threshold calibrated on the
+threshold (``mslnet-thin``: the thin-band output, when the model has one), PCA surface variation and CGAL's VCM (parameter and threshold calibrated on the
 generator's *validation* seeds, never on a test set), and the stored predictions of other methods
 where a set has them, all scored by ``mslcore.metrics.cloud_metrics`` on the same points.
 
@@ -235,22 +235,30 @@ def calibration_condition(set_name: str) -> str:
 # --------------------------------------------------------------------------- methods
 
 
-def model_method(name: str, path: str | None = None, *, device: str = "cpu") -> Method:
-    """Our network at its model card's threshold (xyz only: it estimates its own normals)."""
-    from mslcore.config import DetectConfig
+def model_method(
+    name: str, path: str | None = None, *, device: str = "cpu", band: str = "standard"
+) -> Method:
+    """Our network at its model card's threshold (xyz only: it estimates its own normals).
+
+    band : the output scored ("thin": the thin-band head; ValueError when the model has none).
+    """
+    from mslcore.config import THIN_BAND, DetectConfig
     from mslcore.model import load_model
     from mslcore.pipeline import detect
 
     model = load_model(path, device)
+    model.require(band)
     normals = model.config.normals if model.config.normals in ("robust", "pca") else "robust"
-    config = DetectConfig(normals=normals, device=device)
+    config = DetectConfig(normals=normals, device=device, band=band)
 
     def score(points: np.ndarray) -> np.ndarray:
         return detect(points, config=config, model=model).sharpness
 
     card = model.card
     note = f"{card.get('name', 'model')} {card.get('version', '')}, normals {normals}".strip()
-    return Method(name, score, model.threshold, probabilistic=True, note=note)
+    if band == "thin":
+        note += f", thin band ({THIN_BAND:g} h)"
+    return Method(name, score, model.threshold_for(band), probabilistic=True, note=note)
 
 
 class Calibrator:
@@ -549,7 +557,7 @@ def _all_sets() -> tuple[str, ...]:
     return (*TEST_SETS, *REAL_SETS)
 
 
-METHODS = ("mslnet", "pca", "vcm", "peers")
+METHODS = ("mslnet", "mslnet-thin", "pca", "vcm", "peers")
 
 
 def _names(text: str, allowed: Sequence[str], what: str) -> list[str]:
@@ -581,10 +589,15 @@ def add_eval_command(subparsers) -> None:
         "pced-abc-noise, pced-shrec, abc00005, pienet1024, fandisk, fandisk-noisy",
     )
     p.add_argument(
-        "--methods", default="mslnet,pca,vcm,peers", help=f"comma list from {', '.join(METHODS)}"
+        "--methods",
+        default=",".join(METHODS),
+        help=f"comma list from {', '.join(METHODS)} (mslnet-thin: the model's thin-band output, "
+        "left out with a warning when it has none)",
     )
     p.add_argument(
-        "--model", type=Path, help="checkpoint of the 'mslnet' row (default: the shipped model)"
+        "--model",
+        type=Path,
+        help="checkpoint of the 'mslnet' and 'mslnet-thin' rows (default: the shipped model)",
     )
     p.add_argument(
         "--extra-model",
@@ -669,11 +682,24 @@ def run(args) -> int:
         quick=args.quick,
     )
     models: dict[str, Method] = {}
+    model_path = str(args.model) if args.model else None
     try:
         if "mslnet" in args.method_names:
-            models["mslnet"] = model_method(
-                "mslnet", str(args.model) if args.model else None, device=args.device
-            )
+            models["mslnet"] = model_method("mslnet", model_path, device=args.device)
+        if "mslnet-thin" in args.method_names:
+            from mslcore.model import load_model
+
+            if load_model(model_path, args.device).has_thin:
+                models["mslnet-thin"] = model_method(
+                    "mslnet-thin", model_path, device=args.device, band="thin"
+                )
+            else:  # a model without a thin head: the row is left out, and said so
+                warnings.warn(
+                    "mslnet-thin skipped: the model has no thin-band output",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+                args.method_names.remove("mslnet-thin")
         for name, path in extra:
             models[name] = model_method(name, path, device=args.device)
     except (FileNotFoundError, ValueError) as exc:

@@ -128,3 +128,40 @@ def test_eval_quick_tables_and_shipped_model_beats_pca(tmp_path):
     ).stat().st_size > 1000
     calibration = json.loads((out / "calibration.json").read_text())
     assert any(key.startswith("pca|clean|") for key in calibration)
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="the shipped model is not there yet")
+def test_eval_quick_has_a_thin_band_row(tmp_path):
+    from mslcore.model import load_model
+
+    out = tmp_path / "eval"
+    status = _run_eval(
+        ["--quick", "--sets", "clean", "--methods", "mslnet,mslnet-thin", "-o", str(out), "-q"]
+    )
+    assert status == 0
+    (table,) = json.loads((out / "results.json").read_text())["sets"]
+    assert list(table["rows"]) == ["mslnet", "mslnet-thin"]
+    thin = table["rows"]["mslnet-thin"]
+    assert "thin band (0.5 h)" in thin["note"]
+    assert thin["threshold"] == pytest.approx(load_model().threshold_for("thin"))
+    assert 0 <= thin["F1"] <= 1 and thin["n_clouds"] == evaluate.QUICK_SHAPES
+    assert "| mslnet-thin |" in (out / "results.md").read_text()
+
+
+def test_eval_leaves_out_the_thin_row_of_a_model_without_one(tmp_path):
+    import torch
+
+    from mslcore.config import DetectConfig
+    from mslcore.model import MSLNet, save_model
+
+    torch.manual_seed(0)
+    config = DetectConfig()
+    model = tmp_path / "standard-only.pt"
+    net = MSLNet(config.scales, len(config.features), n_extra=2)
+    save_model(model, net, config, {"name": "standard-only", "version": "0", "threshold": 0.5})
+    out = tmp_path / "eval"
+    argv = ["--quick", "--sets", "clean", "--model", str(model), "-o", str(out), "-q"]
+    with pytest.warns(RuntimeWarning, match="mslnet-thin skipped"):
+        assert _run_eval([*argv, "--methods", "mslnet,mslnet-thin", "--no-plots"]) == 0
+    (table,) = json.loads((out / "results.json").read_text())["sets"]
+    assert list(table["rows"]) == ["mslnet"]
