@@ -205,14 +205,22 @@ def _add_train(sub) -> None:
     p.add_argument(
         "--shapes", type=_positive_int, default=240, help="training shapes (default 240)"
     )
-    p.add_argument("--epochs", type=_positive_int, default=60)
+    p.add_argument("--epochs", type=_positive_int, default=40)
     p.add_argument(
-        "--patience", type=_positive_int, default=8, help="early-stopping patience, epochs"
+        "--patience", type=_positive_int, default=10, help="early-stopping patience, epochs"
     )
-    p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate (the paper's 1e-4)")
+    p.add_argument(
+        "--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3; the paper's 1e-4)"
+    )
     p.add_argument("--batch-size", type=_positive_int, default=512)
     p.add_argument(
         "--hard-negatives", type=float, default=0.3, help="share of negatives 1-3 h from an edge"
+    )
+    p.add_argument(
+        "--positives-per-shape",
+        type=_positive_int,
+        default=600,
+        help="sharp samples per shape, at most (fewer per shape, more shapes: more variety)",
     )
     p.add_argument("--seed", type=int, default=1)
     p.add_argument(
@@ -256,6 +264,7 @@ def _run_train(args) -> int:
             learning_rate=args.lr,
             batch_size=args.batch_size,
             hard_negative_fraction=args.hard_negatives,
+            positives_per_shape=args.positives_per_shape,
             seed=args.seed,
             validation_shapes=args.validation_shapes,
             hidden=tuple(int(h) for h in args.hidden.split(",")),

@@ -12,6 +12,7 @@ NEIGHBOURHOODS = ("din", "knn")
 SERIALIZATIONS = ("distance", "value")
 FEATURES = ("cnc", "distance", "level", "height", "cnc_smooth")
 SMOOTH_NORMAL_K = 32  # neighbours of the PCA normals behind "cnc_smooth"
+FEATURE_VERSION = 2  # bumped whenever the same config would compute other descriptors
 BANDS = ("standard", "thin")
 THIN_BAND = 0.5  # the "thin" output's band: within 0.5 h of a sharp curve (BENCHMARK's is 1.0 h)
 
@@ -29,7 +30,7 @@ class DetectConfig:
     neighbourhood : "din" (wavefront over the graph) or "knn" (Euclidean, for ablation).
     serialization : order of a neighbourhood's entries: by "distance" to the centre or by "value".
     features : per-neighbour channels: "cnc" (|cos| of normals, the paper), "distance"
-        (to the centre, in units of the mean graph edge), "level" (wavefront index), "height"
+        (to the centre, in units of the estimated spacing h), "level" (wavefront index), "height"
         (|offset along the centre's normal|, same unit: the shape of the patch itself),
         "cnc_smooth" (|cos| of PCA normals over SMOOTH_NORMAL_K neighbours: blurred at edges
         but steadier under noise, so the network can weigh the two normal scales).
@@ -53,7 +54,7 @@ class DetectConfig:
     serialization: str = "distance"
     features: tuple[str, ...] = ("cnc", "distance", "level", "height", "cnc_smooth")
     eigenvalues: bool = True
-    roughness: bool = False
+    roughness: bool = True
     band: str = "standard"
     threshold: float | None = None
     device: str = "cpu"
@@ -111,17 +112,19 @@ class DetectConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Hyper-parameters of ``mslnet train`` (Section IV-A: Adam, lr 1e-4, cross-entropy)."""
+    """Hyper-parameters of ``mslnet train`` (Section IV-A: Adam, cross-entropy; our lr is 1e-3,
+    not the paper's 1e-4: on our validation shapes it converges in a third of the epochs, as well)."""
 
     n_shapes: int = 240
     points_per_shape: int = 20_000
     noise_levels: tuple[float, ...] = (0.0, 0.0, 0.0006, 0.0012, 0.002, 0.003)
+    positives_per_shape: int = 600  # sharp samples drawn per shape, at most
     negatives_per_positive: float = 1.5
     hard_negative_fraction: float = 0.3
     validation_shapes: int = 40
-    learning_rate: float = 1e-4
+    learning_rate: float = 1e-3
     batch_size: int = 512
-    max_epochs: int = 60
-    patience: int = 8
+    max_epochs: int = 40
+    patience: int = 10
     seed: int = 1
     hidden: tuple[int, ...] = (128, 64, 32)

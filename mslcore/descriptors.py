@@ -1,7 +1,7 @@
 """CNC descriptors (Eqs. 6-8): |cos| of normal angles over each neighbourhood, serialised.
 
 Beside the paper's CNC, each neighbour can carry its distance to the centre (in units of the
-cloud's mean graph edge), its wavefront level and its height above the centre's tangent plane:
+estimated spacing h), its wavefront level and its height above the centre's tangent plane:
 cheap, scale-free channels that tell the network where on the patch each normal sits and how
 the patch itself bends.
 """
@@ -90,7 +90,7 @@ def cnc_descriptors(
     """Per-point descriptor over one neighbourhood scale.
 
     points : (n, 3) float; normals : (n, 3) unit, unoriented; neighbourhood : size s.
-    unit : length that distances are divided by (e.g. the mean graph edge length).
+    unit : length that distances are divided by (the pipeline's estimated spacing h).
     serialization : "distance" sorts entries by Euclidean distance to the centre (the paper's
         default), "value" by CNC, largest first.
     smooth_normals : (n, 3) unit normals of a larger scale, needed for the "cnc_smooth" channel.

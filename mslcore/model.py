@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from mslcore.config import DetectConfig
+from mslcore.config import FEATURE_VERSION, DetectConfig
 
 WEIGHTS_DIR = Path(__file__).with_name("weights")
 DEFAULT_MODEL = WEIGHTS_DIR / "mslnet-default.pt"
@@ -178,6 +178,7 @@ def save_model(path: str | Path, net: MSLNet, config: DetectConfig, card: dict) 
             "state_dict": net.state_dict(),
             "architecture": net.architecture(),
             "config": config.to_dict(),
+            "feature_version": FEATURE_VERSION,
             "card": card,
         },
         tmp,
@@ -211,6 +212,11 @@ def load_model(path: str | None = None, device: str = "cpu") -> LoadedModel:
     except Exception as exc:  # torch.load raises many types for a foreign file
         first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"{file} is not an mslnet checkpoint ({first_line})") from None
+    if ckpt.get("feature_version", 1) != FEATURE_VERSION:
+        raise ValueError(
+            f"{file} was trained on descriptors of feature version {ckpt.get('feature_version', 1)}, "
+            f"this mslnet computes version {FEATURE_VERSION}; retrain it with `mslnet train`"
+        )
     config = DetectConfig.from_dict(ckpt["config"])
     if config.extra_width != net.n_extra:
         raise ValueError(

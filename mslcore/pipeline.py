@@ -53,9 +53,9 @@ class Features:
     scales concatenated.
     """
 
-    def __init__(self, points, normals, smooth_normals, neighbourhoods, edge_length, order, config):
+    def __init__(self, points, normals, smooth_normals, neighbourhoods, unit, order, config):
         self.points, self.normals, self.smooth_normals = points, normals, smooth_normals
-        self.neighbourhoods, self.edge_length = neighbourhoods, edge_length
+        self.neighbourhoods, self.unit = neighbourhoods, unit
         self.order, self.config = order, config
         self.n_extra = config.extra_width
         self.roughness = cloud_roughness(points, neighbourhoods[0]) if config.roughness else None
@@ -82,7 +82,7 @@ class Features:
                 self.points,
                 self.normals,
                 hood,
-                unit=self.edge_length,
+                unit=self.unit,
                 serialization=self.config.serialization,
                 features=self.config.features,
                 smooth_normals=self.smooth_normals,
@@ -139,6 +139,19 @@ class _Stages:
             self._stage = None
 
 
+SPACING_K = 16  # neighbours of the local area estimate behind ``estimated_spacing``
+
+
+def estimated_spacing(distances: np.ndarray) -> float:
+    """The nominal spacing h = sqrt(area / n) of BENCHMARK.md, estimated from k-NN distances
+    (self first): the disc of the SPACING_K-th neighbour holds SPACING_K points, so each point
+    owns pi r^2 / SPACING_K of the surface; h is the root of their mean. Independent of the
+    sampling pattern (the mean neighbour distance is ~0.5 h for random, ~0.9 h for blue noise)."""
+    k = min(SPACING_K, distances.shape[1] - 1)
+    area = np.pi * distances[:, k].astype(np.float64) ** 2 / k
+    return float(max(np.sqrt(area.mean()), 1e-12))
+
+
 def spatial_order(points: np.ndarray) -> np.ndarray:
     """A Morton (Z-order) permutation: nearby points get nearby indices, so graph walks stay in cache."""
     span = np.ptp(points, axis=0).max()
@@ -191,7 +204,7 @@ def compute_features(
         unit_normals.astype(np.float64),
         smooth_normals,
         neighbourhoods,
-        graph.edge_length,
+        estimated_spacing(knn[0]),
         order,
         config,
     )

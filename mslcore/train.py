@@ -100,6 +100,7 @@ def build_dataset(
                 rng,
                 negatives_per_positive=train.negatives_per_positive,
                 hard_fraction=train.hard_negative_fraction,
+                max_positives=train.positives_per_shape,
             )
             position = np.empty_like(feats.order)
             position[feats.order] = np.arange(len(feats.order))
@@ -175,6 +176,7 @@ def _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rn
                 train.noise_levels,
                 train.negatives_per_positive,
                 train.hard_negative_fraction,
+                train.positives_per_shape,
                 train.seed,
             ],
             THIN_BAND,
