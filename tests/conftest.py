@@ -31,7 +31,7 @@ def model_path(tmp_path_factory) -> str | None:
 
     torch.manual_seed(0)
     config = DetectConfig()
-    net = MSLNet(config.scales, len(config.features), thin_head=True)
+    net = MSLNet(config.scales, len(config.features), n_extra=config.extra_width, thin_head=True)
     path = tmp_path_factory.mktemp("model") / "untrained.pt"
     card = {"name": "untrained-test", "version": "0", "threshold": 0.5, "thin": {"threshold": 0.5}}
     save_model(path, net, config, card)

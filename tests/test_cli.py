@@ -110,7 +110,7 @@ def test_thin_band_of_a_model_without_one_is_bad_input(shape, tmp_path):
     torch.manual_seed(0)
     config = DetectConfig()
     model = tmp_path / "standard-only.pt"
-    net = MSLNet(config.scales, len(config.features), n_extra=2, thin_head=False)
+    net = MSLNet(config.scales, len(config.features), n_extra=config.extra_width, thin_head=False)
     save_model(model, net, config, {"name": "standard-only", "version": "0", "threshold": 0.5})
     run = mslnet("detect", source, "-o", tmp_path / "o.ply", "--band", "thin", "--model", model)
     assert run.returncode == 2 and "Traceback" not in run.stderr
@@ -156,6 +156,7 @@ def test_train_writes_a_checkpoint_and_card_that_detect_can_use(tmp_path, shape)
     card = json.loads(model.with_suffix(".json").read_text())
     assert card["command"].startswith("mslnet train")
     assert 0.0 < card["threshold"] < 1.0 and len(card["history"]) >= 1
+    assert 0.0 < card["thin"]["threshold"] < 1.0 and card["thin"]["band"] == 0.5
     run = mslnet("detect", source, "-o", tmp_path / "o.npz", "--model", model, "--quiet")
     assert run.returncode == 0, run.stderr
     assert len(np.load(tmp_path / "o.npz")["sharp"]) == len(cloud.points)

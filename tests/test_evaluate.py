@@ -157,7 +157,7 @@ def test_eval_leaves_out_the_thin_row_of_a_model_without_one(tmp_path):
     torch.manual_seed(0)
     config = DetectConfig()
     model = tmp_path / "standard-only.pt"
-    net = MSLNet(config.scales, len(config.features), n_extra=2)
+    net = MSLNet(config.scales, len(config.features), n_extra=config.extra_width)
     save_model(model, net, config, {"name": "standard-only", "version": "0", "threshold": 0.5})
     out = tmp_path / "eval"
     argv = ["--quick", "--sets", "clean", "--model", str(model), "-o", str(out), "-q"]

@@ -28,9 +28,8 @@ def test_network_shapes_and_pooling_weights():
 def test_checkpoint_round_trip(tmp_path):
     net = MSLNet(scales=(8,), n_features=1, hidden=(8,), embed=4)
     path = tmp_path / "m.pt"
-    save_model(
-        path, net, DetectConfig(scales=(8,), features=("cnc",)), {"name": "t", "threshold": 0.4}
-    )
+    config = DetectConfig(scales=(8,), features=("cnc",), eigenvalues=False, roughness=False)
+    save_model(path, net, config, {"name": "t", "threshold": 0.4})
     loaded = load_model(str(path))
     assert loaded.threshold == 0.4
     assert loaded.config.scales == (8,)
@@ -111,3 +110,40 @@ def test_platt_calibration_is_folded_into_the_classifier():
     after = LoadedModel(net, DetectConfig(), {}).predict(x).mean()
     assert abs(after - y.mean()) < 0.02 < abs(before - y.mean())
     assert info["a"] > 0
+
+
+def test_a_checkpoint_of_other_descriptors_is_refused_with_what_to_do(tmp_path):
+    config = DetectConfig(scales=(8,), features=("cnc",))
+    net = MSLNet(scales=(8,), n_features=1, hidden=(8,), embed=4, n_extra=config.extra_width)
+    path = tmp_path / "m.pt"
+    save_model(path, net, config, {"name": "t"})
+    stored = torch.load(path, weights_only=True)
+    stored["feature_version"] = 1
+    torch.save(stored, path)
+    with pytest.raises(ValueError, match="feature version 1.*retrain"):
+        load_model(str(path))
+    # a network whose extra inputs do not match its config
+    save_model(path, MSLNet(scales=(8,), n_features=1, hidden=(8,), embed=4), config, {})
+    with pytest.raises(ValueError, match="extra inputs"):
+        load_model(str(path))
+
+
+def test_the_thin_head_is_a_third_logit_with_its_own_calibrated_probability(tmp_path):
+    net = MSLNet(scales=(8,), n_features=1, hidden=(8,), embed=4, thin_head=True)
+    assert net(torch.zeros(3, 8)).shape == (3, 3)
+    config = DetectConfig(scales=(8,), features=("cnc",), eigenvalues=False, roughness=False)
+    path = tmp_path / "m.pt"
+    save_model(path, net, config, {"threshold": 0.4, "thin": {"threshold": 0.7}})
+    loaded = load_model(str(path))
+    assert loaded.has_thin and loaded.threshold_for("thin") == 0.7
+    x = np.random.default_rng(0).random((4, 8)).astype(np.float32)
+    expected = torch.sigmoid(net.eval()(torch.from_numpy(x))[:, 2]).detach().numpy()
+    np.testing.assert_allclose(loaded.predict(x, band="thin"), expected, rtol=1e-5)
+
+
+def test_the_shipped_model_has_a_calibrated_thin_band():
+    model = load_model()
+    assert model.has_thin
+    thin = model.card["thin"]
+    assert thin["band"] == 0.5 and 0.05 <= thin["threshold"] <= 0.95
+    assert thin["validation_mean_f1_at_threshold"] > 0.6

@@ -143,3 +143,30 @@ def test_bad_clouds_raise_one_clear_input_error(points, code):
 def test_input_normals_are_required_when_asked_for(cloud):
     with pytest.raises(InputError, match="normals"):
         detect(cloud.points, config=DetectConfig(normals="input"))
+
+
+@pytest.mark.parametrize("sampling", ["uniform", "blue", "nonuniform"])
+def test_estimated_spacing_is_the_nominal_spacing_whatever_the_sampling(sampling):
+    from scipy.spatial import cKDTree
+
+    from mslcore import synthetic as syn
+    from mslcore.pipeline import estimated_spacing
+
+    mesh, segments = syn.make_mesh(SEED)
+    cloud = syn.sample_cloud(mesh, segments, 10_000, sampling=sampling, seed=2)
+    distances, _ = cKDTree(cloud.points).query(cloud.points, k=24)
+    assert estimated_spacing(distances) == pytest.approx(cloud.spacing, rel=0.06)
+    # the unit it replaced, the mean neighbour distance, depends on the pattern
+    assert distances[:, 1].mean() < 0.95 * cloud.spacing
+
+
+def test_roughness_reads_the_noise_level(cloud):
+    from mslcore.pipeline import compute_features
+
+    rng = np.random.default_rng(1)
+    levels = []
+    for noise in (0.0, 0.0012, 0.003):
+        points = cloud.clean_points + noise * rng.standard_normal(cloud.points.shape)
+        levels.append(compute_features(points).roughness)
+    clean, mild, strong = levels
+    assert clean < 0.5 * mild and 1.5 * mild < strong, levels
