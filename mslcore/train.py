@@ -114,7 +114,32 @@ def build_dataset(
         groups.append(np.full(len(pick), g, dtype=np.int32))
         if progress:
             progress()
-    return tuple(np.concatenate(a) for a in (xs, ys, thins, groups))
+    return _stack(xs), np.concatenate(ys), np.concatenate(thins), np.concatenate(groups)
+
+
+def _stack(blocks: list[np.ndarray]) -> np.ndarray:
+    """np.concatenate that frees each block once copied: peak memory is the result plus one
+    block, not twice the result (the descriptors of 1,500 shapes are ~9 GB)."""
+    out = np.empty((sum(len(b) for b in blocks), *blocks[0].shape[1:]), dtype=blocks[0].dtype)
+    start = 0
+    while blocks:
+        block = blocks.pop(0)
+        out[start : start + len(block)] = block
+        start += len(block)
+    return out
+
+
+def _column_stats(x: np.ndarray, chunk: int = 65_536) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard deviation of each column, a chunk of rows at a time (x.std would
+    allocate a full-size temporary)."""
+    total = np.zeros(x.shape[1])
+    squares = np.zeros(x.shape[1])
+    for start in range(0, len(x), chunk):
+        block = x[start : start + chunk].astype(np.float64)
+        total += block.sum(axis=0)
+        squares += np.square(block).sum(axis=0)
+    mean = total / len(x)
+    return mean, np.sqrt(np.maximum(squares / len(x) - mean**2, 0.0))
 
 
 def choose_threshold(
@@ -145,7 +170,10 @@ def calibrate_logits(net: MSLNet, x: np.ndarray, y: np.ndarray, *, band: str = "
     gives calibrated probabilities with no extra step at inference.
     """
     with torch.no_grad():  # not inference_mode: d takes part in the fit below
-        logits = LoadedModel(net, DetectConfig(), {}).net(torch.from_numpy(x))
+        folded = LoadedModel(net, DetectConfig(), {}).net
+        logits = torch.cat(
+            [folded(torch.from_numpy(x[b : b + 32_768])) for b in range(0, len(x), 32_768)]
+        )
         d = (logits[:, 2] if band == "thin" else logits[:, 1] - logits[:, 0]).double()
     target = torch.from_numpy(y == 1).double()
     ab = torch.tensor([1.0, 0.0], dtype=torch.float64, requires_grad=True)
@@ -258,8 +286,9 @@ def train_model(
         thin_head=True,
     )
     net = MSLNet(**arch)
-    net.mean.copy_(torch.from_numpy(x.mean(axis=0)))
-    net.std.copy_(torch.from_numpy(x.std(axis=0) + 1e-3))
+    mean, std = _column_stats(x)
+    net.mean.copy_(torch.from_numpy(mean))
+    net.std.copy_(torch.from_numpy(std + 1e-3))
     xt, yt, yt_thin = torch.from_numpy(x), torch.from_numpy(y), torch.from_numpy(y_thin)
     optimiser = torch.optim.Adam(net.parameters(), lr=train.learning_rate)
     schedule = torch.optim.lr_scheduler.ReduceLROnPlateau(
