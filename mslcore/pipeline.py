@@ -289,6 +289,7 @@ def detect(
         sharpness=sharpness,
         labels=sharpness >= threshold,
         threshold=float(threshold),
+        band=config.band,
         model=model.info,
         kept_indices=kept.indices,
     )

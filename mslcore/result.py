@@ -16,6 +16,7 @@ class Detection:
     sharpness : (n,) float32 probability of lying on a sharp edge, in [0, 1].
     labels : (n,) bool, ``sharpness >= threshold``.
     threshold : the threshold used.
+    band : the network output that gave ``sharpness``: "standard" or "thin" (DetectConfig.band).
     timings : seconds per stage, in pipeline order.
     model : {"name", "version"} of the network used.
     kept_indices : (m,) int64 indices of the points the network saw (after simplification).
@@ -26,6 +27,7 @@ class Detection:
     sharpness: np.ndarray
     labels: np.ndarray
     threshold: float
+    band: str = "standard"
     timings: dict[str, float] = field(default_factory=dict)
     model: dict[str, str] = field(default_factory=dict)
     kept_indices: np.ndarray | None = None

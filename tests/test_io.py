@@ -534,6 +534,7 @@ def test_write_json_contract(tmp_path, include_sharpness):
         "n_points",
         "n_sharp",
         "threshold",
+        "band",
         "sharp_indices",
         "timings",
         "model",
@@ -544,7 +545,7 @@ def test_write_json_contract(tmp_path, include_sharpness):
     assert document["n_points"] == N
     assert document["n_sharp"] == int(detection.labels.sum()) == len(document["sharp_indices"])
     assert document["sharp_indices"] == np.flatnonzero(detection.labels).tolist()
-    assert document["threshold"] == 0.6
+    assert document["threshold"] == 0.6 and document["band"] == "standard"
     assert document["timings"] == {"read": 0.5, "graph": 1.25}
     assert document["model"] == {"name": "mslnet-test", "version": "0"}
     if include_sharpness:
