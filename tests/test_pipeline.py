@@ -167,6 +167,6 @@ def test_roughness_reads_the_noise_level(cloud):
     levels = []
     for noise in (0.0, 0.0012, 0.003):
         points = cloud.clean_points + noise * rng.standard_normal(cloud.points.shape)
-        levels.append(compute_features(points).roughness)
+        levels.append(compute_features(points, config=DetectConfig(roughness=True)).roughness)
     clean, mild, strong = levels
     assert clean < 0.5 * mild and 1.5 * mild < strong, levels
