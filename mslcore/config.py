@@ -37,9 +37,9 @@ class DetectConfig:
     eigenvalues : append each neighbourhood's normalised covariance eigenvalues to its channel.
     roughness : append the cloud's roughness (a low percentile over its points of the smallest
         scale's sqrt(lambda_0 / sum lambda), a scale-free noise level) to every channel, so the
-        network knows how far to trust the normals it reads. Off by default: on sparse clouds
-        (1-3k points) curvature reads as noise and the model then misses edges (generated
-        1,024-point validation clouds: F1 0.63 with it, 0.72 with it held at 0).
+        network knows how far to trust the normals it reads. Clouds under
+        ``pipeline.ROUGHNESS_MIN_POINTS`` read 0: there curvature reads as noise (generated
+        1,024-point validation clouds: F1 0.63 with the estimate, 0.72 with 0).
     band : which output labels the points: "standard" (within 1 h of a sharp curve, the
         BENCHMARK.md rule: a band about 2 h wide) or "thin" (within THIN_BAND h: about one point
         wide, the convention of PCEDNet's labeled sets); a second head of the same network.
@@ -56,7 +56,7 @@ class DetectConfig:
     serialization: str = "distance"
     features: tuple[str, ...] = ("cnc", "distance", "level", "height", "cnc_smooth")
     eigenvalues: bool = True
-    roughness: bool = False
+    roughness: bool = True
     band: str = "standard"
     threshold: float | None = None
     device: str = "cpu"

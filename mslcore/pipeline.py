@@ -58,7 +58,10 @@ class Features:
         self.neighbourhoods, self.unit = neighbourhoods, unit
         self.order, self.config = order, config
         self.n_extra = config.extra_width
-        self.roughness = cloud_roughness(points, neighbourhoods[0]) if config.roughness else None
+        self.roughness = None
+        if config.roughness:  # below the training range curvature reads as noise: held clean
+            trusted = len(points) >= ROUGHNESS_MIN_POINTS
+            self.roughness = cloud_roughness(points, neighbourhoods[0]) if trusted else 0.0
         self.width = sum(s * len(config.features) + self.n_extra for s in config.scales)
 
     @property
@@ -139,6 +142,7 @@ class _Stages:
             self._stage = None
 
 
+ROUGHNESS_MIN_POINTS = 5_000  # sparser clouds read roughness 0 (training saw 6k-30k points)
 SPACING_K = 16  # neighbours of the local area estimate behind ``estimated_spacing``
 
 
