@@ -12,6 +12,8 @@ NEIGHBOURHOODS = ("din", "knn")
 SERIALIZATIONS = ("distance", "value")
 FEATURES = ("cnc", "distance", "level", "height", "cnc_smooth")
 SMOOTH_NORMAL_K = 32  # neighbours of the PCA normals behind "cnc_smooth"
+SPACING_K = 16  # neighbours of the local area estimate behind the spacing unit h
+ROUGHNESS_MIN_POINTS = 5_000  # sparser clouds read roughness 0 (training saw 6k-30k points)
 FEATURE_VERSION = 2  # bumped whenever the same config would compute other descriptors
 BANDS = ("standard", "thin")
 THIN_BAND = 0.5  # the "thin" output's band: within 0.5 h of a sharp curve (BENCHMARK's is 1.0 h)
@@ -38,7 +40,7 @@ class DetectConfig:
     roughness : append the cloud's roughness (a low percentile over its points of the smallest
         scale's sqrt(lambda_0 / sum lambda), a scale-free noise level) to every channel, so the
         network knows how far to trust the normals it reads. Clouds under
-        ``pipeline.ROUGHNESS_MIN_POINTS`` read 0: there curvature reads as noise (generated
+        ``ROUGHNESS_MIN_POINTS`` read 0: there curvature reads as noise (generated
         1,024-point validation clouds: F1 0.63 with the estimate, 0.72 with 0).
     band : which output labels the points: "standard" (within 1 h of a sharp curve, the
         BENCHMARK.md rule: a band about 2 h wide) or "thin" (within THIN_BAND h: about one point

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mslcore.config import SMOOTH_NORMAL_K, DetectConfig
+from mslcore.config import ROUGHNESS_MIN_POINTS, SMOOTH_NORMAL_K, SPACING_K, DetectConfig
 from mslcore.descriptors import cnc_descriptors, neighbourhood_eigenvalues
 from mslcore.din import din_neighbourhoods, knn_neighbourhoods
 from mslcore.errors import InputError
@@ -140,10 +140,6 @@ class _Stages:
             self.timings[self._stage] = time.perf_counter() - self._start
             self.report(1.0)
             self._stage = None
-
-
-ROUGHNESS_MIN_POINTS = 5_000  # sparser clouds read roughness 0 (training saw 6k-30k points)
-SPACING_K = 16  # neighbours of the local area estimate behind ``estimated_spacing``
 
 
 def estimated_spacing(distances: np.ndarray) -> float:

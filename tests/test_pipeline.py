@@ -170,3 +170,6 @@ def test_roughness_reads_the_noise_level(cloud):
         levels.append(compute_features(points, config=DetectConfig(roughness=True)).roughness)
     clean, mild, strong = levels
     assert clean < 0.5 * mild and 1.5 * mild < strong, levels
+    # under the training range the estimate is not trusted: a sparse cloud reads clean
+    sparse = compute_features(points[:3000], config=DetectConfig(roughness=True))
+    assert sparse.roughness == 0.0
