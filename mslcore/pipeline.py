@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -58,11 +59,23 @@ class Features:
         self.neighbourhoods, self.unit = neighbourhoods, unit
         self.order, self.config = order, config
         self.n_extra = config.extra_width
-        self.roughness = None
-        if config.roughness:  # below the training range curvature reads as noise: held clean
-            trusted = len(points) >= ROUGHNESS_MIN_POINTS
-            self.roughness = cloud_roughness(points, neighbourhoods[0]) if trusted else 0.0
         self.width = sum(s * len(config.features) + self.n_extra for s in config.scales)
+
+    @cached_property
+    def eigenvalue_ratios(self) -> list[np.ndarray]:
+        """(n, 2) covariance eigenvalue ratios of every point's neighbourhood, per scale: computed
+        once, on first use (inside the descriptors stage), for the rows and the roughness."""
+        return [neighbourhood_eigenvalues(self.points, hood) for hood in self.neighbourhoods]
+
+    @cached_property
+    def roughness(self) -> float | None:
+        """The cloud's roughness input (None without ``config.roughness``); clouds under
+        ROUGHNESS_MIN_POINTS read 0: below the training range curvature reads as noise."""
+        if not self.config.roughness:
+            return None
+        if len(self.points) < ROUGHNESS_MIN_POINTS:
+            return 0.0
+        return cloud_roughness(self.eigenvalue_ratios[0][:, 0])
 
     @property
     def padded(self) -> np.ndarray:
@@ -79,7 +92,7 @@ class Features:
         n, n_channels = stop - start, len(self.config.features)
         out = np.empty((n, self.width), dtype=np.float32)
         column = 0
-        for s, hood in zip(self.config.scales, self.neighbourhoods):
+        for scale, (s, hood) in enumerate(zip(self.config.scales, self.neighbourhoods)):
             block = out[:, column : column + s * n_channels].reshape(n, s, n_channels)
             cnc_descriptors(
                 self.points,
@@ -94,9 +107,7 @@ class Features:
             )
             column += s * n_channels
             if self.config.eigenvalues:
-                out[:, column : column + 2] = neighbourhood_eigenvalues(
-                    self.points, hood, slice(start, stop)
-                )
+                out[:, column : column + 2] = self.eigenvalue_ratios[scale][start:stop]
                 column += 2
             if self.config.roughness:
                 out[:, column] = self.roughness
@@ -104,12 +115,11 @@ class Features:
         return out
 
 
-def cloud_roughness(points: np.ndarray, hood) -> float:
+def cloud_roughness(smallest_ratios: np.ndarray) -> float:
     """10th percentile of sqrt(lambda_0 / sum lambda) over the neighbourhoods: the flattest
     tenth of the surface, where only noise lifts lambda_0 (curvature lifts the median): about 0
     for a clean sampling, 0.05 at 0.12 % noise, 0.12 at 0.3 % (20k-point CAD parts)."""
-    ratios = neighbourhood_eigenvalues(points, hood)[:, 0]
-    return float(np.sqrt(np.percentile(ratios, 10)))
+    return float(np.sqrt(np.percentile(smallest_ratios, 10)))
 
 
 class _Stages:
