@@ -240,6 +240,12 @@ def _add_train(sub) -> None:
         help=f"comma list from {FEATURES}",
     )
     p.add_argument("--scales", default="40,64,96", help="neighbourhood sizes, comma separated")
+    p.add_argument(
+        "--no-edge-fit",
+        dest="edge_fit",
+        action="store_false",
+        help="leave out the two-plane fit inputs (for ablation)",
+    )
     p.add_argument("--workers", type=_positive_int, default=2, help="shape-generation processes")
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=_run_train)
@@ -256,6 +262,7 @@ def _run_train(args) -> int:
             serialization=args.serialization,
             features=tuple(f.strip() for f in args.features.split(",")),
             scales=tuple(int(s) for s in args.scales.split(",")),
+            edge_fit=args.edge_fit,
         )
         train = TrainConfig(
             n_shapes=args.shapes,

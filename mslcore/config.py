@@ -13,9 +13,10 @@ SERIALIZATIONS = ("distance", "value")
 FEATURES = ("cnc", "distance", "level", "height", "cnc_smooth")
 SMOOTH_NORMAL_K = 32  # neighbours of the PCA normals behind "cnc_smooth"
 SPACING_K = 16  # neighbours of the local area estimate behind the spacing unit h
-ROUGHNESS_MIN_POINTS = 5_000  # sparser clouds read roughness 0 (training saw 6k-30k points)
-FEATURE_VERSION = 2  # bumped whenever the same config would compute other descriptors
+ROUGHNESS_MIN_POINTS = 5_000  # sparser clouds read roughness 0: there curvature reads as noise
+FEATURE_VERSION = 3  # bumped whenever the same config would compute other descriptors
 BANDS = ("standard", "thin")
+EDGE_FIT_CAP = 4.0  # edge-fit distances (in h) beyond this read as this: far from any edge
 THIN_BAND = 0.5  # the "thin" output's band: within 0.5 h of a sharp curve (BENCHMARK's is 1.0 h)
 
 
@@ -42,6 +43,9 @@ class DetectConfig:
         network knows how far to trust the normals it reads. Clouds under
         ``ROUGHNESS_MIN_POINTS`` read 0: there curvature reads as noise (generated
         1,024-point validation clouds: F1 0.63 with the estimate, 0.72 with 0).
+    edge_fit : append each neighbourhood's two-plane fits (``edgefit.edge_fit``: distance to
+        the fitted edge line in h, the planes' |cos|, the fit residual), one on the chosen
+        normals and one on the smooth PCA normals (SMOOTH_NORMAL_K), to its channel.
     band : which output labels the points: "standard" (within 1 h of a sharp curve, the
         BENCHMARK.md rule: a band about 2 h wide) or "thin" (within THIN_BAND h: about one point
         wide, the convention of PCEDNet's labeled sets); a second head of the same network.
@@ -59,6 +63,7 @@ class DetectConfig:
     features: tuple[str, ...] = ("cnc", "distance", "level", "height", "cnc_smooth")
     eigenvalues: bool = True
     roughness: bool = True
+    edge_fit: bool = True
     band: str = "standard"
     threshold: float | None = None
     device: str = "cpu"
@@ -96,8 +101,9 @@ class DetectConfig:
 
     @property
     def extra_width(self) -> int:
-        """Per-scale network inputs after the neighbour channels: eigenvalue ratios, roughness."""
-        return 2 * bool(self.eigenvalues) + bool(self.roughness)
+        """Per-scale network inputs after the neighbour channels: eigenvalue ratios, edge fit,
+        roughness."""
+        return 2 * bool(self.eigenvalues) + 6 * bool(self.edge_fit) + bool(self.roughness)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -120,7 +126,6 @@ class TrainConfig:
     not the paper's 1e-4: on our validation shapes it converges in a third of the epochs, as well)."""
 
     n_shapes: int = 240
-    points_per_shape: int = 20_000
     noise_levels: tuple[float, ...] = (0.0, 0.0, 0.0006, 0.0012, 0.002, 0.003)
     positives_per_shape: int = 600  # sharp samples drawn per shape, at most
     negatives_per_positive: float = 1.5

@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 from mslcore.config import ROUGHNESS_MIN_POINTS, SMOOTH_NORMAL_K, SPACING_K, DetectConfig
 from mslcore.descriptors import cnc_descriptors, neighbourhood_eigenvalues
 from mslcore.din import din_neighbourhoods, knn_neighbourhoods
+from mslcore.edgefit import edge_fit
 from mslcore.errors import InputError
 from mslcore.graph import laplace_graph
 from mslcore.io import validate_points
@@ -37,6 +38,7 @@ FEATURE_FIELDS = (
     "features",
     "eigenvalues",
     "roughness",
+    "edge_fit",
     "normal_k",
 )
 
@@ -50,7 +52,8 @@ class Features:
     ``descriptors`` is every row at once (training).
 
     Per scale, a row holds its s x len(features) neighbour values, then (with ``eigenvalues``)
-    the neighbourhood's two eigenvalue ratios, then (with ``roughness``) the cloud's roughness;
+    the neighbourhood's two eigenvalue ratios, then (with ``edge_fit``) its two-plane fits on
+    the chosen and on the smooth normals, then (with ``roughness``) the cloud's roughness;
     scales concatenated.
     """
 
@@ -70,7 +73,7 @@ class Features:
     @cached_property
     def roughness(self) -> float | None:
         """The cloud's roughness input (None without ``config.roughness``); clouds under
-        ROUGHNESS_MIN_POINTS read 0: below the training range curvature reads as noise."""
+        ROUGHNESS_MIN_POINTS read 0: on so few points curvature reads as noise."""
         if not self.config.roughness:
             return None
         if len(self.points) < ROUGHNESS_MIN_POINTS:
@@ -109,6 +112,12 @@ class Features:
             if self.config.eigenvalues:
                 out[:, column : column + 2] = self.eigenvalue_ratios[scale][start:stop]
                 column += 2
+            if self.config.edge_fit:
+                for normals in (self.normals, self.smooth_normals):
+                    out[:, column : column + 3] = edge_fit(
+                        self.points, normals, hood, unit=self.unit, rows=slice(start, stop)
+                    )
+                    column += 3
             if self.config.roughness:
                 out[:, column] = self.roughness
                 column += 1
@@ -192,7 +201,7 @@ def compute_features(
     tree = cKDTree(points)
     stages.begin("graph")
     # one k-NN query serves the graph and the normals
-    smooth = "cnc_smooth" in config.features
+    smooth = "cnc_smooth" in config.features or config.edge_fit
     width = max(
         NORMAL_NEIGHBOURS, config.normal_k, config.graph_k + 1, SMOOTH_NORMAL_K if smooth else 0
     )

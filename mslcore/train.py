@@ -34,7 +34,7 @@ from mslcore.synthetic import (
     sharp_labels,
 )
 
-SIZES = (6_000, 30_000)  # points per training shape, drawn per shape
+SIZES = (1_000, 30_000)  # points per training shape, drawn per shape (down to PIE-NET's 1k)
 
 
 def balanced_sample(

@@ -28,7 +28,9 @@ def test_network_shapes_and_pooling_weights():
 def test_checkpoint_round_trip(tmp_path):
     net = MSLNet(scales=(8,), n_features=1, hidden=(8,), embed=4)
     path = tmp_path / "m.pt"
-    config = DetectConfig(scales=(8,), features=("cnc",), eigenvalues=False, roughness=False)
+    config = DetectConfig(
+        scales=(8,), features=("cnc",), eigenvalues=False, roughness=False, edge_fit=False
+    )
     save_model(path, net, config, {"name": "t", "threshold": 0.4})
     loaded = load_model(str(path))
     assert loaded.threshold == 0.4
@@ -131,7 +133,9 @@ def test_a_checkpoint_of_other_descriptors_is_refused_with_what_to_do(tmp_path):
 def test_the_thin_head_is_a_third_logit_with_its_own_calibrated_probability(tmp_path):
     net = MSLNet(scales=(8,), n_features=1, hidden=(8,), embed=4, thin_head=True)
     assert net(torch.zeros(3, 8)).shape == (3, 3)
-    config = DetectConfig(scales=(8,), features=("cnc",), eigenvalues=False, roughness=False)
+    config = DetectConfig(
+        scales=(8,), features=("cnc",), eigenvalues=False, roughness=False, edge_fit=False
+    )
     path = tmp_path / "m.pt"
     save_model(path, net, config, {"threshold": 0.4, "thin": {"threshold": 0.7}})
     loaded = load_model(str(path))

@@ -170,6 +170,24 @@ def test_roughness_reads_the_noise_level(cloud):
         levels.append(compute_features(points, config=DetectConfig(roughness=True)).roughness)
     clean, mild, strong = levels
     assert clean < 0.5 * mild and 1.5 * mild < strong, levels
-    # under the training range the estimate is not trusted: a sparse cloud reads clean
+    # on so few points the estimate is not trusted: a sparse cloud reads clean
     sparse = compute_features(points[:3000], config=DetectConfig(roughness=True))
     assert sparse.roughness == 0.0
+
+
+def test_descriptor_rows_carry_both_edge_fits_after_the_eigenvalues(cloud):
+    from mslcore.edgefit import edge_fit
+    from mslcore.pipeline import compute_features
+
+    config = DetectConfig(scales=(40, 64))
+    features = compute_features(cloud.points, config=config)
+    rows = features.describe(slice(10, 20))
+    assert config.extra_width == 2 + 6 + 1
+    column = 40 * len(config.features) + 2  # past scale 40's neighbour values and eigenvalues
+    for normals in (features.normals, features.smooth_normals):
+        fit = edge_fit(features.points, normals, features.neighbourhoods[0], unit=features.unit)
+        np.testing.assert_array_equal(rows[:, column : column + 3], fit[10:20])
+        column += 3
+    assert (rows[:, column] == features.roughness).all()
+    without = DetectConfig(scales=(40, 64), edge_fit=False)
+    assert compute_features(cloud.points, config=without).width == features.width - 2 * 6
