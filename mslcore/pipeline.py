@@ -71,6 +71,11 @@ class Features:
         return [neighbourhood_eigenvalues(self.points, hood) for hood in self.neighbourhoods]
 
     @cached_property
+    def fit_normals(self) -> np.ndarray:
+        """(2, n, 3) float64: the normals and the smooth normals, for the edge fits' one pass."""
+        return np.stack([self.normals, self.smooth_normals]).astype(np.float64)
+
+    @cached_property
     def roughness(self) -> float | None:
         """The cloud's roughness input (None without ``config.roughness``); clouds under
         ROUGHNESS_MIN_POINTS read 0: on so few points curvature reads as noise."""
@@ -113,11 +118,10 @@ class Features:
                 out[:, column : column + 2] = self.eigenvalue_ratios[scale][start:stop]
                 column += 2
             if self.config.edge_fit:
-                for normals in (self.normals, self.smooth_normals):
-                    out[:, column : column + 3] = edge_fit(
-                        self.points, normals, hood, unit=self.unit, rows=slice(start, stop)
-                    )
-                    column += 3
+                out[:, column : column + 6] = edge_fit(
+                    self.points, self.fit_normals, hood, unit=self.unit, rows=slice(start, stop)
+                )
+                column += 6
             if self.config.roughness:
                 out[:, column] = self.roughness
                 column += 1

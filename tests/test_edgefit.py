@@ -48,3 +48,28 @@ def test_rows_slice_matches_the_whole_and_unit_is_checked():
     np.testing.assert_array_equal(part, whole[100:300])
     with pytest.raises(ValueError, match="unit"):
         edge_fit(points, normals, hood, unit=0.0)
+
+
+def test_several_normal_sets_fit_in_one_pass_as_they_would_one_by_one():
+    points, normals = folded_sheet()
+    tilted = normals + 0.05 * np.random.default_rng(2).standard_normal(normals.shape)
+    tilted /= np.linalg.norm(tilted, axis=1, keepdims=True)
+    hood = din_neighbourhoods(laplace_graph(points).adjacency, (40,))[0]
+    both = edge_fit(points, np.stack([normals, tilted]), hood, unit=SPACING)
+    assert both.shape == (len(points), 6)
+    np.testing.assert_array_equal(both[:, :3], edge_fit(points, normals, hood, unit=SPACING))
+    np.testing.assert_array_equal(both[:, 3:], edge_fit(points, tilted, hood, unit=SPACING))
+
+
+def test_a_patch_whose_normals_all_join_the_seeds_group_reads_one_plane():
+    # float32-rounded normals of a flat patch: every entry may end up nearer the seed's group
+    # than the centre's (a division by zero once); the fit must stay finite and read no edge
+    points = grid_plane(30, spacing=SPACING)
+    rng = np.random.default_rng(3)
+    normals = np.tile([0.16826, -0.76374, 0.62320], (len(points), 1))
+    normals += 1e-8 * rng.standard_normal(normals.shape)
+    normals = (normals / np.linalg.norm(normals, axis=1, keepdims=True)).astype(np.float32)
+    hood = din_neighbourhoods(laplace_graph(points).adjacency, (40,))[0]
+    fit = edge_fit(points, normals, hood, unit=SPACING)
+    assert np.isfinite(fit).all()
+    np.testing.assert_allclose(fit[:, 0], EDGE_FIT_CAP)
