@@ -236,27 +236,56 @@ def calibration_condition(set_name: str) -> str:
 # --------------------------------------------------------------------------- methods
 
 
+class SharedDetection:
+    """One detection per cloud for all of a model's rows: the standard and thin outputs are
+    heads of one network, so ``detect_bands`` scores both in one pass; the last cloud's
+    probabilities are kept until a different points array comes."""
+
+    def __init__(self, path: str | None = None, device: str = "cpu") -> None:
+        from mslcore.model import load_model
+
+        self.model = load_model(path, device)
+        normals = self.model.config.normals
+        self.normals = normals if normals in ("robust", "pca") else "robust"
+        self.device = device
+        self._points, self._bands = None, {}
+
+    def __call__(self, points: np.ndarray, band: str) -> np.ndarray:
+        from mslcore.config import DetectConfig
+        from mslcore.pipeline import detect_bands
+
+        if points is not self._points:
+            config = DetectConfig(normals=self.normals, device=self.device)
+            self._bands = detect_bands(points, config=config, model=self.model)
+            self._points = points
+        return self._bands[band]
+
+
 def model_method(
-    name: str, path: str | None = None, *, device: str = "cpu", band: str = "standard"
+    name: str,
+    path: str | None = None,
+    *,
+    device: str = "cpu",
+    band: str = "standard",
+    shared: SharedDetection | None = None,
 ) -> Method:
     """Our network at its model card's threshold (xyz only: it estimates its own normals).
 
     band : the output scored ("thin": the thin-band head; ValueError when the model has none).
+    shared : the model's ``SharedDetection``, when several of its bands are rows.
     """
-    from mslcore.config import THIN_BAND, DetectConfig
-    from mslcore.model import load_model
-    from mslcore.pipeline import detect
+    from mslcore.config import THIN_BAND
 
-    model = load_model(path, device)
+    shared = shared or SharedDetection(path, device)
+    model = shared.model
     model.require(band)
-    normals = model.config.normals if model.config.normals in ("robust", "pca") else "robust"
-    config = DetectConfig(normals=normals, device=device, band=band)
 
     def score(points: np.ndarray) -> np.ndarray:
-        return detect(points, config=config, model=model).sharpness
+        return shared(points, band)
 
     card = model.card
-    note = f"{card.get('name', 'model')} {card.get('version', '')}, normals {normals}".strip()
+    note = f"{card.get('name', 'model')} {card.get('version', '')}, normals {shared.normals}"
+    note = note.strip()
     if band == "thin":
         note += f", thin band ({THIN_BAND:g} h)"
     return Method(name, score, model.threshold_for(band), probabilistic=True, note=note)
@@ -685,15 +714,13 @@ def run(args) -> int:
     models: dict[str, Method] = {}
     model_path = str(args.model) if args.model else None
     try:
+        wanted = {"mslnet", "mslnet-thin"} & set(args.method_names)
+        shared = SharedDetection(model_path, args.device) if wanted else None
         if "mslnet" in args.method_names:
-            models["mslnet"] = model_method("mslnet", model_path, device=args.device)
+            models["mslnet"] = model_method("mslnet", shared=shared)
         if "mslnet-thin" in args.method_names:
-            from mslcore.model import load_model
-
-            if load_model(model_path, args.device).has_thin:
-                models["mslnet-thin"] = model_method(
-                    "mslnet-thin", model_path, device=args.device, band="thin"
-                )
+            if shared.model.has_thin:
+                models["mslnet-thin"] = model_method("mslnet-thin", band="thin", shared=shared)
             else:  # a model without a thin head: the row is left out, and said so
                 warnings.warn(
                     "mslnet-thin skipped: the model has no thin-band output",

@@ -142,7 +142,6 @@ class LoadedModel:
             "version": str(self.card.get("version", "0")),
         }
 
-    @torch.inference_mode()
     def predict(
         self,
         descriptors: np.ndarray,
@@ -153,17 +152,33 @@ class LoadedModel:
     ) -> np.ndarray:
         """descriptors : (n, width) float32 -> (n,) float32 probability of the sharp class
         (of the thin band with ``band="thin"``)."""
-        self.require(band)
+        return self.predict_bands(descriptors, (band,), batch_size=batch_size, progress=progress)[
+            band
+        ]
+
+    @torch.inference_mode()
+    def predict_bands(
+        self,
+        descriptors: np.ndarray,
+        bands: tuple[str, ...] = ("standard",),
+        *,
+        batch_size: int = 32768,
+        progress=None,
+    ) -> dict[str, np.ndarray]:
+        """Each band's (n,) float32 probabilities from one forward pass (the heads share it)."""
+        for band in bands:
+            self.require(band)
         n = len(descriptors)
-        out = np.empty(n, dtype=np.float32)
+        out = {band: np.empty(n, dtype=np.float32) for band in bands}
         for start in range(0, n, batch_size):
             batch = torch.from_numpy(descriptors[start : start + batch_size]).to(self.device)
             logits = self.net(batch)
-            if band == "thin":
-                p = torch.sigmoid(logits[:, 2])
-            else:
-                p = torch.softmax(logits[:, :2], dim=1)[:, 1]
-            out[start : start + batch_size] = p.cpu().numpy()
+            for band in bands:
+                if band == "thin":
+                    p = torch.sigmoid(logits[:, 2])
+                else:
+                    p = torch.softmax(logits[:, :2], dim=1)[:, 1]
+                out[band][start : start + batch_size] = p.cpu().numpy()
             if progress is not None:
                 progress(min(1.0, (start + batch_size) / n))
         return out

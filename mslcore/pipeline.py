@@ -233,22 +233,8 @@ def compute_features(
     )
 
 
-def detect(
-    points: np.ndarray,
-    normals: np.ndarray | None = None,
-    config: DetectConfig | None = None,
-    progress: Progress | None = None,
-    model=None,
-) -> Detection:
-    """Probability and label of lying on a sharp edge, for every input point in input order.
-
-    points : (n, 3) float; normals : optional (n, 3), used when ``config.normals == "input"``.
-    config : runtime settings (band, threshold, normals method, simplification target, device);
-        the feature settings (scales, neighbourhood, serialization, features) come from the model.
-    progress : called as progress(stage, fraction); an exception it raises aborts the run
-        (the worker cancels jobs that way).
-    model : a ``LoadedModel``; the shipped default (or ``config.model_path``) when None.
-    """
+def _prepare(points, normals, config, model):
+    """Validated inputs, the model, and the runtime config with the model's feature fields."""
     from mslcore.model import load_model  # torch loads here, not at import
 
     config = config or DetectConfig()
@@ -270,9 +256,15 @@ def detect(
         model.require(config.band)
     except ValueError as exc:
         raise InputError(str(exc), "no_thin_band") from None
-    threshold = model.threshold_for(config.band) if config.threshold is None else config.threshold
+    return points, normals, config, model
 
-    stages = _Stages(progress)
+
+def _classify(points, normals, config, model, stages, bands):
+    """Simplify, describe and classify chunk by chunk (rows stay in cache, memory stays flat).
+
+    Returns the kept points, the features, each input point's feature row, and each band's
+    probability per feature row.
+    """
     stages.begin("simplify")
     kept = simplify(points, target_points=config.target_points, seed=config.seed)
     sub_points = points[kept.indices]
@@ -284,16 +276,16 @@ def detect(
     features = compute_features(
         sub_points, None if normals is None else normals[kept.indices], config=config, stages=stages
     )
-    # descriptors and inference go chunk by chunk: the rows stay in cache, memory stays flat
     stages.begin("descriptors")
     n, spent = len(features.order), {"descriptors": 0.0, "inference": 0.0}
-    predicted = np.empty(n, dtype=np.float32)
+    predicted = {band: np.empty(n, dtype=np.float32) for band in bands}
     for start in range(0, n, CHUNK_ROWS):
         rows = slice(start, min(n, start + CHUNK_ROWS))
         tick = time.perf_counter()
         block = features.describe(rows)
         tock = time.perf_counter()
-        predicted[rows] = model.predict(block, band=config.band)
+        for band, p in model.predict_bands(block, bands).items():
+            predicted[band][rows] = p
         spent["descriptors"] += tock - tick
         spent["inference"] += time.perf_counter() - tock
         stages.report(rows.stop / n)
@@ -302,10 +294,34 @@ def detect(
         stages.record(stage, seconds)
     stages.begin("map_back")
     # kept point j -> its row in the features, then every input point -> its representative's row
-    row = np.empty(len(features.order), dtype=np.int64)
-    row[features.order] = np.arange(len(features.order))
-    row = row[kept.representative]
-    sharpness = predicted[row]
+    row = np.empty(n, dtype=np.int64)
+    row[features.order] = np.arange(n)
+    return kept, features, row[kept.representative], predicted
+
+
+def detect(
+    points: np.ndarray,
+    normals: np.ndarray | None = None,
+    config: DetectConfig | None = None,
+    progress: Progress | None = None,
+    model=None,
+) -> Detection:
+    """Probability and label of lying on a sharp edge, for every input point in input order.
+
+    points : (n, 3) float; normals : optional (n, 3), used when ``config.normals == "input"``.
+    config : runtime settings (band, threshold, normals method, simplification target, device);
+        the feature settings (scales, neighbourhood, serialization, features) come from the model.
+    progress : called as progress(stage, fraction); an exception it raises aborts the run
+        (the worker cancels jobs that way).
+    model : a ``LoadedModel``; the shipped default (or ``config.model_path``) when None.
+    """
+    points, normals, config, model = _prepare(points, normals, config, model)
+    threshold = model.threshold_for(config.band) if config.threshold is None else config.threshold
+    stages = _Stages(progress)
+    kept, features, row, predicted = _classify(
+        points, normals, config, model, stages, (config.band,)
+    )
+    sharpness = predicted[config.band][row]
     result = Detection(
         points=points,
         normals=features.normals[row].astype(np.float32),
@@ -319,6 +335,21 @@ def detect(
     stages.end()
     result.timings = stages.timings
     return result
+
+
+def detect_bands(
+    points: np.ndarray,
+    normals: np.ndarray | None = None,
+    config: DetectConfig | None = None,
+    model=None,
+) -> dict[str, np.ndarray]:
+    """Every band's probability per input point ("standard", and "thin" when the model has
+    it) from one pass: the heads share the descriptors and the network, so scoring both
+    outputs (``mslnet eval``) costs one detection, not two."""
+    points, normals, config, model = _prepare(points, normals, config, model)
+    bands = ("standard", "thin") if model.has_thin else ("standard",)
+    _, _, row, predicted = _classify(points, normals, config, model, _Stages(None), bands)
+    return {band: p[row] for band, p in predicted.items()}
 
 
 def detect_file(

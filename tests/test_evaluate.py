@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from mslcore import evaluate
+from mslcore import DetectConfig, evaluate
 from mslcore.metrics import cloud_metrics, roc_auc
 from mslcore.model import DEFAULT_MODEL
 
@@ -165,3 +165,23 @@ def test_eval_leaves_out_the_thin_row_of_a_model_without_one(tmp_path):
         assert _run_eval([*argv, "--methods", "mslnet,mslnet-thin", "--no-plots"]) == 0
     (table,) = json.loads((out / "results.json").read_text())["sets"]
     assert list(table["rows"]) == ["mslnet"]
+
+
+def test_a_models_rows_share_one_detection_per_cloud():
+    from mslcore.evaluate import SharedDetection, model_method
+    from mslcore.pipeline import detect
+    from mslcore.synthetic import make_cloud
+
+    shared = SharedDetection()
+    standard = model_method("mslnet", shared=shared)
+    thin = model_method("mslnet-thin", band="thin", shared=shared)
+    first, second = make_cloud(11, n_points=3000), make_cloud(12, n_points=3000)
+    p_standard = standard.score(first.points)
+    kept = shared._bands
+    p_thin = thin.score(first.points)
+    assert shared._bands is kept  # the thin row reused the standard row's detection
+    np.testing.assert_array_equal(p_standard, detect(first.points).sharpness)
+    thin_alone = detect(first.points, config=DetectConfig(band="thin")).sharpness
+    np.testing.assert_array_equal(p_thin, thin_alone)
+    thin.score(second.points)
+    assert shared._bands is not kept and shared._points is second.points

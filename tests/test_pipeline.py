@@ -191,3 +191,13 @@ def test_descriptor_rows_carry_both_edge_fits_after_the_eigenvalues(cloud):
     assert (rows[:, column] == features.roughness).all()
     without = DetectConfig(scales=(40, 64), edge_fit=False)
     assert compute_features(cloud.points, config=without).width == features.width - 2 * 6
+
+
+def test_detect_bands_gives_each_heads_probabilities_of_detect_in_one_pass(cloud, detection):
+    from mslcore.pipeline import detect_bands
+
+    bands = detect_bands(cloud.points)
+    assert set(bands) == {"standard", "thin"}
+    np.testing.assert_array_equal(bands["standard"], detection.sharpness)
+    thin = detect(cloud.points, config=DetectConfig(band="thin"))
+    np.testing.assert_array_equal(bands["thin"], thin.sharpness)
