@@ -16,7 +16,7 @@ from mslcore.config import EDGE_FIT_CAP
 from mslcore.din import Neighbourhood
 
 FLAT_COS = 0.985  # groups whose normals lie within ~10 degrees form no edge
-ITERATIONS = 3  # 2-means rounds; the split settles after two on CAD patches
+ITERATIONS = 3  # 2-means rounds at most (the shipped model was trained with 3)
 
 
 @nb.njit(cache=True, fastmath=True, inline="always")
