@@ -193,8 +193,9 @@ class _ProgressBar:
 
 
 def _add_train(sub) -> None:
-    from mslcore.config import FEATURES
+    from mslcore.config import FEATURES, DetectConfig, TrainConfig
 
+    train, detect = TrainConfig(), DetectConfig()  # the defaults live there, not here
     p = sub.add_parser(
         "train",
         help="train MSL-Net on generated CAD shapes",
@@ -203,43 +204,63 @@ def _add_train(sub) -> None:
     )
     p.add_argument("-o", "--output", type=Path, default=Path("mslnet-model.pt"))
     p.add_argument(
-        "--shapes", type=_positive_int, default=240, help="training shapes (default 240)"
+        "--shapes",
+        type=_positive_int,
+        default=train.n_shapes,
+        help=f"training shapes (default {train.n_shapes})",
     )
-    p.add_argument("--epochs", type=_positive_int, default=40)
+    p.add_argument("--epochs", type=_positive_int, default=train.max_epochs)
     p.add_argument(
-        "--patience", type=_positive_int, default=10, help="early-stopping patience, epochs"
+        "--patience",
+        type=_positive_int,
+        default=train.patience,
+        help="early-stopping patience, epochs",
     )
     p.add_argument(
-        "--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3; the paper's 1e-4)"
+        "--lr",
+        type=float,
+        default=train.learning_rate,
+        help=f"Adam learning rate (default {train.learning_rate:g}; the paper's 1e-4)",
     )
-    p.add_argument("--batch-size", type=_positive_int, default=512)
+    p.add_argument("--batch-size", type=_positive_int, default=train.batch_size)
     p.add_argument(
-        "--hard-negatives", type=float, default=0.3, help="share of negatives 1-3 h from an edge"
+        "--hard-negatives",
+        type=float,
+        default=train.hard_negative_fraction,
+        help="share of negatives 1-3 h from an edge",
     )
     p.add_argument(
         "--positives-per-shape",
         type=_positive_int,
-        default=600,
+        default=train.positives_per_shape,
         help="sharp samples per shape, at most (fewer per shape, more shapes: more variety)",
     )
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=int, default=train.seed)
     p.add_argument(
         "--validation-shapes",
         type=_positive_int,
-        default=40,
+        default=train.validation_shapes,
         help="whole validation clouds (separate seeds) for early stopping and the threshold",
     )
-    p.add_argument("--hidden", default="128,64,32", help="widths of each channel's MLP layers")
+    p.add_argument(
+        "--hidden",
+        default=",".join(map(str, train.hidden)),
+        help="widths of each channel's MLP layers",
+    )
     p.add_argument("--cache", type=Path, help="keep computed training arrays here for reuse")
     p.add_argument("--normals", choices=("robust", "pca"), default="robust")
-    p.add_argument("--neighbourhood", choices=("din", "knn"), default="din")
-    p.add_argument("--serialization", choices=("distance", "value"), default="distance")
+    p.add_argument("--neighbourhood", choices=("din", "knn"), default=detect.neighbourhood)
+    p.add_argument("--serialization", choices=("distance", "value"), default=detect.serialization)
     p.add_argument(
         "--features",
-        default="cnc,distance,level,height,cnc_smooth",
+        default=",".join(detect.features),
         help=f"comma list from {FEATURES}",
     )
-    p.add_argument("--scales", default="40,64,96", help="neighbourhood sizes, comma separated")
+    p.add_argument(
+        "--scales",
+        default=",".join(map(str, detect.scales)),
+        help="neighbourhood sizes, comma separated",
+    )
     p.add_argument(
         "--no-edge-fit",
         dest="edge_fit",
