@@ -16,7 +16,7 @@ from mslcore.din import Neighbourhood
 from mslcore.normals import sym3_eigenvalues
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, fastmath=True)
 def _descriptor_kernel(
     points, normals, smooth, indices, levels, unit, by_value, channels, out, offset
 ):
@@ -24,32 +24,25 @@ def _descriptor_kernel(
     n_channels = channels.shape[0]
     n_blocks = min(n, 64)
     block = (n + n_blocks - 1) // n_blocks
+    inv_unit = 1.0 / unit
     for b in nb.prange(n_blocks):
-        dist = np.empty(s, dtype=np.float64)
-        cnc = np.empty(s, dtype=np.float64)
-        height = np.empty(s, dtype=np.float64)
-        cnc_smooth = np.empty(s, dtype=np.float64)
         sorted_key = np.empty(s, dtype=np.float64)
         order = np.empty(s, dtype=np.int64)
+        values = np.empty(len(FEATURES), dtype=np.float64)  # one neighbour's channels
         for i in range(b * block, min(n, (b + 1) * block)):
             p = offset + i  # the centre point of row i
+            px, py, pz = points[p, 0], points[p, 1], points[p, 2]
+            ax, ay, az = normals[p, 0], normals[p, 1], normals[p, 2]
+            sx, sy, sz = smooth[p, 0], smooth[p, 1], smooth[p, 2]
+            # first the order alone (squared distance, or CNC for "value")...
             for t in range(s):
                 j = indices[i, t]
-                dx = points[j, 0] - points[p, 0]
-                dy = points[j, 1] - points[p, 1]
-                dz = points[j, 2] - points[p, 2]
-                dist[t] = np.sqrt(dx * dx + dy * dy + dz * dz) / unit
-                height[t] = abs(dx * normals[p, 0] + dy * normals[p, 1] + dz * normals[p, 2]) / unit
-                c = normals[p, 0] * normals[j, 0] + normals[p, 1] * normals[j, 1]
-                c += normals[p, 2] * normals[j, 2]
-                cnc[t] = min(abs(c), 1.0)
-                c = (
-                    smooth[p, 0] * smooth[j, 0]
-                    + smooth[p, 1] * smooth[j, 1]
-                    + smooth[p, 2] * smooth[j, 2]
-                )
-                cnc_smooth[t] = min(abs(c), 1.0)
-                key = -cnc[t] if by_value else dist[t]
+                if by_value:
+                    c = ax * normals[j, 0] + ay * normals[j, 1] + az * normals[j, 2]
+                    key = -min(abs(c), 1.0)
+                else:
+                    dx, dy, dz = points[j, 0] - px, points[j, 1] - py, points[j, 2] - pz
+                    key = dx * dx + dy * dy + dz * dz
                 # insertion sort: wavefront order is nearly distance order, so this is ~linear
                 q = t
                 while q > 0 and sorted_key[q - 1] > key:
@@ -58,20 +51,20 @@ def _descriptor_kernel(
                     q -= 1
                 sorted_key[q] = key
                 order[q] = t
+            # ...then every channel, written straight into its serialised slot
             for t in range(s):
                 q = order[t]
-                for c in range(n_channels):
-                    ch = channels[c]
-                    if ch == 0:
-                        out[i, t, c] = cnc[q]
-                    elif ch == 1:
-                        out[i, t, c] = dist[q]
-                    elif ch == 2:
-                        out[i, t, c] = levels[i, q]
-                    elif ch == 3:
-                        out[i, t, c] = height[q]
-                    else:
-                        out[i, t, c] = cnc_smooth[q]
+                j = indices[i, q]
+                dx, dy, dz = points[j, 0] - px, points[j, 1] - py, points[j, 2] - pz
+                c = ax * normals[j, 0] + ay * normals[j, 1] + az * normals[j, 2]
+                values[0] = min(abs(c), 1.0)
+                values[1] = np.sqrt(dx * dx + dy * dy + dz * dz) * inv_unit
+                values[2] = levels[i, q]
+                values[3] = abs(dx * ax + dy * ay + dz * az) * inv_unit
+                c = sx * smooth[j, 0] + sy * smooth[j, 1] + sz * smooth[j, 2]
+                values[4] = min(abs(c), 1.0)
+                for k in range(n_channels):
+                    out[i, t, k] = values[channels[k]]
     return out
 
 
