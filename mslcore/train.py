@@ -22,7 +22,7 @@ from torch import nn
 from tqdm import tqdm
 
 from mslcore import __version__
-from mslcore.config import THIN_BAND, DetectConfig, TrainConfig
+from mslcore.config import FEATURE_VERSION, THIN_BAND, DetectConfig, TrainConfig
 from mslcore.model import LoadedModel, MSLNet, save_model
 from mslcore.pipeline import compute_features
 from mslcore.synthetic import (
@@ -200,6 +200,7 @@ def _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rn
     key = json.dumps(
         [
             config.to_dict(),
+            FEATURE_VERSION,
             [
                 train.noise_levels,
                 train.negatives_per_positive,
