@@ -30,11 +30,13 @@ VARIANTS: dict[str, dict] = {
     "single-96": {"scales": (96,)},
     "value-serialisation": {"serialization": "value"},
     "no-eigenvalues": {"eigenvalues": False},
-    "faithful": {"features": ("cnc",), "eigenvalues": False},
+    "no-edge-fit": {"edge_fit": False},
+    "faithful": {"features": ("cnc",), "eigenvalues": False, "roughness": False, "edge_fit": False},
 }
 """Ablation name -> changes to ``DetectConfig()``: PCA vs robust normals, k-NN vs DIN, single
 scale vs multi-scale, value vs distance serialisation (the paper's CNC order), without the
-neighbourhood eigenvalue inputs, and the paper's input alone (CNC only: "faithful")."""
+neighbourhood eigenvalue inputs, without the two-plane edge fit, and the paper's input alone (CNC
+only, no per-neighbourhood extras: "faithful")."""
 
 
 def _default_cache() -> Path:
