@@ -111,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             learning_rate=2e-3,
             batch_size=1024,
             validation_shapes=2,
+            threshold_shapes=2,
         )
     else:
         train = TrainConfig(
@@ -120,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
             learning_rate=2e-3,
             batch_size=1024,
             validation_shapes=16,
+            threshold_shapes=60,
         )
     paths = train_variants(names, args.cache, train, workers=args.workers, quiet=args.tiny)
 

@@ -243,6 +243,12 @@ def _add_train(sub) -> None:
         help="whole validation clouds (separate seeds) for early stopping and the threshold",
     )
     p.add_argument(
+        "--threshold-shapes",
+        type=_positive_int,
+        default=train.threshold_shapes,
+        help=f"whole validation clouds the thresholds are picked on (default {train.threshold_shapes})",
+    )
+    p.add_argument(
         "--hidden",
         default=",".join(map(str, train.hidden)),
         help="widths of each channel's MLP layers",
@@ -295,6 +301,7 @@ def _run_train(args) -> int:
             positives_per_shape=args.positives_per_shape,
             seed=args.seed,
             validation_shapes=args.validation_shapes,
+            threshold_shapes=args.threshold_shapes,
             hidden=tuple(int(h) for h in args.hidden.split(",")),
         )
     except ValueError as exc:
@@ -311,6 +318,50 @@ def _run_train(args) -> int:
     print(
         f"wrote {args.output} (threshold {card['threshold']}, validation mean F1 "
         f"{card['validation']['mean_f1_at_threshold']})",
+        file=sys.stderr,
+    )
+    return EXIT_OK
+
+
+def _add_threshold(sub) -> None:
+    p = sub.add_parser(
+        "threshold",
+        help="re-pick a trained model's thresholds on validation shapes",
+        description="Run a checkpoint on whole generated validation clouds (never test seeds), "
+        "pick each band's threshold by mean per-cloud F1 (as mslnet eval scores a set) and "
+        "write them into its card; the weights stay as they are.",
+    )
+    p.add_argument("model", type=Path, help="checkpoint to update in place (.pt)")
+    p.add_argument(
+        "--shapes",
+        type=_positive_int,
+        help="validation clouds (default: the card's threshold_shapes, else 160)",
+    )
+    p.add_argument("--workers", type=_positive_int, default=2, help="shape-generation processes")
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.set_defaults(func=_run_threshold)
+
+
+def _run_threshold(args) -> int:
+    from mslcore.train import rethreshold
+
+    if not args.model.is_file():
+        return _fail(f"model file not found: {args.model}", EXIT_BAD_INPUT)
+    try:
+        card = rethreshold(
+            args.model,
+            threshold_shapes=args.shapes,
+            workers=args.workers,
+            quiet=args.quiet,
+            command=" ".join(["mslnet", *sys.argv[1:]]),
+        )
+    except ValueError as exc:
+        return _fail(str(exc), EXIT_BAD_INPUT)
+    thin = card.get("thin", {}).get("threshold")
+    print(
+        f"wrote {args.model} (threshold {card['threshold']}"
+        + (f", thin {thin}" if thin is not None else "")
+        + f", validation mean F1 {card['validation']['mean_f1_at_threshold']})",
         file=sys.stderr,
     )
     return EXIT_OK
@@ -368,6 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_detect(sub)
     _add_train(sub)
+    _add_threshold(sub)
     _add_bench(sub)
     from mslcore.evaluate import add_eval_command
 

@@ -131,6 +131,7 @@ class TrainConfig:
     negatives_per_positive: float = 1.5
     hard_negative_fraction: float = 0.3
     validation_shapes: int = 40
+    threshold_shapes: int = 160  # whole validation clouds the thresholds are picked on
     learning_rate: float = 1e-3
     batch_size: int = 512
     max_epochs: int = 40

@@ -186,20 +186,29 @@ class LoadedModel:
 
 def save_model(path: str | Path, net: MSLNet, config: DetectConfig, card: dict) -> None:
     """Write state_dict + architecture + feature config + card (atomic)."""
+    checkpoint = {
+        "state_dict": net.state_dict(),
+        "architecture": net.architecture(),
+        "config": config.to_dict(),
+        "feature_version": FEATURE_VERSION,
+        "card": card,
+    }
+    _write_checkpoint(Path(path), checkpoint)
+
+
+def rewrite_card(path: str | Path, card: dict) -> None:
+    """Replace a checkpoint's card (and its JSON copy), the weights untouched (atomic)."""
     path = Path(path)
+    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    checkpoint["card"] = card
+    _write_checkpoint(path, checkpoint)
+
+
+def _write_checkpoint(path: Path, checkpoint: dict) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(
-        {
-            "state_dict": net.state_dict(),
-            "architecture": net.architecture(),
-            "config": config.to_dict(),
-            "feature_version": FEATURE_VERSION,
-            "card": card,
-        },
-        tmp,
-    )
+    torch.save(checkpoint, tmp)
     tmp.replace(path)
-    path.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
+    path.with_suffix(".json").write_text(json.dumps(checkpoint["card"], indent=2) + "\n")
 
 
 @lru_cache(maxsize=4)

@@ -11,8 +11,8 @@ import hashlib
 import json
 import time
 import zlib
-from collections.abc import Callable, Iterable
-from dataclasses import asdict
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -23,8 +23,8 @@ from tqdm import tqdm
 
 from mslcore import __version__
 from mslcore.config import FEATURE_VERSION, THIN_BAND, DetectConfig, TrainConfig
-from mslcore.model import LoadedModel, MSLNet, save_model
-from mslcore.pipeline import compute_features
+from mslcore.model import LoadedModel, MSLNet, load_model, rewrite_card, save_model
+from mslcore.pipeline import compute_features, detect_bands
 from mslcore.synthetic import (
     SAMPLINGS,
     TRAINING_SEEDS,
@@ -145,7 +145,12 @@ def _column_stats(x: np.ndarray, chunk: int = 65_536) -> tuple[np.ndarray, np.nd
 def choose_threshold(
     probabilities: np.ndarray, labels: np.ndarray, groups: np.ndarray
 ) -> tuple[float, float]:
-    """The threshold in [0.05, 0.95] that maximises mean per-cloud F1; returns (threshold, F1)."""
+    """The threshold in [0.05, 0.95] that maximises mean per-cloud F1; returns (threshold, F1).
+
+    Scored as ``mslnet eval`` scores a set (``metrics.f1_score``): a cloud with nothing to find
+    and nothing found is left out of the mean, not counted 1.0, which would let a few
+    edge-free clouds decide the threshold.
+    """
     _, group = np.unique(groups, return_inverse=True)
     n_groups = group.max() + 1
     truth = labels == 1
@@ -156,10 +161,58 @@ def choose_threshold(
         tp = np.bincount(group, weights=predicted & truth, minlength=n_groups)
         found = np.bincount(group, weights=predicted, minlength=n_groups)
         denom = positives + found
-        f1 = np.where(denom > 0, 2 * tp / np.maximum(denom, 1), 1.0).mean()
+        scored = denom > 0
+        f1 = float((2 * tp[scored] / denom[scored]).mean()) if scored.any() else 0.0
         if f1 > best[1]:
-            best = (float(t), float(f1))
+            best = (float(t), f1)
     return best
+
+
+def threshold_clouds(train: TrainConfig, workers: int = 2) -> Iterator[LabeledCloud]:
+    """The whole clouds thresholds are picked on: validation seeds (never test seeds), drawn
+    like the training shapes (sizes, samplings, noise levels), ``train.threshold_shapes`` of them."""
+    start = VALIDATION_SEEDS.start + train.seed * 1_000
+    return _training_clouds(range(start, start + train.threshold_shapes), train, workers)
+
+
+def threshold_provenance(train: TrainConfig) -> str:
+    """What the card says of how its thresholds were picked."""
+    start = VALIDATION_SEEDS.start + train.seed * 1_000
+    return (
+        f"picked on {train.threshold_shapes} whole validation clouds (seeds {start}-"
+        f"{start + train.threshold_shapes - 1}) by mean per-cloud F1, as mslnet eval scores a set"
+    )
+
+
+def pick_thresholds(
+    model: LoadedModel, clouds: Iterable[LabeledCloud], progress: Callable | None = None
+) -> dict[str, tuple[float, float]]:
+    """Each band's (threshold, mean per-cloud F1) over whole clouds, run through ``detect`` as a
+    user's cloud would be: "standard" on the BENCHMARK labels, "thin" on the THIN_BAND ones."""
+    bands = ("standard", "thin") if model.has_thin else ("standard",)
+    probabilities = {band: [] for band in bands}
+    labels = {band: [] for band in bands}
+    groups = []
+    for g, cloud in enumerate(clouds):
+        predicted = detect_bands(cloud.points, model=model)
+        truth = {"standard": cloud.labels}
+        if "thin" in bands:
+            truth["thin"] = sharp_labels(
+                cloud.clean_points, cloud.sharp_segments, cloud.spacing, band=THIN_BAND
+            )
+        for band in bands:
+            probabilities[band].append(predicted[band])
+            labels[band].append(truth[band].astype(np.int64))
+        groups.append(np.full(len(cloud.points), g, dtype=np.int32))
+        if progress:
+            progress()
+    group = np.concatenate(groups)
+    return {
+        band: choose_threshold(
+            np.concatenate(probabilities[band]), np.concatenate(labels[band]), group
+        )
+        for band in bands
+    }
 
 
 def calibrate_logits(net: MSLNet, x: np.ndarray, y: np.ndarray, *, band: str = "standard") -> dict:
@@ -334,11 +387,13 @@ def train_model(
     # training saw balanced classes, real clouds are ~10 % sharp: recalibrate on the validation
     # clouds so the probability means what it says, then choose the threshold on that scale
     calibration = calibrate_logits(net, xv, yv)
-    threshold, best_f1 = choose_threshold(LoadedModel(net, config, {}).predict(xv), yv, gv)
     thin_calibration = calibrate_logits(net, xv, yv_thin, band="thin")
-    thin_threshold, thin_f1 = choose_threshold(
-        LoadedModel(net, config, {}).predict(xv, band="thin"), yv_thin, gv
-    )
+    # then the thresholds, on more whole clouds than early stopping holds in memory
+    with tqdm(total=train.threshold_shapes, desc="thresholds", unit="shape", disable=quiet) as bar:
+        chosen = pick_thresholds(
+            LoadedModel(net, config, {}), threshold_clouds(train, workers), bar.update
+        )
+    (threshold, best_f1), (thin_threshold, thin_f1) = chosen["standard"], chosen["thin"]
     card = {
         "name": "mslnet-default",
         "version": __version__,
@@ -352,6 +407,7 @@ def train_model(
             "seeds": f"{val_seeds.start}-{val_seeds.stop - 1}",
             "mean_f1_at_threshold": round(best_f1, 4),
             "calibration": calibration,
+            "thresholds": threshold_provenance(train),
         },
         "thin": {
             "band": THIN_BAND,
@@ -369,4 +425,35 @@ def train_model(
         "history": history,
     }
     save_model(output, net, config, card)
+    return card
+
+
+def rethreshold(
+    path: str | Path,
+    *,
+    threshold_shapes: int | None = None,
+    workers: int = 2,
+    quiet: bool = False,
+    command: str | None = None,
+) -> dict:
+    """Re-pick a saved model's thresholds (every band) on whole validation clouds and write them
+    into its card; the weights stay as they are. The clouds are drawn as its training drew them
+    (its card's seed and noise levels). Returns the new card."""
+    model = load_model.__wrapped__(str(path))  # a fresh copy, not the cached one
+    known = TrainConfig.__dataclass_fields__
+    recorded = {k: v for k, v in model.card.get("training", {}).items() if k in known}
+    train = TrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in recorded.items()})
+    if threshold_shapes is not None:
+        train = replace(train, threshold_shapes=threshold_shapes)
+    with tqdm(total=train.threshold_shapes, desc="thresholds", unit="shape", disable=quiet) as bar:
+        chosen = pick_thresholds(model, threshold_clouds(train, workers), bar.update)
+    card = json.loads(json.dumps(model.card))
+    card["threshold"], f1 = chosen["standard"]
+    card.setdefault("validation", {})["mean_f1_at_threshold"] = round(f1, 4)
+    card["validation"]["thresholds"] = threshold_provenance(train)
+    if "thin" in chosen:
+        card["thin"]["threshold"], thin_f1 = chosen["thin"]
+        card["thin"]["validation_mean_f1_at_threshold"] = round(thin_f1, 4)
+    card["threshold_command"] = command
+    rewrite_card(path, card)
     return card

@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 from plyfile import PlyData
 
 from mslcore.metrics import f1_score
@@ -146,6 +147,8 @@ def test_train_writes_a_checkpoint_and_card_that_detect_can_use(tmp_path, shape)
         2,
         "--validation-shapes",
         2,
+        "--threshold-shapes",
+        2,
         "--hidden",
         "16,8",
         "--lr",
@@ -160,6 +163,19 @@ def test_train_writes_a_checkpoint_and_card_that_detect_can_use(tmp_path, shape)
     run = mslnet("detect", source, "-o", tmp_path / "o.npz", "--model", model, "--quiet")
     assert run.returncode == 0, run.stderr
     assert len(np.load(tmp_path / "o.npz")["sharp"]) == len(cloud.points)
+    # re-pick its thresholds on other validation clouds: the card changes, the weights don't
+    weights = torch.load(model, weights_only=True)["state_dict"]
+    run = mslnet("threshold", model, "--shapes", 3, "--quiet")
+    assert run.returncode == 0, run.stderr
+    card = json.loads(model.with_suffix(".json").read_text())
+    assert card["threshold_command"].startswith("mslnet threshold")
+    assert "3 whole validation clouds" in card["validation"]["thresholds"]
+    assert 0.0 < card["threshold"] < 1.0 and 0.0 < card["thin"]["threshold"] < 1.0
+    after = torch.load(model, weights_only=True)
+    assert after["card"] == card
+    assert all(torch.equal(weights[k], after["state_dict"][k]) for k in weights)
+    run = mslnet("threshold", tmp_path / "missing.pt")
+    assert run.returncode == 2 and "not found" in run.stderr and "Traceback" not in run.stderr
 
 
 def test_bench_reports_stage_times_and_the_kdtree_ratio(tmp_path):

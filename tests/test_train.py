@@ -1,0 +1,29 @@
+"""Threshold choice: scored exactly as ``mslnet eval`` scores a set."""
+
+import numpy as np
+
+from mslcore.metrics import f1_score
+from mslcore.train import choose_threshold
+
+
+def test_threshold_f1_leaves_out_clouds_with_nothing_to_find_and_nothing_found():
+    # cloud 0 has two sharp points; cloud 1 has none and one weak false alarm at 0.45
+    probabilities = np.array([0.4, 0.9, 0.1, 0.1, 0.45, 0.1])
+    labels = np.array([1, 1, 0, 0, 0, 0])
+    groups = np.array([0, 0, 0, 0, 1, 1])
+    threshold, f1 = choose_threshold(probabilities, labels, groups)
+    # above 0.45 cloud 1 finds nothing and is left out (the eval's NaN), not counted 1.0
+    assert threshold == 0.475 and np.isclose(f1, 2 / 3)
+    per_cloud = [
+        f1_score(labels[groups == g] == 1, probabilities[groups == g] >= threshold) for g in (0, 1)
+    ]
+    assert np.isclose(np.nanmean(per_cloud), f1)
+
+
+def test_a_false_alarm_on_an_edge_free_cloud_counts_zero():
+    probabilities = np.array([0.9, 0.1, 0.8])
+    labels = np.array([1, 0, 0])
+    groups = np.array([0, 0, 1])
+    threshold, f1 = choose_threshold(probabilities, labels, groups)
+    assert threshold == 0.825 and np.isclose(f1, 1.0)  # only above 0.8 is cloud 1 left alone
+    assert np.isclose(choose_threshold(probabilities, labels, np.zeros(3))[1], 1.0)
