@@ -54,6 +54,13 @@ def _add_detect(sub) -> None:
         help="sharp if probability >= T (default: the model card's, for the band)",
     )
     p.add_argument(
+        "--min-feature-points",
+        type=int,
+        metavar="N",
+        help="drop connected groups of fewer than N detections from the labels, specks rather "
+        "than curves (default: the model card's, for the band; 0 keeps every detection)",
+    )
+    p.add_argument(
         "--band",
         choices=BANDS,
         default="standard",
@@ -111,6 +118,7 @@ def _run_detect(args) -> int:
             "normals": args.normals,
             "device": args.device,
             "threshold": args.threshold,
+            "min_feature_points": args.min_feature_points,
             "band": args.band,
             "model_path": str(args.model) if args.model else None,
         }
@@ -240,7 +248,7 @@ def _add_train(sub) -> None:
         "--validation-shapes",
         type=_positive_int,
         default=train.validation_shapes,
-        help="whole validation clouds (separate seeds) for early stopping and the threshold",
+        help="whole validation clouds (separate seeds) for early stopping and calibration",
     )
     p.add_argument(
         "--threshold-shapes",
@@ -357,11 +365,16 @@ def _run_threshold(args) -> int:
         )
     except ValueError as exc:
         return _fail(str(exc), EXIT_BAD_INPUT)
-    thin = card.get("thin", {}).get("threshold")
+    thin = card.get("thin", {})
     print(
-        f"wrote {args.model} (threshold {card['threshold']}"
-        + (f", thin {thin}" if thin is not None else "")
-        + f", validation mean F1 {card['validation']['mean_f1_at_threshold']})",
+        f"wrote {args.model} (threshold {card['threshold']}, specks under "
+        f"{card['min_feature_points']} points dropped"
+        + (
+            f"; thin {thin['threshold']}, under {thin['min_feature_points']}"
+            if "min_feature_points" in thin
+            else ""
+        )
+        + f"; validation mean F1 {card['validation']['mean_f1_at_threshold']})",
         file=sys.stderr,
     )
     return EXIT_OK

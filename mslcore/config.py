@@ -51,6 +51,10 @@ class DetectConfig:
         wide, the convention of PCEDNet's labeled sets); a second head of the same network.
     threshold : probability above which a point is sharp; None takes the model card's value
         for the band.
+    min_feature_points : detections in a connected group (over the Laplace graph) of fewer
+        points than this are dropped from the labels: a sharp edge is a curve, not a speck
+        (the probabilities are left as they are); 0 or 1 keeps every detection; None takes
+        the model card's value for the band (picked on validation clouds with its threshold).
     """
 
     scales: tuple[int, ...] = (40, 64, 96)
@@ -66,6 +70,7 @@ class DetectConfig:
     edge_fit: bool = True
     band: str = "standard"
     threshold: float | None = None
+    min_feature_points: int | None = None
     device: str = "cpu"
     seed: int = 0
     model_path: str | None = None
@@ -94,6 +99,8 @@ class DetectConfig:
             )
         if self.band not in BANDS:
             raise ValueError(f"band must be one of {BANDS}, got {self.band!r}")
+        if self.min_feature_points is not None and self.min_feature_points < 0:
+            raise ValueError(f"min_feature_points must be >= 0, got {self.min_feature_points}")
         if self.threshold is not None and not 0.0 <= self.threshold <= 1.0:
             raise ValueError(f"threshold must lie in [0, 1], got {self.threshold}")
         if self.device not in ("cpu", "cuda"):

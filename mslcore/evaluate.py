@@ -77,6 +77,7 @@ class Method:
     threshold: float
     probabilistic: bool = False
     note: str = ""
+    label: Callable[[np.ndarray], np.ndarray] | None = None  # labels, when not score >= threshold
 
 
 @dataclass
@@ -248,9 +249,16 @@ class SharedDetection:
         normals = self.model.config.normals
         self.normals = normals if normals in ("robust", "pca") else "robust"
         self.device = device
-        self._points, self._bands = None, {}
+        self._points, self._bands = None, None
 
     def __call__(self, points: np.ndarray, band: str) -> np.ndarray:
+        return self.scores(points).probability[band]
+
+    def labels(self, points: np.ndarray, band: str) -> np.ndarray:
+        """The band's labels at the card's threshold, as ``detect`` gives them."""
+        return self.scores(points).labels(band, self.model.threshold_for(band))
+
+    def scores(self, points: np.ndarray):
         from mslcore.config import DetectConfig
         from mslcore.pipeline import detect_bands
 
@@ -258,7 +266,7 @@ class SharedDetection:
             config = DetectConfig(normals=self.normals, device=self.device)
             self._bands = detect_bands(points, config=config, model=self.model)
             self._points = points
-        return self._bands[band]
+        return self._bands
 
 
 def model_method(
@@ -288,7 +296,13 @@ def model_method(
     note = note.strip()
     if band == "thin":
         note += f", thin band ({THIN_BAND:g} h)"
-    return Method(name, score, model.threshold_for(band), probabilistic=True, note=note)
+
+    def label(points: np.ndarray) -> np.ndarray:
+        return shared.labels(points, band)
+
+    return Method(
+        name, score, model.threshold_for(band), probabilistic=True, note=note, label=label
+    )
 
 
 class Calibrator:
@@ -364,11 +378,11 @@ def _record(
     scores: np.ndarray,
     threshold: float,
     rng: np.random.Generator,
+    predicted: np.ndarray | None = None,
 ) -> None:
     scores = np.asarray(scores, dtype=np.float64)
-    result.metrics.setdefault(method, []).append(
-        {"cloud": cloud.name, **cloud_metrics(cloud.points, cloud.labels, scores, threshold)}
-    )
+    metrics = cloud_metrics(cloud.points, cloud.labels, scores, threshold, predicted)
+    result.metrics.setdefault(method, []).append({"cloud": cloud.name, **metrics})
     result.thresholds[method] = float(threshold)
     pick = np.arange(len(scores))
     if len(pick) > CURVE_POINTS_PER_CLOUD:
@@ -411,7 +425,9 @@ def evaluate(
     ):
         result.clouds.append(cloud.name)
         for method in methods:
-            _record(result, method.name, cloud, method.score(cloud.points), method.threshold, rng)
+            scores = method.score(cloud.points)
+            predicted = None if method.label is None else method.label(cloud.points)
+            _record(result, method.name, cloud, scores, method.threshold, rng, predicted)
             result.notes[method.name] = method.note
             if method.probabilistic:
                 result.probabilistic.add(method.name)

@@ -66,10 +66,18 @@ def distance_metrics(
 
 
 def cloud_metrics(
-    points: np.ndarray, labels: np.ndarray, scores: np.ndarray, threshold: float
+    points: np.ndarray,
+    labels: np.ndarray,
+    scores: np.ndarray,
+    threshold: float,
+    predicted: np.ndarray | None = None,
 ) -> dict:
-    """Every metric of one cloud at a threshold (Table II columns plus F1, MCC, AUC)."""
-    predicted = np.asarray(scores) >= threshold
+    """Every metric of one cloud at a threshold (Table II columns plus F1, MCC, AUC).
+
+    predicted : the method's labels when they are not simply ``scores >= threshold`` (ours
+        drop specks); AUC always comes from the scores.
+    """
+    predicted = np.asarray(scores) >= threshold if predicted is None else np.asarray(predicted)
     tp, fp, tn, fn = confusion(labels, predicted)
     d_p, d_g, d_mean = distance_metrics(points, labels, predicted)
     n = tp + fp + tn + fn

@@ -127,6 +127,11 @@ class LoadedModel:
             return float(self.card.get("thin", {}).get("threshold", 0.5))
         return self.threshold
 
+    def min_points_for(self, band: str) -> int:
+        """The model card's smallest group of detections kept for a band (0: keep all)."""
+        section = self.card.get("thin", {}) if band == "thin" else self.card
+        return int(section.get("min_feature_points", 0))
+
     def require(self, band: str) -> None:
         """Raise ValueError when the network has no output for ``band``."""
         if band == "thin" and not self.has_thin:

@@ -12,6 +12,7 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from mslcore.config import ROUGHNESS_MIN_POINTS, SMOOTH_NORMAL_K, SPACING_K, DetectConfig
@@ -57,9 +58,12 @@ class Features:
     scales concatenated.
     """
 
-    def __init__(self, points, normals, smooth_normals, neighbourhoods, unit, order, config):
+    def __init__(
+        self, points, normals, smooth_normals, neighbourhoods, unit, order, config, adjacency=None
+    ):
         self.points, self.normals, self.smooth_normals = points, normals, smooth_normals
         self.neighbourhoods, self.unit = neighbourhoods, unit
+        self.adjacency = adjacency  # the Laplace graph over the rows (for drop_specks)
         self.order, self.config = order, config
         self.n_extra = config.extra_width
         self.width = sum(s * len(config.features) + self.n_extra for s in config.scales)
@@ -230,7 +234,36 @@ def compute_features(
         estimated_spacing(knn[0]),
         order,
         config,
+        graph.adjacency,
     )
+
+
+def drop_specks(adjacency, sharp: np.ndarray, min_points: int) -> np.ndarray:
+    """``sharp`` without its connected groups (over the graph ``adjacency``) of fewer than
+    ``min_points`` points: a sharp edge is a curve, and a lone detection or two on a smooth
+    surface is noise, not a feature (it would make an edge-free part read as having one)."""
+    sharp = np.asarray(sharp, dtype=bool)
+    if min_points <= 1 or not sharp.any():
+        return sharp
+    index = np.flatnonzero(sharp)
+    _, component = connected_components(adjacency[index][:, index], directed=False)
+    kept = sharp.copy()
+    kept[index] = np.bincount(component)[component] >= min_points
+    return kept
+
+
+class BandScores:
+    """Each band's probability per input point from one pass (``detect_bands``), and the labels
+    ``detect`` would give at any threshold and speck size."""
+
+    def __init__(self, rows: dict[str, np.ndarray], row: np.ndarray, adjacency, min_points: dict):
+        self._rows, self._row, self._adjacency = rows, row, adjacency
+        self.min_points = min_points  # band -> the model's (or the config's) speck size
+        self.probability = {band: p[row] for band, p in rows.items()}
+
+    def labels(self, band: str, threshold: float, min_points: int | None = None) -> np.ndarray:
+        size = self.min_points[band] if min_points is None else min_points
+        return drop_specks(self._adjacency, self._rows[band] >= threshold, size)[self._row]
 
 
 def _prepare(points, normals, config, model):
@@ -321,12 +354,14 @@ def detect(
     kept, features, row, predicted = _classify(
         points, normals, config, model, stages, (config.band,)
     )
-    sharpness = predicted[config.band][row]
+    sharp = drop_specks(
+        features.adjacency, predicted[config.band] >= threshold, _min_points(config, model)
+    )
     result = Detection(
         points=points,
         normals=features.normals[row].astype(np.float32),
-        sharpness=sharpness,
-        labels=sharpness >= threshold,
+        sharpness=predicted[config.band][row],
+        labels=sharp[row],
         threshold=float(threshold),
         band=config.band,
         model=model.info,
@@ -342,14 +377,22 @@ def detect_bands(
     normals: np.ndarray | None = None,
     config: DetectConfig | None = None,
     model=None,
-) -> dict[str, np.ndarray]:
+) -> BandScores:
     """Every band's probability per input point ("standard", and "thin" when the model has
-    it) from one pass: the heads share the descriptors and the network, so scoring both
-    outputs (``mslnet eval``) costs one detection, not two."""
+    it) from one pass, and their labels at any threshold: the heads share the descriptors and
+    the network, so scoring both outputs (``mslnet eval``) costs one detection, not two."""
     points, normals, config, model = _prepare(points, normals, config, model)
     bands = ("standard", "thin") if model.has_thin else ("standard",)
-    _, _, row, predicted = _classify(points, normals, config, model, _Stages(None), bands)
-    return {band: p[row] for band, p in predicted.items()}
+    _, features, row, predicted = _classify(points, normals, config, model, _Stages(None), bands)
+    sizes = {band: _min_points(config.with_(band=band), model) for band in bands}
+    return BandScores(predicted, row, features.adjacency, sizes)
+
+
+def _min_points(config: DetectConfig, model) -> int:
+    """The speck size of the config's band: its own, else the model card's."""
+    if config.min_feature_points is not None:
+        return config.min_feature_points
+    return model.min_points_for(config.band)
 
 
 def detect_file(

@@ -14,7 +14,8 @@ class Detection:
     points : (n, 3) float64 input coordinates.
     normals : (n, 3) float32 unit normals (unoriented), from the representative of each point.
     sharpness : (n,) float32 probability of lying on a sharp edge, in [0, 1].
-    labels : (n,) bool, ``sharpness >= threshold``.
+    labels : (n,) bool, ``sharpness >= threshold``, less specks: connected groups of fewer
+        than ``DetectConfig.min_feature_points`` detections.
     threshold : the threshold used.
     band : the network output that gave ``sharpness``: "standard" or "thin" (DetectConfig.band).
     timings : seconds per stage, in pipeline order.

@@ -142,30 +142,38 @@ def _column_stats(x: np.ndarray, chunk: int = 65_536) -> tuple[np.ndarray, np.nd
     return mean, np.sqrt(np.maximum(squares / len(x) - mean**2, 0.0))
 
 
+THRESHOLDS = np.round(np.arange(0.05, 0.951, 0.025), 3)  # the candidates a threshold is picked from
+MIN_POINTS = (0, 2, 3, 4, 6, 8)  # the candidate speck sizes (DetectConfig.min_feature_points)
+
+
+def _mean_f1(tp: np.ndarray, found: np.ndarray, positives: np.ndarray) -> np.ndarray:
+    """Mean per-cloud F1 along the last axis, as ``mslnet eval`` scores a set
+    (``metrics.f1_score``): a cloud with nothing to find and nothing found is left out of the
+    mean, not counted 1.0, which would let a few edge-free clouds decide the threshold."""
+    denom = positives + found
+    f1 = np.where(denom > 0, 2 * tp / np.maximum(denom, 1), 0.0)
+    scored = (denom > 0).sum(axis=-1)
+    return np.where(scored > 0, f1.sum(axis=-1) / np.maximum(scored, 1), 0.0)
+
+
 def choose_threshold(
     probabilities: np.ndarray, labels: np.ndarray, groups: np.ndarray
 ) -> tuple[float, float]:
-    """The threshold in [0.05, 0.95] that maximises mean per-cloud F1; returns (threshold, F1).
-
-    Scored as ``mslnet eval`` scores a set (``metrics.f1_score``): a cloud with nothing to find
-    and nothing found is left out of the mean, not counted 1.0, which would let a few
-    edge-free clouds decide the threshold.
-    """
+    """The threshold of THRESHOLDS that maximises mean per-cloud F1 (``_mean_f1``) of
+    ``probabilities >= threshold``; returns (threshold, F1)."""
     _, group = np.unique(groups, return_inverse=True)
     n_groups = group.max() + 1
     truth = labels == 1
     positives = np.bincount(group, weights=truth, minlength=n_groups)
-    best = (0.5, -1.0)
-    for t in np.round(np.arange(0.05, 0.951, 0.025), 3):
+    counts = []
+    for t in THRESHOLDS:
         predicted = probabilities >= t
         tp = np.bincount(group, weights=predicted & truth, minlength=n_groups)
-        found = np.bincount(group, weights=predicted, minlength=n_groups)
-        denom = positives + found
-        scored = denom > 0
-        f1 = float((2 * tp[scored] / denom[scored]).mean()) if scored.any() else 0.0
-        if f1 > best[1]:
-            best = (float(t), f1)
-    return best
+        counts.append((tp, np.bincount(group, weights=predicted, minlength=n_groups)))
+    tp, found = (np.array(c) for c in zip(*counts))
+    f1 = _mean_f1(tp, found, positives[None, :])
+    best = int(np.argmax(f1))
+    return float(THRESHOLDS[best]), float(f1[best])
 
 
 def threshold_clouds(train: TrainConfig, workers: int = 2) -> Iterator[LabeledCloud]:
@@ -180,39 +188,42 @@ def threshold_provenance(train: TrainConfig) -> str:
     start = VALIDATION_SEEDS.start + train.seed * 1_000
     return (
         f"picked on {train.threshold_shapes} whole validation clouds (seeds {start}-"
-        f"{start + train.threshold_shapes - 1}) by mean per-cloud F1, as mslnet eval scores a set"
+        f"{start + train.threshold_shapes - 1}) with the speck size (min_feature_points), by "
+        "mean per-cloud F1 as mslnet eval scores a set"
     )
 
 
 def pick_thresholds(
     model: LoadedModel, clouds: Iterable[LabeledCloud], progress: Callable | None = None
-) -> dict[str, tuple[float, float]]:
-    """Each band's (threshold, mean per-cloud F1) over whole clouds, run through ``detect`` as a
-    user's cloud would be: "standard" on the BENCHMARK labels, "thin" on the THIN_BAND ones."""
+) -> dict[str, tuple[float, int, float]]:
+    """Each band's (threshold, speck size, mean per-cloud F1) over whole clouds, labeled by
+    ``detect`` as a user's cloud would be: "standard" on the BENCHMARK labels, "thin" on the
+    THIN_BAND ones; the pair of THRESHOLDS x MIN_POINTS with the best mean F1."""
     bands = ("standard", "thin") if model.has_thin else ("standard",)
-    probabilities = {band: [] for band in bands}
-    labels = {band: [] for band in bands}
-    groups = []
-    for g, cloud in enumerate(clouds):
-        predicted = detect_bands(cloud.points, model=model)
+    grid = [(t, m) for m in MIN_POINTS for t in THRESHOLDS]
+    counts = {band: [] for band in bands}  # per cloud: (tp, found) per grid pair, positives
+    for cloud in clouds:
+        scores = detect_bands(cloud.points, model=model)
         truth = {"standard": cloud.labels}
         if "thin" in bands:
             truth["thin"] = sharp_labels(
                 cloud.clean_points, cloud.sharp_segments, cloud.spacing, band=THIN_BAND
             )
         for band in bands:
-            probabilities[band].append(predicted[band])
-            labels[band].append(truth[band].astype(np.int64))
-        groups.append(np.full(len(cloud.points), g, dtype=np.int32))
+            found = [scores.labels(band, t, m) for t, m in grid]
+            tp = [np.count_nonzero(f & truth[band]) for f in found]
+            counts[band].append(
+                (tp, [np.count_nonzero(f) for f in found], np.count_nonzero(truth[band]))
+            )
         if progress:
             progress()
-    group = np.concatenate(groups)
-    return {
-        band: choose_threshold(
-            np.concatenate(probabilities[band]), np.concatenate(labels[band]), group
-        )
-        for band in bands
-    }
+    chosen = {}
+    for band in bands:
+        tp, found, positives = (np.array(c, dtype=np.float64) for c in zip(*counts[band]))
+        f1 = _mean_f1(tp.T, found.T, positives[None, :])  # (grid pairs,)
+        best = int(np.argmax(f1))
+        chosen[band] = (float(grid[best][0]), int(grid[best][1]), float(f1[best]))
+    return chosen
 
 
 def calibrate_logits(net: MSLNet, x: np.ndarray, y: np.ndarray, *, band: str = "standard") -> dict:
@@ -393,11 +404,13 @@ def train_model(
         chosen = pick_thresholds(
             LoadedModel(net, config, {}), threshold_clouds(train, workers), bar.update
         )
-    (threshold, best_f1), (thin_threshold, thin_f1) = chosen["standard"], chosen["thin"]
+    (threshold, min_points, best_f1) = chosen["standard"]
+    (thin_threshold, thin_min_points, thin_f1) = chosen["thin"]
     card = {
         "name": "mslnet-default",
         "version": __version__,
         "threshold": threshold,
+        "min_feature_points": min_points,
         "command": command,
         "data": f"{train.n_shapes} generated CAD shapes (mslcore.synthetic, seeds {train_seeds.start}-"
         f"{train_seeds.stop - 1}), samplings {list(SAMPLINGS)}, noise levels {list(train.noise_levels)}, "
@@ -412,6 +425,7 @@ def train_model(
         "thin": {
             "band": THIN_BAND,
             "threshold": thin_threshold,
+            "min_feature_points": thin_min_points,
             "validation_mean_f1_at_threshold": round(thin_f1, 4),
             "calibration": thin_calibration,
         },
@@ -448,11 +462,11 @@ def rethreshold(
     with tqdm(total=train.threshold_shapes, desc="thresholds", unit="shape", disable=quiet) as bar:
         chosen = pick_thresholds(model, threshold_clouds(train, workers), bar.update)
     card = json.loads(json.dumps(model.card))
-    card["threshold"], f1 = chosen["standard"]
+    card["threshold"], card["min_feature_points"], f1 = chosen["standard"]
     card.setdefault("validation", {})["mean_f1_at_threshold"] = round(f1, 4)
     card["validation"]["thresholds"] = threshold_provenance(train)
     if "thin" in chosen:
-        card["thin"]["threshold"], thin_f1 = chosen["thin"]
+        card["thin"]["threshold"], card["thin"]["min_feature_points"], thin_f1 = chosen["thin"]
         card["thin"]["validation_mean_f1_at_threshold"] = round(thin_f1, 4)
     card["threshold_command"] = command
     rewrite_card(path, card)

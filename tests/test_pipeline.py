@@ -24,7 +24,9 @@ def test_detect_finds_the_edges_of_a_generated_part(cloud, detection):
     assert detection.n_points == len(cloud.points)
     assert detection.sharpness.dtype == np.float32
     assert ((detection.sharpness >= 0) & (detection.sharpness <= 1)).all()
-    np.testing.assert_array_equal(detection.labels, detection.sharpness >= detection.threshold)
+    above = detection.sharpness >= detection.threshold
+    assert (above | ~detection.labels).all()  # labels: above the threshold, less any specks
+    assert 0.98 * above.sum() <= detection.n_sharp
     f1 = f1_score(cloud.labels, detection.labels)
     assert f1 > 0.7, f1
     everything = f1_score(cloud.labels, np.ones(len(cloud.labels), bool))
@@ -68,6 +70,39 @@ def test_threshold_and_normals_options(cloud):
     assert f1_score(cloud.labels, given.labels) > 0.7
     pca = detect(cloud.points, config=DetectConfig(normals="pca"))
     assert pca.n_points == len(cloud.points)
+
+
+def test_specks_of_detections_are_dropped_from_the_labels_not_curves():
+    from mslcore.graph import laplace_graph
+    from mslcore.pipeline import drop_specks
+    from tests.test_din import grid_plane
+
+    points = grid_plane(30, spacing=0.01)  # a 30 x 30 grid, row-major
+    adjacency = laplace_graph(points).adjacency
+    sharp = np.zeros(len(points), dtype=bool)
+    sharp[30 * 10 : 30 * 10 + 25] = True  # a 25-point line along a grid row: a curve
+    sharp[[30 * 20 + 5, 30 * 25 + 25, 30 * 25 + 26]] = True  # one lone point, one pair
+    kept = drop_specks(adjacency, sharp, 3)
+    assert kept[30 * 10 : 30 * 10 + 25].all() and kept.sum() == 25
+    np.testing.assert_array_equal(drop_specks(adjacency, sharp, 2), sharp & ~_one(900, 605))
+    np.testing.assert_array_equal(drop_specks(adjacency, sharp, 0), sharp)
+
+
+def _one(n: int, i: int) -> np.ndarray:
+    flags = np.zeros(n, dtype=bool)
+    flags[i] = True
+    return flags
+
+
+def test_min_feature_points_comes_from_the_card_unless_given(cloud, detection):
+    from mslcore.model import load_model
+
+    assert load_model().min_points_for("standard") >= 2  # the shipped card picks one
+    every = detect(cloud.points, config=DetectConfig(min_feature_points=0))
+    np.testing.assert_array_equal(every.labels, every.sharpness >= every.threshold)
+    assert (every.labels | ~detection.labels).all()
+    with pytest.raises(ValueError, match="min_feature_points"):
+        DetectConfig(min_feature_points=-1)
 
 
 def test_thin_band_labels_a_smaller_set_inside_the_standard_one(cloud, detection):
@@ -197,7 +232,9 @@ def test_detect_bands_gives_each_heads_probabilities_of_detect_in_one_pass(cloud
     from mslcore.pipeline import detect_bands
 
     bands = detect_bands(cloud.points)
-    assert set(bands) == {"standard", "thin"}
-    np.testing.assert_array_equal(bands["standard"], detection.sharpness)
+    assert set(bands.probability) == {"standard", "thin"}
+    np.testing.assert_array_equal(bands.probability["standard"], detection.sharpness)
+    np.testing.assert_array_equal(bands.labels("standard", detection.threshold), detection.labels)
     thin = detect(cloud.points, config=DetectConfig(band="thin"))
-    np.testing.assert_array_equal(bands["thin"], thin.sharpness)
+    np.testing.assert_array_equal(bands.probability["thin"], thin.sharpness)
+    np.testing.assert_array_equal(bands.labels("thin", thin.threshold), thin.labels)
