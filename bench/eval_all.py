@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
             learning_rate=2e-3,
             batch_size=1024,
             validation_shapes=16,
-            threshold_shapes=60,
+            threshold_shapes=80,
         )
     paths = train_variants(names, args.cache, train, workers=args.workers, quiet=args.tiny)
 

@@ -201,9 +201,12 @@ def pick_thresholds(
     THIN_BAND ones; the pair of THRESHOLDS x MIN_POINTS with the best mean F1."""
     bands = ("standard", "thin") if model.has_thin else ("standard",)
     grid = [(t, m) for m in MIN_POINTS for t in THRESHOLDS]
+    # xyz only, on the normals the model was trained with (as mslnet eval runs it)
+    trained = model.config.normals
+    config = DetectConfig(normals=trained if trained in ("robust", "pca") else "robust")
     counts = {band: [] for band in bands}  # per cloud: (tp, found) per grid pair, positives
     for cloud in clouds:
-        scores = detect_bands(cloud.points, model=model)
+        scores = detect_bands(cloud.points, config=config, model=model)
         truth = {"standard": cloud.labels}
         if "thin" in bands:
             truth["thin"] = sharp_labels(
