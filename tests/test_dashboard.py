@@ -99,6 +99,11 @@ def expect_sharp_count(page: Page, count: int) -> None:
     expect(page.locator("#sharp-count")).to_have_attribute("data-count", str(count))
 
 
+def expect_labelled_count(page: Page, count: int) -> None:
+    """At the job's own threshold the viewer also shows how many points its labels mark."""
+    expect(page.locator("#sharp-count")).to_have_attribute("data-labelled", str(count))
+
+
 def sharp_count(page: Page) -> int:
     return int(page.locator("#sharp-count").get_attribute("data-count"))
 
@@ -125,11 +130,14 @@ def test_upload_watch_view_threshold_and_download(page, stack, tmp_path):
 
     row.locator("button.view").click()
     expect(page.locator("#viewer-status")).to_have_text(f"{len(cloud.points):,} points")
-    # the client counts sharp points from the probabilities at the model's threshold: as the server
+    # the client counts points from the probabilities at the model's threshold, as the server
+    # does before it drops specks; the labels (specks dropped) are the job's n_sharp
     assert job["n_sharp"] > 0
-    expect_sharp_count(page, job["n_sharp"])
     slider = page.locator("#threshold")
     model_threshold = slider.input_value()
+    above = cloud_sharpness(stack, job_id) >= np.float32(model_threshold)
+    expect_sharp_count(page, int(above.sum()))
+    expect_labelled_count(page, job["n_sharp"])
     drawn, sharp = pixels(canvas_shot(page))
     assert drawn > 0.02, f"the canvas looks blank ({drawn:.4f} of pixels drawn)"
     assert sharp > 0.0005, f"no sharp colour on the canvas ({sharp:.5f})"
@@ -148,6 +156,7 @@ def test_upload_watch_view_threshold_and_download(page, stack, tmp_path):
     slider.press("End")  # threshold 1
     expect(page.locator("#threshold-value")).to_have_text("1.000")
     assert sharp_count(page) < job["n_sharp"]
+    expect(page.locator("#sharp-count")).to_have_attribute("data-labelled", "")
     for _ in range(20):
         slider.press("ArrowLeft")
     expect(page.locator("#threshold-value")).to_have_text("0.980")
@@ -158,7 +167,7 @@ def test_upload_watch_view_threshold_and_download(page, stack, tmp_path):
         "(el, value) => { el.value = value; el.dispatchEvent(new Event('input')); }",
         model_threshold,
     )
-    expect_sharp_count(page, job["n_sharp"])
+    expect_labelled_count(page, job["n_sharp"])
     page.check("#only-sharp")
     drawn_only, sharp_only = pixels(canvas_shot(page))
     assert drawn_only < drawn and sharp_only > 0
@@ -223,7 +232,7 @@ def test_the_band_select_goes_with_the_upload(page, stack):
     expect(row.locator(".points")).to_contain_text(f"{job['n_sharp']:,} sharp (thin)")
     # the viewer starts at the threshold the job used: the thin band's
     row.locator("button.view").click()
-    expect_sharp_count(page, job["n_sharp"])
+    expect_labelled_count(page, job["n_sharp"])
     no_console_errors(page)
 
 

@@ -264,6 +264,8 @@ export function parsePly(buffer) {
   const view = new DataView(buffer, start);
   const positions = new Float32Array(3 * count), sharpness = new Float32Array(count);
   const [x, y, z, s] = ['x', 'y', 'z', 'sharpness'].map((name) => props[name]);
+  const label = props.sharp;  // the service's labels: above the threshold, less specks
+  let labelled = label ? 0 : null;
   const read = (p, at) => view[p.getter](at + p.offset, true);
   // Subtract the first point in double precision: survey coordinates lose nothing in float32.
   const ox = count ? read(x, 0) : 0, oy = count ? read(y, 0) : 0, oz = count ? read(z, 0) : 0;
@@ -272,8 +274,9 @@ export function parsePly(buffer) {
     positions[3 * i + 1] = read(y, at) - oy;
     positions[3 * i + 2] = read(z, at) - oz;
     sharpness[i] = read(s, at);
+    if (label && read(label, at)) labelled++;
   }
-  return { count, positions, sharpness, threshold };
+  return { count, positions, sharpness, threshold, labelled };
 }
 
 // ------------------------------------------------------------------------------------- viewer
@@ -393,6 +396,12 @@ function applyControls() {
   const count = $('#sharp-count');
   count.dataset.count = sharp;
   count.textContent = `${sharp.toLocaleString()} of ${values.length.toLocaleString()} points sharp`;
+  // at the job's own threshold, also say what its labels hold (specks dropped)
+  const own = view.cloud.labelled != null && Math.abs(threshold - (view.cloud.threshold ?? -1)) < 1e-9;
+  count.dataset.labelled = own ? view.cloud.labelled : '';
+  if (own && view.cloud.labelled !== sharp) {
+    count.textContent += ` (${view.cloud.labelled.toLocaleString()} labelled: specks dropped)`;
+  }
   drawColourBar(threshold);
   requestRender();
 }
