@@ -54,7 +54,8 @@ async def create_job(
     idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
 ):
     """Upload a cloud and queue its detection; parameters as form fields or query parameters
-    (threshold, band, normals, target_points, output_format, name, callback_url)."""
+    (threshold, min_feature_points, band, normals, target_points, output_format, name,
+    callback_url)."""
     record, _ = await jobs.submit(request, idempotency_key, api_key)
     response.headers["Location"] = f"/v1/jobs/{record.id}"
     return public_record(record)

@@ -33,6 +33,13 @@ class JobParametersIn(BaseModel):
         description="probability above which a point is sharp, for the chosen band; "
         "default: the model's",
     )
+    min_feature_points: int | None = Field(
+        None,
+        ge=0,
+        le=1_000_000,
+        description="drop connected groups of fewer detections than this from the labels "
+        "(specks, not curves); 0 keeps every detection; default: the model's",
+    )
     band: Band | None = Field(
         None,
         description="which output labels the points: standard (default; within 1 h of a sharp "
@@ -62,6 +69,7 @@ class JobParametersIn(BaseModel):
 
 class JobParameters(BaseModel):
     threshold: float | None
+    min_feature_points: int | None = None
     band: str | None
     normals: str | None
     target_points: int | None

@@ -59,6 +59,17 @@ def test_thin_band_job_is_recorded_and_labels_fewer_points(client):
     assert 0 < thin["n_sharp"] < standard["n_sharp"]
 
 
+def test_min_feature_points_zero_keeps_every_detection(client):
+    data = ply_bytes(cube_points(3000, seed=3))
+    every = submit(client, data, threshold=0.3, min_feature_points=0)
+    assert every.status_code == 202, every.text
+    assert every.json()["parameters"]["min_feature_points"] == 0
+    job = wait_for_job(client, every.json()["id"])
+    assert job["state"] == "succeeded", job
+    _, table = read_ply_table(client.get(job["links"]["result_ply"]).content)
+    np.testing.assert_array_equal(table["sharp"] == 1, table["sharpness"] >= np.float32(0.3))
+
+
 def raw(client, body, content_type="application/octet-stream", **kwargs):
     return client.post("/v1/jobs", content=body, headers={"Content-Type": content_type}, **kwargs)
 
@@ -109,6 +120,7 @@ def test_bad_input_is_refused_and_service_keeps_serving(client, stack):
         (submit(client, good, threshold=2), 422, "invalid_parameter"),
         (submit(client, good, normals="magic"), 422, "invalid_parameter"),
         (submit(client, good, band="bogus"), 422, "invalid_parameter"),
+        (submit(client, good, min_feature_points=-1), 422, "invalid_parameter"),
         (raw(client, good, params={"band": "bogus"}), 422, "invalid_parameter"),
         (submit(client, good, normals="input"), 422, "no_normals"),
         (submit(client, good, output_format="las"), 422, "unsupported_output"),

@@ -49,6 +49,7 @@ class JobParameters(BaseModel):
     """What the client asked for; ``None`` means the model's / DetectConfig's default."""
 
     threshold: float | None = None
+    min_feature_points: int | None = None
     band: str | None = None
     normals: str | None = None
     target_points: int | None = None

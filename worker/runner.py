@@ -219,7 +219,8 @@ class JobRunner:
         changes = {
             k: v
             for k, v in record.parameters.model_dump().items()
-            if k in ("threshold", "band", "normals", "target_points") and v is not None
+            if k in ("threshold", "min_feature_points", "band", "normals", "target_points")
+            and v is not None
         }
         return config.with_(**changes)
 
