@@ -354,9 +354,8 @@ def detect(
     kept, features, row, predicted = _classify(
         points, normals, config, model, stages, (config.band,)
     )
-    sharp = drop_specks(
-        features.adjacency, predicted[config.band] >= threshold, _min_points(config, model)
-    )
+    min_points = _min_points(config, model)
+    sharp = drop_specks(features.adjacency, predicted[config.band] >= threshold, min_points)
     result = Detection(
         points=points,
         normals=features.normals[row].astype(np.float32),
@@ -364,6 +363,7 @@ def detect(
         labels=sharp[row],
         threshold=float(threshold),
         band=config.band,
+        min_feature_points=min_points,
         model=model.info,
         kept_indices=kept.indices,
     )

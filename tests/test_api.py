@@ -42,6 +42,7 @@ def test_submit_poll_download(client):
         f"/v1/jobs/{job['id']}/result", headers={"Accept": "application/json"}
     ).json()
     assert summary["n_points"] == 3000 and len(summary["sharp_indices"]) == job["n_sharp"]
+    assert summary["min_feature_points"] >= 2  # the model card's speck size
     assert np.array_equal(np.flatnonzero(table["sharp"]), summary["sharp_indices"])
     json.dumps(summary)
 

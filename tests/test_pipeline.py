@@ -98,7 +98,9 @@ def test_min_feature_points_comes_from_the_card_unless_given(cloud, detection):
     from mslcore.model import load_model
 
     assert load_model().min_points_for("standard") >= 2  # the shipped card picks one
+    assert detection.min_feature_points == load_model().min_points_for("standard")
     every = detect(cloud.points, config=DetectConfig(min_feature_points=0))
+    assert every.min_feature_points == 0
     np.testing.assert_array_equal(every.labels, every.sharpness >= every.threshold)
     assert (every.labels | ~detection.labels).all()
     with pytest.raises(ValueError, match="min_feature_points"):
