@@ -189,7 +189,8 @@ def threshold_provenance(train: TrainConfig) -> str:
     return (
         f"picked on {train.threshold_shapes} whole validation clouds (seeds {start}-"
         f"{start + train.threshold_shapes - 1}) with the speck size (min_feature_points), by "
-        "mean per-cloud F1 as mslnet eval scores a set"
+        "mean per-cloud F1 as mslnet eval scores a set; mean_f1_at_threshold is over those "
+        "clouds, shapes and seeds above are early stopping's and calibration's"
     )
 
 
