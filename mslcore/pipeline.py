@@ -238,18 +238,25 @@ def compute_features(
     )
 
 
+def group_sizes(adjacency, sharp: np.ndarray) -> np.ndarray:
+    """Per point, the size of its connected group of detections over the graph ``adjacency``
+    (0 where ``sharp`` is False)."""
+    sharp = np.asarray(sharp, dtype=bool)
+    sizes = np.zeros(len(sharp), dtype=np.int64)
+    if sharp.any():
+        index = np.flatnonzero(sharp)
+        _, component = connected_components(adjacency[index][:, index], directed=False)
+        sizes[index] = np.bincount(component)[component]
+    return sizes
+
+
 def drop_specks(adjacency, sharp: np.ndarray, min_points: int) -> np.ndarray:
     """``sharp`` without its connected groups (over the graph ``adjacency``) of fewer than
     ``min_points`` points: a sharp edge is a curve, and a lone detection or two on a smooth
     surface is noise, not a feature (it would make an edge-free part read as having one)."""
-    sharp = np.asarray(sharp, dtype=bool)
-    if min_points <= 1 or not sharp.any():
-        return sharp
-    index = np.flatnonzero(sharp)
-    _, component = connected_components(adjacency[index][:, index], directed=False)
-    kept = sharp.copy()
-    kept[index] = np.bincount(component)[component] >= min_points
-    return kept
+    if min_points <= 1:
+        return np.asarray(sharp, dtype=bool)
+    return group_sizes(adjacency, sharp) >= min_points
 
 
 class BandScores:
@@ -264,6 +271,11 @@ class BandScores:
     def labels(self, band: str, threshold: float, min_points: int | None = None) -> np.ndarray:
         size = self.min_points[band] if min_points is None else min_points
         return drop_specks(self._adjacency, self._rows[band] >= threshold, size)[self._row]
+
+    def group_sizes(self, band: str, threshold: float) -> np.ndarray:
+        """Per input point, the size of its group of detections at ``threshold`` (0: none):
+        the labels at any speck size m are ``sizes >= max(m, 1)``, from one pass."""
+        return group_sizes(self._adjacency, self._rows[band] >= threshold)[self._row]
 
 
 def _prepare(points, normals, config, model):

@@ -176,19 +176,24 @@ def choose_threshold(
     return float(THRESHOLDS[best]), float(f1[best])
 
 
+def _validation_seeds(train: TrainConfig, n: int) -> range:
+    """The first n validation seeds of a training seed (early stopping, calibration, thresholds)."""
+    start = VALIDATION_SEEDS.start + train.seed * 1_000
+    return range(start, start + n)
+
+
 def threshold_clouds(train: TrainConfig, workers: int = 2) -> Iterator[LabeledCloud]:
     """The whole clouds thresholds are picked on: validation seeds (never test seeds), drawn
     like the training shapes (sizes, samplings, noise levels), ``train.threshold_shapes`` of them."""
-    start = VALIDATION_SEEDS.start + train.seed * 1_000
-    return _training_clouds(range(start, start + train.threshold_shapes), train, workers)
+    return _training_clouds(_validation_seeds(train, train.threshold_shapes), train, workers)
 
 
 def threshold_provenance(train: TrainConfig) -> str:
     """What the card says of how its thresholds were picked."""
-    start = VALIDATION_SEEDS.start + train.seed * 1_000
+    seeds = _validation_seeds(train, train.threshold_shapes)
     return (
-        f"picked on {train.threshold_shapes} whole validation clouds (seeds {start}-"
-        f"{start + train.threshold_shapes - 1}) with the speck size (min_feature_points), by "
+        f"picked on {len(seeds)} whole validation clouds (seeds {seeds.start}-"
+        f"{seeds.stop - 1}) with the speck size (min_feature_points), by "
         "mean per-cloud F1 as mslnet eval scores a set; mean_f1_at_threshold is over those "
         "clouds, shapes and seeds above are early stopping's and calibration's"
     )
@@ -214,7 +219,8 @@ def pick_thresholds(
                 cloud.clean_points, cloud.sharp_segments, cloud.spacing, band=THIN_BAND
             )
         for band in bands:
-            found = [scores.labels(band, t, m) for t, m in grid]
+            sizes = {t: scores.group_sizes(band, t) for t in THRESHOLDS}
+            found = [sizes[t] >= max(m, 1) for t, m in grid]
             tp = [np.count_nonzero(f & truth[band]) for f in found]
             counts[band].append(
                 (tp, [np.count_nonzero(f) for f in found], np.count_nonzero(truth[band]))
@@ -339,10 +345,7 @@ def train_model(
         TRAINING_SEEDS.start + train.seed * 10_000,
         TRAINING_SEEDS.start + train.seed * 10_000 + train.n_shapes,
     )
-    val_seeds = range(
-        VALIDATION_SEEDS.start + train.seed * 1_000,
-        VALIDATION_SEEDS.start + train.seed * 1_000 + n_val,
-    )
+    val_seeds = _validation_seeds(train, n_val)
     data = _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rng, quiet)
     x, y, y_thin, xv, yv, yv_thin, gv = (data[k] for k in ("x", "y", "yt", "xv", "yv", "ytv", "gv"))
     feature_s = time.time() - start
