@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import os
 import signal
 import socket
@@ -10,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -101,6 +103,16 @@ def settings_env(settings: Settings) -> dict[str, str]:
     return env
 
 
+def _lock_is_free(path: Path) -> bool:
+    with open(path, "a+") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return False
+        fcntl.flock(handle, fcntl.LOCK_UN)
+        return True
+
+
 class WorkerProcess:
     """``python -m worker`` (the same code as ``mslnet worker``) as a real subprocess."""
 
@@ -140,6 +152,42 @@ class WorkerProcess:
             )
 
         wait_until(ready, timeout, interval=0.2, what="the worker's first heartbeat")
+
+    def _tree(self) -> list[int]:
+        """The worker's pid and its pool processes' pids (from /proc), parents first."""
+        pids, i = [self.process.pid], 0
+        while i < len(pids):
+            for children in Path(f"/proc/{pids[i]}/task").glob("*/children"):
+                with contextlib.suppress(OSError):
+                    pids += [int(c) for c in children.read_text().split()]
+            i += 1
+        return pids
+
+    @contextlib.contextmanager
+    def frozen(self, job_lock: Path | None = None) -> Iterator[None]:
+        """SIGSTOP the worker and its pool for the block, so a test sees a job hold still.
+
+        A job-timing test races the worker otherwise (a fast machine finishes the job first).
+        With ``job_lock`` the freeze never lands while the worker holds that job's lock, which
+        would block the API.
+        """
+        while True:
+            pids = self._tree()
+            for pid in pids:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGSTOP)
+            if job_lock is None or _lock_is_free(job_lock):
+                break
+            for pid in reversed(pids):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGCONT)
+            time.sleep(0.01)
+        try:
+            yield
+        finally:
+            for pid in reversed(pids):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGCONT)
 
     def log_tail(self, n: int = 4000) -> str:
         with contextlib.suppress(OSError):

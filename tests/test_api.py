@@ -168,11 +168,12 @@ def test_unknown_job_result_before_completion_and_auth(client, stack):
         assert anonymous.get("/v1/jobs", headers={"X-API-Key": "test-key-123"}).status_code == 200
         assert anonymous.get("/healthz").status_code == 200  # probes stay open
 
-    # a big job: its result is asked for before it can have finished
-    job = submit(client, ply_bytes(cube_points(60_000, seed=3))).json()
-    assert_error(client.get(f"/v1/jobs/{job['id']}/result"), 409, "not_finished")
-    cancelled = client.post(f"/v1/jobs/{job['id']}/cancel")
-    assert cancelled.status_code == 202
+    # a job held in the queue (the worker frozen, so no race): no result yet, and cancellable
+    with stack.worker.frozen():
+        job = submit(client, ply_bytes(cube_points(2000, seed=3))).json()
+        assert_error(client.get(f"/v1/jobs/{job['id']}/result"), 409, "not_finished")
+        cancelled = client.post(f"/v1/jobs/{job['id']}/cancel")
+        assert cancelled.status_code == 202 and cancelled.json()["state"] == "cancelled"
     final = wait_for_job(client, job["id"])
     assert final["state"] == "cancelled"
     assert_error(client.get(f"/v1/jobs/{job['id']}/result"), 409, "job_cancelled")

@@ -110,7 +110,9 @@ def sharp_count(page: Page) -> int:
 
 def test_upload_watch_view_threshold_and_download(page, stack, tmp_path):
     cloud = make_cloud(3, n_points=10_000)
-    row = upload(page, "shape-3.ply", ply_bytes(cloud.points))
+    with stack.worker.frozen():  # the page must show the job waiting, however fast the worker
+        row = upload(page, "shape-3.ply", ply_bytes(cloud.points))
+        expect(row.locator(".state")).to_have_text("queued", timeout=10_000)
 
     # the progress bar climbs to done while the page polls (no reload)
     seen, deadline = [], time.monotonic() + 90
@@ -121,7 +123,6 @@ def test_upload_watch_view_threshold_and_download(page, stack, tmp_path):
             break
         time.sleep(0.1)
     assert seen[-1] == ("succeeded", 1), seen
-    assert seen[0][0] in ("queued", "running"), f"the page showed no live state: {seen}"
     assert [p for _, p in seen] == sorted(p for _, p in seen), f"progress went back: {seen}"
     job_id = row.get_attribute("data-job-id")
     job = stack.client.get(f"/v1/jobs/{job_id}").json()

@@ -31,19 +31,21 @@ def submit(client, points, **params):
 def test_cancel_running_and_queued_jobs(client, stack):
     running = submit(client, cube_points(60_000, seed=10))
     queued = submit(client, cube_points(1000, seed=11))
-    wait_until(
-        lambda: (
-            client.get(f"/v1/jobs/{running['id']}").json()["stage"]
-            in ("graph", "neighbourhoods", "normals", "descriptors")
-        ),
-        60,
-        what="the big job to be mid-pipeline",
-    )
-    # the small job waits behind the running one (one worker process): cancelled at once
-    answer = client.post(f"/v1/jobs/{queued['id']}/cancel").json()
-    assert answer["state"] == "cancelled"
-    answer = client.post(f"/v1/jobs/{running['id']}/cancel").json()
-    assert answer["state"] == "running"  # the worker stops at its next check
+    lock = stack.storage_root / "jobs" / running["id"] / "job.lock"
+    mid_pipeline = ("graph", "neighbourhoods", "normals", "descriptors")
+
+    def cancel_both_mid_pipeline():
+        """With the worker frozen mid-pipeline (no race with a fast machine), cancel both jobs."""
+        with stack.worker.frozen(job_lock=lock):
+            if client.get(f"/v1/jobs/{running['id']}").json()["stage"] not in mid_pipeline:
+                return False
+            # the small job waits behind the running one (one worker process): cancelled at once
+            assert client.post(f"/v1/jobs/{queued['id']}/cancel").json()["state"] == "cancelled"
+            answer = client.post(f"/v1/jobs/{running['id']}/cancel").json()
+            assert answer["state"] == "running"  # the worker stops at its next check
+            return True
+
+    wait_until(cancel_both_mid_pipeline, 60, what="the big job to be mid-pipeline")
     final = wait_for_job(client, running["id"], timeout=60)
     assert final["state"] == "cancelled" and final["finished_at"]
     assert not list((stack.storage_root / "jobs" / running["id"]).glob("result.*"))
