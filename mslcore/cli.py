@@ -200,6 +200,12 @@ class _ProgressBar:
         self.bar.close()
 
 
+def _add_generation_options(p) -> None:
+    """--workers and --quiet, for the commands that generate shapes."""
+    p.add_argument("--workers", type=_positive_int, default=2, help="shape-generation processes")
+    p.add_argument("-q", "--quiet", action="store_true")
+
+
 def _add_train(sub) -> None:
     from mslcore.config import FEATURES, DetectConfig, TrainConfig
 
@@ -281,8 +287,7 @@ def _add_train(sub) -> None:
         action="store_false",
         help="leave out the two-plane fit inputs (for ablation)",
     )
-    p.add_argument("--workers", type=_positive_int, default=2, help="shape-generation processes")
-    p.add_argument("-q", "--quiet", action="store_true")
+    _add_generation_options(p)
     p.set_defaults(func=_run_train)
 
 
@@ -345,8 +350,7 @@ def _add_threshold(sub) -> None:
         type=_positive_int,
         help="validation clouds (default: the card's threshold_shapes, else 160)",
     )
-    p.add_argument("--workers", type=_positive_int, default=2, help="shape-generation processes")
-    p.add_argument("-q", "--quiet", action="store_true")
+    _add_generation_options(p)
     p.set_defaults(func=_run_threshold)
 
 
@@ -365,9 +369,14 @@ def _run_threshold(args) -> int:
         )
     except ValueError as exc:
         return _fail(str(exc), EXIT_BAD_INPUT)
+    _report_thresholds(args.model, card)
+    return EXIT_OK
+
+
+def _report_thresholds(path: Path, card: dict) -> None:
     thin = card.get("thin", {})
     print(
-        f"wrote {args.model} (threshold {card['threshold']}, specks under "
+        f"wrote {path} (threshold {card['threshold']}, specks under "
         f"{card['min_feature_points']} points dropped"
         + (
             f"; thin {thin['threshold']}, under {thin['min_feature_points']}"
@@ -377,6 +386,40 @@ def _run_threshold(args) -> int:
         + f"; validation mean F1 {card['validation']['mean_f1_at_threshold']})",
         file=sys.stderr,
     )
+
+
+def _add_ensemble(sub) -> None:
+    p = sub.add_parser(
+        "ensemble",
+        help="average trained models into one checkpoint",
+        description="Combine models trained on the same features (other seeds: mslnet train "
+        "--seed) into one checkpoint whose probability is the mean of theirs, and pick its "
+        "thresholds on validation clouds none of them has seen.",
+    )
+    p.add_argument("models", type=Path, nargs="+", help="two checkpoints or more (.pt)")
+    p.add_argument("-o", "--output", type=Path, required=True, help="the ensemble's checkpoint")
+    p.add_argument(
+        "--shapes", type=_positive_int, help="validation clouds for the thresholds (default 160)"
+    )
+    _add_generation_options(p)
+    p.set_defaults(func=_run_ensemble)
+
+
+def _run_ensemble(args) -> int:
+    from mslcore.ensemble import combine
+
+    try:
+        card = combine(
+            args.models,
+            args.output,
+            threshold_shapes=args.shapes,
+            workers=args.workers,
+            quiet=args.quiet,
+            command=" ".join(["mslnet", *sys.argv[1:]]),
+        )
+    except (ValueError, OSError) as exc:  # a model that does not fit, a file missing or unwritable
+        return _fail(str(exc), EXIT_BAD_INPUT)
+    _report_thresholds(args.output, card)
     return EXIT_OK
 
 
@@ -433,6 +476,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_detect(sub)
     _add_train(sub)
     _add_threshold(sub)
+    _add_ensemble(sub)
     _add_bench(sub)
     from mslcore.evaluate import add_eval_command
 

@@ -18,6 +18,18 @@ FEATURE_VERSION = 3  # bumped whenever the same config would compute other descr
 BANDS = ("standard", "thin")
 EDGE_FIT_CAP = 4.0  # edge-fit distances (in h) beyond this read as this: far from any edge
 THIN_BAND = 0.5  # the "thin" output's band: within 0.5 h of a sharp curve (BENCHMARK's is 1.0 h)
+# Fields that change what the network sees: they always come from the model's checkpoint.
+FEATURE_FIELDS = (
+    "scales",
+    "graph_k",
+    "neighbourhood",
+    "serialization",
+    "features",
+    "eigenvalues",
+    "roughness",
+    "edge_fit",
+    "normal_k",
+)
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,8 @@
 """MSL-Net (Section III-D, Fig. 6): one MLP channel per scale, weighted average pooling, softmax.
 
-Checkpoints hold a ``state_dict``, the architecture, the ``DetectConfig`` the features were made
-with and a model card; never a pickled module.
+Checkpoints hold a ``state_dict`` and the architecture (or, for an ensemble, a list of such
+``members``), the ``DetectConfig`` the features were made with and a model card; never a
+pickled module.
 """
 
 from __future__ import annotations
@@ -104,10 +105,16 @@ class MSLNet(nn.Module):
 
 
 class LoadedModel:
-    """A network with the config its features need, its card, and a batched ``predict``."""
+    """One network, or an ensemble of networks on the same descriptors, with the config its
+    features need, its card, and a batched ``predict`` (an ensemble's is its members' mean)."""
 
-    def __init__(self, net: MSLNet, config: DetectConfig, card: dict, device: str = "cpu") -> None:
-        self.net = copy.deepcopy(net).fold_standardisation().to(device).eval()
+    def __init__(
+        self, nets: MSLNet | list[MSLNet], config: DetectConfig, card: dict, device: str = "cpu"
+    ) -> None:
+        nets = [nets] if isinstance(nets, MSLNet) else list(nets)
+        if not nets:
+            raise ValueError("a model needs at least one network")
+        self.nets = [copy.deepcopy(n).fold_standardisation().to(device).eval() for n in nets]
         self.config = config
         self.card = card
         self.device = device
@@ -118,7 +125,7 @@ class LoadedModel:
 
     @property
     def has_thin(self) -> bool:
-        return self.net.thin is not None
+        return all(net.thin is not None for net in self.nets)
 
     def threshold_for(self, band: str) -> float:
         """The model card's threshold of a band's output."""
@@ -170,30 +177,38 @@ class LoadedModel:
         batch_size: int = 32768,
         progress=None,
     ) -> dict[str, np.ndarray]:
-        """Each band's (n,) float32 probabilities from one forward pass (the heads share it)."""
+        """Each band's (n,) float32 probabilities from one forward pass per network (the heads
+        share it); an ensemble averages its members' calibrated probabilities."""
         for band in bands:
             self.require(band)
         n = len(descriptors)
         out = {band: np.empty(n, dtype=np.float32) for band in bands}
         for start in range(0, n, batch_size):
             batch = torch.from_numpy(descriptors[start : start + batch_size]).to(self.device)
-            logits = self.net(batch)
+            logits = [net(batch) for net in self.nets]
             for band in bands:
-                if band == "thin":
-                    p = torch.sigmoid(logits[:, 2])
-                else:
-                    p = torch.softmax(logits[:, :2], dim=1)[:, 1]
+                p = sum(_probability(z, band) for z in logits) / len(logits)
                 out[band][start : start + batch_size] = p.cpu().numpy()
             if progress is not None:
                 progress(min(1.0, (start + batch_size) / n))
         return out
 
 
-def save_model(path: str | Path, net: MSLNet, config: DetectConfig, card: dict) -> None:
-    """Write state_dict + architecture + feature config + card (atomic)."""
+def _probability(logits: torch.Tensor, band: str) -> torch.Tensor:
+    """A band's sharp probability from a network's logits (the thin band has its own logit)."""
+    if band == "thin":
+        return torch.sigmoid(logits[:, 2])
+    return torch.softmax(logits[:, :2], dim=1)[:, 1]
+
+
+def save_model(
+    path: str | Path, nets: MSLNet | list[MSLNet], config: DetectConfig, card: dict
+) -> None:
+    """Write the network(s) (state_dict + architecture), feature config and card (atomic)."""
+    nets = [nets] if isinstance(nets, MSLNet) else list(nets)
+    members = [{"state_dict": n.state_dict(), "architecture": n.architecture()} for n in nets]
     checkpoint = {
-        "state_dict": net.state_dict(),
-        "architecture": net.architecture(),
+        **(members[0] if len(members) == 1 else {"members": members}),
         "config": config.to_dict(),
         "feature_version": FEATURE_VERSION,
         "card": card,
@@ -223,21 +238,17 @@ def load_model(path: str | None = None, device: str = "cpu") -> LoadedModel:
         raise ValueError(
             "device 'cuda' was asked for but no CUDA device is available; use --device cpu"
         )
+    return LoadedModel(*read_checkpoint(path), device)
+
+
+def read_checkpoint(path: str | Path | None = None) -> tuple[list[MSLNet], DetectConfig, dict]:
+    """A checkpoint's networks (as trained, not folded), feature config and card."""
     file = Path(path) if path else DEFAULT_MODEL
     if not file.is_file():
         raise FileNotFoundError(f"model file not found: {file}")
     try:
-        ckpt = torch.load(file, map_location=device, weights_only=True)
-        arch = ckpt["architecture"]
-        net = MSLNet(
-            tuple(arch["scales"]),
-            arch["n_features"],
-            tuple(arch["hidden"]),
-            arch["embed"],
-            arch.get("n_extra", 0),
-            arch.get("thin_head", False),
-        )
-        net.load_state_dict(ckpt["state_dict"])
+        ckpt = torch.load(file, map_location="cpu", weights_only=True)
+        nets = [_network(member) for member in ckpt.get("members", [ckpt])]
     except Exception as exc:  # torch.load raises many types for a foreign file
         first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"{file} is not an mslnet checkpoint ({first_line})") from None
@@ -247,12 +258,27 @@ def load_model(path: str | None = None, device: str = "cpu") -> LoadedModel:
             f"this mslnet computes version {FEATURE_VERSION}; retrain it with `mslnet train`"
         )
     config = DetectConfig.from_dict(ckpt["config"])
-    if config.extra_width != net.n_extra:
+    wrong = [net.n_extra for net in nets if net.n_extra != config.extra_width]
+    if wrong:
         raise ValueError(
             f"{file}: its config asks for {config.extra_width} extra inputs per scale, "
-            f"its network takes {net.n_extra}"
+            f"its network takes {wrong[0]}"
         )
-    return LoadedModel(net, config, ckpt.get("card", {}), device)
+    return nets, config, ckpt.get("card", {})
+
+
+def _network(member: dict) -> MSLNet:
+    arch = member["architecture"]
+    net = MSLNet(
+        tuple(arch["scales"]),
+        arch["n_features"],
+        tuple(arch["hidden"]),
+        arch["embed"],
+        arch.get("n_extra", 0),
+        arch.get("thin_head", False),
+    )
+    net.load_state_dict(member["state_dict"])
+    return net
 
 
 class OfficialMSLNet:

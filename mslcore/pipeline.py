@@ -15,7 +15,13 @@ import numpy as np
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from mslcore.config import ROUGHNESS_MIN_POINTS, SMOOTH_NORMAL_K, SPACING_K, DetectConfig
+from mslcore.config import (
+    FEATURE_FIELDS,
+    ROUGHNESS_MIN_POINTS,
+    SMOOTH_NORMAL_K,
+    SPACING_K,
+    DetectConfig,
+)
 from mslcore.descriptors import cnc_descriptors, neighbourhood_eigenvalues
 from mslcore.din import din_neighbourhoods, knn_neighbourhoods
 from mslcore.edgefit import edge_fit
@@ -30,18 +36,6 @@ Progress = Callable[[str, float], None]
 CHUNK_ROWS = 16_384  # descriptor rows per inference batch (~65 MB at the default width)
 NORMAL_NEIGHBOURS = 24  # the largest patch of the robust normals (normals.robust_normals scales)
 STAGES = ("simplify", "graph", "neighbourhoods", "normals", "descriptors", "inference", "map_back")
-# Fields that change what the network sees: they always come from the model's checkpoint.
-FEATURE_FIELDS = (
-    "scales",
-    "graph_k",
-    "neighbourhood",
-    "serialization",
-    "features",
-    "eigenvalues",
-    "roughness",
-    "edge_fit",
-    "normal_k",
-)
 
 
 class Features:

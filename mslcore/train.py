@@ -244,7 +244,7 @@ def calibrate_logits(net: MSLNet, x: np.ndarray, y: np.ndarray, *, band: str = "
     gives calibrated probabilities with no extra step at inference.
     """
     with torch.no_grad():  # not inference_mode: d takes part in the fit below
-        folded = LoadedModel(net, DetectConfig(), {}).net
+        folded = LoadedModel(net, DetectConfig(), {}).nets[0]
         logits = torch.cat(
             [folded(torch.from_numpy(x[b : b + 32_768])) for b in range(0, len(x), 32_768)]
         )
@@ -468,13 +468,19 @@ def rethreshold(
         train = replace(train, threshold_shapes=threshold_shapes)
     with tqdm(total=train.threshold_shapes, desc="thresholds", unit="shape", disable=quiet) as bar:
         chosen = pick_thresholds(model, threshold_clouds(train, workers), bar.update)
-    card = json.loads(json.dumps(model.card))
+    card = record_thresholds(json.loads(json.dumps(model.card)), chosen, train)
+    card["threshold_command"] = command
+    rewrite_card(path, card)
+    return card
+
+
+def record_thresholds(card: dict, chosen: dict, train: TrainConfig) -> dict:
+    """Write ``pick_thresholds``' picks, and where they were picked, into a card (returned)."""
     card["threshold"], card["min_feature_points"], f1 = chosen["standard"]
     card.setdefault("validation", {})["mean_f1_at_threshold"] = round(f1, 4)
     card["validation"]["thresholds"] = threshold_provenance(train)
     if "thin" in chosen:
-        card["thin"]["threshold"], card["thin"]["min_feature_points"], thin_f1 = chosen["thin"]
-        card["thin"]["validation_mean_f1_at_threshold"] = round(thin_f1, 4)
-    card["threshold_command"] = command
-    rewrite_card(path, card)
+        thin = card.setdefault("thin", {})
+        thin["threshold"], thin["min_feature_points"], thin_f1 = chosen["thin"]
+        thin["validation_mean_f1_at_threshold"] = round(thin_f1, 4)
     return card

@@ -185,3 +185,43 @@ def test_bench_reports_stage_times_and_the_kdtree_ratio(tmp_path):
     assert result["n_points"] == 3000 and result["ratio_to_kdtree"] > 1
     assert {"read", "graph", "inference", "write"} <= set(result["stages"])
     assert "| points |" in run.stdout
+
+
+def test_ensemble_averages_models_and_picks_thresholds_on_unseen_seeds(tmp_path, shape):
+    from mslcore.config import DetectConfig
+    from mslcore.model import MSLNet, save_model
+
+    config = DetectConfig(
+        scales=(8,), features=("cnc",), eigenvalues=False, roughness=False, edge_fit=False
+    )
+    for seed in (1, 2):
+        torch.manual_seed(seed)
+        net = MSLNet(scales=(8,), n_features=1, hidden=(8,), embed=4, thin_head=True)
+        training = {"seed": seed, "noise_levels": [0.0]}
+        card = {"name": "tiny", "training": training, "thin": {"band": 0.5}}
+        save_model(tmp_path / f"s{seed}.pt", net, config, card)
+    out = tmp_path / "both.pt"
+    run = mslnet("ensemble", tmp_path / "s1.pt", tmp_path / "s2.pt", "-o", out, "--shapes", 2, "-q")
+    assert run.returncode == 0, run.stderr
+    assert f"wrote {out}" in run.stderr
+    card = json.loads(out.with_suffix(".json").read_text())
+    assert [m["file"] for m in card["members"]] == ["s1.pt", "s2.pt"]
+    assert card["training"]["seed"] == 3  # thresholds on validation seeds neither member saw
+    assert "seeds 903000-903001" in card["validation"]["thresholds"]
+    assert 0.0 < card["threshold"] < 1.0 and 0.0 < card["thin"]["threshold"] < 1.0
+    assert len(torch.load(out, weights_only=True)["members"]) == 2
+    cloud, source = shape
+    run = mslnet("detect", source, "-o", tmp_path / "o.npz", "--model", out, "-q")
+    assert run.returncode == 0, run.stderr
+    assert len(np.load(tmp_path / "o.npz")["sharp"]) == len(cloud.points)
+
+    # members that describe points differently, or one model alone: one line, exit 2
+    other = DetectConfig(scales=(8,), features=("cnc",), eigenvalues=False, roughness=False)
+    net = MSLNet(scales=(8,), n_features=1, hidden=(8,), embed=4, n_extra=other.extra_width)
+    save_model(tmp_path / "other.pt", net, other, {"name": "tiny"})
+    run = mslnet("ensemble", tmp_path / "s1.pt", tmp_path / "other.pt", "-o", out, "-q")
+    assert run.returncode == 2 and "edge_fit" in run.stderr and "Traceback" not in run.stderr
+    run = mslnet("ensemble", tmp_path / "s1.pt", "-o", out, "-q")
+    assert run.returncode == 2 and "two models or more" in run.stderr
+    run = mslnet("ensemble", tmp_path / "s1.pt", tmp_path / "missing.pt", "-o", out, "-q")
+    assert run.returncode == 2 and "not found" in run.stderr

@@ -151,3 +151,35 @@ def test_the_shipped_model_has_a_calibrated_thin_band():
     thin = model.card["thin"]
     assert thin["band"] == 0.5 and 0.05 <= thin["threshold"] <= 0.95
     assert thin["validation_mean_f1_at_threshold"] > 0.6
+
+
+def _tiny(seed: int, thin_head: bool = True) -> MSLNet:
+    torch.manual_seed(seed)
+    return MSLNet(scales=(8,), n_features=1, hidden=(8,), embed=4, thin_head=thin_head)
+
+
+TINY = DetectConfig(
+    scales=(8,), features=("cnc",), eigenvalues=False, roughness=False, edge_fit=False
+)
+
+
+def test_an_ensemble_predicts_the_mean_of_its_members_probabilities(tmp_path):
+    members = [_tiny(1), _tiny(2)]
+    x = np.random.default_rng(0).random((6, 8)).astype(np.float32)
+    singles = []
+    for k, net in enumerate(members):
+        save_model(tmp_path / f"m{k}.pt", net, TINY, {"threshold": 0.5, "thin": {}})
+        singles.append(load_model(str(tmp_path / f"m{k}.pt")))
+    # one network keeps the single-network layout; several are stored as members
+    assert "state_dict" in torch.load(tmp_path / "m0.pt", weights_only=True)
+    save_model(tmp_path / "e.pt", members, TINY, {"threshold": 0.5, "thin": {"threshold": 0.4}})
+    assert len(torch.load(tmp_path / "e.pt", weights_only=True)["members"]) == 2
+    ensemble = load_model(str(tmp_path / "e.pt"))
+    assert len(ensemble.nets) == 2 and ensemble.has_thin
+    for band in ("standard", "thin"):
+        expected = (singles[0].predict(x, band=band) + singles[1].predict(x, band=band)) / 2
+        np.testing.assert_allclose(ensemble.predict(x, band=band), expected, rtol=1e-5)
+        assert not np.allclose(singles[0].predict(x, band=band), expected)
+    # an ensemble with one member lacking the thin head has no thin band
+    save_model(tmp_path / "mixed.pt", [_tiny(1), _tiny(2, thin_head=False)], TINY, {})
+    assert not load_model(str(tmp_path / "mixed.pt")).has_thin

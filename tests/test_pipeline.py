@@ -126,7 +126,7 @@ def test_thin_band_of_a_model_without_one_is_an_input_error(cloud):
 
     shipped = load_model()
     config = shipped.config
-    net = MSLNet(config.scales, len(config.features), n_extra=shipped.net.n_extra)
+    net = MSLNet(config.scales, len(config.features), n_extra=shipped.nets[0].n_extra)
     standard_only = LoadedModel(net, config, {"name": "standard-only", "threshold": 0.5})
     assert detect_with(cloud.points[:2000], model=standard_only).n_points == 2000
     with pytest.raises(InputError) as info:
