@@ -294,6 +294,8 @@ def model_method(
     card = model.card
     note = f"{card.get('name', 'model')} {card.get('version', '')}, normals {shared.normals}"
     note = note.strip()
+    if len(model.nets) > 1:
+        note += f", mean of {len(model.nets)} networks"
     if band == "thin":
         note += f", thin band ({THIN_BAND:g} h)"
 

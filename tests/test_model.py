@@ -59,8 +59,10 @@ def test_shipped_model_is_trained_and_documented():
     assert card["validation"]["mean_f1_at_threshold"] > 0.7
     assert "data" in card and "training" in card
     # not a random initialisation: the input statistics were fitted on training data
-    stored = torch.load(DEFAULT_MODEL, weights_only=True)["state_dict"]
-    assert not torch.allclose(stored["std"], torch.ones_like(stored["std"]))
+    stored = torch.load(DEFAULT_MODEL, weights_only=True)
+    for member in stored.get("members", [stored]):
+        std = member["state_dict"]["std"]
+        assert not torch.allclose(std, torch.ones_like(std))
 
 
 @pytest.mark.skipif(not OFFICIAL.is_dir(), reason="needs ../shared/data/mslnet_official")
