@@ -188,15 +188,18 @@ def threshold_clouds(train: TrainConfig, workers: int = 2) -> Iterator[LabeledCl
     return _training_clouds(_validation_seeds(train, train.threshold_shapes), train, workers)
 
 
-def threshold_provenance(train: TrainConfig) -> str:
-    """What the card says of how its thresholds were picked."""
+def threshold_provenance(train: TrainConfig, *, early_stopping: bool = False) -> str:
+    """What the card says of how its thresholds were picked (``early_stopping``: the card's
+    validation section also names early stopping's clouds, which are others)."""
     seeds = _validation_seeds(train, train.threshold_shapes)
-    return (
+    text = (
         f"picked on {len(seeds)} whole validation clouds (seeds {seeds.start}-"
         f"{seeds.stop - 1}) with the speck size (min_feature_points), by "
-        "mean per-cloud F1 as mslnet eval scores a set; mean_f1_at_threshold is over those "
-        "clouds, shapes and seeds above are early stopping's and calibration's"
+        "mean per-cloud F1 as mslnet eval scores a set; mean_f1_at_threshold is over those clouds"
     )
+    if early_stopping:
+        text += "; shapes and seeds above are early stopping's and calibration's"
+    return text
 
 
 def pick_thresholds(
@@ -427,7 +430,7 @@ def train_model(
             "seeds": f"{val_seeds.start}-{val_seeds.stop - 1}",
             "mean_f1_at_threshold": round(best_f1, 4),
             "calibration": calibration,
-            "thresholds": threshold_provenance(train),
+            "thresholds": threshold_provenance(train, early_stopping=True),
         },
         "thin": {
             "band": THIN_BAND,
@@ -478,7 +481,9 @@ def record_thresholds(card: dict, chosen: dict, train: TrainConfig) -> dict:
     """Write ``pick_thresholds``' picks, and where they were picked, into a card (returned)."""
     card["threshold"], card["min_feature_points"], f1 = chosen["standard"]
     card.setdefault("validation", {})["mean_f1_at_threshold"] = round(f1, 4)
-    card["validation"]["thresholds"] = threshold_provenance(train)
+    card["validation"]["thresholds"] = threshold_provenance(
+        train, early_stopping="shapes" in card["validation"]
+    )
     if "thin" in chosen:
         thin = card.setdefault("thin", {})
         thin["threshold"], thin["min_feature_points"], thin_f1 = chosen["thin"]
