@@ -287,13 +287,24 @@ def _add_train(sub) -> None:
         action="store_false",
         help="leave out the two-plane fit inputs (for ablation)",
     )
+    p.add_argument(
+        "--teacher",
+        type=Path,
+        help="a trained model (an ensemble) whose probabilities the network learns: distillation",
+    )
+    p.add_argument(
+        "--teacher-mix",
+        type=_probability,
+        default=0.7,
+        help="with --teacher: its share of each target, the label's is the rest (default 0.7)",
+    )
     _add_generation_options(p)
     p.set_defaults(func=_run_train)
 
 
 def _run_train(args) -> int:
     from mslcore.config import DetectConfig, TrainConfig
-    from mslcore.train import train_model
+    from mslcore.train import load_teacher, train_model
 
     try:
         config = DetectConfig(
@@ -316,8 +327,10 @@ def _run_train(args) -> int:
             validation_shapes=args.validation_shapes,
             threshold_shapes=args.threshold_shapes,
             hidden=tuple(int(h) for h in args.hidden.split(",")),
+            teacher_mix=args.teacher_mix,
         )
-    except ValueError as exc:
+        load_teacher(args.teacher, config)  # a missing or unfit teacher fails before the data
+    except (ValueError, FileNotFoundError) as exc:
         return _fail(str(exc), EXIT_BAD_INPUT)
     card = train_model(
         args.output,
@@ -327,6 +340,7 @@ def _run_train(args) -> int:
         quiet=args.quiet,
         cache_dir=args.cache,
         command=" ".join(["mslnet", *sys.argv[1:]]),
+        teacher=args.teacher,
     )
     print(
         f"wrote {args.output} (threshold {card['threshold']}, validation mean F1 "

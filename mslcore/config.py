@@ -138,6 +138,12 @@ class DetectConfig:
     def with_(self, **changes) -> DetectConfig:
         return replace(self, **changes)
 
+    def feature_differences(self, other: DetectConfig) -> list[str]:
+        """The fields, of those that change what a network sees (and its normals), in which
+        the two differ: networks that share descriptors must have none."""
+        fields = (*FEATURE_FIELDS, "normals")
+        return [f for f in fields if getattr(self, f) != getattr(other, f)]
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -157,3 +163,4 @@ class TrainConfig:
     patience: int = 10
     seed: int = 1
     hidden: tuple[int, ...] = (128, 64, 32)
+    teacher_mix: float = 0.7  # with a teacher: the share of its probability in each target

@@ -15,7 +15,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from mslcore import __version__
-from mslcore.config import FEATURE_FIELDS, TrainConfig
+from mslcore.config import TrainConfig
 from mslcore.model import LoadedModel, read_checkpoint, save_model
 from mslcore.train import pick_thresholds, record_thresholds, threshold_clouds
 
@@ -36,9 +36,7 @@ def combine(
     members = [read_checkpoint(path) for path in paths]
     _, config, first = members[0]
     for path, (_, other, _) in zip(paths[1:], members[1:]):
-        differ = [
-            f for f in (*FEATURE_FIELDS, "normals") if getattr(other, f) != getattr(config, f)
-        ]
+        differ = config.feature_differences(other)
         if differ:
             raise ValueError(
                 f"{path} describes points unlike {paths[0]} ({', '.join(differ)}); "

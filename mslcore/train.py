@@ -325,6 +325,34 @@ def _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rn
     return data
 
 
+def load_teacher(path: str | Path | None, config: DetectConfig) -> LoadedModel | None:
+    """The distillation teacher at ``path`` (None: no teacher); ValueError when it describes
+    points unlike the network to be trained, FileNotFoundError when it is missing."""
+    if path is None:
+        return None
+    model = load_model.__wrapped__(str(path))  # a fresh copy, not the cached one
+    differ = model.config.feature_differences(config)
+    if differ:
+        raise ValueError(
+            f"teacher {path} was trained on other features ({', '.join(differ)}); "
+            "train the student with the teacher's settings"
+        )
+    return model
+
+
+def training_targets(
+    x: np.ndarray, y: np.ndarray, y_thin: np.ndarray, teacher: LoadedModel | None, mix: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each sample's target probability per band: its label, or with a teacher (distillation)
+    ``mix`` x the teacher's probability + (1 - mix) x the label."""
+    standard, thin = y.astype(np.float32), y_thin.astype(np.float32)
+    if teacher is not None and mix > 0:
+        taught = teacher.predict_bands(x, ("standard", "thin"))
+        standard = mix * taught["standard"] + (1 - mix) * standard
+        thin = mix * taught["thin"] + (1 - mix) * thin
+    return torch.from_numpy(standard), torch.from_numpy(thin)
+
+
 def train_model(
     output: str | Path,
     *,
@@ -334,13 +362,17 @@ def train_model(
     quiet: bool = False,
     cache_dir: str | Path | None = None,
     command: str | None = None,
+    teacher: str | Path | None = None,
 ) -> dict:
     """Generate data, train MSL-Net, pick the threshold on validation clouds, save; returns the card.
 
     cache_dir : where to keep the computed training arrays, keyed by everything they depend on,
         so a second run with other optimiser settings skips data generation.
+    teacher : a trained model (an ensemble, typically) whose probabilities, mixed with the labels
+        by ``train.teacher_mix``, are the targets: one network learns what several know.
     """
     start = time.time()
+    teacher_model = load_teacher(teacher, config)  # before the data: a bad one fails at once
     torch.manual_seed(train.seed)
     rng = np.random.default_rng(train.seed)
     n_val = train.validation_shapes
@@ -364,7 +396,8 @@ def train_model(
     mean, std = _column_stats(x)
     net.mean.copy_(torch.from_numpy(mean))
     net.std.copy_(torch.from_numpy(std + 1e-3))
-    xt, yt, yt_thin = torch.from_numpy(x), torch.from_numpy(y), torch.from_numpy(y_thin)
+    xt = torch.from_numpy(x)
+    target, target_thin = training_targets(x, y, y_thin, teacher_model, train.teacher_mix)
     optimiser = torch.optim.Adam(net.parameters(), lr=train.learning_rate)
     schedule = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimiser, mode="max", factor=0.5, patience=2
@@ -380,7 +413,9 @@ def train_model(
             idx = perm[b : b + train.batch_size]
             optimiser.zero_grad()
             out = net(xt[idx])
-            loss = loss_fn(out[:, :2], yt[idx]) + thin_loss_fn(out[:, 2], yt_thin[idx])
+            p = target[idx]  # the sharp class's probability: a label, or a teacher's mix
+            loss = loss_fn(out[:, :2], torch.stack([1 - p, p], 1))
+            loss = loss + thin_loss_fn(out[:, 2], target_thin[idx])
             loss.backward()
             optimiser.step()
             total += float(loss.detach()) * len(idx)
@@ -448,6 +483,13 @@ def train_model(
         "config": config.to_dict(),
         "history": history,
     }
+    if teacher_model is not None:
+        card["teacher"] = {
+            "file": Path(teacher).name,
+            "command": teacher_model.card.get("command"),
+            "networks": len(teacher_model.nets),
+            "mix": train.teacher_mix,
+        }
     save_model(output, net, config, card)
     return card
 

@@ -177,6 +177,23 @@ def test_train_writes_a_checkpoint_and_card_that_detect_can_use(tmp_path, shape)
     run = mslnet("threshold", tmp_path / "missing.pt")
     assert run.returncode == 2 and "not found" in run.stderr and "Traceback" not in run.stderr
 
+    # distillation: a student learns the trained model's probabilities mixed with the labels
+    student = tmp_path / "student.pt"
+    common = ("--shapes", 4, "--epochs", 1, "--validation-shapes", 2, "--threshold-shapes", 2)
+    run = mslnet("train", "-o", student, *common, "--hidden", "8", "--teacher", model, "-q")
+    assert run.returncode == 0, run.stderr
+    taught = json.loads(student.with_suffix(".json").read_text())
+    assert taught["teacher"] == {
+        "file": "tiny.pt",
+        "command": card["command"],
+        "networks": 1,
+        "mix": 0.7,
+    }
+    run = mslnet("train", "-o", student, *common, "--teacher", tmp_path / "none.pt", "-q")
+    assert run.returncode == 2 and "not found" in run.stderr and "Traceback" not in run.stderr
+    run = mslnet("train", "-o", student, *common, "--teacher", model, "--normals", "pca", "-q")
+    assert run.returncode == 2 and "normals" in run.stderr and "Traceback" not in run.stderr
+
 
 def test_bench_reports_stage_times_and_the_kdtree_ratio(tmp_path):
     run = mslnet("bench", "--sizes", "3000", "--repeats", 1, "--json", tmp_path / "b.json")

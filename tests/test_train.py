@@ -27,3 +27,24 @@ def test_a_false_alarm_on_an_edge_free_cloud_counts_zero():
     threshold, f1 = choose_threshold(probabilities, labels, groups)
     assert threshold == 0.825 and np.isclose(f1, 1.0)  # only above 0.8 is cloud 1 left alone
     assert np.isclose(choose_threshold(probabilities, labels, np.zeros(3))[1], 1.0)
+
+
+def test_distillation_targets_mix_the_teachers_probability_with_the_label():
+    import torch
+
+    from mslcore.config import DetectConfig
+    from mslcore.model import LoadedModel, MSLNet
+    from mslcore.train import training_targets
+
+    torch.manual_seed(0)
+    net = MSLNet(scales=(8,), n_features=1, hidden=(8,), embed=4, thin_head=True)
+    teacher = LoadedModel(net, DetectConfig(scales=(8,), features=("cnc",)), {})
+    x = np.random.default_rng(0).random((5, 8)).astype(np.float32)
+    y, y_thin = np.array([1, 0, 1, 0, 0]), np.array([1.0, 0, 0, 0, 0], dtype=np.float32)
+    standard, thin = training_targets(x, y, y_thin, None, 0.7)  # no teacher: the labels
+    assert standard.tolist() == [1, 0, 1, 0, 0] and thin.tolist() == [1, 0, 0, 0, 0]
+    standard, thin = training_targets(x, y, y_thin, teacher, 0.7)
+    taught = teacher.predict_bands(x, ("standard", "thin"))
+    np.testing.assert_allclose(standard.numpy(), 0.7 * taught["standard"] + 0.3 * y, rtol=1e-6)
+    np.testing.assert_allclose(thin.numpy(), 0.7 * taught["thin"] + 0.3 * y_thin, rtol=1e-6)
+    assert not np.allclose(standard.numpy(), y)
