@@ -226,7 +226,8 @@ def test_failed_job_shows_its_reason(page, stack):
 
 def test_the_band_select_goes_with_the_upload(page, stack):
     page.select_option('select[name="band"]', "thin")
-    row = upload(page, "thin-4.ply", ply_bytes(make_cloud(4, n_points=3000).points))
+    # shape 5 has sharp edges (shape 4 is smooth: nothing to find there)
+    row = upload(page, "thin-5.ply", ply_bytes(make_cloud(5, n_points=3000).points))
     expect(row.locator(".state")).to_have_text("succeeded", timeout=90_000)
     job = stack.client.get(f"/v1/jobs/{row.get_attribute('data-job-id')}").json()
     assert job["parameters"]["band"] == "thin" and job["n_sharp"] > 0
