@@ -140,9 +140,13 @@ class DetectConfig:
 
     def feature_differences(self, other: DetectConfig) -> list[str]:
         """The fields, of those that change what a network sees (and its normals), in which
-        the two differ: networks that share descriptors must have none."""
-        fields = (*FEATURE_FIELDS, "normals")
-        return [f for f in fields if getattr(self, f) != getattr(other, f)]
+        the two differ: networks that share descriptors must have none. Training clouds carry
+        no normals, so "auto" there means "robust"."""
+        differ = [f for f in FEATURE_FIELDS if getattr(self, f) != getattr(other, f)]
+        trained = {"auto": "robust"}
+        if trained.get(self.normals, self.normals) != trained.get(other.normals, other.normals):
+            differ.append("normals")
+        return differ
 
 
 @dataclass(frozen=True)

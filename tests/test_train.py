@@ -48,3 +48,15 @@ def test_distillation_targets_mix_the_teachers_probability_with_the_label():
     np.testing.assert_allclose(standard.numpy(), 0.7 * taught["standard"] + 0.3 * y, rtol=1e-6)
     np.testing.assert_allclose(thin.numpy(), 0.7 * taught["thin"] + 0.3 * y_thin, rtol=1e-6)
     assert not np.allclose(standard.numpy(), y)
+
+
+def test_feature_differences_name_what_a_network_would_see_differently():
+    from mslcore.config import DetectConfig
+
+    base = DetectConfig(normals="robust")
+    assert base.feature_differences(DetectConfig(normals="auto")) == []  # auto = robust here
+    assert base.feature_differences(DetectConfig(normals="pca", scales=(40, 64))) == [
+        "scales",
+        "normals",
+    ]
+    assert base.feature_differences(base.with_(threshold=0.3, device="cpu")) == []
