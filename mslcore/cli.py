@@ -75,10 +75,23 @@ def _add_detect(sub) -> None:
         help="normal estimation (default auto: the input's normals if present, else robust)",
     )
     p.add_argument(
+        "--preview",
         "--target-points",
+        dest="target_points",
+        metavar="N",
         type=_positive_int,
         default=None,
-        help="simplify larger clouds to about this many points first (default 100000)",
+        help="a quick, coarser answer: simplify clouds of more than N points to about N "
+        "first and give every point its nearest kept point's label (default: full "
+        "resolution, the network sees every point)",
+    )
+    p.add_argument(
+        "--tile-points",
+        metavar="N",
+        type=_positive_int,
+        default=None,
+        help="describe clouds of more than N points in spatial tiles of at most N (memory "
+        "follows N, labels do not; default 250000)",
     )
     p.add_argument(
         "--mesh-sampling",
@@ -124,6 +137,8 @@ def _run_detect(args) -> int:
         }
         if args.target_points:
             changes["target_points"] = args.target_points
+        if args.tile_points:
+            changes["tile_points"] = args.tile_points
         config = DetectConfig(**changes)
         from mslcore.model import load_model
         from mslcore.pipeline import detect_file
@@ -175,7 +190,10 @@ class _ProgressBar:
     def __init__(self, name: str, disable: bool) -> None:
         from tqdm import tqdm
 
+        from mslcore.pipeline import OverallProgress
+
         self.name = name
+        self.overall = OverallProgress()
         self.bar = tqdm(
             total=1000,
             desc=name,
@@ -186,9 +204,7 @@ class _ProgressBar:
         )
 
     def update(self, stage: str, fraction: float) -> None:
-        from mslcore.pipeline import STAGES
-
-        done = (STAGES.index(stage) + fraction) / len(STAGES) if stage in STAGES else 0.0
+        done = self.overall(stage, fraction)
         self.bar.n = int(done * 1000)
         self.bar.set_description_str(f"{self.name} [{stage:<14}]", refresh=False)
         self.bar.refresh()

@@ -38,7 +38,13 @@ class DetectConfig:
 
     scales : neighbourhood sizes, one network channel each (the paper's 40/64/96).
     graph_k : neighbours per point in the Laplace graph (the paper's k = 6).
-    target_points : isotropic simplification target; clouds with fewer points are kept whole.
+    target_points : None (the default) labels the cloud at its own resolution: the network
+        sees every point. A number asks for a quick preview: the cloud is first simplified
+        (isotropic, blue noise) to about that many points, and every point takes its nearest
+        kept point's answer; the edge band then widens with the coarser spacing.
+    tile_points : clouds of more points are described in spatial tiles of at most this many
+        points (plus a halo), so memory is set by the tile, not the cloud; labels do not
+        depend on it (``pipeline``). 250,000 keeps a tile's working set near 1 GB.
     normals : "auto" (the input's normals when it has them, else robust), "robust" (patch
         selection, edge-preserving), "pca", or "input" (given normals, required).
     normal_k : neighbours of the PCA fit (and candidate patch centres of the robust method).
@@ -71,7 +77,8 @@ class DetectConfig:
 
     scales: tuple[int, ...] = (40, 64, 96)
     graph_k: int = 6
-    target_points: int = 100_000
+    target_points: int | None = None
+    tile_points: int = 250_000
     normals: str = "auto"
     normal_k: int = 16
     neighbourhood: str = "din"
@@ -92,8 +99,10 @@ class DetectConfig:
             raise ValueError(f"scales must be neighbourhood sizes >= 2, got {self.scales}")
         if self.graph_k < 2:
             raise ValueError(f"graph_k must be >= 2, got {self.graph_k}")
-        if self.target_points < 16:
-            raise ValueError(f"target_points must be >= 16, got {self.target_points}")
+        if self.target_points is not None and self.target_points < 16:
+            raise ValueError(f"target_points must be >= 16 or None, got {self.target_points}")
+        if self.tile_points < 1_000:
+            raise ValueError(f"tile_points must be >= 1000, got {self.tile_points}")
         if self.normals not in NORMALS_METHODS:
             raise ValueError(f"normals must be one of {NORMALS_METHODS}, got {self.normals!r}")
         if self.neighbourhood not in NEIGHBOURHOODS:

@@ -2,8 +2,11 @@
 
 A DIN neighbourhood of size s grows breadth-first over the Laplace graph, one wavefront at a time,
 until it holds at least s points (the centre excluded); the last wavefront is then thinned at
-random to exactly s. Random choices come from a hash of (seed, centre, candidate), so results are
-reproducible whatever the thread count.
+random to exactly s. Each point carries a key (by default its index; the pipeline passes its index
+in the input cloud): a wavefront visits neighbours in key order and the random choices come from a
+hash of (seed, centre key), so the result depends on the graph and the keys alone, not on how the
+points are numbered or on the thread count. That is what lets a tile of a large cloud, numbered
+its own way, find exactly the neighbourhoods the whole cloud would.
 """
 
 from __future__ import annotations
@@ -39,7 +42,21 @@ def _mix(a: np.uint64) -> np.uint64:
 
 
 @nb.njit(cache=True, parallel=True)
-def _din_kernel(indptr, indices, scales, seed, n_blocks):
+def _sort_rows_by_key(indptr, indices, keys):
+    """Each CSR row's column indices ordered by the columns' keys (in place; rows are short)."""
+    n = indptr.shape[0] - 1
+    for u in nb.prange(n):
+        for e in range(indptr[u] + 1, indptr[u + 1]):
+            v = indices[e]
+            q = e
+            while q > indptr[u] and keys[indices[q - 1]] > keys[v]:
+                indices[q] = indices[q - 1]
+                q -= 1
+            indices[q] = v
+
+
+@nb.njit(cache=True, parallel=True)
+def _din_kernel(indptr, indices, keys, scales, seed, n_blocks):
     n = indptr.shape[0] - 1
     n_scales = scales.shape[0]
     max_scale = scales.max()
@@ -98,7 +115,7 @@ def _din_kernel(indptr, indices, scales, seed, n_blocks):
                     # thin the last wavefront: a partial Fisher-Yates shuffle of its slots
                     m = last - first
                     need = s - inner
-                    h = _mix(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(i))
+                    h = _mix(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(keys[i]))
                     for t in range(need):
                         h = _mix(h + np.uint64(t))
                         j = first + t + np.int64(h % np.uint64(m - t))
@@ -116,13 +133,20 @@ def _din_kernel(indptr, indices, scales, seed, n_blocks):
 
 
 def din_neighbourhoods(
-    adjacency: sp.csr_matrix, scales: tuple[int, ...] = (40, 64, 96), *, seed: int = 0
+    adjacency: sp.csr_matrix,
+    scales: tuple[int, ...] = (40, 64, 96),
+    *,
+    seed: int = 0,
+    keys: np.ndarray | None = None,
 ) -> list[Neighbourhood]:
     """DIN neighbourhoods of every point at each scale, by wavefront expansion (Eq. 3).
 
     adjacency : (n, n) sparse symmetric graph (e.g. ``laplace_graph(points).adjacency``).
     scales : neighbourhood sizes, centre excluded.
     seed : seeds the random thinning of the last wavefront.
+    keys : (n,) distinct non-negative ints, one per point (default: 0..n-1): the order in which
+        a wavefront visits a point's neighbours and the seed of its thinning. Two graphs that
+        agree on a point's surroundings and keys give that point the same neighbourhoods.
 
     Points whose connected component holds fewer than s other points are padded by repeating
     their found neighbours cyclically (``padded`` marks them), so every row has exactly s entries.
@@ -132,11 +156,15 @@ def din_neighbourhoods(
     csr = sp.csr_matrix(adjacency)
     if csr.shape[0] != csr.shape[1]:
         raise ValueError(f"adjacency must be square, got {csr.shape}")
+    n = csr.shape[0]
+    keys = np.arange(n, dtype=np.int64) if keys is None else np.asarray(keys, dtype=np.int64)
+    if keys.shape != (n,) or (n and keys.min() < 0):
+        raise ValueError(f"keys must be ({n},) non-negative ints, got {keys.shape}")
+    indptr, indices = csr.indptr.astype(np.int64), csr.indices.astype(np.int32)  # copies
+    _sort_rows_by_key(indptr, indices, keys)
     scale_arr = np.asarray(scales, dtype=np.int64)
-    n_blocks = max(1, min(64, csr.shape[0] // 256))
-    idx, lvl, padded = _din_kernel(
-        csr.indptr.astype(np.int64), csr.indices.astype(np.int32), scale_arr, int(seed), n_blocks
-    )
+    n_blocks = max(1, min(64, n // 256))
+    idx, lvl, padded = _din_kernel(indptr, indices, keys, scale_arr, int(seed), n_blocks)
     result, col = [], 0
     for s in scales:
         result.append(Neighbourhood(idx[:, col : col + s], lvl[:, col : col + s], padded))

@@ -732,7 +732,8 @@ def write_detection(
 
     PLY: x y z (float32 when lossless, else float64), the input's other properties in input order,
     then ``nx ny nz`` float32 (the detection's normals), ``sharp`` uchar 0/1 and ``sharpness``
-    float32. JSON: n_points, n_sharp, threshold, band, min_feature_points, sharp_indices,
+    float32. JSON: n_points, n_sharp, threshold, band, min_feature_points, network_points
+    (every point at full resolution, fewer for a preview), tiles, sharp_indices,
     sharpness, timings, model, mslnet_version. NPZ: points, normals, sharp (uint8), sharpness (float32). LAS/LAZ (LAS input
     only): the input's records, point format, scale and offset, plus a float32 extra-bytes
     dimension ``sharpness``.
@@ -775,6 +776,8 @@ def detection_summary(detection: Detection, *, include_sharpness: bool = True) -
         "threshold": float(detection.threshold),
         "band": detection.band,
         "min_feature_points": detection.min_feature_points,
+        "network_points": detection.network_points,
+        "tiles": detection.tiles,
         "sharp_indices": np.flatnonzero(detection.labels).tolist(),
     }
     if include_sharpness:
@@ -853,7 +856,7 @@ def _write_ply(
     lines = [
         "ply",
         "format ascii 1.0" if ascii else "format binary_little_endian 1.0",
-        f"comment mslnet {mslcore.__version__} {model} threshold={detection.threshold:g} band={detection.band} min_feature_points={detection.min_feature_points}".replace(
+        f"comment mslnet {mslcore.__version__} {model} threshold={detection.threshold:g} band={detection.band} min_feature_points={detection.min_feature_points} network_points={detection.network_points} tiles={detection.tiles}".replace(
             "\n", " "
         ),
         f"element vertex {len(records)}",
@@ -864,7 +867,7 @@ def _write_ply(
     lines.append("end_header")
     stream.write(("\n".join(lines) + "\n").encode("ascii", "replace"))
     if not ascii:
-        stream.write(records.tobytes())
+        stream.write(memoryview(np.ascontiguousarray(records).view(np.uint8)))  # no second copy
         return
     formats = []
     for name in records.dtype.names:

@@ -1,235 +1,88 @@
-"""The one pipeline: simplify -> graph -> neighbourhoods -> normals -> descriptors -> network.
+"""The one pipeline: [simplify] -> tiles -> graph -> neighbourhoods -> normals -> descriptors
+-> network -> specks, at the cloud's own resolution and in memory bounded by the tile size.
 
-``detect`` is shared by the CLI, the worker, training (through ``compute_features``) and tests,
-so training and inference cannot drift apart.
+``detect`` is shared by the CLI, the worker, evaluation and tests; training describes clouds
+with the same ``compute_features``, so training and inference cannot drift apart.
+
+A cloud of at most ``DetectConfig.tile_points`` points is described whole. A larger one is cut
+into k-d tiles (``mslcore.tiles``); its spacing unit and roughness are measured once
+(``survey_scale``) and frozen; each tile is described with a halo wide enough that every core
+point sees what it would see in the whole cloud (checked on every tile from the neighbourhoods
+actually found, and the halo grown where a point needs more); probabilities and normals are
+scattered into input order, and the speck filter runs over the whole cloud's graph, so groups
+that cross tile borders count whole.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
-from functools import cached_property
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
-from mslcore.config import (
-    FEATURE_FIELDS,
-    ROUGHNESS_MIN_POINTS,
-    SMOOTH_NORMAL_K,
-    SPACING_K,
-    DetectConfig,
-)
-from mslcore.descriptors import cnc_descriptors, neighbourhood_eigenvalues
-from mslcore.din import din_neighbourhoods, knn_neighbourhoods
-from mslcore.edgefit import edge_fit
+from mslcore.config import FEATURE_FIELDS, DetectConfig
 from mslcore.errors import InputError
-from mslcore.graph import laplace_graph
+from mslcore.features import (
+    CloudScale,
+    Features,
+    Progress,
+    _Stages,
+    compute_features,
+    core_reach,
+    rough_spacing,
+    survey_scale,
+)
 from mslcore.io import validate_points
-from mslcore.normals import estimate_normals, pca_normals
 from mslcore.result import Detection
 from mslcore.simplify import simplify
+from mslcore.tiles import plan_tiles, tile_region
 
-Progress = Callable[[str, float], None]
+__all__ = ["compute_features", "detect", "detect_bands", "detect_file", "Features", "CloudScale"]
+
 CHUNK_ROWS = 16_384  # descriptor rows per inference batch (~65 MB at the default width)
-NORMAL_NEIGHBOURS = 24  # the largest patch of the robust normals (normals.robust_normals scales)
-STAGES = ("simplify", "graph", "neighbourhoods", "normals", "descriptors", "inference", "map_back")
+HALO_SPACINGS = (
+    20.0  # a tile's first halo, in spacings (core_reach tops out near 20 h on uniform clouds)
+)
+HALO_GROWTH = 1.15  # a halo found too narrow is regrown to this times the reach it lacked
+HALO_TRIES = 3  # descriptions of one tile at most (the last is kept whatever its reach)
+#: share of a detection's time per stage, for an overall progress fraction (measured at 100k
+#: points whole and at 1M in tiles, BENCHMARKS.md); "tiles" reports tiles done / total.
+STAGE_SHARES = {
+    "read": 0.02,
+    "simplify": 0.03,
+    "plan": 0.01,
+    "survey": 0.04,
+    "graph": 0.14,
+    "neighbourhoods": 0.10,
+    "normals": 0.07,
+    "descriptors": 0.58,
+    "inference": 0.01,
+    "tiles": 0.86,
+    "specks": 0.01,
+    "map_back": 0.01,
+    "write": 0.03,
+}
+STAGES = tuple(STAGE_SHARES)
 
 
-class Features:
-    """Network inputs of a cloud, in a spatial (cache-friendly) order of its points.
+class OverallProgress:
+    """Turns ``progress(stage, fraction of that stage)`` reports into one overall fraction of
+    a job, by ``STAGE_SHARES`` (each stage counts as done once the next one reports)."""
 
-    Row i belongs to ``points[order[i]]``: reordering the small outputs back is far cheaper than
-    reordering the descriptors. ``describe(rows)`` computes the descriptor rows of a slice, so
-    inference can go chunk by chunk and never hold the whole (n, width) matrix;
-    ``descriptors`` is every row at once (training).
+    def __init__(self) -> None:
+        self.stage: str | None = None
+        self.done = 0.0
 
-    Per scale, a row holds its s x len(features) neighbour values, then (with ``eigenvalues``)
-    the neighbourhood's two eigenvalue ratios, then (with ``edge_fit``) its two-plane fits on
-    the chosen and on the smooth normals, then (with ``roughness``) the cloud's roughness;
-    scales concatenated.
-    """
-
-    def __init__(
-        self, points, normals, smooth_normals, neighbourhoods, unit, order, config, adjacency=None
-    ):
-        self.points, self.normals, self.smooth_normals = points, normals, smooth_normals
-        self.neighbourhoods, self.unit = neighbourhoods, unit
-        self.adjacency = adjacency  # the Laplace graph over the rows (for drop_specks)
-        self.order, self.config = order, config
-        self.n_extra = config.extra_width
-        self.width = sum(s * len(config.features) + self.n_extra for s in config.scales)
-
-    @cached_property
-    def eigenvalue_ratios(self) -> list[np.ndarray]:
-        """(n, 2) covariance eigenvalue ratios of every point's neighbourhood, per scale: computed
-        once, on first use (inside the descriptors stage), for the rows and the roughness."""
-        return [neighbourhood_eigenvalues(self.points, hood) for hood in self.neighbourhoods]
-
-    @cached_property
-    def fit_normals(self) -> np.ndarray:
-        """(2, n, 3) float64: the normals and the smooth normals, for the edge fits' one pass."""
-        return np.stack([self.normals, self.smooth_normals]).astype(np.float64)
-
-    @cached_property
-    def roughness(self) -> float | None:
-        """The cloud's roughness input (None without ``config.roughness``); clouds under
-        ROUGHNESS_MIN_POINTS read 0: on so few points curvature reads as noise."""
-        if not self.config.roughness:
-            return None
-        if len(self.points) < ROUGHNESS_MIN_POINTS:
-            return 0.0
-        return cloud_roughness(self.eigenvalue_ratios[0][:, 0])
-
-    @property
-    def padded(self) -> np.ndarray:
-        """(n,) bool, points whose graph component was smaller than the largest scale."""
-        return self.neighbourhoods[0].padded
-
-    @property
-    def descriptors(self) -> np.ndarray:
-        return self.describe(slice(0, len(self.order)))
-
-    def describe(self, rows: slice) -> np.ndarray:
-        """(rows, width) float32 descriptors of a contiguous slice of rows."""
-        start, stop, _ = rows.indices(len(self.order))
-        n, n_channels = stop - start, len(self.config.features)
-        out = np.empty((n, self.width), dtype=np.float32)
-        column = 0
-        for scale, (s, hood) in enumerate(zip(self.config.scales, self.neighbourhoods)):
-            block = out[:, column : column + s * n_channels].reshape(n, s, n_channels)
-            cnc_descriptors(
-                self.points,
-                self.normals,
-                hood,
-                unit=self.unit,
-                serialization=self.config.serialization,
-                features=self.config.features,
-                smooth_normals=self.smooth_normals,
-                out=block,
-                rows=slice(start, stop),
-            )
-            column += s * n_channels
-            if self.config.eigenvalues:
-                out[:, column : column + 2] = self.eigenvalue_ratios[scale][start:stop]
-                column += 2
-            if self.config.edge_fit:
-                out[:, column : column + 6] = edge_fit(
-                    self.points, self.fit_normals, hood, unit=self.unit, rows=slice(start, stop)
-                )
-                column += 6
-            if self.config.roughness:
-                out[:, column] = self.roughness
-                column += 1
-        return out
-
-
-def cloud_roughness(smallest_ratios: np.ndarray) -> float:
-    """10th percentile of sqrt(lambda_0 / sum lambda) over the neighbourhoods: the flattest
-    tenth of the surface, where only noise lifts lambda_0 (curvature lifts the median): about 0
-    for a clean sampling, 0.05 at 0.12 % noise, 0.12 at 0.3 % (20k-point CAD parts)."""
-    return float(np.sqrt(np.percentile(smallest_ratios, 10)))
-
-
-class _Stages:
-    """Times stages and reports progress as (stage, fraction of that stage)."""
-
-    def __init__(self, progress: Progress | None) -> None:
-        self.progress = progress
-        self.timings: dict[str, float] = {}
-        self._stage, self._start = None, 0.0
-
-    def begin(self, stage: str) -> None:
-        self.end()
-        self._stage, self._start = stage, time.perf_counter()
-        self.report(0.0)
-
-    def report(self, fraction: float) -> None:
-        if self.progress is not None and self._stage is not None:
-            self.progress(self._stage, float(fraction))
-
-    def record(self, stage: str, seconds: float) -> None:
-        """A stage timed by the caller (stages that run interleaved, chunk by chunk)."""
-        self.timings[stage] = seconds
-        if self.progress is not None:
-            self.progress(stage, 1.0)
-
-    def end(self) -> None:
-        if self._stage is not None:
-            self.timings[self._stage] = time.perf_counter() - self._start
-            self.report(1.0)
-            self._stage = None
-
-
-def estimated_spacing(distances: np.ndarray) -> float:
-    """The nominal spacing h = sqrt(area / n) of BENCHMARK.md, estimated from k-NN distances
-    (self first): the disc of the SPACING_K-th neighbour holds SPACING_K points, so each point
-    owns pi r^2 / SPACING_K of the surface; h is the root of their mean. Independent of the
-    sampling pattern (the mean neighbour distance is ~0.5 h for random, ~0.9 h for blue noise)."""
-    k = min(SPACING_K, distances.shape[1] - 1)
-    area = np.pi * distances[:, k].astype(np.float64) ** 2 / k
-    return float(max(np.sqrt(area.mean()), 1e-12))
-
-
-def spatial_order(points: np.ndarray) -> np.ndarray:
-    """A Morton (Z-order) permutation: nearby points get nearby indices, so graph walks stay in cache."""
-    span = np.ptp(points, axis=0).max()
-    cells = ((points - points.min(axis=0)) / (span if span > 0 else 1.0) * 1023).astype(np.uint64)
-    code = np.zeros(len(points), dtype=np.uint64)
-    for bit in range(10):
-        for axis in range(3):
-            code |= ((cells[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
-    return np.argsort(code, kind="stable")
-
-
-def compute_features(
-    points: np.ndarray,
-    normals: np.ndarray | None = None,
-    *,
-    config: DetectConfig = DetectConfig(),
-    stages: _Stages | None = None,
-) -> Features:
-    """Graph, neighbourhoods and normals of an (already simplified) cloud, ready to describe.
-
-    The work runs on a spatially sorted copy (cache-friendly graph walks); ``Features.order``
-    says which point each row belongs to.
-    """
-    stages = stages or _Stages(None)
-    order = spatial_order(points)
-    points = points[order]
-    normals = None if normals is None else normals[order]
-    tree = cKDTree(points)
-    stages.begin("graph")
-    # one k-NN query serves the graph and the normals
-    smooth = "cnc_smooth" in config.features or config.edge_fit
-    width = max(
-        NORMAL_NEIGHBOURS, config.normal_k, config.graph_k + 1, SMOOTH_NORMAL_K if smooth else 0
-    )
-    knn = tree.query(points, k=min(len(points), width), workers=-1)
-    graph = laplace_graph(points, k=config.graph_k, knn=knn)
-    stages.begin("neighbourhoods")
-    if config.neighbourhood == "din":
-        neighbourhoods = din_neighbourhoods(graph.adjacency, config.scales, seed=config.seed)
-    else:
-        neighbourhoods = knn_neighbourhoods(points, config.scales, tree=tree)
-    stages.begin("normals")
-    unit_normals = estimate_normals(
-        points, method=config.normals, k=config.normal_k, normals=normals, neighbours=knn[1]
-    )
-    smooth_normals = pca_normals(points, k=SMOOTH_NORMAL_K, neighbours=knn[1]) if smooth else None
-    stages.end()
-    return Features(
-        points,
-        unit_normals.astype(np.float64),
-        smooth_normals,
-        neighbourhoods,
-        estimated_spacing(knn[0]),
-        order,
-        config,
-        graph.adjacency,
-    )
+    def __call__(self, stage: str, fraction: float) -> float:
+        if stage != self.stage:
+            if self.stage is not None:
+                self.done += STAGE_SHARES.get(self.stage, 0.0)
+            self.stage = stage
+        share = STAGE_SHARES.get(stage, 0.0) * max(0.0, min(1.0, fraction))
+        return min(0.99, self.done + share)
 
 
 def group_sizes(adjacency, sharp: np.ndarray) -> np.ndarray:
@@ -298,26 +151,23 @@ def _prepare(points, normals, config, model):
     return points, normals, config, model
 
 
-def _classify(points, normals, config, model, stages, bands):
-    """Simplify, describe and classify chunk by chunk (rows stay in cache, memory stays flat).
+class CloudScores(NamedTuple):
+    """Per point of the cloud the network saw, in its order: each band's probability, the
+    normals, the graph edges (2, e) from each point sharp at the detection's threshold to its
+    graph neighbours (for the speck filter), and the number of tiles."""
 
-    Returns the kept points, the features, each input point's feature row, and each band's
-    probability per feature row.
-    """
-    stages.begin("simplify")
-    kept = simplify(points, target_points=config.target_points, seed=config.seed)
-    sub_points = points[kept.indices]
-    if len(sub_points) <= max(config.scales):
-        raise InputError(
-            f"need more than {max(config.scales)} points after simplification, got {len(sub_points)}",
-            "too_few_points",
-        )
-    features = compute_features(
-        sub_points, None if normals is None else normals[kept.indices], config=config, stages=stages
-    )
-    stages.begin("descriptors")
-    n, spent = len(features.order), {"descriptors": 0.0, "inference": 0.0}
+    probability: dict[str, np.ndarray]
+    normals: np.ndarray
+    edges: np.ndarray
+    n_tiles: int
+
+
+def _score_rows(features: Features, model, bands, report) -> dict[str, np.ndarray]:
+    """Describe and classify the core rows chunk by chunk (rows stay in cache, memory flat);
+    ``report(fraction)`` after each chunk. Returns band -> (n_core,) float32 in row order."""
+    n = features.n_core
     predicted = {band: np.empty(n, dtype=np.float32) for band in bands}
+    spent = {"descriptors": 0.0, "inference": 0.0}
     for start in range(0, n, CHUNK_ROWS):
         rows = slice(start, min(n, start + CHUNK_ROWS))
         tick = time.perf_counter()
@@ -327,15 +177,127 @@ def _classify(points, normals, config, model, stages, bands):
             predicted[band][rows] = p
         spent["descriptors"] += tock - tick
         spent["inference"] += time.perf_counter() - tock
-        stages.report(rows.stop / n)
+        report(rows.stop / n)
+    features.spent = spent
+    return predicted
+
+
+def _sharp_edges(features: Features, point_of_row, sharp_rows: np.ndarray) -> np.ndarray:
+    """(2, e) the graph edges from the core rows ``sharp_rows`` to all their neighbours, as
+    indices of the cloud (``point_of_row``)."""
+    adjacency = features.adjacency[sharp_rows]
+    start = np.repeat(point_of_row[sharp_rows], np.diff(adjacency.indptr))
+    return np.stack([start, point_of_row[adjacency.indices]])
+
+
+def _tile_features(points, normals, plan, t, halo, scale, config):
+    """Tile ``t``'s features with a halo that holds what its core depends on: described with
+    ``halo`` first, then, while some core point reaches further, with a wider one."""
+    for attempt in range(HALO_TRIES):
+        ids = tile_region(points, plan, t, halo)
+        stages = _Stages(None)
+        features = compute_features(
+            points[ids],
+            None if normals is None else normals[ids],
+            config=config,
+            stages=stages,
+            keys=ids,
+            n_core=len(plan.core(t)),
+            scale=scale,
+        )
+        reach = float(core_reach(features).max())
+        if reach <= halo or attempt == HALO_TRIES - 1:
+            return ids, features, stages.timings, halo
+        halo = reach * HALO_GROWTH
+    raise AssertionError("unreachable")
+
+
+def score_cloud(
+    points, normals, *, config, model, bands, threshold, stages: _Stages | None = None
+) -> CloudScores:
+    """Each band's probability, the normals and the sharp points' graph edges for every point
+    of ``points`` (whole or in tiles, see the module docstring); ``threshold`` applies to
+    ``config.band``. Invariant checked: every point is described exactly once."""
+    stages = stages or _Stages(None)
+    n = len(points)
+    probability = {band: np.empty(n, dtype=np.float32) for band in bands}
+    out_normals = np.empty((n, 3), dtype=np.float32)
+    edges = []
+    if n <= config.tile_points:
+        features = compute_features(points, normals, config=config, stages=stages)
+        stages.begin("descriptors")
+        rows = _score_rows(features, model, bands, stages.report)
+        stages.end()
+        for stage, seconds in features.spent.items():
+            stages.record(stage, seconds)
+        order = features.order
+        for band in bands:
+            probability[band][order] = rows[band]
+        out_normals[order] = features.normals
+        sharp_rows = np.flatnonzero(rows[config.band] >= threshold)
+        edges.append(_sharp_edges(features, order, sharp_rows))
+        return CloudScores(probability, out_normals, np.concatenate(edges, axis=1), 1)
+
+    stages.begin("plan")
+    plan = plan_tiles(points, tile_points=config.tile_points)
+    spacing = rough_spacing(points, seed=config.seed)
+    stages.begin("survey")
+    scale = survey_scale(points, plan, config=config, spacing=spacing)
     stages.end()
-    for stage, seconds in spent.items():
-        stages.record(stage, seconds)
-    stages.begin("map_back")
-    # kept point j -> its row in the features, then every input point -> its representative's row
-    row = np.empty(n, dtype=np.int64)
-    row[features.order] = np.arange(n)
-    return kept, features, row[kept.representative], predicted
+    halo, done = HALO_SPACINGS * spacing, np.zeros(n, dtype=bool)
+    timings: dict[str, float] = {}
+    for t in range(plan.n_tiles):
+        ids, features, spent, halo_used = _tile_features(
+            points, normals, plan, t, halo, scale, config
+        )
+        halo = max(halo, halo_used)  # neighbouring tiles are likely to need as much
+        fraction = (t + 0.3) / plan.n_tiles
+        if stages.progress is not None:
+            stages.progress("tiles", fraction)
+
+        def report(inner, t=t):
+            if stages.progress is not None:
+                stages.progress("tiles", (t + 0.3 + 0.7 * inner) / plan.n_tiles)
+
+        rows = _score_rows(features, model, bands, report)
+        point_of_row = ids[features.order]
+        core = point_of_row[: features.n_core]
+        if done[core].any():
+            raise AssertionError(f"tile {t} describes points another tile did")
+        done[core] = True
+        for band in bands:
+            probability[band][core] = rows[band]
+        out_normals[core] = features.normals[: features.n_core]
+        sharp_rows = np.flatnonzero(rows[config.band] >= threshold)
+        edges.append(_sharp_edges(features, point_of_row, sharp_rows))
+        for stage, seconds in {**spent, **features.spent}.items():
+            timings[stage] = timings.get(stage, 0.0) + seconds
+        del features
+    if not done.all():
+        raise AssertionError(f"{int((~done).sum())} points were in no tile")
+    for stage, seconds in timings.items():
+        stages.timings[stage] = seconds
+    return CloudScores(probability, out_normals, np.concatenate(edges, axis=1), plan.n_tiles)
+
+
+def speck_free(sharp: np.ndarray, edges: np.ndarray, min_points: int) -> np.ndarray:
+    """``sharp`` less its connected groups of fewer than ``min_points`` points, over the graph
+    edges ``edges`` (2, e) that leave sharp points (``CloudScores.edges``): the speck rule of
+    ``drop_specks``, for a graph held as edges, so tiles' groups join across their borders."""
+    sharp = np.asarray(sharp, dtype=bool)
+    if min_points <= 1 or not sharp.any():
+        return sharp
+    index = np.flatnonzero(sharp)
+    inside = sharp[edges[1]]
+    start = np.searchsorted(index, edges[0][inside])
+    end = np.searchsorted(index, edges[1][inside])
+    graph = sp.coo_matrix(
+        (np.ones(len(start), dtype=np.int8), (start, end)), shape=(len(index), len(index))
+    )
+    _, component = connected_components(graph.tocsr(), directed=False)
+    keep = np.zeros(len(sharp), dtype=bool)
+    keep[index] = (np.bincount(component)[component]) >= min_points
+    return keep
 
 
 def detect(
@@ -347,35 +309,66 @@ def detect(
 ) -> Detection:
     """Probability and label of lying on a sharp edge, for every input point in input order.
 
-    points : (n, 3) float; normals : optional (n, 3), used when ``config.normals == "input"``.
-    config : runtime settings (band, threshold, normals method, simplification target, device);
-        the feature settings (scales, neighbourhood, serialization, features) come from the model.
-    progress : called as progress(stage, fraction); an exception it raises aborts the run
-        (the worker cancels jobs that way).
+    points : (n, 3) float; normals : optional (n, 3), used when ``config.normals`` is "input"
+        or "auto".
+    config : runtime settings (band, threshold, normals method, tile size, preview size,
+        device); the feature settings (scales, neighbourhood, serialization, features) come
+        from the model.
+    progress : called as progress(stage, fraction of that stage), stages from ``STAGES``; an
+        exception it raises aborts the run (the worker cancels jobs that way).
     model : a ``LoadedModel``; the shipped default (or ``config.model_path``) when None.
+
+    At full resolution (``config.target_points`` None, the default) the network sees every
+    point; with ``target_points`` the cloud is first simplified to about that many points
+    (a quick preview) and each point takes its nearest kept point's answer.
     """
     points, normals, config, model = _prepare(points, normals, config, model)
     threshold = model.threshold_for(config.band) if config.threshold is None else config.threshold
     stages = _Stages(progress)
-    kept, features, row, predicted = _classify(
-        points, normals, config, model, stages, (config.band,)
+    seen, seen_normals, kept = points, normals, None
+    if config.target_points is not None and len(points) > config.target_points:
+        stages.begin("simplify")
+        kept = simplify(points, target_points=config.target_points, seed=config.seed)
+        seen = points[kept.indices]
+        seen_normals = None if normals is None else normals[kept.indices]
+    if len(seen) <= max(config.scales):
+        raise InputError(
+            f"need more than {max(config.scales)} points after simplification, got {len(seen)}",
+            "too_few_points",
+        )
+    scores = score_cloud(
+        seen,
+        seen_normals,
+        config=config,
+        model=model,
+        bands=(config.band,),
+        threshold=threshold,
+        stages=stages,
     )
     min_points = _min_points(config, model)
-    sharp = drop_specks(features.adjacency, predicted[config.band] >= threshold, min_points)
-    result = Detection(
+    stages.begin("specks")
+    sharpness = scores.probability[config.band]
+    sharp = speck_free(sharpness >= threshold, scores.edges, min_points)
+    out_normals = scores.normals
+    if kept is not None:
+        stages.begin("map_back")
+        representative = kept.representative
+        sharpness, sharp = sharpness[representative], sharp[representative]
+        out_normals = out_normals[representative]
+    stages.end()
+    return Detection(
         points=points,
-        normals=features.normals[row].astype(np.float32),
-        sharpness=predicted[config.band][row],
-        labels=sharp[row],
+        normals=out_normals,
+        sharpness=sharpness,
+        labels=sharp,
         threshold=float(threshold),
         band=config.band,
         min_feature_points=min_points,
         model=model.info,
-        kept_indices=kept.indices,
+        kept_indices=None if kept is None else kept.indices,
+        tiles=scores.n_tiles,
+        timings=stages.timings,
     )
-    stages.end()
-    result.timings = stages.timings
-    return result
 
 
 def detect_bands(
@@ -386,12 +379,22 @@ def detect_bands(
 ) -> BandScores:
     """Every band's probability per input point ("standard", and "thin" when the model has
     it) from one pass, and their labels at any threshold: the heads share the descriptors and
-    the network, so scoring both outputs (``mslnet eval``) costs one detection, not two."""
+    the network, so scoring both outputs (``mslnet eval``) costs one detection, not two. The
+    cloud is described whole (evaluation clouds are small; labels at any threshold need the
+    whole graph) at full resolution unless ``config.target_points`` asks for a preview."""
     points, normals, config, model = _prepare(points, normals, config, model)
     bands = ("standard", "thin") if model.has_thin else ("standard",)
-    _, features, row, predicted = _classify(points, normals, config, model, _Stages(None), bands)
+    representative = np.arange(len(points))
+    if config.target_points is not None and len(points) > config.target_points:
+        kept = simplify(points, target_points=config.target_points, seed=config.seed)
+        points, representative = points[kept.indices], kept.representative
+        normals = None if normals is None else normals[kept.indices]
+    features = compute_features(points, normals, config=config)
+    rows = _score_rows(features, model, bands, lambda fraction: None)
+    row = np.empty(len(points), dtype=np.int64)
+    row[features.order] = np.arange(len(points))
     sizes = {band: _min_points(config.with_(band=band), model) for band in bands}
-    return BandScores(predicted, row, features.adjacency, sizes)
+    return BandScores(rows, row[representative], features.adjacency, sizes)
 
 
 def _min_points(config: DetectConfig, model) -> int:

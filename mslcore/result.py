@@ -21,7 +21,9 @@ class Detection:
     min_feature_points : the speck size used: smaller connected groups of detections were dropped.
     timings : seconds per stage, in pipeline order.
     model : {"name", "version"} of the network used.
-    kept_indices : (m,) int64 indices of the points the network saw (after simplification).
+    kept_indices : (m,) int64 indices of the points the network saw, when a preview
+        (``DetectConfig.target_points``) simplified the cloud; None at full resolution.
+    tiles : how many spatial tiles the cloud was described in (1: whole).
     """
 
     points: np.ndarray
@@ -34,6 +36,12 @@ class Detection:
     timings: dict[str, float] = field(default_factory=dict)
     model: dict[str, str] = field(default_factory=dict)
     kept_indices: np.ndarray | None = None
+    tiles: int = 1
+
+    @property
+    def network_points(self) -> int:
+        """How many points the network saw: every point at full resolution."""
+        return self.n_points if self.kept_indices is None else int(len(self.kept_indices))
 
     @property
     def n_points(self) -> int:

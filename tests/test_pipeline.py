@@ -32,13 +32,15 @@ def test_detect_finds_the_edges_of_a_generated_part(cloud, detection):
     everything = f1_score(cloud.labels, np.ones(len(cloud.labels), bool))
     assert f1 > 2 * everything
     np.testing.assert_allclose(np.linalg.norm(detection.normals, axis=1), 1.0, atol=1e-4)
+    assert detection.tiles == 1 and detection.kept_indices is None  # whole, full resolution
+    assert detection.network_points == detection.n_points
     assert set(detection.timings) >= {
-        "simplify",
         "graph",
         "neighbourhoods",
         "normals",
         "descriptors",
         "inference",
+        "specks",
     }
 
 
@@ -53,6 +55,7 @@ def test_simplified_clouds_map_back_to_every_input_point(cloud):
     result = detect(cloud.points, config=DetectConfig(target_points=4000))
     assert result.n_points == len(cloud.points)
     assert 3000 < len(result.kept_indices) < 5000
+    assert result.network_points == len(result.kept_indices)
     assert f1_score(cloud.labels, result.labels) > 0.5
     # kept points carry their own value; the rest copy a nearby kept point's value
     from scipy.spatial import cKDTree

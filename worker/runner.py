@@ -22,20 +22,6 @@ from worker.settings import Settings
 
 log = logging.getLogger("mslnet.worker")
 
-# Share of a job's time per stage (measured at 100k points, BENCHMARKS.md), for an overall
-# progress fraction. "descriptors" reports the chunked descriptor + inference loop, so it
-# carries the inference time too; "inference" then only closes.
-STAGE_WEIGHTS = {
-    "read": 0.02,
-    "simplify": 0.03,
-    "graph": 0.14,
-    "neighbourhoods": 0.11,
-    "normals": 0.07,
-    "descriptors": 0.58,
-    "inference": 0.01,
-    "map_back": 0.01,
-    "write": 0.03,
-}
 RESULT_FORMATS_ALWAYS = ("json", "npz", "ply")
 
 
@@ -62,8 +48,10 @@ class _Progress:
 
     def __init__(self, runner: JobRunner, job_id: str, me: str) -> None:
         self.runner, self.job_id, self.me = runner, job_id, me
+        from mslcore.pipeline import OverallProgress
+
         self.stage: str | None = None
-        self.done = 0.0  # weight of finished stages
+        self.overall = OverallProgress()
         self.last_write = 0.0
 
     def __call__(self, stage: str, fraction: float) -> None:
@@ -72,15 +60,11 @@ class _Progress:
             raise JobCancelled()
         now = time.monotonic()
         changed = stage != self.stage
-        if changed and self.stage is not None:
-            self.done += STAGE_WEIGHTS.get(self.stage, 0.02)
         self.stage = stage
+        overall = self.overall(stage, fraction)
         if not changed and fraction < 1.0 and now - self.last_write < 0.25:
             return
         self.last_write = now
-        overall = min(
-            0.99, self.done + STAGE_WEIGHTS.get(stage, 0.02) * max(0.0, min(1.0, fraction))
-        )
 
         def change(record: JobRecord) -> JobRecord | None:
             if record.state != "running" or record.worker != self.me:

@@ -1,0 +1,393 @@
+"""Network inputs of a cloud, or of one tile of it: graph, neighbourhoods, normals, descriptors.
+
+``compute_features`` is shared by ``detect`` and training, so the two cannot drift apart. It
+works on a spatially sorted copy of the points (cache-friendly graph walks). Given the indices of
+its points in a larger cloud (``keys``), the cloud's spacing unit and roughness (``CloudScale``)
+and which of its points are the ones to describe (the first ``n_core``; the rest are a halo), it
+computes for a tile exactly what the whole cloud would give its core points.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from functools import cached_property
+from typing import NamedTuple
+
+import numba as nb
+import numpy as np
+from scipy.spatial import cKDTree
+
+from mslcore.config import ROUGHNESS_MIN_POINTS, SMOOTH_NORMAL_K, SPACING_K, DetectConfig
+from mslcore.descriptors import cnc_descriptors, neighbourhood_eigenvalues
+from mslcore.din import din_neighbourhoods, knn_neighbourhoods
+from mslcore.edgefit import edge_fit
+from mslcore.graph import laplace_graph
+from mslcore.normals import estimate_normals, pca_normals
+from mslcore.tiles import TilePlan, box_region, plan_tiles
+
+Progress = Callable[[str, float], None]
+NORMAL_NEIGHBOURS = 24  # the largest patch of the robust normals (normals.robust_normals scales)
+SURVEY_POINTS = 200_000  # points a tiled cloud's unit and roughness are measured on, at most
+SURVEY_HALO = 8.0  # survey windows' halo, in spacings: the smallest scale's rings and k-NN
+SURVEY_WINDOW = 1_024  # points per survey window of a cloud above SURVEY_POINTS
+_ROUGH_SAMPLE = 50_000  # points of the quick spacing estimate that sizes halos
+
+
+class Features:
+    """Network inputs of a cloud, in a spatial (cache-friendly) order of its points.
+
+    Row i belongs to ``points[order[i]]``: reordering the small outputs back is far cheaper than
+    reordering the descriptors. ``describe(rows)`` computes the descriptor rows of a slice, so
+    inference can go chunk by chunk and never hold the whole (n, width) matrix;
+    ``descriptors`` is every row at once (training).
+
+    Per scale, a row holds its s x len(features) neighbour values, then (with ``eigenvalues``)
+    the neighbourhood's two eigenvalue ratios, then (with ``edge_fit``) its two-plane fits on
+    the chosen and on the smooth normals, then (with ``roughness``) the cloud's roughness;
+    scales concatenated.
+    """
+
+    def __init__(
+        self,
+        points,
+        normals,
+        smooth_normals,
+        neighbourhoods,
+        unit,
+        order,
+        config,
+        adjacency=None,
+        roughness=None,
+    ):
+        self.points, self.normals, self.smooth_normals = points, normals, smooth_normals
+        self.neighbourhoods, self.unit = neighbourhoods, unit
+        self._frozen_roughness = roughness  # the whole cloud's, when this is one tile of it
+        self.adjacency = adjacency  # the Laplace graph over the rows (for drop_specks)
+        self.order, self.config = order, config
+        self.n_extra = config.extra_width
+        self.width = sum(s * len(config.features) + self.n_extra for s in config.scales)
+
+    @cached_property
+    def eigenvalue_ratios(self) -> list[np.ndarray]:
+        """(n, 2) covariance eigenvalue ratios of every point's neighbourhood, per scale: computed
+        once, on first use (inside the descriptors stage), for the rows and the roughness."""
+        return [neighbourhood_eigenvalues(self.points, hood) for hood in self.neighbourhoods]
+
+    @cached_property
+    def fit_normals(self) -> np.ndarray:
+        """(2, n, 3) float64: the normals and the smooth normals, for the edge fits' one pass."""
+        return np.stack([self.normals, self.smooth_normals]).astype(np.float64)
+
+    @cached_property
+    def roughness(self) -> float | None:
+        """The cloud's roughness input (None without ``config.roughness``); clouds under
+        ROUGHNESS_MIN_POINTS read 0: on so few points curvature reads as noise."""
+        if not self.config.roughness:
+            return None
+        if self._frozen_roughness is not None:
+            return self._frozen_roughness
+        if len(self.points) < ROUGHNESS_MIN_POINTS:
+            return 0.0
+        return cloud_roughness(self.eigenvalue_ratios[0][:, 0])
+
+    @property
+    def padded(self) -> np.ndarray:
+        """(n,) bool, points whose graph component was smaller than the largest scale."""
+        return self.neighbourhoods[0].padded
+
+    @property
+    def descriptors(self) -> np.ndarray:
+        return self.describe(slice(0, len(self.order)))
+
+    def describe(self, rows: slice) -> np.ndarray:
+        """(rows, width) float32 descriptors of a contiguous slice of rows."""
+        start, stop, _ = rows.indices(len(self.order))
+        n, n_channels = stop - start, len(self.config.features)
+        out = np.empty((n, self.width), dtype=np.float32)
+        column = 0
+        for scale, (s, hood) in enumerate(zip(self.config.scales, self.neighbourhoods)):
+            block = out[:, column : column + s * n_channels].reshape(n, s, n_channels)
+            cnc_descriptors(
+                self.points,
+                self.normals,
+                hood,
+                unit=self.unit,
+                serialization=self.config.serialization,
+                features=self.config.features,
+                smooth_normals=self.smooth_normals,
+                out=block,
+                rows=slice(start, stop),
+            )
+            column += s * n_channels
+            if self.config.eigenvalues:
+                out[:, column : column + 2] = self.eigenvalue_ratios[scale][start:stop]
+                column += 2
+            if self.config.edge_fit:
+                out[:, column : column + 6] = edge_fit(
+                    self.points, self.fit_normals, hood, unit=self.unit, rows=slice(start, stop)
+                )
+                column += 6
+            if self.config.roughness:
+                out[:, column] = self.roughness
+                column += 1
+        return out
+
+
+def cloud_roughness(smallest_ratios: np.ndarray) -> float:
+    """10th percentile of sqrt(lambda_0 / sum lambda) over the neighbourhoods: the flattest
+    tenth of the surface, where only noise lifts lambda_0 (curvature lifts the median): about 0
+    for a clean sampling, 0.05 at 0.12 % noise, 0.12 at 0.3 % (20k-point CAD parts)."""
+    return float(np.sqrt(np.percentile(smallest_ratios, 10)))
+
+
+class _Stages:
+    """Times stages and reports progress as (stage, fraction of that stage)."""
+
+    def __init__(self, progress: Progress | None) -> None:
+        self.progress = progress
+        self.timings: dict[str, float] = {}
+        self._stage, self._start = None, 0.0
+
+    def begin(self, stage: str) -> None:
+        self.end()
+        self._stage, self._start = stage, time.perf_counter()
+        self.report(0.0)
+
+    def report(self, fraction: float) -> None:
+        if self.progress is not None and self._stage is not None:
+            self.progress(self._stage, float(fraction))
+
+    def record(self, stage: str, seconds: float) -> None:
+        """A stage timed by the caller (stages that run interleaved, chunk by chunk)."""
+        self.timings[stage] = seconds
+        if self.progress is not None:
+            self.progress(stage, 1.0)
+
+    def end(self) -> None:
+        if self._stage is not None:
+            self.timings[self._stage] = time.perf_counter() - self._start
+            self.report(1.0)
+            self._stage = None
+
+
+def spacing_areas(distances: np.ndarray) -> np.ndarray:
+    """(n,) float64 surface area each point owns, pi r^2 / SPACING_K with r its SPACING_K-th
+    neighbour's distance (k-NN distances, self first): the disc of radius r holds SPACING_K
+    points."""
+    k = min(SPACING_K, distances.shape[1] - 1)
+    return np.pi * distances[:, k].astype(np.float64) ** 2 / k
+
+
+def estimated_spacing(distances: np.ndarray) -> float:
+    """The nominal spacing h = sqrt(area / n) of BENCHMARK.md, estimated from k-NN distances
+    (self first) as the root of the mean ``spacing_areas``. Independent of the sampling
+    pattern (the mean neighbour distance is ~0.5 h for random, ~0.9 h for blue noise)."""
+    return float(max(np.sqrt(spacing_areas(distances).mean()), 1e-12))
+
+
+def spatial_order(points: np.ndarray) -> np.ndarray:
+    """A Morton (Z-order) permutation: nearby points get nearby indices, so graph walks stay in cache."""
+    span = np.ptp(points, axis=0).max()
+    cells = ((points - points.min(axis=0)) / (span if span > 0 else 1.0) * 1023).astype(np.uint64)
+    code = np.zeros(len(points), dtype=np.uint64)
+    for bit in range(10):
+        for axis in range(3):
+            code |= ((cells[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
+    return np.argsort(code, kind="stable")
+
+
+class CloudScale(NamedTuple):
+    """The cloud-level inputs every tile of a cloud shares, frozen before tiling.
+
+    unit : the spacing unit h (``estimated_spacing``) that distances are divided by.
+    roughness : the cloud's roughness input (``cloud_roughness``), or None without it.
+    origin : (3,) float64, the centre of the cloud's bounding box, subtracted from every
+        coordinate: the features are translation invariant, float rounding is not, so every
+        tile computes on the very numbers the whole cloud would (and on georeferenced scans,
+        far from their origin, the small numbers keep their precision).
+    """
+
+    unit: float
+    roughness: float | None
+    origin: np.ndarray
+
+
+def compute_features(
+    points: np.ndarray,
+    normals: np.ndarray | None = None,
+    *,
+    config: DetectConfig = DetectConfig(),
+    stages: _Stages | None = None,
+    keys: np.ndarray | None = None,
+    n_core: int | None = None,
+    scale: CloudScale | None = None,
+) -> Features:
+    """Graph, neighbourhoods and normals of a cloud (or of one tile of one), ready to describe.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    normals : (n, 3) float, optional
+        The input's normals (used by ``config.normals`` "input" and "auto").
+    config : DetectConfig
+    stages : times the stages and reports progress.
+    keys : (n,) distinct non-negative ints, optional
+        Names of the points (default: their index here). Wavefronts visit and thin in key
+        order, so a tile given its points' indices in the whole cloud finds the whole cloud's
+        neighbourhoods.
+    n_core : int, optional
+        Only the first ``n_core`` points are to be described (a tile's core; the rest is its
+        halo): they take rows ``0 .. n_core - 1``. Default: every point.
+    scale : CloudScale, optional
+        The whole cloud's unit and roughness when ``points`` is one tile of it; measured on
+        ``points`` when None.
+
+    Returns
+    -------
+    Features
+        Rows in a spatial order (core rows first); ``order[r]`` is the point of row r; the
+        coordinates relative to ``scale.origin`` (or to the centre of ``points``' bounding box).
+    """
+    stages = stages or _Stages(None)
+    n = len(points)
+    n_core = n if n_core is None else int(n_core)
+    order = spatial_order(points[:n_core])
+    if n_core < n:
+        order = np.concatenate([order, n_core + spatial_order(points[n_core:])])
+    keys = order if keys is None else np.asarray(keys, dtype=np.int64)[order]
+    origin = bounding_centre(points) if scale is None else scale.origin
+    points = points[order] - origin
+    normals = None if normals is None else normals[order]
+    tree = cKDTree(points)
+    stages.begin("graph")
+    # one k-NN query serves the graph and the normals
+    smooth = "cnc_smooth" in config.features or config.edge_fit
+    width = max(
+        NORMAL_NEIGHBOURS, config.normal_k, config.graph_k + 1, SMOOTH_NORMAL_K if smooth else 0
+    )
+    knn = tree.query(points, k=min(len(points), width), workers=-1)
+    graph = laplace_graph(points, k=config.graph_k, knn=knn)
+    stages.begin("neighbourhoods")
+    if config.neighbourhood == "din":
+        neighbourhoods = din_neighbourhoods(
+            graph.adjacency, config.scales, seed=config.seed, keys=keys
+        )
+    else:
+        neighbourhoods = knn_neighbourhoods(points, config.scales, tree=tree)
+    stages.begin("normals")
+    unit_normals = estimate_normals(
+        points, method=config.normals, k=config.normal_k, normals=normals, neighbours=knn[1]
+    )
+    smooth_normals = pca_normals(points, k=SMOOTH_NORMAL_K, neighbours=knn[1]) if smooth else None
+    stages.end()
+    features = Features(
+        points,
+        unit_normals.astype(np.float64),
+        smooth_normals,
+        neighbourhoods,
+        estimated_spacing(knn[0]) if scale is None else scale.unit,
+        order,
+        config,
+        graph.adjacency,
+        None if scale is None else scale.roughness,
+    )
+    features.n_core = n_core
+    features.reach = _dependency_radius(knn[0], config.normal_k)
+    return features
+
+
+def _dependency_radius(distances: np.ndarray, normal_k: int) -> np.ndarray:
+    """(n,) float32: how far from each point the points lie that its own normals and k-NN rows
+    depend on: the robust normals weigh patches of up to NORMAL_NEIGHBOURS points centred at the
+    point's ``normal_k`` nearest neighbours and, in their second round, at those neighbours'
+    choices (two hops); the smooth normals its SMOOTH_NORMAL_K nearest. From the k-NN
+    distances, which in a tile are at least the whole cloud's, so the bound stays safe."""
+    last = distances.shape[1] - 1
+    hop = distances[:, min(normal_k, last + 1) - 1]
+    patch = distances[:, min(NORMAL_NEIGHBOURS, last + 1) - 1]
+    return np.maximum(2 * hop + patch, distances[:, last]).astype(np.float32)
+
+
+def core_reach(features: Features) -> np.ndarray:
+    """(n_core,) float32 per core row: the radius around it that its descriptors depend on
+    (its largest neighbourhood's members, each with its ``reach``). A tile whose halo is at
+    least the largest of these describes its core exactly as the whole cloud would."""
+    hood = max(features.neighbourhoods, key=lambda h: h.indices.shape[1])
+    return _reach_kernel(features.points, hood.indices, features.reach, features.n_core)
+
+
+@nb.njit(cache=True, parallel=True)
+def _reach_kernel(points, indices, reach, n_core):
+    out = np.empty(n_core, dtype=np.float32)
+    for i in nb.prange(n_core):
+        best = reach[i]
+        for t in range(indices.shape[1]):
+            j = indices[i, t]
+            dx = points[j, 0] - points[i, 0]
+            dy = points[j, 1] - points[i, 1]
+            dz = points[j, 2] - points[i, 2]
+            best = max(best, np.sqrt(dx * dx + dy * dy + dz * dz) + reach[j])
+        out[i] = best
+    return out
+
+
+def bounding_centre(points: np.ndarray) -> np.ndarray:
+    """(3,) float64 centre of the points' bounding box."""
+    return (points.min(axis=0) + points.max(axis=0)) / 2.0
+
+
+def rough_spacing(points: np.ndarray, seed: int = 0) -> float:
+    """A quick estimate of the spacing h from a random sample (sizes halos; never a network
+    input): the sample's points own its whole surface, so h^2 ~ sample mean area x m / n."""
+    n = len(points)
+    sample = points[np.random.default_rng(seed).choice(n, min(n, _ROUGH_SAMPLE), replace=False)]
+    distances, _ = cKDTree(sample).query(sample, k=min(len(sample), SPACING_K + 1), workers=-1)
+    area = spacing_areas(distances).mean() * len(sample) / n
+    return float(max(np.sqrt(area), 1e-12))
+
+
+def survey_scale(
+    points: np.ndarray, plan: TilePlan, *, config: DetectConfig, spacing: float
+) -> CloudScale:
+    """The unit and roughness of a cloud cut into tiles, measured as ``compute_features``
+    measures them on a whole cloud (same k-NN, graph and smallest-scale neighbourhoods), on
+    windows of the cloud with a halo of SURVEY_HALO ``spacing``: every tile whole when the
+    cloud has at most SURVEY_POINTS points (then the figures are the whole cloud's), else a
+    systematic sample of each tile's k-d cells of SURVEY_WINDOW points (every k-th cell, k
+    such that about SURVEY_POINTS points are measured): cells of equal counts, evenly spread,
+    so the sample weighs every part of the cloud as the whole cloud's mean and percentile do."""
+    n = len(points)
+    stride = max(1, int(round(n / SURVEY_POINTS)))
+    origin = bounding_centre(points)
+    areas, ratios = [], []
+    for t in range(plan.n_tiles):
+        core = plan.core(t)
+        if stride == 1:
+            windows = [(core, plan.lower[t], plan.upper[t])]
+        else:
+            cells = plan_tiles(points[core], tile_points=SURVEY_WINDOW)
+            windows = [
+                (core[cells.core(c)], cells.lower[c], cells.upper[c])
+                for c in range(t % stride, cells.n_tiles, stride)
+            ]
+        for window, lower, upper in windows:
+            ids = box_region(points, plan, lower, upper, window, SURVEY_HALO * spacing)
+            local = points[ids] - origin
+            k = min(len(local), max(SPACING_K, config.graph_k) + 1)
+            knn = cKDTree(local).query(local, k=k, workers=-1)
+            areas.append(spacing_areas(knn[0][: len(window)]))
+            if config.roughness:
+                smallest = (config.scales[0],)
+                if config.neighbourhood == "din":
+                    graph = laplace_graph(local, k=config.graph_k, knn=knn)
+                    hood = din_neighbourhoods(graph.adjacency, smallest, seed=config.seed, keys=ids)
+                else:
+                    hood = knn_neighbourhoods(local, smallest)
+                rows = slice(0, len(window))
+                ratios.append(neighbourhood_eigenvalues(local, hood[0], rows)[:, 0])
+    unit = float(max(np.sqrt(np.concatenate(areas).mean()), 1e-12))
+    if not config.roughness:
+        return CloudScale(unit, None, origin)
+    roughness = 0.0 if n < ROUGHNESS_MIN_POINTS else cloud_roughness(np.concatenate(ratios))
+    return CloudScale(unit, roughness, origin)

@@ -1,0 +1,120 @@
+"""Spatial tiles of a large cloud: a k-d split by point count, and each tile's halo.
+
+A cloud too large to describe in one go is cut into boxes holding at most ``tile_points``
+points each (split at the median of the longest side, so boxes stay compact in 3-D: scans are
+not 2.5-D). Every point lies in exactly one box, its tile's *core*; a tile is described with
+the points of every other box within ``halo`` of its own (its *halo*), so that each core point
+sees the neighbourhood it would see in the whole cloud. The plan and a tile's region are pure
+functions of the coordinates, so any process can rebuild tile ``t`` alone.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = ["TilePlan", "plan_tiles", "tile_region"]
+
+
+class TilePlan(NamedTuple):
+    """The tiles of a cloud.
+
+    order : (n,) int64 permutation of the points: tile t's core is ``order[starts[t]:starts[t+1]]``
+        (in increasing point index).
+    starts : (T + 1,) int64 offsets into ``order``.
+    lower, upper : (T, 3) float64 corners of each tile's box; the boxes partition the cloud's
+        bounding box, and a core point lies in its box (the upper side is closed where a point
+        sits on a split plane).
+    """
+
+    order: np.ndarray
+    starts: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+
+    @property
+    def n_tiles(self) -> int:
+        return len(self.starts) - 1
+
+    def core(self, t: int) -> np.ndarray:
+        """(m,) int64 indices of tile ``t``'s own points, increasing."""
+        return self.order[self.starts[t] : self.starts[t + 1]]
+
+
+def plan_tiles(points: np.ndarray, *, tile_points: int) -> TilePlan:
+    """Split a cloud into boxes of at most ``tile_points`` points (k-d split at the median).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    tile_points : int
+        Most core points per tile, at least 1. A cloud of at most this many points is one tile.
+
+    Returns
+    -------
+    TilePlan
+        Tiles in k-d order (neighbouring tiles tend to be close in the list).
+    """
+    if int(tile_points) != tile_points or tile_points < 1:
+        raise ValueError(f"tile_points must be a positive integer, got {tile_points!r}")
+    points = np.asarray(points, dtype=np.float64)
+    n = len(points)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    pending = [(np.arange(n, dtype=np.int64), lo, hi)]
+    tiles: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    while pending:
+        index, box_lo, box_hi = pending.pop()
+        if len(index) <= tile_points:
+            tiles.append((np.sort(index), box_lo, box_hi))
+            continue
+        axis = int(np.argmax(box_hi - box_lo))
+        half = len(index) // 2
+        values = points[index, axis]
+        part = np.argpartition(values, half)
+        cut = float(values[part[half]])
+        left, right = index[part[:half]], index[part[half:]]
+        left_hi, right_lo = box_hi.copy(), box_lo.copy()
+        left_hi[axis], right_lo[axis] = cut, cut
+        pending.append((right, right_lo, box_hi))  # popped second: left first, k-d order
+        pending.append((left, box_lo, left_hi))
+    sizes = np.array([len(t[0]) for t in tiles], dtype=np.int64)
+    return TilePlan(
+        order=np.concatenate([t[0] for t in tiles]),
+        starts=np.concatenate([[0], np.cumsum(sizes)]),
+        lower=np.array([t[1] for t in tiles], dtype=np.float64),
+        upper=np.array([t[2] for t in tiles], dtype=np.float64),
+    )
+
+
+def tile_region(points: np.ndarray, plan: TilePlan, t: int, halo: float) -> np.ndarray:
+    """Indices of tile ``t``'s core, then of its halo: the other tiles' points within ``halo``
+    of its box (per axis: the box grown by ``halo`` on every side).
+
+    Returns (m,) int64: the ``len(plan.core(t))`` core indices first, then the halo's, each
+    increasing.
+    """
+    return box_region(points, plan, plan.lower[t], plan.upper[t], plan.core(t), halo)
+
+
+def box_region(
+    points: np.ndarray,
+    plan: TilePlan,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    core: np.ndarray,
+    halo: float,
+) -> np.ndarray:
+    """``core`` (increasing indices of points inside the box ``lower``..``upper``), then every
+    other point of the cloud within ``halo`` of that box, increasing; found through the plan's
+    boxes, so only the tiles near the box are looked at."""
+    lo, hi = np.asarray(lower) - halo, np.asarray(upper) + halo
+    near = np.flatnonzero(np.all((plan.upper >= lo) & (plan.lower <= hi), axis=1))
+    parts = []
+    for u in near:
+        index = plan.core(int(u))
+        inside = np.all((points[index] >= lo) & (points[index] <= hi), axis=1)
+        parts.append(index[inside])
+    around = np.concatenate(parts) if parts else core[:0]
+    around = np.sort(np.setdiff1d(around, core, assume_unique=True))
+    return np.concatenate([core, around])

@@ -1,0 +1,123 @@
+"""Tiles: the k-d plan, halos, and tiled detection equal to whole-cloud detection."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from mslcore import DetectConfig, detect
+from mslcore.metrics import f1_score
+from mslcore.synthetic import make_mesh, sample_cloud
+from mslcore.tiles import plan_tiles, tile_region
+
+
+def test_plan_puts_every_point_in_exactly_one_box_of_at_most_tile_points():
+    rng = np.random.default_rng(0)
+    points = rng.random((20_000, 3)) * [4.0, 1.0, 0.2]
+    points[:3000] = points[0]  # many equal coordinates on a split plane
+    plan = plan_tiles(points, tile_points=1_500)
+    assert plan.n_tiles >= 16
+    np.testing.assert_array_equal(np.sort(plan.order), np.arange(len(points)))
+    for t in range(plan.n_tiles):
+        core = plan.core(t)
+        assert 0 < len(core) <= 1_500
+        assert (np.diff(core) > 0).all()
+        inside = (points[core] >= plan.lower[t]) & (points[core] <= plan.upper[t])
+        assert inside.all()
+    again = plan_tiles(points, tile_points=1_500)
+    np.testing.assert_array_equal(again.order, plan.order)
+
+
+def test_a_small_cloud_is_one_tile_and_bad_sizes_are_refused():
+    points = np.random.default_rng(1).random((100, 3))
+    assert plan_tiles(points, tile_points=100).n_tiles == 1
+    with pytest.raises(ValueError, match="tile_points"):
+        plan_tiles(points, tile_points=0)
+    with pytest.raises(ValueError, match="tile_points"):
+        DetectConfig(tile_points=10)
+
+
+def test_a_tiles_halo_is_every_other_point_within_the_halo_of_its_box():
+    points = np.random.default_rng(2).random((8_000, 3))
+    plan = plan_tiles(points, tile_points=1_000)
+    for t in (0, plan.n_tiles // 2):
+        region = tile_region(points, plan, t, halo=0.05)
+        core = plan.core(t)
+        np.testing.assert_array_equal(region[: len(core)], core)
+        near = np.all((points >= plan.lower[t] - 0.05) & (points <= plan.upper[t] + 0.05), axis=1)
+        expected = np.setdiff1d(np.flatnonzero(near), core)
+        np.testing.assert_array_equal(region[len(core) :], expected)
+
+
+def test_specks_are_counted_across_tile_borders_as_over_the_whole_graph():
+    from mslcore.pipeline import drop_specks, speck_free
+
+    rng = np.random.default_rng(3)
+    n = 2_000
+    rows, cols = rng.integers(0, n, 3_000), rng.integers(0, n, 3_000)
+    adjacency = sp.coo_matrix((np.ones(3_000), (rows, cols)), shape=(n, n)).tocsr()
+    adjacency = (adjacency + adjacency.T).tocsr()
+    sharp = rng.random(n) < 0.4
+    # the edges a tiled run keeps: from each sharp point to all its neighbours
+    start = np.repeat(np.arange(n), np.diff(adjacency.indptr))
+    edges = np.stack([start, adjacency.indices])[:, sharp[start]]
+    for size in (0, 2, 3, 6):
+        np.testing.assert_array_equal(
+            speck_free(sharp, edges, size), drop_specks(adjacency, sharp, size)
+        )
+
+
+@pytest.fixture(scope="module")
+def nonuniform_part():
+    mesh, segments = make_mesh(5)  # a part with sharp edges
+    return sample_cloud(mesh, segments, 60_000, sampling="nonuniform", seed=5)
+
+
+def test_tiled_detection_equals_the_whole_cloud_detection(nonuniform_part):
+    """The seam test: 8 tiles against one, on a 6x non-uniform sampling (whose sparse side
+    needs wider halos than the first guess: the halo check must grow them)."""
+    cloud = nonuniform_part
+    whole = detect(cloud.points)
+    tiled = detect(cloud.points, config=DetectConfig(tile_points=8_000))
+    assert whole.tiles == 1 and tiled.tiles >= 8
+    assert np.mean(tiled.labels == whole.labels) >= 0.999
+    difference = np.abs(tiled.sharpness - whole.sharpness)
+    assert np.mean(difference <= 0.02) >= 0.999
+    assert np.mean(difference == 0.0) >= 0.999  # the same numbers, not just close ones
+    # points near a tile border (within 5 h: those a short halo would hurt first) lose nothing
+    from mslcore.tiles import plan_tiles
+
+    plan = plan_tiles(cloud.points, tile_points=8_000)
+    border = np.zeros(len(cloud.points), dtype=bool)
+    for t in range(plan.n_tiles):
+        core = plan.core(t)
+        gap = np.minimum(cloud.points[core] - plan.lower[t], plan.upper[t] - cloud.points[core])
+        border[core] = gap.min(axis=1) < 5 * cloud.spacing
+    assert 0.1 < border.mean() < 0.9
+    f1_border = f1_score(cloud.labels[border], tiled.labels[border])
+    assert f1_border >= f1_score(cloud.labels[border], whole.labels[border]) - 0.005
+    assert f1_border > 0.8
+
+
+def test_the_survey_of_a_large_cloud_measures_what_the_whole_cloud_does(
+    nonuniform_part, monkeypatch
+):
+    from mslcore import features
+    from mslcore.config import FEATURE_FIELDS
+    from mslcore.model import load_model
+
+    model = load_model()
+    config = DetectConfig().with_(**{f: getattr(model.config, f) for f in FEATURE_FIELDS})
+    points = nonuniform_part.points
+    whole = features.compute_features(points, config=config)
+    plan = plan_tiles(points, tile_points=8_000)
+    spacing = features.rough_spacing(points)
+    assert spacing == pytest.approx(whole.unit, rel=0.15)  # only sizes halos
+    every = features.survey_scale(points, plan, config=config, spacing=spacing)
+    assert every.unit == pytest.approx(whole.unit, rel=1e-9)
+    assert every.roughness == pytest.approx(whole.roughness, abs=1e-9)
+    # a sample: every 4th window of 250 points (a cloud 4x the survey's size, in miniature)
+    monkeypatch.setattr(features, "SURVEY_POINTS", 15_000)
+    monkeypatch.setattr(features, "SURVEY_WINDOW", 250)
+    sampled = features.survey_scale(points, plan, config=config, spacing=spacing)
+    assert sampled.unit == pytest.approx(whole.unit, rel=0.05)
+    assert sampled.roughness == pytest.approx(whole.roughness, abs=0.01)
