@@ -40,7 +40,7 @@ from mslcore.result import Detection
 from mslcore.simplify import simplify
 from mslcore.tiles import plan_tiles, tile_region
 
-__all__ = ["compute_features", "detect", "detect_bands", "detect_file", "Features", "CloudScale"]
+__all__ = ["CloudScale", "Features", "compute_features", "detect", "detect_bands", "detect_file"]
 
 CHUNK_ROWS = 16_384  # descriptor rows per inference batch (~65 MB at the default width)
 HALO_SPACINGS = (
@@ -260,6 +260,8 @@ def score_cloud(
                 stages.progress("tiles", (t + 0.3 + 0.7 * inner) / plan.n_tiles)
 
         rows = _score_rows(features, model, bands, report)
+        if stages.progress is not None:
+            stages.progress("tiles", (t + 1) / plan.n_tiles)
         point_of_row = ids[features.order]
         core = point_of_row[: features.n_core]
         if done[core].any():

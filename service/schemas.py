@@ -51,7 +51,11 @@ class JobParametersIn(BaseModel):
         description="normal estimation: robust (default), pca, or input (the file's own normals)",
     )
     target_points: int | None = Field(
-        None, ge=16, le=100_000_000, description="isotropic simplification target (default 100000)"
+        None,
+        ge=16,
+        le=100_000_000,
+        description="a quick preview: simplify to about this many points first (default: none,"
+        " full resolution)",
     )
     output_format: OutputFormat = Field(
         "ply",

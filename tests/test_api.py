@@ -27,7 +27,7 @@ def test_submit_poll_download(client):
     job = wait_for_job(client, job["id"])
     assert job["state"] == "succeeded", job
     assert job["n_points"] == 3000 and 0 <= job["n_sharp"] <= 3000
-    assert {"read", "simplify", "inference", "write"} <= set(job["timings"])
+    assert {"read", "graph", "inference", "write"} <= set(job["timings"])
     assert job["progress"] == 1.0 and job["finished_at"] and job["expires_at"]
 
     ply = client.get(job["links"]["result_ply"])

@@ -141,16 +141,14 @@ def test_progress_reports_stages_in_order_and_can_abort(cloud):
     seen = []
     detect(cloud.points, progress=lambda stage, fraction: seen.append((stage, fraction)))
     stages = list(dict.fromkeys(s for s, _ in seen))
-    assert stages == [
-        "simplify",
-        "graph",
-        "neighbourhoods",
-        "normals",
-        "descriptors",
-        "inference",
-        "map_back",
-    ]
+    assert stages == ["graph", "neighbourhoods", "normals", "descriptors", "inference", "specks"]
     assert all(0.0 <= f <= 1.0 for _, f in seen)
+    tiled = []
+    config = DetectConfig(tile_points=4_000)
+    detect(cloud.points, config=config, progress=lambda s, f: tiled.append((s, f)))
+    assert list(dict.fromkeys(s for s, _ in tiled)) == ["plan", "survey", "tiles", "specks"]
+    moves = [f for s, f in tiled if s == "tiles"]
+    assert moves == sorted(moves) and moves[-1] == 1.0 and len(set(moves)) >= 2 * 4
 
     class Stop(Exception):
         pass
@@ -190,7 +188,7 @@ def test_estimated_spacing_is_the_nominal_spacing_whatever_the_sampling(sampling
     from scipy.spatial import cKDTree
 
     from mslcore import synthetic as syn
-    from mslcore.pipeline import estimated_spacing
+    from mslcore.features import estimated_spacing
 
     mesh, segments = syn.make_mesh(SEED)
     cloud = syn.sample_cloud(mesh, segments, 10_000, sampling=sampling, seed=2)
