@@ -97,6 +97,7 @@ _PLY_SIZES = {
     **{"double": 8, "int8": 1, "uint8": 1, "int16": 2, "uint16": 2, "int32": 4, "uint32": 4},
     **{"float32": 4, "float64": 8},
 }
+_WRITE_CHUNK = 1 << 20  # PLY records built and written at a time (~30 MB)
 _FILLED = np.ones(256, dtype=bool)  # byte -> not whitespace
 _FILLED[[ord(c) for c in " \t\r\n\v\f"]] = False
 
@@ -370,7 +371,9 @@ def read_cloud(
 
 
 def _split_normals(table: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None, dict]:
-    points = np.column_stack([table["x"], table["y"], table["z"]]).astype(np.float64)
+    points = np.empty((len(table["x"]), 3), dtype=np.float64)
+    for axis, name in enumerate("xyz"):
+        points[:, axis] = table[name]
     normals = None
     if all(name in table for name in _NORMAL_NAMES):
         normals = np.column_stack([table[name] for name in _NORMAL_NAMES])
@@ -429,7 +432,12 @@ def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> Po
         raise InputError(
             f"{path.name!r}: the vertex element has no x, y, z properties", "bad_shape"
         )
-    table = {name: np.array(vertex[name]) for name in names if vertex.dtype[name].kind in "biuf"}
+    # coordinates straight from the (memory-mapped) file into float64: no second full copy
+    table = {
+        name: vertex[name] if name in ("x", "y", "z") else np.array(vertex[name])
+        for name in names
+        if vertex.dtype[name].kind in "biuf"
+    }
     points, normals, properties = _split_normals(table)
     return PointCloud(points, normals, properties, "ply")
 
@@ -809,20 +817,32 @@ def _write_atomically(path, write: Callable[[IO[bytes]], object]) -> None:
 
 
 def ply_vertex_array(
-    cloud: PointCloud, detection: Detection, viewer: str | None = None
+    cloud: PointCloud,
+    detection: Detection,
+    viewer: str | None = None,
+    rows: slice = slice(None),
+    xyz_dtype: np.dtype | None = None,
 ) -> np.ndarray:
-    """The PLY vertex records of a detection: (n,) structured little-endian array, in file order."""
-    points = np.asarray(detection.points if cloud is None else cloud.points, dtype=np.float64)
-    as_float32 = points.astype(np.float32)
-    xyz = as_float32 if np.array_equal(as_float32, points) else points
-    columns: list[tuple[str, np.ndarray]] = [(axis, xyz[:, i]) for i, axis in enumerate("xyz")]
+    """The PLY vertex records of a detection: (n,) structured little-endian array, in file order.
+
+    rows : the records of a contiguous slice of the points only (the writer goes chunk by
+        chunk, so a large cloud's records never exist whole).
+    xyz_dtype : the coordinates' type; default float32 when that is lossless for these rows,
+        else float64 (``_ply_xyz_dtype`` decides it once for a whole cloud).
+    """
+    points = np.asarray(detection.points if cloud is None else cloud.points)[rows]
+    if xyz_dtype is None:
+        xyz_dtype = _ply_xyz_dtype(points)
+    columns: list[tuple[str, np.ndarray]] = [
+        (axis, points[:, i].astype(xyz_dtype)) for i, axis in enumerate("xyz")
+    ]
     for name, values in cloud.properties.items():
         if name not in _WRITTEN_NAMES and np.ndim(values) == 1:
-            columns.append((name, _ply_values(np.asarray(values))))
-    normals = np.asarray(detection.normals, dtype=np.float32)
+            columns.append((name, _ply_values(np.asarray(values)[rows])))
+    normals = np.asarray(detection.normals[rows], dtype=np.float32)
     columns += [(axis, normals[:, i]) for i, axis in enumerate(_NORMAL_NAMES)]
-    sharpness = np.asarray(detection.sharpness, dtype=np.float32)
-    columns.append(("sharp", np.asarray(detection.labels).astype(np.uint8)))
+    sharpness = np.asarray(detection.sharpness[rows], dtype=np.float32)
+    columns.append(("sharp", np.asarray(detection.labels[rows]).astype(np.uint8)))
     columns.append(("sharpness", sharpness))
     if viewer == "cloudcompare":
         columns.append(("scalar_sharpness", sharpness))
@@ -833,6 +853,15 @@ def ply_vertex_array(
     for name, values in columns:
         records[name] = values
     return records
+
+
+def _ply_xyz_dtype(points: np.ndarray, chunk: int = 1 << 20) -> np.dtype:
+    """float32 when every coordinate survives the cast to it, else float64 (chunk by chunk)."""
+    for start in range(0, len(points), chunk):
+        part = np.asarray(points[start : start + chunk], dtype=np.float64)
+        if not np.array_equal(part.astype(np.float32), part):
+            return np.dtype(np.float64)
+    return np.dtype(np.float32)
 
 
 def _ply_values(values: np.ndarray) -> np.ndarray:
@@ -851,7 +880,8 @@ def _ply_values(values: np.ndarray) -> np.ndarray:
 def _write_ply(
     stream: IO[bytes], cloud: PointCloud, detection: Detection, ascii: bool, viewer
 ) -> None:
-    records = ply_vertex_array(cloud, detection, viewer)
+    xyz_dtype = _ply_xyz_dtype(cloud.points)
+    records = ply_vertex_array(cloud, detection, viewer, slice(0, 1), xyz_dtype)  # the layout
     model = " ".join(f"{key}={value}" for key, value in detection.model.items())
     lines = [
         "ply",
@@ -859,21 +889,24 @@ def _write_ply(
         f"comment mslnet {mslcore.__version__} {model} threshold={detection.threshold:g} band={detection.band} min_feature_points={detection.min_feature_points} network_points={detection.network_points} tiles={detection.tiles}".replace(
             "\n", " "
         ),
-        f"element vertex {len(records)}",
+        f"element vertex {cloud.n_points}",
     ]
     lines += [
         f"property {_PLY_TYPES[records.dtype[name].str[1:]]} {name}" for name in records.dtype.names
     ]
     lines.append("end_header")
     stream.write(("\n".join(lines) + "\n").encode("ascii", "replace"))
-    if not ascii:
-        stream.write(memoryview(np.ascontiguousarray(records).view(np.uint8)))  # no second copy
-        return
     formats = []
     for name in records.dtype.names:
         kind = records.dtype[name]
         formats.append("%d" if kind.kind in "iu" else "%.9g" if kind.itemsize == 4 else "%.17g")
-    np.savetxt(stream, records, fmt=formats, delimiter=" ")
+    for start in range(0, cloud.n_points, _WRITE_CHUNK):
+        rows = slice(start, min(cloud.n_points, start + _WRITE_CHUNK))
+        records = ply_vertex_array(cloud, detection, viewer, rows, xyz_dtype)
+        if ascii:
+            np.savetxt(stream, records, fmt=formats, delimiter=" ")
+        else:
+            stream.write(memoryview(records.view(np.uint8)))
 
 
 def _write_npz(stream: IO[bytes], detection: Detection) -> None:

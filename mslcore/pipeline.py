@@ -184,7 +184,7 @@ def _score_rows(features: Features, model, bands, report) -> dict[str, np.ndarra
 
 def _sharp_edges(features: Features, point_of_row, sharp_rows: np.ndarray) -> np.ndarray:
     """(2, e) the graph edges from the core rows ``sharp_rows`` to all their neighbours, as
-    indices of the cloud (``point_of_row``)."""
+    indices of the cloud (``point_of_row``, whose integer type they keep)."""
     adjacency = features.adjacency[sharp_rows]
     start = np.repeat(point_of_row[sharp_rows], np.diff(adjacency.indptr))
     return np.stack([start, point_of_row[adjacency.indices]])
@@ -245,6 +245,7 @@ def score_cloud(
     scale = survey_scale(points, plan, config=config, spacing=spacing)
     stages.end()
     halo, done = HALO_SPACINGS * spacing, np.zeros(n, dtype=bool)
+    index_type = np.int32 if n < 2**31 else np.int64  # edges of a big cloud: half the memory
     timings: dict[str, float] = {}
     for t in range(plan.n_tiles):
         ids, features, spent, halo_used = _tile_features(
@@ -262,7 +263,7 @@ def score_cloud(
         rows = _score_rows(features, model, bands, report)
         if stages.progress is not None:
             stages.progress("tiles", (t + 1) / plan.n_tiles)
-        point_of_row = ids[features.order]
+        point_of_row = ids[features.order].astype(index_type)
         core = point_of_row[: features.n_core]
         if done[core].any():
             raise AssertionError(f"tile {t} describes points another tile did")
