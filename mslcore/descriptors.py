@@ -11,61 +11,196 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from mslcore.config import FEATURES
+from mslcore.config import EDGE_FIT_CAP, FEATURES
 from mslcore.din import Neighbourhood
+from mslcore.edgefit import _fit_patch
 from mslcore.normals import sym3_eigenvalues
 
 
+@nb.njit(cache=True, inline="always")
+def _distance_ranks(key, packed, rank, order, low, bits):
+    """rank[t] = position of entry t when the keys are sorted stably (ties keep slot order);
+    order is its inverse.
+
+    Each key's float64 bits, made order-preserving as an int64, lose their ``bits`` lowest bits
+    to the slot index: the packed keys are then distinct and one branch-free count per entry
+    ranks them. Where two keys agree in all kept bits (exact or near ties) the packed order may
+    not be the keys' own, so those rows fall back to an exact insertion sort.
+    """
+    s = key.shape[0]
+    raw = key.view(np.int64)
+    for t in range(s):
+        v = raw[t]
+        if v < 0:  # negative floats: flip the magnitude bits so the ints order as the floats
+            v ^= np.int64(0x7FFFFFFFFFFFFFFF)
+        packed[t] = (v & ~low) | t
+    for t in range(s):
+        kt = packed[t]
+        r = 0
+        for u in range(s):
+            r += packed[u] < kt
+        rank[t] = r
+    for t in range(s):
+        order[rank[t]] = t
+    tie = False
+    for q in range(1, s):
+        tie |= (packed[order[q]] >> bits) == (packed[order[q - 1]] >> bits)
+    if tie:
+        for t in range(s):  # insertion sort of the slots by key (stable)
+            k = key[t]
+            q = t
+            while q > 0 and key[order[q - 1]] > k:
+                order[q] = order[q - 1]
+                q -= 1
+            order[q] = t
+        for q in range(s):
+            rank[order[q]] = q
+
+
 @nb.njit(cache=True, parallel=True, fastmath=True)
-def _descriptor_kernel(
-    points, normals, smooth, indices, levels, unit, by_value, channels, out, offset
+def _neighbourhood_kernel(
+    data, fit_columns, indices, levels, offset, unit, cap, by_value, channels, cnc, eig, fit
 ):
+    """Every per-neighbourhood quantity of rows offset..offset+n from one gather per point.
+
+    data : (N, 3 + 3 k) float64, per point its position then k unit normal sets (set 0: the
+        normals, set 1: the smooth normals of the "cnc_smooth" channel).
+    cnc : (n, s, c) float32 serialised neighbour channels, or empty to skip;
+    eig : (n, 2) float32 eigenvalue ratios, or empty; fit : (n, 3 len(fit_columns)) float32
+        two-plane fits on the normal sets starting at ``fit_columns``, or empty.
+    """
     n, s = indices.shape
+    m, width = s + 1, data.shape[1]
     n_channels = channels.shape[0]
+    do_cnc, do_eig = cnc.shape[0] > 0, eig.shape[0] > 0
+    n_fits = fit_columns.shape[0] if fit.shape[0] > 0 else 0
+    bits = 1
+    while (1 << bits) < s:
+        bits += 1
+    low = np.int64((1 << bits) - 1)
+    inv_unit = 1.0 / unit
     n_blocks = min(n, 64)
     block = (n + n_blocks - 1) // n_blocks
-    inv_unit = 1.0 / unit
     for b in nb.prange(n_blocks):
-        sorted_key = np.empty(s, dtype=np.float64)
+        g = np.empty((width, m))  # the patch: entry s is the centre; positions relative to it
+        key = np.empty(s)
+        packed = np.empty(s, dtype=np.int64)
+        rank = np.empty(s, dtype=np.int64)
         order = np.empty(s, dtype=np.int64)
-        values = np.empty(len(FEATURES), dtype=np.float64)  # one neighbour's channels
+        values = np.empty(len(FEATURES))  # one neighbour's channels
+        wa = np.empty(m)
         for i in range(b * block, min(n, (b + 1) * block)):
-            p = offset + i  # the centre point of row i
-            px, py, pz = points[p, 0], points[p, 1], points[p, 2]
-            ax, ay, az = normals[p, 0], normals[p, 1], normals[p, 2]
-            sx, sy, sz = smooth[p, 0], smooth[p, 1], smooth[p, 2]
-            # first the order alone (squared distance, or CNC for "value")...
+            p = offset + i
+            cx, cy, cz = data[p, 0], data[p, 1], data[p, 2]
             for t in range(s):
                 j = indices[i, t]
-                if by_value:
-                    c = ax * normals[j, 0] + ay * normals[j, 1] + az * normals[j, 2]
-                    key = -min(abs(c), 1.0)
-                else:
-                    dx, dy, dz = points[j, 0] - px, points[j, 1] - py, points[j, 2] - pz
-                    key = dx * dx + dy * dy + dz * dz
-                # insertion sort: wavefront order is nearly distance order, so this is ~linear
-                q = t
-                while q > 0 and sorted_key[q - 1] > key:
-                    sorted_key[q] = sorted_key[q - 1]
-                    order[q] = order[q - 1]
-                    q -= 1
-                sorted_key[q] = key
-                order[q] = t
-            # ...then every channel, written straight into its serialised slot
-            for t in range(s):
-                q = order[t]
-                j = indices[i, q]
-                dx, dy, dz = points[j, 0] - px, points[j, 1] - py, points[j, 2] - pz
-                c = ax * normals[j, 0] + ay * normals[j, 1] + az * normals[j, 2]
-                values[0] = min(abs(c), 1.0)
-                values[1] = np.sqrt(dx * dx + dy * dy + dz * dz) * inv_unit
-                values[2] = levels[i, q]
-                values[3] = abs(dx * ax + dy * ay + dz * az) * inv_unit
-                c = sx * smooth[j, 0] + sy * smooth[j, 1] + sz * smooth[j, 2]
-                values[4] = min(abs(c), 1.0)
-                for k in range(n_channels):
-                    out[i, t, k] = values[channels[k]]
-    return out
+                g[0, t] = data[j, 0] - cx
+                g[1, t] = data[j, 1] - cy
+                g[2, t] = data[j, 2] - cz
+                for c in range(3, width):
+                    g[c, t] = data[j, c]
+            g[0, s] = g[1, s] = g[2, s] = 0.0
+            for c in range(3, width):
+                g[c, s] = data[p, c]
+            if do_cnc:
+                ax, ay, az = g[3, s], g[4, s], g[5, s]
+                sx, sy, sz = g[6, s], g[7, s], g[8, s]
+                for t in range(s):
+                    if by_value:
+                        c = ax * g[3, t] + ay * g[4, t] + az * g[5, t]
+                        key[t] = -min(abs(c), 1.0)
+                    else:
+                        key[t] = g[0, t] * g[0, t] + g[1, t] * g[1, t] + g[2, t] * g[2, t]
+                _distance_ranks(key, packed, rank, order, low, bits)
+                for q in range(s):
+                    t = order[q]
+                    dx, dy, dz = g[0, t], g[1, t], g[2, t]
+                    c = ax * g[3, t] + ay * g[4, t] + az * g[5, t]
+                    values[0] = min(abs(c), 1.0)
+                    values[1] = np.sqrt(dx * dx + dy * dy + dz * dz) * inv_unit
+                    values[2] = levels[i, t]
+                    values[3] = abs(dx * ax + dy * ay + dz * az) * inv_unit
+                    c = sx * g[6, t] + sy * g[7, t] + sz * g[8, t]
+                    values[4] = min(abs(c), 1.0)
+                    for k in range(n_channels):
+                        cnc[i, q, k] = values[channels[k]]
+            if do_eig:
+                mx = my = mz = 0.0
+                for t in range(m):
+                    mx += g[0, t]
+                    my += g[1, t]
+                    mz += g[2, t]
+                mx, my, mz = mx / m, my / m, mz / m
+                c00 = c01 = c02 = c11 = c12 = c22 = 0.0
+                for t in range(m):
+                    dx, dy, dz = g[0, t] - mx, g[1, t] - my, g[2, t] - mz
+                    c00 += dx * dx
+                    c01 += dx * dy
+                    c02 += dx * dz
+                    c11 += dy * dy
+                    c12 += dy * dz
+                    c22 += dz * dz
+                e0, e1, e2 = sym3_eigenvalues(c00, c01, c02, c11, c12, c22)
+                total = max(e0 + e1 + e2, 1e-300)
+                eig[i, 0] = max(e0, 0.0) / total
+                eig[i, 1] = max(e1, 0.0) / total
+            for f in range(n_fits):
+                c = fit_columns[f]
+                d, cos, res = _fit_patch(g[0], g[1], g[2], g[c], g[c + 1], g[c + 2], wa, unit, cap)
+                fit[i, 3 * f], fit[i, 3 * f + 1], fit[i, 3 * f + 2] = d, cos, res
+    return cnc
+
+
+def neighbour_data(points: np.ndarray, *normal_sets: np.ndarray) -> np.ndarray:
+    """(n, 3 + 3 k) float64: each point's position and its k normal sets side by side, the
+    layout the neighbourhood kernel gathers one row per neighbour from."""
+    return np.ascontiguousarray(np.hstack([points, *normal_sets]), dtype=np.float64)
+
+
+_NO_FLOATS = np.empty((0, 0), dtype=np.float32)
+_NO_COLUMNS = np.empty(0, dtype=np.int64)
+
+
+def describe_neighbourhoods(
+    data: np.ndarray,
+    neighbourhood: Neighbourhood,
+    *,
+    unit: float,
+    rows: slice = slice(None),
+    serialization: str = "distance",
+    features: tuple[str, ...] = ("cnc",),
+    cnc_out: np.ndarray | None = None,
+    eigenvalues_out: np.ndarray | None = None,
+    fit_columns: tuple[int, ...] = (),
+    fit_out: np.ndarray | None = None,
+) -> None:
+    """Fill the CNC channels, eigenvalue ratios and two-plane fits of a slice of rows in one
+    pass over each neighbourhood (each neighbour's row of ``data`` is read once for all three).
+
+    data : ``neighbour_data(points, normals, smooth_normals, ...)``.
+    cnc_out : (rows, s, len(features)) float32 to fill (see ``cnc_descriptors``), or None.
+    eigenvalues_out : (rows, 2) float32 (see ``neighbourhood_eigenvalues``), or None.
+    fit_columns, fit_out : the first column in ``data`` of each normal set to fit, and the
+        (rows, 3 len(fit_columns)) float32 to fill (see ``edgefit.edge_fit``).
+    Any ``out`` may be a strided view into a larger matrix.
+    """
+    start, stop, _ = rows.indices(len(neighbourhood.indices))
+    indices = neighbourhood.indices[start:stop]
+    channels = np.asarray([FEATURES.index(f) for f in features], dtype=np.int64)
+    _neighbourhood_kernel(
+        data,
+        np.asarray(fit_columns, dtype=np.int64) if fit_columns else _NO_COLUMNS,
+        indices,
+        neighbourhood.levels[start:stop],
+        start,
+        float(unit),
+        EDGE_FIT_CAP,
+        serialization == "value",
+        channels,
+        _NO_FLOATS.reshape(0, 0, 0) if cnc_out is None else cnc_out,
+        _NO_FLOATS if eigenvalues_out is None else eigenvalues_out,
+        _NO_FLOATS if fit_out is None else fit_out,
+    )
 
 
 def cnc_descriptors(
@@ -108,49 +243,15 @@ def cnc_descriptors(
         raise ValueError(
             f"out must be ({n}, {s}, {len(channels)}) float32, got {out.shape} {out.dtype}"
         )
-    _descriptor_kernel(
-        np.ascontiguousarray(points, dtype=np.float64),
-        np.ascontiguousarray(normals, dtype=np.float64),
-        np.ascontiguousarray(smooth, dtype=np.float64),
-        np.ascontiguousarray(neighbourhood.indices[start:stop]),
-        np.ascontiguousarray(neighbourhood.levels[start:stop]),
-        float(unit),
-        serialization == "value",
-        channels,
-        out,
-        start,
+    describe_neighbourhoods(
+        neighbour_data(points, normals, smooth),
+        neighbourhood,
+        unit=unit,
+        rows=slice(start, stop),
+        serialization=serialization,
+        features=features,
+        cnc_out=out,
     )
-    return out
-
-
-@nb.njit(cache=True, parallel=True)
-def _eigen_kernel(points, indices, offset):
-    n, s = indices.shape
-    out = np.empty((n, 2), dtype=np.float32)
-    for i in nb.prange(n):
-        p = offset + i
-        mx, my, mz = points[p, 0], points[p, 1], points[p, 2]
-        for t in range(s):
-            j = indices[i, t]
-            mx += points[j, 0]
-            my += points[j, 1]
-            mz += points[j, 2]
-        m = s + 1.0
-        mx, my, mz = mx / m, my / m, mz / m
-        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
-        for t in range(s + 1):
-            q = np.int64(p) if t == s else np.int64(indices[i, t])
-            dx, dy, dz = points[q, 0] - mx, points[q, 1] - my, points[q, 2] - mz
-            c00 += dx * dx
-            c01 += dx * dy
-            c02 += dx * dz
-            c11 += dy * dy
-            c12 += dy * dz
-            c22 += dz * dz
-        e0, e1, e2 = sym3_eigenvalues(c00, c01, c02, c11, c12, c22)
-        total = max(e0 + e1 + e2, 1e-300)
-        out[i, 0] = max(e0, 0.0) / total
-        out[i, 1] = max(e1, 0.0) / total
     return out
 
 
@@ -162,8 +263,13 @@ def neighbourhood_eigenvalues(
     λ0/Σ is the surface variation (0 on a plane, up to 1/3 at a corner); λ1/Σ tells an edge
     (one spread direction fewer) from a corner. Returns (n, 2) float32.
     """
-    return _eigen_kernel(
-        np.ascontiguousarray(points, dtype=np.float64),
-        np.ascontiguousarray(neighbourhood.indices[rows]),
-        rows.indices(len(neighbourhood.indices))[0],
+    start, stop, _ = rows.indices(len(neighbourhood.indices))
+    out = np.empty((stop - start, 2), dtype=np.float32)
+    describe_neighbourhoods(
+        neighbour_data(points),
+        neighbourhood,
+        unit=1.0,
+        rows=slice(start, stop),
+        eigenvalues_out=out,
     )
+    return out

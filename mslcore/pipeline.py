@@ -22,9 +22,12 @@ from mslcore.config import (
     SPACING_K,
     DetectConfig,
 )
-from mslcore.descriptors import cnc_descriptors, neighbourhood_eigenvalues
+from mslcore.descriptors import (
+    describe_neighbourhoods,
+    neighbour_data,
+    neighbourhood_eigenvalues,
+)
 from mslcore.din import din_neighbourhoods, knn_neighbourhoods
-from mslcore.edgefit import edge_fit
 from mslcore.errors import InputError
 from mslcore.graph import laplace_graph
 from mslcore.io import validate_points
@@ -63,15 +66,11 @@ class Features:
         self.width = sum(s * len(config.features) + self.n_extra for s in config.scales)
 
     @cached_property
-    def eigenvalue_ratios(self) -> list[np.ndarray]:
-        """(n, 2) covariance eigenvalue ratios of every point's neighbourhood, per scale: computed
-        once, on first use (inside the descriptors stage), for the rows and the roughness."""
-        return [neighbourhood_eigenvalues(self.points, hood) for hood in self.neighbourhoods]
-
-    @cached_property
-    def fit_normals(self) -> np.ndarray:
-        """(2, n, 3) float64: the normals and the smooth normals, for the edge fits' one pass."""
-        return np.stack([self.normals, self.smooth_normals]).astype(np.float64)
+    def neighbour_data(self) -> np.ndarray:
+        """(n, 9) float64 rows of position, normal and smooth normal: every kernel's gather
+        reads one row per neighbour (``descriptors.neighbour_data``)."""
+        smooth = self.normals if self.smooth_normals is None else self.smooth_normals
+        return neighbour_data(self.points, self.normals, smooth)
 
     @cached_property
     def roughness(self) -> float | None:
@@ -81,7 +80,8 @@ class Features:
             return None
         if len(self.points) < ROUGHNESS_MIN_POINTS:
             return 0.0
-        return cloud_roughness(self.eigenvalue_ratios[0][:, 0])
+        ratios = neighbourhood_eigenvalues(self.points, self.neighbourhoods[0])
+        return cloud_roughness(ratios[:, 0])
 
     @property
     def padded(self) -> np.ndarray:
@@ -97,31 +97,32 @@ class Features:
         start, stop, _ = rows.indices(len(self.order))
         n, n_channels = stop - start, len(self.config.features)
         out = np.empty((n, self.width), dtype=np.float32)
+        roughness = self.roughness
         column = 0
-        for scale, (s, hood) in enumerate(zip(self.config.scales, self.neighbourhoods)):
-            block = out[:, column : column + s * n_channels].reshape(n, s, n_channels)
-            cnc_descriptors(
-                self.points,
-                self.normals,
-                hood,
-                unit=self.unit,
-                serialization=self.config.serialization,
-                features=self.config.features,
-                smooth_normals=self.smooth_normals,
-                out=block,
-                rows=slice(start, stop),
-            )
+        for s, hood in zip(self.config.scales, self.neighbourhoods):
+            cnc = out[:, column : column + s * n_channels].reshape(n, s, n_channels)
             column += s * n_channels
+            eigenvalues = fit = None
             if self.config.eigenvalues:
-                out[:, column : column + 2] = self.eigenvalue_ratios[scale][start:stop]
+                eigenvalues = out[:, column : column + 2]
                 column += 2
             if self.config.edge_fit:
-                out[:, column : column + 6] = edge_fit(
-                    self.points, self.fit_normals, hood, unit=self.unit, rows=slice(start, stop)
-                )
+                fit = out[:, column : column + 6]  # on the normals, then on the smooth normals
                 column += 6
+            describe_neighbourhoods(
+                self.neighbour_data,
+                hood,
+                unit=self.unit,
+                rows=slice(start, stop),
+                serialization=self.config.serialization,
+                features=self.config.features,
+                cnc_out=cnc,
+                eigenvalues_out=eigenvalues,
+                fit_columns=(3, 6),
+                fit_out=fit,
+            )
             if self.config.roughness:
-                out[:, column] = self.roughness
+                out[:, column] = roughness
                 column += 1
         return out
 

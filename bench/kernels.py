@@ -1,0 +1,110 @@
+"""In-process interleaved A/B timings of the pipeline's kernels, old against new.
+
+Each pair runs alternately (old, new, cKDTree k=7 query, old, new, ...) in one process on the
+same inputs, so the load of a shared machine falls on both alike; the report gives medians, the
+new/old ratio and each median as a multiple of the k=7 query of the same cloud.
+
+    PYTHONPATH=. python bench/kernels.py [--points 100000] [--repeats 7] [--only describe,...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mslcore.benchmark import benchmark_cloud  # noqa: E402
+from mslcore.config import FEATURE_FIELDS, DetectConfig  # noqa: E402
+from mslcore.model import load_model  # noqa: E402
+from mslcore.pipeline import CHUNK_ROWS, compute_features  # noqa: E402
+from tests.reference_kernels import reference_describe  # noqa: E402
+
+
+def describe_pair(features):
+    """Every chunk of the descriptor stage: the per-quantity kernels against the fused one."""
+    n = len(features.order)
+    chunks = [slice(s, min(n, s + CHUNK_ROWS)) for s in range(0, n, CHUNK_ROWS)]
+    smooth = features.smooth_normals
+    sets = np.stack([features.normals, smooth]).astype(np.float64)
+
+    def old():
+        for rows in chunks:
+            reference_describe(features, rows, sets)
+
+    def new():
+        for rows in chunks:
+            features.describe(rows)
+
+    return old, new
+
+
+PAIRS = {"describe": describe_pair}
+
+
+def interleaved(pairs: dict, points: np.ndarray, repeats: int) -> dict:
+    """Medians of alternating runs of each pair's (old, new) and of a k=7 k-d tree query."""
+    times = {name: ([], []) for name in pairs}
+    knn = []
+    for old, new in pairs.values():  # warm-up: compile, fill caches
+        old(), new()
+    for _ in range(repeats):
+        for name, (old, new) in pairs.items():
+            for fn, store in zip((old, new), times[name]):
+                tick = time.perf_counter()
+                fn()
+                store.append(time.perf_counter() - tick)
+        tick = time.perf_counter()
+        cKDTree(points).query(points, k=7, workers=-1)
+        knn.append(time.perf_counter() - tick)
+    reference = statistics.median(knn)
+    report = {"kdtree_k7_s": reference}
+    for name, (old, new) in times.items():
+        a, b = statistics.median(old), statistics.median(new)
+        report[name] = {
+            "old_s": a,
+            "new_s": b,
+            "new/old": b / a,
+            "old/knn": a / reference,
+            "new/knn": b / reference,
+        }
+    return report
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--points", type=int, default=100_000)
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--only", default=",".join(PAIRS))
+    args = parser.parse_args()
+    model = load_model()
+    points = benchmark_cloud(args.points)
+    config = DetectConfig(target_points=max(200_000, args.points))
+    config = config.with_(**{f: getattr(model.config, f) for f in FEATURE_FIELDS})
+    features = compute_features(points, config=config)
+    context = {"points": points, "config": config, "model": model, "features": features}
+    pairs = {}
+    for name in args.only.split(","):
+        maker = PAIRS[name]
+        wanted = maker.__code__.co_varnames[: maker.__code__.co_argcount]
+        pairs[name] = maker(*(context[w] for w in wanted))
+    report = interleaved(pairs, points, args.repeats)
+    print(f"{args.points:,} points, medians of {args.repeats} interleaved runs")
+    print(f"cKDTree k=7 query: {report.pop('kdtree_k7_s'):.4f} s")
+    print("| kernel | old s | new s | new/old | old / kNN | new / kNN |")
+    print("|---|---|---|---|---|---|")
+    for name, r in report.items():
+        print(
+            f"| {name} | {r['old_s']:.4f} | {r['new_s']:.4f} | {r['new/old']:.2f} | "
+            f"{r['old/knn']:.2f} | {r['new/knn']:.2f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,67 @@
+"""The fused neighbourhood kernel against the per-quantity kernels it replaced
+(``tests/reference_kernels.py``): the shipped network was trained on the latter's values."""
+
+import numpy as np
+import pytest
+
+from mslcore.benchmark import benchmark_cloud
+from mslcore.config import FEATURES, DetectConfig
+from mslcore.descriptors import cnc_descriptors, neighbourhood_eigenvalues
+from mslcore.din import din_neighbourhoods
+from mslcore.graph import laplace_graph
+from mslcore.pipeline import compute_features
+from tests.reference_kernels import _descriptor_kernel, _eigen_kernel, reference_describe
+from tests.test_descriptors import folded_sheet
+from tests.test_din import grid_plane
+
+
+@pytest.fixture(scope="module")
+def features():
+    config = DetectConfig(target_points=10_000, roughness=True, edge_fit=True)
+    return compute_features(benchmark_cloud(3_000, seed=3), config=config)
+
+
+def test_descriptor_rows_equal_the_reference_kernels(features):
+    rows = slice(500, 2_100)
+    np.testing.assert_allclose(
+        features.describe(rows), reference_describe(features, rows), rtol=1e-6, atol=1e-7
+    )
+
+
+@pytest.mark.parametrize("serialization", ["distance", "value"])
+@pytest.mark.parametrize("sheet", ["grid", "fold"])
+def test_cnc_rows_equal_the_reference_on_tied_distances(serialization, sheet):
+    """Grids tie many distances exactly (and |cos| values, for "value"): the order among ties
+    stays the slot order, as the reference's stable insertion sort leaves it."""
+    if sheet == "grid":
+        points = grid_plane(40)
+        normals = np.tile([0, 0, 1.0], (len(points), 1))
+    else:
+        points, normals = folded_sheet(40)
+    graph = laplace_graph(points)
+    hood = din_neighbourhoods(graph.adjacency, (64,))[0]
+    new = cnc_descriptors(
+        points,
+        normals,
+        hood,
+        unit=0.7,
+        serialization=serialization,
+        features=FEATURES,
+        smooth_normals=normals[::-1].copy(),
+    )
+    old = np.empty_like(new)
+    _descriptor_kernel(
+        points,
+        normals,
+        normals[::-1].copy(),
+        hood.indices,
+        hood.levels,
+        0.7,
+        serialization == "value",
+        np.arange(len(FEATURES)),
+        old,
+        0,
+    )
+    np.testing.assert_allclose(new, old, rtol=1e-6, atol=1e-7)
+    ratios = neighbourhood_eigenvalues(points, hood)
+    np.testing.assert_allclose(ratios, _eigen_kernel(points, hood.indices, 0), atol=1e-7)
