@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -45,7 +46,29 @@ def describe_pair(features):
     return old, new
 
 
-PAIRS = {"describe": describe_pair}
+def detect_file_pair(points, model):
+    """File to labeled file (``detect_file``, PLY in and out, no simplification), with the old
+    descriptor kernels patched into ``Features.describe`` against the pipeline as it is."""
+    from mslcore import pipeline
+    from mslcore.benchmark import write_benchmark_ply
+
+    folder = Path(tempfile.mkdtemp())
+    source, target = folder / "in.ply", folder / "out.ply"
+    write_benchmark_ply(source, len(points))
+    config = DetectConfig(target_points=max(200_000, len(points)))
+    fused = pipeline.Features.describe
+
+    def run(describe):
+        pipeline.Features.describe = describe
+        try:
+            pipeline.detect_file(source, target, config=config, model=model)
+        finally:
+            pipeline.Features.describe = fused
+
+    return (lambda: run(reference_describe), lambda: run(fused))
+
+
+PAIRS = {"describe": describe_pair, "detect_file": detect_file_pair}
 
 
 def interleaved(pairs: dict, points: np.ndarray, repeats: int) -> dict:

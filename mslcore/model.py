@@ -9,12 +9,20 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-import torch
-from torch import nn
+
+# OpenMP threads (torch's and numba's share one libgomp) that wait by spinning lose whole time
+# slices at every barrier when a busy machine deschedules a partner: on 2 shared cores one
+# 100k-point inference took 2.3 s instead of 0.25 s. Sleeping waits cost a few percent when the
+# machine is idle. Read once, when torch loads libgomp, so an explicit setting still wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import torch  # noqa: E402
+from torch import nn  # noqa: E402
 
 from mslcore.config import FEATURE_VERSION, DetectConfig
 
