@@ -68,7 +68,23 @@ def detect_file_pair(points, model):
     return (lambda: run(reference_describe), lambda: run(fused))
 
 
-PAIRS = {"describe": describe_pair, "detect_file": detect_file_pair}
+def chunks_pair(features, model):
+    """The descriptor and inference loop of ``detect`` in blocks of ``CHUNK_ROWS`` rows against
+    blocks of half as many (a block of 16k rows is 67 MB of fresh memory per chunk)."""
+    n = len(features.order)
+
+    def run(size):
+        for start in range(0, n, size):
+            model.predict_bands(features.describe(slice(start, min(n, start + size))))
+
+    return (lambda: run(CHUNK_ROWS), lambda: run(CHUNK_ROWS // 2))
+
+
+PAIRS = {
+    "describe": describe_pair,
+    "chunks": chunks_pair,
+    "detect_file": detect_file_pair,
+}
 
 
 def interleaved(pairs: dict, points: np.ndarray, repeats: int) -> dict:

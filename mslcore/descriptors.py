@@ -97,8 +97,14 @@ def _neighbourhood_kernel(
                 g[0, t] = data[j, 0] - cx
                 g[1, t] = data[j, 1] - cy
                 g[2, t] = data[j, 2] - cz
-                for c in range(3, width):
-                    g[c, t] = data[j, c]
+            if width >= 9:  # the pipeline's layout, unrolled
+                for t in range(s):
+                    j = indices[i, t]
+                    g[3, t], g[4, t], g[5, t] = data[j, 3], data[j, 4], data[j, 5]
+                    g[6, t], g[7, t], g[8, t] = data[j, 6], data[j, 7], data[j, 8]
+            for c in range(9 if width >= 9 else 3, width):
+                for t in range(s):
+                    g[c, t] = data[indices[i, t], c]
             g[0, s] = g[1, s] = g[2, s] = 0.0
             for c in range(3, width):
                 g[c, s] = data[p, c]
