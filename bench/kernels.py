@@ -80,8 +80,23 @@ def chunks_pair(features, model):
     return (lambda: run(CHUNK_ROWS), lambda: run(CHUNK_ROWS // 2))
 
 
+def normals_pair(features):
+    """The robust and the smooth PCA normals: two calls against one shared pass."""
+    from mslcore.normals import pca_normals, robust_and_pca_normals, robust_normals
+
+    points = features.points
+    neighbours = cKDTree(points).query(points, k=32, workers=-1)[1]
+
+    def old():
+        robust_normals(points, k=16, neighbours=neighbours)
+        pca_normals(points, k=32, neighbours=neighbours)
+
+    return old, lambda: robust_and_pca_normals(points, k=16, pca_k=32, neighbours=neighbours)
+
+
 PAIRS = {
     "describe": describe_pair,
+    "normals": normals_pair,
     "chunks": chunks_pair,
     "detect_file": detect_file_pair,
 }

@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from mslcore.config import NORMALS_METHODS
 from mslcore.errors import InputError, as_points
 
-__all__ = ["estimate_normals", "pca_normals", "robust_normals"]
+__all__ = ["estimate_normals", "pca_normals", "robust_and_pca_normals", "robust_normals"]
 
 
 def pca_normals(
@@ -86,24 +86,73 @@ def robust_normals(
         raise ValueError(f"rounds must be >= 1, got {rounds}")
     width = max(k, scales[-1])
     points = _validate_points(points, width)
-    sizes = np.array(scales, dtype=np.int64)
+    return _unit(
+        _in_spatial_order(
+            points, width, neighbours, lambda p, nb: _robust_frames(p, nb, scales, k, rounds)[0]
+        )
+    )
 
-    def compute(points, neighbours):
-        n = len(points)
-        centroids, covariances = _patch_moments(points, neighbours, sizes)
-        values, vectors = _eigen_frames(covariances.reshape(-1, 3, 3))
-        values = values.reshape(len(sizes), n, 3)
-        frames = np.ascontiguousarray(vectors.reshape(len(sizes), n, 3))
-        candidates = np.ascontiguousarray(neighbours[:, :k])
-        scale = np.full(n, -1, dtype=np.int64)
-        centre = np.full(n, -1, dtype=np.int64)
-        for _ in range(rounds):
-            scale, centre = _select_patches(
-                points, candidates, centroids, frames, values, scale, centre
-            )
-        return frames[scale, centre]
 
-    return _unit(_in_spatial_order(points, width, neighbours, compute))
+def robust_and_pca_normals(
+    points: np.ndarray, *, k: int = 16, pca_k: int = 32, neighbours: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``robust_normals(points, k=k)`` and ``pca_normals(points, k=pca_k)`` from one pass over
+    the neighbours (the patch moments of every size come from the same running sums, so the
+    values are those of the two calls).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    k : int
+        Candidate patches per point of the robust method.
+    pca_k : int
+        Neighbourhood size of the PCA normals, at least 3.
+    neighbours : (n, >=max(k, 24, pca_k)) int
+        Precomputed nearest-neighbour indices, nearest first.
+
+    Returns
+    -------
+    (robust, pca) : two (n, 3) float32 arrays of unit normals, unoriented.
+    """
+    if pca_k < 3:
+        raise ValueError(f"neighbourhoods need at least 3 points, got k={pca_k}")
+    scales = (12, 24)
+    width = max(k, scales[-1], pca_k)
+    points = _validate_points(points, width)
+    robust, pca = _robust_frames(
+        points, _neighbours(points, width, neighbours), scales, k, 2, pca_k
+    )
+    return _unit(robust), _unit(pca)
+
+
+def _robust_frames(points, neighbours, scales, k, rounds, pca_k=None):
+    """The robust method's chosen frames (n, 3), and with ``pca_k`` the frames of each point's
+    own pca_k-neighbour patch (else None)."""
+    sizes = sorted(set(scales) | ({pca_k} if pca_k else set()))
+    n = len(points)
+    centroids, covariances = _patch_moments(points, neighbours, np.array(sizes, dtype=np.int64))
+    values, vectors = _eigen_frames(covariances.reshape(-1, 3, 3))
+    values = values.reshape(len(sizes), n, 3)
+    frames = vectors.reshape(len(sizes), n, 3)
+    pca = frames[sizes.index(pca_k)] if pca_k else None
+    chosen = [sizes.index(s) for s in scales]
+    if chosen != list(range(len(sizes))):
+        centroids, values, frames = centroids[chosen], values[chosen], frames[chosen]
+    frames = np.ascontiguousarray(frames)
+    candidates = np.ascontiguousarray(neighbours[:, :k])
+    scale = np.full(n, -1, dtype=np.int64)
+    centre = np.full(n, -1, dtype=np.int64)
+    for _ in range(rounds):
+        scale, centre = _select_patches(
+            points,
+            candidates,
+            np.ascontiguousarray(centroids),
+            frames,
+            np.ascontiguousarray(values),
+            scale,
+            centre,
+        )
+    return frames[scale, centre], pca
 
 
 def estimate_normals(

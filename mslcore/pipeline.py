@@ -31,7 +31,7 @@ from mslcore.din import din_neighbourhoods, knn_neighbourhoods
 from mslcore.errors import InputError
 from mslcore.graph import laplace_graph
 from mslcore.io import validate_points
-from mslcore.normals import estimate_normals, pca_normals
+from mslcore.normals import estimate_normals, pca_normals, robust_and_pca_normals
 from mslcore.result import Detection
 from mslcore.simplify import simplify
 
@@ -216,10 +216,20 @@ def compute_features(
     else:
         neighbourhoods = knn_neighbourhoods(points, config.scales, tree=tree)
     stages.begin("normals")
-    unit_normals = estimate_normals(
-        points, method=config.normals, k=config.normal_k, normals=normals, neighbours=knn[1]
-    )
-    smooth_normals = pca_normals(points, k=SMOOTH_NORMAL_K, neighbours=knn[1]) if smooth else None
+    method = config.normals
+    if method == "auto":
+        method = "robust" if normals is None else "input"
+    if method == "robust" and smooth:  # both from one pass over the patches
+        unit_normals, smooth_normals = robust_and_pca_normals(
+            points, k=config.normal_k, pca_k=SMOOTH_NORMAL_K, neighbours=knn[1]
+        )
+    else:
+        unit_normals = estimate_normals(
+            points, method=method, k=config.normal_k, normals=normals, neighbours=knn[1]
+        )
+        smooth_normals = (
+            pca_normals(points, k=SMOOTH_NORMAL_K, neighbours=knn[1]) if smooth else None
+        )
     stages.end()
     return Features(
         points,

@@ -65,3 +65,15 @@ def test_cnc_rows_equal_the_reference_on_tied_distances(serialization, sheet):
     np.testing.assert_allclose(new, old, rtol=1e-6, atol=1e-7)
     ratios = neighbourhood_eigenvalues(points, hood)
     np.testing.assert_allclose(ratios, _eigen_kernel(points, hood.indices, 0), atol=1e-7)
+
+
+def test_robust_and_pca_normals_in_one_pass_equal_the_two_calls(features):
+    from scipy.spatial import cKDTree
+
+    from mslcore.normals import pca_normals, robust_and_pca_normals, robust_normals
+
+    points = features.points
+    neighbours = cKDTree(points).query(points, k=32)[1]
+    robust, pca = robust_and_pca_normals(points, k=16, pca_k=32, neighbours=neighbours)
+    np.testing.assert_array_equal(robust, robust_normals(points, k=16, neighbours=neighbours))
+    np.testing.assert_array_equal(pca, pca_normals(points, k=32, neighbours=neighbours))
