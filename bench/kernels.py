@@ -94,7 +94,20 @@ def normals_pair(features):
     return old, lambda: robust_and_pca_normals(points, k=16, pca_k=32, neighbours=neighbours)
 
 
+def knn_pair(features):
+    """The k = 32 neighbour query of the graph stage: k-d tree (built and queried) against the
+    grid search of ``graph.knn_query``."""
+    from mslcore.graph import knn_query
+
+    points = features.points
+    return (
+        lambda: cKDTree(points).query(points, k=32, workers=-1),
+        lambda: knn_query(points, 32),
+    )
+
+
 PAIRS = {
+    "knn": knn_pair,
     "describe": describe_pair,
     "normals": normals_pair,
     "chunks": chunks_pair,

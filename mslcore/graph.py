@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numba as nb
 import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
@@ -43,3 +44,112 @@ def laplace_graph(
     adjacency = directed.maximum(directed.T).tocsr()
     adjacency.sort_indices()
     return LaplaceGraph(adjacency, float(dist.mean()))
+
+
+def knn_query(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k nearest neighbours of every point (itself first), as
+    ``cKDTree(points).query(points, k)`` returns them: (n, k) float64 distances, ascending, and
+    (n, k) int64 indices.
+
+    A uniform grid of cells about as wide as the k-th neighbour's distance, searched shell by
+    shell around each point's cell until no closer point can remain. Equal distances keep the
+    order in which the shells visit their points (deterministic, whatever the thread count),
+    where the k-d tree's order is its own; nothing else differs.
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    n = len(points)
+    if not 1 <= k <= n:
+        raise ValueError(f"k must be in 1..{n}, got {k}")
+    low = points.min(axis=0)
+    span = np.maximum(points.max(axis=0) - low, 1e-12)
+    # cells about as wide as the k-th neighbour's distance on a surface sampling (n points over
+    # the box's faces), and never more cells than 8 n
+    area = span[0] * span[1] + span[1] * span[2] + span[0] * span[2]
+    cell = max(0.7 * np.sqrt(k * area / n), float(np.prod(span) / (8 * n)) ** (1 / 3), 1e-12)
+    dims = np.minimum((span / cell).astype(np.int64) + 1, 1 << 20)
+    coords = np.minimum(((points - low) / cell).astype(np.int64), dims - 1)
+    ids = (coords[:, 0] * dims[1] + coords[:, 1]) * dims[2] + coords[:, 2]
+    order = np.argsort(ids, kind="stable")
+    start = np.zeros(int(np.prod(dims)) + 1, dtype=np.int64)
+    np.cumsum(np.bincount(ids, minlength=len(start) - 1), out=start[1:])
+    return _grid_knn(points, k, low, cell, dims, coords, start, order)
+
+
+@nb.njit(cache=True, parallel=True)
+def _grid_knn(points, k, low, cell, dims, coords, start, members):
+    n = len(points)
+    dist = np.empty((n, k))
+    index = np.empty((n, k), dtype=np.int64)
+    n_blocks = min(n, 64)
+    block = (n + n_blocks - 1) // n_blocks
+    for b in nb.prange(n_blocks):
+        best = np.empty(k)  # squared distances, ascending
+        which = np.empty(k, dtype=np.int64)
+        for i in range(b * block, min(n, (b + 1) * block)):
+            x, y, z = points[i, 0], points[i, 1], points[i, 2]
+            ci, cj, ck = coords[i, 0], coords[i, 1], coords[i, 2]
+            # distance from the point to its own cell's nearest face: shell L then holds
+            # every point within L cells' width plus this margin
+            margin = min(
+                x - low[0] - ci * cell,
+                (ci + 1) * cell - (x - low[0]),
+                y - low[1] - cj * cell,
+                (cj + 1) * cell - (y - low[1]),
+                z - low[2] - ck * cell,
+                (ck + 1) * cell - (z - low[2]),
+            )
+            margin = max(margin, 0.0)
+            found = 0
+            shell = 0
+            while True:
+                for di in range(-shell, shell + 1):
+                    gi = ci + di
+                    if gi < 0 or gi >= dims[0]:
+                        continue
+                    for dj in range(-shell, shell + 1):
+                        gj = cj + dj
+                        if gj < 0 or gj >= dims[1]:
+                            continue
+                        edge = abs(di) == shell or abs(dj) == shell
+                        for dk in range(-shell, shell + 1):
+                            if not edge and abs(dk) != shell:
+                                continue  # inside the shell: visited already
+                            gk = ck + dk
+                            if gk < 0 or gk >= dims[2]:
+                                continue
+                            c = (gi * dims[1] + gj) * dims[2] + gk
+                            for e in range(start[c], start[c + 1]):
+                                j = members[e]
+                                dx = x - points[j, 0]
+                                dy = y - points[j, 1]
+                                dz = z - points[j, 2]
+                                d = dx * dx + dy * dy + dz * dz
+                                if found < k:
+                                    q = found
+                                    found += 1
+                                elif d < best[k - 1]:
+                                    q = k - 1
+                                else:
+                                    continue
+                                while q > 0 and best[q - 1] > d:
+                                    best[q] = best[q - 1]
+                                    which[q] = which[q - 1]
+                                    q -= 1
+                                best[q] = d
+                                which[q] = j
+                reach = shell * cell + margin
+                outside = (
+                    ci - shell <= 0
+                    and cj - shell <= 0
+                    and ck - shell <= 0
+                    and ci + shell >= dims[0] - 1
+                    and cj + shell >= dims[1] - 1
+                    and ck + shell >= dims[2] - 1
+                )
+                if outside or (found == k and best[k - 1] <= reach * reach):
+                    break
+                shell += 1
+            for q in range(k):
+                dist[i, q] = np.sqrt(best[q])
+                index[i, q] = which[q]
+    return dist, index

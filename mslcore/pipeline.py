@@ -29,7 +29,7 @@ from mslcore.descriptors import (
 )
 from mslcore.din import din_neighbourhoods, knn_neighbourhoods
 from mslcore.errors import InputError
-from mslcore.graph import laplace_graph
+from mslcore.graph import knn_query, laplace_graph
 from mslcore.io import validate_points
 from mslcore.normals import estimate_normals, pca_normals, robust_and_pca_normals
 from mslcore.result import Detection
@@ -201,20 +201,19 @@ def compute_features(
     order = spatial_order(points)
     points = points[order]
     normals = None if normals is None else normals[order]
-    tree = cKDTree(points)
     stages.begin("graph")
     # one k-NN query serves the graph and the normals
     smooth = "cnc_smooth" in config.features or config.edge_fit
     width = max(
         NORMAL_NEIGHBOURS, config.normal_k, config.graph_k + 1, SMOOTH_NORMAL_K if smooth else 0
     )
-    knn = tree.query(points, k=min(len(points), width), workers=-1)
+    knn = knn_query(points, min(len(points), width))
     graph = laplace_graph(points, k=config.graph_k, knn=knn)
     stages.begin("neighbourhoods")
     if config.neighbourhood == "din":
         neighbourhoods = din_neighbourhoods(graph.adjacency, config.scales, seed=config.seed)
     else:
-        neighbourhoods = knn_neighbourhoods(points, config.scales, tree=tree)
+        neighbourhoods = knn_neighbourhoods(points, config.scales, tree=cKDTree(points))
     stages.begin("normals")
     method = config.normals
     if method == "auto":

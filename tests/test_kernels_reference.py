@@ -77,3 +77,36 @@ def test_robust_and_pca_normals_in_one_pass_equal_the_two_calls(features):
     robust, pca = robust_and_pca_normals(points, k=16, pca_k=32, neighbours=neighbours)
     np.testing.assert_array_equal(robust, robust_normals(points, k=16, neighbours=neighbours))
     np.testing.assert_array_equal(pca, pca_normals(points, k=32, neighbours=neighbours))
+
+
+@pytest.mark.parametrize("k", [1, 7, 32])
+def test_grid_knn_query_matches_the_kd_tree(k):
+    from scipy.spatial import cKDTree
+
+    from mslcore.graph import knn_query
+
+    rng = np.random.default_rng(0)
+    for points in (benchmark_cloud(4_000, seed=5), rng.random((3_000, 3)) * [1, 5, 0.01]):
+        dist, index = knn_query(points, k)
+        expected = cKDTree(points).query(points, k=k)
+        np.testing.assert_array_equal(index, np.asarray(expected[1]).reshape(len(points), k))
+        np.testing.assert_array_equal(dist, np.asarray(expected[0]).reshape(len(points), k))
+
+
+def test_grid_knn_query_on_ties_duplicates_and_all_points():
+    from scipy.spatial import cKDTree
+
+    from mslcore.graph import knn_query
+
+    grid = grid_plane(20)
+    dist, _ = knn_query(grid, 9)  # ties everywhere: the distances still agree
+    np.testing.assert_array_equal(dist, cKDTree(grid).query(grid, k=9)[0])
+    twice = np.vstack([grid, grid])
+    dist, index = knn_query(twice, 2)
+    assert (dist == 0).all() and (
+        index % len(grid) == np.arange(len(twice))[:, None] % len(grid)
+    ).all()
+    dist, index = knn_query(grid[:10], 10)
+    assert (np.sort(index, axis=1) == np.arange(10)).all()
+    with pytest.raises(ValueError, match="k must be"):
+        knn_query(grid[:10], 11)
