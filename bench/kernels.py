@@ -47,25 +47,48 @@ def describe_pair(features):
 
 
 def detect_file_pair(points, model):
-    """File to labeled file (``detect_file``, PLY in and out, no simplification), with the old
-    descriptor kernels patched into ``Features.describe`` against the pipeline as it is."""
+    """File to labeled file (``detect_file``, PLY in and out, no simplification): the pipeline
+    with its old kernels patched back in (k-d tree query, two normal passes, per-quantity
+    descriptor kernels) against the pipeline as it is. The OpenMP wait policy is the process's
+    own, the same for both."""
     from mslcore import pipeline
     from mslcore.benchmark import write_benchmark_ply
+    from mslcore.normals import pca_normals, robust_normals
 
     folder = Path(tempfile.mkdtemp())
     source, target = folder / "in.ply", folder / "out.ply"
     write_benchmark_ply(source, len(points))
     config = DetectConfig(target_points=max(200_000, len(points)))
-    fused = pipeline.Features.describe
+    new = {
+        "knn_query": pipeline.knn_query,
+        "robust_and_pca_normals": pipeline.robust_and_pca_normals,
+        "describe": pipeline.Features.describe,
+    }
 
-    def run(describe):
-        pipeline.Features.describe = describe
+    def two_passes(points, *, k, pca_k, neighbours):
+        return (
+            robust_normals(points, k=k, neighbours=neighbours),
+            pca_normals(points, k=pca_k, neighbours=neighbours),
+        )
+
+    old = {
+        "knn_query": lambda p, k: cKDTree(p).query(p, k=k, workers=-1),
+        "robust_and_pca_normals": two_passes,
+        "describe": reference_describe,
+    }
+
+    def run(kernels):
+        pipeline.knn_query = kernels["knn_query"]
+        pipeline.robust_and_pca_normals = kernels["robust_and_pca_normals"]
+        pipeline.Features.describe = kernels["describe"]
         try:
-            pipeline.detect_file(source, target, config=config, model=model)
+            return pipeline.detect_file(source, target, config=config, model=model)
         finally:
-            pipeline.Features.describe = fused
+            pipeline.knn_query = new["knn_query"]
+            pipeline.robust_and_pca_normals = new["robust_and_pca_normals"]
+            pipeline.Features.describe = new["describe"]
 
-    return (lambda: run(reference_describe), lambda: run(fused))
+    return (lambda: run(old), lambda: run(new))
 
 
 def chunks_pair(features, model):

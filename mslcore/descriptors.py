@@ -73,6 +73,9 @@ def _neighbourhood_kernel(
     m, width = s + 1, data.shape[1]
     n_channels = channels.shape[0]
     do_cnc, do_eig = cnc.shape[0] > 0, eig.shape[0] > 0
+    all_channels = n_channels == len(FEATURES)
+    for k in range(n_channels):
+        all_channels &= channels[k] == k
     n_fits = fit_columns.shape[0] if fit.shape[0] > 0 else 0
     bits = 1
     while (1 << bits) < s:
@@ -87,7 +90,7 @@ def _neighbourhood_kernel(
         packed = np.empty(s, dtype=np.int64)
         rank = np.empty(s, dtype=np.int64)
         order = np.empty(s, dtype=np.int64)
-        values = np.empty(len(FEATURES))  # one neighbour's channels
+        ch = np.empty((len(FEATURES), s))  # each neighbour's channels, in slot order
         wa = np.empty(m)
         for i in range(b * block, min(n, (b + 1) * block)):
             p = offset + i
@@ -118,18 +121,28 @@ def _neighbourhood_kernel(
                     else:
                         key[t] = g[0, t] * g[0, t] + g[1, t] * g[1, t] + g[2, t] * g[2, t]
                 _distance_ranks(key, packed, rank, order, low, bits)
-                for q in range(s):
-                    t = order[q]
+                for t in range(s):  # every channel in slot order (vectorised)...
                     dx, dy, dz = g[0, t], g[1, t], g[2, t]
                     c = ax * g[3, t] + ay * g[4, t] + az * g[5, t]
-                    values[0] = min(abs(c), 1.0)
-                    values[1] = np.sqrt(dx * dx + dy * dy + dz * dz) * inv_unit
-                    values[2] = levels[i, t]
-                    values[3] = abs(dx * ax + dy * ay + dz * az) * inv_unit
+                    ch[0, t] = min(abs(c), 1.0)
+                    ch[1, t] = np.sqrt(dx * dx + dy * dy + dz * dz) * inv_unit
+                    ch[2, t] = levels[i, t]
+                    ch[3, t] = abs(dx * ax + dy * ay + dz * az) * inv_unit
                     c = sx * g[6, t] + sy * g[7, t] + sz * g[8, t]
-                    values[4] = min(abs(c), 1.0)
-                    for k in range(n_channels):
-                        cnc[i, q, k] = values[channels[k]]
+                    ch[4, t] = min(abs(c), 1.0)
+                if all_channels:  # ...then copied into their serialised slots
+                    for q in range(s):
+                        t = order[q]
+                        cnc[i, q, 0] = ch[0, t]
+                        cnc[i, q, 1] = ch[1, t]
+                        cnc[i, q, 2] = ch[2, t]
+                        cnc[i, q, 3] = ch[3, t]
+                        cnc[i, q, 4] = ch[4, t]
+                else:
+                    for q in range(s):
+                        t = order[q]
+                        for k in range(n_channels):
+                            cnc[i, q, k] = ch[channels[k], t]
             if do_eig:
                 mx = my = mz = 0.0
                 for t in range(m):
