@@ -19,11 +19,14 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mslcore.config import ROUGHNESS_MIN_POINTS, SMOOTH_NORMAL_K, SPACING_K, DetectConfig
-from mslcore.descriptors import cnc_descriptors, neighbourhood_eigenvalues
+from mslcore.descriptors import (
+    describe_neighbourhoods,
+    neighbour_data,
+    neighbourhood_eigenvalues,
+)
 from mslcore.din import din_neighbourhoods, knn_neighbourhoods
-from mslcore.edgefit import edge_fit
-from mslcore.graph import laplace_graph
-from mslcore.normals import estimate_normals, pca_normals
+from mslcore.graph import knn_query, laplace_graph
+from mslcore.normals import estimate_normals, pca_normals, robust_and_pca_normals
 from mslcore.tiles import TilePlan, box_region, plan_tiles
 
 Progress = Callable[[str, float], None]
@@ -69,15 +72,11 @@ class Features:
         self.width = sum(s * len(config.features) + self.n_extra for s in config.scales)
 
     @cached_property
-    def eigenvalue_ratios(self) -> list[np.ndarray]:
-        """(n, 2) covariance eigenvalue ratios of every point's neighbourhood, per scale: computed
-        once, on first use (inside the descriptors stage), for the rows and the roughness."""
-        return [neighbourhood_eigenvalues(self.points, hood) for hood in self.neighbourhoods]
-
-    @cached_property
-    def fit_normals(self) -> np.ndarray:
-        """(2, n, 3) float64: the normals and the smooth normals, for the edge fits' one pass."""
-        return np.stack([self.normals, self.smooth_normals]).astype(np.float64)
+    def neighbour_data(self) -> np.ndarray:
+        """(n, 9) float64 rows of position, normal and smooth normal: every kernel's gather
+        reads one row per neighbour (``descriptors.neighbour_data``)."""
+        smooth = self.normals if self.smooth_normals is None else self.smooth_normals
+        return neighbour_data(self.points, self.normals, smooth)
 
     @cached_property
     def roughness(self) -> float | None:
@@ -89,7 +88,8 @@ class Features:
             return self._frozen_roughness
         if len(self.points) < ROUGHNESS_MIN_POINTS:
             return 0.0
-        return cloud_roughness(self.eigenvalue_ratios[0][:, 0])
+        ratios = neighbourhood_eigenvalues(self.points, self.neighbourhoods[0])
+        return cloud_roughness(ratios[:, 0])
 
     @property
     def padded(self) -> np.ndarray:
@@ -105,31 +105,32 @@ class Features:
         start, stop, _ = rows.indices(len(self.order))
         n, n_channels = stop - start, len(self.config.features)
         out = np.empty((n, self.width), dtype=np.float32)
+        roughness = self.roughness
         column = 0
-        for scale, (s, hood) in enumerate(zip(self.config.scales, self.neighbourhoods)):
-            block = out[:, column : column + s * n_channels].reshape(n, s, n_channels)
-            cnc_descriptors(
-                self.points,
-                self.normals,
-                hood,
-                unit=self.unit,
-                serialization=self.config.serialization,
-                features=self.config.features,
-                smooth_normals=self.smooth_normals,
-                out=block,
-                rows=slice(start, stop),
-            )
+        for s, hood in zip(self.config.scales, self.neighbourhoods):
+            cnc = out[:, column : column + s * n_channels].reshape(n, s, n_channels)
             column += s * n_channels
+            eigenvalues = fit = None
             if self.config.eigenvalues:
-                out[:, column : column + 2] = self.eigenvalue_ratios[scale][start:stop]
+                eigenvalues = out[:, column : column + 2]
                 column += 2
             if self.config.edge_fit:
-                out[:, column : column + 6] = edge_fit(
-                    self.points, self.fit_normals, hood, unit=self.unit, rows=slice(start, stop)
-                )
+                fit = out[:, column : column + 6]  # on the normals, then on the smooth normals
                 column += 6
+            describe_neighbourhoods(
+                self.neighbour_data,
+                hood,
+                unit=self.unit,
+                rows=slice(start, stop),
+                serialization=self.config.serialization,
+                features=self.config.features,
+                cnc_out=cnc,
+                eigenvalues_out=eigenvalues,
+                fit_columns=(3, 6),
+                fit_out=fit,
+            )
             if self.config.roughness:
-                out[:, column] = self.roughness
+                out[:, column] = roughness
                 column += 1
         return out
 
@@ -259,14 +260,13 @@ def compute_features(
     origin = bounding_centre(points) if scale is None else scale.origin
     points = points[order] - origin
     normals = None if normals is None else normals[order]
-    tree = cKDTree(points)
     stages.begin("graph")
     # one k-NN query serves the graph and the normals
     smooth = "cnc_smooth" in config.features or config.edge_fit
     width = max(
         NORMAL_NEIGHBOURS, config.normal_k, config.graph_k + 1, SMOOTH_NORMAL_K if smooth else 0
     )
-    knn = tree.query(points, k=min(len(points), width), workers=-1)
+    knn = knn_query(points, min(len(points), width))
     graph = laplace_graph(points, k=config.graph_k, knn=knn)
     stages.begin("neighbourhoods")
     if config.neighbourhood == "din":
@@ -274,12 +274,22 @@ def compute_features(
             graph.adjacency, config.scales, seed=config.seed, keys=keys
         )
     else:
-        neighbourhoods = knn_neighbourhoods(points, config.scales, tree=tree)
+        neighbourhoods = knn_neighbourhoods(points, config.scales, tree=cKDTree(points))
     stages.begin("normals")
-    unit_normals = estimate_normals(
-        points, method=config.normals, k=config.normal_k, normals=normals, neighbours=knn[1]
-    )
-    smooth_normals = pca_normals(points, k=SMOOTH_NORMAL_K, neighbours=knn[1]) if smooth else None
+    method = config.normals
+    if method == "auto":
+        method = "robust" if normals is None else "input"
+    if method == "robust" and smooth:  # both from one pass over the patches
+        unit_normals, smooth_normals = robust_and_pca_normals(
+            points, k=config.normal_k, pca_k=SMOOTH_NORMAL_K, neighbours=knn[1]
+        )
+    else:
+        unit_normals = estimate_normals(
+            points, method=method, k=config.normal_k, normals=normals, neighbours=knn[1]
+        )
+        smooth_normals = (
+            pca_normals(points, k=SMOOTH_NORMAL_K, neighbours=knn[1]) if smooth else None
+        )
     stages.end()
     features = Features(
         points,
@@ -375,7 +385,7 @@ def survey_scale(
             ids = box_region(points, plan, lower, upper, window, SURVEY_HALO * spacing)
             local = points[ids] - origin
             k = min(len(local), max(SPACING_K, config.graph_k) + 1)
-            knn = cKDTree(local).query(local, k=k, workers=-1)
+            knn = knn_query(local, k)
             areas.append(spacing_areas(knn[0][: len(window)]))
             if config.roughness:
                 smallest = (config.scales[0],)

@@ -224,7 +224,7 @@ def test_descriptor_rows_carry_both_edge_fits_after_the_eigenvalues(cloud):
     column = 40 * len(config.features) + 2  # past scale 40's neighbour values and eigenvalues
     for normals in (features.normals, features.smooth_normals):
         fit = edge_fit(features.points, normals, features.neighbourhoods[0], unit=features.unit)
-        np.testing.assert_array_equal(rows[:, column : column + 3], fit[10:20])
+        np.testing.assert_allclose(rows[:, column : column + 3], fit[10:20], rtol=1e-6, atol=1e-7)
         column += 3
     assert (rows[:, column] == features.roughness).all()
     without = DetectConfig(scales=(40, 64), edge_fit=False)

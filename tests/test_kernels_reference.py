@@ -1,0 +1,112 @@
+"""The fused neighbourhood kernel against the per-quantity kernels it replaced
+(``tests/reference_kernels.py``): the shipped network was trained on the latter's values."""
+
+import numpy as np
+import pytest
+
+from mslcore.benchmark import benchmark_cloud
+from mslcore.config import FEATURES, DetectConfig
+from mslcore.descriptors import cnc_descriptors, neighbourhood_eigenvalues
+from mslcore.din import din_neighbourhoods
+from mslcore.graph import laplace_graph
+from mslcore.pipeline import compute_features
+from tests.reference_kernels import _descriptor_kernel, _eigen_kernel, reference_describe
+from tests.test_descriptors import folded_sheet
+from tests.test_din import grid_plane
+
+
+@pytest.fixture(scope="module")
+def features():
+    config = DetectConfig(target_points=10_000, roughness=True, edge_fit=True)
+    return compute_features(benchmark_cloud(3_000, seed=3), config=config)
+
+
+def test_descriptor_rows_equal_the_reference_kernels(features):
+    rows = slice(500, 2_100)
+    np.testing.assert_allclose(
+        features.describe(rows), reference_describe(features, rows), rtol=1e-6, atol=1e-7
+    )
+
+
+@pytest.mark.parametrize("serialization", ["distance", "value"])
+@pytest.mark.parametrize("sheet", ["grid", "fold"])
+def test_cnc_rows_equal_the_reference_on_tied_distances(serialization, sheet):
+    """Grids tie many distances exactly (and |cos| values, for "value"): the order among ties
+    stays the slot order, as the reference's stable insertion sort leaves it."""
+    if sheet == "grid":
+        points = grid_plane(40)
+        normals = np.tile([0, 0, 1.0], (len(points), 1))
+    else:
+        points, normals = folded_sheet(40)
+    graph = laplace_graph(points)
+    hood = din_neighbourhoods(graph.adjacency, (64,))[0]
+    new = cnc_descriptors(
+        points,
+        normals,
+        hood,
+        unit=0.7,
+        serialization=serialization,
+        features=FEATURES,
+        smooth_normals=normals[::-1].copy(),
+    )
+    old = np.empty_like(new)
+    _descriptor_kernel(
+        points,
+        normals,
+        normals[::-1].copy(),
+        hood.indices,
+        hood.levels,
+        0.7,
+        serialization == "value",
+        np.arange(len(FEATURES)),
+        old,
+        0,
+    )
+    np.testing.assert_allclose(new, old, rtol=1e-6, atol=1e-7)
+    ratios = neighbourhood_eigenvalues(points, hood)
+    np.testing.assert_allclose(ratios, _eigen_kernel(points, hood.indices, 0), atol=1e-7)
+
+
+def test_robust_and_pca_normals_in_one_pass_equal_the_two_calls(features):
+    from scipy.spatial import cKDTree
+
+    from mslcore.normals import pca_normals, robust_and_pca_normals, robust_normals
+
+    points = features.points
+    neighbours = cKDTree(points).query(points, k=32)[1]
+    robust, pca = robust_and_pca_normals(points, k=16, pca_k=32, neighbours=neighbours)
+    np.testing.assert_array_equal(robust, robust_normals(points, k=16, neighbours=neighbours))
+    np.testing.assert_array_equal(pca, pca_normals(points, k=32, neighbours=neighbours))
+
+
+@pytest.mark.parametrize("k", [1, 7, 32])
+def test_grid_knn_query_matches_the_kd_tree(k):
+    from scipy.spatial import cKDTree
+
+    from mslcore.graph import knn_query
+
+    rng = np.random.default_rng(0)
+    for points in (benchmark_cloud(4_000, seed=5), rng.random((3_000, 3)) * [1, 5, 0.01]):
+        dist, index = knn_query(points, k)
+        expected = cKDTree(points).query(points, k=k)
+        np.testing.assert_array_equal(index, np.asarray(expected[1]).reshape(len(points), k))
+        np.testing.assert_array_equal(dist, np.asarray(expected[0]).reshape(len(points), k))
+
+
+def test_grid_knn_query_on_ties_duplicates_and_all_points():
+    from scipy.spatial import cKDTree
+
+    from mslcore.graph import knn_query
+
+    grid = grid_plane(20)
+    dist, _ = knn_query(grid, 9)  # ties everywhere: the distances still agree
+    np.testing.assert_array_equal(dist, cKDTree(grid).query(grid, k=9)[0])
+    twice = np.vstack([grid, grid])
+    dist, index = knn_query(twice, 2)
+    assert (dist == 0).all() and (
+        index % len(grid) == np.arange(len(twice))[:, None] % len(grid)
+    ).all()
+    dist, index = knn_query(grid[:10], 10)
+    assert (np.sort(index, axis=1) == np.arange(10)).all()
+    with pytest.raises(ValueError, match="k must be"):
+        knn_query(grid[:10], 11)
