@@ -49,6 +49,9 @@ class Features:
     the neighbourhood's two eigenvalue ratios, then (with ``edge_fit``) its two-plane fits on
     the chosen and on the smooth normals, then (with ``roughness``) the cloud's roughness;
     scales concatenated.
+
+    For a tile, rows ``0 .. n_core - 1`` are its core (the points to describe) and the rest its
+    halo; ``reach`` (n,) is how far each row's normals and k-NN rows depend on (``core_reach``).
     """
 
     def __init__(
@@ -62,12 +65,16 @@ class Features:
         config,
         adjacency=None,
         roughness=None,
+        n_core=None,
+        reach=None,
     ):
         self.points, self.normals, self.smooth_normals = points, normals, smooth_normals
         self.neighbourhoods, self.unit = neighbourhoods, unit
         self._frozen_roughness = roughness  # the whole cloud's, when this is one tile of it
-        self.adjacency = adjacency  # the Laplace graph over the rows (for drop_specks)
+        self.adjacency = adjacency  # the Laplace graph over the rows (for the speck filter)
         self.order, self.config = order, config
+        self.n_core = len(order) if n_core is None else n_core
+        self.reach = reach
         self.n_extra = config.extra_width
         self.width = sum(s * len(config.features) + self.n_extra for s in config.scales)
 
@@ -291,7 +298,7 @@ def compute_features(
             pca_normals(points, k=SMOOTH_NORMAL_K, neighbours=knn[1]) if smooth else None
         )
     stages.end()
-    features = Features(
+    return Features(
         points,
         unit_normals.astype(np.float64),
         smooth_normals,
@@ -301,10 +308,9 @@ def compute_features(
         config,
         graph.adjacency,
         None if scale is None else scale.roughness,
+        n_core,
+        _dependency_radius(knn[0], config.normal_k),
     )
-    features.n_core = n_core
-    features.reach = _dependency_radius(knn[0], config.normal_k)
-    return features
 
 
 def _dependency_radius(distances: np.ndarray, normal_k: int) -> np.ndarray:

@@ -162,9 +162,10 @@ class CloudScores(NamedTuple):
     n_tiles: int
 
 
-def _score_rows(features: Features, model, bands, report) -> dict[str, np.ndarray]:
+def _score_rows(features: Features, model, bands, report):
     """Describe and classify the core rows chunk by chunk (rows stay in cache, memory flat);
-    ``report(fraction)`` after each chunk. Returns band -> (n_core,) float32 in row order."""
+    ``report(fraction)`` after each chunk. Returns (band -> (n_core,) float32 in row order,
+    the seconds spent describing and classifying)."""
     n = features.n_core
     predicted = {band: np.empty(n, dtype=np.float32) for band in bands}
     spent = {"descriptors": 0.0, "inference": 0.0}
@@ -178,8 +179,7 @@ def _score_rows(features: Features, model, bands, report) -> dict[str, np.ndarra
         spent["descriptors"] += tock - tick
         spent["inference"] += time.perf_counter() - tock
         report(rows.stop / n)
-    features.spent = spent
-    return predicted
+    return predicted, spent
 
 
 def _sharp_edges(features: Features, point_of_row, sharp_rows: np.ndarray) -> np.ndarray:
@@ -226,9 +226,9 @@ def score_cloud(
     if n <= config.tile_points:
         features = compute_features(points, normals, config=config, stages=stages)
         stages.begin("descriptors")
-        rows = _score_rows(features, model, bands, stages.report)
+        rows, spent = _score_rows(features, model, bands, stages.report)
         stages.end()
-        for stage, seconds in features.spent.items():
+        for stage, seconds in spent.items():
             stages.record(stage, seconds)
         order = features.order
         for band in bands:
@@ -260,7 +260,7 @@ def score_cloud(
             if stages.progress is not None:
                 stages.progress("tiles", (t + 0.3 + 0.7 * inner) / plan.n_tiles)
 
-        rows = _score_rows(features, model, bands, report)
+        rows, scored = _score_rows(features, model, bands, report)
         if stages.progress is not None:
             stages.progress("tiles", (t + 1) / plan.n_tiles)
         point_of_row = ids[features.order].astype(index_type)
@@ -273,7 +273,7 @@ def score_cloud(
         out_normals[core] = features.normals[: features.n_core]
         sharp_rows = np.flatnonzero(rows[config.band] >= threshold)
         edges.append(_sharp_edges(features, point_of_row, sharp_rows))
-        for stage, seconds in {**spent, **features.spent}.items():
+        for stage, seconds in {**spent, **scored}.items():
             timings[stage] = timings.get(stage, 0.0) + seconds
         del features
     if not done.all():
@@ -393,7 +393,7 @@ def detect_bands(
         points, representative = points[kept.indices], kept.representative
         normals = None if normals is None else normals[kept.indices]
     features = compute_features(points, normals, config=config)
-    rows = _score_rows(features, model, bands, lambda fraction: None)
+    rows, _ = _score_rows(features, model, bands, lambda fraction: None)
     row = np.empty(len(points), dtype=np.int64)
     row[features.order] = np.arange(len(points))
     sizes = {band: _min_points(config.with_(band=band), model) for band in bands}
