@@ -17,6 +17,9 @@ With ``MSLNET_BROKER_URL=redis://...`` set, ``serve`` starts no broker and uses 
 The command supervises its children (broker, worker, API), each in its own session so that Ctrl-C
 reaches only the supervisor, which stops them in order (API, worker, broker); on Linux the children
 are also told to exit if the supervisor dies (``PR_SET_PDEATHSIG``).
+
+The worker compiles the detection kernels before it takes a job (``worker.warmup``); ``/readyz``
+answers 503 until then, and ``serve`` prints a line once it holds.
 """
 
 from __future__ import annotations
@@ -127,6 +130,7 @@ def start_broker(choice: str, data_dir) -> tuple[str, subprocess.Popen | None]:
 
 
 def run_serve(args: argparse.Namespace) -> int:
+    from worker.jobs import LocalStorage
     from worker.settings import get_settings
 
     settings = get_settings()
@@ -172,7 +176,18 @@ def run_serve(args: argparse.Namespace) -> int:
             flush=True,
         )
         children = {"API": api, "worker": worker, "redis-server": broker_process}
+        storage, started, announced = LocalStorage(data_dir), time.monotonic(), False
         while not stop.wait(0.5):
+            if not announced and any(
+                w.get("ready") is True and w.get("pid") == worker.pid
+                for w in storage.live_workers(3 * settings.heartbeat_interval + 1)
+            ):
+                announced = True
+                print(
+                    f"mslnet serve: ready in {time.monotonic() - started:.0f} s "
+                    "(the worker has compiled its kernels)",
+                    flush=True,
+                )
             for name, process in children.items():
                 if process is not None and process.poll() is not None:
                     print(

@@ -182,15 +182,22 @@ def healthz():
     "/readyz",
     response_model=Readiness,
     responses={503: {"model": ErrorBody}},
-    summary="Broker and storage reachable, a worker alive",
+    summary="Broker and storage reachable, a worker alive and warmed up",
 )
 async def readyz(settings: SettingsDep, storage: StorageDep, queue: QueueDep):
+    """Ready when the broker answers, storage is writable and a live worker has finished its
+    warm-up (compiled the kernels), so a job submitted now starts without that delay."""
     broker_ok, detail = await run_in_threadpool(queue.broker_ok)
     workers = storage.live_workers(3 * settings.heartbeat_interval + 1)
+    ready = [w for w in workers if w.get("ready") is True]
+    warming = len(workers) - len(ready)
     checks = {
         "broker": {"ok": broker_ok, "detail": detail},
         "storage": {"ok": storage.writable(), "detail": str(storage.root)},
-        "workers": {"ok": bool(workers), "detail": f"{len(workers)} live"},
+        "workers": {
+            "ok": bool(ready),
+            "detail": f"{len(ready)} ready" + (f", {warming} warming up" if warming else ""),
+        },
     }
     failing = [name for name, check in checks.items() if not check["ok"]]
     if not failing:

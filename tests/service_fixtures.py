@@ -145,13 +145,12 @@ class WorkerProcess:
                 raise AssertionError(
                     f"worker exited ({self.process.returncode}):\n{self.log_tail()}"
                 )
-            return (
-                any(p.stat().st_mtime > time.time() - 5 for p in workers.glob("*.json"))
-                if workers.is_dir()
-                else False
+            return workers.is_dir() and any(
+                p.stat().st_mtime > time.time() - 5 and '"ready": true' in p.read_text()
+                for p in workers.glob("*.json")
             )
 
-        wait_until(ready, timeout, interval=0.2, what="the worker's first heartbeat")
+        wait_until(ready, timeout, interval=0.2, what="the worker's warmed-up heartbeat")
 
     def _tree(self) -> list[int]:
         """The worker's pid and its pool processes' pids (from /proc), parents first."""

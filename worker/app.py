@@ -6,6 +6,8 @@
 - Redis' ``visibility_timeout`` above the hard time limit, so running jobs are not redelivered.
 - ``worker_max_tasks_per_child`` / ``worker_max_memory_per_child`` bound memory growth.
 - No result backend: our job record (``worker.jobs``) is the truth about a job.
+- ``worker_proc_alive_timeout`` of ``POOL_START_TIMEOUT``: a pool process warms up (compiles
+  the kernels, ``worker.warmup``) before it reports up; Celery's default 4 s would kill it.
 """
 
 from __future__ import annotations
@@ -16,6 +18,9 @@ from worker.settings import Settings
 
 DETECT_TASK = "mslnet.detect"
 CALLBACK_TASK = "mslnet.callback"
+#: seconds a new pool process may take to load the model and warm up before Celery kills it
+#: (a cold compilation takes about 18 s on two idle cores; several processes compile at once).
+POOL_START_TIMEOUT = 600.0
 
 
 def filesystem_transport_options(settings: Settings) -> dict:
@@ -58,6 +63,7 @@ def create_celery(settings: Settings) -> Celery:
         worker_concurrency=settings.worker_concurrency,
         worker_max_tasks_per_child=settings.max_tasks_per_child or None,
         worker_max_memory_per_child=(settings.max_memory_per_child_mb * 1024) or None,
+        worker_proc_alive_timeout=POOL_START_TIMEOUT,
         worker_hijack_root_logger=False,
         worker_send_task_events=False,
         worker_cancel_long_running_tasks_on_connection_loss=False,

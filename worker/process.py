@@ -1,8 +1,15 @@
-"""Start a worker: the Celery app, its tasks, per-process set-up (torch threads, model) and heartbeats."""
+"""Start a worker: the Celery app, its tasks, per-process set-up (torch threads, model, warm-up)
+and heartbeats.
+
+Each pool process loads the model and runs one warm-up detection (``worker.warmup``) before it
+takes a job, so numba's first-use compilation never lands on a user's job. The worker's heartbeat
+says ``ready`` once one of its pool processes has finished that; ``/readyz`` waits for it.
+"""
 
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import os
 import socket
 import threading
@@ -13,6 +20,7 @@ from worker.app import create_celery
 from worker.jobs import LocalStorage
 from worker.settings import Settings
 from worker.tasks import register_tasks
+from worker.warmup import warm_up
 
 log = logging.getLogger("mslnet.worker")
 
@@ -38,10 +46,13 @@ def run_worker(settings: Settings, concurrency: int | None = None, loglevel: str
     register_tasks(app, settings, storage)
     node = f"mslnet-{os.getpid()}@{socket.gethostname()}"
     stop = threading.Event()
+    # pool processes that finished their warm-up; shared memory the forked pool inherits
+    warmed = multiprocessing.Value("i", 0)
 
     @signals.worker_process_init.connect(weak=False)
     def _child_init(**_):
-        # after fork, once per process: torch threads, then the model (cached by load_model)
+        # after fork, once per process, before the pool gives it a job: torch threads, the
+        # model (cached by load_model), then one detection that compiles the kernels
         import torch
 
         torch.set_num_threads(threads)
@@ -49,17 +60,23 @@ def run_worker(settings: Settings, concurrency: int | None = None, loglevel: str
             from mslcore.model import load_model
 
             load_model(settings.model_path, settings.device)
+            seconds = warm_up(settings.model_path, settings.device)
+            log.info("pool process %d warmed up in %.1f s", os.getpid(), seconds)
         except Exception as exc:  # reported per job by the runner; the worker stays up
-            log.error("could not preload the model: %s", exc)
+            log.error("could not preload the model or warm up: %s", exc)
+        with warmed.get_lock():
+            warmed.value += 1
 
     def _beat():
         info = {"pid": os.getpid(), "host": socket.gethostname(), "concurrency": concurrency}
         while True:
+            ready = warmed.value > 0
             try:
-                storage.write_heartbeat(node, info)
+                storage.write_heartbeat(node, {**info, "ready": ready})
             except OSError:
                 pass
-            if stop.wait(settings.heartbeat_interval):
+            # while the pool warms up, look again soon: readiness shows as soon as it holds
+            if stop.wait(settings.heartbeat_interval if ready else 0.5):
                 return
 
     @signals.worker_ready.connect(weak=False)

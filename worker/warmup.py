@@ -1,0 +1,63 @@
+"""Compile the detection kernels before the first job: one detection on a small generated cloud.
+
+numba compiles each kernel on its first call (about 18 s for all of them on two cores; loading
+them from numba's on-disk cache takes a second or two). A worker process runs ``warm_up`` before
+it takes jobs, so no user's job pays for it, and ``/readyz`` answers not-ready until one has.
+``python -m worker.warmup`` does the same once, e.g. while a container image is built, so the
+cache ships in the image.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+#: points of the warm-up cloud and the simplification target below it: large enough that every
+#: stage runs (simplification included), small enough that the detection itself takes well under
+#: a second once the kernels are compiled.
+WARM_UP_POINTS = 4000
+WARM_UP_TARGET = 2000
+
+
+def warm_up_cloud(n: int = WARM_UP_POINTS, seed: int = 0) -> np.ndarray:
+    """(n, 3) points on the surface of a 2 x 1 x 0.5 box: flat faces and sharp edges."""
+    rng = np.random.default_rng(seed)
+    half = np.array([1.0, 0.5, 0.25])
+    points = rng.uniform(-1.0, 1.0, (n, 3)) * half
+    axis = rng.integers(0, 3, n)
+    points[np.arange(n), axis] = rng.choice([-1.0, 1.0], n) * half[axis]
+    return points
+
+
+def warm_up(model_path: str | None = None, device: str = "cpu") -> float:
+    """Run one detection with the worker's model and device; returns the seconds it took.
+
+    model_path : the checkpoint jobs use (``MSLNET_MODEL_PATH``), None for the shipped one.
+    device : the torch device jobs use (``MSLNET_DEVICE``).
+
+    Raises whatever the detection raises (a missing model, a broken install), so the caller can
+    report it.
+    """
+    from mslcore.config import DetectConfig
+    from mslcore.pipeline import detect
+
+    start = time.perf_counter()
+    config = DetectConfig(device=device, model_path=model_path, target_points=WARM_UP_TARGET)
+    detect(warm_up_cloud(), config=config)
+    return time.perf_counter() - start
+
+
+def main() -> int:
+    """``python -m worker.warmup``: warm up with the settings of the environment."""
+    from worker.settings import get_settings
+
+    settings = get_settings()
+    seconds = warm_up(settings.model_path, settings.device)
+    print(f"mslnet: detection kernels ready in {seconds:.1f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
