@@ -1,5 +1,6 @@
 # One image for the API and the worker (docker-compose.yml picks the command).
-# CPU-only torch, a non-root user, a healthcheck on the API's /healthz.
+# CPU-only torch, a non-root user, a healthcheck on the API's /healthz. CI runs these steps
+# without an engine (.ci/smoke_install.py dockerfile).
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -17,10 +18,10 @@ COPY pyproject.toml README.md ./
 COPY mslcore ./mslcore
 COPY service ./service
 COPY worker ./worker
-RUN pip install . \
-    # compile the numba kernels once, into the image (a cold start would otherwise JIT them)
-    && python -c "import numpy as np, mslcore; p = np.random.default_rng(0).random((3000, 3)); p[:, 2] = 0; mslcore.detect(p)" \
-    && useradd --create-home --uid 10001 --shell /usr/sbin/nologin mslnet \
+# install, then compile the numba kernels once, into the image: each worker process warms up the
+# same way before its first job, and then loads them from this cache in a second or two
+RUN pip install . && python -m worker.warmup
+RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin mslnet \
     && mkdir -p /data \
     && chown mslnet:mslnet /data
 
