@@ -1,9 +1,11 @@
 """Point clouds in, labeled files out: PLY, XYZ-like text, NPY/NPZ, OBJ/OFF/STL meshes, LAS/LAZ.
 
-Reading validates at the door: every problem with a file or its points raises one ``InputError``
-with a one-line message and a machine-readable ``code`` ("not_found", "empty", "unknown_format",
-"unreadable", "truncated", "bad_shape", "too_large", "no_faces", "non_finite", "too_few_points",
-"degenerate"); no other exception type leaves ``read_cloud``. Writing follows the output contract
+Reading validates at the door: every count, offset and size a header declares is checked against
+the file's size before anything is allocated (``mslcore.headers``), and every problem with a file
+or its points raises one ``InputError`` with a one-line message and a machine-readable ``code``
+("not_found", "empty", "unknown_format", "unreadable", "truncated", "bad_shape", "too_large",
+"no_faces", "non_finite", "too_few_points", "degenerate"); no other exception type leaves
+``read_cloud``. Writing follows the output contract
 of DESIGN.md section 4 and is atomic (a temporary file in the target directory, then
 ``os.replace``).
 
@@ -26,6 +28,7 @@ from typing import IO, NamedTuple
 import numpy as np
 
 import mslcore
+from mslcore import headers
 from mslcore.errors import InputError, as_points
 from mslcore.result import Detection
 
@@ -90,12 +93,6 @@ _PLY_TYPES = {
     "u4": "uint",
     "f4": "float",
     "f8": "double",
-}
-_PLY_SIZES = {
-    **{name: int(name[-1]) for name in _PLY_TYPES},
-    **{"char": 1, "uchar": 1, "short": 2, "ushort": 2, "int": 4, "uint": 4, "float": 4},
-    **{"double": 8, "int8": 1, "uint8": 1, "int16": 2, "uint16": 2, "int32": 4, "uint32": 4},
-    **{"float32": 4, "float64": 8},
 }
 _FILLED = np.ones(256, dtype=bool)  # byte -> not whitespace
 _FILLED[[ord(c) for c in " \t\r\n\v\f"]] = False
@@ -369,6 +366,133 @@ def read_cloud(
     return cloud._replace(points=points, normals=normals)
 
 
+class CloudInfo(NamedTuple):
+    """What a file declares about its cloud, read from its header (or a bounded sample).
+
+    format : one of ``INPUT_FORMATS``.
+    n_points : the points the header declares (PLY, LAS/LAZ, NPY/NPZ, OFF, binary STL); for text
+        files the rows, for OBJ the ``v`` lines, for ascii STL three per facet (upper bounds).
+    has_normals : whether reading will find normals (x y z's companions nx ny nz and the like).
+    """
+
+    format: str
+    n_points: int
+    has_normals: bool
+
+
+#: bytes of a text file parsed to inspect it (its first rows; the rest is only counted).
+INSPECT_SAMPLE_BYTES = 1 << 20
+
+
+def inspect_cloud(path, *, format: str | None = None) -> CloudInfo:
+    """Check a file's header against its size, and say what it declares, without reading it all.
+
+    path : a file ``read_cloud`` takes; format : as for ``read_cloud``.
+
+    Reads a bounded number of bytes whatever the file's size (headers, record directories, an
+    NPY header inside a zip member, the first ``INSPECT_SAMPLE_BYTES`` of a text file) and counts
+    rows in 1 MiB chunks, so memory stays within a few MiB: the API inspects uploads this way and
+    leaves the full parse (NaN, degenerate clouds, a corrupt body) to the worker. Raises
+    ``InputError`` for what the header alone shows: unknown format, an inconsistent or truncated
+    header, fewer than ``MIN_POINTS`` or more than ``MAX_POINTS`` points.
+    """
+    path = Path(path)
+    head = _head(path)
+    if format is None:
+        format = detect_format(path)
+    else:
+        format = _FORMAT_ALIASES.get(format.lower(), format.lower())
+        format = "mesh" if format in _MESH_TYPES else format
+        if format not in INPUT_FORMATS:
+            raise InputError(
+                f"unknown input format {format!r}; use one of {INPUT_FORMATS}", "unknown_format"
+            )
+    try:
+        info = _inspect(path, format, head)
+    except InputError:
+        raise
+    except Exception as error:  # numpy's header parser, zipfile, a text sample that won't parse
+        raise InputError(
+            f"cannot read {path.name!r} as {format}: {_one_line(error)}", "unreadable"
+        ) from None
+    if info.n_points < MIN_POINTS:
+        raise InputError(
+            f"{path.name!r} holds {info.n_points} points; at least {MIN_POINTS} are needed",
+            "too_few_points",
+        )
+    _check_count(info.n_points, repr(path.name))
+    return info
+
+
+def _inspect(path: Path, format: str, head: bytes) -> CloudInfo:
+    name, size = path.name, path.stat().st_size
+    if format == "ply":
+        vertex = headers.ply_header(path).element("vertex")
+        if vertex is None:
+            raise InputError(f"{name!r} has no vertex element", "unreadable")
+        if not all(axis in vertex.properties for axis in "xyz"):
+            raise InputError(f"{name!r}: the vertex element has no x, y, z properties", "bad_shape")
+        normals = all(axis in vertex.properties for axis in _NORMAL_NAMES)
+        return CloudInfo("ply", vertex.count, normals)
+    if format in ("las", "laz"):
+        las = headers.las_header(path)
+        normals = any(
+            all(axis in las.extra_dims for axis in names)
+            for names in (_NORMAL_NAMES, ("NormalX", "NormalY", "NormalZ"))
+            + (("normal_x", "normal_y", "normal_z"),)
+        )
+        return CloudInfo(format, las.point_count, normals)
+    if format == "npy":
+        with open(path, "rb") as stream:
+            array = headers.npy_header(stream, size, repr(name), MAX_POINTS)
+        _check_npy(array, repr(name))
+        return CloudInfo("npy", array.shape[0], array.shape[1] == 6)
+    if format == "npz":
+        headers.check_zip_directory(path)
+        with zipfile.ZipFile(path) as archive:
+            members = set(archive.namelist())
+            if "points.npy" not in members:
+                raise InputError(
+                    f"{name!r} has no 'points' array (found {sorted(members)[:5]})", "bad_shape"
+                )
+            points = headers.npz_member(archive, "points.npy", "'points'", MAX_POINTS)
+            _check_npy(points, "'points'")
+            if points.shape[1] != 3:
+                raise InputError(
+                    f"'points' must be an (n, 3) array, got shape {points.shape}", "bad_shape"
+                )
+            normals = "normals.npy" in members
+            if normals:
+                shape = headers.npz_member(archive, "normals.npy", "'normals'", MAX_POINTS).shape
+                if shape != points.shape:
+                    raise InputError(
+                        f"normals must be an {points.shape} array, got shape {shape}", "bad_shape"
+                    )
+        return CloudInfo("npz", points.shape[0], normals)
+    if format == "xyz":
+        with open(path, "rb") as stream:
+            sample = stream.read(INSPECT_SAMPLE_BYTES)
+        if len(sample) == INSPECT_SAMPLE_BYTES and b"\n" in sample:
+            sample = sample[: sample.rindex(b"\n") + 1]
+        cloud = _read_xyz(path, sample)
+        other_lines = sum(1 for line in sample.split(b"\n") if line.strip()) - cloud.n_points
+        return CloudInfo("xyz", headers.count_lines(path) - other_lines, cloud.normals is not None)
+    suffix = path.suffix.lower().lstrip(".")
+    mesh_type = suffix if suffix in _MESH_TYPES else _mesh_type(head)
+    if mesh_type == "off":
+        return CloudInfo("mesh", headers.off_counts(head, name, size), False)
+    if mesh_type == "stl":
+        triangles = headers.stl_triangles(head, name, size)
+        if triangles is None:
+            triangles = headers.count_tokens(path, (b"facet",))
+        return CloudInfo("mesh", 3 * triangles, False)
+    if mesh_type == "obj":
+        return CloudInfo("mesh", headers.count_tokens(path, (b"\nv ", b"\nv\t"), b"\n"), False)
+    raise InputError(
+        f"cannot tell the mesh type of {name!r}; name it .obj, .off or .stl", "unknown_format"
+    )
+
+
 def _split_normals(table: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None, dict]:
     points = np.column_stack([table["x"], table["y"], table["z"]]).astype(np.float64)
     normals = None
@@ -378,49 +502,14 @@ def _split_normals(table: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray
     return points, normals, {name: values for name, values in table.items() if name not in skip}
 
 
-def _ply_header(path: Path) -> tuple[str, list[tuple[str, int, int]], int]:
-    """Parse a PLY header: (format, [(element, count, smallest row bytes)], header bytes)."""
-    with open(path, "rb") as stream:
-        head = stream.read(1 << 20)
-    end = head.find(b"end_header")
-    if end < 0:
-        raise InputError(
-            f"{path.name!r} is not a PLY file: no end_header in its first MiB", "unreadable"
-        )
-    end = head.index(b"\n", end) + 1 if b"\n" in head[end:] else len(head)
-    encoding, elements = None, []
-    for raw in head[:end].decode("ascii", "replace").splitlines():
-        words = raw.split()
-        if not words:
-            continue
-        if words[0] == "format" and len(words) > 1:
-            encoding = words[1]
-        elif words[0] == "element" and len(words) == 3:
-            if not words[2].isdigit():
-                raise InputError(f"{path.name!r}: bad element count {words[2]!r}", "unreadable")
-            elements.append([words[1], int(words[2]), 0])
-        elif words[0] == "property" and elements and len(words) >= 3:
-            kind = words[2] if words[1] == "list" else words[1]
-            size = _PLY_SIZES.get(kind, 1)
-            elements[-1][2] += 2 if encoding == "ascii" else size
-    if encoding not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise InputError(f"{path.name!r}: unknown PLY format {encoding!r}", "unreadable")
-    return encoding, [tuple(element) for element in elements], end
-
-
 def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> PointCloud:
     from plyfile import PlyData
 
-    encoding, elements, header_bytes = _ply_header(path)
-    counts = {name: count for name, count, _ in elements}
+    header = headers.ply_header(path)  # element counts checked against the file's size
+    counts = {element.name: element.count for element in header.elements}
     if "vertex" not in counts:
         raise InputError(f"{path.name!r} has no vertex element", "unreadable")
     _check_count(counts["vertex"], repr(path.name))
-    needed = header_bytes + sum(count * row for _, count, row in elements)
-    if needed > path.stat().st_size + (1 if encoding == "ascii" else 0):
-        raise InputError(
-            f"{path.name!r} is truncated: its header promises more data than it holds", "truncated"
-        )
     if mesh_sampling == "surface" and counts.get("face", 0) > 0:
         return _read_mesh(path, "ply", mesh_sampling, mesh_points, seed)
     vertex = PlyData.read(str(path))["vertex"].data
@@ -434,8 +523,9 @@ def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> Po
     return PointCloud(points, normals, properties, "ply")
 
 
-def _read_xyz(path: Path) -> PointCloud:
-    data = path.read_bytes()
+def _read_xyz(path: Path, data: bytes | None = None) -> PointCloud:
+    """Parse a text table: the whole file, or ``data`` (the API inspects a sample that way)."""
+    data = path.read_bytes() if data is None else data
     lines = data[: 1 << 16].splitlines()
     header_lines, names = 0, None
     for line in lines[:8]:
@@ -544,44 +634,41 @@ def _table_cloud(array: np.ndarray, fmt: str, what: str) -> PointCloud:
     return PointCloud(array[:, :3], normals, {}, fmt)
 
 
-def _load_npy(open_stream: Callable[[], IO[bytes]], what: str) -> np.ndarray:
-    """Read one .npy stream after checking its header (shape, dtype), so no size surprises."""
-    with open_stream() as stream:
-        version = np.lib.format.read_magic(stream)
-        reader = (
-            np.lib.format.read_array_header_1_0
-            if version == (1, 0)
-            else np.lib.format.read_array_header_2_0
-        )
-        shape, _, dtype = reader(stream)
-    if dtype.kind not in "biuf" or len(shape) != 2 or shape[1] not in (3, 6):
+def _check_npy(header: headers.NpyHeader, what: str) -> None:
+    shape = header.shape
+    if len(shape) != 2 or shape[1] not in (3, 6):
         raise InputError(
-            f"{what} must be an (n, 3) or (n, 6) array of numbers, got {shape} of {dtype}",
+            f"{what} must be an (n, 3) or (n, 6) array of numbers, got {shape} of {header.dtype}",
             "bad_shape",
         )
     _check_count(shape[0], what)
-    with open_stream() as stream:
-        return np.lib.format.read_array(stream, allow_pickle=False)
 
 
 def _read_npy(path: Path) -> PointCloud:
-    array = _load_npy(lambda: open(path, "rb"), repr(path.name))
-    return _table_cloud(array, "npy", repr(path.name))
+    what = repr(path.name)
+    with open(path, "rb") as stream:
+        _check_npy(headers.npy_header(stream, path.stat().st_size, what, MAX_POINTS), what)
+        stream.seek(0)
+        array = np.lib.format.read_array(stream, allow_pickle=False)
+    return _table_cloud(array, "npy", what)
 
 
 def _read_npz(path: Path) -> PointCloud:
+    headers.check_zip_directory(path)  # before zipfile reads the directory into memory
     with zipfile.ZipFile(path) as archive:
         members = set(archive.namelist())
         if "points.npy" not in members:
             raise InputError(
                 f"{path.name!r} has no 'points' array (found {sorted(members)[:5]})", "bad_shape"
             )
-        points = _load_npy(lambda: archive.open("points.npy"), "'points'")
-        normals = (
-            _load_npy(lambda: archive.open("normals.npy"), "'normals'")
-            if "normals.npy" in members
-            else None
-        )
+        arrays = {}
+        for name in ("points", "normals"):
+            if f"{name}.npy" in members:
+                what = repr(name)
+                _check_npy(headers.npz_member(archive, f"{name}.npy", what, MAX_POINTS), what)
+                with archive.open(f"{name}.npy") as stream:
+                    arrays[name] = np.lib.format.read_array(stream, allow_pickle=False)
+    points, normals = arrays["points"], arrays.get("normals")
     if points.shape[1] != 3:
         raise InputError(f"'points' must be an (n, 3) array, got shape {points.shape}", "bad_shape")
     return PointCloud(points, normals, {}, "npz")
@@ -660,6 +747,7 @@ def _check_laz_chunks(path: Path, header, count: int) -> None:
 def _read_las(path: Path, fmt: str) -> PointCloud:
     import laspy
 
+    headers.las_header(path)  # VLR count, offsets and point count checked against the size
     compressed = _is_laz(path)
     backend = laspy.LazBackend.Lazrs if compressed else None
     with laspy.open(str(path), laz_backend=backend) as reader:
