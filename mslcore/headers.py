@@ -127,7 +127,13 @@ def las_header(path: Path) -> LasHeader:
                 "unreadable",
             )
         extra = _walk_records(stream, name, header_size, n_vlrs, offset, VLR_HEADER_BYTES)
-        body = size - offset
+        if n_evlrs and not offset <= start_evlr <= size:
+            raise InputError(
+                f"{name!r}: its extended records would start at byte {start_evlr} (points at "
+                f"{offset}, file {size})",
+                "unreadable",
+            )
+        body = (start_evlr if n_evlrs else size) - offset  # the points end where EVLRs begin
         if compressed:
             if point_count > body * LAZ_MAX_POINTS_PER_BYTE:
                 raise InputError(
@@ -138,13 +144,11 @@ def las_header(path: Path) -> LasHeader:
         elif point_count * record_length > body:
             raise InputError(
                 f"{name!r} is truncated: its header promises {point_count} points of "
-                f"{record_length} bytes, {body} bytes follow its header",
+                f"{record_length} bytes, {body} bytes hold them",
                 "truncated",
             )
         if n_evlrs:
-            if not offset <= start_evlr <= size or n_evlrs > min(
-                MAX_VLRS, (size - start_evlr) // EVLR_HEADER_BYTES
-            ):
+            if n_evlrs > min(MAX_VLRS, (size - start_evlr) // EVLR_HEADER_BYTES):
                 raise InputError(
                     f"{name!r}: its header declares {n_evlrs} extended records at byte "
                     f"{start_evlr} of {size}",
@@ -172,11 +176,12 @@ def _walk_records(
     """Follow ``count`` (E)VLRs from ``start``: each must end by ``end``. Returns extra-dim names."""
     extra: list[str] = []
     position = start
-    length_at, length_size = (52, 2) if fixed == VLR_HEADER_BYTES else (20, 8)
+    # reserved (2), user id (16), record id (2), then the record's length: 2 bytes, 8 for EVLRs
+    length_size = 2 if fixed == VLR_HEADER_BYTES else 8
     for index in range(count):
         stream.seek(position)
         record = stream.read(fixed)
-        length = _u(record, length_at, length_size) if len(record) == fixed else 0
+        length = _u(record, 20, length_size) if len(record) == fixed else 0
         if len(record) < fixed or position + fixed + length > end:
             raise InputError(
                 f"{name!r}: record {index + 1} of {count} runs past byte {end}",
