@@ -1,4 +1,4 @@
-"""What the routes do with jobs: submit (stream, validate, record, queue), read, cancel, delete.
+"""What the routes do with jobs: submit (stream, inspect, record, queue), read, cancel, delete.
 
 Routes stay thin; this class holds the rules, on the settings, storage and queue it is given.
 """
@@ -24,6 +24,10 @@ from worker.jobs import STATES, JobParameters, JobRecord, LocalStorage, new_job_
 from worker.settings import Settings
 
 PARAMETER_NAMES = tuple(JobParametersIn.model_fields)
+#: uploads inspected at once, and how long one may take. An inspection reads headers and a 1 MiB
+#: sample at most (``io.inspect_cloud``), so its memory is a few MiB whatever the upload.
+INSPECT_CONCURRENCY = 4
+INSPECT_TIMEOUT = 10.0
 ACCEPT_FORMATS = {
     "application/json": "json",
     "application/x-ply": "ply",
@@ -59,6 +63,7 @@ class JobService:
     def __init__(self, settings: Settings, storage: LocalStorage, queue: QueueClient) -> None:
         self.settings, self.storage, self.queue = settings, storage, queue
         self._queued_count, self._queued_at = 0, 0.0
+        self._inspections = asyncio.Semaphore(INSPECT_CONCURRENCY)
 
     # -- submitting ----------------------------------------------------------------------------
     def queued_count(self) -> int:
@@ -77,16 +82,22 @@ class JobService:
                 headers={"Retry-After": "10"},
             )
 
-    def _inspect(self, path: Path, params: JobParametersIn, max_points: int) -> tuple[str, int]:
-        """Validate the uploaded cloud (format, point count, finite); returns (format, n_points)."""
-        cloud = io.read_cloud(path)
+    @staticmethod
+    def _inspect(path: Path, params: JobParametersIn, max_points: int) -> tuple[str, int]:
+        """Check the upload's header (``io.inspect_cloud``: bounded reads, never a full parse)
+        against the file and the job's parameters; returns (format, declared n_points).
+
+        The full parse (NaN, degenerate clouds, a corrupt body) happens in the worker, under its
+        own limits, and fails the job with the reason.
+        """
+        cloud = io.inspect_cloud(path)
         if cloud.n_points > max_points:
             raise InputError(
                 f"the cloud holds {cloud.n_points} points; this endpoint takes at most "
                 f"{max_points}",
                 "too_many_points",
             )
-        if params.normals == "input" and cloud.normals is None:
+        if params.normals == "input" and not cloud.has_normals:
             raise InputError("normals='input' needs normals in the file (nx ny nz)", "no_normals")
         if params.output_format in ("las", "laz") and cloud.format not in ("las", "laz"):
             raise InputError(
@@ -94,6 +105,36 @@ class JobService:
                 "unsupported_output",
             )
         return cloud.format, cloud.n_points
+
+    async def _inspect_bounded(
+        self, path: Path, params: JobParametersIn, max_points: int
+    ) -> tuple[str, int]:
+        """``_inspect`` in a thread, at most ``INSPECT_CONCURRENCY`` at once, answered within
+        ``INSPECT_TIMEOUT`` s: 503 + Retry-After when no slot frees in time, 422 when an
+        inspection runs past it (the thread keeps its slot until it ends, so the bound holds)."""
+        try:
+            await asyncio.wait_for(self._inspections.acquire(), INSPECT_TIMEOUT)
+        except asyncio.TimeoutError:  # TimeoutError from 3.11 on
+            raise ApiError(
+                503,
+                "busy",
+                f"{INSPECT_CONCURRENCY} uploads are being inspected; retry shortly",
+                headers={"Retry-After": "2"},
+            ) from None
+        try:
+            work = asyncio.ensure_future(run_in_threadpool(self._inspect, path, params, max_points))
+        except BaseException:
+            self._inspections.release()
+            raise
+        work.add_done_callback(lambda _: self._inspections.release())
+        try:
+            return await asyncio.wait_for(asyncio.shield(work), INSPECT_TIMEOUT)
+        except asyncio.TimeoutError:  # TimeoutError from 3.11 on
+            raise ApiError(
+                422,
+                "inspection_timeout",
+                f"the upload's header could not be checked within {INSPECT_TIMEOUT:g} s",
+            ) from None
 
     async def submit(
         self,
@@ -119,8 +160,8 @@ class JobService:
             ):
                 raise ApiError(422, "callback_not_allowed", why)
             try:
-                fmt, n_points = await run_in_threadpool(
-                    self._inspect, path, params, max_points or self.settings.max_points
+                fmt, n_points = await self._inspect_bounded(
+                    path, params, max_points or self.settings.max_points
                 )
             except InputError as exc:
                 raise from_input_error(exc) from None

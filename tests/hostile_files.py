@@ -1,5 +1,6 @@
-"""Small valid files of the formats whose headers declare sizes, where those sizes sit, and the
-hostile files of issue 11: the 227-byte LAS that claims 0xFFFFFFFF VLRs, NPZ bombs.
+"""Small valid files of the formats whose headers declare sizes, where those sizes sit, the
+hostile files of issue 11 (the 227-byte LAS that claims 0xFFFFFFFF VLRs, NPZ bombs), and
+Hypothesis strategies that mutate headers.
 
 Everything is written here by plyfile, laspy and numpy; ``Field`` says where a header holds a
 count (offset and width in bytes, little-endian), so a test can make it claim more than the file
@@ -15,6 +16,8 @@ from typing import NamedTuple
 
 import laspy
 import numpy as np
+from hypothesis import assume
+from hypothesis import strategies as st
 from laspy.vlrs.vlrlist import VLRList
 from plyfile import PlyData, PlyElement
 
@@ -213,4 +216,55 @@ def npz_many_members(path: Path, members: int = 5000) -> Path:
         archive.writestr("points.npy", buffer.getvalue())
         for i in range(members):
             archive.writestr(f"junk{i}.npy", b"")
+    return path
+
+
+# -------------------------------------------------------------- Hypothesis strategies of mutants
+
+
+@st.composite
+def over_claims(draw, files_by_kind):
+    """(kind, mutated bytes, what): one count of a header made larger than the file can hold."""
+    kind = draw(st.sampled_from(OVER_CLAIM_KINDS))
+    data = files_by_kind[kind].read_bytes()
+    if kind in ("ply", "ply_ascii"):
+        counts = [("vertex", N)] + ([("face", 2)] if kind == "ply_ascii" else [])
+        element, actual = draw(st.sampled_from(counts))
+        extra = draw(st.one_of(st.integers(1, 16), st.integers(17, 2**64)))
+        return kind, ply_with_count(data, element, actual + extra), f"{element} +{extra}"
+    if kind == "npy" and draw(st.booleans()):
+        extra = draw(st.one_of(st.integers(1, 16), st.integers(17, 10**15)))
+        mutated = npy_with_rows(data, N + extra)
+        assume(mutated is not None)
+        return kind, mutated, f"shape +{extra}"
+    field = draw(st.sampled_from([f for f in fields(kind, data) if f.refuse]))
+    actual = value(data, field)
+    room = (1 << (8 * field.size)) - 1 - actual
+    assume(room > 0)
+    extra = draw(st.one_of(st.integers(1, min(16, room)), st.integers(1, room)))
+    return kind, patch(data, field, actual + extra), f"{field.name} {actual} +{extra}"
+
+
+@st.composite
+def byte_mutants(draw, files_by_kind):
+    """(kind, mutated bytes, what): one to four bytes of a header region set to anything."""
+    kind = draw(st.sampled_from(KINDS))
+    data = bytearray(files_by_kind[kind].read_bytes())
+    if kind.startswith("ply"):
+        region = data.index(b"end_header") + len(b"end_header\n")
+    elif kind in ("las", "las14", "laz"):
+        region = int.from_bytes(data[96:100], "little")  # header and VLRs
+    elif kind == "npy":
+        region = 10 + int.from_bytes(data[8:10], "little")
+    else:
+        region = len(data)  # an archive is all directory and member headers at this size
+    for _ in range(draw(st.integers(1, 4))):
+        at = draw(st.integers(0, region - 1))
+        data[at] = draw(st.integers(0, 255))
+    return kind, bytes(data), f"bytes of the first {region}"
+
+
+def write_mutant(folder, kind: str, data: bytes):
+    path = folder / f"mutant{SUFFIXES.get(kind, '.' + kind)}"
+    path.write_bytes(data)
     return path

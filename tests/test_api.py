@@ -128,9 +128,6 @@ def test_bad_input_is_refused_and_service_keeps_serving(client, stack):
         (submit(client, good, callback_url="http://10.0.0.1/hook"), 422, "callback_not_allowed"),
         (client.post("/v1/jobs", data={"name": "no file"}), 415, None),
     ]
-    nan = cube_points(500)
-    nan[7, 1] = np.nan
-    cases.append((submit(client, ply_bytes(nan)), 422, "non_finite"))
     for response, status, code in cases:
         assert_error(response, status, code)
     before = {p.name for p in (stack.storage_root / "jobs").iterdir()}
@@ -138,6 +135,17 @@ def test_bad_input_is_refused_and_service_keeps_serving(client, stack):
     # the service still serves, and none of the refused uploads became a job
     assert client.get("/healthz").json() == {"status": "ok"}
     assert {p.name for p in (stack.storage_root / "jobs").iterdir()} == before
+
+    # what only a full parse finds (a NaN coordinate) is the worker's: the job fails with the
+    # reason, which /v1/detect answers as 422
+    nan = cube_points(500)
+    nan[7, 1] = np.nan
+    detect = client.post("/v1/detect", files={"file": ("nan.ply", ply_bytes(nan))})
+    assert_error(detect, 422, "non_finite")
+    accepted = submit(client, ply_bytes(nan))
+    assert accepted.status_code == 202, accepted.text
+    job = wait_for_job(client, accepted.json()["id"])
+    assert job["state"] == "failed" and job["error"]["code"] == "non_finite", job
 
 
 def test_upload_over_the_limit_is_413(client, stack):

@@ -17,8 +17,7 @@ import zipfile
 import laspy
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings
 
 from mslcore import io
 from tests import hostile_files as hf
@@ -143,54 +142,6 @@ def test_las_extra_bytes_normals_are_seen_by_the_inspection(tmp_path):
 # ------------------------------------------------------------- property tests: mutated headers
 
 
-@st.composite
-def over_claims(draw, files_by_kind):
-    """(kind, mutated bytes, what): one count of a header made larger than the file can hold."""
-    kind = draw(st.sampled_from(hf.OVER_CLAIM_KINDS))
-    data = files_by_kind[kind].read_bytes()
-    if kind in ("ply", "ply_ascii"):
-        counts = [("vertex", hf.N)] + ([("face", 2)] if kind == "ply_ascii" else [])
-        element, actual = draw(st.sampled_from(counts))
-        extra = draw(st.one_of(st.integers(1, 16), st.integers(17, 2**64)))
-        return kind, hf.ply_with_count(data, element, actual + extra), f"{element} +{extra}"
-    if kind == "npy" and draw(st.booleans()):
-        extra = draw(st.one_of(st.integers(1, 16), st.integers(17, 10**15)))
-        mutated = hf.npy_with_rows(data, hf.N + extra)
-        assume(mutated is not None)
-        return kind, mutated, f"shape +{extra}"
-    field = draw(st.sampled_from([f for f in hf.fields(kind, data) if f.refuse]))
-    actual = hf.value(data, field)
-    room = (1 << (8 * field.size)) - 1 - actual
-    assume(room > 0)
-    extra = draw(st.one_of(st.integers(1, min(16, room)), st.integers(1, room)))
-    return kind, hf.patch(data, field, actual + extra), f"{field.name} {actual} +{extra}"
-
-
-@st.composite
-def byte_mutants(draw, files_by_kind):
-    """(kind, mutated bytes, what): one to four bytes of a header region set to anything."""
-    kind = draw(st.sampled_from(hf.KINDS))
-    data = bytearray(files_by_kind[kind].read_bytes())
-    if kind.startswith("ply"):
-        region = data.index(b"end_header") + len(b"end_header\n")
-    elif kind in ("las", "las14", "laz"):
-        region = int.from_bytes(data[96:100], "little")  # header and VLRs
-    elif kind == "npy":
-        region = 10 + int.from_bytes(data[8:10], "little")
-    else:
-        region = len(data)  # an archive is all directory and member headers at this size
-    for _ in range(draw(st.integers(1, 4))):
-        at = draw(st.integers(0, region - 1))
-        data[at] = draw(st.integers(0, 255))
-    return kind, bytes(data), f"bytes of the first {region}"
-
-
-def write_mutant(folder, kind: str, data: bytes):
-    path = folder / f"mutant{hf.SUFFIXES.get(kind, '.' + kind)}"
-    path.write_bytes(data)
-    return path
-
-
 @pytest.fixture(scope="module")
 def mutant_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("mutants")
@@ -198,10 +149,10 @@ def mutant_dir(tmp_path_factory):
 
 def test_over_claiming_headers_are_refused_by_both_readers(sandbox, files, mutant_dir):
     @settings(max_examples=80, deadline=None, suppress_health_check=list(HealthCheck))
-    @given(over_claims(files))
+    @given(hf.over_claims(files))
     def check(mutant):
         kind, data, what = mutant
-        path = write_mutant(mutant_dir, kind, data)
+        path = hf.write_mutant(mutant_dir, kind, data)
         assert_refused(sandbox.call(path, "read"), f"{kind} {what} (read)")
         # an ascii PLY's rows and a LAZ file's points have no fixed size: the header alone
         # bounds them from below only, and the full read (the worker's) finds the rest
@@ -213,10 +164,10 @@ def test_over_claiming_headers_are_refused_by_both_readers(sandbox, files, mutan
 
 def test_any_header_bytes_are_read_or_refused_cleanly(sandbox, files, mutant_dir):
     @settings(max_examples=80, deadline=None, suppress_health_check=list(HealthCheck))
-    @given(byte_mutants(files))
+    @given(hf.byte_mutants(files))
     def check(mutant):
         kind, data, what = mutant
-        path = write_mutant(mutant_dir, kind, data)
+        path = hf.write_mutant(mutant_dir, kind, data)
         for mode in MODES:
             assert_handled(sandbox.call(path, mode), f"{kind} {what} ({mode})")
 
@@ -225,10 +176,10 @@ def test_any_header_bytes_are_read_or_refused_cleanly(sandbox, files, mutant_dir
 
 def test_over_claiming_headers_make_mslnet_detect_exit_2(files, mutant_dir):
     @settings(max_examples=4, deadline=None, suppress_health_check=list(HealthCheck))
-    @given(over_claims(files))
+    @given(hf.over_claims(files))
     def check(mutant):
         kind, data, what = mutant
-        path = write_mutant(mutant_dir, kind, data)
+        path = hf.write_mutant(mutant_dir, kind, data)
         run, seconds = mslnet_detect(path, mutant_dir / "out.ply")
         assert run.returncode == 2, f"{kind} {what}: {run.stderr[-500:]}"
         assert len(run.stderr.strip().splitlines()) == 1 and "Traceback" not in run.stderr
