@@ -120,7 +120,8 @@ class WorkerProcess:
         self.settings, self.log_path, self.concurrency = settings, log_path, concurrency
         self.process: subprocess.Popen | None = None
 
-    def start(self, timeout: float = 90) -> None:
+    def start(self, timeout: float = 90, wait: bool = True) -> None:
+        """Start the worker; with ``wait``, return once it says it has warmed up."""
         self._log = open(self.log_path, "ab")  # noqa: SIM115
         self.process = subprocess.Popen(
             [
@@ -150,7 +151,8 @@ class WorkerProcess:
                 for p in workers.glob("*.json")
             )
 
-        wait_until(ready, timeout, interval=0.2, what="the worker's warmed-up heartbeat")
+        if wait:
+            wait_until(ready, timeout, interval=0.2, what="the worker's warmed-up heartbeat")
 
     def _tree(self) -> list[int]:
         """The worker's pid and its pool processes' pids (from /proc), parents first."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
 import json
@@ -9,11 +10,20 @@ import threading
 import time
 from http.server import BaseHTTPRequestHandler, HTTPServer
 
+import httpx
 import numpy as np
 import pytest
 
 from service import housekeeping
-from tests.service_fixtures import cube_points, ply_bytes, read_ply_table, wait_for_job, wait_until
+from tests.service_fixtures import (
+    ApiServer,
+    WorkerProcess,
+    cube_points,
+    ply_bytes,
+    read_ply_table,
+    wait_for_job,
+    wait_until,
+)
 from worker.jobs import JobRecord, LocalStorage
 from worker.settings import Settings
 
@@ -185,3 +195,34 @@ def test_worker_container_healthcheck(stack, tmp_path):
         timeout=30,
     )
     assert bad.returncode == 1
+
+
+def test_readyz_waits_for_the_worker_warm_up(stack, tmp_path):
+    """A fresh worker heartbeats ``ready: false`` while its pool process loads the model and runs
+    the warm-up detection; /readyz answers 503 ("warming up") until then, 200 after."""
+    settings = stack.settings.model_copy(update={"data_dir": tmp_path / "data", "queue": "warm"})
+    api = ApiServer(settings)
+    api.start()
+    worker = WorkerProcess(settings, tmp_path / "worker.log")
+    heartbeat = settings.data_dir / "workers"
+    seen_heartbeats, seen_answers = [], []
+    try:
+        worker.start(wait=False)
+        with httpx.Client(base_url=api.url, timeout=10) as anonymous:
+
+            def ready():
+                for path in heartbeat.glob("*.json") if heartbeat.is_dir() else ():
+                    with contextlib.suppress(OSError, ValueError):
+                        seen_heartbeats.append(json.loads(path.read_text())["ready"])
+                answer = anonymous.get("/readyz")
+                seen_answers.append((answer.status_code, answer.json()["checks"]["workers"]))
+                return answer.status_code == 200
+
+            wait_until(ready, 120, interval=0.05, what="readiness after the warm-up")
+    finally:
+        worker.stop()
+        api.stop()
+    assert seen_heartbeats[0] is False and seen_heartbeats[-1] is True, seen_heartbeats
+    warming = [check for status, check in seen_answers if status == 503 and check["ok"] is False]
+    assert any("warming up" in check["detail"] for check in warming), seen_answers
+    assert "warmed up in" in (tmp_path / "worker.log").read_text()
