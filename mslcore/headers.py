@@ -39,6 +39,8 @@ MAX_VLRS = 65_535
 #: (1M identical points of format 0 compress to 7.1 kB); a LAZ file that declares more points
 #: per compressed byte than this is lying, and lazrs would allocate them all first.
 LAZ_MAX_POINTS_PER_BYTE = 256
+#: extra-bytes descriptors read (192 bytes each); a point record holds at most 65535 bytes
+MAX_EXTRA_DIMS = 4096
 
 
 class LasHeader(NamedTuple):
@@ -189,7 +191,7 @@ def _walk_records(
             )
         user_id = record[2:18].split(b"\0", 1)[0]
         if user_id == b"LASF_Spec" and _u(record, 18, 2) == 4:  # extra-bytes descriptors
-            data = stream.read(length)
+            data = stream.read(min(length, 192 * MAX_EXTRA_DIMS))
             for at in range(0, len(data) - 191, 192):
                 extra.append(data[at + 4 : at + 36].split(b"\0", 1)[0].decode("ascii", "replace"))
         position += fixed + length
@@ -433,17 +435,13 @@ CHUNK_BYTES = 1 << 20
 
 
 def count_lines(path: Path) -> int:
-    """Non-blank lines of a text file, read in ``CHUNK_BYTES`` chunks."""
-    count, partial = 0, b""
+    """Lines of a text file (blank ones too: an upper bound on its rows), in 1 MiB chunks."""
+    count, last = 0, b"\n"
     with open(path, "rb") as stream:
         while chunk := stream.read(CHUNK_BYTES):
-            lines = chunk.split(b"\n")
-            lines[0] = partial + lines[0]
-            count += sum(1 for line in lines[:-1] if line.strip())
-            partial = b"x" if lines[-1].strip() else b""  # the line goes on in the next chunk
-        if partial.strip():
-            count += 1
-    return count
+            count += chunk.count(b"\n")
+            last = chunk[-1:]
+    return count + (last != b"\n")
 
 
 def count_tokens(path: Path, needles: tuple[bytes, ...], start: bytes = b"") -> int:

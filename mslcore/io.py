@@ -371,7 +371,8 @@ class CloudInfo(NamedTuple):
 
     format : one of ``INPUT_FORMATS``.
     n_points : the points the header declares (PLY, LAS/LAZ, NPY/NPZ, OFF, binary STL); for text
-        files the rows, for OBJ the ``v`` lines, for ascii STL three per facet (upper bounds).
+        files the lines less the sample's header and comment lines, for OBJ the ``v`` lines, for
+        STL three per facet (upper bounds: blank lines, shared vertices).
     has_normals : whether reading will find normals (x y z's companions nx ny nz and the like).
     """
 
@@ -475,7 +476,7 @@ def _inspect(path: Path, format: str, head: bytes) -> CloudInfo:
         if len(sample) == INSPECT_SAMPLE_BYTES and b"\n" in sample:
             sample = sample[: sample.rindex(b"\n") + 1]
         cloud = _read_xyz(path, sample)
-        other_lines = sum(1 for line in sample.split(b"\n") if line.strip()) - cloud.n_points
+        other_lines = sample.count(b"\n") + (not sample.endswith(b"\n")) - cloud.n_points
         return CloudInfo("xyz", headers.count_lines(path) - other_lines, cloud.normals is not None)
     suffix = path.suffix.lower().lstrip(".")
     mesh_type = suffix if suffix in _MESH_TYPES else _mesh_type(head)
