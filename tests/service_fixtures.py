@@ -120,7 +120,8 @@ class WorkerProcess:
         self.settings, self.log_path, self.concurrency = settings, log_path, concurrency
         self.process: subprocess.Popen | None = None
 
-    def start(self, timeout: float = 90) -> None:
+    def start(self, timeout: float = 90, wait: bool = True) -> None:
+        """Start the worker; with ``wait``, return once it says it has warmed up."""
         self._log = open(self.log_path, "ab")  # noqa: SIM115
         self.process = subprocess.Popen(
             [
@@ -145,13 +146,13 @@ class WorkerProcess:
                 raise AssertionError(
                     f"worker exited ({self.process.returncode}):\n{self.log_tail()}"
                 )
-            return (
-                any(p.stat().st_mtime > time.time() - 5 for p in workers.glob("*.json"))
-                if workers.is_dir()
-                else False
+            return workers.is_dir() and any(
+                p.stat().st_mtime > time.time() - 5 and '"ready": true' in p.read_text()
+                for p in workers.glob("*.json")
             )
 
-        wait_until(ready, timeout, interval=0.2, what="the worker's first heartbeat")
+        if wait:
+            wait_until(ready, timeout, interval=0.2, what="the worker's warmed-up heartbeat")
 
     def _tree(self) -> list[int]:
         """The worker's pid and its pool processes' pids (from /proc), parents first."""
