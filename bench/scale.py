@@ -5,8 +5,8 @@
 Per size: a uniformly sampled generated part (``mslcore.synthetic``, shape ``--shape``) is written
 as a binary PLY; a fresh child process loads the model, warms the kernels up on 3,000 points, then
 times ``detect_file`` (read, detect in tiles, write a labeled PLY) and, in the same process, a
-cKDTree k=7 query of the same points (the machine-independent floor: ``ratio``). Peak RSS is the
-child's. F1 is scored by the BENCHMARK rule at the cloud's own spacing (within 1.0 h of a sharp
+cKDTree k=7 query of the same points (the machine-independent floor: ``ratio``; queried in
+chunks of 1M rows). Peak RSS is the child's, read before that query. F1 is scored by the BENCHMARK rule at the cloud's own spacing (within 1.0 h of a sharp
 curve, h = sqrt(area / n) of these points); up to ``--whole-max`` points the cloud is also
 detected whole (one tile) and the tiled labels compared with the whole run's.
 """
@@ -35,13 +35,15 @@ detect(np.random.default_rng(0).random((3000, 3)) * [1, 1, 0.01], model=model)
 start = time.perf_counter()
 result = detect_file(source, target, config=DetectConfig(tile_points=tile_points), model=model)
 seconds = time.perf_counter() - start
+peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before the reference
 points = result.points
 start = time.perf_counter()
-cKDTree(points).query(points, k=7, workers=-1)
+tree = cKDTree(points)
+for rows in range(0, len(points), 1_000_000):  # in chunks: the answers of 20M rows are 2 GB
+    tree.query(points[rows : rows + 1_000_000], k=7, workers=-1)
 knn = time.perf_counter() - start
 print(json.dumps({"seconds": seconds, "knn": knn, "tiles": result.tiles,
-                  "timings": result.timings,
-                  "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+                  "timings": result.timings, "peak_mb": peak_mb}))
 """
 
 

@@ -1,12 +1,38 @@
-"""Optional API-key auth: keys from ``MSLNET_API_KEYS``; none configured means the API is open."""
+"""Optional API-key auth and tenants.
+
+Keys come from ``MSLNET_API_KEYS`` (tenants) and ``MSLNET_ADMIN_KEYS`` (operators); none
+configured means the API is open. A job belongs to the key that created it: other tenants' keys
+see it nowhere (404, as if it did not exist); admin keys see every job. Records name their
+owner by a hash of the key, never the key itself.
+"""
 
 from __future__ import annotations
 
+import hashlib
 import hmac
+from typing import NamedTuple
 
 from fastapi import Request
 
 from service.errors import ApiError
+
+
+class Caller(NamedTuple):
+    """Who calls: ``owner`` names their jobs (None on an open API), ``admin`` sees all jobs."""
+
+    owner: str | None
+    admin: bool
+
+    def may_see(self, owner: str | None) -> bool:
+        return self.admin or owner == self.owner
+
+
+OPEN = Caller(None, True)  # no keys configured: one tenant, everything visible
+
+
+def owner_of(key: str) -> str:
+    """The tenant name of an API key: a hash, so job records never hold keys."""
+    return hashlib.sha256(key.encode()).hexdigest()[:32]
 
 
 def presented_key(request: Request) -> str | None:
@@ -16,13 +42,20 @@ def presented_key(request: Request) -> str | None:
     return request.headers.get("x-api-key")
 
 
-def check_api_key(request: Request, keys: list[str]) -> str | None:
-    """The caller's key (None when auth is off); raises 401 when keys are set and it matches none."""
-    if not keys:
-        return None
+def _matches(key: str, keys: list[str]) -> bool:
+    return any(hmac.compare_digest(key.encode(), k.encode()) for k in keys)
+
+
+def check_api_key(request: Request, keys: list[str], admin_keys: list[str] = ()) -> Caller:
+    """The caller (``OPEN`` when no keys are configured); raises 401 when keys are set and the
+    presented one matches none."""
+    if not keys and not admin_keys:
+        return OPEN
     key = presented_key(request)
-    if key and any(hmac.compare_digest(key.encode(), k.encode()) for k in keys):
-        return key
+    if key and _matches(key, list(admin_keys)):
+        return Caller(owner_of(key), True)
+    if key and _matches(key, keys):
+        return Caller(owner_of(key), False)
     raise ApiError(
         401,
         "unauthorized",

@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from service.auth import check_api_key
+from service.auth import Caller, check_api_key
 from service.jobs import JobService
 from service.metrics import Metrics
 from worker.client import QueueClient
@@ -36,8 +36,8 @@ def get_metrics(request: Request) -> Metrics:
 
 def require_api_key(
     request: Request, settings: Annotated[Settings, Depends(get_settings)]
-) -> str | None:
-    return check_api_key(request, settings.api_keys)
+) -> Caller:
+    return check_api_key(request, settings.api_keys, settings.admin_keys)
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
@@ -45,4 +45,4 @@ JobsDep = Annotated[JobService, Depends(get_jobs)]
 StorageDep = Annotated[LocalStorage, Depends(get_storage)]
 QueueDep = Annotated[QueueClient, Depends(get_queue)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
-ApiKey = Annotated[str | None, Depends(require_api_key)]
+ApiKey = Annotated[Caller, Depends(require_api_key)]

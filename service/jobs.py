@@ -15,6 +15,7 @@ from starlette.concurrency import run_in_threadpool
 
 from mslcore import io
 from mslcore.errors import InputError
+from service.auth import Caller
 from service.errors import ApiError, from_input_error
 from service.schemas import JobParametersIn
 from service.uploads import receive_upload
@@ -140,11 +141,12 @@ class JobService:
         self,
         request,
         idempotency_key: str | None,
-        api_key: str | None,
+        caller: Caller,
         max_points: int | None = None,
     ) -> tuple[JobRecord, bool]:
-        """Receive, validate, record and queue a job; returns (record, created)."""
-        key = f"{api_key or ''}\n{idempotency_key}" if idempotency_key else None
+        """Receive, validate, record and queue a job for ``caller``; returns (record, created).
+        Idempotency keys are the caller's own: another tenant's same key is another job."""
+        key = f"{caller.owner or ''}\n{idempotency_key}" if idempotency_key else None
         if key and (existing := self.storage.job_for_key(key)) is not None:
             return existing, False
         _parameters(dict(request.query_params))  # fail fast on bad query parameters
@@ -168,6 +170,7 @@ class JobService:
             record = JobRecord(
                 id=new_job_id(),
                 name=params.name,
+                owner=caller.owner,
                 created_at=time.time(),
                 n_points=n_points,
                 parameters=JobParameters(**params.model_dump(exclude={"name", "callback_url"})),
@@ -194,21 +197,30 @@ class JobService:
         return record, True
 
     # -- reading -------------------------------------------------------------------------------
-    def get(self, job_id: str) -> JobRecord:
+    def get(self, job_id: str, caller: Caller) -> JobRecord:
+        """The job, if ``caller`` may see it; another tenant's job is "not found" (404)."""
         record = self.storage.read(job_id)
-        if record is None:
+        if record is None or not caller.may_see(record.owner):
             raise not_found(job_id)
         return record
 
-    def list(self, state: str | None, limit: int, offset: int) -> tuple[list[JobRecord], int]:
+    def list(
+        self, state: str | None, limit: int, offset: int, caller: Caller
+    ) -> tuple[list[JobRecord], int]:
         if state is not None and state not in STATES:
             raise ApiError(422, "invalid_parameter", f"state must be one of {', '.join(STATES)}")
-        records = [r for r in self.storage.list() if state is None or r.state == state]
+        records = [
+            r
+            for r in self.storage.list()
+            if (state is None or r.state == state) and caller.may_see(r.owner)
+        ]
         return records[offset : offset + limit], len(records)
 
-    def result(self, job_id: str, fmt: str | None, accept: str | None) -> tuple[Path, str, str]:
+    def result(
+        self, job_id: str, fmt: str | None, accept: str | None, caller: Caller
+    ) -> tuple[Path, str, str]:
         """(path, media type, download name) of a finished job's result."""
-        record = self.get(job_id)
+        record = self.get(job_id, caller)
         if record.state == "expired":
             raise ApiError(410, "expired", f"the results of job {job_id} expired and were deleted")
         if record.state != "succeeded":
@@ -235,20 +247,20 @@ class JobService:
                 return ACCEPT_FORMATS[media]
         return None
 
-    async def wait(self, job_id: str, timeout: float) -> JobRecord:
+    async def wait(self, job_id: str, timeout: float, caller: Caller) -> JobRecord:
         """The record once the job has finished, or as it is after ``timeout`` seconds."""
         deadline = time.monotonic() + timeout
         delay = 0.05
         while True:
-            record = self.get(job_id)
+            record = self.get(job_id, caller)
             if record.finished or time.monotonic() >= deadline:
                 return record
             await asyncio.sleep(min(delay, max(0.0, deadline - time.monotonic())))
             delay = min(delay * 1.5, 0.5)
 
     # -- changing ------------------------------------------------------------------------------
-    def cancel(self, job_id: str) -> JobRecord:
-        self.get(job_id)
+    def cancel(self, job_id: str, caller: Caller) -> JobRecord:
+        self.get(job_id, caller)
         self.storage.request_cancel(job_id)
 
         def change(record: JobRecord) -> JobRecord | None:
@@ -268,8 +280,8 @@ class JobService:
             raise ApiError(409, "already_finished", f"job {job_id} has already {record.state}")
         return record
 
-    def delete(self, job_id: str) -> None:
-        record = self.get(job_id)
+    def delete(self, job_id: str, caller: Caller) -> None:
+        record = self.get(job_id, caller)
         if not record.finished:
             self.storage.request_cancel(job_id)
         self.storage.delete(job_id)

@@ -69,7 +69,7 @@ def list_jobs(
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     offset: Annotated[int, Query(ge=0)] = 0,
 ):
-    records, total = jobs.list(state, limit, offset)
+    records, total = jobs.list(state, limit, offset, api_key)
     more = offset + len(records) < total
     query = f"limit={limit}&offset={offset + limit}" + (f"&state={state}" if state else "")
     return {
@@ -83,7 +83,7 @@ def list_jobs(
 
 @v1.get("/jobs/{job_id}", response_model=Job, summary="A job's state, progress and results")
 def get_job(job_id: str, jobs: JobsDep, api_key: ApiKey):
-    return public_record(jobs.get(job_id))
+    return public_record(jobs.get(job_id, api_key))
 
 
 @v1.get(
@@ -99,7 +99,7 @@ def get_result(
     format: ResultFormat | None = None,
     accept: Annotated[str | None, Header()] = None,
 ):
-    path, media_type, filename = jobs.result(job_id, format, accept)
+    path, media_type, filename = jobs.result(job_id, format, accept, api_key)
     return FileResponse(path, media_type=media_type, filename=filename)
 
 
@@ -110,12 +110,12 @@ def get_result(
     summary="Cancel a queued or running job",
 )
 def cancel_job(job_id: str, jobs: JobsDep, api_key: ApiKey):
-    return public_record(jobs.cancel(job_id))
+    return public_record(jobs.cancel(job_id, api_key))
 
 
 @v1.delete("/jobs/{job_id}", status_code=204, summary="Cancel a job if needed and delete its files")
 def delete_job(job_id: str, jobs: JobsDep, api_key: ApiKey):
-    jobs.delete(job_id)
+    jobs.delete(job_id, api_key)
     return Response(status_code=204)
 
 
@@ -136,7 +136,7 @@ async def detect_now(
     """Like ``POST /v1/jobs`` for clouds up to ``MSLNET_DETECT_MAX_POINTS``; waits up to
     ``MSLNET_DETECT_WAIT`` s for the result, else answers 202 with the job (poll it)."""
     record, _ = await jobs.submit(request, None, api_key, max_points=settings.detect_max_points)
-    record = await jobs.wait(record.id, settings.detect_wait)
+    record = await jobs.wait(record.id, settings.detect_wait, api_key)
     if record.state in ("queued", "running"):
         return JSONResponse(
             public_record(record), status_code=202, headers={"Location": f"/v1/jobs/{record.id}"}
@@ -147,7 +147,7 @@ async def detect_now(
             record.error.code,
             record.error.message,
         )
-    path, media_type, filename = jobs.result(record.id, format, accept)
+    path, media_type, filename = jobs.result(record.id, format, accept, api_key)
     return FileResponse(
         path, media_type=media_type, filename=filename, headers={"X-Mslnet-Job": record.id}
     )
@@ -168,7 +168,7 @@ def info(request: Request, settings: SettingsDep):
             "result_ttl": settings.result_ttl,
             "max_queued": settings.max_queued,
         },
-        "auth_required": bool(settings.api_keys),
+        "auth_required": bool(settings.api_keys or settings.admin_keys),
         "callbacks_enabled": bool(settings.callback_allowed_hosts),
     }
 

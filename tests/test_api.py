@@ -297,3 +297,55 @@ def test_the_api_process_never_imports_torch(tmp_path):
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
+
+
+def test_a_job_belongs_to_the_key_that_created_it(stack):
+    """Tenants: two keys and an admin key on a second API (same broker, storage and worker)."""
+    import httpx
+
+    from tests.service_fixtures import ApiServer
+
+    settings = stack.settings.model_copy(
+        update={"api_keys": ["key-a", "key-b"], "admin_keys": ["key-admin"]}
+    )
+    api = ApiServer(settings)
+    api.start()
+
+    def as_key(key):
+        return httpx.Client(base_url=api.url, timeout=60, headers={"X-API-Key": key})
+
+    try:
+        with as_key("key-a") as a, as_key("key-b") as b, as_key("key-admin") as admin:
+            first = a.post(
+                "/v1/jobs",
+                files={"file": ("a.ply", ply_bytes(cube_points(500)))},
+                headers={"Idempotency-Key": "same"},
+            )
+            assert first.status_code == 202, first.text
+            job = first.json()["id"]
+            done = wait_for_job(a, job)
+            assert done["state"] == "succeeded", done
+            ids = lambda client: {j["id"] for j in client.get("/v1/jobs?limit=500").json()["jobs"]}  # noqa: E731
+            assert job in ids(a) and job in ids(admin) and job not in ids(b)
+            assert b.get("/v1/jobs").json()["total"] == 0
+            for method, path in (
+                ("GET", f"/v1/jobs/{job}"),
+                ("GET", f"/v1/jobs/{job}/result"),
+                ("POST", f"/v1/jobs/{job}/cancel"),
+                ("DELETE", f"/v1/jobs/{job}"),
+            ):
+                assert_error(b.request(method, path), 404, "not_found")
+            # the same idempotency key from another tenant is another job, not A's
+            other = b.post(
+                "/v1/jobs",
+                files={"file": ("b.ply", ply_bytes(cube_points(400)))},
+                headers={"Idempotency-Key": "same"},
+            )
+            assert other.status_code == 202 and other.json()["id"] != job
+            assert a.get(f"/v1/jobs/{job}/result").status_code == 200
+            assert admin.get(f"/v1/jobs/{job}").json()["id"] == job
+            assert admin.delete(f"/v1/jobs/{job}").status_code == 204
+            assert a.get(f"/v1/jobs/{job}").status_code == 404
+            wait_for_job(b, other.json()["id"])
+    finally:
+        api.stop()

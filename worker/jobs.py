@@ -61,6 +61,7 @@ class JobRecord(BaseModel):
 
     id: str
     name: str | None = None
+    owner: str | None = None  # the tenant (a hash of the creating API key; None: open API)
     state: State = "queued"
     stage: str | None = None
     progress: float = 0.0

@@ -67,6 +67,7 @@ class Settings(BaseSettings):
     queue: str = "mslnet"
 
     api_keys: CommaList = Field(default_factory=list)
+    admin_keys: CommaList = Field(default_factory=list)
     max_upload_bytes: int = 512 * 1024 * 1024
     max_points: int = 20_000_000
     max_queued: int = 1000
@@ -96,7 +97,9 @@ class Settings(BaseSettings):
     publish_timeout: float = 3.0
     housekeeping_interval: float = 30.0
 
-    @field_validator("api_keys", "cors_origins", "callback_allowed_hosts", mode="before")
+    @field_validator(
+        "api_keys", "admin_keys", "cors_origins", "callback_allowed_hosts", mode="before"
+    )
     @classmethod
     def _split_commas(cls, value):
         if isinstance(value, str):
