@@ -121,9 +121,13 @@ def test_expiry_and_stale_jobs(client, stack):
     job = submit(client, cube_points(700, seed=14))
     job = wait_for_job(client, job["id"])
     storage = LocalStorage(stack.settings.data_dir)
-    # a job whose worker vanished without a trace (its heartbeat stopped long ago)
+    # a job whose worker vanished without a trace (its heartbeat stopped long ago), the client's
+    from service.auth import owner_of
+    from tests.conftest import TEST_API_KEY
+
     lost = JobRecord(
         id="f" * 32,
+        owner=owner_of(TEST_API_KEY),
         state="running",
         created_at=time.time() - 600,
         started_at=time.time() - 600,
