@@ -223,6 +223,7 @@ def test_readyz_waits_for_the_worker_warm_up(stack, tmp_path):
                 return answer.status_code == 200
 
             wait_until(ready, 120, interval=0.05, what="readiness after the warm-up")
+            ready()  # the heartbeat read just before the 200 may predate the one it saw
     finally:
         worker.stop()
         api.stop()
