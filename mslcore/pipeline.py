@@ -43,9 +43,10 @@ from mslcore.tiles import plan_tiles, tile_region
 __all__ = ["CloudScale", "Features", "compute_features", "detect", "detect_bands", "detect_file"]
 
 CHUNK_ROWS = 16_384  # descriptor rows per inference batch (~65 MB at the default width)
-HALO_SPACINGS = (
-    20.0  # a tile's first halo, in spacings (core_reach tops out near 20 h on uniform clouds)
-)
+# A tile's first halo, in spacings: core_reach tops out near 20 h on uniform clouds, and the
+# spacing that sizes it is a quick estimate (rough_spacing); with 20 h one of the four tiles of a
+# 1M-point part had to be described twice.
+HALO_SPACINGS = 24.0
 HALO_GROWTH = 1.15  # a halo found too narrow is regrown to this times the reach it lacked
 HALO_TRIES = 3  # descriptions of one tile at most (the last is kept whatever its reach)
 #: share of a detection's time per stage, for an overall progress fraction (measured at 100k
