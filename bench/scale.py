@@ -1,6 +1,7 @@
 """Full resolution at scale: generated CAD clouds of 1M-20M points, file to labeled file.
 
     python bench/scale.py [--sizes 1000000,5000000,20000000] [--shape 5] [--whole-max 1000000]
+                          [--tile-points N]
 
 Per size: a uniformly sampled generated part (``mslcore.synthetic``, shape ``--shape``) is written
 as a binary PLY; a fresh child process loads the model, warms the kernels up on 3,000 points, then
@@ -96,8 +97,9 @@ def main() -> None:
     parser.add_argument("--sizes", default="1000000,5000000,20000000")
     parser.add_argument("--shape", type=int, default=5)
     parser.add_argument("--whole-max", type=int, default=1_000_000)
+    parser.add_argument("--tile-points", type=int, default=DetectConfig().tile_points)
     args = parser.parse_args()
-    tile_points = DetectConfig().tile_points
+    tile_points = args.tile_points
     print(
         "| points | tiles | s | points/s | kNN k=7 s | ratio | peak MB | F1 | precision | recall | agree with whole |"
     )

@@ -27,7 +27,7 @@ from mslcore.descriptors import (
 from mslcore.din import din_neighbourhoods, knn_neighbourhoods
 from mslcore.graph import knn_query, laplace_graph
 from mslcore.normals import estimate_normals, pca_normals, robust_and_pca_normals
-from mslcore.tiles import TilePlan, box_region, plan_tiles
+from mslcore.tiles import TilePlan, plan_tiles, tile_region
 
 Progress = Callable[[str, float], None]
 NORMAL_NEIGHBOURS = 24  # the largest patch of the robust normals (normals.robust_normals scales)
@@ -370,38 +370,38 @@ def survey_scale(
     measures them on a whole cloud (same k-NN, graph and smallest-scale neighbourhoods), on
     windows of the cloud with a halo of SURVEY_HALO ``spacing``: every tile whole when the
     cloud has at most SURVEY_POINTS points (then the figures are the whole cloud's), else a
-    systematic sample of each tile's k-d cells of SURVEY_WINDOW points (every k-th cell, k
-    such that about SURVEY_POINTS points are measured): cells of equal counts, evenly spread,
-    so the sample weighs every part of the cloud as the whole cloud's mean and percentile do."""
+    stratified sample of the cloud's k-d cells of SURVEY_WINDOW points (one drawn from each run
+    of k cells in k-d order, k such that about SURVEY_POINTS points are measured): cells of
+    equal counts, evenly spread, so the sample weighs every part of the cloud as the whole
+    cloud's mean and percentile do."""
     n = len(points)
     stride = max(1, int(round(n / SURVEY_POINTS)))
     origin = bounding_centre(points)
+    windows = range(plan.n_tiles)
+    if stride > 1:  # windows from a fine k-d plan of the whole cloud, so lookups stay local
+        plan = plan_tiles(points, tile_points=SURVEY_WINDOW)
+        # one cell drawn from each run of `stride` cells: a fixed pick (every k-th) would take
+        # the same corner of every k-d split, which a density gradient turns into a bias
+        starts = np.arange(0, plan.n_tiles, stride)
+        sizes = np.minimum(stride, plan.n_tiles - starts)
+        windows = starts + np.random.default_rng(config.seed).integers(0, sizes)
     areas, ratios = [], []
-    for t in range(plan.n_tiles):
-        core = plan.core(t)
-        if stride == 1:
-            windows = [(core, plan.lower[t], plan.upper[t])]
-        else:
-            cells = plan_tiles(points[core], tile_points=SURVEY_WINDOW)
-            windows = [
-                (core[cells.core(c)], cells.lower[c], cells.upper[c])
-                for c in range(t % stride, cells.n_tiles, stride)
-            ]
-        for window, lower, upper in windows:
-            ids = box_region(points, plan, lower, upper, window, SURVEY_HALO * spacing)
-            local = points[ids] - origin
-            k = min(len(local), max(SPACING_K, config.graph_k) + 1)
-            knn = knn_query(local, k)
-            areas.append(spacing_areas(knn[0][: len(window)]))
-            if config.roughness:
-                smallest = (config.scales[0],)
-                if config.neighbourhood == "din":
-                    graph = laplace_graph(local, k=config.graph_k, knn=knn)
-                    hood = din_neighbourhoods(graph.adjacency, smallest, seed=config.seed, keys=ids)
-                else:
-                    hood = knn_neighbourhoods(local, smallest)
-                rows = slice(0, len(window))
-                ratios.append(neighbourhood_eigenvalues(local, hood[0], rows)[:, 0])
+    for t in windows:
+        window = plan.core(int(t))
+        ids = tile_region(points, plan, int(t), SURVEY_HALO * spacing)
+        local = points[ids] - origin
+        k = min(len(local), max(SPACING_K, config.graph_k) + 1)
+        knn = knn_query(local, k)
+        areas.append(spacing_areas(knn[0][: len(window)]))
+        if config.roughness:
+            smallest = (config.scales[0],)
+            if config.neighbourhood == "din":
+                graph = laplace_graph(local, k=config.graph_k, knn=knn)
+                hood = din_neighbourhoods(graph.adjacency, smallest, seed=config.seed, keys=ids)
+            else:
+                hood = knn_neighbourhoods(local, smallest)
+            rows = slice(0, len(window))
+            ratios.append(neighbourhood_eigenvalues(local, hood[0], rows)[:, 0])
     unit = float(max(np.sqrt(np.concatenate(areas).mean()), 1e-12))
     if not config.roughness:
         return CloudScale(unit, None, origin)
