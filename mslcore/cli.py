@@ -91,7 +91,7 @@ def _add_detect(sub) -> None:
         type=_positive_int,
         default=None,
         help="describe clouds of more than N points in spatial tiles of at most N (memory "
-        "follows N, labels do not; default 250000)",
+        "follows N, labels do not; default 500000)",
     )
     p.add_argument(
         "--mesh-sampling",

@@ -44,7 +44,9 @@ class DetectConfig:
         kept point's answer; the edge band then widens with the coarser spacing.
     tile_points : clouds of more points are described in spatial tiles of at most this many
         points (plus a halo), so memory is set by the tile, not the cloud; labels do not
-        depend on it (``pipeline``). 250,000 keeps a tile's working set near 1 GB.
+        depend on it (``pipeline``). 500,000: a 1M-point cloud in two tiles peaks at 1.7 GB,
+        a 20M-point one at 3.5 GB (most of it the cloud's own arrays); smaller tiles cost more
+        halo (BENCHMARKS.md, "Full resolution at scale").
     normals : "auto" (the input's normals when it has them, else robust), "robust" (patch
         selection, edge-preserving), "pca", or "input" (given normals, required).
     normal_k : neighbours of the PCA fit (and candidate patch centres of the robust method).
@@ -78,7 +80,7 @@ class DetectConfig:
     scales: tuple[int, ...] = (40, 64, 96)
     graph_k: int = 6
     target_points: int | None = None
-    tile_points: int = 250_000
+    tile_points: int = 500_000
     normals: str = "auto"
     normal_k: int = 16
     neighbourhood: str = "din"

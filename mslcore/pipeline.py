@@ -208,7 +208,7 @@ def _tile_features(points, normals, plan, t, halo, scale, config):
         )
         reach = float(core_reach(features).max())
         if reach <= halo or attempt == HALO_TRIES - 1:
-            return ids, features, stages.timings, halo
+            return ids, features, stages.timings
         halo = reach * HALO_GROWTH
     raise AssertionError("unreachable")
 
@@ -245,14 +245,11 @@ def score_cloud(
     stages.begin("survey")
     scale = survey_scale(points, plan, config=config, spacing=spacing)
     stages.end()
-    halo, done = HALO_SPACINGS * spacing, np.zeros(n, dtype=bool)
+    halo, done = HALO_SPACINGS * spacing, np.zeros(n, dtype=bool)  # each tile starts there
     index_type = np.int32 if n < 2**31 else np.int64  # edges of a big cloud: half the memory
     timings: dict[str, float] = {}
     for t in range(plan.n_tiles):
-        ids, features, spent, halo_used = _tile_features(
-            points, normals, plan, t, halo, scale, config
-        )
-        halo = max(halo, halo_used)  # neighbouring tiles are likely to need as much
+        ids, features, spent = _tile_features(points, normals, plan, t, halo, scale, config)
         fraction = (t + 0.3) / plan.n_tiles
         if stages.progress is not None:
             stages.progress("tiles", fraction)
@@ -267,7 +264,7 @@ def score_cloud(
         point_of_row = ids[features.order].astype(index_type)
         core = point_of_row[: features.n_core]
         if done[core].any():
-            raise AssertionError(f"tile {t} describes points another tile did")
+            raise RuntimeError(f"tile {t} describes points another tile did (a tiling bug)")
         done[core] = True
         for band in bands:
             probability[band][core] = rows[band]
@@ -278,7 +275,7 @@ def score_cloud(
             timings[stage] = timings.get(stage, 0.0) + seconds
         del features
     if not done.all():
-        raise AssertionError(f"{int((~done).sum())} points were in no tile")
+        raise RuntimeError(f"{int((~done).sum())} points were in no tile (a tiling bug)")
     for stage, seconds in timings.items():
         stages.timings[stage] = seconds
     return CloudScores(probability, out_normals, np.concatenate(edges, axis=1), plan.n_tiles)
