@@ -334,7 +334,8 @@ def detect(
         seen_normals = None if normals is None else normals[kept.indices]
     if len(seen) <= max(config.scales):
         raise InputError(
-            f"need more than {max(config.scales)} points after simplification, got {len(seen)}",
+            f"need more than {max(config.scales)} points (the largest neighbourhood), got "
+            f"{len(seen)}" + (" after the preview's simplification" if kept is not None else ""),
             "too_few_points",
         )
     scores = score_cloud(
