@@ -86,25 +86,56 @@ class OverallProgress:
         return min(0.99, self.done + share)
 
 
-def group_sizes(adjacency, sharp: np.ndarray) -> np.ndarray:
-    """Per point, the size of its connected group of detections over the graph ``adjacency``
-    (0 where ``sharp`` is False)."""
+def sharp_edges(adjacency, rows: np.ndarray, names: np.ndarray | None = None) -> np.ndarray:
+    """(2, e) the graph edges from ``rows`` to all their neighbours in ``adjacency`` (CSR),
+    each end given as ``names[row]`` (a tile's rows as indices of the whole cloud), or as the
+    row itself."""
+    sub = adjacency[rows]
+    start = np.repeat(rows, np.diff(sub.indptr))
+    if names is None:
+        return np.stack([start, sub.indices])
+    return np.stack([names[start], names[sub.indices]])
+
+
+def edge_group_sizes(sharp: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Per point, the size of its connected group of detections over the graph edges ``edges``
+    (2, e), which must hold every edge leaving a sharp point (``sharp_edges``); 0 where
+    ``sharp`` is False. Tiles' edges are simply concatenated, so groups join across tiles."""
     sharp = np.asarray(sharp, dtype=bool)
     sizes = np.zeros(len(sharp), dtype=np.int64)
     if sharp.any():
         index = np.flatnonzero(sharp)
-        _, component = connected_components(adjacency[index][:, index], directed=False)
+        inside = sharp[edges[0]] & sharp[edges[1]]
+        start = np.searchsorted(index, edges[0][inside])
+        end = np.searchsorted(index, edges[1][inside])
+        graph = sp.coo_matrix(
+            (np.ones(len(start), dtype=np.int8), (start, end)), shape=(len(index), len(index))
+        )
+        _, component = connected_components(graph.tocsr(), directed=False)
         sizes[index] = np.bincount(component)[component]
     return sizes
 
 
-def drop_specks(adjacency, sharp: np.ndarray, min_points: int) -> np.ndarray:
-    """``sharp`` without its connected groups (over the graph ``adjacency``) of fewer than
-    ``min_points`` points: a sharp edge is a curve, and a lone detection or two on a smooth
-    surface is noise, not a feature (it would make an edge-free part read as having one)."""
+def speck_free(sharp: np.ndarray, edges: np.ndarray, min_points: int) -> np.ndarray:
+    """``sharp`` without its connected groups (over the graph edges ``edges``, see
+    ``edge_group_sizes``) of fewer than ``min_points`` points: a sharp edge is a curve, and a
+    lone detection or two on a smooth surface is noise, not a feature (it would make an
+    edge-free part read as having one)."""
     if min_points <= 1:
         return np.asarray(sharp, dtype=bool)
-    return group_sizes(adjacency, sharp) >= min_points
+    return edge_group_sizes(sharp, edges) >= min_points
+
+
+def group_sizes(adjacency, sharp: np.ndarray) -> np.ndarray:
+    """``edge_group_sizes`` over a whole graph ``adjacency``."""
+    sharp = np.asarray(sharp, dtype=bool)
+    return edge_group_sizes(sharp, sharp_edges(adjacency, np.flatnonzero(sharp)))
+
+
+def drop_specks(adjacency, sharp: np.ndarray, min_points: int) -> np.ndarray:
+    """``speck_free`` over a whole graph ``adjacency``."""
+    sharp = np.asarray(sharp, dtype=bool)
+    return speck_free(sharp, sharp_edges(adjacency, np.flatnonzero(sharp)), min_points)
 
 
 class BandScores:
@@ -183,18 +214,24 @@ def _score_rows(features: Features, model, bands, report):
     return predicted, spent
 
 
-def _sharp_edges(features: Features, point_of_row, sharp_rows: np.ndarray) -> np.ndarray:
-    """(2, e) the graph edges from the core rows ``sharp_rows`` to all their neighbours, as
-    indices of the cloud (``point_of_row``, whose integer type they keep)."""
-    adjacency = features.adjacency[sharp_rows]
-    start = np.repeat(point_of_row[sharp_rows], np.diff(adjacency.indptr))
-    return np.stack([start, point_of_row[adjacency.indices]])
+def _collect(features: Features, rows, point_of_row, scores, band, threshold) -> np.ndarray:
+    """Scatter a region's core rows into ``scores`` (being filled; its ``edges`` a list) at
+    ``point_of_row``: each band's probabilities, the normals, and the graph edges leaving the
+    points sharp at ``threshold``. Returns the core's points."""
+    core = point_of_row[: features.n_core]
+    for name, values in rows.items():
+        scores.probability[name][core] = values
+    scores.normals[core] = features.normals[: features.n_core]
+    sharp_rows = np.flatnonzero(rows[band] >= threshold)
+    scores.edges.append(sharp_edges(features.adjacency, sharp_rows, point_of_row))
+    return core
 
 
 def _tile_features(points, normals, plan, t, halo, scale, config):
     """Tile ``t``'s features with a halo that holds what its core depends on: described with
-    ``halo`` first, then, while some core point reaches further, with a wider one."""
-    for attempt in range(HALO_TRIES):
+    ``halo`` first, then, while some core point reaches further, with a wider one (at most
+    HALO_TRIES descriptions; the last is kept)."""
+    for _ in range(HALO_TRIES):
         ids = tile_region(points, plan, t, halo)
         stages = _Stages(None)
         features = compute_features(
@@ -207,10 +244,10 @@ def _tile_features(points, normals, plan, t, halo, scale, config):
             scale=scale,
         )
         reach = float(core_reach(features).max())
-        if reach <= halo or attempt == HALO_TRIES - 1:
-            return ids, features, stages.timings
+        if reach <= halo:
+            break
         halo = reach * HALO_GROWTH
-    raise AssertionError("unreachable")
+    return ids, features, stages.timings
 
 
 def score_cloud(
@@ -221,9 +258,12 @@ def score_cloud(
     ``config.band``. Invariant checked: every point is described exactly once."""
     stages = stages or _Stages(None)
     n = len(points)
-    probability = {band: np.empty(n, dtype=np.float32) for band in bands}
-    out_normals = np.empty((n, 3), dtype=np.float32)
-    edges = []
+    scores = CloudScores(
+        {band: np.empty(n, dtype=np.float32) for band in bands},
+        np.empty((n, 3), dtype=np.float32),
+        [],
+        1,
+    )
     if n <= config.tile_points:
         features = compute_features(points, normals, config=config, stages=stages)
         stages.begin("descriptors")
@@ -231,13 +271,8 @@ def score_cloud(
         stages.end()
         for stage, seconds in spent.items():
             stages.record(stage, seconds)
-        order = features.order
-        for band in bands:
-            probability[band][order] = rows[band]
-        out_normals[order] = features.normals
-        sharp_rows = np.flatnonzero(rows[config.band] >= threshold)
-        edges.append(_sharp_edges(features, order, sharp_rows))
-        return CloudScores(probability, out_normals, np.concatenate(edges, axis=1), 1)
+        _collect(features, rows, features.order, scores, config.band, threshold)
+        return scores._replace(edges=np.concatenate(scores.edges, axis=1))
 
     stages.begin("plan")
     plan = plan_tiles(points, tile_points=config.tile_points)
@@ -247,58 +282,27 @@ def score_cloud(
     stages.end()
     halo, done = HALO_SPACINGS * spacing, np.zeros(n, dtype=bool)  # each tile starts there
     index_type = np.int32 if n < 2**31 else np.int64  # edges of a big cloud: half the memory
-    timings: dict[str, float] = {}
+
+    def report(t, inner):
+        if stages.progress is not None:
+            stages.progress("tiles", (t + inner) / plan.n_tiles)
+
     for t in range(plan.n_tiles):
         ids, features, spent = _tile_features(points, normals, plan, t, halo, scale, config)
-        fraction = (t + 0.3) / plan.n_tiles
-        if stages.progress is not None:
-            stages.progress("tiles", fraction)
-
-        def report(inner, t=t):
-            if stages.progress is not None:
-                stages.progress("tiles", (t + 0.3 + 0.7 * inner) / plan.n_tiles)
-
-        rows, scored = _score_rows(features, model, bands, report)
-        if stages.progress is not None:
-            stages.progress("tiles", (t + 1) / plan.n_tiles)
+        report(t, 0.3)
+        rows, scored = _score_rows(features, model, bands, lambda f, t=t: report(t, 0.3 + 0.7 * f))
+        report(t + 1, 0.0)
         point_of_row = ids[features.order].astype(index_type)
-        core = point_of_row[: features.n_core]
+        core = _collect(features, rows, point_of_row, scores, config.band, threshold)
         if done[core].any():
             raise RuntimeError(f"tile {t} describes points another tile did (a tiling bug)")
         done[core] = True
-        for band in bands:
-            probability[band][core] = rows[band]
-        out_normals[core] = features.normals[: features.n_core]
-        sharp_rows = np.flatnonzero(rows[config.band] >= threshold)
-        edges.append(_sharp_edges(features, point_of_row, sharp_rows))
         for stage, seconds in {**spent, **scored}.items():
-            timings[stage] = timings.get(stage, 0.0) + seconds
+            stages.timings[stage] = stages.timings.get(stage, 0.0) + seconds
         del features
     if not done.all():
         raise RuntimeError(f"{int((~done).sum())} points were in no tile (a tiling bug)")
-    for stage, seconds in timings.items():
-        stages.timings[stage] = seconds
-    return CloudScores(probability, out_normals, np.concatenate(edges, axis=1), plan.n_tiles)
-
-
-def speck_free(sharp: np.ndarray, edges: np.ndarray, min_points: int) -> np.ndarray:
-    """``sharp`` less its connected groups of fewer than ``min_points`` points, over the graph
-    edges ``edges`` (2, e) that leave sharp points (``CloudScores.edges``): the speck rule of
-    ``drop_specks``, for a graph held as edges, so tiles' groups join across their borders."""
-    sharp = np.asarray(sharp, dtype=bool)
-    if min_points <= 1 or not sharp.any():
-        return sharp
-    index = np.flatnonzero(sharp)
-    inside = sharp[edges[1]]
-    start = np.searchsorted(index, edges[0][inside])
-    end = np.searchsorted(index, edges[1][inside])
-    graph = sp.coo_matrix(
-        (np.ones(len(start), dtype=np.int8), (start, end)), shape=(len(index), len(index))
-    )
-    _, component = connected_components(graph.tocsr(), directed=False)
-    keep = np.zeros(len(sharp), dtype=bool)
-    keep[index] = (np.bincount(component)[component]) >= min_points
-    return keep
+    return scores._replace(edges=np.concatenate(scores.edges, axis=1), n_tiles=plan.n_tiles)
 
 
 def detect(
@@ -326,12 +330,7 @@ def detect(
     points, normals, config, model = _prepare(points, normals, config, model)
     threshold = model.threshold_for(config.band) if config.threshold is None else config.threshold
     stages = _Stages(progress)
-    seen, seen_normals, kept = points, normals, None
-    if config.target_points is not None and len(points) > config.target_points:
-        stages.begin("simplify")
-        kept = simplify(points, target_points=config.target_points, seed=config.seed)
-        seen = points[kept.indices]
-        seen_normals = None if normals is None else normals[kept.indices]
+    seen, seen_normals, kept = _preview(points, normals, config, stages)
     if len(seen) <= max(config.scales):
         raise InputError(
             f"need more than {max(config.scales)} points (the largest neighbourhood), got "
@@ -386,17 +385,24 @@ def detect_bands(
     whole graph) at full resolution unless ``config.target_points`` asks for a preview."""
     points, normals, config, model = _prepare(points, normals, config, model)
     bands = ("standard", "thin") if model.has_thin else ("standard",)
-    representative = np.arange(len(points))
-    if config.target_points is not None and len(points) > config.target_points:
-        kept = simplify(points, target_points=config.target_points, seed=config.seed)
-        points, representative = points[kept.indices], kept.representative
-        normals = None if normals is None else normals[kept.indices]
+    points, normals, kept = _preview(points, normals, config, _Stages(None))
+    representative = np.arange(len(points)) if kept is None else kept.representative
     features = compute_features(points, normals, config=config)
     rows, _ = _score_rows(features, model, bands, lambda fraction: None)
     row = np.empty(len(points), dtype=np.int64)
     row[features.order] = np.arange(len(points))
     sizes = {band: _min_points(config.with_(band=band), model) for band in bands}
     return BandScores(rows, row[representative], features.adjacency, sizes)
+
+
+def _preview(points, normals, config: DetectConfig, stages: _Stages):
+    """The points (and normals) the network sees, and the ``Simplification`` behind them: the
+    cloud itself and None at full resolution, else its preview's kept points."""
+    if config.target_points is None or len(points) <= config.target_points:
+        return points, normals, None
+    stages.begin("simplify")
+    kept = simplify(points, target_points=config.target_points, seed=config.seed)
+    return points[kept.indices], None if normals is None else normals[kept.indices], kept
 
 
 def _min_points(config: DetectConfig, model) -> int:

@@ -89,32 +89,21 @@ def plan_tiles(points: np.ndarray, *, tile_points: int) -> TilePlan:
 
 def tile_region(points: np.ndarray, plan: TilePlan, t: int, halo: float) -> np.ndarray:
     """Indices of tile ``t``'s core, then of its halo: the other tiles' points within ``halo``
-    of its box (per axis: the box grown by ``halo`` on every side).
+    of its box (per axis: the box grown by ``halo`` on every side), found through the plan's
+    boxes, so only the tiles near it are looked at.
 
     Returns (m,) int64: the ``len(plan.core(t))`` core indices first, then the halo's, each
     increasing.
     """
-    return box_region(points, plan, plan.lower[t], plan.upper[t], plan.core(t), halo)
-
-
-def box_region(
-    points: np.ndarray,
-    plan: TilePlan,
-    lower: np.ndarray,
-    upper: np.ndarray,
-    core: np.ndarray,
-    halo: float,
-) -> np.ndarray:
-    """``core`` (increasing indices of points inside the box ``lower``..``upper``), then every
-    other point of the cloud within ``halo`` of that box, increasing; found through the plan's
-    boxes, so only the tiles near the box are looked at."""
-    lo, hi = np.asarray(lower) - halo, np.asarray(upper) + halo
+    lo, hi = plan.lower[t] - halo, plan.upper[t] + halo
     near = np.flatnonzero(np.all((plan.upper >= lo) & (plan.lower <= hi), axis=1))
     parts = []
     for u in near:
+        if u == t:
+            continue
         index = plan.core(int(u))
         inside = np.all((points[index] >= lo) & (points[index] <= hi), axis=1)
         parts.append(index[inside])
-    around = np.concatenate(parts) if parts else core[:0]
-    around = np.sort(np.setdiff1d(around, core, assume_unique=True))
+    core = plan.core(t)
+    around = np.sort(np.concatenate(parts)) if parts else core[:0]
     return np.concatenate([core, around])
