@@ -21,6 +21,8 @@ from hypothesis import strategies as st
 from laspy.vlrs.vlrlist import VLRList
 from plyfile import PlyData, PlyElement
 
+from tests.test_io import cube_points
+
 N = 120
 KINDS = ("ply", "ply_faces", "ply_ascii", "las", "las14", "laz", "npy", "npz", "npz_deflated")
 SUFFIXES = {"ply_faces": ".ply", "ply_ascii": ".ply", "las14": ".las", "npz_deflated": ".npz"}
@@ -31,13 +33,7 @@ OVER_CLAIM_KINDS = tuple(kind for kind in KINDS if kind != "ply_faces")
 
 def cube(n: int = N, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """(n, 3) points on the surface of [-1, 1]^3 (on a 1/1000 grid) and their face normals."""
-    rng = np.random.default_rng(seed)
-    points = rng.uniform(-1.0, 1.0, size=(n, 3))
-    axis = rng.integers(0, 3, size=n)
-    side = rng.choice([-1.0, 1.0], size=n)
-    points[np.arange(n), axis] = side
-    normals = np.zeros((n, 3))
-    normals[np.arange(n), axis] = side
+    points, normals = cube_points(n, seed)
     return np.round(points, 3), normals
 
 
