@@ -15,6 +15,13 @@ class InputError(ValueError):
         super().__init__(message)
         self.code = code
 
+    def renamed(self, name: str, shown: str) -> "InputError":
+        """The same error naming the file ``shown`` where it said ``name`` (a server-side file
+        name, e.g. an upload's temporary one, replaced by the name the client gave it)."""
+        return InputError(
+            str(self).replace(repr(name), repr(shown)).replace(name, shown), self.code
+        )
+
 
 def as_points(points, *, min_points: int = 1) -> np.ndarray:
     """Check that ``points`` is an (n, 3) array of finite real numbers, n >= min_points.

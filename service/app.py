@@ -83,7 +83,7 @@ async def _housekeeping_loop(app: FastAPI) -> None:
     while True:
         try:
             await run_in_threadpool(
-                housekeeping.sweep, settings, app.state.storage, None, app.state.queue.submit
+                housekeeping.sweep, settings, app.state.storage, app.state.queue
             )
         except Exception:
             log.exception("housekeeping failed")

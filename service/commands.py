@@ -16,7 +16,9 @@ With ``MSLNET_BROKER_URL=redis://...`` set, ``serve`` starts no broker and uses 
 
 The command supervises its children (broker, worker, API), each in its own session so that Ctrl-C
 reaches only the supervisor, which stops them in order (API, worker, broker); on Linux the children
-are also told to exit if the supervisor dies (``PR_SET_PDEATHSIG``).
+are also told to exit if the supervisor dies (``PR_SET_PDEATHSIG``). A child that dies on its own
+is started again with back-off (``_Child``): a killed worker costs its job one attempt, not the
+service.
 
 The worker compiles the detection kernels before it takes a job (``worker.warmup``); ``/readyz``
 answers 503 until then, and ``serve`` prints a line once it holds.
@@ -36,6 +38,8 @@ import threading
 import time
 
 STOP_TIMEOUT = 15.0
+#: seconds before a child that exited is started again, doubling up to the maximum
+RESTART_DELAY, RESTART_DELAY_MAX = 1.0, 60.0
 
 
 def _free_port(host: str = "127.0.0.1") -> int:
@@ -98,6 +102,18 @@ def start_broker(choice: str, data_dir) -> tuple[str, subprocess.Popen | None]:
     if choice == "filesystem" or redis_server is None:
         return "filesystem://", None
     port = _free_port()
+    return f"redis://127.0.0.1:{port}/0", _redis_server(redis_server, port, data_dir)
+
+
+def restart_broker(url: str, data_dir) -> subprocess.Popen:
+    """The embedded redis-server of ``url`` again, on its port, from its append-only file."""
+    redis_server = shutil.which("redis-server")
+    if redis_server is None:
+        raise RuntimeError("redis-server is no longer on PATH")
+    return _redis_server(redis_server, int(url.rsplit(":", 1)[1].split("/")[0]), data_dir)
+
+
+def _redis_server(redis_server: str, port: int, data_dir) -> subprocess.Popen:
     folder = data_dir / "redis"
     folder.mkdir(parents=True, exist_ok=True)
     process = _spawn(
@@ -126,7 +142,7 @@ def start_broker(choice: str, data_dir) -> tuple[str, subprocess.Popen | None]:
     except RuntimeError:
         _stop(process, "redis-server")
         raise
-    return f"redis://127.0.0.1:{port}/0", process
+    return process
 
 
 def run_serve(args: argparse.Namespace) -> int:
@@ -145,39 +161,42 @@ def run_serve(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
-    broker_process = worker = api = None
+    children: dict[str, _Child] = {}
     try:
         if settings.broker_url:
             broker = settings.broker_url
         else:
-            broker, broker_process = start_broker(args.broker, data_dir)
+            broker, redis_process = start_broker(args.broker, data_dir)
+            if redis_process is not None:
+                children["redis-server"] = _Child(
+                    "redis-server", lambda: restart_broker(broker, data_dir), redis_process
+                )
         env["MSLNET_BROKER_URL"] = broker
-        worker = _spawn([sys.executable, "-m", "worker", "--concurrency", str(args.workers)], env)
-        api = _spawn(
-            [
-                sys.executable,
-                "-m",
-                "uvicorn",
-                "service.app:create_app",
-                "--factory",
-                "--host",
-                args.host,
-                "--port",
-                str(args.port),
-                "--log-level",
-                "warning",
-            ],
-            env,
-        )
+        worker_argv = [sys.executable, "-m", "worker", "--concurrency", str(args.workers)]
+        api_argv = [
+            sys.executable,
+            "-m",
+            "uvicorn",
+            "service.app:create_app",
+            "--factory",
+            "--host",
+            args.host,
+            "--port",
+            str(args.port),
+            "--log-level",
+            "warning",
+        ]
+        children["worker"] = _Child("worker", lambda: _spawn(worker_argv, env))
+        children["API"] = _Child("API", lambda: _spawn(api_argv, env))
         shown = broker.split("@")[-1]
         print(
             f"mslnet serve: http://{args.host}:{args.port} (docs at /docs); broker {shown}; "
             f"{args.workers} worker process(es); data in {data_dir}",
             flush=True,
         )
-        children = {"API": api, "worker": worker, "redis-server": broker_process}
         storage, started, announced = LocalStorage(data_dir), time.monotonic(), False
         while not stop.wait(0.5):
+            worker = children["worker"].process
             if not announced and any(
                 w.get("ready") is True and w.get("pid") == worker.pid
                 for w in storage.live_workers(3 * settings.heartbeat_interval + 1)
@@ -188,22 +207,56 @@ def run_serve(args: argparse.Namespace) -> int:
                     "(the worker has compiled its kernels)",
                     flush=True,
                 )
-            for name, process in children.items():
-                if process is not None and process.poll() is not None:
-                    print(
-                        f"mslnet serve: the {name} exited ({process.returncode}); stopping",
-                        flush=True,
-                    )
-                    exit_code[0] = 1
-                    stop.set()
+            for child in children.values():
+                child.watch()
     except RuntimeError as exc:
         print(f"mslnet serve: {exc}", flush=True)
         exit_code[0] = 1
     finally:
-        _stop(api, "API")
-        _stop(worker, "worker", timeout=30.0)
-        _stop(broker_process, "redis-server")
+        for name in ("API", "worker", "redis-server"):
+            if name in children:
+                _stop(
+                    children[name].process, name, timeout=30.0 if name == "worker" else STOP_TIMEOUT
+                )
     return exit_code[0]
+
+
+class _Child:
+    """One supervised child: started now, started again with back-off whenever it exits.
+
+    The back-off doubles from ``RESTART_DELAY`` up to ``RESTART_DELAY_MAX`` while the child keeps
+    dying soon after its start, and is forgotten once it has run for ``RESTART_DELAY_MAX``. Jobs a
+    dead worker held are redelivered (acks_late) or queued again by the API's sweep.
+    """
+
+    def __init__(self, name: str, spawn, process: subprocess.Popen | None = None) -> None:
+        self.name, self.spawn = name, spawn
+        self.process = process or spawn()
+        self.started = time.monotonic()
+        self.delay, self.restart_at = RESTART_DELAY, None
+
+    def watch(self) -> None:
+        now = time.monotonic()
+        if self.restart_at is not None:
+            if now >= self.restart_at:
+                self.restart_at = None
+                try:
+                    self.process, self.started = self.spawn(), now
+                except (OSError, RuntimeError) as exc:
+                    print(f"mslnet serve: could not restart the {self.name}: {exc}", flush=True)
+                    self.restart_at = now + self.delay
+            return
+        if self.process.poll() is None:
+            return
+        if now - self.started >= RESTART_DELAY_MAX:
+            self.delay = RESTART_DELAY
+        print(
+            f"mslnet serve: the {self.name} exited ({self.process.returncode}); "
+            f"restarting it in {self.delay:g} s",
+            flush=True,
+        )
+        self.restart_at = now + self.delay
+        self.delay = min(2 * self.delay, RESTART_DELAY_MAX)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -1,4 +1,15 @@
-"""Periodic sweeps of storage by the API: expiry (TTL), stale running jobs, leftovers."""
+"""The API's periodic sweep: the job records are the truth, and the sweep makes the rest agree.
+
+- A finished job past its TTL expires (files deleted, record kept one more TTL), then is purged.
+- A ``running`` job whose worker went silent (a killed worker, a machine gone) is queued again
+  while it has attempts left, else failed (``worker_lost``, or ``timeout`` past the hard limit).
+- A ``queued`` job whose message the broker no longer holds (Redis restarted without persistence
+  or flushed, an API killed between recording and queueing) is queued again.
+
+Every change goes through ``worker.lifecycle`` under the record's lock, so a job that finished
+while the sweep looked is left as it finished. Work is proportional to the unfinished and due
+jobs (the job index), never to the history.
+"""
 
 from __future__ import annotations
 
@@ -6,46 +17,50 @@ import contextlib
 import logging
 import os
 import time
-from collections.abc import Callable
 
-from worker.jobs import JobError, JobRecord, LocalStorage
+from worker import lifecycle
+from worker.client import BrokerUnavailable, QueueClient
+from worker.jobs import LocalStorage, index_row
 from worker.settings import Settings
 
 log = logging.getLogger("mslnet.service")
+#: seconds an upload may sit half-written before it counts as abandoned by a crash
+ABANDONED_UPLOAD_AGE = 3600.0
 
 
 def sweep(
     settings: Settings,
     storage: LocalStorage,
+    queue: QueueClient | None,
     now: float | None = None,
-    requeue: Callable[[str], None] | None = None,
 ) -> dict[str, int]:
-    """One pass; returns how many jobs were expired, purged, requeued and marked lost.
+    """One pass; returns how many jobs were expired, purged, requeued and ended as lost.
 
-    A ``running`` job whose heartbeat is older than ``stale_after`` lost its worker (a machine or
-    container gone with its whole worker; a lost pool process is redelivered by Celery itself):
-    it is queued again through ``requeue`` while it has attempts left, else marked failed.
+    Without ``queue`` nothing is published: recovered jobs wait ``queued`` for the next sweep
+    that has one.
     """
     now = time.time() if now is None else now
     counts = {"expired": 0, "purged": 0, "requeued": 0, "lost": 0}
-    for record in storage.list():
-        if record.state == "expired":
-            if now > (record.expires_at or now) + settings.result_ttl:
-                storage.delete(record.id)
-                counts["purged"] += 1
-        elif record.finished and record.expires_at is not None and now > record.expires_at:
-            storage.delete_files(record.id)
-            storage.update(record.id, _expire)
+    expire_ids, purge_ids = storage.index.due(now, settings.result_ttl)
+    for job_id in expire_ids:
+        record = storage.update(
+            job_id,
+            lambda r: lifecycle.expire(r) if now > (r.expires_at or now) else None,
+        )
+        if record is not None and record.state == "expired":
+            storage.delete_files(job_id)
             counts["expired"] += 1
-        elif (
-            record.state == "running"
-            and now - (record.heartbeat_at or record.started_at or now) > settings.stale_after
+    for job_id in purge_ids:
+        record = storage.read(job_id)
+        if record is None or (
+            record.state == "expired" and now > (record.expires_at or now) + settings.result_ttl
         ):
-            if storage.update(record.id, lambda r: _lose(r, now, settings)) is not None:
-                counts["lost"] += 1
-    for entry in os.scandir(storage.uploads_dir):  # uploads abandoned mid-stream by a crash
+            storage.delete(job_id)
+            counts["purged"] += 1
+    _recover(settings, storage, queue, now, counts)
+    for entry in os.scandir(storage.uploads_dir):
         with contextlib.suppress(FileNotFoundError):
-            if now - entry.stat().st_mtime > 3600:
+            if now - entry.stat().st_mtime > ABANDONED_UPLOAD_AGE:
                 os.unlink(entry.path)
     storage.prune_keys(2 * settings.result_ttl)
     if any(counts.values()):
@@ -53,40 +68,37 @@ def sweep(
     return counts
 
 
-def _expire(record: JobRecord) -> JobRecord | None:
-    if not record.finished or record.state == "expired":
-        return None
-    record.state, record.results = "expired", []
-    return record
-
-
-def _recover(job_id: str, settings: Settings, storage: LocalStorage, now: float, requeue) -> str:
-    def requeued(record: JobRecord) -> JobRecord | None:
-        if record.state != "running" or now - (record.heartbeat_at or now) <= settings.stale_after:
-            return None
-        if requeue is None or record.attempts >= settings.max_attempts:
-            return _lose(record, now, settings)
-        record.state, record.stage, record.progress = "queued", None, 0.0
-        return record
-
-    record = storage.update(job_id, requeued)
-    if record is None or record.state != "queued":
-        return "lost"
-    try:
-        requeue(job_id)
-    except Exception as exc:
-        log.warning("could not requeue job %s: %s", job_id, exc)
-        storage.update(job_id, lambda r: _lose(r, now, settings) if r.state == "queued" else None)
-        return "lost"
-    return "requeued"
-
-
-def _lose(record: JobRecord, now: float, settings: Settings) -> JobRecord | None:
-    record.state = "failed"
-    record.error = JobError(
-        code="worker_lost",
-        message=f"the worker running this job ({record.worker}) "
-        f"stopped answering for over {settings.stale_after:g} s",
-    )
-    record.finished_at, record.expires_at = now, now + settings.result_ttl
-    return record
+def _recover(
+    settings: Settings,
+    storage: LocalStorage,
+    queue: QueueClient | None,
+    now: float,
+    counts: dict[str, int],
+) -> None:
+    rows = storage.index.unfinished()
+    # what the broker holds is read before the records, so a job taken meanwhile reads running
+    held = queue.held_jobs() if queue is not None and rows else None
+    for row in rows:
+        record = storage.read(row.id)
+        if record is None:
+            storage.index.remove(row.id)
+            continue
+        if index_row(record) != row:  # a process was killed between the record and its row
+            storage.index.put(index_row(record))
+        publish = False
+        if lifecycle.silent(record, now, settings):
+            record = storage.update(
+                row.id, lambda r: lifecycle.recover(r, now=now, settings=settings)
+            )
+            if record is not None and record.finished:
+                counts["lost"] += 1
+            publish = record is not None and record.state == "queued"
+        elif record.state == "queued" and held is not None and record.id not in held:
+            publish = now - record.created_at > settings.stale_after
+        if publish and queue is not None:
+            try:
+                queue.submit(record.id)  # a duplicate delivery is harmless: runs are idempotent
+            except BrokerUnavailable as exc:
+                log.warning("could not requeue job %s: %s", record.id, exc)
+                continue
+            counts["requeued"] += 1

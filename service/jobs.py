@@ -6,6 +6,7 @@ Routes stay thin; this class holds the rules, on the settings, storage and queue
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import os
 import time
 from pathlib import Path
@@ -19,7 +20,7 @@ from service.auth import Caller
 from service.errors import ApiError, from_input_error
 from service.schemas import JobParametersIn
 from service.uploads import receive_upload
-from worker import callbacks
+from worker import callbacks, lifecycle
 from worker.client import BrokerUnavailable, QueueClient
 from worker.jobs import STATES, JobParameters, JobRecord, LocalStorage, new_job_id
 from worker.settings import Settings
@@ -56,6 +57,27 @@ def _parameters(values: dict[str, str]) -> JobParametersIn:
         raise ApiError(422, "invalid_parameter", "; ".join(parts)) from None
 
 
+def _fingerprint(path: Path, params: JobParametersIn) -> str:
+    """What makes two submissions the same job: the upload's bytes and the parameters."""
+    digest = hashlib.sha256(params.model_dump_json().encode())
+    with open(path, "rb") as handle:
+        while chunk := handle.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _replay(existing: JobRecord, bound: str, fingerprint: str) -> JobRecord:
+    """The job an idempotency key made, if this request is the same one again; else 422."""
+    if bound and bound != fingerprint:
+        raise ApiError(
+            422,
+            "idempotency_key_reused",
+            f"this Idempotency-Key made job {existing.id} from another upload or other "
+            "parameters; use a new key for a new job",
+        )
+    return existing
+
+
 def not_found(job_id: str) -> ApiError:
     return ApiError(404, "not_found", f"no job {job_id!r}")
 
@@ -63,25 +85,21 @@ def not_found(job_id: str) -> ApiError:
 class JobService:
     def __init__(self, settings: Settings, storage: LocalStorage, queue: QueueClient) -> None:
         self.settings, self.storage, self.queue = settings, storage, queue
-        self._queued_count, self._queued_at = 0, 0.0
         self._inspections = asyncio.Semaphore(INSPECT_CONCURRENCY)
 
     # -- submitting ----------------------------------------------------------------------------
-    def queued_count(self) -> int:
-        now = time.monotonic()
-        if now - self._queued_at > 1.0:
-            self._queued_count = sum(1 for r in self.storage.list() if r.state == "queued")
-            self._queued_at = now
-        return self._queued_count
-
-    def _check_capacity(self) -> None:
-        if self.queued_count() >= self.settings.max_queued:
+    def _reserve(self) -> str:
+        """A queue slot for one upload (``JobIndex.reserve``: atomic across requests and API
+        processes), or 429 once ``MSLNET_MAX_QUEUED`` jobs wait or are being uploaded."""
+        token = self.storage.index.reserve(self.settings.max_queued)
+        if token is None:
             raise ApiError(
                 429,
                 "queue_full",
                 f"{self.settings.max_queued} jobs are waiting already; retry later",
                 headers={"Retry-After": "10"},
             )
+        return token
 
     @staticmethod
     def _inspect(path: Path, params: JobParametersIn, max_points: int) -> tuple[str, int]:
@@ -145,28 +163,41 @@ class JobService:
         max_points: int | None = None,
     ) -> tuple[JobRecord, bool]:
         """Receive, validate, record and queue a job for ``caller``; returns (record, created).
-        Idempotency keys are the caller's own: another tenant's same key is another job."""
+
+        Idempotency keys are the caller's own (another tenant's same key is another job). A key
+        sent again with the same upload and parameters returns its job; with another, 422.
+        """
         key = f"{caller.owner or ''}\n{idempotency_key}" if idempotency_key else None
-        if key and (existing := self.storage.job_for_key(key)) is not None:
-            return existing, False
         _parameters(dict(request.query_params))  # fail fast on bad query parameters
-        self._check_capacity()
+        existing = self.storage.job_for_key(key) if key else None
+        slot = None if existing is not None else await run_in_threadpool(self._reserve)
+        try:
+            return await self._submit(request, key, existing, caller, max_points, slot)
+        finally:
+            if slot is not None:
+                self.storage.index.release(slot)  # a no-op once the job took the slot
+
+    async def _submit(self, request, key, existing, caller, max_points, slot):
         part = self.storage.new_upload_path()
         upload = await receive_upload(request, part, self.settings.max_upload_bytes)
         path = part.with_name(part.stem + upload.suffix)
         os.replace(part, path)
         try:
             params = _parameters({**dict(request.query_params), **upload.fields})
+            fingerprint = await run_in_threadpool(_fingerprint, path, params) if key else ""
+            if existing is not None:
+                return _replay(*existing, fingerprint), False
             if params.callback_url and (
                 why := callbacks.refusal(params.callback_url, self.settings.callback_allowed_hosts)
             ):
                 raise ApiError(422, "callback_not_allowed", why)
+            client_name = Path(upload.filename).name[:200]
             try:
                 fmt, n_points = await self._inspect_bounded(
                     path, params, max_points or self.settings.max_points
                 )
             except InputError as exc:
-                raise from_input_error(exc) from None
+                raise from_input_error(exc.renamed(path.name, client_name)) from None
             record = JobRecord(
                 id=new_job_id(),
                 name=params.name,
@@ -175,17 +206,18 @@ class JobService:
                 n_points=n_points,
                 parameters=JobParameters(**params.model_dump(exclude={"name", "callback_url"})),
                 input_format=fmt,
-                input_filename=Path(upload.filename).name[:200],
+                input_filename=client_name,
                 input_file="input" + upload.suffix,
                 input_bytes=upload.size,
                 callback_url=params.callback_url,
             )
-            self.storage.create(record, path)
+            await run_in_threadpool(self.storage.create, record, path, slot)
         finally:
             path.unlink(missing_ok=True)
-        if key and (owner := self.storage.claim_key(key, record.id)) != record.id:
+        if key and self.storage.claim_key(key, record.id, fingerprint) != record.id:
             self.storage.delete(record.id)  # a concurrent retry won the key
-            return self.storage.read(owner) or record, False
+            winner = self.storage.job_for_key(key)
+            return (_replay(*winner, fingerprint) if winner else record), False
         try:
             await run_in_threadpool(self.queue.submit, record.id)
         except BrokerUnavailable as exc:
@@ -193,7 +225,6 @@ class JobService:
             raise ApiError(
                 503, "queue_unavailable", str(exc), headers={"Retry-After": "5"}
             ) from None
-        self._queued_count += 1
         return record, True
 
     # -- reading -------------------------------------------------------------------------------
@@ -209,12 +240,10 @@ class JobService:
     ) -> tuple[list[JobRecord], int]:
         if state is not None and state not in STATES:
             raise ApiError(422, "invalid_parameter", f"state must be one of {', '.join(STATES)}")
-        records = [
-            r
-            for r in self.storage.list()
-            if (state is None or r.state == state) and caller.may_see(r.owner)
-        ]
-        return records[offset : offset + limit], len(records)
+        ids, total = self.storage.index.page(
+            owner=caller.owner, every_owner=caller.admin, state=state, limit=limit, offset=offset
+        )
+        return self.storage.read_many(ids), total
 
     def result(
         self, job_id: str, fmt: str | None, accept: str | None, caller: Caller
@@ -264,14 +293,7 @@ class JobService:
         self.storage.request_cancel(job_id)
 
         def change(record: JobRecord) -> JobRecord | None:
-            if record.finished:
-                return None
-            record.cancel_requested = True
-            if record.state == "queued":  # the worker will skip it; nothing runs
-                now = time.time()
-                record.state, record.finished_at = "cancelled", now
-                record.expires_at = now + self.settings.result_ttl
-            return record
+            return lifecycle.cancel(record, now=time.time(), settings=self.settings)
 
         record = self.storage.update(job_id, change)
         if record is None:

@@ -20,7 +20,8 @@ class Metrics:
         self.storage = storage
         self.registry = CollectorRegistry()
         self.started = time.time()
-        self._seen: set[str] = set()
+        self._seen: dict[str, float] = {}  # job id -> finish time, in the overlap
+        self._watermark = self.started
         r = self.registry
         self.requests = Counter(
             "mslnet_http_requests", "HTTP requests", ["method", "route", "status"], registry=r
@@ -61,17 +62,19 @@ class Metrics:
         self.latency.labels(method, route).observe(seconds)
 
     def refresh(self) -> None:
-        """Update the job gauges and observe newly finished jobs (called before each scrape)."""
-        counts = dict.fromkeys(STATES, 0)
-        present = set()
-        for record in self.storage.list():
-            counts[record.state] += 1
-            present.add(record.id)
-            if not record.finished or record.id in self._seen or record.state == "expired":
+        """Update the job gauges and observe newly finished jobs (called before each scrape).
+
+        Reads the job index, and only the records of jobs that finished since the last scrape
+        (with a minute's overlap for a row written just after its record).
+        """
+        now = time.time()
+        counts = {**dict.fromkeys(STATES, 0), **self.storage.index.counts()}
+        since = max(self.started, self._watermark - 60.0)
+        fresh = [i for i in self.storage.index.finished_since(since) if i not in self._seen]
+        for record in self.storage.read_many(fresh):
+            if not record.finished or record.state == "expired":
                 continue
-            if (record.finished_at or 0) < self.started:
-                continue
-            self._seen.add(record.id)
+            self._seen[record.id] = record.finished_at or now
             self.finished.labels(record.state).inc()
             if record.state == "failed" and record.error is not None:
                 self.failures.labels(record.error.code).inc()
@@ -80,7 +83,8 @@ class Metrics:
             if record.started_at and record.finished_at:
                 self.job_seconds.observe(record.finished_at - record.started_at)
                 self.wait_seconds.observe(max(0.0, record.started_at - record.created_at))
-        self._seen &= present
+        self._watermark = now
+        self._seen = {i: t for i, t in self._seen.items() if t >= now - 60.0}  # the next overlap
         for state, count in counts.items():
             self.jobs.labels(state).set(count)
         self.queue_depth.set(counts["queued"])

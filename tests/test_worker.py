@@ -133,13 +133,15 @@ def test_expiry_and_stale_jobs(client, stack):
         started_at=time.time() - 600,
         heartbeat_at=time.time() - 600,
         worker="elsewhere:1",
+        attempts=stack.settings.max_attempts,
         input_format="ply",
         input_filename="x.ply",
     )
-    stack.storage_root.joinpath("jobs", lost.id).mkdir()
-    stack.storage_root.joinpath("jobs", lost.id, "job.json").write_text(lost.model_dump_json())
+    upload = storage.new_upload_path()
+    upload.write_bytes(b"ply\n")
+    storage.create(lost, upload)
     later = time.time() + stack.settings.result_ttl + 1
-    counts = housekeeping.sweep(stack.settings, storage, now=later)
+    counts = housekeeping.sweep(stack.settings, storage, None, now=later)
     assert counts["expired"] >= 1 and counts["lost"] == 1
     record = client.get(f"/v1/jobs/{lost.id}").json()
     assert record["state"] == "failed" and record["error"]["code"] == "worker_lost"
@@ -147,7 +149,7 @@ def test_expiry_and_stale_jobs(client, stack):
     gone = client.get(f"/v1/jobs/{job['id']}/result")
     assert gone.status_code == 410 and gone.json()["error"]["code"] == "expired"
     assert not list((stack.storage_root / "jobs" / job["id"]).glob("result.*"))
-    housekeeping.sweep(stack.settings, storage, now=later + 3 * stack.settings.result_ttl)
+    housekeeping.sweep(stack.settings, storage, None, now=later + 3 * stack.settings.result_ttl)
     assert client.get(f"/v1/jobs/{job['id']}").status_code == 404
 
 

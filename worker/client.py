@@ -6,10 +6,38 @@ bounded publish (``.delay()`` would block while the broker is down: DESIGN.md §
 
 from __future__ import annotations
 
+import base64
+import contextlib
+import json
+import logging
+import os
 import threading
+from pathlib import Path
 
-from worker.app import CALLBACK_TASK, DETECT_TASK, create_celery
+from worker.app import CALLBACK_TASK, DETECT_TASK, create_celery, filesystem_transport_options
 from worker.settings import Settings
+
+log = logging.getLogger("mslnet.service")
+REDIS_SCHEMES = ("redis://", "rediss://", "redis+socket://", "unix://")
+#: kombu's Redis transport: a queue's list per priority step, and the hash of delivered,
+#: not yet acknowledged messages (its defaults, which ``worker.app`` keeps)
+_PRIORITY_SEPARATOR, _PRIORITY_STEPS, _UNACKED_KEY = "\x06\x16", (3, 6, 9), "unacked"
+
+
+def _detect_job_id(payload) -> str | None:
+    """The job id a kombu message payload (dict or JSON) carries, if it is a detection task."""
+    try:
+        if isinstance(payload, (bytes, str)):
+            payload = json.loads(payload)
+        if payload.get("headers", {}).get("task") != DETECT_TASK:
+            return None
+        body = payload["body"]
+        if payload.get("properties", {}).get("body_encoding") == "base64":
+            body = base64.b64decode(body)
+        args = json.loads(body)[0]
+        return str(args[0])
+    except (ValueError, KeyError, IndexError, TypeError, AttributeError):
+        return None
 
 
 class BrokerUnavailable(RuntimeError):
@@ -56,18 +84,57 @@ class QueueClient:
     def submit_callback(self, job_id: str, countdown: float | None = None) -> None:
         self._send(CALLBACK_TASK, job_id, countdown)
 
+    def _redis(self, timeout: float):
+        import redis
+
+        url = self.settings.require_broker().replace("redis+socket://", "unix://")
+        return redis.Redis.from_url(url, socket_connect_timeout=1.0, socket_timeout=timeout)
+
+    def held_jobs(self) -> set[str] | None:
+        """Ids of the detection jobs whose message the broker holds (waiting, or delivered and
+        not yet acknowledged); None when it cannot tell (unreachable, or an unknown transport).
+
+        The sweep queues a ``queued`` job again when its message is not among them.
+        """
+        url = self.settings.require_broker()
+        try:
+            if url.startswith(REDIS_SCHEMES):
+                client = self._redis(5.0)
+                try:
+                    pipe = client.pipeline(transaction=False)
+                    queue = self.settings.queue
+                    for key in [queue] + [
+                        f"{queue}{_PRIORITY_SEPARATOR}{p}" for p in _PRIORITY_STEPS
+                    ]:
+                        pipe.lrange(key, 0, -1)
+                    pipe.hvals(_UNACKED_KEY)
+                    *waiting, delivered = pipe.execute()
+                finally:
+                    client.close()
+                payloads = [m for messages in waiting for m in messages]
+                for entry in delivered:
+                    with contextlib.suppress(ValueError, IndexError):
+                        payloads.append(json.loads(entry)[0])
+            elif url.startswith("filesystem"):
+                folder = filesystem_transport_options(self.settings)["data_folder_in"]
+                payloads = []
+                for entry in os.scandir(folder):
+                    if entry.name.endswith(f".{self.settings.queue}.msg"):
+                        with contextlib.suppress(OSError):
+                            payloads.append(Path(entry.path).read_bytes())
+            else:
+                return None
+        except Exception as exc:  # the sweep skips this check until the broker answers
+            log.warning("could not list the broker's messages: %s", exc)
+            return None
+        return {job_id for p in payloads if (job_id := _detect_job_id(p)) is not None}
+
     def broker_ok(self) -> tuple[bool, str]:
         """(reachable, detail) within about one second."""
         url = self.settings.require_broker()
         try:
-            if url.startswith(("redis://", "rediss://", "redis+socket://", "unix://")):
-                import redis
-
-                client = redis.Redis.from_url(
-                    url.replace("redis+socket://", "unix://"),
-                    socket_connect_timeout=1.0,
-                    socket_timeout=1.0,
-                )
+            if url.startswith(REDIS_SCHEMES):
+                client = self._redis(1.0)
                 try:
                     client.ping()
                 finally:

@@ -8,6 +8,8 @@ worker machine)::
     jobs/<id>/cancel          present once a cancel was requested (the worker checks it)
     jobs/<id>/input[.<ext>]   the uploaded cloud, as uploaded (with the client's extension if known)
     jobs/<id>/result.<fmt>    results: result.ply, result.json, result.npz (+ result.las/laz)
+    index.db                  the job index (owner, state, times) for listing, counting and
+                              admission without reading every record (``worker.index``)
     uploads/<random>.part     uploads being streamed in (moved into the job directory once valid)
     idempotency/<sha256>      the job id an ``Idempotency-Key`` created
     workers/<host>.json       worker heartbeats (``/readyz`` looks for a fresh one)
@@ -32,6 +34,8 @@ from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, Field
+
+from worker.index import IndexRow, JobIndex
 
 State = Literal["queued", "running", "succeeded", "failed", "cancelled", "expired"]
 STATES: tuple[str, ...] = ("queued", "running", "succeeded", "failed", "cancelled", "expired")
@@ -106,7 +110,7 @@ class Storage:
     implementation would stage them in a local cache.
     """
 
-    def create(self, record: JobRecord, input_file: Path) -> None:
+    def create(self, record: JobRecord, input_file: Path, reservation: str | None = None) -> None:
         raise NotImplementedError
 
     def read(self, job_id: str) -> JobRecord | None:
@@ -117,7 +121,7 @@ class Storage:
     ) -> JobRecord | None:
         raise NotImplementedError
 
-    def list(self) -> list[JobRecord]:
+    def read_many(self, job_ids: list[str]) -> list[JobRecord]:
         raise NotImplementedError
 
     def delete(self, job_id: str) -> bool:
@@ -135,6 +139,9 @@ class LocalStorage(Storage):
         self.workers_dir = self.root / "workers"
         for folder in (self.jobs_dir, self.uploads_dir, self.idempotency_dir, self.workers_dir):
             folder.mkdir(parents=True, exist_ok=True)
+        self.index = JobIndex(self.root / "index.db")
+        if self.index.created:
+            self.index.rebuild(index_row(r) for r in self.scan())
 
     # -- paths ---------------------------------------------------------------------------------
     def job_dir(self, job_id: str) -> Path:
@@ -169,11 +176,19 @@ class LocalStorage(Storage):
             finally:
                 fcntl.flock(handle, fcntl.LOCK_UN)
 
-    def create(self, record: JobRecord, input_file: Path) -> None:
+    def create(self, record: JobRecord, input_file: Path, reservation: str | None = None) -> None:
+        """Store a new job with its input (moved into place); its row, on ``reservation`` if
+        given, is indexed first so the index never misses a job."""
         folder = self.job_dir(record.id)
-        folder.mkdir(parents=True)
-        os.replace(input_file, self.input_path(record))
-        self._write(record)
+        self.index.put(index_row(record), reservation=reservation)
+        try:
+            folder.mkdir(parents=True)
+            os.replace(input_file, self.input_path(record))
+            self._write(record)
+        except BaseException:
+            shutil.rmtree(folder, ignore_errors=True)
+            self.index.remove(record.id)
+            raise
 
     def read(self, job_id: str) -> JobRecord | None:
         if not valid_job_id(job_id):
@@ -199,18 +214,29 @@ class LocalStorage(Storage):
                 if changed is None:
                     return record
                 self._write(changed)
+                if index_row(changed) != index_row(record):
+                    self.index.put(index_row(changed))
                 return changed
         except FileNotFoundError:  # the job directory was deleted
             return None
 
-    def list(self) -> list[JobRecord]:
+    def read_many(self, job_ids: list[str]) -> list[JobRecord]:
+        """The records of ``job_ids`` in that order; ids whose record is gone leave the index."""
         records = []
+        for job_id in job_ids:
+            record = self.read(job_id)
+            if record is None:
+                self.index.remove(job_id)
+            else:
+                records.append(record)
+        return records
+
+    def scan(self) -> Iterator[JobRecord]:
+        """Every record, read from the job folders (rebuilding the index; never on a request)."""
         for entry in os.scandir(self.jobs_dir):
             record = self.read(entry.name)
             if record is not None:
-                records.append(record)
-        records.sort(key=lambda r: r.created_at, reverse=True)
-        return records
+                yield record
 
     def delete(self, job_id: str) -> bool:
         """Remove a job and its files. The folder is renamed away under the record's lock first,
@@ -221,7 +247,9 @@ class LocalStorage(Storage):
             with self._locked(job_id):
                 os.rename(folder, trash)
         except FileNotFoundError:
+            self.index.remove(job_id)
             return False
+        self.index.remove(job_id)
         shutil.rmtree(trash, ignore_errors=True)
         return True
 
@@ -246,26 +274,30 @@ class LocalStorage(Storage):
     def _idempotency_path(self, key: str) -> Path:
         return self.idempotency_dir / hashlib.sha256(key.encode()).hexdigest()
 
-    def job_for_key(self, key: str) -> JobRecord | None:
+    def job_for_key(self, key: str) -> tuple[JobRecord, str] | None:
+        """The job ``key`` made and the fingerprint of the request that made it, if any."""
         try:
-            job_id = self._idempotency_path(key).read_text().strip()
+            job_id, _, fingerprint = self._idempotency_path(key).read_text().partition("\n")
         except FileNotFoundError:
             return None
-        return self.read(job_id)
+        record = self.read(job_id.strip())
+        return None if record is None else (record, fingerprint.strip())
 
-    def claim_key(self, key: str, job_id: str) -> str:
-        """Bind ``key`` to ``job_id`` unless it is bound already; returns the job id it is bound to."""
+    def claim_key(self, key: str, job_id: str, fingerprint: str = "") -> str:
+        """Bind ``key`` to ``job_id`` (and the request's ``fingerprint``) unless it is bound
+        already; returns the job id it is bound to."""
         path = self._idempotency_path(key)
+        binding = f"{job_id}\n{fingerprint}"
         try:
             fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         except FileExistsError:
-            existing = path.read_text().strip()
+            existing = path.read_text().partition("\n")[0].strip()
             if self.read(existing) is not None:
                 return existing
-            path.write_text(job_id)  # the job it named is gone: rebind
+            path.write_text(binding)  # the job it named is gone: rebind
             return job_id
         with os.fdopen(fd, "w") as handle:
-            handle.write(job_id)
+            handle.write(binding)
         return job_id
 
     def prune_keys(self, max_age: float) -> None:
@@ -302,6 +334,18 @@ class LocalStorage(Storage):
             return True
         except OSError:
             return False
+
+
+def index_row(record: JobRecord) -> IndexRow:
+    """The fields of ``record`` the job index keeps."""
+    return IndexRow(
+        record.id,
+        record.owner,
+        record.state,
+        record.created_at,
+        record.finished_at,
+        record.expires_at,
+    )
 
 
 def iso_time(seconds: float | None) -> str | None:

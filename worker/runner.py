@@ -17,6 +17,7 @@ from collections.abc import Callable
 from mslcore import io
 from mslcore.config import DetectConfig
 from mslcore.errors import InputError
+from worker import lifecycle
 from worker.jobs import JobError, JobRecord, LocalStorage
 from worker.settings import Settings
 
@@ -66,17 +67,12 @@ class _Progress:
             return
         self.last_write = now
 
-        def change(record: JobRecord) -> JobRecord | None:
-            if record.state != "running" or record.worker != self.me:
-                return None
-            record.stage, record.progress, record.heartbeat_at = (
-                stage,
-                round(overall, 4),
-                time.time(),
-            )
-            return record
-
-        storage.update(self.job_id, change)
+        storage.update(
+            self.job_id,
+            lambda r: lifecycle.beat(
+                r, worker=self.me, now=time.time(), stage=stage, progress=round(overall, 4)
+            ),
+        )
 
 
 class JobRunner:
@@ -122,28 +118,17 @@ class JobRunner:
                 "job %s is already running on %s; skipping this delivery", job_id, record.worker
             )
             return None
+        gone = record.worker if record.state == "running" else None
 
         def change(record: JobRecord) -> JobRecord | None:
-            if record.finished:
-                return None
-            now = time.time()
-            record.attempts += 1
-            if record.attempts > self.settings.max_attempts:
-                return self._ended(
-                    record,
-                    "failed",
-                    JobError(
-                        code="worker_lost",
-                        message=f"the worker running this job stopped {record.attempts - 1} times "
-                        f"(last on {record.worker}); giving up",
-                    ),
-                )
-            if self.storage.cancel_requested(job_id):
-                return self._ended(record, "cancelled")
-            record.state, record.worker = "running", me
-            record.started_at, record.heartbeat_at = now, now
-            record.stage, record.progress, record.error = None, 0.0, None
-            return record
+            return lifecycle.start(
+                record,
+                worker=me,
+                now=time.time(),
+                settings=self.settings,
+                cancel_asked=self.storage.cancel_requested(job_id),
+                replaces=gone,
+            )
 
         updated = self.storage.update(job_id, change)
         if updated is None or updated.state != "running" or updated.worker != me:
@@ -152,29 +137,25 @@ class JobRunner:
             return None
         return updated
 
-    def _ended(self, record: JobRecord, state: str, error: JobError | None = None) -> JobRecord:
-        now = time.time()
-        record.state, record.error = state, error
-        record.finished_at = now
-        record.expires_at = now + self.settings.result_ttl
-        if state == "succeeded":
-            record.progress, record.stage = 1.0, None
-        if record.callback_url:
-            record.callback_state = "pending"
-        return record
-
     def _finish(
         self, job_id: str, me: str, state: str, error: JobError | None = None, **fields
     ) -> None:
-        def change(record: JobRecord) -> JobRecord | None:
-            if record.state != "running" or record.worker != me:
-                return None
-            for key, value in fields.items():
-                setattr(record, key, value)
-            return self._ended(record, state, error)
+        updated = self.storage.update(
+            job_id,
+            lambda r: lifecycle.end(
+                r, state, worker=me, now=time.time(), settings=self.settings, error=error, **fields
+            ),
+        )
+        if updated is not None and updated.state == state and updated.worker == me:
+            self._notify(updated)
 
-        updated = self.storage.update(job_id, change)
-        if updated is not None and updated.state == state:
+    def timed_out(self, job_id: str) -> None:
+        """The hard time limit killed the process running ``job_id`` (called by Celery's main
+        process, which outlives it): the job fails ``timeout`` at once."""
+        updated = self.storage.update(
+            job_id, lambda r: lifecycle.timed_out(r, now=time.time(), settings=self.settings)
+        )
+        if updated is not None and updated.error is not None and updated.error.code == "timeout":
             self._notify(updated)
 
     def _notify(self, record: JobRecord) -> None:
@@ -186,15 +167,9 @@ class JobRunner:
 
     # -- running -------------------------------------------------------------------------------
     def _heartbeat(self, job_id: str, me: str, stop: threading.Event) -> None:
-        def change(record: JobRecord) -> JobRecord | None:
-            if record.state != "running" or record.worker != me:
-                return None
-            record.heartbeat_at = time.time()
-            return record
-
         while not stop.wait(self.settings.heartbeat_interval):
             try:
-                self.storage.update(job_id, change)
+                self.storage.update(job_id, lambda r: lifecycle.beat(r, worker=me, now=time.time()))
             except Exception:  # storage hiccups must not kill the job
                 log.exception("heartbeat of job %s failed", job_id)
 
@@ -222,6 +197,7 @@ class JobRunner:
         except JobCancelled:
             self._finish(job_id, me, "cancelled")
         except InputError as error:
+            error = error.renamed(record.input_file, record.input_filename)
             self._finish(job_id, me, "failed", JobError(code=error.code, message=str(error)))
         except self.timeout_errors:
             self._finish(

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import logging
 
-from celery import Celery
-from celery.exceptions import SoftTimeLimitExceeded
+from celery import Celery, Task
+from celery.exceptions import SoftTimeLimitExceeded, TimeLimitExceeded
 
 from worker import callbacks
 from worker.app import CALLBACK_TASK, DETECT_TASK
@@ -26,7 +26,13 @@ def register_tasks(app: Celery, settings: Settings, storage: LocalStorage) -> Jo
 
     runner = JobRunner(settings, storage, notify=notify, timeout_errors=(SoftTimeLimitExceeded,))
 
-    @app.task(name=DETECT_TASK, acks_late=True, reject_on_worker_lost=True)
+    class DetectTask(Task):
+        def on_failure(self, exc, task_id, args, kwargs, einfo):
+            # the hard time limit: Celery's main process killed the pool process running it
+            if isinstance(exc, TimeLimitExceeded) and args:
+                runner.timed_out(args[0])
+
+    @app.task(name=DETECT_TASK, base=DetectTask, acks_late=True, reject_on_worker_lost=True)
     def detect_job(job_id: str) -> None:
         runner.run(job_id, worker_name())
 

@@ -1,0 +1,183 @@
+"""The job index: which jobs exist, whose, in which state; and the queue's admission slots.
+
+The job records (``jobs/<id>/job.json``) stay the truth about each job. The index is a copy of
+the few fields that listing, counting, sweeping and admission ask about (owner, state, creation,
+finish and expiry times), in one SQLite file beside the records (``MSLNET_DATA_DIR/index.db``),
+so none of them reads every record: a page of 50 jobs reads 50 records whatever the history.
+
+Consistency with the records, when any process may be killed between two writes:
+
+- a job's row is written *before* its record is created and removed *after* its folder is gone,
+  so the index never misses a job; a row whose record is gone is dropped when it is next met;
+- a state change writes the record, then the row, both under the record's lock; a row left behind
+  by a kill is corrected by the next sweep (``JobIndex.unfinished`` lists the rows it re-reads);
+- a missing index file (a new or an older data directory) is rebuilt from the records once.
+
+Admission (``MSLNET_MAX_QUEUED``): ``reserve`` counts queued jobs plus unexpired reservations and
+adds one in a single write transaction, so concurrent uploads cannot all pass a nearly full queue;
+a reservation becomes the job's queued row when the job is created, or is released on failure;
+one left by a killed process expires after ``RESERVATION_TTL``.
+
+SQLite needs working POSIX locks: a local disk, or a shared volume whose locks work across
+machines (NFSv4, most cloud file systems). WAL journaling lets readers run beside a writer.
+"""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+import threading
+import time
+import uuid
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import NamedTuple
+
+#: seconds an admission slot is held for an upload that never finished (a killed API process)
+RESERVATION_TTL = 3600.0
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    id TEXT PRIMARY KEY, owner TEXT, state TEXT NOT NULL, created_at REAL NOT NULL,
+    finished_at REAL, expires_at REAL
+);
+CREATE INDEX IF NOT EXISTS jobs_by_owner ON jobs (owner, created_at);
+CREATE INDEX IF NOT EXISTS jobs_by_state ON jobs (state, created_at);
+CREATE INDEX IF NOT EXISTS jobs_by_finish ON jobs (finished_at);
+CREATE TABLE IF NOT EXISTS reservations (token TEXT PRIMARY KEY, at REAL NOT NULL);
+"""
+
+
+class IndexRow(NamedTuple):
+    id: str
+    owner: str | None
+    state: str
+    created_at: float
+    finished_at: float | None
+    expires_at: float | None
+
+
+class JobIndex:
+    """The index of one data directory. Safe to share between threads; reopened after a fork."""
+
+    def __init__(self, path: Path | str) -> None:
+        self.path = Path(path)
+        self.created = not self.path.exists()
+        self._lock = threading.Lock()
+        self._connection: sqlite3.Connection | None = None
+        self._pid = -1
+        with self._lock:
+            self._db().executescript(_SCHEMA)  # its own transaction
+
+    def _db(self) -> sqlite3.Connection:
+        if self._connection is None or self._pid != os.getpid():
+            connection = sqlite3.connect(
+                self.path, timeout=30.0, isolation_level=None, check_same_thread=False
+            )
+            connection.execute("PRAGMA journal_mode=WAL")
+            connection.execute("PRAGMA synchronous=NORMAL")
+            self._connection, self._pid = connection, os.getpid()
+        return self._connection
+
+    @contextmanager
+    def _write(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction, taken at once (``BEGIN IMMEDIATE``) so reads inside it hold."""
+        with self._lock:
+            db = self._db()
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                yield db
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
+            db.execute("COMMIT")
+
+    def _read(self, sql: str, args: tuple = ()) -> list[tuple]:
+        with self._lock:
+            return self._db().execute(sql, args).fetchall()
+
+    # -- rows ----------------------------------------------------------------------------------
+    def put(self, row: IndexRow, *, reservation: str | None = None) -> None:
+        """Insert or replace a job's row; a job created on a reservation takes its place."""
+        with self._write() as db:
+            db.execute("INSERT OR REPLACE INTO jobs VALUES (?, ?, ?, ?, ?, ?)", tuple(row))
+            if reservation is not None:
+                db.execute("DELETE FROM reservations WHERE token = ?", (reservation,))
+
+    def remove(self, job_id: str) -> None:
+        with self._write() as db:
+            db.execute("DELETE FROM jobs WHERE id = ?", (job_id,))
+
+    def rebuild(self, rows: Iterable[IndexRow]) -> None:
+        """Replace every job row by ``rows`` (the records' own fields)."""
+        with self._write() as db:
+            db.execute("DELETE FROM jobs")
+            db.executemany(
+                "INSERT OR REPLACE INTO jobs VALUES (?, ?, ?, ?, ?, ?)", map(tuple, rows)
+            )
+
+    # -- questions -----------------------------------------------------------------------------
+    def page(
+        self, *, owner: str | None, every_owner: bool, state: str | None, limit: int, offset: int
+    ) -> tuple[list[str], int]:
+        """Ids of one page of jobs, newest first, and how many match in all."""
+        where, args = [], []
+        if not every_owner:
+            where.append("owner IS ?")
+            args.append(owner)
+        if state is not None:
+            where.append("state = ?")
+            args.append(state)
+        clause = f" WHERE {' AND '.join(where)}" if where else ""
+        total = self._read(f"SELECT count(*) FROM jobs{clause}", tuple(args))[0][0]
+        ids = self._read(
+            f"SELECT id FROM jobs{clause} ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
+            (*args, limit, offset),
+        )
+        return [i for (i,) in ids], int(total)
+
+    def counts(self) -> dict[str, int]:
+        return dict(self._read("SELECT state, count(*) FROM jobs GROUP BY state"))
+
+    def unfinished(self) -> list[IndexRow]:
+        """Rows of queued and running jobs, oldest first (the sweep re-reads their records)."""
+        rows = self._read(
+            "SELECT * FROM jobs WHERE state IN ('queued', 'running') ORDER BY created_at"
+        )
+        return [IndexRow(*row) for row in rows]
+
+    def due(self, now: float, purge_after: float) -> tuple[list[str], list[str]]:
+        """(finished jobs past their expiry, expired jobs past ``purge_after`` more seconds)."""
+        expire = self._read(
+            "SELECT id FROM jobs WHERE state IN ('succeeded', 'failed', 'cancelled') "
+            "AND expires_at < ?",
+            (now,),
+        )
+        purge = self._read(
+            "SELECT id FROM jobs WHERE state = 'expired' AND expires_at < ?", (now - purge_after,)
+        )
+        return [i for (i,) in expire], [i for (i,) in purge]
+
+    def finished_since(self, since: float) -> list[str]:
+        rows = self._read(
+            "SELECT id FROM jobs WHERE finished_at >= ? AND state != 'expired'", (since,)
+        )
+        return [i for (i,) in rows]
+
+    # -- admission -----------------------------------------------------------------------------
+    def reserve(self, limit: int, now: float | None = None) -> str | None:
+        """Take one of ``limit`` queue slots (queued jobs + reservations); None when all are taken."""
+        now = time.time() if now is None else now
+        with self._write() as db:
+            db.execute("DELETE FROM reservations WHERE at < ?", (now - RESERVATION_TTL,))
+            (queued,) = db.execute("SELECT count(*) FROM jobs WHERE state = 'queued'").fetchone()
+            (held,) = db.execute("SELECT count(*) FROM reservations").fetchone()
+            if queued + held >= limit:
+                return None
+            token = uuid.uuid4().hex
+            db.execute("INSERT INTO reservations VALUES (?, ?)", (token, now))
+            return token
+
+    def release(self, token: str) -> None:
+        with self._write() as db:
+            db.execute("DELETE FROM reservations WHERE token = ?", (token,))

@@ -1,0 +1,168 @@
+"""Every change of a job's state, in one place.
+
+Each transition is a function of the record *as read under its lock* (``Storage.update`` calls it
+there) and returns the changed record, or None to leave it as it is. So every transition re-checks
+the state it starts from: a job that just finished cannot be marked lost, a cancelled one cannot
+be started, a job another worker took cannot be finished by the first.
+
+::
+
+    queued ──start──▶ running ──end──▶ succeeded | failed | cancelled ──expire──▶ expired
+      │                  │
+      └─cancel─▶ cancelled   └─recover (worker silent)─▶ queued again | failed (worker_lost, timeout)
+
+A running job is cancelled by its worker (``end(..., "cancelled")``) once it sees the request.
+"""
+
+from __future__ import annotations
+
+from worker.jobs import JobError, JobRecord
+from worker.settings import Settings
+
+
+def _ended(
+    record: JobRecord, state: str, now: float, settings: Settings, error: JobError | None = None
+) -> JobRecord:
+    record.state, record.error = state, error
+    record.finished_at, record.expires_at = now, now + settings.result_ttl
+    if state == "succeeded":
+        record.progress, record.stage = 1.0, None
+    if record.callback_url:
+        record.callback_state = "pending"
+    return record
+
+
+def start(
+    record: JobRecord,
+    *,
+    worker: str,
+    now: float,
+    settings: Settings,
+    cancel_asked: bool,
+    replaces: str | None = None,
+) -> JobRecord | None:
+    """queued → running on ``worker``, one attempt more; or running on ``replaces`` (a worker
+    found gone) → running on ``worker``. Running on anyone else: left alone (a second delivery).
+
+    Past ``MSLNET_MAX_ATTEMPTS`` the job fails ``worker_lost`` instead; a job whose cancel was asked
+    for ends ``cancelled`` without running.
+    """
+    if record.finished or (record.state == "running" and record.worker != replaces):
+        return None
+    record.attempts += 1
+    if record.attempts > settings.max_attempts:
+        return _ended(
+            record,
+            "failed",
+            now,
+            settings,
+            JobError(
+                code="worker_lost",
+                message=f"the worker running this job stopped {record.attempts - 1} times "
+                f"(last on {record.worker}); giving up",
+            ),
+        )
+    if cancel_asked:
+        return _ended(record, "cancelled", now, settings)
+    record.state, record.worker = "running", worker
+    record.started_at, record.heartbeat_at = now, now
+    record.stage, record.progress, record.error = None, 0.0, None
+    return record
+
+
+def end(
+    record: JobRecord,
+    state: str,
+    *,
+    worker: str,
+    now: float,
+    settings: Settings,
+    error: JobError | None = None,
+    **fields,
+) -> JobRecord | None:
+    """running on ``worker`` → ``state`` (succeeded, failed or cancelled), with result ``fields``."""
+    if record.state != "running" or record.worker != worker:
+        return None
+    for key, value in fields.items():
+        setattr(record, key, value)
+    return _ended(record, state, now, settings, error)
+
+
+def beat(record: JobRecord, *, worker: str, now: float, **fields) -> JobRecord | None:
+    """A heartbeat (and progress ``fields``) of the job's own worker; nothing for anyone else."""
+    if record.state != "running" or record.worker != worker:
+        return None
+    for key, value in fields.items():
+        setattr(record, key, value)
+    record.heartbeat_at = now
+    return record
+
+
+def cancel(record: JobRecord, *, now: float, settings: Settings) -> JobRecord | None:
+    """Ask a job to stop: a queued one is cancelled at once, a running one by its worker."""
+    if record.finished:
+        return None
+    record.cancel_requested = True
+    if record.state == "queued":
+        return _ended(record, "cancelled", now, settings)
+    return record
+
+
+def timed_out(record: JobRecord, *, now: float, settings: Settings) -> JobRecord | None:
+    """running → failed ``timeout``: the hard time limit stopped the process that ran it."""
+    if record.state != "running":
+        return None
+    return _ended(
+        record,
+        "failed",
+        now,
+        settings,
+        JobError(
+            code="timeout",
+            message=f"the job ran past the hard time limit of {settings.task_time_limit:g} s "
+            "and was stopped; split the cloud or raise MSLNET_TASK_TIME_LIMIT",
+        ),
+    )
+
+
+def silent(record: JobRecord, now: float, settings: Settings) -> bool:
+    """A running job whose worker has not written for ``MSLNET_STALE_AFTER`` seconds."""
+    last = record.heartbeat_at or record.started_at or now
+    return record.state == "running" and now - last > settings.stale_after
+
+
+def recover(record: JobRecord, *, now: float, settings: Settings) -> JobRecord | None:
+    """A silent running job → queued again while attempts remain, else failed.
+
+    It fails ``timeout`` when its worker was still beating past the soft time limit (then the
+    hard limit killed it, and running it again would end the same way), else ``worker_lost``.
+    """
+    if not silent(record, now, settings):
+        return None
+    started = record.started_at or now
+    if (record.heartbeat_at or started) - started >= settings.task_soft_time_limit:
+        return timed_out(record, now=now, settings=settings)
+    if record.attempts < settings.max_attempts and not record.cancel_requested:
+        record.state, record.stage, record.progress = "queued", None, 0.0
+        return record
+    if record.cancel_requested:
+        return _ended(record, "cancelled", now, settings)
+    return _ended(
+        record,
+        "failed",
+        now,
+        settings,
+        JobError(
+            code="worker_lost",
+            message=f"the worker running this job ({record.worker}) stopped answering for over "
+            f"{settings.stale_after:g} s, {record.attempts} time(s); giving up",
+        ),
+    )
+
+
+def expire(record: JobRecord) -> JobRecord | None:
+    """finished → expired: its files are deleted; the record stays for one more TTL."""
+    if not record.finished or record.state == "expired":
+        return None
+    record.state, record.results = "expired", []
+    return record
