@@ -140,7 +140,8 @@ def recover(record: JobRecord, *, now: float, settings: Settings) -> JobRecord |
     if not silent(record, now, settings):
         return None
     started = record.started_at or now
-    if (record.heartbeat_at or started) - started >= settings.task_soft_time_limit:
+    limit = settings.task_soft_time_limit or settings.task_time_limit
+    if (record.heartbeat_at or started) - started >= limit:
         return timed_out(record, now=now, settings=settings)
     if record.attempts < settings.max_attempts and not record.cancel_requested:
         record.state, record.stage, record.progress = "queued", None, 0.0

@@ -20,11 +20,11 @@ the working directory). Lists are comma-separated. Durations are seconds.
 | `MSLNET_CALLBACK_SECRET` | *(empty)* | HMAC-SHA256 key for the `X-Mslnet-Signature` header of callbacks (`sha256=<hex>` of `"<timestamp>.<body>"`). |
 | `MSLNET_CALLBACK_RETRIES` | `5` | Delivery attempts of a callback after the first; backoff doubles from 1 s. |
 | `MSLNET_CALLBACK_TIMEOUT` | `10` | Seconds per callback attempt. |
-| `MSLNET_TASK_SOFT_TIME_LIMIT` | `3300` | Seconds after which a job is stopped and marked failed (`timeout`). |
-| `MSLNET_TASK_TIME_LIMIT` | `3600` | Hard limit: the worker process running the job is killed. |
+| `MSLNET_TASK_SOFT_TIME_LIMIT` | `3300` | Seconds after which a job is stopped and marked failed (`timeout`); 0 = none. |
+| `MSLNET_TASK_TIME_LIMIT` | `3600` | Hard limit: the worker process running the job is killed and the job marked failed (`timeout`). |
 | `MSLNET_VISIBILITY_TIMEOUT` | `7200` | Redis redelivers an unacknowledged job after this long; kept above the hard limit. |
-| `MSLNET_MAX_ATTEMPTS` | `2` | Deliveries of one job (after a worker crash) before it is marked failed (`worker_lost`). |
-| `MSLNET_STALE_AFTER` | `120` | A `running` job whose worker has not updated it for this long is marked failed (`worker_lost`). |
+| `MSLNET_MAX_ATTEMPTS` | `2` | Runs of one job (after a worker crash) before it is marked failed (`worker_lost`). |
+| `MSLNET_STALE_AFTER` | `120` | A `running` job whose worker has not updated it for this long is queued again (while attempts remain, else failed `worker_lost`); a `queued` job this old whose message the broker lost is queued again. |
 | `MSLNET_HEARTBEAT_INTERVAL` | `5` | Seconds between worker heartbeats (job records and `workers/`). |
 | `MSLNET_WORKER_CONCURRENCY` | `1` | Jobs one `mslnet worker` runs at once (prefork processes). |
 | `MSLNET_TORCH_THREADS` | `0` | torch threads per job; 0 = CPU cores ÷ concurrency. |
@@ -33,7 +33,7 @@ the working directory). Lists are comma-separated. Durations are seconds.
 | `MSLNET_DEVICE` | `cpu` | torch device of the detection (`cpu` or `cuda`). |
 | `MSLNET_MODEL_PATH` | *(unset)* | A model checkpoint to use instead of the shipped one. |
 | `MSLNET_PUBLISH_TIMEOUT` | `3` | Seconds the API tries to reach the broker before answering 503 with `Retry-After`. |
-| `MSLNET_HOUSEKEEPING_INTERVAL` | `30` | Seconds between the API's sweeps (expiry, stale jobs). |
+| `MSLNET_HOUSEKEEPING_INTERVAL` | `30` | Seconds between the API's sweeps (expiry, jobs whose worker or message is gone). |
 """
 
 from __future__ import annotations

@@ -1,0 +1,136 @@
+"""The job lifecycle's transitions and the job index, on real files (no broker needed)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from service import housekeeping
+from worker import lifecycle
+from worker.jobs import JobRecord, LocalStorage, index_row
+from worker.settings import Settings
+
+SETTINGS = Settings(stale_after=10, task_soft_time_limit=100, task_time_limit=110, max_attempts=2)
+
+
+def running(**fields) -> JobRecord:
+    now = time.time()
+    base = dict(
+        id="a" * 32,
+        state="running",
+        worker="host:1",
+        created_at=now - 50,
+        started_at=now - 40,
+        heartbeat_at=now - 30,
+        attempts=1,
+        input_format="ply",
+        input_filename="a.ply",
+    )
+    return JobRecord(**{**base, **fields})
+
+
+def store(storage: LocalStorage, record: JobRecord) -> None:
+    upload = storage.new_upload_path()
+    upload.write_bytes(b"ply\n")
+    storage.create(record, upload)
+
+
+def test_a_silent_job_is_queued_again_then_given_up_and_a_finished_one_is_left_alone():
+    now = time.time()
+    again = lifecycle.recover(running(), now=now, settings=SETTINGS)
+    assert again.state == "queued" and again.attempts == 1
+    lost = lifecycle.recover(running(attempts=2), now=now, settings=SETTINGS)
+    assert lost.state == "failed" and lost.error.code == "worker_lost"
+    # still beating past the soft limit: the hard limit killed it; running it again would too
+    killed = running(started_at=now - 200, heartbeat_at=now - 95)
+    assert lifecycle.recover(killed, now=now, settings=SETTINGS).error.code == "timeout"
+    # the worker finished it just before the sweep took the lock: the finish stands
+    done = lifecycle.end(running(), "succeeded", worker="host:1", now=now, settings=SETTINGS)
+    assert done.state == "succeeded"
+    assert lifecycle.recover(done, now=now + 100, settings=SETTINGS) is None
+    assert lifecycle.recover(running(heartbeat_at=now - 1), now=now, settings=SETTINGS) is None
+
+
+def test_only_the_jobs_own_worker_moves_it_and_a_second_delivery_does_not_take_it_over():
+    now = time.time()
+    record = running()
+    assert lifecycle.end(record, "failed", worker="other:2", now=now, settings=SETTINGS) is None
+    assert lifecycle.beat(record, worker="other:2", now=now) is None
+    # a delivery that saw the job queued must not take it from the worker that claimed it since
+    assert (
+        lifecycle.start(record, worker="b:3", now=now, settings=SETTINGS, cancel_asked=False)
+        is None
+    )
+    taken = lifecycle.start(
+        record, worker="b:3", now=now, settings=SETTINGS, cancel_asked=False, replaces="host:1"
+    )
+    assert taken.worker == "b:3" and taken.attempts == 2
+    cancelled = lifecycle.cancel(running(state="queued"), now=now, settings=SETTINGS)
+    assert cancelled.state == "cancelled"
+    assert lifecycle.cancel(cancelled, now=now, settings=SETTINGS) is None
+
+
+def test_the_sweep_leaves_a_job_that_finished_while_it_looked(tmp_path):
+    storage = LocalStorage(tmp_path)
+    record = running(heartbeat_at=time.time() - 60)
+    store(storage, record)
+    storage.update(
+        record.id,
+        lambda r: lifecycle.end(
+            r, "succeeded", worker="host:1", now=time.time(), settings=SETTINGS
+        ),
+    )
+    # the index row still says running, as after a kill between the record and its row
+    storage.index.put(index_row(record))
+    counts = housekeeping.sweep(SETTINGS, storage, None)
+    assert counts["lost"] == 0 and storage.read(record.id).state == "succeeded"
+    assert storage.index.unfinished() == []  # and the row was put right
+
+
+def test_the_index_pages_by_owner_and_state_and_rebuilds_from_the_records(tmp_path):
+    storage = LocalStorage(tmp_path)
+    now = time.time()
+    for i in range(30):
+        store(
+            storage,
+            running(
+                id=f"{i:032x}",
+                owner="alice" if i % 3 else "bob",
+                state="queued" if i % 2 else "running",
+                created_at=now + i,
+            ),
+        )
+    ids, total = storage.index.page(
+        owner="alice", every_owner=False, state="queued", limit=5, offset=0
+    )
+    alice_queued = [f"{i:032x}" for i in range(29, -1, -1) if i % 3 and i % 2]
+    assert total == len(alice_queued) and ids == alice_queued[:5]
+    assert (
+        storage.index.page(owner=None, every_owner=True, state=None, limit=100, offset=0)[1] == 30
+    )
+    storage.delete(f"{29:032x}")
+    assert storage.index.counts() == {"queued": 14, "running": 15}
+    (tmp_path / "index.db").unlink()
+    for extra in ("index.db-wal", "index.db-shm"):
+        (tmp_path / extra).unlink(missing_ok=True)
+    assert LocalStorage(tmp_path).index.counts() == {"queued": 14, "running": 15}
+
+
+def test_admission_is_atomic_across_threads_and_expires_abandoned_slots(tmp_path):
+    storage = LocalStorage(tmp_path)
+    store(storage, running(state="queued"))
+    tokens, barrier = [], threading.Barrier(16)
+
+    def take():
+        barrier.wait()
+        tokens.append(storage.index.reserve(4))
+
+    threads = [threading.Thread(target=take) for _ in range(16)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert sum(t is not None for t in tokens) == 3  # 4 slots, one queued job holds one
+    assert storage.index.reserve(4) is None
+    later = time.time() + 2 * 3600
+    assert storage.index.reserve(4, now=later) is not None  # slots of a killed upload expire

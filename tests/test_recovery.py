@@ -1,0 +1,254 @@
+"""The job record is the truth, with real processes: a killed worker main process, a Redis that
+lost its queue, the hard time limit, concurrent admission, and the API under load on a long
+history. Its own stack, with a sweep every second and a 3 s stale time."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import httpx
+import pytest
+
+from tests.service_fixtures import (
+    REPO,
+    ApiServer,
+    RedisServer,
+    WorkerProcess,
+    cube_points,
+    free_port,
+    ply_bytes,
+    settings_env,
+    wait_for_job,
+    wait_until,
+)
+from worker.client import QueueClient
+from worker.jobs import JobRecord, LocalStorage, new_job_id
+
+
+@pytest.fixture(scope="module")
+def recovery(tmp_path_factory, model_path):
+    root = tmp_path_factory.mktemp("recovery")
+    redis = RedisServer(root)
+    redis.start()
+    from worker.settings import Settings
+
+    settings = Settings(
+        data_dir=root / "data",
+        broker_url=redis.url,
+        queue="recovery",
+        heartbeat_interval=0.5,
+        stale_after=3,
+        housekeeping_interval=1,
+        publish_timeout=1.0,
+        model_path=model_path,
+        max_attempts=3,
+        torch_threads=1,
+    )
+    api = ApiServer(settings)
+    api.start()
+    client = httpx.Client(base_url=api.url, timeout=60)
+    try:
+        yield settings, redis, api, client, root
+    finally:
+        client.close()
+        api.stop()
+        redis.stop()
+
+
+def _submit(client, points) -> str:
+    response = client.post("/v1/jobs", files={"file": ("part.ply", ply_bytes(points))})
+    assert response.status_code == 202, response.text
+    return response.json()["id"]
+
+
+@contextlib.contextmanager
+def _worker(settings, log):
+    worker = WorkerProcess(settings, log)
+    worker.start()
+    try:
+        yield worker
+    finally:
+        pids = worker._tree() if worker.process and worker.process.poll() is None else []
+        worker.stop()
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+
+
+def test_worker_main_process_killed_mid_job_finishes_on_a_new_worker(recovery):
+    settings, _, _, client, root = recovery
+    storage = LocalStorage(settings.data_dir)
+    with _worker(settings, root / "w1.log") as first:
+        job_id = _submit(client, cube_points(60_000, seed=31))
+        wait_until(
+            lambda: (r := storage.read(job_id)) and r.state == "running" and r.stage != "read",
+            60,
+            what="the job to run",
+        )
+        pool = first._tree()[1:]
+        os.kill(first.process.pid, signal.SIGKILL)  # the main process: no one acks or requeues
+        first.process.wait(10)
+        for pid in pool:  # its pool goes with it, as when a container or machine dies
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    with _worker(settings, root / "w2.log"):
+        job = wait_for_job(client, job_id, timeout=120)
+    assert job["state"] == "succeeded", job
+    assert job["attempts"] == 2 and job["n_points"] == 60_000
+
+
+def test_jobs_queued_when_redis_restarts_empty_all_finish(recovery):
+    settings, redis, _, client, root = recovery
+    ids = [_submit(client, cube_points(800, seed=40 + i)) for i in range(3)]
+    redis.stop()  # no persistence: the three messages are gone
+    redis.start()
+    assert QueueClient(settings).held_jobs() == set()
+    with _worker(settings, root / "w3.log"):
+        jobs = [wait_for_job(client, job_id, timeout=120) for job_id in ids]
+    assert [j["state"] for j in jobs] == ["succeeded"] * 3, jobs
+    assert all(j["attempts"] == 1 for j in jobs)
+
+
+def test_the_hard_time_limit_reads_timeout(recovery):
+    settings, _, _, client, root = recovery
+    # no soft limit (0), as for a job stuck in compiled code that never sees the soft one
+    slow = settings.model_copy(
+        update={"queue": "hard-limit", "task_soft_time_limit": 0, "task_time_limit": 2}
+    )
+    storage = LocalStorage(settings.data_dir)
+    upload = storage.new_upload_path()
+    upload.write_bytes(ply_bytes(cube_points(400_000, seed=50)))
+    record = JobRecord(
+        id=new_job_id(),
+        created_at=time.time(),
+        input_format="ply",
+        input_filename="big.ply",
+        input_file="input.ply",
+    )
+    storage.create(record, upload)
+    with _worker(slow, root / "w4.log"):
+        QueueClient(slow).submit(record.id)
+        job = wait_for_job(client, record.id, timeout=60)
+    assert job["state"] == "failed" and job["error"]["code"] == "timeout", job
+    assert "hard time limit of 2 s" in job["error"]["message"]
+
+
+def test_the_queue_cap_holds_against_concurrent_uploads(recovery, tmp_path):
+    settings, _, _, _, _ = recovery
+    capped = settings.model_copy(
+        update={"data_dir": tmp_path / "capped", "queue": "capped", "max_queued": 3}
+    )
+    api = ApiServer(capped)
+    api.start()
+    body = ply_bytes(cube_points(2_000, seed=60))
+    barrier, statuses = threading.Barrier(20), []
+    try:
+        with httpx.Client(base_url=api.url, timeout=60) as client:
+
+            def post():
+                barrier.wait()
+                response = client.post("/v1/jobs", files={"file": ("c.ply", body)})
+                statuses.append(response.status_code)
+
+            threads = [threading.Thread(target=post) for _ in range(20)]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join()
+            assert sorted(statuses) == [202] * 3 + [429] * 17, statuses
+            assert client.get("/v1/jobs", params={"state": "queued"}).json()["total"] == 3
+    finally:
+        api.stop()
+
+
+POSTER = """
+import sys, threading, httpx
+url, n, body = sys.argv[1], int(sys.argv[2]), open(sys.argv[3], "rb").read()
+codes = []
+def post():
+    with httpx.Client(timeout=120) as c:
+        codes.append(c.post(url + "/v1/jobs", files={"file": ("c.ply", body)}).status_code)
+threads = [threading.Thread(target=post) for _ in range(n)]
+[t.start() for t in threads]
+[t.join() for t in threads]
+print(" ".join(map(str, codes)))
+"""
+
+
+def test_healthz_stays_fast_while_20_uploads_run_against_20000_records(recovery, tmp_path):
+    settings, _, _, _, _ = recovery
+    busy = settings.model_copy(
+        update={"data_dir": tmp_path / "busy", "queue": "busy", "housekeeping_interval": 3600}
+    )
+    storage, now = LocalStorage(busy.data_dir), time.time()
+    stub = tmp_path / "stub"
+    for i in range(20_000):
+        stub.write_bytes(b"ply\n")
+        state = ("succeeded", "failed", "cancelled")[i % 3]
+        storage.create(
+            JobRecord(
+                id=new_job_id(),
+                state=state,
+                created_at=now - 86_000 + i,
+                finished_at=now - 86_000 + i + 1,
+                expires_at=now + 1000 + i,
+                input_format="ply",
+                input_filename=f"old-{i}.ply",
+            ),
+            stub,
+        )
+    port = free_port()
+    api = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "service.app:create_app", "--factory"]
+        + ["--port", str(port), "--log-level", "warning"],
+        env=settings_env(busy),
+        cwd=REPO,
+    )
+    url = f"http://127.0.0.1:{port}"
+    body = tmp_path / "cloud.ply"
+    body.write_bytes(ply_bytes(cube_points(20_000, seed=70)))
+    try:
+        with httpx.Client(base_url=url, timeout=10) as client:
+            wait_until(lambda: _answers(client), 30, interval=0.2, what="the API to start")
+            start = time.perf_counter()
+            page = client.get("/v1/jobs", params={"limit": 50})
+            list_seconds = time.perf_counter() - start
+            assert page.json()["total"] == 20_000 and len(page.json()["jobs"]) == 50
+            posters = subprocess.Popen(
+                [sys.executable, "-c", POSTER, url, "20", str(body)],
+                stdout=subprocess.PIPE,
+                text=True,
+                cwd=REPO,
+            )
+            latencies = []
+            while posters.poll() is None:
+                start = time.perf_counter()
+                assert client.get("/healthz").status_code == 200
+                latencies.append(time.perf_counter() - start)
+                time.sleep(0.01)
+            codes = posters.stdout.read().split()
+    finally:
+        api.terminate()
+        api.wait(10)
+    assert codes == ["202"] * 20, codes
+    latencies.sort()
+    assert len(latencies) >= 10, "the uploads finished before /healthz was measured"
+    # on 2 shared cores the scheduler alone adds tens of ms now and then: the bound is on the
+    # 90th percentile, with a ceiling far below the 0.5-1 s a blocked event loop gave
+    p90 = latencies[int(0.9 * len(latencies))]
+    assert p90 < 0.05 and latencies[-1] < 0.25, (
+        f"/healthz p90 {p90 * 1000:.0f} ms, max {latencies[-1] * 1000:.0f} ms"
+    )
+    assert list_seconds < 0.5, f"listing 50 of 20,000 jobs took {list_seconds:.2f} s"
+
+
+def _answers(client) -> bool:
+    with contextlib.suppress(httpx.HTTPError):
+        return client.get("/healthz").status_code == 200
+    return False
