@@ -204,6 +204,14 @@ def test_idempotency_key_returns_the_same_job(client, stack):
         "/v1/jobs", files={"file": ("a.ply", body)}, headers={"Idempotency-Key": "another"}
     )
     assert other.json()["id"] != first.json()["id"]
+    # the same key with another upload, or other parameters, is a client bug: 422, no new job
+    for changed in (
+        {"files": {"file": ("a.ply", ply_bytes(cube_points(800, seed=5)))}},
+        {"files": {"file": ("a.ply", body)}, "data": {"threshold": "0.7"}},
+    ):
+        reused = client.post("/v1/jobs", headers={"Idempotency-Key": "retry-me-1"}, **changed)
+        assert_error(reused, 422, "idempotency_key_reused")
+        assert first.json()["id"] in reused.json()["error"]["message"]
     wait_for_job(client, other.json()["id"])
 
 
@@ -349,3 +357,18 @@ def test_a_job_belongs_to_the_key_that_created_it(stack):
             wait_for_job(b, other.json()["id"])
     finally:
         api.stop()
+
+
+def test_errors_name_the_clients_file_not_the_servers(client):
+    # found by the API from the header: a vertex count the file is far too short for
+    truncated = ply_bytes(cube_points(900, seed=8))[:-4000]
+    refused = client.post("/v1/jobs", files={"file": ("scan-42.ply", truncated)})
+    assert refused.status_code in (400, 422), refused.text
+    message = refused.json()["error"]["message"]
+    assert "scan-42.ply" in message and "input" not in message and ".part" not in message
+    # found by the worker's full read: a word where a number belongs
+    text = ply_bytes(cube_points(900, seed=9), ascii=True).replace(b"\n0.", b"\nnan-ish 0.", 1)
+    job = client.post("/v1/jobs", files={"file": ("scan-43.ply", text)}).json()
+    job = wait_for_job(client, job["id"])
+    assert job["state"] == "failed", job
+    assert "scan-43.ply" in job["error"]["message"] and "input.ply" not in job["error"]["message"]

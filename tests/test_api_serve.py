@@ -30,6 +30,17 @@ def processes_with(marker: str) -> list[int]:
     return found
 
 
+def is_worker_main(pid: int) -> bool:
+    """The ``python -m worker`` process itself (not its pool, which shares its command line)."""
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        parent = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        parent_argv = Path(f"/proc/{parent}/cmdline").read_bytes().split(b"\0")
+    except (OSError, ValueError, IndexError):
+        return False
+    return b"worker" in argv and b"-m" in argv and b"worker" not in parent_argv
+
+
 @pytest.mark.parametrize("broker", ["auto", "filesystem"])
 def test_serve_runs_a_job_and_stops_with_its_children(tmp_path, model_path, broker):
     data_dir = tmp_path / f"serve-{broker}"
@@ -80,7 +91,22 @@ def test_serve_runs_a_job_and_stops_with_its_children(tmp_path, model_path, brok
             job = wait_for_job(client, response.json()["id"], timeout=90)
             assert job["state"] == "succeeded", job
             assert client.get(job["links"]["result_ply"]).content.startswith(b"ply")
-        assert len(processes_with(marker)) >= 3  # supervisor, worker (+ its pool), API
+            assert len(processes_with(marker)) >= 3  # supervisor, worker (+ its pool), API
+            if broker == "auto":
+                # a worker that dies is started again, and the service goes on
+                (worker,) = [p for p in processes_with(marker) if is_worker_main(p)]
+                os.kill(worker, signal.SIGKILL)
+                wait_until(
+                    lambda: b"restarting it" in (tmp_path / "serve.log").read_bytes(),
+                    20,
+                    what="serve to restart its worker",
+                )
+                response = client.post(
+                    "/v1/jobs", files={"file": ("d.ply", ply_bytes(cube_points(1300)))}
+                )
+                job = wait_for_job(client, response.json()["id"], timeout=120)
+                assert job["state"] == "succeeded", job
+                assert process.poll() is None
     finally:
         process.send_signal(signal.SIGTERM)
         code = process.wait(60)
