@@ -1,12 +1,15 @@
 """Load benchmark of the job API: N concurrent clients upload clouds, poll, download the result.
 
     python bench/load_api.py --workers 1 2 --clients 4 --jobs 16 --points 100000
+    python bench/load_api.py --workers 1 --clients 20 --jobs 40 --points 20000 --history 20000
 
 For each worker count it starts ``mslnet serve`` (``python -m service``, the embedded default) on a
 fresh data directory, or uses ``--url`` of a running server. It records throughput (jobs/min),
 latency per job from upload to downloaded result (p50/p95), and that no job is lost (every
-submitted job ends ``succeeded`` and its PLY has one row per input point). Prints a Markdown table
-for BENCHMARKS.md.
+submitted job ends ``succeeded`` and its PLY has one row per input point), and how fast
+``/healthz`` answers meanwhile. ``--history N`` first fills the data directory with N finished
+jobs (a day of records), so listing, admission and sweeps run against a long history. Prints a
+Markdown table for BENCHMARKS.md.
 """
 
 from __future__ import annotations
@@ -73,6 +76,35 @@ def start_server(workers: int, data_dir: Path) -> tuple[subprocess.Popen, str]:
     raise RuntimeError("mslnet serve did not become ready in 120 s")
 
 
+def fill_history(data_dir: Path, n: int) -> None:
+    """``n`` finished jobs of the last day in ``data_dir``, as the service would have left them."""
+    sys.path.insert(0, str(REPO))
+    from worker.jobs import JobRecord, LocalStorage, new_job_id
+
+    storage, now, stub = LocalStorage(data_dir), time.time(), data_dir / "stub"
+    for i in range(n):
+        stub.write_bytes(b"ply\n")
+        at = now - 86_000 + i * 86_000 / max(n, 1)
+        record = JobRecord(
+            id=new_job_id(),
+            state=("succeeded", "failed", "cancelled")[i % 3],
+            created_at=at,
+            finished_at=at + 1,
+            expires_at=at + 86_400,
+            input_format="ply",
+            input_filename=f"old-{i}.ply",
+        )
+        storage.create(record, stub)
+
+
+def health_latencies(url: str, stop: threading.Event, out: list[float]) -> None:
+    with httpx.Client(base_url=url, timeout=10) as client:
+        while not stop.wait(0.05):
+            start = time.perf_counter()
+            client.get("/healthz")
+            out.append(time.perf_counter() - start)
+
+
 def one_job(url: str, body: bytes, n: int, headers: dict, timeout: float) -> dict:
     start = time.perf_counter()
     with httpx.Client(base_url=url, timeout=60, headers=headers) as client:
@@ -116,6 +148,13 @@ def one_job(url: str, body: bytes, n: int, headers: dict, timeout: float) -> dic
 def run(url: str, clients: int, jobs: int, points: int, headers: dict, timeout: float) -> dict:
     bodies = [cube_ply(points, seed) for seed in range(min(jobs, 4))]
     start = time.perf_counter()
+    with httpx.Client(base_url=url, timeout=60, headers=headers) as client:
+        client.get("/v1/jobs", params={"limit": 50}).raise_for_status()
+    list_seconds = time.perf_counter() - start
+    health, stop = [], threading.Event()
+    poller = threading.Thread(target=health_latencies, args=(url, stop, health), daemon=True)
+    poller.start()
+    start = time.perf_counter()
     with ThreadPoolExecutor(clients) as pool:
         results = list(
             pool.map(
@@ -124,6 +163,9 @@ def run(url: str, clients: int, jobs: int, points: int, headers: dict, timeout: 
             )
         )
     elapsed = time.perf_counter() - start
+    stop.set()
+    poller.join()
+    health.sort()
     latencies = sorted(r["latency"] for r in results if r["ok"])
     failures = [r["why"] for r in results if not r["ok"]]
 
@@ -143,6 +185,10 @@ def run(url: str, clients: int, jobs: int, points: int, headers: dict, timeout: 
         "per_minute": 60 * len(latencies) / elapsed,
         "p50": statistics.median(latencies) if latencies else float("nan"),
         "p95": pct(0.95),
+        "list_ms": 1000 * list_seconds,
+        "healthz_p50_ms": 1000 * statistics.median(health) if health else float("nan"),
+        "healthz_p95_ms": 1000 * health[int(0.95 * len(health))] if health else float("nan"),
+        "healthz_max_ms": 1000 * health[-1] if health else float("nan"),
     }
 
 
@@ -159,6 +205,9 @@ def main() -> int:
     parser.add_argument("--points", type=int, default=100_000)
     parser.add_argument("--api-key", default=os.environ.get("MSLNET_BENCH_API_KEY"))
     parser.add_argument("--timeout", type=float, default=1800)
+    parser.add_argument(
+        "--history", type=int, default=0, help="finished jobs to put in storage first"
+    )
     args = parser.parse_args()
     headers = {"Authorization": f"Bearer {args.api_key}"} if args.api_key else {}
     rows = []
@@ -167,6 +216,7 @@ def main() -> int:
         with tempfile.TemporaryDirectory(prefix="mslnet-load-") as data_dir:
             url = args.url
             if url is None:
+                fill_history(Path(data_dir), args.history)
                 process, url = start_server(workers, Path(data_dir))
             try:
                 result = run(url, args.clients, args.jobs, args.points, headers, args.timeout)
@@ -177,13 +227,20 @@ def main() -> int:
         rows.append((workers, result))
         print(f"workers={workers}: {result}", file=sys.stderr, flush=True)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    print(f"\n{args.clients} clients, {args.jobs} jobs of {args.points} points, {cores} cores\n")
-    print("| workers | jobs ok / submitted | lost | wall s | jobs/min | p50 s | p95 s |")
-    print("|---|---|---|---|---|---|---|")
+    print(
+        f"\n{args.clients} clients, {args.jobs} jobs of {args.points} points, {cores} cores, "
+        f"{args.history} finished jobs in storage first\n"
+    )
+    print(
+        "| workers | jobs ok / submitted | lost | wall s | jobs/min | p50 s | p95 s "
+        "| list 50 ms | /healthz p50 / p95 / max ms |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for workers, r in rows:
         print(
             f"| {workers or 'server'} | {r['ok']} / {r['jobs']} | {r['lost']} | {r['seconds']:.1f} | "
-            f"{r['per_minute']:.2f} | {r['p50']:.1f} | {r['p95']:.1f} |"
+            f"{r['per_minute']:.2f} | {r['p50']:.1f} | {r['p95']:.1f} | {r['list_ms']:.0f} | "
+            f"{r['healthz_p50_ms']:.0f} / {r['healthz_p95_ms']:.0f} / {r['healthz_max_ms']:.0f} |"
         )
     return 0 if all(r["lost"] == 0 for _, r in rows) else 1
 
