@@ -5,9 +5,9 @@ the file's size before anything is allocated (``mslcore.headers``), and every pr
 or its points raises one ``InputError`` with a one-line message and a machine-readable ``code``
 ("not_found", "empty", "unknown_format", "unreadable", "truncated", "bad_shape", "too_large",
 "no_faces", "non_finite", "too_few_points", "degenerate"); no other exception type leaves
-``read_cloud``. Writing follows the output contract
-of DESIGN.md section 4 and is atomic (a temporary file in the target directory, then
-``os.replace``).
+``read_cloud``. Writing keeps every input point in input order, adds ``sharp`` (0/1) and
+``sharpness`` (probability) beside the input's own properties, and is atomic (a temporary file
+in the target directory, then ``os.replace``).
 
 This module imports no torch: the API process uses it to validate uploads.
 """
@@ -812,7 +812,7 @@ def write_detection(
     viewer: str | None = None,
     sharp_class: int | None = None,
 ) -> None:
-    """Write a detection for every point of ``cloud``, atomically (DESIGN.md section 4).
+    """Write a detection for every point of ``cloud``, atomically.
 
     path : str or os.PathLike; its extension gives the format unless ``format`` is given
         (``output_format_for``).
@@ -866,7 +866,7 @@ def write_detection(
 
 
 def detection_summary(detection: Detection, *, include_sharpness: bool = True) -> dict:
-    """The JSON document of a detection (DESIGN.md section 4), as a dict of plain Python values."""
+    """The JSON document of a detection, as a dict of plain Python values."""
     summary = {
         "n_points": detection.n_points,
         "n_sharp": detection.n_sharp,

@@ -1,4 +1,4 @@
-"""Overridable dependencies of the routes (``Annotated`` aliases, DESIGN.md §8 example 10)."""
+"""Overridable dependencies of the routes (``Annotated`` aliases, replaceable in tests or apps)."""
 
 from __future__ import annotations
 

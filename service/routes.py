@@ -1,4 +1,4 @@
-"""The HTTP routes (DESIGN.md §5). Each is a few lines; the rules live in ``service.jobs``."""
+"""The HTTP routes. Each is a few lines; the rules live in ``service.jobs``."""
 
 from __future__ import annotations
 

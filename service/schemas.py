@@ -87,7 +87,7 @@ class JobInput(BaseModel):
 
 
 class Job(BaseModel):
-    """A job record (DESIGN.md §5). Times are ISO 8601 UTC."""
+    """A job record. Times are ISO 8601 UTC."""
 
     id: str
     name: str | None

@@ -1,4 +1,4 @@
-"""The Celery application, configured for long torch jobs (DESIGN.md §6).
+"""The Celery application, configured for long torch jobs.
 
 - ``acks_late`` + ``reject_on_worker_lost``: a job whose worker process dies is redelivered
   (``MSLNET_MAX_ATTEMPTS`` bounds how often) instead of being lost.

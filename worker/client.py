@@ -1,7 +1,7 @@
 """What the API process needs from the queue: submit by task name, check the broker. No torch.
 
 The API never imports the task code; it sends ``mslnet.detect`` with the job id by name, with a
-bounded publish (``.delay()`` would block while the broker is down: DESIGN.md §6).
+bounded publish (``.delay()`` would block while the broker is down).
 """
 
 from __future__ import annotations

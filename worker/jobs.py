@@ -355,7 +355,7 @@ def iso_time(seconds: float | None) -> str | None:
 
 
 def public_record(record: JobRecord) -> dict:
-    """The job as clients see it (``GET /v1/jobs/{id}`` and callbacks): DESIGN.md section 5."""
+    """The job as clients see it (``GET /v1/jobs/{id}`` and callbacks)."""
     base = f"/v1/jobs/{record.id}"
     links = {"self": base}
     if record.state == "succeeded":

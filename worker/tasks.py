@@ -1,4 +1,4 @@
-"""The Celery tasks: thin, idempotent, carrying job ids only (DESIGN.md §8, example 11).
+"""The Celery tasks: thin, idempotent, carrying job ids only.
 
 ``register_tasks`` binds them to an app with the settings and storage they use; the logic lives in
 ``worker.runner`` (jobs) and ``worker.callbacks`` (deliveries).
