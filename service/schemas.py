@@ -128,11 +128,22 @@ class Readiness(BaseModel):
     checks: dict[str, dict]
 
 
+class Limits(BaseModel):
+    """The server's limits: counts as integers, durations in seconds."""
+
+    max_upload_bytes: int
+    max_points: int
+    detect_max_points: int
+    detect_wait: float
+    result_ttl: float
+    max_queued: int
+
+
 class Info(BaseModel):
     version: str
     input_formats: list[str]
     output_formats: list[str]
-    limits: dict[str, float]
+    limits: Limits
     model: dict[str, str]
     auth_required: bool
     callbacks_enabled: bool

@@ -239,6 +239,7 @@ def test_probes_metrics_info_and_docs(client):
     info = client.get("/v1/info").json()
     assert info["auth_required"] is True and "ply" in info["input_formats"]
     assert info["limits"]["max_upload_bytes"] == 4 * 1024 * 1024
+    assert isinstance(info["limits"]["max_points"], int)  # a count, never 20000000.0
     text = client.get("/metrics").text
     assert "mslnet_http_requests_total" in text
     assert 'mslnet_job_stage_seconds_count{stage="inference"}' in text
