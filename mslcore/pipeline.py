@@ -38,7 +38,7 @@ from mslcore.features import (
 from mslcore.io import validate_points
 from mslcore.result import Detection
 from mslcore.simplify import simplify
-from mslcore.tiles import plan_tiles, tile_region
+from mslcore.tiles import TilePlan, plan_tiles, tile_region
 
 __all__ = ["CloudScale", "Features", "compute_features", "detect", "detect_bands", "detect_file"]
 
@@ -157,8 +157,9 @@ class BandScores:
         return group_sizes(self._adjacency, self._rows[band] >= threshold)[self._row]
 
 
-def _prepare(points, normals, config, model):
-    """Validated inputs, the model, and the runtime config with the model's feature fields."""
+def prepare(points, normals, config, model):
+    """Validated inputs, the model, and the runtime config with the model's feature fields
+    (what ``detect`` starts with; a worker running one tile of a job starts the same way)."""
     from mslcore.model import load_model  # torch loads here, not at import
 
     config = config or DetectConfig()
@@ -194,6 +195,27 @@ class CloudScores(NamedTuple):
     n_tiles: int
 
 
+class CloudPlan(NamedTuple):
+    """What every tile of a cloud shares, fixed before any tile is described: the tiles, the
+    cloud's frozen scale (spacing unit, roughness) and the first halo width."""
+
+    tiles: TilePlan
+    scale: CloudScale
+    halo: float
+
+
+class TileScores(NamedTuple):
+    """One tile's answers, for its core points only (``point``: their input indices, in the
+    tile's row order): each band's probability, the normals, the graph edges leaving its points
+    sharp at the threshold (input indices), and the seconds per stage."""
+
+    point: np.ndarray
+    probability: dict[str, np.ndarray]
+    normals: np.ndarray
+    edges: np.ndarray
+    timings: dict[str, float]
+
+
 def _score_rows(features: Features, model, bands, report):
     """Describe and classify the core rows chunk by chunk (rows stay in cache, memory flat);
     ``report(fraction)`` after each chunk. Returns (band -> (n_core,) float32 in row order,
@@ -214,40 +236,110 @@ def _score_rows(features: Features, model, bands, report):
     return predicted, spent
 
 
-def _collect(features: Features, rows, point_of_row, scores, band, threshold) -> np.ndarray:
-    """Scatter a region's core rows into ``scores`` (being filled; its ``edges`` a list) at
-    ``point_of_row``: each band's probabilities, the normals, and the graph edges leaving the
-    points sharp at ``threshold``. Returns the core's points."""
-    core = point_of_row[: features.n_core]
-    for name, values in rows.items():
-        scores.probability[name][core] = values
-    scores.normals[core] = features.normals[: features.n_core]
-    sharp_rows = np.flatnonzero(rows[band] >= threshold)
-    scores.edges.append(sharp_edges(features.adjacency, sharp_rows, point_of_row))
-    return core
+def plan_cloud(points: np.ndarray, *, config: DetectConfig, stages=None) -> CloudPlan:
+    """Cut ``points`` into tiles of at most ``config.tile_points`` and freeze the cloud-level
+    quantities every tile needs (``survey_scale``). Deterministic: any process that plans the
+    same cloud with the same config gets the same plan."""
+    stages = stages or _Stages(None)
+    stages.begin("plan")
+    tiles = plan_tiles(points, tile_points=config.tile_points)
+    spacing = rough_spacing(points, seed=config.seed)
+    stages.begin("survey")
+    scale = survey_scale(points, tiles, config=config, spacing=spacing)
+    stages.end()
+    return CloudPlan(tiles, scale, HALO_SPACINGS * spacing)
 
 
-def _tile_features(points, normals, plan, t, halo, scale, config):
-    """Tile ``t``'s features with a halo that holds what its core depends on: described with
-    ``halo`` first, then, while some core point reaches further, with a wider one (at most
-    HALO_TRIES descriptions; the last is kept)."""
+def score_tile(
+    points,
+    normals,
+    plan: CloudPlan,
+    t: int,
+    *,
+    config,
+    model,
+    bands,
+    threshold,
+    keys=None,
+    report=None,
+) -> TileScores:
+    """Describe and classify tile ``t`` of ``plan`` with a halo that holds what its core
+    depends on: ``plan.halo`` first, then, while some core point reaches further, a wider one
+    (at most HALO_TRIES descriptions; the last is kept).
+
+    ``points`` may be the cloud in another row order (e.g. tile by tile, so that a tile reads a
+    contiguous part of a file): then ``keys`` (n,) gives each row's input index and ``plan`` is
+    in that row order. The answers are the same either way: a region holds the same points in
+    the same order (core, then halo by input index), and the features depend on input indices
+    only through ``keys``. ``report(fraction)`` as the tile's rows are classified.
+    """
+    halo, m = plan.halo, len(plan.tiles.core(t))
     for _ in range(HALO_TRIES):
-        ids = tile_region(points, plan, t, halo)
+        ids = tile_region(points, plan.tiles, t, halo)
+        if keys is not None:  # the halo in input order, as in the cloud's own row order
+            ids[m:] = ids[m:][np.argsort(keys[ids[m:]], kind="stable")]
+        names = ids if keys is None else keys[ids]
         stages = _Stages(None)
         features = compute_features(
             points[ids],
             None if normals is None else normals[ids],
             config=config,
             stages=stages,
-            keys=ids,
-            n_core=len(plan.core(t)),
-            scale=scale,
+            keys=names,
+            n_core=m,
+            scale=plan.scale,
         )
         reach = float(core_reach(features).max())
         if reach <= halo:
             break
         halo = reach * HALO_GROWTH
-    return ids, features, stages.timings
+    if report is not None:
+        report(0.3)
+    rows, spent = _score_rows(
+        features, model, bands, lambda f: report(0.3 + 0.7 * f) if report else None
+    )
+    index_type = np.int32 if len(points) < 2**31 else np.int64  # half the memory of edges
+    point_of_row = names[features.order].astype(index_type)
+    sharp_rows = np.flatnonzero(rows[config.band] >= threshold)
+    return TileScores(
+        point=point_of_row[:m],
+        probability=rows,
+        normals=features.normals[:m].astype(np.float32),
+        edges=sharp_edges(features.adjacency, sharp_rows, point_of_row),
+        timings={**stages.timings, **spent},
+    )
+
+
+class ScoreAssembly:
+    """Scatters tiles' answers into input order; ``result()`` checks that every point was
+    answered exactly once (the tiling's invariant) and returns the ``CloudScores``."""
+
+    def __init__(self, n: int, bands) -> None:
+        self.scores = CloudScores(
+            {band: np.empty(n, dtype=np.float32) for band in bands},
+            np.empty((n, 3), dtype=np.float32),
+            [],
+            0,
+        )
+        self.done = np.zeros(n, dtype=bool)
+        self.timings: dict[str, float] = {}
+
+    def add(self, tile: TileScores) -> None:
+        if self.done[tile.point].any():
+            raise RuntimeError("a tile answers points another tile did (a tiling bug)")
+        self.done[tile.point] = True
+        for band, values in tile.probability.items():
+            self.scores.probability[band][tile.point] = values
+        self.scores.normals[tile.point] = tile.normals
+        self.scores.edges.append(tile.edges)
+        for stage, seconds in tile.timings.items():
+            self.timings[stage] = self.timings.get(stage, 0.0) + seconds
+
+    def result(self) -> CloudScores:
+        if not self.done.all():
+            raise RuntimeError(f"{int((~self.done).sum())} points were in no tile (a tiling bug)")
+        edges = np.concatenate(self.scores.edges, axis=1)
+        return self.scores._replace(edges=edges, n_tiles=len(self.scores.edges))
 
 
 def score_cloud(
@@ -257,52 +349,49 @@ def score_cloud(
     of ``points`` (whole or in tiles, see the module docstring); ``threshold`` applies to
     ``config.band``. Invariant checked: every point is described exactly once."""
     stages = stages or _Stages(None)
-    n = len(points)
-    scores = CloudScores(
-        {band: np.empty(n, dtype=np.float32) for band in bands},
-        np.empty((n, 3), dtype=np.float32),
-        [],
-        1,
-    )
-    if n <= config.tile_points:
+    assembly = ScoreAssembly(len(points), bands)
+    if len(points) <= config.tile_points:
         features = compute_features(points, normals, config=config, stages=stages)
         stages.begin("descriptors")
         rows, spent = _score_rows(features, model, bands, stages.report)
         stages.end()
         for stage, seconds in spent.items():
             stages.record(stage, seconds)
-        _collect(features, rows, features.order, scores, config.band, threshold)
-        return scores._replace(edges=np.concatenate(scores.edges, axis=1))
-
-    stages.begin("plan")
-    plan = plan_tiles(points, tile_points=config.tile_points)
-    spacing = rough_spacing(points, seed=config.seed)
-    stages.begin("survey")
-    scale = survey_scale(points, plan, config=config, spacing=spacing)
-    stages.end()
-    halo, done = HALO_SPACINGS * spacing, np.zeros(n, dtype=bool)  # each tile starts there
-    index_type = np.int32 if n < 2**31 else np.int64  # edges of a big cloud: half the memory
+        sharp_rows = np.flatnonzero(rows[config.band] >= threshold)
+        assembly.add(
+            TileScores(
+                features.order,
+                rows,
+                features.normals,
+                sharp_edges(features.adjacency, sharp_rows, features.order),
+                {},
+            )
+        )
+        return assembly.result()
+    plan = plan_cloud(points, config=config, stages=stages)
+    n_tiles = plan.tiles.n_tiles
 
     def report(t, inner):
         if stages.progress is not None:
-            stages.progress("tiles", (t + inner) / plan.n_tiles)
+            stages.progress("tiles", (t + inner) / n_tiles)
 
-    for t in range(plan.n_tiles):
-        ids, features, spent = _tile_features(points, normals, plan, t, halo, scale, config)
-        report(t, 0.3)
-        rows, scored = _score_rows(features, model, bands, lambda f, t=t: report(t, 0.3 + 0.7 * f))
+    for t in range(n_tiles):
+        tile = score_tile(
+            points,
+            normals,
+            plan,
+            t,
+            config=config,
+            model=model,
+            bands=bands,
+            threshold=threshold,
+            report=lambda f, t=t: report(t, f),
+        )
         report(t + 1, 0.0)
-        point_of_row = ids[features.order].astype(index_type)
-        core = _collect(features, rows, point_of_row, scores, config.band, threshold)
-        if done[core].any():
-            raise RuntimeError(f"tile {t} describes points another tile did (a tiling bug)")
-        done[core] = True
-        for stage, seconds in {**spent, **scored}.items():
-            stages.timings[stage] = stages.timings.get(stage, 0.0) + seconds
-        del features
-    if not done.all():
-        raise RuntimeError(f"{int((~done).sum())} points were in no tile (a tiling bug)")
-    return scores._replace(edges=np.concatenate(scores.edges, axis=1), n_tiles=plan.n_tiles)
+        assembly.add(tile)
+        del tile
+    stages.timings.update({k: stages.timings.get(k, 0.0) + v for k, v in assembly.timings.items()})
+    return assembly.result()
 
 
 def detect(
@@ -327,8 +416,8 @@ def detect(
     point; with ``target_points`` the cloud is first simplified to about that many points
     (a quick preview) and each point takes its nearest kept point's answer.
     """
-    points, normals, config, model = _prepare(points, normals, config, model)
-    threshold = model.threshold_for(config.band) if config.threshold is None else config.threshold
+    points, normals, config, model = prepare(points, normals, config, model)
+    threshold = threshold_of(config, model)
     stages = _Stages(progress)
     seen, seen_normals, kept = _preview(points, normals, config, stages)
     if len(seen) <= max(config.scales):
@@ -346,6 +435,17 @@ def detect(
         threshold=threshold,
         stages=stages,
     )
+    return finish_detection(
+        points, scores, config=config, model=model, threshold=threshold, kept=kept, stages=stages
+    )
+
+
+def finish_detection(
+    points, scores: CloudScores, *, config, model, threshold, kept=None, stages=None
+) -> Detection:
+    """The ``Detection`` of ``points`` from their ``scores``: labels at ``threshold`` less
+    specks (groups joined across tiles), mapped back to every input point after a preview."""
+    stages = stages or _Stages(None)
     min_points = _min_points(config, model)
     stages.begin("specks")
     sharpness = scores.probability[config.band]
@@ -383,7 +483,7 @@ def detect_bands(
     the network, so scoring both outputs (``mslnet eval``) costs one detection, not two. The
     cloud is described whole (evaluation clouds are small; labels at any threshold need the
     whole graph) at full resolution unless ``config.target_points`` asks for a preview."""
-    points, normals, config, model = _prepare(points, normals, config, model)
+    points, normals, config, model = prepare(points, normals, config, model)
     bands = ("standard", "thin") if model.has_thin else ("standard",)
     points, normals, kept = _preview(points, normals, config, _Stages(None))
     representative = np.arange(len(points)) if kept is None else kept.representative
@@ -403,6 +503,11 @@ def _preview(points, normals, config: DetectConfig, stages: _Stages):
     stages.begin("simplify")
     kept = simplify(points, target_points=config.target_points, seed=config.seed)
     return points[kept.indices], None if normals is None else normals[kept.indices], kept
+
+
+def threshold_of(config: DetectConfig, model) -> float:
+    """The threshold of the config's band: its own, else the model card's."""
+    return model.threshold_for(config.band) if config.threshold is None else config.threshold
 
 
 def _min_points(config: DetectConfig, model) -> int:
