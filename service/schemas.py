@@ -107,6 +107,11 @@ class Job(BaseModel):
     parameters: JobParameters
     input: JobInput
     attempts: int = Field(description="deliveries to a worker (more than 1 after a worker crash)")
+    tiles: dict | None = Field(
+        None,
+        description="a large job's tiles, each its own task: total, done, failed, by_worker "
+        "(tiles done per Celery worker, name@host) and runs (per tile: state, worker)",
+    )
     callback_state: str | None
     links: dict[str, str]
 

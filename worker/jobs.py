@@ -8,6 +8,7 @@ worker machine)::
     jobs/<id>/cancel          present once a cancel was requested (the worker checks it)
     jobs/<id>/input[.<ext>]   the uploaded cloud, as uploaded (with the client's extension if known)
     jobs/<id>/result.<fmt>    results: result.ply, result.json, result.npz (+ result.las/laz)
+    jobs/<id>/work/           a tiled job's cloud in tile order, its plan and each tile's answers
     index.db                  the job index (owner, state, times) for listing, counting and
                               admission without reading every record (``worker.index``)
     uploads/<random>.part     uploads being streamed in (moved into the job directory once valid)
@@ -60,6 +61,27 @@ class JobParameters(BaseModel):
     output_format: str = "ply"
 
 
+class TileRun(BaseModel):
+    """One tile of a tiled job: who ran it (the Celery worker's ``name@host`` and the pid of its
+    pool process), how often it was started, its last heartbeat."""
+
+    state: Literal["queued", "running", "done"] = "queued"
+    worker: str | None = None
+    pid: int | None = None
+    attempts: int = 0
+    queued_at: float | None = None
+    heartbeat_at: float | None = None
+
+
+class TileProgress(BaseModel):
+    """The tiles of a job split into tile tasks (``worker.tiled``)."""
+
+    total: int
+    done: int = 0
+    failed: int = 0
+    runs: list[TileRun] = Field(default_factory=list)
+
+
 class JobRecord(BaseModel):
     """One job. Times are seconds since the epoch (the API renders them as ISO 8601)."""
 
@@ -89,6 +111,7 @@ class JobRecord(BaseModel):
     worker: str | None = None
     heartbeat_at: float | None = None
     cancel_requested: bool = False
+    tiles: TileProgress | None = None
 
     @property
     def finished(self) -> bool:
@@ -156,6 +179,9 @@ class LocalStorage(Storage):
         if fmt not in RESULT_FORMATS:
             raise ValueError(f"not a result format: {fmt!r}")
         return self.job_dir(job_id) / f"result.{fmt}"
+
+    def work_dir(self, job_id: str) -> Path:
+        return self.job_dir(job_id) / "work"
 
     def new_upload_path(self) -> Path:
         return self.uploads_dir / f"{uuid.uuid4().hex}.part"
@@ -260,6 +286,7 @@ class LocalStorage(Storage):
             path.unlink(missing_ok=True)
         for path in folder.glob("result.*"):
             path.unlink(missing_ok=True)
+        shutil.rmtree(folder / "work", ignore_errors=True)
 
     # -- cancellation --------------------------------------------------------------------------
     def request_cancel(self, job_id: str) -> None:
@@ -348,6 +375,23 @@ def index_row(record: JobRecord) -> IndexRow:
     )
 
 
+def _public_tiles(tiles: TileProgress | None) -> dict | None:
+    """A tiled job's tiles as clients see them: counts, and who ran each tile."""
+    if tiles is None:
+        return None
+    by_worker: dict[str, int] = {}
+    for run in tiles.runs:
+        if run.state == "done" and run.worker:
+            by_worker[run.worker] = by_worker.get(run.worker, 0) + 1
+    return {
+        "total": tiles.total,
+        "done": tiles.done,
+        "failed": tiles.failed,
+        "by_worker": by_worker,
+        "runs": [{"tile": t, "state": r.state, "worker": r.worker} for t, r in enumerate(tiles.runs)],
+    }
+
+
 def iso_time(seconds: float | None) -> str | None:
     if seconds is None:
         return None
@@ -384,6 +428,7 @@ def public_record(record: JobRecord) -> dict:
             "bytes": record.input_bytes,
         },
         "attempts": record.attempts,
+        "tiles": _public_tiles(record.tiles),
         "callback_state": record.callback_state,
         "links": links,
     }
