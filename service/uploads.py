@@ -3,12 +3,19 @@
 Starlette does not cap request bodies, and ``UploadFile`` spools the whole body before a route
 runs, so routes that take clouds read ``request.stream()`` themselves: a multipart body (field
 ``file``, other fields are parameters) or a raw body with a point-cloud content type.
+
+Every read is bounded in time (the app's ``MSLNET_UPLOAD_IDLE_TIMEOUT`` between two chunks,
+``MSLNET_UPLOAD_TIMEOUT`` for the whole body): a client that stalls mid-body (slowloris) is
+answered 408 and its partial file deleted, instead of holding a connection and a file for ever.
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import os
+import time
+from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -52,6 +59,41 @@ class Upload:
 
 class _TooLarge(Exception):
     pass
+
+
+class _Timeouts:
+    """The seconds an upload may go without a byte (``idle``) and take in all (``total``)."""
+
+    def __init__(self, request: Request) -> None:
+        settings = request.app.state.settings
+        self.idle, self.total = settings.upload_idle_timeout, settings.upload_timeout
+        self.deadline = time.monotonic() + self.total
+
+
+def _timed_out(message: str) -> ApiError:
+    # the body was not read to its end: the connection cannot carry another request
+    return ApiError(408, "upload_timeout", message, headers={"Connection": "close"})
+
+
+async def _chunks(request: Request, timeouts: _Timeouts) -> AsyncIterator[bytes]:
+    """``request.stream()``, each read bounded by the idle timeout and the upload's deadline."""
+    stream = request.stream().__aiter__()
+    while True:
+        left = timeouts.deadline - time.monotonic()
+        try:
+            chunk = await asyncio.wait_for(stream.__anext__(), max(0.0, min(timeouts.idle, left)))
+        except StopAsyncIteration:
+            return
+        except asyncio.TimeoutError:  # TimeoutError from 3.11 on
+            if left <= timeouts.idle:
+                raise _timed_out(
+                    f"the upload did not finish within {timeouts.total:g} s; resend it over a "
+                    "faster link"
+                ) from None
+            raise _timed_out(
+                f"no data arrived for {timeouts.idle:g} s; the upload was dropped: resend it"
+            ) from None
+        yield chunk
 
 
 def _too_large(limit: int) -> ApiError:
@@ -134,10 +176,10 @@ class _MultipartSink:
             self.file.close()
 
 
-async def _drain(request: Request) -> None:
+async def _drain(request: Request, timeouts: _Timeouts) -> None:
     drained = 0
     with contextlib.suppress(Exception):
-        async for chunk in request.stream():
+        async for chunk in _chunks(request, timeouts):
             drained += len(chunk)
             if drained > DRAIN_BYTES:
                 break
@@ -150,11 +192,14 @@ async def receive_upload(request: Request, path: Path, limit: int) -> Upload:
         raise _too_large(limit)
     content_type, options = parse_options_header(request.headers.get("content-type", ""))
     content_type = content_type.decode("latin-1").lower()
+    timeouts = _Timeouts(request)
     try:
         if content_type == "multipart/form-data":
-            upload = await _receive_multipart(request, path, limit, options.get(b"boundary"))
+            upload = await _receive_multipart(
+                request, path, limit, options.get(b"boundary"), timeouts
+            )
         elif content_type in RAW_TYPES:
-            upload = await _receive_raw(request, path, limit, content_type)
+            upload = await _receive_raw(request, path, limit, content_type, timeouts)
         else:
             shown = content_type or "none"
             raise ApiError(
@@ -165,7 +210,7 @@ async def receive_upload(request: Request, path: Path, limit: int) -> Upload:
             )
     except _TooLarge:
         path.unlink(missing_ok=True)
-        await _drain(request)
+        await _drain(request, timeouts)
         raise _too_large(limit) from None
     except BaseException:
         path.unlink(missing_ok=True)
@@ -176,12 +221,14 @@ async def receive_upload(request: Request, path: Path, limit: int) -> Upload:
     return upload
 
 
-async def _receive_raw(request: Request, path: Path, limit: int, content_type: str) -> Upload:
+async def _receive_raw(
+    request: Request, path: Path, limit: int, content_type: str, timeouts: _Timeouts
+) -> Upload:
     filename = request.query_params.get("filename") or "upload"
     suffix = _suffix_of(filename) or RAW_TYPES[content_type]
     size = 0
     with open(path, "wb") as handle:
-        async for chunk in request.stream():
+        async for chunk in _chunks(request, timeouts):
             size += len(chunk)
             if size > limit:
                 raise _TooLarge()
@@ -190,14 +237,14 @@ async def _receive_raw(request: Request, path: Path, limit: int, content_type: s
 
 
 async def _receive_multipart(
-    request: Request, path: Path, limit: int, boundary: bytes | None
+    request: Request, path: Path, limit: int, boundary: bytes | None, timeouts: _Timeouts
 ) -> Upload:
     if not boundary:
         raise ApiError(400, "bad_multipart", "multipart/form-data without a boundary")
     sink = _MultipartSink(path, limit)
     parser = MultipartParser(boundary, sink.callbacks())
     try:
-        async for chunk in request.stream():
+        async for chunk in _chunks(request, timeouts):
             parser.write(chunk)
         parser.finalize()
     except (ApiError, _TooLarge):

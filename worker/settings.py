@@ -9,6 +9,7 @@ the working directory). Lists are comma-separated. Durations are seconds.
 | `MSLNET_BROKER_URL` | *(unset)* | Celery broker, e.g. `redis://redis:6379/0`. Unset: `mslnet serve` starts its own `redis-server` (or falls back to kombu's filesystem transport); `mslnet worker` and the API then require it. |
 | `MSLNET_QUEUE` | `mslnet` | Name of the Celery queue the jobs go through. |
 | `MSLNET_API_KEYS` | *(empty)* | Accepted API keys (`Authorization: Bearer <key>` or `X-API-Key`). Empty = the API is open to anyone who can reach it. |
+| `MSLNET_ADMIN_KEYS` | *(empty)* | Operator keys: they see every tenant's jobs (each key of `MSLNET_API_KEYS` is a tenant and sees only its own). With keys set, only admin keys read `/metrics`. |
 | `MSLNET_MAX_UPLOAD_BYTES` | `536870912` (512 MiB) | Largest accepted upload; larger bodies are cut off with 413. |
 | `MSLNET_MAX_POINTS` | `20000000` | Largest accepted point count (422 above it). |
 | `MSLNET_MAX_QUEUED` | `1000` | Jobs allowed in `queued` at once; more answer 429 with `Retry-After`. |
@@ -34,6 +35,8 @@ the working directory). Lists are comma-separated. Durations are seconds.
 | `MSLNET_MODEL_PATH` | *(unset)* | A model checkpoint to use instead of the shipped one. |
 | `MSLNET_PUBLISH_TIMEOUT` | `3` | Seconds the API tries to reach the broker before answering 503 with `Retry-After`. |
 | `MSLNET_HOUSEKEEPING_INTERVAL` | `30` | Seconds between the API's sweeps (expiry, stale jobs). |
+| `MSLNET_UPLOAD_IDLE_TIMEOUT` | `30` | An upload that sends no byte for this long is answered 408 (`upload_timeout`) and its partial file deleted. |
+| `MSLNET_UPLOAD_TIMEOUT` | `900` | The most one upload may take from its first body read to its last (408 past it); 900 s lets 512 MiB through at 0.6 MB/s. |
 """
 
 from __future__ import annotations
@@ -96,6 +99,9 @@ class Settings(BaseSettings):
 
     publish_timeout: float = 3.0
     housekeeping_interval: float = 30.0
+
+    upload_idle_timeout: float = 30.0
+    upload_timeout: float = 900.0
 
     @field_validator(
         "api_keys", "admin_keys", "cors_origins", "callback_allowed_hosts", mode="before"
