@@ -17,10 +17,12 @@ from starlette.concurrency import run_in_threadpool
 
 import mslcore
 from service import housekeeping
+from service.docs import install_docs
 from service.errors import install_error_handlers
 from service.jobs import JobService
 from service.metrics import Metrics
 from service.routes import router, v1
+from service.security import SecurityHeaders, content_security_policy, script_hashes
 from worker.client import QueueClient
 from worker.jobs import LocalStorage
 from worker.settings import Settings, get_settings
@@ -78,6 +80,15 @@ class RequestMetrics:
             )
 
 
+def dashboard_policy() -> str:
+    """The Content-Security-Policy of every response but ``/docs``: the dashboard's page may run
+    its inline import map (allowed by its hash) and this origin's files, nothing else."""
+    page = STATIC_DIR / "index.html"
+    return content_security_policy(
+        scripts=script_hashes(page.read_text()) if page.is_file() else []
+    )
+
+
 async def _housekeeping_loop(app: FastAPI) -> None:
     settings = app.state.settings
     while True:
@@ -107,7 +118,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 await task
 
     app = FastAPI(
-        title="mslnet", version=mslcore.__version__, description=DESCRIPTION, lifespan=lifespan
+        title="mslnet",
+        version=mslcore.__version__,
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        docs_url=None,  # install_docs: Swagger UI from our own files
+        redoc_url=None,
     )
     app.state.settings, app.state.storage, app.state.queue = settings, storage, queue
     app.state.jobs, app.state.metrics = JobService(settings, storage, queue), metrics
@@ -124,6 +140,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             expose_headers=["Location", "Retry-After", "X-Mslnet-Job"],
         )
     app.add_middleware(RequestMetrics, metrics=metrics)
+    app.add_middleware(SecurityHeaders, csp=dashboard_policy())
+    install_docs(app)
 
     @app.get("/", include_in_schema=False)
     def index():
