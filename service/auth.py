@@ -46,6 +46,24 @@ def _matches(key: str, keys: list[str]) -> bool:
     return any(hmac.compare_digest(key.encode(), k.encode()) for k in keys)
 
 
+def key_holder(request: Request, keys: list[str], admin_keys: list[str] = ()) -> Caller | None:
+    """The caller when the request holds a valid key (``OPEN`` when no keys are configured), else
+    None: for answers that go to anyone but say more to key holders (``/readyz``)."""
+    try:
+        return check_api_key(request, keys, admin_keys)
+    except ApiError:
+        return None
+
+
+def check_admin_key(request: Request, keys: list[str], admin_keys: list[str] = ()) -> Caller:
+    """The caller if it holds an admin key (anyone when no keys are configured): 401 without a
+    valid key, 403 with a tenant's."""
+    caller = check_api_key(request, keys, admin_keys)
+    if not caller.admin:
+        raise ApiError(403, "forbidden", "this needs an admin key (one of MSLNET_ADMIN_KEYS)")
+    return caller
+
+
 def check_api_key(request: Request, keys: list[str], admin_keys: list[str] = ()) -> Caller:
     """The caller (``OPEN`` when no keys are configured); raises 401 when keys are set and the
     presented one matches none."""

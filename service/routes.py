@@ -11,7 +11,16 @@ from starlette.concurrency import run_in_threadpool
 
 import mslcore
 from mslcore import io
-from service.deps import ApiKey, JobsDep, MetricsDep, QueueDep, SettingsDep, StorageDep
+from service.deps import (
+    AdminKey,
+    ApiKey,
+    JobsDep,
+    MaybeApiKey,
+    MetricsDep,
+    QueueDep,
+    SettingsDep,
+    StorageDep,
+)
 from service.errors import ApiError
 from service.schemas import ErrorBody, Health, Info, Job, JobList, JobParametersIn, Readiness
 from worker.jobs import public_record
@@ -181,39 +190,49 @@ def healthz():
 @router.get(
     "/readyz",
     response_model=Readiness,
+    response_model_exclude_none=True,
     responses={503: {"model": ErrorBody}},
     summary="Broker and storage reachable, a worker alive and warmed up",
 )
-async def readyz(settings: SettingsDep, storage: StorageDep, queue: QueueDep):
+async def readyz(settings: SettingsDep, storage: StorageDep, queue: QueueDep, caller: MaybeApiKey):
     """Ready when the broker answers, storage is writable and a live worker has finished its
-    warm-up (compiled the kernels), so a job submitted now starts without that delay."""
+    warm-up (compiled the kernels), so a job submitted now starts without that delay. When API
+    keys are set, only callers with a valid key see the checks; others get the status alone."""
     broker_ok, detail = await run_in_threadpool(queue.broker_ok)
     workers = storage.live_workers(3 * settings.heartbeat_interval + 1)
     ready = [w for w in workers if w.get("ready") is True]
     warming = len(workers) - len(ready)
+    writable = storage.writable()
     checks = {
         "broker": {"ok": broker_ok, "detail": detail},
-        "storage": {"ok": storage.writable(), "detail": str(storage.root)},
+        "storage": {"ok": writable, "detail": "writable" if writable else "not writable"},
         "workers": {
             "ok": bool(ready),
             "detail": f"{len(ready)} ready" + (f", {warming} warming up" if warming else ""),
         },
     }
     failing = [name for name, check in checks.items() if not check["ok"]]
+    shown = {"checks": checks} if caller is not None else {}
     if not failing:
-        return {"status": "ready", "checks": checks}
-    message = "; ".join(f"{name}: {checks[name]['detail']}" for name in failing)
+        return {"status": "ready", **shown}
+    if caller is not None:
+        message = "; ".join(f"{name}: {checks[name]['detail']}" for name in failing)
+    else:
+        message = "the service is not ready; retry shortly (an API key shows which check fails)"
     return JSONResponse(
-        {
-            "status": "not_ready",
-            "checks": checks,
-            "error": {"code": "not_ready", "message": message},
-        },
+        {"status": "not_ready", **shown, "error": {"code": "not_ready", "message": message}},
         status_code=503,
     )
 
 
-@router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics")
-async def metrics(metrics: MetricsDep):
+@router.get(
+    "/metrics",
+    response_class=PlainTextResponse,
+    responses={401: {"model": ErrorBody}, 403: {"model": ErrorBody}},
+    summary="Prometheus metrics (an admin key when keys are set)",
+)
+async def metrics(metrics: MetricsDep, admin: AdminKey):
+    """Counts over every tenant's jobs and requests, so when keys are set only an admin key
+    (``MSLNET_ADMIN_KEYS``) reads them."""
     await run_in_threadpool(metrics.refresh)
     return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)

@@ -125,7 +125,8 @@ class Health(BaseModel):
 
 class Readiness(BaseModel):
     status: Literal["ready", "not_ready"]
-    checks: dict[str, dict]
+    #: broker, storage and workers, each ``{"ok", "detail"}``: only for key holders when keys are set
+    checks: dict[str, dict] | None = None
 
 
 class Info(BaseModel):

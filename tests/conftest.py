@@ -14,6 +14,7 @@ from tests.service_fixtures import ApiServer, RedisServer, WorkerProcess
 from worker.settings import Settings
 
 TEST_API_KEY = "test-key-123"
+TEST_ADMIN_KEY = "test-admin-key-456"
 UPLOAD_LIMIT = 4 * 1024 * 1024
 
 
@@ -62,6 +63,7 @@ def stack(tmp_path_factory, model_path):
         data_dir=root / "data",
         broker_url=redis.url,
         api_keys=[TEST_API_KEY],
+        admin_keys=[TEST_ADMIN_KEY],
         max_upload_bytes=UPLOAD_LIMIT,
         detect_max_points=20_000,
         detect_wait=60,

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 
+from tests.conftest import TEST_ADMIN_KEY
 from tests.service_fixtures import cube_points, ply_bytes, read_ply_table, wait_for_job
 
 
@@ -231,7 +232,8 @@ def test_probes_metrics_info_and_docs(client):
     info = client.get("/v1/info").json()
     assert info["auth_required"] is True and "ply" in info["input_formats"]
     assert info["limits"]["max_upload_bytes"] == 4 * 1024 * 1024
-    text = client.get("/metrics").text
+    assert_error(client.get("/metrics"), 403, "forbidden")  # a tenant's key
+    text = client.get("/metrics", headers={"Authorization": f"Bearer {TEST_ADMIN_KEY}"}).text
     assert "mslnet_http_requests_total" in text
     assert 'mslnet_job_stage_seconds_count{stage="inference"}' in text
     assert "mslnet_queue_depth" in text

@@ -311,3 +311,26 @@ def test_a_million_points_parse_and_draw_in_one_call(page):
     assert int(result["shown"]) > 0
     assert result["parse"] < 3000 and result["recolour"] < 500
     no_console_errors(page)
+
+
+def test_the_api_docs_render_from_our_own_files(browser, stack):
+    """``/docs`` under its Content-Security-Policy: Swagger UI from ``/static``, the schema
+    (OpenAPI 3.1) rendered, an operation tried out; no request leaves the origin and nothing
+    is refused (a CSP refusal is a console error)."""
+    context = browser.new_context()
+    page = context.new_page()
+    errors, hosts = [], set()
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda error: errors.append(f"uncaught: {error}"))
+    page.on("request", lambda request: hosts.add(request.url.split("/")[2]))
+    page.goto(stack.api.url + "/docs")
+    expect(page.locator(".information-container .title")).to_contain_text("mslnet")
+    page.locator("#operations-default-info_v1_info_get .opblock-summary").click()
+    page.locator("button.try-out__btn").click()
+    page.locator("button.execute").click()
+    expect(page.locator(".responses-wrapper .live-responses-table")).to_contain_text(
+        "input_formats"
+    )
+    context.close()
+    assert errors == [], errors
+    assert hosts == {stack.api.url.split("/")[2]}, hosts

@@ -204,6 +204,8 @@ def test_worker_container_healthcheck(stack, tmp_path):
 def test_readyz_waits_for_the_worker_warm_up(stack, tmp_path):
     """A fresh worker heartbeats ``ready: false`` while its pool process loads the model and runs
     the warm-up detection; /readyz answers 503 ("warming up") until then, 200 after."""
+    from tests.conftest import TEST_API_KEY
+
     settings = stack.settings.model_copy(update={"data_dir": tmp_path / "data", "queue": "warm"})
     api = ApiServer(settings)
     api.start()
@@ -212,13 +214,16 @@ def test_readyz_waits_for_the_worker_warm_up(stack, tmp_path):
     seen_heartbeats, seen_answers = [], []
     try:
         worker.start(wait=False)
-        with httpx.Client(base_url=api.url, timeout=10) as anonymous:
+        # the checks are shown to key holders only
+        with httpx.Client(
+            base_url=api.url, timeout=10, headers={"X-API-Key": TEST_API_KEY}
+        ) as client:
 
             def ready():
                 for path in heartbeat.glob("*.json") if heartbeat.is_dir() else ():
                     with contextlib.suppress(OSError, ValueError):
                         seen_heartbeats.append(json.loads(path.read_text())["ready"])
-                answer = anonymous.get("/readyz")
+                answer = client.get("/readyz")
                 seen_answers.append((answer.status_code, answer.json()["checks"]["workers"]))
                 return answer.status_code == 200
 

@@ -2,14 +2,20 @@
 
 The API never imports the task code; it sends ``mslnet.detect`` with the job id by name, with a
 bounded publish (``.delay()`` would block while the broker is down: DESIGN.md §6).
+
+What goes back to HTTP clients (the ``BrokerUnavailable`` message, ``broker_ok``'s detail) never
+names the broker's address; the exception behind it goes to this process's log.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 
 from worker.app import CALLBACK_TASK, DETECT_TASK, create_celery
 from worker.settings import Settings
+
+log = logging.getLogger("mslnet.queue")
 
 
 class BrokerUnavailable(RuntimeError):
@@ -47,7 +53,8 @@ class QueueClient:
                 },
             )
         except Exception as exc:  # kombu raises OperationalError, redis-py its own errors
-            raise BrokerUnavailable(f"the job queue is unreachable: {exc}") from exc
+            log.warning("sending %s for job %s failed: %s", task, job_id, exc)
+            raise BrokerUnavailable("the job queue is unreachable; retry in a few seconds") from exc
 
     def submit(self, job_id: str) -> None:
         """Queue the detection of a job whose record and input are already in storage."""
@@ -57,7 +64,7 @@ class QueueClient:
         self._send(CALLBACK_TASK, job_id, countdown)
 
     def broker_ok(self) -> tuple[bool, str]:
-        """(reachable, detail) within about one second."""
+        """(reachable, detail) within about one second; the detail names no address."""
         url = self.settings.require_broker()
         try:
             if url.startswith(("redis://", "rediss://", "redis+socket://", "unix://")):
@@ -76,5 +83,6 @@ class QueueClient:
                 with self.app.connection_for_write() as connection:
                     connection.ensure_connection(max_retries=1, timeout=1.0)
         except Exception as exc:
-            return False, f"{type(exc).__name__}: {exc}"
+            log.warning("the broker does not answer: %s", exc)
+            return False, f"the broker does not answer ({type(exc).__name__})"
         return True, "ok"
