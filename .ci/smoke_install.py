@@ -282,6 +282,21 @@ def detect_part(base: str) -> None:
     )
 
 
+def docs_assets(base: str) -> None:
+    """``/docs`` and the Swagger UI files it names answer 200 from this install (package data)."""
+    status, _, page = http("GET", f"{base}/docs")
+    if status != 200:
+        raise SmokeFailure(f"GET /docs answered {status}")
+    urls = re.findall(r'(?:src|href)="([^"]+)"', page.decode())
+    if not urls or not all(url.startswith("/static/") for url in urls):
+        raise SmokeFailure(f"/docs names files outside /static: {urls}")
+    for url in urls:
+        status, _, _ = http("GET", f"{base}{url}")
+        if status != 200:
+            raise SmokeFailure(f"GET {url} (named by /docs) answered {status}")
+    say(f"/docs: {len(urls)} Swagger UI files served from the install")
+
+
 # ---------------------------------------------------------------------------------------- README
 
 
@@ -337,6 +352,7 @@ def smoke_readme(work: Path, processes: Processes) -> None:
     if not any((work / "data" / "redis").iterdir()):
         raise SmokeFailure("mslnet serve did not start its own redis-server")
     detect_part(base)
+    docs_assets(base)
     code = processes.stop("mslnet serve", serve)
     if code != 0:
         raise SmokeFailure(f"mslnet serve exited {code} on SIGTERM:\n{tail(serve_log)}")
@@ -534,6 +550,7 @@ def smoke_dockerfile(work: Path, processes: Processes) -> None:
     seconds = wait_ready(base, alive, list(logs.values()))
     say(f"image commands: /readyz 200 after {seconds:.0f} s")
     detect_part(base)
+    docs_assets(base)
     for name, process in (("API", api), ("worker", worker), ("redis-server", redis)):
         code = processes.stop(name, process)
         if code not in (0, -signal.SIGTERM):  # uvicorn re-raises the SIGTERM it handled
