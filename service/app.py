@@ -80,6 +80,14 @@ class RequestMetrics:
             )
 
 
+class App(FastAPI):
+    """FastAPI with the security headers outside every other layer, so that even the 500s that
+    Starlette's outermost ServerErrorMiddleware writes carry them."""
+
+    def build_middleware_stack(self):
+        return SecurityHeaders(super().build_middleware_stack(), dashboard_policy())
+
+
 def dashboard_policy() -> str:
     """The Content-Security-Policy of every response but ``/docs``: the dashboard's page may run
     its inline import map (allowed by its hash) and this origin's files, nothing else."""
@@ -117,7 +125,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             with contextlib.suppress(asyncio.CancelledError):
                 await task
 
-    app = FastAPI(
+    app = App(
         title="mslnet",
         version=mslcore.__version__,
         description=DESCRIPTION,
@@ -140,7 +148,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             expose_headers=["Location", "Retry-After", "X-Mslnet-Job"],
         )
     app.add_middleware(RequestMetrics, metrics=metrics)
-    app.add_middleware(SecurityHeaders, csp=dashboard_policy())
     install_docs(app)
 
     @app.get("/", include_in_schema=False)

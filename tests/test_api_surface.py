@@ -65,7 +65,13 @@ def api(redis, tmp_path_factory):
         housekeeping_interval=3600,
         publish_timeout=1.0,
     )
-    server = serve(settings)
+    server = ApiServer(settings)
+
+    def boom():  # a route that fails, to see a 500 answered with the headers too
+        raise RuntimeError("boom")
+
+    server.app.add_api_route("/boom", boom, include_in_schema=False)
+    server.start()
     yield server
     server.stop()
 
@@ -251,8 +257,9 @@ def test_every_response_carries_the_security_headers(api):
             client.get("/no/such/page"),  # 404
             client.post("/v1/jobs", headers={"X-API-Key": KEY, "Content-Type": "image/png"}),
             client.get("/openapi.json"),
+            client.get("/boom"),
         ]
-    assert [a.status_code for a in answers] == [200, 200, 200, 200, 401, 404, 415, 200]
+    assert [a.status_code for a in answers] == [200, 200, 200, 200, 401, 404, 415, 200, 500]
     index_hash = inline_hash((STATIC_DIR / "index.html").read_text())
     for answer in answers:
         for name, value in SECURITY_HEADERS.items():
