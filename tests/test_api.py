@@ -262,7 +262,12 @@ def test_open_api_cors_and_back_pressure(stack):
     from tests.service_fixtures import ApiServer
 
     settings = stack.settings.model_copy(
-        update={"api_keys": [], "cors_origins": ["http://dash.example"], "max_queued": 0}
+        update={
+            "api_keys": [],
+            "admin_keys": [],
+            "cors_origins": ["http://dash.example"],
+            "max_queued": 0,
+        }
     )
     api = ApiServer(settings)
     api.start()
