@@ -2,6 +2,9 @@
 
 The API never imports the task code; it sends ``mslnet.detect`` with the job id by name, with a
 bounded publish (``.delay()`` would block while the broker is down).
+
+What goes back to HTTP clients (the ``BrokerUnavailable`` message, ``broker_ok``'s detail) never
+names the broker's address; the exception behind it goes to this process's log.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from pathlib import Path
 from worker.app import CALLBACK_TASK, DETECT_TASK, create_celery, filesystem_transport_options
 from worker.settings import Settings
 
-log = logging.getLogger("mslnet.service")
+log = logging.getLogger("mslnet.queue")
 REDIS_SCHEMES = ("redis://", "rediss://", "redis+socket://", "unix://")
 #: kombu's Redis transport: a queue's list per priority step, and the hash of delivered,
 #: not yet acknowledged messages (its defaults, which ``worker.app`` keeps)
@@ -75,7 +78,8 @@ class QueueClient:
                 },
             )
         except Exception as exc:  # kombu raises OperationalError, redis-py its own errors
-            raise BrokerUnavailable(f"the job queue is unreachable: {exc}") from exc
+            log.warning("sending %s for job %s failed: %s", task, job_id, exc)
+            raise BrokerUnavailable("the job queue is unreachable; retry in a few seconds") from exc
 
     def submit(self, job_id: str) -> None:
         """Queue the detection of a job whose record and input are already in storage."""
@@ -130,7 +134,7 @@ class QueueClient:
         return {job_id for p in payloads if (job_id := _detect_job_id(p)) is not None}
 
     def broker_ok(self) -> tuple[bool, str]:
-        """(reachable, detail) within about one second."""
+        """(reachable, detail) within about one second; the detail names no address."""
         url = self.settings.require_broker()
         try:
             if url.startswith(REDIS_SCHEMES):
@@ -143,5 +147,6 @@ class QueueClient:
                 with self.app.connection_for_write() as connection:
                     connection.ensure_connection(max_retries=1, timeout=1.0)
         except Exception as exc:
-            return False, f"{type(exc).__name__}: {exc}"
+            log.warning("the broker does not answer: %s", exc)
+            return False, f"the broker does not answer ({type(exc).__name__})"
         return True, "ok"

@@ -388,7 +388,9 @@ def _public_tiles(tiles: TileProgress | None) -> dict | None:
         "done": tiles.done,
         "failed": tiles.failed,
         "by_worker": by_worker,
-        "runs": [{"tile": t, "state": r.state, "worker": r.worker} for t, r in enumerate(tiles.runs)],
+        "runs": [
+            {"tile": t, "state": r.state, "worker": r.worker} for t, r in enumerate(tiles.runs)
+        ],
     }
 
 

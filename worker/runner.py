@@ -215,7 +215,13 @@ class JobRunner:
                 job_id,
                 me,
                 "failed",
-                JobError(code="internal", message=f"{type(error).__name__}: {error}"[:500]),
+                JobError(
+                    code="internal",
+                    # the data directory is the server's business, not the client's
+                    message=f"{type(error).__name__}: {error}".replace(
+                        str(self.storage.root), "<data>"
+                    )[:500],
+                ),
             )
         finally:
             stop.set()
