@@ -9,6 +9,7 @@ that misbehave. No worker: nothing here needs a job to run.
 from __future__ import annotations
 
 import base64
+import contextlib
 import hashlib
 import json
 import re
@@ -169,6 +170,10 @@ def test_a_trickling_upload_is_cut_off_at_the_overall_deadline(api):
         break
     answered = time.monotonic()
     assert answer.startswith(b"HTTP/1.1 408"), answer
+    sock.settimeout(5)
+    with contextlib.suppress(OSError):  # the rest of the answer, up to the server's close
+        while chunk := sock.recv(65536):
+            answer += chunk
     error = json.loads(answer.partition(b"\r\n\r\n")[2])["error"]
     assert error["code"] == "upload_timeout" and f"within {TOTAL:g} s" in error["message"]
     assert TOTAL - 0.2 < answered - sent < TOTAL + 2.0

@@ -204,18 +204,26 @@ def test_healthz_stays_fast_while_20_uploads_run_against_20000_records(recovery,
             stub,
         )
     port = free_port()
+    log = open(tmp_path / "api.log", "wb")  # noqa: SIM115
     api = subprocess.Popen(
         [sys.executable, "-m", "uvicorn", "service.app:create_app", "--factory"]
         + ["--port", str(port), "--log-level", "warning"],
         env=settings_env(busy),
         cwd=REPO,
+        stdout=log,
+        stderr=subprocess.STDOUT,
     )
     url = f"http://127.0.0.1:{port}"
     body = tmp_path / "cloud.ply"
     body.write_bytes(ply_bytes(cube_points(20_000, seed=70)))
     try:
         with httpx.Client(base_url=url, timeout=10) as client:
-            wait_until(lambda: _answers(client), 30, interval=0.2, what="the API to start")
+
+            def started():
+                assert api.poll() is None, (tmp_path / "api.log").read_text()
+                return _answers(client)
+
+            wait_until(started, 90, interval=0.2, what="the API to start")
             start = time.perf_counter()
             page = client.get("/v1/jobs", params={"limit": 50})
             list_seconds = time.perf_counter() - start
@@ -236,6 +244,7 @@ def test_healthz_stays_fast_while_20_uploads_run_against_20000_records(recovery,
     finally:
         api.terminate()
         api.wait(10)
+        log.close()
     assert codes == ["202"] * 20, codes
     latencies.sort()
     assert len(latencies) >= 10, "the uploads finished before /healthz was measured"
