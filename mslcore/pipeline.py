@@ -159,9 +159,7 @@ class BandScores:
 
 def prepare(points, normals, config, model):
     """Validated inputs, the model, and the runtime config with the model's feature fields
-    (what ``detect`` starts with; a worker running one tile of a job starts the same way)."""
-    from mslcore.model import load_model  # torch loads here, not at import
-
+    (what ``detect`` starts with)."""
     config = config or DetectConfig()
     points = validate_points(points)
     if normals is not None:
@@ -175,13 +173,23 @@ def prepare(points, normals, config, model):
             "normals='input' needs normals in the input; use --normals robust or pca",
             "missing_normals",
         )
+    config, model = runtime(config, model)
+    return points, normals, config, model
+
+
+def runtime(config: DetectConfig | None, model=None):
+    """(config with the model's feature fields, the model): what every tile of a cloud runs
+    with, in this process or in another one."""
+    from mslcore.model import load_model  # torch loads here, not at import
+
+    config = config or DetectConfig()
     model = model or load_model(config.model_path, config.device)
     config = config.with_(**{f: getattr(model.config, f) for f in FEATURE_FIELDS})
     try:
         model.require(config.band)
     except ValueError as exc:
         raise InputError(str(exc), "no_thin_band") from None
-    return points, normals, config, model
+    return config, model
 
 
 class CloudScores(NamedTuple):

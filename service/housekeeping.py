@@ -5,6 +5,8 @@
   while it has attempts left, else failed (``worker_lost``, or ``timeout`` past the hard limit).
 - A ``queued`` job whose message the broker no longer holds (Redis restarted without persistence
   or flushed, an API killed between recording and queueing) is queued again.
+- The same for each tile of a job split into tiles (``worker.tiled``): a silent tile, or one
+  whose message is gone, is queued again.
 
 Every change goes through ``worker.lifecycle`` under the record's lock, so a job that finished
 while the sweep looked is left as it finished. Work is proportional to the unfinished and due
@@ -85,6 +87,9 @@ def _recover(
             continue
         if index_row(record) != row:  # a process was killed between the record and its row
             storage.index.put(index_row(record))
+        if record.state == "running" and record.stage == "tiles" and record.tiles is not None:
+            _recover_tiles(settings, storage, queue, held, now, record, counts)
+            continue
         publish = False
         if lifecycle.silent(record, now, settings):
             record = storage.update(
@@ -101,4 +106,28 @@ def _recover(
             except BrokerUnavailable as exc:
                 log.warning("could not requeue job %s: %s", record.id, exc)
                 continue
+            counts["requeued"] += 1
+
+
+def _recover_tiles(settings, storage, queue, held, now, record, counts) -> None:
+    """A tiled job's tiles: a silent one is queued again, and so is a queued one whose message
+    the broker no longer holds (the planner killed while queueing them, a flushed Redis)."""
+    record = (
+        storage.update(record.id, lambda r: lifecycle.recover_tiles(r, now=now, settings=settings))
+        or record
+    )
+    if record.finished or record.tiles is None or queue is None:
+        return
+    for t, run in enumerate(record.tiles.runs):
+        if run.state != "queued":
+            continue
+        missing = held is not None and f"{record.id}:{t}" not in held
+        if run.queued_at == now or (
+            missing and now - (run.queued_at or now) > settings.stale_after
+        ):
+            try:
+                queue.submit_tile(record.id, t)
+            except BrokerUnavailable as exc:
+                log.warning("could not requeue tile %d of job %s: %s", t, record.id, exc)
+                return
             counts["requeued"] += 1

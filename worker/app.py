@@ -17,6 +17,7 @@ from celery import Celery
 from worker.settings import Settings
 
 DETECT_TASK = "mslnet.detect"
+TILE_TASK = "mslnet.tile"  # one tile of a job split into tiles (``worker.tiled``)
 CALLBACK_TASK = "mslnet.callback"
 #: seconds a new pool process may take to load the model and warm up before Celery kills it
 #: (a cold compilation takes about 18 s on two idle cores; several processes compile at once).

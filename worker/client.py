@@ -17,7 +17,13 @@ import os
 import threading
 from pathlib import Path
 
-from worker.app import CALLBACK_TASK, DETECT_TASK, create_celery, filesystem_transport_options
+from worker.app import (
+    CALLBACK_TASK,
+    DETECT_TASK,
+    TILE_TASK,
+    create_celery,
+    filesystem_transport_options,
+)
 from worker.settings import Settings
 
 log = logging.getLogger("mslnet.queue")
@@ -27,18 +33,20 @@ REDIS_SCHEMES = ("redis://", "rediss://", "redis+socket://", "unix://")
 _PRIORITY_SEPARATOR, _PRIORITY_STEPS, _UNACKED_KEY = "\x06\x16", (3, 6, 9), "unacked"
 
 
-def _detect_job_id(payload) -> str | None:
-    """The job id a kombu message payload (dict or JSON) carries, if it is a detection task."""
+def _task_key(payload) -> str | None:
+    """What a kombu message payload (dict or JSON) asks for: ``<job id>`` for a detection task,
+    ``<job id>:<tile>`` for a tile task, None for anything else."""
     try:
         if isinstance(payload, (bytes, str)):
             payload = json.loads(payload)
-        if payload.get("headers", {}).get("task") != DETECT_TASK:
+        task = payload.get("headers", {}).get("task")
+        if task not in (DETECT_TASK, TILE_TASK):
             return None
         body = payload["body"]
         if payload.get("properties", {}).get("body_encoding") == "base64":
             body = base64.b64decode(body)
         args = json.loads(body)[0]
-        return str(args[0])
+        return str(args[0]) if task == DETECT_TASK else f"{args[0]}:{int(args[1])}"
     except (ValueError, KeyError, IndexError, TypeError, AttributeError):
         return None
 
@@ -62,11 +70,11 @@ class QueueClient:
                 self._app = create_celery(self.settings)
             return self._app
 
-    def _send(self, task: str, job_id: str, countdown: float | None = None) -> None:
+    def _send(self, task: str, args: list, countdown: float | None = None) -> None:
         try:
             self.app.send_task(
                 task,
-                args=[job_id],
+                args=args,
                 queue=self.settings.queue,
                 countdown=countdown,
                 retry=True,
@@ -78,15 +86,19 @@ class QueueClient:
                 },
             )
         except Exception as exc:  # kombu raises OperationalError, redis-py its own errors
-            log.warning("sending %s for job %s failed: %s", task, job_id, exc)
+            log.warning("sending %s %s failed: %s", task, args, exc)
             raise BrokerUnavailable("the job queue is unreachable; retry in a few seconds") from exc
 
     def submit(self, job_id: str) -> None:
         """Queue the detection of a job whose record and input are already in storage."""
-        self._send(DETECT_TASK, job_id)
+        self._send(DETECT_TASK, [job_id])
+
+    def submit_tile(self, job_id: str, tile: int) -> None:
+        """Queue one tile of a job split into tiles again (the sweep's recovery)."""
+        self._send(TILE_TASK, [job_id, tile])
 
     def submit_callback(self, job_id: str, countdown: float | None = None) -> None:
-        self._send(CALLBACK_TASK, job_id, countdown)
+        self._send(CALLBACK_TASK, [job_id], countdown)
 
     def _redis(self, timeout: float):
         import redis
@@ -95,10 +107,11 @@ class QueueClient:
         return redis.Redis.from_url(url, socket_connect_timeout=1.0, socket_timeout=timeout)
 
     def held_jobs(self) -> set[str] | None:
-        """Ids of the detection jobs whose message the broker holds (waiting, or delivered and
-        not yet acknowledged); None when it cannot tell (unreachable, or an unknown transport).
+        """The tasks whose message the broker holds (waiting, or delivered and not yet
+        acknowledged): job ids, and ``<job id>:<tile>`` for tiles; None when it cannot tell
+        (unreachable, or an unknown transport).
 
-        The sweep queues a ``queued`` job again when its message is not among them.
+        The sweep queues a ``queued`` job (or tile) again when its message is not among them.
         """
         url = self.settings.require_broker()
         try:
@@ -131,7 +144,7 @@ class QueueClient:
         except Exception as exc:  # the sweep skips this check until the broker answers
             log.warning("could not list the broker's messages: %s", exc)
             return None
-        return {job_id for p in payloads if (job_id := _detect_job_id(p)) is not None}
+        return {key for p in payloads if (key := _task_key(p)) is not None}
 
     def broker_ok(self) -> tuple[bool, str]:
         """(reachable, detail) within about one second; the detail names no address."""

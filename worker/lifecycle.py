@@ -12,6 +12,12 @@ be started, a job another worker took cannot be finished by the first.
       └─cancel─▶ cancelled   └─recover (worker silent)─▶ queued again | failed (worker_lost, timeout)
 
 A running job is cancelled by its worker (``end(..., "cancelled")``) once it sees the request.
+
+A job split into tiles (``worker.tiled``) runs in stages: its planner (``start``) sets
+``tiles`` and the stage ``tiles``; each tile moves queued → running → done on its own
+(``start_tile``, ``tile_done``; ``recover_tiles`` queues a silent one again); the last tile done
+sets the stage ``assembling`` with no worker, for the next ``mslnet.detect`` delivery to take
+(``assemble``). While its tiles run, a job's liveness is its tiles', not its own.
 """
 
 from __future__ import annotations
@@ -99,13 +105,137 @@ def beat(record: JobRecord, *, worker: str, now: float, **fields) -> JobRecord |
 
 
 def cancel(record: JobRecord, *, now: float, settings: Settings) -> JobRecord | None:
-    """Ask a job to stop: a queued one is cancelled at once, a running one by its worker."""
+    """Ask a job to stop: a queued one, or one whose tiles run, is cancelled at once (running
+    tiles stop at their next progress report and their answers are dropped); another running
+    one by its worker."""
     if record.finished:
         return None
     record.cancel_requested = True
-    if record.state == "queued":
+    if record.state == "queued" or (record.tiles is not None and record.stage == "tiles"):
         return _ended(record, "cancelled", now, settings)
     return record
+
+
+def stop(
+    record: JobRecord, state: str, *, now: float, settings: Settings, error: JobError | None = None
+) -> JobRecord | None:
+    """running (any worker: a tile of it) → ``state``: a tile failed or saw the cancel."""
+    if record.state != "running":
+        return None
+    if error is not None and record.tiles is not None:
+        record.tiles.failed += 1
+    return _ended(record, state, now, settings, error)
+
+
+# -- tiled jobs -------------------------------------------------------------------------------
+def tiles_planned(
+    record: JobRecord, tiles, *, worker: str, now: float, progress: float
+) -> JobRecord | None:
+    """running on its planner → stage ``tiles`` with ``tiles`` (a ``TileProgress``) queued."""
+    if record.state != "running" or record.worker != worker:
+        return None
+    for run in tiles.runs:
+        run.queued_at = now
+    record.tiles, record.stage, record.progress, record.heartbeat_at = tiles, "tiles", progress, now
+    return record
+
+
+def start_tile(
+    record: JobRecord,
+    t: int,
+    *,
+    worker: str,
+    pid: int,
+    now: float,
+    settings: Settings,
+    cancel_asked: bool,
+    owner_gone: bool,
+) -> JobRecord | None:
+    """Tile ``t`` queued (or running on a worker found gone) → running on ``worker``/``pid``.
+
+    Past ``MSLNET_MAX_ATTEMPTS`` starts of the tile the job fails ``worker_lost``.
+    """
+    tiles = record.tiles
+    if record.state != "running" or record.stage != "tiles" or tiles is None:
+        return None
+    if not 0 <= t < tiles.total or tiles.runs[t].state == "done":
+        return None
+    run = tiles.runs[t]
+    if run.state == "running" and not owner_gone:
+        return None
+    if cancel_asked:
+        return _ended(record, "cancelled", now, settings)
+    run.attempts += 1
+    if run.attempts > settings.max_attempts:
+        tiles.failed += 1
+        return _ended(
+            record,
+            "failed",
+            now,
+            settings,
+            JobError(
+                code="worker_lost",
+                message=f"the worker running tile {t} stopped {run.attempts - 1} times "
+                f"(last {run.worker}); giving up",
+            ),
+        )
+    run.state, run.worker, run.pid, run.heartbeat_at = "running", worker, pid, now
+    return record
+
+
+def beat_tile(record: JobRecord, t: int, *, pid: int, now: float) -> JobRecord | None:
+    """A heartbeat of tile ``t``'s own process."""
+    tiles = record.tiles
+    if record.state != "running" or tiles is None or not 0 <= t < tiles.total:
+        return None
+    run = tiles.runs[t]
+    if run.state != "running" or run.pid != pid:
+        return None
+    run.heartbeat_at = now
+    return record
+
+
+def tile_done(
+    record: JobRecord, t: int, *, worker: str, pid: int, now: float, progress: float
+) -> JobRecord | None:
+    """Tile ``t`` → done (its answers are written); the last one sets the stage
+    ``assembling`` with no worker. Done is done whoever ran it: a tile's answers are the same."""
+    tiles = record.tiles
+    if record.state != "running" or record.stage != "tiles" or tiles is None:
+        return None
+    run = tiles.runs[t]
+    if run.state == "done":
+        return None
+    run.state, run.worker, run.pid, run.heartbeat_at = "done", worker, pid, now
+    tiles.done += 1
+    record.progress, record.heartbeat_at = progress, now
+    if tiles.done == tiles.total:
+        record.stage, record.worker = "assembling", None
+    return record
+
+
+def assemble(record: JobRecord, *, worker: str, now: float) -> JobRecord | None:
+    """A job whose tiles are all done and no one assembles → assembled by ``worker``."""
+    if record.state != "running" or record.stage != "assembling" or record.worker is not None:
+        return None
+    record.worker, record.heartbeat_at = worker, now
+    return record
+
+
+def recover_tiles(record: JobRecord, *, now: float, settings: Settings) -> JobRecord | None:
+    """Each running tile whose process went silent → queued again (``queued_at`` = ``now``:
+    the sweep queues its task); None when none did."""
+    tiles = record.tiles
+    if record.state != "running" or record.stage != "tiles" or tiles is None:
+        return None
+    silent_runs = [
+        run
+        for run in tiles.runs
+        if run.state == "running" and now - (run.heartbeat_at or now) > settings.stale_after
+    ]
+    for run in silent_runs:
+        run.state, run.queued_at = "queued", now
+    return record if silent_runs else None
 
 
 def timed_out(record: JobRecord, *, now: float, settings: Settings) -> JobRecord | None:
@@ -126,7 +256,10 @@ def timed_out(record: JobRecord, *, now: float, settings: Settings) -> JobRecord
 
 
 def silent(record: JobRecord, now: float, settings: Settings) -> bool:
-    """A running job whose worker has not written for ``MSLNET_STALE_AFTER`` seconds."""
+    """A running job whose worker has not written for ``MSLNET_STALE_AFTER`` seconds (while its
+    tiles run, each tile's own worker counts instead: ``recover_tiles``)."""
+    if record.stage == "tiles" and record.tiles is not None:
+        return False
     last = record.heartbeat_at or record.started_at or now
     return record.state == "running" and now - last > settings.stale_after
 

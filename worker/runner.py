@@ -20,6 +20,7 @@ from mslcore.errors import InputError
 from worker import lifecycle
 from worker.jobs import JobError, JobRecord, LocalStorage
 from worker.settings import Settings
+from worker.tiled import TiledJobs, pid_alive
 
 log = logging.getLogger("mslnet.worker")
 
@@ -32,16 +33,6 @@ class JobCancelled(Exception):
 
 def worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 class _Progress:
@@ -76,7 +67,8 @@ class _Progress:
 
 
 class JobRunner:
-    """Executes jobs from ``storage`` with ``settings``; ``notify(job_id)`` queues its callback."""
+    """Executes jobs from ``storage`` with ``settings``; ``notify(job_id)`` queues its callback,
+    ``enqueue(kind, args)`` a task ("detect" or "tile") of a job split into tiles."""
 
     def __init__(
         self,
@@ -84,11 +76,13 @@ class JobRunner:
         storage: LocalStorage,
         notify: Callable[[str], None] | None = None,
         timeout_errors: tuple[type[BaseException], ...] = (),
+        enqueue: Callable[[str, list], None] | None = None,
     ) -> None:
         self.settings = settings
         self.storage = storage
         self.notify = notify
         self.timeout_errors = timeout_errors
+        self.tiled = TiledJobs(self, enqueue)
 
     # -- claiming ------------------------------------------------------------------------------
     def _owner_alive(self, record: JobRecord) -> bool:
@@ -96,7 +90,7 @@ class JobRunner:
             return False
         host, _, pid = record.worker.rpartition(":")
         if host == socket.gethostname():
-            return pid.isdigit() and int(pid) != os.getpid() and _pid_alive(int(pid))
+            return pid.isdigit() and int(pid) != os.getpid() and pid_alive(int(pid))
         # another machine: alive while its heartbeat is fresh (wait a few intervals to see)
         deadline = time.monotonic() + 3 * self.settings.heartbeat_interval + 1
         while time.monotonic() < deadline:
@@ -119,6 +113,11 @@ class JobRunner:
             )
             return None
         gone = record.worker if record.state == "running" else None
+        if record.stage == "assembling" and record.worker is None:  # its tiles are all done
+            updated = self.storage.update(
+                job_id, lambda r: lifecycle.assemble(r, worker=me, now=time.time())
+            )
+            return updated if updated is not None and updated.worker == me else None
 
         def change(record: JobRecord) -> JobRecord | None:
             return lifecycle.start(
@@ -181,7 +180,7 @@ class JobRunner:
             if k in ("threshold", "min_feature_points", "band", "normals", "target_points")
             and v is not None
         }
-        return config.with_(**changes)
+        return config.with_(tile_points=self.settings.tile_points, **changes)
 
     def run(self, job_id: str, me: str | None = None) -> None:
         """Run a job if it is still to be run (idempotent: repeated deliveries are harmless)."""
@@ -230,13 +229,19 @@ class JobRunner:
         from mslcore.pipeline import detect  # torch stays out of processes that never run a job
 
         progress = _Progress(self, record.id, me)
-        progress("read", 0.0)
-        start = time.perf_counter()
-        cloud = io.read_cloud(self.storage.input_path(record))
-        read_s = time.perf_counter() - start
-        detection = detect(
-            cloud.points, cloud.normals, config=self.config_for(record), progress=progress
-        )
+        if record.tiles is not None and record.tiles.done == record.tiles.total:
+            cloud, detection, read_s = self.tiled.assemble(record, me, progress)
+        else:
+            progress("read", 0.0)
+            start = time.perf_counter()
+            cloud = io.read_cloud(self.storage.input_path(record))
+            read_s = time.perf_counter() - start
+            if len(cloud.points) > self.settings.tile_points:
+                self.tiled.plan(record, cloud, me, progress)  # the tiles' tasks take it on
+                return
+            detection = detect(
+                cloud.points, cloud.normals, config=self.config_for(record), progress=progress
+            )
         progress("write", 0.0)
         start = time.perf_counter()
         formats = list(RESULT_FORMATS_ALWAYS)
@@ -260,3 +265,4 @@ class JobRunner:
             timings={k: round(v, 4) for k, v in timings.items()},
             results=formats,
         )
+        self.tiled._drop_work(record)

@@ -12,7 +12,7 @@ from celery import Celery, Task
 from celery.exceptions import SoftTimeLimitExceeded, TimeLimitExceeded
 
 from worker import callbacks
-from worker.app import CALLBACK_TASK, DETECT_TASK
+from worker.app import CALLBACK_TASK, DETECT_TASK, TILE_TASK
 from worker.jobs import JobRecord, LocalStorage
 from worker.runner import JobRunner, worker_name
 from worker.settings import Settings
@@ -24,7 +24,18 @@ def register_tasks(app: Celery, settings: Settings, storage: LocalStorage) -> Jo
     def notify(job_id: str) -> None:
         app.send_task(CALLBACK_TASK, args=[job_id], queue=settings.queue)
 
-    runner = JobRunner(settings, storage, notify=notify, timeout_errors=(SoftTimeLimitExceeded,))
+    def enqueue(kind: str, args: list) -> None:
+        app.send_task(
+            {"detect": DETECT_TASK, "tile": TILE_TASK}[kind], args=args, queue=settings.queue
+        )
+
+    runner = JobRunner(
+        settings,
+        storage,
+        notify=notify,
+        timeout_errors=(SoftTimeLimitExceeded,),
+        enqueue=enqueue,
+    )
 
     class DetectTask(Task):
         def on_failure(self, exc, task_id, args, kwargs, einfo):
@@ -35,6 +46,12 @@ def register_tasks(app: Celery, settings: Settings, storage: LocalStorage) -> Jo
     @app.task(name=DETECT_TASK, base=DetectTask, acks_late=True, reject_on_worker_lost=True)
     def detect_job(job_id: str) -> None:
         runner.run(job_id, worker_name())
+
+    @app.task(
+        name=TILE_TASK, base=DetectTask, bind=True, acks_late=True, reject_on_worker_lost=True
+    )
+    def tile_job(self, job_id: str, tile: int) -> None:
+        runner.tiled.run_tile(job_id, int(tile), self.request.hostname or worker_name())
 
     @app.task(name=CALLBACK_TASK, bind=True, acks_late=True, max_retries=settings.callback_retries)
     def deliver_callback(self, job_id: str) -> None:

@@ -1,0 +1,139 @@
+"""A job split into tile tasks across two real worker processes: the tiles spread, the labels
+equal ``mslnet detect`` with the same tiles, a worker killed mid-tile loses nothing, a cancel
+stops the tiles."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import signal
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.service_fixtures import (
+    ApiServer,
+    RedisServer,
+    WorkerProcess,
+    ply_bytes,
+    wait_for_job,
+    wait_until,
+)
+from worker.jobs import LocalStorage
+
+TILE = 12_000
+
+
+def part(n: int, seed: int) -> np.ndarray:
+    from mslcore.synthetic import make_mesh, sample_cloud
+
+    mesh, segments = make_mesh(seed)
+    return sample_cloud(mesh, segments, n, seed=seed).points
+
+
+@pytest.fixture(scope="module")
+def tiled(tmp_path_factory, model_path):
+    from worker.settings import Settings
+
+    root = tmp_path_factory.mktemp("tiled")
+    redis = RedisServer(root)
+    redis.start()
+    settings = Settings(
+        data_dir=root / "data",
+        broker_url=redis.url,
+        queue="tiled",
+        tile_points=TILE,
+        heartbeat_interval=0.5,
+        stale_after=4,
+        housekeeping_interval=1,
+        model_path=model_path,
+        max_attempts=3,
+        torch_threads=1,
+    )
+    workers = [WorkerProcess(settings, root / f"worker{i}.log") for i in range(2)]
+    api = ApiServer(settings)
+    try:
+        for worker in workers:
+            worker.start()
+        api.start()
+        with httpx.Client(base_url=api.url, timeout=60) as client:
+            yield settings, workers, client
+    finally:
+        api.stop()
+        for worker in workers:
+            worker.stop()
+        redis.stop()
+
+
+def _submit(client, points) -> str:
+    response = client.post("/v1/jobs", files={"file": ("scan.ply", ply_bytes(points))})
+    assert response.status_code == 202, response.text
+    return response.json()["id"]
+
+
+def test_tiles_spread_over_two_workers_and_the_labels_equal_mslnet_detect(tiled, model_path):
+    from mslcore import DetectConfig, detect
+
+    _, _, client = tiled
+    points = part(90_000, seed=3).astype(np.float32)
+    job = wait_for_job(client, _submit(client, points), timeout=240)
+    assert job["state"] == "succeeded", job
+    tiles = job["tiles"]
+    assert tiles["total"] >= 8 and tiles["done"] == tiles["total"] and tiles["failed"] == 0
+    assert len(tiles["by_worker"]) == 2, tiles["by_worker"]  # both workers ran some tiles
+    assert all("@" in run["worker"] for run in tiles["runs"])
+    result = np.load(io.BytesIO(client.get(job["links"]["result_npz"]).content))
+    config = DetectConfig(tile_points=TILE, model_path=model_path)
+    alone = detect(points.astype(np.float64), config=config)
+    assert alone.tiles == tiles["total"]
+    assert np.array_equal(result["sharp"].astype(bool), alone.labels)
+    assert np.array_equal(result["sharpness"], alone.sharpness.astype(np.float32))
+
+
+def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(tiled):
+    settings, workers, client = tiled
+    storage = LocalStorage(settings.data_dir)
+    job_id = _submit(client, part(90_000, seed=4).astype(np.float32))
+
+    def running_tile():
+        record = storage.read(job_id)
+        if record and record.tiles:
+            return next((r.pid for r in record.tiles.runs if r.state == "running"), None)
+        return None
+
+    pid = wait_until(running_tile, 120, what="a tile to run")
+    os.kill(pid, signal.SIGKILL)  # a pool process mid-tile: its tile is delivered again
+    job = wait_for_job(client, job_id, timeout=240)
+    assert job["state"] == "succeeded", job
+    assert max(run.attempts for run in storage.read(job_id).tiles.runs) == 2  # one rerun
+    assert all(w.process.poll() is None for w in workers)
+
+    job_id = _submit(client, part(90_000, seed=5).astype(np.float32))
+    wait_until(running_tile, 120, what="a tile to run")
+    cancelled = client.post(f"/v1/jobs/{job_id}/cancel").json()
+    assert cancelled["state"] == "cancelled"
+    wait_until(
+        lambda: not storage.work_dir(job_id).exists(), 60, what="the tiles' work to be dropped"
+    )
+    record = storage.read(job_id)
+    assert record.state == "cancelled" and record.tiles.done < record.tiles.total
+    with contextlib.suppress(FileNotFoundError):
+        assert not list(storage.work_dir(job_id).iterdir())
+
+
+def test_a_tile_that_fails_on_its_data_fails_the_job_once_with_the_reason(tiled):
+    settings, workers, client = tiled
+    storage = LocalStorage(settings.data_dir)
+    job_id = _submit(client, part(90_000, seed=6).astype(np.float32))
+    plan = storage.work_dir(job_id) / "plan.npz"
+    wait_until(lambda: storage.read(job_id).stage == "tiles", 120, what="the job to be planned")
+    with contextlib.ExitStack() as frozen:
+        for worker in workers:
+            frozen.enter_context(worker.frozen())
+        plan.write_bytes(b"not a plan")  # what every tile starts by reading
+    job = wait_for_job(client, job_id, timeout=120)
+    assert job["state"] == "failed" and job["error"]["message"].startswith("tile "), job
+    assert job["tiles"]["failed"] == 1 and job["tiles"]["done"] < job["tiles"]["total"]
+    assert str(settings.data_dir) not in job["error"]["message"]

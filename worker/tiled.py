@@ -1,0 +1,344 @@
+"""Jobs too large for one task: planned once, one Celery task per tile, assembled at the end.
+
+A job of more than ``MSLNET_TILE_POINTS`` points runs in three steps, any of them on any worker:
+
+1. **plan** (``mslnet.detect``): read the cloud, plan it (``mslcore.pipeline.plan_cloud``: the
+   k-d tiles and the cloud's frozen scale), write the cloud in tile order and the plan to the
+   job's ``work/`` folder, record ``tiles`` and queue one ``mslnet.tile`` task per tile;
+2. **tiles** (``mslnet.tile``, job id and tile number): score one tile
+   (``mslcore.pipeline.score_tile``) from ``work/`` (its core is one contiguous block of
+   ``points.npy``, memory-mapped, and its halo a few slices of its neighbours'), write its
+   answers to ``work/tile-<t>.npz`` and mark it done; the task that marks the last one queues
+   ``mslnet.detect`` again;
+3. **assemble** (``mslnet.detect`` again): scatter the tiles' answers into input order, drop
+   specks over the whole cloud's sharp graph, write the results.
+
+The state lives in the job record (``tiles``), changed only by ``worker.lifecycle`` under the
+record's lock, never in a Celery chord (one failed member would break a chord's callback). Tile
+tasks are idempotent: a tile already done is skipped, a redelivered one (its worker killed) is
+run again, and any worker's answers for a tile are the same, so the assembled labels equal
+``mslnet detect --tile-points MSLNET_TILE_POINTS`` on the same file whoever ran which tile.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import socket
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from worker import lifecycle
+from worker.jobs import JobError, JobRecord, LocalStorage, TileProgress, TileRun
+
+log = logging.getLogger("mslnet.worker")
+COPY_ROWS = 1 << 20  # rows copied at once when the cloud is written in tile order
+#: the overall progress at the end of planning, and the share the tiles take after it
+PLANNED, TILES_SHARE = 0.08, 0.87
+
+
+def tile_progress(done: int, total: int) -> float:
+    return round(PLANNED + TILES_SHARE * done / max(total, 1), 4)
+
+
+# -- the work folder ------------------------------------------------------------------------------
+def write_plan(folder: Path, points: np.ndarray, normals: np.ndarray | None, plan) -> None:
+    """The cloud in tile order (``points.npy``, ``normals.npy``) and the plan (``plan.npz``),
+    written in blocks so no second copy of the cloud is held."""
+    from numpy.lib.format import open_memmap
+
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
+    order = plan.tiles.order
+    arrays = [("points", points)] + ([] if normals is None else [("normals", normals)])
+    for name, values in arrays:
+        out = open_memmap(folder / f"{name}.npy", mode="w+", dtype=np.float64, shape=values.shape)
+        for start in range(0, len(order), COPY_ROWS):
+            rows = order[start : start + COPY_ROWS]
+            out[start : start + len(rows)] = values[rows]
+        out.flush()
+        del out
+    scale = plan.scale
+    tmp = folder / ".plan.tmp.npz"  # the plan appears whole or not at all
+    np.savez(
+        tmp,
+        order=order,
+        starts=plan.tiles.starts,
+        lower=plan.tiles.lower,
+        upper=plan.tiles.upper,
+        unit=scale.unit,
+        roughness=np.nan if scale.roughness is None else scale.roughness,
+        origin=scale.origin,
+        halo=plan.halo,
+    )
+    os.replace(tmp, folder / "plan.npz")
+
+
+def read_plan(folder: Path):
+    """(points, normals or None, the plan in the tile-ordered rows, each row's input index)."""
+    from mslcore.features import CloudScale
+    from mslcore.pipeline import CloudPlan
+    from mslcore.tiles import TilePlan
+
+    with np.load(folder / "plan.npz") as saved:
+        order = saved["order"]
+        tiles = TilePlan(np.arange(len(order)), saved["starts"], saved["lower"], saved["upper"])
+        roughness = float(saved["roughness"])
+        scale = CloudScale(
+            float(saved["unit"]), None if np.isnan(roughness) else roughness, saved["origin"]
+        )
+        plan = CloudPlan(tiles, scale, float(saved["halo"]))
+    points = np.load(folder / "points.npy", mmap_mode="r")
+    normals_path = folder / "normals.npy"
+    normals = np.load(normals_path, mmap_mode="r") if normals_path.exists() else None
+    return points, normals, plan, order
+
+
+def write_tile(folder: Path, t: int, tile) -> None:
+    """One tile's answers, atomically (a half-written file never reads as done)."""
+    tmp = folder / f".tile-{t}.{os.getpid()}.npz"
+    arrays = {f"probability_{band}": p for band, p in tile.probability.items()}
+    np.savez(
+        tmp,
+        point=tile.point,
+        normals=tile.normals,
+        edges=tile.edges,
+        timings=json.dumps(tile.timings),
+        **arrays,
+    )
+    os.replace(tmp, folder / f"tile-{t}.npz")
+
+
+def read_tile(folder: Path, t: int):
+    from mslcore.pipeline import TileScores
+
+    with np.load(folder / f"tile-{t}.npz") as saved:
+        probability = {
+            key.removeprefix("probability_"): saved[key]
+            for key in saved.files
+            if key.startswith("probability_")
+        }
+        return TileScores(
+            saved["point"],
+            probability,
+            saved["normals"],
+            saved["edges"],
+            json.loads(str(saved["timings"])),
+        )
+
+
+# -- the three steps ------------------------------------------------------------------------------
+class TiledJobs:
+    """The steps of tiled jobs, for a ``JobRunner`` (its storage, settings, config and queue)."""
+
+    def __init__(self, runner, enqueue: Callable[[str, list], None] | None) -> None:
+        self.runner, self.enqueue = runner, enqueue
+        self.storage: LocalStorage = runner.storage
+        self.settings = runner.settings
+
+    def _model(self, record: JobRecord):
+        from mslcore.pipeline import runtime, threshold_of
+
+        config, model = runtime(self.runner.config_for(record))
+        return config, model, threshold_of(config, model)
+
+    def plan(self, record: JobRecord, cloud, me: str, progress) -> None:
+        """Step 1: plan the cloud, write ``work/``, queue its tiles."""
+        from mslcore.pipeline import plan_cloud, prepare
+
+        config, model, _ = self._model(record)
+        prepare(cloud.points, cloud.normals, config, model)  # the input checks detect makes
+        progress("planning", 0.0)
+        plan = plan_cloud(cloud.points, config=config)
+        normals = cloud.normals if config.normals in ("input", "auto") else None
+        write_plan(self.storage.work_dir(record.id), cloud.points, normals, plan)
+        total = plan.tiles.n_tiles
+        tiles = TileProgress(total=total, runs=[TileRun() for _ in range(total)])
+        updated = self.storage.update(
+            record.id,
+            lambda r: lifecycle.tiles_planned(
+                r, tiles, worker=me, now=time.time(), progress=tile_progress(0, total)
+            ),
+        )
+        if updated is None or updated.stage != "tiles":
+            return  # cancelled or taken over meanwhile
+        log.info("job %s: %d points in %d tiles", record.id, len(cloud.points), total)
+        for t in range(total):
+            self._enqueue("tile", [record.id, t])
+
+    def _enqueue(self, kind: str, args: list) -> None:
+        if self.enqueue is None:
+            raise RuntimeError("no queue to send tile tasks to")
+        try:
+            self.enqueue(kind, args)
+        except Exception:  # the sweep queues what is missing once the broker is back
+            log.exception("could not queue the %s task %s", kind, args)
+
+    def run_tile(self, job_id: str, t: int, node: str) -> None:
+        """Step 2: tile ``t`` of ``job_id``, if it is still to be done (idempotent)."""
+        pid = os.getpid()
+        record = self.storage.read(job_id)
+        if record is None:
+            return
+        if record.finished:
+            self._drop_work(record)
+            return
+        updated = self.storage.update(
+            job_id,
+            lambda r: lifecycle.start_tile(
+                r,
+                t,
+                worker=node,
+                pid=pid,
+                now=time.time(),
+                settings=self.settings,
+                cancel_asked=self.storage.cancel_requested(job_id),
+                owner_gone=self._owner_gone(r, t),
+            ),
+        )
+        if updated is None or updated.finished or updated.tiles.runs[t].pid != pid:
+            if updated is not None and updated.finished:
+                self._drop_work(updated)
+                self.runner._notify(updated)
+            return
+        stop = threading.Event()
+        beat = threading.Thread(target=self._beat, args=(job_id, t, pid, stop), daemon=True)
+        beat.start()
+        try:
+            self._score(updated, t, node, pid)
+        except Exception as error:
+            self._tile_failed(job_id, t, error)
+        finally:
+            stop.set()
+
+    def _score(self, record: JobRecord, t: int, node: str, pid: int) -> None:
+        from mslcore.pipeline import score_tile
+
+        def report(_fraction: float) -> None:
+            if self.storage.cancel_requested(record.id):
+                raise _Cancelled()
+
+        folder = self.storage.work_dir(record.id)
+        config, model, threshold = self._model(record)
+        points, normals, plan, order = read_plan(folder)
+        tile = score_tile(
+            points,
+            normals,
+            plan,
+            t,
+            config=config,
+            model=model,
+            bands=(config.band,),
+            threshold=threshold,
+            keys=order,
+            report=report,
+        )
+        write_tile(folder, t, tile)
+        total = record.tiles.total
+        updated = self.storage.update(
+            record.id,
+            lambda r: lifecycle.tile_done(
+                r,
+                t,
+                worker=node,
+                pid=pid,
+                now=time.time(),
+                progress=tile_progress(r.tiles.done + 1 if r.tiles else 0, total),
+            ),
+        )
+        if updated is not None and updated.stage == "assembling" and updated.worker is None:
+            self._enqueue("detect", [record.id])
+
+    def _tile_failed(self, job_id: str, t: int, error: BaseException) -> None:
+        from mslcore.errors import InputError
+
+        if isinstance(error, _Cancelled):
+            state, job_error = "cancelled", None
+        elif isinstance(error, InputError):
+            state, job_error = "failed", JobError(code=error.code, message=f"tile {t}: {error}")
+        else:
+            log.exception("tile %d of job %s failed", t, job_id)
+            text = f"tile {t}: {type(error).__name__}: {error}".replace(
+                str(self.storage.root), "<data>"
+            )
+            state, job_error = "failed", JobError(code="internal", message=text[:500])
+        updated = self.storage.update(
+            job_id,
+            lambda r: lifecycle.stop(
+                r, state, now=time.time(), settings=self.settings, error=job_error
+            ),
+        )
+        if updated is not None and updated.finished:
+            self._drop_work(updated)
+            self.runner._notify(updated)
+
+    def _owner_gone(self, record: JobRecord, t: int) -> bool:
+        """Whether tile ``t``'s running process is gone: on this host, its pid is dead; on
+        another, its heartbeat is three intervals old (the sweep catches slower deaths)."""
+        tiles = record.tiles
+        if tiles is None or not 0 <= t < tiles.total:
+            return False
+        run = tiles.runs[t]
+        if run.state != "running":
+            return False
+        host = (run.worker or "").rpartition("@")[2]
+        if host == socket.gethostname() and run.pid is not None:
+            return run.pid == os.getpid() or not pid_alive(run.pid)
+        stale = 3 * self.settings.heartbeat_interval
+        return time.time() - (run.heartbeat_at or 0.0) > stale
+
+    def _beat(self, job_id: str, t: int, pid: int, stop: threading.Event) -> None:
+        while not stop.wait(self.settings.heartbeat_interval):
+            try:
+                self.storage.update(
+                    job_id, lambda r: lifecycle.beat_tile(r, t, pid=pid, now=time.time())
+                )
+            except Exception:  # storage hiccups must not kill the tile
+                log.exception("heartbeat of tile %d of job %s failed", t, job_id)
+
+    def assemble(self, record: JobRecord, me: str, progress):
+        """Step 3: every tile's answers in input order, less specks; returns (cloud, detection,
+        seconds spent reading)."""
+        from mslcore import io
+        from mslcore.pipeline import ScoreAssembly, finish_detection
+
+        progress("assembling", 0.0)
+        config, model, threshold = self._model(record)
+        folder = self.storage.work_dir(record.id)
+        start = time.perf_counter()
+        cloud = io.read_cloud(self.storage.input_path(record))
+        read_s = time.perf_counter() - start
+        assembly = ScoreAssembly(len(cloud.points), (config.band,))
+        total = record.tiles.total
+        for t in range(total):
+            assembly.add(read_tile(folder, t))
+            progress("assembling", (t + 1) / total)
+        scores = assembly.result()
+        detection = finish_detection(
+            cloud.points, scores, config=config, model=model, threshold=threshold
+        )
+        detection.timings = {**assembly.timings, **detection.timings}
+        return cloud, detection, read_s
+
+    def _drop_work(self, record: JobRecord) -> None:
+        shutil.rmtree(self.storage.work_dir(record.id), ignore_errors=True)
+
+
+class _Cancelled(Exception):
+    """Raised from a tile's progress report once its job's cancel was asked for."""
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
