@@ -266,7 +266,7 @@ class JobService:
                 f"no {fmt} result for job {job_id}; available: {', '.join(record.results)}",
             )
         stem = Path(record.name or record.input_filename or job_id).stem or job_id
-        return self.storage.result_path(job_id, fmt), MEDIA_TYPES[fmt], f"{stem}.sharp.{fmt}"
+        return self.storage.result_download(job_id, fmt), MEDIA_TYPES[fmt], f"{stem}.sharp.{fmt}"
 
     @staticmethod
     def _format_from_accept(accept: str | None) -> str | None:

@@ -34,6 +34,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 from pydantic import BaseModel, Field
 
 from worker.index import IndexRow, JobIndex
@@ -166,22 +167,63 @@ class LocalStorage(Storage):
         if self.index.created:
             self.index.rebuild(index_row(r) for r in self.scan())
 
-    # -- paths ---------------------------------------------------------------------------------
+    # -- files -------------------------------------------------------------------------------
+    # Every file of a job has a key, "jobs/<id>/<name>". A process writes a file at
+    # ``local(key)`` and then ``share``s it; it reads ``fetch(key)``, a local path. Here the local
+    # path is the shared file itself (a volume every process sees), so sharing is nothing;
+    # ``SharedStorage`` copies files to and from object storage instead.
     def job_dir(self, job_id: str) -> Path:
         if not valid_job_id(job_id):
             raise ValueError(f"not a job id: {job_id!r}")
         return self.jobs_dir / job_id
 
-    def input_path(self, record: JobRecord) -> Path:
-        return self.job_dir(record.id) / record.input_file
+    @staticmethod
+    def key(job_id: str, name: str) -> str:
+        if not valid_job_id(job_id):
+            raise ValueError(f"not a job id: {job_id!r}")
+        return f"jobs/{job_id}/{name}"
 
-    def result_path(self, job_id: str, fmt: str) -> Path:
+    def input_key(self, record: JobRecord) -> str:
+        return self.key(record.id, record.input_file)
+
+    def result_key(self, job_id: str, fmt: str) -> str:
         if fmt not in RESULT_FORMATS:
             raise ValueError(f"not a result format: {fmt!r}")
-        return self.job_dir(job_id) / f"result.{fmt}"
+        return self.key(job_id, f"result.{fmt}")
+
+    def local(self, key: str) -> Path:
+        """Where this process writes (or finds) the file ``key``."""
+        return self.root / key
+
+    def fetch(self, key: str) -> Path:
+        """A local path to read the shared file ``key`` from."""
+        return self.local(key)
+
+    def share(self, key: str) -> None:
+        """Make the file written at ``local(key)`` visible to every process (here it is)."""
+
+    def read_range(self, key: str, start: int, length: int) -> bytes:
+        with open(self.local(key), "rb") as handle:
+            handle.seek(start)
+            return handle.read(length)
+
+    def drop_local(self, job_id: str) -> None:
+        """Forget this process' copies of a job's files (here they are the files: nothing)."""
+
+    def result_download(self, job_id: str, fmt: str) -> Path:
+        """What the API sends for a result: a local file here."""
+        return self.local(self.result_key(job_id, fmt))
 
     def work_dir(self, job_id: str) -> Path:
-        return self.job_dir(job_id) / "work"
+        return self.local(self.key(job_id, "work"))
+
+    def array(self, key: str, blocks=None):
+        """The shared ``.npy`` file ``key`` as a read-only array (memory-mapped here; read in
+        blocks, ``blocks`` (m + 1,) row offsets, from object storage)."""
+        return np.load(self.fetch(key), mmap_mode="r")
+
+    def delete_work(self, job_id: str) -> None:
+        shutil.rmtree(self.work_dir(job_id), ignore_errors=True)
 
     def new_upload_path(self) -> Path:
         return self.uploads_dir / f"{uuid.uuid4().hex}.part"
@@ -209,7 +251,7 @@ class LocalStorage(Storage):
         self.index.put(index_row(record), reservation=reservation)
         try:
             folder.mkdir(parents=True)
-            os.replace(input_file, self.input_path(record))
+            os.replace(input_file, self.local(self.input_key(record)))
             self._write(record)
         except BaseException:
             shutil.rmtree(folder, ignore_errors=True)

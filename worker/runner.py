@@ -234,7 +234,7 @@ class JobRunner:
         else:
             progress("read", 0.0)
             start = time.perf_counter()
-            cloud = io.read_cloud(self.storage.input_path(record))
+            cloud = io.read_cloud(self.storage.fetch(self.storage.input_key(record)))
             read_s = time.perf_counter() - start
             if len(cloud.points) > self.settings.tile_points:
                 self.tiled.plan(record, cloud, me, progress)  # the tiles' tasks take it on
@@ -250,9 +250,10 @@ class JobRunner:
         timings = {"read": read_s, **detection.timings}
         detection.timings = timings
         for fmt in formats:
-            io.write_detection(
-                self.storage.result_path(record.id, fmt), cloud, detection, format=fmt
-            )
+            key = self.storage.result_key(record.id, fmt)
+            self.storage.local(key).parent.mkdir(parents=True, exist_ok=True)
+            io.write_detection(self.storage.local(key), cloud, detection, format=fmt)
+            self.storage.share(key)
         timings["write"] = time.perf_counter() - start
         if self.storage.cancel_requested(record.id):
             raise JobCancelled()
@@ -266,3 +267,4 @@ class JobRunner:
             results=formats,
         )
         self.tiled._drop_work(record)
+        self.storage.drop_local(record.id)

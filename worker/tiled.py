@@ -48,9 +48,9 @@ def tile_progress(done: int, total: int) -> float:
 
 
 # -- the work folder ------------------------------------------------------------------------------
-def write_plan(folder: Path, points: np.ndarray, normals: np.ndarray | None, plan) -> None:
+def write_plan(folder: Path, points: np.ndarray, normals: np.ndarray | None, plan) -> list[str]:
     """The cloud in tile order (``points.npy``, ``normals.npy``) and the plan (``plan.npz``),
-    written in blocks so no second copy of the cloud is held."""
+    written in blocks so no second copy of the cloud is held; returns the files' names."""
     from numpy.lib.format import open_memmap
 
     shutil.rmtree(folder, ignore_errors=True)
@@ -76,17 +76,20 @@ def write_plan(folder: Path, points: np.ndarray, normals: np.ndarray | None, pla
         roughness=np.nan if scale.roughness is None else scale.roughness,
         origin=scale.origin,
         halo=plan.halo,
+        has_normals=normals is not None,
     )
     os.replace(tmp, folder / "plan.npz")
+    return [f"{name}.npy" for name, _ in arrays] + ["plan.npz"]
 
 
-def read_plan(folder: Path):
-    """(points, normals or None, the plan in the tile-ordered rows, each row's input index)."""
+def read_plan(storage, job_id: str):
+    """(points, normals or None, the plan in the tile-ordered rows, each row's input index) of
+    a planned job, from its shared work files (the arrays read block by block, on demand)."""
     from mslcore.features import CloudScale
     from mslcore.pipeline import CloudPlan
     from mslcore.tiles import TilePlan
 
-    with np.load(folder / "plan.npz") as saved:
+    with np.load(storage.fetch(storage.key(job_id, "work/plan.npz"))) as saved:
         order = saved["order"]
         tiles = TilePlan(np.arange(len(order)), saved["starts"], saved["lower"], saved["upper"])
         roughness = float(saved["roughness"])
@@ -94,10 +97,16 @@ def read_plan(folder: Path):
             float(saved["unit"]), None if np.isnan(roughness) else roughness, saved["origin"]
         )
         plan = CloudPlan(tiles, scale, float(saved["halo"]))
-    points = np.load(folder / "points.npy", mmap_mode="r")
-    normals_path = folder / "normals.npy"
-    normals = np.load(normals_path, mmap_mode="r") if normals_path.exists() else None
+    points = storage.array(storage.key(job_id, "work/points.npy"), tiles.starts)
+    normals = None
+    if plan_has_normals(storage, job_id):
+        normals = storage.array(storage.key(job_id, "work/normals.npy"), tiles.starts)
     return points, normals, plan, order
+
+
+def plan_has_normals(storage, job_id: str) -> bool:
+    with np.load(storage.fetch(storage.key(job_id, "work/plan.npz"))) as saved:
+        return bool(saved["has_normals"])
 
 
 def write_tile(folder: Path, t: int, tile) -> None:
@@ -115,10 +124,10 @@ def write_tile(folder: Path, t: int, tile) -> None:
     os.replace(tmp, folder / f"tile-{t}.npz")
 
 
-def read_tile(folder: Path, t: int):
+def read_tile(path: Path):
     from mslcore.pipeline import TileScores
 
-    with np.load(folder / f"tile-{t}.npz") as saved:
+    with np.load(path) as saved:
         probability = {
             key.removeprefix("probability_"): saved[key]
             for key in saved.files
@@ -157,7 +166,8 @@ class TiledJobs:
         progress("planning", 0.0)
         plan = plan_cloud(cloud.points, config=config)
         normals = cloud.normals if config.normals in ("input", "auto") else None
-        write_plan(self.storage.work_dir(record.id), cloud.points, normals, plan)
+        for name in write_plan(self.storage.work_dir(record.id), cloud.points, normals, plan):
+            self.storage.share(self.storage.key(record.id, f"work/{name}"))
         total = plan.tiles.n_tiles
         tiles = TileProgress(total=total, runs=[TileRun() for _ in range(total)])
         updated = self.storage.update(
@@ -224,9 +234,8 @@ class TiledJobs:
             if self.storage.cancel_requested(record.id):
                 raise _Cancelled()
 
-        folder = self.storage.work_dir(record.id)
         config, model, threshold = self._model(record)
-        points, normals, plan, order = read_plan(folder)
+        points, normals, plan, order = read_plan(self.storage, record.id)
         tile = score_tile(
             points,
             normals,
@@ -239,7 +248,10 @@ class TiledJobs:
             keys=order,
             report=report,
         )
+        folder = self.storage.work_dir(record.id)
+        folder.mkdir(parents=True, exist_ok=True)
         write_tile(folder, t, tile)
+        self.storage.share(self.storage.key(record.id, f"work/tile-{t}.npz"))
         total = record.tiles.total
         updated = self.storage.update(
             record.id,
@@ -310,14 +322,15 @@ class TiledJobs:
 
         progress("assembling", 0.0)
         config, model, threshold = self._model(record)
-        folder = self.storage.work_dir(record.id)
         start = time.perf_counter()
-        cloud = io.read_cloud(self.storage.input_path(record))
+        cloud = io.read_cloud(self.storage.fetch(self.storage.input_key(record)))
         read_s = time.perf_counter() - start
         assembly = ScoreAssembly(len(cloud.points), (config.band,))
         total = record.tiles.total
         for t in range(total):
-            assembly.add(read_tile(folder, t))
+            assembly.add(
+                read_tile(self.storage.fetch(self.storage.key(record.id, f"work/tile-{t}.npz")))
+            )
             progress("assembling", (t + 1) / total)
         scores = assembly.result()
         detection = finish_detection(
@@ -327,7 +340,7 @@ class TiledJobs:
         return cloud, detection, read_s
 
     def _drop_work(self, record: JobRecord) -> None:
-        shutil.rmtree(self.storage.work_dir(record.id), ignore_errors=True)
+        self.storage.delete_work(record.id)
 
 
 class _Cancelled(Exception):
