@@ -128,54 +128,18 @@ def valid_job_id(job_id: str) -> bool:
 
 
 class Storage:
-    """The small interface the API and the workers share. ``LocalStorage`` is the only one so far.
+    """What the API and the workers need of job storage: ``LocalStorage`` (one directory every
+    process sees) or ``worker.shared_storage.SharedStorage`` (Redis and an object store).
 
-    Files are handed out as local paths (mslcore reads and writes paths); an object-store
-    implementation would stage them in a local cache.
+    Records: ``create``, ``read``, ``update`` (atomic read-modify-write), ``read_many``, ``scan``,
+    ``delete``, ``delete_files``, cancel flags, idempotency keys, worker heartbeats, and an
+    ``index`` (``worker.index.JobIndex``'s questions). Files: every file of a job has a key,
+    ``jobs/<id>/<name>``; a process writes it at ``local(key)`` then ``share``s it, and reads
+    ``fetch(key)``, a local path (mslcore reads and writes paths).
     """
 
-    def create(self, record: JobRecord, input_file: Path, reservation: str | None = None) -> None:
-        raise NotImplementedError
-
-    def read(self, job_id: str) -> JobRecord | None:
-        raise NotImplementedError
-
-    def update(
-        self, job_id: str, change: Callable[[JobRecord], JobRecord | None]
-    ) -> JobRecord | None:
-        raise NotImplementedError
-
-    def read_many(self, job_ids: list[str]) -> list[JobRecord]:
-        raise NotImplementedError
-
-    def delete(self, job_id: str) -> bool:
-        raise NotImplementedError
-
-
-class LocalStorage(Storage):
-    """Job records and files in a directory (see the module docstring for the layout)."""
-
-    def __init__(self, root: Path | str) -> None:
-        self.root = Path(root)
-        self.jobs_dir = self.root / "jobs"
-        self.uploads_dir = self.root / "uploads"
-        self.idempotency_dir = self.root / "idempotency"
-        self.workers_dir = self.root / "workers"
-        for folder in (self.jobs_dir, self.uploads_dir, self.idempotency_dir, self.workers_dir):
-            folder.mkdir(parents=True, exist_ok=True)
-        self.index = JobIndex(self.root / "index.db")
-        if self.index.created:
-            self.index.rebuild(index_row(r) for r in self.scan())
-
-    # -- files -------------------------------------------------------------------------------
-    # Every file of a job has a key, "jobs/<id>/<name>". A process writes a file at
-    # ``local(key)`` and then ``share``s it; it reads ``fetch(key)``, a local path. Here the local
-    # path is the shared file itself (a volume every process sees), so sharing is nothing;
-    # ``SharedStorage`` copies files to and from object storage instead.
-    def job_dir(self, job_id: str) -> Path:
-        if not valid_job_id(job_id):
-            raise ValueError(f"not a job id: {job_id!r}")
-        return self.jobs_dir / job_id
+    root: Path  # this process' own files: uploads being received, local copies
+    uploads_dir: Path
 
     @staticmethod
     def key(job_id: str, name: str) -> str:
@@ -194,6 +158,40 @@ class LocalStorage(Storage):
     def local(self, key: str) -> Path:
         """Where this process writes (or finds) the file ``key``."""
         return self.root / key
+
+    def work_dir(self, job_id: str) -> Path:
+        """The local folder of a tiled job's work files (``worker.tiled``)."""
+        return self.local(self.key(job_id, "work"))
+
+    def new_upload_path(self) -> Path:
+        return self.uploads_dir / f"{uuid.uuid4().hex}.part"
+
+    def result_url(self, job_id: str, fmt: str, filename: str) -> str | None:
+        """A URL the client may download the result from directly (None: only through the API)."""
+        return None
+
+
+class LocalStorage(Storage):
+    """Job records and files in a directory (see the module docstring for the layout)."""
+
+    def __init__(self, root: Path | str) -> None:
+        self.root = Path(root)
+        self.jobs_dir = self.root / "jobs"
+        self.uploads_dir = self.root / "uploads"
+        self.idempotency_dir = self.root / "idempotency"
+        self.workers_dir = self.root / "workers"
+        for folder in (self.jobs_dir, self.uploads_dir, self.idempotency_dir, self.workers_dir):
+            folder.mkdir(parents=True, exist_ok=True)
+        self.index = JobIndex(self.root / "index.db")
+        if self.index.created:
+            self.index.rebuild(index_row(r) for r in self.scan())
+
+    # -- files: the local path is the shared file itself (a volume every process sees), so
+    # sharing is nothing; ``SharedStorage`` copies files to and from object storage instead ----
+    def job_dir(self, job_id: str) -> Path:
+        if not valid_job_id(job_id):
+            raise ValueError(f"not a job id: {job_id!r}")
+        return self.jobs_dir / job_id
 
     def fetch(self, key: str) -> Path:
         """A local path to read the shared file ``key`` from."""
@@ -214,9 +212,6 @@ class LocalStorage(Storage):
         """What the API sends for a result: a local file here."""
         return self.local(self.result_key(job_id, fmt))
 
-    def work_dir(self, job_id: str) -> Path:
-        return self.local(self.key(job_id, "work"))
-
     def array(self, key: str, blocks=None):
         """The shared ``.npy`` file ``key`` as a read-only array (memory-mapped here; read in
         blocks, ``blocks`` (m + 1,) row offsets, from object storage)."""
@@ -224,9 +219,6 @@ class LocalStorage(Storage):
 
     def delete_work(self, job_id: str) -> None:
         shutil.rmtree(self.work_dir(job_id), ignore_errors=True)
-
-    def new_upload_path(self) -> Path:
-        return self.uploads_dir / f"{uuid.uuid4().hex}.part"
 
     # -- records -------------------------------------------------------------------------------
     def _write(self, record: JobRecord) -> None:
