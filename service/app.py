@@ -24,7 +24,7 @@ from service.metrics import Metrics
 from service.routes import router, v1
 from service.security import SecurityHeaders, content_security_policy, script_hashes
 from worker.client import QueueClient
-from worker.jobs import LocalStorage
+from worker.jobs import open_storage
 from worker.settings import Settings, get_settings
 
 log = logging.getLogger("mslnet.service")
@@ -111,7 +111,7 @@ async def _housekeeping_loop(app: FastAPI) -> None:
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
-    storage = LocalStorage(settings.data_dir)
+    storage = open_storage(settings)
     queue = QueueClient(settings)
     metrics = Metrics(storage)
 

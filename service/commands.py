@@ -146,7 +146,7 @@ def _redis_server(redis_server: str, port: int, data_dir) -> subprocess.Popen:
 
 
 def run_serve(args: argparse.Namespace) -> int:
-    from worker.jobs import LocalStorage
+    from worker.jobs import open_storage
     from worker.settings import get_settings
 
     settings = get_settings()
@@ -194,7 +194,7 @@ def run_serve(args: argparse.Namespace) -> int:
             f"{args.workers} worker process(es); data in {data_dir}",
             flush=True,
         )
-        storage, started, announced = LocalStorage(data_dir), time.monotonic(), False
+        storage, started, announced = open_storage(settings), time.monotonic(), False
         while not stop.wait(0.5):
             worker = children["worker"].process
             if not announced and any(

@@ -10,7 +10,7 @@ from service.auth import Caller, check_admin_key, check_api_key, key_holder
 from service.jobs import JobService
 from service.metrics import Metrics
 from worker.client import QueueClient
-from worker.jobs import LocalStorage
+from worker.jobs import Storage
 from worker.settings import Settings
 
 
@@ -22,7 +22,7 @@ def get_jobs(request: Request) -> JobService:
     return request.app.state.jobs
 
 
-def get_storage(request: Request) -> LocalStorage:
+def get_storage(request: Request) -> Storage:
     return request.app.state.storage
 
 
@@ -54,7 +54,7 @@ def require_admin_key(
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 JobsDep = Annotated[JobService, Depends(get_jobs)]
-StorageDep = Annotated[LocalStorage, Depends(get_storage)]
+StorageDep = Annotated[Storage, Depends(get_storage)]
 QueueDep = Annotated[QueueClient, Depends(get_queue)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 ApiKey = Annotated[Caller, Depends(require_api_key)]

@@ -22,7 +22,7 @@ import time
 
 from worker import lifecycle
 from worker.client import BrokerUnavailable, QueueClient
-from worker.jobs import LocalStorage, index_row
+from worker.jobs import Storage, index_row
 from worker.settings import Settings
 
 log = logging.getLogger("mslnet.service")
@@ -32,7 +32,7 @@ ABANDONED_UPLOAD_AGE = 3600.0
 
 def sweep(
     settings: Settings,
-    storage: LocalStorage,
+    storage: Storage,
     queue: QueueClient | None,
     now: float | None = None,
 ) -> dict[str, int]:
@@ -72,7 +72,7 @@ def sweep(
 
 def _recover(
     settings: Settings,
-    storage: LocalStorage,
+    storage: Storage,
     queue: QueueClient | None,
     now: float,
     counts: dict[str, int],

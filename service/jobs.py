@@ -22,7 +22,7 @@ from service.schemas import JobParametersIn
 from service.uploads import receive_upload
 from worker import callbacks, lifecycle
 from worker.client import BrokerUnavailable, QueueClient
-from worker.jobs import STATES, JobParameters, JobRecord, LocalStorage, new_job_id
+from worker.jobs import STATES, JobParameters, JobRecord, Storage, new_job_id
 from worker.settings import Settings
 
 PARAMETER_NAMES = tuple(JobParametersIn.model_fields)
@@ -83,7 +83,7 @@ def not_found(job_id: str) -> ApiError:
 
 
 class JobService:
-    def __init__(self, settings: Settings, storage: LocalStorage, queue: QueueClient) -> None:
+    def __init__(self, settings: Settings, storage: Storage, queue: QueueClient) -> None:
         self.settings, self.storage, self.queue = settings, storage, queue
         self._inspections = asyncio.Semaphore(INSPECT_CONCURRENCY)
 
@@ -267,6 +267,13 @@ class JobService:
             )
         stem = Path(record.name or record.input_filename or job_id).stem or job_id
         return self.storage.result_download(job_id, fmt), MEDIA_TYPES[fmt], f"{stem}.sharp.{fmt}"
+
+    def result_url(self, job_id: str, source, filename: str) -> str | None:
+        """A presigned URL of the result ``jobs.result`` found, when the store gives one."""
+        if isinstance(source, Path):
+            return None
+        fmt = filename.rsplit(".", 1)[-1]
+        return self.storage.result_url(job_id, fmt, filename)
 
     @staticmethod
     def _format_from_accept(accept: str | None) -> str | None:

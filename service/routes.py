@@ -2,10 +2,18 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated, Literal
+from urllib.parse import quote
 
 from fastapi import APIRouter, Header, Query, Request, Response
-from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse
+from fastapi.responses import (
+    FileResponse,
+    JSONResponse,
+    PlainTextResponse,
+    RedirectResponse,
+    StreamingResponse,
+)
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.concurrency import run_in_threadpool
 
@@ -107,9 +115,24 @@ def get_result(
     api_key: ApiKey,
     format: ResultFormat | None = None,
     accept: Annotated[str | None, Header()] = None,
+    redirect: Annotated[
+        bool, Query(description="answer 307 to a presigned URL of the object store, if any")
+    ] = False,
 ):
-    path, media_type, filename = jobs.result(job_id, format, accept, api_key)
-    return FileResponse(path, media_type=media_type, filename=filename)
+    source, media_type, filename = jobs.result(job_id, format, accept, api_key)
+    if redirect and (url := jobs.result_url(job_id, source, filename)):
+        return RedirectResponse(url, status_code=307)
+    return download(source, media_type, filename)
+
+
+def download(source, media_type: str, filename: str, headers: dict | None = None):
+    """A result as the answer: a local file, or the object store's bytes streamed through."""
+    if isinstance(source, Path):
+        return FileResponse(source, media_type=media_type, filename=filename, headers=headers)
+    disposition = {"Content-Disposition": f"attachment; filename*=utf-8''{quote(filename)}"}
+    return StreamingResponse(
+        source, media_type=media_type, headers={**disposition, **(headers or {})}
+    )
 
 
 @v1.post(
@@ -156,10 +179,8 @@ async def detect_now(
             record.error.code,
             record.error.message,
         )
-    path, media_type, filename = jobs.result(record.id, format, accept, api_key)
-    return FileResponse(
-        path, media_type=media_type, filename=filename, headers={"X-Mslnet-Job": record.id}
-    )
+    source, media_type, filename = jobs.result(record.id, format, accept, api_key)
+    return download(source, media_type, filename, headers={"X-Mslnet-Job": record.id})
 
 
 @v1.get("/info", response_model=Info, summary="Formats, limits and model of this server")

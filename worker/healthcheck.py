@@ -8,7 +8,7 @@ from __future__ import annotations
 import socket
 import sys
 
-from worker.jobs import LocalStorage
+from worker.jobs import open_storage
 from worker.settings import get_settings
 
 
@@ -17,7 +17,7 @@ def main() -> int:
     host = socket.gethostname()
     alive = [
         w
-        for w in LocalStorage(settings.data_dir).live_workers(3 * settings.heartbeat_interval + 1)
+        for w in open_storage(settings).live_workers(3 * settings.heartbeat_interval + 1)
         if w.get("host") == host
     ]
     print(f"{len(alive)} live worker(s) on {host}")

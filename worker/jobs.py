@@ -468,3 +468,22 @@ def public_record(record: JobRecord) -> dict:
         "callback_state": record.callback_state,
         "links": links,
     }
+
+
+def open_storage(settings) -> Storage:
+    """The job storage ``settings`` name: ``MSLNET_STORAGE_URL=s3://bucket/prefix`` gives
+    ``SharedStorage`` (records in the broker's Redis, files in the object store, local copies
+    under ``MSLNET_DATA_DIR``); unset, ``LocalStorage`` in ``MSLNET_DATA_DIR``."""
+    url = settings.storage_url
+    if not url or not url.startswith("s3://"):
+        return LocalStorage(url or settings.data_dir)
+    from worker.blobs import open_blobs
+    from worker.shared_storage import SharedStorage
+
+    broker = settings.broker_url or ""
+    if not broker.startswith(("redis://", "rediss://")):
+        raise RuntimeError(
+            "MSLNET_STORAGE_URL=s3://... keeps job records in Redis: set MSLNET_BROKER_URL to a "
+            "redis:// URL that every API and worker machine reaches"
+        )
+    return SharedStorage(broker, open_blobs(url), settings.data_dir, namespace=url)

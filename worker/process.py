@@ -17,7 +17,7 @@ import threading
 from celery import signals
 
 from worker.app import create_celery
-from worker.jobs import LocalStorage
+from worker.jobs import open_storage
 from worker.settings import Settings
 from worker.tasks import register_tasks
 from worker.warmup import warm_up
@@ -41,7 +41,7 @@ def run_worker(settings: Settings, concurrency: int | None = None, loglevel: str
     threads = torch_threads(settings, concurrency)
     for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ.setdefault(name, str(threads))
-    storage = LocalStorage(settings.data_dir)
+    storage = open_storage(settings)
     app = create_celery(settings)
     register_tasks(app, settings, storage)
     node = f"mslnet-{os.getpid()}@{socket.gethostname()}"

@@ -18,7 +18,7 @@ from mslcore import io
 from mslcore.config import DetectConfig
 from mslcore.errors import InputError
 from worker import lifecycle
-from worker.jobs import JobError, JobRecord, LocalStorage
+from worker.jobs import JobError, JobRecord, Storage
 from worker.settings import Settings
 from worker.tiled import TiledJobs, pid_alive
 
@@ -73,7 +73,7 @@ class JobRunner:
     def __init__(
         self,
         settings: Settings,
-        storage: LocalStorage,
+        storage: Storage,
         notify: Callable[[str], None] | None = None,
         timeout_errors: tuple[type[BaseException], ...] = (),
         enqueue: Callable[[str, list], None] | None = None,

@@ -6,6 +6,7 @@ the working directory). Lists are comma-separated. Durations are seconds.
 | Variable | Default | Meaning |
 |---|---|---|
 | `MSLNET_DATA_DIR` | `$XDG_DATA_HOME/mslnet` (`~/.local/share/mslnet`) | Storage root: job records, inputs, results, worker heartbeats. Shared by API and workers (a shared volume across machines). |
+| `MSLNET_STORAGE_URL` | *(unset)* | Where job files and records live: unset, in `MSLNET_DATA_DIR` (a volume every API and worker process sees); `s3://bucket/prefix`, files in that S3-compatible store (`AWS_ENDPOINT_URL`, `AWS_ACCESS_KEY_ID`, `AWS_SECRET_ACCESS_KEY`, `AWS_REGION`) and records in the broker's Redis (which must then persist), so machines share nothing else; `MSLNET_DATA_DIR` then holds each process' local copies. |
 | `MSLNET_BROKER_URL` | *(unset)* | Celery broker, e.g. `redis://redis:6379/0`. Unset: `mslnet serve` starts its own `redis-server` (or falls back to kombu's filesystem transport); `mslnet worker` and the API then require it. |
 | `MSLNET_QUEUE` | `mslnet` | Name of the Celery queue the jobs go through. |
 | `MSLNET_API_KEYS` | *(empty)* | Accepted API keys (`Authorization: Bearer <key>` or `X-API-Key`). Empty = the API is open to anyone who can reach it. |
@@ -69,6 +70,7 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="MSLNET_", env_file=".env", extra="ignore")
 
     data_dir: Path = Field(default_factory=default_data_dir)
+    storage_url: str | None = None
     broker_url: str | None = None
     queue: str = "mslnet"
 

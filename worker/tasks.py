@@ -13,14 +13,14 @@ from celery.exceptions import SoftTimeLimitExceeded, TimeLimitExceeded
 
 from worker import callbacks
 from worker.app import CALLBACK_TASK, DETECT_TASK, TILE_TASK
-from worker.jobs import JobRecord, LocalStorage
+from worker.jobs import JobRecord, Storage
 from worker.runner import JobRunner, worker_name
 from worker.settings import Settings
 
 log = logging.getLogger("mslnet.worker")
 
 
-def register_tasks(app: Celery, settings: Settings, storage: LocalStorage) -> JobRunner:
+def register_tasks(app: Celery, settings: Settings, storage: Storage) -> JobRunner:
     def notify(job_id: str) -> None:
         app.send_task(CALLBACK_TASK, args=[job_id], queue=settings.queue)
 
@@ -72,7 +72,7 @@ def register_tasks(app: Celery, settings: Settings, storage: LocalStorage) -> Jo
     return runner
 
 
-def _set_callback_state(storage: LocalStorage, job_id: str, state: str) -> None:
+def _set_callback_state(storage: Storage, job_id: str, state: str) -> None:
     def change(record: JobRecord) -> JobRecord:
         record.callback_state = state[:300]
         return record

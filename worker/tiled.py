@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from worker import lifecycle
-from worker.jobs import JobError, JobRecord, LocalStorage, TileProgress, TileRun
+from worker.jobs import JobError, JobRecord, Storage, TileProgress, TileRun
 
 log = logging.getLogger("mslnet.worker")
 COPY_ROWS = 1 << 20  # rows copied at once when the cloud is written in tile order
@@ -148,7 +148,7 @@ class TiledJobs:
 
     def __init__(self, runner, enqueue: Callable[[str, list], None] | None) -> None:
         self.runner, self.enqueue = runner, enqueue
-        self.storage: LocalStorage = runner.storage
+        self.storage: Storage = runner.storage
         self.settings = runner.settings
 
     def _model(self, record: JobRecord):
