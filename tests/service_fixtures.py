@@ -301,3 +301,84 @@ def wait_for_job(
         return job if job["state"] in states else None
 
     return wait_until(done, timeout, interval=0.1, what=f"job {job_id} to reach {states}")
+
+
+class MotoServer:
+    """moto's standalone S3-compatible server (``python -m moto.server``) on a free loopback port.
+
+    A real HTTP server in a subprocess, so the code under test (and its child processes) talks
+    S3 over the network exactly as it would to MinIO or AWS.
+    """
+
+    ACCESS_KEY, SECRET_KEY, REGION = "test", "test", "us-east-1"
+
+    def __init__(self, log_path: Path | None = None) -> None:
+        self.port = free_port()
+        self.log_path = log_path
+        self.process: subprocess.Popen | None = None
+
+    @property
+    def endpoint(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self, timeout: float = 30) -> None:
+        self._log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL  # noqa: SIM115
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(self.port)],
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+        )
+
+        def answers() -> bool:
+            if self.process.poll() is not None:
+                raise AssertionError(f"moto server exited ({self.process.returncode})")
+            try:
+                return httpx.get(f"{self.endpoint}/moto-api/", timeout=0.5).status_code < 500
+            except httpx.HTTPError:
+                return False
+
+        wait_until(answers, timeout, interval=0.1, what="the moto server to answer")
+
+    @property
+    def env(self) -> dict[str, str]:
+        """The AWS_* variables that point boto3 (here or in a child process) at this server.
+
+        No profile files and no instance metadata: nothing of the machine's own AWS setup.
+        """
+        return {
+            "AWS_ENDPOINT_URL": self.endpoint,
+            "AWS_ACCESS_KEY_ID": self.ACCESS_KEY,
+            "AWS_SECRET_ACCESS_KEY": self.SECRET_KEY,
+            "AWS_REGION": self.REGION,
+            "AWS_DEFAULT_REGION": self.REGION,
+            "AWS_CONFIG_FILE": os.devnull,
+            "AWS_SHARED_CREDENTIALS_FILE": os.devnull,
+            "AWS_EC2_METADATA_DISABLED": "true",
+        }
+
+    def create_bucket(self, bucket: str) -> dict[str, str]:
+        """Create ``bucket`` (if it is not there yet); return :attr:`env` for child processes."""
+        import boto3
+
+        client = boto3.client(
+            "s3",
+            endpoint_url=self.endpoint,
+            aws_access_key_id=self.ACCESS_KEY,
+            aws_secret_access_key=self.SECRET_KEY,
+            region_name=self.REGION,
+        )
+        with contextlib.suppress(client.exceptions.BucketAlreadyOwnedByYou):
+            client.create_bucket(Bucket=bucket)
+        return self.env
+
+    def stop(self) -> None:
+        if self.process is not None:
+            self.process.terminate()
+            try:
+                self.process.wait(10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(5)
+            self.process = None
+            if self._log is not subprocess.DEVNULL:
+                self._log.close()
