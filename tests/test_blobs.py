@@ -252,6 +252,15 @@ def test_stopped_server_and_missing_bucket(tmp_path, monkeypatch):
     server.create_bucket("there")
     blobs = S3Blobs("s3://there/p")
     assert blobs.writable()
+
+    # from now on moto checks credentials: ours name no IAM user it knows
+    httpx.post(f"{server.endpoint}/moto-api/reset-auth", content=b"0").raise_for_status()
+    assert not blobs.writable()
+    with pytest.raises(
+        BlobStoreError, match=r"credentials refused \(InvalidAccessKeyId\)"
+    ) as caught:
+        blobs.read_range("a", 0, 4)
+    assert "test" not in str(caught.value)  # the key id and the secret are both "test"
     server.stop()
     started = time.monotonic()
     assert not blobs.writable()
