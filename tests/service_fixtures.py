@@ -139,16 +139,18 @@ class WorkerProcess:
             stdout=self._log,
             stderr=subprocess.STDOUT,
         )
-        workers = self.settings.data_dir / "workers"
+        from worker.jobs import open_storage
+
+        storage = open_storage(self.settings)
 
         def ready():
             if self.process.poll() is not None:
                 raise AssertionError(
                     f"worker exited ({self.process.returncode}):\n{self.log_tail()}"
                 )
-            return workers.is_dir() and any(
-                p.stat().st_mtime > time.time() - 5 and '"ready": true' in p.read_text()
-                for p in workers.glob("*.json")
+            return any(
+                w.get("ready") is True and w.get("pid") == self.process.pid
+                for w in storage.live_workers(5.0)
             )
 
         if wait:

@@ -1,0 +1,129 @@
+"""Machines that share nothing but Redis and an S3-compatible store (moto's server on loopback):
+an API and two workers, each with its own data directory."""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.service_fixtures import (
+    ApiServer,
+    MotoServer,
+    RedisServer,
+    WorkerProcess,
+    ply_bytes,
+    wait_for_job,
+    wait_until,
+)
+from worker.jobs import open_storage
+
+TILE = 12_000
+
+
+def part(n: int, seed: int) -> np.ndarray:
+    from mslcore.synthetic import make_mesh, sample_cloud
+
+    mesh, segments = make_mesh(seed)
+    return sample_cloud(mesh, segments, n, seed=seed).points.astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory, model_path):
+    from worker.settings import Settings
+
+    root = tmp_path_factory.mktemp("shared")
+    moto = MotoServer(root / "moto.log")
+    moto.start()
+    redis = RedisServer(root)
+    redis.start()
+    env = moto.create_bucket("scans")
+    with pytest.MonkeyPatch.context() as patch:
+        for name, value in env.items():  # the API here, and the workers through their env
+            patch.setenv(name, value)
+        base = dict(
+            broker_url=redis.url,
+            storage_url="s3://scans/mslnet",
+            queue="shared",
+            tile_points=TILE,
+            heartbeat_interval=0.5,
+            stale_after=4,
+            housekeeping_interval=1,
+            model_path=model_path,
+            max_attempts=3,
+            torch_threads=1,
+        )
+        api_settings = Settings(data_dir=root / "api", **base)
+        workers = [
+            WorkerProcess(Settings(data_dir=root / f"worker{i}", **base), root / f"w{i}.log")
+            for i in range(2)
+        ]
+        api = ApiServer(api_settings)
+        try:
+            for worker in workers:
+                worker.start()
+            api.start()
+            with httpx.Client(base_url=api.url, timeout=60) as client:
+                yield api_settings, workers, client, root
+        finally:
+            api.stop()
+            for worker in workers:
+                worker.stop()
+            redis.stop()
+            moto.stop()
+
+
+def test_a_tiled_job_runs_on_two_workers_sharing_only_redis_and_the_store(shared, model_path):
+    from mslcore import DetectConfig, detect
+
+    settings, workers, client, root = shared
+    points = part(90_000, seed=7)
+    response = client.post("/v1/jobs", files={"file": ("scan.ply", ply_bytes(points))})
+    assert response.status_code == 202, response.text
+    job_id = response.json()["id"]
+    storage = open_storage(settings)
+
+    def running_tile():
+        record = storage.read(job_id)
+        if record and record.tiles:
+            return next((r.pid for r in record.tiles.runs if r.state == "running"), None)
+        return None
+
+    os.kill(wait_until(running_tile, 120, what="a tile to run"), signal.SIGKILL)
+    job = wait_for_job(client, job_id, timeout=240)
+    assert job["state"] == "succeeded", job
+    assert job["tiles"]["total"] >= 8 and len(job["tiles"]["by_worker"]) == 2, job["tiles"]
+    assert max(run.attempts for run in storage.read(job_id).tiles.runs) == 2
+    # nothing but Redis and the store is shared: the workers' own folders hold no job record
+    for i in range(2):
+        assert not list((root / f"worker{i}").glob("jobs/*/job.json"))
+    streamed = client.get(job["links"]["result_npz"])
+    assert (
+        streamed.status_code == 200 and "scan.sharp.npz" in streamed.headers["content-disposition"]
+    )
+    result = np.load(io.BytesIO(streamed.content))
+    alone = detect(
+        points.astype(np.float64), config=DetectConfig(tile_points=TILE, model_path=model_path)
+    )
+    assert np.array_equal(result["sharp"].astype(bool), alone.labels)
+    assert np.array_equal(result["sharpness"], alone.sharpness.astype(np.float32))
+    moved = client.get(job["links"]["result_ply"], params={"redirect": "true"})
+    assert moved.status_code == 307
+    assert (
+        httpx.get(moved.headers["location"]).content
+        == client.get(job["links"]["result_ply"]).content
+    )
+    assert not storage.blobs.size(f"jobs/{job_id}/work/plan.npz")  # work files dropped
+
+    small = client.post("/v1/jobs", files={"file": ("part.ply", ply_bytes(part(3_000, 8)))})
+    listed = client.get("/v1/jobs").json()
+    assert {job_id, small.json()["id"]} <= {j["id"] for j in listed["jobs"]}
+    assert wait_for_job(client, small.json()["id"], timeout=120)["state"] == "succeeded"
+    assert client.delete(f"/v1/jobs/{job_id}").status_code == 204
+    assert client.get(f"/v1/jobs/{job_id}").status_code == 404
+    assert storage.blobs.size(f"jobs/{job_id}/{job['input']['filename']}") is None
+    assert storage.blobs.size(f"jobs/{job_id}/result.ply") is None

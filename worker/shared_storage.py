@@ -1,0 +1,378 @@
+"""Job storage across machines that share nothing but Redis and an object store.
+
+With ``MSLNET_STORAGE_URL=s3://bucket/prefix`` the API and every worker keep:
+
+- the job files (uploads, results, a tiled job's work files) in the object store under
+  ``jobs/<id>/``, through ``worker.blobs``; each process reads and writes local copies under its
+  own ``MSLNET_DATA_DIR`` (``local``, ``fetch``, ``share``), and a tile reads only the blocks of
+  the tiled cloud it needs (``array``: range requests);
+- the small mutable state in Redis (the broker's server, its database given by
+  ``MSLNET_BROKER_URL``): each job record as JSON, changed in a WATCH/MULTI transaction (the
+  record lock of the local layout), with the index rows in the same transaction, so record and
+  index never disagree; idempotency keys, cancel flags and worker heartbeats as expiring keys.
+
+Redis then holds the records, so it must persist (AOF, as any production Redis); the files are
+in the store. The interface is ``LocalStorage``'s, so the runner, the API and the sweep do not
+know which one they use.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import shutil
+import time
+import uuid
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from worker.blobs import Blobs
+from worker.index import RESERVATION_TTL, IndexRow
+from worker.jobs import JobRecord, Storage, index_row, valid_job_id
+
+_RESERVE = """
+redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', ARGV[1])
+local n = redis.call('ZCARD', KEYS[1]) + redis.call('ZCARD', KEYS[2])
+if n >= tonumber(ARGV[2]) then return 0 end
+redis.call('ZADD', KEYS[1], ARGV[3], ARGV[4])
+return 1
+"""
+_FINISHED = ("succeeded", "failed", "cancelled")
+
+
+class RedisIndex:
+    """``worker.index.JobIndex``'s questions, answered from sorted sets (score: creation time):
+    every job, per owner, per state, per owner and state; finish and expiry times; the
+    reservations of the queue's admission."""
+
+    def __init__(self, client, prefix: str) -> None:
+        self.client, self.p = client, prefix
+        self.created = False
+        self._reserve = client.register_script(_RESERVE)
+
+    def _sets(self, row: IndexRow) -> list[str]:
+        owner = row.owner or "-"
+        return [
+            f"{self.p}idx:all",
+            f"{self.p}idx:o:{owner}",
+            f"{self.p}idx:s:{row.state}",
+            f"{self.p}idx:os:{owner}:{row.state}",
+        ]
+
+    def stage(self, pipe, old: IndexRow | None, new: IndexRow | None) -> None:
+        """Queue on ``pipe`` (in its MULTI) the changes from row ``old`` to row ``new``."""
+        job_id = (new or old).id
+        if old is not None:
+            for key in self._sets(old):
+                pipe.zrem(key, job_id)
+            pipe.zrem(f"{self.p}idx:finished", job_id)
+            pipe.zrem(f"{self.p}idx:expires", job_id)
+            pipe.delete(f"{self.p}row:{job_id}")
+        if new is not None:
+            for key in self._sets(new):
+                pipe.zadd(key, {job_id: new.created_at})
+            if new.finished_at is not None:
+                pipe.zadd(f"{self.p}idx:finished", {job_id: new.finished_at})
+            if new.expires_at is not None:
+                pipe.zadd(f"{self.p}idx:expires", {job_id: new.expires_at})
+            pipe.set(f"{self.p}row:{job_id}", json.dumps(list(new)))
+
+    def row(self, job_id: str) -> IndexRow | None:
+        raw = self.client.get(f"{self.p}row:{job_id}")
+        return None if raw is None else IndexRow(*json.loads(raw))
+
+    def put(self, row: IndexRow, *, reservation: str | None = None) -> None:
+        old = self.row(row.id)
+        with self.client.pipeline() as pipe:
+            self.stage(pipe, old, row)
+            if reservation is not None:
+                pipe.zrem(f"{self.p}reservations", reservation)
+            pipe.execute()
+
+    def remove(self, job_id: str) -> None:
+        old = self.row(job_id)
+        if old is not None:
+            with self.client.pipeline() as pipe:
+                self.stage(pipe, old, None)
+                pipe.execute()
+
+    def rebuild(self, rows: Iterable[IndexRow]) -> None:
+        for row in rows:
+            self.put(row)
+
+    def page(
+        self, *, owner: str | None, every_owner: bool, state: str | None, limit: int, offset: int
+    ) -> tuple[list[str], int]:
+        o = owner or "-"
+        if every_owner:
+            key = f"{self.p}idx:s:{state}" if state else f"{self.p}idx:all"
+        else:
+            key = f"{self.p}idx:os:{o}:{state}" if state else f"{self.p}idx:o:{o}"
+        ids = self.client.zrevrange(key, offset, offset + limit - 1)
+        return [i.decode() for i in ids], int(self.client.zcard(key))
+
+    def counts(self) -> dict[str, int]:
+        from worker.jobs import STATES
+
+        with self.client.pipeline(transaction=False) as pipe:
+            for state in STATES:
+                pipe.zcard(f"{self.p}idx:s:{state}")
+            return {s: int(n) for s, n in zip(STATES, pipe.execute(), strict=True) if n}
+
+    def _rows(self, ids) -> list[IndexRow]:
+        if not ids:
+            return []
+        raws = self.client.mget([f"{self.p}row:{i.decode()}" for i in ids])
+        return [IndexRow(*json.loads(r)) for r in raws if r is not None]
+
+    def unfinished(self) -> list[IndexRow]:
+        ids = self.client.zrange(f"{self.p}idx:s:queued", 0, -1)
+        ids += self.client.zrange(f"{self.p}idx:s:running", 0, -1)
+        return sorted(self._rows(ids), key=lambda r: r.created_at)
+
+    def due(self, now: float, purge_after: float) -> tuple[list[str], list[str]]:
+        rows = self._rows(self.client.zrangebyscore(f"{self.p}idx:expires", "-inf", now))
+        expire = [r.id for r in rows if r.state in _FINISHED]
+        purge = [r.id for r in rows if r.state == "expired" and r.expires_at < now - purge_after]
+        return expire, purge
+
+    def finished_since(self, since: float) -> list[str]:
+        rows = self._rows(self.client.zrangebyscore(f"{self.p}idx:finished", since, "+inf"))
+        return [r.id for r in rows if r.state != "expired"]
+
+    def reserve(self, limit: int, now: float | None = None) -> str | None:
+        now = time.time() if now is None else now
+        token = uuid.uuid4().hex
+        keys = [f"{self.p}reservations", f"{self.p}idx:s:queued"]
+        taken = self._reserve(keys=keys, args=[now - RESERVATION_TTL, limit, now, token])
+        return token if taken else None
+
+    def release(self, token: str) -> None:
+        self.client.zrem(f"{self.p}reservations", token)
+
+
+class RangeArray:
+    """A ``.npy`` blob of rows read one block of rows at a time (``blocks``: (m + 1,) row
+    offsets, a tiled cloud's tiles), on demand and kept for this array's life: ``a[ids]``
+    fetches just the blocks ``ids`` fall in."""
+
+    def __init__(self, blobs: Blobs, key: str, blocks: np.ndarray) -> None:
+        head = io.BytesIO(blobs.read_range(key, 0, 4096))
+        version = np.lib.format.read_magic(head)
+        read_header = (
+            np.lib.format.read_array_header_1_0
+            if version == (1, 0)
+            else np.lib.format.read_array_header_2_0
+        )
+        shape, _, dtype = read_header(head)
+        self.blobs, self.key, self.offset = blobs, key, head.tell()
+        self.shape, self.dtype, self.blocks = shape, dtype, np.asarray(blocks)
+        self._row_bytes = int(np.prod(shape[1:])) * dtype.itemsize
+        self._cache: dict[int, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def _block(self, b: int) -> np.ndarray:
+        if b not in self._cache:
+            start, stop = int(self.blocks[b]), int(self.blocks[b + 1])
+            data = self.blobs.read_range(
+                self.key, self.offset + start * self._row_bytes, (stop - start) * self._row_bytes
+            )
+            self._cache[b] = np.frombuffer(data, dtype=self.dtype).reshape(-1, *self.shape[1:])
+        return self._cache[b]
+
+    def __getitem__(self, ids) -> np.ndarray:
+        ids = np.asarray(ids, dtype=np.int64)
+        which = np.searchsorted(self.blocks, ids, side="right") - 1
+        out = np.empty((len(ids), *self.shape[1:]), dtype=self.dtype)
+        for b in np.unique(which):
+            chosen = which == b
+            out[chosen] = self._block(int(b))[ids[chosen] - self.blocks[b]]
+        return out
+
+
+class SharedStorage(Storage):
+    """Records in Redis, files in ``blobs``, local copies under ``scratch`` (see the module
+    docstring)."""
+
+    def __init__(self, redis_url: str, blobs: Blobs, scratch: Path | str, namespace: str) -> None:
+        import redis
+
+        self.root = Path(scratch)
+        self.uploads_dir = self.root / "uploads"
+        self.uploads_dir.mkdir(parents=True, exist_ok=True)
+        self.blobs = blobs
+        self.client = redis.Redis.from_url(redis_url, socket_connect_timeout=5, socket_timeout=30)
+        self.p = f"mslnet:{hashlib.sha256(namespace.encode()).hexdigest()[:12]}:"
+        self.index = RedisIndex(self.client, self.p)
+
+    # -- records -------------------------------------------------------------------------------
+    def _job_key(self, job_id: str) -> str:
+        return f"{self.p}job:{job_id}"
+
+    def create(self, record: JobRecord, input_file: Path, reservation: str | None = None) -> None:
+        self.blobs.put_file(self.input_key(record), input_file)
+        input_file.unlink(missing_ok=True)
+        with self.client.pipeline() as pipe:
+            pipe.set(self._job_key(record.id), record.model_dump_json(), nx=True)
+            self.index.stage(pipe, None, index_row(record))
+            if reservation is not None:
+                pipe.zrem(f"{self.p}reservations", reservation)
+            pipe.execute()
+
+    def read(self, job_id: str) -> JobRecord | None:
+        if not valid_job_id(job_id):
+            return None
+        raw = self.client.get(self._job_key(job_id))
+        return None if raw is None else JobRecord.model_validate_json(raw)
+
+    def update(
+        self, job_id: str, change: Callable[[JobRecord], JobRecord | None]
+    ) -> JobRecord | None:
+        """Read, change and write a record in one optimistic transaction (retried when another
+        process changed it meanwhile); ``change`` returns None to leave it."""
+        from redis.exceptions import WatchError
+
+        key = self._job_key(job_id)
+        with self.client.pipeline() as pipe:
+            while True:
+                try:
+                    pipe.watch(key)
+                    raw = pipe.get(key)
+                    if raw is None:
+                        return None
+                    record = JobRecord.model_validate_json(raw)
+                    changed = change(record.model_copy(deep=True))
+                    if changed is None:
+                        pipe.unwatch()
+                        return record
+                    pipe.multi()
+                    pipe.set(key, changed.model_dump_json())
+                    if index_row(changed) != index_row(record):
+                        self.index.stage(pipe, index_row(record), index_row(changed))
+                    pipe.execute()
+                    return changed
+                except WatchError:
+                    continue
+
+    def read_many(self, job_ids: list[str]) -> list[JobRecord]:
+        if not job_ids:
+            return []
+        raws = self.client.mget([self._job_key(i) for i in job_ids])
+        return [JobRecord.model_validate_json(r) for r in raws if r is not None]
+
+    def scan(self) -> Iterator[JobRecord]:
+        for key in self.client.scan_iter(match=f"{self.p}job:*", count=500):
+            raw = self.client.get(key)
+            if raw is not None:
+                yield JobRecord.model_validate_json(raw)
+
+    def delete(self, job_id: str) -> bool:
+        record = self.read(job_id)
+        if record is None:
+            return False
+        with self.client.pipeline() as pipe:
+            pipe.delete(self._job_key(job_id))
+            self.index.stage(pipe, index_row(record), None)
+            pipe.execute()
+        self.delete_files(job_id)
+        return True
+
+    def delete_files(self, job_id: str) -> None:
+        self.blobs.delete_prefix(self.key(job_id, ""))
+        self.drop_local(job_id)
+
+    def request_cancel(self, job_id: str) -> None:
+        self.client.set(f"{self.p}cancel:{job_id}", "1", ex=7 * 86_400)
+
+    def cancel_requested(self, job_id: str) -> bool:
+        with self.client.pipeline(transaction=False) as pipe:
+            pipe.exists(f"{self.p}cancel:{job_id}")
+            pipe.exists(self._job_key(job_id))
+            flagged, present = pipe.execute()
+        return bool(flagged) or not present
+
+    # -- idempotency ---------------------------------------------------------------------------
+    def _idempotency_key(self, key: str) -> str:
+        return f"{self.p}idem:{hashlib.sha256(key.encode()).hexdigest()}"
+
+    def job_for_key(self, key: str) -> tuple[JobRecord, str] | None:
+        raw = self.client.get(self._idempotency_key(key))
+        if raw is None:
+            return None
+        job_id, _, fingerprint = raw.decode().partition("\n")
+        record = self.read(job_id)
+        return None if record is None else (record, fingerprint)
+
+    def claim_key(self, key: str, job_id: str, fingerprint: str = "") -> str:
+        name = self._idempotency_key(key)
+        binding = f"{job_id}\n{fingerprint}"
+        if self.client.set(name, binding, nx=True, ex=2 * 86_400):
+            return job_id
+        existing = (self.client.get(name) or b"").decode().partition("\n")[0]
+        if existing and self.read(existing) is not None:
+            return existing
+        self.client.set(name, binding, ex=2 * 86_400)  # the job it named is gone: rebind
+        return job_id
+
+    def prune_keys(self, max_age: float) -> None:
+        """Idempotency keys expire by themselves here."""
+
+    # -- workers -------------------------------------------------------------------------------
+    def write_heartbeat(self, worker: str, info: dict) -> None:
+        body = json.dumps({**info, "worker": worker, "at": time.time()})
+        self.client.set(f"{self.p}worker:{worker}", body, ex=3600)
+
+    def live_workers(self, max_age: float) -> list[dict]:
+        now, alive = time.time(), []
+        for key in self.client.scan_iter(match=f"{self.p}worker:*", count=100):
+            raw = self.client.get(key)
+            if raw is not None:
+                info = json.loads(raw)
+                if now - float(info.get("at", 0)) <= max_age:
+                    alive.append(info)
+        return alive
+
+    def writable(self) -> bool:
+        try:
+            self.client.ping()
+        except Exception:
+            return False
+        return self.blobs.writable()
+
+    # -- files ---------------------------------------------------------------------------------
+    def fetch(self, key: str) -> Path:
+        """A local copy of ``key`` (downloaded once; job files never change once shared)."""
+        path = self.local(key)
+        if not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.blobs.get_file(key, path)
+        return path
+
+    def share(self, key: str) -> None:
+        self.blobs.put_file(key, self.local(key))
+
+    def read_range(self, key: str, start: int, length: int) -> bytes:
+        return self.blobs.read_range(key, start, length)
+
+    def array(self, key: str, blocks=None):
+        if blocks is None:
+            return np.load(self.fetch(key), mmap_mode="r")
+        return RangeArray(self.blobs, key, blocks)
+
+    def delete_work(self, job_id: str) -> None:
+        self.blobs.delete_prefix(self.key(job_id, "work/"))
+        shutil.rmtree(self.work_dir(job_id), ignore_errors=True)
+
+    def drop_local(self, job_id: str) -> None:
+        shutil.rmtree(self.local(self.key(job_id, "")), ignore_errors=True)
+
+    def result_download(self, job_id: str, fmt: str) -> Iterator[bytes]:
+        return self.blobs.iter_bytes(self.result_key(job_id, fmt))
+
+    def result_url(self, job_id: str, fmt: str, filename: str) -> str | None:
+        return self.blobs.presigned_url(self.result_key(job_id, fmt), filename=filename)
