@@ -186,12 +186,13 @@ def _prepare(points, normals, config, model):
 class CloudScores(NamedTuple):
     """Per point of the cloud the network saw, in its order: each band's probability, the
     normals, the graph edges (2, e) from each point sharp at the detection's threshold to its
-    graph neighbours (for the speck filter), and the number of tiles."""
+    graph neighbours (for the speck filter), the number of tiles and the spacing unit h."""
 
     probability: dict[str, np.ndarray]
     normals: np.ndarray
     edges: np.ndarray
     n_tiles: int
+    unit: float = 0.0
 
 
 def _score_rows(features: Features, model, bands, report):
@@ -272,7 +273,7 @@ def score_cloud(
         for stage, seconds in spent.items():
             stages.record(stage, seconds)
         _collect(features, rows, features.order, scores, config.band, threshold)
-        return scores._replace(edges=np.concatenate(scores.edges, axis=1))
+        return scores._replace(edges=np.concatenate(scores.edges, axis=1), unit=features.unit)
 
     stages.begin("plan")
     plan = plan_tiles(points, tile_points=config.tile_points)
@@ -302,7 +303,9 @@ def score_cloud(
         del features
     if not done.all():
         raise RuntimeError(f"{int((~done).sum())} points were in no tile (a tiling bug)")
-    return scores._replace(edges=np.concatenate(scores.edges, axis=1), n_tiles=plan.n_tiles)
+    return scores._replace(
+        edges=np.concatenate(scores.edges, axis=1), n_tiles=plan.n_tiles, unit=scale.unit
+    )
 
 
 def detect(
@@ -368,6 +371,7 @@ def detect(
         model=model.info,
         kept_indices=None if kept is None else kept.indices,
         tiles=scores.n_tiles,
+        spacing=float(scores.unit),
         timings=stages.timings,
     )
 

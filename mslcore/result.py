@@ -24,6 +24,8 @@ class Detection:
     kept_indices : (m,) int64 indices of the points the network saw, when a preview
         (``DetectConfig.target_points``) simplified the cloud; None at full resolution.
     tiles : how many spatial tiles the cloud was described in (1: whole).
+    spacing : the spacing unit h the network's distances were measured in (of the points it
+        saw), or None where unknown; ``trace_curves`` works in it.
     """
 
     points: np.ndarray
@@ -37,6 +39,7 @@ class Detection:
     model: dict[str, str] = field(default_factory=dict)
     kept_indices: np.ndarray | None = None
     tiles: int = 1
+    spacing: float | None = None
 
     @property
     def network_points(self) -> int:

@@ -1,0 +1,695 @@
+"""Sharp points to curves: the feature network as lines, circular arcs, circles and polylines.
+
+``trace_curves`` works on the sharp points of a ``Detection`` only (a few per cent of a cloud),
+in the spacing unit h, with array operations throughout (loops run over curves, never points):
+
+1. **Centre line.** The sharp band, about 2 h wide, is contracted onto its centre line: each
+   sharp point moves onto the principal line of its sharpness-weighted neighbourhood (a few
+   rounds, fixed neighbours), then, where its neighbourhood's normals fall into two faces, onto
+   the intersection of the two planes fitted to them (the edge itself: the band's centroid of a
+   convex edge lies inside the solid).
+2. **Nodes.** The contracted points are thinned to nodes about h apart (Poisson disk); every
+   sharp point is explained by its nearest node.
+3. **Chains.** Each node with a clear tangent links to its nearest node ahead and behind
+   (within a cone of its tangent); mutual links form chains (open or closed). Nodes without a
+   clear tangent are where curves meet.
+4. **Corners and gaps.** Chains are split where the direction turns sharply; chain ends that
+   gather (with the tangent-less nodes between them) are joined when two continue one another,
+   and meet at a corner otherwise (three or more ends, or a turn); ends facing each other across
+   a small gap are joined.
+5. **Fits.** Each curve is fitted as a line, else a circular arc (a circle when closed), else
+   kept as a smoothed polyline.
+
+A tiled detection (``Detection.tiles`` > 1) already answers for the whole cloud in input order,
+so one trace over all its sharp points gives curves that cross tile borders whole: there is
+nothing to stitch.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+from scipy.spatial import cKDTree
+
+from mslcore.errors import InputError, as_points
+from mslcore.result import Detection
+
+__all__ = ["Curve", "Curves", "trace_curves"]
+
+KINDS = ("line", "arc", "circle", "polyline")
+CONTRACTION_K = 24  # neighbours of a sharp point in the contraction (the band holds ~10 in 2.5 h)
+CONTRACTION_RADIUS = 2.5  # h
+CONTRACTION_ROUNDS = 3
+EDGE_K = 32  # neighbours whose normals and positions give the two planes of an edge
+EDGE_RADIUS = 3.5  # h
+EDGE_MIN = 2  # points of each face, at least
+NODE_SPACING = 0.7  # h between nodes
+TANGENT_K = 10
+TANGENT_RADIUS = 3.5  # h
+LINK_K = 8
+LINK_RADIUS = 2.5  # h: the next node along a curve is 1-2 h away
+LINK_CONE = 0.7  # cos of the half-angle of the cone a node looks for its neighbours in
+CLUSTER_RADIUS = 3.0  # h: chain ends and tangent-less nodes this close gather into one meeting
+GAP_CONE = 0.9  # cos of the angle up to which ends across a gap face each other
+END_NODES = 6  # nodes whose line gives the direction out of a chain end
+MIN_CHAIN = 3  # nodes of a chain, at least
+TURN_SPAN = 2  # nodes either side over which a chain's turning angle is measured
+ARC_STEP_DEG = 5.0  # sampling of fitted arcs and circles, at most this many degrees a step
+
+
+@dataclass
+class Curve:
+    """One traced curve.
+
+    points : (m, 3) float64 vertices in order (a closed curve does not repeat its first one):
+        a line's two ends, an arc's or circle's samples, a polyline's smoothed nodes.
+    closed : whether the curve is a loop.
+    kind : "line", "arc", "circle" or "polyline".
+    indices : (k,) int64 sorted indices of the input points the curve explains.
+    corners : (start, end) indices into ``Curves.corners`` of the corners the curve ends at,
+        -1 for a free end (both -1 when closed).
+    direction : (3,) unit direction of a line, start to end; None for other kinds.
+    center, normal, radius : an arc's or circle's centre (3,), unit axis (3,) and radius (the
+        arc runs counter-clockwise about ``normal``); None for lines and polylines.
+    sweep : an arc's angle in radians (2 pi for a circle); None for lines and polylines.
+    """
+
+    points: np.ndarray
+    closed: bool
+    kind: str
+    indices: np.ndarray
+    corners: tuple[int, int] = (-1, -1)
+    direction: np.ndarray | None = None
+    center: np.ndarray | None = None
+    normal: np.ndarray | None = None
+    radius: float | None = None
+    sweep: float | None = None
+
+    @property
+    def length(self) -> float:
+        """Length of the polyline through ``points`` (closing segment included when closed)."""
+        p = self.points
+        if len(p) < 2:
+            return 0.0
+        if self.closed:
+            p = np.vstack([p, p[:1]])
+        return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+    def to_json(self) -> dict:
+        """A JSON-ready dict: kind, closed, points, length, corners, indices and the fit."""
+        out = {
+            "kind": self.kind,
+            "closed": self.closed,
+            "points": np.round(self.points, 9).tolist(),
+            "length": round(self.length, 9),
+            "corners": [int(c) for c in self.corners],
+        }
+        for name in ("direction", "center", "normal"):
+            value = getattr(self, name)
+            if value is not None:
+                out[name] = np.round(value, 9).tolist()
+        if self.radius is not None:
+            out["radius"] = round(float(self.radius), 9)
+            out["sweep_deg"] = round(float(np.degrees(self.sweep)), 6)
+        out["indices"] = self.indices.tolist()
+        return out
+
+
+@dataclass
+class Curves:
+    """What ``trace_curves`` answers.
+
+    curves : the traced curves, longest first.
+    corners : (c, 3) float64 points where three or more curves meet or a curve turns sharply.
+    spacing : the spacing unit h the trace worked in.
+    seconds : time the trace took.
+    """
+
+    curves: list[Curve]
+    corners: np.ndarray
+    spacing: float
+    seconds: float = 0.0
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.curves)
+
+    def to_json(self) -> dict:
+        """``{"curves": [...], "corners": [[x, y, z], ...], "spacing": h}``."""
+        return {
+            "curves": [c.to_json() for c in self.curves],
+            "corners": np.round(self.corners, 9).tolist(),
+            "spacing": self.spacing,
+        }
+
+
+def trace_curves(
+    points: np.ndarray,
+    detection: Detection,
+    *,
+    spacing: float | None = None,
+    corner_angle: float = 40.0,
+    gap: float = 4.0,
+    min_length: float = 2.0,
+    tolerance: float = 0.3,
+) -> Curves:
+    """Trace the sharp points of a detection into curves, split at corners and fitted.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        The cloud the detection answers for, in input order (``detection.points``).
+    detection : Detection
+        Its ``labels`` pick the sharp points, ``sharpness`` weighs them, ``normals`` locate the
+        edge between two faces. Whole clouds and tiled ones alike (see the module docstring).
+    spacing : float, optional
+        The spacing unit h; default ``detection.spacing``, else a quick estimate from a sample.
+    corner_angle : float
+        Degrees: a chain splits where its direction turns by more than this, and two chain ends
+        continue one another when their directions differ by less.
+    gap : float
+        Chain ends facing each other up to this many h apart are joined across the gap.
+    min_length : float
+        Curves shorter than this many h, meeting no corner, are left out (stray detections).
+    tolerance : float
+        RMS deviation, in h, up to which a curve is fitted as a line or an arc (its largest
+        deviation may be three times this).
+
+    Returns
+    -------
+    Curves
+        The curves (points (m, 3), closed, kind, fit, the input indices each explains) and the
+        corners (c, 3).
+    """
+    start = time.perf_counter()
+    points = as_points(points)
+    if not isinstance(detection, Detection):
+        raise InputError("detection must be the Detection that detect returned", "bad_input")
+    if len(points) != detection.n_points:
+        raise InputError(
+            f"points ({len(points)}) and detection ({detection.n_points}) differ in length",
+            "bad_shape",
+        )
+    for name, value, low, high in (
+        ("corner_angle", corner_angle, 0.0, 180.0),
+        ("gap", gap, 0.0, np.inf),
+        ("min_length", min_length, 0.0, np.inf),
+        ("tolerance", tolerance, 0.0, np.inf),
+    ):
+        if not (np.isfinite(value) or high == np.inf) or not low < value < high:
+            raise InputError(f"{name} must lie in ({low:g}, {high:g}), got {value!r}", "bad_input")
+    h = spacing if spacing is not None else detection.spacing
+    if h is None or not h > 0:
+        from mslcore.features import rough_spacing
+
+        h = rough_spacing(points) if spacing is None else h
+    if not (np.isfinite(h) and h > 0):
+        raise InputError(f"spacing must be a positive finite number, got {spacing!r}", "bad_input")
+    h = float(h)
+    sharp = np.flatnonzero(np.asarray(detection.labels, dtype=bool))
+    tracer = _Tracer(
+        points[sharp],
+        np.asarray(detection.sharpness, dtype=np.float64)[sharp],
+        np.asarray(detection.normals, dtype=np.float64)[sharp],
+        h,
+        cos_corner=float(np.cos(np.radians(corner_angle))),
+        gap=gap,
+        tolerance=tolerance,
+    )
+    curves, corners = tracer.run(sharp)
+    curves = [c for c in curves if c.closed or c.length >= min_length * h or max(c.corners) >= 0]
+    curves.sort(key=lambda c: -c.length)
+    counts = {kind: sum(c.kind == kind for c in curves) for kind in KINDS}
+    return Curves(curves, corners, h, time.perf_counter() - start, counts)
+
+
+class _Tracer:
+    """The steps of ``trace_curves`` on the sharp points P (m, 3) with weights and normals."""
+
+    def __init__(self, P, weight, normals, h, *, cos_corner, gap, tolerance):
+        self.P, self.weight, self.normals, self.h = P, weight, normals, h
+        self.cos_corner, self.gap, self.tolerance = cos_corner, gap, tolerance
+
+    def run(self, sharp: np.ndarray) -> tuple[list[Curve], np.ndarray]:
+        if len(self.P) < 3:
+            return [], np.zeros((0, 3))
+        X = self.contract()
+        nodes, owner = self.nodes(X)
+        if len(nodes) < 2:
+            return [], np.zeros((0, 3))
+        tangent, linear = self.tangents(nodes)
+        links = self.links(nodes, tangent, linear)
+        order, starts, closed = _walk_chains(links)
+        # chains of one or two nodes are duplicates beside a chain or scraps where curves
+        # meet: their nodes count with the tangent-less ones
+        loose = ~linear
+        chains = []
+        for a, b, c in zip(starts[:-1], starts[1:], closed):
+            if b - a >= MIN_CHAIN:
+                chains += self.split_turns(nodes, order[a:b], bool(c))
+            else:
+                loose[order[a:b]] = True
+        curves, corners = self.assemble(nodes, chains, loose)
+        members = _members(owner, len(nodes))
+        out = []
+        for node_ids, is_closed, ends in curves:
+            indices = np.sort(sharp[np.concatenate([members[i] for i in node_ids])])
+            polyline, core = nodes[node_ids], slice(0, len(node_ids))
+            if not is_closed:
+                head = [corners[ends[0]]] if ends[0] >= 0 else []
+                tail = [corners[ends[1]]] if ends[1] >= 0 else []
+                polyline = np.vstack([*head, polyline, *tail])
+                core = slice(len(head), len(head) + len(node_ids))
+            out.append(self.fit(polyline, core, is_closed, indices, ends))
+        return out, np.asarray(corners, dtype=np.float64).reshape(-1, 3)
+
+    # ---------------------------------------------------------------- 1. centre line
+
+    def contract(self) -> np.ndarray:
+        """(m, 3) the sharp points moved onto the band's centre line, then onto the edge."""
+        P, h = self.P, self.h
+        k = min(CONTRACTION_K, len(P))
+        dist, nbr = cKDTree(P).query(P, k=k, distance_upper_bound=CONTRACTION_RADIUS * h)
+        dist, nbr = dist.reshape(len(P), k), nbr.reshape(len(P), k)
+        valid = nbr < len(P)
+        nbr = np.where(valid, nbr, np.arange(len(P))[:, None])
+        w = np.where(valid, self.weight[nbr] * np.exp(-((dist / (CONTRACTION_RADIUS * h)) ** 2)), 0)
+        w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
+        X = P.copy()
+        for _ in range(CONTRACTION_ROUNDS):
+            Y = X[nbr]
+            centre = np.einsum("mk,mkd->md", w, Y)
+            D = Y - centre[:, None, :]
+            cov = np.einsum("mk,mki,mkj->mij", w, D, D)
+            axis = np.linalg.eigh(cov)[1][:, :, 2]
+            X = centre + np.einsum("md,md->m", X - centre, axis)[:, None] * axis
+        k = min(EDGE_K, len(P))
+        dist, nbr = cKDTree(P).query(P, k=k, distance_upper_bound=EDGE_RADIUS * h)
+        nbr = nbr.reshape(len(P), k)
+        valid = nbr < len(P)
+        return self.onto_edge(X, np.where(valid, nbr, np.arange(len(P))[:, None]), valid)
+
+    def onto_edge(self, X, nbr, valid) -> np.ndarray:
+        """Move each contracted point onto the line where the two planes of its neighbourhood's
+        faces meet, when its normals split into two faces at an angle that locates the line."""
+        P, h = self.P, self.h
+        N = self.normals[nbr]  # (m, k, 3) unoriented
+        rows = np.arange(len(X))
+        # two-means of the unoriented normals, from the point's own normal and the neighbour's
+        # normal least like it
+        first = self.normals
+        alike = np.abs(np.einsum("mkd,md->mk", N, first))
+        second = N[rows, np.argmin(np.where(valid, alike, np.inf), axis=1)]
+        centres = [first, second]
+        for _ in range(3):
+            sims = [np.einsum("mkd,md->mk", N, c) for c in centres]
+            side = np.abs(sims[0]) >= np.abs(sims[1])
+            centres = []
+            for face, sim in ((side, sims[0]), (~side, sims[1])):
+                n = np.einsum("mk,mkd->md", (face & valid) * np.sign(sim), N)
+                centres.append(n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300))
+        planes_n, planes_d, counts = [], [], []
+        for face, n in zip((side, ~side), centres):
+            m = (face & valid).astype(np.float64)
+            counts.append(m.sum(axis=1))
+            centre = np.einsum("mk,mkd->md", m, P[nbr]) / np.maximum(counts[-1], 1)[:, None]
+            planes_n.append(n)
+            planes_d.append(np.einsum("md,md->m", n, centre))
+        nA, nB = planes_n
+        cos_ab = np.abs(np.einsum("md,md->m", nA, nB))
+        ok = (counts[0] >= EDGE_MIN) & (counts[1] >= EDGE_MIN) & (cos_ab < np.cos(np.radians(20.0)))
+        G = np.stack(
+            [
+                np.stack([np.ones(len(X)), np.einsum("md,md->m", nA, nB)], axis=1),
+                np.stack([np.einsum("md,md->m", nA, nB), np.ones(len(X))], axis=1),
+            ],
+            axis=1,
+        )
+        r = np.stack(
+            [
+                np.einsum("md,md->m", nA, X) - planes_d[0],
+                np.einsum("md,md->m", nB, X) - planes_d[1],
+            ],
+            axis=1,
+        )
+        G[~ok] = np.eye(2)
+        lam = np.linalg.solve(G, r[..., None])[..., 0]
+        moved = X - lam[:, :1] * nA - lam[:, 1:] * nB
+        ok &= np.linalg.norm(moved - X, axis=1) <= 1.5 * h
+        out = X.copy()
+        out[ok] = moved[ok]
+        return out
+
+    # ---------------------------------------------------------------- 2. nodes
+
+    def nodes(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """Nodes about NODE_SPACING h apart (the mean of the contracted points each explains),
+        and every sharp point's node."""
+        from mslcore.simplify import simplify
+
+        kept = simplify(X, target_points=None, spacing=NODE_SPACING * self.h)
+        owner = kept.representative
+        count = np.bincount(owner, minlength=len(kept.indices)).astype(np.float64)
+        nodes = np.stack(
+            [np.bincount(owner, X[:, d], minlength=len(count)) for d in range(3)], axis=1
+        )
+        return nodes / count[:, None], owner
+
+    # ---------------------------------------------------------------- 3. chains
+
+    def tangents(self, nodes) -> tuple[np.ndarray, np.ndarray]:
+        """(q, 3) unit tangents and (q,) bool: the node's neighbourhood is a line."""
+        k = min(TANGENT_K, len(nodes))
+        dist, nbr = cKDTree(nodes).query(nodes, k=k, distance_upper_bound=TANGENT_RADIUS * self.h)
+        dist, nbr = dist.reshape(len(nodes), k), nbr.reshape(len(nodes), k)
+        valid = nbr < len(nodes)
+        nbr = np.where(valid, nbr, np.arange(len(nodes))[:, None])
+        Y = nodes[nbr]
+        w = valid.astype(np.float64)
+        centre = np.einsum("qk,qkd->qd", w, Y) / w.sum(axis=1, keepdims=True)
+        D = Y - centre[:, None, :]
+        values, vectors = np.linalg.eigh(np.einsum("qk,qki,qkj->qij", w, D, D))
+        linear = (values[:, 1] <= 0.08 * values[:, 2]) & (valid.sum(axis=1) >= 3)
+        return vectors[:, :, 2], linear
+
+    def links(self, nodes, tangent, linear) -> np.ndarray:
+        """(q, 2) int64 the mutual ahead/behind neighbours of each linear node, -1 for none."""
+        q = len(nodes)
+        k = min(LINK_K + 1, q)
+        dist, nbr = cKDTree(nodes).query(nodes, k=k, distance_upper_bound=LINK_RADIUS * self.h)
+        dist, nbr = dist.reshape(q, k)[:, 1:], nbr.reshape(q, k)[:, 1:]
+        valid = nbr < q
+        nbr = np.where(valid, nbr, 0)
+        step = nodes[nbr] - nodes[:, None, :]
+        along = np.einsum("qkd,qd->qk", step, tangent) / np.maximum(dist, 1e-300)
+        aligned = np.abs(np.einsum("qkd,qd->qk", tangent[nbr], tangent)) >= self.cos_corner
+        ok = valid & linear[nbr] & linear[:, None] & aligned
+        choice = np.full((q, 2), -1, dtype=np.int64)
+        for side, cone in enumerate((along >= LINK_CONE, along <= -LINK_CONE)):
+            candidate = np.where(ok & cone, dist, np.inf)
+            best = np.argmin(candidate, axis=1)
+            found = np.isfinite(candidate[np.arange(q), best])
+            choice[found, side] = nbr[found, best[found]]
+        # keep a link only when the other node chose this one too
+        rows = np.arange(q)[:, None]
+        partner = np.where(choice >= 0, choice, 0)
+        mutual = (choice >= 0) & ((choice[partner, 0] == rows) | (choice[partner, 1] == rows))
+        return np.where(mutual, choice, -1)
+
+    def split_turns(self, nodes, chain, closed) -> list[tuple[np.ndarray, bool]]:
+        """A chain cut where its direction turns by more than the corner angle (at the sharpest
+        node of each run of turning nodes); a cut loop opens at its first cut."""
+        n, s = len(chain), TURN_SPAN
+        if n < 2 * s + 1:
+            return [(chain, closed)]
+        Y = nodes[chain]
+        idx = np.arange(n)
+        if closed:
+            back, ahead = Y[(idx - s) % n], Y[(idx + s) % n]
+            inner = np.ones(n, dtype=bool)
+        else:
+            back, ahead = Y[np.maximum(idx - s, 0)], Y[np.minimum(idx + s, n - 1)]
+            inner = (idx >= s) & (idx < n - s)
+        a, b = Y - back, ahead - Y
+        cos = np.einsum("nd,nd->n", a, b) / np.maximum(
+            np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300
+        )
+        turning = inner & (cos < self.cos_corner)
+        if not turning.any():
+            return [(chain, closed)]
+        cuts = []
+        for run in _runs(turning, closed):
+            cuts.append(run[np.argmin(cos[run])])
+        cuts = sorted(cuts)
+        if closed:
+            rolled = np.roll(chain, -cuts[0])
+            cuts = [c - cuts[0] for c in cuts] + [n]
+            return [(np.append(rolled[a:b], rolled[b % n]), False) for a, b in zip(cuts, cuts[1:])]
+        bounds = [0, *cuts, n - 1]
+        return [(chain[a : b + 1], False) for a, b in zip(bounds, bounds[1:]) if b > a]
+
+    # ---------------------------------------------------------------- 4. corners and gaps
+
+    def assemble(self, nodes, chains, loose):
+        """Join chain ends that continue one another, place corners where ends meet otherwise.
+
+        Returns ([(node ids, closed, (corner at start, corner at end))], corners list)."""
+        h = self.h
+        open_ids = [i for i, (_, c) in enumerate(chains) if not c]
+        if not open_ids:
+            return [(c, True, (-1, -1)) for c, _ in chains], []
+        # chain ends: position and outward direction
+        end_pos, end_dir = [], []
+        for i in open_ids:
+            chain = chains[i][0]
+            for tail in (chain[:END_NODES][::-1], chain[::-1][:END_NODES][::-1]):
+                end_pos.append(nodes[tail[-1]])
+                end_dir.append(_end_direction(nodes[tail]))
+        end_pos, end_dir = np.asarray(end_pos), np.asarray(end_dir)
+        n_ends = len(end_pos)
+        # meetings: ends and tangent-less nodes within CLUSTER_RADIUS of one another
+        loose = np.flatnonzero(loose)
+        members = np.vstack([end_pos, nodes[loose]])
+        pairs = cKDTree(members).query_pairs(CLUSTER_RADIUS * h, output_type="ndarray")
+        group = _components(len(members), pairs)[:n_ends]
+        partner = np.full(n_ends, -1, dtype=np.int64)
+        corner_of = np.full(n_ends, -1, dtype=np.int64)
+        corners = []
+        for g in np.unique(group):
+            ends = np.flatnonzero(group == g)
+            if len(ends) == 2 and end_dir[ends[0]] @ end_dir[ends[1]] <= -self.cos_corner:
+                if ends[0] // 2 != ends[1] // 2 or len(chains[open_ids[ends[0] // 2]][0]) > 3:
+                    partner[ends[0]], partner[ends[1]] = ends[1], ends[0]
+            elif len(ends) >= 2:
+                corner_of[ends] = len(corners)
+                corners.append(_meeting_point(end_pos[ends], end_dir[ends], h))
+        self.join_gaps(end_pos, end_dir, partner, corner_of)
+        curves = [(c, True, (-1, -1)) for c, closed in chains if closed]
+        seen = np.zeros(len(open_ids), dtype=bool)
+
+        def walk(first_end):
+            ids, e = [], first_end
+            corner_start = corner_of[e]
+            while True:
+                piece = e // 2
+                seen[piece] = True
+                chain = chains[open_ids[piece]][0]
+                chain = chain if e % 2 == 0 else chain[::-1]
+                ids.append(chain if not ids else chain[1:] if chain[0] == ids[-1][-1] else chain)
+                out = e ^ 1
+                nxt = partner[out]
+                if nxt < 0:
+                    return np.concatenate(ids), False, (corner_start, corner_of[out])
+                if seen[nxt // 2]:
+                    return np.concatenate(ids), True, (-1, -1)
+                e = nxt
+
+        for e in range(n_ends):
+            if partner[e] < 0 and not seen[e // 2]:
+                curves.append(walk(e))
+        for piece in np.flatnonzero(~seen):
+            if not seen[piece]:
+                node_ids, _, _ = walk(2 * piece)
+                curves.append((node_ids, True, (-1, -1)))
+        return curves, corners
+
+    def join_gaps(self, end_pos, end_dir, partner, corner_of) -> None:
+        """Pair free ends (no partner, no corner) that face each other up to ``gap`` h apart,
+        nearest first."""
+        free = np.flatnonzero((partner < 0) & (corner_of < 0))
+        if len(free) < 2:
+            return
+        pairs = cKDTree(end_pos[free]).query_pairs(self.gap * self.h, output_type="ndarray")
+        if not len(pairs):
+            return
+        i, j = free[pairs[:, 0]], free[pairs[:, 1]]
+        step = end_pos[j] - end_pos[i]
+        length = np.maximum(np.linalg.norm(step, axis=1), 1e-300)
+        facing = (
+            (np.einsum("pd,pd->p", end_dir[i], step) >= GAP_CONE * length)
+            & (np.einsum("pd,pd->p", end_dir[j], -step) >= GAP_CONE * length)
+            & (i // 2 != j // 2)
+        )
+        for p in np.argsort(np.where(facing, length, np.inf))[: int(facing.sum())]:
+            if partner[i[p]] < 0 and partner[j[p]] < 0:
+                partner[i[p]], partner[j[p]] = j[p], i[p]
+
+    # ---------------------------------------------------------------- 5. fits
+
+    def fit(self, polyline, core, closed, indices, ends) -> Curve:
+        """A line, arc or circle fitted to the curve's nodes ``polyline[core]`` (the corners
+        it ends at only place its ends), else the smoothed polyline."""
+        h, tol = self.h, self.tolerance * self.h
+        corners = (int(ends[0]), int(ends[1]))
+        nodes = polyline[core]
+        if len(nodes) < 2:
+            return Curve(polyline, closed, "polyline", indices, corners)
+        centre = nodes.mean(axis=0)
+        vt = np.linalg.svd(nodes - centre, full_matrices=False)[2]
+        if len(vt) < 3:
+            vt = np.vstack([vt, np.zeros((3 - len(vt), 3))])
+        if not closed:
+            direction = vt[0]
+            D = nodes - centre
+            if _fits(np.linalg.norm(D - np.outer(D @ direction, direction), axis=1), tol):
+                t = (polyline[[0, -1]] - centre) @ direction
+                if t[1] < t[0]:
+                    direction = -direction
+                    t = -t
+                ends_xyz = centre + np.outer(t, direction)
+                return Curve(ends_xyz, False, "line", indices, corners, direction=direction)
+        if len(nodes) >= 5:
+            arc = _fit_arc(polyline, core, centre, vt, closed, tol, h)
+            if arc is not None:
+                pts, c, normal, radius, sweep, kind = arc
+                return Curve(pts, closed, kind, indices, corners, None, c, normal, radius, sweep)
+        return Curve(_smooth(polyline, closed), closed, "polyline", indices, corners)
+
+
+def _end_direction(tail: np.ndarray) -> np.ndarray:
+    """Unit direction out of a chain through its last nodes ``tail`` (ending at the tip):
+    their principal line, pointing from the first to the tip."""
+    centred = tail - tail.mean(axis=0)
+    axis = np.linalg.svd(centred, full_matrices=False)[2][0]
+    return axis if (tail[-1] - tail[0]) @ axis >= 0 else -axis
+
+
+def _fits(dist: np.ndarray, tol: float) -> bool:
+    return bool(np.sqrt(np.mean(dist**2)) <= tol and dist.max() <= 3.0 * tol)
+
+
+def _fit_arc(polyline, core, centre, vt, closed, tol, h):
+    """An arc (circle when closed) fitted to ``polyline[core]`` and running from the first to
+    the last point of ``polyline``, or None where none fits."""
+    normal, u, v = vt[2], vt[0], vt[1]
+    D = polyline - centre
+    if not _fits(np.abs(D[core] @ normal), tol):
+        return None
+    x, y = D @ u, D @ v
+    xc, yc = x[core], y[core]
+    A = np.stack([xc, yc, np.ones_like(xc)], axis=1)
+    sol = np.linalg.lstsq(A, xc * xc + yc * yc, rcond=None)[0]
+    cx, cy = sol[0] / 2, sol[1] / 2
+    r2 = sol[2] + cx * cx + cy * cy
+    if not r2 > 0:
+        return None
+    radius = float(np.sqrt(r2))
+    extent = float(np.ptp(polyline, axis=0).max())
+    if radius > 50.0 * max(extent, h):
+        return None
+    if not _fits(np.abs(np.hypot(xc - cx, yc - cy) - radius), tol):
+        return None
+    angle = np.unwrap(np.arctan2(y - cy, x - cx))
+    steps = np.diff(angle)
+    if len(steps) and not ((steps >= -1e-9).all() or (steps <= 1e-9).all()):
+        forward = np.mean(steps > 0)
+        if min(forward, 1 - forward) > 0.1:  # back and forth: not an arc
+            return None
+    c3 = centre + cx * u + cy * v
+    if angle[-1] < angle[0]:  # counter-clockwise about the normal
+        normal, v, angle = -normal, -v, -angle
+    if closed:
+        sweep, kind, a0 = 2 * np.pi, "circle", float(angle[0])
+        if abs(angle[-1] - angle[0]) < 1.5 * np.pi:
+            return None
+    else:
+        sweep, kind, a0 = float(angle[-1] - angle[0]), "arc", float(angle[0])
+        if sweep < np.radians(10.0):
+            return None
+    step = min(np.radians(ARC_STEP_DEG), h / radius)
+    count = max(int(np.ceil(sweep / step)), 2)
+    t = a0 + np.linspace(0.0, sweep, count + (0 if closed else 1), endpoint=not closed)
+    pts = c3 + radius * (np.outer(np.cos(t), u) + np.outer(np.sin(t), v))
+    return pts, c3, normal, radius, float(sweep), kind
+
+
+def _smooth(polyline: np.ndarray, closed: bool) -> np.ndarray:
+    """One pass of a [1, 2, 1] / 4 filter; open ends stay where they are."""
+    if len(polyline) < 3:
+        return polyline
+    if closed:
+        return (np.roll(polyline, 1, axis=0) + 2 * polyline + np.roll(polyline, -1, axis=0)) / 4
+    out = polyline.copy()
+    out[1:-1] = (polyline[:-2] + 2 * polyline[1:-1] + polyline[2:]) / 4
+    return out
+
+
+def _meeting_point(pos: np.ndarray, direction: np.ndarray, h: float) -> np.ndarray:
+    """The point nearest to the lines through the ends along their directions, or the ends'
+    mean where those lines do not pin one down near the ends."""
+    mean = pos.mean(axis=0)
+    projector = np.eye(3)[None] - direction[:, :, None] * direction[:, None, :]
+    A, b = projector.sum(axis=0), np.einsum("eij,ej->i", projector, pos)
+    if np.linalg.cond(A) > 1e3:
+        return mean
+    x = np.linalg.solve(A, b)
+    return x if np.linalg.norm(x - mean) <= 3.0 * h else mean
+
+
+def _members(owner: np.ndarray, n: int) -> list[np.ndarray]:
+    """For every node, the sharp points (positions) it explains."""
+    order = np.argsort(owner, kind="stable")
+    bounds = np.searchsorted(owner[order], np.arange(n + 1))
+    return [order[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+def _components(n: int, pairs: np.ndarray) -> np.ndarray:
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    return connected_components(graph.tocsr(), directed=False)[1]
+
+
+def _runs(mask: np.ndarray, closed: bool) -> list[np.ndarray]:
+    """Index runs of True in ``mask`` (wrapping around when ``closed``)."""
+    idx = np.flatnonzero(mask)
+    if not len(idx):
+        return []
+    breaks = np.flatnonzero(np.diff(idx) > 1) + 1
+    runs = np.split(idx, breaks)
+    if closed and len(runs) > 1 and runs[0][0] == 0 and runs[-1][-1] == len(mask) - 1:
+        runs = [np.concatenate([runs[-1], runs[0]]), *runs[1:-1]]
+    return runs
+
+
+@njit(cache=True)
+def _walk_chains(links):
+    """Chains of a graph of degree <= 2 given as (q, 2) neighbour ids (-1: none): the node
+    order, chain start offsets (c + 1,) and closed flags (c,); open chains first."""
+    q = links.shape[0]
+    seen = np.zeros(q, dtype=np.bool_)
+    order = np.empty(q, dtype=np.int64)
+    starts = [0]
+    closed = []
+    t = 0
+    for phase in range(2):
+        for s in range(q):
+            if seen[s]:
+                continue
+            degree = (links[s, 0] >= 0) + (links[s, 1] >= 0)
+            if phase == 0 and degree == 2:
+                continue
+            previous, current = -1, s
+            is_closed = False
+            while True:
+                seen[current] = True
+                order[t] = current
+                t += 1
+                nxt = -1
+                for side in range(2):
+                    cand = links[current, side]
+                    if cand >= 0 and cand != previous and not seen[cand]:
+                        nxt = cand
+                        break
+                if nxt < 0:
+                    if phase == 1:
+                        is_closed = True
+                    break
+                previous, current = current, nxt
+            starts.append(t)
+            closed.append(is_closed)
+    return order, np.array(starts, dtype=np.int64), np.array(closed, dtype=np.bool_)
