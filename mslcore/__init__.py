@@ -17,4 +17,19 @@ def detect(points, normals=None, config=None, progress=None) -> Detection:
     return _detect(points, normals=normals, config=config, progress=progress)
 
 
-__all__ = ["Detection", "DetectConfig", "InputError", "TrainConfig", "detect", "__version__"]
+def trace_curves(points, detection, **options):
+    """Trace a detection's sharp points into curves (see ``mslcore.curves.trace_curves``)."""
+    from mslcore.curves import trace_curves as _trace
+
+    return _trace(points, detection, **options)
+
+
+__all__ = [
+    "Detection",
+    "DetectConfig",
+    "InputError",
+    "TrainConfig",
+    "detect",
+    "trace_curves",
+    "__version__",
+]

@@ -99,6 +99,12 @@ def _add_detect(sub) -> None:
         default="vertices",
         help="for mesh inputs: take the vertices or sample the surface",
     )
+    p.add_argument(
+        "--curves",
+        choices=("json", "obj", "dxf", "geojson"),
+        help="also trace the sharp points into curves (lines, arcs, circles, polylines) and "
+        "write them beside each output as <output stem>.curves.<format>",
+    )
     p.add_argument("--ascii", action="store_true", help="write ascii PLY instead of binary")
     p.add_argument(
         "--viewer",
@@ -166,6 +172,7 @@ def _run_detect(args) -> int:
                     ascii=args.ascii,
                     viewer=args.viewer,
                 )
+            curves_target = _write_curves(args.curves, target, result)
         except InputError as exc:
             _fail(f"{source}: {exc}", EXIT_BAD_INPUT)
             status = EXIT_BAD_INPUT
@@ -178,10 +185,25 @@ def _run_detect(args) -> int:
             total = sum(result.timings.values())
             print(
                 f"{source} -> {target}: {result.n_sharp} of {result.n_points} points sharp "
-                f"(threshold {result.threshold:.3f}, {total:.2f} s)",
+                f"(threshold {result.threshold:.3f}, {total:.2f} s)"
+                + (f"; {curves_target}" if curves_target else ""),
                 file=sys.stderr,
             )
     return status
+
+
+def _write_curves(fmt: str | None, target: Path, result) -> str:
+    """Trace ``result``'s curves and write them beside ``target``; a summary ("" for none)."""
+    if fmt is None:
+        return ""
+    from mslcore.curves import trace_curves
+    from mslcore.curves_io import curves_path, write_curves
+
+    curves = trace_curves(result.points, result)
+    path = curves_path(target, fmt)
+    write_curves(path, curves, format=fmt)
+    result.timings["curves"] = curves.seconds
+    return f"{len(curves)} curves, {len(curves.corners)} corners -> {path}"
 
 
 class _ProgressBar:

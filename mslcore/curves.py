@@ -50,7 +50,7 @@ NODE_SPACING = 0.7  # h between nodes
 TANGENT_K = 10
 TANGENT_RADIUS = 3.5  # h
 LINK_K = 8
-LINK_RADIUS = 2.5  # h: the next node along a curve is 1-2 h away
+LINK_RADIUS = 3.0  # h: the next node along a curve is 1-2 h away
 LINK_CONE = 0.7  # cos of the half-angle of the cone a node looks for its neighbours in
 CLUSTER_RADIUS = 3.0  # h: chain ends and tangent-less nodes this close gather into one meeting
 GAP_CONE = 0.9  # cos of the angle up to which ends across a gap face each other
@@ -137,6 +137,9 @@ class Curves:
     def __len__(self) -> int:
         return len(self.curves)
 
+    def __iter__(self):
+        return iter(self.curves)
+
     def to_json(self) -> dict:
         """``{"curves": [...], "corners": [[x, y, z], ...], "spacing": h}``."""
         return {
@@ -176,7 +179,7 @@ def trace_curves(
         Curves shorter than this many h, meeting no corner, are left out (stray detections).
     tolerance : float
         RMS deviation, in h, up to which a curve is fitted as a line or an arc (its largest
-        deviation may be three times this).
+        deviation may be four times this).
 
     Returns
     -------
@@ -255,8 +258,12 @@ class _Tracer:
         curves, corners = self.assemble(nodes, chains, loose)
         members = _members(owner, len(nodes))
         out = []
+        claimed = np.zeros(len(nodes), dtype=bool)  # a node where a curve turns ends two
         for node_ids, is_closed, ends in curves:
-            indices = np.sort(sharp[np.concatenate([members[i] for i in node_ids])])
+            own = node_ids[~claimed[node_ids]]
+            claimed[node_ids] = True
+            rows = [members[i] for i in own] or [np.zeros(0, dtype=np.int64)]
+            indices = np.sort(sharp[np.concatenate(rows)])
             polyline, core = nodes[node_ids], slice(0, len(node_ids))
             if not is_closed:
                 head = [corners[ends[0]]] if ends[0] >= 0 else []
@@ -558,7 +565,7 @@ def _end_direction(tail: np.ndarray) -> np.ndarray:
 
 
 def _fits(dist: np.ndarray, tol: float) -> bool:
-    return bool(np.sqrt(np.mean(dist**2)) <= tol and dist.max() <= 3.0 * tol)
+    return bool(np.sqrt(np.mean(dist**2)) <= tol and dist.max() <= 4.0 * tol)
 
 
 def _fit_arc(polyline, core, centre, vt, closed, tol, h):

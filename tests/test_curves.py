@@ -1,0 +1,177 @@
+"""Tracing sharp points into curves: on generated parts with exact edges, through the writers
+(read back by real readers: json, trimesh, ezdxf) and through the command line."""
+
+import json
+import subprocess
+import sys
+
+import ezdxf
+import numpy as np
+import pytest
+import trimesh
+
+from mslcore import InputError, trace_curves
+from mslcore.curve_eval import curve_metrics, true_curves
+from mslcore.curves_io import CURVE_FORMATS, curves_path, write_curves
+from mslcore.pipeline import detect
+from mslcore.result import Detection
+from mslcore.synthetic import TEST_SETS, make_cloud
+
+
+@pytest.fixture(scope="module")
+def part():
+    """A generated 10k-point part, its detection and its curves."""
+    cloud = make_cloud(TEST_SETS["clean"]["seeds"][5], n_points=10_000)
+    detection = detect(cloud.points)
+    return cloud, detection, trace_curves(cloud.points, detection)
+
+
+def _labeled(points, sharp):
+    """A Detection whose sharp points are ``sharp`` (for geometry with known curves)."""
+    n = len(points)
+    return Detection(
+        points=points,
+        normals=np.tile([0.0, 0.0, 1.0], (n, 1)).astype(np.float32),
+        sharpness=sharp.astype(np.float32),
+        labels=sharp,
+        threshold=0.5,
+        spacing=None,
+    )
+
+
+def test_traced_curves_lie_on_the_true_edges(part):
+    cloud, detection, curves = part
+    assert curves.spacing == pytest.approx(detection.spacing)
+    assert 0 < len(curves) and {c.kind for c in curves} <= {"line", "arc", "circle", "polyline"}
+    scores = curve_metrics(curves, cloud.sharp_segments, cloud.spacing)
+    assert scores["accuracy_h"] < 0.6
+    assert scores["completeness"] > 0.7
+    explained = np.concatenate([c.indices for c in curves])
+    assert np.isin(explained, np.flatnonzero(detection.labels)).all()
+    assert len(np.unique(explained)) == len(explained)  # each point explained once
+
+
+def test_a_box_frame_gives_twelve_lines_and_eight_corners():
+    rng = np.random.default_rng(0)
+    h = 0.01
+    # 3 points per h, evenly spread with jitter, in a tube about 1 h thick around each of a
+    # cube's 12 edges
+    corners = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
+    edges = [
+        (a, b)
+        for a in range(8)
+        for b in range(a + 1, 8)
+        if np.abs(corners[a] - corners[b]).sum() == 1
+    ]
+    parts = []
+    for a, b in edges:
+        t = (np.arange(300) + rng.uniform(0, 1, 300)) / 300
+        offset = rng.normal(scale=0.4 * h, size=(300, 3))
+        parts.append(corners[a] + t[:, None] * (corners[b] - corners[a]) + offset)
+    points = np.concatenate(parts)
+    curves = trace_curves(points, _labeled(points, np.ones(len(points), bool)), spacing=h)
+    lines = [c for c in curves if c.kind == "line"]
+    assert len(lines) == 12 and len(curves) == 12
+    assert len(curves.corners) == 8
+    assert np.abs(np.sort(curves.corners, axis=0) - np.sort(corners, axis=0)).max() < 3 * h
+    for c in lines:
+        assert c.length == pytest.approx(1.0, abs=4 * h)
+
+
+def test_a_circle_is_one_closed_circle_with_its_centre_and_radius():
+    rng = np.random.default_rng(1)
+    h, radius = 0.01, 0.3
+    angle = rng.uniform(0, 2 * np.pi, 600)
+    points = np.column_stack([radius * np.cos(angle), radius * np.sin(angle), np.zeros(600)])
+    points += rng.normal(scale=0.3 * h, size=points.shape)
+    curves = trace_curves(points, _labeled(points, np.ones(600, bool)), spacing=h)
+    assert len(curves) == 1
+    circle = curves.curves[0]
+    assert circle.kind == "circle" and circle.closed
+    assert circle.radius == pytest.approx(radius, abs=h)
+    assert np.linalg.norm(circle.center) < h
+    assert abs(abs(circle.normal[2]) - 1) < 1e-3
+
+
+def test_no_sharp_points_give_no_curves_and_bad_input_is_refused(part):
+    cloud, detection, _ = part
+    none = _labeled(cloud.points, np.zeros(len(cloud.points), bool))
+    empty = trace_curves(cloud.points, none, spacing=cloud.spacing)
+    assert len(empty) == 0 and empty.corners.shape == (0, 3)
+    with pytest.raises(InputError, match="differ in length"):
+        trace_curves(cloud.points[:10], detection)
+    with pytest.raises(InputError, match="gap"):
+        trace_curves(cloud.points, detection, gap=-1)
+
+
+def test_true_curves_split_a_square_at_its_corners():
+    square = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    segments = np.stack([square, np.roll(square, -1, axis=0)], axis=1)
+    truth = true_curves(segments)
+    assert truth.n_curves == 4 and len(truth.corners) == 4
+
+
+def test_every_format_is_read_back_by_a_real_reader(part, tmp_path):
+    _, _, curves = part
+    for fmt in CURVE_FORMATS:
+        write_curves(tmp_path / f"part.curves.{fmt}", curves)
+    data = json.loads((tmp_path / "part.curves.json").read_text())
+    assert len(data["curves"]) == len(curves) and len(data["corners"]) == len(curves.corners)
+    first = data["curves"][0]
+    assert {"kind", "closed", "points", "indices"} <= set(first)
+    np.testing.assert_allclose(first["points"], curves.curves[0].points, atol=1e-8)
+
+    geo = json.loads((tmp_path / "part.curves.geojson").read_text())
+    assert geo["type"] == "FeatureCollection"
+    lines = [f for f in geo["features"] if f["geometry"]["type"] == "LineString"]
+    assert len(lines) == len(curves)
+    assert all(len(xyz) == 3 for f in lines for xyz in f["geometry"]["coordinates"])
+
+    doc = ezdxf.readfile(tmp_path / "part.curves.dxf")
+    polylines = doc.modelspace().query("POLYLINE")
+    assert len(polylines) == len(curves) and all(p.is_3d_polyline for p in polylines)
+    assert len(doc.modelspace().query("POINT")) == len(curves.corners)
+    np.testing.assert_allclose(
+        [tuple(v.dxf.location) for v in polylines[0].vertices], curves.curves[0].points, atol=1e-9
+    )
+
+    # trimesh reads the vertices (it skips OBJ's `l` elements); the `l` lines index them
+    obj = trimesh.load(tmp_path / "part.curves.obj", process=False)
+    vertices = np.asarray(obj.vertices)
+    n_curve_vertices = sum(len(c.points) for c in curves)
+    assert len(vertices) == n_curve_vertices + len(curves.corners)
+    text = (tmp_path / "part.curves.obj").read_text().splitlines()
+    polylines = [[int(i) - 1 for i in line.split()[1:]] for line in text if line.startswith("l ")]
+    assert len(polylines) == len(curves)
+    for ids, curve in zip(polylines, curves):
+        ring = np.vstack([curve.points, curve.points[:1]]) if curve.closed else curve.points
+        np.testing.assert_allclose(vertices[ids], ring, atol=1e-6)
+
+
+def test_curves_path_sits_beside_the_output():
+    assert curves_path("out/part.sharp.ply", "json").as_posix() == "out/part.sharp.curves.json"
+    assert curves_path("D/part.ply", "dxf").as_posix() == "D/part.curves.dxf"
+
+
+def test_cli_writes_curves_beside_each_output(part, tmp_path):
+    cloud, _, _ = part
+    source = tmp_path / "part.npy"
+    np.save(source, cloud.points)
+
+    def mslnet(*args):
+        return subprocess.run(
+            [sys.executable, "-m", "mslcore.cli", *map(str, args)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+
+    run = mslnet("detect", source, "-o", tmp_path / "part.sharp.ply", "--curves", "json")
+    assert run.returncode == 0, run.stderr
+    data = json.loads((tmp_path / "part.sharp.curves.json").read_text())
+    assert data["curves"] and "curves" in run.stderr
+    run = mslnet("detect", source, "--out-dir", tmp_path / "D", "--curves", "dxf", "-q")
+    assert run.returncode == 0, run.stderr
+    assert len(ezdxf.readfile(tmp_path / "D" / "part.curves.dxf").modelspace().query("POLYLINE"))
+    run = mslnet("detect", source, "-o", tmp_path / "x.ply", "--curves", "svg")
+    assert run.returncode == 2
