@@ -17,11 +17,14 @@ from __future__ import annotations
 import io
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mslcore.curves import Curves
 from mslcore.errors import InputError
+
+if TYPE_CHECKING:  # the API process reads the formats without the tracer's imports
+    from mslcore.curves import Curves
 
 __all__ = ["CURVE_FORMATS", "curves_bytes", "curves_path", "write_curves"]
 

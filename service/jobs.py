@@ -239,6 +239,22 @@ class JobService:
         stem = Path(record.name or record.input_filename or job_id).stem or job_id
         return self.storage.result_path(job_id, fmt), MEDIA_TYPES[fmt], f"{stem}.sharp.{fmt}"
 
+    def curves(self, job_id: str, fmt: str, caller: Caller) -> tuple[Path, str, str]:
+        """(path, media type, download name) of the curves of a finished job run with curves."""
+        from mslcore.curves_io import MEDIA_TYPES as CURVE_MEDIA_TYPES
+
+        path, _, name = self.result(job_id, "json", None, caller)  # same rules as a result
+        record = self.get(job_id, caller)
+        path = self.storage.curves_path(job_id, fmt)
+        if not record.parameters.curves or not path.is_file():
+            raise ApiError(
+                404,
+                "no_curves",
+                f"job {job_id} was run without curves; submit it again with curves=true",
+            )
+        stem = name.removesuffix(".sharp.json")
+        return path, CURVE_MEDIA_TYPES[fmt], f"{stem}.curves.{fmt}"
+
     @staticmethod
     def _format_from_accept(accept: str | None) -> str | None:
         for item in (accept or "").split(","):

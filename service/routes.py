@@ -17,6 +17,7 @@ from service.schemas import ErrorBody, Health, Info, Job, JobList, JobParameters
 from worker.jobs import public_record
 
 ResultFormat = Literal["ply", "json", "npz", "las", "laz"]
+CurveFormat = Literal["json", "obj", "dxf", "geojson"]
 ERRORS = {s: {"model": ErrorBody} for s in (400, 401, 404, 409, 410, 413, 415, 422, 429, 503)}
 UPLOAD_BODY = {
     "requestBody": {
@@ -54,7 +55,7 @@ async def create_job(
     idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
 ):
     """Upload a cloud and queue its detection; parameters as form fields or query parameters
-    (threshold, min_feature_points, band, normals, target_points, output_format, name,
+    (threshold, min_feature_points, band, normals, target_points, output_format, curves, name,
     callback_url)."""
     record, _ = await jobs.submit(request, idempotency_key, api_key)
     response.headers["Location"] = f"/v1/jobs/{record.id}"
@@ -100,6 +101,17 @@ def get_result(
     accept: Annotated[str | None, Header()] = None,
 ):
     path, media_type, filename = jobs.result(job_id, format, accept, api_key)
+    return FileResponse(path, media_type=media_type, filename=filename)
+
+
+@v1.get(
+    "/jobs/{job_id}/curves",
+    summary="Download the curves traced for a job run with curves=true",
+    response_class=FileResponse,
+    responses={200: {"content": {"application/json": {}, "application/dxf": {}}}},
+)
+def get_curves(job_id: str, jobs: JobsDep, api_key: ApiKey, format: CurveFormat = "json"):
+    path, media_type, filename = jobs.curves(job_id, format, api_key)
     return FileResponse(path, media_type=media_type, filename=filename)
 
 

@@ -62,6 +62,11 @@ class JobParametersIn(BaseModel):
         description="the default format of the result "
         "(ply, json and npz are always produced; las/laz need LAS input)",
     )
+    curves: bool = Field(
+        False,
+        description="also trace the sharp points into curves (lines, arcs, circles, polylines),"
+        " downloadable from /v1/jobs/{id}/curves as json, obj, dxf or geojson",
+    )
     name: str | None = Field(None, max_length=200, description="a client label for the job")
     callback_url: str | None = Field(
         None,
@@ -78,6 +83,7 @@ class JobParameters(BaseModel):
     normals: str | None
     target_points: int | None
     output_format: str
+    curves: bool = False
 
 
 class JobInput(BaseModel):

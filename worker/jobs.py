@@ -8,6 +8,7 @@ worker machine)::
     jobs/<id>/cancel          present once a cancel was requested (the worker checks it)
     jobs/<id>/input[.<ext>]   the uploaded cloud, as uploaded (with the client's extension if known)
     jobs/<id>/result.<fmt>    results: result.ply, result.json, result.npz (+ result.las/laz)
+    jobs/<id>/curves.<fmt>    traced curves (jobs run with curves): json, obj, dxf, geojson
     uploads/<random>.part     uploads being streamed in (moved into the job directory once valid)
     idempotency/<sha256>      the job id an ``Idempotency-Key`` created
     workers/<host>.json       worker heartbeats (``/readyz`` looks for a fresh one)
@@ -54,6 +55,7 @@ class JobParameters(BaseModel):
     normals: str | None = None
     target_points: int | None = None
     output_format: str = "ply"
+    curves: bool = False  # also trace the sharp points into curves (``curves_path``)
 
 
 class JobRecord(BaseModel):
@@ -150,6 +152,14 @@ class LocalStorage(Storage):
             raise ValueError(f"not a result format: {fmt!r}")
         return self.job_dir(job_id) / f"result.{fmt}"
 
+    def curves_path(self, job_id: str, fmt: str) -> Path:
+        """``jobs/<id>/curves.<fmt>``: the traced curves of a job run with ``curves``."""
+        from mslcore.curves_io import CURVE_FORMATS
+
+        if fmt not in CURVE_FORMATS:
+            raise ValueError(f"not a curves format: {fmt!r}")
+        return self.job_dir(job_id) / f"curves.{fmt}"
+
     def new_upload_path(self) -> Path:
         return self.uploads_dir / f"{uuid.uuid4().hex}.part"
 
@@ -231,6 +241,8 @@ class LocalStorage(Storage):
         for path in folder.glob("input*"):
             path.unlink(missing_ok=True)
         for path in folder.glob("result.*"):
+            path.unlink(missing_ok=True)
+        for path in folder.glob("curves.*"):
             path.unlink(missing_ok=True)
 
     # -- cancellation --------------------------------------------------------------------------
@@ -317,6 +329,8 @@ def public_record(record: JobRecord) -> dict:
     if record.state == "succeeded":
         links["result"] = f"{base}/result"
         links.update({f"result_{fmt}": f"{base}/result?format={fmt}" for fmt in record.results})
+        if record.parameters.curves:
+            links["curves"] = f"{base}/curves"
     if not record.finished:
         links["cancel"] = f"{base}/cancel"
     return {

@@ -244,6 +244,17 @@ class JobRunner:
         finally:
             stop.set()
 
+    def _write_curves(self, job_id: str, detection) -> float:
+        """Trace the detection's curves and write them in every curves format; the seconds."""
+        from mslcore.curves import trace_curves
+        from mslcore.curves_io import CURVE_FORMATS, write_curves
+
+        start = time.perf_counter()
+        curves = trace_curves(detection.points, detection)
+        for fmt in CURVE_FORMATS:
+            write_curves(self.storage.curves_path(job_id, fmt), curves, format=fmt)
+        return time.perf_counter() - start
+
     def _run(self, record: JobRecord, me: str) -> None:
         from mslcore.pipeline import detect  # torch stays out of processes that never run a job
 
@@ -267,6 +278,9 @@ class JobRunner:
                 self.storage.result_path(record.id, fmt), cloud, detection, format=fmt
             )
         timings["write"] = time.perf_counter() - start
+        if record.parameters.curves:
+            progress("curves", 0.0)
+            timings["curves"] = self._write_curves(record.id, detection)
         if self.storage.cancel_requested(record.id):
             raise JobCancelled()
         self._finish(
