@@ -311,3 +311,43 @@ def test_a_million_points_parse_and_draw_in_one_call(page):
     assert int(result["shown"]) > 0
     assert result["parse"] < 3000 and result["recolour"] < 500
     no_console_errors(page)
+
+
+def test_curves_are_drawn_over_the_cloud_and_offered_for_download(page, stack):
+    page.check('input[name="curves"]')
+    row = upload(page, "curves-5.ply", ply_bytes(make_cloud(5, n_points=6000).points))
+    expect(row.locator(".state")).to_have_text("succeeded", timeout=90_000)
+    job_id = row.get_attribute("data-job-id")
+    curves = stack.client.get(f"/v1/jobs/{job_id}/curves").json()["curves"]
+    assert curves
+    row.locator("button.view").click()
+    legend = page.locator("#curves-legend")
+    expect(legend).to_have_attribute("data-drawn", str(len(curves)))
+    expect(page.locator("#viewer-status")).to_contain_text(f"{len(curves)} curves")
+    for kind in {c["kind"] for c in curves}:
+        count = sum(c["kind"] == kind for c in curves)
+        expect(legend.locator(f'[data-kind="{kind}"]')).to_have_attribute("data-count", str(count))
+    # the toggle takes the lines off the canvas: fewer drawn pixels once they are hidden
+    page.check("#only-sharp")
+    with_lines = pixels(canvas_shot(page))[0]
+    page.uncheck("#show-curves")
+    expect(legend).to_have_attribute("data-drawn", "0")
+    assert pixels(canvas_shot(page))[0] < with_lines
+    with page.expect_download() as info:
+        page.click('button[data-curves="dxf"]')
+    assert info.value.suggested_filename == "curves-5.curves.dxf"
+    import ezdxf
+
+    doc = ezdxf.readfile(info.value.path())
+    assert len(doc.modelspace().query("POLYLINE")) == len(curves)
+    no_console_errors(page)
+
+
+def test_a_job_without_curves_shows_none(page, stack):
+    row = upload(page, "plain-5.ply", ply_bytes(make_cloud(5, n_points=3000).points))
+    expect(row.locator(".state")).to_have_text("succeeded", timeout=90_000)
+    row.locator("button.view").click()
+    expect(page.locator("#viewer-status")).to_have_text("3,000 points")
+    assert page.locator("#curves-legend").is_hidden()
+    assert page.locator("#curve-downloads").is_hidden()
+    no_console_errors(page)

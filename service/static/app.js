@@ -276,7 +276,7 @@ export function parsePly(buffer) {
     sharpness[i] = read(s, at);
     if (label && read(label, at)) labelled++;
   }
-  return { count, positions, sharpness, threshold, labelled };
+  return { count, positions, sharpness, threshold, labelled, origin: [ox, oy, oz] };
 }
 
 // ------------------------------------------------------------------------------------- viewer
@@ -312,7 +312,12 @@ const FRAGMENT_SHADER = `
     gl_FragColor = vec4(colour, 1.0);
   }`;
 
-export const view = { renderer: null, scene: null, camera: null, controls: null, points: null, cloud: null, frame: 0, loading: 0 };
+export const view = {
+  renderer: null, scene: null, camera: null, controls: null, points: null, cloud: null, frame: 0, loading: 0,
+  centre: null, curves: null, curveCount: 0,  // the traced curves over the cloud (jobs run with curves)
+};
+// Curve colours by kind, apart from the cloud's blues and oranges.
+export const CURVE_COLOURS = { line: 0x00e5ff, arc: 0x76ff03, circle: 0xff4dff, polyline: 0xffffff };
 
 function setupRenderer() {
   if (view.renderer) return;
@@ -359,6 +364,7 @@ export function showCloud(cloud) {
   geometry.computeBoundingBox();
   const centre = geometry.boundingBox.getCenter(new THREE.Vector3());
   geometry.translate(-centre.x, -centre.y, -centre.z);
+  view.centre = centre;
   geometry.computeBoundingSphere();
   const material = new THREE.ShaderMaterial({
     vertexShader: VERTEX_SHADER,
@@ -378,8 +384,65 @@ export function showCloud(cloud) {
   view.controls.update();
 
   $('#threshold').value = cloud.threshold ?? 0.5;
+  showCurves(null);
   applyControls();
   resize();
+}
+
+/** Draw traced curves (the job's curves JSON) over the cloud: one line batch per kind, coloured by
+ *  kind; null removes them. The legend counts them; ``data-drawn`` is how many are shown. */
+export function showCurves(data) {
+  if (view.curves) {
+    view.scene.remove(view.curves);
+    for (const child of view.curves.children) { child.geometry.dispose(); child.material.dispose(); }
+    view.curves = null;
+  }
+  view.curveCount = 0;
+  const legend = $('#curves-legend');
+  legend.replaceChildren();
+  $('#curves-toggle').hidden = legend.hidden = !data;
+  if (!data || !view.cloud) { legend.dataset.drawn = '0'; requestRender(); return; }
+  const [ox, oy, oz] = view.cloud.origin, c = view.centre;
+  const segments = {}, counts = {};
+  for (const curve of data.curves) {
+    const p = curve.points;
+    if (p.length < 2) continue;
+    const list = (segments[curve.kind] ??= []);
+    const last = curve.closed ? p.length : p.length - 1;
+    for (let i = 0; i < last; i++) {
+      for (const q of [p[i], p[(i + 1) % p.length]]) list.push(q[0] - ox - c.x, q[1] - oy - c.y, q[2] - oz - c.z);
+    }
+    counts[curve.kind] = (counts[curve.kind] || 0) + 1;
+    view.curveCount++;
+  }
+  view.curves = new THREE.Group();
+  for (const [kind, list] of Object.entries(segments)) {
+    const geometry = new THREE.BufferGeometry();
+    geometry.setAttribute('position', new THREE.BufferAttribute(new Float32Array(list), 3));
+    const lines = new THREE.LineSegments(geometry, new THREE.LineBasicMaterial({ color: CURVE_COLOURS[kind] ?? 0xffffff }));
+    lines.name = kind;
+    view.curves.add(lines);
+  }
+  view.scene.add(view.curves);
+  for (const kind of Object.keys(CURVE_COLOURS)) {
+    if (!counts[kind]) continue;
+    const item = document.createElement('span');
+    item.dataset.kind = kind;
+    item.dataset.count = counts[kind];
+    item.innerHTML = '<span class="swatch"></span>';
+    item.firstChild.style.background = `#${CURVE_COLOURS[kind].toString(16).padStart(6, '0')}`;
+    item.append(`${counts[kind]} ${kind}${counts[kind] === 1 ? '' : 's'}`);
+    legend.append(item);
+  }
+  legend.dataset.total = view.curveCount;
+  applyCurveToggle();
+}
+
+function applyCurveToggle() {
+  if (!view.curves) return;
+  view.curves.visible = $('#show-curves').checked;
+  $('#curves-legend').dataset.drawn = view.curves.visible ? view.curveCount : 0;
+  requestRender();
 }
 
 function applyControls() {
@@ -438,6 +501,13 @@ async function openViewer(id) {
     const cloud = parsePly(buffer);
     showCloud(cloud);
     $('#viewer-status').textContent = `${cloud.count.toLocaleString()} points`;
+    $('#curve-downloads').hidden = !job.links.curves;
+    if (job.links.curves) {
+      const curves = await (await api(`/v1/jobs/${id}/curves?format=json`)).json();
+      if (ticket !== view.loading) return;
+      showCurves(curves);
+      $('#viewer-status').textContent += `, ${view.curveCount.toLocaleString()} curves`;
+    }
     $('#viewer').scrollIntoView({ block: 'nearest' });
   } catch (error) {
     if (ticket !== view.loading) return;
@@ -460,16 +530,16 @@ function curlCommand(job) {
   return `curl -fsS ${auth}-o ${stem}.sharp.ply "${location.origin}/v1/jobs/${job.id}/result?format=ply"`;
 }
 
-async function download(format) {
+async function download(format, what = 'result') {
   const id = state.openId;
   if (!id) return;
   try {
-    const response = await api(`/v1/jobs/${id}/result?format=${format}`);
+    const response = await api(`/v1/jobs/${id}/${what}?format=${format}`);
     const disposition = response.headers.get('content-disposition') || '';
     const match = /filename\*?=(?:UTF-8'')?"?([^";]+)"?/i.exec(disposition);
     const link = document.createElement('a');
     link.href = URL.createObjectURL(await response.blob());
-    link.download = match ? decodeURIComponent(match[1]) : `${id}.sharp.${format}`;
+    link.download = match ? decodeURIComponent(match[1]) : `${id}.${what === 'curves' ? 'curves' : 'sharp'}.${format}`;
     document.body.append(link);
     link.click();
     link.remove();
@@ -498,6 +568,10 @@ function setupViewer() {
   for (const button of document.querySelectorAll('button[data-format]')) {
     button.addEventListener('click', () => download(button.dataset.format));
   }
+  for (const button of document.querySelectorAll('button[data-curves]')) {
+    button.addEventListener('click', () => download(button.dataset.curves, 'curves'));
+  }
+  $('#show-curves').addEventListener('input', applyCurveToggle);
 }
 
 // --------------------------------------------------------------------------------------- start
