@@ -184,3 +184,69 @@ def aggregate_curves(rows: list[dict]) -> dict:
         out[column] = float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
     out["n_clouds"] = len(rows)
     return out
+
+
+def curve_sets(
+    set_names,
+    *,
+    model,
+    normals: str,
+    device: str = "cpu",
+    n_shapes: int | None,
+    n_points: int | None,
+    workers: int,
+) -> list[dict]:
+    """``mslnet eval --curves``: per generated set, trace the model's detections (standard band,
+    the card's threshold) and score the curves; real sets have no curve truth and are skipped."""
+    from mslcore.config import DetectConfig
+    from mslcore.evaluate import _spec_clouds
+    from mslcore.pipeline import detect
+    from mslcore.synthetic import TEST_SETS
+
+    config = DetectConfig(normals=normals, device=device)
+    tables = []
+    for name in set_names:
+        if name not in TEST_SETS:
+            continue
+        spec = TEST_SETS[name]
+        seeds = list(spec["seeds"])[:n_shapes]
+        clouds = _spec_clouds(spec, seeds, n_points, workers)
+        rows = evaluate_curves(clouds, lambda p: detect(p, config=config, model=model))
+        tables.append(
+            {"set": name, "n_clouds": len(rows), "row": aggregate_curves(rows), "per_cloud": rows}
+        )
+    return tables
+
+
+CURVE_HEADERS = {
+    "accuracy_h": "distance (h)",
+    "completeness": "completeness",
+    "fragmentation": "fragmentation",
+    "curve_ratio": "curves / true",
+    "corner_recall": "corner recall",
+    "corner_precision": "corner precision",
+    "n_true": "true curves",
+    "n_traced": "traced curves",
+    "trace_s": "trace s",
+}
+
+
+def format_curves_markdown(tables: list[dict]) -> str:
+    """The curves table of ``mslnet eval --curves``: a row per generated set."""
+    lines = [
+        "",
+        "### curves (trace_curves on the mslnet detections, against the generator's exact edges)",
+        "",
+        "Means over a set's clouds (parts without sharp curves count in traced curves only). "
+        "Distance: mean from the traced curves to the true edges; completeness: share of the "
+        "true edge length within 1 h of a curve; fragmentation: traced curves per covered true "
+        "curve; corners within 2 h.",
+        "",
+        "| set | clouds | " + " | ".join(CURVE_HEADERS.values()) + " |",
+        "|" + "---|" * (len(CURVE_HEADERS) + 2),
+    ]
+    for table in tables:
+        row = table["row"]
+        cells = [f"{row[c]:.3f}" if np.isfinite(row[c]) else "–" for c in CURVE_HEADERS]
+        lines.append(f"| {table['set']} | {table['n_clouds']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

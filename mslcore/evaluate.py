@@ -676,7 +676,7 @@ def add_eval_command(subparsers) -> None:
         "--output-dir",
         type=Path,
         default=Path("eval-results"),
-        help="results.md, results.json, roc.png, reliability.png go here",
+        help="results.md, results.json, roc.png, reliability.png (and curves.json) go here",
     )
     p.add_argument(
         "--cache",
@@ -689,6 +689,12 @@ def add_eval_command(subparsers) -> None:
     )
     p.add_argument("--workers", type=int, default=1, help="shape-generation processes")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    p.add_argument(
+        "--curves",
+        action="store_true",
+        help="also trace the mslnet detections of the generated sets into curves and score them "
+        "against the exact edges (distance, completeness, fragmentation, corners)",
+    )
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no table on stdout")
     p.set_defaults(func=run)
@@ -705,6 +711,26 @@ def build_methods(args, condition: str, calibrator: Calibrator, models: dict) ->
                 warnings.warn(f"{name} skipped: {exc}", RuntimeWarning, stacklevel=2)
                 args.method_names.remove(name)
     return methods
+
+
+def _curve_tables(args, sets, n_shapes, model_path, out: Path, started: str) -> str:
+    """``--curves``: score traced curves on the generated sets; writes curves.json, answers the
+    markdown table."""
+    from mslcore.curve_eval import curve_sets, format_curves_markdown
+
+    shared = SharedDetection(model_path, args.device)
+    tables = curve_sets(
+        sets,
+        model=shared.model,
+        normals=shared.normals,
+        device=args.device,
+        n_shapes=n_shapes,
+        n_points=QUICK_POINTS if args.quick else None,
+        workers=args.workers,
+    )
+    payload = {"date": started, "command": "mslnet " + " ".join(sys.argv[1:]), "sets": tables}
+    (out / "curves.json").write_text(json.dumps(_json_ready(payload), indent=1) + "\n")
+    return format_curves_markdown(tables)
 
 
 def run(args) -> int:
@@ -800,6 +826,8 @@ def run(args) -> int:
         )
     header = f"## mslnet eval, {started}\n\n`mslnet {' '.join(sys.argv[1:])}`\n"
     markdown = format_markdown(summaries, header=header)
+    if getattr(args, "curves", False):
+        markdown += _curve_tables(args, sets, n_shapes, model_path, out, started)
     (out / "results.md").write_text(markdown)
     if results and not args.no_plots:
         plot_curves(results, out / "roc.png", out / "reliability.png")

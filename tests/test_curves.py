@@ -175,3 +175,18 @@ def test_cli_writes_curves_beside_each_output(part, tmp_path):
     assert len(ezdxf.readfile(tmp_path / "D" / "part.curves.dxf").modelspace().query("POLYLINE"))
     run = mslnet("detect", source, "-o", tmp_path / "x.ply", "--curves", "svg")
     assert run.returncode == 2
+
+
+def test_eval_scores_curves_on_generated_sets(tmp_path):
+    run = subprocess.run(
+        [sys.executable, "-m", "mslcore.cli", "eval", "--quick", "--sets", "clean"]
+        + ["--methods", "mslnet", "--curves", "--no-plots", "-q", "-o", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stderr
+    tables = json.loads((tmp_path / "curves.json").read_text())["sets"]
+    assert [t["set"] for t in tables] == ["clean"] and tables[0]["n_clouds"] == 2
+    assert 0 <= tables[0]["row"]["completeness"] <= 1
+    assert "| clean | 2 |" in (tmp_path / "results.md").read_text()
