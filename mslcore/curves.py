@@ -31,7 +31,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 from scipy.spatial import cKDTree
 
 from mslcore.errors import InputError, as_points
@@ -40,12 +40,15 @@ from mslcore.result import Detection
 __all__ = ["Curve", "Curves", "trace_curves"]
 
 KINDS = ("line", "arc", "circle", "polyline")
-CONTRACTION_K = 24  # neighbours of a sharp point in the contraction (the band holds ~10 in 2.5 h)
 CONTRACTION_RADIUS = 2.5  # h
 CONTRACTION_ROUNDS = 3
+POWER_STEPS = 24  # power-iteration steps for a neighbourhood's principal line
 EDGE_K = 32  # neighbours whose normals and positions give the two planes of an edge
 EDGE_RADIUS = 3.5  # h
 EDGE_MIN = 2  # points of each face, at least
+EDGE_ANGLE = 20.0  # degrees between the two planes, at least, for their line to be trusted
+EDGE_REACH = 1.5  # h: a point moves onto the edge line when that is at most this far
+CHUNK = 65_536  # sharp points per batch of the contraction
 NODE_SPACING = 0.7  # h between nodes
 TANGENT_K = 10
 TANGENT_RADIUS = 3.5  # h
@@ -161,6 +164,10 @@ def trace_curves(
 ) -> Curves:
     """Trace the sharp points of a detection into curves, split at corners and fitted.
 
+    Only the sharp points are read, so the cost follows their number, not the cloud's. A
+    tiled detection answers for the whole cloud in input order: one trace over all its sharp
+    points gives curves that cross tile borders whole, with nothing to stitch.
+
     Parameters
     ----------
     points : (n, 3) float
@@ -248,22 +255,25 @@ class _Tracer:
         order, starts, closed = _walk_chains(links)
         # chains of one or two nodes are duplicates beside a chain or scraps where curves
         # meet: their nodes count with the tangent-less ones
+        lengths = np.diff(starts)
         loose = ~linear
+        loose[order[np.repeat(lengths < MIN_CHAIN, lengths)]] = True
         chains = []
-        for a, b, c in zip(starts[:-1], starts[1:], closed):
-            if b - a >= MIN_CHAIN:
-                chains += self.split_turns(nodes, order[a:b], bool(c))
-            else:
-                loose[order[a:b]] = True
+        for t in np.flatnonzero(lengths >= MIN_CHAIN):
+            chains += self.split_turns(nodes, order[starts[t] : starts[t + 1]], bool(closed[t]))
         curves, corners = self.assemble(nodes, chains, loose)
-        members = _members(owner, len(nodes))
+        # each sharp point goes with its node's curve (a node where a curve turns into the
+        # next ends both: it goes with the first)
+        curve_of = np.full(len(nodes), -1, dtype=np.int64)
+        for i, (node_ids, _, _) in enumerate(curves):
+            free = node_ids[curve_of[node_ids] < 0]
+            curve_of[free] = i
+        point_curve = curve_of[owner]
+        by_curve = np.argsort(point_curve, kind="stable")
+        bounds = np.searchsorted(point_curve[by_curve], np.arange(len(curves) + 1))
         out = []
-        claimed = np.zeros(len(nodes), dtype=bool)  # a node where a curve turns ends two
-        for node_ids, is_closed, ends in curves:
-            own = node_ids[~claimed[node_ids]]
-            claimed[node_ids] = True
-            rows = [members[i] for i in own] or [np.zeros(0, dtype=np.int64)]
-            indices = np.sort(sharp[np.concatenate(rows)])
+        for i, (node_ids, is_closed, ends) in enumerate(curves):
+            indices = np.sort(sharp[by_curve[bounds[i] : bounds[i + 1]]])
             polyline, core = nodes[node_ids], slice(0, len(node_ids))
             if not is_closed:
                 head = [corners[ends[0]]] if ends[0] >= 0 else []
@@ -276,40 +286,33 @@ class _Tracer:
     # ---------------------------------------------------------------- 1. centre line
 
     def contract(self) -> np.ndarray:
-        """(m, 3) the sharp points moved onto the band's centre line, then onto the edge."""
+        """(m, 3) the sharp points moved onto the band's centre line, then onto the edge; in
+        chunks of CHUNK points, so memory stays flat however many sharp points there are."""
         P, h = self.P, self.h
-        k = min(CONTRACTION_K, len(P))
-        dist, nbr = cKDTree(P).query(P, k=k, distance_upper_bound=CONTRACTION_RADIUS * h)
-        dist, nbr = dist.reshape(len(P), k), nbr.reshape(len(P), k)
-        valid = nbr < len(P)
-        nbr = np.where(valid, nbr, np.arange(len(P))[:, None])
-        w = np.where(valid, self.weight[nbr] * np.exp(-((dist / (CONTRACTION_RADIUS * h)) ** 2)), 0)
-        w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
-        X = P.copy()
+        m, k = len(P), min(EDGE_K, len(P))
+        dist, nbr = cKDTree(P).query(P, k=k, distance_upper_bound=EDGE_RADIUS * h, workers=-1)
+        dist, nbr = dist.reshape(m, k), nbr.reshape(m, k)
+        valid = nbr < m
+        nbr = np.where(valid, nbr, np.arange(m)[:, None])
+        X, moved = P.copy(), np.empty_like(P)
         for _ in range(CONTRACTION_ROUNDS):
-            Y = X[nbr]
-            centre = np.einsum("mk,mkd->md", w, Y)
-            D = Y - centre[:, None, :]
-            cov = np.einsum("mk,mki,mkj->mij", w, D, D)
-            axis = np.linalg.eigh(cov)[1][:, :, 2]
-            X = centre + np.einsum("md,md->m", X - centre, axis)[:, None] * axis
-        k = min(EDGE_K, len(P))
-        dist, nbr = cKDTree(P).query(P, k=k, distance_upper_bound=EDGE_RADIUS * h)
-        nbr = nbr.reshape(len(P), k)
-        valid = nbr < len(P)
-        return self.onto_edge(X, np.where(valid, nbr, np.arange(len(P))[:, None]), valid)
+            _contract_round(X, nbr, dist, self.weight, CONTRACTION_RADIUS * h, moved)
+            X, moved = moved, X
+        for rows in _chunks(m):
+            X[rows] = self.onto_edge(X[rows], nbr[rows], valid[rows], rows)
+        return X
 
-    def onto_edge(self, X, nbr, valid) -> np.ndarray:
-        """Move each contracted point onto the line where the two planes of its neighbourhood's
-        faces meet, when its normals split into two faces at an angle that locates the line."""
+    def onto_edge(self, X, nbr, valid, rows) -> np.ndarray:
+        """Move contracted points ``X`` (the sharp points ``rows``, their neighbours ``nbr``)
+        onto the line where the two planes of their neighbourhood's faces meet, where the
+        normals split into two faces at an angle that locates the line."""
         P, h = self.P, self.h
-        N = self.normals[nbr]  # (m, k, 3) unoriented
-        rows = np.arange(len(X))
+        N = self.normals[nbr]  # (c, k, 3) unoriented
         # two-means of the unoriented normals, from the point's own normal and the neighbour's
         # normal least like it
-        first = self.normals
+        first = self.normals[rows]
         alike = np.abs(np.einsum("mkd,md->mk", N, first))
-        second = N[rows, np.argmin(np.where(valid, alike, np.inf), axis=1)]
+        second = N[np.arange(len(X)), np.argmin(np.where(valid, alike, np.inf), axis=1)]
         centres = [first, second]
         for _ in range(3):
             sims = [np.einsum("mkd,md->mk", N, c) for c in centres]
@@ -318,37 +321,22 @@ class _Tracer:
             for face, sim in ((side, sims[0]), (~side, sims[1])):
                 n = np.einsum("mk,mkd->md", (face & valid) * np.sign(sim), N)
                 centres.append(n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300))
-        planes_n, planes_d, counts = [], [], []
+        offsets, counts = [], []
         for face, n in zip((side, ~side), centres):
-            m = (face & valid).astype(np.float64)
-            counts.append(m.sum(axis=1))
-            centre = np.einsum("mk,mkd->md", m, P[nbr]) / np.maximum(counts[-1], 1)[:, None]
-            planes_n.append(n)
-            planes_d.append(np.einsum("md,md->m", n, centre))
-        nA, nB = planes_n
-        cos_ab = np.abs(np.einsum("md,md->m", nA, nB))
-        ok = (counts[0] >= EDGE_MIN) & (counts[1] >= EDGE_MIN) & (cos_ab < np.cos(np.radians(20.0)))
-        G = np.stack(
-            [
-                np.stack([np.ones(len(X)), np.einsum("md,md->m", nA, nB)], axis=1),
-                np.stack([np.einsum("md,md->m", nA, nB), np.ones(len(X))], axis=1),
-            ],
-            axis=1,
-        )
-        r = np.stack(
-            [
-                np.einsum("md,md->m", nA, X) - planes_d[0],
-                np.einsum("md,md->m", nB, X) - planes_d[1],
-            ],
-            axis=1,
-        )
-        G[~ok] = np.eye(2)
-        lam = np.linalg.solve(G, r[..., None])[..., 0]
-        moved = X - lam[:, :1] * nA - lam[:, 1:] * nB
-        ok &= np.linalg.norm(moved - X, axis=1) <= 1.5 * h
-        out = X.copy()
-        out[ok] = moved[ok]
-        return out
+            member = (face & valid).astype(np.float64)
+            counts.append(member.sum(axis=1))
+            centre = np.einsum("mk,mkd->md", member, P[nbr]) / np.maximum(counts[-1], 1)[:, None]
+            offsets.append(np.einsum("md,md->m", n, X - centre))  # signed distance to the plane
+        nA, nB = centres
+        cos_ab = np.einsum("md,md->m", nA, nB)
+        ok = (np.minimum(*counts) >= EDGE_MIN) & (np.abs(cos_ab) < np.cos(np.radians(EDGE_ANGLE)))
+        # the nearest point of both planes: X - a nA - b nB with [[1, c], [c, 1]] (a, b) = offsets
+        det = np.where(ok, 1.0 - cos_ab**2, 1.0)
+        a = (offsets[0] - cos_ab * offsets[1]) / det
+        b = (offsets[1] - cos_ab * offsets[0]) / det
+        moved = X - a[:, None] * nA - b[:, None] * nB
+        ok &= np.linalg.norm(moved - X, axis=1) <= EDGE_REACH * h
+        return np.where(ok[:, None], moved, X)
 
     # ---------------------------------------------------------------- 2. nodes
 
@@ -636,11 +624,9 @@ def _meeting_point(pos: np.ndarray, direction: np.ndarray, h: float) -> np.ndarr
     return x if np.linalg.norm(x - mean) <= 3.0 * h else mean
 
 
-def _members(owner: np.ndarray, n: int) -> list[np.ndarray]:
-    """For every node, the sharp points (positions) it explains."""
-    order = np.argsort(owner, kind="stable")
-    bounds = np.searchsorted(owner[order], np.arange(n + 1))
-    return [order[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+def _chunks(n: int):
+    """Slices of at most CHUNK rows covering range(n)."""
+    return (slice(start, min(n, start + CHUNK)) for start in range(0, n, CHUNK))
 
 
 def _components(n: int, pairs: np.ndarray) -> np.ndarray:
@@ -661,6 +647,66 @@ def _runs(mask: np.ndarray, closed: bool) -> list[np.ndarray]:
     if closed and len(runs) > 1 and runs[0][0] == 0 and runs[-1][-1] == len(mask) - 1:
         runs = [np.concatenate([runs[-1], runs[0]]), *runs[1:-1]]
     return runs
+
+
+@njit(cache=True, parallel=True)
+def _contract_round(X, nbr, dist, weight, radius, out):
+    """One contraction round: every point onto the principal line (power iteration) through
+    the weighted centre of its neighbours within ``radius`` (weights: sharpness times a
+    Gaussian of the distance)."""
+    m, k = nbr.shape
+    for i in prange(m):
+        sw = cx = cy = cz = 0.0
+        for t in range(k):
+            d = dist[i, t]
+            if not d <= radius:
+                continue
+            j = nbr[i, t]
+            w = weight[j] * np.exp(-((d / radius) ** 2))
+            sw += w
+            cx += w * X[j, 0]
+            cy += w * X[j, 1]
+            cz += w * X[j, 2]
+        if not sw > 0.0:
+            out[i] = X[i]
+            continue
+        cx, cy, cz = cx / sw, cy / sw, cz / sw
+        a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+        for t in range(k):
+            d = dist[i, t]
+            if not d <= radius:
+                continue
+            j = nbr[i, t]
+            w = weight[j] * np.exp(-((d / radius) ** 2))
+            dx, dy, dz = X[j, 0] - cx, X[j, 1] - cy, X[j, 2] - cz
+            a00 += w * dx * dx
+            a01 += w * dx * dy
+            a02 += w * dx * dz
+            a11 += w * dy * dy
+            a12 += w * dy * dz
+            a22 += w * dz * dz
+        # start from the covariance's column of largest diagonal, then power iteration
+        if a00 >= a11 and a00 >= a22:
+            vx, vy, vz = a00, a01, a02
+        elif a11 >= a22:
+            vx, vy, vz = a01, a11, a12
+        else:
+            vx, vy, vz = a02, a12, a22
+        for _ in range(POWER_STEPS):
+            nx = a00 * vx + a01 * vy + a02 * vz
+            ny = a01 * vx + a11 * vy + a12 * vz
+            nz = a02 * vx + a12 * vy + a22 * vz
+            norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+            if not norm > 0.0:
+                break
+            vx, vy, vz = nx / norm, ny / norm, nz / norm
+        norm = np.sqrt(vx * vx + vy * vy + vz * vz)
+        if not norm > 0.0:
+            out[i, 0], out[i, 1], out[i, 2] = cx, cy, cz
+            continue
+        vx, vy, vz = vx / norm, vy / norm, vz / norm
+        s = (X[i, 0] - cx) * vx + (X[i, 1] - cy) * vy + (X[i, 2] - cz) * vz
+        out[i, 0], out[i, 1], out[i, 2] = cx + s * vx, cy + s * vy, cz + s * vz
 
 
 @njit(cache=True)
