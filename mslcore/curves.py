@@ -50,9 +50,9 @@ EDGE_ANGLE = 20.0  # degrees between the two planes, at least, for their line to
 EDGE_REACH = 1.5  # h: a point moves onto the edge line when that is at most this far
 CHUNK = 65_536  # sharp points per batch of the contraction
 NODE_SPACING = 0.7  # h between nodes
-TANGENT_K = 10
+TANGENT_K = 10  # nodes whose principal line is a node's tangent
 TANGENT_RADIUS = 3.5  # h
-LINK_K = 8
+LINK_K = 8  # nearest nodes a node picks its neighbours ahead and behind from
 LINK_RADIUS = 3.0  # h: the next node along a curve is 1-2 h away
 LINK_CONE = 0.7  # cos of the half-angle of the cone a node looks for its neighbours in
 CLUSTER_RADIUS = 3.0  # h: chain ends and tangent-less nodes this close gather into one meeting
@@ -129,6 +129,7 @@ class Curves:
     corners : (c, 3) float64 points where three or more curves meet or a curve turns sharply.
     spacing : the spacing unit h the trace worked in.
     seconds : time the trace took.
+    counts : curves per kind.
     """
 
     curves: list[Curve]
