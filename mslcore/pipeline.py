@@ -195,12 +195,13 @@ def runtime(config: DetectConfig | None, model=None):
 class CloudScores(NamedTuple):
     """Per point of the cloud the network saw, in its order: each band's probability, the
     normals, the graph edges (2, e) from each point sharp at the detection's threshold to its
-    graph neighbours (for the speck filter), and the number of tiles."""
+    graph neighbours (for the speck filter), the number of tiles and the spacing unit h."""
 
     probability: dict[str, np.ndarray]
     normals: np.ndarray
     edges: np.ndarray
     n_tiles: int
+    unit: float = 0.0
 
 
 class CloudPlan(NamedTuple):
@@ -343,11 +344,13 @@ class ScoreAssembly:
         for stage, seconds in tile.timings.items():
             self.timings[stage] = self.timings.get(stage, 0.0) + seconds
 
-    def result(self) -> CloudScores:
+    def result(self, *, unit: float) -> CloudScores:
+        """The cloud's scores; ``unit`` is its spacing unit h (the plan's, or the whole
+        cloud's features')."""
         if not self.done.all():
             raise RuntimeError(f"{int((~self.done).sum())} points were in no tile (a tiling bug)")
         edges = np.concatenate(self.scores.edges, axis=1)
-        return self.scores._replace(edges=edges, n_tiles=len(self.scores.edges))
+        return self.scores._replace(edges=edges, n_tiles=len(self.scores.edges), unit=unit)
 
 
 def score_cloud(
@@ -375,7 +378,7 @@ def score_cloud(
                 {},
             )
         )
-        return assembly.result()
+        return assembly.result(unit=features.unit)
     plan = plan_cloud(points, config=config, stages=stages)
     n_tiles = plan.tiles.n_tiles
 
@@ -399,7 +402,7 @@ def score_cloud(
         assembly.add(tile)
         del tile
     stages.timings.update({k: stages.timings.get(k, 0.0) + v for k, v in assembly.timings.items()})
-    return assembly.result()
+    return assembly.result(unit=plan.scale.unit)
 
 
 def detect(
@@ -476,6 +479,7 @@ def finish_detection(
         model=model.info,
         kept_indices=None if kept is None else kept.indices,
         tiles=scores.n_tiles,
+        spacing=float(scores.unit),
         timings=stages.timings,
     )
 

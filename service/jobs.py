@@ -266,7 +266,11 @@ class JobService:
                 f"no {fmt} result for job {job_id}; available: {', '.join(record.results)}",
             )
         stem = Path(record.name or record.input_filename or job_id).stem or job_id
-        return self.storage.result_download(job_id, fmt), MEDIA_TYPES[fmt], f"{stem}.sharp.{fmt}"
+        return (
+            self.storage.download(self.storage.result_key(job_id, fmt)),
+            MEDIA_TYPES[fmt],
+            f"{stem}.sharp.{fmt}",
+        )
 
     def result_url(self, job_id: str, source, filename: str) -> str | None:
         """A presigned URL of the result ``jobs.result`` found, when the store gives one."""
@@ -274,6 +278,23 @@ class JobService:
             return None
         fmt = filename.rsplit(".", 1)[-1]
         return self.storage.result_url(job_id, fmt, filename)
+
+    def curves(self, job_id: str, fmt: str, caller: Caller):
+        """(file or bytes, media type, download name) of the curves of a finished job run with
+        curves."""
+        from mslcore.curves_io import MEDIA_TYPES as CURVE_MEDIA_TYPES
+
+        _, _, name = self.result(job_id, "json", None, caller)  # same rules as a result
+        record = self.get(job_id, caller)
+        key = self.storage.curves_key(job_id, fmt)
+        if not record.parameters.curves or not self.storage.has(key):
+            raise ApiError(
+                404,
+                "no_curves",
+                f"job {job_id} was run without curves; submit it again with curves=true",
+            )
+        stem = name.removesuffix(".sharp.json")
+        return self.storage.download(key), CURVE_MEDIA_TYPES[fmt], f"{stem}.curves.{fmt}"
 
     @staticmethod
     def _format_from_accept(accept: str | None) -> str | None:

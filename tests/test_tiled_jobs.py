@@ -137,3 +137,32 @@ def test_a_tile_that_fails_on_its_data_fails_the_job_once_with_the_reason(tiled)
     assert job["state"] == "failed" and job["error"]["message"].startswith("tile "), job
     assert job["tiles"]["failed"] == 1 and job["tiles"]["done"] < job["tiles"]["total"]
     assert str(settings.data_dir) not in job["error"]["message"]
+
+
+def test_a_worker_gone_with_its_pool_mid_tile_has_its_tile_requeued_by_the_sweep(tiled):
+    """No redelivery here (the main process died with the message unacked): the tile's silence
+    makes the API's sweep queue it again, and the other worker runs it."""
+    settings, workers, client = tiled
+    storage = LocalStorage(settings.data_dir)
+    job_id = _submit(client, part(90_000, seed=9).astype(np.float32))
+    doomed = workers[0]
+    pool = set(doomed._tree()[1:])
+
+    def its_tile():
+        record = storage.read(job_id)
+        if record and record.tiles:
+            return any(r.state == "running" and r.pid in pool for r in record.tiles.runs)
+        return False
+
+    wait_until(its_tile, 120, interval=0.02, what="a tile on the first worker")
+    for pid in [doomed.process.pid, *pool]:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+    doomed.process.wait(10)
+    try:
+        job = wait_for_job(client, job_id, timeout=240)
+        assert job["state"] == "succeeded", job
+        assert max(run.attempts for run in storage.read(job_id).tiles.runs) == 2
+    finally:
+        doomed.process = None
+        doomed.start()  # the module's other tests want two workers

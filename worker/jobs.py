@@ -8,6 +8,7 @@ worker machine)::
     jobs/<id>/cancel          present once a cancel was requested (the worker checks it)
     jobs/<id>/input[.<ext>]   the uploaded cloud, as uploaded (with the client's extension if known)
     jobs/<id>/result.<fmt>    results: result.ply, result.json, result.npz (+ result.las/laz)
+    jobs/<id>/curves.<fmt>    traced curves (jobs run with curves): json, obj, dxf, geojson
     jobs/<id>/work/           a tiled job's cloud in tile order, its plan and each tile's answers
     index.db                  the job index (owner, state, times) for listing, counting and
                               admission without reading every record (``worker.index``)
@@ -60,6 +61,7 @@ class JobParameters(BaseModel):
     normals: str | None = None
     target_points: int | None = None
     output_format: str = "ply"
+    curves: bool = False  # also trace the sharp points into curves (``curves_key``)
 
 
 class TileRun(BaseModel):
@@ -155,6 +157,14 @@ class Storage:
             raise ValueError(f"not a result format: {fmt!r}")
         return self.key(job_id, f"result.{fmt}")
 
+    def curves_key(self, job_id: str, fmt: str) -> str:
+        """``jobs/<id>/curves.<fmt>``: the traced curves of a job run with ``curves``."""
+        from mslcore.curves_io import CURVE_FORMATS
+
+        if fmt not in CURVE_FORMATS:
+            raise ValueError(f"not a curves format: {fmt!r}")
+        return self.key(job_id, f"curves.{fmt}")
+
     def local(self, key: str) -> Path:
         """Where this process writes (or finds) the file ``key``."""
         return self.root / key
@@ -208,9 +218,12 @@ class LocalStorage(Storage):
     def drop_local(self, job_id: str) -> None:
         """Forget this process' copies of a job's files (here they are the files: nothing)."""
 
-    def result_download(self, job_id: str, fmt: str) -> Path:
-        """What the API sends for a result: a local file here."""
-        return self.local(self.result_key(job_id, fmt))
+    def has(self, key: str) -> bool:
+        return self.local(key).is_file()
+
+    def download(self, key: str) -> Path:
+        """What the API sends for a file: the local file here."""
+        return self.local(key)
 
     def array(self, key: str, blocks=None):
         """The shared ``.npy`` file ``key`` as a read-only array (memory-mapped here; read in
@@ -319,6 +332,8 @@ class LocalStorage(Storage):
         for path in folder.glob("input*"):
             path.unlink(missing_ok=True)
         for path in folder.glob("result.*"):
+            path.unlink(missing_ok=True)
+        for path in folder.glob("curves.*"):
             path.unlink(missing_ok=True)
         shutil.rmtree(folder / "work", ignore_errors=True)
 
@@ -441,6 +456,8 @@ def public_record(record: JobRecord) -> dict:
     if record.state == "succeeded":
         links["result"] = f"{base}/result"
         links.update({f"result_{fmt}": f"{base}/result?format={fmt}" for fmt in record.results})
+        if record.parameters.curves:
+            links["curves"] = f"{base}/curves"
     if not record.finished:
         links["cancel"] = f"{base}/cancel"
     return {

@@ -371,8 +371,12 @@ class SharedStorage(Storage):
     def drop_local(self, job_id: str) -> None:
         shutil.rmtree(self.local(self.key(job_id, "")), ignore_errors=True)
 
-    def result_download(self, job_id: str, fmt: str) -> Iterator[bytes]:
-        return self.blobs.iter_bytes(self.result_key(job_id, fmt))
+    def has(self, key: str) -> bool:
+        return self.blobs.size(key) is not None
+
+    def download(self, key: str) -> Iterator[bytes]:
+        """What the API sends for a file: its bytes, streamed from the store."""
+        return self.blobs.iter_bytes(key)
 
     def result_url(self, job_id: str, fmt: str, filename: str) -> str | None:
         return self.blobs.presigned_url(self.result_key(job_id, fmt), filename=filename)

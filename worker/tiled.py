@@ -332,7 +332,8 @@ class TiledJobs:
                 read_tile(self.storage.fetch(self.storage.key(record.id, f"work/tile-{t}.npz")))
             )
             progress("assembling", (t + 1) / total)
-        scores = assembly.result()
+        with np.load(self.storage.fetch(self.storage.key(record.id, "work/plan.npz"))) as saved:
+            scores = assembly.result(unit=float(saved["unit"]))
         detection = finish_detection(
             cloud.points, scores, config=config, model=model, threshold=threshold
         )
