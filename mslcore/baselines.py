@@ -275,7 +275,8 @@ class Calibration(NamedTuple):
 def best_threshold(
     scores: Sequence[np.ndarray], labels: Sequence[np.ndarray], *, n_candidates: int = 200
 ) -> tuple[float, float]:
-    """The threshold maximising mean per-cloud F1, among quantiles of the pooled scores.
+    """The threshold maximising mean per-cloud F1 (``metrics.f1_score``'s rule: clouds with
+    nothing to find and nothing found are left out), among quantiles of the pooled scores.
 
     Parameters
     ----------
@@ -292,7 +293,7 @@ def best_threshold(
         raise ValueError("need as many score arrays as label arrays, at least one")
     pooled = np.concatenate([np.asarray(s, dtype=np.float64) for s in scores])
     candidates = np.unique(np.quantile(pooled, np.linspace(0.5, 0.999, n_candidates)))
-    f1 = np.zeros(len(candidates))
+    f1, scored = np.zeros(len(candidates)), np.zeros(len(candidates))
     for s, y in zip(scores, labels):
         s, y = np.asarray(s), np.asarray(y, bool)
         # counts of points >= each candidate, for all candidates at once
@@ -302,8 +303,11 @@ def best_threshold(
         tp = len(pos) - np.searchsorted(pos, candidates, side="left")
         fp, fn = above - tp, len(pos) - tp
         denom = 2 * tp + fp + fn
-        f1 += np.where(denom > 0, 2 * tp / np.maximum(denom, 1), 1.0)
-    f1 /= len(scores)
+        # a cloud with nothing to find and nothing found has no F1 (``metrics.f1_score``): it
+        # counts in no candidate's mean, so finding nothing earns nothing
+        f1 += np.where(denom > 0, 2 * tp / np.maximum(denom, 1), 0.0)
+        scored += denom > 0
+    f1 = np.divide(f1, scored, out=np.zeros_like(f1), where=scored > 0)
     best = int(np.argmax(f1))
     return float(candidates[best]), float(f1[best])
 

@@ -70,6 +70,17 @@ def test_best_threshold_finds_the_separating_score():
     threshold, f1 = baselines.best_threshold(scores, labels)
     assert f1 == pytest.approx(1.0)
     assert 0.3 < threshold <= 0.7
+    # an edge-free cloud where nothing is found has no F1 (metrics.f1_score's rule): the mean
+    # is over the clouds with edges, not lifted by "perfect" empty ones
+    from mslcore.metrics import f1_score
+
+    scores.append(np.array([0.9, 0.2, 0.8, 0.1]))
+    labels.append(np.array([1, 1, 0, 0], bool))
+    flat = [np.zeros(40, bool)] * 2
+    low = [np.full(40, 0.05)] * 2
+    threshold, f1 = baselines.best_threshold(scores + low, labels + flat)
+    expected = np.mean([f1_score(y, s >= threshold) for s, y in zip(scores, labels)])
+    assert f1 == pytest.approx(expected) and f1 < 1.0
 
 
 def test_calibrate_prefers_the_parameter_that_separates():
