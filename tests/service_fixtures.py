@@ -236,7 +236,8 @@ class ApiServer:
 
     def stop(self) -> None:
         self.server.should_exit = True
-        self.thread.join(10)
+        if self.thread.is_alive():  # not when a fixture failed before starting it
+            self.thread.join(10)
 
 
 # -- clouds --------------------------------------------------------------------------------------
