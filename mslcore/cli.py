@@ -10,8 +10,9 @@ import argparse
 import sys
 from pathlib import Path
 
+from mslcore.config import OUTPUT_FORMATS
+
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
-OUTPUT_FORMATS = ("ply", "json", "npz", "las", "laz")
 
 
 def _positive_int(text: str) -> int:

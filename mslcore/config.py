@@ -16,6 +16,8 @@ SPACING_K = 16  # neighbours of the local area estimate behind the spacing unit 
 ROUGHNESS_MIN_POINTS = 5_000  # sparser clouds read roughness 0: there curvature reads as noise
 FEATURE_VERSION = 3  # bumped whenever the same config would compute other descriptors
 BANDS = ("standard", "thin")
+#: formats a detection can be written in (``io.write_detection``); las/laz need a LAS input
+OUTPUT_FORMATS = ("ply", "json", "npz", "las", "laz")
 EDGE_FIT_CAP = 4.0  # edge-fit distances (in h) beyond this read as this: far from any edge
 THIN_BAND = 0.5  # the "thin" output's band: within 0.5 h of a sharp curve (BENCHMARK's is 1.0 h)
 # Fields that change what the network sees: they always come from the model's checkpoint.

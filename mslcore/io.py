@@ -29,6 +29,7 @@ import numpy as np
 
 import mslcore
 from mslcore import headers
+from mslcore.config import OUTPUT_FORMATS
 from mslcore.errors import InputError, as_points
 from mslcore.result import Detection
 
@@ -38,7 +39,6 @@ MIN_POINTS = 16
 MAX_POINTS = 100_000_000
 
 INPUT_FORMATS = ("ply", "xyz", "npy", "npz", "mesh", "las", "laz")
-OUTPUT_FORMATS = ("ply", "json", "npz", "las", "laz")
 MESH_SAMPLINGS = ("vertices", "surface")
 VIEWERS = ("cloudcompare", "meshlab")
 

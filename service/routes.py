@@ -31,9 +31,8 @@ from service.deps import (
 )
 from service.errors import ApiError
 from service.schemas import ErrorBody, Health, Info, Job, JobList, JobParametersIn, Readiness
-from worker.jobs import public_record
+from worker.jobs import OutputFormat, public_record
 
-ResultFormat = Literal["ply", "json", "npz", "las", "laz"]
 CurveFormat = Literal["json", "obj", "dxf", "geojson"]
 ERRORS = {s: {"model": ErrorBody} for s in (400, 401, 404, 409, 410, 413, 415, 422, 429, 503)}
 UPLOAD_BODY = {
@@ -114,7 +113,7 @@ def get_result(
     job_id: str,
     jobs: JobsDep,
     api_key: ApiKey,
-    format: ResultFormat | None = None,
+    format: OutputFormat | None = None,
     accept: Annotated[str | None, Header()] = None,
     redirect: Annotated[
         bool, Query(description="answer 307 to a presigned URL of the object store, if any")
@@ -174,7 +173,7 @@ async def detect_now(
     jobs: JobsDep,
     settings: SettingsDep,
     api_key: ApiKey,
-    format: ResultFormat | None = None,
+    format: OutputFormat | None = None,
     accept: Annotated[str | None, Header()] = None,
 ):
     """Like ``POST /v1/jobs`` for clouds up to ``MSLNET_DETECT_MAX_POINTS``; waits up to

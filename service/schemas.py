@@ -6,10 +6,7 @@ from typing import Literal
 
 from pydantic import BaseModel, Field
 
-State = Literal["queued", "running", "succeeded", "failed", "cancelled", "expired"]
-NormalsMethod = Literal["robust", "pca", "input"]
-Band = Literal["standard", "thin"]
-OutputFormat = Literal["ply", "json", "npz", "las", "laz"]
+from worker.jobs import JobParameters, State
 
 
 class ErrorDetail(BaseModel):
@@ -23,50 +20,10 @@ class ErrorBody(BaseModel):
     error: ErrorDetail
 
 
-class JobParametersIn(BaseModel):
-    """Detection parameters of a job (form fields or query parameters of ``POST /v1/jobs``)."""
+class JobParametersIn(JobParameters):
+    """A job's parameters as submitted (form fields or query parameters of ``POST /v1/jobs``):
+    the detection's (``worker.jobs.JobParameters``, declared once there) and the job's own."""
 
-    threshold: float | None = Field(
-        None,
-        ge=0.0,
-        le=1.0,
-        description="probability above which a point is sharp, for the chosen band; "
-        "default: the model's",
-    )
-    min_feature_points: int | None = Field(
-        None,
-        ge=0,
-        le=1_000_000,
-        description="drop connected groups of fewer detections than this from the labels "
-        "(specks, not curves); 0 keeps every detection; default: the model's",
-    )
-    band: Band | None = Field(
-        None,
-        description="which output labels the points: standard (default; within 1 h of a sharp "
-        "curve, a band about 2 h wide) or thin (within 0.5 h, about one point wide: for "
-        "one-point-wide labels such as PCEDNet's, or for tracing curves)",
-    )
-    normals: NormalsMethod | None = Field(
-        None,
-        description="normal estimation: robust (default), pca, or input (the file's own normals)",
-    )
-    target_points: int | None = Field(
-        None,
-        ge=16,
-        le=100_000_000,
-        description="a quick preview: simplify to about this many points first (default: none,"
-        " full resolution)",
-    )
-    output_format: OutputFormat = Field(
-        "ply",
-        description="the default format of the result "
-        "(ply, json and npz are always produced; las/laz need LAS input)",
-    )
-    curves: bool = Field(
-        False,
-        description="also trace the sharp points into curves (lines, arcs, circles, polylines),"
-        " downloadable from /v1/jobs/{id}/curves as json, obj, dxf or geojson",
-    )
     name: str | None = Field(None, max_length=200, description="a client label for the job")
     callback_url: str | None = Field(
         None,
@@ -74,16 +31,6 @@ class JobParametersIn(BaseModel):
         description="POSTed the job record when the job ends "
         "(host must be allow-listed by the server)",
     )
-
-
-class JobParameters(BaseModel):
-    threshold: float | None
-    min_feature_points: int | None = None
-    band: str | None
-    normals: str | None
-    target_points: int | None
-    output_format: str
-    curves: bool = False
 
 
 class JobInput(BaseModel):

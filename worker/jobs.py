@@ -33,17 +33,19 @@ import uuid
 from collections.abc import Callable, Iterator
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 from pydantic import BaseModel, Field
 
+from mslcore.config import BANDS, NORMALS_METHODS, OUTPUT_FORMATS
 from worker.index import IndexRow, JobIndex
 
+#: a job's states, declared once (the API's schema, the index and the metrics read them here)
 State = Literal["queued", "running", "succeeded", "failed", "cancelled", "expired"]
-STATES: tuple[str, ...] = ("queued", "running", "succeeded", "failed", "cancelled", "expired")
+STATES: tuple[str, ...] = get_args(State)
 TERMINAL_STATES = frozenset({"succeeded", "failed", "cancelled", "expired"})
-RESULT_FORMATS = ("ply", "json", "npz", "las", "laz")
+RESULT_FORMATS = OUTPUT_FORMATS
 _JOB_ID = re.compile(r"^[0-9a-f]{32}$")
 
 
@@ -52,16 +54,65 @@ class JobError(BaseModel):
     message: str
 
 
-class JobParameters(BaseModel):
-    """What the client asked for; ``None`` means the model's / DetectConfig's default."""
+NormalsMethod = Literal[NORMALS_METHODS]
+Band = Literal[BANDS]
+OutputFormat = Literal[OUTPUT_FORMATS]
 
-    threshold: float | None = None
-    min_feature_points: int | None = None
-    band: str | None = None
-    normals: str | None = None
-    target_points: int | None = None
-    output_format: str = "ply"
-    curves: bool = False  # also trace the sharp points into curves (``curves_key``)
+
+class JobParameters(BaseModel):
+    """What the client asked a job to do; None means the model's (or ``DetectConfig``'s) default.
+
+    The one declaration of a job's parameters: the API's form (``service.schemas``) extends it,
+    ``/docs`` shows its descriptions, and every field that is a ``DetectConfig`` field reaches
+    the detection by that name (``worker.runner.JobRunner.config_for``); the others
+    (``OUTPUT_OPTIONS``) say what to write.
+    """
+
+    threshold: float | None = Field(
+        None,
+        ge=0.0,
+        le=1.0,
+        description="probability above which a point is sharp, for the chosen band; "
+        "default: the model's",
+    )
+    min_feature_points: int | None = Field(
+        None,
+        ge=0,
+        le=1_000_000,
+        description="drop connected groups of fewer detections than this from the labels "
+        "(specks, not curves); 0 keeps every detection; default: the model's",
+    )
+    band: Band | None = Field(
+        None,
+        description="which output labels the points: standard (default; within 1 h of a sharp "
+        "curve, a band about 2 h wide) or thin (within 0.5 h, about one point wide: for "
+        "one-point-wide labels such as PCEDNet's, or for tracing curves)",
+    )
+    normals: NormalsMethod | None = Field(
+        None,
+        description="normal estimation: robust (default), pca, or input (the file's own normals)",
+    )
+    target_points: int | None = Field(
+        None,
+        ge=16,
+        le=100_000_000,
+        description="a quick preview: simplify to about this many points first (default: none,"
+        " full resolution)",
+    )
+    output_format: OutputFormat = Field(
+        "ply",
+        description="the default format of the result "
+        "(ply, json and npz are always produced; las/laz need LAS input)",
+    )
+    curves: bool = Field(
+        False,
+        description="also trace the sharp points into curves (lines, arcs, circles, polylines),"
+        " downloadable from /v1/jobs/{id}/curves as json, obj, dxf or geojson",
+    )
+
+
+#: the JobParameters that choose outputs, not detection settings
+OUTPUT_OPTIONS = ("output_format", "curves")
 
 
 class TileRun(BaseModel):

@@ -6,6 +6,7 @@ plain Python on a ``Storage`` and can run without a broker.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import socket
@@ -25,6 +26,7 @@ from worker.tiled import TiledJobs, pid_alive
 log = logging.getLogger("mslnet.worker")
 
 RESULT_FORMATS_ALWAYS = ("json", "npz", "ply")
+DETECT_FIELDS = frozenset(field.name for field in dataclasses.fields(DetectConfig))
 
 
 class JobCancelled(Exception):
@@ -173,14 +175,19 @@ class JobRunner:
                 log.exception("heartbeat of job %s failed", job_id)
 
     def config_for(self, record: JobRecord) -> DetectConfig:
-        config = DetectConfig(device=self.settings.device, model_path=self.settings.model_path)
+        """The detection settings of a job: the server's (device, model, tile size), then each
+        parameter the client set that is a ``DetectConfig`` field, by its name."""
+        config = DetectConfig(
+            device=self.settings.device,
+            model_path=self.settings.model_path,
+            tile_points=self.settings.tile_points,
+        )
         changes = {
-            k: v
-            for k, v in record.parameters.model_dump().items()
-            if k in ("threshold", "min_feature_points", "band", "normals", "target_points")
-            and v is not None
+            name: value
+            for name, value in record.parameters.model_dump().items()
+            if name in DETECT_FIELDS and value is not None
         }
-        return config.with_(tile_points=self.settings.tile_points, **changes)
+        return config.with_(**changes)
 
     def run(self, job_id: str, me: str | None = None) -> None:
         """Run a job if it is still to be run (idempotent: repeated deliveries are harmless)."""
