@@ -34,19 +34,13 @@ from tests.service_fixtures import (  # noqa: E402
     MotoServer,
     RedisServer,
     WorkerProcess,
+    generated_part,
     ply_bytes,
     wait_for_job,
     wait_until,
 )
 from worker.jobs import open_storage  # noqa: E402
 from worker.settings import Settings  # noqa: E402
-
-
-def cloud(n: int, seed: int = 5) -> np.ndarray:
-    from mslcore.synthetic import make_mesh, sample_cloud
-
-    mesh, segments = make_mesh(seed)
-    return sample_cloud(mesh, segments, n, seed=seed).points.astype(np.float32)
 
 
 def run(points: np.ndarray, workers: int, store: str, kill: bool, tile: int, root: Path) -> dict:
@@ -132,7 +126,7 @@ def main() -> int:
     parser.add_argument("--kill", action="store_true", help="SIGKILL a worker mid-tile")
     parser.add_argument("--check", action="store_true", help="compare with mslnet detect")
     args = parser.parse_args()
-    points = cloud(args.points)
+    points = generated_part(args.points, seed=5)
     alone = None
     if args.check:
         from mslcore import DetectConfig, detect

@@ -16,6 +16,7 @@ from tests.service_fixtures import (
     MotoServer,
     RedisServer,
     WorkerProcess,
+    generated_part,
     ply_bytes,
     wait_for_job,
     wait_until,
@@ -23,13 +24,6 @@ from tests.service_fixtures import (
 from worker.jobs import open_storage
 
 TILE = 12_000
-
-
-def part(n: int, seed: int) -> np.ndarray:
-    from mslcore.synthetic import make_mesh, sample_cloud
-
-    mesh, segments = make_mesh(seed)
-    return sample_cloud(mesh, segments, n, seed=seed).points.astype(np.float32)
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +75,7 @@ def test_a_tiled_job_runs_on_two_workers_sharing_only_redis_and_the_store(shared
     from mslcore import DetectConfig, detect
 
     settings, workers, client, root = shared
-    points = part(90_000, seed=7)
+    points = generated_part(90_000, seed=7)
     response = client.post("/v1/jobs", files={"file": ("scan.ply", ply_bytes(points))})
     assert response.status_code == 202, response.text
     job_id = response.json()["id"]
@@ -119,7 +113,9 @@ def test_a_tiled_job_runs_on_two_workers_sharing_only_redis_and_the_store(shared
     )
     assert not storage.blobs.size(f"jobs/{job_id}/work/plan.npz")  # work files dropped
 
-    small = client.post("/v1/jobs", files={"file": ("part.ply", ply_bytes(part(3_000, 8)))})
+    small = client.post(
+        "/v1/jobs", files={"file": ("part.ply", ply_bytes(generated_part(3_000, 8)))}
+    )
     listed = client.get("/v1/jobs").json()
     assert {job_id, small.json()["id"]} <= {j["id"] for j in listed["jobs"]}
     assert wait_for_job(client, small.json()["id"], timeout=120)["state"] == "succeeded"

@@ -17,6 +17,7 @@ from tests.service_fixtures import (
     ApiServer,
     RedisServer,
     WorkerProcess,
+    generated_part,
     ply_bytes,
     wait_for_job,
     wait_until,
@@ -24,13 +25,6 @@ from tests.service_fixtures import (
 from worker.jobs import LocalStorage
 
 TILE = 12_000
-
-
-def part(n: int, seed: int) -> np.ndarray:
-    from mslcore.synthetic import make_mesh, sample_cloud
-
-    mesh, segments = make_mesh(seed)
-    return sample_cloud(mesh, segments, n, seed=seed).points
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +71,7 @@ def test_tiles_spread_over_two_workers_and_the_labels_equal_mslnet_detect(tiled,
     from mslcore import DetectConfig, detect
 
     _, _, client = tiled
-    points = part(90_000, seed=3).astype(np.float32)
+    points = generated_part(90_000, seed=3)
     job = wait_for_job(client, _submit(client, points), timeout=240)
     assert job["state"] == "succeeded", job
     tiles = job["tiles"]
@@ -95,7 +89,7 @@ def test_tiles_spread_over_two_workers_and_the_labels_equal_mslnet_detect(tiled,
 def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(tiled):
     settings, workers, client = tiled
     storage = LocalStorage(settings.data_dir)
-    job_id = _submit(client, part(90_000, seed=4).astype(np.float32))
+    job_id = _submit(client, generated_part(90_000, seed=4))
 
     def running_tile():
         record = storage.read(job_id)
@@ -110,7 +104,7 @@ def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(til
     assert max(run.attempts for run in storage.read(job_id).tiles.runs) == 2  # one rerun
     assert all(w.process.poll() is None for w in workers)
 
-    job_id = _submit(client, part(90_000, seed=5).astype(np.float32))
+    job_id = _submit(client, generated_part(90_000, seed=5))
     wait_until(running_tile, 120, what="a tile to run")
     cancelled = client.post(f"/v1/jobs/{job_id}/cancel").json()
     assert cancelled["state"] == "cancelled"
@@ -126,7 +120,7 @@ def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(til
 def test_a_tile_that_fails_on_its_data_fails_the_job_once_with_the_reason(tiled):
     settings, workers, client = tiled
     storage = LocalStorage(settings.data_dir)
-    job_id = _submit(client, part(90_000, seed=6).astype(np.float32))
+    job_id = _submit(client, generated_part(90_000, seed=6))
     plan = storage.work_dir(job_id) / "plan.npz"
     wait_until(lambda: storage.read(job_id).stage == "tiles", 120, what="the job to be planned")
     with contextlib.ExitStack() as frozen:
@@ -144,7 +138,7 @@ def test_a_worker_gone_with_its_pool_mid_tile_has_its_tile_requeued_by_the_sweep
     makes the API's sweep queue it again, and the other worker runs it."""
     settings, workers, client = tiled
     storage = LocalStorage(settings.data_dir)
-    job_id = _submit(client, part(90_000, seed=9).astype(np.float32))
+    job_id = _submit(client, generated_part(90_000, seed=9))
     doomed = workers[0]
     pool = set(doomed._tree()[1:])
 

@@ -38,6 +38,12 @@ def _ended(
     return record
 
 
+def _given_up(record: JobRecord, what: str, now: float, settings: Settings) -> JobRecord:
+    """→ failed ``worker_lost``: ``what`` says whose worker stopped how often."""
+    error = JobError(code="worker_lost", message=f"{what}; giving up")
+    return _ended(record, "failed", now, settings, error)
+
+
 def start(
     record: JobRecord,
     *,
@@ -57,17 +63,8 @@ def start(
         return None
     record.attempts += 1
     if record.attempts > settings.max_attempts:
-        return _ended(
-            record,
-            "failed",
-            now,
-            settings,
-            JobError(
-                code="worker_lost",
-                message=f"the worker running this job stopped {record.attempts - 1} times "
-                f"(last on {record.worker}); giving up",
-            ),
-        )
+        what = f"the worker running this job stopped {record.attempts - 1} times"
+        return _given_up(record, f"{what} (last on {record.worker})", now, settings)
     if cancel_asked:
         return _ended(record, "cancelled", now, settings)
     record.state, record.worker = "running", worker
@@ -168,17 +165,8 @@ def start_tile(
     run.attempts += 1
     if run.attempts > settings.max_attempts:
         tiles.failed += 1
-        return _ended(
-            record,
-            "failed",
-            now,
-            settings,
-            JobError(
-                code="worker_lost",
-                message=f"the worker running tile {t} stopped {run.attempts - 1} times "
-                f"(last {run.worker}); giving up",
-            ),
-        )
+        what = f"the worker running tile {t} stopped {run.attempts - 1} times"
+        return _given_up(record, f"{what} (last {run.worker})", now, settings)
     run.state, run.worker, run.pid, run.heartbeat_at = "running", worker, pid, now
     return record
 
@@ -281,17 +269,11 @@ def recover(record: JobRecord, *, now: float, settings: Settings) -> JobRecord |
         return record
     if record.cancel_requested:
         return _ended(record, "cancelled", now, settings)
-    return _ended(
-        record,
-        "failed",
-        now,
-        settings,
-        JobError(
-            code="worker_lost",
-            message=f"the worker running this job ({record.worker}) stopped answering for over "
-            f"{settings.stale_after:g} s, {record.attempts} time(s); giving up",
-        ),
+    what = (
+        f"the worker running this job ({record.worker}) stopped answering for over "
+        f"{settings.stale_after:g} s, {record.attempts} time(s)"
     )
+    return _given_up(record, what, now, settings)
 
 
 def expire(record: JobRecord) -> JobRecord | None:
