@@ -43,6 +43,9 @@ from worker.jobs import open_storage  # noqa: E402
 from worker.settings import Settings  # noqa: E402
 
 
+TILE_STAGES = ("graph", "neighbourhoods", "normals", "descriptors", "inference")
+
+
 def run(points: np.ndarray, workers: int, store: str, kill: bool, tile: int, root: Path) -> dict:
     redis = RedisServer(root)
     redis.start()
@@ -167,7 +170,7 @@ def main() -> int:
         spread = ", ".join(
             str(n) for n in sorted(tiles.get("by_worker", {}).values(), reverse=True)
         )
-        tile_s = sum(v for k, v in timings.items() if k not in ("read", "write", "specks"))
+        tile_s = sum(timings.get(k, 0.0) for k in TILE_STAGES)
         print(
             f"| {workers} | {job['state']} | {wall:.1f} | {tiles.get('total')} | {spread} | {same} | "
             f"{tile_s:.1f} |"

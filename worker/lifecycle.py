@@ -126,14 +126,16 @@ def stop(
 
 # -- tiled jobs -------------------------------------------------------------------------------
 def tiles_planned(
-    record: JobRecord, tiles, *, worker: str, now: float, progress: float
+    record: JobRecord, tiles, *, worker: str, now: float, progress: float, timings: dict
 ) -> JobRecord | None:
-    """running on its planner → stage ``tiles`` with ``tiles`` (a ``TileProgress``) queued."""
+    """running on its planner → stage ``tiles`` with ``tiles`` (a ``TileProgress``) queued;
+    ``timings``: the planner's seconds per stage (the finished job reports them too)."""
     if record.state != "running" or record.worker != worker:
         return None
     for run in tiles.runs:
         run.queued_at = now
     record.tiles, record.stage, record.progress, record.heartbeat_at = tiles, "tiles", progress, now
+    record.timings = timings
     return record
 
 

@@ -257,7 +257,7 @@ class JobRunner:
             cloud = io.read_cloud(self.storage.fetch(self.storage.input_key(record)))
             read_s = time.perf_counter() - start
             if len(cloud.points) > self.settings.tile_points:
-                self.tiled.plan(record, cloud, me, progress)  # the tiles' tasks take it on
+                self.tiled.plan(record, cloud, me, progress, read_s)  # tile tasks take it on
                 return
             detection = detect(
                 cloud.points, cloud.normals, config=self.config_for(record), progress=progress

@@ -157,23 +157,35 @@ class TiledJobs:
         config, model = runtime(self.runner.config_for(record))
         return config, model, threshold_of(config, model)
 
-    def plan(self, record: JobRecord, cloud, me: str, progress) -> None:
+    def plan(self, record: JobRecord, cloud, me: str, progress, read_s: float) -> None:
         """Step 1: plan the cloud, write ``work/``, queue its tiles."""
         from mslcore.pipeline import plan_cloud, prepare
 
         config, model, _ = self._model(record)
         prepare(cloud.points, cloud.normals, config, model)  # the input checks detect makes
         progress("planning", 0.0)
+        start = time.perf_counter()
         plan = plan_cloud(cloud.points, config=config)
+        planned = time.perf_counter()
         normals = cloud.normals if config.normals in ("input", "auto") else None
         for name in write_plan(self.storage.work_dir(record.id), cloud.points, normals, plan):
             self.storage.share(self.storage.key(record.id, f"work/{name}"))
+        timings = {
+            "read": round(read_s, 4),
+            "plan": round(planned - start, 4),
+            "share": round(time.perf_counter() - planned, 4),
+        }
         total = plan.tiles.n_tiles
         tiles = TileProgress(total=total, runs=[TileRun() for _ in range(total)])
         updated = self.storage.update(
             record.id,
             lambda r: lifecycle.tiles_planned(
-                r, tiles, worker=me, now=time.time(), progress=tile_progress(0, total)
+                r,
+                tiles,
+                worker=me,
+                now=time.time(),
+                progress=tile_progress(0, total),
+                timings=timings,
             ),
         )
         if updated is None or updated.stage != "tiles":
@@ -337,7 +349,8 @@ class TiledJobs:
         detection = finish_detection(
             cloud.points, scores, config=config, model=model, threshold=threshold
         )
-        detection.timings = {**assembly.timings, **detection.timings}
+        planner = {f"planner_{stage}": s for stage, s in record.timings.items()}
+        detection.timings = {**planner, **assembly.timings, **detection.timings}
         return cloud, detection, read_s
 
     def _drop_work(self, record: JobRecord) -> None:
