@@ -42,7 +42,6 @@ from tests.service_fixtures import (  # noqa: E402
 from worker.jobs import open_storage  # noqa: E402
 from worker.settings import Settings  # noqa: E402
 
-
 TILE_STAGES = ("graph", "neighbourhoods", "normals", "descriptors", "inference")
 
 
