@@ -82,9 +82,13 @@ def test_a_tiled_job_runs_on_two_workers_sharing_only_redis_and_the_store(shared
     storage = open_storage(settings)
 
     def running_tile():
+        """A running tile's pid, once each worker has finished a tile (so the kill below
+        cannot leave one worker with none)."""
         record = storage.read(job_id)
         if record and record.tiles:
-            return next((r.pid for r in record.tiles.runs if r.state == "running"), None)
+            done_by = {r.worker for r in record.tiles.runs if r.state == "done"}
+            if len(done_by) == 2:
+                return next((r.pid for r in record.tiles.runs if r.state == "running"), None)
         return None
 
     os.kill(wait_until(running_tile, 120, what="a tile to run"), signal.SIGKILL)
