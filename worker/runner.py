@@ -134,7 +134,7 @@ class JobRunner:
         updated = self.storage.update(job_id, change)
         if updated is None or updated.state != "running" or updated.worker != me:
             if updated is not None and updated.finished:
-                self._notify(updated)
+                self.notify_ended(updated)
             return None
         return updated
 
@@ -148,7 +148,7 @@ class JobRunner:
             ),
         )
         if updated is not None and updated.state == state and updated.worker == me:
-            self._notify(updated)
+            self.notify_ended(updated)
 
     def timed_out(self, job_id: str) -> None:
         """The hard time limit killed the process running ``job_id`` (called by Celery's main
@@ -157,9 +157,9 @@ class JobRunner:
             job_id, lambda r: lifecycle.timed_out(r, now=time.time(), settings=self.settings)
         )
         if updated is not None and updated.error is not None and updated.error.code == "timeout":
-            self._notify(updated)
+            self.notify_ended(updated)
 
-    def _notify(self, record: JobRecord) -> None:
+    def notify_ended(self, record: JobRecord) -> None:
         if record.callback_url and self.notify is not None:
             try:
                 self.notify(record.id)
@@ -289,5 +289,5 @@ class JobRunner:
             timings={k: round(v, 4) for k, v in timings.items()},
             results=formats,
         )
-        self.tiled._drop_work(record)
+        self.tiled.drop_work(record)
         self.storage.drop_local(record.id)

@@ -209,7 +209,7 @@ class TiledJobs:
         if record is None:
             return
         if record.finished:
-            self._drop_work(record)
+            self.drop_work(record)
             return
         updated = self.storage.update(
             job_id,
@@ -224,11 +224,14 @@ class TiledJobs:
                 owner_gone=self._owner_gone(r, t),
             ),
         )
-        if updated is None or updated.finished or updated.tiles.runs[t].pid != pid:
-            if updated is not None and updated.finished:
-                self._drop_work(updated)
-                self.runner._notify(updated)
+        if updated is not None and updated.finished:
+            self.drop_work(updated)
+            self.runner.notify_ended(updated)
             return
+        if updated is None or updated.tiles is None or not 0 <= t < updated.tiles.total:
+            return  # not a tiled job, or no such tile: a stray message
+        if updated.tiles.runs[t].pid != pid:
+            return  # done already, or running elsewhere
         stop = threading.Event()
         beat = threading.Thread(target=self._beat, args=(job_id, t, pid, stop), daemon=True)
         beat.start()
@@ -276,14 +279,20 @@ class TiledJobs:
                 progress=tile_progress(r.tiles.done + 1 if r.tiles else 0, total),
             ),
         )
-        if updated is not None and updated.stage == "assembling" and updated.worker is None:
-            self._enqueue("detect", [record.id])
+        if updated is not None and updated.finished:  # cancelled or failed meanwhile
+            self.drop_work(updated)
+        elif updated is not None and updated.stage == "assembling" and updated.worker is None:
+            self._enqueue("detect", [record.id])  # a duplicate is harmless: one assembles
 
     def _tile_failed(self, job_id: str, t: int, error: BaseException) -> None:
         from mslcore.errors import InputError
 
         if isinstance(error, _Cancelled):
             state, job_error = "cancelled", None
+        elif isinstance(error, self.runner.timeout_errors):
+            limit = self.settings.task_soft_time_limit
+            message = f"tile {t} ran past the time limit of {limit:g} s"
+            state, job_error = "failed", JobError(code="timeout", message=message)
         elif isinstance(error, InputError):
             state, job_error = "failed", JobError(code=error.code, message=f"tile {t}: {error}")
         else:
@@ -299,8 +308,8 @@ class TiledJobs:
             ),
         )
         if updated is not None and updated.finished:
-            self._drop_work(updated)
-            self.runner._notify(updated)
+            self.drop_work(updated)
+            self.runner.notify_ended(updated)
 
     def _owner_gone(self, record: JobRecord, t: int) -> bool:
         """Whether tile ``t``'s running process is gone: on this host, its pid is dead; on
@@ -353,7 +362,7 @@ class TiledJobs:
         detection.timings = {**planner, **assembly.timings, **detection.timings}
         return cloud, detection, read_s
 
-    def _drop_work(self, record: JobRecord) -> None:
+    def drop_work(self, record: JobRecord) -> None:
         self.storage.delete_work(record.id)
 
 
