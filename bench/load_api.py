@@ -79,7 +79,8 @@ def start_server(workers: int, data_dir: Path) -> tuple[subprocess.Popen, str]:
 def fill_history(data_dir: Path, n: int) -> None:
     """``n`` finished jobs of the last day in ``data_dir``, as the service would have left them."""
     sys.path.insert(0, str(REPO))
-    from worker.jobs import JobRecord, LocalStorage, new_job_id
+    from worker.jobs import JobRecord, new_job_id
+    from worker.storage import LocalStorage
 
     storage, now, stub = LocalStorage(data_dir), time.time(), data_dir / "stub"
     for i in range(n):

@@ -24,8 +24,8 @@ from service.metrics import Metrics
 from service.routes import router, v1
 from service.security import SecurityHeaders, content_security_policy, script_hashes
 from worker.client import QueueClient
-from worker.jobs import open_storage
 from worker.settings import Settings, get_settings
+from worker.storage import open_storage
 
 log = logging.getLogger("mslnet.service")
 STATIC_DIR = Path(__file__).with_name("static")

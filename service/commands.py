@@ -146,8 +146,8 @@ def _redis_server(redis_server: str, port: int, data_dir) -> subprocess.Popen:
 
 
 def run_serve(args: argparse.Namespace) -> int:
-    from worker.jobs import open_storage
     from worker.settings import get_settings
+    from worker.storage import open_storage
 
     settings = get_settings()
     data_dir = settings.data_dir

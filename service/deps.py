@@ -10,8 +10,8 @@ from service.auth import Caller, check_admin_key, check_api_key, key_holder
 from service.jobs import JobService
 from service.metrics import Metrics
 from worker.client import QueueClient
-from worker.jobs import Storage
 from worker.settings import Settings
+from worker.storage import Storage
 
 
 def get_settings(request: Request) -> Settings:

@@ -22,8 +22,9 @@ import time
 
 from worker import lifecycle
 from worker.client import BrokerUnavailable, QueueClient
-from worker.jobs import Storage, index_row
+from worker.jobs import index_row
 from worker.settings import Settings
+from worker.storage import Storage
 
 log = logging.getLogger("mslnet.service")
 #: seconds an upload may sit half-written before it counts as abandoned by a crash

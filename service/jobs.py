@@ -22,8 +22,9 @@ from service.schemas import JobParametersIn
 from service.uploads import receive_upload
 from worker import callbacks, lifecycle
 from worker.client import BrokerUnavailable, QueueClient
-from worker.jobs import STATES, JobParameters, JobRecord, Storage, new_job_id
+from worker.jobs import STATES, JobParameters, JobRecord, new_job_id
 from worker.settings import Settings
+from worker.storage import Storage
 
 PARAMETER_NAMES = tuple(JobParametersIn.model_fields)
 #: uploads inspected at once, and how long one may take. An inspection reads headers and a 1 MiB

@@ -139,7 +139,7 @@ class WorkerProcess:
             stdout=self._log,
             stderr=subprocess.STDOUT,
         )
-        from worker.jobs import open_storage
+        from worker.storage import open_storage
 
         storage = open_storage(self.settings)
 

@@ -7,8 +7,9 @@ import time
 
 from service import housekeeping
 from worker import lifecycle
-from worker.jobs import JobRecord, LocalStorage, index_row
+from worker.jobs import JobRecord, index_row
 from worker.settings import Settings
+from worker.storage import LocalStorage
 
 SETTINGS = Settings(stale_after=10, task_soft_time_limit=100, task_time_limit=110, max_attempts=2)
 

@@ -28,7 +28,8 @@ from tests.service_fixtures import (
     wait_until,
 )
 from worker.client import QueueClient
-from worker.jobs import JobRecord, LocalStorage, new_job_id
+from worker.jobs import JobRecord, new_job_id
+from worker.storage import LocalStorage
 
 
 @pytest.fixture(scope="module")

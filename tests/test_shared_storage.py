@@ -21,7 +21,7 @@ from tests.service_fixtures import (
     wait_for_job,
     wait_until,
 )
-from worker.jobs import open_storage
+from worker.storage import open_storage
 
 TILE = 12_000
 

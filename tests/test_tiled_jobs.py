@@ -22,7 +22,7 @@ from tests.service_fixtures import (
     wait_for_job,
     wait_until,
 )
-from worker.jobs import LocalStorage
+from worker.storage import LocalStorage
 
 TILE = 12_000
 

@@ -24,8 +24,9 @@ from tests.service_fixtures import (
     wait_for_job,
     wait_until,
 )
-from worker.jobs import JobRecord, LocalStorage
+from worker.jobs import JobRecord
 from worker.settings import Settings
+from worker.storage import LocalStorage
 
 
 def submit(client, points, **params):

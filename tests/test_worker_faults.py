@@ -7,7 +7,7 @@ import signal
 import time
 
 from tests.service_fixtures import cube_points, ply_bytes, wait_for_job, wait_until
-from worker.jobs import LocalStorage
+from worker.storage import LocalStorage
 
 
 def submit(client, points):

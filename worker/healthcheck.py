@@ -8,8 +8,8 @@ from __future__ import annotations
 import socket
 import sys
 
-from worker.jobs import open_storage
 from worker.settings import get_settings
+from worker.storage import open_storage
 
 
 def main() -> int:

@@ -17,8 +17,8 @@ import threading
 from celery import signals
 
 from worker.app import create_celery
-from worker.jobs import open_storage
 from worker.settings import Settings
+from worker.storage import open_storage
 from worker.tasks import register_tasks
 from worker.warmup import warm_up
 

@@ -19,8 +19,9 @@ from mslcore import io
 from mslcore.config import DetectConfig
 from mslcore.errors import InputError
 from worker import lifecycle
-from worker.jobs import JobError, JobRecord, Storage
+from worker.jobs import JobError, JobRecord
 from worker.settings import Settings
+from worker.storage import Storage
 from worker.tiled import TiledJobs, pid_alive
 
 log = logging.getLogger("mslnet.worker")

@@ -31,7 +31,8 @@ import numpy as np
 
 from worker.blobs import Blobs
 from worker.index import RESERVATION_TTL, IndexRow
-from worker.jobs import JobRecord, Storage, index_row, valid_job_id
+from worker.jobs import JobRecord, index_row, valid_job_id
+from worker.storage import Storage
 
 _RESERVE = """
 redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', ARGV[1])

@@ -13,9 +13,10 @@ from celery.exceptions import SoftTimeLimitExceeded, TimeLimitExceeded
 
 from worker import callbacks
 from worker.app import CALLBACK_TASK, DETECT_TASK, TILE_TASK
-from worker.jobs import JobRecord, Storage
+from worker.jobs import JobRecord
 from worker.runner import JobRunner, worker_name
 from worker.settings import Settings
+from worker.storage import Storage
 
 log = logging.getLogger("mslnet.worker")
 

@@ -35,7 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from worker import lifecycle
-from worker.jobs import JobError, JobRecord, Storage, TileProgress, TileRun
+from worker.jobs import JobError, JobRecord, TileProgress, TileRun
+from worker.storage import Storage
 
 log = logging.getLogger("mslnet.worker")
 COPY_ROWS = 1 << 20  # rows copied at once when the cloud is written in tile order

@@ -1,0 +1,341 @@
+"""Where job records and files live: ``LocalStorage`` (a directory every process sees, the
+default) behind the ``Storage`` interface, and ``open_storage`` to pick one from the settings
+(``worker.shared_storage`` is the other: Redis and an object store).
+
+Layout of ``LocalStorage`` under ``MSLNET_DATA_DIR`` (a local directory, or a volume shared by
+every API and worker machine)::
+
+    jobs/<id>/job.json        the job record (JSON, replaced atomically on every update)
+    jobs/<id>/job.lock        lock file serialising read-modify-write of the record
+    jobs/<id>/cancel          present once a cancel was requested (the worker checks it)
+    jobs/<id>/input[.<ext>]   the uploaded cloud, as uploaded (with the client's extension if known)
+    jobs/<id>/result.<fmt>    results: result.ply, result.json, result.npz (+ result.las/laz)
+    jobs/<id>/curves.<fmt>    traced curves (jobs run with curves): json, obj, dxf, geojson
+    jobs/<id>/work/           a tiled job's cloud in tile order, its plan and each tile's answers
+    index.db                  the job index (owner, state, times) for listing, counting and
+                              admission without reading every record (``worker.index``)
+    uploads/<random>.part     uploads being streamed in (moved into the job directory once valid)
+    idempotency/<sha256>      the job id an ``Idempotency-Key`` created
+    workers/<host>.json       worker heartbeats (``/readyz`` looks for a fresh one)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import os
+import re
+import shutil
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from worker.index import JobIndex
+from worker.jobs import RESULT_FORMATS, JobRecord, index_row, valid_job_id
+
+
+class Storage:
+    """What the API and the workers need of job storage: ``LocalStorage`` (one directory every
+    process sees) or ``worker.shared_storage.SharedStorage`` (Redis and an object store).
+
+    Records: ``create``, ``read``, ``update`` (atomic read-modify-write), ``read_many``, ``scan``,
+    ``delete``, ``delete_files``, cancel flags, idempotency keys, worker heartbeats, and an
+    ``index`` (``worker.index.JobIndex``'s questions). Files: every file of a job has a key,
+    ``jobs/<id>/<name>``; a process writes it at ``local(key)`` then ``share``s it, and reads
+    ``fetch(key)``, a local path (mslcore reads and writes paths).
+    """
+
+    root: Path  # this process' own files: uploads being received, local copies
+    uploads_dir: Path
+
+    @staticmethod
+    def key(job_id: str, name: str) -> str:
+        if not valid_job_id(job_id):
+            raise ValueError(f"not a job id: {job_id!r}")
+        return f"jobs/{job_id}/{name}"
+
+    def input_key(self, record: JobRecord) -> str:
+        return self.key(record.id, record.input_file)
+
+    def result_key(self, job_id: str, fmt: str) -> str:
+        if fmt not in RESULT_FORMATS:
+            raise ValueError(f"not a result format: {fmt!r}")
+        return self.key(job_id, f"result.{fmt}")
+
+    def curves_key(self, job_id: str, fmt: str) -> str:
+        """``jobs/<id>/curves.<fmt>``: the traced curves of a job run with ``curves``."""
+        from mslcore.curves_io import CURVE_FORMATS
+
+        if fmt not in CURVE_FORMATS:
+            raise ValueError(f"not a curves format: {fmt!r}")
+        return self.key(job_id, f"curves.{fmt}")
+
+    def local(self, key: str) -> Path:
+        """Where this process writes (or finds) the file ``key``."""
+        return self.root / key
+
+    def work_dir(self, job_id: str) -> Path:
+        """The local folder of a tiled job's work files (``worker.tiled``)."""
+        return self.local(self.key(job_id, "work"))
+
+    def new_upload_path(self) -> Path:
+        return self.uploads_dir / f"{uuid.uuid4().hex}.part"
+
+    def result_url(self, job_id: str, fmt: str, filename: str) -> str | None:
+        """A URL the client may download the result from directly (None: only through the API)."""
+        return None
+
+
+class LocalStorage(Storage):
+    """Job records and files in a directory (see the module docstring for the layout)."""
+
+    def __init__(self, root: Path | str) -> None:
+        self.root = Path(root)
+        self.jobs_dir = self.root / "jobs"
+        self.uploads_dir = self.root / "uploads"
+        self.idempotency_dir = self.root / "idempotency"
+        self.workers_dir = self.root / "workers"
+        for folder in (self.jobs_dir, self.uploads_dir, self.idempotency_dir, self.workers_dir):
+            folder.mkdir(parents=True, exist_ok=True)
+        self.index = JobIndex(self.root / "index.db")
+        if self.index.created:
+            self.index.rebuild(index_row(r) for r in self.scan())
+
+    # -- files: the local path is the shared file itself (a volume every process sees), so
+    # sharing is nothing; ``SharedStorage`` copies files to and from object storage instead ----
+    def job_dir(self, job_id: str) -> Path:
+        if not valid_job_id(job_id):
+            raise ValueError(f"not a job id: {job_id!r}")
+        return self.jobs_dir / job_id
+
+    def fetch(self, key: str) -> Path:
+        """A local path to read the shared file ``key`` from."""
+        return self.local(key)
+
+    def share(self, key: str) -> None:
+        """Make the file written at ``local(key)`` visible to every process (here it is)."""
+
+    def read_range(self, key: str, start: int, length: int) -> bytes:
+        with open(self.local(key), "rb") as handle:
+            handle.seek(start)
+            return handle.read(length)
+
+    def drop_local(self, job_id: str) -> None:
+        """Forget this process' copies of a job's files (here they are the files: nothing)."""
+
+    def has(self, key: str) -> bool:
+        return self.local(key).is_file()
+
+    def download(self, key: str) -> Path:
+        """What the API sends for a file: the local file here."""
+        return self.local(key)
+
+    def array(self, key: str, blocks=None):
+        """The shared ``.npy`` file ``key`` as a read-only array (memory-mapped here; read in
+        blocks, ``blocks`` (m + 1,) row offsets, from object storage)."""
+        return np.load(self.fetch(key), mmap_mode="r")
+
+    def delete_work(self, job_id: str) -> None:
+        shutil.rmtree(self.work_dir(job_id), ignore_errors=True)
+
+    # -- records -------------------------------------------------------------------------------
+    def _write(self, record: JobRecord) -> None:
+        folder = self.job_dir(record.id)
+        tmp = folder / f".job.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
+        tmp.write_text(record.model_dump_json())
+        os.replace(tmp, folder / "job.json")
+
+    @contextlib.contextmanager
+    def _locked(self, job_id: str) -> Iterator[None]:
+        with open(self.job_dir(job_id) / "job.lock", "a+") as handle:
+            fcntl.flock(handle, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
+
+    def create(self, record: JobRecord, input_file: Path, reservation: str | None = None) -> None:
+        """Store a new job with its input (moved into place); its row, on ``reservation`` if
+        given, is indexed first so the index never misses a job."""
+        folder = self.job_dir(record.id)
+        self.index.put(index_row(record), reservation=reservation)
+        try:
+            folder.mkdir(parents=True)
+            os.replace(input_file, self.local(self.input_key(record)))
+            self._write(record)
+        except BaseException:
+            shutil.rmtree(folder, ignore_errors=True)
+            self.index.remove(record.id)
+            raise
+
+    def read(self, job_id: str) -> JobRecord | None:
+        if not valid_job_id(job_id):
+            return None
+        try:
+            return JobRecord.model_validate_json((self.jobs_dir / job_id / "job.json").read_bytes())
+        except (FileNotFoundError, NotADirectoryError):
+            return None
+
+    def update(
+        self, job_id: str, change: Callable[[JobRecord], JobRecord | None]
+    ) -> JobRecord | None:
+        """Read, change and write a record under its lock; ``change`` returns None to leave it.
+
+        Returns the record as it is afterwards, or None when the job does not exist.
+        """
+        try:
+            with self._locked(job_id):
+                record = self.read(job_id)
+                if record is None:
+                    return None
+                changed = change(record.model_copy(deep=True))
+                if changed is None:
+                    return record
+                self._write(changed)
+                if index_row(changed) != index_row(record):
+                    self.index.put(index_row(changed))
+                return changed
+        except FileNotFoundError:  # the job directory was deleted
+            return None
+
+    def read_many(self, job_ids: list[str]) -> list[JobRecord]:
+        """The records of ``job_ids`` in that order; ids whose record is gone leave the index."""
+        records = []
+        for job_id in job_ids:
+            record = self.read(job_id)
+            if record is None:
+                self.index.remove(job_id)
+            else:
+                records.append(record)
+        return records
+
+    def scan(self) -> Iterator[JobRecord]:
+        """Every record, read from the job folders (rebuilding the index; never on a request)."""
+        for entry in os.scandir(self.jobs_dir):
+            record = self.read(entry.name)
+            if record is not None:
+                yield record
+
+    def delete(self, job_id: str) -> bool:
+        """Remove a job and its files. The folder is renamed away under the record's lock first,
+        so a worker still writing to it fails instead of bringing the job back."""
+        folder = self.job_dir(job_id)
+        trash = self.jobs_dir / f".deleted-{job_id}-{uuid.uuid4().hex[:8]}"
+        try:
+            with self._locked(job_id):
+                os.rename(folder, trash)
+        except FileNotFoundError:
+            self.index.remove(job_id)
+            return False
+        self.index.remove(job_id)
+        shutil.rmtree(trash, ignore_errors=True)
+        return True
+
+    def delete_files(self, job_id: str) -> None:
+        """Remove a job's input and results, keeping its record."""
+        folder = self.job_dir(job_id)
+        for path in folder.glob("input*"):
+            path.unlink(missing_ok=True)
+        for path in folder.glob("result.*"):
+            path.unlink(missing_ok=True)
+        for path in folder.glob("curves.*"):
+            path.unlink(missing_ok=True)
+        shutil.rmtree(folder / "work", ignore_errors=True)
+
+    # -- cancellation --------------------------------------------------------------------------
+    def request_cancel(self, job_id: str) -> None:
+        (self.job_dir(job_id) / "cancel").touch()
+
+    def cancel_requested(self, job_id: str) -> bool:
+        """True once a cancel was asked for, or once the job was deleted."""
+        folder = self.job_dir(job_id)
+        return (folder / "cancel").exists() or not (folder / "job.json").exists()
+
+    # -- idempotency ---------------------------------------------------------------------------
+    def _idempotency_path(self, key: str) -> Path:
+        return self.idempotency_dir / hashlib.sha256(key.encode()).hexdigest()
+
+    def job_for_key(self, key: str) -> tuple[JobRecord, str] | None:
+        """The job ``key`` made and the fingerprint of the request that made it, if any."""
+        try:
+            job_id, _, fingerprint = self._idempotency_path(key).read_text().partition("\n")
+        except FileNotFoundError:
+            return None
+        record = self.read(job_id.strip())
+        return None if record is None else (record, fingerprint.strip())
+
+    def claim_key(self, key: str, job_id: str, fingerprint: str = "") -> str:
+        """Bind ``key`` to ``job_id`` (and the request's ``fingerprint``) unless it is bound
+        already; returns the job id it is bound to."""
+        path = self._idempotency_path(key)
+        binding = f"{job_id}\n{fingerprint}"
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            existing = path.read_text().partition("\n")[0].strip()
+            if self.read(existing) is not None:
+                return existing
+            path.write_text(binding)  # the job it named is gone: rebind
+            return job_id
+        with os.fdopen(fd, "w") as handle:
+            handle.write(binding)
+        return job_id
+
+    def prune_keys(self, max_age: float) -> None:
+        now = time.time()
+        for entry in os.scandir(self.idempotency_dir):
+            with contextlib.suppress(FileNotFoundError):
+                if now - entry.stat().st_mtime > max_age:
+                    os.unlink(entry.path)
+
+    # -- workers -------------------------------------------------------------------------------
+    def write_heartbeat(self, worker: str, info: dict) -> None:
+        safe = re.sub(r"[^A-Za-z0-9_.@-]", "_", worker)
+        tmp = self.workers_dir / f".{safe}.tmp"
+        tmp.write_text(json.dumps({**info, "worker": worker, "at": time.time()}))
+        os.replace(tmp, self.workers_dir / f"{safe}.json")
+
+    def live_workers(self, max_age: float) -> list[dict]:
+        now = time.time()
+        alive = []
+        for entry in os.scandir(self.workers_dir):
+            if not entry.name.endswith(".json"):
+                continue
+            with contextlib.suppress(FileNotFoundError, ValueError):
+                info = json.loads(Path(entry.path).read_text())
+                if now - float(info.get("at", 0)) <= max_age:
+                    alive.append(info)
+        return alive
+
+    def writable(self) -> bool:
+        probe = self.root / f".probe.{os.getpid()}"
+        try:
+            probe.write_text("ok")
+            probe.unlink()
+            return True
+        except OSError:
+            return False
+
+
+def open_storage(settings) -> Storage:
+    """The job storage ``settings`` name: ``MSLNET_STORAGE_URL=s3://bucket/prefix`` gives
+    ``SharedStorage`` (records in the broker's Redis, files in the object store, local copies
+    under ``MSLNET_DATA_DIR``); unset, ``LocalStorage`` in ``MSLNET_DATA_DIR``."""
+    url = settings.storage_url
+    if not url or not url.startswith("s3://"):
+        return LocalStorage(url or settings.data_dir)
+    from worker.blobs import open_blobs
+    from worker.shared_storage import SharedStorage
+
+    broker = settings.broker_url or ""
+    if not broker.startswith(("redis://", "rediss://")):
+        raise RuntimeError(
+            "MSLNET_STORAGE_URL=s3://... keeps job records in Redis: set MSLNET_BROKER_URL to a "
+            "redis:// URL that every API and worker machine reaches"
+        )
+    return SharedStorage(broker, open_blobs(url), settings.data_dir, namespace=url)
