@@ -110,7 +110,15 @@ def _recover(
             counts["requeued"] += 1
 
 
-def _recover_tiles(settings, storage, queue, held, now, record, counts) -> None:
+def _recover_tiles(
+    settings: Settings,
+    storage: Storage,
+    queue: QueueClient | None,
+    held: set[str] | None,
+    now: float,
+    record,
+    counts: dict[str, int],
+) -> None:
     """A tiled job's tiles: a silent one is queued again, and so is a queued one whose message
     the broker no longer holds (the planner killed while queueing them, a flushed Redis)."""
     record = (
