@@ -10,6 +10,7 @@ import hashlib
 import os
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
@@ -56,6 +57,14 @@ def _parameters(values: dict[str, str]) -> JobParametersIn:
     except ValidationError as exc:
         parts = [f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()[:5]]
         raise ApiError(422, "invalid_parameter", "; ".join(parts)) from None
+
+
+class JobFile(NamedTuple):
+    """A job's file to send: its storage key, media type and download name."""
+
+    key: str
+    media_type: str
+    filename: str
 
 
 def _fingerprint(path: Path, params: JobParametersIn) -> str:
@@ -246,10 +255,8 @@ class JobService:
         )
         return self.storage.read_many(ids), total
 
-    def result(
-        self, job_id: str, fmt: str | None, accept: str | None, caller: Caller
-    ) -> tuple[Path, str, str]:
-        """(path, media type, download name) of a finished job's result."""
+    def result(self, job_id: str, fmt: str | None, accept: str | None, caller: Caller) -> JobFile:
+        """A finished job's result, after the checks (tenant, state, format)."""
         record = self.get(job_id, caller)
         if record.state == "expired":
             raise ApiError(410, "expired", f"the results of job {job_id} expired and were deleted")
@@ -267,25 +274,15 @@ class JobService:
                 f"no {fmt} result for job {job_id}; available: {', '.join(record.results)}",
             )
         stem = Path(record.name or record.input_filename or job_id).stem or job_id
-        return (
-            self.storage.download(self.storage.result_key(job_id, fmt)),
-            MEDIA_TYPES[fmt],
-            f"{stem}.sharp.{fmt}",
+        return JobFile(
+            self.storage.result_key(job_id, fmt), MEDIA_TYPES[fmt], f"{stem}.sharp.{fmt}"
         )
 
-    def result_url(self, job_id: str, source, filename: str) -> str | None:
-        """A presigned URL of the result ``jobs.result`` found, when the store gives one."""
-        if isinstance(source, Path):
-            return None
-        fmt = filename.rsplit(".", 1)[-1]
-        return self.storage.result_url(job_id, fmt, filename)
-
-    def curves(self, job_id: str, fmt: str, caller: Caller):
-        """(file or bytes, media type, download name) of the curves of a finished job run with
-        curves."""
+    def curves(self, job_id: str, fmt: str, caller: Caller) -> JobFile:
+        """The curves of a finished job run with curves."""
         from mslcore.curves_io import MEDIA_TYPES as CURVE_MEDIA_TYPES
 
-        _, _, name = self.result(job_id, "json", None, caller)  # same rules as a result
+        name = self.result(job_id, "json", None, caller).filename  # same rules as a result
         record = self.get(job_id, caller)
         key = self.storage.curves_key(job_id, fmt)
         if not record.parameters.curves or not self.storage.has(key):
@@ -295,7 +292,7 @@ class JobService:
                 f"job {job_id} was run without curves; submit it again with curves=true",
             )
         stem = name.removesuffix(".sharp.json")
-        return self.storage.download(key), CURVE_MEDIA_TYPES[fmt], f"{stem}.curves.{fmt}"
+        return JobFile(key, CURVE_MEDIA_TYPES[fmt], f"{stem}.curves.{fmt}")
 
     @staticmethod
     def _format_from_accept(accept: str | None) -> str | None:

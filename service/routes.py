@@ -30,8 +30,10 @@ from service.deps import (
     StorageDep,
 )
 from service.errors import ApiError
+from service.jobs import JobFile
 from service.schemas import ErrorBody, Health, Info, Job, JobList, JobParametersIn, Readiness
 from worker.jobs import OutputFormat, public_record
+from worker.storage import Storage
 
 CurveFormat = Literal["json", "obj", "dxf", "geojson"]
 ERRORS = {s: {"model": ErrorBody} for s in (400, 401, 404, 409, 410, 413, 415, 422, 429, 503)}
@@ -119,14 +121,15 @@ def get_result(
         bool, Query(description="answer 307 to a presigned URL of the object store, if any")
     ] = False,
 ):
-    source, media_type, filename = jobs.result(job_id, format, accept, api_key)
-    if redirect and (url := jobs.result_url(job_id, source, filename)):
+    file = jobs.result(job_id, format, accept, api_key)
+    if redirect and (url := jobs.storage.presigned_url(file.key, file.filename)):
         return RedirectResponse(url, status_code=307)
-    return download(source, media_type, filename)
+    return download(jobs.storage, file)
 
 
-def download(source, media_type: str, filename: str, headers: dict | None = None):
-    """A result as the answer: a local file, or the object store's bytes streamed through."""
+def download(storage: Storage, file: JobFile, headers: dict | None = None):
+    """A job's file as the answer: a local file, or the object store's bytes streamed through."""
+    source, media_type, filename = storage.download(file.key), file.media_type, file.filename
     if isinstance(source, Path):
         return FileResponse(source, media_type=media_type, filename=filename, headers=headers)
     disposition = {"Content-Disposition": f"attachment; filename*=utf-8''{quote(filename)}"}
@@ -142,8 +145,7 @@ def download(source, media_type: str, filename: str, headers: dict | None = None
     responses={200: {"content": {"application/json": {}, "application/dxf": {}}}},
 )
 def get_curves(job_id: str, jobs: JobsDep, api_key: ApiKey, format: CurveFormat = "json"):
-    source, media_type, filename = jobs.curves(job_id, format, api_key)
-    return download(source, media_type, filename)
+    return download(jobs.storage, jobs.curves(job_id, format, api_key))
 
 
 @v1.post(
@@ -190,8 +192,8 @@ async def detect_now(
             record.error.code,
             record.error.message,
         )
-    source, media_type, filename = jobs.result(record.id, format, accept, api_key)
-    return download(source, media_type, filename, headers={"X-Mslnet-Job": record.id})
+    file = jobs.result(record.id, format, accept, api_key)
+    return download(jobs.storage, file, headers={"X-Mslnet-Job": record.id})
 
 
 @v1.get("/info", response_model=Info, summary="Formats, limits and model of this server")

@@ -21,7 +21,6 @@ from worker.index import IndexRow
 State = Literal["queued", "running", "succeeded", "failed", "cancelled", "expired"]
 STATES: tuple[str, ...] = get_args(State)
 TERMINAL_STATES = frozenset({"succeeded", "failed", "cancelled", "expired"})
-RESULT_FORMATS = OUTPUT_FORMATS
 _JOB_ID = re.compile(r"^[0-9a-f]{32}$")
 
 

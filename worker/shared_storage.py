@@ -31,7 +31,7 @@ import numpy as np
 
 from worker.blobs import Blobs
 from worker.index import RESERVATION_TTL, IndexRow
-from worker.jobs import JobRecord, index_row, valid_job_id
+from worker.jobs import STATES, JobRecord, index_row, valid_job_id
 from worker.storage import Storage
 
 _RESERVE = """
@@ -116,8 +116,6 @@ class RedisIndex:
         return [i.decode() for i in ids], int(self.client.zcard(key))
 
     def counts(self) -> dict[str, int]:
-        from worker.jobs import STATES
-
         with self.client.pipeline(transaction=False) as pipe:
             for state in STATES:
                 pipe.zcard(f"{self.p}idx:s:{state}")
@@ -357,9 +355,6 @@ class SharedStorage(Storage):
     def share(self, key: str) -> None:
         self.blobs.put_file(key, self.local(key))
 
-    def read_range(self, key: str, start: int, length: int) -> bytes:
-        return self.blobs.read_range(key, start, length)
-
     def array(self, key: str, blocks=None):
         if blocks is None:
             return np.load(self.fetch(key), mmap_mode="r")
@@ -379,5 +374,5 @@ class SharedStorage(Storage):
         """What the API sends for a file: its bytes, streamed from the store."""
         return self.blobs.iter_bytes(key)
 
-    def result_url(self, job_id: str, fmt: str, filename: str) -> str | None:
-        return self.blobs.presigned_url(self.result_key(job_id, fmt), filename=filename)
+    def presigned_url(self, key: str, filename: str) -> str | None:
+        return self.blobs.presigned_url(key, filename=filename)

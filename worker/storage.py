@@ -35,8 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mslcore.config import OUTPUT_FORMATS
 from worker.index import JobIndex
-from worker.jobs import RESULT_FORMATS, JobRecord, index_row, valid_job_id
+from worker.jobs import JobRecord, index_row, valid_job_id
 
 
 class Storage:
@@ -63,7 +64,7 @@ class Storage:
         return self.key(record.id, record.input_file)
 
     def result_key(self, job_id: str, fmt: str) -> str:
-        if fmt not in RESULT_FORMATS:
+        if fmt not in OUTPUT_FORMATS:
             raise ValueError(f"not a result format: {fmt!r}")
         return self.key(job_id, f"result.{fmt}")
 
@@ -86,8 +87,8 @@ class Storage:
     def new_upload_path(self) -> Path:
         return self.uploads_dir / f"{uuid.uuid4().hex}.part"
 
-    def result_url(self, job_id: str, fmt: str, filename: str) -> str | None:
-        """A URL the client may download the result from directly (None: only through the API)."""
+    def presigned_url(self, key: str, filename: str) -> str | None:
+        """A URL the client may download file ``key`` from directly (None: only through the API)."""
         return None
 
 
@@ -119,11 +120,6 @@ class LocalStorage(Storage):
 
     def share(self, key: str) -> None:
         """Make the file written at ``local(key)`` visible to every process (here it is)."""
-
-    def read_range(self, key: str, start: int, length: int) -> bytes:
-        with open(self.local(key), "rb") as handle:
-            handle.seek(start)
-            return handle.read(length)
 
     def drop_local(self, job_id: str) -> None:
         """Forget this process' copies of a job's files (here they are the files: nothing)."""

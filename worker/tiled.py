@@ -98,16 +98,12 @@ def read_plan(storage, job_id: str):
             float(saved["unit"]), None if np.isnan(roughness) else roughness, saved["origin"]
         )
         plan = CloudPlan(tiles, scale, float(saved["halo"]))
+        has_normals = bool(saved["has_normals"])
     points = storage.array(storage.key(job_id, "work/points.npy"), tiles.starts)
     normals = None
-    if plan_has_normals(storage, job_id):
+    if has_normals:
         normals = storage.array(storage.key(job_id, "work/normals.npy"), tiles.starts)
     return points, normals, plan, order
-
-
-def plan_has_normals(storage, job_id: str) -> bool:
-    with np.load(storage.fetch(storage.key(job_id, "work/plan.npz"))) as saved:
-        return bool(saved["has_normals"])
 
 
 def write_tile(folder: Path, t: int, tile) -> None:
@@ -206,28 +202,27 @@ class TiledJobs:
     def run_tile(self, job_id: str, t: int, node: str) -> None:
         """Step 2: tile ``t`` of ``job_id``, if it is still to be done (idempotent)."""
         pid = os.getpid()
-        record = self.storage.read(job_id)
-        if record is None:
-            return
-        if record.finished:
-            self.drop_work(record)
-            return
-        updated = self.storage.update(
-            job_id,
-            lambda r: lifecycle.start_tile(
-                r,
+        ended_here = []  # whether this start ended the job (cancelled, or out of attempts)
+
+        def change(record: JobRecord) -> JobRecord | None:
+            changed = lifecycle.start_tile(
+                record,
                 t,
                 worker=node,
                 pid=pid,
                 now=time.time(),
                 settings=self.settings,
                 cancel_asked=self.storage.cancel_requested(job_id),
-                owner_gone=self._owner_gone(r, t),
-            ),
-        )
+                owner_gone=self._owner_gone(record, t),
+            )
+            ended_here.append(changed is not None and changed.finished)
+            return changed
+
+        updated = self.storage.update(job_id, change)
         if updated is not None and updated.finished:
             self.drop_work(updated)
-            self.runner.notify_ended(updated)
+            if ended_here[-1]:
+                self.runner.notify_ended(updated)
             return
         if updated is None or updated.tiles is None or not 0 <= t < updated.tiles.total:
             return  # not a tiled job, or no such tile: a stray message
