@@ -38,7 +38,9 @@ SHARP_ANGLE_DEG = 30.0
 BAND = 1.0
 """A point is sharp iff within ``BAND * h`` of a sharp curve."""
 
-SAMPLINGS = ("uniform", "blue", "nonuniform")
+SAMPLINGS = ("uniform", "blue", "nonuniform", "scan")
+"""``"scan"``: a simulated multi-view range scan (``mslcore.scan``): occlusion, range noise,
+holes, stray points, one view misregistered."""
 
 TRAINING_SEEDS = range(0, 900_000)
 VALIDATION_SEEDS = range(900_000, 1_000_000)
@@ -81,6 +83,13 @@ TEST_SETS: dict[str, dict] = {
         "sampling": "nonuniform",
         "noise": 0.0,
     },
+    # a simulated scan (mslcore.scan.ScanOptions defaults): its noise is the sensor's range noise
+    "scan": {
+        "seeds": range(1_300_000, 1_300_100),
+        "n_points": 20_000,
+        "sampling": "scan",
+        "noise": 0.0,
+    },
 }
 """The generated BENCHMARK.md test sets; ``n_points`` as a pair is drawn per shape in that range."""
 
@@ -108,6 +117,9 @@ class LabeledCloud(NamedTuple):
         The sharp mesh edges (normalised coordinates).
     name : str
         E.g. ``"shape-000123-uniform-n0.0012"``.
+    stray : (n,) bool or None
+        Truth of the stray points (off the surface; never sharp, their own ``clean_points``,
+        zero normals) of a ``"scan"`` cloud; None for the other samplings, which have none.
     """
 
     points: np.ndarray
@@ -117,6 +129,7 @@ class LabeledCloud(NamedTuple):
     spacing: float
     sharp_segments: np.ndarray
     name: str
+    stray: np.ndarray | None = None
 
 
 class ShapeError(RuntimeError):
@@ -625,10 +638,12 @@ def sample_cloud(
         Its sharp curves.
     n_points : int
         Number of points (exact).
-    sampling : {"uniform", "blue", "nonuniform"}
-        Random, Poisson-disk-like, or density ramped ``NONUNIFORM_RATIO``× along a random axis.
+    sampling : {"uniform", "blue", "nonuniform", "scan"}
+        Random, Poisson-disk-like, density ramped ``NONUNIFORM_RATIO``× along a random axis, or a
+        simulated scan (``mslcore.scan.scan_cloud`` with its default options; ``stray`` set).
     noise : float
-        Gaussian σ per axis as a fraction of the bbox diagonal; moves points, never labels.
+        Gaussian σ per axis as a fraction of the bbox diagonal; moves points, never labels (for a
+        scan, on top of its own range noise).
     seed : int
         Sampling seed; the noise stream is separate, so clouds with the same seed and different
         noise share their clean points and labels.
@@ -645,6 +660,18 @@ def sample_cloud(
         raise ValueError(f"n_points must be positive, got {n_points}")
     if noise < 0:
         raise ValueError(f"noise must be >= 0, got {noise}")
+    if name is None:
+        name = f"mesh-{seed}-{sampling}-n{noise:g}"
+    if sampling == "scan":
+        from mslcore.scan import scan_cloud
+
+        cloud = scan_cloud(mesh, sharp_segments, n_points, seed=seed, name=name)
+        if noise > 0:
+            extra = noise * np.random.default_rng([int(seed), 2]).standard_normal(
+                cloud.points.shape
+            )
+            cloud = cloud._replace(points=cloud.points + extra)
+        return cloud
     rng = np.random.default_rng([int(seed), 1])
     area = float(mesh.area)
     spacing = float(np.sqrt(area / n_points))
@@ -683,8 +710,6 @@ def sample_cloud(
     noisy = points
     if noise > 0:
         noisy = points + noise * np.random.default_rng([int(seed), 2]).standard_normal(points.shape)
-    if name is None:
-        name = f"mesh-{seed}-{sampling}-n{noise:g}"
     return LabeledCloud(
         points=noisy,
         clean_points=points,
@@ -727,7 +752,7 @@ def _context():
     if sys.platform.startswith("linux") and "forkserver" in mp.get_all_start_methods():
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload(
-            ["numpy", "scipy.spatial", "trimesh", "manifold3d", "mslcore.synthetic"]
+            ["numpy", "scipy.spatial", "trimesh", "manifold3d", "mslcore.synthetic", "mslcore.scan"]
         )
         return ctx
     return mp.get_context("spawn")

@@ -243,6 +243,7 @@ def test_test_sets_are_fixed_and_disjoint_from_training():
         "noise030",
         "sparse",
         "nonuniform",
+        "scan",
     }
     training = set(syn.TRAINING_SEEDS)
     validation = set(syn.VALIDATION_SEEDS)
@@ -251,7 +252,7 @@ def test_test_sets_are_fixed_and_disjoint_from_training():
         seeds = set(spec["seeds"])
         assert seeds and not seeds & training and not seeds & validation, name
         assert spec["sampling"] in syn.SAMPLINGS
-    own = ["clean", "sparse", "nonuniform"]
+    own = ["clean", "sparse", "nonuniform", "scan"]
     for i, a in enumerate(own):
         for b in own[i + 1 :]:
             assert not set(syn.TEST_SETS[a]["seeds"]) & set(syn.TEST_SETS[b]["seeds"])
