@@ -290,6 +290,12 @@ def _add_train(sub) -> None:
     )
     p.add_argument("--seed", type=int, default=train.seed)
     p.add_argument(
+        "--samplings",
+        default=",".join(train.samplings),
+        help="generator samplings the shapes take in turn, comma list from uniform, blue, "
+        f"nonuniform, scan (default {','.join(train.samplings)}; scan: simulated range scans)",
+    )
+    p.add_argument(
         "--validation-shapes",
         type=_positive_int,
         default=train.validation_shapes,
@@ -343,7 +349,7 @@ def _add_train(sub) -> None:
 
 def _run_train(args) -> int:
     from mslcore.config import DetectConfig, TrainConfig
-    from mslcore.train import load_teacher, train_model
+    from mslcore.train import check_samplings, load_teacher, train_model
 
     try:
         config = DetectConfig(
@@ -363,11 +369,13 @@ def _run_train(args) -> int:
             hard_negative_fraction=args.hard_negatives,
             positives_per_shape=args.positives_per_shape,
             seed=args.seed,
+            samplings=tuple(s.strip() for s in args.samplings.split(",") if s.strip()),
             validation_shapes=args.validation_shapes,
             threshold_shapes=args.threshold_shapes,
             hidden=tuple(int(h) for h in args.hidden.split(",")),
             teacher_mix=args.teacher_mix,
         )
+        check_samplings(train.samplings)
         load_teacher(args.teacher, config)  # a missing or unfit teacher fails before the data
     except (ValueError, FileNotFoundError) as exc:
         return _fail(str(exc), EXIT_BAD_INPUT)

@@ -49,6 +49,7 @@ def combine(
     train = TrainConfig(
         seed=max(seeds) + 1,  # validation seeds no member has seen
         noise_levels=tuple(first.get("training", {}).get("noise_levels", TrainConfig.noise_levels)),
+        samplings=tuple(first.get("training", {}).get("samplings", TrainConfig.samplings)),
         **({"threshold_shapes": threshold_shapes} if threshold_shapes else {}),
     )
     model = LoadedModel(nets, config, {})
@@ -63,6 +64,7 @@ def combine(
         "training": {
             "seed": train.seed,
             "noise_levels": list(train.noise_levels),
+            "samplings": list(train.samplings),
             "threshold_shapes": train.threshold_shapes,
         },
         "config": config.to_dict(),

@@ -633,7 +633,8 @@ def add_eval_command(subparsers) -> None:
         "--sets",
         default=None,
         help="comma list or 'all' (default all; with --quick: clean). "
-        "Generated: clean, noise012, noise020, noise030, sparse, nonuniform; real: pced-abc, "
+        "Generated: clean, noise012, noise020, noise030, sparse, nonuniform, scan (simulated "
+        "multi-view range scans with stray points); real: pced-abc, "
         "pced-abc-noise, pced-shrec, abc00005, pienet1024, fandisk, fandisk-noisy",
     )
     p.add_argument(

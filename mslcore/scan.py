@@ -302,9 +302,18 @@ def simulate_scan(
         measured[mine] = measured[mine] @ motion[:3, :3].T + motion[:3, 3]
 
     stray_points, stray_view = _stray_points(
-        n_stray, renders, cameras, vertices[faces], centre, radius, diagonal, spacing, clean,
-        options, np.random.default_rng([int(seed), 0x5CA9, 2]),
-    )  # fmt: skip
+        n_stray,
+        renders,
+        cameras,
+        vertices[faces],
+        centre,
+        radius,
+        diagonal,
+        spacing,
+        clean,
+        options,
+        np.random.default_rng([int(seed), 0x5CA9, 2]),
+    )
     n_total = n_surface + n_stray
     order = np.random.default_rng([int(seed), 0x5CA9, 5]).permutation(n_total)
     points = np.concatenate([measured, stray_points])[order]
@@ -399,9 +408,17 @@ def _render(
     width = max(int(np.ceil(2 * camera.tan_half / pitch)), 2)
     jitter = rng.uniform(size=(2, width, width))
     depth, face = _rasterise(
-        vertices, faces, camera.sensor, camera.forward, camera.right, camera.up,
-        camera.tan_half, pitch, jitter[0], jitter[1],
-    )  # fmt: skip
+        vertices,
+        faces,
+        camera.sensor,
+        camera.forward,
+        camera.right,
+        camera.up,
+        camera.tan_half,
+        pitch,
+        jitter[0],
+        jitter[1],
+    )
     index = np.arange(width)
     a = -camera.tan_half + (index[:, None] + jitter[0]) * pitch  # (w, w): pixel (i, j)
     b = -camera.tan_half + (index[None, :] + jitter[1]) * pitch

@@ -62,16 +62,27 @@ def balanced_sample(
     return np.concatenate([positives, hard, easy])
 
 
+def check_samplings(samplings: tuple[str, ...]) -> None:
+    """ValueError unless ``samplings`` (``TrainConfig.samplings``) is a non-empty list of
+    generator samplings."""
+    bad = [s for s in samplings if s not in SAMPLINGS]
+    if not samplings or bad:
+        raise ValueError(f"samplings must be drawn from {', '.join(SAMPLINGS)}, got {samplings}")
+
+
 def _training_clouds(seeds: Iterable[int], train: TrainConfig, workers: int):
-    """Shapes with varied sampling, density and noise (noise level chosen per seed)."""
+    """Shapes with varied sampling, density and noise (noise level chosen per seed; a scan keeps
+    its own range noise)."""
+    check_samplings(train.samplings)
     seeds = list(seeds)
-    for k, sampling in enumerate(SAMPLINGS):
+    kinds = train.samplings
+    for k, sampling in enumerate(kinds):
         for cloud in generate_clouds(
-            seeds[k :: len(SAMPLINGS)], n_points=SIZES, sampling=sampling, workers=workers
+            seeds[k :: len(kinds)], n_points=SIZES, sampling=sampling, workers=workers
         ):
             rng = np.random.default_rng(zlib.crc32(cloud.name.encode()))
             noise = train.noise_levels[rng.integers(len(train.noise_levels))]
-            if noise:
+            if noise and sampling != "scan":
                 noisy = cloud.clean_points + rng.normal(scale=noise, size=cloud.clean_points.shape)
                 cloud = cloud._replace(points=noisy)
             yield cloud
@@ -291,6 +302,8 @@ def _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rn
             val_seeds.start,
             val_seeds.stop,
             SIZES,
+            # only when not the default, so that the arrays cached before the option still hit
+            *([list(train.samplings)] if train.samplings != TrainConfig.samplings else []),
         ],
         sort_keys=True,
         default=list,
@@ -372,6 +385,7 @@ def train_model(
         by ``train.teacher_mix``, are the targets: one network learns what several know.
     """
     start = time.time()
+    check_samplings(train.samplings)
     teacher_model = load_teacher(teacher, config)  # before the data: a bad one fails at once
     torch.manual_seed(train.seed)
     rng = np.random.default_rng(train.seed)
@@ -458,7 +472,7 @@ def train_model(
         "min_feature_points": min_points,
         "command": command,
         "data": f"{train.n_shapes} generated CAD shapes (mslcore.synthetic, seeds {train_seeds.start}-"
-        f"{train_seeds.stop - 1}), samplings {list(SAMPLINGS)}, noise levels {list(train.noise_levels)}, "
+        f"{train_seeds.stop - 1}), samplings {list(train.samplings)}, noise levels {list(train.noise_levels)}, "
         f"{SIZES[0]}-{SIZES[1]} points; {len(x)} balanced samples",
         "validation": {
             "shapes": n_val,

@@ -197,3 +197,20 @@ def test_scan_is_a_sampling_of_the_generator_and_a_test_set():
     local = syn.sample_cloud(*syn.make_mesh(SEED), 3_000, sampling="scan", seed=SEED)
     np.testing.assert_array_equal(cloud.points, local.points)
     assert syn.sample_cloud(*syn.make_mesh(SEED), 3_000, seed=SEED).stray is None
+
+
+def test_training_can_mix_in_scans_which_keep_their_own_noise():
+    from mslcore.config import TrainConfig
+    from mslcore.train import _training_clouds, check_samplings
+
+    assert "scan" not in TrainConfig().samplings  # an option, not the default
+    train = TrainConfig(samplings=("uniform", "scan"), noise_levels=(0.003,))
+    uniform, scanned = _training_clouds([SEED, SEED + 1], train, workers=1)
+    assert uniform.stray is None and "-uniform-" in uniform.name
+    assert scanned.stray is not None and "-scan-" in scanned.name
+    local = syn.sample_cloud(
+        *syn.make_mesh(SEED + 1), len(scanned.points), sampling="scan", seed=SEED + 1
+    )
+    np.testing.assert_array_equal(scanned.points, local.points)  # no noise level added
+    with pytest.raises(ValueError, match="samplings"):
+        check_samplings(("uniform", "poisson"))
