@@ -195,6 +195,12 @@ def test_train_writes_a_checkpoint_and_card_that_detect_can_use(tmp_path, shape)
     assert run.returncode == 2 and "normals" in run.stderr and "Traceback" not in run.stderr
 
 
+def test_train_refuses_an_unknown_sampling_before_any_data(tmp_path):
+    run = mslnet("train", "-o", tmp_path / "m.pt", "--samplings", "uniform,poisson", "-q")
+    assert run.returncode == 2 and "samplings" in run.stderr and "Traceback" not in run.stderr
+    assert not (tmp_path / "m.pt").exists()
+
+
 def test_bench_reports_stage_times_and_the_kdtree_ratio(tmp_path):
     run = mslnet("bench", "--sizes", "3000", "--repeats", 1, "--json", tmp_path / "b.json")
     assert run.returncode == 0, run.stderr
