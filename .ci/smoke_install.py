@@ -261,7 +261,7 @@ def detect_part(base: str) -> None:
         raise SmokeFailure(f"POST /v1/detect answered {status}: {answer[:500]!r}")
     names_in, rows_in = vertices(source)
     names_out, rows_out = vertices(answer)
-    for name in ("x", "y", "z", "nx", "ny", "nz", "sharp", "sharpness"):
+    for name in ("x", "y", "z", "nx", "ny", "nz", "sharp", "sharpness", "outlier"):
         if name not in names_out:
             raise SmokeFailure(f"the labeled PLY has no {name!r} property: {names_out}")
     if len(rows_out) != len(rows_in):

@@ -29,8 +29,17 @@ def _probability(text: str) -> float:
     return value
 
 
+def _outlier_ratio(text: str) -> float | None:
+    if text.lower() in ("none", "off", "0"):
+        return None
+    value = float(text)
+    if not value > 1.0:
+        raise argparse.ArgumentTypeError(f"expected a ratio > 1, or 'off', got {text}")
+    return value
+
+
 def _add_detect(sub) -> None:
-    from mslcore.config import BANDS
+    from mslcore.config import BANDS, DetectConfig
 
     p = sub.add_parser(
         "detect",
@@ -95,6 +104,15 @@ def _add_detect(sub) -> None:
         "follows N, labels do not; default 500000)",
     )
     p.add_argument(
+        "--outlier-ratio",
+        metavar="R",
+        type=_outlier_ratio,
+        default=DetectConfig.outlier_ratio,
+        help="flag stray points, whose 10th-neighbour distance exceeds R times the local "
+        f"spacing, as outliers: never sharp, left out of their neighbours' descriptors "
+        f"(default {DetectConfig.outlier_ratio}; 'off' keeps every point)",
+    )
+    p.add_argument(
         "--mesh-sampling",
         choices=("vertices", "surface"),
         default="vertices",
@@ -140,6 +158,7 @@ def _run_detect(args) -> int:
             "threshold": args.threshold,
             "min_feature_points": args.min_feature_points,
             "band": args.band,
+            "outlier_ratio": args.outlier_ratio,
             "model_path": str(args.model) if args.model else None,
         }
         if args.target_points:
@@ -186,7 +205,8 @@ def _run_detect(args) -> int:
             total = sum(result.timings.values())
             print(
                 f"{source} -> {target}: {result.n_sharp} of {result.n_points} points sharp "
-                f"(threshold {result.threshold:.3f}, {total:.2f} s)"
+                + (f"and {result.n_outliers} outliers " if result.n_outliers else "")
+                + f"(threshold {result.threshold:.3f}, {total:.2f} s)"
                 + (f"; {curves_target}" if curves_target else ""),
                 file=sys.stderr,
             )

@@ -73,6 +73,11 @@ class DetectConfig:
         wide, the convention of PCEDNet's labeled sets); a second head of the same network.
     threshold : probability above which a point is sharp; None takes the model card's value
         for the band.
+    outlier_ratio : stray points, whose distance to their 10th neighbour exceeds this many times
+        the local spacing (``mslcore.outliers``), are flagged as outliers before anything is
+        described: never sharp, and left out of every neighbour's neighbourhood. None keeps
+        every point. 2.0: on generated validation parts with 0.5 % stray points it finds
+        94-98 % of them and flags no surface point (BENCHMARKS.md, "Stray points").
     min_feature_points : detections in a connected group (over the Laplace graph) of fewer
         points than this are dropped from the labels: a sharp edge is a curve, not a speck
         (the probabilities are left as they are); 0 or 1 keeps every detection; None takes
@@ -94,6 +99,7 @@ class DetectConfig:
     band: str = "standard"
     threshold: float | None = None
     min_feature_points: int | None = None
+    outlier_ratio: float | None = 2.0
     device: str = "cpu"
     seed: int = 0
     model_path: str | None = None
@@ -128,6 +134,8 @@ class DetectConfig:
             raise ValueError(f"min_feature_points must be >= 0, got {self.min_feature_points}")
         if self.threshold is not None and not 0.0 <= self.threshold <= 1.0:
             raise ValueError(f"threshold must lie in [0, 1], got {self.threshold}")
+        if self.outlier_ratio is not None and not self.outlier_ratio > 1.0:
+            raise ValueError(f"outlier_ratio must be > 1 or None, got {self.outlier_ratio}")
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
 

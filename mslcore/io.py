@@ -5,8 +5,8 @@ the file's size before anything is allocated (``mslcore.headers``), and every pr
 or its points raises one ``InputError`` with a one-line message and a machine-readable ``code``
 ("not_found", "empty", "unknown_format", "unreadable", "truncated", "bad_shape", "too_large",
 "no_faces", "non_finite", "too_few_points", "degenerate"); no other exception type leaves
-``read_cloud``. Writing keeps every input point in input order, adds ``sharp`` (0/1) and
-``sharpness`` (probability) beside the input's own properties, and is atomic (a temporary file
+``read_cloud``. Writing keeps every input point in input order, adds ``sharp`` (0/1),
+``sharpness`` (probability) and ``outlier`` (0/1) beside the input's own properties, and is atomic (a temporary file
 in the target directory, then ``os.replace``).
 
 This module imports no torch: the API process uses it to validate uploads.
@@ -45,6 +45,8 @@ VIEWERS = ("cloudcompare", "meshlab")
 #: LAS classification given to sharp points in point formats 6-10: the first "user definable"
 #: class of LAS 1.4 R15 (64-255). Non-sharp points keep their own class.
 LAS_SHARP_CLASS = 64
+#: LAS classification given to outliers: ASPRS class 7, "low point (noise)", in every format.
+LAS_NOISE_CLASS = 7
 #: Point formats 0-5 hold 5-bit classes with no user-definable range: sharp points get 31, the
 #: largest value the field holds, unless ``sharp_class`` says otherwise.
 LAS_SHARP_CLASS_LEGACY = 31
@@ -81,6 +83,7 @@ _WRITTEN_NAMES = {
     "nz",
     "sharp",
     "sharpness",
+    "outlier",
     "scalar_sharpness",
     "quality",
 }
@@ -828,12 +831,14 @@ def write_detection(
         ``LAS_SHARP_CLASS_LEGACY`` (31) for formats 0-5. Non-sharp points keep their class.
 
     PLY: x y z (float32 when lossless, else float64), the input's other properties in input order,
-    then ``nx ny nz`` float32 (the detection's normals), ``sharp`` uchar 0/1 and ``sharpness``
-    float32. JSON: n_points, n_sharp, threshold, band, min_feature_points, network_points
-    (every point at full resolution, fewer for a preview), tiles, sharp_indices,
-    sharpness, timings, model, mslnet_version. NPZ: points, normals, sharp (uint8), sharpness (float32). LAS/LAZ (LAS input
-    only): the input's records, point format, scale and offset, plus a float32 extra-bytes
-    dimension ``sharpness``.
+    then ``nx ny nz`` float32 (the detection's normals), ``sharp`` uchar 0/1, ``sharpness``
+    float32 and ``outlier`` uchar 0/1. JSON: n_points, n_sharp, n_outliers, threshold, band,
+    min_feature_points, network_points (every point at full resolution, fewer for a preview),
+    tiles, sharp_indices, outlier_indices, sharpness, timings, model, mslnet_version. NPZ:
+    points, normals, sharp (uint8), sharpness (float32), outlier (uint8). LAS/LAZ (LAS input
+    only): the input's records, point format, scale and offset, extra-bytes dimensions
+    ``sharpness`` (float32) and ``outlier`` (uint8), sharp points classified ``sharp_class``
+    and outliers ``LAS_NOISE_CLASS`` (7, noise).
 
     Raises ``InputError`` "unsupported_output" for an unknown format, or LAS output without LAS
     input; ``ValueError`` when ``detection`` does not match ``cloud``.
@@ -870,12 +875,16 @@ def detection_summary(detection: Detection, *, include_sharpness: bool = True) -
     summary = {
         "n_points": detection.n_points,
         "n_sharp": detection.n_sharp,
+        "n_outliers": detection.n_outliers,
         "threshold": float(detection.threshold),
         "band": detection.band,
         "min_feature_points": detection.min_feature_points,
         "network_points": detection.network_points,
         "tiles": detection.tiles,
         "sharp_indices": np.flatnonzero(detection.labels).tolist(),
+        "outlier_indices": []
+        if detection.outliers is None
+        else np.flatnonzero(detection.outliers).tolist(),
     }
     if include_sharpness:
         summary["sharpness"] = np.round(
@@ -933,6 +942,7 @@ def ply_vertex_array(
     sharpness = np.asarray(detection.sharpness[rows], dtype=np.float32)
     columns.append(("sharp", np.asarray(detection.labels[rows]).astype(np.uint8)))
     columns.append(("sharpness", sharpness))
+    columns.append(("outlier", detection.outlier_flags(rows)))
     if viewer == "cloudcompare":
         columns.append(("scalar_sharpness", sharpness))
     elif viewer == "meshlab":
@@ -1005,11 +1015,13 @@ def _write_npz(stream: IO[bytes], detection: Detection) -> None:
         normals=np.asarray(detection.normals, dtype=np.float32),
         sharp=np.asarray(detection.labels).astype(np.uint8),
         sharpness=np.asarray(detection.sharpness, dtype=np.float32),
+        outlier=detection.outlier_flags(),
     )
 
 
 def _labeled_las(source, detection: Detection, sharp_class: int | None):
-    """A copy of the input LasData with ``sharpness`` (extra bytes) and sharp classification."""
+    """A copy of the input LasData with ``sharpness`` and ``outlier`` (extra bytes), sharp
+    points classified ``sharp_class`` and outliers ``LAS_NOISE_CLASS``."""
     import laspy
 
     legacy = source.header.point_format.id < 6
@@ -1028,9 +1040,16 @@ def _labeled_las(source, detection: Detection, sharp_class: int | None):
                 name="sharpness", type=np.float32, description="MSL-Net sharpness"
             )
         )
+    if "outlier" not in las.point_format.dimension_names:
+        las.add_extra_dim(
+            laspy.ExtraBytesParams(name="outlier", type=np.uint8, description="MSL-Net stray point")
+        )
     las["sharpness"] = np.asarray(detection.sharpness, dtype=np.float32)
+    las["outlier"] = detection.outlier_flags()
     labels = np.asarray(detection.labels, dtype=bool)
     classification = np.asarray(las.classification).copy()
     classification[labels] = sharp_class
+    if detection.outliers is not None:
+        classification[detection.outliers] = LAS_NOISE_CLASS
     las.classification = classification
     return las

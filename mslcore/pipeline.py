@@ -1,8 +1,12 @@
-"""The one pipeline: [simplify] -> tiles -> graph -> neighbourhoods -> normals -> descriptors
+"""The one pipeline: outliers -> [simplify] -> tiles -> graph -> neighbourhoods -> normals -> descriptors
 -> network -> specks, at the cloud's own resolution and in memory bounded by the tile size.
 
 ``detect`` is shared by the CLI, the worker, evaluation and tests; training describes clouds
 with the same ``compute_features``, so training and inference cannot drift apart.
+
+Stray points (``mslcore.outliers``) are flagged on the whole cloud first and left out of
+everything after: the network describes the other points, and the outliers are put back last,
+never sharp.
 
 A cloud of at most ``DetectConfig.tile_points`` points is described whole. A larger one is cut
 into k-d tiles (``mslcore.tiles``); its spacing unit and roughness are measured once
@@ -36,6 +40,7 @@ from mslcore.features import (
     survey_scale,
 )
 from mslcore.io import validate_points
+from mslcore.outliers import find_outliers
 from mslcore.result import Detection
 from mslcore.simplify import simplify
 from mslcore.tiles import TilePlan, plan_tiles, tile_region
@@ -53,6 +58,7 @@ HALO_TRIES = 3  # descriptions of one tile at most (the last is kept whatever it
 #: points whole and at 1M in tiles, BENCHMARKS.md); "tiles" reports tiles done / total.
 STAGE_SHARES = {
     "read": 0.02,
+    "outliers": 0.03,
     "simplify": 0.03,
     "plan": 0.01,
     "survey": 0.04,
@@ -143,18 +149,25 @@ class BandScores:
     ``detect`` would give at any threshold and speck size."""
 
     def __init__(self, rows: dict[str, np.ndarray], row: np.ndarray, adjacency, min_points: dict):
+        # row: each input point's row, -1 for an outlier (probability 0, never sharp)
         self._rows, self._row, self._adjacency = rows, row, adjacency
         self.min_points = min_points  # band -> the model's (or the config's) speck size
-        self.probability = {band: p[row] for band, p in rows.items()}
+        self.probability = {band: self._per_point(p) for band, p in rows.items()}
+
+    def _per_point(self, values: np.ndarray) -> np.ndarray:
+        out = np.zeros(len(self._row), dtype=values.dtype)
+        seen = self._row >= 0
+        out[seen] = values[self._row[seen]]
+        return out
 
     def labels(self, band: str, threshold: float, min_points: int | None = None) -> np.ndarray:
         size = self.min_points[band] if min_points is None else min_points
-        return drop_specks(self._adjacency, self._rows[band] >= threshold, size)[self._row]
+        return self._per_point(drop_specks(self._adjacency, self._rows[band] >= threshold, size))
 
     def group_sizes(self, band: str, threshold: float) -> np.ndarray:
         """Per input point, the size of its group of detections at ``threshold`` (0: none):
         the labels at any speck size m are ``sizes >= max(m, 1)``, from one pass."""
-        return group_sizes(self._adjacency, self._rows[band] >= threshold)[self._row]
+        return self._per_point(group_sizes(self._adjacency, self._rows[band] >= threshold))
 
 
 def prepare(points, normals, config, model):
@@ -190,6 +203,25 @@ def runtime(config: DetectConfig | None, model=None):
     except ValueError as exc:
         raise InputError(str(exc), "no_thin_band") from None
     return config, model
+
+
+def screen_outliers(points: np.ndarray, config: DetectConfig, stages=None) -> np.ndarray | None:
+    """The (n,) bool outlier flags of the whole cloud (``DetectConfig.outlier_ratio``), or
+    None when they are not looked for."""
+    if config.outlier_ratio is None:
+        return None
+    stages = stages or _Stages(None)
+    stages.begin("outliers")
+    outliers = find_outliers(points, ratio=config.outlier_ratio)
+    stages.end()
+    return outliers
+
+
+def inliers_of(outliers: np.ndarray | None) -> np.ndarray | None:
+    """The indices of the points the network describes; None when that is every point."""
+    if outliers is None or not outliers.any():
+        return None
+    return np.flatnonzero(~outliers)
 
 
 class CloudScores(NamedTuple):
@@ -430,11 +462,16 @@ def detect(
     points, normals, config, model = prepare(points, normals, config, model)
     threshold = threshold_of(config, model)
     stages = _Stages(progress)
-    seen, seen_normals, kept = _preview(points, normals, config, stages)
+    outliers = screen_outliers(points, config, stages)
+    cloud, cloud_normals = _subset(points, normals, inliers_of(outliers))
+    seen, seen_normals, kept = _preview(cloud, cloud_normals, config, stages)
     if len(seen) <= max(config.scales):
+        why = " after the preview's simplification" if kept is not None else ""
+        if len(cloud) < len(points):
+            why += f" and {len(points) - len(cloud)} outliers (see outlier_ratio)"
         raise InputError(
             f"need more than {max(config.scales)} points (the largest neighbourhood), got "
-            f"{len(seen)}" + (" after the preview's simplification" if kept is not None else ""),
+            f"{len(seen)}{why}",
             "too_few_points",
         )
     scores = score_cloud(
@@ -447,26 +484,42 @@ def detect(
         stages=stages,
     )
     return finish_detection(
-        points, scores, config=config, model=model, threshold=threshold, kept=kept, stages=stages
+        points,
+        scores,
+        config=config,
+        model=model,
+        threshold=threshold,
+        kept=kept,
+        outliers=outliers,
+        stages=stages,
     )
 
 
 def finish_detection(
-    points, scores: CloudScores, *, config, model, threshold, kept=None, stages=None
+    points, scores: CloudScores, *, config, model, threshold, kept=None, outliers=None, stages=None
 ) -> Detection:
-    """The ``Detection`` of ``points`` from their ``scores``: labels at ``threshold`` less
-    specks (groups joined across tiles), mapped back to every input point after a preview."""
+    """The ``Detection`` of ``points`` from their ``scores`` (of the points other than
+    ``outliers``): labels at ``threshold`` less specks (groups joined across tiles), mapped
+    back to every input point after a preview, outliers put back never sharp."""
     stages = stages or _Stages(None)
     min_points = _min_points(config, model)
     stages.begin("specks")
     sharpness = scores.probability[config.band]
     sharp = speck_free(sharpness >= threshold, scores.edges, min_points)
     out_normals = scores.normals
+    kept_indices = None if kept is None else kept.indices
     if kept is not None:
         stages.begin("map_back")
         representative = kept.representative
         sharpness, sharp = sharpness[representative], sharp[representative]
         out_normals = out_normals[representative]
+    inliers = inliers_of(outliers)
+    if inliers is not None:
+        stages.begin("map_back")
+        sharpness, sharp, out_normals = (
+            _scatter(values, inliers, len(points)) for values in (sharpness, sharp, out_normals)
+        )
+        kept_indices = None if kept_indices is None else inliers[kept_indices]
     stages.end()
     return Detection(
         points=points,
@@ -477,11 +530,26 @@ def finish_detection(
         band=config.band,
         min_feature_points=min_points,
         model=model.info,
-        kept_indices=None if kept is None else kept.indices,
+        kept_indices=kept_indices,
         tiles=scores.n_tiles,
         spacing=float(scores.unit),
+        outliers=outliers,
         timings=stages.timings,
     )
+
+
+def _subset(points, normals, rows):
+    """The points (and normals) at ``rows``; the arrays themselves when ``rows`` is None."""
+    if rows is None:
+        return points, normals
+    return points[rows], None if normals is None else normals[rows]
+
+
+def _scatter(values: np.ndarray, rows: np.ndarray, n: int) -> np.ndarray:
+    """``values`` of ``rows`` into an array of ``n`` entries, zero (False) elsewhere."""
+    out = np.zeros((n, *values.shape[1:]), dtype=values.dtype)
+    out[rows] = values
+    return out
 
 
 def detect_bands(
@@ -497,14 +565,19 @@ def detect_bands(
     whole graph) at full resolution unless ``config.target_points`` asks for a preview."""
     points, normals, config, model = prepare(points, normals, config, model)
     bands = ("standard", "thin") if model.has_thin else ("standard",)
-    points, normals, kept = _preview(points, normals, config, _Stages(None))
-    representative = np.arange(len(points)) if kept is None else kept.representative
-    features = compute_features(points, normals, config=config)
+    inliers = inliers_of(screen_outliers(points, config))
+    cloud, cloud_normals = _subset(points, normals, inliers)
+    cloud, cloud_normals, kept = _preview(cloud, cloud_normals, config, _Stages(None))
+    representative = np.arange(len(cloud)) if kept is None else kept.representative
+    features = compute_features(cloud, cloud_normals, config=config)
     rows, _ = _score_rows(features, model, bands, lambda fraction: None)
-    row = np.empty(len(points), dtype=np.int64)
-    row[features.order] = np.arange(len(points))
+    row = np.empty(len(cloud), dtype=np.int64)
+    row[features.order] = np.arange(len(cloud))
+    row = row[representative]
+    if inliers is not None:
+        row = _scatter(row + 1, inliers, len(points)) - 1  # -1: an outlier
     sizes = {band: _min_points(config.with_(band=band), model) for band in bands}
-    return BandScores(rows, row[representative], features.adjacency, sizes)
+    return BandScores(rows, row, features.adjacency, sizes)
 
 
 def _preview(points, normals, config: DetectConfig, stages: _Stages):

@@ -12,8 +12,9 @@ class Detection:
     """What ``detect`` answers, for every input point in input order.
 
     points : (n, 3) float64 input coordinates.
-    normals : (n, 3) float32 unit normals (unoriented), from the representative of each point.
-    sharpness : (n,) float32 probability of lying on a sharp edge, in [0, 1].
+    normals : (n, 3) float32 unit normals (unoriented), from the representative of each point;
+        (0, 0, 0) for an outlier.
+    sharpness : (n,) float32 probability of lying on a sharp edge, in [0, 1]; 0 for an outlier.
     labels : (n,) bool, ``sharpness >= threshold``, less specks: connected groups of fewer
         than ``DetectConfig.min_feature_points`` detections.
     threshold : the threshold used.
@@ -26,6 +27,8 @@ class Detection:
     tiles : how many spatial tiles the cloud was described in (1: whole).
     spacing : the spacing unit h the network's distances were measured in (of the points it
         saw), or None where unknown; ``trace_curves`` works in it.
+    outliers : (n,) bool, the stray points left out (``DetectConfig.outlier_ratio``), or None
+        when none was looked for.
     """
 
     points: np.ndarray
@@ -40,6 +43,7 @@ class Detection:
     kept_indices: np.ndarray | None = None
     tiles: int = 1
     spacing: float | None = None
+    outliers: np.ndarray | None = None
 
     @property
     def network_points(self) -> int:
@@ -53,3 +57,13 @@ class Detection:
     @property
     def n_sharp(self) -> int:
         return int(np.count_nonzero(self.labels))
+
+    @property
+    def n_outliers(self) -> int:
+        return 0 if self.outliers is None else int(np.count_nonzero(self.outliers))
+
+    def outlier_flags(self, rows: slice = slice(None)) -> np.ndarray:
+        """uint8 per point of ``rows``, 1 for an outlier: the column the written files carry."""
+        if self.outliers is None:
+            return np.zeros(len(range(self.n_points)[rows]), dtype=np.uint8)
+        return self.outliers[rows].astype(np.uint8)

@@ -51,6 +51,7 @@ class Job(BaseModel):
     progress: float = Field(ge=0.0, le=1.0, description="overall fraction done")
     n_points: int | None
     n_sharp: int | None
+    n_outliers: int | None = Field(None, description="stray points flagged as outliers")
     timings: dict[str, float] = Field(description="seconds per stage")
     error: ErrorDetail | None
     created_at: str | None

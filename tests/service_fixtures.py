@@ -249,6 +249,37 @@ def generated_part(n: int, seed: int) -> np.ndarray:
     return sample_cloud(mesh, segments, n, seed=seed).points.astype(np.float32)
 
 
+def with_strays(
+    points: np.ndarray, n: int, seed: int, gap: float = 5.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """``points`` with ``n`` stray points inserted at random rows: half isolated in the
+    bounding box grown by a tenth, half in floating groups of 3-6, every one at least ``gap``
+    spacings (nearest-neighbour distances) from the cloud. Returns (the cloud, (len,) bool: which rows are strays)."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    tree = cKDTree(points)
+    spacing = float(np.median(tree.query(points[:: max(1, len(points) // 2000)], k=2)[0][:, 1]))
+    low, high = points.min(axis=0), points.max(axis=0)
+    margin = 0.1 * (high - low)
+    strays: list[np.ndarray] = []
+    while sum(len(group) for group in strays) < n:
+        alone = sum(len(group) for group in strays) < n // 2
+        centre = rng.uniform(low - margin, high + margin)
+        group = centre + rng.normal(
+            scale=0.7 * spacing, size=(1 if alone else rng.integers(3, 7), 3)
+        )
+        if tree.query(group)[0].min() > gap * spacing:
+            strays.append(group)
+    stray = np.concatenate(strays)[:n].astype(points.dtype)
+    rows = np.sort(rng.choice(len(points) + n, size=n, replace=False))
+    is_stray = np.zeros(len(points) + n, dtype=bool)
+    is_stray[rows] = True
+    cloud = np.empty((len(points) + n, 3), dtype=points.dtype)
+    cloud[is_stray], cloud[~is_stray] = stray, points
+    return cloud, is_stray
+
+
 def cube_points(n: int, seed: int = 0) -> np.ndarray:
     """(n, 3) points sampled uniformly on the surface of the unit cube."""
     rng = np.random.default_rng(seed)

@@ -428,12 +428,23 @@ def test_write_ply_binary_contract(tmp_path):
 
     assert b"format binary_little_endian 1.0" in (tmp_path / "o.ply").read_bytes()[:200]
     vertex = read_vertex(tmp_path / "o.ply")
-    assert vertex.dtype.names == ("x", "y", "z", "nx", "ny", "nz", "sharp", "sharpness")
-    assert [vertex.dtype[name].str for name in ("x", "nx", "sharp", "sharpness")] == [
+    assert vertex.dtype.names == (
+        "x",
+        "y",
+        "z",
+        "nx",
+        "ny",
+        "nz",
+        "sharp",
+        "sharpness",
+        "outlier",
+    )
+    assert [vertex.dtype[name].str for name in ("x", "nx", "sharp", "sharpness", "outlier")] == [
         "<f8",  # float64 coordinates are not float32-exact: kept as double
         "<f4",
         "|u1",
         "<f4",
+        "|u1",
     ]
     np.testing.assert_array_equal(np.column_stack([vertex[a] for a in "xyz"]), points)
     np.testing.assert_array_equal(vertex["sharp"], detection.labels.astype(np.uint8))
@@ -454,7 +465,8 @@ def test_write_ply_keeps_input_properties_and_replaces_outputs(tmp_path):
     io.write_detection(tmp_path / "out.ply", cloud, detection)
 
     vertex = read_vertex(tmp_path / "out.ply")
-    assert vertex.dtype.names == ("x", "y", "z", "red", "nx", "ny", "nz", "sharp", "sharpness")
+    assert vertex.dtype.names[-4:] == ("nz", "sharp", "sharpness", "outlier")
+    assert vertex.dtype.names[:4] == ("x", "y", "z", "red")
     assert vertex.dtype["x"] == np.float32  # float32 input stays float32 (lossless)
     np.testing.assert_array_equal(vertex["red"], red)
     np.testing.assert_array_equal(vertex["nx"], detection.normals[:, 0])
@@ -559,7 +571,7 @@ def test_write_npz_contract(tmp_path):
     detection = make_detection(cloud.points)
     io.write_detection(tmp_path / "o.npz", cloud, detection)
     with np.load(tmp_path / "o.npz") as archive:
-        assert sorted(archive.files) == ["normals", "points", "sharp", "sharpness"]
+        assert sorted(archive.files) == ["normals", "outlier", "points", "sharp", "sharpness"]
         np.testing.assert_array_equal(archive["points"], detection.points)
         assert archive["normals"].dtype == np.float32
         np.testing.assert_array_equal(archive["sharp"].astype(bool), detection.labels)
@@ -596,7 +608,7 @@ def test_write_las_keeps_the_input_record(tmp_path, point_format, version, sharp
     again = io.read_cloud(tmp_path / f"out.{suffix}")
     io.write_detection(tmp_path / "again.las", again, detection)
     extra = laspy.read(str(tmp_path / "again.las")).point_format.extra_dimension_names
-    assert list(extra) == ["sharpness"]
+    assert list(extra) == ["sharpness", "outlier"]
 
 
 def test_las_output_needs_las_input_and_a_class_it_can_hold(tmp_path):
@@ -793,7 +805,7 @@ def test_las_rerun_overwrites_its_sharpness(tmp_path):
     detection = make_detection(again.points, seed=9)
     io.write_detection(tmp_path / "twice.las", again, detection)
     written = laspy.read(str(tmp_path / "twice.las"))
-    assert list(written.point_format.extra_dimension_names) == ["sharpness"]
+    assert list(written.point_format.extra_dimension_names) == ["sharpness", "outlier"]
     np.testing.assert_array_equal(written["sharpness"], detection.sharpness)
 
 

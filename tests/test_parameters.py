@@ -31,7 +31,8 @@ def other_value(name: str):
     if kind is bool:
         return not default
     if kind is float:
-        return 0.42
+        above = next((m.gt for m in field.metadata if hasattr(m, "gt")), None)
+        return 0.42 if above is None else above + 1.25
     return max(low, 7) + 1000 if low > 100 else max(low, 7)
 
 

@@ -141,12 +141,26 @@ def test_progress_reports_stages_in_order_and_can_abort(cloud):
     seen = []
     detect(cloud.points, progress=lambda stage, fraction: seen.append((stage, fraction)))
     stages = list(dict.fromkeys(s for s, _ in seen))
-    assert stages == ["graph", "neighbourhoods", "normals", "descriptors", "inference", "specks"]
+    assert stages == [
+        "outliers",
+        "graph",
+        "neighbourhoods",
+        "normals",
+        "descriptors",
+        "inference",
+        "specks",
+    ]
     assert all(0.0 <= f <= 1.0 for _, f in seen)
     tiled = []
     config = DetectConfig(tile_points=4_000)
     detect(cloud.points, config=config, progress=lambda s, f: tiled.append((s, f)))
-    assert list(dict.fromkeys(s for s, _ in tiled)) == ["plan", "survey", "tiles", "specks"]
+    assert list(dict.fromkeys(s for s, _ in tiled)) == [
+        "outliers",
+        "plan",
+        "survey",
+        "tiles",
+        "specks",
+    ]
     moves = [f for s, f in tiled if s == "tiles"]
     assert moves == sorted(moves) and moves[-1] == 1.0 and len(set(moves)) >= 2 * 4
 

@@ -21,6 +21,7 @@ from tests.service_fixtures import (
     ply_bytes,
     wait_for_job,
     wait_until,
+    with_strays,
 )
 from worker.storage import LocalStorage
 
@@ -71,7 +72,7 @@ def test_tiles_spread_over_two_workers_and_the_labels_equal_mslnet_detect(tiled,
     from mslcore import DetectConfig, detect
 
     _, _, client = tiled
-    points = generated_part(90_000, seed=3)
+    points, stray = with_strays(generated_part(90_000, seed=3), 200, seed=3)
     job = wait_for_job(client, _submit(client, points), timeout=240)
     assert job["state"] == "succeeded", job
     tiles = job["tiles"]
@@ -84,6 +85,9 @@ def test_tiles_spread_over_two_workers_and_the_labels_equal_mslnet_detect(tiled,
     assert alone.tiles == tiles["total"]
     assert np.array_equal(result["sharp"].astype(bool), alone.labels)
     assert np.array_equal(result["sharpness"], alone.sharpness.astype(np.float32))
+    # the outliers were flagged once for the whole cloud, left out of the tiles, put back
+    assert np.array_equal(result["outlier"].astype(bool), alone.outliers)
+    assert job["n_outliers"] == alone.n_outliers and (alone.outliers & stray).sum() >= 150
 
 
 def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(tiled):

@@ -74,6 +74,14 @@ class JobParameters(BaseModel):
         description="a quick preview: simplify to about this many points first (default: none,"
         " full resolution)",
     )
+    outlier_ratio: float | None = Field(
+        None,
+        gt=1.0,
+        le=1_000.0,
+        description="flag stray points, whose 10th-neighbour distance exceeds this many times "
+        "the local spacing, as outliers (never sharp, left out of their neighbours' "
+        "descriptors); default 2.0, 1000 flags none",
+    )
     output_format: OutputFormat = Field(
         "ply",
         description="the default format of the result "
@@ -122,6 +130,7 @@ class JobRecord(BaseModel):
     progress: float = 0.0
     n_points: int | None = None
     n_sharp: int | None = None
+    n_outliers: int | None = None
     timings: dict[str, float] = Field(default_factory=dict)
     error: JobError | None = None
     created_at: float
@@ -211,6 +220,7 @@ def public_record(record: JobRecord) -> dict:
         "progress": record.progress,
         "n_points": record.n_points,
         "n_sharp": record.n_sharp,
+        "n_outliers": record.n_outliers,
         "timings": record.timings,
         "error": record.error.model_dump() if record.error else None,
         "created_at": iso_time(record.created_at),

@@ -287,6 +287,7 @@ class JobRunner:
             "succeeded",
             n_points=detection.n_points,
             n_sharp=detection.n_sharp,
+            n_outliers=detection.n_outliers,
             timings={k: round(v, 4) for k, v in timings.items()},
             results=formats,
         )

@@ -2,16 +2,16 @@
 
 A job of more than ``MSLNET_TILE_POINTS`` points runs in three steps, any of them on any worker:
 
-1. **plan** (``mslnet.detect``): read the cloud, plan it (``mslcore.pipeline.plan_cloud``: the
-   k-d tiles and the cloud's frozen scale), write the cloud in tile order and the plan to the
-   job's ``work/`` folder, record ``tiles`` and queue one ``mslnet.tile`` task per tile;
+1. **plan** (``mslnet.detect``): read the cloud, flag its outliers, plan the other points
+   (``mslcore.pipeline.plan_cloud``: the k-d tiles and the cloud's frozen scale), write them in
+   tile order and the plan (with the outlier flags) to the job's ``work/`` folder, record ``tiles`` and queue one ``mslnet.tile`` task per tile;
 2. **tiles** (``mslnet.tile``, job id and tile number): score one tile
    (``mslcore.pipeline.score_tile``) from ``work/`` (its core is one contiguous block of
    ``points.npy``, memory-mapped, and its halo a few slices of its neighbours'), write its
    answers to ``work/tile-<t>.npz`` and mark it done; the task that marks the last one queues
    ``mslnet.detect`` again;
 3. **assemble** (``mslnet.detect`` again): scatter the tiles' answers into input order, drop
-   specks over the whole cloud's sharp graph, write the results.
+   specks over the whole cloud's sharp graph, put the outliers back, write the results.
 
 The state lives in the job record (``tiles``), changed only by ``worker.lifecycle`` under the
 record's lock, never in a Celery chord (one failed member would break a chord's callback). Tile
@@ -49,19 +49,28 @@ def tile_progress(done: int, total: int) -> float:
 
 
 # -- the work folder ------------------------------------------------------------------------------
-def write_plan(folder: Path, points: np.ndarray, normals: np.ndarray | None, plan) -> list[str]:
-    """The cloud in tile order (``points.npy``, ``normals.npy``) and the plan (``plan.npz``),
-    written in blocks so no second copy of the cloud is held; returns the files' names."""
+def write_plan(
+    folder: Path, points: np.ndarray, normals: np.ndarray | None, plan, outliers=None
+) -> list[str]:
+    """The planned points in tile order (``points.npy``, ``normals.npy``) and the plan
+    (``plan.npz``), written in blocks so no second copy of the cloud is held; returns the
+    files' names. ``plan`` is of the cloud's points other than ``outliers`` ((n,) bool, or
+    None when none were looked for)."""
     from numpy.lib.format import open_memmap
+
+    from mslcore.pipeline import inliers_of
 
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
     order = plan.tiles.order
+    inliers = inliers_of(outliers)
+    source = order if inliers is None else inliers[order]  # input row of each planned row
     arrays = [("points", points)] + ([] if normals is None else [("normals", normals)])
     for name, values in arrays:
-        out = open_memmap(folder / f"{name}.npy", mode="w+", dtype=np.float64, shape=values.shape)
+        shape = (len(order), 3)
+        out = open_memmap(folder / f"{name}.npy", mode="w+", dtype=np.float64, shape=shape)
         for start in range(0, len(order), COPY_ROWS):
-            rows = order[start : start + COPY_ROWS]
+            rows = source[start : start + COPY_ROWS]
             out[start : start + len(rows)] = values[rows]
         out.flush()
         del out
@@ -78,6 +87,8 @@ def write_plan(folder: Path, points: np.ndarray, normals: np.ndarray | None, pla
         origin=scale.origin,
         halo=plan.halo,
         has_normals=normals is not None,
+        outliers=np.zeros(0, dtype=bool) if outliers is None else outliers,
+        has_outliers=outliers is not None,
     )
     os.replace(tmp, folder / "plan.npz")
     return [f"{name}.npy" for name, _ in arrays] + ["plan.npz"]
@@ -156,16 +167,21 @@ class TiledJobs:
 
     def plan(self, record: JobRecord, cloud, me: str, progress, read_s: float) -> None:
         """Step 1: plan the cloud, write ``work/``, queue its tiles."""
-        from mslcore.pipeline import plan_cloud, prepare
+        from mslcore.pipeline import inliers_of, plan_cloud, prepare, screen_outliers
 
         config, model, _ = self._model(record)
         prepare(cloud.points, cloud.normals, config, model)  # the input checks detect makes
         progress("planning", 0.0)
         start = time.perf_counter()
-        plan = plan_cloud(cloud.points, config=config)
+        outliers = screen_outliers(cloud.points, config)
+        inliers = inliers_of(outliers)
+        planned_points = cloud.points if inliers is None else cloud.points[inliers]
+        plan = plan_cloud(planned_points, config=config)
+        del planned_points
         planned = time.perf_counter()
         normals = cloud.normals if config.normals in ("input", "auto") else None
-        for name in write_plan(self.storage.work_dir(record.id), cloud.points, normals, plan):
+        folder = self.storage.work_dir(record.id)
+        for name in write_plan(folder, cloud.points, normals, plan, outliers):
             self.storage.share(self.storage.key(record.id, f"work/{name}"))
         timings = {
             "read": round(read_s, 4),
@@ -342,17 +358,19 @@ class TiledJobs:
         start = time.perf_counter()
         cloud = io.read_cloud(self.storage.fetch(self.storage.input_key(record)))
         read_s = time.perf_counter() - start
-        assembly = ScoreAssembly(len(cloud.points), (config.band,))
+        with np.load(self.storage.fetch(self.storage.key(record.id, "work/plan.npz"))) as saved:
+            unit, planned = float(saved["unit"]), len(saved["order"])
+            outliers = saved["outliers"] if bool(saved["has_outliers"]) else None
+        assembly = ScoreAssembly(planned, (config.band,))
         total = record.tiles.total
         for t in range(total):
             assembly.add(
                 read_tile(self.storage.fetch(self.storage.key(record.id, f"work/tile-{t}.npz")))
             )
             progress("assembling", (t + 1) / total)
-        with np.load(self.storage.fetch(self.storage.key(record.id, "work/plan.npz"))) as saved:
-            scores = assembly.result(unit=float(saved["unit"]))
+        scores = assembly.result(unit=unit)
         detection = finish_detection(
-            cloud.points, scores, config=config, model=model, threshold=threshold
+            cloud.points, scores, config=config, model=model, threshold=threshold, outliers=outliers
         )
         planner = {f"planner_{stage}": s for stage, s in record.timings.items()}
         detection.timings = {**planner, **assembly.timings, **detection.timings}

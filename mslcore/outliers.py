@@ -1,0 +1,133 @@
+"""Stray points: points far from any surface, flagged before anything is described.
+
+A scanner leaves stray returns around a part: isolated points in the air, and small groups
+floating off the surface (dust, a mixed pixel at a silhouette, a reflection). They are not on
+any edge, and kept in the cloud they would pull their neighbours' normals and descriptors.
+``find_outliers`` flags them with the standard statistical test on k-NN distances, made
+local so that a cloud whose density varies (a scan: dense near the sensor, sparse far away)
+is judged against its own spacing everywhere:
+
+    point i is an outlier  <=>  d_k(i) > ratio * q75{ d_k(j) : j among i's C nearest }
+                            or  d_k(i) > ratio * q50{ ... }  and  d_k(i) > 8 * q50{ d_k }
+
+where d_k is the distance to the k-th nearest other point, q75 the upper quartile and q50
+the median (of the context, and last of the whole cloud). A lone
+stray point, or a group of up to k points, reaches its k-th neighbour only across the gap to
+the surface, while its C nearest points are mostly surface points at the local spacing; a
+surface point reads a ratio near 1 (about 1.4 at the rim of an open sheet). The upper
+quartile keeps a point beside a denser region judged by its own side; far out in the air,
+where a stray's nearest points are partly other strays, the median is used. The test is
+repeated (at most three times) with the points already flagged left out of every context. A
+group of more than about C / 4 points near the surface, or C / 2 far from it, reads as
+surface: it is one, as far as a point cloud can tell. Density may vary as it likes, smoothly or in steps of up to about 4
+times the points per area (overlapping scans: about one point in 10,000 flagged); at steps of 6-10 times (a face seen head-on
+beside one seen at a grazing angle), 0.01-0.1 % of the points, on the sparse side along the
+step, read as outliers (BENCHMARKS.md, "Stray points").
+
+The test is a cloud-level quantity, computed once on the whole cloud before tiling, and
+deterministic (exact k-NN distances, whatever the thread count).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = ["OUTLIER_CONTEXT", "OUTLIER_K", "find_outliers"]
+
+#: the k of the k-th neighbour distance: groups of up to this many stray points are caught.
+OUTLIER_K = 10
+#: the nearest points whose distances set a point's local spacing.
+OUTLIER_CONTEXT = 32
+_PREFILTER_PERCENTILE = 1.0  # candidates: d_k above ratio times this percentile of d_k
+#: the percentile of the context's distances taken as the local spacing: above the median,
+#: so that a point beside a denser region (a step in density) is judged by its own side.
+LOCAL_PERCENTILE = 75.0
+#: beyond this many times the cloud's median k-th neighbour distance a point is far from any
+#: surface, and judged by the median of its context instead: strays out in the air, whose
+#: nearest points are partly other strays, would skew the upper quartile.
+FAR_SPACINGS = 8.0
+_PASSES = 3  # tests; each after the first judges the rest by the points not yet flagged
+_CHUNK = 1 << 18  # candidate rows queried at a time (bounded memory)
+
+
+def find_outliers(
+    points: np.ndarray,
+    *,
+    ratio: float,
+    k: int = OUTLIER_K,
+    context: int = OUTLIER_CONTEXT,
+    workers: int = -1,
+) -> np.ndarray:
+    """Flag the points far from any surface (see the module docstring).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        The cloud, finite.
+    ratio : float
+        How many times its local spacing a point's k-th neighbour distance may be; > 1
+        (``DetectConfig.outlier_ratio`` holds the default).
+    k : int
+        The neighbour whose distance is tested (groups of up to ``k`` stray points are found).
+    context : int
+        The nearest points whose k-th neighbour distances give the local spacing; > k.
+    workers : int
+        Threads of the k-NN queries (-1: all); the answer does not depend on it.
+
+    Returns
+    -------
+    (n,) bool
+        True for an outlier. A cloud of at most ``context`` points has none.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (n, 3), got {points.shape}")
+    if not ratio > 1.0:
+        raise ValueError(f"ratio must be > 1, got {ratio}")
+    if not 1 <= k < context:
+        raise ValueError(f"need 1 <= k < context, got k={k}, context={context}")
+    n = len(points)
+    flagged = np.zeros(n, dtype=bool)
+    if n <= context:
+        return flagged
+    tree = cKDTree(points)
+    distance = tree.query(points, k=[k + 1], workers=workers)[0][:, 0]
+    # Only points far above the cloud's smallest spacings can fail the local test.
+    candidates = np.flatnonzero(distance > ratio * np.percentile(distance, _PREFILTER_PERCENTILE))
+    far = FAR_SPACINGS * np.median(distance)
+    rows = candidates
+    for _ in range(_PASSES):
+        found = np.zeros(len(rows), dtype=bool)
+        for start in range(0, len(rows), _CHUNK):
+            part = slice(start, start + _CHUNK)
+            upper, middle = _local_spacing(
+                tree, points[rows[part]], distance, flagged, context, workers
+            )
+            tested = distance[rows[part]]
+            found[part] = (tested > ratio * upper) | ((tested > ratio * middle) & (tested > far))
+        new = rows[found]
+        if not len(new):
+            break
+        flagged[new] = True
+        # the next pass re-tests the candidates near the points just flagged
+        nearby = np.zeros(n, dtype=bool)
+        for start in range(0, len(new), _CHUNK):
+            part = new[start : start + _CHUNK]
+            nearby[tree.query(points[part], k=context + 1, workers=workers)[1].ravel()] = True
+        rows = candidates[nearby[candidates] & ~flagged[candidates]]
+    return flagged
+
+
+def _local_spacing(tree, at, distance, flagged, context, workers) -> tuple[np.ndarray, np.ndarray]:
+    """Per point of ``at``, the LOCAL_PERCENTILE and the median of the k-th neighbour
+    distances of its ``context`` nearest points not flagged (the lower rank where the
+    percentile falls between two); +inf when all of them are."""
+    near = tree.query(at, k=context + 1, workers=workers)[1][:, 1:]
+    values = distance[near]
+    values[flagged[near]] = np.inf
+    ordered = np.sort(values, axis=1)
+    top = np.maximum(np.isfinite(ordered).sum(axis=1) - 1, 0)
+    rows = np.arange(len(ordered))
+    upper = ordered[rows, (top * LOCAL_PERCENTILE // 100).astype(np.intp)]
+    return upper, ordered[rows, top // 2]

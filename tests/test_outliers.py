@@ -1,0 +1,100 @@
+"""Stray points are flagged (``mslcore.outliers``), never labelled sharp, and leave every other
+point's answer exactly as it is without them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mslcore.config import DetectConfig
+from mslcore.outliers import find_outliers
+from tests.service_fixtures import cube_points, generated_part, with_strays
+
+RATIO = DetectConfig().outlier_ratio
+
+
+@pytest.fixture(scope="module")
+def part():
+    return generated_part(12_000, seed=11).astype(np.float64)
+
+
+@pytest.fixture(scope="module")
+def scanned(part):
+    return with_strays(part, 60, seed=5)
+
+
+def test_stray_points_are_found_and_surface_points_are_not(scanned):
+    cloud, stray = scanned
+    flagged = find_outliers(cloud, ratio=RATIO)
+    assert (flagged & stray).sum() >= 0.9 * stray.sum()
+    assert (flagged & ~stray).sum() <= 0.0005 * (~stray).sum()
+
+
+@pytest.mark.parametrize(("step", "most"), [(4, 0.0003), (10, 0.002)])
+def test_density_that_varies_is_not_read_as_outliers(step, most):
+    # one face sampled `step` times more densely than the others (two scans overlap there, or
+    # the sensor was closer): each side of the step is judged at its own spacing
+    points = cube_points(40_000, seed=2)
+    sparse = points[:, 0] > -0.5
+    keep = ~sparse | (np.random.default_rng(0).uniform(size=len(points)) < 1 / step)
+    assert find_outliers(points[keep], ratio=RATIO).mean() <= most
+
+
+def test_the_answer_does_not_depend_on_threads_and_tiny_clouds_have_none(scanned):
+    cloud, _ = scanned
+    assert np.array_equal(
+        find_outliers(cloud, ratio=RATIO, workers=1), find_outliers(cloud, ratio=RATIO, workers=2)
+    )
+    assert not find_outliers(cloud[:30], ratio=RATIO).any()
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{"ratio": 1.0}, {"ratio": RATIO, "k": 0}, {"ratio": RATIO, "k": 40, "context": 32}],
+    ids=str,
+)
+def test_bad_options_are_refused(options, part):
+    with pytest.raises(ValueError):
+        find_outliers(part, **options)
+
+
+def test_detect_leaves_outliers_out_and_every_other_answer_unchanged(part):
+    from mslcore import DetectConfig, detect
+
+    cloud, stray = with_strays(part, 60, seed=5, gap=8.0)
+    clean = detect(part)
+    with_stray = detect(cloud)
+    assert with_stray.n_points == len(cloud)
+    outliers = with_stray.outliers
+    assert (outliers & stray).sum() >= 0.9 * stray.sum() and not (outliers & ~stray).any()
+    assert not with_stray.labels[outliers].any()
+    assert (with_stray.sharpness[outliers] == 0).all()
+    assert (with_stray.normals[outliers] == 0).all()
+    # stray points never reached a neighbourhood: the surface's answers are those without them
+    surface = ~stray
+    assert (outliers == stray).all()  # each 8 spacings or more off the part
+    np.testing.assert_array_equal(with_stray.labels[surface], clean.labels)
+    np.testing.assert_array_equal(with_stray.sharpness[surface], clean.sharpness)
+    kept_all = detect(cloud, config=DetectConfig(outlier_ratio=None))
+    assert kept_all.outliers is None and kept_all.n_outliers == 0
+
+
+def test_tiled_detection_flags_the_same_outliers(scanned):
+    from mslcore import DetectConfig, detect
+
+    cloud, _ = scanned
+    whole = detect(cloud)
+    tiled = detect(cloud, config=DetectConfig(tile_points=3_000))
+    assert tiled.tiles >= 4
+    np.testing.assert_array_equal(tiled.outliers, whole.outliers)
+    assert not tiled.labels[tiled.outliers].any()
+    assert (tiled.labels == whole.labels).mean() >= 0.999
+
+
+def test_a_preview_maps_outliers_back_to_input_rows(scanned):
+    from mslcore import DetectConfig, detect
+
+    cloud, _ = scanned
+    preview = detect(cloud, config=DetectConfig(target_points=4_000))
+    assert not preview.outliers[preview.kept_indices].any()
+    assert not preview.labels[preview.outliers].any()
