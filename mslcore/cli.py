@@ -36,7 +36,7 @@ def _add_detect(sub) -> None:
         "detect",
         help="label the sharp-edge points of point clouds",
         description="Label every point of each input as sharp or not. Inputs: PLY, "
-        "XYZ/TXT/CSV, NPY/NPZ, OBJ/OFF/STL meshes, LAS/LAZ.",
+        "XYZ/TXT/CSV, NPY/NPZ, OBJ/OFF/STL meshes, LAS/LAZ, E57.",
     )
     p.add_argument("inputs", nargs="+", type=Path, metavar="IN")
     where = p.add_mutually_exclusive_group(required=True)

@@ -1,4 +1,5 @@
-"""Point clouds in, labeled files out: PLY, XYZ-like text, NPY/NPZ, OBJ/OFF/STL meshes, LAS/LAZ.
+"""Point clouds in, labeled files out: PLY, XYZ-like text, NPY/NPZ, OBJ/OFF/STL meshes, LAS/LAZ,
+E57 scans (read only, ``mslcore.e57``).
 
 Reading validates at the door: every count, offset and size a header declares is checked against
 the file's size before anything is allocated (``mslcore.headers``), and every problem with a file
@@ -28,7 +29,7 @@ from typing import IO, NamedTuple
 import numpy as np
 
 import mslcore
-from mslcore import headers
+from mslcore import e57, headers
 from mslcore.config import OUTPUT_FORMATS
 from mslcore.errors import InputError, as_points
 from mslcore.result import Detection
@@ -38,7 +39,7 @@ MIN_POINTS = 16
 #: the largest cloud a file may declare; beyond it a file is refused before it is read.
 MAX_POINTS = 100_000_000
 
-INPUT_FORMATS = ("ply", "xyz", "npy", "npz", "mesh", "las", "laz")
+INPUT_FORMATS = ("ply", "xyz", "npy", "npz", "mesh", "las", "laz", "e57")
 MESH_SAMPLINGS = ("vertices", "surface")
 VIEWERS = ("cloudcompare", "meshlab")
 
@@ -64,6 +65,7 @@ EXTENSIONS = {
     ".stl": "mesh",
     ".las": "las",
     ".laz": "laz",
+    ".e57": "e57",
 }
 _FORMAT_ALIASES = {"txt": "xyz", "csv": "xyz", "pts": "xyz", "asc": "xyz"}
 _MESH_TYPES = ("obj", "off", "stl")
@@ -219,6 +221,8 @@ def _sniff(head: bytes) -> str | None:
     if head.startswith(b"LASF"):
         # point data format id at byte 104: bits 6-7 set mean LAZ-compressed
         return "laz" if len(head) > 104 and head[104] & 0xC0 else "las"
+    if head.startswith(e57.SIGNATURE):
+        return "e57"
     if head.startswith(b"\x93NUMPY"):
         return "npy"
     if head.startswith(b"PK\x03\x04"):
@@ -297,7 +301,8 @@ def read_cloud(
 ) -> PointCloud:
     """Read a point cloud (or a mesh as one) and validate it.
 
-    path : str or os.PathLike of a PLY, XYZ/TXT/CSV/PTS, NPY, NPZ, OBJ/OFF/STL, LAS or LAZ file.
+    path : str or os.PathLike of a PLY, XYZ/TXT/CSV/PTS, NPY, NPZ, OBJ/OFF/STL, LAS, LAZ or E57
+        file.
     format : one of ``INPUT_FORMATS`` (or "txt", "csv", "pts", "obj", "off", "stl"); None
         detects it (``detect_format``).
     mesh_sampling : for meshes (and PLY files with faces), "vertices" takes the vertices in file
@@ -308,7 +313,9 @@ def read_cloud(
     Text files hold 3 (x y z) or 6 (x y z nx ny nz) numbers a row, separated by blanks, commas or
     semicolons, after at most a few header lines; other column counts keep columns 3.. as
     properties (named from the header when it names every column). NPY holds an (n, 3) or (n, 6)
-    array, NPZ arrays ``points`` and optionally ``normals``.
+    array, NPZ arrays ``points`` and optionally ``normals``. E57 files give every scan with its
+    pose applied, merged in file order, invalid records dropped, with properties ``intensity``,
+    ``red`` ``green`` ``blue`` and ``scan`` (``mslcore.e57.read_e57``).
 
     Returns a ``PointCloud``; raises ``InputError`` for every problem (see the module docstring).
     """
@@ -352,13 +359,16 @@ def read_cloud(
             cloud = _read_npz(path)
         elif format == "mesh":
             cloud = _read_mesh(path, mesh_type, mesh_sampling, int(mesh_points), seed)
+        elif format == "e57":
+            scans = e57.read_e57(path, MAX_POINTS)
+            cloud = PointCloud(scans.points, scans.normals, scans.properties, "e57")
         else:
             cloud = _read_las(path, format)
     except InputError:
         raise
     except MemoryError:
         raise InputError(f"{path.name!r} is too large to read into memory", "too_large") from None
-    except Exception as error:  # plyfile, trimesh, laspy, zipfile and numpy parse errors
+    except Exception as error:  # plyfile, trimesh, laspy, pye57, zipfile and numpy parse errors
         raise InputError(
             f"cannot read {path.name!r} as {format}: {_one_line(error)}", "unreadable"
         ) from None
@@ -373,7 +383,8 @@ class CloudInfo(NamedTuple):
     format : one of ``INPUT_FORMATS``.
     n_points : the points the header declares (PLY, LAS/LAZ, NPY/NPZ, OFF, binary STL); for text
         files the lines less the sample's header and comment lines, for OBJ the ``v`` lines, for
-        STL three per facet (upper bounds: blank lines, shared vertices).
+        STL three per facet (upper bounds: blank lines, shared vertices), for E57 the records of
+        all scans (an upper bound: records flagged invalid are dropped on reading).
     has_normals : whether reading will find normals (x y z's companions nx ny nz and the like).
     """
 
@@ -393,7 +404,8 @@ def inspect_cloud(path, *, format: str | None = None) -> CloudInfo:
 
     Reads a bounded number of bytes whatever the file's size (headers, record directories, an
     NPY header inside a zip member, the first ``INSPECT_SAMPLE_BYTES`` of a text file) and counts
-    rows in 1 MiB chunks, so memory stays within a few MiB: the API inspects uploads this way and
+    rows in 1 MiB chunks, so memory stays within a few MiB (an E57's XML tree, at most
+    ``mslcore.e57.MAX_XML_BYTES``, about 40 MB): the API inspects uploads this way and
     leaves the full parse (NaN, degenerate clouds, a corrupt body) to the worker. Raises
     ``InputError`` for what the header alone shows: unknown format, an inconsistent or truncated
     header, fewer than ``MIN_POINTS`` or more than ``MAX_POINTS`` points.
@@ -444,6 +456,9 @@ def _inspect(path: Path, format: str, head: bytes) -> CloudInfo:
             + (("normal_x", "normal_y", "normal_z"),)
         )
         return CloudInfo(format, las.point_count, normals)
+    if format == "e57":
+        scans = e57.inspect_e57(path, MAX_POINTS)
+        return CloudInfo("e57", scans.n_points, scans.has_normals)
     if format == "npy":
         with open(path, "rb") as stream:
             array = headers.npy_header(stream, size, repr(name), MAX_POINTS)

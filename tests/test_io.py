@@ -133,7 +133,7 @@ def test_unknown_empty_and_missing_files(tmp_path):
     assert code_of(lambda: io.read_cloud(tmp_path / "e.ply")) == "empty"
     assert code_of(lambda: io.read_cloud(tmp_path / "absent.ply")) == "not_found"
     np.save(tmp_path / "c.npy", box_points())
-    assert code_of(lambda: io.read_cloud(tmp_path / "c.npy", format="e57")) == "unknown_format"
+    assert code_of(lambda: io.read_cloud(tmp_path / "c.npy", format="dwg")) == "unknown_format"
     assert code_of(lambda: io.read_cloud(tmp_path / "c.npy", mesh_sampling="faces")) == "bad_option"
 
 
