@@ -1,0 +1,557 @@
+"""Tests of E57 input (mslcore.e57 through mslcore.io): posed scans merged, properties kept,
+hostile and empty files refused with one line.
+
+Every file is written here with pye57 (``E57.write_scan_raw``), or, for what that cannot write
+(spherical coordinates, 16-bit colours, normals, empty scans, images), with its libE57 bindings.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import time
+
+import numpy as np
+import pye57
+import pytest
+from plyfile import PlyData
+from pye57 import libe57
+from scipy.spatial.transform import Rotation
+
+from mslcore import e57, io
+from mslcore.errors import InputError
+from mslcore.result import Detection
+
+N0, N1 = 300, 400
+#: two poses: (w, x, y, z) unit quaternions and translations
+POSES = [
+    (np.array([np.cos(np.pi / 8), 0.0, 0.0, np.sin(np.pi / 8)]), np.array([10.0, -2.0, 0.5])),
+    (np.array([0.5, 0.5, 0.5, 0.5]), np.array([-3.0, 4.0, 100.0])),
+]
+
+
+def box_points(n: int, seed: int) -> np.ndarray:
+    """(n, 3) points on the surface of a 2 x 1 x 0.5 box, as float32 values (E57 singles)."""
+    rng = np.random.default_rng(seed)
+    half = np.array([1.0, 0.5, 0.25])
+    points = rng.uniform(-1.0, 1.0, (n, 3)) * half
+    axis = rng.integers(0, 3, n)
+    points[np.arange(n), axis] = rng.choice([-1.0, 1.0], n) * half[axis]
+    return points.astype(np.float32).astype(np.float64)
+
+
+def posed(points: np.ndarray, quaternion: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    w, x, y, z = quaternion
+    return Rotation.from_quat([x, y, z, w]).apply(points) + translation
+
+
+def scan_data(n: int, seed: int, invalid: bool = False) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed + 100)
+    points = box_points(n, seed)
+    data = {
+        "cartesianX": points[:, 0],
+        "cartesianY": points[:, 1],
+        "cartesianZ": points[:, 2],
+        "intensity": rng.uniform(0.0, 1.0, n).astype(np.float32),
+        "colorRed": rng.integers(0, 256, n).astype(np.uint8),
+        "colorGreen": rng.integers(0, 256, n).astype(np.uint8),
+        "colorBlue": rng.integers(0, 256, n).astype(np.uint8),
+    }
+    if invalid:  # 1: a direction only, 2: no return; both dropped
+        data["cartesianInvalidState"] = rng.choice([0, 0, 0, 1, 2], n).astype(np.int8)
+    return data
+
+
+@pytest.fixture()
+def two_scans(tmp_path):
+    """A two-scan file, different poses; the second scan flags some records invalid."""
+    path = tmp_path / "site.e57"
+    scans = [scan_data(N0, 0), scan_data(N1, 1, invalid=True)]
+    with pye57.E57(str(path), mode="w") as image:
+        for index, (data, (rotation, translation)) in enumerate(zip(scans, POSES)):
+            image.write_scan_raw(
+                data, name=f"station {index}", rotation=rotation, translation=translation
+            )
+    return path, scans
+
+
+def expected_cloud(scans):
+    """Merged points and properties of ``scans`` (posed with ``POSES``), invalid ones dropped."""
+    points, columns = [], {"intensity": [], "red": [], "green": [], "blue": [], "scan": []}
+    for index, (data, (rotation, translation)) in enumerate(zip(scans, POSES)):
+        keep = data.get("cartesianInvalidState", np.zeros(len(data["cartesianX"]))) == 0
+        local = np.column_stack([data[f"cartesian{axis}"][keep] for axis in "XYZ"])
+        points.append(posed(local, rotation, translation))
+        columns["intensity"].append(data["intensity"][keep])
+        for name, field in (("red", "colorRed"), ("green", "colorGreen"), ("blue", "colorBlue")):
+            columns[name].append(data[field][keep])
+        columns["scan"].append(np.full(int(keep.sum()), index, np.uint16))
+    return np.concatenate(points), {name: np.concatenate(v) for name, v in columns.items()}
+
+
+def test_two_posed_scans_are_merged_with_their_poses_and_properties(two_scans):
+    path, scans = two_scans
+    points, properties = expected_cloud(scans)
+    assert len(points) < N0 + N1  # the invalid records are gone
+    cloud = io.read_cloud(path)
+    assert cloud.format == "e57" and cloud.normals is None and cloud.las is None
+    assert cloud.points.dtype == np.float64 and cloud.points.shape == points.shape
+    np.testing.assert_allclose(cloud.points, points, rtol=0, atol=1e-9)
+    assert list(cloud.properties) == ["intensity", "red", "green", "blue", "scan"]
+    for name, values in properties.items():
+        assert cloud.properties[name].dtype == values.dtype, name
+        np.testing.assert_array_equal(cloud.properties[name], values, err_msg=name)
+    # the same, a few records at a time (memory: the merged cloud plus one chunk's buffers)
+    chunked = e57.read_e57(path, io.MAX_POINTS, chunk=37)
+    np.testing.assert_array_equal(chunked.points, cloud.points)
+    for name, values in cloud.properties.items():
+        np.testing.assert_array_equal(chunked.properties[name], values)
+
+
+def test_pye57_reads_the_same_points(two_scans):
+    """Our reader and pye57's own ``read_scan`` (pyquaternion poses) agree."""
+    path, _ = two_scans
+    with pye57.E57(str(path)) as image:
+        theirs = [
+            image.read_scan(i, intensity=True, colors=True, ignore_missing_fields=True)
+            for i in range(2)
+        ]
+    points = np.concatenate(
+        [np.column_stack([scan[f"cartesian{axis}"] for axis in "XYZ"]) for scan in theirs]
+    )
+    np.testing.assert_allclose(io.read_cloud(path).points, points, rtol=0, atol=1e-9)
+
+
+def test_the_labeled_ply_keeps_intensity_colour_and_scan(two_scans, tmp_path):
+    path, _ = two_scans
+    cloud = io.read_cloud(path)
+    n = cloud.n_points
+    detection = Detection(
+        points=cloud.points,
+        normals=np.zeros((n, 3), np.float32),
+        sharpness=np.zeros(n, np.float32),
+        labels=np.zeros(n, bool),
+        threshold=0.5,
+    )
+    out = tmp_path / "site.sharp.ply"
+    io.write_detection(out, cloud, detection)
+    vertex = PlyData.read(str(out))["vertex"]
+    names = [p.name for p in vertex.properties]
+    assert names[:8] == ["x", "y", "z", "intensity", "red", "green", "blue", "scan"]
+    assert {"sharp", "sharpness", "nx"} <= set(names)
+    for name, values in cloud.properties.items():
+        assert vertex[name].dtype == values.dtype, name
+        np.testing.assert_array_equal(vertex[name], values, err_msg=name)
+    xyz = np.column_stack([vertex[axis] for axis in "xyz"])
+    np.testing.assert_array_equal(xyz, cloud.points)  # float64 kept: the poses are not float32
+    with pytest.raises(InputError) as info:  # LAS output stays LAS input's
+        io.write_detection(tmp_path / "site.las", cloud, detection)
+    assert info.value.code == "unsupported_output"
+
+
+def test_inspect_counts_every_record_without_reading_points(two_scans):
+    path, _ = two_scans
+    assert io.inspect_cloud(path) == io.CloudInfo("e57", N0 + N1, False)
+    # a corrupt point section: inspection reads the header and XML only, the read finds it
+    data = bytearray(path.read_bytes())
+    xml_offset = int.from_bytes(data[24:32], "little")
+    assert xml_offset > 3000
+    data[2000:2100] = bytes(100)
+    path.write_bytes(bytes(data))
+    assert io.inspect_cloud(path).n_points == N0 + N1
+    with pytest.raises(InputError) as info:
+        io.read_cloud(path)
+    assert info.value.code == "unreadable" and "checksum" in str(info.value)
+
+
+def test_detect_format_sniffs_the_signature(two_scans, tmp_path):
+    path, _ = two_scans
+    assert io.detect_format(path) == "e57"
+    upload = tmp_path / "upload"  # no extension: the API's raw-body uploads
+    shutil.copy(path, upload)
+    assert io.detect_format(upload) == "e57"
+    assert io.read_cloud(upload).n_points == io.read_cloud(path).n_points
+    assert io.inspect_cloud(upload).format == "e57"
+    assert io.detect_format(tmp_path / "SITE.E57") == "e57"  # by extension, any case
+    assert "e57" in io.INPUT_FORMATS
+
+
+def test_declared_counts_above_max_points_are_refused_before_reading(two_scans, monkeypatch):
+    path, _ = two_scans
+    data = bytearray(path.read_bytes())
+    data[2000:2100] = bytes(100)  # a corrupt body is never reached
+    path.write_bytes(bytes(data))
+    monkeypatch.setattr(io, "MAX_POINTS", N0 + N1 - 1)
+    for read in (lambda p: io.read_cloud(p, mesh_points=16), io.inspect_cloud):
+        with pytest.raises(InputError) as info:
+            read(path)
+        assert info.value.code == "too_large"
+        assert f"declares {N0 + N1} points" in str(info.value)
+
+
+def write_images_only(path):
+    with pye57.E57(str(path), mode="w") as image:
+        file = image.image_file
+        picture = libe57.StructureNode(file)
+        picture.set("guid", libe57.StringNode(file, "{image-0}"))
+        pinhole = libe57.StructureNode(file)
+        blob = libe57.BlobNode(file, 16)
+        pinhole.set("jpegImage", blob)
+        pinhole.set("imageWidth", libe57.IntegerNode(file, 4))
+        pinhole.set("imageHeight", libe57.IntegerNode(file, 4))
+        picture.set("pinholeRepresentation", pinhole)
+        image.root["images2D"].append(picture)
+        blob.write(np.arange(16, dtype=np.uint8), 0, 16)
+
+
+def write_empty_scan(path):
+    """One data3D entry whose points list has no records (pye57's write_scan_raw needs some)."""
+    with pye57.E57(str(path), mode="w") as image:
+        file = image.image_file
+        scan = libe57.StructureNode(file)
+        scan.set("guid", libe57.StringNode(file, "{scan-0}"))
+        prototype = libe57.StructureNode(file)
+        for axis in "XYZ":
+            prototype.set(f"cartesian{axis}", libe57.FloatNode(file, 0.0))
+        records = libe57.CompressedVectorNode(file, prototype, libe57.VectorNode(file, True))
+        scan.set("points", records)
+        image.data3d.append(scan)
+        _, buffers = image.make_buffers(["cartesianX", "cartesianY", "cartesianZ"], 1)
+        records.writer(buffers).close()
+
+
+@pytest.mark.parametrize(
+    ("writer", "detail"),
+    [
+        (write_images_only, "1 image only"),
+        (lambda path: pye57.E57(str(path), mode="w").close(), "no scans"),
+        (write_empty_scan, "1 empty scan"),
+    ],
+)
+def test_a_file_without_3d_points_says_so(tmp_path, writer, detail):
+    path = tmp_path / "photos.e57"
+    writer(path)
+    for read in (io.read_cloud, io.inspect_cloud):
+        with pytest.raises(InputError) as info:
+            read(path)
+        assert info.value.code == "empty"
+        assert str(info.value) == (
+            f"'photos.e57' holds no 3-D points ({detail}); export the scans as points"
+        )
+
+
+def hostile_copies(path, folder):
+    """name -> bytes: cut copies, random bytes, a random header after the signature, a flipped
+    body page."""
+    data = path.read_bytes()
+    rng = np.random.default_rng(7)
+    copies = {f"cut_{size}.e57": data[:size] for size in (4, 47, 48, 1024, len(data) // 2)}
+    copies["cut_last.e57"] = data[:-1]
+    copies["random.e57"] = rng.integers(0, 256, 5000, dtype=np.uint8).tobytes()
+    copies["signed_random.e57"] = b"ASTM-E57" + rng.integers(0, 256, 5000, np.uint8).tobytes()
+    copies["appended.e57"] = data + bytes(1024)
+    flipped = bytearray(data)
+    flipped[1500:1600] = rng.integers(0, 256, 100, dtype=np.uint8).tobytes()
+    copies["flipped.e57"] = bytes(flipped)
+    xml = bytearray(data)
+    offset = int.from_bytes(data[24:32], "little")
+    xml[offset + 10 : offset + 40] = b"<" * 30
+    copies["bad_xml.e57"] = bytes(xml)
+    for name, body in copies.items():
+        (folder / name).write_bytes(body)
+    return [folder / name for name in copies]
+
+
+def test_truncated_and_corrupt_files_are_one_line_errors(two_scans, tmp_path, capfd):
+    path, _ = two_scans
+    folder = tmp_path / "hostile"
+    folder.mkdir()
+    codes = {}
+    for copy in hostile_copies(path, folder):
+        for read in (io.read_cloud, io.inspect_cloud):
+            if read is io.inspect_cloud and copy.name == "flipped.e57":
+                continue  # the header and XML are intact: only the read finds it
+            start = time.monotonic()
+            with pytest.raises(InputError) as info:
+                read(copy)
+            assert time.monotonic() - start < 5, copy.name
+            message = str(info.value)
+            assert "\n" not in message and len(message) < 300 and copy.name in message, message
+            codes[copy.name] = info.value.code
+    assert codes["cut_1024.e57"] == codes["cut_last.e57"] == "truncated"
+    assert codes[f"cut_{len(path.read_bytes()) // 2}.e57"] == "truncated"
+    assert codes["random.e57"] == codes["flipped.e57"] == codes["bad_xml.e57"] == "unreadable"
+    assert set(codes.values()) <= {"truncated", "unreadable"}, codes
+    assert capfd.readouterr().err == ""  # libE57 prints nothing of its own
+
+
+def write_spherical_scan(image, ranges, azimuth, elevation, state, red, normals, rotation):
+    """A scan in spherical coordinates with 16-bit red, normals (E57 extension) and a pose."""
+    file = image.image_file
+    scan = libe57.StructureNode(file)
+    scan.set("guid", libe57.StringNode(file, "{spherical}"))
+    pose = libe57.StructureNode(file)
+    quaternion = libe57.StructureNode(file)
+    for axis, value in zip("wxyz", rotation):
+        quaternion.set(axis, libe57.FloatNode(file, float(value)))
+    pose.set("rotation", quaternion)  # no translation: zero
+    scan.set("pose", pose)
+    prototype = libe57.StructureNode(file)
+    for name in ("sphericalRange", "sphericalAzimuth", "sphericalElevation"):
+        prototype.set(name, libe57.FloatNode(file, 0.0, libe57.E57_DOUBLE, -1e9, 1e9))
+    prototype.set("sphericalInvalidState", libe57.IntegerNode(file, 0, 0, 2))
+    prototype.set("colorRed", libe57.IntegerNode(file, 0, 0, 65535))
+    for axis in "XYZ":
+        prototype.set(f"nor:normal{axis}", libe57.FloatNode(file, 0.0, libe57.E57_SINGLE, -1, 1))
+    records = libe57.CompressedVectorNode(file, prototype, libe57.VectorNode(file, True))
+    scan.set("points", records)
+    image.data3d.append(scan)
+    columns = {
+        "sphericalRange": ranges,
+        "sphericalAzimuth": azimuth,
+        "sphericalElevation": elevation,
+        "sphericalInvalidState": state.astype(np.int16),
+        "colorRed": red.astype(np.uint16),
+        "nor:normalX": normals[:, 0].copy(),
+        "nor:normalY": normals[:, 1].copy(),
+        "nor:normalZ": normals[:, 2].copy(),
+    }
+    buffers = libe57.VectorSourceDestBuffer()
+    for name, values in columns.items():
+        buffers.append(libe57.SourceDestBuffer(file, name, values, len(values), True, True))
+    writer = records.writer(buffers)
+    writer.write(len(ranges))
+    writer.close()
+
+
+def test_spherical_scans_16_bit_colour_and_normals(tmp_path):
+    path = tmp_path / "sphere.e57"
+    n = 500
+    rng = np.random.default_rng(3)
+    ranges = rng.uniform(1.0, 20.0, n)
+    azimuth = rng.uniform(-np.pi, np.pi, n)
+    elevation = rng.uniform(-1.2, 1.2, n)
+    state = rng.choice([0, 0, 0, 2], n)
+    red = rng.integers(0, 65536, n)
+    normals = rng.normal(size=(n, 3)).astype(np.float32)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    rotation = POSES[1][0]
+    with pye57.E57(str(path), mode="w") as image:
+        image.image_file.extensionsAdd("nor", "http://www.libe57.org/E57_NOR_surface_normals.txt")
+        write_spherical_scan(image, ranges, azimuth, elevation, state, red, normals, rotation)
+    keep = state == 0
+    local = np.column_stack(
+        [
+            ranges * np.cos(elevation) * np.cos(azimuth),
+            ranges * np.cos(elevation) * np.sin(azimuth),
+            ranges * np.sin(elevation),
+        ]
+    )[keep]
+    assert io.inspect_cloud(path) == io.CloudInfo("e57", n, True)
+    cloud = io.read_cloud(path)
+    np.testing.assert_allclose(cloud.points, posed(local, rotation, 0.0), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(cloud.normals, posed(normals[keep], rotation, 0.0), atol=1e-6)
+    assert cloud.properties["red"].dtype == np.uint16
+    np.testing.assert_array_equal(cloud.properties["red"], red[keep])
+    assert list(cloud.properties) == ["red", "scan"]
+
+
+def test_scans_without_colour_get_zeros(tmp_path):
+    path = tmp_path / "mixed.e57"
+    plain = {key: value for key, value in scan_data(N0, 0).items() if key.startswith("cart")}
+    coloured = scan_data(N1, 1)
+    with pye57.E57(str(path), mode="w") as image:
+        image.write_scan_raw(plain)
+        image.write_scan_raw(coloured)
+    cloud = io.read_cloud(path)
+    assert cloud.n_points == N0 + N1
+    np.testing.assert_array_equal(cloud.properties["red"][:N0], 0)
+    np.testing.assert_array_equal(cloud.properties["red"][N0:], coloured["colorRed"])
+    np.testing.assert_array_equal(cloud.properties["scan"], np.repeat([0, 1], [N0, N1]))
+
+
+def test_the_api_takes_e57_uploads(two_scans):
+    """The upload's suffix survives (``service.uploads``) and its inspection passes."""
+    from service.jobs import JobService
+    from service.schemas import JobParametersIn
+    from service.uploads import RAW_TYPES, _suffix_of
+
+    path, _ = two_scans
+    assert _suffix_of("Site Survey.E57") == ".e57"
+    assert RAW_TYPES["application/octet-stream"] == ""  # a raw E57 body is sniffed
+    assert JobService._inspect(path, JobParametersIn(), 10**6) == ("e57", N0 + N1)
+    with pytest.raises(InputError) as info:
+        JobService._inspect(path, JobParametersIn(output_format="las"), 10**6)
+    assert info.value.code == "unsupported_output"
+    with pytest.raises(InputError) as info:
+        JobService._inspect(path, JobParametersIn(normals="input"), 10**6)
+    assert info.value.code == "no_normals"
+
+
+def test_detect_labels_an_uploaded_e57(client, two_scans):
+    """End to end: POST /v1/detect with an E57; the labeled PLY keeps its properties."""
+    path, scans = two_scans
+    points, properties = expected_cloud(scans)
+    response = client.post("/v1/detect", files={"file": ("site.e57", path.read_bytes())})
+    assert response.status_code == 200, response.text
+    result = path.parent / "result.ply"
+    result.write_bytes(response.content)
+    vertex = PlyData.read(str(result))["vertex"]
+    assert len(vertex.data) == len(points)
+    np.testing.assert_allclose(
+        np.column_stack([vertex[axis] for axis in "xyz"]), points, rtol=0, atol=1e-9
+    )
+    for name in ("intensity", "red", "scan"):
+        np.testing.assert_array_equal(vertex[name], properties[name])
+    assert set(np.unique(vertex["sharp"])) <= {0, 1}
+    os.remove(result)
+
+
+def test_every_record_invalid_is_empty(tmp_path):
+    """A scanner grid with no return anywhere: inspection passes (it counts records), the read
+    says why nothing is left."""
+    path = tmp_path / "dark.e57"
+    n = 100
+    with pye57.E57(str(path), mode="w") as image:
+        image.image_file.extensionsAdd("nor", "http://www.libe57.org/E57_NOR_surface_normals.txt")
+        zeros = np.zeros(n)
+        state = np.full(n, 2)
+        write_spherical_scan(
+            image, zeros + 1, zeros, zeros, state, zeros, np.zeros((n, 3)), [1, 0, 0, 0]
+        )
+    assert io.inspect_cloud(path).n_points == n
+    with pytest.raises(InputError) as info:
+        io.read_cloud(path)
+    assert info.value.code == "empty"
+    assert str(info.value) == "all 100 points of 'dark.e57' are flagged invalid (no return)"
+
+
+# ------------------------------------------------------------------------ hostile XML sections
+# A crafted XML section with valid page checksums: what a corrupt byte cannot produce (libE57
+# checks a CRC on every page) but a hostile upload can.
+
+_CRC_TABLE = []
+for _byte in range(256):
+    _crc = _byte
+    for _ in range(8):
+        _crc = (_crc >> 1) ^ 0x82F63B78 if _crc & 1 else _crc >> 1
+    _CRC_TABLE.append(_crc)
+
+
+def crc32c(data: bytes) -> int:
+    crc = 0xFFFFFFFF
+    for byte in data:
+        crc = _CRC_TABLE[(crc ^ byte) & 0xFF] ^ (crc >> 8)
+    return crc ^ 0xFFFFFFFF
+
+
+def rewrite_xml(path, edit) -> None:
+    """Replace the XML section (at the end of a pye57 file) by ``edit(xml)``, re-paged with
+    fresh CRCs and a matching header."""
+    data = path.read_bytes()
+    logical = b"".join(data[i : i + 1020] for i in range(0, len(data), 1024))
+    xml_offset, xml_length = (int.from_bytes(data[i : i + 8], "little") for i in (24, 32))
+    start = xml_offset - xml_offset // 1024 * 4
+    xml = edit(logical[start : start + xml_length].decode()).encode()
+    logical = bytearray(logical[:start] + xml)
+    logical += bytes(-len(logical) % 1020)
+    pages = len(logical) // 1020
+    logical[16:40] = b"".join(v.to_bytes(8, "little") for v in (pages * 1024, xml_offset, len(xml)))
+    chunks = (bytes(logical[i * 1020 : (i + 1) * 1020]) for i in range(pages))
+    path.write_bytes(b"".join(chunk + crc32c(chunk).to_bytes(4, "big") for chunk in chunks))
+
+
+def _first(old: str, new: str):
+    def edit(xml: str) -> str:
+        assert old in xml, old
+        return xml.replace(old, new, 1)
+
+    return edit
+
+
+_LAUGHS = (
+    '<!DOCTYPE e57Root [<!ENTITY a "aaaaaaaaaa">'
+    + "".join(f'<!ENTITY {chr(98 + i)} "{("&" + chr(97 + i) + ";") * 10}">' for i in range(8))
+    + "]>"
+)
+HOSTILE_XML = {
+    # name: (edit, code of inspect_cloud or None where only the read finds it, code of read_cloud)
+    "huge_count": (_first(f'recordCount="{N0}"', 'recordCount="1000000000000"'), "too_large"),
+    "count_past_the_file": (_first(f'recordCount="{N0}"', 'recordCount="50000000"'), "truncated"),
+    "negative_count": (_first(f'recordCount="{N0}"', 'recordCount="-5"'), "unreadable"),
+    "count_plus_one": (_first(f'recordCount="{N0}"', f'recordCount="{N0 + 1}"'), None, "truncated"),
+    "bad_offset": (_first('fileOffset="48"', 'fileOffset="99999999"'), None, "unreadable"),
+    "no_z": (
+        lambda xml: re.sub(r"<cartesianZ [^>]*(/>|>[^<]*</cartesianZ>)", "", xml, count=1),
+        "bad_shape",
+    ),
+    "zero_rotation": (
+        lambda xml: re.sub(
+            r'<rotation type="Structure">.*?</rotation>',
+            '<rotation type="Structure">'
+            + "".join(f'<{axis} type="Float">0</{axis}>' for axis in "wxyz")
+            + "</rotation>",
+            xml,
+            count=1,
+            flags=re.S,
+        ),
+        "unreadable",
+    ),
+    "half_rotation": (
+        lambda xml: re.sub(r'<w type="Float">[^<]*</w>', "", xml, count=1),
+        "unreadable",
+    ),
+    "not_well_formed": (lambda xml: xml[: len(xml) // 2], "unreadable"),
+    "billion_laughs": (
+        lambda xml: xml.replace("?>", "?>" + _LAUGHS, 1).replace(
+            "<![CDATA[ASTM E57 3D Imaging Data File]]>", "&i;"
+        ),
+        "unreadable",
+    ),
+    # libE57 takes minutes over these: refused from expat's streaming pass
+    "deep": (
+        _first(
+            '<coordinateMetadata type="String"/>',
+            '<coordinateMetadata type="String"/>' + '<a type="Structure">' * 100 + "</a>" * 100,
+        ),
+        "unreadable",
+    ),
+    "wide": (
+        _first(
+            '<coordinateMetadata type="String"/>',
+            '<coordinateMetadata type="String"/><w type="Vector">'
+            + '<v type="Float"/>' * 7000
+            + "</w>",
+        ),
+        "unreadable",
+    ),
+}
+
+
+@pytest.mark.parametrize("mutation", list(HOSTILE_XML))
+def test_a_hostile_xml_section_is_refused_in_bounded_time(tmp_path, mutation):
+    path = tmp_path / f"{mutation}.e57"
+    with pye57.E57(str(path), mode="w") as image:
+        image.write_scan_raw(scan_data(N0, 0), rotation=POSES[0][0], translation=POSES[0][1])
+    edit, inspect_code, *read_code = HOSTILE_XML[mutation]
+    rewrite_xml(path, edit)
+    expected = {io.inspect_cloud: inspect_code, io.read_cloud: (read_code or [inspect_code])[0]}
+    for read, code in expected.items():
+        start = time.monotonic()
+        if code is None:
+            read(path)  # consistent XML: inspection passes, the points are read by the worker
+            continue
+        with pytest.raises(InputError) as info:
+            read(path)
+        assert time.monotonic() - start < 5, (mutation, read.__name__)
+        assert info.value.code == code, (read.__name__, str(info.value))
+        message = str(info.value)
+        assert "\n" not in message and len(message) < 300 and path.name in message, message
+
+
+def test_rewrite_xml_keeps_a_file_readable(two_scans):
+    path, _ = two_scans
+    before = io.read_cloud(path)
+    rewrite_xml(path, lambda xml: xml)
+    np.testing.assert_array_equal(io.read_cloud(path).points, before.points)
