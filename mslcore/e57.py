@@ -55,8 +55,9 @@ MAX_XML_DEPTH = 64
 #: node of n children costs n^2 / 2 (25,000 children: 10-14 s). 2e7 is about a second, and lets
 #: a homogeneous ``data3D`` hold 6,000 scans (libE57 writes heterogeneous ones: not counted).
 MAX_XML_WORK = 20_000_000
-#: points read from a scan at a time.
-CHUNK_POINTS = 1 << 20
+#: points read from a scan at a time: their buffers and temporaries take about 16 MB beside the
+#: merged cloud (1 << 20 of them: 100 MB, and no faster).
+CHUNK_POINTS = 1 << 16
 
 _CARTESIAN = ("cartesianX", "cartesianY", "cartesianZ")
 _SPHERICAL = ("sphericalRange", "sphericalAzimuth", "sphericalElevation")
