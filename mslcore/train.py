@@ -97,9 +97,9 @@ def build_dataset(
     keep_whole: bool = False,
     progress: Callable | None = None,
 ):
-    """Descriptors, labels, thin-band labels and cloud index of balanced samples (or of every
-    point when ``keep_whole``)."""
-    xs, ys, thins, groups = [], [], [], []
+    """Descriptors, labels, thin-band labels, cloud index and from-a-scan flag of balanced
+    samples (or of every point when ``keep_whole``)."""
+    xs, ys, thins, groups, scans = [], [], [], [], []
     for g, cloud in enumerate(clouds):
         feats = compute_features(cloud.points, config=config)
         if keep_whole:
@@ -123,9 +123,16 @@ def build_dataset(
         )
         thins.append(thin.astype(np.float32))
         groups.append(np.full(len(pick), g, dtype=np.int32))
+        scans.append(np.full(len(pick), cloud.stray is not None))  # only scans know their strays
         if progress:
             progress()
-    return _stack(xs), np.concatenate(ys), np.concatenate(thins), np.concatenate(groups)
+    return (
+        _stack(xs),
+        np.concatenate(ys),
+        np.concatenate(thins),
+        np.concatenate(groups),
+        np.concatenate(scans),
+    )
 
 
 def _stack(blocks: list[np.ndarray]) -> np.ndarray:
@@ -319,10 +326,10 @@ def _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rn
     bar = tqdm(
         total=len(train_seeds) + len(val_seeds), desc="features", unit="shape", disable=quiet
     )
-    x, y, yt, _ = build_dataset(
+    x, y, yt, _, scanned = build_dataset(
         _training_clouds(train_seeds, train, workers), config, train, rng=rng, progress=bar.update
     )
-    xv, yv, ytv, gv = build_dataset(
+    xv, yv, ytv, gv, _ = build_dataset(
         _training_clouds(val_seeds, train, workers),
         config,
         train,
@@ -331,7 +338,7 @@ def _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rn
         progress=bar.update,
     )
     bar.close()
-    data = {"x": x, "y": y, "yt": yt, "xv": xv, "yv": yv, "ytv": ytv, "gv": gv}
+    data = {"x": x, "y": y, "yt": yt, "s": scanned, "xv": xv, "yv": yv, "ytv": ytv, "gv": gv}
     if cached is not None:
         cached.parent.mkdir(parents=True, exist_ok=True)
         np.savez(cached, **data)
@@ -354,16 +361,31 @@ def load_teacher(path: str | Path | None, config: DetectConfig) -> LoadedModel |
 
 
 def training_targets(
-    x: np.ndarray, y: np.ndarray, y_thin: np.ndarray, teacher: LoadedModel | None, mix: float
+    x: np.ndarray,
+    y: np.ndarray,
+    y_thin: np.ndarray,
+    teacher: LoadedModel | None,
+    mix: float,
+    taught: np.ndarray | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Each sample's target probability per band: its label, or with a teacher (distillation)
-    ``mix`` x the teacher's probability + (1 - mix) x the label."""
+    ``mix`` x the teacher's probability + (1 - mix) x the label, on the samples ``taught``
+    ((n,) bool; None: all)."""
     standard, thin = y.astype(np.float32), y_thin.astype(np.float32)
     if teacher is not None and mix > 0:
-        taught = teacher.predict_bands(x, ("standard", "thin"))
-        standard = mix * taught["standard"] + (1 - mix) * standard
-        thin = mix * taught["thin"] + (1 - mix) * thin
+        rows = slice(None) if taught is None else np.flatnonzero(taught)
+        guess = teacher.predict_bands(x[rows], ("standard", "thin"))
+        standard[rows] = mix * guess["standard"] + (1 - mix) * standard[rows]
+        thin[rows] = mix * guess["thin"] + (1 - mix) * thin[rows]
     return torch.from_numpy(standard), torch.from_numpy(thin)
+
+
+def teaches_scans(teacher: LoadedModel) -> bool:
+    """Whether a teacher saw scans in training (its card's samplings; cards from before the
+    option trained on the three samplings of surfaces only): a teacher teaches only the
+    kind of cloud it learnt, the labels teach the rest."""
+    samplings = teacher.card.get("training", {}).get("samplings", TrainConfig.samplings)
+    return "scan" in samplings
 
 
 def train_model(
@@ -411,7 +433,11 @@ def train_model(
     net.mean.copy_(torch.from_numpy(mean))
     net.std.copy_(torch.from_numpy(std + 1e-3))
     xt = torch.from_numpy(x)
-    target, target_thin = training_targets(x, y, y_thin, teacher_model, train.teacher_mix)
+    scanned = data.get("s")
+    taught = None
+    if teacher_model is not None and scanned is not None and not teaches_scans(teacher_model):
+        taught = ~scanned
+    target, target_thin = training_targets(x, y, y_thin, teacher_model, train.teacher_mix, taught)
     optimiser = torch.optim.Adam(net.parameters(), lr=train.learning_rate)
     schedule = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimiser, mode="max", factor=0.5, patience=2

@@ -48,6 +48,15 @@ def test_distillation_targets_mix_the_teachers_probability_with_the_label():
     np.testing.assert_allclose(standard.numpy(), 0.7 * taught["standard"] + 0.3 * y, rtol=1e-6)
     np.testing.assert_allclose(thin.numpy(), 0.7 * taught["thin"] + 0.3 * y_thin, rtol=1e-6)
     assert not np.allclose(standard.numpy(), y)
+    # a teacher teaches only the samples it knows the like of: the others keep their labels
+    taught_rows = np.array([True, False, True, False, True])
+    standard, _ = training_targets(x, y, y_thin, teacher, 0.7, taught_rows)
+    np.testing.assert_allclose(
+        standard.numpy()[taught_rows],
+        0.7 * taught["standard"][taught_rows] + 0.3 * y[taught_rows],
+        rtol=1e-6,
+    )
+    assert standard.numpy()[~taught_rows].tolist() == y[~taught_rows].tolist()
 
 
 def test_feature_differences_name_what_a_network_would_see_differently():
