@@ -18,7 +18,7 @@ from starlette.concurrency import run_in_threadpool
 import mslcore
 from service import housekeeping
 from service.docs import install_docs
-from service.errors import install_error_handlers
+from service.errors import install_error_handlers, problem_openapi
 from service.jobs import JobService
 from service.metrics import Metrics
 from service.routes import router, v1
@@ -33,9 +33,10 @@ STATIC_DIR = Path(__file__).with_name("static")
 DESCRIPTION = """Sharp-feature detection on point clouds (MSL-Net) as a job service.
 
 Submit a cloud with `POST /v1/jobs`, poll `GET /v1/jobs/{id}`, download `GET /v1/jobs/{id}/result`.
-Small clouds: `POST /v1/detect` answers the result directly. Errors are always
-`{"error": {"code", "message"}}`. When the server has API keys configured, send
-`Authorization: Bearer <key>` (or `X-API-Key`); without keys the API is open.
+Small clouds: `POST /v1/detect` answers the result directly. Errors are always RFC 9457 problem
+documents (`application/problem+json`: `type`, `title`, `status`, `detail`, `instance` and our
+`code`). When the server has API keys configured, send `Authorization: Bearer <key>` (or
+`X-API-Key`); without keys the API is open.
 """
 
 
@@ -82,10 +83,14 @@ class RequestMetrics:
 
 class App(FastAPI):
     """FastAPI with the security headers outside every other layer, so that even the 500s that
-    Starlette's outermost ServerErrorMiddleware writes carry them."""
+    Starlette's outermost ServerErrorMiddleware writes carry them; its OpenAPI documents the
+    error answers as the problem documents they are."""
 
     def build_middleware_stack(self):
         return SecurityHeaders(super().build_middleware_stack(), dashboard_policy())
+
+    def openapi(self) -> dict:
+        return problem_openapi(super().openapi())
 
 
 def dashboard_policy() -> str:

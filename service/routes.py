@@ -29,14 +29,14 @@ from service.deps import (
     SettingsDep,
     StorageDep,
 )
-from service.errors import ApiError
+from service.errors import ApiError, problem
 from service.jobs import JobFile
-from service.schemas import ErrorBody, Health, Info, Job, JobList, JobParametersIn, Readiness
+from service.schemas import Health, Info, Job, JobList, JobParametersIn, Problem, Readiness
 from worker.jobs import OutputFormat, public_record
 from worker.storage import Storage
 
 CurveFormat = Literal["json", "obj", "dxf", "geojson"]
-ERRORS = {s: {"model": ErrorBody} for s in (400, 401, 404, 409, 410, 413, 415, 422, 429, 503)}
+ERRORS = {s: {"model": Problem} for s in (400, 401, 404, 409, 410, 413, 415, 422, 429, 503)}
 UPLOAD_BODY = {
     "requestBody": {
         "required": True,
@@ -225,10 +225,16 @@ def healthz():
     "/readyz",
     response_model=Readiness,
     response_model_exclude_none=True,
-    responses={503: {"model": ErrorBody}},
+    responses={503: {"model": Problem}},
     summary="Broker and storage reachable, a worker alive and warmed up",
 )
-async def readyz(settings: SettingsDep, storage: StorageDep, queue: QueueDep, caller: MaybeApiKey):
+async def readyz(
+    request: Request,
+    settings: SettingsDep,
+    storage: StorageDep,
+    queue: QueueDep,
+    caller: MaybeApiKey,
+):
     """Ready when the broker answers, storage is writable and a live worker has finished its
     warm-up (compiled the kernels), so a job submitted now starts without that delay. When API
     keys are set, only callers with a valid key see the checks; others get the status alone."""
@@ -253,16 +259,13 @@ async def readyz(settings: SettingsDep, storage: StorageDep, queue: QueueDep, ca
         message = "; ".join(f"{name}: {checks[name]['detail']}" for name in failing)
     else:
         message = "the service is not ready; retry shortly (an API key shows which check fails)"
-    return JSONResponse(
-        {"status": "not_ready", **shown, "error": {"code": "not_ready", "message": message}},
-        status_code=503,
-    )
+    return problem(503, "not_ready", message, instance=request.url.path, **shown)
 
 
 @router.get(
     "/metrics",
     response_class=PlainTextResponse,
-    responses={401: {"model": ErrorBody}, 403: {"model": ErrorBody}},
+    responses={401: {"model": Problem}, 403: {"model": Problem}},
     summary="Prometheus metrics (an admin key when keys are set)",
 )
 async def metrics(metrics: MetricsDep, admin: AdminKey):

@@ -4,20 +4,41 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from worker.jobs import JobParameters, State
 
 
+class Problem(BaseModel):
+    """Every error answer: an RFC 9457 problem document, media type application/problem+json
+    (``service.errors.problem``)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    type: str = Field(
+        description="the problem's URI reference, one per code: /problems/<code>",
+        examples=["/problems/not_found"],
+    )
+    title: str = Field(description="the HTTP status's reason phrase", examples=["Not Found"])
+    status: int = Field(description="the HTTP status code", examples=[404])
+    detail: str = Field(
+        description="one human-readable line saying what was wrong",
+        examples=["no job '0123456789abcdef0123456789abcdef'"],
+    )
+    code: str = Field(
+        description="machine-readable reason, e.g. 'too_few_points', 'not_found'",
+        examples=["not_found"],
+    )
+    instance: str | None = Field(
+        None, description="the path of the request answered", examples=["/v1/jobs/0123"]
+    )
+
+
 class ErrorDetail(BaseModel):
-    code: str = Field(description="machine-readable reason, e.g. 'too_few_points', 'not_found'")
+    """Why a job failed (the job record's ``error``)."""
+
+    code: str = Field(description="machine-readable reason, e.g. 'too_few_points', 'timeout'")
     message: str = Field(description="one human-readable line saying what was wrong")
-
-
-class ErrorBody(BaseModel):
-    """Every error answer has this shape."""
-
-    error: ErrorDetail
 
 
 class JobParametersIn(JobParameters):
@@ -82,7 +103,9 @@ class Health(BaseModel):
 
 
 class Readiness(BaseModel):
-    status: Literal["ready", "not_ready"]
+    """Ready (200); not ready is a 503 problem with code ``not_ready`` (and the ``checks``)."""
+
+    status: Literal["ready"]
     #: broker, storage and workers, each ``{"ok", "detail"}``: only for key holders when keys are set
     checks: dict[str, dict] | None = None
 

@@ -314,6 +314,24 @@ def wait_for_job(
     return wait_until(done, timeout, interval=0.1, what=f"job {job_id} to reach {states}")
 
 
+#: the members every problem document of the API has (RFC 9457, ``service.errors.problem``)
+PROBLEM_MEMBERS = {"type", "title", "status", "detail", "code", "instance"}
+
+
+def assert_problem(response: httpx.Response, status: int, code: str | None = None) -> dict:
+    """``response`` is the problem document of ``status`` (and ``code``, when given); its body."""
+    assert response.status_code == status, response.text
+    assert response.headers["content-type"] == "application/problem+json", response.headers
+    problem = response.json()
+    assert PROBLEM_MEMBERS <= set(problem) and problem["detail"], problem
+    assert problem["status"] == status and type(problem["status"]) is int, problem
+    assert problem["type"] == f"/problems/{problem['code']}", problem
+    assert problem["instance"] == response.request.url.path, problem
+    if code is not None:
+        assert problem["code"] == code, problem
+    return problem
+
+
 class MotoServer:
     """moto's standalone S3-compatible server (``python -m moto.server``) on a free loopback port.
 

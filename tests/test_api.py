@@ -7,7 +7,13 @@ import json
 import numpy as np
 
 from tests.conftest import TEST_ADMIN_KEY
-from tests.service_fixtures import cube_points, ply_bytes, read_ply_table, wait_for_job
+from tests.service_fixtures import (
+    assert_problem,
+    cube_points,
+    ply_bytes,
+    read_ply_table,
+    wait_for_job,
+)
 
 
 def submit(client, data: bytes, filename="cube.ply", **params):
@@ -77,12 +83,7 @@ def raw(client, body, content_type="application/octet-stream", **kwargs):
 
 
 def assert_error(response, status: int, code: str | None = None):
-    assert response.status_code == status, response.text
-    error = response.json()["error"]
-    assert set(error) == {"code", "message"} and error["message"]
-    if code is not None:
-        assert error["code"] == code, error
-    return error
+    return assert_problem(response, status, code)
 
 
 def test_raw_body_upload_and_list(client):
@@ -212,7 +213,7 @@ def test_idempotency_key_returns_the_same_job(client, stack):
     ):
         reused = client.post("/v1/jobs", headers={"Idempotency-Key": "retry-me-1"}, **changed)
         assert_error(reused, 422, "idempotency_key_reused")
-        assert first.json()["id"] in reused.json()["error"]["message"]
+        assert first.json()["id"] in reused.json()["detail"]
     wait_for_job(client, other.json()["id"])
 
 
@@ -248,7 +249,7 @@ def test_probes_metrics_info_and_docs(client):
     assert "mslnet_queue_depth" in text
     assert client.get("/docs").status_code == 200
     schema = client.get("/openapi.json").json()
-    assert {"Job", "JobList", "ErrorBody"} <= set(schema["components"]["schemas"])
+    assert {"Job", "JobList", "Problem"} <= set(schema["components"]["schemas"])
     assert "multipart/form-data" in schema["paths"]["/v1/jobs"]["post"]["requestBody"]["content"]
     assert_error(client.get("/no/such/route"), 404, "not_found")
 
@@ -372,7 +373,7 @@ def test_errors_name_the_clients_file_not_the_servers(client):
     truncated = ply_bytes(cube_points(900, seed=8))[:-4000]
     refused = client.post("/v1/jobs", files={"file": ("scan-42.ply", truncated)})
     assert refused.status_code in (400, 422), refused.text
-    message = refused.json()["error"]["message"]
+    message = refused.json()["detail"]
     assert "scan-42.ply" in message and "input" not in message and ".part" not in message
     # found by the worker's full read: a word where a number belongs
     text = ply_bytes(cube_points(900, seed=9), ascii=True).replace(b"\n0.", b"\nnan-ish 0.", 1)

@@ -12,7 +12,7 @@ import httpx
 import pytest
 
 from mslcore.synthetic import TEST_SETS, make_cloud
-from tests.service_fixtures import ApiServer, ply_bytes, wait_for_job
+from tests.service_fixtures import ApiServer, assert_problem, ply_bytes, wait_for_job
 
 
 @pytest.fixture(scope="module")
@@ -29,9 +29,7 @@ def submit(client, data: bytes, **params):
 
 
 def assert_error(response, status: int, code: str):
-    assert response.status_code == status, response.text
-    error = response.json()["error"]
-    assert error["code"] == code and error["message"]
+    assert_problem(response, status, code)
 
 
 def test_a_job_run_with_curves_offers_them_in_four_formats(client, part_ply):

@@ -50,8 +50,8 @@ def upload(client, path: str, name: str, data: bytes):
 def test_the_227_byte_las_of_issue_11_gets_a_400_at_once(client, route):
     response, seconds, growth = upload(client, route, "hostile.las", hf.hostile_las_227())
     assert response.status_code == 400, response.text
-    error = response.json()["error"]
-    assert error["code"] == "unreadable" and "4294967295 variable-length" in error["message"]
+    error = response.json()
+    assert error["code"] == "unreadable" and "4294967295 variable-length" in error["detail"]
     assert seconds < 5 and growth < INSPECTION_PEAK, (seconds, growth)
     assert client.get("/healthz").status_code == 200
 
@@ -62,7 +62,7 @@ def test_an_npz_bomb_is_refused_from_its_member_header(client, tmp_path, route):
     path = hf.npz_bomb(tmp_path / "bomb.npz", 20_000_001)
     response, seconds, growth = upload(client, route, "bomb.npz", path.read_bytes())
     assert response.status_code == 422, response.text
-    assert response.json()["error"]["code"] == "too_many_points"
+    assert response.json()["code"] == "too_many_points"
     assert seconds < 5 and growth < INSPECTION_PEAK, (seconds, growth)
 
 
@@ -89,7 +89,7 @@ def test_mutated_headers_get_the_inspections_answer(client, tmp_path_factory):
             client.delete(f"/v1/jobs/{response.json()['id']}")
         else:
             assert response.status_code == statuses.get(expected["code"], 400), (kind, what)
-            assert response.json()["error"]["code"] == expected["code"], (kind, what)
+            assert response.json()["code"] == expected["code"], (kind, what)
 
     try:
         check()

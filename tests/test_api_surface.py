@@ -21,8 +21,10 @@ import pytest
 
 from service.app import STATIC_DIR
 from tests.service_fixtures import (
+    PROBLEM_MEMBERS,
     ApiServer,
     RedisServer,
+    assert_problem,
     cube_points,
     free_port,
     ply_bytes,
@@ -145,8 +147,8 @@ def test_a_client_that_stalls_mid_body_gets_408_and_its_partial_file_is_deleted(
     wait_until(lambda: uploads(api), 1.0, what="the partial upload on disk")
     status, headers, answer, answered = read_answer(sock)  # the client sends nothing more
     assert status == 408, answer
-    assert answer["error"]["code"] == "upload_timeout"
-    assert f"no data arrived for {IDLE:g} s" in answer["error"]["message"]
+    assert answer["code"] == "upload_timeout"
+    assert f"no data arrived for {IDLE:g} s" in answer["detail"]
     assert IDLE - 0.2 < answered - sent < IDLE + 2.0
     assert headers["connection"] == "close"
     assert uploads(api) == []
@@ -174,8 +176,8 @@ def test_a_trickling_upload_is_cut_off_at_the_overall_deadline(api):
     with contextlib.suppress(OSError):  # the rest of the answer, up to the server's close
         while chunk := sock.recv(65536):
             answer += chunk
-    error = json.loads(answer.partition(b"\r\n\r\n")[2])["error"]
-    assert error["code"] == "upload_timeout" and f"within {TOTAL:g} s" in error["message"]
+    error = json.loads(answer.partition(b"\r\n\r\n")[2])
+    assert error["code"] == "upload_timeout" and f"within {TOTAL:g} s" in error["detail"]
     assert TOTAL - 0.2 < answered - sent < TOTAL + 2.0
     sock.close()
     assert uploads(api) == []
@@ -198,27 +200,23 @@ def test_pauses_shorter_than_the_idle_timeout_are_fine(api):
 def test_readyz_shows_its_checks_to_key_holders_only(api):
     for headers in ({}, {"X-API-Key": "not-a-key"}):
         anonymous = httpx.get(f"{api.url}/readyz", headers=headers)
-        assert anonymous.status_code == 503  # no worker in this module
-        assert anonymous.json() == {
-            "status": "not_ready",
-            "error": {"code": "not_ready", "message": anonymous.json()["error"]["message"]},
-        }
-        assert "API key" in anonymous.json()["error"]["message"]
+        problem = assert_problem(anonymous, 503, "not_ready")  # no worker in this module
+        assert set(problem) == PROBLEM_MEMBERS  # no checks
+        assert "API key" in problem["detail"]
     for key in (KEY, ADMIN):
         keyed = httpx.get(f"{api.url}/readyz", headers={"Authorization": f"Bearer {key}"})
-        assert keyed.status_code == 503
-        checks = keyed.json()["checks"]
+        checks = assert_problem(keyed, 503, "not_ready")["checks"]
         assert checks["broker"] == {"ok": True, "detail": "ok"}
         assert checks["storage"] == {"ok": True, "detail": "writable"}
         assert checks["workers"]["ok"] is False
-        assert keyed.json()["error"]["message"] == "workers: 0 ready"
+        assert keyed.json()["detail"] == "workers: 0 ready"
         assert str(api.app.state.settings.data_dir) not in keyed.text
 
 
 def test_metrics_need_an_admin_key_when_keys_are_set(api):
     assert httpx.get(f"{api.url}/metrics").status_code == 401
     tenant = httpx.get(f"{api.url}/metrics", headers={"X-API-Key": KEY})
-    assert tenant.status_code == 403 and tenant.json()["error"]["code"] == "forbidden"
+    assert tenant.status_code == 403 and tenant.json()["code"] == "forbidden"
     admin = httpx.get(f"{api.url}/metrics", headers={"X-API-Key": ADMIN})
     assert admin.status_code == 200 and "mslnet_http_requests_total" in admin.text
 
@@ -235,7 +233,7 @@ def test_no_broker_address_or_data_dir_in_bodies_while_the_broker_is_down(broker
     refused = httpx.post(
         f"{server.url}/v1/jobs", files={"file": ("c.ply", ply_bytes(cube_points(500)))}
     )
-    assert refused.status_code == 503 and refused.json()["error"]["code"] == "queue_unavailable"
+    assert refused.status_code == 503 and refused.json()["code"] == "queue_unavailable"
     for body in (ready.text, refused.text):
         assert not any(secret in body for secret in secrets), body
 
@@ -265,6 +263,8 @@ def test_every_response_carries_the_security_headers(api):
             client.get("/boom"),
         ]
     assert [a.status_code for a in answers] == [200, 200, 200, 200, 401, 404, 415, 200, 500]
+    for answer in answers[4:7] + answers[8:]:  # every error, a 500 too, is a problem document
+        assert_problem(answer, answer.status_code)
     index_hash = inline_hash((STATIC_DIR / "index.html").read_text())
     for answer in answers:
         for name, value in SECURITY_HEADERS.items():

@@ -224,6 +224,16 @@ def test_failed_job_shows_its_reason(page, stack):
     no_console_errors(page)
 
 
+def test_a_refused_upload_shows_the_problems_detail(page):
+    # the API answers a problem document (400 truncated); the page shows its detail line
+    upload(page, "cut.ply", ply_bytes(np.random.default_rng(6).normal(size=(900, 3)))[:-4000])
+    expect(page.locator("#notice")).to_contain_text("cut.ply was refused: 'cut.ply'")
+    expect(page.locator("#notice")).to_contain_text("truncated")
+    # the browser logs the refused request itself; nothing else went wrong
+    refused = "Failed to load resource: the server responded with a status of 400"
+    assert all(error.startswith(refused) for error in page.errors), page.errors
+
+
 def test_the_band_select_goes_with_the_upload(page, stack):
     page.select_option('select[name="band"]', "thin")
     # shape 5 has sharp edges (shape 4 is smooth: nothing to find there)

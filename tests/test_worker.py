@@ -115,7 +115,7 @@ def test_callback_is_signed_retried_and_allow_listed(client, stack):
         files={"file": ("c.ply", ply_bytes(cube_points(100)))},
         data={"callback_url": "http://localhost:9/hook"},
     )
-    assert refused.status_code == 422 and refused.json()["error"]["code"] == "callback_not_allowed"
+    assert refused.status_code == 422 and refused.json()["code"] == "callback_not_allowed"
 
 
 def test_expiry_and_stale_jobs(client, stack):
@@ -148,7 +148,7 @@ def test_expiry_and_stale_jobs(client, stack):
     assert record["state"] == "failed" and record["error"]["code"] == "worker_lost"
     assert client.get(f"/v1/jobs/{job['id']}").json()["state"] == "expired"
     gone = client.get(f"/v1/jobs/{job['id']}/result")
-    assert gone.status_code == 410 and gone.json()["error"]["code"] == "expired"
+    assert gone.status_code == 410 and gone.json()["code"] == "expired"
     assert not list((stack.storage_root / "jobs" / job["id"]).glob("result.*"))
     housekeeping.sweep(stack.settings, storage, None, now=later + 3 * stack.settings.result_ttl)
     assert client.get(f"/v1/jobs/{job['id']}").status_code == 404

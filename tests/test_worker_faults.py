@@ -60,11 +60,11 @@ def test_redis_restart_makes_the_api_not_ready_then_it_recovers(client, stack):
     try:
         ready = client.get("/readyz")
         assert ready.status_code == 503 and ready.json()["checks"]["broker"]["ok"] is False
-        assert ready.json()["error"]["code"] == "not_ready"
+        assert ready.json()["code"] == "not_ready"
         start = time.monotonic()
         refused = client.post("/v1/jobs", files={"file": ("c.ply", ply_bytes(cube_points(500)))})
         assert refused.status_code == 503 and refused.headers["retry-after"]
-        assert refused.json()["error"]["code"] == "queue_unavailable"
+        assert refused.json()["code"] == "queue_unavailable"
         assert time.monotonic() - start < 10, "publishing must give up quickly while Redis is down"
         assert client.get("/healthz").status_code == 200
     finally:

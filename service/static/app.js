@@ -34,13 +34,18 @@ async function api(path, options = {}) {
   return response;
 }
 
-async function errorOf(response) {
-  let code = `http_${response.status}`, message = response.statusText || 'request failed';
+// Every error answer is an RFC 9457 problem document: { type, title, status, detail, code }.
+function problemOf(status, text, fallback) {
+  let code = `http_${status}`, message = fallback || `HTTP ${status}`;
   try {
-    const body = await response.json();
-    if (body && body.error) ({ code, message } = body.error);
+    const body = JSON.parse(text);
+    if (body && typeof body.detail === 'string') ({ code = code, detail: message } = body);
   } catch { /* not JSON */ }
-  return new ApiError(response.status, code, message);
+  return new ApiError(status, code, message);
+}
+
+async function errorOf(response) {
+  return problemOf(response.status, await response.text(), response.statusText || 'request failed');
 }
 
 function notify(message, kind = 'error') {
@@ -198,8 +203,7 @@ function upload(file) {
   xhr.onload = () => {
     row.remove();
     if (xhr.status === 202) { refresh(); return; }
-    let message = `HTTP ${xhr.status}`;
-    try { message = JSON.parse(xhr.responseText).error.message; } catch { /* keep the status */ }
+    const { message } = problemOf(xhr.status, xhr.responseText);
     if (xhr.status === 401) state.authBlocked = true;
     notify(`${file.name} was refused: ${message}`);
   };
