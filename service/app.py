@@ -35,7 +35,8 @@ DESCRIPTION = """Sharp-feature detection on point clouds (MSL-Net) as a job serv
 Submit a cloud with `POST /v1/jobs`, poll `GET /v1/jobs/{id}`, download `GET /v1/jobs/{id}/result`.
 Small clouds: `POST /v1/detect` answers the result directly. Errors are always RFC 9457 problem
 documents (`application/problem+json`: `type`, `title`, `status`, `detail`, `instance` and our
-`code`). When the server has API keys configured, send `Authorization: Bearer <key>` (or
+`code`). `GET /v1/jobs/{id}` answers an `ETag` (send `If-None-Match` to get 304 while the job is
+unchanged). When the server has API keys configured, send `Authorization: Bearer <key>` (or
 `X-API-Key`); without keys the API is open.
 """
 
@@ -150,7 +151,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             allow_origins=settings.cors_origins,
             allow_methods=["*"],
             allow_headers=["*"],
-            expose_headers=["Location", "Retry-After", "X-Mslnet-Job"],
+            expose_headers=["Location", "Retry-After", "X-Mslnet-Job", "ETag", "Link"],
         )
     app.add_middleware(RequestMetrics, metrics=metrics)
     install_docs(app)

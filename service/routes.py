@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 from typing import Annotated, Literal
 from urllib.parse import quote
@@ -100,9 +101,40 @@ def list_jobs(
     }
 
 
-@v1.get("/jobs/{job_id}", response_model=Job, summary="A job's state, progress and results")
-def get_job(job_id: str, jobs: JobsDep, api_key: ApiKey):
-    return public_record(jobs.get(job_id, api_key))
+def entity_tag(body: bytes) -> str:
+    """The strong ETag of a representation: a hash of its bytes (declared once)."""
+    return f'"{hashlib.sha256(body).hexdigest()[:32]}"'
+
+
+def none_match(if_none_match: str | None, etag: str) -> bool:
+    """Whether ``If-None-Match`` lists ``etag`` (weak comparison, RFC 9110) or is ``*``."""
+    tags = [t.strip().removeprefix("W/") for t in (if_none_match or "").split(",")]
+    return "*" in tags or etag in tags
+
+
+@v1.get(
+    "/jobs/{job_id}",
+    response_model=Job,
+    summary="A job's state, progress and results",
+    responses={
+        200: {"headers": {"ETag": {"description": "the record's tag, for If-None-Match"}}},
+        304: {"description": "the record is unchanged since the If-None-Match ETag"},
+    },
+)
+def get_job(
+    job_id: str,
+    jobs: JobsDep,
+    api_key: ApiKey,
+    if_none_match: Annotated[str | None, Header()] = None,
+):
+    """Answers the ``ETag`` of the record; with ``If-None-Match`` naming it still, 304 and no
+    body (poll cheaply)."""
+    body = Job.model_validate(public_record(jobs.get(job_id, api_key))).model_dump_json()
+    etag = entity_tag(body.encode())
+    headers = {"ETag": etag, "Cache-Control": "private, no-cache"}
+    if none_match(if_none_match, etag):
+        return Response(status_code=304, headers=headers)
+    return Response(body, media_type="application/json", headers=headers)
 
 
 @v1.get(
