@@ -36,8 +36,9 @@ Submit a cloud with `POST /v1/jobs`, poll `GET /v1/jobs/{id}`, download `GET /v1
 Small clouds: `POST /v1/detect` answers the result directly. Errors are always RFC 9457 problem
 documents (`application/problem+json`: `type`, `title`, `status`, `detail`, `instance` and our
 `code`). `GET /v1/jobs/{id}` answers an `ETag` (send `If-None-Match` to get 304 while the job is
-unchanged). When the server has API keys configured, send `Authorization: Bearer <key>` (or
-`X-API-Key`); without keys the API is open.
+unchanged); `GET /v1/jobs` pages with `limit` and `cursor` (`next_cursor`, `Link: rel="next"`).
+When the server has API keys configured, send `Authorization: Bearer <key>` (or `X-API-Key`);
+without keys the API is open.
 """
 
 

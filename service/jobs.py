@@ -6,7 +6,11 @@ Routes stay thin; this class holds the rules, on the settings, storage and queue
 from __future__ import annotations
 
 import asyncio
+import base64
+import binascii
 import hashlib
+import json
+import math
 import os
 import time
 from pathlib import Path
@@ -23,7 +27,8 @@ from service.schemas import JobParametersIn
 from service.uploads import receive_upload
 from worker import callbacks, lifecycle
 from worker.client import BrokerUnavailable, QueueClient
-from worker.jobs import STATES, JobParameters, JobRecord, new_job_id
+from worker.index import PageKey
+from worker.jobs import STATES, JobParameters, JobRecord, new_job_id, valid_job_id
 from worker.settings import Settings
 from worker.storage import Storage
 
@@ -86,6 +91,43 @@ def _replay(existing: JobRecord, bound: str, fingerprint: str) -> JobRecord:
             "parameters; use a new key for a new job",
         )
     return existing
+
+
+def encode_cursor(key: PageKey) -> str:
+    """The opaque cursor of the page after ``key``: base64url of ``[created_at, id]`` (a float's
+    JSON is its exact repr, so the key comes back as it was)."""
+    raw = json.dumps([key.created_at, key.id], separators=(",", ":")).encode()
+    return base64.urlsafe_b64encode(raw).decode().rstrip("=")
+
+
+def decode_cursor(cursor: str) -> PageKey:
+    """The key a cursor of ``encode_cursor`` holds; 422 ``invalid_parameter`` for anything else."""
+    try:
+        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4))
+        created_at, job_id = json.loads(raw)
+    except (binascii.Error, ValueError, TypeError):
+        created_at = job_id = None
+    if (
+        isinstance(created_at, (int, float))
+        and not isinstance(created_at, bool)
+        and math.isfinite(created_at)
+        and isinstance(job_id, str)
+        and valid_job_id(job_id)
+    ):
+        return PageKey(float(created_at), job_id)
+    raise ApiError(
+        422,
+        "invalid_parameter",
+        "cursor: not a cursor of this listing; pass a page's next_cursor back unchanged",
+    )
+
+
+class JobPage(NamedTuple):
+    """One page of a job listing: its records, the next page's cursor (or None), the total."""
+
+    records: list[JobRecord]
+    next_cursor: str | None
+    total: int
 
 
 def not_found(job_id: str) -> ApiError:
@@ -245,15 +287,17 @@ class JobService:
             raise not_found(job_id)
         return record
 
-    def list(
-        self, state: str | None, limit: int, offset: int, caller: Caller
-    ) -> tuple[list[JobRecord], int]:
+    def list(self, state: str | None, limit: int, cursor: str | None, caller: Caller) -> JobPage:
+        """The page of ``caller``'s jobs (every tenant's for an admin) after ``cursor``, newest
+        first (keyset pagination on the index: ``worker.index.PageKey``)."""
         if state is not None and state not in STATES:
             raise ApiError(422, "invalid_parameter", f"state must be one of {', '.join(STATES)}")
-        ids, total = self.storage.index.page(
-            owner=caller.owner, every_owner=caller.admin, state=state, limit=limit, offset=offset
+        after = decode_cursor(cursor) if cursor is not None else None
+        page = self.storage.index.page(
+            owner=caller.owner, every_owner=caller.admin, state=state, limit=limit, after=after
         )
-        return self.storage.read_many(ids), total
+        next_cursor = encode_cursor(page.next) if page.next is not None else None
+        return JobPage(self.storage.read_many(page.ids), next_cursor, page.total)
 
     def result(self, job_id: str, fmt: str | None, accept: str | None, caller: Caller) -> JobFile:
         """A finished job's result, after the checks (tenant, state, format)."""

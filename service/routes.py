@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 from typing import Annotated, Literal
-from urllib.parse import quote
+from urllib.parse import quote, urlencode
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import (
@@ -81,23 +81,35 @@ async def create_job(
     return public_record(record)
 
 
-@v1.get("/jobs", response_model=JobList, summary="List jobs, newest first")
+@v1.get(
+    "/jobs",
+    response_model=JobList,
+    summary="List jobs, newest first",
+    responses={200: {"headers": {"Link": {"description": '<the next page>; rel="next"'}}}},
+)
 def list_jobs(
+    response: Response,
     jobs: JobsDep,
     api_key: ApiKey,
     state: str | None = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    cursor: Annotated[
+        str | None,
+        Query(max_length=200, description="a page's next_cursor: the page after that one"),
+    ] = None,
 ):
-    records, total = jobs.list(state, limit, offset, api_key)
-    more = offset + len(records) < total
-    query = f"limit={limit}&offset={offset + limit}" + (f"&state={state}" if state else "")
+    page = jobs.list(state, limit, cursor, api_key)
+    following = None
+    if page.next_cursor is not None:
+        query = {"limit": limit, "cursor": page.next_cursor, **({"state": state} if state else {})}
+        following = f"/v1/jobs?{urlencode(query)}"
+        response.headers["Link"] = f'<{following}>; rel="next"'
     return {
-        "jobs": [public_record(r) for r in records],
-        "total": total,
+        "jobs": [public_record(r) for r in page.records],
+        "total": page.total,
         "limit": limit,
-        "offset": offset,
-        "next": f"/v1/jobs?{query}" if more else None,
+        "next_cursor": page.next_cursor,
+        "next": following,
     }
 
 

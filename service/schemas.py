@@ -91,11 +91,14 @@ class Job(BaseModel):
 
 
 class JobList(BaseModel):
+    """One page of jobs, newest first; the next page is at ``next`` (also the ``Link`` header's
+    ``rel="next"``), or ``?cursor=<next_cursor>`` with the same filters."""
+
     jobs: list[Job]
-    total: int
+    total: int = Field(description="how many jobs match the filters, on every page")
     limit: int
-    offset: int
-    next: str | None = Field(description="the next page, when there is one")
+    next_cursor: str | None = Field(description="the cursor of the next page, when there is one")
+    next: str | None = Field(description="the next page's URL, when there is one")
 
 
 class Health(BaseModel):

@@ -100,10 +100,13 @@ def test_raw_body_upload_and_list(client):
     arrays = np.load(stdio.BytesIO(npz.content))
     assert arrays["points"].shape == (2000, 3) and arrays["sharp"].shape == (2000,)
 
-    page = client.get("/v1/jobs", params={"state": "succeeded", "limit": 1}).json()
+    listed = client.get("/v1/jobs", params={"state": "succeeded", "limit": 1})
+    page = listed.json()
     assert page["total"] >= 1 and len(page["jobs"]) == 1 and page["jobs"][0]["state"] == "succeeded"
     if page["total"] > 1:
-        assert page["next"] and client.get(page["next"]).json()["offset"] == 1
+        assert page["next"] and listed.headers["link"] == f'<{page["next"]}>; rel="next"'
+        second = client.get(page["next"]).json()["jobs"]
+        assert second[0]["state"] == "succeeded" and second[0]["id"] != page["jobs"][0]["id"]
     assert_error(client.get("/v1/jobs", params={"state": "bogus"}), 422, "invalid_parameter")
 
 

@@ -101,14 +101,14 @@ def test_the_index_pages_by_owner_and_state_and_rebuilds_from_the_records(tmp_pa
                 created_at=now + i,
             ),
         )
-    ids, total = storage.index.page(
-        owner="alice", every_owner=False, state="queued", limit=5, offset=0
-    )
+    page = storage.index.page(owner="alice", every_owner=False, state="queued", limit=5)
     alice_queued = [f"{i:032x}" for i in range(29, -1, -1) if i % 3 and i % 2]
-    assert total == len(alice_queued) and ids == alice_queued[:5]
-    assert (
-        storage.index.page(owner=None, every_owner=True, state=None, limit=100, offset=0)[1] == 30
+    assert page.total == len(alice_queued) and page.ids == alice_queued[:5]
+    after = storage.index.page(
+        owner="alice", every_owner=False, state="queued", limit=5, after=page.next
     )
+    assert after.ids == alice_queued[5:10] and after.total == page.total
+    assert storage.index.page(owner=None, every_owner=True, state=None, limit=100).total == 30
     storage.delete(f"{29:032x}")
     assert storage.index.counts() == {"queued": 14, "running": 15}
     (tmp_path / "index.db").unlink()

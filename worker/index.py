@@ -57,6 +57,24 @@ class IndexRow(NamedTuple):
     expires_at: float | None
 
 
+class PageKey(NamedTuple):
+    """A job's place in the order of every job listing, ``(created_at, id)`` descending: newest
+    first, ties by id (both indexes keep it: ``JobIndex.page``, ``RedisIndex.page``)."""
+
+    created_at: float
+    id: str
+
+
+class Page(NamedTuple):
+    """One page of a job listing (``page``)."""
+
+    ids: list[str]
+    #: the key of the page's last job when more jobs follow it, else None
+    next: PageKey | None
+    #: how many jobs match in all
+    total: int
+
+
 class JobIndex:
     """The index of one data directory. Safe to share between threads; reopened after a fork."""
 
@@ -118,9 +136,17 @@ class JobIndex:
 
     # -- questions -----------------------------------------------------------------------------
     def page(
-        self, *, owner: str | None, every_owner: bool, state: str | None, limit: int, offset: int
-    ) -> tuple[list[str], int]:
-        """Ids of one page of jobs, newest first, and how many match in all."""
+        self,
+        *,
+        owner: str | None,
+        every_owner: bool,
+        state: str | None,
+        limit: int,
+        after: PageKey | None = None,
+    ) -> Page:
+        """One page of jobs in ``PageKey`` order after the key ``after`` (keyset pagination: a page
+        costs its rows whatever the history, and jobs created or deleted meanwhile shift no
+        other job between pages), the key of its last job when more follow, the total."""
         where, args = [], []
         if not every_owner:
             where.append("owner IS ?")
@@ -130,11 +156,18 @@ class JobIndex:
             args.append(state)
         clause = f" WHERE {' AND '.join(where)}" if where else ""
         total = self._read(f"SELECT count(*) FROM jobs{clause}", tuple(args))[0][0]
-        ids = self._read(
-            f"SELECT id FROM jobs{clause} ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
-            (*args, limit, offset),
+        if after is not None:
+            where.append("(created_at, id) < (?, ?)")
+            args += [after.created_at, after.id]
+        clause = f" WHERE {' AND '.join(where)}" if where else ""
+        rows = self._read(
+            f"SELECT created_at, id FROM jobs{clause} ORDER BY created_at DESC, id DESC LIMIT ?",
+            (*args, limit + 1),
         )
-        return [i for (i,) in ids], int(total)
+        keys = [PageKey(*row) for row in rows]
+        return Page(
+            [k.id for k in keys[:limit]], keys[limit - 1] if len(keys) > limit else None, int(total)
+        )
 
     def counts(self) -> dict[str, int]:
         return dict(self._read("SELECT state, count(*) FROM jobs GROUP BY state"))

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from worker.blobs import Blobs
-from worker.index import RESERVATION_TTL, IndexRow
+from worker.index import RESERVATION_TTL, IndexRow, Page, PageKey
 from worker.jobs import STATES, JobRecord, index_row, valid_job_id
 from worker.storage import Storage
 
@@ -105,15 +105,39 @@ class RedisIndex:
             self.put(row)
 
     def page(
-        self, *, owner: str | None, every_owner: bool, state: str | None, limit: int, offset: int
-    ) -> tuple[list[str], int]:
+        self,
+        *,
+        owner: str | None,
+        every_owner: bool,
+        state: str | None,
+        limit: int,
+        after: PageKey | None = None,
+    ) -> Page:
+        """``JobIndex.page`` from the matching sorted set, whose reverse order (score, then
+        member, descending) is ``PageKey``'s. After a key: the jobs of the key's score below its
+        id, then the first ones of lower scores, read in one MULTI with the count."""
         o = owner or "-"
         if every_owner:
             key = f"{self.p}idx:s:{state}" if state else f"{self.p}idx:all"
         else:
             key = f"{self.p}idx:os:{o}:{state}" if state else f"{self.p}idx:o:{o}"
-        ids = self.client.zrevrange(key, offset, offset + limit - 1)
-        return [i.decode() for i in ids], int(self.client.zcard(key))
+        with self.client.pipeline() as pipe:
+            pipe.zcard(key)
+            if after is None:
+                pipe.zrevrange(key, 0, limit, withscores=True)
+            else:
+                score = after.created_at
+                pipe.zrevrangebyscore(key, score, score, withscores=True)
+                pipe.zrevrangebyscore(
+                    key, f"({score!r}", "-inf", start=0, num=limit + 1, withscores=True
+                )
+            total, *found = pipe.execute()
+        keys = [PageKey(score, member.decode()) for part in found for member, score in part]
+        if after is not None:
+            keys = [k for k in keys if k < after]
+        return Page(
+            [k.id for k in keys[:limit]], keys[limit - 1] if len(keys) > limit else None, int(total)
+        )
 
     def counts(self) -> dict[str, int]:
         with self.client.pipeline(transaction=False) as pipe:
