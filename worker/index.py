@@ -36,13 +36,19 @@ from typing import NamedTuple
 
 #: seconds an admission slot is held for an upload that never finished (a killed API process)
 RESERVATION_TTL = 3600.0
+# The (..., created_at, id) indexes serve a listing's page from the index alone, in its order and
+# from its cursor on (``JobIndex.page``); the (owner|state, created_at) ones of earlier versions
+# are their prefixes, dropped.
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
     id TEXT PRIMARY KEY, owner TEXT, state TEXT NOT NULL, created_at REAL NOT NULL,
     finished_at REAL, expires_at REAL
 );
-CREATE INDEX IF NOT EXISTS jobs_by_owner ON jobs (owner, created_at);
-CREATE INDEX IF NOT EXISTS jobs_by_state ON jobs (state, created_at);
+DROP INDEX IF EXISTS jobs_by_owner;
+DROP INDEX IF EXISTS jobs_by_state;
+CREATE INDEX IF NOT EXISTS jobs_by_creation ON jobs (created_at, id);
+CREATE INDEX IF NOT EXISTS jobs_by_owner_creation ON jobs (owner, created_at, id);
+CREATE INDEX IF NOT EXISTS jobs_by_state_creation ON jobs (state, created_at, id);
 CREATE INDEX IF NOT EXISTS jobs_by_finish ON jobs (finished_at);
 CREATE TABLE IF NOT EXISTS reservations (token TEXT PRIMARY KEY, at REAL NOT NULL);
 """
