@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 from typing import Annotated, Literal
-from urllib.parse import quote
+from urllib.parse import quote, urlencode
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import (
@@ -29,14 +30,14 @@ from service.deps import (
     SettingsDep,
     StorageDep,
 )
-from service.errors import ApiError
+from service.errors import ApiError, problem
 from service.jobs import JobFile
-from service.schemas import ErrorBody, Health, Info, Job, JobList, JobParametersIn, Readiness
+from service.schemas import Health, Info, Job, JobList, JobParametersIn, Problem, Readiness
 from worker.jobs import OutputFormat, public_record
 from worker.storage import Storage
 
 CurveFormat = Literal["json", "obj", "dxf", "geojson"]
-ERRORS = {s: {"model": ErrorBody} for s in (400, 401, 404, 409, 410, 413, 415, 422, 429, 503)}
+ERRORS = {s: {"model": Problem} for s in (400, 401, 404, 409, 410, 413, 415, 422, 429, 503)}
 UPLOAD_BODY = {
     "requestBody": {
         "required": True,
@@ -80,29 +81,72 @@ async def create_job(
     return public_record(record)
 
 
-@v1.get("/jobs", response_model=JobList, summary="List jobs, newest first")
+@v1.get(
+    "/jobs",
+    response_model=JobList,
+    summary="List jobs, newest first",
+    responses={200: {"headers": {"Link": {"description": '<the next page>; rel="next"'}}}},
+)
 def list_jobs(
+    response: Response,
     jobs: JobsDep,
     api_key: ApiKey,
     state: str | None = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    cursor: Annotated[
+        str | None,
+        Query(max_length=200, description="a page's next_cursor: the page after that one"),
+    ] = None,
 ):
-    records, total = jobs.list(state, limit, offset, api_key)
-    more = offset + len(records) < total
-    query = f"limit={limit}&offset={offset + limit}" + (f"&state={state}" if state else "")
+    page = jobs.list(state, limit, cursor, api_key)
+    following = None
+    if page.next_cursor is not None:
+        query = {"limit": limit, "cursor": page.next_cursor, **({"state": state} if state else {})}
+        following = f"/v1/jobs?{urlencode(query)}"
+        response.headers["Link"] = f'<{following}>; rel="next"'
     return {
-        "jobs": [public_record(r) for r in records],
-        "total": total,
+        "jobs": [public_record(r) for r in page.records],
+        "total": page.total,
         "limit": limit,
-        "offset": offset,
-        "next": f"/v1/jobs?{query}" if more else None,
+        "next_cursor": page.next_cursor,
+        "next": following,
     }
 
 
-@v1.get("/jobs/{job_id}", response_model=Job, summary="A job's state, progress and results")
-def get_job(job_id: str, jobs: JobsDep, api_key: ApiKey):
-    return public_record(jobs.get(job_id, api_key))
+def entity_tag(body: bytes) -> str:
+    """The strong ETag of a representation: a hash of its bytes (declared once)."""
+    return f'"{hashlib.sha256(body).hexdigest()[:32]}"'
+
+
+def none_match(if_none_match: str | None, etag: str) -> bool:
+    """Whether ``If-None-Match`` lists ``etag`` (weak comparison, RFC 9110) or is ``*``."""
+    tags = [t.strip().removeprefix("W/") for t in (if_none_match or "").split(",")]
+    return "*" in tags or etag in tags
+
+
+@v1.get(
+    "/jobs/{job_id}",
+    response_model=Job,
+    summary="A job's state, progress and results",
+    responses={
+        200: {"headers": {"ETag": {"description": "the record's tag, for If-None-Match"}}},
+        304: {"description": "the record is unchanged since the If-None-Match ETag"},
+    },
+)
+def get_job(
+    job_id: str,
+    jobs: JobsDep,
+    api_key: ApiKey,
+    if_none_match: Annotated[str | None, Header()] = None,
+):
+    """Answers the ``ETag`` of the record; with ``If-None-Match`` naming it still, 304 and no
+    body (poll cheaply)."""
+    body = Job.model_validate(public_record(jobs.get(job_id, api_key))).model_dump_json()
+    etag = entity_tag(body.encode())
+    headers = {"ETag": etag, "Cache-Control": "private, no-cache"}
+    if none_match(if_none_match, etag):
+        return Response(status_code=304, headers=headers)
+    return Response(body, media_type="application/json", headers=headers)
 
 
 @v1.get(
@@ -225,10 +269,16 @@ def healthz():
     "/readyz",
     response_model=Readiness,
     response_model_exclude_none=True,
-    responses={503: {"model": ErrorBody}},
+    responses={503: {"model": Problem}},
     summary="Broker and storage reachable, a worker alive and warmed up",
 )
-async def readyz(settings: SettingsDep, storage: StorageDep, queue: QueueDep, caller: MaybeApiKey):
+async def readyz(
+    request: Request,
+    settings: SettingsDep,
+    storage: StorageDep,
+    queue: QueueDep,
+    caller: MaybeApiKey,
+):
     """Ready when the broker answers, storage is writable and a live worker has finished its
     warm-up (compiled the kernels), so a job submitted now starts without that delay. When API
     keys are set, only callers with a valid key see the checks; others get the status alone."""
@@ -253,16 +303,13 @@ async def readyz(settings: SettingsDep, storage: StorageDep, queue: QueueDep, ca
         message = "; ".join(f"{name}: {checks[name]['detail']}" for name in failing)
     else:
         message = "the service is not ready; retry shortly (an API key shows which check fails)"
-    return JSONResponse(
-        {"status": "not_ready", **shown, "error": {"code": "not_ready", "message": message}},
-        status_code=503,
-    )
+    return problem(503, "not_ready", message, instance=request.url.path, **shown)
 
 
 @router.get(
     "/metrics",
     response_class=PlainTextResponse,
-    responses={401: {"model": ErrorBody}, 403: {"model": ErrorBody}},
+    responses={401: {"model": Problem}, 403: {"model": Problem}},
     summary="Prometheus metrics (an admin key when keys are set)",
 )
 async def metrics(metrics: MetricsDep, admin: AdminKey):
