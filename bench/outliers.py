@@ -7,7 +7,7 @@ seeds) of each condition, each with 0.5 % stray points added: half isolated anyw
 bounding box grown by a tenth, half in floating groups of 3-8 points 4-10 h off the surface
 along its normal (h: the nominal spacing), none within 3 h of the surface. Reports the share
 of stray points flagged (recall) and of surface points flagged, mean and worst over parts.
-When the generator has ``scan`` sets (their own stray points), those are scored too.
+Scans, with their own stray points, are in ``bench/scan_outliers.py`` beside the simple tests.
 
 Cost: on a generated part of each ``--sizes`` points, the median over ``--repeats`` of
 ``find_outliers`` and of a cKDTree k=7 query of the same points (build included) in the same
@@ -50,31 +50,19 @@ def score(flagged: np.ndarray, stray: np.ndarray) -> tuple[float, float]:
 
 def accuracy(shapes: int, ratio: float) -> None:
     from mslcore.outliers import find_outliers
-    from mslcore.synthetic import TEST_SETS, VALIDATION_SEEDS, generate_clouds
+    from mslcore.synthetic import VALIDATION_SEEDS, generate_clouds
 
     print("| condition | parts | stray recall (mean / worst) | surface flagged (mean / worst) |")
     print("|---|---|---|---|")
     seeds = list(VALIDATION_SEEDS)[:shapes]
     rows = [
-        (f"{s} {n // 1000}k noise {z:g}", dict(n_points=n, sampling=s, noise=z), True)
+        (f"{s} {n // 1000}k noise {z:g}", dict(n_points=n, sampling=s, noise=z))
         for s, n, z in CONDITIONS
     ]
-    if "scan" in TEST_SETS:
-        spec = TEST_SETS["scan"]
-        rows.append(
-            (
-                "scan (its own strays)",
-                dict(n_points=spec["n_points"], sampling="scan", noise=spec["noise"]),
-                False,
-            )
-        )
-    for name, options, add in rows:
+    for name, options in rows:
         recall, false = [], []
         for cloud in generate_clouds(seeds, workers=2, **options):
-            if add:
-                points, stray = with_strays(cloud, 0.005, seed=len(recall))
-            else:
-                points, stray = cloud.points, cloud.stray
+            points, stray = with_strays(cloud, 0.005, seed=len(recall))
             r, f = score(find_outliers(points, ratio=ratio), stray)
             recall.append(r)
             false.append(f)

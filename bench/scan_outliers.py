@@ -46,7 +46,16 @@ def sor_test(points: np.ndarray, k: int, n_std: float) -> np.ndarray:
     return d > d.mean() + n_std * d.std()
 
 
+def shipped_test(points: np.ndarray) -> np.ndarray:
+    """What ``detect`` flags: ``mslcore.outliers.find_outliers`` at the default ratio."""
+    from mslcore.config import DetectConfig
+    from mslcore.outliers import find_outliers
+
+    return find_outliers(points, ratio=DetectConfig().outlier_ratio)
+
+
 TESTS = {
+    "mslnet (find_outliers, ratio 2.0)": shipped_test,
     "MAD k=8, > median + 3 MAD": lambda p: mad_test(p, 8, 3.0),
     "MAD k=16, > median + 3 MAD": lambda p: mad_test(p, 16, 3.0),
     "local ratio k=8, > 2.5": lambda p: ratio_test(p, 8, 2.5),
