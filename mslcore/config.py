@@ -1,16 +1,21 @@
 """Algorithm parameters: one frozen dataclass, recorded in every checkpoint.
 
+Each ``DetectConfig`` field is declared once, with an ``Option`` that holds its help, its
+allowed values and where it is offered: ``DetectConfig`` checks values against it, ``mslnet
+detect`` builds its options from it (``cli``) and the service its job parameters (``api``).
 Deployment settings (broker, storage, limits) live in ``worker/settings.py``, not here.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+import typing
+from dataclasses import asdict, dataclass, field, fields, replace
 
 NORMALS_METHODS = ("auto", "robust", "pca", "input")
 NEIGHBOURHOODS = ("din", "knn")
 SERIALIZATIONS = ("distance", "value")
 FEATURES = ("cnc", "distance", "level", "height", "cnc_smooth")
+DEVICES = ("cpu", "cuda")
 SMOOTH_NORMAL_K = 32  # neighbours of the PCA normals behind "cnc_smooth"
 SPACING_K = 16  # neighbours of the local area estimate behind the spacing unit h
 ROUGHNESS_MIN_POINTS = 5_000  # sparser clouds read roughness 0: there curvature reads as noise
@@ -35,109 +40,221 @@ FEATURE_FIELDS = (
 
 
 @dataclass(frozen=True)
+class Option:
+    """How one ``DetectConfig`` field is described, checked and offered (declared with ``option``).
+
+    help : one sentence: what the field does, and why one would change it.
+    none : what None means, for a field that takes None (required there: its type says so).
+    choices, ge, gt, le : the values allowed; for a tuple field, each of its entries.
+    cli : the ``mslnet detect`` flags that set it, the canonical one first; metavar : their
+        value's name in ``--help``.
+    api : whether a job sets it (a parameter of ``POST /v1/jobs``: ``worker.jobs.JobParameters``).
+    name, default, kind, optional : read from the field itself (``OPTIONS``).
+    """
+
+    help: str
+    none: str | None = None
+    choices: tuple | None = None
+    ge: float | None = None
+    gt: float | None = None
+    le: float | None = None
+    cli: tuple[str, ...] = ()
+    metavar: str | None = None
+    api: bool = False
+    name: str = ""
+    default: typing.Any = None
+    kind: type = object
+    optional: bool = False
+
+    @property
+    def default_text(self) -> str:
+        """The default as ``--help`` and ``/docs`` say it."""
+        return self.none if self.default is None else str(self.default)
+
+    @property
+    def allowed(self) -> str:
+        """The values allowed, in words: "one of ('a', 'b')", ">= 0 and <= 1", "any"."""
+        parts = [f"one of {self.choices}"] if self.choices is not None else []
+        for word, bound in ((">=", self.ge), (">", self.gt), ("<=", self.le)):
+            if bound is not None:
+                parts.append(f"{word} {bound:g}" if isinstance(bound, float) else f"{word} {bound}")
+        return " and ".join(parts) or "any"
+
+    def check(self, value) -> None:
+        """Raise ValueError unless ``value`` is allowed (each entry, for a tuple field)."""
+        if value is None:
+            if self.optional:
+                return
+            raise ValueError(f"{self.name} must be set ({self.allowed}), got None")
+        if self.kind is tuple and not value:
+            raise ValueError(f"{self.name} must not be empty")
+        for entry in value if self.kind is tuple else (value,):
+            if (
+                (self.choices is not None and entry not in self.choices)
+                or (self.ge is not None and not entry >= self.ge)
+                or (self.gt is not None and not entry > self.gt)
+                or (self.le is not None and not entry <= self.le)
+            ):
+                allowed = self.allowed + (", or None" if self.optional else "")
+                every = "each entry of " if self.kind is tuple else ""
+                raise ValueError(f"{every}{self.name} must be {allowed}, got {value!r}")
+
+
+def option(default, help: str, **declared):
+    """A ``DetectConfig`` field with its ``Option`` (``help`` plus any ``Option`` field)."""
+    return field(default=default, metadata={"option": Option(help, **declared)})
+
+
+@dataclass(frozen=True)
 class DetectConfig:
     """Everything that changes what ``detect`` computes.
 
-    scales : neighbourhood sizes, one network channel each (the paper's 40/64/96).
-    graph_k : neighbours per point in the Laplace graph (the paper's k = 6).
-    target_points : None (the default) labels the cloud at its own resolution: the network
-        sees every point. A number asks for a quick preview: the cloud is first simplified
-        (isotropic, blue noise) to about that many points, and every point takes its nearest
-        kept point's answer; the edge band then widens with the coarser spacing.
-    tile_points : clouds of more points are described in spatial tiles of at most this many
-        points (plus a halo), so memory is set by the tile, not the cloud; labels do not
-        depend on it (``pipeline``). 500,000: a 1M-point cloud in two tiles peaks at 1.7 GB,
-        a 20M-point one at 3.5 GB (most of it the cloud's own arrays); smaller tiles cost more
-        halo (BENCHMARKS.md, "Full resolution at scale").
-    normals : "auto" (the input's normals when it has them, else robust), "robust" (patch
-        selection, edge-preserving), "pca", or "input" (given normals, required).
-    normal_k : neighbours of the PCA fit (and candidate patch centres of the robust method).
-    neighbourhood : "din" (wavefront over the graph) or "knn" (Euclidean, for ablation).
-    serialization : order of a neighbourhood's entries: by "distance" to the centre or by "value".
-    features : per-neighbour channels: "cnc" (|cos| of normals, the paper), "distance"
-        (to the centre, in units of the estimated spacing h), "level" (wavefront index), "height"
-        (|offset along the centre's normal|, same unit: the shape of the patch itself),
-        "cnc_smooth" (|cos| of PCA normals over SMOOTH_NORMAL_K neighbours: blurred at edges
-        but steadier under noise, so the network can weigh the two normal scales).
-    eigenvalues : append each neighbourhood's normalised covariance eigenvalues to its channel.
-    roughness : append the cloud's roughness (a low percentile over its points of the smallest
-        scale's sqrt(lambda_0 / sum lambda), a scale-free noise level) to every channel, so the
-        network knows how far to trust the normals it reads. Clouds under
-        ``ROUGHNESS_MIN_POINTS`` read 0: there curvature reads as noise (generated
-        1,024-point validation clouds: F1 0.63 with the estimate, 0.72 with 0).
-    edge_fit : append each neighbourhood's two-plane fits (``edgefit.edge_fit``: distance to
-        the fitted edge line in h, the planes' |cos|, the fit residual), one on the chosen
-        normals and one on the smooth PCA normals (SMOOTH_NORMAL_K), to its channel.
-    band : which output labels the points: "standard" (within 1 h of a sharp curve, the
-        BENCHMARK.md rule: a band about 2 h wide) or "thin" (within THIN_BAND h: about one point
-        wide, the convention of PCEDNet's labeled sets); a second head of the same network.
-    threshold : probability above which a point is sharp; None takes the model card's value
-        for the band.
-    outlier_ratio : stray points, whose distance to their 10th neighbour exceeds this many times
-        the local spacing (``mslcore.outliers``), are flagged as outliers before anything is
-        described: never sharp, and left out of every neighbour's neighbourhood. None keeps
-        every point. 2.0: on generated validation parts with 0.5 % stray points it finds
-        94-98 % of them and flags no surface point (BENCHMARKS.md, "Stray points").
-    min_feature_points : detections in a connected group (over the Laplace graph) of fewer
-        points than this are dropped from the labels: a sharp edge is a curve, not a speck
-        (the probabilities are left as they are); 0 or 1 keeps every detection; None takes
-        the model card's value for the band (picked on validation clouds with its threshold).
+    Each field's help, allowed values and exposure are its ``Option`` (``OPTIONS``), checked
+    here; the fields in ``FEATURE_FIELDS`` always come from the model's checkpoint. A field
+    with ``cli`` flags is an option of ``mslnet detect``; one with ``api=True`` a job parameter
+    of the same name, which the worker hands on here by name. So a new option is one field
+    here, plus the code that reads it (``tests/test_parameters.py`` checks every surface).
     """
 
-    scales: tuple[int, ...] = (40, 64, 96)
-    graph_k: int = 6
-    target_points: int | None = None
-    tile_points: int = 500_000
-    normals: str = "auto"
-    normal_k: int = 16
-    neighbourhood: str = "din"
-    serialization: str = "distance"
-    features: tuple[str, ...] = ("cnc", "distance", "level", "height", "cnc_smooth")
-    eigenvalues: bool = True
-    roughness: bool = True
-    edge_fit: bool = True
-    band: str = "standard"
-    threshold: float | None = None
-    min_feature_points: int | None = None
-    outlier_ratio: float | None = 2.0
-    device: str = "cpu"
-    seed: int = 0
-    model_path: str | None = None
+    scales: tuple[int, ...] = option(
+        (40, 64, 96),
+        "neighbourhood sizes, one network channel each (the paper's 40/64/96)",
+        ge=2,
+    )
+    graph_k: int = option(6, "neighbours per point in the Laplace graph (the paper's k = 6)", ge=2)
+    target_points: int | None = option(
+        None,
+        "a quick, coarser answer: simplify a cloud of more points to about this many first "
+        "(isotropic, blue noise) and give every point its nearest kept point's label; the edge "
+        "band widens with the coarser spacing",
+        none="full resolution, the network sees every point",
+        ge=16,
+        le=100_000_000,
+        cli=("--preview", "--target-points"),
+        metavar="N",
+        api=True,
+    )
+    # Labels do not depend on it (``pipeline``). 500,000: a 1M-point cloud in two tiles peaks at
+    # 1.7 GB, a 20M-point one at 3.5 GB (most of it the cloud's own arrays); smaller tiles cost
+    # more halo (BENCHMARKS.md, "Full resolution at scale"). The service sets it per server.
+    tile_points: int = option(
+        500_000,
+        "describe a cloud of more points in spatial tiles of at most this many (plus a halo), "
+        "so memory follows the tile, not the cloud; labels do not depend on it",
+        ge=1_000,
+        cli=("--tile-points",),
+        metavar="N",
+    )
+    normals: str = option(
+        "auto",
+        "normal estimation: auto (the input's normals when it has them, else robust), robust "
+        "(patch selection, edge-preserving), pca, or input: the input's own, which it must have",
+        choices=NORMALS_METHODS,
+        cli=("--normals",),
+        api=True,
+    )
+    normal_k: int = option(
+        16, "neighbours of the PCA fit (and candidate patch centres of the robust method)"
+    )
+    neighbourhood: str = option(
+        "din",
+        "din (a wavefront over the Laplace graph) or knn (Euclidean, for ablation)",
+        choices=NEIGHBOURHOODS,
+    )
+    serialization: str = option(
+        "distance",
+        "the order of a neighbourhood's entries: by distance to the centre or by value",
+        choices=SERIALIZATIONS,
+    )
+    # "cnc" is |cos| of normals (the paper); "distance" to the centre and "height" (|offset along
+    # the centre's normal|: the shape of the patch itself) in units of the spacing h; "level" the
+    # wavefront index; "cnc_smooth" |cos| of PCA normals over SMOOTH_NORMAL_K neighbours, blurred
+    # at edges but steadier under noise, so the network can weigh the two normal scales.
+    features: tuple[str, ...] = option(
+        ("cnc", "distance", "level", "height", "cnc_smooth"),
+        "the per-neighbour channels, cnc first",
+        choices=FEATURES,
+    )
+    eigenvalues: bool = option(
+        True, "append each neighbourhood's normalised covariance eigenvalues to its channel"
+    )
+    # Roughness: a low percentile over the points of the smallest scale's
+    # sqrt(lambda_0 / sum lambda), a scale-free noise level. Clouds under ROUGHNESS_MIN_POINTS read
+    # 0: there curvature reads as noise (generated 1,024-point validation clouds: F1 0.63 with the
+    # estimate, 0.72 with 0).
+    roughness: bool = option(
+        True,
+        "append the cloud's roughness to every channel, so the network knows how far to trust "
+        "the normals it reads",
+    )
+    # The fits (``edgefit.edge_fit``): distance to the fitted edge line in h, the planes' |cos|,
+    # the fit residual; one on the chosen normals, one on the smooth PCA normals (SMOOTH_NORMAL_K).
+    edge_fit: bool = option(
+        True, "append each neighbourhood's two-plane fits to its channel: where an edge would run"
+    )
+    # "standard" is BENCHMARK.md's rule; "thin" the convention of PCEDNet's labeled sets. Both are
+    # heads of the same network.
+    band: str = option(
+        "standard",
+        "which output labels the points: standard, within 1 h of a sharp curve (a band about "
+        f"2 h wide), or thin, within {THIN_BAND} h: about one point wide, for one-point-wide "
+        "labels such as PCEDNet's or for tracing curves",
+        choices=BANDS,
+        cli=("--band",),
+        api=True,
+    )
+    threshold: float | None = option(
+        None,
+        "probability at or above which a point is sharp, for the chosen band",
+        none="the model card's, for the band",
+        ge=0.0,
+        le=1.0,
+        cli=("--threshold",),
+        metavar="T",
+        api=True,
+    )
+    # The probabilities are left as they are; the model card's value is picked on validation
+    # clouds with its threshold.
+    min_feature_points: int | None = option(
+        None,
+        "drop connected groups (over the Laplace graph) of fewer detections than this from the "
+        "labels, since a sharp edge is a curve, not a speck; 0 keeps every detection",
+        none="the model card's, for the band",
+        ge=0,
+        le=1_000_000,
+        cli=("--min-feature-points",),
+        metavar="N",
+        api=True,
+    )
+    # ``mslcore.outliers``. 2.0: on generated validation parts with 0.5 % stray points it finds
+    # 94-98 % of them and flags no surface point (BENCHMARKS.md, "Stray points").
+    outlier_ratio: float | None = option(
+        2.0,
+        "flag stray points, whose distance to their 10th neighbour exceeds this many times the "
+        "local spacing, as outliers before anything is described: never sharp, and left out of "
+        "every other point's neighbourhood",
+        none="every point kept",
+        gt=1.0,
+        le=1_000.0,
+        cli=("--outlier-ratio",),
+        metavar="R",
+        api=True,
+    )
+    device: str = option("cpu", "where the network runs", choices=DEVICES, cli=("--device",))
+    seed: int = option(0, "the seed of everything random: the same seed, the same labels")
+    model_path: str | None = option(
+        None,
+        "a checkpoint from `mslnet train` or `mslnet ensemble`",
+        none="the shipped model",
+        cli=("--model",),
+        metavar="PATH",
+    )
 
     def __post_init__(self) -> None:
-        if not self.scales or any(s < 2 for s in self.scales):
-            raise ValueError(f"scales must be neighbourhood sizes >= 2, got {self.scales}")
-        if self.graph_k < 2:
-            raise ValueError(f"graph_k must be >= 2, got {self.graph_k}")
-        if self.target_points is not None and self.target_points < 16:
-            raise ValueError(f"target_points must be >= 16 or None, got {self.target_points}")
-        if self.tile_points < 1_000:
-            raise ValueError(f"tile_points must be >= 1000, got {self.tile_points}")
-        if self.normals not in NORMALS_METHODS:
-            raise ValueError(f"normals must be one of {NORMALS_METHODS}, got {self.normals!r}")
-        if self.neighbourhood not in NEIGHBOURHOODS:
-            raise ValueError(
-                f"neighbourhood must be one of {NEIGHBOURHOODS}, got {self.neighbourhood!r}"
-            )
-        if self.serialization not in SERIALIZATIONS:
-            raise ValueError(
-                f"serialization must be one of {SERIALIZATIONS}, got {self.serialization!r}"
-            )
-        bad = [f for f in self.features if f not in FEATURES]
-        if not self.features or bad or self.features[0] != "cnc":
-            raise ValueError(
-                f"features must start with 'cnc' and be drawn from {FEATURES}, got {self.features}"
-            )
-        if self.band not in BANDS:
-            raise ValueError(f"band must be one of {BANDS}, got {self.band!r}")
-        if self.min_feature_points is not None and self.min_feature_points < 0:
-            raise ValueError(f"min_feature_points must be >= 0, got {self.min_feature_points}")
-        if self.threshold is not None and not 0.0 <= self.threshold <= 1.0:
-            raise ValueError(f"threshold must lie in [0, 1], got {self.threshold}")
-        if self.outlier_ratio is not None and not self.outlier_ratio > 1.0:
-            raise ValueError(f"outlier_ratio must be > 1 or None, got {self.outlier_ratio}")
-        if self.device not in ("cpu", "cuda"):
-            raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
+        for name, declared in OPTIONS.items():
+            declared.check(getattr(self, name))
+        if self.features[0] != "cnc":
+            raise ValueError(f"features must start with 'cnc', got {self.features}")
 
     @property
     def extra_width(self) -> int:
@@ -168,6 +285,36 @@ class DetectConfig:
         if trained.get(self.normals, self.normals) != trained.get(other.normals, other.normals):
             differ.append("normals")
         return differ
+
+
+def _bind_options() -> dict[str, Option]:
+    """Each ``DetectConfig`` field's ``Option``, completed from the field: its name, default,
+    kind (int, float, str, bool, tuple) and whether it takes None."""
+    hints = typing.get_type_hints(DetectConfig)
+    bound = {}
+    for spec in fields(DetectConfig):
+        declared = spec.metadata.get("option")
+        if declared is None:
+            raise TypeError(f"DetectConfig.{spec.name} is declared without option(...)")
+        args = typing.get_args(hints[spec.name])
+        optional = type(None) in args
+        hint = next(a for a in args if a is not type(None)) if optional else hints[spec.name]
+        if optional and declared.none is None:
+            raise TypeError(
+                f"DetectConfig.{spec.name} takes None: its option must say what None means"
+            )
+        bound[spec.name] = replace(
+            declared,
+            name=spec.name,
+            default=spec.default,
+            kind=typing.get_origin(hint) or hint,
+            optional=optional,
+        )
+    return bound
+
+
+#: every ``DetectConfig`` field's ``Option``, in field order
+OPTIONS: dict[str, Option] = _bind_options()
 
 
 @dataclass(frozen=True)
