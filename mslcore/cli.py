@@ -29,18 +29,73 @@ def _probability(text: str) -> float:
     return value
 
 
-def _outlier_ratio(text: str) -> float | None:
-    if text.lower() in ("none", "off", "0"):
-        return None
-    value = float(text)
-    if not value > 1.0:
-        raise argparse.ArgumentTypeError(f"expected a ratio > 1, or 'off', got {text}")
-    return value
+#: what a detection option's value may also read where None is allowed but not the default
+NONE_WORDS = ("off", "none")
+
+
+def _config_value(declared):
+    """The argparse ``type`` of a ``DetectConfig`` option: its kind and bounds, and "off" for
+    None where None is not the default (``--outlier-ratio off``)."""
+
+    off = declared.optional and declared.default is not None
+
+    def parse(text: str):
+        if off and text.lower() in NONE_WORDS:
+            return None
+        try:
+            value = declared.kind(text)
+            declared.check(value)
+        except ValueError:
+            also = ", or 'off'" if off else ""
+            raise argparse.ArgumentTypeError(
+                f"expected {declared.kind.__name__} {declared.allowed}{also}, got {text!r}"
+            ) from None
+        return value
+
+    return parse
+
+
+def _config_help(declared) -> str:
+    """An option's help: its ``Option.help`` and its default (and what 'off' does)."""
+    text = f"{declared.help} (default: {declared.default_text}"
+    if declared.optional and declared.default is not None:
+        text += f"; off: {declared.none}"
+    return (text + ")").replace("%", "%%")
+
+
+def _add_config_options(p) -> None:
+    """``mslnet detect``'s detection options: one for each ``DetectConfig`` field whose
+    ``Option`` names ``cli`` flags, with its type, choices, bounds, default and help from there
+    (``args.<field name>`` holds the value)."""
+    from mslcore.config import OPTIONS
+
+    group = p.add_argument_group(
+        "detection options",
+        "DetectConfig's fields; a job (POST /v1/jobs, see /docs) takes those it offers by the "
+        "field's name: --target-points is target_points",
+    )
+    for declared in OPTIONS.values():
+        if not declared.cli:
+            continue
+        settings = {"dest": declared.name, "default": declared.default}
+        if declared.kind is bool:
+            settings["action"] = argparse.BooleanOptionalAction
+        elif declared.choices is not None:
+            settings["choices"] = declared.choices
+        else:
+            settings["type"] = _config_value(declared)
+            settings["metavar"] = declared.metavar
+        group.add_argument(*declared.cli, help=_config_help(declared), **settings)
+
+
+def _detect_config(args):
+    """The ``DetectConfig`` of parsed ``detect`` arguments: each option by its field's name."""
+    from mslcore.config import OPTIONS, DetectConfig
+
+    return DetectConfig(**{name: getattr(args, name) for name, o in OPTIONS.items() if o.cli})
 
 
 def _add_detect(sub) -> None:
-    from mslcore.config import BANDS, DetectConfig
-
     p = sub.add_parser(
         "detect",
         help="label the sharp-edge points of point clouds",
@@ -58,60 +113,7 @@ def _add_detect(sub) -> None:
     p.add_argument(
         "--format", choices=OUTPUT_FORMATS, help="output format (default: from -o, else ply)"
     )
-    p.add_argument(
-        "--threshold",
-        type=_probability,
-        help="sharp if probability >= T (default: the model card's, for the band)",
-    )
-    p.add_argument(
-        "--min-feature-points",
-        type=int,
-        metavar="N",
-        help="drop connected groups of fewer than N detections from the labels, specks rather "
-        "than curves (default: the model card's, for the band; 0 keeps every detection)",
-    )
-    p.add_argument(
-        "--band",
-        choices=BANDS,
-        default="standard",
-        help="which output labels the points: standard (within 1 h of a sharp curve, a band "
-        "about 2 h wide; the default) or thin (within 0.5 h, about one point wide: for "
-        "one-point-wide labels such as PCEDNet's, or for tracing curves)",
-    )
-    p.add_argument(
-        "--normals",
-        choices=("auto", "robust", "pca", "input"),
-        default="auto",
-        help="normal estimation (default auto: the input's normals if present, else robust)",
-    )
-    p.add_argument(
-        "--preview",
-        "--target-points",
-        dest="target_points",
-        metavar="N",
-        type=_positive_int,
-        default=None,
-        help="a quick, coarser answer: simplify clouds of more than N points to about N "
-        "first and give every point its nearest kept point's label (default: full "
-        "resolution, the network sees every point)",
-    )
-    p.add_argument(
-        "--tile-points",
-        metavar="N",
-        type=_positive_int,
-        default=None,
-        help="describe clouds of more than N points in spatial tiles of at most N (memory "
-        "follows N, labels do not; default 500000)",
-    )
-    p.add_argument(
-        "--outlier-ratio",
-        metavar="R",
-        type=_outlier_ratio,
-        default=DetectConfig.outlier_ratio,
-        help="flag stray points, whose 10th-neighbour distance exceeds R times the local "
-        f"spacing, as outliers: never sharp, left out of their neighbours' descriptors "
-        f"(default {DetectConfig.outlier_ratio}; 'off' keeps every point)",
-    )
+    _add_config_options(p)
     p.add_argument(
         "--mesh-sampling",
         choices=("vertices", "surface"),
@@ -130,10 +132,6 @@ def _add_detect(sub) -> None:
         choices=("cloudcompare", "meshlab"),
         help="also write sharpness under the name a viewer picks up (scalar_sharpness / quality)",
     )
-    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    p.add_argument(
-        "--model", type=Path, help="a checkpoint from `mslnet train` (default: the shipped model)"
-    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
     p.set_defaults(func=_run_detect)
 
@@ -146,26 +144,12 @@ def _output_path(args, source: Path) -> Path:
 
 def _run_detect(args) -> int:
     from mslcore import io
-    from mslcore.config import DetectConfig
     from mslcore.errors import InputError
 
     if args.output is not None and len(args.inputs) > 1:
         return _fail("-o takes one input; use --out-dir for several", EXIT_BAD_INPUT)
     try:
-        changes = {
-            "normals": args.normals,
-            "device": args.device,
-            "threshold": args.threshold,
-            "min_feature_points": args.min_feature_points,
-            "band": args.band,
-            "outlier_ratio": args.outlier_ratio,
-            "model_path": str(args.model) if args.model else None,
-        }
-        if args.target_points:
-            changes["target_points"] = args.target_points
-        if args.tile_points:
-            changes["tile_points"] = args.tile_points
-        config = DetectConfig(**changes)
+        config = _detect_config(args)
         from mslcore.model import load_model
         from mslcore.pipeline import detect_file
 
