@@ -74,8 +74,7 @@ async def create_job(
     idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
 ):
     """Upload a cloud and queue its detection; parameters as form fields or query parameters
-    (threshold, min_feature_points, band, normals, target_points, output_format, curves, name,
-    callback_url)."""
+    (the multipart form's fields below: ``JobParametersIn``)."""
     record, _ = await jobs.submit(request, idempotency_key, api_key)
     response.headers["Location"] = f"/v1/jobs/{record.id}"
     return public_record(record)

@@ -12,9 +12,9 @@ import uuid
 from datetime import datetime, timezone
 from typing import Literal, get_args
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, create_model
 
-from mslcore.config import BANDS, NORMALS_METHODS, OUTPUT_FORMATS
+from mslcore.config import OPTIONS, OUTPUT_FORMATS, Option
 from worker.index import IndexRow
 
 #: a job's states, declared once (the API's schema, the index and the metrics read them here)
@@ -29,59 +29,36 @@ class JobError(BaseModel):
     message: str
 
 
-NormalsMethod = Literal[NORMALS_METHODS]
-Band = Literal[BANDS]
 OutputFormat = Literal[OUTPUT_FORMATS]
 
 
-class JobParameters(BaseModel):
+def _job_parameter(declared: Option) -> tuple:
+    """The job parameter of a ``DetectConfig`` field with ``api=True``: unset (None) leaves the
+    model's or the server's default; set, it takes the values the field allows."""
+    kind = Literal[declared.choices] if declared.choices is not None else declared.kind
+    description = f"{declared.help} (default: {declared.default_text})"
+    bounds = {"ge": declared.ge, "gt": declared.gt, "le": declared.le}
+    return kind | None, Field(None, description=description, **bounds)
+
+
+#: the detection's job parameters, generated from ``DetectConfig``'s options (``api=True``)
+DetectionParameters = create_model(
+    "DetectionParameters",
+    __module__=__name__,
+    **{name: _job_parameter(o) for name, o in OPTIONS.items() if o.api},
+)
+
+
+class JobParameters(DetectionParameters):
     """What the client asked a job to do; None means the model's (or ``DetectConfig``'s) default.
 
-    The one declaration of a job's parameters: the API's form (``service.schemas``) extends it,
-    ``/docs`` shows its descriptions, and every field that is a ``DetectConfig`` field reaches
-    the detection by that name (``worker.runner.JobRunner.config_for``); the others
-    (``OUTPUT_OPTIONS``) say what to write.
+    The detection's parameters are ``DetectConfig``'s fields marked ``api=True`` (declared once
+    there, with their descriptions and bounds, shown by ``/docs``); the worker hands each on to
+    the detection by its name (``worker.runner.JobRunner.config_for``). The fields declared
+    here (``OUTPUT_OPTIONS``) say what to write; the API's form (``service.schemas``) extends
+    the model with the job's own.
     """
 
-    threshold: float | None = Field(
-        None,
-        ge=0.0,
-        le=1.0,
-        description="probability above which a point is sharp, for the chosen band; "
-        "default: the model's",
-    )
-    min_feature_points: int | None = Field(
-        None,
-        ge=0,
-        le=1_000_000,
-        description="drop connected groups of fewer detections than this from the labels "
-        "(specks, not curves); 0 keeps every detection; default: the model's",
-    )
-    band: Band | None = Field(
-        None,
-        description="which output labels the points: standard (default; within 1 h of a sharp "
-        "curve, a band about 2 h wide) or thin (within 0.5 h, about one point wide: for "
-        "one-point-wide labels such as PCEDNet's, or for tracing curves)",
-    )
-    normals: NormalsMethod | None = Field(
-        None,
-        description="normal estimation: robust (default), pca, or input (the file's own normals)",
-    )
-    target_points: int | None = Field(
-        None,
-        ge=16,
-        le=100_000_000,
-        description="a quick preview: simplify to about this many points first (default: none,"
-        " full resolution)",
-    )
-    outlier_ratio: float | None = Field(
-        None,
-        gt=1.0,
-        le=1_000.0,
-        description="flag stray points, whose 10th-neighbour distance exceeds this many times "
-        "the local spacing, as outliers (never sharp, left out of their neighbours' "
-        "descriptors); default 2.0, 1000 flags none",
-    )
     output_format: OutputFormat = Field(
         "ply",
         description="the default format of the result "
