@@ -1,14 +1,19 @@
-"""A job's parameters are declared once (``worker.jobs.JobParameters``) and every one reaches
-what it sets: the detection's config, or the outputs."""
+"""Each detection option is declared once, as a ``DetectConfig`` field with its ``Option``
+(``mslcore.config.OPTIONS``), and every surface follows it: ``DetectConfig`` checks its bounds and
+choices, ``mslnet detect`` has its flags, a job (``worker.jobs.JobParameters``) its parameter,
+``/docs`` its description, and every value set reaches the config."""
 
 from __future__ import annotations
 
 import dataclasses
-import typing
+import warnings
 
 import pytest
+from pydantic import ValidationError
 
-from mslcore.config import DetectConfig
+from mslcore.cli import _detect_config, build_parser
+from mslcore.config import OPTIONS, DetectConfig, Option
+from service.jobs import _parameters
 from service.schemas import JobParametersIn
 from tests.service_fixtures import cube_points, ply_bytes, wait_for_job
 from worker.jobs import OUTPUT_OPTIONS, JobParameters, JobRecord
@@ -16,49 +21,160 @@ from worker.runner import JobRunner
 from worker.settings import Settings
 
 DETECT_FIELDS = {f.name for f in dataclasses.fields(DetectConfig)}
+API = sorted(name for name, o in OPTIONS.items() if o.api)
+CLI = sorted(name for name, o in OPTIONS.items() if o.cli)
 
 
-def other_value(name: str):
-    """A valid value of parameter ``name`` that is not DetectConfig's default."""
-    field = JobParameters.model_fields[name]
-    default = getattr(DetectConfig(), name, None)
-    choices = [a for a in typing.get_args(field.annotation) if a is not type(None)]
-    literal = next((c for c in choices if typing.get_origin(c) is typing.Literal), None)
-    if literal is not None:
-        return next(v for v in typing.get_args(literal) if v != default)
-    kind = choices[0] if choices else field.annotation
-    low = next((m.ge for m in field.metadata if hasattr(m, "ge")), 0)
-    if kind is bool:
-        return not default
-    if kind is float:
-        above = next((m.gt for m in field.metadata if hasattr(m, "gt")), None)
-        return 0.42 if above is None else above + 1.25
-    return max(low, 7) + 1000 if low > 100 else max(low, 7)
+def other_value(declared: Option):
+    """A value the option allows that is not its default."""
+    if declared.choices is not None:
+        return next(v for v in declared.choices if v != declared.default)
+    if declared.kind is bool:
+        return not declared.default
+    if declared.kind is str:
+        return "elsewhere.pt"
+    low = next((b for b in (declared.ge, declared.gt) if b is not None), 0)
+    value = low + 0.42 if declared.kind is float else max(int(low), 7) * 2
+    assert value != declared.default
+    return value
 
 
-def test_every_parameter_is_a_detection_setting_or_an_output_option():
+def refused_values(declared: Option) -> list:
+    """Values just outside what the option allows."""
+    refused = ["not-a-choice"] if declared.choices is not None else []
+    if declared.ge is not None:
+        refused.append(declared.ge - (0.01 if declared.kind is float else 1))
+    if declared.gt is not None:
+        refused.append(declared.gt)
+    if declared.le is not None:
+        refused.append(declared.le + (0.01 if declared.kind is float else 1))
+    return refused
+
+
+def detect_parser():
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    return sub.choices["detect"]
+
+
+# -- one declaration ---------------------------------------------------------------------------
+def test_every_field_is_declared_with_an_option():
+    assert list(OPTIONS) == [f.name for f in dataclasses.fields(DetectConfig)]
+    for name, declared in OPTIONS.items():
+        assert declared.help and not declared.help.endswith("."), name
+        assert declared.optional == (declared.none is not None), name  # None says what it means
+        if declared.cli or declared.api:
+            assert declared.kind in (int, float, str, bool), name  # what argparse and forms parse
+
+
+@pytest.mark.parametrize("name", sorted(n for n, o in OPTIONS.items() if refused_values(o)))
+def test_the_config_checks_the_declared_bounds_and_choices(name):
+    declared = OPTIONS[name]
+    DetectConfig(
+        **{name: other_value(declared) if declared.kind is not tuple else declared.default}
+    )
+    for value in refused_values(declared):
+        bad = (value,) if declared.kind is tuple else value
+        with pytest.raises(ValueError, match=name):
+            DetectConfig(**{name: bad})
+        if declared.api:
+            with pytest.raises(ValidationError):
+                JobParameters(**{name: value})
+
+
+# -- the API -----------------------------------------------------------------------------------
+def test_every_api_option_is_a_job_parameter_and_nothing_else_is():
     names = set(JobParameters.model_fields)
-    assert names <= DETECT_FIELDS | set(OUTPUT_OPTIONS), names - DETECT_FIELDS
-    assert set(OUTPUT_OPTIONS) <= names
+    assert names - set(OUTPUT_OPTIONS) == set(API), "JobParameters must be DetectConfig's api=True"
+    assert set(OUTPUT_OPTIONS) <= names and not set(OUTPUT_OPTIONS) & DETECT_FIELDS
     # the API's form is the same declaration plus the job's own fields
     assert issubclass(JobParametersIn, JobParameters)
     assert set(JobParametersIn.model_fields) - names == {"name", "callback_url"}
 
 
-@pytest.mark.parametrize("name", sorted(set(JobParameters.model_fields) - set(OUTPUT_OPTIONS)))
-def test_each_detection_parameter_reaches_the_config(name, tmp_path):
-    value = other_value(name)
+def test_the_openapi_schema_shows_each_options_help_bounds_and_choices(tmp_path):
+    from service.app import create_app
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from fastapi.testclient import TestClient
+    app = create_app(Settings(data_dir=tmp_path, broker_url="filesystem://"))
+    schema = TestClient(app).get("/openapi.json").json()
+    body = schema["paths"]["/v1/jobs"]["post"]["requestBody"]["content"]
+    form = body["multipart/form-data"]["schema"]["properties"]
+    record = schema["components"]["schemas"]["JobParameters"]["properties"]
+    for name in API:
+        declared = OPTIONS[name]
+        for where in (form, record):
+            prop = where[name]
+            assert prop["description"].startswith(declared.help), name
+            assert declared.default_text in prop["description"], name
+            value = next(p for p in prop["anyOf"] if p.get("type") != "null")
+            assert value.get("enum") == (list(declared.choices) if declared.choices else None)
+            assert value.get("minimum") == declared.ge, name
+            assert value.get("exclusiveMinimum") == declared.gt, name
+            assert value.get("maximum") == declared.le, name
+
+
+@pytest.mark.parametrize("name", API)
+def test_each_api_option_reaches_the_config(name, tmp_path):
+    """As a form sends it (a string), through the API's model, the job record and the worker."""
+    value = other_value(OPTIONS[name])
+    sent = _parameters({name: str(value).lower() if isinstance(value, bool) else str(value)})
     record = JobRecord(
         id="0" * 32,
         created_at=0.0,
         input_format="ply",
         input_filename="a.ply",
-        parameters=JobParameters(**{name: value}),
+        parameters=JobParameters(**sent.model_dump(exclude={"name", "callback_url"})),
     )
+    record = JobRecord.model_validate_json(record.model_dump_json())  # as storage keeps it
     runner = JobRunner(Settings(data_dir=tmp_path), storage=None)
     assert getattr(runner.config_for(record), name) == value
 
 
+# -- the CLI -----------------------------------------------------------------------------------
+def test_every_cli_option_has_its_flags_and_no_flag_is_declared_by_hand():
+    actions = {a.dest: a for a in detect_parser()._actions}
+    for name in CLI:
+        declared = OPTIONS[name]
+        assert name in actions, f"DetectConfig.{name} has cli flags but mslnet detect lacks them"
+        assert actions[name].option_strings == list(declared.cli)
+        assert actions[name].default == declared.default
+        assert (actions[name].help or "").startswith(declared.help.replace("%", "%%")), name
+    by_hand = (set(actions) & DETECT_FIELDS) - set(CLI)
+    assert not by_hand, f"detect options for DetectConfig fields not declared there: {by_hand}"
+
+
+@pytest.mark.parametrize("name, flag", [(name, flag) for name in CLI for flag in OPTIONS[name].cli])
+def test_each_cli_option_reaches_the_config(name, flag):
+    value = other_value(OPTIONS[name])
+    args = detect_parser().parse_args(["in.ply", "-o", "out.ply", flag, str(value)])
+    config = _detect_config(args)
+    assert getattr(config, name) == value
+    untouched = _detect_config(detect_parser().parse_args(["in.ply", "-o", "out.ply"]))
+    assert untouched == DetectConfig()  # every default is DetectConfig's
+
+
+@pytest.mark.parametrize("name", sorted(n for n in CLI if refused_values(OPTIONS[n])))
+def test_the_cli_refuses_what_the_config_refuses(name, capsys):
+    for value in refused_values(OPTIONS[name]):
+        with pytest.raises(SystemExit) as caught:
+            detect_parser().parse_args(
+                ["in.ply", "-o", "out.ply", OPTIONS[name].cli[0], str(value)]
+            )
+        assert caught.value.code == 2
+        assert OPTIONS[name].cli[0] in capsys.readouterr().err
+
+
+def test_outlier_ratio_off_keeps_every_point():
+    for word in ("off", "OFF", "none"):
+        args = detect_parser().parse_args(["in.ply", "-o", "o.ply", "--outlier-ratio", word])
+        assert _detect_config(args).outlier_ratio is None
+    assert "off: every point kept" in detect_parser().format_help()
+
+
+# -- end to end --------------------------------------------------------------------------------
 def test_parameters_sent_over_http_shape_the_result(client):
     sent = {"threshold": "0.42", "band": "thin", "min_feature_points": "5", "target_points": "400"}
     body = ply_bytes(cube_points(900, seed=30))
