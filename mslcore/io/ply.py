@@ -19,6 +19,7 @@ import copy
 import json
 import os
 import re
+import sys
 import tempfile
 import warnings
 import zipfile
@@ -36,7 +37,9 @@ from mslcore.result import Detection
 
 #: the smallest cloud the pipeline accepts.
 MIN_POINTS = 16
-#: the largest cloud a file may declare; beyond it a file is refused before it is read.
+#: the largest cloud a file may declare; beyond it a file is refused before it is read. Readers
+#: look it up on the package when they run (``max_points``), so a value set as
+#: ``mslcore.io.MAX_POINTS`` (the tests lower it) reaches every format.
 MAX_POINTS = 100_000_000
 
 INPUT_FORMATS = ("ply", "xyz", "npy", "npz", "mesh", "las", "laz", "e57")
@@ -171,10 +174,16 @@ def _one_line(error: BaseException) -> str:
     return text[:200]
 
 
+def max_points() -> int:
+    """``mslcore.io.MAX_POINTS`` as it stands now (the package's name is the one to set)."""
+    return sys.modules[__package__].MAX_POINTS
+
+
 def _check_count(count: int, what: str = "the file") -> None:
-    if count > MAX_POINTS:
+    limit = max_points()
+    if count > limit:
         raise InputError(
-            f"{what} declares {count} points; at most {MAX_POINTS} are accepted", "too_large"
+            f"{what} declares {count} points; at most {limit} are accepted", "too_large"
         )
 
 
@@ -326,9 +335,10 @@ def read_cloud(
         raise InputError(
             f"mesh_sampling must be one of {MESH_SAMPLINGS}, got {mesh_sampling!r}", "bad_option"
         )
-    if not MIN_POINTS <= int(mesh_points) <= MAX_POINTS:
+    limit = max_points()
+    if not MIN_POINTS <= int(mesh_points) <= limit:
         raise InputError(
-            f"mesh_points must lie in [{MIN_POINTS}, {MAX_POINTS}], got {mesh_points}", "bad_option"
+            f"mesh_points must lie in [{MIN_POINTS}, {limit}], got {mesh_points}", "bad_option"
         )
     path = Path(path)
     _head(path)
@@ -363,7 +373,7 @@ def read_cloud(
         elif format == "mesh":
             cloud = _read_mesh(path, mesh_type, mesh_sampling, int(mesh_points), seed)
         elif format == "e57":
-            scans = e57.read_e57(path, MAX_POINTS)
+            scans = e57.read_e57(path, max_points())
             cloud = PointCloud(scans.points, scans.normals, scans.properties, "e57")
         else:
             cloud = _read_las(path, format)
@@ -460,11 +470,11 @@ def _inspect(path: Path, format: str, head: bytes) -> CloudInfo:
         )
         return CloudInfo(format, las.point_count, normals)
     if format == "e57":
-        scans = e57.inspect_e57(path, MAX_POINTS)
+        scans = e57.inspect_e57(path, max_points())
         return CloudInfo("e57", scans.n_points, scans.has_normals)
     if format == "npy":
         with open(path, "rb") as stream:
-            array = headers.npy_header(stream, size, repr(name), MAX_POINTS)
+            array = headers.npy_header(stream, size, repr(name), max_points())
         _check_npy(array, repr(name))
         return CloudInfo("npy", array.shape[0], array.shape[1] == 6)
     if format == "npz":
@@ -475,7 +485,7 @@ def _inspect(path: Path, format: str, head: bytes) -> CloudInfo:
                 raise InputError(
                     f"{name!r} has no 'points' array (found {sorted(members)[:5]})", "bad_shape"
                 )
-            points = headers.npz_member(archive, "points.npy", "'points'", MAX_POINTS)
+            points = headers.npz_member(archive, "points.npy", "'points'", max_points())
             _check_npy(points, "'points'")
             if points.shape[1] != 3:
                 raise InputError(
@@ -483,7 +493,7 @@ def _inspect(path: Path, format: str, head: bytes) -> CloudInfo:
                 )
             normals = "normals.npy" in members
             if normals:
-                shape = headers.npz_member(archive, "normals.npy", "'normals'", MAX_POINTS).shape
+                shape = headers.npz_member(archive, "normals.npy", "'normals'", max_points()).shape
                 if shape != points.shape:
                     raise InputError(
                         f"normals must be an {points.shape} array, got shape {shape}", "bad_shape"
@@ -674,7 +684,7 @@ def _check_npy(header: headers.NpyHeader, what: str) -> None:
 def _read_npy(path: Path) -> PointCloud:
     what = repr(path.name)
     with open(path, "rb") as stream:
-        _check_npy(headers.npy_header(stream, path.stat().st_size, what, MAX_POINTS), what)
+        _check_npy(headers.npy_header(stream, path.stat().st_size, what, max_points()), what)
         stream.seek(0)
         array = np.lib.format.read_array(stream, allow_pickle=False)
     return _table_cloud(array, "npy", what)
@@ -692,7 +702,7 @@ def _read_npz(path: Path) -> PointCloud:
         for name in ("points", "normals"):
             if f"{name}.npy" in members:
                 what = repr(name)
-                _check_npy(headers.npz_member(archive, f"{name}.npy", what, MAX_POINTS), what)
+                _check_npy(headers.npz_member(archive, f"{name}.npy", what, max_points()), what)
                 with archive.open(f"{name}.npy") as stream:
                     arrays[name] = np.lib.format.read_array(stream, allow_pickle=False)
     points, normals = arrays["points"], arrays.get("normals")
