@@ -1,4 +1,4 @@
-"""Tests of E57 input (mslcore.e57 through mslcore.io): posed scans merged, properties kept,
+"""Tests of E57 input (mslcore.io.e57 through mslcore.io): posed scans merged, properties kept,
 hostile and empty files refused with one line.
 
 Every file is written here with pye57 (``E57.write_scan_raw``), or, for what that cannot write
@@ -19,8 +19,9 @@ from plyfile import PlyData
 from pye57 import libe57
 from scipy.spatial.transform import Rotation
 
-from mslcore import e57, io
+from mslcore import io
 from mslcore.errors import InputError
+from mslcore.io import e57
 from mslcore.result import Detection
 
 N0, N1 = 300, 400

@@ -1,8 +1,8 @@
 """Point clouds in, labeled files out: PLY, XYZ-like text, NPY/NPZ, OBJ/OFF/STL meshes, LAS/LAZ,
-E57 scans (read only, ``mslcore.e57``).
+E57 scans (read only, ``mslcore.io.e57``).
 
 Reading validates at the door: every count, offset and size a header declares is checked against
-the file's size before anything is allocated (``mslcore.headers``), and every problem with a file
+the file's size before anything is allocated (``mslcore.io.headers``), and every problem with a file
 or its points raises one ``InputError`` with a one-line message and a machine-readable ``code``
 ("not_found", "empty", "unknown_format", "unreadable", "truncated", "bad_shape", "too_large",
 "no_faces", "non_finite", "too_few_points", "degenerate"); no other exception type leaves
@@ -30,9 +30,9 @@ from typing import IO, NamedTuple
 import numpy as np
 
 import mslcore
-from mslcore import e57, headers
 from mslcore.config import OUTPUT_FORMATS
 from mslcore.errors import InputError, as_points
+from mslcore.io import e57, headers
 from mslcore.result import Detection
 
 #: the smallest cloud the pipeline accepts.
@@ -327,7 +327,7 @@ def read_cloud(
     properties (named from the header when it names every column). NPY holds an (n, 3) or (n, 6)
     array, NPZ arrays ``points`` and optionally ``normals``. E57 files give every scan with its
     pose applied, merged in file order, invalid records dropped, with properties ``intensity``,
-    ``red`` ``green`` ``blue`` and ``scan`` (``mslcore.e57.read_e57``).
+    ``red`` ``green`` ``blue`` and ``scan`` (``mslcore.io.e57.read_e57``).
 
     Returns a ``PointCloud``; raises ``InputError`` for every problem (see the module docstring).
     """
@@ -418,7 +418,7 @@ def inspect_cloud(path, *, format: str | None = None) -> CloudInfo:
     Reads a bounded number of bytes whatever the file's size (headers, record directories, an
     NPY header inside a zip member, the first ``INSPECT_SAMPLE_BYTES`` of a text file) and counts
     rows in 1 MiB chunks, so memory stays within a few MiB (an E57's XML tree, at most
-    ``mslcore.e57.MAX_XML_BYTES``, about 40 MB): the API inspects uploads this way and
+    ``mslcore.io.e57.MAX_XML_BYTES``, about 40 MB): the API inspects uploads this way and
     leaves the full parse (NaN, degenerate clouds, a corrupt body) to the worker. Raises
     ``InputError`` for what the header alone shows: unknown format, an inconsistent or truncated
     header, fewer than ``MIN_POINTS`` or more than ``MAX_POINTS`` points.
