@@ -1,0 +1,79 @@
+"""NumPy files in and out: NPY and NPZ clouds read, NPZ results written.
+
+An NPY holds an (n, 3) or (n, 6) array (points, then normals); an NPZ arrays ``points`` and
+optionally ``normals``. Headers and zip directories are checked against the file's size
+(``mslcore.io.headers``) before an array is allocated, and pickles are never loaded.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+from mslcore.errors import InputError
+from mslcore.io import headers
+from mslcore.io.cloud import PointCloud, _check_count, _max_points
+from mslcore.result import Detection
+
+
+def _table_cloud(array: np.ndarray, fmt: str, what: str) -> PointCloud:
+    if array.ndim != 2 or array.shape[1] not in (3, 6):
+        raise InputError(
+            f"{what} must be an (n, 3) or (n, 6) array, got shape {array.shape}", "bad_shape"
+        )
+    normals = array[:, 3:6] if array.shape[1] == 6 else None
+    return PointCloud(array[:, :3], normals, {}, fmt)
+
+
+def _check_npy(header: headers.NpyHeader, what: str) -> None:
+    shape = header.shape
+    if len(shape) != 2 or shape[1] not in (3, 6):
+        raise InputError(
+            f"{what} must be an (n, 3) or (n, 6) array of numbers, got {shape} of {header.dtype}",
+            "bad_shape",
+        )
+    _check_count(shape[0], what)
+
+
+def _read_npy(path: Path) -> PointCloud:
+    what = repr(path.name)
+    with open(path, "rb") as stream:
+        _check_npy(headers.npy_header(stream, path.stat().st_size, what, _max_points()), what)
+        stream.seek(0)
+        array = np.lib.format.read_array(stream, allow_pickle=False)
+    return _table_cloud(array, "npy", what)
+
+
+def _read_npz(path: Path) -> PointCloud:
+    headers.check_zip_directory(path)  # before zipfile reads the directory into memory
+    with zipfile.ZipFile(path) as archive:
+        members = set(archive.namelist())
+        if "points.npy" not in members:
+            raise InputError(
+                f"{path.name!r} has no 'points' array (found {sorted(members)[:5]})", "bad_shape"
+            )
+        arrays = {}
+        for name in ("points", "normals"):
+            if f"{name}.npy" in members:
+                what = repr(name)
+                _check_npy(headers.npz_member(archive, f"{name}.npy", what, _max_points()), what)
+                with archive.open(f"{name}.npy") as stream:
+                    arrays[name] = np.lib.format.read_array(stream, allow_pickle=False)
+    points, normals = arrays["points"], arrays.get("normals")
+    if points.shape[1] != 3:
+        raise InputError(f"'points' must be an (n, 3) array, got shape {points.shape}", "bad_shape")
+    return PointCloud(points, normals, {}, "npz")
+
+
+def _write_npz(stream: IO[bytes], detection: Detection) -> None:
+    np.savez(
+        stream,
+        points=np.asarray(detection.points, dtype=np.float64),
+        normals=np.asarray(detection.normals, dtype=np.float32),
+        sharp=np.asarray(detection.labels).astype(np.uint8),
+        sharpness=np.asarray(detection.sharpness, dtype=np.float32),
+        outlier=detection.outlier_flags(),
+    )

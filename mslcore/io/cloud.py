@@ -1,0 +1,107 @@
+"""The cloud every reader answers, and the checks every reader shares.
+
+``PointCloud`` is what ``read_cloud`` returns whatever the format; ``validate_points`` is the
+check at the door that every cloud passes (the pipeline runs it on arrays it is handed too). The
+limits on a cloud's size live here, and the helpers the format modules share: turning a parser's
+exception into one line, refusing a declared count above ``MAX_POINTS``.
+
+Names with a leading underscore are shared inside ``mslcore.io`` only, not part of its surface.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import NamedTuple
+
+import numpy as np
+
+from mslcore.errors import InputError, as_points
+
+__all__ = ["MAX_POINTS", "MIN_POINTS", "PointCloud", "validate_points"]
+
+#: the smallest cloud the pipeline accepts.
+MIN_POINTS = 16
+
+#: the largest cloud a file may declare; beyond it a file is refused before it is read. Readers
+#: look it up as ``mslcore.io.MAX_POINTS`` when they run (``_max_points``), so a value set on the
+#: package (the tests lower it) reaches every format.
+MAX_POINTS = 100_000_000
+
+_NORMAL_NAMES = ("nx", "ny", "nz")
+
+
+class PointCloud(NamedTuple):
+    """A cloud as read from a file.
+
+    points : (n, 3) float64 coordinates, finite, in file order.
+    normals : (n, 3) float32 normals given by the file (not renormalised), or None.
+    properties : the file's other per-point values, name -> (n,) array in its own dtype, in file
+        order (PLY vertex properties, LAS dimensions, extra text columns).
+    format : the input format, one of ``INPUT_FORMATS``.
+    las : for LAS/LAZ input, the ``laspy.LasData`` read, so the writer keeps its point format,
+        scale, offset and every dimension; None otherwise.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray | None
+    properties: dict[str, np.ndarray]
+    format: str
+    las: object | None = None
+
+    @property
+    def n_points(self) -> int:
+        return int(len(self.points))
+
+
+def validate_points(points) -> np.ndarray:
+    """Check a cloud's coordinates and return them as a contiguous (n, 3) float64 array.
+
+    points : (n, 3) array_like of numbers.
+
+    Raises ``InputError`` with code "bad_shape" (not (n, 3) numbers), "non_finite" (NaN or inf),
+    "too_few_points" (fewer than ``MIN_POINTS``) or "degenerate" (all points equal or collinear).
+    """
+    points = as_points(points, min_points=MIN_POINTS)
+    extent = np.ptp(points, axis=0)
+    if not extent.any():
+        raise InputError("all points coincide (zero extent); a cloud needs a surface", "degenerate")
+    centred = (points - points.mean(axis=0)) / extent.max()
+    variance = np.linalg.eigvalsh(centred.T @ centred / len(points))  # ascending
+    if variance[1] <= 1e-12 * variance[2]:  # spread across the line below 1e-6 of its length
+        raise InputError("all points lie on one line; a cloud needs a surface", "degenerate")
+    return points
+
+
+def _validate_normals(normals, n: int) -> np.ndarray | None:
+    if normals is None:
+        return None
+    normals = np.asarray(normals)
+    if normals.dtype.kind not in "biuf" or normals.shape != (n, 3):
+        raise InputError(
+            f"normals must be an ({n}, 3) array of numbers, got shape {normals.shape}", "bad_shape"
+        )
+    with np.errstate(over="ignore", invalid="ignore"):  # out-of-range values become inf
+        normals = np.ascontiguousarray(normals, dtype=np.float32)
+    if not np.isfinite(normals).all():
+        raise InputError(
+            "some normals are NaN or infinite; fix them or leave the normals out", "non_finite"
+        )
+    return normals
+
+
+def _one_line(error: BaseException) -> str:
+    text = " ".join(str(error).split()) or type(error).__name__
+    return text[:200]
+
+
+def _max_points() -> int:
+    """``mslcore.io.MAX_POINTS`` as it stands now (the package's name is the one to set)."""
+    return sys.modules[__package__].MAX_POINTS
+
+
+def _check_count(count: int, what: str = "the file") -> None:
+    limit = _max_points()
+    if count > limit:
+        raise InputError(
+            f"{what} declares {count} points; at most {limit} are accepted", "too_large"
+        )

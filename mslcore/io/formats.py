@@ -1,0 +1,141 @@
+"""Which format a file is in: by its extension, else by its first bytes; and which format a
+result is written in, by its extension.
+
+Sniffing reads at most the first 4 KiB (``_head``), so the API can tell an upload's format
+without reading it; binary STL has no magic and needs its extension.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from mslcore.config import OUTPUT_FORMATS
+from mslcore.errors import InputError
+from mslcore.io import e57
+from mslcore.io.cloud import _one_line
+from mslcore.io.text import _numbers
+
+__all__ = ["EXTENSIONS", "INPUT_FORMATS", "detect_format", "output_format_for"]
+
+INPUT_FORMATS = ("ply", "xyz", "npy", "npz", "mesh", "las", "laz", "e57")
+
+#: file-name extension -> input format (and, for meshes, the trimesh file type).
+EXTENSIONS = {
+    ".ply": "ply",
+    ".xyz": "xyz",
+    ".txt": "xyz",
+    ".csv": "xyz",
+    ".pts": "xyz",
+    ".asc": "xyz",
+    ".npy": "npy",
+    ".npz": "npz",
+    ".obj": "mesh",
+    ".off": "mesh",
+    ".stl": "mesh",
+    ".las": "las",
+    ".laz": "laz",
+    ".e57": "e57",
+}
+
+_FORMAT_ALIASES = {"txt": "xyz", "csv": "xyz", "pts": "xyz", "asc": "xyz"}
+
+_MESH_TYPES = ("obj", "off", "stl")
+
+_OBJ_KEYWORDS = {b"v", b"vn", b"vt", b"vp", b"f", b"l", b"o", b"g", b"s", b"mtllib", b"usemtl"}
+
+_OUTPUT_EXTENSIONS = {".ply": "ply", ".json": "json", ".npz": "npz", ".las": "las", ".laz": "laz"}
+
+
+def detect_format(path) -> str:
+    """The input format of a file: from its extension, else from its first bytes.
+
+    path : str or os.PathLike.
+
+    Returns one of ``INPUT_FORMATS``. Raises ``InputError`` "unknown_format" when neither the
+    extension nor the content is recognised, "not_found" when content must be sniffed from a
+    file that does not exist.
+    """
+    path = Path(path)
+    by_extension = EXTENSIONS.get(path.suffix.lower())
+    if by_extension is not None:
+        return by_extension
+    head = _head(path)
+    sniffed = _sniff(head)
+    if sniffed is None:
+        raise InputError(
+            f"cannot tell the format of {path.name!r}: use an extension among "
+            f"{', '.join(sorted(EXTENSIONS))} or pass format=",
+            "unknown_format",
+        )
+    return sniffed
+
+
+def _head(path: Path, size: int = 4096) -> bytes:
+    if not path.is_file():
+        raise InputError(f"no such file: {path.name!r}", "not_found")
+    try:
+        with open(path, "rb") as stream:
+            head = stream.read(size)
+    except OSError as error:
+        raise InputError(f"cannot open {path.name!r}: {_one_line(error)}", "unreadable") from None
+    if not head:
+        raise InputError(f"{path.name!r} is empty", "empty")
+    return head
+
+
+def _sniff(head: bytes) -> str | None:
+    if head.startswith((b"ply\n", b"ply\r\n")):
+        return "ply"
+    if head.startswith(b"LASF"):
+        # point data format id at byte 104: bits 6-7 set mean LAZ-compressed
+        return "laz" if len(head) > 104 and head[104] & 0xC0 else "las"
+    if head.startswith(e57.SIGNATURE):
+        return "e57"
+    if head.startswith(b"\x93NUMPY"):
+        return "npy"
+    if head.startswith(b"PK\x03\x04"):
+        return "npz"
+    if _mesh_type(head) is not None:
+        return "mesh"
+    try:
+        text = head.decode("ascii")
+    except UnicodeDecodeError:
+        return None
+    lines = [line for line in text.splitlines()[:-1] or text.splitlines() if line.strip()]
+    if any(_numbers(line) is not None and len(_numbers(line)) >= 3 for line in lines[:6]):
+        return "xyz"
+    return None
+
+
+def _mesh_type(head: bytes) -> str | None:
+    if head.startswith((b"OFF", b"NOFF", b"COFF")):
+        return "off"
+    if head.startswith(b"solid ") and b"facet" in head:
+        return "stl"  # binary STL has no magic: it needs its extension
+    lines = [line.strip() for line in head.splitlines()[:-1]]
+    lines = [line for line in lines if line and not line.startswith(b"#")]
+    if lines and all(line.split()[0] in _OBJ_KEYWORDS for line in lines):
+        return "obj" if any(line.startswith(b"v ") for line in lines) else None
+    return None
+
+
+def output_format_for(path, default: str = "ply") -> str:
+    """The output format of a path, from its extension (.ply .json .npz .las .laz).
+
+    Returns ``default`` when the path has no extension. Raises ``InputError``
+    "unsupported_output" for any other extension.
+    """
+    suffix = Path(path).suffix.lower()
+    if not suffix:
+        if default not in OUTPUT_FORMATS:
+            raise InputError(
+                f"unknown output format {default!r}; use one of {OUTPUT_FORMATS}",
+                "unsupported_output",
+            )
+        return default
+    if suffix not in _OUTPUT_EXTENSIONS:
+        raise InputError(
+            f"cannot write {suffix!r} files; use one of {', '.join(_OUTPUT_EXTENSIONS)}",
+            "unsupported_output",
+        )
+    return _OUTPUT_EXTENSIONS[suffix]

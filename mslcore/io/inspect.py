@@ -1,0 +1,158 @@
+"""What a file declares about its cloud, from its header or a bounded sample, without reading it
+all: the API inspects uploads this way and leaves the full parse to the worker.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+from typing import NamedTuple
+
+from mslcore.errors import InputError
+from mslcore.io import e57, headers
+from mslcore.io.arrays import _check_npy
+from mslcore.io.cloud import _NORMAL_NAMES, MIN_POINTS, _check_count, _max_points, _one_line
+from mslcore.io.formats import (
+    _FORMAT_ALIASES,
+    _MESH_TYPES,
+    INPUT_FORMATS,
+    _head,
+    _mesh_type,
+    detect_format,
+)
+from mslcore.io.text import _read_xyz
+
+__all__ = ["INSPECT_SAMPLE_BYTES", "CloudInfo", "inspect_cloud"]
+
+
+class CloudInfo(NamedTuple):
+    """What a file declares about its cloud, read from its header (or a bounded sample).
+
+    format : one of ``INPUT_FORMATS``.
+    n_points : the points the header declares (PLY, LAS/LAZ, NPY/NPZ, OFF, binary STL); for text
+        files the lines less the sample's header and comment lines, for OBJ the ``v`` lines, for
+        STL three per facet (upper bounds: blank lines, shared vertices), for E57 the records of
+        all scans (an upper bound: records flagged invalid are dropped on reading).
+    has_normals : whether reading will find normals (x y z's companions nx ny nz and the like).
+    """
+
+    format: str
+    n_points: int
+    has_normals: bool
+
+
+#: bytes of a text file parsed to inspect it (its first rows; the rest is only counted).
+INSPECT_SAMPLE_BYTES = 1 << 20
+
+
+def inspect_cloud(path, *, format: str | None = None) -> CloudInfo:
+    """Check a file's header against its size, and say what it declares, without reading it all.
+
+    path : a file ``read_cloud`` takes; format : as for ``read_cloud``.
+
+    Reads a bounded number of bytes whatever the file's size (headers, record directories, an
+    NPY header inside a zip member, the first ``INSPECT_SAMPLE_BYTES`` of a text file) and counts
+    rows in 1 MiB chunks, so memory stays within a few MiB (an E57's XML tree, at most
+    ``mslcore.io.e57.MAX_XML_BYTES``, about 40 MB): the API inspects uploads this way and
+    leaves the full parse (NaN, degenerate clouds, a corrupt body) to the worker. Raises
+    ``InputError`` for what the header alone shows: unknown format, an inconsistent or truncated
+    header, fewer than ``MIN_POINTS`` or more than ``MAX_POINTS`` points.
+    """
+    path = Path(path)
+    head = _head(path)
+    if format is None:
+        format = detect_format(path)
+    else:
+        format = _FORMAT_ALIASES.get(format.lower(), format.lower())
+        format = "mesh" if format in _MESH_TYPES else format
+        if format not in INPUT_FORMATS:
+            raise InputError(
+                f"unknown input format {format!r}; use one of {INPUT_FORMATS}", "unknown_format"
+            )
+    try:
+        info = _inspect(path, format, head)
+    except InputError:
+        raise
+    except Exception as error:  # numpy's header parser, zipfile, a text sample that won't parse
+        raise InputError(
+            f"cannot read {path.name!r} as {format}: {_one_line(error)}", "unreadable"
+        ) from None
+    if info.n_points < MIN_POINTS:
+        raise InputError(
+            f"{path.name!r} holds {info.n_points} points; at least {MIN_POINTS} are needed",
+            "too_few_points",
+        )
+    _check_count(info.n_points, repr(path.name))
+    return info
+
+
+def _inspect(path: Path, format: str, head: bytes) -> CloudInfo:
+    name, size = path.name, path.stat().st_size
+    if format == "ply":
+        vertex = headers.ply_header(path).element("vertex")
+        if vertex is None:
+            raise InputError(f"{name!r} has no vertex element", "unreadable")
+        if not all(axis in vertex.properties for axis in "xyz"):
+            raise InputError(f"{name!r}: the vertex element has no x, y, z properties", "bad_shape")
+        normals = all(axis in vertex.properties for axis in _NORMAL_NAMES)
+        return CloudInfo("ply", vertex.count, normals)
+    if format in ("las", "laz"):
+        las = headers.las_header(path)
+        normals = any(
+            all(axis in las.extra_dims for axis in names)
+            for names in (_NORMAL_NAMES, ("NormalX", "NormalY", "NormalZ"))
+            + (("normal_x", "normal_y", "normal_z"),)
+        )
+        return CloudInfo(format, las.point_count, normals)
+    if format == "e57":
+        scans = e57.inspect_e57(path, _max_points())
+        return CloudInfo("e57", scans.n_points, scans.has_normals)
+    if format == "npy":
+        with open(path, "rb") as stream:
+            array = headers.npy_header(stream, size, repr(name), _max_points())
+        _check_npy(array, repr(name))
+        return CloudInfo("npy", array.shape[0], array.shape[1] == 6)
+    if format == "npz":
+        headers.check_zip_directory(path)
+        with zipfile.ZipFile(path) as archive:
+            members = set(archive.namelist())
+            if "points.npy" not in members:
+                raise InputError(
+                    f"{name!r} has no 'points' array (found {sorted(members)[:5]})", "bad_shape"
+                )
+            points = headers.npz_member(archive, "points.npy", "'points'", _max_points())
+            _check_npy(points, "'points'")
+            if points.shape[1] != 3:
+                raise InputError(
+                    f"'points' must be an (n, 3) array, got shape {points.shape}", "bad_shape"
+                )
+            normals = "normals.npy" in members
+            if normals:
+                shape = headers.npz_member(archive, "normals.npy", "'normals'", _max_points()).shape
+                if shape != points.shape:
+                    raise InputError(
+                        f"normals must be an {points.shape} array, got shape {shape}", "bad_shape"
+                    )
+        return CloudInfo("npz", points.shape[0], normals)
+    if format == "xyz":
+        with open(path, "rb") as stream:
+            sample = stream.read(INSPECT_SAMPLE_BYTES)
+        if len(sample) == INSPECT_SAMPLE_BYTES and b"\n" in sample:
+            sample = sample[: sample.rindex(b"\n") + 1]
+        cloud = _read_xyz(path, sample)
+        other_lines = sample.count(b"\n") + (not sample.endswith(b"\n")) - cloud.n_points
+        return CloudInfo("xyz", headers.count_lines(path) - other_lines, cloud.normals is not None)
+    suffix = path.suffix.lower().lstrip(".")
+    mesh_type = suffix if suffix in _MESH_TYPES else _mesh_type(head)
+    if mesh_type == "off":
+        return CloudInfo("mesh", headers.off_counts(head, name, size), False)
+    if mesh_type == "stl":
+        triangles = headers.stl_triangles(head, name, size)
+        if triangles is None:
+            triangles = headers.count_tokens(path, (b"facet",))
+        return CloudInfo("mesh", 3 * triangles, False)
+    if mesh_type == "obj":
+        return CloudInfo("mesh", headers.count_tokens(path, (b"\nv ", b"\nv\t"), b"\n"), False)
+    raise InputError(
+        f"cannot tell the mesh type of {name!r}; name it .obj, .off or .stl", "unknown_format"
+    )

@@ -1,0 +1,157 @@
+"""LAS and LAZ in and out: the records read through laspy, and written back labeled.
+
+Reading keeps the ``laspy.LasData`` so that writing keeps the input's point format, scale,
+offset and every dimension, adding ``sharpness`` and ``outlier`` as extra bytes and classifying
+sharp points and outliers. The header is checked against the file's size first
+(``mslcore.io.headers.las_header``), and a LAZ chunk table before lazrs sees it (a corrupt one
+aborts the process there).
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+
+from mslcore.errors import InputError
+from mslcore.io import headers
+from mslcore.io.cloud import _NORMAL_NAMES, PointCloud, _check_count
+from mslcore.result import Detection
+
+__all__ = ["LAS_NOISE_CLASS", "LAS_SHARP_CLASS", "LAS_SHARP_CLASS_LEGACY"]
+
+#: LAS classification given to sharp points in point formats 6-10: the first "user definable"
+#: class of LAS 1.4 R15 (64-255). Non-sharp points keep their own class.
+LAS_SHARP_CLASS = 64
+
+#: LAS classification given to outliers: ASPRS class 7, "low point (noise)", in every format.
+LAS_NOISE_CLASS = 7
+
+#: Point formats 0-5 hold 5-bit classes with no user-definable range: sharp points get 31, the
+#: largest value the field holds, unless ``sharp_class`` says otherwise.
+LAS_SHARP_CLASS_LEGACY = 31
+
+
+def _is_laz(path: Path) -> bool:
+    """Whether a LAS file's point records are LAZ-compressed (point format id bit 6 or 7)."""
+    with open(path, "rb") as stream:
+        head = stream.read(105)
+    return len(head) > 104 and bool(head[104] & 0xC0)
+
+
+def _check_laz_chunks(path: Path, header, count: int) -> None:
+    """Refuse a LAZ file whose chunk table is out of place or lists absurdly many chunks.
+
+    lazrs allocates the table before reading it and aborts the process (no exception) when that
+    fails, so a corrupted count must be caught here.
+    """
+    size = path.stat().st_size
+    with open(path, "rb") as stream:
+        stream.seek(header.offset_to_point_data)
+        table = int.from_bytes(stream.read(8), "little", signed=True)
+        if table == -1:  # written at the end of the file by writers that cannot seek back
+            stream.seek(max(size - 8, 0))
+            table = int.from_bytes(stream.read(8), "little", signed=True)
+        if not header.offset_to_point_data + 8 <= table <= size - 8:
+            raise InputError(
+                f"{path.name!r} is truncated or corrupt: its LAZ chunk table is missing",
+                "truncated",
+            )
+        stream.seek(table + 4)
+        chunks = int.from_bytes(stream.read(4), "little")
+    if chunks > min(count + 1, size):
+        raise InputError(
+            f"{path.name!r} is corrupt: its LAZ chunk table lists {chunks} chunks", "unreadable"
+        )
+    for vlr in header.vlrs:
+        if (
+            getattr(vlr, "user_id", "") == "laszip encoded"
+            and len(getattr(vlr, "record_data", b"")) >= 16
+        ):
+            chunk_size = int.from_bytes(vlr.record_data[12:16], "little")
+            if chunk_size != 0xFFFFFFFF and chunk_size > 1 << 24:
+                raise InputError(
+                    f"{path.name!r} is corrupt: LAZ chunks of {chunk_size} points", "unreadable"
+                )
+
+
+def _read_las(path: Path, fmt: str) -> PointCloud:
+    import laspy
+
+    headers.las_header(path)  # VLR count, offsets and point count checked against the size
+    compressed = _is_laz(path)
+    backend = laspy.LazBackend.Lazrs if compressed else None
+    with laspy.open(str(path), laz_backend=backend) as reader:
+        header = reader.header
+        count = int(header.point_count)
+        _check_count(count, repr(path.name))
+        if compressed:
+            _check_laz_chunks(path, header, count)
+        if not compressed:
+            needed = header.offset_to_point_data + count * header.point_format.size
+            if needed > path.stat().st_size:
+                raise InputError(
+                    f"{path.name!r} is truncated: its header promises {count} points", "truncated"
+                )
+        las = reader.read()
+    if len(las.points) != count:
+        raise InputError(
+            f"{path.name!r} is truncated: {len(las.points)} of {count} points read", "truncated"
+        )
+    points = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)]).astype(
+        np.float64
+    )
+    properties = {}
+    for name in las.point_format.dimension_names:
+        if name in ("X", "Y", "Z"):
+            continue
+        values = np.asarray(las[name])
+        if values.ndim == 1:
+            properties[name] = values.astype(np.uint8) if values.dtype == bool else values
+    normals = None
+    for names in (
+        _NORMAL_NAMES,
+        ("NormalX", "NormalY", "NormalZ"),
+        ("normal_x", "normal_y", "normal_z"),
+    ):
+        if all(name in properties for name in names):
+            normals = np.column_stack([properties.pop(name) for name in names]).astype(np.float32)
+            break
+    return PointCloud(points, normals, properties, fmt, las)
+
+
+def _labeled_las(source, detection: Detection, sharp_class: int | None):
+    """A copy of the input LasData with ``sharpness`` and ``outlier`` (extra bytes), sharp
+    points classified ``sharp_class`` and outliers ``LAS_NOISE_CLASS``."""
+    import laspy
+
+    legacy = source.header.point_format.id < 6
+    largest = 31 if legacy else 255
+    if sharp_class is None:
+        sharp_class = LAS_SHARP_CLASS_LEGACY if legacy else LAS_SHARP_CLASS
+    if not 0 <= int(sharp_class) <= largest:
+        raise InputError(
+            f"sharp_class must lie in [0, {largest}] for LAS point format {source.header.point_format.id}",
+            "bad_option",
+        )
+    las = laspy.LasData(header=copy.deepcopy(source.header), points=source.points.copy())
+    if "sharpness" not in las.point_format.dimension_names:
+        las.add_extra_dim(
+            laspy.ExtraBytesParams(
+                name="sharpness", type=np.float32, description="MSL-Net sharpness"
+            )
+        )
+    if "outlier" not in las.point_format.dimension_names:
+        las.add_extra_dim(
+            laspy.ExtraBytesParams(name="outlier", type=np.uint8, description="MSL-Net stray point")
+        )
+    las["sharpness"] = np.asarray(detection.sharpness, dtype=np.float32)
+    las["outlier"] = detection.outlier_flags()
+    labels = np.asarray(detection.labels, dtype=bool)
+    classification = np.asarray(las.classification).copy()
+    classification[labels] = sharp_class
+    if detection.outliers is not None:
+        classification[detection.outliers] = LAS_NOISE_CLASS
+    las.classification = classification
+    return las

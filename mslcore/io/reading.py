@@ -1,0 +1,123 @@
+"""``read_cloud``: a file's format told, its reader run, and the cloud it answers validated.
+
+Every reader's failure leaves here as one ``InputError``: the format modules raise their own with
+a code, and any other exception (plyfile, trimesh, laspy, pye57, zipfile or numpy failing on a
+corrupt file) becomes "unreadable", a ``MemoryError`` "too_large".
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from mslcore.errors import InputError
+from mslcore.io import e57
+from mslcore.io.arrays import _read_npy, _read_npz
+from mslcore.io.cloud import (
+    MIN_POINTS,
+    PointCloud,
+    _max_points,
+    _one_line,
+    _validate_normals,
+    validate_points,
+)
+from mslcore.io.formats import (
+    _FORMAT_ALIASES,
+    _MESH_TYPES,
+    INPUT_FORMATS,
+    _head,
+    _mesh_type,
+    detect_format,
+)
+from mslcore.io.las import _read_las
+from mslcore.io.mesh import MESH_SAMPLINGS, _read_mesh
+from mslcore.io.ply import _read_ply
+from mslcore.io.text import _read_xyz
+
+__all__ = ["read_cloud"]
+
+
+def read_cloud(
+    path,
+    *,
+    format: str | None = None,
+    mesh_sampling: str = "vertices",
+    mesh_points: int = 100_000,
+    seed: int = 0,
+) -> PointCloud:
+    """Read a point cloud (or a mesh as one) and validate it.
+
+    path : str or os.PathLike of a PLY, XYZ/TXT/CSV/PTS, NPY, NPZ, OBJ/OFF/STL, LAS, LAZ or E57
+        file.
+    format : one of ``INPUT_FORMATS`` (or "txt", "csv", "pts", "obj", "off", "stl"); None
+        detects it (``detect_format``).
+    mesh_sampling : for meshes (and PLY files with faces), "vertices" takes the vertices in file
+        order without normals; "surface" samples ``mesh_points`` points uniformly on the faces,
+        seeded by ``seed``, with the sampled faces' normals. A PLY file without faces is read as a
+        cloud either way.
+
+    Text files hold 3 (x y z) or 6 (x y z nx ny nz) numbers a row, separated by blanks, commas or
+    semicolons, after at most a few header lines; other column counts keep columns 3.. as
+    properties (named from the header when it names every column). NPY holds an (n, 3) or (n, 6)
+    array, NPZ arrays ``points`` and optionally ``normals``. E57 files give every scan with its
+    pose applied, merged in file order, invalid records dropped, with properties ``intensity``,
+    ``red`` ``green`` ``blue`` and ``scan`` (``mslcore.io.e57.read_e57``).
+
+    Returns a ``PointCloud``; raises ``InputError`` for every problem (see the module docstring).
+    """
+    if mesh_sampling not in MESH_SAMPLINGS:
+        raise InputError(
+            f"mesh_sampling must be one of {MESH_SAMPLINGS}, got {mesh_sampling!r}", "bad_option"
+        )
+    limit = _max_points()
+    if not MIN_POINTS <= int(mesh_points) <= limit:
+        raise InputError(
+            f"mesh_points must lie in [{MIN_POINTS}, {limit}], got {mesh_points}", "bad_option"
+        )
+    path = Path(path)
+    _head(path)
+    mesh_type = None
+    if format is None:
+        format = detect_format(path)
+    else:
+        format = _FORMAT_ALIASES.get(format.lower(), format.lower())
+        if format in _MESH_TYPES:
+            format, mesh_type = "mesh", format
+        if format not in INPUT_FORMATS:
+            raise InputError(
+                f"unknown input format {format!r}; use one of {INPUT_FORMATS}", "unknown_format"
+            )
+    if format == "mesh" and mesh_type is None:
+        suffix = path.suffix.lower().lstrip(".")
+        mesh_type = suffix if suffix in _MESH_TYPES else _mesh_type(_head(path))
+        if mesh_type is None:
+            raise InputError(
+                f"cannot tell the mesh type of {path.name!r}; name it .obj, .off or .stl",
+                "unknown_format",
+            )
+    try:
+        if format == "ply":
+            cloud = _read_ply(path, mesh_sampling, int(mesh_points), seed)
+        elif format == "xyz":
+            cloud = _read_xyz(path)
+        elif format == "npy":
+            cloud = _read_npy(path)
+        elif format == "npz":
+            cloud = _read_npz(path)
+        elif format == "mesh":
+            cloud = _read_mesh(path, mesh_type, mesh_sampling, int(mesh_points), seed)
+        elif format == "e57":
+            scans = e57.read_e57(path, _max_points())
+            cloud = PointCloud(scans.points, scans.normals, scans.properties, "e57")
+        else:
+            cloud = _read_las(path, format)
+    except InputError:
+        raise
+    except MemoryError:
+        raise InputError(f"{path.name!r} is too large to read into memory", "too_large") from None
+    except Exception as error:  # plyfile, trimesh, laspy, pye57, zipfile and numpy parse errors
+        raise InputError(
+            f"cannot read {path.name!r} as {format}: {_one_line(error)}", "unreadable"
+        ) from None
+    points = validate_points(cloud.points)
+    normals = _validate_normals(cloud.normals, len(points))
+    return cloud._replace(points=points, normals=normals)

@@ -1,0 +1,131 @@
+"""XYZ-like text in: rows of 3 or more numbers (.xyz .txt .csv .pts .asc), after at most a few
+header lines.
+
+Numbers may be separated by blanks, commas or semicolons, and ``#`` or ``//`` comments may follow
+the header. The body is parsed in one ``np.fromstring`` call and its rows counted with numpy
+(``_row_lengths``), not line by line in Python.
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from mslcore.errors import InputError
+from mslcore.io.cloud import _NORMAL_NAMES, PointCloud
+
+_FILLED = np.ones(256, dtype=bool)  # byte -> not whitespace
+_FILLED[[ord(c) for c in " \t\r\n\v\f"]] = False
+
+
+def _numbers(line: str) -> list[float] | None:
+    tokens = line.replace(",", " ").replace(";", " ").split()
+    try:
+        return [float(token) for token in tokens]
+    except ValueError:
+        return None
+
+
+def _read_xyz(path: Path, data: bytes | None = None) -> PointCloud:
+    """Parse a text table: the whole file, or ``data`` (the API inspects a sample that way)."""
+    data = path.read_bytes() if data is None else data
+    lines = data[: 1 << 16].splitlines()
+    header_lines, names = 0, None
+    for line in lines[:8]:
+        numbers = _numbers(line.decode("ascii", "replace"))
+        if numbers is not None and len(numbers) >= 3:
+            break
+        header_lines += 1
+        if line.strip():
+            names = (
+                line.decode("ascii", "replace")
+                .lstrip("#/ ")
+                .replace(",", " ")
+                .replace(";", " ")
+                .split()
+            )
+    else:
+        raise InputError(
+            f"{path.name!r}: no row of at least 3 numbers in its first lines", "unreadable"
+        )
+    columns = len(numbers)
+    body_start = 0
+    for _ in range(header_lines):
+        body_start = data.index(b"\n", body_start) + 1
+    body = data[body_start:].replace(b",", b" ").replace(b";", b" ")
+    if b"#" in body or b"//" in body:  # comment lines (or trailing comments) after the header
+        body = re.sub(rb"(#|//)[^\n]*", b"", body)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        try:
+            values = np.fromstring(body, dtype=np.float64, sep=" ")
+        except (ValueError, DeprecationWarning):
+            raise InputError(
+                f"{path.name!r}: a value is not a number (only numbers may follow the header)",
+                "unreadable",
+            ) from None
+    lengths = _row_lengths(body)
+    if values.size != lengths.sum() or not (lengths == columns).all():
+        bad = int(np.count_nonzero(lengths != columns))
+        raise InputError(
+            f"{path.name!r}: {bad} rows do not hold {columns} numbers like the first", "bad_shape"
+        )
+    table = values.reshape(len(lengths), columns)
+    return _table_columns(table, names if names is not None and len(names) == columns else None)
+
+
+def _table_columns(table: np.ndarray, names: list[str] | None) -> PointCloud:
+    """Split a text table into points, normals and properties, by header names or by position.
+
+    With a header naming x, y, z those columns are the points and nx ny nz (or normal_x ...) the
+    normals, wherever they stand. Without: columns 0-2 are the points, and columns 3-5 of a
+    6-column table are normals when they have unit length; other columns are properties.
+    """
+    columns = table.shape[1]
+    index = (
+        {} if names is None else {name.lower(): i for i, name in reversed(list(enumerate(names)))}
+    )
+    if all(axis in index for axis in "xyz"):
+        xyz = [index[axis] for axis in "xyz"]
+        normal_names = next(
+            (
+                triple
+                for triple in (_NORMAL_NAMES, ("normal_x", "normal_y", "normal_z"))
+                if all(name in index for name in triple)
+            ),
+            None,
+        )
+        normal = [index[name] for name in normal_names] if normal_names else []
+    else:
+        names, xyz = None, [0, 1, 2]
+        normal = [3, 4, 5] if columns == 6 and _looks_like_normals(table[:, 3:]) else []
+    used = set(xyz) | set(normal)
+    extra = {
+        (names[i] if names else f"field_{i}"): np.ascontiguousarray(table[:, i])
+        for i in range(columns)
+        if i not in used
+    }
+    normals = table[:, normal] if normal else None
+    return PointCloud(table[:, xyz], normals, extra, "xyz")
+
+
+def _row_lengths(body: bytes) -> np.ndarray:
+    """Numbers (blank-separated tokens) on each non-blank line, without a Python loop over lines."""
+    chars = np.frombuffer(body, dtype=np.uint8)
+    if chars.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    filled = _FILLED[chars]
+    starts = np.flatnonzero(filled[1:] & ~filled[:-1]) + 1
+    if filled[0]:
+        starts = np.concatenate([[0], starts])
+    breaks = np.searchsorted(starts, np.flatnonzero(chars == 10))
+    counts = np.diff(np.concatenate([[0], breaks, [len(starts)]]))
+    return counts[counts > 0]
+
+
+def _looks_like_normals(columns: np.ndarray) -> bool:
+    length = np.linalg.norm(columns, axis=1)
+    return bool(np.mean((np.abs(length - 1.0) < 0.05) | (length == 0.0)) >= 0.9)

@@ -1,0 +1,140 @@
+"""``write_detection``: a detection written for every point of its cloud, as PLY, JSON, NPZ or
+LAS/LAZ (``ply``, ``arrays``, ``las`` write the bytes), atomically.
+
+Every format is written to a temporary file in the target's directory, then moved over the
+target (``write_atomically``), so a reader never sees half a file and a failed write keeps the
+old one. ``detection_summary`` builds the JSON document.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+import mslcore
+from mslcore.config import OUTPUT_FORMATS
+from mslcore.errors import InputError
+from mslcore.io.arrays import _write_npz
+from mslcore.io.cloud import PointCloud
+from mslcore.io.formats import output_format_for
+from mslcore.io.las import _labeled_las
+from mslcore.io.ply import VIEWERS, _write_ply
+from mslcore.result import Detection
+
+__all__ = ["detection_summary", "write_detection"]
+
+
+def write_detection(
+    path,
+    cloud: PointCloud,
+    detection: Detection,
+    *,
+    format: str | None = None,
+    ascii: bool = False,
+    include_sharpness: bool = True,
+    viewer: str | None = None,
+    sharp_class: int | None = None,
+) -> None:
+    """Write a detection for every point of ``cloud``, atomically.
+
+    path : str or os.PathLike; its extension gives the format unless ``format`` is given
+        (``output_format_for``).
+    cloud : the ``PointCloud`` read (its properties, and for LAS its records, are kept).
+    detection : the ``Detection`` for ``cloud``, one entry per point in input order.
+    format : "ply", "json", "npz", "las" or "laz".
+    ascii : PLY only: ascii instead of binary little-endian.
+    include_sharpness : JSON only: add the per-point ``sharpness`` list (4 decimals).
+    viewer : PLY only: "cloudcompare" adds ``scalar_sharpness`` (a scalar field there), "meshlab"
+        adds ``quality`` (the one per-vertex scalar MeshLab reads); None adds neither.
+    sharp_class : LAS/LAZ only: the classification of sharp points; None takes
+        ``LAS_SHARP_CLASS`` (64, user definable in LAS 1.4) for point formats 6-10 and
+        ``LAS_SHARP_CLASS_LEGACY`` (31) for formats 0-5. Non-sharp points keep their class.
+
+    PLY: x y z (float32 when lossless, else float64), the input's other properties in input order,
+    then ``nx ny nz`` float32 (the detection's normals), ``sharp`` uchar 0/1, ``sharpness``
+    float32 and ``outlier`` uchar 0/1. JSON: n_points, n_sharp, n_outliers, threshold, band,
+    min_feature_points, network_points (every point at full resolution, fewer for a preview),
+    tiles, sharp_indices, outlier_indices, sharpness, timings, model, mslnet_version. NPZ:
+    points, normals, sharp (uint8), sharpness (float32), outlier (uint8). LAS/LAZ (LAS input
+    only): the input's records, point format, scale and offset, extra-bytes dimensions
+    ``sharpness`` (float32) and ``outlier`` (uint8), sharp points classified ``sharp_class``
+    and outliers ``LAS_NOISE_CLASS`` (7, noise).
+
+    Raises ``InputError`` "unsupported_output" for an unknown format, or LAS output without LAS
+    input; ``ValueError`` when ``detection`` does not match ``cloud``.
+    """
+    fmt = output_format_for(path) if format is None else format.lower()
+    if fmt not in OUTPUT_FORMATS:
+        raise InputError(f"cannot write {fmt!r}; use one of {OUTPUT_FORMATS}", "unsupported_output")
+    if viewer is not None and viewer not in VIEWERS:
+        raise InputError(f"viewer must be one of {VIEWERS} or None, got {viewer!r}", "bad_option")
+    if fmt in ("las", "laz") and cloud.las is None:
+        raise InputError(
+            f"{fmt.upper()} output needs LAS/LAZ input (this one was {cloud.format}); write ply, json or npz",
+            "unsupported_output",
+        )
+    if detection.n_points != cloud.n_points:
+        raise ValueError(
+            f"the detection has {detection.n_points} points but the cloud {cloud.n_points}"
+        )
+    if fmt == "ply":
+        _write_atomically(path, lambda stream: _write_ply(stream, cloud, detection, ascii, viewer))
+    elif fmt == "json":
+        summary = detection_summary(detection, include_sharpness=include_sharpness)
+        text = json.dumps(summary, allow_nan=False, separators=(",", ":")).encode()
+        _write_atomically(path, lambda stream: stream.write(text))
+    elif fmt == "npz":
+        _write_atomically(path, lambda stream: _write_npz(stream, detection))
+    else:
+        las = _labeled_las(cloud.las, detection, sharp_class)
+        _write_atomically(path, lambda stream: las.write(stream, do_compress=fmt == "laz"))
+
+
+def detection_summary(detection: Detection, *, include_sharpness: bool = True) -> dict:
+    """The JSON document of a detection, as a dict of plain Python values."""
+    summary = {
+        "n_points": detection.n_points,
+        "n_sharp": detection.n_sharp,
+        "n_outliers": detection.n_outliers,
+        "threshold": float(detection.threshold),
+        "band": detection.band,
+        "min_feature_points": detection.min_feature_points,
+        "network_points": detection.network_points,
+        "tiles": detection.tiles,
+        "sharp_indices": np.flatnonzero(detection.labels).tolist(),
+        "outlier_indices": []
+        if detection.outliers is None
+        else np.flatnonzero(detection.outliers).tolist(),
+    }
+    if include_sharpness:
+        summary["sharpness"] = np.round(
+            np.asarray(detection.sharpness, dtype=np.float64), 4
+        ).tolist()
+    summary["timings"] = {
+        str(stage): float(seconds) for stage, seconds in detection.timings.items()
+    }
+    summary["model"] = {str(key): str(value) for key, value in detection.model.items()}
+    summary["mslnet_version"] = mslcore.__version__
+    return summary
+
+
+def _write_atomically(path, write: Callable[[IO[bytes]], object]) -> None:
+    path = Path(path)
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            write(stream)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.chmod(temporary, 0o644)
+        os.replace(temporary, path)
+    except BaseException:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+        raise
