@@ -45,11 +45,11 @@ def curves_path(output: str | Path, fmt: str) -> Path:
 
 def write_curves(path: str | Path, curves: Curves, *, format: str | None = None) -> None:
     """Write ``curves`` to ``path`` atomically; ``format`` defaults to the extension's."""
-    from mslcore.io import _write_atomically
+    from mslcore.io import write_atomically
 
     fmt = _format(path, format)
     data = curves_bytes(curves, fmt)
-    _write_atomically(path, lambda stream: stream.write(data))
+    write_atomically(path, lambda stream: stream.write(data))
 
 
 def curves_bytes(curves: Curves, fmt: str) -> bytes:

@@ -28,7 +28,7 @@ from mslcore.io.las import LAS_NOISE_CLASS, LAS_SHARP_CLASS, LAS_SHARP_CLASS_LEG
 from mslcore.io.mesh import MESH_SAMPLINGS
 from mslcore.io.ply import VIEWERS, ply_vertex_array
 from mslcore.io.reading import read_cloud
-from mslcore.io.writing import _write_atomically, detection_summary, write_detection
+from mslcore.io.writing import detection_summary, write_atomically, write_detection
 
 __all__ = [
     "EXTENSIONS",
@@ -44,7 +44,6 @@ __all__ = [
     "VIEWERS",
     "CloudInfo",
     "PointCloud",
-    "_write_atomically",
     "detect_format",
     "detection_summary",
     "inspect_cloud",
@@ -52,5 +51,6 @@ __all__ = [
     "ply_vertex_array",
     "read_cloud",
     "validate_points",
+    "write_atomically",
     "write_detection",
 ]

@@ -27,7 +27,7 @@ from mslcore.io.las import _labeled_las
 from mslcore.io.ply import VIEWERS, _write_ply
 from mslcore.result import Detection
 
-__all__ = ["detection_summary", "write_detection"]
+__all__ = ["detection_summary", "write_atomically", "write_detection"]
 
 
 def write_detection(
@@ -84,16 +84,16 @@ def write_detection(
             f"the detection has {detection.n_points} points but the cloud {cloud.n_points}"
         )
     if fmt == "ply":
-        _write_atomically(path, lambda stream: _write_ply(stream, cloud, detection, ascii, viewer))
+        write_atomically(path, lambda stream: _write_ply(stream, cloud, detection, ascii, viewer))
     elif fmt == "json":
         summary = detection_summary(detection, include_sharpness=include_sharpness)
         text = json.dumps(summary, allow_nan=False, separators=(",", ":")).encode()
-        _write_atomically(path, lambda stream: stream.write(text))
+        write_atomically(path, lambda stream: stream.write(text))
     elif fmt == "npz":
-        _write_atomically(path, lambda stream: _write_npz(stream, detection))
+        write_atomically(path, lambda stream: _write_npz(stream, detection))
     else:
         las = _labeled_las(cloud.las, detection, sharp_class)
-        _write_atomically(path, lambda stream: las.write(stream, do_compress=fmt == "laz"))
+        write_atomically(path, lambda stream: las.write(stream, do_compress=fmt == "laz"))
 
 
 def detection_summary(detection: Detection, *, include_sharpness: bool = True) -> dict:
@@ -124,7 +124,16 @@ def detection_summary(detection: Detection, *, include_sharpness: bool = True) -
     return summary
 
 
-def _write_atomically(path, write: Callable[[IO[bytes]], object]) -> None:
+def write_atomically(path, write: Callable[[IO[bytes]], object]) -> None:
+    """Write a file whole or not at all.
+
+    path : str or os.PathLike of the file; its directory must exist.
+    write : called once with a temporary file in that directory, open for binary writing.
+
+    The temporary file is flushed, synced, given mode 0644 and moved over ``path``
+    (``os.replace``). On any exception, ``KeyboardInterrupt`` included, it is deleted, ``path``
+    is left as it was and the exception propagates.
+    """
     path = Path(path)
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
     try:
