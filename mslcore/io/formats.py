@@ -17,6 +17,7 @@ from mslcore.io.text import _numbers
 
 __all__ = ["EXTENSIONS", "INPUT_FORMATS", "detect_format", "output_format_for"]
 
+#: the formats ``read_cloud`` reads ("mesh": OBJ, OFF or STL).
 INPUT_FORMATS = ("ply", "xyz", "npy", "npz", "mesh", "las", "laz", "e57")
 
 #: file-name extension -> input format (and, for meshes, the trimesh file type).

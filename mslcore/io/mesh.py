@@ -18,6 +18,7 @@ from mslcore.io.cloud import PointCloud
 
 __all__ = ["MESH_SAMPLINGS"]
 
+#: ``read_cloud(mesh_sampling=)``: a mesh's vertices, or points sampled on its faces.
 MESH_SAMPLINGS = ("vertices", "surface")
 
 

@@ -23,6 +23,7 @@ from mslcore.result import Detection
 
 __all__ = ["VIEWERS", "ply_vertex_array"]
 
+#: ``write_detection(viewer=)``: CloudCompare gets ``scalar_sharpness``, MeshLab ``quality``.
 VIEWERS = ("cloudcompare", "meshlab")
 
 # names the PLY writer sets itself; input properties of these names are replaced, not repeated.
