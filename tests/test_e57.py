@@ -1,4 +1,4 @@
-"""Tests of E57 input (mslcore.e57 through mslcore.io): posed scans merged, properties kept,
+"""Tests of E57 input (mslcore.io.e57 through mslcore.io): posed scans merged, properties kept,
 hostile and empty files refused with one line.
 
 Every file is written here with pye57 (``E57.write_scan_raw``), or, for what that cannot write
@@ -19,8 +19,9 @@ from plyfile import PlyData
 from pye57 import libe57
 from scipy.spatial.transform import Rotation
 
-from mslcore import e57, io
+from mslcore import io
 from mslcore.errors import InputError
+from mslcore.io import e57
 from mslcore.result import Detection
 
 N0, N1 = 300, 400
@@ -182,7 +183,7 @@ def test_declared_counts_above_max_points_are_refused_before_reading(two_scans, 
     data = bytearray(path.read_bytes())
     data[2000:2100] = bytes(100)  # a corrupt body is never reached
     path.write_bytes(bytes(data))
-    monkeypatch.setattr(io, "MAX_POINTS", N0 + N1 - 1)
+    monkeypatch.setattr(io.cloud, "MAX_POINTS", N0 + N1 - 1)
     for read in (lambda p: io.read_cloud(p, mesh_points=16), io.inspect_cloud):
         with pytest.raises(InputError) as info:
             read(path)

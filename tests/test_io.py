@@ -208,7 +208,7 @@ def test_too_large_is_refused_from_the_header(tmp_path, monkeypatch):
     write_ply_file(tmp_path / "c.ply", xyz_fields(box_points()))
     write_las_file(tmp_path / "c.las", geo_points())
     np.save(tmp_path / "c.npy", box_points())
-    monkeypatch.setattr(io, "MAX_POINTS", N - 1)
+    monkeypatch.setattr(io.cloud, "MAX_POINTS", N - 1)
     for name in ("c.ply", "c.las", "c.npy"):
         with pytest.raises(InputError, match=f"{N}") as caught:
             io.read_cloud(tmp_path / name, mesh_points=io.MIN_POINTS)

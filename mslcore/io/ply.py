@@ -1,0 +1,186 @@
+"""PLY in and out: vertex elements read through plyfile, labeled vertices written here.
+
+Reading checks the header's element counts against the file's size (``mslcore.io.headers``),
+then lets plyfile parse the file; a PLY with faces is sampled as a mesh when asked
+(``mslcore.io.mesh``). Writing does not go through plyfile: ``PlyElement.describe`` needs a
+cloud's whole structured array, and a 20M-point cloud's records would be about 600 MB more at
+once, so the writer builds and writes the records ``_WRITE_CHUNK`` points at a time.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+import mslcore
+from mslcore.errors import InputError
+from mslcore.io import headers
+from mslcore.io.cloud import _NORMAL_NAMES, PointCloud, _check_count
+from mslcore.io.mesh import _read_mesh
+from mslcore.result import Detection
+
+__all__ = ["VIEWERS", "ply_vertex_array"]
+
+#: ``write_detection(viewer=)``: CloudCompare gets ``scalar_sharpness``, MeshLab ``quality``.
+VIEWERS = ("cloudcompare", "meshlab")
+
+# names the PLY writer sets itself; input properties of these names are replaced, not repeated.
+_WRITTEN_NAMES = {
+    "x",
+    "y",
+    "z",
+    "nx",
+    "ny",
+    "nz",
+    "sharp",
+    "sharpness",
+    "outlier",
+    "scalar_sharpness",
+    "quality",
+}
+
+_PLY_TYPES = {
+    "i1": "char",
+    "u1": "uchar",
+    "i2": "short",
+    "u2": "ushort",
+    "i4": "int",
+    "u4": "uint",
+    "f4": "float",
+    "f8": "double",
+}
+
+_WRITE_CHUNK = 1 << 20  # PLY records built and written at a time (~30 MB)
+
+
+def _split_normals(table: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None, dict]:
+    points = np.empty((len(table["x"]), 3), dtype=np.float64)
+    for axis, name in enumerate("xyz"):
+        points[:, axis] = table[name]
+    normals = None
+    if all(name in table for name in _NORMAL_NAMES):
+        normals = np.column_stack([table[name] for name in _NORMAL_NAMES])
+    skip = {"x", "y", "z", *(_NORMAL_NAMES if normals is not None else ())}
+    return points, normals, {name: values for name, values in table.items() if name not in skip}
+
+
+def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> PointCloud:
+    from plyfile import PlyData
+
+    header = headers.ply_header(path)  # element counts checked against the file's size
+    counts = {element.name: element.count for element in header.elements}
+    if "vertex" not in counts:
+        raise InputError(f"{path.name!r} has no vertex element", "unreadable")
+    _check_count(counts["vertex"], repr(path.name))
+    if mesh_sampling == "surface" and counts.get("face", 0) > 0:
+        return _read_mesh(path, "ply", mesh_sampling, mesh_points, seed)
+    vertex = PlyData.read(str(path))["vertex"].data
+    names = vertex.dtype.names or ()
+    if not all(name in names for name in "xyz"):
+        raise InputError(
+            f"{path.name!r}: the vertex element has no x, y, z properties", "bad_shape"
+        )
+    # coordinates straight from the (memory-mapped) file into float64: no second full copy
+    table = {
+        name: vertex[name] if name in ("x", "y", "z") else np.array(vertex[name])
+        for name in names
+        if vertex.dtype[name].kind in "biuf"
+    }
+    points, normals, properties = _split_normals(table)
+    return PointCloud(points, normals, properties, "ply")
+
+
+def ply_vertex_array(
+    cloud: PointCloud,
+    detection: Detection,
+    viewer: str | None = None,
+    rows: slice = slice(None),
+    xyz_dtype: np.dtype | None = None,
+) -> np.ndarray:
+    """The PLY vertex records of a detection: (n,) structured little-endian array, in file order.
+
+    rows : the records of a contiguous slice of the points only (the writer goes chunk by
+        chunk, so a large cloud's records never exist whole).
+    xyz_dtype : the coordinates' type; default float32 when that is lossless for these rows,
+        else float64 (``_ply_xyz_dtype`` decides it once for a whole cloud).
+    """
+    points = np.asarray(detection.points if cloud is None else cloud.points)[rows]
+    if xyz_dtype is None:
+        xyz_dtype = _ply_xyz_dtype(points)
+    columns: list[tuple[str, np.ndarray]] = [
+        (axis, points[:, i].astype(xyz_dtype)) for i, axis in enumerate("xyz")
+    ]
+    for name, values in cloud.properties.items():
+        if name not in _WRITTEN_NAMES and np.ndim(values) == 1:
+            columns.append((name, _ply_values(np.asarray(values)[rows])))
+    normals = np.asarray(detection.normals[rows], dtype=np.float32)
+    columns += [(axis, normals[:, i]) for i, axis in enumerate(_NORMAL_NAMES)]
+    sharpness = np.asarray(detection.sharpness[rows], dtype=np.float32)
+    columns.append(("sharp", np.asarray(detection.labels[rows]).astype(np.uint8)))
+    columns.append(("sharpness", sharpness))
+    columns.append(("outlier", detection.outlier_flags(rows)))
+    if viewer == "cloudcompare":
+        columns.append(("scalar_sharpness", sharpness))
+    elif viewer == "meshlab":
+        columns.append(("quality", sharpness))
+    dtype = np.dtype([(name, values.dtype.newbyteorder("<")) for name, values in columns])
+    records = np.empty(len(points), dtype=dtype)
+    for name, values in columns:
+        records[name] = values
+    return records
+
+
+def _ply_xyz_dtype(points: np.ndarray, chunk: int = 1 << 20) -> np.dtype:
+    """float32 when every coordinate survives the cast to it, else float64 (chunk by chunk)."""
+    for start in range(0, len(points), chunk):
+        part = np.asarray(points[start : start + chunk], dtype=np.float64)
+        if not np.array_equal(part.astype(np.float32), part):
+            return np.dtype(np.float64)
+    return np.dtype(np.float32)
+
+
+def _ply_values(values: np.ndarray) -> np.ndarray:
+    """Cast a property to a type PLY has (bool -> uint8, 64-bit ints -> int32 or float64)."""
+    if values.dtype == bool:
+        return values.astype(np.uint8)
+    if values.dtype.kind in "iu" and values.dtype.itemsize == 8:
+        if values.size == 0 or (values.min() >= -(2**31) and values.max() < 2**31):
+            return values.astype(np.int32)
+        return values.astype(np.float64)
+    if values.dtype.kind == "f" and values.dtype.itemsize == 2:
+        return values.astype(np.float32)
+    return values
+
+
+def _write_ply(
+    stream: IO[bytes], cloud: PointCloud, detection: Detection, ascii: bool, viewer
+) -> None:
+    xyz_dtype = _ply_xyz_dtype(cloud.points)
+    records = ply_vertex_array(cloud, detection, viewer, slice(0, 1), xyz_dtype)  # the layout
+    model = " ".join(f"{key}={value}" for key, value in detection.model.items())
+    lines = [
+        "ply",
+        "format ascii 1.0" if ascii else "format binary_little_endian 1.0",
+        f"comment mslnet {mslcore.__version__} {model} threshold={detection.threshold:g} band={detection.band} min_feature_points={detection.min_feature_points} network_points={detection.network_points} tiles={detection.tiles}".replace(
+            "\n", " "
+        ),
+        f"element vertex {cloud.n_points}",
+    ]
+    lines += [
+        f"property {_PLY_TYPES[records.dtype[name].str[1:]]} {name}" for name in records.dtype.names
+    ]
+    lines.append("end_header")
+    stream.write(("\n".join(lines) + "\n").encode("ascii", "replace"))
+    formats = []
+    for name in records.dtype.names:
+        kind = records.dtype[name]
+        formats.append("%d" if kind.kind in "iu" else "%.9g" if kind.itemsize == 4 else "%.17g")
+    for start in range(0, cloud.n_points, _WRITE_CHUNK):
+        rows = slice(start, min(cloud.n_points, start + _WRITE_CHUNK))
+        records = ply_vertex_array(cloud, detection, viewer, rows, xyz_dtype)
+        if ascii:
+            np.savetxt(stream, records, fmt=formats, delimiter=" ")
+        else:
+            stream.write(memoryview(records.view(np.uint8)))
