@@ -4,7 +4,8 @@ A job of more than ``MSLNET_TILE_POINTS`` points runs in three steps, any of the
 
 1. **plan** (``mslnet.detect``): read the cloud, flag its outliers, plan the other points
    (``mslcore.pipeline.plan_cloud``: the k-d tiles and the cloud's frozen scale), write them in
-   tile order and the plan (with the outlier flags) to the job's ``work/`` folder, record ``tiles`` and queue one ``mslnet.tile`` task per tile;
+   tile order and the plan (with the outlier flags) to the job's ``work/`` folder, record
+   ``tiles`` and queue one ``mslnet.tile`` task per tile;
 2. **tiles** (``mslnet.tile``, job id and tile number): score one tile
    (``mslcore.pipeline.score_tile``) from ``work/`` (its core is one contiguous block of
    ``points.npy``, memory-mapped, and its halo a few slices of its neighbours'), write its
