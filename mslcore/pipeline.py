@@ -1,5 +1,6 @@
 """The one pipeline: outliers -> [simplify] -> tiles -> graph -> neighbourhoods -> normals
--> descriptors -> network -> specks, at the cloud's own resolution and in memory bounded by the tile size.
+-> descriptors -> network -> specks, at the cloud's own resolution and in memory bounded by the
+tile size.
 
 ``detect`` is shared by the CLI, the worker, evaluation and tests; training describes clouds
 with the same ``compute_features``, so training and inference cannot drift apart.
