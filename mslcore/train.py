@@ -373,10 +373,11 @@ def training_targets(
     ((n,) bool; None: all)."""
     standard, thin = y.astype(np.float32), y_thin.astype(np.float32)
     if teacher is not None and mix > 0:
-        rows = slice(None) if taught is None else np.flatnonzero(taught)
-        guess = teacher.predict_bands(x[rows], ("standard", "thin"))
-        standard[rows] = mix * guess["standard"] + (1 - mix) * standard[rows]
-        thin[rows] = mix * guess["thin"] + (1 - mix) * thin[rows]
+        # every row through the teacher, a batch at a time: x[taught] would copy the descriptors
+        guess = teacher.predict_bands(x, ("standard", "thin"))
+        rows = slice(None) if taught is None else taught
+        standard[rows] = mix * guess["standard"][rows] + (1 - mix) * standard[rows]
+        thin[rows] = mix * guess["thin"][rows] + (1 - mix) * thin[rows]
     return torch.from_numpy(standard), torch.from_numpy(thin)
 
 
