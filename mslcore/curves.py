@@ -52,6 +52,9 @@ CHUNK = 65_536  # sharp points per batch of the contraction
 NODE_SPACING = 0.7  # h between nodes
 TANGENT_K = 10  # nodes whose principal line is a node's tangent
 TANGENT_RADIUS = 3.5  # h
+SMALL_K = 6  # nodes of the smaller neighbourhood a tangent is also read from
+SMALL_RADIUS = 2.0  # h
+LINEAR_RATIO = 0.08  # second over first eigenvalue of a neighbourhood that is a line, at most
 LINK_K = 8  # nearest nodes a node picks its neighbours ahead and behind from
 LINK_RADIUS = 3.0  # h: the next node along a curve is 1-2 h away
 LINK_CONE = 0.7  # cos of the half-angle of the cone a node looks for its neighbours in
@@ -357,19 +360,30 @@ class _Tracer:
     # ---------------------------------------------------------------- 3. chains
 
     def tangents(self, nodes) -> tuple[np.ndarray, np.ndarray]:
-        """(q, 3) unit tangents and (q,) bool: the node's neighbourhood is a line."""
+        """(q, 3) unit tangents and (q,) bool: the node's neighbourhood is a line.
+
+        The neighbourhood is read at two scales: TANGENT_K nodes within TANGENT_RADIUS, and
+        the nearest SMALL_K of them within SMALL_RADIUS, which still look like a line where
+        the wider one bends (a hole a few h across) or takes in a parallel edge close by."""
         k = min(TANGENT_K, len(nodes))
         dist, nbr = cKDTree(nodes).query(nodes, k=k, distance_upper_bound=TANGENT_RADIUS * self.h)
         dist, nbr = dist.reshape(len(nodes), k), nbr.reshape(len(nodes), k)
         valid = nbr < len(nodes)
         nbr = np.where(valid, nbr, np.arange(len(nodes))[:, None])
         Y = nodes[nbr]
-        w = valid.astype(np.float64)
-        centre = np.einsum("qk,qkd->qd", w, Y) / w.sum(axis=1, keepdims=True)
-        D = Y - centre[:, None, :]
-        values, vectors = np.linalg.eigh(np.einsum("qk,qki,qkj->qij", w, D, D))
-        linear = (values[:, 1] <= 0.08 * values[:, 2]) & (valid.sum(axis=1) >= 3)
-        return vectors[:, :, 2], linear
+        tangent, linear = None, None
+        for w in (valid, valid & (np.arange(k) < SMALL_K) & (dist <= SMALL_RADIUS * self.h)):
+            w = w.astype(np.float64)
+            centre = np.einsum("qk,qkd->qd", w, Y) / w.sum(axis=1, keepdims=True)
+            D = Y - centre[:, None, :]
+            values, vectors = np.linalg.eigh(np.einsum("qk,qki,qkj->qij", w, D, D))
+            line = (values[:, 1] <= LINEAR_RATIO * values[:, 2]) & (w.sum(axis=1) >= 3)
+            if tangent is None:
+                tangent, linear = vectors[:, :, 2], line
+            else:
+                tangent = np.where((line & ~linear)[:, None], vectors[:, :, 2], tangent)
+                linear = linear | line
+        return tangent, linear
 
     def links(self, nodes, tangent, linear) -> np.ndarray:
         """(q, 2) int64 the mutual ahead/behind neighbours of each linear node, -1 for none."""
