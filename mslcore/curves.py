@@ -59,6 +59,8 @@ LINK_K = 8  # nearest nodes a node picks its neighbours ahead and behind from
 LINK_RADIUS = 3.0  # h: the next node along a curve is 1-2 h away
 LINK_CONE = 0.7  # cos of the half-angle of the cone a node looks for its neighbours in
 CLUSTER_RADIUS = 3.0  # h: chain ends and tangent-less nodes this close gather into one meeting
+REACH = 4.0  # h: how far ahead of a chain end its corner may lie
+MEET_SIDE = 1.0  # h: how far beside a chain end's way ahead its corner may lie
 GAP_CONE = 0.9  # cos of the angle up to which ends across a gap face each other
 END_NODES = 6  # nodes whose line gives the direction out of a chain end
 MIN_CHAIN = 3  # nodes of a chain, at least
@@ -476,6 +478,8 @@ class _Tracer:
             elif len(ends) >= 2:
                 corner_of[ends] = len(corners)
                 corners.append(_meeting_point(end_pos[ends], end_dir[ends], h))
+        self.meet_ahead(end_pos, end_dir, partner, corner_of, corners)
+        self.snap_to_corners(end_pos, end_dir, partner, corner_of, corners)
         self.join_gaps(end_pos, end_dir, partner, corner_of)
         curves = [(c, True, (-1, -1)) for c, closed in chains if closed]
         seen = np.zeros(len(open_ids), dtype=bool)
@@ -505,6 +509,59 @@ class _Tracer:
                 node_ids, _, _ = walk(2 * piece)
                 curves.append((node_ids, True, (-1, -1)))
         return curves, corners
+
+    def meet_ahead(self, end_pos, end_dir, partner, corner_of, corners) -> None:
+        """Place a corner where the ways ahead of free ends (no partner, no corner) meet: two
+        or more ends whose rays, up to REACH h long, pass within MEET_SIDE h of one another
+        and turn into each other (a corner whose last h or two were not detected)."""
+        h = self.h
+        free = np.flatnonzero((partner < 0) & (corner_of < 0))
+        if len(free) < 2:
+            return
+        pairs = cKDTree(end_pos[free]).query_pairs(2 * REACH * h, output_type="ndarray")
+        if not len(pairs):
+            return
+        i, j = free[pairs[:, 0]], free[pairs[:, 1]]
+        di, dj = end_dir[i], end_dir[j]
+        b = np.einsum("pd,pd->p", di, dj)
+        w = end_pos[i] - end_pos[j]
+        d, e = np.einsum("pd,pd->p", di, w), np.einsum("pd,pd->p", dj, w)
+        # closest points of the two rays, s along i's and t along j's, each in [0, REACH h]
+        s = np.clip((b * e - d) / np.maximum(1.0 - b * b, 1e-12), 0.0, REACH * h)
+        t = np.clip(e + b * s, 0.0, REACH * h)
+        s = np.clip(b * t - d, 0.0, REACH * h)
+        gap = np.linalg.norm(w + s[:, None] * di - t[:, None] * dj, axis=1)
+        meet = (gap <= MEET_SIDE * h) & (b > -self.cos_corner) & (i // 2 != j // 2)
+        if not meet.any():
+            return
+        group = _components(len(end_pos), np.stack([i[meet], j[meet]], axis=1))
+        for g in np.unique(group[np.concatenate([i[meet], j[meet]])]):
+            ends = np.flatnonzero(group == g)
+            corner_of[ends] = len(corners)
+            corners.append(_meeting_point(end_pos[ends], end_dir[ends], h))
+
+    def snap_to_corners(self, end_pos, end_dir, partner, corner_of, corners) -> None:
+        """Free ends with a corner ahead, up to REACH h away and within MEET_SIDE h of their
+        way ahead, end at that corner (the nearest such)."""
+        h = self.h
+        free = np.flatnonzero((partner < 0) & (corner_of < 0))
+        if not len(free) or not corners:
+            return
+        C = np.asarray(corners)
+        dist, near = cKDTree(C).query(end_pos[free], k=min(4, len(C)))
+        dist, near = dist.reshape(len(free), -1), near.reshape(len(free), -1)
+        for row, e in enumerate(free):
+            for r, c in zip(dist[row], near[row]):
+                if not r <= REACH * h:
+                    break
+                v = C[c] - end_pos[e]
+                along = v @ end_dir[e]
+                if (
+                    along >= -MEET_SIDE * h
+                    and np.linalg.norm(v - along * end_dir[e]) <= MEET_SIDE * h
+                ):
+                    corner_of[e] = c
+                    break
 
     def join_gaps(self, end_pos, end_dir, partner, corner_of) -> None:
         """Pair free ends (no partner, no corner) that face each other up to ``gap`` h apart,
