@@ -61,6 +61,8 @@ LINK_CONE = 0.7  # cos of the half-angle of the cone a node looks for its neighb
 CLUSTER_RADIUS = 3.0  # h: chain ends and tangent-less nodes this close gather into one meeting
 REACH = 4.0  # h: how far ahead of a chain end its corner may lie
 MEET_SIDE = 1.0  # h: how far beside a chain end's way ahead its corner may lie
+GAP_SIDE = 2.5  # h: how far beside a chain end's way ahead the end across a long gap may lie
+SHORT_GAP = 4.0  # h: up to which a gap is bridged in GAP_CONE alone
 GAP_CONE = 0.9  # cos of the angle up to which ends across a gap face each other
 END_NODES = 6  # nodes whose line gives the direction out of a chain end
 MIN_CHAIN = 3  # nodes of a chain, at least
@@ -164,7 +166,7 @@ def trace_curves(
     *,
     spacing: float | None = None,
     corner_angle: float = 40.0,
-    gap: float = 4.0,
+    gap: float = 10.0,
     min_length: float = 2.0,
     tolerance: float = 0.3,
 ) -> Curves:
@@ -187,7 +189,8 @@ def trace_curves(
         Degrees: a chain splits where its direction turns by more than this, and two chain ends
         continue one another when their directions differ by less.
     gap : float
-        Chain ends facing each other up to this many h apart are joined across the gap.
+        Chain ends facing each other up to this many h apart are joined across the gap (one
+        beyond SHORT_GAP h only where each lies within GAP_SIDE h of the other's way ahead).
     min_length : float
         Curves shorter than this many h, meeting no corner, are left out (stray detections).
     tolerance : float
@@ -565,19 +568,26 @@ class _Tracer:
 
     def join_gaps(self, end_pos, end_dir, partner, corner_of) -> None:
         """Pair free ends (no partner, no corner) that face each other up to ``gap`` h apart,
-        nearest first."""
+        nearest first: each end's way ahead points at the other (within GAP_CONE) and, across
+        a gap longer than SHORT_GAP h, passes within GAP_SIDE h of it: a long gap is bridged
+        only along a straight course."""
+        h = self.h
         free = np.flatnonzero((partner < 0) & (corner_of < 0))
         if len(free) < 2:
             return
-        pairs = cKDTree(end_pos[free]).query_pairs(self.gap * self.h, output_type="ndarray")
+        pairs = cKDTree(end_pos[free]).query_pairs(self.gap * h, output_type="ndarray")
         if not len(pairs):
             return
         i, j = free[pairs[:, 0]], free[pairs[:, 1]]
         step = end_pos[j] - end_pos[i]
         length = np.maximum(np.linalg.norm(step, axis=1), 1e-300)
+        ahead_i = np.einsum("pd,pd->p", end_dir[i], step)
+        ahead_j = -np.einsum("pd,pd->p", end_dir[j], step)
+        side = np.sqrt(np.maximum(length**2 - np.minimum(ahead_i, ahead_j) ** 2, 0.0))
         facing = (
-            (np.einsum("pd,pd->p", end_dir[i], step) >= GAP_CONE * length)
-            & (np.einsum("pd,pd->p", end_dir[j], -step) >= GAP_CONE * length)
+            (ahead_i >= GAP_CONE * length)
+            & (ahead_j >= GAP_CONE * length)
+            & ((length <= SHORT_GAP * h) | (side <= GAP_SIDE * h))
             & (i // 2 != j // 2)
         )
         for p in np.argsort(np.where(facing, length, np.inf))[: int(facing.sum())]:
