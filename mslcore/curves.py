@@ -58,6 +58,10 @@ LINEAR_RATIO = 0.08  # second over first eigenvalue of a neighbourhood that is a
 LINK_K = 8  # nearest nodes a node picks its neighbours ahead and behind from
 LINK_RADIUS = 3.0  # h: the next node along a curve is 1-2 h away
 LINK_CONE = 0.7  # cos of the half-angle of the cone a node looks for its neighbours in
+LOOP_LINK = 2.5  # h: nodes this close belong to one group when small loops are sought
+LOOP_SIZE = 8.0  # h: a small loop is at most this wide
+LOOP_NODES = 8  # nodes of a small loop, at least
+LOOP_TOLERANCE = 0.5  # h: RMS deviation up to which a small loop is a circle
 CLUSTER_RADIUS = 3.0  # h: chain ends and tangent-less nodes this close gather into one meeting
 REACH = 4.0  # h: how far ahead of a chain end its corner may lie
 MEET_SIDE = 1.0  # h: how far beside a chain end's way ahead its corner may lie
@@ -259,7 +263,9 @@ class _Tracer:
         nodes, owner = self.nodes(X)
         if len(nodes) < 2:
             return [], np.zeros((0, 3))
+        loops, taken = self.small_loops(nodes)
         tangent, linear = self.tangents(nodes)
+        linear &= ~taken
         links = self.links(nodes, tangent, linear)
         order, starts, closed = _walk_chains(links)
         # chains of one or two nodes are duplicates beside a chain or scraps where curves
@@ -267,10 +273,12 @@ class _Tracer:
         lengths = np.diff(starts)
         loose = ~linear
         loose[order[np.repeat(lengths < MIN_CHAIN, lengths)]] = True
+        loose &= ~taken
         chains = []
         for t in np.flatnonzero(lengths >= MIN_CHAIN):
             chains += self.split_turns(nodes, order[starts[t] : starts[t + 1]], bool(closed[t]))
         curves, corners = self.assemble(nodes, chains, loose)
+        curves += [(loop, True, (-1, -1)) for loop in loops]
         # each sharp point goes with its node's curve (a node where a curve turns into the
         # next ends both: it goes with the first)
         curve_of = np.full(len(nodes), -1, dtype=np.int64)
@@ -361,6 +369,34 @@ class _Tracer:
             [np.bincount(owner, X[:, d], minlength=len(count)) for d in range(3)], axis=1
         )
         return nodes / count[:, None], owner
+
+    def small_loops(self, nodes) -> tuple[list[np.ndarray], np.ndarray]:
+        """Rings of nodes too tight to chain (a hole a few h across): each group of nodes,
+        linked up to LOOP_LINK h, at most LOOP_SIZE h across and at least LOOP_NODES strong,
+        that a circle fits. Returns their node ids in order around the circle, and (q,) bool:
+        the nodes they take."""
+        h, tol = self.h, LOOP_TOLERANCE * self.h
+        taken = np.zeros(len(nodes), dtype=bool)
+        pairs = cKDTree(nodes).query_pairs(LOOP_LINK * h, output_type="ndarray")
+        group = _components(len(nodes), pairs)
+        order = np.argsort(group, kind="stable")
+        bounds = np.flatnonzero(np.diff(group[order])) + 1
+        loops = []
+        for ids in np.split(order, bounds):
+            if len(ids) < LOOP_NODES or np.ptp(nodes[ids], axis=0).max() > LOOP_SIZE * h:
+                continue
+            Y = nodes[ids]
+            centre = Y.mean(axis=0)
+            vt = np.linalg.svd(Y - centre, full_matrices=False)[2]
+            if len(vt) < 3:
+                continue
+            D = Y - centre
+            ids = ids[np.argsort(np.arctan2(D @ vt[1], D @ vt[0]))]
+            Y = nodes[ids]
+            if _fit_arc(Y, slice(0, len(Y)), centre, vt, True, tol, h) is not None:
+                loops.append(ids)
+                taken[ids] = True
+        return loops, taken
 
     # ---------------------------------------------------------------- 3. chains
 
