@@ -62,6 +62,7 @@ LOOP_LINK = 2.5  # h: nodes this close belong to one group when small loops are 
 LOOP_SIZE = 8.0  # h: a small loop is at most this wide
 LOOP_NODES = 8  # nodes of a small loop, at least
 LOOP_TOLERANCE = 0.5  # h: RMS deviation up to which a small loop is a circle
+T_MARGIN = 3  # nodes from a curve's ends within which no other curve ends at it
 CLUSTER_RADIUS = 3.0  # h: chain ends and tangent-less nodes this close gather into one meeting
 REACH = 4.0  # h: how far ahead of a chain end its corner may lie
 MEET_SIDE = 1.0  # h: how far beside a chain end's way ahead its corner may lie
@@ -547,7 +548,72 @@ class _Tracer:
             if not seen[piece]:
                 node_ids, _, _ = walk(2 * piece)
                 curves.append((node_ids, True, (-1, -1)))
-        return curves, corners
+        return self.meet_curves(nodes, curves, corners), corners
+
+    def meet_curves(self, nodes, curves, corners) -> list:
+        """T-junctions: a free curve end whose way ahead, up to REACH h, passes within
+        MEET_SIDE h of another curve's node (one at least T_MARGIN nodes from that curve's
+        ends) ends at a new corner there, where that curve is split in two."""
+        h = self.h
+        ends = [
+            (i, side)
+            for i, (_, closed, at) in enumerate(curves)
+            if not closed
+            for side in (0, 1)
+            if at[side] < 0
+        ]
+        if not ends:
+            return curves
+        inner = np.zeros(len(nodes), dtype=bool)
+        for ids, closed, _ in curves:
+            inner[ids if closed else ids[T_MARGIN : len(ids) - T_MARGIN]] = True
+        candidates = np.flatnonzero(inner)
+        if not len(candidates):
+            return curves
+        tree = cKDTree(nodes[candidates])
+        hits = []
+        for i, side in ends:
+            ids = curves[i][0]
+            tail = ids[:END_NODES][::-1] if side == 0 else ids[-END_NODES:]
+            tip, direction = nodes[tail[-1]], _end_direction(nodes[tail])
+            near = candidates[tree.query_ball_point(tip, REACH * h)]
+            near = near[~np.isin(near, ids)]
+            if not len(near):
+                continue
+            v = nodes[near] - tip
+            along = v @ direction
+            off = np.linalg.norm(v - along[:, None] * direction, axis=1)
+            ok = (along >= 0) & (off <= MEET_SIDE * h)
+            if ok.any():
+                hits.append((i, side, near[ok][np.argmin(along[ok])], tip, direction))
+        curves = list(curves)
+        for i, side, node, tip, direction in hits:
+            if curves[i][2][side] >= 0:
+                continue
+            for j, (ids, closed, at) in enumerate(curves):
+                k = np.flatnonzero(ids == node)
+                if j == i or not len(k):
+                    continue
+                k = int(k[0])
+                if not closed and not T_MARGIN <= k < len(ids) - T_MARGIN:
+                    continue
+                around = ids[max(k - 2, 0) : k + 3]
+                course = np.linalg.svd(nodes[around] - nodes[around].mean(axis=0))[2][0]
+                c = len(corners)
+                corners.append(
+                    _meeting_point(np.stack([tip, nodes[node]]), np.stack([direction, course]), h)
+                )
+                if closed:
+                    rolled = np.roll(ids, -k)
+                    curves[j] = (np.append(rolled, rolled[0]), False, (c, c))
+                else:
+                    curves[j] = (ids[: k + 1], False, (at[0], c))
+                    curves.append((ids[k:], False, (c, at[1])))
+                stem = list(curves[i][2])
+                stem[side] = c
+                curves[i] = (curves[i][0], False, tuple(stem))
+                break
+        return curves
 
     def meet_ahead(self, end_pos, end_dir, partner, corner_of, corners) -> None:
         """Place a corner where the ways ahead of free ends (no partner, no corner) meet: two
