@@ -63,6 +63,8 @@ LOOP_SIZE = 8.0  # h: a small loop is at most this wide
 LOOP_NODES = 8  # nodes of a small loop, at least
 LOOP_TOLERANCE = 0.5  # h: RMS deviation up to which a small loop is a circle
 T_MARGIN = 3  # nodes from a curve's ends within which no other curve ends at it
+REFINE = 3.0  # h: how far the lines ending at a corner may move it
+TANGENT_REACH = 3.0  # h along a fitted curve over which the way it leaves a corner is read
 CLUSTER_RADIUS = 3.0  # h: chain ends and tangent-less nodes this close gather into one meeting
 REACH = 4.0  # h: how far ahead of a chain end its corner may lie
 MEET_SIDE = 1.0  # h: how far beside a chain end's way ahead its corner may lie
@@ -289,17 +291,118 @@ class _Tracer:
         point_curve = curve_of[owner]
         by_curve = np.argsort(point_curve, kind="stable")
         bounds = np.searchsorted(point_curve[by_curve], np.arange(len(curves) + 1))
+        indices = [np.sort(sharp[by_curve[bounds[i] : bounds[i + 1]]]) for i in range(len(curves))]
+        corners = np.asarray(corners, dtype=np.float64).reshape(-1, 3)
+        out = [self.fit_curve(nodes, curve, corners, idx) for curve, idx in zip(curves, indices)]
+        moved = self.refine_corners(out, corners)
+        for i, curve in enumerate(curves):
+            if np.isin(curve[2], moved).any():
+                out[i] = self.fit_curve(nodes, curve, corners, indices[i])
+        return self.merge_smooth(nodes, curves, out, corners, indices)
+
+    def fit_curve(self, nodes, curve, corners, indices) -> Curve:
+        """Fit one assembled curve (node ids, closed, corners at its ends): its nodes, led
+        into the corners it ends at."""
+        node_ids, is_closed, ends = curve
+        polyline, core = nodes[node_ids], slice(0, len(node_ids))
+        if not is_closed:
+            head = [corners[ends[0]]] if ends[0] >= 0 else []
+            tail = [corners[ends[1]]] if ends[1] >= 0 else []
+            polyline = np.vstack([*head, polyline, *tail])
+            core = slice(len(head), len(head) + len(node_ids))
+        return self.fit(polyline, core, is_closed, indices, ends)
+
+    def merge_smooth(self, nodes, curves, fitted, corners, indices):
+        """Join the two curves of a corner only they end at where, fitted, they turn by less
+        than the corner angle (the corner was a chain's wobble, not the part's); a curve
+        whose two ends meet so is closed. Answers the curves and the corners left."""
+        attached: dict[int, list[tuple[int, int]]] = {}
+        for i, c in enumerate(fitted):
+            if not c.closed:
+                for side in (0, 1):
+                    if c.corners[side] >= 0:
+                        attached.setdefault(c.corners[side], []).append((i, side))
+        smooth = []
+        for k, at in attached.items():
+            if len(at) == 2:
+                a, b = (_tangent_out(fitted[i], side, self.h) for i, side in at)
+                if -(a @ b) >= self.cos_corner:
+                    smooth.append(k)
+        if not smooth:
+            return fitted, corners
+        curves = [(ids, closed, tuple(ends)) for ids, closed, ends in curves]
+        indices, fitted = list(indices), list(fitted)
+        alive = [True] * len(curves)
+        for k in smooth:
+            at = [
+                (i, side)
+                for i, (_, closed, ends) in enumerate(curves)
+                if alive[i] and not closed
+                for side in (0, 1)
+                if ends[side] == k
+            ]
+            if len(at) != 2:
+                continue
+            (i, si), (j, sj) = at
+            ids_i, _, ends_i = curves[i]
+            if i == j:
+                curves[i] = (ids_i if ids_i[0] != ids_i[-1] else ids_i[:-1], True, (-1, -1))
+            else:
+                ids_j, _, ends_j = curves[j]
+                if si == 0:
+                    ids_i, ends_i = ids_i[::-1], ends_i[::-1]
+                if sj == 1:
+                    ids_j, ends_j = ids_j[::-1], ends_j[::-1]
+                ids = np.concatenate([ids_i, ids_j[1:] if ids_j[0] == ids_i[-1] else ids_j])
+                curves[i] = (ids, False, (ends_i[0], ends_j[1]))
+                indices[i] = np.sort(np.concatenate([indices[i], indices[j]]))
+                alive[j] = False
+            fitted[i] = None
+        # drop the corners joined through, renumber the rest
+        used = np.zeros(len(corners), dtype=bool)
+        for i, (_, closed, ends) in enumerate(curves):
+            if alive[i] and not closed:
+                used[[e for e in ends if e >= 0]] = True
+        keep = used
+        renumber = np.cumsum(keep) - 1
+        corners = corners[keep]
         out = []
-        for i, (node_ids, is_closed, ends) in enumerate(curves):
-            indices = np.sort(sharp[by_curve[bounds[i] : bounds[i + 1]]])
-            polyline, core = nodes[node_ids], slice(0, len(node_ids))
-            if not is_closed:
-                head = [corners[ends[0]]] if ends[0] >= 0 else []
-                tail = [corners[ends[1]]] if ends[1] >= 0 else []
-                polyline = np.vstack([*head, polyline, *tail])
-                core = slice(len(head), len(head) + len(node_ids))
-            out.append(self.fit(polyline, core, is_closed, indices, ends))
-        return out, np.asarray(corners, dtype=np.float64).reshape(-1, 3)
+        for i, (ids, closed, ends) in enumerate(curves):
+            if not alive[i]:
+                continue
+            ends = tuple(int(renumber[e]) if e >= 0 else -1 for e in ends)
+            if fitted[i] is None:
+                out.append(self.fit_curve(nodes, (ids, closed, ends), corners, indices[i]))
+            else:
+                fitted[i].corners = ends
+                out.append(fitted[i])
+        return out, corners
+
+    def refine_corners(self, curves, corners) -> np.ndarray:
+        """Move each corner where two or more fitted lines end onto the point nearest to those
+        lines, where that is at most REFINE h from it (the lines' directions, fitted over
+        whole curves, locate a corner better than the chain ends that placed it). Answers
+        the corners moved."""
+        lines: dict[int, list[Curve]] = {}
+        for c in curves:
+            if c.kind == "line":
+                for k in set(c.corners) - {-1}:
+                    lines.setdefault(k, []).append(c)
+        moved = []
+        for k, at in lines.items():
+            if len(at) < 2:
+                continue
+            pos = np.stack([c.points[0] for c in at])
+            direction = np.stack([c.direction for c in at])
+            projector = np.eye(3)[None] - direction[:, :, None] * direction[:, None, :]
+            A, b = projector.sum(axis=0), np.einsum("eij,ej->i", projector, pos)
+            if np.linalg.cond(A) > 1e3:
+                continue
+            x = np.linalg.solve(A, b)
+            if np.linalg.norm(x - corners[k]) <= REFINE * self.h:
+                corners[k] = x
+                moved.append(k)
+        return np.asarray(moved, dtype=np.int64)
 
     # ---------------------------------------------------------------- 1. centre line
 
@@ -734,6 +837,18 @@ def _end_direction(tail: np.ndarray) -> np.ndarray:
     centred = tail - tail.mean(axis=0)
     axis = np.linalg.svd(centred, full_matrices=False)[2][0]
     return axis if (tail[-1] - tail[0]) @ axis >= 0 else -axis
+
+
+def _tangent_out(curve: Curve, side: int, h: float) -> np.ndarray:
+    """Unit direction in which a fitted curve leaves its end ``side`` (0: start, 1: end):
+    a line's direction, else the chord to the point TANGENT_REACH h along it."""
+    P = curve.points if side == 0 else curve.points[::-1]
+    if curve.kind == "line" or len(P) < 3:
+        d = P[-1] - P[0]
+    else:
+        run = np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))
+        d = P[min(int(np.searchsorted(run, TANGENT_REACH * h)) + 1, len(P) - 1)] - P[0]
+    return d / max(float(np.linalg.norm(d)), 1e-300)
 
 
 def _fits(dist: np.ndarray, tol: float) -> bool:
