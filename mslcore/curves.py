@@ -788,7 +788,11 @@ class _Tracer:
         length = np.maximum(np.linalg.norm(step, axis=1), 1e-300)
         ahead_i = np.einsum("pd,pd->p", end_dir[i], step)
         ahead_j = -np.einsum("pd,pd->p", end_dir[j], step)
-        side = np.sqrt(np.maximum(length**2 - np.minimum(ahead_i, ahead_j) ** 2, 0.0))
+        # the offset across the course both ends agree on
+        course = end_dir[i] - end_dir[j]
+        course /= np.maximum(np.linalg.norm(course, axis=1, keepdims=True), 1e-300)
+        along = np.einsum("pd,pd->p", course, step)
+        side = np.sqrt(np.maximum(length**2 - along**2, 0.0))
         facing = (
             (ahead_i >= GAP_CONE * length)
             & (ahead_j >= GAP_CONE * length)
