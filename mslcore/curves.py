@@ -266,7 +266,7 @@ class _Tracer:
         nodes, owner = self.nodes(X)
         if len(nodes) < 2:
             return [], np.zeros((0, 3))
-        loops, taken = self.small_loops(nodes)
+        loops, taken = self.small_loops(nodes, owner)
         tangent, linear = self.tangents(nodes)
         linear &= ~taken
         links = self.links(nodes, tangent, linear)
@@ -474,11 +474,12 @@ class _Tracer:
         )
         return nodes / count[:, None], owner
 
-    def small_loops(self, nodes) -> tuple[list[np.ndarray], np.ndarray]:
+    def small_loops(self, nodes, owner) -> tuple[list[np.ndarray], np.ndarray]:
         """Rings of nodes too tight to chain (a hole a few h across): each group of nodes,
         linked up to LOOP_LINK h, at most LOOP_SIZE h across and at least LOOP_NODES strong,
-        that a circle fits. Returns their node ids in order around the circle, and (q,) bool:
-        the nodes they take."""
+        that a circle fits. Their nodes move onto the circle through the sharp points they
+        explain (the contraction pulls a tight ring's nodes inwards). Returns the rings'
+        node ids in order around them, and (q,) bool: the nodes they take."""
         h, tol = self.h, LOOP_TOLERANCE * self.h
         taken = np.zeros(len(nodes), dtype=bool)
         pairs = cKDTree(nodes).query_pairs(LOOP_LINK * h, output_type="ndarray")
@@ -496,10 +497,16 @@ class _Tracer:
                 continue
             D = Y - centre
             ids = ids[np.argsort(np.arctan2(D @ vt[1], D @ vt[0]))]
-            Y = nodes[ids]
-            if _fit_arc(Y, slice(0, len(Y)), centre, vt, True, tol, h) is not None:
-                loops.append(ids)
-                taken[ids] = True
+            if _fit_arc(nodes[ids], slice(0, len(ids)), centre, vt, True, tol, h) is None:
+                continue
+            circle = _circle(self.P[np.isin(owner, ids)])
+            if circle is not None:
+                c, normal, radius = circle
+                D = nodes[ids] - c
+                D -= np.outer(D @ normal, normal)
+                nodes[ids] = c + radius * D / np.maximum(np.linalg.norm(D, axis=1), 1e-300)[:, None]
+            loops.append(ids)
+            taken[ids] = True
         return loops, taken
 
     # ---------------------------------------------------------------- 3. chains
@@ -853,6 +860,24 @@ def _tangent_out(curve: Curve, side: int, h: float) -> np.ndarray:
         run = np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))
         d = P[min(int(np.searchsorted(run, TANGENT_REACH * h)) + 1, len(P) - 1)] - P[0]
     return d / max(float(np.linalg.norm(d)), 1e-300)
+
+
+def _circle(points: np.ndarray):
+    """(centre, unit normal, radius) of the circle fitted to points around it (their plane,
+    then an algebraic fit in it), or None where they do not pin one down."""
+    if len(points) < 5:
+        return None
+    centre = points.mean(axis=0)
+    u, v, normal = np.linalg.svd(points - centre, full_matrices=False)[2]
+    D = points - centre
+    x, y = D @ u, D @ v
+    A = np.stack([x, y, np.ones_like(x)], axis=1)
+    sol = np.linalg.lstsq(A, x * x + y * y, rcond=None)[0]
+    cx, cy = sol[0] / 2, sol[1] / 2
+    r2 = sol[2] + cx * cx + cy * cy
+    if not r2 > 0:
+        return None
+    return centre + cx * u + cy * v, normal, float(np.sqrt(r2))
 
 
 def _fits(dist: np.ndarray, tol: float) -> bool:
