@@ -65,6 +65,10 @@ LOOP_TOLERANCE = 0.5  # h: RMS deviation up to which a small loop is a circle
 T_MARGIN = 3  # nodes from a curve's ends within which no other curve ends at it
 REFINE = 3.0  # h: how far the lines ending at a corner may move it
 TANGENT_REACH = 3.0  # h along a fitted curve over which the way it leaves a corner is read
+SUPPORT = 0.5  # of the detection threshold: the sharpness of the points a free end is led on by
+SUPPORT_STEP = 0.5  # h
+SUPPORT_RADIUS = 1.0  # h
+EXTEND = 6.0  # h: how far a free end is led on, at most
 CLUSTER_RADIUS = 2.5  # h: chain ends and tangent-less nodes this close gather into one meeting
 REACH = 4.0  # h: how far ahead of a chain end its corner may lie
 MEET_SIDE = 1.0  # h: how far beside a chain end's way ahead its corner may lie
@@ -236,14 +240,16 @@ def trace_curves(
         raise InputError(f"spacing must be a positive finite number, got {spacing!r}", "bad_input")
     h = float(h)
     sharp = np.flatnonzero(np.asarray(detection.labels, dtype=bool))
+    sharpness = np.asarray(detection.sharpness, dtype=np.float64)
     tracer = _Tracer(
         points[sharp],
-        np.asarray(detection.sharpness, dtype=np.float64)[sharp],
+        sharpness[sharp],
         np.asarray(detection.normals, dtype=np.float64)[sharp],
         h,
         cos_corner=float(np.cos(np.radians(corner_angle))),
         gap=gap,
         tolerance=tolerance,
+        support=points[sharpness >= SUPPORT * detection.threshold],
     )
     curves, corners = tracer.run(sharp)
     curves = [c for c in curves if c.closed or c.length >= min_length * h or max(c.corners) >= 0]
@@ -255,8 +261,9 @@ def trace_curves(
 class _Tracer:
     """The steps of ``trace_curves`` on the sharp points P (m, 3) with weights and normals."""
 
-    def __init__(self, P, weight, normals, h, *, cos_corner, gap, tolerance):
+    def __init__(self, P, weight, normals, h, *, cos_corner, gap, tolerance, support):
         self.P, self.weight, self.normals, self.h = P, weight, normals, h
+        self.support = support
         self.cos_corner, self.gap, self.tolerance = cos_corner, gap, tolerance
 
     def run(self, sharp: np.ndarray) -> tuple[list[Curve], np.ndarray]:
@@ -298,16 +305,17 @@ class _Tracer:
         for i, curve in enumerate(curves):
             if np.isin(curve[2], moved).any():
                 out[i] = self.fit_curve(nodes, curve, corners, indices[i])
-        return self.merge_smooth(nodes, curves, out, corners, indices)
+        curves, out, corners, indices = self.merge_smooth(nodes, curves, out, corners, indices)
+        return self.extend_free_ends(nodes, curves, out, corners, indices), corners
 
-    def fit_curve(self, nodes, curve, corners, indices) -> Curve:
+    def fit_curve(self, nodes, curve, corners, indices, tips=(None, None)) -> Curve:
         """Fit one assembled curve (node ids, closed, corners at its ends): its nodes, led
-        into the corners it ends at."""
+        into the corners it ends at (or, at a free end, to the point ``tips`` gives)."""
         node_ids, is_closed, ends = curve
         polyline, core = nodes[node_ids], slice(0, len(node_ids))
         if not is_closed:
-            head = [corners[ends[0]]] if ends[0] >= 0 else []
-            tail = [corners[ends[1]]] if ends[1] >= 0 else []
+            head = [corners[ends[0]]] if ends[0] >= 0 else [] if tips[0] is None else [tips[0]]
+            tail = [corners[ends[1]]] if ends[1] >= 0 else [] if tips[1] is None else [tips[1]]
             polyline = np.vstack([*head, polyline, *tail])
             core = slice(len(head), len(head) + len(node_ids))
         return self.fit(polyline, core, is_closed, indices, ends)
@@ -315,7 +323,8 @@ class _Tracer:
     def merge_smooth(self, nodes, curves, fitted, corners, indices):
         """Join the two curves of a corner only they end at where, fitted, they turn by less
         than the corner angle (the corner was a chain's wobble, not the part's); a curve
-        whose two ends meet so is closed. Answers the curves and the corners left."""
+        whose two ends meet so is closed. Answers the curves (assembled and fitted), the
+        corners left and the input indices of each curve."""
         attached: dict[int, list[tuple[int, int]]] = {}
         for i, c in enumerate(fitted):
             if not c.closed:
@@ -329,7 +338,7 @@ class _Tracer:
                 if -(a @ b) >= self.cos_corner:
                     smooth.append(k)
         if not smooth:
-            return fitted, corners
+            return curves, fitted, corners, indices
         curves = [(ids, closed, tuple(ends)) for ids, closed, ends in curves]
         indices, fitted = list(indices), list(fitted)
         alive = [True] * len(curves)
@@ -366,7 +375,7 @@ class _Tracer:
         keep = used
         renumber = np.cumsum(keep) - 1
         corners = corners[keep]
-        out = []
+        out, kept, kept_indices = [], [], []
         for i, (ids, closed, ends) in enumerate(curves):
             if not alive[i]:
                 continue
@@ -376,7 +385,38 @@ class _Tracer:
             else:
                 fitted[i].corners = ends
                 out.append(fitted[i])
-        return out, corners
+            kept.append((ids, closed, ends))
+            kept_indices.append(indices[i])
+        return kept, out, corners, kept_indices
+
+    def extend_free_ends(self, nodes, curves, fitted, corners, indices) -> list[Curve]:
+        """Lead each free curve end on along its way ahead as far as the cloud's points of
+        some sharpness (``support``: below the detection threshold too) go on, every
+        SUPPORT_STEP h within SUPPORT_RADIUS h, up to EXTEND h: the last h or two of an edge
+        before a corner or a gap are often detected too weakly to chain."""
+        if not len(self.support):
+            return fitted
+        h = self.h
+        tree = cKDTree(self.support)
+        steps = np.arange(1, int(EXTEND / SUPPORT_STEP) + 1) * SUPPORT_STEP * h
+        for i, c in enumerate(fitted):
+            if c.closed or len(c.points) < 2 or max(c.corners) >= 0 and min(c.corners) >= 0:
+                continue
+            tips, longer = [None, None], False
+            for side in (0, 1):
+                if c.corners[side] >= 0:
+                    continue
+                q = c.points[0 if side == 0 else -1]
+                ahead = -_tangent_out(c, side, h)
+                near = tree.query_ball_point(
+                    q + steps[:, None] * ahead, SUPPORT_RADIUS * h, return_length=True
+                )
+                run = int(np.argmin(np.append(near > 0, False)))
+                if run >= 2:
+                    tips[side], longer = q + steps[run - 1] * ahead, True
+            if longer:
+                fitted[i] = self.fit_curve(nodes, curves[i], corners, indices[i], tuple(tips))
+        return fitted
 
     def refine_corners(self, curves, corners) -> np.ndarray:
         """Move each corner where two or more fitted lines end onto the point nearest to those
