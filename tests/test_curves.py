@@ -93,6 +93,92 @@ def test_a_circle_is_one_closed_circle_with_its_centre_and_radius():
     assert abs(abs(circle.normal[2]) - 1) < 1e-3
 
 
+def _tube(a, b, h, rng, per_h=3):
+    """Points along the segment a-b, ``per_h`` per h with jitter, in a tube about 1 h thick."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    n = max(int(per_h * np.linalg.norm(b - a) / h), 2)
+    t = (np.arange(n) + rng.uniform(0, 1, n)) / n
+    return a + t[:, None] * (b - a) + rng.normal(scale=0.4 * h, size=(n, 3))
+
+
+def _corners_of(curves, k):
+    """(curve, side) pairs of the curves that end at corner ``k``."""
+    return [(c, side) for c in curves for side in (0, 1) if c.corners[side] == k]
+
+
+@pytest.mark.parametrize("gap", [2.0, 7.0])
+def test_a_gap_in_a_straight_edge_is_bridged_into_one_line(gap):
+    rng = np.random.default_rng(2)
+    h = 0.01
+    points = np.vstack(
+        [_tube([0, 0, 0], [0.5, 0, 0], h, rng), _tube([0.5 + gap * h, 0, 0], [1, 0, 0], h, rng)]
+    )
+    curves = trace_curves(points, _labeled(points, np.ones(len(points), bool)), spacing=h)
+    assert len(curves) == 1 and curves.curves[0].kind == "line"
+    assert curves.curves[0].length == pytest.approx(1.0, abs=3 * h)
+
+
+def test_edges_side_by_side_are_not_bridged_across_a_long_gap():
+    rng = np.random.default_rng(3)
+    h = 0.01
+    # the second half runs 4 h beside the first's line, 7 h on: two edges, not one
+    points = np.vstack(
+        [_tube([0, 0, 0], [0.5, 0, 0], h, rng), _tube([0.57, 0.04, 0], [1, 0.04, 0], h, rng)]
+    )
+    curves = trace_curves(points, _labeled(points, np.ones(len(points), bool)), spacing=h)
+    assert len(curves) == 2
+
+
+def test_three_edges_stopping_short_of_a_cube_corner_meet_at_it():
+    rng = np.random.default_rng(4)
+    h = 0.01
+    # the last 3 h before the corner undetected on each edge, as near a real corner
+    points = np.vstack([_tube(3 * h * e, 0.4 * e, h, rng) for e in np.eye(3)])
+    curves = trace_curves(points, _labeled(points, np.ones(len(points), bool)), spacing=h)
+    assert len(curves) == 3 and len(curves.corners) == 1
+    assert np.linalg.norm(curves.corners[0]) < h
+    assert len(_corners_of(curves, 0)) == 3
+    for c in curves:
+        assert c.kind == "line" and c.length == pytest.approx(0.4, abs=h)
+
+
+def test_an_edge_ending_short_of_another_meets_it_at_a_t_junction():
+    rng = np.random.default_rng(5)
+    h = 0.01
+    through = _tube([-0.3, 0, 0], [0.3, 0, 0], h, rng)
+    stem = _tube([0, 3 * h, 0], [0, 0.3, 0], h, rng)
+    points = np.vstack([through, stem])
+    curves = trace_curves(points, _labeled(points, np.ones(len(points), bool)), spacing=h)
+    assert len(curves.corners) == 1 and np.linalg.norm(curves.corners[0]) < h
+    assert len(curves) == 3 and len(_corners_of(curves, 0)) == 3
+    assert sorted(round(c.length / 0.3, 1) for c in curves) == [1.0, 1.0, 1.0]
+
+
+def test_a_hole_a_few_h_across_is_one_circle():
+    rng = np.random.default_rng(6)
+    h, radius = 0.01, 0.025  # 5 h across: too tight for the chains' turn test
+    angle = rng.uniform(0, 2 * np.pi, 50)
+    points = np.column_stack([radius * np.cos(angle), radius * np.sin(angle), np.zeros(50)])
+    points += rng.normal(scale=0.2 * h, size=points.shape)
+    curves = trace_curves(points, _labeled(points, np.ones(50, bool)), spacing=h)
+    assert len(curves) == 1 and curves.curves[0].kind == "circle"
+    assert curves.curves[0].radius == pytest.approx(radius, abs=0.3 * h)
+
+
+def test_a_free_end_is_led_on_by_points_below_the_threshold():
+    rng = np.random.default_rng(7)
+    h = 0.01
+    points = np.vstack(
+        [_tube([0, 0, 0], [0.8, 0, 0], h, rng), _tube([0.8, 0, 0], [0.84, 0, 0], h, rng)]
+    )
+    sharp = np.arange(len(points)) < len(points) - 12
+    detection = _labeled(points, sharp)
+    detection.sharpness = np.where(sharp, 1.0, 0.4).astype(np.float32)  # threshold 0.5
+    curves = trace_curves(points, detection, spacing=h)
+    assert len(curves) == 1 and curves.curves[0].length == pytest.approx(0.84, abs=h)
+    assert np.isin(curves.curves[0].indices, np.flatnonzero(sharp)).all()
+
+
 def test_no_sharp_points_give_no_curves_and_bad_input_is_refused(part):
     cloud, detection, _ = part
     none = _labeled(cloud.points, np.zeros(len(cloud.points), bool))
