@@ -9,16 +9,23 @@ in the spacing unit h, with array operations throughout (loops run over curves, 
    the intersection of the two planes fitted to them (the edge itself: the band's centroid of a
    convex edge lies inside the solid).
 2. **Nodes.** The contracted points are thinned to nodes about h apart (Poisson disk); every
-   sharp point is explained by its nearest node.
-3. **Chains.** Each node with a clear tangent links to its nearest node ahead and behind
-   (within a cone of its tangent); mutual links form chains (open or closed). Nodes without a
-   clear tangent are where curves meet.
-4. **Corners and gaps.** Chains are split where the direction turns sharply; chain ends that
-   gather (with the tangent-less nodes between them) are joined when two continue one another,
-   and meet at a corner otherwise (three or more ends, or a turn); ends facing each other across
-   a small gap are joined.
-5. **Fits.** Each curve is fitted as a line, else a circular arc (a circle when closed), else
-   kept as a smoothed polyline.
+   sharp point is explained by its nearest node. Small rings of nodes that a circle fits (a
+   hole a few h across, too tight to chain) are circles from here on.
+3. **Chains.** Each node with a clear tangent (read over ten nodes, or over its six nearest
+   where the wider neighbourhood bends or takes in an edge beside it) links to its nearest
+   node ahead and behind (within a cone of its tangent); mutual links form chains (open or
+   closed). Nodes without a clear tangent are where curves meet.
+4. **Corners and gaps** (``mslcore.curve_ends``). Chains are split where the direction turns
+   sharply; chain ends that gather (with the tangent-less nodes between them) are joined when
+   two continue one another, and meet at a corner otherwise (three or more ends, or a turn).
+   Free ends whose ways ahead meet get a corner there; a free end with a corner just ahead
+   ends at it; ends facing each other across a gap are joined; a free end with another curve
+   just ahead ends at a T-junction, where that curve is split.
+5. **Fits** (``mslcore.curve_fit``). Each curve is fitted as a line, else a circular arc (a
+   circle when closed), else kept as a smoothed polyline. Corners where lines end move onto
+   the point nearest to those lines; two curves meeting alone at a corner where they turn by
+   less than the corner angle are joined; a free end is led on along its way ahead as far as
+   points of some sharpness (below the threshold too) go on.
 
 A tiled detection (``Detection.tiles`` > 1) already answers for the whole cloud in input order,
 so one trace over all its sharp points gives curves that cross tile borders whole: there is
@@ -34,6 +41,17 @@ import numpy as np
 from numba import njit, prange
 from scipy.spatial import cKDTree
 
+from mslcore.curve_ends import (
+    END_NODES,
+    components,
+    end_direction,
+    join_gaps,
+    meet_ahead,
+    meet_curves,
+    meeting_point,
+    snap_to_corners,
+)
+from mslcore.curve_fit import circle, fit_arc, fit_piece, nearest_to_lines, tangent_out
 from mslcore.errors import InputError, as_points
 from mslcore.result import Detection
 
@@ -62,23 +80,14 @@ LOOP_LINK = 2.5  # h: nodes this close belong to one group when small loops are 
 LOOP_SIZE = 8.0  # h: a small loop is at most this wide
 LOOP_NODES = 8  # nodes of a small loop, at least
 LOOP_TOLERANCE = 0.5  # h: RMS deviation up to which a small loop is a circle
-T_MARGIN = 3  # nodes from a curve's ends within which no other curve ends at it
 REFINE = 3.0  # h: how far the lines ending at a corner may move it
-TANGENT_REACH = 3.0  # h along a fitted curve over which the way it leaves a corner is read
 SUPPORT = 0.5  # of the detection threshold: the sharpness of the points a free end is led on by
 SUPPORT_STEP = 0.5  # h
 SUPPORT_RADIUS = 1.0  # h
 EXTEND = 6.0  # h: how far a free end is led on, at most
 CLUSTER_RADIUS = 2.5  # h: chain ends and tangent-less nodes this close gather into one meeting
-REACH = 4.0  # h: how far ahead of a chain end its corner may lie
-MEET_SIDE = 1.0  # h: how far beside a chain end's way ahead its corner may lie
-GAP_SIDE = 2.5  # h: how far beside a chain end's way ahead the end across a long gap may lie
-SHORT_GAP = 4.0  # h: up to which a gap is bridged in GAP_CONE alone
-GAP_CONE = 0.9  # cos of the angle up to which ends across a gap face each other
-END_NODES = 6  # nodes whose line gives the direction out of a chain end
 MIN_CHAIN = 3  # nodes of a chain, at least
 TURN_SPAN = 2  # nodes either side over which a chain's turning angle is measured
-ARC_STEP_DEG = 5.0  # sampling of fitted arcs and circles, at most this many degrees a step
 
 
 @dataclass
@@ -192,8 +201,9 @@ def trace_curves(
     points : (n, 3) float
         The cloud the detection answers for, in input order (``detection.points``).
     detection : Detection
-        Its ``labels`` pick the sharp points, ``sharpness`` weighs them, ``normals`` locate the
-        edge between two faces. Whole clouds and tiled ones alike (see the module docstring).
+        Its ``labels`` pick the sharp points, ``sharpness`` weighs them (and, from SUPPORT of
+        the ``threshold`` up, leads free curve ends on), ``normals`` locate the edge between
+        two faces. Whole clouds and tiled ones alike (see the module docstring).
     spacing : float, optional
         The spacing unit h; default ``detection.spacing``, else a quick estimate from a sample.
     corner_angle : float
@@ -308,142 +318,6 @@ class _Tracer:
         curves, out, corners, indices = self.merge_smooth(nodes, curves, out, corners, indices)
         return self.extend_free_ends(nodes, curves, out, corners, indices), corners
 
-    def fit_curve(self, nodes, curve, corners, indices, tips=(None, None)) -> Curve:
-        """Fit one assembled curve (node ids, closed, corners at its ends): its nodes, led
-        into the corners it ends at (or, at a free end, to the point ``tips`` gives)."""
-        node_ids, is_closed, ends = curve
-        polyline, core = nodes[node_ids], slice(0, len(node_ids))
-        if not is_closed:
-            head = [corners[ends[0]]] if ends[0] >= 0 else [] if tips[0] is None else [tips[0]]
-            tail = [corners[ends[1]]] if ends[1] >= 0 else [] if tips[1] is None else [tips[1]]
-            polyline = np.vstack([*head, polyline, *tail])
-            core = slice(len(head), len(head) + len(node_ids))
-        return self.fit(polyline, core, is_closed, indices, ends)
-
-    def merge_smooth(self, nodes, curves, fitted, corners, indices):
-        """Join the two curves of a corner only they end at where, fitted, they turn by less
-        than the corner angle (the corner was a chain's wobble, not the part's); a curve
-        whose two ends meet so is closed. Answers the curves (assembled and fitted), the
-        corners left and the input indices of each curve."""
-        attached: dict[int, list[tuple[int, int]]] = {}
-        for i, c in enumerate(fitted):
-            if not c.closed:
-                for side in (0, 1):
-                    if c.corners[side] >= 0:
-                        attached.setdefault(c.corners[side], []).append((i, side))
-        smooth = []
-        for k, at in attached.items():
-            if len(at) == 2:
-                a, b = (_tangent_out(fitted[i], side, self.h) for i, side in at)
-                if -(a @ b) >= self.cos_corner:
-                    smooth.append(k)
-        if not smooth:
-            return curves, fitted, corners, indices
-        curves = [(ids, closed, tuple(ends)) for ids, closed, ends in curves]
-        indices, fitted = list(indices), list(fitted)
-        alive = [True] * len(curves)
-        for k in smooth:
-            at = [
-                (i, side)
-                for i, (_, closed, ends) in enumerate(curves)
-                if alive[i] and not closed
-                for side in (0, 1)
-                if ends[side] == k
-            ]
-            if len(at) != 2:
-                continue
-            (i, si), (j, sj) = at
-            ids_i, _, ends_i = curves[i]
-            if i == j:
-                curves[i] = (ids_i if ids_i[0] != ids_i[-1] else ids_i[:-1], True, (-1, -1))
-            else:
-                ids_j, _, ends_j = curves[j]
-                if si == 0:
-                    ids_i, ends_i = ids_i[::-1], ends_i[::-1]
-                if sj == 1:
-                    ids_j, ends_j = ids_j[::-1], ends_j[::-1]
-                ids = np.concatenate([ids_i, ids_j[1:] if ids_j[0] == ids_i[-1] else ids_j])
-                curves[i] = (ids, False, (ends_i[0], ends_j[1]))
-                indices[i] = np.sort(np.concatenate([indices[i], indices[j]]))
-                alive[j] = False
-            fitted[i] = None
-        # drop the corners joined through, renumber the rest
-        used = np.zeros(len(corners), dtype=bool)
-        for i, (_, closed, ends) in enumerate(curves):
-            if alive[i] and not closed:
-                used[[e for e in ends if e >= 0]] = True
-        keep = used
-        renumber = np.cumsum(keep) - 1
-        corners = corners[keep]
-        out, kept, kept_indices = [], [], []
-        for i, (ids, closed, ends) in enumerate(curves):
-            if not alive[i]:
-                continue
-            ends = tuple(int(renumber[e]) if e >= 0 else -1 for e in ends)
-            if fitted[i] is None:
-                out.append(self.fit_curve(nodes, (ids, closed, ends), corners, indices[i]))
-            else:
-                fitted[i].corners = ends
-                out.append(fitted[i])
-            kept.append((ids, closed, ends))
-            kept_indices.append(indices[i])
-        return kept, out, corners, kept_indices
-
-    def extend_free_ends(self, nodes, curves, fitted, corners, indices) -> list[Curve]:
-        """Lead each free curve end on along its way ahead as far as the cloud's points of
-        some sharpness (``support``: below the detection threshold too) go on, every
-        SUPPORT_STEP h within SUPPORT_RADIUS h, up to EXTEND h: the last h or two of an edge
-        before a corner or a gap are often detected too weakly to chain."""
-        if not len(self.support):
-            return fitted
-        h = self.h
-        tree = cKDTree(self.support)
-        steps = np.arange(1, int(EXTEND / SUPPORT_STEP) + 1) * SUPPORT_STEP * h
-        for i, c in enumerate(fitted):
-            if c.closed or len(c.points) < 2 or max(c.corners) >= 0 and min(c.corners) >= 0:
-                continue
-            tips, longer = [None, None], False
-            for side in (0, 1):
-                if c.corners[side] >= 0:
-                    continue
-                q = c.points[0 if side == 0 else -1]
-                ahead = -_tangent_out(c, side, h)
-                near = tree.query_ball_point(
-                    q + steps[:, None] * ahead, SUPPORT_RADIUS * h, return_length=True
-                )
-                run = int(np.argmin(np.append(near > 0, False)))
-                if run >= 2:
-                    tips[side], longer = q + steps[run - 1] * ahead, True
-            if longer:
-                fitted[i] = self.fit_curve(nodes, curves[i], corners, indices[i], tuple(tips))
-        return fitted
-
-    def refine_corners(self, curves, corners) -> np.ndarray:
-        """Move each corner where two or more fitted lines end onto the point nearest to those
-        lines, where that is at most REFINE h from it (the lines' directions, fitted over
-        whole curves, locate a corner better than the chain ends that placed it). Answers
-        the corners moved."""
-        lines: dict[int, list[Curve]] = {}
-        for c in curves:
-            if c.kind == "line":
-                for k in set(c.corners) - {-1}:
-                    lines.setdefault(k, []).append(c)
-        moved = []
-        for k, at in lines.items():
-            if len(at) < 2:
-                continue
-            pos = np.stack([c.points[0] for c in at])
-            direction = np.stack([c.direction for c in at])
-            projector = np.eye(3)[None] - direction[:, :, None] * direction[:, None, :]
-            A, b = projector.sum(axis=0), np.einsum("eij,ej->i", projector, pos)
-            if np.linalg.cond(A) > 1e3:
-                continue
-            x = np.linalg.solve(A, b)
-            if np.linalg.norm(x - corners[k]) <= REFINE * self.h:
-                corners[k] = x
-                moved.append(k)
-        return np.asarray(moved, dtype=np.int64)
-
     # ---------------------------------------------------------------- 1. centre line
 
     def contract(self) -> np.ndarray:
@@ -523,7 +397,7 @@ class _Tracer:
         h, tol = self.h, LOOP_TOLERANCE * self.h
         taken = np.zeros(len(nodes), dtype=bool)
         pairs = cKDTree(nodes).query_pairs(LOOP_LINK * h, output_type="ndarray")
-        group = _components(len(nodes), pairs)
+        group = components(len(nodes), pairs)
         order = np.argsort(group, kind="stable")
         bounds = np.flatnonzero(np.diff(group[order])) + 1
         loops = []
@@ -537,11 +411,11 @@ class _Tracer:
                 continue
             D = Y - centre
             ids = ids[np.argsort(np.arctan2(D @ vt[1], D @ vt[0]))]
-            if _fit_arc(nodes[ids], slice(0, len(ids)), centre, vt, True, tol, h) is None:
+            if fit_arc(nodes[ids], slice(0, len(ids)), centre, vt, True, tol, h) is None:
                 continue
-            circle = _circle(self.P[np.isin(owner, ids)])
-            if circle is not None:
-                c, normal, radius = circle
+            fitted = circle(self.P[np.isin(owner, ids)])
+            if fitted is not None:
+                c, normal, radius = fitted
                 D = nodes[ids] - c
                 D -= np.outer(D @ normal, normal)
                 nodes[ids] = c + radius * D / np.maximum(np.linalg.norm(D, axis=1), 1e-300)[:, None]
@@ -649,14 +523,14 @@ class _Tracer:
             chain = chains[i][0]
             for tail in (chain[:END_NODES][::-1], chain[::-1][:END_NODES][::-1]):
                 end_pos.append(nodes[tail[-1]])
-                end_dir.append(_end_direction(nodes[tail]))
+                end_dir.append(end_direction(nodes[tail]))
         end_pos, end_dir = np.asarray(end_pos), np.asarray(end_dir)
         n_ends = len(end_pos)
         # meetings: ends and tangent-less nodes within CLUSTER_RADIUS of one another
         loose = np.flatnonzero(loose)
         members = np.vstack([end_pos, nodes[loose]])
         pairs = cKDTree(members).query_pairs(CLUSTER_RADIUS * h, output_type="ndarray")
-        group = _components(len(members), pairs)[:n_ends]
+        group = components(len(members), pairs)[:n_ends]
         partner = np.full(n_ends, -1, dtype=np.int64)
         corner_of = np.full(n_ends, -1, dtype=np.int64)
         corners = []
@@ -667,10 +541,10 @@ class _Tracer:
                     partner[ends[0]], partner[ends[1]] = ends[1], ends[0]
             elif len(ends) >= 2:
                 corner_of[ends] = len(corners)
-                corners.append(_meeting_point(end_pos[ends], end_dir[ends], h))
-        self.meet_ahead(end_pos, end_dir, partner, corner_of, corners)
-        self.snap_to_corners(end_pos, end_dir, partner, corner_of, corners)
-        self.join_gaps(end_pos, end_dir, partner, corner_of)
+                corners.append(meeting_point(end_pos[ends], end_dir[ends], h))
+        meet_ahead(end_pos, end_dir, partner, corner_of, corners, h, self.cos_corner)
+        snap_to_corners(end_pos, end_dir, partner, corner_of, corners, h)
+        join_gaps(end_pos, end_dir, partner, corner_of, h, self.gap)
         curves = [(c, True, (-1, -1)) for c, closed in chains if closed]
         seen = np.zeros(len(open_ids), dtype=bool)
 
@@ -698,311 +572,154 @@ class _Tracer:
             if not seen[piece]:
                 node_ids, _, _ = walk(2 * piece)
                 curves.append((node_ids, True, (-1, -1)))
-        return self.meet_curves(nodes, curves, corners), corners
-
-    def meet_curves(self, nodes, curves, corners) -> list:
-        """T-junctions: a free curve end whose way ahead, up to REACH h, passes within
-        MEET_SIDE h of another curve's node (one at least T_MARGIN nodes from that curve's
-        ends) ends at a new corner there, where that curve is split in two."""
-        h = self.h
-        ends = [
-            (i, side)
-            for i, (_, closed, at) in enumerate(curves)
-            if not closed
-            for side in (0, 1)
-            if at[side] < 0
-        ]
-        if not ends:
-            return curves
-        inner = np.zeros(len(nodes), dtype=bool)
-        for ids, closed, _ in curves:
-            inner[ids if closed else ids[T_MARGIN : len(ids) - T_MARGIN]] = True
-        candidates = np.flatnonzero(inner)
-        if not len(candidates):
-            return curves
-        tree = cKDTree(nodes[candidates])
-        hits = []
-        for i, side in ends:
-            ids = curves[i][0]
-            tail = ids[:END_NODES][::-1] if side == 0 else ids[-END_NODES:]
-            tip, direction = nodes[tail[-1]], _end_direction(nodes[tail])
-            near = candidates[tree.query_ball_point(tip, REACH * h)]
-            near = near[~np.isin(near, ids)]
-            if not len(near):
-                continue
-            v = nodes[near] - tip
-            along = v @ direction
-            off = np.linalg.norm(v - along[:, None] * direction, axis=1)
-            ok = (along >= 0) & (off <= MEET_SIDE * h)
-            if ok.any():
-                hits.append((i, side, near[ok][np.argmin(along[ok])], tip, direction))
-        curves = list(curves)
-        for i, side, node, tip, direction in hits:
-            if curves[i][2][side] >= 0:
-                continue
-            for j, (ids, closed, at) in enumerate(curves):
-                k = np.flatnonzero(ids == node)
-                if j == i or not len(k):
-                    continue
-                k = int(k[0])
-                if not closed and not T_MARGIN <= k < len(ids) - T_MARGIN:
-                    continue
-                around = ids[max(k - 2, 0) : k + 3]
-                course = np.linalg.svd(nodes[around] - nodes[around].mean(axis=0))[2][0]
-                c = len(corners)
-                corners.append(
-                    _meeting_point(np.stack([tip, nodes[node]]), np.stack([direction, course]), h)
-                )
-                if closed:
-                    rolled = np.roll(ids, -k)
-                    curves[j] = (np.append(rolled, rolled[0]), False, (c, c))
-                else:
-                    curves[j] = (ids[: k + 1], False, (at[0], c))
-                    curves.append((ids[k:], False, (c, at[1])))
-                stem = list(curves[i][2])
-                stem[side] = c
-                curves[i] = (curves[i][0], False, tuple(stem))
-                break
-        return curves
-
-    def meet_ahead(self, end_pos, end_dir, partner, corner_of, corners) -> None:
-        """Place a corner where the ways ahead of free ends (no partner, no corner) meet: two
-        or more ends whose rays, up to REACH h long, pass within MEET_SIDE h of one another
-        and turn into each other (a corner whose last h or two were not detected)."""
-        h = self.h
-        free = np.flatnonzero((partner < 0) & (corner_of < 0))
-        if len(free) < 2:
-            return
-        pairs = cKDTree(end_pos[free]).query_pairs(2 * REACH * h, output_type="ndarray")
-        if not len(pairs):
-            return
-        i, j = free[pairs[:, 0]], free[pairs[:, 1]]
-        di, dj = end_dir[i], end_dir[j]
-        b = np.einsum("pd,pd->p", di, dj)
-        w = end_pos[i] - end_pos[j]
-        d, e = np.einsum("pd,pd->p", di, w), np.einsum("pd,pd->p", dj, w)
-        # closest points of the two rays, s along i's and t along j's, each in [0, REACH h]
-        s = np.clip((b * e - d) / np.maximum(1.0 - b * b, 1e-12), 0.0, REACH * h)
-        t = np.clip(e + b * s, 0.0, REACH * h)
-        s = np.clip(b * t - d, 0.0, REACH * h)
-        gap = np.linalg.norm(w + s[:, None] * di - t[:, None] * dj, axis=1)
-        meet = (gap <= MEET_SIDE * h) & (b > -self.cos_corner) & (i // 2 != j // 2)
-        if not meet.any():
-            return
-        group = _components(len(end_pos), np.stack([i[meet], j[meet]], axis=1))
-        for g in np.unique(group[np.concatenate([i[meet], j[meet]])]):
-            ends = np.flatnonzero(group == g)
-            corner_of[ends] = len(corners)
-            corners.append(_meeting_point(end_pos[ends], end_dir[ends], h))
-
-    def snap_to_corners(self, end_pos, end_dir, partner, corner_of, corners) -> None:
-        """Free ends with a corner ahead, up to REACH h away and within MEET_SIDE h of their
-        way ahead, end at that corner (the nearest such)."""
-        h = self.h
-        free = np.flatnonzero((partner < 0) & (corner_of < 0))
-        if not len(free) or not corners:
-            return
-        C = np.asarray(corners)
-        dist, near = cKDTree(C).query(end_pos[free], k=min(4, len(C)))
-        dist, near = dist.reshape(len(free), -1), near.reshape(len(free), -1)
-        for row, e in enumerate(free):
-            for r, c in zip(dist[row], near[row]):
-                if not r <= REACH * h:
-                    break
-                v = C[c] - end_pos[e]
-                along = v @ end_dir[e]
-                if (
-                    along >= -MEET_SIDE * h
-                    and np.linalg.norm(v - along * end_dir[e]) <= MEET_SIDE * h
-                ):
-                    corner_of[e] = c
-                    break
-
-    def join_gaps(self, end_pos, end_dir, partner, corner_of) -> None:
-        """Pair free ends (no partner, no corner) that face each other up to ``gap`` h apart,
-        nearest first: each end's way ahead points at the other (within GAP_CONE) and, across
-        a gap longer than SHORT_GAP h, passes within GAP_SIDE h of it: a long gap is bridged
-        only along a straight course."""
-        h = self.h
-        free = np.flatnonzero((partner < 0) & (corner_of < 0))
-        if len(free) < 2:
-            return
-        pairs = cKDTree(end_pos[free]).query_pairs(self.gap * h, output_type="ndarray")
-        if not len(pairs):
-            return
-        i, j = free[pairs[:, 0]], free[pairs[:, 1]]
-        step = end_pos[j] - end_pos[i]
-        length = np.maximum(np.linalg.norm(step, axis=1), 1e-300)
-        ahead_i = np.einsum("pd,pd->p", end_dir[i], step)
-        ahead_j = -np.einsum("pd,pd->p", end_dir[j], step)
-        # the offset across the course both ends agree on
-        course = end_dir[i] - end_dir[j]
-        course /= np.maximum(np.linalg.norm(course, axis=1, keepdims=True), 1e-300)
-        along = np.einsum("pd,pd->p", course, step)
-        side = np.sqrt(np.maximum(length**2 - along**2, 0.0))
-        facing = (
-            (ahead_i >= GAP_CONE * length)
-            & (ahead_j >= GAP_CONE * length)
-            & ((length <= SHORT_GAP * h) | (side <= GAP_SIDE * h))
-            & (i // 2 != j // 2)
-        )
-        for p in np.argsort(np.where(facing, length, np.inf))[: int(facing.sum())]:
-            if partner[i[p]] < 0 and partner[j[p]] < 0:
-                partner[i[p]], partner[j[p]] = j[p], i[p]
+        return meet_curves(nodes, curves, corners, h), corners
 
     # ---------------------------------------------------------------- 5. fits
 
     def fit(self, polyline, core, closed, indices, ends) -> Curve:
         """A line, arc or circle fitted to the curve's nodes ``polyline[core]`` (the corners
-        it ends at only place its ends), else the smoothed polyline."""
-        h, tol = self.h, self.tolerance * self.h
+        it ends at only place its ends), else the smoothed polyline (``fit_piece``)."""
+        f = fit_piece(polyline, core, closed, self.h, self.tolerance)
         corners = (int(ends[0]), int(ends[1]))
-        nodes = polyline[core]
-        if len(nodes) < 2:
-            return Curve(polyline, closed, "polyline", indices, corners)
-        centre = nodes.mean(axis=0)
-        vt = np.linalg.svd(nodes - centre, full_matrices=False)[2]
-        if len(vt) < 3:
-            vt = np.vstack([vt, np.zeros((3 - len(vt), 3))])
-        if not closed:
-            direction = vt[0]
-            D = nodes - centre
-            if _fits(np.linalg.norm(D - np.outer(D @ direction, direction), axis=1), tol):
-                t = (polyline[[0, -1]] - centre) @ direction
-                if t[1] < t[0]:
-                    direction = -direction
-                    t = -t
-                ends_xyz = centre + np.outer(t, direction)
-                return Curve(ends_xyz, False, "line", indices, corners, direction=direction)
-        if len(nodes) >= 5:
-            arc = _fit_arc(polyline, core, centre, vt, closed, tol, h)
-            if arc is not None:
-                pts, c, normal, radius, sweep, kind = arc
-                return Curve(pts, closed, kind, indices, corners, None, c, normal, radius, sweep)
-        return Curve(_smooth(polyline, closed), closed, "polyline", indices, corners)
+        return Curve(f.points, closed, f.kind, indices, corners, *f[2:])
 
+    def fit_curve(self, nodes, curve, corners, indices, tips=(None, None)) -> Curve:
+        """Fit one assembled curve (node ids, closed, corners at its ends): its nodes, led
+        into the corners it ends at (or, at a free end, to the point ``tips`` gives)."""
+        node_ids, is_closed, ends = curve
+        polyline, core = nodes[node_ids], slice(0, len(node_ids))
+        if not is_closed:
+            head = [corners[ends[0]]] if ends[0] >= 0 else [] if tips[0] is None else [tips[0]]
+            tail = [corners[ends[1]]] if ends[1] >= 0 else [] if tips[1] is None else [tips[1]]
+            polyline = np.vstack([*head, polyline, *tail])
+            core = slice(len(head), len(head) + len(node_ids))
+        return self.fit(polyline, core, is_closed, indices, ends)
 
-def _end_direction(tail: np.ndarray) -> np.ndarray:
-    """Unit direction out of a chain through its last nodes ``tail`` (ending at the tip):
-    their principal line, pointing from the first to the tip."""
-    centred = tail - tail.mean(axis=0)
-    axis = np.linalg.svd(centred, full_matrices=False)[2][0]
-    return axis if (tail[-1] - tail[0]) @ axis >= 0 else -axis
+    def merge_smooth(self, nodes, curves, fitted, corners, indices):
+        """Join the two curves of a corner only they end at where, fitted, they turn by less
+        than the corner angle (the corner was a chain's wobble, not the part's); a curve
+        whose two ends meet so is closed. Answers the curves (assembled and fitted), the
+        corners left and the input indices of each curve."""
+        attached: dict[int, list[tuple[int, int]]] = {}
+        for i, c in enumerate(fitted):
+            if not c.closed:
+                for side in (0, 1):
+                    if c.corners[side] >= 0:
+                        attached.setdefault(c.corners[side], []).append((i, side))
+        smooth = []
+        for k, at in attached.items():
+            if len(at) == 2:
+                a, b = (
+                    tangent_out(fitted[i].points, fitted[i].kind, side, self.h) for i, side in at
+                )
+                if -(a @ b) >= self.cos_corner:
+                    smooth.append(k)
+        if not smooth:
+            return curves, fitted, corners, indices
+        curves = [(ids, closed, tuple(ends)) for ids, closed, ends in curves]
+        indices, fitted = list(indices), list(fitted)
+        alive = [True] * len(curves)
+        for k in smooth:
+            at = [
+                (i, side)
+                for i, (_, closed, ends) in enumerate(curves)
+                if alive[i] and not closed
+                for side in (0, 1)
+                if ends[side] == k
+            ]
+            if len(at) != 2:
+                continue
+            (i, si), (j, sj) = at
+            ids_i, _, ends_i = curves[i]
+            if i == j:
+                curves[i] = (ids_i if ids_i[0] != ids_i[-1] else ids_i[:-1], True, (-1, -1))
+            else:
+                ids_j, _, ends_j = curves[j]
+                if si == 0:
+                    ids_i, ends_i = ids_i[::-1], ends_i[::-1]
+                if sj == 1:
+                    ids_j, ends_j = ids_j[::-1], ends_j[::-1]
+                ids = np.concatenate([ids_i, ids_j[1:] if ids_j[0] == ids_i[-1] else ids_j])
+                curves[i] = (ids, False, (ends_i[0], ends_j[1]))
+                indices[i] = np.sort(np.concatenate([indices[i], indices[j]]))
+                alive[j] = False
+            fitted[i] = None
+        # drop the corners joined through, renumber the rest
+        used = np.zeros(len(corners), dtype=bool)
+        for i, (_, closed, ends) in enumerate(curves):
+            if alive[i] and not closed:
+                used[[e for e in ends if e >= 0]] = True
+        renumber = np.cumsum(used) - 1
+        corners = corners[used]
+        out, kept, kept_indices = [], [], []
+        for i, (ids, closed, ends) in enumerate(curves):
+            if not alive[i]:
+                continue
+            ends = tuple(int(renumber[e]) if e >= 0 else -1 for e in ends)
+            if fitted[i] is None:
+                out.append(self.fit_curve(nodes, (ids, closed, ends), corners, indices[i]))
+            else:
+                fitted[i].corners = ends
+                out.append(fitted[i])
+            kept.append((ids, closed, ends))
+            kept_indices.append(indices[i])
+        return kept, out, corners, kept_indices
 
+    def extend_free_ends(self, nodes, curves, fitted, corners, indices) -> list[Curve]:
+        """Lead each free curve end on along its way ahead as far as the cloud's points of
+        some sharpness (``support``: below the detection threshold too) go on, every
+        SUPPORT_STEP h within SUPPORT_RADIUS h, up to EXTEND h: the last h or two of an edge
+        before a corner or a gap are often detected too weakly to chain."""
+        if not len(self.support):
+            return fitted
+        h = self.h
+        tree = cKDTree(self.support)
+        steps = np.arange(1, int(EXTEND / SUPPORT_STEP) + 1) * SUPPORT_STEP * h
+        for i, c in enumerate(fitted):
+            if c.closed or len(c.points) < 2 or min(c.corners) >= 0:
+                continue
+            tips, longer = [None, None], False
+            for side in (0, 1):
+                if c.corners[side] >= 0:
+                    continue
+                q = c.points[0 if side == 0 else -1]
+                ahead = -tangent_out(c.points, c.kind, side, h)
+                near = tree.query_ball_point(
+                    q + steps[:, None] * ahead, SUPPORT_RADIUS * h, return_length=True
+                )
+                run = int(np.argmin(np.append(near > 0, False)))
+                if run >= 2:
+                    tips[side], longer = q + steps[run - 1] * ahead, True
+            if longer:
+                fitted[i] = self.fit_curve(nodes, curves[i], corners, indices[i], tuple(tips))
+        return fitted
 
-def _tangent_out(curve: Curve, side: int, h: float) -> np.ndarray:
-    """Unit direction in which a fitted curve leaves its end ``side`` (0: start, 1: end):
-    a line's direction, else the chord to the point TANGENT_REACH h along it."""
-    P = curve.points if side == 0 else curve.points[::-1]
-    if curve.kind == "line" or len(P) < 3:
-        d = P[-1] - P[0]
-    else:
-        run = np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))
-        d = P[min(int(np.searchsorted(run, TANGENT_REACH * h)) + 1, len(P) - 1)] - P[0]
-    return d / max(float(np.linalg.norm(d)), 1e-300)
-
-
-def _circle(points: np.ndarray):
-    """(centre, unit normal, radius) of the circle fitted to points around it (their plane,
-    then an algebraic fit in it), or None where they do not pin one down."""
-    if len(points) < 5:
-        return None
-    centre = points.mean(axis=0)
-    u, v, normal = np.linalg.svd(points - centre, full_matrices=False)[2]
-    D = points - centre
-    x, y = D @ u, D @ v
-    A = np.stack([x, y, np.ones_like(x)], axis=1)
-    sol = np.linalg.lstsq(A, x * x + y * y, rcond=None)[0]
-    cx, cy = sol[0] / 2, sol[1] / 2
-    r2 = sol[2] + cx * cx + cy * cy
-    if not r2 > 0:
-        return None
-    return centre + cx * u + cy * v, normal, float(np.sqrt(r2))
-
-
-def _fits(dist: np.ndarray, tol: float) -> bool:
-    return bool(np.sqrt(np.mean(dist**2)) <= tol and dist.max() <= 4.0 * tol)
-
-
-def _fit_arc(polyline, core, centre, vt, closed, tol, h):
-    """An arc (circle when closed) fitted to ``polyline[core]`` and running from the first to
-    the last point of ``polyline``, or None where none fits."""
-    normal, u, v = vt[2], vt[0], vt[1]
-    D = polyline - centre
-    if not _fits(np.abs(D[core] @ normal), tol):
-        return None
-    x, y = D @ u, D @ v
-    xc, yc = x[core], y[core]
-    A = np.stack([xc, yc, np.ones_like(xc)], axis=1)
-    sol = np.linalg.lstsq(A, xc * xc + yc * yc, rcond=None)[0]
-    cx, cy = sol[0] / 2, sol[1] / 2
-    r2 = sol[2] + cx * cx + cy * cy
-    if not r2 > 0:
-        return None
-    radius = float(np.sqrt(r2))
-    extent = float(np.ptp(polyline, axis=0).max())
-    if radius > 50.0 * max(extent, h):
-        return None
-    if not _fits(np.abs(np.hypot(xc - cx, yc - cy) - radius), tol):
-        return None
-    angle = np.unwrap(np.arctan2(y - cy, x - cx))
-    steps = np.diff(angle)
-    if len(steps) and not ((steps >= -1e-9).all() or (steps <= 1e-9).all()):
-        forward = np.mean(steps > 0)
-        if min(forward, 1 - forward) > 0.1:  # back and forth: not an arc
-            return None
-    c3 = centre + cx * u + cy * v
-    if angle[-1] < angle[0]:  # counter-clockwise about the normal
-        normal, v, angle = -normal, -v, -angle
-    if closed:
-        sweep, kind, a0 = 2 * np.pi, "circle", float(angle[0])
-        if abs(angle[-1] - angle[0]) < 1.5 * np.pi:
-            return None
-    else:
-        sweep, kind, a0 = float(angle[-1] - angle[0]), "arc", float(angle[0])
-        if sweep < np.radians(10.0):
-            return None
-    step = min(np.radians(ARC_STEP_DEG), h / radius)
-    count = max(int(np.ceil(sweep / step)), 2)
-    t = a0 + np.linspace(0.0, sweep, count + (0 if closed else 1), endpoint=not closed)
-    pts = c3 + radius * (np.outer(np.cos(t), u) + np.outer(np.sin(t), v))
-    return pts, c3, normal, radius, float(sweep), kind
-
-
-def _smooth(polyline: np.ndarray, closed: bool) -> np.ndarray:
-    """One pass of a [1, 2, 1] / 4 filter; open ends stay where they are."""
-    if len(polyline) < 3:
-        return polyline
-    if closed:
-        return (np.roll(polyline, 1, axis=0) + 2 * polyline + np.roll(polyline, -1, axis=0)) / 4
-    out = polyline.copy()
-    out[1:-1] = (polyline[:-2] + 2 * polyline[1:-1] + polyline[2:]) / 4
-    return out
-
-
-def _meeting_point(pos: np.ndarray, direction: np.ndarray, h: float) -> np.ndarray:
-    """The point nearest to the lines through the ends along their directions, or the ends'
-    mean where those lines do not pin one down near the ends."""
-    mean = pos.mean(axis=0)
-    projector = np.eye(3)[None] - direction[:, :, None] * direction[:, None, :]
-    A, b = projector.sum(axis=0), np.einsum("eij,ej->i", projector, pos)
-    if np.linalg.cond(A) > 1e3:
-        return mean
-    x = np.linalg.solve(A, b)
-    return x if np.linalg.norm(x - mean) <= 3.0 * h else mean
+    def refine_corners(self, curves, corners) -> np.ndarray:
+        """Move each corner where two or more fitted lines end onto the point nearest to those
+        lines, where that is at most REFINE h from it (the lines' directions, fitted over
+        whole curves, locate a corner better than the chain ends that placed it). Answers
+        the corners moved."""
+        lines: dict[int, list[Curve]] = {}
+        for c in curves:
+            if c.kind == "line":
+                for k in set(c.corners) - {-1}:
+                    lines.setdefault(k, []).append(c)
+        moved = []
+        for k, at in lines.items():
+            if len(at) < 2:
+                continue
+            x = nearest_to_lines(
+                np.stack([c.points[0] for c in at]), np.stack([c.direction for c in at])
+            )
+            if x is not None and np.linalg.norm(x - corners[k]) <= REFINE * self.h:
+                corners[k] = x
+                moved.append(k)
+        return np.asarray(moved, dtype=np.int64)
 
 
 def _chunks(n: int):
     """Slices of at most CHUNK rows covering range(n)."""
     return (slice(start, min(n, start + CHUNK)) for start in range(0, n, CHUNK))
-
-
-def _components(n: int, pairs: np.ndarray) -> np.ndarray:
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    return connected_components(graph.tocsr(), directed=False)[1]
 
 
 def _runs(mask: np.ndarray, closed: bool) -> list[np.ndarray]:

@@ -1,0 +1,175 @@
+"""Fits of traced curves: lines, circular arcs and circles, else a smoothed polyline.
+
+``trace_curves`` (``mslcore.curves``) assembles each curve as ordered nodes on the sharp band's
+centre line, led into the corners it ends at; ``fit_piece`` fits it. A line or an arc is kept
+where the nodes lie within the tolerance of it (RMS, and four times that at most); the corners
+only place the ends. Lengths are in the cloud's units, tolerances in units of the spacing h.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = ["Fit", "circle", "fit_arc", "fit_piece", "nearest_to_lines", "tangent_out"]
+
+ARC_STEP_DEG = 5.0  # sampling of fitted arcs and circles, at most this many degrees a step
+TANGENT_REACH = 3.0  # h along a fitted curve over which the way it leaves an end is read
+
+
+class Fit(NamedTuple):
+    """A fitted curve: its vertices and kind, and the fit's parameters where it has them
+    (``direction`` for a line; ``center``, ``normal``, ``radius``, ``sweep`` for an arc or
+    circle; see ``mslcore.curves.Curve``)."""
+
+    points: np.ndarray
+    kind: str
+    direction: np.ndarray | None = None
+    center: np.ndarray | None = None
+    normal: np.ndarray | None = None
+    radius: float | None = None
+    sweep: float | None = None
+
+
+def fit_piece(polyline: np.ndarray, core: slice, closed: bool, h: float, tolerance: float) -> Fit:
+    """A line, arc or circle fitted to a curve's nodes ``polyline[core]`` (the points before and
+    after the core, the corners it ends at, only place its ends), else the smoothed polyline.
+
+    Parameters
+    ----------
+    polyline : (m, 3) the curve's points in order.
+    core : the slice of ``polyline`` that the fit must follow.
+    closed : whether the curve is a loop (a circle, never a line).
+    h : the spacing unit.
+    tolerance : RMS deviation, in h, up to which a line or an arc fits.
+    """
+    tol = tolerance * h
+    nodes = polyline[core]
+    if len(nodes) < 2:
+        return Fit(polyline, "polyline")
+    centre = nodes.mean(axis=0)
+    vt = np.linalg.svd(nodes - centre, full_matrices=False)[2]
+    if len(vt) < 3:
+        vt = np.vstack([vt, np.zeros((3 - len(vt), 3))])
+    if not closed:
+        direction = vt[0]
+        D = nodes - centre
+        if _fits(np.linalg.norm(D - np.outer(D @ direction, direction), axis=1), tol):
+            t = (polyline[[0, -1]] - centre) @ direction
+            if t[1] < t[0]:
+                direction = -direction
+                t = -t
+            return Fit(centre + np.outer(t, direction), "line", direction=direction)
+    if len(nodes) >= 5:
+        arc = fit_arc(polyline, core, centre, vt, closed, tol, h)
+        if arc is not None:
+            return arc
+    return Fit(_smooth(polyline, closed), "polyline")
+
+
+def fit_arc(polyline, core, centre, vt, closed, tol, h) -> Fit | None:
+    """An arc (circle when closed) fitted to ``polyline[core]`` in the plane of ``vt`` (its
+    principal axes about ``centre``), running from the first to the last point of ``polyline``;
+    None where none fits within ``tol``."""
+    normal, u, v = vt[2], vt[0], vt[1]
+    D = polyline - centre
+    if not _fits(np.abs(D[core] @ normal), tol):
+        return None
+    x, y = D @ u, D @ v
+    xc, yc = x[core], y[core]
+    fitted = _circle_in_plane(xc, yc)
+    if fitted is None:
+        return None
+    cx, cy, radius = fitted
+    extent = float(np.ptp(polyline, axis=0).max())
+    if radius > 50.0 * max(extent, h):
+        return None
+    if not _fits(np.abs(np.hypot(xc - cx, yc - cy) - radius), tol):
+        return None
+    angle = np.unwrap(np.arctan2(y - cy, x - cx))
+    steps = np.diff(angle)
+    if len(steps) and not ((steps >= -1e-9).all() or (steps <= 1e-9).all()):
+        forward = np.mean(steps > 0)
+        if min(forward, 1 - forward) > 0.1:  # back and forth: not an arc
+            return None
+    c3 = centre + cx * u + cy * v
+    if angle[-1] < angle[0]:  # counter-clockwise about the normal
+        normal, v, angle = -normal, -v, -angle
+    if closed:
+        sweep, kind, a0 = 2 * np.pi, "circle", float(angle[0])
+        if abs(angle[-1] - angle[0]) < 1.5 * np.pi:
+            return None
+    else:
+        sweep, kind, a0 = float(angle[-1] - angle[0]), "arc", float(angle[0])
+        if sweep < np.radians(10.0):
+            return None
+    step = min(np.radians(ARC_STEP_DEG), h / radius)
+    count = max(int(np.ceil(sweep / step)), 2)
+    t = a0 + np.linspace(0.0, sweep, count + (0 if closed else 1), endpoint=not closed)
+    pts = c3 + radius * (np.outer(np.cos(t), u) + np.outer(np.sin(t), v))
+    return Fit(pts, kind, None, c3, normal, radius, float(sweep))
+
+
+def circle(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """(centre, unit normal, radius) of the circle fitted to points spread around it (their
+    plane, then an algebraic fit in it), or None where they do not pin one down."""
+    if len(points) < 5:
+        return None
+    centre = points.mean(axis=0)
+    u, v, normal = np.linalg.svd(points - centre, full_matrices=False)[2]
+    D = points - centre
+    fitted = _circle_in_plane(D @ u, D @ v)
+    if fitted is None:
+        return None
+    cx, cy, radius = fitted
+    return centre + cx * u + cy * v, normal, radius
+
+
+def tangent_out(points: np.ndarray, kind: str, side: int, h: float) -> np.ndarray:
+    """Unit direction in which a fitted curve (its ``points`` and ``kind``) leaves its end
+    ``side`` (0: start, 1: end): a line's direction, else the chord to the point
+    TANGENT_REACH h along it."""
+    P = points if side == 0 else points[::-1]
+    if kind == "line" or len(P) < 3:
+        d = P[-1] - P[0]
+    else:
+        run = np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))
+        d = P[min(int(np.searchsorted(run, TANGENT_REACH * h)) + 1, len(P) - 1)] - P[0]
+    return d / max(float(np.linalg.norm(d)), 1e-300)
+
+
+def nearest_to_lines(pos: np.ndarray, direction: np.ndarray) -> np.ndarray | None:
+    """The point nearest (least squares) to the lines through ``pos`` (e, 3) along the unit
+    ``direction`` (e, 3), or None where they are (nearly) parallel."""
+    projector = np.eye(3)[None] - direction[:, :, None] * direction[:, None, :]
+    A, b = projector.sum(axis=0), np.einsum("eij,ej->i", projector, pos)
+    if np.linalg.cond(A) > 1e3:
+        return None
+    return np.linalg.solve(A, b)
+
+
+def _circle_in_plane(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float] | None:
+    """(cx, cy, radius) of the algebraic least-squares circle through plane points."""
+    A = np.stack([x, y, np.ones_like(x)], axis=1)
+    sol = np.linalg.lstsq(A, x * x + y * y, rcond=None)[0]
+    cx, cy = sol[0] / 2, sol[1] / 2
+    r2 = sol[2] + cx * cx + cy * cy
+    if not r2 > 0:
+        return None
+    return float(cx), float(cy), float(np.sqrt(r2))
+
+
+def _fits(dist: np.ndarray, tol: float) -> bool:
+    return bool(np.sqrt(np.mean(dist**2)) <= tol and dist.max() <= 4.0 * tol)
+
+
+def _smooth(polyline: np.ndarray, closed: bool) -> np.ndarray:
+    """One pass of a [1, 2, 1] / 4 filter; open ends stay where they are."""
+    if len(polyline) < 3:
+        return polyline
+    if closed:
+        return (np.roll(polyline, 1, axis=0) + 2 * polyline + np.roll(polyline, -1, axis=0)) / 4
+    out = polyline.copy()
+    out[1:-1] = (polyline[:-2] + 2 * polyline[1:-1] + polyline[2:]) / 4
+    return out
