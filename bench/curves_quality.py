@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-OPTIONS: dict = {}
+OPTIONS: dict = {}  # keyword arguments of trace_curves, for experiments that import this module
 COLUMNS = ("accuracy_h", "completeness", "fragmentation", "curve_ratio", "corner_recall",
            "corner_precision", "n_true", "n_traced", "trace_s")  # fmt: skip
 
