@@ -9,16 +9,23 @@ in the spacing unit h, with array operations throughout (loops run over curves, 
    the intersection of the two planes fitted to them (the edge itself: the band's centroid of a
    convex edge lies inside the solid).
 2. **Nodes.** The contracted points are thinned to nodes about h apart (Poisson disk); every
-   sharp point is explained by its nearest node.
-3. **Chains.** Each node with a clear tangent links to its nearest node ahead and behind
-   (within a cone of its tangent); mutual links form chains (open or closed). Nodes without a
-   clear tangent are where curves meet.
-4. **Corners and gaps.** Chains are split where the direction turns sharply; chain ends that
-   gather (with the tangent-less nodes between them) are joined when two continue one another,
-   and meet at a corner otherwise (three or more ends, or a turn); ends facing each other across
-   a small gap are joined.
-5. **Fits.** Each curve is fitted as a line, else a circular arc (a circle when closed), else
-   kept as a smoothed polyline.
+   sharp point is explained by its nearest node. Small rings of nodes that a circle fits (a
+   hole a few h across, too tight to chain) are circles from here on.
+3. **Chains.** Each node with a clear tangent (read over ten nodes, or over its six nearest
+   where the wider neighbourhood bends or takes in an edge beside it) links to its nearest
+   node ahead and behind (within a cone of its tangent); mutual links form chains (open or
+   closed). Nodes without a clear tangent are where curves meet.
+4. **Corners and gaps** (``mslcore.curve_ends``). Chains are split where the direction turns
+   sharply; chain ends that gather (with the tangent-less nodes between them) are joined when
+   two continue one another, and meet at a corner otherwise (three or more ends, or a turn).
+   Free ends whose ways ahead meet get a corner there; a free end with a corner just ahead
+   ends at it; ends facing each other across a gap are joined; a free end with another curve
+   just ahead ends at a T-junction, where that curve is split.
+5. **Fits** (``mslcore.curve_fit``). Each curve is fitted as a line, else a circular arc (a
+   circle when closed), else kept as a smoothed polyline. Corners where lines end move onto
+   the point nearest to those lines; two curves meeting alone at a corner where they turn by
+   less than the corner angle are joined; a free end is led on along its way ahead as far as
+   points of some sharpness (below the threshold too) go on.
 
 A tiled detection (``Detection.tiles`` > 1) already answers for the whole cloud in input order,
 so one trace over all its sharp points gives curves that cross tile borders whole: there is
@@ -34,6 +41,17 @@ import numpy as np
 from numba import njit, prange
 from scipy.spatial import cKDTree
 
+from mslcore.curve_ends import (
+    END_NODES,
+    components,
+    end_direction,
+    join_gaps,
+    meet_ahead,
+    meet_curves,
+    meeting_point,
+    snap_to_corners,
+)
+from mslcore.curve_fit import circle, fit_arc, fit_piece, nearest_to_lines, tangent_out
 from mslcore.errors import InputError, as_points
 from mslcore.result import Detection
 
@@ -52,15 +70,24 @@ CHUNK = 65_536  # sharp points per batch of the contraction
 NODE_SPACING = 0.7  # h between nodes
 TANGENT_K = 10  # nodes whose principal line is a node's tangent
 TANGENT_RADIUS = 3.5  # h
+SMALL_K = 6  # nodes of the smaller neighbourhood a tangent is also read from
+SMALL_RADIUS = 2.0  # h
+LINEAR_RATIO = 0.08  # second over first eigenvalue of a neighbourhood that is a line, at most
 LINK_K = 8  # nearest nodes a node picks its neighbours ahead and behind from
-LINK_RADIUS = 3.0  # h: the next node along a curve is 1-2 h away
+LINK_RADIUS = 4.0  # h: the next node along a curve is 1-2 h away, 3-4 h where detection is sparse
 LINK_CONE = 0.7  # cos of the half-angle of the cone a node looks for its neighbours in
-CLUSTER_RADIUS = 3.0  # h: chain ends and tangent-less nodes this close gather into one meeting
-GAP_CONE = 0.9  # cos of the angle up to which ends across a gap face each other
-END_NODES = 6  # nodes whose line gives the direction out of a chain end
+LOOP_LINK = 2.5  # h: nodes this close belong to one group when small loops are sought
+LOOP_SIZE = 8.0  # h: a small loop is at most this wide
+LOOP_NODES = 8  # nodes of a small loop, at least
+LOOP_TOLERANCE = 0.5  # h: RMS deviation up to which a small loop is a circle
+REFINE = 3.0  # h: how far the lines ending at a corner may move it
+SUPPORT = 0.5  # of the detection threshold: the sharpness of the points a free end is led on by
+SUPPORT_STEP = 0.5  # h
+SUPPORT_RADIUS = 1.0  # h
+EXTEND = 6.0  # h: how far a free end is led on, at most
+CLUSTER_RADIUS = 2.5  # h: chain ends and tangent-less nodes this close gather into one meeting
 MIN_CHAIN = 3  # nodes of a chain, at least
 TURN_SPAN = 2  # nodes either side over which a chain's turning angle is measured
-ARC_STEP_DEG = 5.0  # sampling of fitted arcs and circles, at most this many degrees a step
 
 
 @dataclass
@@ -159,7 +186,7 @@ def trace_curves(
     *,
     spacing: float | None = None,
     corner_angle: float = 40.0,
-    gap: float = 4.0,
+    gap: float = 10.0,
     min_length: float = 2.0,
     tolerance: float = 0.3,
 ) -> Curves:
@@ -174,15 +201,17 @@ def trace_curves(
     points : (n, 3) float
         The cloud the detection answers for, in input order (``detection.points``).
     detection : Detection
-        Its ``labels`` pick the sharp points, ``sharpness`` weighs them, ``normals`` locate the
-        edge between two faces. Whole clouds and tiled ones alike (see the module docstring).
+        Its ``labels`` pick the sharp points, ``sharpness`` weighs them (and, from SUPPORT of
+        the ``threshold`` up, leads free curve ends on), ``normals`` locate the edge between
+        two faces. Whole clouds and tiled ones alike (see the module docstring).
     spacing : float, optional
         The spacing unit h; default ``detection.spacing``, else a quick estimate from a sample.
     corner_angle : float
         Degrees: a chain splits where its direction turns by more than this, and two chain ends
         continue one another when their directions differ by less.
     gap : float
-        Chain ends facing each other up to this many h apart are joined across the gap.
+        Chain ends facing each other up to this many h apart are joined across the gap (one
+        beyond SHORT_GAP h only where each lies within GAP_SIDE h of the other's way ahead).
     min_length : float
         Curves shorter than this many h, meeting no corner, are left out (stray detections).
     tolerance : float
@@ -221,14 +250,16 @@ def trace_curves(
         raise InputError(f"spacing must be a positive finite number, got {spacing!r}", "bad_input")
     h = float(h)
     sharp = np.flatnonzero(np.asarray(detection.labels, dtype=bool))
+    sharpness = np.asarray(detection.sharpness, dtype=np.float64)
     tracer = _Tracer(
         points[sharp],
-        np.asarray(detection.sharpness, dtype=np.float64)[sharp],
+        sharpness[sharp],
         np.asarray(detection.normals, dtype=np.float64)[sharp],
         h,
         cos_corner=float(np.cos(np.radians(corner_angle))),
         gap=gap,
         tolerance=tolerance,
+        support=points[sharpness >= SUPPORT * detection.threshold],
     )
     curves, corners = tracer.run(sharp)
     curves = [c for c in curves if c.closed or c.length >= min_length * h or max(c.corners) >= 0]
@@ -240,8 +271,9 @@ def trace_curves(
 class _Tracer:
     """The steps of ``trace_curves`` on the sharp points P (m, 3) with weights and normals."""
 
-    def __init__(self, P, weight, normals, h, *, cos_corner, gap, tolerance):
+    def __init__(self, P, weight, normals, h, *, cos_corner, gap, tolerance, support):
         self.P, self.weight, self.normals, self.h = P, weight, normals, h
+        self.support = support
         self.cos_corner, self.gap, self.tolerance = cos_corner, gap, tolerance
 
     def run(self, sharp: np.ndarray) -> tuple[list[Curve], np.ndarray]:
@@ -251,7 +283,9 @@ class _Tracer:
         nodes, owner = self.nodes(X)
         if len(nodes) < 2:
             return [], np.zeros((0, 3))
+        loops, taken = self.small_loops(nodes, owner)
         tangent, linear = self.tangents(nodes)
+        linear &= ~taken
         links = self.links(nodes, tangent, linear)
         order, starts, closed = _walk_chains(links)
         # chains of one or two nodes are duplicates beside a chain or scraps where curves
@@ -259,10 +293,12 @@ class _Tracer:
         lengths = np.diff(starts)
         loose = ~linear
         loose[order[np.repeat(lengths < MIN_CHAIN, lengths)]] = True
+        loose &= ~taken
         chains = []
         for t in np.flatnonzero(lengths >= MIN_CHAIN):
             chains += self.split_turns(nodes, order[starts[t] : starts[t + 1]], bool(closed[t]))
         curves, corners = self.assemble(nodes, chains, loose)
+        curves += [(loop, True, (-1, -1)) for loop in loops]
         # each sharp point goes with its node's curve (a node where a curve turns into the
         # next ends both: it goes with the first)
         curve_of = np.full(len(nodes), -1, dtype=np.int64)
@@ -272,17 +308,15 @@ class _Tracer:
         point_curve = curve_of[owner]
         by_curve = np.argsort(point_curve, kind="stable")
         bounds = np.searchsorted(point_curve[by_curve], np.arange(len(curves) + 1))
-        out = []
-        for i, (node_ids, is_closed, ends) in enumerate(curves):
-            indices = np.sort(sharp[by_curve[bounds[i] : bounds[i + 1]]])
-            polyline, core = nodes[node_ids], slice(0, len(node_ids))
-            if not is_closed:
-                head = [corners[ends[0]]] if ends[0] >= 0 else []
-                tail = [corners[ends[1]]] if ends[1] >= 0 else []
-                polyline = np.vstack([*head, polyline, *tail])
-                core = slice(len(head), len(head) + len(node_ids))
-            out.append(self.fit(polyline, core, is_closed, indices, ends))
-        return out, np.asarray(corners, dtype=np.float64).reshape(-1, 3)
+        indices = [np.sort(sharp[by_curve[bounds[i] : bounds[i + 1]]]) for i in range(len(curves))]
+        corners = np.asarray(corners, dtype=np.float64).reshape(-1, 3)
+        out = [self.fit_curve(nodes, curve, corners, idx) for curve, idx in zip(curves, indices)]
+        moved = self.refine_corners(out, corners)
+        for i, curve in enumerate(curves):
+            if np.isin(curve[2], moved).any():
+                out[i] = self.fit_curve(nodes, curve, corners, indices[i])
+        curves, out, corners, indices = self.merge_smooth(nodes, curves, out, corners, indices)
+        return self.extend_free_ends(nodes, curves, out, corners, indices), corners
 
     # ---------------------------------------------------------------- 1. centre line
 
@@ -354,22 +388,68 @@ class _Tracer:
         )
         return nodes / count[:, None], owner
 
+    def small_loops(self, nodes, owner) -> tuple[list[np.ndarray], np.ndarray]:
+        """Rings of nodes too tight to chain (a hole a few h across): each group of nodes,
+        linked up to LOOP_LINK h, at most LOOP_SIZE h across and at least LOOP_NODES strong,
+        that a circle fits. Their nodes move onto the circle through the sharp points they
+        explain (the contraction pulls a tight ring's nodes inwards). Returns the rings'
+        node ids in order around them, and (q,) bool: the nodes they take."""
+        h, tol = self.h, LOOP_TOLERANCE * self.h
+        taken = np.zeros(len(nodes), dtype=bool)
+        pairs = cKDTree(nodes).query_pairs(LOOP_LINK * h, output_type="ndarray")
+        group = components(len(nodes), pairs)
+        order = np.argsort(group, kind="stable")
+        bounds = np.flatnonzero(np.diff(group[order])) + 1
+        loops = []
+        for ids in np.split(order, bounds):
+            if len(ids) < LOOP_NODES or np.ptp(nodes[ids], axis=0).max() > LOOP_SIZE * h:
+                continue
+            Y = nodes[ids]
+            centre = Y.mean(axis=0)
+            vt = np.linalg.svd(Y - centre, full_matrices=False)[2]
+            if len(vt) < 3:
+                continue
+            D = Y - centre
+            ids = ids[np.argsort(np.arctan2(D @ vt[1], D @ vt[0]))]
+            if fit_arc(nodes[ids], slice(0, len(ids)), centre, vt, True, tol, h) is None:
+                continue
+            fitted = circle(self.P[np.isin(owner, ids)])
+            if fitted is not None:
+                c, normal, radius = fitted
+                D = nodes[ids] - c
+                D -= np.outer(D @ normal, normal)
+                nodes[ids] = c + radius * D / np.maximum(np.linalg.norm(D, axis=1), 1e-300)[:, None]
+            loops.append(ids)
+            taken[ids] = True
+        return loops, taken
+
     # ---------------------------------------------------------------- 3. chains
 
     def tangents(self, nodes) -> tuple[np.ndarray, np.ndarray]:
-        """(q, 3) unit tangents and (q,) bool: the node's neighbourhood is a line."""
+        """(q, 3) unit tangents and (q,) bool: the node's neighbourhood is a line.
+
+        The neighbourhood is read at two scales: TANGENT_K nodes within TANGENT_RADIUS, and
+        the nearest SMALL_K of them within SMALL_RADIUS, which still look like a line where
+        the wider one bends (a hole a few h across) or takes in a parallel edge close by."""
         k = min(TANGENT_K, len(nodes))
         dist, nbr = cKDTree(nodes).query(nodes, k=k, distance_upper_bound=TANGENT_RADIUS * self.h)
         dist, nbr = dist.reshape(len(nodes), k), nbr.reshape(len(nodes), k)
         valid = nbr < len(nodes)
         nbr = np.where(valid, nbr, np.arange(len(nodes))[:, None])
         Y = nodes[nbr]
-        w = valid.astype(np.float64)
-        centre = np.einsum("qk,qkd->qd", w, Y) / w.sum(axis=1, keepdims=True)
-        D = Y - centre[:, None, :]
-        values, vectors = np.linalg.eigh(np.einsum("qk,qki,qkj->qij", w, D, D))
-        linear = (values[:, 1] <= 0.08 * values[:, 2]) & (valid.sum(axis=1) >= 3)
-        return vectors[:, :, 2], linear
+        tangent, linear = None, None
+        for w in (valid, valid & (np.arange(k) < SMALL_K) & (dist <= SMALL_RADIUS * self.h)):
+            w = w.astype(np.float64)
+            centre = np.einsum("qk,qkd->qd", w, Y) / w.sum(axis=1, keepdims=True)
+            D = Y - centre[:, None, :]
+            values, vectors = np.linalg.eigh(np.einsum("qk,qki,qkj->qij", w, D, D))
+            line = (values[:, 1] <= LINEAR_RATIO * values[:, 2]) & (w.sum(axis=1) >= 3)
+            if tangent is None:
+                tangent, linear = vectors[:, :, 2], line
+            else:
+                tangent = np.where((line & ~linear)[:, None], vectors[:, :, 2], tangent)
+                linear = linear | line
+        return tangent, linear
 
     def links(self, nodes, tangent, linear) -> np.ndarray:
         """(q, 2) int64 the mutual ahead/behind neighbours of each linear node, -1 for none."""
@@ -443,14 +523,14 @@ class _Tracer:
             chain = chains[i][0]
             for tail in (chain[:END_NODES][::-1], chain[::-1][:END_NODES][::-1]):
                 end_pos.append(nodes[tail[-1]])
-                end_dir.append(_end_direction(nodes[tail]))
+                end_dir.append(end_direction(nodes[tail]))
         end_pos, end_dir = np.asarray(end_pos), np.asarray(end_dir)
         n_ends = len(end_pos)
         # meetings: ends and tangent-less nodes within CLUSTER_RADIUS of one another
         loose = np.flatnonzero(loose)
         members = np.vstack([end_pos, nodes[loose]])
         pairs = cKDTree(members).query_pairs(CLUSTER_RADIUS * h, output_type="ndarray")
-        group = _components(len(members), pairs)[:n_ends]
+        group = components(len(members), pairs)[:n_ends]
         partner = np.full(n_ends, -1, dtype=np.int64)
         corner_of = np.full(n_ends, -1, dtype=np.int64)
         corners = []
@@ -461,8 +541,10 @@ class _Tracer:
                     partner[ends[0]], partner[ends[1]] = ends[1], ends[0]
             elif len(ends) >= 2:
                 corner_of[ends] = len(corners)
-                corners.append(_meeting_point(end_pos[ends], end_dir[ends], h))
-        self.join_gaps(end_pos, end_dir, partner, corner_of)
+                corners.append(meeting_point(end_pos[ends], end_dir[ends], h))
+        meet_ahead(end_pos, end_dir, partner, corner_of, corners, h, self.cos_corner)
+        snap_to_corners(end_pos, end_dir, partner, corner_of, corners, h)
+        join_gaps(end_pos, end_dir, partner, corner_of, h, self.gap)
         curves = [(c, True, (-1, -1)) for c, closed in chains if closed]
         seen = np.zeros(len(open_ids), dtype=bool)
 
@@ -490,152 +572,154 @@ class _Tracer:
             if not seen[piece]:
                 node_ids, _, _ = walk(2 * piece)
                 curves.append((node_ids, True, (-1, -1)))
-        return curves, corners
-
-    def join_gaps(self, end_pos, end_dir, partner, corner_of) -> None:
-        """Pair free ends (no partner, no corner) that face each other up to ``gap`` h apart,
-        nearest first."""
-        free = np.flatnonzero((partner < 0) & (corner_of < 0))
-        if len(free) < 2:
-            return
-        pairs = cKDTree(end_pos[free]).query_pairs(self.gap * self.h, output_type="ndarray")
-        if not len(pairs):
-            return
-        i, j = free[pairs[:, 0]], free[pairs[:, 1]]
-        step = end_pos[j] - end_pos[i]
-        length = np.maximum(np.linalg.norm(step, axis=1), 1e-300)
-        facing = (
-            (np.einsum("pd,pd->p", end_dir[i], step) >= GAP_CONE * length)
-            & (np.einsum("pd,pd->p", end_dir[j], -step) >= GAP_CONE * length)
-            & (i // 2 != j // 2)
-        )
-        for p in np.argsort(np.where(facing, length, np.inf))[: int(facing.sum())]:
-            if partner[i[p]] < 0 and partner[j[p]] < 0:
-                partner[i[p]], partner[j[p]] = j[p], i[p]
+        return meet_curves(nodes, curves, corners, h), corners
 
     # ---------------------------------------------------------------- 5. fits
 
     def fit(self, polyline, core, closed, indices, ends) -> Curve:
         """A line, arc or circle fitted to the curve's nodes ``polyline[core]`` (the corners
-        it ends at only place its ends), else the smoothed polyline."""
-        h, tol = self.h, self.tolerance * self.h
+        it ends at only place its ends), else the smoothed polyline (``fit_piece``)."""
+        f = fit_piece(polyline, core, closed, self.h, self.tolerance)
         corners = (int(ends[0]), int(ends[1]))
-        nodes = polyline[core]
-        if len(nodes) < 2:
-            return Curve(polyline, closed, "polyline", indices, corners)
-        centre = nodes.mean(axis=0)
-        vt = np.linalg.svd(nodes - centre, full_matrices=False)[2]
-        if len(vt) < 3:
-            vt = np.vstack([vt, np.zeros((3 - len(vt), 3))])
-        if not closed:
-            direction = vt[0]
-            D = nodes - centre
-            if _fits(np.linalg.norm(D - np.outer(D @ direction, direction), axis=1), tol):
-                t = (polyline[[0, -1]] - centre) @ direction
-                if t[1] < t[0]:
-                    direction = -direction
-                    t = -t
-                ends_xyz = centre + np.outer(t, direction)
-                return Curve(ends_xyz, False, "line", indices, corners, direction=direction)
-        if len(nodes) >= 5:
-            arc = _fit_arc(polyline, core, centre, vt, closed, tol, h)
-            if arc is not None:
-                pts, c, normal, radius, sweep, kind = arc
-                return Curve(pts, closed, kind, indices, corners, None, c, normal, radius, sweep)
-        return Curve(_smooth(polyline, closed), closed, "polyline", indices, corners)
+        return Curve(f.points, closed, f.kind, indices, corners, *f[2:])
 
+    def fit_curve(self, nodes, curve, corners, indices, tips=(None, None)) -> Curve:
+        """Fit one assembled curve (node ids, closed, corners at its ends): its nodes, led
+        into the corners it ends at (or, at a free end, to the point ``tips`` gives)."""
+        node_ids, is_closed, ends = curve
+        polyline, core = nodes[node_ids], slice(0, len(node_ids))
+        if not is_closed:
+            head = [corners[ends[0]]] if ends[0] >= 0 else [] if tips[0] is None else [tips[0]]
+            tail = [corners[ends[1]]] if ends[1] >= 0 else [] if tips[1] is None else [tips[1]]
+            polyline = np.vstack([*head, polyline, *tail])
+            core = slice(len(head), len(head) + len(node_ids))
+        return self.fit(polyline, core, is_closed, indices, ends)
 
-def _end_direction(tail: np.ndarray) -> np.ndarray:
-    """Unit direction out of a chain through its last nodes ``tail`` (ending at the tip):
-    their principal line, pointing from the first to the tip."""
-    centred = tail - tail.mean(axis=0)
-    axis = np.linalg.svd(centred, full_matrices=False)[2][0]
-    return axis if (tail[-1] - tail[0]) @ axis >= 0 else -axis
+    def merge_smooth(self, nodes, curves, fitted, corners, indices):
+        """Join the two curves of a corner only they end at where, fitted, they turn by less
+        than the corner angle (the corner was a chain's wobble, not the part's); a curve
+        whose two ends meet so is closed. Answers the curves (assembled and fitted), the
+        corners left and the input indices of each curve."""
+        attached: dict[int, list[tuple[int, int]]] = {}
+        for i, c in enumerate(fitted):
+            if not c.closed:
+                for side in (0, 1):
+                    if c.corners[side] >= 0:
+                        attached.setdefault(c.corners[side], []).append((i, side))
+        smooth = []
+        for k, at in attached.items():
+            if len(at) == 2:
+                a, b = (
+                    tangent_out(fitted[i].points, fitted[i].kind, side, self.h) for i, side in at
+                )
+                if -(a @ b) >= self.cos_corner:
+                    smooth.append(k)
+        if not smooth:
+            return curves, fitted, corners, indices
+        curves = [(ids, closed, tuple(ends)) for ids, closed, ends in curves]
+        indices, fitted = list(indices), list(fitted)
+        alive = [True] * len(curves)
+        for k in smooth:
+            at = [
+                (i, side)
+                for i, (_, closed, ends) in enumerate(curves)
+                if alive[i] and not closed
+                for side in (0, 1)
+                if ends[side] == k
+            ]
+            if len(at) != 2:
+                continue
+            (i, si), (j, sj) = at
+            ids_i, _, ends_i = curves[i]
+            if i == j:
+                curves[i] = (ids_i if ids_i[0] != ids_i[-1] else ids_i[:-1], True, (-1, -1))
+            else:
+                ids_j, _, ends_j = curves[j]
+                if si == 0:
+                    ids_i, ends_i = ids_i[::-1], ends_i[::-1]
+                if sj == 1:
+                    ids_j, ends_j = ids_j[::-1], ends_j[::-1]
+                ids = np.concatenate([ids_i, ids_j[1:] if ids_j[0] == ids_i[-1] else ids_j])
+                curves[i] = (ids, False, (ends_i[0], ends_j[1]))
+                indices[i] = np.sort(np.concatenate([indices[i], indices[j]]))
+                alive[j] = False
+            fitted[i] = None
+        # drop the corners joined through, renumber the rest
+        used = np.zeros(len(corners), dtype=bool)
+        for i, (_, closed, ends) in enumerate(curves):
+            if alive[i] and not closed:
+                used[[e for e in ends if e >= 0]] = True
+        renumber = np.cumsum(used) - 1
+        corners = corners[used]
+        out, kept, kept_indices = [], [], []
+        for i, (ids, closed, ends) in enumerate(curves):
+            if not alive[i]:
+                continue
+            ends = tuple(int(renumber[e]) if e >= 0 else -1 for e in ends)
+            if fitted[i] is None:
+                out.append(self.fit_curve(nodes, (ids, closed, ends), corners, indices[i]))
+            else:
+                fitted[i].corners = ends
+                out.append(fitted[i])
+            kept.append((ids, closed, ends))
+            kept_indices.append(indices[i])
+        return kept, out, corners, kept_indices
 
+    def extend_free_ends(self, nodes, curves, fitted, corners, indices) -> list[Curve]:
+        """Lead each free curve end on along its way ahead as far as the cloud's points of
+        some sharpness (``support``: below the detection threshold too) go on, every
+        SUPPORT_STEP h within SUPPORT_RADIUS h, up to EXTEND h: the last h or two of an edge
+        before a corner or a gap are often detected too weakly to chain."""
+        if not len(self.support):
+            return fitted
+        h = self.h
+        tree = cKDTree(self.support)
+        steps = np.arange(1, int(EXTEND / SUPPORT_STEP) + 1) * SUPPORT_STEP * h
+        for i, c in enumerate(fitted):
+            if c.closed or len(c.points) < 2 or min(c.corners) >= 0:
+                continue
+            tips, longer = [None, None], False
+            for side in (0, 1):
+                if c.corners[side] >= 0:
+                    continue
+                q = c.points[0 if side == 0 else -1]
+                ahead = -tangent_out(c.points, c.kind, side, h)
+                near = tree.query_ball_point(
+                    q + steps[:, None] * ahead, SUPPORT_RADIUS * h, return_length=True
+                )
+                run = int(np.argmin(np.append(near > 0, False)))
+                if run >= 2:
+                    tips[side], longer = q + steps[run - 1] * ahead, True
+            if longer:
+                fitted[i] = self.fit_curve(nodes, curves[i], corners, indices[i], tuple(tips))
+        return fitted
 
-def _fits(dist: np.ndarray, tol: float) -> bool:
-    return bool(np.sqrt(np.mean(dist**2)) <= tol and dist.max() <= 4.0 * tol)
-
-
-def _fit_arc(polyline, core, centre, vt, closed, tol, h):
-    """An arc (circle when closed) fitted to ``polyline[core]`` and running from the first to
-    the last point of ``polyline``, or None where none fits."""
-    normal, u, v = vt[2], vt[0], vt[1]
-    D = polyline - centre
-    if not _fits(np.abs(D[core] @ normal), tol):
-        return None
-    x, y = D @ u, D @ v
-    xc, yc = x[core], y[core]
-    A = np.stack([xc, yc, np.ones_like(xc)], axis=1)
-    sol = np.linalg.lstsq(A, xc * xc + yc * yc, rcond=None)[0]
-    cx, cy = sol[0] / 2, sol[1] / 2
-    r2 = sol[2] + cx * cx + cy * cy
-    if not r2 > 0:
-        return None
-    radius = float(np.sqrt(r2))
-    extent = float(np.ptp(polyline, axis=0).max())
-    if radius > 50.0 * max(extent, h):
-        return None
-    if not _fits(np.abs(np.hypot(xc - cx, yc - cy) - radius), tol):
-        return None
-    angle = np.unwrap(np.arctan2(y - cy, x - cx))
-    steps = np.diff(angle)
-    if len(steps) and not ((steps >= -1e-9).all() or (steps <= 1e-9).all()):
-        forward = np.mean(steps > 0)
-        if min(forward, 1 - forward) > 0.1:  # back and forth: not an arc
-            return None
-    c3 = centre + cx * u + cy * v
-    if angle[-1] < angle[0]:  # counter-clockwise about the normal
-        normal, v, angle = -normal, -v, -angle
-    if closed:
-        sweep, kind, a0 = 2 * np.pi, "circle", float(angle[0])
-        if abs(angle[-1] - angle[0]) < 1.5 * np.pi:
-            return None
-    else:
-        sweep, kind, a0 = float(angle[-1] - angle[0]), "arc", float(angle[0])
-        if sweep < np.radians(10.0):
-            return None
-    step = min(np.radians(ARC_STEP_DEG), h / radius)
-    count = max(int(np.ceil(sweep / step)), 2)
-    t = a0 + np.linspace(0.0, sweep, count + (0 if closed else 1), endpoint=not closed)
-    pts = c3 + radius * (np.outer(np.cos(t), u) + np.outer(np.sin(t), v))
-    return pts, c3, normal, radius, float(sweep), kind
-
-
-def _smooth(polyline: np.ndarray, closed: bool) -> np.ndarray:
-    """One pass of a [1, 2, 1] / 4 filter; open ends stay where they are."""
-    if len(polyline) < 3:
-        return polyline
-    if closed:
-        return (np.roll(polyline, 1, axis=0) + 2 * polyline + np.roll(polyline, -1, axis=0)) / 4
-    out = polyline.copy()
-    out[1:-1] = (polyline[:-2] + 2 * polyline[1:-1] + polyline[2:]) / 4
-    return out
-
-
-def _meeting_point(pos: np.ndarray, direction: np.ndarray, h: float) -> np.ndarray:
-    """The point nearest to the lines through the ends along their directions, or the ends'
-    mean where those lines do not pin one down near the ends."""
-    mean = pos.mean(axis=0)
-    projector = np.eye(3)[None] - direction[:, :, None] * direction[:, None, :]
-    A, b = projector.sum(axis=0), np.einsum("eij,ej->i", projector, pos)
-    if np.linalg.cond(A) > 1e3:
-        return mean
-    x = np.linalg.solve(A, b)
-    return x if np.linalg.norm(x - mean) <= 3.0 * h else mean
+    def refine_corners(self, curves, corners) -> np.ndarray:
+        """Move each corner where two or more fitted lines end onto the point nearest to those
+        lines, where that is at most REFINE h from it (the lines' directions, fitted over
+        whole curves, locate a corner better than the chain ends that placed it). Answers
+        the corners moved."""
+        lines: dict[int, list[Curve]] = {}
+        for c in curves:
+            if c.kind == "line":
+                for k in set(c.corners) - {-1}:
+                    lines.setdefault(k, []).append(c)
+        moved = []
+        for k, at in lines.items():
+            if len(at) < 2:
+                continue
+            x = nearest_to_lines(
+                np.stack([c.points[0] for c in at]), np.stack([c.direction for c in at])
+            )
+            if x is not None and np.linalg.norm(x - corners[k]) <= REFINE * self.h:
+                corners[k] = x
+                moved.append(k)
+        return np.asarray(moved, dtype=np.int64)
 
 
 def _chunks(n: int):
     """Slices of at most CHUNK rows covering range(n)."""
     return (slice(start, min(n, start + CHUNK)) for start in range(0, n, CHUNK))
-
-
-def _components(n: int, pairs: np.ndarray) -> np.ndarray:
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    return connected_components(graph.tocsr(), directed=False)[1]
 
 
 def _runs(mask: np.ndarray, closed: bool) -> list[np.ndarray]:
