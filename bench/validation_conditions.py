@@ -1,7 +1,7 @@
 """Mean F1 of checkpoints per generator condition, on validation seeds only (never test seeds).
 
 The quick way to compare two training recipes before a full ``mslnet eval``: each condition of
-``TEST_SETS`` (clean, noise012, noise030, sparse, nonuniform), and 1,024-point clouds, is drawn
+``TEST_SETS`` (clean, noise012, noise030, sparse, nonuniform, scan), and 1,024-point clouds, is drawn
 on validation seeds; every model labels the same clouds at its card's threshold.
 
     python bench/validation_conditions.py a.pt b.pt --shapes 12
@@ -18,7 +18,7 @@ from mslcore.model import load_model
 from mslcore.pipeline import detect
 from mslcore.synthetic import TEST_SETS, VALIDATION_SEEDS, generate_clouds
 
-CONDITIONS = ("clean", "noise012", "noise030", "sparse", "nonuniform", "sparse1k")
+CONDITIONS = ("clean", "noise012", "noise030", "sparse", "nonuniform", "scan", "sparse1k")
 EXTRA_SPECS = {"sparse1k": {"n_points": 1024, "sampling": "uniform", "noise": 0.0}}
 """Beyond the test sets: clouds as sparse as PIE-NET's 1,024-point ABC set."""
 SEED_OFFSET = 5_000  # clear of the seeds training validates on and the eval's calibration seeds
