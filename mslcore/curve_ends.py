@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 from mslcore.curve_fit import nearest_to_lines
 
 __all__ = [
+    "assemble",
     "components",
     "end_direction",
     "join_gaps",
@@ -38,6 +39,77 @@ GAP_CONE = 0.9  # cos of the angle up to which ends across a gap face each other
 SHORT_GAP = 4.0  # h: up to which a gap is bridged in GAP_CONE alone
 GAP_SIDE = 2.5  # h: how far beside a chain end's way ahead the end across a long gap may lie
 T_MARGIN = 3  # nodes from a curve's ends within which no other curve ends at it
+CLUSTER_RADIUS = 2.5  # h: chain ends and tangent-less nodes this close gather into one meeting
+
+
+def assemble(nodes, chains, loose, *, h: float, cos_corner: float, gap: float):
+    """Join chain ends that continue one another, place corners where ends meet otherwise.
+
+    ``chains`` are (node ids, closed) over the ``nodes`` (q, 3); ``loose`` (q,) bool marks the
+    nodes without a clear tangent (where curves meet). Ends and loose nodes within
+    CLUSTER_RADIUS h gather: two ends turning by less than ``cos_corner`` continue one another,
+    more meet at a corner; then corners ahead of free ends, gaps up to ``gap`` h and T-junctions.
+    Returns ([(node ids, closed, (corner at start, corner at end))], corners list).
+    """
+    open_ids = [i for i, (_, c) in enumerate(chains) if not c]
+    if not open_ids:
+        return [(c, True, (-1, -1)) for c, _ in chains], []
+    # chain ends: position and outward direction
+    end_pos, end_dir = [], []
+    for i in open_ids:
+        chain = chains[i][0]
+        for tail in (chain[:END_NODES][::-1], chain[::-1][:END_NODES][::-1]):
+            end_pos.append(nodes[tail[-1]])
+            end_dir.append(end_direction(nodes[tail]))
+    end_pos, end_dir = np.asarray(end_pos), np.asarray(end_dir)
+    n_ends = len(end_pos)
+    # meetings: ends and tangent-less nodes within CLUSTER_RADIUS of one another
+    loose = np.flatnonzero(loose)
+    members = np.vstack([end_pos, nodes[loose]])
+    pairs = cKDTree(members).query_pairs(CLUSTER_RADIUS * h, output_type="ndarray")
+    group = components(len(members), pairs)[:n_ends]
+    partner = np.full(n_ends, -1, dtype=np.int64)
+    corner_of = np.full(n_ends, -1, dtype=np.int64)
+    corners = []
+    for g in np.unique(group):
+        ends = np.flatnonzero(group == g)
+        if len(ends) == 2 and end_dir[ends[0]] @ end_dir[ends[1]] <= -cos_corner:
+            if ends[0] // 2 != ends[1] // 2 or len(chains[open_ids[ends[0] // 2]][0]) > 3:
+                partner[ends[0]], partner[ends[1]] = ends[1], ends[0]
+        elif len(ends) >= 2:
+            corner_of[ends] = len(corners)
+            corners.append(meeting_point(end_pos[ends], end_dir[ends], h))
+    meet_ahead(end_pos, end_dir, partner, corner_of, corners, h, cos_corner)
+    snap_to_corners(end_pos, end_dir, partner, corner_of, corners, h)
+    join_gaps(end_pos, end_dir, partner, corner_of, h, gap)
+    curves = [(c, True, (-1, -1)) for c, closed in chains if closed]
+    seen = np.zeros(len(open_ids), dtype=bool)
+
+    def walk(first_end):
+        ids, e = [], first_end
+        corner_start = corner_of[e]
+        while True:
+            piece = e // 2
+            seen[piece] = True
+            chain = chains[open_ids[piece]][0]
+            chain = chain if e % 2 == 0 else chain[::-1]
+            ids.append(chain if not ids else chain[1:] if chain[0] == ids[-1][-1] else chain)
+            out = e ^ 1
+            nxt = partner[out]
+            if nxt < 0:
+                return np.concatenate(ids), False, (corner_start, corner_of[out])
+            if seen[nxt // 2]:
+                return np.concatenate(ids), True, (-1, -1)
+            e = nxt
+
+    for e in range(n_ends):
+        if partner[e] < 0 and not seen[e // 2]:
+            curves.append(walk(e))
+    for piece in np.flatnonzero(~seen):
+        if not seen[piece]:
+            node_ids, _, _ = walk(2 * piece)
+            curves.append((node_ids, True, (-1, -1)))
+    return meet_curves(nodes, curves, corners, h), corners
 
 
 def meet_ahead(end_pos, end_dir, partner, corner_of, corners, h: float, cos_corner: float) -> None:

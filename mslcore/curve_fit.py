@@ -1,9 +1,13 @@
-"""Fits of traced curves: lines, circular arcs and circles, else a smoothed polyline.
+"""Fits of traced curves: lines, circular arcs and circles, else a smoothed polyline (step 5).
 
 ``trace_curves`` (``mslcore.curves``) assembles each curve as ordered nodes on the sharp band's
-centre line, led into the corners it ends at; ``fit_piece`` fits it. A line or an arc is kept
-where the nodes lie within the tolerance of it (RMS, and four times that at most); the corners
-only place the ends. Lengths are in the cloud's units, tolerances in units of the spacing h.
+centre line, led into the corners it ends at; ``fit_curve`` fits it (``fit_piece``). A line or
+an arc is kept where the nodes lie within the tolerance of it (RMS, and four times that at
+most); the corners only place the ends. Once fitted, corners where lines end move onto the
+point nearest to those lines (``refine_corners``), two curves meeting alone at a corner where
+they turn by less than the corner angle are joined (``merge_smooth``), and a free end is led on
+along its way ahead as far as points of some sharpness go on (``extend_free_ends``). Lengths
+are in the cloud's units, tolerances in units of the spacing h.
 """
 
 from __future__ import annotations
@@ -11,11 +15,29 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-__all__ = ["Fit", "circle", "fit_arc", "fit_piece", "nearest_to_lines", "tangent_out"]
+from mslcore.curve_result import Curve
+
+__all__ = [
+    "Fit",
+    "circle",
+    "extend_free_ends",
+    "fit_arc",
+    "fit_curve",
+    "fit_piece",
+    "merge_smooth",
+    "nearest_to_lines",
+    "refine_corners",
+    "tangent_out",
+]
 
 ARC_STEP_DEG = 5.0  # sampling of fitted arcs and circles, at most this many degrees a step
 TANGENT_REACH = 3.0  # h along a fitted curve over which the way it leaves an end is read
+REFINE = 3.0  # h: how far the lines ending at a corner may move it
+SUPPORT_STEP = 0.5  # h
+SUPPORT_RADIUS = 1.0  # h
+EXTEND = 6.0  # h: how far a free end is led on, at most
 
 
 class Fit(NamedTuple):
@@ -147,6 +169,154 @@ def nearest_to_lines(pos: np.ndarray, direction: np.ndarray) -> np.ndarray | Non
     if np.linalg.cond(A) > 1e3:
         return None
     return np.linalg.solve(A, b)
+
+
+def _fit(polyline, core, closed, indices, ends, h, tolerance) -> Curve:
+    """A line, arc or circle fitted to the curve's nodes ``polyline[core]`` (the corners
+    it ends at only place its ends), else the smoothed polyline (``fit_piece``)."""
+    f = fit_piece(polyline, core, closed, h, tolerance)
+    corners = (int(ends[0]), int(ends[1]))
+    return Curve(f.points, closed, f.kind, indices, corners, *f[2:])
+
+
+def fit_curve(nodes, curve, corners, indices, *, h, tolerance, tips=(None, None)) -> Curve:
+    """Fit one assembled curve (node ids, closed, corners at its ends): its nodes, led
+    into the corners it ends at (or, at a free end, to the point ``tips`` gives)."""
+    node_ids, is_closed, ends = curve
+    polyline, core = nodes[node_ids], slice(0, len(node_ids))
+    if not is_closed:
+        head = [corners[ends[0]]] if ends[0] >= 0 else [] if tips[0] is None else [tips[0]]
+        tail = [corners[ends[1]]] if ends[1] >= 0 else [] if tips[1] is None else [tips[1]]
+        polyline = np.vstack([*head, polyline, *tail])
+        core = slice(len(head), len(head) + len(node_ids))
+    return _fit(polyline, core, is_closed, indices, ends, h, tolerance)
+
+
+def merge_smooth(nodes, curves, fitted, corners, indices, *, h, tolerance, cos_corner):
+    """Join the two curves of a corner only they end at where, fitted, they turn by less
+    than the corner angle (the corner was a chain's wobble, not the part's); a curve
+    whose two ends meet so is closed. Answers the curves (assembled and fitted), the
+    corners left and the input indices of each curve."""
+    attached: dict[int, list[tuple[int, int]]] = {}
+    for i, c in enumerate(fitted):
+        if not c.closed:
+            for side in (0, 1):
+                if c.corners[side] >= 0:
+                    attached.setdefault(c.corners[side], []).append((i, side))
+    smooth = []
+    for k, at in attached.items():
+        if len(at) == 2:
+            a, b = (tangent_out(fitted[i].points, fitted[i].kind, side, h) for i, side in at)
+            if -(a @ b) >= cos_corner:
+                smooth.append(k)
+    if not smooth:
+        return curves, fitted, corners, indices
+    curves = [(ids, closed, tuple(ends)) for ids, closed, ends in curves]
+    indices, fitted = list(indices), list(fitted)
+    alive = [True] * len(curves)
+    for k in smooth:
+        at = [
+            (i, side)
+            for i, (_, closed, ends) in enumerate(curves)
+            if alive[i] and not closed
+            for side in (0, 1)
+            if ends[side] == k
+        ]
+        if len(at) != 2:
+            continue
+        (i, si), (j, sj) = at
+        ids_i, _, ends_i = curves[i]
+        if i == j:
+            curves[i] = (ids_i if ids_i[0] != ids_i[-1] else ids_i[:-1], True, (-1, -1))
+        else:
+            ids_j, _, ends_j = curves[j]
+            if si == 0:
+                ids_i, ends_i = ids_i[::-1], ends_i[::-1]
+            if sj == 1:
+                ids_j, ends_j = ids_j[::-1], ends_j[::-1]
+            ids = np.concatenate([ids_i, ids_j[1:] if ids_j[0] == ids_i[-1] else ids_j])
+            curves[i] = (ids, False, (ends_i[0], ends_j[1]))
+            indices[i] = np.sort(np.concatenate([indices[i], indices[j]]))
+            alive[j] = False
+        fitted[i] = None
+    # drop the corners joined through, renumber the rest
+    used = np.zeros(len(corners), dtype=bool)
+    for i, (_, closed, ends) in enumerate(curves):
+        if alive[i] and not closed:
+            used[[e for e in ends if e >= 0]] = True
+    renumber = np.cumsum(used) - 1
+    corners = corners[used]
+    out, kept, kept_indices = [], [], []
+    for i, (ids, closed, ends) in enumerate(curves):
+        if not alive[i]:
+            continue
+        ends = tuple(int(renumber[e]) if e >= 0 else -1 for e in ends)
+        if fitted[i] is None:
+            out.append(
+                fit_curve(nodes, (ids, closed, ends), corners, indices[i], h=h, tolerance=tolerance)
+            )
+        else:
+            fitted[i].corners = ends
+            out.append(fitted[i])
+        kept.append((ids, closed, ends))
+        kept_indices.append(indices[i])
+    return kept, out, corners, kept_indices
+
+
+def extend_free_ends(
+    nodes, curves, fitted, corners, indices, *, support, h, tolerance
+) -> list[Curve]:
+    """Lead each free curve end on along its way ahead as far as the cloud's points of
+    some sharpness (``support``: below the detection threshold too) go on, every
+    SUPPORT_STEP h within SUPPORT_RADIUS h, up to EXTEND h: the last h or two of an edge
+    before a corner or a gap are often detected too weakly to chain."""
+    if not len(support):
+        return fitted
+    tree = cKDTree(support)
+    steps = np.arange(1, int(EXTEND / SUPPORT_STEP) + 1) * SUPPORT_STEP * h
+    for i, c in enumerate(fitted):
+        if c.closed or len(c.points) < 2 or min(c.corners) >= 0:
+            continue
+        tips, longer = [None, None], False
+        for side in (0, 1):
+            if c.corners[side] >= 0:
+                continue
+            q = c.points[0 if side == 0 else -1]
+            ahead = -tangent_out(c.points, c.kind, side, h)
+            near = tree.query_ball_point(
+                q + steps[:, None] * ahead, SUPPORT_RADIUS * h, return_length=True
+            )
+            run = int(np.argmin(np.append(near > 0, False)))
+            if run >= 2:
+                tips[side], longer = q + steps[run - 1] * ahead, True
+        if longer:
+            fitted[i] = fit_curve(
+                nodes, curves[i], corners, indices[i], h=h, tolerance=tolerance, tips=tuple(tips)
+            )
+    return fitted
+
+
+def refine_corners(curves, corners, h: float) -> np.ndarray:
+    """Move each corner where two or more fitted lines end onto the point nearest to those
+    lines, where that is at most REFINE h from it (the lines' directions, fitted over
+    whole curves, locate a corner better than the chain ends that placed it). Answers
+    the corners moved."""
+    lines: dict[int, list[Curve]] = {}
+    for c in curves:
+        if c.kind == "line":
+            for k in set(c.corners) - {-1}:
+                lines.setdefault(k, []).append(c)
+    moved = []
+    for k, at in lines.items():
+        if len(at) < 2:
+            continue
+        x = nearest_to_lines(
+            np.stack([c.points[0] for c in at]), np.stack([c.direction for c in at])
+        )
+        if x is not None and np.linalg.norm(x - corners[k]) <= REFINE * h:
+            corners[k] = x
+            moved.append(k)
+    return np.asarray(moved, dtype=np.int64)
 
 
 def _circle_in_plane(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float] | None:
