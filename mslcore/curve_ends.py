@@ -33,7 +33,7 @@ __all__ = [
 ]
 
 END_NODES = 6  # nodes whose line gives the direction out of a chain end
-REACH = 4.0  # h: how far ahead of a chain end its corner may lie
+REACH = 6.0  # h: how far ahead of a chain end its corner (or a T-junction) may lie
 MEET_SIDE = 1.0  # h: how far beside a chain end's way ahead its corner may lie
 GAP_CONE = 0.9  # cos of the angle up to which ends across a gap face each other
 SHORT_GAP = 4.0  # h: up to which a gap is bridged in GAP_CONE alone

@@ -4,8 +4,10 @@
 centre line, led into the corners it ends at; ``fit_curve`` fits it (``fit_piece``). A line or
 an arc is kept where the nodes lie within the tolerance of it (RMS, and four times that at
 most); the corners only place the ends. Once fitted, corners where lines end move onto the
-point nearest to those lines (``refine_corners``), two curves meeting alone at a corner where
-they turn by less than the corner angle are joined (``merge_smooth``), and a free end is led on
+point nearest to those lines (``refine_corners``), free ends whose fitted ways ahead face
+each other across a gap are paired (``bridge_free_ends``), two curves meeting alone at a corner
+(or such a pair) where they turn by less than the corner angle are joined (``merge_smooth``),
+and a free end is led on
 along its way ahead as far as points of some sharpness go on (``extend_free_ends``). Lengths
 are in the cloud's units, tolerances in units of the spacing h.
 """
@@ -21,6 +23,7 @@ from mslcore.curve_result import Curve
 
 __all__ = [
     "Fit",
+    "bridge_free_ends",
     "circle",
     "extend_free_ends",
     "fit_arc",
@@ -261,6 +264,57 @@ def merge_smooth(nodes, curves, fitted, corners, indices, *, h, tolerance, cos_c
         kept.append((ids, closed, ends))
         kept_indices.append(indices[i])
     return kept, out, corners, kept_indices
+
+
+def bridge_free_ends(curves, fitted, corners, *, h, gap, cos_gap, cos_corner):
+    """Pair free ends of fitted curves (no corner) that face each other across a gap of up
+    to ``gap`` h, nearest first: each end's way ahead (the fitted line's or arc's tangent,
+    steadier than the chain's last nodes that ``join_gaps`` read) points at the other within
+    ``cos_gap`` (across a gap longer than SHORT_GAP h, within GAP_SIDE h of it, as in
+    ``join_gaps``), and the two turn by less than the corner angle (``cos_corner``). Each pair
+    gets a corner of its own, which ``merge_smooth`` then joins through. Answers the corners
+    with those appended (``curves`` and ``fitted`` are updated in place)."""
+    ends = [(i, side) for i, c in enumerate(fitted) if not c.closed for side in (0, 1)]
+    ends = [(i, side) for i, side in ends if fitted[i].corners[side] < 0]
+    if len(ends) < 2:
+        return corners
+    tip = np.stack([fitted[i].points[0 if side == 0 else -1] for i, side in ends])
+    ahead = -np.stack([tangent_out(fitted[i].points, fitted[i].kind, side, h) for i, side in ends])
+    pairs = cKDTree(tip).query_pairs(gap * h, output_type="ndarray")
+    if not len(pairs):
+        return corners
+    from mslcore.curve_ends import GAP_SIDE, SHORT_GAP
+
+    a, b = pairs[:, 0], pairs[:, 1]
+    step = tip[b] - tip[a]
+    length = np.maximum(np.linalg.norm(step, axis=1), 1e-300)
+    along_a = np.einsum("pd,pd->p", ahead[a], step)
+    along_b = -np.einsum("pd,pd->p", ahead[b], step)
+    side = np.sqrt(np.maximum(length**2 - np.minimum(along_a, along_b) ** 2, 0.0))
+    facing = (
+        (along_a >= cos_gap * length)
+        & (along_b >= cos_gap * length)
+        & ((length <= SHORT_GAP * h) | (side <= GAP_SIDE * h))
+        & (np.einsum("pd,pd->p", ahead[a], ahead[b]) <= -cos_corner)
+        & (np.array([ends[x][0] != ends[y][0] for x, y in pairs], dtype=bool))
+    )
+    taken = np.zeros(len(ends), dtype=bool)
+    added = []
+    for p in np.argsort(np.where(facing, length, np.inf))[: int(facing.sum())]:
+        if taken[a[p]] or taken[b[p]]:
+            continue
+        taken[a[p]] = taken[b[p]] = True
+        k = len(corners) + len(added)
+        added.append((tip[a[p]] + tip[b[p]]) / 2)
+        for i, side in (ends[a[p]], ends[b[p]]):
+            at = list(fitted[i].corners)
+            at[side] = k
+            fitted[i].corners = tuple(at)
+            ids, closed, _ = curves[i]
+            curves[i] = (ids, closed, tuple(at))
+    if not added:
+        return corners
+    return np.vstack([corners.reshape(-1, 3), np.asarray(added)])
 
 
 def extend_free_ends(

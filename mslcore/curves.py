@@ -24,7 +24,8 @@ it answers a ``Curves`` (``mslcore.curve_result``):
    just ahead ends at a T-junction, where that curve is split.
 5. **Fits** (``mslcore.curve_fit``). Each curve is fitted as a line, else a circular arc (a
    circle when closed), else kept as a smoothed polyline. Corners where lines end move onto
-   the point nearest to those lines; two curves meeting alone at a corner where they turn by
+   the point nearest to those lines; free ends whose fitted ways ahead face each other across
+   a gap are paired; two curves meeting alone at a corner (or so paired) where they turn by
    less than the corner angle are joined; a free end is led on along its way ahead as far as
    points of some sharpness (below the threshold too) go on.
 
@@ -49,7 +50,13 @@ from mslcore.curve_chains import (
     walk_chains,
 )
 from mslcore.curve_ends import assemble
-from mslcore.curve_fit import extend_free_ends, fit_curve, merge_smooth, refine_corners
+from mslcore.curve_fit import (
+    bridge_free_ends,
+    extend_free_ends,
+    fit_curve,
+    merge_smooth,
+    refine_corners,
+)
 from mslcore.curve_result import KINDS, Curve, Curves
 from mslcore.errors import InputError, as_points
 from mslcore.result import Detection
@@ -58,6 +65,7 @@ __all__ = ["Curve", "Curves", "trace_curves"]
 
 SUPPORT = 0.5  # of the detection threshold: the sharpness of the points a free end is led on by
 MIN_CHAIN = 3  # nodes of a chain, at least
+BRIDGE_ANGLE = 30.0  # degrees: how far each end's way ahead may point beside the other
 
 
 def trace_curves(
@@ -91,7 +99,9 @@ def trace_curves(
         continue one another when their directions differ by less.
     gap : float
         Chain ends facing each other up to this many h apart are joined across the gap (one
-        beyond SHORT_GAP h only where each lies within GAP_SIDE h of the other's way ahead).
+        beyond SHORT_GAP h only where each lies within GAP_SIDE h of the other's way ahead),
+        and so are the free ends of fitted curves whose tangents point at each other (within
+        BRIDGE_ANGLE degrees).
     min_length : float
         Curves shorter than this many h, meeting no corner, are left out (stray detections).
     tolerance : float
@@ -190,6 +200,10 @@ def _trace(P, weight, normals, sharp, *, h, cos_corner, gap, tolerance, support)
     for i, curve in enumerate(curves):
         if np.isin(curve[2], moved).any():
             out[i] = fit_curve(nodes, curve, corners, indices[i], **fits)
+    cos_gap = float(np.cos(np.radians(BRIDGE_ANGLE)))
+    corners = bridge_free_ends(
+        curves, out, corners, h=h, gap=gap, cos_gap=cos_gap, cos_corner=cos_corner
+    )
     curves, out, corners, indices = merge_smooth(
         nodes, curves, out, corners, indices, cos_corner=cos_corner, **fits
     )
