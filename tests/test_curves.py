@@ -129,6 +129,26 @@ def test_edges_side_by_side_are_not_bridged_across_a_long_gap():
     assert len(curves) == 2
 
 
+@pytest.mark.parametrize(("offset", "paired"), [(0.0, True), (0.04, False)])
+def test_fitted_free_ends_facing_across_a_gap_are_paired(offset, paired):
+    from mslcore.curve_fit import bridge_free_ends
+    from mslcore.curves import Curve
+
+    h = 0.01
+    ends = [([0, 0, 0], [0.5, 0, 0]), ([0.56, offset, 0], [1, offset, 0])]  # 6 h on
+    fitted = [Curve(np.array(e, dtype=float), False, "line", np.arange(2)) for e in ends]
+    curves = [(np.arange(2), False, (-1, -1)) for _ in ends]
+    cos = np.cos(np.radians([30.0, 40.0]))
+    corners = bridge_free_ends(
+        curves, fitted, np.zeros((0, 3)), h=h, gap=10.0, cos_gap=cos[0], cos_corner=cos[1]
+    )
+    if paired:  # a corner of their own between them, for merge_smooth to join through
+        assert np.allclose(corners, [[0.53, 0, 0]])
+        assert [c.corners for c in fitted] == [(-1, 0), (0, -1)] == [c[2] for c in curves]
+    else:  # 4 h beside the first's line: two edges
+        assert len(corners) == 0 and [c.corners for c in fitted] == [(-1, -1)] * 2
+
+
 def test_three_edges_stopping_short_of_a_cube_corner_meet_at_it():
     rng = np.random.default_rng(4)
     h = 0.01
