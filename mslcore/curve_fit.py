@@ -7,9 +7,8 @@ most); the corners only place the ends. Once fitted, corners where lines end mov
 point nearest to those lines (``refine_corners``), free ends whose fitted ways ahead face
 each other across a gap are paired (``bridge_free_ends``), two curves meeting alone at a corner
 (or such a pair) where they turn by less than the corner angle are joined (``merge_smooth``),
-and a free end is led on
-along its way ahead as far as points of some sharpness go on (``extend_free_ends``). Lengths
-are in the cloud's units, tolerances in units of the spacing h.
+and a free end is led on along its way ahead as far as points of some sharpness go on
+(``extend_free_ends``). Lengths are in the cloud's units, tolerances in units of the spacing h.
 """
 
 from __future__ import annotations
@@ -274,6 +273,8 @@ def bridge_free_ends(curves, fitted, corners, *, h, gap, cos_gap, cos_corner):
     ``join_gaps``), and the two turn by less than the corner angle (``cos_corner``). Each pair
     gets a corner of its own, which ``merge_smooth`` then joins through. Answers the corners
     with those appended (``curves`` and ``fitted`` are updated in place)."""
+    from mslcore.curve_ends import GAP_SIDE, SHORT_GAP  # curve_ends imports this module
+
     ends = [(i, side) for i, c in enumerate(fitted) if not c.closed for side in (0, 1)]
     ends = [(i, side) for i, side in ends if fitted[i].corners[side] < 0]
     if len(ends) < 2:
@@ -283,9 +284,8 @@ def bridge_free_ends(curves, fitted, corners, *, h, gap, cos_gap, cos_corner):
     pairs = cKDTree(tip).query_pairs(gap * h, output_type="ndarray")
     if not len(pairs):
         return corners
-    from mslcore.curve_ends import GAP_SIDE, SHORT_GAP
-
     a, b = pairs[:, 0], pairs[:, 1]
+    owner = np.array([i for i, _ in ends])
     step = tip[b] - tip[a]
     length = np.maximum(np.linalg.norm(step, axis=1), 1e-300)
     along_a = np.einsum("pd,pd->p", ahead[a], step)
@@ -296,7 +296,7 @@ def bridge_free_ends(curves, fitted, corners, *, h, gap, cos_gap, cos_corner):
         & (along_b >= cos_gap * length)
         & ((length <= SHORT_GAP * h) | (side <= GAP_SIDE * h))
         & (np.einsum("pd,pd->p", ahead[a], ahead[b]) <= -cos_corner)
-        & (np.array([ends[x][0] != ends[y][0] for x, y in pairs], dtype=bool))
+        & (owner[a] != owner[b])
     )
     taken = np.zeros(len(ends), dtype=bool)
     added = []
