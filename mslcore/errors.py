@@ -1,19 +1,94 @@
-"""The one error type users see for bad input (CLI exit code 2, HTTP 400/415/422), and the
-shape checks every stage that takes points starts with."""
+"""The one error type users see for bad input (CLI exit code 2, HTTP 400/413/415/422), the
+registry of its machine-readable codes, and the shape checks every stage that takes points
+starts with.
+
+``ErrorCode`` declares every code an ``InputError`` carries, once: raise sites name a member,
+and since it is a ``StrEnum`` the CLI's messages, the job records and the API's problem
+documents carry its plain string value. The codes of the worker's own job failures live in
+``worker.jobs.FailureCode``, those of the HTTP layer in ``service.errors.ApiCode``; the HTTP
+status of each code is declared once, in ``service.errors.STATUS``.
+"""
+
+from enum import StrEnum
 
 import numpy as np
+
+
+class Code(StrEnum):
+    """A registry of error codes: each member is its code's string, with a one-line
+    ``meaning`` (the API's documentation lists the codes with it)."""
+
+    def __new__(cls, value: str, meaning: str):
+        member = str.__new__(cls, value)
+        member._value_ = value
+        member.meaning = meaning
+        return member
+
+
+class ErrorCode(Code):
+    """Why a cloud, a file or an option cannot be processed (``InputError.code``)."""
+
+    BAD_INPUT = (
+        "bad_input",
+        "an argument that is not what the function takes (a wrong type, a value out of range)",
+    )
+    BAD_NORMALS = "bad_normals", "normals given with the wrong shape or dtype"
+    BAD_OPTION = (
+        "bad_option",
+        "an output option that does not apply (an unknown viewer, a LAS class out of range)",
+    )
+    BAD_SHAPE = "bad_shape", "points that are not an (n, 3) array of real numbers"
+    DEGENERATE = "degenerate", "all points coincide or lie on one line: no surface to find edges on"
+    EMPTY = "empty", "a file with no points (or a mesh with no geometry)"
+    MISSING_NORMALS = (
+        "missing_normals",
+        "``normals='input'`` asked for a cloud given without normals",
+    )
+    NO_FACES = "no_faces", "a mesh without faces to sample (``mesh_sampling='faces'``)"
+    NO_NORMALS = (
+        "no_normals",
+        "``normals='input'`` asked for an uploaded file that carries no normals (the service's check)",
+    )
+    NO_THIN_BAND = "no_thin_band", "``thin=True`` with a model that has no thin-band head"
+    NON_FINITE = "non_finite", "points with NaN or infinite coordinates"
+    NOT_FOUND = "not_found", "no file at the path given (in the API: no such job, or no such path)"
+    TOO_FEW_POINTS = "too_few_points", "fewer points than the stage needs"
+    TOO_LARGE = (
+        "too_large",
+        (
+            "more points (or header bytes) than are accepted, more than memory holds, or (in the "
+            "API) an upload over the byte limit"
+        ),
+    )
+    TOO_MANY_POINTS = (
+        "too_many_points",
+        "more points than the synchronous endpoint accepts (``POST /v1/detect``)",
+    )
+    TRUNCATED = "truncated", "a file shorter than its header says"
+    UNKNOWN_FORMAT = (
+        "unknown_format",
+        "a file whose format neither its extension nor its content tells",
+    )
+    UNREADABLE = (
+        "unreadable",
+        "a file that is not valid in its format (a bad header, a corrupt record)",
+    )
+    UNSUPPORTED_OUTPUT = (
+        "unsupported_output",
+        "an output format that cannot be written (unknown, or LAS without LAS input)",
+    )
 
 
 class InputError(ValueError):
     """A point cloud or file that cannot be processed; the message is one line saying why.
 
-    code : a short machine-readable reason, e.g. "unreadable", "unknown_format", "non_finite",
-        "too_few_points", "degenerate".
+    code : ErrorCode
+        the machine-readable reason (a plain string in JSON: ``ErrorCode`` is a ``StrEnum``).
     """
 
-    def __init__(self, message: str, code: str = "bad_input") -> None:
+    def __init__(self, message: str, code: ErrorCode = ErrorCode.BAD_INPUT) -> None:
         super().__init__(message)
-        self.code = code
+        self.code = ErrorCode(code)
 
     def renamed(self, name: str, shown: str) -> "InputError":
         """The same error naming the file ``shown`` where it said ``name`` (a server-side file
@@ -26,30 +101,31 @@ class InputError(ValueError):
 def as_points(points, *, min_points: int = 1) -> np.ndarray:
     """Check that ``points`` is an (n, 3) array of finite real numbers, n >= min_points.
 
-    Returns a contiguous float64 copy (or view). Raises InputError with code "bad_shape" (not
+    Returns a contiguous float64 copy (or view). Raises InputError with code ErrorCode.BAD_SHAPE (not
     (n, 3) real numbers), "too_few_points" or "non_finite".
     """
     try:
         points = np.asarray(points)
     except Exception as error:  # ragged lists and other non-arrays
         raise InputError(
-            f"points are not an array of numbers ({type(error).__name__})", "bad_shape"
+            f"points are not an array of numbers ({type(error).__name__})", ErrorCode.BAD_SHAPE
         ) from None
     if points.dtype.kind not in "biuf" or points.ndim != 2 or points.shape[1] != 3:
         raise InputError(
             f"points must be an (n, 3) array of numbers, got shape {points.shape} of "
             f"{points.dtype}",
-            "bad_shape",
+            ErrorCode.BAD_SHAPE,
         )
     if len(points) < min_points:
         raise InputError(
             f"the cloud has {len(points)} points; at least {min_points} are needed",
-            "too_few_points",
+            ErrorCode.TOO_FEW_POINTS,
         )
     points = np.ascontiguousarray(points, dtype=np.float64)
     if not np.isfinite(points).all():
         bad = int(np.count_nonzero(~np.isfinite(points).all(axis=1)))
         raise InputError(
-            f"{bad} points have NaN or infinite coordinates; remove them and retry", "non_finite"
+            f"{bad} points have NaN or infinite coordinates; remove them and retry",
+            ErrorCode.NON_FINITE,
         )
     return points

@@ -18,7 +18,7 @@ from starlette.concurrency import run_in_threadpool
 import mslcore
 from service import housekeeping
 from service.docs import install_docs
-from service.errors import install_error_handlers, problem_openapi
+from service.errors import code_table, install_error_handlers, problem_openapi
 from service.jobs import JobService
 from service.metrics import Metrics
 from service.routes import router, v1
@@ -39,7 +39,12 @@ documents (`application/problem+json`: `type`, `title`, `status`, `detail`, `ins
 unchanged); `GET /v1/jobs` pages with `limit` and `cursor` (`next_cursor`, `Link: rel="next"`).
 When the server has API keys configured, send `Authorization: Bearer <key>` (or `X-API-Key`);
 without keys the API is open.
-"""
+
+## Error codes
+
+Every error answer's `code` (also a failed job's `error.code`), with the status it answers:
+
+""" + code_table()
 
 
 def model_card(settings: Settings) -> dict[str, str]:

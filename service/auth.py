@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 from fastapi import Request
 
-from service.errors import ApiError
+from service.errors import ApiCode, ApiError
 
 
 class Caller(NamedTuple):
@@ -60,7 +60,7 @@ def check_admin_key(request: Request, keys: list[str], admin_keys: list[str] = (
     valid key, 403 with a tenant's."""
     caller = check_api_key(request, keys, admin_keys)
     if not caller.admin:
-        raise ApiError(403, "forbidden", "this needs an admin key (one of MSLNET_ADMIN_KEYS)")
+        raise ApiError(ApiCode.FORBIDDEN, "this needs an admin key (one of MSLNET_ADMIN_KEYS)")
     return caller
 
 
@@ -75,8 +75,7 @@ def check_api_key(request: Request, keys: list[str], admin_keys: list[str] = ())
     if key and _matches(key, keys):
         return Caller(owner_of(key), False)
     raise ApiError(
-        401,
-        "unauthorized",
+        ApiCode.UNAUTHORIZED,
         "a valid API key is required (Authorization: Bearer <key> or X-API-Key)"
         if not key
         else "the API key is not valid",

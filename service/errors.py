@@ -18,7 +18,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from mslcore.errors import InputError
+from mslcore.errors import Code, ErrorCode, InputError
+from worker.jobs import FailureCode
 
 log = logging.getLogger("mslnet.service")
 
@@ -26,26 +27,176 @@ PROBLEM_MEDIA_TYPE = "application/problem+json"
 #: the ``type`` of a problem is this followed by its code
 PROBLEM_TYPE_BASE = "/problems/"
 
-# InputError codes of files that cannot be parsed -> 400; the rest (readable but unusable) -> 422.
-UNPARSEABLE = frozenset({"unreadable", "truncated", "empty", "bad_shape", "not_found"})
-UNSUPPORTED = frozenset({"unknown_format"})
+
+class ApiCode(Code):
+    """Why a request was refused, when neither the input (``mslcore.errors.ErrorCode``) nor a
+    failed job (``worker.jobs.FailureCode``) is the reason."""
+
+    ALREADY_FINISHED = "already_finished", "cancel asked for a job that has already ended"
+    BAD_MULTIPART = (
+        "bad_multipart",
+        "a multipart body that cannot be parsed, or with more than one file",
+    )
+    BAD_REQUEST = "bad_request", "a bad request refused by the HTTP framework itself"
+    BUSY = "busy", "the server is inspecting as many uploads as it may at once; retry shortly"
+    CALLBACK_NOT_ALLOWED = (
+        "callback_not_allowed",
+        "a callback URL that the server's policy does not allow",
+    )
+    CONFLICT = (
+        "conflict",
+        "a request that conflicts with the resource's state (the HTTP framework's 409)",
+    )
+    EMPTY_BODY = "empty_body", "an upload with no bytes"
+    EXPIRED = "expired", "the job's results expired and were deleted"
+    FORBIDDEN = "forbidden", "a key that may not do this (an admin key is needed)"
+    FORMAT_UNAVAILABLE = "format_unavailable", "a result format that this job did not write"
+    HTTP_ERROR = "http_error", "another HTTP error of the framework; its status is the framework's"
+    IDEMPOTENCY_KEY_REUSED = (
+        "idempotency_key_reused",
+        "an Idempotency-Key sent again with other parameters or another file",
+    )
+    INSPECTION_TIMEOUT = (
+        "inspection_timeout",
+        "reading the upload's header took longer than the server allows",
+    )
+    INVALID_PARAMETER = (
+        "invalid_parameter",
+        "a parameter, form field or query value outside what it takes",
+    )
+    JOB_CANCELLED = "job_cancelled", "the result of a job that was cancelled"
+    JOB_FAILED = "job_failed", "the result of a job that failed (its record's ``error`` says why)"
+    METHOD_NOT_ALLOWED = "method_not_allowed", "an HTTP method the path does not take"
+    MISSING_FILE = "missing_file", "a multipart body without its ``file`` field"
+    NO_CURVES = "no_curves", "curves asked for a job that traced none (``curves=false``)"
+    NOT_FINISHED = "not_finished", "the result of a job that is still queued or running"
+    NOT_READY = "not_ready", "``/readyz``: a check failed (the broker, the storage or the model)"
+    QUEUE_UNAVAILABLE = "queue_unavailable", "the broker did not take the job; retry shortly"
+    QUEUE_FULL = "queue_full", "the caller has as many unfinished jobs as it may"
+    TOO_MANY_REQUESTS = "too_many_requests", "too many requests (the HTTP framework's 429)"
+    UNAUTHORIZED = "unauthorized", "no API key, or one the server does not know"
+    UNAVAILABLE = "unavailable", "the service cannot answer now (the HTTP framework's 503)"
+    UNSUPPORTED_MEDIA_TYPE = (
+        "unsupported_media_type",
+        "a request body of a media type that the endpoint does not take",
+    )
+    UPLOAD_TIMEOUT = "upload_timeout", "the upload arrived slower than the server waits for"
+
+
+#: every error code the API answers with: the input's, the failed jobs' and the HTTP layer's
+CODES = frozenset({*ErrorCode, *FailureCode, *ApiCode})
+
+_SERVER_FAILURES = frozenset(FailureCode)
+
+#: the HTTP status of each code, declared once (``HTTP_ERROR`` answers the framework's status)
+STATUS: dict[str, int | None] = {
+    # files that cannot be parsed
+    ErrorCode.UNREADABLE: 400,
+    ErrorCode.TRUNCATED: 400,
+    ErrorCode.EMPTY: 400,
+    ErrorCode.BAD_SHAPE: 400,
+    ErrorCode.NOT_FOUND: 404,
+    ErrorCode.TOO_LARGE: 413,
+    ErrorCode.UNKNOWN_FORMAT: 415,
+    # files that can be read but not processed
+    ErrorCode.BAD_INPUT: 422,
+    ErrorCode.BAD_NORMALS: 422,
+    ErrorCode.BAD_OPTION: 422,
+    ErrorCode.DEGENERATE: 422,
+    ErrorCode.MISSING_NORMALS: 422,
+    ErrorCode.NO_FACES: 422,
+    ErrorCode.NO_NORMALS: 422,
+    ErrorCode.NO_THIN_BAND: 422,
+    ErrorCode.NON_FINITE: 422,
+    ErrorCode.TOO_FEW_POINTS: 422,
+    ErrorCode.TOO_MANY_POINTS: 422,
+    ErrorCode.UNSUPPORTED_OUTPUT: 422,
+    # the server's failures
+    FailureCode.INTERNAL: 500,
+    FailureCode.TIMEOUT: 500,
+    FailureCode.WORKER_LOST: 500,
+    # the HTTP layer's
+    ApiCode.BAD_MULTIPART: 400,
+    ApiCode.BAD_REQUEST: 400,
+    ApiCode.EMPTY_BODY: 400,
+    ApiCode.MISSING_FILE: 400,
+    ApiCode.UNAUTHORIZED: 401,
+    ApiCode.FORBIDDEN: 403,
+    ApiCode.FORMAT_UNAVAILABLE: 404,
+    ApiCode.NO_CURVES: 404,
+    ApiCode.METHOD_NOT_ALLOWED: 405,
+    ApiCode.UPLOAD_TIMEOUT: 408,
+    ApiCode.ALREADY_FINISHED: 409,
+    ApiCode.CONFLICT: 409,
+    ApiCode.JOB_CANCELLED: 409,
+    ApiCode.JOB_FAILED: 409,
+    ApiCode.NOT_FINISHED: 409,
+    ApiCode.EXPIRED: 410,
+    ApiCode.UNSUPPORTED_MEDIA_TYPE: 415,
+    ApiCode.CALLBACK_NOT_ALLOWED: 422,
+    ApiCode.IDEMPOTENCY_KEY_REUSED: 422,
+    ApiCode.INSPECTION_TIMEOUT: 422,
+    ApiCode.INVALID_PARAMETER: 422,
+    ApiCode.QUEUE_FULL: 429,
+    ApiCode.TOO_MANY_REQUESTS: 429,
+    ApiCode.BUSY: 503,
+    ApiCode.NOT_READY: 503,
+    ApiCode.QUEUE_UNAVAILABLE: 503,
+    ApiCode.UNAVAILABLE: 503,
+    ApiCode.HTTP_ERROR: None,
+}
+
+#: the code of each status the HTTP framework raises by itself (a route not found, ...)
+_FRAMEWORK_CODES = {
+    STATUS[code]: code
+    for code in (
+        ApiCode.BAD_REQUEST,
+        ApiCode.UNAUTHORIZED,
+        ErrorCode.NOT_FOUND,
+        ApiCode.METHOD_NOT_ALLOWED,
+        ApiCode.CONFLICT,
+        ErrorCode.TOO_LARGE,
+        ApiCode.UNSUPPORTED_MEDIA_TYPE,
+        ApiCode.TOO_MANY_REQUESTS,
+        ApiCode.UNAVAILABLE,
+    )
+}
+
+
+def code_table() -> str:
+    """Every code with its status and meaning, as a Markdown table (the OpenAPI description
+    and README's "Error codes" show it; a test keeps README's copy equal to it)."""
+    rows = sorted(CODES, key=lambda code: (STATUS[code] or 999, code))
+    lines = ["| code | status | meaning |", "| --- | --- | --- |"]
+    for code in rows:
+        status = STATUS[code] or "the framework's"
+        lines.append(f"| `{code}` | {status} | {code.meaning.replace('``', '`')} |")
+    return "\n".join(lines) + "\n"
 
 
 class ApiError(Exception):
-    """An error answer: its status, machine ``code``, one-line ``message`` (the problem's
-    ``detail``) and headers (Retry-After, WWW-Authenticate, ...)."""
+    """An error answer: its machine ``code``, one-line ``message`` (the problem's ``detail``),
+    headers (Retry-After, WWW-Authenticate, ...) and the code's status (``STATUS``), or
+    ``status`` where the answer is not about the request itself (a failed job's reason)."""
 
-    def __init__(self, status: int, code: str, message: str, headers: dict | None = None) -> None:
+    def __init__(
+        self, code: str, message: str, *, status: int | None = None, headers: dict | None = None
+    ) -> None:
         super().__init__(message)
-        self.status, self.code, self.message, self.headers = status, code, message, headers or {}
+        self.code, self.message, self.headers = code, message, headers or {}
+        self.status = STATUS[code] if status is None else status
 
 
 def from_input_error(error: InputError) -> ApiError:
-    if error.code in UNSUPPORTED:
-        return ApiError(415, error.code, str(error))
-    if error.code in UNPARSEABLE:
-        return ApiError(400, error.code, str(error))
-    return ApiError(422, error.code, str(error))
+    """The answer to an upload whose file cannot be processed."""
+    return ApiError(error.code, str(error))
+
+
+def failed_job_error(code: str, message: str) -> ApiError:
+    """The answer that carries a failed job's reason (``POST /v1/detect``): 500 when the
+    server failed it, else 422 (the file was accepted, then found unusable: a parse error
+    found past the header is no longer the request's fault at the HTTP level)."""
+    return ApiError(code, message, status=STATUS[code] if code in _SERVER_FAILURES else 422)
 
 
 def problem(
@@ -79,19 +230,6 @@ def problem(
     )
 
 
-_STATUS_CODES = {
-    400: "bad_request",
-    401: "unauthorized",
-    404: "not_found",
-    405: "method_not_allowed",
-    409: "conflict",
-    413: "too_large",
-    415: "unsupported_media_type",
-    429: "too_many_requests",
-    503: "unavailable",
-}
-
-
 def install_error_handlers(app: FastAPI) -> None:
     def answer(request: Request, status: int, code: str, detail: str, headers=None):
         return problem(status, code, detail, instance=request.url.path, headers=headers)
@@ -111,11 +249,13 @@ def install_error_handlers(app: FastAPI) -> None:
         for item in exc.errors()[:5]:
             where = ".".join(str(p) for p in item.get("loc", ()) if p not in ("body", "query"))
             parts.append(f"{where}: {item.get('msg')}" if where else str(item.get("msg")))
-        return answer(request, 422, "invalid_parameter", "; ".join(parts) or "invalid request")
+        return answer(
+            request, 422, ApiCode.INVALID_PARAMETER, "; ".join(parts) or "invalid request"
+        )
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException):
-        code = _STATUS_CODES.get(exc.status_code, "http_error")
+        code = _FRAMEWORK_CODES.get(exc.status_code, ApiCode.HTTP_ERROR)
         message = exc.detail if isinstance(exc.detail, str) else code
         if exc.status_code == 404 and message == "Not Found":
             message = f"no such resource: {request.url.path}"
@@ -124,7 +264,7 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception):
         log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return answer(request, 500, "internal", f"internal error ({type(exc).__name__})")
+        return answer(request, 500, FailureCode.INTERNAL, f"internal error ({type(exc).__name__})")
 
 
 def problem_openapi(schema: dict) -> dict:

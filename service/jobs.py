@@ -20,9 +20,9 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from mslcore import io
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 from service.auth import Caller
-from service.errors import ApiError, from_input_error
+from service.errors import ApiCode, ApiError, from_input_error
 from service.schemas import JobParametersIn
 from service.uploads import receive_upload
 from worker import callbacks, lifecycle
@@ -35,6 +35,8 @@ from worker.storage import Storage
 PARAMETER_NAMES = tuple(JobParametersIn.model_fields)
 #: uploads inspected at once, and how long one may take. An inspection reads headers and a 1 MiB
 #: sample at most (``io.inspect_cloud``), so its memory is a few MiB whatever the upload.
+#: the code answering a result asked for a job that ended without one
+_ENDED_WITHOUT_RESULT = {"failed": ApiCode.JOB_FAILED, "cancelled": ApiCode.JOB_CANCELLED}
 INSPECT_CONCURRENCY = 4
 INSPECT_TIMEOUT = 10.0
 ACCEPT_FORMATS = {
@@ -61,7 +63,7 @@ def _parameters(values: dict[str, str]) -> JobParametersIn:
         )
     except ValidationError as exc:
         parts = [f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()[:5]]
-        raise ApiError(422, "invalid_parameter", "; ".join(parts)) from None
+        raise ApiError(ApiCode.INVALID_PARAMETER, "; ".join(parts)) from None
 
 
 class JobFile(NamedTuple):
@@ -85,8 +87,7 @@ def _replay(existing: JobRecord, bound: str, fingerprint: str) -> JobRecord:
     """The job an idempotency key made, if this request is the same one again; else 422."""
     if bound and bound != fingerprint:
         raise ApiError(
-            422,
-            "idempotency_key_reused",
+            ApiCode.IDEMPOTENCY_KEY_REUSED,
             f"this Idempotency-Key made job {existing.id} from another upload or other "
             "parameters; use a new key for a new job",
         )
@@ -116,8 +117,7 @@ def decode_cursor(cursor: str) -> PageKey:
     ):
         return PageKey(float(created_at), job_id)
     raise ApiError(
-        422,
-        "invalid_parameter",
+        ApiCode.INVALID_PARAMETER,
         "cursor: not a cursor of this listing; pass a page's next_cursor back unchanged",
     )
 
@@ -131,7 +131,7 @@ class JobPage(NamedTuple):
 
 
 def not_found(job_id: str) -> ApiError:
-    return ApiError(404, "not_found", f"no job {job_id!r}")
+    return ApiError(ErrorCode.NOT_FOUND, f"no job {job_id!r}")
 
 
 class JobService:
@@ -146,8 +146,7 @@ class JobService:
         token = self.storage.index.reserve(self.settings.max_queued)
         if token is None:
             raise ApiError(
-                429,
-                "queue_full",
+                ApiCode.QUEUE_FULL,
                 f"{self.settings.max_queued} jobs are waiting already; retry later",
                 headers={"Retry-After": "10"},
             )
@@ -166,14 +165,16 @@ class JobService:
             raise InputError(
                 f"the cloud holds {cloud.n_points} points; this endpoint takes at most "
                 f"{max_points}",
-                "too_many_points",
+                ErrorCode.TOO_MANY_POINTS,
             )
         if params.normals == "input" and not cloud.has_normals:
-            raise InputError("normals='input' needs normals in the file (nx ny nz)", "no_normals")
+            raise InputError(
+                "normals='input' needs normals in the file (nx ny nz)", ErrorCode.NO_NORMALS
+            )
         if params.output_format in ("las", "laz") and cloud.format not in ("las", "laz"):
             raise InputError(
                 f"output_format={params.output_format!r} needs a LAS/LAZ input",
-                "unsupported_output",
+                ErrorCode.UNSUPPORTED_OUTPUT,
             )
         return cloud.format, cloud.n_points
 
@@ -187,8 +188,7 @@ class JobService:
             await asyncio.wait_for(self._inspections.acquire(), INSPECT_TIMEOUT)
         except asyncio.TimeoutError:  # TimeoutError from 3.11 on
             raise ApiError(
-                503,
-                "busy",
+                ApiCode.BUSY,
                 f"{INSPECT_CONCURRENCY} uploads are being inspected; retry shortly",
                 headers={"Retry-After": "2"},
             ) from None
@@ -202,8 +202,7 @@ class JobService:
             return await asyncio.wait_for(asyncio.shield(work), INSPECT_TIMEOUT)
         except asyncio.TimeoutError:  # TimeoutError from 3.11 on
             raise ApiError(
-                422,
-                "inspection_timeout",
+                ApiCode.INSPECTION_TIMEOUT,
                 f"the upload's header could not be checked within {INSPECT_TIMEOUT:g} s",
             ) from None
 
@@ -242,7 +241,7 @@ class JobService:
             if params.callback_url and (
                 why := callbacks.refusal(params.callback_url, self.settings.callback_allowed_hosts)
             ):
-                raise ApiError(422, "callback_not_allowed", why)
+                raise ApiError(ApiCode.CALLBACK_NOT_ALLOWED, why)
             client_name = Path(upload.filename).name[:200]
             try:
                 fmt, n_points = await self._inspect_bounded(
@@ -275,7 +274,7 @@ class JobService:
         except BrokerUnavailable as exc:
             self.storage.delete(record.id)
             raise ApiError(
-                503, "queue_unavailable", str(exc), headers={"Retry-After": "5"}
+                ApiCode.QUEUE_UNAVAILABLE, str(exc), headers={"Retry-After": "5"}
             ) from None
         return record, True
 
@@ -291,7 +290,7 @@ class JobService:
         """The page of ``caller``'s jobs (every tenant's for an admin) after ``cursor``, newest
         first (keyset pagination on the index: ``worker.index.PageKey``)."""
         if state is not None and state not in STATES:
-            raise ApiError(422, "invalid_parameter", f"state must be one of {', '.join(STATES)}")
+            raise ApiError(ApiCode.INVALID_PARAMETER, f"state must be one of {', '.join(STATES)}")
         after = decode_cursor(cursor) if cursor is not None else None
         page = self.storage.index.page(
             owner=caller.owner, every_owner=caller.admin, state=state, limit=limit, after=after
@@ -303,18 +302,18 @@ class JobService:
         """A finished job's result, after the checks (tenant, state, format)."""
         record = self.get(job_id, caller)
         if record.state == "expired":
-            raise ApiError(410, "expired", f"the results of job {job_id} expired and were deleted")
+            raise ApiError(ApiCode.EXPIRED, f"the results of job {job_id} expired and were deleted")
         if record.state != "succeeded":
             raise ApiError(
-                409,
-                "not_finished" if not record.finished else f"job_{record.state}",
+                ApiCode.NOT_FINISHED
+                if not record.finished
+                else _ENDED_WITHOUT_RESULT[record.state],
                 f"job {job_id} is {record.state}; results exist once it has succeeded",
             )
         fmt = fmt or self._format_from_accept(accept) or record.parameters.output_format
         if fmt not in record.results:
             raise ApiError(
-                404,
-                "format_unavailable",
+                ApiCode.FORMAT_UNAVAILABLE,
                 f"no {fmt} result for job {job_id}; available: {', '.join(record.results)}",
             )
         stem = Path(record.name or record.input_filename or job_id).stem or job_id
@@ -331,8 +330,7 @@ class JobService:
         key = self.storage.curves_key(job_id, fmt)
         if not record.parameters.curves or not self.storage.has(key):
             raise ApiError(
-                404,
-                "no_curves",
+                ApiCode.NO_CURVES,
                 f"job {job_id} was run without curves; submit it again with curves=true",
             )
         stem = name.removesuffix(".sharp.json")
@@ -369,7 +367,7 @@ class JobService:
         if record is None:
             raise not_found(job_id)
         if record.finished and not record.cancel_requested:
-            raise ApiError(409, "already_finished", f"job {job_id} has already {record.state}")
+            raise ApiError(ApiCode.ALREADY_FINISHED, f"job {job_id} has already {record.state}")
         return record
 
     def delete(self, job_id: str, caller: Caller) -> None:

@@ -30,7 +30,7 @@ from service.deps import (
     SettingsDep,
     StorageDep,
 )
-from service.errors import ApiError, problem
+from service.errors import ApiCode, failed_job_error, problem
 from service.jobs import JobFile
 from service.schemas import Health, Info, Job, JobList, JobParametersIn, Problem, Readiness
 from worker.jobs import OutputFormat, public_record
@@ -230,11 +230,7 @@ async def detect_now(
             public_record(record), status_code=202, headers={"Location": f"/v1/jobs/{record.id}"}
         )
     if record.state == "failed" and record.error is not None:
-        raise ApiError(
-            422 if record.error.code not in ("internal", "worker_lost", "timeout") else 500,
-            record.error.code,
-            record.error.message,
-        )
+        raise failed_job_error(record.error.code, record.error.message)
     file = jobs.result(record.id, format, accept, api_key)
     return download(jobs.storage, file, headers={"X-Mslnet-Job": record.id})
 
@@ -302,7 +298,7 @@ async def readyz(
         message = "; ".join(f"{name}: {checks[name]['detail']}" for name in failing)
     else:
         message = "the service is not ready; retry shortly (an API key shows which check fails)"
-    return problem(503, "not_ready", message, instance=request.url.path, **shown)
+    return problem(503, ApiCode.NOT_READY, message, instance=request.url.path, **shown)
 
 
 @router.get(

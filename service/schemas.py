@@ -26,7 +26,8 @@ class Problem(BaseModel):
         examples=["no job '0123456789abcdef0123456789abcdef'"],
     )
     code: str = Field(
-        description="machine-readable reason, e.g. 'too_few_points', 'not_found'",
+        description="machine-readable reason (the API's description lists every code), "
+        "e.g. 'too_few_points', 'not_found'",
         examples=["not_found"],
     )
     instance: str | None = Field(
@@ -37,7 +38,10 @@ class Problem(BaseModel):
 class ErrorDetail(BaseModel):
     """Why a job failed (the job record's ``error``)."""
 
-    code: str = Field(description="machine-readable reason, e.g. 'too_few_points', 'timeout'")
+    code: str = Field(
+        description="machine-readable reason (the API's description lists every code), "
+        "e.g. 'too_few_points', 'timeout'"
+    )
     message: str = Field(description="one human-readable line saying what was wrong")
 
 

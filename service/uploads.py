@@ -23,7 +23,8 @@ from fastapi import Request
 from python_multipart.multipart import MultipartParser, parse_options_header
 
 from mslcore import io
-from service.errors import ApiError
+from mslcore.errors import ErrorCode
+from service.errors import ApiCode, ApiError
 
 MAX_FIELD_BYTES = 64 * 1024
 DRAIN_BYTES = 8 * 1024 * 1024  # read (and drop) this much past the cap so clients see the 413
@@ -72,7 +73,7 @@ class _Timeouts:
 
 def _timed_out(message: str) -> ApiError:
     # the body was not read to its end: the connection cannot carry another request
-    return ApiError(408, "upload_timeout", message, headers={"Connection": "close"})
+    return ApiError(ApiCode.UPLOAD_TIMEOUT, message, headers={"Connection": "close"})
 
 
 async def _chunks(request: Request, timeouts: _Timeouts) -> AsyncIterator[bytes]:
@@ -97,7 +98,7 @@ async def _chunks(request: Request, timeouts: _Timeouts) -> AsyncIterator[bytes]
 
 
 def _too_large(limit: int) -> ApiError:
-    return ApiError(413, "too_large", f"the upload exceeds the limit of {limit} bytes")
+    return ApiError(ErrorCode.TOO_LARGE, f"the upload exceeds the limit of {limit} bytes")
 
 
 def _suffix_of(filename: str) -> str:
@@ -148,7 +149,7 @@ class _MultipartSink:
         self._name = options.get(b"name", b"").decode("utf-8", "replace")
         if self._name == "file":
             if self.file is not None:
-                raise ApiError(400, "bad_multipart", "send one file per job (field 'file')")
+                raise ApiError(ApiCode.BAD_MULTIPART, "send one file per job (field 'file')")
             self.filename = options.get(b"filename", b"upload").decode("utf-8", "replace")
             self.file = open(self.path, "wb")  # noqa: SIM115 (closed in on_part_end / close)
             self._in_file = True
@@ -162,7 +163,7 @@ class _MultipartSink:
         else:
             self._value += data[start:end]
             if len(self._value) > MAX_FIELD_BYTES:
-                raise ApiError(413, "too_large", f"form field {self._name!r} is too long")
+                raise ApiError(ErrorCode.TOO_LARGE, f"form field {self._name!r} is too long")
 
     def on_part_end(self) -> None:
         if self._in_file:
@@ -203,8 +204,7 @@ async def receive_upload(request: Request, path: Path, limit: int) -> Upload:
         else:
             shown = content_type or "none"
             raise ApiError(
-                415,
-                "unsupported_media_type",
+                ApiCode.UNSUPPORTED_MEDIA_TYPE,
                 f"content type {shown!r} is not a point cloud: send multipart/form-data with a "
                 f"'file' field, or a raw body as one of {', '.join(sorted(RAW_TYPES))}",
             )
@@ -217,7 +217,7 @@ async def receive_upload(request: Request, path: Path, limit: int) -> Upload:
         raise
     if upload.size == 0:
         path.unlink(missing_ok=True)
-        raise ApiError(400, "empty_body", "the upload is empty: send a point-cloud file")
+        raise ApiError(ApiCode.EMPTY_BODY, "the upload is empty: send a point-cloud file")
     return upload
 
 
@@ -240,7 +240,7 @@ async def _receive_multipart(
     request: Request, path: Path, limit: int, boundary: bytes | None, timeouts: _Timeouts
 ) -> Upload:
     if not boundary:
-        raise ApiError(400, "bad_multipart", "multipart/form-data without a boundary")
+        raise ApiError(ApiCode.BAD_MULTIPART, "multipart/form-data without a boundary")
     sink = _MultipartSink(path, limit)
     parser = MultipartParser(boundary, sink.callbacks())
     try:
@@ -250,13 +250,13 @@ async def _receive_multipart(
     except (ApiError, _TooLarge):
         raise
     except Exception as exc:  # the parser's own errors: a malformed body
-        raise ApiError(400, "bad_multipart", f"malformed multipart body: {exc}") from exc
+        raise ApiError(ApiCode.BAD_MULTIPART, f"malformed multipart body: {exc}") from exc
     finally:
         sink.close()
     if sink.file is None:
         if sink.fields or os.path.exists(path):
-            raise ApiError(400, "missing_file", "the multipart body has no 'file' field")
-        raise ApiError(400, "empty_body", "the upload is empty: send a point-cloud file")
+            raise ApiError(ApiCode.MISSING_FILE, "the multipart body has no 'file' field")
+        raise ApiError(ApiCode.EMPTY_BODY, "the upload is empty: send a point-cloud file")
     return Upload(
         path, sink.filename or "upload", _suffix_of(sink.filename or ""), sink.size, sink.fields
     )

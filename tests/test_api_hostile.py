@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 
+from service.errors import STATUS
 from tests import hostile_files as hf
 from tests.sandbox import Sandbox
 
@@ -73,7 +74,6 @@ def test_mutated_headers_get_the_inspections_answer(client, tmp_path_factory):
     folder = tmp_path_factory.mktemp("mutants")
     sandbox = Sandbox()
     sandbox.start()
-    statuses = {"unknown_format": 415, "too_large": 422, "too_few_points": 422}
 
     @settings(max_examples=30, deadline=None, suppress_health_check=list(HealthCheck))
     @given(hf.over_claims(files) | hf.byte_mutants(files))
@@ -88,7 +88,7 @@ def test_mutated_headers_get_the_inspections_answer(client, tmp_path_factory):
             assert response.status_code == 202, (kind, what, response.text)
             client.delete(f"/v1/jobs/{response.json()['id']}")
         else:
-            assert response.status_code == statuses.get(expected["code"], 400), (kind, what)
+            assert response.status_code == STATUS[expected["code"]], (kind, what)
             assert response.json()["code"] == expected["code"], (kind, what)
 
     try:

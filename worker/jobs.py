@@ -15,6 +15,7 @@ from typing import Literal, get_args
 from pydantic import BaseModel, Field, create_model
 
 from mslcore.config import OPTIONS, OUTPUT_FORMATS, Option
+from mslcore.errors import Code
 from worker.index import IndexRow
 
 #: a job's states, declared once (the API's schema, the index and the metrics read them here)
@@ -24,7 +25,24 @@ TERMINAL_STATES = frozenset({"succeeded", "failed", "cancelled", "expired"})
 _JOB_ID = re.compile(r"^[0-9a-f]{32}$")
 
 
+class FailureCode(Code):
+    """Why a job failed when its input was not the reason (an input's reason is the
+    ``mslcore.errors.ErrorCode`` of its ``InputError``)."""
+
+    INTERNAL = (
+        "internal",
+        "an unexpected exception in the worker or the server (a bug, or a resource run out of)",
+    )
+    TIMEOUT = "timeout", "the job (or one of its tiles) ran past its hard time limit"
+    WORKER_LOST = (
+        "worker_lost",
+        "the job's worker stopped (crashed, killed) more often than ``MSLNET_MAX_ATTEMPTS`` allows",
+    )
+
+
 class JobError(BaseModel):
+    """Why a job failed: ``code`` is an ``ErrorCode`` or a ``FailureCode`` (its string in JSON)."""
+
     code: str
     message: str
 

@@ -22,7 +22,7 @@ sets the stage ``assembling`` with no worker, for the next ``mslnet.detect`` del
 
 from __future__ import annotations
 
-from worker.jobs import JobError, JobRecord
+from worker.jobs import FailureCode, JobError, JobRecord
 from worker.settings import Settings
 
 
@@ -40,7 +40,7 @@ def _ended(
 
 def _given_up(record: JobRecord, what: str, now: float, settings: Settings) -> JobRecord:
     """→ failed ``worker_lost``: ``what`` says whose worker stopped how often."""
-    error = JobError(code="worker_lost", message=f"{what}; giving up")
+    error = JobError(code=FailureCode.WORKER_LOST, message=f"{what}; giving up")
     return _ended(record, "failed", now, settings, error)
 
 
@@ -238,7 +238,7 @@ def timed_out(record: JobRecord, *, now: float, settings: Settings) -> JobRecord
         now,
         settings,
         JobError(
-            code="timeout",
+            code=FailureCode.TIMEOUT,
             message=f"the job ran past the hard time limit of {settings.task_time_limit:g} s "
             "and was stopped; split the cloud or raise MSLNET_TASK_TIME_LIMIT",
         ),

@@ -19,7 +19,7 @@ from mslcore import io
 from mslcore.config import DetectConfig
 from mslcore.errors import InputError
 from worker import lifecycle
-from worker.jobs import JobError, JobRecord
+from worker.jobs import FailureCode, JobError, JobRecord
 from worker.settings import Settings
 from worker.storage import Storage
 from worker.tiled import TiledJobs, pid_alive
@@ -157,7 +157,11 @@ class JobRunner:
         updated = self.storage.update(
             job_id, lambda r: lifecycle.timed_out(r, now=time.time(), settings=self.settings)
         )
-        if updated is not None and updated.error is not None and updated.error.code == "timeout":
+        if (
+            updated is not None
+            and updated.error is not None
+            and updated.error.code == FailureCode.TIMEOUT
+        ):
             self.notify_ended(updated)
 
     def notify_ended(self, record: JobRecord) -> None:
@@ -212,7 +216,7 @@ class JobRunner:
                 me,
                 "failed",
                 JobError(
-                    code="timeout",
+                    code=FailureCode.TIMEOUT,
                     message=f"the job ran past the time limit of {self.settings.task_soft_time_limit:g} s",
                 ),
             )
@@ -223,7 +227,7 @@ class JobRunner:
                 me,
                 "failed",
                 JobError(
-                    code="internal",
+                    code=FailureCode.INTERNAL,
                     # the data directory is the server's business, not the client's
                     message=f"{type(error).__name__}: {error}".replace(
                         str(self.storage.root), "<data>"

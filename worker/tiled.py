@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from worker import lifecycle
-from worker.jobs import JobError, JobRecord, TileProgress, TileRun
+from worker.jobs import FailureCode, JobError, JobRecord, TileProgress, TileRun
 from worker.storage import Storage
 
 log = logging.getLogger("mslnet.worker")
@@ -305,7 +305,7 @@ class TiledJobs:
         elif isinstance(error, self.runner.timeout_errors):
             limit = self.settings.task_soft_time_limit
             message = f"tile {t} ran past the time limit of {limit:g} s"
-            state, job_error = "failed", JobError(code="timeout", message=message)
+            state, job_error = "failed", JobError(code=FailureCode.TIMEOUT, message=message)
         elif isinstance(error, InputError):
             state, job_error = "failed", JobError(code=error.code, message=f"tile {t}: {error}")
         else:
@@ -313,7 +313,7 @@ class TiledJobs:
             text = f"tile {t}: {type(error).__name__}: {error}".replace(
                 str(self.storage.root), "<data>"
             )
-            state, job_error = "failed", JobError(code="internal", message=text[:500])
+            state, job_error = "failed", JobError(code=FailureCode.INTERNAL, message=text[:500])
         updated = self.storage.update(
             job_id,
             lambda r: lifecycle.stop(

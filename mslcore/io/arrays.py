@@ -13,7 +13,7 @@ from typing import IO
 
 import numpy as np
 
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 from mslcore.io import headers
 from mslcore.io.cloud import PointCloud, _check_count, _max_points
 from mslcore.result import Detection
@@ -22,7 +22,8 @@ from mslcore.result import Detection
 def _table_cloud(array: np.ndarray, fmt: str, what: str) -> PointCloud:
     if array.ndim != 2 or array.shape[1] not in (3, 6):
         raise InputError(
-            f"{what} must be an (n, 3) or (n, 6) array, got shape {array.shape}", "bad_shape"
+            f"{what} must be an (n, 3) or (n, 6) array, got shape {array.shape}",
+            ErrorCode.BAD_SHAPE,
         )
     normals = array[:, 3:6] if array.shape[1] == 6 else None
     return PointCloud(array[:, :3], normals, {}, fmt)
@@ -33,7 +34,7 @@ def _check_npy(header: headers.NpyHeader, what: str) -> None:
     if len(shape) != 2 or shape[1] not in (3, 6):
         raise InputError(
             f"{what} must be an (n, 3) or (n, 6) array of numbers, got {shape} of {header.dtype}",
-            "bad_shape",
+            ErrorCode.BAD_SHAPE,
         )
     _check_count(shape[0], what)
 
@@ -53,7 +54,8 @@ def _read_npz(path: Path) -> PointCloud:
         members = set(archive.namelist())
         if "points.npy" not in members:
             raise InputError(
-                f"{path.name!r} has no 'points' array (found {sorted(members)[:5]})", "bad_shape"
+                f"{path.name!r} has no 'points' array (found {sorted(members)[:5]})",
+                ErrorCode.BAD_SHAPE,
             )
         arrays = {}
         for name in ("points", "normals"):
@@ -64,7 +66,9 @@ def _read_npz(path: Path) -> PointCloud:
                     arrays[name] = np.lib.format.read_array(stream, allow_pickle=False)
     points, normals = arrays["points"], arrays.get("normals")
     if points.shape[1] != 3:
-        raise InputError(f"'points' must be an (n, 3) array, got shape {points.shape}", "bad_shape")
+        raise InputError(
+            f"'points' must be an (n, 3) array, got shape {points.shape}", ErrorCode.BAD_SHAPE
+        )
     return PointCloud(points, normals, {}, "npz")
 
 

@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mslcore.errors import InputError, as_points
+from mslcore.errors import ErrorCode, InputError, as_points
 
 __all__ = ["MAX_POINTS", "MIN_POINTS", "PointCloud", "validate_points"]
 
@@ -63,11 +63,15 @@ def validate_points(points) -> np.ndarray:
     points = as_points(points, min_points=MIN_POINTS)
     extent = np.ptp(points, axis=0)
     if not extent.any():
-        raise InputError("all points coincide (zero extent); a cloud needs a surface", "degenerate")
+        raise InputError(
+            "all points coincide (zero extent); a cloud needs a surface", ErrorCode.DEGENERATE
+        )
     centred = (points - points.mean(axis=0)) / extent.max()
     variance = np.linalg.eigvalsh(centred.T @ centred / len(points))  # ascending
     if variance[1] <= 1e-12 * variance[2]:  # spread across the line below 1e-6 of its length
-        raise InputError("all points lie on one line; a cloud needs a surface", "degenerate")
+        raise InputError(
+            "all points lie on one line; a cloud needs a surface", ErrorCode.DEGENERATE
+        )
     return points
 
 
@@ -77,13 +81,15 @@ def _validate_normals(normals, n: int) -> np.ndarray | None:
     normals = np.asarray(normals)
     if normals.dtype.kind not in "biuf" or normals.shape != (n, 3):
         raise InputError(
-            f"normals must be an ({n}, 3) array of numbers, got shape {normals.shape}", "bad_shape"
+            f"normals must be an ({n}, 3) array of numbers, got shape {normals.shape}",
+            ErrorCode.BAD_SHAPE,
         )
     with np.errstate(over="ignore", invalid="ignore"):  # out-of-range values become inf
         normals = np.ascontiguousarray(normals, dtype=np.float32)
     if not np.isfinite(normals).all():
         raise InputError(
-            "some normals are NaN or infinite; fix them or leave the normals out", "non_finite"
+            "some normals are NaN or infinite; fix them or leave the normals out",
+            ErrorCode.NON_FINITE,
         )
     return normals
 
@@ -102,5 +108,5 @@ def _check_count(count: int, what: str = "the file") -> None:
     limit = _max_points()
     if count > limit:
         raise InputError(
-            f"{what} declares {count} points; at most {limit} are accepted", "too_large"
+            f"{what} declares {count} points; at most {limit} are accepted", ErrorCode.TOO_LARGE
         )

@@ -33,7 +33,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 
 __all__ = ["E57Cloud", "E57Info", "SIGNATURE", "inspect_e57", "read_e57"]
 
@@ -189,7 +189,8 @@ def read_e57(path: Path, max_points: int, chunk: int = CHUNK_POINTS) -> E57Cloud
             properties["scan"][start:filled] = scan.index
     if filled == 0:
         raise InputError(
-            f"all {capacity} points of {path.name!r} are flagged invalid (no return)", "empty"
+            f"all {capacity} points of {path.name!r} are flagged invalid (no return)",
+            ErrorCode.EMPTY,
         )
     if filled < capacity:  # shrink in place: no second copy of the cloud
         points.resize((filled, 3), refcheck=False)
@@ -206,7 +207,7 @@ def read_e57(path: Path, max_points: int, chunk: int = CHUNK_POINTS) -> E57Cloud
 def _error(path: Path, error: Exception) -> InputError:
     """An ``InputError`` from a libE57 exception, whose text runs to a page of debug lines."""
     first = (str(error).strip().splitlines() or [type(error).__name__])[0]
-    code = "truncated" if "ErrorBadFileLength" in first else "unreadable"
+    code = ErrorCode.TRUNCATED if "ErrorBadFileLength" in first else ErrorCode.UNREADABLE
     reason = re.sub(r"\s*\(Error\w+\)$", "", first)[:200]
     return InputError(f"cannot read {path.name!r} as e57: {reason}", code)
 
@@ -217,29 +218,34 @@ def _check_header(path: Path) -> None:
     with open(path, "rb") as stream:
         head = stream.read(_HEADER.size)
     if not head.startswith(SIGNATURE[: len(head)]):
-        raise InputError(f"{name} is not an E57 file (no ASTM-E57 signature)", "unreadable")
+        raise InputError(f"{name} is not an E57 file (no ASTM-E57 signature)", ErrorCode.UNREADABLE)
     if len(head) < _HEADER.size:
-        raise InputError(f"{name} is truncated: {size} bytes, no full E57 header", "truncated")
+        raise InputError(
+            f"{name} is truncated: {size} bytes, no full E57 header", ErrorCode.TRUNCATED
+        )
     _, major, minor, length, xml_offset, xml_length, page = _HEADER.unpack(head)
     if major != 1:
         raise InputError(
-            f"{name}: unsupported E57 version {major}.{minor} (or a corrupt header)", "unreadable"
+            f"{name}: unsupported E57 version {major}.{minor} (or a corrupt header)",
+            ErrorCode.UNREADABLE,
         )
     if length != size:
         raise InputError(
             f"{name} is {'truncated' if size < length else 'corrupt'}: {size} bytes, its E57 "
             f"header declares {length}",
-            "truncated" if size < length else "unreadable",
+            ErrorCode.TRUNCATED if size < length else ErrorCode.UNREADABLE,
         )
     if page != _PAGE or length % _PAGE:
-        raise InputError(f"{name} is corrupt: E57 pages of {page} bytes", "unreadable")
+        raise InputError(f"{name} is corrupt: E57 pages of {page} bytes", ErrorCode.UNREADABLE)
     if xml_length > MAX_XML_BYTES:
         raise InputError(
             f"{name} has an XML section of {xml_length} bytes; at most {MAX_XML_BYTES} are read",
-            "too_large",
+            ErrorCode.TOO_LARGE,
         )
     if xml_offset + xml_length > size:  # a logical length: the CRCs make it longer still
-        raise InputError(f"{name} is truncated: its XML section ends past the file", "truncated")
+        raise InputError(
+            f"{name} is truncated: its XML section ends past the file", ErrorCode.TRUNCATED
+        )
     _check_xml(path, xml_offset, xml_length)
 
 
@@ -262,7 +268,7 @@ def _check_xml(path: Path, offset: int, length: int) -> None:
                 raise InputError(
                     f"{name} is corrupt: its XML tree has too many siblings for libE57 "
                     f"(over {MAX_XML_WORK} comparisons)",
-                    "unreadable",
+                    ErrorCode.UNREADABLE,
                 )
         kind = attributes.get("type")
         pairwise = kind == "Structure" or (
@@ -271,7 +277,8 @@ def _check_xml(path: Path, offset: int, length: int) -> None:
         stack.append([pairwise, 0])
         if len(stack) > MAX_XML_DEPTH:
             raise InputError(
-                f"{name} is corrupt: its XML tree is over {MAX_XML_DEPTH} levels deep", "unreadable"
+                f"{name} is corrupt: its XML tree is over {MAX_XML_DEPTH} levels deep",
+                ErrorCode.UNREADABLE,
             )
 
     def end(element) -> None:
@@ -285,7 +292,7 @@ def _check_xml(path: Path, offset: int, length: int) -> None:
         parser.Parse(b"", True)
     except xml.parsers.expat.ExpatError as error:
         raise InputError(
-            f"{name} is corrupt: its XML section is not well formed ({error})", "unreadable"
+            f"{name} is corrupt: its XML section is not well formed ({error})", ErrorCode.UNREADABLE
         ) from None
 
 
@@ -298,7 +305,8 @@ def _xml_blocks(path: Path, offset: int, length: int, pages: int = 1024) -> Iter
             block = stream.read(pages * _PAGE)
             if not block:
                 raise InputError(
-                    f"{path.name!r} is truncated: its XML section ends past the file", "truncated"
+                    f"{path.name!r} is truncated: its XML section ends past the file",
+                    ErrorCode.TRUNCATED,
                 )
             data = b"".join(block[i : i + _PAGE - 4] for i in range(0, len(block), _PAGE))
             data = data[skip : skip + length]
@@ -336,14 +344,20 @@ def _scans(image, path: Path, max_points: int) -> tuple[list[_Scan], int]:
     for index in range(len(data3d)):
         node = data3d[index]
         if not isinstance(node, libe57.StructureNode) or not node.isDefined("points"):
-            raise InputError(f"scan {index} of {path.name!r} has no points node", "unreadable")
+            raise InputError(
+                f"scan {index} of {path.name!r} has no points node", ErrorCode.UNREADABLE
+            )
         records = node["points"]
         if not isinstance(records, libe57.CompressedVectorNode):
-            raise InputError(f"scan {index} of {path.name!r}: points is not a list", "unreadable")
+            raise InputError(
+                f"scan {index} of {path.name!r}: points is not a list", ErrorCode.UNREADABLE
+            )
         prototype = _fields(libe57.StructureNode(records.prototype()))
         count = int(records.childCount())
         if count < 0:
-            raise InputError(f"scan {index} of {path.name!r} declares {count} points", "unreadable")
+            raise InputError(
+                f"scan {index} of {path.name!r} declares {count} points", ErrorCode.UNREADABLE
+            )
         scan = _declared(index, node, count, prototype, path)
         scans.append(scan)
         bits += scan.count * sum(width for width, _ in prototype.values())
@@ -353,13 +367,13 @@ def _scans(image, path: Path, max_points: int) -> tuple[list[_Scan], int]:
             raise InputError(
                 f"{path.name!r} declares {total} points in {first}; at most {max_points} are "
                 "accepted",
-                "too_large",
+                ErrorCode.TOO_LARGE,
             )
     if bits // 8 > path.stat().st_size:
         raise InputError(
             f"{path.name!r} is truncated: too short for the "
             f"{sum(scan.count for scan in scans)} points it declares",
-            "truncated",
+            ErrorCode.TRUNCATED,
         )
     return scans, images
 
@@ -375,7 +389,8 @@ def _info(scans: list[_Scan], images: int, path: Path) -> E57Info:
             else f"{len(scans)} empty scan{'s' if len(scans) > 1 else ''}"
         )
         raise InputError(
-            f"{path.name!r} holds no 3-D points ({detail}); export the scans as points", "empty"
+            f"{path.name!r} holds no 3-D points ({detail}); export the scans as points",
+            ErrorCode.EMPTY,
         )
     with_points = [scan for scan in scans if scan.count]
     has_normals = all(all(f in scan.fields for f in _NORMALS) for scan in with_points)
@@ -416,7 +431,7 @@ def _declared(index: int, node, count: int, prototype: dict, path: Path) -> _Sca
     else:
         raise InputError(
             f"scan {index} of {path.name!r} has neither cartesian nor spherical coordinates",
-            "bad_shape",
+            ErrorCode.BAD_SHAPE,
         )
     fields = {name: prototype[name][1] for name in (*_PROPERTIES, *_NORMALS) if name in prototype}
     if "intensity" in fields:
@@ -445,13 +460,13 @@ def _pose_part(pose, part: str, axes: str, what: str) -> np.ndarray | None:
         return None
     node = pose[part]
     if not all(node.isDefined(axis) for axis in axes):
-        raise InputError(f"{what} {part} lacks one of {', '.join(axes)}", "unreadable")
+        raise InputError(f"{what} {part} lacks one of {', '.join(axes)}", ErrorCode.UNREADABLE)
     try:
         values = np.array([float(node[axis].value()) for axis in axes])
     except (AttributeError, TypeError, ValueError):
-        raise InputError(f"{what} {part} is not numbers", "unreadable") from None
+        raise InputError(f"{what} {part} is not numbers", ErrorCode.UNREADABLE) from None
     if not np.isfinite(values).all():
-        raise InputError(f"{what} {part} is not finite", "non_finite")
+        raise InputError(f"{what} {part} is not finite", ErrorCode.NON_FINITE)
     return values
 
 
@@ -460,7 +475,7 @@ def _rotation(quaternion: np.ndarray, what: str) -> np.ndarray:
     norm = float(np.linalg.norm(quaternion))
     if norm < 1e-12:
         raise InputError(
-            f"{what} rotation {quaternion.tolist()} is not a unit quaternion", "unreadable"
+            f"{what} rotation {quaternion.tolist()} is not a unit quaternion", ErrorCode.UNREADABLE
         )
     w, x, y, z = quaternion / norm
     return np.array(
@@ -529,7 +544,7 @@ def _read_scan(
         raise InputError(
             f"{path.name!r} is truncated or corrupt: scan {scan.index} holds {done} of the "
             f"{scan.count} points it declares",
-            "truncated",
+            ErrorCode.TRUNCATED,
         )
 
 

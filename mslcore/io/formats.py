@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from mslcore.config import OUTPUT_FORMATS
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 from mslcore.io import e57
 from mslcore.io.cloud import _one_line
 from mslcore.io.text import _numbers
@@ -66,21 +66,23 @@ def detect_format(path) -> str:
         raise InputError(
             f"cannot tell the format of {path.name!r}: use an extension among "
             f"{', '.join(sorted(EXTENSIONS))} or pass format=",
-            "unknown_format",
+            ErrorCode.UNKNOWN_FORMAT,
         )
     return sniffed
 
 
 def _head(path: Path, size: int = 4096) -> bytes:
     if not path.is_file():
-        raise InputError(f"no such file: {path.name!r}", "not_found")
+        raise InputError(f"no such file: {path.name!r}", ErrorCode.NOT_FOUND)
     try:
         with open(path, "rb") as stream:
             head = stream.read(size)
     except OSError as error:
-        raise InputError(f"cannot open {path.name!r}: {_one_line(error)}", "unreadable") from None
+        raise InputError(
+            f"cannot open {path.name!r}: {_one_line(error)}", ErrorCode.UNREADABLE
+        ) from None
     if not head:
-        raise InputError(f"{path.name!r} is empty", "empty")
+        raise InputError(f"{path.name!r} is empty", ErrorCode.EMPTY)
     return head
 
 
@@ -131,12 +133,12 @@ def output_format_for(path, default: str = "ply") -> str:
         if default not in OUTPUT_FORMATS:
             raise InputError(
                 f"unknown output format {default!r}; use one of {OUTPUT_FORMATS}",
-                "unsupported_output",
+                ErrorCode.UNSUPPORTED_OUTPUT,
             )
         return default
     if suffix not in _OUTPUT_EXTENSIONS:
         raise InputError(
             f"cannot write {suffix!r} files; use one of {', '.join(_OUTPUT_EXTENSIONS)}",
-            "unsupported_output",
+            ErrorCode.UNSUPPORTED_OUTPUT,
         )
     return _OUTPUT_EXTENSIONS[suffix]

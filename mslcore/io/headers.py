@@ -22,7 +22,7 @@ from typing import IO, NamedTuple
 
 import numpy as np
 
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 
 # ------------------------------------------------------------------------------------------- LAS
 
@@ -81,11 +81,13 @@ def las_header(path: Path) -> LasHeader:
     with open(path, "rb") as stream:
         head = stream.read(LAS_HEADER_SIZES[5])
         if len(head) < LAS_HEADER_SIZES[0] or not head.startswith(b"LASF"):
-            raise InputError(f"{name!r} is not a LAS file (no 227-byte LASF header)", "unreadable")
+            raise InputError(
+                f"{name!r} is not a LAS file (no 227-byte LASF header)", ErrorCode.UNREADABLE
+            )
         version = (head[24], head[25])
         if version[0] != 1 or version[1] not in LAS_HEADER_SIZES:
             raise InputError(
-                f"{name!r}: unknown LAS version {version[0]}.{version[1]}", "unreadable"
+                f"{name!r}: unknown LAS version {version[0]}.{version[1]}", ErrorCode.UNREADABLE
             )
         header_size = _u(head, 94, 2)
         offset = _u(head, 96, 4)
@@ -97,10 +99,10 @@ def las_header(path: Path) -> LasHeader:
             raise InputError(
                 f"{name!r}: a LAS {version[0]}.{version[1]} header of {header_size} bytes in a "
                 f"file of {size}",
-                "unreadable",
+                ErrorCode.UNREADABLE,
             )
         if len(head) < LAS_HEADER_SIZES[version[1]]:
-            raise InputError(f"{name!r} is truncated inside its LAS header", "truncated")
+            raise InputError(f"{name!r} is truncated inside its LAS header", ErrorCode.TRUNCATED)
         n_evlrs = start_evlr = 0
         if version[1] >= 4:
             start_evlr = _u(head, 235, 8)
@@ -110,30 +112,32 @@ def las_header(path: Path) -> LasHeader:
             raise InputError(
                 f"{name!r}: its point data would start at byte {offset} (header {header_size} "
                 f"bytes, file {size})",
-                "truncated" if offset > size else "unreadable",
+                ErrorCode.TRUNCATED if offset > size else ErrorCode.UNREADABLE,
             )
         point_format = format_byte & 0x3F
         compressed = bool(format_byte & 0xC0)
         if point_format not in LAS_RECORD_SIZES:
-            raise InputError(f"{name!r}: unknown LAS point format {point_format}", "unreadable")
+            raise InputError(
+                f"{name!r}: unknown LAS point format {point_format}", ErrorCode.UNREADABLE
+            )
         if record_length < LAS_RECORD_SIZES[point_format]:
             raise InputError(
                 f"{name!r}: point records of {record_length} bytes are too short for point "
                 f"format {point_format} (at least {LAS_RECORD_SIZES[point_format]})",
-                "unreadable",
+                ErrorCode.UNREADABLE,
             )
         if n_vlrs > min(MAX_VLRS, (offset - header_size) // VLR_HEADER_BYTES):
             raise InputError(
                 f"{name!r}: its header declares {n_vlrs} variable-length records, more than fit "
                 f"in the {offset - header_size} bytes before its points",
-                "unreadable",
+                ErrorCode.UNREADABLE,
             )
         extra = _walk_records(stream, name, header_size, n_vlrs, offset, VLR_HEADER_BYTES)
         if n_evlrs and not offset <= start_evlr <= size:
             raise InputError(
                 f"{name!r}: its extended records would start at byte {start_evlr} (points at "
                 f"{offset}, file {size})",
-                "unreadable",
+                ErrorCode.UNREADABLE,
             )
         body = (start_evlr if n_evlrs else size) - offset  # the points end where EVLRs begin
         if compressed:
@@ -141,20 +145,20 @@ def las_header(path: Path) -> LasHeader:
                 raise InputError(
                     f"{name!r}: its header declares {point_count} points in {body} compressed "
                     "bytes",
-                    "truncated",
+                    ErrorCode.TRUNCATED,
                 )
         elif point_count * record_length > body:
             raise InputError(
                 f"{name!r} is truncated: its header promises {point_count} points of "
                 f"{record_length} bytes, {body} bytes hold them",
-                "truncated",
+                ErrorCode.TRUNCATED,
             )
         if n_evlrs:
             if n_evlrs > min(MAX_VLRS, (size - start_evlr) // EVLR_HEADER_BYTES):
                 raise InputError(
                     f"{name!r}: its header declares {n_evlrs} extended records at byte "
                     f"{start_evlr} of {size}",
-                    "unreadable",
+                    ErrorCode.UNREADABLE,
                 )
             extra += _walk_records(stream, name, start_evlr, n_evlrs, size, EVLR_HEADER_BYTES)
     return LasHeader(
@@ -187,7 +191,7 @@ def _walk_records(
         if len(record) < fixed or position + fixed + length > end:
             raise InputError(
                 f"{name!r}: record {index + 1} of {count} runs past byte {end}",
-                "truncated" if len(record) < fixed else "unreadable",
+                ErrorCode.TRUNCATED if len(record) < fixed else ErrorCode.UNREADABLE,
             )
         user_id = record[2:18].split(b"\0", 1)[0]
         if user_id == b"LASF_Spec" and _u(record, 18, 2) == 4:  # extra-bytes descriptors
@@ -252,11 +256,11 @@ def ply_header(path: Path) -> PlyHeader:
     with open(path, "rb") as stream:
         head = stream.read(PLY_HEADER_LIMIT)
     if not head.startswith((b"ply\n", b"ply\r\n")):
-        raise InputError(f"{name!r} is not a PLY file (no 'ply' line first)", "unreadable")
+        raise InputError(f"{name!r} is not a PLY file (no 'ply' line first)", ErrorCode.UNREADABLE)
     end = head.find(b"end_header")
     if end < 0:
         raise InputError(
-            f"{name!r} is not a PLY file: no end_header in its first MiB", "unreadable"
+            f"{name!r} is not a PLY file: no end_header in its first MiB", ErrorCode.UNREADABLE
         )
     end = head.index(b"\n", end) + 1 if b"\n" in head[end:] else len(head)
     encoding, elements = None, []
@@ -269,22 +273,24 @@ def ply_header(path: Path) -> PlyHeader:
         elif words[0] == "element":
             if len(words) != 3 or not words[2].isdigit():
                 raise InputError(
-                    f"{name!r}: bad PLY element line {raw.strip()[:60]!r}", "unreadable"
+                    f"{name!r}: bad PLY element line {raw.strip()[:60]!r}", ErrorCode.UNREADABLE
                 )
             elements.append([words[1], int(words[2]), [], 0])
         elif words[0] == "property":
             if not elements:
-                raise InputError(f"{name!r}: a PLY property before any element", "unreadable")
+                raise InputError(
+                    f"{name!r}: a PLY property before any element", ErrorCode.UNREADABLE
+                )
             is_list = len(words) >= 2 and words[1] == "list"
             kind = words[2] if is_list and len(words) == 5 else words[1] if len(words) == 3 else ""
             if kind not in PLY_SIZES or (is_list and words[3] not in PLY_SIZES):
                 raise InputError(
-                    f"{name!r}: bad PLY property line {raw.strip()[:60]!r}", "unreadable"
+                    f"{name!r}: bad PLY property line {raw.strip()[:60]!r}", ErrorCode.UNREADABLE
                 )
             elements[-1][2].append(words[-1])
             elements[-1][3] += 2 if encoding == "ascii" else PLY_SIZES[kind]
     if encoding not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise InputError(f"{name!r}: unknown PLY format {encoding!r}", "unreadable")
+        raise InputError(f"{name!r}: unknown PLY format {encoding!r}", ErrorCode.UNREADABLE)
     body = size - end + (1 if encoding == "ascii" else 0)  # the last ascii row may lack "\n"
     needed = 0
     for element, count, _, row in elements:
@@ -293,7 +299,7 @@ def ply_header(path: Path) -> PlyHeader:
             raise InputError(
                 f"{name!r} is truncated: its header promises {count} {element} rows, more "
                 f"than the {body} bytes after it hold",
-                "truncated",
+                ErrorCode.TRUNCATED,
             )
     return PlyHeader(
         encoding,
@@ -342,21 +348,24 @@ def npy_header(
         shape, fortran_order, dtype = reader(stream)  # at most 10000 header bytes (numpy's cap)
     except (ValueError, SyntaxError, TypeError, EOFError) as error:
         reason = " ".join(str(error).split())[:120]
-        raise InputError(f"{what} is not a readable NPY array ({reason})", "unreadable") from None
+        raise InputError(
+            f"{what} is not a readable NPY array ({reason})", ErrorCode.UNREADABLE
+        ) from None
     if dtype.kind not in "biuf" or dtype.itemsize == 0:
-        raise InputError(f"{what} must hold numbers, got dtype {dtype}", "bad_shape")
+        raise InputError(f"{what} must hold numbers, got dtype {dtype}", ErrorCode.BAD_SHAPE)
     if any(not isinstance(n, int) or n < 0 for n in shape):
-        raise InputError(f"{what}: bad NPY shape {shape}", "unreadable")
+        raise InputError(f"{what}: bad NPY shape {shape}", ErrorCode.UNREADABLE)
     if max_rows is not None and shape and shape[0] > max_rows:
         raise InputError(
-            f"{what} declares {shape[0]} points; at most {max_rows} are accepted", "too_large"
+            f"{what} declares {shape[0]} points; at most {max_rows} are accepted",
+            ErrorCode.TOO_LARGE,
         )
     data_bytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
     if stream.tell() + data_bytes > available:
         raise InputError(
             f"{what} is truncated: its header declares shape {shape} of {dtype} "
             f"({data_bytes} bytes), {max(available - stream.tell(), 0)} bytes follow",
-            "truncated",
+            ErrorCode.TRUNCATED,
         )
     return NpyHeader(tuple(shape), dtype, bool(fortran_order), data_bytes)
 
@@ -375,27 +384,33 @@ def check_zip_directory(path: Path) -> None:
         tail = stream.read(tail_bytes)
         at = tail.rfind(b"PK\x05\x06")
         if at < 0 or len(tail) - at < 22:
-            raise InputError(f"{name!r} is not a zip (.npz) file: no end record", "unreadable")
+            raise InputError(
+                f"{name!r} is not a zip (.npz) file: no end record", ErrorCode.UNREADABLE
+            )
         entries, directory = _u(tail, at + 10, 2), _u(tail, at + 12, 4)
         if entries == 0xFFFF or directory == 0xFFFFFFFF:  # zip64: the real counts lie elsewhere
             locator = tail[at - 20 : at] if at >= 20 else b""
             if not locator.startswith(b"PK\x06\x07"):
-                raise InputError(f"{name!r}: a zip64 end record without its locator", "unreadable")
+                raise InputError(
+                    f"{name!r}: a zip64 end record without its locator", ErrorCode.UNREADABLE
+                )
             record_at = _u(locator, 8, 8)
             if record_at + 56 > size:
-                raise InputError(f"{name!r}: its zip64 end record lies past the end", "truncated")
+                raise InputError(
+                    f"{name!r}: its zip64 end record lies past the end", ErrorCode.TRUNCATED
+                )
             stream.seek(record_at)
             record = stream.read(56)
             if not record.startswith(b"PK\x06\x06"):
-                raise InputError(f"{name!r}: a bad zip64 end record", "unreadable")
+                raise InputError(f"{name!r}: a bad zip64 end record", ErrorCode.UNREADABLE)
             entries, directory = _u(record, 32, 8), _u(record, 40, 8)
     if entries > MAX_NPZ_MEMBERS:
         raise InputError(
-            f"{name!r} lists {entries} arrays; an .npz of a cloud holds a few", "too_large"
+            f"{name!r} lists {entries} arrays; an .npz of a cloud holds a few", ErrorCode.TOO_LARGE
         )
     if directory > size:
         raise InputError(
-            f"{name!r}: its zip directory of {directory} bytes is truncated", "truncated"
+            f"{name!r}: its zip directory of {directory} bytes is truncated", ErrorCode.TRUNCATED
         )
 
 
@@ -413,15 +428,15 @@ def npz_member(
         raise InputError(
             f"{what} is compressed with zip method {info.compress_type}; use np.savez or "
             "np.savez_compressed (stored or deflated)",
-            "unreadable",
+            ErrorCode.UNREADABLE,
         )
     if info.compress_type == zipfile.ZIP_STORED and info.file_size != info.compress_size:
-        raise InputError(f"{what}: a stored member whose two sizes differ", "unreadable")
+        raise InputError(f"{what}: a stored member whose two sizes differ", ErrorCode.UNREADABLE)
     if info.file_size > max(info.compress_size, 1) * MAX_COMPRESSION_RATIO:
         raise InputError(
             f"{what} declares {info.file_size} bytes from {info.compress_size} compressed; "
             "deflate cannot do that",
-            "unreadable",
+            ErrorCode.UNREADABLE,
         )
     with archive.open(info) as stream:
         head = stream.read(8 + 4 + 10_000)  # magic, header length, numpy's largest header
@@ -465,15 +480,17 @@ def off_counts(head: bytes, name: str, size: int) -> int:
         line.split(b"#", 1)[0] for line in head.splitlines()[:64] if line.split(b"#", 1)[0].strip()
     ).split()
     if not words or not words[0].endswith(b"OFF"):
-        raise InputError(f"{name!r} is not an OFF file", "unreadable")
+        raise InputError(f"{name!r} is not an OFF file", ErrorCode.UNREADABLE)
     counts = words[1:4] if words[0] == b"OFF" or len(words[0]) > 3 else []
     if len(counts) < 2 or not all(c.isdigit() for c in counts[:2]):
-        raise InputError(f"{name!r}: the OFF header has no vertex and face counts", "unreadable")
+        raise InputError(
+            f"{name!r}: the OFF header has no vertex and face counts", ErrorCode.UNREADABLE
+        )
     vertices, faces = int(counts[0]), int(counts[1])
     if vertices * 6 + faces * 2 > size:  # "0 0 0\n" and "0\n" at the least
         raise InputError(
             f"{name!r} is truncated: its OFF header promises {vertices} vertices and {faces} faces",
-            "truncated",
+            ErrorCode.TRUNCATED,
         )
     return vertices
 
@@ -483,12 +500,12 @@ def stl_triangles(head: bytes, name: str, size: int) -> int | None:
     if head.startswith(b"solid") and b"facet" in head[:1024]:
         return None
     if len(head) < 84:
-        raise InputError(f"{name!r} is truncated inside its STL header", "truncated")
+        raise InputError(f"{name!r} is truncated inside its STL header", ErrorCode.TRUNCATED)
     triangles = struct.unpack_from("<I", head, 80)[0]
     if 84 + 50 * triangles != size:
         raise InputError(
             f"{name!r}: its binary STL header declares {triangles} triangles "
             f"({84 + 50 * triangles} bytes), the file has {size}",
-            "truncated" if 84 + 50 * triangles > size else "unreadable",
+            ErrorCode.TRUNCATED if 84 + 50 * triangles > size else ErrorCode.UNREADABLE,
         )
     return triangles

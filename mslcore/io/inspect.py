@@ -8,7 +8,7 @@ import zipfile
 from pathlib import Path
 from typing import NamedTuple
 
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 from mslcore.io import e57, headers
 from mslcore.io.arrays import _check_npy
 from mslcore.io.cloud import _NORMAL_NAMES, MIN_POINTS, _check_count, _max_points, _one_line
@@ -67,7 +67,8 @@ def inspect_cloud(path, *, format: str | None = None) -> CloudInfo:
         format = "mesh" if format in _MESH_TYPES else format
         if format not in INPUT_FORMATS:
             raise InputError(
-                f"unknown input format {format!r}; use one of {INPUT_FORMATS}", "unknown_format"
+                f"unknown input format {format!r}; use one of {INPUT_FORMATS}",
+                ErrorCode.UNKNOWN_FORMAT,
             )
     try:
         info = _inspect(path, format, head)
@@ -75,12 +76,12 @@ def inspect_cloud(path, *, format: str | None = None) -> CloudInfo:
         raise
     except Exception as error:  # numpy's header parser, zipfile, a text sample that won't parse
         raise InputError(
-            f"cannot read {path.name!r} as {format}: {_one_line(error)}", "unreadable"
+            f"cannot read {path.name!r} as {format}: {_one_line(error)}", ErrorCode.UNREADABLE
         ) from None
     if info.n_points < MIN_POINTS:
         raise InputError(
             f"{path.name!r} holds {info.n_points} points; at least {MIN_POINTS} are needed",
-            "too_few_points",
+            ErrorCode.TOO_FEW_POINTS,
         )
     _check_count(info.n_points, repr(path.name))
     return info
@@ -91,9 +92,11 @@ def _inspect(path: Path, format: str, head: bytes) -> CloudInfo:
     if format == "ply":
         vertex = headers.ply_header(path).element("vertex")
         if vertex is None:
-            raise InputError(f"{name!r} has no vertex element", "unreadable")
+            raise InputError(f"{name!r} has no vertex element", ErrorCode.UNREADABLE)
         if not all(axis in vertex.properties for axis in "xyz"):
-            raise InputError(f"{name!r}: the vertex element has no x, y, z properties", "bad_shape")
+            raise InputError(
+                f"{name!r}: the vertex element has no x, y, z properties", ErrorCode.BAD_SHAPE
+            )
         normals = all(axis in vertex.properties for axis in _NORMAL_NAMES)
         return CloudInfo("ply", vertex.count, normals)
     if format in ("las", "laz"):
@@ -118,20 +121,23 @@ def _inspect(path: Path, format: str, head: bytes) -> CloudInfo:
             members = set(archive.namelist())
             if "points.npy" not in members:
                 raise InputError(
-                    f"{name!r} has no 'points' array (found {sorted(members)[:5]})", "bad_shape"
+                    f"{name!r} has no 'points' array (found {sorted(members)[:5]})",
+                    ErrorCode.BAD_SHAPE,
                 )
             points = headers.npz_member(archive, "points.npy", "'points'", _max_points())
             _check_npy(points, "'points'")
             if points.shape[1] != 3:
                 raise InputError(
-                    f"'points' must be an (n, 3) array, got shape {points.shape}", "bad_shape"
+                    f"'points' must be an (n, 3) array, got shape {points.shape}",
+                    ErrorCode.BAD_SHAPE,
                 )
             normals = "normals.npy" in members
             if normals:
                 shape = headers.npz_member(archive, "normals.npy", "'normals'", _max_points()).shape
                 if shape != points.shape:
                     raise InputError(
-                        f"normals must be an {points.shape} array, got shape {shape}", "bad_shape"
+                        f"normals must be an {points.shape} array, got shape {shape}",
+                        ErrorCode.BAD_SHAPE,
                     )
         return CloudInfo("npz", points.shape[0], normals)
     if format == "xyz":
@@ -154,5 +160,6 @@ def _inspect(path: Path, format: str, head: bytes) -> CloudInfo:
     if mesh_type == "obj":
         return CloudInfo("mesh", headers.count_tokens(path, (b"\nv ", b"\nv\t"), b"\n"), False)
     raise InputError(
-        f"cannot tell the mesh type of {name!r}; name it .obj, .off or .stl", "unknown_format"
+        f"cannot tell the mesh type of {name!r}; name it .obj, .off or .stl",
+        ErrorCode.UNKNOWN_FORMAT,
     )

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 from mslcore.io import headers
 from mslcore.io.cloud import _NORMAL_NAMES, PointCloud, _check_count
 from mslcore.result import Detection
@@ -56,13 +56,14 @@ def _check_laz_chunks(path: Path, header, count: int) -> None:
         if not header.offset_to_point_data + 8 <= table <= size - 8:
             raise InputError(
                 f"{path.name!r} is truncated or corrupt: its LAZ chunk table is missing",
-                "truncated",
+                ErrorCode.TRUNCATED,
             )
         stream.seek(table + 4)
         chunks = int.from_bytes(stream.read(4), "little")
     if chunks > min(count + 1, size):
         raise InputError(
-            f"{path.name!r} is corrupt: its LAZ chunk table lists {chunks} chunks", "unreadable"
+            f"{path.name!r} is corrupt: its LAZ chunk table lists {chunks} chunks",
+            ErrorCode.UNREADABLE,
         )
     for vlr in header.vlrs:
         if (
@@ -72,7 +73,8 @@ def _check_laz_chunks(path: Path, header, count: int) -> None:
             chunk_size = int.from_bytes(vlr.record_data[12:16], "little")
             if chunk_size != 0xFFFFFFFF and chunk_size > 1 << 24:
                 raise InputError(
-                    f"{path.name!r} is corrupt: LAZ chunks of {chunk_size} points", "unreadable"
+                    f"{path.name!r} is corrupt: LAZ chunks of {chunk_size} points",
+                    ErrorCode.UNREADABLE,
                 )
 
 
@@ -92,12 +94,14 @@ def _read_las(path: Path, fmt: str) -> PointCloud:
             needed = header.offset_to_point_data + count * header.point_format.size
             if needed > path.stat().st_size:
                 raise InputError(
-                    f"{path.name!r} is truncated: its header promises {count} points", "truncated"
+                    f"{path.name!r} is truncated: its header promises {count} points",
+                    ErrorCode.TRUNCATED,
                 )
         las = reader.read()
     if len(las.points) != count:
         raise InputError(
-            f"{path.name!r} is truncated: {len(las.points)} of {count} points read", "truncated"
+            f"{path.name!r} is truncated: {len(las.points)} of {count} points read",
+            ErrorCode.TRUNCATED,
         )
     points = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)]).astype(
         np.float64
@@ -133,7 +137,7 @@ def _labeled_las(source, detection: Detection, sharp_class: int | None):
     if not 0 <= int(sharp_class) <= largest:
         raise InputError(
             f"sharp_class must lie in [0, {largest}] for LAS point format {source.header.point_format.id}",
-            "bad_option",
+            ErrorCode.BAD_OPTION,
         )
     las = laspy.LasData(header=copy.deepcopy(source.header), points=source.points.copy())
     if "sharpness" not in las.point_format.dimension_names:

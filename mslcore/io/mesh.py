@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 from mslcore.io.cloud import PointCloud
 
 __all__ = ["MESH_SAMPLINGS"]
@@ -34,7 +34,7 @@ def _read_mesh(
     if isinstance(loaded, trimesh.Scene):
         parts = list(loaded.geometry.values())
         if not parts:
-            raise InputError(f"{path.name!r} holds no geometry", "empty")
+            raise InputError(f"{path.name!r} holds no geometry", ErrorCode.EMPTY)
         loaded = trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
     faces = getattr(loaded, "faces", None)
     has_faces = faces is not None and len(faces) > 0
@@ -45,10 +45,13 @@ def _read_mesh(
         )
     if not has_faces:
         raise InputError(
-            f"{path.name!r} has no faces to sample; use mesh_sampling='vertices'", "no_faces"
+            f"{path.name!r} has no faces to sample; use mesh_sampling='vertices'",
+            ErrorCode.NO_FACES,
         )
     if not loaded.area > 0:
-        raise InputError(f"{path.name!r}: the mesh has zero area; nothing to sample", "degenerate")
+        raise InputError(
+            f"{path.name!r}: the mesh has zero area; nothing to sample", ErrorCode.DEGENERATE
+        )
     points, face_index = trimesh.sample.sample_surface(loaded, mesh_points, seed=seed)
     normals = np.asarray(loaded.face_normals[face_index], dtype=np.float32)
     return PointCloud(

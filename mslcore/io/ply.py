@@ -15,7 +15,7 @@ from typing import IO
 import numpy as np
 
 import mslcore
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 from mslcore.io import headers
 from mslcore.io.cloud import _NORMAL_NAMES, PointCloud, _check_count
 from mslcore.io.mesh import _read_mesh
@@ -72,7 +72,7 @@ def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> Po
     header = headers.ply_header(path)  # element counts checked against the file's size
     counts = {element.name: element.count for element in header.elements}
     if "vertex" not in counts:
-        raise InputError(f"{path.name!r} has no vertex element", "unreadable")
+        raise InputError(f"{path.name!r} has no vertex element", ErrorCode.UNREADABLE)
     _check_count(counts["vertex"], repr(path.name))
     if mesh_sampling == "surface" and counts.get("face", 0) > 0:
         return _read_mesh(path, "ply", mesh_sampling, mesh_points, seed)
@@ -80,7 +80,7 @@ def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> Po
     names = vertex.dtype.names or ()
     if not all(name in names for name in "xyz"):
         raise InputError(
-            f"{path.name!r}: the vertex element has no x, y, z properties", "bad_shape"
+            f"{path.name!r}: the vertex element has no x, y, z properties", ErrorCode.BAD_SHAPE
         )
     # coordinates straight from the (memory-mapped) file into float64: no second full copy
     table = {

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 from mslcore.io import e57
 from mslcore.io.arrays import _read_npy, _read_npz
 from mslcore.io.cloud import (
@@ -66,12 +66,14 @@ def read_cloud(
     """
     if mesh_sampling not in MESH_SAMPLINGS:
         raise InputError(
-            f"mesh_sampling must be one of {MESH_SAMPLINGS}, got {mesh_sampling!r}", "bad_option"
+            f"mesh_sampling must be one of {MESH_SAMPLINGS}, got {mesh_sampling!r}",
+            ErrorCode.BAD_OPTION,
         )
     limit = _max_points()
     if not MIN_POINTS <= int(mesh_points) <= limit:
         raise InputError(
-            f"mesh_points must lie in [{MIN_POINTS}, {limit}], got {mesh_points}", "bad_option"
+            f"mesh_points must lie in [{MIN_POINTS}, {limit}], got {mesh_points}",
+            ErrorCode.BAD_OPTION,
         )
     path = Path(path)
     _head(path)
@@ -84,7 +86,8 @@ def read_cloud(
             format, mesh_type = "mesh", format
         if format not in INPUT_FORMATS:
             raise InputError(
-                f"unknown input format {format!r}; use one of {INPUT_FORMATS}", "unknown_format"
+                f"unknown input format {format!r}; use one of {INPUT_FORMATS}",
+                ErrorCode.UNKNOWN_FORMAT,
             )
     if format == "mesh" and mesh_type is None:
         suffix = path.suffix.lower().lstrip(".")
@@ -92,7 +95,7 @@ def read_cloud(
         if mesh_type is None:
             raise InputError(
                 f"cannot tell the mesh type of {path.name!r}; name it .obj, .off or .stl",
-                "unknown_format",
+                ErrorCode.UNKNOWN_FORMAT,
             )
     try:
         if format == "ply":
@@ -113,10 +116,12 @@ def read_cloud(
     except InputError:
         raise
     except MemoryError:
-        raise InputError(f"{path.name!r} is too large to read into memory", "too_large") from None
+        raise InputError(
+            f"{path.name!r} is too large to read into memory", ErrorCode.TOO_LARGE
+        ) from None
     except Exception as error:  # plyfile, trimesh, laspy, pye57, zipfile and numpy parse errors
         raise InputError(
-            f"cannot read {path.name!r} as {format}: {_one_line(error)}", "unreadable"
+            f"cannot read {path.name!r} as {format}: {_one_line(error)}", ErrorCode.UNREADABLE
         ) from None
     points = validate_points(cloud.points)
     normals = _validate_normals(cloud.normals, len(points))

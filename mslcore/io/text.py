@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 from mslcore.io.cloud import _NORMAL_NAMES, PointCloud
 
 _FILLED = np.ones(256, dtype=bool)  # byte -> not whitespace
@@ -49,7 +49,7 @@ def _read_xyz(path: Path, data: bytes | None = None) -> PointCloud:
             )
     else:
         raise InputError(
-            f"{path.name!r}: no row of at least 3 numbers in its first lines", "unreadable"
+            f"{path.name!r}: no row of at least 3 numbers in its first lines", ErrorCode.UNREADABLE
         )
     columns = len(numbers)
     body_start = 0
@@ -65,13 +65,14 @@ def _read_xyz(path: Path, data: bytes | None = None) -> PointCloud:
         except (ValueError, DeprecationWarning):
             raise InputError(
                 f"{path.name!r}: a value is not a number (only numbers may follow the header)",
-                "unreadable",
+                ErrorCode.UNREADABLE,
             ) from None
     lengths = _row_lengths(body)
     if values.size != lengths.sum() or not (lengths == columns).all():
         bad = int(np.count_nonzero(lengths != columns))
         raise InputError(
-            f"{path.name!r}: {bad} rows do not hold {columns} numbers like the first", "bad_shape"
+            f"{path.name!r}: {bad} rows do not hold {columns} numbers like the first",
+            ErrorCode.BAD_SHAPE,
         )
     table = values.reshape(len(lengths), columns)
     return _table_columns(table, names if names is not None and len(names) == columns else None)

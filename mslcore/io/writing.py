@@ -19,7 +19,7 @@ import numpy as np
 
 import mslcore
 from mslcore.config import OUTPUT_FORMATS
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 from mslcore.io.arrays import _write_npz
 from mslcore.io.cloud import PointCloud
 from mslcore.io.formats import output_format_for
@@ -71,13 +71,17 @@ def write_detection(
     """
     fmt = output_format_for(path) if format is None else format.lower()
     if fmt not in OUTPUT_FORMATS:
-        raise InputError(f"cannot write {fmt!r}; use one of {OUTPUT_FORMATS}", "unsupported_output")
+        raise InputError(
+            f"cannot write {fmt!r}; use one of {OUTPUT_FORMATS}", ErrorCode.UNSUPPORTED_OUTPUT
+        )
     if viewer is not None and viewer not in VIEWERS:
-        raise InputError(f"viewer must be one of {VIEWERS} or None, got {viewer!r}", "bad_option")
+        raise InputError(
+            f"viewer must be one of {VIEWERS} or None, got {viewer!r}", ErrorCode.BAD_OPTION
+        )
     if fmt in ("las", "laz") and cloud.las is None:
         raise InputError(
             f"{fmt.upper()} output needs LAS/LAZ input (this one was {cloud.format}); write ply, json or npz",
-            "unsupported_output",
+            ErrorCode.UNSUPPORTED_OUTPUT,
         )
     if detection.n_points != cloud.n_points:
         raise ValueError(
