@@ -28,55 +28,25 @@ class Code(StrEnum):
 class ErrorCode(Code):
     """Why a cloud, a file or an option cannot be processed (``InputError.code``)."""
 
-    BAD_INPUT = (
-        "bad_input",
-        "an argument that is not what the function takes (a wrong type, a value out of range)",
-    )
+    BAD_INPUT = "bad_input", "an argument of a wrong type, or a value out of range"
     BAD_NORMALS = "bad_normals", "normals given with the wrong shape or dtype"
-    BAD_OPTION = (
-        "bad_option",
-        "an output option that does not apply (an unknown viewer, a LAS class out of range)",
-    )
+    BAD_OPTION = "bad_option", "an output option that does not apply (a viewer, a LAS class)"
     BAD_SHAPE = "bad_shape", "points that are not an (n, 3) array of real numbers"
     DEGENERATE = "degenerate", "all points coincide or lie on one line: no surface to find edges on"
     EMPTY = "empty", "a file with no points (or a mesh with no geometry)"
-    MISSING_NORMALS = (
-        "missing_normals",
-        "``normals='input'`` asked for a cloud given without normals",
-    )
+    MISSING_NORMALS = "missing_normals", "normals='input' asked for a cloud given without normals"
     NO_FACES = "no_faces", "a mesh without faces to sample (``mesh_sampling='faces'``)"
-    NO_NORMALS = (
-        "no_normals",
-        "``normals='input'`` asked for an uploaded file that carries no normals (the service's check)",
-    )
+    NO_NORMALS = "no_normals", "normals='input' asked for an upload that has no normals"
     NO_THIN_BAND = "no_thin_band", "``thin=True`` with a model that has no thin-band head"
     NON_FINITE = "non_finite", "points with NaN or infinite coordinates"
     NOT_FOUND = "not_found", "no file at the path given (in the API: no such job, or no such path)"
     TOO_FEW_POINTS = "too_few_points", "fewer points than the stage needs"
-    TOO_LARGE = (
-        "too_large",
-        (
-            "more points (or header bytes) than are accepted, more than memory holds, or (in the "
-            "API) an upload over the byte limit"
-        ),
-    )
-    TOO_MANY_POINTS = (
-        "too_many_points",
-        "more points than the synchronous endpoint accepts (``POST /v1/detect``)",
-    )
+    TOO_LARGE = "too_large", "more points or bytes than are accepted, or than memory holds"
+    TOO_MANY_POINTS = "too_many_points", "more points than POST /v1/detect accepts"
     TRUNCATED = "truncated", "a file shorter than its header says"
-    UNKNOWN_FORMAT = (
-        "unknown_format",
-        "a file whose format neither its extension nor its content tells",
-    )
-    UNREADABLE = (
-        "unreadable",
-        "a file that is not valid in its format (a bad header, a corrupt record)",
-    )
-    UNSUPPORTED_OUTPUT = (
-        "unsupported_output",
-        "an output format that cannot be written (unknown, or LAS without LAS input)",
-    )
+    UNKNOWN_FORMAT = "unknown_format", "a format that neither the extension nor the content tells"
+    UNREADABLE = "unreadable", "a file not valid in its format (a bad header, a corrupt record)"
+    UNSUPPORTED_OUTPUT = "unsupported_output", "an output format that cannot be written here"
 
 
 class InputError(ValueError):
@@ -101,7 +71,7 @@ class InputError(ValueError):
 def as_points(points, *, min_points: int = 1) -> np.ndarray:
     """Check that ``points`` is an (n, 3) array of finite real numbers, n >= min_points.
 
-    Returns a contiguous float64 copy (or view). Raises InputError with code ErrorCode.BAD_SHAPE (not
+    Returns a contiguous float64 copy (or view). Raises InputError with code "bad_shape" (not
     (n, 3) real numbers), "too_few_points" or "non_finite".
     """
     try:

@@ -33,37 +33,19 @@ class ApiCode(Code):
     failed job (``worker.jobs.FailureCode``) is the reason."""
 
     ALREADY_FINISHED = "already_finished", "cancel asked for a job that has already ended"
-    BAD_MULTIPART = (
-        "bad_multipart",
-        "a multipart body that cannot be parsed, or with more than one file",
-    )
+    BAD_MULTIPART = "bad_multipart", "a multipart body that cannot be parsed, or has two files"
     BAD_REQUEST = "bad_request", "a bad request refused by the HTTP framework itself"
     BUSY = "busy", "the server is inspecting as many uploads as it may at once; retry shortly"
-    CALLBACK_NOT_ALLOWED = (
-        "callback_not_allowed",
-        "a callback URL that the server's policy does not allow",
-    )
-    CONFLICT = (
-        "conflict",
-        "a request that conflicts with the resource's state (the HTTP framework's 409)",
-    )
+    CALLBACK_NOT_ALLOWED = "callback_not_allowed", "a callback URL the server's policy refuses"
+    CONFLICT = "conflict", "a conflict with the resource's state (the framework's 409)"
     EMPTY_BODY = "empty_body", "an upload with no bytes"
     EXPIRED = "expired", "the job's results expired and were deleted"
     FORBIDDEN = "forbidden", "a key that may not do this (an admin key is needed)"
     FORMAT_UNAVAILABLE = "format_unavailable", "a result format that this job did not write"
     HTTP_ERROR = "http_error", "another HTTP error of the framework; its status is the framework's"
-    IDEMPOTENCY_KEY_REUSED = (
-        "idempotency_key_reused",
-        "an Idempotency-Key sent again with other parameters or another file",
-    )
-    INSPECTION_TIMEOUT = (
-        "inspection_timeout",
-        "reading the upload's header took longer than the server allows",
-    )
-    INVALID_PARAMETER = (
-        "invalid_parameter",
-        "a parameter, form field or query value outside what it takes",
-    )
+    IDEMPOTENCY_KEY_REUSED = "idempotency_key_reused", "an Idempotency-Key sent for another job"
+    INSPECTION_TIMEOUT = "inspection_timeout", "the upload's header took too long to check"
+    INVALID_PARAMETER = "invalid_parameter", "a parameter or query value it does not take"
     JOB_CANCELLED = "job_cancelled", "the result of a job that was cancelled"
     JOB_FAILED = "job_failed", "the result of a job that failed (its record's ``error`` says why)"
     METHOD_NOT_ALLOWED = "method_not_allowed", "an HTTP method the path does not take"
@@ -76,10 +58,7 @@ class ApiCode(Code):
     TOO_MANY_REQUESTS = "too_many_requests", "too many requests (the HTTP framework's 429)"
     UNAUTHORIZED = "unauthorized", "no API key, or one the server does not know"
     UNAVAILABLE = "unavailable", "the service cannot answer now (the HTTP framework's 503)"
-    UNSUPPORTED_MEDIA_TYPE = (
-        "unsupported_media_type",
-        "a request body of a media type that the endpoint does not take",
-    )
+    UNSUPPORTED_MEDIA_TYPE = "unsupported_media_type", "a body of a type the endpoint does not take"
     UPLOAD_TIMEOUT = "upload_timeout", "the upload arrived slower than the server waits for"
 
 

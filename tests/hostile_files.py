@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 import laspy
 import numpy as np
-from hypothesis import assume
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from laspy.vlrs.vlrlist import VLRList
 from plyfile import PlyData, PlyElement
@@ -264,3 +264,16 @@ def write_mutant(folder, kind: str, data: bytes):
     path = folder / f"mutant{SUFFIXES.get(kind, '.' + kind)}"
     path.write_bytes(data)
     return path
+
+
+def check_mutants(strategy, folder: Path, check, *, examples: int) -> None:
+    """Call ``check(kind, what, path)`` on ``examples`` mutants drawn from ``strategy`` (one of
+    the above), each written to a file under ``folder``; hypothesis shrinks a failing one."""
+
+    @settings(max_examples=examples, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(strategy)
+    def run(mutant):
+        kind, data, what = mutant
+        check(kind, what, write_mutant(folder, kind, data))
+
+    run()

@@ -12,7 +12,6 @@ import time
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
 
 from service.errors import STATUS
 from tests import hostile_files as hf
@@ -75,14 +74,10 @@ def test_mutated_headers_get_the_inspections_answer(client, tmp_path_factory):
     sandbox = Sandbox()
     sandbox.start()
 
-    @settings(max_examples=30, deadline=None, suppress_health_check=list(HealthCheck))
-    @given(hf.over_claims(files) | hf.byte_mutants(files))
-    def check(mutant):
-        kind, data, what = mutant
-        path = hf.write_mutant(folder, kind, data)
+    def check(kind, what, path):
         expected = sandbox.call(path, "inspect")
         assert expected["outcome"] in ("ok", "input_error"), expected
-        response, seconds, growth = upload(client, "/v1/jobs", path.name, data)
+        response, seconds, growth = upload(client, "/v1/jobs", path.name, path.read_bytes())
         assert seconds < 5 and growth < INSPECTION_PEAK, (kind, what, seconds, growth)
         if expected["outcome"] == "ok":
             assert response.status_code == 202, (kind, what, response.text)
@@ -92,6 +87,6 @@ def test_mutated_headers_get_the_inspections_answer(client, tmp_path_factory):
             assert response.json()["code"] == expected["code"], (kind, what)
 
     try:
-        check()
+        hf.check_mutants(hf.over_claims(files) | hf.byte_mutants(files), folder, check, examples=30)
     finally:
         sandbox.stop()

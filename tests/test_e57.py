@@ -23,6 +23,7 @@ from mslcore import io
 from mslcore.errors import InputError
 from mslcore.io import e57
 from mslcore.result import Detection
+from worker.warmup import warm_up_cloud
 
 N0, N1 = 300, 400
 #: two poses: (w, x, y, z) unit quaternions and translations
@@ -34,12 +35,7 @@ POSES = [
 
 def box_points(n: int, seed: int) -> np.ndarray:
     """(n, 3) points on the surface of a 2 x 1 x 0.5 box, as float32 values (E57 singles)."""
-    rng = np.random.default_rng(seed)
-    half = np.array([1.0, 0.5, 0.25])
-    points = rng.uniform(-1.0, 1.0, (n, 3)) * half
-    axis = rng.integers(0, 3, n)
-    points[np.arange(n), axis] = rng.choice([-1.0, 1.0], n) * half[axis]
-    return points.astype(np.float32).astype(np.float64)
+    return warm_up_cloud(n, seed).astype(np.float32).astype(np.float64)
 
 
 def posed(points: np.ndarray, quaternion: np.ndarray, translation: np.ndarray) -> np.ndarray:
@@ -191,11 +187,17 @@ def test_declared_counts_above_max_points_are_refused_before_reading(two_scans, 
         assert f"declares {N0 + N1} points" in str(info.value)
 
 
+def entry(file, guid: str):
+    """An empty images2D or data3D entry (a structure with its guid)."""
+    node = libe57.StructureNode(file)
+    node.set("guid", libe57.StringNode(file, guid))
+    return node
+
+
 def write_images_only(path):
     with pye57.E57(str(path), mode="w") as image:
         file = image.image_file
-        picture = libe57.StructureNode(file)
-        picture.set("guid", libe57.StringNode(file, "{image-0}"))
+        picture = entry(file, "{image-0}")
         pinhole = libe57.StructureNode(file)
         blob = libe57.BlobNode(file, 16)
         pinhole.set("jpegImage", blob)
@@ -210,8 +212,7 @@ def write_empty_scan(path):
     """One data3D entry whose points list has no records (pye57's write_scan_raw needs some)."""
     with pye57.E57(str(path), mode="w") as image:
         file = image.image_file
-        scan = libe57.StructureNode(file)
-        scan.set("guid", libe57.StringNode(file, "{scan-0}"))
+        scan = entry(file, "{scan-0}")
         prototype = libe57.StructureNode(file)
         for axis in "XYZ":
             prototype.set(f"cartesian{axis}", libe57.FloatNode(file, 0.0))

@@ -105,15 +105,19 @@ def test_eval_rejects_unknown_sets_and_methods(tmp_path, capsys):
     assert "unknown" in capsys.readouterr().err
 
 
+def _quick_eval(out, methods: str) -> dict:
+    """``mslnet eval --quick`` of ``methods`` on the clean set into ``out``; its one table."""
+    assert (
+        _run_eval(["--quick", "--sets", "clean", "--methods", methods, "-o", str(out), "-q"]) == 0
+    )
+    (table,) = json.loads((out / "results.json").read_text())["sets"]
+    return table
+
+
 @pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="the shipped model is not there yet")
 def test_eval_quick_tables_and_shipped_model_beats_pca(tmp_path):
     out = tmp_path / "eval"
-    status = _run_eval(
-        ["--quick", "--sets", "clean", "--methods", "mslnet,pca", "-o", str(out), "-q"]
-    )
-    assert status == 0
-    result = json.loads((out / "results.json").read_text())
-    (table,) = result["sets"]
+    table = _quick_eval(out, "mslnet,pca")
     assert table["set"] == "clean" and table["n_clouds"] == evaluate.QUICK_SHAPES
     assert list(table["rows"]) == ["mslnet", "pca"]
     for row in table["rows"].values():
@@ -135,11 +139,7 @@ def test_eval_quick_has_a_thin_band_row(tmp_path):
     from mslcore.model import load_model
 
     out = tmp_path / "eval"
-    status = _run_eval(
-        ["--quick", "--sets", "clean", "--methods", "mslnet,mslnet-thin", "-o", str(out), "-q"]
-    )
-    assert status == 0
-    (table,) = json.loads((out / "results.json").read_text())["sets"]
+    table = _quick_eval(out, "mslnet,mslnet-thin")
     assert list(table["rows"]) == ["mslnet", "mslnet-thin"]
     thin = table["rows"]["mslnet-thin"]
     assert "thin band (0.5 h)" in thin["note"]

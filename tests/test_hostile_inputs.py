@@ -148,30 +148,22 @@ def mutant_dir(tmp_path_factory):
 
 
 def test_over_claiming_headers_are_refused_by_both_readers(sandbox, files, mutant_dir):
-    @settings(max_examples=80, deadline=None, suppress_health_check=list(HealthCheck))
-    @given(hf.over_claims(files))
-    def check(mutant):
-        kind, data, what = mutant
-        path = hf.write_mutant(mutant_dir, kind, data)
+    def check(kind, what, path):
         assert_refused(sandbox.call(path, "read"), f"{kind} {what} (read)")
         # an ascii PLY's rows and a LAZ file's points have no fixed size: the header alone
         # bounds them from below only, and the full read (the worker's) finds the rest
         inspect = assert_handled if kind in ("ply_ascii", "laz") else assert_refused
         inspect(sandbox.call(path, "inspect"), f"{kind} {what} (inspect)")
 
-    check()
+    hf.check_mutants(hf.over_claims(files), mutant_dir, check, examples=80)
 
 
 def test_any_header_bytes_are_read_or_refused_cleanly(sandbox, files, mutant_dir):
-    @settings(max_examples=80, deadline=None, suppress_health_check=list(HealthCheck))
-    @given(hf.byte_mutants(files))
-    def check(mutant):
-        kind, data, what = mutant
-        path = hf.write_mutant(mutant_dir, kind, data)
+    def check(kind, what, path):
         for mode in MODES:
             assert_handled(sandbox.call(path, mode), f"{kind} {what} ({mode})")
 
-    check()
+    hf.check_mutants(hf.byte_mutants(files), mutant_dir, check, examples=80)
 
 
 def test_over_claiming_headers_make_mslnet_detect_exit_2(files, mutant_dir):

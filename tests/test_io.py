@@ -21,18 +21,14 @@ from plyfile import PlyData, PlyElement
 from mslcore import io
 from mslcore.errors import InputError
 from mslcore.result import Detection
+from worker.warmup import warm_up_cloud
 
 N = 200
 
 
 def box_points(n: int = N, seed: int = 0) -> np.ndarray:
     """(n, 3) float64 points on the surface of a 2 x 1 x 0.5 box, in random order."""
-    rng = np.random.default_rng(seed)
-    half = np.array([1.0, 0.5, 0.25])
-    points = rng.uniform(-1.0, 1.0, (n, 3)) * half
-    axis = rng.integers(0, 3, n)
-    points[np.arange(n), axis] = rng.choice([-1.0, 1.0], n) * half[axis]
-    return points
+    return warm_up_cloud(n, seed)
 
 
 def unit_normals(n: int = N, seed: int = 1) -> np.ndarray:

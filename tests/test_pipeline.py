@@ -8,6 +8,8 @@ from mslcore.metrics import f1_score
 from mslcore.synthetic import TEST_SETS, make_cloud
 
 SEED = TEST_SETS["clean"]["seeds"][3]
+#: the stages of a detection, in the order they run (progress reports them so)
+STAGES = ("outliers", "graph", "neighbourhoods", "normals", "descriptors", "inference", "specks")
 
 
 @pytest.fixture(scope="module")
@@ -34,14 +36,7 @@ def test_detect_finds_the_edges_of_a_generated_part(cloud, detection):
     np.testing.assert_allclose(np.linalg.norm(detection.normals, axis=1), 1.0, atol=1e-4)
     assert detection.tiles == 1 and detection.kept_indices is None  # whole, full resolution
     assert detection.network_points == detection.n_points
-    assert set(detection.timings) >= {
-        "graph",
-        "neighbourhoods",
-        "normals",
-        "descriptors",
-        "inference",
-        "specks",
-    }
+    assert set(detection.timings) >= set(STAGES) - {"outliers"}
 
 
 def test_labels_follow_the_input_order(cloud, detection):
@@ -141,15 +136,7 @@ def test_progress_reports_stages_in_order_and_can_abort(cloud):
     seen = []
     detect(cloud.points, progress=lambda stage, fraction: seen.append((stage, fraction)))
     stages = list(dict.fromkeys(s for s, _ in seen))
-    assert stages == [
-        "outliers",
-        "graph",
-        "neighbourhoods",
-        "normals",
-        "descriptors",
-        "inference",
-        "specks",
-    ]
+    assert stages == list(STAGES)
     assert all(0.0 <= f <= 1.0 for _, f in seen)
     tiled = []
     config = DetectConfig(tile_points=4_000)

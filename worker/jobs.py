@@ -29,15 +29,9 @@ class FailureCode(Code):
     """Why a job failed when its input was not the reason (an input's reason is the
     ``mslcore.errors.ErrorCode`` of its ``InputError``)."""
 
-    INTERNAL = (
-        "internal",
-        "an unexpected exception in the worker or the server (a bug, or a resource run out of)",
-    )
+    INTERNAL = "internal", "an unexpected exception (a bug, or a resource run out of)"
     TIMEOUT = "timeout", "the job (or one of its tiles) ran past its hard time limit"
-    WORKER_LOST = (
-        "worker_lost",
-        "the job's worker stopped (crashed, killed) more often than ``MSLNET_MAX_ATTEMPTS`` allows",
-    )
+    WORKER_LOST = "worker_lost", "the worker stopped more often than MSLNET_MAX_ATTEMPTS allows"
 
 
 class JobError(BaseModel):

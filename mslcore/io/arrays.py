@@ -7,7 +7,9 @@ optionally ``normals``. Headers and zip directories are checked against the file
 
 from __future__ import annotations
 
+import contextlib
 import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
@@ -48,8 +50,12 @@ def _read_npy(path: Path) -> PointCloud:
     return _table_cloud(array, "npy", what)
 
 
-def _read_npz(path: Path) -> PointCloud:
-    headers.check_zip_directory(path)  # before zipfile reads the directory into memory
+@contextlib.contextmanager
+def _open_npz(path: Path) -> Iterator[tuple[zipfile.ZipFile, dict[str, headers.NpyHeader]]]:
+    """``path``'s archive and the NPY headers of its ``points`` (which it must have) and
+    ``normals`` (if it has them), each checked (``_check_npy``) before any array is read; the
+    zip directory is checked before zipfile reads it into memory."""
+    headers.check_zip_directory(path)
     with zipfile.ZipFile(path) as archive:
         members = set(archive.namelist())
         if "points.npy" not in members:
@@ -57,13 +63,21 @@ def _read_npz(path: Path) -> PointCloud:
                 f"{path.name!r} has no 'points' array (found {sorted(members)[:5]})",
                 ErrorCode.BAD_SHAPE,
             )
-        arrays = {}
+        found = {}
         for name in ("points", "normals"):
             if f"{name}.npy" in members:
                 what = repr(name)
-                _check_npy(headers.npz_member(archive, f"{name}.npy", what, _max_points()), what)
-                with archive.open(f"{name}.npy") as stream:
-                    arrays[name] = np.lib.format.read_array(stream, allow_pickle=False)
+                found[name] = headers.npz_member(archive, f"{name}.npy", what, _max_points())
+                _check_npy(found[name], what)
+        yield archive, found
+
+
+def _read_npz(path: Path) -> PointCloud:
+    with _open_npz(path) as (archive, found):
+        arrays = {}
+        for name in found:
+            with archive.open(f"{name}.npy") as stream:
+                arrays[name] = np.lib.format.read_array(stream, allow_pickle=False)
     points, normals = arrays["points"], arrays.get("normals")
     if points.shape[1] != 3:
         raise InputError(

@@ -71,6 +71,32 @@ def detect_format(path) -> str:
     return sniffed
 
 
+def resolve_format(path: Path, format: str | None, head: bytes) -> tuple[str, str | None]:
+    """The input format of ``path`` and, for a mesh, its type ("obj", "off", "stl").
+
+    ``format`` as the caller gave it (an alias such as "txt", or a mesh type, allowed), or None
+    to detect it; ``head`` is the file's first bytes (``_head``). The mesh type is the one given,
+    else the extension's, else the content's, or None when none tells. Raises ``InputError``
+    "unknown_format" for a format that is not one of ``INPUT_FORMATS``.
+    """
+    mesh_type = None
+    if format is None:
+        format = detect_format(path)
+    else:
+        format = _FORMAT_ALIASES.get(format.lower(), format.lower())
+        if format in _MESH_TYPES:
+            format, mesh_type = "mesh", format
+        if format not in INPUT_FORMATS:
+            raise InputError(
+                f"unknown input format {format!r}; use one of {INPUT_FORMATS}",
+                ErrorCode.UNKNOWN_FORMAT,
+            )
+    if format == "mesh" and mesh_type is None:
+        suffix = path.suffix.lower().lstrip(".")
+        mesh_type = suffix if suffix in _MESH_TYPES else _mesh_type(head)
+    return format, mesh_type
+
+
 def _head(path: Path, size: int = 4096) -> bytes:
     if not path.is_file():
         raise InputError(f"no such file: {path.name!r}", ErrorCode.NOT_FOUND)

@@ -4,22 +4,14 @@ all: the API inspects uploads this way and leaves the full parse to the worker.
 
 from __future__ import annotations
 
-import zipfile
 from pathlib import Path
 from typing import NamedTuple
 
 from mslcore.errors import ErrorCode, InputError
 from mslcore.io import e57, headers
-from mslcore.io.arrays import _check_npy
+from mslcore.io.arrays import _check_npy, _open_npz
 from mslcore.io.cloud import _NORMAL_NAMES, MIN_POINTS, _check_count, _max_points, _one_line
-from mslcore.io.formats import (
-    _FORMAT_ALIASES,
-    _MESH_TYPES,
-    INPUT_FORMATS,
-    _head,
-    _mesh_type,
-    detect_format,
-)
+from mslcore.io.formats import _head, resolve_format
 from mslcore.io.text import _read_xyz
 
 __all__ = ["INSPECT_SAMPLE_BYTES", "CloudInfo", "inspect_cloud"]
@@ -60,18 +52,9 @@ def inspect_cloud(path, *, format: str | None = None) -> CloudInfo:
     """
     path = Path(path)
     head = _head(path)
-    if format is None:
-        format = detect_format(path)
-    else:
-        format = _FORMAT_ALIASES.get(format.lower(), format.lower())
-        format = "mesh" if format in _MESH_TYPES else format
-        if format not in INPUT_FORMATS:
-            raise InputError(
-                f"unknown input format {format!r}; use one of {INPUT_FORMATS}",
-                ErrorCode.UNKNOWN_FORMAT,
-            )
+    format, mesh_type = resolve_format(path, format, head)
     try:
-        info = _inspect(path, format, head)
+        info = _inspect(path, format, mesh_type, head)
     except InputError:
         raise
     except Exception as error:  # numpy's header parser, zipfile, a text sample that won't parse
@@ -87,7 +70,7 @@ def inspect_cloud(path, *, format: str | None = None) -> CloudInfo:
     return info
 
 
-def _inspect(path: Path, format: str, head: bytes) -> CloudInfo:
+def _inspect(path: Path, format: str, mesh_type: str | None, head: bytes) -> CloudInfo:
     name, size = path.name, path.stat().st_size
     if format == "ply":
         vertex = headers.ply_header(path).element("vertex")
@@ -116,24 +99,16 @@ def _inspect(path: Path, format: str, head: bytes) -> CloudInfo:
         _check_npy(array, repr(name))
         return CloudInfo("npy", array.shape[0], array.shape[1] == 6)
     if format == "npz":
-        headers.check_zip_directory(path)
-        with zipfile.ZipFile(path) as archive:
-            members = set(archive.namelist())
-            if "points.npy" not in members:
-                raise InputError(
-                    f"{name!r} has no 'points' array (found {sorted(members)[:5]})",
-                    ErrorCode.BAD_SHAPE,
-                )
-            points = headers.npz_member(archive, "points.npy", "'points'", _max_points())
-            _check_npy(points, "'points'")
+        with _open_npz(path) as (_, found):
+            points = found["points"]
             if points.shape[1] != 3:
                 raise InputError(
                     f"'points' must be an (n, 3) array, got shape {points.shape}",
                     ErrorCode.BAD_SHAPE,
                 )
-            normals = "normals.npy" in members
+            normals = "normals" in found
             if normals:
-                shape = headers.npz_member(archive, "normals.npy", "'normals'", _max_points()).shape
+                shape = found["normals"].shape
                 if shape != points.shape:
                     raise InputError(
                         f"normals must be an {points.shape} array, got shape {shape}",
@@ -148,8 +123,6 @@ def _inspect(path: Path, format: str, head: bytes) -> CloudInfo:
         cloud = _read_xyz(path, sample)
         other_lines = sample.count(b"\n") + (not sample.endswith(b"\n")) - cloud.n_points
         return CloudInfo("xyz", headers.count_lines(path) - other_lines, cloud.normals is not None)
-    suffix = path.suffix.lower().lstrip(".")
-    mesh_type = suffix if suffix in _MESH_TYPES else _mesh_type(head)
     if mesh_type == "off":
         return CloudInfo("mesh", headers.off_counts(head, name, size), False)
     if mesh_type == "stl":

@@ -23,23 +23,13 @@ from mslcore.result import Detection
 
 __all__ = ["VIEWERS", "ply_vertex_array"]
 
-#: ``write_detection(viewer=)``: CloudCompare gets ``scalar_sharpness``, MeshLab ``quality``.
-VIEWERS = ("cloudcompare", "meshlab")
+#: ``write_detection(viewer=)``: the scalar field each viewer shows, a copy of ``sharpness``
+_VIEWER_FIELDS = {"cloudcompare": "scalar_sharpness", "meshlab": "quality"}
+VIEWERS = tuple(_VIEWER_FIELDS)
 
 # names the PLY writer sets itself; input properties of these names are replaced, not repeated.
-_WRITTEN_NAMES = {
-    "x",
-    "y",
-    "z",
-    "nx",
-    "ny",
-    "nz",
-    "sharp",
-    "sharpness",
-    "outlier",
-    "scalar_sharpness",
-    "quality",
-}
+_WRITTEN_NAMES = {"x", "y", "z", *_NORMAL_NAMES, "sharp", "sharpness", "outlier"}
+_WRITTEN_NAMES |= set(_VIEWER_FIELDS.values())
 
 _PLY_TYPES = {
     "i1": "char",
@@ -121,10 +111,8 @@ def ply_vertex_array(
     columns.append(("sharp", np.asarray(detection.labels[rows]).astype(np.uint8)))
     columns.append(("sharpness", sharpness))
     columns.append(("outlier", detection.outlier_flags(rows)))
-    if viewer == "cloudcompare":
-        columns.append(("scalar_sharpness", sharpness))
-    elif viewer == "meshlab":
-        columns.append(("quality", sharpness))
+    if viewer in _VIEWER_FIELDS:
+        columns.append((_VIEWER_FIELDS[viewer], sharpness))
     dtype = np.dtype([(name, values.dtype.newbyteorder("<")) for name, values in columns])
     records = np.empty(len(points), dtype=dtype)
     for name, values in columns:

@@ -20,14 +20,7 @@ from mslcore.io.cloud import (
     _validate_normals,
     validate_points,
 )
-from mslcore.io.formats import (
-    _FORMAT_ALIASES,
-    _MESH_TYPES,
-    INPUT_FORMATS,
-    _head,
-    _mesh_type,
-    detect_format,
-)
+from mslcore.io.formats import _head, resolve_format
 from mslcore.io.las import _read_las
 from mslcore.io.mesh import MESH_SAMPLINGS, _read_mesh
 from mslcore.io.ply import _read_ply
@@ -76,27 +69,12 @@ def read_cloud(
             ErrorCode.BAD_OPTION,
         )
     path = Path(path)
-    _head(path)
-    mesh_type = None
-    if format is None:
-        format = detect_format(path)
-    else:
-        format = _FORMAT_ALIASES.get(format.lower(), format.lower())
-        if format in _MESH_TYPES:
-            format, mesh_type = "mesh", format
-        if format not in INPUT_FORMATS:
-            raise InputError(
-                f"unknown input format {format!r}; use one of {INPUT_FORMATS}",
-                ErrorCode.UNKNOWN_FORMAT,
-            )
+    format, mesh_type = resolve_format(path, format, _head(path))
     if format == "mesh" and mesh_type is None:
-        suffix = path.suffix.lower().lstrip(".")
-        mesh_type = suffix if suffix in _MESH_TYPES else _mesh_type(_head(path))
-        if mesh_type is None:
-            raise InputError(
-                f"cannot tell the mesh type of {path.name!r}; name it .obj, .off or .stl",
-                ErrorCode.UNKNOWN_FORMAT,
-            )
+        raise InputError(
+            f"cannot tell the mesh type of {path.name!r}; name it .obj, .off or .stl",
+            ErrorCode.UNKNOWN_FORMAT,
+        )
     try:
         if format == "ply":
             cloud = _read_ply(path, mesh_sampling, int(mesh_points), seed)
