@@ -192,6 +192,33 @@ def _slot(keys, ix, iy, iz):
     return s
 
 
+@njit(cache=True, inline="always")
+def _cell(points, i, lo, inverse):
+    """Point ``i``'s coordinates and its grid cell (cubes of side ``1 / inverse`` from ``lo``)."""
+    x, y, z = points[i, 0], points[i, 1], points[i, 2]
+    ix = np.int64((x - lo[0]) * inverse)
+    iy = np.int64((y - lo[1]) * inverse)
+    iz = np.int64((z - lo[2]) * inverse)
+    return x, y, z, ix, iy, iz
+
+
+@njit(cache=True, inline="always")
+def _first(keys, head, ix, iy, iz):
+    """The first kept point in cell (ix, iy, iz) (its chain goes on through ``link``), -1 if
+    the cell holds none."""
+    s = _slot(keys, ix, iy, iz)
+    return head[s] if keys[s, 0] != -1 else -1
+
+
+@njit(cache=True, inline="always")
+def _distance2(points, q, x, y, z):
+    """The squared distance from point ``q`` to (x, y, z)."""
+    ex = points[q, 0] - x
+    ey = points[q, 1] - y
+    ez = points[q, 2] - z
+    return ex * ex + ey * ey + ez * ez
+
+
 @njit(cache=True)
 def _poisson_disk(points, order, radius, lo, keys, head, link):
     """Greedy Poisson-disk elimination in ``order``; fills the hash grid of the kept points."""
@@ -201,21 +228,14 @@ def _poisson_disk(points, order, radius, lo, keys, head, link):
     kept = np.zeros(n, dtype=np.bool_)
     for t in range(n):
         i = order[t]
-        x, y, z = points[i, 0], points[i, 1], points[i, 2]
-        ix = np.int64((x - lo[0]) * inverse)
-        iy = np.int64((y - lo[1]) * inverse)
-        iz = np.int64((z - lo[2]) * inverse)
+        x, y, z, ix, iy, iz = _cell(points, i, lo, inverse)
         free = True
         for dx in range(-1, 2):
             for dy in range(-1, 2):
                 for dz in range(-1, 2):
-                    s = _slot(keys, ix + dx, iy + dy, iz + dz)
-                    q = head[s] if keys[s, 0] != -1 else -1
+                    q = _first(keys, head, ix + dx, iy + dy, iz + dz)
                     while q != -1:
-                        ex = points[q, 0] - x
-                        ey = points[q, 1] - y
-                        ez = points[q, 2] - z
-                        if ex * ex + ey * ey + ez * ez < r2:
+                        if _distance2(points, q, x, y, z) < r2:
                             free = False
                             break
                         q = link[q]
@@ -247,22 +267,15 @@ def _nearest_kept(points, kept, radius, lo, keys, head, link):
         if kept[i]:
             nearest[i] = i
             continue
-        x, y, z = points[i, 0], points[i, 1], points[i, 2]
-        ix = np.int64((x - lo[0]) * inverse)
-        iy = np.int64((y - lo[1]) * inverse)
-        iz = np.int64((z - lo[2]) * inverse)
+        x, y, z, ix, iy, iz = _cell(points, i, lo, inverse)
         best = -1
         best_d2 = np.inf
         for dx in range(-1, 2):
             for dy in range(-1, 2):
                 for dz in range(-1, 2):
-                    s = _slot(keys, ix + dx, iy + dy, iz + dz)
-                    q = head[s] if keys[s, 0] != -1 else -1
+                    q = _first(keys, head, ix + dx, iy + dy, iz + dz)
                     while q != -1:
-                        ex = points[q, 0] - x
-                        ey = points[q, 1] - y
-                        ez = points[q, 2] - z
-                        d2 = ex * ex + ey * ey + ez * ez
+                        d2 = _distance2(points, q, x, y, z)
                         if d2 < best_d2 or (d2 == best_d2 and q < best):
                             best_d2 = d2
                             best = q
