@@ -16,10 +16,10 @@ from worker.blobs import (
     Blobs,
     BlobStoreError,
     LocalBlobs,
-    S3Blobs,
     content_disposition,
     open_blobs,
 )
+from worker.s3_blobs import S3Blobs
 
 BUCKET = "mslnet-test"
 MiB = 1 << 20
