@@ -11,9 +11,10 @@ arrays sized once from the counts the XML declares, so memory stays at the merge
 chunk's buffers whatever the number of scans.
 
 Validation at the door, as for the other formats (``mslcore.io``): the 48-byte file header is
-checked against the file's size before libE57 opens it (a cut file is "truncated", never a
-traceback), every scan's declared count against ``max_points`` and, at the fewest bits its
-fields can be packed in, against the file's size, before anything is allocated. libE57 checks a
+checked against the file's size before libE57 opens it (``mslcore.io.e57_file``: a cut file is
+"truncated", never a traceback), every scan's declared count against ``max_points`` and, at
+the fewest bits its fields can be packed in, against the file's size, before anything is
+allocated. libE57 checks a
 CRC on every 1 KiB page it reads, so a corrupt body fails with "checksum mismatch" where it
 lies. Every problem raises ``InputError`` with a one-line message.
 
@@ -24,8 +25,6 @@ module): it answers plain arrays.
 from __future__ import annotations
 
 import re
-import struct
-import xml.parsers.expat
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -34,27 +33,10 @@ from typing import NamedTuple
 import numpy as np
 
 from mslcore.errors import ErrorCode, InputError
+from mslcore.io.e57_file import SIGNATURE, check_file
 
 __all__ = ["E57Cloud", "E57Info", "SIGNATURE", "inspect_e57", "read_e57"]
 
-#: the first bytes of every E57 file.
-SIGNATURE = b"ASTM-E57"
-#: signature, version major/minor, filePhysicalLength, xmlPhysicalOffset, xmlLogicalLength,
-#: pageSize (ASTM E2807 section 8.2).
-_HEADER = struct.Struct("<8sIIQQQQ")
-_PAGE = 1024  # bytes of a page: 1020 of data, then a CRC-32C
-#: the largest XML section opened: libE57's tree takes about five times its size in memory
-#: (16 MiB: 80 MB and 2 s), and a scan or an image needs 1-4 KB of it; 8 MiB keeps the API's
-#: inspection of an upload near 40 MB.
-MAX_XML_BYTES = 8 << 20
-#: the deepest XML tree opened: an E57 tree is about ten levels deep, and libE57's parse time
-#: grows with the cube of the depth (40,000 levels: 6 s).
-MAX_XML_DEPTH = 64
-#: the most sibling comparisons libE57 may make building the tree: it checks each new child of a
-#: Structure (its name) or of a homogeneous Vector (its type) against every earlier one, so a
-#: node of n children costs n^2 / 2 (25,000 children: 10-14 s). 2e7 is about a second, and lets
-#: a homogeneous ``data3D`` hold 6,000 scans (libE57 writes heterogeneous ones: not counted).
-MAX_XML_WORK = 20_000_000
 #: points read from a scan at a time: their buffers and temporaries take about 16 MB beside the
 #: merged cloud (1 << 20 of them: 100 MB, and no faster).
 CHUNK_POINTS = 1 << 16
@@ -212,115 +194,12 @@ def _error(path: Path, error: Exception) -> InputError:
     return InputError(f"cannot read {path.name!r} as e57: {reason}", code)
 
 
-def _check_header(path: Path) -> None:
-    """The file header against the file's size, before libE57 opens the file."""
-    name, size = repr(path.name), path.stat().st_size
-    with open(path, "rb") as stream:
-        head = stream.read(_HEADER.size)
-    if not head.startswith(SIGNATURE[: len(head)]):
-        raise InputError(f"{name} is not an E57 file (no ASTM-E57 signature)", ErrorCode.UNREADABLE)
-    if len(head) < _HEADER.size:
-        raise InputError(
-            f"{name} is truncated: {size} bytes, no full E57 header", ErrorCode.TRUNCATED
-        )
-    _, major, minor, length, xml_offset, xml_length, page = _HEADER.unpack(head)
-    if major != 1:
-        raise InputError(
-            f"{name}: unsupported E57 version {major}.{minor} (or a corrupt header)",
-            ErrorCode.UNREADABLE,
-        )
-    if length != size:
-        raise InputError(
-            f"{name} is {'truncated' if size < length else 'corrupt'}: {size} bytes, its E57 "
-            f"header declares {length}",
-            ErrorCode.TRUNCATED if size < length else ErrorCode.UNREADABLE,
-        )
-    if page != _PAGE or length % _PAGE:
-        raise InputError(f"{name} is corrupt: E57 pages of {page} bytes", ErrorCode.UNREADABLE)
-    if xml_length > MAX_XML_BYTES:
-        raise InputError(
-            f"{name} has an XML section of {xml_length} bytes; at most {MAX_XML_BYTES} are read",
-            ErrorCode.TOO_LARGE,
-        )
-    if xml_offset + xml_length > size:  # a logical length: the CRCs make it longer still
-        raise InputError(
-            f"{name} is truncated: its XML section ends past the file", ErrorCode.TRUNCATED
-        )
-    _check_xml(path, xml_offset, xml_length)
-
-
-def _check_xml(path: Path, offset: int, length: int) -> None:
-    """Parse the XML section with expat (streaming, entity expansion bounded) and refuse, before
-    libE57 builds it, a tree deeper than ``MAX_XML_DEPTH`` or costing over ``MAX_XML_WORK``
-    sibling comparisons: libE57 takes minutes over such trees, where real files take
-    milliseconds."""
-    name = repr(path.name)
-    # per open element: [whether libE57 compares its children pairwise, its children so far]
-    stack: list[list] = []
-    work = 0
-
-    def start(element, attributes) -> None:
-        nonlocal work
-        if stack and stack[-1][0]:
-            stack[-1][1] += 1
-            work += stack[-1][1]
-            if work > MAX_XML_WORK:
-                raise InputError(
-                    f"{name} is corrupt: its XML tree has too many siblings for libE57 "
-                    f"(over {MAX_XML_WORK} comparisons)",
-                    ErrorCode.UNREADABLE,
-                )
-        kind = attributes.get("type")
-        pairwise = kind == "Structure" or (
-            kind == "Vector" and attributes.get("allowHeterogeneousChildren") != "1"
-        )
-        stack.append([pairwise, 0])
-        if len(stack) > MAX_XML_DEPTH:
-            raise InputError(
-                f"{name} is corrupt: its XML tree is over {MAX_XML_DEPTH} levels deep",
-                ErrorCode.UNREADABLE,
-            )
-
-    def end(element) -> None:
-        stack.pop()
-
-    parser = xml.parsers.expat.ParserCreate()
-    parser.StartElementHandler, parser.EndElementHandler = start, end
-    try:
-        for block in _xml_blocks(path, offset, length):
-            parser.Parse(block, False)
-        parser.Parse(b"", True)
-    except xml.parsers.expat.ExpatError as error:
-        raise InputError(
-            f"{name} is corrupt: its XML section is not well formed ({error})", ErrorCode.UNREADABLE
-        ) from None
-
-
-def _xml_blocks(path: Path, offset: int, length: int, pages: int = 1024) -> Iterator[bytes]:
-    """The XML section's bytes, ``pages`` pages at a time, less each page's CRC."""
-    page, skip = divmod(offset, _PAGE)
-    with open(path, "rb") as stream:
-        while length > 0:
-            stream.seek(page * _PAGE)
-            block = stream.read(pages * _PAGE)
-            if not block:
-                raise InputError(
-                    f"{path.name!r} is truncated: its XML section ends past the file",
-                    ErrorCode.TRUNCATED,
-                )
-            data = b"".join(block[i : i + _PAGE - 4] for i in range(0, len(block), _PAGE))
-            data = data[skip : skip + length]
-            yield data
-            length -= len(data)
-            page, skip = page + pages, 0
-
-
 @contextmanager
 def _open(path: Path) -> Iterator[object]:
     """The libE57 ``ImageFile`` of a checked file, closed on leaving; libE57 errors mapped."""
     from pye57 import libe57
 
-    _check_header(path)
+    check_file(path)
     try:
         image = libe57.ImageFile(str(path), "r")
     except libe57.E57Exception as error:

@@ -45,7 +45,7 @@ def inspect_cloud(path, *, format: str | None = None) -> CloudInfo:
     Reads a bounded number of bytes whatever the file's size (headers, record directories, an
     NPY header inside a zip member, the first ``INSPECT_SAMPLE_BYTES`` of a text file) and counts
     rows in 1 MiB chunks, so memory stays within a few MiB (an E57's XML tree, at most
-    ``mslcore.io.e57.MAX_XML_BYTES``, about 40 MB): the API inspects uploads this way and
+    ``mslcore.io.e57_file.MAX_XML_BYTES``, about 40 MB): the API inspects uploads this way and
     leaves the full parse (NaN, degenerate clouds, a corrupt body) to the worker. Raises
     ``InputError`` for what the header alone shows: unknown format, an inconsistent or truncated
     header, fewer than ``MIN_POINTS`` or more than ``MAX_POINTS`` points.
