@@ -171,7 +171,7 @@ class JobService:
             raise InputError(
                 "normals='input' needs normals in the file (nx ny nz)", ErrorCode.NO_NORMALS
             )
-        if params.output_format in ("las", "laz") and cloud.format not in ("las", "laz"):
+        if params.output_format in io.LAS_FORMATS and cloud.format not in io.LAS_FORMATS:
             raise InputError(
                 f"output_format={params.output_format!r} needs a LAS/LAZ input",
                 ErrorCode.UNSUPPORTED_OUTPUT,

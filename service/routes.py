@@ -225,7 +225,7 @@ async def detect_now(
     ``MSLNET_DETECT_WAIT`` s for the result, else answers 202 with the job (poll it)."""
     record, _ = await jobs.submit(request, None, api_key, max_points=settings.detect_max_points)
     record = await jobs.wait(record.id, settings.detect_wait, api_key)
-    if record.state in ("queued", "running"):
+    if not record.finished:
         return JSONResponse(
             public_record(record), status_code=202, headers={"Location": f"/v1/jobs/{record.id}"}
         )

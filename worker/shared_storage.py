@@ -31,7 +31,7 @@ import numpy as np
 
 from worker.blobs import Blobs
 from worker.index import RESERVATION_TTL, IndexRow, Page, PageKey
-from worker.jobs import STATES, JobRecord, index_row, valid_job_id
+from worker.jobs import STATES, TERMINAL_STATES, JobRecord, index_row, valid_job_id
 from worker.storage import Storage
 
 _RESERVE = """
@@ -41,7 +41,8 @@ if n >= tonumber(ARGV[2]) then return 0 end
 redis.call('ZADD', KEYS[1], ARGV[3], ARGV[4])
 return 1
 """
-_FINISHED = ("succeeded", "failed", "cancelled")
+#: the states a job can expire from
+_EXPIRABLE = TERMINAL_STATES - {"expired"}
 
 
 class RedisIndex:
@@ -158,7 +159,7 @@ class RedisIndex:
 
     def due(self, now: float, purge_after: float) -> tuple[list[str], list[str]]:
         rows = self._rows(self.client.zrangebyscore(f"{self.p}idx:expires", "-inf", now))
-        expire = [r.id for r in rows if r.state in _FINISHED]
+        expire = [r.id for r in rows if r.state in _EXPIRABLE]
         purge = [r.id for r in rows if r.state == "expired" and r.expires_at < now - purge_after]
         return expire, purge
 

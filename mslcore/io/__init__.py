@@ -22,7 +22,13 @@ from its name or first bytes), ``headers`` (headers checked against the file's s
 
 from mslcore.config import OUTPUT_FORMATS
 from mslcore.io.cloud import MAX_POINTS, MIN_POINTS, PointCloud, validate_points
-from mslcore.io.formats import EXTENSIONS, INPUT_FORMATS, detect_format, output_format_for
+from mslcore.io.formats import (
+    EXTENSIONS,
+    INPUT_FORMATS,
+    LAS_FORMATS,
+    detect_format,
+    output_format_for,
+)
 from mslcore.io.inspect import INSPECT_SAMPLE_BYTES, CloudInfo, inspect_cloud
 from mslcore.io.las import LAS_NOISE_CLASS, LAS_SHARP_CLASS, LAS_SHARP_CLASS_LEGACY
 from mslcore.io.mesh import MESH_SAMPLINGS
@@ -33,6 +39,7 @@ from mslcore.io.writing import detection_summary, write_atomically, write_detect
 __all__ = [
     "EXTENSIONS",
     "INPUT_FORMATS",
+    "LAS_FORMATS",
     "INSPECT_SAMPLE_BYTES",
     "LAS_NOISE_CLASS",
     "LAS_SHARP_CLASS",

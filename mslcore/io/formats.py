@@ -15,10 +15,12 @@ from mslcore.io import e57
 from mslcore.io.cloud import _one_line
 from mslcore.io.text import _numbers
 
-__all__ = ["EXTENSIONS", "INPUT_FORMATS", "detect_format", "output_format_for"]
+__all__ = ["EXTENSIONS", "INPUT_FORMATS", "LAS_FORMATS", "detect_format", "output_format_for"]
 
 #: the formats ``read_cloud`` reads ("mesh": OBJ, OFF or STL).
 INPUT_FORMATS = ("ply", "xyz", "npy", "npz", "mesh", "las", "laz", "e57")
+#: the LAS formats: read through laspy, and written only for a LAS input (its records kept)
+LAS_FORMATS = ("las", "laz")
 
 #: file-name extension -> input format (and, for meshes, the trimesh file type).
 EXTENSIONS = {

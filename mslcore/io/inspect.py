@@ -11,7 +11,7 @@ from mslcore.errors import ErrorCode, InputError
 from mslcore.io import e57, headers
 from mslcore.io.arrays import _check_npy, _open_npz
 from mslcore.io.cloud import _NORMAL_NAMES, MIN_POINTS, _check_count, _max_points, _one_line
-from mslcore.io.formats import _head, resolve_format
+from mslcore.io.formats import LAS_FORMATS, _head, resolve_format
 from mslcore.io.text import _read_xyz
 
 __all__ = ["INSPECT_SAMPLE_BYTES", "CloudInfo", "inspect_cloud"]
@@ -82,7 +82,7 @@ def _inspect(path: Path, format: str, mesh_type: str | None, head: bytes) -> Clo
             )
         normals = all(axis in vertex.properties for axis in _NORMAL_NAMES)
         return CloudInfo("ply", vertex.count, normals)
-    if format in ("las", "laz"):
+    if format in LAS_FORMATS:
         las = headers.las_header(path)
         normals = any(
             all(axis in las.extra_dims for axis in names)

@@ -22,7 +22,7 @@ from mslcore.config import OUTPUT_FORMATS
 from mslcore.errors import ErrorCode, InputError
 from mslcore.io.arrays import _write_npz
 from mslcore.io.cloud import PointCloud
-from mslcore.io.formats import output_format_for
+from mslcore.io.formats import LAS_FORMATS, output_format_for
 from mslcore.io.las import _labeled_las
 from mslcore.io.ply import VIEWERS, _write_ply
 from mslcore.result import Detection
@@ -78,7 +78,7 @@ def write_detection(
         raise InputError(
             f"viewer must be one of {VIEWERS} or None, got {viewer!r}", ErrorCode.BAD_OPTION
         )
-    if fmt in ("las", "laz") and cloud.las is None:
+    if fmt in LAS_FORMATS and cloud.las is None:
         raise InputError(
             f"{fmt.upper()} output needs LAS/LAZ input (this one was {cloud.format}); write ply, json or npz",
             ErrorCode.UNSUPPORTED_OUTPUT,
