@@ -33,10 +33,10 @@ from worker.settings import Settings
 from worker.storage import Storage
 
 PARAMETER_NAMES = tuple(JobParametersIn.model_fields)
-#: uploads inspected at once, and how long one may take. An inspection reads headers and a 1 MiB
-#: sample at most (``io.inspect_cloud``), so its memory is a few MiB whatever the upload.
 #: the code answering a result asked for a job that ended without one
 _ENDED_WITHOUT_RESULT = {"failed": ApiCode.JOB_FAILED, "cancelled": ApiCode.JOB_CANCELLED}
+#: uploads inspected at once, and how long one may take. An inspection reads headers and a 1 MiB
+#: sample at most (``io.inspect_cloud``), so its memory is a few MiB whatever the upload.
 INSPECT_CONCURRENCY = 4
 INSPECT_TIMEOUT = 10.0
 ACCEPT_FORMATS = {
