@@ -10,7 +10,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.service_fixtures import ApiServer, RedisServer, WorkerProcess
+from tests.service_fixtures import ApiServer, RedisServer, WorkerProcess, redis_settings, running
 from worker.settings import Settings
 
 TEST_API_KEY = "test-key-123"
@@ -57,11 +57,8 @@ def stack(tmp_path_factory, model_path):
     if shutil.which("redis-server") is None:
         pytest.fail("redis-server is not on PATH: install it (apt-get install redis-server)")
     root = tmp_path_factory.mktemp("stack")
-    redis = RedisServer(root)
-    redis.start()
-    settings = Settings(
-        data_dir=root / "data",
-        broker_url=redis.url,
+    redis, settings = redis_settings(
+        root,
         api_keys=[TEST_API_KEY],
         admin_keys=[TEST_ADMIN_KEY],
         max_upload_bytes=UPLOAD_LIMIT,
@@ -80,22 +77,12 @@ def stack(tmp_path_factory, model_path):
         task_soft_time_limit=300,
         task_time_limit=330,
         visibility_timeout=600,
-        torch_threads=1,
     )
     worker = WorkerProcess(settings, root / "worker.log")
     api = ApiServer(settings)
-    try:
-        worker.start()
-        api.start()
-        client = httpx.Client(
-            base_url=api.url, timeout=60, headers={"Authorization": f"Bearer {TEST_API_KEY}"}
-        )
+    auth = {"Authorization": f"Bearer {TEST_API_KEY}"}
+    with running(api, [worker], [redis], headers=auth) as client:
         yield Stack(settings, redis, worker, api, client)
-        client.close()
-    finally:
-        api.stop()
-        worker.stop()
-        redis.stop()
 
 
 @pytest.fixture()

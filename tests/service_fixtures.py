@@ -48,13 +48,25 @@ def stop_process(process: subprocess.Popen, timeout: float) -> None:
         process.wait(5)
 
 
-class RedisServer:
+class _LoopbackServer:
+    """A server subprocess on a free loopback port, stopped by SIGTERM (SIGKILL after 10 s)."""
+
+    def __init__(self) -> None:
+        self.port = free_port()
+        self.process: subprocess.Popen | None = None
+
+    def stop(self) -> None:
+        if self.process is not None:
+            stop_process(self.process, timeout=10)
+            self.process = None
+
+
+class RedisServer(_LoopbackServer):
     """A real ``redis-server`` on a free loopback port, no persistence."""
 
     def __init__(self, workdir: Path) -> None:
-        self.port = free_port()
+        super().__init__()
         self.workdir = workdir
-        self.process: subprocess.Popen | None = None
 
     @property
     def url(self) -> str:
@@ -87,11 +99,6 @@ class RedisServer:
             return bool(redis.Redis(port=self.port, socket_connect_timeout=0.2).ping())
         except redis.RedisError:
             return False
-
-    def stop(self) -> None:
-        if self.process is not None:
-            stop_process(self.process, timeout=10)
-            self.process = None
 
 
 def settings_env(settings: Settings) -> dict[str, str]:
@@ -240,6 +247,49 @@ class ApiServer:
             self.thread.join(10)
 
 
+def quick_recovery(model_path: str | None, **options) -> dict:
+    """Settings of a stack whose workers beat and whose housekeeping sweeps every second or
+    less, so a killed or silent worker's job is taken up again within a test; and ``options``."""
+    quick = dict(heartbeat_interval=0.5, stale_after=4, housekeeping_interval=1, max_attempts=3)
+    return {**quick, "model_path": model_path, **options}
+
+
+def redis_settings(root: Path, **options) -> tuple[RedisServer, Settings]:
+    """A started ``RedisServer`` under ``root``, and the settings of a stack on it: data in
+    ``root / "data"``, one torch thread, and ``options``."""
+    redis = RedisServer(root)
+    redis.start()
+    options = {"data_dir": root / "data", "torch_threads": 1, **options}
+    return redis, Settings(broker_url=redis.url, **options)
+
+
+@contextlib.contextmanager
+def running(
+    api: ApiServer, workers=(), servers=(), *, start_timeout: float = 90, **client_options
+) -> Iterator[httpx.Client]:
+    """Start ``workers``, then ``api``; yield a client of the API. On the way out, whatever
+    happened, stop the API, the workers, then ``servers`` (Redis, moto)."""
+    try:
+        for worker in workers:
+            worker.start(timeout=start_timeout)
+        api.start()
+        with httpx.Client(base_url=api.url, **{"timeout": 60, **client_options}) as client:
+            yield client
+    finally:
+        api.stop()
+        for worker in workers:
+            worker.stop()
+        for server in servers:
+            server.stop()
+
+
+def submit(client: httpx.Client, points: np.ndarray, name: str = "scan.ply") -> str:
+    """Upload ``points`` as a binary PLY job; its id (asserting the 202)."""
+    response = client.post("/v1/jobs", files={"file": (name, ply_bytes(points))})
+    assert response.status_code == 202, response.text
+    return response.json()["id"]
+
+
 # -- clouds --------------------------------------------------------------------------------------
 def generated_part(n: int, seed: int) -> np.ndarray:
     """(n, 3) float32 points sampled on generated CAD part ``seed`` (sharp edges and faces)."""
@@ -363,7 +413,7 @@ def assert_problem(response: httpx.Response, status: int, code: str | None = Non
     return problem
 
 
-class MotoServer:
+class MotoServer(_LoopbackServer):
     """moto's standalone S3-compatible server (``python -m moto.server``) on a free loopback port.
 
     A real HTTP server in a subprocess, so the code under test (and its child processes) talks
@@ -373,9 +423,8 @@ class MotoServer:
     ACCESS_KEY, SECRET_KEY, REGION = "test", "test", "us-east-1"
 
     def __init__(self, log_path: Path | None = None) -> None:
-        self.port = free_port()
+        super().__init__()
         self.log_path = log_path
-        self.process: subprocess.Popen | None = None
 
     @property
     def endpoint(self) -> str:
@@ -432,8 +481,7 @@ class MotoServer:
         return self.env
 
     def stop(self) -> None:
-        if self.process is not None:
-            stop_process(self.process, timeout=10)
-            self.process = None
-            if self._log is not subprocess.DEVNULL:
-                self._log.close()
+        started = self.process is not None
+        super().stop()
+        if started and self._log is not subprocess.DEVNULL:
+            self._log.close()

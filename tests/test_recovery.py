@@ -18,12 +18,15 @@ import pytest
 from tests.service_fixtures import (
     REPO,
     ApiServer,
-    RedisServer,
     WorkerProcess,
     cube_points,
     free_port,
     ply_bytes,
+    quick_recovery,
+    redis_settings,
+    running,
     settings_env,
+    submit,
     wait_for_job,
     wait_until,
 )
@@ -35,37 +38,11 @@ from worker.storage import LocalStorage
 @pytest.fixture(scope="module")
 def recovery(tmp_path_factory, model_path):
     root = tmp_path_factory.mktemp("recovery")
-    redis = RedisServer(root)
-    redis.start()
-    from worker.settings import Settings
-
-    settings = Settings(
-        data_dir=root / "data",
-        broker_url=redis.url,
-        queue="recovery",
-        heartbeat_interval=0.5,
-        stale_after=3,
-        housekeeping_interval=1,
-        publish_timeout=1.0,
-        model_path=model_path,
-        max_attempts=3,
-        torch_threads=1,
-    )
+    options = quick_recovery(model_path, queue="recovery", stale_after=3, publish_timeout=1.0)
+    redis, settings = redis_settings(root, **options)
     api = ApiServer(settings)
-    api.start()
-    client = httpx.Client(base_url=api.url, timeout=60)
-    try:
+    with running(api, servers=[redis]) as client:
         yield settings, redis, api, client, root
-    finally:
-        client.close()
-        api.stop()
-        redis.stop()
-
-
-def _submit(client, points) -> str:
-    response = client.post("/v1/jobs", files={"file": ("part.ply", ply_bytes(points))})
-    assert response.status_code == 202, response.text
-    return response.json()["id"]
 
 
 @contextlib.contextmanager
@@ -86,7 +63,7 @@ def test_worker_main_process_killed_mid_job_finishes_on_a_new_worker(recovery):
     settings, _, _, client, root = recovery
     storage = LocalStorage(settings.data_dir)
     with _worker(settings, root / "w1.log") as first:
-        job_id = _submit(client, cube_points(60_000, seed=31))
+        job_id = submit(client, cube_points(60_000, seed=31))
         wait_until(
             lambda: (r := storage.read(job_id)) and r.state == "running" and r.stage != "read",
             60,
@@ -106,7 +83,7 @@ def test_worker_main_process_killed_mid_job_finishes_on_a_new_worker(recovery):
 
 def test_jobs_queued_when_redis_restarts_empty_all_finish(recovery):
     settings, redis, _, client, root = recovery
-    ids = [_submit(client, cube_points(800, seed=40 + i)) for i in range(3)]
+    ids = [submit(client, cube_points(800, seed=40 + i)) for i in range(3)]
     redis.stop()  # no persistence: the three messages are gone
     redis.start()
     assert QueueClient(settings).held_jobs() == set()

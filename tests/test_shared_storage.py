@@ -14,10 +14,13 @@ import pytest
 from tests.service_fixtures import (
     ApiServer,
     MotoServer,
-    RedisServer,
     WorkerProcess,
     generated_part,
     ply_bytes,
+    quick_recovery,
+    redis_settings,
+    running,
+    submit,
     wait_for_job,
     wait_until,
 )
@@ -28,47 +31,24 @@ TILE = 12_000
 
 @pytest.fixture(scope="module")
 def shared(tmp_path_factory, model_path):
-    from worker.settings import Settings
-
     root = tmp_path_factory.mktemp("shared")
     moto = MotoServer(root / "moto.log")
     moto.start()
-    redis = RedisServer(root)
-    redis.start()
     env = moto.create_bucket("scans")
     with pytest.MonkeyPatch.context() as patch:
         for name, value in env.items():  # the API here, and the workers through their env
             patch.setenv(name, value)
-        base = dict(
-            broker_url=redis.url,
-            storage_url="s3://scans/mslnet",
-            queue="shared",
-            tile_points=TILE,
-            heartbeat_interval=0.5,
-            stale_after=4,
-            housekeeping_interval=1,
-            model_path=model_path,
-            max_attempts=3,
-            torch_threads=1,
-        )
-        api_settings = Settings(data_dir=root / "api", **base)
+        options = dict(storage_url="s3://scans/mslnet", queue="shared", tile_points=TILE)
+        redis, base = redis_settings(root, **quick_recovery(model_path, **options))
+        api_settings = base.model_copy(update={"data_dir": root / "api"})
         workers = [
-            WorkerProcess(Settings(data_dir=root / f"worker{i}", **base), root / f"w{i}.log")
+            WorkerProcess(
+                base.model_copy(update={"data_dir": root / f"worker{i}"}), root / f"w{i}.log"
+            )
             for i in range(2)
         ]
-        api = ApiServer(api_settings)
-        try:
-            for worker in workers:
-                worker.start()
-            api.start()
-            with httpx.Client(base_url=api.url, timeout=60) as client:
-                yield api_settings, workers, client, root
-        finally:
-            api.stop()
-            for worker in workers:
-                worker.stop()
-            redis.stop()
-            moto.stop()
+        with running(ApiServer(api_settings), workers, [redis, moto]) as client:
+            yield api_settings, workers, client, root
 
 
 def test_a_tiled_job_runs_on_two_workers_sharing_only_redis_and_the_store(shared, model_path):
@@ -76,9 +56,7 @@ def test_a_tiled_job_runs_on_two_workers_sharing_only_redis_and_the_store(shared
 
     settings, workers, client, root = shared
     points = generated_part(90_000, seed=7)
-    response = client.post("/v1/jobs", files={"file": ("scan.ply", ply_bytes(points))})
-    assert response.status_code == 202, response.text
-    job_id = response.json()["id"]
+    job_id = submit(client, points)
     storage = open_storage(settings)
 
     def running_tile():

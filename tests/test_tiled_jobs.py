@@ -9,16 +9,17 @@ import io
 import os
 import signal
 
-import httpx
 import numpy as np
 import pytest
 
 from tests.service_fixtures import (
     ApiServer,
-    RedisServer,
     WorkerProcess,
     generated_part,
-    ply_bytes,
+    quick_recovery,
+    redis_settings,
+    running,
+    submit,
     wait_for_job,
     wait_until,
     with_strays,
@@ -30,42 +31,13 @@ TILE = 12_000
 
 @pytest.fixture(scope="module")
 def tiled(tmp_path_factory, model_path):
-    from worker.settings import Settings
-
     root = tmp_path_factory.mktemp("tiled")
-    redis = RedisServer(root)
-    redis.start()
-    settings = Settings(
-        data_dir=root / "data",
-        broker_url=redis.url,
-        queue="tiled",
-        tile_points=TILE,
-        heartbeat_interval=0.5,
-        stale_after=4,
-        housekeeping_interval=1,
-        model_path=model_path,
-        max_attempts=3,
-        torch_threads=1,
+    redis, settings = redis_settings(
+        root, **quick_recovery(model_path, queue="tiled", tile_points=TILE)
     )
     workers = [WorkerProcess(settings, root / f"worker{i}.log") for i in range(2)]
-    api = ApiServer(settings)
-    try:
-        for worker in workers:
-            worker.start()
-        api.start()
-        with httpx.Client(base_url=api.url, timeout=60) as client:
-            yield settings, workers, client
-    finally:
-        api.stop()
-        for worker in workers:
-            worker.stop()
-        redis.stop()
-
-
-def _submit(client, points) -> str:
-    response = client.post("/v1/jobs", files={"file": ("scan.ply", ply_bytes(points))})
-    assert response.status_code == 202, response.text
-    return response.json()["id"]
+    with running(ApiServer(settings), workers, [redis]) as client:
+        yield settings, workers, client
 
 
 def test_tiles_spread_over_two_workers_and_the_labels_equal_mslnet_detect(tiled, model_path):
@@ -73,7 +45,7 @@ def test_tiles_spread_over_two_workers_and_the_labels_equal_mslnet_detect(tiled,
 
     _, _, client = tiled
     points, stray = with_strays(generated_part(90_000, seed=3), 200, seed=3)
-    job = wait_for_job(client, _submit(client, points), timeout=240)
+    job = wait_for_job(client, submit(client, points), timeout=240)
     assert job["state"] == "succeeded", job
     tiles = job["tiles"]
     assert tiles["total"] >= 8 and tiles["done"] == tiles["total"] and tiles["failed"] == 0
@@ -93,7 +65,7 @@ def test_tiles_spread_over_two_workers_and_the_labels_equal_mslnet_detect(tiled,
 def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(tiled):
     settings, workers, client = tiled
     storage = LocalStorage(settings.data_dir)
-    job_id = _submit(client, generated_part(90_000, seed=4))
+    job_id = submit(client, generated_part(90_000, seed=4))
 
     def running_tile():
         record = storage.read(job_id)
@@ -108,7 +80,7 @@ def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(til
     assert max(run.attempts for run in storage.read(job_id).tiles.runs) == 2  # one rerun
     assert all(w.process.poll() is None for w in workers)
 
-    job_id = _submit(client, generated_part(90_000, seed=5))
+    job_id = submit(client, generated_part(90_000, seed=5))
     wait_until(running_tile, 120, what="a tile to run")
     cancelled = client.post(f"/v1/jobs/{job_id}/cancel").json()
     assert cancelled["state"] == "cancelled"
@@ -124,7 +96,7 @@ def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(til
 def test_a_tile_that_fails_on_its_data_fails_the_job_once_with_the_reason(tiled):
     settings, workers, client = tiled
     storage = LocalStorage(settings.data_dir)
-    job_id = _submit(client, generated_part(90_000, seed=6))
+    job_id = submit(client, generated_part(90_000, seed=6))
     plan = storage.work_dir(job_id) / "plan.npz"
     wait_until(lambda: storage.read(job_id).stage == "tiles", 120, what="the job to be planned")
     with contextlib.ExitStack() as frozen:
@@ -142,7 +114,7 @@ def test_a_worker_gone_with_its_pool_mid_tile_has_its_tile_requeued_by_the_sweep
     makes the API's sweep queue it again, and the other worker runs it."""
     settings, workers, client = tiled
     storage = LocalStorage(settings.data_dir)
-    job_id = _submit(client, generated_part(90_000, seed=9))
+    job_id = submit(client, generated_part(90_000, seed=9))
     doomed = workers[0]
     pool = set(doomed._tree()[1:])
 
