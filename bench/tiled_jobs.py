@@ -23,7 +23,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -36,11 +35,12 @@ from tests.service_fixtures import (  # noqa: E402
     WorkerProcess,
     generated_part,
     ply_bytes,
+    running,
     wait_for_job,
     wait_until,
 )
-from worker.jobs import open_storage  # noqa: E402
 from worker.settings import Settings  # noqa: E402
+from worker.storage import open_storage  # noqa: E402
 
 TILE_STAGES = ("graph", "neighbourhoods", "normals", "descriptors", "inference")
 
@@ -78,42 +78,30 @@ def run(points: np.ndarray, workers: int, store: str, kill: bool, tile: int, roo
     ]
     api_settings = Settings(data_dir=shared if store == "local" else root / "api", **base)
     api = ApiServer(api_settings)
-    try:
-        for proc in procs:
-            proc.start(timeout=300)
-        api.start()
-        body = ply_bytes(points)
-        with httpx.Client(base_url=api.url, timeout=600) as client:
-            start = time.perf_counter()
-            answer = client.post("/v1/jobs", files={"file": ("part.ply", body)})
-            answer.raise_for_status()
-            job_id = answer.json()["id"]
-            killed = None
-            if kill:
-                storage = open_storage(api_settings)
+    body = ply_bytes(points)
+    servers = [redis] if moto is None else [redis, moto]
+    with running(api, procs, servers, start_timeout=300, timeout=600) as client:
+        start = time.perf_counter()
+        answer = client.post("/v1/jobs", files={"file": ("part.ply", body)})
+        answer.raise_for_status()
+        job_id = answer.json()["id"]
+        killed = None
+        if kill:
+            storage = open_storage(api_settings)
 
-                def running_tile():
-                    record = storage.read(job_id)
-                    if record and record.tiles and record.tiles.done >= 1:
-                        return next(
-                            (r.pid for r in record.tiles.runs if r.state == "running"), None
-                        )
-                    return None
+            def running_tile():
+                record = storage.read(job_id)
+                if record and record.tiles and record.tiles.done >= 1:
+                    return next((r.pid for r in record.tiles.runs if r.state == "running"), None)
+                return None
 
-                killed = wait_until(running_tile, 3600, interval=0.2, what="a tile to run")
-                os.kill(killed, signal.SIGKILL)
-            job = wait_for_job(client, job_id, timeout=4 * 3600)
-            wall = time.perf_counter() - start
-            result = None
-            if job["state"] == "succeeded":
-                result = np.load(io.BytesIO(client.get(job["links"]["result_npz"]).content))
-    finally:
-        api.stop()
-        for proc in procs:
-            proc.stop()
-        redis.stop()
-        if moto is not None:
-            moto.stop()
+            killed = wait_until(running_tile, 3600, interval=0.2, what="a tile to run")
+            os.kill(killed, signal.SIGKILL)
+        job = wait_for_job(client, job_id, timeout=4 * 3600)
+        wall = time.perf_counter() - start
+        result = None
+        if job["state"] == "succeeded":
+            result = np.load(io.BytesIO(client.get(job["links"]["result_npz"]).content))
     return {"job": job, "wall": wall, "result": result, "killed": killed}
 
 
