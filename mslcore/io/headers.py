@@ -443,35 +443,7 @@ def npz_member(
     return npy_header(io.BytesIO(head), info.file_size, what, max_rows)
 
 
-# ------------------------------------------------------------------------------- text and meshes
-
-#: bytes read in one go when counting rows of a text or mesh file (memory stays at this).
-CHUNK_BYTES = 1 << 20
-
-
-def count_lines(path: Path) -> int:
-    """Lines of a text file (blank ones too: an upper bound on its rows), in 1 MiB chunks."""
-    count, last = 0, b"\n"
-    with open(path, "rb") as stream:
-        while chunk := stream.read(CHUNK_BYTES):
-            count += chunk.count(b"\n")
-            last = chunk[-1:]
-    return count + (last != b"\n")
-
-
-def count_tokens(path: Path, needles: tuple[bytes, ...], start: bytes = b"") -> int:
-    """Occurrences of ``needles`` (of one length) in a file, ``start`` put before its first byte.
-
-    Read in ``CHUNK_BYTES`` chunks; a needle across two chunks counts once.
-    """
-    count, carry = 0, start
-    overlap = max(len(needle) for needle in needles) - 1
-    with open(path, "rb") as stream:
-        while chunk := stream.read(CHUNK_BYTES):
-            data = carry + chunk
-            count += sum(data.count(needle) for needle in needles)
-            carry = data[-overlap:] if overlap else b""
-    return count
+# ---------------------------------------------------------------------------------------- meshes
 
 
 def off_counts(head: bytes, name: str, size: int) -> int:

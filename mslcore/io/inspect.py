@@ -1,5 +1,7 @@
 """What a file declares about its cloud, from its header or a bounded sample, without reading it
-all: the API inspects uploads this way and leaves the full parse to the worker.
+all: the API inspects uploads this way and leaves the full parse to the worker. A text file's
+rows and an OBJ's or ASCII STL's records have no header to count them: they are counted in
+``CHUNK_BYTES`` chunks (``count_lines``, ``count_tokens``), in bounded memory.
 """
 
 from __future__ import annotations
@@ -122,17 +124,46 @@ def _inspect(path: Path, format: str, mesh_type: str | None, head: bytes) -> Clo
             sample = sample[: sample.rindex(b"\n") + 1]
         cloud = _read_xyz(path, sample)
         other_lines = sample.count(b"\n") + (not sample.endswith(b"\n")) - cloud.n_points
-        return CloudInfo("xyz", headers.count_lines(path) - other_lines, cloud.normals is not None)
+        return CloudInfo("xyz", count_lines(path) - other_lines, cloud.normals is not None)
     if mesh_type == "off":
         return CloudInfo("mesh", headers.off_counts(head, name, size), False)
     if mesh_type == "stl":
         triangles = headers.stl_triangles(head, name, size)
         if triangles is None:
-            triangles = headers.count_tokens(path, (b"facet",))
+            triangles = count_tokens(path, (b"facet",))
         return CloudInfo("mesh", 3 * triangles, False)
     if mesh_type == "obj":
-        return CloudInfo("mesh", headers.count_tokens(path, (b"\nv ", b"\nv\t"), b"\n"), False)
+        return CloudInfo("mesh", count_tokens(path, (b"\nv ", b"\nv\t"), b"\n"), False)
     raise InputError(
         f"cannot tell the mesh type of {name!r}; name it .obj, .off or .stl",
         ErrorCode.UNKNOWN_FORMAT,
     )
+
+
+#: bytes read in one go when counting rows of a text or mesh file (memory stays at this).
+CHUNK_BYTES = 1 << 20
+
+
+def count_lines(path: Path) -> int:
+    """Lines of a text file (blank ones too: an upper bound on its rows), in 1 MiB chunks."""
+    count, last = 0, b"\n"
+    with open(path, "rb") as stream:
+        while chunk := stream.read(CHUNK_BYTES):
+            count += chunk.count(b"\n")
+            last = chunk[-1:]
+    return count + (last != b"\n")
+
+
+def count_tokens(path: Path, needles: tuple[bytes, ...], start: bytes = b"") -> int:
+    """Occurrences of ``needles`` (of one length) in a file, ``start`` put before its first byte.
+
+    Read in ``CHUNK_BYTES`` chunks; a needle across two chunks counts once.
+    """
+    count, carry = 0, start
+    overlap = max(len(needle) for needle in needles) - 1
+    with open(path, "rb") as stream:
+        while chunk := stream.read(CHUNK_BYTES):
+            data = carry + chunk
+            count += sum(data.count(needle) for needle in needles)
+            carry = data[-overlap:] if overlap else b""
+    return count
