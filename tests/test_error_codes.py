@@ -17,9 +17,8 @@ from worker.jobs import FailureCode
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("mslcore", "worker", "service", "bench")
-#: callables whose second positional argument (or ``code=``) is an error code
-CODE_SECOND = {"InputError", "problem", "answer"}
-CODE_FIRST = {"ApiError", "failed_job_error"}
+#: callables whose error code is the positional argument at this index (else ``code=``)
+CODE_AT = {"ApiError": 0, "failed_job_error": 0, "InputError": 1, "problem": 1, "answer": 2}
 #: modules whose raise sites still pass code strings (in the registry) instead of members: owned
 #: by other work in progress; convert them, then drop them from here
 LITERAL_CODES_LEFT = {
@@ -36,10 +35,8 @@ def _code_arguments(tree: ast.AST):
             continue
         name = getattr(node.func, "id", None) or getattr(node.func, "attr", None)
         keywords = {k.arg: k.value for k in node.keywords}
-        if name in CODE_SECOND and len(node.args) > 1:
-            yield node.args[1]
-        elif name in CODE_FIRST and node.args:
-            yield node.args[0]
+        if name in CODE_AT and len(node.args) > CODE_AT[name]:
+            yield node.args[CODE_AT[name]]
         elif "code" in keywords:
             yield keywords["code"]
 
@@ -71,7 +68,17 @@ def test_the_walk_sees_the_raise_sites():
     # guards the test above against a walk that finds nothing
     places = {where for where, _ in _sites()}
     assert {"mslcore/errors.py", "mslcore/io/headers.py", "service/jobs.py"} <= places
-    assert {"worker/runner.py", "service/uploads.py", "service/routes.py"} <= places
+    assert {
+        "worker/runner.py",
+        "service/uploads.py",
+        "service/routes.py",
+        "service/errors.py",
+    } <= places
+    codes = {ast.unparse(a) for where, a in _sites() if where == "service/errors.py"}
+    assert {
+        "ApiCode.INVALID_PARAMETER",
+        "FailureCode.INTERNAL",
+    } <= codes  # answer(request, s, code)
 
 
 def test_each_code_is_declared_once_with_a_meaning():
