@@ -53,7 +53,9 @@ class InputError(ValueError):
     """A point cloud or file that cannot be processed; the message is one line saying why.
 
     code : ErrorCode
-        the machine-readable reason (a plain string in JSON: ``ErrorCode`` is a ``StrEnum``).
+        the machine-readable reason (a plain string in JSON: ``ErrorCode`` is a ``StrEnum``);
+        its string value is accepted too, any other string raises ``ValueError``, so no code
+        outside the registry reaches a client.
     """
 
     def __init__(self, message: str, code: ErrorCode = ErrorCode.BAD_INPUT) -> None:
