@@ -7,13 +7,15 @@ optionally ``normals``. Headers and zip directories are checked against the file
 
 from __future__ import annotations
 
+import contextlib
 import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
 
 import numpy as np
 
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 from mslcore.io import headers
 from mslcore.io.cloud import PointCloud, _check_count, _max_points
 from mslcore.result import Detection
@@ -22,7 +24,8 @@ from mslcore.result import Detection
 def _table_cloud(array: np.ndarray, fmt: str, what: str) -> PointCloud:
     if array.ndim != 2 or array.shape[1] not in (3, 6):
         raise InputError(
-            f"{what} must be an (n, 3) or (n, 6) array, got shape {array.shape}", "bad_shape"
+            f"{what} must be an (n, 3) or (n, 6) array, got shape {array.shape}",
+            ErrorCode.BAD_SHAPE,
         )
     normals = array[:, 3:6] if array.shape[1] == 6 else None
     return PointCloud(array[:, :3], normals, {}, fmt)
@@ -33,7 +36,7 @@ def _check_npy(header: headers.NpyHeader, what: str) -> None:
     if len(shape) != 2 or shape[1] not in (3, 6):
         raise InputError(
             f"{what} must be an (n, 3) or (n, 6) array of numbers, got {shape} of {header.dtype}",
-            "bad_shape",
+            ErrorCode.BAD_SHAPE,
         )
     _check_count(shape[0], what)
 
@@ -47,24 +50,39 @@ def _read_npy(path: Path) -> PointCloud:
     return _table_cloud(array, "npy", what)
 
 
-def _read_npz(path: Path) -> PointCloud:
-    headers.check_zip_directory(path)  # before zipfile reads the directory into memory
+@contextlib.contextmanager
+def _open_npz(path: Path) -> Iterator[tuple[zipfile.ZipFile, dict[str, headers.NpyHeader]]]:
+    """``path``'s archive and the NPY headers of its ``points`` (which it must have) and
+    ``normals`` (if it has them), each checked (``_check_npy``) before any array is read; the
+    zip directory is checked before zipfile reads it into memory."""
+    headers.check_zip_directory(path)
     with zipfile.ZipFile(path) as archive:
         members = set(archive.namelist())
         if "points.npy" not in members:
             raise InputError(
-                f"{path.name!r} has no 'points' array (found {sorted(members)[:5]})", "bad_shape"
+                f"{path.name!r} has no 'points' array (found {sorted(members)[:5]})",
+                ErrorCode.BAD_SHAPE,
             )
-        arrays = {}
+        found = {}
         for name in ("points", "normals"):
             if f"{name}.npy" in members:
                 what = repr(name)
-                _check_npy(headers.npz_member(archive, f"{name}.npy", what, _max_points()), what)
-                with archive.open(f"{name}.npy") as stream:
-                    arrays[name] = np.lib.format.read_array(stream, allow_pickle=False)
+                found[name] = headers.npz_member(archive, f"{name}.npy", what, _max_points())
+                _check_npy(found[name], what)
+        yield archive, found
+
+
+def _read_npz(path: Path) -> PointCloud:
+    with _open_npz(path) as (archive, found):
+        arrays = {}
+        for name in found:
+            with archive.open(f"{name}.npy") as stream:
+                arrays[name] = np.lib.format.read_array(stream, allow_pickle=False)
     points, normals = arrays["points"], arrays.get("normals")
     if points.shape[1] != 3:
-        raise InputError(f"'points' must be an (n, 3) array, got shape {points.shape}", "bad_shape")
+        raise InputError(
+            f"'points' must be an (n, 3) array, got shape {points.shape}", ErrorCode.BAD_SHAPE
+        )
     return PointCloud(points, normals, {}, "npz")
 
 

@@ -11,9 +11,10 @@ arrays sized once from the counts the XML declares, so memory stays at the merge
 chunk's buffers whatever the number of scans.
 
 Validation at the door, as for the other formats (``mslcore.io``): the 48-byte file header is
-checked against the file's size before libE57 opens it (a cut file is "truncated", never a
-traceback), every scan's declared count against ``max_points`` and, at the fewest bits its
-fields can be packed in, against the file's size, before anything is allocated. libE57 checks a
+checked against the file's size before libE57 opens it (``mslcore.io.e57_file``: a cut file is
+"truncated", never a traceback), every scan's declared count against ``max_points`` and, at
+the fewest bits its fields can be packed in, against the file's size, before anything is
+allocated. libE57 checks a
 CRC on every 1 KiB page it reads, so a corrupt body fails with "checksum mismatch" where it
 lies. Every problem raises ``InputError`` with a one-line message.
 
@@ -24,8 +25,6 @@ module): it answers plain arrays.
 from __future__ import annotations
 
 import re
-import struct
-import xml.parsers.expat
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -33,28 +32,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
+from mslcore.io.e57_file import SIGNATURE, check_file
 
 __all__ = ["E57Cloud", "E57Info", "SIGNATURE", "inspect_e57", "read_e57"]
 
-#: the first bytes of every E57 file.
-SIGNATURE = b"ASTM-E57"
-#: signature, version major/minor, filePhysicalLength, xmlPhysicalOffset, xmlLogicalLength,
-#: pageSize (ASTM E2807 section 8.2).
-_HEADER = struct.Struct("<8sIIQQQQ")
-_PAGE = 1024  # bytes of a page: 1020 of data, then a CRC-32C
-#: the largest XML section opened: libE57's tree takes about five times its size in memory
-#: (16 MiB: 80 MB and 2 s), and a scan or an image needs 1-4 KB of it; 8 MiB keeps the API's
-#: inspection of an upload near 40 MB.
-MAX_XML_BYTES = 8 << 20
-#: the deepest XML tree opened: an E57 tree is about ten levels deep, and libE57's parse time
-#: grows with the cube of the depth (40,000 levels: 6 s).
-MAX_XML_DEPTH = 64
-#: the most sibling comparisons libE57 may make building the tree: it checks each new child of a
-#: Structure (its name) or of a homogeneous Vector (its type) against every earlier one, so a
-#: node of n children costs n^2 / 2 (25,000 children: 10-14 s). 2e7 is about a second, and lets
-#: a homogeneous ``data3D`` hold 6,000 scans (libE57 writes heterogeneous ones: not counted).
-MAX_XML_WORK = 20_000_000
 #: points read from a scan at a time: their buffers and temporaries take about 16 MB beside the
 #: merged cloud (1 << 20 of them: 100 MB, and no faster).
 CHUNK_POINTS = 1 << 16
@@ -189,7 +171,8 @@ def read_e57(path: Path, max_points: int, chunk: int = CHUNK_POINTS) -> E57Cloud
             properties["scan"][start:filled] = scan.index
     if filled == 0:
         raise InputError(
-            f"all {capacity} points of {path.name!r} are flagged invalid (no return)", "empty"
+            f"all {capacity} points of {path.name!r} are flagged invalid (no return)",
+            ErrorCode.EMPTY,
         )
     if filled < capacity:  # shrink in place: no second copy of the cloud
         points.resize((filled, 3), refcheck=False)
@@ -206,105 +189,9 @@ def read_e57(path: Path, max_points: int, chunk: int = CHUNK_POINTS) -> E57Cloud
 def _error(path: Path, error: Exception) -> InputError:
     """An ``InputError`` from a libE57 exception, whose text runs to a page of debug lines."""
     first = (str(error).strip().splitlines() or [type(error).__name__])[0]
-    code = "truncated" if "ErrorBadFileLength" in first else "unreadable"
+    code = ErrorCode.TRUNCATED if "ErrorBadFileLength" in first else ErrorCode.UNREADABLE
     reason = re.sub(r"\s*\(Error\w+\)$", "", first)[:200]
     return InputError(f"cannot read {path.name!r} as e57: {reason}", code)
-
-
-def _check_header(path: Path) -> None:
-    """The file header against the file's size, before libE57 opens the file."""
-    name, size = repr(path.name), path.stat().st_size
-    with open(path, "rb") as stream:
-        head = stream.read(_HEADER.size)
-    if not head.startswith(SIGNATURE[: len(head)]):
-        raise InputError(f"{name} is not an E57 file (no ASTM-E57 signature)", "unreadable")
-    if len(head) < _HEADER.size:
-        raise InputError(f"{name} is truncated: {size} bytes, no full E57 header", "truncated")
-    _, major, minor, length, xml_offset, xml_length, page = _HEADER.unpack(head)
-    if major != 1:
-        raise InputError(
-            f"{name}: unsupported E57 version {major}.{minor} (or a corrupt header)", "unreadable"
-        )
-    if length != size:
-        raise InputError(
-            f"{name} is {'truncated' if size < length else 'corrupt'}: {size} bytes, its E57 "
-            f"header declares {length}",
-            "truncated" if size < length else "unreadable",
-        )
-    if page != _PAGE or length % _PAGE:
-        raise InputError(f"{name} is corrupt: E57 pages of {page} bytes", "unreadable")
-    if xml_length > MAX_XML_BYTES:
-        raise InputError(
-            f"{name} has an XML section of {xml_length} bytes; at most {MAX_XML_BYTES} are read",
-            "too_large",
-        )
-    if xml_offset + xml_length > size:  # a logical length: the CRCs make it longer still
-        raise InputError(f"{name} is truncated: its XML section ends past the file", "truncated")
-    _check_xml(path, xml_offset, xml_length)
-
-
-def _check_xml(path: Path, offset: int, length: int) -> None:
-    """Parse the XML section with expat (streaming, entity expansion bounded) and refuse, before
-    libE57 builds it, a tree deeper than ``MAX_XML_DEPTH`` or costing over ``MAX_XML_WORK``
-    sibling comparisons: libE57 takes minutes over such trees, where real files take
-    milliseconds."""
-    name = repr(path.name)
-    # per open element: [whether libE57 compares its children pairwise, its children so far]
-    stack: list[list] = []
-    work = 0
-
-    def start(element, attributes) -> None:
-        nonlocal work
-        if stack and stack[-1][0]:
-            stack[-1][1] += 1
-            work += stack[-1][1]
-            if work > MAX_XML_WORK:
-                raise InputError(
-                    f"{name} is corrupt: its XML tree has too many siblings for libE57 "
-                    f"(over {MAX_XML_WORK} comparisons)",
-                    "unreadable",
-                )
-        kind = attributes.get("type")
-        pairwise = kind == "Structure" or (
-            kind == "Vector" and attributes.get("allowHeterogeneousChildren") != "1"
-        )
-        stack.append([pairwise, 0])
-        if len(stack) > MAX_XML_DEPTH:
-            raise InputError(
-                f"{name} is corrupt: its XML tree is over {MAX_XML_DEPTH} levels deep", "unreadable"
-            )
-
-    def end(element) -> None:
-        stack.pop()
-
-    parser = xml.parsers.expat.ParserCreate()
-    parser.StartElementHandler, parser.EndElementHandler = start, end
-    try:
-        for block in _xml_blocks(path, offset, length):
-            parser.Parse(block, False)
-        parser.Parse(b"", True)
-    except xml.parsers.expat.ExpatError as error:
-        raise InputError(
-            f"{name} is corrupt: its XML section is not well formed ({error})", "unreadable"
-        ) from None
-
-
-def _xml_blocks(path: Path, offset: int, length: int, pages: int = 1024) -> Iterator[bytes]:
-    """The XML section's bytes, ``pages`` pages at a time, less each page's CRC."""
-    page, skip = divmod(offset, _PAGE)
-    with open(path, "rb") as stream:
-        while length > 0:
-            stream.seek(page * _PAGE)
-            block = stream.read(pages * _PAGE)
-            if not block:
-                raise InputError(
-                    f"{path.name!r} is truncated: its XML section ends past the file", "truncated"
-                )
-            data = b"".join(block[i : i + _PAGE - 4] for i in range(0, len(block), _PAGE))
-            data = data[skip : skip + length]
-            yield data
-            length -= len(data)
-            page, skip = page + pages, 0
 
 
 @contextmanager
@@ -312,7 +199,7 @@ def _open(path: Path) -> Iterator[object]:
     """The libE57 ``ImageFile`` of a checked file, closed on leaving; libE57 errors mapped."""
     from pye57 import libe57
 
-    _check_header(path)
+    check_file(path)
     try:
         image = libe57.ImageFile(str(path), "r")
     except libe57.E57Exception as error:
@@ -336,14 +223,20 @@ def _scans(image, path: Path, max_points: int) -> tuple[list[_Scan], int]:
     for index in range(len(data3d)):
         node = data3d[index]
         if not isinstance(node, libe57.StructureNode) or not node.isDefined("points"):
-            raise InputError(f"scan {index} of {path.name!r} has no points node", "unreadable")
+            raise InputError(
+                f"scan {index} of {path.name!r} has no points node", ErrorCode.UNREADABLE
+            )
         records = node["points"]
         if not isinstance(records, libe57.CompressedVectorNode):
-            raise InputError(f"scan {index} of {path.name!r}: points is not a list", "unreadable")
+            raise InputError(
+                f"scan {index} of {path.name!r}: points is not a list", ErrorCode.UNREADABLE
+            )
         prototype = _fields(libe57.StructureNode(records.prototype()))
         count = int(records.childCount())
         if count < 0:
-            raise InputError(f"scan {index} of {path.name!r} declares {count} points", "unreadable")
+            raise InputError(
+                f"scan {index} of {path.name!r} declares {count} points", ErrorCode.UNREADABLE
+            )
         scan = _declared(index, node, count, prototype, path)
         scans.append(scan)
         bits += scan.count * sum(width for width, _ in prototype.values())
@@ -353,13 +246,13 @@ def _scans(image, path: Path, max_points: int) -> tuple[list[_Scan], int]:
             raise InputError(
                 f"{path.name!r} declares {total} points in {first}; at most {max_points} are "
                 "accepted",
-                "too_large",
+                ErrorCode.TOO_LARGE,
             )
     if bits // 8 > path.stat().st_size:
         raise InputError(
             f"{path.name!r} is truncated: too short for the "
             f"{sum(scan.count for scan in scans)} points it declares",
-            "truncated",
+            ErrorCode.TRUNCATED,
         )
     return scans, images
 
@@ -375,7 +268,8 @@ def _info(scans: list[_Scan], images: int, path: Path) -> E57Info:
             else f"{len(scans)} empty scan{'s' if len(scans) > 1 else ''}"
         )
         raise InputError(
-            f"{path.name!r} holds no 3-D points ({detail}); export the scans as points", "empty"
+            f"{path.name!r} holds no 3-D points ({detail}); export the scans as points",
+            ErrorCode.EMPTY,
         )
     with_points = [scan for scan in scans if scan.count]
     has_normals = all(all(f in scan.fields for f in _NORMALS) for scan in with_points)
@@ -416,7 +310,7 @@ def _declared(index: int, node, count: int, prototype: dict, path: Path) -> _Sca
     else:
         raise InputError(
             f"scan {index} of {path.name!r} has neither cartesian nor spherical coordinates",
-            "bad_shape",
+            ErrorCode.BAD_SHAPE,
         )
     fields = {name: prototype[name][1] for name in (*_PROPERTIES, *_NORMALS) if name in prototype}
     if "intensity" in fields:
@@ -445,13 +339,13 @@ def _pose_part(pose, part: str, axes: str, what: str) -> np.ndarray | None:
         return None
     node = pose[part]
     if not all(node.isDefined(axis) for axis in axes):
-        raise InputError(f"{what} {part} lacks one of {', '.join(axes)}", "unreadable")
+        raise InputError(f"{what} {part} lacks one of {', '.join(axes)}", ErrorCode.UNREADABLE)
     try:
         values = np.array([float(node[axis].value()) for axis in axes])
     except (AttributeError, TypeError, ValueError):
-        raise InputError(f"{what} {part} is not numbers", "unreadable") from None
+        raise InputError(f"{what} {part} is not numbers", ErrorCode.UNREADABLE) from None
     if not np.isfinite(values).all():
-        raise InputError(f"{what} {part} is not finite", "non_finite")
+        raise InputError(f"{what} {part} is not finite", ErrorCode.NON_FINITE)
     return values
 
 
@@ -460,7 +354,7 @@ def _rotation(quaternion: np.ndarray, what: str) -> np.ndarray:
     norm = float(np.linalg.norm(quaternion))
     if norm < 1e-12:
         raise InputError(
-            f"{what} rotation {quaternion.tolist()} is not a unit quaternion", "unreadable"
+            f"{what} rotation {quaternion.tolist()} is not a unit quaternion", ErrorCode.UNREADABLE
         )
     w, x, y, z = quaternion / norm
     return np.array(
@@ -529,7 +423,7 @@ def _read_scan(
         raise InputError(
             f"{path.name!r} is truncated or corrupt: scan {scan.index} holds {done} of the "
             f"{scan.count} points it declares",
-            "truncated",
+            ErrorCode.TRUNCATED,
         )
 
 

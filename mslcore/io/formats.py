@@ -10,15 +10,17 @@ from __future__ import annotations
 from pathlib import Path
 
 from mslcore.config import OUTPUT_FORMATS
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 from mslcore.io import e57
 from mslcore.io.cloud import _one_line
 from mslcore.io.text import _numbers
 
-__all__ = ["EXTENSIONS", "INPUT_FORMATS", "detect_format", "output_format_for"]
+__all__ = ["EXTENSIONS", "INPUT_FORMATS", "LAS_FORMATS", "detect_format", "output_format_for"]
 
 #: the formats ``read_cloud`` reads ("mesh": OBJ, OFF or STL).
 INPUT_FORMATS = ("ply", "xyz", "npy", "npz", "mesh", "las", "laz", "e57")
+#: the LAS formats: read through laspy, and written only for a LAS input (its records kept)
+LAS_FORMATS = ("las", "laz")
 
 #: file-name extension -> input format (and, for meshes, the trimesh file type).
 EXTENSIONS = {
@@ -66,21 +68,49 @@ def detect_format(path) -> str:
         raise InputError(
             f"cannot tell the format of {path.name!r}: use an extension among "
             f"{', '.join(sorted(EXTENSIONS))} or pass format=",
-            "unknown_format",
+            ErrorCode.UNKNOWN_FORMAT,
         )
     return sniffed
 
 
+def resolve_format(path: Path, format: str | None, head: bytes) -> tuple[str, str | None]:
+    """The input format of ``path`` and, for a mesh, its type ("obj", "off", "stl").
+
+    ``format`` as the caller gave it (an alias such as "txt", or a mesh type, allowed), or None
+    to detect it; ``head`` is the file's first bytes (``_head``). The mesh type is the one given,
+    else the extension's, else the content's, or None when none tells. Raises ``InputError``
+    "unknown_format" for a format that is not one of ``INPUT_FORMATS``.
+    """
+    mesh_type = None
+    if format is None:
+        format = detect_format(path)
+    else:
+        format = _FORMAT_ALIASES.get(format.lower(), format.lower())
+        if format in _MESH_TYPES:
+            format, mesh_type = "mesh", format
+        if format not in INPUT_FORMATS:
+            raise InputError(
+                f"unknown input format {format!r}; use one of {INPUT_FORMATS}",
+                ErrorCode.UNKNOWN_FORMAT,
+            )
+    if format == "mesh" and mesh_type is None:
+        suffix = path.suffix.lower().lstrip(".")
+        mesh_type = suffix if suffix in _MESH_TYPES else _mesh_type(head)
+    return format, mesh_type
+
+
 def _head(path: Path, size: int = 4096) -> bytes:
     if not path.is_file():
-        raise InputError(f"no such file: {path.name!r}", "not_found")
+        raise InputError(f"no such file: {path.name!r}", ErrorCode.NOT_FOUND)
     try:
         with open(path, "rb") as stream:
             head = stream.read(size)
     except OSError as error:
-        raise InputError(f"cannot open {path.name!r}: {_one_line(error)}", "unreadable") from None
+        raise InputError(
+            f"cannot open {path.name!r}: {_one_line(error)}", ErrorCode.UNREADABLE
+        ) from None
     if not head:
-        raise InputError(f"{path.name!r} is empty", "empty")
+        raise InputError(f"{path.name!r} is empty", ErrorCode.EMPTY)
     return head
 
 
@@ -131,12 +161,12 @@ def output_format_for(path, default: str = "ply") -> str:
         if default not in OUTPUT_FORMATS:
             raise InputError(
                 f"unknown output format {default!r}; use one of {OUTPUT_FORMATS}",
-                "unsupported_output",
+                ErrorCode.UNSUPPORTED_OUTPUT,
             )
         return default
     if suffix not in _OUTPUT_EXTENSIONS:
         raise InputError(
             f"cannot write {suffix!r} files; use one of {', '.join(_OUTPUT_EXTENSIONS)}",
-            "unsupported_output",
+            ErrorCode.UNSUPPORTED_OUTPUT,
         )
     return _OUTPUT_EXTENSIONS[suffix]

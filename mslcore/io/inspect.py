@@ -1,25 +1,19 @@
 """What a file declares about its cloud, from its header or a bounded sample, without reading it
-all: the API inspects uploads this way and leaves the full parse to the worker.
+all: the API inspects uploads this way and leaves the full parse to the worker. A text file's
+rows and an OBJ's or ASCII STL's records have no header to count them: they are counted in
+``CHUNK_BYTES`` chunks (``count_lines``, ``count_tokens``), in bounded memory.
 """
 
 from __future__ import annotations
 
-import zipfile
 from pathlib import Path
 from typing import NamedTuple
 
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 from mslcore.io import e57, headers
-from mslcore.io.arrays import _check_npy
+from mslcore.io.arrays import _check_npy, _open_npz
 from mslcore.io.cloud import _NORMAL_NAMES, MIN_POINTS, _check_count, _max_points, _one_line
-from mslcore.io.formats import (
-    _FORMAT_ALIASES,
-    _MESH_TYPES,
-    INPUT_FORMATS,
-    _head,
-    _mesh_type,
-    detect_format,
-)
+from mslcore.io.formats import LAS_FORMATS, _head, resolve_format
 from mslcore.io.text import _read_xyz
 
 __all__ = ["INSPECT_SAMPLE_BYTES", "CloudInfo", "inspect_cloud"]
@@ -53,50 +47,44 @@ def inspect_cloud(path, *, format: str | None = None) -> CloudInfo:
     Reads a bounded number of bytes whatever the file's size (headers, record directories, an
     NPY header inside a zip member, the first ``INSPECT_SAMPLE_BYTES`` of a text file) and counts
     rows in 1 MiB chunks, so memory stays within a few MiB (an E57's XML tree, at most
-    ``mslcore.io.e57.MAX_XML_BYTES``, about 40 MB): the API inspects uploads this way and
+    ``mslcore.io.e57_file.MAX_XML_BYTES``, about 40 MB): the API inspects uploads this way and
     leaves the full parse (NaN, degenerate clouds, a corrupt body) to the worker. Raises
     ``InputError`` for what the header alone shows: unknown format, an inconsistent or truncated
     header, fewer than ``MIN_POINTS`` or more than ``MAX_POINTS`` points.
     """
     path = Path(path)
     head = _head(path)
-    if format is None:
-        format = detect_format(path)
-    else:
-        format = _FORMAT_ALIASES.get(format.lower(), format.lower())
-        format = "mesh" if format in _MESH_TYPES else format
-        if format not in INPUT_FORMATS:
-            raise InputError(
-                f"unknown input format {format!r}; use one of {INPUT_FORMATS}", "unknown_format"
-            )
+    format, mesh_type = resolve_format(path, format, head)
     try:
-        info = _inspect(path, format, head)
+        info = _inspect(path, format, mesh_type, head)
     except InputError:
         raise
     except Exception as error:  # numpy's header parser, zipfile, a text sample that won't parse
         raise InputError(
-            f"cannot read {path.name!r} as {format}: {_one_line(error)}", "unreadable"
+            f"cannot read {path.name!r} as {format}: {_one_line(error)}", ErrorCode.UNREADABLE
         ) from None
     if info.n_points < MIN_POINTS:
         raise InputError(
             f"{path.name!r} holds {info.n_points} points; at least {MIN_POINTS} are needed",
-            "too_few_points",
+            ErrorCode.TOO_FEW_POINTS,
         )
     _check_count(info.n_points, repr(path.name))
     return info
 
 
-def _inspect(path: Path, format: str, head: bytes) -> CloudInfo:
+def _inspect(path: Path, format: str, mesh_type: str | None, head: bytes) -> CloudInfo:
     name, size = path.name, path.stat().st_size
     if format == "ply":
         vertex = headers.ply_header(path).element("vertex")
         if vertex is None:
-            raise InputError(f"{name!r} has no vertex element", "unreadable")
+            raise InputError(f"{name!r} has no vertex element", ErrorCode.UNREADABLE)
         if not all(axis in vertex.properties for axis in "xyz"):
-            raise InputError(f"{name!r}: the vertex element has no x, y, z properties", "bad_shape")
+            raise InputError(
+                f"{name!r}: the vertex element has no x, y, z properties", ErrorCode.BAD_SHAPE
+            )
         normals = all(axis in vertex.properties for axis in _NORMAL_NAMES)
         return CloudInfo("ply", vertex.count, normals)
-    if format in ("las", "laz"):
+    if format in LAS_FORMATS:
         las = headers.las_header(path)
         normals = any(
             all(axis in las.extra_dims for axis in names)
@@ -113,25 +101,20 @@ def _inspect(path: Path, format: str, head: bytes) -> CloudInfo:
         _check_npy(array, repr(name))
         return CloudInfo("npy", array.shape[0], array.shape[1] == 6)
     if format == "npz":
-        headers.check_zip_directory(path)
-        with zipfile.ZipFile(path) as archive:
-            members = set(archive.namelist())
-            if "points.npy" not in members:
-                raise InputError(
-                    f"{name!r} has no 'points' array (found {sorted(members)[:5]})", "bad_shape"
-                )
-            points = headers.npz_member(archive, "points.npy", "'points'", _max_points())
-            _check_npy(points, "'points'")
+        with _open_npz(path) as (_, found):
+            points = found["points"]
             if points.shape[1] != 3:
                 raise InputError(
-                    f"'points' must be an (n, 3) array, got shape {points.shape}", "bad_shape"
+                    f"'points' must be an (n, 3) array, got shape {points.shape}",
+                    ErrorCode.BAD_SHAPE,
                 )
-            normals = "normals.npy" in members
+            normals = "normals" in found
             if normals:
-                shape = headers.npz_member(archive, "normals.npy", "'normals'", _max_points()).shape
+                shape = found["normals"].shape
                 if shape != points.shape:
                     raise InputError(
-                        f"normals must be an {points.shape} array, got shape {shape}", "bad_shape"
+                        f"normals must be an {points.shape} array, got shape {shape}",
+                        ErrorCode.BAD_SHAPE,
                     )
         return CloudInfo("npz", points.shape[0], normals)
     if format == "xyz":
@@ -141,18 +124,46 @@ def _inspect(path: Path, format: str, head: bytes) -> CloudInfo:
             sample = sample[: sample.rindex(b"\n") + 1]
         cloud = _read_xyz(path, sample)
         other_lines = sample.count(b"\n") + (not sample.endswith(b"\n")) - cloud.n_points
-        return CloudInfo("xyz", headers.count_lines(path) - other_lines, cloud.normals is not None)
-    suffix = path.suffix.lower().lstrip(".")
-    mesh_type = suffix if suffix in _MESH_TYPES else _mesh_type(head)
+        return CloudInfo("xyz", count_lines(path) - other_lines, cloud.normals is not None)
     if mesh_type == "off":
         return CloudInfo("mesh", headers.off_counts(head, name, size), False)
     if mesh_type == "stl":
         triangles = headers.stl_triangles(head, name, size)
         if triangles is None:
-            triangles = headers.count_tokens(path, (b"facet",))
+            triangles = count_tokens(path, (b"facet",))
         return CloudInfo("mesh", 3 * triangles, False)
     if mesh_type == "obj":
-        return CloudInfo("mesh", headers.count_tokens(path, (b"\nv ", b"\nv\t"), b"\n"), False)
+        return CloudInfo("mesh", count_tokens(path, (b"\nv ", b"\nv\t"), b"\n"), False)
     raise InputError(
-        f"cannot tell the mesh type of {name!r}; name it .obj, .off or .stl", "unknown_format"
+        f"cannot tell the mesh type of {name!r}; name it .obj, .off or .stl",
+        ErrorCode.UNKNOWN_FORMAT,
     )
+
+
+#: bytes read in one go when counting rows of a text or mesh file (memory stays at this).
+CHUNK_BYTES = 1 << 20
+
+
+def count_lines(path: Path) -> int:
+    """Lines of a text file (blank ones too: an upper bound on its rows), in 1 MiB chunks."""
+    count, last = 0, b"\n"
+    with open(path, "rb") as stream:
+        while chunk := stream.read(CHUNK_BYTES):
+            count += chunk.count(b"\n")
+            last = chunk[-1:]
+    return count + (last != b"\n")
+
+
+def count_tokens(path: Path, needles: tuple[bytes, ...], start: bytes = b"") -> int:
+    """Occurrences of ``needles`` (of one length) in a file, ``start`` put before its first byte.
+
+    Read in ``CHUNK_BYTES`` chunks; a needle across two chunks counts once.
+    """
+    count, carry = 0, start
+    overlap = max(len(needle) for needle in needles) - 1
+    with open(path, "rb") as stream:
+        while chunk := stream.read(CHUNK_BYTES):
+            data = carry + chunk
+            count += sum(data.count(needle) for needle in needles)
+            carry = data[-overlap:] if overlap else b""
+    return count

@@ -15,7 +15,7 @@ from typing import IO
 import numpy as np
 
 import mslcore
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 from mslcore.io import headers
 from mslcore.io.cloud import _NORMAL_NAMES, PointCloud, _check_count
 from mslcore.io.mesh import _read_mesh
@@ -23,23 +23,13 @@ from mslcore.result import Detection
 
 __all__ = ["VIEWERS", "ply_vertex_array"]
 
-#: ``write_detection(viewer=)``: CloudCompare gets ``scalar_sharpness``, MeshLab ``quality``.
-VIEWERS = ("cloudcompare", "meshlab")
+#: ``write_detection(viewer=)``: the scalar field each viewer shows, a copy of ``sharpness``
+_VIEWER_FIELDS = {"cloudcompare": "scalar_sharpness", "meshlab": "quality"}
+VIEWERS = tuple(_VIEWER_FIELDS)
 
 # names the PLY writer sets itself; input properties of these names are replaced, not repeated.
-_WRITTEN_NAMES = {
-    "x",
-    "y",
-    "z",
-    "nx",
-    "ny",
-    "nz",
-    "sharp",
-    "sharpness",
-    "outlier",
-    "scalar_sharpness",
-    "quality",
-}
+_WRITTEN_NAMES = {"x", "y", "z", *_NORMAL_NAMES, "sharp", "sharpness", "outlier"}
+_WRITTEN_NAMES |= set(_VIEWER_FIELDS.values())
 
 _PLY_TYPES = {
     "i1": "char",
@@ -72,7 +62,7 @@ def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> Po
     header = headers.ply_header(path)  # element counts checked against the file's size
     counts = {element.name: element.count for element in header.elements}
     if "vertex" not in counts:
-        raise InputError(f"{path.name!r} has no vertex element", "unreadable")
+        raise InputError(f"{path.name!r} has no vertex element", ErrorCode.UNREADABLE)
     _check_count(counts["vertex"], repr(path.name))
     if mesh_sampling == "surface" and counts.get("face", 0) > 0:
         return _read_mesh(path, "ply", mesh_sampling, mesh_points, seed)
@@ -80,7 +70,7 @@ def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> Po
     names = vertex.dtype.names or ()
     if not all(name in names for name in "xyz"):
         raise InputError(
-            f"{path.name!r}: the vertex element has no x, y, z properties", "bad_shape"
+            f"{path.name!r}: the vertex element has no x, y, z properties", ErrorCode.BAD_SHAPE
         )
     # coordinates straight from the (memory-mapped) file into float64: no second full copy
     table = {
@@ -121,10 +111,8 @@ def ply_vertex_array(
     columns.append(("sharp", np.asarray(detection.labels[rows]).astype(np.uint8)))
     columns.append(("sharpness", sharpness))
     columns.append(("outlier", detection.outlier_flags(rows)))
-    if viewer == "cloudcompare":
-        columns.append(("scalar_sharpness", sharpness))
-    elif viewer == "meshlab":
-        columns.append(("quality", sharpness))
+    if viewer in _VIEWER_FIELDS:
+        columns.append((_VIEWER_FIELDS[viewer], sharpness))
     dtype = np.dtype([(name, values.dtype.newbyteorder("<")) for name, values in columns])
     records = np.empty(len(points), dtype=dtype)
     for name, values in columns:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 from mslcore.io import e57
 from mslcore.io.arrays import _read_npy, _read_npz
 from mslcore.io.cloud import (
@@ -20,14 +20,7 @@ from mslcore.io.cloud import (
     _validate_normals,
     validate_points,
 )
-from mslcore.io.formats import (
-    _FORMAT_ALIASES,
-    _MESH_TYPES,
-    INPUT_FORMATS,
-    _head,
-    _mesh_type,
-    detect_format,
-)
+from mslcore.io.formats import _head, resolve_format
 from mslcore.io.las import _read_las
 from mslcore.io.mesh import MESH_SAMPLINGS, _read_mesh
 from mslcore.io.ply import _read_ply
@@ -66,34 +59,22 @@ def read_cloud(
     """
     if mesh_sampling not in MESH_SAMPLINGS:
         raise InputError(
-            f"mesh_sampling must be one of {MESH_SAMPLINGS}, got {mesh_sampling!r}", "bad_option"
+            f"mesh_sampling must be one of {MESH_SAMPLINGS}, got {mesh_sampling!r}",
+            ErrorCode.BAD_OPTION,
         )
     limit = _max_points()
     if not MIN_POINTS <= int(mesh_points) <= limit:
         raise InputError(
-            f"mesh_points must lie in [{MIN_POINTS}, {limit}], got {mesh_points}", "bad_option"
+            f"mesh_points must lie in [{MIN_POINTS}, {limit}], got {mesh_points}",
+            ErrorCode.BAD_OPTION,
         )
     path = Path(path)
-    _head(path)
-    mesh_type = None
-    if format is None:
-        format = detect_format(path)
-    else:
-        format = _FORMAT_ALIASES.get(format.lower(), format.lower())
-        if format in _MESH_TYPES:
-            format, mesh_type = "mesh", format
-        if format not in INPUT_FORMATS:
-            raise InputError(
-                f"unknown input format {format!r}; use one of {INPUT_FORMATS}", "unknown_format"
-            )
+    format, mesh_type = resolve_format(path, format, _head(path))
     if format == "mesh" and mesh_type is None:
-        suffix = path.suffix.lower().lstrip(".")
-        mesh_type = suffix if suffix in _MESH_TYPES else _mesh_type(_head(path))
-        if mesh_type is None:
-            raise InputError(
-                f"cannot tell the mesh type of {path.name!r}; name it .obj, .off or .stl",
-                "unknown_format",
-            )
+        raise InputError(
+            f"cannot tell the mesh type of {path.name!r}; name it .obj, .off or .stl",
+            ErrorCode.UNKNOWN_FORMAT,
+        )
     try:
         if format == "ply":
             cloud = _read_ply(path, mesh_sampling, int(mesh_points), seed)
@@ -113,10 +94,12 @@ def read_cloud(
     except InputError:
         raise
     except MemoryError:
-        raise InputError(f"{path.name!r} is too large to read into memory", "too_large") from None
+        raise InputError(
+            f"{path.name!r} is too large to read into memory", ErrorCode.TOO_LARGE
+        ) from None
     except Exception as error:  # plyfile, trimesh, laspy, pye57, zipfile and numpy parse errors
         raise InputError(
-            f"cannot read {path.name!r} as {format}: {_one_line(error)}", "unreadable"
+            f"cannot read {path.name!r} as {format}: {_one_line(error)}", ErrorCode.UNREADABLE
         ) from None
     points = validate_points(cloud.points)
     normals = _validate_normals(cloud.normals, len(points))
