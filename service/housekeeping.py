@@ -24,6 +24,7 @@ from worker import lifecycle
 from worker.client import BrokerUnavailable, QueueClient
 from worker.jobs import index_row
 from worker.settings import Settings
+from worker.states import JobState, TileState
 from worker.storage import Storage
 
 log = logging.getLogger("mslnet.service")
@@ -50,13 +51,14 @@ def sweep(
             job_id,
             lambda r: lifecycle.expire(r) if now > (r.expires_at or now) else None,
         )
-        if record is not None and record.state == "expired":
+        if record is not None and record.state == JobState.EXPIRED:
             storage.delete_files(job_id)
             counts["expired"] += 1
     for job_id in purge_ids:
         record = storage.read(job_id)
         if record is None or (
-            record.state == "expired" and now > (record.expires_at or now) + settings.result_ttl
+            record.state == JobState.EXPIRED
+            and now > (record.expires_at or now) + settings.result_ttl
         ):
             storage.delete(job_id)
             counts["purged"] += 1
@@ -88,7 +90,11 @@ def _recover(
             continue
         if index_row(record) != row:  # a process was killed between the record and its row
             storage.index.put(index_row(record))
-        if record.state == "running" and record.stage == "tiles" and record.tiles is not None:
+        if (
+            record.state == JobState.RUNNING
+            and record.stage == "tiles"
+            and record.tiles is not None
+        ):
             _recover_tiles(settings, storage, queue, held, now, record, counts)
             continue
         publish = False
@@ -98,8 +104,8 @@ def _recover(
             )
             if record is not None and record.finished:
                 counts["lost"] += 1
-            publish = record is not None and record.state == "queued"
-        elif record.state == "queued" and held is not None and record.id not in held:
+            publish = record is not None and record.state == JobState.QUEUED
+        elif record.state == JobState.QUEUED and held is not None and record.id not in held:
             publish = now - record.created_at > settings.stale_after
         if publish and queue is not None:
             try:
@@ -128,7 +134,7 @@ def _recover_tiles(
     if record.finished or record.tiles is None or queue is None:
         return
     for t, run in enumerate(record.tiles.runs):
-        if run.state != "queued":
+        if run.state != TileState.QUEUED:
             continue
         missing = held is not None and f"{record.id}:{t}" not in held
         if run.queued_at == now or (

@@ -28,13 +28,17 @@ from service.uploads import receive_upload
 from worker import callbacks, lifecycle
 from worker.client import BrokerUnavailable, QueueClient
 from worker.index import PageKey
-from worker.jobs import STATES, JobParameters, JobRecord, new_job_id, valid_job_id
+from worker.jobs import JobParameters, JobRecord, new_job_id, valid_job_id
 from worker.settings import Settings
+from worker.states import JobState
 from worker.storage import Storage
 
 PARAMETER_NAMES = tuple(JobParametersIn.model_fields)
 #: the code answering a result asked for a job that ended without one
-_ENDED_WITHOUT_RESULT = {"failed": ApiCode.JOB_FAILED, "cancelled": ApiCode.JOB_CANCELLED}
+_ENDED_WITHOUT_RESULT = {
+    JobState.FAILED: ApiCode.JOB_FAILED,
+    JobState.CANCELLED: ApiCode.JOB_CANCELLED,
+}
 #: uploads inspected at once, and how long one may take. An inspection reads headers and a 1 MiB
 #: sample at most (``io.inspect_cloud``), so its memory is a few MiB whatever the upload.
 INSPECT_CONCURRENCY = 4
@@ -289,8 +293,8 @@ class JobService:
     def list(self, state: str | None, limit: int, cursor: str | None, caller: Caller) -> JobPage:
         """The page of ``caller``'s jobs (every tenant's for an admin) after ``cursor``, newest
         first (keyset pagination on the index: ``worker.index.PageKey``)."""
-        if state is not None and state not in STATES:
-            raise ApiError(ApiCode.INVALID_PARAMETER, f"state must be one of {', '.join(STATES)}")
+        if state is not None and state not in JobState.__members__.values():
+            raise ApiError(ApiCode.INVALID_PARAMETER, f"state must be one of {', '.join(JobState)}")
         after = decode_cursor(cursor) if cursor is not None else None
         page = self.storage.index.page(
             owner=caller.owner, every_owner=caller.admin, state=state, limit=limit, after=after
@@ -301,9 +305,9 @@ class JobService:
     def result(self, job_id: str, fmt: str | None, accept: str | None, caller: Caller) -> JobFile:
         """A finished job's result, after the checks (tenant, state, format)."""
         record = self.get(job_id, caller)
-        if record.state == "expired":
+        if record.state == JobState.EXPIRED:
             raise ApiError(ApiCode.EXPIRED, f"the results of job {job_id} expired and were deleted")
-        if record.state != "succeeded":
+        if record.state != JobState.SUCCEEDED:
             raise ApiError(
                 ApiCode.NOT_FINISHED
                 if not record.finished

@@ -10,7 +10,7 @@ import time
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from worker.jobs import STATES
+from worker.states import JobState
 from worker.storage import Storage
 
 STAGE_BUCKETS = (0.01, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300, 600, 1800)
@@ -69,15 +69,15 @@ class Metrics:
         (with a minute's overlap for a row written just after its record).
         """
         now = time.time()
-        counts = {**dict.fromkeys(STATES, 0), **self.storage.index.counts()}
+        counts = {**dict.fromkeys(JobState, 0), **self.storage.index.counts()}
         since = max(self.started, self._watermark - 60.0)
         fresh = [i for i in self.storage.index.finished_since(since) if i not in self._seen]
         for record in self.storage.read_many(fresh):
-            if not record.finished or record.state == "expired":
+            if not record.finished or record.state == JobState.EXPIRED:
                 continue
             self._seen[record.id] = record.finished_at or now
             self.finished.labels(record.state).inc()
-            if record.state == "failed" and record.error is not None:
+            if record.state == JobState.FAILED and record.error is not None:
                 self.failures.labels(record.error.code).inc()
             for stage, seconds in record.timings.items():
                 self.stage_seconds.labels(stage).observe(seconds)
@@ -88,4 +88,4 @@ class Metrics:
         self._seen = {i: t for i, t in self._seen.items() if t >= now - 60.0}  # the next overlap
         for state, count in counts.items():
             self.jobs.labels(state).set(count)
-        self.queue_depth.set(counts["queued"])
+        self.queue_depth.set(counts[JobState.QUEUED])

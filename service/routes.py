@@ -34,6 +34,7 @@ from service.errors import ApiCode, failed_job_error, problem
 from service.jobs import JobFile
 from service.schemas import Health, Info, Job, JobList, JobParametersIn, Problem, Readiness
 from worker.jobs import OutputFormat, public_record
+from worker.states import JobState
 from worker.storage import Storage
 
 CurveFormat = Literal["json", "obj", "dxf", "geojson"]
@@ -229,7 +230,7 @@ async def detect_now(
         return JSONResponse(
             public_record(record), status_code=202, headers={"Location": f"/v1/jobs/{record.id}"}
         )
-    if record.state == "failed" and record.error is not None:
+    if record.state == JobState.FAILED and record.error is not None:
         raise failed_job_error(record.error.code, record.error.message)
     file = jobs.result(record.id, format, accept, api_key)
     return download(jobs.storage, file, headers={"X-Mslnet-Job": record.id})

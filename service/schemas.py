@@ -6,7 +6,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from worker.jobs import JobParameters, State
+from worker.jobs import JobParameters
+from worker.states import JobState
 
 
 class Problem(BaseModel):
@@ -69,7 +70,7 @@ class Job(BaseModel):
 
     id: str
     name: str | None
-    state: State
+    state: JobState
     stage: str | None = Field(
         description="the pipeline stage running now (read, simplify, graph, ...)"
     )

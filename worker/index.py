@@ -34,6 +34,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import NamedTuple
 
+from worker.states import EXPIRABLE_STATES, LIVE_STATES, JobState, sql_list
+
 #: seconds an admission slot is held for an upload that never finished (a killed API process)
 RESERVATION_TTL = 3600.0
 # The (..., created_at, id) indexes serve a listing's page from the index alone, in its order and
@@ -181,25 +183,25 @@ class JobIndex:
     def unfinished(self) -> list[IndexRow]:
         """Rows of queued and running jobs, oldest first (the sweep re-reads their records)."""
         rows = self._read(
-            "SELECT * FROM jobs WHERE state IN ('queued', 'running') ORDER BY created_at"
+            f"SELECT * FROM jobs WHERE state IN {sql_list(LIVE_STATES)} ORDER BY created_at"
         )
         return [IndexRow(*row) for row in rows]
 
     def due(self, now: float, purge_after: float) -> tuple[list[str], list[str]]:
         """(finished jobs past their expiry, expired jobs past ``purge_after`` more seconds)."""
         expire = self._read(
-            "SELECT id FROM jobs WHERE state IN ('succeeded', 'failed', 'cancelled') "
-            "AND expires_at < ?",
+            f"SELECT id FROM jobs WHERE state IN {sql_list(EXPIRABLE_STATES)} AND expires_at < ?",
             (now,),
         )
         purge = self._read(
-            "SELECT id FROM jobs WHERE state = 'expired' AND expires_at < ?", (now - purge_after,)
+            "SELECT id FROM jobs WHERE state = ? AND expires_at < ?",
+            (JobState.EXPIRED, now - purge_after),
         )
         return [i for (i,) in expire], [i for (i,) in purge]
 
     def finished_since(self, since: float) -> list[str]:
         rows = self._read(
-            "SELECT id FROM jobs WHERE finished_at >= ? AND state != 'expired'", (since,)
+            "SELECT id FROM jobs WHERE finished_at >= ? AND state != ?", (since, JobState.EXPIRED)
         )
         return [i for (i,) in rows]
 
@@ -209,7 +211,9 @@ class JobIndex:
         now = time.time() if now is None else now
         with self._write() as db:
             db.execute("DELETE FROM reservations WHERE at < ?", (now - RESERVATION_TTL,))
-            (queued,) = db.execute("SELECT count(*) FROM jobs WHERE state = 'queued'").fetchone()
+            (queued,) = db.execute(
+                "SELECT count(*) FROM jobs WHERE state = ?", (JobState.QUEUED,)
+            ).fetchone()
             (held,) = db.execute("SELECT count(*) FROM reservations").fetchone()
             if queued + held >= limit:
                 return None

@@ -10,18 +10,15 @@ from __future__ import annotations
 import re
 import uuid
 from datetime import datetime, timezone
-from typing import Literal, get_args
+from typing import Literal
 
 from pydantic import BaseModel, Field, create_model
 
 from mslcore.config import OPTIONS, OUTPUT_FORMATS, Option
 from mslcore.errors import Code
 from worker.index import IndexRow
+from worker.states import TERMINAL_STATES, JobState, TileState
 
-#: a job's states, declared once (the API's schema, the index and the metrics read them here)
-State = Literal["queued", "running", "succeeded", "failed", "cancelled", "expired"]
-STATES: tuple[str, ...] = get_args(State)
-TERMINAL_STATES = frozenset({"succeeded", "failed", "cancelled", "expired"})
 _JOB_ID = re.compile(r"^[0-9a-f]{32}$")
 
 
@@ -91,7 +88,7 @@ class TileRun(BaseModel):
     """One tile of a tiled job: who ran it (the Celery worker's ``name@host`` and the pid of its
     pool process), how often it was started, its last heartbeat."""
 
-    state: Literal["queued", "running", "done"] = "queued"
+    state: TileState = TileState.QUEUED
     worker: str | None = None
     pid: int | None = None
     attempts: int = 0
@@ -114,7 +111,7 @@ class JobRecord(BaseModel):
     id: str
     name: str | None = None
     owner: str | None = None  # the tenant (a hash of the creating API key; None: open API)
-    state: State = "queued"
+    state: JobState = JobState.QUEUED
     stage: str | None = None
     progress: float = 0.0
     n_points: int | None = None
@@ -171,7 +168,7 @@ def _public_tiles(tiles: TileProgress | None) -> dict | None:
         return None
     by_worker: dict[str, int] = {}
     for run in tiles.runs:
-        if run.state == "done" and run.worker:
+        if run.state == TileState.DONE and run.worker:
             by_worker[run.worker] = by_worker.get(run.worker, 0) + 1
     return {
         "total": tiles.total,
@@ -194,7 +191,7 @@ def public_record(record: JobRecord) -> dict:
     """The job as clients see it (``GET /v1/jobs/{id}`` and callbacks)."""
     base = f"/v1/jobs/{record.id}"
     links = {"self": base}
-    if record.state == "succeeded":
+    if record.state == JobState.SUCCEEDED:
         links["result"] = f"{base}/result"
         links.update({f"result_{fmt}": f"{base}/result?format={fmt}" for fmt in record.results})
         if record.parameters.curves:

@@ -11,7 +11,7 @@ be started, a job another worker took cannot be finished by the first.
       │                  │
       └─cancel─▶ cancelled   └─recover (worker silent)─▶ queued again | failed (worker_lost, timeout)
 
-A running job is cancelled by its worker (``end(..., "cancelled")``) once it sees the request.
+A running job is cancelled by its worker (``end(..., JobState.CANCELLED)``) once it sees the request.
 
 A job split into tiles (``worker.tiled``) runs in stages: its planner (``start``) sets
 ``tiles`` and the stage ``tiles``; each tile moves queued → running → done on its own
@@ -24,14 +24,19 @@ from __future__ import annotations
 
 from worker.jobs import FailureCode, JobError, JobRecord
 from worker.settings import Settings
+from worker.states import JobState, TileState
 
 
 def _ended(
-    record: JobRecord, state: str, now: float, settings: Settings, error: JobError | None = None
+    record: JobRecord,
+    state: JobState,
+    now: float,
+    settings: Settings,
+    error: JobError | None = None,
 ) -> JobRecord:
-    record.state, record.error = state, error
+    record.state, record.error = JobState(state), error
     record.finished_at, record.expires_at = now, now + settings.result_ttl
-    if state == "succeeded":
+    if state == JobState.SUCCEEDED:
         record.progress, record.stage = 1.0, None
     if record.callback_url:
         record.callback_state = "pending"
@@ -41,7 +46,7 @@ def _ended(
 def _given_up(record: JobRecord, what: str, now: float, settings: Settings) -> JobRecord:
     """→ failed ``worker_lost``: ``what`` says whose worker stopped how often."""
     error = JobError(code=FailureCode.WORKER_LOST, message=f"{what}; giving up")
-    return _ended(record, "failed", now, settings, error)
+    return _ended(record, JobState.FAILED, now, settings, error)
 
 
 def start(
@@ -59,15 +64,15 @@ def start(
     Past ``MSLNET_MAX_ATTEMPTS`` the job fails ``worker_lost`` instead; a job whose cancel was asked
     for ends ``cancelled`` without running.
     """
-    if record.finished or (record.state == "running" and record.worker != replaces):
+    if record.finished or (record.state == JobState.RUNNING and record.worker != replaces):
         return None
     record.attempts += 1
     if record.attempts > settings.max_attempts:
         what = f"the worker running this job stopped {record.attempts - 1} times"
         return _given_up(record, f"{what} (last on {record.worker})", now, settings)
     if cancel_asked:
-        return _ended(record, "cancelled", now, settings)
-    record.state, record.worker = "running", worker
+        return _ended(record, JobState.CANCELLED, now, settings)
+    record.state, record.worker = JobState.RUNNING, worker
     record.started_at, record.heartbeat_at = now, now
     record.stage, record.progress, record.error = None, 0.0, None
     return record
@@ -75,7 +80,7 @@ def start(
 
 def end(
     record: JobRecord,
-    state: str,
+    state: JobState,
     *,
     worker: str,
     now: float,
@@ -84,7 +89,7 @@ def end(
     **fields,
 ) -> JobRecord | None:
     """running on ``worker`` → ``state`` (succeeded, failed or cancelled), with result ``fields``."""
-    if record.state != "running" or record.worker != worker:
+    if record.state != JobState.RUNNING or record.worker != worker:
         return None
     for key, value in fields.items():
         setattr(record, key, value)
@@ -93,7 +98,7 @@ def end(
 
 def beat(record: JobRecord, *, worker: str, now: float, **fields) -> JobRecord | None:
     """A heartbeat (and progress ``fields``) of the job's own worker; nothing for anyone else."""
-    if record.state != "running" or record.worker != worker:
+    if record.state != JobState.RUNNING or record.worker != worker:
         return None
     for key, value in fields.items():
         setattr(record, key, value)
@@ -108,16 +113,21 @@ def cancel(record: JobRecord, *, now: float, settings: Settings) -> JobRecord | 
     if record.finished:
         return None
     record.cancel_requested = True
-    if record.state == "queued" or (record.tiles is not None and record.stage == "tiles"):
-        return _ended(record, "cancelled", now, settings)
+    if record.state == JobState.QUEUED or (record.tiles is not None and record.stage == "tiles"):
+        return _ended(record, JobState.CANCELLED, now, settings)
     return record
 
 
 def stop(
-    record: JobRecord, state: str, *, now: float, settings: Settings, error: JobError | None = None
+    record: JobRecord,
+    state: JobState,
+    *,
+    now: float,
+    settings: Settings,
+    error: JobError | None = None,
 ) -> JobRecord | None:
     """running (any worker: a tile of it) → ``state``: a tile failed or saw the cancel."""
-    if record.state != "running":
+    if record.state != JobState.RUNNING:
         return None
     if error is not None and record.tiles is not None:
         record.tiles.failed += 1
@@ -130,7 +140,7 @@ def tiles_planned(
 ) -> JobRecord | None:
     """running on its planner → stage ``tiles`` with ``tiles`` (a ``TileProgress``) queued;
     ``timings``: the planner's seconds per stage (the finished job reports them too)."""
-    if record.state != "running" or record.worker != worker:
+    if record.state != JobState.RUNNING or record.worker != worker:
         return None
     for run in tiles.runs:
         run.queued_at = now
@@ -155,31 +165,31 @@ def start_tile(
     Past ``MSLNET_MAX_ATTEMPTS`` starts of the tile the job fails ``worker_lost``.
     """
     tiles = record.tiles
-    if record.state != "running" or record.stage != "tiles" or tiles is None:
+    if record.state != JobState.RUNNING or record.stage != "tiles" or tiles is None:
         return None
-    if not 0 <= t < tiles.total or tiles.runs[t].state == "done":
+    if not 0 <= t < tiles.total or tiles.runs[t].state == TileState.DONE:
         return None
     run = tiles.runs[t]
-    if run.state == "running" and not owner_gone:
+    if run.state == TileState.RUNNING and not owner_gone:
         return None
     if cancel_asked:
-        return _ended(record, "cancelled", now, settings)
+        return _ended(record, JobState.CANCELLED, now, settings)
     run.attempts += 1
     if run.attempts > settings.max_attempts:
         tiles.failed += 1
         what = f"the worker running tile {t} stopped {run.attempts - 1} times"
         return _given_up(record, f"{what} (last {run.worker})", now, settings)
-    run.state, run.worker, run.pid, run.heartbeat_at = "running", worker, pid, now
+    run.state, run.worker, run.pid, run.heartbeat_at = TileState.RUNNING, worker, pid, now
     return record
 
 
 def beat_tile(record: JobRecord, t: int, *, pid: int, now: float) -> JobRecord | None:
     """A heartbeat of tile ``t``'s own process."""
     tiles = record.tiles
-    if record.state != "running" or tiles is None or not 0 <= t < tiles.total:
+    if record.state != JobState.RUNNING or tiles is None or not 0 <= t < tiles.total:
         return None
     run = tiles.runs[t]
-    if run.state != "running" or run.pid != pid:
+    if run.state != TileState.RUNNING or run.pid != pid:
         return None
     run.heartbeat_at = now
     return record
@@ -191,12 +201,12 @@ def tile_done(
     """Tile ``t`` → done (its answers are written); the last one sets the stage
     ``assembling`` with no worker. Done is done whoever ran it: a tile's answers are the same."""
     tiles = record.tiles
-    if record.state != "running" or record.stage != "tiles" or tiles is None:
+    if record.state != JobState.RUNNING or record.stage != "tiles" or tiles is None:
         return None
     run = tiles.runs[t]
-    if run.state == "done":
+    if run.state == TileState.DONE:
         return None
-    run.state, run.worker, run.pid, run.heartbeat_at = "done", worker, pid, now
+    run.state, run.worker, run.pid, run.heartbeat_at = TileState.DONE, worker, pid, now
     tiles.done += 1
     record.progress, record.heartbeat_at = progress, now
     if tiles.done == tiles.total:
@@ -206,7 +216,11 @@ def tile_done(
 
 def assemble(record: JobRecord, *, worker: str, now: float) -> JobRecord | None:
     """A job whose tiles are all done and no one assembles → assembled by ``worker``."""
-    if record.state != "running" or record.stage != "assembling" or record.worker is not None:
+    if (
+        record.state != JobState.RUNNING
+        or record.stage != "assembling"
+        or record.worker is not None
+    ):
         return None
     record.worker, record.heartbeat_at = worker, now
     return record
@@ -216,25 +230,25 @@ def recover_tiles(record: JobRecord, *, now: float, settings: Settings) -> JobRe
     """Each running tile whose process went silent → queued again (``queued_at`` = ``now``:
     the sweep queues its task); None when none did."""
     tiles = record.tiles
-    if record.state != "running" or record.stage != "tiles" or tiles is None:
+    if record.state != JobState.RUNNING or record.stage != "tiles" or tiles is None:
         return None
     silent_runs = [
         run
         for run in tiles.runs
-        if run.state == "running" and now - (run.heartbeat_at or now) > settings.stale_after
+        if run.state == TileState.RUNNING and now - (run.heartbeat_at or now) > settings.stale_after
     ]
     for run in silent_runs:
-        run.state, run.queued_at = "queued", now
+        run.state, run.queued_at = TileState.QUEUED, now
     return record if silent_runs else None
 
 
 def timed_out(record: JobRecord, *, now: float, settings: Settings) -> JobRecord | None:
     """running → failed ``timeout``: the hard time limit stopped the process that ran it."""
-    if record.state != "running":
+    if record.state != JobState.RUNNING:
         return None
     return _ended(
         record,
-        "failed",
+        JobState.FAILED,
         now,
         settings,
         JobError(
@@ -251,7 +265,7 @@ def silent(record: JobRecord, now: float, settings: Settings) -> bool:
     if record.stage == "tiles" and record.tiles is not None:
         return False
     last = record.heartbeat_at or record.started_at or now
-    return record.state == "running" and now - last > settings.stale_after
+    return record.state == JobState.RUNNING and now - last > settings.stale_after
 
 
 def recover(record: JobRecord, *, now: float, settings: Settings) -> JobRecord | None:
@@ -267,10 +281,10 @@ def recover(record: JobRecord, *, now: float, settings: Settings) -> JobRecord |
     if (record.heartbeat_at or started) - started >= limit:
         return timed_out(record, now=now, settings=settings)
     if record.attempts < settings.max_attempts and not record.cancel_requested:
-        record.state, record.stage, record.progress = "queued", None, 0.0
+        record.state, record.stage, record.progress = JobState.QUEUED, None, 0.0
         return record
     if record.cancel_requested:
-        return _ended(record, "cancelled", now, settings)
+        return _ended(record, JobState.CANCELLED, now, settings)
     what = (
         f"the worker running this job ({record.worker}) stopped answering for over "
         f"{settings.stale_after:g} s, {record.attempts} time(s)"
@@ -280,7 +294,7 @@ def recover(record: JobRecord, *, now: float, settings: Settings) -> JobRecord |
 
 def expire(record: JobRecord) -> JobRecord | None:
     """finished → expired: its files are deleted; the record stays for one more TTL."""
-    if not record.finished or record.state == "expired":
+    if not record.finished or record.state == JobState.EXPIRED:
         return None
-    record.state, record.results = "expired", []
+    record.state, record.results = JobState.EXPIRED, []
     return record

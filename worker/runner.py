@@ -21,6 +21,7 @@ from mslcore.errors import InputError
 from worker import lifecycle
 from worker.jobs import FailureCode, JobError, JobRecord
 from worker.settings import Settings
+from worker.states import JobState
 from worker.storage import Storage
 from worker.tiled import TiledJobs, pid_alive
 
@@ -98,7 +99,7 @@ class JobRunner:
         deadline = time.monotonic() + 3 * self.settings.heartbeat_interval + 1
         while time.monotonic() < deadline:
             current = self.storage.read(record.id)
-            if current is None or current.state != "running":
+            if current is None or current.state != JobState.RUNNING:
                 return False
             if time.time() - (current.heartbeat_at or 0) > 3 * self.settings.heartbeat_interval:
                 return False
@@ -110,12 +111,12 @@ class JobRunner:
         record = self.storage.read(job_id)
         if record is None or record.finished:
             return None
-        if record.state == "running" and self._owner_alive(record):
+        if record.state == JobState.RUNNING and self._owner_alive(record):
             log.warning(
                 "job %s is already running on %s; skipping this delivery", job_id, record.worker
             )
             return None
-        gone = record.worker if record.state == "running" else None
+        gone = record.worker if record.state == JobState.RUNNING else None
         if record.stage == "assembling" and record.worker is None:  # its tiles are all done
             updated = self.storage.update(
                 job_id, lambda r: lifecycle.assemble(r, worker=me, now=time.time())
@@ -133,14 +134,14 @@ class JobRunner:
             )
 
         updated = self.storage.update(job_id, change)
-        if updated is None or updated.state != "running" or updated.worker != me:
+        if updated is None or updated.state != JobState.RUNNING or updated.worker != me:
             if updated is not None and updated.finished:
                 self.notify_ended(updated)
             return None
         return updated
 
     def _finish(
-        self, job_id: str, me: str, state: str, error: JobError | None = None, **fields
+        self, job_id: str, me: str, state: JobState, error: JobError | None = None, **fields
     ) -> None:
         updated = self.storage.update(
             job_id,
@@ -206,15 +207,15 @@ class JobRunner:
         try:
             self._run(record, me)
         except JobCancelled:
-            self._finish(job_id, me, "cancelled")
+            self._finish(job_id, me, JobState.CANCELLED)
         except InputError as error:
             error = error.renamed(record.input_file, record.input_filename)
-            self._finish(job_id, me, "failed", JobError(code=error.code, message=str(error)))
+            self._finish(job_id, me, JobState.FAILED, JobError(code=error.code, message=str(error)))
         except self.timeout_errors:
             self._finish(
                 job_id,
                 me,
-                "failed",
+                JobState.FAILED,
                 JobError(
                     code=FailureCode.TIMEOUT,
                     message=f"the job ran past the time limit of {self.settings.task_soft_time_limit:g} s",
@@ -225,7 +226,7 @@ class JobRunner:
             self._finish(
                 job_id,
                 me,
-                "failed",
+                JobState.FAILED,
                 JobError(
                     code=FailureCode.INTERNAL,
                     # the data directory is the server's business, not the client's
@@ -288,7 +289,7 @@ class JobRunner:
         self._finish(
             record.id,
             me,
-            "succeeded",
+            JobState.SUCCEEDED,
             n_points=detection.n_points,
             n_sharp=detection.n_sharp,
             n_outliers=detection.n_outliers,

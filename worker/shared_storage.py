@@ -31,7 +31,8 @@ import numpy as np
 
 from worker.blobs import Blobs
 from worker.index import RESERVATION_TTL, IndexRow, Page, PageKey
-from worker.jobs import STATES, TERMINAL_STATES, JobRecord, index_row, valid_job_id
+from worker.jobs import JobRecord, index_row, valid_job_id
+from worker.states import EXPIRABLE_STATES, JobState
 from worker.storage import Storage
 
 _RESERVE = """
@@ -42,7 +43,6 @@ redis.call('ZADD', KEYS[1], ARGV[3], ARGV[4])
 return 1
 """
 #: the states a job can expire from
-_EXPIRABLE = TERMINAL_STATES - {"expired"}
 
 
 class RedisIndex:
@@ -142,9 +142,9 @@ class RedisIndex:
 
     def counts(self) -> dict[str, int]:
         with self.client.pipeline(transaction=False) as pipe:
-            for state in STATES:
+            for state in JobState:
                 pipe.zcard(f"{self.p}idx:s:{state}")
-            return {s: int(n) for s, n in zip(STATES, pipe.execute(), strict=True) if n}
+            return {s: int(n) for s, n in zip(JobState, pipe.execute(), strict=True) if n}
 
     def _rows(self, ids) -> list[IndexRow]:
         if not ids:
@@ -159,13 +159,15 @@ class RedisIndex:
 
     def due(self, now: float, purge_after: float) -> tuple[list[str], list[str]]:
         rows = self._rows(self.client.zrangebyscore(f"{self.p}idx:expires", "-inf", now))
-        expire = [r.id for r in rows if r.state in _EXPIRABLE]
-        purge = [r.id for r in rows if r.state == "expired" and r.expires_at < now - purge_after]
+        expire = [r.id for r in rows if r.state in EXPIRABLE_STATES]
+        purge = [
+            r.id for r in rows if r.state == JobState.EXPIRED and r.expires_at < now - purge_after
+        ]
         return expire, purge
 
     def finished_since(self, since: float) -> list[str]:
         rows = self._rows(self.client.zrangebyscore(f"{self.p}idx:finished", since, "+inf"))
-        return [r.id for r in rows if r.state != "expired"]
+        return [r.id for r in rows if r.state != JobState.EXPIRED]
 
     def reserve(self, limit: int, now: float | None = None) -> str | None:
         now = time.time() if now is None else now

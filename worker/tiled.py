@@ -37,6 +37,7 @@ import numpy as np
 
 from worker import lifecycle
 from worker.jobs import FailureCode, JobError, JobRecord, TileProgress, TileRun
+from worker.states import JobState, TileState
 from worker.storage import Storage
 
 log = logging.getLogger("mslnet.worker")
@@ -301,19 +302,25 @@ class TiledJobs:
         from mslcore.errors import InputError
 
         if isinstance(error, _Cancelled):
-            state, job_error = "cancelled", None
+            state, job_error = JobState.CANCELLED, None
         elif isinstance(error, self.runner.timeout_errors):
             limit = self.settings.task_soft_time_limit
             message = f"tile {t} ran past the time limit of {limit:g} s"
-            state, job_error = "failed", JobError(code=FailureCode.TIMEOUT, message=message)
+            state, job_error = JobState.FAILED, JobError(code=FailureCode.TIMEOUT, message=message)
         elif isinstance(error, InputError):
-            state, job_error = "failed", JobError(code=error.code, message=f"tile {t}: {error}")
+            state, job_error = (
+                JobState.FAILED,
+                JobError(code=error.code, message=f"tile {t}: {error}"),
+            )
         else:
             log.exception("tile %d of job %s failed", t, job_id)
             text = f"tile {t}: {type(error).__name__}: {error}".replace(
                 str(self.storage.root), "<data>"
             )
-            state, job_error = "failed", JobError(code=FailureCode.INTERNAL, message=text[:500])
+            state, job_error = (
+                JobState.FAILED,
+                JobError(code=FailureCode.INTERNAL, message=text[:500]),
+            )
         updated = self.storage.update(
             job_id,
             lambda r: lifecycle.stop(
@@ -331,7 +338,7 @@ class TiledJobs:
         if tiles is None or not 0 <= t < tiles.total:
             return False
         run = tiles.runs[t]
-        if run.state != "running":
+        if run.state != TileState.RUNNING:
             return False
         host = (run.worker or "").rpartition("@")[2]
         if host == socket.gethostname() and run.pid is not None:

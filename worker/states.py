@@ -1,0 +1,39 @@
+"""The states of a job and of a tile task, declared once: the job record, the index's SQL, the
+API's schema, the metrics and the lifecycle all read them here (a module of its own so that
+``worker.index``, which ``worker.jobs`` imports, can use them too)."""
+
+from enum import StrEnum
+
+
+class JobState(StrEnum):
+    """Where a job is; the string is what the API and the index store."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+    EXPIRED = "expired"
+
+
+class TileState(StrEnum):
+    """Where one tile task of a tiled job is."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    DONE = "done"
+
+
+#: the states a job never leaves (except to expire)
+TERMINAL_STATES = frozenset(
+    {JobState.SUCCEEDED, JobState.FAILED, JobState.CANCELLED, JobState.EXPIRED}
+)
+#: the states whose results (or reasons) are kept until their expiry
+EXPIRABLE_STATES = TERMINAL_STATES - {JobState.EXPIRED}
+#: the states the sweep watches (a worker may have died under them)
+LIVE_STATES = frozenset({JobState.QUEUED, JobState.RUNNING})
+
+
+def sql_list(states) -> str:
+    """``states`` as an SQL list literal in a fixed order, e.g. ``('queued', 'running')``."""
+    return "(" + ", ".join(f"'{s}'" for s in sorted(states)) + ")"
