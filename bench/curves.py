@@ -3,7 +3,7 @@
     python bench/curves.py [--sizes 100000] [--shapes 5,3,7] [--repeats 5]
                            [--truth-sizes 2000000,5000000]
 
-Per size and generated part (``mslcore.synthetic``, uniformly sampled, shape seeds ``--shapes``),
+Per size and generated part (``mslcore.training.synthetic``, uniformly sampled, shape seeds ``--shapes``),
 in one process after a warm-up: the median over ``--repeats`` runs of ``detect`` (full
 resolution), of ``trace_curves`` on its detection, and of a cKDTree k=7 query of the same points
 (the machine-independent floor the other benchmarks quote). Prints a markdown table and, per
@@ -48,7 +48,7 @@ def main() -> None:
     from mslcore.curves import trace_curves
     from mslcore.model import load_model
     from mslcore.pipeline import detect
-    from mslcore.synthetic import make_mesh
+    from mslcore.training.synthetic import make_mesh
 
     model = load_model()
     warm = np.random.default_rng(0).random((3000, 3)) * [1, 1, 0.01]
@@ -75,7 +75,7 @@ def truth(sizes: str, shape: int) -> None:
 
     from mslcore.curves import trace_curves
     from mslcore.result import Detection
-    from mslcore.synthetic import make_mesh, sample_cloud
+    from mslcore.training.synthetic import make_mesh, sample_cloud
 
     print("\n| points | sharp (truth) | curves | trace s | k=7 kNN s | peak MB |")
     print("|---|---|---|---|---|---|")

@@ -3,12 +3,12 @@
     python bench/curves_quality.py [--seeds 900800-900811] [--noise 0,0.0012]
                                    [--cache /tmp/curves-cache] [--per-part] [--losses]
 
-Generates the parts (``mslcore.synthetic.generate_clouds``: 20k points, uniform sampling, the
+Generates the parts (``mslcore.training.synthetic.generate_clouds``: 20k points, uniform sampling, the
 test sets' generator spec) on the given seeds (validation seeds only: ``VALIDATION_SEEDS``),
 detects them once with the shipped model as ``mslnet eval --curves`` does (standard band, the
 card's threshold, the model's normals) and caches each detection to ``--cache`` as ``.npz``, so
 a rerun only traces and scores. Prints, per noise level, the means of the
-``mslcore.curve_eval`` columns over the parts. ``--losses``: also the share of the true edge
+``mslcore.evaluation.curve_eval`` columns over the parts. ``--losses``: also the share of the true edge
 length within 1 h of the detected sharp points (what tracing could reach at best).
 """
 
@@ -28,7 +28,7 @@ COLUMNS = ("accuracy_h", "completeness", "fragmentation", "curve_ratio", "corner
 
 def seed_range(text: str) -> list[int]:
     """``"900800-900811"`` or ``"900800,900805"``: the seeds, all validation seeds."""
-    from mslcore.synthetic import VALIDATION_SEEDS
+    from mslcore.training.synthetic import VALIDATION_SEEDS
 
     seeds = []
     for part in text.split(","):
@@ -45,7 +45,7 @@ def cached_parts(seeds, noise: float, cache: Path):
     from mslcore.config import DetectConfig
     from mslcore.pipeline import detect
     from mslcore.result import Detection
-    from mslcore.synthetic import generate_clouds
+    from mslcore.training.synthetic import generate_clouds
 
     cache.mkdir(parents=True, exist_ok=True)
     model = config = None
@@ -91,7 +91,7 @@ def cached_parts(seeds, noise: float, cache: Path):
 
 def reach(segments, xyz, h) -> float:
     """Share of the true edge length within 1 h of the points ``xyz``."""
-    from mslcore.curve_eval import _sample_segments
+    from mslcore.evaluation.curve_eval import _sample_segments
 
     if not len(segments):
         return float("nan")
@@ -110,8 +110,8 @@ def main() -> None:
     parser.add_argument("--losses", action="store_true")
     args = parser.parse_args()
 
-    from mslcore.curve_eval import curve_metrics
     from mslcore.curves import trace_curves
+    from mslcore.evaluation.curve_eval import curve_metrics
 
     seeds = seed_range(args.seeds)
     print(

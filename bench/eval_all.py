@@ -58,7 +58,7 @@ def train_variants(
     names: list[str], cache: Path, train: TrainConfig, *, workers: int = 1, quiet: bool = False
 ) -> dict[str, Path]:
     """Train (or reuse) the models of the named variants; returns name -> checkpoint path."""
-    from mslcore.train import train_model
+    from mslcore.training.train import train_model
 
     cache.mkdir(parents=True, exist_ok=True)
     paths = {}
@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     paths = train_variants(names, args.cache, train, workers=args.workers, quiet=args.tiny)
 
-    from mslcore.evaluate import add_eval_command
+    from mslcore.evaluation.evaluate import add_eval_command
 
     eval_parser = argparse.ArgumentParser(prog="mslnet")
     add_eval_command(eval_parser.add_subparsers())

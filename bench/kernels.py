@@ -21,8 +21,8 @@ from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mslcore.benchmark import benchmark_cloud  # noqa: E402
 from mslcore.config import FEATURE_FIELDS, DetectConfig  # noqa: E402
+from mslcore.evaluation.benchmark import benchmark_cloud  # noqa: E402
 from mslcore.model import load_model  # noqa: E402
 from mslcore.pipeline import CHUNK_ROWS, compute_features  # noqa: E402
 from tests.reference_kernels import reference_describe  # noqa: E402
@@ -52,7 +52,7 @@ def detect_file_pair(points, model):
     descriptor kernels) against the pipeline as it is. The OpenMP wait policy is the process's
     own, the same for both."""
     from mslcore import pipeline
-    from mslcore.benchmark import write_benchmark_ply
+    from mslcore.evaluation.benchmark import write_benchmark_ply
     from mslcore.normals import pca_normals, robust_normals
 
     folder = Path(tempfile.mkdtemp())

@@ -10,7 +10,7 @@ import argparse
 import statistics
 import time
 
-from mslcore.benchmark import benchmark_cloud
+from mslcore.evaluation.benchmark import benchmark_cloud
 from mslcore.model import LoadedModel, read_checkpoint
 from mslcore.pipeline import detect
 

@@ -2,7 +2,7 @@
 
     python bench/outliers.py [--shapes 8] [--ratio 2.0] [--sizes 100000,1000000] [--repeats 3]
 
-Accuracy: generated validation parts (``mslcore.synthetic.VALIDATION_SEEDS``, never the test
+Accuracy: generated validation parts (``mslcore.training.synthetic.VALIDATION_SEEDS``, never the test
 seeds) of each condition, each with 0.5 % stray points added: half isolated anywhere in the
 bounding box grown by a tenth, half in floating groups of 3-8 points 4-10 h off the surface
 along its normal (h: the nominal spacing), none within 3 h of the surface. Reports the share
@@ -50,7 +50,7 @@ def score(flagged: np.ndarray, stray: np.ndarray) -> tuple[float, float]:
 
 def accuracy(shapes: int, ratio: float) -> None:
     from mslcore.outliers import find_outliers
-    from mslcore.synthetic import VALIDATION_SEEDS, generate_clouds
+    from mslcore.training.synthetic import VALIDATION_SEEDS, generate_clouds
 
     print("| condition | parts | stray recall (mean / worst) | surface flagged (mean / worst) |")
     print("|---|---|---|---|")
@@ -75,7 +75,7 @@ def accuracy(shapes: int, ratio: float) -> None:
 
 def cost(sizes: list[int], repeats: int, ratio: float) -> None:
     from mslcore.outliers import find_outliers
-    from mslcore.synthetic import make_mesh, sample_cloud
+    from mslcore.training.synthetic import make_mesh, sample_cloud
 
     print("\n| points | find_outliers (s) | kNN k=7 (s) | ratio |")
     print("|---|---|---|---|")

@@ -3,7 +3,7 @@
     python bench/scale.py [--sizes 1000000,5000000,20000000] [--shape 5] [--whole-max 1000000]
                           [--tile-points N]
 
-Per size: a uniformly sampled generated part (``mslcore.synthetic``, shape ``--shape``) is written
+Per size: a uniformly sampled generated part (``mslcore.training.synthetic``, shape ``--shape``) is written
 as a binary PLY; a fresh child process loads the model, warms the kernels up on 3,000 points, then
 times ``detect_file`` (read, detect in tiles, write a labeled PLY) and, in the same process, a
 cKDTree k=7 query of the same points (the machine-independent floor: ``ratio``; queried in
@@ -50,7 +50,7 @@ print(json.dumps({"seconds": seconds, "knn": knn, "tiles": result.tiles,
 
 def make_part(n_points: int, shape: int):
     """(points, labels) of a uniformly sampled generated part, labels by the BENCHMARK rule."""
-    from mslcore.synthetic import make_mesh, sharp_labels
+    from mslcore.training.synthetic import make_mesh, sharp_labels
 
     mesh, segments = make_mesh(shape)
     points, _ = mesh.sample(n_points, return_index=True, seed=shape)
@@ -91,7 +91,7 @@ def read_labels(path: Path) -> np.ndarray:
 
 def main() -> None:
     from mslcore.config import DetectConfig
-    from mslcore.metrics import confusion, f1_score
+    from mslcore.evaluation.metrics import confusion, f1_score
 
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--sizes", default="1000000,5000000,20000000")

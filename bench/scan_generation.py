@@ -12,7 +12,7 @@ import argparse
 import statistics
 import time
 
-from mslcore.synthetic import TEST_SETS, make_mesh, sample_cloud
+from mslcore.training.synthetic import TEST_SETS, make_mesh, sample_cloud
 
 
 def main() -> None:

@@ -15,7 +15,7 @@ import argparse
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mslcore.synthetic import VALIDATION_SEEDS, generate_clouds
+from mslcore.training.synthetic import VALIDATION_SEEDS, generate_clouds
 
 SEED_OFFSET = 60_000  # clear of training's validation seeds and the eval's calibration seeds
 

@@ -14,7 +14,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from mslcore.benchmark import format_table, run_speed_benchmark, write_benchmark_ply
+from mslcore.evaluation.benchmark import format_table, run_speed_benchmark, write_benchmark_ply
 
 
 def cli_seconds(source: Path, target: Path, repeats: int) -> float:

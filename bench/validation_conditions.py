@@ -13,10 +13,10 @@ import argparse
 
 import numpy as np
 
-from mslcore.metrics import f1_score
+from mslcore.evaluation.metrics import f1_score
 from mslcore.model import load_model
 from mslcore.pipeline import detect
-from mslcore.synthetic import TEST_SETS, VALIDATION_SEEDS, generate_clouds
+from mslcore.training.synthetic import TEST_SETS, VALIDATION_SEEDS, generate_clouds
 
 CONDITIONS = ("clean", "noise012", "noise030", "sparse", "nonuniform", "scan", "sparse1k")
 EXTRA_SPECS = {"sparse1k": {"n_points": 1024, "sampling": "uniform", "noise": 0.0}}

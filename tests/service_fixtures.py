@@ -243,7 +243,7 @@ class ApiServer:
 # -- clouds --------------------------------------------------------------------------------------
 def generated_part(n: int, seed: int) -> np.ndarray:
     """(n, 3) float32 points sampled on generated CAD part ``seed`` (sharp edges and faces)."""
-    from mslcore.synthetic import make_mesh, sample_cloud
+    from mslcore.training.synthetic import make_mesh, sample_cloud
 
     mesh, segments = make_mesh(seed)
     return sample_cloud(mesh, segments, n, seed=seed).points.astype(np.float32)

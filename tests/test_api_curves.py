@@ -11,7 +11,7 @@ import ezdxf
 import httpx
 import pytest
 
-from mslcore.synthetic import TEST_SETS, make_cloud
+from mslcore.training.synthetic import TEST_SETS, make_cloud
 from tests.service_fixtures import ApiServer, assert_problem, ply_bytes, wait_for_job
 
 

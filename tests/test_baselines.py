@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mslcore import baselines, datasets
+from mslcore.evaluation import baselines, datasets
 
 
 def _cube_surface(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -72,7 +72,7 @@ def test_best_threshold_finds_the_separating_score():
     assert 0.3 < threshold <= 0.7
     # an edge-free cloud where nothing is found has no F1 (metrics.f1_score's rule): the mean
     # is over the clouds with edges, not lifted by "perfect" empty ones
-    from mslcore.metrics import f1_score
+    from mslcore.evaluation.metrics import f1_score
 
     scores.append(np.array([0.9, 0.2, 0.8, 0.1]))
     labels.append(np.array([1, 1, 0, 0], bool))
@@ -182,7 +182,7 @@ def test_other_real_readers():
 @needs_data
 def test_stored_peers_scored_by_our_metrics_reproduce_the_authors_table():
     """SHREC model 01: our cloud_metrics on the stored predictions give the PCEDNet site's row."""
-    from mslcore.metrics import cloud_metrics
+    from mslcore.evaluation.metrics import cloud_metrics
 
     cloud = next(datasets.real_set("pced-shrec"))
     assert cloud.name == "shrec/01"

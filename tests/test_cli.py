@@ -9,8 +9,8 @@ import pytest
 import torch
 from plyfile import PlyData
 
-from mslcore.metrics import f1_score
-from mslcore.synthetic import TEST_SETS, make_cloud
+from mslcore.evaluation.metrics import f1_score
+from mslcore.training.synthetic import TEST_SETS, make_cloud
 
 
 def mslnet(*args, cwd=None):

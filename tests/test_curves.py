@@ -11,11 +11,11 @@ import pytest
 import trimesh
 
 from mslcore import InputError, trace_curves
-from mslcore.curve_eval import curve_metrics, true_curves
 from mslcore.curves_io import CURVE_FORMATS, curves_path, write_curves
+from mslcore.evaluation.curve_eval import curve_metrics, true_curves
 from mslcore.pipeline import detect
 from mslcore.result import Detection
-from mslcore.synthetic import TEST_SETS, make_cloud
+from mslcore.training.synthetic import TEST_SETS, make_cloud
 
 
 @pytest.fixture(scope="module")

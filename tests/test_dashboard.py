@@ -24,7 +24,7 @@ if not CHROMIUM.is_file():
 from PIL import Image  # noqa: E402
 from playwright.sync_api import Page, expect, sync_playwright  # noqa: E402
 
-from mslcore.synthetic import make_cloud  # noqa: E402
+from mslcore.training.synthetic import make_cloud  # noqa: E402
 from tests.conftest import TEST_API_KEY  # noqa: E402
 from tests.service_fixtures import ply_bytes, read_ply_table, wait_for_job  # noqa: E402
 

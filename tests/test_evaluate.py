@@ -8,8 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from mslcore import DetectConfig, evaluate
-from mslcore.metrics import cloud_metrics, roc_auc
+from mslcore import DetectConfig
+from mslcore.evaluation import evaluate
+from mslcore.evaluation.metrics import cloud_metrics, roc_auc
 from mslcore.model import DEFAULT_MODEL
 
 
@@ -168,9 +169,9 @@ def test_eval_leaves_out_the_thin_row_of_a_model_without_one(tmp_path):
 
 
 def test_a_models_rows_share_one_detection_per_cloud():
-    from mslcore.evaluate import SharedDetection, model_method
+    from mslcore.evaluation.evaluate import SharedDetection, model_method
     from mslcore.pipeline import detect
-    from mslcore.synthetic import make_cloud
+    from mslcore.training.synthetic import make_cloud
 
     shared = SharedDetection()
     standard = model_method("mslnet", shared=shared)

@@ -4,10 +4,10 @@
 import numpy as np
 import pytest
 
-from mslcore.benchmark import benchmark_cloud
 from mslcore.config import FEATURES, DetectConfig
 from mslcore.descriptors import cnc_descriptors, neighbourhood_eigenvalues
 from mslcore.din import din_neighbourhoods
+from mslcore.evaluation.benchmark import benchmark_cloud
 from mslcore.graph import laplace_graph
 from mslcore.pipeline import compute_features
 from tests.reference_kernels import _descriptor_kernel, _eigen_kernel, reference_describe

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from mslcore import DetectConfig, InputError, detect
-from mslcore.metrics import f1_score
-from mslcore.synthetic import TEST_SETS, make_cloud
+from mslcore.evaluation.metrics import f1_score
+from mslcore.training.synthetic import TEST_SETS, make_cloud
 
 SEED = TEST_SETS["clean"]["seeds"][3]
 
@@ -201,8 +201,8 @@ def test_input_normals_are_required_when_asked_for(cloud):
 def test_estimated_spacing_is_the_nominal_spacing_whatever_the_sampling(sampling):
     from scipy.spatial import cKDTree
 
-    from mslcore import synthetic as syn
     from mslcore.features import estimated_spacing
+    from mslcore.training import synthetic as syn
 
     mesh, segments = syn.make_mesh(SEED)
     cloud = syn.sample_cloud(mesh, segments, 10_000, sampling=sampling, seed=2)

@@ -1,4 +1,4 @@
-"""Tests of the scanner simulation (mslcore.scan): count, determinism, stray points, noise,
+"""Tests of the scanner simulation (mslcore.training.scan): count, determinism, stray points, noise,
 labels, occlusion and misregistration."""
 
 import numpy as np
@@ -6,8 +6,8 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from mslcore import synthetic as syn
-from mslcore.scan import Scan, ScanOptions, distance_to_mesh, scan_cloud, simulate_scan
+from mslcore.training import synthetic as syn
+from mslcore.training.scan import Scan, ScanOptions, distance_to_mesh, scan_cloud, simulate_scan
 
 N = 4_000
 SEED = 1_300_007
@@ -201,7 +201,7 @@ def test_scan_is_a_sampling_of_the_generator_and_a_test_set():
 
 def test_training_can_mix_in_scans_which_keep_their_own_noise():
     from mslcore.config import TrainConfig
-    from mslcore.train import _training_clouds, check_samplings
+    from mslcore.training.train import _training_clouds, check_samplings
 
     assert "scan" not in TrainConfig().samplings  # an option, not the default
     train = TrainConfig(samplings=("uniform", "scan"), noise_levels=(0.003,))

@@ -9,7 +9,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from mslcore import synthetic as syn
+from mslcore.training import synthetic as syn
 
 SIDE = 1 / np.sqrt(3)  # a cube with bbox diagonal 1
 

@@ -5,9 +5,9 @@ import pytest
 import scipy.sparse as sp
 
 from mslcore import DetectConfig, detect
-from mslcore.metrics import f1_score
-from mslcore.synthetic import make_mesh, sample_cloud
+from mslcore.evaluation.metrics import f1_score
 from mslcore.tiles import plan_tiles, tile_region
+from mslcore.training.synthetic import make_mesh, sample_cloud
 
 
 def test_plan_puts_every_point_in_exactly_one_box_of_at_most_tile_points():

@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from mslcore.metrics import f1_score
-from mslcore.train import choose_threshold
+from mslcore.evaluation.metrics import f1_score
+from mslcore.training.train import choose_threshold
 
 
 def test_threshold_f1_leaves_out_clouds_with_nothing_to_find_and_nothing_found():
@@ -34,7 +34,7 @@ def test_distillation_targets_mix_the_teachers_probability_with_the_label():
 
     from mslcore.config import DetectConfig
     from mslcore.model import LoadedModel, MSLNet
-    from mslcore.train import training_targets
+    from mslcore.training.train import training_targets
 
     torch.manual_seed(0)
     net = MSLNet(scales=(8,), n_features=1, hidden=(8,), embed=4, thin_head=True)

@@ -165,7 +165,7 @@ def test_end_to_end_labels_match_ground_truth(client, model_path):
         pytest.skip(
             "no shipped model (mslcore/weights/mslnet-default.pt): the F1 floor needs a trained model"
         )
-    from mslcore.synthetic import make_cloud
+    from mslcore.training.synthetic import make_cloud
 
     cloud = make_cloud(3, n_points=8000)
     job = submit(client, cloud.points)

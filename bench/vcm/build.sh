@@ -2,7 +2,7 @@
 # Build the VCM tool against Debian's CGAL (header-only, >= 5) and Eigen:
 #   apt-get install g++ libcgal-dev libeigen3-dev
 #   sh bench/vcm/build.sh [OUTPUT]      (default ~/.cache/mslnet/vcm/vcm_tool)
-# mslcore.baselines.build_vcm_tool() runs this on first use; the binary is never committed.
+# mslcore.evaluation.baselines.build_vcm_tool() runs this on first use; the binary is never committed.
 set -eu
 here=$(cd "$(dirname "$0")" && pwd)
 out=${1:-${MSLNET_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/mslnet}/vcm/vcm_tool}

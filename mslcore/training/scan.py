@@ -29,7 +29,7 @@ from numba import njit, prange
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from mslcore.synthetic import LabeledCloud, _sample_surface, sharp_labels
+from mslcore.training.synthetic import LabeledCloud, _sample_surface, sharp_labels
 
 __all__ = ["Scan", "ScanOptions", "distance_to_mesh", "scan_cloud", "simulate_scan"]
 

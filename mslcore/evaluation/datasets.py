@@ -72,7 +72,7 @@ def data_root() -> Path:
     env = os.environ.get("MSLNET_DATA")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parent.parent.parent / "shared" / "data"
+    return Path(__file__).resolve().parents[3] / "shared" / "data"
 
 
 def _normalise(points: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
@@ -150,7 +150,7 @@ def fandisk(root: Path, *, noisy: bool = False) -> Iterator[RealCloud]:
     """Hoppe's fandisk, vertices labeled by the BENCHMARK rule (dihedral angle > 30°, band 1.0 h)."""
     import trimesh
 
-    from mslcore.synthetic import mesh_sharp_segments, sharp_labels
+    from mslcore.training.synthetic import mesh_sharp_segments, sharp_labels
 
     clean = trimesh.load(root / "fandisk" / "fandisk.off", process=False)
     vertices = _normalise(clean.vertices)

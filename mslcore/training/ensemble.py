@@ -17,7 +17,7 @@ from tqdm import tqdm
 from mslcore import __version__
 from mslcore.config import TrainConfig
 from mslcore.model import LoadedModel, read_checkpoint, save_model
-from mslcore.train import pick_thresholds, record_thresholds, threshold_clouds
+from mslcore.training.train import pick_thresholds, record_thresholds, threshold_clouds
 
 
 def combine(

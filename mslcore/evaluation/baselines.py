@@ -32,7 +32,7 @@ __all__ = [
     "vcm_scores",
 ]
 
-VCM_SOURCE = Path(__file__).resolve().parent.parent / "bench" / "vcm"
+VCM_SOURCE = Path(__file__).resolve().parents[2] / "bench" / "vcm"
 """``vcm_tool.cpp`` and ``build.sh`` (present in a source checkout, not in a wheel)."""
 
 

@@ -39,7 +39,7 @@ BAND = 1.0
 """A point is sharp iff within ``BAND * h`` of a sharp curve."""
 
 SAMPLINGS = ("uniform", "blue", "nonuniform", "scan")
-"""``"scan"``: a simulated multi-view range scan (``mslcore.scan``): occlusion, range noise,
+"""``"scan"``: a simulated multi-view range scan (``mslcore.training.scan``): occlusion, range noise,
 holes, stray points, one view misregistered."""
 
 TRAINING_SEEDS = range(0, 900_000)
@@ -83,7 +83,7 @@ TEST_SETS: dict[str, dict] = {
         "sampling": "nonuniform",
         "noise": 0.0,
     },
-    # a simulated scan (mslcore.scan.ScanOptions defaults): its noise is the sensor's range noise
+    # a simulated scan (mslcore.training.scan.ScanOptions defaults): its noise is the sensor's range noise
     "scan": {
         "seeds": range(1_300_000, 1_300_100),
         "n_points": 20_000,
@@ -640,7 +640,7 @@ def sample_cloud(
         Number of points (exact).
     sampling : {"uniform", "blue", "nonuniform", "scan"}
         Random, Poisson-disk-like, density ramped ``NONUNIFORM_RATIO``× along a random axis, or a
-        simulated scan (``mslcore.scan.scan_cloud`` with its default options; ``stray`` set).
+        simulated scan (``mslcore.training.scan.scan_cloud`` with its default options; ``stray`` set).
     noise : float
         Gaussian σ per axis as a fraction of the bbox diagonal; moves points, never labels (for a
         scan, on top of its own range noise).
@@ -663,7 +663,7 @@ def sample_cloud(
     if name is None:
         name = f"mesh-{seed}-{sampling}-n{noise:g}"
     if sampling == "scan":
-        from mslcore.scan import scan_cloud
+        from mslcore.training.scan import scan_cloud
 
         cloud = scan_cloud(mesh, sharp_segments, n_points, seed=seed, name=name)
         if noise > 0:
@@ -752,7 +752,14 @@ def _context():
     if sys.platform.startswith("linux") and "forkserver" in mp.get_all_start_methods():
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload(
-            ["numpy", "scipy.spatial", "trimesh", "manifold3d", "mslcore.synthetic", "mslcore.scan"]
+            [
+                "numpy",
+                "scipy.spatial",
+                "trimesh",
+                "manifold3d",
+                "mslcore.training.synthetic",
+                "mslcore.training.scan",
+            ]
         )
         return ctx
     return mp.get_context("spawn")

@@ -353,7 +353,7 @@ def _add_train(sub) -> None:
 
 def _run_train(args) -> int:
     from mslcore.config import DetectConfig, TrainConfig
-    from mslcore.train import check_samplings, load_teacher, train_model
+    from mslcore.training.train import check_samplings, load_teacher, train_model
 
     try:
         config = DetectConfig(
@@ -420,7 +420,7 @@ def _add_threshold(sub) -> None:
 
 
 def _run_threshold(args) -> int:
-    from mslcore.train import rethreshold
+    from mslcore.training.train import rethreshold
 
     if not args.model.is_file():
         return _fail(f"model file not found: {args.model}", EXIT_BAD_INPUT)
@@ -471,7 +471,7 @@ def _add_ensemble(sub) -> None:
 
 
 def _run_ensemble(args) -> int:
-    from mslcore.ensemble import combine
+    from mslcore.training.ensemble import combine
 
     try:
         card = combine(
@@ -503,7 +503,7 @@ def _add_bench(sub) -> None:
 
 
 def _run_bench(args) -> int:
-    from mslcore.benchmark import format_table, run_speed_benchmark
+    from mslcore.evaluation.benchmark import format_table, run_speed_benchmark
 
     results = run_speed_benchmark([int(s) for s in args.sizes.split(",")], repeats=args.repeats)
     print(format_table(results))
@@ -543,7 +543,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_threshold(sub)
     _add_ensemble(sub)
     _add_bench(sub)
-    from mslcore.evaluate import add_eval_command
+    from mslcore.evaluation.evaluate import add_eval_command
 
     add_eval_command(sub)
     _plugins(sub)
@@ -560,7 +560,3 @@ def main(argv: list[str] | None = None) -> int:
         return _fail("out of memory; lower --target-points or split the cloud", EXIT_FAILED)
     except Exception as exc:  # the last line of defence: one line, never a traceback
         return _fail(f"unexpected {type(exc).__name__}: {exc}", EXIT_FAILED)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -22,7 +22,7 @@ import numpy as np
 
 def benchmark_cloud(n_points: int, seed: int = 7) -> np.ndarray:
     """A CAD-like test cloud of n points (a generated shape, surface-sampled)."""
-    from mslcore.synthetic import make_mesh
+    from mslcore.training.synthetic import make_mesh
 
     mesh, _ = make_mesh(seed)
     rng = np.random.default_rng(seed)
@@ -80,7 +80,7 @@ def run_speed_benchmark(sizes: list[int], repeats: int = 3) -> list[dict]:
     results = []
     for n in sizes:
         out = subprocess.run(
-            [sys.executable, "-m", "mslcore.benchmark", str(n), str(repeats)],
+            [sys.executable, "-m", "mslcore.evaluation.benchmark", str(n), str(repeats)],
             check=True,
             capture_output=True,
             text=True,

@@ -1,11 +1,11 @@
 """``mslnet eval``: the accuracy tables of BENCHMARK.md, one per test set, a row per method.
 
-Sets: the generated ones (``mslcore.synthetic.TEST_SETS``, fixed seeds) and the labeled real
-models of ``../shared/data`` (``mslcore.datasets``). Methods: our model(s) at the model card's
+Sets: the generated ones (``mslcore.training.synthetic.TEST_SETS``, fixed seeds) and the labeled real
+models of ``../shared/data`` (``mslcore.evaluation.datasets``). Methods: our model(s) at the model card's
 threshold (``mslnet-thin``: the thin-band output, when the model has one), PCA surface variation
 and CGAL's VCM (parameter and threshold calibrated on the generator's *validation* seeds, never
 on a test set), and the stored predictions of other methods where a set has them, all scored by
-``mslcore.metrics.cloud_metrics`` on the same points.
+``mslcore.evaluation.metrics.cloud_metrics`` on the same points.
 
 Columns follow the paper's Table II (D_P, D_G, D_mean, Accuracy, Precision, Recall, FPR) plus F1,
 MCC and AUC, each the mean over the clouds of a set. Precision is TP/(TP+FP), what the paper's
@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mslcore.metrics import cloud_metrics
+from mslcore.evaluation.metrics import cloud_metrics
 
 __all__ = [
     "COLUMNS",
@@ -162,7 +162,7 @@ def synthetic_clouds(
     name: str, *, n_shapes: int | None, n_points: int | None = None, workers: int = 1
 ) -> Iterator[EvalCloud]:
     """A generated test set (``TEST_SETS[name]``); ``n_points`` overrides its size (``--quick``)."""
-    from mslcore.synthetic import TEST_SETS
+    from mslcore.training.synthetic import TEST_SETS
 
     spec = TEST_SETS[name]
     for cloud in _spec_clouds(spec, list(spec["seeds"])[:n_shapes], n_points, workers):
@@ -171,7 +171,7 @@ def synthetic_clouds(
 
 def _spec_clouds(spec: dict, seeds, n_points: int | None, workers: int):
     """Generated clouds of a ``TEST_SETS`` spec on the given seeds (a failed shape is skipped)."""
-    from mslcore.synthetic import generate_clouds
+    from mslcore.training.synthetic import generate_clouds
 
     return generate_clouds(
         seeds,
@@ -191,7 +191,7 @@ def validation_clouds(
     ``condition`` is a ``TEST_SETS`` name, or ``"mixed"``: the clean, noise012, sparse and
     nonuniform specs in turn (for the real sets, whose conditions are unknown).
     """
-    from mslcore.synthetic import TEST_SETS, VALIDATION_SEEDS
+    from mslcore.training.synthetic import TEST_SETS, VALIDATION_SEEDS
 
     names = ("clean", "noise012", "sparse", "nonuniform") if condition == "mixed" else (condition,)
     start = VALIDATION_SEEDS.start + CALIBRATION_OFFSET
@@ -215,8 +215,8 @@ def set_clouds(
     data_root: str | Path | None = None,
 ) -> Iterator[EvalCloud]:
     """The clouds of a generated or real set."""
-    from mslcore.datasets import real_set
-    from mslcore.synthetic import TEST_SETS
+    from mslcore.evaluation.datasets import real_set
+    from mslcore.training.synthetic import TEST_SETS
 
     if name in TEST_SETS:
         yield from synthetic_clouds(
@@ -229,7 +229,7 @@ def set_clouds(
 
 def calibration_condition(set_name: str) -> str:
     """The generator condition whose validation seeds calibrate the baselines for a set."""
-    from mslcore.synthetic import TEST_SETS
+    from mslcore.training.synthetic import TEST_SETS
 
     return set_name if set_name in TEST_SETS else "mixed"
 
@@ -326,7 +326,7 @@ class Calibrator:
         return self._clouds[condition]
 
     def choose(self, method: str, condition: str, score, parameters) -> dict:
-        from mslcore.baselines import calibrate
+        from mslcore.evaluation.baselines import calibrate
 
         key = f"{method}|{condition}|{self.n_shapes}|{self.n_points or 'full'}|{list(parameters)}"
         if key not in self._stored:
@@ -340,7 +340,7 @@ class Calibrator:
 
 def baseline_method(name: str, condition: str, calibrator: Calibrator) -> Method:
     """PCA surface variation (``"pca"``) or CGAL VCM (``"vcm"``), calibrated for a condition."""
-    from mslcore import baselines
+    from mslcore.evaluation import baselines
 
     if name == "pca":
         grid = PCA_K[2:3] if calibrator.quick else PCA_K
@@ -499,7 +499,7 @@ def _cell(value) -> str:
 
 def format_markdown(summaries: Sequence[dict], *, header: str = "") -> str:
     """One markdown table per set, in the paper's Table II layout plus F1, MCC and AUC."""
-    from mslcore.datasets import CONVENTIONS, PEER_NAMES
+    from mslcore.evaluation.datasets import CONVENTIONS, PEER_NAMES
 
     lines = [header] if header else []
     lines.append(
@@ -599,8 +599,8 @@ def plot_curves(results: Sequence[SetResult], roc_path: Path, reliability_path: 
 
 
 def _all_sets() -> tuple[str, ...]:
-    from mslcore.datasets import REAL_SETS
-    from mslcore.synthetic import TEST_SETS
+    from mslcore.evaluation.datasets import REAL_SETS
+    from mslcore.training.synthetic import TEST_SETS
 
     return (*TEST_SETS, *REAL_SETS)
 
@@ -717,7 +717,7 @@ def build_methods(args, condition: str, calibrator: Calibrator, models: dict) ->
 def _curve_tables(args, sets, n_shapes, model_path, out: Path, started: str) -> str:
     """``--curves``: score traced curves on the generated sets; writes curves.json, answers the
     markdown table."""
-    from mslcore.curve_eval import curve_sets, format_curves_markdown
+    from mslcore.evaluation.curve_eval import curve_sets, format_curves_markdown
 
     shared = SharedDetection(model_path, args.device)
     tables = curve_sets(
@@ -779,7 +779,7 @@ def run(args) -> int:
         print(f"mslnet eval: error: {exc}", file=sys.stderr)
         return 2
 
-    from mslcore.synthetic import TEST_SETS
+    from mslcore.training.synthetic import TEST_SETS
 
     results, summaries = [], []
     started = time.strftime("%Y-%m-%d %H:%M")

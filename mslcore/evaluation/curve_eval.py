@@ -199,9 +199,9 @@ def curve_sets(
     """``mslnet eval --curves``: per generated set, trace the model's detections (standard band,
     the card's threshold) and score the curves; real sets have no curve truth and are skipped."""
     from mslcore.config import DetectConfig
-    from mslcore.evaluate import _spec_clouds
+    from mslcore.evaluation.evaluate import _spec_clouds
     from mslcore.pipeline import detect
-    from mslcore.synthetic import TEST_SETS
+    from mslcore.training.synthetic import TEST_SETS
 
     config = DetectConfig(normals=normals, device=device)
     tables = []

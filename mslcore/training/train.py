@@ -25,7 +25,7 @@ from mslcore import __version__
 from mslcore.config import FEATURE_VERSION, THIN_BAND, DetectConfig, TrainConfig
 from mslcore.model import LoadedModel, MSLNet, load_model, rewrite_card, save_model
 from mslcore.pipeline import compute_features, detect_bands
-from mslcore.synthetic import (
+from mslcore.training.synthetic import (
     SAMPLINGS,
     TRAINING_SEEDS,
     VALIDATION_SEEDS,
@@ -498,7 +498,7 @@ def train_model(
         "threshold": threshold,
         "min_feature_points": min_points,
         "command": command,
-        "data": f"{train.n_shapes} generated CAD shapes (mslcore.synthetic, seeds {train_seeds.start}-"
+        "data": f"{train.n_shapes} generated CAD shapes (mslcore.training.synthetic, seeds {train_seeds.start}-"
         f"{train_seeds.stop - 1}), samplings {list(train.samplings)}, noise levels {list(train.noise_levels)}, "
         f"{SIZES[0]}-{SIZES[1]} points; {len(x)} balanced samples",
         "validation": {
