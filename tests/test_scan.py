@@ -7,6 +7,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from mslcore.training import synthetic as syn
+from mslcore.training.sampling import sample_surface
 from mslcore.training.scan import Scan, ScanOptions, distance_to_mesh, scan_cloud, simulate_scan
 
 N = 4_000
@@ -27,7 +28,7 @@ def scan(shape) -> Scan:
 @pytest.fixture(scope="module")
 def dense(shape) -> cKDTree:
     """A dense surface sample (~0.2 h apart) to measure distances to the surface."""
-    points, _ = syn._sample_surface(shape[0], 100 * N, np.random.default_rng(0))
+    points, _ = sample_surface(shape[0], 100 * N, np.random.default_rng(0))
     return cKDTree(points)
 
 
@@ -137,7 +138,7 @@ def test_every_point_is_visible_from_its_sensor(shape, scan):
     sensor = scan.sensors[view]
     assert not _segment_hits(sensor, cloud.clean_points[pick], triangles).any()
     # the check has teeth: many uniform surface samples are hidden from that sensor
-    others, _ = syn._sample_surface(mesh, 150, rng)
+    others, _ = sample_surface(mesh, 150, rng)
     assert _segment_hits(sensor, others, triangles).mean() > 0.3
     # and the view's normals face its sensor
     towards = np.einsum("ij,ij->i", sensor - cloud.clean_points[mine], cloud.normals[mine])

@@ -22,7 +22,7 @@ import numpy as np
 
 def benchmark_cloud(n_points: int, seed: int = 7) -> np.ndarray:
     """A CAD-like test cloud of n points (a generated shape, surface-sampled)."""
-    from mslcore.training.synthetic import make_mesh
+    from mslcore.training.shapes import make_mesh
 
     mesh, _ = make_mesh(seed)
     rng = np.random.default_rng(seed)

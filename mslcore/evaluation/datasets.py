@@ -150,7 +150,7 @@ def fandisk(root: Path, *, noisy: bool = False) -> Iterator[RealCloud]:
     """Hoppe's fandisk, vertices labeled by the BENCHMARK rule (dihedral angle > 30°, band 1.0 h)."""
     import trimesh
 
-    from mslcore.training.synthetic import mesh_sharp_segments, sharp_labels
+    from mslcore.training.labels import mesh_sharp_segments, sharp_labels
 
     clean = trimesh.load(root / "fandisk" / "fandisk.off", process=False)
     vertices = _normalise(clean.vertices)

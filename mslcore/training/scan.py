@@ -29,7 +29,8 @@ from numba import njit, prange
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from mslcore.training.synthetic import LabeledCloud, _sample_surface, sharp_labels
+from mslcore.training.labels import LabeledCloud, sharp_labels
+from mslcore.training.sampling import sample_surface
 
 __all__ = ["Scan", "ScanOptions", "distance_to_mesh", "scan_cloud", "simulate_scan"]
 
@@ -392,7 +393,7 @@ def _holes(
     mesh: trimesh.Trimesh, diagonal: float, options: ScanOptions, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
     count = int(rng.integers(options.holes[0], options.holes[1] + 1))
-    centres, _ = _sample_surface(mesh, count, rng) if count else (np.zeros((0, 3)), None)
+    centres, _ = sample_surface(mesh, count, rng) if count else (np.zeros((0, 3)), None)
     return centres, rng.uniform(*options.hole_radius, count) * diagonal
 
 
