@@ -125,10 +125,10 @@ def main(argv: list[str] | None = None) -> int:
         )
     paths = train_variants(names, args.cache, train, workers=args.workers, quiet=args.tiny)
 
-    from mslcore.evaluation.evaluate import add_eval_command
+    from mslcore.cli.eval import add_eval
 
     eval_parser = argparse.ArgumentParser(prog="mslnet")
-    add_eval_command(eval_parser.add_subparsers())
+    add_eval(eval_parser.add_subparsers())
     extra = [x for name, path in paths.items() for x in ("--extra-model", f"{name}={path}")]
     defaults = ["--quick"] if args.tiny else []
     if not any(a.startswith("--methods") for a in eval_args):

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from mslcore import DetectConfig
+from mslcore.cli.eval import QUICK_SHAPES, add_eval
 from mslcore.evaluation import evaluate
 from mslcore.evaluation.metrics import cloud_metrics, roc_auc
+from mslcore.evaluation.report import format_markdown
 from mslcore.model import DEFAULT_MODEL
 
 
@@ -74,7 +76,7 @@ def test_aggregate_and_markdown_layout():
     row = evaluate.aggregate(per_cloud)
     assert row["F1"] == 0.75 and row["D_P"] == 0.5 and row["n_clouds"] == 2
     summary = {"set": "clean", "n_clouds": 2, "rows": {"pca": {"threshold": 0.01, **row}}}
-    text = evaluate.format_markdown([summary])
+    text = format_markdown([summary])
     header = next(line for line in text.splitlines() if line.startswith("| method"))
     assert header.split("|")[1:-1] == [
         " method ",
@@ -95,7 +97,7 @@ def test_aggregate_and_markdown_layout():
 
 def _run_eval(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="mslnet")
-    evaluate.add_eval_command(parser.add_subparsers())
+    add_eval(parser.add_subparsers())
     args = parser.parse_args(["eval", *argv])
     return args.func(args)
 
@@ -115,10 +117,10 @@ def test_eval_quick_tables_and_shipped_model_beats_pca(tmp_path):
     assert status == 0
     result = json.loads((out / "results.json").read_text())
     (table,) = result["sets"]
-    assert table["set"] == "clean" and table["n_clouds"] == evaluate.QUICK_SHAPES
+    assert table["set"] == "clean" and table["n_clouds"] == QUICK_SHAPES
     assert list(table["rows"]) == ["mslnet", "pca"]
     for row in table["rows"].values():
-        assert set(evaluate.COLUMNS) <= set(row) and row["n_clouds"] == evaluate.QUICK_SHAPES
+        assert set(evaluate.COLUMNS) <= set(row) and row["n_clouds"] == QUICK_SHAPES
         assert 0 <= row["F1"] <= 1 and 0.5 <= row["AUC"] <= 1
     assert table["rows"]["mslnet"]["F1"] > table["rows"]["pca"]["F1"]
     assert 0 < table["rows"]["pca"]["threshold"] < 1 / 3  # calibrated on validation seeds
@@ -145,7 +147,7 @@ def test_eval_quick_has_a_thin_band_row(tmp_path):
     thin = table["rows"]["mslnet-thin"]
     assert "thin band (0.5 h)" in thin["note"]
     assert thin["threshold"] == pytest.approx(load_model().threshold_for("thin"))
-    assert 0 <= thin["F1"] <= 1 and thin["n_clouds"] == evaluate.QUICK_SHAPES
+    assert 0 <= thin["F1"] <= 1 and thin["n_clouds"] == QUICK_SHAPES
     assert "| mslnet-thin |" in (out / "results.md").read_text()
 
 
@@ -169,7 +171,7 @@ def test_eval_leaves_out_the_thin_row_of_a_model_without_one(tmp_path):
 
 
 def test_a_models_rows_share_one_detection_per_cloud():
-    from mslcore.evaluation.evaluate import SharedDetection, model_method
+    from mslcore.evaluation.methods import SharedDetection, model_method
     from mslcore.pipeline import detect
     from mslcore.training.synthetic import make_cloud
 

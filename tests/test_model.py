@@ -91,7 +91,7 @@ def test_our_din_cnc_through_the_authors_weights_reproduces_their_output():
 
 
 def test_platt_calibration_is_folded_into_the_classifier():
-    from mslcore.training.train import calibrate_logits
+    from mslcore.training.calibration import calibrate_logits
 
     rng = np.random.default_rng(0)
     x = rng.normal(size=(4000, 8)).astype(np.float32)

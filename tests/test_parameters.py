@@ -11,7 +11,8 @@ import warnings
 import pytest
 from pydantic import ValidationError
 
-from mslcore.cli import _detect_config, build_parser
+from mslcore.cli import build_parser
+from mslcore.cli.detect import detect_config
 from mslcore.config import OPTIONS, DetectConfig, Option
 from service.jobs import _parameters
 from service.schemas import JobParametersIn
@@ -150,9 +151,9 @@ def test_every_cli_option_has_its_flags_and_no_flag_is_declared_by_hand():
 def test_each_cli_option_reaches_the_config(name, flag):
     value = other_value(OPTIONS[name])
     args = detect_parser().parse_args(["in.ply", "-o", "out.ply", flag, str(value)])
-    config = _detect_config(args)
+    config = detect_config(args)
     assert getattr(config, name) == value
-    untouched = _detect_config(detect_parser().parse_args(["in.ply", "-o", "out.ply"]))
+    untouched = detect_config(detect_parser().parse_args(["in.ply", "-o", "out.ply"]))
     assert untouched == DetectConfig()  # every default is DetectConfig's
 
 
@@ -170,7 +171,7 @@ def test_the_cli_refuses_what_the_config_refuses(name, capsys):
 def test_outlier_ratio_off_keeps_every_point():
     for word in ("off", "OFF", "none"):
         args = detect_parser().parse_args(["in.ply", "-o", "o.ply", "--outlier-ratio", word])
-        assert _detect_config(args).outlier_ratio is None
+        assert detect_config(args).outlier_ratio is None
     assert "off: every point kept" in detect_parser().format_help()
 
 

@@ -202,11 +202,11 @@ def test_scan_is_a_sampling_of_the_generator_and_a_test_set():
 
 def test_training_can_mix_in_scans_which_keep_their_own_noise():
     from mslcore.config import TrainConfig
-    from mslcore.training.train import _training_clouds, check_samplings
+    from mslcore.training.samples import check_samplings, training_clouds
 
     assert "scan" not in TrainConfig().samplings  # an option, not the default
     train = TrainConfig(samplings=("uniform", "scan"), noise_levels=(0.003,))
-    uniform, scanned = _training_clouds([SEED, SEED + 1], train, workers=1)
+    uniform, scanned = training_clouds([SEED, SEED + 1], train, workers=1)
     assert uniform.stray is None and "-uniform-" in uniform.name
     assert scanned.stray is not None and "-scan-" in scanned.name
     local = syn.sample_cloud(

@@ -3,7 +3,7 @@
 import numpy as np
 
 from mslcore.evaluation.metrics import f1_score
-from mslcore.training.train import choose_threshold
+from mslcore.training.calibration import choose_threshold
 
 
 def test_threshold_f1_leaves_out_clouds_with_nothing_to_find_and_nothing_found():

@@ -21,6 +21,8 @@ from typing import NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
+from mslcore.evaluation.metrics import column_means
+
 __all__ = ["CURVE_COLUMNS", "TrueCurves", "curve_metrics", "evaluate_curves", "true_curves"]
 
 CURVE_COLUMNS = (
@@ -178,12 +180,7 @@ def evaluate_curves(clouds, detect, *, progress: bool = False) -> list[dict]:
 
 def aggregate_curves(rows: list[dict]) -> dict:
     """Per column, the mean over the clouds (NaN-aware), and the number of clouds."""
-    out = {}
-    for column in CURVE_COLUMNS:
-        values = np.array([r[column] for r in rows], dtype=np.float64)
-        out[column] = float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
-    out["n_clouds"] = len(rows)
-    return out
+    return column_means(rows, CURVE_COLUMNS)
 
 
 def curve_sets(
@@ -199,7 +196,7 @@ def curve_sets(
     """``mslnet eval --curves``: per generated set, trace the model's detections (standard band,
     the card's threshold) and score the curves; real sets have no curve truth and are skipped."""
     from mslcore.config import DetectConfig
-    from mslcore.evaluation.evaluate import _spec_clouds
+    from mslcore.evaluation.sets import spec_clouds
     from mslcore.pipeline import detect
     from mslcore.training.synthetic import TEST_SETS
 
@@ -210,7 +207,7 @@ def curve_sets(
             continue
         spec = TEST_SETS[name]
         seeds = list(spec["seeds"])[:n_shapes]
-        clouds = _spec_clouds(spec, seeds, n_points, workers)
+        clouds = spec_clouds(spec, seeds, n_points, workers)
         rows = evaluate_curves(clouds, lambda p: detect(p, config=config, model=model))
         tables.append(
             {"set": name, "n_clouds": len(rows), "row": aggregate_curves(rows), "per_cloud": rows}

@@ -93,3 +93,14 @@ def cloud_metrics(
         "MCC": mcc(labels, predicted),
         "AUC": roc_auc(labels, scores),
     }
+
+
+def column_means(rows: list[dict], columns: tuple[str, ...]) -> dict:
+    """Per column, the mean over the rows (one per cloud; NaN-aware: NaN when no row has a
+    finite value), plus ``n_clouds``: how a set's per-cloud scores become its table row."""
+    out = {}
+    for column in columns:
+        values = np.array([r[column] for r in rows], dtype=np.float64)
+        out[column] = float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
+    out["n_clouds"] = len(rows)
+    return out

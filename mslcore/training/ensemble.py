@@ -12,12 +12,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from tqdm import tqdm
-
 from mslcore import __version__
 from mslcore.config import TrainConfig
 from mslcore.model import LoadedModel, read_checkpoint, save_model
-from mslcore.training.train import pick_thresholds, record_thresholds, threshold_clouds
+from mslcore.training.calibration import pick_on_validation, record_thresholds
 
 
 def combine(
@@ -53,8 +51,7 @@ def combine(
         **({"threshold_shapes": threshold_shapes} if threshold_shapes else {}),
     )
     model = LoadedModel(nets, config, {})
-    with tqdm(total=train.threshold_shapes, desc="thresholds", unit="shape", disable=quiet) as bar:
-        chosen = pick_thresholds(model, threshold_clouds(train, workers), bar.update)
+    chosen = pick_on_validation(model, train, workers=workers, quiet=quiet)
     card = {
         "name": first.get("name", "mslnet"),
         "version": __version__,

@@ -1,348 +1,39 @@
-"""Training (Section IV-A): balanced samples from generated CAD shapes, Adam, cross-entropy.
+"""Training (Section IV-A): balanced samples from generated CAD shapes, Adam, cross-entropy,
+optionally distilled from a teacher model.
 
-Features come from ``pipeline.compute_features``, the code inference runs. Validation uses
-separate generator seeds; the shipped threshold is the one that maximises mean F1 over whole
-validation clouds (not the balanced samples, whose class ratio is not the real one).
+Early stopping watches mean F1 over whole validation clouds (separate seeds); the shipped
+threshold is then picked on more of them (``mslcore.training.calibration``), not on the balanced
+samples, whose class ratio is not the real one.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import time
-import zlib
-from collections.abc import Callable, Iterable, Iterator
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 from torch import nn
 from tqdm import tqdm
 
 from mslcore import __version__
-from mslcore.config import FEATURE_VERSION, THIN_BAND, DetectConfig, TrainConfig
-from mslcore.model import LoadedModel, MSLNet, load_model, rewrite_card, save_model
-from mslcore.pipeline import compute_features, detect_bands
-from mslcore.training.synthetic import (
-    SAMPLINGS,
-    TRAINING_SEEDS,
-    VALIDATION_SEEDS,
-    LabeledCloud,
-    generate_clouds,
-    sharp_labels,
+from mslcore.config import THIN_BAND, DetectConfig, TrainConfig
+from mslcore.model import LoadedModel, MSLNet, load_model, save_model
+from mslcore.training.calibration import (
+    calibrate_logits,
+    choose_threshold,
+    pick_on_validation,
+    threshold_provenance,
 )
-
-SIZES = (1_000, 30_000)  # points per training shape, drawn per shape (down to PIE-NET's 1k)
-
-
-def balanced_sample(
-    cloud: LabeledCloud,
-    rng: np.random.Generator,
-    *,
-    negatives_per_positive: float,
-    hard_fraction: float,
-    max_positives: int = 600,
-) -> np.ndarray:
-    """Indices: sharp points (capped) plus non-sharp ones, a share of them 1-3 h from an edge."""
-    labels = cloud.labels
-    positives = np.flatnonzero(labels)
-    negatives = np.flatnonzero(~labels)
-    if len(positives) > max_positives:
-        positives = rng.choice(positives, max_positives, replace=False)
-    n_neg = int(max(len(positives), 200) * negatives_per_positive)
-    hard = np.empty(0, dtype=np.int64)
-    if len(positives) and hard_fraction > 0:
-        dist, _ = cKDTree(cloud.clean_points[labels]).query(cloud.clean_points[negatives], k=1)
-        near = negatives[dist <= 3.0 * cloud.spacing]
-        hard = rng.choice(near, min(len(near), int(n_neg * hard_fraction)), replace=False)
-    rest = np.setdiff1d(negatives, hard, assume_unique=True)
-    easy = rng.choice(rest, min(len(rest), n_neg - len(hard)), replace=False)
-    return np.concatenate([positives, hard, easy])
-
-
-def check_samplings(samplings: tuple[str, ...]) -> None:
-    """ValueError unless ``samplings`` (``TrainConfig.samplings``) is a non-empty list of
-    generator samplings."""
-    bad = [s for s in samplings if s not in SAMPLINGS]
-    if not samplings or bad:
-        raise ValueError(f"samplings must be drawn from {', '.join(SAMPLINGS)}, got {samplings}")
-
-
-def _training_clouds(seeds: Iterable[int], train: TrainConfig, workers: int):
-    """Shapes with varied sampling, density and noise (noise level chosen per seed; a scan keeps
-    its own range noise)."""
-    check_samplings(train.samplings)
-    seeds = list(seeds)
-    kinds = train.samplings
-    for k, sampling in enumerate(kinds):
-        for cloud in generate_clouds(
-            seeds[k :: len(kinds)], n_points=SIZES, sampling=sampling, workers=workers
-        ):
-            rng = np.random.default_rng(zlib.crc32(cloud.name.encode()))
-            noise = train.noise_levels[rng.integers(len(train.noise_levels))]
-            if noise and sampling != "scan":
-                noisy = cloud.clean_points + rng.normal(scale=noise, size=cloud.clean_points.shape)
-                cloud = cloud._replace(points=noisy)
-            yield cloud
-
-
-def build_dataset(
-    clouds: Iterable[LabeledCloud],
-    config: DetectConfig,
-    train: TrainConfig,
-    *,
-    rng: np.random.Generator,
-    keep_whole: bool = False,
-    progress: Callable | None = None,
-):
-    """Descriptors, labels, thin-band labels, cloud index and from-a-scan flag of balanced
-    samples (or of every point when ``keep_whole``)."""
-    xs, ys, thins, groups, scans = [], [], [], [], []
-    for g, cloud in enumerate(clouds):
-        feats = compute_features(cloud.points, config=config)
-        if keep_whole:
-            pick = feats.order  # every row, each with its own point's label
-            rows = np.arange(len(pick))
-        else:
-            pick = balanced_sample(
-                cloud,
-                rng,
-                negatives_per_positive=train.negatives_per_positive,
-                hard_fraction=train.hard_negative_fraction,
-                max_positives=train.positives_per_shape,
-            )
-            position = np.empty_like(feats.order)
-            position[feats.order] = np.arange(len(feats.order))
-            rows = position[pick]
-        xs.append(feats.descriptors[rows])
-        ys.append(cloud.labels[pick].astype(np.int64))
-        thin = sharp_labels(
-            cloud.clean_points[pick], cloud.sharp_segments, cloud.spacing, band=THIN_BAND
-        )
-        thins.append(thin.astype(np.float32))
-        groups.append(np.full(len(pick), g, dtype=np.int32))
-        scans.append(np.full(len(pick), cloud.stray is not None))  # only scans know their strays
-        if progress:
-            progress()
-    return (
-        _stack(xs),
-        np.concatenate(ys),
-        np.concatenate(thins),
-        np.concatenate(groups),
-        np.concatenate(scans),
-    )
-
-
-def _stack(blocks: list[np.ndarray]) -> np.ndarray:
-    """np.concatenate that frees each block once copied: peak memory is the result plus one
-    block, not twice the result (the descriptors of 1,500 shapes are ~9 GB)."""
-    out = np.empty((sum(len(b) for b in blocks), *blocks[0].shape[1:]), dtype=blocks[0].dtype)
-    start = 0
-    while blocks:
-        block = blocks.pop(0)
-        out[start : start + len(block)] = block
-        start += len(block)
-    return out
-
-
-def _column_stats(x: np.ndarray, chunk: int = 65_536) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and standard deviation of each column, a chunk of rows at a time (x.std would
-    allocate a full-size temporary)."""
-    total = np.zeros(x.shape[1])
-    squares = np.zeros(x.shape[1])
-    for start in range(0, len(x), chunk):
-        block = x[start : start + chunk].astype(np.float64)
-        total += block.sum(axis=0)
-        squares += np.square(block).sum(axis=0)
-    mean = total / len(x)
-    return mean, np.sqrt(np.maximum(squares / len(x) - mean**2, 0.0))
-
-
-THRESHOLDS = np.round(np.arange(0.05, 0.951, 0.025), 3)  # the candidates a threshold is picked from
-MIN_POINTS = (0, 2, 3, 4, 6, 8)  # the candidate speck sizes (DetectConfig.min_feature_points)
-
-
-def _mean_f1(tp: np.ndarray, found: np.ndarray, positives: np.ndarray) -> np.ndarray:
-    """Mean per-cloud F1 along the last axis, as ``mslnet eval`` scores a set
-    (``metrics.f1_score``): a cloud with nothing to find and nothing found is left out of the
-    mean, not counted 1.0, which would let a few edge-free clouds decide the threshold."""
-    denom = positives + found
-    f1 = np.where(denom > 0, 2 * tp / np.maximum(denom, 1), 0.0)
-    scored = (denom > 0).sum(axis=-1)
-    return np.where(scored > 0, f1.sum(axis=-1) / np.maximum(scored, 1), 0.0)
-
-
-def choose_threshold(
-    probabilities: np.ndarray, labels: np.ndarray, groups: np.ndarray
-) -> tuple[float, float]:
-    """The threshold of THRESHOLDS that maximises mean per-cloud F1 (``_mean_f1``) of
-    ``probabilities >= threshold``; returns (threshold, F1)."""
-    _, group = np.unique(groups, return_inverse=True)
-    n_groups = group.max() + 1
-    truth = labels == 1
-    positives = np.bincount(group, weights=truth, minlength=n_groups)
-    counts = []
-    for t in THRESHOLDS:
-        predicted = probabilities >= t
-        tp = np.bincount(group, weights=predicted & truth, minlength=n_groups)
-        counts.append((tp, np.bincount(group, weights=predicted, minlength=n_groups)))
-    tp, found = (np.array(c) for c in zip(*counts))
-    f1 = _mean_f1(tp, found, positives[None, :])
-    best = int(np.argmax(f1))
-    return float(THRESHOLDS[best]), float(f1[best])
-
-
-def _validation_seeds(train: TrainConfig, n: int) -> range:
-    """The first n validation seeds of a training seed (early stopping, calibration, thresholds)."""
-    start = VALIDATION_SEEDS.start + train.seed * 1_000
-    return range(start, start + n)
-
-
-def threshold_clouds(train: TrainConfig, workers: int = 2) -> Iterator[LabeledCloud]:
-    """The whole clouds thresholds are picked on: validation seeds (never test seeds), drawn
-    like the training shapes (sizes, samplings, noise levels), ``train.threshold_shapes`` of them."""
-    return _training_clouds(_validation_seeds(train, train.threshold_shapes), train, workers)
-
-
-def threshold_provenance(train: TrainConfig, *, early_stopping: bool = False) -> str:
-    """What the card says of how its thresholds were picked (``early_stopping``: the card's
-    validation section also names early stopping's clouds, which are others)."""
-    seeds = _validation_seeds(train, train.threshold_shapes)
-    text = (
-        f"picked on {len(seeds)} whole validation clouds (seeds {seeds.start}-"
-        f"{seeds.stop - 1}) with the speck size (min_feature_points), by "
-        "mean per-cloud F1 as mslnet eval scores a set; mean_f1_at_threshold is over those clouds"
-    )
-    if early_stopping:
-        text += "; shapes and seeds above are early stopping's and calibration's"
-    return text
-
-
-def pick_thresholds(
-    model: LoadedModel, clouds: Iterable[LabeledCloud], progress: Callable | None = None
-) -> dict[str, tuple[float, int, float]]:
-    """Each band's (threshold, speck size, mean per-cloud F1) over whole clouds, labeled by
-    ``detect`` as a user's cloud would be: "standard" on the BENCHMARK labels, "thin" on the
-    THIN_BAND ones; the pair of THRESHOLDS x MIN_POINTS with the best mean F1."""
-    bands = ("standard", "thin") if model.has_thin else ("standard",)
-    grid = [(t, m) for m in MIN_POINTS for t in THRESHOLDS]
-    # xyz only, on the normals the model was trained with (as mslnet eval runs it)
-    trained = model.config.normals
-    config = DetectConfig(normals=trained if trained in ("robust", "pca") else "robust")
-    counts = {band: [] for band in bands}  # per cloud: (tp, found) per grid pair, positives
-    for cloud in clouds:
-        scores = detect_bands(cloud.points, config=config, model=model)
-        truth = {"standard": cloud.labels}
-        if "thin" in bands:
-            truth["thin"] = sharp_labels(
-                cloud.clean_points, cloud.sharp_segments, cloud.spacing, band=THIN_BAND
-            )
-        for band in bands:
-            sizes = {t: scores.group_sizes(band, t) for t in THRESHOLDS}
-            found = [sizes[t] >= max(m, 1) for t, m in grid]
-            tp = [np.count_nonzero(f & truth[band]) for f in found]
-            counts[band].append(
-                (tp, [np.count_nonzero(f) for f in found], np.count_nonzero(truth[band]))
-            )
-        if progress:
-            progress()
-    chosen = {}
-    for band in bands:
-        tp, found, positives = (np.array(c, dtype=np.float64) for c in zip(*counts[band]))
-        f1 = _mean_f1(tp.T, found.T, positives[None, :])  # (grid pairs,)
-        best = int(np.argmax(f1))
-        chosen[band] = (float(grid[best][0]), int(grid[best][1]), float(f1[best]))
-    return chosen
-
-
-def calibrate_logits(net: MSLNet, x: np.ndarray, y: np.ndarray, *, band: str = "standard") -> dict:
-    """Platt scaling, folded into the network: a band's logit d becomes a*d + b.
-
-    d is the sharp-vs-not logit difference (``band="thin"``: the thin head's logit); a and b
-    minimise the cross-entropy on (x, y); the output layer is rewritten so the saved network
-    gives calibrated probabilities with no extra step at inference.
-    """
-    with torch.no_grad():  # not inference_mode: d takes part in the fit below
-        folded = LoadedModel(net, DetectConfig(), {}).nets[0]
-        logits = torch.cat(
-            [folded(torch.from_numpy(x[b : b + 32_768])) for b in range(0, len(x), 32_768)]
-        )
-        d = (logits[:, 2] if band == "thin" else logits[:, 1] - logits[:, 0]).double()
-    target = torch.from_numpy(y == 1).double()
-    ab = torch.tensor([1.0, 0.0], dtype=torch.float64, requires_grad=True)
-    optimiser = torch.optim.LBFGS([ab], max_iter=100, line_search_fn="strong_wolfe")
-
-    def closure():
-        optimiser.zero_grad()
-        loss = nn.functional.binary_cross_entropy_with_logits(ab[0] * d + ab[1], target)
-        loss.backward()
-        return loss
-
-    optimiser.step(closure)
-    a, b = (float(v) for v in ab.detach())
-    with torch.no_grad():  # l1' - l0' = a (l1 - l0) + b
-        layer = net.thin if band == "thin" else net.classifier
-        layer.weight.mul_(a)
-        layer.bias.mul_(a)
-        layer.bias[-1] += b
-    return {"method": "platt, folded into the classifier", "a": round(a, 5), "b": round(b, 5)}
-
-
-def _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rng, quiet) -> dict:
-    """Training and validation arrays, from the cache when the same data was built before."""
-    key = json.dumps(
-        [
-            config.to_dict(),
-            FEATURE_VERSION,
-            [
-                train.noise_levels,
-                train.negatives_per_positive,
-                train.hard_negative_fraction,
-                train.positives_per_shape,
-                train.seed,
-            ],
-            THIN_BAND,
-            train_seeds.start,
-            train_seeds.stop,
-            val_seeds.start,
-            val_seeds.stop,
-            SIZES,
-            # only when not the default, so that the arrays cached before the option still hit
-            *([list(train.samplings)] if train.samplings != TrainConfig.samplings else []),
-        ],
-        sort_keys=True,
-        default=list,
-    )
-    cached = (
-        Path(cache_dir) / f"data-{hashlib.sha1(key.encode()).hexdigest()[:16]}.npz"
-        if cache_dir
-        else None
-    )
-    if cached is not None and cached.is_file():
-        with np.load(cached) as stored:
-            return dict(stored)
-    bar = tqdm(
-        total=len(train_seeds) + len(val_seeds), desc="features", unit="shape", disable=quiet
-    )
-    x, y, yt, _, scanned = build_dataset(
-        _training_clouds(train_seeds, train, workers), config, train, rng=rng, progress=bar.update
-    )
-    xv, yv, ytv, gv, _ = build_dataset(
-        _training_clouds(val_seeds, train, workers),
-        config,
-        train,
-        rng=rng,
-        keep_whole=True,
-        progress=bar.update,
-    )
-    bar.close()
-    data = {"x": x, "y": y, "yt": yt, "s": scanned, "xv": xv, "yv": yv, "ytv": ytv, "gv": gv}
-    if cached is not None:
-        cached.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(cached, **data)
-    return data
+from mslcore.training.samples import (
+    SIZES,
+    check_samplings,
+    column_stats,
+    load_or_build,
+    validation_seeds,
+)
+from mslcore.training.synthetic import TRAINING_SEEDS
 
 
 def load_teacher(path: str | Path | None, config: DetectConfig) -> LoadedModel | None:
@@ -417,8 +108,8 @@ def train_model(
         TRAINING_SEEDS.start + train.seed * 10_000,
         TRAINING_SEEDS.start + train.seed * 10_000 + train.n_shapes,
     )
-    val_seeds = _validation_seeds(train, n_val)
-    data = _load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rng, quiet)
+    val_seeds = validation_seeds(train, n_val)
+    data = load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rng, quiet)
     x, y, y_thin, xv, yv, yv_thin, gv = (data[k] for k in ("x", "y", "yt", "xv", "yv", "ytv", "gv"))
     feature_s = time.time() - start
 
@@ -430,7 +121,7 @@ def train_model(
         thin_head=True,
     )
     net = MSLNet(**arch)
-    mean, std = _column_stats(x)
+    mean, std = column_stats(x)
     net.mean.copy_(torch.from_numpy(mean))
     net.std.copy_(torch.from_numpy(std + 1e-3))
     xt = torch.from_numpy(x)
@@ -486,10 +177,7 @@ def train_model(
     calibration = calibrate_logits(net, xv, yv)
     thin_calibration = calibrate_logits(net, xv, yv_thin, band="thin")
     # then the thresholds, on more whole clouds than early stopping holds in memory
-    with tqdm(total=train.threshold_shapes, desc="thresholds", unit="shape", disable=quiet) as bar:
-        chosen = pick_thresholds(
-            LoadedModel(net, config, {}), threshold_clouds(train, workers), bar.update
-        )
+    chosen = pick_on_validation(LoadedModel(net, config, {}), train, workers=workers, quiet=quiet)
     (threshold, min_points, best_f1) = chosen["standard"]
     (thin_threshold, thin_min_points, thin_f1) = chosen["thin"]
     card = {
@@ -532,43 +220,4 @@ def train_model(
             "mix": train.teacher_mix,
         }
     save_model(output, net, config, card)
-    return card
-
-
-def rethreshold(
-    path: str | Path,
-    *,
-    threshold_shapes: int | None = None,
-    workers: int = 2,
-    quiet: bool = False,
-    command: str | None = None,
-) -> dict:
-    """Re-pick a saved model's thresholds (every band) on whole validation clouds and write them
-    into its card; the weights stay as they are. The clouds are drawn as its training drew them
-    (its card's seed and noise levels). Returns the new card."""
-    model = load_model.__wrapped__(str(path))  # a fresh copy, not the cached one
-    known = TrainConfig.__dataclass_fields__
-    recorded = {k: v for k, v in model.card.get("training", {}).items() if k in known}
-    train = TrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in recorded.items()})
-    if threshold_shapes is not None:
-        train = replace(train, threshold_shapes=threshold_shapes)
-    with tqdm(total=train.threshold_shapes, desc="thresholds", unit="shape", disable=quiet) as bar:
-        chosen = pick_thresholds(model, threshold_clouds(train, workers), bar.update)
-    card = record_thresholds(json.loads(json.dumps(model.card)), chosen, train)
-    card["threshold_command"] = command
-    rewrite_card(path, card)
-    return card
-
-
-def record_thresholds(card: dict, chosen: dict, train: TrainConfig) -> dict:
-    """Write ``pick_thresholds``' picks, and where they were picked, into a card (returned)."""
-    card["threshold"], card["min_feature_points"], f1 = chosen["standard"]
-    card.setdefault("validation", {})["mean_f1_at_threshold"] = round(f1, 4)
-    card["validation"]["thresholds"] = threshold_provenance(
-        train, early_stopping="shapes" in card["validation"]
-    )
-    if "thin" in chosen:
-        thin = card.setdefault("thin", {})
-        thin["threshold"], thin["min_feature_points"], thin_f1 = chosen["thin"]
-        thin["validation_mean_f1_at_threshold"] = round(thin_f1, 4)
     return card

@@ -1,0 +1,230 @@
+"""``mslnet detect``: label the sharp-edge points of point clouds, one output per input.
+
+Its detection options are ``DetectConfig``'s fields (``mslcore.config.OPTIONS``), each with the
+flags, type, bounds, default and help its ``Option`` declares. torch loads only when the command
+runs, not when the parser is built.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from mslcore.cli.common import EXIT_BAD_INPUT, EXIT_OK, add_command, fail
+from mslcore.config import OUTPUT_FORMATS
+
+#: what a detection option's value may also read where None is allowed but not the default
+NONE_WORDS = ("off", "none")
+
+
+def _config_value(declared):
+    """The argparse ``type`` of a ``DetectConfig`` option: its kind and bounds, and "off" for
+    None where None is not the default (``--outlier-ratio off``)."""
+
+    off = declared.optional and declared.default is not None
+
+    def parse(text: str):
+        if off and text.lower() in NONE_WORDS:
+            return None
+        try:
+            value = declared.kind(text)
+            declared.check(value)
+        except ValueError:
+            also = ", or 'off'" if off else ""
+            raise argparse.ArgumentTypeError(
+                f"expected {declared.kind.__name__} {declared.allowed}{also}, got {text!r}"
+            ) from None
+        return value
+
+    return parse
+
+
+def _config_help(declared) -> str:
+    """An option's help: its ``Option.help`` and its default (and what 'off' does)."""
+    text = f"{declared.help} (default: {declared.default_text}"
+    if declared.optional and declared.default is not None:
+        text += f"; off: {declared.none}"
+    return (text + ")").replace("%", "%%")
+
+
+def _add_config_options(p) -> None:
+    """``mslnet detect``'s detection options: one for each ``DetectConfig`` field whose
+    ``Option`` names ``cli`` flags, with its type, choices, bounds, default and help from there
+    (``args.<field name>`` holds the value)."""
+    from mslcore.config import OPTIONS
+
+    group = p.add_argument_group(
+        "detection options",
+        "DetectConfig's fields; a job (POST /v1/jobs, see /docs) takes those it offers by the "
+        "field's name: --target-points is target_points",
+    )
+    for declared in OPTIONS.values():
+        if not declared.cli:
+            continue
+        settings = {"dest": declared.name, "default": declared.default}
+        if declared.kind is bool:
+            settings["action"] = argparse.BooleanOptionalAction
+        elif declared.choices is not None:
+            settings["choices"] = declared.choices
+        else:
+            settings["type"] = _config_value(declared)
+            settings["metavar"] = declared.metavar
+        group.add_argument(*declared.cli, help=_config_help(declared), **settings)
+
+
+def detect_config(args):
+    """The ``DetectConfig`` of parsed ``detect`` arguments: each option by its field's name."""
+    from mslcore.config import OPTIONS, DetectConfig
+
+    return DetectConfig(**{name: getattr(args, name) for name, o in OPTIONS.items() if o.cli})
+
+
+def add_detect(sub) -> None:
+    """Register ``mslnet detect``."""
+    p = add_command(
+        sub,
+        "detect",
+        _run_detect,
+        summary="label the sharp-edge points of point clouds",
+        description="Label every point of each input as sharp or not. Inputs: PLY, "
+        "XYZ/TXT/CSV, NPY/NPZ, OBJ/OFF/STL meshes, LAS/LAZ, E57.",
+    )
+    p.add_argument("inputs", nargs="+", type=Path, metavar="IN")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument(
+        "-o", "--output", type=Path, help="output file (one input); its extension picks the format"
+    )
+    where.add_argument(
+        "--out-dir", type=Path, help="folder for one output per input, named IN.<format>"
+    )
+    p.add_argument(
+        "--format", choices=OUTPUT_FORMATS, help="output format (default: from -o, else ply)"
+    )
+    _add_config_options(p)
+    p.add_argument(
+        "--mesh-sampling",
+        choices=("vertices", "surface"),
+        default="vertices",
+        help="for mesh inputs: take the vertices or sample the surface",
+    )
+    p.add_argument(
+        "--curves",
+        choices=("json", "obj", "dxf", "geojson"),
+        help="also trace the sharp points into curves (lines, arcs, circles, polylines) and "
+        "write them beside each output as <output stem>.curves.<format>",
+    )
+    p.add_argument("--ascii", action="store_true", help="write ascii PLY instead of binary")
+    p.add_argument(
+        "--viewer",
+        choices=("cloudcompare", "meshlab"),
+        help="also write sharpness under the name a viewer picks up (scalar_sharpness / quality)",
+    )
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+
+
+def _output_path(args, source: Path) -> Path:
+    if args.output is not None:
+        return args.output
+    return args.out_dir / f"{source.stem}.{args.format or 'ply'}"
+
+
+def _run_detect(args) -> int:
+    from mslcore import io
+    from mslcore.errors import InputError
+
+    if args.output is not None and len(args.inputs) > 1:
+        return fail("-o takes one input; use --out-dir for several", EXIT_BAD_INPUT)
+    try:
+        config = detect_config(args)
+        from mslcore.model import load_model
+        from mslcore.pipeline import detect_file
+
+        model = load_model(config.model_path, config.device)
+        model.require(config.band)  # a model without a thin head: one line, before any input
+    except (ValueError, FileNotFoundError) as exc:
+        return fail(str(exc), EXIT_BAD_INPUT)
+    if args.out_dir is not None:
+        args.out_dir.mkdir(parents=True, exist_ok=True)
+    status = EXIT_OK
+    for source in args.inputs:
+        target = _output_path(args, source)
+        try:
+            fmt = args.format or io.output_format_for(target)
+            with _ProgressBar(source.name, disable=args.quiet) as bar:
+                result = detect_file(
+                    source,
+                    target,
+                    output_format=fmt,
+                    config=config,
+                    progress=bar.update,
+                    model=model,
+                    mesh_sampling=args.mesh_sampling,
+                    ascii=args.ascii,
+                    viewer=args.viewer,
+                )
+            curves_target = _write_curves(args.curves, target, result)
+        except InputError as exc:
+            fail(f"{source}: {exc}", EXIT_BAD_INPUT)
+            status = EXIT_BAD_INPUT
+            continue
+        except OSError as exc:  # e.g. the output folder does not exist or is read-only
+            fail(f"cannot write {target}: {exc.strerror or exc}", EXIT_BAD_INPUT)
+            status = EXIT_BAD_INPUT
+            continue
+        if not args.quiet:
+            total = sum(result.timings.values())
+            print(
+                f"{source} -> {target}: {result.n_sharp} of {result.n_points} points sharp "
+                + (f"and {result.n_outliers} outliers " if result.n_outliers else "")
+                + f"(threshold {result.threshold:.3f}, {total:.2f} s)"
+                + (f"; {curves_target}" if curves_target else ""),
+                file=sys.stderr,
+            )
+    return status
+
+
+def _write_curves(fmt: str | None, target: Path, result) -> str:
+    """Trace ``result``'s curves and write them beside ``target``; a summary ("" for none)."""
+    if fmt is None:
+        return ""
+    from mslcore.curves import trace_curves
+    from mslcore.curves_io import curves_path, write_curves
+
+    curves = trace_curves(result.points, result)
+    path = curves_path(target, fmt)
+    write_curves(path, curves, format=fmt)
+    result.timings["curves"] = curves.seconds
+    return f"{len(curves)} curves, {len(curves.corners)} corners -> {path}"
+
+
+class _ProgressBar:
+    """A tqdm bar over pipeline stages, shown only when a cloud takes more than a moment."""
+
+    def __init__(self, name: str, disable: bool) -> None:
+        from tqdm import tqdm
+
+        from mslcore.pipeline import OverallProgress
+
+        self.name = name
+        self.overall = OverallProgress()
+        self.bar = tqdm(
+            total=1000,
+            desc=name,
+            delay=0.7,
+            disable=disable,
+            file=sys.stderr,
+            bar_format="{desc} {percentage:3.0f}%|{bar}| {elapsed}",
+        )
+
+    def update(self, stage: str, fraction: float) -> None:
+        done = self.overall(stage, fraction)
+        self.bar.n = int(done * 1000)
+        self.bar.set_description_str(f"{self.name} [{stage:<14}]", refresh=False)
+        self.bar.refresh()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bar.close()
