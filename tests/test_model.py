@@ -11,7 +11,8 @@ from mslcore.config import DetectConfig
 from mslcore.descriptors import cnc_descriptors
 from mslcore.din import din_neighbourhoods
 from mslcore.graph import laplace_graph
-from mslcore.model import DEFAULT_MODEL, MSLNet, OfficialMSLNet, load_model, save_model
+from mslcore.model import DEFAULT_MODEL, MSLNet, load_model, save_model
+from tests.official_msl import OfficialMSLNet
 
 OFFICIAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "mslnet_official"
 
