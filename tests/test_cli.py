@@ -134,6 +134,18 @@ def test_help_is_fast_because_torch_loads_lazily():
     assert mslnet("--help").returncode == 0
 
 
+def test_detect_never_loads_the_training_or_evaluation_harness(shape, tmp_path):
+    _, source = shape
+    code = (
+        "import sys; from mslcore.cli import main; "
+        f"status = main(['detect', {str(source)!r}, '-o', {str(tmp_path / 'o.ply')!r}, '-q']); "
+        "print(status, sorted(m for m in sys.modules if m.startswith("
+        "('mslcore.training', 'mslcore.evaluation'))))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "0 []"
+
+
 def test_train_writes_a_checkpoint_and_card_that_detect_can_use(tmp_path, shape):
     cloud, source = shape
     model = tmp_path / "tiny.pt"

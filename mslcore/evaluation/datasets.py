@@ -1,6 +1,6 @@
 """Readers of the labeled real models in ``../shared/data`` (see its SOURCES.md) for ``mslnet eval``.
 
-Each reader yields ``RealCloud``: xyz only (every method estimates its own normals), labels by
+Each reader yields ``EvalCloud``s: xyz only (every method estimates its own normals), labels by
 the set's own convention, and the stored predictions of other methods on the very same points.
 Coordinates are scaled so that the bounding-box diagonal is 1 (BENCHMARK.md). These sets are for
 evaluation only: nothing here is ever used to train or to choose a threshold.
@@ -15,7 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["REAL_SETS", "RealCloud", "data_root", "real_set"]
+__all__ = ["REAL_SETS", "EvalCloud", "data_root", "real_set"]
 
 PCEDNET_SETS = {"pced-abc": "abc", "pced-abc-noise": "abc_noise_0.04", "pced-shrec": "shrec"}
 REAL_SETS = (*PCEDNET_SETS, "abc00005", "pienet1024", "fandisk", "fandisk-noisy")
@@ -50,11 +50,12 @@ PEER_NAMES = {
     "ecnet": "= EC-Net (pre-trained)",
     "pienet": "= PIE-NET stage-1 edge probability",
 }
-"""What each stored peer prediction is (keys of ``RealCloud.peers``)."""
+"""What each stored peer prediction is (keys of ``EvalCloud.peers``)."""
 
 
-class RealCloud(NamedTuple):
-    """One labeled real model.
+class EvalCloud(NamedTuple):
+    """A labeled cloud to score: one real model here, or a generated shape
+    (``mslcore.evaluation.sets``, with no peers).
 
     name : str; points : (n, 3) float64, bbox diagonal 1; labels : (n,) bool sharp.
     peers : {method: (n,) float scores}, stored predictions of other methods (0/1 labels, or
@@ -98,7 +99,7 @@ def _read_ply_xyz(path: Path) -> np.ndarray:
     return np.column_stack([vertex["x"], vertex["y"], vertex["z"]]).astype(np.float64)
 
 
-def pcednet_set(root: Path, folder: str) -> Iterator[RealCloud]:
+def pcednet_set(root: Path, folder: str) -> Iterator[EvalCloud]:
     """PCEDNet's supplementary ABC / noisy ABC / SHREC models with the stored peer predictions."""
     base = root / "pcednet_supp" / folder
     stored = np.load(base / "labels_gt_and_method_predictions.npz")
@@ -113,10 +114,10 @@ def pcednet_set(root: Path, folder: str) -> Iterator[RealCloud]:
         if len(labels) != len(points):
             raise ValueError(f"{base}/{model}: {len(points)} points but {len(labels)} labels")
         peers = {method: _peer_positive(v) for method, v in sorted(arrays.items())}
-        yield RealCloud(f"{folder}/{model}", _normalise(points), labels, peers)
+        yield EvalCloud(f"{folder}/{model}", _normalise(points), labels, peers)
 
 
-def abc00005(root: Path) -> Iterator[RealCloud]:
+def abc00005(root: Path) -> Iterator[EvalCloud]:
     """The MSL-Net authors' ABC00005 cloud (mesh vertices) with labels derived from its ABC yml."""
     base = root / "mslnet_official"
     points = np.loadtxt(base / "abc21_xyz" / "ABC00005.txt", dtype=np.float64)[:, :3]
@@ -124,10 +125,10 @@ def abc00005(root: Path) -> Iterator[RealCloud]:
         np.loadtxt(base / "ABC00005_sharp_labels_derived_from_nhrep_00000006.txt", dtype=np.int64)
         == 1
     )
-    yield RealCloud("ABC00005", _normalise(points), labels, {})
+    yield EvalCloud("ABC00005", _normalise(points), labels, {})
 
 
-def pienet_sparse(root: Path) -> Iterator[RealCloud]:
+def pienet_sparse(root: Path) -> Iterator[EvalCloud]:
     """PIE-NET's 128 ABC clouds of 1,024 points with its edge labels and its stage-1 output."""
     from scipy.io import loadmat
 
@@ -138,7 +139,7 @@ def pienet_sparse(root: Path) -> Iterator[RealCloud]:
         logits -= logits.max(axis=2, keepdims=True)
         prob = np.exp(logits[..., 1]) / np.exp(logits).sum(axis=2)
         for i in range(len(clouds)):
-            yield RealCloud(
+            yield EvalCloud(
                 f"{name[:-4]}/{i:02d}",
                 _normalise(clouds[i]),
                 labels[i] == 1,
@@ -146,7 +147,7 @@ def pienet_sparse(root: Path) -> Iterator[RealCloud]:
             )
 
 
-def fandisk(root: Path, *, noisy: bool = False) -> Iterator[RealCloud]:
+def fandisk(root: Path, *, noisy: bool = False) -> Iterator[EvalCloud]:
     """Hoppe's fandisk, vertices labeled by the BENCHMARK rule (dihedral angle > 30°, band 1.0 h)."""
     import trimesh
 
@@ -163,12 +164,12 @@ def fandisk(root: Path, *, noisy: bool = False) -> Iterator[RealCloud]:
         if len(twin.vertices) != len(vertices):
             raise ValueError("the noisy fandisk does not share the clean one's vertices")
         points = _normalise(twin.vertices, reference=clean.vertices)
-    yield RealCloud("fandisk" + ("-noisy" if noisy else ""), points, labels, {})
+    yield EvalCloud("fandisk" + ("-noisy" if noisy else ""), points, labels, {})
 
 
 def real_set(
     name: str, *, root: str | Path | None = None, limit: int | None = None
-) -> Iterator[RealCloud]:
+) -> Iterator[EvalCloud]:
     """The clouds of one real set (see ``REAL_SETS``).
 
     Parameters
@@ -182,7 +183,7 @@ def real_set(
 
     Yields
     ------
-    RealCloud
+    EvalCloud
     """
     if name not in REAL_SETS:
         raise ValueError(f"unknown real set {name!r}; expected one of {REAL_SETS}")

@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mslcore.evaluation.datasets import EvalCloud
 from mslcore.evaluation.methods import Method
 from mslcore.evaluation.metrics import cloud_metrics, column_means
-from mslcore.evaluation.sets import EvalCloud
 
 __all__ = [
     "COLUMNS",

@@ -7,29 +7,19 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
+
+from mslcore.evaluation.datasets import REAL_SETS, EvalCloud, real_set
+from mslcore.training.synthetic import TEST_SETS, VALIDATION_SEEDS, generate_clouds
 
 CALIBRATION_OFFSET = 50_000
 """Baseline calibration uses validation seeds from ``VALIDATION_SEEDS.start + CALIBRATION_OFFSET``
 on, clear of the ranges training uses for its own validation."""
 
 
-class EvalCloud(NamedTuple):
-    """A cloud to score: name, points (n, 3), labels (n,) bool, peers {method: (n,) scores}."""
-
-    name: str
-    points: np.ndarray
-    labels: np.ndarray
-    peers: dict
-
-
 def all_sets() -> tuple[str, ...]:
     """Every set ``mslnet eval`` knows: the generated ones, then the real ones."""
-    from mslcore.evaluation.datasets import REAL_SETS
-    from mslcore.training.synthetic import TEST_SETS
-
     return (*TEST_SETS, *REAL_SETS)
 
 
@@ -37,8 +27,6 @@ def synthetic_clouds(
     name: str, *, n_shapes: int | None, n_points: int | None = None, workers: int = 1
 ) -> Iterator[EvalCloud]:
     """A generated test set (``TEST_SETS[name]``); ``n_points`` overrides its size (``--quick``)."""
-    from mslcore.training.synthetic import TEST_SETS
-
     spec = TEST_SETS[name]
     for cloud in spec_clouds(spec, list(spec["seeds"])[:n_shapes], n_points, workers):
         yield EvalCloud(cloud.name, cloud.points, cloud.labels, {})
@@ -46,8 +34,6 @@ def synthetic_clouds(
 
 def spec_clouds(spec: dict, seeds, n_points: int | None, workers: int):
     """Generated clouds of a ``TEST_SETS`` spec on the given seeds (a failed shape is skipped)."""
-    from mslcore.training.synthetic import generate_clouds
-
     return generate_clouds(
         seeds,
         n_points=n_points or spec["n_points"],
@@ -66,8 +52,6 @@ def validation_clouds(
     ``condition`` is a ``TEST_SETS`` name, or ``"mixed"``: the clean, noise012, sparse and
     nonuniform specs in turn (for the real sets, whose conditions are unknown).
     """
-    from mslcore.training.synthetic import TEST_SETS, VALIDATION_SEEDS
-
     names = ("clean", "noise012", "sparse", "nonuniform") if condition == "mixed" else (condition,)
     start = VALIDATION_SEEDS.start + CALIBRATION_OFFSET
     clouds = []
@@ -90,18 +74,12 @@ def set_clouds(
     data_root: str | Path | None = None,
 ) -> Iterator[EvalCloud]:
     """The clouds of a generated set (``n_points`` overrides its size) or of a real set."""
-    from mslcore.evaluation.datasets import real_set
-    from mslcore.training.synthetic import TEST_SETS
-
     if name in TEST_SETS:
         yield from synthetic_clouds(name, n_shapes=n_shapes, n_points=n_points, workers=workers)
         return
-    for cloud in real_set(name, root=data_root, limit=n_shapes):
-        yield EvalCloud(*cloud)
+    yield from real_set(name, root=data_root, limit=n_shapes)
 
 
 def calibration_condition(set_name: str) -> str:
     """The generator condition whose validation seeds calibrate the baselines for a set."""
-    from mslcore.training.synthetic import TEST_SETS
-
     return set_name if set_name in TEST_SETS else "mixed"
