@@ -324,8 +324,8 @@ class TrainConfig:
 
     n_shapes: int = 240
     noise_levels: tuple[float, ...] = (0.0, 0.0, 0.0006, 0.0012, 0.002, 0.003)
-    # the generator samplings (``mslcore.training.synthetic.SAMPLINGS``) the shapes take in turn; add
-    # "scan" for simulated scans (they keep their own range noise: noise_levels skip them)
+    # the generator samplings (``mslcore.training.sampling.SAMPLINGS``) the shapes take in turn;
+    # add "scan" for simulated scans (they keep their own range noise: noise_levels skip them)
     samplings: tuple[str, ...] = ("uniform", "blue", "nonuniform")
     positives_per_shape: int = 600  # sharp samples drawn per shape, at most
     negatives_per_positive: float = 1.5

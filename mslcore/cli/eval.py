@@ -43,9 +43,10 @@ def add_eval(sub) -> None:
         "eval",
         run_eval,
         summary="accuracy tables on the BENCHMARK.md test sets",
-        description="Score our model, the classical baselines (PCA surface variation, CGAL VCM) and the stored "
-        "predictions of other methods on the generated test sets and the labeled real models; one table per set "
-        "(Table II of the paper + F1, MCC, AUC), markdown + JSON, ROC curves and a reliability diagram.",
+        description="Score our model, the classical baselines (PCA surface variation, CGAL VCM) "
+        "and the stored predictions of other methods on the generated test sets and the labeled "
+        "real models; one table per set (Table II of the paper + F1, MCC, AUC), markdown + JSON, "
+        "ROC curves and a reliability diagram.",
     )
     p.add_argument(
         "--sets",
@@ -88,7 +89,8 @@ def add_eval(sub) -> None:
     p.add_argument(
         "--quick",
         action="store_true",
-        help=f"{QUICK_SHAPES} small ({QUICK_POINTS}-point) shapes per set, one baseline parameter: for tests",
+        help=f"{QUICK_SHAPES} small ({QUICK_POINTS}-point) shapes per set, one baseline "
+        "parameter: for tests",
     )
     p.add_argument(
         "-o",

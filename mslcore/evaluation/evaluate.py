@@ -1,11 +1,11 @@
 """The accuracy tables of BENCHMARK.md (``mslnet eval``), one per test set, a row per method.
 
-Sets (``mslcore.evaluation.sets``): the generated ones (``TEST_SETS``, fixed seeds) and the labeled
-real models of the shared data folder. Methods (``mslcore.evaluation.methods``): our model(s) at
-the model card's threshold (``mslnet-thin``: the thin-band output, when the model has one), PCA surface variation
-and CGAL's VCM (parameter and threshold calibrated on the generator's *validation* seeds, never
-on a test set), and the stored predictions of other methods where a set has them, all scored by
-``mslcore.evaluation.metrics.cloud_metrics`` on the same points.
+Sets (``mslcore.evaluation.sets``): the generated ones (``TEST_SETS``, fixed seeds) and the
+labeled real models of the shared data folder. Methods (``mslcore.evaluation.methods``): our
+model(s) at the model card's threshold (``mslnet-thin``: the thin-band output, when the model has
+one), PCA surface variation and CGAL's VCM (parameter and threshold calibrated on the generator's
+*validation* seeds, never on a test set), and the stored predictions of other methods where a set
+has them, all scored by ``mslcore.evaluation.metrics.cloud_metrics`` on the same points.
 
 Columns follow the paper's Table II (D_P, D_G, D_mean, Accuracy, Precision, Recall, FPR) plus F1,
 MCC and AUC, each the mean over the clouds of a set. Precision is TP/(TP+FP), what the paper's

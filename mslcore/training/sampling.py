@@ -11,8 +11,8 @@ from scipy.spatial import cKDTree
 from mslcore.training.labels import LabeledCloud, sharp_labels
 
 SAMPLINGS = ("uniform", "blue", "nonuniform", "scan")
-"""``"scan"``: a simulated multi-view range scan (``mslcore.training.scan``): occlusion, range noise,
-holes, stray points, one view misregistered."""
+"""``"scan"``: a simulated multi-view range scan (``mslcore.training.scan``): occlusion, range
+noise, holes, stray points, one view misregistered."""
 
 NONUNIFORM_RATIO = 32.0
 """Densest / sparsest density of ``"nonuniform"`` sampling: an exponential ramp along a random
@@ -79,7 +79,7 @@ def sample_cloud(
         Number of points (exact).
     sampling : {"uniform", "blue", "nonuniform", "scan"}
         Random, Poisson-disk-like, density ramped ``NONUNIFORM_RATIO``× along a random axis, or a
-        simulated scan (``mslcore.training.scan.scan_cloud`` with its default options; ``stray`` set).
+        simulated scan (``mslcore.training.scan.scan_cloud``, default options; ``stray`` set).
     noise : float
         Gaussian σ per axis as a fraction of the bbox diagonal; moves points, never labels (for a
         scan, on top of its own range noise).

@@ -67,7 +67,8 @@ TEST_SETS: dict[str, dict] = {
         "sampling": "nonuniform",
         "noise": 0.0,
     },
-    # a simulated scan (mslcore.training.scan.ScanOptions defaults): its noise is the sensor's range noise
+    # a simulated scan (mslcore.training.scan.ScanOptions defaults): its noise is the sensor's
+    # range noise
     "scan": {
         "seeds": range(1_300_000, 1_300_100),
         "n_points": 20_000,
