@@ -11,7 +11,8 @@ from mslcore.config import DetectConfig
 from mslcore.descriptors import cnc_descriptors
 from mslcore.din import din_neighbourhoods
 from mslcore.graph import laplace_graph
-from mslcore.model import DEFAULT_MODEL, MSLNet, OfficialMSLNet, load_model, save_model
+from mslcore.model import DEFAULT_MODEL, MSLNet, load_model, save_model
+from tests.official_msl import OfficialMSLNet
 
 OFFICIAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "mslnet_official"
 
@@ -91,7 +92,7 @@ def test_our_din_cnc_through_the_authors_weights_reproduces_their_output():
 
 
 def test_platt_calibration_is_folded_into_the_classifier():
-    from mslcore.train import calibrate_logits
+    from mslcore.training.calibration import calibrate_logits
 
     rng = np.random.default_rng(0)
     x = rng.normal(size=(4000, 8)).astype(np.float32)

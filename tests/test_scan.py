@@ -1,4 +1,4 @@
-"""Tests of the scanner simulation (mslcore.scan): count, determinism, stray points, noise,
+"""Tests of the scanner simulation (mslcore.training.scan): count, determinism, stray points, noise,
 labels, occlusion and misregistration."""
 
 import numpy as np
@@ -6,8 +6,9 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from mslcore import synthetic as syn
-from mslcore.scan import Scan, ScanOptions, distance_to_mesh, scan_cloud, simulate_scan
+from mslcore.training import synthetic as syn
+from mslcore.training.sampling import sample_surface
+from mslcore.training.scan import Scan, ScanOptions, distance_to_mesh, scan_cloud, simulate_scan
 
 N = 4_000
 SEED = 1_300_007
@@ -27,7 +28,7 @@ def scan(shape) -> Scan:
 @pytest.fixture(scope="module")
 def dense(shape) -> cKDTree:
     """A dense surface sample (~0.2 h apart) to measure distances to the surface."""
-    points, _ = syn._sample_surface(shape[0], 100 * N, np.random.default_rng(0))
+    points, _ = sample_surface(shape[0], 100 * N, np.random.default_rng(0))
     return cKDTree(points)
 
 
@@ -137,7 +138,7 @@ def test_every_point_is_visible_from_its_sensor(shape, scan):
     sensor = scan.sensors[view]
     assert not _segment_hits(sensor, cloud.clean_points[pick], triangles).any()
     # the check has teeth: many uniform surface samples are hidden from that sensor
-    others, _ = syn._sample_surface(mesh, 150, rng)
+    others, _ = sample_surface(mesh, 150, rng)
     assert _segment_hits(sensor, others, triangles).mean() > 0.3
     # and the view's normals face its sensor
     towards = np.einsum("ij,ij->i", sensor - cloud.clean_points[mine], cloud.normals[mine])
@@ -201,11 +202,11 @@ def test_scan_is_a_sampling_of_the_generator_and_a_test_set():
 
 def test_training_can_mix_in_scans_which_keep_their_own_noise():
     from mslcore.config import TrainConfig
-    from mslcore.train import _training_clouds, check_samplings
+    from mslcore.training.samples import check_samplings, training_clouds
 
     assert "scan" not in TrainConfig().samplings  # an option, not the default
     train = TrainConfig(samplings=("uniform", "scan"), noise_levels=(0.003,))
-    uniform, scanned = _training_clouds([SEED, SEED + 1], train, workers=1)
+    uniform, scanned = training_clouds([SEED, SEED + 1], train, workers=1)
     assert uniform.stray is None and "-uniform-" in uniform.name
     assert scanned.stray is not None and "-scan-" in scanned.name
     local = syn.sample_cloud(

@@ -1,0 +1,62 @@
+"""The ``mslnet`` command line: detect, train, threshold, ensemble, bench, eval, plus the
+subcommands of installed packages (``serve``, ``worker``) found through the ``mslnet.commands``
+entry-point group.
+
+One module per family of commands (``detect``, ``train``, ``eval``); each imports what it runs
+only when it runs, so ``mslnet --help`` answers fast, torch loads only when a model is needed,
+and ``mslnet detect`` never loads the training or evaluation harness.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from mslcore.cli.common import EXIT_FAILED, fail
+from mslcore.cli.detect import add_detect
+from mslcore.cli.eval import add_bench, add_eval
+from mslcore.cli.train import add_ensemble, add_threshold, add_train
+
+__all__ = ["build_parser", "main"]
+
+
+def _plugins(sub) -> None:
+    """Subcommands contributed by other installed packages (the service and the worker)."""
+    from importlib.metadata import entry_points
+
+    for entry in entry_points(group="mslnet.commands"):
+        try:
+            entry.load()(sub)
+        except ImportError:  # a plugin whose extra dependencies are missing stays out of the way
+            continue
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``mslnet`` parser with every subcommand; each sets ``func``, which runs it."""
+    from mslcore import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="mslnet", description="Sharp-feature detection for point clouds (MSL-Net)."
+    )
+    parser.add_argument("--version", action="version", version=f"mslnet {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    add_detect(sub)
+    add_train(sub)
+    add_threshold(sub)
+    add_ensemble(sub)
+    add_bench(sub)
+    add_eval(sub)
+    _plugins(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``mslnet``; returns the exit status (every failure is one line on stderr)."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return fail("interrupted", 130)
+    except MemoryError:
+        return fail("out of memory; lower --target-points or split the cloud", EXIT_FAILED)
+    except Exception as exc:  # the last line of defence: one line, never a traceback
+        return fail(f"unexpected {type(exc).__name__}: {exc}", EXIT_FAILED)
