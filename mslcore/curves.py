@@ -58,7 +58,7 @@ from mslcore.curve_fit import (
     refine_corners,
 )
 from mslcore.curve_result import KINDS, Curve, Curves
-from mslcore.errors import InputError, as_points
+from mslcore.errors import ErrorCode, InputError, as_points
 from mslcore.result import Detection
 
 __all__ = ["Curve", "Curves", "trace_curves"]
@@ -117,11 +117,13 @@ def trace_curves(
     start = time.perf_counter()
     points = as_points(points)
     if not isinstance(detection, Detection):
-        raise InputError("detection must be the Detection that detect returned", "bad_input")
+        raise InputError(
+            "detection must be the Detection that detect returned", ErrorCode.BAD_INPUT
+        )
     if len(points) != detection.n_points:
         raise InputError(
             f"points ({len(points)}) and detection ({detection.n_points}) differ in length",
-            "bad_shape",
+            ErrorCode.BAD_SHAPE,
         )
     for name, value, low, high in (
         ("corner_angle", corner_angle, 0.0, 180.0),
@@ -130,14 +132,18 @@ def trace_curves(
         ("tolerance", tolerance, 0.0, np.inf),
     ):
         if not (np.isfinite(value) or high == np.inf) or not low < value < high:
-            raise InputError(f"{name} must lie in ({low:g}, {high:g}), got {value!r}", "bad_input")
+            raise InputError(
+                f"{name} must lie in ({low:g}, {high:g}), got {value!r}", ErrorCode.BAD_INPUT
+            )
     h = spacing if spacing is not None else detection.spacing
     if h is None or not h > 0:
         from mslcore.features import rough_spacing
 
         h = rough_spacing(points) if spacing is None else h
     if not (np.isfinite(h) and h > 0):
-        raise InputError(f"spacing must be a positive finite number, got {spacing!r}", "bad_input")
+        raise InputError(
+            f"spacing must be a positive finite number, got {spacing!r}", ErrorCode.BAD_INPUT
+        )
     h = float(h)
     sharp = np.flatnonzero(np.asarray(detection.labels, dtype=bool))
     sharpness = np.asarray(detection.sharpness, dtype=np.float64)

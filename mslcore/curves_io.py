@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 
 if TYPE_CHECKING:  # the API process reads the formats without the tracer's imports
     from mslcore.curves import Curves
@@ -57,7 +57,7 @@ def curves_bytes(curves: Curves, fmt: str) -> bytes:
     if fmt not in CURVE_FORMATS:
         raise InputError(
             f"unknown curves format {fmt!r}; use one of {', '.join(CURVE_FORMATS)}",
-            "unsupported_output",
+            ErrorCode.UNSUPPORTED_OUTPUT,
         )
     return {"json": _json, "obj": _obj, "dxf": _dxf, "geojson": _geojson}[fmt](curves)
 
@@ -67,7 +67,7 @@ def _format(path, fmt: str | None) -> str:
     if fmt not in CURVE_FORMATS:
         raise InputError(
             f"cannot write curves as {fmt!r}; use one of {', '.join(CURVE_FORMATS)}",
-            "unsupported_output",
+            ErrorCode.UNSUPPORTED_OUTPUT,
         )
     return fmt
 

@@ -22,8 +22,6 @@ CODE_AT = {"ApiError": 0, "failed_job_error": 0, "InputError": 1, "problem": 1, 
 #: modules whose raise sites still pass code strings (in the registry) instead of members: owned
 #: by other work in progress; convert them, then drop them from here
 LITERAL_CODES_LEFT = {
-    "mslcore/curves.py",
-    "mslcore/curves_io.py",
     "mslcore/normals.py",
     "mslcore/pipeline.py",
 }
