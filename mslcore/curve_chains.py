@@ -274,6 +274,7 @@ def _contract_round(X, nbr, dist, weight, radius, out):
     the weighted centre of its neighbours within ``radius`` (weights: sharpness times a
     Gaussian of the distance)."""
     m, k = nbr.shape
+    weights = np.zeros((m, k))  # each neighbour's weight, read again by the covariance pass
     for i in prange(m):
         sw = cx = cy = cz = 0.0
         for t in range(k):
@@ -282,6 +283,7 @@ def _contract_round(X, nbr, dist, weight, radius, out):
                 continue
             j = nbr[i, t]
             w = weight[j] * np.exp(-((d / radius) ** 2))
+            weights[i, t] = w
             sw += w
             cx += w * X[j, 0]
             cy += w * X[j, 1]
@@ -292,11 +294,10 @@ def _contract_round(X, nbr, dist, weight, radius, out):
         cx, cy, cz = cx / sw, cy / sw, cz / sw
         a00 = a01 = a02 = a11 = a12 = a22 = 0.0
         for t in range(k):
-            d = dist[i, t]
-            if not d <= radius:
+            w = weights[i, t]
+            if w == 0.0:
                 continue
             j = nbr[i, t]
-            w = weight[j] * np.exp(-((d / radius) ** 2))
             dx, dy, dz = X[j, 0] - cx, X[j, 1] - cy, X[j, 2] - cz
             a00 += w * dx * dx
             a01 += w * dx * dy
