@@ -10,8 +10,31 @@ from __future__ import annotations
 
 import typing
 from dataclasses import asdict, dataclass, field, fields, replace
+from enum import StrEnum
 
-NORMALS_METHODS = ("auto", "robust", "pca", "input")
+
+class NormalsMethod(StrEnum):
+    """Where a detection's normals come from (``DetectConfig.normals``)."""
+
+    AUTO = "auto"  # the input's normals when it has them, else robust
+    ROBUST = "robust"  # estimated from the points, robust to the edge itself
+    PCA = "pca"  # plain PCA over the neighbourhood
+    INPUT = "input"  # the input's normals; an error when it has none
+
+
+class OutputFormat(StrEnum):
+    """Formats a detection can be written in (``io.write_detection``); las/laz need a LAS input."""
+
+    PLY = "ply"
+    JSON = "json"
+    NPZ = "npz"
+    LAS = "las"
+    LAZ = "laz"
+
+
+#: the registries' values as plain strings (argparse choices, pydantic literals)
+NORMALS_METHODS = tuple(m.value for m in NormalsMethod)
+OUTPUT_FORMATS = tuple(f.value for f in OutputFormat)
 NEIGHBOURHOODS = ("din", "knn")
 SERIALIZATIONS = ("distance", "value")
 FEATURES = ("cnc", "distance", "level", "height", "cnc_smooth")
@@ -21,8 +44,6 @@ SPACING_K = 16  # neighbours of the local area estimate behind the spacing unit 
 ROUGHNESS_MIN_POINTS = 5_000  # sparser clouds read roughness 0: there curvature reads as noise
 FEATURE_VERSION = 3  # bumped whenever the same config would compute other descriptors
 BANDS = ("standard", "thin")
-#: formats a detection can be written in (``io.write_detection``); las/laz need a LAS input
-OUTPUT_FORMATS = ("ply", "json", "npz", "las", "laz")
 EDGE_FIT_CAP = 4.0  # edge-fit distances (in h) beyond this read as this: far from any edge
 THIN_BAND = 0.5  # the "thin" output's band: within 0.5 h of a sharp curve (BENCHMARK's is 1.0 h)
 # Fields that change what the network sees: they always come from the model's checkpoint.

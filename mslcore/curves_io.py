@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import io
 import json
+from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -26,9 +27,20 @@ from mslcore.errors import ErrorCode, InputError
 if TYPE_CHECKING:  # the API process reads the formats without the tracer's imports
     from mslcore.curves import Curves
 
-__all__ = ["CURVE_FORMATS", "curves_bytes", "curves_path", "write_curves"]
+__all__ = ["CURVE_FORMATS", "CurveFormat", "curves_bytes", "curves_path", "write_curves"]
 
-CURVE_FORMATS = ("json", "obj", "dxf", "geojson")
+
+class CurveFormat(StrEnum):
+    """Formats the traced curves are written in."""
+
+    JSON = "json"  # {"curves": [...], "corners": [...]}
+    OBJ = "obj"  # v / l lines
+    DXF = "dxf"  # 3-D polylines, through ezdxf
+    GEOJSON = "geojson"  # LineString Z features
+
+
+#: the registry's values as plain strings
+CURVE_FORMATS = tuple(f.value for f in CurveFormat)
 MEDIA_TYPES = {
     "json": "application/json",
     "obj": "text/plain",

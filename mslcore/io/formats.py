@@ -7,6 +7,7 @@ without reading it; binary STL has no magic and needs its extension.
 
 from __future__ import annotations
 
+from enum import StrEnum
 from pathlib import Path
 
 from mslcore.config import OUTPUT_FORMATS
@@ -15,12 +16,33 @@ from mslcore.io import e57
 from mslcore.io.cloud import _one_line
 from mslcore.io.text import _numbers
 
-__all__ = ["EXTENSIONS", "INPUT_FORMATS", "LAS_FORMATS", "detect_format", "output_format_for"]
+__all__ = [
+    "EXTENSIONS",
+    "INPUT_FORMATS",
+    "LAS_FORMATS",
+    "InputFormat",
+    "detect_format",
+    "output_format_for",
+]
 
-#: the formats ``read_cloud`` reads ("mesh": OBJ, OFF or STL).
-INPUT_FORMATS = ("ply", "xyz", "npy", "npz", "mesh", "las", "laz", "e57")
+
+class InputFormat(StrEnum):
+    """The formats ``read_cloud`` reads."""
+
+    PLY = "ply"
+    XYZ = "xyz"  # whitespace or comma separated text: .xyz, .txt, .csv, .pts
+    NPY = "npy"
+    NPZ = "npz"
+    MESH = "mesh"  # OBJ, OFF or STL, sampled or read as vertices
+    LAS = "las"
+    LAZ = "laz"
+    E57 = "e57"
+
+
+#: the registry's values as plain strings
+INPUT_FORMATS = tuple(f.value for f in InputFormat)
 #: the LAS formats: read through laspy, and written only for a LAS input (its records kept)
-LAS_FORMATS = ("las", "laz")
+LAS_FORMATS = (InputFormat.LAS.value, InputFormat.LAZ.value)
 
 #: file-name extension -> input format (and, for meshes, the trimesh file type).
 EXTENSIONS = {
