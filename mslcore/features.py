@@ -173,8 +173,10 @@ class _Stages:
             self.progress(stage, 1.0)
 
     def end(self) -> None:
+        """Close the current stage; a stage begun again adds to its time."""
         if self._stage is not None:
-            self.timings[self._stage] = time.perf_counter() - self._start
+            seconds = time.perf_counter() - self._start
+            self.timings[self._stage] = self.timings.get(self._stage, 0.0) + seconds
             self.report(1.0)
             self._stage = None
 
@@ -221,6 +223,51 @@ class CloudScale(NamedTuple):
     origin: np.ndarray
 
 
+class Frame(NamedTuple):
+    """A cloud's rows as ``compute_features`` lays them out, with their k-NN.
+
+    order : (n,) row -> index of the point (spatial order, core rows first).
+    points : (n, 3) float64 rows, relative to the frame's origin.
+    knn : (distances, indices), (n, >= knn_width) each, of the rows (``graph.knn_query``,
+        cells sized for ``knn_width``): a wider query is still the features' query in its
+        first ``knn_width`` columns.
+    """
+
+    order: np.ndarray
+    points: np.ndarray
+    knn: tuple[np.ndarray, np.ndarray]
+
+
+def knn_width(config: DetectConfig) -> int:
+    """Neighbours per point (self included) that the graph and the normals read: one k-NN
+    query serves them all."""
+    smooth = "cnc_smooth" in config.features or config.edge_fit
+    return max(
+        NORMAL_NEIGHBOURS, config.normal_k, config.graph_k + 1, SMOOTH_NORMAL_K if smooth else 0
+    )
+
+
+def cloud_frame(
+    points: np.ndarray,
+    *,
+    config: DetectConfig,
+    n_core: int | None = None,
+    scale: CloudScale | None = None,
+    k: int = 0,
+) -> Frame:
+    """The rows and k-NN ``compute_features`` works on (arguments as there), the query
+    widened to ``k`` neighbours when that is more than ``knn_width(config)``."""
+    n = len(points)
+    n_core = n if n_core is None else int(n_core)
+    order = spatial_order(points[:n_core])
+    if n_core < n:
+        order = np.concatenate([order, n_core + spatial_order(points[n_core:])])
+    origin = bounding_centre(points) if scale is None else scale.origin
+    rows = points[order] - origin
+    width = min(n, knn_width(config))
+    return Frame(order, rows, knn_query(rows, min(n, max(width, k)), cell_k=width))
+
+
 def compute_features(
     points: np.ndarray,
     normals: np.ndarray | None = None,
@@ -230,6 +277,7 @@ def compute_features(
     keys: np.ndarray | None = None,
     n_core: int | None = None,
     scale: CloudScale | None = None,
+    frame: Frame | None = None,
 ) -> Features:
     """Graph, neighbourhoods and normals of a cloud (or of one tile of one), ready to describe.
 
@@ -250,6 +298,9 @@ def compute_features(
     scale : CloudScale, optional
         The whole cloud's unit and roughness when ``points`` is one tile of it; measured on
         ``points`` when None.
+    frame : Frame, optional
+        ``cloud_frame(points, ...)`` with the same config, n_core and scale, when the caller
+        already made it (to share its k-NN, e.g. with the outlier test); made here when None.
 
     Returns
     -------
@@ -258,22 +309,19 @@ def compute_features(
         coordinates relative to ``scale.origin`` (or to the centre of ``points``' bounding box).
     """
     stages = stages or _Stages(None)
-    n = len(points)
-    n_core = n if n_core is None else int(n_core)
-    order = spatial_order(points[:n_core])
-    if n_core < n:
-        order = np.concatenate([order, n_core + spatial_order(points[n_core:])])
-    keys = order if keys is None else np.asarray(keys, dtype=np.int64)[order]
-    origin = bounding_centre(points) if scale is None else scale.origin
-    points = points[order] - origin
-    normals = None if normals is None else normals[order]
+    n_core = len(points) if n_core is None else int(n_core)
     stages.begin("graph")
-    # one k-NN query serves the graph and the normals
+    if frame is None:
+        frame = cloud_frame(points, config=config, n_core=n_core, scale=scale)
+    elif len(frame.order) != len(points):
+        raise ValueError(f"the frame is of {len(frame.order)} points, not {len(points)}")
+    order = frame.order
+    keys = order if keys is None else np.asarray(keys, dtype=np.int64)[order]
+    points = frame.points
+    normals = None if normals is None else normals[order]
     smooth = "cnc_smooth" in config.features or config.edge_fit
-    width = max(
-        NORMAL_NEIGHBOURS, config.normal_k, config.graph_k + 1, SMOOTH_NORMAL_K if smooth else 0
-    )
-    knn = knn_query(points, min(len(points), width))
+    width = min(len(points), knn_width(config))
+    knn = (frame.knn[0][:, :width], frame.knn[1][:, :width])  # a wider query's first columns
     graph = laplace_graph(points, k=config.graph_k, knn=knn)
     stages.begin("neighbourhoods")
     if config.neighbourhood == "din":

@@ -46,26 +46,34 @@ def laplace_graph(
     return LaplaceGraph(adjacency, float(dist.mean()))
 
 
-def knn_query(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def knn_query(
+    points: np.ndarray, k: int, *, cell_k: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """The k nearest neighbours of every point (itself first), as
     ``cKDTree(points).query(points, k)`` returns them: (n, k) float64 distances, ascending, and
     (n, k) int64 indices.
 
-    A uniform grid of cells about as wide as the k-th neighbour's distance, searched shell by
-    shell around each point's cell until no closer point can remain. Equal distances keep the
-    order in which the shells visit their points (deterministic, whatever the thread count),
-    where the k-d tree's order is its own; nothing else differs.
+    A uniform grid of cells about as wide as the ``cell_k``-th neighbour's distance (default:
+    the k-th), searched shell by shell around each point's cell until no closer point can
+    remain. Equal distances keep the order in which the shells visit their points
+    (deterministic, whatever the thread count), where the k-d tree's order is its own; nothing
+    else differs. The visiting order depends on the cells only, so a query for more neighbours
+    with the same ``cell_k`` returns the smaller query's answer, ties included, in its first
+    columns: one query can serve two consumers.
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
     n = len(points)
     if not 1 <= k <= n:
         raise ValueError(f"k must be in 1..{n}, got {k}")
+    cell_k = k if cell_k is None else cell_k
+    if not 1 <= cell_k <= n:
+        raise ValueError(f"cell_k must be in 1..{n}, got {cell_k}")
     low = points.min(axis=0)
     span = np.maximum(points.max(axis=0) - low, 1e-12)
     # cells about as wide as the k-th neighbour's distance on a surface sampling (n points over
     # the box's faces), and never more cells than 8 n
     area = span[0] * span[1] + span[1] * span[2] + span[0] * span[2]
-    cell = max(0.7 * np.sqrt(k * area / n), float(np.prod(span) / (8 * n)) ** (1 / 3), 1e-12)
+    cell = max(0.7 * np.sqrt(cell_k * area / n), float(np.prod(span) / (8 * n)) ** (1 / 3), 1e-12)
     dims = np.minimum((span / cell).astype(np.int64) + 1, 1 << 20)
     coords = np.minimum(((points - low) / cell).astype(np.int64), dims - 1)
     ids = (coords[:, 0] * dims[1] + coords[:, 1]) * dims[2] + coords[:, 2]

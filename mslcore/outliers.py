@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["OUTLIER_CONTEXT", "OUTLIER_K", "find_outliers"]
+__all__ = ["OUTLIER_CONTEXT", "OUTLIER_K", "find_outliers", "outliers_from_knn"]
 
 #: the k of the k-th neighbour distance: groups of up to this many stray points are caught.
 OUTLIER_K = 10
@@ -88,11 +88,61 @@ def find_outliers(
     if not 1 <= k < context:
         raise ValueError(f"need 1 <= k < context, got k={k}, context={context}")
     n = len(points)
-    flagged = np.zeros(n, dtype=bool)
     if n <= context:
-        return flagged
+        return np.zeros(n, dtype=bool)
     tree = cKDTree(points)
     distance = tree.query(points, k=[k + 1], workers=workers)[0][:, 0]
+
+    def near(rows):
+        return tree.query(points[rows], k=context + 1, workers=workers)[1]
+
+    return _flag(distance, near, ratio=ratio, context=context)
+
+
+def outliers_from_knn(
+    distances: np.ndarray,
+    indices: np.ndarray,
+    *,
+    ratio: float,
+    k: int = OUTLIER_K,
+    context: int = OUTLIER_CONTEXT,
+) -> np.ndarray:
+    """``find_outliers`` from a k-NN of the cloud already at hand (the k-NN that
+    ``compute_features`` queries anyway), so the test costs no query of its own.
+
+    Parameters
+    ----------
+    distances, indices : (n, >= context + 1) float, int
+        Every point's nearest points, itself first, ascending (``graph.knn_query``); with
+        fewer than ``context + 1`` columns only when n <= ``context``.
+    ratio, k, context
+        As in ``find_outliers``.
+
+    Returns
+    -------
+    (n,) bool
+        ``find_outliers``' answer: the same distances and contexts, except where points tie
+        at a context's last rank (then either k-NN's choice is a nearest set).
+    """
+    if not ratio > 1.0:
+        raise ValueError(f"ratio must be > 1, got {ratio}")
+    if not 1 <= k < context:
+        raise ValueError(f"need 1 <= k < context, got k={k}, context={context}")
+    n = len(distances)
+    if n <= context:
+        return np.zeros(n, dtype=bool)
+    if distances.shape[1] <= context or indices.shape != distances.shape:
+        raise ValueError(f"need (n, >{context}) distances and indices, got {distances.shape}")
+    return _flag(
+        distances[:, k], lambda rows: indices[rows, : context + 1], ratio=ratio, context=context
+    )
+
+
+def _flag(distance, near, *, ratio, context) -> np.ndarray:
+    """The passes of the test: ``distance`` (n,) each point's k-th neighbour distance,
+    ``near(rows)`` (len(rows), context + 1) the indices of those points' nearest, self first."""
+    n = len(distance)
+    flagged = np.zeros(n, dtype=bool)
     # Only points far above the cloud's smallest spacings can fail the local test.
     candidates = np.flatnonzero(distance > ratio * np.percentile(distance, _PREFILTER_PERCENTILE))
     far = FAR_SPACINGS * np.median(distance)
@@ -100,12 +150,12 @@ def find_outliers(
     for _ in range(_PASSES):
         found = np.zeros(len(rows), dtype=bool)
         for start in range(0, len(rows), _CHUNK):
-            part = slice(start, start + _CHUNK)
-            upper, middle = _local_spacing(
-                tree, points[rows[part]], distance, flagged, context, workers
+            part = rows[start : start + _CHUNK]
+            upper, middle = _local_spacing(near(part)[:, 1:], distance, flagged)
+            tested = distance[part]
+            found[start : start + _CHUNK] = (tested > ratio * upper) | (
+                (tested > ratio * middle) & (tested > far)
             )
-            tested = distance[rows[part]]
-            found[part] = (tested > ratio * upper) | ((tested > ratio * middle) & (tested > far))
         new = rows[found]
         if not len(new):
             break
@@ -113,17 +163,15 @@ def find_outliers(
         # the next pass re-tests the candidates near the points just flagged
         nearby = np.zeros(n, dtype=bool)
         for start in range(0, len(new), _CHUNK):
-            part = new[start : start + _CHUNK]
-            nearby[tree.query(points[part], k=context + 1, workers=workers)[1].ravel()] = True
+            nearby[near(new[start : start + _CHUNK]).ravel()] = True
         rows = candidates[nearby[candidates] & ~flagged[candidates]]
     return flagged
 
 
-def _local_spacing(tree, at, distance, flagged, context, workers) -> tuple[np.ndarray, np.ndarray]:
-    """Per point of ``at``, the LOCAL_PERCENTILE and the median of the k-th neighbour
-    distances of its ``context`` nearest points not flagged (the lower rank where the
+def _local_spacing(near, distance, flagged) -> tuple[np.ndarray, np.ndarray]:
+    """Per row of ``near`` (a point's context, self left out), the LOCAL_PERCENTILE and the
+    median of the k-th neighbour distances of the points not flagged (the lower rank where the
     percentile falls between two); +inf when all of them are."""
-    near = tree.query(at, k=context + 1, workers=workers)[1][:, 1:]
     values = distance[near]
     values[flagged[near]] = np.inf
     ordered = np.sort(values, axis=1)

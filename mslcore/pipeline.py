@@ -9,20 +9,17 @@ Stray points (``mslcore.outliers``) are flagged on the whole cloud first and lef
 everything after: the network describes the other points, and the outliers are put back last,
 never sharp.
 
-A cloud of at most ``DetectConfig.tile_points`` points is described whole. A larger one is cut
-into k-d tiles (``mslcore.tiles``); its spacing unit and roughness are measured once
-(``survey_scale``) and frozen; each tile is described with a halo wide enough that every core
-point sees what it would see in the whole cloud (checked on every tile from the neighbourhoods
-actually found, and the halo grown where a point needs more); probabilities and normals are
-scattered into input order, and the speck filter runs over the whole cloud's graph, so groups
-that cross tile borders count whole.
+A cloud of at most ``DetectConfig.tile_points`` points is described whole, a larger one in
+k-d tiles with checked halos (``mslcore.scoring``). A whole cloud's outlier test reads the
+k-NN that its features query anyway (``features.cloud_frame``): when no point is flagged (a
+clean cloud) nothing is queried twice; when some are, the other points are described afresh,
+exactly as a cloud without them.
 """
 
 from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -33,28 +30,64 @@ from mslcore.errors import InputError
 from mslcore.features import (
     CloudScale,
     Features,
+    Frame,
     Progress,
     _Stages,
+    cloud_frame,
     compute_features,
     core_reach,
     rough_spacing,
     survey_scale,
 )
 from mslcore.io import validate_points
-from mslcore.outliers import find_outliers
+from mslcore.outliers import OUTLIER_CONTEXT, find_outliers, outliers_from_knn
 from mslcore.result import Detection
+from mslcore.scoring import (
+    CHUNK_ROWS,
+    HALO_GROWTH,
+    HALO_SPACINGS,
+    HALO_TRIES,
+    CloudPlan,
+    CloudScores,
+    ScoreAssembly,
+    TileScores,
+    _score_rows,
+    plan_cloud,
+    score_cloud,
+    score_tile,
+    sharp_edges,
+)
 from mslcore.simplify import simplify
 from mslcore.tiles import TilePlan, plan_tiles, tile_region
 
-__all__ = ["CloudScale", "Features", "compute_features", "detect", "detect_bands", "detect_file"]
+__all__ = [
+    "CHUNK_ROWS",
+    "HALO_GROWTH",
+    "HALO_SPACINGS",
+    "HALO_TRIES",
+    "CloudPlan",
+    "CloudScale",
+    "CloudScores",
+    "Detection",
+    "Features",
+    "ScoreAssembly",
+    "TilePlan",
+    "TileScores",
+    "compute_features",
+    "core_reach",
+    "detect",
+    "detect_bands",
+    "detect_file",
+    "plan_cloud",
+    "plan_tiles",
+    "rough_spacing",
+    "score_cloud",
+    "score_tile",
+    "sharp_edges",
+    "survey_scale",
+    "tile_region",
+]
 
-CHUNK_ROWS = 16_384  # descriptor rows per inference batch (~65 MB at the default width)
-# A tile's first halo, in spacings: core_reach tops out near 20 h on uniform clouds, and the
-# spacing that sizes it is a quick estimate (rough_spacing); with 20 h one of the four tiles of a
-# 1M-point part had to be described twice.
-HALO_SPACINGS = 24.0
-HALO_GROWTH = 1.15  # a halo found too narrow is regrown to this times the reach it lacked
-HALO_TRIES = 3  # descriptions of one tile at most (the last is kept whatever its reach)
 #: share of a detection's time per stage, for an overall progress fraction (measured at 100k
 #: points whole and at 1M in tiles, BENCHMARKS.md); "tiles" reports tiles done / total.
 STAGE_SHARES = {
@@ -91,17 +124,6 @@ class OverallProgress:
             self.stage = stage
         share = STAGE_SHARES.get(stage, 0.0) * max(0.0, min(1.0, fraction))
         return min(0.99, self.done + share)
-
-
-def sharp_edges(adjacency, rows: np.ndarray, names: np.ndarray | None = None) -> np.ndarray:
-    """(2, e) the graph edges from ``rows`` to all their neighbours in ``adjacency`` (CSR),
-    each end given as ``names[row]`` (a tile's rows as indices of the whole cloud), or as the
-    row itself."""
-    sub = adjacency[rows]
-    start = np.repeat(rows, np.diff(sub.indptr))
-    if names is None:
-        return np.stack([start, sub.indices])
-    return np.stack([names[start], names[sub.indices]])
 
 
 def edge_group_sizes(sharp: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -218,224 +240,33 @@ def screen_outliers(points: np.ndarray, config: DetectConfig, stages=None) -> np
     return outliers
 
 
+def screen_whole(
+    points: np.ndarray, config: DetectConfig, stages=None, *, whole: bool
+) -> tuple[np.ndarray | None, Frame | None]:
+    """``screen_outliers``, and the ``Frame`` the features of ``points`` can start from.
+
+    With ``whole`` (the cloud will be described whole, no preview) the test reads the k-NN of
+    ``features.cloud_frame`` (one neighbour wider than the features need; its time counts as
+    "outliers"): the frame is returned when no point is flagged, so the features reuse it
+    (their "graph" stage is then the graph alone); else None, and the other points are
+    described afresh. Otherwise ``screen_outliers``, and no frame.
+    """
+    if config.outlier_ratio is None or not whole:
+        return screen_outliers(points, config, stages), None
+    stages = stages or _Stages(None)
+    stages.begin("outliers")
+    frame = cloud_frame(points, config=config, k=OUTLIER_CONTEXT + 1)
+    outliers = np.zeros(len(points), dtype=bool)
+    outliers[frame.order] = outliers_from_knn(*frame.knn, ratio=config.outlier_ratio)
+    stages.end()
+    return outliers, None if outliers.any() else frame
+
+
 def inliers_of(outliers: np.ndarray | None) -> np.ndarray | None:
     """The indices of the points the network describes; None when that is every point."""
     if outliers is None or not outliers.any():
         return None
     return np.flatnonzero(~outliers)
-
-
-class CloudScores(NamedTuple):
-    """Per point of the cloud the network saw, in its order: each band's probability, the
-    normals, the graph edges (2, e) from each point sharp at the detection's threshold to its
-    graph neighbours (for the speck filter), the number of tiles and the spacing unit h."""
-
-    probability: dict[str, np.ndarray]
-    normals: np.ndarray
-    edges: np.ndarray
-    n_tiles: int
-    unit: float = 0.0
-
-
-class CloudPlan(NamedTuple):
-    """What every tile of a cloud shares, fixed before any tile is described: the tiles, the
-    cloud's frozen scale (spacing unit, roughness) and the first halo width."""
-
-    tiles: TilePlan
-    scale: CloudScale
-    halo: float
-
-
-class TileScores(NamedTuple):
-    """One tile's answers, for its core points only (``point``: their input indices, in the
-    tile's row order): each band's probability, the normals, the graph edges leaving its points
-    sharp at the threshold (input indices), and the seconds per stage."""
-
-    point: np.ndarray
-    probability: dict[str, np.ndarray]
-    normals: np.ndarray
-    edges: np.ndarray
-    timings: dict[str, float]
-
-
-def _score_rows(features: Features, model, bands, report):
-    """Describe and classify the core rows chunk by chunk (rows stay in cache, memory flat);
-    ``report(fraction)`` after each chunk. Returns (band -> (n_core,) float32 in row order,
-    the seconds spent describing and classifying)."""
-    n = features.n_core
-    predicted = {band: np.empty(n, dtype=np.float32) for band in bands}
-    spent = {"descriptors": 0.0, "inference": 0.0}
-    for start in range(0, n, CHUNK_ROWS):
-        rows = slice(start, min(n, start + CHUNK_ROWS))
-        tick = time.perf_counter()
-        block = features.describe(rows)
-        tock = time.perf_counter()
-        for band, p in model.predict_bands(block, bands).items():
-            predicted[band][rows] = p
-        spent["descriptors"] += tock - tick
-        spent["inference"] += time.perf_counter() - tock
-        report(rows.stop / n)
-    return predicted, spent
-
-
-def plan_cloud(points: np.ndarray, *, config: DetectConfig, stages=None) -> CloudPlan:
-    """Cut ``points`` into tiles of at most ``config.tile_points`` and freeze the cloud-level
-    quantities every tile needs (``survey_scale``). Deterministic: any process that plans the
-    same cloud with the same config gets the same plan."""
-    stages = stages or _Stages(None)
-    stages.begin("plan")
-    tiles = plan_tiles(points, tile_points=config.tile_points)
-    spacing = rough_spacing(points, seed=config.seed)
-    stages.begin("survey")
-    scale = survey_scale(points, tiles, config=config, spacing=spacing)
-    stages.end()
-    return CloudPlan(tiles, scale, HALO_SPACINGS * spacing)
-
-
-def score_tile(
-    points,
-    normals,
-    plan: CloudPlan,
-    t: int,
-    *,
-    config,
-    model,
-    bands,
-    threshold,
-    keys=None,
-    report=None,
-) -> TileScores:
-    """Describe and classify tile ``t`` of ``plan`` with a halo that holds what its core
-    depends on: ``plan.halo`` first, then, while some core point reaches further, a wider one
-    (at most HALO_TRIES descriptions; the last is kept).
-
-    ``points`` may be the cloud in another row order (e.g. tile by tile, so that a tile reads a
-    contiguous part of a file): then ``keys`` (n,) gives each row's input index and ``plan`` is
-    in that row order. The answers are the same either way: a region holds the same points in
-    the same order (core, then halo by input index), and the features depend on input indices
-    only through ``keys``. ``report(fraction)`` as the tile's rows are classified.
-    """
-    halo, m = plan.halo, len(plan.tiles.core(t))
-    for _ in range(HALO_TRIES):
-        ids = tile_region(points, plan.tiles, t, halo)
-        if keys is not None:  # the halo in input order, as in the cloud's own row order
-            ids[m:] = ids[m:][np.argsort(keys[ids[m:]], kind="stable")]
-        names = ids if keys is None else keys[ids]
-        stages = _Stages(None)
-        features = compute_features(
-            points[ids],
-            None if normals is None else normals[ids],
-            config=config,
-            stages=stages,
-            keys=names,
-            n_core=m,
-            scale=plan.scale,
-        )
-        reach = float(core_reach(features).max())
-        if reach <= halo:
-            break
-        halo = reach * HALO_GROWTH
-    if report is not None:
-        report(0.3)
-    rows, spent = _score_rows(
-        features, model, bands, lambda f: report(0.3 + 0.7 * f) if report else None
-    )
-    index_type = np.int32 if len(points) < 2**31 else np.int64  # half the memory of edges
-    point_of_row = names[features.order].astype(index_type)
-    sharp_rows = np.flatnonzero(rows[config.band] >= threshold)
-    return TileScores(
-        point=point_of_row[:m],
-        probability=rows,
-        normals=features.normals[:m].astype(np.float32),
-        edges=sharp_edges(features.adjacency, sharp_rows, point_of_row),
-        timings={**stages.timings, **spent},
-    )
-
-
-class ScoreAssembly:
-    """Scatters tiles' answers into input order; ``result()`` checks that every point was
-    answered exactly once (the tiling's invariant) and returns the ``CloudScores``."""
-
-    def __init__(self, n: int, bands) -> None:
-        self.scores = CloudScores(
-            {band: np.empty(n, dtype=np.float32) for band in bands},
-            np.empty((n, 3), dtype=np.float32),
-            [],
-            0,
-        )
-        self.done = np.zeros(n, dtype=bool)
-        self.timings: dict[str, float] = {}
-
-    def add(self, tile: TileScores) -> None:
-        if self.done[tile.point].any():
-            raise RuntimeError("a tile answers points another tile did (a tiling bug)")
-        self.done[tile.point] = True
-        for band, values in tile.probability.items():
-            self.scores.probability[band][tile.point] = values
-        self.scores.normals[tile.point] = tile.normals
-        self.scores.edges.append(tile.edges)
-        for stage, seconds in tile.timings.items():
-            self.timings[stage] = self.timings.get(stage, 0.0) + seconds
-
-    def result(self, *, unit: float) -> CloudScores:
-        """The cloud's scores; ``unit`` is its spacing unit h (the plan's, or the whole
-        cloud's features')."""
-        if not self.done.all():
-            raise RuntimeError(f"{int((~self.done).sum())} points were in no tile (a tiling bug)")
-        edges = np.concatenate(self.scores.edges, axis=1)
-        return self.scores._replace(edges=edges, n_tiles=len(self.scores.edges), unit=unit)
-
-
-def score_cloud(
-    points, normals, *, config, model, bands, threshold, stages: _Stages | None = None
-) -> CloudScores:
-    """Each band's probability, the normals and the sharp points' graph edges for every point
-    of ``points`` (whole or in tiles, see the module docstring); ``threshold`` applies to
-    ``config.band``. Invariant checked: every point is described exactly once."""
-    stages = stages or _Stages(None)
-    assembly = ScoreAssembly(len(points), bands)
-    if len(points) <= config.tile_points:
-        features = compute_features(points, normals, config=config, stages=stages)
-        stages.begin("descriptors")
-        rows, spent = _score_rows(features, model, bands, stages.report)
-        stages.end()
-        for stage, seconds in spent.items():
-            stages.record(stage, seconds)
-        sharp_rows = np.flatnonzero(rows[config.band] >= threshold)
-        assembly.add(
-            TileScores(
-                features.order,
-                rows,
-                features.normals,
-                sharp_edges(features.adjacency, sharp_rows, features.order),
-                {},
-            )
-        )
-        return assembly.result(unit=features.unit)
-    plan = plan_cloud(points, config=config, stages=stages)
-    n_tiles = plan.tiles.n_tiles
-
-    def report(t, inner):
-        if stages.progress is not None:
-            stages.progress("tiles", (t + inner) / n_tiles)
-
-    for t in range(n_tiles):
-        tile = score_tile(
-            points,
-            normals,
-            plan,
-            t,
-            config=config,
-            model=model,
-            bands=bands,
-            threshold=threshold,
-            report=lambda f, t=t: report(t, f),
-        )
-        report(t + 1, 0.0)
-        assembly.add(tile)
-        del tile
-    stages.timings.update({k: stages.timings.get(k, 0.0) + v for k, v in assembly.timings.items()})
-    return assembly.result(unit=plan.scale.unit)
 
 
 def detect(
@@ -463,7 +294,8 @@ def detect(
     points, normals, config, model = prepare(points, normals, config, model)
     threshold = threshold_of(config, model)
     stages = _Stages(progress)
-    outliers = screen_outliers(points, config, stages)
+    whole = len(points) <= config.tile_points and _preview_free(len(points), config)
+    outliers, frame = screen_whole(points, config, stages, whole=whole)
     cloud, cloud_normals = _subset(points, normals, inliers_of(outliers))
     seen, seen_normals, kept = _preview(cloud, cloud_normals, config, stages)
     if len(seen) <= max(config.scales):
@@ -483,6 +315,7 @@ def detect(
         bands=(config.band,),
         threshold=threshold,
         stages=stages,
+        frame=frame,
     )
     return finish_detection(
         points,
@@ -566,11 +399,12 @@ def detect_bands(
     whole graph) at full resolution unless ``config.target_points`` asks for a preview."""
     points, normals, config, model = prepare(points, normals, config, model)
     bands = ("standard", "thin") if model.has_thin else ("standard",)
-    inliers = inliers_of(screen_outliers(points, config))
+    outliers, frame = screen_whole(points, config, whole=_preview_free(len(points), config))
+    inliers = inliers_of(outliers)
     cloud, cloud_normals = _subset(points, normals, inliers)
     cloud, cloud_normals, kept = _preview(cloud, cloud_normals, config, _Stages(None))
     representative = np.arange(len(cloud)) if kept is None else kept.representative
-    features = compute_features(cloud, cloud_normals, config=config)
+    features = compute_features(cloud, cloud_normals, config=config, frame=frame)
     rows, _ = _score_rows(features, model, bands, lambda fraction: None)
     row = np.empty(len(cloud), dtype=np.int64)
     row[features.order] = np.arange(len(cloud))
@@ -581,10 +415,15 @@ def detect_bands(
     return BandScores(rows, row, features.adjacency, sizes)
 
 
+def _preview_free(n: int, config: DetectConfig) -> bool:
+    """Whether a cloud of ``n`` points is seen as it is (no preview's simplification)."""
+    return config.target_points is None or n <= config.target_points
+
+
 def _preview(points, normals, config: DetectConfig, stages: _Stages):
     """The points (and normals) the network sees, and the ``Simplification`` behind them: the
     cloud itself and None at full resolution, else its preview's kept points."""
-    if config.target_points is None or len(points) <= config.target_points:
+    if _preview_free(len(points), config):
         return points, normals, None
     stages.begin("simplify")
     kept = simplify(points, target_points=config.target_points, seed=config.seed)

@@ -110,3 +110,17 @@ def test_grid_knn_query_on_ties_duplicates_and_all_points():
     assert (np.sort(index, axis=1) == np.arange(10)).all()
     with pytest.raises(ValueError, match="k must be"):
         knn_query(grid[:10], 11)
+
+
+def test_a_wider_grid_query_with_the_same_cells_starts_with_the_narrower_answer():
+    # the outlier test reads one more neighbour than the features from the same query
+    from mslcore.graph import knn_query
+
+    lattice = np.stack(np.meshgrid(*[np.arange(8.0)] * 3), axis=-1).reshape(-1, 3)  # exact ties
+    for points in (lattice, grid_plane(20), benchmark_cloud(4_000, seed=5)):
+        narrow = knn_query(points, 32)
+        wide = knn_query(points, 33, cell_k=32)
+        np.testing.assert_array_equal(wide[0][:, :32], narrow[0])
+        np.testing.assert_array_equal(wide[1][:, :32], narrow[1])
+    with pytest.raises(ValueError, match="cell_k must be"):
+        knn_query(points, 3, cell_k=0)

@@ -48,6 +48,23 @@ def test_the_answer_does_not_depend_on_threads_and_tiny_clouds_have_none(scanned
     assert not find_outliers(cloud[:30], ratio=RATIO).any()
 
 
+def test_the_features_knn_gives_the_same_flags(scanned):
+    # detect reads the test's neighbours from the k-NN its features query anyway
+    from mslcore.graph import knn_query
+    from mslcore.outliers import OUTLIER_CONTEXT, outliers_from_knn
+
+    cloud, _ = scanned
+    order = np.random.default_rng(3).permutation(len(cloud))
+    shuffled = cloud[order] - cloud.mean(axis=0)
+    flags = outliers_from_knn(*knn_query(shuffled, OUTLIER_CONTEXT + 1), ratio=RATIO)
+    expected = find_outliers(cloud, ratio=RATIO)
+    assert expected.any()
+    np.testing.assert_array_equal(flags, expected[order])
+    assert not outliers_from_knn(*knn_query(cloud[:30], 30), ratio=RATIO).any()
+    with pytest.raises(ValueError, match="need"):
+        outliers_from_knn(*knn_query(cloud, 20), ratio=RATIO)
+
+
 @pytest.mark.parametrize(
     "options",
     [{"ratio": 1.0}, {"ratio": RATIO, "k": 0}, {"ratio": RATIO, "k": 40, "context": 32}],

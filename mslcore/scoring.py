@@ -1,0 +1,287 @@
+"""Describe and classify a cloud, whole or in k-d tiles with checked halos (the core of
+``mslcore.pipeline.detect``).
+
+A cloud of at most ``DetectConfig.tile_points`` points is described whole. A larger one is cut
+into k-d tiles (``mslcore.tiles``); its spacing unit and roughness are measured once
+(``survey_scale``) and frozen; each tile is described with a halo wide enough that every core
+point sees what it would see in the whole cloud (checked on every tile from the neighbourhoods
+actually found, and the halo grown where a point needs more); probabilities and normals are
+scattered into input order, with the graph edges that leave sharp points, so that the speck
+filter can run over the whole cloud and count groups that cross tile borders whole.
+
+The plan (``plan_cloud``) and the work of one tile (``score_tile``) are pure functions of
+(cloud, config, tile), so a worker can run one tile alone (``worker.tiled``).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+
+import numpy as np
+
+from mslcore.config import DetectConfig
+from mslcore.features import (
+    CloudScale,
+    Features,
+    Frame,
+    _Stages,
+    compute_features,
+    core_reach,
+    rough_spacing,
+    survey_scale,
+)
+from mslcore.tiles import TilePlan, plan_tiles, tile_region
+
+__all__ = [
+    "CHUNK_ROWS",
+    "CloudPlan",
+    "CloudScores",
+    "ScoreAssembly",
+    "TileScores",
+    "plan_cloud",
+    "score_cloud",
+    "score_tile",
+    "sharp_edges",
+]
+
+CHUNK_ROWS = 16_384  # descriptor rows per inference batch (~65 MB at the default width)
+# A tile's first halo, in spacings: core_reach tops out near 20 h on uniform clouds, and the
+# spacing that sizes it is a quick estimate (rough_spacing); with 20 h one of the four tiles of a
+# 1M-point part had to be described twice.
+HALO_SPACINGS = 24.0
+HALO_GROWTH = 1.15  # a halo found too narrow is regrown to this times the reach it lacked
+HALO_TRIES = 3  # descriptions of one tile at most (the last is kept whatever its reach)
+
+
+def sharp_edges(adjacency, rows: np.ndarray, names: np.ndarray | None = None) -> np.ndarray:
+    """(2, e) the graph edges from ``rows`` to all their neighbours in ``adjacency`` (CSR),
+    each end given as ``names[row]`` (a tile's rows as indices of the whole cloud), or as the
+    row itself."""
+    sub = adjacency[rows]
+    start = np.repeat(rows, np.diff(sub.indptr))
+    if names is None:
+        return np.stack([start, sub.indices])
+    return np.stack([names[start], names[sub.indices]])
+
+
+class CloudScores(NamedTuple):
+    """Per point of the cloud the network saw, in its order: each band's probability, the
+    normals, the graph edges (2, e) from each point sharp at the detection's threshold to its
+    graph neighbours (for the speck filter), the number of tiles and the spacing unit h."""
+
+    probability: dict[str, np.ndarray]
+    normals: np.ndarray
+    edges: np.ndarray
+    n_tiles: int
+    unit: float = 0.0
+
+
+class CloudPlan(NamedTuple):
+    """What every tile of a cloud shares, fixed before any tile is described: the tiles, the
+    cloud's frozen scale (spacing unit, roughness) and the first halo width."""
+
+    tiles: TilePlan
+    scale: CloudScale
+    halo: float
+
+
+class TileScores(NamedTuple):
+    """One tile's answers, for its core points only (``point``: their input indices, in the
+    tile's row order): each band's probability, the normals, the graph edges leaving its points
+    sharp at the threshold (input indices), and the seconds per stage."""
+
+    point: np.ndarray
+    probability: dict[str, np.ndarray]
+    normals: np.ndarray
+    edges: np.ndarray
+    timings: dict[str, float]
+
+
+def _score_rows(features: Features, model, bands, report):
+    """Describe and classify the core rows chunk by chunk (rows stay in cache, memory flat);
+    ``report(fraction)`` after each chunk. Returns (band -> (n_core,) float32 in row order,
+    the seconds spent describing and classifying)."""
+    n = features.n_core
+    predicted = {band: np.empty(n, dtype=np.float32) for band in bands}
+    spent = {"descriptors": 0.0, "inference": 0.0}
+    for start in range(0, n, CHUNK_ROWS):
+        rows = slice(start, min(n, start + CHUNK_ROWS))
+        tick = time.perf_counter()
+        block = features.describe(rows)
+        tock = time.perf_counter()
+        for band, p in model.predict_bands(block, bands).items():
+            predicted[band][rows] = p
+        spent["descriptors"] += tock - tick
+        spent["inference"] += time.perf_counter() - tock
+        report(rows.stop / n)
+    return predicted, spent
+
+
+def plan_cloud(points: np.ndarray, *, config: DetectConfig, stages=None) -> CloudPlan:
+    """Cut ``points`` into tiles of at most ``config.tile_points`` and freeze the cloud-level
+    quantities every tile needs (``survey_scale``). Deterministic: any process that plans the
+    same cloud with the same config gets the same plan."""
+    stages = stages or _Stages(None)
+    stages.begin("plan")
+    tiles = plan_tiles(points, tile_points=config.tile_points)
+    spacing = rough_spacing(points, seed=config.seed)
+    stages.begin("survey")
+    scale = survey_scale(points, tiles, config=config, spacing=spacing)
+    stages.end()
+    return CloudPlan(tiles, scale, HALO_SPACINGS * spacing)
+
+
+def score_tile(
+    points,
+    normals,
+    plan: CloudPlan,
+    t: int,
+    *,
+    config,
+    model,
+    bands,
+    threshold,
+    keys=None,
+    report=None,
+) -> TileScores:
+    """Describe and classify tile ``t`` of ``plan`` with a halo that holds what its core
+    depends on: ``plan.halo`` first, then, while some core point reaches further, a wider one
+    (at most HALO_TRIES descriptions; the last is kept).
+
+    ``points`` may be the cloud in another row order (e.g. tile by tile, so that a tile reads a
+    contiguous part of a file): then ``keys`` (n,) gives each row's input index and ``plan`` is
+    in that row order. The answers are the same either way: a region holds the same points in
+    the same order (core, then halo by input index), and the features depend on input indices
+    only through ``keys``. ``report(fraction)`` as the tile's rows are classified.
+    """
+    halo, m = plan.halo, len(plan.tiles.core(t))
+    for _ in range(HALO_TRIES):
+        ids = tile_region(points, plan.tiles, t, halo)
+        if keys is not None:  # the halo in input order, as in the cloud's own row order
+            ids[m:] = ids[m:][np.argsort(keys[ids[m:]], kind="stable")]
+        names = ids if keys is None else keys[ids]
+        stages = _Stages(None)
+        features = compute_features(
+            points[ids],
+            None if normals is None else normals[ids],
+            config=config,
+            stages=stages,
+            keys=names,
+            n_core=m,
+            scale=plan.scale,
+        )
+        reach = float(core_reach(features).max())
+        if reach <= halo:
+            break
+        halo = reach * HALO_GROWTH
+    if report is not None:
+        report(0.3)
+    rows, spent = _score_rows(
+        features, model, bands, lambda f: report(0.3 + 0.7 * f) if report else None
+    )
+    index_type = np.int32 if len(points) < 2**31 else np.int64  # half the memory of edges
+    point_of_row = names[features.order].astype(index_type)
+    sharp_rows = np.flatnonzero(rows[config.band] >= threshold)
+    return TileScores(
+        point=point_of_row[:m],
+        probability=rows,
+        normals=features.normals[:m].astype(np.float32),
+        edges=sharp_edges(features.adjacency, sharp_rows, point_of_row),
+        timings={**stages.timings, **spent},
+    )
+
+
+class ScoreAssembly:
+    """Scatters tiles' answers into input order; ``result()`` checks that every point was
+    answered exactly once (the tiling's invariant) and returns the ``CloudScores``."""
+
+    def __init__(self, n: int, bands) -> None:
+        self.scores = CloudScores(
+            {band: np.empty(n, dtype=np.float32) for band in bands},
+            np.empty((n, 3), dtype=np.float32),
+            [],
+            0,
+        )
+        self.done = np.zeros(n, dtype=bool)
+        self.timings: dict[str, float] = {}
+
+    def add(self, tile: TileScores) -> None:
+        if self.done[tile.point].any():
+            raise RuntimeError("a tile answers points another tile did (a tiling bug)")
+        self.done[tile.point] = True
+        for band, values in tile.probability.items():
+            self.scores.probability[band][tile.point] = values
+        self.scores.normals[tile.point] = tile.normals
+        self.scores.edges.append(tile.edges)
+        for stage, seconds in tile.timings.items():
+            self.timings[stage] = self.timings.get(stage, 0.0) + seconds
+
+    def result(self, *, unit: float) -> CloudScores:
+        """The cloud's scores; ``unit`` is its spacing unit h (the plan's, or the whole
+        cloud's features')."""
+        if not self.done.all():
+            raise RuntimeError(f"{int((~self.done).sum())} points were in no tile (a tiling bug)")
+        edges = np.concatenate(self.scores.edges, axis=1)
+        return self.scores._replace(edges=edges, n_tiles=len(self.scores.edges), unit=unit)
+
+
+def score_cloud(
+    points,
+    normals,
+    *,
+    config,
+    model,
+    bands,
+    threshold,
+    stages: _Stages | None = None,
+    frame: Frame | None = None,
+) -> CloudScores:
+    """Each band's probability, the normals and the sharp points' graph edges for every point
+    of ``points`` (whole or in tiles, see the module docstring); ``threshold`` applies to
+    ``config.band``; ``frame``: the whole cloud's ``features.cloud_frame``, when at hand.
+    Invariant checked: every point is described exactly once."""
+    stages = stages or _Stages(None)
+    assembly = ScoreAssembly(len(points), bands)
+    if len(points) <= config.tile_points:
+        features = compute_features(points, normals, config=config, stages=stages, frame=frame)
+        stages.begin("descriptors")
+        rows, spent = _score_rows(features, model, bands, stages.report)
+        stages.end()
+        for stage, seconds in spent.items():
+            stages.record(stage, seconds)
+        sharp_rows = np.flatnonzero(rows[config.band] >= threshold)
+        assembly.add(
+            TileScores(
+                features.order,
+                rows,
+                features.normals,
+                sharp_edges(features.adjacency, sharp_rows, features.order),
+                {},
+            )
+        )
+        return assembly.result(unit=features.unit)
+    plan = plan_cloud(points, config=config, stages=stages)
+    n_tiles = plan.tiles.n_tiles
+
+    def report(t, inner):
+        if stages.progress is not None:
+            stages.progress("tiles", (t + inner) / n_tiles)
+
+    for t in range(n_tiles):
+        tile = score_tile(
+            points,
+            normals,
+            plan,
+            t,
+            config=config,
+            model=model,
+            bands=bands,
+            threshold=threshold,
+            report=lambda f, t=t: report(t, f),
+        )
+        report(t + 1, 0.0)
+        assembly.add(tile)
+        del tile
+    stages.timings.update({k: stages.timings.get(k, 0.0) + v for k, v in assembly.timings.items()})
+    return assembly.result(unit=plan.scale.unit)
