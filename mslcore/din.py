@@ -56,22 +56,22 @@ def _sort_rows_by_key(indptr, indices, keys):
 
 
 @nb.njit(cache=True, parallel=True)
-def _din_kernel(indptr, indices, keys, scales, seed, n_blocks):
+def _din_kernel(indptr, indices, keys, scales, seed, n_blocks, n_centres):
     n = indptr.shape[0] - 1
     n_scales = scales.shape[0]
     max_scale = scales.max()
     cap = 8 * max_scale + 64
     total = scales.sum()
-    out_idx = np.empty((n, total), dtype=np.int32)
-    out_lvl = np.empty((n, total), dtype=np.int8)
-    padded = np.zeros(n, dtype=np.bool_)
-    block = (n + n_blocks - 1) // n_blocks
+    out_idx = np.empty((n_centres, total), dtype=np.int32)
+    out_lvl = np.empty((n_centres, total), dtype=np.int8)
+    padded = np.zeros(n_centres, dtype=np.bool_)
+    block = (n_centres + n_blocks - 1) // n_blocks
     for b in nb.prange(n_blocks):
         stamp = np.full(n, -1, dtype=np.int64)
         order = np.empty(cap, dtype=np.int32)
         level = np.empty(cap, dtype=np.int8)
         level_end = np.empty(cap, dtype=np.int64)
-        for i in range(b * block, min(n, (b + 1) * block)):
+        for i in range(b * block, min(n_centres, (b + 1) * block)):
             # breadth-first wavefronts; order[0] is the centre
             stamp[i] = i
             order[0] = i
@@ -138,6 +138,7 @@ def din_neighbourhoods(
     *,
     seed: int = 0,
     keys: np.ndarray | None = None,
+    centres: int | None = None,
 ) -> list[Neighbourhood]:
     """DIN neighbourhoods of every point at each scale, by wavefront expansion (Eq. 3).
 
@@ -147,6 +148,9 @@ def din_neighbourhoods(
     keys : (n,) distinct non-negative ints, one per point (default: 0..n-1): the order in which
         a wavefront visits a point's neighbours and the seed of its thinning. Two graphs that
         agree on a point's surroundings and keys give that point the same neighbourhoods.
+    centres : only points ``0 .. centres - 1`` get neighbourhoods (a tile's core: its halo
+        points are walked through, never described); default every point. The rows returned
+        are those points'.
 
     Points whose connected component holds fewer than s other points are padded by repeating
     their found neighbours cyclically (``padded`` marks them), so every row has exactly s entries.
@@ -163,8 +167,11 @@ def din_neighbourhoods(
     indptr, indices = csr.indptr.astype(np.int64), csr.indices.astype(np.int32)  # copies
     _sort_rows_by_key(indptr, indices, keys)
     scale_arr = np.asarray(scales, dtype=np.int64)
-    n_blocks = max(1, min(64, n // 256))
-    idx, lvl, padded = _din_kernel(indptr, indices, keys, scale_arr, int(seed), n_blocks)
+    centres = n if centres is None else int(centres)
+    if not 0 <= centres <= n:
+        raise ValueError(f"centres must be in 0..{n}, got {centres}")
+    n_blocks = max(1, min(64, centres // 256))
+    idx, lvl, padded = _din_kernel(indptr, indices, keys, scale_arr, int(seed), n_blocks, centres)
     result, col = [], 0
     for s in scales:
         result.append(Neighbourhood(idx[:, col : col + s], lvl[:, col : col + s], padded))

@@ -100,16 +100,18 @@ class Features:
 
     @property
     def padded(self) -> np.ndarray:
-        """(n,) bool, points whose graph component was smaller than the largest scale."""
+        """(n_core,) bool (DIN; (n,) for k-NN neighbourhoods), points whose graph component
+        was smaller than the largest scale."""
         return self.neighbourhoods[0].padded
 
     @property
     def descriptors(self) -> np.ndarray:
-        return self.describe(slice(0, len(self.order)))
+        """(n_core, width) float32, every core row's descriptors at once."""
+        return self.describe(slice(0, self.n_core))
 
     def describe(self, rows: slice) -> np.ndarray:
-        """(rows, width) float32 descriptors of a contiguous slice of rows."""
-        start, stop, _ = rows.indices(len(self.order))
+        """(rows, width) float32 descriptors of a contiguous slice of the core rows."""
+        start, stop, _ = rows.indices(self.n_core)
         n, n_channels = stop - start, len(self.config.features)
         out = np.empty((n, self.width), dtype=np.float32)
         roughness = self.roughness
@@ -326,7 +328,7 @@ def compute_features(
     stages.begin("neighbourhoods")
     if config.neighbourhood == "din":
         neighbourhoods = din_neighbourhoods(
-            graph.adjacency, config.scales, seed=config.seed, keys=keys
+            graph.adjacency, config.scales, seed=config.seed, keys=keys, centres=n_core
         )
     else:
         neighbourhoods = knn_neighbourhoods(points, config.scales, tree=cKDTree(points))
@@ -445,7 +447,9 @@ def survey_scale(
             smallest = (config.scales[0],)
             if config.neighbourhood == "din":
                 graph = laplace_graph(local, k=config.graph_k, knn=knn)
-                hood = din_neighbourhoods(graph.adjacency, smallest, seed=config.seed, keys=ids)
+                hood = din_neighbourhoods(
+                    graph.adjacency, smallest, seed=config.seed, keys=ids, centres=len(window)
+                )
             else:
                 hood = knn_neighbourhoods(local, smallest)
             rows = slice(0, len(window))

@@ -67,6 +67,21 @@ def test_din_is_reproducible_and_seeded():
     assert not (np.sort(a, 1) == np.sort(c, 1)).all()
 
 
+def test_din_of_the_first_centres_only_is_the_first_rows_of_the_whole_answer():
+    # a tile's halo points are walked through, never described
+    adjacency = laplace_graph(cube_surface(3_000, seed=4), k=6).adjacency
+    whole = din_neighbourhoods(adjacency, (10, 30), seed=2)
+    core = din_neighbourhoods(adjacency, (10, 30), seed=2, centres=1_000)
+    for a, b in zip(whole, core):
+        assert b.indices.shape == (1_000, a.indices.shape[1])
+        np.testing.assert_array_equal(b.indices, a.indices[:1_000])
+        np.testing.assert_array_equal(b.levels, a.levels[:1_000])
+        np.testing.assert_array_equal(b.padded, a.padded[:1_000])
+    assert din_neighbourhoods(adjacency, (10,), centres=0)[0].indices.shape == (0, 10)
+    with pytest.raises(ValueError, match="centres"):
+        din_neighbourhoods(adjacency, (10,), centres=3_001)
+
+
 def test_din_is_a_union_of_whole_wavefronts_plus_part_of_the_next():
     graph = laplace_graph(grid_plane(40), k=6)
     hood = din_neighbourhoods(graph.adjacency, (40,))[0]
