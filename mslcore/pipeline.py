@@ -89,19 +89,20 @@ __all__ = [
 ]
 
 #: share of a detection's time per stage, for an overall progress fraction (measured at 100k
-#: points whole and at 1M in tiles, BENCHMARKS.md); "tiles" reports tiles done / total.
+#: points whole and at 1M in tiles, BENCHMARKS.md "Speed, 2026-12-15"); "tiles" reports tiles
+#: done / total.
 STAGE_SHARES = {
     "read": 0.02,
-    "outliers": 0.03,
+    "outliers": 0.12,  # a whole cloud's includes the k-NN query its graph reuses
     "simplify": 0.03,
     "plan": 0.01,
-    "survey": 0.04,
-    "graph": 0.14,
+    "survey": 0.08,
+    "graph": 0.05,
     "neighbourhoods": 0.10,
     "normals": 0.07,
     "descriptors": 0.58,
     "inference": 0.01,
-    "tiles": 0.86,
+    "tiles": 0.73,
     "specks": 0.01,
     "map_back": 0.01,
     "write": 0.03,
@@ -246,8 +247,8 @@ def screen_whole(
     """``screen_outliers``, and the ``Frame`` the features of ``points`` can start from.
 
     With ``whole`` (the cloud will be described whole, no preview) the test reads the k-NN of
-    ``features.cloud_frame`` (one neighbour wider than the features need; its time counts as
-    "outliers"): the frame is returned when no point is flagged, so the features reuse it
+    ``features.cloud_frame``, widened to the test's OUTLIER_CONTEXT + 1 neighbours (its time
+    counts as "outliers"): the frame is returned when no point is flagged, so the features reuse it
     (their "graph" stage is then the graph alone); else None, and the other points are
     described afresh. Otherwise ``screen_outliers``, and no frame.
     """
