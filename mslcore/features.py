@@ -109,11 +109,16 @@ class Features:
         """(n_core, width) float32, every core row's descriptors at once."""
         return self.describe(slice(0, self.n_core))
 
-    def describe(self, rows: slice) -> np.ndarray:
-        """(rows, width) float32 descriptors of a contiguous slice of the core rows."""
+    def describe(self, rows: slice, *, out: np.ndarray | None = None) -> np.ndarray:
+        """(rows, width) float32 descriptors of a contiguous slice of the core rows, written
+        into ``out`` when given (a C-contiguous (rows, width) float32 buffer reused chunk after
+        chunk: a fresh block of this size is a fresh mapping, zero-filled page by page)."""
         start, stop, _ = rows.indices(self.n_core)
         n, n_channels = stop - start, len(self.config.features)
-        out = np.empty((n, self.width), dtype=np.float32)
+        if out is None:
+            out = np.empty((n, self.width), dtype=np.float32)
+        elif out.shape != (n, self.width) or out.dtype != np.float32 or not out.flags.c_contiguous:
+            raise ValueError(f"out must be C-contiguous ({n}, {self.width}) float32")
         roughness = self.roughness
         column = 0
         for s, hood in zip(self.config.scales, self.neighbourhoods):

@@ -105,10 +105,11 @@ def _score_rows(features: Features, model, bands, report):
     n = features.n_core
     predicted = {band: np.empty(n, dtype=np.float32) for band in bands}
     spent = {"descriptors": 0.0, "inference": 0.0}
+    buffer = np.empty((min(n, CHUNK_ROWS), features.width), dtype=np.float32)  # one for all
     for start in range(0, n, CHUNK_ROWS):
         rows = slice(start, min(n, start + CHUNK_ROWS))
         tick = time.perf_counter()
-        block = features.describe(rows)
+        block = features.describe(rows, out=buffer[: rows.stop - rows.start])
         tock = time.perf_counter()
         for band, p in model.predict_bands(block, bands).items():
             predicted[band][rows] = p
