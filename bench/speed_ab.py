@@ -1,12 +1,14 @@
-"""In-process A/B of the outlier test's k-NN: on its own k-d tree (``find_outliers``, as before
-2026-12-15 evening) against the k-NN the features query anyway (``pipeline.screen_whole``).
+"""In-process A/B of 2026-12-15's speed changes to a whole cloud's detection: the outlier test on
+its own k-d tree (``find_outliers``) against the k-NN the features query anyway
+(``pipeline.screen_whole``), and, with ``--buffer``, a fresh descriptor block per chunk against
+one reused buffer (``scoring._score_rows``) too.
 
 Old and new alternate on the same PLY (``detect_file``, read to labeled file, model loaded),
 beside a k=7 cKDTree query of the same cloud in the same process (the machine's yardstick).
 First checks on clean clouds and clouds with 0.5 % strays (``tests.service_fixtures``) that the
 flags and the sharpness are identical.
 
-    PYTHONPATH=. python bench/outlier_share.py --points 100000 --repeats 7
+    PYTHONPATH=. python bench/speed_ab.py --points 100000 --repeats 10 [--buffer]
 """
 
 from __future__ import annotations
@@ -23,24 +25,47 @@ from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mslcore import pipeline  # noqa: E402
+from mslcore import pipeline, scoring  # noqa: E402
 from mslcore.benchmark import benchmark_cloud, write_benchmark_ply  # noqa: E402
 from mslcore.model import load_model  # noqa: E402
 from tests.service_fixtures import with_strays  # noqa: E402
 
 NEW = pipeline.screen_whole
+NEW_ROWS = scoring._score_rows
+OLD_BUFFER = False  # --buffer: "old" also describes into a fresh block per chunk
 
 
 def _old(points, config, stages=None, *, whole):
     return pipeline.screen_outliers(points, config, stages), None
 
 
+def _fresh_blocks(features, model, bands, report):
+    """``scoring._score_rows`` as it was: a fresh descriptor block per chunk."""
+    n = features.n_core
+    predicted = {band: np.empty(n, dtype=np.float32) for band in bands}
+    spent = {"descriptors": 0.0, "inference": 0.0}
+    for start in range(0, n, scoring.CHUNK_ROWS):
+        rows = slice(start, min(n, start + scoring.CHUNK_ROWS))
+        tick = time.perf_counter()
+        block = features.describe(rows)
+        tock = time.perf_counter()
+        for band, p in model.predict_bands(block, bands).items():
+            predicted[band][rows] = p
+        spent["descriptors"] += tock - tick
+        spent["inference"] += time.perf_counter() - tock
+        report(rows.stop / n)
+    return predicted, spent
+
+
 def _with(screen, call, *args, **kwargs):
     pipeline.screen_whole = screen
+    if screen is _old and OLD_BUFFER:
+        scoring._score_rows = _fresh_blocks
     try:
         return call(*args, **kwargs)
     finally:
         pipeline.screen_whole = NEW
+        scoring._score_rows = NEW_ROWS
 
 
 def main() -> None:
@@ -48,7 +73,10 @@ def main() -> None:
     parser.add_argument("--points", type=int, default=100_000)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--seeds", default="7,3")
+    parser.add_argument("--buffer", action="store_true", help="old: fresh descriptor blocks too")
     args = parser.parse_args()
+    global OLD_BUFFER
+    OLD_BUFFER = args.buffer
     model = load_model()
     for seed in (int(s) for s in args.seeds.split(",")):
         clean = benchmark_cloud(args.points, seed=seed)
