@@ -92,12 +92,15 @@ def find_outliers(
         return np.zeros(n, dtype=bool)
     tree = cKDTree(points)
     # queries run in the tree's leaf order, where consecutive points share their tree walk
-    # (3.4x faster than input order on a 1M-point part); each answer is the same in any order
+    # and its cache lines (input order misses them on a large cloud); each answer is the
+    # same in any order. In chunks: no second copy of the whole cloud.
     leaf = tree.indices
     rank = np.empty(n, dtype=np.intp)
     rank[leaf] = np.arange(n)
     distance = np.empty(n)
-    distance[leaf] = tree.query(points[leaf], k=[k + 1], workers=workers)[0][:, 0]
+    for start in range(0, n, _CHUNK):
+        rows = leaf[start : start + _CHUNK]
+        distance[rows] = tree.query(points[rows], k=[k + 1], workers=workers)[0][:, 0]
 
     def near(rows):
         by_leaf = np.argsort(rank[rows], kind="stable")
