@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mslcore import scoring  # noqa: E402
-from mslcore.benchmark import benchmark_cloud  # noqa: E402
+from mslcore.evaluation.benchmark import benchmark_cloud  # noqa: E402
 from mslcore.pipeline import compute_features, runtime  # noqa: E402
 
 

@@ -51,7 +51,7 @@ def detect_file_pair(points, model):
     with its old kernels patched back in (k-d tree query, two normal passes, per-quantity
     descriptor kernels) against the pipeline as it is. The OpenMP wait policy is the process's
     own, the same for both."""
-    from mslcore import pipeline
+    from mslcore import features, pipeline
     from mslcore.evaluation.benchmark import write_benchmark_ply
     from mslcore.normals import pca_normals, robust_normals
 
@@ -60,9 +60,9 @@ def detect_file_pair(points, model):
     write_benchmark_ply(source, len(points))
     config = DetectConfig(target_points=max(200_000, len(points)))
     new = {
-        "knn_query": pipeline.knn_query,
-        "robust_and_pca_normals": pipeline.robust_and_pca_normals,
-        "describe": pipeline.Features.describe,
+        "knn_query": features.knn_query,
+        "robust_and_pca_normals": features.robust_and_pca_normals,
+        "describe": features.Features.describe,
     }
 
     def two_passes(points, *, k, pca_k, neighbours):
@@ -71,22 +71,33 @@ def detect_file_pair(points, model):
             pca_normals(points, k=pca_k, neighbours=neighbours),
         )
 
+    def tree_query(points, k, cell_k=None):
+        return cKDTree(points).query(points, k=k, workers=-1)
+
+    def describe_then_copy(self, rows, *, out=None):
+        described = reference_describe(self, rows)
+        if out is None:
+            return described
+        out[...] = described
+        return out
+
     old = {
-        "knn_query": lambda p, k: cKDTree(p).query(p, k=k, workers=-1),
+        "knn_query": tree_query,
         "robust_and_pca_normals": two_passes,
-        "describe": reference_describe,
+        "describe": describe_then_copy,
     }
 
+    def patch(kernels):
+        features.knn_query = kernels["knn_query"]
+        features.robust_and_pca_normals = kernels["robust_and_pca_normals"]
+        features.Features.describe = kernels["describe"]
+
     def run(kernels):
-        pipeline.knn_query = kernels["knn_query"]
-        pipeline.robust_and_pca_normals = kernels["robust_and_pca_normals"]
-        pipeline.Features.describe = kernels["describe"]
+        patch(kernels)
         try:
             return pipeline.detect_file(source, target, config=config, model=model)
         finally:
-            pipeline.knn_query = new["knn_query"]
-            pipeline.robust_and_pca_normals = new["robust_and_pca_normals"]
-            pipeline.Features.describe = new["describe"]
+            patch(new)
 
     return (lambda: run(old), lambda: run(new))
 

@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mslcore import pipeline, scoring  # noqa: E402
-from mslcore.benchmark import benchmark_cloud, write_benchmark_ply  # noqa: E402
+from mslcore.evaluation.benchmark import benchmark_cloud, write_benchmark_ply  # noqa: E402
 from mslcore.model import load_model  # noqa: E402
 from tests.service_fixtures import with_strays  # noqa: E402
 
