@@ -17,7 +17,7 @@ from numba import njit, prange
 from scipy.spatial import cKDTree
 
 from mslcore.config import NORMALS_METHODS
-from mslcore.errors import InputError, as_points
+from mslcore.errors import ErrorCode, InputError, as_points
 
 __all__ = ["estimate_normals", "pca_normals", "robust_and_pca_normals", "robust_normals"]
 
@@ -192,26 +192,28 @@ def estimate_normals(
         raise ValueError(f"method must be one of {NORMALS_METHODS}, got {method!r}")
     points = _validate_points(points, 1)
     if normals is None:
-        raise InputError('method="input" needs normals, none were given', code="missing_normals")
+        raise InputError(
+            'method="input" needs normals, none were given', code=ErrorCode.MISSING_NORMALS
+        )
     normals = np.asarray(normals)
     if normals.shape != points.shape:
         raise InputError(
             f"normals must have the shape of points {points.shape}, got {normals.shape}",
-            code="bad_normals",
+            code=ErrorCode.BAD_NORMALS,
         )
     if not np.issubdtype(normals.dtype, np.number) or np.issubdtype(
         normals.dtype, np.complexfloating
     ):
         raise InputError(
-            f"normals must be real numbers, got dtype {normals.dtype}", code="bad_normals"
+            f"normals must be real numbers, got dtype {normals.dtype}", code=ErrorCode.BAD_NORMALS
         )
     normals = normals.astype(np.float64)
     if not np.isfinite(normals).all():
-        raise InputError("normals contain NaN or infinite values", code="bad_normals")
+        raise InputError("normals contain NaN or infinite values", code=ErrorCode.BAD_NORMALS)
     length = np.linalg.norm(normals, axis=1)
     if (length <= 1e-12).any():
         raise InputError(
-            f"{int((length <= 1e-12).sum())} normals have zero length", code="bad_normals"
+            f"{int((length <= 1e-12).sum())} normals have zero length", code=ErrorCode.BAD_NORMALS
         )
     return (normals / length[:, None]).astype(np.float32)
 

@@ -26,7 +26,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from mslcore.config import FEATURE_FIELDS, DetectConfig
-from mslcore.errors import InputError
+from mslcore.errors import ErrorCode, InputError
 from mslcore.features import (
     CloudScale,
     Features,
@@ -203,12 +203,13 @@ def prepare(points, normals, config, model):
         normals = np.asarray(normals, dtype=np.float64)
         if normals.shape != points.shape:
             raise InputError(
-                f"normals must match points {points.shape}, got {normals.shape}", "bad_shape"
+                f"normals must match points {points.shape}, got {normals.shape}",
+                ErrorCode.BAD_NORMALS,
             )
     if config.normals == "input" and normals is None:
         raise InputError(
             "normals='input' needs normals in the input; use --normals robust or pca",
-            "missing_normals",
+            ErrorCode.MISSING_NORMALS,
         )
     config, model = runtime(config, model)
     return points, normals, config, model
@@ -225,7 +226,7 @@ def runtime(config: DetectConfig | None, model=None):
     try:
         model.require(config.band)
     except ValueError as exc:
-        raise InputError(str(exc), "no_thin_band") from None
+        raise InputError(str(exc), ErrorCode.NO_THIN_BAND) from None
     return config, model
 
 
@@ -306,7 +307,7 @@ def detect(
         raise InputError(
             f"need more than {max(config.scales)} points (the largest neighbourhood), got "
             f"{len(seen)}{why}",
-            "too_few_points",
+            ErrorCode.TOO_FEW_POINTS,
         )
     scores = score_cloud(
         seen,

@@ -19,12 +19,6 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("mslcore", "worker", "service", "bench")
 #: callables whose error code is the positional argument at this index (else ``code=``)
 CODE_AT = {"ApiError": 0, "failed_job_error": 0, "InputError": 1, "problem": 1, "answer": 2}
-#: modules whose raise sites still pass code strings (in the registry) instead of members: owned
-#: by other work in progress; convert them, then drop them from here
-LITERAL_CODES_LEFT = {
-    "mslcore/normals.py",
-    "mslcore/pipeline.py",
-}
 
 
 def _code_arguments(tree: ast.AST):
@@ -59,7 +53,7 @@ def test_every_code_in_the_source_is_registered():
                     unknown.append(f"{where}:{node.lineno}: {node.value!r}")
     assert not unknown, f"codes not in the registry: {unknown}"
     assert not built, f"codes built at run time: {built}"
-    assert literal <= LITERAL_CODES_LEFT, f"pass a Code member, not a string: {literal}"
+    assert not literal, f"pass a Code member, not a string: {literal}"
 
 
 def test_the_walk_sees_the_raise_sites():

@@ -179,6 +179,19 @@ def test_bad_clouds_raise_one_clear_input_error(points, code):
     assert "\n" not in str(info.value)
 
 
+def test_normals_of_the_wrong_shape_read_as_bad_normals_wherever_they_are_checked(cloud):
+    from mslcore.normals import estimate_normals
+
+    wrong = np.ones((len(cloud.points) - 1, 3))
+    for call in (
+        lambda: detect(cloud.points, normals=wrong),
+        lambda: estimate_normals(cloud.points, method="input", normals=wrong),
+    ):
+        with pytest.raises(InputError) as info:
+            call()
+        assert info.value.code == "bad_normals"
+
+
 def test_input_normals_are_required_when_asked_for(cloud):
     with pytest.raises(InputError, match="normals"):
         detect(cloud.points, config=DetectConfig(normals="input"))
