@@ -39,22 +39,22 @@ def _old(points, config, stages=None, *, whole):
     return pipeline.screen_outliers(points, config, stages), None
 
 
+class _FreshBlocks:
+    """The features with ``describe`` ignoring the shared buffer: a fresh block per chunk, as
+    ``scoring._score_rows`` described before."""
+
+    def __init__(self, features):
+        self._features = features
+
+    def __getattr__(self, name):
+        return getattr(self._features, name)
+
+    def describe(self, rows, *, out=None):
+        return self._features.describe(rows)
+
+
 def _fresh_blocks(features, model, bands, report):
-    """``scoring._score_rows`` as it was: a fresh descriptor block per chunk."""
-    n = features.n_core
-    predicted = {band: np.empty(n, dtype=np.float32) for band in bands}
-    spent = {"descriptors": 0.0, "inference": 0.0}
-    for start in range(0, n, scoring.CHUNK_ROWS):
-        rows = slice(start, min(n, start + scoring.CHUNK_ROWS))
-        tick = time.perf_counter()
-        block = features.describe(rows)
-        tock = time.perf_counter()
-        for band, p in model.predict_bands(block, bands).items():
-            predicted[band][rows] = p
-        spent["descriptors"] += tock - tick
-        spent["inference"] += time.perf_counter() - tock
-        report(rows.stop / n)
-    return predicted, spent
+    return NEW_ROWS(_FreshBlocks(features), model, bands, report)
 
 
 def _with(screen, call, *args, **kwargs):

@@ -51,6 +51,13 @@ _PASSES = 3  # tests; each after the first judges the rest by the points not yet
 _CHUNK = 1 << 18  # candidate rows queried at a time (bounded memory)
 
 
+def _check_options(ratio: float, k: int, context: int) -> None:
+    if not ratio > 1.0:
+        raise ValueError(f"ratio must be > 1, got {ratio}")
+    if not 1 <= k < context:
+        raise ValueError(f"need 1 <= k < context, got k={k}, context={context}")
+
+
 def find_outliers(
     points: np.ndarray,
     *,
@@ -83,10 +90,7 @@ def find_outliers(
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be (n, 3), got {points.shape}")
-    if not ratio > 1.0:
-        raise ValueError(f"ratio must be > 1, got {ratio}")
-    if not 1 <= k < context:
-        raise ValueError(f"need 1 <= k < context, got k={k}, context={context}")
+    _check_options(ratio, k, context)
     n = len(points)
     if n <= context:
         return np.zeros(n, dtype=bool)
@@ -136,10 +140,7 @@ def outliers_from_knn(
         ``find_outliers``' answer: the same distances and contexts, except where points tie
         at a context's last rank (then either k-NN's choice is a nearest set).
     """
-    if not ratio > 1.0:
-        raise ValueError(f"ratio must be > 1, got {ratio}")
-    if not 1 <= k < context:
-        raise ValueError(f"need 1 <= k < context, got k={k}, context={context}")
+    _check_options(ratio, k, context)
     n = len(distances)
     if n <= context:
         return np.zeros(n, dtype=bool)
