@@ -50,6 +50,7 @@ from mslcore.scoring import (
     CloudPlan,
     CloudScores,
     ScoreAssembly,
+    Scoring,
     TileScores,
     _score_rows,
     plan_cloud,
@@ -71,6 +72,7 @@ __all__ = [
     "Detection",
     "Features",
     "ScoreAssembly",
+    "Scoring",
     "TilePlan",
     "TileScores",
     "compute_features",
@@ -81,6 +83,7 @@ __all__ = [
     "plan_cloud",
     "plan_tiles",
     "rough_spacing",
+    "scoring_for",
     "score_cloud",
     "score_tile",
     "sharp_edges",
@@ -294,7 +297,7 @@ def detect(
     (a quick preview) and each point takes its nearest kept point's answer.
     """
     points, normals, config, model = prepare(points, normals, config, model)
-    threshold = threshold_of(config, model)
+    scoring = scoring_for(config, model)
     stages = _Stages(progress)
     whole = len(points) <= config.tile_points and _preview_free(len(points), config)
     outliers, frame = screen_whole(points, config, stages, whole=whole)
@@ -309,34 +312,17 @@ def detect(
             f"{len(seen)}{why}",
             ErrorCode.TOO_FEW_POINTS,
         )
-    scores = score_cloud(
-        seen,
-        seen_normals,
-        config=config,
-        model=model,
-        bands=(config.band,),
-        threshold=threshold,
-        stages=stages,
-        frame=frame,
-    )
-    return finish_detection(
-        points,
-        scores,
-        config=config,
-        model=model,
-        threshold=threshold,
-        kept=kept,
-        outliers=outliers,
-        stages=stages,
-    )
+    scores = score_cloud(seen, seen_normals, scoring, stages=stages, frame=frame)
+    return finish_detection(points, scores, scoring, kept=kept, outliers=outliers, stages=stages)
 
 
 def finish_detection(
-    points, scores: CloudScores, *, config, model, threshold, kept=None, outliers=None, stages=None
+    points, scores: CloudScores, scoring: Scoring, *, kept=None, outliers=None, stages=None
 ) -> Detection:
     """The ``Detection`` of ``points`` from their ``scores`` (of the points other than
-    ``outliers``): labels at ``threshold`` less specks (groups joined across tiles), mapped
-    back to every input point after a preview, outliers put back never sharp."""
+    ``outliers``): labels at ``scoring.threshold`` less specks (groups joined across tiles),
+    mapped back to every input point after a preview, outliers put back never sharp."""
+    config, model, threshold = scoring.config, scoring.model, scoring.threshold
     stages = stages or _Stages(None)
     min_points = _min_points(config, model)
     stages.begin("specks")
@@ -432,9 +418,11 @@ def _preview(points, normals, config: DetectConfig, stages: _Stages):
     return points[kept.indices], None if normals is None else normals[kept.indices], kept
 
 
-def threshold_of(config: DetectConfig, model) -> float:
-    """The threshold of the config's band: its own, else the model card's."""
-    return model.threshold_for(config.band) if config.threshold is None else config.threshold
+def scoring_for(config: DetectConfig, model) -> Scoring:
+    """How ``detect`` scores a cloud: the config's band, at its threshold (the config's own,
+    else the model card's for that band)."""
+    threshold = model.threshold_for(config.band) if config.threshold is None else config.threshold
+    return Scoring(config, model, (config.band,), threshold)
 
 
 def _min_points(config: DetectConfig, model) -> int:

@@ -38,6 +38,7 @@ __all__ = [
     "CloudPlan",
     "CloudScores",
     "ScoreAssembly",
+    "Scoring",
     "TileScores",
     "plan_cloud",
     "score_cloud",
@@ -75,6 +76,18 @@ class CloudScores(NamedTuple):
     edges: np.ndarray
     n_tiles: int
     unit: float = 0.0
+
+
+class Scoring(NamedTuple):
+    """How a cloud is scored, as one value a worker can rebuild for any tile: the runtime
+    ``config``, the loaded ``model``, the network heads whose probabilities are kept
+    (``bands``), and the ``threshold`` of ``config.band``, at which the sharp points' graph
+    edges are kept for the speck filter."""
+
+    config: DetectConfig
+    model: object
+    bands: tuple[str, ...]
+    threshold: float
 
 
 class CloudPlan(NamedTuple):
@@ -138,11 +151,8 @@ def score_tile(
     normals,
     plan: CloudPlan,
     t: int,
+    scoring: Scoring,
     *,
-    config,
-    model,
-    bands,
-    threshold,
     keys=None,
     report=None,
 ) -> TileScores:
@@ -156,6 +166,7 @@ def score_tile(
     the same order (core, then halo by input index), and the features depend on input indices
     only through ``keys``. ``report(fraction)`` as the tile's rows are classified.
     """
+    config = scoring.config
     halo, m = plan.halo, len(plan.tiles.core(t))
     for _ in range(HALO_TRIES):
         ids = tile_region(points, plan.tiles, t, halo)
@@ -179,11 +190,11 @@ def score_tile(
     if report is not None:
         report(0.3)
     rows, spent = _score_rows(
-        features, model, bands, lambda f: report(0.3 + 0.7 * f) if report else None
+        features, scoring.model, scoring.bands, lambda f: report(0.3 + 0.7 * f) if report else None
     )
     index_type = np.int32 if len(points) < 2**31 else np.int64  # half the memory of edges
     point_of_row = names[features.order].astype(index_type)
-    sharp_rows = np.flatnonzero(rows[config.band] >= threshold)
+    sharp_rows = np.flatnonzero(rows[config.band] >= scoring.threshold)
     return TileScores(
         point=point_of_row[:m],
         probability=rows,
@@ -230,28 +241,26 @@ class ScoreAssembly:
 def score_cloud(
     points,
     normals,
+    scoring: Scoring,
     *,
-    config,
-    model,
-    bands,
-    threshold,
     stages: _Stages | None = None,
     frame: Frame | None = None,
 ) -> CloudScores:
-    """Each band's probability, the normals and the sharp points' graph edges for every point
-    of ``points`` (whole or in tiles, see the module docstring); ``threshold`` applies to
-    ``config.band``; ``frame``: the whole cloud's ``features.cloud_frame``, when at hand.
-    Invariant checked: every point is described exactly once."""
+    """Each of ``scoring.bands``' probability, the normals and the sharp points' graph edges for
+    every point of ``points`` (whole or in tiles, see the module docstring); ``frame``: the
+    whole cloud's ``features.cloud_frame``, when at hand. Invariant checked: every point is
+    described exactly once."""
     stages = stages or _Stages(None)
-    assembly = ScoreAssembly(len(points), bands)
+    config = scoring.config
+    assembly = ScoreAssembly(len(points), scoring.bands)
     if len(points) <= config.tile_points:
         features = compute_features(points, normals, config=config, stages=stages, frame=frame)
         stages.begin("descriptors")
-        rows, spent = _score_rows(features, model, bands, stages.report)
+        rows, spent = _score_rows(features, scoring.model, scoring.bands, stages.report)
         stages.end()
         for stage, seconds in spent.items():
             stages.record(stage, seconds)
-        sharp_rows = np.flatnonzero(rows[config.band] >= threshold)
+        sharp_rows = np.flatnonzero(rows[config.band] >= scoring.threshold)
         assembly.add(
             TileScores(
                 features.order,
@@ -270,17 +279,7 @@ def score_cloud(
             stages.progress("tiles", (t + inner) / n_tiles)
 
     for t in range(n_tiles):
-        tile = score_tile(
-            points,
-            normals,
-            plan,
-            t,
-            config=config,
-            model=model,
-            bands=bands,
-            threshold=threshold,
-            report=lambda f, t=t: report(t, f),
-        )
+        tile = score_tile(points, normals, plan, t, scoring, report=lambda f, t=t: report(t, f))
         report(t + 1, 0.0)
         assembly.add(tile)
         del tile

@@ -127,7 +127,7 @@ def test_a_tile_scores_the_same_from_the_cloud_stored_tile_by_tile(nonuniform_pa
     """A worker reads the cloud stored in tile order (each tile a contiguous block of a file),
     with ``keys`` naming the input index of each row: its tile answers equal the in-order ones."""
     from mslcore.model import load_model
-    from mslcore.pipeline import TilePlan, plan_cloud, score_tile
+    from mslcore.pipeline import Scoring, TilePlan, plan_cloud, score_tile
 
     points = nonuniform_part.points
     model = load_model()
@@ -135,10 +135,10 @@ def test_a_tile_scores_the_same_from_the_cloud_stored_tile_by_tile(nonuniform_pa
     plan = plan_cloud(points, config=config)
     order = plan.tiles.order
     stored = plan._replace(tiles=TilePlan(np.arange(len(order)), *plan.tiles[1:]))
-    kwargs = dict(config=config, model=model, bands=("standard",), threshold=0.5)
+    scoring = Scoring(config, model, ("standard",), 0.5)
     for t in (0, plan.tiles.n_tiles - 1):
-        direct = score_tile(points, None, plan, t, **kwargs)
-        from_file = score_tile(points[order], None, stored, t, keys=order, **kwargs)
+        direct = score_tile(points, None, plan, t, scoring)
+        from_file = score_tile(points[order], None, stored, t, scoring, keys=order)
         assert np.array_equal(direct.point, from_file.point)
         assert np.array_equal(direct.probability["standard"], from_file.probability["standard"])
         assert np.array_equal(direct.edges, from_file.edges)

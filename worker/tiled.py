@@ -161,17 +161,16 @@ class TiledJobs:
         self.storage: Storage = runner.storage
         self.settings = runner.settings
 
-    def _model(self, record: JobRecord):
-        from mslcore.pipeline import runtime, threshold_of
+    def _scoring(self, record: JobRecord):
+        from mslcore.pipeline import runtime, scoring_for
 
-        config, model = runtime(self.runner.config_for(record))
-        return config, model, threshold_of(config, model)
+        return scoring_for(*runtime(self.runner.config_for(record)))
 
     def plan(self, record: JobRecord, cloud, me: str, progress, read_s: float) -> None:
         """Step 1: plan the cloud, write ``work/``, queue its tiles."""
         from mslcore.pipeline import inliers_of, plan_cloud, prepare, screen_outliers
 
-        config, model, _ = self._model(record)
+        config, model, *_ = self._scoring(record)
         prepare(cloud.points, cloud.normals, config, model)  # the input checks detect makes
         progress("planning", 0.0)
         start = time.perf_counter()
@@ -263,19 +262,9 @@ class TiledJobs:
             if self.storage.cancel_requested(record.id):
                 raise _Cancelled()
 
-        config, model, threshold = self._model(record)
         points, normals, plan, order = read_plan(self.storage, record.id)
         tile = score_tile(
-            points,
-            normals,
-            plan,
-            t,
-            config=config,
-            model=model,
-            bands=(config.band,),
-            threshold=threshold,
-            keys=order,
-            report=report,
+            points, normals, plan, t, self._scoring(record), keys=order, report=report
         )
         folder = self.storage.work_dir(record.id)
         folder.mkdir(parents=True, exist_ok=True)
@@ -362,14 +351,14 @@ class TiledJobs:
         from mslcore.pipeline import ScoreAssembly, finish_detection
 
         progress("assembling", 0.0)
-        config, model, threshold = self._model(record)
+        scoring = self._scoring(record)
         start = time.perf_counter()
         cloud = io.read_cloud(self.storage.fetch(self.storage.input_key(record)))
         read_s = time.perf_counter() - start
         with np.load(self.storage.fetch(self.storage.key(record.id, "work/plan.npz"))) as saved:
             unit, planned = float(saved["unit"]), len(saved["order"])
             outliers = saved["outliers"] if bool(saved["has_outliers"]) else None
-        assembly = ScoreAssembly(planned, (config.band,))
+        assembly = ScoreAssembly(planned, scoring.bands)
         total = record.tiles.total
         for t in range(total):
             assembly.add(
@@ -377,9 +366,7 @@ class TiledJobs:
             )
             progress("assembling", (t + 1) / total)
         scores = assembly.result(unit=unit)
-        detection = finish_detection(
-            cloud.points, scores, config=config, model=model, threshold=threshold, outliers=outliers
-        )
+        detection = finish_detection(cloud.points, scores, scoring, outliers=outliers)
         planner = {f"planner_{stage}": s for stage, s in record.timings.items()}
         detection.timings = {**planner, **assembly.timings, **detection.timings}
         return cloud, detection, read_s
