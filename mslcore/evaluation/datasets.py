@@ -1,9 +1,13 @@
-"""Readers of the labeled real models in ``../shared/data`` (see its SOURCES.md) for ``mslnet eval``.
+"""Readers of the labeled real models for ``mslnet eval``: PCEDNet's ABC and SHREC test sets,
+ABC model 00005, PIE-NET's 1024-point ABC set and the fandisk mesh (clean and noisy), as
+published by their authors. They are not in the repository: ``data_root`` finds them in
+``$MSLNET_DATA`` or a ``shared/data`` folder beside the checkout, and a set that is not there is
+skipped with a warning.
 
 Each reader yields ``EvalCloud``s: xyz only (every method estimates its own normals), labels by
-the set's own convention, and the stored predictions of other methods on the very same points.
-Coordinates are scaled so that the bounding-box diagonal is 1 (BENCHMARK.md). These sets are for
-evaluation only: nothing here is ever used to train or to choose a threshold.
+the set's own convention (``CONVENTIONS``), and the stored predictions of other methods on the
+very same points. Coordinates are scaled so that the bounding-box diagonal is 1. These sets are
+for evaluation only: nothing here is ever used to train or to choose a threshold.
 """
 
 from __future__ import annotations
