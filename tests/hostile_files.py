@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from laspy.vlrs.vlrlist import VLRList
 from plyfile import PlyData, PlyElement
 
-from tests.test_io import cube_points
+from tests.io_files import cube_points
 
 N = 120
 KINDS = ("ply", "ply_faces", "ply_ascii", "las", "las14", "laz", "npy", "npz", "npz_deflated")

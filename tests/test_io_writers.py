@@ -1,0 +1,287 @@
+"""Tests of mslcore.io's writers: the PLY, JSON, NPZ and LAS/LAZ outputs' contracts, atomic
+replacement of old results, and round trips through a writer and a reader.
+
+The fixtures are generated in code (``tests.io_files``); the readers are tested in ``test_io``.
+"""
+
+from __future__ import annotations
+
+import json
+
+import laspy
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from plyfile import PlyData, PlyElement
+
+from mslcore import io
+from mslcore.errors import InputError
+from tests.io_files import (
+    N,
+    box_points,
+    code_of,
+    geo_points,
+    make_detection,
+    rows_text,
+    unit_normals,
+    write_las_file,
+    write_ply_file,
+    xyz_fields,
+)
+
+# ------------------------------------------------------------------------------------ PLY output
+
+
+def read_vertex(path) -> np.ndarray:
+    return PlyData.read(str(path))["vertex"].data
+
+
+def test_write_ply_binary_contract(tmp_path):
+    points = box_points()
+    np.save(tmp_path / "c.npy", points)
+    cloud = io.read_cloud(tmp_path / "c.npy")
+    detection = make_detection(cloud.points)
+
+    io.write_detection(tmp_path / "o.ply", cloud, detection)
+
+    assert b"format binary_little_endian 1.0" in (tmp_path / "o.ply").read_bytes()[:200]
+    vertex = read_vertex(tmp_path / "o.ply")
+    assert vertex.dtype.names == (
+        "x",
+        "y",
+        "z",
+        "nx",
+        "ny",
+        "nz",
+        "sharp",
+        "sharpness",
+        "outlier",
+    )
+    assert [vertex.dtype[name].str for name in ("x", "nx", "sharp", "sharpness", "outlier")] == [
+        "<f8",  # float64 coordinates are not float32-exact: kept as double
+        "<f4",
+        "|u1",
+        "<f4",
+        "|u1",
+    ]
+    np.testing.assert_array_equal(np.column_stack([vertex[a] for a in "xyz"]), points)
+    np.testing.assert_array_equal(vertex["sharp"], detection.labels.astype(np.uint8))
+    np.testing.assert_array_equal(vertex["sharpness"], detection.sharpness)
+    np.testing.assert_array_equal(vertex["ny"], detection.normals[:, 1])
+    assert "0.6" in " ".join(PlyData.read(str(tmp_path / "o.ply")).comments)
+
+
+def test_write_ply_keeps_input_properties_and_replaces_outputs(tmp_path):
+    points = box_points().astype(np.float32)
+    old = unit_normals(seed=9)
+    red = (np.arange(N) % 256).astype(np.uint8)
+    fields = xyz_fields(points) | {"nx": old[:, 0], "ny": old[:, 1], "nz": old[:, 2], "red": red}
+    write_ply_file(tmp_path / "in.ply", fields | {"sharpness": np.zeros(N, np.float32)})
+    cloud = io.read_cloud(tmp_path / "in.ply")
+    detection = make_detection(cloud.points)
+
+    io.write_detection(tmp_path / "out.ply", cloud, detection)
+
+    vertex = read_vertex(tmp_path / "out.ply")
+    assert vertex.dtype.names[-4:] == ("nz", "sharp", "sharpness", "outlier")
+    assert vertex.dtype.names[:4] == ("x", "y", "z", "red")
+    assert vertex.dtype["x"] == np.float32  # float32 input stays float32 (lossless)
+    np.testing.assert_array_equal(vertex["red"], red)
+    np.testing.assert_array_equal(vertex["nx"], detection.normals[:, 0])
+    np.testing.assert_array_equal(vertex["sharpness"], detection.sharpness)
+
+
+def test_write_ply_ascii_reads_back_the_same(tmp_path):
+    np.save(tmp_path / "c.npy", box_points())
+    cloud = io.read_cloud(tmp_path / "c.npy")
+    detection = make_detection(cloud.points)
+    io.write_detection(tmp_path / "o.ply", cloud, detection, ascii=True)
+    assert (tmp_path / "o.ply").read_bytes().startswith(b"ply\nformat ascii 1.0")
+    back = io.read_cloud(tmp_path / "o.ply")
+    np.testing.assert_array_equal(back.points, cloud.points)
+    np.testing.assert_array_equal(back.normals, detection.normals)
+    np.testing.assert_array_equal(back.properties["sharp"], detection.labels)
+    np.testing.assert_array_equal(back.properties["sharpness"], detection.sharpness)
+
+
+@pytest.mark.parametrize(
+    ("viewer", "extra"), [("cloudcompare", "scalar_sharpness"), ("meshlab", "quality")]
+)
+def test_viewer_fields(tmp_path, viewer, extra):
+    np.save(tmp_path / "c.npy", box_points())
+    cloud = io.read_cloud(tmp_path / "c.npy")
+    detection = make_detection(cloud.points)
+    io.write_detection(tmp_path / "o.ply", cloud, detection, viewer=viewer)
+    vertex = read_vertex(tmp_path / "o.ply")
+    assert vertex.dtype.names[-1] == extra
+    assert {"sharp", "sharpness"} <= set(vertex.dtype.names)
+    np.testing.assert_array_equal(vertex[extra], detection.sharpness)
+    with pytest.raises(InputError):
+        io.write_detection(tmp_path / "p.ply", cloud, detection, viewer="blender")
+
+
+def test_ply_vertex_array_maps_dtypes_ply_cannot_hold():
+    points = box_points()
+    cloud = io.PointCloud(
+        points,
+        None,
+        {
+            "small": np.arange(N, dtype=np.int64),
+            "big": np.arange(N, dtype=np.int64) * 2**40,
+            "flag": np.arange(N) % 2 == 0,
+            "half": np.ones(N, np.float16),
+            "swapped": np.arange(N, dtype=">i4"),
+        },
+        "npy",
+    )
+    vertex = io.ply_vertex_array(cloud, make_detection(points))
+    names = ("small", "big", "flag", "half", "swapped")
+    assert [vertex.dtype[name].str for name in names] == ["<i4", "<f8", "|u1", "<f4", "<i4"]
+    np.testing.assert_array_equal(vertex["big"], np.arange(N) * 2.0**40)
+    np.testing.assert_array_equal(vertex["swapped"], np.arange(N))
+    PlyElement.describe(vertex, "vertex")  # plyfile accepts every field
+
+
+def test_misaligned_detection_is_refused_and_nothing_written(tmp_path):
+    np.save(tmp_path / "c.npy", box_points(N + 1))
+    cloud = io.read_cloud(tmp_path / "c.npy")
+    with pytest.raises(ValueError, match="points"):
+        io.write_detection(tmp_path / "o.ply", cloud, make_detection(box_points()))
+    assert [p.name for p in tmp_path.iterdir()] == ["c.npy"]
+
+
+# ------------------------------------------------------------------------------------ JSON, NPZ
+
+
+@pytest.mark.parametrize("include_sharpness", [False, True])
+def test_write_json_contract(tmp_path, include_sharpness):
+    np.save(tmp_path / "c.npy", box_points())
+    cloud = io.read_cloud(tmp_path / "c.npy")
+    detection = make_detection(cloud.points)
+    io.write_detection(tmp_path / "o.json", cloud, detection, include_sharpness=include_sharpness)
+    document = json.loads((tmp_path / "o.json").read_text())
+    keys = {
+        "n_points",
+        "n_sharp",
+        "threshold",
+        "band",
+        "sharp_indices",
+        "timings",
+        "model",
+        "mslnet_version",
+    }
+    assert keys <= set(document)
+    assert ("sharpness" in document) == include_sharpness
+    assert document["n_points"] == N
+    assert document["n_sharp"] == int(detection.labels.sum()) == len(document["sharp_indices"])
+    assert document["sharp_indices"] == np.flatnonzero(detection.labels).tolist()
+    assert document["threshold"] == 0.6 and document["band"] == "standard"
+    assert document["timings"] == {"read": 0.5, "graph": 1.25}
+    assert document["model"] == {"name": "mslnet-test", "version": "0"}
+    if include_sharpness:
+        np.testing.assert_allclose(document["sharpness"], detection.sharpness, atol=5e-5)
+    assert io.detection_summary(detection, include_sharpness=include_sharpness) == document
+
+
+def test_write_npz_contract(tmp_path):
+    np.save(tmp_path / "c.npy", box_points())
+    cloud = io.read_cloud(tmp_path / "c.npy")
+    detection = make_detection(cloud.points)
+    io.write_detection(tmp_path / "o.npz", cloud, detection)
+    with np.load(tmp_path / "o.npz") as archive:
+        assert sorted(archive.files) == ["normals", "outlier", "points", "sharp", "sharpness"]
+        np.testing.assert_array_equal(archive["points"], detection.points)
+        assert archive["normals"].dtype == np.float32
+        np.testing.assert_array_equal(archive["sharp"].astype(bool), detection.labels)
+        np.testing.assert_array_equal(archive["sharpness"], detection.sharpness)
+
+
+# ------------------------------------------------------------------------------------ LAS output
+
+
+@pytest.mark.parametrize(
+    ("point_format", "version", "sharp_class"), [(1, "1.2", 31), (3, "1.2", 31), (7, "1.4", 64)]
+)
+@pytest.mark.parametrize("suffix", ["las", "laz"])
+def test_write_las_keeps_the_input_record(tmp_path, point_format, version, sharp_class, suffix):
+    points = geo_points()
+    write_las_file(tmp_path / "in.las", points, point_format=point_format, version=version)
+    cloud = io.read_cloud(tmp_path / "in.las")
+    detection = make_detection(cloud.points)
+
+    io.write_detection(tmp_path / f"out.{suffix}", cloud, detection)
+
+    out = laspy.read(str(tmp_path / f"out.{suffix}"))
+    assert out.header.point_format.id == point_format
+    assert str(out.header.version) == version
+    np.testing.assert_array_equal(out.header.scales, [0.001] * 3)
+    np.testing.assert_array_equal(out.header.offsets, [5.0e5, 4.0e6, 0.0])
+    assert out.header.are_points_compressed == (suffix == "laz")
+    np.testing.assert_allclose(out.xyz, points, atol=1e-9)
+    np.testing.assert_array_equal(out.intensity, np.arange(N) % 1000)
+    np.testing.assert_array_equal(out.sharpness, detection.sharpness)
+    np.testing.assert_array_equal(out.classification, np.where(detection.labels, sharp_class, 2))
+    # the cloud read is untouched, and a labeled file can be labeled again
+    assert list(cloud.las.point_format.extra_dimension_names) == []
+    again = io.read_cloud(tmp_path / f"out.{suffix}")
+    io.write_detection(tmp_path / "again.las", again, detection)
+    extra = laspy.read(str(tmp_path / "again.las")).point_format.extra_dimension_names
+    assert list(extra) == ["sharpness", "outlier"]
+
+
+def test_las_output_needs_las_input_and_a_class_it_can_hold(tmp_path):
+    np.save(tmp_path / "c.npy", box_points())
+    cloud = io.read_cloud(tmp_path / "c.npy")
+    detection = make_detection(cloud.points)
+    assert code_of(lambda: io.write_detection(tmp_path / "o.las", cloud, detection)) == (
+        "unsupported_output"
+    )
+    write_las_file(tmp_path / "in.las", geo_points(), point_format=1, version="1.2")
+    legacy = io.read_cloud(tmp_path / "in.las")
+    with pytest.raises(InputError, match=r"\[0, 31\]"):
+        io.write_detection(tmp_path / "o.las", legacy, detection, sharp_class=64)
+    io.write_detection(tmp_path / "o.las", legacy, detection, sharp_class=19)
+    out = laspy.read(str(tmp_path / "o.las"))
+    np.testing.assert_array_equal(out.classification, np.where(detection.labels, 19, 2))
+
+
+def test_write_leaves_no_temporary_files_and_replaces_old_results(tmp_path):
+    write_las_file(tmp_path / "in.las", geo_points())
+    cloud = io.read_cloud(tmp_path / "in.las")
+    detection = make_detection(cloud.points)
+    for suffix in io.OUTPUT_FORMATS:
+        (tmp_path / f"o.{suffix}").write_bytes(b"an older result")
+        io.write_detection(tmp_path / f"o.{suffix}", cloud, detection)
+        assert (tmp_path / f"o.{suffix}").read_bytes() != b"an older result"
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == sorted(["in.las", *(f"o.{suffix}" for suffix in io.OUTPUT_FORMATS)])
+
+
+# ------------------------------------------------------------------------------------ round trips
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    n=st.integers(min_value=io.MIN_POINTS, max_value=300),
+    seed=st.integers(min_value=0, max_value=2**32 - 1),
+    scale=st.sampled_from([1e-3, 1.0, 1e4]),
+    suffix=st.sampled_from(["ply", "npz", "xyz"]),
+)
+def test_round_trip_keeps_points_in_order(tmp_path_factory, n, seed, scale, suffix):
+    directory = tmp_path_factory.mktemp("round")
+    points = box_points(n, seed) * scale
+    np.save(directory / "in.npy", points)
+    cloud = io.read_cloud(directory / "in.npy")
+    detection = make_detection(cloud.points, seed=seed % 1000)
+    if suffix == "xyz":
+        (directory / "o.xyz").write_text(rows_text(points))
+    else:
+        io.write_detection(directory / f"o.{suffix}", cloud, detection)
+    back = io.read_cloud(directory / f"o.{suffix}")
+    np.testing.assert_array_equal(back.points, points)
+    if suffix == "ply":
+        np.testing.assert_array_equal(back.properties["sharp"], detection.labels)
+        np.testing.assert_array_equal(back.properties["sharpness"], detection.sharpness)
+    if suffix == "npz":
+        np.testing.assert_array_equal(back.normals, detection.normals)
