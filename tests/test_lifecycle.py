@@ -5,10 +5,13 @@ from __future__ import annotations
 import threading
 import time
 
+import pytest
+
 from service import housekeeping
 from worker import lifecycle
 from worker.jobs import JobRecord, index_row
 from worker.settings import Settings
+from worker.states import TERMINAL_STATES, JobState
 from worker.storage import LocalStorage
 
 SETTINGS = Settings(stale_after=10, task_soft_time_limit=100, task_time_limit=110, max_attempts=2)
@@ -135,3 +138,17 @@ def test_admission_is_atomic_across_threads_and_expires_abandoned_slots(tmp_path
     assert storage.index.reserve(4) is None
     later = time.time() + 2 * 3600
     assert storage.index.reserve(4, now=later) is not None  # slots of a killed upload expire
+
+
+def test_cancel_and_finish_race_whichever_comes_first_stands_and_states_are_the_registrys():
+    now = time.time()
+    done = lifecycle.end(running(), "succeeded", worker="host:1", now=now, settings=SETTINGS)
+    assert lifecycle.cancel(done, now=now, settings=SETTINGS) is None  # finished first
+    cancelled = lifecycle.cancel(running(state="queued"), now=now, settings=SETTINGS)
+    assert (
+        lifecycle.end(cancelled, "succeeded", worker="host:1", now=now, settings=SETTINGS) is None
+    )
+    assert cancelled.state is JobState.CANCELLED and done.state is JobState.SUCCEEDED
+    with pytest.raises(ValueError):
+        lifecycle.end(running(), "succeded", worker="host:1", now=now, settings=SETTINGS)
+    assert JobState.SUCCEEDED in TERMINAL_STATES and JobState.RUNNING not in TERMINAL_STATES
