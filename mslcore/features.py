@@ -245,13 +245,16 @@ class Frame(NamedTuple):
     knn: tuple[np.ndarray, np.ndarray]
 
 
+def _needs_smooth_normals(config: DetectConfig) -> bool:
+    """Whether the descriptors read the PCA normals over SMOOTH_NORMAL_K neighbours."""
+    return "cnc_smooth" in config.features or config.edge_fit
+
+
 def knn_width(config: DetectConfig) -> int:
     """Neighbours per point (self included) that the graph and the normals read: one k-NN
     query serves them all."""
-    smooth = "cnc_smooth" in config.features or config.edge_fit
-    return max(
-        NORMAL_NEIGHBOURS, config.normal_k, config.graph_k + 1, SMOOTH_NORMAL_K if smooth else 0
-    )
+    smooth_k = SMOOTH_NORMAL_K if _needs_smooth_normals(config) else 0
+    return max(NORMAL_NEIGHBOURS, config.normal_k, config.graph_k + 1, smooth_k)
 
 
 def cloud_frame(
@@ -326,7 +329,7 @@ def compute_features(
     keys = order if keys is None else np.asarray(keys, dtype=np.int64)[order]
     points = frame.points
     normals = None if normals is None else normals[order]
-    smooth = "cnc_smooth" in config.features or config.edge_fit
+    smooth = _needs_smooth_normals(config)
     width = min(len(points), knn_width(config))
     knn = (frame.knn[0][:, :width], frame.knn[1][:, :width])  # a wider query's first columns
     graph = laplace_graph(points, k=config.graph_k, knn=knn)

@@ -293,7 +293,7 @@ class JobService:
     def list(self, state: str | None, limit: int, cursor: str | None, caller: Caller) -> JobPage:
         """The page of ``caller``'s jobs (every tenant's for an admin) after ``cursor``, newest
         first (keyset pagination on the index: ``worker.index.PageKey``)."""
-        if state is not None and state not in JobState.__members__.values():
+        if state is not None and state not in tuple(JobState):
             raise ApiError(ApiCode.INVALID_PARAMETER, f"state must be one of {', '.join(JobState)}")
         after = decode_cursor(cursor) if cursor is not None else None
         page = self.storage.index.page(
