@@ -351,6 +351,10 @@ def make_mesh(
         rng = np.random.default_rng([int(seed), int(variant), attempt, 0x5EED])
         try:
             shape = _build(rng)
+        except (TypeError, AttributeError):
+            # a call this module makes wrongly (a manifold3d API it does not know, see the pin in
+            # pyproject.toml), not a degenerate draw: redrawing would silently change the shapes
+            raise
         except Exception:  # noqa: BLE001 - manifold3d raises various errors on degenerate input
             continue
         if shape.is_empty() or shape.volume() <= 1e-6:
