@@ -127,6 +127,19 @@ def test_generated_smooth_shapes_exist_and_are_smooth():
     assert 1 <= smooth <= 12
 
 
+def test_an_api_error_in_the_build_is_raised_not_redrawn(monkeypatch):
+    """A degenerate draw is redrawn; a call manifold3d does not accept (an API change) is not:
+    redrawing it would silently turn the generated sets into other, simpler shapes."""
+    from mslcore.training import shapes
+
+    def wrong_call(rng):
+        raise TypeError("cylinder(): incompatible function arguments")
+
+    monkeypatch.setattr(shapes, "_build", wrong_call)
+    with pytest.raises(TypeError, match="incompatible"):
+        shapes.make_mesh(0)
+
+
 def test_meshes_are_normalised_and_watertight():
     for seed in range(10):
         mesh, segments = syn.make_mesh(seed)
