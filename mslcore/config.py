@@ -247,18 +247,6 @@ class DetectConfig:
         metavar="N",
         api=True,
     )
-    speck_peak: float | None = option(
-        None,
-        "keep a group of fewer than min_feature_points detections after all when its sharpest "
-        "point's probability is above this (a short edge the network is sure of); 1 drops "
-        "every small group",
-        none="the model card's, for the band (none: every small group is dropped)",
-        ge=0.0,
-        le=1.0,
-        cli=("--speck-peak",),
-        metavar="P",
-        api=True,
-    )
     # ``mslcore.outliers``. 2.0: on generated validation parts with 0.5 % stray points it finds
     # 94-98 % of them and flags no surface point (BENCHMARKS.md, "Stray points").
     outlier_ratio: float | None = option(

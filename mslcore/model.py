@@ -147,14 +147,6 @@ class LoadedModel:
         section = self.card.get("thin", {}) if band == "thin" else self.card
         return int(section.get("min_feature_points", 0))
 
-    def speck_peak_for(self, band: str) -> float | None:
-        """The model card's speck peak for a band (``mslcore.specks``): a group of fewer than
-        ``min_points_for(band)`` detections is kept when its sharpest point is above it;
-        None (no such entry): every such group is dropped."""
-        section = self.card.get("thin", {}) if band == "thin" else self.card
-        peak = section.get("speck_peak")
-        return None if peak is None else float(peak)
-
     def require(self, band: str) -> None:
         """Raise ValueError when the network has no output for ``band``."""
         if band == "thin" and not self.has_thin:

@@ -22,6 +22,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 
 from mslcore.config import FEATURE_FIELDS, DetectConfig
 from mslcore.errors import ErrorCode, InputError
@@ -57,7 +59,6 @@ from mslcore.scoring import (
     sharp_edges,
 )
 from mslcore.simplify import simplify
-from mslcore.specks import drop_specks, edge_groups, speck_free
 from mslcore.tiles import TilePlan, plan_tiles, tile_region
 
 __all__ = [
@@ -79,7 +80,6 @@ __all__ = [
     "detect",
     "detect_bands",
     "detect_file",
-    "drop_specks",
     "plan_cloud",
     "plan_tiles",
     "rough_spacing",
@@ -87,8 +87,6 @@ __all__ = [
     "score_cloud",
     "score_tile",
     "sharp_edges",
-    "speck_free",
-    "speck_rule",
     "survey_scale",
     "tile_region",
 ]
@@ -132,14 +130,55 @@ class OverallProgress:
         return min(0.99, self.done + share)
 
 
+def edge_group_sizes(sharp: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Per point, the size of its connected group of detections over the graph edges ``edges``
+    (2, e), which must hold every edge leaving a sharp point (``sharp_edges``); 0 where
+    ``sharp`` is False. Tiles' edges are simply concatenated, so groups join across tiles."""
+    sharp = np.asarray(sharp, dtype=bool)
+    sizes = np.zeros(len(sharp), dtype=np.int64)
+    if sharp.any():
+        index = np.flatnonzero(sharp)
+        inside = sharp[edges[0]] & sharp[edges[1]]
+        start = np.searchsorted(index, edges[0][inside])
+        end = np.searchsorted(index, edges[1][inside])
+        graph = sp.coo_matrix(
+            (np.ones(len(start), dtype=np.int8), (start, end)), shape=(len(index), len(index))
+        )
+        _, component = connected_components(graph.tocsr(), directed=False)
+        sizes[index] = np.bincount(component)[component]
+    return sizes
+
+
+def speck_free(sharp: np.ndarray, edges: np.ndarray, min_points: int) -> np.ndarray:
+    """``sharp`` without its connected groups (over the graph edges ``edges``, see
+    ``edge_group_sizes``) of fewer than ``min_points`` points: a sharp edge is a curve, and a
+    lone detection or two on a smooth surface is noise, not a feature (it would make an
+    edge-free part read as having one)."""
+    if min_points <= 1:
+        return np.asarray(sharp, dtype=bool)
+    return edge_group_sizes(sharp, edges) >= min_points
+
+
+def group_sizes(adjacency, sharp: np.ndarray) -> np.ndarray:
+    """``edge_group_sizes`` over a whole graph ``adjacency``."""
+    sharp = np.asarray(sharp, dtype=bool)
+    return edge_group_sizes(sharp, sharp_edges(adjacency, np.flatnonzero(sharp)))
+
+
+def drop_specks(adjacency, sharp: np.ndarray, min_points: int) -> np.ndarray:
+    """``speck_free`` over a whole graph ``adjacency``."""
+    sharp = np.asarray(sharp, dtype=bool)
+    return speck_free(sharp, sharp_edges(adjacency, np.flatnonzero(sharp)), min_points)
+
+
 class BandScores:
     """Each band's probability per input point from one pass (``detect_bands``), and the labels
-    ``detect`` would give at any threshold and speck rule."""
+    ``detect`` would give at any threshold and speck size."""
 
-    def __init__(self, rows: dict[str, np.ndarray], row: np.ndarray, adjacency, specks: dict):
+    def __init__(self, rows: dict[str, np.ndarray], row: np.ndarray, adjacency, min_points: dict):
         # row: each input point's row, -1 for an outlier (probability 0, never sharp)
         self._rows, self._row, self._adjacency = rows, row, adjacency
-        self.specks = specks  # band -> (speck size, speck peak): the model's or the config's
+        self.min_points = min_points  # band -> the model's (or the config's) speck size
         self.probability = {band: self._per_point(p) for band, p in rows.items()}
 
     def _per_point(self, values: np.ndarray) -> np.ndarray:
@@ -148,22 +187,14 @@ class BandScores:
         out[seen] = values[self._row[seen]]
         return out
 
-    def labels(self, band: str, threshold: float) -> np.ndarray:
-        """The labels at ``threshold`` less specks, by the band's speck rule."""
-        size, peak = self.specks[band]
-        rows = self._rows[band]
-        sharp = drop_specks(self._adjacency, rows >= threshold, size, sharpness=rows, peak=peak)
-        return self._per_point(sharp)
+    def labels(self, band: str, threshold: float, min_points: int | None = None) -> np.ndarray:
+        size = self.min_points[band] if min_points is None else min_points
+        return self._per_point(drop_specks(self._adjacency, self._rows[band] >= threshold, size))
 
-    def groups(self, band: str, threshold: float) -> tuple[np.ndarray, np.ndarray]:
-        """Per input point, the size and the peak sharpness of its group of detections at
-        ``threshold`` (0: none): the labels under any speck rule are
-        ``specks.keep_groups(sizes, peaks, ...)``, from one pass."""
-        rows = self._rows[band]
-        sharp = rows >= threshold
-        edges = sharp_edges(self._adjacency, np.flatnonzero(sharp))
-        sizes, peaks = edge_groups(sharp, edges, rows)
-        return self._per_point(sizes), self._per_point(peaks)
+    def group_sizes(self, band: str, threshold: float) -> np.ndarray:
+        """Per input point, the size of its group of detections at ``threshold`` (0: none):
+        the labels at any speck size m are ``sizes >= max(m, 1)``, from one pass."""
+        return self._per_point(group_sizes(self._adjacency, self._rows[band] >= threshold))
 
 
 def prepare(points, normals, config, model):
@@ -293,12 +324,10 @@ def finish_detection(
     mapped back to every input point after a preview, outliers put back never sharp."""
     config, model, threshold = scoring.config, scoring.model, scoring.threshold
     stages = stages or _Stages(None)
-    min_points, peak = speck_rule(config, model)
+    min_points = _min_points(config, model)
     stages.begin("specks")
     sharpness = scores.probability[config.band]
-    sharp = speck_free(
-        sharpness >= threshold, scores.edges, min_points, sharpness=sharpness, peak=peak
-    )
+    sharp = speck_free(sharpness >= threshold, scores.edges, min_points)
     out_normals = scores.normals
     kept_indices = None if kept is None else kept.indices
     if kept is not None:
@@ -322,7 +351,6 @@ def finish_detection(
         threshold=float(threshold),
         band=config.band,
         min_feature_points=min_points,
-        speck_peak=peak,
         model=model.info,
         kept_indices=kept_indices,
         tiles=scores.n_tiles,
@@ -371,8 +399,8 @@ def detect_bands(
     row = row[representative]
     if inliers is not None:
         row = _scatter(row + 1, inliers, len(points)) - 1  # -1: an outlier
-    specks = {band: speck_rule(config.with_(band=band), model) for band in bands}
-    return BandScores(rows, row, features.adjacency, specks)
+    sizes = {band: _min_points(config.with_(band=band), model) for band in bands}
+    return BandScores(rows, row, features.adjacency, sizes)
 
 
 def _preview_free(n: int, config: DetectConfig) -> bool:
@@ -397,15 +425,11 @@ def scoring_for(config: DetectConfig, model) -> Scoring:
     return Scoring(config, model, (config.band,), threshold)
 
 
-def speck_rule(config: DetectConfig, model) -> tuple[int, float | None]:
-    """The speck size and peak of the config's band (``mslcore.specks``): each the config's
-    own, else the model card's."""
-    size = config.min_feature_points
-    peak = config.speck_peak
-    return (
-        model.min_points_for(config.band) if size is None else size,
-        model.speck_peak_for(config.band) if peak is None else peak,
-    )
+def _min_points(config: DetectConfig, model) -> int:
+    """The speck size of the config's band: its own, else the model card's."""
+    if config.min_feature_points is not None:
+        return config.min_feature_points
+    return model.min_points_for(config.band)
 
 
 def detect_file(

@@ -19,9 +19,7 @@ class Detection:
         than ``DetectConfig.min_feature_points`` detections.
     threshold : the threshold used.
     band : the network output that gave ``sharpness``: "standard" or "thin" (DetectConfig.band).
-    min_feature_points : the speck size used: smaller connected groups of detections were
-        dropped, unless their sharpest point was above ``speck_peak``.
-    speck_peak : the speck peak used (``mslcore.specks``), or None: every small group dropped.
+    min_feature_points : the speck size used: smaller connected groups of detections were dropped.
     timings : seconds per stage, in pipeline order.
     model : {"name", "version"} of the network used.
     kept_indices : (m,) int64 indices of the points the network saw, when a preview
@@ -40,7 +38,6 @@ class Detection:
     threshold: float
     band: str = "standard"
     min_feature_points: int = 0
-    speck_peak: float | None = None
     timings: dict[str, float] = field(default_factory=dict)
     model: dict[str, str] = field(default_factory=dict)
     kept_indices: np.ndarray | None = None

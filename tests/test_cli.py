@@ -10,7 +10,6 @@ import torch
 from plyfile import PlyData
 
 from mslcore.evaluation.metrics import f1_score
-from mslcore.training.calibration import PEAKS
 from mslcore.training.synthetic import TEST_SETS, make_cloud
 
 
@@ -184,7 +183,6 @@ def test_train_writes_a_checkpoint_and_card_that_detect_can_use(tmp_path, shape)
     assert card["threshold_command"].startswith("mslnet threshold")
     assert "3 whole validation clouds" in card["validation"]["thresholds"]
     assert 0.0 < card["threshold"] < 1.0 and 0.0 < card["thin"]["threshold"] < 1.0
-    assert card.get("speck_peak") in PEAKS and card["thin"].get("speck_peak") in PEAKS
     after = torch.load(model, weights_only=True)
     assert after["card"] == card
     assert all(torch.equal(weights[k], after["state_dict"][k]) for k in weights)

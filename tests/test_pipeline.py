@@ -86,48 +86,6 @@ def test_specks_of_detections_are_dropped_from_the_labels_not_curves():
     np.testing.assert_array_equal(drop_specks(adjacency, sharp, 0), sharp)
 
 
-def test_a_small_group_the_network_is_sure_of_is_kept_a_faint_one_dropped():
-    from mslcore.graph import laplace_graph
-    from mslcore.pipeline import drop_specks
-    from tests.test_din import grid_plane
-
-    points = grid_plane(30, spacing=0.01)
-    adjacency = laplace_graph(points).adjacency
-    sharpness = np.zeros(len(points), dtype=np.float32)
-    sharpness[30 * 10 : 30 * 10 + 25] = 0.6  # a long faint curve: kept by its size
-    sharpness[[30 * 20 + 5, 30 * 20 + 6]] = [0.55, 0.97]  # a short piece, one point sure
-    sharpness[[30 * 25 + 25, 30 * 25 + 26]] = 0.55  # a faint pair: a speck
-    sharp = sharpness >= 0.5
-
-    def kept(peak):
-        return drop_specks(adjacency, sharp, 6, sharpness=sharpness, peak=peak)
-
-    np.testing.assert_array_equal(kept(0.9), _curve_and(605, 606))
-    assert kept(None).sum() == 25 and kept(0.99).sum() == 25  # no peak: every small group goes
-    assert kept(0.5).sum() == 29  # every group peaks above 0.5
-    with pytest.raises(ValueError, match="sharpness"):
-        drop_specks(adjacency, sharp, 6, peak=0.9)
-
-
-def _curve_and(*extra: int) -> np.ndarray:
-    flags = np.zeros(900, dtype=bool)
-    flags[30 * 10 : 30 * 10 + 25] = True
-    flags[list(extra)] = True
-    return flags
-
-
-def test_the_speck_peak_comes_from_the_card_unless_given(cloud, detection):
-    from mslcore.model import load_model
-
-    card_peak = load_model().speck_peak_for("standard")
-    assert detection.speck_peak == card_peak
-    every_small_dropped = detect(cloud.points, config=DetectConfig(speck_peak=1.0))
-    assert every_small_dropped.speck_peak == 1.0
-    assert (detection.labels | ~every_small_dropped.labels).all()  # a peak only keeps more
-    with pytest.raises(ValueError, match="speck_peak"):
-        DetectConfig(speck_peak=1.5)
-
-
 def _one(n: int, i: int) -> np.ndarray:
     flags = np.zeros(n, dtype=bool)
     flags[i] = True

@@ -197,15 +197,15 @@ def _run_threshold(args) -> int:
 
 
 def _report_thresholds(path: Path, card: dict) -> None:
-    def rule(section: dict) -> str:
-        peak = section.get("speck_peak")
-        text = f"{section['threshold']}, specks under {section['min_feature_points']} points"
-        return text + (f" dropped unless above {peak}" if peak is not None else " dropped")
-
     thin = card.get("thin", {})
     print(
-        f"wrote {path} (threshold {rule(card)}"
-        + (f"; thin {rule(thin)}" if "min_feature_points" in thin else "")
+        f"wrote {path} (threshold {card['threshold']}, specks under "
+        f"{card['min_feature_points']} points dropped"
+        + (
+            f"; thin {thin['threshold']}, under {thin['min_feature_points']}"
+            if "min_feature_points" in thin
+            else ""
+        )
         + f"; validation mean F1 {card['validation']['mean_f1_at_threshold']})",
         file=sys.stderr,
     )

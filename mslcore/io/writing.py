@@ -59,7 +59,7 @@ def write_detection(
     PLY: x y z (float32 when lossless, else float64), the input's other properties in input order,
     then ``nx ny nz`` float32 (the detection's normals), ``sharp`` uchar 0/1, ``sharpness``
     float32 and ``outlier`` uchar 0/1. JSON: n_points, n_sharp, n_outliers, threshold, band,
-    min_feature_points, speck_peak, network_points (every point at full resolution, fewer for a preview),
+    min_feature_points, network_points (every point at full resolution, fewer for a preview),
     tiles, sharp_indices, outlier_indices, sharpness, timings, model, mslnet_version. NPZ:
     points, normals, sharp (uint8), sharpness (float32), outlier (uint8). LAS/LAZ (LAS input
     only): the input's records, point format, scale and offset, extra-bytes dimensions
@@ -109,7 +109,6 @@ def detection_summary(detection: Detection, *, include_sharpness: bool = True) -
         "threshold": float(detection.threshold),
         "band": detection.band,
         "min_feature_points": detection.min_feature_points,
-        "speck_peak": detection.speck_peak,
         "network_points": detection.network_points,
         "tiles": detection.tiles,
         "sharp_indices": np.flatnonzero(detection.labels).tolist(),

@@ -11,7 +11,6 @@ import json
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import replace
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -21,22 +20,11 @@ from tqdm import tqdm
 from mslcore.config import THIN_BAND, DetectConfig, TrainConfig
 from mslcore.model import LoadedModel, MSLNet, load_model, rewrite_card
 from mslcore.pipeline import detect_bands
-from mslcore.specks import keep_groups
 from mslcore.training.labels import LabeledCloud, sharp_labels
 from mslcore.training.samples import training_clouds, validation_seeds
 
 THRESHOLDS = np.round(np.arange(0.05, 0.951, 0.025), 3)  # the candidates a threshold is picked from
-MIN_POINTS = (0, 2, 3, 4, 6, 8, 12)  # the candidate speck sizes (DetectConfig.min_feature_points)
-PEAKS = (None, 0.7, 0.8, 0.9, 0.95)  # the candidate speck peaks (DetectConfig.speck_peak)
-
-
-class Pick(NamedTuple):
-    """A band's threshold and speck rule, picked together, and their mean per-cloud F1."""
-
-    threshold: float
-    min_points: int
-    peak: float | None
-    f1: float
+MIN_POINTS = (0, 2, 3, 4, 6, 8)  # the candidate speck sizes (DetectConfig.min_feature_points)
 
 
 def _mean_f1(tp: np.ndarray, found: np.ndarray, positives: np.ndarray) -> np.ndarray:
@@ -91,18 +79,16 @@ def threshold_provenance(train: TrainConfig, *, early_stopping: bool = False) ->
 
 def pick_thresholds(
     model: LoadedModel, clouds: Iterable[LabeledCloud], progress: Callable | None = None
-) -> dict[str, Pick]:
-    """Each band's threshold and speck rule (size and peak, ``mslcore.specks``) over whole
-    clouds, labeled by ``detect`` as a user's cloud would be: "standard" on the BENCHMARK
-    labels, "thin" on the THIN_BAND ones; the triple of THRESHOLDS x MIN_POINTS x PEAKS with the
-    best mean per-cloud F1 (ties: the earlier, so no peak before a peak, and smaller sizes)."""
+) -> dict[str, tuple[float, int, float]]:
+    """Each band's (threshold, speck size, mean per-cloud F1) over whole clouds, labeled by
+    ``detect`` as a user's cloud would be: "standard" on the BENCHMARK labels, "thin" on the
+    THIN_BAND ones; the pair of THRESHOLDS x MIN_POINTS with the best mean F1."""
     bands = ("standard", "thin") if model.has_thin else ("standard",)
-    rules = [(m, p) for m in MIN_POINTS for p in (PEAKS if m > 1 else (None,))]
-    grid = [(t, m, p) for m, p in rules for t in THRESHOLDS]
+    grid = [(t, m) for m in MIN_POINTS for t in THRESHOLDS]
     # xyz only, on the normals the model was trained with (as mslnet eval runs it)
     trained = model.config.normals
     config = DetectConfig(normals=trained if trained in ("robust", "pca") else "robust")
-    counts = {band: [] for band in bands}  # per cloud: (tp, found) per grid triple, positives
+    counts = {band: [] for band in bands}  # per cloud: (tp, found) per grid pair, positives
     for cloud in clouds:
         scores = detect_bands(cloud.points, config=config, model=model)
         truth = {"standard": cloud.labels}
@@ -111,8 +97,8 @@ def pick_thresholds(
                 cloud.clean_points, cloud.sharp_segments, cloud.spacing, band=THIN_BAND
             )
         for band in bands:
-            groups = {t: scores.groups(band, t) for t in THRESHOLDS}
-            found = [keep_groups(*groups[t], m, p) for t, m, p in grid]
+            sizes = {t: scores.group_sizes(band, t) for t in THRESHOLDS}
+            found = [sizes[t] >= max(m, 1) for t, m in grid]
             tp = [np.count_nonzero(f & truth[band]) for f in found]
             counts[band].append(
                 (tp, [np.count_nonzero(f) for f in found], np.count_nonzero(truth[band]))
@@ -122,10 +108,9 @@ def pick_thresholds(
     chosen = {}
     for band in bands:
         tp, found, positives = (np.array(c, dtype=np.float64) for c in zip(*counts[band]))
-        f1 = _mean_f1(tp.T, found.T, positives[None, :])  # (grid triples,)
+        f1 = _mean_f1(tp.T, found.T, positives[None, :])  # (grid pairs,)
         best = int(np.argmax(f1))
-        threshold, min_points, peak = grid[best]
-        chosen[band] = Pick(float(threshold), int(min_points), peak, float(f1[best]))
+        chosen[band] = (float(grid[best][0]), int(grid[best][1]), float(f1[best]))
     return chosen
 
 
@@ -194,19 +179,15 @@ def rethreshold(
     return card
 
 
-def record_thresholds(card: dict, chosen: dict[str, Pick], train: TrainConfig) -> dict:
+def record_thresholds(card: dict, chosen: dict, train: TrainConfig) -> dict:
     """Write ``pick_thresholds``' picks, and where they were picked, into a card (returned)."""
-    for band, pick in chosen.items():
-        section = card if band == "standard" else card.setdefault("thin", {})
-        section["threshold"], section["min_feature_points"] = pick.threshold, pick.min_points
-        section.pop("speck_peak", None)
-        if pick.peak is not None:
-            section["speck_peak"] = pick.peak
-        if band == "standard":
-            card.setdefault("validation", {})["mean_f1_at_threshold"] = round(pick.f1, 4)
-        else:
-            section["validation_mean_f1_at_threshold"] = round(pick.f1, 4)
+    card["threshold"], card["min_feature_points"], f1 = chosen["standard"]
+    card.setdefault("validation", {})["mean_f1_at_threshold"] = round(f1, 4)
     card["validation"]["thresholds"] = threshold_provenance(
         train, early_stopping="shapes" in card["validation"]
     )
+    if "thin" in chosen:
+        thin = card.setdefault("thin", {})
+        thin["threshold"], thin["min_feature_points"], thin_f1 = chosen["thin"]
+        thin["validation_mean_f1_at_threshold"] = round(thin_f1, 4)
     return card

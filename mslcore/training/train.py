@@ -24,7 +24,7 @@ from mslcore.training.calibration import (
     calibrate_logits,
     choose_threshold,
     pick_on_validation,
-    record_thresholds,
+    threshold_provenance,
 )
 from mslcore.training.samples import (
     SIZES,
@@ -135,7 +135,7 @@ def train_model(
         optimiser, mode="max", factor=0.5, patience=2
     )
     loss_fn, thin_loss_fn = nn.CrossEntropyLoss(), nn.BCEWithLogitsLoss()
-    best_f1, best_state, stale, history = -1.0, None, 0, []
+    best_f1, best_state, threshold, stale, history = -1.0, None, 0.5, 0, []
     epochs = tqdm(range(train.max_epochs), desc="training", unit="epoch", disable=quiet)
     for epoch in epochs:
         net.train()
@@ -165,7 +165,7 @@ def train_model(
         )
         epochs.set_postfix(loss=f"{total / len(perm):.4f}", val_f1=f"{val_f1:.4f}")
         if val_f1 > best_f1 + 1e-4:
-            best_f1, stale = val_f1, 0
+            best_f1, threshold, stale = val_f1, epoch_threshold, 0
             best_state = {k: v.clone() for k, v in net.state_dict().items()}
         else:
             stale += 1
@@ -178,9 +178,13 @@ def train_model(
     thin_calibration = calibrate_logits(net, xv, yv_thin, band="thin")
     # then the thresholds, on more whole clouds than early stopping holds in memory
     chosen = pick_on_validation(LoadedModel(net, config, {}), train, workers=workers, quiet=quiet)
+    (threshold, min_points, best_f1) = chosen["standard"]
+    (thin_threshold, thin_min_points, thin_f1) = chosen["thin"]
     card = {
         "name": "mslnet-default",
         "version": __version__,
+        "threshold": threshold,
+        "min_feature_points": min_points,
         "command": command,
         "data": f"{train.n_shapes} generated CAD shapes (mslcore.training.synthetic, seeds {train_seeds.start}-"
         f"{train_seeds.stop - 1}), samplings {list(train.samplings)}, noise levels {list(train.noise_levels)}, "
@@ -188,9 +192,17 @@ def train_model(
         "validation": {
             "shapes": n_val,
             "seeds": f"{val_seeds.start}-{val_seeds.stop - 1}",
+            "mean_f1_at_threshold": round(best_f1, 4),
             "calibration": calibration,
+            "thresholds": threshold_provenance(train, early_stopping=True),
         },
-        "thin": {"band": THIN_BAND, "calibration": thin_calibration},
+        "thin": {
+            "band": THIN_BAND,
+            "threshold": thin_threshold,
+            "min_feature_points": thin_min_points,
+            "validation_mean_f1_at_threshold": round(thin_f1, 4),
+            "calibration": thin_calibration,
+        },
         "training": {
             **{k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(train).items()},
             "epochs_run": len(history),
@@ -207,6 +219,5 @@ def train_model(
             "networks": len(teacher_model.nets),
             "mix": train.teacher_mix,
         }
-    card = record_thresholds(card, chosen, train)
     save_model(output, net, config, card)
     return card
