@@ -127,6 +127,15 @@ def test_generated_smooth_shapes_exist_and_are_smooth():
     assert 1 <= smooth <= 12
 
 
+def test_the_clean_test_set_has_the_shapes_its_benchmarks_were_measured_on():
+    """BENCHMARKS.md's figures hold for these parts: 1 of the first 20 clean test parts is
+    edge-free. A dependency that changes what the generator builds (manifold3d 4.0 made it 7)
+    would silently change every generated set."""
+    seeds = syn.TEST_SETS["clean"]["seeds"][:20]
+    edge_free = sum(len(syn.make_mesh(seed)[1]) == 0 for seed in seeds)
+    assert edge_free <= 3, edge_free
+
+
 def test_an_api_error_in_the_build_is_raised_not_redrawn(monkeypatch):
     """A degenerate draw is redrawn; a call manifold3d does not accept (an API change) is not:
     redrawing it would silently turn the generated sets into other, simpler shapes."""
