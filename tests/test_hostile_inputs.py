@@ -123,6 +123,19 @@ def test_a_member_claiming_more_than_deflate_can_is_refused(sandbox, files, tmp_
         assert "deflate cannot" in answer["message"]
 
 
+def test_a_laz_layer_size_beyond_its_chunk_is_refused_not_an_abort(sandbox, files, tmp_path):
+    # a layered (point format 6) chunk: the table offset, the first point raw (30 bytes), its
+    # count, then one size per layer; lazrs allocated the Z layer's 2.7 GB and aborted
+    data = bytearray(files["laz"].read_bytes())
+    z_layer = int.from_bytes(data[96:100], "little") + 8 + 30 + 4 + 4
+    data[z_layer + 3] = 0xA3
+    path = tmp_path / "layer.laz"
+    path.write_bytes(bytes(data))
+    answer = sandbox.call(path, "read")
+    assert_refused(answer, "read")
+    assert answer["code"] == "unreadable" and "bytes of layers" in answer["message"]
+
+
 def test_las_extra_bytes_normals_are_seen_by_the_inspection(tmp_path):
     points, normals = hf.cube()
     header = laspy.LasHeader(point_format=6, version="1.4")

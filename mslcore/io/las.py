@@ -32,6 +32,10 @@ LAS_NOISE_CLASS = 7
 #: largest value the field holds, unless ``sharp_class`` says otherwise.
 LAS_SHARP_CLASS_LEGACY = 31
 
+#: the layers of a layered LAZ item (its type -> count): Point14, RGB14, RGBNIR14, Wavepacket14;
+#: an extra-bytes item (Byte14) has one layer per byte
+_LAZ_LAYERS = {10: 9, 11: 1, 12: 2, 13: 1}
+
 
 def _is_laz(path: Path) -> bool:
     """Whether a LAS file's point records are LAZ-compressed (point format id bit 6 or 7)."""
@@ -76,6 +80,52 @@ def _check_laz_chunks(path: Path, header, count: int) -> None:
                     f"{path.name!r} is corrupt: LAZ chunks of {chunk_size} points",
                     ErrorCode.UNREADABLE,
                 )
+            if count:
+                _check_laz_layers(path, header.offset_to_point_data, vlr.record_data)
+
+
+def _laz_items(record: bytes) -> list[tuple[int, int, int]]:
+    """The (type, size, version) of each item a LASzip VLR's record lists."""
+    n = int.from_bytes(record[32:34], "little")
+    fields = np.frombuffer(record, dtype="<u2", count=3 * n, offset=34) if n else []
+    return [tuple(int(v) for v in fields[3 * i : 3 * i + 3]) for i in range(n)]
+
+
+def _check_laz_layers(path: Path, start: int, record: bytes) -> None:
+    """Refuse a layered LAZ chunk (point formats 6-10) whose layer sizes add up to more bytes
+    than the chunk table gives it: lazrs allocates each layer at the size the chunk declares
+    and aborts the process when that fails, so a flipped size byte in a few-kB file would
+    otherwise take gigabytes, or the process.
+
+    A layered chunk holds its first point raw, its point count, one 4-byte size per layer
+    (``_LAZ_LAYERS``; an extra-bytes item has one per byte), then the layers.
+    """
+    import lazrs
+
+    if len(record) < 34 + 6 * int.from_bytes(record[32:34], "little"):
+        raise InputError(
+            f"{path.name!r} is corrupt: its LASzip record is cut", ErrorCode.UNREADABLE
+        )
+    items = _laz_items(record)
+    if not items or any(version < 3 for _, _, version in items):
+        return  # point-wise compression (formats 0-5): no layer sizes to believe
+    first_point = sum(size for _, size, _ in items)
+    layers = sum(_LAZ_LAYERS.get(kind, size) for kind, size, _ in items)
+    with open(path, "rb") as stream:
+        stream.seek(start)
+        table = lazrs.read_chunk_table(stream, lazrs.LazVlr(record))
+        offset = start + 8
+        for _, chunk_bytes in table:
+            stream.seek(offset + first_point + 4)
+            sizes = np.frombuffer(stream.read(4 * layers), dtype="<u4")
+            declared = first_point + 4 + 4 * layers + int(sizes.sum())
+            if len(sizes) < layers or declared > chunk_bytes:
+                raise InputError(
+                    f"{path.name!r} is corrupt: a LAZ chunk of {chunk_bytes} bytes declares "
+                    f"{declared} bytes of layers",
+                    ErrorCode.UNREADABLE,
+                )
+            offset += chunk_bytes
 
 
 def _read_las(path: Path, fmt: str) -> PointCloud:
