@@ -32,13 +32,16 @@ class ErrorCode(Code):
     BAD_NORMALS = "bad_normals", "normals given with the wrong shape or dtype"
     BAD_OPTION = "bad_option", "an output option that does not apply (a viewer, a LAS class)"
     BAD_SHAPE = "bad_shape", "points that are not an (n, 3) array of real numbers"
-    DEGENERATE = "degenerate", "all points coincide or lie on one line: no surface to find edges on"
+    DEGENERATE = (
+        "degenerate",
+        "all points coincide, lie on one line or within 1e-6: no surface to find edges on",
+    )
     EMPTY = "empty", "a file with no points (or a mesh with no geometry)"
     MISSING_NORMALS = "missing_normals", "normals='input' asked for a cloud given without normals"
     NO_FACES = "no_faces", "a mesh without faces to sample (``mesh_sampling='faces'``)"
     NO_NORMALS = "no_normals", "normals='input' asked for an upload that has no normals"
     NO_THIN_BAND = "no_thin_band", "``thin=True`` with a model that has no thin-band head"
-    NON_FINITE = "non_finite", "points with NaN or infinite coordinates"
+    NON_FINITE = "non_finite", "points with NaN, infinite or absurd (beyond +-1e30) coordinates"
     NOT_FOUND = "not_found", "no file at the path given (in the API: no such job, or no such path)"
     TOO_FEW_POINTS = "too_few_points", "fewer points than the stage needs"
     TOO_LARGE = "too_large", "more points or bytes than are accepted, or than memory holds"

@@ -325,6 +325,26 @@ def test_collinear_points_away_from_the_origin_are_degenerate():
     assert code_of(lambda: io.validate_points(points)) == "degenerate"
 
 
+@pytest.mark.parametrize(
+    ("scale", "code", "words"),
+    [(1e300, "non_finite", "beyond"), (1e-12, "degenerate", "spans only")],
+    ids=["1e300", "1e-12"],
+)
+def test_absurd_scales_are_refused_not_answered_wrong(tmp_path, scale, code, words):
+    # a 1e300 cloud came back with NaN probabilities, a 1e-12 one with wrong ones
+    np.save(tmp_path / "p.npy", box_points() * scale)
+    with pytest.raises(InputError, match=words) as caught:
+        io.read_cloud(tmp_path / "p.npy")
+    assert caught.value.code == code
+
+
+def test_coordinates_near_the_float_limit_are_one_error_not_a_linalg_crash():
+    points = box_points()
+    points[:2, 0] = [1e308, -1e308]  # the extent overflows to inf
+    assert code_of(lambda: io.validate_points(points)) == "non_finite"
+    assert code_of(lambda: io.validate_points(box_points() * 1e308)) == "non_finite"
+
+
 def test_non_finite_points_and_normals(tmp_path):
     points = box_points()
     points[[37, 90], 1] = [np.nan, np.inf]

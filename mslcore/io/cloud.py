@@ -26,6 +26,13 @@ MIN_POINTS = 16
 #: (the tests do) reaches every format.
 MAX_POINTS = 100_000_000
 
+#: the largest coordinate magnitude accepted: the features hold distances as float32 (to
+#: 3.4e38), and beyond it they overflow into NaN or saturate into wrong answers
+MAX_COORDINATE = 1e30
+#: the smallest extent (largest side of the bounding box) accepted: below it a cloud's spacing
+#: nears the pipeline's absolute floors (1e-12) and its answers are wrong
+MIN_EXTENT = 1e-6
+
 _NORMAL_NAMES = ("nx", "ny", "nz")
 
 
@@ -57,14 +64,28 @@ def validate_points(points) -> np.ndarray:
 
     points : (n, 3) array_like of numbers.
 
-    Raises ``InputError`` with code "bad_shape" (not (n, 3) numbers), "non_finite" (NaN or inf),
-    "too_few_points" (fewer than ``MIN_POINTS``) or "degenerate" (all points equal or collinear).
+    Raises ``InputError`` with code "bad_shape" (not (n, 3) numbers), "non_finite" (NaN or inf,
+    or a coordinate beyond ``MAX_COORDINATE``), "too_few_points" (fewer than ``MIN_POINTS``) or
+    "degenerate" (all points equal or collinear, or all within ``MIN_EXTENT``).
     """
     points = as_points(points, min_points=MIN_POINTS)
+    largest = float(np.abs(points).max())
+    if largest > MAX_COORDINATE:
+        raise InputError(
+            f"a coordinate is {largest:.3g}, beyond +-{MAX_COORDINATE:.0e}; distances overflow "
+            "there: rescale or shift the cloud",
+            ErrorCode.NON_FINITE,
+        )
     extent = np.ptp(points, axis=0)
     if not extent.any():
         raise InputError(
             "all points coincide (zero extent); a cloud needs a surface", ErrorCode.DEGENERATE
+        )
+    if extent.max() < MIN_EXTENT:
+        raise InputError(
+            f"the cloud spans only {extent.max():.3g}, under {MIN_EXTENT:.0e}; rescale its "
+            "coordinates",
+            ErrorCode.DEGENERATE,
         )
     centred = (points - points.mean(axis=0)) / extent.max()
     variance = np.linalg.eigvalsh(centred.T @ centred / len(points))  # ascending
