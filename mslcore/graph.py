@@ -110,20 +110,32 @@ def _grid_knn(points, k, low, cell, dims, coords, start, members):
             found = 0
             shell = 0
             while True:
-                for di in range(-shell, shell + 1):
-                    gi = ci + di
-                    if gi < 0 or gi >= dims[0]:
+                # only the shell's cells inside the grid, its caps alone where the rest of a
+                # row lies inside the shell: a point far from the others (a stray cluster
+                # along a long, thin grid) needs many shells, and a loop over every cell of
+                # each, in the grid or not, would cost their count to the third power
+                j_caps = cj - shell >= 0 or cj + shell < dims[1]
+                k_caps = ck - shell >= 0 or ck + shell < dims[2]
+                low_i, high_i = max(ci - shell, 0), min(ci + shell, dims[0] - 1)
+                low_j, high_j = max(cj - shell, 0), min(cj + shell, dims[1] - 1)
+                low_k, high_k = max(ck - shell, 0), min(ck + shell, dims[2] - 1)
+                caps = max(2 * shell, 1)
+                i_all = j_caps or k_caps
+                for gi in range(low_i if i_all else ci - shell, high_i + 1, 1 if i_all else caps):
+                    if gi < low_i:
                         continue
-                    for dj in range(-shell, shell + 1):
-                        gj = cj + dj
-                        if gj < 0 or gj >= dims[1]:
+                    i_edge = abs(gi - ci) == shell
+                    j_all = i_edge or k_caps
+                    for gj in range(
+                        low_j if j_all else cj - shell, high_j + 1, 1 if j_all else caps
+                    ):
+                        if gj < low_j:
                             continue
-                        edge = abs(di) == shell or abs(dj) == shell
-                        for dk in range(-shell, shell + 1):
-                            if not edge and abs(dk) != shell:
-                                continue  # inside the shell: visited already
-                            gk = ck + dk
-                            if gk < 0 or gk >= dims[2]:
+                        k_all = i_edge or abs(gj - cj) == shell
+                        for gk in range(
+                            low_k if k_all else ck - shell, high_k + 1, 1 if k_all else caps
+                        ):
+                            if gk < low_k:
                                 continue
                             c = (gi * dims[1] + gj) * dims[2] + gk
                             for e in range(start[c], start[c + 1]):

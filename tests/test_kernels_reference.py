@@ -124,3 +124,21 @@ def test_a_wider_grid_query_with_the_same_cells_starts_with_the_narrower_answer(
         np.testing.assert_array_equal(wide[1][:, :32], narrow[1])
     with pytest.raises(ValueError, match="cell_k must be"):
         knn_query(points, 3, cell_k=0)
+
+
+def test_grid_knn_query_of_a_far_cluster_on_a_thin_grid_is_quick():
+    # five points 1e5 away along x: 1250 shells of cells to reach the others, each once a
+    # loop over every cell of the shell (in the grid or not): minutes
+    import time
+
+    from scipy.spatial import cKDTree
+
+    from mslcore.graph import knn_query
+
+    points = np.random.default_rng(0).random((3_000, 3))
+    points[:5] = [1e5, 0.0, 0.0]
+    knn_query(points[5:], 20)  # compiled (or loaded from numba's cache) before the clock
+    start = time.perf_counter()
+    dist, _ = knn_query(points, 20)
+    assert time.perf_counter() - start < 1.0
+    np.testing.assert_array_equal(dist, cKDTree(points).query(points, k=20)[0])
