@@ -242,14 +242,14 @@ async def _receive_multipart(
     if not boundary:
         raise ApiError(ApiCode.BAD_MULTIPART, "multipart/form-data without a boundary")
     sink = _MultipartSink(path, limit)
-    parser = MultipartParser(boundary, sink.callbacks())
     try:
+        parser = MultipartParser(boundary, sink.callbacks())  # refuses a boundary over 256 bytes
         async for chunk in _chunks(request, timeouts):
             parser.write(chunk)
         parser.finalize()
     except (ApiError, _TooLarge):
         raise
-    except Exception as exc:  # the parser's own errors: a malformed body
+    except Exception as exc:  # the parser's own errors: a malformed body, a boundary it refuses
         raise ApiError(ApiCode.BAD_MULTIPART, f"malformed multipart body: {exc}") from exc
     finally:
         sink.close()

@@ -90,3 +90,26 @@ def test_mutated_headers_get_the_inspections_answer(client, tmp_path_factory):
         hf.check_mutants(hf.over_claims(files) | hf.byte_mutants(files), folder, check, examples=30)
     finally:
         sandbox.stop()
+
+
+def multipart(boundary: str, data: bytes) -> bytes:
+    return (
+        (
+            f'--{boundary}\r\nContent-Disposition: form-data; name="file"; filename="c.ply"\r\n\r\n'
+        ).encode()
+        + data
+        + f"\r\n--{boundary}--\r\n".encode()
+    )
+
+
+@pytest.mark.parametrize("route", ["/v1/jobs", "/v1/detect"])
+def test_a_boundary_longer_than_the_parser_takes_is_a_400_not_a_500(client, tmp_path, route):
+    boundary = "b" * 300  # python-multipart refuses more than 256 bytes, as it is built
+    response = client.post(
+        route,
+        content=multipart(boundary, hf.make("ply", tmp_path).read_bytes()),
+        headers={"content-type": f"multipart/form-data; boundary={boundary}"},
+    )
+    assert response.status_code == 400, response.text
+    assert response.json()["code"] == "bad_multipart"
+    assert client.get("/healthz").status_code == 200  # the next request on the connection
