@@ -162,6 +162,17 @@ def test_read_separated_values_with_crlf(tmp_path, separator):
     np.testing.assert_array_equal(io.read_cloud(tmp_path / "c.csv").points, points)
 
 
+@pytest.mark.parametrize("header", ["", "x,y,z\r\n"], ids=["rows", "header"])
+def test_a_utf8_byte_order_mark_is_not_a_header_row(tmp_path, header):
+    # a spreadsheet's CSV export: the mark before the first row made it a header, one point lost
+    points = box_points()
+    text = header + rows_text(points, ",").replace("\n", "\r\n")
+    (tmp_path / "c.csv").write_bytes(b"\xef\xbb\xbf" + text.encode())
+    np.testing.assert_array_equal(io.read_cloud(tmp_path / "c.csv").points, points)
+    (tmp_path / "c").write_bytes((tmp_path / "c.csv").read_bytes())
+    assert io.detect_format(tmp_path / "c") == "xyz"
+
+
 def test_six_columns_are_normals_only_when_unit_length(tmp_path):
     points = box_points()
     normals = unit_normals().astype(np.float64)

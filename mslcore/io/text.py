@@ -17,6 +17,10 @@ import numpy as np
 from mslcore.errors import ErrorCode, InputError
 from mslcore.io.cloud import _NORMAL_NAMES, PointCloud
 
+#: the UTF-8 byte-order mark spreadsheet exports put before the first row: it is no header,
+#: and a row read as one would be a point lost without a word
+_BOM = b"\xef\xbb\xbf"
+
 _FILLED = np.ones(256, dtype=bool)  # byte -> not whitespace
 _FILLED[[ord(c) for c in " \t\r\n\v\f"]] = False
 
@@ -31,7 +35,7 @@ def _numbers(line: str) -> list[float] | None:
 
 def _read_xyz(path: Path, data: bytes | None = None) -> PointCloud:
     """Parse a text table: the whole file, or ``data`` (the API inspects a sample that way)."""
-    data = path.read_bytes() if data is None else data
+    data = (path.read_bytes() if data is None else data).removeprefix(_BOM)
     lines = data[: 1 << 16].splitlines()
     header_lines, names = 0, None
     for line in lines[:8]:
