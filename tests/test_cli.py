@@ -82,6 +82,15 @@ def test_bad_input_exits_2_with_one_line_and_no_traceback(tmp_path, content):
     assert not (tmp_path / "out.ply").exists()
 
 
+def test_a_file_name_with_a_line_break_still_gets_one_line(tmp_path):
+    source = tmp_path / "two\nlines.xyz"  # the CLI printed the path raw: two lines
+    source.write_bytes(b"0 0 0\n1 1 1\n2 2 2\n")
+    run = mslnet("detect", source, "-o", tmp_path / "out.ply")
+    assert run.returncode == 2
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and "two\\nlines.xyz" in lines[0], run.stderr
+
+
 def test_missing_file_and_bad_model_are_bad_input(tmp_path):
     run = mslnet("detect", tmp_path / "nope.ply", "-o", tmp_path / "o.ply")
     assert run.returncode == 2 and "Traceback" not in run.stderr

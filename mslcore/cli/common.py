@@ -30,7 +30,11 @@ def probability(text: str) -> float:
 
 
 def fail(message: str, code: int) -> int:
-    """Print ``mslnet: error: <message>`` on stderr (one line, never a traceback); return code."""
+    """Print ``mslnet: error: <message>`` on stderr (one line, never a traceback); return code.
+
+    Line breaks in the message (a file name may hold them) are printed escaped, as repr does.
+    """
+    message = str(message).replace("\r", "\\r").replace("\n", "\\n")
     print(f"mslnet: error: {message}", file=sys.stderr)
     return code
 
