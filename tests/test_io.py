@@ -117,6 +117,15 @@ def test_read_ply_mesh_as_vertices_or_surface_samples(tmp_path):
     np.testing.assert_array_equal(sampled.points, again.points)
 
 
+def test_a_negative_face_index_is_refused_not_sampled(tmp_path):
+    # -1 wrapped round to the last vertex: points sampled on a triangle the file never drew
+    write_ply_file(tmp_path / "m.ply", xyz_fields(box_points()), faces=np.array([[-1, 0, 1]]))
+    with pytest.raises(InputError, match="vertex -1") as caught:
+        io.read_cloud(tmp_path / "m.ply", mesh_sampling="surface", mesh_points=64)
+    assert caught.value.code == "unreadable"
+    assert io.read_cloud(tmp_path / "m.ply").n_points == N  # its vertices are a cloud still
+
+
 def test_read_ply_without_coordinates_is_refused(tmp_path):
     write_ply_file(tmp_path / "c.ply", {"x": np.zeros(N), "y": np.zeros(N)})
     with pytest.raises(InputError, match="x, y, z"):

@@ -48,6 +48,11 @@ def _read_mesh(
             f"{path.name!r} has no faces to sample; use mesh_sampling='vertices'",
             ErrorCode.NO_FACES,
         )
+    if np.min(faces) < 0:  # numpy would take -1 as the last vertex: a triangle never drawn
+        raise InputError(
+            f"{path.name!r}: a face refers to vertex {int(np.min(faces))}; indices start at 0",
+            ErrorCode.UNREADABLE,
+        )
     if not loaded.area > 0:
         raise InputError(
             f"{path.name!r}: the mesh has zero area; nothing to sample", ErrorCode.DEGENERATE
