@@ -117,6 +117,15 @@ def test_read_ply_mesh_as_vertices_or_surface_samples(tmp_path):
     np.testing.assert_array_equal(sampled.points, again.points)
 
 
+def test_a_negative_face_index_is_refused_not_sampled(tmp_path):
+    # -1 wrapped round to the last vertex: points sampled on a triangle the file never drew
+    write_ply_file(tmp_path / "m.ply", xyz_fields(box_points()), faces=np.array([[-1, 0, 1]]))
+    with pytest.raises(InputError, match="vertex -1") as caught:
+        io.read_cloud(tmp_path / "m.ply", mesh_sampling="surface", mesh_points=64)
+    assert caught.value.code == "unreadable"
+    assert io.read_cloud(tmp_path / "m.ply").n_points == N  # its vertices are a cloud still
+
+
 def test_read_ply_without_coordinates_is_refused(tmp_path):
     write_ply_file(tmp_path / "c.ply", {"x": np.zeros(N), "y": np.zeros(N)})
     with pytest.raises(InputError, match="x, y, z"):
@@ -160,6 +169,17 @@ def test_read_separated_values_with_crlf(tmp_path, separator):
     text = rows_text(points, separator).replace("\n", "\r\n")
     (tmp_path / "c.csv").write_text("x,y,z\r\n" + text + "\r\n", newline="")
     np.testing.assert_array_equal(io.read_cloud(tmp_path / "c.csv").points, points)
+
+
+@pytest.mark.parametrize("header", ["", "x,y,z\r\n"], ids=["rows", "header"])
+def test_a_utf8_byte_order_mark_is_not_a_header_row(tmp_path, header):
+    # a spreadsheet's CSV export: the mark before the first row made it a header, one point lost
+    points = box_points()
+    text = header + rows_text(points, ",").replace("\n", "\r\n")
+    (tmp_path / "c.csv").write_bytes(b"\xef\xbb\xbf" + text.encode())
+    np.testing.assert_array_equal(io.read_cloud(tmp_path / "c.csv").points, points)
+    (tmp_path / "c").write_bytes((tmp_path / "c.csv").read_bytes())
+    assert io.detect_format(tmp_path / "c") == "xyz"
 
 
 def test_six_columns_are_normals_only_when_unit_length(tmp_path):
@@ -323,6 +343,26 @@ def test_validate_points_rejects(points, code):
 def test_collinear_points_away_from_the_origin_are_degenerate():
     points = np.outer(np.linspace(0, 1, N), [1.0, 2.0, 3.0]) + 1e3
     assert code_of(lambda: io.validate_points(points)) == "degenerate"
+
+
+@pytest.mark.parametrize(
+    ("scale", "code", "words"),
+    [(1e300, "non_finite", "beyond"), (1e-12, "degenerate", "spans only")],
+    ids=["1e300", "1e-12"],
+)
+def test_absurd_scales_are_refused_not_answered_wrong(tmp_path, scale, code, words):
+    # a 1e300 cloud came back with NaN probabilities, a 1e-12 one with wrong ones
+    np.save(tmp_path / "p.npy", box_points() * scale)
+    with pytest.raises(InputError, match=words) as caught:
+        io.read_cloud(tmp_path / "p.npy")
+    assert caught.value.code == code
+
+
+def test_coordinates_near_the_float_limit_are_one_error_not_a_linalg_crash():
+    points = box_points()
+    points[:2, 0] = [1e308, -1e308]  # the extent overflows to inf
+    assert code_of(lambda: io.validate_points(points)) == "non_finite"
+    assert code_of(lambda: io.validate_points(box_points() * 1e308)) == "non_finite"
 
 
 def test_non_finite_points_and_normals(tmp_path):
