@@ -182,6 +182,21 @@ def test_a_utf8_byte_order_mark_is_not_a_header_row(tmp_path, header):
     assert io.detect_format(tmp_path / "c") == "xyz"
 
 
+@pytest.mark.parametrize("encoding", ["utf-16-le", "utf-16-be", "mac"])
+def test_utf16_and_classic_mac_text_clouds_are_read(tmp_path, encoding):
+    # Windows "Unicode" exports (UTF-16 with its byte-order mark) and CR-only line ends
+    points = box_points()
+    text = "x y z\n" + rows_text(points, " ")
+    if encoding == "mac":
+        raw = text.replace("\n", "\r").encode()
+    else:
+        raw = ("\ufeff" + text).encode(encoding)
+    (tmp_path / "c.txt").write_bytes(raw)
+    np.testing.assert_array_equal(io.read_cloud(tmp_path / "c.txt").points, points)
+    (tmp_path / "c").write_bytes(raw)
+    assert io.detect_format(tmp_path / "c") == "xyz"
+
+
 def test_six_columns_are_normals_only_when_unit_length(tmp_path):
     points = box_points()
     normals = unit_normals().astype(np.float64)

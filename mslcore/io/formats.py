@@ -14,7 +14,7 @@ from mslcore.config import OUTPUT_FORMATS
 from mslcore.errors import ErrorCode, InputError
 from mslcore.io import e57
 from mslcore.io.cloud import _one_line
-from mslcore.io.text import _BOM, _numbers
+from mslcore.io.text import _numbers, plain_text
 
 __all__ = [
     "EXTENSIONS",
@@ -151,7 +151,7 @@ def _sniff(head: bytes) -> str | None:
     if _mesh_type(head) is not None:
         return "mesh"
     try:
-        text = head.removeprefix(_BOM).decode("ascii")
+        text = plain_text(head).decode("ascii")
     except UnicodeDecodeError:
         return None
     lines = [line for line in text.splitlines()[:-1] or text.splitlines() if line.strip()]

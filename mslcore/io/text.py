@@ -20,6 +20,7 @@ from mslcore.io.cloud import _NORMAL_NAMES, PointCloud
 #: the UTF-8 byte-order mark spreadsheet exports put before the first row: it is no header,
 #: and a row read as one would be a point lost without a word
 _BOM = b"\xef\xbb\xbf"
+_UTF16_BOMS = (b"\xff\xfe", b"\xfe\xff")  # Windows "Unicode" text exports
 
 _FILLED = np.ones(256, dtype=bool)  # byte -> not whitespace
 _FILLED[[ord(c) for c in " \t\r\n\v\f"]] = False
@@ -33,9 +34,20 @@ def _numbers(line: str) -> list[float] | None:
         return None
 
 
+def plain_text(data: bytes) -> bytes:
+    """Text bytes as the parser reads them: without a UTF-8 byte-order mark, UTF-16 (with its
+    mark) re-encoded as ASCII, and classic Mac line ends (CR alone) made newlines."""
+    if data.startswith(_UTF16_BOMS):
+        data = data.decode("utf-16", "replace").encode("ascii", "replace")
+    data = data.removeprefix(_BOM)
+    if b"\r" in data and b"\n" not in data:
+        data = data.replace(b"\r", b"\n")
+    return data
+
+
 def _read_xyz(path: Path, data: bytes | None = None) -> PointCloud:
     """Parse a text table: the whole file, or ``data`` (the API inspects a sample that way)."""
-    data = (path.read_bytes() if data is None else data).removeprefix(_BOM)
+    data = plain_text(path.read_bytes() if data is None else data)
     lines = data[: 1 << 16].splitlines()
     header_lines, names = 0, None
     for line in lines[:8]:
