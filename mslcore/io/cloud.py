@@ -69,7 +69,7 @@ def validate_points(points) -> np.ndarray:
     "degenerate" (all points equal or collinear, or all within ``MIN_EXTENT``).
     """
     points = as_points(points, min_points=MIN_POINTS)
-    largest = float(np.abs(points).max())
+    largest = max(-float(points.min()), float(points.max()))  # no |points| copy of the cloud
     if largest > MAX_COORDINATE:
         raise InputError(
             f"a coordinate is {largest:.3g}, beyond +-{MAX_COORDINATE:.0e}; distances overflow "
