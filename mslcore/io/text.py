@@ -40,7 +40,7 @@ def plain_text(data: bytes) -> bytes:
     if data.startswith(_UTF16_BOMS):
         data = data.decode("utf-16", "replace").encode("ascii", "replace")
     data = data.removeprefix(_BOM)
-    if b"\r" in data and b"\n" not in data:
+    if b"\n" not in data and b"\r" in data:  # a newline is found at once in most files
         data = data.replace(b"\r", b"\n")
     return data
 
