@@ -42,6 +42,7 @@ __all__ = [
     "TileScores",
     "plan_cloud",
     "score_cloud",
+    "halo_needed",
     "score_tile",
     "sharp_edges",
 ]
@@ -157,8 +158,8 @@ def score_tile(
     report=None,
 ) -> TileScores:
     """Describe and classify tile ``t`` of ``plan`` with a halo that holds what its core
-    depends on: ``plan.halo`` first, then, while some core point reaches further, a wider one
-    (at most HALO_TRIES descriptions; the last is kept).
+    depends on: ``plan.halo`` first, then, while some core point's dependence reaches past it
+    (``halo_needed``), a wider one (at most HALO_TRIES descriptions; the last is kept).
 
     ``points`` may be the cloud in another row order (e.g. tile by tile, so that a tile reads a
     contiguous part of a file): then ``keys`` (n,) gives each row's input index and ``plan`` is
@@ -168,12 +169,12 @@ def score_tile(
     """
     config = scoring.config
     halo, m = plan.halo, len(plan.tiles.core(t))
+    stages = _Stages(None)  # a stage begun again adds to its time: every try counts
     for _ in range(HALO_TRIES):
         ids = tile_region(points, plan.tiles, t, halo)
         if keys is not None:  # the halo in input order, as in the cloud's own row order
             ids[m:] = ids[m:][np.argsort(keys[ids[m:]], kind="stable")]
         names = ids if keys is None else keys[ids]
-        stages = _Stages(None)
         features = compute_features(
             points[ids],
             None if normals is None else normals[ids],
@@ -183,10 +184,10 @@ def score_tile(
             n_core=m,
             scale=plan.scale,
         )
-        reach = float(core_reach(features).max())
-        if reach <= halo:
+        needed = halo_needed(points[ids[features.order[:m]]], core_reach(features), plan.tiles, t)
+        if needed <= halo:
             break
-        halo = reach * HALO_GROWTH
+        halo = needed * HALO_GROWTH
     if report is not None:
         report(0.3)
     rows, spent = _score_rows(
@@ -202,6 +203,19 @@ def score_tile(
         edges=sharp_edges(features.adjacency, sharp_rows, point_of_row),
         timings={**stages.timings, **spent},
     )
+
+
+def halo_needed(core: np.ndarray, reach: np.ndarray, tiles: TilePlan, t: int) -> float:
+    """The narrowest halo around tile ``t``'s box that holds every core point's ball of
+    dependence: the largest distance by which a ball (centre ``core`` (m, 3) in input
+    coordinates, radius ``reach`` (m,), ``core_reach``) crosses a face of the box, each face's
+    need capped where the grown box already passes the cloud's bounding box (nothing lies
+    beyond). A point deep inside its tile may reach far without widening the halo."""
+    lower, upper = tiles.lower[t], tiles.upper[t]
+    radius = reach.astype(np.float64)[:, None] * (1 + 1e-6)  # reach is float32, rounded
+    below = np.minimum((radius - (core - lower)).max(axis=0), lower - tiles.lower.min(axis=0))
+    above = np.minimum((radius - (upper - core)).max(axis=0), tiles.upper.max(axis=0) - upper)
+    return float(max(0.0, below.max(), above.max()))
 
 
 class ScoreAssembly:

@@ -48,6 +48,37 @@ def test_a_tiles_halo_is_every_other_point_within_the_halo_of_its_box():
         np.testing.assert_array_equal(region[len(core) :], expected)
 
 
+def test_a_tiles_halo_is_as_wide_as_its_core_points_reach_past_its_box():
+    """A core point's dependence (its ``core_reach`` ball) must lie in the region; a point deep
+    inside its tile may reach far without widening the halo, and no halo is needed beyond
+    the cloud's own bounding box."""
+    from mslcore.scoring import halo_needed
+
+    points = np.random.default_rng(3).random((4_000, 3))
+    plan = plan_tiles(points, tile_points=2_000)  # two tiles, one split
+    assert plan.n_tiles == 2
+    axis = int(np.flatnonzero(plan.upper[0] < plan.upper[1])[0])
+    core = points[plan.core(0)]
+    cut = plan.upper[0, axis]  # the one face of tile 0 inside the cloud
+    gap = cut - core[:, axis]
+    assert halo_needed(core, np.zeros(len(core)), plan, 0) == 0.0
+    assert halo_needed(core, np.full(len(core), 0.1), plan, 0) == pytest.approx(
+        0.1 - gap.min(), rel=1e-5
+    )
+    deep = np.where(gap > 0.3, 0.3, 0.0)  # far reaches, each ball inside the tile
+    assert halo_needed(core, deep, plan, 0) == 0.0
+    huge = np.full(len(core), 5.0)  # past the whole cloud: the cloud's far side is enough
+    assert halo_needed(core, huge, plan, 0) == pytest.approx(plan.upper[1, axis] - cut, rel=1e-5)
+    # what the halo holds: every point within a core point's reach
+    reach = np.random.default_rng(4).random(len(core)) * 0.08
+    region = tile_region(points, plan, 0, halo_needed(core, reach, plan, 0))
+    held = np.zeros(len(points), dtype=bool)
+    held[region] = True
+    for i in np.argsort(gap)[:50]:  # the points nearest the inner face
+        within = np.linalg.norm(points - core[i], axis=1) <= reach[i]
+        assert held[within].all()
+
+
 def test_specks_are_counted_across_tile_borders_as_over_the_whole_graph():
     from mslcore.pipeline import drop_specks, speck_free
 
