@@ -31,7 +31,7 @@ from mslcore.features import (
     rough_spacing,
     survey_scale,
 )
-from mslcore.tiles import TilePlan, plan_tiles, tile_region
+from mslcore.tiles import TileCells, TilePlan, plan_tiles, refine_tiles, tile_region
 
 __all__ = [
     "CHUNK_ROWS",
@@ -54,6 +54,7 @@ CHUNK_ROWS = 16_384  # descriptor rows per inference batch (~65 MB at the defaul
 HALO_SPACINGS = 24.0
 HALO_GROWTH = 1.15  # a halo found too narrow is regrown to this times the reach it lacked
 HALO_TRIES = 3  # descriptions of one tile at most (the last is kept whatever its reach)
+HALO_CELL_POINTS = 4_096  # points per k-d cell that halos are sought in (``refine_tiles``)
 
 
 def sharp_edges(adjacency, rows: np.ndarray, names: np.ndarray | None = None) -> np.ndarray:
@@ -98,6 +99,7 @@ class CloudPlan(NamedTuple):
     tiles: TilePlan
     scale: CloudScale
     halo: float
+    cells: TileCells | None = None  # where halos are sought (None: among the tiles' points)
 
 
 class TileScores(NamedTuple):
@@ -140,11 +142,12 @@ def plan_cloud(points: np.ndarray, *, config: DetectConfig, stages=None) -> Clou
     stages = stages or _Stages(None)
     stages.begin("plan")
     tiles = plan_tiles(points, tile_points=config.tile_points)
+    cells = refine_tiles(points, tiles, cell_points=HALO_CELL_POINTS)
     spacing = rough_spacing(points, seed=config.seed)
     stages.begin("survey")
     scale = survey_scale(points, tiles, config=config, spacing=spacing)
     stages.end()
-    return CloudPlan(tiles, scale, HALO_SPACINGS * spacing)
+    return CloudPlan(tiles, scale, HALO_SPACINGS * spacing, cells)
 
 
 def score_tile(
@@ -171,7 +174,7 @@ def score_tile(
     halo, m = plan.halo, len(plan.tiles.core(t))
     stages = _Stages(None)  # a stage begun again adds to its time: every try counts
     for _ in range(HALO_TRIES):
-        ids = tile_region(points, plan.tiles, t, halo)
+        ids = tile_region(points, plan.tiles, t, halo, cells=plan.cells)
         if keys is not None:  # the halo in input order, as in the cloud's own row order
             ids[m:] = ids[m:][np.argsort(keys[ids[m:]], kind="stable")]
         names = ids if keys is None else keys[ids]

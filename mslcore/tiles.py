@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["TilePlan", "plan_tiles", "tile_region"]
+__all__ = ["TileCells", "TilePlan", "plan_tiles", "refine_tiles", "tile_region"]
 
 
 class TilePlan(NamedTuple):
@@ -87,21 +87,57 @@ def plan_tiles(points: np.ndarray, *, tile_points: int) -> TilePlan:
     )
 
 
-def tile_region(points: np.ndarray, plan: TilePlan, t: int, halo: float) -> np.ndarray:
+class TileCells(NamedTuple):
+    """Each tile's core cut finer (``refine_tiles``): ``cells`` is a ``TilePlan`` of k-d cells
+    (each inside one tile's core), tile t's cells are ``first[t] .. first[t + 1] - 1``."""
+
+    cells: TilePlan
+    first: np.ndarray
+
+
+def refine_tiles(points: np.ndarray, plan: TilePlan, *, cell_points: int) -> TileCells:
+    """Cut every tile of ``plan`` into k-d cells of at most ``cell_points`` points
+    (``plan_tiles`` of its core), so that ``tile_region`` scans only the cells near a tile's
+    box, not all its neighbours' points (read in random order on a large cloud, those reads
+    cost more than the comparisons)."""
+    orders, starts, lowers, uppers, first = [], [np.zeros(1, np.int64)], [], [], [0]
+    offset = 0
+    for t in range(plan.n_tiles):
+        core = plan.core(t)
+        sub = plan_tiles(points[core], tile_points=cell_points)
+        orders.append(core[sub.order])
+        starts.append(offset + sub.starts[1:])
+        lowers.append(sub.lower)
+        uppers.append(sub.upper)
+        offset += len(core)
+        first.append(first[-1] + sub.n_tiles)
+    cells = TilePlan(
+        np.concatenate(orders), np.concatenate(starts), np.vstack(lowers), np.vstack(uppers)
+    )
+    return TileCells(cells, np.asarray(first, dtype=np.int64))
+
+
+def tile_region(
+    points: np.ndarray, plan: TilePlan, t: int, halo: float, *, cells: TileCells | None = None
+) -> np.ndarray:
     """Indices of tile ``t``'s core, then of its halo: the other tiles' points within ``halo``
     of its box (per axis: the box grown by ``halo`` on every side), found through the plan's
-    boxes, so only the tiles near it are looked at.
+    boxes, so only the tiles near it are looked at (with ``cells``, ``refine_tiles`` of the
+    plan: only the cells near it; the same answer).
 
     Returns (m,) int64: the ``len(plan.core(t))`` core indices first, then the halo's, each
     increasing.
     """
     lo, hi = plan.lower[t] - halo, plan.upper[t] + halo
-    near = np.flatnonzero(np.all((plan.upper >= lo) & (plan.lower <= hi), axis=1))
+    boxes = plan if cells is None else cells.cells
+    near = np.flatnonzero(np.all((boxes.upper >= lo) & (boxes.lower <= hi), axis=1))
+    if cells is None:
+        near = near[near != t]
+    else:
+        near = near[(near < cells.first[t]) | (near >= cells.first[t + 1])]
     parts = []
     for u in near:
-        if u == t:
-            continue
-        index = plan.core(int(u))
+        index = boxes.core(int(u))
         inside = np.all((points[index] >= lo) & (points[index] <= hi), axis=1)
         parts.append(index[inside])
     core = plan.core(t)

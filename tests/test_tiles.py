@@ -6,7 +6,7 @@ import scipy.sparse as sp
 
 from mslcore import DetectConfig, detect
 from mslcore.evaluation.metrics import f1_score
-from mslcore.tiles import plan_tiles, tile_region
+from mslcore.tiles import plan_tiles, refine_tiles, tile_region
 from mslcore.training.synthetic import make_mesh, sample_cloud
 
 
@@ -46,6 +46,10 @@ def test_a_tiles_halo_is_every_other_point_within_the_halo_of_its_box():
         near = np.all((points >= plan.lower[t] - 0.05) & (points <= plan.upper[t] + 0.05), axis=1)
         expected = np.setdiff1d(np.flatnonzero(near), core)
         np.testing.assert_array_equal(region[len(core) :], expected)
+        # sought among finer cells of the tiles instead: the same answer
+        cells = refine_tiles(points, plan, cell_points=64)
+        assert cells.cells.n_tiles > 4 * plan.n_tiles
+        np.testing.assert_array_equal(tile_region(points, plan, t, halo=0.05, cells=cells), region)
 
 
 def test_a_tiles_halo_is_as_wide_as_its_core_points_reach_past_its_box():
@@ -165,7 +169,8 @@ def test_a_tile_scores_the_same_from_the_cloud_stored_tile_by_tile(nonuniform_pa
     config = DetectConfig(tile_points=15_000)
     plan = plan_cloud(points, config=config)
     order = plan.tiles.order
-    stored = plan._replace(tiles=TilePlan(np.arange(len(order)), *plan.tiles[1:]))
+    # as the worker reads it back (worker.tiled.read_plan): rows in tile order, no cells
+    stored = plan._replace(tiles=TilePlan(np.arange(len(order)), *plan.tiles[1:]), cells=None)
     scoring = Scoring(config, model, ("standard",), 0.5)
     for t in (0, plan.tiles.n_tiles - 1):
         direct = score_tile(points, None, plan, t, scoring)
