@@ -40,9 +40,9 @@ __all__ = [
     "ScoreAssembly",
     "Scoring",
     "TileScores",
+    "halo_needed",
     "plan_cloud",
     "score_cloud",
-    "halo_needed",
     "score_tile",
     "sharp_edges",
 ]
@@ -99,7 +99,7 @@ class CloudPlan(NamedTuple):
     tiles: TilePlan
     scale: CloudScale
     halo: float
-    cells: TileCells | None = None  # where halos are sought (None: among the tiles' points)
+    cells: TileCells | None = None  # where halos are sought (None: among whole tiles' points)
 
 
 class TileScores(NamedTuple):
@@ -142,12 +142,11 @@ def plan_cloud(points: np.ndarray, *, config: DetectConfig, stages=None) -> Clou
     stages = stages or _Stages(None)
     stages.begin("plan")
     tiles = plan_tiles(points, tile_points=config.tile_points)
-    cells = refine_tiles(points, tiles, cell_points=HALO_CELL_POINTS)
     spacing = rough_spacing(points, seed=config.seed)
     stages.begin("survey")
     scale = survey_scale(points, tiles, config=config, spacing=spacing)
     stages.end()
-    return CloudPlan(tiles, scale, HALO_SPACINGS * spacing, cells)
+    return CloudPlan(tiles, scale, HALO_SPACINGS * spacing)
 
 
 def score_tile(
@@ -289,6 +288,9 @@ def score_cloud(
         )
         return assembly.result(unit=features.unit)
     plan = plan_cloud(points, config=config, stages=stages)
+    stages.begin("plan")  # the cloud in input order: each tile's neighbours are scattered in it
+    plan = plan._replace(cells=refine_tiles(points, plan.tiles, cell_points=HALO_CELL_POINTS))
+    stages.end()
     n_tiles = plan.tiles.n_tiles
 
     def report(t, inner):
