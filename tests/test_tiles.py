@@ -170,7 +170,9 @@ def test_a_tile_scores_the_same_from_the_cloud_stored_tile_by_tile(nonuniform_pa
     plan = plan_cloud(points, config=config)
     order = plan.tiles.order
     # as the worker reads it back (worker.tiled.read_plan): rows in tile order, no cells
-    stored = plan._replace(tiles=TilePlan(np.arange(len(order)), *plan.tiles[1:]), cells=None)
+    stored = plan._replace(tiles=TilePlan(np.arange(len(order)), *plan.tiles[1:]))
+    # as score_cloud has it: halos sought in cells of the tiles
+    plan = plan._replace(cells=refine_tiles(points, plan.tiles, cell_points=256))
     scoring = Scoring(config, model, ("standard",), 0.5)
     for t in (0, plan.tiles.n_tiles - 1):
         direct = score_tile(points, None, plan, t, scoring)
