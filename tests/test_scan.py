@@ -215,3 +215,14 @@ def test_training_can_mix_in_scans_which_keep_their_own_noise():
     np.testing.assert_array_equal(scanned.points, local.points)  # no noise level added
     with pytest.raises(ValueError, match="samplings"):
         check_samplings(("uniform", "poisson"))
+
+
+def test_a_scan_with_no_room_for_its_strays_is_a_failed_shape(shape):
+    # a ShapeError, not a bare RuntimeError: the generator then moves to the seed's next shape
+    # variant instead of ending a training run
+    mesh, segments = shape
+    options = ScanOptions(
+        stray_fraction=0.02, stray_min_distance=1_000.0, cluster_offset=(1_010.0, 1_020.0)
+    )
+    with pytest.raises(syn.ShapeError, match="could not place"):
+        simulate_scan(mesh, segments, N, seed=SEED, options=options)

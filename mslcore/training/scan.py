@@ -39,6 +39,7 @@ from mslcore.training.scan_views import (
     place_cameras,
     render_view,
 )
+from mslcore.training.shapes import ShapeError
 
 __all__ = ["Scan", "ScanOptions", "distance_to_mesh", "scan_cloud", "simulate_scan"]
 
@@ -258,9 +259,7 @@ def simulate_scan(
         pitch *= float(np.sqrt(max(have, 1) / (SURPLUS * n_surface)))
         pitch *= 0.98
     else:
-        raise RuntimeError(
-            f"the scan found {have} surface points, fewer than the {n_surface} needed"
-        )
+        raise ShapeError(f"the scan found {have} surface points, fewer than the {n_surface} needed")
 
     view = np.concatenate([np.full(int(k.sum()), i, dtype=np.int64) for i, k in enumerate(keep)])
     clean = np.concatenate([r.points[k] for r, k in zip(renders, keep)])

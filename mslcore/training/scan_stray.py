@@ -11,6 +11,8 @@ import numpy as np
 from numba import njit, prange
 from scipy.spatial import cKDTree
 
+from mslcore.training.shapes import ShapeError
+
 if TYPE_CHECKING:
     from mslcore.training.scan import ScanOptions
     from mslcore.training.scan_views import Camera, Render
@@ -76,7 +78,7 @@ def place_strays(
             views.append(np.full(size, v[i], dtype=np.int64))
             need -= 1
     if need:
-        raise RuntimeError(f"could not place {need} stray clusters in free space")
+        raise ShapeError(f"could not place {need} stray clusters in free space")
 
     # isolated: anywhere along a ray, before its hit, inside the grown bounding sphere
     need = isolated
@@ -103,7 +105,7 @@ def place_strays(
         views.append(v[take])
         need -= len(take)
     if need:
-        raise RuntimeError(f"could not place {need} isolated stray points in free space")
+        raise ShapeError(f"could not place {need} isolated stray points in free space")
     return np.concatenate(chunks), np.concatenate(views)
 
 
