@@ -66,8 +66,14 @@ def training_clouds(seeds: Iterable[int], train: TrainConfig, workers: int):
     seeds = list(seeds)
     kinds = train.samplings
     for k, sampling in enumerate(kinds):
+        # a seed none of whose shape variants builds is skipped (with a warning), not fatal:
+        # one unbuildable shape must not end a run of thousands
         for cloud in generate_clouds(
-            seeds[k :: len(kinds)], n_points=SIZES, sampling=sampling, workers=workers
+            seeds[k :: len(kinds)],
+            n_points=SIZES,
+            sampling=sampling,
+            workers=workers,
+            skip_failed=True,
         ):
             rng = np.random.default_rng(zlib.crc32(cloud.name.encode()))
             noise = train.noise_levels[rng.integers(len(train.noise_levels))]
