@@ -69,3 +69,15 @@ def test_feature_differences_name_what_a_network_would_see_differently():
         "normals",
     ]
     assert base.feature_differences(base.with_(threshold=0.3, device="cpu")) == []
+
+
+def test_training_rows_are_gathered_in_order_across_chunks(monkeypatch):
+    from mslcore.training import samples
+
+    monkeypatch.setattr(samples, "_CHUNK_BYTES", 10 * 4 * 7)  # chunks of 10 rows of 7 floats
+    rng = np.random.default_rng(0)
+    blocks = [rng.random((n, 7)).astype(np.float32) for n in (3, 10, 0, 25, 1, 9)]
+    rows = samples._Rows()
+    for block in blocks:
+        rows.append(block)
+    np.testing.assert_array_equal(rows.array(), np.concatenate(blocks))

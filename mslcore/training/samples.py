@@ -94,7 +94,7 @@ def build_dataset(
 ):
     """Descriptors, labels, thin-band labels, cloud index and from-a-scan flag of balanced
     samples (or of every point when ``keep_whole``)."""
-    xs, ys, thins, groups, scans = [], [], [], [], []
+    xs, ys, thins, groups, scans = _Rows(), [], [], [], []
     for g, cloud in enumerate(clouds):
         feats = compute_features(cloud.points, config=config)
         if keep_whole:
@@ -122,12 +122,48 @@ def build_dataset(
         if progress:
             progress()
     return (
-        _stack(xs),
+        xs.array(),
         np.concatenate(ys),
         np.concatenate(thins),
         np.concatenate(groups),
         np.concatenate(scans),
     )
+
+
+_CHUNK_BYTES = 64 << 20
+
+
+class _Rows:
+    """Row blocks (one shape's descriptors each) gathered into chunks of 64 MB, then stacked.
+
+    A shape's block (~3 MB) comes from the C heap, which keeps what is freed: holding the blocks
+    until the end left a second, dead copy of the descriptors in the process (a 3,000-shape run
+    sat at 20 of the machine's 24 GB for 9 GB of descriptors). Chunks this large are mapped
+    from the system and given back when freed, so the peak is the result plus one chunk.
+    """
+
+    def __init__(self) -> None:
+        self.chunks: list[np.ndarray] = []
+        self.fill = 0  # rows used in the last chunk
+
+    def append(self, block: np.ndarray) -> None:
+        start = 0
+        while start < len(block):
+            if not self.chunks or self.fill == len(self.chunks[-1]):
+                rows = max(1, _CHUNK_BYTES // max(block[0].nbytes, 1))
+                self.chunks.append(np.empty((rows, *block.shape[1:]), dtype=block.dtype))
+                self.fill = 0
+            chunk = self.chunks[-1]
+            take = min(len(block) - start, len(chunk) - self.fill)
+            chunk[self.fill : self.fill + take] = block[start : start + take]
+            self.fill += take
+            start += take
+
+    def array(self) -> np.ndarray:
+        """The rows appended, in order, as one array (the chunks are freed as they are copied)."""
+        if self.chunks:
+            self.chunks[-1] = self.chunks[-1][: self.fill]
+        return _stack(self.chunks)
 
 
 def _stack(blocks: list[np.ndarray]) -> np.ndarray:
