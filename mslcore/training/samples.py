@@ -137,9 +137,9 @@ class _Rows:
     """Row blocks (one shape's descriptors each) gathered into chunks of 64 MB, then stacked.
 
     A shape's block (~3 MB) comes from the C heap, which keeps what is freed: holding the blocks
-    until the end left a second, dead copy of the descriptors in the process (a 3,000-shape run
-    sat at 20 of the machine's 24 GB for 9 GB of descriptors). Chunks this large are mapped
-    from the system and given back when freed, so the peak is the result plus one chunk.
+    until the end and stacking them leaves a second, dead copy of the descriptors in the
+    process. Chunks this large are mapped from the system and given back when freed, so the
+    process holds the result plus at most one chunk.
     """
 
     def __init__(self) -> None:
