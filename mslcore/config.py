@@ -261,6 +261,16 @@ class DetectConfig:
         metavar="R",
         api=True,
     )
+    # ``mslcore.flatness``: the labels are the network's (BENCHMARKS.md, "Flat points skip the
+    # network"); off, every point's probability is the network's own.
+    skip_flat: bool = option(
+        True,
+        "give probability 0 without the network to points whose largest neighbourhood is a "
+        "flat, full disc (far from any edge; on smooth clouds most of the points), which the "
+        "network scores near 0 anyway",
+        cli=("--skip-flat",),
+        api=True,
+    )
     device: str = option("cpu", "where the network runs", choices=DEVICES, cli=("--device",))
     seed: int = option(0, "the seed of everything random: the same seed, the same labels")
     model_path: str | None = option(

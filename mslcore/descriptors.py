@@ -59,9 +59,10 @@ def _distance_ranks(key, packed, rank, order, low, bits):
 
 @nb.njit(cache=True, parallel=True, fastmath=True)
 def _neighbourhood_kernel(
-    data, fit_columns, indices, levels, offset, unit, cap, by_value, channels, cnc, eig, fit
+    data, fit_columns, indices, levels, centres, unit, cap, by_value, channels, cnc, eig, fit
 ):
-    """Every per-neighbourhood quantity of rows offset..offset+n from one gather per point.
+    """Every per-neighbourhood quantity of the rows ``centres`` (n,) from one gather per point
+    (``indices`` and ``levels`` are those rows' neighbourhoods).
 
     data : (N, 3 + 3 k) float64, per point its position then k unit normal sets (set 0: the
         normals, set 1: the smooth normals of the "cnc_smooth" channel).
@@ -93,7 +94,7 @@ def _neighbourhood_kernel(
         ch = np.empty((len(FEATURES), s))  # each neighbour's channels, in slot order
         wa = np.empty(m)
         for i in range(b * block, min(n, (b + 1) * block)):
-            p = offset + i
+            p = centres[i]
             cx, cy, cz = data[p, 0], data[p, 1], data[p, 2]
             for t in range(s):
                 j = indices[i, t]
@@ -185,7 +186,7 @@ def describe_neighbourhoods(
     neighbourhood: Neighbourhood,
     *,
     unit: float,
-    rows: slice = slice(None),
+    rows: slice | np.ndarray = slice(None),
     serialization: str = "distance",
     features: tuple[str, ...] = ("cnc",),
     cnc_out: np.ndarray | None = None,
@@ -193,8 +194,9 @@ def describe_neighbourhoods(
     fit_columns: tuple[int, ...] = (),
     fit_out: np.ndarray | None = None,
 ) -> None:
-    """Fill the CNC channels, eigenvalue ratios and two-plane fits of a slice of rows in one
-    pass over each neighbourhood (each neighbour's row of ``data`` is read once for all three).
+    """Fill the CNC channels, eigenvalue ratios and two-plane fits of some rows (a slice, or
+    an index array) in one pass over each neighbourhood (each neighbour's row of ``data`` is
+    read once for all three).
 
     data : ``neighbour_data(points, normals, smooth_normals, ...)``.
     cnc_out : (rows, s, len(features)) float32 to fill (see ``cnc_descriptors``), or None.
@@ -203,15 +205,19 @@ def describe_neighbourhoods(
         (rows, 3 len(fit_columns)) float32 to fill (see ``edgefit.edge_fit``).
     Any ``out`` may be a strided view into a larger matrix.
     """
-    start, stop, _ = rows.indices(len(neighbourhood.indices))
-    indices = neighbourhood.indices[start:stop]
+    if isinstance(rows, slice):
+        centres = np.arange(*rows.indices(len(neighbourhood.indices)), dtype=np.int64)
+        indices, levels = neighbourhood.indices[rows], neighbourhood.levels[rows]
+    else:
+        centres = np.asarray(rows, dtype=np.int64)
+        indices, levels = neighbourhood.indices[centres], neighbourhood.levels[centres]
     channels = np.asarray([FEATURES.index(f) for f in features], dtype=np.int64)
     _neighbourhood_kernel(
         data,
         np.asarray(fit_columns, dtype=np.int64) if fit_columns else _NO_COLUMNS,
         indices,
-        neighbourhood.levels[start:stop],
-        start,
+        levels,
+        centres,
         float(unit),
         EDGE_FIT_CAP,
         serialization == "value",

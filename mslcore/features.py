@@ -109,12 +109,20 @@ class Features:
         """(n_core, width) float32, every core row's descriptors at once."""
         return self.describe(slice(0, self.n_core))
 
-    def describe(self, rows: slice, *, out: np.ndarray | None = None) -> np.ndarray:
-        """(rows, width) float32 descriptors of a contiguous slice of the core rows, written
-        into ``out`` when given (a C-contiguous (rows, width) float32 buffer reused chunk after
-        chunk: a fresh block of this size is a fresh mapping, zero-filled page by page)."""
-        start, stop, _ = rows.indices(self.n_core)
-        n, n_channels = stop - start, len(self.config.features)
+    def describe(self, rows: slice | np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray:
+        """(rows, width) float32 descriptors of some core rows (a slice, or an index array),
+        written into ``out`` when given (a C-contiguous (rows, width) float32 buffer reused
+        chunk after chunk: a fresh block of this size is a fresh mapping, zero-filled page by
+        page)."""
+        if isinstance(rows, slice):
+            rows = slice(*rows.indices(self.n_core)[:2])
+            n = rows.stop - rows.start
+        else:
+            rows = np.asarray(rows, dtype=np.int64)
+            if len(rows) and (rows.min() < 0 or rows.max() >= self.n_core):
+                raise ValueError(f"rows must be core rows, 0 .. {self.n_core - 1}")
+            n = len(rows)
+        n_channels = len(self.config.features)
         if out is None:
             out = np.empty((n, self.width), dtype=np.float32)
         elif out.shape != (n, self.width) or out.dtype != np.float32 or not out.flags.c_contiguous:
@@ -135,7 +143,7 @@ class Features:
                 self.neighbour_data,
                 hood,
                 unit=self.unit,
-                rows=slice(start, stop),
+                rows=rows,
                 serialization=self.config.serialization,
                 features=self.config.features,
                 cnc_out=cnc,

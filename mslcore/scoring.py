@@ -31,6 +31,7 @@ from mslcore.features import (
     rough_spacing,
     survey_scale,
 )
+from mslcore.flatness import flat_rows
 from mslcore.tiles import TileCells, TilePlan, plan_tiles, refine_tiles, tile_region
 
 __all__ = [
@@ -43,6 +44,7 @@ __all__ = [
     "halo_needed",
     "plan_cloud",
     "score_cloud",
+    "scored_rows",
     "score_tile",
     "sharp_edges",
 ]
@@ -114,24 +116,40 @@ class TileScores(NamedTuple):
     timings: dict[str, float]
 
 
+def scored_rows(features: Features) -> np.ndarray:
+    """The core rows the network scores: all, or with ``config.skip_flat`` those that are not
+    flat (``mslcore.flatness``; a point whose graph component is smaller than the largest
+    scale is never taken for flat)."""
+    if not features.config.skip_flat or features.smooth_normals is None:
+        return np.arange(features.n_core)
+    hood = max(features.neighbourhoods, key=lambda h: h.indices.shape[1])
+    flat = flat_rows(features.neighbour_data, hood, unit=features.unit, n_rows=features.n_core)
+    return np.flatnonzero(~flat | hood.padded[: features.n_core])
+
+
 def _score_rows(features: Features, model, bands, report):
-    """Describe and classify the core rows chunk by chunk (rows stay in cache, memory flat);
-    ``report(fraction)`` after each chunk. Returns (band -> (n_core,) float32 in row order,
-    the seconds spent describing and classifying)."""
-    n = features.n_core
-    predicted = {band: np.empty(n, dtype=np.float32) for band in bands}
-    spent = {"descriptors": 0.0, "inference": 0.0}
+    """Describe and classify the core rows the network scores (``scored_rows``; the others
+    read 0) chunk by chunk (rows stay in cache, memory flat); ``report(fraction)`` after each
+    chunk. Returns (band -> (n_core,) float32 in row order, the seconds spent describing, with
+    the flatness test, and classifying)."""
+    tick = time.perf_counter()
+    scored = scored_rows(features)
+    n = len(scored)
+    predicted = {band: np.zeros(features.n_core, dtype=np.float32) for band in bands}
+    spent = {"descriptors": time.perf_counter() - tick, "inference": 0.0}
     buffer = np.empty((min(n, CHUNK_ROWS), features.width), dtype=np.float32)  # one for all
     for start in range(0, n, CHUNK_ROWS):
-        rows = slice(start, min(n, start + CHUNK_ROWS))
+        rows = scored[start : start + CHUNK_ROWS]
         tick = time.perf_counter()
-        block = features.describe(rows, out=buffer[: rows.stop - rows.start])
+        block = features.describe(rows, out=buffer[: len(rows)])
         tock = time.perf_counter()
         for band, p in model.predict_bands(block, bands).items():
             predicted[band][rows] = p
         spent["descriptors"] += tock - tick
         spent["inference"] += time.perf_counter() - tock
-        report(rows.stop / n)
+        report((start + len(rows)) / n)
+    if n == 0:
+        report(1.0)
     return predicted, spent
 
 

@@ -140,7 +140,8 @@ def test_every_cli_option_has_its_flags_and_no_flag_is_declared_by_hand():
     for name in CLI:
         declared = OPTIONS[name]
         assert name in actions, f"DetectConfig.{name} has cli flags but mslnet detect lacks them"
-        assert actions[name].option_strings == list(declared.cli)
+        negated = [f"--no-{flag[2:]}" for flag in declared.cli] if declared.kind is bool else []
+        assert actions[name].option_strings == list(declared.cli) + negated
         assert actions[name].default == declared.default
         assert (actions[name].help or "").startswith(declared.help.replace("%", "%%")), name
     by_hand = (set(actions) & DETECT_FIELDS) - set(CLI)
@@ -150,7 +151,11 @@ def test_every_cli_option_has_its_flags_and_no_flag_is_declared_by_hand():
 @pytest.mark.parametrize("name, flag", [(name, flag) for name in CLI for flag in OPTIONS[name].cli])
 def test_each_cli_option_reaches_the_config(name, flag):
     value = other_value(OPTIONS[name])
-    args = detect_parser().parse_args(["in.ply", "-o", "out.ply", flag, str(value)])
+    if OPTIONS[name].kind is bool:  # --flag sets True, --no-flag False
+        given = [flag if value else f"--no-{flag[2:]}"]
+    else:
+        given = [flag, str(value)]
+    args = detect_parser().parse_args(["in.ply", "-o", "out.ply", *given])
     config = detect_config(args)
     assert getattr(config, name) == value
     untouched = detect_config(detect_parser().parse_args(["in.ply", "-o", "out.ply"]))
