@@ -261,13 +261,14 @@ class DetectConfig:
         metavar="R",
         api=True,
     )
-    # ``mslcore.flatness``: the labels are the network's (BENCHMARKS.md, "Flat points skip the
-    # network"); off, every point's probability is the network's own.
+    # ``mslcore.flatness``. On: one label of 4.3 million changed over the generated validation and
+    # test sets (BENCHMARKS.md, "Flat points skip the network"); off: every point's probability
+    # is the network's own.
     skip_flat: bool = option(
         True,
-        "give probability 0 without the network to points whose largest neighbourhood is a "
-        "flat, full disc (far from any edge; on smooth clouds most of the points), which the "
-        "network scores near 0 anyway",
+        "give probability 0 without the network to points whose largest neighbourhood "
+        "surrounds them on one smooth patch (far from any edge; on smooth clouds most of the "
+        "points), which the network scores near 0 anyway",
         cli=("--skip-flat",),
         api=True,
     )

@@ -50,6 +50,16 @@ def test_points_near_a_fold_are_not_flat_and_far_from_it_are():
     assert flat[inside & far].mean() > 0.99
 
 
+def test_the_inside_of_a_cylinder_is_flat():
+    uv = _jittered_grid(120, np.random.default_rng(2))
+    radius = 25 / 120  # 25 spacings: a neighbourhood spans 30 degrees of it
+    angle = uv[:, 0] / radius
+    points = np.column_stack([radius * np.cos(angle), radius * np.sin(angle), uv[:, 1]])
+    flat = _flat(points)
+    from_border = np.minimum(uv, 1 - uv).min(axis=1) * 120
+    assert flat[from_border > 12].mean() > 0.99
+
+
 @pytest.fixture(scope="module")
 def part():
     return make_cloud(TEST_SETS["clean"]["seeds"][5], n_points=30_000)
