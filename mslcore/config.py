@@ -148,7 +148,7 @@ class DetectConfig:
         "a quick, coarser answer: simplify a cloud of more points to about this many first "
         "(isotropic, blue noise) and give every point its nearest kept point's label; the edge "
         "band widens with the coarser spacing",
-        none="full resolution, the network sees every point",
+        none="full resolution, every point answered where it lies",
         ge=16,
         le=100_000_000,
         cli=("--preview", "--target-points"),

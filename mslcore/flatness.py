@@ -81,7 +81,7 @@ def _flat_kernel(data, indices, inv_unit, limits):
     n_blocks = min(n, 64)
     block = (n + n_blocks - 1) // max(n_blocks, 1)
     for blk in nb.prange(n_blocks):
-        m = np.empty((5, 5))  # the normal equations of the fit, one per thread
+        m = np.empty((5, 5))  # the fit's normal equations, reused by this block's rows
         r = np.empty(5)
         f = np.empty(5)
         for i in range(blk * block, min(n, (blk + 1) * block)):

@@ -292,9 +292,10 @@ def detect(
         exception it raises aborts the run (the worker cancels jobs that way).
     model : a ``LoadedModel``; the shipped default (or ``config.model_path``) when None.
 
-    At full resolution (``config.target_points`` None, the default) the network sees every
-    point; with ``target_points`` the cloud is first simplified to about that many points
-    (a quick preview) and each point takes its nearest kept point's answer.
+    At full resolution (``config.target_points`` None, the default) every point is answered
+    where it lies (by the network, or 0 where its neighbourhood is flat: ``mslcore.flatness``);
+    with ``target_points`` the cloud is first simplified to about that many points (a quick
+    preview) and each point takes its nearest kept point's answer.
     """
     points, normals, config, model = prepare(points, normals, config, model)
     scoring = scoring_for(config, model)

@@ -47,7 +47,8 @@ class Detection:
 
     @property
     def network_points(self) -> int:
-        """How many points the network saw: every point at full resolution."""
+        """How many points were answered where they lie: every point at full resolution (flat
+        ones too, whose 0 is their own), a preview's kept points."""
         return self.n_points if self.kept_indices is None else int(len(self.kept_indices))
 
     @property
