@@ -70,6 +70,31 @@ def _solve_spd(m, r, n):
     return True
 
 
+@nb.njit(cache=True)
+def _tangent_frame(nx, ny, nz):
+    """Two unit vectors (u, v) across the unit normal n, so that (u, v, n) is a frame."""
+    if abs(nx) < 0.9:  # u: any unit vector across n
+        ux, uy, uz = 0.0, -nz, ny
+    else:
+        ux, uy, uz = nz, 0.0, -nx
+    norm = np.sqrt(ux * ux + uy * uy + uz * uz)
+    ux, uy, uz = ux / norm, uy / norm, uz / norm
+    return (ux, uy, uz), (ny * uz - nz * uy, nz * ux - nx * uz, nx * uy - ny * ux)
+
+
+@nb.njit(cache=True)
+def _in_frame(data, i, j, inv_unit, u, v, n):
+    """(a, b, c): point j's offset from point i in i's frame (u, v, n), in units of h."""
+    dx = (data[j, 0] - data[i, 0]) * inv_unit
+    dy = (data[j, 1] - data[i, 1]) * inv_unit
+    dz = (data[j, 2] - data[i, 2]) * inv_unit
+    return (
+        dx * u[0] + dy * u[1] + dz * u[2],
+        dx * v[0] + dy * v[1] + dz * v[2],
+        dx * n[0] + dy * n[1] + dz * n[2],
+    )
+
+
 @nb.njit(cache=True, parallel=True, fastmath=True)
 def _flat_kernel(data, indices, inv_unit, limits):
     """Per row: in the centre's tangent frame (u, v, its normal n), a neighbour at (a, b) lies at
@@ -85,24 +110,13 @@ def _flat_kernel(data, indices, inv_unit, limits):
         r = np.empty(5)
         f = np.empty(5)
         for i in range(blk * block, min(n, (blk + 1) * block)):
-            nx, ny, nz = data[i, 3], data[i, 4], data[i, 5]
+            normal = (data[i, 3], data[i, 4], data[i, 5])
             sx, sy, sz = data[i, 6], data[i, 7], data[i, 8]
-            if abs(nx) < 0.9:  # u: any unit vector across n
-                ux, uy, uz = 0.0, -nz, ny
-            else:
-                ux, uy, uz = nz, 0.0, -nx
-            norm = np.sqrt(ux * ux + uy * uy + uz * uz)
-            ux, uy, uz = ux / norm, uy / norm, uz / norm
-            vx, vy, vz = ny * uz - nz * uy, nz * ux - nx * uz, nx * uy - ny * ux
+            u, v = _tangent_frame(normal[0], normal[1], normal[2])
             bend = sum_a = sum_b = cc = 0.0
             for t in range(s):
                 j = indices[i, t]
-                dx = (data[j, 0] - data[i, 0]) * inv_unit
-                dy = (data[j, 1] - data[i, 1]) * inv_unit
-                dz = (data[j, 2] - data[i, 2]) * inv_unit
-                a = dx * ux + dy * uy + dz * uz
-                b = dx * vx + dy * vy + dz * vz
-                c = dx * nx + dy * ny + dz * nz
+                a, b, c = _in_frame(data, i, j, inv_unit, u, v, normal)
                 bend += 1.0 - abs(sx * data[j, 6] + sy * data[j, 7] + sz * data[j, 8])
                 sum_a += a
                 sum_b += b
@@ -117,12 +131,7 @@ def _flat_kernel(data, indices, inv_unit, limits):
             ca2 = cab = cb2 = ca = cb = 0.0
             for t in range(s):
                 j = indices[i, t]
-                dx = (data[j, 0] - data[i, 0]) * inv_unit
-                dy = (data[j, 1] - data[i, 1]) * inv_unit
-                dz = (data[j, 2] - data[i, 2]) * inv_unit
-                a = dx * ux + dy * uy + dz * uz
-                b = dx * vx + dy * vy + dz * vz
-                c = dx * nx + dy * ny + dz * nz
+                a, b, c = _in_frame(data, i, j, inv_unit, u, v, normal)
                 aa, abv, bb = a * a, a * b, b * b
                 a4 += aa * aa
                 a3b += aa * abv
@@ -161,16 +170,12 @@ def _flat_kernel(data, indices, inv_unit, limits):
             bend = 0.0
             for t in range(s):
                 j = indices[i, t]
-                dx = (data[j, 0] - data[i, 0]) * inv_unit
-                dy = (data[j, 1] - data[i, 1]) * inv_unit
-                dz = (data[j, 2] - data[i, 2]) * inv_unit
-                a = dx * ux + dy * uy + dz * uz
-                b = dx * vx + dy * vy + dz * vz
+                a, b, _ = _in_frame(data, i, j, inv_unit, u, v, normal)
                 ga = 2.0 * r[0] * a + r[1] * b + r[3]
                 gb = r[1] * a + 2.0 * r[2] * b + r[4]
-                fx = nx - ga * ux - gb * vx
-                fy = ny - ga * uy - gb * vy
-                fz = nz - ga * uz - gb * vz
+                fx = normal[0] - ga * u[0] - gb * v[0]
+                fy = normal[1] - ga * u[1] - gb * v[1]
+                fz = normal[2] - ga * u[2] - gb * v[2]
                 cos = (fx * data[j, 6] + fy * data[j, 7] + fz * data[j, 8]) / np.sqrt(
                     fx * fx + fy * fy + fz * fz
                 )
