@@ -99,6 +99,11 @@ class Features:
         return cloud_roughness(ratios[:, 0])
 
     @property
+    def largest(self):
+        """The largest scale's neighbourhoods (what a row's descriptors reach furthest by)."""
+        return max(self.neighbourhoods, key=lambda h: h.indices.shape[1])
+
+    @property
     def padded(self) -> np.ndarray:
         """(n_core,) bool (DIN; (n,) for k-NN neighbourhoods), points whose graph component
         was smaller than the largest scale."""
@@ -395,8 +400,7 @@ def core_reach(features: Features) -> np.ndarray:
     """(n_core,) float32 per core row: the radius around it that its descriptors depend on
     (its largest neighbourhood's members, each with its ``reach``). A tile whose halo is at
     least the largest of these describes its core exactly as the whole cloud would."""
-    hood = max(features.neighbourhoods, key=lambda h: h.indices.shape[1])
-    return _reach_kernel(features.points, hood.indices, features.reach, features.n_core)
+    return _reach_kernel(features.points, features.largest.indices, features.reach, features.n_core)
 
 
 @nb.njit(cache=True, parallel=True)

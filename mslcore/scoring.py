@@ -122,7 +122,7 @@ def scored_rows(features: Features) -> np.ndarray:
     scale is never taken for flat)."""
     if not features.config.skip_flat or features.smooth_normals is None:
         return np.arange(features.n_core)
-    hood = max(features.neighbourhoods, key=lambda h: h.indices.shape[1])
+    hood = features.largest
     flat = flat_rows(features.neighbour_data, hood, unit=features.unit, n_rows=features.n_core)
     return np.flatnonzero(~flat | hood.padded[: features.n_core])
 

@@ -14,8 +14,9 @@ from mslcore.training.synthetic import TEST_SETS, make_cloud
 def _flat(points):
     """Per input point, whether it is flat, from the features ``detect`` computes."""
     features = compute_features(points, config=DetectConfig())
-    hood = max(features.neighbourhoods, key=lambda h: h.indices.shape[1])
-    rows = flat_rows(features.neighbour_data, hood, unit=features.unit, n_rows=features.n_core)
+    rows = flat_rows(
+        features.neighbour_data, features.largest, unit=features.unit, n_rows=features.n_core
+    )
     flat = np.empty(len(points), dtype=bool)
     flat[features.order] = rows
     return flat
