@@ -26,6 +26,7 @@ from mslcore.descriptors import (
 )
 from mslcore.din import din_neighbourhoods, knn_neighbourhoods
 from mslcore.graph import knn_query, laplace_graph
+from mslcore.morton import spatial_order
 from mslcore.normals import estimate_normals, pca_normals, robust_and_pca_normals
 from mslcore.tiles import TilePlan, plan_tiles, tile_region
 
@@ -214,17 +215,6 @@ def estimated_spacing(distances: np.ndarray) -> float:
     (self first) as the root of the mean ``spacing_areas``. Independent of the sampling
     pattern (the mean neighbour distance is ~0.5 h for random, ~0.9 h for blue noise)."""
     return float(max(np.sqrt(spacing_areas(distances).mean()), 1e-12))
-
-
-def spatial_order(points: np.ndarray) -> np.ndarray:
-    """A Morton (Z-order) permutation: nearby points get nearby indices, so graph walks stay in cache."""
-    span = np.ptp(points, axis=0).max()
-    cells = ((points - points.min(axis=0)) / (span if span > 0 else 1.0) * 1023).astype(np.uint64)
-    code = np.zeros(len(points), dtype=np.uint64)
-    for bit in range(10):
-        for axis in range(3):
-            code |= ((cells[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
-    return np.argsort(code, kind="stable")
 
 
 class CloudScale(NamedTuple):

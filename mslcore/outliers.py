@@ -33,6 +33,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from mslcore.morton import spatial_order
+
 __all__ = ["OUTLIER_CONTEXT", "OUTLIER_K", "find_outliers", "outliers_from_knn"]
 
 #: the k of the k-th neighbour distance: groups of up to this many stray points are caught.
@@ -94,10 +96,19 @@ def find_outliers(
     n = len(points)
     if n <= context:
         return np.zeros(n, dtype=bool)
-    tree = cKDTree(points)
-    # queries run in the tree's leaf order, where consecutive points share their tree walk
-    # and its cache lines (input order misses them on a large cloud); each answer is the
-    # same in any order. In chunks: no second copy of the whole cloud.
+    # The tree is built on the points in Morton order, and queried in its leaf order, where
+    # consecutive points share their tree walk and its cache lines: on a large cloud in input
+    # (scan or random) order each lookup would miss them. Each answer is the same in any order.
+    order = spatial_order(points)
+    flagged = np.empty(n, dtype=bool)
+    flagged[order] = _find(points[order], ratio=ratio, k=k, context=context, workers=workers)
+    return flagged
+
+
+def _find(points, *, ratio, k, context, workers) -> np.ndarray:
+    """``find_outliers`` of ``points`` as they are laid out (in chunks: no further copy)."""
+    n = len(points)
+    tree = cKDTree(points, balanced_tree=False)  # sliding midpoints: built in half the time
     leaf = tree.indices
     rank = np.empty(n, dtype=np.intp)
     rank[leaf] = np.arange(n)

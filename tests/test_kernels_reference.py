@@ -142,3 +142,34 @@ def test_grid_knn_query_of_a_far_cluster_on_a_thin_grid_is_quick():
     dist, _ = knn_query(points, 20)
     assert time.perf_counter() - start < 1.0
     np.testing.assert_array_equal(dist, cKDTree(points).query(points, k=20)[0])
+
+
+def _morton_reference(points: np.ndarray) -> np.ndarray:
+    """The Morton order by its definition: 10-bit cells over the box's longest side, the
+    codes' bits interleaved x, y, z from the lowest, a stable argsort of the codes."""
+    span = np.ptp(points, axis=0).max()
+    cells = ((points - points.min(axis=0)) / (span if span > 0 else 1.0) * 1023).astype(np.uint64)
+    code = np.zeros(len(points), dtype=np.uint64)
+    for bit in range(10):
+        for axis in range(3):
+            code |= ((cells[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
+    return np.argsort(code, kind="stable")
+
+
+def test_spatial_order_is_the_stable_morton_order_ties_and_degenerate_boxes_included():
+    from mslcore.morton import spatial_order
+
+    rng = np.random.default_rng(3)
+    clouds = [
+        rng.normal(size=(4000, 3)),
+        np.round(rng.normal(size=(4000, 3)), 1),  # many points share a cell: ties
+        np.tile(rng.normal(size=(40, 3)), (25, 1)),  # exact duplicates
+        rng.normal(size=(500, 3)) * 1e-3 + 1e7,  # far from the origin
+        np.zeros((7, 3)),  # a box of no size
+        np.ones((1, 3)),
+    ]
+    for cloud in clouds:
+        order = spatial_order(cloud)
+        assert order.dtype == np.int64
+        assert np.array_equal(order, _morton_reference(cloud)), cloud.shape
+    assert spatial_order(np.zeros((0, 3))).shape == (0,)

@@ -1,0 +1,50 @@
+"""Morton (Z-order) order of a cloud: nearby points get nearby indices, so that graph walks,
+k-NN queries and gathers read memory in runs instead of at random.
+
+``spatial_order`` is deterministic and exact whatever the thread count: each point's code is
+a function of its own coordinates and the cloud's box, and ties keep input order (a stable
+order, found by sorting each code packed with its index, which is ~3 times faster than a
+stable ``argsort`` of the codes).
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+__all__ = ["spatial_order"]
+
+MORTON_BITS = 10  # bits per axis: a grid of 1024^3 cells over the box's longest side
+_INDEX_BITS = 64 - 3 * MORTON_BITS  # the packed sort holds indices below 2^34
+
+
+def spatial_order(points: np.ndarray) -> np.ndarray:
+    """(n,) int64 permutation that sorts the (n, 3) ``points`` by Morton code (ties in input
+    order), over a grid of ``2**MORTON_BITS`` cells along the box's longest side."""
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    low = points.min(axis=0)
+    span = float(np.ptp(points, axis=0).max())
+    code = _morton_codes(points, low, span if span > 0 else 1.0)
+    if n >= 1 << _INDEX_BITS:
+        return np.argsort(code, kind="stable")
+    packed = (code << np.uint64(_INDEX_BITS)) | np.arange(n, dtype=np.uint64)
+    packed.sort()  # distinct keys: any sort is the stable order of the codes
+    return (packed & np.uint64((1 << _INDEX_BITS) - 1)).astype(np.int64)
+
+
+@nb.njit(cache=True, parallel=True)
+def _morton_codes(points, low, span):
+    n = len(points)
+    top = (1 << MORTON_BITS) - 1
+    code = np.empty(n, dtype=np.uint64)
+    for i in nb.prange(n):
+        c = np.uint64(0)
+        for axis in range(3):
+            cell = np.uint64(int((points[i, axis] - low[axis]) / span * top))
+            for bit in range(MORTON_BITS):
+                c |= ((cell >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
+        code[i] = c
+    return code
