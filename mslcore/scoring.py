@@ -42,7 +42,6 @@ __all__ = [
     "Scoring",
     "TileScores",
     "halo_needed",
-    "in_tile_order",
     "plan_cloud",
     "score_cloud",
     "scored_rows",
@@ -166,17 +165,6 @@ def plan_cloud(points: np.ndarray, *, config: DetectConfig, stages=None) -> Clou
     scale = survey_scale(points, tiles, config=config, spacing=spacing)
     stages.end()
     return CloudPlan(tiles, scale, HALO_SPACINGS * spacing)
-
-
-def in_tile_order(points, normals, plan: CloudPlan):
-    """(points, normals or None, the plan over these rows, each row's index in ``points``):
-    the cloud copied tile by tile, so that a tile's core is one run of rows and its halo a few
-    runs of its neighbours' (in input order both lie scattered over the whole cloud, and each
-    read of a large one misses the cache). ``score_tile`` answers the same on either layout."""
-    order = plan.tiles.order
-    tiles = plan.tiles._replace(order=np.arange(len(order)))
-    moved = None if normals is None else normals[order]
-    return points[order], moved, plan._replace(tiles=tiles, cells=None), order
 
 
 def score_tile(
@@ -318,8 +306,7 @@ def score_cloud(
         )
         return assembly.result(unit=features.unit)
     plan = plan_cloud(points, config=config, stages=stages)
-    stages.begin("plan")
-    points, normals, plan, keys = in_tile_order(points, normals, plan)
+    stages.begin("plan")  # the cloud in input order: each tile's neighbours are scattered in it
     plan = plan._replace(cells=refine_tiles(points, plan.tiles, cell_points=HALO_CELL_POINTS))
     stages.end()
     n_tiles = plan.tiles.n_tiles
@@ -329,9 +316,7 @@ def score_cloud(
             stages.progress("tiles", (t + inner) / n_tiles)
 
     for t in range(n_tiles):
-        tile = score_tile(
-            points, normals, plan, t, scoring, keys=keys, report=lambda f, t=t: report(t, f)
-        )
+        tile = score_tile(points, normals, plan, t, scoring, report=lambda f, t=t: report(t, f))
         report(t + 1, 0.0)
         assembly.add(tile)
         del tile

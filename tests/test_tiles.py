@@ -160,11 +160,9 @@ def test_the_survey_of_a_large_cloud_measures_what_the_whole_cloud_does(
 
 def test_a_tile_scores_the_same_from_the_cloud_stored_tile_by_tile(nonuniform_part):
     """A worker reads the cloud stored in tile order (each tile a contiguous block of a file),
-    and ``score_cloud`` copies it so (``in_tile_order``), with ``keys`` naming the input index
-    of each row: their tile answers equal the ones of the cloud in input order."""
+    with ``keys`` naming the input index of each row: its tile answers equal the in-order ones."""
     from mslcore.model import load_model
     from mslcore.pipeline import Scoring, TilePlan, plan_cloud, score_tile
-    from mslcore.scoring import in_tile_order
 
     points = nonuniform_part.points
     model = load_model()
@@ -173,19 +171,12 @@ def test_a_tile_scores_the_same_from_the_cloud_stored_tile_by_tile(nonuniform_pa
     order = plan.tiles.order
     # as the worker reads it back (worker.tiled.read_plan): rows in tile order, no cells
     stored = plan._replace(tiles=TilePlan(np.arange(len(order)), *plan.tiles[1:]))
-    # as score_cloud has it: rows in tile order, halos sought in cells of the tiles
-    moved, _, in_tiles, keys = in_tile_order(points, None, plan)
-    assert np.array_equal(keys, order) and np.array_equal(moved, points[order])
-    in_tiles = in_tiles._replace(cells=refine_tiles(moved, in_tiles.tiles, cell_points=256))
-    # the cloud in input order, halos sought in cells
+    # as score_cloud has it: halos sought in cells of the tiles
     plan = plan._replace(cells=refine_tiles(points, plan.tiles, cell_points=256))
     scoring = Scoring(config, model, ("standard",), 0.5)
     for t in (0, plan.tiles.n_tiles - 1):
         direct = score_tile(points, None, plan, t, scoring)
-        for other in (
-            score_tile(points[order], None, stored, t, scoring, keys=order),
-            score_tile(moved, None, in_tiles, t, scoring, keys=keys),
-        ):
-            assert np.array_equal(direct.point, other.point)
-            assert np.array_equal(direct.probability["standard"], other.probability["standard"])
-            assert np.array_equal(direct.edges, other.edges)
+        from_file = score_tile(points[order], None, stored, t, scoring, keys=order)
+        assert np.array_equal(direct.point, from_file.point)
+        assert np.array_equal(direct.probability["standard"], from_file.probability["standard"])
+        assert np.array_equal(direct.edges, from_file.edges)
