@@ -32,7 +32,7 @@ from mslcore.tiles import TilePlan, plan_tiles, tile_region
 
 Progress = Callable[[str, float], None]
 NORMAL_NEIGHBOURS = 24  # the largest patch of the robust normals (normals.robust_normals scales)
-SURVEY_POINTS = 200_000  # points a tiled cloud's unit and roughness are measured on, at most
+SURVEY_POINTS = 100_000  # points a tiled cloud's unit and roughness are measured on, at most
 SURVEY_HALO = 8.0  # survey windows' halo, in spacings: the smallest scale's rings and k-NN
 SURVEY_WINDOW = 4_096  # points per survey window of a cloud above SURVEY_POINTS
 _ROUGH_SAMPLE = 50_000  # points of the quick spacing estimate that sizes halos
