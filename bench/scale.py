@@ -24,10 +24,11 @@ from pathlib import Path
 import numpy as np
 
 CHILD = r"""
-import json, resource, sys, time
+import json, sys, time
 import numpy as np
 from scipy.spatial import cKDTree
 from mslcore.config import DetectConfig
+from mslcore.evaluation.benchmark import peak_rss_mb
 from mslcore.model import load_model
 from mslcore.pipeline import detect, detect_file
 source, target, tile_points = sys.argv[1], sys.argv[2], int(sys.argv[3])
@@ -36,7 +37,7 @@ detect(np.random.default_rng(0).random((3000, 3)) * [1, 1, 0.01], model=model)
 start = time.perf_counter()
 result = detect_file(source, target, config=DetectConfig(tile_points=tile_points), model=model)
 seconds = time.perf_counter() - start
-peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before the reference
+peak_mb = peak_rss_mb()  # this child's own (not its parent's), before the reference
 points = result.points
 start = time.perf_counter()
 tree = cKDTree(points)

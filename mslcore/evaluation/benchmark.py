@@ -40,6 +40,20 @@ def write_benchmark_ply(path: Path, n_points: int) -> None:
     PlyData([PlyElement.describe(vertex, "vertex")]).write(str(path))
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident memory, MB: ``VmHWM`` where Linux has it, since a child's
+    ``ru_maxrss`` starts at its parent's resident size when it was forked (the kernel carries
+    the high-water mark across exec), so a child of a large parent would report the parent."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def measure_one(n_points: int, repeats: int = 3) -> dict:
     """Time detect_file on an n-point PLY (median of repeats) and a cKDTree k=7 query."""
     from scipy.spatial import cKDTree
@@ -70,7 +84,7 @@ def measure_one(n_points: int, repeats: int = 3) -> dict:
         "stages": {k: statistics.median(s[k] for s in stages) for k in stages[0]},
         "kdtree_k7_seconds": kdtree,
         "ratio_to_kdtree": total / kdtree,
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_rss_mb": peak_rss_mb(),
         "cores": os.cpu_count(),
     }
 
