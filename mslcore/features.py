@@ -424,7 +424,12 @@ def rough_spacing(points: np.ndarray, seed: int = 0) -> float:
 
 
 def survey_scale(
-    points: np.ndarray, plan: TilePlan, *, config: DetectConfig, spacing: float
+    points: np.ndarray,
+    plan: TilePlan,
+    *,
+    config: DetectConfig,
+    spacing: float,
+    cells: TilePlan | None = None,
 ) -> CloudScale:
     """The unit and roughness of a cloud cut into tiles, measured as ``compute_features``
     measures them on a whole cloud (same k-NN, graph and smallest-scale neighbourhoods), on
@@ -433,13 +438,15 @@ def survey_scale(
     stratified sample of the cloud's k-d cells of SURVEY_WINDOW points (one drawn from each run
     of k cells in k-d order, k such that about SURVEY_POINTS points are measured): cells of
     equal counts, evenly spread, so the sample weighs every part of the cloud as the whole
-    cloud's mean and percentile do."""
+    cloud's mean and percentile do. ``cells``: those cells when at hand (``refine_tiles`` of
+    ``plan`` at SURVEY_WINDOW points: the cells of a fine plan of the whole cloud, found tile
+    by tile in a fraction of its time)."""
     n = len(points)
     stride = max(1, int(round(n / SURVEY_POINTS)))
     origin = bounding_centre(points)
     windows = range(plan.n_tiles)
     if stride > 1:  # windows from a fine k-d plan of the whole cloud, so lookups stay local
-        plan = plan_tiles(points, tile_points=SURVEY_WINDOW)
+        plan = plan_tiles(points, tile_points=SURVEY_WINDOW) if cells is None else cells
         # one cell drawn from each run of `stride` cells: a fixed pick (every k-th) would take
         # the same corner of every k-d split, which a density gradient turns into a bias
         starts = np.arange(0, plan.n_tiles, stride)

@@ -22,6 +22,7 @@ import numpy as np
 
 from mslcore.config import DetectConfig
 from mslcore.features import (
+    SURVEY_WINDOW,
     CloudScale,
     Features,
     Frame,
@@ -56,7 +57,6 @@ CHUNK_ROWS = 16_384  # descriptor rows per inference batch (~65 MB at the defaul
 HALO_SPACINGS = 24.0
 HALO_GROWTH = 1.15  # a halo found too narrow is regrown to this times the reach it lacked
 HALO_TRIES = 3  # descriptions of one tile at most (the last is kept whatever its reach)
-HALO_CELL_POINTS = 4_096  # points per k-d cell that halos are sought in (``refine_tiles``)
 
 
 def sharp_edges(adjacency, rows: np.ndarray, names: np.ndarray | None = None) -> np.ndarray:
@@ -101,7 +101,9 @@ class CloudPlan(NamedTuple):
     tiles: TilePlan
     scale: CloudScale
     halo: float
-    cells: TileCells | None = None  # where halos are sought (None: among whole tiles' points)
+    # the tiles' k-d cells of SURVEY_WINDOW points, where the survey drew its windows and halos
+    # are sought (None, as a worker reads a plan back: halos among whole tiles' points)
+    cells: TileCells | None = None
 
 
 class TileScores(NamedTuple):
@@ -160,11 +162,12 @@ def plan_cloud(points: np.ndarray, *, config: DetectConfig, stages=None) -> Clou
     stages = stages or _Stages(None)
     stages.begin("plan")
     tiles = plan_tiles(points, tile_points=config.tile_points)
+    cells = refine_tiles(points, tiles, cell_points=SURVEY_WINDOW)
     spacing = rough_spacing(points, seed=config.seed)
     stages.begin("survey")
-    scale = survey_scale(points, tiles, config=config, spacing=spacing)
+    scale = survey_scale(points, tiles, config=config, spacing=spacing, cells=cells.cells)
     stages.end()
-    return CloudPlan(tiles, scale, HALO_SPACINGS * spacing)
+    return CloudPlan(tiles, scale, HALO_SPACINGS * spacing, cells)
 
 
 def score_tile(
@@ -306,9 +309,6 @@ def score_cloud(
         )
         return assembly.result(unit=features.unit)
     plan = plan_cloud(points, config=config, stages=stages)
-    stages.begin("plan")  # the cloud in input order: each tile's neighbours are scattered in it
-    plan = plan._replace(cells=refine_tiles(points, plan.tiles, cell_points=HALO_CELL_POINTS))
-    stages.end()
     n_tiles = plan.tiles.n_tiles
 
     def report(t, inner):

@@ -42,7 +42,9 @@ class TilePlan(NamedTuple):
         return self.order[self.starts[t] : self.starts[t + 1]]
 
 
-def plan_tiles(points: np.ndarray, *, tile_points: int) -> TilePlan:
+def plan_tiles(
+    points: np.ndarray, *, tile_points: int, box: tuple[np.ndarray, np.ndarray] | None = None
+) -> TilePlan:
     """Split a cloud into boxes of at most ``tile_points`` points (k-d split at the median).
 
     Parameters
@@ -50,6 +52,9 @@ def plan_tiles(points: np.ndarray, *, tile_points: int) -> TilePlan:
     points : (n, 3) float
     tile_points : int
         Most core points per tile, at least 1. A cloud of at most this many points is one tile.
+    box : (lower, upper), optional
+        The box to split (default: the points' bounding box). Splits cut a box's longest side,
+        so a tile planned in its own box splits as the whole cloud's plan would go on splitting it.
 
     Returns
     -------
@@ -60,7 +65,7 @@ def plan_tiles(points: np.ndarray, *, tile_points: int) -> TilePlan:
         raise ValueError(f"tile_points must be a positive integer, got {tile_points!r}")
     points = np.asarray(points, dtype=np.float64)
     n = len(points)
-    lo, hi = points.min(axis=0), points.max(axis=0)
+    lo, hi = (points.min(axis=0), points.max(axis=0)) if box is None else map(np.copy, box)
     pending = [(np.arange(n, dtype=np.int64), lo, hi)]
     tiles: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     while pending:
@@ -97,14 +102,16 @@ class TileCells(NamedTuple):
 
 def refine_tiles(points: np.ndarray, plan: TilePlan, *, cell_points: int) -> TileCells:
     """Cut every tile of ``plan`` into k-d cells of at most ``cell_points`` points
-    (``plan_tiles`` of its core), so that ``tile_region`` scans only the cells near a tile's
-    box, not all its neighbours' points (read in random order on a large cloud, those reads
-    cost more than the comparisons)."""
+    (``plan_tiles`` of its core in its box: the cells a plan of the whole cloud at
+    ``cell_points`` finds, up to points tied at a median), so that ``tile_region`` scans only
+    the cells near a tile's box, not all its neighbours' points (read in random order on a
+    large cloud, those reads cost more than the comparisons)."""
     orders, starts, lowers, uppers, first = [], [np.zeros(1, np.int64)], [], [], [0]
     offset = 0
     for t in range(plan.n_tiles):
         core = plan.core(t)
-        sub = plan_tiles(points[core], tile_points=cell_points)
+        box = (plan.lower[t], plan.upper[t])
+        sub = plan_tiles(points[core], tile_points=cell_points, box=box)
         orders.append(core[sub.order])
         starts.append(offset + sub.starts[1:])
         lowers.append(sub.lower)

@@ -156,6 +156,12 @@ def test_the_survey_of_a_large_cloud_measures_what_the_whole_cloud_does(
     sampled = features.survey_scale(points, plan, config=config, spacing=spacing)
     assert sampled.unit == pytest.approx(whole.unit, rel=0.05)
     assert sampled.roughness == pytest.approx(whole.roughness, abs=0.01)
+    # the tiles cut finer are a fine plan of the whole cloud: the same windows, the same figures
+    cells = refine_tiles(points, plan, cell_points=250).cells
+    fine = plan_tiles(points, tile_points=250)
+    assert np.array_equal(cells.starts, fine.starts) and np.array_equal(cells.order, fine.order)
+    from_cells = features.survey_scale(points, plan, config=config, spacing=spacing, cells=cells)
+    assert (from_cells.unit, from_cells.roughness) == (sampled.unit, sampled.roughness)
 
 
 def test_a_tile_scores_the_same_from_the_cloud_stored_tile_by_tile(nonuniform_part):
@@ -170,7 +176,7 @@ def test_a_tile_scores_the_same_from_the_cloud_stored_tile_by_tile(nonuniform_pa
     plan = plan_cloud(points, config=config)
     order = plan.tiles.order
     # as the worker reads it back (worker.tiled.read_plan): rows in tile order, no cells
-    stored = plan._replace(tiles=TilePlan(np.arange(len(order)), *plan.tiles[1:]))
+    stored = plan._replace(tiles=TilePlan(np.arange(len(order)), *plan.tiles[1:]), cells=None)
     # as score_cloud has it: halos sought in cells of the tiles
     plan = plan._replace(cells=refine_tiles(points, plan.tiles, cell_points=256))
     scoring = Scoring(config, model, ("standard",), 0.5)
