@@ -65,7 +65,10 @@ def plan_tiles(
         raise ValueError(f"tile_points must be a positive integer, got {tile_points!r}")
     points = np.asarray(points, dtype=np.float64)
     n = len(points)
-    lo, hi = (points.min(axis=0), points.max(axis=0)) if box is None else map(np.copy, box)
+    if box is None:
+        lo, hi = points.min(axis=0), points.max(axis=0)
+    else:
+        lo, hi = (np.array(side, dtype=np.float64) for side in box)
     pending = [(np.arange(n, dtype=np.int64), lo, hi)]
     tiles: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     while pending:
