@@ -67,7 +67,7 @@ def _din_kernel(indptr, indices, keys, scales, seed, n_blocks, n_centres):
     padded = np.zeros(n_centres, dtype=np.bool_)
     block = (n_centres + n_blocks - 1) // n_blocks
     for b in nb.prange(n_blocks):
-        stamp = np.full(n, -1, dtype=np.int64)
+        stamp = np.full(n, -1, dtype=np.int32)
         order = np.empty(cap, dtype=np.int32)
         level = np.empty(cap, dtype=np.int8)
         level_end = np.empty(cap, dtype=np.int64)

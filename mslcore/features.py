@@ -18,6 +18,7 @@ import numba as nb
 import numpy as np
 from scipy.spatial import cKDTree
 
+from mslcore.bounds import bounds
 from mslcore.config import ROUGHNESS_MIN_POINTS, SMOOTH_NORMAL_K, SPACING_K, DetectConfig
 from mslcore.descriptors import (
     describe_neighbourhoods,
@@ -410,7 +411,8 @@ def _reach_kernel(points, indices, reach, n_core):
 
 def bounding_centre(points: np.ndarray) -> np.ndarray:
     """(3,) float64 centre of the points' bounding box."""
-    return (points.min(axis=0) + points.max(axis=0)) / 2.0
+    lower, upper = bounds(points)
+    return (lower + upper) / 2.0
 
 
 def rough_spacing(points: np.ndarray, seed: int = 0) -> float:

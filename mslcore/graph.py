@@ -9,6 +9,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from mslcore.bounds import bounds
+
 
 class LaplaceGraph(NamedTuple):
     """A symmetric k-NN graph.
@@ -68,8 +70,8 @@ def knn_query(
     cell_k = k if cell_k is None else cell_k
     if not 1 <= cell_k <= n:
         raise ValueError(f"cell_k must be in 1..{n}, got {cell_k}")
-    low = points.min(axis=0)
-    span = np.maximum(points.max(axis=0) - low, 1e-12)
+    low, high = bounds(points)
+    span = np.maximum(high - low, 1e-12)
     # cells about as wide as the k-th neighbour's distance on a surface sampling (n points over
     # the box's faces), and never more cells than 8 n
     area = span[0] * span[1] + span[1] * span[2] + span[0] * span[2]
@@ -80,11 +82,12 @@ def knn_query(
     order = np.argsort(ids, kind="stable")
     start = np.zeros(int(np.prod(dims)) + 1, dtype=np.int64)
     np.cumsum(np.bincount(ids, minlength=len(start) - 1), out=start[1:])
-    return _grid_knn(points, k, low, cell, dims, coords, start, order)
+    by_cell = points[order]  # each cell's points side by side: candidates read in sequence
+    return _grid_knn(points, k, low, cell, dims, coords, start, order, by_cell)
 
 
 @nb.njit(cache=True, parallel=True)
-def _grid_knn(points, k, low, cell, dims, coords, start, members):
+def _grid_knn(points, k, low, cell, dims, coords, start, members, by_cell):
     n = len(points)
     dist = np.empty((n, k))
     index = np.empty((n, k), dtype=np.int64)
@@ -93,8 +96,20 @@ def _grid_knn(points, k, low, cell, dims, coords, start, members):
     for b in nb.prange(n_blocks):
         best = np.empty(k)  # squared distances, ascending
         which = np.empty(k, dtype=np.int64)
+        previous = -1  # the row before, in this block: its k-th distance bounds this row's
         for i in range(b * block, min(n, (b + 1) * block)):
             x, y, z = points[i, 0], points[i, 1], points[i, 2]
+            # the previous row's k nearest lie within its k-th distance plus the step between
+            # the two (triangle inequality), so this row's k nearest lie within that too: no
+            # point beyond it can be among them, and none is ranked (consecutive rows are close
+            # in a spatial order, so the bound is tight and most candidates are passed over)
+            bound = np.inf
+            if previous >= 0:
+                px = x - points[previous, 0]
+                py = y - points[previous, 1]
+                pz = z - points[previous, 2]
+                reach_k = np.sqrt(best[k - 1]) + np.sqrt(px * px + py * py + pz * pz)
+                bound = reach_k * reach_k * (1.0 + 1e-9) + 1e-300
             ci, cj, ck = coords[i, 0], coords[i, 1], coords[i, 2]
             # distance from the point to its own cell's nearest face: shell L then holds
             # every point within L cells' width plus this margin
@@ -139,11 +154,13 @@ def _grid_knn(points, k, low, cell, dims, coords, start, members):
                                 continue
                             c = (gi * dims[1] + gj) * dims[2] + gk
                             for e in range(start[c], start[c + 1]):
-                                j = members[e]
-                                dx = x - points[j, 0]
-                                dy = y - points[j, 1]
-                                dz = z - points[j, 2]
+                                dx = x - by_cell[e, 0]
+                                dy = y - by_cell[e, 1]
+                                dz = z - by_cell[e, 2]
                                 d = dx * dx + dy * dy + dz * dz
+                                if d > bound:
+                                    continue
+                                j = members[e]
                                 if found < k:
                                     q = found
                                     found += 1
@@ -172,4 +189,5 @@ def _grid_knn(points, k, low, cell, dims, coords, start, members):
             for q in range(k):
                 dist[i, q] = np.sqrt(best[q])
                 index[i, q] = which[q]
+            previous = i
     return dist, index

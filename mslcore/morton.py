@@ -12,6 +12,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from mslcore.bounds import bounds
+
 __all__ = ["spatial_order"]
 
 MORTON_BITS = 10  # bits per axis: a grid of 1024^3 cells over the box's longest side
@@ -25,8 +27,8 @@ def spatial_order(points: np.ndarray) -> np.ndarray:
     n = len(points)
     if n == 0:
         return np.zeros(0, dtype=np.int64)
-    low = points.min(axis=0)
-    span = float(np.ptp(points, axis=0).max())
+    low, high = bounds(points)
+    span = float((high - low).max())
     code = _morton_codes(points, low, span if span > 0 else 1.0)
     if n >= 1 << _INDEX_BITS:
         return np.argsort(code, kind="stable")

@@ -43,8 +43,7 @@ def pca_normals(
     points = _validate_points(points, k)
 
     def compute(points, neighbours):
-        _, covariances = _patch_moments(points, neighbours, np.array([k], dtype=np.int64))
-        return _eigen_frames(covariances[0])[1]
+        return _patch_frames(points, neighbours, np.array([k], dtype=np.int64))[:, 0, 3:6]
 
     return _unit(_in_spatial_order(points, k, neighbours, compute))
 
@@ -128,31 +127,16 @@ def robust_and_pca_normals(
 def _robust_frames(points, neighbours, scales, k, rounds, pca_k=None):
     """The robust method's chosen frames (n, 3), and with ``pca_k`` the frames of each point's
     own pca_k-neighbour patch (else None)."""
-    sizes = sorted(set(scales) | ({pca_k} if pca_k else set()))
-    n = len(points)
-    centroids, covariances = _patch_moments(points, neighbours, np.array(sizes, dtype=np.int64))
-    values, vectors = _eigen_frames(covariances.reshape(-1, 3, 3))
-    values = values.reshape(len(sizes), n, 3)
-    frames = vectors.reshape(len(sizes), n, 3)
-    pca = frames[sizes.index(pca_k)] if pca_k else None
-    chosen = [sizes.index(s) for s in scales]
-    if chosen != list(range(len(sizes))):
-        centroids, values, frames = centroids[chosen], values[chosen], frames[chosen]
-    frames = np.ascontiguousarray(frames)
+    layout = list(dict.fromkeys([*scales, *([pca_k] if pca_k else [])]))  # candidates first
+    patches = _patch_frames(points, neighbours, np.array(layout, dtype=np.int64))
+    pca = patches[:, layout.index(pca_k), 3:6] if pca_k else None
+    n, count = len(points), len(set(scales))
     candidates = np.ascontiguousarray(neighbours[:, :k])
     scale = np.full(n, -1, dtype=np.int64)
     centre = np.full(n, -1, dtype=np.int64)
     for _ in range(rounds):
-        scale, centre = _select_patches(
-            points,
-            candidates,
-            np.ascontiguousarray(centroids),
-            frames,
-            np.ascontiguousarray(values),
-            scale,
-            centre,
-        )
-    return frames[scale, centre], pca
+        scale, centre = _select_patches(points, candidates, patches, count, scale, centre)
+    return patches[centre, scale, 3:6], pca
 
 
 def estimate_normals(
@@ -249,35 +233,33 @@ def sym3_eigenvalues(a00, a01, a02, a11, a12, a22):
     return e0, 3.0 * q - e0 - e2, e2
 
 
-@njit(cache=True, parallel=True)
-def _eigen_frames(covariances):
-    """Ascending eigenvalues (m, 3) and unit eigenvectors of the smallest (m, 3) of symmetric
-    3x3 matrices, in closed form (several times faster than a batched LAPACK eigh)."""
-    m = covariances.shape[0]
-    values = np.empty((m, 3))
-    vectors = np.empty((m, 3))
-    for i in prange(m):
-        a = covariances[i]
-        e0, e1, e2 = sym3_eigenvalues(a[0, 0], a[0, 1], a[0, 2], a[1, 1], a[1, 2], a[2, 2])
-        values[i, 0], values[i, 1], values[i, 2] = e0, e1, e2
-        # the null vector of (A - e0 I): the largest cross product of two of its rows
-        r0 = np.array([a[0, 0] - e0, a[0, 1], a[0, 2]])
-        r1 = np.array([a[0, 1], a[1, 1] - e0, a[1, 2]])
-        r2 = np.array([a[0, 2], a[1, 2], a[2, 2] - e0])
-        best = np.zeros(3)
-        best_norm = -1.0
-        for u, v in ((r0, r1), (r0, r2), (r1, r2)):
-            c = np.array(
-                [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
-            )
-            norm = c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
-            if norm > best_norm:
-                best, best_norm = c, norm
-        if best_norm <= 1e-300:  # isotropic or degenerate: any direction is as good
-            best = np.array([0.0, 0.0, 1.0])
-            best_norm = 1.0
-        vectors[i] = best / np.sqrt(best_norm)
-    return values, vectors
+@njit(cache=True, inline="always")
+def _cross(ux, uy, uz, vx, vy, vz):
+    """u x v and its squared length."""
+    cx, cy, cz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+    return cx, cy, cz, cx * cx + cy * cy + cz * cz
+
+
+@njit(cache=True, inline="always")
+def _smallest_frame(a00, a01, a02, a11, a12, a22):
+    """Ascending eigenvalues (e0, e1, e2) of a symmetric 3x3 matrix and the unit eigenvector
+    (x, y, z) of the smallest, in closed form (several times faster than LAPACK's eigh)."""
+    e0, e1, e2 = sym3_eigenvalues(a00, a01, a02, a11, a12, a22)
+    # the null vector of (A - e0 I): the largest cross product of two of its rows
+    r0x, r0y, r0z = a00 - e0, a01, a02
+    r1x, r1y, r1z = a01, a11 - e0, a12
+    r2x, r2y, r2z = a02, a12, a22 - e0
+    bx, by, bz, best = _cross(r0x, r0y, r0z, r1x, r1y, r1z)
+    cx, cy, cz, norm = _cross(r0x, r0y, r0z, r2x, r2y, r2z)
+    if norm > best:
+        bx, by, bz, best = cx, cy, cz, norm
+    cx, cy, cz, norm = _cross(r1x, r1y, r1z, r2x, r2y, r2z)
+    if norm > best:
+        bx, by, bz, best = cx, cy, cz, norm
+    if best <= 1e-300:  # isotropic or degenerate: any direction is as good
+        bx, by, bz, best = 0.0, 0.0, 1.0, 1.0
+    length = np.sqrt(best)
+    return e0, e1, e2, bx / length, by / length, bz / length
 
 
 def _neighbours(points: np.ndarray, k: int, neighbours: np.ndarray | None) -> np.ndarray:
@@ -320,18 +302,20 @@ def _unit(vectors: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, parallel=True)
-def _patch_moments(points, neighbours, sizes):
-    """Centroids (S, n, 3) and covariances (S, n, 3, 3) of the first ``sizes[s]`` neighbours."""
+def _patch_frames(points, neighbours, sizes):
+    """(n, S, 9) per point and size ``sizes[s]`` (in any order) the patch of its first
+    sizes[s] neighbours: centroid, unit normal (the covariance's smallest eigenvector) and
+    ascending eigenvalues, side by side so that a patch is read from one place."""
     n = len(points)
     count = len(sizes)
-    centroids = np.empty((count, n, 3))
-    covariances = np.empty((count, n, 3, 3))
+    ascending = np.argsort(sizes)
+    patches = np.empty((n, count, 9))
     for i in prange(n):
         ox, oy, oz = points[i, 0], points[i, 1], points[i, 2]
         sx = sy = sz = 0.0
         sxx = sxy = sxz = syy = syz = szz = 0.0
         s = 0
-        for c in range(sizes[count - 1]):
+        for c in range(sizes[ascending[count - 1]]):
             j = neighbours[i, c]
             x = points[j, 0] - ox  # relative to the point: no cancellation in the moments
             y = points[j, 1] - oy
@@ -345,55 +329,49 @@ def _patch_moments(points, neighbours, sizes):
             syy += y * y
             syz += y * z
             szz += z * z
-            if c + 1 == sizes[s]:
+            while s < count and c + 1 == sizes[ascending[s]]:
                 m = c + 1.0
                 mx, my, mz = sx / m, sy / m, sz / m
-                centroids[s, i, 0] = ox + mx
-                centroids[s, i, 1] = oy + my
-                centroids[s, i, 2] = oz + mz
-                cxx = sxx / m - mx * mx
-                cxy = sxy / m - mx * my
-                cxz = sxz / m - mx * mz
-                cyy = syy / m - my * my
-                cyz = syz / m - my * mz
-                czz = szz / m - mz * mz
-                covariances[s, i, 0, 0] = cxx
-                covariances[s, i, 0, 1] = cxy
-                covariances[s, i, 0, 2] = cxz
-                covariances[s, i, 1, 0] = cxy
-                covariances[s, i, 1, 1] = cyy
-                covariances[s, i, 1, 2] = cyz
-                covariances[s, i, 2, 0] = cxz
-                covariances[s, i, 2, 1] = cyz
-                covariances[s, i, 2, 2] = czz
+                frame = _smallest_frame(
+                    sxx / m - mx * mx,
+                    sxy / m - mx * my,
+                    sxz / m - mx * mz,
+                    syy / m - my * my,
+                    syz / m - my * mz,
+                    szz / m - mz * mz,
+                )
+                patch = patches[i, ascending[s]]
+                patch[0], patch[1], patch[2] = ox + mx, oy + my, oz + mz
+                patch[3], patch[4], patch[5] = frame[3], frame[4], frame[5]
+                patch[6], patch[7], patch[8] = frame[0], frame[1], frame[2]
                 s += 1
-    return centroids, covariances
+    return patches
 
 
 @njit(cache=True, inline="always")
-def _score(points, i, s, j, centroids, frames, values):
+def _score(points, i, s, j, patches):
     """(lambda_0 + d^2) / trace of patch (s, j) at point i; inf for a degenerate patch."""
-    trace = values[s, j, 0] + values[s, j, 1] + values[s, j, 2]
+    trace = patches[j, s, 6] + patches[j, s, 7] + patches[j, s, 8]
     if not trace > 0.0:
         return np.inf
     d = (
-        (points[i, 0] - centroids[s, j, 0]) * frames[s, j, 0]
-        + (points[i, 1] - centroids[s, j, 1]) * frames[s, j, 1]
-        + (points[i, 2] - centroids[s, j, 2]) * frames[s, j, 2]
+        (points[i, 0] - patches[j, s, 0]) * patches[j, s, 3]
+        + (points[i, 1] - patches[j, s, 1]) * patches[j, s, 4]
+        + (points[i, 2] - patches[j, s, 2]) * patches[j, s, 5]
     )
-    return (max(values[s, j, 0], 0.0) + d * d) / trace
+    return (max(patches[j, s, 6], 0.0) + d * d) / trace
 
 
 @njit(cache=True, parallel=True)
-def _select_patches(points, candidates, centroids, frames, values, previous_scale, previous_centre):
+def _select_patches(points, candidates, patches, count, previous_scale, previous_centre):
     """For every point, the candidate patch (scale, centre) that explains it best.
 
-    candidates : (n, k) patch centres per point; centroids, frames : (S, n, 3); values : (S, n, 3)
-    eigenvalues, ascending. previous_scale, previous_centre : (n,) the patches chosen in an earlier
-    round (or -1): the patch a neighbour chose is a candidate too, which widens the reach.
+    candidates : (n, k) patch centres per point; patches : (n, >= count, 9) per centre its
+    patches (``_patch_frames``), of which the first ``count`` are candidates. previous_scale,
+    previous_centre : (n,) the patches chosen in an earlier round (or -1): the patch a
+    neighbour chose is a candidate too, which widens the reach.
     """
     n = len(points)
-    count = centroids.shape[0]
     scale = np.empty(n, dtype=np.int64)
     centre = np.empty(n, dtype=np.int64)
     for i in prange(n):
@@ -403,7 +381,7 @@ def _select_patches(points, candidates, centroids, frames, values, previous_scal
         for c in range(candidates.shape[1]):
             j = candidates[i, c]
             for s in range(count):
-                score = _score(points, i, s, j, centroids, frames, values)
+                score = _score(points, i, s, j, patches)
                 if score < best:
                     best = score
                     best_s = s
@@ -411,7 +389,7 @@ def _select_patches(points, candidates, centroids, frames, values, previous_scal
             if previous_centre[j] >= 0:
                 s = previous_scale[j]
                 q = previous_centre[j]
-                score = _score(points, i, s, q, centroids, frames, values)
+                score = _score(points, i, s, q, patches)
                 if score < best:
                     best = score
                     best_s = s

@@ -16,6 +16,7 @@ import numpy as np
 from numba import njit, prange
 from scipy.spatial import cKDTree
 
+from mslcore.bounds import bounding_extent, bounds
 from mslcore.errors import as_points
 
 __all__ = ["Simplification", "simplify"]
@@ -85,10 +86,10 @@ def simplify(
         return _identity(n)
 
     order = np.random.default_rng(seed).permutation(n).astype(np.int64)
-    lo = points.min(axis=0)
+    lo = bounds(points)[0]
     table = _Table(n)
     if spacing is not None:
-        extent = float(np.ptp(points, axis=0).max())
+        extent = float(bounding_extent(points).max())
         radius = max(float(spacing), extent * 1e-9)
         kept = _poisson_disk(points, order, radius, lo, *table.reset())
     else:
@@ -119,7 +120,7 @@ def _tune_radius(
     The count falls roughly as r^-2 on a surface; the exponent is re-estimated (secant in log-log)
     from the passes made, which also copes with regions sparser than r, where all points stay.
     """
-    extent = float(np.ptp(points, axis=0).max())
+    extent = float(bounding_extent(points).max())
     floor = extent * 1e-9 if extent > 0 else 1.0  # keeps grid cells within int64
     radius = max(float(np.sqrt(_PACKING * _surface_area(points, order) / target)), floor)
     slope = -2.0
@@ -155,7 +156,7 @@ def _surface_area(points: np.ndarray, order: np.ndarray) -> float:
     area = np.pi * distances[:, -1] ** 2 / k
     mean = float(area.mean())
     if not mean > 0.0:  # duplicates everywhere: fall back on the bounding box
-        extent = np.ptp(points, axis=0)
+        extent = bounding_extent(points)
         mean = max(float(extent @ extent), 1e-300) / len(sample)
     return mean * len(sample)
 

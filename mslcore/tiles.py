@@ -14,6 +14,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mslcore.bounds import bounds
+
 __all__ = ["TileCells", "TilePlan", "plan_tiles", "refine_tiles", "tile_region"]
 
 
@@ -66,7 +68,7 @@ def plan_tiles(
     points = np.asarray(points, dtype=np.float64)
     n = len(points)
     if box is None:
-        lo, hi = points.min(axis=0), points.max(axis=0)
+        lo, hi = bounds(points)
     else:
         lo, hi = (np.array(side, dtype=np.float64) for side in box)
     pending = [(np.arange(n, dtype=np.int64), lo, hi)]

@@ -84,9 +84,12 @@ def test_grid_knn_query_matches_the_kd_tree(k):
     from scipy.spatial import cKDTree
 
     from mslcore.graph import knn_query
+    from mslcore.morton import spatial_order
 
     rng = np.random.default_rng(0)
-    for points in (benchmark_cloud(4_000, seed=5), rng.random((3_000, 3)) * [1, 5, 0.01]):
+    cloud = benchmark_cloud(4_000, seed=5)
+    # in random order, and in spatial order (each row's search bounded by the row before's)
+    for points in (cloud, cloud[spatial_order(cloud)], rng.random((3_000, 3)) * [1, 5, 0.01]):
         dist, index = knn_query(points, k)
         expected = cKDTree(points).query(points, k=k)
         np.testing.assert_array_equal(index, np.asarray(expected[1]).reshape(len(points), k))
@@ -142,6 +145,20 @@ def test_grid_knn_query_of_a_far_cluster_on_a_thin_grid_is_quick():
     dist, _ = knn_query(points, 20)
     assert time.perf_counter() - start < 1.0
     np.testing.assert_array_equal(dist, cKDTree(points).query(points, k=20)[0])
+
+
+def test_bounds_are_numpys_minima_and_maxima_along_axis_0():
+    from mslcore.bounds import bounding_extent, bounds
+
+    rng = np.random.default_rng(3)
+    for points in (rng.normal(size=(1_001, 3)), rng.random((7, 2)).astype(np.float32)):
+        lower, upper = bounds(points)
+        np.testing.assert_array_equal(lower, points.min(axis=0))
+        np.testing.assert_array_equal(upper, points.max(axis=0))
+        expected = points.max(axis=0).astype(np.float64) - points.min(axis=0)  # in float64
+        np.testing.assert_array_equal(bounding_extent(points), expected)
+    with pytest.raises(ValueError, match="non-empty"):
+        bounds(np.zeros((0, 3)))
 
 
 def _morton_reference(points: np.ndarray) -> np.ndarray:

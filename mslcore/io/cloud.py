@@ -14,6 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mslcore.bounds import bounding_extent
 from mslcore.errors import ErrorCode, InputError, as_points
 
 __all__ = ["MAX_POINTS", "MIN_POINTS", "PointCloud", "validate_points"]
@@ -76,7 +77,7 @@ def validate_points(points) -> np.ndarray:
             "there: rescale or shift the cloud",
             ErrorCode.NON_FINITE,
         )
-    extent = np.ptp(points, axis=0)
+    extent = bounding_extent(points)
     if not extent.any():
         raise InputError(
             "all points coincide (zero extent); a cloud needs a surface", ErrorCode.DEGENERATE
