@@ -41,11 +41,77 @@ def laplace_graph(
     if knn is None:
         knn = cKDTree(points).query(points, k=k + 1, workers=-1)
     dist, idx = knn[0][:, 1 : k + 1], knn[1][:, 1 : k + 1]
-    rows = np.repeat(np.arange(n), k)
-    directed = sp.csr_matrix((dist.ravel(), (rows, idx.ravel())), shape=(n, n))
-    adjacency = directed.maximum(directed.T).tocsr()
-    adjacency.sort_indices()
+    index_type = np.int32 if 2 * n * k < 2**31 else np.int64
+    edges = _gather_edges(np.ascontiguousarray(dist), np.ascontiguousarray(idx), index_type(0))
+    indptr, indices, data = _merge_rows(*edges)
+    adjacency = sp.csr_matrix((data, indices, indptr), shape=(n, n))
+    adjacency.has_sorted_indices = True
     return LaplaceGraph(adjacency, float(dist.mean()))
+
+
+@nb.njit(cache=True)
+def _gather_edges(dist, index, like):
+    """Every listed edge from both of its ends: row i holds (j, d) for each j it lists and
+    (j, d) for each j that lists it. Returns (starts (n + 1,), columns, lengths), rows unsorted."""
+    n, k = index.shape
+    starts = np.zeros(n + 1, dtype=np.int64)
+    for i in range(n):
+        starts[i + 1] += k
+        for c in range(k):
+            starts[index[i, c] + 1] += 1
+    for i in range(n):
+        starts[i + 1] += starts[i]
+    fill = starts[:-1].copy()
+    columns = np.empty(starts[n], dtype=type(like))
+    lengths = np.empty(starts[n])
+    for i in range(n):
+        for c in range(k):
+            j, d = index[i, c], dist[i, c]
+            columns[fill[i]], lengths[fill[i]] = j, d
+            fill[i] += 1
+            columns[fill[j]], lengths[fill[j]] = i, d
+            fill[j] += 1
+    return starts, columns, lengths
+
+
+@nb.njit(cache=True, parallel=True)
+def _merge_rows(starts, columns, lengths):
+    """CSR of the symmetric graph, as scipy's ``directed.maximum(directed.T)`` gives it:
+    each row's columns ascending, an edge listed from both ends once (the longer length),
+    edges of length 0 (coincident points) left out, as scipy's binary operations drop zeros."""
+    n = len(starts) - 1
+    kept = np.zeros(n + 1, dtype=np.int64)
+    for i in nb.prange(n):
+        a, b = starts[i], starts[i + 1]
+        for e in range(a + 1, b):  # insertion sort by column (rows are short)
+            c, d = columns[e], lengths[e]
+            q = e
+            while q > a and columns[q - 1] > c:
+                columns[q], lengths[q] = columns[q - 1], lengths[q - 1]
+                q -= 1
+            columns[q], lengths[q] = c, d
+        w = a
+        for e in range(a, b):
+            if w > a and columns[w - 1] == columns[e]:
+                lengths[w - 1] = max(lengths[w - 1], lengths[e])
+            else:
+                columns[w], lengths[w] = columns[e], lengths[e]
+                w += 1
+        out = a
+        for e in range(a, w):
+            if lengths[e] != 0.0:
+                columns[out], lengths[out] = columns[e], lengths[e]
+                out += 1
+        kept[i + 1] = out - a
+    for i in range(n):
+        kept[i + 1] += kept[i]
+    indices = np.empty(kept[n], dtype=columns.dtype)
+    data = np.empty(kept[n])
+    for i in nb.prange(n):
+        a, m = starts[i], kept[i + 1] - kept[i]
+        indices[kept[i] : kept[i] + m] = columns[a : a + m]
+        data[kept[i] : kept[i] + m] = lengths[a : a + m]
+    return kept.astype(columns.dtype), indices, data
 
 
 def knn_query(

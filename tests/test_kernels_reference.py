@@ -190,3 +190,34 @@ def test_spatial_order_is_the_stable_morton_order_ties_and_degenerate_boxes_incl
         assert order.dtype == np.int64
         assert np.array_equal(order, _morton_reference(cloud)), cloud.shape
     assert spatial_order(np.zeros((0, 3))).shape == (0,)
+
+
+def _scipy_laplace(points: np.ndarray, k: int):
+    """The Laplace graph as first written, with scipy's sparse operations."""
+    import scipy.sparse as sp
+    from scipy.spatial import cKDTree
+
+    n = len(points)
+    dist, idx = cKDTree(points).query(points, k=k + 1)
+    dist, idx = dist[:, 1:], idx[:, 1:]
+    directed = sp.csr_matrix((dist.ravel(), (np.repeat(np.arange(n), k), idx.ravel())), (n, n))
+    adjacency = directed.maximum(directed.T).tocsr()
+    adjacency.sort_indices()
+    return adjacency
+
+
+def test_laplace_graph_equals_scipys_symmetrised_knn_matrix():
+    # coincident points too: scipy's maximum drops their zero-length edges
+    from mslcore.morton import spatial_order
+
+    cloud = benchmark_cloud(3_000, seed=2)
+    twins = cloud.copy()
+    twins[100:140] = twins[140:180]
+    for points in (cloud, cloud[spatial_order(cloud)], twins, grid_plane(30)):
+        for k in (3, 6):
+            expected = _scipy_laplace(points, k)
+            found = laplace_graph(points, k=k).adjacency
+            assert found.has_sorted_indices
+            np.testing.assert_array_equal(found.indptr, expected.indptr)
+            np.testing.assert_array_equal(found.indices, expected.indices)
+            np.testing.assert_array_equal(found.data, expected.data)
