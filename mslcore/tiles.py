@@ -150,7 +150,10 @@ def tile_region(
     parts = []
     for u in near:
         index = boxes.core(int(u))
-        inside = np.all((points[index] >= lo) & (points[index] <= hi), axis=1)
+        cell = points[index]
+        inside = (cell[:, 0] >= lo[0]) & (cell[:, 0] <= hi[0])  # axis by axis: numpy's
+        for axis in (1, 2):  # reduction of an (m, 3) array along its rows is slow
+            inside &= (cell[:, axis] >= lo[axis]) & (cell[:, axis] <= hi[axis])
         parts.append(index[inside])
     core = plan.core(t)
     around = np.sort(np.concatenate(parts)) if parts else core[:0]
