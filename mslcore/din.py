@@ -82,15 +82,19 @@ def _din_kernel(indptr, indices, keys, scales, seed, n_blocks, n_centres):
             while count - 1 < max_scale and start < count:
                 end = count
                 lv = level[start] + 1
+                lv8 = min(lv, 127)
                 for q in range(start, end):
                     u = order[q]
                     for e in range(indptr[u], indptr[u + 1]):
-                        v = indices[e]
-                        if stamp[v] != i and count < cap:
-                            stamp[v] = i
+                        if count < cap:
+                            # without a branch on whether v is new (unpredictable): v is
+                            # written in the next slot either way, and the slot kept if it is
+                            v = indices[e]
+                            fresh = stamp[v] != i
                             order[count] = v
-                            level[count] = min(lv, 127)
-                            count += 1
+                            level[count] = lv8
+                            stamp[v] = i
+                            count += fresh
                 level_end[n_levels] = count
                 n_levels += 1
                 start = end
