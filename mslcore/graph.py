@@ -52,7 +52,9 @@ def laplace_graph(
 @nb.njit(cache=True)
 def _gather_edges(dist, index, like):
     """Every listed edge from both of its ends: row i holds (j, d) for each j it lists and
-    (j, d) for each j that lists it. Returns (starts (n + 1,), columns, lengths), rows unsorted."""
+    (j, d) for each j that lists it. ``like``: a scalar of the integer type the columns are
+    stored in (int32 where the edges allow). Returns (starts (n + 1,), columns, lengths), each
+    row's entries unsorted."""
     n, k = index.shape
     starts = np.zeros(n + 1, dtype=np.int64)
     for i in range(n):
