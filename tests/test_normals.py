@@ -182,3 +182,27 @@ def test_robust_validation():
         robust_normals(points, scales=(2, 8))
     with pytest.raises(ValueError, match="rounds"):
         robust_normals(points, rounds=0)
+
+
+def test_patch_frames_match_numpys_eigendecomposition():
+    # centroid, smallest eigenvector and eigenvalues of each point's first s neighbours, for
+    # several sizes in any order, against numpy's eigh of the same covariance
+    from mslcore.normals import _patch_frames
+
+    rng = np.random.default_rng(4)
+    points = rng.normal(size=(400, 3)) * [1.0, 0.5, 0.05]
+    points[:20] = points[20]  # coincident: a zero covariance, any unit vector will do
+    _, neighbours = cKDTree(points).query(points, k=24)
+    sizes = np.array([24, 6, 12], dtype=np.int64)
+    patches = _patch_frames(points, np.ascontiguousarray(neighbours), sizes)
+    for slot, size in enumerate(sizes):
+        patch = points[neighbours[:, :size]]
+        centred = patch - patch.mean(axis=1, keepdims=True)
+        values, vectors = np.linalg.eigh(np.einsum("nsi,nsj->nij", centred, centred) / size)
+        found = patches[:, slot]
+        np.testing.assert_allclose(found[:, :3], patch.mean(axis=1), atol=1e-12)
+        np.testing.assert_allclose(found[:, 6:], values, atol=1e-9)
+        np.testing.assert_allclose(np.linalg.norm(found[:, 3:6], axis=1), 1.0, atol=1e-12)
+        spread = values[:, 1] - values[:, 0] > 1e-6  # a well-defined smallest direction
+        alignment = np.abs(np.einsum("ni,ni->n", found[:, 3:6], vectors[:, :, 0]))
+        assert spread.mean() > 0.9 and np.allclose(alignment[spread], 1.0, atol=1e-6)
