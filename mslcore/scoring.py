@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mslcore.bounds import bounds
 from mslcore.config import DetectConfig
 from mslcore.features import (
     SURVEY_WINDOW,
@@ -236,8 +237,8 @@ def halo_needed(core: np.ndarray, reach: np.ndarray, tiles: TilePlan, t: int) ->
     beyond). A point deep inside its tile may reach far without widening the halo."""
     lower, upper = tiles.lower[t], tiles.upper[t]
     radius = reach.astype(np.float64)[:, None] * (1 + 1e-6)  # reach is float32, rounded
-    below = np.minimum((radius - (core - lower)).max(axis=0), lower - tiles.lower.min(axis=0))
-    above = np.minimum((radius - (upper - core)).max(axis=0), tiles.upper.max(axis=0) - upper)
+    below = np.minimum(bounds(radius - (core - lower))[1], lower - tiles.lower.min(axis=0))
+    above = np.minimum(bounds(radius - (upper - core))[1], tiles.upper.max(axis=0) - upper)
     return float(max(0.0, below.max(), above.max()))
 
 
