@@ -1,4 +1,4 @@
-"""Network inputs of a cloud, or of one tile of it: graph, neighbourhoods, normals, descriptors.
+"""Network inputs of a cloud, or of one tile of it: graph, normals, neighbourhoods, descriptors.
 
 ``compute_features`` is shared by ``detect`` and training, so the two cannot drift apart. It
 works on a spatially sorted copy of the points (cache-friendly graph walks). Given the indices of
@@ -239,14 +239,16 @@ class Frame(NamedTuple):
 
     order : (n,) row -> index of the point (spatial order, core rows first).
     points : (n, 3) float64 rows, relative to the frame's origin.
-    knn : (distances, indices), (n, >= knn_width) each, of the rows (``graph.knn_query``,
+    knn : [distances, indices], (n, >= knn_width) each, of the rows (``graph.knn_query``,
         cells sized for ``knn_width``): a wider query is still the features' query in its
-        first ``knn_width`` columns.
+        first ``knn_width`` columns. ``compute_features`` empties the list once it has read
+        it, so the k-NN (most of a frame's memory) is freed before the neighbourhoods are
+        made, whoever still holds the frame.
     """
 
     order: np.ndarray
     points: np.ndarray
-    knn: tuple[np.ndarray, np.ndarray]
+    knn: list[np.ndarray]
 
 
 def _needs_smooth_normals(config: DetectConfig) -> bool:
@@ -279,7 +281,7 @@ def cloud_frame(
     origin = bounding_centre(points) if scale is None else scale.origin
     rows = points[order] - origin
     width = min(n, knn_width(config))
-    return Frame(order, rows, knn_query(rows, min(n, max(width, k)), cell_k=width))
+    return Frame(order, rows, list(knn_query(rows, min(n, max(width, k)), cell_k=width)))
 
 
 def compute_features(
@@ -336,14 +338,8 @@ def compute_features(
     smooth = _needs_smooth_normals(config)
     width = min(len(points), knn_width(config))
     knn = (frame.knn[0][:, :width], frame.knn[1][:, :width])  # a wider query's first columns
+    frame.knn.clear()  # the k-NN is the frame's bulk (16 bytes a neighbour): ours from here
     graph = laplace_graph(points, k=config.graph_k, knn=knn)
-    stages.begin("neighbourhoods")
-    if config.neighbourhood == "din":
-        neighbourhoods = din_neighbourhoods(
-            graph.adjacency, config.scales, seed=config.seed, keys=keys, centres=n_core
-        )
-    else:
-        neighbourhoods = knn_neighbourhoods(points, config.scales, tree=cKDTree(points))
     stages.begin("normals")
     method = config.normals
     if method == "auto":
@@ -359,19 +355,29 @@ def compute_features(
         smooth_normals = (
             pca_normals(points, k=SMOOTH_NORMAL_K, neighbours=knn[1]) if smooth else None
         )
+    reach = _dependency_radius(knn[0], config.normal_k)
+    unit = estimated_spacing(knn[0]) if scale is None else scale.unit
+    del frame, knn  # freed before the neighbourhoods, the largest arrays, are made
+    stages.begin("neighbourhoods")
+    if config.neighbourhood == "din":
+        neighbourhoods = din_neighbourhoods(
+            graph.adjacency, config.scales, seed=config.seed, keys=keys, centres=n_core
+        )
+    else:
+        neighbourhoods = knn_neighbourhoods(points, config.scales, tree=cKDTree(points))
     stages.end()
     return Features(
         points,
         unit_normals.astype(np.float64),
         smooth_normals,
         neighbourhoods,
-        estimated_spacing(knn[0]) if scale is None else scale.unit,
+        unit,
         order,
         config,
         graph.adjacency,
         None if scale is None else scale.roughness,
         n_core,
-        _dependency_radius(knn[0], config.normal_k),
+        reach,
     )
 
 

@@ -1,4 +1,4 @@
-"""The one pipeline: outliers -> [simplify] -> tiles -> graph -> neighbourhoods -> normals
+"""The one pipeline: outliers -> [simplify] -> tiles -> graph -> normals -> neighbourhoods
 -> descriptors -> network -> specks, at the cloud's own resolution and in memory bounded by the
 tile size.
 
@@ -101,8 +101,8 @@ STAGE_SHARES = {
     "plan": 0.01,
     "survey": 0.08,
     "graph": 0.05,
-    "neighbourhoods": 0.10,
     "normals": 0.07,
+    "neighbourhoods": 0.10,
     "descriptors": 0.58,
     "inference": 0.01,
     "tiles": 0.73,

@@ -9,7 +9,7 @@ from mslcore.training.synthetic import TEST_SETS, make_cloud
 
 SEED = TEST_SETS["clean"]["seeds"][3]
 #: the stages of a detection, in the order they run (progress reports them so)
-STAGES = ("outliers", "graph", "neighbourhoods", "normals", "descriptors", "inference", "specks")
+STAGES = ("outliers", "graph", "normals", "neighbourhoods", "descriptors", "inference", "specks")
 
 
 @pytest.fixture(scope="module")
