@@ -47,7 +47,10 @@ class TilePlan(NamedTuple):
 def plan_tiles(
     points: np.ndarray, *, tile_points: int, box: tuple[np.ndarray, np.ndarray] | None = None
 ) -> TilePlan:
-    """Split a cloud into boxes of at most ``tile_points`` points (k-d split at the median).
+    """Split a cloud into boxes of at most ``tile_points`` points: a k-d split of each box
+    into the fewest tiles its points need, ceil(n / tile_points), shared out between its two
+    halves (the cut at the median when the count is even), so the tiles are about equal and
+    as large as allowed (fewer halo points than halving down to a power of two).
 
     Parameters
     ----------
@@ -79,7 +82,8 @@ def plan_tiles(
             tiles.append((np.sort(index), box_lo, box_hi))
             continue
         axis = int(np.argmax(box_hi - box_lo))
-        half = len(index) // 2
+        count = -(-len(index) // tile_points)  # the fewest tiles this box can be cut into
+        half = len(index) * (count // 2) // count  # the left part's share of them
         values = points[index, axis]
         part = np.argpartition(values, half)
         cut = float(values[part[half]])

@@ -139,7 +139,7 @@ def test_progress_reports_stages_in_order_and_can_abort(cloud):
     assert stages == list(STAGES)
     assert all(0.0 <= f <= 1.0 for _, f in seen)
     tiled = []
-    config = DetectConfig(tile_points=4_000)
+    config = DetectConfig(tile_points=3_000)
     detect(cloud.points, config=config, progress=lambda s, f: tiled.append((s, f)))
     assert list(dict.fromkeys(s for s, _ in tiled)) == [
         "outliers",

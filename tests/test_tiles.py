@@ -15,7 +15,9 @@ def test_plan_puts_every_point_in_exactly_one_box_of_at_most_tile_points():
     points = rng.random((20_000, 3)) * [4.0, 1.0, 0.2]
     points[:3000] = points[0]  # many equal coordinates on a split plane
     plan = plan_tiles(points, tile_points=1_500)
-    assert plan.n_tiles >= 16
+    assert plan.n_tiles == 14  # the fewest tiles of 1,500 (not 16, the next power of two)
+    sizes = np.diff(plan.starts)
+    assert sizes.max() - sizes.min() <= 1  # about equal: 1,428 or 1,429 points each
     np.testing.assert_array_equal(np.sort(plan.order), np.arange(len(points)))
     for t in range(plan.n_tiles):
         core = plan.core(t)
