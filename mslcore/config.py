@@ -155,11 +155,13 @@ class DetectConfig:
         metavar="N",
         api=True,
     )
-    # Labels do not depend on it (``pipeline``). 500,000: a 1M-point cloud in two tiles peaks at
-    # 1.7 GB, a 20M-point one at 3.5 GB (most of it the cloud's own arrays); smaller tiles cost
-    # more halo (BENCHMARKS.md, "Full resolution at scale"). The service sets it per server.
+    # Labels do not depend on it (``pipeline``). 1,000,000: a 1M-point cloud described whole
+    # takes 8.6-8.8 s where two tiles took 13.3-14.1 s (no halo, plan or survey, and the outlier
+    # test's k-NN serves the graph) and peaks at 1.7 GB; at 10M, tiles of 1M and of 500k took
+    # the same time within the machine's swing (BENCHMARKS.md, "Whole up to 1M points"). The
+    # service sets it per server.
     tile_points: int = option(
-        500_000,
+        1_000_000,
         "describe a cloud of more points in spatial tiles of at most this many (plus a halo), "
         "so memory follows the tile, not the cloud; labels do not depend on it",
         ge=1_000,
