@@ -56,18 +56,19 @@ def _sort_rows_by_key(indptr, indices, keys):
 
 
 @nb.njit(cache=True, parallel=True)
-def _din_kernel(indptr, indices, keys, scales, seed, n_blocks, n_centres):
-    n = indptr.shape[0] - 1
+def _din_kernel(indptr, indices, keys, scales, seed, n_blocks, stamps, out_idx, out_lvl):
+    """Fill ``out_idx``, ``out_lvl`` (n_centres, sum(scales)): each centre's neighbourhoods
+    side by side, in n_blocks blocks of centres; ``stamps`` (threads, n) int32 all -1, one row
+    of visit marks per thread (a mark is the centre's index, so a row needs no reset between
+    centres). Returns (n_centres,) bool, padded."""
+    n_centres = out_idx.shape[0]
     n_scales = scales.shape[0]
     max_scale = scales.max()
     cap = 8 * max_scale + 64
-    total = scales.sum()
-    out_idx = np.empty((n_centres, total), dtype=np.int32)
-    out_lvl = np.empty((n_centres, total), dtype=np.int8)
     padded = np.zeros(n_centres, dtype=np.bool_)
     block = (n_centres + n_blocks - 1) // n_blocks
     for b in nb.prange(n_blocks):
-        stamp = np.full(n, -1, dtype=np.int32)
+        stamp = stamps[nb.get_thread_id()]
         order = np.empty(cap, dtype=np.int32)
         level = np.empty(cap, dtype=np.int8)
         level_end = np.empty(cap, dtype=np.int64)
@@ -133,7 +134,7 @@ def _din_kernel(indptr, indices, keys, scales, seed, n_blocks, n_centres):
                         out_idx[i, col + t] = order[1 + t]
                         out_lvl[i, col + t] = level[1 + t]
                 col += s
-    return out_idx, out_lvl, padded
+    return padded
 
 
 def din_neighbourhoods(
@@ -175,7 +176,13 @@ def din_neighbourhoods(
     if not 0 <= centres <= n:
         raise ValueError(f"centres must be in 0..{n}, got {centres}")
     n_blocks = max(1, min(64, centres // 256))
-    idx, lvl, padded = _din_kernel(indptr, indices, keys, scale_arr, int(seed), n_blocks, centres)
+    # the large arrays come from numpy, which asks the kernel for huge pages: the kernel's own
+    # allocations are touched 4 KB at a time, and a tile's neighbourhoods are about 1 KB a point
+    stamps = np.full((nb.get_num_threads(), n), -1, dtype=np.int32)
+    idx = np.empty((centres, int(scale_arr.sum())), dtype=np.int32)
+    lvl = np.empty_like(idx, dtype=np.int8)
+    padded = _din_kernel(indptr, indices, keys, scale_arr, int(seed), n_blocks, stamps, idx, lvl)
+    del stamps
     result, col = [], 0
     for s in scales:
         result.append(Neighbourhood(idx[:, col : col + s], lvl[:, col : col + s], padded))

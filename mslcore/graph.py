@@ -151,14 +151,16 @@ def knn_query(
     start = np.zeros(int(np.prod(dims)) + 1, dtype=np.int64)
     np.cumsum(np.bincount(ids, minlength=len(start) - 1), out=start[1:])
     by_cell = points[order]  # each cell's points side by side: candidates read in sequence
-    return _grid_knn(points, k, low, cell, dims, coords, start, order, by_cell)
+    dist = np.empty((n, k))  # numpy's arrays are given huge pages: fewer first-touch faults
+    index = np.empty((n, k), dtype=np.int64)
+    _grid_knn(points, low, cell, dims, coords, start, order, by_cell, dist, index)
+    return dist, index
 
 
 @nb.njit(cache=True, parallel=True)
-def _grid_knn(points, k, low, cell, dims, coords, start, members, by_cell):
-    n = len(points)
-    dist = np.empty((n, k))
-    index = np.empty((n, k), dtype=np.int64)
+def _grid_knn(points, low, cell, dims, coords, start, members, by_cell, dist, index):
+    """Fill ``dist``, ``index`` (n, k) (see ``knn_query``)."""
+    n, k = dist.shape
     n_blocks = min(n, 64)
     block = (n + n_blocks - 1) // n_blocks
     for b in nb.prange(n_blocks):
@@ -258,4 +260,3 @@ def _grid_knn(points, k, low, cell, dims, coords, start, members, by_cell):
                 dist[i, q] = np.sqrt(best[q])
                 index[i, q] = which[q]
             previous = i
-    return dist, index

@@ -301,15 +301,20 @@ def _unit(vectors: np.ndarray) -> np.ndarray:
     return (vectors / np.where(length > 0, length, 1.0)).astype(np.float32)
 
 
-@njit(cache=True, parallel=True)
 def _patch_frames(points, neighbours, sizes):
     """(n, S, 9) per point and size ``sizes[s]`` (in any order) the patch of its first
     sizes[s] neighbours: centroid, unit normal (the covariance's smallest eigenvector) and
     ascending eigenvalues, side by side so that a patch is read from one place."""
+    patches = np.empty((len(points), len(sizes), 9))  # from numpy: given huge pages
+    _fill_patch_frames(points, neighbours, sizes, patches)
+    return patches
+
+
+@njit(cache=True, parallel=True)
+def _fill_patch_frames(points, neighbours, sizes, patches):
     n = len(points)
     count = len(sizes)
     ascending = np.argsort(sizes)
-    patches = np.empty((n, count, 9))
     for i in prange(n):
         ox, oy, oz = points[i, 0], points[i, 1], points[i, 2]
         sx = sy = sz = 0.0
@@ -345,7 +350,6 @@ def _patch_frames(points, neighbours, sizes):
                 patch[3], patch[4], patch[5] = frame[3], frame[4], frame[5]
                 patch[6], patch[7], patch[8] = frame[0], frame[1], frame[2]
                 s += 1
-    return patches
 
 
 @njit(cache=True, inline="always")
