@@ -34,7 +34,7 @@ the working directory). Lists are comma-separated. Durations are seconds.
 | `MSLNET_MAX_MEMORY_PER_CHILD_MB` | `0` | Replace a worker process after a job once its resident memory exceeds this (0 = off). |
 | `MSLNET_DEVICE` | `cpu` | torch device of the detection (`cpu` or `cuda`). |
 | `MSLNET_MODEL_PATH` | *(unset)* | A model checkpoint to use instead of the shipped one. |
-| `MSLNET_TILE_POINTS` | `1000000` | A job of more points is split into tiles of at most this many, each its own task that any worker may take, then assembled (labels equal `mslnet detect --tile-points` of the same size); smaller jobs are one task. |
+| `MSLNET_TILE_POINTS` | `1000000` | A job of more points is split into tiles of at most this many, each its own task that any worker may take, then assembled (labels equal `mslnet detect --tile-points` of the same size); smaller jobs are one task. With many workers, a lower value spreads mid-size scans over more of them. |
 | `MSLNET_PUBLISH_TIMEOUT` | `3` | Seconds the API tries to reach the broker before answering 503 with `Retry-After`. |
 | `MSLNET_HOUSEKEEPING_INTERVAL` | `30` | Seconds between the API's sweeps (expiry, jobs whose worker or message is gone). |
 | `MSLNET_UPLOAD_IDLE_TIMEOUT` | `30` | An upload that sends no byte for this long is answered 408 (`upload_timeout`) and its partial file deleted. |
