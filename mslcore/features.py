@@ -331,6 +331,8 @@ def compute_features(
         frame = cloud_frame(points, config=config, n_core=n_core, scale=scale)
     elif len(frame.order) != len(points):
         raise ValueError(f"the frame is of {len(frame.order)} points, not {len(points)}")
+    elif len(frame.knn) != 2:
+        raise ValueError("the frame's k-NN was read already: a frame serves one compute_features")
     order = frame.order
     keys = order if keys is None else np.asarray(keys, dtype=np.int64)[order]
     points = frame.points

@@ -245,6 +245,24 @@ def test_descriptor_rows_carry_both_edge_fits_after_the_eigenvalues(cloud):
     assert compute_features(cloud.points, config=without).width == features.width - 2 * 6
 
 
+def test_features_from_a_frame_equal_their_own_and_free_its_knn(cloud):
+    from mslcore.features import cloud_frame
+    from mslcore.pipeline import compute_features
+
+    config = DetectConfig()
+    own = compute_features(cloud.points, config=config)
+    frame = cloud_frame(cloud.points, config=config, k=33)  # wider, as the outlier test asks
+    given = compute_features(cloud.points, config=config, frame=frame)
+    assert frame.knn == []  # freed before the neighbourhoods, though the caller holds the frame
+    np.testing.assert_array_equal(given.order, own.order)
+    np.testing.assert_array_equal(given.normals, own.normals)
+    for a, b in zip(given.neighbourhoods, own.neighbourhoods):
+        np.testing.assert_array_equal(a.indices, b.indices)
+    np.testing.assert_array_equal(given.describe(slice(0, 50)), own.describe(slice(0, 50)))
+    with pytest.raises(ValueError, match="read already"):
+        compute_features(cloud.points, config=config, frame=frame)
+
+
 def test_detect_bands_gives_each_heads_probabilities_of_detect_in_one_pass(cloud, detection):
     from mslcore.pipeline import detect_bands
 
