@@ -62,7 +62,7 @@ def _neighbourhood_kernel(
     data, fit_columns, indices, levels, centres, unit, cap, by_value, channels, cnc, eig, fit
 ):
     """Every per-neighbourhood quantity of the rows ``centres`` (n,) from one gather per point
-    (``indices`` and ``levels`` are those rows' neighbourhoods).
+    (``indices`` and ``levels``: every row's neighbourhoods, read at the centres' rows).
 
     data : (N, 3 + 3 k) float64, per point its position then k unit normal sets (set 0: the
         normals, set 1: the smooth normals of the "cnc_smooth" channel).
@@ -70,7 +70,7 @@ def _neighbourhood_kernel(
     eig : (n, 2) float32 eigenvalue ratios, or empty; fit : (n, 3 len(fit_columns)) float32
         two-plane fits on the normal sets starting at ``fit_columns``, or empty.
     """
-    n, s = indices.shape
+    n, s = centres.shape[0], indices.shape[1]
     m, width = s + 1, data.shape[1]
     n_channels = channels.shape[0]
     do_cnc, do_eig = cnc.shape[0] > 0, eig.shape[0] > 0
@@ -97,18 +97,18 @@ def _neighbourhood_kernel(
             p = centres[i]
             cx, cy, cz = data[p, 0], data[p, 1], data[p, 2]
             for t in range(s):
-                j = indices[i, t]
+                j = indices[p, t]
                 g[0, t] = data[j, 0] - cx
                 g[1, t] = data[j, 1] - cy
                 g[2, t] = data[j, 2] - cz
             if width >= 9:  # the pipeline's layout, unrolled
                 for t in range(s):
-                    j = indices[i, t]
+                    j = indices[p, t]
                     g[3, t], g[4, t], g[5, t] = data[j, 3], data[j, 4], data[j, 5]
                     g[6, t], g[7, t], g[8, t] = data[j, 6], data[j, 7], data[j, 8]
             for c in range(9 if width >= 9 else 3, width):
                 for t in range(s):
-                    g[c, t] = data[indices[i, t], c]
+                    g[c, t] = data[indices[p, t], c]
             g[0, s] = g[1, s] = g[2, s] = 0.0
             for c in range(3, width):
                 g[c, s] = data[p, c]
@@ -127,7 +127,7 @@ def _neighbourhood_kernel(
                     c = ax * g[3, t] + ay * g[4, t] + az * g[5, t]
                     ch[0, t] = min(abs(c), 1.0)
                     ch[1, t] = np.sqrt(dx * dx + dy * dy + dz * dz) * inv_unit
-                    ch[2, t] = levels[i, t]
+                    ch[2, t] = levels[p, t]
                     ch[3, t] = abs(dx * ax + dy * ay + dz * az) * inv_unit
                     c = sx * g[6, t] + sy * g[7, t] + sz * g[8, t]
                     ch[4, t] = min(abs(c), 1.0)
@@ -207,16 +207,16 @@ def describe_neighbourhoods(
     """
     if isinstance(rows, slice):
         centres = np.arange(*rows.indices(len(neighbourhood.indices)), dtype=np.int64)
-        indices, levels = neighbourhood.indices[rows], neighbourhood.levels[rows]
     else:
         centres = np.asarray(rows, dtype=np.int64)
-        indices, levels = neighbourhood.indices[centres], neighbourhood.levels[centres]
+        if len(centres) and not 0 <= centres.min() <= centres.max() < len(neighbourhood.indices):
+            raise ValueError(f"rows must be in 0..{len(neighbourhood.indices) - 1}")
     channels = np.asarray([FEATURES.index(f) for f in features], dtype=np.int64)
     _neighbourhood_kernel(
         data,
         np.asarray(fit_columns, dtype=np.int64) if fit_columns else _NO_COLUMNS,
-        indices,
-        levels,
+        neighbourhood.indices,  # whole (views, not gathered copies): read at the centres
+        neighbourhood.levels,
         centres,
         float(unit),
         EDGE_FIT_CAP,

@@ -42,7 +42,7 @@ def laplace_graph(
         knn = cKDTree(points).query(points, k=k + 1, workers=-1)
     dist, idx = knn[0][:, 1 : k + 1], knn[1][:, 1 : k + 1]
     index_type = np.int32 if 2 * n * k < 2**31 else np.int64
-    edges = _gather_edges(np.ascontiguousarray(dist), np.ascontiguousarray(idx), index_type(0))
+    edges = _gather_edges(dist, idx, index_type(0))  # views: the kernel reads strided rows
     indptr, indices, data = _merge_rows(*edges)
     adjacency = sp.csr_matrix((data, indices, indptr), shape=(n, n))
     adjacency.has_sorted_indices = True

@@ -131,7 +131,7 @@ def _robust_frames(points, neighbours, scales, k, rounds, pca_k=None):
     patches = _patch_frames(points, neighbours, np.array(layout, dtype=np.int64))
     pca = patches[:, layout.index(pca_k), 3:6] if pca_k else None
     n, count = len(points), len(set(scales))
-    candidates = np.ascontiguousarray(neighbours[:, :k])
+    candidates = neighbours[:, :k]  # a view: the kernels read strided rows, no copy
     scale = np.full(n, -1, dtype=np.int64)
     centre = np.full(n, -1, dtype=np.int64)
     for _ in range(rounds):
@@ -263,7 +263,8 @@ def _smallest_frame(a00, a01, a02, a11, a12, a22):
 
 
 def _neighbours(points: np.ndarray, k: int, neighbours: np.ndarray | None) -> np.ndarray:
-    """(n, k) int64 nearest-neighbour indices, nearest first; checks given ones."""
+    """(n, k) int64 nearest-neighbour indices, nearest first (given ones checked, and passed on
+    as they are: the first k columns of a wider query are a view, not a copy)."""
     if k < 3:
         raise ValueError(f"neighbourhoods need at least 3 points, got k={k}")
     if neighbours is None:
@@ -276,7 +277,7 @@ def _neighbours(points: np.ndarray, k: int, neighbours: np.ndarray | None) -> np
         )
     if not np.issubdtype(neighbours.dtype, np.integer):
         raise ValueError(f"neighbours must be integer indices, got dtype {neighbours.dtype}")
-    neighbours = np.ascontiguousarray(neighbours[:, :k], dtype=np.int64)
+    neighbours = neighbours[:, :k].astype(np.int64, copy=False)  # a view of a wider k-NN
     if neighbours.min() < 0 or neighbours.max() >= len(points):
         raise ValueError(f"neighbours must index points, in 0..{len(points) - 1}")
     return neighbours
