@@ -67,6 +67,22 @@ def test_din_is_reproducible_and_seeded():
     assert not (np.sort(a, 1) == np.sort(c, 1)).all()
 
 
+def test_din_does_not_depend_on_the_thread_count():
+    import numba
+
+    graph = laplace_graph(cube_surface(20_000), k=6)  # 64 blocks of centres over the threads
+    many = din_neighbourhoods(graph.adjacency, (40, 96), seed=3)
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        one = din_neighbourhoods(graph.adjacency, (40, 96), seed=3)
+    finally:
+        numba.set_num_threads(threads)
+    for a, b in zip(many, one):
+        np.testing.assert_array_equal(a.indices, b.indices)
+        np.testing.assert_array_equal(a.levels, b.levels)
+
+
 def test_din_of_the_first_centres_only_is_the_first_rows_of_the_whole_answer():
     # a tile's halo points are walked through, never described
     adjacency = laplace_graph(cube_surface(3_000, seed=4), k=6).adjacency
