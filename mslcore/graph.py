@@ -42,24 +42,19 @@ def laplace_graph(
         knn = cKDTree(points).query(points, k=k + 1, workers=-1)
     dist, idx = knn[0][:, 1 : k + 1], knn[1][:, 1 : k + 1]
     index_type = np.int32 if 2 * n * k < 2**31 else np.int64
-    # the kernels fill arrays numpy allocates (huge pages: far fewer first-touch faults); the
-    # k-NN columns go in as views, read in strided rows
-    starts = _edge_starts(idx)
-    columns, lengths = np.empty(starts[-1], dtype=index_type), np.empty(starts[-1])
-    _gather_edges(dist, idx, starts, columns, lengths)
-    kept = _merge_rows(starts, columns, lengths)
-    indices, data = np.empty(kept[-1], dtype=index_type), np.empty(kept[-1])
-    _pack_rows(starts, kept, columns, lengths, indices, data)
-    indptr = kept.astype(index_type)
+    edges = _gather_edges(dist, idx, index_type(0))  # views: the kernel reads strided rows
+    indptr, indices, data = _merge_rows(*edges)
     adjacency = sp.csr_matrix((data, indices, indptr), shape=(n, n))
     adjacency.has_sorted_indices = True
     return LaplaceGraph(adjacency, float(dist.mean()))
 
 
 @nb.njit(cache=True)
-def _edge_starts(index):
-    """(n + 1,) int64 row starts of every listed edge taken from both of its ends: row i holds
-    its own k entries and one for each row that lists it."""
+def _gather_edges(dist, index, like):
+    """Every listed edge from both of its ends: row i holds (j, d) for each j it lists and
+    (j, d) for each j that lists it. ``like``: a scalar of the integer type the columns are
+    stored in (int32 where the edges allow). Returns (starts (n + 1,), columns, lengths), each
+    row's entries unsorted."""
     n, k = index.shape
     starts = np.zeros(n + 1, dtype=np.int64)
     for i in range(n):
@@ -68,15 +63,9 @@ def _edge_starts(index):
             starts[index[i, c] + 1] += 1
     for i in range(n):
         starts[i + 1] += starts[i]
-    return starts
-
-
-@nb.njit(cache=True)
-def _gather_edges(dist, index, starts, columns, lengths):
-    """Fill ``columns``, ``lengths`` (starts[-1],): row i holds (j, d) for each j it lists and
-    (j, d) for each j that lists it, unsorted."""
-    n, k = index.shape
     fill = starts[:-1].copy()
+    columns = np.empty(starts[n], dtype=type(like))
+    lengths = np.empty(starts[n])
     for i in range(n):
         for c in range(k):
             j, d = index[i, c], dist[i, c]
@@ -84,14 +73,14 @@ def _gather_edges(dist, index, starts, columns, lengths):
             fill[i] += 1
             columns[fill[j]], lengths[fill[j]] = i, d
             fill[j] += 1
+    return starts, columns, lengths
 
 
 @nb.njit(cache=True, parallel=True)
 def _merge_rows(starts, columns, lengths):
-    """Each row of ``_gather_edges``' lists sorted by column and merged in place as scipy's
-    ``directed.maximum(directed.T)`` gives it: an edge listed from both ends once (the longer
-    length), edges of length 0 (coincident points) left out, as scipy's binary operations drop
-    zeros. Returns (n + 1,) int64, the merged rows' starts (each row keeps its first entries)."""
+    """CSR of the symmetric graph, as scipy's ``directed.maximum(directed.T)`` gives it:
+    each row's columns ascending, an edge listed from both ends once (the longer length),
+    edges of length 0 (coincident points) left out, as scipy's binary operations drop zeros."""
     n = len(starts) - 1
     kept = np.zeros(n + 1, dtype=np.int64)
     for i in nb.prange(n):
@@ -118,16 +107,13 @@ def _merge_rows(starts, columns, lengths):
         kept[i + 1] = out - a
     for i in range(n):
         kept[i + 1] += kept[i]
-    return kept
-
-
-@nb.njit(cache=True, parallel=True)
-def _pack_rows(starts, kept, columns, lengths, indices, data):
-    """The CSR's ``indices``, ``data`` (kept[-1],): each merged row moved to its place."""
-    for i in nb.prange(len(starts) - 1):
+    indices = np.empty(kept[n], dtype=columns.dtype)
+    data = np.empty(kept[n])
+    for i in nb.prange(n):
         a, m = starts[i], kept[i + 1] - kept[i]
         indices[kept[i] : kept[i] + m] = columns[a : a + m]
         data[kept[i] : kept[i] + m] = lengths[a : a + m]
+    return kept.astype(columns.dtype), indices, data
 
 
 def knn_query(
