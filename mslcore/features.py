@@ -279,7 +279,8 @@ def cloud_frame(
     if n_core < n:
         order = np.concatenate([order, n_core + spatial_order(points[n_core:])])
     origin = bounding_centre(points) if scale is None else scale.origin
-    rows = points[order] - origin
+    rows = np.take(np.asarray(points, dtype=np.float64), order, axis=0)  # faster than [order]
+    rows -= origin
     width = min(n, knn_width(config))
     return Frame(order, rows, list(knn_query(rows, min(n, max(width, k)), cell_k=width)))
 
