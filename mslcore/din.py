@@ -176,13 +176,12 @@ def din_neighbourhoods(
     if not 0 <= centres <= n:
         raise ValueError(f"centres must be in 0..{n}, got {centres}")
     n_blocks = max(1, min(64, centres // 256))
-    # the large arrays come from numpy, which asks the kernel for huge pages: the kernel's own
-    # allocations are touched 4 KB at a time, and a tile's neighbourhoods are about 1 KB a point
+    # the large arrays come from numpy, which asks Linux for huge pages: a numba kernel's own
+    # arrays are faulted in 4 KB at a time, and a tile's neighbourhoods are about 1 KB a point
     stamps = np.full((nb.get_num_threads(), n), -1, dtype=np.int32)
     idx = np.empty((centres, int(scale_arr.sum())), dtype=np.int32)
     lvl = np.empty_like(idx, dtype=np.int8)
     padded = _din_kernel(indptr, indices, keys, scale_arr, int(seed), n_blocks, stamps, idx, lvl)
-    del stamps
     result, col = [], 0
     for s in scales:
         result.append(Neighbourhood(idx[:, col : col + s], lvl[:, col : col + s], padded))

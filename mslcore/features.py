@@ -296,7 +296,7 @@ def compute_features(
     scale: CloudScale | None = None,
     frame: Frame | None = None,
 ) -> Features:
-    """Graph, neighbourhoods and normals of a cloud (or of one tile of one), ready to describe.
+    """Graph, normals and neighbourhoods of a cloud (or of one tile of one), ready to describe.
 
     Parameters
     ----------
@@ -360,7 +360,7 @@ def compute_features(
         )
     reach = _dependency_radius(knn[0], config.normal_k)
     unit = estimated_spacing(knn[0]) if scale is None else scale.unit
-    del frame, knn  # freed before the neighbourhoods, the largest arrays, are made
+    del knn  # the last hold on the k-NN: freed before the neighbourhoods, the largest arrays
     stages.begin("neighbourhoods")
     if config.neighbourhood == "din":
         neighbourhoods = din_neighbourhoods(
