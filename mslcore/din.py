@@ -2,7 +2,10 @@
 
 A DIN neighbourhood of size s grows breadth-first over the Laplace graph, one wavefront at a time,
 until it holds at least s points (the centre excluded); the last wavefront is then thinned at
-random to exactly s. Each point carries a key (by default its index; the pipeline passes its index
+random to exactly s. One walk serves every scale: the scales are thinned in ascending order,
+and a scale ending in the same wavefront as a smaller one goes on with its random picks, so
+each neighbourhood is the first s entries of the largest (one (n, S) array holds them all, and
+a size's set of neighbours does not depend on the other sizes asked for). Each point carries a key (by default its index; the pipeline passes its index
 in the input cloud): a wavefront visits neighbours in key order and the random choices come from a
 hash of (seed, centre key), so the result depends on the graph and the keys alone, not on how the
 points are numbered or on the thread count. That is what lets a tile of a large cloud, numbered
@@ -57,13 +60,14 @@ def _sort_rows_by_key(indptr, indices, keys):
 
 @nb.njit(cache=True, parallel=True)
 def _din_kernel(indptr, indices, keys, scales, seed, n_blocks, stamps, out_idx, out_lvl):
-    """Fill ``out_idx``, ``out_lvl`` (n_centres, sum(scales)): each centre's neighbourhoods
-    side by side, in n_blocks blocks of centres; ``stamps`` (threads, n) int32 all -1, one row
-    of visit marks per thread (a mark is the centre's index, so a row needs no reset between
+    """Fill ``out_idx``, ``out_lvl`` (n_centres, scales[-1]) in n_blocks blocks of centres:
+    each centre's largest neighbourhood, whose first s entries are its neighbourhood of size
+    s for every s in ``scales`` (ascending). ``stamps`` (threads, n) int32 all -1, one row of
+    visit marks per thread (a mark is the centre's index, so a row needs no reset between
     centres). Returns (n_centres,) bool, padded."""
     n_centres = out_idx.shape[0]
     n_scales = scales.shape[0]
-    max_scale = scales.max()
+    max_scale = scales[n_scales - 1]
     cap = 8 * max_scale + 64
     padded = np.zeros(n_centres, dtype=np.bool_)
     block = (n_centres + n_blocks - 1) // n_blocks
@@ -100,40 +104,41 @@ def _din_kernel(indptr, indices, keys, scales, seed, n_blocks, stamps, out_idx, 
                 n_levels += 1
                 start = end
             found = count - 1
-            col = 0
+            # Thin each scale's last wavefront by a partial Fisher-Yates shuffle of its slots,
+            # scales ascending. A scale that ends in the same wavefront as the one before goes
+            # on with that shuffle (the same random draws), so the smaller scale's picks stay
+            # in front: every neighbourhood is the first s entries of the largest.
+            h0 = _mix(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(keys[i]))
+            h = h0
+            shuffled_lv, shuffled = -1, 0
             for si in range(n_scales):
                 s = scales[si]
                 if found < s:
                     padded[i] = True
-                    for t in range(s):
-                        q = 1 + (t % found) if found > 0 else 0
-                        out_idx[i, col + t] = order[q]
-                        out_lvl[i, col + t] = level[q]
-                else:
-                    # first wavefront whose end reaches s (+1 for the centre)
-                    lv = 0
-                    while level_end[lv] - 1 < s:
-                        lv += 1
-                    first = level_end[lv - 1] if lv > 0 else 1
-                    last = level_end[lv]
-                    inner = first - 1
-                    # thin the last wavefront: a partial Fisher-Yates shuffle of its slots
-                    m = last - first
-                    need = s - inner
-                    h = _mix(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(keys[i]))
-                    for t in range(need):
-                        h = _mix(h + np.uint64(t))
-                        j = first + t + np.int64(h % np.uint64(m - t))
-                        tmp_o = order[first + t]
-                        order[first + t] = order[j]
-                        order[j] = tmp_o
-                        tmp_l = level[first + t]
-                        level[first + t] = level[j]
-                        level[j] = tmp_l
-                    for t in range(s):
-                        out_idx[i, col + t] = order[1 + t]
-                        out_lvl[i, col + t] = level[1 + t]
-                col += s
+                    break
+                # first wavefront whose end reaches s (+1 for the centre)
+                lv = 0
+                while level_end[lv] - 1 < s:
+                    lv += 1
+                first = level_end[lv - 1] if lv > 0 else 1
+                m = level_end[lv] - first
+                need = s - (first - 1)
+                if lv != shuffled_lv:
+                    h, shuffled_lv, shuffled = h0, lv, 0
+                for t in range(shuffled, need):
+                    h = _mix(h + np.uint64(t))
+                    j = first + t + np.int64(h % np.uint64(m - t))
+                    tmp_o = order[first + t]
+                    order[first + t] = order[j]
+                    order[j] = tmp_o
+                    tmp_l = level[first + t]
+                    level[first + t] = level[j]
+                    level[j] = tmp_l
+                shuffled = need
+            for t in range(max_scale):  # past what was found, the found ones again, cyclically
+                q = 1 + t if t < found else (1 + (t % found) if found > 0 else 0)
+                out_idx[i, t] = order[q]
+                out_lvl[i, t] = level[q]
     return padded
 
 
@@ -160,7 +165,7 @@ def din_neighbourhoods(
     Points whose connected component holds fewer than s other points are padded by repeating
     their found neighbours cyclically (``padded`` marks them), so every row has exactly s entries.
     """
-    if any(s < 1 for s in scales):
+    if not scales or any(s < 1 for s in scales):
         raise ValueError(f"scales must be positive, got {scales}")
     csr = sp.csr_matrix(adjacency)
     if csr.shape[0] != csr.shape[1]:
@@ -171,22 +176,18 @@ def din_neighbourhoods(
         raise ValueError(f"keys must be ({n},) non-negative ints, got {keys.shape}")
     indptr, indices = csr.indptr.astype(np.int64), csr.indices.astype(np.int32)  # copies
     _sort_rows_by_key(indptr, indices, keys)
-    scale_arr = np.asarray(scales, dtype=np.int64)
+    ascending = np.unique(np.asarray(scales, dtype=np.int64))
     centres = n if centres is None else int(centres)
     if not 0 <= centres <= n:
         raise ValueError(f"centres must be in 0..{n}, got {centres}")
     n_blocks = max(1, min(64, centres // 256))
     # the large arrays come from numpy, which asks Linux for huge pages: a numba kernel's own
-    # arrays are faulted in 4 KB at a time, and a tile's neighbourhoods are about 1 KB a point
+    # arrays are faulted in 4 KB at a time, and a tile's neighbourhoods are about 500 B a point
     stamps = np.full((nb.get_num_threads(), n), -1, dtype=np.int32)
-    idx = np.empty((centres, int(scale_arr.sum())), dtype=np.int32)
+    idx = np.empty((centres, int(ascending[-1])), dtype=np.int32)
     lvl = np.empty_like(idx, dtype=np.int8)
-    padded = _din_kernel(indptr, indices, keys, scale_arr, int(seed), n_blocks, stamps, idx, lvl)
-    result, col = [], 0
-    for s in scales:
-        result.append(Neighbourhood(idx[:, col : col + s], lvl[:, col : col + s], padded))
-        col += s
-    return result
+    padded = _din_kernel(indptr, indices, keys, ascending, int(seed), n_blocks, stamps, idx, lvl)
+    return [Neighbourhood(idx[:, :s], lvl[:, :s], padded) for s in scales]
 
 
 def knn_neighbourhoods(
@@ -197,10 +198,8 @@ def knn_neighbourhoods(
     tree = cKDTree(points) if tree is None else tree
     k = min(max(scales) + 1, len(points))
     _, idx = tree.query(points, k=k, workers=-1)
-    idx = idx[:, 1:].astype(np.int32)
+    largest = max(scales)
+    idx = idx[:, 1:][:, np.arange(largest) % (idx.shape[1] - 1)].astype(np.int32)
+    levels = np.zeros(idx.shape, dtype=np.int8)
     none_padded = np.zeros(len(points), dtype=bool)
-    result = []
-    for s in scales:
-        cols = np.arange(s) % idx.shape[1]
-        result.append(Neighbourhood(idx[:, cols], np.zeros((len(points), s), np.int8), none_padded))
-    return result
+    return [Neighbourhood(idx[:, :s], levels[:, :s], none_padded) for s in scales]

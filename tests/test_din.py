@@ -50,6 +50,24 @@ def test_din_sizes_exact_unique_and_exclude_centre():
         assert not hood.padded.any()
 
 
+def test_each_neighbourhood_is_the_start_of_the_larger_ones_whatever_else_is_asked():
+    """A size's neighbourhood (as a set) depends on the size alone, not on the other scales
+    asked for, and is the first entries of every larger one: one (n, S) array holds all."""
+    graph = laplace_graph(cube_surface(4000), k=6)
+    hoods = din_neighbourhoods(graph.adjacency, (40, 64, 96), seed=3)
+    for small, s in zip(hoods[:2], (40, 64)):
+        np.testing.assert_array_equal(small.indices, hoods[2].indices[:, :s])
+        np.testing.assert_array_equal(small.levels, hoods[2].levels[:, :s])
+    for s, hood in zip((40, 64, 96), hoods):
+        alone = din_neighbourhoods(graph.adjacency, (s,), seed=3)[0]
+        np.testing.assert_array_equal(np.sort(alone.indices), np.sort(hood.indices))
+    reversed_order = din_neighbourhoods(graph.adjacency, (96, 40), seed=3)
+    np.testing.assert_array_equal(reversed_order[1].indices, hoods[0].indices)
+    # the thinning still draws: the last wavefront's picks differ between seeds
+    other = din_neighbourhoods(graph.adjacency, (64,), seed=4)[0]
+    assert (np.sort(other.indices, axis=1) != np.sort(hoods[1].indices, axis=1)).any()
+
+
 def test_ring_levels_grow_with_scale_on_a_cube():
     graph = laplace_graph(cube_surface(6000), k=6)
     hoods = din_neighbourhoods(graph.adjacency, (40, 64, 96))
