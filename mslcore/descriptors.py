@@ -8,6 +8,8 @@ the patch itself bends.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numba as nb
 import numpy as np
 
@@ -59,70 +61,89 @@ def _distance_ranks(key, packed, rank, order, low, bits):
 
 @nb.njit(cache=True, parallel=True, fastmath=True)
 def _neighbourhood_kernel(
-    data, fit_columns, indices, levels, centres, unit, cap, by_value, channels, cnc, eig, fit
+    data,
+    indices,
+    levels,
+    centres,
+    scales,
+    layout,
+    fit_columns,
+    unit,
+    cap,
+    by_value,
+    channels,
+    roughness,
+    out,
 ):
-    """Every per-neighbourhood quantity of the rows ``centres`` (n,) from one gather per point
-    (``indices`` and ``levels``: every row's neighbourhoods, read at the centres' rows).
+    """Every per-neighbourhood quantity of the rows ``centres`` (n,), at every scale, from one
+    gather per point.
 
     data : (N, 3 + 3 k) float64, per point its position then k unit normal sets (set 0: the
         normals, set 1: the smooth normals of the "cnc_smooth" channel).
-    cnc : (n, s, c) float32 serialised neighbour channels, or empty to skip;
-    eig : (n, 2) float32 eigenvalue ratios, or empty; fit : (n, 3 len(fit_columns)) float32
-        two-plane fits on the normal sets starting at ``fit_columns``, or empty.
+    indices, levels : (N, S) every row's largest neighbourhood, read at the centres' rows;
+        the neighbourhood of size s is its first s entries.
+    scales : (k,) the sizes, each at most S; layout : (k, 4) per scale the first column in
+        ``out`` of its serialised channels (s len(channels)), eigenvalue ratios (2), two-plane
+        fits on the normal sets starting at ``fit_columns`` (3 len(fit_columns)) and the
+        cloud's ``roughness`` (1); -1 where the scale has none.
+    out : (n, width) float32.
     """
-    n, s = centres.shape[0], indices.shape[1]
-    m, width = s + 1, data.shape[1]
-    n_channels = channels.shape[0]
-    do_cnc, do_eig = cnc.shape[0] > 0, eig.shape[0] > 0
-    all_channels = n_channels == len(FEATURES)
-    for k in range(n_channels):
-        all_channels &= channels[k] == k
-    n_fits = fit_columns.shape[0] if fit.shape[0] > 0 else 0
+    n, big = centres.shape[0], indices.shape[1]
+    width = data.shape[1]
+    n_channels, n_fits = channels.shape[0], fit_columns.shape[0]
+    do_cnc = False
+    for si in range(scales.shape[0]):
+        do_cnc |= layout[si, 0] >= 0
     bits = 1
-    while (1 << bits) < s:
+    while (1 << bits) < big:
         bits += 1
     low = np.int64((1 << bits) - 1)
     inv_unit = 1.0 / unit
     n_blocks = min(n, 64)
     block = (n + n_blocks - 1) // n_blocks
     for b in nb.prange(n_blocks):
-        g = np.empty((width, m))  # the patch: entry s is the centre; positions relative to it
-        key = np.empty(s)
-        packed = np.empty(s, dtype=np.int64)
-        rank = np.empty(s, dtype=np.int64)
-        order = np.empty(s, dtype=np.int64)
-        ch = np.empty((len(FEATURES), s))  # each neighbour's channels, in slot order
-        wa = np.empty(m)
+        # the patch: entries 0 .. S-1 the neighbours, positions relative to the centre, entry S
+        # the centre; a smaller scale's patch puts the centre in its entry s while it is read
+        g = np.empty((width, big + 1))
+        saved = np.empty(width)
+        key = np.empty(big)
+        packed = np.empty(big, dtype=np.int64)
+        rank = np.empty(big, dtype=np.int64)
+        order = np.empty(big, dtype=np.int64)
+        ch = np.empty((len(FEATURES), big))  # each neighbour's channels, in slot order
+        wa = np.empty(big + 1)
         for i in range(b * block, min(n, (b + 1) * block)):
             p = centres[i]
             cx, cy, cz = data[p, 0], data[p, 1], data[p, 2]
-            for t in range(s):
+            for t in range(big):
                 j = indices[p, t]
                 g[0, t] = data[j, 0] - cx
                 g[1, t] = data[j, 1] - cy
                 g[2, t] = data[j, 2] - cz
             if width >= 9:  # the pipeline's layout, unrolled
-                for t in range(s):
+                for t in range(big):
                     j = indices[p, t]
                     g[3, t], g[4, t], g[5, t] = data[j, 3], data[j, 4], data[j, 5]
                     g[6, t], g[7, t], g[8, t] = data[j, 6], data[j, 7], data[j, 8]
             for c in range(9 if width >= 9 else 3, width):
-                for t in range(s):
+                for t in range(big):
                     g[c, t] = data[indices[p, t], c]
-            g[0, s] = g[1, s] = g[2, s] = 0.0
+            g[0, big] = g[1, big] = g[2, big] = 0.0
             for c in range(3, width):
-                g[c, s] = data[p, c]
+                g[c, big] = data[p, c]
             if do_cnc:
-                ax, ay, az = g[3, s], g[4, s], g[5, s]
-                sx, sy, sz = g[6, s], g[7, s], g[8, s]
-                for t in range(s):
+                # one stable order of all S entries serves every scale: a scale's order is its
+                # slots' subsequence of it
+                ax, ay, az = g[3, big], g[4, big], g[5, big]
+                sx, sy, sz = g[6, big], g[7, big], g[8, big]
+                for t in range(big):
                     if by_value:
                         c = ax * g[3, t] + ay * g[4, t] + az * g[5, t]
                         key[t] = -min(abs(c), 1.0)
                     else:
                         key[t] = g[0, t] * g[0, t] + g[1, t] * g[1, t] + g[2, t] * g[2, t]
                 _distance_ranks(key, packed, rank, order, low, bits)
-                for t in range(s):  # every channel in slot order (vectorised)...
+                for t in range(big):  # every channel in slot order (vectorised)
                     dx, dy, dz = g[0, t], g[1, t], g[2, t]
                     c = ax * g[3, t] + ay * g[4, t] + az * g[5, t]
                     ch[0, t] = min(abs(c), 1.0)
@@ -131,44 +152,62 @@ def _neighbourhood_kernel(
                     ch[3, t] = abs(dx * ax + dy * ay + dz * az) * inv_unit
                     c = sx * g[6, t] + sy * g[7, t] + sz * g[8, t]
                     ch[4, t] = min(abs(c), 1.0)
-                if all_channels:  # ...then copied into their serialised slots
-                    for q in range(s):
-                        t = order[q]
-                        cnc[i, q, 0] = ch[0, t]
-                        cnc[i, q, 1] = ch[1, t]
-                        cnc[i, q, 2] = ch[2, t]
-                        cnc[i, q, 3] = ch[3, t]
-                        cnc[i, q, 4] = ch[4, t]
-                else:
-                    for q in range(s):
-                        t = order[q]
-                        for k in range(n_channels):
-                            cnc[i, q, k] = ch[channels[k], t]
-            if do_eig:
-                mx = my = mz = 0.0
-                for t in range(m):
-                    mx += g[0, t]
-                    my += g[1, t]
-                    mz += g[2, t]
-                mx, my, mz = mx / m, my / m, mz / m
-                c00 = c01 = c02 = c11 = c12 = c22 = 0.0
-                for t in range(m):
-                    dx, dy, dz = g[0, t] - mx, g[1, t] - my, g[2, t] - mz
-                    c00 += dx * dx
-                    c01 += dx * dy
-                    c02 += dx * dz
-                    c11 += dy * dy
-                    c12 += dy * dz
-                    c22 += dz * dz
-                e0, e1, e2 = sym3_eigenvalues(c00, c01, c02, c11, c12, c22)
-                total = max(e0 + e1 + e2, 1e-300)
-                eig[i, 0] = max(e0, 0.0) / total
-                eig[i, 1] = max(e1, 0.0) / total
-            for f in range(n_fits):
-                c = fit_columns[f]
-                d, cos, res = _fit_patch(g[0], g[1], g[2], g[c], g[c + 1], g[c + 2], wa, unit, cap)
-                fit[i, 3 * f], fit[i, 3 * f + 1], fit[i, 3 * f + 2] = d, cos, res
-    return cnc
+            for si in range(scales.shape[0]):
+                s = scales[si]
+                column = layout[si, 0]
+                if column >= 0:  # the channels in their serialised slots
+                    q = 0
+                    for r in range(big):
+                        t = order[r]
+                        if t < s:
+                            for k in range(n_channels):
+                                out[i, column + q * n_channels + k] = ch[channels[k], t]
+                            q += 1
+                if layout[si, 1] < 0 and (layout[si, 2] < 0 or n_fits == 0):
+                    if layout[si, 3] >= 0:
+                        out[i, layout[si, 3]] = roughness
+                    continue
+                m = s + 1
+                for c in range(width):
+                    saved[c] = g[c, s]
+                    g[c, s] = g[c, big]
+                column = layout[si, 1]
+                if column >= 0:
+                    mx = my = mz = 0.0
+                    for t in range(m):
+                        mx += g[0, t]
+                        my += g[1, t]
+                        mz += g[2, t]
+                    mx, my, mz = mx / m, my / m, mz / m
+                    c00 = c01 = c02 = c11 = c12 = c22 = 0.0
+                    for t in range(m):
+                        dx, dy, dz = g[0, t] - mx, g[1, t] - my, g[2, t] - mz
+                        c00 += dx * dx
+                        c01 += dx * dy
+                        c02 += dx * dz
+                        c11 += dy * dy
+                        c12 += dy * dz
+                        c22 += dz * dz
+                    e0, e1, e2 = sym3_eigenvalues(c00, c01, c02, c11, c12, c22)
+                    total = max(e0 + e1 + e2, 1e-300)
+                    out[i, column] = max(e0, 0.0) / total
+                    out[i, column + 1] = max(e1, 0.0) / total
+                column = layout[si, 2]
+                if column >= 0:
+                    patch = g[:, :m]
+                    for f in range(n_fits):
+                        c = fit_columns[f]
+                        x, y, z = patch[0], patch[1], patch[2]
+                        nx, ny, nz = patch[c], patch[c + 1], patch[c + 2]
+                        d, cos, res = _fit_patch(x, y, z, nx, ny, nz, wa[:m], unit, cap)
+                        out[i, column + 3 * f] = d
+                        out[i, column + 3 * f + 1] = cos
+                        out[i, column + 3 * f + 2] = res
+                if layout[si, 3] >= 0:
+                    out[i, layout[si, 3]] = roughness
+                for c in range(width):
+                    g[c, s] = saved[c]
+    return out
 
 
 def neighbour_data(points: np.ndarray, *normal_sets: np.ndarray) -> np.ndarray:
@@ -177,55 +216,89 @@ def neighbour_data(points: np.ndarray, *normal_sets: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.hstack([points, *normal_sets]), dtype=np.float64)
 
 
-_NO_FLOATS = np.empty((0, 0), dtype=np.float32)
-_NO_COLUMNS = np.empty(0, dtype=np.int64)
+class Layout(NamedTuple):
+    """Where each scale's quantities go in a descriptor row: per scale the first column of its
+    serialised channels, eigenvalue ratios, two-plane fits and roughness, None where absent."""
+
+    cnc: int | None
+    eigenvalues: int | None = None
+    fit: int | None = None
+    roughness: int | None = None
+
+
+def _prefix_columns(hood: Neighbourhood, largest: Neighbourhood) -> bool:
+    """Whether ``hood`` is the first columns of ``largest`` (the same memory, read the same
+    way), as ``din_neighbourhoods`` and ``knn_neighbourhoods`` return every scale."""
+    a, b = hood.indices, largest.indices
+    return (
+        a.shape[0] == b.shape[0]
+        and a.shape[1] <= b.shape[1]
+        and a.strides == b.strides
+        and a.__array_interface__["data"][0] == b.__array_interface__["data"][0]
+        and hood.levels.strides == largest.levels.strides
+        and hood.levels.__array_interface__["data"][0]
+        == largest.levels.__array_interface__["data"][0]
+    )
 
 
 def describe_neighbourhoods(
     data: np.ndarray,
-    neighbourhood: Neighbourhood,
+    neighbourhoods: list[Neighbourhood],
+    layouts: list[Layout],
+    out: np.ndarray,
     *,
     unit: float,
     rows: slice | np.ndarray = slice(None),
     serialization: str = "distance",
     features: tuple[str, ...] = ("cnc",),
-    cnc_out: np.ndarray | None = None,
-    eigenvalues_out: np.ndarray | None = None,
     fit_columns: tuple[int, ...] = (),
-    fit_out: np.ndarray | None = None,
-) -> None:
-    """Fill the CNC channels, eigenvalue ratios and two-plane fits of some rows (a slice, or
-    an index array) in one pass over each neighbourhood (each neighbour's row of ``data`` is
-    read once for all three).
+    roughness: float = 0.0,
+) -> np.ndarray:
+    """Fill ``out`` with the CNC channels, eigenvalue ratios, two-plane fits and roughness of
+    some rows (a slice, or an index array) at every scale, in one pass over each point's
+    largest neighbourhood (each neighbour's row of ``data`` is read once for all).
 
     data : ``neighbour_data(points, normals, smooth_normals, ...)``.
-    cnc_out : (rows, s, len(features)) float32 to fill (see ``cnc_descriptors``), or None.
-    eigenvalues_out : (rows, 2) float32 (see ``neighbourhood_eigenvalues``), or None.
-    fit_columns, fit_out : the first column in ``data`` of each normal set to fit, and the
-        (rows, 3 len(fit_columns)) float32 to fill (see ``edgefit.edge_fit``).
-    Any ``out`` may be a strided view into a larger matrix.
+    neighbourhoods : one per scale, each the first columns of the largest (as
+        ``din_neighbourhoods`` and ``knn_neighbourhoods`` return them).
+    layouts : one ``Layout`` per scale: where its quantities go in a row of ``out``.
+    out : (rows, width) float32, rows may be strided (a view into a larger matrix).
+    fit_columns : the first column in ``data`` of each normal set to fit (see
+        ``edgefit.edge_fit``), 3 columns of ``out`` each.
+    Returns ``out``.
     """
+    if len(neighbourhoods) != len(layouts) or not neighbourhoods:
+        raise ValueError("need one layout per neighbourhood, and at least one")
+    largest = max(neighbourhoods, key=lambda h: h.indices.shape[1])
+    if not all(_prefix_columns(h, largest) for h in neighbourhoods):
+        raise ValueError("each neighbourhood must be the first columns of the largest")
+    n_points = len(largest.indices)
     if isinstance(rows, slice):
-        centres = np.arange(*rows.indices(len(neighbourhood.indices)), dtype=np.int64)
+        centres = np.arange(*rows.indices(n_points), dtype=np.int64)
     else:
         centres = np.asarray(rows, dtype=np.int64)
-        if len(centres) and not 0 <= centres.min() <= centres.max() < len(neighbourhood.indices):
-            raise ValueError(f"rows must be in 0..{len(neighbourhood.indices) - 1}")
-    channels = np.asarray([FEATURES.index(f) for f in features], dtype=np.int64)
+        if len(centres) and not 0 <= centres.min() <= centres.max() < n_points:
+            raise ValueError(f"rows must be in 0..{n_points - 1}")
+    if out.ndim != 2 or len(out) != len(centres) or out.dtype != np.float32:
+        raise ValueError(
+            f"out must be ({len(centres)}, width) float32, got {out.shape} {out.dtype}"
+        )
     _neighbourhood_kernel(
         data,
-        np.asarray(fit_columns, dtype=np.int64) if fit_columns else _NO_COLUMNS,
-        neighbourhood.indices,  # whole (views, not gathered copies): read at the centres
-        neighbourhood.levels,
+        largest.indices,  # whole (views, not gathered copies): read at the centres
+        largest.levels,
         centres,
+        np.asarray([h.indices.shape[1] for h in neighbourhoods], dtype=np.int64),
+        np.asarray([[-1 if c is None else c for c in lay] for lay in layouts], dtype=np.int64),
+        np.asarray(fit_columns, dtype=np.int64),
         float(unit),
         EDGE_FIT_CAP,
         serialization == "value",
-        channels,
-        _NO_FLOATS.reshape(0, 0, 0) if cnc_out is None else cnc_out,
-        _NO_FLOATS if eigenvalues_out is None else eigenvalues_out,
-        _NO_FLOATS if fit_out is None else fit_out,
+        np.asarray([FEATURES.index(f) for f in features], dtype=np.int64),
+        float(roughness),
+        out,
     )
+    return out
 
 
 def cnc_descriptors(
@@ -237,8 +310,6 @@ def cnc_descriptors(
     serialization: str = "distance",
     features: tuple[str, ...] = ("cnc",),
     smooth_normals: np.ndarray | None = None,
-    out: np.ndarray | None = None,
-    rows: slice = slice(None),
 ) -> np.ndarray:
     """Per-point descriptor over one neighbourhood scale.
 
@@ -247,37 +318,27 @@ def cnc_descriptors(
     serialization : "distance" sorts entries by Euclidean distance to the centre (the paper's
         default), "value" by CNC, largest first.
     smooth_normals : (n, 3) unit normals of a larger scale, needed for the "cnc_smooth" channel.
-    out : optional (m, s, c) float32 array (a view into a larger matrix is fine) to fill.
-    rows : the centre points to describe, a contiguous slice of 0..n (all by default), so a
-        large cloud can be described and classified chunk by chunk.
     Returns (n, s, c) float32 with the channels of ``features`` in order.
     """
     if serialization not in ("distance", "value"):
         raise ValueError(f"serialization must be 'distance' or 'value', got {serialization!r}")
     if unit <= 0:
         raise ValueError(f"unit must be positive, got {unit}")
-    channels = np.asarray([FEATURES.index(f) for f in features], dtype=np.int64)
     if "cnc_smooth" in features and smooth_normals is None:
         raise ValueError("the 'cnc_smooth' channel needs smooth_normals")
     smooth = normals if smooth_normals is None else smooth_normals
-    start, stop, _ = rows.indices(len(neighbourhood.indices))
-    n, s = stop - start, neighbourhood.indices.shape[1]
-    if out is None:
-        out = np.empty((n, s, len(channels)), dtype=np.float32)
-    elif out.shape != (n, s, len(channels)) or out.dtype != np.float32:
-        raise ValueError(
-            f"out must be ({n}, {s}, {len(channels)}) float32, got {out.shape} {out.dtype}"
-        )
+    n, s = neighbourhood.indices.shape
+    out = np.empty((n, s * len(features)), dtype=np.float32)
     describe_neighbourhoods(
         neighbour_data(points, normals, smooth),
-        neighbourhood,
+        [neighbourhood],
+        [Layout(cnc=0)],
+        out,
         unit=unit,
-        rows=slice(start, stop),
         serialization=serialization,
         features=features,
-        cnc_out=out,
     )
-    return out
+    return out.reshape(n, s, len(features))
 
 
 def neighbourhood_eigenvalues(
@@ -290,11 +351,11 @@ def neighbourhood_eigenvalues(
     """
     start, stop, _ = rows.indices(len(neighbourhood.indices))
     out = np.empty((stop - start, 2), dtype=np.float32)
-    describe_neighbourhoods(
+    return describe_neighbourhoods(
         neighbour_data(points),
-        neighbourhood,
+        [neighbourhood],
+        [Layout(cnc=None, eigenvalues=0)],
+        out,
         unit=1.0,
         rows=slice(start, stop),
-        eigenvalues_out=out,
     )
-    return out

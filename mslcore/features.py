@@ -21,6 +21,7 @@ from scipy.spatial import cKDTree
 from mslcore.bounds import bounds
 from mslcore.config import ROUGHNESS_MIN_POINTS, SMOOTH_NORMAL_K, SPACING_K, DetectConfig
 from mslcore.descriptors import (
+    Layout,
     describe_neighbourhoods,
     neighbour_data,
     neighbourhood_eigenvalues,
@@ -129,39 +130,42 @@ class Features:
             if len(rows) and (rows.min() < 0 or rows.max() >= self.n_core):
                 raise ValueError(f"rows must be core rows, 0 .. {self.n_core - 1}")
             n = len(rows)
-        n_channels = len(self.config.features)
         if out is None:
             out = np.empty((n, self.width), dtype=np.float32)
         elif out.shape != (n, self.width) or out.dtype != np.float32 or not out.flags.c_contiguous:
             raise ValueError(f"out must be C-contiguous ({n}, {self.width}) float32")
-        roughness = self.roughness
-        column = 0
-        for s, hood in zip(self.config.scales, self.neighbourhoods):
-            cnc = out[:, column : column + s * n_channels].reshape(n, s, n_channels)
-            column += s * n_channels
-            eigenvalues = fit = None
-            if self.config.eigenvalues:
-                eigenvalues = out[:, column : column + 2]
-                column += 2
-            if self.config.edge_fit:
-                fit = out[:, column : column + 6]  # on the normals, then on the smooth normals
-                column += 6
-            describe_neighbourhoods(
-                self.neighbour_data,
-                hood,
-                unit=self.unit,
-                rows=rows,
-                serialization=self.config.serialization,
-                features=self.config.features,
-                cnc_out=cnc,
-                eigenvalues_out=eigenvalues,
-                fit_columns=(3, 6),
-                fit_out=fit,
-            )
-            if self.config.roughness:
-                out[:, column] = roughness
-                column += 1
-        return out
+        return describe_neighbourhoods(
+            self.neighbour_data,
+            self.neighbourhoods,
+            self.layouts,
+            out,
+            unit=self.unit,
+            rows=rows,
+            serialization=self.config.serialization,
+            features=self.config.features,
+            fit_columns=(3, 6),  # on the normals, then on the smooth normals
+            roughness=self.roughness,
+        )
+
+    @property
+    def layouts(self) -> list[Layout]:
+        """Where each scale's quantities go in a descriptor row: its serialised channels, then
+        (as the config asks) its eigenvalue ratios, two-plane fits and the cloud's roughness."""
+        config, layouts, column = self.config, [], 0
+        for s in config.scales:
+            cnc = column
+            column += s * len(config.features)
+            extra = {}
+            for name, size, wanted in (
+                ("eigenvalues", 2, config.eigenvalues),
+                ("fit", 6, config.edge_fit),
+                ("roughness", 1, config.roughness),
+            ):
+                if wanted:
+                    extra[name] = column
+                    column += size
+            layouts.append(Layout(cnc, **extra))
+        return layouts
 
 
 def cloud_roughness(smallest_ratios: np.ndarray) -> float:
