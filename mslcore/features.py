@@ -144,7 +144,7 @@ class Features:
             serialization=self.config.serialization,
             features=self.config.features,
             fit_columns=(3, 6),  # on the normals, then on the smooth normals
-            roughness=self.roughness,
+            roughness=self.roughness or 0.0,  # None without config.roughness: then unused
         )
 
     @property

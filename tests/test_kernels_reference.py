@@ -28,6 +28,25 @@ def test_descriptor_rows_equal_the_reference_kernels(features):
     )
 
 
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"eigenvalues": False, "roughness": False},
+        {"edge_fit": False, "features": ("cnc", "level")},
+        {"scales": (64, 24), "serialization": "value", "neighbourhood": "knn"},
+    ],
+)
+def test_descriptor_layouts_without_some_inputs_equal_the_reference(changes):
+    """Every scale's block where the config puts it, whichever inputs it leaves out, with the
+    scales in any order (each from the same pass over the largest neighbourhood)."""
+    config = DetectConfig(target_points=10_000).with_(**changes)
+    features = compute_features(benchmark_cloud(2_000, seed=5), config=config)
+    rows = slice(100, 900)
+    described = features.describe(rows)
+    assert described.shape == (800, features.width)
+    np.testing.assert_allclose(described, reference_describe(features, rows), rtol=1e-6, atol=1e-7)
+
+
 @pytest.mark.parametrize("serialization", ["distance", "value"])
 @pytest.mark.parametrize("sheet", ["grid", "fold"])
 def test_cnc_rows_equal_the_reference_on_tied_distances(serialization, sheet):
