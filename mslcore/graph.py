@@ -11,6 +11,12 @@ from scipy.spatial import cKDTree
 
 from mslcore.bounds import bounds
 
+#: Above this many times ``cell_k``, the mean number of points in the cell of a point (the
+#: sum of squared cell counts over n) reads as a crowded grid, and ``knn_query`` asks a k-d
+#: tree. Well-spread clouds read 0.4-1.2 (generated parts, scans, a 32-fold density ramp);
+#: at 20 the grid already took 1.8 times as long as the tree (BENCHMARKS.md, "A far stray").
+GRID_CROWDING = 8.0
+
 
 class LaplaceGraph(NamedTuple):
     """A symmetric k-NN graph.
@@ -130,6 +136,12 @@ def knn_query(
     else differs. The visiting order depends on the cells only, so a query for more neighbours
     with the same ``cell_k`` returns the smaller query's answer, ties included, in its first
     columns: one query can serve two consumers.
+
+    The cells are sized for points spread over the faces of their bounding box. Where they are
+    not (a stray point far off a part stretches the box, two parts lie far apart), the points
+    crowd into a few cells and every query would read most of the cloud; then the answer comes
+    from a k-d tree (whose order of equal distances is its own), in about the time the grid
+    takes on a well-spread cloud.
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
     n = len(points)
@@ -149,12 +161,24 @@ def knn_query(
     ids = (coords[:, 0] * dims[1] + coords[:, 1]) * dims[2] + coords[:, 2]
     order = np.argsort(ids, kind="stable")
     start = np.zeros(int(np.prod(dims)) + 1, dtype=np.int64)
-    np.cumsum(np.bincount(ids, minlength=len(start) - 1), out=start[1:])
+    counts = np.bincount(ids, minlength=len(start) - 1)
+    if float(counts @ counts) > GRID_CROWDING * cell_k * n:
+        return _tree_query(points, k)
+    np.cumsum(counts, out=start[1:])
+    del counts
     by_cell = points[order]  # each cell's points side by side: candidates read in sequence
     dist = np.empty((n, k))  # numpy's arrays are given huge pages: fewer first-touch faults
     index = np.empty((n, k), dtype=np.int64)
     _grid_knn(points, low, cell, dims, coords, start, order, by_cell, dist, index)
     return dist, index
+
+
+def _tree_query(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """``knn_query`` from a k-d tree (sliding midpoints: built in half the time)."""
+    dist, index = cKDTree(points, balanced_tree=False).query(
+        points, k=[*range(1, k + 1)], workers=-1
+    )
+    return dist, index.astype(np.int64, copy=False)
 
 
 @nb.njit(cache=True, parallel=True)

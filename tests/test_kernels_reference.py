@@ -166,6 +166,31 @@ def test_grid_knn_query_of_a_far_cluster_on_a_thin_grid_is_quick():
     np.testing.assert_array_equal(dist, cKDTree(points).query(points, k=20)[0])
 
 
+@pytest.mark.parametrize("far", ["stray", "second part"])
+def test_grid_knn_query_of_a_crowded_grid_is_quick_and_exact(far):
+    """A stray point 1,000 radii off a sphere, or a second sphere 50 radii away, stretches the
+    box: the grid's cells would hold the whole sphere and every query read all of it (on 100k
+    points, 32 neighbours, about 5 s, quadratic in n); the k-d tree answers in a fraction."""
+    import time
+
+    from scipy.spatial import cKDTree
+
+    from mslcore.graph import knn_query
+
+    sphere = np.random.default_rng(1).normal(size=(100_000, 3))
+    sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
+    if far == "stray":
+        points = np.vstack([sphere, [[1e3, 0.0, 0.0]]])
+    else:
+        points = np.vstack([sphere[::2], sphere[1::2] + 50.0])
+    knn_query(sphere[:2_000], 32)  # compiled (or loaded from numba's cache) before the clock
+    start = time.perf_counter()
+    dist, index = knn_query(points, 32)
+    assert time.perf_counter() - start < 2.0
+    np.testing.assert_array_equal(dist, cKDTree(points).query(points, k=32)[0])
+    assert index.dtype == np.int64 and index.shape == (len(points), 32)
+
+
 def test_bounds_are_numpys_minima_and_maxima_along_axis_0():
     from mslcore.bounds import bounding_extent, bounds
 
