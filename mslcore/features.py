@@ -37,6 +37,7 @@ NORMAL_NEIGHBOURS = 24  # the largest patch of the robust normals (normals.robus
 SURVEY_POINTS = 100_000  # points a tiled cloud's unit and roughness are measured on, at most
 SURVEY_HALO = 8.0  # survey windows' halo, in spacings: the smallest scale's rings and k-NN
 SURVEY_WINDOW = 4_096  # points per survey window of a cloud above SURVEY_POINTS
+SPACING_CAP_PERCENTILE = 99.9  # the spacing unit's areas are capped here (``spacing_unit``)
 _ROUGH_SAMPLE = 50_000  # points of the quick spacing estimate that sizes halos
 
 
@@ -217,9 +218,20 @@ def spacing_areas(distances: np.ndarray) -> np.ndarray:
 
 def estimated_spacing(distances: np.ndarray) -> float:
     """The nominal spacing h = sqrt(area / n) of BENCHMARK.md, estimated from k-NN distances
-    (self first) as the root of the mean ``spacing_areas``. Independent of the sampling
+    (self first) as ``spacing_unit`` of their ``spacing_areas``. Independent of the sampling
     pattern (the mean neighbour distance is ~0.5 h for random, ~0.9 h for blue noise)."""
-    return float(max(np.sqrt(spacing_areas(distances).mean()), 1e-12))
+    return spacing_unit(spacing_areas(distances))
+
+
+def spacing_unit(areas: np.ndarray) -> float:
+    """h = the root of the mean of ``areas`` (n,), each capped at their SPACING_CAP_PERCENTILE:
+    a few far, sparse points that the outlier test keeps (a group too large for strays: a far
+    wall's handful of returns) would otherwise own much of the cloud's area. 60 points spread
+    over 0.5 units, 1,000 units off a 100k-point part: h +37 % and 3,075 labels of the part
+    changed with the plain mean, 0.03 % and 5 with the cap. A cloud's sparsest 0.1 % are
+    capped: the scan set's far faces are sparse, and capping 0.5 % cost it 0.002 F1."""
+    cap = np.percentile(areas, SPACING_CAP_PERCENTILE)
+    return float(max(np.sqrt(np.minimum(areas, cap).mean()), 1e-12))
 
 
 class CloudScale(NamedTuple):
@@ -486,7 +498,7 @@ def survey_scale(
                 hood = knn_neighbourhoods(local, smallest)
             rows = slice(0, len(window))
             ratios.append(neighbourhood_eigenvalues(local, hood[0], rows)[:, 0])
-    unit = float(max(np.sqrt(np.concatenate(areas).mean()), 1e-12))
+    unit = spacing_unit(np.concatenate(areas))
     if not config.roughness:
         return CloudScale(unit, None, origin)
     roughness = 0.0 if n < ROUGHNESS_MIN_POINTS else cloud_roughness(np.concatenate(ratios))

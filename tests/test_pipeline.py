@@ -212,6 +212,26 @@ def test_estimated_spacing_is_the_nominal_spacing_whatever_the_sampling(sampling
     assert distances[:, 1].mean() < 0.95 * cloud.spacing
 
 
+def test_a_far_sparse_group_leaves_the_spacing_unit_alone():
+    """Eight points spread over a box as large as the part, 1,000 sizes off (a group the
+    outlier test would keep as a surface, under 0.1 % of the points): with the plain mean
+    area they would own about half the cloud's area."""
+    from scipy.spatial import cKDTree
+
+    from mslcore.features import estimated_spacing
+    from mslcore.training import synthetic as syn
+
+    mesh, segments = syn.make_mesh(SEED)
+    part = syn.sample_cloud(mesh, segments, 10_000, sampling="uniform", seed=2).points
+    size = float(np.ptp(part, axis=0).max())
+    far = 1_000 * size + np.random.default_rng(0).random((8, 3)) * size
+    alone, with_far = (
+        estimated_spacing(cKDTree(cloud).query(cloud, k=24)[0])
+        for cloud in (part, np.vstack([part, far]))
+    )
+    assert with_far == pytest.approx(alone, rel=0.01)
+
+
 def test_roughness_reads_the_noise_level(cloud):
     from mslcore.pipeline import compute_features
 
