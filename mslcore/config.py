@@ -157,7 +157,7 @@ class DetectConfig:
     )
     # Labels do not depend on it (``pipeline``). 1,000,000: a 1M-point cloud described whole
     # takes 8.6-8.8 s where two tiles took 13.3-14.1 s (no halo, plan or survey, and the outlier
-    # test's k-NN serves the graph) and peaks at 1.7 GB; at 10M, tiles of 1M and of 500k took
+    # test's k-NN serves the graph) and peaks at 1.3 GB; at 10M, tiles of 1M and of 500k took
     # the same time within the machine's swing (BENCHMARKS.md, "Whole up to 1M points"). The
     # service sets it per server.
     tile_points: int = option(
