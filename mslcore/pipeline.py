@@ -26,6 +26,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from mslcore.config import FEATURE_FIELDS, DetectConfig
+from mslcore.duplicates import find_copies
 from mslcore.errors import ErrorCode, InputError
 from mslcore.features import (
     CloudScale,
@@ -267,6 +268,16 @@ def screen_whole(
     return outliers, None if outliers.any() else frame
 
 
+def distinct_points(points: np.ndarray, normals: np.ndarray | None):
+    """(points, normals, copies): the points at distinct locations, their first copies' rows
+    in input order (``duplicates.find_copies``), and the ``Copies``; the arrays themselves and
+    None when every point is distinct."""
+    copies = find_copies(points)
+    if copies is None:
+        return points, normals, None
+    return *_subset(points, normals, copies.firsts), copies
+
+
 def inliers_of(outliers: np.ndarray | None) -> np.ndarray | None:
     """The indices of the points the network describes; None when that is every point."""
     if outliers is None or not outliers.any():
@@ -298,6 +309,10 @@ def detect(
     preview) and each point takes its nearest kept point's answer.
     """
     points, normals, config, model = prepare(points, normals, config, model)
+    distinct, distinct_normals, copies = distinct_points(points, normals)
+    if copies is not None:  # the distinct points described, every copy given its answer
+        answer = detect(distinct, distinct_normals, config, progress, model)
+        return answer.for_copies(points, copies.firsts, copies.of)
     scoring = scoring_for(config, model)
     stages = _Stages(progress)
     whole = len(points) <= config.tile_points and _preview_free(len(points), config)
@@ -387,6 +402,12 @@ def detect_bands(
     cloud is described whole (evaluation clouds are small; labels at any threshold need the
     whole graph) at full resolution unless ``config.target_points`` asks for a preview."""
     points, normals, config, model = prepare(points, normals, config, model)
+    distinct, distinct_normals, copies = distinct_points(points, normals)
+    if copies is not None:  # as in ``detect``: each copy read at its first copy's row
+        answer = detect_bands(distinct, distinct_normals, config, model)
+        return BandScores(
+            answer._rows, answer._row[copies.of], answer._adjacency, answer.min_points
+        )
     bands = ("standard", "thin") if model.has_thin else ("standard",)
     outliers, frame = screen_whole(points, config, whole=_preview_free(len(points), config))
     inliers = inliers_of(outliers)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -62,6 +62,19 @@ class Detection:
     @property
     def n_outliers(self) -> int:
         return 0 if self.outliers is None else int(np.count_nonzero(self.outliers))
+
+    def for_copies(self, points: np.ndarray, firsts: np.ndarray, of: np.ndarray) -> Detection:
+        """This detection of ``points[firsts]`` given to every point of ``points``: point i
+        takes the answer of row ``of[i]`` (``duplicates.Copies``)."""
+        return replace(
+            self,
+            points=points,
+            normals=self.normals[of],
+            sharpness=self.sharpness[of],
+            labels=self.labels[of],
+            outliers=None if self.outliers is None else self.outliers[of],
+            kept_indices=None if self.kept_indices is None else firsts[self.kept_indices],
+        )
 
     def outlier_flags(self, rows: slice = slice(None)) -> np.ndarray:
         """uint8 per point of ``rows``, 1 for an outlier: the column the written files carry."""

@@ -212,6 +212,35 @@ def test_estimated_spacing_is_the_nominal_spacing_whatever_the_sampling(sampling
     assert distances[:, 1].mean() < 0.95 * cloud.spacing
 
 
+def test_exact_copies_are_described_once_and_each_answered_as_its_first(cloud, detection):
+    """A cloud merged with itself (copies in another order) reads as the cloud alone, where
+    described as it is its labels would be noise (BENCHMARKS.md, "Exact copies", in "One walk
+    for every scale")."""
+    points, n = cloud.points, len(cloud.points)
+    twice = detect(np.vstack([points, points[::-1]]))
+    for answer in (twice.sharpness, twice.labels, twice.normals):
+        half = answer[:n]
+        np.testing.assert_array_equal(answer[n:], half[::-1])
+    np.testing.assert_array_equal(twice.sharpness[:n], detection.sharpness)
+    np.testing.assert_array_equal(twice.labels[:n], detection.labels)
+    assert twice.n_points == 2 * n and twice.network_points == 2 * n
+
+
+def test_find_copies_finds_every_copy_and_the_first_of_each():
+    from mslcore.duplicates import find_copies
+
+    rng = np.random.default_rng(0)
+    grid = np.stack(np.meshgrid(*[np.arange(40.0) * 0.5] * 3), axis=-1).reshape(-1, 3)
+    assert find_copies(grid) is None  # equal coordinates, distinct rows
+    picks = rng.integers(0, len(grid), 500)
+    merged = np.vstack([grid, grid[picks], grid[picks[:7]]])
+    copies = find_copies(merged)
+    np.testing.assert_array_equal(merged[copies.firsts[copies.of]], merged)
+    _, first = np.unique(merged, axis=0, return_index=True)
+    np.testing.assert_array_equal(copies.firsts, np.sort(first))
+    np.testing.assert_array_equal(copies.firsts, np.arange(len(grid)))
+
+
 def test_a_far_sparse_group_leaves_the_spacing_unit_alone():
     """Eight points spread over a box as large as the part, 1,000 sizes off (a group the
     outlier test would keep as a surface, under 0.1 % of the points): with the plain mean

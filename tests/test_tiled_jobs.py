@@ -45,6 +45,9 @@ def test_tiles_spread_over_two_workers_and_the_labels_equal_mslnet_detect(tiled,
 
     _, _, client = tiled
     points, stray = with_strays(generated_part(90_000, seed=3), 200, seed=3)
+    copied = np.random.default_rng(3).choice(len(points), 3_000, replace=False)
+    points = np.concatenate([points, points[copied]])  # part of the scan merged in twice
+    stray = np.concatenate([stray, stray[copied]])
     job = wait_for_job(client, submit(client, points), timeout=240)
     assert job["state"] == "succeeded", job
     tiles = job["tiles"]
@@ -60,6 +63,8 @@ def test_tiles_spread_over_two_workers_and_the_labels_equal_mslnet_detect(tiled,
     # the outliers were flagged once for the whole cloud, left out of the tiles, put back
     assert np.array_equal(result["outlier"].astype(bool), alone.outliers)
     assert job["n_outliers"] == alone.n_outliers and (alone.outliers & stray).sum() >= 150
+    # each copy described once, in the tiles of its first, and answered alike
+    assert np.array_equal(result["sharpness"][-3_000:], result["sharpness"][copied])
 
 
 def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(tiled):

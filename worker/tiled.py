@@ -168,21 +168,28 @@ class TiledJobs:
 
     def plan(self, record: JobRecord, cloud, me: str, progress, read_s: float) -> None:
         """Step 1: plan the cloud, write ``work/``, queue its tiles."""
-        from mslcore.pipeline import inliers_of, plan_cloud, prepare, screen_outliers
+        from mslcore.pipeline import (
+            distinct_points,
+            inliers_of,
+            plan_cloud,
+            prepare,
+            screen_outliers,
+        )
 
         config, model, *_ = self._scoring(record)
         prepare(cloud.points, cloud.normals, config, model)  # the input checks detect makes
         progress("planning", 0.0)
         start = time.perf_counter()
-        outliers = screen_outliers(cloud.points, config)
+        points, normals, _ = distinct_points(cloud.points, cloud.normals)
+        outliers = screen_outliers(points, config)
         inliers = inliers_of(outliers)
-        planned_points = cloud.points if inliers is None else cloud.points[inliers]
+        planned_points = points if inliers is None else points[inliers]
         plan = plan_cloud(planned_points, config=config)
         del planned_points
         planned = time.perf_counter()
-        normals = cloud.normals if config.normals in ("input", "auto") else None
+        normals = normals if config.normals in ("input", "auto") else None
         folder = self.storage.work_dir(record.id)
-        for name in write_plan(folder, cloud.points, normals, plan, outliers):
+        for name in write_plan(folder, points, normals, plan, outliers):
             self.storage.share(self.storage.key(record.id, f"work/{name}"))
         timings = {
             "read": round(read_s, 4),
@@ -348,7 +355,7 @@ class TiledJobs:
         """Step 3: every tile's answers in input order, less specks; returns (cloud, detection,
         seconds spent reading)."""
         from mslcore import io
-        from mslcore.pipeline import ScoreAssembly, finish_detection
+        from mslcore.pipeline import ScoreAssembly, distinct_points, finish_detection
 
         progress("assembling", 0.0)
         scoring = self._scoring(record)
@@ -366,7 +373,10 @@ class TiledJobs:
             )
             progress("assembling", (t + 1) / total)
         scores = assembly.result(unit=unit)
-        detection = finish_detection(cloud.points, scores, scoring, outliers=outliers)
+        points, _, copies = distinct_points(cloud.points, None)  # as the plan found them
+        detection = finish_detection(points, scores, scoring, outliers=outliers)
+        if copies is not None:
+            detection = detection.for_copies(cloud.points, copies.firsts, copies.of)
         planner = {f"planner_{stage}": s for stage, s in record.timings.items()}
         detection.timings = {**planner, **assembly.timings, **detection.timings}
         return cloud, detection, read_s

@@ -1,0 +1,69 @@
+"""Exact duplicate points: each location described once, every copy given its answer.
+
+Merged scans and re-exported files often hold a point twice or more (LAStools ships
+``lasduplicate`` for it). No neighbourhood the network learned from holds a copy: on a 50k-point
+part with every point doubled, F1 fell from 0.941 to 0.115, and with eight copies to 0.000, a
+quarter of the points flagged as strays. So ``detect`` describes the distinct points only and
+gives every copy its first copy's answer.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = ["Copies", "find_copies"]
+
+_C1, _C2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
+
+
+def _mix(a: np.ndarray) -> np.ndarray:
+    """splitmix64's finaliser, in place on a uint64 array: every input bit moves every output
+    bit (the coordinates of generated or scanned clouds share long runs of equal bits)."""
+    a ^= a >> np.uint64(30)
+    a *= _C1
+    a ^= a >> np.uint64(27)
+    a *= _C2
+    a ^= a >> np.uint64(31)
+    return a
+
+
+class Copies(NamedTuple):
+    """Which points repeat another.
+
+    firsts : (m,) int64, ascending, the first point (in input order) at each distinct location.
+    of : (n,) int64, per point the position in ``firsts`` of its location's first point.
+    """
+
+    firsts: np.ndarray
+    of: np.ndarray
+
+
+def find_copies(points: np.ndarray) -> Copies | None:
+    """The exact copies among ``points`` (n, 3) float64 (bit for bit equal rows), or None when
+    every point is distinct.
+
+    One 64-bit hash per row, sorted: where no two hashes agree no two rows do (about 50 ms for
+    1M points). Where some agree, the rows of equal hashes are compared; should two differ
+    (a collision), ``np.unique`` of the rows decides."""
+    rows = np.ascontiguousarray(points, dtype=np.float64).view(np.uint64).reshape(-1, 3)
+    with np.errstate(over="ignore"):
+        key = _mix(rows[:, 0].copy())
+        key = _mix(key ^ rows[:, 1])
+        key = _mix(key ^ rows[:, 2])
+    if not (np.diff(np.sort(key)) == 0).any():
+        return None
+    order = np.argsort(key, kind="stable")  # equal keys keep input order: first copy first
+    same = key[order[1:]] == key[order[:-1]]
+    if not (rows[order[1:][same]] == rows[order[:-1][same]]).all():
+        _, first, of = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+        first = first[of.ravel()]
+    else:
+        starts = np.concatenate([[True], ~same])
+        first = np.empty(len(rows), dtype=np.int64)
+        first[order] = order[starts][np.cumsum(starts) - 1]
+    firsts = np.flatnonzero(first == np.arange(len(rows)))
+    if len(firsts) == len(rows):
+        return None
+    return Copies(firsts, np.searchsorted(firsts, first))
