@@ -29,6 +29,8 @@ class Detection:
         saw), or None where unknown; ``trace_curves`` works in it.
     outliers : (n,) bool, the stray points left out (``DetectConfig.outlier_ratio``), or None
         when none was looked for.
+    n_copies : how many points repeat an earlier point exactly; each was answered as that
+        point (``mslcore.duplicates``).
     """
 
     points: np.ndarray
@@ -44,6 +46,7 @@ class Detection:
     tiles: int = 1
     spacing: float | None = None
     outliers: np.ndarray | None = None
+    n_copies: int = 0
 
     @property
     def network_points(self) -> int:
@@ -74,6 +77,7 @@ class Detection:
             labels=self.labels[of],
             outliers=None if self.outliers is None else self.outliers[of],
             kept_indices=None if self.kept_indices is None else firsts[self.kept_indices],
+            n_copies=len(points) - len(firsts),
         )
 
     def outlier_flags(self, rows: slice = slice(None)) -> np.ndarray:

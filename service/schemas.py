@@ -78,6 +78,9 @@ class Job(BaseModel):
     n_points: int | None
     n_sharp: int | None
     n_outliers: int | None = Field(None, description="stray points flagged as outliers")
+    n_copies: int | None = Field(
+        None, description="points repeating an earlier point exactly, each answered as it"
+    )
     timings: dict[str, float] = Field(description="seconds per stage")
     error: ErrorDetail | None
     created_at: str | None

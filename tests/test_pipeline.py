@@ -224,6 +224,10 @@ def test_exact_copies_are_described_once_and_each_answered_as_its_first(cloud, d
     np.testing.assert_array_equal(twice.sharpness[:n], detection.sharpness)
     np.testing.assert_array_equal(twice.labels[:n], detection.labels)
     assert twice.n_points == 2 * n and twice.network_points == 2 * n
+    assert twice.n_copies == n and detection.n_copies == 0
+    from mslcore.io import detection_summary
+
+    assert detection_summary(twice, include_sharpness=False)["n_copies"] == n
 
 
 def test_find_copies_finds_every_copy_and_the_first_of_each():

@@ -65,6 +65,7 @@ def test_tiles_spread_over_two_workers_and_the_labels_equal_mslnet_detect(tiled,
     assert job["n_outliers"] == alone.n_outliers and (alone.outliers & stray).sum() >= 150
     # each copy described once, in the tiles of its first, and answered alike
     assert np.array_equal(result["sharpness"][-3_000:], result["sharpness"][copied])
+    assert job["n_copies"] == alone.n_copies == 3_000
 
 
 def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(tiled):

@@ -117,6 +117,7 @@ class JobRecord(BaseModel):
     n_points: int | None = None
     n_sharp: int | None = None
     n_outliers: int | None = None
+    n_copies: int | None = None
     timings: dict[str, float] = Field(default_factory=dict)
     error: JobError | None = None
     created_at: float
@@ -207,6 +208,7 @@ def public_record(record: JobRecord) -> dict:
         "n_points": record.n_points,
         "n_sharp": record.n_sharp,
         "n_outliers": record.n_outliers,
+        "n_copies": record.n_copies,
         "timings": record.timings,
         "error": record.error.model_dump() if record.error else None,
         "created_at": iso_time(record.created_at),

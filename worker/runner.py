@@ -293,6 +293,7 @@ class JobRunner:
             n_points=detection.n_points,
             n_sharp=detection.n_sharp,
             n_outliers=detection.n_outliers,
+            n_copies=detection.n_copies,
             timings={k: round(v, 4) for k, v in timings.items()},
             results=formats,
         )

@@ -177,6 +177,7 @@ def _run_detect(args) -> int:
             print(
                 f"{source} -> {target}: {result.n_sharp} of {result.n_points} points sharp "
                 + (f"and {result.n_outliers} outliers " if result.n_outliers else "")
+                + (f"({result.n_copies} exact copies, answered alike) " if result.n_copies else "")
                 + f"(threshold {result.threshold:.3f}, {total:.2f} s)"
                 + (f"; {curves_target}" if curves_target else ""),
                 file=sys.stderr,

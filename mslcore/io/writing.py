@@ -58,7 +58,7 @@ def write_detection(
 
     PLY: x y z (float32 when lossless, else float64), the input's other properties in input order,
     then ``nx ny nz`` float32 (the detection's normals), ``sharp`` uchar 0/1, ``sharpness``
-    float32 and ``outlier`` uchar 0/1. JSON: n_points, n_sharp, n_outliers, threshold, band,
+    float32 and ``outlier`` uchar 0/1. JSON: n_points, n_sharp, n_outliers, n_copies, threshold, band,
     min_feature_points, network_points (every point at full resolution, fewer for a preview),
     tiles, sharp_indices, outlier_indices, sharpness, timings, model, mslnet_version. NPZ:
     points, normals, sharp (uint8), sharpness (float32), outlier (uint8). LAS/LAZ (LAS input
@@ -106,6 +106,7 @@ def detection_summary(detection: Detection, *, include_sharpness: bool = True) -
         "n_points": detection.n_points,
         "n_sharp": detection.n_sharp,
         "n_outliers": detection.n_outliers,
+        "n_copies": detection.n_copies,
         "threshold": float(detection.threshold),
         "band": detection.band,
         "min_feature_points": detection.min_feature_points,

@@ -161,7 +161,8 @@ function updateRow(row, job) {
   set('.error', job.error ? `${job.error.code}: ${job.error.message}` : '');
   const band = job.parameters.band === 'thin' ? ' (thin)' : '';
   const sharp = job.n_sharp == null ? '' : `, ${job.n_sharp.toLocaleString()} sharp${band}`
-    + (job.n_outliers ? `, ${job.n_outliers.toLocaleString()} outliers` : '');
+    + (job.n_outliers ? `, ${job.n_outliers.toLocaleString()} outliers` : '')
+    + (job.n_copies ? `, ${job.n_copies.toLocaleString()} exact copies` : '');
   set('.points', job.n_points == null ? '' : `${job.n_points.toLocaleString()}${sharp}`);
   set('.state', job.state);
   set('.stage', ACTIVE.has(job.state) ? job.stage || '' : '');
