@@ -5,9 +5,11 @@ until it holds at least s points (the centre excluded); the last wavefront is th
 random to exactly s. One walk serves every scale: the scales are thinned in ascending order,
 and a scale ending in the same wavefront as a smaller one goes on with its random picks, so
 each neighbourhood is the first s entries of the largest (one (n, S) array holds them all, and
-a size's set of neighbours does not depend on the other sizes asked for). Each point carries a key (by default its index; the pipeline passes its index
-in the input cloud): a wavefront visits neighbours in key order and the random choices come from a
-hash of (seed, centre key), so the result depends on the graph and the keys alone, not on how the
+a size's set of neighbours does not depend on the other sizes asked for).
+
+Each point carries a key (by default its index; the pipeline passes its index in the input
+cloud): a wavefront visits neighbours in key order and the random choices come from a hash of
+(seed, centre key), so the result depends on the graph and the keys alone, not on how the
 points are numbered or on the thread count. That is what lets a tile of a large cloud, numbered
 its own way, find exactly the neighbourhoods the whole cloud would.
 """

@@ -58,9 +58,10 @@ def write_detection(
 
     PLY: x y z (float32 when lossless, else float64), the input's other properties in input order,
     then ``nx ny nz`` float32 (the detection's normals), ``sharp`` uchar 0/1, ``sharpness``
-    float32 and ``outlier`` uchar 0/1. JSON: n_points, n_sharp, n_outliers, n_copies, threshold, band,
-    min_feature_points, network_points (every point at full resolution, fewer for a preview),
-    tiles, sharp_indices, outlier_indices, sharpness, timings, model, mslnet_version. NPZ:
+    float32 and ``outlier`` uchar 0/1. JSON: n_points, n_sharp, n_outliers, n_copies,
+    threshold, band, min_feature_points, network_points (every point at full resolution, fewer
+    for a preview), tiles, sharp_indices, outlier_indices, sharpness, timings, model,
+    mslnet_version. NPZ:
     points, normals, sharp (uint8), sharpness (float32), outlier (uint8). LAS/LAZ (LAS input
     only): the input's records, point format, scale and offset, extra-bytes dimensions
     ``sharpness`` (float32) and ``outlier`` (uint8), sharp points classified ``sharp_class``
