@@ -192,6 +192,11 @@ class BandScores:
         size = self.min_points[band] if min_points is None else min_points
         return self._per_point(drop_specks(self._adjacency, self._rows[band] >= threshold, size))
 
+    def for_copies(self, of: np.ndarray) -> BandScores:
+        """These scores of the distinct points given to every point: point i reads the row of
+        distinct point ``of[i]`` (``duplicates.Copies``)."""
+        return BandScores(self._rows, self._row[of], self._adjacency, self.min_points)
+
     def group_sizes(self, band: str, threshold: float) -> np.ndarray:
         """Per input point, the size of its group of detections at ``threshold`` (0: none):
         the labels at any speck size m are ``sizes >= max(m, 1)``, from one pass."""
@@ -306,7 +311,8 @@ def detect(
     At full resolution (``config.target_points`` None, the default) every point is answered
     where it lies (by the network, or 0 where its neighbourhood is flat: ``mslcore.flatness``);
     with ``target_points`` the cloud is first simplified to about that many points (a quick
-    preview) and each point takes its nearest kept point's answer.
+    preview) and each point takes its nearest kept point's answer. Exact copies of a point are
+    described once and take its answer (``mslcore.duplicates``).
     """
     points, normals, config, model = prepare(points, normals, config, model)
     distinct, distinct_normals, copies = distinct_points(points, normals)
@@ -404,10 +410,7 @@ def detect_bands(
     points, normals, config, model = prepare(points, normals, config, model)
     distinct, distinct_normals, copies = distinct_points(points, normals)
     if copies is not None:  # as in ``detect``: each copy read at its first copy's row
-        answer = detect_bands(distinct, distinct_normals, config, model)
-        return BandScores(
-            answer._rows, answer._row[copies.of], answer._adjacency, answer.min_points
-        )
+        return detect_bands(distinct, distinct_normals, config, model).for_copies(copies.of)
     bands = ("standard", "thin") if model.has_thin else ("standard",)
     outliers, frame = screen_whole(points, config, whole=_preview_free(len(points), config))
     inliers = inliers_of(outliers)

@@ -228,6 +228,12 @@ def test_exact_copies_are_described_once_and_each_answered_as_its_first(cloud, d
     from mslcore.io import detection_summary
 
     assert detection_summary(twice, include_sharpness=False)["n_copies"] == n
+    from mslcore.pipeline import detect_bands
+
+    bands = detect_bands(np.vstack([points, points[::-1]]))
+    np.testing.assert_array_equal(bands.probability["standard"][:n], detection.sharpness)
+    labels = bands.labels("standard", detection.threshold)
+    np.testing.assert_array_equal(labels[n:], labels[:n][::-1])
 
 
 def test_find_copies_finds_every_copy_and_the_first_of_each():
