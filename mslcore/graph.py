@@ -159,13 +159,12 @@ def knn_query(
     dims = np.minimum((span / cell).astype(np.int64) + 1, 1 << 20)
     coords = np.minimum(((points - low) / cell).astype(np.int64), dims - 1)
     ids = (coords[:, 0] * dims[1] + coords[:, 1]) * dims[2] + coords[:, 2]
-    order = np.argsort(ids, kind="stable")
-    start = np.zeros(int(np.prod(dims)) + 1, dtype=np.int64)
-    counts = np.bincount(ids, minlength=len(start) - 1)
+    counts = np.bincount(ids, minlength=int(np.prod(dims)))
     if float(counts @ counts) > GRID_CROWDING * cell_k * n:
         return _tree_query(points, k)
+    order = np.argsort(ids, kind="stable")
+    start = np.zeros(len(counts) + 1, dtype=np.int64)
     np.cumsum(counts, out=start[1:])
-    del counts
     by_cell = points[order]  # each cell's points side by side: candidates read in sequence
     dist = np.empty((n, k))  # numpy's arrays are given huge pages: fewer first-touch faults
     index = np.empty((n, k), dtype=np.int64)
