@@ -5,7 +5,8 @@ A cloud of at most ``DetectConfig.tile_points`` points is described whole. A lar
 into k-d tiles (``mslcore.tiles``); its spacing unit and roughness are measured once
 (``survey_scale``) and frozen; each tile is described with a halo wide enough that every core
 point sees what it would see in the whole cloud (checked on every tile from the neighbourhoods
-actually found, and the halo grown where a point needs more); probabilities and normals are
+actually found, and the halo grown where a point needs more, up to a limit past which a point
+is taken to lie far from everything); probabilities and normals are
 scattered into input order, with the graph edges that leave sharp points, so that the speck
 filter can run over the whole cloud and count groups that cross tile borders whole.
 
@@ -58,6 +59,11 @@ CHUNK_ROWS = 16_384  # descriptor rows per inference batch (~65 MB at the defaul
 HALO_SPACINGS = 24.0
 HALO_GROWTH = 1.15  # a halo found too narrow is regrown to this times the reach it lacked
 HALO_TRIES = 3  # descriptions of one tile at most (the last is kept whatever its reach)
+#: a halo never grows past this times the first. A core point whose dependence reaches further
+#: lies far from everything (a stray the outlier test keeps, one of a fog of them: clean parts
+#: reach at most 0.9 times the first halo) and is described with the halo the others need, so
+#: that one such point cannot pull most of a cloud into a tile (memory stays set by tile size).
+HALO_LIMIT = 4.0
 
 
 def sharp_edges(adjacency, rows: np.ndarray, names: np.ndarray | None = None) -> np.ndarray:
@@ -110,13 +116,15 @@ class CloudPlan(NamedTuple):
 class TileScores(NamedTuple):
     """One tile's answers, for its core points only (``point``: their input indices, in the
     tile's row order): each band's probability, the normals, the graph edges leaving its points
-    sharp at the threshold (input indices), and the seconds per stage."""
+    sharp at the threshold (input indices), the seconds per stage, and the halo the answers
+    were described with (0 for a cloud described whole)."""
 
     point: np.ndarray
     probability: dict[str, np.ndarray]
     normals: np.ndarray
     edges: np.ndarray
     timings: dict[str, float]
+    halo: float
 
 
 def scored_rows(features: Features) -> np.ndarray:
@@ -183,7 +191,8 @@ def score_tile(
 ) -> TileScores:
     """Describe and classify tile ``t`` of ``plan`` with a halo that holds what its core
     depends on: ``plan.halo`` first, then, while some core point's dependence reaches past it
-    (``halo_needed``), a wider one (at most HALO_TRIES descriptions; the last is kept).
+    (``halo_needed``), a wider one (at most HALO_TRIES descriptions, the last kept; never wider
+    than HALO_LIMIT times the first, and core points reaching further do not widen it).
 
     ``points`` may be the cloud in another row order (e.g. tile by tile, so that a tile reads a
     contiguous part of a file): then ``keys`` (n,) gives each row's input index and ``plan`` is
@@ -193,8 +202,9 @@ def score_tile(
     """
     config = scoring.config
     halo, m = plan.halo, len(plan.tiles.core(t))
+    limit = HALO_LIMIT * plan.halo
     stages = _Stages(None)  # a stage begun again adds to its time: every try counts
-    for _ in range(HALO_TRIES):
+    for tries in range(1, HALO_TRIES + 1):
         ids = tile_region(points, plan.tiles, t, halo, cells=plan.cells)
         if keys is not None:  # the halo in input order, as in the cloud's own row order
             ids[m:] = ids[m:][np.argsort(keys[ids[m:]], kind="stable")]
@@ -208,10 +218,12 @@ def score_tile(
             n_core=m,
             scale=plan.scale,
         )
-        needed = halo_needed(points[ids[features.order[:m]]], core_reach(features), plan.tiles, t)
-        if needed <= halo:
+        reach = core_reach(features)
+        reach[reach > limit] = 0.0  # far from everything: takes what the others need
+        needed = halo_needed(points[ids[features.order[:m]]], reach, plan.tiles, t)
+        if needed <= halo or tries == HALO_TRIES:
             break
-        halo = needed * HALO_GROWTH
+        halo = min(needed * HALO_GROWTH, limit)
     if report is not None:
         report(0.3)
     rows, spent = _score_rows(
@@ -226,6 +238,7 @@ def score_tile(
         normals=features.normals[:m].astype(np.float32),
         edges=sharp_edges(features.adjacency, sharp_rows, point_of_row),
         timings={**stages.timings, **spent},
+        halo=halo,
     )
 
 
@@ -306,6 +319,7 @@ def score_cloud(
                 features.normals,
                 sharp_edges(features.adjacency, sharp_rows, features.order),
                 {},
+                0.0,
             )
         )
         return assembly.result(unit=features.unit)

@@ -188,3 +188,33 @@ def test_a_tile_scores_the_same_from_the_cloud_stored_tile_by_tile(nonuniform_pa
         assert np.array_equal(direct.point, from_file.point)
         assert np.array_equal(direct.probability["standard"], from_file.probability["standard"])
         assert np.array_equal(direct.edges, from_file.edges)
+
+
+def test_a_point_far_from_everything_does_not_widen_its_tiles_halo():
+    """A stray the outlier test keeps (here: the test is off) depends on points across the
+    cloud. Its tile is still described once, with the halo its other points need, and no halo
+    grows past HALO_LIMIT times the first: one such point would otherwise pull most of a cloud
+    into one tile. The other points' labels stay those of the whole-cloud run."""
+    from mslcore.pipeline import Scoring, plan_cloud, runtime, score_tile
+    from mslcore.scoring import HALO_LIMIT
+
+    mesh, segments = make_mesh(5)
+    part = sample_cloud(mesh, segments, 30_000, sampling="uniform", seed=5).points
+    low, high = part.min(axis=0), part.max(axis=0)
+    stray = high + 0.3 * (high - low)
+    points = np.vstack([part, stray])
+    config, model = runtime(DetectConfig(tile_points=8_000, outlier_ratio=None))
+    plan = plan_cloud(points, config=config)
+    assert plan.tiles.n_tiles >= 4
+    home = next(t for t in range(plan.tiles.n_tiles) if len(points) - 1 in plan.tiles.core(t))
+    scoring = Scoring(config, model, ("standard",), model.threshold)
+    tile = score_tile(points, None, plan, home, scoring)
+    assert tile.halo == plan.halo
+    assert all(
+        score_tile(points, None, plan, t, scoring).halo <= HALO_LIMIT * plan.halo
+        for t in range(plan.tiles.n_tiles)
+    )
+    whole = detect(points, config=DetectConfig(outlier_ratio=None))
+    tiled = detect(points, config=DetectConfig(tile_points=8_000, outlier_ratio=None))
+    assert tiled.tiles == plan.tiles.n_tiles
+    assert np.mean(tiled.labels[:-1] == whole.labels[:-1]) >= 0.999

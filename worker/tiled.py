@@ -129,6 +129,7 @@ def write_tile(folder: Path, t: int, tile) -> None:
         normals=tile.normals,
         edges=tile.edges,
         timings=json.dumps(tile.timings),
+        halo=tile.halo,
         **arrays,
     )
     os.replace(tmp, folder / f"tile-{t}.npz")
@@ -149,6 +150,7 @@ def read_tile(path: Path):
             saved["normals"],
             saved["edges"],
             json.loads(str(saved["timings"])),
+            float(saved["halo"]) if "halo" in saved.files else float("nan"),  # older writers
         )
 
 
