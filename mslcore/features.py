@@ -27,7 +27,7 @@ from mslcore.descriptors import (
     neighbourhood_eigenvalues,
 )
 from mslcore.din import din_neighbourhoods, knn_neighbourhoods
-from mslcore.graph import knn_query, laplace_graph
+from mslcore.graph import knn_query, knn_subset, laplace_graph
 from mslcore.morton import spatial_order
 from mslcore.normals import estimate_normals, pca_normals, robust_and_pca_normals
 from mslcore.tiles import TilePlan, plan_tiles, tile_region
@@ -299,6 +299,27 @@ def cloud_frame(
     rows -= origin
     width = min(n, knn_width(config))
     return Frame(order, rows, list(knn_query(rows, min(n, max(width, k)), cell_k=width)))
+
+
+def subset_frame(
+    frame: Frame, kept: np.ndarray, points: np.ndarray, *, config: DetectConfig
+) -> Frame:
+    """The frame of a cloud's points ``kept`` ((m,) increasing indices into the frame's cloud,
+    m >= 1; ``points`` (m, 3) those points), made from the whole cloud's frame (``n_core`` all
+    of it, as ``cloud_frame`` makes it): their rows in the same order, relative to the centre of
+    their own bounding box as ``cloud_frame(points)`` would lay them out, each row's k-NN the
+    cloud's less the points left out (``graph.knn_subset``): a point flagged after the query
+    costs no second query. Empties ``frame.knn``."""
+    position = np.full(len(frame.order), -1, dtype=np.int64)
+    position[kept] = np.arange(len(kept))
+    at = position[frame.order]  # each row's point in the subset, -1 where left out
+    order = at[at >= 0]
+    rows = np.take(np.asarray(points, dtype=np.float64), order, axis=0)
+    rows -= bounding_centre(points)
+    width = min(len(order), knn_width(config))
+    knn = knn_subset(rows, tuple(frame.knn), np.flatnonzero(at >= 0), width)
+    frame.knn.clear()
+    return Frame(order, rows, list(knn))
 
 
 def compute_features(

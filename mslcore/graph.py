@@ -123,11 +123,11 @@ def _merge_rows(starts, columns, lengths):
 
 
 def knn_query(
-    points: np.ndarray, k: int, *, cell_k: int | None = None
+    points: np.ndarray, k: int, *, cell_k: int | None = None, rows: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """The k nearest neighbours of every point (itself first), as
     ``cKDTree(points).query(points, k)`` returns them: (n, k) float64 distances, ascending, and
-    (n, k) int64 indices.
+    (n, k) int64 indices; with ``rows`` ((m,) int), of those points only: (m, k) each.
 
     A uniform grid of cells about as wide as the ``cell_k``-th neighbour's distance (default:
     the k-th), searched shell by shell around each point's cell until no closer point can
@@ -160,24 +160,88 @@ def knn_query(
     coords = np.minimum(((points - low) / cell).astype(np.int64), dims - 1)
     ids = (coords[:, 0] * dims[1] + coords[:, 1]) * dims[2] + coords[:, 2]
     counts = np.bincount(ids, minlength=int(np.prod(dims)))
+    queries = points if rows is None else points[rows]
     if float(counts @ counts) > GRID_CROWDING * cell_k * n:
-        return _tree_query(points, k)
+        return _tree_query(points, k, queries)
     order = np.argsort(ids, kind="stable")
     start = np.zeros(len(counts) + 1, dtype=np.int64)
     np.cumsum(counts, out=start[1:])
     by_cell = points[order]  # each cell's points side by side: candidates read in sequence
-    dist = np.empty((n, k))  # numpy's arrays are given huge pages: fewer first-touch faults
-    index = np.empty((n, k), dtype=np.int64)
-    _grid_knn(points, low, cell, dims, coords, start, order, by_cell, dist, index)
+    dist = np.empty((len(queries), k))  # numpy's arrays get huge pages: fewer first touches
+    index = np.empty((len(queries), k), dtype=np.int64)
+    cells = coords if rows is None else coords[rows]
+    _grid_knn(queries, low, cell, dims, cells, start, order, by_cell, dist, index)
     return dist, index
 
 
-def _tree_query(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def _tree_query(points: np.ndarray, k: int, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``knn_query`` from a k-d tree (sliding midpoints: built in half the time)."""
     dist, index = cKDTree(points, balanced_tree=False).query(
-        points, k=[*range(1, k + 1)], workers=-1
+        queries, k=[*range(1, k + 1)], workers=-1
     )
     return dist, index.astype(np.int64, copy=False)
+
+
+def knn_subset(
+    points: np.ndarray, knn: tuple[np.ndarray, np.ndarray], kept: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The k-NN of a subset of a cloud among itself, from the whole cloud's k-NN: what
+    ``knn_query(points, k, cell_k=k)`` answers, without a query where it can be helped, and in
+    the whole cloud's arrays (no second k-NN in memory).
+
+    Parameters
+    ----------
+    points : (m, 3) float
+        The subset's points (the cloud's points ``kept``, in that order).
+    knn : (distances, indices), (n, >= k) each
+        The whole cloud's k-NN (``knn_query``'s, itself first). Overwritten: the answer is
+        their first m rows' first k columns.
+    kept : (m,) int
+        The cloud's points in the subset, increasing.
+    k : int
+        Neighbours per point, 1 <= k <= m.
+
+    Returns
+    -------
+    (m, k) float64 distances, (m, k) int64 indices into ``points``
+        Each point's neighbours in the cloud, less the points left out, renumbered; a point
+        left with fewer than k of them (it lost more than the spare columns) is queried
+        again among the subset. The same nearest sets, so the same answers but for the order
+        of equal distances.
+    """
+    kept = np.asarray(kept, dtype=np.int64)
+    distances, indices = knn
+    if not (np.diff(kept) > 0).all():
+        raise ValueError("kept must be increasing")
+    position = np.full(len(distances), -1, dtype=np.int64)
+    position[kept] = np.arange(len(kept))
+    short = np.empty(len(kept), dtype=np.bool_)
+    _keep_neighbours(distances, indices, kept, position, k, short)
+    dist, index = distances[: len(kept), :k], indices[: len(kept), :k]
+    if short.any():
+        again = np.flatnonzero(short)
+        dist[again], index[again] = knn_query(points, k, cell_k=k, rows=again)
+    return dist, index
+
+
+@nb.njit(cache=True)
+def _keep_neighbours(distances, indices, kept, position, k, short):
+    """Row r of ``distances``, ``indices`` becomes point kept[r]'s first k neighbours that
+    are kept (renumbered); ``short[r]``: it has fewer. In place, rows in increasing order:
+    row r reads row kept[r] >= r, and what it overwrites was read already (by the row r' <= r
+    with kept[r'] = r, if any). A sequential loop, so that this holds."""
+    for r in range(len(kept)):
+        row = kept[r]
+        found = 0
+        for c in range(indices.shape[1]):  # column c is read before column found <= c is written
+            j = position[indices[row, c]]
+            if j >= 0:
+                distances[r, found] = distances[row, c]
+                indices[r, found] = j
+                found += 1
+                if found == k:
+                    break
+        short[r] = found < k
 
 
 @nb.njit(cache=True, parallel=True)

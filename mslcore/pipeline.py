@@ -11,9 +11,9 @@ never sharp.
 
 A cloud of at most ``DetectConfig.tile_points`` points is described whole, a larger one in
 k-d tiles with checked halos (``mslcore.scoring``). A whole cloud's outlier test reads the
-k-NN that its features query anyway (``features.cloud_frame``): when no point is flagged (a
-clean cloud) nothing is queried twice; when some are, the other points are described afresh,
-exactly as a cloud without them.
+k-NN that its features query anyway (``features.cloud_frame``), and the other points' k-NN
+is that query's less the outliers (``features.subset_frame``): nothing is queried twice, and
+the other points are described as a cloud without the outliers would be.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ from mslcore.features import (
     compute_features,
     core_reach,
     rough_spacing,
+    subset_frame,
     survey_scale,
 )
 from mslcore.io import validate_points
@@ -258,9 +259,10 @@ def screen_whole(
 
     With ``whole`` (the cloud will be described whole, no preview) the test reads the k-NN of
     ``features.cloud_frame``, widened to the test's OUTLIER_CONTEXT + 1 neighbours (its time
-    counts as "outliers"): the frame is returned when no point is flagged, so the features reuse it
-    (their "graph" stage is then the graph alone); else None, and the other points are
-    described afresh. Otherwise ``screen_outliers``, and no frame.
+    counts as "outliers"), and the frame of the points not flagged is returned, their k-NN read
+    from the same query (``features.subset_frame``), so the features reuse it (their "graph"
+    stage is then the graph alone); None when too few points are left to describe. Otherwise
+    ``screen_outliers``, and no frame.
     """
     if config.outlier_ratio is None or not whole:
         return screen_outliers(points, config, stages), None
@@ -269,8 +271,12 @@ def screen_whole(
     frame = cloud_frame(points, config=config, k=OUTLIER_CONTEXT + 1)
     outliers = np.zeros(len(points), dtype=bool)
     outliers[frame.order] = outliers_from_knn(*frame.knn, ratio=config.outlier_ratio)
+    if outliers.any():
+        kept = np.flatnonzero(~outliers)
+        enough = len(kept) > max(config.scales)
+        frame = subset_frame(frame, kept, points[kept], config=config) if enough else None
     stages.end()
-    return outliers, None if outliers.any() else frame
+    return outliers, frame
 
 
 def distinct_points(points: np.ndarray, normals: np.ndarray | None):

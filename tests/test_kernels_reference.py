@@ -148,6 +148,34 @@ def test_a_wider_grid_query_with_the_same_cells_starts_with_the_narrower_answer(
         knn_query(points, 3, cell_k=0)
 
 
+def test_the_knn_of_a_subset_read_from_the_whole_clouds_is_its_own_query():
+    """Points left out of a cloud after its k-NN was queried (outliers) are dropped from the
+    rows; rows that lose more than the spare columns (here: a row beside a removed clump) are
+    queried again, and the answer is the subset's own, on the grid and on the k-d tree."""
+    from scipy.spatial import cKDTree
+
+    from mslcore.graph import knn_query, knn_subset
+
+    rng = np.random.default_rng(4)
+    cloud = benchmark_cloud(4_000, seed=5)
+    clump = cloud[17] + rng.normal(scale=1e-4, size=(12, 3))  # every neighbour of row 17
+    far = [[1e3, 0.0, 0.0]]  # stretches the box: the k-d tree answers instead of the grid
+    for points in (np.vstack([cloud, clump]), np.vstack([cloud, clump, far])):
+        gone = np.zeros(len(points), dtype=bool)
+        gone[len(cloud) :] = True
+        gone[rng.choice(len(cloud), 200, replace=False)] = True
+        kept = np.flatnonzero(~gone)
+        whole = knn_query(points, 33, cell_k=32)
+        rows = np.array([17, 3, 900])
+        some = knn_query(points, 32, rows=rows)
+        np.testing.assert_array_equal(some[0], whole[0][rows, :32])
+        np.testing.assert_array_equal(some[1], whole[1][rows, :32])
+        dist, index = knn_subset(points[kept], whole, kept, 32)  # in whole's arrays
+        expected = cKDTree(points[kept]).query(points[kept], k=32)
+        np.testing.assert_array_equal(dist, expected[0])
+        np.testing.assert_array_equal(index, expected[1])
+
+
 def test_grid_knn_query_of_a_far_cluster_on_a_thin_grid_is_quick():
     # five points 1e5 away along x: 1250 shells of cells to reach the others, each once a
     # loop over every cell of the shell (in the grid or not): minutes

@@ -322,6 +322,33 @@ def test_features_from_a_frame_equal_their_own_and_free_its_knn(cloud):
         compute_features(cloud.points, config=config, frame=frame)
 
 
+def test_the_features_of_the_points_left_after_the_outliers_reuse_the_clouds_knn(cloud):
+    """The whole cloud's frame, less points taken out after its query (a far stray, and points
+    on the surface that others had as neighbours), describes the other points exactly as a
+    frame of their own would (their rows may come in another order)."""
+    from mslcore.features import cloud_frame, subset_frame
+    from mslcore.pipeline import compute_features
+
+    config = DetectConfig()
+    stray = cloud.points.max(axis=0) + 0.2 * np.ptp(cloud.points, axis=0)
+    points = np.vstack([cloud.points, stray])
+    gone = np.random.default_rng(2).choice(len(cloud.points), 300, replace=False)
+    kept = np.setdiff1d(np.arange(len(cloud.points)), gone)
+    frame = subset_frame(
+        cloud_frame(points, config=config, k=33), kept, points[kept], config=config
+    )
+    given = compute_features(points[kept], config=config, frame=frame)
+    own = compute_features(points[kept], config=config)
+    row = np.empty(len(kept), dtype=np.int64)
+    row[own.order] = np.arange(len(kept))
+    rows = row[given.order]  # each of the given rows' row in the own frame
+    np.testing.assert_array_equal(given.points, own.points[rows])
+    np.testing.assert_array_equal(given.normals, own.normals[rows])
+    for a, b in zip(given.neighbourhoods, own.neighbourhoods):  # the same points, by name
+        np.testing.assert_array_equal(given.order[a.indices], own.order[b.indices[rows]])
+    np.testing.assert_array_equal(given.describe(slice(0, 50)), own.describe(rows[:50]))
+
+
 def test_detect_bands_gives_each_heads_probabilities_of_detect_in_one_pass(cloud, detection):
     from mslcore.pipeline import detect_bands
 
