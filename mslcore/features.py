@@ -30,6 +30,7 @@ from mslcore.din import din_neighbourhoods, knn_neighbourhoods
 from mslcore.graph import knn_query, knn_subset, laplace_graph
 from mslcore.morton import spatial_order
 from mslcore.normals import estimate_normals, pca_normals, robust_and_pca_normals
+from mslcore.outliers import FAR_SPACINGS
 from mslcore.tiles import TilePlan, plan_tiles, tile_region
 
 Progress = Callable[[str, float], None]
@@ -224,13 +225,17 @@ def estimated_spacing(distances: np.ndarray) -> float:
 
 
 def spacing_unit(areas: np.ndarray) -> float:
-    """h = the root of the mean of ``areas`` (n,), each capped at their SPACING_CAP_PERCENTILE:
-    a few far, sparse points that the outlier test keeps (a group too large for strays: a far
-    wall's handful of returns) would otherwise own much of the cloud's area. 60 points spread
-    over 0.5 units, 1,000 units off a 100k-point part: h +37 % and 3,075 labels of the part
-    changed with the plain mean, 0.03 % and 5 with the cap. A cloud's sparsest 0.1 % are
-    capped: the scan set's far faces are sparse, and capping 0.5 % cost it 0.002 F1."""
-    cap = np.percentile(areas, SPACING_CAP_PERCENTILE)
+    """h = the root of the mean of ``areas`` (n,), each capped at their SPACING_CAP_PERCENTILE
+    and at the area of a point FAR_SPACINGS times the median spacing from its neighbours: far,
+    sparse points that the outlier test keeps would otherwise own much of the cloud's area.
+    60 points spread over 0.5 units, 1,000 units off a 100k-point part (a group too large for
+    strays): h +37 % and 3,075 labels of the part changed with the plain mean, 0.03 % and 5
+    with the cap. A fog of strays, 0.23 % of a 1M-point cloud, each nearer other strays than
+    the part: h +68 % at the percentile, +4 % with both caps. A cloud's sparsest 0.1 % are
+    capped (the scan set's far faces are sparse: capping 0.5 % cost it 0.002 F1), and only a
+    cloud with more far points than that meets the second cap."""
+    far = FAR_SPACINGS**2 * np.median(areas)
+    cap = min(np.percentile(areas, SPACING_CAP_PERCENTILE), far)
     return float(max(np.sqrt(np.minimum(areas, cap).mean()), 1e-12))
 
 
