@@ -9,6 +9,7 @@ is judged against its own spacing everywhere:
 
     point i is an outlier  <=>  d_k(i) > ratio * q75{ d_k(j) : j among i's C nearest }
                             or  d_k(i) > ratio * q50{ ... }  and  d_k(i) > 8 * q50{ d_k }
+                            or  d_k(i) > 8 * q50{ d_k }  and  i's C nearest fill space
 
 where d_k is the distance to the k-th nearest other point, q75 the upper quartile and q50
 the median (of the context, and last of the whole cloud). A lone
@@ -19,7 +20,11 @@ quartile keeps a point beside a denser region judged by its own side; far out in
 where a stray's nearest points are partly other strays, the median is used. The test is
 repeated (at most three times) with the points already flagged left out of every context. A
 group of more than about C / 4 points near the surface, or C / 2 far from it, reads as
-surface: it is one, as far as a point cloud can tell. Density may vary as it likes, smoothly or in steps of up to about 4
+surface: it is one, as far as a point cloud can tell. A fog of strays (spread through the air,
+each nearer other strays than the surface) would read as a sparse surface too: far out, a point
+whose C + 1 points' covariance has its smallest eigenvalue above FOG_SPREAD of their sum is
+taken for one, for they fill space where a surface, even at a corner of three faces, lies
+near a plane. Density may vary as it likes, smoothly or in steps of up to about 4
 times the points per area (overlapping scans: about one point in 10,000 flagged); at steps of 6-10 times (a face seen head-on
 beside one seen at a grazing angle), 0.01-0.1 % of the points, on the sparse side along the
 step, read as outliers (BENCHMARKS.md, "Stray points").
@@ -49,6 +54,12 @@ LOCAL_PERCENTILE = 75.0
 #: surface, and judged by the median of its context instead: strays out in the air, whose
 #: nearest points are partly other strays, would skew the upper quartile.
 FAR_SPACINGS = 8.0
+#: the smallest share of its context's covariance (smallest eigenvalue over their sum) that
+#: makes a far point one of a fog: a fog of strays reads 0.13-0.25 (10th-90th percentile), a
+#: surface 0-0.1 and a corner of three faces up to about 0.15 (BENCHMARKS.md, "Strays at 1M
+#: points"); only points FAR_SPACINGS out are judged by it, and no surface point of the
+#: validation scans was that far from its neighbours (1 of 320,000).
+FOG_SPREAD = 0.1
 _PASSES = 3  # tests; each after the first judges the rest by the points not yet flagged
 _CHUNK = 1 << 18  # candidate rows queried at a time (bounded memory)
 
@@ -123,10 +134,11 @@ def _find(points, *, ratio, k, context, workers) -> np.ndarray:
         out[by_leaf] = tree.query(points[rows[by_leaf]], k=context + 1, workers=workers)[1]
         return out
 
-    return _flag(distance, near, ratio=ratio, context=context)
+    return _flag(points, distance, near, ratio=ratio, context=context)
 
 
 def outliers_from_knn(
+    points: np.ndarray,
     distances: np.ndarray,
     indices: np.ndarray,
     *,
@@ -139,6 +151,8 @@ def outliers_from_knn(
 
     Parameters
     ----------
+    points : (n, 3) float
+        The points the k-NN is of.
     distances, indices : (n, >= context + 1) float, int
         Every point's nearest points, itself first, ascending (``graph.knn_query``); with
         fewer than ``context + 1`` columns only when n <= ``context``.
@@ -157,12 +171,19 @@ def outliers_from_knn(
         return np.zeros(n, dtype=bool)
     if distances.shape[1] <= context or indices.shape != distances.shape:
         raise ValueError(f"need (n, >{context}) distances and indices, got {distances.shape}")
+    points = np.asarray(points, dtype=np.float64)
+    if points.shape != (n, 3):
+        raise ValueError(f"need ({n}, 3) points, got {points.shape}")
     return _flag(
-        distances[:, k], lambda rows: indices[rows, : context + 1], ratio=ratio, context=context
+        points,
+        distances[:, k],
+        lambda rows: indices[rows, : context + 1],
+        ratio=ratio,
+        context=context,
     )
 
 
-def _flag(distance, near, *, ratio, context) -> np.ndarray:
+def _flag(points, distance, near, *, ratio, context) -> np.ndarray:
     """The passes of the test: ``distance`` (n,) each point's k-th neighbour distance,
     ``near(rows)`` (len(rows), context + 1) the indices of those points' nearest, self first."""
     n = len(distance)
@@ -175,10 +196,14 @@ def _flag(distance, near, *, ratio, context) -> np.ndarray:
         found = np.zeros(len(rows), dtype=bool)
         for start in range(0, len(rows), _CHUNK):
             part = rows[start : start + _CHUNK]
-            upper, middle = _local_spacing(near(part)[:, 1:], distance, flagged)
+            nearest = near(part)
+            upper, middle = _local_spacing(nearest[:, 1:], distance, flagged)
             tested = distance[part]
-            found[start : start + _CHUNK] = (tested > ratio * upper) | (
-                (tested > ratio * middle) & (tested > far)
+            out = tested > far
+            fog = np.zeros(len(part), dtype=bool)
+            fog[out] = _spread(points, nearest[out]) > FOG_SPREAD
+            found[start : start + _CHUNK] = (
+                (tested > ratio * upper) | ((tested > ratio * middle) & out) | fog
             )
         new = rows[found]
         if not len(new):
@@ -190,6 +215,18 @@ def _flag(distance, near, *, ratio, context) -> np.ndarray:
             nearby[near(new[start : start + _CHUNK]).ravel()] = True
         rows = candidates[nearby[candidates] & ~flagged[candidates]]
     return flagged
+
+
+def _spread(points, near) -> np.ndarray:
+    """Per row of ``near`` (m, c) indices, the smallest eigenvalue of those points' covariance
+    over the sum of its eigenvalues: near 0 for points on a plane, 1/3 for points filling a
+    ball evenly."""
+    if not len(near):
+        return np.zeros(0)
+    group = points[near]
+    group = group - group.mean(axis=1, keepdims=True)
+    eigenvalues = np.linalg.eigvalsh(np.einsum("mki,mkj->mij", group, group))
+    return eigenvalues[:, 0] / np.maximum(eigenvalues.sum(axis=1), 1e-300)
 
 
 def _local_spacing(near, distance, flagged) -> tuple[np.ndarray, np.ndarray]:

@@ -270,7 +270,7 @@ def screen_whole(
     stages.begin("outliers")
     frame = cloud_frame(points, config=config, k=OUTLIER_CONTEXT + 1)
     outliers = np.zeros(len(points), dtype=bool)
-    outliers[frame.order] = outliers_from_knn(*frame.knn, ratio=config.outlier_ratio)
+    outliers[frame.order] = outliers_from_knn(frame.points, *frame.knn, ratio=config.outlier_ratio)
     if outliers.any():
         kept = np.flatnonzero(~outliers)
         enough = len(kept) > max(config.scales)

@@ -48,6 +48,25 @@ def test_the_answer_does_not_depend_on_threads_and_tiny_clouds_have_none(scanned
     assert not find_outliers(cloud[:30], ratio=RATIO).any()
 
 
+def test_a_fog_of_strays_is_flagged_and_a_far_sparse_wall_is_not(part):
+    """300 strays filling a box twice the part's size, three sizes off it, each nearer other
+    strays than the part (and its 10th neighbour some 14 times as far as the part's points'):
+    to the spacing tests they read as a sparse surface. A wall of 300 points, as far off on the
+    other side, is a sparse surface, and stays."""
+    rng = np.random.default_rng(8)
+    size = float(np.ptp(part, axis=0).max())
+    centre = part.mean(axis=0)
+    fog = centre + [3 * size, 0, 0] + (rng.random((300, 3)) - 0.5) * 2 * size
+    wall = (rng.random((300, 2)) - 0.5) * 2 * size
+    wall = centre + np.column_stack([np.full(300, -3 * size), wall])
+    cloud = np.vstack([part, fog, wall])
+    flagged = find_outliers(cloud, ratio=RATIO)
+    n = len(part)
+    assert not flagged[:n].any()
+    assert flagged[n : n + 300].mean() >= 0.9
+    assert flagged[n + 300 :].mean() <= 0.05
+
+
 def test_the_features_knn_gives_the_same_flags(scanned):
     # detect reads the test's neighbours from the k-NN its features query anyway
     from mslcore.graph import knn_query
@@ -56,13 +75,13 @@ def test_the_features_knn_gives_the_same_flags(scanned):
     cloud, _ = scanned
     order = np.random.default_rng(3).permutation(len(cloud))
     shuffled = cloud[order] - cloud.mean(axis=0)
-    flags = outliers_from_knn(*knn_query(shuffled, OUTLIER_CONTEXT + 1), ratio=RATIO)
+    flags = outliers_from_knn(shuffled, *knn_query(shuffled, OUTLIER_CONTEXT + 1), ratio=RATIO)
     expected = find_outliers(cloud, ratio=RATIO)
     assert expected.any()
     np.testing.assert_array_equal(flags, expected[order])
-    assert not outliers_from_knn(*knn_query(cloud[:30], 30), ratio=RATIO).any()
+    assert not outliers_from_knn(cloud[:30], *knn_query(cloud[:30], 30), ratio=RATIO).any()
     with pytest.raises(ValueError, match="need"):
-        outliers_from_knn(*knn_query(cloud, 20), ratio=RATIO)
+        outliers_from_knn(cloud, *knn_query(cloud, 20), ratio=RATIO)
 
 
 @pytest.mark.parametrize(
