@@ -58,6 +58,7 @@ from mslcore.curve_fit import (
     refine_corners,
 )
 from mslcore.curve_result import KINDS, Curve, Curves
+from mslcore.duplicates import find_copies
 from mslcore.errors import ErrorCode, InputError, as_points
 from mslcore.result import Detection
 
@@ -111,8 +112,8 @@ def trace_curves(
     Returns
     -------
     Curves
-        The curves (points (m, 3), closed, kind, fit, the input indices each explains) and the
-        corners (c, 3).
+        The curves (points (m, 3), closed, kind, fit, the input indices each explains: every
+        copy of a point traced once, ``mslcore.duplicates``) and the corners (c, 3).
     """
     start = time.perf_counter()
     points = as_points(points)
@@ -147,11 +148,14 @@ def trace_curves(
     h = float(h)
     sharp = np.flatnonzero(np.asarray(detection.labels, dtype=bool))
     sharpness = np.asarray(detection.sharpness, dtype=np.float64)
+    # exact copies of a point share its answer (``detect``): traced once, explained together
+    copies = find_copies(points[sharp])
+    traced = sharp if copies is None else sharp[copies.firsts]
     curves, corners = _trace(
-        points[sharp],
-        sharpness[sharp],
-        np.asarray(detection.normals, dtype=np.float64)[sharp],
-        sharp,
+        points[traced],
+        sharpness[traced],
+        np.asarray(detection.normals, dtype=np.float64)[traced],
+        traced,
         h=h,
         cos_corner=float(np.cos(np.radians(corner_angle))),
         gap=gap,
@@ -159,6 +163,10 @@ def trace_curves(
         support=points[sharpness >= SUPPORT * detection.threshold],
     )
     curves = [c for c in curves if c.closed or c.length >= min_length * h or max(c.corners) >= 0]
+    if copies is not None:
+        for curve in curves:
+            first = np.searchsorted(traced, curve.indices)  # positions in copies.firsts
+            curve.indices = sharp[np.isin(copies.of, first)]
     curves.sort(key=lambda c: -c.length)
     counts = {kind: sum(c.kind == kind for c in curves) for kind in KINDS}
     return Curves(curves, corners, h, time.perf_counter() - start, counts)

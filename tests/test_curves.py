@@ -51,6 +51,19 @@ def test_traced_curves_lie_on_the_true_edges(part):
     assert len(np.unique(explained)) == len(explained)  # each point explained once
 
 
+def test_a_cloud_holding_every_point_twice_gives_the_same_curves(part):
+    """Copies share their first copy's answer (``detect``), and are traced once: the same
+    curves, each explaining both copies of its points."""
+    cloud, _, curves = part
+    twice = np.vstack([cloud.points, cloud.points])
+    doubled = trace_curves(twice, detect(twice))
+    assert len(doubled) == len(curves)
+    n = len(cloud.points)
+    for a, b in zip(doubled, curves):
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.indices, np.concatenate([b.indices, b.indices + n]))
+
+
 def test_a_box_frame_gives_twelve_lines_and_eight_corners():
     rng = np.random.default_rng(0)
     h = 0.01
