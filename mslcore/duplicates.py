@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["Copies", "find_copies"]
+__all__ = ["Copies", "find_copies", "point_keys"]
 
 _C1, _C2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
 
@@ -27,6 +27,26 @@ def _mix(a: np.ndarray) -> np.ndarray:
     a *= _C2
     a ^= a >> np.uint64(31)
     return a
+
+
+def _row_hash(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the rows' float64 bits (n, 3) uint64, one 64-bit hash per row (n,))."""
+    rows = np.ascontiguousarray(points, dtype=np.float64).view(np.uint64).reshape(-1, 3)
+    with np.errstate(over="ignore"):
+        key = _mix(rows[:, 0].copy())
+        key = _mix(key ^ rows[:, 1])
+        key = _mix(key ^ rows[:, 2])
+    return rows, key
+
+
+def point_keys(points: np.ndarray) -> np.ndarray:
+    """(n,) int64 non-negative name of each point (n, 3) from its coordinates alone: a 63-bit
+    hash of their float64 bits. A point's DIN neighbourhoods are drawn by its key
+    (``din.din_neighbourhoods``), so they depend on where the points lie, not on their rows:
+    not on the input order, on the tile a point falls in, or on stray points left out around
+    it. Distinct points (``find_copies`` runs first) share a key with odds of about n^2 / 2^64
+    (one in 3,700 clouds of 100M points); two that do draw alike."""
+    return (_row_hash(points)[1] >> np.uint64(1)).view(np.int64)
 
 
 class Copies(NamedTuple):
@@ -47,11 +67,7 @@ def find_copies(points: np.ndarray) -> Copies | None:
     One 64-bit hash per row, sorted: where no two hashes agree no two rows do (about 50 ms for
     1M points). Where some agree, the rows of equal hashes are compared; should two differ
     (a collision), ``np.unique`` of the rows decides."""
-    rows = np.ascontiguousarray(points, dtype=np.float64).view(np.uint64).reshape(-1, 3)
-    with np.errstate(over="ignore"):
-        key = _mix(rows[:, 0].copy())
-        key = _mix(key ^ rows[:, 1])
-        key = _mix(key ^ rows[:, 2])
+    rows, key = _row_hash(points)
     if not (np.diff(np.sort(key)) == 0).any():
         return None
     order = np.argsort(key, kind="stable")  # equal keys keep input order: first copy first

@@ -1,10 +1,11 @@
 """Network inputs of a cloud, or of one tile of it: graph, normals, neighbourhoods, descriptors.
 
 ``compute_features`` is shared by ``detect`` and training, so the two cannot drift apart. It
-works on a spatially sorted copy of the points (cache-friendly graph walks). Given the indices of
-its points in a larger cloud (``keys``), the cloud's spacing unit and roughness (``CloudScale``)
-and which of its points are the ones to describe (the first ``n_core``; the rest are a halo), it
-computes for a tile exactly what the whole cloud would give its core points.
+works on a spatially sorted copy of the points (cache-friendly graph walks). Its points are named
+by their coordinates (``duplicates.point_keys``), so given the cloud's spacing unit and
+roughness (``CloudScale``) and which of its points are the ones to describe (the first
+``n_core``; the rest are a halo), it computes for a tile exactly what the whole cloud would give
+its core points, whatever their rows.
 """
 
 from __future__ import annotations
@@ -27,10 +28,18 @@ from mslcore.descriptors import (
     neighbourhood_eigenvalues,
 )
 from mslcore.din import din_neighbourhoods, knn_neighbourhoods
+from mslcore.duplicates import point_keys
 from mslcore.graph import knn_query, knn_subset, laplace_graph
 from mslcore.morton import spatial_order
 from mslcore.normals import estimate_normals, pca_normals, robust_and_pca_normals
-from mslcore.outliers import FAR_SPACINGS
+from mslcore.outliers import (
+    FAR_SPACINGS,
+    OUTLIER_CONTEXT,
+    OUTLIER_K,
+    OutlierLevels,
+    outlier_levels,
+    outliers_from_knn,
+)
 from mslcore.tiles import TilePlan, plan_tiles, tile_region
 
 Progress = Callable[[str, float], None]
@@ -248,11 +257,14 @@ class CloudScale(NamedTuple):
         coordinate: the features are translation invariant, float rounding is not, so every
         tile computes on the very numbers the whole cloud would (and on georeferenced scans,
         far from their origin, the small numbers keep their precision).
+    outliers : the outlier test's ``OutlierLevels``, with which every tile tests its own
+        points; None when outliers are not looked for.
     """
 
     unit: float
     roughness: float | None
     origin: np.ndarray
+    outliers: OutlierLevels | None = None
 
 
 class Frame(NamedTuple):
@@ -307,20 +319,26 @@ def cloud_frame(
 
 
 def subset_frame(
-    frame: Frame, kept: np.ndarray, points: np.ndarray, *, config: DetectConfig
+    frame: Frame,
+    kept: np.ndarray,
+    points: np.ndarray,
+    *,
+    config: DetectConfig,
+    origin: np.ndarray | None = None,
 ) -> Frame:
     """The frame of a cloud's points ``kept`` ((m,) increasing indices into the frame's cloud,
     m >= 1; ``points`` (m, 3) those points), made from the whole cloud's frame (``n_core`` all
     of it, as ``cloud_frame`` makes it): their rows in the same order, relative to the centre of
-    their own bounding box as ``cloud_frame(points)`` would lay them out, each row's k-NN the
-    cloud's less the points left out (``graph.knn_subset``): a point flagged after the query
-    costs no second query. Empties ``frame.knn``."""
+    their own bounding box (or to ``origin``: a tile's, ``CloudScale.origin``) as
+    ``cloud_frame`` would lay them out, each row's k-NN the cloud's less the points left out
+    (``graph.knn_subset``): a point flagged after the query costs no second query. Empties
+    ``frame.knn``."""
     position = np.full(len(frame.order), -1, dtype=np.int64)
     position[kept] = np.arange(len(kept))
     at = position[frame.order]  # each row's point in the subset, -1 where left out
     order = at[at >= 0]
     rows = np.take(np.asarray(points, dtype=np.float64), order, axis=0)
-    rows -= bounding_centre(points)
+    rows -= bounding_centre(points) if origin is None else origin
     width = min(len(order), knn_width(config))
     knn = knn_subset(rows, tuple(frame.knn), np.flatnonzero(at >= 0), width)
     frame.knn.clear()
@@ -333,7 +351,6 @@ def compute_features(
     *,
     config: DetectConfig = DetectConfig(),
     stages: _Stages | None = None,
-    keys: np.ndarray | None = None,
     n_core: int | None = None,
     scale: CloudScale | None = None,
     frame: Frame | None = None,
@@ -347,10 +364,6 @@ def compute_features(
         The input's normals (used by ``config.normals`` "input" and "auto").
     config : DetectConfig
     stages : times the stages and reports progress.
-    keys : (n,) distinct non-negative ints, optional
-        Names of the points (default: their index here). Wavefronts visit and thin in key
-        order, so a tile given its points' indices in the whole cloud finds the whole cloud's
-        neighbourhoods.
     n_core : int, optional
         Only the first ``n_core`` points are to be described (a tile's core; the rest is its
         halo): they take rows ``0 .. n_core - 1``. Default: every point.
@@ -377,7 +390,7 @@ def compute_features(
     elif len(frame.knn) != 2:
         raise ValueError("the frame's k-NN was read already: a frame serves one compute_features")
     order = frame.order
-    keys = order if keys is None else np.asarray(keys, dtype=np.int64)[order]
+    keys = point_keys(points)[order]  # DIN draws by these: the same in any tile, any order
     points = frame.points
     normals = None if normals is None else normals[order]
     smooth = _needs_smooth_normals(config)
@@ -472,8 +485,7 @@ def rough_spacing(points: np.ndarray, seed: int = 0) -> float:
     n = len(points)
     sample = points[np.random.default_rng(seed).choice(n, min(n, _ROUGH_SAMPLE), replace=False)]
     distances, _ = cKDTree(sample).query(sample, k=min(len(sample), SPACING_K + 1), workers=-1)
-    area = spacing_areas(distances).mean() * len(sample) / n
-    return float(max(np.sqrt(area), 1e-12))
+    return float(max(spacing_unit(spacing_areas(distances)) * np.sqrt(len(sample) / n), 1e-12))
 
 
 def survey_scale(
@@ -493,7 +505,9 @@ def survey_scale(
     equal counts, evenly spread, so the sample weighs every part of the cloud as the whole
     cloud's mean and percentile do. ``cells``: those cells when at hand (``refine_tiles`` of
     ``plan`` at SURVEY_WINDOW points: the cells of a fine plan of the whole cloud, found tile
-    by tile in a fraction of its time)."""
+    by tile in a fraction of its time). With ``config.outlier_ratio``, each window's own
+    outliers are left out first (``outliers.outliers_from_knn`` on the window), and the
+    windows' k-th neighbour distances give the ``OutlierLevels`` every tile tests with."""
     n = len(points)
     stride = max(1, int(round(n / SURVEY_POINTS)))
     origin = bounding_centre(points)
@@ -505,27 +519,51 @@ def survey_scale(
         starts = np.arange(0, plan.n_tiles, stride)
         sizes = np.minimum(stride, plan.n_tiles - starts)
         windows = starts + np.random.default_rng(config.seed).integers(0, sizes)
-    areas, ratios = [], []
+    testing = config.outlier_ratio is not None
+    queried = []  # each window's (core size, names, points, k-NN)
     for t in windows:
-        window = plan.core(int(t))
         ids = tile_region(points, plan, int(t), SURVEY_HALO * spacing)
         local = points[ids] - origin
         k = min(len(local), max(SPACING_K, config.graph_k) + 1)
-        knn = knn_query(local, k)
-        areas.append(spacing_areas(knn[0][: len(window)]))
-        if config.roughness:
+        wide = OUTLIER_CONTEXT + 1 if testing and len(local) > OUTLIER_CONTEXT else k
+        queried.append((len(plan.core(int(t))), ids, local, knn_query(local, wide, cell_k=k)))
+    levels = None
+    if testing:  # the test's levels from every window's core, then each window's own strays
+        distance = [
+            knn[0][:window, OUTLIER_K]
+            for window, _, _, knn in queried
+            if knn[0].shape[1] > OUTLIER_CONTEXT
+        ]
+        levels = outlier_levels(np.concatenate(distance)) if distance else None
+    areas, ratios = [], []
+    for window, ids, local, knn in queried:
+        k = min(len(local), max(SPACING_K, config.graph_k) + 1)
+        if levels is not None and knn[0].shape[1] > OUTLIER_CONTEXT:
+            flagged = outliers_from_knn(local, *knn, ratio=config.outlier_ratio, levels=levels)
+            if flagged.any():  # left out, as the tiles leave theirs out
+                kept = np.flatnonzero(~flagged)
+                window, ids, local = int((kept < window).sum()), ids[kept], local[kept]
+                knn = knn_subset(local, knn, kept, min(k, len(kept)))
+        knn = (knn[0][:, :k], knn[1][:, :k])
+        if not window:
+            continue
+        areas.append(spacing_areas(knn[0][:window]))
+        if config.roughness and len(local) > config.scales[0]:
             smallest = (config.scales[0],)
             if config.neighbourhood == "din":
                 graph = laplace_graph(local, k=config.graph_k, knn=knn)
                 hood = din_neighbourhoods(
-                    graph.adjacency, smallest, seed=config.seed, keys=ids, centres=len(window)
+                    graph.adjacency,
+                    smallest,
+                    seed=config.seed,
+                    keys=point_keys(points[ids]),
+                    centres=window,
                 )
             else:
                 hood = knn_neighbourhoods(local, smallest)
-            rows = slice(0, len(window))
-            ratios.append(neighbourhood_eigenvalues(local, hood[0], rows)[:, 0])
+            ratios.append(neighbourhood_eigenvalues(local, hood[0], slice(0, window))[:, 0])
     unit = spacing_unit(np.concatenate(areas))
     if not config.roughness:
-        return CloudScale(unit, None, origin)
+        return CloudScale(unit, None, origin, levels)
     roughness = 0.0 if n < ROUGHNESS_MIN_POINTS else cloud_roughness(np.concatenate(ratios))
-    return CloudScale(unit, roughness, origin)
+    return CloudScale(unit, roughness, origin, levels)

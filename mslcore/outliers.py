@@ -29,18 +29,30 @@ times the points per area (overlapping scans: about one point in 10,000 flagged)
 beside one seen at a grazing angle), 0.01-0.1 % of the points, on the sparse side along the
 step, read as outliers (BENCHMARKS.md, "Stray points").
 
-The test is a cloud-level quantity, computed once on the whole cloud before tiling, and
-deterministic (exact k-NN distances, whatever the thread count).
+The test is deterministic (exact k-NN distances, whatever the thread count). It needs two
+cloud-wide distances (``OutlierLevels``) and otherwise only each point's surroundings, so a
+tiled cloud freezes the levels before tiling and each tile tests its own points from the k-NN
+its features read anyway (``scoring.score_tile``; ``flag_reach`` says how far a flag reads).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from mslcore.morton import spatial_order
 
-__all__ = ["OUTLIER_CONTEXT", "OUTLIER_K", "find_outliers", "outliers_from_knn"]
+__all__ = [
+    "OUTLIER_CONTEXT",
+    "OUTLIER_K",
+    "OutlierLevels",
+    "find_outliers",
+    "flag_reach",
+    "outlier_levels",
+    "outliers_from_knn",
+]
 
 #: the k of the k-th neighbour distance: groups of up to this many stray points are caught.
 OUTLIER_K = 10
@@ -62,6 +74,25 @@ FAR_SPACINGS = 8.0
 FOG_SPREAD = 0.1
 _PASSES = 3  # tests; each after the first judges the rest by the points not yet flagged
 _CHUNK = 1 << 18  # candidate rows queried at a time (bounded memory)
+
+
+class OutlierLevels(NamedTuple):
+    """The two cloud-level distances of the test, from every point's k-th neighbour distance:
+    ``floor``, its _PREFILTER_PERCENTILE (only points beyond ``ratio`` times it are tested),
+    and ``far``, FAR_SPACINGS times its median (beyond it a point is judged as one far out).
+    A tiled cloud freezes them before tiling (``features.survey_scale``)."""
+
+    floor: float
+    far: float
+
+
+def outlier_levels(distance: np.ndarray) -> OutlierLevels:
+    """The ``OutlierLevels`` of a cloud (or a fair sample of it) from its points' k-th
+    neighbour distances (n,)."""
+    return OutlierLevels(
+        float(np.percentile(distance, _PREFILTER_PERCENTILE)),
+        float(FAR_SPACINGS * np.median(distance)),
+    )
 
 
 def _check_options(ratio: float, k: int, context: int) -> None:
@@ -145,6 +176,7 @@ def outliers_from_knn(
     ratio: float,
     k: int = OUTLIER_K,
     context: int = OUTLIER_CONTEXT,
+    levels: OutlierLevels | None = None,
 ) -> np.ndarray:
     """``find_outliers`` from a k-NN of the cloud already at hand (the k-NN that
     ``compute_features`` queries anyway), so the test costs no query of its own.
@@ -158,12 +190,15 @@ def outliers_from_knn(
         fewer than ``context + 1`` columns only when n <= ``context``.
     ratio, k, context
         As in ``find_outliers``.
+    levels : OutlierLevels, optional
+        The whole cloud's, when the k-NN is of one tile of it; else the points' own.
 
     Returns
     -------
     (n,) bool
         ``find_outliers``' answer: the same distances and contexts, except where points tie
-        at a context's last rank (then either k-NN's choice is a nearest set).
+        at a context's last rank (then either k-NN's choice is a nearest set). In a tile, the
+        answer of a point is the whole cloud's where ``flag_reach`` says it can be.
     """
     _check_options(ratio, k, context)
     n = len(distances)
@@ -180,17 +215,48 @@ def outliers_from_knn(
         lambda rows: indices[rows, : context + 1],
         ratio=ratio,
         context=context,
+        levels=levels,
     )
 
 
-def _flag(points, distance, near, *, ratio, context) -> np.ndarray:
+def flag_reach(
+    distances: np.ndarray,
+    indices: np.ndarray,
+    *,
+    ratio: float,
+    levels: OutlierLevels,
+    k: int = OUTLIER_K,
+    context: int = OUTLIER_CONTEXT,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which points' flags ``outliers_from_knn`` could set, and how far from each the points
+    lie that its first test reads, so that a tile can check that its halo held them.
+
+    Only a candidate (k-th neighbour distance above ``ratio * levels.floor``) can be flagged;
+    a tile's k-NN distances are at least the whole cloud's, so a point no candidate there is
+    none in the whole cloud, and its flag (False) is exact. A candidate's first test reads its
+    context and their k-th neighbours: the radius is the largest context distance plus that
+    neighbour's own k-th distance. The later passes re-test only candidates beside points just
+    flagged (a group of strays), and what they read is not bounded here.
+
+    distances, indices : (n, >= context + 1), as ``outliers_from_knn`` takes them.
+    Returns (rows (c,) int, the candidates; reach (c,) float64).
+    """
+    distance = distances[:, k]
+    rows = np.flatnonzero(distance > ratio * levels.floor)
+    near, gap = indices[rows, : context + 1], distances[rows, : context + 1]
+    return rows, (gap + distance[near]).max(axis=1) if len(rows) else np.zeros(0)
+
+
+def _flag(points, distance, near, *, ratio, context, levels=None) -> np.ndarray:
     """The passes of the test: ``distance`` (n,) each point's k-th neighbour distance,
-    ``near(rows)`` (len(rows), context + 1) the indices of those points' nearest, self first."""
+    ``near(rows)`` (len(rows), context + 1) the indices of those points' nearest, self first;
+    ``levels`` the cloud's (None: from ``distance``)."""
     n = len(distance)
     flagged = np.zeros(n, dtype=bool)
+    levels = outlier_levels(distance) if levels is None else levels
     # Only points far above the cloud's smallest spacings can fail the local test.
-    candidates = np.flatnonzero(distance > ratio * np.percentile(distance, _PREFILTER_PERCENTILE))
-    far = FAR_SPACINGS * np.median(distance)
+    candidates = np.flatnonzero(distance > ratio * levels.floor)
+    far = levels.far
     rows = candidates
     for _ in range(_PASSES):
         found = np.zeros(len(rows), dtype=bool)

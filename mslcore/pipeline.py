@@ -327,9 +327,14 @@ def detect(
         return answer.for_copies(points, copies.firsts, copies.of)
     scoring = scoring_for(config, model)
     stages = _Stages(progress)
-    whole = len(points) <= config.tile_points and _preview_free(len(points), config)
-    outliers, frame = screen_whole(points, config, stages, whole=whole)
-    cloud, cloud_normals = _subset(points, normals, inliers_of(outliers))
+    full = _preview_free(len(points), config)
+    if full and len(points) > config.tile_points:  # in tiles, each testing its own outliers
+        outliers, frame = None, None
+    else:
+        whole = full and len(points) <= config.tile_points
+        outliers, frame = screen_whole(points, config, stages, whole=whole)
+    inliers = inliers_of(outliers)
+    cloud, cloud_normals = _subset(points, normals, inliers)
     seen, seen_normals, kept = _preview(cloud, cloud_normals, config, stages)
     if len(seen) <= max(config.scales):
         why = " after the preview's simplification" if kept is not None else ""
@@ -348,8 +353,9 @@ def finish_detection(
     points, scores: CloudScores, scoring: Scoring, *, kept=None, outliers=None, stages=None
 ) -> Detection:
     """The ``Detection`` of ``points`` from their ``scores`` (of the points other than
-    ``outliers``): labels at ``scoring.threshold`` less specks (groups joined across tiles),
-    mapped back to every input point after a preview, outliers put back never sharp."""
+    ``outliers``, or of all of them with the tiles' own flags, ``scores.outliers``): labels at
+    ``scoring.threshold`` less specks (groups joined across tiles), mapped back to every input
+    point after a preview, outliers put back never sharp."""
     config, model, threshold = scoring.config, scoring.model, scoring.threshold
     stages = stages or _Stages(None)
     min_points = _min_points(config, model)
@@ -370,6 +376,8 @@ def finish_detection(
             _scatter(values, inliers, len(points)) for values in (sharpness, sharp, out_normals)
         )
         kept_indices = None if kept_indices is None else inliers[kept_indices]
+    if scores.outliers is not None:
+        outliers = scores.outliers
     stages.end()
     return Detection(
         points=points,

@@ -2,12 +2,13 @@
 ``mslcore.pipeline.detect``).
 
 A cloud of at most ``DetectConfig.tile_points`` points is described whole. A larger one is cut
-into k-d tiles (``mslcore.tiles``); its spacing unit and roughness are measured once
-(``survey_scale``) and frozen; each tile is described with a halo wide enough that every core
-point sees what it would see in the whole cloud (checked on every tile from the neighbourhoods
-actually found, and the halo grown where a point needs more, up to a limit past which a point
-is taken to lie far from everything); probabilities and normals are
-scattered into input order, with the graph edges that leave sharp points, so that the speck
+into k-d tiles (``mslcore.tiles``); its spacing unit, roughness and the outlier test's levels
+are measured once (``survey_scale``) and frozen; each tile tests its own points for outliers
+from the k-NN its features read anyway, and is described, less its outliers, with a halo wide
+enough that every core point sees what it would see in the whole cloud, the outlier flags
+included (checked on every tile from the neighbourhoods actually found and the flags'
+dependence, and the halo grown where a point needs more, up to a limit past which a point is
+taken to lie far from everything); probabilities and normals are scattered into input order, with the graph edges that leave sharp points, so that the speck
 filter can run over the whole cloud and count groups that cross tile borders whole.
 
 The plan (``plan_cloud``) and the work of one tile (``score_tile``) are pure functions of
@@ -29,12 +30,15 @@ from mslcore.features import (
     Features,
     Frame,
     _Stages,
+    cloud_frame,
     compute_features,
     core_reach,
     rough_spacing,
+    subset_frame,
     survey_scale,
 )
 from mslcore.flatness import flat_rows
+from mslcore.outliers import OUTLIER_CONTEXT, flag_reach, outliers_from_knn
 from mslcore.tiles import TileCells, TilePlan, plan_tiles, refine_tiles, tile_region
 
 __all__ = [
@@ -53,10 +57,11 @@ __all__ = [
 ]
 
 CHUNK_ROWS = 16_384  # descriptor rows per inference batch (~65 MB at the default width)
-# A tile's first halo, in spacings: core_reach tops out near 20 h on uniform clouds, and the
-# spacing that sizes it is a quick estimate (rough_spacing); with 20 h one of the four tiles of a
-# 1M-point part had to be described twice.
-HALO_SPACINGS = 24.0
+# A tile's first halo, in spacings: core_reach tops out near 20 h on uniform clouds, the outlier
+# flags within it read up to FLAG_REACH_LIMIT of the halo further, and the spacing that sizes
+# it is a quick estimate (rough_spacing); with 24 h every tile of a 10M-point part had to be
+# described twice (it needed 24.0-25.0 h).
+HALO_SPACINGS = 28.0
 HALO_GROWTH = 1.15  # a halo found too narrow is regrown to this times the reach it lacked
 HALO_TRIES = 3  # descriptions of one tile at most (the last is kept whatever its reach)
 #: a halo never grows past this times the first. A core point whose dependence reaches further
@@ -64,6 +69,11 @@ HALO_TRIES = 3  # descriptions of one tile at most (the last is kept whatever it
 #: reach at most 0.9 times the first halo) and is described with the halo the others need, so
 #: that one such point cannot pull most of a cloud into a tile (memory stays set by tile size).
 HALO_LIMIT = 4.0
+#: an outlier candidate whose first test reads further than this times the first halo (6
+#: spacings; a surface point's reads about 5) lies off the surface, and its flag is taken as
+#: the tile finds it: a check that held every stray's reach would grow most tiles' halos by
+#: half (BENCHMARKS.md, "Each tile tests its own outliers").
+FLAG_REACH_LIMIT = 0.25
 
 
 def sharp_edges(adjacency, rows: np.ndarray, names: np.ndarray | None = None) -> np.ndarray:
@@ -80,13 +90,16 @@ def sharp_edges(adjacency, rows: np.ndarray, names: np.ndarray | None = None) ->
 class CloudScores(NamedTuple):
     """Per point of the cloud the network saw, in its order: each band's probability, the
     normals, the graph edges (2, e) from each point sharp at the detection's threshold to its
-    graph neighbours (for the speck filter), the number of tiles and the spacing unit h."""
+    graph neighbours (for the speck filter), the number of tiles, the spacing unit h, and the
+    outlier flags the tiles found (probability and normals 0 there; None when the cloud was
+    not tested tile by tile)."""
 
     probability: dict[str, np.ndarray]
     normals: np.ndarray
     edges: np.ndarray
     n_tiles: int
     unit: float = 0.0
+    outliers: np.ndarray | None = None
 
 
 class Scoring(NamedTuple):
@@ -116,8 +129,9 @@ class CloudPlan(NamedTuple):
 class TileScores(NamedTuple):
     """One tile's answers, for its core points only (``point``: their input indices, in the
     tile's row order): each band's probability, the normals, the graph edges leaving its points
-    sharp at the threshold (input indices), the seconds per stage, and the halo the answers
-    were described with (0 for a cloud described whole)."""
+    sharp at the threshold (input indices), the seconds per stage, the halo the answers were
+    described with (0 for a cloud described whole), and the input indices of its core points
+    flagged as outliers (in none of the others)."""
 
     point: np.ndarray
     probability: dict[str, np.ndarray]
@@ -125,6 +139,7 @@ class TileScores(NamedTuple):
     edges: np.ndarray
     timings: dict[str, float]
     halo: float
+    outliers: np.ndarray
 
 
 def scored_rows(features: Features) -> np.ndarray:
@@ -192,13 +207,15 @@ def score_tile(
     """Describe and classify tile ``t`` of ``plan`` with a halo that holds what its core
     depends on: ``plan.halo`` first, then, while some core point's dependence reaches past it
     (``halo_needed``), a wider one (at most HALO_TRIES descriptions, the last kept; never wider
-    than HALO_LIMIT times the first, and core points reaching further do not widen it).
+    than HALO_LIMIT times the first, and core points reaching further do not widen it). The
+    region's outliers are flagged from its own k-NN and left out; the halo must also hold
+    what the flags of the points within the core's reach depend on (``outliers.flag_reach``).
 
     ``points`` may be the cloud in another row order (e.g. tile by tile, so that a tile reads a
     contiguous part of a file): then ``keys`` (n,) gives each row's input index and ``plan`` is
     in that row order. The answers are the same either way: a region holds the same points in
-    the same order (core, then halo by input index), and the features depend on input indices
-    only through ``keys``. ``report(fraction)`` as the tile's rows are classified.
+    the same order (core, then halo by input index). ``report(fraction)`` as the tile's rows
+    are classified.
     """
     config = scoring.config
     halo, m = plan.halo, len(plan.tiles.core(t))
@@ -209,37 +226,113 @@ def score_tile(
         if keys is not None:  # the halo in input order, as in the cloud's own row order
             ids[m:] = ids[m:][np.argsort(keys[ids[m:]], kind="stable")]
         names = ids if keys is None else keys[ids]
-        features = compute_features(
-            points[ids],
-            None if normals is None else normals[ids],
-            config=config,
-            stages=stages,
-            keys=names,
-            n_core=m,
-            scale=plan.scale,
-        )
+        region = _TileRegion(points[ids], None if normals is None else normals[ids], names, m)
+        features, checks = _describe_region(region, plan.scale, config, stages)
+        if features is None:  # next to no inliers: nothing here for the network to read
+            break
         reach = core_reach(features)
         reach[reach > limit] = 0.0  # far from everything: takes what the others need
-        needed = halo_needed(points[ids[features.order[:m]]], reach, plan.tiles, t)
+        core = region.points[features.order[: features.n_core]]
+        needed = halo_needed(core, reach, plan.tiles, t)
+        if checks is not None:  # the flags within that reach must be the whole cloud's
+            at, depends = checks
+            depends[depends > FLAG_REACH_LIMIT * plan.halo] = 0.0
+            inside = _within(at, plan.tiles, t, needed)
+            needed = max(needed, halo_needed(at[inside], depends[inside], plan.tiles, t))
         if needed <= halo or tries == HALO_TRIES:
             break
         halo = min(needed * HALO_GROWTH, limit)
     if report is not None:
         report(0.3)
+    index_type = np.int32 if len(points) < 2**31 else np.int64  # half the memory of edges
+    outliers = region.names[:m][region.flagged[:m]].astype(index_type)
+    if features is None:
+        return _unscored_tile(region, scoring.bands, stages.timings, halo, outliers, index_type)
     rows, spent = _score_rows(
         features, scoring.model, scoring.bands, lambda f: report(0.3 + 0.7 * f) if report else None
     )
-    index_type = np.int32 if len(points) < 2**31 else np.int64  # half the memory of edges
-    point_of_row = names[features.order].astype(index_type)
+    point_of_row = region.kept_names[features.order].astype(index_type)
     sharp_rows = np.flatnonzero(rows[config.band] >= scoring.threshold)
     return TileScores(
-        point=point_of_row[:m],
+        point=point_of_row[: features.n_core],
         probability=rows,
-        normals=features.normals[:m].astype(np.float32),
+        normals=features.normals[: features.n_core].astype(np.float32),
         edges=sharp_edges(features.adjacency, sharp_rows, point_of_row),
         timings={**stages.timings, **spent},
         halo=halo,
+        outliers=outliers,
     )
+
+
+def _within(points: np.ndarray, tiles: TilePlan, t: int, margin: float) -> np.ndarray:
+    """(m,) bool: which ``points`` lie within ``margin`` of tile ``t``'s box."""
+    return ((points >= tiles.lower[t] - margin) & (points <= tiles.upper[t] + margin)).all(axis=1)
+
+
+def _unscored_tile(region, bands, timings, halo, outliers, index_type) -> TileScores:
+    """The answers of a tile whose region has next to no inliers: its core inliers read 0."""
+    point = region.names[: region.n_core][~region.flagged[: region.n_core]].astype(index_type)
+    return TileScores(
+        point=point,
+        probability={band: np.zeros(len(point), dtype=np.float32) for band in bands},
+        normals=np.zeros((len(point), 3), dtype=np.float32),
+        edges=np.zeros((2, 0), dtype=index_type),
+        timings=timings,
+        halo=halo,
+        outliers=outliers,
+    )
+
+
+class _TileRegion:
+    """A tile's core and halo points (core first), their input names, and, once tested, which
+    of them are outliers (``flagged``) and the names of the others (``kept_names``)."""
+
+    def __init__(self, points, normals, names, n_core: int) -> None:
+        self.points, self.normals, self.names, self.n_core = points, normals, names, n_core
+        self.flagged = np.zeros(len(points), dtype=bool)
+        self.kept_names = names
+
+
+def _describe_region(region: _TileRegion, scale: CloudScale, config: DetectConfig, stages):
+    """The features of a tile region's points other than its outliers (tested here, from the
+    region's own k-NN, with the cloud's frozen ``scale.outliers``), and the outlier test's
+    candidates (region rows, and how far each one's flag depends: ``outliers.flag_reach``),
+    None when not tested. The features are None when too few inliers are left to describe."""
+    m, testing = region.n_core, config.outlier_ratio is not None and scale.outliers is not None
+    stages.begin("graph")
+    frame = cloud_frame(
+        region.points, config=config, n_core=m, scale=scale, k=OUTLIER_CONTEXT + 1 if testing else 0
+    )
+    checks = None
+    if testing and len(region.points) > OUTLIER_CONTEXT:
+        stages.begin("outliers")
+        ratio, levels = config.outlier_ratio, scale.outliers
+        flags = outliers_from_knn(frame.points, *frame.knn, ratio=ratio, levels=levels)
+        rows, reach = flag_reach(*frame.knn, ratio=ratio, levels=levels)
+        checks = (region.points[frame.order[rows]], reach)
+        region.flagged[frame.order] = flags
+        if flags.any():
+            kept = np.flatnonzero(~region.flagged)
+            n_core = int((kept < m).sum())
+            if n_core == 0 or len(kept) <= max(config.scales):
+                stages.end()
+                return None, checks
+            frame = subset_frame(
+                frame, kept, region.points[kept], config=config, origin=scale.origin
+            )
+            region.kept_names = region.names[kept]
+            region.points, m = region.points[kept], n_core
+            region.normals = None if region.normals is None else region.normals[kept]
+    features = compute_features(
+        region.points,
+        region.normals,
+        config=config,
+        stages=stages,
+        n_core=m,
+        scale=scale,
+        frame=frame,
+    )
+    return features, checks
 
 
 def halo_needed(core: np.ndarray, reach: np.ndarray, tiles: TilePlan, t: int) -> float:
@@ -257,25 +350,35 @@ def halo_needed(core: np.ndarray, reach: np.ndarray, tiles: TilePlan, t: int) ->
 
 class ScoreAssembly:
     """Scatters tiles' answers into input order; ``result()`` checks that every point was
-    answered exactly once (the tiling's invariant) and returns the ``CloudScores``."""
+    answered exactly once, scored or flagged as an outlier (the tiling's invariant), and
+    returns the ``CloudScores`` (with the outlier flags when ``tested``: the tiles tested
+    their own points)."""
 
-    def __init__(self, n: int, bands) -> None:
+    def __init__(self, n: int, bands, *, tested: bool = False) -> None:
         self.scores = CloudScores(
             {band: np.empty(n, dtype=np.float32) for band in bands},
             np.empty((n, 3), dtype=np.float32),
             [],
             0,
+            outliers=np.zeros(n, dtype=bool) if tested else None,
         )
         self.done = np.zeros(n, dtype=bool)
         self.timings: dict[str, float] = {}
 
     def add(self, tile: TileScores) -> None:
-        if self.done[tile.point].any():
-            raise RuntimeError("a tile answers points another tile did (a tiling bug)")
-        self.done[tile.point] = True
+        if len(tile.outliers) and self.scores.outliers is None:
+            raise RuntimeError("a tile flagged outliers in a cloud not tested tile by tile")
+        for answered in (tile.point, tile.outliers):
+            if self.done[answered].any():
+                raise RuntimeError("a tile answers points another tile did (a tiling bug)")
+            self.done[answered] = True
         for band, values in tile.probability.items():
             self.scores.probability[band][tile.point] = values
+            self.scores.probability[band][tile.outliers] = 0.0
         self.scores.normals[tile.point] = tile.normals
+        self.scores.normals[tile.outliers] = 0.0
+        if self.scores.outliers is not None:
+            self.scores.outliers[tile.outliers] = True
         self.scores.edges.append(tile.edges)
         for stage, seconds in tile.timings.items():
             self.timings[stage] = self.timings.get(stage, 0.0) + seconds
@@ -320,11 +423,13 @@ def score_cloud(
                 sharp_edges(features.adjacency, sharp_rows, features.order),
                 {},
                 0.0,
+                np.zeros(0, dtype=np.int64),
             )
         )
         return assembly.result(unit=features.unit)
     plan = plan_cloud(points, config=config, stages=stages)
     n_tiles = plan.tiles.n_tiles
+    assembly = ScoreAssembly(len(points), scoring.bands, tested=plan.scale.outliers is not None)
 
     def report(t, inner):
         if stages.progress is not None:

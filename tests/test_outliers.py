@@ -115,16 +115,33 @@ def test_detect_leaves_outliers_out_and_every_other_answer_unchanged(part):
     assert kept_all.outliers is None and kept_all.n_outliers == 0
 
 
-def test_tiled_detection_flags_the_same_outliers(scanned):
+def test_tiles_flag_their_own_outliers_as_the_whole_cloud_does(scanned):
+    """Each tile tests its own points, with the levels the survey froze, and its halo holds
+    what the flags within its core's reach read."""
     from mslcore import DetectConfig, detect
 
-    cloud, _ = scanned
+    cloud, stray = scanned
     whole = detect(cloud)
-    tiled = detect(cloud, config=DetectConfig(tile_points=3_000))
-    assert tiled.tiles >= 4
+    tiled = detect(cloud, config=DetectConfig(tile_points=1_500))
+    assert tiled.tiles >= 8
     np.testing.assert_array_equal(tiled.outliers, whole.outliers)
+    assert (tiled.outliers & stray).sum() >= 0.9 * stray.sum()
     assert not tiled.labels[tiled.outliers].any()
     assert (tiled.labels == whole.labels).mean() >= 0.999
+
+
+def test_the_answers_follow_the_points_not_their_rows(scanned):
+    """A point's neighbourhoods are drawn by a hash of its coordinates: the rows shuffled,
+    strays among them, every point gets the same answer."""
+    from mslcore import detect
+
+    cloud, _ = scanned
+    first = detect(cloud)
+    shuffle = np.random.default_rng(0).permutation(len(cloud))
+    again = detect(cloud[shuffle])
+    np.testing.assert_array_equal(again.outliers, first.outliers[shuffle])
+    assert np.mean(again.sharpness == first.sharpness[shuffle]) >= 0.999
+    assert np.mean(again.labels == first.labels[shuffle]) >= 0.999
 
 
 def test_a_preview_maps_outliers_back_to_input_rows(scanned):

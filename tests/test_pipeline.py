@@ -141,8 +141,7 @@ def test_progress_reports_stages_in_order_and_can_abort(cloud):
     tiled = []
     config = DetectConfig(tile_points=3_000)
     detect(cloud.points, config=config, progress=lambda s, f: tiled.append((s, f)))
-    assert list(dict.fromkeys(s for s, _ in tiled)) == [
-        "outliers",
+    assert list(dict.fromkeys(s for s, _ in tiled)) == [  # tiles test their own outliers
         "plan",
         "survey",
         "tiles",

@@ -60,7 +60,7 @@ def test_tiles_spread_over_two_workers_and_the_labels_equal_mslnet_detect(tiled,
     assert alone.tiles == tiles["total"]
     assert np.array_equal(result["sharp"].astype(bool), alone.labels)
     assert np.array_equal(result["sharpness"], alone.sharpness.astype(np.float32))
-    # the outliers were flagged once for the whole cloud, left out of the tiles, put back
+    # each tile flagged its own outliers, as ``detect`` does in the same tiles
     assert np.array_equal(result["outlier"].astype(bool), alone.outliers)
     assert job["n_outliers"] == alone.n_outliers and (alone.outliers & stray).sum() >= 150
     # each copy described once, in the tiles of its first, and answered alike

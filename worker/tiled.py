@@ -2,17 +2,17 @@
 
 A job of more than ``MSLNET_TILE_POINTS`` points runs in three steps, any of them on any worker:
 
-1. **plan** (``mslnet.detect``): read the cloud, flag its outliers, plan the other points
-   (``mslcore.pipeline.plan_cloud``: the k-d tiles and the cloud's frozen scale), write them in
-   tile order and the plan (with the outlier flags) to the job's ``work/`` folder, record
-   ``tiles`` and queue one ``mslnet.tile`` task per tile;
+1. **plan** (``mslnet.detect``): read the cloud, plan its distinct points
+   (``mslcore.pipeline.plan_cloud``: the k-d tiles and the cloud's frozen scale, the outlier
+   test's levels included), write them in tile order and the plan to the job's ``work/``
+   folder, record ``tiles`` and queue one ``mslnet.tile`` task per tile;
 2. **tiles** (``mslnet.tile``, job id and tile number): score one tile
-   (``mslcore.pipeline.score_tile``) from ``work/`` (its core is one contiguous block of
-   ``points.npy``, memory-mapped, and its halo a few slices of its neighbours'), write its
-   answers to ``work/tile-<t>.npz`` and mark it done; the task that marks the last one queues
-   ``mslnet.detect`` again;
-3. **assemble** (``mslnet.detect`` again): scatter the tiles' answers into input order, drop
-   specks over the whole cloud's sharp graph, put the outliers back, write the results.
+   (``mslcore.pipeline.score_tile``: its outliers flagged, the rest described) from ``work/``
+   (its core is one contiguous block of ``points.npy``, memory-mapped, and its halo a few
+   slices of its neighbours'), write its answers to ``work/tile-<t>.npz`` and mark it done;
+   the task that marks the last one queues ``mslnet.detect`` again;
+3. **assemble** (``mslnet.detect`` again): scatter the tiles' answers and outlier flags into
+   input order, drop specks over the whole cloud's sharp graph, write the results.
 
 The state lives in the job record (``tiles``), changed only by ``worker.lifecycle`` under the
 record's lock, never in a Celery chord (one failed member would break a chord's callback). Tile
@@ -51,22 +51,15 @@ def tile_progress(done: int, total: int) -> float:
 
 
 # -- the work folder ------------------------------------------------------------------------------
-def write_plan(
-    folder: Path, points: np.ndarray, normals: np.ndarray | None, plan, outliers=None
-) -> list[str]:
+def write_plan(folder: Path, points: np.ndarray, normals: np.ndarray | None, plan) -> list[str]:
     """The planned points in tile order (``points.npy``, ``normals.npy``) and the plan
     (``plan.npz``), written in blocks so no second copy of the cloud is held; returns the
-    files' names. ``plan`` is of the cloud's points other than ``outliers`` ((n,) bool, or
-    None when none were looked for)."""
+    files' names."""
     from numpy.lib.format import open_memmap
-
-    from mslcore.pipeline import inliers_of
 
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
-    order = plan.tiles.order
-    inliers = inliers_of(outliers)
-    source = order if inliers is None else inliers[order]  # input row of each planned row
+    order = source = plan.tiles.order  # the input row of each planned row
     arrays = [("points", points)] + ([] if normals is None else [("normals", normals)])
     for name, values in arrays:
         shape = (len(order), 3)
@@ -89,8 +82,7 @@ def write_plan(
         origin=scale.origin,
         halo=plan.halo,
         has_normals=normals is not None,
-        outliers=np.zeros(0, dtype=bool) if outliers is None else outliers,
-        has_outliers=outliers is not None,
+        outlier_levels=np.full(2, np.nan) if scale.outliers is None else np.array(scale.outliers),
     )
     os.replace(tmp, folder / "plan.npz")
     return [f"{name}.npy" for name, _ in arrays] + ["plan.npz"]
@@ -100,15 +92,20 @@ def read_plan(storage, job_id: str):
     """(points, normals or None, the plan in the tile-ordered rows, each row's input index) of
     a planned job, from its shared work files (the arrays read block by block, on demand)."""
     from mslcore.features import CloudScale
+    from mslcore.outliers import OutlierLevels
     from mslcore.pipeline import CloudPlan
     from mslcore.tiles import TilePlan
 
     with np.load(storage.fetch(storage.key(job_id, "work/plan.npz"))) as saved:
+        _check_plan(saved)
         order = saved["order"]
         tiles = TilePlan(np.arange(len(order)), saved["starts"], saved["lower"], saved["upper"])
-        roughness = float(saved["roughness"])
+        roughness, levels = float(saved["roughness"]), saved["outlier_levels"]
         scale = CloudScale(
-            float(saved["unit"]), None if np.isnan(roughness) else roughness, saved["origin"]
+            float(saved["unit"]),
+            None if np.isnan(roughness) else roughness,
+            saved["origin"],
+            None if np.isnan(levels).any() else OutlierLevels(*map(float, levels)),
         )
         plan = CloudPlan(tiles, scale, float(saved["halo"]))
         has_normals = bool(saved["has_normals"])
@@ -117,6 +114,12 @@ def read_plan(storage, job_id: str):
     if has_normals:
         normals = storage.array(storage.key(job_id, "work/normals.npy"), tiles.starts)
     return points, normals, plan, order
+
+
+def _check_plan(saved) -> None:
+    """Refuse a plan written by an mslnet from before tiles tested their own outliers."""
+    if "outlier_levels" not in saved.files:
+        raise RuntimeError("this job was planned by an older mslnet: submit it again")
 
 
 def write_tile(folder: Path, t: int, tile) -> None:
@@ -130,6 +133,7 @@ def write_tile(folder: Path, t: int, tile) -> None:
         edges=tile.edges,
         timings=json.dumps(tile.timings),
         halo=tile.halo,
+        outliers=tile.outliers,
         **arrays,
     )
     os.replace(tmp, folder / f"tile-{t}.npz")
@@ -150,7 +154,8 @@ def read_tile(path: Path):
             saved["normals"],
             saved["edges"],
             json.loads(str(saved["timings"])),
-            float(saved["halo"]) if "halo" in saved.files else float("nan"),  # older writers
+            float(saved["halo"]),
+            saved["outliers"],
         )
 
 
@@ -170,28 +175,18 @@ class TiledJobs:
 
     def plan(self, record: JobRecord, cloud, me: str, progress, read_s: float) -> None:
         """Step 1: plan the cloud, write ``work/``, queue its tiles."""
-        from mslcore.pipeline import (
-            distinct_points,
-            inliers_of,
-            plan_cloud,
-            prepare,
-            screen_outliers,
-        )
+        from mslcore.pipeline import distinct_points, plan_cloud, prepare
 
         config, model, *_ = self._scoring(record)
         prepare(cloud.points, cloud.normals, config, model)  # the input checks detect makes
         progress("planning", 0.0)
         start = time.perf_counter()
         points, normals, _ = distinct_points(cloud.points, cloud.normals)
-        outliers = screen_outliers(points, config)
-        inliers = inliers_of(outliers)
-        planned_points = points if inliers is None else points[inliers]
-        plan = plan_cloud(planned_points, config=config)
-        del planned_points
+        plan = plan_cloud(points, config=config)
         planned = time.perf_counter()
         normals = normals if config.normals in ("input", "auto") else None
         folder = self.storage.work_dir(record.id)
-        for name in write_plan(folder, points, normals, plan, outliers):
+        for name in write_plan(folder, points, normals, plan):
             self.storage.share(self.storage.key(record.id, f"work/{name}"))
         timings = {
             "read": round(read_s, 4),
@@ -365,9 +360,10 @@ class TiledJobs:
         cloud = io.read_cloud(self.storage.fetch(self.storage.input_key(record)))
         read_s = time.perf_counter() - start
         with np.load(self.storage.fetch(self.storage.key(record.id, "work/plan.npz"))) as saved:
+            _check_plan(saved)
             unit, planned = float(saved["unit"]), len(saved["order"])
-            outliers = saved["outliers"] if bool(saved["has_outliers"]) else None
-        assembly = ScoreAssembly(planned, scoring.bands)
+            tested = not np.isnan(saved["outlier_levels"]).any()
+        assembly = ScoreAssembly(planned, scoring.bands, tested=tested)
         total = record.tiles.total
         for t in range(total):
             assembly.add(
@@ -376,7 +372,7 @@ class TiledJobs:
             progress("assembling", (t + 1) / total)
         scores = assembly.result(unit=unit)
         points, _, copies = distinct_points(cloud.points, None)  # as the plan found them
-        detection = finish_detection(points, scores, scoring, outliers=outliers)
+        detection = finish_detection(points, scores, scoring)
         if copies is not None:
             detection = detection.for_copies(cloud.points, copies.firsts, copies.of)
         planner = {f"planner_{stage}": s for stage, s in record.timings.items()}
