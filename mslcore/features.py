@@ -562,8 +562,10 @@ def survey_scale(
             else:
                 hood = knn_neighbourhoods(local, smallest)
             ratios.append(neighbourhood_eigenvalues(local, hood[0], slice(0, window))[:, 0])
-    unit = spacing_unit(np.concatenate(areas))
+    # no window kept a core point (a cloud of strays): the quick estimate stands in
+    unit = spacing_unit(np.concatenate(areas)) if areas else spacing
     if not config.roughness:
         return CloudScale(unit, None, origin, levels)
-    roughness = 0.0 if n < ROUGHNESS_MIN_POINTS else cloud_roughness(np.concatenate(ratios))
+    few = n < ROUGHNESS_MIN_POINTS or not ratios
+    roughness = 0.0 if few else cloud_roughness(np.concatenate(ratios))
     return CloudScale(unit, roughness, origin, levels)

@@ -232,7 +232,7 @@ def score_tile(
             break
         reach = core_reach(features)
         reach[reach > limit] = 0.0  # far from everything: takes what the others need
-        core = region.points[features.order[: features.n_core]]
+        core = region.rows(region.points)[features.order[: features.n_core]]
         needed = halo_needed(core, reach, plan.tiles, t)
         if checks is not None:  # the flags within that reach must be the whole cloud's
             at, depends = checks
@@ -251,7 +251,7 @@ def score_tile(
     rows, spent = _score_rows(
         features, scoring.model, scoring.bands, lambda f: report(0.3 + 0.7 * f) if report else None
     )
-    point_of_row = region.kept_names[features.order].astype(index_type)
+    point_of_row = region.rows(region.names)[features.order].astype(index_type)
     sharp_rows = np.flatnonzero(rows[config.band] >= scoring.threshold)
     return TileScores(
         point=point_of_row[: features.n_core],
@@ -284,25 +284,29 @@ def _unscored_tile(region, bands, timings, halo, outliers, index_type) -> TileSc
 
 
 class _TileRegion:
-    """A tile's core and halo points (core first), their input names, and, once tested, which
-    of them are outliers (``flagged``) and the names of the others (``kept_names``)."""
+    """A tile's region: its core and halo rows (core first) with their input ``names``, which
+    of them the outlier test flagged, and the rows described (``described``: the others)."""
 
     def __init__(self, points, normals, names, n_core: int) -> None:
         self.points, self.normals, self.names, self.n_core = points, normals, names, n_core
         self.flagged = np.zeros(len(points), dtype=bool)
-        self.kept_names = names
+        self.described: np.ndarray | slice = slice(None)
+
+    def rows(self, values: np.ndarray | None) -> np.ndarray | None:
+        """``values`` (one per region row) of the rows described."""
+        return None if values is None else values[self.described]
 
 
 def _describe_region(region: _TileRegion, scale: CloudScale, config: DetectConfig, stages):
     """The features of a tile region's points other than its outliers (tested here, from the
     region's own k-NN, with the cloud's frozen ``scale.outliers``), and the outlier test's
-    candidates (region rows, and how far each one's flag depends: ``outliers.flag_reach``),
-    None when not tested. The features are None when too few inliers are left to describe."""
+    candidates (their input coordinates, and how far each one's flag depends:
+    ``outliers.flag_reach``), None when not tested. The features are None when too few
+    inliers are left to describe."""
     m, testing = region.n_core, config.outlier_ratio is not None and scale.outliers is not None
     stages.begin("graph")
-    frame = cloud_frame(
-        region.points, config=config, n_core=m, scale=scale, k=OUTLIER_CONTEXT + 1 if testing else 0
-    )
+    wide = OUTLIER_CONTEXT + 1 if testing else 0
+    frame = cloud_frame(region.points, config=config, n_core=m, scale=scale, k=wide)
     checks = None
     if testing and len(region.points) > OUTLIER_CONTEXT:
         stages.begin("outliers")
@@ -313,19 +317,16 @@ def _describe_region(region: _TileRegion, scale: CloudScale, config: DetectConfi
         region.flagged[frame.order] = flags
         if flags.any():
             kept = np.flatnonzero(~region.flagged)
-            n_core = int((kept < m).sum())
-            if n_core == 0 or len(kept) <= max(config.scales):
+            m = int((kept < region.n_core).sum())
+            if m == 0 or len(kept) <= max(config.scales):
                 stages.end()
                 return None, checks
-            frame = subset_frame(
-                frame, kept, region.points[kept], config=config, origin=scale.origin
-            )
-            region.kept_names = region.names[kept]
-            region.points, m = region.points[kept], n_core
-            region.normals = None if region.normals is None else region.normals[kept]
+            region.described = kept
+            kept_points = region.rows(region.points)
+            frame = subset_frame(frame, kept, kept_points, config=config, origin=scale.origin)
     features = compute_features(
-        region.points,
-        region.normals,
+        region.rows(region.points),
+        region.rows(region.normals),
         config=config,
         stages=stages,
         n_core=m,
