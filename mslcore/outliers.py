@@ -243,8 +243,12 @@ def flag_reach(
     """
     distance = distances[:, k]
     rows = np.flatnonzero(distance > ratio * levels.floor)
-    near, gap = indices[rows, : context + 1], distances[rows, : context + 1]
-    return rows, (gap + distance[near]).max(axis=1) if len(rows) else np.zeros(0)
+    reach = np.empty(len(rows))
+    for start in range(0, len(rows), _CHUNK):  # bounded memory
+        part = rows[start : start + _CHUNK]
+        gap, near = distances[part, : context + 1], indices[part, : context + 1]
+        reach[start : start + len(part)] = (gap + distance[near]).max(axis=1)
+    return rows, reach
 
 
 def _flag(points, distance, near, *, ratio, context, levels=None) -> np.ndarray:
