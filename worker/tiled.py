@@ -59,13 +59,13 @@ def write_plan(folder: Path, points: np.ndarray, normals: np.ndarray | None, pla
 
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
-    order = source = plan.tiles.order  # the input row of each planned row
+    order = plan.tiles.order  # the input row of each planned row
     arrays = [("points", points)] + ([] if normals is None else [("normals", normals)])
     for name, values in arrays:
         shape = (len(order), 3)
         out = open_memmap(folder / f"{name}.npy", mode="w+", dtype=np.float64, shape=shape)
         for start in range(0, len(order), COPY_ROWS):
-            rows = source[start : start + COPY_ROWS]
+            rows = order[start : start + COPY_ROWS]
             out[start : start + len(rows)] = values[rows]
         out.flush()
         del out
