@@ -520,24 +520,24 @@ def survey_scale(
         sizes = np.minimum(stride, plan.n_tiles - starts)
         windows = starts + np.random.default_rng(config.seed).integers(0, sizes)
     testing = config.outlier_ratio is not None
-    queried = []  # each window's (core size, names, points, k-NN)
+    queried = []  # each window's (core size, names, points, its k-NN's width, k-NN)
     for t in windows:
         ids = tile_region(points, plan, int(t), SURVEY_HALO * spacing)
         local = points[ids] - origin
         k = min(len(local), max(SPACING_K, config.graph_k) + 1)
         wide = OUTLIER_CONTEXT + 1 if testing and len(local) > OUTLIER_CONTEXT else k
-        queried.append((len(plan.core(int(t))), ids, local, knn_query(local, wide, cell_k=k)))
+        knn = knn_query(local, wide, cell_k=k)
+        queried.append((len(plan.core(int(t))), ids, local, k, knn))
     levels = None
     if testing:  # the test's levels from every window's core, then each window's own strays
         distance = [
             knn[0][:window, OUTLIER_K]
-            for window, _, _, knn in queried
+            for window, _, _, _, knn in queried
             if knn[0].shape[1] > OUTLIER_CONTEXT
         ]
         levels = outlier_levels(np.concatenate(distance)) if distance else None
     areas, ratios = [], []
-    for window, ids, local, knn in queried:
-        k = min(len(local), max(SPACING_K, config.graph_k) + 1)
+    for window, ids, local, k, knn in queried:
         if levels is not None and knn[0].shape[1] > OUTLIER_CONTEXT:
             flagged = outliers_from_knn(local, *knn, ratio=config.outlier_ratio, levels=levels)
             if flagged.any():  # left out, as the tiles leave theirs out

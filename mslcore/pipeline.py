@@ -333,8 +333,7 @@ def detect(
     else:
         whole = full and len(points) <= config.tile_points
         outliers, frame = screen_whole(points, config, stages, whole=whole)
-    inliers = inliers_of(outliers)
-    cloud, cloud_normals = _subset(points, normals, inliers)
+    cloud, cloud_normals = _subset(points, normals, inliers_of(outliers))
     seen, seen_normals, kept = _preview(cloud, cloud_normals, config, stages)
     if len(seen) <= max(config.scales):
         why = " after the preview's simplification" if kept is not None else ""

@@ -8,8 +8,9 @@ from the k-NN its features read anyway, and is described, less its outliers, wit
 enough that every core point sees what it would see in the whole cloud, the outlier flags
 included (checked on every tile from the neighbourhoods actually found and the flags'
 dependence, and the halo grown where a point needs more, up to a limit past which a point is
-taken to lie far from everything); probabilities and normals are scattered into input order, with the graph edges that leave sharp points, so that the speck
-filter can run over the whole cloud and count groups that cross tile borders whole.
+taken to lie far from everything); probabilities and normals are scattered into input order,
+with the graph edges that leave sharp points, so that the speck filter can run over the whole
+cloud and count groups that cross tile borders whole.
 
 The plan (``plan_cloud``) and the work of one tile (``score_tile``) are pure functions of
 (cloud, config, tile), so a worker can run one tile alone (``worker.tiled``).
@@ -60,7 +61,7 @@ CHUNK_ROWS = 16_384  # descriptor rows per inference batch (~65 MB at the defaul
 # A tile's first halo, in spacings: core_reach tops out near 20 h on uniform clouds, the outlier
 # flags within it read up to FLAG_REACH_LIMIT of the halo further, and the spacing that sizes
 # it is a quick estimate (rough_spacing); with 24 h every tile of a 10M-point part had to be
-# described twice (it needed 24.0-25.0 h).
+# described twice.
 HALO_SPACINGS = 28.0
 HALO_GROWTH = 1.15  # a halo found too narrow is regrown to this times the reach it lacked
 HALO_TRIES = 3  # descriptions of one tile at most (the last is kept whatever its reach)
@@ -232,7 +233,7 @@ def score_tile(
             break
         reach = core_reach(features)
         reach[reach > limit] = 0.0  # far from everything: takes what the others need
-        core = region.rows(region.points)[features.order[: features.n_core]]
+        core = region.described_points[features.order[: features.n_core]]
         needed = halo_needed(core, reach, plan.tiles, t)
         if checks is not None:  # the flags within that reach must be the whole cloud's
             at, depends = checks
@@ -285,12 +286,18 @@ def _unscored_tile(region, bands, timings, halo, outliers, index_type) -> TileSc
 
 class _TileRegion:
     """A tile's region: its core and halo rows (core first) with their input ``names``, which
-    of them the outlier test flagged, and the rows described (``described``: the others)."""
+    of them the outlier test flagged, and the rows described (``described``: the others; their
+    points ``described_points``)."""
 
     def __init__(self, points, normals, names, n_core: int) -> None:
         self.points, self.normals, self.names, self.n_core = points, normals, names, n_core
         self.flagged = np.zeros(len(points), dtype=bool)
         self.described: np.ndarray | slice = slice(None)
+        self.described_points = points
+
+    def describe_only(self, kept: np.ndarray) -> None:
+        """Describe the rows ``kept`` (increasing) alone."""
+        self.described, self.described_points = kept, self.points[kept]
 
     def rows(self, values: np.ndarray | None) -> np.ndarray | None:
         """``values`` (one per region row) of the rows described."""
@@ -321,11 +328,11 @@ def _describe_region(region: _TileRegion, scale: CloudScale, config: DetectConfi
             if m == 0 or len(kept) <= max(config.scales):
                 stages.end()
                 return None, checks
-            region.described = kept
-            kept_points = region.rows(region.points)
-            frame = subset_frame(frame, kept, kept_points, config=config, origin=scale.origin)
+            region.describe_only(kept)
+            points = region.described_points
+            frame = subset_frame(frame, kept, points, config=config, origin=scale.origin)
     features = compute_features(
-        region.rows(region.points),
+        region.described_points,
         region.rows(region.normals),
         config=config,
         stages=stages,
