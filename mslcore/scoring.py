@@ -348,7 +348,10 @@ def halo_needed(core: np.ndarray, reach: np.ndarray, tiles: TilePlan, t: int) ->
     dependence: the largest distance by which a ball (centre ``core`` (m, 3) in input
     coordinates, radius ``reach`` (m,), ``core_reach``) crosses a face of the box, each face's
     need capped where the grown box already passes the cloud's bounding box (nothing lies
-    beyond). A point deep inside its tile may reach far without widening the halo."""
+    beyond). A point deep inside its tile may reach far without widening the halo; no balls
+    need no halo."""
+    if len(core) == 0:
+        return 0.0
     lower, upper = tiles.lower[t], tiles.upper[t]
     radius = reach.astype(np.float64)[:, None] * (1 + 1e-6)  # reach is float32, rounded
     below = np.minimum(bounds(radius - (core - lower))[1], lower - tiles.lower.min(axis=0))

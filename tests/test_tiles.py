@@ -218,3 +218,16 @@ def test_a_point_far_from_everything_does_not_widen_its_tiles_halo():
     tiled = detect(points, config=DetectConfig(tile_points=8_000, outlier_ratio=None))
     assert tiled.tiles == plan.tiles.n_tiles
     assert np.mean(tiled.labels[:-1] == whole.labels[:-1]) >= 0.999
+
+
+def test_a_regular_grid_is_detected_in_tiles_as_whole():
+    """On a lattice every point's k-th neighbour lies at the same distance, so every point is
+    an outlier candidate of the same kind and some tiles have none within their core's reach:
+    their halo check has no ball to hold (it once raised on the empty set)."""
+    plane = np.stack(np.meshgrid(np.arange(80.0), np.arange(80.0)), -1).reshape(-1, 2)
+    points = np.c_[plane, np.zeros(len(plane))]
+    tiled = detect(points, config=DetectConfig(tile_points=1_000))
+    whole = detect(points)
+    assert tiled.tiles >= 6
+    assert np.array_equal(tiled.labels, whole.labels)
+    assert np.array_equal(tiled.outlier_flags(), whole.outlier_flags())
