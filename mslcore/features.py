@@ -40,12 +40,16 @@ from mslcore.outliers import (
     outlier_levels,
     outliers_from_knn,
 )
-from mslcore.tiles import TilePlan, plan_tiles, tile_region
+from mslcore.tiles import TilePlan, halo_needed, plan_tiles, tile_region
 
 Progress = Callable[[str, float], None]
 NORMAL_NEIGHBOURS = 24  # the largest patch of the robust normals (normals.robust_normals scales)
 SURVEY_POINTS = 100_000  # points a tiled cloud's unit and roughness are measured on, at most
-SURVEY_HALO = 8.0  # survey windows' halo, in spacings: the smallest scale's rings and k-NN
+SURVEY_HALO = 8.0  # survey windows' first halo, in spacings: the smallest scale's rings and k-NN
+#: a survey window's halo never grows past this times the first (112 spacings: as wide as a
+#: tile's halo may grow, ``scoring.HALO_LIMIT`` times ``HALO_SPACINGS``); a core point reaching
+#: further lies far from everything and is measured with what the others need
+SURVEY_GROWTH_LIMIT = 14.0
 SURVEY_WINDOW = 4_096  # points per survey window of a cloud above SURVEY_POINTS
 SPACING_CAP_PERCENTILE = 99.9  # the spacing unit's areas are capped here (``spacing_unit``)
 _ROUGH_SAMPLE = 50_000  # points of the quick spacing estimate that sizes halos
@@ -488,6 +492,29 @@ def rough_spacing(points: np.ndarray, seed: int = 0) -> float:
     return float(max(spacing_unit(spacing_areas(distances)) * np.sqrt(len(sample) / n), 1e-12))
 
 
+def _survey_window(points, plan: TilePlan, t: int, spacing, origin, testing, config):
+    """Window ``t``'s (core size, names, points, its k-NN's width, k-NN), the k-NN widened to
+    the outlier test's context when ``testing``. The halo starts at SURVEY_HALO spacings and is
+    regrown, once, while a core point's reads reach past it: twice its widest neighbour's
+    distance, for the test's context and their own neighbours, and the smallest scale's rings
+    (a sparse part of a cloud of mixed density reaches many spacings)."""
+    halo = SURVEY_HALO * spacing
+    limit = SURVEY_GROWTH_LIMIT * halo
+    core = plan.core(t)
+    for tries in (1, 2):
+        ids = tile_region(points, plan, t, halo)
+        local = points[ids] - origin
+        k = min(len(local), max(SPACING_K, config.graph_k) + 1)
+        wide = OUTLIER_CONTEXT + 1 if testing and len(local) > OUTLIER_CONTEXT else k
+        knn = knn_query(local, wide, cell_k=k)
+        reach = 2.0 * knn[0][: len(core), -1]
+        reach[reach > limit] = 0.0  # far from everything: measured with what the others need
+        needed = halo_needed(points[core], reach, plan, t)
+        if needed <= halo or tries == 2:
+            return len(core), ids, local, k, knn
+        halo = min(needed * 1.15, limit)
+
+
 def survey_scale(
     points: np.ndarray,
     plan: TilePlan,
@@ -520,14 +547,9 @@ def survey_scale(
         sizes = np.minimum(stride, plan.n_tiles - starts)
         windows = starts + np.random.default_rng(config.seed).integers(0, sizes)
     testing = config.outlier_ratio is not None
-    queried = []  # each window's (core size, names, points, its k-NN's width, k-NN)
-    for t in windows:
-        ids = tile_region(points, plan, int(t), SURVEY_HALO * spacing)
-        local = points[ids] - origin
-        k = min(len(local), max(SPACING_K, config.graph_k) + 1)
-        wide = OUTLIER_CONTEXT + 1 if testing and len(local) > OUTLIER_CONTEXT else k
-        knn = knn_query(local, wide, cell_k=k)
-        queried.append((len(plan.core(int(t))), ids, local, k, knn))
+    queried = [
+        _survey_window(points, plan, int(t), spacing, origin, testing, config) for t in windows
+    ]
     levels = None
     if testing:  # the test's levels from every window's core, then each window's own strays
         distance = [

@@ -23,7 +23,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mslcore.bounds import bounds
 from mslcore.config import DetectConfig
 from mslcore.features import (
     SURVEY_WINDOW,
@@ -40,7 +39,7 @@ from mslcore.features import (
 )
 from mslcore.flatness import flat_rows
 from mslcore.outliers import OUTLIER_CONTEXT, flag_reach, outliers_from_knn
-from mslcore.tiles import TileCells, TilePlan, plan_tiles, refine_tiles, tile_region
+from mslcore.tiles import TileCells, TilePlan, halo_needed, plan_tiles, refine_tiles, tile_region
 
 __all__ = [
     "CHUNK_ROWS",
@@ -341,22 +340,6 @@ def _describe_region(region: _TileRegion, scale: CloudScale, config: DetectConfi
         frame=frame,
     )
     return features, checks
-
-
-def halo_needed(core: np.ndarray, reach: np.ndarray, tiles: TilePlan, t: int) -> float:
-    """The narrowest halo around tile ``t``'s box that holds every core point's ball of
-    dependence: the largest distance by which a ball (centre ``core`` (m, 3) in input
-    coordinates, radius ``reach`` (m,), ``core_reach``) crosses a face of the box, each face's
-    need capped where the grown box already passes the cloud's bounding box (nothing lies
-    beyond). A point deep inside its tile may reach far without widening the halo; no balls
-    need no halo."""
-    if len(core) == 0:
-        return 0.0
-    lower, upper = tiles.lower[t], tiles.upper[t]
-    radius = reach.astype(np.float64)[:, None] * (1 + 1e-6)  # reach is float32, rounded
-    below = np.minimum(bounds(radius - (core - lower))[1], lower - tiles.lower.min(axis=0))
-    above = np.minimum(bounds(radius - (upper - core))[1], tiles.upper.max(axis=0) - upper)
-    return float(max(0.0, below.max(), above.max()))
 
 
 class ScoreAssembly:

@@ -162,3 +162,19 @@ def tile_region(
     core = plan.core(t)
     around = np.sort(np.concatenate(parts)) if parts else core[:0]
     return np.concatenate([core, around])
+
+
+def halo_needed(core: np.ndarray, reach: np.ndarray, tiles: TilePlan, t: int) -> float:
+    """The narrowest halo around tile ``t``'s box that holds every core point's ball of
+    dependence: the largest distance by which a ball (centre ``core`` (m, 3) in input
+    coordinates, radius ``reach`` (m,), e.g. ``features.core_reach``) crosses a face of the
+    box, each face's need capped where the grown box already passes the cloud's bounding box
+    (nothing lies beyond). A point deep inside its tile may reach far without widening the
+    halo; no balls need no halo."""
+    if len(core) == 0:
+        return 0.0
+    lower, upper = tiles.lower[t], tiles.upper[t]
+    radius = reach.astype(np.float64)[:, None] * (1 + 1e-6)  # reach is float32, rounded
+    below = np.minimum(bounds(radius - (core - lower))[1], lower - tiles.lower.min(axis=0))
+    above = np.minimum(bounds(radius - (upper - core))[1], tiles.upper.max(axis=0) - upper)
+    return float(max(0.0, below.max(), above.max()))

@@ -58,7 +58,7 @@ def test_a_tiles_halo_is_as_wide_as_its_core_points_reach_past_its_box():
     """A core point's dependence (its ``core_reach`` ball) must lie in the region; a point deep
     inside its tile may reach far without widening the halo, and no halo is needed beyond
     the cloud's own bounding box."""
-    from mslcore.scoring import halo_needed
+    from mslcore.tiles import halo_needed
 
     points = np.random.default_rng(3).random((4_000, 3))
     plan = plan_tiles(points, tile_points=2_000)  # two tiles, one split
@@ -164,6 +164,33 @@ def test_the_survey_of_a_large_cloud_measures_what_the_whole_cloud_does(
     assert np.array_equal(cells.starts, fine.starts) and np.array_equal(cells.order, fine.order)
     from_cells = features.survey_scale(points, plan, config=config, spacing=spacing, cells=cells)
     assert (from_cells.unit, from_cells.roughness) == (sampled.unit, sampled.roughness)
+
+
+def test_the_survey_of_a_cloud_of_mixed_density_measures_what_the_whole_cloud_does():
+    """A box of 600 points around a dense one of 5,400 (30 times closer spaced): the sparse
+    points' neighbours lie far past a survey window's first halo, and a window that kept it
+    measured them short (the unit 4.5 % low, then 7 % of the points' sharpness off)."""
+    from mslcore import features
+    from mslcore.pipeline import runtime
+
+    rng = np.random.default_rng(0)
+
+    def box_surface(n):
+        points, face = rng.random((n, 3)), rng.integers(0, 6, n)
+        points[np.arange(n), face % 3] = face >= 3
+        return points
+
+    points = np.vstack([box_surface(600), 0.5 + 0.1 * box_surface(5_400)])
+    config, _ = runtime(DetectConfig())
+    spacing = features.rough_spacing(points)
+    plan = plan_tiles(points, tile_points=1_000)
+    whole = features.survey_scale(
+        points, plan_tiles(points, tile_points=len(points)), config=config, spacing=spacing
+    )
+    tiled = features.survey_scale(points, plan, config=config, spacing=spacing)
+    assert plan.n_tiles >= 6
+    assert tiled.unit == pytest.approx(whole.unit, rel=1e-9)
+    assert tiled.roughness == pytest.approx(whole.roughness, abs=1e-9)
 
 
 def test_a_tile_scores_the_same_from_the_cloud_stored_tile_by_tile(nonuniform_part):
