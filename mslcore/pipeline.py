@@ -279,13 +279,21 @@ def screen_whole(
     return outliers, frame
 
 
-def distinct_points(points: np.ndarray, normals: np.ndarray | None):
+def distinct_points(points: np.ndarray, normals: np.ndarray | None, config: DetectConfig):
     """(points, normals, copies): the points at distinct locations, their first copies' rows
     in input order (``duplicates.find_copies``), and the ``Copies``; the arrays themselves and
-    None when every point is distinct."""
+    None when every point is distinct. Raises ``InputError`` (too_few_points) when too few of
+    them are distinct for the largest neighbourhood of ``config``."""
     copies = find_copies(points)
     if copies is None:
         return points, normals, None
+    if len(copies.firsts) <= max(config.scales):
+        raise InputError(
+            f"need more than {max(config.scales)} distinct points (the largest neighbourhood), "
+            f"got {len(copies.firsts)}: the other {len(points) - len(copies.firsts)} are exact "
+            "copies of them",
+            ErrorCode.TOO_FEW_POINTS,
+        )
     return *_subset(points, normals, copies.firsts), copies
 
 
@@ -321,7 +329,7 @@ def detect(
     described once and take its answer (``mslcore.duplicates``).
     """
     points, normals, config, model = prepare(points, normals, config, model)
-    distinct, distinct_normals, copies = distinct_points(points, normals)
+    distinct, distinct_normals, copies = distinct_points(points, normals, config)
     if copies is not None:  # the distinct points described, every copy given its answer
         answer = detect(distinct, distinct_normals, config, progress, model)
         return answer.for_copies(points, copies.firsts, copies.of)
@@ -421,7 +429,7 @@ def detect_bands(
     cloud is described whole (evaluation clouds are small; labels at any threshold need the
     whole graph) at full resolution unless ``config.target_points`` asks for a preview."""
     points, normals, config, model = prepare(points, normals, config, model)
-    distinct, distinct_normals, copies = distinct_points(points, normals)
+    distinct, distinct_normals, copies = distinct_points(points, normals, config)
     if copies is not None:  # as in ``detect``: each copy read at its first copy's row
         return detect_bands(distinct, distinct_normals, config, model).for_copies(copies.of)
     bands = ("standard", "thin") if model.has_thin else ("standard",)

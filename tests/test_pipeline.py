@@ -235,6 +235,17 @@ def test_exact_copies_are_described_once_and_each_answered_as_its_first(cloud, d
     np.testing.assert_array_equal(labels[n:], labels[:n][::-1])
 
 
+def test_a_cloud_of_few_distinct_points_is_refused_with_its_copies_counted():
+    """1,200 points at 30 locations: the reason names the distinct points and the copies (it
+    read "got 30" of a 1,200-point cloud), whole or in tiles."""
+    spots = np.random.default_rng(0).random((30, 3))
+    points = np.repeat(spots, 40, axis=0)
+    for config in (None, DetectConfig(tile_points=1_000)):
+        with pytest.raises(InputError, match="got 30: the other 1170 are exact copies") as error:
+            detect(points, config=config)
+        assert error.value.code == "too_few_points"
+
+
 def test_find_copies_finds_every_copy_and_the_first_of_each():
     from mslcore.duplicates import find_copies
 

@@ -181,7 +181,7 @@ class TiledJobs:
         prepare(cloud.points, cloud.normals, config, model)  # the input checks detect makes
         progress("planning", 0.0)
         start = time.perf_counter()
-        points, normals, _ = distinct_points(cloud.points, cloud.normals)
+        points, normals, _ = distinct_points(cloud.points, cloud.normals, config)
         plan = plan_cloud(points, config=config)
         planned = time.perf_counter()
         normals = normals if config.normals in ("input", "auto") else None
@@ -371,7 +371,7 @@ class TiledJobs:
             )
             progress("assembling", (t + 1) / total)
         scores = assembly.result(unit=unit)
-        points, _, copies = distinct_points(cloud.points, None)  # as the plan found them
+        points, _, copies = distinct_points(cloud.points, None, scoring.config)  # as planned
         detection = finish_detection(points, scores, scoring)
         if copies is not None:
             detection = detection.for_copies(cloud.points, copies.firsts, copies.of)
