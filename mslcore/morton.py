@@ -18,6 +18,15 @@ __all__ = ["spatial_order"]
 
 MORTON_BITS = 10  # bits per axis: a grid of 1024^3 cells over the box's longest side
 _INDEX_BITS = 64 - 3 * MORTON_BITS  # the packed sort holds indices below 2^34
+#: the grid spans the box of the points between these quantiles of each axis (from an even
+#: sample of at most _SAMPLE points) when the whole box is more than FAR_SPAN times longer:
+#: two stray points 16,000 units off a unit part put the whole part in one cell, so the order
+#: was the input order, and the k-NN, normals and rings read memory at random (3 to 9 times
+#: slower, BENCHMARKS.md "A far stray and the spatial order"); points outside take the
+#: nearest cell
+FAR_QUANTILES = (0.01, 0.99)
+FAR_SPAN = 8.0
+_SAMPLE = 65_536
 
 
 def spatial_order(points: np.ndarray) -> np.ndarray:
@@ -27,14 +36,27 @@ def spatial_order(points: np.ndarray) -> np.ndarray:
     n = len(points)
     if n == 0:
         return np.zeros(0, dtype=np.int64)
-    low, high = bounds(points)
-    span = float((high - low).max())
-    code = _morton_codes(points, low, span if span > 0 else 1.0)
+    low, span = _grid_box(points)
+    code = _morton_codes(points, low, span)
     if n >= 1 << _INDEX_BITS:
         return np.argsort(code, kind="stable")
     packed = (code << np.uint64(_INDEX_BITS)) | np.arange(n, dtype=np.uint64)
     packed.sort()  # distinct keys: any sort is the stable order of the codes
     return (packed & np.uint64((1 << _INDEX_BITS) - 1)).astype(np.int64)
+
+
+def _grid_box(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """(low corner, longest side) of the box the Morton grid spans: the points' box, or that
+    of their bulk when a few points lie far off it (``FAR_QUANTILES``)."""
+    low, high = bounds(points)
+    span = float((high - low).max())
+    if len(points) > 1_000:
+        sample = points[:: max(1, len(points) // _SAMPLE)]
+        bulk_low, bulk_high = np.quantile(sample, FAR_QUANTILES, axis=0)
+        bulk = float((bulk_high - bulk_low).max())
+        if bulk > 0 and span > FAR_SPAN * bulk:
+            return bulk_low - 0.01 * bulk, 1.02 * bulk
+    return low, span if span > 0 else 1.0
 
 
 @nb.njit(cache=True, parallel=True)
@@ -45,7 +67,8 @@ def _morton_codes(points, low, span):
     for i in nb.prange(n):
         c = np.uint64(0)
         for axis in range(3):
-            cell = np.uint64(int((points[i, axis] - low[axis]) / span * top))
+            at = (points[i, axis] - low[axis]) / span * top
+            cell = np.uint64(int(min(max(at, 0.0), top)))  # outside the grid: the nearest cell
             for bit in range(MORTON_BITS):
                 c |= ((cell >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
         code[i] = c

@@ -264,6 +264,23 @@ def test_spatial_order_is_the_stable_morton_order_ties_and_degenerate_boxes_incl
     assert spatial_order(np.zeros((0, 3))).shape == (0,)
 
 
+def test_spatial_order_keeps_a_part_in_order_beside_two_far_strays():
+    """Two points 16,000 units off a unit part once put the whole part in one cell of the
+    Morton grid, so its order was the input order: each step between consecutive points was
+    as long as the part is wide."""
+    from mslcore.morton import spatial_order
+
+    rng = np.random.default_rng(4)
+    part = rng.random((20_000, 3))
+    cloud = np.vstack([part, [[-11_581.0, -2_758.0, 112.0], [-16_566.0, -90.0, -13_525.0]]])
+    order = spatial_order(cloud)
+    assert np.array_equal(np.sort(order), np.arange(len(cloud)))
+    bulk = order[order < len(part)]
+    steps = np.linalg.norm(np.diff(part[bulk], axis=0), axis=1)
+    alone = np.linalg.norm(np.diff(part[spatial_order(part)], axis=0), axis=1)
+    assert steps.mean() < 1.5 * alone.mean() < 0.1
+
+
 def _scipy_laplace(points: np.ndarray, k: int):
     """The Laplace graph as first written, with scipy's sparse operations."""
     import scipy.sparse as sp
