@@ -512,7 +512,7 @@ def _survey_window(points, plan: TilePlan, t: int, spacing, origin, testing, con
         needed = halo_needed(points[core], reach, plan, t)
         if needed <= halo or tries == 2:
             return len(core), ids, local, k, knn
-        halo = min(needed * 1.15, limit)
+        halo = min(needed * 1.15, limit)  # regrown as a tile's is (``scoring.HALO_GROWTH``)
 
 
 def survey_scale(

@@ -2,7 +2,7 @@
 k-NN queries and gathers read memory in runs instead of at random.
 
 ``spatial_order`` is deterministic and exact whatever the thread count: each point's code is
-a function of its own coordinates and the cloud's box, and ties keep input order (a stable
+a function of its own coordinates and the cloud's grid box, and ties keep input order (a stable
 order, found by sorting each code packed with its index, which is ~3 times faster than a
 stable ``argsort`` of the codes).
 """
@@ -21,9 +21,9 @@ _INDEX_BITS = 64 - 3 * MORTON_BITS  # the packed sort holds indices below 2^34
 #: the grid spans the box of the points between these quantiles of each axis (from an even
 #: sample of at most _SAMPLE points) when the whole box is more than FAR_SPAN times longer:
 #: two stray points 16,000 units off a unit part put the whole part in one cell, so the order
-#: was the input order, and the k-NN, normals and rings read memory at random (3 to 9 times
-#: slower, BENCHMARKS.md "A far stray and the spatial order"); points outside take the
-#: nearest cell
+#: was the input order, and the k-NN, normals and rings read memory at random (the rings 4
+#: to 9 times slower, the run 2 to 3 times: BENCHMARKS.md "A far stray and the spatial
+#: order"); points outside take the nearest cell
 FAR_QUANTILES = (0.01, 0.99)
 FAR_SPAN = 8.0
 _SAMPLE = 65_536
@@ -31,7 +31,8 @@ _SAMPLE = 65_536
 
 def spatial_order(points: np.ndarray) -> np.ndarray:
     """(n,) int64 permutation that sorts the (n, 3) ``points`` by Morton code (ties in input
-    order), over a grid of ``2**MORTON_BITS`` cells along the box's longest side."""
+    order), over a grid of ``2**MORTON_BITS`` cells along the longest side of the points' box
+    (of their bulk's, when a few lie far off it: ``FAR_SPAN``)."""
     points = np.ascontiguousarray(points, dtype=np.float64)
     n = len(points)
     if n == 0:
