@@ -230,6 +230,48 @@ def test_write_las_keeps_the_input_record(tmp_path, point_format, version, sharp
     assert list(extra) == ["sharpness", "outlier"]
 
 
+@pytest.mark.parametrize("suffix", ["las", "laz"])
+def test_las_is_read_and_written_chunk_by_chunk_as_one_piece(tmp_path, monkeypatch, suffix):
+    """Chunks of 64 records: 2,000 points read and written back in 32 pieces give the same
+    coordinates, dimensions and labels as one piece would, and the cloud holds no records."""
+    from mslcore.io import las as las_io
+
+    monkeypatch.setattr(las_io, "CHUNK_POINTS", 64)
+    points = geo_points(2_000)
+    write_las_file(tmp_path / f"in.{suffix}", points, point_format=7, version="1.4")
+    cloud = io.read_cloud(tmp_path / f"in.{suffix}")
+    assert isinstance(cloud.las, las_io.LasSource)
+    np.testing.assert_allclose(cloud.points, points, atol=1e-9)
+    np.testing.assert_array_equal(cloud.properties["intensity"], np.arange(2_000) % 1000)
+    detection = make_detection(cloud.points)
+    detection.outliers = np.isin(np.arange(2_000), [3, 700, 1999])
+
+    io.write_detection(tmp_path / "out.laz", cloud, detection)
+
+    out = laspy.read(str(tmp_path / "out.laz"))
+    source = laspy.read(str(tmp_path / f"in.{suffix}"))
+    assert out.header.point_count == 2_000
+    for name in ("X", "Y", "Z", "intensity", "gps_time", "return_number"):
+        np.testing.assert_array_equal(out[name], source[name])
+    np.testing.assert_array_equal(out.sharpness, detection.sharpness)
+    classes = np.where(detection.labels, 64, 2)
+    classes[detection.outliers] = 7
+    np.testing.assert_array_equal(out.classification, classes)
+    np.testing.assert_array_equal(np.flatnonzero(out.outlier), [3, 700, 1999])
+
+
+def test_a_las_file_changed_after_reading_is_not_written_from(tmp_path):
+    write_las_file(tmp_path / "in.las", geo_points(), point_format=6, version="1.4")
+    cloud = io.read_cloud(tmp_path / "in.las")
+    with open(tmp_path / "in.las", "ab") as stream:
+        stream.write(b"\0" * 30)
+    error = code_of(
+        lambda: io.write_detection(tmp_path / "o.las", cloud, make_detection(cloud.points))
+    )
+    assert error == "unreadable"
+    assert not (tmp_path / "o.las").exists()
+
+
 def test_las_output_needs_las_input_and_a_class_it_can_hold(tmp_path):
     np.save(tmp_path / "c.npy", box_points())
     cloud = io.read_cloud(tmp_path / "c.npy")

@@ -10,6 +10,7 @@ Names with a leading underscore are shared inside ``mslcore.io`` only, not part 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import NamedTuple
 
 import numpy as np
@@ -43,15 +44,17 @@ class PointCloud(NamedTuple):
     points : (n, 3) float64 coordinates, finite, in file order.
     normals : (n, 3) float32 normals given by the file (not renormalised), or None.
     properties : the file's other per-point values, name -> (n,) array in its own dtype, in file
-        order (PLY vertex properties, LAS dimensions, extra text columns).
+        order (PLY vertex properties, LAS dimensions, extra text columns); a mapping, which for
+        LAS reads them from the file when first asked for (``mslcore.io.las.LasDimensions``).
     format : the input format, one of ``INPUT_FORMATS``.
-    las : for LAS/LAZ input, the ``laspy.LasData`` read, so the writer keeps its point format,
-        scale, offset and every dimension; None otherwise.
+    las : for LAS/LAZ input, its ``mslcore.io.las.LasSource`` (path and header), from which the
+        writer streams its records again, keeping its point format, scale, offset and every
+        dimension; None otherwise.
     """
 
     points: np.ndarray
     normals: np.ndarray | None
-    properties: dict[str, np.ndarray]
+    properties: Mapping[str, np.ndarray]
     format: str
     las: object | None = None
 

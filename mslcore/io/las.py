@@ -1,8 +1,11 @@
-"""LAS and LAZ in and out: the records read through laspy, and written back labeled.
+"""LAS and LAZ in and out: the records read through laspy in chunks, and written back labeled.
 
-Reading keeps the ``laspy.LasData`` so that writing keeps the input's point format, scale,
-offset and every dimension, adding ``sharpness`` and ``outlier`` as extra bytes and classifying
-sharp points and outliers. The header is checked against the file's size first
+Reading fills the coordinates and every other dimension chunk by chunk and keeps only the
+header and the file's path (``LasSource``); writing streams the input's records from that file
+again, chunk by chunk, keeping its point format, scale, offset and every dimension, adding
+``sharpness`` and ``outlier`` as extra bytes and classifying sharp points and outliers. So no
+copy of the records is held through detection: a cloud costs its coordinates and dimensions,
+not those twice over. The header is checked against the file's size first
 (``mslcore.io.headers.las_header``), and a LAZ chunk table before lazrs sees it (a corrupt one
 aborts the process there).
 """
@@ -10,7 +13,9 @@ aborts the process there).
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -35,6 +40,21 @@ LAS_SHARP_CLASS_LEGACY = 31
 #: the layers of a layered LAZ item (its type -> count): Point14, RGB14, RGBNIR14, Wavepacket14;
 #: an extra-bytes item (Byte14) has one layer per byte
 _LAZ_LAYERS = {10: 9, 11: 1, 12: 2, 13: 1}
+
+CHUNK_POINTS = 1_000_000  # records read or written at once (34-67 MB of them)
+
+
+class LasSource(NamedTuple):
+    """Where a LAS/LAZ cloud was read from (``PointCloud.las``): its path, its
+    ``laspy.LasHeader`` and the file's size then; the writer reads the records there again."""
+
+    path: Path
+    header: object
+    size: int
+
+    @property
+    def point_format(self):
+        return self.header.point_format
 
 
 def _is_laz(path: Path) -> bool:
@@ -133,8 +153,7 @@ def _read_las(path: Path, fmt: str) -> PointCloud:
 
     headers.las_header(path)  # VLR count, offsets and point count checked against the size
     compressed = _is_laz(path)
-    backend = laspy.LazBackend.Lazrs if compressed else None
-    with laspy.open(str(path), laz_backend=backend) as reader:
+    with laspy.open(str(path), laz_backend=_backend(compressed)) as reader:
         header = reader.header
         count = int(header.point_count)
         _check_count(count, repr(path.name))
@@ -147,37 +166,107 @@ def _read_las(path: Path, fmt: str) -> PointCloud:
                     f"{path.name!r} is truncated: its header promises {count} points",
                     ErrorCode.TRUNCATED,
                 )
-        las = reader.read()
-    if len(las.points) != count:
+        present = set(header.point_format.dimension_names)
+        normal_names = next((names for names in _LAS_NORMALS if present.issuperset(names)), ())
+        points = np.empty((count, 3), dtype=np.float64)
+        normals = np.empty((count, 3), dtype=np.float32) if normal_names else None
+        done, single = 0, []
+        for chunk in reader.chunk_iterator(CHUNK_POINTS):
+            rows = slice(done, done + len(chunk))
+            if rows.stop > count:
+                break
+            points[rows, 0], points[rows, 1], points[rows, 2] = chunk.x, chunk.y, chunk.z
+            for axis, name in enumerate(normal_names):
+                normals[rows, axis] = chunk[name]
+            if not done:  # the dimensions of one value a point (extra bytes may hold several)
+                single = [
+                    name
+                    for name in chunk.point_format.dimension_names
+                    if name not in ("X", "Y", "Z", *normal_names) and np.ndim(chunk[name]) == 1
+                ]
+            done = rows.stop
+    if done != count:
         raise InputError(
-            f"{path.name!r} is truncated: {len(las.points)} of {count} points read",
-            ErrorCode.TRUNCATED,
+            f"{path.name!r} is truncated: {done} of {count} points read", ErrorCode.TRUNCATED
         )
-    points = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)]).astype(
-        np.float64
-    )
-    properties = {}
-    for name in las.point_format.dimension_names:
-        if name in ("X", "Y", "Z"):
-            continue
-        values = np.asarray(las[name])
-        if values.ndim == 1:
-            properties[name] = values.astype(np.uint8) if values.dtype == bool else values
-    normals = None
-    for names in (
-        _NORMAL_NAMES,
-        ("NormalX", "NormalY", "NormalZ"),
-        ("normal_x", "normal_y", "normal_z"),
-    ):
-        if all(name in properties for name in names):
-            normals = np.column_stack([properties.pop(name) for name in names]).astype(np.float32)
-            break
-    return PointCloud(points, normals, properties, fmt, las)
+    source = LasSource(path, copy.deepcopy(header), path.stat().st_size)
+    return PointCloud(points, normals, LasDimensions(source, single, count), fmt, source)
 
 
-def _labeled_las(source, detection: Detection, sharp_class: int | None):
-    """A copy of the input LasData with ``sharpness`` and ``outlier`` (extra bytes), sharp
-    points classified ``sharp_class`` and outliers ``LAS_NOISE_CLASS``."""
+#: the triples of dimensions that hold a LAS file's normals, in the order they are looked for
+_LAS_NORMALS = (
+    _NORMAL_NAMES,
+    ("NormalX", "NormalY", "NormalZ"),
+    ("normal_x", "normal_y", "normal_z"),
+)
+
+
+class LasDimensions(Mapping):
+    """A LAS/LAZ cloud's other dimensions (``PointCloud.properties``), name -> (n,) array, read
+    from its file in one chunked pass when first asked for (a PLY output carries them), so
+    that detection does not hold them."""
+
+    def __init__(self, source: LasSource, names: list[str], count: int) -> None:
+        self._source, self._names, self._count = source, list(names), count
+        self._values: dict[str, np.ndarray] | None = None
+
+    def __iter__(self):
+        return iter(self._names)
+
+    def __len__(self) -> int:
+        return len(self._names)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name not in self._names:
+            raise KeyError(name)
+        if self._values is None:
+            self._values = self._read()
+        return self._values[name]
+
+    def _read(self) -> dict[str, np.ndarray]:
+        import laspy
+
+        path = _unchanged(self._source)
+        values: dict[str, np.ndarray] = {}
+        done = 0
+        with laspy.open(str(path), laz_backend=_backend(_is_laz(path))) as reader:
+            for chunk in reader.chunk_iterator(CHUNK_POINTS):
+                rows = slice(done, min(done + len(chunk), self._count))
+                for name in self._names:
+                    column = np.asarray(chunk[name])[: rows.stop - rows.start]
+                    dtype = np.uint8 if column.dtype == bool else column.dtype
+                    values.setdefault(name, np.empty(self._count, dtype=dtype))[rows] = column
+                done = rows.stop
+        if done != self._count:
+            raise InputError(
+                f"{path.name!r} changed after it was read; run again", ErrorCode.UNREADABLE
+            )
+        return values
+
+
+def _unchanged(source: LasSource) -> Path:
+    """The source's path, once its file is known to be the one read (same size)."""
+    path = Path(source.path)
+    if not path.is_file() or path.stat().st_size != source.size:
+        raise InputError(
+            f"{path.name!r} changed or went away after it was read; run the detection again",
+            ErrorCode.UNREADABLE,
+        )
+    return path
+
+
+def _backend(compressed: bool):
+    import laspy
+
+    return laspy.LazBackend.Lazrs if compressed else None
+
+
+def write_labeled_las(
+    stream, source: LasSource, detection: Detection, sharp_class: int | None, *, compress: bool
+) -> None:
+    """Write the records of ``source`` to ``stream`` with ``sharpness`` and ``outlier`` (extra
+    bytes), sharp points classified ``sharp_class`` and outliers ``LAS_NOISE_CLASS``, chunk by
+    chunk as they are read again from the source file."""
     import laspy
 
     legacy = source.header.point_format.id < 6
@@ -189,23 +278,48 @@ def _labeled_las(source, detection: Detection, sharp_class: int | None):
             f"sharp_class must lie in [0, {largest}] for LAS point format {source.header.point_format.id}",
             ErrorCode.BAD_OPTION,
         )
-    las = laspy.LasData(header=copy.deepcopy(source.header), points=source.points.copy())
-    if "sharpness" not in las.point_format.dimension_names:
-        las.add_extra_dim(
-            laspy.ExtraBytesParams(
-                name="sharpness", type=np.float32, description="MSL-Net sharpness"
-            )
-        )
-    if "outlier" not in las.point_format.dimension_names:
-        las.add_extra_dim(
-            laspy.ExtraBytesParams(name="outlier", type=np.uint8, description="MSL-Net stray point")
-        )
-    las["sharpness"] = np.asarray(detection.sharpness, dtype=np.float32)
-    las["outlier"] = detection.outlier_flags()
+    path = _unchanged(source)
+    header = copy.deepcopy(source.header)
+    present = set(header.point_format.dimension_names)
+    extra = [
+        laspy.ExtraBytesParams(name="sharpness", type=np.float32, description="MSL-Net sharpness"),
+        laspy.ExtraBytesParams(name="outlier", type=np.uint8, description="MSL-Net stray point"),
+    ]
+    header.add_extra_dims([params for params in extra if params.name not in present])
+    sharpness = np.asarray(detection.sharpness, dtype=np.float32)
+    outlier = detection.outlier_flags()
     labels = np.asarray(detection.labels, dtype=bool)
-    classification = np.asarray(las.classification).copy()
-    classification[labels] = sharp_class
-    if detection.outliers is not None:
-        classification[detection.outliers] = LAS_NOISE_CLASS
-    las.classification = classification
-    return las
+    compressed = _is_laz(path)
+    done = 0
+    with (
+        laspy.open(str(path), laz_backend=_backend(compressed)) as reader,
+        laspy.open(
+            stream,
+            mode="w",
+            header=header,
+            do_compress=compress,
+            closefd=False,
+            laz_backend=_backend(compress),
+        ) as writer,
+    ):
+        for chunk in reader.chunk_iterator(CHUNK_POINTS):
+            rows = slice(done, done + len(chunk))
+            if rows.stop > len(labels):
+                break
+            out = laspy.ScaleAwarePointRecord.zeros(len(chunk), header=header)
+            for field in chunk.array.dtype.names:  # the raw records, bit fields packed
+                out.array[field] = chunk.array[field]
+            out["sharpness"] = sharpness[rows]
+            out["outlier"] = outlier[rows]
+            classification = np.asarray(chunk.classification).copy()
+            classification[labels[rows]] = sharp_class
+            classification[outlier[rows].astype(bool)] = LAS_NOISE_CLASS
+            out.classification = classification
+            writer.write_points(out)
+            done = rows.stop
+    if done != len(labels):
+        raise InputError(
+            f"{path.name!r} changed after it was read ({done} of {len(labels)} points); run "
+            "the detection again",
+            ErrorCode.UNREADABLE,
+        )

@@ -23,7 +23,7 @@ from mslcore.errors import ErrorCode, InputError
 from mslcore.io.arrays import _write_npz
 from mslcore.io.cloud import PointCloud
 from mslcore.io.formats import LAS_FORMATS, output_format_for
-from mslcore.io.las import _labeled_las
+from mslcore.io.las import write_labeled_las
 from mslcore.io.ply import VIEWERS, _write_ply
 from mslcore.result import Detection
 
@@ -97,8 +97,12 @@ def write_detection(
     elif fmt == "npz":
         write_atomically(path, lambda stream: _write_npz(stream, detection))
     else:
-        las = _labeled_las(cloud.las, detection, sharp_class)
-        write_atomically(path, lambda stream: las.write(stream, do_compress=fmt == "laz"))
+        write_atomically(
+            path,
+            lambda stream: write_labeled_las(
+                stream, cloud.las, detection, sharp_class, compress=fmt == "laz"
+            ),
+        )
 
 
 def detection_summary(detection: Detection, *, include_sharpness: bool = True) -> dict:
