@@ -27,23 +27,48 @@ _INDEX_BITS = 64 - 3 * MORTON_BITS  # the packed sort holds indices below 2^34
 FAR_QUANTILES = (0.01, 0.99)
 FAR_SPAN = 8.0
 _SAMPLE = 65_536
+#: a cell holding more points than this reads as a crowded grid (two parts 1,000 times their
+#: size apart each fill a cell or two: 2 to 3 times slower), and the order is taken again on a
+#: grid of 2**FINE_BITS cells a side with a stable argsort (a 63-bit code leaves no room for the
+#: packed sort's index); a part sampled at any density holds a few points a cell
+CROWDED_CELL = 4_096
+FINE_BITS = 21
 
 
 def spatial_order(points: np.ndarray) -> np.ndarray:
     """(n,) int64 permutation that sorts the (n, 3) ``points`` by Morton code (ties in input
     order), over a grid of ``2**MORTON_BITS`` cells along the longest side of the points' box
-    (of their bulk's, when a few lie far off it: ``FAR_SPAN``)."""
+    (of their bulk's, when a few lie far off it: ``FAR_SPAN``), or of ``2**FINE_BITS`` cells
+    when that grid is crowded (``CROWDED_CELL``)."""
     points = np.ascontiguousarray(points, dtype=np.float64)
     n = len(points)
     if n == 0:
         return np.zeros(0, dtype=np.int64)
     low, span = _grid_box(points)
-    code = _morton_codes(points, low, span)
+    code = _morton_codes(points, low, span, MORTON_BITS)
     if n >= 1 << _INDEX_BITS:
-        return np.argsort(code, kind="stable")
-    packed = (code << np.uint64(_INDEX_BITS)) | np.arange(n, dtype=np.uint64)
-    packed.sort()  # distinct keys: any sort is the stable order of the codes
-    return (packed & np.uint64((1 << _INDEX_BITS) - 1)).astype(np.int64)
+        order = np.argsort(code, kind="stable")
+        crowded = n > CROWDED_CELL and _largest_run(code[order], np.uint64(0)) > CROWDED_CELL
+    else:
+        packed = (code << np.uint64(_INDEX_BITS)) | np.arange(n, dtype=np.uint64)
+        packed.sort()  # distinct keys: any sort is the stable order of the codes
+        order = (packed & np.uint64((1 << _INDEX_BITS) - 1)).astype(np.int64)
+        crowded = n > CROWDED_CELL and _largest_run(packed, np.uint64(_INDEX_BITS)) > CROWDED_CELL
+    if crowded:
+        order = np.argsort(_morton_codes(points, low, span, FINE_BITS), kind="stable")
+    return order
+
+
+@nb.njit(cache=True)
+def _largest_run(keys, shift):
+    """The most keys in a row that share their code (``key >> shift``), of sorted ``keys``."""
+    best, run = 1, 1
+    for i in range(1, len(keys)):
+        if keys[i] >> shift == keys[i - 1] >> shift:
+            run += 1
+        else:
+            best, run = max(best, run), 1
+    return max(best, run)
 
 
 def _grid_box(points: np.ndarray) -> tuple[np.ndarray, float]:
@@ -61,16 +86,16 @@ def _grid_box(points: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 @nb.njit(cache=True, parallel=True)
-def _morton_codes(points, low, span):
+def _morton_codes(points, low, span, bits):
     n = len(points)
-    top = (1 << MORTON_BITS) - 1
+    top = (1 << bits) - 1
     code = np.empty(n, dtype=np.uint64)
     for i in nb.prange(n):
         c = np.uint64(0)
         for axis in range(3):
             at = (points[i, axis] - low[axis]) / span * top
             cell = np.uint64(int(min(max(at, 0.0), top)))  # outside the grid: the nearest cell
-            for bit in range(MORTON_BITS):
+            for bit in range(bits):
                 c |= ((cell >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
         code[i] = c
     return code

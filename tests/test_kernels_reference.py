@@ -281,6 +281,22 @@ def test_spatial_order_keeps_a_part_in_order_beside_two_far_strays():
     assert steps.mean() < 1.5 * alone.mean() < 0.1
 
 
+def test_spatial_order_keeps_two_far_parts_each_in_order():
+    """Two unit parts 10,000 units apart: each filled a cell or two of the grid, whose order
+    was the input order; the finer grid that a crowded cell calls for orders them again."""
+    from mslcore.morton import spatial_order
+
+    rng = np.random.default_rng(5)
+    part = rng.random((6_000, 3))
+    cloud = np.vstack([part, rng.random((6_000, 3)) + 10_000.0])
+    order = spatial_order(cloud)
+    assert np.array_equal(np.sort(order), np.arange(len(cloud)))
+    first = order[order < len(part)]
+    steps = np.linalg.norm(np.diff(part[first], axis=0), axis=1)
+    alone = np.linalg.norm(np.diff(part[spatial_order(part)], axis=0), axis=1)
+    assert steps.mean() < 1.5 * alone.mean() and alone.mean() < 0.1
+
+
 def _scipy_laplace(points: np.ndarray, k: int):
     """The Laplace graph as first written, with scipy's sparse operations."""
     import scipy.sparse as sp
