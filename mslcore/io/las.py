@@ -1,11 +1,11 @@
 """LAS and LAZ in and out: the records read through laspy in chunks, and written back labeled.
 
-Reading fills the coordinates and every other dimension chunk by chunk and keeps only the
-header and the file's path (``LasSource``); writing streams the input's records from that file
-again, chunk by chunk, keeping its point format, scale, offset and every dimension, adding
-``sharpness`` and ``outlier`` as extra bytes and classifying sharp points and outliers. So no
-copy of the records is held through detection: a cloud costs its coordinates and dimensions,
-not those twice over. The header is checked against the file's size first
+Reading fills the coordinates (and normals) chunk by chunk and keeps only the header and the
+file's path (``LasSource``); the other dimensions are read from the file when an output asks
+for them (``LasDimensions``). Writing streams the input's records from that file again, chunk
+by chunk, keeping its point format, scale, offset and every dimension, adding ``sharpness``
+and ``outlier`` as extra bytes and classifying sharp points and outliers. So no copy of the
+records is held through detection: a cloud costs its coordinates. The header is checked against the file's size first
 (``mslcore.io.headers.las_header``), and a LAZ chunk table before lazrs sees it (a corrupt one
 aborts the process there).
 """
