@@ -40,7 +40,7 @@ from mslcore.outliers import (
     outlier_levels,
     outliers_from_knn,
 )
-from mslcore.tiles import TilePlan, halo_needed, plan_tiles, tile_region
+from mslcore.tiles import HALO_GROWTH, TilePlan, halo_needed, plan_tiles, tile_region
 
 Progress = Callable[[str, float], None]
 NORMAL_NEIGHBOURS = 24  # the largest patch of the robust normals (normals.robust_normals scales)
@@ -512,7 +512,7 @@ def _survey_window(points, plan: TilePlan, t: int, spacing, origin, testing, con
         needed = halo_needed(points[core], reach, plan, t)
         if needed <= halo or tries == 2:
             return len(core), ids, local, k, knn
-        halo = min(needed * 1.15, limit)  # regrown as a tile's is (``scoring.HALO_GROWTH``)
+        halo = min(needed * HALO_GROWTH, limit)
 
 
 def survey_scale(

@@ -39,7 +39,15 @@ from mslcore.features import (
 )
 from mslcore.flatness import flat_rows
 from mslcore.outliers import OUTLIER_CONTEXT, flag_reach, outliers_from_knn
-from mslcore.tiles import TileCells, TilePlan, halo_needed, plan_tiles, refine_tiles, tile_region
+from mslcore.tiles import (
+    HALO_GROWTH,
+    TileCells,
+    TilePlan,
+    halo_needed,
+    plan_tiles,
+    refine_tiles,
+    tile_region,
+)
 
 __all__ = [
     "CHUNK_ROWS",
@@ -62,7 +70,6 @@ CHUNK_ROWS = 16_384  # descriptor rows per inference batch (~65 MB at the defaul
 # it is a quick estimate (rough_spacing); with 24 h every tile of a 10M-point part had to be
 # described twice.
 HALO_SPACINGS = 28.0
-HALO_GROWTH = 1.15  # a halo found too narrow is regrown to this times the reach it lacked
 HALO_TRIES = 3  # descriptions of one tile at most (the last is kept whatever its reach)
 #: a halo never grows past this times the first. A core point whose dependence reaches further
 #: lies far from everything (a stray the outlier test keeps, one of a fog of them: clean parts

@@ -164,6 +164,9 @@ def tile_region(
     return np.concatenate([core, around])
 
 
+HALO_GROWTH = 1.15  # a halo found too narrow is regrown to this times the reach it lacked
+
+
 def halo_needed(core: np.ndarray, reach: np.ndarray, tiles: TilePlan, t: int) -> float:
     """The narrowest halo around tile ``t``'s box that holds every core point's ball of
     dependence: the largest distance by which a ball (centre ``core`` (m, 3) in input

@@ -170,7 +170,12 @@ def _read_las(path: Path, fmt: str) -> PointCloud:
         normal_names = next((names for names in _LAS_NORMALS if present.issuperset(names)), ())
         points = np.empty((count, 3), dtype=np.float64)
         normals = np.empty((count, 3), dtype=np.float32) if normal_names else None
-        done, single = 0, []
+        single = [  # the dimensions of one value a point (extra bytes may hold several)
+            dimension.name
+            for dimension in header.point_format.dimensions
+            if dimension.name not in ("X", "Y", "Z", *normal_names) and dimension.num_elements == 1
+        ]
+        done = 0
         for chunk in reader.chunk_iterator(CHUNK_POINTS):
             rows = slice(done, done + len(chunk))
             if rows.stop > count:
@@ -178,12 +183,6 @@ def _read_las(path: Path, fmt: str) -> PointCloud:
             points[rows, 0], points[rows, 1], points[rows, 2] = chunk.x, chunk.y, chunk.z
             for axis, name in enumerate(normal_names):
                 normals[rows, axis] = chunk[name]
-            if not done:  # the dimensions of one value a point (extra bytes may hold several)
-                single = [
-                    name
-                    for name in chunk.point_format.dimension_names
-                    if name not in ("X", "Y", "Z", *normal_names) and np.ndim(chunk[name]) == 1
-                ]
             done = rows.stop
     if done != count:
         raise InputError(
