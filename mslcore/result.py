@@ -80,8 +80,60 @@ class Detection:
             n_copies=len(points) - len(firsts),
         )
 
+    def view_rows(self, max_points: int, *, seed: int = 0) -> np.ndarray:
+        """The rows a viewer shows of a cloud too large to draw whole: (m,) int64, sorted, m <=
+        ``max_points``.
+
+        Every row when there are no more than ``max_points``. Else exactly ``max_points``:
+        every sharp point, so the edges read as they are (when they are more than half of
+        ``max_points``, an even sample of them, at least half), and an even sample of the
+        other rows for the surface around them. An even sample takes one row at random from
+        each of equal runs of rows (``seed`` fixes which): no part of the file is left out and
+        no scan-line pattern aliases with a stride.
+        """
+        if max_points < 1:
+            raise ValueError(f"max_points must be >= 1, got {max_points}")
+        if self.n_points <= max_points:
+            return np.arange(self.n_points, dtype=np.int64)
+        rng = np.random.default_rng(seed)
+        sharp = np.flatnonzero(self.labels)
+        others = self.n_points - len(sharp)
+        n_drawn = min(len(sharp), max(max_points // 2, max_points - others))
+        drawn = sharp[_even_sample(len(sharp), n_drawn, rng)]
+        # ranks among the other rows, then rows: the r-th other row is r plus the sharp rows
+        # before it (sharp[j] - j counts the other rows before sharp row j)
+        ranks = _even_sample(others, max_points - n_drawn, rng)
+        others = ranks + np.searchsorted(sharp - np.arange(len(sharp)), ranks, side="right")
+        # two sorted runs of distinct rows: a stable sort merges them in linear time
+        return np.sort(np.concatenate((drawn, others)), kind="stable").astype(np.int64)
+
+    def take(self, rows: np.ndarray) -> Detection:
+        """The answers of ``rows`` only (a view of the cloud): no preview's kept points, no
+        copies counted."""
+        return replace(
+            self,
+            points=self.points[rows],
+            normals=self.normals[rows],
+            sharpness=self.sharpness[rows],
+            labels=self.labels[rows],
+            outliers=None if self.outliers is None else self.outliers[rows],
+            kept_indices=None,
+            n_copies=0,
+        )
+
     def outlier_flags(self, rows: slice = slice(None)) -> np.ndarray:
         """uint8 per point of ``rows``, 1 for an outlier: the column the written files carry."""
         if self.outliers is None:
             return np.zeros(len(range(self.n_points)[rows]), dtype=np.uint8)
         return self.outliers[rows].astype(np.uint8)
+
+
+def _even_sample(n: int, size: int, rng: np.random.Generator) -> np.ndarray:
+    """(size,) sorted distinct rows of ``range(n)``, one at random from each of ``size`` equal
+    runs (0 <= size <= n): O(size) memory whatever ``n``."""
+    if size == 0:
+        return np.zeros(0, dtype=np.int64)
+    bounds = (np.arange(size + 1, dtype=np.float64) * (n / size)).astype(np.int64)
+    bounds[-1] = n
+    widths = np.diff(bounds)  # each >= 1, since n >= size
+    return bounds[:-1] + (rng.random(size) * widths).astype(np.int64)

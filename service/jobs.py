@@ -325,6 +325,15 @@ class JobService:
             self.storage.result_key(job_id, fmt), MEDIA_TYPES[fmt], f"{stem}.sharp.{fmt}"
         )
 
+    def view(self, job_id: str, caller: Caller) -> JobFile:
+        """What the dashboard draws of a finished job: its view (``Settings.view_points``), or
+        for a job no larger, its PLY result."""
+        result = self.result(job_id, "ply", None, caller)  # same rules as a result
+        key = self.storage.view_key(job_id)
+        if not self.storage.has(key):
+            return result
+        return JobFile(key, result.media_type, result.filename.replace(".sharp.ply", ".view.ply"))
+
     def curves(self, job_id: str, fmt: str, caller: Caller) -> JobFile:
         """The curves of a finished job run with curves."""
         from mslcore.curves_io import MEDIA_TYPES as CURVE_MEDIA_TYPES

@@ -171,6 +171,19 @@ def get_result(
     return download(jobs.storage, file)
 
 
+@v1.get(
+    "/jobs/{job_id}/view",
+    summary="The points the dashboard draws of a finished job, as PLY",
+    response_class=FileResponse,
+    responses={200: {"content": {"application/octet-stream": {}}}},
+)
+def get_view(job_id: str, jobs: JobsDep, api_key: ApiKey):
+    """The PLY result of a job of at most ``MSLNET_VIEW_POINTS`` points; of a larger job, that
+    many of its points: every sharp one (up to half of them) and an even sample of the rest,
+    each with its input row as the ``index`` property."""
+    return download(jobs.storage, jobs.view(job_id, api_key))
+
+
 def download(storage: Storage, file: JobFile, headers: dict | None = None):
     """A job's file as the answer: a local file, or the object store's bytes streamed through."""
     source, media_type, filename = storage.download(file.key), file.media_type, file.filename

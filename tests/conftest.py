@@ -16,6 +16,8 @@ from worker.settings import Settings
 TEST_API_KEY = "test-key-123"
 TEST_ADMIN_KEY = "test-admin-key-456"
 UPLOAD_LIMIT = 4 * 1024 * 1024
+#: the stack's MSLNET_VIEW_POINTS: a job above it is drawn as a view (tests/test_dashboard.py)
+VIEW_POINTS = 8_000
 
 
 @pytest.fixture(scope="session")
@@ -63,6 +65,7 @@ def stack(tmp_path_factory, model_path):
         admin_keys=[TEST_ADMIN_KEY],
         max_upload_bytes=UPLOAD_LIMIT,
         detect_max_points=20_000,
+        view_points=VIEW_POINTS,
         detect_wait=60,
         heartbeat_interval=0.5,
         stale_after=60,

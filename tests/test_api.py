@@ -6,10 +6,11 @@ import json
 
 import numpy as np
 
-from tests.conftest import TEST_ADMIN_KEY
+from tests.conftest import TEST_ADMIN_KEY, VIEW_POINTS
 from tests.service_fixtures import (
     assert_problem,
     cube_points,
+    generated_part,
     ply_bytes,
     read_ply_table,
     wait_for_job,
@@ -52,6 +53,29 @@ def test_submit_poll_download(client):
     assert summary["min_feature_points"] >= 2  # the model card's speck size
     assert np.array_equal(np.flatnonzero(table["sharp"]), summary["sharp_indices"])
     json.dumps(summary)
+
+
+def test_a_job_larger_than_the_view_is_viewed_as_its_sharp_points_and_a_sample(client):
+    points = generated_part(3 * VIEW_POINTS // 2, seed=5)
+    job = wait_for_job(client, submit(client, ply_bytes(points), name="part").json()["id"])
+    assert job["state"] == "succeeded" and 0 < job["n_sharp"] < VIEW_POINTS // 2, job
+    _, result = read_ply_table(client.get(job["links"]["result_ply"]).content)
+    response = client.get(job["links"]["view"])
+    assert response.status_code == 200
+    assert "part.view.ply" in response.headers["content-disposition"]
+    _, view = read_ply_table(response.content)
+    rows = view["index"].astype(np.int64)
+    assert len(view) == VIEW_POINTS and np.all(np.diff(rows) > 0)
+    assert set(np.flatnonzero(result["sharp"])) <= set(rows)  # every sharp point is drawn
+    for name in ("x", "y", "z", "sharp", "sharpness", "outlier"):
+        np.testing.assert_array_equal(view[name], result[name][rows])
+    # the rest is spread over the whole file: every tenth of it is drawn
+    tenths = np.bincount(rows * 10 // len(points), minlength=10)
+    assert tenths.min() > 0.6 * VIEW_POINTS / 10, tenths
+
+    small = wait_for_job(client, submit(client, ply_bytes(points[:VIEW_POINTS])).json()["id"])
+    whole = client.get(small["links"]["view"])  # no larger than a view: the PLY result itself
+    assert whole.content == client.get(small["links"]["result_ply"]).content
 
 
 def test_thin_band_job_is_recorded_and_labels_fewer_points(client):

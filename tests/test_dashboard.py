@@ -25,7 +25,7 @@ from PIL import Image  # noqa: E402
 from playwright.sync_api import Page, expect, sync_playwright  # noqa: E402
 
 from mslcore.training.synthetic import make_cloud  # noqa: E402
-from tests.conftest import TEST_API_KEY  # noqa: E402
+from tests.conftest import TEST_API_KEY, VIEW_POINTS  # noqa: E402
 from tests.service_fixtures import ply_bytes, read_ply_table, wait_for_job  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -109,7 +109,7 @@ def sharp_count(page: Page) -> int:
 
 
 def test_upload_watch_view_threshold_and_download(page, stack, tmp_path):
-    cloud = make_cloud(3, n_points=10_000)
+    cloud = make_cloud(3, n_points=VIEW_POINTS)  # drawn whole (larger jobs: a view, below)
     with stack.worker.frozen():  # the page must show the job waiting, however fast the worker
         row = upload(page, "shape-3.ply", ply_bytes(cloud.points))
         expect(row.locator(".state")).to_have_text("queued", timeout=10_000)
@@ -197,6 +197,21 @@ def test_upload_watch_view_threshold_and_download(page, stack, tmp_path):
     expect(page.locator(f'tr[data-job-id="{job_id}"] .state')).to_have_text("succeeded")
     expect(page.locator("#viewer-status")).to_have_text(f"{len(cloud.points):,} points")
     assert page.locator("#api-key").input_value() == TEST_API_KEY
+    no_console_errors(page)
+
+
+def test_a_job_larger_than_the_view_is_drawn_as_its_view(page, stack):
+    cloud = make_cloud(3, n_points=3 * VIEW_POINTS // 2)
+    row = upload(page, "large-3.ply", ply_bytes(cloud.points))
+    expect(row.locator(".state")).to_have_text("succeeded", timeout=90_000)
+    job = stack.client.get(f"/v1/jobs/{row.get_attribute('data-job-id')}").json()
+    row.locator("button.view").click()
+    expect(page.locator("#viewer-status")).to_have_text(
+        f"{VIEW_POINTS:,} of {len(cloud.points):,} points shown "
+        "(sharp points first, then an even sample of the rest)"
+    )
+    expect_labelled_count(page, job["n_sharp"])  # every labelled point is among them
+    assert pixels(canvas_shot(page))[1] > 0.0005
     no_console_errors(page)
 
 

@@ -327,3 +327,26 @@ def test_round_trip_keeps_points_in_order(tmp_path_factory, n, seed, scale, suff
         np.testing.assert_array_equal(back.properties["sharpness"], detection.sharpness)
     if suffix == "npz":
         np.testing.assert_array_equal(back.normals, detection.normals)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n=st.integers(1, 5000),
+    max_points=st.integers(1, 3000),
+    sharp_share=st.sampled_from([0.0, 0.01, 0.3, 0.7, 1.0]),
+    seed=st.integers(0, 2**16),
+)
+def test_a_view_holds_every_sharp_point_it_can_and_exactly_its_size(
+    n, max_points, sharp_share, seed
+):
+    detection = make_detection(box_points(n, seed), seed, threshold=1 - sharp_share)
+    rows = detection.view_rows(max_points)
+    sharp = np.flatnonzero(detection.labels)
+    assert len(rows) == min(n, max_points) and np.all(np.diff(rows) > 0)
+    assert 0 <= rows.min() and rows.max() < n
+    drawn = np.count_nonzero(detection.labels[rows])
+    # every sharp point while they fit in half the view, else at least half the view
+    assert drawn == len(sharp) or drawn >= max_points // 2
+    assert np.array_equal(rows, detection.view_rows(max_points))  # the same view every time
+    view = detection.take(rows)
+    assert view.n_points == len(rows) and np.array_equal(view.labels, detection.labels[rows])

@@ -10,6 +10,7 @@ import signal
 import httpx
 import numpy as np
 import pytest
+from plyfile import PlyData
 
 from tests.service_fixtures import (
     ApiServer,
@@ -27,6 +28,7 @@ from tests.service_fixtures import (
 from worker.storage import open_storage
 
 TILE = 12_000
+VIEW = 20_000
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +40,9 @@ def shared(tmp_path_factory, model_path):
     with pytest.MonkeyPatch.context() as patch:
         for name, value in env.items():  # the API here, and the workers through their env
             patch.setenv(name, value)
-        options = dict(storage_url="s3://scans/mslnet", queue="shared", tile_points=TILE)
+        options = dict(
+            storage_url="s3://scans/mslnet", queue="shared", tile_points=TILE, view_points=VIEW
+        )
         redis, base = redis_settings(root, **quick_recovery(model_path, **options))
         api_settings = base.model_copy(update={"data_dir": root / "api"})
         workers = [
@@ -94,6 +98,11 @@ def test_a_tiled_job_runs_on_two_workers_sharing_only_redis_and_the_store(shared
         == client.get(job["links"]["result_ply"]).content
     )
     assert not storage.blobs.size(f"jobs/{job_id}/work/plan.npz")  # work files dropped
+    view = np.asarray(
+        PlyData.read(io.BytesIO(client.get(job["links"]["view"]).content))["vertex"].data
+    )
+    assert len(view) == VIEW  # the dashboard's view, from the store
+    assert np.array_equal(view["sharpness"], result["sharpness"][view["index"]])
 
     small = client.post(
         "/v1/jobs", files={"file": ("part.ply", ply_bytes(generated_part(3_000, 8)))}
@@ -105,3 +114,4 @@ def test_a_tiled_job_runs_on_two_workers_sharing_only_redis_and_the_store(shared
     assert client.get(f"/v1/jobs/{job_id}").status_code == 404
     assert storage.blobs.size(f"jobs/{job_id}/{job['input']['filename']}") is None
     assert storage.blobs.size(f"jobs/{job_id}/result.ply") is None
+    assert storage.blobs.size(f"jobs/{job_id}/view.ply") is None

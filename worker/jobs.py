@@ -195,6 +195,7 @@ def public_record(record: JobRecord) -> dict:
     if record.state == JobState.SUCCEEDED:
         links["result"] = f"{base}/result"
         links.update({f"result_{fmt}": f"{base}/result?format={fmt}" for fmt in record.results})
+        links["view"] = f"{base}/view"
         if record.parameters.curves:
             links["curves"] = f"{base}/curves"
     if not record.finished:

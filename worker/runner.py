@@ -15,6 +15,8 @@ import time
 import traceback
 from collections.abc import Callable
 
+import numpy as np
+
 from mslcore import io
 from mslcore.config import DetectConfig
 from mslcore.errors import InputError
@@ -238,6 +240,15 @@ class JobRunner:
         finally:
             stop.set()
 
+    def _write_view(self, job_id: str, cloud: io.PointCloud, detection) -> None:
+        """Write the PLY the dashboard draws of a large job: ``Settings.view_points`` of its
+        points (``Detection.view_rows``), each with its input row as ``index``."""
+        rows = detection.view_rows(self.settings.view_points)
+        view = io.PointCloud(cloud.points[rows], None, {"index": rows.astype(np.uint32)}, "ply")
+        key = self.storage.view_key(job_id)
+        io.write_detection(self.storage.local(key), view, detection.take(rows), format="ply")
+        self.storage.share(key)
+
     def _write_curves(self, job_id: str, detection) -> float:
         """Trace the detection's curves and write them in every curves format; the seconds."""
         from mslcore.curves import trace_curves
@@ -280,6 +291,8 @@ class JobRunner:
             self.storage.local(key).parent.mkdir(parents=True, exist_ok=True)
             io.write_detection(self.storage.local(key), cloud, detection, format=fmt)
             self.storage.share(key)
+        if detection.n_points > self.settings.view_points:
+            self._write_view(record.id, cloud, detection)
         timings["write"] = time.perf_counter() - start
         if record.parameters.curves:
             progress("curves", 0.0)

@@ -35,6 +35,7 @@ the working directory). Lists are comma-separated. Durations are seconds.
 | `MSLNET_DEVICE` | `cpu` | torch device of the detection (`cpu` or `cuda`). |
 | `MSLNET_MODEL_PATH` | *(unset)* | A model checkpoint to use instead of the shipped one. |
 | `MSLNET_TILE_POINTS` | `1000000` | A job of more points is split into tiles of at most this many, each its own task that any worker may take, then assembled (labels equal `mslnet detect --tile-points` of the same size); smaller jobs are one task. With many workers, a lower value spreads mid-size scans over more of them. |
+| `MSLNET_VIEW_POINTS` | `1000000` | The most points the dashboard draws of one job: a larger job also writes a view (`GET /v1/jobs/{id}/view`) of every sharp point, up to half of it, and an even sample of the rest, so the browser loads tens of MB, not the whole result. |
 | `MSLNET_PUBLISH_TIMEOUT` | `3` | Seconds the API tries to reach the broker before answering 503 with `Retry-After`. |
 | `MSLNET_HOUSEKEEPING_INTERVAL` | `30` | Seconds between the API's sweeps (expiry, jobs whose worker or message is gone). |
 | `MSLNET_UPLOAD_IDLE_TIMEOUT` | `30` | An upload that sends no byte for this long is answered 408 (`upload_timeout`) and its partial file deleted. |
@@ -103,6 +104,7 @@ class Settings(BaseSettings):
     model_path: str | None = None
 
     tile_points: int = DetectConfig.tile_points  # one default for the CLI and the service
+    view_points: int = 1_000_000
     publish_timeout: float = 3.0
     housekeeping_interval: float = 30.0
 
@@ -118,11 +120,11 @@ class Settings(BaseSettings):
             return [item.strip() for item in value.split(",") if item.strip()]
         return value
 
-    @field_validator("tile_points")
+    @field_validator("tile_points", "view_points")
     @classmethod
-    def _tile_size(cls, value):
+    def _at_least_a_thousand(cls, value, info):
         if value < 1_000:
-            raise ValueError(f"tile_points must be >= 1000, got {value}")
+            raise ValueError(f"{info.field_name} must be >= 1000, got {value}")
         return value
 
     @field_validator("visibility_timeout")

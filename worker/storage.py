@@ -11,6 +11,7 @@ every API and worker machine)::
     jobs/<id>/input[.<ext>]   the uploaded cloud, as uploaded (with the client's extension if known)
     jobs/<id>/result.<fmt>    results: result.ply, result.json, result.npz (+ result.las/laz)
     jobs/<id>/curves.<fmt>    traced curves (jobs run with curves): json, obj, dxf, geojson
+    jobs/<id>/view.ply        what the dashboard draws of a job of more than view_points points
     jobs/<id>/work/           a tiled job's cloud in tile order, its plan and each tile's answers
     index.db                  the job index (owner, state, times) for listing, counting and
                               admission without reading every record (``worker.index``)
@@ -75,6 +76,11 @@ class Storage:
         if fmt not in CURVE_FORMATS:
             raise ValueError(f"not a curves format: {fmt!r}")
         return self.key(job_id, f"curves.{fmt}")
+
+    def view_key(self, job_id: str) -> str:
+        """``jobs/<id>/view.ply``: the points the dashboard draws of a job of more than
+        ``Settings.view_points`` points (smaller jobs' views are their PLY results)."""
+        return self.key(job_id, "view.ply")
 
     def local(self, key: str) -> Path:
         """Where this process writes (or finds) the file ``key``."""
@@ -241,6 +247,7 @@ class LocalStorage(Storage):
             path.unlink(missing_ok=True)
         for path in folder.glob("curves.*"):
             path.unlink(missing_ok=True)
+        (folder / "view.ply").unlink(missing_ok=True)
         shutil.rmtree(folder / "work", ignore_errors=True)
 
     # -- cancellation --------------------------------------------------------------------------

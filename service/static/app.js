@@ -502,11 +502,14 @@ async function openViewer(id) {
   $('#curl').value = curlCommand(job);
   const ticket = ++view.loading;
   try {
-    const buffer = await (await api(`/v1/jobs/${id}/result?format=ply`)).arrayBuffer();
+    // a large job's view holds its sharp points and a sample of the rest (MSLNET_VIEW_POINTS)
+    const buffer = await (await api(`/v1/jobs/${id}/view`)).arrayBuffer();
     if (ticket !== view.loading) return;  // another job was opened meanwhile
     const cloud = parsePly(buffer);
     showCloud(cloud);
-    $('#viewer-status').textContent = `${cloud.count.toLocaleString()} points`;
+    $('#viewer-status').textContent = cloud.count < job.n_points
+      ? `${cloud.count.toLocaleString()} of ${job.n_points.toLocaleString()} points shown (sharp points first, then an even sample of the rest)`
+      : `${cloud.count.toLocaleString()} points`;
     $('#curve-downloads').hidden = !job.links.curves;
     if (job.links.curves) {
       const curves = await (await api(`/v1/jobs/${id}/curves?format=json`)).json();
