@@ -73,6 +73,16 @@ class InputError(ValueError):
         )
 
 
+def too_many_points(what: str, count: int, limit: int) -> InputError:
+    """The "too_large" refusal of a file that declares more than ``limit`` points, saying how
+    to take it (every reader words it alike)."""
+    return InputError(
+        f"{what} declares {count} points; at most {limit} are accepted here (mslnet detect "
+        "--max-points N raises the limit)",
+        ErrorCode.TOO_LARGE,
+    )
+
+
 def as_points(points, *, min_points: int = 1) -> np.ndarray:
     """Check that ``points`` is an (n, 3) array of finite real numbers, n >= min_points.
 

@@ -123,6 +123,7 @@ async def _housekeeping_loop(app: FastAPI) -> None:
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
+    settings.allow_points()
     storage = open_storage(settings)
     queue = QueueClient(settings)
     metrics = Metrics(storage)

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 import torch
-from plyfile import PlyData
+from plyfile import PlyData, PlyElement
 
 from mslcore.evaluation.metrics import f1_score
 from mslcore.training.synthetic import TEST_SETS, make_cloud
@@ -80,6 +80,19 @@ def test_bad_input_exits_2_with_one_line_and_no_traceback(tmp_path, content):
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("mslnet: error:")
     assert not (tmp_path / "out.ply").exists()
+
+
+def test_max_points_sets_the_largest_cloud_read(shape, tmp_path):
+    cloud, _ = shape
+    source = tmp_path / "part.ply"
+    vertex = np.empty(len(cloud.points), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+    vertex["x"], vertex["y"], vertex["z"] = cloud.points.T
+    PlyData([PlyElement.describe(vertex, "vertex")]).write(str(source))
+    run = mslnet("detect", source, "-o", tmp_path / "out.ply", "--max-points", 9_999)
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    assert "declares 10000 points; at most 9999" in run.stderr and "--max-points" in run.stderr
+    run = mslnet("detect", source, "-o", tmp_path / "out.ply", "--max-points", 3)
+    assert run.returncode == 2 and ">= 16" in run.stderr and "Traceback" not in run.stderr
 
 
 def test_a_file_name_with_a_line_break_still_gets_one_line(tmp_path):

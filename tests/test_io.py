@@ -152,6 +152,25 @@ def test_too_large_is_refused_from_the_header(tmp_path, monkeypatch):
         assert caught.value.code == "too_large", name
 
 
+def test_a_scan_above_the_default_limit_is_read_once_the_limit_is_raised(tmp_path, monkeypatch):
+    # a 150M-point PLY header over a sparse file of the size it promises (no disk used)
+    n = 150_000_000
+    path = tmp_path / "big.ply"
+    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {n}\n"
+    header += "property float x\nproperty float y\nproperty float z\nend_header\n"
+    with open(path, "wb") as stream:
+        stream.write(header.encode())
+        stream.truncate(len(header) + 12 * n)
+    with pytest.raises(InputError, match="--max-points") as caught:
+        io.inspect_cloud(path)
+    assert caught.value.code == "too_large" and f"declares {n} points" in str(caught.value)
+    monkeypatch.setattr(io.cloud, "MAX_POINTS", io.MAX_POINTS)  # restored after the test
+    io.set_max_points(2 * n)
+    assert io.inspect_cloud(path).n_points == n
+    with pytest.raises(ValueError, match=">= 16"):
+        io.set_max_points(3)
+
+
 # ------------------------------------------------------------------------------------ text input
 
 

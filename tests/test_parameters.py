@@ -192,3 +192,17 @@ def test_parameters_sent_over_http_shape_the_result(client):
     assert summary["threshold"] == pytest.approx(0.42) and summary["band"] == "thin"
     assert summary["min_feature_points"] == 5
     assert summary["network_points"] is not None and summary["network_points"] < 900
+
+
+def test_a_service_point_limit_above_mslcores_reaches_every_reader(tmp_path, monkeypatch):
+    from mslcore import io
+    from service.app import create_app
+
+    monkeypatch.setattr(io.cloud, "MAX_POINTS", io.MAX_POINTS)  # restored after the test
+    create_app(Settings(data_dir=tmp_path, broker_url="filesystem://", max_points=150_000_000))
+    assert io.cloud.MAX_POINTS == 150_000_000  # the API's header checks
+    JobRunner(Settings(data_dir=tmp_path, max_points=200_000_000), storage=None)
+    assert io.cloud.MAX_POINTS == 200_000_000  # the worker's reads
+    # below mslcore's own limit the API refuses larger uploads itself (too_many_points)
+    JobRunner(Settings(data_dir=tmp_path), storage=None)
+    assert io.cloud.MAX_POINTS == io.MAX_POINTS

@@ -86,6 +86,7 @@ class JobRunner:
     ) -> None:
         self.settings = settings
         self.storage = storage
+        settings.allow_points()
         self.notify = notify
         self.timeout_errors = timeout_errors
         self.tiled = TiledJobs(self, enqueue)

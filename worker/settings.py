@@ -138,6 +138,14 @@ class Settings(BaseSettings):
             )
         return value
 
+    def allow_points(self) -> None:
+        """Let this process' readers take clouds of up to ``max_points`` where that is above
+        mslcore's own limit (``mslcore.io.MAX_POINTS``); below it, the API refuses larger
+        uploads itself (``too_many_points``), before any reader runs."""
+        from mslcore import io
+
+        io.set_max_points(max(self.max_points, io.MAX_POINTS))
+
     def require_broker(self) -> str:
         """The broker URL, or a one-line error saying how to configure it."""
         if not self.broker_url:

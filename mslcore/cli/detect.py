@@ -120,6 +120,13 @@ def add_detect(sub) -> None:
         choices=("cloudcompare", "meshlab"),
         help="also write sharpness under the name a viewer picks up (scalar_sharpness / quality)",
     )
+    p.add_argument(
+        "--max-points",
+        type=int,
+        metavar="N",
+        help="read clouds of up to N points (default 100,000,000); memory grows by about 55 MiB "
+        "per million points past one tile: 7.1 GiB at 100M",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
 
 
@@ -136,6 +143,8 @@ def _run_detect(args) -> int:
     if args.output is not None and len(args.inputs) > 1:
         return fail("-o takes one input; use --out-dir for several", EXIT_BAD_INPUT)
     try:
+        if args.max_points is not None:
+            io.set_max_points(args.max_points)
         config = detect_config(args)
         from mslcore.model import load_model
         from mslcore.pipeline import detect_file

@@ -21,7 +21,7 @@ from its name or first bytes), ``headers`` (headers checked against the file's s
 """
 
 from mslcore.config import OUTPUT_FORMATS
-from mslcore.io.cloud import MAX_POINTS, MIN_POINTS, PointCloud, validate_points
+from mslcore.io.cloud import MAX_POINTS, MIN_POINTS, PointCloud, set_max_points, validate_points
 from mslcore.io.formats import (
     EXTENSIONS,
     INPUT_FORMATS,
@@ -57,6 +57,7 @@ __all__ = [
     "output_format_for",
     "ply_vertex_array",
     "read_cloud",
+    "set_max_points",
     "validate_points",
     "write_atomically",
     "write_detection",

@@ -16,16 +16,17 @@ from typing import NamedTuple
 import numpy as np
 
 from mslcore.bounds import bounding_extent
-from mslcore.errors import ErrorCode, InputError, as_points
+from mslcore.errors import ErrorCode, InputError, as_points, too_many_points
 
-__all__ = ["MAX_POINTS", "MIN_POINTS", "PointCloud", "validate_points"]
+__all__ = ["MAX_POINTS", "MIN_POINTS", "PointCloud", "set_max_points", "validate_points"]
 
 #: the smallest cloud the pipeline accepts.
 MIN_POINTS = 16
 
 #: the largest cloud a file may declare; beyond it a file is refused before it is read. Readers
-#: look it up here when they run (``_max_points``), so lowering ``mslcore.io.cloud.MAX_POINTS``
-#: (the tests do) reaches every format.
+#: look it up here when they run (``_max_points``), so ``set_max_points`` (or the tests'
+#: lowering ``mslcore.io.cloud.MAX_POINTS``) reaches every format; ``mslcore.io.MAX_POINTS``
+#: keeps this default.
 MAX_POINTS = 100_000_000
 
 #: the largest coordinate magnitude accepted: the features hold distances as float32 (to
@@ -129,9 +130,20 @@ def _max_points() -> int:
     return MAX_POINTS
 
 
+def set_max_points(limit: int) -> None:
+    """Make ``limit`` the largest cloud every reader of this process accepts (``MAX_POINTS``):
+    ``mslnet detect --max-points``, a service's ``MSLNET_MAX_POINTS`` above the default.
+
+    Past one tile a cloud costs about 55 MiB of memory per million points: 2.9 GiB at 20M
+    points, 7.1 GiB at 100M (BENCHMARKS.md, "A hundred million points").
+    """
+    global MAX_POINTS
+    if int(limit) < MIN_POINTS:
+        raise ValueError(f"the point limit must be >= {MIN_POINTS}, got {limit}")
+    MAX_POINTS = int(limit)
+
+
 def _check_count(count: int, what: str = "the file") -> None:
     limit = _max_points()
     if count > limit:
-        raise InputError(
-            f"{what} declares {count} points; at most {limit} are accepted", ErrorCode.TOO_LARGE
-        )
+        raise too_many_points(what, count, limit)

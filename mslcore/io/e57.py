@@ -32,7 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mslcore.errors import ErrorCode, InputError
+from mslcore.errors import ErrorCode, InputError, too_many_points
 from mslcore.io.e57_file import SIGNATURE, check_file
 
 __all__ = ["E57Cloud", "E57Info", "SIGNATURE", "inspect_e57", "read_e57"]
@@ -243,11 +243,7 @@ def _scans(image, path: Path, max_points: int) -> tuple[list[_Scan], int]:
         total = sum(scan.count for scan in scans)
         if total > max_points:
             first = "its first scan" if index == 0 else f"its first {index + 1} scans"
-            raise InputError(
-                f"{path.name!r} declares {total} points in {first}; at most {max_points} are "
-                "accepted",
-                ErrorCode.TOO_LARGE,
-            )
+            raise too_many_points(f"{path.name!r} ({first})", total, max_points)
     if bits // 8 > path.stat().st_size:
         raise InputError(
             f"{path.name!r} is truncated: too short for the "

@@ -22,7 +22,7 @@ from typing import IO, NamedTuple
 
 import numpy as np
 
-from mslcore.errors import ErrorCode, InputError
+from mslcore.errors import ErrorCode, InputError, too_many_points
 
 # ------------------------------------------------------------------------------------------- LAS
 
@@ -356,10 +356,7 @@ def npy_header(
     if any(not isinstance(n, int) or n < 0 for n in shape):
         raise InputError(f"{what}: bad NPY shape {shape}", ErrorCode.UNREADABLE)
     if max_rows is not None and shape and shape[0] > max_rows:
-        raise InputError(
-            f"{what} declares {shape[0]} points; at most {max_rows} are accepted",
-            ErrorCode.TOO_LARGE,
-        )
+        raise too_many_points(what, shape[0], max_rows)
     data_bytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
     if stream.tell() + data_bytes > available:
         raise InputError(

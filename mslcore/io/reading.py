@@ -63,7 +63,7 @@ def read_cloud(
             ErrorCode.BAD_OPTION,
         )
     limit = _max_points()
-    if not MIN_POINTS <= int(mesh_points) <= limit:
+    if mesh_sampling == "surface" and not MIN_POINTS <= int(mesh_points) <= limit:
         raise InputError(
             f"mesh_points must lie in [{MIN_POINTS}, {limit}], got {mesh_points}",
             ErrorCode.BAD_OPTION,
