@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from service import housekeeping
+from tests.conftest import VIEW_POINTS
 from tests.service_fixtures import (
     ApiServer,
     WorkerProcess,
@@ -119,9 +120,10 @@ def test_callback_is_signed_retried_and_allow_listed(client, stack):
 
 
 def test_expiry_and_stale_jobs(client, stack):
-    job = submit(client, cube_points(700, seed=14))
+    job = submit(client, cube_points(VIEW_POINTS + 100, seed=14))  # a view is written too
     job = wait_for_job(client, job["id"])
     storage = LocalStorage(stack.settings.data_dir)
+    assert (stack.storage_root / "jobs" / job["id"] / "view.ply").is_file()
     # a job whose worker vanished without a trace (its heartbeat stopped long ago), the client's
     from service.auth import owner_of
     from tests.conftest import TEST_API_KEY
@@ -150,6 +152,8 @@ def test_expiry_and_stale_jobs(client, stack):
     gone = client.get(f"/v1/jobs/{job['id']}/result")
     assert gone.status_code == 410 and gone.json()["code"] == "expired"
     assert not list((stack.storage_root / "jobs" / job["id"]).glob("result.*"))
+    assert not (stack.storage_root / "jobs" / job["id"] / "view.ply").exists()
+    assert client.get(f"/v1/jobs/{job['id']}/view").status_code == 410
     housekeeping.sweep(stack.settings, storage, None, now=later + 3 * stack.settings.result_ttl)
     assert client.get(f"/v1/jobs/{job['id']}").status_code == 404
 
