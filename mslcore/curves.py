@@ -147,20 +147,21 @@ def trace_curves(
         )
     h = float(h)
     sharp = np.flatnonzero(np.asarray(detection.labels, dtype=bool))
-    sharpness = np.asarray(detection.sharpness, dtype=np.float64)
+    sharpness = np.asarray(detection.sharpness)
     # exact copies of a point share its answer (``detect``): traced once, explained together
     copies = find_copies(points[sharp])
     traced = sharp if copies is None else sharp[copies.firsts]
+    # each array is taken at the sharp rows before it is widened: no float64 copy of the cloud
     curves, corners = _trace(
         points[traced],
-        sharpness[traced],
-        np.asarray(detection.normals, dtype=np.float64)[traced],
+        sharpness[traced].astype(np.float64),
+        np.asarray(detection.normals[traced], dtype=np.float64),
         traced,
         h=h,
         cos_corner=float(np.cos(np.radians(corner_angle))),
         gap=gap,
         tolerance=tolerance,
-        support=points[sharpness >= SUPPORT * detection.threshold],
+        support=points[_at_least(sharpness, SUPPORT * detection.threshold)],
     )
     curves = [c for c in curves if c.closed or c.length >= min_length * h or max(c.corners) >= 0]
     if copies is not None:
@@ -170,6 +171,17 @@ def trace_curves(
     curves.sort(key=lambda c: -c.length)
     counts = {kind: sum(c.kind == kind for c in curves) for kind in KINDS}
     return Curves(curves, corners, h, time.perf_counter() - start, counts)
+
+
+def _at_least(values: np.ndarray, floor: float) -> np.ndarray:
+    """``values >= floor`` as float64 compares them, without a float64 copy of float32 values:
+    against the smallest float32 at or above ``floor``."""
+    if values.dtype != np.float32:
+        return values >= floor
+    low = np.float32(floor)
+    if float(low) < floor:
+        low = np.nextafter(low, np.float32(np.inf))
+    return values >= low
 
 
 def _trace(P, weight, normals, sharp, *, h, cos_corner, gap, tolerance, support):

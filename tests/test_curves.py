@@ -309,3 +309,15 @@ def test_eval_scores_curves_on_generated_sets(tmp_path):
     assert [t["set"] for t in tables] == ["clean"] and tables[0]["n_clouds"] == 2
     assert 0 <= tables[0]["row"]["completeness"] <= 1
     assert "| clean | 2 |" in (tmp_path / "results.md").read_text()
+
+
+def test_the_support_floor_compares_float32_sharpness_as_float64_does():
+    from mslcore.curves import _at_least
+
+    values = np.random.default_rng(0).random(10_000).astype(np.float32)
+    for floor in (0.2375, 1 / 3, float(np.float32(0.3)), 0.0, 1.0):
+        at = np.float32(floor)
+        values[:3] = [at, np.nextafter(at, np.float32(0)), np.nextafter(at, np.float32(1))]
+        wide = values.astype(np.float64)
+        assert np.array_equal(_at_least(values, floor), wide >= floor)
+        assert np.array_equal(_at_least(wide, floor), wide >= floor)
