@@ -210,7 +210,9 @@ def prepare(points, normals, config, model):
     config = config or DetectConfig()
     points = validate_points(points)
     if normals is not None:
-        normals = np.asarray(normals, dtype=np.float64)
+        normals = np.asarray(normals)
+        if normals.dtype not in (np.float32, np.float64):  # float32 stays: widened per tile
+            normals = normals.astype(np.float64)
         if normals.shape != points.shape:
             raise InputError(
                 f"normals must match points {points.shape}, got {normals.shape}",
