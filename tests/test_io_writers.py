@@ -184,6 +184,25 @@ def test_write_json_contract(tmp_path, include_sharpness):
     assert io.detection_summary(detection, include_sharpness=include_sharpness) == document
 
 
+@pytest.mark.parametrize("outliers", [False, True])
+def test_json_is_written_chunk_by_chunk_as_json_dumps_writes_it(tmp_path, monkeypatch, outliers):
+    import mslcore.io.writing as writing
+
+    monkeypatch.setattr(writing, "_JSON_CHUNK", 7)  # 120 points: 18 chunks, the last short
+    points = box_points()
+    detection = make_detection(points)
+    if outliers:
+        detection.outliers = np.random.default_rng(4).random(len(points)) < 0.1
+    cloud = io.PointCloud(points, None, {}, "npy")
+    for include_sharpness in (False, True):
+        io.write_detection(
+            tmp_path / "o.json", cloud, detection, include_sharpness=include_sharpness
+        )
+        summary = io.detection_summary(detection, include_sharpness=include_sharpness)
+        expected = json.dumps(summary, allow_nan=False, separators=(",", ":"))
+        assert (tmp_path / "o.json").read_text() == expected
+
+
 def test_write_npz_contract(tmp_path):
     np.save(tmp_path / "c.npy", box_points())
     cloud = io.read_cloud(tmp_path / "c.npy")

@@ -91,9 +91,7 @@ def write_detection(
     if fmt == "ply":
         write_atomically(path, lambda stream: _write_ply(stream, cloud, detection, ascii, viewer))
     elif fmt == "json":
-        summary = detection_summary(detection, include_sharpness=include_sharpness)
-        text = json.dumps(summary, allow_nan=False, separators=(",", ":")).encode()
-        write_atomically(path, lambda stream: stream.write(text))
+        write_atomically(path, lambda stream: _write_json(stream, detection, include_sharpness))
     elif fmt == "npz":
         write_atomically(path, lambda stream: _write_npz(stream, detection))
     else:
@@ -107,6 +105,63 @@ def write_detection(
 
 def detection_summary(detection: Detection, *, include_sharpness: bool = True) -> dict:
     """The JSON document of a detection, as a dict of plain Python values."""
+    summary = _summary(detection, include_sharpness)
+    for name, values in _per_point_lists(detection).items():
+        if name in summary:
+            summary[name] = [item for chunk in values for item in _json_items(name, chunk)]
+    return summary
+
+
+_JSON_CHUNK = 1 << 20  # per-point values turned into Python objects at once when writing
+_SEPARATORS = (",", ":")
+
+
+def _per_point_lists(detection: Detection) -> dict:
+    """The summary's per-point lists, as arrays in chunks of ``_JSON_CHUNK`` rows."""
+
+    def chunks(values: np.ndarray) -> list[np.ndarray]:
+        return [values[start : start + _JSON_CHUNK] for start in range(0, len(values), _JSON_CHUNK)]
+
+    outliers = detection.outliers
+    return {
+        "sharp_indices": chunks(np.flatnonzero(detection.labels)),
+        "outlier_indices": chunks(
+            np.zeros(0, np.int64) if outliers is None else np.flatnonzero(outliers)
+        ),
+        "sharpness": chunks(np.asarray(detection.sharpness)),
+    }
+
+
+def _json_items(name: str, chunk: np.ndarray) -> list:
+    """One chunk of a per-point list as the document holds it (sharpness to 4 decimals)."""
+    if name == "sharpness":
+        return np.round(chunk.astype(np.float64), 4).tolist()
+    return chunk.tolist()
+
+
+def _write_json(stream: IO[bytes], detection: Detection, include_sharpness: bool) -> None:
+    """``detection_summary`` as ``json.dumps`` writes it, its per-point lists chunk by chunk: a
+    cloud of any size costs one chunk's Python objects, not every point's."""
+    summary = _summary(detection, include_sharpness)
+    text = json.dumps(summary, allow_nan=False, separators=_SEPARATORS)
+    for name, values in _per_point_lists(detection).items():
+        if name not in summary:
+            continue
+        head, text = text.split(json.dumps(_placeholder(name)), 1)
+        stream.write(head.encode() + b"[")
+        for i, chunk in enumerate(values):
+            items = json.dumps(_json_items(name, chunk), allow_nan=False, separators=_SEPARATORS)
+            stream.write(("," if i else "").encode() + items[1:-1].encode())
+        stream.write(b"]")
+    stream.write(text.encode())
+
+
+def _placeholder(name: str) -> str:
+    return f"\x00{name}\x00"  # no summary value holds a NUL
+
+
+def _summary(detection: Detection, include_sharpness: bool) -> dict:
+    """The document with a placeholder string for each per-point list."""
     summary = {
         "n_points": detection.n_points,
         "n_sharp": detection.n_sharp,
@@ -117,15 +172,11 @@ def detection_summary(detection: Detection, *, include_sharpness: bool = True) -
         "min_feature_points": detection.min_feature_points,
         "network_points": detection.network_points,
         "tiles": detection.tiles,
-        "sharp_indices": np.flatnonzero(detection.labels).tolist(),
-        "outlier_indices": []
-        if detection.outliers is None
-        else np.flatnonzero(detection.outliers).tolist(),
+        "sharp_indices": _placeholder("sharp_indices"),
+        "outlier_indices": _placeholder("outlier_indices"),
     }
     if include_sharpness:
-        summary["sharpness"] = np.round(
-            np.asarray(detection.sharpness, dtype=np.float64), 4
-        ).tolist()
+        summary["sharpness"] = _placeholder("sharpness")
     summary["timings"] = {
         str(stage): float(seconds) for stage, seconds in detection.timings.items()
     }
