@@ -15,8 +15,6 @@ import time
 import traceback
 from collections.abc import Callable
 
-import numpy as np
-
 from mslcore import io
 from mslcore.config import DetectConfig
 from mslcore.errors import InputError
@@ -86,7 +84,7 @@ class JobRunner:
     ) -> None:
         self.settings = settings
         self.storage = storage
-        settings.allow_points()
+        settings.allow_points()  # this process' readers take what the service accepts
         self.notify = notify
         self.timeout_errors = timeout_errors
         self.tiled = TiledJobs(self, enqueue)
@@ -245,7 +243,7 @@ class JobRunner:
         """Write the PLY the dashboard draws of a large job: ``Settings.view_points`` of its
         points (``Detection.view_rows``), each with its input row as ``index``."""
         rows = detection.view_rows(self.settings.view_points)
-        view = io.PointCloud(cloud.points[rows], None, {"index": rows.astype(np.uint32)}, "ply")
+        view = io.PointCloud(cloud.points[rows], None, {"index": rows}, "ply")
         key = self.storage.view_key(job_id)
         io.write_detection(self.storage.local(key), view, detection.take(rows), format="ply")
         self.storage.share(key)
