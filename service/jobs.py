@@ -252,6 +252,12 @@ class JobService:
                     path, params, max_points or self.settings.max_points
                 )
             except InputError as exc:
+                if exc.code == ErrorCode.TOO_MANY_POINTS and max_points:  # POST /v1/detect
+                    exc = InputError(
+                        f"{exc}; submit it as a job: POST /v1/jobs takes up to "
+                        f"{self.settings.max_points} points",
+                        exc.code,
+                    )
                 raise from_input_error(exc.renamed(path.name, client_name)) from None
             record = JobRecord(
                 id=new_job_id(),

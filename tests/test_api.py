@@ -258,7 +258,8 @@ def test_detect_answers_the_result_directly(client):
     assert len(read_ply_table(ply.content)[1]) == 1500
 
     too_big = client.post("/v1/detect", files={"file": ("c.ply", ply_bytes(cube_points(25_000)))})
-    assert_error(too_big, 422, "too_many_points")
+    problem = assert_error(too_big, 422, "too_many_points")
+    assert "POST /v1/jobs takes up to" in problem["detail"]  # what to do instead
 
 
 def test_probes_metrics_info_and_docs(client):
