@@ -480,6 +480,18 @@ def _min_points(config: DetectConfig, model) -> int:
     return model.min_points_for(config.band)
 
 
+def check_memory_for(n_points: int, config: DetectConfig) -> None:
+    """Refuse ("too_large") a cloud of ``n_points`` that this machine has not the memory to
+    detect with ``config`` (``mslcore.memory``), before it is read: a preview describes its
+    simplified cloud whole, a full-resolution run its tiles."""
+    from mslcore.memory import check_memory
+
+    whole = config.tile_points
+    if config.target_points is not None:
+        whole = min(whole, config.target_points)
+    check_memory(n_points, whole)
+
+
 def detect_file(
     input_path: str | Path,
     output_path: str | Path | None = None,
@@ -495,6 +507,8 @@ def detect_file(
     """Read a cloud, detect, and write the labeled result (when ``output_path`` is given)."""
     from mslcore import io
 
+    if mesh_sampling == "vertices":  # a sampled surface is 100,000 points at most
+        check_memory_for(io.inspect_cloud(input_path).n_points, config or DetectConfig())
     start = time.perf_counter()
     cloud = io.read_cloud(input_path, mesh_sampling=mesh_sampling)
     read_s = time.perf_counter() - start

@@ -262,9 +262,12 @@ class JobRunner:
         return time.perf_counter() - start
 
     def _run(self, record: JobRecord, me: str) -> None:
-        from mslcore.pipeline import detect  # torch stays out of processes that never run a job
+        # torch stays out of processes that never run a job
+        from mslcore.pipeline import check_memory_for, detect
 
         progress = _Progress(self, record.id, me)
+        if record.n_points is not None:  # the count the upload declared: refused before the read
+            check_memory_for(record.n_points, self.config_for(record))
         if record.tiles is not None and record.tiles.done == record.tiles.total:
             cloud, detection, read_s = self.tiled.assemble(record, me, progress)
         else:

@@ -1,0 +1,107 @@
+"""Whether this machine has the memory a detection of n points needs, asked before reading it.
+
+A cloud beyond the memory left does not fail with an exception: the kernel's OOM killer ends the
+process (the command line dies with no message, a worker's job is lost). So the readers' callers
+compare what the run will need with what is left first, and refuse with one line.
+
+The need is a lower bound from measured peaks (BENCHMARKS.md, "A hundred million points"): a
+cloud described whole peaks above ``WHOLE_BASE + WHOLE_PER_POINT * n`` bytes (measured: 0.6 GiB
+at 100k points, 1.4 GiB at 1M), a tiled one above a whole tile's peak plus ``CLOUD_PER_POINT``
+bytes for each point of the cloud (2.3 GiB at 10M, 2.8 GiB at 20M, 7.1 GiB at 100M). What is left is the
+least of the system's available memory and, in a container, its cgroup's limit less what the
+cgroup holds that it cannot give back. A refusal therefore means the run would not fit.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from mslcore.errors import ErrorCode, InputError
+
+__all__ = ["available_bytes", "check_memory", "needed_bytes"]
+
+WHOLE_BASE = 400 * 2**20  # bytes: interpreter, torch and the model, and the fixed buffers
+WHOLE_PER_POINT = 900  # bytes a point of a cloud described whole
+CLOUD_PER_POINT = 55  # bytes a point of a tiled cloud beyond its tiles' working set
+
+_CGROUP = Path("/sys/fs/cgroup")
+#: (limit, usage, statistics) files of cgroup v2, then v1
+_CGROUP_FILES = (
+    ("memory.max", "memory.current", "memory.stat"),
+    ("memory/memory.limit_in_bytes", "memory/memory.usage_in_bytes", "memory/memory.stat"),
+)
+_RECLAIMABLE = ("inactive_file", "total_inactive_file")  # page cache the cgroup gives back
+
+
+def needed_bytes(n_points: int, tile_points: int) -> int:
+    """A lower bound of the peak memory of detecting ``n_points`` points in tiles of at most
+    ``tile_points`` (bytes, the process' baseline included)."""
+    whole = min(n_points, tile_points)
+    tiled = CLOUD_PER_POINT * n_points if n_points > tile_points else 0
+    return WHOLE_BASE + WHOLE_PER_POINT * whole + tiled
+
+
+def available_bytes() -> int | None:
+    """Memory this process may still take, in bytes; None where the system does not say
+    (not Linux)."""
+    found = [_meminfo_available(), _cgroup_room()]
+    known = [value for value in found if value is not None]
+    return min(known) if known else None
+
+
+def check_memory(n_points: int, tile_points: int, *, resident: int | None = None) -> None:
+    """Raise ``InputError`` "too_large" when detecting ``n_points`` points would need more memory
+    than is left: ``needed_bytes`` less what the process holds already (``resident`` bytes,
+    default its resident set), against ``available_bytes``."""
+    available = available_bytes()
+    if available is None:
+        return
+    held = _resident_bytes() if resident is None else resident
+    more = needed_bytes(n_points, tile_points) - held
+    if more > available:
+        raise InputError(
+            f"{n_points} points need about {more / 2**30:.1f} GiB more memory than this process "
+            f"holds, and {available / 2**30:.1f} GiB is left: free memory, run it on a larger "
+            "machine, or split the scan",
+            ErrorCode.TOO_LARGE,
+        )
+
+
+def _meminfo_available() -> int | None:
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _cgroup_room() -> int | None:
+    """The cgroup's limit less its usage that it cannot reclaim; None without a limit."""
+    for limit_name, usage_name, stat_name in _CGROUP_FILES:
+        try:
+            limit = (_CGROUP / limit_name).read_text().strip()
+            usage = int((_CGROUP / usage_name).read_text())
+        except (OSError, ValueError):
+            continue
+        if limit == "max" or not limit.isdigit() or int(limit) >= 2**60:
+            return None  # no limit (v1 reads a huge number)
+        reclaimable = 0
+        try:
+            for line in (_CGROUP / stat_name).read_text().splitlines():
+                name, _, value = line.partition(" ")
+                if name in _RECLAIMABLE:
+                    reclaimable = max(reclaimable, int(value))
+        except (OSError, ValueError):
+            pass
+        return max(int(limit) - (usage - reclaimable), 0)
+    return None
+
+
+def _resident_bytes() -> int:
+    try:
+        return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0

@@ -1,0 +1,96 @@
+"""A cloud beyond the memory left is refused with one line before it is read, not killed by the
+kernel: the estimate stays under every measured peak, the cgroup files of containers are read,
+and the command line refuses a scan this machine cannot hold."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from mslcore import memory
+from mslcore.errors import InputError
+
+# (points, tile points, peak RSS in MiB) measured by ``bench/scale.py`` and ``/usr/bin/time -v
+# mslnet detect`` (BENCHMARKS.md): the estimate is a lower bound of each
+MEASURED = [
+    (100_000, 1_000_000, 603),
+    (1_000_000, 1_000_000, 1_433),
+    (10_000_000, 1_000_000, 2_318),
+    (20_000_000, 1_000_000, 2_912),
+    (100_000_000, 1_000_000, 7_252),
+]
+
+
+@pytest.mark.parametrize("n, tile, peak_mib", MEASURED)
+def test_the_need_is_below_every_measured_peak(n, tile, peak_mib):
+    assert 0.75 * peak_mib < memory.needed_bytes(n, tile) / 2**20 < peak_mib
+
+
+@pytest.mark.parametrize(
+    "files, room",
+    [
+        ({"memory.max": "max", "memory.current": "100"}, None),  # v2, no limit
+        (
+            {
+                "memory.max": "1000000",
+                "memory.current": "700000",
+                "memory.stat": "file 9\ninactive_file 200000\n",
+            },
+            500_000,
+        ),
+        (
+            {
+                "memory/memory.limit_in_bytes": "9223372036854771712",  # v1, no limit
+                "memory/memory.usage_in_bytes": "5",
+            },
+            None,
+        ),
+        (
+            {
+                "memory/memory.limit_in_bytes": "2000000",
+                "memory/memory.usage_in_bytes": "1500000",
+                "memory/memory.stat": "total_inactive_file 100000\n",
+            },
+            600_000,
+        ),
+    ],
+    ids=["v2-unlimited", "v2-limited", "v1-unlimited", "v1-limited"],
+)
+def test_a_containers_limit_less_what_it_cannot_reclaim_is_what_is_left(
+    tmp_path, monkeypatch, files, room
+):
+    for name, text in files.items():
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text(text)
+    monkeypatch.setattr(memory, "_CGROUP", tmp_path)
+    assert memory._cgroup_room() == room
+    if room is not None:
+        assert memory.available_bytes() <= room
+        with pytest.raises(InputError, match="GiB is left") as caught:
+            memory.check_memory(10_000_000, 1_000_000, resident=0)
+        assert caught.value.code == "too_large"
+
+
+def test_a_scan_this_machine_cannot_hold_is_refused_before_it_is_read(tmp_path):
+    available = memory.available_bytes()
+    if available is None:
+        pytest.skip("this system does not say how much memory is left")
+    n = int(available / memory.CLOUD_PER_POINT) + 100_000_000  # needs more than is left
+    path = tmp_path / "huge.ply"  # its header over a sparse file of the size it promises
+    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {n}\n"
+    header += "property float x\nproperty float y\nproperty float z\nend_header\n"
+    with open(path, "wb") as stream:
+        stream.write(header.encode())
+        stream.truncate(len(header) + 12 * n)
+    run = subprocess.run(
+        [sys.executable, "-m", "mslcore.cli", "detect", path, "-o", tmp_path / "o.ply"]
+        + ["--max-points", str(2 * n)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr
+    assert f"{n} points need about" in run.stderr and "GiB is left" in run.stderr
+    assert not (tmp_path / "o.ply").exists()
