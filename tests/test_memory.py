@@ -94,3 +94,37 @@ def test_a_scan_this_machine_cannot_hold_is_refused_before_it_is_read(tmp_path):
     assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr
     assert f"{n} points need about" in run.stderr and "GiB is left" in run.stderr
     assert not (tmp_path / "o.ply").exists()
+
+
+def test_a_job_the_worker_cannot_hold_fails_too_large_before_its_read(
+    tmp_path, model_path, monkeypatch
+):
+    from mslcore import io
+    from worker.jobs import JobRecord
+    from worker.runner import JobRunner
+    from worker.settings import Settings
+    from worker.storage import LocalStorage
+
+    available = memory.available_bytes()
+    if available is None:
+        pytest.skip("this system does not say how much memory is left")
+    storage = LocalStorage(tmp_path / "data")
+    upload = storage.new_upload_path()
+    upload.parent.mkdir(parents=True, exist_ok=True)
+    upload.write_bytes(b"not read: the count alone refuses it")
+    n = int(available / memory.CLOUD_PER_POINT) + 100_000_000  # as the upload declared it
+    record = JobRecord(
+        id="a" * 32,
+        created_at=0.0,
+        n_points=n,
+        input_format="ply",
+        input_filename="scan.ply",
+        input_file="input.ply",
+    )
+    storage.create(record, upload)
+    monkeypatch.setattr(io.cloud, "MAX_POINTS", io.MAX_POINTS)  # the runner raises it
+    settings = Settings(data_dir=tmp_path / "data", model_path=model_path, max_points=2 * n)
+    JobRunner(settings, storage).run(record.id, me="here:1")
+    ended = storage.read(record.id)
+    assert ended.state == "failed" and ended.error.code == "too_large", ended
+    assert f"{n} points need about" in ended.error.message
