@@ -4,12 +4,13 @@ A cloud beyond the memory left does not fail with an exception: the kernel's OOM
 process (the command line dies with no message, a worker's job is lost). So the readers' callers
 compare what the run will need with what is left first, and refuse with one line.
 
-The need is a lower bound from measured peaks (BENCHMARKS.md, "A hundred million points"): a
-cloud described whole peaks above ``WHOLE_BASE + WHOLE_PER_POINT * n`` bytes (measured: 0.6 GiB
-at 100k points, 1.4 GiB at 1M), a tiled one above a whole tile's peak plus ``CLOUD_PER_POINT``
-bytes for each point of the cloud (2.3 GiB at 10M, 2.8 GiB at 20M, 7.1 GiB at 100M). What is left is the
-least of the system's available memory and, in a container, its cgroup's limit less what the
-cgroup holds that it cannot give back. A refusal therefore means the run would not fit.
+The need is a lower bound of measured peaks (BENCHMARKS.md, "Refused before the kernel kills
+it"): a cloud described whole peaks above ``WHOLE_BASE + WHOLE_PER_POINT * n`` bytes (measured:
+0.6 GiB at 100k points, 1.4 GiB at 1M), a tiled one above a whole tile's peak plus
+``CLOUD_PER_POINT`` bytes for each point of the cloud (2.3 GiB at 10M, 2.8 GiB at 20M, 7.1 GiB
+at 100M). What is left is the least of the system's available memory and, in a container, its
+cgroup's limit less what the cgroup holds that it cannot give back. So a refusal means the run
+would not fit.
 """
 
 from __future__ import annotations
