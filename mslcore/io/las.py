@@ -5,9 +5,9 @@ file's path (``LasSource``); the other dimensions are read from the file when an
 for them (``LasDimensions``). Writing streams the input's records from that file again, chunk
 by chunk, keeping its point format, scale, offset and every dimension, adding ``sharpness``
 and ``outlier`` as extra bytes and classifying sharp points and outliers. So no copy of the
-records is held through detection: a cloud costs its coordinates. The header is checked against the file's size first
-(``mslcore.io.headers.las_header``), and a LAZ chunk table before lazrs sees it (a corrupt one
-aborts the process there).
+records is held through detection: a cloud costs its coordinates. The header is checked
+against the file's size first (``mslcore.io.headers.las_header``), and a LAZ chunk table before
+lazrs sees it (a corrupt one aborts the process there).
 """
 
 from __future__ import annotations

@@ -108,7 +108,7 @@ def detection_summary(detection: Detection, *, include_sharpness: bool = True) -
     summary = _summary(detection, include_sharpness)
     for name, values in _per_point_lists(detection).items():
         if name in summary:
-            summary[name] = [item for chunk in values for item in _json_items(name, chunk)]
+            summary[name] = _json_items(name, values)
     return summary
 
 
@@ -116,32 +116,26 @@ _JSON_CHUNK = 1 << 20  # per-point values turned into Python objects at once whe
 _SEPARATORS = (",", ":")
 
 
-def _per_point_lists(detection: Detection) -> dict:
-    """The summary's per-point lists, as arrays in chunks of ``_JSON_CHUNK`` rows."""
-
-    def chunks(values: np.ndarray) -> list[np.ndarray]:
-        return [values[start : start + _JSON_CHUNK] for start in range(0, len(values), _JSON_CHUNK)]
-
+def _per_point_lists(detection: Detection) -> dict[str, np.ndarray]:
+    """The summary's per-point lists, as arrays."""
     outliers = detection.outliers
     return {
-        "sharp_indices": chunks(np.flatnonzero(detection.labels)),
-        "outlier_indices": chunks(
-            np.zeros(0, np.int64) if outliers is None else np.flatnonzero(outliers)
-        ),
-        "sharpness": chunks(np.asarray(detection.sharpness)),
+        "sharp_indices": np.flatnonzero(detection.labels),
+        "outlier_indices": np.zeros(0, np.int64) if outliers is None else np.flatnonzero(outliers),
+        "sharpness": np.asarray(detection.sharpness),
     }
 
 
-def _json_items(name: str, chunk: np.ndarray) -> list:
-    """One chunk of a per-point list as the document holds it (sharpness to 4 decimals)."""
+def _json_items(name: str, values: np.ndarray) -> list:
+    """Per-point values as the document holds them (sharpness to 4 decimals)."""
     if name == "sharpness":
-        return np.round(chunk.astype(np.float64), 4).tolist()
-    return chunk.tolist()
+        return np.round(values.astype(np.float64), 4).tolist()
+    return values.tolist()
 
 
 def _write_json(stream: IO[bytes], detection: Detection, include_sharpness: bool) -> None:
-    """``detection_summary`` as ``json.dumps`` writes it, its per-point lists chunk by chunk: a
-    cloud of any size costs one chunk's Python objects, not every point's."""
+    """``detection_summary`` as ``json.dumps`` writes it, its per-point lists ``_JSON_CHUNK``
+    values at a time: a cloud of any size costs one chunk's Python objects, not every point's."""
     summary = _summary(detection, include_sharpness)
     text = json.dumps(summary, allow_nan=False, separators=_SEPARATORS)
     for name, values in _per_point_lists(detection).items():
@@ -149,9 +143,10 @@ def _write_json(stream: IO[bytes], detection: Detection, include_sharpness: bool
             continue
         head, text = text.split(json.dumps(_placeholder(name)), 1)
         stream.write(head.encode() + b"[")
-        for i, chunk in enumerate(values):
+        for start in range(0, len(values), _JSON_CHUNK):
+            chunk = values[start : start + _JSON_CHUNK]  # its list freed once it is text
             items = json.dumps(_json_items(name, chunk), allow_nan=False, separators=_SEPARATORS)
-            stream.write(("," if i else "").encode() + items[1:-1].encode())
+            stream.write(("," if start else "").encode() + items[1:-1].encode())
         stream.write(b"]")
     stream.write(text.encode())
 
