@@ -153,7 +153,7 @@ def trace_curves(
     traced = sharp if copies is None else sharp[copies.firsts]
     # each array is taken at the sharp rows before it is widened: no float64 copy of the cloud
     curves, corners = _trace(
-        points[traced],
+        np.asarray(points[traced], dtype=np.float64),
         sharpness[traced].astype(np.float64),
         np.asarray(detection.normals[traced], dtype=np.float64),
         traced,

@@ -29,14 +29,25 @@ def _mix(a: np.ndarray) -> np.ndarray:
     return a
 
 
-def _row_hash(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(the rows' float64 bits (n, 3) uint64, one 64-bit hash per row (n,))."""
-    rows = np.ascontiguousarray(points, dtype=np.float64).view(np.uint64).reshape(-1, 3)
+_CHUNK = 1 << 20  # rows widened to float64 at a time
+
+
+def _bits(points: np.ndarray) -> np.ndarray:
+    """(n, 3) uint64: the rows' float64 bits (float32 rows widened: the same bits either way)."""
+    return np.ascontiguousarray(points, dtype=np.float64).view(np.uint64).reshape(-1, 3)
+
+
+def _row_hash(points: np.ndarray) -> np.ndarray:
+    """(n,) uint64: one 64-bit hash per row of its float64 bits, a million rows at a time (no
+    float64 copy of a float32 cloud)."""
+    key = np.empty(len(points), dtype=np.uint64)
     with np.errstate(over="ignore"):
-        key = _mix(rows[:, 0].copy())
-        key = _mix(key ^ rows[:, 1])
-        key = _mix(key ^ rows[:, 2])
-    return rows, key
+        for start in range(0, len(points), _CHUNK):
+            rows = _bits(points[start : start + _CHUNK])
+            part = _mix(rows[:, 0].copy())
+            part = _mix(part ^ rows[:, 1])
+            key[start : start + len(rows)] = _mix(part ^ rows[:, 2])
+    return key
 
 
 def point_keys(points: np.ndarray) -> np.ndarray:
@@ -46,7 +57,7 @@ def point_keys(points: np.ndarray) -> np.ndarray:
     not on the input order, on the tile a point falls in, or on stray points left out around
     it. Distinct points (``find_copies`` runs first) share a key with odds of about n^2 / 2^64
     (one in 3,700 clouds of 100M points); two that do draw alike."""
-    return (_row_hash(points)[1] >> np.uint64(1)).view(np.int64)
+    return (_row_hash(points) >> np.uint64(1)).view(np.int64)
 
 
 class Copies(NamedTuple):
@@ -61,25 +72,26 @@ class Copies(NamedTuple):
 
 
 def find_copies(points: np.ndarray) -> Copies | None:
-    """The exact copies among ``points`` (n, 3) float64 (bit for bit equal rows), or None when
-    every point is distinct.
+    """The exact copies among ``points`` (n, 3) float (equal rows, as float64 bits), or None
+    when every point is distinct.
 
     One 64-bit hash per row, sorted: where no two hashes agree no two rows do (about 50 ms for
     1M points). Where some agree, the rows of equal hashes are compared; should two differ
     (a collision), ``np.unique`` of the rows decides."""
-    rows, key = _row_hash(points)
+    key = _row_hash(points)
     if not (np.diff(np.sort(key)) == 0).any():
         return None
+    n = len(points)
     order = np.argsort(key, kind="stable")  # equal keys keep input order: first copy first
     same = key[order[1:]] == key[order[:-1]]
-    if not (rows[order[1:][same]] == rows[order[:-1][same]]).all():
-        _, first, of = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+    if not (_bits(points[order[1:][same]]) == _bits(points[order[:-1][same]])).all():
+        _, first, of = np.unique(_bits(points), axis=0, return_index=True, return_inverse=True)
         first = first[of.ravel()]
     else:
         starts = np.concatenate([[True], ~same])
-        first = np.empty(len(rows), dtype=np.int64)
+        first = np.empty(n, dtype=np.int64)
         first[order] = order[starts][np.cumsum(starts) - 1]
-    firsts = np.flatnonzero(first == np.arange(len(rows)))
-    if len(firsts) == len(rows):
+    firsts = np.flatnonzero(first == np.arange(n))
+    if len(firsts) == n:
         return None
     return Copies(firsts, np.searchsorted(firsts, first))

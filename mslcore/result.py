@@ -11,7 +11,7 @@ import numpy as np
 class Detection:
     """What ``detect`` answers, for every input point in input order.
 
-    points : (n, 3) float64 input coordinates.
+    points : (n, 3) input coordinates (float32 or float64, as read).
     normals : (n, 3) float32 unit normals (unoriented), from the representative of each point;
         (0, 0, 0) for an outlier.
     sharpness : (n,) float32 probability of lying on a sharp edge, in [0, 1]; 0 for an outlier.

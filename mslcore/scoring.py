@@ -44,6 +44,7 @@ from mslcore.tiles import (
     TileCells,
     TilePlan,
     halo_needed,
+    index_type,
     plan_tiles,
     refine_tiles,
     tile_region,
@@ -251,14 +252,14 @@ def score_tile(
         halo = min(needed * HALO_GROWTH, limit)
     if report is not None:
         report(0.3)
-    index_type = np.int32 if len(points) < 2**31 else np.int64  # half the memory of edges
-    outliers = region.names[:m][region.flagged[:m]].astype(index_type)
+    ids_type = index_type(len(points))  # half the memory of int64 edges
+    outliers = region.names[:m][region.flagged[:m]].astype(ids_type)
     if features is None:
-        return _unscored_tile(region, scoring.bands, stages.timings, halo, outliers, index_type)
+        return _unscored_tile(region, scoring.bands, stages.timings, halo, outliers, ids_type)
     rows, spent = _score_rows(
         features, scoring.model, scoring.bands, lambda f: report(0.3 + 0.7 * f) if report else None
     )
-    point_of_row = region.rows(region.names)[features.order].astype(index_type)
+    point_of_row = region.rows(region.names)[features.order].astype(ids_type)
     sharp_rows = np.flatnonzero(rows[config.band] >= scoring.threshold)
     return TileScores(
         point=point_of_row[: features.n_core],
@@ -276,14 +277,14 @@ def _within(points: np.ndarray, tiles: TilePlan, t: int, margin: float) -> np.nd
     return ((points >= tiles.lower[t] - margin) & (points <= tiles.upper[t] + margin)).all(axis=1)
 
 
-def _unscored_tile(region, bands, timings, halo, outliers, index_type) -> TileScores:
+def _unscored_tile(region, bands, timings, halo, outliers, ids_type) -> TileScores:
     """The answers of a tile whose region has next to no inliers: its core inliers read 0."""
-    point = region.names[: region.n_core][~region.flagged[: region.n_core]].astype(index_type)
+    point = region.names[: region.n_core][~region.flagged[: region.n_core]].astype(ids_type)
     return TileScores(
         point=point,
         probability={band: np.zeros(len(point), dtype=np.float32) for band in bands},
         normals=np.zeros((len(point), 3), dtype=np.float32),
-        edges=np.zeros((2, 0), dtype=index_type),
+        edges=np.zeros((2, 0), dtype=ids_type),
         timings=timings,
         halo=halo,
         outliers=outliers,

@@ -16,14 +16,15 @@ import numpy as np
 
 from mslcore.bounds import bounds
 
-__all__ = ["TileCells", "TilePlan", "plan_tiles", "refine_tiles", "tile_region"]
+__all__ = ["TileCells", "TilePlan", "index_type", "plan_tiles", "refine_tiles", "tile_region"]
 
 
 class TilePlan(NamedTuple):
     """The tiles of a cloud.
 
-    order : (n,) int64 permutation of the points: tile t's core is ``order[starts[t]:starts[t+1]]``
-        (in increasing point index).
+    order : (n,) int32 (int64 past 2**31 points) permutation of the points: tile t's core is
+        ``order[starts[t]:starts[t+1]]`` (in increasing point index). Half the bytes of int64:
+        a plan and its cells hold two such arrays for the whole cloud while the tiles run.
     starts : (T + 1,) int64 offsets into ``order``.
     lower, upper : (T, 3) float64 corners of each tile's box; the boxes partition the cloud's
         bounding box, and a core point lies in its box (the upper side is closed where a point
@@ -40,7 +41,7 @@ class TilePlan(NamedTuple):
         return len(self.starts) - 1
 
     def core(self, t: int) -> np.ndarray:
-        """(m,) int64 indices of tile ``t``'s own points, increasing."""
+        """(m,) indices of tile ``t``'s own points (``order``'s type), increasing."""
         return self.order[self.starts[t] : self.starts[t + 1]]
 
 
@@ -68,13 +69,13 @@ def plan_tiles(
     """
     if int(tile_points) != tile_points or tile_points < 1:
         raise ValueError(f"tile_points must be a positive integer, got {tile_points!r}")
-    points = np.asarray(points, dtype=np.float64)
+    points = np.asarray(points)  # float32 stays: each split widens the values it cuts
     n = len(points)
     if box is None:
         lo, hi = bounds(points)
     else:
         lo, hi = (np.array(side, dtype=np.float64) for side in box)
-    pending = [(np.arange(n, dtype=np.int64), lo, hi)]
+    pending = [(np.arange(n, dtype=index_type(n)), lo, hi)]
     tiles: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     while pending:
         index, box_lo, box_hi = pending.pop()
@@ -84,7 +85,7 @@ def plan_tiles(
         axis = int(np.argmax(box_hi - box_lo))
         count = -(-len(index) // tile_points)  # the fewest tiles this box can be cut into
         half = len(index) * (count // 2) // count  # the left part's share of them
-        values = points[index, axis]
+        values = points[index, axis].astype(np.float64)
         part = np.argpartition(values, half)
         cut = float(values[part[half]])
         left, right = index[part[:half]], index[part[half:]]
@@ -141,8 +142,8 @@ def tile_region(
     boxes, so only the tiles near it are looked at (with ``cells``, ``refine_tiles`` of the
     plan: only the cells near it; the same answer).
 
-    Returns (m,) int64: the ``len(plan.core(t))`` core indices first, then the halo's, each
-    increasing.
+    Returns (m,) indices (the plan's ``order`` type): the ``len(plan.core(t))`` core indices
+    first, then the halo's, each increasing.
     """
     lo, hi = plan.lower[t] - halo, plan.upper[t] + halo
     boxes = plan if cells is None else cells.cells
@@ -162,6 +163,11 @@ def tile_region(
     core = plan.core(t)
     around = np.sort(np.concatenate(parts)) if parts else core[:0]
     return np.concatenate([core, around])
+
+
+def index_type(n: int) -> type:
+    """The integer type of indices into ``n`` rows: int32 where it holds them, else int64."""
+    return np.int32 if n < 2**31 else np.int64
 
 
 HALO_GROWTH = 1.15  # a halo found too narrow is regrown to this times the reach it lacked

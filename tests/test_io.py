@@ -95,7 +95,7 @@ def test_read_ply_keeps_normals_properties_and_order(tmp_path, text, order):
     cloud = io.read_cloud(tmp_path / "c.ply")
 
     assert cloud.format == "ply"
-    assert cloud.points.dtype == np.float64 and cloud.points.flags.c_contiguous
+    assert cloud.points.dtype == np.float32 and cloud.points.flags.c_contiguous  # as stored
     np.testing.assert_array_equal(cloud.points, points)
     assert cloud.normals.dtype == np.float32
     np.testing.assert_array_equal(cloud.normals, normals)
@@ -345,10 +345,14 @@ def test_garbage_las_is_unreadable(tmp_path):
 # ------------------------------------------------------------------------------------ validation
 
 
-def test_validate_points_returns_contiguous_float64():
-    points = np.asfortranarray(box_points().astype(np.float32))
+@pytest.mark.parametrize(
+    ("given", "kept"),
+    [(np.float32, np.float32), (np.float64, np.float64), (np.float16, np.float64)],
+)
+def test_validate_points_returns_contiguous_float32_or_float64(given, kept):
+    points = np.asfortranarray(box_points().astype(given))
     checked = io.validate_points(points)
-    assert checked.dtype == np.float64 and checked.flags.c_contiguous
+    assert checked.dtype == kept and checked.flags.c_contiguous
     np.testing.assert_array_equal(checked, points)
 
 

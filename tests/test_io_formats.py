@@ -58,7 +58,7 @@ def samples(tmp_path_factory):
 @pytest.mark.parametrize("kind", SAMPLE_KINDS)
 def test_every_format_reads(samples, kind):
     cloud = io.read_cloud(samples["files"][kind])
-    assert cloud.points.dtype == np.float64 and cloud.points.shape[1] == 3
+    assert cloud.points.dtype in (np.float32, np.float64) and cloud.points.shape[1] == 3
     assert cloud.n_points >= io.MIN_POINTS and cloud.format == io.detect_format(
         samples["files"][kind]
     )

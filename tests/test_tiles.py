@@ -258,3 +258,24 @@ def test_a_regular_grid_is_detected_in_tiles_as_whole():
     assert tiled.tiles >= 6
     assert np.array_equal(tiled.labels, whole.labels)
     assert np.array_equal(tiled.outlier_flags(), whole.outlier_flags())
+
+
+@pytest.mark.parametrize("tile_points", [100_000, 7_000])
+def test_a_float32_cloud_is_answered_as_its_float64_copy_bit_for_bit(tile_points):
+    """float32 coordinates stay float32 (half the bytes of the cloud's largest array): every
+    step widens the rows it computes with, so the answers, whole or in tiles, with strays,
+    exact copies and input normals, are those of the same values in float64, to the bit."""
+    mesh, segments = make_mesh(5)
+    part = sample_cloud(mesh, segments, 20_000, sampling="uniform", seed=5)
+    points = part.points.astype(np.float32)
+    low, high = points.min(axis=0), points.max(axis=0)
+    strays = low + np.random.default_rng(0).random((30, 3)) * 1.5 * (high - low)
+    points = np.vstack([points, strays.astype(np.float32), points[:300]])
+    normals = np.vstack([part.normals, np.ones((30, 3)), part.normals[:300]]).astype(np.float32)
+    config = DetectConfig(tile_points=tile_points, normals="auto")
+    single = detect(points, normals, config=config)
+    double = detect(points.astype(np.float64), normals, config=config)
+    assert single.points.dtype == np.float32 and single.tiles == (1 if tile_points > 20_030 else 3)
+    assert single.outliers.any() and single.labels.any()
+    for field in ("sharpness", "labels", "normals", "outliers"):
+        assert np.array_equal(getattr(single, field), getattr(double, field)), field

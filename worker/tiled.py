@@ -63,7 +63,8 @@ def write_plan(folder: Path, points: np.ndarray, normals: np.ndarray | None, pla
     arrays = [("points", points)] + ([] if normals is None else [("normals", normals)])
     for name, values in arrays:
         shape = (len(order), 3)
-        out = open_memmap(folder / f"{name}.npy", mode="w+", dtype=np.float64, shape=shape)
+        dtype = values.dtype if values.dtype == np.float32 else np.float64  # tiles widen rows
+        out = open_memmap(folder / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
         for start in range(0, len(order), COPY_ROWS):
             rows = order[start : start + COPY_ROWS]
             out[start : start + len(rows)] = values[rows]

@@ -42,7 +42,8 @@ _NORMAL_NAMES = ("nx", "ny", "nz")
 class PointCloud(NamedTuple):
     """A cloud as read from a file.
 
-    points : (n, 3) float64 coordinates, finite, in file order.
+    points : (n, 3) coordinates, finite, in file order: float32 where the file stores them so
+        (PLY ``float``, a float32 array), else float64.
     normals : (n, 3) float32 normals given by the file (not renormalised), or None.
     properties : the file's other per-point values, name -> (n,) array in its own dtype, in file
         order (PLY vertex properties, LAS dimensions, extra text columns); a mapping, which for
@@ -65,7 +66,8 @@ class PointCloud(NamedTuple):
 
 
 def validate_points(points) -> np.ndarray:
-    """Check a cloud's coordinates and return them as a contiguous (n, 3) float64 array.
+    """Check a cloud's coordinates and return them as a contiguous (n, 3) array (float32 where
+    they are float32, else float64: ``errors.as_points``).
 
     points : (n, 3) array_like of numbers.
 
@@ -92,13 +94,23 @@ def validate_points(points) -> np.ndarray:
             "coordinates",
             ErrorCode.DEGENERATE,
         )
-    centred = (points - points.mean(axis=0)) / extent.max()
-    variance = np.linalg.eigvalsh(centred.T @ centred / len(points))  # ascending
+    variance = np.linalg.eigvalsh(_scatter_matrix(points, extent.max()))  # ascending
     if variance[1] <= 1e-12 * variance[2]:  # spread across the line below 1e-6 of its length
         raise InputError(
             "all points lie on one line; a cloud needs a surface", ErrorCode.DEGENERATE
         )
     return points
+
+
+def _scatter_matrix(points: np.ndarray, scale: float, chunk: int = 1 << 20) -> np.ndarray:
+    """The (3, 3) covariance of ``points`` / ``scale``, a million rows at a time: no centred
+    copy of the whole cloud (24 bytes a point) just to test it for a line."""
+    mean = points.mean(axis=0)
+    total = np.zeros((3, 3))
+    for start in range(0, len(points), chunk):
+        centred = (points[start : start + chunk] - mean) / scale
+        total += centred.T @ centred
+    return total / len(points)
 
 
 def _validate_normals(normals, n: int) -> np.ndarray | None:

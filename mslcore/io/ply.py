@@ -46,7 +46,8 @@ _WRITE_CHUNK = 1 << 20  # PLY records built and written at a time (~30 MB)
 
 
 def _split_normals(table: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None, dict]:
-    points = np.empty((len(table["x"]), 3), dtype=np.float64)
+    single = all(table[name].dtype.str[1:] == "f4" for name in "xyz")  # float32 stays float32
+    points = np.empty((len(table["x"]), 3), dtype=np.float32 if single else np.float64)
     for axis, name in enumerate("xyz"):
         points[:, axis] = table[name]
     normals = None
@@ -72,7 +73,7 @@ def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> Po
         raise InputError(
             f"{path.name!r}: the vertex element has no x, y, z properties", ErrorCode.BAD_SHAPE
         )
-    # coordinates straight from the (memory-mapped) file into float64: no second full copy
+    # coordinates straight from the (memory-mapped) file into one array: no second full copy
     table = {
         name: vertex[name] if name in ("x", "y", "z") else np.array(vertex[name])
         for name in names
