@@ -123,6 +123,8 @@ def ply_vertex_array(
 
 def _ply_xyz_dtype(points: np.ndarray, chunk: int = 1 << 20) -> np.dtype:
     """float32 when every coordinate survives the cast to it, else float64 (chunk by chunk)."""
+    if points.dtype == np.float32:
+        return points.dtype
     for start in range(0, len(points), chunk):
         part = np.asarray(points[start : start + chunk], dtype=np.float64)
         if not np.array_equal(part.astype(np.float32), part):
