@@ -136,12 +136,34 @@ def _output_path(args, source: Path) -> Path:
     return args.out_dir / f"{source.stem}.{args.format or 'ply'}"
 
 
+def _out_dir_clash(args) -> str:
+    """Why ``--out-dir`` cannot take these inputs ("" when it can): two inputs that would be
+    written to one output (``a.xyz`` and ``b/a.npy`` are both ``DIR/a.ply``), or an output
+    that is its own input (``a.ply --out-dir .``); either would be overwritten silently."""
+    seen: dict[Path, Path] = {}
+    inputs = {source.resolve() for source in args.inputs}
+    for source in args.inputs:
+        target = _output_path(args, source).resolve()
+        if target in inputs:
+            shown = _output_path(args, source)
+            return f"{source}: its output {shown} is an input; pick another --out-dir"
+        if target in seen:
+            return (
+                f"{seen[target]} and {source} would both be written to "
+                f"{_output_path(args, source)}; rename one or run them apart"
+            )
+        seen[target] = source
+    return ""
+
+
 def _run_detect(args) -> int:
     from mslcore import io
     from mslcore.errors import InputError
 
     if args.output is not None and len(args.inputs) > 1:
         return fail("-o takes one input; use --out-dir for several", EXIT_BAD_INPUT)
+    if args.out_dir is not None and (clash := _out_dir_clash(args)):
+        return fail(clash, EXIT_BAD_INPUT)
     try:
         if args.max_points is not None:
             io.set_max_points(args.max_points)
@@ -154,7 +176,12 @@ def _run_detect(args) -> int:
     except (ValueError, FileNotFoundError) as exc:
         return fail(str(exc), EXIT_BAD_INPUT)
     if args.out_dir is not None:
-        args.out_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            args.out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # a file of that name, a read-only parent, ...
+            return fail(
+                f"cannot create --out-dir {args.out_dir}: {exc.strerror or exc}", EXIT_BAD_INPUT
+            )
     status = EXIT_OK
     for source in args.inputs:
         target = _output_path(args, source)
