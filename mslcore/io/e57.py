@@ -347,12 +347,13 @@ def _pose_part(pose, part: str, axes: str, what: str) -> np.ndarray | None:
 
 def _rotation(quaternion: np.ndarray, what: str) -> np.ndarray:
     """The rotation matrix of a (w, x, y, z) quaternion, normalised (E57 asks for unit ones)."""
-    norm = float(np.linalg.norm(quaternion))
-    if norm < 1e-12:
+    peak = float(np.abs(quaternion).max())
+    if peak == 0.0 or peak * float(np.linalg.norm(quaternion / peak)) < 1e-12:
         raise InputError(
             f"{what} rotation {quaternion.tolist()} is not a unit quaternion", ErrorCode.UNREADABLE
         )
-    w, x, y, z = quaternion / norm
+    unit = quaternion / peak  # scaled first: the norm of (1e308, 1e308, 0, 0) overflows
+    w, x, y, z = unit / np.linalg.norm(unit)
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
