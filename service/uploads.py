@@ -121,6 +121,9 @@ class _MultipartSink:
         self._name: str | None = None
         self._value = bytearray()
         self._in_file = False
+        self._in_other_file = False
+        #: the field of a file part not named ``file`` (a client's misnamed upload), if any
+        self.other_file: str | None = None
 
     def callbacks(self) -> dict:
         return {
@@ -139,6 +142,7 @@ class _MultipartSink:
 
     def on_part_begin(self) -> None:
         self._headers, self._name, self._value, self._in_file = {}, None, bytearray(), False
+        self._in_other_file = False
 
     def on_header_end(self) -> None:
         self._headers[self._header_field.lower()] = self._header_value
@@ -147,19 +151,23 @@ class _MultipartSink:
     def on_headers_finished(self) -> None:
         _, options = parse_options_header(self._headers.get(b"content-disposition", b""))
         self._name = options.get(b"name", b"").decode("utf-8", "replace")
-        if self._name == "file":
-            if self.file is not None:
-                raise ApiError(ApiCode.BAD_MULTIPART, "send one file per job (field 'file')")
+        is_file = self._name == "file" or b"filename" in options
+        if is_file and (self.file is not None or self.other_file is not None):
+            raise ApiError(ApiCode.BAD_MULTIPART, "send one file per job (field 'file')")
+        if is_file and self._name != "file":  # its bytes count against the upload's limit
+            self.other_file, self._in_other_file = self._name, True
+        elif self._name == "file":
             self.filename = options.get(b"filename", b"upload").decode("utf-8", "replace")
             self.file = open(self.path, "wb")  # noqa: SIM115 (closed in on_part_end / close)
             self._in_file = True
 
     def on_part_data(self, data: bytes, start: int, end: int) -> None:
-        if self._in_file:
+        if self._in_file or self._in_other_file:
             self.size += end - start
             if self.size > self.limit:
                 raise _TooLarge()
-            self.file.write(data[start:end])
+            if self._in_file:
+                self.file.write(data[start:end])
         else:
             self._value += data[start:end]
             if len(self._value) > MAX_FIELD_BYTES:
@@ -169,6 +177,8 @@ class _MultipartSink:
         if self._in_file:
             self.file.close()
             self._in_file = False
+        elif self._in_other_file:
+            self._in_other_file = False
         elif self._name:
             self.fields[self._name] = self._value.decode("utf-8", "replace")
 
@@ -254,6 +264,12 @@ async def _receive_multipart(
     finally:
         sink.close()
     if sink.file is None:
+        if sink.other_file is not None:
+            raise ApiError(
+                ApiCode.MISSING_FILE,
+                f"the multipart body has no 'file' field (its file came as field "
+                f"{sink.other_file!r}; send it as 'file')",
+            )
         if sink.fields or os.path.exists(path):
             raise ApiError(ApiCode.MISSING_FILE, "the multipart body has no 'file' field")
         raise ApiError(ApiCode.EMPTY_BODY, "the upload is empty: send a point-cloud file")

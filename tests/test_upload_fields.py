@@ -1,0 +1,66 @@
+"""A multipart upload whose file part is not named ``file`` is answered 400 ``missing_file``
+naming the field it came in (it was 413 ``too_large`` "form field 'upload' is too long" past
+64 KiB), and a second file part under any name is 400 ``bad_multipart``."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from service.app import create_app
+from service.deps import get_jobs, get_settings, get_storage
+from service.jobs import JobService
+from tests.service_fixtures import ply_bytes
+from worker.client import QueueClient
+from worker.settings import Settings
+from worker.storage import LocalStorage
+
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    from fastapi.testclient import TestClient
+
+SMALL = ply_bytes(np.random.default_rng(0).normal(size=(200, 3)))
+LARGE = ply_bytes(np.random.default_rng(0).normal(size=(20_000, 3)))  # over 64 KiB
+
+
+@pytest.fixture()
+def client(tmp_path):
+    settings = Settings(
+        data_dir=tmp_path / "app", broker_url="filesystem://", housekeeping_interval=3600
+    )
+    storage = LocalStorage(tmp_path / "data")
+    app = create_app(settings)
+    jobs = JobService(settings, storage, QueueClient(settings))
+    app.dependency_overrides.update(
+        {get_settings: lambda: settings, get_storage: lambda: storage, get_jobs: lambda: jobs}
+    )
+    client = TestClient(app)
+    yield client
+    client.close()
+
+
+@pytest.mark.parametrize("body", [SMALL, LARGE], ids=["small", "large"])
+def test_a_file_under_another_field_name_is_missing_file(client, body):
+    response = client.post("/v1/jobs", files={"upload": ("cloud.ply", body)})
+    assert response.status_code == 400, response.text
+    problem = response.json()
+    assert problem["code"] == "missing_file", problem
+    assert "'upload'" in problem["detail"]
+
+
+@pytest.mark.parametrize("order", ["file_first", "other_first"])
+def test_two_file_parts_under_any_names_are_bad_multipart(client, order):
+    parts = [("file", ("a.ply", SMALL)), ("extra", ("b.ply", LARGE))]
+    if order == "other_first":
+        parts.reverse()
+    response = client.post("/v1/jobs", files=parts)
+    assert response.status_code == 400, response.text
+    assert response.json()["code"] == "bad_multipart", response.text
+
+
+def test_a_file_field_sent_as_text_is_still_the_upload(client):
+    response = client.post("/v1/jobs", files={"file": (None, b"1 2 3\n")})
+    assert response.status_code == 422, response.text
+    assert response.json()["code"] == "too_few_points"
