@@ -216,29 +216,37 @@ class JobService:
         idempotency_key: str | None,
         caller: Caller,
         max_points: int | None = None,
+        output_format: str | None = None,
     ) -> tuple[JobRecord, bool]:
         """Receive, validate, record and queue a job for ``caller``; returns (record, created).
 
         Idempotency keys are the caller's own (another tenant's same key is another job). A key
         sent again with the same upload and parameters returns its job; with another, 422.
+        ``output_format``: the job's, where the request names none (``POST /v1/detect``'s
+        ``format``), checked against the upload as that parameter is.
         """
         key = f"{caller.owner or ''}\n{idempotency_key}" if idempotency_key else None
         _parameters(dict(request.query_params))  # fail fast on bad query parameters
         existing = self.storage.job_for_key(key) if key else None
         slot = None if existing is not None else await run_in_threadpool(self._reserve)
         try:
-            return await self._submit(request, key, existing, caller, max_points, slot)
+            return await self._submit(
+                request, key, existing, caller, max_points, slot, output_format
+            )
         finally:
             if slot is not None:
                 self.storage.index.release(slot)  # a no-op once the job took the slot
 
-    async def _submit(self, request, key, existing, caller, max_points, slot):
+    async def _submit(self, request, key, existing, caller, max_points, slot, output_format):
         part = self.storage.new_upload_path()
         upload = await receive_upload(request, part, self.settings.max_upload_bytes)
         path = part.with_name(part.stem + upload.suffix)
         os.replace(part, path)
         try:
-            params = _parameters({**dict(request.query_params), **upload.fields})
+            values = {**dict(request.query_params), **upload.fields}
+            if output_format and not values.get("output_format"):
+                values["output_format"] = output_format
+            params = _parameters(values)
             fingerprint = await run_in_threadpool(_fingerprint, path, params) if key else ""
             if existing is not None:
                 return _replay(*existing, fingerprint), False
@@ -354,6 +362,11 @@ class JobService:
             )
         stem = name.removesuffix(".sharp.json")
         return JobFile(key, CURVE_MEDIA_TYPES[fmt], f"{stem}.curves.{fmt}")
+
+    @classmethod
+    def answer_format(cls, fmt: str | None, accept: str | None) -> str | None:
+        """The result format a request asks for by ``format`` or ``Accept``, if any."""
+        return fmt or cls._format_from_accept(accept)
 
     @staticmethod
     def _format_from_accept(accept: str | None) -> str | None:

@@ -237,7 +237,16 @@ async def detect_now(
 ):
     """Like ``POST /v1/jobs`` for clouds up to ``MSLNET_DETECT_MAX_POINTS``; waits up to
     ``MSLNET_DETECT_WAIT`` s for the result, else answers 202 with the job (poll it)."""
-    record, _ = await jobs.submit(request, None, api_key, max_points=settings.detect_max_points)
+    # a format the job writes only when asked (las, laz) is asked of the job, and refused
+    # from the upload's header (422 unsupported_output) where it cannot be written
+    wanted = jobs.answer_format(format, accept)
+    record, _ = await jobs.submit(
+        request,
+        None,
+        api_key,
+        max_points=settings.detect_max_points,
+        output_format=wanted if wanted in io.LAS_FORMATS else None,
+    )
     record = await jobs.wait(record.id, settings.detect_wait, api_key)
     if not record.finished:
         return JSONResponse(
