@@ -8,6 +8,7 @@ old one. ``detection_summary`` builds the JSON document.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import tempfile
@@ -189,8 +190,16 @@ def write_atomically(path, write: Callable[[IO[bytes]], object]) -> None:
     The temporary file is flushed, synced, given mode 0644 and moved over ``path``
     (``os.replace``). On any exception, ``KeyboardInterrupt`` included, it is deleted, ``path``
     is left as it was and the exception propagates.
+
+    A symbolic link is written through (its target replaced, the link kept); an existing path
+    that is not a regular file (a device such as ``/dev/null``, a FIFO, a socket) is refused
+    with ``OSError``, since replacing it would delete the node (as root, ``/dev/null`` itself).
     """
     path = Path(path)
+    if path.is_symlink():
+        path = path.resolve()
+    if path.exists() and not (path.is_file() or path.is_dir()):  # a folder: os.replace says so
+        raise OSError(errno.EINVAL, "not a regular file (a device or FIFO is not replaced)", path)
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
     try:
         with os.fdopen(handle, "wb") as stream:
