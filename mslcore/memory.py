@@ -5,10 +5,11 @@ process (the command line dies with no message, a worker's job is lost). So the 
 compare what the run will need with what is left first, and refuse with one line.
 
 The need is a lower bound of measured peaks (BENCHMARKS.md, "Refused before the kernel kills
-it"): a cloud described whole peaks above ``WHOLE_BASE + WHOLE_PER_POINT * n`` bytes (measured:
-0.6 GiB at 100k points, 1.4 GiB at 1M), a tiled one above a whole tile's peak plus
-``CLOUD_PER_POINT`` bytes for each point of the cloud (2.3 GiB at 10M, 2.8 GiB at 20M, 7.1 GiB
-at 100M). What is left is the least of the system's available memory and, in a container, its
+it" and "Coordinates at the precision they came in"): a cloud described whole peaks above
+``WHOLE_BASE + WHOLE_PER_POINT * n`` bytes (measured: 0.6 GiB at 100k points, 1.4 GiB at 1M), a
+tiled one above a whole tile's peak plus ``CLOUD_PER_POINT`` bytes for each point of the cloud
+(float32 coordinates: 1.9 GiB at 10M, 2.3 GiB at 20M, 5.1 GiB at 100M; float64 coordinates, as
+LAS holds them, peak higher: 3.3 GiB at 20M in and out of LAZ). What is left is the least of the system's available memory and, in a container, its
 cgroup's limit less what the cgroup holds that it cannot give back. So a refusal means the run
 would not fit.
 """
@@ -24,7 +25,7 @@ __all__ = ["available_bytes", "check_memory", "needed_bytes"]
 
 WHOLE_BASE = 400 * 2**20  # bytes: interpreter, torch and the model, and the fixed buffers
 WHOLE_PER_POINT = 900  # bytes a point of a cloud described whole
-CLOUD_PER_POINT = 55  # bytes a point of a tiled cloud beyond its tiles' working set
+CLOUD_PER_POINT = 34  # bytes a point of a tiled cloud beyond its tiles' working set
 
 _CGROUP = Path("/sys/fs/cgroup")
 #: (limit, usage, statistics) files of cgroup v2, then v1

@@ -335,9 +335,10 @@ class JobService:
                 f"no {fmt} result for job {job_id}; available: {', '.join(record.results)}",
             )
         stem = Path(record.name or record.input_filename or job_id).stem or job_id
-        return JobFile(
-            self.storage.result_key(job_id, fmt), MEDIA_TYPES[fmt], f"{stem}.sharp.{fmt}"
-        )
+        key = self.storage.result_key(job_id, fmt)
+        if not self.storage.has(key):
+            raise _gone(job_id)
+        return JobFile(key, MEDIA_TYPES[fmt], f"{stem}.sharp.{fmt}")
 
     def view(self, job_id: str, caller: Caller) -> JobFile:
         """What the dashboard draws of a finished job: its view (``Settings.view_points``), or
@@ -355,7 +356,9 @@ class JobService:
         name = self.result(job_id, "json", None, caller).filename  # same rules as a result
         record = self.get(job_id, caller)
         key = self.storage.curves_key(job_id, fmt)
-        if not record.parameters.curves or not self.storage.has(key):
+        if record.parameters.curves and not self.storage.has(key):
+            raise _gone(job_id)
+        if not record.parameters.curves:
             raise ApiError(
                 ApiCode.NO_CURVES,
                 f"job {job_id} was run without curves; submit it again with curves=true",
@@ -407,3 +410,11 @@ class JobService:
         if not record.finished:
             self.storage.request_cancel(job_id)
         self.storage.delete(job_id)
+
+
+def _gone(job_id: str) -> ApiError:
+    """A succeeded job's file no longer there: expired or deleted between its record's check
+    and the read (the expiry sweep, a DELETE), or removed by hand."""
+    return ApiError(
+        ApiCode.EXPIRED, f"the files of job {job_id} are gone (expired or deleted); submit it again"
+    )

@@ -293,6 +293,19 @@ def test_delete_removes_job_and_files(client, stack):
     assert_error(client.get(f"/v1/jobs/{job['id']}"), 404, "not_found")
 
 
+def test_a_result_gone_from_under_its_job_is_410_not_a_crash(client, stack):
+    """The expiry sweep or a DELETE may remove a job's files between the record's check and
+    the read (here: removed by hand): the download says they are gone, 410, not a 500."""
+    job = submit(client, ply_bytes(cube_points(600, seed=7)), curves="true").json()
+    assert wait_for_job(client, job["id"])["state"] == "succeeded"
+    folder = stack.storage_root / "jobs" / job["id"]
+    for name in ("result.ply", "curves.json"):
+        (folder / name).unlink()
+    for path in ("result?format=ply", "view", "curves?format=json"):
+        assert_error(client.get(f"/v1/jobs/{job['id']}/{path}"), 410, "expired")
+    assert client.get(f"/v1/jobs/{job['id']}/result?format=json").status_code == 200
+
+
 def test_open_api_cors_and_back_pressure(stack):
     """A second API on the same broker and storage: no keys (open), CORS on, no queue room."""
     import httpx

@@ -282,3 +282,22 @@ def test_ensemble_averages_models_and_picks_thresholds_on_unseen_seeds(tmp_path,
     assert run.returncode == 2 and "two models or more" in run.stderr
     run = mslnet("ensemble", tmp_path / "s1.pt", tmp_path / "missing.pt", "-o", out, "-q")
     assert run.returncode == 2 and "not found" in run.stderr
+
+
+def test_a_folder_or_a_fifo_as_input_is_named_for_what_it_is(tmp_path):
+    import os
+
+    os.mkfifo(tmp_path / "pipe.xyz")
+    for given, reason in ((tmp_path, "is a folder"), (tmp_path / "pipe.xyz", "not a regular")):
+        run = mslnet("detect", given, "-o", tmp_path / "out.ply")
+        assert run.returncode == 2 and reason in run.stderr, run.stderr
+        assert run.stderr.count("\n") == 1 and "Traceback" not in run.stderr
+
+
+def test_floating_point_warnings_do_not_reach_the_users_screen(tmp_path):
+    """A mesh whose coordinates overflow every area: one line, the reason, nothing else."""
+    mesh = tmp_path / "huge.obj"
+    mesh.write_text("v 0 0 0\nv 1e300 0 0\nv 0 1e300 0\nv 0 0 1e300\nf 1 2 3\nf 1 3 4\n")
+    run = mslnet("detect", mesh, "--mesh-sampling", "surface", "-o", tmp_path / "out.ply")
+    assert run.returncode == 2, run.stderr
+    assert run.stderr.count("\n") == 1 and "Warning" not in run.stderr, run.stderr

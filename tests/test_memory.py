@@ -14,18 +14,26 @@ from mslcore.errors import InputError
 
 # (points, tile points, peak RSS in MiB) measured by ``bench/scale.py`` and ``/usr/bin/time -v
 # mslnet detect`` (BENCHMARKS.md): the estimate is a lower bound of each
+# (float32 PLY inputs from 10M on, "Coordinates at the precision they came in")
 MEASURED = [
     (100_000, 1_000_000, 603),
     (1_000_000, 1_000_000, 1_433),
-    (10_000_000, 1_000_000, 2_318),
-    (20_000_000, 1_000_000, 2_912),
-    (100_000_000, 1_000_000, 7_252),
+    (10_000_000, 1_000_000, 1_988),
+    (20_000_000, 1_000_000, 2_356),
+    (100_000_000, 1_000_000, 5_246),
 ]
+#: float64 coordinates (a 20M-point LAZ in and out) peak higher: the bound stays under them too
+MEASURED_FLOAT64 = [(20_000_000, 1_000_000, 3_394)]
 
 
 @pytest.mark.parametrize("n, tile, peak_mib", MEASURED)
 def test_the_need_is_below_every_measured_peak(n, tile, peak_mib):
     assert 0.75 * peak_mib < memory.needed_bytes(n, tile) / 2**20 < peak_mib
+
+
+@pytest.mark.parametrize("n, tile, peak_mib", MEASURED_FLOAT64)
+def test_the_need_is_below_the_peaks_of_float64_clouds(n, tile, peak_mib):
+    assert memory.needed_bytes(n, tile) / 2**20 < peak_mib
 
 
 @pytest.mark.parametrize(

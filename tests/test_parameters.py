@@ -93,6 +93,13 @@ def test_every_api_option_is_a_job_parameter_and_nothing_else_is():
     assert set(JobParametersIn.model_fields) - names == {"name", "callback_url"}
 
 
+@pytest.mark.parametrize("name", [n for n in API if OPTIONS[n].kind is float])
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_a_float_parameter_that_is_not_finite_is_refused_as_such(name, value):
+    with pytest.raises(ValidationError, match="finite number"):
+        JobParameters(**{name: value})
+
+
 def test_the_openapi_schema_shows_each_options_help_bounds_and_choices(tmp_path):
     from service.app import create_app
 

@@ -48,8 +48,17 @@ def test_tiles_spread_over_two_workers_and_the_labels_equal_mslnet_detect(tiled,
     copied = np.random.default_rng(3).choice(len(points), 3_000, replace=False)
     points = np.concatenate([points, points[copied]])  # part of the scan merged in twice
     stray = np.concatenate([stray, stray[copied]])
-    job = wait_for_job(client, submit(client, points), timeout=240)
+    job_id, seen = submit(client, points), []
+
+    def finished():  # every progress the job shows on its way, polled
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        seen.append((job["progress"], job.get("stage")))
+        return job if job["state"] in ("succeeded", "failed") else None
+
+    job = wait_until(finished, 240, interval=0.05, what="the tiled job")
     assert job["state"] == "succeeded", job
+    progress = [value for value, _ in seen]
+    assert progress == sorted(progress), seen  # tiles, then assembly: it never goes back
     tiles = job["tiles"]
     assert tiles["total"] >= 8 and tiles["done"] == tiles["total"] and tiles["failed"] == 0
     assert len(tiles["by_worker"]) == 2, tiles["by_worker"]  # both workers ran some tiles

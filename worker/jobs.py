@@ -47,6 +47,8 @@ def _job_parameter(declared: Option) -> tuple:
     kind = Literal[declared.choices] if declared.choices is not None else declared.kind
     description = f"{declared.help} (default: {declared.default_text})"
     bounds = {"ge": declared.ge, "gt": declared.gt, "le": declared.le}
+    if declared.kind is float:  # NaN is refused as "not finite", not as "should be <= 1"
+        bounds["allow_inf_nan"] = False
     return kind | None, Field(None, description=description, **bounds)
 
 

@@ -23,7 +23,7 @@ from worker.jobs import FailureCode, JobError, JobRecord
 from worker.settings import Settings
 from worker.states import JobState
 from worker.storage import Storage
-from worker.tiled import TiledJobs, pid_alive
+from worker.tiled import TiledJobs, pid_alive, tile_progress
 
 log = logging.getLogger("mslnet.worker")
 
@@ -40,10 +40,12 @@ def worker_name() -> str:
 
 
 class _Progress:
-    """The progress callback: records stage and overall fraction, checks the cancel flag."""
+    """The progress callback: records stage and overall fraction, checks the cancel flag.
+    ``start``: the job's progress already made by other tasks (a tiled job's tiles, when this
+    task assembles them), so that its progress never goes back."""
 
-    def __init__(self, runner: JobRunner, job_id: str, me: str) -> None:
-        self.runner, self.job_id, self.me = runner, job_id, me
+    def __init__(self, runner: JobRunner, job_id: str, me: str, start: float = 0.0) -> None:
+        self.runner, self.job_id, self.me, self.start = runner, job_id, me, start
         from mslcore.pipeline import OverallProgress
 
         self.stage: str | None = None
@@ -57,7 +59,7 @@ class _Progress:
         now = time.monotonic()
         changed = stage != self.stage
         self.stage = stage
-        overall = self.overall(stage, fraction)
+        overall = self.start + (1.0 - self.start) * self.overall(stage, fraction)
         if not changed and fraction < 1.0 and now - self.last_write < 0.25:
             return
         self.last_write = now
@@ -265,10 +267,12 @@ class JobRunner:
         # torch stays out of processes that never run a job
         from mslcore.pipeline import check_memory_for, detect
 
-        progress = _Progress(self, record.id, me)
+        assembling = record.tiles is not None and record.tiles.done == record.tiles.total
+        start = tile_progress(record.tiles.total, record.tiles.total) if assembling else 0.0
+        progress = _Progress(self, record.id, me, start)
         if record.n_points is not None:  # the count the upload declared: refused before the read
             check_memory_for(record.n_points, self.config_for(record))
-        if record.tiles is not None and record.tiles.done == record.tiles.total:
+        if assembling:
             cloud, detection, read_s = self.tiled.assemble(record, me, progress)
         else:
             progress("read", 0.0)

@@ -10,6 +10,7 @@ and ``mslnet detect`` never loads the training or evaluation harness.
 from __future__ import annotations
 
 import argparse
+import warnings
 
 from mslcore.cli.common import EXIT_FAILED, fail
 from mslcore.cli.detect import add_detect
@@ -52,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run ``mslnet``; returns the exit status (every failure is one line on stderr)."""
     args = build_parser().parse_args(argv)
+    # numpy's floating-point warnings (an overflow on a hostile mesh, say) are not for the
+    # user: what goes wrong is answered by the one-line error that follows, if any
+    warnings.filterwarnings("ignore", category=RuntimeWarning)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

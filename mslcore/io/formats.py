@@ -122,6 +122,12 @@ def resolve_format(path: Path, format: str | None, head: bytes) -> tuple[str, st
 
 
 def _head(path: Path, size: int = 4096) -> bytes:
+    if path.is_dir():
+        raise InputError(f"{path.name!r} is a folder, not a cloud file", ErrorCode.UNREADABLE)
+    if path.exists() and not path.is_file():
+        raise InputError(
+            f"{path.name!r} is not a regular file (a device, FIFO or socket)", ErrorCode.UNREADABLE
+        )
     if not path.is_file():
         raise InputError(f"no such file: {path.name!r}", ErrorCode.NOT_FOUND)
     try:
