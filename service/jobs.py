@@ -60,7 +60,16 @@ MEDIA_TYPES = {
 }
 
 
-def _parameters(values: dict[str, str]) -> JobParametersIn:
+def _parameters(values: dict[str, str], other_keys: tuple[str, ...] = ()) -> JobParametersIn:
+    """The job's parameters from a request's form fields and query parameters; a key that is
+    neither a parameter nor one of the route's ``other_keys`` is refused (a misspelt
+    ``thresold=0.9`` would otherwise run the job with the default, silently)."""
+    unknown = sorted(set(values) - set(PARAMETER_NAMES) - set(other_keys))
+    if unknown:
+        raise ApiError(
+            ApiCode.INVALID_PARAMETER,
+            f"unknown parameter {unknown[0]!r}; a job takes {', '.join(PARAMETER_NAMES)}",
+        )
     try:
         return JobParametersIn(
             **{k: v for k, v in values.items() if k in PARAMETER_NAMES and v != ""}
@@ -217,27 +226,31 @@ class JobService:
         caller: Caller,
         max_points: int | None = None,
         output_format: str | None = None,
+        other_keys: tuple[str, ...] = (),
     ) -> tuple[JobRecord, bool]:
         """Receive, validate, record and queue a job for ``caller``; returns (record, created).
 
         Idempotency keys are the caller's own (another tenant's same key is another job). A key
         sent again with the same upload and parameters returns its job; with another, 422.
         ``output_format``: the job's, where the request names none (``POST /v1/detect``'s
-        ``format``), checked against the upload as that parameter is.
+        ``format``), checked against the upload as that parameter is. ``other_keys``: the
+        route's own query parameters, not the job's.
         """
         key = f"{caller.owner or ''}\n{idempotency_key}" if idempotency_key else None
-        _parameters(dict(request.query_params))  # fail fast on bad query parameters
+        _parameters(dict(request.query_params), other_keys)  # fail fast on bad ones
         existing = self.storage.job_for_key(key) if key else None
         slot = None if existing is not None else await run_in_threadpool(self._reserve)
         try:
             return await self._submit(
-                request, key, existing, caller, max_points, slot, output_format
+                request, key, existing, caller, max_points, slot, output_format, other_keys
             )
         finally:
             if slot is not None:
                 self.storage.index.release(slot)  # a no-op once the job took the slot
 
-    async def _submit(self, request, key, existing, caller, max_points, slot, output_format):
+    async def _submit(
+        self, request, key, existing, caller, max_points, slot, output_format, other_keys
+    ):
         part = self.storage.new_upload_path()
         upload = await receive_upload(request, part, self.settings.max_upload_bytes)
         path = part.with_name(part.stem + upload.suffix)
@@ -246,7 +259,7 @@ class JobService:
             values = {**dict(request.query_params), **upload.fields}
             if output_format and not values.get("output_format"):
                 values["output_format"] = output_format
-            params = _parameters(values)
+            params = _parameters(values, other_keys)
             fingerprint = await run_in_threadpool(_fingerprint, path, params) if key else ""
             if existing is not None:
                 return _replay(*existing, fingerprint), False

@@ -246,6 +246,7 @@ async def detect_now(
         api_key,
         max_points=settings.detect_max_points,
         output_format=wanted if wanted in io.LAS_FORMATS else None,
+        other_keys=("format",),
     )
     record = await jobs.wait(record.id, settings.detect_wait, api_key)
     if not record.finished:

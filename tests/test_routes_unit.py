@@ -103,6 +103,20 @@ def submit(client, name: str = "cloud.ply", key: str = KEY) -> dict:
     return response.json()
 
 
+def test_a_misspelt_parameter_is_refused_not_ignored(client):
+    """``thresold=0.9`` ran the job with the default threshold, silently: now 422, naming it,
+    whether it came as a form field or a query parameter (``format`` is /v1/detect's own)."""
+    for kwargs in ({"data": {"thresold": "0.9"}}, {"params": {"thresold": "0.9"}}):
+        response = client.post(
+            "/v1/jobs", files={"file": ("c.ply", CLOUD)}, headers=auth(KEY), **kwargs
+        )
+        assert response.status_code == 422, response.text
+        assert response.json()["code"] == "invalid_parameter"
+        assert "unknown parameter 'thresold'" in response.json()["detail"]
+    response = client.post("/v1/jobs", params={"format": "json"}, files={"file": ("c.ply", CLOUD)})
+    assert response.status_code == 422 and "'format'" in response.json()["detail"]
+
+
 # -- problem documents ---------------------------------------------------------------------------
 def test_every_error_is_a_problem_document(client, settings):
     job = submit(client)
