@@ -369,13 +369,13 @@ class JobService:
         name = self.result(job_id, "json", None, caller).filename  # same rules as a result
         record = self.get(job_id, caller)
         key = self.storage.curves_key(job_id, fmt)
-        if record.parameters.curves and not self.storage.has(key):
-            raise _gone(job_id)
         if not record.parameters.curves:
             raise ApiError(
                 ApiCode.NO_CURVES,
                 f"job {job_id} was run without curves; submit it again with curves=true",
             )
+        if not self.storage.has(key):
+            raise _gone(job_id)
         stem = name.removesuffix(".sharp.json")
         return JobFile(key, CURVE_MEDIA_TYPES[fmt], f"{stem}.curves.{fmt}")
 

@@ -105,7 +105,7 @@ def validate_points(points) -> np.ndarray:
 def _scatter_matrix(points: np.ndarray, scale: float, chunk: int = 1 << 20) -> np.ndarray:
     """The (3, 3) covariance of ``points`` / ``scale``, a million rows at a time: no centred
     copy of the whole cloud (24 bytes a point) just to test it for a line."""
-    mean = points.mean(axis=0)
+    mean = points.mean(axis=0, dtype=np.float64)
     total = np.zeros((3, 3))
     for start in range(0, len(points), chunk):
         centred = (points[start : start + chunk] - mean) / scale
