@@ -116,7 +116,7 @@ def trace_curves(
         copy of a point traced once, ``mslcore.duplicates``) and the corners (c, 3).
     """
     start = time.perf_counter()
-    points = as_points(points)
+    points = as_points(points, keep_float32=True)  # the sharp rows are widened, not the cloud
     if not isinstance(detection, Detection):
         raise InputError(
             "detection must be the Detection that detect returned", ErrorCode.BAD_INPUT
@@ -161,7 +161,9 @@ def trace_curves(
         cos_corner=float(np.cos(np.radians(corner_angle))),
         gap=gap,
         tolerance=tolerance,
-        support=points[_at_least(sharpness, SUPPORT * detection.threshold)],
+        support=np.asarray(
+            points[_at_least(sharpness, SUPPORT * detection.threshold)], dtype=np.float64
+        ),
     )
     curves = [c for c in curves if c.closed or c.length >= min_length * h or max(c.corners) >= 0]
     if copies is not None:

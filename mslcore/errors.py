@@ -83,14 +83,14 @@ def too_many_points(what: str, count: int, limit: int) -> InputError:
     )
 
 
-def as_points(points, *, min_points: int = 1) -> np.ndarray:
+def as_points(points, *, min_points: int = 1, keep_float32: bool = False) -> np.ndarray:
     """Check that ``points`` is an (n, 3) array of finite real numbers, n >= min_points.
 
-    Returns a contiguous float32 array where the points are float32 (every float32 value is
-    exact in float64, and every computation widens the rows it reads: half the bytes of the
-    cloud's largest array, the same answers), else float64; a view where nothing changes.
-    Raises InputError with code "bad_shape" (not (n, 3) real numbers), "too_few_points" or
-    "non_finite".
+    Returns a contiguous float64 array (a view where nothing changes); with ``keep_float32``,
+    float32 points stay float32 (for callers that widen the rows they compute with: half the
+    bytes of a cloud's largest array, the same answers, as every float32 value is exact in
+    float64). Raises InputError with code "bad_shape" (not (n, 3) real numbers),
+    "too_few_points" or "non_finite".
     """
     try:
         points = np.asarray(points)
@@ -109,7 +109,7 @@ def as_points(points, *, min_points: int = 1) -> np.ndarray:
             f"the cloud has {len(points)} points; at least {min_points} are needed",
             ErrorCode.TOO_FEW_POINTS,
         )
-    dtype = np.float32 if points.dtype == np.float32 else np.float64
+    dtype = np.float32 if keep_float32 and points.dtype == np.float32 else np.float64
     points = np.ascontiguousarray(points, dtype=dtype)
     if not np.isfinite(points).all():
         bad = int(np.count_nonzero(~np.isfinite(points).all(axis=1)))

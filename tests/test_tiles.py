@@ -260,11 +260,16 @@ def test_a_regular_grid_is_detected_in_tiles_as_whole():
     assert np.array_equal(tiled.outlier_flags(), whole.outlier_flags())
 
 
-@pytest.mark.parametrize("tile_points", [100_000, 7_000])
-def test_a_float32_cloud_is_answered_as_its_float64_copy_bit_for_bit(tile_points):
+@pytest.mark.parametrize(
+    ("tile_points", "preview", "tiles"), [(100_000, None, 1), (7_000, None, 3), (100_000, 5_000, 1)]
+)
+def test_a_float32_cloud_is_answered_as_its_float64_copy_bit_for_bit(tile_points, preview, tiles):
     """float32 coordinates stay float32 (half the bytes of the cloud's largest array): every
-    step widens the rows it computes with, so the answers, whole or in tiles, with strays,
-    exact copies and input normals, are those of the same values in float64, to the bit."""
+    step widens the rows it computes with, so the answers, whole, in tiles or previewed, with
+    strays, exact copies and input normals, and their curves, are those of the same values in
+    float64, to the bit."""
+    from mslcore import trace_curves
+
     mesh, segments = make_mesh(5)
     part = sample_cloud(mesh, segments, 20_000, sampling="uniform", seed=5)
     points = part.points.astype(np.float32)
@@ -272,10 +277,13 @@ def test_a_float32_cloud_is_answered_as_its_float64_copy_bit_for_bit(tile_points
     strays = low + np.random.default_rng(0).random((30, 3)) * 1.5 * (high - low)
     points = np.vstack([points, strays.astype(np.float32), points[:300]])
     normals = np.vstack([part.normals, np.ones((30, 3)), part.normals[:300]]).astype(np.float32)
-    config = DetectConfig(tile_points=tile_points, normals="auto")
+    config = DetectConfig(tile_points=tile_points, normals="auto", target_points=preview)
     single = detect(points, normals, config=config)
     double = detect(points.astype(np.float64), normals, config=config)
-    assert single.points.dtype == np.float32 and single.tiles == (1 if tile_points > 20_030 else 3)
+    assert single.points.dtype == np.float32 and single.tiles == tiles
     assert single.outliers.any() and single.labels.any()
     for field in ("sharpness", "labels", "normals", "outliers"):
         assert np.array_equal(getattr(single, field), getattr(double, field)), field
+    curves = [trace_curves(d.points, d).curves for d in (single, double)]
+    assert len(curves[0]) == len(curves[1]) > 0
+    assert all(np.array_equal(a.points, b.points) for a, b in zip(*curves, strict=True))

@@ -75,7 +75,7 @@ def validate_points(points) -> np.ndarray:
     or a coordinate beyond ``MAX_COORDINATE``), "too_few_points" (fewer than ``MIN_POINTS``) or
     "degenerate" (all points equal or collinear, or all within ``MIN_EXTENT``).
     """
-    points = as_points(points, min_points=MIN_POINTS)
+    points = as_points(points, min_points=MIN_POINTS, keep_float32=True)
     largest = max(-float(points.min()), float(points.max()))  # no |points| copy of the cloud
     if largest > MAX_COORDINATE:
         raise InputError(
