@@ -32,6 +32,10 @@ class DeliveryError(RuntimeError):
 
 def refusal(url: str, allowed_hosts: list[str]) -> str | None:
     """Why ``url`` may not be called back (None when it may)."""
+    if any(ch.isspace() or not ch.isprintable() for ch in url):
+        # urlsplit drops tabs and newlines and strips leading blanks, httpx refuses them: such
+        # a URL would pass here and then never be delivered
+        return "callback_url must not contain spaces or control characters"
     try:
         parts = urlsplit(url)
         port = parts.port
@@ -82,7 +86,7 @@ def deliver(record: JobRecord, settings: Settings) -> int:
             timeout=settings.callback_timeout,
             follow_redirects=False,
         )
-    except httpx.HTTPError as exc:
+    except (httpx.HTTPError, httpx.InvalidURL) as exc:
         raise DeliveryError(f"{type(exc).__name__}: {exc}") from exc
     if not 200 <= response.status_code < 300:
         raise DeliveryError(f"the callback answered {response.status_code}")

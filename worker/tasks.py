@@ -19,6 +19,8 @@ from worker.settings import Settings
 from worker.storage import Storage
 
 log = logging.getLogger("mslnet.worker")
+#: seconds a callback attempt may run past ``MSLNET_CALLBACK_TIMEOUT`` before it is stopped
+CALLBACK_MARGIN = 5.0
 
 
 def register_tasks(app: Celery, settings: Settings, storage: Storage) -> JobRunner:
@@ -54,13 +56,30 @@ def register_tasks(app: Celery, settings: Settings, storage: Storage) -> JobRunn
     def tile_job(self, job_id: str, tile: int) -> None:
         runner.tiled.run_tile(job_id, int(tile), self.request.hostname or worker_name())
 
-    @app.task(name=CALLBACK_TASK, bind=True, acks_late=True, max_retries=settings.callback_retries)
+    # httpx's timeout bounds each read, not the whole answer: a host that trickles its headers
+    # a byte at a time would hold the pool process (and the jobs queued behind it) for the
+    # jobs' time limit. One attempt gets ``callback_timeout`` plus a margin, then counts as failed.
+    attempt_limit = settings.callback_timeout + CALLBACK_MARGIN
+
+    @app.task(
+        name=CALLBACK_TASK,
+        bind=True,
+        acks_late=True,
+        max_retries=settings.callback_retries,
+        soft_time_limit=attempt_limit,
+        time_limit=attempt_limit + CALLBACK_MARGIN,
+    )
     def deliver_callback(self, job_id: str) -> None:
         record = storage.read(job_id)
         if record is None or not record.callback_url:
             return
         try:
-            callbacks.deliver(record, settings)
+            try:
+                callbacks.deliver(record, settings)
+            except SoftTimeLimitExceeded:
+                raise callbacks.DeliveryError(
+                    f"no complete answer within {attempt_limit:g} s"
+                ) from None
         except callbacks.DeliveryError as exc:
             attempt = self.request.retries + 1
             if self.request.retries >= settings.callback_retries:
