@@ -240,6 +240,19 @@ class JobRunner:
             )
         finally:
             stop.set()
+            self._tidy(job_id)
+
+    def _tidy(self, job_id: str) -> None:
+        """After a run: a job deleted meanwhile leaves no file behind (results shared after the
+        DELETE would have no record to expire with), and one that ended leaves no local copies."""
+        try:
+            record = self.storage.read(job_id)
+            if record is None:
+                self.storage.discard(job_id)
+            elif record.finished:
+                self.storage.drop_local(job_id)
+        except Exception as exc:  # the job's outcome is recorded already
+            log.warning("could not tidy the files of job %s: %s", job_id, exc)
 
     def _write_view(self, job_id: str, cloud: io.PointCloud, detection) -> None:
         """Write the PLY the dashboard draws of a large job: ``Settings.view_points`` of its

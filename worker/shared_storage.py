@@ -312,6 +312,12 @@ class SharedStorage(Storage):
         self.blobs.delete_prefix(self.key(job_id, ""))
         self.drop_local(job_id)
 
+    def discard(self, job_id: str) -> None:
+        """Remove the files a worker shared for a job deleted under it; nothing while the job
+        has a record."""
+        if self.read(job_id) is None:
+            self.delete_files(job_id)
+
     def request_cancel(self, job_id: str) -> None:
         self.client.set(f"{self.p}cancel:{job_id}", "1", ex=7 * 86_400)
 

@@ -145,6 +145,12 @@ class LocalStorage(Storage):
     def delete_work(self, job_id: str) -> None:
         shutil.rmtree(self.work_dir(job_id), ignore_errors=True)
 
+    def discard(self, job_id: str) -> None:
+        """Remove the files a worker wrote for a job deleted under it (its folder, recreated
+        by the write); nothing while the job has a record."""
+        if self.read(job_id) is None:
+            shutil.rmtree(self.job_dir(job_id), ignore_errors=True)
+
     # -- records -------------------------------------------------------------------------------
     def _write(self, record: JobRecord) -> None:
         folder = self.job_dir(record.id)

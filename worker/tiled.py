@@ -207,7 +207,10 @@ class TiledJobs:
                 timings=timings,
             ),
         )
-        if updated is None or updated.stage != "tiles":
+        if updated is None:  # deleted while planning: what was just shared has no job
+            self.storage.discard(record.id)
+            return
+        if updated.stage != "tiles":
             return  # cancelled or taken over meanwhile
         log.info("job %s: %d points in %d tiles", record.id, len(cloud.points), total)
         for t in range(total):
@@ -287,7 +290,9 @@ class TiledJobs:
                 progress=tile_progress(r.tiles.done + 1 if r.tiles else 0, total),
             ),
         )
-        if updated is not None and updated.finished:  # cancelled or failed meanwhile
+        if updated is None:  # deleted meanwhile: the tile just shared has no job
+            self.storage.discard(record.id)
+        elif updated.finished:  # cancelled or failed meanwhile
             self.drop_work(updated)
         elif updated is not None and updated.stage == "assembling" and updated.worker is None:
             self._enqueue("detect", [record.id])  # a duplicate is harmless: one assembles
@@ -381,7 +386,12 @@ class TiledJobs:
         return cloud, detection, read_s
 
     def drop_work(self, record: JobRecord) -> None:
-        self.storage.delete_work(record.id)
+        """Delete a finished job's work files, best effort: the job has ended whatever the
+        store says (its callback is still due), and what stays is deleted when it expires."""
+        try:
+            self.storage.delete_work(record.id)
+        except Exception as exc:
+            log.warning("could not delete the work files of job %s: %s", record.id, exc)
 
 
 class _Cancelled(Exception):

@@ -1,0 +1,158 @@
+"""A job deleted while a worker runs it leaves no file behind, a tiled job whose work files
+cannot be deleted still has its callback queued, and callback URLs that the allow-list check and
+httpx read differently are refused up front (in-process: a ``JobRunner`` on a ``LocalStorage``)."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from tests.service_fixtures import MotoServer, RedisServer, cube_points, ply_bytes
+from worker import callbacks
+from worker.jobs import JobParameters, JobRecord, TileProgress, TileRun, new_job_id
+from worker.runner import JobRunner
+from worker.settings import Settings
+from worker.shared_storage import SharedStorage
+from worker.states import JobState, TileState
+from worker.storage import LocalStorage, Storage, open_storage
+
+
+def new_job(
+    storage: Storage, tmp_path, n: int, parameters: JobParameters | None = None, **fields
+) -> JobRecord:
+    upload = tmp_path / "upload.ply"
+    upload.write_bytes(ply_bytes(cube_points(n, seed=5)))
+    record = JobRecord(
+        id=new_job_id(),
+        created_at=time.time(),
+        n_points=n,
+        parameters=parameters or JobParameters(),
+        input_format="ply",
+        input_filename="scan.ply",
+        input_file="input.ply",
+        **fields,
+    )
+    storage.create(record, upload)
+    return record
+
+
+def deleting_on_share(storage: Storage, api: Storage, job_id: str, name: str) -> None:
+    """Make the worker's first share of a file named ``name...`` delete the job first, through
+    the API's storage ``api``: a DELETE landing while the worker writes."""
+    share = storage.share
+
+    def racing(key: str) -> None:
+        if key.rpartition("/")[2].startswith(name) and api.read(job_id) is not None:
+            api.delete(job_id)
+        share(key)
+
+    storage.share = racing
+
+
+@pytest.fixture(scope="module")
+def s3_servers(tmp_path_factory):
+    """Redis and moto's S3 server, for ``SharedStorage``; the AWS_* variables to reach moto."""
+    root = tmp_path_factory.mktemp("s3")
+    redis, moto = RedisServer(root), MotoServer(root / "moto.log")
+    redis.start()
+    try:
+        moto.start()
+        yield redis.url, moto.create_bucket("scans")
+    finally:
+        moto.stop()
+        redis.stop()
+
+
+def job_files(storage: Storage, job_id: str) -> list[str]:
+    """What is left of a job's files: in the store (S3) and in this process' folder."""
+    left = sorted(str(p) for p in storage.local(storage.key(job_id, "")).rglob("*"))
+    if storage.local(storage.key(job_id, "")).exists():
+        left.append("the local folder")
+    if isinstance(storage, SharedStorage):
+        answer = storage.blobs.client.list_objects_v2(Bucket="scans", Prefix="")
+        left += [o["Key"] for o in answer.get("Contents", []) if job_id in o["Key"]]
+    return left
+
+
+@pytest.mark.parametrize("store", ["local", "s3"])
+@pytest.mark.parametrize(
+    "n, deleted_at",
+    [(3_000, "result."), (6_000, "plan.npz")],
+    ids=["writing results", "planning tiles"],
+)
+def test_a_job_deleted_while_its_worker_writes_leaves_no_file(
+    tmp_path, model_path, store, n, deleted_at, request, monkeypatch
+):
+    options = dict(model_path=model_path, torch_threads=1, tile_points=4_000)
+    if store == "s3":
+        redis_url, env = request.getfixturevalue("s3_servers")
+        for name, value in env.items():
+            monkeypatch.setenv(name, value)
+        options.update(storage_url="s3://scans/t", broker_url=redis_url)
+    settings = Settings(data_dir=tmp_path / "data", **options)
+    storage = open_storage(settings)
+    # the API's: with S3 another machine, its own scratch; locally the same folder
+    api = open_storage(settings.model_copy(update={"data_dir": tmp_path / "api"}))
+    api = storage if store == "local" else api
+    queued = []
+    runner = JobRunner(settings, storage, enqueue=lambda kind, args: queued.append(args))
+    record = new_job(storage, tmp_path, n)
+    deleting_on_share(storage, api, record.id, deleted_at)
+    runner.run(record.id)
+    assert storage.read(record.id) is None
+    # what the worker wrote after the DELETE (results, the tiles' work files) is gone too:
+    # with no record, nothing would ever expire it
+    assert job_files(storage, record.id) == []
+    assert queued == []  # a deleted job's tiles are not queued
+
+
+def test_a_tile_that_fails_still_queues_the_callback_when_its_work_files_cannot_go(
+    tmp_path, monkeypatch
+):
+    storage = LocalStorage(tmp_path / "data")
+    notified = []
+    runner = JobRunner(Settings(data_dir=tmp_path / "data"), storage, notify=notified.append)
+    tiles = TileProgress(total=2, runs=[TileRun(state=TileState.RUNNING), TileRun()])
+    record = new_job(
+        storage,
+        tmp_path,
+        1_000,
+        state=JobState.RUNNING,
+        stage="tiles",
+        tiles=tiles,
+        callback_url="http://hooks.example/done",
+    )
+
+    def store_down(job_id: str) -> None:
+        raise OSError("s3://scans/: cannot delete 'work/': cannot connect to the endpoint")
+
+    monkeypatch.setattr(storage, "delete_work", store_down)
+    runner.tiled._tile_failed(record.id, 0, RuntimeError("the store is down"))
+    assert storage.read(record.id).state == JobState.FAILED
+    assert notified == [record.id]
+
+
+@pytest.mark.parametrize(
+    "url",
+    [
+        "http://hooks.example/a\tb",  # urlsplit drops the tab; httpx refuses the URL
+        "http://hooks.example/a\nb",
+        " http://hooks.example/",  # urlsplit strips it; httpx: "missing an http:// protocol"
+        "http://hooks.example/a b",
+        "http://hooks.example/\x7f",
+    ],
+)
+def test_a_callback_url_with_blanks_or_control_characters_is_refused(url):
+    assert callbacks.refusal("http://hooks.example/ok", ["hooks.example"]) is None
+    assert "spaces or control characters" in callbacks.refusal(url, ["hooks.example"])
+    record = JobRecord(
+        id="0" * 32,
+        created_at=0.0,
+        input_format="ply",
+        input_filename="a.ply",
+        callback_url=url,
+        state=JobState.SUCCEEDED,
+    )
+    with pytest.raises(callbacks.DeliveryError):  # never an unexpected error in the task
+        callbacks.deliver(record, Settings(callback_allowed_hosts=["hooks.example"]))
