@@ -21,7 +21,7 @@ the working directory). Lists are comma-separated. Durations are seconds.
 | `MSLNET_CALLBACK_ALLOWED_HOSTS` | *(empty)* | Host names (or `host:port`) a job's `callback_url` may point to. Empty = callbacks refused (422). |
 | `MSLNET_CALLBACK_SECRET` | *(empty)* | HMAC-SHA256 key for the `X-Mslnet-Signature` header of callbacks (`sha256=<hex>` of `"<timestamp>.<body>"`). |
 | `MSLNET_CALLBACK_RETRIES` | `5` | Delivery attempts of a callback after the first; backoff doubles from 1 s. |
-| `MSLNET_CALLBACK_TIMEOUT` | `10` | Seconds per callback attempt. |
+| `MSLNET_CALLBACK_TIMEOUT` | `10` | Seconds a callback may wait for each read; an attempt not answered in full within this plus 5 s is stopped and counts as failed. |
 | `MSLNET_TASK_SOFT_TIME_LIMIT` | `3300` | Seconds after which a job is stopped and marked failed (`timeout`); 0 = none. |
 | `MSLNET_TASK_TIME_LIMIT` | `3600` | Hard limit: the worker process running the job is killed and the job marked failed (`timeout`). |
 | `MSLNET_VISIBILITY_TIMEOUT` | `7200` | Redis redelivers an unacknowledged job after this long; kept above the hard limit. |

@@ -46,7 +46,8 @@ class Storage:
     process sees) or ``worker.shared_storage.SharedStorage`` (Redis and an object store).
 
     Records: ``create``, ``read``, ``update`` (atomic read-modify-write), ``read_many``, ``scan``,
-    ``delete``, ``delete_files``, cancel flags, idempotency keys, worker heartbeats, and an
+    ``delete``, ``delete_files``, ``discard`` (what a worker wrote for a job deleted under it),
+    cancel flags, idempotency keys, worker heartbeats, and an
     ``index`` (``worker.index.JobIndex``'s questions). Files: every file of a job has a key,
     ``jobs/<id>/<name>``; a process writes it at ``local(key)`` then ``share``s it, and reads
     ``fetch(key)``, a local path (mslcore reads and writes paths).
