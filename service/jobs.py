@@ -341,7 +341,7 @@ class JobService:
                 else _ENDED_WITHOUT_RESULT[record.state],
                 f"job {job_id} is {record.state}; results exist once it has succeeded",
             )
-        fmt = fmt or self._format_from_accept(accept) or record.parameters.output_format
+        fmt = self.answer_format(fmt, accept) or record.parameters.output_format
         if fmt not in record.results:
             raise ApiError(
                 ApiCode.FORMAT_UNAVAILABLE,

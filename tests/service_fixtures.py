@@ -395,6 +395,22 @@ def wait_for_job(
     return wait_until(done, timeout, interval=0.1, what=f"job {job_id} to reach {states}")
 
 
+def wired_app(settings: Settings, storage):
+    """``create_app``'s app with its settings, ``storage`` and a ``JobService`` on a queue client
+    given by ``dependency_overrides``: the routes on real objects, with no server process."""
+    from service.app import create_app
+    from service.deps import get_jobs, get_settings, get_storage
+    from service.jobs import JobService
+    from worker.client import QueueClient
+
+    app = create_app(settings)
+    jobs = JobService(settings, storage, QueueClient(settings))
+    app.dependency_overrides.update(
+        {get_settings: lambda: settings, get_storage: lambda: storage, get_jobs: lambda: jobs}
+    )
+    return app
+
+
 #: the members every problem document of the API has (RFC 9457, ``service.errors.problem``)
 PROBLEM_MEMBERS = {"type", "title", "status", "detail", "code", "instance"}
 

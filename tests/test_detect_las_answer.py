@@ -10,11 +10,8 @@ import warnings
 import laspy
 import pytest
 
-from service.app import create_app
-from service.deps import get_jobs, get_settings, get_storage
-from service.jobs import JobService
 from tests.io_files import cube_points, las_file
-from worker.client import QueueClient
+from tests.service_fixtures import wired_app
 from worker.runner import JobRunner
 from worker.settings import Settings
 from worker.storage import LocalStorage
@@ -33,12 +30,7 @@ def service(tmp_path):
         detect_wait=0.2,  # no worker here: the answer is 202 with the job, run below
     )
     storage = LocalStorage(tmp_path / "data")
-    app = create_app(settings)
-    jobs = JobService(settings, storage, QueueClient(settings))
-    app.dependency_overrides.update(
-        {get_settings: lambda: settings, get_storage: lambda: storage, get_jobs: lambda: jobs}
-    )
-    client = TestClient(app)
+    client = TestClient(wired_app(settings, storage))
     yield client, settings, storage
     client.close()
 

@@ -17,10 +17,15 @@ from http import HTTPStatus
 import numpy as np
 import pytest
 
-from service.app import create_app
-from service.deps import get_jobs, get_settings, get_storage
+from service.deps import get_jobs
 from service.jobs import JobService, encode_cursor
-from tests.service_fixtures import PROBLEM_MEMBERS, RedisServer, assert_problem, ply_bytes
+from tests.service_fixtures import (
+    PROBLEM_MEMBERS,
+    RedisServer,
+    assert_problem,
+    ply_bytes,
+    wired_app,
+)
 from worker.blobs import LocalBlobs
 from worker.client import QueueClient
 from worker.index import IndexRow, JobIndex, PageKey
@@ -81,12 +86,7 @@ def settings(tmp_path):
 @pytest.fixture()
 def app(settings, storage):
     """The app, its settings, storage and jobs given by ``dependency_overrides``."""
-    app = create_app(settings)
-    jobs = JobService(settings, storage, QueueClient(settings))
-    app.dependency_overrides.update(
-        {get_settings: lambda: settings, get_storage: lambda: storage, get_jobs: lambda: jobs}
-    )
-    return app
+    return wired_app(settings, storage)
 
 
 @pytest.fixture()

@@ -9,11 +9,7 @@ import warnings
 import numpy as np
 import pytest
 
-from service.app import create_app
-from service.deps import get_jobs, get_settings, get_storage
-from service.jobs import JobService
-from tests.service_fixtures import ply_bytes
-from worker.client import QueueClient
+from tests.service_fixtures import ply_bytes, wired_app
 from worker.settings import Settings
 from worker.storage import LocalStorage
 
@@ -30,13 +26,7 @@ def client(tmp_path):
     settings = Settings(
         data_dir=tmp_path / "app", broker_url="filesystem://", housekeeping_interval=3600
     )
-    storage = LocalStorage(tmp_path / "data")
-    app = create_app(settings)
-    jobs = JobService(settings, storage, QueueClient(settings))
-    app.dependency_overrides.update(
-        {get_settings: lambda: settings, get_storage: lambda: storage, get_jobs: lambda: jobs}
-    )
-    client = TestClient(app)
+    client = TestClient(wired_app(settings, LocalStorage(tmp_path / "data")))
     yield client
     client.close()
 
