@@ -7,7 +7,7 @@ Each curve keeps its vertices, whether it is a loop, its kind ("line", "arc", "c
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -96,6 +96,16 @@ class Curves:
 
     def __iter__(self):
         return iter(self.curves)
+
+    def moved(self, by: np.ndarray) -> Curves:
+        """These curves and corners translated by ``by`` (3,): traced on a cloud held as
+        offsets, put back in its file's coordinates (``Detection.origin``)."""
+        by = np.asarray(by, dtype=np.float64)
+        curves = [
+            replace(c, points=c.points + by, center=None if c.center is None else c.center + by)
+            for c in self.curves
+        ]
+        return replace(self, curves=curves, corners=self.corners + by)
 
     def to_json(self) -> dict:
         """``{"curves": [...], "corners": [[x, y, z], ...], "spacing": h}``."""

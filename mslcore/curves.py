@@ -113,7 +113,8 @@ def trace_curves(
     -------
     Curves
         The curves (points (m, 3), closed, kind, fit, the input indices each explains: every
-        copy of a point traced once, ``mslcore.duplicates``) and the corners (c, 3).
+        copy of a point traced once, ``mslcore.duplicates``) and the corners (c, 3), in the
+        file's coordinates (``points`` + ``detection.origin`` where the points are offsets).
     """
     start = time.perf_counter()
     points = as_points(points, keep_float32=True)  # the sharp rows are widened, not the cloud
@@ -172,7 +173,8 @@ def trace_curves(
             curve.indices = sharp[np.isin(copies.of, first)]
     curves.sort(key=lambda c: -c.length)
     counts = {kind: sum(c.kind == kind for c in curves) for kind in KINDS}
-    return Curves(curves, corners, h, time.perf_counter() - start, counts)
+    traced = Curves(curves, corners, h, time.perf_counter() - start, counts)
+    return traced if detection.origin is None else traced.moved(detection.origin)
 
 
 def _at_least(values: np.ndarray, floor: float) -> np.ndarray:

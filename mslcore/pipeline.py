@@ -514,6 +514,7 @@ def detect_file(
     read_s = time.perf_counter() - start
     result = detect(cloud.points, cloud.normals, config=config, progress=progress, model=model)
     result.timings = {"read": read_s, **result.timings}
+    result.origin = cloud.origin
     if output_path is not None:
         start = time.perf_counter()
         io.write_detection(

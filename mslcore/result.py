@@ -31,6 +31,10 @@ class Detection:
         when none was looked for.
     n_copies : how many points repeat an earlier point exactly; each was answered as that
         point (``mslcore.duplicates``).
+    origin : (3,) float64 where ``points`` are offsets (a LAS/LAZ cloud held on its grid,
+        ``PointCloud.origin``): ``points + origin`` are the file's coordinates, and
+        ``trace_curves`` answers in them. None where ``points`` are the coordinates; ``detect``
+        leaves it None, ``detect_file`` and the worker set it from the cloud they read.
     """
 
     points: np.ndarray
@@ -47,6 +51,7 @@ class Detection:
     spacing: float | None = None
     outliers: np.ndarray | None = None
     n_copies: int = 0
+    origin: np.ndarray | None = None
 
     @property
     def network_points(self) -> int:

@@ -331,7 +331,7 @@ def test_read_las_keeps_record_and_properties(tmp_path):
     write_las_file(tmp_path / "c.las", points, point_format=3, version="1.2")
     cloud = io.read_cloud(tmp_path / "c.las")
     assert cloud.format == "las" and cloud.las.header.point_format.id == 3
-    np.testing.assert_allclose(cloud.points, points, atol=1e-9)
+    np.testing.assert_allclose(cloud.coordinates(), points, atol=1e-9)
     np.testing.assert_array_equal(cloud.properties["intensity"], np.arange(N) % 1000)
     np.testing.assert_array_equal(cloud.properties["classification"], np.full(N, 2))
     assert {"red", "green", "blue", "gps_time"} <= set(cloud.properties)

@@ -260,7 +260,7 @@ def test_las_is_read_and_written_chunk_by_chunk_as_one_piece(tmp_path, monkeypat
     write_las_file(tmp_path / f"in.{suffix}", points, point_format=7, version="1.4")
     cloud = io.read_cloud(tmp_path / f"in.{suffix}")
     assert isinstance(cloud.las, las_io.LasSource)
-    np.testing.assert_allclose(cloud.points, points, atol=1e-9)
+    np.testing.assert_allclose(cloud.coordinates(), points, atol=1e-9)
     np.testing.assert_array_equal(cloud.properties["intensity"], np.arange(2_000) % 1000)
     detection = make_detection(cloud.points)
     detection.outliers = np.isin(np.arange(2_000), [3, 700, 1999])

@@ -258,7 +258,7 @@ class JobRunner:
         """Write the PLY the dashboard draws of a large job: ``Settings.view_points`` of its
         points (``Detection.view_rows``), each with its input row as ``index``."""
         rows = detection.view_rows(self.settings.view_points)
-        view = io.PointCloud(cloud.points[rows], None, {"index": rows}, "ply")
+        view = io.PointCloud(cloud.points[rows], None, {"index": rows}, "ply", frame=cloud.frame)
         key = self.storage.view_key(job_id)
         io.write_detection(self.storage.local(key), view, detection.take(rows), format="ply")
         self.storage.share(key)
@@ -298,6 +298,7 @@ class JobRunner:
             detection = detect(
                 cloud.points, cloud.normals, config=self.config_for(record), progress=progress
             )
+            detection.origin = cloud.origin
         progress("write", 0.0)
         start = time.perf_counter()
         formats = list(RESULT_FORMATS_ALWAYS)

@@ -86,10 +86,10 @@ def _read_npz(path: Path) -> PointCloud:
     return PointCloud(points, normals, {}, "npz")
 
 
-def _write_npz(stream: IO[bytes], detection: Detection) -> None:
+def _write_npz(stream: IO[bytes], cloud: PointCloud, detection: Detection) -> None:
     np.savez(
         stream,
-        points=np.asarray(detection.points, dtype=np.float64),
+        points=np.asarray(cloud.coordinates(), dtype=np.float64),
         normals=np.asarray(detection.normals, dtype=np.float32),
         sharp=np.asarray(detection.labels).astype(np.uint8),
         sharpness=np.asarray(detection.sharpness, dtype=np.float32),

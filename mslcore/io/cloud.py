@@ -18,7 +18,14 @@ import numpy as np
 from mslcore.bounds import bounding_extent
 from mslcore.errors import ErrorCode, InputError, as_points, too_many_points
 
-__all__ = ["MAX_POINTS", "MIN_POINTS", "PointCloud", "set_max_points", "validate_points"]
+__all__ = [
+    "MAX_POINTS",
+    "MIN_POINTS",
+    "LocalFrame",
+    "PointCloud",
+    "set_max_points",
+    "validate_points",
+]
 
 #: the smallest cloud the pipeline accepts.
 MIN_POINTS = 16
@@ -39,11 +46,48 @@ MIN_EXTENT = 1e-6
 _NORMAL_NAMES = ("nx", "ny", "nz")
 
 
+class LocalFrame(NamedTuple):
+    """How a cloud held as float32 offsets on its file's integer grid (LAS/LAZ) maps back to the
+    file's coordinates, exactly.
+
+    A file's coordinate is ``grid * scale + offset`` with integer ``grid`` (LAS's X, Y, Z); the
+    cloud holds ``(grid - mid) * scale`` as float32, 12 bytes a point rather than 24. The reader
+    keeps this frame only where every ``|grid - mid|`` is at most ``MAX_STEPS``, where float32
+    holds each offset to within a quarter of a step, so ``round(offset / scale) + mid`` is the
+    file's ``grid`` again: writers give the file's own coordinates, and detection sees them to
+    within a quarter of the file's resolution, centred (so no precision is spent on a
+    georeferenced origin).
+
+    scale, offset : (3,) float64, the file's; mid : (3,) int64, the grid point held as 0.
+    """
+
+    scale: np.ndarray
+    offset: np.ndarray
+    mid: np.ndarray
+
+    #: the most grid steps an offset may span: 2**22, so float32 (24-bit significand) rounds it
+    #: by at most a quarter of a step
+    MAX_STEPS = 1 << 22
+
+    @property
+    def origin(self) -> np.ndarray:
+        """(3,) float64: the file's coordinates of the point held as (0, 0, 0)."""
+        return self.mid * self.scale + self.offset
+
+    def absolute(self, offsets: np.ndarray) -> np.ndarray:
+        """(m, 3) float64 file coordinates of (m, 3) float32 offsets, as the file's reader
+        computes them (``grid * scale + offset``)."""
+        grid = np.rint(np.asarray(offsets, dtype=np.float64) / self.scale) + self.mid
+        return grid * self.scale + self.offset
+
+
 class PointCloud(NamedTuple):
     """A cloud as read from a file.
 
     points : (n, 3) coordinates, finite, in file order: float32 where the file stores them so
-        (PLY ``float``, a float32 array), else float64.
+        (PLY ``float``, a float32 array) and, for LAS/LAZ, float32 offsets from ``origin`` on
+        the file's grid (``frame``); else float64. Detection is the same whichever frame its
+        points are in; ``coordinates`` gives the file's values.
     normals : (n, 3) float32 normals given by the file (not renormalised), or None.
     properties : the file's other per-point values, name -> (n,) array in its own dtype, in file
         order (PLY vertex properties, LAS dimensions, extra text columns); a mapping, which for
@@ -52,6 +96,8 @@ class PointCloud(NamedTuple):
     las : for LAS/LAZ input, its ``mslcore.io.las.LasSource`` (path and header), from which the
         writer streams its records again, keeping its point format, scale, offset and every
         dimension; None otherwise.
+    frame : the ``LocalFrame`` of points held as offsets; None when ``points`` are the file's
+        coordinates themselves.
     """
 
     points: np.ndarray
@@ -59,10 +105,23 @@ class PointCloud(NamedTuple):
     properties: Mapping[str, np.ndarray]
     format: str
     las: object | None = None
+    frame: LocalFrame | None = None
 
     @property
     def n_points(self) -> int:
         return int(len(self.points))
+
+    @property
+    def origin(self) -> np.ndarray | None:
+        """(3,) float64 file coordinates of the point ``points`` hold as 0; None when ``points``
+        are the file's coordinates (``LocalFrame.origin``)."""
+        return None if self.frame is None else self.frame.origin
+
+    def coordinates(self, rows: slice = slice(None)) -> np.ndarray:
+        """(m, 3) coordinates of ``rows`` as the file gives them: ``points[rows]`` itself, or
+        for points held as offsets, float64 values equal to the file reader's."""
+        points = self.points[rows]
+        return points if self.frame is None else self.frame.absolute(points)
 
 
 def validate_points(points) -> np.ndarray:

@@ -1,7 +1,8 @@
 """LAS and LAZ in and out: the records read through laspy in chunks, and written back labeled.
 
-Reading fills the coordinates (and normals) chunk by chunk and keeps only the header and the
-file's path (``LasSource``); the other dimensions are read from the file when an output asks
+Reading fills the coordinates (and normals) chunk by chunk, as float32 offsets on the file's
+grid where they fit (``mslcore.io.cloud.LocalFrame``: 12 bytes a point, the file's values
+given back exactly), else float64, and keeps only the header and the file's path (``LasSource``); the other dimensions are read from the file when an output asks
 for them (``LasDimensions``). Writing streams the input's records from that file again, chunk
 by chunk, keeping its point format, scale, offset and every dimension, adding ``sharpness``
 and ``outlier`` as extra bytes and classifying sharp points and outliers. So no copy of the
@@ -21,7 +22,7 @@ import numpy as np
 
 from mslcore.errors import ErrorCode, InputError
 from mslcore.io import headers
-from mslcore.io.cloud import _NORMAL_NAMES, PointCloud, _check_count
+from mslcore.io.cloud import _NORMAL_NAMES, LocalFrame, PointCloud, _check_count
 from mslcore.result import Detection
 
 __all__ = ["LAS_NOISE_CLASS", "LAS_SHARP_CLASS", "LAS_SHARP_CLASS_LEGACY"]
@@ -166,21 +167,65 @@ def _read_las(path: Path, fmt: str) -> PointCloud:
                     f"{path.name!r} is truncated: its header promises {count} points",
                     ErrorCode.TRUNCATED,
                 )
-        present = set(header.point_format.dimension_names)
+    frame = _planned_frame(header)
+    points, normals, normal_names = _read_coordinates(path, compressed, count, frame)
+    if points is None:  # a record beyond the header's bounds: the file's own values, float64
+        frame = None
+        points, normals, normal_names = _read_coordinates(path, compressed, count, None)
+    single = [  # the dimensions of one value a point (extra bytes may hold several)
+        dimension.name
+        for dimension in header.point_format.dimensions
+        if dimension.name not in ("X", "Y", "Z", *normal_names) and dimension.num_elements == 1
+    ]
+    source = LasSource(path, copy.deepcopy(header), path.stat().st_size)
+    cloud = PointCloud(points, normals, LasDimensions(source, single, count), fmt, source)
+    return cloud._replace(frame=frame)
+
+
+def _planned_frame(header) -> LocalFrame | None:
+    """The frame that holds the header's bounding box as float32 offsets on the file's grid,
+    centred on it; None where the box spans more than ``LocalFrame.MAX_STEPS`` steps either
+    side of its centre (or the scales or bounds are not usable): such a file is read as
+    float64 coordinates."""
+    scale = np.asarray(header.scales, dtype=np.float64)
+    offset = np.asarray(header.offsets, dtype=np.float64)
+    with np.errstate(all="ignore"):
+        low = (np.asarray(header.mins, dtype=np.float64) - offset) / scale
+        high = (np.asarray(header.maxs, dtype=np.float64) - offset) / scale
+    usable = np.isfinite(scale).all() and (scale > 0).all() and np.isfinite([low, high]).all()
+    if not usable or (np.abs(low) > 2**31).any() or (np.abs(high) > 2**31).any():
+        return None
+    mid = np.rint((low + high) / 2).astype(np.int64)
+    if (np.maximum(np.abs(low - mid), np.abs(high - mid)) > LocalFrame.MAX_STEPS - 1).any():
+        return None
+    return LocalFrame(scale, offset, mid)
+
+
+def _read_coordinates(path: Path, compressed: bool, count: int, frame: LocalFrame | None):
+    """The records' coordinates, chunk by chunk: float32 offsets in ``frame``, or the file's
+    float64 values when ``frame`` is None; and the normals (float32, or None) with the names of
+    the dimensions that held them. ``(None, None, ())`` when a record lies farther from the
+    frame's centre than ``LocalFrame.MAX_STEPS`` (the header's bounds were wrong)."""
+    import laspy
+
+    with laspy.open(str(path), laz_backend=_backend(compressed)) as reader:
+        present = set(reader.header.point_format.dimension_names)
         normal_names = next((names for names in _LAS_NORMALS if present.issuperset(names)), ())
-        points = np.empty((count, 3), dtype=np.float64)
+        points = np.empty((count, 3), dtype=np.float64 if frame is None else np.float32)
         normals = np.empty((count, 3), dtype=np.float32) if normal_names else None
-        single = [  # the dimensions of one value a point (extra bytes may hold several)
-            dimension.name
-            for dimension in header.point_format.dimensions
-            if dimension.name not in ("X", "Y", "Z", *normal_names) and dimension.num_elements == 1
-        ]
         done = 0
         for chunk in reader.chunk_iterator(CHUNK_POINTS):
             rows = slice(done, done + len(chunk))
             if rows.stop > count:
                 break
-            points[rows, 0], points[rows, 1], points[rows, 2] = chunk.x, chunk.y, chunk.z
+            for axis, name in enumerate("xyz"):
+                if frame is None:
+                    points[rows, axis] = chunk[name]
+                    continue
+                steps = np.asarray(chunk[name.upper()], dtype=np.int64) - frame.mid[axis]
+                if len(steps) and np.abs(steps).max() > LocalFrame.MAX_STEPS:
+                    return None, None, ()
+                points[rows, axis] = steps * frame.scale[axis]
             for axis, name in enumerate(normal_names):
                 normals[rows, axis] = chunk[name]
             done = rows.stop
@@ -188,8 +233,7 @@ def _read_las(path: Path, fmt: str) -> PointCloud:
         raise InputError(
             f"{path.name!r} is truncated: {done} of {count} points read", ErrorCode.TRUNCATED
         )
-    source = LasSource(path, copy.deepcopy(header), path.stat().st_size)
-    return PointCloud(points, normals, LasDimensions(source, single, count), fmt, source)
+    return points, normals, normal_names
 
 
 #: the triples of dimensions that hold a LAS file's normals, in the order they are looked for

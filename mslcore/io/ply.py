@@ -97,9 +97,9 @@ def ply_vertex_array(
     xyz_dtype : the coordinates' type; default float32 when that is lossless for these rows,
         else float64 (``_ply_xyz_dtype`` decides it once for a whole cloud).
     """
-    points = np.asarray(detection.points if cloud is None else cloud.points)[rows]
+    points = np.asarray(cloud.coordinates(rows))
     if xyz_dtype is None:
-        xyz_dtype = _ply_xyz_dtype(points)
+        xyz_dtype = _lossless_xyz_dtype(points)
     columns: list[tuple[str, np.ndarray]] = [
         (axis, points[:, i].astype(xyz_dtype)) for i, axis in enumerate("xyz")
     ]
@@ -121,15 +121,23 @@ def ply_vertex_array(
     return records
 
 
-def _ply_xyz_dtype(points: np.ndarray, chunk: int = 1 << 20) -> np.dtype:
-    """float32 when every coordinate survives the cast to it, else float64 (chunk by chunk)."""
-    if points.dtype == np.float32:
-        return points.dtype
-    for start in range(0, len(points), chunk):
-        part = np.asarray(points[start : start + chunk], dtype=np.float64)
-        if not np.array_equal(part.astype(np.float32), part):
+def _ply_xyz_dtype(cloud: PointCloud, chunk: int = 1 << 20) -> np.dtype:
+    """float32 when every file coordinate survives the cast to it, else float64 (chunk by
+    chunk)."""
+    if cloud.frame is None and cloud.points.dtype == np.float32:
+        return cloud.points.dtype
+    for start in range(0, cloud.n_points, chunk):
+        if _lossless_xyz_dtype(cloud.coordinates(slice(start, start + chunk))) == np.float64:
             return np.dtype(np.float64)
     return np.dtype(np.float32)
+
+
+def _lossless_xyz_dtype(points: np.ndarray) -> np.dtype:
+    """float32 when every coordinate of ``points`` survives the cast to it, else float64."""
+    if points.dtype == np.float32:
+        return points.dtype
+    part = np.asarray(points, dtype=np.float64)
+    return np.dtype(np.float32 if np.array_equal(part.astype(np.float32), part) else np.float64)
 
 
 def _ply_values(values: np.ndarray) -> np.ndarray:
@@ -148,7 +156,7 @@ def _ply_values(values: np.ndarray) -> np.ndarray:
 def _write_ply(
     stream: IO[bytes], cloud: PointCloud, detection: Detection, ascii: bool, viewer
 ) -> None:
-    xyz_dtype = _ply_xyz_dtype(cloud.points)
+    xyz_dtype = _ply_xyz_dtype(cloud)
     records = ply_vertex_array(cloud, detection, viewer, slice(0, 1), xyz_dtype)  # the layout
     model = " ".join(f"{key}={value}" for key, value in detection.model.items())
     lines = [

@@ -94,7 +94,7 @@ def write_detection(
     elif fmt == "json":
         write_atomically(path, lambda stream: _write_json(stream, detection, include_sharpness))
     elif fmt == "npz":
-        write_atomically(path, lambda stream: _write_npz(stream, detection))
+        write_atomically(path, lambda stream: _write_npz(stream, cloud, detection))
     else:
         write_atomically(
             path,
