@@ -8,8 +8,8 @@ The need is a lower bound of measured peaks (BENCHMARKS.md, "Refused before the 
 it" and "Coordinates at the precision they came in"): a cloud described whole peaks above
 ``WHOLE_BASE + WHOLE_PER_POINT * n`` bytes (measured: 0.6 GiB at 100k points, 1.4 GiB at 1M), a
 tiled one above a whole tile's peak plus ``CLOUD_PER_POINT`` bytes for each point of the cloud
-(float32 coordinates: 1.9 GiB at 10M, 2.3 GiB at 20M, 5.1 GiB at 100M; float64 coordinates, as
-LAS holds them, peak higher: 3.3 GiB at 20M in and out of LAZ). What is left is the least of the
+(float32 coordinates, as PLY and LAS/LAZ are held: 1.9 GiB at 10M, 2.3 GiB at 20M, 5.1 GiB at
+100M, 2.9 GiB at 20M in and out of LAZ; float64 ones peak higher: 3.3 GiB at 20M from NPY). What is left is the least of the
 system's available memory and, in a container, its cgroup's limit less what the cgroup holds
 that it cannot give back. So a refusal means the run would not fit.
 """

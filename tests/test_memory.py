@@ -22,8 +22,10 @@ MEASURED = [
     (20_000_000, 1_000_000, 2_356),
     (100_000_000, 1_000_000, 5_246),
 ]
-#: float64 coordinates (a 20M-point LAZ in and out) peak higher: the bound stays under them too
-MEASURED_FLOAT64 = [(20_000_000, 1_000_000, 3_394)]
+#: LAZ in and out (coordinates held as float32 offsets, "LAS/LAZ coordinates as float32
+#: offsets") and float64 coordinates (a 20M-point NPY, PLY out) peak higher: the bound stays
+#: under them too
+MEASURED_LAZ_AND_FLOAT64 = [(20_000_000, 1_000_000, 2_919), (20_000_000, 1_000_000, 3_408)]
 
 
 @pytest.mark.parametrize("n, tile, peak_mib", MEASURED)
@@ -31,8 +33,8 @@ def test_the_need_is_below_every_measured_peak(n, tile, peak_mib):
     assert 0.75 * peak_mib < memory.needed_bytes(n, tile) / 2**20 < peak_mib
 
 
-@pytest.mark.parametrize("n, tile, peak_mib", MEASURED_FLOAT64)
-def test_the_need_is_below_the_peaks_of_float64_clouds(n, tile, peak_mib):
+@pytest.mark.parametrize("n, tile, peak_mib", MEASURED_LAZ_AND_FLOAT64)
+def test_the_need_is_below_the_peaks_of_laz_and_float64_clouds(n, tile, peak_mib):
     assert memory.needed_bytes(n, tile) / 2**20 < peak_mib
 
 

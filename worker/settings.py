@@ -12,7 +12,7 @@ the working directory). Lists are comma-separated. Durations are seconds.
 | `MSLNET_API_KEYS` | *(empty)* | Accepted API keys (`Authorization: Bearer <key>` or `X-API-Key`). Empty = the API is open to anyone who can reach it. |
 | `MSLNET_ADMIN_KEYS` | *(empty)* | Operator keys: they see every tenant's jobs (each key of `MSLNET_API_KEYS` is a tenant and sees only its own). With keys set, only admin keys read `/metrics`. |
 | `MSLNET_MAX_UPLOAD_BYTES` | `536870912` (512 MiB) | Largest accepted upload; larger bodies are cut off with 413. |
-| `MSLNET_MAX_POINTS` | `20000000` | Largest accepted point count (422 above it). Above 100,000,000 it raises the readers' own limit too (memory: about 38 MB per million points past one tile with float32 coordinates, as PLY holds them, 50 with float64 ones, as LAS; 5.1 GB at 100M). |
+| `MSLNET_MAX_POINTS` | `20000000` | Largest accepted point count (422 above it). Above 100,000,000 it raises the readers' own limit too (memory: about 38 MB per million points past one tile with float32 coordinates, as PLY and LAS/LAZ are held, 50 with float64 ones, as E57 and text; 5.1 GB at 100M). |
 | `MSLNET_MAX_QUEUED` | `1000` | Jobs allowed in `queued` at once; more answer 429 with `Retry-After`. |
 | `MSLNET_DETECT_MAX_POINTS` | `200000` | Largest cloud `POST /v1/detect` accepts (bigger clouds: use `/v1/jobs`). |
 | `MSLNET_DETECT_WAIT` | `30` | How long `POST /v1/detect` waits for the result before answering 202 with the job. |

@@ -124,8 +124,8 @@ def add_detect(sub) -> None:
         "--max-points",
         type=int,
         metavar="N",
-        help="read clouds of up to N points (default 100,000,000); memory grows by about 55 MiB "
-        "per million points past one tile: 7.1 GiB at 100M",
+        help="read clouds of up to N points (default 100,000,000); memory grows by about 38 MB "
+        "per million points past one tile (PLY, LAS/LAZ; 50 MB for E57, text): 5.1 GiB at 100M",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
 

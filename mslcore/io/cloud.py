@@ -205,8 +205,9 @@ def set_max_points(limit: int) -> None:
     """Make ``limit`` the largest cloud every reader of this process accepts (``MAX_POINTS``):
     ``mslnet detect --max-points``, a service's ``MSLNET_MAX_POINTS`` above the default.
 
-    Past one tile a cloud costs about 55 MiB of memory per million points: 2.9 GiB at 20M
-    points, 7.1 GiB at 100M (BENCHMARKS.md, "A hundred million points").
+    Past one tile a cloud costs about 38 MB of memory per million points with float32
+    coordinates (PLY, LAS/LAZ): 2.3 GiB at 20M points, 5.1 GiB at 100M; 50 MB with float64
+    ones (``mslcore.memory``).
     """
     global MAX_POINTS
     if int(limit) < MIN_POINTS:
