@@ -119,6 +119,69 @@ def test_callback_is_signed_retried_and_allow_listed(client, stack):
     assert refused.status_code == 422 and refused.json()["code"] == "callback_not_allowed"
 
 
+class _Answers(BaseHTTPRequestHandler):
+    """A callback host answering each path as ``plan`` says: a list of (status, headers), the
+    last one repeated; ``hits`` counts the POSTs per path."""
+
+    plan: dict = {}
+    hits: dict = {}
+
+    def do_POST(self):  # noqa: N802
+        self.rfile.read(int(self.headers["Content-Length"]))
+        seen = type(self).hits.setdefault(self.path, 0)
+        type(self).hits[self.path] = seen + 1
+        answers = type(self).plan[self.path]
+        status, headers = answers[min(seen, len(answers) - 1)]
+        self.send_response(status)
+        for name, value in headers.items():
+            self.send_header(name, value)
+        self.send_header("Content-Length", "0")
+        self.end_headers()
+
+    def log_message(self, *args):
+        pass
+
+
+def test_a_redirect_or_a_4xx_fails_the_callback_at_once_and_429_is_retried(client, stack):
+    _Answers.hits = {}
+    _Answers.plan = {
+        "/moved": [(307, {"Location": "http://10.0.0.7/internal/hook"})],
+        "/gone": [(404, {})],
+        "/busy": [(429, {}), (204, {})],
+    }
+    server = HTTPServer(("127.0.0.1", 0), _Answers)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        jobs = {
+            path: submit(
+                client,
+                cube_points(800, seed=15),
+                callback_url=f"http://127.0.0.1:{server.server_port}{path}",
+            )["id"]
+            for path in _Answers.plan
+        }
+
+        def settled():
+            states = {
+                p: client.get(f"/v1/jobs/{i}").json()["callback_state"] for p, i in jobs.items()
+            }
+            done = all(s and s.startswith(("failed", "delivered")) for s in states.values())
+            return states if done else None
+
+        states = wait_until(settled, 60, interval=0.2, what="the callbacks to settle")
+        time.sleep(1.5)  # a retry, were one due, would land by now (the backoff starts at 1 s)
+        assert _Answers.hits == {"/moved": 1, "/gone": 1, "/busy": 2}, (_Answers.hits, states)
+        moved = states["/moved"]
+        assert moved == (
+            "failed after 1 attempt: the callback host redirected (307) to "
+            "http://10.0.0.7/internal/hook; redirects are not followed"
+        ), moved
+        assert states["/gone"] == "failed after 1 attempt: the callback answered 404"
+        assert states["/busy"] == "delivered"
+    finally:
+        server.shutdown()
+
+
 def test_expiry_and_stale_jobs(client, stack):
     job = submit(client, cube_points(VIEW_POINTS + 100, seed=14))  # a view is written too
     job = wait_for_job(client, job["id"])

@@ -5,7 +5,10 @@
   allowed host cannot bounce the request to an internal address.
 - Signature: ``X-Mslnet-Signature: sha256=<hex>``, the HMAC-SHA256 under ``MSLNET_CALLBACK_SECRET``
   of ``"<X-Mslnet-Timestamp>.<body>"``; receivers recompute it and reject stale timestamps.
-- Retries: the ``mslnet.callback`` task retries failed deliveries with doubling backoff.
+- Retries: the ``mslnet.callback`` task retries a failed delivery with doubling backoff when
+  trying again may help (a network error, a 5xx, ``RETRIED_STATUSES``); any other answer is
+  permanent (``DeliveryError.permanent``): a redirect (never followed, and it will not change),
+  a 4xx, a URL the allow-list refuses. It fails at once, with the reason.
 """
 
 from __future__ import annotations
@@ -24,10 +27,40 @@ from worker.settings import Settings
 SIGNATURE_HEADER = "X-Mslnet-Signature"
 TIMESTAMP_HEADER = "X-Mslnet-Timestamp"
 EVENT_HEADER = "X-Mslnet-Event"
+#: the 4xx answers that ask to be tried again later (like every 5xx)
+RETRIED_STATUSES = frozenset({408, 425, 429})
 
 
 class DeliveryError(RuntimeError):
-    """A callback could not be delivered (network error or a non-2xx answer)."""
+    """A callback could not be delivered (network error or a non-2xx answer); ``permanent``
+    when trying again cannot help."""
+
+    def __init__(self, message: str, *, permanent: bool = False) -> None:
+        super().__init__(message)
+        self.permanent = permanent
+
+
+def retried(status: int) -> bool:
+    """Whether a callback answered ``status`` (not 2xx) may be delivered on another try."""
+    return status >= 500 or status in RETRIED_STATUSES
+
+
+def _answer_error(response: httpx.Response) -> DeliveryError:
+    """Why the non-2xx ``response`` is not a delivery, in one line."""
+    status = response.status_code
+    if 300 <= status < 400:
+        location = response.headers.get("location")
+        where = f"to {_one_line(location)}" if location else "with no Location"
+        reason = f"the callback host redirected ({status}) {where}; redirects are not followed"
+    else:
+        reason = f"the callback answered {status}"
+    return DeliveryError(reason, permanent=not retried(status))
+
+
+def _one_line(text: str, limit: int = 200) -> str:
+    """``text`` with its control characters shown as ``?``, cut at ``limit`` characters."""
+    shown = "".join(ch if ch.isprintable() else "?" for ch in text)
+    return shown if len(shown) <= limit else shown[: limit - 3] + "..."
 
 
 def refusal(url: str, allowed_hosts: list[str]) -> str | None:
@@ -64,10 +97,10 @@ def deliver(record: JobRecord, settings: Settings) -> int:
     """POST the job record to its callback URL once; returns the HTTP status, raises DeliveryError."""
     url = record.callback_url
     if not url:
-        raise DeliveryError("the job has no callback_url")
+        raise DeliveryError("the job has no callback_url", permanent=True)
     reason = refusal(url, settings.callback_allowed_hosts)
     if reason:
-        raise DeliveryError(reason)
+        raise DeliveryError(reason, permanent=True)
     body = json.dumps(public_record(record), separators=(",", ":")).encode()
     timestamp = str(int(time.time()))
     headers = {
@@ -89,5 +122,5 @@ def deliver(record: JobRecord, settings: Settings) -> int:
     except (httpx.HTTPError, httpx.InvalidURL) as exc:
         raise DeliveryError(f"{type(exc).__name__}: {exc}") from exc
     if not 200 <= response.status_code < 300:
-        raise DeliveryError(f"the callback answered {response.status_code}")
+        raise _answer_error(response)
     return response.status_code

@@ -82,8 +82,9 @@ def register_tasks(app: Celery, settings: Settings, storage: Storage) -> JobRunn
                 ) from None
         except callbacks.DeliveryError as exc:
             attempt = self.request.retries + 1
-            if self.request.retries >= settings.callback_retries:
-                _set_callback_state(storage, job_id, f"failed after {attempt} attempts: {exc}")
+            if exc.permanent or self.request.retries >= settings.callback_retries:
+                tries = f"{attempt} attempt{'s' if attempt > 1 else ''}"
+                _set_callback_state(storage, job_id, f"failed after {tries}: {exc}")
                 return
             _set_callback_state(storage, job_id, f"retrying (attempt {attempt}: {exc})")
             raise self.retry(countdown=min(2.0**self.request.retries, 300.0), exc=exc) from exc
