@@ -7,7 +7,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from worker.jobs import JobParameters
-from worker.states import JobState
+from worker.states import JobState, TileState
 
 
 class Problem(BaseModel):
@@ -65,6 +65,24 @@ class JobInput(BaseModel):
     bytes: int
 
 
+class TileRunOut(BaseModel):
+    """One tile of a tiled job."""
+
+    tile: int
+    state: TileState = Field(description="; ".join(f"{s}: {s.meaning}" for s in TileState))
+    worker: str | None = Field(description="the Celery worker (name@host) that ran it last")
+
+
+class Tiles(BaseModel):
+    """A large job's tiles, each its own task."""
+
+    total: int
+    done: int
+    failed: int
+    by_worker: dict[str, int] = Field(description="tiles done per Celery worker, name@host")
+    runs: list[TileRunOut]
+
+
 class Job(BaseModel):
     """A job record. Times are ISO 8601 UTC."""
 
@@ -90,11 +108,7 @@ class Job(BaseModel):
     parameters: JobParameters
     input: JobInput
     attempts: int = Field(description="deliveries to a worker (more than 1 after a worker crash)")
-    tiles: dict | None = Field(
-        None,
-        description="a large job's tiles, each its own task: total, done, failed, by_worker "
-        "(tiles done per Celery worker, name@host) and runs (per tile: state, worker)",
-    )
+    tiles: Tiles | None = Field(None, description="a large job's tiles, each its own task")
     callback_state: str | None
     links: dict[str, str]
 

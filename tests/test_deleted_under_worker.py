@@ -128,8 +128,10 @@ def test_a_tile_that_fails_still_queues_the_callback_when_its_work_files_cannot_
         raise OSError("s3://scans/: cannot delete 'work/': cannot connect to the endpoint")
 
     monkeypatch.setattr(storage, "delete_work", store_down)
-    runner.tiled._tile_failed(record.id, 0, RuntimeError("the store is down"))
-    assert storage.read(record.id).state == JobState.FAILED
+    runner.tiled.run_tile(record.id, 0, "worker@a")  # its plan is gone too: the tile fails
+    ended = storage.read(record.id)
+    assert ended.state == JobState.FAILED and ended.error.message.startswith("tile 0: ")
+    assert [run.state for run in ended.tiles.runs] == [TileState.FAILED, TileState.ABANDONED]
     assert notified == [record.id]
 
 

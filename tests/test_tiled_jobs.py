@@ -1,6 +1,6 @@
 """A job split into tile tasks across two real worker processes: the tiles spread, the labels
 equal ``mslnet detect`` with the same tiles, a worker killed mid-tile loses nothing, a cancel
-stops the tiles."""
+stops the tiles, and an ended job's tiles read how they ended, whatever tile task comes later."""
 
 from __future__ import annotations
 
@@ -24,6 +24,7 @@ from tests.service_fixtures import (
     wait_until,
     with_strays,
 )
+from worker.client import QueueClient
 from worker.storage import LocalStorage
 
 TILE = 12_000
@@ -104,6 +105,9 @@ def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(til
     )
     record = storage.read(job_id)
     assert record.state == "cancelled" and record.tiles.done < record.tiles.total
+    # no tile of an ended job reads running or queued: those not done were cancelled with it
+    states = {run["state"] for run in client.get(f"/v1/jobs/{job_id}").json()["tiles"]["runs"]}
+    assert states <= {"done", "cancelled"} and "cancelled" in states, states
     with contextlib.suppress(FileNotFoundError):
         assert not list(storage.work_dir(job_id).iterdir())
 
@@ -122,6 +126,22 @@ def test_a_tile_that_fails_on_its_data_fails_the_job_once_with_the_reason(tiled)
     assert job["state"] == "failed" and job["error"]["message"].startswith("tile "), job
     assert job["tiles"]["failed"] == 1 and job["tiles"]["done"] < job["tiles"]["total"]
     assert str(settings.data_dir) not in job["error"]["message"]
+    # the tile that failed reads failed, those not done abandoned: none queued or running
+    failed = int(job["error"]["message"].partition(":")[0].split()[1])
+    states = [run["state"] for run in job["tiles"]["runs"]]
+    assert states[failed] == "failed" and states.count("failed") == 1, states
+    assert set(states) <= {"done", "failed", "abandoned"} and "abandoned" in states, states
+    # every tile's task delivered again after the end (a redelivery, a sweep's late requeue)
+    # leaves them as they ended
+    queue = QueueClient(settings)
+    for t in range(len(states)):
+        queue.submit_tile(job_id, t)
+    after = submit(client, generated_part(2_000, seed=6))  # queued behind those tile tasks
+    assert wait_for_job(client, after, timeout=120)["state"] == "succeeded"
+    wait_until(lambda: queue.held_jobs() == set(), 30, what="the tile tasks to be taken")
+    again = client.get(f"/v1/jobs/{job_id}").json()
+    assert [run["state"] for run in again["tiles"]["runs"]] == states, again["tiles"]
+    assert again["state"] == "failed" and again["error"] == job["error"]
 
 
 def test_a_worker_gone_with_its_pool_mid_tile_has_its_tile_requeued_by_the_sweep(tiled):

@@ -17,14 +17,17 @@ A job split into tiles (``worker.tiled``) runs in stages: its planner (``start``
 ``tiles`` and the stage ``tiles``; each tile moves queued → running → done on its own
 (``start_tile``, ``tile_done``; ``recover_tiles`` queues a silent one again); the last tile done
 sets the stage ``assembling`` with no worker, for the next ``mslnet.detect`` delivery to take
-(``assemble``). While its tiles run, a job's liveness is its tiles', not its own.
+(``assemble``). While its tiles run, a job's liveness is its tiles', not its own. When the job
+ends, each tile not done ends too (``_settle_tiles``): ``failed`` for the one that ended it,
+``cancelled`` or ``abandoned`` for the others; no later tile task moves them, since each
+transition of a tile starts from a running job.
 """
 
 from __future__ import annotations
 
 from worker.jobs import FailureCode, JobError, JobRecord
 from worker.settings import Settings
-from worker.states import JobState, TileState
+from worker.states import UNFINISHED_TILE_STATES, JobState, TileState
 
 
 def _ended(
@@ -36,11 +39,33 @@ def _ended(
 ) -> JobRecord:
     record.state, record.error = JobState(state), error
     record.finished_at, record.expires_at = now, now + settings.result_ttl
+    _settle_tiles(record)
     if state == JobState.SUCCEEDED:
         record.progress, record.stage = 1.0, None
     if record.callback_url:
         record.callback_state = "pending"
     return record
+
+
+def _settle_tiles(record: JobRecord) -> None:
+    """An ended job's tiles that are still queued or running: ``cancelled`` with the job, else
+    ``abandoned`` (a tile that failed is marked so before, by ``_tile_failed``)."""
+    if record.tiles is None:
+        return
+    left = TileState.CANCELLED if record.state == JobState.CANCELLED else TileState.ABANDONED
+    for run in record.tiles.runs:
+        if run.state in UNFINISHED_TILE_STATES:
+            run.state = left
+
+
+def _tile_failed(record: JobRecord, t: int | None) -> None:
+    """Tile ``t`` (when known and not done) is the one that failed its job."""
+    tiles = record.tiles
+    if tiles is None or t is None or not 0 <= t < tiles.total:
+        return
+    if tiles.runs[t].state != TileState.DONE:
+        tiles.runs[t].state = TileState.FAILED
+        tiles.failed += 1
 
 
 def _given_up(record: JobRecord, what: str, now: float, settings: Settings) -> JobRecord:
@@ -124,13 +149,15 @@ def stop(
     *,
     now: float,
     settings: Settings,
+    tile: int,
     error: JobError | None = None,
 ) -> JobRecord | None:
-    """running (any worker: a tile of it) → ``state``: a tile failed or saw the cancel."""
+    """running (any worker: a tile of it) → ``state``: ``tile`` failed (with ``error``) or saw
+    the cancel."""
     if record.state != JobState.RUNNING:
         return None
-    if error is not None and record.tiles is not None:
-        record.tiles.failed += 1
+    if error is not None:
+        _tile_failed(record, tile)
     return _ended(record, state, now, settings, error)
 
 
@@ -176,7 +203,7 @@ def start_tile(
         return _ended(record, JobState.CANCELLED, now, settings)
     run.attempts += 1
     if run.attempts > settings.max_attempts:
-        tiles.failed += 1
+        _tile_failed(record, t)
         what = f"the worker running tile {t} stopped {run.attempts - 1} times"
         return _given_up(record, f"{what} (last {run.worker})", now, settings)
     run.state, run.worker, run.pid, run.heartbeat_at = TileState.RUNNING, worker, pid, now
@@ -242,10 +269,15 @@ def recover_tiles(record: JobRecord, *, now: float, settings: Settings) -> JobRe
     return record if silent_runs else None
 
 
-def timed_out(record: JobRecord, *, now: float, settings: Settings) -> JobRecord | None:
-    """running → failed ``timeout``: the hard time limit stopped the process that ran it."""
+def timed_out(
+    record: JobRecord, *, now: float, settings: Settings, tile: int | None = None
+) -> JobRecord | None:
+    """running → failed ``timeout``: the hard time limit stopped the process that ran it (the
+    job's own task, or the task of its ``tile``)."""
     if record.state != JobState.RUNNING:
         return None
+    _tile_failed(record, tile)
+    what = "the job" if tile is None else f"tile {tile}"
     return _ended(
         record,
         JobState.FAILED,
@@ -253,7 +285,7 @@ def timed_out(record: JobRecord, *, now: float, settings: Settings) -> JobRecord
         settings,
         JobError(
             code=FailureCode.TIMEOUT,
-            message=f"the job ran past the hard time limit of {settings.task_time_limit:g} s "
+            message=f"{what} ran past the hard time limit of {settings.task_time_limit:g} s "
             "and was stopped; split the cloud or raise MSLNET_TASK_TIME_LIMIT",
         ),
     )

@@ -155,11 +155,12 @@ class JobRunner:
         if updated is not None and updated.state == state and updated.worker == me:
             self.notify_ended(updated)
 
-    def timed_out(self, job_id: str) -> None:
-        """The hard time limit killed the process running ``job_id`` (called by Celery's main
-        process, which outlives it): the job fails ``timeout`` at once."""
+    def timed_out(self, job_id: str, tile: int | None = None) -> None:
+        """The hard time limit killed the process running ``job_id`` (or its ``tile``; called by
+        Celery's main process, which outlives it): the job fails ``timeout`` at once."""
         updated = self.storage.update(
-            job_id, lambda r: lifecycle.timed_out(r, now=time.time(), settings=self.settings)
+            job_id,
+            lambda r: lifecycle.timed_out(r, now=time.time(), settings=self.settings, tile=tile),
         )
         if (
             updated is not None

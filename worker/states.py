@@ -17,11 +17,21 @@ class JobState(StrEnum):
 
 
 class TileState(StrEnum):
-    """Where one tile task of a tiled job is."""
+    """Where one tile task of a tiled job is, with a one-line ``meaning`` (the API's schema
+    shows it). Once the job has ended no tile reads queued or running: each one not done
+    says why it never will be."""
 
-    QUEUED = "queued"
-    RUNNING = "running"
-    DONE = "done"
+    def __new__(cls, value: str, meaning: str):
+        member = str.__new__(cls, value)
+        member._value_, member.meaning = value, meaning
+        return member
+
+    QUEUED = "queued", "waiting for a worker"
+    RUNNING = "running", "a worker scores it now"
+    DONE = "done", "its answers are written"
+    FAILED = "failed", "it ended the job: its data, its time limit or its worker lost too often"
+    CANCELLED = "cancelled", "the job was cancelled before it was done"
+    ABANDONED = "abandoned", "the job failed (another tile, or its planner) before it was done"
 
 
 #: the states a job never leaves (except to expire)
@@ -30,6 +40,8 @@ TERMINAL_STATES = frozenset(
 )
 #: the states whose results (or reasons) are kept until their expiry
 EXPIRABLE_STATES = TERMINAL_STATES - {JobState.EXPIRED}
+#: the states of a tile that its job has not ended yet (``lifecycle`` settles them when it does)
+UNFINISHED_TILE_STATES = frozenset({TileState.QUEUED, TileState.RUNNING})
 #: the states the sweep watches (a worker may have died under them)
 LIVE_STATES = frozenset({JobState.QUEUED, JobState.RUNNING})
 

@@ -44,7 +44,7 @@ def register_tasks(app: Celery, settings: Settings, storage: Storage) -> JobRunn
         def on_failure(self, exc, task_id, args, kwargs, einfo):
             # the hard time limit: Celery's main process killed the pool process running it
             if isinstance(exc, TimeLimitExceeded) and args:
-                runner.timed_out(args[0])
+                runner.timed_out(args[0], tile=int(args[1]) if len(args) > 1 else None)
 
     @app.task(name=DETECT_TASK, base=DetectTask, acks_late=True, reject_on_worker_lost=True)
     def detect_job(job_id: str) -> None:

@@ -323,7 +323,7 @@ class TiledJobs:
         updated = self.storage.update(
             job_id,
             lambda r: lifecycle.stop(
-                r, state, now=time.time(), settings=self.settings, error=job_error
+                r, state, now=time.time(), settings=self.settings, tile=t, error=job_error
             ),
         )
         if updated is not None and updated.finished:
