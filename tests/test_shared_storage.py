@@ -1,8 +1,10 @@
 """Machines that share nothing but Redis and an S3-compatible store (moto's server on loopback):
-an API and two workers, each with its own data directory."""
+an API and two workers, each with its own data directory, which keeps no copy of a job that
+has ended."""
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import signal
@@ -115,3 +117,23 @@ def test_a_tiled_job_runs_on_two_workers_sharing_only_redis_and_the_store(shared
     assert storage.blobs.size(f"jobs/{job_id}/{job['input']['filename']}") is None
     assert storage.blobs.size(f"jobs/{job_id}/result.ply") is None
     assert storage.blobs.size(f"jobs/{job_id}/view.ply") is None
+
+
+def test_a_tiled_job_that_ended_leaves_no_local_copy_on_either_worker(shared):
+    """The worker that assembles a job drops its copies; the other one, which planned it or
+    ran some of its tiles, drops its own (input, plan, tiles' answers) once it sees it ended."""
+    settings, workers, client, root = shared
+    storage = open_storage(settings)
+    job_id = submit(client, generated_part(60_000, seed=11))
+    job = wait_for_job(client, job_id, timeout=240)
+    assert job["state"] == "succeeded", job
+    assert len(job["tiles"]["by_worker"]) == 2, job["tiles"]  # both held some of its files
+    folders = [root / f"worker{i}" / storage.key(job_id, "") for i in range(2)]
+
+    def copies_left():
+        return [str(p) for f in folders if f.exists() for p in [f, *f.rglob("*")]]
+
+    with contextlib.suppress(AssertionError):  # a few heartbeats
+        wait_until(lambda: not any(f.exists() for f in folders), 15)
+    assert copies_left() == []
+    assert all(w.process.poll() is None for w in workers)

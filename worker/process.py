@@ -1,5 +1,6 @@
 """Start a worker: the Celery app, its tasks, per-process set-up (torch threads, model, warm-up)
-and heartbeats.
+and heartbeats (each one also drops the local copies of jobs that have ended:
+``Storage.drop_ended_copies``).
 
 Each pool process loads the model and runs one warm-up detection (``worker.warmup``) before it
 takes a job, so numba's first-use compilation never lands on a user's job. The worker's heartbeat
@@ -75,6 +76,10 @@ def run_worker(settings: Settings, concurrency: int | None = None, loglevel: str
                 storage.write_heartbeat(node, {**info, "ready": ready})
             except OSError:
                 pass
+            try:
+                storage.drop_ended_copies()
+            except Exception as exc:  # the store or Redis away: next beat
+                log.warning("could not drop the local copies of ended jobs: %s", exc)
             # while the pool warms up, look again soon: readiness shows as soon as it holds
             if stop.wait(settings.heartbeat_interval if ready else 0.5):
                 return

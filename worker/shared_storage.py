@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
 import shutil
 import time
 import uuid
@@ -399,6 +400,25 @@ class SharedStorage(Storage):
 
     def drop_local(self, job_id: str) -> None:
         shutil.rmtree(self.local(self.key(job_id, "")), ignore_errors=True)
+
+    def drop_ended_copies(self) -> list[str]:
+        """Drop the local copies of every job that has ended or is gone; their ids.
+
+        A local copy is read only by the tasks of its job on this machine, and only while the
+        job runs: every task checks the record before it reads a file, so none reads an ended
+        job's. The worker calls this on each heartbeat, so what it fetched or wrote for a job
+        that another worker finished (the planner's input and plan, a tile's answers) goes
+        within one interval of the job's end (the task that ends a job drops its own at once).
+        """
+        try:
+            held = [e.name for e in os.scandir(self.root / "jobs") if valid_job_id(e.name)]
+        except FileNotFoundError:
+            return []
+        running = {r.id for r in self.read_many(held) if not r.finished}
+        ended = [job_id for job_id in held if job_id not in running]
+        for job_id in ended:
+            self.drop_local(job_id)
+        return ended
 
     def has(self, key: str) -> bool:
         return self.blobs.size(key) is not None

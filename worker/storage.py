@@ -50,7 +50,8 @@ class Storage:
     cancel flags, idempotency keys, worker heartbeats, and an
     ``index`` (``worker.index.JobIndex``'s questions). Files: every file of a job has a key,
     ``jobs/<id>/<name>``; a process writes it at ``local(key)`` then ``share``s it, and reads
-    ``fetch(key)``, a local path (mslcore reads and writes paths).
+    ``fetch(key)``, a local path (mslcore reads and writes paths); ``drop_local`` forgets a
+    job's local copies, ``drop_ended_copies`` those of every job that has ended.
     """
 
     root: Path  # this process' own files: uploads being received, local copies
@@ -130,6 +131,10 @@ class LocalStorage(Storage):
 
     def drop_local(self, job_id: str) -> None:
         """Forget this process' copies of a job's files (here they are the files: nothing)."""
+
+    def drop_ended_copies(self) -> list[str]:
+        """Forget the copies of every job that has ended or is gone (here: none to forget)."""
+        return []
 
     def has(self, key: str) -> bool:
         return self.local(key).is_file()
