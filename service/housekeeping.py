@@ -2,7 +2,8 @@
 
 - A finished job past its TTL expires (files deleted, record kept one more TTL), then is purged.
 - A ``running`` job whose worker went silent (a killed worker, a machine gone) is queued again
-  while it has attempts left, else failed (``worker_lost``, or ``timeout`` past the hard limit).
+  while it has attempts left, else failed (``worker_lost``, or ``timeout`` past the hard limit);
+  a tiled job failed so (its assembler gone) loses its work files at once.
 - A ``queued`` job whose message the broker no longer holds (Redis restarted without persistence
   or flushed, an API killed between recording and queueing) is queued again.
 - The same for each tile of a job split into tiles (``worker.tiled``): a silent tile, or one
@@ -26,6 +27,7 @@ from worker.jobs import index_row
 from worker.settings import Settings
 from worker.states import JobState, TileState
 from worker.storage import Storage
+from worker.tiled import drop_work
 
 log = logging.getLogger("mslnet.service")
 #: seconds an upload may sit half-written before it counts as abandoned by a crash
@@ -104,6 +106,8 @@ def _recover(
             )
             if record is not None and record.finished:
                 counts["lost"] += 1
+                if record.tiles is not None:
+                    drop_work(storage, record.id)
             publish = record is not None and record.state == JobState.QUEUED
         elif record.state == JobState.QUEUED and held is not None and record.id not in held:
             publish = now - record.created_at > settings.stale_after

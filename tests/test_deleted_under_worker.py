@@ -1,6 +1,8 @@
-"""A job deleted while a worker runs it leaves no file behind, a tiled job whose work files
-cannot be deleted still has its callback queued, and callback URLs that the allow-list check and
-httpx read differently are refused up front (in-process: a ``JobRunner`` on a ``LocalStorage``)."""
+"""A job deleted while a worker runs it leaves no file behind, a tiled job that ends in its
+assembly leaves no work files, a tiled job whose work files cannot be deleted still has its
+callback queued, and callback URLs that the allow-list check and httpx read differently are
+refused up front (in-process: ``JobRunner``s on a ``LocalStorage``, or on Redis and moto's S3
+server, each with its own folder as another machine would have)."""
 
 from __future__ import annotations
 
@@ -9,7 +11,7 @@ import time
 import pytest
 
 from tests.service_fixtures import MotoServer, RedisServer, cube_points, ply_bytes
-from worker import callbacks
+from worker import callbacks, lifecycle
 from worker.jobs import JobParameters, JobRecord, TileProgress, TileRun, new_job_id
 from worker.runner import JobRunner
 from worker.settings import Settings
@@ -75,6 +77,22 @@ def job_files(storage: Storage, job_id: str) -> list[str]:
     return left
 
 
+def machines(tmp_path, store: str, request, monkeypatch, **options) -> tuple[Settings, list]:
+    """The settings of a job service on ``store`` ("local" or "s3") and three storages of it:
+    a worker's, the API's and another worker's (on S3 each its own folder; locally the same)."""
+    if store == "s3":
+        redis_url, env = request.getfixturevalue("s3_servers")
+        for name, value in env.items():
+            monkeypatch.setenv(name, value)
+        options.update(storage_url="s3://scans/t", broker_url=redis_url)
+    settings = Settings(data_dir=tmp_path / "data", **options)
+    storage = open_storage(settings)
+    if store == "local":
+        return settings, [storage] * 3
+    others = [open_storage(settings.model_copy(update={"data_dir": tmp_path / n})) for n in "ab"]
+    return settings, [storage, *others]
+
+
 @pytest.mark.parametrize("store", ["local", "s3"])
 @pytest.mark.parametrize(
     "n, deleted_at",
@@ -84,17 +102,9 @@ def job_files(storage: Storage, job_id: str) -> list[str]:
 def test_a_job_deleted_while_its_worker_writes_leaves_no_file(
     tmp_path, model_path, store, n, deleted_at, request, monkeypatch
 ):
-    options = dict(model_path=model_path, torch_threads=1, tile_points=4_000)
-    if store == "s3":
-        redis_url, env = request.getfixturevalue("s3_servers")
-        for name, value in env.items():
-            monkeypatch.setenv(name, value)
-        options.update(storage_url="s3://scans/t", broker_url=redis_url)
-    settings = Settings(data_dir=tmp_path / "data", **options)
-    storage = open_storage(settings)
-    # the API's: with S3 another machine, its own scratch; locally the same folder
-    api = open_storage(settings.model_copy(update={"data_dir": tmp_path / "api"}))
-    api = storage if store == "local" else api
+    settings, (storage, api, _) = machines(
+        tmp_path, store, request, monkeypatch, model_path=model_path, tile_points=4_000
+    )
     queued = []
     runner = JobRunner(settings, storage, enqueue=lambda kind, args: queued.append(args))
     record = new_job(storage, tmp_path, n)
@@ -105,6 +115,43 @@ def test_a_job_deleted_while_its_worker_writes_leaves_no_file(
     # with no record, nothing would ever expire it
     assert job_files(storage, record.id) == []
     assert queued == []  # a deleted job's tiles are not queued
+
+
+@pytest.mark.parametrize("store", ["local", "s3"])
+@pytest.mark.parametrize("end", ["failed", "cancelled"])
+def test_a_tiled_job_that_ends_in_its_assembly_leaves_no_work_files(
+    tmp_path, model_path, store, end, request, monkeypatch
+):
+    settings, (storage, api, other) = machines(
+        tmp_path, store, request, monkeypatch, model_path=model_path, tile_points=4_000
+    )
+    queued = []
+    runner = JobRunner(settings, storage, enqueue=lambda kind, args: queued.append((kind, args)))
+    record = new_job(storage, tmp_path, 6_000)
+    runner.run(record.id)  # plans, and queues the tiles
+    for kind, args in list(queued):
+        assert kind == "tile"
+        runner.tiled.run_tile(*args, "worker@a")
+    assert queued[-1] == ("detect", [record.id])
+    assert storage.read(record.id).stage == "assembling"
+    if end == "cancelled":  # as the API cancels an assembling job: its worker stops it
+        api.request_cancel(record.id)
+        api.update(record.id, lambda r: lifecycle.cancel(r, now=time.time(), settings=settings))
+    else:  # a tile's answers the assembly cannot read
+        garbage = tmp_path / "garbage.npz"
+        garbage.write_bytes(b"not an npz")
+        key = other.key(record.id, "work/tile-0.npz")
+        if isinstance(other, SharedStorage):
+            other.blobs.put_file(key, garbage)
+        else:
+            garbage.replace(other.local(key))
+    # another worker assembles it (on S3 with nothing of the job's in its own folder)
+    JobRunner(settings, other).run(record.id)
+    assert other.read(record.id).state == end
+    # not kept until the job expires: neither in the store nor in the assembler's folder
+    assert [f for f in job_files(other, record.id) if "/work" in f] == []
+    storage.drop_ended_copies()  # the first worker's next heartbeat: its copies go too
+    assert [f for f in job_files(storage, record.id) if "/work" in f] == []
 
 
 def test_a_tile_that_fails_still_queues_the_callback_when_its_work_files_cannot_go(

@@ -9,9 +9,9 @@ import pytest
 
 from service import housekeeping
 from worker import lifecycle
-from worker.jobs import JobRecord, index_row
+from worker.jobs import JobRecord, TileProgress, TileRun, index_row
 from worker.settings import Settings
-from worker.states import TERMINAL_STATES, JobState
+from worker.states import TERMINAL_STATES, JobState, TileState
 from worker.storage import LocalStorage
 
 SETTINGS = Settings(stale_after=10, task_soft_time_limit=100, task_time_limit=110, max_attempts=2)
@@ -89,6 +89,19 @@ def test_the_sweep_leaves_a_job_that_finished_while_it_looked(tmp_path):
     counts = housekeeping.sweep(SETTINGS, storage, None)
     assert counts["lost"] == 0 and storage.read(record.id).state == "succeeded"
     assert storage.index.unfinished() == []  # and the row was put right
+
+
+def test_the_sweep_failing_an_assembling_job_whose_worker_is_gone_drops_its_work_files(tmp_path):
+    storage = LocalStorage(tmp_path)
+    tiles = TileProgress(total=1, done=1, runs=[TileRun(state=TileState.DONE)])
+    record = running(attempts=2, stage="assembling", tiles=tiles)  # its last attempt
+    store(storage, record)
+    work = storage.work_dir(record.id)
+    work.mkdir()
+    (work / "tile-0.npz").write_bytes(b"a tile's answers")
+    counts = housekeeping.sweep(SETTINGS, storage, None)
+    assert counts["lost"] == 1 and storage.read(record.id).error.code == "worker_lost"
+    assert not work.exists()  # not kept until the job expires
 
 
 def test_the_index_pages_by_owner_and_state_and_rebuilds_from_the_records(tmp_path):

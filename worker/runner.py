@@ -23,7 +23,7 @@ from worker.jobs import FailureCode, JobError, JobRecord
 from worker.settings import Settings
 from worker.states import JobState
 from worker.storage import Storage
-from worker.tiled import TiledJobs, pid_alive, tile_progress
+from worker.tiled import TiledJobs, drop_work, pid_alive, tile_progress
 
 log = logging.getLogger("mslnet.worker")
 
@@ -157,7 +157,8 @@ class JobRunner:
 
     def timed_out(self, job_id: str, tile: int | None = None) -> None:
         """The hard time limit killed the process running ``job_id`` (or its ``tile``; called by
-        Celery's main process, which outlives it): the job fails ``timeout`` at once."""
+        Celery's main process, which outlives it): the job fails ``timeout`` at once, and its
+        files are tidied as after any task."""
         updated = self.storage.update(
             job_id,
             lambda r: lifecycle.timed_out(r, now=time.time(), settings=self.settings, tile=tile),
@@ -168,6 +169,7 @@ class JobRunner:
             and updated.error.code == FailureCode.TIMEOUT
         ):
             self.notify_ended(updated)
+        self.tidy(job_id)
 
     def notify_ended(self, record: JobRecord) -> None:
         if record.callback_url and self.notify is not None:
@@ -203,7 +205,8 @@ class JobRunner:
         """Run a job if it is still to be run (idempotent: repeated deliveries are harmless)."""
         me = me or worker_name()
         record = self.claim(job_id, me)
-        if record is None:
+        if record is None:  # ended by this claim (cancelled, given up), or not to be run here
+            self.tidy(job_id)
             return
         stop = threading.Event()
         beat = threading.Thread(target=self._heartbeat, args=(job_id, me, stop), daemon=True)
@@ -241,18 +244,22 @@ class JobRunner:
             )
         finally:
             stop.set()
-            self._tidy(job_id)
+            self.tidy(job_id)
 
-    def _tidy(self, job_id: str) -> None:
-        """After a run: a job deleted meanwhile leaves no file behind (results shared after the
-        DELETE would have no record to expire with), and one that ended leaves no local copies."""
+    def tidy(self, job_id: str) -> None:
+        """After any task of a job: a job deleted meanwhile leaves no file behind (files shared
+        after the DELETE would have no record to expire with); one that has ended, however and
+        in whichever step, leaves no work files and no local copies on this machine. Best
+        effort: the job's outcome is recorded already, and its expiry deletes what stays."""
         try:
             record = self.storage.read(job_id)
             if record is None:
                 self.storage.discard(job_id)
             elif record.finished:
+                if record.tiles is not None:
+                    drop_work(self.storage, job_id)
                 self.storage.drop_local(job_id)
-        except Exception as exc:  # the job's outcome is recorded already
+        except Exception as exc:
             log.warning("could not tidy the files of job %s: %s", job_id, exc)
 
     def _write_view(self, job_id: str, cloud: io.PointCloud, detection) -> None:
@@ -331,5 +338,3 @@ class JobRunner:
             timings={k: round(v, 4) for k, v in timings.items()},
             results=formats,
         )
-        self.tiled.drop_work(record)
-        self.storage.drop_local(record.id)

@@ -207,11 +207,8 @@ class TiledJobs:
                 timings=timings,
             ),
         )
-        if updated is None:  # deleted while planning: what was just shared has no job
-            self.storage.discard(record.id)
-            return
-        if updated.stage != "tiles":
-            return  # cancelled or taken over meanwhile
+        if updated is None or updated.stage != "tiles":
+            return  # deleted, cancelled or taken over meanwhile: the runner tidies
         log.info("job %s: %d points in %d tiles", record.id, len(cloud.points), total)
         for t in range(total):
             self._enqueue("tile", [record.id, t])
@@ -225,7 +222,14 @@ class TiledJobs:
             log.exception("could not queue the %s task %s", kind, args)
 
     def run_tile(self, job_id: str, t: int, node: str) -> None:
-        """Step 2: tile ``t`` of ``job_id``, if it is still to be done (idempotent)."""
+        """Step 2: tile ``t`` of ``job_id``, if it is still to be done (idempotent); then, as
+        after every task, ``JobRunner.tidy`` (a job that ended leaves no files)."""
+        try:
+            self._run_tile(job_id, t, node)
+        finally:
+            self.runner.tidy(job_id)
+
+    def _run_tile(self, job_id: str, t: int, node: str) -> None:
         pid = os.getpid()
         ended_here = []  # whether this start ended the job (cancelled, or out of attempts)
 
@@ -245,7 +249,6 @@ class TiledJobs:
 
         updated = self.storage.update(job_id, change)
         if updated is not None and updated.finished:
-            self.drop_work(updated)
             if ended_here[-1]:
                 self.runner.notify_ended(updated)
             return
@@ -290,11 +293,7 @@ class TiledJobs:
                 progress=tile_progress(r.tiles.done + 1 if r.tiles else 0, total),
             ),
         )
-        if updated is None:  # deleted meanwhile: the tile just shared has no job
-            self.storage.discard(record.id)
-        elif updated.finished:  # cancelled or failed meanwhile
-            self.drop_work(updated)
-        elif updated is not None and updated.stage == "assembling" and updated.worker is None:
+        if updated is not None and updated.stage == "assembling" and updated.worker is None:
             self._enqueue("detect", [record.id])  # a duplicate is harmless: one assembles
 
     def _tile_failed(self, job_id: str, t: int, error: BaseException) -> None:
@@ -327,7 +326,6 @@ class TiledJobs:
             ),
         )
         if updated is not None and updated.finished:
-            self.drop_work(updated)
             self.runner.notify_ended(updated)
 
     def _owner_gone(self, record: JobRecord, t: int) -> bool:
@@ -386,13 +384,15 @@ class TiledJobs:
         detection.timings = {**planner, **assembly.timings, **detection.timings}
         return cloud, detection, read_s
 
-    def drop_work(self, record: JobRecord) -> None:
-        """Delete a finished job's work files, best effort: the job has ended whatever the
-        store says (its callback is still due), and what stays is deleted when it expires."""
-        try:
-            self.storage.delete_work(record.id)
-        except Exception as exc:
-            log.warning("could not delete the work files of job %s: %s", record.id, exc)
+
+def drop_work(storage: Storage, job_id: str) -> None:
+    """Delete an ended tiled job's work files (``JobRunner.tidy`` after a task, the API's
+    sweep when it ends one), best effort: the job has ended whatever the store says, and
+    what stays is deleted when it expires."""
+    try:
+        storage.delete_work(job_id)
+    except Exception as exc:
+        log.warning("could not delete the work files of job %s: %s", job_id, exc)
 
 
 class _Cancelled(Exception):
