@@ -10,6 +10,7 @@ import base64
 import binascii
 import hashlib
 import json
+import logging
 import math
 import os
 import time
@@ -32,6 +33,8 @@ from worker.jobs import JobParameters, JobRecord, new_job_id, valid_job_id
 from worker.settings import Settings
 from worker.states import JobState
 from worker.storage import Storage
+
+log = logging.getLogger("mslnet.service")
 
 PARAMETER_NAMES = tuple(JobParametersIn.model_fields)
 #: the code answering a result asked for a job that ended without one
@@ -405,17 +408,27 @@ class JobService:
 
     # -- changing ------------------------------------------------------------------------------
     def cancel(self, job_id: str, caller: Caller) -> JobRecord:
+        """Cancel a job. One this ends at once (queued, or its tiles running) has its callback
+        queued here: no worker ends it, so none would queue it."""
         self.get(job_id, caller)
         self.storage.request_cancel(job_id)
+        ended_here = []
 
         def change(record: JobRecord) -> JobRecord | None:
-            return lifecycle.cancel(record, now=time.time(), settings=self.settings)
+            changed = lifecycle.cancel(record, now=time.time(), settings=self.settings)
+            ended_here.append(changed is not None and changed.finished)
+            return changed
 
         record = self.storage.update(job_id, change)
         if record is None:
             raise not_found(job_id)
         if record.finished and not record.cancel_requested:
             raise ApiError(ApiCode.ALREADY_FINISHED, f"job {job_id} has already {record.state}")
+        if ended_here[-1] and record.callback_url:
+            try:
+                self.queue.submit_callback(job_id)
+            except BrokerUnavailable as exc:
+                log.warning("could not queue the callback of cancelled job %s: %s", job_id, exc)
         return record
 
     def delete(self, job_id: str, caller: Caller) -> None:

@@ -11,7 +11,7 @@ import time
 import pytest
 
 from tests.service_fixtures import MotoServer, RedisServer, cube_points, ply_bytes
-from worker import callbacks, lifecycle
+from worker import callbacks, lifecycle, tiled
 from worker.jobs import JobParameters, JobRecord, TileProgress, TileRun, new_job_id
 from worker.runner import JobRunner
 from worker.settings import Settings
@@ -180,6 +180,28 @@ def test_a_tile_that_fails_still_queues_the_callback_when_its_work_files_cannot_
     assert ended.state == JobState.FAILED and ended.error.message.startswith("tile 0: ")
     assert [run.state for run in ended.tiles.runs] == [TileState.FAILED, TileState.ABANDONED]
     assert notified == [record.id]
+
+
+def test_tiles_failing_or_stopping_after_their_job_ended_queue_no_second_callback(tmp_path):
+    storage = LocalStorage(tmp_path / "data")
+    notified = []
+    runner = JobRunner(Settings(data_dir=tmp_path / "data"), storage, notify=notified.append)
+    record = new_job(
+        storage,
+        tmp_path,
+        1_000,
+        state=JobState.RUNNING,
+        stage="tiles",
+        tiles=TileProgress(total=3, runs=[TileRun(), TileRun(), TileRun()]),
+        callback_url="http://hooks.example/done",
+    )
+    runner.tiled.run_tile(record.id, 0, "worker@a")  # no plan: tile 0 fails, the job with it
+    assert notified == [record.id]
+    # tiles 1 and 2 started before that and end after it: one fails too, one sees a cancel
+    runner.tiled._tile_failed(record.id, 1, RuntimeError("no plan either"))
+    storage.request_cancel(record.id)
+    runner.tiled._tile_failed(record.id, 2, tiled._Cancelled())
+    assert notified == [record.id]  # the job ended once: one callback
 
 
 @pytest.mark.parametrize(

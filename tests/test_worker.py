@@ -182,6 +182,29 @@ def test_a_redirect_or_a_4xx_fails_the_callback_at_once_and_429_is_retried(clien
         server.shutdown()
 
 
+def test_a_job_cancelled_while_queued_still_calls_back_once(client, stack):
+    _Answers.hits, _Answers.plan = {}, {"/ended": [(204, {})]}
+    server = HTTPServer(("127.0.0.1", 0), _Answers)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        with stack.worker.frozen():  # the job stays queued: no worker takes it
+            job = submit(
+                client,
+                cube_points(800, seed=16),
+                callback_url=f"http://127.0.0.1:{server.server_port}/ended",
+            )
+            assert client.post(f"/v1/jobs/{job['id']}/cancel").json()["state"] == "cancelled"
+        wait_until(
+            lambda: client.get(f"/v1/jobs/{job['id']}").json()["callback_state"] == "delivered",
+            30,
+            what="the cancelled job's callback",
+        )
+        time.sleep(1.0)  # the job's own message reaches the worker too: no second callback
+        assert _Answers.hits == {"/ended": 1}
+    finally:
+        server.shutdown()
+
+
 def test_expiry_and_stale_jobs(client, stack):
     job = submit(client, cube_points(VIEW_POINTS + 100, seed=14))  # a view is written too
     job = wait_for_job(client, job["id"])

@@ -319,13 +319,17 @@ class TiledJobs:
                 JobState.FAILED,
                 JobError(code=FailureCode.INTERNAL, message=text[:500]),
             )
-        updated = self.storage.update(
-            job_id,
-            lambda r: lifecycle.stop(
-                r, state, now=time.time(), settings=self.settings, tile=t, error=job_error
-            ),
-        )
-        if updated is not None and updated.finished:
+        ended_here = []  # whether this failure ended the job (not a cancel or failure before it)
+
+        def change(record: JobRecord) -> JobRecord | None:
+            changed = lifecycle.stop(
+                record, state, now=time.time(), settings=self.settings, tile=t, error=job_error
+            )
+            ended_here.append(changed is not None)
+            return changed
+
+        updated = self.storage.update(job_id, change)
+        if updated is not None and ended_here[-1]:
             self.runner.notify_ended(updated)
 
     def _owner_gone(self, record: JobRecord, t: int) -> bool:
