@@ -8,11 +8,13 @@ import contextlib
 import io
 import os
 import signal
+import time
 
 import httpx
 import numpy as np
 import pytest
 from plyfile import PlyData
+from redis.exceptions import RedisError
 
 from tests.service_fixtures import (
     ApiServer,
@@ -54,13 +56,13 @@ def shared(tmp_path_factory, model_path):
             for i in range(2)
         ]
         with running(ApiServer(api_settings), workers, [redis, moto]) as client:
-            yield api_settings, workers, client, root
+            yield api_settings, workers, client, root, redis
 
 
 def test_a_tiled_job_runs_on_two_workers_sharing_only_redis_and_the_store(shared, model_path):
     from mslcore import DetectConfig, detect
 
-    settings, workers, client, root = shared
+    settings, workers, client, root, _ = shared
     points = generated_part(90_000, seed=7)
     job_id = submit(client, points)
     storage = open_storage(settings)
@@ -122,7 +124,7 @@ def test_a_tiled_job_runs_on_two_workers_sharing_only_redis_and_the_store(shared
 def test_a_tiled_job_that_ended_leaves_no_local_copy_on_either_worker(shared):
     """The worker that assembles a job drops its copies; the other one, which planned it or
     ran some of its tiles, drops its own (input, plan, tiles' answers) once it sees it ended."""
-    settings, workers, client, root = shared
+    settings, workers, client, root, _ = shared
     storage = open_storage(settings)
     job_id = submit(client, generated_part(60_000, seed=11))
     job = wait_for_job(client, job_id, timeout=240)
@@ -136,4 +138,27 @@ def test_a_tiled_job_that_ended_leaves_no_local_copy_on_either_worker(shared):
     with contextlib.suppress(AssertionError):  # a few heartbeats
         wait_until(lambda: not any(f.exists() for f in folders), 15)
     assert copies_left() == []
+    assert all(w.process.poll() is None for w in workers)
+
+
+def test_a_worker_beats_again_once_redis_is_back(shared):
+    """Redis holds the heartbeats here: an outage must not stop them for good (``/readyz``
+    would then say no worker is ready, whatever the workers do). Last in the module: Redis
+    comes back empty."""
+    settings, workers, client, root, redis = shared
+    storage = open_storage(settings)
+    redis.stop()
+    try:
+        time.sleep(3 * settings.heartbeat_interval + 1)  # a few beats fail
+    finally:
+        redis.start()
+
+    def beating():
+        try:
+            pids = {w.get("pid") for w in storage.live_workers(2.0)}
+        except RedisError:  # this process' connection, until it reconnects
+            return False
+        return {w.process.pid for w in workers} <= pids
+
+    wait_until(beating, 30, interval=0.2, what="both workers' heartbeats")
     assert all(w.process.poll() is None for w in workers)

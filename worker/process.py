@@ -74,8 +74,8 @@ def run_worker(settings: Settings, concurrency: int | None = None, loglevel: str
             ready = warmed.value > 0
             try:
                 storage.write_heartbeat(node, {**info, "ready": ready})
-            except OSError:
-                pass
+            except Exception as exc:  # the disk, or Redis, away: the next beat tries again
+                log.warning("could not write the heartbeat: %s", exc)
             try:
                 storage.drop_ended_copies()
             except Exception as exc:  # the store or Redis away: next beat
