@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sqlite3
 import threading
 import time
 
@@ -165,3 +166,45 @@ def test_cancel_and_finish_race_whichever_comes_first_stands_and_states_are_the_
     with pytest.raises(ValueError):
         lifecycle.end(running(), "succeded", worker="host:1", now=now, settings=SETTINGS)
     assert JobState.SUCCEEDED in TERMINAL_STATES and JobState.RUNNING not in TERMINAL_STATES
+
+
+#: ``index.db`` as an earlier version wrote it: no ``callback_due`` column
+_EARLIER_INDEX = """
+CREATE TABLE jobs (
+    id TEXT PRIMARY KEY, owner TEXT, state TEXT NOT NULL, created_at REAL NOT NULL,
+    finished_at REAL, expires_at REAL
+);
+CREATE INDEX jobs_by_creation ON jobs (created_at, id);
+CREATE TABLE reservations (token TEXT PRIMARY KEY, at REAL NOT NULL);
+"""
+
+
+def test_the_index_keeps_the_due_callbacks_and_upgrades_an_earlier_versions_file(tmp_path):
+    storage = LocalStorage(tmp_path)
+    ids = [f"{i:032x}" for i in range(3)]
+    for job_id, url in zip(ids, ["http://h/a", "http://h/b", None], strict=True):
+        store(storage, running(id=job_id, callback_url=url))
+        storage.update(
+            job_id,
+            lambda r: lifecycle.end(
+                r, "succeeded", worker="host:1", now=time.time(), settings=SETTINGS
+            ),
+        )
+    assert sorted(storage.index.callbacks_due()) == ids[:2]  # the third has no callback
+    storage.update(ids[1], lambda r: r.model_copy(update={"callback_state": "delivered"}))
+    assert storage.index.callbacks_due() == [ids[0]]
+    rows = [tuple(index_row(r))[:6] for r in storage.read_many(ids)]
+
+    for name in ("index.db", "index.db-wal", "index.db-shm"):
+        (tmp_path / name).unlink(missing_ok=True)
+    with sqlite3.connect(tmp_path / "index.db") as old:
+        old.executescript(_EARLIER_INDEX)
+        old.executemany("INSERT INTO jobs VALUES (?, ?, ?, ?, ?, ?)", rows)
+    upgraded = LocalStorage(tmp_path)
+    assert upgraded.index.callbacks_due() == [ids[0]]
+    assert upgraded.index.counts() == {"succeeded": 3}
+    assert LocalStorage(tmp_path).index.callbacks_due() == [ids[0]]  # upgraded once, kept
+    upgraded.update(
+        ids[0], lambda r: r.model_copy(update={"callback_state": "failed after 6 attempts"})
+    )
+    assert upgraded.index.callbacks_due() == []

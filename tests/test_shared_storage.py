@@ -19,6 +19,7 @@ from redis.exceptions import RedisError
 from tests.service_fixtures import (
     ApiServer,
     MotoServer,
+    RedisServer,
     WorkerProcess,
     generated_part,
     ply_bytes,
@@ -162,3 +163,29 @@ def test_a_worker_beats_again_once_redis_is_back(shared):
 
     wait_until(beating, 30, interval=0.2, what="both workers' heartbeats")
     assert all(w.process.poll() is None for w in workers)
+
+
+def test_the_redis_index_keeps_the_due_callbacks_and_reads_an_earlier_versions_rows(tmp_path):
+    import redis as redis_client
+
+    from worker.index import IndexRow
+    from worker.shared_storage import RedisIndex
+
+    server = RedisServer(tmp_path)
+    server.start()
+    try:
+        client = redis_client.Redis.from_url(server.url)
+        index = RedisIndex(client, "t:")
+        due = IndexRow("a" * 32, None, "succeeded", 1.0, 2.0, 9.0, callback_due=True)
+        index.put(due)
+        index.put(IndexRow("b" * 32, None, "succeeded", 1.0, 2.0, 9.0))
+        assert index.callbacks_due() == ["a" * 32]
+        index.put(due._replace(callback_due=False))  # delivered
+        assert index.callbacks_due() == []
+        index.put(due)
+        index.remove(due.id)
+        assert index.callbacks_due() == []
+        client.set(f"t:row:{'c' * 32}", '["' + "c" * 32 + '", null, "failed", 1.0, 2.0, 9.0]')
+        assert index.row("c" * 32).callback_due is False  # a row an earlier version wrote
+    finally:
+        server.stop()

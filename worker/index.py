@@ -11,7 +11,13 @@ Consistency with the records, when any process may be killed between two writes:
   so the index never misses a job; a row whose record is gone is dropped when it is next met;
 - a state change writes the record, then the row, both under the record's lock; a row left behind
   by a kill is corrected by the next sweep (``JobIndex.unfinished`` lists the rows it re-reads);
-- a missing index file (a new or an older data directory) is rebuilt from the records once.
+- a missing index file (a new or an older data directory) is rebuilt from the records once; one
+  of an earlier version without the ``callback_due`` column gets it (``upgraded``: the storage
+  then marks the records whose callback is due, once).
+
+``callback_due`` marks the finished jobs whose callback is still to deliver, so the sweep re-queues
+a callback the broker lost by reading those rows alone (``JobIndex.callbacks_due``), not every
+finished job's record.
 
 Admission (``MSLNET_MAX_QUEUED``): ``reserve`` counts queued jobs plus unexpired reservations and
 adds one in a single write transaction, so concurrent uploads cannot all pass a nearly full queue;
@@ -44,7 +50,7 @@ RESERVATION_TTL = 3600.0
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
     id TEXT PRIMARY KEY, owner TEXT, state TEXT NOT NULL, created_at REAL NOT NULL,
-    finished_at REAL, expires_at REAL
+    finished_at REAL, expires_at REAL, callback_due INTEGER NOT NULL DEFAULT 0
 );
 DROP INDEX IF EXISTS jobs_by_owner;
 DROP INDEX IF EXISTS jobs_by_state;
@@ -52,8 +58,13 @@ CREATE INDEX IF NOT EXISTS jobs_by_creation ON jobs (created_at, id);
 CREATE INDEX IF NOT EXISTS jobs_by_owner_creation ON jobs (owner, created_at, id);
 CREATE INDEX IF NOT EXISTS jobs_by_state_creation ON jobs (state, created_at, id);
 CREATE INDEX IF NOT EXISTS jobs_by_finish ON jobs (finished_at);
+CREATE INDEX IF NOT EXISTS jobs_by_callback ON jobs (id) WHERE callback_due;
 CREATE TABLE IF NOT EXISTS reservations (token TEXT PRIMARY KEY, at REAL NOT NULL);
 """
+_INSERT = (
+    "INSERT OR REPLACE INTO jobs (id, owner, state, created_at, finished_at, expires_at,"
+    " callback_due) VALUES (?, ?, ?, ?, ?, ?, ?)"
+)
 
 
 class IndexRow(NamedTuple):
@@ -63,6 +74,8 @@ class IndexRow(NamedTuple):
     created_at: float
     finished_at: float | None
     expires_at: float | None
+    #: a finished job whose callback is still to deliver (``worker.states.callback_due``)
+    callback_due: bool = False
 
 
 class PageKey(NamedTuple):
@@ -83,17 +96,36 @@ class Page(NamedTuple):
     total: int
 
 
+def _row(values: tuple) -> IndexRow:
+    """An ``IndexRow`` from a ``SELECT *`` of ``jobs`` (SQLite gives the flag as 0 or 1)."""
+    return IndexRow(*values[:6], bool(values[6]))
+
+
 class JobIndex:
     """The index of one data directory. Safe to share between threads; reopened after a fork."""
 
     def __init__(self, path: Path | str) -> None:
         self.path = Path(path)
+        #: True when the file is new: the caller rebuilds it from the records
         self.created = not self.path.exists()
         self._lock = threading.Lock()
         self._connection: sqlite3.Connection | None = None
         self._pid = -1
+        #: True when this opening added ``callback_due`` to an earlier version's rows (all 0):
+        #: the caller marks the due ones (``put``)
+        self.upgraded = self._add_callback_column()
         with self._lock:
             self._db().executescript(_SCHEMA)  # its own transaction
+
+    def _add_callback_column(self) -> bool:
+        """Add ``callback_due`` to a ``jobs`` table without it; in one write transaction, so of
+        processes opening the same old file at once exactly one adds it (and says so)."""
+        with self._write() as db:
+            columns = [c[1] for c in db.execute("PRAGMA table_info(jobs)")]
+            if not columns or "callback_due" in columns:
+                return False
+            db.execute("ALTER TABLE jobs ADD COLUMN callback_due INTEGER NOT NULL DEFAULT 0")
+            return True
 
     def _db(self) -> sqlite3.Connection:
         if self._connection is None or self._pid != os.getpid():
@@ -126,7 +158,7 @@ class JobIndex:
     def put(self, row: IndexRow, *, reservation: str | None = None) -> None:
         """Insert or replace a job's row; a job created on a reservation takes its place."""
         with self._write() as db:
-            db.execute("INSERT OR REPLACE INTO jobs VALUES (?, ?, ?, ?, ?, ?)", tuple(row))
+            db.execute(_INSERT, tuple(row))
             if reservation is not None:
                 db.execute("DELETE FROM reservations WHERE token = ?", (reservation,))
 
@@ -138,9 +170,7 @@ class JobIndex:
         """Replace every job row by ``rows`` (the records' own fields)."""
         with self._write() as db:
             db.execute("DELETE FROM jobs")
-            db.executemany(
-                "INSERT OR REPLACE INTO jobs VALUES (?, ?, ?, ?, ?, ?)", map(tuple, rows)
-            )
+            db.executemany(_INSERT, map(tuple, rows))
 
     # -- questions -----------------------------------------------------------------------------
     def page(
@@ -185,7 +215,7 @@ class JobIndex:
         rows = self._read(
             f"SELECT * FROM jobs WHERE state IN {sql_list(LIVE_STATES)} ORDER BY created_at"
         )
-        return [IndexRow(*row) for row in rows]
+        return [_row(row) for row in rows]
 
     def due(self, now: float, purge_after: float) -> tuple[list[str], list[str]]:
         """(finished jobs past their expiry, expired jobs past ``purge_after`` more seconds)."""
@@ -198,6 +228,11 @@ class JobIndex:
             (JobState.EXPIRED, now - purge_after),
         )
         return [i for (i,) in expire], [i for (i,) in purge]
+
+    def callbacks_due(self) -> list[str]:
+        """Ids of the finished jobs whose callback is still to deliver (the sweep checks that
+        the broker holds each one's message)."""
+        return [i for (i,) in self._read("SELECT id FROM jobs WHERE callback_due")]
 
     def finished_since(self, since: float) -> list[str]:
         rows = self._read(

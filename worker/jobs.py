@@ -17,7 +17,7 @@ from pydantic import BaseModel, Field, create_model
 from mslcore.config import OPTIONS, OUTPUT_FORMATS, Option
 from mslcore.errors import Code
 from worker.index import IndexRow
-from worker.states import TERMINAL_STATES, JobState, TileState
+from worker.states import EXPIRABLE_STATES, TERMINAL_STATES, JobState, TileState, callback_due
 
 _JOB_ID = re.compile(r"^[0-9a-f]{32}$")
 
@@ -154,7 +154,8 @@ def valid_job_id(job_id: str) -> bool:
 
 
 def index_row(record: JobRecord) -> IndexRow:
-    """The fields of ``record`` the job index keeps."""
+    """The fields of ``record`` the job index keeps. A callback is due while the job is finished
+    and not yet expired (an expired job's callback would announce files already gone)."""
     return IndexRow(
         record.id,
         record.owner,
@@ -162,6 +163,9 @@ def index_row(record: JobRecord) -> IndexRow:
         record.created_at,
         record.finished_at,
         record.expires_at,
+        callback_due=bool(record.callback_url)
+        and record.state in EXPIRABLE_STATES
+        and callback_due(record.callback_state),
     )
 
 

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 from worker.jobs import FailureCode, JobError, JobRecord
 from worker.settings import Settings
-from worker.states import UNFINISHED_TILE_STATES, JobState, TileState
+from worker.states import UNFINISHED_TILE_STATES, CallbackState, JobState, TileState
 
 
 def _ended(
@@ -43,7 +43,7 @@ def _ended(
     if state == JobState.SUCCEEDED:
         record.progress, record.stage = 1.0, None
     if record.callback_url:
-        record.callback_state = "pending"
+        record.callback_state = CallbackState.PENDING
     return record
 
 

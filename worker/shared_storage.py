@@ -43,13 +43,13 @@ if n >= tonumber(ARGV[2]) then return 0 end
 redis.call('ZADD', KEYS[1], ARGV[3], ARGV[4])
 return 1
 """
-#: the states a job can expire from
 
 
 class RedisIndex:
     """``worker.index.JobIndex``'s questions, answered from sorted sets (score: creation time):
-    every job, per owner, per state, per owner and state; finish and expiry times; the
-    reservations of the queue's admission."""
+    every job, per owner, per state, per owner and state; finish and expiry times; the jobs whose
+    callback is due (``idx:callbacks``, by finish time); the reservations of the queue's
+    admission. A row written by an earlier version (no ``callback_due``) reads as not due."""
 
     def __init__(self, client, prefix: str) -> None:
         self.client, self.p = client, prefix
@@ -73,6 +73,7 @@ class RedisIndex:
                 pipe.zrem(key, job_id)
             pipe.zrem(f"{self.p}idx:finished", job_id)
             pipe.zrem(f"{self.p}idx:expires", job_id)
+            pipe.zrem(f"{self.p}idx:callbacks", job_id)
             pipe.delete(f"{self.p}row:{job_id}")
         if new is not None:
             for key in self._sets(new):
@@ -81,6 +82,8 @@ class RedisIndex:
                 pipe.zadd(f"{self.p}idx:finished", {job_id: new.finished_at})
             if new.expires_at is not None:
                 pipe.zadd(f"{self.p}idx:expires", {job_id: new.expires_at})
+            if new.callback_due:
+                pipe.zadd(f"{self.p}idx:callbacks", {job_id: new.finished_at or new.created_at})
             pipe.set(f"{self.p}row:{job_id}", json.dumps(list(new)))
 
     def row(self, job_id: str) -> IndexRow | None:
@@ -165,6 +168,9 @@ class RedisIndex:
             r.id for r in rows if r.state == JobState.EXPIRED and r.expires_at < now - purge_after
         ]
         return expire, purge
+
+    def callbacks_due(self) -> list[str]:
+        return [i.decode() for i in self.client.zrange(f"{self.p}idx:callbacks", 0, -1)]
 
     def finished_since(self, since: float) -> list[str]:
         rows = self._rows(self.client.zrangebyscore(f"{self.p}idx:finished", since, "+inf"))

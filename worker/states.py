@@ -49,3 +49,18 @@ LIVE_STATES = frozenset({JobState.QUEUED, JobState.RUNNING})
 def sql_list(states) -> str:
     """``states`` as an SQL list literal in a fixed order, e.g. ``('queued', 'running')``."""
     return "(" + ", ".join(f"'{s}'" for s in sorted(states)) + ")"
+
+
+class CallbackState(StrEnum):
+    """How a job's callback stands: a record's ``callback_state`` is one of these words, the
+    last two followed by why (``retrying (attempt 2: ...)``, ``failed after 6 attempts: ...``)."""
+
+    PENDING = "pending"  # the job ended; its delivery is queued
+    RETRYING = "retrying"  # an attempt failed; another is queued
+    DELIVERED = "delivered"
+    FAILED = "failed"  # no more attempts (a permanent answer, or the retries spent)
+
+
+def callback_due(state: str | None) -> bool:
+    """A callback still to deliver: ``pending`` or ``retrying ...``."""
+    return state is not None and state.startswith((CallbackState.PENDING, CallbackState.RETRYING))

@@ -114,6 +114,10 @@ class LocalStorage(Storage):
         self.index = JobIndex(self.root / "index.db")
         if self.index.created:
             self.index.rebuild(index_row(r) for r in self.scan())
+        elif self.index.upgraded:  # an earlier version's index: mark the callbacks still due
+            for row in map(index_row, self.scan()):
+                if row.callback_due:
+                    self.index.put(row)
 
     # -- files: the local path is the shared file itself (a volume every process sees), so
     # sharing is nothing; ``SharedStorage`` copies files to and from object storage instead ----

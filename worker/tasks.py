@@ -16,6 +16,7 @@ from worker.app import CALLBACK_TASK, DETECT_TASK, TILE_TASK
 from worker.jobs import JobRecord
 from worker.runner import JobRunner, worker_name
 from worker.settings import Settings
+from worker.states import CallbackState
 from worker.storage import Storage
 
 log = logging.getLogger("mslnet.worker")
@@ -84,11 +85,13 @@ def register_tasks(app: Celery, settings: Settings, storage: Storage) -> JobRunn
             attempt = self.request.retries + 1
             if exc.permanent or self.request.retries >= settings.callback_retries:
                 tries = f"{attempt} attempt{'s' if attempt > 1 else ''}"
-                _set_callback_state(storage, job_id, f"failed after {tries}: {exc}")
+                _set_callback_state(storage, job_id, f"{CallbackState.FAILED} after {tries}: {exc}")
                 return
-            _set_callback_state(storage, job_id, f"retrying (attempt {attempt}: {exc})")
+            _set_callback_state(
+                storage, job_id, f"{CallbackState.RETRYING} (attempt {attempt}: {exc})"
+            )
             raise self.retry(countdown=min(2.0**self.request.retries, 300.0), exc=exc) from exc
-        _set_callback_state(storage, job_id, "delivered")
+        _set_callback_state(storage, job_id, CallbackState.DELIVERED)
 
     return runner
 
