@@ -8,6 +8,10 @@
   or flushed, an API killed between recording and queueing) is queued again.
 - The same for each tile of a job split into tiles (``worker.tiled``): a silent tile, or one
   whose message is gone, is queued again.
+- A finished job's callback still due (``pending``, ``retrying ...``) whose message the broker no
+  longer holds (the broker down when the job ended, or restarted empty since) is queued again,
+  once it ended ``MSLNET_STALE_AFTER`` ago: the process that ends a job queues its callback
+  just after writing the record, so a younger one may still be on its way.
 
 Every change goes through ``worker.lifecycle`` under the record's lock, so a job that finished
 while the sweep looked is left as it finished. Work is proportional to the unfinished and due
@@ -22,7 +26,8 @@ import os
 import time
 
 from worker import lifecycle
-from worker.client import BrokerUnavailable, QueueClient
+from worker.client import BrokerUnavailable, QueueClient, callback_key
+from worker.index import IndexRow
 from worker.jobs import index_row
 from worker.settings import Settings
 from worker.states import JobState, TileState
@@ -40,13 +45,14 @@ def sweep(
     queue: QueueClient | None,
     now: float | None = None,
 ) -> dict[str, int]:
-    """One pass; returns how many jobs were expired, purged, requeued and ended as lost.
+    """One pass; returns how many jobs were expired, purged, requeued and ended as lost, and
+    how many callbacks were queued again.
 
     Without ``queue`` nothing is published: recovered jobs wait ``queued`` for the next sweep
     that has one.
     """
     now = time.time() if now is None else now
-    counts = {"expired": 0, "purged": 0, "requeued": 0, "lost": 0}
+    counts = {"expired": 0, "purged": 0, "requeued": 0, "lost": 0, "callbacks": 0}
     expire_ids, purge_ids = storage.index.due(now, settings.result_ttl)
     for job_id in expire_ids:
         record = storage.update(
@@ -64,7 +70,12 @@ def sweep(
         ):
             storage.delete(job_id)
             counts["purged"] += 1
-    _recover(settings, storage, queue, now, counts)
+    rows, callbacks = storage.index.unfinished(), storage.index.callbacks_due()
+    # what the broker holds is read before the records, so a job taken meanwhile reads running
+    # (and a callback delivered meanwhile reads delivered)
+    held = queue.held_jobs() if queue is not None and (rows or callbacks) else None
+    _recover(settings, storage, queue, held, now, rows, counts)
+    _recover_callbacks(settings, storage, queue, held, now, callbacks, counts)
     for entry in os.scandir(storage.uploads_dir):
         with contextlib.suppress(FileNotFoundError):
             if now - entry.stat().st_mtime > ABANDONED_UPLOAD_AGE:
@@ -79,12 +90,11 @@ def _recover(
     settings: Settings,
     storage: Storage,
     queue: QueueClient | None,
+    held: set[str] | None,
     now: float,
+    rows: list[IndexRow],
     counts: dict[str, int],
 ) -> None:
-    rows = storage.index.unfinished()
-    # what the broker holds is read before the records, so a job taken meanwhile reads running
-    held = queue.held_jobs() if queue is not None and rows else None
     for row in rows:
         record = storage.read(row.id)
         if record is None:
@@ -150,3 +160,39 @@ def _recover_tiles(
                 log.warning("could not requeue tile %d of job %s: %s", t, record.id, exc)
                 return
             counts["requeued"] += 1
+
+
+def _recover_callbacks(
+    settings: Settings,
+    storage: Storage,
+    queue: QueueClient | None,
+    held: set[str] | None,
+    now: float,
+    job_ids: list[str],
+    counts: dict[str, int],
+) -> None:
+    """Each due callback whose message the broker does not hold is queued again (see the
+    module docstring). Only a message really gone is queued again, so a second delivery stays
+    as rare as a delivery cut short (receivers get each callback at least once)."""
+    if queue is None or held is None:
+        return
+    for job_id in job_ids:
+        record = storage.read(job_id)
+        if record is None:
+            storage.index.remove(job_id)
+            continue
+        row = index_row(record)
+        if not row.callback_due:  # a process was killed between the record and its row
+            storage.index.put(row)
+            continue
+        if (
+            callback_key(job_id) in held
+            or now - (record.finished_at or now) <= settings.stale_after
+        ):
+            continue
+        try:
+            queue.submit_callback(job_id)
+        except BrokerUnavailable as exc:
+            log.warning("could not requeue the callback of job %s: %s", job_id, exc)
+            return
+        counts["callbacks"] += 1

@@ -409,7 +409,8 @@ class JobService:
     # -- changing ------------------------------------------------------------------------------
     def cancel(self, job_id: str, caller: Caller) -> JobRecord:
         """Cancel a job. One this ends at once (queued, or its tiles running) has its callback
-        queued here: no worker ends it, so none would queue it."""
+        queued here (no worker ends it, so none would queue it; the sweep queues it again if
+        the broker did not take it)."""
         self.get(job_id, caller)
         self.storage.request_cancel(job_id)
         ended_here = []
@@ -428,7 +429,11 @@ class JobService:
             try:
                 self.queue.submit_callback(job_id)
             except BrokerUnavailable as exc:
-                log.warning("could not queue the callback of cancelled job %s: %s", job_id, exc)
+                log.warning(
+                    "could not queue the callback of cancelled job %s (the sweep will): %s",
+                    job_id,
+                    exc,
+                )
         return record
 
     def delete(self, job_id: str, caller: Caller) -> None:

@@ -11,10 +11,13 @@ import subprocess
 import sys
 import threading
 import time
+from http.server import BaseHTTPRequestHandler, HTTPServer
 
 import httpx
 import pytest
+import redis as redis_client
 
+from service import housekeeping
 from tests.service_fixtures import (
     REPO,
     ApiServer,
@@ -38,7 +41,13 @@ from worker.storage import LocalStorage
 @pytest.fixture(scope="module")
 def recovery(tmp_path_factory, model_path):
     root = tmp_path_factory.mktemp("recovery")
-    options = quick_recovery(model_path, queue="recovery", stale_after=3, publish_timeout=1.0)
+    options = quick_recovery(
+        model_path,
+        queue="recovery",
+        stale_after=3,
+        publish_timeout=1.0,
+        callback_allowed_hosts=["127.0.0.1"],
+    )
     redis, settings = redis_settings(root, **options)
     api = ApiServer(settings)
     with running(api, servers=[redis]) as client:
@@ -91,6 +100,108 @@ def test_jobs_queued_when_redis_restarts_empty_all_finish(recovery):
         jobs = [wait_for_job(client, job_id, timeout=120) for job_id in ids]
     assert [j["state"] for j in jobs] == ["succeeded"] * 3, jobs
     assert all(j["attempts"] == 1 for j in jobs)
+
+
+class _Hook(BaseHTTPRequestHandler):
+    """A callback receiver that answers 204 and counts the POSTs per path."""
+
+    hits: dict = {}
+
+    def do_POST(self):  # noqa: N802
+        self.rfile.read(int(self.headers["Content-Length"]))
+        type(self).hits[self.path] = type(self).hits.get(self.path, 0) + 1
+        self.send_response(204)
+        self.end_headers()
+
+    def log_message(self, *args):
+        pass
+
+
+@contextlib.contextmanager
+def _receiver():
+    _Hook.hits = {}
+    server = HTTPServer(("127.0.0.1", 0), _Hook)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        yield f"http://127.0.0.1:{server.server_port}"
+    finally:
+        server.shutdown()
+
+
+def test_a_job_that_ends_while_redis_is_down_calls_back_once_redis_is_back(recovery):
+    settings, redis, _, client, root = recovery
+    storage = LocalStorage(settings.data_dir)
+    with _receiver() as hook, _worker(settings, root / "w-callback.log") as worker:
+        response = client.post(
+            "/v1/jobs",
+            files={"file": ("scan.ply", ply_bytes(cube_points(60_000, seed=33)))},
+            data={"callback_url": f"{hook}/ended"},
+        )
+        assert response.status_code == 202, response.text
+        job_id = response.json()["id"]
+        wait_until(
+            lambda: (r := storage.read(job_id)) and r.state == "running" and r.stage != "read",
+            60,
+            what="the job to run",
+        )
+        with worker.frozen(storage.job_dir(job_id) / "job.lock"):
+            redis.stop()  # the job ends while the broker is down: its callback is not queued
+        ended = wait_until(
+            lambda: (r := storage.read(job_id)) and r.finished and r, 60, what="the job to end"
+        )
+        assert ended.state == "succeeded" and ended.callback_state == "pending", ended
+        wait_until(
+            lambda: f"could not queue the callback of job {job_id}" in worker.log_tail(100_000),
+            30,
+            interval=0.2,
+            what="the worker to give up queueing the callback",
+        )
+        redis.start()  # empty: no message of the job, nor of its callback
+        wait_until(
+            lambda: storage.read(job_id).callback_state == "delivered",
+            40,
+            interval=0.2,
+            what=f"the callback to be delivered\n{worker.log_tail()}",
+        )
+        time.sleep(1.5)  # one more sweep: the callback, delivered, is not queued again
+    assert _Hook.hits == {"/ended": 1}
+    assert storage.index.callbacks_due() == []
+
+
+def test_the_sweep_queues_a_callback_again_only_when_the_broker_lost_it(recovery, tmp_path):
+    settings, redis, _, _, _ = recovery
+    quiet = settings.model_copy(update={"queue": "unconsumed-callbacks"})  # no worker takes it
+    storage, queue = LocalStorage(tmp_path), QueueClient(quiet)
+    broker = redis_client.Redis.from_url(redis.url)
+    now = time.time()
+    upload = storage.new_upload_path()
+    upload.write_bytes(b"ply\n")
+    record = JobRecord(
+        id=new_job_id(),
+        state="succeeded",
+        created_at=now - 30,
+        finished_at=now - 10,
+        expires_at=now + 3600,
+        input_format="ply",
+        input_filename="a.ply",
+        callback_url="http://127.0.0.1:9/hook",
+        callback_state="pending",
+    )
+    storage.create(record, upload)
+    assert storage.index.callbacks_due() == [record.id]
+    queue.submit_callback(record.id)  # as the worker that ended it did
+    assert f"callback:{record.id}" in queue.held_jobs()
+    assert housekeeping.sweep(quiet, storage, queue, now=now)["callbacks"] == 0
+    assert broker.llen(quiet.queue) == 1  # held: no duplicate
+    broker.delete(quiet.queue)  # the broker lost it (a restart without persistence, a flush)
+    young = record.finished_at + quiet.stale_after / 2  # its ender may still be queueing it
+    assert housekeeping.sweep(quiet, storage, queue, now=young)["callbacks"] == 0
+    assert housekeeping.sweep(quiet, storage, queue, now=now)["callbacks"] == 1
+    assert housekeeping.sweep(quiet, storage, queue, now=now)["callbacks"] == 0
+    assert broker.llen(quiet.queue) == 1
+    storage.update(record.id, lambda r: r.model_copy(update={"callback_state": "delivered"}))
+    assert storage.index.callbacks_due() == []
+    broker.delete(quiet.queue)
 
 
 def test_the_hard_time_limit_reads_timeout(recovery):

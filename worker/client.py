@@ -33,19 +33,27 @@ REDIS_SCHEMES = ("redis://", "rediss://", "redis+socket://", "unix://")
 _PRIORITY_SEPARATOR, _PRIORITY_STEPS, _UNACKED_KEY = "\x06\x16", (3, 6, 9), "unacked"
 
 
+def callback_key(job_id: str) -> str:
+    """How ``held_jobs`` names the callback task of ``job_id``."""
+    return f"callback:{job_id}"
+
+
 def _task_key(payload) -> str | None:
     """What a kombu message payload (dict or JSON) asks for: ``<job id>`` for a detection task,
-    ``<job id>:<tile>`` for a tile task, None for anything else."""
+    ``<job id>:<tile>`` for a tile task, ``callback:<job id>`` for a callback (a retry's message
+    too), None for anything else."""
     try:
         if isinstance(payload, (bytes, str)):
             payload = json.loads(payload)
         task = payload.get("headers", {}).get("task")
-        if task not in (DETECT_TASK, TILE_TASK):
+        if task not in (DETECT_TASK, TILE_TASK, CALLBACK_TASK):
             return None
         body = payload["body"]
         if payload.get("properties", {}).get("body_encoding") == "base64":
             body = base64.b64decode(body)
         args = json.loads(body)[0]
+        if task == CALLBACK_TASK:
+            return callback_key(str(args[0]))
         return str(args[0]) if task == DETECT_TASK else f"{args[0]}:{int(args[1])}"
     except (ValueError, KeyError, IndexError, TypeError, AttributeError):
         return None
@@ -98,6 +106,8 @@ class QueueClient:
         self._send(TILE_TASK, [job_id, tile])
 
     def submit_callback(self, job_id: str, countdown: float | None = None) -> None:
+        """Queue the delivery of an ended job's callback (the API's cancel, the sweep's
+        recovery)."""
         self._send(CALLBACK_TASK, [job_id], countdown)
 
     def _redis(self, timeout: float):
@@ -108,10 +118,11 @@ class QueueClient:
 
     def held_jobs(self) -> set[str] | None:
         """The tasks whose message the broker holds (waiting, or delivered and not yet
-        acknowledged): job ids, and ``<job id>:<tile>`` for tiles; None when it cannot tell
-        (unreachable, or an unknown transport).
+        acknowledged): job ids, ``<job id>:<tile>`` for tiles and ``callback_key(<job id>)``
+        for callbacks; None when it cannot tell (unreachable, or an unknown transport).
 
-        The sweep queues a ``queued`` job (or tile) again when its message is not among them.
+        The sweep queues a ``queued`` job (or tile), or a due callback, again when its message
+        is not among them.
         """
         url = self.settings.require_broker()
         try:

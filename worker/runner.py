@@ -175,7 +175,7 @@ class JobRunner:
         if record.callback_url and self.notify is not None:
             try:
                 self.notify(record.id)
-            except Exception:  # the job's outcome stands even when the callback can't be queued
+            except Exception:  # the job's outcome stands; the API's sweep queues it again
                 log.exception("could not queue the callback of job %s", record.id)
 
     # -- running -------------------------------------------------------------------------------
