@@ -33,6 +33,7 @@ from worker.jobs import JobParameters, JobRecord, new_job_id, valid_job_id
 from worker.settings import Settings
 from worker.states import JobState
 from worker.storage import Storage
+from worker.tiled import drop_work
 
 log = logging.getLogger("mslnet.service")
 
@@ -410,7 +411,8 @@ class JobService:
     def cancel(self, job_id: str, caller: Caller) -> JobRecord:
         """Cancel a job. One this ends at once (queued, or its tiles running) has its callback
         queued here (no worker ends it, so none would queue it; the sweep queues it again if
-        the broker did not take it)."""
+        the broker did not take it) and its work files dropped here (a tile task may never
+        come to tidy them: the broker may have lost the tiles' messages)."""
         self.get(job_id, caller)
         self.storage.request_cancel(job_id)
         ended_here = []
@@ -425,6 +427,8 @@ class JobService:
             raise not_found(job_id)
         if record.finished and not record.cancel_requested:
             raise ApiError(ApiCode.ALREADY_FINISHED, f"job {job_id} has already {record.state}")
+        if ended_here[-1] and record.tiles is not None:
+            drop_work(self.storage, job_id)
         if ended_here[-1] and record.callback_url:
             try:
                 self.queue.submit_callback(job_id)

@@ -29,7 +29,9 @@ from tests.service_fixtures import (
 from worker.blobs import LocalBlobs
 from worker.client import QueueClient
 from worker.index import IndexRow, JobIndex, PageKey
+from worker.jobs import TileProgress, TileRun
 from worker.settings import Settings
+from worker.states import JobState
 from worker.storage import LocalStorage
 
 with warnings.catch_warnings():  # Starlette's note that its TestClient will move to httpx2
@@ -363,3 +365,21 @@ def test_a_cursor_holds_its_key_exactly():
     cursor = encode_cursor(key)
     assert "=" not in cursor and cursor.isascii()
     assert json.loads(base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4))) == list(key)
+
+
+def test_a_cancel_that_ends_a_tiled_job_drops_its_work_files(client, storage):
+    """No tile task may come to tidy them: the broker may have lost the tiles' messages."""
+    job_id = submit(client)["id"]
+
+    def tiles_running(record):
+        record.state, record.stage, record.worker = JobState.RUNNING, "tiles", None
+        record.tiles = TileProgress(total=2, runs=[TileRun(), TileRun()])
+        return record
+
+    storage.update(job_id, tiles_running)
+    work = storage.key(job_id, "work/tile-0.npz")
+    storage.local(work).parent.mkdir(parents=True, exist_ok=True)
+    storage.local(work).write_bytes(b"a tile's answers")
+    storage.share(work)
+    assert client.post(f"/v1/jobs/{job_id}/cancel").json()["state"] == "cancelled"
+    assert not storage.has(work) and not storage.local(work).exists()
