@@ -13,6 +13,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mslcore.tiles import index_type
+
 __all__ = ["Copies", "find_copies", "point_keys"]
 
 _C1, _C2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
@@ -63,8 +65,12 @@ def point_keys(points: np.ndarray) -> np.ndarray:
 class Copies(NamedTuple):
     """Which points repeat another.
 
-    firsts : (m,) int64, ascending, the first point (in input order) at each distinct location.
-    of : (n,) int64, per point the position in ``firsts`` of its location's first point.
+    firsts : (m,) ascending, the first point (in input order) at each distinct location.
+    of : (n,) per point the position in ``firsts`` of its location's first point.
+
+    Both int32 below 2**31 points (``tiles.index_type``): they live as long as the cloud's
+    answers, 8 bytes a point then, where a handful of copies (a scan quantized on its file's
+    grid holds some) would otherwise cost 16.
     """
 
     firsts: np.ndarray
@@ -94,4 +100,5 @@ def find_copies(points: np.ndarray) -> Copies | None:
     firsts = np.flatnonzero(first == np.arange(n))
     if len(firsts) == n:
         return None
-    return Copies(firsts, np.searchsorted(firsts, first))
+    rows = index_type(n)
+    return Copies(firsts.astype(rows), np.searchsorted(firsts, first).astype(rows))

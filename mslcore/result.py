@@ -81,7 +81,9 @@ class Detection:
             sharpness=self.sharpness[of],
             labels=self.labels[of],
             outliers=None if self.outliers is None else self.outliers[of],
-            kept_indices=None if self.kept_indices is None else firsts[self.kept_indices],
+            kept_indices=None
+            if self.kept_indices is None
+            else firsts[self.kept_indices].astype(np.int64),
             n_copies=len(points) - len(firsts),
         )
 
