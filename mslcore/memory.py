@@ -9,7 +9,9 @@ it" and "Coordinates at the precision they came in"): a cloud described whole pe
 ``WHOLE_BASE + WHOLE_PER_POINT * n`` bytes (measured: 0.6 GiB at 100k points, 1.4 GiB at 1M), a
 tiled one above a whole tile's peak plus ``CLOUD_PER_POINT`` bytes for each point of the cloud
 (float32 coordinates, as PLY and LAS/LAZ are held: 1.9 GiB at 10M, 2.3 GiB at 20M, 5.1 GiB at
-100M, 2.9 GiB at 20M in and out of LAZ; float64 ones peak higher: 3.3 GiB at 20M from NPY). What is left is the least of the
+100M, 2.8 GiB at 20M in and out of LAZ; float64 ones peak higher: 3.3 GiB at 20M from NPY). A
+cloud with exact copies (a LAS scan rounded onto its grid holds a few) needs 20 bytes a point
+more, unknown before it is read: at 300M points such a scan peaked at 22.7 GiB. What is left is the least of the
 system's available memory and, in a container, its cgroup's limit less what the cgroup holds
 that it cannot give back. So a refusal means the run would not fit.
 """

@@ -22,10 +22,14 @@ MEASURED = [
     (20_000_000, 1_000_000, 2_356),
     (100_000_000, 1_000_000, 5_246),
 ]
-#: LAZ in and out (coordinates held as float32 offsets, "LAS/LAZ coordinates as float32
-#: offsets") and float64 coordinates (a 20M-point NPY, PLY out) peak higher: the bound stays
-#: under them too
-MEASURED_LAZ_AND_FLOAT64 = [(20_000_000, 1_000_000, 2_919), (20_000_000, 1_000_000, 3_408)]
+#: LAZ in and out (coordinates held as float32 offsets, with a few exact copies: "Three hundred
+#: million points"), a 300M-point LAS (before the copies' maps were int32) and float64
+#: coordinates (a 20M-point NPY, PLY out) peak higher: the bound stays under them too
+MEASURED_LAZ_AND_FLOAT64 = [
+    (20_000_000, 1_000_000, 2_779),
+    (300_000_000, 1_000_000, 22_688),
+    (20_000_000, 1_000_000, 3_408),
+]
 
 
 @pytest.mark.parametrize("n, tile, peak_mib", MEASURED)
