@@ -2,8 +2,9 @@
 
 Reading fills the coordinates (and normals) chunk by chunk, as float32 offsets on the file's
 grid where they fit (``mslcore.io.cloud.LocalFrame``: 12 bytes a point, the file's values
-given back exactly), else float64, and keeps only the header and the file's path (``LasSource``); the other dimensions are read from the file when an output asks
-for them (``LasDimensions``). Writing streams the input's records from that file again, chunk
+given back exactly), else float64, and keeps only the header and the file's path
+(``LasSource``); the other dimensions are read from the file when an output asks for them
+(``LasDimensions``). Writing streams the input's records from that file again, chunk
 by chunk, keeping its point format, scale, offset and every dimension, adding ``sharpness``
 and ``outlier`` as extra bytes and classifying sharp points and outliers. So no copy of the
 records is held through detection: a cloud costs its coordinates. The header is checked
