@@ -157,19 +157,9 @@ def test_a_tiled_job_that_ends_in_its_assembly_leaves_no_work_files(
 def test_a_tile_that_fails_still_queues_the_callback_when_its_work_files_cannot_go(
     tmp_path, monkeypatch
 ):
-    storage = LocalStorage(tmp_path / "data")
-    notified = []
-    runner = JobRunner(Settings(data_dir=tmp_path / "data"), storage, notify=notified.append)
+    storage, runner, notified = _notifying_runner(tmp_path)
     tiles = TileProgress(total=2, runs=[TileRun(state=TileState.RUNNING), TileRun()])
-    record = new_job(
-        storage,
-        tmp_path,
-        1_000,
-        state=JobState.RUNNING,
-        stage="tiles",
-        tiles=tiles,
-        callback_url="http://hooks.example/done",
-    )
+    record = _tiled_job(storage, tmp_path, tiles)
 
     def store_down(job_id: str) -> None:
         raise OSError("s3://scans/: cannot delete 'work/': cannot connect to the endpoint")
@@ -183,17 +173,9 @@ def test_a_tile_that_fails_still_queues_the_callback_when_its_work_files_cannot_
 
 
 def test_tiles_failing_or_stopping_after_their_job_ended_queue_no_second_callback(tmp_path):
-    storage = LocalStorage(tmp_path / "data")
-    notified = []
-    runner = JobRunner(Settings(data_dir=tmp_path / "data"), storage, notify=notified.append)
-    record = new_job(
-        storage,
-        tmp_path,
-        1_000,
-        state=JobState.RUNNING,
-        stage="tiles",
-        tiles=TileProgress(total=3, runs=[TileRun(), TileRun(), TileRun()]),
-        callback_url="http://hooks.example/done",
+    storage, runner, notified = _notifying_runner(tmp_path)
+    record = _tiled_job(
+        storage, tmp_path, TileProgress(total=3, runs=[TileRun() for _ in range(3)])
     )
     runner.tiled.run_tile(record.id, 0, "worker@a")  # no plan: tile 0 fails, the job with it
     assert notified == [record.id]
@@ -227,3 +209,24 @@ def test_a_callback_url_with_blanks_or_control_characters_is_refused(url):
     )
     with pytest.raises(callbacks.DeliveryError):  # never an unexpected error in the task
         callbacks.deliver(record, Settings(callback_allowed_hosts=["hooks.example"]))
+
+
+def _notifying_runner(tmp_path):
+    """A local store, a runner on it, and the list of job ids whose callback it queued."""
+    storage = LocalStorage(tmp_path / "data")
+    notified = []
+    runner = JobRunner(Settings(data_dir=tmp_path / "data"), storage, notify=notified.append)
+    return storage, runner, notified
+
+
+def _tiled_job(storage, tmp_path, tiles: TileProgress):
+    """A running 1,000-point job in its tiles stage, with a callback."""
+    return new_job(
+        storage,
+        tmp_path,
+        1_000,
+        state=JobState.RUNNING,
+        stage="tiles",
+        tiles=tiles,
+        callback_url="http://hooks.example/done",
+    )

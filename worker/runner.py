@@ -306,7 +306,7 @@ class JobRunner:
             detection = detect(
                 cloud.points, cloud.normals, config=self.config_for(record), progress=progress
             )
-            detection.origin = cloud.origin
+        detection.origin = cloud.origin  # its curves in the file's coordinates
         progress("write", 0.0)
         start = time.perf_counter()
         formats = list(RESULT_FORMATS_ALWAYS)

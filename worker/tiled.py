@@ -383,7 +383,6 @@ class TiledJobs:
         detection = finish_detection(points, scores, scoring)
         if copies is not None:
             detection = detection.for_copies(cloud.points, copies.firsts, copies.of)
-        detection.origin = cloud.origin
         planner = {f"planner_{stage}": s for stage, s in record.timings.items()}
         detection.timings = {**planner, **assembly.timings, **detection.timings}
         return cloud, detection, read_s
