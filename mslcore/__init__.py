@@ -10,11 +10,11 @@ from mslcore.result import Detection
 __version__ = "0.1.0"
 
 
-def detect(points, normals=None, config=None, progress=None) -> Detection:
+def detect(points, normals=None, config=None, progress=None, *, in_place=False) -> Detection:
     """Label every point of a cloud as sharp or not (see ``mslcore.pipeline.detect``)."""
     from mslcore.pipeline import detect as _detect
 
-    return _detect(points, normals=normals, config=config, progress=progress)
+    return _detect(points, normals=normals, config=config, progress=progress, in_place=in_place)
 
 
 def trace_curves(points, detection, **options):

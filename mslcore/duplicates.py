@@ -4,18 +4,22 @@ Merged scans and re-exported files often hold a point twice or more (LAStools sh
 ``lasduplicate`` for it). No neighbourhood the network learned from holds a copy: on a 50k-point
 part with every point doubled, F1 fell from 0.941 to 0.115, and with eight copies to 0.000, a
 quarter of the points flagged as strays. So ``detect`` describes the distinct points only and
-gives every copy its first copy's answer.
+gives every copy its first copy's answer. ``first_rows`` hands the pipeline those distinct
+points, as a copy or, for a cloud the caller owns, gathered in place and put back afterwards.
 """
 
 from __future__ import annotations
 
+import mmap
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import NamedTuple
 
 import numpy as np
 
 from mslcore.tiles import index_type
 
-__all__ = ["Copies", "find_copies", "point_keys"]
+__all__ = ["Copies", "find_copies", "first_rows", "point_keys"]
 
 _C1, _C2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
 
@@ -102,3 +106,55 @@ def find_copies(points: np.ndarray) -> Copies | None:
         return None
     rows = index_type(n)
     return Copies(firsts.astype(rows), np.searchsorted(firsts, first).astype(rows))
+
+
+@contextmanager
+def first_rows(
+    array: np.ndarray, copies: Copies, *, in_place: bool = False
+) -> Iterator[np.ndarray]:
+    """The rows ``array[copies.firsts]`` (m, ...), for the length of a ``with`` block.
+
+    array : (n, ...) the cloud's coordinates ``copies`` was found in (``find_copies``).
+    in_place : gather the rows into ``array``'s own first m rows rather than a copy, and put
+        every row back, bit for bit, when the block ends, whether or not it raised (each row
+        that repeats another equals it, so the distinct rows and ``copies.of`` give all of
+        them). It saves a copy of the cloud (12 bytes a float32 point) through the whole run,
+        for a caller that owns ``array``: no one else may read it meanwhile. An array that is
+        read-only, not C-contiguous or backed by a file (a memory map, which would write the
+        file) is copied however this is set.
+    """
+    if not (in_place and _gatherable(array)):
+        yield array[copies.firsts]
+        return
+    m = len(copies.firsts)
+    buffer = np.empty((min(_CHUNK, len(array)), *array.shape[1:]), dtype=array.dtype)
+    gathered = 0  # rows 0..gathered hold distinct rows 0..gathered
+    try:
+        for begin in range(0, m, len(buffer)):  # forwards: firsts[i] >= i, read before written
+            end = min(begin + len(buffer), m)
+            _copy_rows(array, copies.firsts[begin:end], begin, buffer)
+            gathered = end
+        yield array[:m]
+    finally:  # backwards: of[i] <= i, and the rows before a chunk are still distinct ones
+        for end in range(len(array) if gathered == m else gathered, 0, -len(buffer)):
+            begin = max(0, end - len(buffer))
+            _copy_rows(array, copies.of[begin:end], begin, buffer)
+
+
+def _gatherable(array: np.ndarray) -> bool:
+    """Whether ``array`` may be moved about in place: writable, C-contiguous, in memory."""
+    if not (array.flags.writeable and array.flags.c_contiguous):
+        return False
+    base = array
+    while base is not None:
+        if isinstance(base, (np.memmap, mmap.mmap)):
+            return False
+        base = getattr(base, "base", None)
+    return True
+
+
+def _copy_rows(array: np.ndarray, source: np.ndarray, begin: int, buffer: np.ndarray) -> None:
+    """``array[begin:begin + len(source)] = array[source]`` through ``buffer`` (no allocation)."""
+    rows = buffer[: len(source)]
+    np.take(array, source, axis=0, out=rows, mode="clip")  # "clip": unbuffered, rows are valid
+    array[begin : begin + len(source)] = rows

@@ -19,6 +19,7 @@ the other points are described as a cloud without the outliers would be.
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from mslcore.config import FEATURE_FIELDS, DetectConfig
-from mslcore.duplicates import find_copies
+from mslcore.duplicates import find_copies, first_rows
 from mslcore.errors import ErrorCode, InputError
 from mslcore.features import (
     CloudScale,
@@ -281,14 +282,20 @@ def screen_whole(
     return outliers, frame
 
 
-def distinct_points(points: np.ndarray, normals: np.ndarray | None, config: DetectConfig):
-    """(points, normals, copies): the points at distinct locations, their first copies' rows
-    in input order (``duplicates.find_copies``), and the ``Copies``; the arrays themselves and
-    None when every point is distinct. Raises ``InputError`` (too_few_points) when too few of
-    them are distinct for the largest neighbourhood of ``config``."""
+@contextmanager
+def distinct_points(
+    points: np.ndarray, normals: np.ndarray | None, config: DetectConfig, *, in_place=False
+):
+    """For a ``with`` block, (points, normals, copies): the points at distinct locations, their
+    first copies' rows in input order (``duplicates.find_copies``), and the ``Copies``; the
+    arrays themselves and None when every point is distinct. ``in_place``: the distinct points
+    are gathered in ``points`` itself and put back when the block ends
+    (``duplicates.first_rows``). Raises ``InputError`` (too_few_points) when too few of them
+    are distinct for the largest neighbourhood of ``config``."""
     copies = find_copies(points)
     if copies is None:
-        return points, normals, None
+        yield points, normals, None
+        return
     if len(copies.firsts) <= max(config.scales):
         raise InputError(
             f"need more than {max(config.scales)} distinct points (the largest neighbourhood), "
@@ -296,7 +303,8 @@ def distinct_points(points: np.ndarray, normals: np.ndarray | None, config: Dete
             "copies of them",
             ErrorCode.TOO_FEW_POINTS,
         )
-    return *_subset(points, normals, copies.firsts), copies
+    with first_rows(points, copies, in_place=in_place) as distinct:
+        yield distinct, None if normals is None else normals[copies.firsts], copies
 
 
 def inliers_of(outliers: np.ndarray | None) -> np.ndarray | None:
@@ -312,6 +320,8 @@ def detect(
     config: DetectConfig | None = None,
     progress: Progress | None = None,
     model=None,
+    *,
+    in_place: bool = False,
 ) -> Detection:
     """Probability and label of lying on a sharp edge, for every input point in input order.
 
@@ -323,6 +333,10 @@ def detect(
     progress : called as progress(stage, fraction of that stage), stages from ``STAGES``; an
         exception it raises aborts the run (the worker cancels jobs that way).
     model : a ``LoadedModel``; the shipped default (or ``config.model_path``) when None.
+    in_place : for a caller that owns ``points`` (nothing else reads them while this runs): a
+        cloud with exact copies is described from its distinct points gathered in ``points``
+        itself, which holds every row again, bit for bit, when this returns or raises
+        (``duplicates.first_rows``), rather than from a copy of them (12 bytes a float32 point).
 
     At full resolution (``config.target_points`` None, the default) every point is answered
     where it lies (by the network, or 0 where its neighbourhood is flat: ``mslcore.flatness``);
@@ -331,9 +345,11 @@ def detect(
     described once and take its answer (``mslcore.duplicates``).
     """
     points, normals, config, model = prepare(points, normals, config, model)
-    distinct, distinct_normals, copies = distinct_points(points, normals, config)
-    if copies is not None:  # the distinct points described, every copy given its answer
-        answer = detect(distinct, distinct_normals, config, progress, model)
+    with distinct_points(points, normals, config, in_place=in_place) as found:
+        distinct, distinct_normals, copies = found
+        if copies is not None:  # the distinct points described, every copy given its answer
+            answer = detect(distinct, distinct_normals, config, progress, model)
+    if copies is not None:
         return answer.for_copies(points, copies.firsts, copies.of)
     scoring = scoring_for(config, model)
     stages = _Stages(progress)
@@ -431,9 +447,9 @@ def detect_bands(
     cloud is described whole (evaluation clouds are small; labels at any threshold need the
     whole graph) at full resolution unless ``config.target_points`` asks for a preview."""
     points, normals, config, model = prepare(points, normals, config, model)
-    distinct, distinct_normals, copies = distinct_points(points, normals, config)
-    if copies is not None:  # as in ``detect``: each copy read at its first copy's row
-        return detect_bands(distinct, distinct_normals, config, model).for_copies(copies.of)
+    with distinct_points(points, normals, config) as (distinct, distinct_normals, copies):
+        if copies is not None:  # as in ``detect``: each copy read at its first copy's row
+            return detect_bands(distinct, distinct_normals, config, model).for_copies(copies.of)
     bands = ("standard", "thin") if model.has_thin else ("standard",)
     outliers, frame = screen_whole(points, config, whole=_preview_free(len(points), config))
     inliers = inliers_of(outliers)
@@ -512,7 +528,9 @@ def detect_file(
     start = time.perf_counter()
     cloud = io.read_cloud(input_path, mesh_sampling=mesh_sampling)
     read_s = time.perf_counter() - start
-    result = detect(cloud.points, cloud.normals, config=config, progress=progress, model=model)
+    result = detect(
+        cloud.points, cloud.normals, config=config, progress=progress, model=model, in_place=True
+    )
     result.timings = {"read": read_s, **result.timings}
     result.origin = cloud.origin
     if output_path is not None:

@@ -235,6 +235,81 @@ def test_exact_copies_are_described_once_and_each_answered_as_its_first(cloud, d
     np.testing.assert_array_equal(labels[n:], labels[:n][::-1])
 
 
+def test_a_cloud_described_in_place_is_given_back_bit_for_bit(cloud, detection):
+    """``detect(in_place=True)`` gathers the distinct points in the caller's array: the same
+    answers as from a copy of them, and every row back as it was (``-0.0`` and ``0.0`` kept
+    apart, a float32 cloud as float32), also when the run raises inside."""
+    points = cloud.points.astype(np.float32)
+    points[0, 0] = 0.0
+    merged = np.vstack([points, points[::3], points[:5]])  # row 0 thrice
+    merged[len(points), 0] = -0.0  # not a copy of row 0 any more
+    given = merged.copy()
+    answer = detect(merged, in_place=True)
+    assert np.array_equal(merged.view(np.uint32), given.view(np.uint32))
+    from_copy = detect(given)
+    for name in ("sharpness", "labels", "normals"):
+        np.testing.assert_array_equal(getattr(answer, name), getattr(from_copy, name))
+    assert answer.points is merged and answer.n_copies == len(points[::3]) + 5 - 1
+
+    def cancel(stage, fraction):
+        if stage == "descriptors":
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        detect(merged, progress=cancel, in_place=True)
+    assert np.array_equal(merged.view(np.uint32), given.view(np.uint32))
+
+
+def test_first_rows_puts_every_row_back_from_wherever_it_stopped(tmp_path, monkeypatch):
+    """A chunk at a time (chunks of 7 rows here): gathered whole, or interrupted after any
+    chunk, the array is given back bit for bit; a read-only array or a memory map (which
+    would write its file) is copied and left alone."""
+    from mslcore import duplicates
+    from mslcore.duplicates import find_copies, first_rows
+
+    monkeypatch.setattr(duplicates, "_CHUNK", 7)
+    rng = np.random.default_rng(1)
+    spots = rng.random((40, 3))
+    points = spots[rng.integers(0, 40, 100)]  # every row a copy of one of 40
+    copies = find_copies(points)
+    given = points.copy()
+    with first_rows(points, copies, in_place=True) as distinct:
+        assert np.shares_memory(distinct, points)
+        np.testing.assert_array_equal(distinct, given[copies.firsts])
+    np.testing.assert_array_equal(points, given)
+    copy_rows, calls = duplicates._copy_rows, []
+
+    def fails_at(n):
+        def copy_rows(*args):
+            calls.append(1)
+            if len(calls) == n:
+                raise MemoryError
+            copy_rows_(*args)
+
+        return copy_rows
+
+    copy_rows_ = copy_rows
+    for n in range(1, 7):  # the gathering takes 6 chunks: stopped in each
+        calls.clear()
+        monkeypatch.setattr(duplicates, "_copy_rows", fails_at(n))
+        with pytest.raises(MemoryError), first_rows(points, copies, in_place=True):
+            pass
+        np.testing.assert_array_equal(points, given)
+    monkeypatch.setattr(duplicates, "_copy_rows", copy_rows)
+    with pytest.raises(MemoryError), first_rows(points, copies, in_place=True):
+        raise MemoryError  # or after it, in the block
+    np.testing.assert_array_equal(points, given)
+    frozen = given.copy()
+    frozen.setflags(write=False)
+    np.save(tmp_path / "cloud.npy", given)
+    mapped = np.load(tmp_path / "cloud.npy", mmap_mode="r+")
+    for array in (frozen, mapped, np.asfortranarray(given)):
+        with first_rows(array, copies, in_place=True) as distinct:
+            assert not np.shares_memory(distinct, array)
+            np.testing.assert_array_equal(distinct, given[copies.firsts])
+    np.testing.assert_array_equal(np.load(tmp_path / "cloud.npy"), given)
+
+
 def test_a_cloud_of_few_distinct_points_is_refused_with_its_copies_counted():
     """1,200 points at 30 locations: the reason names the distinct points and the copies (it
     read "got 30" of a 1,200-point cloud), whole or in tiles."""

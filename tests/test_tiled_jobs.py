@@ -76,6 +76,8 @@ def test_tiles_spread_over_two_workers_and_the_labels_equal_mslnet_detect(tiled,
     # each copy described once, in the tiles of its first, and answered alike
     assert np.array_equal(result["sharpness"][-3_000:], result["sharpness"][copied])
     assert job["n_copies"] == alone.n_copies == 3_000
+    # described from the distinct points gathered in the cloud itself, then put back
+    assert np.array_equal(result["points"], points.astype(np.float64))
 
 
 def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(tiled):

@@ -304,7 +304,11 @@ class JobRunner:
                 self.tiled.plan(record, cloud, me, progress, read_s)  # tile tasks take it on
                 return
             detection = detect(
-                cloud.points, cloud.normals, config=self.config_for(record), progress=progress
+                cloud.points,
+                cloud.normals,
+                config=self.config_for(record),
+                progress=progress,
+                in_place=True,  # the cloud is this task's own
             )
         detection.origin = cloud.origin  # its curves in the file's coordinates
         progress("write", 0.0)

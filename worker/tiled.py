@@ -182,13 +182,14 @@ class TiledJobs:
         prepare(cloud.points, cloud.normals, config, model)  # the input checks detect makes
         progress("planning", 0.0)
         start = time.perf_counter()
-        points, normals, _ = distinct_points(cloud.points, cloud.normals, config)
-        plan = plan_cloud(points, config=config)
-        planned = time.perf_counter()
-        normals = normals if config.normals in ("input", "auto") else None
         folder = self.storage.work_dir(record.id)
-        for name in write_plan(folder, points, normals, plan):
-            self.storage.share(self.storage.key(record.id, f"work/{name}"))
+        with distinct_points(cloud.points, cloud.normals, config, in_place=True) as found:
+            points, normals, _ = found
+            plan = plan_cloud(points, config=config)
+            planned = time.perf_counter()
+            normals = normals if config.normals in ("input", "auto") else None
+            for name in write_plan(folder, points, normals, plan):
+                self.storage.share(self.storage.key(record.id, f"work/{name}"))
         timings = {
             "read": round(read_s, 4),
             "plan": round(planned - start, 4),
@@ -379,8 +380,9 @@ class TiledJobs:
             )
             progress("assembling", (t + 1) / total)
         scores = assembly.result(unit=unit)
-        points, _, copies = distinct_points(cloud.points, None, scoring.config)  # as planned
-        detection = finish_detection(points, scores, scoring)
+        with distinct_points(cloud.points, None, scoring.config, in_place=True) as found:
+            points, _, copies = found  # as planned
+            detection = finish_detection(points, scores, scoring)
         if copies is not None:
             detection = detection.for_copies(cloud.points, copies.firsts, copies.of)
         planner = {f"planner_{stage}": s for stage, s in record.timings.items()}
