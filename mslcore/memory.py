@@ -10,8 +10,9 @@ it" and "Coordinates at the precision they came in"): a cloud described whole pe
 tiled one above a whole tile's peak plus ``CLOUD_PER_POINT`` bytes for each point of the cloud
 (float32 coordinates, as PLY and LAS/LAZ are held: 1.9 GiB at 10M, 2.3 GiB at 20M, 5.1 GiB at
 100M, 2.8 GiB at 20M in and out of LAZ; float64 ones peak higher: 3.3 GiB at 20M from NPY). A
-cloud with exact copies (a LAS scan rounded onto its grid holds a few) needs 20 bytes a point
-more, unknown before it is read: at 300M points such a scan peaked at 22.7 GiB. What is left is the least of the
+cloud with exact copies (a LAS scan rounded onto its grid holds a few) needs ``COPIES_PER_POINT``
+bytes a point more, for the maps between its points and their first copies; that is known only
+once it is read, so the pipeline asks again when it finds copies (``copies=True``). What is left is the least of the
 system's available memory and, in a container, its cgroup's limit less what the cgroup holds
 that it cannot give back. So a refusal means the run would not fit.
 """
@@ -23,11 +24,12 @@ from pathlib import Path
 
 from mslcore.errors import ErrorCode, InputError
 
-__all__ = ["available_bytes", "check_memory", "needed_bytes"]
+__all__ = ["COPIES_PER_POINT", "available_bytes", "check_memory", "needed_bytes"]
 
 WHOLE_BASE = 400 * 2**20  # bytes: interpreter, torch and the model, and the fixed buffers
 WHOLE_PER_POINT = 900  # bytes a point of a cloud described whole
 CLOUD_PER_POINT = 34  # bytes a point of a tiled cloud beyond its tiles' working set
+COPIES_PER_POINT = 8  # bytes a point of a cloud with exact copies: two int32 maps (duplicates)
 
 _CGROUP = Path("/sys/fs/cgroup")
 #: (limit, usage, statistics) files of cgroup v2, then v1
@@ -38,12 +40,14 @@ _CGROUP_FILES = (
 _RECLAIMABLE = ("inactive_file", "total_inactive_file")  # page cache the cgroup gives back
 
 
-def needed_bytes(n_points: int, tile_points: int) -> int:
+def needed_bytes(n_points: int, tile_points: int, *, copies: bool = False) -> int:
     """A lower bound of the peak memory of detecting ``n_points`` points in tiles of at most
-    ``tile_points`` (bytes, the process' baseline included)."""
+    ``tile_points`` (bytes, the process' baseline included); ``copies``: some of the points
+    are exact copies of others."""
     whole = min(n_points, tile_points)
     tiled = CLOUD_PER_POINT * n_points if n_points > tile_points else 0
-    return WHOLE_BASE + WHOLE_PER_POINT * whole + tiled
+    maps = COPIES_PER_POINT * n_points if copies else 0
+    return WHOLE_BASE + WHOLE_PER_POINT * whole + tiled + maps
 
 
 def available_bytes() -> int | None:
@@ -54,7 +58,9 @@ def available_bytes() -> int | None:
     return min(known) if known else None
 
 
-def check_memory(n_points: int, tile_points: int, *, resident: int | None = None) -> None:
+def check_memory(
+    n_points: int, tile_points: int, *, resident: int | None = None, copies: bool = False
+) -> None:
     """Raise ``InputError`` "too_large" when detecting ``n_points`` points would need more memory
     than is left: ``needed_bytes`` less what the process holds already (``resident`` bytes,
     default its resident set), against ``available_bytes``."""
@@ -62,10 +68,11 @@ def check_memory(n_points: int, tile_points: int, *, resident: int | None = None
     if available is None:
         return
     held = _resident_bytes() if resident is None else resident
-    more = needed_bytes(n_points, tile_points) - held
+    more = needed_bytes(n_points, tile_points, copies=copies) - held
     if more > available:
+        some = " (some of them exact copies)" if copies else ""
         raise InputError(
-            f"{n_points} points need about {more / 2**30:.1f} GiB more memory than this process "
+            f"{n_points} points{some} need about {more / 2**30:.1f} GiB more memory than this process "
             f"holds, and {available / 2**30:.1f} GiB is left: free memory, run it on a larger "
             "machine, or split the scan",
             ErrorCode.TOO_LARGE,

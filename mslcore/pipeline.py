@@ -290,12 +290,14 @@ def distinct_points(
     first copies' rows in input order (``duplicates.find_copies``), and the ``Copies``; the
     arrays themselves and None when every point is distinct. ``in_place``: the distinct points
     are gathered in ``points`` itself and put back when the block ends
-    (``duplicates.first_rows``). Raises ``InputError`` (too_few_points) when too few of them
-    are distinct for the largest neighbourhood of ``config``."""
+    (``duplicates.first_rows``). Raises ``InputError``: too_few_points when too few of them
+    are distinct for the largest neighbourhood of ``config``; too_large when the copies' maps
+    leave the run more memory than this machine has (``check_memory_for``)."""
     copies = find_copies(points)
     if copies is None:
         yield points, normals, None
         return
+    check_memory_for(len(points), config, copies=True)
     if len(copies.firsts) <= max(config.scales):
         raise InputError(
             f"need more than {max(config.scales)} distinct points (the largest neighbourhood), "
@@ -342,7 +344,9 @@ def detect(
     where it lies (by the network, or 0 where its neighbourhood is flat: ``mslcore.flatness``);
     with ``target_points`` the cloud is first simplified to about that many points (a quick
     preview) and each point takes its nearest kept point's answer. Exact copies of a point are
-    described once and take its answer (``mslcore.duplicates``).
+    described once and take its answer (``mslcore.duplicates``); a cloud found to hold some is
+    refused ("too_large") where their maps leave it more memory than is left
+    (``mslcore.memory``).
     """
     points, normals, config, model = prepare(points, normals, config, model)
     with distinct_points(points, normals, config, in_place=in_place) as found:
@@ -496,16 +500,17 @@ def _min_points(config: DetectConfig, model) -> int:
     return model.min_points_for(config.band)
 
 
-def check_memory_for(n_points: int, config: DetectConfig) -> None:
+def check_memory_for(n_points: int, config: DetectConfig, *, copies: bool = False) -> None:
     """Refuse ("too_large") a cloud of ``n_points`` that this machine has not the memory to
-    detect with ``config`` (``mslcore.memory``), before it is read: a preview describes its
-    simplified cloud whole, a full-resolution run its tiles."""
+    detect with ``config`` (``mslcore.memory``), before it is read (and again once it is found
+    to hold ``copies``): a preview describes its simplified cloud whole, a full-resolution run
+    its tiles."""
     from mslcore.memory import check_memory
 
     whole = config.tile_points
     if config.target_points is not None:
         whole = min(whole, config.target_points)
-    check_memory(n_points, whole)
+    check_memory(n_points, whole, copies=copies)
 
 
 def detect_file(

@@ -87,6 +87,30 @@ def test_a_containers_limit_less_what_it_cannot_reclaim_is_what_is_left(
         assert caught.value.code == "too_large"
 
 
+def test_a_cloud_found_to_hold_copies_is_asked_again_with_their_maps(tmp_path, monkeypatch):
+    """The header cannot tell of exact copies: once ``detect`` finds them it checks the memory
+    again with their maps, so with no room left a cloud with copies is refused, the same cloud
+    without them (no second check) detected."""
+    import numpy as np
+
+    from mslcore import detect
+
+    n = 3_000
+    assert memory.needed_bytes(n, 1_000, copies=True) == (
+        memory.needed_bytes(n, 1_000) + memory.COPIES_PER_POINT * n
+    )
+    (tmp_path / "memory.max").write_text("1000")
+    (tmp_path / "memory.current").write_text("1000")  # a container with no room left
+    monkeypatch.setattr(memory, "_CGROUP", tmp_path)
+    monkeypatch.setattr(memory, "_resident_bytes", lambda: 0)  # as if it held nothing yet
+    rng = np.random.default_rng(0)
+    points = rng.random((n, 3)) * [1.0, 1.0, 0.01]
+    assert detect(points).n_points == n
+    with pytest.raises(InputError, match=r"3100 points \(some of them exact copies\) need") as no:
+        detect(np.vstack([points, points[:100]]))
+    assert no.value.code == "too_large"
+
+
 def test_a_scan_this_machine_cannot_hold_is_refused_before_it_is_read(tmp_path):
     available = memory.available_bytes()
     if available is None:
