@@ -73,14 +73,22 @@ class Detection:
 
     def for_copies(self, points: np.ndarray, firsts: np.ndarray, of: np.ndarray) -> Detection:
         """This detection of ``points[firsts]`` given to every point of ``points``: point i
-        takes the answer of row ``of[i]`` (``duplicates.Copies``)."""
+        takes the answer of row ``of[i]`` (``duplicates.Copies``).
+
+        It gives up its own arrays as it spreads each (it is not to be read afterwards), so
+        the largest, the normals, is not held at both sizes beside the others: at the end of
+        a large scan's run this is its peak (6 bytes a point less).
+        """
+        spread = {}
+        for name in ("normals", "sharpness", "labels", "outliers"):
+            values = getattr(self, name)
+            setattr(self, name, None)
+            spread[name] = None if values is None else values[of]
+            del values
         return replace(
             self,
             points=points,
-            normals=self.normals[of],
-            sharpness=self.sharpness[of],
-            labels=self.labels[of],
-            outliers=None if self.outliers is None else self.outliers[of],
+            **spread,
             kept_indices=None
             if self.kept_indices is None
             else firsts[self.kept_indices].astype(np.int64),
