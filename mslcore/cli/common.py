@@ -7,6 +7,8 @@ Nothing here imports the pipeline or a harness, so building the parser stays fas
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
 from collections.abc import Callable
 
@@ -39,6 +41,41 @@ def fail(message: str, code: int) -> int:
     return code
 
 
+class Terminated(BaseException):
+    """SIGTERM or SIGHUP arrived: raised in the main thread, like ``KeyboardInterrupt`` for
+    SIGINT, so what is being written is deleted on the way out (``write_atomically``), not left
+    as a temporary file beside the output. Not an ``Exception``: no ``except Exception`` takes it.
+    """
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+#: the signals ``Terminated`` stands for; exit status 128 + the signal's number, as a shell reports
+TERMINATING_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+
+
+def raise_on_termination() -> None:
+    """Turn SIGTERM and SIGHUP into ``Terminated`` in this process (the command's own).
+
+    A process forked from it (shape generation's workers) still dies of the signal as it
+    would have: the handler checks whose process it runs in, so a pool's ``terminate()`` ends its
+    workers quietly rather than with a ``Terminated`` traceback each.
+    """
+    owner = os.getpid()
+
+    def _raise(signum, _frame):
+        if os.getpid() != owner:
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+            return
+        raise Terminated(signum)
+
+    for signum in TERMINATING_SIGNALS:
+        signal.signal(signum, _raise)
+
+
 def command_line() -> str:
     """The command as typed, for the provenance a model card or a results file records."""
     return " ".join(["mslnet", *sys.argv[1:]])
@@ -48,9 +85,13 @@ def add_command(
     sub, name: str, run: Callable[[argparse.Namespace], int], *, summary: str, description: str
 ) -> argparse.ArgumentParser:
     """Register subcommand ``name`` whose parsed arguments go to ``run``; returns its parser
-    for the command's own arguments."""
+    for the command's own arguments.
+
+    Such a command runs with SIGTERM and SIGHUP raised as ``Terminated`` (``own_signals``); a
+    plugin's (``serve``, ``worker``) keeps the signals it sets itself.
+    """
     parser = sub.add_parser(name, help=summary, description=description)
-    parser.set_defaults(func=run)
+    parser.set_defaults(func=run, own_signals=True)
     return parser
 
 
