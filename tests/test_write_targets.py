@@ -55,7 +55,7 @@ def test_mslnet_detect_into_a_fifo_is_one_line_and_exit_2(tmp_path):
 _SLOW_WRITE = textwrap.dedent(
     """
     import sys, time
-    from mslcore.cli.common import Terminated, raise_on_termination
+    from mslcore.cli.common import Terminated, terminations_raised
     from mslcore.io import write_atomically
 
     def write(stream):
@@ -64,9 +64,9 @@ _SLOW_WRITE = textwrap.dedent(
         print("writing", flush=True)
         time.sleep(30)
 
-    raise_on_termination()
     try:
-        write_atomically(sys.argv[1], write)
+        with terminations_raised():
+            write_atomically(sys.argv[1], write)
     except Terminated as stop:
         sys.exit(128 + stop.signum)
     """

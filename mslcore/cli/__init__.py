@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import argparse
 import warnings
+from contextlib import nullcontext
 
-from mslcore.cli.common import EXIT_FAILED, Terminated, fail, raise_on_termination
+from mslcore.cli.common import EXIT_FAILED, Terminated, fail, terminations_raised
 from mslcore.cli.detect import add_detect
 from mslcore.cli.eval import add_bench, add_eval
 from mslcore.cli.train import add_ensemble, add_threshold, add_train
@@ -56,10 +57,10 @@ def main(argv: list[str] | None = None) -> int:
     # numpy's floating-point warnings (an overflow on a hostile mesh, say) are not for the
     # user: what goes wrong is answered by the one-line error that follows, if any
     warnings.filterwarnings("ignore", category=RuntimeWarning)
-    if getattr(args, "own_signals", False):
-        raise_on_termination()
+    own_signals = terminations_raised() if getattr(args, "own_signals", False) else nullcontext()
     try:
-        return int(args.func(args) or 0)
+        with own_signals:
+            return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return fail("interrupted", 130)
     except Terminated as stop:  # a half-written output was deleted on the way here

@@ -10,7 +10,9 @@ import argparse
 import os
 import signal
 import sys
+import threading
 from collections.abc import Callable
+from contextlib import contextmanager
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -56,13 +58,20 @@ class Terminated(BaseException):
 TERMINATING_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
 
 
-def raise_on_termination() -> None:
-    """Turn SIGTERM and SIGHUP into ``Terminated`` in this process (the command's own).
+@contextmanager
+def terminations_raised():
+    """Within it, SIGTERM and SIGHUP raise ``Terminated`` in this process (the command's own);
+    the handlers before it are put back on the way out (``main`` called in a process of its own,
+    a test's, leaves that process as it was). Outside the main thread, which alone may set
+    handlers, it changes nothing.
 
     A process forked from it (shape generation's workers) still dies of the signal as it
     would have: the handler checks whose process it runs in, so a pool's ``terminate()`` ends its
     workers quietly rather than with a ``Terminated`` traceback each.
     """
+    if threading.current_thread() is not threading.main_thread():  # only it may set handlers
+        yield
+        return
     owner = os.getpid()
 
     def _raise(signum, _frame):
@@ -72,8 +81,12 @@ def raise_on_termination() -> None:
             return
         raise Terminated(signum)
 
-    for signum in TERMINATING_SIGNALS:
-        signal.signal(signum, _raise)
+    before = {signum: signal.signal(signum, _raise) for signum in TERMINATING_SIGNALS}
+    try:
+        yield
+    finally:
+        for signum, handler in before.items():
+            signal.signal(signum, handler)
 
 
 def command_line() -> str:
