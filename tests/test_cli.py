@@ -352,3 +352,17 @@ def test_an_output_that_is_its_own_input_is_refused_and_the_input_kept(tmp_path)
     assert run.returncode == 2, run.stderr
     assert "is an input" in _one_line(run)
     assert path.read_bytes() == before
+
+
+def test_a_curves_file_that_cannot_be_written_is_named_not_its_output(
+    small_cloud, tmp_path, capsys
+):
+    from mslcore.cli import main
+
+    (tmp_path / "o.curves.obj").mkdir()  # a folder where the curves go
+    out = tmp_path / "o.json"
+    assert main(["detect", str(small_cloud), "-o", str(out), "--curves", "obj", "-q"]) == 2
+    line = capsys.readouterr().err.strip()
+    assert line.count("\n") == 0 and line.startswith("mslnet: error: cannot write the curves")
+    assert "o.curves.obj" in line, line
+    assert json.loads(out.read_text())["n_points"] == 2000

@@ -200,6 +200,10 @@ def _run_detect(args) -> int:
                     viewer=args.viewer,
                 )
             curves_target = _write_curves(args.curves, target, result)
+        except _CurvesNotWritten as exc:  # the output is whole; its curves file is what failed
+            fail(str(exc), EXIT_BAD_INPUT)
+            status = EXIT_BAD_INPUT
+            continue
         except InputError as exc:
             fail(f"{source}: {exc}", EXIT_BAD_INPUT)
             status = EXIT_BAD_INPUT
@@ -221,8 +225,16 @@ def _run_detect(args) -> int:
     return status
 
 
+class _CurvesNotWritten(Exception):
+    """The curves file could not be written (its output was): named apart, since "cannot write
+    <output>" would send the user to look at a file that is whole."""
+
+
 def _write_curves(fmt: str | None, target: Path, result) -> str:
-    """Trace ``result``'s curves and write them beside ``target``; a summary ("" for none)."""
+    """Trace ``result``'s curves and write them beside ``target``; a summary ("" for none).
+
+    Raises ``_CurvesNotWritten`` (one line naming the curves file) when writing them fails.
+    """
     if fmt is None:
         return ""
     from mslcore.curves import trace_curves
@@ -230,7 +242,12 @@ def _write_curves(fmt: str | None, target: Path, result) -> str:
 
     curves = trace_curves(result.points, result)
     path = curves_path(target, fmt)
-    write_curves(path, curves, format=fmt)
+    try:
+        write_curves(path, curves, format=fmt)
+    except OSError as exc:
+        raise _CurvesNotWritten(
+            f"cannot write the curves {path}: {exc.strerror or exc} ({target} is written)"
+        ) from exc
     result.timings["curves"] = curves.seconds
     return f"{len(curves)} curves, {len(curves.corners)} corners -> {path}"
 
