@@ -26,6 +26,9 @@ from mslcore import io
 from mslcore.errors import ErrorCode
 from service.errors import ApiCode, ApiError
 
+#: the most bytes of the form's text fields, names and values, one field or all together: each
+#: is held in memory until the body ends, so fields under ever new names must not grow for as
+#: long as a client sends them
 MAX_FIELD_BYTES = 64 * 1024
 DRAIN_BYTES = 8 * 1024 * 1024  # read (and drop) this much past the cap so clients see the 413
 # raw-body content types -> the file suffix that tells the reader the format ("" = sniff it)
@@ -122,6 +125,7 @@ class _MultipartSink:
         self._value = bytearray()
         self._in_file = False
         self._in_other_file = False
+        self._field_bytes = 0  # the names and values of the fields kept so far
         #: the field of a file part not named ``file`` (a client's misnamed upload), if any
         self.other_file: str | None = None
 
@@ -172,6 +176,17 @@ class _MultipartSink:
             self._value += data[start:end]
             if len(self._value) > MAX_FIELD_BYTES:
                 raise ApiError(ErrorCode.TOO_LARGE, f"form field {self._name!r} is too long")
+            self._check_fields_size()
+
+    def _check_fields_size(self) -> None:
+        """Refuse the form once its fields, names and values, pass ``MAX_FIELD_BYTES`` together."""
+        name = len((self._name or "").encode())
+        if self._field_bytes + name + len(self._value) > MAX_FIELD_BYTES:
+            raise ApiError(
+                ErrorCode.TOO_LARGE,
+                f"the form's fields together exceed {MAX_FIELD_BYTES} bytes; send only the "
+                "parameters /docs lists, each once",
+            )
 
     def on_part_end(self) -> None:
         if self._in_file:
@@ -180,6 +195,8 @@ class _MultipartSink:
         elif self._in_other_file:
             self._in_other_file = False
         elif self._name:
+            self._check_fields_size()  # a field of a long name and no value counts too
+            self._field_bytes += len(self._name.encode()) + len(self._value)
             self.fields[self._name] = self._value.decode("utf-8", "replace")
 
     def close(self) -> None:

@@ -1,6 +1,9 @@
 """A multipart upload whose file part is not named ``file`` is answered 400 ``missing_file``
 naming the field it came in (it was 413 ``too_large`` "form field 'upload' is too long" past
-64 KiB), and a second file part under any name is 400 ``bad_multipart``."""
+64 KiB), and a second file part under any name is 400 ``bad_multipart``. The form's fields
+together are capped as each one is: a stream of fields under new names, each under the cap, is
+413 as they pass it (the API held every one in memory for as long as the client sent them:
+300 MB of them, chunked, with a 1 MiB upload limit, took it from 82 to 654 MB resident)."""
 
 from __future__ import annotations
 
@@ -54,3 +57,25 @@ def test_a_file_field_sent_as_text_is_still_the_upload(client):
     response = client.post("/v1/jobs", files={"file": (None, b"1 2 3\n")})
     assert response.status_code == 422, response.text
     assert response.json()["code"] == "too_few_points"
+
+
+def test_fields_under_new_names_are_capped_together(client):
+    boundary = "fieldsBoundary"
+
+    def body():
+        for i in range(100):  # 6 MB of fields, each under the cap of one
+            yield (
+                f'--{boundary}\r\nContent-Disposition: form-data; name="f{i}"\r\n\r\n'.encode()
+                + b"v" * 60_000
+                + b"\r\n"
+            )
+        yield f"--{boundary}--\r\n".encode()
+
+    response = client.post(
+        "/v1/jobs",
+        content=body(),
+        headers={"content-type": f"multipart/form-data; boundary={boundary}"},
+    )
+    assert response.status_code == 413, response.text
+    assert response.json()["code"] == "too_large"
+    assert "fields together" in response.json()["detail"]
