@@ -84,11 +84,17 @@ def _parameters(values: dict[str, str], other_keys: tuple[str, ...] = ()) -> Job
 
 
 class JobFile(NamedTuple):
-    """A job's file to send: its storage key, media type and download name."""
+    """A job's file to send: its storage key, media type, download name and job."""
 
     key: str
     media_type: str
     filename: str
+    job_id: str
+
+    def gone(self) -> ApiError:
+        """The answer when the file vanished after the checks that found it (a DELETE or the
+        expiry sweep landing between the route's check and the response's first read)."""
+        return _gone(self.job_id)
 
 
 def _fingerprint(path: Path, params: JobParametersIn) -> str:
@@ -355,7 +361,7 @@ class JobService:
         key = self.storage.result_key(job_id, fmt)
         if not self.storage.has(key):
             raise _gone(job_id)
-        return JobFile(key, MEDIA_TYPES[fmt], f"{stem}.sharp.{fmt}")
+        return JobFile(key, MEDIA_TYPES[fmt], f"{stem}.sharp.{fmt}", job_id)
 
     def view(self, job_id: str, caller: Caller) -> JobFile:
         """What the dashboard draws of a finished job: its view (``Settings.view_points``), or
@@ -364,7 +370,8 @@ class JobService:
         key = self.storage.view_key(job_id)
         if not self.storage.has(key):
             return result
-        return JobFile(key, result.media_type, result.filename.replace(".sharp.ply", ".view.ply"))
+        name = result.filename.replace(".sharp.ply", ".view.ply")
+        return JobFile(key, result.media_type, name, job_id)
 
     def curves(self, job_id: str, fmt: str, caller: Caller) -> JobFile:
         """The curves of a finished job run with curves."""
@@ -381,7 +388,7 @@ class JobService:
         if not self.storage.has(key):
             raise _gone(job_id)
         stem = name.removesuffix(".sharp.json")
-        return JobFile(key, CURVE_MEDIA_TYPES[fmt], f"{stem}.curves.{fmt}")
+        return JobFile(key, CURVE_MEDIA_TYPES[fmt], f"{stem}.curves.{fmt}", job_id)
 
     @classmethod
     def answer_format(cls, fmt: str | None, accept: str | None) -> str | None:

@@ -30,9 +30,10 @@ from service.deps import (
     SettingsDep,
     StorageDep,
 )
-from service.errors import ApiCode, failed_job_error, problem
+from service.errors import ApiCode, ApiError, failed_job_error, problem
 from service.jobs import JobFile
 from service.schemas import Health, Info, Job, JobList, JobParametersIn, Problem, Readiness
+from worker.blobs import BlobNotFound
 from worker.jobs import OutputFormat, public_record
 from worker.states import JobState
 from worker.storage import Storage
@@ -185,14 +186,50 @@ def get_view(job_id: str, jobs: JobsDep, api_key: ApiKey):
 
 
 def download(storage: Storage, file: JobFile, headers: dict | None = None):
-    """A job's file as the answer: a local file, or the object store's bytes streamed through."""
-    source, media_type, filename = storage.download(file.key), file.media_type, file.filename
+    """A job's file as the answer: a local file, or the object store's bytes streamed through.
+
+    A file deleted after the route's checks found it (a DELETE, the expiry sweep) is answered
+    as the gone job it now is (``JobFile.gone``, 410), not with a 500.
+    """
+    try:
+        source = storage.download(file.key)
+    except BlobNotFound:
+        raise file.gone() from None
+    media_type, filename = file.media_type, file.filename
     if isinstance(source, Path):
-        return FileResponse(source, media_type=media_type, filename=filename, headers=headers)
+        return _JobFileResponse(
+            source, file.gone(), media_type=media_type, filename=filename, headers=headers
+        )
     disposition = {"Content-Disposition": f"attachment; filename*=utf-8''{quote(filename)}"}
     return StreamingResponse(
         source, media_type=media_type, headers={**disposition, **(headers or {})}
     )
+
+
+class _JobFileResponse(FileResponse):
+    """A ``FileResponse`` of a job's file that answers ``gone`` (the app's handler renders it)
+    when the file is no longer there as it is opened, before any byte is sent; Starlette's own
+    raises ``RuntimeError`` there, a 500. Once open, the file is read whole whatever happens to
+    its path."""
+
+    def __init__(self, path: Path, gone: ApiError, **options) -> None:
+        super().__init__(path, **options)
+        self.gone = gone
+
+    async def __call__(self, scope, receive, send) -> None:
+        started = False
+
+        async def sending(message) -> None:
+            nonlocal started
+            started = True
+            await send(message)
+
+        try:
+            await super().__call__(scope, receive, sending)
+        except RuntimeError:
+            if started or Path(self.path).is_file():
+                raise
+            raise self.gone from None
 
 
 @v1.get(

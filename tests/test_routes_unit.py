@@ -383,3 +383,45 @@ def test_a_cancel_that_ends_a_tiled_job_drops_its_work_files(client, storage):
     storage.share(work)
     assert client.post(f"/v1/jobs/{job_id}/cancel").json()["state"] == "cancelled"
     assert not storage.has(work) and not storage.local(work).exists()
+
+
+def test_a_result_deleted_after_its_check_is_410_not_a_500(app, client, storage):
+    """A DELETE (or the expiry sweep) landing between the route's check and the response's
+    first read: the answer is the gone job's 410, where it was a 500 (``RuntimeError: File at
+    path ... does not exist``; 59 of 300 GETs racing a DELETE over a socket)."""
+    import asyncio
+
+    from service.auth import Caller
+    from service.errors import ApiError
+    from service.routes import download
+
+    job_id = submit(client)["id"]
+
+    def succeeded(record):
+        record.state, record.results = JobState.SUCCEEDED, ["ply"]
+        return record
+
+    storage.update(job_id, succeeded)
+    key = storage.result_key(job_id, "ply")
+    storage.local(key).parent.mkdir(parents=True, exist_ok=True)
+    storage.local(key).write_bytes(CLOUD)
+    storage.share(key)
+    jobs = app.dependency_overrides[get_jobs]()
+    file = jobs.result(job_id, None, None, Caller(None, True))  # the route's checks pass
+    storage.delete(job_id)  # then the DELETE lands
+
+    async def respond():
+        response = download(storage, file)
+        scope = {"type": "http", "method": "GET", "headers": [], "path": "/"}
+
+        async def receive():
+            return {"type": "http.disconnect"}
+
+        async def send(message):
+            raise AssertionError(f"nothing may be sent of a vanished file: {message}")
+
+        await response(scope, receive, send)
+
+    with pytest.raises(ApiError) as gone:
+        asyncio.run(respond())
+    assert gone.value.status == 410 and gone.value.code == "expired"
