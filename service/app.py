@@ -10,6 +10,7 @@ import time
 from importlib import resources
 from pathlib import Path
 
+import anyio
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, JSONResponse
@@ -88,13 +89,51 @@ class RequestMetrics:
             )
 
 
+class HeadAsGet:
+    """ASGI middleware: HEAD of a path is answered as GET would answer it, without the body
+    (RFC 9110, 9.3.2). FastAPI's routes take only the methods they declare, so HEAD was 405
+    everywhere: ``curl -I``, a download manager's look at a result's size, a monitor's probe.
+
+    The app runs the GET; its body is dropped, and once the status, the headers and the first
+    body message are through, the app's ``receive`` says the client is gone, so a download
+    stops there (Starlette's responses stop on a disconnect) instead of reading a file or an
+    object store's stream to its end for nothing. A path that takes no GET stays 405.
+    """
+
+    def __init__(self, app) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope["method"] != "HEAD":
+            return await self.app(scope, receive, send)
+        answered = anyio.Event()
+        asked = False
+
+        async def send_head(message):
+            if message["type"] == "http.response.start":
+                await send(message)
+            elif message["type"] == "http.response.body" and not answered.is_set():
+                answered.set()
+                await send({"type": "http.response.body", "body": b"", "more_body": False})
+
+        async def receive_head():
+            nonlocal asked
+            if not asked:  # the request's (empty) body
+                asked = True
+                return await receive()
+            await answered.wait()
+            return {"type": "http.disconnect"}
+
+        await self.app({**scope, "method": "GET"}, receive_head, send_head)
+
+
 class App(FastAPI):
     """FastAPI with the security headers outside every other layer, so that even the 500s that
-    Starlette's outermost ServerErrorMiddleware writes carry them; its OpenAPI documents the
-    error answers as the problem documents they are."""
+    Starlette's outermost ServerErrorMiddleware writes carry them, and HEAD answered as GET
+    (``HeadAsGet``); its OpenAPI documents the error answers as the problem documents they are."""
 
     def build_middleware_stack(self):
-        return SecurityHeaders(super().build_middleware_stack(), dashboard_policy())
+        return SecurityHeaders(HeadAsGet(super().build_middleware_stack()), dashboard_policy())
 
     def openapi(self) -> dict:
         return problem_openapi(super().openapi())

@@ -425,3 +425,29 @@ def test_a_result_deleted_after_its_check_is_410_not_a_500(app, client, storage)
     with pytest.raises(ApiError) as gone:
         asyncio.run(respond())
     assert gone.value.status == 410 and gone.value.code == "expired"
+
+
+def test_head_answers_what_get_would_without_the_body(client, storage):
+    """RFC 9110: HEAD of any GET path (a result's size before a download, a probe's /healthz)
+    answers GET's status and headers, no body; it was 405 everywhere."""
+    job_id = submit(client)["id"]
+    for path in ("/healthz", f"/v1/jobs/{job_id}", f"/v1/jobs/{job_id}/result", "/v1/jobs/none"):
+        got, head = client.get(path), client.head(path)
+        assert head.status_code == got.status_code, (path, head.status_code, head.text)
+        assert head.content == b"", path
+        assert head.headers.get("content-type") == got.headers.get("content-type"), path
+
+    def succeeded(record):
+        record.state, record.results = JobState.SUCCEEDED, ["ply"]
+        return record
+
+    storage.update(job_id, succeeded)
+    key = storage.result_key(job_id, "ply")
+    storage.local(key).parent.mkdir(parents=True, exist_ok=True)
+    storage.local(key).write_bytes(CLOUD)
+    storage.share(key)
+    head = client.head(f"/v1/jobs/{job_id}/result")
+    assert head.status_code == 200 and head.content == b""
+    if "content-length" in head.headers:  # a local file's size; a store's stream is chunked
+        assert int(head.headers["content-length"]) == len(CLOUD)
+    assert client.head("/v1/detect").status_code == 405  # a POST-only path stays so
