@@ -59,6 +59,7 @@ class ApiCode(Code):
     UNAUTHORIZED = "unauthorized", "no API key, or one the server does not know"
     UNAVAILABLE = "unavailable", "the service cannot answer now (the HTTP framework's 503)"
     UNSUPPORTED_MEDIA_TYPE = "unsupported_media_type", "a body of a type the endpoint does not take"
+    UPLOAD_ABORTED = "upload_aborted", "the client closed the connection before its upload ended"
     UPLOAD_TIMEOUT = "upload_timeout", "the upload arrived slower than the server waits for"
 
 
@@ -99,6 +100,7 @@ STATUS: dict[str, int | None] = {
     ApiCode.BAD_REQUEST: 400,
     ApiCode.EMPTY_BODY: 400,
     ApiCode.MISSING_FILE: 400,
+    ApiCode.UPLOAD_ABORTED: 400,
     ApiCode.UNAUTHORIZED: 401,
     ApiCode.FORBIDDEN: 403,
     ApiCode.FORMAT_UNAVAILABLE: 404,

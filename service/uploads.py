@@ -7,6 +7,8 @@ runs, so routes that take clouds read ``request.stream()`` themselves: a multipa
 Every read is bounded in time (the app's ``MSLNET_UPLOAD_IDLE_TIMEOUT`` between two chunks,
 ``MSLNET_UPLOAD_TIMEOUT`` for the whole body): a client that stalls mid-body (slowloris) is
 answered 408 and its partial file deleted, instead of holding a connection and a file for ever.
+One that disconnects mid-body gets 400 ``upload_aborted`` (never delivered: it is for the log
+and the metrics, which would otherwise count the client's hang-up as the server's 500).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from pathlib import Path
 
 from fastapi import Request
 from python_multipart.multipart import MultipartParser, parse_options_header
+from starlette.requests import ClientDisconnect
 
 from mslcore import io
 from mslcore.errors import ErrorCode
@@ -88,6 +91,13 @@ async def _chunks(request: Request, timeouts: _Timeouts) -> AsyncIterator[bytes]
             chunk = await asyncio.wait_for(stream.__anext__(), max(0.0, min(timeouts.idle, left)))
         except StopAsyncIteration:
             return
+        except ClientDisconnect:  # the client's doing, not the server's: no 500, no traceback
+            raise ApiError(
+                ApiCode.UPLOAD_ABORTED,
+                "the connection closed before the upload ended; the partial file was deleted: "
+                "resend it",
+                headers={"Connection": "close"},
+            ) from None
         except asyncio.TimeoutError:  # TimeoutError from 3.11 on
             if left <= timeouts.idle:
                 raise _timed_out(

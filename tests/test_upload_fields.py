@@ -79,3 +79,50 @@ def test_fields_under_new_names_are_capped_together(client):
     assert response.status_code == 413, response.text
     assert response.json()["code"] == "too_large"
     assert "fields together" in response.json()["detail"]
+
+
+def test_a_client_gone_mid_upload_is_no_server_error(tmp_path, caplog):
+    """A client that disconnects mid-body (a dropped link, a killed curl): its partial file is
+    deleted and the answer is 400 ``upload_aborted``, logged as such; it was an "unhandled
+    error" 500 with a ClientDisconnect traceback at ERROR, counted as the server's failure."""
+    import asyncio
+
+    settings = Settings(
+        data_dir=tmp_path / "app", broker_url="filesystem://", housekeeping_interval=3600
+    )
+    storage = LocalStorage(tmp_path / "data")
+    app = wired_app(settings, storage)
+    messages = iter(
+        [
+            {"type": "http.request", "body": SMALL[:100], "more_body": True},
+            {"type": "http.disconnect"},
+        ]
+    )
+    sent = []
+
+    async def receive():
+        return next(messages)
+
+    async def send(message):
+        sent.append(message)
+
+    scope = {
+        "type": "http",
+        "asgi": {"version": "3.0", "spec_version": "2.3"},
+        "http_version": "1.1",
+        "method": "POST",
+        "scheme": "http",
+        "path": "/v1/jobs",
+        "raw_path": b"/v1/jobs",
+        "query_string": b"",
+        "root_path": "",
+        "headers": [(b"content-type", b"application/x-ply"), (b"host", b"test")],
+        "client": ("127.0.0.1", 1),
+        "server": ("127.0.0.1", 80),
+    }
+    with caplog.at_level("INFO"):
+        asyncio.run(app(scope, receive, send))
+    assert sent[0]["type"] == "http.response.start" and sent[0]["status"] == 400, sent[:1]
+    assert b'"upload_aborted"' in b"".join(m.get("body", b"") for m in sent[1:])
+    assert not [r for r in caplog.records if r.levelname == "ERROR"], caplog.text
+    assert not list(storage.uploads_dir.glob("*")), list(storage.uploads_dir.glob("*"))
