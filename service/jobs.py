@@ -25,7 +25,7 @@ from mslcore.errors import ErrorCode, InputError
 from service.auth import Caller
 from service.errors import ApiCode, ApiError, from_input_error
 from service.schemas import JobParametersIn
-from service.uploads import receive_upload
+from service.uploads import UPLOAD_QUERY_KEYS, receive_upload
 from worker import callbacks, lifecycle
 from worker.client import BrokerUnavailable, QueueClient
 from worker.index import PageKey
@@ -247,6 +247,7 @@ class JobService:
         route's own query parameters, not the job's.
         """
         key = f"{caller.owner or ''}\n{idempotency_key}" if idempotency_key else None
+        other_keys = (*UPLOAD_QUERY_KEYS, *other_keys)  # ?filename= names a raw body
         _parameters(dict(request.query_params), other_keys)  # fail fast on bad ones
         existing = self.storage.job_for_key(key) if key else None
         slot = None if existing is not None else await run_in_threadpool(self._reserve)

@@ -33,6 +33,8 @@ from service.errors import ApiCode, ApiError
 #: is held in memory until the body ends, so fields under ever new names must not grow for as
 #: long as a client sends them
 MAX_FIELD_BYTES = 64 * 1024
+#: the query parameters an upload route reads for the upload itself, not the job's
+UPLOAD_QUERY_KEYS = ("filename",)  # a raw body's name, whose extension tells its format
 DRAIN_BYTES = 8 * 1024 * 1024  # read (and drop) this much past the cap so clients see the 413
 # raw-body content types -> the file suffix that tells the reader the format ("" = sniff it)
 RAW_TYPES = {

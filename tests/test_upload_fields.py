@@ -126,3 +126,17 @@ def test_a_client_gone_mid_upload_is_no_server_error(tmp_path, caplog):
     assert b'"upload_aborted"' in b"".join(m.get("body", b"") for m in sent[1:])
     assert not [r for r in caplog.records if r.levelname == "ERROR"], caplog.text
     assert not list(storage.uploads_dir.glob("*")), list(storage.uploads_dir.glob("*"))
+
+
+def test_a_raw_upload_takes_its_filename_from_the_query(client):
+    """``?filename=`` names a raw body (and gives its extension), as /docs says; it was refused
+    422 "unknown parameter 'filename'"."""
+    points = np.random.default_rng(0).normal(size=(200, 3))
+    raw = {"content-type": "application/octet-stream"}
+    text = "\n".join(" ".join(f"{v:.6f}" for v in p) for p in points).encode()
+    job = client.post("/v1/jobs?filename=scan.xyz", content=text, headers=raw)
+    assert job.status_code == 202, job.text
+    assert job.json()["input"] == {"filename": "scan.xyz", "format": "xyz", "bytes": len(text)}
+    five = b"\n".join(text.splitlines()[:5])
+    few = client.post("/v1/detect?filename=scan.xyz", content=five, headers=raw)
+    assert few.status_code == 422 and few.json()["code"] == "too_few_points", few.text
