@@ -64,6 +64,21 @@ MEDIA_TYPES = {
 }
 
 
+def query_values(query) -> dict[str, str]:
+    """A request's query parameters as one value each (``request.query_params``); a key sent
+    twice is refused, 422 ``invalid_parameter`` (``?state=failed&state=queued`` ran the last one
+    silently): which one was meant cannot be told."""
+    values = {}
+    for key, value in query.multi_items():
+        if key in values:
+            raise ApiError(
+                ApiCode.INVALID_PARAMETER,
+                f"query parameter {key!r} is given more than once; send it once",
+            )
+        values[key] = value
+    return values
+
+
 def _parameters(values: dict[str, str], other_keys: tuple[str, ...] = ()) -> JobParametersIn:
     """The job's parameters from a request's form fields and query parameters; a key that is
     neither a parameter nor one of the route's ``other_keys`` is refused (a misspelt
@@ -248,7 +263,7 @@ class JobService:
         """
         key = f"{caller.owner or ''}\n{idempotency_key}" if idempotency_key else None
         other_keys = (*UPLOAD_QUERY_KEYS, *other_keys)  # ?filename= names a raw body
-        _parameters(dict(request.query_params), other_keys)  # fail fast on bad ones
+        _parameters(query_values(request.query_params), other_keys)  # fail fast on bad ones
         existing = self.storage.job_for_key(key) if key else None
         slot = None if existing is not None else await run_in_threadpool(self._reserve)
         try:
@@ -267,7 +282,14 @@ class JobService:
         path = part.with_name(part.stem + upload.suffix)
         os.replace(part, path)
         try:
-            values = {**dict(request.query_params), **upload.fields}
+            query = query_values(request.query_params)
+            if both := sorted(set(query) & set(upload.fields)):
+                raise ApiError(
+                    ApiCode.INVALID_PARAMETER,
+                    f"{both[0]!r} is given both as a query parameter and a form field; send it "
+                    "once",
+                )
+            values = {**query, **upload.fields}
             if output_format and not values.get("output_format"):
                 values["output_format"] = output_format
             params = _parameters(values, other_keys)

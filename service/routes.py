@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Annotated, Literal
 from urllib.parse import quote, urlencode
 
-from fastapi import APIRouter, Header, Query, Request, Response
+from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.responses import (
     FileResponse,
     JSONResponse,
@@ -31,7 +31,7 @@ from service.deps import (
     StorageDep,
 )
 from service.errors import ApiCode, ApiError, failed_job_error, problem
-from service.jobs import JobFile
+from service.jobs import JobFile, query_values
 from service.schemas import Health, Info, Job, JobList, JobParametersIn, Problem, Readiness
 from worker.blobs import BlobNotFound
 from worker.jobs import OutputFormat, public_record
@@ -61,8 +61,35 @@ UPLOAD_BODY = {
     }
 }
 
-router = APIRouter()
-v1 = APIRouter(prefix="/v1", responses=ERRORS)
+
+def _declared_query(dependant) -> set[str]:
+    """The query parameters a route's endpoint and its dependencies declare."""
+    names = {param.alias for param in dependant.query_params}
+    for dependency in dependant.dependencies:
+        names |= _declared_query(dependency)
+    return names
+
+
+def known_query(request: Request) -> None:
+    """Refuse, 422 ``invalid_parameter``, a query parameter the route does not take or one
+    sent twice: ``GET /v1/jobs?status=failed`` listed every job (the filter is ``state``), so a
+    script deleting what it lists deleted them all. The upload routes take the job's
+    parameters in the query too and check them themselves (``JobService.submit``)."""
+    route = request.scope.get("route")
+    if getattr(route, "openapi_extra", None) is UPLOAD_BODY or not hasattr(route, "dependant"):
+        return
+    declared = _declared_query(route.dependant)
+    unknown = sorted(set(query_values(request.query_params)) - declared)
+    if unknown:
+        takes = f"it takes {', '.join(sorted(declared))}" if declared else "it takes none"
+        raise ApiError(
+            ApiCode.INVALID_PARAMETER,
+            f"unknown query parameter {unknown[0]!r} for {request.url.path}; {takes}",
+        )
+
+
+router = APIRouter(dependencies=[Depends(known_query)])
+v1 = APIRouter(prefix="/v1", responses=ERRORS, dependencies=[Depends(known_query)])
 
 
 @v1.post(

@@ -207,6 +207,11 @@ class _MultipartSink:
         elif self._in_other_file:
             self._in_other_file = False
         elif self._name:
+            if self._name in self.fields:  # which of two values was meant cannot be told
+                raise ApiError(
+                    ApiCode.INVALID_PARAMETER,
+                    f"form field {self._name!r} is given more than once; send it once",
+                )
             self._check_fields_size()  # a field of a long name and no value counts too
             self._field_bytes += len(self._name.encode()) + len(self._value)
             self.fields[self._name] = self._value.decode("utf-8", "replace")

@@ -451,3 +451,24 @@ def test_head_answers_what_get_would_without_the_body(client, storage):
     if "content-length" in head.headers:  # a local file's size; a store's stream is chunked
         assert int(head.headers["content-length"]) == len(CLOUD)
     assert client.head("/v1/detect").status_code == 405  # a POST-only path stays so
+
+
+@pytest.mark.parametrize(
+    "query",
+    ["status=failed", "state=failed&state=queued", "limt=1"],
+    ids=["misspelt", "repeated", "misspelt_limit"],
+)
+def test_a_listing_query_it_does_not_take_is_refused_not_ignored(client, query):
+    """``?status=failed`` listed every job (the filter is ``state``): a script deleting what it
+    lists deleted them all. A repeated filter ran the last one silently."""
+    submit(client)
+    problem = assert_problem(client.get(f"/v1/jobs?{query}"), 422, "invalid_parameter")
+    assert query.split("=")[0] in problem["detail"], problem["detail"]
+
+
+def test_other_routes_refuse_a_query_they_do_not_take(client):
+    job_id = submit(client)["id"]
+    assert_problem(client.get(f"/v1/jobs/{job_id}/result?fromat=las"), 422, "invalid_parameter")
+    assert_problem(client.delete(f"/v1/jobs/{job_id}?forse=1"), 422, "invalid_parameter")
+    assert client.get(f"/v1/jobs/{job_id}").status_code == 200
+    assert client.get("/v1/jobs?state=queued&limit=5").json()["total"] == 1

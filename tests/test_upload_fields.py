@@ -140,3 +140,21 @@ def test_a_raw_upload_takes_its_filename_from_the_query(client):
     five = b"\n".join(text.splitlines()[:5])
     few = client.post("/v1/detect?filename=scan.xyz", content=five, headers=raw)
     assert few.status_code == 422 and few.json()["code"] == "too_few_points", few.text
+
+
+@pytest.mark.parametrize(
+    "query, fields",
+    [
+        ("?threshold=0.1&threshold=0.9", {}),
+        ("?threshold=0.1", {"threshold": "0.9"}),
+        ("", {"threshold": ["0.1", "0.9"]}),
+    ],
+    ids=["query_twice", "query_and_form", "form_twice"],
+)
+def test_a_parameter_given_twice_is_refused_not_picked(client, query, fields):
+    """Two values of one parameter ran the job with one of them, silently (the form's over the
+    query's, the last of two)."""
+    response = client.post(f"/v1/jobs{query}", data=fields, files={"file": ("a.ply", SMALL)})
+    assert response.status_code == 422, response.text
+    assert response.json()["code"] == "invalid_parameter"
+    assert "'threshold'" in response.json()["detail"], response.text
