@@ -366,3 +366,18 @@ def test_a_curves_file_that_cannot_be_written_is_named_not_its_output(
     assert line.count("\n") == 0 and line.startswith("mslnet: error: cannot write the curves")
     assert "o.curves.obj" in line, line
     assert json.loads(out.read_text())["n_points"] == 2000
+
+
+def test_an_output_that_is_its_input_is_refused_and_the_input_kept(small_cloud, capsys):
+    """``-o`` naming the input (or a link to it) replaced the scan with its labels (a LAS
+    scan's sharp points lose their class); ``--out-dir`` refused it already."""
+    from mslcore.cli import main
+
+    before = small_cloud.read_bytes()
+    link = small_cloud.with_name("link.xyz")
+    link.symlink_to(small_cloud.name)
+    for output in (small_cloud, link):
+        assert main(["detect", str(small_cloud), "-o", str(output), "--format", "ply"]) == 2
+        line = capsys.readouterr().err.strip()
+        assert "is the input itself" in line and line.count("\n") == 0, line
+    assert small_cloud.read_bytes() == before

@@ -136,6 +136,14 @@ def _output_path(args, source: Path) -> Path:
     return args.out_dir / f"{source.stem}.{args.format or 'ply'}"
 
 
+def _same_file(output: Path, source: Path) -> bool:
+    """Whether writing ``output`` would replace ``source`` (the same path, or a link to it)."""
+    try:
+        return output.exists() and source.exists() and output.samefile(source)
+    except OSError:
+        return False
+
+
 def _out_dir_clash(args) -> str:
     """Why ``--out-dir`` cannot take these inputs ("" when it can): two inputs that would be
     written to one output (``a.xyz`` and ``b/a.npy`` are both ``DIR/a.ply``), or an output
@@ -162,6 +170,11 @@ def _run_detect(args) -> int:
 
     if args.output is not None and len(args.inputs) > 1:
         return fail("-o takes one input; use --out-dir for several", EXIT_BAD_INPUT)
+    if args.output is not None and _same_file(args.output, args.inputs[0]):
+        return fail(
+            f"-o {args.output} is the input itself; its labels would replace it: pick another -o",
+            EXIT_BAD_INPUT,
+        )
     if args.out_dir is not None and (clash := _out_dir_clash(args)):
         return fail(clash, EXIT_BAD_INPUT)
     try:
