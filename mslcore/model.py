@@ -233,10 +233,14 @@ def rewrite_card(path: str | Path, card: dict) -> None:
 
 
 def _write_checkpoint(path: Path, checkpoint: dict) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(checkpoint, tmp)
-    tmp.replace(path)
-    path.with_suffix(".json").write_text(json.dumps(checkpoint["card"], indent=2) + "\n")
+    """The checkpoint and its card's JSON copy beside it, each whole or not at all
+    (``write_atomically``): a disk that fills or a run stopped mid-write leaves the old files
+    and no temporary one (a half-written ``model.pt.tmp`` stayed)."""
+    from mslcore.io import write_atomically
+
+    write_atomically(path, lambda stream: torch.save(checkpoint, stream))
+    card = (json.dumps(checkpoint["card"], indent=2) + "\n").encode()
+    write_atomically(path.with_suffix(".json"), lambda stream: stream.write(card))
 
 
 @lru_cache(maxsize=4)

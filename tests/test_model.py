@@ -186,3 +186,25 @@ def test_an_ensemble_predicts_the_mean_of_its_members_probabilities(tmp_path):
     # an ensemble with one member lacking the thin head has no thin band
     save_model(tmp_path / "mixed.pt", [_tiny(1), _tiny(2, thin_head=False)], TINY, {})
     assert not load_model(str(tmp_path / "mixed.pt")).has_thin
+
+
+def test_a_checkpoint_that_cannot_be_written_leaves_the_old_one_and_no_temporary(tmp_path):
+    """A disk that fills mid-save (here RLIMIT_FSIZE: EFBIG, Python ignores SIGXFSZ) left a half
+    ``model.pt.tmp`` beside the old checkpoint."""
+    import resource
+    import shutil
+
+    from mslcore.model import DEFAULT_MODEL, rewrite_card
+
+    model = tmp_path / "m.pt"
+    shutil.copy(DEFAULT_MODEL, model)
+    before = model.read_bytes()
+    limits = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, limits[1]))
+    try:
+        with pytest.raises((RuntimeError, OSError)):  # torch's, or the write's own
+            rewrite_card(model, {"name": "changed"})
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, limits)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.pt"]
+    assert model.read_bytes() == before
