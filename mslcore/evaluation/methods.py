@@ -130,9 +130,12 @@ class Calibrator:
         if key not in self._stored:
             cal = calibrate(score, parameters, self.clouds(condition))
             self._stored[key] = cal._asdict()
-            if self.cache:
+            if self.cache:  # whole or not at all: a half file would stop every later run
+                from mslcore.io import write_atomically
+
+                text = (json.dumps(self._stored, indent=1) + "\n").encode()
                 self.cache.parent.mkdir(parents=True, exist_ok=True)
-                self.cache.write_text(json.dumps(self._stored, indent=1) + "\n")
+                write_atomically(self.cache, lambda stream: stream.write(text))
         return self._stored[key]
 
 

@@ -246,7 +246,9 @@ def load_or_build(cache_dir, config, train, train_seeds, val_seeds, workers, rng
     )
     bar.close()
     data = {"x": x, "y": y, "yt": yt, "s": scanned, "xv": xv, "yv": yv, "ytv": ytv, "gv": gv}
-    if cached is not None:
+    if cached is not None:  # whole or not at all: a half file would be loaded by every later run
+        from mslcore.io import write_atomically
+
         cached.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(cached, **data)
+        write_atomically(cached, lambda stream: np.savez(stream, **data))
     return data
