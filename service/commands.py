@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import errno
 import os
 import shutil
 import signal
@@ -46,6 +47,23 @@ def _free_port(host: str = "127.0.0.1") -> int:
     with socket.socket() as sock:
         sock.bind((host, 0))
         return sock.getsockname()[1]
+
+
+def _cannot_listen(host: str, port: int) -> str:
+    """Why the API could not listen on ``host:port`` ("" when it can), tried the way uvicorn
+    binds (``SO_REUSEADDR``): a port in use would otherwise crash the API at each restart,
+    for ever, behind a broker and a worker that started fine."""
+    try:
+        family, kind, _, _, address = socket.getaddrinfo(
+            host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
+        )[0]
+        with socket.socket(family, kind) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind(address)
+    except (OSError, OverflowError) as exc:
+        why = "it is in use" if getattr(exc, "errno", None) == errno.EADDRINUSE else str(exc)
+        return f"cannot listen on {host}:{port}: {why}; pick another --port or --host"
+    return ""
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
@@ -149,6 +167,9 @@ def run_serve(args: argparse.Namespace) -> int:
     from worker.settings import get_settings
     from worker.storage import open_storage
 
+    if why := _cannot_listen(args.host, args.port):  # before anything is started
+        print(f"mslnet serve: {why}", flush=True)
+        return 2
     settings = get_settings()
     data_dir = settings.data_dir
     data_dir.mkdir(parents=True, exist_ok=True)

@@ -113,3 +113,28 @@ def test_serve_runs_a_job_and_stops_with_its_children(tmp_path, model_path, brok
         log.close()
     assert code == 0, (tmp_path / "serve.log").read_text()
     wait_until(lambda: not processes_with(marker), 20, what="serve's children to exit")
+
+
+def test_serve_on_a_port_in_use_says_so_and_exits_before_starting_anything(tmp_path):
+    """It started the broker and the worker, restarted the API every 1 s doubling to 60 s for
+    ever ("address already in use" each time) and even printed "ready"."""
+    import socket
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MSLNET_")}
+    env["MSLNET_DATA_DIR"] = str(tmp_path / "data")
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        run = subprocess.run(
+            [sys.executable, "-m", "service", "--port", str(port), "--broker", "filesystem"],
+            env=env,
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert run.returncode == 2, run.stdout + run.stderr
+    lines = (run.stdout + run.stderr).strip().splitlines()
+    assert len(lines) == 1 and f"127.0.0.1:{port}" in lines[0] and "in use" in lines[0], lines
+    assert not (tmp_path / "data" / "queue").exists()  # no broker was started
