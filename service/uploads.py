@@ -235,6 +235,13 @@ async def receive_upload(request: Request, path: Path, limit: int) -> Upload:
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > limit + MAX_FIELD_BYTES:
         raise _too_large(limit)
+    encoding = request.headers.get("content-encoding", "identity").strip().lower()
+    if encoding not in ("", "identity"):  # its bytes are not the file's (RFC 9110: 415)
+        raise ApiError(
+            ApiCode.UNSUPPORTED_MEDIA_TYPE,
+            f"Content-Encoding {encoding!r} is not taken: send the file's own bytes (a LAZ "
+            "file is LAS compressed, if size matters)",
+        )
     content_type, options = parse_options_header(request.headers.get("content-type", ""))
     content_type = content_type.decode("latin-1").lower()
     timeouts = _Timeouts(request)

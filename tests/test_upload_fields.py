@@ -158,3 +158,19 @@ def test_a_parameter_given_twice_is_refused_not_picked(client, query, fields):
     assert response.status_code == 422, response.text
     assert response.json()["code"] == "invalid_parameter"
     assert "'threshold'" in response.json()["detail"], response.text
+
+
+@pytest.mark.parametrize("route", ["/v1/jobs", "/v1/detect"])
+def test_a_compressed_body_is_refused_for_its_encoding(client, route):
+    """A body sent with ``Content-Encoding: gzip`` (a client compressing its uploads) was read as
+    the file itself: "'a.ply' is not a PLY file", or 415 "cannot tell the format"."""
+    import gzip
+
+    response = client.post(
+        f"{route}?filename=a.ply",
+        content=gzip.compress(SMALL),
+        headers={"content-type": "application/octet-stream", "content-encoding": "gzip"},
+    )
+    assert response.status_code == 415, response.text
+    assert response.json()["code"] == "unsupported_media_type"
+    assert "Content-Encoding 'gzip'" in response.json()["detail"], response.text
