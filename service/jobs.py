@@ -306,6 +306,11 @@ class JobService:
                     path, params, max_points or self.settings.max_points
                 )
             except InputError as exc:
+                if exc.code == ErrorCode.UNKNOWN_FORMAT:  # how an upload gets its name here
+                    exc = InputError(
+                        f"{exc} (a multipart file by its filename, a raw body by ?filename=)",
+                        exc.code,
+                    )
                 if exc.code == ErrorCode.TOO_MANY_POINTS and max_points:  # POST /v1/detect
                     exc = InputError(
                         f"{exc}; submit it as a job: POST /v1/jobs takes up to "

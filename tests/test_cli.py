@@ -381,3 +381,13 @@ def test_an_output_that_is_its_input_is_refused_and_the_input_kept(small_cloud, 
         line = capsys.readouterr().err.strip()
         assert "is the input itself" in line and line.count("\n") == 0, line
     assert small_cloud.read_bytes() == before
+
+
+def test_a_file_of_no_known_format_is_told_to_take_an_extension(tmp_path, capsys):
+    from mslcore.cli import main
+
+    source = tmp_path / "scan"
+    source.write_bytes(b"\x00\x01 not a cloud")
+    assert main(["detect", str(source), "-o", str(tmp_path / "o.ply")]) == 2
+    line = capsys.readouterr().err.strip()
+    assert "format=" not in line and ".ply" in line, line  # mslnet detect has no format=

@@ -174,3 +174,14 @@ def test_a_compressed_body_is_refused_for_its_encoding(client, route):
     assert response.status_code == 415, response.text
     assert response.json()["code"] == "unsupported_media_type"
     assert "Content-Encoding 'gzip'" in response.json()["detail"], response.text
+
+
+def test_a_body_of_no_known_format_is_told_how_to_name_it(client):
+    """The reader's "... or pass format=" named an argument of ``read_cloud`` that neither the
+    API nor ``mslnet detect`` has (``format`` is refused as an unknown parameter)."""
+    response = client.post(
+        "/v1/jobs", content=b"\x00\x01 not a cloud", headers={"content-type": "text/plain"}
+    )
+    assert response.status_code == 415, response.text
+    detail = response.json()["detail"]
+    assert "format=" not in detail and "?filename=" in detail and ".ply" in detail, detail

@@ -88,8 +88,8 @@ def detect_format(path) -> str:
     sniffed = _sniff(head)
     if sniffed is None:
         raise InputError(
-            f"cannot tell the format of {path.name!r}: use an extension among "
-            f"{', '.join(sorted(EXTENSIONS))} or pass format=",
+            f"cannot tell the format of {path.name!r} from its extension or its first bytes: "
+            f"name it with one of {', '.join(sorted(EXTENSIONS))}",
             ErrorCode.UNKNOWN_FORMAT,
         )
     return sniffed
