@@ -55,6 +55,7 @@ class ApiCode(Code):
     NOT_READY = "not_ready", "``/readyz``: a check failed (the broker, the storage or the model)"
     QUEUE_UNAVAILABLE = "queue_unavailable", "the broker did not take the job; retry shortly"
     QUEUE_FULL = "queue_full", "the caller has as many unfinished jobs as it may"
+    RANGE_NOT_SATISFIABLE = "range_not_satisfiable", "a download's Range that starts past its end"
     TOO_MANY_REQUESTS = "too_many_requests", "too many requests (the HTTP framework's 429)"
     UNAUTHORIZED = "unauthorized", "no API key, or one the server does not know"
     UNAVAILABLE = "unavailable", "the service cannot answer now (the HTTP framework's 503)"
@@ -113,6 +114,7 @@ STATUS: dict[str, int | None] = {
     ApiCode.JOB_FAILED: 409,
     ApiCode.NOT_FINISHED: 409,
     ApiCode.EXPIRED: 410,
+    ApiCode.RANGE_NOT_SATISFIABLE: 416,
     ApiCode.UNSUPPORTED_MEDIA_TYPE: 415,
     ApiCode.CALLBACK_NOT_ALLOWED: 422,
     ApiCode.IDEMPOTENCY_KEY_REUSED: 422,

@@ -472,3 +472,27 @@ def test_other_routes_refuse_a_query_they_do_not_take(client):
     assert_problem(client.delete(f"/v1/jobs/{job_id}?forse=1"), 422, "invalid_parameter")
     assert client.get(f"/v1/jobs/{job_id}").status_code == 200
     assert client.get("/v1/jobs?state=queued&limit=5").json()["total"] == 1
+
+
+def test_a_range_it_cannot_serve_is_a_problem_document(client, storage):
+    """Starlette answers a bad Range with text/plain (416 with no body at all), where every
+    error of the API is a problem document."""
+    job_id = submit(client)["id"]
+
+    def succeeded(record):
+        record.state, record.results = JobState.SUCCEEDED, ["ply"]
+        return record
+
+    storage.update(job_id, succeeded)
+    key = storage.result_key(job_id, "ply")
+    storage.local(key).parent.mkdir(parents=True, exist_ok=True)
+    storage.local(key).write_bytes(CLOUD)
+    storage.share(key)
+    if not isinstance(storage.download(key), type(storage.local(key))):
+        pytest.skip("a store's stream is sent whole, Range or not")
+    result = f"/v1/jobs/{job_id}/result"
+    beyond = client.get(result, headers={"Range": f"bytes={len(CLOUD) + 10}-"})
+    assert_problem(beyond, 416, "range_not_satisfiable")
+    assert beyond.headers["content-range"] == f"bytes */{len(CLOUD)}"
+    assert_problem(client.get(result, headers={"Range": "bytes=abc"}), 400, "bad_request")
+    assert client.get(result, headers={"Range": "bytes=0-9"}).content == CLOUD[:10]
