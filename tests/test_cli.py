@@ -391,3 +391,24 @@ def test_a_file_of_no_known_format_is_told_to_take_an_extension(tmp_path, capsys
     assert main(["detect", str(source), "-o", str(tmp_path / "o.ply")]) == 2
     line = capsys.readouterr().err.strip()
     assert "format=" not in line and ".ply" in line, line  # mslnet detect has no format=
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["bench", "--sizes", "0"],  # was "unexpected CalledProcessError", exit 1
+        ["bench", "--sizes", "abc"],  # was "unexpected ValueError", exit 1
+        ["train", "--lr", "-1"],  # trained uphill, silently
+        ["train", "--lr", "0"],
+        ["train", "--hidden", "0,-1"],  # failed after minutes of shape generation
+        ["train", "--hard-negatives", "1.5"],
+    ],
+    ids=["sizes_0", "sizes_text", "lr_negative", "lr_0", "hidden", "hard_negatives"],
+)
+def test_a_bad_number_is_refused_by_the_parser_before_any_work(argv, capsys):
+    from mslcore.cli import main
+
+    with pytest.raises(SystemExit) as stopped:
+        main(argv)
+    assert stopped.value.code == 2
+    assert f"argument {argv[1]}" in capsys.readouterr().err

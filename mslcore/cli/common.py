@@ -25,6 +25,27 @@ def positive_int(text: str) -> int:
     return value
 
 
+def positive_float(text: str) -> float:
+    """argparse ``type``: a number above 0."""
+    value = float(text)
+    if not value > 0.0:  # NaN too
+        raise argparse.ArgumentTypeError(f"expected a number above 0, got {text}")
+    return value
+
+
+def positive_ints(text: str) -> tuple[int, ...]:
+    """argparse ``type``: a comma list of integers above 0 (``128,64,32``)."""
+    try:
+        values = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        values = ()
+    if not values or min(values) <= 0:
+        raise argparse.ArgumentTypeError(
+            f"expected a comma list of positive integers, got {text!r}"
+        )
+    return values
+
+
 def probability(text: str) -> float:
     """argparse ``type``: a number in [0, 1]."""
     value = float(text)

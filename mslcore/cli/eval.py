@@ -15,7 +15,14 @@ import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
-from mslcore.cli.common import EXIT_BAD_INPUT, EXIT_OK, add_command, command_line, positive_int
+from mslcore.cli.common import (
+    EXIT_BAD_INPUT,
+    EXIT_OK,
+    add_command,
+    command_line,
+    positive_int,
+    positive_ints,
+)
 
 QUICK_POINTS = 4_000
 QUICK_SHAPES = 2
@@ -277,7 +284,10 @@ def add_bench(sub) -> None:
         description="Time detect end to end and per stage on generated clouds.",
     )
     p.add_argument(
-        "--sizes", default="10000,25000,50000,100000", help="comma-separated point counts"
+        "--sizes",
+        type=positive_ints,
+        default="10000,25000,50000,100000",
+        help="comma-separated point counts",
     )
     p.add_argument("--repeats", type=positive_int, default=3)
     p.add_argument("--json", type=Path, help="also write the results here")
@@ -286,7 +296,7 @@ def add_bench(sub) -> None:
 def _run_bench(args) -> int:
     from mslcore.evaluation.benchmark import format_table, run_speed_benchmark
 
-    results = run_speed_benchmark([int(s) for s in args.sizes.split(",")], repeats=args.repeats)
+    results = run_speed_benchmark(list(args.sizes), repeats=args.repeats)
     print(format_table(results))
     if args.json:
         args.json.write_text(json.dumps(results, indent=2) + "\n")

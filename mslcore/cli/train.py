@@ -16,7 +16,9 @@ from mslcore.cli.common import (
     add_generation_options,
     command_line,
     fail,
+    positive_float,
     positive_int,
+    positive_ints,
     probability,
 )
 
@@ -26,9 +28,19 @@ TRAIN_OPTIONS = (
     ("--shapes", "n_shapes", positive_int, "training shapes (default %(default)s)"),
     ("--epochs", "max_epochs", positive_int, None),
     ("--patience", "patience", positive_int, "early-stopping patience, epochs"),
-    ("--lr", "learning_rate", float, "Adam learning rate (default %(default)g; the paper's 1e-4)"),
+    (
+        "--lr",
+        "learning_rate",
+        positive_float,
+        "Adam learning rate (default %(default)g; the paper's 1e-4)",
+    ),
     ("--batch-size", "batch_size", positive_int, None),
-    ("--hard-negatives", "hard_negative_fraction", float, "share of negatives 1-3 h from an edge"),
+    (
+        "--hard-negatives",
+        "hard_negative_fraction",
+        probability,
+        "share of negatives 1-3 h from an edge",
+    ),
     (
         "--positives-per-shape",
         "positives_per_shape",
@@ -84,6 +96,7 @@ def add_train(sub) -> None:
     )
     p.add_argument(
         "--hidden",
+        type=positive_ints,
         default=",".join(map(str, train.hidden)),
         help="widths of each channel's MLP layers",
     )
@@ -133,7 +146,7 @@ def _run_train(args) -> int:
         train = TrainConfig(
             **{name: getattr(args, name) for _, name, _, _ in TRAIN_OPTIONS},
             samplings=tuple(s.strip() for s in args.samplings.split(",") if s.strip()),
-            hidden=tuple(int(h) for h in args.hidden.split(",")),
+            hidden=args.hidden,
         )
         check_samplings(train.samplings)
         load_teacher(args.teacher, config)  # a missing or unfit teacher fails before the data
