@@ -412,3 +412,18 @@ def test_a_bad_number_is_refused_by_the_parser_before_any_work(argv, capsys):
         main(argv)
     assert stopped.value.code == 2
     assert f"argument {argv[1]}" in capsys.readouterr().err
+
+
+def test_an_interrupt_inside_a_compiled_kernel_still_reads_as_one(capsys):
+    """A signal whose handler runs inside a numba dispatcher comes out as SystemError ("returned
+    a result with an exception set"), the interrupt its cause: it read "unexpected
+    SystemError", exit 1, for a SIGTERM during training."""
+    from mslcore.cli import exit_for_interruption
+    from mslcore.cli.common import Terminated
+
+    for cause, status in ((Terminated(15), 143), (KeyboardInterrupt(), 130)):
+        wrapped = SystemError("CPUDispatcher(<function k>) returned a result with an exception set")
+        wrapped.__cause__ = cause
+        assert exit_for_interruption(wrapped) == status
+    assert exit_for_interruption(SystemError("a real bug")) is None
+    assert capsys.readouterr().err.count("\n") == 2  # one line each

@@ -18,7 +18,7 @@ from mslcore.cli.detect import add_detect
 from mslcore.cli.eval import add_bench, add_eval
 from mslcore.cli.train import add_ensemble, add_threshold, add_train
 
-__all__ = ["build_parser", "main"]
+__all__ = ["build_parser", "exit_for_interruption", "main"]
 
 
 def _plugins(sub) -> None:
@@ -68,4 +68,26 @@ def main(argv: list[str] | None = None) -> int:
     except MemoryError:
         return fail("out of memory; lower --target-points or split the cloud", EXIT_FAILED)
     except Exception as exc:  # the last line of defence: one line, never a traceback
+        interrupted = exit_for_interruption(exc)
+        if interrupted is not None:
+            return interrupted
         return fail(f"unexpected {type(exc).__name__}: {exc}", EXIT_FAILED)
+
+
+def exit_for_interruption(exc: BaseException) -> int | None:
+    """The exit status of an interrupt that reached ``main`` wrapped in another exception (its
+    one line printed), or None when ``exc`` holds none.
+
+    A signal's handler that runs inside a compiled kernel's dispatcher (numba) raises there,
+    and the dispatcher reports a ``SystemError`` ("returned a result with an exception set")
+    whose cause is the ``KeyboardInterrupt`` or ``Terminated``: Ctrl-C or SIGTERM all the same.
+    """
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, KeyboardInterrupt):
+            return fail("interrupted", 130)
+        if isinstance(exc, Terminated):
+            return fail(f"terminated ({exc})", 128 + exc.signum)
+        exc = exc.__cause__ or exc.__context__
+    return None
