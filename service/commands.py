@@ -280,13 +280,36 @@ class _Child:
         self.delay = min(2 * self.delay, RESTART_DELAY_MAX)
 
 
+def _within(low: int, high: int, what: str):
+    """argparse ``type``: an integer from ``low`` to ``high``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = low - 1
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"expected {what} ({low} to {high}), got {text!r}")
+        return value
+
+    return parse
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--host", default="127.0.0.1", help="address of the API (default 127.0.0.1)"
     )
-    parser.add_argument("--port", type=int, default=8000, help="port of the API (default 8000)")
     parser.add_argument(
-        "--workers", type=int, default=1, help="detection jobs run at once (default 1)"
+        "--port",
+        type=_within(1, 65535, "a TCP port"),
+        default=8000,
+        help="port of the API (default 8000)",
+    )
+    parser.add_argument(
+        "--workers",
+        type=_within(1, 1024, "a process count"),
+        default=1,
+        help="detection jobs run at once (default 1)",
     )
     parser.add_argument(
         "--broker",

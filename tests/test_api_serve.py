@@ -138,3 +138,16 @@ def test_serve_on_a_port_in_use_says_so_and_exits_before_starting_anything(tmp_p
     lines = (run.stdout + run.stderr).strip().splitlines()
     assert len(lines) == 1 and f"127.0.0.1:{port}" in lines[0] and "in use" in lines[0], lines
     assert not (tmp_path / "data" / "queue").exists()  # no broker was started
+
+
+@pytest.mark.parametrize(
+    "argv", [["--port", "99999"], ["--port", "0"], ["--workers", "0"]], ids=["port", "0", "workers"]
+)
+def test_serve_refuses_a_port_or_worker_count_it_cannot_use(argv, capsys):
+    """``--port 99999`` started the broker and the worker before the API failed on it."""
+    from service.commands import main
+
+    with pytest.raises(SystemExit) as stopped:
+        main(argv)
+    assert stopped.value.code == 2
+    assert f"argument {argv[0]}" in capsys.readouterr().err
