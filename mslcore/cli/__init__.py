@@ -13,7 +13,13 @@ import argparse
 import warnings
 from contextlib import nullcontext
 
-from mslcore.cli.common import EXIT_FAILED, Terminated, fail, terminations_raised
+from mslcore.cli.common import (
+    EXIT_FAILED,
+    Terminated,
+    fail,
+    forgiving_stderr,
+    terminations_raised,
+)
 from mslcore.cli.detect import add_detect
 from mslcore.cli.eval import add_bench, add_eval
 from mslcore.cli.train import add_ensemble, add_threshold, add_train
@@ -57,9 +63,12 @@ def main(argv: list[str] | None = None) -> int:
     # numpy's floating-point warnings (an overflow on a hostile mesh, say) are not for the
     # user: what goes wrong is answered by the one-line error that follows, if any
     warnings.filterwarnings("ignore", category=RuntimeWarning)
-    own_signals = terminations_raised() if getattr(args, "own_signals", False) else nullcontext()
+    own = getattr(args, "own_signals", False)
     try:
-        with own_signals:
+        with (
+            terminations_raised() if own else nullcontext(),
+            forgiving_stderr() if own else nullcontext(),
+        ):
             return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return fail("interrupted", 130)

@@ -60,7 +60,10 @@ def fail(message: str, code: int) -> int:
     Line breaks in the message (a file name may hold them) are printed escaped, as repr does.
     """
     message = str(message).replace("\r", "\\r").replace("\n", "\\n")
-    print(f"mslnet: error: {message}", file=sys.stderr)
+    try:
+        print(f"mslnet: error: {message}", file=sys.stderr)
+    except OSError:  # no one reads stderr any more (a closed pipe): the status still tells
+        pass
     return code
 
 
@@ -110,6 +113,55 @@ def terminations_raised():
             signal.signal(signum, handler)
 
 
+class _ForgivingStream:
+    """A text stream that, once a write or flush fails (``EPIPE``: ``2>&1 | head -1`` read its
+    line and left; ``EIO``: the terminal is gone), drops what follows and points its file
+    descriptor at ``/dev/null``, so the interpreter's last flush fails no more than the command
+    does. Diagnostics that cannot be shown must not end the work they describe."""
+
+    def __init__(self, stream) -> None:
+        self._stream, self.broken = stream, False
+
+    def write(self, text: str) -> int:
+        if not self.broken:
+            try:
+                return self._stream.write(text)
+            except OSError:
+                self._break()
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.broken:
+            try:
+                self._stream.flush()
+            except OSError:
+                self._break()
+
+    def _break(self) -> None:
+        self.broken = True
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, self._stream.fileno())
+            os.close(devnull)
+        except (OSError, ValueError):  # a stream without a descriptor: nothing to repoint
+            pass
+
+    def __getattr__(self, name: str):  # isatty, fileno, encoding, ...: the stream's own
+        return getattr(self._stream, name)
+
+
+@contextmanager
+def forgiving_stderr():
+    """Within it, ``sys.stderr`` (progress bars, summaries, the one-line errors) never raises:
+    a reader that closed the pipe costs the messages, not the run (``_ForgivingStream``)."""
+    before = sys.stderr
+    sys.stderr = _ForgivingStream(before)
+    try:
+        yield
+    finally:
+        sys.stderr = before
+
+
 def command_line() -> str:
     """The command as typed, for the provenance a model card or a results file records."""
     return " ".join(["mslnet", *sys.argv[1:]])
@@ -121,8 +173,9 @@ def add_command(
     """Register subcommand ``name`` whose parsed arguments go to ``run``; returns its parser
     for the command's own arguments.
 
-    Such a command runs with SIGTERM and SIGHUP raised as ``Terminated`` (``own_signals``); a
-    plugin's (``serve``, ``worker``) keeps the signals it sets itself.
+    Such a command runs with SIGTERM and SIGHUP raised as ``Terminated`` and a stderr that
+    never raises (``own_signals``: ``terminations_raised``, ``forgiving_stderr``); a plugin's
+    (``serve``, ``worker``) keeps the signals and streams it sets itself.
     """
     parser = sub.add_parser(name, help=summary, description=description)
     parser.set_defaults(func=run, own_signals=True)
