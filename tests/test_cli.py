@@ -429,14 +429,24 @@ def test_an_interrupt_inside_a_compiled_kernel_still_reads_as_one(capsys):
     assert capsys.readouterr().err.count("\n") == 2  # one line each
 
 
-def test_a_closed_stderr_does_not_stop_the_detection(small_cloud, tmp_path):
-    """``mslnet detect ... 2>&1 | head -1``: once the reader is gone, the progress bar's next
-    write raised BrokenPipeError, which ended the run (exit 1) before its output was written."""
+def test_a_closed_stderr_does_not_stop_the_detection(small_cloud, tmp_path, monkeypatch):
+    """``mslnet detect ... 2>&1 | head -1``: once the reader is gone, the progress bar's or the
+    summary's next write raised BrokenPipeError, which ended the run (exit 1), before its
+    output was written where the bar wrote first."""
+    import contextlib
+    import os
+
+    from mslcore.cli import main
+
+    reader, writer = os.pipe()
+    os.close(reader)  # the reader left before the first byte
+    broken = open(writer, "w", buffering=1)  # noqa: SIM115 (closed below)
+    monkeypatch.setattr(sys, "stderr", broken)
     out = tmp_path / "o.ply"
-    run = subprocess.Popen(
-        [sys.executable, "-m", "mslcore.cli", "detect", str(small_cloud), "-o", str(out)],
-        stderr=subprocess.PIPE,
-    )
-    run.stderr.close()  # the reader left before the first byte
-    assert run.wait(timeout=120) == 0
+    try:
+        assert main(["detect", str(small_cloud), "-o", str(out)]) == 0
+    finally:
+        monkeypatch.undo()
+        with contextlib.suppress(OSError):
+            broken.close()
     assert PlyData.read(str(out))["vertex"].count == 2000
