@@ -70,13 +70,17 @@ def _declared_query(dependant) -> set[str]:
     return names
 
 
-def known_query(request: Request) -> None:
+def known_query(request: Request, caller: MaybeApiKey) -> None:
     """Refuse, 422 ``invalid_parameter``, a query parameter the route does not take or one
     sent twice: ``GET /v1/jobs?status=failed`` listed every job (the filter is ``state``), so a
     script deleting what it lists deleted them all. The upload routes take the job's
-    parameters in the query too and check them themselves (``JobService.submit``)."""
+    parameters in the query too and check them themselves (``JobService.submit``). A caller
+    without a valid key is left to the route's own answer (401 where it needs one), so it
+    learns nothing from the query's check first."""
     route = request.scope.get("route")
     if getattr(route, "openapi_extra", None) is UPLOAD_BODY or not hasattr(route, "dependant"):
+        return
+    if caller is None:
         return
     declared = _declared_query(route.dependant)
     unknown = sorted(set(query_values(request.query_params)) - declared)

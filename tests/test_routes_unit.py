@@ -496,3 +496,8 @@ def test_a_range_it_cannot_serve_is_a_problem_document(client, storage):
     assert beyond.headers["content-range"] == f"bytes */{len(CLOUD)}"
     assert_problem(client.get(result, headers={"Range": "bytes=abc"}), 400, "bad_request")
     assert client.get(result, headers={"Range": "bytes=0-9"}).content == CLOUD[:10]
+
+
+def test_a_caller_without_a_key_hears_401_before_any_query_check(client):
+    response = client.get("/v1/jobs?status=failed", headers={"Authorization": ""})
+    assert_problem(response, 401, "unauthorized")
