@@ -210,6 +210,13 @@ def test_expiry_and_stale_jobs(client, stack):
     job = wait_for_job(client, job["id"])
     storage = LocalStorage(stack.settings.data_dir)
     assert (stack.storage_root / "jobs" / job["id"] / "view.ply").is_file()
+    # the sweeps below run a day ahead, where every running job reads silent: one of the shared
+    # stack's still running then (an earlier test's, on a loaded machine) would be counted lost
+    # too, or queued again under its worker. So none is queued or running before they start.
+    try:
+        wait_until(lambda: not storage.index.unfinished(), 120, what="the stack to be idle")
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}: {storage.index.unfinished()}") from None
     # a job whose worker vanished without a trace (its heartbeat stopped long ago), the client's
     from service.auth import owner_of
     from tests.conftest import TEST_API_KEY
