@@ -134,6 +134,7 @@ class WorkerProcess:
 
     def start(self, timeout: float = 90, wait: bool = True) -> None:
         """Start the worker; with ``wait``, return once it says it has warmed up."""
+        self._terminated = False
         self._log = open(self.log_path, "ab")  # noqa: SIM115
         self.process = subprocess.Popen(
             [
@@ -151,6 +152,11 @@ class WorkerProcess:
             stdout=self._log,
             stderr=subprocess.STDOUT,
         )
+        if wait:
+            self.wait_ready(timeout)
+
+    def wait_ready(self, timeout: float = 90) -> None:
+        """Return once the started worker says it has warmed up."""
         from worker.storage import open_storage
 
         storage = open_storage(self.settings)
@@ -165,8 +171,7 @@ class WorkerProcess:
                 for w in storage.live_workers(5.0)
             )
 
-        if wait:
-            wait_until(ready, timeout, interval=0.2, what="the worker's warmed-up heartbeat")
+        wait_until(ready, timeout, interval=0.2, what="the worker's warmed-up heartbeat")
 
     def _tree(self) -> list[int]:
         """The worker's pid and its pool processes' pids (from /proc), parents first."""
@@ -209,10 +214,21 @@ class WorkerProcess:
             return self.log_path.read_text(errors="replace")[-n:]
         return ""
 
+    def terminate(self) -> None:
+        """SIGTERM (Celery's warm shutdown), once; ``stop`` then waits for it."""
+        if self.process is not None and not self._terminated:
+            self.process.terminate()
+            self._terminated = True
+
     def stop(self) -> None:
         if self.process is None:
             return
-        stop_process(self.process, timeout=20)
+        self.terminate()
+        try:
+            self.process.wait(20)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait(5)
         self._log.close()
         self.process = None
 
@@ -268,15 +284,22 @@ def running(
     api: ApiServer, workers=(), servers=(), *, start_timeout: float = 90, **client_options
 ) -> Iterator[httpx.Client]:
     """Start ``workers``, then ``api``; yield a client of the API. On the way out, whatever
-    happened, stop the API, the workers, then ``servers`` (Redis, moto)."""
+    happened, stop the API, the workers, then ``servers`` (Redis, moto).
+
+    The workers warm up side by side, and shut down side by side (each one's SIGTERM is sent
+    before any is waited for)."""
     try:
         for worker in workers:
-            worker.start(timeout=start_timeout)
+            worker.start(wait=False)
+        for worker in workers:
+            worker.wait_ready(timeout=start_timeout)
         api.start()
         with httpx.Client(base_url=api.url, **{"timeout": 60, **client_options}) as client:
             yield client
     finally:
         api.stop()
+        for worker in workers:
+            worker.terminate()
         for worker in workers:
             worker.stop()
         for server in servers:
