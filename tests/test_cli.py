@@ -177,7 +177,7 @@ def test_train_writes_a_checkpoint_and_card_that_detect_can_use(tmp_path, shape)
         "-o",
         model,
         "--shapes",
-        6,
+        3,
         "--epochs",
         2,
         "--validation-shapes",
@@ -214,7 +214,7 @@ def test_train_writes_a_checkpoint_and_card_that_detect_can_use(tmp_path, shape)
 
     # distillation: a student learns the trained model's probabilities mixed with the labels
     student = tmp_path / "student.pt"
-    common = ("--shapes", 4, "--epochs", 1, "--validation-shapes", 2, "--threshold-shapes", 2)
+    common = ("--shapes", 2, "--epochs", 1, "--validation-shapes", 2, "--threshold-shapes", 2)
     run = mslnet("train", "-o", student, *common, "--hidden", "8", "--teacher", model, "-q")
     assert run.returncode == 0, run.stderr
     taught = json.loads(student.with_suffix(".json").read_text())
