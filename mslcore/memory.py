@@ -10,11 +10,12 @@ it" and "Coordinates at the precision they came in"): a cloud described whole pe
 tiled one above a whole tile's peak plus ``CLOUD_PER_POINT`` bytes for each point of the cloud
 (float32 coordinates, as PLY and LAS/LAZ are held: 1.9 GiB at 10M, 2.3 GiB at 20M, 5.1 GiB at
 100M, 2.8 GiB at 20M in and out of LAZ; float64 ones peak higher: 3.3 GiB at 20M from NPY). A
-cloud with exact copies (a LAS scan rounded onto its grid holds a few) needs ``COPIES_PER_POINT``
-bytes a point more, for the maps between its points and their first copies; that is known only
-once it is read, so the pipeline asks again when it finds copies (``copies=True``). What is left is the least of the
-system's available memory and, in a container, its cgroup's limit less what the cgroup holds
-that it cannot give back. So a refusal means the run would not fit.
+cloud with exact copies (a LAS scan rounded onto its grid holds a few) needs
+``COPIES_PER_POINT`` bytes a point more, for the maps between its points and their first
+copies; that is known only once it is read, so the pipeline asks again when it finds copies
+(``copies=True``). What is left is the least of the system's available memory and, in a
+container, its cgroup's limit less what the cgroup holds that it cannot give back. So a refusal
+means the run would not fit.
 """
 
 from __future__ import annotations
@@ -72,9 +73,9 @@ def check_memory(
     if more > available:
         some = " (some of them exact copies)" if copies else ""
         raise InputError(
-            f"{n_points} points{some} need about {more / 2**30:.1f} GiB more memory than this process "
-            f"holds, and {available / 2**30:.1f} GiB is left: free memory, run it on a larger "
-            "machine, or split the scan",
+            f"{n_points} points{some} need about {more / 2**30:.1f} GiB more memory than this "
+            f"process holds, and {available / 2**30:.1f} GiB is left: free memory, run it on a "
+            "larger machine, or split the scan",
             ErrorCode.TOO_LARGE,
         )
 
