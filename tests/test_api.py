@@ -271,6 +271,8 @@ def test_probes_metrics_info_and_docs(client):
     assert info["limits"]["max_upload_bytes"] == 4 * 1024 * 1024
     assert isinstance(info["limits"]["max_points"], int)  # a count, never 20000000.0
     assert_error(client.get("/metrics"), 403, "forbidden")  # a tenant's key
+    job = submit(client, ply_bytes(cube_points(600, seed=5))).json()  # a run's stages, whatever
+    wait_for_job(client, job["id"])  # the tests before this one (it ran alone)
     text = client.get("/metrics", headers={"Authorization": f"Bearer {TEST_ADMIN_KEY}"}).text
     assert "mslnet_http_requests_total" in text
     assert 'mslnet_job_stage_seconds_count{stage="inference"}' in text
