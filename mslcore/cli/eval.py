@@ -131,7 +131,16 @@ def _write_json(path: Path, payload: dict) -> None:
     """Strict JSON (NaN as null) of a results file."""
     from mslcore.evaluation.report import json_ready
 
-    path.write_text(json.dumps(json_ready(payload), indent=1) + "\n")
+    _write_text(path, json.dumps(json_ready(payload), indent=1) + "\n")
+
+
+def _write_text(path: Path, text: str) -> None:
+    """A results file, whole or not at all (``write_atomically``): a run stopped mid-write
+    leaves the last run's file, not half of this one's."""
+    from mslcore.io import write_atomically
+
+    data = text.encode()
+    write_atomically(path, lambda stream: stream.write(data))
 
 
 def _model_rows(args, model_path: str | None) -> dict:
@@ -266,7 +275,7 @@ def run_eval(args) -> int:
     markdown = format_markdown(summaries, header=header)
     if getattr(args, "curves", False):
         markdown += _curve_tables(args, sets, n_shapes, model_path, out, started)
-    (out / "results.md").write_text(markdown)
+    _write_text(out / "results.md", markdown)
     if results and not args.no_plots:
         plot_curves(results, out / "roc.png", out / "reliability.png")
     if not args.quiet:
@@ -299,5 +308,5 @@ def _run_bench(args) -> int:
     results = run_speed_benchmark(list(args.sizes), repeats=args.repeats)
     print(format_table(results))
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
+        args.json.write_text(json.dumps(results, indent=2) + "\n")  # /dev/stdout too
     return EXIT_OK
