@@ -66,6 +66,20 @@ def _cannot_listen(host: str, port: int) -> str:
     return ""
 
 
+def _api_answers(host: str, port: int) -> bool:
+    """Whether the API answers ``/healthz`` on ``host:port`` (its wildcard addresses asked on
+    loopback): "ready" is not printed while the API restarts over and over behind a worker that
+    warmed up fine."""
+    import httpx
+
+    host = {"": "127.0.0.1", "0.0.0.0": "127.0.0.1", "::": "::1"}.get(host, host)
+    netloc = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+    try:
+        return httpx.get(f"http://{netloc}/healthz", timeout=2.0).status_code == 200
+    except httpx.HTTPError:
+        return False
+
+
 def _die_with_parent() -> None:  # runs in the child between fork and exec
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
@@ -218,14 +232,18 @@ def run_serve(args: argparse.Namespace) -> int:
         storage, started, announced = open_storage(settings), time.monotonic(), False
         while not stop.wait(0.5):
             worker = children["worker"].process
-            if not announced and any(
-                w.get("ready") is True and w.get("pid") == worker.pid
-                for w in storage.live_workers(3 * settings.heartbeat_interval + 1)
+            if (
+                not announced
+                and any(
+                    w.get("ready") is True and w.get("pid") == worker.pid
+                    for w in storage.live_workers(3 * settings.heartbeat_interval + 1)
+                )
+                and _api_answers(args.host, args.port)
             ):
                 announced = True
                 print(
                     f"mslnet serve: ready in {time.monotonic() - started:.0f} s "
-                    "(the worker has compiled its kernels)",
+                    "(the worker has compiled its kernels, the API answers)",
                     flush=True,
                 )
             for child in children.values():

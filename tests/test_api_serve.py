@@ -82,6 +82,11 @@ def test_serve_runs_a_job_and_stops_with_its_children(tmp_path, model_path, brok
                     return False
 
             wait_until(ready, 90, interval=0.3, what="mslnet serve to be ready")
+            wait_until(  # said once the worker has warmed up and the API answers
+                lambda: b"mslnet serve: ready in" in (tmp_path / "serve.log").read_bytes(),
+                10,
+                what="serve to say it is ready",
+            )
             if broker == "auto":
                 assert any((data_dir / "redis").iterdir()), "serve should have started redis-server"
             response = client.post(
