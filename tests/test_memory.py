@@ -22,12 +22,12 @@ MEASURED = [
     (20_000_000, 1_000_000, 2_356),
     (100_000_000, 1_000_000, 5_246),
 ]
-#: LAZ in and out (coordinates held as float32 offsets, with a few exact copies: "Three hundred
-#: million points"), a 300M-point LAS (before the copies' maps were int32) and float64
-#: coordinates (a 20M-point NPY, PLY out) peak higher: the bound stays under them too
+#: LAZ in and out (coordinates held as float32 offsets, with a few exact copies: "Exact copies
+#: gathered in place"), a 300M-point LAS with copies and float64 coordinates (a 20M-point NPY,
+#: PLY out) peak higher: the bound stays under them too
 MEASURED_LAZ_AND_FLOAT64 = [
-    (20_000_000, 1_000_000, 2_779),
-    (300_000_000, 1_000_000, 22_688),
+    (20_000_000, 1_000_000, 2_542),
+    (300_000_000, 1_000_000, 18_078),
     (20_000_000, 1_000_000, 3_408),
 ]
 
