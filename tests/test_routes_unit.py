@@ -385,6 +385,21 @@ def test_a_cancel_that_ends_a_tiled_job_drops_its_work_files(client, storage):
     assert not storage.has(work) and not storage.local(work).exists()
 
 
+def _succeed(storage, job_id: str) -> str:
+    """Make job ``job_id`` succeeded with ``CLOUD`` as its PLY result; the result's key."""
+
+    def succeeded(record):
+        record.state, record.results = JobState.SUCCEEDED, ["ply"]
+        return record
+
+    storage.update(job_id, succeeded)
+    key = storage.result_key(job_id, "ply")
+    storage.local(key).parent.mkdir(parents=True, exist_ok=True)
+    storage.local(key).write_bytes(CLOUD)
+    storage.share(key)
+    return key
+
+
 def test_a_result_deleted_after_its_check_is_410_not_a_500(app, client, storage):
     """A DELETE (or the expiry sweep) landing between the route's check and the response's
     first read: the answer is the gone job's 410, where it was a 500 (``RuntimeError: File at
@@ -396,16 +411,7 @@ def test_a_result_deleted_after_its_check_is_410_not_a_500(app, client, storage)
     from service.routes import download
 
     job_id = submit(client)["id"]
-
-    def succeeded(record):
-        record.state, record.results = JobState.SUCCEEDED, ["ply"]
-        return record
-
-    storage.update(job_id, succeeded)
-    key = storage.result_key(job_id, "ply")
-    storage.local(key).parent.mkdir(parents=True, exist_ok=True)
-    storage.local(key).write_bytes(CLOUD)
-    storage.share(key)
+    _succeed(storage, job_id)
     jobs = app.dependency_overrides[get_jobs]()
     file = jobs.result(job_id, None, None, Caller(None, True))  # the route's checks pass
     storage.delete(job_id)  # then the DELETE lands
@@ -437,15 +443,7 @@ def test_head_answers_what_get_would_without_the_body(client, storage):
         assert head.content == b"", path
         assert head.headers.get("content-type") == got.headers.get("content-type"), path
 
-    def succeeded(record):
-        record.state, record.results = JobState.SUCCEEDED, ["ply"]
-        return record
-
-    storage.update(job_id, succeeded)
-    key = storage.result_key(job_id, "ply")
-    storage.local(key).parent.mkdir(parents=True, exist_ok=True)
-    storage.local(key).write_bytes(CLOUD)
-    storage.share(key)
+    _succeed(storage, job_id)
     head = client.head(f"/v1/jobs/{job_id}/result")
     assert head.status_code == 200 and head.content == b""
     if "content-length" in head.headers:  # a local file's size; a store's stream is chunked
@@ -478,16 +476,7 @@ def test_a_range_it_cannot_serve_is_a_problem_document(client, storage):
     """Starlette answers a bad Range with text/plain (416 with no body at all), where every
     error of the API is a problem document."""
     job_id = submit(client)["id"]
-
-    def succeeded(record):
-        record.state, record.results = JobState.SUCCEEDED, ["ply"]
-        return record
-
-    storage.update(job_id, succeeded)
-    key = storage.result_key(job_id, "ply")
-    storage.local(key).parent.mkdir(parents=True, exist_ok=True)
-    storage.local(key).write_bytes(CLOUD)
-    storage.share(key)
+    key = _succeed(storage, job_id)
     if not isinstance(storage.download(key), type(storage.local(key))):
         pytest.skip("a store's stream is sent whole, Range or not")
     result = f"/v1/jobs/{job_id}/result"
