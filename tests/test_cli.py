@@ -105,13 +105,24 @@ def test_a_file_name_with_a_line_break_still_gets_one_line(tmp_path):
     assert len(lines) == 1 and "two\\nlines.xyz" in lines[0], run.stderr
 
 
-def test_missing_file_and_bad_model_are_bad_input(tmp_path):
-    run = mslnet("detect", tmp_path / "nope.ply", "-o", tmp_path / "o.ply")
-    assert run.returncode == 2 and "Traceback" not in run.stderr
-    run = mslnet(
-        "detect", tmp_path / "nope.ply", "-o", tmp_path / "o.ply", "--model", tmp_path / "m.pt"
+def test_missing_file_and_bad_model_are_bad_input(shape, tmp_path):
+    """What an input's header shows is said before torch loads (a typo answered in a blink,
+    not after the model), every input checked; a missing model is said before any input is
+    read."""
+    _, source = shape
+    code = (
+        "import sys; from mslcore.cli import main; "
+        f"status = main(['detect', {str(tmp_path / 'nope.ply')!r}, {str(tmp_path)!r}, "
+        f"'--out-dir', {str(tmp_path / 'out')!r}]); print(status, 'torch' in sys.modules)"
     )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert run.stdout.strip() == "2 False", run.stderr
+    lines = run.stderr.strip().splitlines()
+    assert "no such file: 'nope.ply'" in lines[0] and "is a folder" in lines[1], run.stderr
+    assert len(lines) == 2 and "Traceback" not in run.stderr
+    run = mslnet("detect", source, "-o", tmp_path / "o.ply", "--model", tmp_path / "m.pt")
     assert run.returncode == 2 and "model file not found" in run.stderr
+    assert not (tmp_path / "o.ply").exists()
 
 
 def test_thin_band_labels_fewer_points_than_standard(shape, tmp_path):

@@ -181,11 +181,26 @@ def _run_detect(args) -> int:
         if args.max_points is not None:
             io.set_max_points(args.max_points)
         config = detect_config(args)
+    except ValueError as exc:
+        return fail(str(exc), EXIT_BAD_INPUT)
+    status, sources = EXIT_OK, []
+    for source in args.inputs:  # what headers show is said at once, before torch loads
+        try:
+            if args.mesh_sampling == "vertices":  # as detect_file checks them
+                io.inspect_cloud(source)
+        except InputError as exc:
+            fail(f"{source}: {exc}", EXIT_BAD_INPUT)
+            status = EXIT_BAD_INPUT
+            continue
+        sources.append(source)
+    if not sources:
+        return status
+    try:
         from mslcore.model import load_model
         from mslcore.pipeline import detect_file
 
         model = load_model(config.model_path, config.device)
-        model.require(config.band)  # a model without a thin head: one line, before any input
+        model.require(config.band)  # a model without a thin head: one line, before any read
     except (ValueError, FileNotFoundError) as exc:
         return fail(str(exc), EXIT_BAD_INPUT)
     if args.out_dir is not None:
@@ -195,8 +210,7 @@ def _run_detect(args) -> int:
             return fail(
                 f"cannot create --out-dir {args.out_dir}: {exc.strerror or exc}", EXIT_BAD_INPUT
             )
-    status = EXIT_OK
-    for source in args.inputs:
+    for source in sources:
         target = _output_path(args, source)
         try:
             fmt = args.format or io.output_format_for(target)

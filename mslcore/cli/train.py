@@ -191,10 +191,10 @@ def add_threshold(sub) -> None:
 
 
 def _run_threshold(args) -> int:
+    if not args.model.is_file():  # said before torch loads
+        return fail(f"model file not found: {args.model}", EXIT_BAD_INPUT)
     from mslcore.training.calibration import rethreshold
 
-    if not args.model.is_file():
-        return fail(f"model file not found: {args.model}", EXIT_BAD_INPUT)
     try:
         card = rethreshold(
             args.model,

@@ -123,7 +123,9 @@ def resolve_format(path: Path, format: str | None, head: bytes) -> tuple[str, st
 
 def _head(path: Path, size: int = 4096) -> bytes:
     if path.is_dir():
-        raise InputError(f"{path.name!r} is a folder, not a cloud file", ErrorCode.UNREADABLE)
+        raise InputError(
+            f"{path.name or str(path)!r} is a folder, not a cloud file", ErrorCode.UNREADABLE
+        )
     if path.exists() and not path.is_file():
         raise InputError(
             f"{path.name!r} is not a regular file (a device, FIFO or socket)", ErrorCode.UNREADABLE
