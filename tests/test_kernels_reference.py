@@ -213,9 +213,15 @@ def test_grid_knn_query_of_a_crowded_grid_is_quick_and_exact(far):
         points = np.vstack([sphere[::2], sphere[1::2] + 50.0])
     knn_query(sphere[:2_000], 32)  # compiled (or loaded from numba's cache) before the clock
     start = time.perf_counter()
+    expected = cKDTree(points).query(points, k=32)[0]
+    tree_s = time.perf_counter() - start
+    start = time.perf_counter()
     dist, index = knn_query(points, 32)
-    assert time.perf_counter() - start < 2.0
-    np.testing.assert_array_equal(dist, cKDTree(points).query(points, k=32)[0])
+    knn_s = time.perf_counter() - start
+    # against the tree in the same process, so a busy machine slows both: the crowded grid
+    # took about 10 times the tree's time, the grid as it is 0.9-1.6 times
+    assert knn_s < 4 * tree_s, f"grid {knn_s:.2f} s, k-d tree {tree_s:.2f} s"
+    np.testing.assert_array_equal(dist, expected)
     assert index.dtype == np.int64 and index.shape == (len(points), 32)
 
 
