@@ -54,6 +54,15 @@ def probability(text: str) -> float:
     return value
 
 
+def missing_model(*paths) -> str:
+    """The one-line reason when a checkpoint named on the command line is not a file ("" when
+    every one is, None ones skipped): said before torch loads, which takes seconds."""
+    for path in paths:
+        if path is not None and not os.path.isfile(path):
+            return f"model file not found: {path}"
+    return ""
+
+
 def fail(message: str, code: int) -> int:
     """Print ``mslnet: error: <message>`` on stderr (one line, never a traceback); return code.
 

@@ -195,6 +195,13 @@ def _run_detect(args) -> int:
         sources.append(source)
     if not sources:
         return status
+    if args.out_dir is not None:
+        try:
+            args.out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # a file of that name, a read-only parent, ...
+            return fail(
+                f"cannot create --out-dir {args.out_dir}: {exc.strerror or exc}", EXIT_BAD_INPUT
+            )
     try:
         from mslcore.model import load_model
         from mslcore.pipeline import detect_file
@@ -203,13 +210,6 @@ def _run_detect(args) -> int:
         model.require(config.band)  # a model without a thin head: one line, before any read
     except (ValueError, FileNotFoundError) as exc:
         return fail(str(exc), EXIT_BAD_INPUT)
-    if args.out_dir is not None:
-        try:
-            args.out_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:  # a file of that name, a read-only parent, ...
-            return fail(
-                f"cannot create --out-dir {args.out_dir}: {exc.strerror or exc}", EXIT_BAD_INPUT
-            )
     for source in sources:
         target = _output_path(args, source)
         try:

@@ -16,6 +16,7 @@ from mslcore.cli.common import (
     add_generation_options,
     command_line,
     fail,
+    missing_model,
     positive_float,
     positive_int,
     positive_ints,
@@ -130,6 +131,8 @@ def add_train(sub) -> None:
 
 
 def _run_train(args) -> int:
+    if missing := missing_model(args.teacher):
+        return fail(missing, EXIT_BAD_INPUT)
     from mslcore.config import DetectConfig, TrainConfig
     from mslcore.training.samples import check_samplings
     from mslcore.training.train import load_teacher, train_model
@@ -191,8 +194,8 @@ def add_threshold(sub) -> None:
 
 
 def _run_threshold(args) -> int:
-    if not args.model.is_file():  # said before torch loads
-        return fail(f"model file not found: {args.model}", EXIT_BAD_INPUT)
+    if missing := missing_model(args.model):
+        return fail(missing, EXIT_BAD_INPUT)
     from mslcore.training.calibration import rethreshold
 
     try:
@@ -244,6 +247,8 @@ def add_ensemble(sub) -> None:
 
 
 def _run_ensemble(args) -> int:
+    if missing := missing_model(*args.models):
+        return fail(missing, EXIT_BAD_INPUT)
     from mslcore.training.ensemble import combine
 
     try:
