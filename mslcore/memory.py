@@ -9,7 +9,8 @@ it" and "Coordinates at the precision they came in"): a cloud described whole pe
 ``WHOLE_BASE + WHOLE_PER_POINT * n`` bytes (measured: 0.6 GiB at 100k points, 1.4 GiB at 1M), a
 tiled one above a whole tile's peak plus ``CLOUD_PER_POINT`` bytes for each point of the cloud
 (float32 coordinates, as PLY and LAS/LAZ are held: 1.9 GiB at 10M, 2.3 GiB at 20M, 5.1 GiB at
-100M, 2.8 GiB at 20M in and out of LAZ; float64 ones peak higher: 3.3 GiB at 20M from NPY). A
+100M, 2.5 GiB at 20M in and out of LAZ, 17.7 GiB at 300M from LAS with exact copies; float64
+ones peak higher: 3.3 GiB at 20M from NPY). A
 cloud with exact copies (a LAS scan rounded onto its grid holds a few) needs
 ``COPIES_PER_POINT`` bytes a point more, for the maps between its points and their first
 copies; that is known only once it is read, so the pipeline asks again when it finds copies
@@ -29,7 +30,8 @@ __all__ = ["COPIES_PER_POINT", "available_bytes", "check_memory", "needed_bytes"
 
 WHOLE_BASE = 400 * 2**20  # bytes: interpreter, torch and the model, and the fixed buffers
 WHOLE_PER_POINT = 900  # bytes a point of a cloud described whole
-CLOUD_PER_POINT = 34  # bytes a point of a tiled cloud beyond its tiles' working set
+CLOUD_PER_POINT = 40  # bytes a point of a tiled cloud beyond its tiles' working set (the
+#: fewest measured at scale: 100M float32 points, 5,246 MiB)
 COPIES_PER_POINT = 8  # bytes a point of a cloud with exact copies: two int32 maps (duplicates)
 
 _CGROUP = Path("/sys/fs/cgroup")

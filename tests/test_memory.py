@@ -24,11 +24,12 @@ MEASURED = [
 ]
 #: LAZ in and out (coordinates held as float32 offsets, with a few exact copies: "Exact copies
 #: gathered in place"), a 300M-point LAS with copies and float64 coordinates (a 20M-point NPY,
-#: PLY out) peak higher: the bound stays under them too
+#: PLY out) peak higher: the bound, with the copies' maps where there are copies, stays under
+#: them too; (points, tile points, copies, peak RSS in MiB)
 MEASURED_LAZ_AND_FLOAT64 = [
-    (20_000_000, 1_000_000, 2_542),
-    (300_000_000, 1_000_000, 18_078),
-    (20_000_000, 1_000_000, 3_408),
+    (20_000_000, 1_000_000, True, 2_542),
+    (300_000_000, 1_000_000, True, 18_078),
+    (20_000_000, 1_000_000, False, 3_408),
 ]
 
 
@@ -37,9 +38,9 @@ def test_the_need_is_below_every_measured_peak(n, tile, peak_mib):
     assert 0.75 * peak_mib < memory.needed_bytes(n, tile) / 2**20 < peak_mib
 
 
-@pytest.mark.parametrize("n, tile, peak_mib", MEASURED_LAZ_AND_FLOAT64)
-def test_the_need_is_below_the_peaks_of_laz_and_float64_clouds(n, tile, peak_mib):
-    assert memory.needed_bytes(n, tile) / 2**20 < peak_mib
+@pytest.mark.parametrize("n, tile, copies, peak_mib", MEASURED_LAZ_AND_FLOAT64)
+def test_the_need_is_below_the_peaks_of_laz_and_float64_clouds(n, tile, copies, peak_mib):
+    assert memory.needed_bytes(n, tile, copies=copies) / 2**20 < peak_mib
 
 
 @pytest.mark.parametrize(
