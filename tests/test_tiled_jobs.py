@@ -85,16 +85,23 @@ def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(til
     storage = LocalStorage(settings.data_dir)
     job_id = submit(client, generated_part(90_000, seed=4))
 
-    def running_tile():
+    def running_tile(on_planner: bool = False):
         record = storage.read(job_id)
-        if record and record.tiles:
-            return next((r.pid for r in record.tiles.runs if r.state == "running"), None)
+        if record and record.tiles and record.stage == "tiles":
+            planner = record.worker.rpartition(":")[2]  # the pool process that planned it
+            for run in record.tiles.runs:
+                if run.state == "running" and (not on_planner or str(run.pid) == planner):
+                    return run.pid
         return None
 
-    pid = wait_until(running_tile, 120, what="a tile to run")
-    os.kill(pid, signal.SIGKILL)  # a pool process mid-tile: its tile is delivered again
+    # the planner's pool process mid-tile: its tile is delivered again; and so is the job's own
+    # task (as the sweep or the broker's visibility timeout does), which finds its planner gone
+    pid = wait_until(lambda: running_tile(on_planner=True), 120, what="a tile on its planner")
+    os.kill(pid, signal.SIGKILL)
+    QueueClient(settings).submit(job_id)
     job = wait_for_job(client, job_id, timeout=240)
     assert job["state"] == "succeeded", job
+    assert job["attempts"] == 1, job  # planned once: the second delivery left its tiles alone
     assert max(run.attempts for run in storage.read(job_id).tiles.runs) == 2  # one rerun
     assert all(w.process.poll() is None for w in workers)
 

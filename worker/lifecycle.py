@@ -84,12 +84,16 @@ def start(
     replaces: str | None = None,
 ) -> JobRecord | None:
     """queued → running on ``worker``, one attempt more; or running on ``replaces`` (a worker
-    found gone) → running on ``worker``. Running on anyone else: left alone (a second delivery).
+    found gone) → running on ``worker``. Running on anyone else, or in its tiles stage (its
+    planner's task is done and its tiles carry it, whether or not the planner's process lives):
+    left alone (a second delivery).
 
     Past ``MSLNET_MAX_ATTEMPTS`` the job fails ``worker_lost`` instead; a job whose cancel was asked
     for ends ``cancelled`` without running.
     """
     if record.finished or (record.state == JobState.RUNNING and record.worker != replaces):
+        return None
+    if record.state == JobState.RUNNING and record.stage == "tiles" and record.tiles is not None:
         return None
     record.attempts += 1
     if record.attempts > settings.max_attempts:
