@@ -5,7 +5,9 @@
   while it has attempts left, else failed (``worker_lost``, or ``timeout`` past the hard limit);
   a tiled job failed so (its assembler gone) loses its work files at once.
 - A ``queued`` job whose message the broker no longer holds (Redis restarted without persistence
-  or flushed, an API killed between recording and queueing) is queued again.
+  or flushed, an API killed between recording and queueing) is queued again, and so is the
+  assembly of a job whose tiles are all done (``lifecycle.awaits_assembly``: no worker of it to
+  go silent; its task may wait behind other jobs as long as they take).
 - The same for each tile of a job split into tiles (``worker.tiled``): a silent tile, or one
   whose message is gone, is queued again.
 - A finished job's callback still due (``pending``, ``retrying ...``) whose message the broker no
@@ -119,8 +121,11 @@ def _recover(
                 if record.tiles is not None:
                     drop_work(storage, record.id)
             publish = record is not None and record.state == JobState.QUEUED
-        elif record.state == JobState.QUEUED and held is not None and record.id not in held:
-            publish = now - record.created_at > settings.stale_after
+        elif held is not None and record.id not in held:
+            if record.state == JobState.QUEUED:
+                publish = now - record.created_at > settings.stale_after
+            elif lifecycle.awaits_assembly(record):  # since its last tile was done
+                publish = now - (record.heartbeat_at or now) > settings.stale_after
         if publish and queue is not None:
             try:
                 queue.submit(record.id)  # a duplicate delivery is harmless: runs are idempotent

@@ -34,7 +34,7 @@ from tests.service_fixtures import (
     wait_until,
 )
 from worker.client import QueueClient
-from worker.jobs import JobRecord, new_job_id
+from worker.jobs import JobRecord, TileProgress, TileRun, new_job_id
 from worker.storage import LocalStorage
 
 
@@ -201,6 +201,45 @@ def test_the_sweep_queues_a_callback_again_only_when_the_broker_lost_it(recovery
     assert broker.llen(quiet.queue) == 1
     storage.update(record.id, lambda r: r.model_copy(update={"callback_state": "delivered"}))
     assert storage.index.callbacks_due() == []
+    broker.delete(quiet.queue)
+
+
+def test_the_sweep_leaves_an_assembly_waiting_in_the_queue_and_queues_it_again_if_lost(
+    recovery, tmp_path
+):
+    """A tiled job whose tiles are all done waits for a worker to take its assembly, as long as
+    the jobs queued before it take: it was "recovered" as if a worker had gone silent (queued
+    again, progress back to 0, an attempt spent: worker_lost on its last one)."""
+    settings, redis, _, _, _ = recovery
+    quiet = settings.model_copy(update={"queue": "unconsumed-assembly"})  # no worker takes it
+    storage, queue = LocalStorage(tmp_path), QueueClient(quiet)
+    broker = redis_client.Redis.from_url(redis.url)
+    now = time.time()
+    upload = storage.new_upload_path()
+    upload.write_bytes(b"ply\n")
+    record = JobRecord(
+        id=new_job_id(),
+        state="running",
+        stage="assembling",
+        progress=0.95,
+        attempts=quiet.max_attempts,  # its last one: its planner was killed before
+        created_at=now - 60,
+        started_at=now - 50,
+        heartbeat_at=now - 10 * quiet.stale_after,  # its last tile was done long ago
+        input_format="ply",
+        input_filename="a.ply",
+        tiles=TileProgress(total=2, done=2, runs=[TileRun(state="done") for _ in range(2)]),
+    )
+    storage.create(record, upload)
+    queue.submit(record.id)  # as the task that did its last tile did
+    counts = housekeeping.sweep(quiet, storage, queue, now=now)
+    assert counts == dict.fromkeys(counts, 0), counts
+    assert storage.read(record.id) == record  # waiting: no worker of it is silent
+    assert broker.llen(quiet.queue) == 1
+    broker.delete(quiet.queue)  # the broker lost it (a restart without persistence, a flush)
+    assert housekeeping.sweep(quiet, storage, queue, now=now)["requeued"] == 1
+    assert housekeeping.sweep(quiet, storage, queue, now=now)["requeued"] == 0
+    assert broker.llen(quiet.queue) == 1 and storage.read(record.id) == record
     broker.delete(quiet.queue)
 
 

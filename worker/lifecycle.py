@@ -295,10 +295,17 @@ def timed_out(
     )
 
 
+def awaits_assembly(record: JobRecord) -> bool:
+    """A running job whose tiles are all done and that no worker assembles yet: its task is in
+    the queue (behind other jobs, maybe), or the broker lost it; no worker of it is silent."""
+    return record.state == JobState.RUNNING and record.stage == "assembling" and not record.worker
+
+
 def silent(record: JobRecord, now: float, settings: Settings) -> bool:
     """A running job whose worker has not written for ``MSLNET_STALE_AFTER`` seconds (while its
-    tiles run, each tile's own worker counts instead: ``recover_tiles``)."""
-    if record.stage == "tiles" and record.tiles is not None:
+    tiles run, each tile's own worker counts instead: ``recover_tiles``; once they are done and
+    until a worker takes its assembly, it has none: ``awaits_assembly``)."""
+    if (record.stage == "tiles" and record.tiles is not None) or awaits_assembly(record):
         return False
     last = record.heartbeat_at or record.started_at or now
     return record.state == JobState.RUNNING and now - last > settings.stale_after
