@@ -10,6 +10,7 @@ import time
 
 import pytest
 
+from service import housekeeping
 from tests.service_fixtures import MotoServer, RedisServer, cube_points, ply_bytes
 from worker import callbacks, lifecycle, tiled
 from worker.jobs import JobParameters, JobRecord, TileProgress, TileRun, new_job_id
@@ -152,6 +153,25 @@ def test_a_tiled_job_that_ends_in_its_assembly_leaves_no_work_files(
     assert [f for f in job_files(other, record.id) if "/work" in f] == []
     storage.drop_ended_copies()  # the first worker's next heartbeat: its copies go too
     assert [f for f in job_files(storage, record.id) if "/work" in f] == []
+
+
+def test_a_half_written_result_of_a_killed_attempt_goes_when_the_job_ends_or_expires(
+    tmp_path, model_path
+):
+    """A worker killed mid-write (kill -9 at the stage ``write``) left ``.result.json.<random>.part``
+    in the job's folder; the attempt that then finished the job left it there, and so did the
+    expiry: it went only with the record, two TTLs later."""
+    settings = Settings(data_dir=tmp_path / "data", model_path=model_path)
+    storage = LocalStorage(settings.data_dir)
+    record = new_job(storage, tmp_path, 3_000, attempts=1)  # queued again after the kill
+    folder = storage.job_dir(record.id)
+    (folder / ".result.json.tcdd0i6o.part").write_bytes(b'{"n_points": 30')
+    JobRunner(settings, storage).run(record.id)
+    assert storage.read(record.id).state == JobState.SUCCEEDED
+    assert [p.name for p in folder.glob(".*")] == []
+    (folder / ".result.ply.k1ll3d00.part").write_bytes(b"ply\n")  # a job no task tidied
+    housekeeping.sweep(settings, storage, None, now=storage.read(record.id).expires_at + 1)
+    assert sorted(p.name for p in folder.iterdir()) == ["job.json", "job.lock"]
 
 
 def test_a_tile_that_fails_still_queues_the_callback_when_its_work_files_cannot_go(

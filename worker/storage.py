@@ -12,6 +12,8 @@ every API and worker machine)::
     jobs/<id>/result.<fmt>    results: result.ply, result.json, result.npz (+ result.las/laz)
     jobs/<id>/curves.<fmt>    traced curves (jobs run with curves): json, obj, dxf, geojson
     jobs/<id>/view.ply        what the dashboard draws of a job of more than view_points points
+    jobs/<id>/.<name>.*.part  a file being written (whole or not at all); one a killed writer left
+                              goes once the job has ended (``drop_local``) or expired
     jobs/<id>/work/           a tiled job's cloud in tile order, its plan and each tile's answers
     index.db                  the job index (owner, state, times) for listing, counting and
                               admission without reading every record (``worker.index``)
@@ -39,6 +41,9 @@ import numpy as np
 from mslcore.config import OUTPUT_FORMATS
 from worker.index import JobIndex
 from worker.jobs import JobRecord, index_row, valid_job_id
+
+#: what a writer killed mid-write leaves in a job's folder (``mslcore.io.write_atomically``)
+PARTIAL_WRITES = ".*.part"
 
 
 class Storage:
@@ -134,7 +139,11 @@ class LocalStorage(Storage):
         """Make the file written at ``local(key)`` visible to every process (here it is)."""
 
     def drop_local(self, job_id: str) -> None:
-        """Forget this process' copies of a job's files (here they are the files: nothing)."""
+        """Forget this process' copies of an ended job's files: here they are the files, kept;
+        only what a writer killed mid-write left beside them goes (``write_atomically``'s
+        ``.<name>.<random>.part``: no write of an ended job is still to finish)."""
+        for path in self.job_dir(job_id).glob(PARTIAL_WRITES):
+            path.unlink(missing_ok=True)
 
     def drop_ended_copies(self) -> list[str]:
         """Forget the copies of every job that has ended or is gone (here: none to forget)."""
@@ -264,6 +273,8 @@ class LocalStorage(Storage):
         for path in folder.glob("curves.*"):
             path.unlink(missing_ok=True)
         (folder / "view.ply").unlink(missing_ok=True)
+        for path in folder.glob(PARTIAL_WRITES):
+            path.unlink(missing_ok=True)
         shutil.rmtree(folder / "work", ignore_errors=True)
 
     # -- cancellation --------------------------------------------------------------------------
