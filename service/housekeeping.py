@@ -14,6 +14,8 @@
   longer holds (the broker down when the job ended, or restarted empty since) is queued again,
   once it ended ``MSLNET_STALE_AFTER`` ago: the process that ends a job queues its callback
   just after writing the record, so a younger one may still be on its way.
+- What a killed process left with no record to name it goes: an upload half-received an hour
+  ago, a job folder a DELETE renamed away and had not deleted yet (``Storage.drop_trash``).
 
 Every change goes through ``worker.lifecycle`` under the record's lock, so a job that finished
 while the sweep looked is left as it finished. Work is proportional to the unfinished and due
@@ -83,6 +85,7 @@ def sweep(
             if now - entry.stat().st_mtime > ABANDONED_UPLOAD_AGE:
                 os.unlink(entry.path)
     storage.prune_keys(2 * settings.result_ttl)
+    storage.drop_trash()
     if any(counts.values()):
         log.info("housekeeping: %s", counts)
     return counts

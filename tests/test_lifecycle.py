@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import sqlite3
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
 from service import housekeeping
+from tests.service_fixtures import REPO, wait_until
 from worker import lifecycle
 from worker.jobs import JobRecord, TileProgress, TileRun, index_row
 from worker.settings import Settings
@@ -103,6 +107,32 @@ def test_the_sweep_failing_an_assembling_job_whose_worker_is_gone_drops_its_work
     counts = housekeeping.sweep(SETTINGS, storage, None)
     assert counts["lost"] == 1 and storage.read(record.id).error.code == "worker_lost"
     assert not work.exists()  # not kept until the job expires
+
+
+def test_a_delete_killed_midway_leaves_nothing_once_the_sweep_has_run(tmp_path):
+    """A DELETE moves the job's folder away under its lock, then deletes it; an API killed -9
+    in between (seen: a 100k-point job, 5.8 MB) left it for good, named by no record."""
+    storage = LocalStorage(tmp_path)
+    record = running(state="succeeded", finished_at=time.time(), expires_at=time.time() + 60)
+    store(storage, record)
+    work = storage.work_dir(record.id)
+    work.mkdir()
+    for t in range(5_000):  # enough files that the kill lands while they are deleted
+        (work / f"tile-{t}.npz").write_bytes(b"a tile's answers")
+    script = f"from worker.storage import LocalStorage; LocalStorage({str(tmp_path)!r}).delete({record.id!r})"
+    process = subprocess.Popen([sys.executable, "-c", script], cwd=REPO)
+    try:
+        wait_until(lambda: not storage.job_dir(record.id).exists(), 30, interval=0.0005)
+    finally:
+        process.kill()
+        process.wait()
+
+    def left() -> list[Path]:
+        return [path for path in tmp_path.rglob("*") if record.id in str(path)]
+
+    assert left() and storage.read(record.id) is None  # killed mid-way, the record gone
+    housekeeping.sweep(SETTINGS, storage, None)
+    assert left() == []
 
 
 def test_the_index_pages_by_owner_and_state_and_rebuilds_from_the_records(tmp_path):

@@ -19,6 +19,7 @@ every API and worker machine)::
                               admission without reading every record (``worker.index``)
     uploads/<random>.part     uploads being streamed in (moved into the job directory once valid)
     idempotency/<sha256>      the job id an ``Idempotency-Key`` created
+    trash/<id>-<random>       a deleted job's folder, moved out of jobs/ until it is deleted
     workers/<host>.json       worker heartbeats (``/readyz`` looks for a fresh one)
 """
 
@@ -104,6 +105,9 @@ class Storage:
         """A URL the client may download file ``key`` from directly (None: only through the API)."""
         return None
 
+    def drop_trash(self) -> None:
+        """Delete what a process killed mid-``delete`` left (the sweep calls it); nothing here."""
+
 
 class LocalStorage(Storage):
     """Job records and files in a directory (see the module docstring for the layout)."""
@@ -114,7 +118,9 @@ class LocalStorage(Storage):
         self.uploads_dir = self.root / "uploads"
         self.idempotency_dir = self.root / "idempotency"
         self.workers_dir = self.root / "workers"
-        for folder in (self.jobs_dir, self.uploads_dir, self.idempotency_dir, self.workers_dir):
+        self.trash_dir = self.root / "trash"
+        folders = (self.jobs_dir, self.uploads_dir, self.idempotency_dir, self.workers_dir)
+        for folder in (*folders, self.trash_dir):
             folder.mkdir(parents=True, exist_ok=True)
         self.index = JobIndex(self.root / "index.db")
         if self.index.created:
@@ -252,7 +258,7 @@ class LocalStorage(Storage):
         """Remove a job and its files. The folder is renamed away under the record's lock first,
         so a worker still writing to it fails instead of bringing the job back."""
         folder = self.job_dir(job_id)
-        trash = self.jobs_dir / f".deleted-{job_id}-{uuid.uuid4().hex[:8]}"
+        trash = self.trash_dir / f"{job_id}-{uuid.uuid4().hex[:8]}"
         try:
             with self._locked(job_id):
                 os.rename(folder, trash)
@@ -262,6 +268,12 @@ class LocalStorage(Storage):
         self.index.remove(job_id)
         shutil.rmtree(trash, ignore_errors=True)
         return True
+
+    def drop_trash(self) -> None:
+        """Delete the job folders a ``delete`` moved to ``trash/`` and was killed before it
+        deleted them: no record names them, so nothing else ever would."""
+        for entry in os.scandir(self.trash_dir):
+            shutil.rmtree(entry.path, ignore_errors=True)
 
     def delete_files(self, job_id: str) -> None:
         """Remove a job's input and results, keeping its record."""
