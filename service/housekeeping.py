@@ -3,7 +3,7 @@
 - A finished job past its TTL expires (files deleted, record kept one more TTL), then is purged.
 - A ``running`` job whose worker went silent (a killed worker, a machine gone) is queued again
   while it has attempts left, else failed (``worker_lost``, or ``timeout`` past the hard limit);
-  a tiled job failed so (its assembler gone) loses its work files at once.
+  a job failed so (its assembler, or its planner, gone) loses its work files at once.
 - A ``queued`` job whose message the broker no longer holds (Redis restarted without persistence
   or flushed, an API killed between recording and queueing) is queued again, and so is the
   assembly of a job whose tiles are all done (``lifecycle.awaits_assembly``: no worker of it to
@@ -121,8 +121,7 @@ def _recover(
             )
             if record is not None and record.finished:
                 counts["lost"] += 1
-                if record.tiles is not None:
-                    drop_work(storage, record.id)
+                drop_work(storage, record.id)  # a tiled job's, or a planner's killed mid-plan
             publish = record is not None and record.state == JobState.QUEUED
         elif held is not None and record.id not in held:
             if record.state == JobState.QUEUED:

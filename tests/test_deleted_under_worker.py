@@ -155,6 +155,35 @@ def test_a_tiled_job_that_ends_in_its_assembly_leaves_no_work_files(
     assert [f for f in job_files(storage, record.id) if "/work" in f] == []
 
 
+def test_a_job_given_up_while_planning_leaves_no_work_files(tmp_path):
+    """Its planner killed -9 twice while it wrote ``work/`` (the job had no tiles yet): the
+    delivery that then gave the job up (``worker_lost``), or the sweep, left ``points.npy``,
+    the cloud in tile order, until the job expired."""
+    storage, runner, _ = _notifying_runner(tmp_path)
+    settings = runner.settings
+    jobs = []
+    for _ in range(2):  # one given up by its next delivery, one by the sweep
+        record = new_job(
+            storage,
+            tmp_path,
+            1_000,
+            state=JobState.RUNNING,
+            stage="planning",
+            worker="gone:1",
+            attempts=settings.max_attempts,
+            started_at=time.time() - 600,
+            heartbeat_at=time.time() - 600,
+        )
+        storage.work_dir(record.id).mkdir()
+        (storage.work_dir(record.id) / "points.npy").write_bytes(b"half the cloud")
+        jobs.append(record.id)
+    runner.run(jobs[0])
+    assert housekeeping.sweep(settings, storage, None)["lost"] == 1
+    for job_id in jobs:
+        assert storage.read(job_id).error.code == "worker_lost"
+        assert not storage.work_dir(job_id).exists()
+
+
 def test_a_half_written_result_of_a_killed_attempt_goes_when_the_job_ends_or_expires(
     tmp_path, model_path
 ):

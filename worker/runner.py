@@ -249,15 +249,15 @@ class JobRunner:
     def tidy(self, job_id: str) -> None:
         """After any task of a job: a job deleted meanwhile leaves no file behind (files shared
         after the DELETE would have no record to expire with); one that has ended, however and
-        in whichever step, leaves no work files and no local copies on this machine. Best
-        effort: the job's outcome is recorded already, and its expiry deletes what stays."""
+        in whichever step, leaves no work files (a planner killed mid-plan, before the job had
+        tiles, wrote some too) and no local copies on this machine. Best effort: the job's
+        outcome is recorded already, and its expiry deletes what stays."""
         try:
             record = self.storage.read(job_id)
             if record is None:
                 self.storage.discard(job_id)
             elif record.finished:
-                if record.tiles is not None:
-                    drop_work(self.storage, job_id)
+                drop_work(self.storage, job_id)
                 self.storage.drop_local(job_id)
         except Exception as exc:
             log.warning("could not tidy the files of job %s: %s", job_id, exc)
