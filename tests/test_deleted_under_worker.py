@@ -6,12 +6,21 @@ server, each with its own folder as another machine would have)."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
 
 import pytest
 
 from service import housekeeping
-from tests.service_fixtures import MotoServer, RedisServer, cube_points, ply_bytes
+from tests.service_fixtures import (
+    REPO,
+    MotoServer,
+    RedisServer,
+    cube_points,
+    ply_bytes,
+    wait_until,
+)
 from worker import callbacks, lifecycle, tiled
 from worker.jobs import JobParameters, JobRecord, TileProgress, TileRun, new_job_id
 from worker.runner import JobRunner
@@ -201,6 +210,41 @@ def test_a_half_written_result_of_a_killed_attempt_goes_when_the_job_ends_or_exp
     (folder / ".result.ply.k1ll3d00.part").write_bytes(b"ply\n")  # a job no task tidied
     housekeeping.sweep(settings, storage, None, now=storage.read(record.id).expires_at + 1)
     assert sorted(p.name for p in folder.iterdir()) == ["job.json", "job.lock"]
+
+
+def test_a_delete_killed_once_the_record_is_gone_leaves_no_file_in_the_store(
+    tmp_path, s3_servers, monkeypatch
+):
+    """``SharedStorage.delete`` deleted the record, then the files: a process killed -9 in
+    between (here as soon as the record's key went) left every blob of the job, named by no
+    record, for good."""
+    redis_url, env = s3_servers
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    settings = Settings(data_dir=tmp_path / "api", storage_url="s3://scans/k", broker_url=redis_url)
+    storage = open_storage(settings)
+    record = new_job(storage, tmp_path, 1_000, state=JobState.SUCCEEDED)
+    for name in ["result.ply", *[f"work/tile-{t}.npz" for t in range(20)]]:
+        storage.local(storage.key(record.id, name)).parent.mkdir(parents=True, exist_ok=True)
+        storage.local(storage.key(record.id, name)).write_bytes(b"answers")
+        storage.share(storage.key(record.id, name))
+
+    def stored() -> list[str]:
+        return [f for f in job_files(storage, record.id) if f.startswith("k/")]
+
+    assert len(stored()) == 22  # the input, the result, the tiles' answers
+    other = {**settings.model_dump(), "data_dir": str(tmp_path / "b")}
+    script = (
+        "from worker.settings import Settings; from worker.storage import open_storage; "
+        f"open_storage(Settings(**{other!r})).delete({record.id!r})"
+    )
+    process = subprocess.Popen([sys.executable, "-c", script], cwd=REPO)
+    try:
+        wait_until(lambda: storage.read(record.id) is None, 30, interval=0.0005)
+    finally:
+        process.kill()
+        process.wait()
+    assert stored() == []
 
 
 def test_a_tile_that_fails_still_queues_the_callback_when_its_work_files_cannot_go(

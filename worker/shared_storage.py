@@ -305,9 +305,14 @@ class SharedStorage(Storage):
                 yield JobRecord.model_validate_json(raw)
 
     def delete(self, job_id: str) -> bool:
+        """Remove a job: its files first, then its record. A process killed in between leaves
+        the record, so the DELETE asked again or the job's expiry ends it; the other way round
+        it left files that no record names, for good. Then its files again: those a worker
+        still running it shared meanwhile (later ones, its task ``discard``s)."""
         record = self.read(job_id)
         if record is None:
             return False
+        self.delete_files(job_id)
         with self.client.pipeline() as pipe:
             pipe.delete(self._job_key(job_id))
             self.index.stage(pipe, index_row(record), None)
