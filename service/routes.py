@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import logging
 from pathlib import Path
 from typing import Annotated, Literal
 from urllib.parse import quote, urlencode
@@ -37,6 +38,8 @@ from worker.blobs import BlobNotFound
 from worker.jobs import OutputFormat, public_record
 from worker.states import JobState
 from worker.storage import Storage
+
+log = logging.getLogger("mslnet.service")
 
 CurveFormat = Literal["json", "obj", "dxf", "geojson"]
 ERRORS = {s: {"model": Problem} for s in (400, 401, 404, 409, 410, 413, 415, 422, 429, 503)}
@@ -401,16 +404,22 @@ async def readyz(
     warm-up (compiled the kernels), so a job submitted now starts without that delay. When API
     keys are set, only callers with a valid key see the checks; others get the status alone."""
     broker_ok, detail = await run_in_threadpool(queue.broker_ok)
-    workers = storage.live_workers(3 * settings.heartbeat_interval + 1)
-    ready = [w for w in workers if w.get("ready") is True]
-    warming = len(workers) - len(ready)
+    try:
+        workers = storage.live_workers(3 * settings.heartbeat_interval + 1)
+    except Exception as exc:  # their heartbeats' store down (Redis, with an S3 store)
+        log.warning("could not read the workers' heartbeats: %s", exc)
+        workers = None
+    ready = [w for w in workers or [] if w.get("ready") is True]
+    warming = len(workers or []) - len(ready)
     writable = storage.writable()
     checks = {
         "broker": {"ok": broker_ok, "detail": detail},
         "storage": {"ok": writable, "detail": "writable" if writable else "not writable"},
         "workers": {
             "ok": bool(ready),
-            "detail": f"{len(ready)} ready" + (f", {warming} warming up" if warming else ""),
+            "detail": "unknown: their heartbeats cannot be read"
+            if workers is None
+            else f"{len(ready)} ready" + (f", {warming} warming up" if warming else ""),
         },
     }
     failing = [name for name, check in checks.items() if not check["ok"]]

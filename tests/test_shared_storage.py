@@ -21,6 +21,7 @@ from tests.service_fixtures import (
     MotoServer,
     RedisServer,
     WorkerProcess,
+    assert_problem,
     generated_part,
     ply_bytes,
     quick_recovery,
@@ -150,6 +151,10 @@ def test_a_worker_beats_again_once_redis_is_back(shared):
     storage = open_storage(settings)
     redis.stop()
     try:
+        # not ready, and says why: it answered 500 internal (the heartbeats unreadable)
+        problem = assert_problem(client.get("/readyz"), 503, "not_ready")
+        assert problem["checks"]["storage"]["ok"] is False, problem
+        assert problem["checks"]["workers"]["detail"].startswith("unknown"), problem
         time.sleep(3 * settings.heartbeat_interval + 1)  # a few beats fail
     finally:
         redis.start()
