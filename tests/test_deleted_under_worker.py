@@ -23,7 +23,7 @@ from tests.service_fixtures import (
 )
 from worker import callbacks, lifecycle, tiled
 from worker.jobs import JobParameters, JobRecord, TileProgress, TileRun, new_job_id
-from worker.runner import JobRunner
+from worker.runner import JobRunner, worker_name
 from worker.settings import Settings
 from worker.shared_storage import SharedStorage
 from worker.states import JobState, TileState
@@ -162,6 +162,22 @@ def test_a_tiled_job_that_ends_in_its_assembly_leaves_no_work_files(
     assert [f for f in job_files(other, record.id) if "/work" in f] == []
     storage.drop_ended_copies()  # the first worker's next heartbeat: its copies go too
     assert [f for f in job_files(storage, record.id) if "/work" in f] == []
+
+
+def test_a_second_delivery_of_a_planned_job_in_its_planners_own_process_leaves_it(tmp_path):
+    """A job in its tiles stage names its planner as its worker. Its task delivered again (the
+    sweep requeued it while a killed pool process restarted) to that same process was taken
+    for a planner gone: the job was planned again, or on its last attempt failed
+    ``worker_lost``."""
+    storage, runner, notified = _notifying_runner(tmp_path)
+    tiles = TileProgress(total=2, runs=[TileRun(state=TileState.RUNNING), TileRun()])
+    record = _tiled_job(storage, tmp_path, tiles)
+    record = storage.update(
+        record.id,
+        lambda r: r.model_copy(update={"worker": worker_name(), "attempts": 2}),
+    )
+    runner.run(record.id)  # this process planned it
+    assert storage.read(record.id) == record and notified == []
 
 
 def test_a_job_given_up_while_planning_leaves_no_work_files(tmp_path):

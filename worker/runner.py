@@ -126,8 +126,10 @@ class JobRunner:
             )
             return updated if updated is not None and updated.worker == me else None
 
+        started = []  # whether this start changed the job (not one it left alone: its tiles')
+
         def change(record: JobRecord) -> JobRecord | None:
-            return lifecycle.start(
+            changed = lifecycle.start(
                 record,
                 worker=me,
                 now=time.time(),
@@ -135,10 +137,17 @@ class JobRunner:
                 cancel_asked=self.storage.cancel_requested(job_id),
                 replaces=gone,
             )
+            started.append(changed is not None)
+            return changed
 
         updated = self.storage.update(job_id, change)
-        if updated is None or updated.state != JobState.RUNNING or updated.worker != me:
-            if updated is not None and updated.finished:
+        if (
+            updated is None
+            or not started[-1]
+            or updated.state != JobState.RUNNING
+            or updated.worker != me
+        ):
+            if updated is not None and started[-1] and updated.finished:
                 self.notify_ended(updated)
             return None
         return updated
