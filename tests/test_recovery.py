@@ -95,7 +95,21 @@ def test_jobs_queued_when_redis_restarts_empty_all_finish(recovery):
     ids = [submit(client, cube_points(800, seed=40 + i)) for i in range(3)]
     redis.stop()  # no persistence: the three messages are gone
     redis.start()
-    assert QueueClient(settings).held_jobs() == set()
+    queue = QueueClient(settings)
+    assert queue.held_jobs() == set()
+    wait_until(lambda: queue.held_jobs() == set(ids), 30, what="the sweep to queue them again")
+    # a worker that takes one while its pool warms up, killed -9 before it claims it: the
+    # message stayed "delivered" (held) until the visibility timeout, the job queued till then
+    doomed = WorkerProcess(settings, root / "w-doomed.log")
+    doomed.start(wait=False)
+    broker = redis_client.Redis.from_url(redis.url)
+    wait_until(lambda: broker.hlen("unacked"), 60, interval=0.005, what="a message taken")
+    for pid in doomed._tree():
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+    doomed.stop()
+    records = map(LocalStorage(settings.data_dir).read, ids)
+    assert [record.state for record in records] == ["queued"] * 3  # none claimed
     with _worker(settings, root / "w3.log"):
         jobs = [wait_for_job(client, job_id, timeout=120) for job_id in ids]
     assert [j["state"] for j in jobs] == ["succeeded"] * 3, jobs

@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import threading
+import time
 from pathlib import Path
 
 from worker.app import (
@@ -28,9 +29,10 @@ from worker.settings import Settings
 
 log = logging.getLogger("mslnet.queue")
 REDIS_SCHEMES = ("redis://", "rediss://", "redis+socket://", "unix://")
-#: kombu's Redis transport: a queue's list per priority step, and the hash of delivered,
-#: not yet acknowledged messages (its defaults, which ``worker.app`` keeps)
-_PRIORITY_SEPARATOR, _PRIORITY_STEPS, _UNACKED_KEY = "\x06\x16", (3, 6, 9), "unacked"
+#: kombu's Redis transport: a queue's list per priority step, the hash of delivered, not yet
+#: acknowledged messages and the time each was delivered (its defaults, which ``worker.app`` keeps)
+_PRIORITY_SEPARATOR, _PRIORITY_STEPS = "\x06\x16", (3, 6, 9)
+_UNACKED_KEY, _UNACKED_INDEX_KEY = "unacked", "unacked_index"
 
 
 def callback_key(job_id: str) -> str:
@@ -122,7 +124,10 @@ class QueueClient:
         for callbacks; None when it cannot tell (unreachable, or an unknown transport).
 
         The sweep queues a ``queued`` job (or tile), or a due callback, again when its message
-        is not among them.
+        is not among them. A job's or tile's message delivered over ``MSLNET_STALE_AFTER`` ago
+        is not counted: a worker claims a job as it takes it, so one that the record still
+        shows queued went to a worker killed before it could (while its pool warmed up), and
+        the broker would give it back only after the visibility timeout (two hours).
         """
         url = self.settings.require_broker()
         try:
@@ -135,14 +140,19 @@ class QueueClient:
                         f"{queue}{_PRIORITY_SEPARATOR}{p}" for p in _PRIORITY_STEPS
                     ]:
                         pipe.lrange(key, 0, -1)
-                    pipe.hvals(_UNACKED_KEY)
-                    *waiting, delivered = pipe.execute()
+                    pipe.hgetall(_UNACKED_KEY)
+                    pipe.zrange(_UNACKED_INDEX_KEY, 0, -1, withscores=True)
+                    *waiting, delivered, taken = pipe.execute()
                 finally:
                     client.close()
                 payloads = [m for messages in waiting for m in messages]
-                for entry in delivered:
+                taken, long_ago = dict(taken), time.time() - self.settings.stale_after
+                for tag, entry in delivered.items():
                     with contextlib.suppress(ValueError, IndexError):
-                        payloads.append(json.loads(entry)[0])
+                        payload = json.loads(entry)[0]
+                        key = _task_key(payload) or ""
+                        if key.startswith("callback:") or taken.get(tag, long_ago) >= long_ago:
+                            payloads.append(payload)  # a callback's retry waits its countdown
             elif url.startswith("filesystem"):
                 folder = filesystem_transport_options(self.settings)["data_folder_in"]
                 payloads = []
