@@ -22,7 +22,8 @@ finished job's record.
 Admission (``MSLNET_MAX_QUEUED``): ``reserve`` counts queued jobs plus unexpired reservations and
 adds one in a single write transaction, so concurrent uploads cannot all pass a nearly full queue;
 a reservation becomes the job's queued row when the job is created, or is released on failure;
-one left by a killed process expires after ``RESERVATION_TTL``.
+one left by a killed process goes at the next ``reserve`` on its host (its token names its host
+and process: ``dead_reservations``), and on any host after ``RESERVATION_TTL``.
 
 SQLite needs working POSIX locks: a local disk, or a shared volume whose locks work across
 machines (NFSv4, most cloud file systems). WAL journaling lets readers run beside a writer.
@@ -31,6 +32,7 @@ machines (NFSv4, most cloud file systems). WAL journaling lets readers run besid
 from __future__ import annotations
 
 import os
+import socket
 import sqlite3
 import threading
 import time
@@ -44,6 +46,35 @@ from worker.states import EXPIRABLE_STATES, LIVE_STATES, JobState, sql_list
 
 #: seconds an admission slot is held for an upload that never finished (a killed API process)
 RESERVATION_TTL = 3600.0
+
+
+def reservation_token() -> str:
+    """A new reservation's token: ``<host>:<pid>:<random>``, this process' (``dead_reservations``)."""
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex}"
+
+
+def dead_reservations(tokens: Iterable[str]) -> list[str]:
+    """Those of ``tokens`` taken by a process of this host that is gone (an API killed with
+    uploads in flight: they will never finish, and their slots held the queue full for
+    ``RESERVATION_TTL``)."""
+    host, gone = socket.gethostname(), []
+    for token in tokens:
+        owner, _, pid = token.rpartition(":")[0].rpartition(":")
+        if owner == host and pid.isdigit() and not _pid_alive(int(pid)):
+            gone.append(token)
+    return gone
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 # The (..., created_at, id) indexes serve a listing's page from the index alone, in its order and
 # from its cursor on (``JobIndex.page``); the (owner|state, created_at) ones of earlier versions
 # are their prefixes, dropped.
@@ -246,13 +277,18 @@ class JobIndex:
         now = time.time() if now is None else now
         with self._write() as db:
             db.execute("DELETE FROM reservations WHERE at < ?", (now - RESERVATION_TTL,))
+            held = [token for (token,) in db.execute("SELECT token FROM reservations")]
+            db.executemany(
+                "DELETE FROM reservations WHERE token = ?",
+                [(token,) for token in dead_reservations(held)],
+            )
             (queued,) = db.execute(
                 "SELECT count(*) FROM jobs WHERE state = ?", (JobState.QUEUED,)
             ).fetchone()
             (held,) = db.execute("SELECT count(*) FROM reservations").fetchone()
             if queued + held >= limit:
                 return None
-            token = uuid.uuid4().hex
+            token = reservation_token()
             db.execute("INSERT INTO reservations VALUES (?, ?)", (token, now))
             return token
 

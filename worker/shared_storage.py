@@ -24,14 +24,20 @@ import json
 import os
 import shutil
 import time
-import uuid
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
 
 from worker.blobs import Blobs
-from worker.index import RESERVATION_TTL, IndexRow, Page, PageKey
+from worker.index import (
+    RESERVATION_TTL,
+    IndexRow,
+    Page,
+    PageKey,
+    dead_reservations,
+    reservation_token,
+)
 from worker.jobs import JobRecord, index_row, valid_job_id
 from worker.states import EXPIRABLE_STATES, JobState
 from worker.storage import Storage
@@ -178,7 +184,10 @@ class RedisIndex:
 
     def reserve(self, limit: int, now: float | None = None) -> str | None:
         now = time.time() if now is None else now
-        token = uuid.uuid4().hex
+        token = reservation_token()
+        held = [t.decode() for t in self.client.zrange(f"{self.p}reservations", 0, -1)]
+        if gone := dead_reservations(held):
+            self.client.zrem(f"{self.p}reservations", *gone)
         keys = [f"{self.p}reservations", f"{self.p}idx:s:queued"]
         taken = self._reserve(keys=keys, args=[now - RESERVATION_TTL, limit, now, token])
         return token if taken else None
