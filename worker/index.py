@@ -42,6 +42,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import NamedTuple
 
+from worker.processes import pid_alive
 from worker.states import EXPIRABLE_STATES, LIVE_STATES, JobState, sql_list
 
 #: seconds an admission slot is held for an upload that never finished (a killed API process)
@@ -60,19 +61,9 @@ def dead_reservations(tokens: Iterable[str]) -> list[str]:
     host, gone = socket.gethostname(), []
     for token in tokens:
         owner, _, pid = token.rpartition(":")[0].rpartition(":")
-        if owner == host and pid.isdigit() and not _pid_alive(int(pid)):
+        if owner == host and pid.isdigit() and not pid_alive(int(pid)):
             gone.append(token)
     return gone
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 # The (..., created_at, id) indexes serve a listing's page from the index alone, in its order and

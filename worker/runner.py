@@ -20,10 +20,11 @@ from mslcore.config import DetectConfig
 from mslcore.errors import InputError
 from worker import lifecycle
 from worker.jobs import FailureCode, JobError, JobRecord
+from worker.processes import pid_alive
 from worker.settings import Settings
 from worker.states import JobState
 from worker.storage import Storage
-from worker.tiled import TiledJobs, drop_work, pid_alive, tile_progress
+from worker.tiled import TiledJobs, drop_work, tile_progress
 
 log = logging.getLogger("mslnet.worker")
 

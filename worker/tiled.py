@@ -37,6 +37,7 @@ import numpy as np
 
 from worker import lifecycle
 from worker.jobs import FailureCode, JobError, JobRecord, TileProgress, TileRun
+from worker.processes import pid_alive
 from worker.states import JobState, TileState
 from worker.storage import Storage
 
@@ -402,13 +403,3 @@ def drop_work(storage: Storage, job_id: str) -> None:
 
 class _Cancelled(Exception):
     """Raised from a tile's progress report once its job's cancel was asked for."""
-
-
-def pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
