@@ -16,6 +16,8 @@ from http import HTTPStatus
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from redis.exceptions import ConnectionError as RedisConnectionError
+from redis.exceptions import TimeoutError as RedisTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from mslcore.errors import Code, ErrorCode, InputError
@@ -55,6 +57,10 @@ class ApiCode(Code):
     NOT_READY = "not_ready", "``/readyz``: a check failed (the broker, the storage or the model)"
     QUEUE_UNAVAILABLE = "queue_unavailable", "the broker did not take the job; retry shortly"
     QUEUE_FULL = "queue_full", "the caller has as many unfinished jobs as it may"
+    STORE_UNAVAILABLE = (
+        "store_unavailable",
+        "the job records' store (Redis, with an S3 store) did not answer; retry shortly",
+    )
     RANGE_NOT_SATISFIABLE = "range_not_satisfiable", "a download's Range that starts past its end"
     TOO_MANY_REQUESTS = "too_many_requests", "too many requests (the HTTP framework's 429)"
     UNAUTHORIZED = "unauthorized", "no API key, or one the server does not know"
@@ -125,6 +131,7 @@ STATUS: dict[str, int | None] = {
     ApiCode.BUSY: 503,
     ApiCode.NOT_READY: 503,
     ApiCode.QUEUE_UNAVAILABLE: 503,
+    ApiCode.STORE_UNAVAILABLE: 503,
     ApiCode.UNAVAILABLE: 503,
     ApiCode.HTTP_ERROR: None,
 }
@@ -243,6 +250,19 @@ def install_error_handlers(app: FastAPI) -> None:
         if exc.status_code == 404 and message == "Not Found":
             message = f"no such resource: {request.url.path}"
         return answer(request, exc.status_code, code, message, getattr(exc, "headers", None))
+
+    @app.exception_handler(RedisConnectionError)
+    @app.exception_handler(RedisTimeoutError)
+    async def _store_down(request: Request, exc: Exception):
+        # with an S3 store the records live in Redis: down or restarting is no server bug
+        log.warning("the job store did not answer on %s: %s", request.url.path, exc)
+        return answer(
+            request,
+            503,
+            ApiCode.STORE_UNAVAILABLE,
+            "the job store did not answer; retry shortly",
+            {"Retry-After": "5"},
+        )
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception):

@@ -155,6 +155,10 @@ def test_a_worker_beats_again_once_redis_is_back(shared):
         problem = assert_problem(client.get("/readyz"), 503, "not_ready")
         assert problem["checks"]["storage"]["ok"] is False, problem
         assert problem["checks"]["workers"]["detail"].startswith("unknown"), problem
+        # the records are in Redis: every route that reads them says so, 503 (was 500 internal)
+        for answer in (client.get("/v1/jobs"), client.get(f"/v1/jobs/{'a' * 32}")):
+            assert_problem(answer, 503, "store_unavailable")
+            assert answer.headers["Retry-After"] == "5"
         time.sleep(3 * settings.heartbeat_interval + 1)  # a few beats fail
     finally:
         redis.start()
