@@ -13,13 +13,19 @@ from pathlib import Path
 import anyio
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 import mslcore
 from service import housekeeping
 from service.docs import install_docs
-from service.errors import code_table, install_error_handlers, problem_openapi
+from service.errors import (
+    ProblemFileResponse,
+    RangeProblems,
+    code_table,
+    install_error_handlers,
+    problem_openapi,
+)
 from service.jobs import JobService
 from service.metrics import Metrics
 from service.routes import router, v1
@@ -206,7 +212,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     def index():
         page = STATIC_DIR / "index.html"
         if page.is_file():
-            return FileResponse(page)
+            return ProblemFileResponse(page)
         return JSONResponse(
             {
                 "service": "mslnet",
@@ -220,5 +226,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if STATIC_DIR.is_dir():
         from fastapi.staticfiles import StaticFiles
 
-        app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+        app.mount("/static", RangeProblems(StaticFiles(directory=STATIC_DIR)), name="static")
     return app

@@ -16,6 +16,7 @@ from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
 
+from service.errors import RangeProblems
 from service.security import content_security_policy, script_hashes
 
 SWAGGER = "/static/swagger-ui"
@@ -41,7 +42,7 @@ def install_docs(app: FastAPI) -> None:
     ``docs_url=None, redoc_url=None``, and this called before ``/static`` is mounted)."""
     html, csp = swagger_page(app)
     files = StaticFiles(directory=str(resources.files("fastapi_offline") / "static"))
-    app.mount(SWAGGER, files, name="swagger-ui")
+    app.mount(SWAGGER, RangeProblems(files), name="swagger-ui")
 
     @app.get("/docs", include_in_schema=False)
     def docs() -> HTMLResponse:

@@ -15,7 +15,7 @@ from http import HTTPStatus
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import FileResponse, JSONResponse
 from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -218,6 +218,60 @@ def problem(
         headers=headers,
         media_type=PROBLEM_MEDIA_TYPE,
     )
+
+
+class RangeProblems:
+    """ASGI wrapper of an app that answers with Starlette's ``FileResponse`` (a job's file, the
+    dashboard's and the docs' static files): a Range it cannot serve is answered as a problem
+    document, as every error is (Starlette's is text/plain: 400 with its reason, 416 with no
+    body). Every other answer passes through as it is."""
+
+    def __init__(self, app) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send) -> None:
+        refused = None
+
+        async def sending(message) -> None:
+            nonlocal refused
+            if message["type"] == "http.response.start" and message["status"] in (400, 416):
+                refused = message  # a Range refused: its body (the reason) comes next
+                return
+            if refused is None:
+                await send(message)
+            elif message["type"] == "http.response.body" and not message.get("more_body"):
+                await _range_problem(scope, refused, message.get("body", b""))(scope, receive, send)
+
+        await self.app(scope, receive, sending)
+
+
+class ProblemFileResponse(FileResponse):
+    """Starlette's ``FileResponse``, a Range it cannot serve answered as a problem document
+    (``RangeProblems``)."""
+
+    async def __call__(self, scope, receive, send) -> None:
+        await RangeProblems(super().__call__)(scope, receive, send)
+
+
+def _range_problem(scope, refused: dict, reason: bytes) -> JSONResponse:
+    """The problem document of a Range that ``FileResponse`` refused with ``refused`` (its
+    response start) and ``reason`` (its text/plain body, empty for 416)."""
+    headers = {
+        k.decode(): v.decode() for k, v in refused.get("headers", ()) if k == b"content-range"
+    }
+    if refused["status"] == 416:
+        size = headers.get("content-range", "").rpartition("/")[2]
+        code, detail = (
+            ApiCode.RANGE_NOT_SATISFIABLE,
+            f"the Range starts past the file's end ({size} bytes); ask within it, or drop Range",
+        )
+    else:
+        code, detail = (
+            ApiCode.BAD_REQUEST,
+            f"{reason.decode(errors='replace') or 'a malformed Range header'}: send "
+            "Range: bytes=START-END (or START-), or none",
+        )
+    return problem(refused["status"], code, detail, instance=scope.get("path"), headers=headers)
 
 
 def install_error_handlers(app: FastAPI) -> None:

@@ -31,7 +31,13 @@ from service.deps import (
     SettingsDep,
     StorageDep,
 )
-from service.errors import ApiCode, ApiError, failed_job_error, problem
+from service.errors import (
+    ApiCode,
+    ApiError,
+    ProblemFileResponse,
+    failed_job_error,
+    problem,
+)
 from service.jobs import JobFile, query_values
 from service.schemas import Health, Info, Job, JobList, JobParametersIn, Problem, Readiness
 from worker.blobs import BlobNotFound
@@ -240,31 +246,21 @@ def download(storage: Storage, file: JobFile, headers: dict | None = None):
     )
 
 
-class _JobFileResponse(FileResponse):
+class _JobFileResponse(ProblemFileResponse):
     """A ``FileResponse`` of a job's file that answers ``gone`` (the app's handler renders it)
     when the file is no longer there as it is opened, before any byte is sent; Starlette's own
     raises ``RuntimeError`` there, a 500. Once open, the file is read whole whatever happens to
-    its path. A Range it cannot serve is answered as a problem document, as every error is
-    (Starlette's is text/plain: 400 with its reason, 416 with no body)."""
+    its path. A Range it cannot serve is answered as a problem document, as every error is."""
 
     def __init__(self, path: Path, gone: ApiError, **options) -> None:
         super().__init__(path, **options)
         self.gone = gone
 
     async def __call__(self, scope, receive, send) -> None:
-        started, refused = False, None
+        started = False
 
         async def sending(message) -> None:
-            nonlocal started, refused
-            if message["type"] == "http.response.start" and message["status"] in (400, 416):
-                refused = message  # a Range refused: its body (the reason) comes next
-                return
-            if refused is not None:
-                if message["type"] == "http.response.body" and not message.get("more_body"):
-                    await _range_problem(scope, refused, message.get("body", b""))(
-                        scope, receive, send
-                    )
-                return
+            nonlocal started
             started = True
             await send(message)
 
@@ -274,27 +270,6 @@ class _JobFileResponse(FileResponse):
             if started or Path(self.path).is_file():
                 raise
             raise self.gone from None
-
-
-def _range_problem(scope, refused: dict, reason: bytes):
-    """The problem document of a Range that ``FileResponse`` refused with ``refused`` (its
-    response start) and ``reason`` (its text/plain body, empty for 416)."""
-    headers = {
-        k.decode(): v.decode() for k, v in refused.get("headers", ()) if k == b"content-range"
-    }
-    if refused["status"] == 416:
-        size = headers.get("content-range", "").rpartition("/")[2]
-        code, detail = (
-            ApiCode.RANGE_NOT_SATISFIABLE,
-            f"the Range starts past the file's end ({size} bytes); ask within it, or drop Range",
-        )
-    else:
-        code, detail = (
-            ApiCode.BAD_REQUEST,
-            f"{reason.decode(errors='replace') or 'a malformed Range header'}: send "
-            "Range: bytes=START-END (or START-), or none",
-        )
-    return problem(refused["status"], code, detail, instance=scope.get("path"), headers=headers)
 
 
 @v1.get(

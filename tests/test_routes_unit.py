@@ -487,6 +487,21 @@ def test_a_range_it_cannot_serve_is_a_problem_document(client, storage):
     assert client.get(result, headers={"Range": "bytes=0-9"}).content == CLOUD[:10]
 
 
+@pytest.mark.parametrize("path", ["/", "/static/app.js", "/static/swagger-ui/swagger-ui.css"])
+def test_a_range_the_dashboard_cannot_serve_is_a_problem_document(settings, path):
+    """The dashboard's and the docs' files answered a bad Range with Starlette's text/plain
+    (416 with no body), where a job's file answers a problem document."""
+    from service.app import create_app
+
+    with TestClient(create_app(settings)) as client:
+        size = len(client.get(path).content)
+        beyond = client.get(path, headers={"Range": f"bytes={size + 10}-"})
+        assert_problem(beyond, 416, "range_not_satisfiable")
+        assert beyond.headers["content-range"] == f"bytes */{size}"
+        assert_problem(client.get(path, headers={"Range": "bytes=abc"}), 400, "bad_request")
+        assert client.get(path, headers={"Range": "bytes=0-9"}).status_code == 206
+
+
 def test_a_caller_without_a_key_hears_401_before_any_query_check(client):
     response = client.get("/v1/jobs?status=failed", headers={"Authorization": ""})
     assert_problem(response, 401, "unauthorized")
