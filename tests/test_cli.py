@@ -352,6 +352,28 @@ def test_two_inputs_with_one_output_name_are_refused_before_any_work(small_cloud
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
 
 
+def test_a_curves_file_that_is_another_files_output_or_an_input_is_refused(small_cloud, tmp_path):
+    """``a.curves.xyz a.xyz --out-dir D --curves json --format json``: a.xyz's curves replaced
+    a.curves.xyz's output D/a.curves.json, exit 0; ``t.curves.obj -o t.ply --curves obj``
+    wrote its curves over its input."""
+    twin = tmp_path / "a.curves.xyz"
+    twin.write_bytes(small_cloud.read_bytes())
+    out = tmp_path / "out"
+    run = mslnet(
+        "detect", twin, small_cloud, "--out-dir", out, "--format", "json", "--curves", "json"
+    )
+    assert run.returncode == 2, run.stderr
+    assert "would both be written to" in _one_line(run) and "a.curves.json" in run.stderr
+    assert not out.exists()
+    mesh = tmp_path / "t.curves.obj"
+    mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 3 4\nf 1 2 4\nf 2 3 4\n")
+    before = mesh.read_bytes()
+    run = mslnet("detect", mesh, "-o", tmp_path / "t.ply", "--curves", "obj", "-q")
+    assert run.returncode == 2, run.stderr
+    assert "the curves file" in _one_line(run) and "is the input itself" in run.stderr
+    assert mesh.read_bytes() == before and not (tmp_path / "t.ply").exists()
+
+
 def test_an_output_that_is_its_own_input_is_refused_and_the_input_kept(tmp_path):
     points, _ = cube_points(2000, 0)
     path = tmp_path / "a.ply"

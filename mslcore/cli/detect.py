@@ -144,23 +144,35 @@ def _same_file(output: Path, source: Path) -> bool:
         return False
 
 
+def _written(args, source: Path) -> list[Path]:
+    """The files ``detect`` writes for ``source``: its output, and with ``--curves`` its curves
+    file beside it."""
+    target = _output_path(args, source)
+    if args.curves is None:
+        return [target]
+    from mslcore.curves_io import curves_path
+
+    return [target, curves_path(target, args.curves)]
+
+
 def _out_dir_clash(args) -> str:
     """Why ``--out-dir`` cannot take these inputs ("" when it can): two inputs that would be
-    written to one output (``a.xyz`` and ``b/a.npy`` are both ``DIR/a.ply``), or an output
+    written to one file (``a.xyz`` and ``b/a.npy`` are both ``DIR/a.ply``; with ``--curves
+    json --format json``, ``a.curves.xyz``'s output is ``a.xyz``'s curves file), or an output
     that is its own input (``a.ply --out-dir .``); either would be overwritten silently."""
     seen: dict[Path, Path] = {}
     inputs = {source.resolve() for source in args.inputs}
     for source in args.inputs:
-        target = _output_path(args, source).resolve()
-        if target in inputs:
-            shown = _output_path(args, source)
-            return f"{source}: its output {shown} is an input; pick another --out-dir"
-        if target in seen:
-            return (
-                f"{seen[target]} and {source} would both be written to "
-                f"{_output_path(args, source)}; rename one or run them apart"
-            )
-        seen[target] = source
+        for shown in _written(args, source):
+            target = shown.resolve()
+            if target in inputs:
+                return f"{source}: its output {shown} is an input; pick another --out-dir"
+            if target in seen:
+                return (
+                    f"{seen[target]} and {source} would both be written to {shown}; rename one "
+                    "or run them apart"
+                )
+            seen[target] = source
     return ""
 
 
@@ -170,11 +182,14 @@ def _run_detect(args) -> int:
 
     if args.output is not None and len(args.inputs) > 1:
         return fail("-o takes one input; use --out-dir for several", EXIT_BAD_INPUT)
-    if args.output is not None and _same_file(args.output, args.inputs[0]):
-        return fail(
-            f"-o {args.output} is the input itself; its labels would replace it: pick another -o",
-            EXIT_BAD_INPUT,
-        )
+    if args.output is not None:
+        for target in _written(args, args.inputs[0]):
+            if _same_file(target, args.inputs[0]):
+                return fail(
+                    f"{'-o ' if target == args.output else 'the curves file '}{target} is the "
+                    "input itself; it would be replaced: pick another -o",
+                    EXIT_BAD_INPUT,
+                )
     if args.out_dir is not None and (clash := _out_dir_clash(args)):
         return fail(clash, EXIT_BAD_INPUT)
     try:
