@@ -179,8 +179,8 @@ class JobService:
 
     # -- submitting ----------------------------------------------------------------------------
     def _reserve(self) -> str:
-        """A queue slot for one upload (``JobIndex.reserve``: atomic across requests and API
-        processes), or 429 once ``MSLNET_MAX_QUEUED`` jobs wait or are being uploaded."""
+        """A queue slot for one received upload (``JobIndex.reserve``: atomic across requests
+        and API processes), or 429 once ``MSLNET_MAX_QUEUED`` jobs wait or are being created."""
         token = self.storage.index.reserve(self.settings.max_queued)
         if token is None:
             raise ApiError(
@@ -189,6 +189,12 @@ class JobService:
                 headers={"Retry-After": "10"},
             )
         return token
+
+    def _check_room(self) -> None:
+        """429 before the body is read when the queue is full now (a slot taken and given back):
+        an upload takes its slot once its body is in, so slow uploads hold none (a few hung
+        ones held every slot, 429 for everyone else, for up to ``MSLNET_UPLOAD_TIMEOUT``)."""
+        self.storage.index.release(self._reserve())
 
     @staticmethod
     def _inspect(path: Path, params: JobParametersIn, max_points: int) -> tuple[str, int]:
@@ -265,18 +271,13 @@ class JobService:
         other_keys = (*UPLOAD_QUERY_KEYS, *other_keys)  # ?filename= names a raw body
         _parameters(query_values(request.query_params), other_keys)  # fail fast on bad ones
         existing = self.storage.job_for_key(key) if key else None
-        slot = None if existing is not None else await run_in_threadpool(self._reserve)
-        try:
-            return await self._submit(
-                request, key, existing, caller, max_points, slot, output_format, other_keys
-            )
-        finally:
-            if slot is not None:
-                self.storage.index.release(slot)  # a no-op once the job took the slot
+        if existing is None:
+            await run_in_threadpool(self._check_room)
+        return await self._submit(
+            request, key, existing, caller, max_points, output_format, other_keys
+        )
 
-    async def _submit(
-        self, request, key, existing, caller, max_points, slot, output_format, other_keys
-    ):
+    async def _submit(self, request, key, existing, caller, max_points, output_format, other_keys):
         part = self.storage.new_upload_path()
         upload = await receive_upload(request, part, self.settings.max_upload_bytes)
         path = part.with_name(part.stem + upload.suffix)
@@ -331,7 +332,11 @@ class JobService:
                 input_bytes=upload.size,
                 callback_url=params.callback_url,
             )
-            await run_in_threadpool(self.storage.create, record, path, slot)
+            slot = await run_in_threadpool(self._reserve)
+            try:
+                await run_in_threadpool(self.storage.create, record, path, slot)
+            finally:
+                self.storage.index.release(slot)  # a no-op once the job took the slot
         finally:
             path.unlink(missing_ok=True)
         if key and self.storage.claim_key(key, record.id, fingerprint) != record.id:

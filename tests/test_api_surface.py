@@ -196,6 +196,42 @@ def test_pauses_shorter_than_the_idle_timeout_are_fine(api):
     assert httpx.delete(f"{api.url}/v1/jobs/{job['id']}", headers=headers).status_code == 204
 
 
+def test_uploads_still_arriving_hold_no_queue_slot(redis, tmp_path):
+    """An upload held its admission slot while its body arrived: as many hung uploads as
+    ``MSLNET_MAX_QUEUED`` (1000 sockets opened in 2.3 s did it) answered every other client 429
+    ``queue_full`` with no job queued, for up to ``MSLNET_UPLOAD_TIMEOUT``. Now a slot is taken
+    once the body is in; the cap still holds, at the door and after the body."""
+    settings = Settings(
+        data_dir=tmp_path / "data",
+        broker_url=redis.url,
+        queue="slots",
+        api_keys=[KEY],
+        max_queued=2,
+        housekeeping_interval=3600,
+    )
+    api = serve(settings)
+    cloud = ply_bytes(cube_points(2000))
+    content_type, body = multipart_start(cloud)
+    body += b"\r\n--b0undary--\r\n"
+    hung = [open_upload(api.port, "/v1/jobs", content_type, len(body), body[:1000]) for _ in "ab"]
+    try:
+        wait_until(lambda: len(uploads(api)) == 2, 5.0, what="both hung uploads on disk")
+        with httpx.Client(base_url=api.url, headers={"X-API-Key": KEY}, timeout=10) as client:
+            for _ in range(2):
+                answer = client.post("/v1/jobs", files={"file": ("c.ply", cloud)})
+                assert answer.status_code == 202, answer.text
+            full = client.post("/v1/jobs", files={"file": ("c.ply", cloud)})
+            assert_problem(full, 429, "queue_full")
+        hung[0].sendall(body[1000:])  # in past the door, refused once its body is in
+        status, _, answer, _ = read_answer(hung[0], until_close=False)
+        assert status == 429 and answer["code"] == "queue_full", answer
+        wait_until(lambda: len(uploads(api)) == 1, 5.0, what="its partial file deleted")
+    finally:
+        for sock in hung:
+            sock.close()
+        api.stop()
+
+
 # -- probes for key holders only, nothing of the host in bodies ----------------------------------
 def test_readyz_shows_its_checks_to_key_holders_only(api):
     for headers in ({}, {"X-API-Key": "not-a-key"}):

@@ -45,7 +45,7 @@ from typing import NamedTuple
 from worker.processes import pid_alive
 from worker.states import EXPIRABLE_STATES, LIVE_STATES, JobState, sql_list
 
-#: seconds an admission slot is held for an upload that never finished (a killed API process)
+#: seconds an admission slot is held for a job that was never created (a killed API process)
 RESERVATION_TTL = 3600.0
 
 
