@@ -269,7 +269,11 @@ def read_checkpoint(path: str | Path | None = None) -> tuple[list[MSLNet], Detec
             f"{file} was trained on descriptors of feature version {ckpt.get('feature_version', 1)}, "
             f"this mslnet computes version {FEATURE_VERSION}; retrain it with `mslnet train`"
         )
-    config = DetectConfig.from_dict(ckpt["config"])
+    try:
+        config = DetectConfig.from_dict(ckpt["config"])
+    except (KeyError, TypeError, AttributeError, ValueError) as exc:  # none, not a dict, bad values
+        reason = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
+        raise ValueError(f"{file} is not an mslnet checkpoint (its config: {reason})") from None
     wrong = [net.n_extra for net in nets if net.n_extra != config.extra_width]
     if wrong:
         raise ValueError(

@@ -374,6 +374,31 @@ def test_a_curves_file_that_is_another_files_output_or_an_input_is_refused(small
     assert mesh.read_bytes() == before and not (tmp_path / "t.ply").exists()
 
 
+def _broken_checkpoint(path, **changes):
+    """The shipped checkpoint with ``changes`` to its entries (None: the entry removed)."""
+    from mslcore.model import DEFAULT_MODEL
+
+    stored = torch.load(DEFAULT_MODEL, weights_only=True)
+    for key, value in changes.items():
+        stored.pop(key) if value is None else stored.__setitem__(key, value)
+    torch.save(stored, path)
+    return path
+
+
+@pytest.mark.parametrize("config", [None, "nonsense", {"scales": 5}], ids=["none", "str", "int"])
+def test_a_checkpoint_with_a_broken_config_is_a_bad_input(small_cloud, tmp_path, capsys, config):
+    """A checkpoint without its config, or with one that is not a dict of the right values,
+    ended 'unexpected KeyError' / 'AttributeError' / 'TypeError', exit 1."""
+    from mslcore.cli import main
+
+    model = _broken_checkpoint(tmp_path / "m.pt", config=config)
+    out = tmp_path / "o.json"
+    assert main(["detect", str(small_cloud), "-o", str(out), "--model", str(model), "-q"]) == 2
+    line = capsys.readouterr().err.strip()
+    assert line.count("\n") == 0 and "is not an mslnet checkpoint (its config" in line, line
+    assert not out.exists()
+
+
 def test_an_output_that_is_its_own_input_is_refused_and_the_input_kept(tmp_path):
     points, _ = cube_points(2000, 0)
     path = tmp_path / "a.ply"
