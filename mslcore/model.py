@@ -294,4 +294,6 @@ def _network(member: dict) -> MSLNet:
         arch.get("thin_head", False),
     )
     net.load_state_dict(member["state_dict"])
+    if not all(torch.isfinite(weights).all() for weights in net.state_dict().values()):
+        raise ValueError("its weights hold NaN or infinite values")
     return net

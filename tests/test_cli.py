@@ -399,6 +399,23 @@ def test_a_checkpoint_with_a_broken_config_is_a_bad_input(small_cloud, tmp_path,
     assert not out.exists()
 
 
+def test_a_checkpoint_with_nan_weights_is_a_bad_input(small_cloud, tmp_path, capsys):
+    """Its PLY output was written, exit 0, with sharpness NaN on 1922 of 2000 points and none
+    sharp; its JSON output ended 'unexpected ValueError: Out of range float values', exit 1."""
+    from mslcore.cli import main
+    from mslcore.model import DEFAULT_MODEL
+
+    state = torch.load(DEFAULT_MODEL, weights_only=True)["state_dict"]
+    first = next(iter(state))
+    state[first] = torch.full_like(state[first], float("nan"))
+    model = _broken_checkpoint(tmp_path / "m.pt", state_dict=state)
+    out = tmp_path / "o.ply"
+    assert main(["detect", str(small_cloud), "-o", str(out), "--model", str(model), "-q"]) == 2
+    line = capsys.readouterr().err.strip()
+    assert line.count("\n") == 0 and "weights hold NaN or infinite values" in line, line
+    assert not out.exists()
+
+
 def test_an_output_that_is_its_own_input_is_refused_and_the_input_kept(tmp_path):
     points, _ = cube_points(2000, 0)
     path = tmp_path / "a.ply"
