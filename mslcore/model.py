@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+import warnings
 from functools import lru_cache
 from pathlib import Path
 
@@ -259,10 +260,14 @@ def read_checkpoint(path: str | Path | None = None) -> tuple[list[MSLNet], Detec
     if not file.is_file():
         raise FileNotFoundError(f"model file not found: {file}")
     try:
-        ckpt = torch.load(file, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch's note on a plain pickle's protocol: not ours
+            warnings.simplefilter("ignore")
+            ckpt = torch.load(file, map_location="cpu", weights_only=True)
         nets = [_network(member) for member in ckpt.get("members", [ckpt])]
     except Exception as exc:  # torch.load raises many types for a foreign file
         first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if first_line.startswith("Weights only load failed"):  # torch's advice is to run it
+            first_line = "a pickle of more than tensors; not loaded, as that could run its code"
         raise ValueError(f"{file} is not an mslnet checkpoint ({first_line})") from None
     if ckpt.get("feature_version", 1) != FEATURE_VERSION:
         raise ValueError(

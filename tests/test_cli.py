@@ -416,6 +416,28 @@ def test_a_checkpoint_with_nan_weights_is_a_bad_input(small_cloud, tmp_path, cap
     assert not out.exists()
 
 
+def test_a_plain_pickle_as_model_is_one_line_and_never_run(small_cloud, tmp_path, capsys):
+    """A pickle that is no checkpoint was refused, but torch's UserWarning on its protocol
+    came first (three lines on stderr), and the reason advised loading it with
+    ``weights_only=False``, which runs its code."""
+    import pickle
+
+    model = tmp_path / "m.pt"
+    model.write_bytes(pickle.dumps(subprocess.CompletedProcess(["x"], 0), protocol=4))
+    import warnings
+
+    from mslcore.cli import main
+
+    argv = ["detect", str(small_cloud), "-o", str(tmp_path / "o.ply"), "--model", str(model)]
+    with warnings.catch_warnings(record=True) as shown:  # what a terminal would show
+        warnings.simplefilter("always")
+        assert main([*argv, "-q"]) == 2
+    assert [str(w.message) for w in shown] == []
+    line = capsys.readouterr().err.strip()
+    assert line.count("\n") == 0, line
+    assert "is not an mslnet checkpoint (a pickle of more than tensors" in line, line
+
+
 def test_an_output_that_is_its_own_input_is_refused_and_the_input_kept(tmp_path):
     points, _ = cube_points(2000, 0)
     path = tmp_path / "a.ply"
