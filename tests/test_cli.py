@@ -438,6 +438,28 @@ def test_a_plain_pickle_as_model_is_one_line_and_never_run(small_cloud, tmp_path
     assert "is not an mslnet checkpoint (a pickle of more than tensors" in line, line
 
 
+@pytest.mark.parametrize("command", ["train", "ensemble"])
+def test_train_and_ensemble_refuse_an_output_they_cannot_write_before_any_work(
+    tmp_path, capsys, command
+):
+    """``train -o missing/m.pt`` generated, trained and picked thresholds (47 s at --shapes 2
+    --epochs 1 --threshold-shapes 2; hours at the defaults), then ended 'unexpected
+    FileNotFoundError', exit 1; ``ensemble`` picked its thresholds first, then exit 2."""
+    from mslcore.cli import main
+    from mslcore.model import DEFAULT_MODEL
+
+    output = str(tmp_path / "missing" / "m.pt")
+    argv = {
+        "train": ["train", "-o", output, "--shapes", "2", "--epochs", "1"],
+        "ensemble": ["ensemble", str(DEFAULT_MODEL), str(DEFAULT_MODEL), "-o", output],
+    }[command]
+    assert main([*argv, "--threshold-shapes" if command == "train" else "--shapes", "2"]) == 2
+    line = capsys.readouterr().err.strip()
+    assert line == f"mslnet: error: cannot write {output}: its folder {tmp_path / 'missing'} " + (
+        "does not exist"
+    )
+
+
 def test_an_output_that_is_its_own_input_is_refused_and_the_input_kept(tmp_path):
     points, _ = cube_points(2000, 0)
     path = tmp_path / "a.ply"

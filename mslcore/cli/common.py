@@ -13,6 +13,7 @@ import sys
 import threading
 from collections.abc import Callable
 from contextlib import contextmanager
+from pathlib import Path
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -74,6 +75,23 @@ def fail(message: str, code: int) -> int:
     except OSError:  # no one reads stderr any more (a closed pipe): the status still tells
         pass
     return code
+
+
+def unwritable(path) -> str:
+    """Why ``path`` cannot be written ("" when, as far as can be told before the work, it can):
+    its folder is missing, is not a folder or is read-only (an atomic write puts its temporary
+    file there), or the path is a folder. Checked at the door by the commands whose work takes
+    minutes to hours (train, ensemble, threshold), so none is lost to a typo in ``-o``."""
+    path = Path(path)
+    folder = path.parent
+    if not folder.is_dir():
+        why = "does not exist" if not folder.exists() else "is not a folder"
+        return f"cannot write {path}: its folder {folder} {why}"
+    if not os.access(folder, os.W_OK):
+        return f"cannot write {path}: its folder {folder} is read-only"
+    if path.is_dir():
+        return f"cannot write {path}: it is a folder"
+    return ""
 
 
 class Terminated(BaseException):

@@ -21,6 +21,7 @@ from mslcore.cli.common import (
     positive_int,
     positive_ints,
     probability,
+    unwritable,
 )
 
 #: the ``TrainConfig`` fields ``mslnet train`` sets one flag each: (flag, field, type, help);
@@ -133,6 +134,8 @@ def add_train(sub) -> None:
 def _run_train(args) -> int:
     if missing := missing_model(args.teacher):
         return fail(missing, EXIT_BAD_INPUT)
+    if why := unwritable(args.output):
+        return fail(why, EXIT_BAD_INPUT)
     from mslcore.config import DetectConfig, TrainConfig
     from mslcore.training.samples import check_samplings
     from mslcore.training.train import load_teacher, train_model
@@ -196,6 +199,8 @@ def add_threshold(sub) -> None:
 def _run_threshold(args) -> int:
     if missing := missing_model(args.model):
         return fail(missing, EXIT_BAD_INPUT)
+    if why := unwritable(args.model):  # its card is rewritten in place
+        return fail(why, EXIT_BAD_INPUT)
     from mslcore.training.calibration import rethreshold
 
     try:
@@ -249,6 +254,8 @@ def add_ensemble(sub) -> None:
 def _run_ensemble(args) -> int:
     if missing := missing_model(*args.models):
         return fail(missing, EXIT_BAD_INPUT)
+    if why := unwritable(args.output):
+        return fail(why, EXIT_BAD_INPUT)
     from mslcore.training.ensemble import combine
 
     try:
