@@ -178,13 +178,17 @@ def _redis_server(redis_server: str, port: int, data_dir) -> subprocess.Popen:
 
 
 def run_serve(args: argparse.Namespace) -> int:
-    from worker.settings import get_settings
+    from worker.settings import SettingsError, get_settings
     from worker.storage import open_storage
 
     if why := _cannot_listen(args.host, args.port):  # before anything is started
         print(f"mslnet serve: {why}", flush=True)
         return 2
-    settings = get_settings()
+    try:
+        settings = get_settings()
+    except SettingsError as exc:  # before anything is started
+        print(f"mslnet serve: {exc}", flush=True)
+        return 2
     data_dir = settings.data_dir
     data_dir.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "MSLNET_DATA_DIR": str(data_dir)}

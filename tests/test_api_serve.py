@@ -146,6 +146,39 @@ def test_serve_on_a_port_in_use_says_so_and_exits_before_starting_anything(tmp_p
 
 
 @pytest.mark.parametrize(
+    ("command", "setting"),
+    [
+        ("service", "MSLNET_TILE_POINTS=abc"),
+        ("service", "MSLNET_HOUSEKEEPING_INTERVAL=0"),
+        ("worker", "MSLNET_UPLOAD_TIMEOUT=-1"),
+    ],
+    ids=["serve-text", "serve-zero", "worker-negative"],
+)
+def test_serve_and_worker_refuse_a_setting_they_cannot_take_in_one_line(tmp_path, command, setting):
+    """``MSLNET_TILE_POINTS=abc`` ended 'unexpected ValidationError: 1 validation error for
+    Settings\\ntile_points...', exit 1; ``MSLNET_HOUSEKEEPING_INTERVAL=0`` was taken and the API's
+    sweep ran without a pause (a core busy), ``MSLNET_UPLOAD_TIMEOUT=-1`` answered every upload
+    408: now each names the variable and exits 2 before anything starts."""
+    name, value = setting.split("=")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MSLNET_")}
+    env.update({"MSLNET_DATA_DIR": str(tmp_path / "data"), name: value})
+    env["MSLNET_BROKER_URL"] = "redis://127.0.0.1:1/0"  # never reached
+    argv = ["--port", str(free_port()), "--broker", "filesystem"] if command == "service" else []
+    run = subprocess.run(
+        [sys.executable, "-m", command, *argv],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert run.returncode == 2, run.stdout + run.stderr
+    lines = (run.stdout + run.stderr).strip().splitlines()
+    assert len(lines) == 1 and f"{name}={value!r} is not valid" in lines[0], lines
+    assert not (tmp_path / "data").exists()
+
+
+@pytest.mark.parametrize(
     "argv", [["--port", "99999"], ["--port", "0"], ["--workers", "0"]], ids=["port", "0", "workers"]
 )
 def test_serve_refuses_a_port_or_worker_count_it_cannot_use(argv, capsys):

@@ -18,15 +18,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from worker.process import run_worker
-    from worker.settings import get_settings
+    from worker.settings import SettingsError, get_settings
 
-    settings = get_settings()
     try:
-        settings.require_broker()
-    except RuntimeError as exc:
+        get_settings().require_broker()
+    except (RuntimeError, SettingsError) as exc:
         print(f"mslnet worker: {exc}")
         return 2
-    return run_worker(settings, args.concurrency, args.loglevel)
+    return run_worker(get_settings(), args.concurrency, args.loglevel)
 
 
 def register(subparsers) -> None:

@@ -44,12 +44,13 @@ the working directory). Lists are comma-separated. Durations are seconds.
 
 from __future__ import annotations
 
+import math
 import os
 from functools import lru_cache
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from mslcore.config import DetectConfig
@@ -120,6 +121,44 @@ class Settings(BaseSettings):
             return [item.strip() for item in value.split(",") if item.strip()]
         return value
 
+    @field_validator(
+        "max_upload_bytes",
+        "max_points",
+        "detect_max_points",
+        "result_ttl",
+        "callback_timeout",
+        "max_attempts",
+        "stale_after",
+        "heartbeat_interval",
+        "worker_concurrency",
+        "max_tasks_per_child",
+        "publish_timeout",
+        "housekeeping_interval",
+        "upload_idle_timeout",
+        "upload_timeout",
+    )
+    @classmethod
+    def _above_zero(cls, value, info):
+        # 0, negative or NaN: every upload refused (408, 413, 422) or a sweep without a pause
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{info.field_name} must be a number above 0, got {value}")
+        return value
+
+    @field_validator(
+        "max_queued",
+        "detect_wait",
+        "callback_retries",
+        "task_soft_time_limit",
+        "task_time_limit",
+        "torch_threads",
+        "max_memory_per_child_mb",
+    )
+    @classmethod
+    def _zero_or_more(cls, value, info):
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"{info.field_name} must be a number >= 0, got {value}")
+        return value
+
     @field_validator("tile_points", "view_points")
     @classmethod
     def _at_least_a_thousand(cls, value, info):
@@ -156,7 +195,19 @@ class Settings(BaseSettings):
         return self.broker_url
 
 
+class SettingsError(ValueError):
+    """A setting of the environment (or ``.env``) that cannot be taken: one line naming the
+    variable, for the command that starts the API or a worker to print before it starts."""
+
+
 @lru_cache(maxsize=1)
 def get_settings() -> Settings:
-    """The process' settings, read from the environment once."""
-    return Settings()
+    """The process' settings, read from the environment once; ``SettingsError`` when one is
+    not valid (pydantic's own report is several lines, with a link)."""
+    try:
+        return Settings()
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        name = "MSLNET_" + str(first["loc"][0] if first["loc"] else "").upper()
+        reason = str(first["msg"]).removeprefix("Value error, ")
+        raise SettingsError(f"{name}={first.get('input')!r} is not valid: {reason}") from None
