@@ -340,6 +340,20 @@ HOSTILE_XML = {
         lambda xml: re.sub(r'<w type="Float">[^<]*</w>', "", xml, count=1),
         "unreadable",
     ),
+    # libE57 read a pose's Float text that is no finite number as 0: the scan was placed
+    # where its file does not put it, silently (a translation of (NaN, -2, 0.5) read as x = 0)
+    "nan_translation": (
+        _first('<x type="Float">1e+01</x>', '<x type="Float">NaN</x>'),
+        "unreadable",
+    ),
+    "text_translation": (
+        _first('<x type="Float">1e+01</x>', '<x type="Float">abc</x>'),
+        "unreadable",
+    ),
+    "inf_rotation": (
+        lambda xml: re.sub(r'<w type="Float">[^<]*</w>', '<w type="Float">INF</w>', xml, count=1),
+        "unreadable",
+    ),
     "not_well_formed": (lambda xml: xml[: len(xml) // 2], "unreadable"),
     "billion_laughs": (
         lambda xml: xml.replace("?>", "?>" + _LAUGHS, 1).replace(

@@ -9,6 +9,7 @@ traceback and a hostile tree minutes of work. ``check_file`` refuses both first,
 
 from __future__ import annotations
 
+import math
 import struct
 import xml.parsers.expat
 from collections.abc import Iterator
@@ -79,14 +80,20 @@ def _check_xml(path: Path, offset: int, length: int) -> None:
     """Parse the XML section with expat (streaming, entity expansion bounded) and refuse, before
     libE57 builds it, a tree deeper than ``MAX_XML_DEPTH`` or costing over ``MAX_XML_WORK``
     sibling comparisons: libE57 takes minutes over such trees, where real files take
-    milliseconds."""
+    milliseconds. A number of a scan's pose (a Float under ``pose``) that is not a finite
+    number (``NaN``, ``abc``) is refused too: libE57 reads such text as 0, so the scan would be
+    placed silently where its file does not put it."""
     name = repr(path.name)
     # per open element: [whether libE57 compares its children pairwise, its children so far]
     stack: list[list] = []
     work = 0
+    poses = 0  # the open ``pose`` elements
+    number: list[str] | None = None  # the text of the pose's Float being read
 
     def start(element, attributes) -> None:
-        nonlocal work
+        nonlocal work, poses, number
+        poses += element == "pose"
+        number = [] if poses and attributes.get("type") == "Float" else None
         if stack and stack[-1][0]:
             stack[-1][1] += 1
             work += stack[-1][1]
@@ -107,11 +114,30 @@ def _check_xml(path: Path, offset: int, length: int) -> None:
                 ErrorCode.UNREADABLE,
             )
 
+    def text(data: str) -> None:
+        if number is not None:
+            number.append(data)
+
     def end(element) -> None:
+        nonlocal poses, number
         stack.pop()
+        if number is not None and (value := "".join(number).strip()):
+            try:
+                finite = math.isfinite(float(value))
+            except ValueError:
+                finite = False
+            if not finite:
+                raise InputError(
+                    f"{name} is corrupt: a scan's pose holds {value[:40]!r} as its {element}, "
+                    "not a finite number",
+                    ErrorCode.UNREADABLE,
+                )
+        number = None
+        poses -= element == "pose"
 
     parser = xml.parsers.expat.ParserCreate()
     parser.StartElementHandler, parser.EndElementHandler = start, end
+    parser.CharacterDataHandler = text
     try:
         for block in _xml_blocks(path, offset, length):
             parser.Parse(block, False)
