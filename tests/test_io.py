@@ -216,6 +216,24 @@ def test_utf16_and_classic_mac_text_clouds_are_read(tmp_path, encoding):
     assert io.detect_format(tmp_path / "c") == "xyz"
 
 
+def test_one_endless_line_of_numbers_is_refused_from_its_first_row(tmp_path):
+    """A file of one line of numbers was parsed whole before its rows were found unequal:
+    1.6 GB of memory and 10 s to refuse a 200 MB line (8 bytes a byte: a 1 GB line, 8 GB)."""
+    import tracemalloc
+
+    path = tmp_path / "line.xyz"
+    path.write_bytes(b"1.5 " * 5_000_000)  # 20 MB
+    tracemalloc.start()
+    try:
+        with pytest.raises(InputError) as info:
+            io.read_cloud(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 2.5 * path.stat().st_size, peak
+    assert info.value.code == "bad_shape" and "first row holds" in str(info.value)
+
+
 def test_six_columns_are_normals_only_when_unit_length(tmp_path):
     points = box_points()
     normals = unit_normals().astype(np.float64)

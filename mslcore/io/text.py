@@ -22,6 +22,11 @@ from mslcore.io.cloud import _NORMAL_NAMES, PointCloud
 _BOM = b"\xef\xbb\xbf"
 _UTF16_BOMS = (b"\xff\xfe", b"\xfe\xff")  # Windows "Unicode" text exports
 
+#: the most numbers a row may hold: a point table has a few columns (PTS 7, exports a few
+#: dozen); a file of one endless line of numbers is none, and parsing it whole costs about
+#: 8 bytes of memory per byte of the file before its rows are found unequal
+MAX_COLUMNS = 1024
+
 _FILLED = np.ones(256, dtype=bool)  # byte -> not whitespace
 _FILLED[[ord(c) for c in " \t\r\n\v\f"]] = False
 
@@ -68,6 +73,12 @@ def _read_xyz(path: Path, data: bytes | None = None) -> PointCloud:
             f"{path.name!r}: no row of at least 3 numbers in its first lines", ErrorCode.UNREADABLE
         )
     columns = len(numbers)
+    if columns > MAX_COLUMNS:
+        raise InputError(
+            f"{path.name!r}: its first row holds {columns} numbers or more; a point table has "
+            f"at most {MAX_COLUMNS} columns (x y z first), one row a line",
+            ErrorCode.BAD_SHAPE,
+        )
     body_start = 0
     for _ in range(header_lines):
         body_start = data.index(b"\n", body_start) + 1
