@@ -533,6 +533,26 @@ def test_a_bad_number_is_refused_by_the_parser_before_any_work(argv, capsys):
     assert f"argument {argv[1]}" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["bench", "--sizes", "50"], "a cloud needs 97 points or more"),
+        (["bench", "--sizes", "2000", "--json", "{missing}/b.json"], "its folder"),
+    ],
+    ids=["sizes_50", "json_folder_missing"],
+)
+def test_bench_refuses_what_it_cannot_run_or_write_before_any_work(tmp_path, capsys, argv, says):
+    """``--sizes 50`` (a cloud smaller than the largest neighbourhood) ended 'unexpected
+    CalledProcessError', exit 1; ``--json missing/b.json`` ran the benchmark, printed it and
+    ended 'unexpected FileNotFoundError', exit 1."""
+    from mslcore.cli import main
+
+    argv = [a.replace("{missing}", str(tmp_path / "missing")) for a in argv]
+    assert main(argv) == 2
+    line = capsys.readouterr().err.strip()
+    assert line.startswith("mslnet: error: ") and says in line and "\n" not in line, line
+
+
 def test_an_interrupt_inside_a_compiled_kernel_still_reads_as_one(capsys):
     """A signal whose handler runs inside a numba dispatcher comes out as SystemError ("returned
     a result with an exception set"), the interrupt its cause: it read "unexpected

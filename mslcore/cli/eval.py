@@ -20,8 +20,10 @@ from mslcore.cli.common import (
     EXIT_OK,
     add_command,
     command_line,
+    fail,
     positive_int,
     positive_ints,
+    unwritable,
 )
 
 QUICK_POINTS = 4_000
@@ -303,8 +305,14 @@ def add_bench(sub) -> None:
 
 
 def _run_bench(args) -> int:
+    from mslcore.config import DetectConfig
     from mslcore.evaluation.benchmark import format_table, run_speed_benchmark
 
+    smallest = max(DetectConfig().scales) + 1  # the shipped model's largest neighbourhood
+    if min(args.sizes) < smallest:
+        return fail(f"--sizes: a cloud needs {smallest} points or more", EXIT_BAD_INPUT)
+    if args.json and (why := unwritable(args.json)):
+        return fail(why, EXIT_BAD_INPUT)
     results = run_speed_benchmark(list(args.sizes), repeats=args.repeats)
     print(format_table(results))
     if args.json:
