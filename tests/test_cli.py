@@ -553,6 +553,24 @@ def test_bench_refuses_what_it_cannot_run_or_write_before_any_work(tmp_path, cap
     assert line.startswith("mslnet: error: ") and says in line and "\n" not in line, line
 
 
+@pytest.mark.parametrize("where", ["output", "cache"])
+def test_eval_refuses_an_output_or_cache_it_cannot_write_before_any_work(tmp_path, capsys, where):
+    """``-o a-file/sub`` ended 'unexpected NotADirectoryError', exit 1, and ``--cache
+    a-file/c.json`` alike (``--cache /proc/c`` once the baselines were calibrated)."""
+    from mslcore.cli import main
+
+    (tmp_path / "a-file").write_text("not a folder")
+    argv = ["eval", "--quick", "--no-plots", "-q", "-o"]
+    if where == "output":
+        argv += [str(tmp_path / "a-file" / "sub")]
+    else:
+        argv += [str(tmp_path / "out"), "--cache", str(tmp_path / "a-file" / "c.json")]
+    assert main(argv) == 2
+    line = capsys.readouterr().err.strip()
+    says = "cannot create -o" if where == "output" else "cannot create --cache"
+    assert line.startswith("mslnet: error: ") and says in line and "\n" not in line, line
+
+
 def test_an_interrupt_inside_a_compiled_kernel_still_reads_as_one(capsys):
     """A signal whose handler runs inside a numba dispatcher comes out as SystemError ("returned
     a result with an exception set"), the interrupt its cause: it read "unexpected

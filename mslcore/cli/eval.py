@@ -226,7 +226,14 @@ def run_eval(args) -> int:
     n_points = QUICK_POINTS if args.quick else None
     n_cal = args.calibration_shapes or (QUICK_SHAPES if args.quick else 12)
     out = args.output_dir
-    out.mkdir(parents=True, exist_ok=True)
+    for option, folder in (("-o", out), ("--cache", args.cache and args.cache.parent)):
+        try:  # the calibration cache's folder is made as the output's is
+            if folder:
+                folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # a file of that name, a read-only parent, ...
+            return fail(f"cannot create {option} {folder}: {exc.strerror or exc}", EXIT_BAD_INPUT)
+    if args.cache and (why := unwritable(args.cache)):
+        return fail(why, EXIT_BAD_INPUT)
     calibrator = Calibrator(
         args.cache or out / "calibration.json",
         n_shapes=n_cal,
