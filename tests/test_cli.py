@@ -521,8 +521,21 @@ def test_a_file_of_no_known_format_is_told_to_take_an_extension(tmp_path, capsys
         ["train", "--lr", "0"],
         ["train", "--hidden", "0,-1"],  # failed after minutes of shape generation
         ["train", "--hard-negatives", "1.5"],
+        ["eval", "--shapes", "0"],  # ran every shape of every set (0 read as "all")
+        ["eval", "--calibration-shapes", "-1"],
+        ["eval", "--workers", "0"],
     ],
-    ids=["sizes_0", "sizes_text", "lr_negative", "lr_0", "hidden", "hard_negatives"],
+    ids=[
+        "sizes_0",
+        "sizes_text",
+        "lr_negative",
+        "lr_0",
+        "hidden",
+        "hard_negatives",
+        "eval_shapes_0",
+        "eval_calibration_negative",
+        "eval_workers_0",
+    ],
 )
 def test_a_bad_number_is_refused_by_the_parser_before_any_work(argv, capsys):
     from mslcore.cli import main

@@ -85,13 +85,13 @@ def add_eval(sub) -> None:
     )
     p.add_argument(
         "--shapes",
-        type=int,
+        type=positive_int,
         default=None,
         help="clouds per set (default: all; 100 per generated set; --quick: 2)",
     )
     p.add_argument(
         "--calibration-shapes",
-        type=int,
+        type=positive_int,
         default=None,
         help="validation clouds per baseline calibration (default 12; --quick: 2)",
     )
@@ -117,7 +117,7 @@ def add_eval(sub) -> None:
     p.add_argument(
         "--data", type=Path, default=None, help="the shared data folder (default ../shared/data)"
     )
-    p.add_argument("--workers", type=int, default=1, help="shape-generation processes")
+    p.add_argument("--workers", type=positive_int, default=1, help="shape-generation processes")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument(
         "--curves",
