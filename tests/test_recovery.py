@@ -7,7 +7,6 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -259,54 +258,30 @@ def test_the_sweep_leaves_an_assembly_waiting_in_the_queue_and_queues_it_again_i
     broker.delete(quiet.queue)
 
 
-def test_uploads_cut_off_by_a_killed_api_hold_no_queue_slot(recovery, tmp_path):
-    """An API killed -9 with two uploads in flight held their admission slots for an hour
-    (``RESERVATION_TTL``): with ``MSLNET_MAX_QUEUED=2`` and no job queued, the API started
-    again answered every upload 429 queue_full "2 jobs are waiting already"."""
-    settings = recovery[0].model_copy(
-        update={"data_dir": tmp_path, "max_queued": 2, "queue": "slots"}
+def test_slots_a_killed_api_held_go_at_the_next_reservation(tmp_path):
+    """An API killed -9 between taking an upload's admission slot and creating its job (the
+    body in, the record being written; or the check at the door, a slot taken and given back)
+    held the slot for an hour (``RESERVATION_TTL``): with ``MSLNET_MAX_QUEUED=2``, two such
+    slots and no job queued answered every upload 429 queue_full."""
+    LocalStorage(tmp_path)  # the job index
+    taker = (
+        "import os, signal, sys; from worker.storage import LocalStorage; "
+        "index = LocalStorage(sys.argv[1]).index; "
+        "assert index.reserve(2) and index.reserve(2) and index.reserve(2) is None; "
+        "os.kill(os.getpid(), signal.SIGKILL)"
     )
-    port, index = free_port(), tmp_path / "index.db"
-
-    def api() -> subprocess.Popen:
-        argv = ["-m", "uvicorn", "service.app:create_app", "--factory", "--port", str(port)]
-        process = subprocess.Popen([sys.executable, *argv], env=settings_env(settings), cwd=REPO)
-        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=1.0) as client:
-            wait_until(lambda: _answers(client), 30, what="the API")
-        return process
+    killed = subprocess.run([sys.executable, "-c", taker, str(tmp_path)], cwd=REPO)
+    assert killed.returncode == -signal.SIGKILL
 
     def reserved() -> int:
-        with contextlib.closing(sqlite3.connect(index)) as db:
+        with contextlib.closing(sqlite3.connect(tmp_path / "index.db")) as db:
             return db.execute("SELECT count(*) FROM reservations").fetchone()[0]
 
-    process = api()
-    body = ply_bytes(cube_points(20_000))
-    form = b'--b\r\nContent-Disposition: form-data; name="file"; filename="a.ply"\r\n\r\n'
-    form += body + b"\r\n--b--\r\n"
-    head = (
-        "POST /v1/jobs HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=b\r\n"
-        f"Content-Length: {len(form)}\r\n\r\n"
-    ).encode()
-    uploads = [socket.create_connection(("127.0.0.1", port)) for _ in range(2)]
-    try:
-        for upload in uploads:  # half the body each, then nothing
-            upload.sendall(head + form[: len(form) // 2])
-        wait_until(lambda: reserved() == 2, 10, what="both uploads to take their slots")
-        process.kill()
-        process.wait(10)
-    finally:
-        for upload in uploads:
-            upload.close()
-    process = api()
-    try:
-        answer = httpx.post(
-            f"http://127.0.0.1:{port}/v1/jobs",
-            files={"file": ("b.ply", ply_bytes(cube_points(500)))},
-        )
-        assert answer.status_code == 202, answer.text
-    finally:
-        process.kill()
-        process.wait(10)
+    assert reserved() == 2
+    index = LocalStorage(tmp_path).index
+    token = index.reserve(2)  # the killed process' two are dropped first
+    assert token is not None and reserved() == 1
+    assert index.reserve(2) is not None and index.reserve(2) is None  # live ones are kept
 
 
 def test_the_hard_time_limit_reads_timeout(recovery):
