@@ -120,6 +120,21 @@ def test_serve_runs_a_job_and_stops_with_its_children(tmp_path, model_path, brok
     wait_until(lambda: not processes_with(marker), 20, what="serve's children to exit")
 
 
+def _refused(module: str, *argv: str, env: dict) -> list[str]:
+    """``python -m module argv...``, which must exit 2 before it starts anything; the lines it
+    printed (stdout and stderr)."""
+    run = subprocess.run(
+        [sys.executable, "-m", module, *argv],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert run.returncode == 2, run.stdout + run.stderr
+    return (run.stdout + run.stderr).strip().splitlines()
+
+
 def test_serve_on_a_port_in_use_says_so_and_exits_before_starting_anything(tmp_path):
     """It started the broker and the worker, restarted the API every 1 s doubling to 60 s for
     ever ("address already in use" each time) and even printed "ready"."""
@@ -131,16 +146,7 @@ def test_serve_on_a_port_in_use_says_so_and_exits_before_starting_anything(tmp_p
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
-        run = subprocess.run(
-            [sys.executable, "-m", "service", "--port", str(port), "--broker", "filesystem"],
-            env=env,
-            cwd=REPO,
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
-    assert run.returncode == 2, run.stdout + run.stderr
-    lines = (run.stdout + run.stderr).strip().splitlines()
+        lines = _refused("service", "--port", str(port), "--broker", "filesystem", env=env)
     assert len(lines) == 1 and f"127.0.0.1:{port}" in lines[0] and "in use" in lines[0], lines
     assert not (tmp_path / "data" / "queue").exists()  # no broker was started
 
@@ -164,16 +170,7 @@ def test_serve_and_worker_refuse_a_setting_they_cannot_take_in_one_line(tmp_path
     env.update({"MSLNET_DATA_DIR": str(tmp_path / "data"), name: value})
     env["MSLNET_BROKER_URL"] = "redis://127.0.0.1:1/0"  # never reached
     argv = ["--port", str(free_port()), "--broker", "filesystem"] if command == "service" else []
-    run = subprocess.run(
-        [sys.executable, "-m", command, *argv],
-        env=env,
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert run.returncode == 2, run.stdout + run.stderr
-    lines = (run.stdout + run.stderr).strip().splitlines()
+    lines = _refused(command, *argv, env=env)
     assert len(lines) == 1 and f"{name}={value!r} is not valid" in lines[0], lines
     assert not (tmp_path / "data").exists()
 

@@ -385,35 +385,36 @@ def _broken_checkpoint(path, **changes):
     return path
 
 
+def _detect_with_model(cloud, model, out, capsys) -> str:
+    """``mslnet detect cloud -o out --model model`` in this process: it must refuse (exit 2,
+    no output); its stderr line."""
+    from mslcore.cli import main
+
+    assert main(["detect", str(cloud), "-o", str(out), "--model", str(model), "-q"]) == 2
+    assert not out.exists()
+    return capsys.readouterr().err.strip()
+
+
 @pytest.mark.parametrize("config", [None, "nonsense", {"scales": 5}], ids=["none", "str", "int"])
 def test_a_checkpoint_with_a_broken_config_is_a_bad_input(small_cloud, tmp_path, capsys, config):
     """A checkpoint without its config, or with one that is not a dict of the right values,
     ended 'unexpected KeyError' / 'AttributeError' / 'TypeError', exit 1."""
-    from mslcore.cli import main
-
     model = _broken_checkpoint(tmp_path / "m.pt", config=config)
-    out = tmp_path / "o.json"
-    assert main(["detect", str(small_cloud), "-o", str(out), "--model", str(model), "-q"]) == 2
-    line = capsys.readouterr().err.strip()
+    line = _detect_with_model(small_cloud, model, tmp_path / "o.json", capsys)
     assert line.count("\n") == 0 and "is not an mslnet checkpoint (its config" in line, line
-    assert not out.exists()
 
 
 def test_a_checkpoint_with_nan_weights_is_a_bad_input(small_cloud, tmp_path, capsys):
     """Its PLY output was written, exit 0, with sharpness NaN on 1922 of 2000 points and none
     sharp; its JSON output ended 'unexpected ValueError: Out of range float values', exit 1."""
-    from mslcore.cli import main
     from mslcore.model import DEFAULT_MODEL
 
     state = torch.load(DEFAULT_MODEL, weights_only=True)["state_dict"]
     first = next(iter(state))
     state[first] = torch.full_like(state[first], float("nan"))
     model = _broken_checkpoint(tmp_path / "m.pt", state_dict=state)
-    out = tmp_path / "o.ply"
-    assert main(["detect", str(small_cloud), "-o", str(out), "--model", str(model), "-q"]) == 2
-    line = capsys.readouterr().err.strip()
+    line = _detect_with_model(small_cloud, model, tmp_path / "o.ply", capsys)
     assert line.count("\n") == 0 and "weights hold NaN or infinite values" in line, line
-    assert not out.exists()
 
 
 def test_a_plain_pickle_as_model_is_one_line_and_never_run(small_cloud, tmp_path, capsys):

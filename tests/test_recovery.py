@@ -183,26 +183,30 @@ def test_a_job_that_ends_while_redis_is_down_calls_back_once_redis_is_back(recov
     assert storage.index.callbacks_due() == []
 
 
+def _stored(storage: LocalStorage, **fields) -> JobRecord:
+    """A job record with ``fields``, created in ``storage`` with a stub PLY as its input."""
+    upload = storage.new_upload_path()
+    upload.write_bytes(b"ply\n")
+    record = JobRecord(id=new_job_id(), input_format="ply", input_filename="a.ply", **fields)
+    storage.create(record, upload)
+    return record
+
+
 def test_the_sweep_queues_a_callback_again_only_when_the_broker_lost_it(recovery, tmp_path):
     settings, redis, _, _, _ = recovery
     quiet = settings.model_copy(update={"queue": "unconsumed-callbacks"})  # no worker takes it
     storage, queue = LocalStorage(tmp_path), QueueClient(quiet)
     broker = redis_client.Redis.from_url(redis.url)
     now = time.time()
-    upload = storage.new_upload_path()
-    upload.write_bytes(b"ply\n")
-    record = JobRecord(
-        id=new_job_id(),
+    record = _stored(
+        storage,
         state="succeeded",
         created_at=now - 30,
         finished_at=now - 10,
         expires_at=now + 3600,
-        input_format="ply",
-        input_filename="a.ply",
         callback_url="http://127.0.0.1:9/hook",
         callback_state="pending",
     )
-    storage.create(record, upload)
     assert storage.index.callbacks_due() == [record.id]
     queue.submit_callback(record.id)  # as the worker that ended it did
     assert f"callback:{record.id}" in queue.held_jobs()
@@ -230,10 +234,8 @@ def test_the_sweep_leaves_an_assembly_waiting_in_the_queue_and_queues_it_again_i
     storage, queue = LocalStorage(tmp_path), QueueClient(quiet)
     broker = redis_client.Redis.from_url(redis.url)
     now = time.time()
-    upload = storage.new_upload_path()
-    upload.write_bytes(b"ply\n")
-    record = JobRecord(
-        id=new_job_id(),
+    record = _stored(
+        storage,
         state="running",
         stage="assembling",
         progress=0.95,
@@ -241,11 +243,8 @@ def test_the_sweep_leaves_an_assembly_waiting_in_the_queue_and_queues_it_again_i
         created_at=now - 60,
         started_at=now - 50,
         heartbeat_at=now - 10 * quiet.stale_after,  # its last tile was done long ago
-        input_format="ply",
-        input_filename="a.ply",
         tiles=TileProgress(total=2, done=2, runs=[TileRun(state="done") for _ in range(2)]),
     )
-    storage.create(record, upload)
     queue.submit(record.id)  # as the task that did its last tile did
     counts = housekeeping.sweep(quiet, storage, queue, now=now)
     assert counts == dict.fromkeys(counts, 0), counts
