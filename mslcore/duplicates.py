@@ -85,27 +85,38 @@ def find_copies(points: np.ndarray) -> Copies | None:
     """The exact copies among ``points`` (n, 3) float (equal rows, as float64 bits), or None
     when every point is distinct.
 
-    One 64-bit hash per row, sorted: where no two hashes agree no two rows do (about 50 ms for
-    1M points). Where some agree, the rows of equal hashes are compared; should two differ
-    (a collision), ``np.unique`` of the rows decides."""
+    One 64-bit hash per row, sorted in place: where no two hashes agree no two rows do (about
+    50 ms for 1M points, 9 bytes a point). Where some agree, the rows of equal hashes are
+    compared (peak about 24 bytes a point, in int32 rows below 2**31 points); should two
+    differ (a collision), ``np.unique`` of the rows decides."""
     key = _row_hash(points)
-    if not (np.diff(np.sort(key)) == 0).any():
+    key.sort()
+    if not (key[1:] == key[:-1]).any():
         return None
     n = len(points)
-    order = np.argsort(key, kind="stable")  # equal keys keep input order: first copy first
-    same = key[order[1:]] == key[order[:-1]]
+    rows = index_type(n)
+    key = _row_hash(points)  # again: the sorted one has lost the rows
+    order = np.argsort(key, kind="stable").astype(rows)  # equal keys keep input order
+    key = key[order]
+    same = key[1:] == key[:-1]
+    del key
     if not (_bits(points[order[1:][same]]) == _bits(points[order[:-1][same]])).all():
         _, first, of = np.unique(_bits(points), axis=0, return_index=True, return_inverse=True)
-        first = first[of.ravel()]
+        first = first[of.ravel()].astype(rows)
     else:
-        starts = np.concatenate([[True], ~same])
-        first = np.empty(n, dtype=np.int64)
-        first[order] = order[starts][np.cumsum(starts) - 1]
-    firsts = np.flatnonzero(first == np.arange(n))
+        starts = np.concatenate([[True], ~same])  # the first row of each run of equal rows
+        del same
+        run = np.cumsum(starts, dtype=rows)
+        run -= 1
+        first = np.empty(n, dtype=rows)
+        first[order] = order[starts][run]  # a run's first row is its least: stable order
+        del run, order, starts
+    firsts = np.flatnonzero(first == np.arange(n, dtype=rows)).astype(rows)
     if len(firsts) == n:
         return None
-    rows = index_type(n)
-    return Copies(firsts.astype(rows), np.searchsorted(firsts, first).astype(rows))
+    rank = np.empty(n, dtype=rows)  # each first row's place in firsts
+    rank[firsts] = np.arange(len(firsts), dtype=rows)
+    return Copies(firsts, rank[first])
 
 
 @contextmanager
