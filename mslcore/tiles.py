@@ -69,7 +69,7 @@ def plan_tiles(
     """
     if int(tile_points) != tile_points or tile_points < 1:
         raise ValueError(f"tile_points must be a positive integer, got {tile_points!r}")
-    points = np.asarray(points)  # float32 stays: each split widens the values it cuts
+    points = np.asarray(points)  # float32 stays float32
     n = len(points)
     if box is None:
         lo, hi = bounds(points)
@@ -85,10 +85,11 @@ def plan_tiles(
         axis = int(np.argmax(box_hi - box_lo))
         count = -(-len(index) // tile_points)  # the fewest tiles this box can be cut into
         half = len(index) * (count // 2) // count  # the left part's share of them
-        values = points[index, axis].astype(np.float64)
+        values = points[index, axis]  # compared as they are: widening orders nothing new
         part = np.argpartition(values, half)
         cut = float(values[part[half]])
         left, right = index[part[:half]], index[part[half:]]
+        del index, values, part  # before the next split takes as much again
         left_hi, right_lo = box_hi.copy(), box_lo.copy()
         left_hi[axis], right_lo[axis] = cut, cut
         pending.append((right, right_lo, box_hi))  # popped second: left first, k-d order
