@@ -7,6 +7,7 @@ The fixtures are generated in code (``tests.io_files``); the readers are tested 
 from __future__ import annotations
 
 import json
+from io import BytesIO
 
 import laspy
 import numpy as np
@@ -214,6 +215,33 @@ def test_write_npz_contract(tmp_path):
         assert archive["normals"].dtype == np.float32
         np.testing.assert_array_equal(archive["sharp"].astype(bool), detection.labels)
         np.testing.assert_array_equal(archive["sharpness"], detection.sharpness)
+
+
+def test_write_npz_in_blocks_holds_what_savez_would(tmp_path, monkeypatch):
+    """Written a few rows at a time, every member is byte for byte the .npy np.savez writes."""
+    import zipfile
+
+    from mslcore.io import arrays
+
+    monkeypatch.setattr(arrays, "_WRITE_ROWS", 1000)  # several blocks and a partial last one
+    points = np.random.default_rng(5).normal(size=(4500, 3)).astype(np.float32)
+    cloud = io.PointCloud(points, None, {}, "npy")
+    detection = make_detection(points)
+    detection.outliers = np.random.default_rng(6).random(len(points)) < 0.1
+    io.write_detection(tmp_path / "o.npz", cloud, detection)
+    expected = {
+        "points": points.astype(np.float64),
+        "normals": np.asarray(detection.normals, dtype=np.float32),
+        "sharp": detection.labels.astype(np.uint8),
+        "sharpness": np.asarray(detection.sharpness, dtype=np.float32),
+        "outlier": detection.outliers.astype(np.uint8),
+    }
+    with zipfile.ZipFile(tmp_path / "o.npz") as archive:
+        assert archive.namelist() == [f"{name}.npy" for name in expected]
+        for name, values in expected.items():
+            saved = BytesIO()
+            np.save(saved, values)
+            assert archive.read(f"{name}.npy") == saved.getvalue(), name
 
 
 # ------------------------------------------------------------------------------------ LAS output

@@ -42,7 +42,6 @@ from worker.states import JobState, TileState
 from worker.storage import Storage
 
 log = logging.getLogger("mslnet.worker")
-COPY_ROWS = 1 << 20  # rows copied at once when the cloud is written in tile order
 #: the overall progress at the end of planning, and the share the tiles take after it
 PLANNED, TILES_SHARE = 0.08, 0.87
 
@@ -56,21 +55,16 @@ def write_plan(folder: Path, points: np.ndarray, normals: np.ndarray | None, pla
     """The planned points in tile order (``points.npy``, ``normals.npy``) and the plan
     (``plan.npz``), written in blocks so no second copy of the cloud is held; returns the
     files' names."""
-    from numpy.lib.format import open_memmap
+    from mslcore.io.arrays import write_npy
 
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
     order = plan.tiles.order  # the input row of each planned row
     arrays = [("points", points)] + ([] if normals is None else [("normals", normals)])
     for name, values in arrays:
-        shape = (len(order), 3)
         dtype = values.dtype if values.dtype == np.float32 else np.float64  # tiles widen rows
-        out = open_memmap(folder / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
-        for start in range(0, len(order), COPY_ROWS):
-            rows = order[start : start + COPY_ROWS]
-            out[start : start + len(rows)] = values[rows]
-        out.flush()
-        del out
+        with open(folder / f"{name}.npy", "wb") as stream:
+            write_npy(stream, (len(order), 3), dtype, lambda a, b, v=values: v[order[a:b]])
     scale = plan.scale
     tmp = folder / ".plan.tmp.npz"  # the plan appears whole or not at all
     np.savez(

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO
 
@@ -86,12 +86,40 @@ def _read_npz(path: Path) -> PointCloud:
     return PointCloud(points, normals, {}, "npz")
 
 
+_WRITE_ROWS = 1 << 20  # rows converted and written at a time
+
+
+def write_npy(
+    stream: IO[bytes],
+    shape: tuple[int, ...],
+    dtype,
+    block: Callable[[int, int], np.ndarray],
+) -> None:
+    """Write an ``.npy`` array of ``shape`` (n, ...) and ``dtype`` to ``stream``, its rows
+    ``block(start, stop)`` ``_WRITE_ROWS`` at a time: a large array is never held whole in
+    this type (a float64 copy of a float32 cloud's coordinates is 24 bytes a point)."""
+    dtype = np.dtype(dtype)
+    header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False}
+    np.lib.format.write_array_header_1_0(stream, {**header, "shape": tuple(shape)})
+    for start in range(0, shape[0], _WRITE_ROWS):
+        stop = min(shape[0], start + _WRITE_ROWS)
+        rows = np.ascontiguousarray(block(start, stop), dtype=dtype)
+        if rows.shape != (stop - start, *shape[1:]):
+            raise ValueError(f"rows {start}:{stop} have shape {rows.shape}, not {shape[1:]}")
+        stream.write(memoryview(rows.reshape(-1).view(np.uint8)))
+
+
 def _write_npz(stream: IO[bytes], cloud: PointCloud, detection: Detection) -> None:
-    np.savez(
-        stream,
-        points=np.asarray(cloud.coordinates(), dtype=np.float64),
-        normals=np.asarray(detection.normals, dtype=np.float32),
-        sharp=np.asarray(detection.labels).astype(np.uint8),
-        sharpness=np.asarray(detection.sharpness, dtype=np.float32),
-        outlier=detection.outlier_flags(),
-    )
+    """The NPZ ``np.savez`` would write (stored, not compressed), array by array in blocks."""
+    n = cloud.n_points
+    members = [
+        ("points", (n, 3), np.float64, lambda a, b: cloud.coordinates(slice(a, b))),
+        ("normals", (n, 3), np.float32, lambda a, b: detection.normals[a:b]),
+        ("sharp", (n,), np.uint8, lambda a, b: detection.labels[a:b]),
+        ("sharpness", (n,), np.float32, lambda a, b: detection.sharpness[a:b]),
+        ("outlier", (n,), np.uint8, lambda a, b: detection.outlier_flags(slice(a, b))),
+    ]
+    with zipfile.ZipFile(stream, mode="w", compression=zipfile.ZIP_STORED) as archive:
+        for name, shape, dtype, block in members:
+            with archive.open(f"{name}.npy", mode="w", force_zip64=True) as member:
+                write_npy(member, shape, dtype, block)
