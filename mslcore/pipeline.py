@@ -62,7 +62,7 @@ from mslcore.scoring import (
     sharp_edges,
 )
 from mslcore.simplify import simplify
-from mslcore.tiles import TilePlan, plan_tiles, tile_region
+from mslcore.tiles import TilePlan, index_type, plan_tiles, tile_region
 
 __all__ = [
     "CHUNK_ROWS",
@@ -138,7 +138,7 @@ def edge_group_sizes(sharp: np.ndarray, edges: np.ndarray) -> np.ndarray:
     (2, e), which must hold every edge leaving a sharp point (``sharp_edges``); 0 where
     ``sharp`` is False. Tiles' edges are simply concatenated, so groups join across tiles."""
     sharp = np.asarray(sharp, dtype=bool)
-    sizes = np.zeros(len(sharp), dtype=np.int64)
+    sizes = np.zeros(len(sharp), dtype=index_type(len(sharp)))  # no group outgrows the cloud
     if sharp.any():
         index = np.flatnonzero(sharp)
         inside = sharp[edges[0]] & sharp[edges[1]]
