@@ -6,6 +6,7 @@ import contextlib
 import hashlib
 import hmac
 import json
+import os
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, HTTPServer
@@ -336,3 +337,25 @@ def test_readyz_waits_for_the_worker_warm_up(stack, tmp_path):
     warming = [check for status, check in seen_answers if status == 503 and check["ok"] is False]
     assert any("warming up" in check["detail"] for check in warming), seen_answers
     assert "warmed up in" in (tmp_path / "worker.log").read_text()
+
+
+def test_a_pool_process_hands_back_the_heap_its_task_freed():
+    """A task's smaller arrays live on the C heap, whose pages outlive them; the tasks hand them
+    back after every job and tile (``release_freed_memory``). Freed blocks between blocks still
+    held are beyond the reach of ``free``'s own trimming at the heap's top."""
+    from worker import processes
+
+    if processes._MALLOC_TRIM is None:
+        pytest.skip("the C library has no malloc_trim (not glibc)")
+
+    def resident_mb() -> float:
+        with open("/proc/self/statm") as statm:
+            return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+    blocks = [np.ones(8192) for _ in range(4000)]  # 64 KiB each: on the heap, 250 MiB
+    kept = blocks[::10]
+    del blocks
+    freed = resident_mb()
+    processes.release_freed_memory()
+    assert freed - resident_mb() > 100, (freed, resident_mb())
+    assert all(block[0] == 1.0 for block in kept)  # what is still held is untouched

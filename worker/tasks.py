@@ -14,6 +14,7 @@ from celery.exceptions import SoftTimeLimitExceeded, TimeLimitExceeded
 from worker import callbacks
 from worker.app import CALLBACK_TASK, DETECT_TASK, TILE_TASK
 from worker.jobs import JobRecord
+from worker.processes import release_freed_memory
 from worker.runner import JobRunner, worker_name
 from worker.settings import Settings
 from worker.states import CallbackState
@@ -49,13 +50,19 @@ def register_tasks(app: Celery, settings: Settings, storage: Storage) -> JobRunn
 
     @app.task(name=DETECT_TASK, base=DetectTask, acks_late=True, reject_on_worker_lost=True)
     def detect_job(job_id: str) -> None:
-        runner.run(job_id, worker_name())
+        try:
+            runner.run(job_id, worker_name())
+        finally:
+            release_freed_memory()
 
     @app.task(
         name=TILE_TASK, base=DetectTask, bind=True, acks_late=True, reject_on_worker_lost=True
     )
     def tile_job(self, job_id: str, tile: int) -> None:
-        runner.tiled.run_tile(job_id, int(tile), self.request.hostname or worker_name())
+        try:
+            runner.tiled.run_tile(job_id, int(tile), self.request.hostname or worker_name())
+        finally:
+            release_freed_memory()
 
     # httpx's timeout bounds each read, not the whole answer: a host that trickles its headers
     # a byte at a time would hold the pool process (and the jobs queued behind it) for the
