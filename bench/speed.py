@@ -1,4 +1,4 @@
-"""Speed and memory benchmark (BENCHMARK.md): per-stage medians, peak memory, cKDTree ratio,
+"""Speed and memory benchmark (BENCHMARKS.md): per-stage medians, peak memory, cKDTree ratio,
 and the CLI's file-to-file time net of start-up (CLI on the cloud minus CLI on 2k points).
 
     python bench/speed.py [--sizes 10000,25000,50000,100000,1000000] [--repeats 3]

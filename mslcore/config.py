@@ -215,7 +215,7 @@ class DetectConfig:
     edge_fit: bool = option(
         True, "append each neighbourhood's two-plane fits to its channel: where an edge would run"
     )
-    # "standard" is BENCHMARK.md's rule; "thin" the convention of PCEDNet's labeled sets. Both are
+    # "standard" is BENCHMARKS.md's rule; "thin" the convention of PCEDNet's labeled sets. Both are
     # heads of the same network.
     band: str = option(
         "standard",

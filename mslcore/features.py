@@ -231,7 +231,7 @@ def spacing_areas(distances: np.ndarray) -> np.ndarray:
 
 
 def estimated_spacing(distances: np.ndarray) -> float:
-    """The nominal spacing h = sqrt(area / n) of BENCHMARK.md, estimated from k-NN distances
+    """The nominal spacing h = sqrt(area / n) of BENCHMARKS.md, estimated from k-NN distances
     (self first) as ``spacing_unit`` of their ``spacing_areas``. Independent of the sampling
     pattern (the mean neighbour distance is ~0.5 h for random, ~0.9 h for blue noise)."""
     return spacing_unit(spacing_areas(distances))

@@ -1,4 +1,4 @@
-"""Tests of the synthetic CAD data generator and the BENCHMARK.md ground-truth rule."""
+"""Tests of the synthetic CAD data generator and the BENCHMARKS.md ground-truth rule."""
 
 import os
 import signal

@@ -1,4 +1,4 @@
-"""``mslnet eval`` and ``mslnet bench``: the accuracy tables of BENCHMARK.md, and the speed of
+"""``mslnet eval`` and ``mslnet bench``: the accuracy tables of BENCHMARKS.md, and the speed of
 the pipeline from file to labeled file.
 
 The evaluation harness (``mslcore.evaluation``) and the training one it draws its generated sets
@@ -51,7 +51,7 @@ def add_eval(sub) -> None:
         sub,
         "eval",
         run_eval,
-        summary="accuracy tables on the BENCHMARK.md test sets",
+        summary="accuracy tables on the BENCHMARKS.md test sets",
         description="Score our model, the classical baselines (PCA surface variation, CGAL VCM) "
         "and the stored predictions of other methods on the generated test sets and the labeled "
         "real models; one table per set (Table II of the paper + F1, MCC, AUC), markdown + JSON, "

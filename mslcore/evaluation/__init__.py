@@ -1,4 +1,4 @@
-"""The evaluation harness: the accuracy tables of BENCHMARK.md (test sets, labeled real data,
+"""The evaluation harness: the accuracy tables of BENCHMARKS.md (test sets, labeled real data,
 metrics, classical baselines, curve scores) and the speed benchmark.
 
 ``detect`` and ``mslcore.training`` never import this package (import-linter contracts in

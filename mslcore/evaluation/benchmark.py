@@ -1,4 +1,4 @@
-"""Speed and memory of the pipeline, file to labeled file (BENCHMARK.md, after Table XII).
+"""Speed and memory of the pipeline, file to labeled file (BENCHMARKS.md, after Table XII).
 
 Each size runs in a fresh child process, so its peak resident memory is its own. Times are medians
 over repeats with the model already loaded; beside them, a plain cKDTree k=7 query of the same

@@ -4,7 +4,7 @@ The generator knows its sharp curves as mesh edges (``LabeledCloud.sharp_segment
 ``true_curves`` chains them into curves, split where three or more meet or the direction turns
 by more than the corner angle (the rule ``trace_curves`` splits by), and names those points the
 true corners. ``curve_metrics`` scores a ``Curves`` against them, every distance in units of the
-part's nominal spacing h (the BENCHMARK.md ``sqrt(area / n)``):
+part's nominal spacing h (the BENCHMARKS.md ``sqrt(area / n)``):
 
 - accuracy: mean distance from the traced curves (sampled every h / 10) to the true edges;
 - completeness: share of the true edge length within 1 h of a traced curve;

@@ -1,4 +1,4 @@
-"""The accuracy tables of BENCHMARK.md (``mslnet eval``), one per test set, a row per method.
+"""The accuracy tables of BENCHMARKS.md (``mslnet eval``), one per test set, a row per method.
 
 Sets (``mslcore.evaluation.sets``): the generated ones (``TEST_SETS``, fixed seeds) and the
 labeled real models of the shared data folder. Methods (``mslcore.evaluation.methods``): our

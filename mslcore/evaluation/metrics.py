@@ -1,4 +1,4 @@
-"""Accuracy metrics of BENCHMARK.md (Section IV-B of the paper), per cloud.
+"""Accuracy metrics of BENCHMARKS.md (Section IV-B of the paper), per cloud.
 
 Precision and recall are named correctly here: the paper's "Recall" (Eq. 14) is precision.
 """

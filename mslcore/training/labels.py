@@ -1,4 +1,4 @@
-"""Ground truth of the generated shapes (BENCHMARK.md's rule) and the labeled cloud type.
+"""Ground truth of the generated shapes (BENCHMARKS.md's rule) and the labeled cloud type.
 
 Sharp curves are the mesh edges whose dihedral angle exceeds 30°; with ``h = sqrt(area / n)`` a
 point is sharp iff its *clean* position lies within ``1.0 · h`` of a sharp curve. Labels always

@@ -10,7 +10,7 @@ On top of that: range noise along each ray with σ growing with distance, a few 
 (holes), stray points in free space (isolated, and small floating clusters), and one view moved
 rigidly by a fraction of the spacing (misregistration).
 
-Ground truth is the generator's as everywhere (BENCHMARK.md): labels come from each point's
+Ground truth is the generator's as everywhere (BENCHMARKS.md): labels come from each point's
 *clean* surface position (the ray's exact hit), ``h = sqrt(area / n)`` over the whole mesh area;
 a stray point is labeled not sharp, is its own clean position, and is flagged in ``stray``.
 

@@ -1,4 +1,4 @@
-"""The generated data sets: shape seeds for training, validation and the BENCHMARK.md test
+"""The generated data sets: shape seeds for training, validation and the BENCHMARKS.md test
 sets, and crash-safe generation of labeled clouds from them.
 
 A shape (``mslcore.training.shapes``) is sampled (``mslcore.training.sampling``) and labeled by
@@ -76,7 +76,7 @@ TEST_SETS: dict[str, dict] = {
         "noise": 0.0,
     },
 }
-"""The generated BENCHMARK.md test sets; ``n_points`` as a pair is drawn per shape in that range."""
+"""The generated BENCHMARKS.md test sets; ``n_points`` as a pair is drawn per shape in that range."""
 
 
 def _resolve_n(n_points, seed: int) -> int:
@@ -289,7 +289,7 @@ def make_cloud(
 
 
 def test_set(name: str, *, n_shapes: int | None = None, workers: int = 2) -> Iterator[LabeledCloud]:
-    """The clouds of one BENCHMARK.md test set (see ``TEST_SETS``).
+    """The clouds of one BENCHMARKS.md test set (see ``TEST_SETS``).
 
     Parameters
     ----------
