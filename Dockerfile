@@ -33,4 +33,5 @@ EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=20s --retries=3 \
     CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"]
 
-CMD ["uvicorn", "service.app:create_app", "--factory", "--host", "0.0.0.0", "--port", "8000", "--proxy-headers"]
+# the same as `mslnet api`: a setting it cannot take is one line naming it, exit 2
+CMD ["python", "-m", "service.api", "--host", "0.0.0.0", "--port", "8000", "--proxy-headers"]

@@ -60,7 +60,7 @@ services:
   api:
     build: .
     image: mslnet:latest
-    command: ["uvicorn", "service.app:create_app", "--factory", "--host", "0.0.0.0", "--port", "8000", "--proxy-headers"]
+    command: ["python", "-m", "service.api", "--host", "0.0.0.0", "--port", "8000", "--proxy-headers"]   # the image's CMD, `mslnet api`
     environment: *mslnet-env
     ports:
       - "${MSLNET_PORT:-8000}:8000"

@@ -186,3 +186,77 @@ def test_serve_refuses_a_port_or_worker_count_it_cannot_use(argv, capsys):
         main(argv)
     assert stopped.value.code == 2
     assert f"argument {argv[0]}" in capsys.readouterr().err
+
+
+def _image_api_commands() -> dict[str, list[str]]:
+    """The API command of the image (the Dockerfile's exec-form CMD) and of docker-compose.yml's
+    api service, as this machine runs them (``python`` is this interpreter)."""
+    import json
+    import re
+
+    cmd = [
+        line for line in (REPO / "Dockerfile").read_text().splitlines() if line.startswith("CMD [")
+    ][-1]
+    compose = (REPO / "docker-compose.yml").read_text()
+    block = re.search(r"^  api:\n(.*?)(?=^  \S|^\S|\Z)", compose, re.MULTILINE | re.DOTALL)
+    found = re.search(r"^\s+command:\s*(\[.*?\])", block.group(1), re.MULTILINE)
+    commands = {"Dockerfile": json.loads(cmd[4:]), "compose": json.loads(found.group(1))}
+    return {
+        where: [sys.executable if word == "python" else word for word in argv]
+        for where, argv in commands.items()
+    }
+
+
+def _on_port(argv: list[str], port: int) -> list[str]:
+    argv = list(argv)
+    argv[argv.index("--port") + 1] = str(port)
+    argv[argv.index("--host") + 1] = "127.0.0.1"
+    return argv
+
+
+@pytest.mark.parametrize("where", ["Dockerfile", "compose"])
+def test_the_images_api_command_refuses_a_bad_setting_in_one_line(tmp_path, where):
+    """uvicorn's ``--factory`` loading of ``service.app:create_app`` printed a 40-line
+    traceback ending in the reason for ``MSLNET_TILE_POINTS=abc`` and exited 1."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MSLNET_")}
+    env.update(MSLNET_DATA_DIR=str(tmp_path / "data"), MSLNET_TILE_POINTS="abc")
+    env["MSLNET_BROKER_URL"] = "redis://127.0.0.1:1/0"  # never reached
+    argv = _on_port(_image_api_commands()[where], free_port())
+    run = subprocess.run(argv, env=env, cwd=REPO, capture_output=True, text=True, timeout=60)
+    lines = (run.stdout + run.stderr).strip().splitlines()
+    assert run.returncode == 2, run.stdout + run.stderr
+    assert len(lines) == 1 and "MSLNET_TILE_POINTS='abc' is not valid" in lines[0], lines
+    assert not (tmp_path / "data").exists()
+
+
+def test_the_images_api_command_serves_and_takes_the_proxys_client_address(tmp_path):
+    """The image's CMD listens, answers ``/healthz``, and with ``--proxy-headers`` logs the
+    client that loopback's proxy names in ``X-Forwarded-For``."""
+    from tests.service_fixtures import RedisServer, stop_process
+
+    redis = RedisServer(tmp_path)
+    redis.start()
+    port, log = free_port(), tmp_path / "api.log"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MSLNET_")}
+    env.update(MSLNET_DATA_DIR=str(tmp_path / "data"), MSLNET_BROKER_URL=redis.url)
+    argv = _on_port(_image_api_commands()["Dockerfile"], port)
+    with open(log, "wb") as output:
+        api = subprocess.Popen(argv, env=env, cwd=REPO, stdout=output, stderr=subprocess.STDOUT)
+    try:
+
+        def healthy():
+            assert api.poll() is None, log.read_text()
+            try:
+                return httpx.get(
+                    f"http://127.0.0.1:{port}/healthz",
+                    headers={"X-Forwarded-For": "203.0.113.9"},
+                    timeout=1,
+                ).status_code
+            except httpx.HTTPError:
+                return None
+
+        assert wait_until(healthy, 30, interval=0.2, what="the API to answer") == 200
+    finally:
+        stop_process(api, timeout=10)
+        redis.stop()
+    assert '203.0.113.9:0 - "GET /healthz' in log.read_text(), log.read_text()
