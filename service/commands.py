@@ -180,6 +180,7 @@ def _redis_server(redis_server: str, port: int, data_dir) -> subprocess.Popen:
 def run_serve(args: argparse.Namespace) -> int:
     from worker.settings import SettingsError, get_settings
     from worker.storage import open_storage
+    from worker.warmup import model_refusal
 
     if why := _cannot_listen(args.host, args.port):  # before anything is started
         print(f"mslnet serve: {why}", flush=True)
@@ -188,6 +189,10 @@ def run_serve(args: argparse.Namespace) -> int:
         settings = get_settings()
     except SettingsError as exc:  # before anything is started
         print(f"mslnet serve: {exc}", flush=True)
+        return 2
+    # the worker refuses such a model, exit 2, and would be restarted for ever
+    if why := model_refusal(settings.model_path, settings.device):
+        print(f"mslnet serve: {why}", flush=True)
         return 2
     data_dir = settings.data_dir
     data_dir.mkdir(parents=True, exist_ok=True)

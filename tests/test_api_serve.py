@@ -260,3 +260,26 @@ def test_the_images_api_command_serves_and_takes_the_proxys_client_address(tmp_p
         stop_process(api, timeout=10)
         redis.stop()
     assert '203.0.113.9:0 - "GET /healthz' in log.read_text(), log.read_text()
+
+
+@pytest.mark.parametrize("command", ["worker", "service"])
+@pytest.mark.parametrize("model", ["missing", "broken"])
+def test_worker_and_serve_refuse_a_model_they_cannot_load_in_one_line(tmp_path, command, model):
+    """The worker stayed up with a missing or broken ``MSLNET_MODEL_PATH``, its heartbeat said
+    ready, ``/readyz`` answered 200 and every job failed ``internal`` with the loader's
+    exception; ``mslnet serve`` started it and restarted it as it went."""
+    path = tmp_path / f"{model}.pt"
+    if model == "broken":
+        path.write_text("not a checkpoint\n")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MSLNET_")}
+    env.update(MSLNET_DATA_DIR=str(tmp_path / "data"), MSLNET_MODEL_PATH=str(path))
+    env["MSLNET_BROKER_URL"] = "redis://127.0.0.1:1/0"  # never reached
+    if command == "service":
+        del env["MSLNET_BROKER_URL"]
+    argv = ["--port", str(free_port()), "--broker", "filesystem"] if command == "service" else []
+    lines = _refused(command, *argv, env=env)
+    assert len(lines) == 1 and lines[0].startswith(
+        f"mslnet {'serve' if command == 'service' else 'worker'}: "
+    ), lines
+    assert f"MSLNET_MODEL_PATH={str(path)!r} cannot be loaded" in lines[0], lines
+    assert not (tmp_path / "data").exists()

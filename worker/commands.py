@@ -19,13 +19,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from worker.process import run_worker
     from worker.settings import SettingsError, get_settings
+    from worker.warmup import model_refusal
 
     try:
-        get_settings().require_broker()
+        settings = get_settings()
+        settings.require_broker()
     except (RuntimeError, SettingsError) as exc:
         print(f"mslnet worker: {exc}")
         return 2
-    return run_worker(get_settings(), args.concurrency, args.loglevel)
+    if why := model_refusal(settings.model_path, settings.device):  # every job would fail
+        print(f"mslnet worker: {why}")
+        return 2
+    return run_worker(settings, args.concurrency, args.loglevel)
 
 
 def register(subparsers) -> None:

@@ -33,7 +33,7 @@ the working directory). Lists are comma-separated. Durations are seconds.
 | `MSLNET_MAX_TASKS_PER_CHILD` | `50` | A worker process is replaced after this many jobs (bounds memory growth). |
 | `MSLNET_MAX_MEMORY_PER_CHILD_MB` | `0` | Replace a worker process after a job once its resident memory exceeds this (0 = off). |
 | `MSLNET_DEVICE` | `cpu` | torch device of the detection (`cpu` or `cuda`). |
-| `MSLNET_MODEL_PATH` | *(unset)* | A model checkpoint to use instead of the shipped one. |
+| `MSLNET_MODEL_PATH` | *(unset)* | A model checkpoint to use instead of the shipped one. One that cannot be loaded (missing, not a checkpoint), like an `MSLNET_DEVICE` that cannot be used, stops `mslnet worker` and `mslnet serve` before they start, one line naming it, exit 2. |
 | `MSLNET_TILE_POINTS` | `1000000` | A job of more points is split into tiles of at most this many, each its own task that any worker may take, then assembled (labels equal `mslnet detect --tile-points` of the same size); smaller jobs are one task. With many workers, a lower value spreads mid-size scans over more of them. |
 | `MSLNET_VIEW_POINTS` | `1000000` | The most points the dashboard draws of one job: a larger job also writes a view (`GET /v1/jobs/{id}/view`) of every sharp point, up to half of it, and an even sample of the rest, so the browser loads tens of MB, not the whole result. |
 | `MSLNET_PUBLISH_TIMEOUT` | `3` | Seconds the API tries to reach the broker before answering 503 with `Retry-After`. |

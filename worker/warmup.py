@@ -52,6 +52,40 @@ def warm_up(model_path: str | None = None, device: str = "cpu") -> float:
     return time.perf_counter() - start
 
 
+def model_problem(model_path: str | None, device: str) -> str:
+    """Why jobs could not load the model ``model_path`` on ``device`` ("" when they can): the
+    device, then the checkpoint (``mslcore.model.read_checkpoint``: missing, not a checkpoint,
+    another feature version), as one line naming the variable to fix."""
+    import torch
+
+    from mslcore.model import read_checkpoint
+
+    try:
+        torch.device(device)
+    except RuntimeError as exc:
+        return f"MSLNET_DEVICE={device!r} is not valid: {str(exc).splitlines()[0]}"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        return f"MSLNET_DEVICE={device!r} is not valid: no CUDA device is available; use cpu"
+    try:
+        read_checkpoint(model_path)
+    except (OSError, ValueError) as exc:
+        what = f"MSLNET_MODEL_PATH={model_path!r}" if model_path else "the shipped model"
+        return f"{what} cannot be loaded: {exc}"
+    return ""
+
+
+def model_refusal(model_path: str | None, device: str) -> str:
+    """``model_problem`` asked in a fresh (spawned) process, so that the caller, a worker's
+    main process that forks its pool or ``mslnet serve``, never holds torch: a worker whose
+    model cannot load refuses to start, where it stayed up, said ready and failed every job
+    ``internal``."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return pool.submit(model_problem, model_path, device).result()
+
+
 def main() -> int:
     """``python -m worker.warmup``: warm up with the settings of the environment."""
     from worker.settings import get_settings
