@@ -449,7 +449,8 @@ class JobService:
 
     # -- changing ------------------------------------------------------------------------------
     def cancel(self, job_id: str, caller: Caller) -> JobRecord:
-        """Cancel a job. One this ends at once (queued, or its tiles running) has its callback
+        """Cancel a job. One this ends at once (queued, its tiles running, or its assembly not
+        taken yet: ``lifecycle.cancel``) has its callback
         queued here (no worker ends it, so none would queue it; the sweep queues it again if
         the broker did not take it) and its work files dropped here (a tile task may never
         come to tidy them: the broker may have lost the tiles' messages)."""

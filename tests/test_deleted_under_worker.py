@@ -144,7 +144,7 @@ def test_a_tiled_job_that_ends_in_its_assembly_leaves_no_work_files(
         runner.tiled.run_tile(*args, "worker@a")
     assert queued[-1] == ("detect", [record.id])
     assert storage.read(record.id).stage == "assembling"
-    if end == "cancelled":  # as the API cancels an assembling job: its worker stops it
+    if end == "cancelled":  # as the API cancels a job awaiting its assembly: it ends at once
         api.request_cancel(record.id)
         api.update(record.id, lambda r: lifecycle.cancel(r, now=time.time(), settings=settings))
     else:  # a tile's answers the assembly cannot read

@@ -238,3 +238,18 @@ def test_the_index_keeps_the_due_callbacks_and_upgrades_an_earlier_versions_file
         ids[0], lambda r: r.model_copy(update={"callback_state": "failed after 6 attempts"})
     )
     assert upgraded.index.callbacks_due() == []
+
+
+def test_a_job_awaiting_its_assembly_is_cancelled_at_once_and_its_assembly_then_does_nothing():
+    """Its tiles all done and no worker on its assembly yet: the cancel only flagged it, and the
+    job ran until a worker took the assembly. One a worker assembles is still stopped by it."""
+    now = time.time()
+    tiles = TileProgress(total=2, done=2, runs=[TileRun(state=TileState.DONE)] * 2)
+    waiting = running(stage="assembling", worker=None, tiles=tiles)
+    cancelled = lifecycle.cancel(waiting.model_copy(deep=True), now=now, settings=SETTINGS)
+    assert cancelled.state == "cancelled" and cancelled.finished_at == now
+    assert lifecycle.assemble(cancelled, worker="host:2", now=now) is None
+    assert lifecycle.tile_done(cancelled, 1, worker="host:2", pid=2, now=now, progress=1) is None
+    assembling = lifecycle.assemble(waiting, worker="host:2", now=now)
+    flagged = lifecycle.cancel(assembling, now=now, settings=SETTINGS)
+    assert flagged.state == "running" and flagged.cancel_requested

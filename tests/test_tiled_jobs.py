@@ -180,3 +180,56 @@ def test_a_worker_gone_with_its_pool_mid_tile_has_its_tile_requeued_by_the_sweep
     finally:
         doomed.process = None
         doomed.start()  # the module's other tests want two workers
+
+
+def test_a_job_waiting_for_its_assembly_is_cancelled_at_once(tmp_path, model_path):
+    """All its tiles done and its assembly's task queued behind another job's (one worker): the
+    cancel only flagged it (202, state running) and the job stayed running, its work files
+    kept, until the worker came to its assembly. Now it ends at once, as a queued job does, and
+    the assembly and tile tasks that arrive afterwards change nothing."""
+    from worker.lifecycle import awaits_assembly
+
+    tile = 20_000
+    redis, settings = redis_settings(
+        tmp_path, model_path=model_path, queue="assembly", tile_points=tile, heartbeat_interval=0.5
+    )
+    worker = WorkerProcess(settings, tmp_path / "worker.log")
+    with running(ApiServer(settings), [worker], [redis]) as client:
+        storage, queue = LocalStorage(settings.data_dir), QueueClient(settings)
+        job_id = submit(client, generated_part(2 * tile + 5_000, seed=6))
+        wait_until(
+            lambda: (r := storage.read(job_id)) is not None and r.stage == "tiles",
+            120,
+            what="the job's tiles to be queued",
+        )
+        # queued behind the tiles, ahead of the assembly the last of them queues
+        other = submit(client, generated_part(tile - 1_000, seed=7))
+        record = wait_until(
+            lambda: (r := storage.read(job_id)) is not None and awaits_assembly(r) and r,
+            120,
+            interval=0.01,
+            what="the job to await its assembly",
+        )
+        with worker.frozen(storage.job_dir(job_id) / "job.lock"):
+            assert awaits_assembly(storage.read(job_id))  # still: the worker runs the other job
+            assert storage.work_dir(job_id).is_dir()
+            answer = client.post(f"/v1/jobs/{job_id}/cancel")
+            assert answer.status_code == 202, answer.text
+            assert answer.json()["state"] == "cancelled", answer.json()
+            assert not storage.work_dir(job_id).exists()
+        ended = storage.read(job_id)
+        assert ended.state == "cancelled" and ended.tiles.done == ended.tiles.total
+        assert wait_for_job(client, other)["state"] == "succeeded"
+
+        # the queued assembly, then a tile and an assembly delivered again, change nothing
+        def taken(*tasks: str) -> bool:
+            held = queue.held_jobs()
+            return held is not None and not held & set(tasks)
+
+        wait_until(lambda: taken(job_id), 60, what="the assembly task to be taken")
+        queue.submit_tile(job_id, 0)
+        queue.submit(job_id)
+        wait_until(lambda: taken(job_id, f"{job_id}:0"), 60, what="the tasks sent again")
+        assert storage.read(job_id) == ended
+        assert not storage.work_dir(job_id).exists()
+        assert record.tiles.done == record.tiles.total

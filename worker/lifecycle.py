@@ -136,13 +136,18 @@ def beat(record: JobRecord, *, worker: str, now: float, **fields) -> JobRecord |
 
 
 def cancel(record: JobRecord, *, now: float, settings: Settings) -> JobRecord | None:
-    """Ask a job to stop: a queued one, or one whose tiles run, is cancelled at once (running
-    tiles stop at their next progress report and their answers are dropped); another running
-    one by its worker."""
+    """Ask a job to stop: a queued one, one whose tiles run, or one that waits for a worker to
+    assemble it (``awaits_assembly``) is cancelled at once (running tiles stop at their next
+    progress report and their answers are dropped; the assembly's task, when it comes, finds
+    the job ended); another running one by its worker."""
     if record.finished:
         return None
     record.cancel_requested = True
-    if record.state == JobState.QUEUED or (record.tiles is not None and record.stage == "tiles"):
+    if (
+        record.state == JobState.QUEUED
+        or (record.tiles is not None and record.stage == "tiles")
+        or awaits_assembly(record)
+    ):
         return _ended(record, JobState.CANCELLED, now, settings)
     return record
 
