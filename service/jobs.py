@@ -334,15 +334,19 @@ class JobService:
             )
             slot = await run_in_threadpool(self._reserve)
             try:
-                await run_in_threadpool(self.storage.create, record, path, slot)
+                if key:  # bound before it is recorded: ``Storage.create_for_key``
+                    made = await run_in_threadpool(
+                        self.storage.create_for_key, key, record, path, fingerprint, slot
+                    )
+                else:
+                    await run_in_threadpool(self.storage.create, record, path, slot)
+                    made = None
             finally:
                 self.storage.index.release(slot)  # a no-op once the job took the slot
         finally:
             path.unlink(missing_ok=True)
-        if key and self.storage.claim_key(key, record.id, fingerprint) != record.id:
-            self.storage.delete(record.id)  # a concurrent retry won the key
-            winner = self.storage.job_for_key(key)
-            return (_replay(*winner, fingerprint) if winner else record), False
+        if made is not None:  # a concurrent request with the key, or a killed one's, made it
+            return _replay(*made, fingerprint), False
         try:
             await run_in_threadpool(self.queue.submit, record.id)
         except BrokerUnavailable as exc:

@@ -263,6 +263,30 @@ class ApiServer:
             self.thread.join(10)
 
 
+def api_process(settings: Settings, log_path: Path, env: dict | None = None):
+    """The API alone (``python -m service.api``, the image's command) as a subprocess on a free
+    loopback port, once it answers ``/healthz``; (the process, its URL). ``env``: more variables."""
+    port = free_port()
+    with open(log_path, "ab") as log:
+        api = subprocess.Popen(
+            [sys.executable, "-m", "service.api", "--port", str(port), "--log-level", "warning"],
+            env={**settings_env(settings), **(env or {})},
+            cwd=REPO,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+    url = f"http://127.0.0.1:{port}"
+
+    def answers():
+        assert api.poll() is None, log_path.read_text()
+        with contextlib.suppress(httpx.HTTPError):
+            return httpx.get(f"{url}/healthz", timeout=2).status_code == 200
+        return False
+
+    wait_until(answers, 60, interval=0.1, what="the API to start")
+    return api, url
+
+
 def quick_recovery(model_path: str | None, **options) -> dict:
     """Settings of a stack whose workers beat and whose housekeeping sweeps every second or
     less, so a killed or silent worker's job is taken up again within a test; and ``options``."""

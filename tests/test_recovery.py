@@ -23,6 +23,7 @@ from tests.service_fixtures import (
     REPO,
     ApiServer,
     WorkerProcess,
+    api_process,
     cube_points,
     free_port,
     ply_bytes,
@@ -431,3 +432,112 @@ def _answers(client) -> bool:
     with contextlib.suppress(httpx.HTTPError):
         return client.get("/healthz").status_code == 200
     return False
+
+
+def test_an_api_killed_as_it_binds_an_idempotency_key_leaves_the_retry_one_job(tmp_path):
+    """The API recorded the job, then bound its Idempotency-Key: killed in between, it left a
+    queued job (which the sweep queues and runs) that the key did not name, so the client's
+    retry with the same key made a second one. Here the API is stopped where it next touches
+    the key's binding once the upload has begun (the binding's path made a FIFO: opening or
+    reading it blocks), killed -9 there, and the key asked again of a new API process."""
+    import hashlib
+
+    redis, settings = redis_settings(tmp_path, queue="idempotency", housekeeping_interval=3600)
+    storage = LocalStorage(settings.data_dir)
+    key, body = "retry-after-a-kill", ply_bytes(cube_points(2_000, seed=71))
+    binding = storage.idempotency_dir / hashlib.sha256(f"\n{key}".encode()).hexdigest()
+    began = threading.Event()
+
+    def slow_body():
+        yield body[:1000]
+        began.wait(30)
+        yield body[1000:]
+
+    def post(url, content):
+        return httpx.post(
+            f"{url}/v1/jobs",
+            params={"filename": "scan.ply"},
+            headers={"Idempotency-Key": key, "Content-Type": "application/x-ply"},
+            content=content,
+            timeout=60,
+        )
+
+    api, url = api_process(settings, tmp_path / "api.log")
+
+    def first_post():  # its answer never comes: the API is killed under it
+        with contextlib.suppress(httpx.HTTPError):
+            post(url, slow_body())
+
+    first = threading.Thread(target=first_post)
+    writer = None
+    try:
+        first.start()
+        wait_until(lambda: any(storage.uploads_dir.iterdir()), 30, what="the upload to begin")
+        os.mkfifo(binding)
+        began.set()
+
+        def blocked():  # the API holds the FIFO open: a writer may open it without waiting
+            try:
+                return os.open(binding, os.O_WRONLY | os.O_NONBLOCK)
+            except OSError:
+                return None
+
+        writer = wait_until(blocked, 30, what="the API to reach the key's binding")
+        time.sleep(0.5)  # into the read that blocks
+        api.kill()
+        api.wait(10)
+    finally:
+        if api.poll() is None:
+            api.kill()
+            api.wait(10)
+        if writer is not None:
+            os.close(writer)
+        binding.unlink(missing_ok=True)
+        first.join(30)
+    api, url = api_process(settings, tmp_path / "api.log")
+    try:
+        retry = post(url, body)
+        assert retry.status_code == 202, retry.text
+        listed = httpx.get(f"{url}/v1/jobs", timeout=10).json()
+        again = post(url, body)
+        other = post(url, body[:-12] + bytes(12))  # another upload under the same key
+    finally:
+        api.terminate()
+        api.wait(10)
+        redis.stop()
+    assert [job["id"] for job in listed["jobs"]] == [retry.json()["id"]], listed
+    assert again.status_code == 202 and again.json()["id"] == retry.json()["id"], again.text
+    assert other.status_code == 422 and other.json()["code"] == "idempotency_key_reused"
+
+
+def test_requests_with_one_idempotency_key_at_once_make_one_job(tmp_path):
+    """Eight at once on a real API process: each answers 202 with the same job (the key is
+    bound under its lock before the job is recorded, so none records a second one)."""
+    redis, settings = redis_settings(tmp_path, queue="idempotency", housekeeping_interval=3600)
+    api, url = api_process(settings, tmp_path / "api.log")
+    body, answers = ply_bytes(cube_points(2_000, seed=72)), []
+
+    def post():
+        answers.append(
+            httpx.post(
+                f"{url}/v1/jobs",
+                files={"file": ("scan.ply", body)},
+                headers={"Idempotency-Key": "at-once"},
+                timeout=60,
+            )
+        )
+
+    try:
+        posters = [threading.Thread(target=post) for _ in range(8)]
+        for poster in posters:
+            poster.start()
+        for poster in posters:
+            poster.join(60)
+        listed = httpx.get(f"{url}/v1/jobs", timeout=10).json()
+    finally:
+        api.terminate()
+        api.wait(10)
+        redis.stop()
+    assert [a.status_code for a in answers] == [202] * 8, [a.text for a in answers]
+    assert len({a.json()["id"] for a in answers}) == 1
+    assert [job["id"] for job in listed["jobs"]] == [answers[0].json()["id"]], listed

@@ -198,3 +198,133 @@ def test_the_redis_index_keeps_the_due_callbacks_and_reads_an_earlier_versions_r
         assert index.row("c" * 32).callback_due is False  # a row an earlier version wrote
     finally:
         server.stop()
+
+
+def test_an_idempotency_key_taken_from_a_slow_maker_names_one_job(tmp_path, monkeypatch):
+    """Records in Redis have no lock that dies with its holder: a request finding the key
+    bound to a job not recorded yet waits for it (``KEY_MAKER_WAIT``, 1 s here), then takes
+    the key over. The maker, still storing its upload (the store frozen, SIGSTOP), then finds
+    the key taken: it records nothing, drops its upload and answers the taker's job."""
+    import threading
+
+    from worker import shared_storage
+    from worker.jobs import JobRecord, new_job_id
+    from worker.settings import Settings
+
+    moto = MotoServer(tmp_path / "moto.log")
+    moto.start()
+    for name, value in moto.create_bucket("keys").items():
+        monkeypatch.setenv(name, value)
+    redis = RedisServer(tmp_path)
+    redis.start()
+    monkeypatch.setattr(shared_storage, "KEY_MAKER_WAIT", 1.0)
+    base = Settings(data_dir=tmp_path / "a", broker_url=redis.url, storage_url="s3://keys/m")
+    slow, taker = open_storage(base), open_storage(base.model_copy(update={"data_dir": tmp_path}))
+    key, answers, records = "\nslow-maker", {}, []
+    for who in ("slow", "taker"):
+        upload = tmp_path / f"{who}.ply"
+        upload.write_bytes(ply_bytes(np.eye(3)))
+        record = JobRecord(
+            id=new_job_id(),
+            created_at=time.time(),
+            input_format="ply",
+            input_filename="scan.ply",
+            input_file="input.ply",
+        )
+        records.append((who, record, upload))
+
+    def make(storage, who, record, upload):
+        answers[who] = storage.create_for_key(key, record, upload, "same-request")
+
+    def bound_to(record) -> bool:
+        raw = redis_client_for(redis).get(slow._idempotency_key(key))
+        return raw is not None and raw.decode().startswith(record.id)
+
+    threads = [
+        threading.Thread(target=make, args=(storage, *made))
+        for storage, made in zip((slow, taker), records)
+    ]
+    os.kill(moto.process.pid, signal.SIGSTOP)
+    try:
+        threads[0].start()
+        wait_until(lambda: bound_to(records[0][1]), 10, what="the key bound to the slow maker")
+        threads[1].start()
+        wait_until(lambda: bound_to(records[1][1]), 10, what="the key taken over")
+    finally:
+        os.kill(moto.process.pid, signal.SIGCONT)
+    for thread in threads:
+        thread.join(60)
+    try:
+        assert answers["taker"] is None  # it made its job
+        assert answers["slow"][0].id == records[1][1].id  # the slow one answers that job
+        assert slow.read(records[0][1].id) is None and taker.read(records[1][1].id) is not None
+        assert not slow.has(slow.input_key(records[0][1]))  # its upload is dropped
+        assert slow.has(slow.input_key(records[1][1]))
+        assert slow.index.unfinished() and [r.id for r in slow.index.unfinished()] == [
+            records[1][1].id
+        ]
+    finally:
+        redis.stop()
+        moto.stop()
+
+
+def redis_client_for(server: RedisServer):
+    import redis
+
+    return redis.Redis(port=server.port)
+
+
+def test_an_api_killed_after_binding_a_key_leaves_its_retry_one_job_at_once(tmp_path):
+    """With records in Redis: the API binds the Idempotency-Key, then stores the upload (the
+    store frozen here, SIGSTOP) and is killed -9 there. The retry, on a new API process of the
+    same host, finds the key's maker gone and takes the key over at once, one job."""
+    from tests.service_fixtures import api_process, cube_points
+    from worker.settings import Settings
+
+    moto = MotoServer(tmp_path / "moto.log")
+    moto.start()
+    env = moto.create_bucket("keys")
+    redis = RedisServer(tmp_path)
+    redis.start()
+    settings = Settings(
+        data_dir=tmp_path / "api",
+        broker_url=redis.url,
+        storage_url="s3://keys/m",
+        queue="keys",
+        housekeeping_interval=3600,
+    )
+    body, key = ply_bytes(cube_points(2_000, seed=73)), "killed-while-storing"
+
+    def post(url, timeout=60):
+        return httpx.post(
+            f"{url}/v1/jobs",
+            files={"file": ("scan.ply", body)},
+            headers={"Idempotency-Key": key},
+            timeout=timeout,
+        )
+
+    client = redis_client_for(redis)
+    try:
+        api, url = api_process(settings, tmp_path / "api.log", env)
+        os.kill(moto.process.pid, signal.SIGSTOP)
+        try:
+            with contextlib.suppress(httpx.HTTPError):
+                post(url, timeout=2)  # bound, then stuck storing the upload: no answer
+            assert any(client.scan_iter(match="mslnet:*:idem:*"))
+            api.kill()
+            api.wait(10)
+        finally:
+            os.kill(moto.process.pid, signal.SIGCONT)
+        api, url = api_process(settings, tmp_path / "api.log", env)
+        start = time.monotonic()
+        retry = post(url)
+        seconds = time.monotonic() - start
+        listed = httpx.get(f"{url}/v1/jobs", timeout=10).json()
+        api.terminate()
+        api.wait(10)
+    finally:
+        redis.stop()
+        moto.stop()
+    assert retry.status_code == 202, retry.text
+    assert [job["id"] for job in listed["jobs"]] == [retry.json()["id"]], listed
+    assert seconds < 10, f"the retry waited {seconds:.1f} s for a maker that was gone"

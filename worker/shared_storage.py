@@ -42,6 +42,12 @@ from worker.jobs import JobRecord, index_row, valid_job_id
 from worker.states import EXPIRABLE_STATES, JobState
 from worker.storage import Storage
 
+#: seconds an Idempotency-Key's binding lives in Redis
+KEY_TTL = 2 * 86_400
+#: seconds a request waits for the maker of the job a key names to record it before it takes
+#: the key over (the maker stores the upload first: up to ``MSLNET_MAX_UPLOAD_BYTES``)
+KEY_MAKER_WAIT = 30.0
+
 _RESERVE = """
 redis.call('ZREMRANGEBYSCORE', KEYS[1], '-inf', ARGV[1])
 local n = redis.call('ZCARD', KEYS[1]) + redis.call('ZCARD', KEYS[2])
@@ -194,6 +200,13 @@ class RedisIndex:
 
     def release(self, token: str) -> None:
         self.client.zrem(f"{self.p}reservations", token)
+
+
+def _binding(raw: bytes) -> tuple[str, str, str]:
+    """An Idempotency-Key's binding: (job id, fingerprint, its maker while it records the job,
+    else "")."""
+    job_id, fingerprint, maker, *_ = (*raw.decode().split("\n"), "", "")
+    return job_id, fingerprint, maker
 
 
 class RangeArray:
@@ -357,20 +370,81 @@ class SharedStorage(Storage):
         raw = self.client.get(self._idempotency_key(key))
         if raw is None:
             return None
-        job_id, _, fingerprint = raw.decode().partition("\n")
+        job_id, fingerprint, _ = _binding(raw)
         record = self.read(job_id)
         return None if record is None else (record, fingerprint)
 
-    def claim_key(self, key: str, job_id: str, fingerprint: str = "") -> str:
+    def create_for_key(
+        self,
+        key: str,
+        record: JobRecord,
+        input_file: Path,
+        fingerprint: str,
+        reservation: str | None = None,
+    ) -> tuple[JobRecord, str] | None:
+        """``LocalStorage.create_for_key`` on Redis, which has no lock that dies with its holder.
+
+        The key is bound first to the job and its maker (``<host>:<pid>:<random>``), then the
+        job is recorded in a transaction that holds only while the key still names this maker,
+        and that drops the maker from the binding. A request that finds the key bound to a
+        job with no record and a maker waits for the record, up to ``KEY_MAKER_WAIT`` (or not
+        at all when that maker was a process of this host that is gone: ``dead_reservations``),
+        then takes the key over; a maker slower than that then finds the key taken, drops what
+        it stored and answers the job of whoever took it. No maker: the job was deleted, the
+        key is free."""
+        from redis.exceptions import WatchError
+
         name = self._idempotency_key(key)
-        binding = f"{job_id}\n{fingerprint}"
-        if self.client.set(name, binding, nx=True, ex=2 * 86_400):
-            return job_id
-        existing = (self.client.get(name) or b"").decode().partition("\n")[0]
-        if existing and self.read(existing) is not None:
-            return existing
-        self.client.set(name, binding, ex=2 * 86_400)  # the job it named is gone: rebind
-        return job_id
+        mine = f"{record.id}\n{fingerprint}\n{reservation_token()}"
+        while True:
+            if (found := self._take_key(name, mine)) is not None:
+                return found
+            self.blobs.put_file(self.input_key(record), input_file)
+            with self.client.pipeline() as pipe:
+                try:
+                    pipe.watch(name)
+                    if pipe.get(name) == mine.encode():
+                        pipe.multi()
+                        pipe.set(self._job_key(record.id), record.model_dump_json(), nx=True)
+                        self.index.stage(pipe, None, index_row(record))
+                        if reservation is not None:
+                            pipe.zrem(f"{self.p}reservations", reservation)
+                        pipe.set(name, f"{record.id}\n{fingerprint}", ex=KEY_TTL)
+                        pipe.execute()
+                        input_file.unlink(missing_ok=True)
+                        return None
+                    pipe.unwatch()
+                except WatchError:
+                    pass  # the key changed meanwhile: taken over, or recorded by its taker
+            self.blobs.delete_prefix(self.key(record.id, ""))
+
+    def _take_key(self, name: str, mine: str) -> tuple[JobRecord, str] | None:
+        """Bind ``name`` to ``mine`` (see ``create_for_key``): None once it is; the job it names
+        and its fingerprint when that job has a record."""
+        from redis.exceptions import WatchError
+
+        deadline = time.monotonic() + KEY_MAKER_WAIT
+        with self.client.pipeline() as pipe:
+            while True:
+                try:
+                    pipe.watch(name)
+                    raw = pipe.get(name)
+                    if raw is not None and raw.decode() != mine:
+                        job_id, fingerprint, maker = _binding(raw)
+                        record = self.read(job_id)
+                        if record is not None:
+                            pipe.unwatch()
+                            return record, fingerprint
+                        if maker and time.monotonic() < deadline and not dead_reservations([maker]):
+                            pipe.unwatch()
+                            time.sleep(0.1)  # its maker is storing the job
+                            continue
+                    pipe.multi()
+                    pipe.set(name, mine, ex=KEY_TTL)
+                    pipe.execute()
+                    return None
+                except WatchError:
+                    continue
 
     def prune_keys(self, max_age: float) -> None:
         """Idempotency keys expire by themselves here."""

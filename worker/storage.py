@@ -53,7 +53,7 @@ class Storage:
 
     Records: ``create``, ``read``, ``update`` (atomic read-modify-write), ``read_many``, ``scan``,
     ``delete``, ``delete_files``, ``discard`` (what a worker wrote for a job deleted under it),
-    cancel flags, idempotency keys, worker heartbeats, and an
+    cancel flags, idempotency keys (``create_for_key``), worker heartbeats, and an
     ``index`` (``worker.index.JobIndex``'s questions). Files: every file of a job has a key,
     ``jobs/<id>/<name>``; a process writes it at ``local(key)`` then ``share``s it, and reads
     ``fetch(key)``, a local path (mslcore reads and writes paths); ``drop_local`` forgets a
@@ -311,22 +311,41 @@ class LocalStorage(Storage):
         record = self.read(job_id.strip())
         return None if record is None else (record, fingerprint.strip())
 
-    def claim_key(self, key: str, job_id: str, fingerprint: str = "") -> str:
-        """Bind ``key`` to ``job_id`` (and the request's ``fingerprint``) unless it is bound
-        already; returns the job id it is bound to."""
+    def create_for_key(
+        self,
+        key: str,
+        record: JobRecord,
+        input_file: Path,
+        fingerprint: str,
+        reservation: str | None = None,
+    ) -> tuple[JobRecord, str] | None:
+        """``create`` the job of an Idempotency-Key: None once ``record`` is created and ``key``
+        names it; (the job, its request's fingerprint) when ``key`` names a job that has a record
+        already, and nothing is created.
+
+        The key is bound to the job first, the job recorded second, both under an exclusive
+        lock on the key's binding file, which the kernel drops with the process that holds it:
+        a request that finds the key bound to a job with no record holds the lock, so that
+        job's maker was killed before it recorded it (or the job was deleted since), and takes
+        the key over; one still recording makes it wait. (Recorded first, the job of a process
+        killed before it bound the key was run, and the client's retry made a second one.)"""
         path = self._idempotency_path(key)
-        binding = f"{job_id}\n{fingerprint}"
-        try:
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        except FileExistsError:
-            existing = path.read_text().partition("\n")[0].strip()
-            if self.read(existing) is not None:
-                return existing
-            path.write_text(binding)  # the job it named is gone: rebind
-            return job_id
-        with os.fdopen(fd, "w") as handle:
-            handle.write(binding)
-        return job_id
+        while True:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX)
+                if not _still_at(fd, path):
+                    continue  # pruned (``prune_keys``) before this lock: open the path again
+                job_id, _, bound = _read_all(fd).decode().partition("\n")
+                existing = self.read(job_id.strip()) if job_id.strip() else None
+                if existing is not None:
+                    return existing, bound.strip()
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, f"{record.id}\n{fingerprint}".encode(), 0)
+                self.create(record, input_file, reservation)
+                return None
+            finally:
+                os.close(fd)  # and its lock
 
     def prune_keys(self, max_age: float) -> None:
         now = time.time()
@@ -362,6 +381,23 @@ class LocalStorage(Storage):
             return True
         except OSError:
             return False
+
+
+def _still_at(fd: int, path: Path) -> bool:
+    """Whether the open file ``fd`` is still the file at ``path``."""
+    try:
+        here, there = os.fstat(fd), os.stat(path)
+    except FileNotFoundError:
+        return False
+    return (here.st_dev, here.st_ino) == (there.st_dev, there.st_ino)
+
+
+def _read_all(fd: int) -> bytes:
+    """The rest of the open file ``fd`` (from where it stands: its start, newly opened)."""
+    chunks = []
+    while chunk := os.read(fd, 1 << 16):
+        chunks.append(chunk)
+    return b"".join(chunks)
 
 
 def open_storage(settings) -> Storage:
