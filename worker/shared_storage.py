@@ -390,14 +390,15 @@ class SharedStorage(Storage):
         job with no record and a maker waits for the record, up to ``KEY_MAKER_WAIT`` (or not
         at all when that maker was a process of this host that is gone: ``dead_reservations``),
         then takes the key over; a maker slower than that then finds the key taken, drops what
-        it stored and answers the job of whoever took it. No maker: the job was deleted, the
+        it stored and answers the job of whoever took it (waiting twice as long for it). No maker: the job was deleted, the
         key is free."""
         from redis.exceptions import WatchError
 
         name = self._idempotency_key(key)
         mine = f"{record.id}\n{fingerprint}\n{reservation_token()}"
+        patience = KEY_MAKER_WAIT
         while True:
-            if (found := self._take_key(name, mine)) is not None:
+            if (found := self._take_key(name, mine, patience)) is not None:
                 return found
             self.blobs.put_file(self.input_key(record), input_file)
             with self.client.pipeline() as pipe:
@@ -417,13 +418,17 @@ class SharedStorage(Storage):
                 except WatchError:
                     pass  # the key changed meanwhile: taken over, or recorded by its taker
             self.blobs.delete_prefix(self.key(record.id, ""))
+            # taken over: wait longer for the taker than it waited for this request, so that
+            # two slow uploads under one key do not take it from each other in turn
+            patience *= 2
 
-    def _take_key(self, name: str, mine: str) -> tuple[JobRecord, str] | None:
-        """Bind ``name`` to ``mine`` (see ``create_for_key``): None once it is; the job it names
-        and its fingerprint when that job has a record."""
+    def _take_key(self, name: str, mine: str, patience: float) -> tuple[JobRecord, str] | None:
+        """Bind ``name`` to ``mine`` (see ``create_for_key``), waiting up to ``patience``
+        seconds for a live maker's record: None once it is bound; the job it names and its
+        fingerprint when that job has a record."""
         from redis.exceptions import WatchError
 
-        deadline = time.monotonic() + KEY_MAKER_WAIT
+        deadline = time.monotonic() + patience
         with self.client.pipeline() as pipe:
             while True:
                 try:
