@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import time
 from pathlib import Path
 
@@ -26,7 +27,18 @@ from playwright.sync_api import Page, expect, sync_playwright  # noqa: E402
 
 from mslcore.training.synthetic import make_cloud  # noqa: E402
 from tests.conftest import TEST_API_KEY, VIEW_POINTS  # noqa: E402
-from tests.service_fixtures import ply_bytes, read_ply_table, wait_for_job  # noqa: E402
+from tests.service_fixtures import (  # noqa: E402
+    ApiServer,
+    WorkerProcess,
+    generated_part,
+    ply_bytes,
+    read_ply_table,
+    redis_settings,
+    running,
+    wait_for_job,
+    wait_until,
+)
+from worker.storage import LocalStorage  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 CHROMIUM_ARGS = [
@@ -63,6 +75,36 @@ def page(browser, stack):
     page.fill("#api-key", TEST_API_KEY)
     page.press("#api-key", "Enter")
     expect(page.locator("#auth-state")).to_have_text("")
+    yield page
+    context.close()
+
+
+#: the tiled stack's MSLNET_TILE_POINTS: a job of more points runs in tiles, each its own task
+TILE_POINTS = 6_000
+
+
+@pytest.fixture(scope="module")
+def tiled(tmp_path_factory, model_path):
+    """A second stack, open (no API keys), whose jobs above ``TILE_POINTS`` points run in tiles."""
+    root = tmp_path_factory.mktemp("dashboard-tiled")
+    redis, settings = redis_settings(
+        root, model_path=model_path, queue="dashboard-tiled", tile_points=TILE_POINTS
+    )
+    worker, api = WorkerProcess(settings, root / "worker.log"), ApiServer(settings)
+    with running(api, [worker], [redis]) as client:
+        yield settings, worker, client, api.url
+
+
+@pytest.fixture()
+def tiled_page(browser, tiled):
+    """The tiled stack's dashboard in a fresh profile; collects console errors."""
+    context = browser.new_context(viewport={"width": 1200, "height": 860})
+    page = context.new_page()
+    page.errors = []
+    page.on("console", lambda m: page.errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda error: page.errors.append(f"uncaught: {error}"))
+    page.goto(tiled[3] + "/")
+    expect(page.locator("#version")).not_to_be_empty()
     yield page
     context.close()
 
@@ -398,4 +440,29 @@ def test_a_job_without_curves_shows_none(page, stack):
     expect(page.locator("#viewer-status")).to_have_text("3,000 points")
     assert page.locator("#curves-legend").is_hidden()
     assert page.locator("#curve-downloads").is_hidden()
+    no_console_errors(page)
+
+
+def test_a_tiled_job_counts_its_tiles_while_they_run(tiled_page, tiled):
+    """Its progress moves only when a tile ends: the stage cell says how many of how many."""
+    page, (settings, worker, client, _) = tiled_page, tiled
+    row = upload(page, "tiled-3.ply", ply_bytes(generated_part(4 * TILE_POINTS, seed=3)))
+    expect(row).to_have_attribute("data-job-id", re.compile(r"^[0-9a-f]+$"), timeout=30_000)
+    job_id = row.get_attribute("data-job-id")
+    lock = LocalStorage(settings.data_dir).job_dir(job_id) / "job.lock"
+
+    def in_tiles():
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        return job["stage"] == "tiles" and job["tiles"]["done"] >= 1
+
+    wait_until(in_tiles, 120, interval=0.02, what="a tile to end")
+    with worker.frozen(job_lock=lock):  # the count holds still while the page shows it
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        tiles = job["tiles"]
+        assert job["stage"] == "tiles" and 1 <= tiles["done"] < tiles["total"], job
+        expect(row.locator(".stage")).to_have_text(f"tiles {tiles['done']} of {tiles['total']}")
+        percent = f"{round(100 * job['progress'])}%"
+        expect(row.locator("progress")).to_have_attribute("title", percent)
+    expect(row.locator(".state")).to_have_text("succeeded", timeout=120_000)
+    expect(row.locator(".stage")).to_have_text("")
     no_console_errors(page)

@@ -165,11 +165,21 @@ function updateRow(row, job) {
     + (job.n_copies ? `, ${job.n_copies.toLocaleString()} exact copies` : '');
   set('.points', job.n_points == null ? '' : `${job.n_points.toLocaleString()}${sharp}`);
   set('.state', job.state);
-  set('.stage', ACTIVE.has(job.state) ? job.stage || '' : '');
+  set('.stage', ACTIVE.has(job.state) ? stageOf(job) : '');
   set('.duration', duration(job));
-  row.querySelector('progress').value = job.state === 'succeeded' ? 1 : job.progress;
+  const bar = row.querySelector('progress');
+  bar.value = job.state === 'succeeded' ? 1 : job.progress;
+  bar.title = `${Math.round(100 * bar.value)}%`;
   row.querySelector('.view').hidden = job.state !== 'succeeded';
   row.querySelector('.cancel').hidden = !ACTIVE.has(job.state);
+}
+
+/** The stage cell: a tiled job's tile stage counts its tiles ("tiles 2 of 5"), since its
+ *  progress moves only when a tile ends; any other stage is its name. */
+function stageOf(job) {
+  const tiles = job.tiles;
+  if (job.stage !== 'tiles' || !tiles) return job.stage || '';
+  return `tiles ${tiles.done} of ${tiles.total}` + (tiles.failed ? `, ${tiles.failed} failed` : '');
 }
 
 async function act(id, what) {
