@@ -466,3 +466,22 @@ def test_a_tiled_job_counts_its_tiles_while_they_run(tiled_page, tiled):
     expect(row.locator(".state")).to_have_text("succeeded", timeout=120_000)
     expect(row.locator(".stage")).to_have_text("")
     no_console_errors(page)
+
+
+def test_files_refused_together_are_each_named_and_the_notice_can_be_dismissed(page):
+    good = ply_bytes(np.random.default_rng(8).normal(size=(900, 3)))
+    page.set_input_files(
+        "#file-input",
+        files=[
+            {"name": "notes.txt", "mimeType": "text/plain", "buffer": b"not a cloud\n" * 50},
+            {"name": "cut.ply", "mimeType": "application/octet-stream", "buffer": good[:-4000]},
+        ],
+    )
+    notice = page.locator("#notice")
+    expect(notice).to_contain_text("notes.txt was refused: ")
+    expect(notice).to_contain_text("cut.ply was refused: 'cut.ply'")
+    expect(page.locator("#notice-lines > div")).to_have_count(2)
+    page.click("#notice-close")
+    expect(notice).to_be_hidden()
+    refused = "Failed to load resource: the server responded with a status of "
+    assert all(error.startswith(refused) for error in page.errors), page.errors

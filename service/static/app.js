@@ -48,11 +48,19 @@ async function errorOf(response) {
   return problemOf(response.status, await response.text(), response.statusText || 'request failed');
 }
 
-function notify(message, kind = 'error') {
-  const box = $('#notice');
-  box.textContent = message;
+/** Show one line in the notice box ('' hides it). With ``append``, a line of the same kind joins
+ *  the lines already shown (the last five), so files refused together are each named. */
+function notify(message, kind = 'error', append = false) {
+  const box = $('#notice'), lines = $('#notice-lines');
+  if (!(append && !box.hidden && box.classList.contains(kind))) lines.replaceChildren();
+  if (message) {
+    const line = document.createElement('div');
+    line.textContent = message;
+    lines.append(line);
+    while (lines.childElementCount > 5) lines.firstChild.remove();
+  }
   box.className = kind;
-  box.hidden = !message;
+  box.hidden = !lines.firstChild;
 }
 
 function handleAuth(error) {
@@ -217,9 +225,9 @@ function upload(file) {
     if (xhr.status === 202) { refresh(); return; }
     const { message } = problemOf(xhr.status, xhr.responseText);
     if (xhr.status === 401) state.authBlocked = true;
-    notify(`${file.name} was refused: ${message}`);
+    notify(`${file.name} was refused: ${message}`, 'error', true);
   };
-  xhr.onerror = () => { row.remove(); notify(`${file.name}: upload failed (network error)`); };
+  xhr.onerror = () => { row.remove(); notify(`${file.name}: upload failed (network error)`, 'error', true); };
   xhr.send(form);
 }
 
@@ -597,6 +605,7 @@ function setupViewer() {
 async function start() {
   setupUpload();
   setupViewer();
+  $('#notice-close').addEventListener('click', () => notify(''));
   const keyField = $('#api-key');
   keyField.value = localStorage.getItem(KEY_STORAGE) || '';
   keyField.addEventListener('change', () => {
