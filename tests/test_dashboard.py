@@ -26,7 +26,7 @@ from PIL import Image  # noqa: E402
 from playwright.sync_api import Page, expect, sync_playwright  # noqa: E402
 
 from mslcore.training.synthetic import make_cloud  # noqa: E402
-from tests.conftest import TEST_API_KEY, VIEW_POINTS  # noqa: E402
+from tests.conftest import TEST_API_KEY, UPLOAD_LIMIT, VIEW_POINTS  # noqa: E402
 from tests.service_fixtures import (  # noqa: E402
     ApiServer,
     WorkerProcess,
@@ -465,6 +465,20 @@ def test_a_tiled_job_counts_its_tiles_while_they_run(tiled_page, tiled):
         expect(row.locator("progress")).to_have_attribute("title", percent)
     expect(row.locator(".state")).to_have_text("succeeded", timeout=120_000)
     expect(row.locator(".stage")).to_have_text("")
+    no_console_errors(page)
+
+
+def test_a_file_larger_than_the_server_takes_is_refused_before_it_is_sent(page):
+    """``/v1/info``'s ``max_upload_bytes`` is checked on the page: no upload, one line at once."""
+    posts = []
+    page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
+    size = UPLOAD_LIMIT + 2**20
+    upload(page, "too-big.ply", b"ply\n" + bytes(size - 4))
+    expect(page.locator("#notice")).to_contain_text(
+        "too-big.ply was not sent: it is 5.0 MiB, and this server takes files of at most 4.0 MiB"
+    )
+    assert page.locator("tr.uploading").count() == 0
+    assert posts == [], posts
     no_console_errors(page)
 
 

@@ -201,7 +201,18 @@ async function act(id, what) {
 }
 
 // ------------------------------------------------------------------------------------- upload
+const MIB = 2 ** 20;
+const mib = (bytes) => `${(bytes / MIB).toFixed(bytes < 10 * MIB ? 1 : 0)} MiB`;
+
+/** Send one file as a job. A file larger than the server takes is refused here, before a byte
+ *  is sent (the server would read all of it first). */
 function upload(file) {
+  const limit = state.info?.limits?.max_upload_bytes;
+  if (limit && file.size > limit) {
+    notify(`${file.name} was not sent: it is ${mib(file.size)}, and this server takes files ` +
+      `of at most ${mib(limit)}`, 'error', true);
+    return;
+  }
   const form = new FormData($('#upload-form'));
   for (const [name, value] of [...form.entries()]) if (value === '') form.delete(name);
   form.set('name', file.name);
