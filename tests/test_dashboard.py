@@ -482,6 +482,45 @@ def test_a_file_larger_than_the_server_takes_is_refused_before_it_is_sent(page):
     no_console_errors(page)
 
 
+def throttle_uploads(page: Page, bytes_per_second: float):
+    """Chromium's network emulation: the page's uploads go at ``bytes_per_second``."""
+    cdp = page.context.new_cdp_session(page)
+    cdp.send("Network.enable")
+    conditions = {"offline": False, "latency": 0, "downloadThroughput": -1}
+    cdp.send(
+        "Network.emulateNetworkConditions", {**conditions, "uploadThroughput": bytes_per_second}
+    )
+    return cdp
+
+
+def test_an_upload_says_how_much_is_sent_stays_on_top_and_can_be_cancelled(page, stack):
+    job_id = stack.client.post(
+        "/v1/jobs", files={"file": ("listed.ply", ply_bytes(make_cloud(3, n_points=1500).points))}
+    ).json()["id"]
+    assert wait_for_job(stack.client, job_id)["state"] == "succeeded"
+    expect(page.locator(f'tr[data-job-id="{job_id}"]')).to_have_count(1, timeout=10_000)
+    listed = stack.client.get("/v1/jobs").json()["total"]
+
+    throttle_uploads(page, 150_000)  # 3 MiB: about 20 s
+    data = ply_bytes(np.random.default_rng(7).normal(size=(262_000, 3)))
+    upload(page, "slow.ply", data)
+    row = page.locator("tr.uploading")
+    expect(row.locator(".state")).to_have_text(re.compile(r"^uploading [1-9]\d?% of 3\.0 MiB$"))
+    # the job list polls on; the upload's row stays above the jobs, where it was put
+    with page.expect_response(lambda r: "/v1/jobs?" in r.url, timeout=15_000):
+        pass
+    rows = page.locator("#jobs tbody tr")
+    assert rows.first.get_attribute("class") == "uploading"
+    assert rows.nth(1).get_attribute("data-job-id")
+
+    row.locator("button.cancel").click()
+    expect(row).to_have_count(0)
+    expect(page.locator("#notice")).to_contain_text("slow.ply: upload cancelled; no job was made")
+    time.sleep(1)
+    assert stack.client.get("/v1/jobs").json()["total"] == listed
+    no_console_errors(page)
+
+
 def test_files_refused_together_are_each_named_and_the_notice_can_be_dismissed(page):
     good = ply_bytes(np.random.default_rng(8).normal(size=(900, 3)))
     page.set_input_files(

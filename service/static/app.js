@@ -137,7 +137,7 @@ function renderJobs() {
   for (const row of [...body.querySelectorAll('tr[data-job-id]')]) {
     if (!seen.has(row.dataset.jobId)) row.remove();
   }
-  $('#jobs-empty').hidden = state.jobs.size > 0;
+  $('#jobs-empty').hidden = state.jobs.size > 0 || !!$('#upload-rows').firstChild;
 }
 
 function newRow(id) {
@@ -204,8 +204,9 @@ async function act(id, what) {
 const MIB = 2 ** 20;
 const mib = (bytes) => `${(bytes / MIB).toFixed(bytes < 10 * MIB ? 1 : 0)} MiB`;
 
-/** Send one file as a job. A file larger than the server takes is refused here, before a byte
- *  is sent (the server would read all of it first). */
+/** Send one file as a job. Its row sits above the jobs (in ``#upload-rows``, so a poll of the
+ *  job list never moves it) and says how much is sent, with a button that stops the upload.
+ *  A file larger than the server takes is refused here, before a byte is sent. */
 function upload(file) {
   const limit = state.info?.limits?.max_upload_bytes;
   if (limit && file.size > limit) {
@@ -219,26 +220,38 @@ function upload(file) {
   form.set('file', file, file.name);
   const row = document.createElement('tr');
   row.className = 'uploading';
+  row.dataset.upload = file.name;
   row.innerHTML = '<td class="name"></td><td></td><td class="state">uploading</td><td></td>' +
-    '<td><progress max="1" value="0"></progress></td><td></td><td></td>';
+    '<td><progress max="1" value="0"></progress></td><td></td>' +
+    '<td class="actions"><button type="button" class="cancel">cancel</button></td>';
   row.querySelector('.name').textContent = file.name;
-  $('#job-rows').prepend(row);
+  $('#upload-rows').prepend(row);
   $('#jobs-empty').hidden = true;
+  const done = () => { row.remove(); $('#jobs-empty').hidden = state.jobs.size > 0 || !!$('#upload-rows').firstChild; };
 
   const xhr = new XMLHttpRequest();  // XHR for its upload progress events
   xhr.open('POST', '/v1/jobs');
   for (const [name, value] of Object.entries(authHeaders())) xhr.setRequestHeader(name, value);
   xhr.upload.onprogress = (event) => {
-    if (event.lengthComputable) row.querySelector('progress').value = event.loaded / event.total;
+    if (!event.lengthComputable) return;
+    const fraction = event.loaded / event.total;
+    row.querySelector('progress').value = fraction;
+    row.querySelector('.state').textContent = `uploading ${Math.floor(100 * fraction)}% of ${mib(event.total)}`;
+  };
+  xhr.upload.onload = () => {  // every byte is sent: the server reads the file's header now
+    row.querySelector('.state').textContent = 'checking';
+    row.querySelector('.cancel').hidden = true;
   };
   xhr.onload = () => {
-    row.remove();
+    done();
     if (xhr.status === 202) { refresh(); return; }
     const { message } = problemOf(xhr.status, xhr.responseText);
     if (xhr.status === 401) state.authBlocked = true;
     notify(`${file.name} was refused: ${message}`, 'error', true);
   };
-  xhr.onerror = () => { row.remove(); notify(`${file.name}: upload failed (network error)`, 'error', true); };
+  xhr.onerror = () => { done(); notify(`${file.name}: upload failed (network error)`, 'error', true); };
+  xhr.onabort = () => { done(); notify(`${file.name}: upload cancelled; no job was made`, 'info', true); };
+  row.querySelector('.cancel').addEventListener('click', () => xhr.abort());
   xhr.send(form);
 }
 
