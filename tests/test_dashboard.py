@@ -538,3 +538,28 @@ def test_files_refused_together_are_each_named_and_the_notice_can_be_dismissed(p
     expect(notice).to_be_hidden()
     refused = "Failed to load resource: the server responded with a status of "
     assert all(error.startswith(refused) for error in page.errors), page.errors
+
+
+def test_outliers_are_grey_can_be_hidden_and_do_not_frame_the_view(page, stack):
+    """A scan's strays (a few points far off, as a scanner's stray returns) are the job's
+    outliers: the viewer frames the cloud without them, greys them and hides them on request."""
+    part = make_cloud(5, n_points=6000).points
+    extent = float(np.ptp(part, axis=0).max())
+    far = np.random.default_rng(9).normal(size=(12, 3))
+    far = part.mean(axis=0) + 40 * extent * far / np.linalg.norm(far, axis=1, keepdims=True)
+    row = upload(page, "strays-5.ply", ply_bytes(np.concatenate([part, far])))
+    expect(row.locator(".state")).to_have_text("succeeded", timeout=90_000)
+    job = stack.client.get(f"/v1/jobs/{row.get_attribute('data-job-id')}").json()
+    assert job["n_outliers"] >= len(far), job
+    expect(row.locator(".points")).to_contain_text(f"{job['n_outliers']:,} outliers")
+    row.locator("button.view").click()
+    outliers = page.locator("#outlier-count")
+    expect(outliers).to_have_attribute("data-count", str(job["n_outliers"]))
+    # framed on the inliers, the part fills the canvas as it does without its strays
+    drawn, _ = pixels(canvas_shot(page))
+    assert drawn > 0.02, f"the part is a speck ({drawn:.4f} of pixels drawn): framed on the strays"
+    grey = page.locator("#canvas").screenshot()
+    page.check("#hide-outliers")
+    expect(outliers).to_have_attribute("data-hidden", "1")
+    assert pixels(canvas_shot(page))[0] <= pixels(grey)[0]
+    no_console_errors(page)

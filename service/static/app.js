@@ -280,7 +280,9 @@ const PLY_TYPES = {
   float: [4, 'getFloat32'], float32: [4, 'getFloat32'], double: [8, 'getFloat64'], float64: [8, 'getFloat64'],
 };
 
-/** The service's binary PLY -> { count, positions (centred Float32Array), sharpness, threshold }. */
+/** The service's binary PLY -> { count, positions (centred Float32Array), sharpness, threshold,
+ *  outlier (Uint8Array: 1 for a point the job flagged as a stray, all 0 when the file says none),
+ *  outliers (how many) }. */
 export function parsePly(buffer) {
   const head = new TextDecoder('latin1').decode(new Uint8Array(buffer, 0, Math.min(buffer.byteLength, 1 << 16)));
   const end = head.indexOf('end_header');
@@ -314,6 +316,8 @@ export function parsePly(buffer) {
   const [x, y, z, s] = ['x', 'y', 'z', 'sharpness'].map((name) => props[name]);
   const label = props.sharp;  // the service's labels: above the threshold, less specks
   let labelled = label ? 0 : null;
+  const stray = props.outlier, outlier = new Uint8Array(count);
+  let outliers = 0;
   const read = (p, at) => view[p.getter](at + p.offset, true);
   // Subtract the first point in double precision: survey coordinates lose nothing in float32.
   const ox = count ? read(x, 0) : 0, oy = count ? read(y, 0) : 0, oz = count ? read(z, 0) : 0;
@@ -323,8 +327,9 @@ export function parsePly(buffer) {
     positions[3 * i + 2] = read(z, at) - oz;
     sharpness[i] = read(s, at);
     if (label && read(label, at)) labelled++;
+    if (stray && read(stray, at)) { outlier[i] = 1; outliers++; }
   }
-  return { count, positions, sharpness, threshold, labelled, origin: [ox, oy, oz] };
+  return { count, positions, sharpness, threshold, labelled, outlier, outliers, origin: [ox, oy, oz] };
 }
 
 // ------------------------------------------------------------------------------------- viewer
@@ -338,23 +343,25 @@ function colourOf(value, threshold) {
   return a.map((c, i) => c + (b[i] - c) * Math.min(Math.max(t, 0), 1));
 }
 
+const OUTLIER_GREY = [0.42, 0.44, 0.47];  // the job's outliers (strays): never sharp, apart
 const VERTEX_SHADER = `
-  attribute float sharpness;
-  uniform float threshold, pointSize, onlySharp;
-  varying float vSharpness;
+  attribute float sharpness, outlier;
+  uniform float threshold, pointSize, onlySharp, hideOutliers;
+  varying float vSharpness, vOutlier;
   void main() {
     vSharpness = sharpness;
+    vOutlier = outlier;
     gl_PointSize = pointSize;
-    gl_Position = (onlySharp > 0.5 && sharpness < threshold)
+    gl_Position = ((onlySharp > 0.5 && sharpness < threshold) || (hideOutliers > 0.5 && outlier > 0.5))
       ? vec4(2.0, 2.0, 2.0, 1.0)  // outside the clip volume: not drawn
       : projectionMatrix * modelViewMatrix * vec4(position, 1.0);
   }`;
 const glsl = (c) => `vec3(${c.map((v) => v.toFixed(3)).join(', ')})`;
 const FRAGMENT_SHADER = `
   uniform float threshold;
-  varying float vSharpness;
+  varying float vSharpness, vOutlier;
   void main() {
-    vec3 colour = vSharpness >= threshold
+    vec3 colour = vOutlier > 0.5 ? ${glsl(OUTLIER_GREY)} : vSharpness >= threshold
       ? mix(${glsl(HOT[0])}, ${glsl(HOT[1])}, clamp((vSharpness - threshold) / max(1.0 - threshold, 1e-6), 0.0, 1.0))
       : mix(${glsl(COLD[0])}, ${glsl(COLD[1])}, clamp(vSharpness / max(threshold, 1e-6), 0.0, 1.0));
     gl_FragColor = vec4(colour, 1.0);
@@ -409,21 +416,22 @@ export function showCloud(cloud) {
   const geometry = new THREE.BufferGeometry();
   geometry.setAttribute('position', new THREE.BufferAttribute(cloud.positions, 3));
   geometry.setAttribute('sharpness', new THREE.BufferAttribute(cloud.sharpness, 1));
-  geometry.computeBoundingBox();
-  const centre = geometry.boundingBox.getCenter(new THREE.Vector3());
+  geometry.setAttribute('outlier', new THREE.BufferAttribute(cloud.outlier, 1));
+  const { centre, radius } = inlierSphere(cloud);  // strays far off do not shrink the part
   geometry.translate(-centre.x, -centre.y, -centre.z);
   view.centre = centre;
-  geometry.computeBoundingSphere();
+  geometry.computeBoundingSphere();  // every point's: what three.js culls by
   const material = new THREE.ShaderMaterial({
     vertexShader: VERTEX_SHADER,
     fragmentShader: FRAGMENT_SHADER,
-    uniforms: { threshold: { value: 0.5 }, pointSize: { value: 3 }, onlySharp: { value: 0 } },
+    uniforms: {
+      threshold: { value: 0.5 }, pointSize: { value: 3 }, onlySharp: { value: 0 }, hideOutliers: { value: 0 },
+    },
   });
   view.points = new THREE.Points(geometry, material);  // one draw call for the whole cloud
   view.cloud = cloud;
   view.scene.add(view.points);
 
-  const radius = geometry.boundingSphere.radius || 1;
   view.camera.near = radius / 100;
   view.camera.far = radius * 100;
   view.camera.position.set(radius * 1.3, radius * 1.0, radius * 1.6);
@@ -432,9 +440,37 @@ export function showCloud(cloud) {
   view.controls.update();
 
   $('#threshold').value = cloud.threshold ?? 0.5;
+  const strays = $('#outlier-count');
+  strays.dataset.count = cloud.outliers;
+  strays.textContent = `${cloud.outliers.toLocaleString()} outlier${cloud.outliers === 1 ? '' : 's'} (grey)`;
+  $('#outliers-toggle').hidden = !cloud.outliers;
   showCurves(null);
   applyControls();
   resize();
+}
+
+/** The sphere the camera frames: around the bounding box of the points that are not outliers
+ *  (of every point when all are), as far as the farthest of them; a THREE.Vector3 and a number. */
+function inlierSphere(cloud) {
+  const p = cloud.positions, out = cloud.outlier, n = cloud.count;
+  const all = cloud.outliers === n, low = [Infinity, Infinity, Infinity], high = [-Infinity, -Infinity, -Infinity];
+  for (let i = 0; i < n; i++) {
+    if (out[i] && !all) continue;
+    for (let k = 0; k < 3; k++) {
+      const v = p[3 * i + k];
+      if (v < low[k]) low[k] = v;
+      if (v > high[k]) high[k] = v;
+    }
+  }
+  if (!(low[0] <= high[0])) return { centre: new THREE.Vector3(), radius: 1 };  // no points
+  const centre = new THREE.Vector3((low[0] + high[0]) / 2, (low[1] + high[1]) / 2, (low[2] + high[2]) / 2);
+  let far = 0;
+  for (let i = 0; i < n; i++) {
+    if (out[i] && !all) continue;
+    const dx = p[3 * i] - centre.x, dy = p[3 * i + 1] - centre.y, dz = p[3 * i + 2] - centre.z;
+    far = Math.max(far, dx * dx + dy * dy + dz * dz);
+  }
+  return { centre, radius: Math.sqrt(far) || 1 };
 }
 
 /** Draw traced curves (the job's curves JSON) over the cloud: one line batch per kind, coloured by
@@ -499,6 +535,8 @@ function applyControls() {
   const uniforms = view.points.material.uniforms;
   uniforms.threshold.value = threshold;
   uniforms.onlySharp.value = $('#only-sharp').checked ? 1 : 0;
+  uniforms.hideOutliers.value = $('#hide-outliers').checked ? 1 : 0;
+  $('#outlier-count').dataset.hidden = String(uniforms.hideOutliers.value);
   uniforms.pointSize.value = Number($('#point-size').value) * view.renderer.getPixelRatio();
   let sharp = 0;
   const values = view.cloud.sharpness;
@@ -613,7 +651,9 @@ async function copyCurl() {
 }
 
 function setupViewer() {
-  for (const id of ['#threshold', '#only-sharp', '#point-size']) $(id).addEventListener('input', applyControls);
+  for (const id of ['#threshold', '#only-sharp', '#hide-outliers', '#point-size']) {
+    $(id).addEventListener('input', applyControls);
+  }
   $('#viewer-close').addEventListener('click', closeViewer);
   $('#copy-curl').addEventListener('click', copyCurl);
   for (const button of document.querySelectorAll('button[data-format]')) {
