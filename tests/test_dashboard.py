@@ -563,3 +563,42 @@ def test_outliers_are_grey_can_be_hidden_and_do_not_frame_the_view(page, stack):
     expect(outliers).to_have_attribute("data-hidden", "1")
     assert pixels(canvas_shot(page))[0] <= pixels(grey)[0]
     no_console_errors(page)
+
+
+def test_a_download_with_a_key_says_how_much_has_come(page, stack):
+    """With keys the page fetches the file itself: its button counts the bytes and takes no
+    second click until the file is saved."""
+    row = upload(page, "fetched-3.ply", ply_bytes(make_cloud(3, n_points=6000).points))
+    expect(row.locator(".state")).to_have_text("succeeded", timeout=90_000)
+    row.locator("button.view").click()
+    expect(page.locator("#viewer-status")).to_have_text("6,000 points")
+    cdp = page.context.new_cdp_session(page)
+    cdp.send("Network.enable")
+    conditions = {"offline": False, "latency": 0, "uploadThroughput": -1}
+    cdp.send("Network.emulateNetworkConditions", {**conditions, "downloadThroughput": 40_000})
+    button = page.locator('button[data-format="ply"]')
+    with page.expect_download(timeout=30_000) as info:
+        button.click()
+        expect(button).to_have_text(re.compile(r"^PLY [1-9]\d?% of 0\.2 MiB$"))
+        expect(button).to_be_disabled()
+    _, table = read_ply_table(Path(info.value.path()).read_bytes())
+    assert len(table) == 6000 and info.value.suggested_filename == "fetched-3.sharp.ply"
+    expect(button).to_have_text("PLY")
+    expect(button).to_be_enabled()
+    no_console_errors(page)
+
+
+def test_a_download_from_a_server_without_keys_is_the_browsers_own(tiled_page):
+    """No key to send: a plain link, streamed to disk by the browser (not held in the page)."""
+    page, kinds = tiled_page, []  # the methods of the page's own requests for the file
+    page.on("request", lambda r: kinds.append(r.method) if "/result" in r.url else None)
+    row = upload(page, "linked-5.ply", ply_bytes(make_cloud(5, n_points=3000).points))
+    expect(row.locator(".state")).to_have_text("succeeded", timeout=90_000)
+    row.locator("button.view").click()
+    expect(page.locator("#viewer-status")).to_have_text("3,000 points")
+    with page.expect_download() as info:
+        page.click('button[data-format="npz"]')
+    assert info.value.suggested_filename == "linked-5.sharp.npz"
+    assert len(np.load(info.value.path())["sharp"]) == 3000
+    assert kinds == ["HEAD"], kinds  # the page fetched none of the file itself
+    no_console_errors(page)

@@ -619,22 +619,54 @@ function curlCommand(job) {
   return `curl -fsS ${auth}-o ${stem}.sharp.ply "${location.origin}/v1/jobs/${job.id}/result?format=ply"`;
 }
 
-async function download(format, what = 'result') {
+/** Save one of the open job's files. On a server without keys the browser fetches it itself (a
+ *  plain link: streamed to disk, in its own downloads list), once a HEAD has said it is there.
+ *  With keys the page must send the key, so it fetches the file; its button says how much has
+ *  come ("45% of 300 MiB") and takes no second click meanwhile. */
+async function download(format, what = 'result', button = null) {
   const id = state.openId;
-  if (!id) return;
-  try {
-    const response = await api(`/v1/jobs/${id}/${what}?format=${format}`);
-    const disposition = response.headers.get('content-disposition') || '';
-    const match = /filename\*?=(?:UTF-8'')?"?([^";]+)"?/i.exec(disposition);
+  if (!id || button?.disabled) return;
+  const path = `/v1/jobs/${id}/${what}?format=${format}`;
+  const save = (href, name) => {
     const link = document.createElement('a');
-    link.href = URL.createObjectURL(await response.blob());
-    link.download = match ? decodeURIComponent(match[1]) : `${id}.${what === 'curves' ? 'curves' : 'sharp'}.${format}`;
+    link.href = href;
+    link.download = name;
     document.body.append(link);
     link.click();
     link.remove();
-    setTimeout(() => URL.revokeObjectURL(link.href), 60_000);
+  };
+  const label = button?.textContent;
+  try {
+    if (state.info && !state.info.auth_required) {
+      const head = await fetch(path, { method: 'HEAD' });
+      if (!head.ok) await (await api(path)).body?.cancel();  // a HEAD has no body to say why: ask again
+      save(path, '');  // '': the name the server gives (Content-Disposition)
+      return;
+    }
+    if (button) { button.disabled = true; button.textContent = `${label} …`; }
+    const response = await api(path);
+    const disposition = response.headers.get('content-disposition') || '';
+    const match = /filename\*?=(?:UTF-8'')?"?([^";]+)"?/i.exec(disposition);
+    const total = Number(response.headers.get('content-length')) || 0;
+    let loaded = 0, shown = -1;
+    const counted = response.body.pipeThrough(new TransformStream({
+      transform(chunk, controller) {
+        loaded += chunk.byteLength;
+        const percent = total ? Math.floor(100 * loaded / total) : -1;
+        if (button && percent !== shown) {
+          shown = percent;
+          button.textContent = `${label} ${percent >= 0 ? `${percent}% of ${mib(total)}` : mib(loaded)}`;
+        }
+        controller.enqueue(chunk);
+      },
+    }));
+    const href = URL.createObjectURL(await new Response(counted).blob());
+    save(href, match ? decodeURIComponent(match[1]) : `${id}.${what === 'curves' ? 'curves' : 'sharp'}.${format}`);
+    setTimeout(() => URL.revokeObjectURL(href), 60_000);
   } catch (error) {
     if (!handleAuth(error)) notify(`Cannot download ${format.toUpperCase()}: ${error.message}`);
+  } finally {
+    if (button && label != null) { button.disabled = false; button.textContent = label; }
   }
 }
 
@@ -657,10 +689,10 @@ function setupViewer() {
   $('#viewer-close').addEventListener('click', closeViewer);
   $('#copy-curl').addEventListener('click', copyCurl);
   for (const button of document.querySelectorAll('button[data-format]')) {
-    button.addEventListener('click', () => download(button.dataset.format));
+    button.addEventListener('click', () => download(button.dataset.format, 'result', button));
   }
   for (const button of document.querySelectorAll('button[data-curves]')) {
-    button.addEventListener('click', () => download(button.dataset.curves, 'curves'));
+    button.addEventListener('click', () => download(button.dataset.curves, 'curves', button));
   }
   $('#show-curves').addEventListener('input', applyCurveToggle);
 }
