@@ -602,3 +602,30 @@ def test_a_download_from_a_server_without_keys_is_the_browsers_own(tiled_page):
     assert len(np.load(info.value.path())["sharp"]) == 3000
     assert kinds == ["HEAD"], kinds  # the page fetched none of the file itself
     no_console_errors(page)
+
+
+def test_jobs_past_the_first_two_hundred_are_listed_on_request(tiled_page, tiled):
+    """The list shows the newest 200 and says how many more there are; each click adds 200."""
+    page, (_, worker, client, _) = tiled_page, tiled
+    data = ply_bytes(np.random.default_rng(10).normal(size=(60, 3)))
+    with worker.frozen():  # cancelled while queued: the worker runs none of them
+        ids = [
+            client.post("/v1/jobs", files={"file": (f"many-{i}.ply", data)}).json()["id"]
+            for i in range(205)
+        ]
+        for job_id in ids:
+            assert client.post(f"/v1/jobs/{job_id}/cancel").status_code == 202
+    total = client.get("/v1/jobs?limit=1").json()["total"]
+    assert total >= 205
+    page.reload()
+    expect(page.locator("#jobs-total")).to_have_text(f"({total})")
+    rows = page.locator("#job-rows tr")
+    expect(rows).to_have_count(200)
+    more = page.locator("#jobs-more")
+    expect(more).to_contain_text(f"200 of {total} shown")
+    more.locator("button").click()
+    expect(rows).to_have_count(min(total, 400))
+    expect(page.locator(f'tr[data-job-id="{ids[0]}"] .state')).to_have_text("cancelled")
+    if total <= 400:
+        expect(more).to_be_hidden()
+    no_console_errors(page)

@@ -7,11 +7,13 @@ const $ = (selector) => document.querySelector(selector);
 const KEY_STORAGE = 'mslnet.apiKey';
 const ACTIVE = new Set(['queued', 'running']);
 const POLL_ACTIVE_MS = 1000, POLL_IDLE_MS = 5000;
+const LIST_PAGE = 200;  // jobs listed at first, and added by each "show more"
 
 const state = {
   info: null,          // GET /v1/info
   jobs: new Map(),     // id -> job record, as last listed
   openId: null,        // the job in the viewer
+  listed: LIST_PAGE,   // how many of the newest jobs the list shows
   pollTimer: null,
   refreshing: false, again: false, listFailed: false,
   wantedId: null,      // the job in the URL (#job=<id>) to reopen after a reload
@@ -79,7 +81,7 @@ async function refresh() {
   if (state.authBlocked) return;
   state.refreshing = true;
   try {
-    const list = await (await api('/v1/jobs?limit=200')).json();
+    const list = await listJobs(state.listed);
     const jobs = new Map(list.jobs.map((job) => [job.id, job]));
     if (state.openId && !jobs.has(state.openId) && list.total > list.jobs.length) {
       const more = await fetchJob(state.openId);  // beyond the first page
@@ -90,6 +92,10 @@ async function refresh() {
     $('#auth-state').textContent = '';
     $('#jobs-total').textContent = list.total ? `(${list.total})` : '';
     renderJobs();
+    const older = list.total - list.jobs.length;
+    $('#jobs-more').hidden = older <= 0;
+    $('#jobs-more-count').textContent = `${list.jobs.length.toLocaleString()} of ${list.total.toLocaleString()} shown`;
+    $('#jobs-more button').textContent = `show ${Math.min(older, LIST_PAGE).toLocaleString()} older`;
     if (state.openId && !jobs.has(state.openId)) {
       closeViewer();
       notify('The job shown in the viewer was deleted.', 'info');
@@ -106,6 +112,21 @@ async function refresh() {
   if (state.again) { state.again = false; return refresh(); }
   const busy = [...state.jobs.values()].some((job) => ACTIVE.has(job.state));
   state.pollTimer = setTimeout(refresh, busy ? POLL_ACTIVE_MS : POLL_IDLE_MS);
+}
+
+/** The newest ``wanted`` jobs and how many there are: pages of at most 500 (the API's limit),
+ *  each after the one before by its cursor. */
+async function listJobs(wanted) {
+  const jobs = [];
+  let total = 0, cursor = null;
+  do {
+    const limit = Math.min(wanted - jobs.length, 500);
+    const page = await (await api(`/v1/jobs?limit=${limit}${cursor ? `&cursor=${encodeURIComponent(cursor)}` : ''}`)).json();
+    jobs.push(...page.jobs);
+    total = page.total;
+    cursor = page.next_cursor;
+  } while (cursor && jobs.length < wanted);
+  return { jobs, total };
 }
 
 async function fetchJob(id) {
@@ -702,6 +723,7 @@ async function start() {
   setupUpload();
   setupViewer();
   $('#notice-close').addEventListener('click', () => notify(''));
+  $('#jobs-more button').addEventListener('click', () => { state.listed += LIST_PAGE; refresh(); });
   const keyField = $('#api-key');
   keyField.value = localStorage.getItem(KEY_STORAGE) || '';
   keyField.addEventListener('change', () => {
