@@ -534,6 +534,13 @@ def test_files_refused_together_are_each_named_and_the_notice_can_be_dismissed(p
     expect(notice).to_contain_text("notes.txt was refused: ")
     expect(notice).to_contain_text("cut.ply was refused: 'cut.ply'")
     expect(page.locator("#notice-lines > div")).to_have_count(2)
+    # an upload stopped meanwhile is said beside them, not instead of them
+    throttle_uploads(page, 100_000)
+    upload(page, "stopped.ply", good * 100)
+    page.locator("tr.uploading button.cancel").click()
+    expect(notice).to_contain_text("stopped.ply: upload cancelled")
+    expect(page.locator("#notice-lines > div")).to_have_count(3)
+    expect(notice).to_have_class("error")
     page.click("#notice-close")
     expect(notice).to_be_hidden()
     refused = "Failed to load resource: the server responded with a status of "

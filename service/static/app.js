@@ -50,18 +50,20 @@ async function errorOf(response) {
   return problemOf(response.status, await response.text(), response.statusText || 'request failed');
 }
 
-/** Show one line in the notice box ('' hides it). With ``append``, a line of the same kind joins
- *  the lines already shown (the last five), so files refused together are each named. */
+/** Show one line in the notice box ('' hides it). With ``append``, the line joins those already
+ *  shown (the last five), so files refused together are each named, and a later 'info' line
+ *  (an upload cancelled) does not wipe out their refusals; the box is red while any line is. */
 function notify(message, kind = 'error', append = false) {
   const box = $('#notice'), lines = $('#notice-lines');
-  if (!(append && !box.hidden && box.classList.contains(kind))) lines.replaceChildren();
+  if (!(append && !box.hidden)) lines.replaceChildren();
   if (message) {
     const line = document.createElement('div');
     line.textContent = message;
+    line.className = kind;
     lines.append(line);
     while (lines.childElementCount > 5) lines.firstChild.remove();
   }
-  box.className = kind;
+  box.className = lines.querySelector('.error') ? 'error' : 'info';
   box.hidden = !lines.firstChild;
 }
 
