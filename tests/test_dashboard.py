@@ -278,6 +278,8 @@ def test_failed_job_shows_its_reason(page, stack):
     assert job["state"] == "failed"
     expect(row.locator(".error")).to_have_text(f"{job['error']['code']}: {job['error']['message']}")
     assert row.locator("button.view").is_hidden()
+    # its bar is not left where the job stopped, as if it were still going
+    expect(row.locator("progress")).to_be_hidden()
     no_console_errors(page)
 
 

@@ -201,6 +201,7 @@ function updateRow(row, job) {
   const bar = row.querySelector('progress');
   bar.value = job.state === 'succeeded' ? 1 : job.progress;
   bar.title = `${Math.round(100 * bar.value)}%`;
+  bar.hidden = !ACTIVE.has(job.state) && job.state !== 'succeeded';  // not left where it stopped
   row.querySelector('.view').hidden = job.state !== 'succeeded';
   row.querySelector('.cancel').hidden = !ACTIVE.has(job.state);
 }
