@@ -615,7 +615,11 @@ def test_a_download_from_a_server_without_keys_is_the_browsers_own(tiled_page):
 
 def test_jobs_past_the_first_two_hundred_are_listed_on_request(tiled_page, tiled):
     """The list shows the newest 200 and says how many more there are; each click adds 200."""
-    page, (_, worker, client, _) = tiled_page, tiled
+    page, (_, worker, client, url) = tiled_page, tiled
+    old = client.post(
+        "/v1/jobs", files={"file": ("old-5.ply", ply_bytes(make_cloud(5, n_points=2000).points))}
+    )
+    assert wait_for_job(client, old.json()["id"])["state"] == "succeeded"
     data = ply_bytes(np.random.default_rng(10).normal(size=(60, 3)))
     with worker.frozen():  # cancelled while queued: the worker runs none of them
         ids = [
@@ -637,4 +641,8 @@ def test_jobs_past_the_first_two_hundred_are_listed_on_request(tiled_page, tiled
     expect(page.locator(f'tr[data-job-id="{ids[0]}"] .state')).to_have_text("cancelled")
     if total <= 400:
         expect(more).to_be_hidden()
+    # a link to a job past the first 200 (#job=<id>) opens it, as one to a newer job does
+    page.goto(f"{url}/#job={old.json()['id']}")
+    page.reload()  # a new hash alone does not load the page again
+    expect(page.locator("#viewer-status")).to_have_text("2,000 points")
     no_console_errors(page)

@@ -85,8 +85,9 @@ async function refresh() {
   try {
     const list = await listJobs(state.listed);
     const jobs = new Map(list.jobs.map((job) => [job.id, job]));
-    if (state.openId && !jobs.has(state.openId) && list.total > list.jobs.length) {
-      const more = await fetchJob(state.openId);  // beyond the first page
+    for (const id of new Set([state.openId, state.wantedId])) {  // beyond the pages listed
+      if (!id || jobs.has(id) || list.total <= list.jobs.length) continue;
+      const more = await fetchJob(id);
       if (more) jobs.set(more.id, more);
     }
     state.jobs = jobs;
