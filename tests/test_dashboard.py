@@ -646,3 +646,19 @@ def test_jobs_past_the_first_two_hundred_are_listed_on_request(tiled_page, tiled
     page.reload()  # a new hash alone does not load the page again
     expect(page.locator("#viewer-status")).to_have_text("2,000 points")
     no_console_errors(page)
+
+
+def test_the_viewer_says_how_much_of_the_view_has_come(page, stack):
+    """A large job's view is tens of MB: the status counts it in, not a bare 'loading…'."""
+    row = upload(page, "slow-view-3.ply", ply_bytes(make_cloud(3, n_points=6000).points))
+    expect(row.locator(".state")).to_have_text("succeeded", timeout=90_000)
+    cdp = page.context.new_cdp_session(page)
+    cdp.send("Network.enable")
+    conditions = {"offline": False, "latency": 0, "uploadThroughput": -1}
+    cdp.send("Network.emulateNetworkConditions", {**conditions, "downloadThroughput": 40_000})
+    row.locator("button.view").click()
+    status = page.locator("#viewer-status")
+    expect(status).to_have_text(re.compile(r"^loading [1-9]\d?% of 0\.2 MiB$"))
+    expect(status).to_have_text("6,000 points", timeout=30_000)
+    assert pixels(canvas_shot(page))[0] > 0.02
+    no_console_errors(page)

@@ -595,6 +595,25 @@ function drawColourBar(threshold) {
   canvas.title = `threshold ${threshold.toFixed(2)}`;
 }
 
+/** A response's body as an ArrayBuffer, read into one buffer of its Content-Length (a view is
+ *  tens of MB: no second copy), calling ``progress(loaded, total)`` as it comes. */
+async function bodyOf(response, progress) {
+  const total = Number(response.headers.get('content-length'));
+  if (!total || !response.body) return response.arrayBuffer();
+  const bytes = new Uint8Array(total), reader = response.body.getReader();
+  let loaded = 0;
+  for (;;) {
+    const { done, value } = await reader.read();
+    if (done) break;
+    if (loaded + value.byteLength > total) throw new Error('the view is longer than its Content-Length');
+    bytes.set(value, loaded);
+    loaded += value.byteLength;
+    progress(loaded, total);
+  }
+  if (loaded !== total) throw new Error(`the view ended after ${loaded} of ${total} bytes`);
+  return bytes.buffer;
+}
+
 async function openViewer(id) {
   const job = state.jobs.get(id);
   if (!job || job.state !== 'succeeded') return;
@@ -608,7 +627,9 @@ async function openViewer(id) {
   const ticket = ++view.loading;
   try {
     // a large job's view holds its sharp points and a sample of the rest (MSLNET_VIEW_POINTS)
-    const buffer = await (await api(`/v1/jobs/${id}/view`)).arrayBuffer();
+    const buffer = await bodyOf(await api(`/v1/jobs/${id}/view`), (loaded, total) => {
+      if (ticket === view.loading) $('#viewer-status').textContent = `loading ${Math.floor(100 * loaded / total)}% of ${mib(total)}`;
+    });
     if (ticket !== view.loading) return;  // another job was opened meanwhile
     const cloud = parsePly(buffer);
     showCloud(cloud);
