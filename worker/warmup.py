@@ -78,7 +78,11 @@ def model_refusal(model_path: str | None, device: str) -> str:
     """``model_problem`` asked in a fresh (spawned) process, so that the caller, a worker's
     main process that forks its pool or ``mslnet serve``, never holds torch: a worker whose
     model cannot load refuses to start, where it stayed up, said ready and failed every job
-    ``internal``."""
+    ``internal``. Asked of what a deployment chose (``MSLNET_MODEL_PATH``, a device other than
+    the CPU); the shipped model on the CPU is what every install is built and tested with (the
+    image's build loads it, ``python -m worker.warmup``), and asking costs a start 2-3 s."""
+    if model_path is None and device == "cpu":
+        return ""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
