@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from service.commands import _cannot_listen, _within
+from service.commands import cannot_listen, within
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--port",
-        type=_within(1, 65535, "a TCP port"),
+        type=within(1, 65535, "a TCP port"),
         default=8000,
         help="port to listen on (default 8000)",
     )
@@ -48,7 +48,7 @@ def run_api(args: argparse.Namespace) -> int:
     except SettingsError as exc:
         print(f"mslnet api: {exc}", flush=True)
         return 2
-    if why := _cannot_listen(args.host, args.port):
+    if why := cannot_listen(args.host, args.port):
         print(f"mslnet api: {why}", flush=True)
         return 2
     import uvicorn

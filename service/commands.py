@@ -49,7 +49,7 @@ def _free_port(host: str = "127.0.0.1") -> int:
         return sock.getsockname()[1]
 
 
-def _cannot_listen(host: str, port: int) -> str:
+def cannot_listen(host: str, port: int) -> str:
     """Why the API could not listen on ``host:port`` ("" when it can), tried the way uvicorn
     binds (``SO_REUSEADDR``): a port in use would otherwise crash the API at each restart,
     for ever, behind a broker and a worker that started fine."""
@@ -182,7 +182,7 @@ def run_serve(args: argparse.Namespace) -> int:
     from worker.storage import open_storage
     from worker.warmup import model_refusal
 
-    if why := _cannot_listen(args.host, args.port):  # before anything is started
+    if why := cannot_listen(args.host, args.port):  # before anything is started
         print(f"mslnet serve: {why}", flush=True)
         return 2
     try:
@@ -307,7 +307,7 @@ class _Child:
         self.delay = min(2 * self.delay, RESTART_DELAY_MAX)
 
 
-def _within(low: int, high: int, what: str):
+def within(low: int, high: int, what: str):
     """argparse ``type``: an integer from ``low`` to ``high``."""
 
     def parse(text: str) -> int:
@@ -328,13 +328,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--port",
-        type=_within(1, 65535, "a TCP port"),
+        type=within(1, 65535, "a TCP port"),
         default=8000,
         help="port of the API (default 8000)",
     )
     parser.add_argument(
         "--workers",
-        type=_within(1, 1024, "a process count"),
+        type=within(1, 1024, "a process count"),
         default=1,
         help="detection jobs run at once (default 1)",
     )

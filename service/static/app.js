@@ -595,8 +595,8 @@ function drawColourBar(threshold) {
   canvas.title = `threshold ${threshold.toFixed(2)}`;
 }
 
-/** A response's body as an ArrayBuffer, read into one buffer of its Content-Length (a view is
- *  tens of MB: no second copy), calling ``progress(loaded, total)`` as it comes. */
+/** A response's body as an ArrayBuffer, read into one buffer of its Content-Length (a view or
+ *  a result is tens of MB: no second copy), calling ``progress(loaded, total)`` as it comes. */
 async function bodyOf(response, progress) {
   const total = Number(response.headers.get('content-length'));
   if (!total || !response.body) return response.arrayBuffer();
@@ -605,12 +605,12 @@ async function bodyOf(response, progress) {
   for (;;) {
     const { done, value } = await reader.read();
     if (done) break;
-    if (loaded + value.byteLength > total) throw new Error('the view is longer than its Content-Length');
+    if (loaded + value.byteLength > total) throw new Error('the answer is longer than its Content-Length');
     bytes.set(value, loaded);
     loaded += value.byteLength;
     progress(loaded, total);
   }
-  if (loaded !== total) throw new Error(`the view ended after ${loaded} of ${total} bytes`);
+  if (loaded !== total) throw new Error(`the answer ended after ${loaded} of ${total} bytes`);
   return bytes.buffer;
 }
 
@@ -693,20 +693,10 @@ async function download(format, what = 'result', button = null) {
     const response = await api(path);
     const disposition = response.headers.get('content-disposition') || '';
     const match = /filename\*?=(?:UTF-8'')?"?([^";]+)"?/i.exec(disposition);
-    const total = Number(response.headers.get('content-length')) || 0;
-    let loaded = 0, shown = -1;
-    const counted = response.body.pipeThrough(new TransformStream({
-      transform(chunk, controller) {
-        loaded += chunk.byteLength;
-        const percent = total ? Math.floor(100 * loaded / total) : -1;
-        if (button && percent !== shown) {
-          shown = percent;
-          button.textContent = `${label} ${percent >= 0 ? `${percent}% of ${mib(total)}` : mib(loaded)}`;
-        }
-        controller.enqueue(chunk);
-      },
-    }));
-    const href = URL.createObjectURL(await new Response(counted).blob());
+    const bytes = await bodyOf(response, (loaded, total) => {
+      if (button) button.textContent = `${label} ${Math.floor(100 * loaded / total)}% of ${mib(total)}`;
+    });
+    const href = URL.createObjectURL(new Blob([bytes]));
     save(href, match ? decodeURIComponent(match[1]) : `${id}.${what === 'curves' ? 'curves' : 'sharp'}.${format}`);
     setTimeout(() => URL.revokeObjectURL(href), 60_000);
   } catch (error) {
