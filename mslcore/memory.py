@@ -14,9 +14,11 @@ ones peak higher: 3.3 GiB at 20M from NPY). A
 cloud with exact copies (a LAS scan rounded onto its grid holds a few) needs
 ``COPIES_PER_POINT`` bytes a point more, for the maps between its points and their first
 copies; that is known only once it is read, so the pipeline asks again when it finds copies
-(``copies=True``). What is left is the least of the system's available memory and, in a
-container, its cgroup's limit less what the cgroup holds that it cannot give back. So a refusal
-means the run would not fit.
+(``copies=True``). Coordinates held as float64 (E57, text, meshes, float64 arrays, PLY
+``double``, LAS/LAZ too wide for float32 offsets on their grid) need ``FLOAT64_PER_POINT``
+bytes a point more (``float64=True``; a file's inspection says which it will be). What is
+left is the least of the system's available memory and, in a container, its cgroup's limit
+less what the cgroup holds that it cannot give back. So a refusal means the run would not fit.
 """
 
 from __future__ import annotations
@@ -26,13 +28,22 @@ from pathlib import Path
 
 from mslcore.errors import ErrorCode, InputError
 
-__all__ = ["COPIES_PER_POINT", "available_bytes", "check_memory", "needed_bytes"]
+__all__ = [
+    "COPIES_PER_POINT",
+    "FLOAT64_PER_POINT",
+    "available_bytes",
+    "check_memory",
+    "needed_bytes",
+]
 
 WHOLE_BASE = 400 * 2**20  # bytes: interpreter, torch and the model, and the fixed buffers
 WHOLE_PER_POINT = 900  # bytes a point of a cloud described whole
 CLOUD_PER_POINT = 40  # bytes a point of a tiled cloud beyond its tiles' working set (the
 #: fewest measured at scale: 100M float32 points, 5,246 MiB)
 COPIES_PER_POINT = 8  # bytes a point of a cloud with exact copies: two int32 maps (duplicates)
+#: bytes a point more when the coordinates are float64: the cloud's 12 (measured: 10M points
+#: as float64 NPY peak 127 MiB above the same points as float32 NPY)
+FLOAT64_PER_POINT = 12
 
 _CGROUP = Path("/sys/fs/cgroup")
 #: (limit, usage, statistics) files of cgroup v2, then v1
@@ -43,14 +54,17 @@ _CGROUP_FILES = (
 _RECLAIMABLE = ("inactive_file", "total_inactive_file")  # page cache the cgroup gives back
 
 
-def needed_bytes(n_points: int, tile_points: int, *, copies: bool = False) -> int:
+def needed_bytes(
+    n_points: int, tile_points: int, *, copies: bool = False, float64: bool = False
+) -> int:
     """A lower bound of the peak memory of detecting ``n_points`` points in tiles of at most
     ``tile_points`` (bytes, the process' baseline included); ``copies``: some of the points
-    are exact copies of others."""
+    are exact copies of others; ``float64``: the coordinates are held as float64."""
     whole = min(n_points, tile_points)
     tiled = CLOUD_PER_POINT * n_points if n_points > tile_points else 0
     maps = COPIES_PER_POINT * n_points if copies else 0
-    return WHOLE_BASE + WHOLE_PER_POINT * whole + tiled + maps
+    wide = FLOAT64_PER_POINT * n_points if float64 else 0
+    return WHOLE_BASE + WHOLE_PER_POINT * whole + tiled + maps + wide
 
 
 def available_bytes() -> int | None:
@@ -62,7 +76,12 @@ def available_bytes() -> int | None:
 
 
 def check_memory(
-    n_points: int, tile_points: int, *, resident: int | None = None, copies: bool = False
+    n_points: int,
+    tile_points: int,
+    *,
+    resident: int | None = None,
+    copies: bool = False,
+    float64: bool = False,
 ) -> None:
     """Raise ``InputError`` "too_large" when detecting ``n_points`` points would need more memory
     than is left: ``needed_bytes`` less what the process holds already (``resident`` bytes,
@@ -71,9 +90,11 @@ def check_memory(
     if available is None:
         return
     held = _resident_bytes() if resident is None else resident
-    more = needed_bytes(n_points, tile_points, copies=copies) - held
+    more = needed_bytes(n_points, tile_points, copies=copies, float64=float64) - held
     if more > available:
-        some = " (some of them exact copies)" if copies else ""
+        told = ["float64"] if float64 else []
+        told += ["some of them exact copies"] if copies else []
+        some = f" ({', '.join(told)})" if told else ""
         raise InputError(
             f"{n_points} points{some} need about {more / 2**30:.1f} GiB more memory than this "
             f"process holds, and {available / 2**30:.1f} GiB is left: free memory, run it on a "

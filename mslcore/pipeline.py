@@ -297,7 +297,7 @@ def distinct_points(
     if copies is None:
         yield points, normals, None
         return
-    check_memory_for(len(points), config, copies=True)
+    check_memory_for(len(points), config, copies=True, float64=points.dtype == np.float64)
     if len(copies.firsts) <= max(config.scales):
         raise InputError(
             f"need more than {max(config.scales)} distinct points (the largest neighbourhood), "
@@ -500,17 +500,19 @@ def _min_points(config: DetectConfig, model) -> int:
     return model.min_points_for(config.band)
 
 
-def check_memory_for(n_points: int, config: DetectConfig, *, copies: bool = False) -> None:
+def check_memory_for(
+    n_points: int, config: DetectConfig, *, copies: bool = False, float64: bool = False
+) -> None:
     """Refuse ("too_large") a cloud of ``n_points`` that this machine has not the memory to
-    detect with ``config`` (``mslcore.memory``), before it is read (and again once it is found
-    to hold ``copies``): a preview describes its simplified cloud whole, a full-resolution run
-    its tiles."""
+    detect with ``config`` (``mslcore.memory``), before it is read (``float64``: its
+    coordinates will be, ``io.inspect_cloud``) and again once it is found to hold ``copies``:
+    a preview describes its simplified cloud whole, a full-resolution run its tiles."""
     from mslcore.memory import check_memory
 
     whole = config.tile_points
     if config.target_points is not None:
         whole = min(whole, config.target_points)
-    check_memory(n_points, whole, copies=copies)
+    check_memory(n_points, whole, copies=copies, float64=float64)
 
 
 def detect_file(
@@ -529,7 +531,8 @@ def detect_file(
     from mslcore import io
 
     if mesh_sampling == "vertices":  # a sampled surface is 100,000 points at most
-        check_memory_for(io.inspect_cloud(input_path).n_points, config or DetectConfig())
+        info = io.inspect_cloud(input_path)
+        check_memory_for(info.n_points, config or DetectConfig(), float64=info.float64)
     start = time.perf_counter()
     cloud = io.read_cloud(input_path, mesh_sampling=mesh_sampling)
     read_s = time.perf_counter() - start

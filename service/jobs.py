@@ -197,9 +197,9 @@ class JobService:
         self.storage.index.release(self._reserve())
 
     @staticmethod
-    def _inspect(path: Path, params: JobParametersIn, max_points: int) -> tuple[str, int]:
+    def _inspect(path: Path, params: JobParametersIn, max_points: int) -> io.CloudInfo:
         """Check the upload's header (``io.inspect_cloud``: bounded reads, never a full parse)
-        against the file and the job's parameters; returns (format, declared n_points).
+        against the file and the job's parameters; returns what it declares.
 
         The full parse (NaN, degenerate clouds, a corrupt body) happens in the worker, under its
         own limits, and fails the job with the reason.
@@ -220,11 +220,11 @@ class JobService:
                 f"output_format={params.output_format!r} needs a LAS/LAZ input",
                 ErrorCode.UNSUPPORTED_OUTPUT,
             )
-        return cloud.format, cloud.n_points
+        return cloud
 
     async def _inspect_bounded(
         self, path: Path, params: JobParametersIn, max_points: int
-    ) -> tuple[str, int]:
+    ) -> io.CloudInfo:
         """``_inspect`` in a thread, at most ``INSPECT_CONCURRENCY`` at once, answered within
         ``INSPECT_TIMEOUT`` s: 503 + Retry-After when no slot frees in time, 422 when an
         inspection runs past it (the thread keeps its slot until it ends, so the bound holds)."""
@@ -303,7 +303,7 @@ class JobService:
                 raise ApiError(ApiCode.CALLBACK_NOT_ALLOWED, why)
             client_name = Path(upload.filename).name[:200]
             try:
-                fmt, n_points = await self._inspect_bounded(
+                cloud = await self._inspect_bounded(
                     path, params, max_points or self.settings.max_points
                 )
             except InputError as exc:
@@ -324,9 +324,10 @@ class JobService:
                 name=params.name,
                 owner=caller.owner,
                 created_at=time.time(),
-                n_points=n_points,
+                n_points=cloud.n_points,
+                input_float64=cloud.float64,
                 parameters=JobParameters(**params.model_dump(exclude={"name", "callback_url"})),
-                input_format=fmt,
+                input_format=cloud.format,
                 input_filename=client_name,
                 input_file="input" + upload.suffix,
                 input_bytes=upload.size,

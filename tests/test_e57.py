@@ -248,7 +248,8 @@ def test_the_api_takes_e57_uploads(two_scans):
     path, _ = two_scans
     assert _suffix_of("Site Survey.E57") == ".e57"
     assert RAW_TYPES["application/octet-stream"] == ""  # a raw E57 body is sniffed
-    assert JobService._inspect(path, JobParametersIn(), 10**6) == ("e57", N0 + N1)
+    info = JobService._inspect(path, JobParametersIn(), 10**6)
+    assert (info.format, info.n_points, info.float64) == ("e57", N0 + N1, True)
     with pytest.raises(InputError) as info:
         JobService._inspect(path, JobParametersIn(output_format="las"), 10**6)
     assert info.value.code == "unsupported_output"

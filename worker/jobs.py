@@ -128,6 +128,8 @@ class JobRecord(BaseModel):
     expires_at: float | None = None
     parameters: JobParameters = Field(default_factory=JobParameters)
     input_format: str
+    #: the upload's coordinates are read as float64 (``io.CloudInfo``): more memory a point
+    input_float64: bool = False
     input_filename: str
     input_file: str = "input"
     input_bytes: int = 0

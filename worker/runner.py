@@ -302,7 +302,7 @@ class JobRunner:
         start = tile_progress(record.tiles.total, record.tiles.total) if assembling else 0.0
         progress = _Progress(self, record.id, me, start)
         if record.n_points is not None:  # the count the upload declared: refused before the read
-            check_memory_for(record.n_points, self.config_for(record))
+            check_memory_for(record.n_points, self.config_for(record), float64=record.input_float64)
         if assembling:
             cloud, detection, read_s = self.tiled.assemble(record, me, progress)
         else:

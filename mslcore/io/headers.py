@@ -48,6 +48,7 @@ class LasHeader(NamedTuple):
 
     point_format : 0-10 (the compression bits masked off); compressed : LAZ (bit 6 or 7 set).
     extra_dims : names of the extra-bytes dimensions (from the LASF_Spec record 4 descriptors).
+    scales, offsets, mins, maxs : (x, y, z) of the grid and the bounding box, as declared.
     """
 
     version: tuple[int, int]
@@ -61,6 +62,10 @@ class LasHeader(NamedTuple):
     n_evlrs: int
     start_of_first_evlr: int
     extra_dims: tuple[str, ...]
+    scales: tuple[float, float, float]
+    offsets: tuple[float, float, float]
+    mins: tuple[float, float, float]
+    maxs: tuple[float, float, float]
 
 
 def _u(data: bytes, offset: int, size: int) -> int:
@@ -173,7 +178,16 @@ def las_header(path: Path) -> LasHeader:
         n_evlrs,
         start_evlr,
         tuple(extra),
+        *_las_box(head),
     )
+
+
+def _las_box(head: bytes):
+    """(scales, offsets, mins, maxs) of a LAS header: 12 doubles from byte 131, the maxima
+    before the minima, axis by axis."""
+    values = struct.unpack_from("<12d", head, 131)
+    scales, offsets, box = values[0:3], values[3:6], values[6:12]
+    return scales, offsets, box[1::2], box[0::2]
 
 
 def _walk_records(
@@ -227,12 +241,14 @@ PLY_HEADER_LIMIT = 1 << 20
 
 
 class PlyElement(NamedTuple):
-    """One element of a PLY header: its name, row count, properties and smallest row in bytes."""
+    """One element of a PLY header: its name, row count, properties and smallest row in bytes,
+    and each property's type ("float", "double", ...; "list" for a list)."""
 
     name: str
     count: int
     properties: tuple[str, ...]
     row_bytes: int
+    types: tuple[str, ...]
 
 
 class PlyHeader(NamedTuple):
@@ -275,7 +291,7 @@ def ply_header(path: Path) -> PlyHeader:
                 raise InputError(
                     f"{name!r}: bad PLY element line {raw.strip()[:60]!r}", ErrorCode.UNREADABLE
                 )
-            elements.append([words[1], int(words[2]), [], 0])
+            elements.append([words[1], int(words[2]), [], 0, []])
         elif words[0] == "property":
             if not elements:
                 raise InputError(
@@ -288,12 +304,13 @@ def ply_header(path: Path) -> PlyHeader:
                     f"{name!r}: bad PLY property line {raw.strip()[:60]!r}", ErrorCode.UNREADABLE
                 )
             elements[-1][2].append(words[-1])
+            elements[-1][4].append("list" if is_list else kind)
             elements[-1][3] += 2 if encoding == "ascii" else PLY_SIZES[kind]
     if encoding not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise InputError(f"{name!r}: unknown PLY format {encoding!r}", ErrorCode.UNREADABLE)
     body = size - end + (1 if encoding == "ascii" else 0)  # the last ascii row may lack "\n"
     needed = 0
-    for element, count, _, row in elements:
+    for element, count, _, row, _ in elements:
         needed += count * max(row, 1)
         if needed > body:
             raise InputError(
@@ -303,7 +320,10 @@ def ply_header(path: Path) -> PlyHeader:
             )
     return PlyHeader(
         encoding,
-        tuple(PlyElement(e, count, tuple(props), row) for e, count, props, row in elements),
+        tuple(
+            PlyElement(e, count, tuple(props), row, tuple(types))
+            for e, count, props, row, types in elements
+        ),
         end,
     )
 

@@ -9,8 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
+
 from mslcore.errors import ErrorCode, InputError
-from mslcore.io import e57, headers
+from mslcore.io import e57, headers, las
 from mslcore.io.arrays import _check_npy, _open_npz
 from mslcore.io.cloud import _NORMAL_NAMES, MIN_POINTS, _check_count, _max_points, _one_line
 from mslcore.io.formats import LAS_FORMATS, _head, resolve_format
@@ -28,11 +30,14 @@ class CloudInfo(NamedTuple):
         STL three per facet (upper bounds: blank lines, shared vertices), for E57 the records of
         all scans (an upper bound: records flagged invalid are dropped on reading).
     has_normals : whether reading will find normals (x y z's companions nx ny nz and the like).
+    float64 : whether reading will hold the coordinates as float64 (24 bytes a point, where
+        float32 PLY and NPY/NPZ, and LAS/LAZ on their grid, take 12: ``mslcore.memory``).
     """
 
     format: str
     n_points: int
     has_normals: bool
+    float64: bool = True
 
 
 #: bytes of a text file parsed to inspect it (its first rows; the rest is only counted).
@@ -83,15 +88,18 @@ def _inspect(path: Path, format: str, mesh_type: str | None, head: bytes) -> Clo
                 f"{name!r}: the vertex element has no x, y, z properties", ErrorCode.BAD_SHAPE
             )
         normals = all(axis in vertex.properties for axis in _NORMAL_NAMES)
-        return CloudInfo("ply", vertex.count, normals)
+        types = dict(zip(vertex.properties, vertex.types, strict=True))
+        wide = any(types[axis] not in ("float", "float32") for axis in "xyz")
+        return CloudInfo("ply", vertex.count, normals, wide)
     if format in LAS_FORMATS:
-        las = headers.las_header(path)
+        header = headers.las_header(path)
         normals = any(
-            all(axis in las.extra_dims for axis in names)
+            all(axis in header.extra_dims for axis in names)
             for names in (_NORMAL_NAMES, ("NormalX", "NormalY", "NormalZ"))
             + (("normal_x", "normal_y", "normal_z"),)
         )
-        return CloudInfo(format, las.point_count, normals)
+        wide = las.planned_frame(header) is None
+        return CloudInfo(format, header.point_count, normals, wide)
     if format == "e57":
         scans = e57.inspect_e57(path, _max_points())
         return CloudInfo("e57", scans.n_points, scans.has_normals)
@@ -99,7 +107,7 @@ def _inspect(path: Path, format: str, mesh_type: str | None, head: bytes) -> Clo
         with open(path, "rb") as stream:
             array = headers.npy_header(stream, size, repr(name), _max_points())
         _check_npy(array, repr(name))
-        return CloudInfo("npy", array.shape[0], array.shape[1] == 6)
+        return CloudInfo("npy", array.shape[0], array.shape[1] == 6, array.dtype != np.float32)
     if format == "npz":
         with _open_npz(path) as (_, found):
             points = found["points"]
@@ -116,7 +124,7 @@ def _inspect(path: Path, format: str, mesh_type: str | None, head: bytes) -> Clo
                         f"normals must be an {points.shape} array, got shape {shape}",
                         ErrorCode.BAD_SHAPE,
                     )
-        return CloudInfo("npz", points.shape[0], normals)
+        return CloudInfo("npz", points.shape[0], normals, points.dtype != np.float32)
     if format == "xyz":
         with open(path, "rb") as stream:
             sample = stream.read(INSPECT_SAMPLE_BYTES)

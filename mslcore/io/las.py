@@ -168,7 +168,7 @@ def _read_las(path: Path, fmt: str) -> PointCloud:
                     f"{path.name!r} is truncated: its header promises {count} points",
                     ErrorCode.TRUNCATED,
                 )
-    frame = _planned_frame(header)
+    frame = planned_frame(header)
     points, normals, normal_names = _read_coordinates(path, compressed, count, frame)
     if points is None:  # a record beyond the header's bounds: the file's own values, float64
         frame = None
@@ -183,11 +183,12 @@ def _read_las(path: Path, fmt: str) -> PointCloud:
     return cloud._replace(frame=frame)
 
 
-def _planned_frame(header) -> LocalFrame | None:
+def planned_frame(header) -> LocalFrame | None:
     """The frame that holds the header's bounding box as float32 offsets on the file's grid,
     centred on it; None where the box spans more than ``LocalFrame.MAX_STEPS`` steps either
     side of its centre (or the scales or bounds are not usable): such a file is read as
-    float64 coordinates."""
+    float64 coordinates. ``header``: laspy's, or ``headers.las_header``'s (the inspection
+    before a read)."""
     scale = np.asarray(header.scales, dtype=np.float64)
     offset = np.asarray(header.offsets, dtype=np.float64)
     with np.errstate(all="ignore"):
