@@ -11,6 +11,7 @@ it or by ``code``); it names the problem and is not a page to fetch.
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
 from http import HTTPStatus
 
 from fastapi import FastAPI, Request
@@ -19,6 +20,7 @@ from fastapi.responses import FileResponse, JSONResponse
 from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from mslcore.errors import Code, ErrorCode, InputError
 from worker.jobs import FailureCode
@@ -274,6 +276,29 @@ def _range_problem(scope, refused: dict, reason: bytes) -> JSONResponse:
     return problem(refused["status"], code, detail, instance=scope.get("path"), headers=headers)
 
 
+def allowed_methods(request: Request) -> list[str]:
+    """Every method the request's path takes, for a 405's ``Allow`` (RFC 9110, 15.5.6: the
+    target resource's methods). Starlette's names the methods of the first route of that path
+    alone, so ``/v1/jobs`` answered ``Allow: POST`` (it takes GET too) and a job's path
+    ``Allow: GET`` (it takes DELETE): a client reading it never found the others. HEAD goes
+    with GET (the app answers HEAD as GET, ``service.app.HeadAsGet``)."""
+    methods: set[str] = set()
+    for route in _routes(request.app.router.routes):
+        if getattr(route, "methods", None) and route.matches(request.scope)[0] is not Match.NONE:
+            methods |= route.methods
+    if "GET" in methods:
+        methods.add("HEAD")
+    return sorted(methods)
+
+
+def _routes(routes) -> Iterator:
+    """Every route of ``routes``, an included router's own ones too (FastAPI from 0.16x holds an
+    included router as one entry, its ``original_router``; earlier ones copy its routes in)."""
+    for route in routes:
+        included = getattr(route, "original_router", None)
+        yield from _routes(included.routes) if included is not None else (route,)
+
+
 def install_error_handlers(app: FastAPI) -> None:
     def answer(request: Request, status: int, code: str, detail: str, headers=None):
         return problem(status, code, detail, instance=request.url.path, headers=headers)
@@ -301,9 +326,16 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _http(request: Request, exc: StarletteHTTPException):
         code = _FRAMEWORK_CODES.get(exc.status_code, ApiCode.HTTP_ERROR)
         message = exc.detail if isinstance(exc.detail, str) else code
+        headers = getattr(exc, "headers", None)
         if exc.status_code == 404 and message == "Not Found":
             message = f"no such resource: {request.url.path}"
-        return answer(request, exc.status_code, code, message, getattr(exc, "headers", None))
+        if exc.status_code == 405:
+            allow = allowed_methods(request)
+            headers = {**(headers or {}), "Allow": ", ".join(allow)}
+            message = f"{request.method} is not taken at {request.url.path}; it takes " + (
+                ", ".join(allow)
+            )
+        return answer(request, exc.status_code, code, message, headers)
 
     @app.exception_handler(RedisConnectionError)
     @app.exception_handler(RedisTimeoutError)

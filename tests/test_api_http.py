@@ -1,0 +1,39 @@
+"""HTTP semantics a demanding client relies on, over real HTTP to the session's stack (a real
+redis-server, a worker, the API under uvicorn): the ``Allow`` of a 405, conditional and partial
+downloads of a result, content negotiation by ``Accept``."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.service_fixtures import assert_problem, cube_points, ply_bytes, wait_for_job
+
+
+@pytest.fixture(scope="module")
+def finished(stack) -> dict:
+    """One succeeded job of a small cube, shared by the download tests."""
+    response = stack.client.post(
+        "/v1/jobs", files={"file": ("cube.ply", ply_bytes(cube_points(2000, seed=3)))}
+    )
+    assert response.status_code == 202, response.text
+    job = wait_for_job(stack.client, response.json()["id"])
+    assert job["state"] == "succeeded", job
+    return job
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "takes"),
+    [
+        ("PUT", "/v1/jobs", "GET, HEAD, POST"),
+        ("PATCH", "/v1/jobs/{id}", "DELETE, GET, HEAD"),
+        ("DELETE", "/v1/jobs/{id}/result", "GET, HEAD"),
+        ("GET", "/v1/jobs/{id}/cancel", "POST"),
+    ],
+)
+def test_a_405_allows_every_method_of_its_path(client, finished, method, path, takes):
+    """``Allow`` named the methods of the path's first route alone: ``PUT /v1/jobs`` answered
+    ``Allow: POST`` (it lists jobs with GET too), a job's path ``Allow: GET`` (DELETE too)."""
+    url = path.format(id=finished["id"])
+    problem = assert_problem(client.request(method, url), 405, "method_not_allowed")
+    assert client.request(method, url).headers["allow"] == takes
+    assert f"{method} is not taken at {url}; it takes {takes}" == problem["detail"]
