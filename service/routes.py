@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
+import os
+from email.utils import parsedate_to_datetime
 from pathlib import Path
 from typing import Annotated, Literal
 from urllib.parse import quote, urlencode
 
+import anyio
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.responses import (
     FileResponse,
@@ -18,6 +22,7 @@ from fastapi.responses import (
 )
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import Headers
 
 import mslcore
 from mslcore import io
@@ -165,6 +170,19 @@ def none_match(if_none_match: str | None, etag: str) -> bool:
     return "*" in tags or etag in tags
 
 
+def not_modified(request: Headers, etag: str, last_modified: str) -> bool:
+    """Whether a GET with ``request``'s headers is answered 304 (RFC 9110, 13.2.2): its
+    ``If-None-Match`` lists ``etag``, or, without one, its ``If-Modified-Since`` is no earlier
+    than ``last_modified``. A date that cannot be read is no condition."""
+    if (if_none_match := request.get("if-none-match")) is not None:
+        return none_match(if_none_match, etag)
+    try:
+        since = parsedate_to_datetime(request.get("if-modified-since", ""))
+        return parsedate_to_datetime(last_modified) <= since
+    except (TypeError, ValueError):  # absent, malformed, or a date without a zone
+        return False
+
+
 @v1.get(
     "/jobs/{job_id}",
     response_model=Job,
@@ -257,6 +275,18 @@ class _JobFileResponse(ProblemFileResponse):
         self.gone = gone
 
     async def __call__(self, scope, receive, send) -> None:
+        """A conditional GET whose copy is current (``not_modified``: ``If-None-Match`` naming
+        the file's ETag, ``If-Modified-Since`` its date) is answered 304 with no body, before
+        the file is opened; Starlette's sent the whole file again whatever the request said,
+        though it answers the ETag and Last-Modified that a cache or a client checks with."""
+        with contextlib.suppress(OSError):  # a vanished file: answered below as ``gone``
+            self.stat_result = await anyio.to_thread.run_sync(os.stat, self.path)
+            self.set_stat_headers(self.stat_result)
+        etag, modified = self.headers.get("etag"), self.headers.get("last-modified")
+        read = scope["method"] in ("GET", "HEAD")  # not POST /v1/detect's answer
+        if read and etag and modified and not_modified(Headers(scope=scope), etag, modified):
+            unchanged = {"ETag": etag, "Last-Modified": modified}
+            return await Response(status_code=304, headers=unchanged)(scope, receive, send)
         started = False
 
         async def sending(message) -> None:

@@ -37,3 +37,33 @@ def test_a_405_allows_every_method_of_its_path(client, finished, method, path, t
     problem = assert_problem(client.request(method, url), 405, "method_not_allowed")
     assert client.request(method, url).headers["allow"] == takes
     assert f"{method} is not taken at {url}; it takes {takes}" == problem["detail"]
+
+
+def test_a_result_answers_304_to_a_client_whose_copy_is_current(client, finished):
+    """A result answered its ETag and Last-Modified, then sent the whole file again to the
+    ``If-None-Match`` / ``If-Modified-Since`` of a client or cache that holds it."""
+    url = finished["links"]["result"]
+    first = client.get(url)
+    assert first.status_code == 200 and first.content
+    etag, modified = first.headers["etag"], first.headers["last-modified"]
+    earlier = "Thu, 01 Jan 1970 00:00:00 GMT"
+    for headers in (
+        {"If-None-Match": etag},
+        {"If-None-Match": f'"other", W/{etag}'},
+        {"If-None-Match": "*"},
+        {"If-Modified-Since": modified},
+        {"If-None-Match": etag, "Range": "bytes=0-9"},
+    ):
+        for method in ("GET", "HEAD"):
+            unchanged = client.request(method, url, headers=headers)
+            assert unchanged.status_code == 304, (method, headers, unchanged.text)
+            assert unchanged.content == b"" and unchanged.headers["etag"] == etag
+            assert unchanged.headers["last-modified"] == modified
+    for headers in (
+        {"If-None-Match": '"other"'},
+        {"If-Modified-Since": earlier},
+        {"If-Modified-Since": "yesterday"},
+        {"If-None-Match": '"other"', "If-Modified-Since": modified},  # the tag decides
+    ):
+        again = client.get(url, headers=headers)
+        assert again.status_code == 200 and again.content == first.content, headers
