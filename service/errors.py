@@ -19,6 +19,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import TimeoutError as RedisTimeoutError
+from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
@@ -226,12 +227,19 @@ class RangeProblems:
     """ASGI wrapper of an app that answers with Starlette's ``FileResponse`` (a job's file, the
     dashboard's and the docs' static files): a Range it cannot serve is answered as a problem
     document, as every error is (Starlette's is text/plain: 400 with its reason, 416 with no
-    body). Every other answer passes through as it is."""
+    body). Every other answer passes through as it is.
+
+    A Range of a unit other than ``bytes`` is dropped before the app sees it: RFC 9110 (14.2)
+    says a server MUST ignore a range unit it does not understand, and answer the whole file;
+    Starlette's answered 400 ("Only support bytes range")."""
 
     def __init__(self, app) -> None:
         self.app = app
 
     async def __call__(self, scope, receive, send) -> None:
+        unit = Headers(scope=scope).get("range", "bytes=").partition("=")[0]
+        if unit.strip().lower() != "bytes":
+            scope = {**scope, "headers": [(k, v) for k, v in scope["headers"] if k != b"range"]}
         refused = None
 
         async def sending(message) -> None:

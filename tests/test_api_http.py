@@ -67,3 +67,18 @@ def test_a_result_answers_304_to_a_client_whose_copy_is_current(client, finished
     ):
         again = client.get(url, headers=headers)
         assert again.status_code == 200 and again.content == first.content, headers
+
+
+def test_a_range_of_a_unit_it_does_not_know_is_ignored(client, finished):
+    """RFC 9110: a server MUST ignore a Range of a unit it does not understand (and send the
+    whole file); ``Range: items=0-5`` was refused 400. A bytes range is served as before."""
+    url = finished["links"]["result"]
+    whole = client.get(url).content
+    for unit in ("items=0-5", "pages=1", "none"):
+        response = client.get(url, headers={"Range": unit})
+        assert response.status_code == 200 and response.content == whole, (unit, response.text)
+        assert "content-range" not in response.headers
+    part = client.get(url, headers={"Range": "Bytes=0-9"})
+    assert part.status_code == 206 and part.content == whole[:10]
+    assert part.headers["content-range"] == f"bytes 0-9/{len(whole)}"
+    assert_problem(client.get(url, headers={"Range": "bytes=abc"}), 400, "bad_request")
