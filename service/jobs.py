@@ -435,11 +435,24 @@ class JobService:
 
     @staticmethod
     def _format_from_accept(accept: str | None) -> str | None:
-        for item in (accept or "").split(","):
-            media = item.split(";")[0].strip().lower()
-            if media in ACCEPT_FORMATS:
-                return ACCEPT_FORMATS[media]
-        return None
+        """The format of the ``Accept`` media type of highest ``q`` that names one (the first
+        listed among equals); one of ``q=0`` is one the client refuses (RFC 9110, 12.5.1). The
+        first listed was taken whatever its ``q``: ``application/x-ply;q=0, application/json``
+        got the PLY."""
+        ranked = []
+        for order, item in enumerate((accept or "").split(",")):
+            media, *options = (part.strip().lower() for part in item.split(";"))
+            quality = 1.0
+            for option in options:
+                name, _, value = option.partition("=")
+                if name.strip() == "q":
+                    try:
+                        quality = float(value)
+                    except ValueError:
+                        quality = 0.0  # a weight that cannot be read accepts nothing
+            if media in ACCEPT_FORMATS and quality > 0:
+                ranked.append((-quality, order, ACCEPT_FORMATS[media]))
+        return min(ranked)[2] if ranked else None
 
     async def wait(self, job_id: str, timeout: float, caller: Caller) -> JobRecord:
         """The record once the job has finished, or as it is after ``timeout`` seconds."""

@@ -159,6 +159,11 @@ def list_jobs(
     }
 
 
+#: the headers of an answer whose format ``Accept`` may choose (a result): a cache must not give
+#: one client's PLY to another's ``Accept: application/json`` (RFC 9110, 12.5.5)
+NEGOTIATED = {"Vary": "Accept"}
+
+
 def entity_tag(body: bytes) -> str:
     """The strong ETag of a representation: a hash of its bytes (declared once)."""
     return f'"{hashlib.sha256(body).hexdigest()[:32]}"'
@@ -226,8 +231,8 @@ def get_result(
 ):
     file = jobs.result(job_id, format, accept, api_key)
     if redirect and (url := jobs.storage.presigned_url(file.key, file.filename)):
-        return RedirectResponse(url, status_code=307)
-    return download(jobs.storage, file)
+        return RedirectResponse(url, status_code=307, headers=NEGOTIATED)
+    return download(jobs.storage, file, headers=NEGOTIATED)
 
 
 @v1.get(
@@ -285,7 +290,10 @@ class _JobFileResponse(ProblemFileResponse):
         etag, modified = self.headers.get("etag"), self.headers.get("last-modified")
         read = scope["method"] in ("GET", "HEAD")  # not POST /v1/detect's answer
         if read and etag and modified and not_modified(Headers(scope=scope), etag, modified):
-            unchanged = {"ETag": etag, "Last-Modified": modified}
+            # what a 200 would carry of the headers a 304 must repeat (RFC 9110, 15.4.5)
+            unchanged = {
+                k: v for k, v in self.headers.items() if k in ("etag", "last-modified", "vary")
+            }
             return await Response(status_code=304, headers=unchanged)(scope, receive, send)
         started = False
 
@@ -363,7 +371,7 @@ async def detect_now(
     if record.state == JobState.FAILED and record.error is not None:
         raise failed_job_error(record.error.code, record.error.message)
     file = jobs.result(record.id, format, accept, api_key)
-    return download(jobs.storage, file, headers={"X-Mslnet-Job": record.id})
+    return download(jobs.storage, file, headers={"X-Mslnet-Job": record.id, **NEGOTIATED})
 
 
 @v1.get("/info", response_model=Info, summary="Formats, limits and model of this server")

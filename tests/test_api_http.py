@@ -82,3 +82,31 @@ def test_a_range_of_a_unit_it_does_not_know_is_ignored(client, finished):
     assert part.status_code == 206 and part.content == whole[:10]
     assert part.headers["content-range"] == f"bytes 0-9/{len(whole)}"
     assert_problem(client.get(url, headers={"Range": "bytes=abc"}), 400, "bad_request")
+
+
+@pytest.mark.parametrize(
+    ("accept", "format"),
+    [
+        ("application/x-ply;q=0, application/json", "json"),
+        ("application/x-ply;q=0.1, application/json;q=0.9", "json"),
+        ("application/json;q=0.5, application/x-ply", "ply"),
+        ("application/json, application/x-ply", "json"),  # equals: the first listed
+        ("application/json;q=0", "ply"),  # refused: the job's own format
+        ("image/png", "ply"),
+    ],
+)
+def test_a_result_is_chosen_by_accept_weights_and_varies_on_accept(
+    client, finished, accept, format
+):
+    """``Accept`` chose the first listed type it knew whatever its ``q``: ``x-ply;q=0`` (the
+    client refuses PLY) got the PLY. Its answer must say ``Vary: Accept`` so that no cache
+    hands one client's PLY to another that asked for JSON."""
+    response = client.get(finished["links"]["result"], headers={"Accept": accept})
+    assert response.status_code == 200, response.text
+    assert response.headers["content-disposition"].endswith(f'.sharp.{format}"'), accept
+    assert "accept" in {v.strip().lower() for v in response.headers["vary"].split(",")}
+    etag = response.headers["etag"]
+    unchanged = client.get(
+        finished["links"]["result"], headers={"Accept": accept, "If-None-Match": etag}
+    )
+    assert unchanged.status_code == 304 and "accept" in unchanged.headers["vary"].lower()
