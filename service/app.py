@@ -36,6 +36,20 @@ from worker.storage import open_storage
 
 log = logging.getLogger("mslnet.service")
 STATIC_DIR = Path(__file__).with_name("static")
+#: the response headers a page of another origin (``MSLNET_CORS_ORIGINS``) may read past the
+#: ones every browser shows (Content-Type, Content-Length, Last-Modified, ...): without
+#: Content-Disposition it cannot name a download as the server does, and without Content-Range
+#: and Accept-Ranges it cannot resume one
+EXPOSED_HEADERS = [
+    "Location",
+    "Retry-After",
+    "X-Mslnet-Job",
+    "ETag",
+    "Link",
+    "Content-Disposition",
+    "Content-Range",
+    "Accept-Ranges",
+]
 
 DESCRIPTION = """Sharp-feature detection on point clouds (MSL-Net) as a job service.
 
@@ -203,7 +217,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             allow_origins=settings.cors_origins,
             allow_methods=["*"],
             allow_headers=["*"],
-            expose_headers=["Location", "Retry-After", "X-Mslnet-Job", "ETag", "Link"],
+            expose_headers=EXPOSED_HEADERS,
         )
     app.add_middleware(RequestMetrics, metrics=metrics)
     install_docs(app)

@@ -1,12 +1,14 @@
 """HTTP semantics a demanding client relies on, over real HTTP to the session's stack (a real
 redis-server, a worker, the API under uvicorn): the ``Allow`` of a 405, conditional and partial
-downloads of a result, content negotiation by ``Accept``."""
+downloads of a result, content negotiation by ``Accept``, what a page of another origin may
+read."""
 
 from __future__ import annotations
 
+import httpx
 import pytest
 
-from tests.service_fixtures import assert_problem, cube_points, ply_bytes, wait_for_job
+from tests.service_fixtures import ApiServer, assert_problem, cube_points, ply_bytes, wait_for_job
 
 
 @pytest.fixture(scope="module")
@@ -110,3 +112,24 @@ def test_a_result_is_chosen_by_accept_weights_and_varies_on_accept(
         finished["links"]["result"], headers={"Accept": accept, "If-None-Match": etag}
     )
     assert unchanged.status_code == 304 and "accept" in unchanged.headers["vary"].lower()
+
+
+def test_a_page_of_another_origin_may_read_a_downloads_name_and_range(stack, finished):
+    """With ``MSLNET_CORS_ORIGINS``, a page of that origin could not read a result's
+    Content-Disposition (its file name) nor Content-Range / Accept-Ranges (to resume it): they
+    were not in Access-Control-Expose-Headers. A second API on the stack's broker and storage."""
+    origin = "http://dash.example"
+    api = ApiServer(stack.settings.model_copy(update={"cors_origins": [origin]}))
+    api.start()
+    try:
+        response = httpx.get(
+            api.url + finished["links"]["result"],
+            headers={**stack.client.headers, "Origin": origin, "Range": "bytes=0-9"},
+        )
+    finally:
+        api.stop()
+    assert response.status_code == 206 and response.headers["access-control-allow-origin"] == origin
+    exposed = {
+        h.strip().lower() for h in response.headers["access-control-expose-headers"].split(",")
+    }
+    assert {"content-disposition", "content-range", "accept-ranges", "etag"} <= exposed, exposed
