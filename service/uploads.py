@@ -241,6 +241,9 @@ async def receive_upload(request: Request, path: Path, limit: int) -> Upload:
             ApiCode.UNSUPPORTED_MEDIA_TYPE,
             f"Content-Encoding {encoding!r} is not taken: send the file's own bytes (a LAZ "
             "file is LAS compressed, if size matters)",
+            # the codings it takes (RFC 7694): a client that compressed the body sends it again
+            # as it is, where without this header it cannot tell the coding from the type
+            headers={"Accept-Encoding": "identity"},
         )
     content_type, options = parse_options_header(request.headers.get("content-type", ""))
     content_type = content_type.decode("latin-1").lower()

@@ -133,3 +133,18 @@ def test_a_page_of_another_origin_may_read_a_downloads_name_and_range(stack, fin
         h.strip().lower() for h in response.headers["access-control-expose-headers"].split(",")
     }
     assert {"content-disposition", "content-range", "accept-ranges", "etag"} <= exposed, exposed
+
+
+def test_a_compressed_upload_is_told_the_codings_it_may_use(client):
+    """A body with ``Content-Encoding: gzip`` is 415; RFC 7694 has the answer name the codings
+    the server takes (``Accept-Encoding``), so a client that compresses uploads knows to send
+    the file as it is: the 415 named none, the same answer as a wrong content type."""
+    import gzip
+
+    response = client.post(
+        "/v1/jobs?filename=c.ply",
+        content=gzip.compress(ply_bytes(cube_points(300))),
+        headers={"Content-Type": "application/x-ply", "Content-Encoding": "gzip"},
+    )
+    assert_problem(response, 415, "unsupported_media_type")
+    assert response.headers["accept-encoding"] == "identity"
