@@ -38,7 +38,10 @@ class ApiCode(Code):
     failed job (``worker.jobs.FailureCode``) is the reason."""
 
     ALREADY_FINISHED = "already_finished", "cancel asked for a job that has already ended"
-    BAD_MULTIPART = "bad_multipart", "a multipart body that cannot be parsed, or has two files"
+    BAD_MULTIPART = (
+        "bad_multipart",
+        "a multipart body that cannot be parsed, is cut short or has two files",
+    )
     BAD_REQUEST = "bad_request", "a bad request refused by the HTTP framework itself"
     BUSY = "busy", "the server is inspecting as many uploads as it may at once; retry shortly"
     CALLBACK_NOT_ALLOWED = "callback_not_allowed", "a callback URL the server's policy refuses"

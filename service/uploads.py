@@ -8,7 +8,9 @@ Every read is bounded in time (the app's ``MSLNET_UPLOAD_IDLE_TIMEOUT`` between 
 ``MSLNET_UPLOAD_TIMEOUT`` for the whole body): a client that stalls mid-body (slowloris) is
 answered 408 and its partial file deleted, instead of holding a connection and a file for ever.
 One that disconnects mid-body gets 400 ``upload_aborted`` (never delivered: it is for the log
-and the metrics, which would otherwise count the client's hang-up as the server's 500).
+and the metrics, which would otherwise count the client's hang-up as the server's 500). A
+multipart body that ends before its closing boundary is 400 ``bad_multipart``: the parser
+takes one that just stops, and a text cloud cut there read as a smaller cloud, as if whole.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from fastapi import Request
-from python_multipart.multipart import MultipartParser, parse_options_header
+from python_multipart.multipart import MultipartParser, MultipartState, parse_options_header
 from starlette.requests import ClientDisconnect
 
 from mslcore import io
@@ -301,6 +303,12 @@ async def _receive_multipart(
         async for chunk in _chunks(request, timeouts):
             parser.write(chunk)
         parser.finalize()
+        if parser.state != MultipartState.END:  # the parser takes a body that just stops
+            raise ApiError(
+                ApiCode.BAD_MULTIPART,
+                f"the multipart body ends before its closing boundary "
+                f"(--{boundary.decode('latin-1')}--): it was cut short; resend it whole",
+            )
     except (ApiError, _TooLarge):
         raise
     except Exception as exc:  # the parser's own errors: a malformed body, a boundary it refuses

@@ -148,3 +148,26 @@ def test_a_compressed_upload_is_told_the_codings_it_may_use(client):
     )
     assert_problem(response, 415, "unsupported_media_type")
     assert response.headers["accept-encoding"] == "identity"
+
+
+def test_a_multipart_body_cut_before_its_closing_boundary_is_refused(client, stack):
+    """A multipart body that stops before ``--boundary--`` (a client or proxy that cut it,
+    with a Content-Length of what it did send) was taken as whole: an XYZ cloud cut in half
+    made a job of half its points. Now 400 ``bad_multipart``, no job, no file left."""
+    rows = "\n".join(" ".join(f"{v:.6f}" for v in p) for p in cube_points(400)) + "\n"
+    head = b'--XyZ\r\nContent-Disposition: form-data; name="file"; filename="scan.xyz"\r\n\r\n'
+    cut = rows.encode()[: len(rows) // 2]
+    cut = head + cut[: cut.rindex(b"\n") + 1]
+    listed = client.get("/v1/jobs").json()["total"]
+    response = client.post(
+        "/v1/jobs", content=cut, headers={"Content-Type": "multipart/form-data; boundary=XyZ"}
+    )
+    problem = assert_problem(response, 400, "bad_multipart")
+    assert "closing boundary (--XyZ--)" in problem["detail"]
+    assert client.get("/v1/jobs").json()["total"] == listed
+    assert not list((stack.storage_root / "uploads").iterdir())
+    whole = head + rows.encode() + b"\r\n--XyZ--"  # the CRLF after the close is optional
+    response = client.post(
+        "/v1/jobs", content=whole, headers={"Content-Type": "multipart/form-data; boundary=XyZ"}
+    )
+    assert response.status_code == 202 and response.json()["n_points"] == 400, response.text
