@@ -252,8 +252,13 @@ def download(storage: Storage, file: JobFile, headers: dict | None = None):
     """A job's file as the answer: a local file, or the object store's bytes streamed through.
 
     A file deleted after the route's checks found it (a DELETE, the expiry sweep) is answered
-    as the gone job it now is (``JobFile.gone``, 410), not with a 500.
+    as the gone job it now is (``JobFile.gone``, 410), not with a 500. A stream says its
+    ``Content-Length`` (a HEAD too), where it was sent chunked, of no size: a client could
+    neither show how much was left nor tell a download cut short by the store from a whole one.
     """
+    length = storage.size(file.key)
+    if length is None:
+        raise file.gone()
     try:
         source = storage.download(file.key)
     except BlobNotFound:
@@ -265,7 +270,9 @@ def download(storage: Storage, file: JobFile, headers: dict | None = None):
         )
     disposition = {"Content-Disposition": f"attachment; filename*=utf-8''{quote(filename)}"}
     return StreamingResponse(
-        source, media_type=media_type, headers={**disposition, **(headers or {})}
+        source,
+        media_type=media_type,
+        headers={**disposition, "Content-Length": str(length), **(headers or {})},
     )
 
 

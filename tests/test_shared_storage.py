@@ -143,6 +143,22 @@ def test_a_tiled_job_that_ended_leaves_no_local_copy_on_either_worker(shared):
     assert all(w.process.poll() is None for w in workers)
 
 
+def test_a_result_streamed_from_the_store_says_its_length(shared):
+    """A result streamed through the API from the store was sent chunked with no
+    Content-Length, its HEAD too: a client could neither see its size nor tell a download the
+    store cut short from a whole one. Now the store's size, on GET and HEAD alike."""
+    _, _, client, _, _ = shared
+    job = wait_for_job(client, submit(client, generated_part(3_000, seed=2)), timeout=120)
+    assert job["state"] == "succeeded", job
+    for fmt in ("ply", "json"):
+        url = f"/v1/jobs/{job['id']}/result?format={fmt}"
+        got, head = client.get(url), client.head(url)
+        assert got.status_code == head.status_code == 200
+        assert "chunked" not in got.headers.get("transfer-encoding", "")
+        assert int(got.headers["content-length"]) == len(got.content) > 0, fmt
+        assert head.headers["content-length"] == got.headers["content-length"] and not head.content
+
+
 def test_a_worker_beats_again_once_redis_is_back(shared):
     """Redis holds the heartbeats here: an outage must not stop them for good (``/readyz``
     would then say no worker is ready, whatever the workers do). Last in the module: Redis

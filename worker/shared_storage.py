@@ -522,6 +522,10 @@ class SharedStorage(Storage):
     def has(self, key: str) -> bool:
         return self.blobs.size(key) is not None
 
+    def size(self, key: str) -> int | None:
+        """The bytes of the file ``key`` in the store, or None when it is not there."""
+        return self.blobs.size(key)
+
     def download(self, key: str) -> Iterator[bytes]:
         """What the API sends for a file: its bytes, streamed from the store."""
         return self.blobs.iter_bytes(key)

@@ -56,7 +56,8 @@ class Storage:
     cancel flags, idempotency keys (``create_for_key``), worker heartbeats, and an
     ``index`` (``worker.index.JobIndex``'s questions). Files: every file of a job has a key,
     ``jobs/<id>/<name>``; a process writes it at ``local(key)`` then ``share``s it, and reads
-    ``fetch(key)``, a local path (mslcore reads and writes paths); ``drop_local`` forgets a
+    ``fetch(key)``, a local path (mslcore reads and writes paths), or ``size(key)`` and
+    ``download(key)`` (what the API sends); ``drop_local`` forgets a
     job's local copies, ``drop_ended_copies`` those of every job that has ended.
     """
 
@@ -157,6 +158,13 @@ class LocalStorage(Storage):
 
     def has(self, key: str) -> bool:
         return self.local(key).is_file()
+
+    def size(self, key: str) -> int | None:
+        """The bytes of the file ``key``, or None when it is not there."""
+        try:
+            return self.local(key).stat().st_size
+        except FileNotFoundError:
+            return None
 
     def download(self, key: str) -> Path:
         """What the API sends for a file: the local file here."""
