@@ -9,7 +9,7 @@ import os
 from email.utils import parsedate_to_datetime
 from pathlib import Path
 from typing import Annotated, Literal
-from urllib.parse import quote, urlencode
+from urllib.parse import urlencode
 
 import anyio
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
@@ -45,7 +45,7 @@ from service.errors import (
 )
 from service.jobs import JobFile, query_values
 from service.schemas import Health, Info, Job, JobList, JobParametersIn, Problem, Readiness
-from worker.blobs import BlobNotFound
+from worker.blobs import BlobNotFound, content_disposition
 from worker.jobs import OutputFormat, public_record
 from worker.states import JobState
 from worker.storage import Storage
@@ -263,16 +263,14 @@ def download(storage: Storage, file: JobFile, headers: dict | None = None):
         source = storage.download(file.key)
     except BlobNotFound:
         raise file.gone() from None
-    media_type, filename = file.media_type, file.filename
+    # the name as ASCII ``filename`` and UTF-8 ``filename*`` (RFC 6266, 4.3), as a presigned URL
+    # names it: Starlette's named a file of a non-ASCII name, and a store's stream every file,
+    # by ``filename*`` alone, which ``curl -OJ`` does not read (it saved ``result``)
+    headers = {"Content-Disposition": content_disposition(file.filename), **(headers or {})}
     if isinstance(source, Path):
-        return _JobFileResponse(
-            source, file.gone(), media_type=media_type, filename=filename, headers=headers
-        )
-    disposition = {"Content-Disposition": f"attachment; filename*=utf-8''{quote(filename)}"}
+        return _JobFileResponse(source, file.gone(), media_type=file.media_type, headers=headers)
     return StreamingResponse(
-        source,
-        media_type=media_type,
-        headers={**disposition, "Content-Length": str(length), **(headers or {})},
+        source, media_type=file.media_type, headers={**headers, "Content-Length": str(length)}
     )
 
 

@@ -5,6 +5,9 @@ read."""
 
 from __future__ import annotations
 
+import re
+from urllib.parse import unquote
+
 import httpx
 import pytest
 
@@ -105,7 +108,7 @@ def test_a_result_is_chosen_by_accept_weights_and_varies_on_accept(
     hands one client's PLY to another that asked for JSON."""
     response = client.get(finished["links"]["result"], headers={"Accept": accept})
     assert response.status_code == 200, response.text
-    assert response.headers["content-disposition"].endswith(f'.sharp.{format}"'), accept
+    assert f'.sharp.{format}"' in response.headers["content-disposition"], accept
     assert "accept" in {v.strip().lower() for v in response.headers["vary"].split(",")}
     etag = response.headers["etag"]
     unchanged = client.get(
@@ -171,3 +174,21 @@ def test_a_multipart_body_cut_before_its_closing_boundary_is_refused(client, sta
         "/v1/jobs", content=whole, headers={"Content-Type": "multipart/form-data; boundary=XyZ"}
     )
     assert response.status_code == 202 and response.json()["n_points"] == 400, response.text
+
+
+def test_a_download_is_named_for_clients_that_read_filename_alone(client):
+    """A result of a non-ASCII name was named by ``filename*`` alone (a store's stream named
+    every result so), which ``curl -OJ`` does not read: it saved the file as ``result``. Now
+    an ASCII ``filename`` too, before the UTF-8 ``filename*`` (RFC 6266, 4.3)."""
+    response = client.post(
+        "/v1/jobs",
+        files={"file": ("c.ply", ply_bytes(cube_points(1500, seed=4)))},
+        data={"name": "Wälzlager Ø12"},
+    )
+    job = wait_for_job(client, response.json()["id"])
+    assert job["state"] == "succeeded", job
+    disposition = client.head(job["links"]["result"]).headers["content-disposition"]
+    plain = re.search(r'(?<![*\w])filename="([^"]*)"', disposition)
+    utf8 = re.search(r"filename\*=UTF-8''(\S+)", disposition, re.IGNORECASE)
+    assert plain and plain.group(1) == "W_lzlager _12.sharp.ply", disposition
+    assert utf8 and unquote(utf8.group(1)) == "Wälzlager Ø12.sharp.ply", disposition

@@ -691,13 +691,16 @@ async function download(format, what = 'result', button = null) {
     }
     if (button) { button.disabled = true; button.textContent = `${label} …`; }
     const response = await api(path);
+    // the UTF-8 filename* where given, else the ASCII filename (its fallback, RFC 6266)
     const disposition = response.headers.get('content-disposition') || '';
-    const match = /filename\*?=(?:UTF-8'')?"?([^";]+)"?/i.exec(disposition);
+    const utf8 = /filename\*=UTF-8''([^;\s]+)/i.exec(disposition);
+    const plain = /filename="?([^";]+)"?/i.exec(disposition);
+    const name = utf8 ? decodeURIComponent(utf8[1]) : plain?.[1];
     const bytes = await bodyOf(response, (loaded, total) => {
       if (button) button.textContent = `${label} ${Math.floor(100 * loaded / total)}% of ${mib(total)}`;
     });
     const href = URL.createObjectURL(new Blob([bytes]));
-    save(href, match ? decodeURIComponent(match[1]) : `${id}.${what === 'curves' ? 'curves' : 'sharp'}.${format}`);
+    save(href, name || `${id}.${what === 'curves' ? 'curves' : 'sharp'}.${format}`);
     setTimeout(() => URL.revokeObjectURL(href), 60_000);
   } catch (error) {
     if (!handleAuth(error)) notify(`Cannot download ${format.toUpperCase()}: ${error.message}`);
