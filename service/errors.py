@@ -292,11 +292,17 @@ def allowed_methods(request: Request) -> list[str]:
     target resource's methods). Starlette's names the methods of the first route of that path
     alone, so ``/v1/jobs`` answered ``Allow: POST`` (it takes GET too) and a job's path
     ``Allow: GET`` (it takes DELETE): a client reading it never found the others. HEAD goes
-    with GET (the app answers HEAD as GET, ``service.app.HeadAsGet``)."""
+    with GET (the app answers HEAD as GET, ``service.app.HeadAsGet``). A mounted app (the
+    static files: Starlette's ``StaticFiles``, whose 405 names none) takes GET."""
+    # matched as the app's router matched it: inside a mount, ``root_path`` is the mount's
+    top = {
+        **request.scope,
+        "root_path": request.scope.get("app_root_path", request.scope.get("root_path", "")),
+    }
     methods: set[str] = set()
     for route in _routes(request.app.router.routes):
-        if getattr(route, "methods", None) and route.matches(request.scope)[0] is not Match.NONE:
-            methods |= route.methods
+        if route.matches(top)[0] is not Match.NONE:
+            methods |= getattr(route, "methods", None) or {"GET"}
     if "GET" in methods:
         methods.add("HEAD")
     return sorted(methods)

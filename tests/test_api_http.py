@@ -33,11 +33,13 @@ def finished(stack) -> dict:
         ("PATCH", "/v1/jobs/{id}", "DELETE, GET, HEAD"),
         ("DELETE", "/v1/jobs/{id}/result", "GET, HEAD"),
         ("GET", "/v1/jobs/{id}/cancel", "POST"),
+        ("POST", "/static/app.js", "GET, HEAD"),  # StaticFiles' 405 named no method
     ],
 )
 def test_a_405_allows_every_method_of_its_path(client, finished, method, path, takes):
     """``Allow`` named the methods of the path's first route alone: ``PUT /v1/jobs`` answered
-    ``Allow: POST`` (it lists jobs with GET too), a job's path ``Allow: GET`` (DELETE too)."""
+    ``Allow: POST`` (it lists jobs with GET too), a job's path ``Allow: GET`` (DELETE too),
+    the dashboard's files no ``Allow`` at all."""
     url = path.format(id=finished["id"])
     problem = assert_problem(client.request(method, url), 405, "method_not_allowed")
     assert client.request(method, url).headers["allow"] == takes
