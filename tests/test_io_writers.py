@@ -122,6 +122,30 @@ def test_viewer_fields(tmp_path, viewer, extra):
         io.write_detection(tmp_path / "p.ply", cloud, detection, viewer="blender")
 
 
+def test_a_viewers_field_of_the_input_is_kept_unless_that_viewer_is_asked_for(tmp_path):
+    """MeshLab saves its own per-vertex ``quality`` (a curvature, a distance) and CloudCompare its
+    ``scalar_*`` fields: the output keeps them, and replaces one only with that viewer's copy of
+    ``sharpness`` (both were dropped from every output before)."""
+    points = box_points().astype(np.float32)
+    quality = np.linspace(0.0, 5.0, N, dtype=np.float32)
+    scalar = np.linspace(-1.0, 1.0, N, dtype=np.float32)
+    fields = xyz_fields(points) | {"quality": quality, "scalar_sharpness": scalar}
+    write_ply_file(tmp_path / "meshlab.ply", fields)
+    cloud = io.read_cloud(tmp_path / "meshlab.ply")
+    detection = make_detection(cloud.points)
+
+    io.write_detection(tmp_path / "plain.ply", cloud, detection)
+    io.write_detection(tmp_path / "meshlab_out.ply", cloud, detection, viewer="meshlab")
+
+    plain = read_vertex(tmp_path / "plain.ply")
+    np.testing.assert_array_equal(plain["quality"], quality)
+    np.testing.assert_array_equal(plain["scalar_sharpness"], scalar)
+    shown = read_vertex(tmp_path / "meshlab_out.ply")
+    assert shown.dtype.names.count("quality") == 1 and shown.dtype.names[-1] == "quality"
+    np.testing.assert_array_equal(shown["quality"], detection.sharpness)
+    np.testing.assert_array_equal(shown["scalar_sharpness"], scalar)
+
+
 def test_ply_vertex_array_maps_dtypes_ply_cannot_hold():
     points = box_points()
     cloud = io.PointCloud(

@@ -27,9 +27,11 @@ __all__ = ["VIEWERS", "ply_vertex_array"]
 _VIEWER_FIELDS = {"cloudcompare": "scalar_sharpness", "meshlab": "quality"}
 VIEWERS = tuple(_VIEWER_FIELDS)
 
-# names the PLY writer sets itself; input properties of these names are replaced, not repeated.
+# names the PLY writer always sets itself; input properties of these names are replaced, not
+# repeated. A viewer's field is replaced only when that viewer's copy is written: MeshLab writes
+# its own per-vertex ``quality`` (a curvature, a distance) and CloudCompare its ``scalar_*``
+# fields, which the input keeps otherwise.
 _WRITTEN_NAMES = {"x", "y", "z", *_NORMAL_NAMES, "sharp", "sharpness", "outlier"}
-_WRITTEN_NAMES |= set(_VIEWER_FIELDS.values())
 
 _PLY_TYPES = {
     "i1": "char",
@@ -103,8 +105,9 @@ def ply_vertex_array(
     columns: list[tuple[str, np.ndarray]] = [
         (axis, points[:, i].astype(xyz_dtype)) for i, axis in enumerate("xyz")
     ]
+    written = _WRITTEN_NAMES | ({_VIEWER_FIELDS[viewer]} if viewer in _VIEWER_FIELDS else set())
     for name, values in cloud.properties.items():
-        if name not in _WRITTEN_NAMES and np.ndim(values) == 1:
+        if name not in written and np.ndim(values) == 1:
             columns.append((name, _ply_values(np.asarray(values)[rows])))
     normals = np.asarray(detection.normals[rows], dtype=np.float32)
     columns += [(axis, normals[:, i]) for i, axis in enumerate(_NORMAL_NAMES)]
