@@ -301,6 +301,44 @@ def test_write_las_keeps_the_input_record(tmp_path, point_format, version, sharp
     assert list(extra) == ["sharpness", "outlier"]
 
 
+@pytest.mark.parametrize(
+    "own",
+    [
+        laspy.ExtraBytesParams(name="sharpness", type=np.uint8),  # another tool's 0-255 score
+        laspy.ExtraBytesParams(
+            name="sharpness", type=np.int32, scales=np.array([0.01]), offsets=np.array([0.0])
+        ),
+        laspy.ExtraBytesParams(name="outlier", type=np.float64),
+    ],
+    ids=["uint8", "scaled", "outlier_float64"],
+)
+def test_an_input_dimension_of_our_name_but_another_type_is_replaced(tmp_path, own):
+    """A LAS whose own extra bytes are called ``sharpness`` (or ``outlier``) in a type that does
+    not hold ours gets ours in their place: every probability was cast into the uint8 one
+    (all 0) or the scaled one (to 0.01)."""
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales, header.offsets = [0.001] * 3, [5.0e5, 4.0e6, 0.0]
+    header.add_extra_dims([own, laspy.ExtraBytesParams(name="height", type=np.float64)])
+    las = laspy.LasData(header, laspy.ScaleAwarePointRecord.zeros(N, header=header))
+    las.x, las.y, las.z = geo_points().T
+    las[own.name] = np.arange(N) % 2
+    las.height = np.linspace(0.0, 9.0, N)
+    las.write(str(tmp_path / "in.las"))
+    cloud = io.read_cloud(tmp_path / "in.las")
+    detection = make_detection(cloud.points)
+    detection.outliers = np.isin(np.arange(N), [5, 17])
+
+    io.write_detection(tmp_path / "out.las", cloud, detection)
+
+    out = laspy.read(str(tmp_path / "out.las"))
+    kinds = {d.name: d.dtype for d in out.point_format.extra_dimensions}
+    assert kinds == {"height": np.float64, "sharpness": np.float32, "outlier": np.uint8}
+    np.testing.assert_array_equal(out.sharpness, detection.sharpness)
+    np.testing.assert_array_equal(np.flatnonzero(out.outlier), [5, 17])
+    np.testing.assert_array_equal(out.height, las.height)
+    np.testing.assert_array_equal(out.X, las.X)
+
+
 @pytest.mark.parametrize("suffix", ["las", "laz"])
 def test_las_is_read_and_written_chunk_by_chunk_as_one_piece(tmp_path, monkeypatch, suffix):
     """Chunks of 64 records: 2,000 points read and written back in 32 pieces give the same

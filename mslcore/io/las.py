@@ -306,6 +306,42 @@ def _backend(compressed: bool):
     return laspy.LazBackend.Lazrs if compressed else None
 
 
+#: the extra-bytes dimensions the LAS writer adds: name -> (type, description)
+_LAS_OUTPUTS = {
+    "sharpness": (np.float32, "MSL-Net sharpness"),
+    "outlier": (np.uint8, "MSL-Net stray point"),
+}
+
+
+def _labeled_header(header):
+    """A copy of an input's header with the extra-bytes dimensions of ``_LAS_OUTPUTS``.
+
+    An input's own dimension of one of these names is reused where it holds our values as they
+    are (a file mslnet wrote: the same type, one element, no scale or offset), else replaced: a
+    ``sharpness`` of another tool stored as uint8, or scaled, would turn every probability in
+    [0, 1) into 0.
+    """
+    import laspy
+
+    header = copy.deepcopy(header)
+    present = {dimension.name: dimension for dimension in header.point_format.extra_dimensions}
+    add = []
+    for name, (kind, description) in _LAS_OUTPUTS.items():
+        own = present.get(name)
+        if own is not None:
+            if (
+                own.num_elements == 1
+                and own.scales is None
+                and own.offsets is None
+                and np.dtype(own.dtype) == np.dtype(kind)
+            ):
+                continue
+            header.remove_extra_dim(name)
+        add.append(laspy.ExtraBytesParams(name=name, type=kind, description=description))
+    header.add_extra_dims(add)
+    return header
+
+
 def write_labeled_las(
     stream, source: LasSource, detection: Detection, sharp_class: int | None, *, compress: bool
 ) -> None:
@@ -324,13 +360,7 @@ def write_labeled_las(
             ErrorCode.BAD_OPTION,
         )
     path = _unchanged(source)
-    header = copy.deepcopy(source.header)
-    present = set(header.point_format.dimension_names)
-    extra = [
-        laspy.ExtraBytesParams(name="sharpness", type=np.float32, description="MSL-Net sharpness"),
-        laspy.ExtraBytesParams(name="outlier", type=np.uint8, description="MSL-Net stray point"),
-    ]
-    header.add_extra_dims([params for params in extra if params.name not in present])
+    header = _labeled_header(source.header)
     sharpness = np.asarray(detection.sharpness, dtype=np.float32)
     outlier = detection.outlier_flags()
     labels = np.asarray(detection.labels, dtype=bool)
@@ -352,8 +382,9 @@ def write_labeled_las(
             if rows.stop > len(labels):
                 break
             out = laspy.ScaleAwarePointRecord.zeros(len(chunk), header=header)
-            for field in chunk.array.dtype.names:  # the raw records, bit fields packed
-                out.array[field] = chunk.array[field]
+            for field in out.array.dtype.names:  # the raw records, bit fields packed
+                if field in chunk.array.dtype.names:
+                    out.array[field] = chunk.array[field]
             out["sharpness"] = sharpness[rows]
             out["outlier"] = outlier[rows]
             classification = np.asarray(chunk.classification).copy()
