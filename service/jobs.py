@@ -391,9 +391,11 @@ class JobService:
             )
         fmt = self.answer_format(fmt, accept) or record.parameters.output_format
         if fmt not in record.results:
+            # las/laz are written only when asked for: a LAS upload's job writes ply, json, npz
+            hint = f" (submit with output_format={fmt} for one)" if fmt in io.LAS_FORMATS else ""
             raise ApiError(
                 ApiCode.FORMAT_UNAVAILABLE,
-                f"no {fmt} result for job {job_id}; available: {', '.join(record.results)}",
+                f"no {fmt} result for job {job_id}; available: {', '.join(record.results)}{hint}",
             )
         stem = Path(record.name or record.input_filename or job_id).stem or job_id
         key = self.storage.result_key(job_id, fmt)

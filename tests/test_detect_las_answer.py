@@ -66,3 +66,28 @@ def test_a_las_answer_of_another_format_is_refused_before_the_job(service, fmt):
     assert response.status_code == 422, response.text
     assert response.json()["code"] == "unsupported_output"
     assert client.get("/v1/jobs").json()["total"] == 0
+
+
+def test_a_las_job_gives_a_las_result_when_asked_and_says_how_when_not(service, las, tmp_path):
+    """README's job flow: ``-F output_format=las`` gives ``result?format=las``, every record of the
+    upload in order; a job submitted without it answers 404 saying which parameter writes one
+    (it said only "available: json, npz, ply")."""
+    client, settings, storage = service
+    plain = client.post("/v1/jobs", files={"file": ("scan.las", las)}).json()
+    asked = client.post(
+        "/v1/jobs", files={"file": ("scan.las", las)}, data={"output_format": "las"}
+    ).json()
+    for job in (plain, asked):
+        JobRunner(settings, storage).run(job["id"], me="here:1")
+
+    missing = client.get(f"/v1/jobs/{plain['id']}/result", params={"format": "las"})
+    assert missing.status_code == 404 and missing.json()["code"] == "format_unavailable"
+    assert "output_format=las" in missing.json()["detail"]
+    result = client.get(f"/v1/jobs/{asked['id']}/result", params={"format": "las"})
+    assert result.status_code == 200, result.text
+    assert 'filename="scan.sharp.las"' in result.headers["content-disposition"]
+    (tmp_path / "in.las").write_bytes(las)
+    (tmp_path / "out.las").write_bytes(result.content)
+    source, out = laspy.read(tmp_path / "in.las"), laspy.read(tmp_path / "out.las")
+    for name in ("X", "Y", "Z", "intensity"):
+        assert (out[name] == source[name]).all()
