@@ -339,6 +339,43 @@ def test_an_input_dimension_of_our_name_but_another_type_is_replaced(tmp_path, o
     np.testing.assert_array_equal(out.X, las.X)
 
 
+@pytest.mark.parametrize(("given", "suffix"), [("las", "las"), ("laz", "laz"), ("laz", "las")])
+def test_the_coordinate_system_goes_with_the_records_in_vlrs_and_evlrs(tmp_path, given, suffix):
+    """A LAS 1.4 with its CRS as an EVLR (WKT) and a GeoTIFF-keys VLR keeps both in the labeled
+    file: the EVLR was dropped (laspy's chunked writer writes none unless told), so GIS tools
+    saw no coordinate system."""
+    from laspy.vlrs.known import GeoKeyDirectoryVlr, GeoKeyEntryStruct, WktCoordinateSystemVlr
+    from laspy.vlrs.vlrlist import VLRList
+
+    wkt = 'PROJCS["WGS 84 / UTM zone 33N",GEOGCS["WGS 84"],UNIT["metre",1]]'
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales, header.offsets = [0.001] * 3, [5.0e5, 4.0e6, 0.0]
+    header.global_encoding.wkt = True
+    keys = GeoKeyDirectoryVlr()
+    key = GeoKeyEntryStruct()
+    key.id, key.tiff_tag_location, key.count, key.value_offset = 3072, 0, 1, 32633
+    keys.geo_keys_header.number_of_keys, keys.geo_keys = 1, [key]
+    header.vlrs.append(keys)
+    header.evlrs = VLRList([WktCoordinateSystemVlr(wkt)])
+    las = laspy.LasData(header, laspy.ScaleAwarePointRecord.zeros(N, header=header))
+    las.x, las.y, las.z = geo_points().T
+    las.write(str(tmp_path / f"in.{given}"), do_compress=given == "laz")
+    cloud = io.read_cloud(tmp_path / f"in.{given}")
+    detection = make_detection(cloud.points)
+
+    io.write_detection(tmp_path / f"out.{suffix}", cloud, detection)
+
+    out = laspy.read(str(tmp_path / f"out.{suffix}"))
+    assert [type(vlr) for vlr in out.header.evlrs] == [WktCoordinateSystemVlr]
+    assert out.header.evlrs[0].string == wkt
+    geo = out.header.vlrs.get("GeoKeyDirectoryVlr")[0]
+    assert [k.value_offset for k in geo.geo_keys] == [32633]
+    assert out.header.global_encoding.wkt
+    np.testing.assert_array_equal(out.X, las.X)
+    np.testing.assert_array_equal(out.sharpness, detection.sharpness)
+    assert io.read_cloud(tmp_path / f"out.{suffix}").n_points == N  # our reader takes it too
+
+
 @pytest.mark.parametrize("suffix", ["las", "laz"])
 def test_las_is_read_and_written_chunk_by_chunk_as_one_piece(tmp_path, monkeypatch, suffix):
     """Chunks of 64 records: 2,000 points read and written back in 32 pieces give the same

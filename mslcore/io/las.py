@@ -347,7 +347,8 @@ def write_labeled_las(
 ) -> None:
     """Write the records of ``source`` to ``stream`` with ``sharpness`` and ``outlier`` (extra
     bytes), sharp points classified ``sharp_class`` and outliers ``LAS_NOISE_CLASS``, chunk by
-    chunk as they are read again from the source file."""
+    chunk as they are read again from the source file; its header, VLRs and (LAS 1.4) EVLRs
+    kept, so its coordinate system (a WKT or GeoTIFF-keys record) goes with it."""
     import laspy
 
     legacy = source.header.point_format.id < 6
@@ -393,6 +394,8 @@ def write_labeled_las(
             out.classification = classification
             writer.write_points(out)
             done = rows.stop
+        if header.evlrs and header.version.minor >= 4:  # a CRS, waveforms: after the points
+            writer.write_evlrs(header.evlrs)  # laspy's chunked writer leaves them out otherwise
     if done != len(labels):
         raise InputError(
             f"{path.name!r} changed after it was read ({done} of {len(labels)} points); run "
