@@ -377,6 +377,34 @@ def test_the_coordinate_system_goes_with_the_records_in_vlrs_and_evlrs(tmp_path,
 
 
 @pytest.mark.parametrize("suffix", ["las", "laz"])
+@pytest.mark.parametrize("point_format", [1, 3, 6])
+def test_a_las_1_4_of_formats_0_to_5_gives_its_legacy_point_counts(tmp_path, point_format, suffix):
+    """LAS 1.4 R15 asks a file of point format 0-5 to give its point count and its counts by
+    return in the 32-bit fields LAS 1.2 readers read too: they held 0 (laspy writes none), so
+    those readers saw an empty file. Formats 6-10 keep 0 there, as the standard asks."""
+    import struct
+
+    write_las_file(tmp_path / "in.las", geo_points(), point_format=point_format, version="1.4")
+    source = laspy.read(str(tmp_path / "in.las"))
+    source.return_number = 1 + np.arange(N) % 3
+    source.number_of_returns = np.full(N, 3)
+    source.write(str(tmp_path / "in.las"))
+    cloud = io.read_cloud(tmp_path / "in.las")
+
+    io.write_detection(tmp_path / f"out.{suffix}", cloud, make_detection(cloud.points))
+
+    head = (tmp_path / f"out.{suffix}").read_bytes()[:375]
+    legacy = struct.unpack_from("<I5I", head, 107)
+    wide = struct.unpack_from("<Q15Q", head, 247)
+    by_return = [len(range(r, N, 3)) for r in range(3)]
+    assert wide[:4] == (N, *by_return)
+    assert legacy == ((N, *by_return, 0, 0) if point_format < 6 else (0,) * 6)
+    out = laspy.read(str(tmp_path / f"out.{suffix}"))
+    np.testing.assert_array_equal(out.X, source.X)
+    assert io.read_cloud(tmp_path / f"out.{suffix}").n_points == N
+
+
+@pytest.mark.parametrize("suffix", ["las", "laz"])
 def test_las_is_read_and_written_chunk_by_chunk_as_one_piece(tmp_path, monkeypatch, suffix):
     """Chunks of 64 records: 2,000 points read and written back in 32 pieces give the same
     coordinates, dimensions and labels as one piece would, and the cloud holds no records."""

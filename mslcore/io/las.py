@@ -15,6 +15,7 @@ lazrs sees it (a corrupt one aborts the process there).
 from __future__ import annotations
 
 import copy
+import struct
 from collections.abc import Mapping
 from pathlib import Path
 from typing import NamedTuple
@@ -366,7 +367,7 @@ def write_labeled_las(
     outlier = detection.outlier_flags()
     labels = np.asarray(detection.labels, dtype=bool)
     compressed = _is_laz(path)
-    done = 0
+    done, start = 0, stream.tell()
     with (
         laspy.open(str(path), laz_backend=_backend(compressed)) as reader,
         laspy.open(
@@ -402,3 +403,26 @@ def write_labeled_las(
             "the detection again",
             ErrorCode.UNREADABLE,
         )
+    _write_legacy_counts(stream, start, writer.header)
+
+
+#: where a LAS header holds the legacy point count (uint32), then the legacy counts by return
+_LEGACY_COUNTS = struct.Struct("<I5I")
+_LEGACY_COUNTS_AT = 107
+
+
+def _write_legacy_counts(stream, start: int, header) -> None:
+    """Fill the legacy point counts of a LAS 1.4 file of point format 0-5 written at ``start``.
+
+    LAS 1.4 R15 (2.2, "Legacy Number of Point Records") asks such a file, of fewer than 2^32
+    points, to give its count and its first five returns' counts in the 32-bit fields of LAS
+    1.0-1.3 too, which readers of those versions read; laspy writes 0 there for every 1.4 file,
+    so they saw an empty file. Formats 6-10 keep 0, as the standard asks.
+    """
+    counts = [int(header.point_count), *(int(c) for c in header.number_of_points_by_return[:5])]
+    if header.version.minor < 4 or header.point_format.id >= 6 or max(counts) > 0xFFFFFFFF:
+        return
+    end = stream.tell()
+    stream.seek(start + _LEGACY_COUNTS_AT)
+    stream.write(_LEGACY_COUNTS.pack(*counts))
+    stream.seek(end)
