@@ -146,6 +146,40 @@ def test_a_viewers_field_of_the_input_is_kept_unless_that_viewer_is_asked_for(tm
     np.testing.assert_array_equal(shown["scalar_sharpness"], scalar)
 
 
+def test_a_las_dimension_named_with_blanks_is_one_word_in_the_ply(tmp_path):
+    """LAS extra bytes may be named with blanks ("Pulse width"); the PLY of such a scan wrote
+    ``property float Pulse width``, a header no PLY reader parses. Each becomes one word, and
+    one whose word is taken gets a suffix."""
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales, header.offsets = [0.001] * 3, [5.0e5, 4.0e6, 0.0]
+    header.add_extra_dims(
+        [
+            laspy.ExtraBytesParams(name="Pulse width", type=np.float32),
+            laspy.ExtraBytesParams(name="Pulse_width", type=np.uint16),
+            laspy.ExtraBytesParams(name=" outlier", type=np.uint8),
+        ]
+    )
+    las = laspy.LasData(header, laspy.ScaleAwarePointRecord.zeros(N, header=header))
+    las.x, las.y, las.z = geo_points().T
+    las["Pulse width"] = np.linspace(1.0, 4.0, N)
+    las["Pulse_width"] = np.arange(N)
+    las[" outlier"] = np.arange(N) % 2
+    las.write(str(tmp_path / "in.las"))
+    cloud = io.read_cloud(tmp_path / "in.las")
+    detection = make_detection(cloud.points)
+
+    io.write_detection(tmp_path / "out.ply", cloud, detection)
+
+    vertex = read_vertex(tmp_path / "out.ply")
+    names = vertex.dtype.names
+    assert {"Pulse_width", "Pulse_width_2", "outlier_2"} <= set(names)
+    assert names[-3:] == ("sharp", "sharpness", "outlier")
+    np.testing.assert_array_equal(vertex["Pulse_width"], las["Pulse width"])
+    np.testing.assert_array_equal(vertex["Pulse_width_2"], las["Pulse_width"])
+    np.testing.assert_array_equal(vertex["outlier_2"], las[" outlier"])
+    np.testing.assert_array_equal(vertex["outlier"], detection.outlier_flags())
+
+
 def test_ply_vertex_array_maps_dtypes_ply_cannot_hold():
     points = box_points()
     cloud = io.PointCloud(

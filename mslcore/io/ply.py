@@ -9,6 +9,7 @@ once, so the writer builds and writes the records ``_WRITE_CHUNK`` points at a t
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import IO
 
@@ -106,9 +107,10 @@ def ply_vertex_array(
         (axis, points[:, i].astype(xyz_dtype)) for i, axis in enumerate("xyz")
     ]
     written = _WRITTEN_NAMES | ({_VIEWER_FIELDS[viewer]} if viewer in _VIEWER_FIELDS else set())
+    taken = set(written)
     for name, values in cloud.properties.items():
         if name not in written and np.ndim(values) == 1:
-            columns.append((name, _ply_values(np.asarray(values)[rows])))
+            columns.append((_ply_name(name, taken), _ply_values(np.asarray(values)[rows])))
     normals = np.asarray(detection.normals[rows], dtype=np.float32)
     columns += [(axis, normals[:, i]) for i, axis in enumerate(_NORMAL_NAMES)]
     sharpness = np.asarray(detection.sharpness[rows], dtype=np.float32)
@@ -141,6 +143,21 @@ def _lossless_xyz_dtype(points: np.ndarray) -> np.dtype:
         return points.dtype
     part = np.asarray(points, dtype=np.float64)
     return np.dtype(np.float32 if np.array_equal(part.astype(np.float32), part) else np.float64)
+
+
+def _ply_name(name: str, taken: set[str]) -> str:
+    """A property name a PLY header holds, not in ``taken`` (which it joins): one word of printable
+    ASCII. A LAS extra-bytes name or a text header's column may hold blanks ("Pulse width", "C2C
+    absolute distances"), which split the header's ``property`` line in two and left a file no
+    PLY reader opens; each run of other characters becomes ``_``, and a name taken already gets
+    ``_2``, ``_3``, ..."""
+    word = re.sub(r"[^!-~]+", "_", name.strip()) or "property"
+    candidate, copy = word, 1
+    while candidate in taken:
+        copy += 1
+        candidate = f"{word}_{copy}"
+    taken.add(candidate)
+    return candidate
 
 
 def _ply_values(values: np.ndarray) -> np.ndarray:
