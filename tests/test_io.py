@@ -18,6 +18,7 @@ from tests.io_files import (
     box_points,
     code_of,
     geo_points,
+    make_detection,
     rows_text,
     unit_normals,
     write_las_file,
@@ -285,6 +286,38 @@ def test_header_names_decide_the_coordinate_columns(tmp_path):
     table = np.column_stack([np.arange(N), points])
     (tmp_path / "c.csv").write_text("index,x,y,z\n" + rows_text(table, ",") + "\n")
     np.testing.assert_array_equal(io.read_cloud(tmp_path / "c.csv").points, points)
+
+
+@pytest.mark.parametrize("delimiter", [",", "\t"])
+def test_header_names_with_blanks_between_separators_are_kept(tmp_path, delimiter):
+    """CloudCompare's ASCII export names its columns ``//X,Y,Z,R,G,B,C2C absolute distances``:
+    the names were split at the blanks, no longer matched the columns, and every property came
+    out as field_3, field_4, ...; the labeled PLY holds them under their names, one word each."""
+    from plyfile import PlyData
+
+    points = box_points()
+    rgb = np.arange(3 * N).reshape(N, 3) % 256
+    distances = np.linspace(0.0, 0.25, N)
+    table = np.column_stack([points, rgb, distances])
+    names = delimiter.join(["X", "Y", "Z", "R", "G", "B", "C2C absolute distances"])
+    np.savetxt(
+        tmp_path / "c.txt",
+        table,
+        fmt="%.17g",
+        delimiter=delimiter,
+        header="//" + names,
+        comments="",
+    )
+    cloud = io.read_cloud(tmp_path / "c.txt")
+    assert list(cloud.properties) == ["R", "G", "B", "C2C absolute distances"]
+    np.testing.assert_array_equal(cloud.points, points)
+    np.testing.assert_array_equal(cloud.properties["C2C absolute distances"], distances)
+
+    io.write_detection(tmp_path / "o.ply", cloud, make_detection(cloud.points))
+
+    vertex = PlyData.read(str(tmp_path / "o.ply"))["vertex"].data
+    np.testing.assert_array_equal(vertex["C2C_absolute_distances"], distances)
+    np.testing.assert_array_equal(vertex["G"], rgb[:, 1])
 
 
 def test_named_normals_among_more_columns(tmp_path):

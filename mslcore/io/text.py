@@ -39,6 +39,19 @@ def _numbers(line: str) -> list[float] | None:
         return None
 
 
+def _header_names(line: str) -> list[str]:
+    """A header line's column names: split at its commas, semicolons or tabs where it has any,
+    else at blanks. A name may hold blanks where a separator stands between the names: a
+    spreadsheet's "Point X,Point Y,..." or CloudCompare's ``//X,Y,Z,C2C absolute distances``,
+    whose names were split at the blanks, no longer matched the columns and were all lost
+    (``field_3``)."""
+    text = line.lstrip("#/ ").rstrip()
+    if not re.search(r"[,;\t]", text):
+        return text.split()
+    names = [name.strip() for name in re.split(r"[,;\t]", text)]
+    return names[:-1] if names[-1] == "" else names  # a separator after the last name
+
+
 def plain_text(data: bytes) -> bytes:
     """Text bytes as the parser reads them: without a UTF-8 byte-order mark, UTF-16 (with its
     mark) re-encoded as ASCII, and classic Mac line ends (CR alone) made newlines."""
@@ -61,13 +74,7 @@ def _read_xyz(path: Path, data: bytes | None = None) -> PointCloud:
             break
         header_lines += 1
         if line.strip():
-            names = (
-                line.decode("ascii", "replace")
-                .lstrip("#/ ")
-                .replace(",", " ")
-                .replace(";", " ")
-                .split()
-            )
+            names = _header_names(line.decode("ascii", "replace"))
     else:
         raise InputError(
             f"{path.name!r}: no row of at least 3 numbers in its first lines", ErrorCode.UNREADABLE
