@@ -93,6 +93,33 @@ def test_write_ply_keeps_input_properties_and_replaces_outputs(tmp_path):
     np.testing.assert_array_equal(vertex["sharpness"], detection.sharpness)
 
 
+@pytest.mark.parametrize("text", [False, True], ids=["binary", "ascii"])
+def test_the_inputs_comments_and_obj_info_follow_ours(tmp_path, text):
+    """A PLY's header comments and obj_info (the scanner's name, a georeference offset) are
+    repeated after mslnet's own comment, an earlier run's mslnet comment left out; they were all
+    dropped."""
+    points = box_points().astype(np.float32)
+    vertex = np.empty(N, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+    vertex["x"], vertex["y"], vertex["z"] = points.T
+    PlyData(
+        [PlyElement.describe(vertex, "vertex")],
+        text=text,
+        comments=["Created by ScanStation P50", "offset 500000 4000000 0", "mslnet 0.0 old run"],
+        obj_info=["num_scans 2"],
+    ).write(str(tmp_path / "in.ply"))
+    cloud = io.read_cloud(tmp_path / "in.ply")
+    detection = make_detection(cloud.points)
+
+    io.write_detection(tmp_path / "out.ply", cloud, detection, ascii=text)
+
+    out = PlyData.read(str(tmp_path / "out.ply"))
+    assert out.comments[0].startswith("mslnet ") and "threshold=0.6" in out.comments[0]
+    assert out.comments[1:] == ["Created by ScanStation P50", "offset 500000 4000000 0"]
+    assert out.obj_info == ["num_scans 2"]
+    np.testing.assert_array_equal(out["vertex"]["x"], points[:, 0])
+    np.testing.assert_array_equal(out["vertex"]["sharpness"], detection.sharpness)
+
+
 def test_write_ply_ascii_reads_back_the_same(tmp_path):
     np.save(tmp_path / "c.npy", box_points())
     cloud = io.read_cloud(tmp_path / "c.npy")

@@ -98,6 +98,9 @@ class PointCloud(NamedTuple):
         dimension; None otherwise.
     frame : the ``LocalFrame`` of points held as offsets; None when ``points`` are the file's
         coordinates themselves.
+    notes : for PLY input, its header's ``comment`` and ``obj_info`` lines as written (a
+        scanner's or a tool's: its name, a georeference offset), less an earlier mslnet run's
+        comment; a PLY output repeats them after its own. Empty otherwise.
     """
 
     points: np.ndarray
@@ -106,6 +109,7 @@ class PointCloud(NamedTuple):
     format: str
     las: object | None = None
     frame: LocalFrame | None = None
+    notes: tuple[str, ...] = ()
 
     @property
     def n_points(self) -> int:

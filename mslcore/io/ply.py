@@ -70,7 +70,10 @@ def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> Po
     _check_count(counts["vertex"], repr(path.name))
     if mesh_sampling == "surface" and counts.get("face", 0) > 0:
         return _read_mesh(path, "ply", mesh_sampling, mesh_points, seed)
-    vertex = PlyData.read(str(path))["vertex"].data
+    data = PlyData.read(str(path))
+    vertex = data["vertex"].data
+    notes = tuple(f"comment {text}" for text in data.comments if not text.startswith("mslnet "))
+    notes += tuple(f"obj_info {text}" for text in data.obj_info)
     names = vertex.dtype.names or ()
     if not all(name in names for name in "xyz"):
         raise InputError(
@@ -83,7 +86,7 @@ def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> Po
         if vertex.dtype[name].kind in "biuf"
     }
     points, normals, properties = _split_normals(table)
-    return PointCloud(points, normals, properties, "ply")
+    return PointCloud(points, normals, properties, "ply", notes=notes)
 
 
 def ply_vertex_array(
@@ -185,6 +188,7 @@ def _write_ply(
         f"comment mslnet {mslcore.__version__} {model} threshold={detection.threshold:g} band={detection.band} min_feature_points={detection.min_feature_points} network_points={detection.network_points} tiles={detection.tiles}".replace(
             "\n", " "
         ),
+        *(note.replace("\r", " ").replace("\n", " ") for note in cloud.notes),  # the input's
         f"element vertex {cloud.n_points}",
     ]
     lines += [
