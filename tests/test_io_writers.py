@@ -207,6 +207,38 @@ def test_a_las_dimension_named_with_blanks_is_one_word_in_the_ply(tmp_path):
     np.testing.assert_array_equal(vertex["outlier"], detection.outlier_flags())
 
 
+def test_a_las_extra_bytes_array_is_one_ply_property_per_element(tmp_path):
+    """Extra bytes of 2 or 3 values a point (laspy's ``"3f8"``: an offset vector, a pair of
+    counts) are kept in the PLY as ``<name>_0``, ``<name>_1``, ...; they were left out of it (the
+    LAS output kept them)."""
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales, header.offsets = [0.001] * 3, [5.0e5, 4.0e6, 0.0]
+    header.add_extra_dims(
+        [
+            laspy.ExtraBytesParams(name="shift", type="3f8"),
+            laspy.ExtraBytesParams(name="counts", type="2u2"),
+        ]
+    )
+    las = laspy.LasData(header, laspy.ScaleAwarePointRecord.zeros(N, header=header))
+    las.x, las.y, las.z = geo_points().T
+    las.shift = np.arange(3 * N, dtype=np.float64).reshape(N, 3) / 7
+    las.counts = np.arange(2 * N).reshape(N, 2) % 1000
+    las.write(str(tmp_path / "in.las"))
+    cloud = io.read_cloud(tmp_path / "in.las")
+    detection = make_detection(cloud.points)
+
+    io.write_detection(tmp_path / "out.ply", cloud, detection)
+    io.write_detection(tmp_path / "out.las", cloud, detection)
+
+    vertex = read_vertex(tmp_path / "out.ply")
+    for element in range(3):
+        np.testing.assert_array_equal(vertex[f"shift_{element}"], las.shift[:, element])
+    for element in range(2):
+        np.testing.assert_array_equal(vertex[f"counts_{element}"], las.counts[:, element])
+    assert vertex.dtype["counts_1"] == np.uint16
+    np.testing.assert_array_equal(laspy.read(str(tmp_path / "out.las")).shift, las.shift)
+
+
 def test_ply_vertex_array_maps_dtypes_ply_cannot_hold():
     points = box_points()
     cloud = io.PointCloud(

@@ -174,13 +174,17 @@ def _read_las(path: Path, fmt: str) -> PointCloud:
     if points is None:  # a record beyond the header's bounds: the file's own values, float64
         frame = None
         points, normals, normal_names = _read_coordinates(path, compressed, count, None)
-    single = [  # the dimensions of one value a point (extra bytes may hold several)
-        dimension.name
-        for dimension in header.point_format.dimensions
-        if dimension.name not in ("X", "Y", "Z", *normal_names) and dimension.num_elements == 1
-    ]
+    columns = {}  # property -> (dimension, element): extra bytes may hold 2 or 3 values a point
+    for dimension in header.point_format.dimensions:
+        if dimension.name in ("X", "Y", "Z", *normal_names):
+            continue
+        if dimension.num_elements == 1:
+            columns[dimension.name] = (dimension.name, None)
+        else:
+            for element in range(dimension.num_elements):
+                columns[f"{dimension.name}_{element}"] = (dimension.name, element)
     source = LasSource(path, copy.deepcopy(header), path.stat().st_size)
-    cloud = PointCloud(points, normals, LasDimensions(source, single, count), fmt, source)
+    cloud = PointCloud(points, normals, LasDimensions(source, columns, count), fmt, source)
     return cloud._replace(frame=frame)
 
 
@@ -250,10 +254,18 @@ _LAS_NORMALS = (
 class LasDimensions(Mapping):
     """A LAS/LAZ cloud's other dimensions (``PointCloud.properties``), name -> (n,) array, read
     from its file in one chunked pass when first asked for (a PLY output carries them), so
-    that detection does not hold them."""
+    that detection does not hold them.
 
-    def __init__(self, source: LasSource, names: list[str], count: int) -> None:
-        self._source, self._names, self._count = source, list(names), count
+    columns : property name -> (dimension, element): an extra-bytes array of 2 or 3 values a
+        point (LAS 1.4's deprecated array types, laspy's ``"3f8"``) is one property per element,
+        ``<name>_0``, ``<name>_1``, ...; element None for a dimension of one value.
+    """
+
+    def __init__(
+        self, source: LasSource, columns: dict[str, tuple[str, int | None]], count: int
+    ) -> None:
+        self._source, self._columns, self._count = source, dict(columns), count
+        self._names = list(columns)
         self._values: dict[str, np.ndarray] | None = None
 
     def __iter__(self):
@@ -278,8 +290,10 @@ class LasDimensions(Mapping):
         with laspy.open(str(path), laz_backend=_backend(_is_laz(path))) as reader:
             for chunk in reader.chunk_iterator(CHUNK_POINTS):
                 rows = slice(done, min(done + len(chunk), self._count))
-                for name in self._names:
-                    column = np.asarray(chunk[name])[: rows.stop - rows.start]
+                for name, (dimension, element) in self._columns.items():
+                    column = np.asarray(chunk[dimension])[: rows.stop - rows.start]
+                    if element is not None:
+                        column = column[:, element]
                     dtype = np.uint8 if column.dtype == bool else column.dtype
                     values.setdefault(name, np.empty(self._count, dtype=dtype))[rows] = column
                 done = rows.stop
