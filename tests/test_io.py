@@ -320,6 +320,32 @@ def test_header_names_with_blanks_between_separators_are_kept(tmp_path, delimite
     np.testing.assert_array_equal(vertex["G"], rgb[:, 1])
 
 
+@pytest.mark.parametrize("sample_bytes", [1 << 20, 28_000], ids=["whole", "cut_sample"])
+def test_a_pts_file_of_several_scans_is_read_whole(tmp_path, monkeypatch, sample_bytes):
+    """Leica Cyclone writes a PTS of several scans as blocks, each after a line with its point
+    count: a count between the rows was "1 rows do not hold 7 numbers like the first", and the
+    upload was refused. Its points are read in file order; inspection (on a sample that may end
+    inside a block) counts them."""
+    from mslcore.io import inspect as inspect_module
+
+    monkeypatch.setattr(inspect_module, "INSPECT_SAMPLE_BYTES", sample_bytes)
+    points = box_points(500) * 10
+    rng = np.random.default_rng(0)
+    table = np.column_stack(
+        [points, rng.integers(-2048, 2048, 500), rng.integers(0, 256, (500, 3))]
+    )
+    with open(tmp_path / "scans.pts", "wb") as stream:
+        for block in (table[:300], table[300:]):
+            header = str(len(block))
+            np.savetxt(stream, block, fmt="%.6f", header=header, comments="")
+    cloud = io.read_cloud(tmp_path / "scans.pts")
+    np.testing.assert_allclose(cloud.points, points, atol=5e-7)
+    np.testing.assert_array_equal(cloud.properties["field_3"], table[:, 3])
+    assert io.inspect_cloud(tmp_path / "scans.pts").n_points >= 500
+    (tmp_path / "bad.pts").write_text("3\n0 0 0\n1 0 0\n0 1 0\n5\n1 1 1\n")
+    assert code_of(lambda: io.read_cloud(tmp_path / "bad.pts")) == "bad_shape"  # 5 counts 1
+
+
 def test_named_normals_among_more_columns(tmp_path):
     points, normals = box_points(), unit_normals().astype(np.float64)
     table = np.column_stack([points, normals, np.ones(N)])

@@ -65,6 +65,7 @@ def plain_text(data: bytes) -> bytes:
 
 def _read_xyz(path: Path, data: bytes | None = None) -> PointCloud:
     """Parse a text table: the whole file, or ``data`` (the API inspects a sample that way)."""
+    sample = data is not None
     data = plain_text(path.read_bytes() if data is None else data)
     lines = data[: 1 << 16].splitlines()
     header_lines, names = 0, None
@@ -102,6 +103,8 @@ def _read_xyz(path: Path, data: bytes | None = None) -> PointCloud:
                 ErrorCode.UNREADABLE,
             ) from None
     lengths = _row_lengths(body)
+    if values.size == lengths.sum() and not (lengths == columns).all():
+        values, lengths = _without_scan_counts(values, lengths, columns, partial=sample)
     if values.size != lengths.sum() or not (lengths == columns).all():
         bad = int(np.count_nonzero(lengths != columns))
         raise InputError(
@@ -145,6 +148,32 @@ def _table_columns(table: np.ndarray, names: list[str] | None) -> PointCloud:
     }
     normals = table[:, normal] if normal else None
     return PointCloud(table[:, xyz], normals, extra, "xyz")
+
+
+def _without_scan_counts(
+    values: np.ndarray, lengths: np.ndarray, columns: int, *, partial: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """The numbers and row lengths of a table less its scans' count lines, where it has some.
+
+    A Leica PTS file of several scans (Cyclone's export) gives each scan's rows after a line
+    holding its point count; the first such line is the header, the others stood between the
+    rows and the file was refused ("1 rows do not hold 7 numbers"). A line of one number is
+    taken for a count only where every other row holds ``columns`` numbers and each such number
+    counts the rows up to the next one (the last, in a ``partial`` sample, at least the rows
+    left); otherwise the table is given back as it is, for the caller to refuse.
+    """
+    single = np.flatnonzero(lengths == 1)
+    if not len(single) or not (lengths[lengths != 1] == columns).all():
+        return values, lengths
+    at = np.concatenate([[0], np.cumsum(lengths)[:-1]])[single]  # each count's place in values
+    counts = values[at]
+    rows = np.diff(np.concatenate([single, [len(lengths)]])) - 1
+    fits = counts == rows
+    if partial:
+        fits[-1] = rows[-1] <= counts[-1]
+    if not fits.all():
+        return values, lengths
+    return np.delete(values, at), np.delete(lengths, single)
 
 
 def _row_lengths(body: bytes) -> np.ndarray:
