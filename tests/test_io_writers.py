@@ -498,6 +498,42 @@ def test_a_las_1_4_of_formats_0_to_5_gives_its_legacy_point_counts(tmp_path, poi
 
 
 @pytest.mark.parametrize("suffix", ["las", "laz"])
+def test_a_copc_input_gives_a_plain_labeled_file(tmp_path, suffix):
+    """A Cloud Optimized Point Cloud (a LAZ 1.4 with a "copc" info VLR and hierarchy EVLR, as
+    copclib, PDAL and untwine write it) failed every LAS/LAZ output with laspy's
+    NotImplementedError "Writing COPC is not supported" (exit 1; a job failed internal). The
+    labeled file is a plain LAS/LAZ of the same points in the same order, its other records
+    (the WKT) kept."""
+    from laspy.vlrs.known import WktCoordinateSystemVlr
+    from laspy.vlrs.vlrlist import VLRList
+
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales, header.offsets = [0.001] * 3, [5.0e5, 4.0e6, 0.0]
+    header.vlrs.append(laspy.VLR("copc", 1, "COPC info VLR", bytes(160)))
+    header.evlrs = VLRList(
+        [
+            laspy.VLR("copc", 1000, "EPT hierarchy", bytes(32)),
+            WktCoordinateSystemVlr('PROJCS["WGS 84 / UTM zone 33N"]'),
+        ]
+    )
+    las = laspy.LasData(header, laspy.ScaleAwarePointRecord.zeros(N, header=header))
+    las.x, las.y, las.z = geo_points().T
+    las.write(str(tmp_path / "in.copc.laz"), do_compress=True)
+    source = laspy.read(str(tmp_path / "in.copc.laz"))
+    assert type(source.header.vlrs[0]).__name__ == "CopcInfoVlr"  # laspy reads it as COPC
+    cloud = io.read_cloud(tmp_path / "in.copc.laz")
+    detection = make_detection(cloud.points)
+
+    io.write_detection(tmp_path / f"out.{suffix}", cloud, detection)
+
+    out = laspy.read(str(tmp_path / f"out.{suffix}"))
+    assert not [r for r in [*out.header.vlrs, *out.header.evlrs] if r.user_id == "copc"]
+    assert [type(r) for r in out.header.evlrs] == [WktCoordinateSystemVlr]
+    np.testing.assert_array_equal(out.X, source.X)
+    np.testing.assert_array_equal(out.sharpness, detection.sharpness)
+
+
+@pytest.mark.parametrize("suffix", ["las", "laz"])
 def test_las_is_read_and_written_chunk_by_chunk_as_one_piece(tmp_path, monkeypatch, suffix):
     """Chunks of 64 records: 2,000 points read and written back in 32 pieces give the same
     coordinates, dimensions and labels as one piece would, and the cloud holds no records."""

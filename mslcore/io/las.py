@@ -321,6 +321,9 @@ def _backend(compressed: bool):
     return laspy.LazBackend.Lazrs if compressed else None
 
 
+#: the user id of a Cloud Optimized Point Cloud's VLR and EVLR (COPC 1.0)
+_COPC_USER_ID = "copc"
+
 #: the extra-bytes dimensions the LAS writer adds: name -> (type, description)
 _LAS_OUTPUTS = {
     "sharpness": (np.float32, "MSL-Net sharpness"),
@@ -329,16 +332,24 @@ _LAS_OUTPUTS = {
 
 
 def _labeled_header(header):
-    """A copy of an input's header with the extra-bytes dimensions of ``_LAS_OUTPUTS``.
+    """A copy of an input's header with the extra-bytes dimensions of ``_LAS_OUTPUTS``, less the
+    records of a Cloud Optimized Point Cloud.
 
     An input's own dimension of one of these names is reused where it holds our values as they
     are (a file mslnet wrote: the same type, one element, no scale or offset), else replaced: a
     ``sharpness`` of another tool stored as uint8, or scaled, would turn every probability in
     [0, 1) into 0.
+
+    A COPC file's info VLR and hierarchy EVLR (user id "copc") locate its octree's chunks, which
+    the labeled file's do not match (its records are longer): it is a plain LAS/LAZ of the same
+    points in the same order. laspy refuses to write them anyway ("Writing COPC is not
+    supported"), which failed every LAS/LAZ output of a COPC input.
     """
     import laspy
 
     header = copy.deepcopy(header)
+    for records in (header.vlrs, header.evlrs or []):
+        records[:] = [record for record in records if record.user_id != _COPC_USER_ID]
     present = {dimension.name: dimension for dimension in header.point_format.extra_dimensions}
     add = []
     for name, (kind, description) in _LAS_OUTPUTS.items():
