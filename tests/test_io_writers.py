@@ -94,17 +94,19 @@ def test_write_ply_keeps_input_properties_and_replaces_outputs(tmp_path):
 
 
 @pytest.mark.parametrize("text", [False, True], ids=["binary", "ascii"])
-def test_the_inputs_comments_and_obj_info_follow_ours(tmp_path, text):
+def test_the_inputs_comments_and_obj_info_come_before_ours(tmp_path, text):
     """A PLY's header comments and obj_info (the scanner's name, a georeference offset) are
-    repeated after mslnet's own comment, an earlier run's mslnet comment left out; they were all
+    repeated before mslnet's own comment, whose threshold is then the last the dashboard reads;
+    an earlier run's mslnet comment, and notes past 16 KiB, are left out. They were all
     dropped."""
     points = box_points().astype(np.float32)
     vertex = np.empty(N, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
     vertex["x"], vertex["y"], vertex["z"] = points.T
+    kept = ["Created by ScanStation P50", "offset 500000 4000000 0", "filter threshold=0.05"]
     PlyData(
         [PlyElement.describe(vertex, "vertex")],
         text=text,
-        comments=["Created by ScanStation P50", "offset 500000 4000000 0", "mslnet 0.0 old run"],
+        comments=[*kept, "mslnet 0.0 old run threshold=0.9", "x" * (17 << 10)],
         obj_info=["num_scans 2"],
     ).write(str(tmp_path / "in.ply"))
     cloud = io.read_cloud(tmp_path / "in.ply")
@@ -113,9 +115,9 @@ def test_the_inputs_comments_and_obj_info_follow_ours(tmp_path, text):
     io.write_detection(tmp_path / "out.ply", cloud, detection, ascii=text)
 
     out = PlyData.read(str(tmp_path / "out.ply"))
-    assert out.comments[0].startswith("mslnet ") and "threshold=0.6" in out.comments[0]
-    assert out.comments[1:] == ["Created by ScanStation P50", "offset 500000 4000000 0"]
-    assert out.obj_info == ["num_scans 2"]
+    assert out.comments[:-1] == kept
+    assert out.comments[-1].startswith("mslnet ") and "threshold=0.6" in out.comments[-1]
+    assert out.obj_info == []  # after the 17 KiB comment: past the notes kept
     np.testing.assert_array_equal(out["vertex"]["x"], points[:, 0])
     np.testing.assert_array_equal(out["vertex"]["sharpness"], detection.sharpness)
 

@@ -100,7 +100,8 @@ class PointCloud(NamedTuple):
         coordinates themselves.
     notes : for PLY input, its header's ``comment`` and ``obj_info`` lines as written (a
         scanner's or a tool's: its name, a georeference offset), less an earlier mslnet run's
-        comment; a PLY output repeats them after its own. Empty otherwise.
+        comment, up to 16 KiB of them; a PLY output repeats them before its own. Empty
+        otherwise.
     """
 
     points: np.ndarray

@@ -72,8 +72,7 @@ def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> Po
         return _read_mesh(path, "ply", mesh_sampling, mesh_points, seed)
     data = PlyData.read(str(path))
     vertex = data["vertex"].data
-    notes = tuple(f"comment {text}" for text in data.comments if not text.startswith("mslnet "))
-    notes += tuple(f"obj_info {text}" for text in data.obj_info)
+    notes = _notes(data.comments, data.obj_info)
     names = vertex.dtype.names or ()
     if not all(name in names for name in "xyz"):
         raise InputError(
@@ -87,6 +86,25 @@ def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> Po
     }
     points, normals, properties = _split_normals(table)
     return PointCloud(points, normals, properties, "ply", notes=notes)
+
+
+#: the most bytes of an input's header notes a PLY output repeats: the dashboard reads a
+#: result's header from its first 64 KiB
+_NOTES_BYTES = 16 << 10
+
+
+def _notes(comments: list[str], obj_info: list[str]) -> tuple[str, ...]:
+    """A PLY header's comment and obj_info lines, less an earlier mslnet run's comment, up to
+    ``_NOTES_BYTES`` of them (``PointCloud.notes``)."""
+    lines = [f"comment {text}" for text in comments if not text.startswith("mslnet ")]
+    lines += [f"obj_info {text}" for text in obj_info]
+    kept, size = [], 0
+    for line in lines:
+        size += len(line) + 1
+        if size > _NOTES_BYTES:
+            break
+        kept.append(line)
+    return tuple(kept)
 
 
 def ply_vertex_array(
@@ -185,10 +203,12 @@ def _write_ply(
     lines = [
         "ply",
         "format ascii 1.0" if ascii else "format binary_little_endian 1.0",
+        # the input's notes, then ours: the last "threshold=" of a header is the one the
+        # dashboard takes
+        *(note.replace("\r", " ").replace("\n", " ") for note in cloud.notes),
         f"comment mslnet {mslcore.__version__} {model} threshold={detection.threshold:g} band={detection.band} min_feature_points={detection.min_feature_points} network_points={detection.network_points} tiles={detection.tiles}".replace(
             "\n", " "
         ),
-        *(note.replace("\r", " ").replace("\n", " ") for note in cloud.notes),  # the input's
         f"element vertex {cloud.n_points}",
     ]
     lines += [
