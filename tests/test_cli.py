@@ -61,6 +61,23 @@ def test_out_dir_takes_many_inputs_and_a_format(shape, tmp_path):
     assert "sharp" in run.stderr  # the per-file summary line
 
 
+def test_out_dir_names_a_copc_inputs_output_without_copc(tmp_path):
+    """``scan.copc.laz --out-dir D --format laz`` wrote ``D/scan.copc.laz``, a plain LAZ that
+    QGIS and PDAL take for a COPC file by its name: it is ``D/scan.laz``, and beside a
+    ``scan.laz`` input the two are refused as one target."""
+    from argparse import Namespace
+    from pathlib import Path
+
+    from mslcore.cli.detect import _out_dir_clash, _output_path
+
+    args = Namespace(output=None, out_dir=tmp_path, format="laz", curves=None)
+    assert _output_path(args, Path("in/scan.copc.laz")) == tmp_path / "scan.laz"
+    assert _output_path(args, Path("in/Scan.COPC.LAZ")) == tmp_path / "Scan.laz"
+    assert _output_path(args, Path("in/scan.laz")) == tmp_path / "scan.laz"
+    args.inputs = [Path("in/scan.copc.laz"), Path("in/scan.laz")]
+    assert "would both be written to" in _out_dir_clash(args)
+
+
 @pytest.mark.parametrize(
     "content",
     [

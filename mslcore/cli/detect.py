@@ -131,9 +131,15 @@ def add_detect(sub) -> None:
 
 
 def _output_path(args, source: Path) -> Path:
+    """``-o``, or ``--out-dir``'s ``DIR/<stem>.<format>``. A COPC input's stem drops its
+    ``.copc`` (``scan.copc.laz`` gives ``DIR/scan.laz``): the labeled file is a plain LAS/LAZ,
+    and QGIS and PDAL take a ``.copc.laz`` for a COPC file by its name."""
     if args.output is not None:
         return args.output
-    return args.out_dir / f"{source.stem}.{args.format or 'ply'}"
+    stem = source.stem
+    if stem.lower().endswith(".copc"):
+        stem = stem[: -len(".copc")]
+    return args.out_dir / f"{stem}.{args.format or 'ply'}"
 
 
 def _same_file(output: Path, source: Path) -> bool:
