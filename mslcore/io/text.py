@@ -2,8 +2,10 @@
 header lines.
 
 Numbers may be separated by blanks, commas or semicolons, and ``#`` or ``//`` comments may follow
-the header. The body is parsed in one ``np.fromstring`` call and its rows counted with numpy
-(``_row_lengths``), not line by line in Python.
+the header; a header line names the columns (``_header_names``), and a Leica PTS of several scans
+has each scan's point count on a line of its own (``_without_scan_counts``). The body is parsed
+in one ``np.fromstring`` call and its rows counted with numpy (``_row_lengths``), not line by
+line in Python.
 """
 
 from __future__ import annotations
