@@ -105,6 +105,30 @@ def test_read_ply_keeps_normals_properties_and_order(tmp_path, text, order):
     np.testing.assert_array_equal(cloud.properties["label"], label)
 
 
+@pytest.mark.parametrize("text", [False, True], ids=["binary", "ascii"])
+def test_a_ply_with_a_utf8_comment_is_read(tmp_path, text):
+    """MeshLab writes a texture's file name into a comment as it is, UTF-8 included: plyfile
+    decodes headers as ASCII, and such a file was refused "unreadable" by the worker after the
+    API's inspection had taken it. Its points are read; the comment keeps its ASCII."""
+    from plyfile import PlyData, PlyElement
+
+    points = box_points().astype(np.float32)
+    vertex = np.empty(N, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1")])
+    vertex["x"], vertex["y"], vertex["z"] = points.T
+    vertex["red"] = np.arange(N) % 256
+    PlyData(
+        [PlyElement.describe(vertex, "vertex")], text=text, comments=["TextureFile XXXX.jpg"]
+    ).write(str(tmp_path / "plain.ply"))
+    data = (tmp_path / "plain.ply").read_bytes().replace(b"XXXX", "Фото".encode(), 1)
+    (tmp_path / "mesh.ply").write_bytes(data)
+
+    assert io.inspect_cloud(tmp_path / "mesh.ply").n_points == N
+    cloud = io.read_cloud(tmp_path / "mesh.ply")
+    np.testing.assert_array_equal(cloud.points, points)
+    np.testing.assert_array_equal(cloud.properties["red"], vertex["red"])
+    assert cloud.notes == ("comment TextureFile ????????.jpg",)
+
+
 def test_read_ply_mesh_as_vertices_or_surface_samples(tmp_path):
     points = box_points()
     faces = np.array([[0, 1, 2], [2, 3, 4], [5, 6, 7]])

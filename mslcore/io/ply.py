@@ -9,6 +9,7 @@ once, so the writer builds and writes the records ``_WRITE_CHUNK`` points at a t
 
 from __future__ import annotations
 
+import io
 import re
 from pathlib import Path
 from typing import IO
@@ -48,6 +49,27 @@ _PLY_TYPES = {
 _WRITE_CHUNK = 1 << 20  # PLY records built and written at a time (~30 MB)
 
 
+class _AsciiHeader(io.BufferedReader):
+    """A PLY file as plyfile reads it, each non-ASCII byte of its header (its first
+    ``header_bytes``) read as ``?``; the body is the file's own (plyfile maps it from here).
+
+    plyfile decodes the header as ASCII and refused a UTF-8 comment (MeshLab's ``comment
+    TextureFile Фото.jpg``) as unreadable, where the API's inspection had taken the upload.
+    """
+
+    def __init__(self, path: Path, header_bytes: int) -> None:
+        super().__init__(io.FileIO(path, "rb"))
+        self._header_bytes = header_bytes
+
+    def read(self, size: int | None = -1) -> bytes:
+        start = self.tell()
+        data = super().read(size)
+        if start < self._header_bytes:
+            cut = self._header_bytes - start
+            data = re.sub(rb"[\x80-\xff]", b"?", data[:cut]) + data[cut:]
+        return data
+
+
 def _split_normals(table: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray | None, dict]:
     single = all(table[name].dtype.str[1:] == "f4" for name in "xyz")  # float32 stays float32
     points = np.empty((len(table["x"]), 3), dtype=np.float32 if single else np.float64)
@@ -70,7 +92,8 @@ def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> Po
     _check_count(counts["vertex"], repr(path.name))
     if mesh_sampling == "surface" and counts.get("face", 0) > 0:
         return _read_mesh(path, "ply", mesh_sampling, mesh_points, seed)
-    data = PlyData.read(str(path))
+    with _AsciiHeader(path, header.header_bytes) as stream:
+        data = PlyData.read(stream)
     vertex = data["vertex"].data
     notes = _notes(data.comments, data.obj_info)
     names = vertex.dtype.names or ()
