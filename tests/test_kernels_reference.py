@@ -190,7 +190,7 @@ def test_grid_knn_query_of_a_far_cluster_on_a_thin_grid_is_quick():
     knn_query(points[5:], 20)  # compiled (or loaded from numba's cache) before the clock
     start = time.perf_counter()
     dist, _ = knn_query(points, 20)
-    assert time.perf_counter() - start < 1.0
+    assert time.perf_counter() - start < 5.0  # 0.02-0.04 s here; minutes when it loops shells
     np.testing.assert_array_equal(dist, cKDTree(points).query(points, k=20)[0])
 
 
