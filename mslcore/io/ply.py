@@ -55,7 +55,11 @@ class _AsciiHeader(io.BufferedReader):
 
     plyfile decodes the header as ASCII and refused a UTF-8 comment (MeshLab's ``comment
     TextureFile Фото.jpg``) as unreadable, where the API's inspection had taken the upload.
+    plyfile reads a header a byte at a time, so ``_read_ply`` opens only such a file this way
+    (a 1 MB header of comments: 0.7 s through plyfile alone, 4.8 s through this reader).
     """
+
+    _ASCII = bytes(range(128)) + b"?" * 128
 
     def __init__(self, path: Path, header_bytes: int) -> None:
         super().__init__(io.FileIO(path, "rb"))
@@ -66,7 +70,7 @@ class _AsciiHeader(io.BufferedReader):
         data = super().read(size)
         if start < self._header_bytes:
             cut = self._header_bytes - start
-            data = re.sub(rb"[\x80-\xff]", b"?", data[:cut]) + data[cut:]
+            data = data[:cut].translate(self._ASCII) + data[cut:]
         return data
 
 
@@ -92,8 +96,13 @@ def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> Po
     _check_count(counts["vertex"], repr(path.name))
     if mesh_sampling == "surface" and counts.get("face", 0) > 0:
         return _read_mesh(path, "ply", mesh_sampling, mesh_points, seed)
-    with _AsciiHeader(path, header.header_bytes) as stream:
-        data = PlyData.read(stream)
+    with open(path, "rb") as stream:
+        plain = stream.read(header.header_bytes).isascii()
+    if plain:
+        data = PlyData.read(str(path))
+    else:
+        with _AsciiHeader(path, header.header_bytes) as stream:
+            data = PlyData.read(stream)
     vertex = data["vertex"].data
     notes = _notes(data.comments, data.obj_info)
     names = vertex.dtype.names or ()
