@@ -68,12 +68,12 @@ def test_out_dir_names_a_copc_inputs_output_without_copc(tmp_path):
     from argparse import Namespace
     from pathlib import Path
 
-    from mslcore.cli.detect import _out_dir_clash, _output_path
+    from mslcore.cli.detect import _out_dir_clash, output_path
 
     args = Namespace(output=None, out_dir=tmp_path, format="laz", curves=None)
-    assert _output_path(args, Path("in/scan.copc.laz")) == tmp_path / "scan.laz"
-    assert _output_path(args, Path("in/Scan.COPC.LAZ")) == tmp_path / "Scan.laz"
-    assert _output_path(args, Path("in/scan.laz")) == tmp_path / "scan.laz"
+    assert output_path(args, Path("in/scan.copc.laz")) == tmp_path / "scan.laz"
+    assert output_path(args, Path("in/Scan.COPC.LAZ")) == tmp_path / "Scan.laz"
+    assert output_path(args, Path("in/scan.laz")) == tmp_path / "scan.laz"
     args.inputs = [Path("in/scan.copc.laz"), Path("in/scan.laz")]
     assert "would both be written to" in _out_dir_clash(args)
 

@@ -130,7 +130,7 @@ def add_detect(sub) -> None:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
 
 
-def _output_path(args, source: Path) -> Path:
+def output_path(args, source: Path) -> Path:
     """``-o``, or ``--out-dir``'s ``DIR/<stem>.<format>``. A COPC input's stem drops its
     ``.copc`` (``scan.copc.laz`` gives ``DIR/scan.laz``): the labeled file is a plain LAS/LAZ,
     and QGIS and PDAL take a ``.copc.laz`` for a COPC file by its name."""
@@ -150,10 +150,10 @@ def _same_file(output: Path, source: Path) -> bool:
         return False
 
 
-def _written(args, source: Path) -> list[Path]:
+def written(args, source: Path) -> list[Path]:
     """The files ``detect`` writes for ``source``: its output, and with ``--curves`` its curves
     file beside it."""
-    target = _output_path(args, source)
+    target = output_path(args, source)
     if args.curves is None:
         return [target]
     from mslcore.curves_io import curves_path
@@ -169,7 +169,7 @@ def _out_dir_clash(args) -> str:
     seen: dict[Path, Path] = {}
     inputs = {source.resolve() for source in args.inputs}
     for source in args.inputs:
-        for shown in _written(args, source):
+        for shown in written(args, source):
             target = shown.resolve()
             if target in inputs:
                 return f"{source}: its output {shown} is an input; pick another --out-dir"
@@ -182,22 +182,27 @@ def _out_dir_clash(args) -> str:
     return ""
 
 
+def output_refusal(args) -> str:
+    """Why these ``-o`` / ``--out-dir`` outputs would lose a file ("" when none would): ``-o``
+    with several inputs, an output or curves file that is its input, or ``_out_dir_clash``.
+    ``args``: ``inputs``, ``output``, ``out_dir``, ``format`` and ``curves``, as ``mslnet detect``
+    and ``mslnet submit`` take them."""
+    if args.output is not None and len(args.inputs) > 1:
+        return "-o takes one input; use --out-dir for several"
+    if args.output is not None:
+        for target in written(args, args.inputs[0]):
+            if _same_file(target, args.inputs[0]):
+                what = "-o " if target == args.output else "the curves file "
+                return f"{what}{target} is the input itself; it would be replaced: pick another -o"
+    return _out_dir_clash(args) if args.out_dir is not None else ""
+
+
 def _run_detect(args) -> int:
     from mslcore import io
     from mslcore.errors import InputError
 
-    if args.output is not None and len(args.inputs) > 1:
-        return fail("-o takes one input; use --out-dir for several", EXIT_BAD_INPUT)
-    if args.output is not None:
-        for target in _written(args, args.inputs[0]):
-            if _same_file(target, args.inputs[0]):
-                return fail(
-                    f"{'-o ' if target == args.output else 'the curves file '}{target} is the "
-                    "input itself; it would be replaced: pick another -o",
-                    EXIT_BAD_INPUT,
-                )
-    if args.out_dir is not None and (clash := _out_dir_clash(args)):
-        return fail(clash, EXIT_BAD_INPUT)
+    if refusal := output_refusal(args):
+        return fail(refusal, EXIT_BAD_INPUT)
     try:
         if args.max_points is not None:
             io.set_max_points(args.max_points)
@@ -232,7 +237,7 @@ def _run_detect(args) -> int:
     except (ValueError, FileNotFoundError) as exc:
         return fail(str(exc), EXIT_BAD_INPUT)
     for source in sources:
-        target = _output_path(args, source)
+        target = output_path(args, source)
         try:
             fmt = args.format or io.output_format_for(target)
             with _ProgressBar(source.name, disable=args.quiet) as bar:
