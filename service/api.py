@@ -45,7 +45,8 @@ def run_api(args: argparse.Namespace) -> int:
 
     try:
         settings = get_settings()
-    except SettingsError as exc:
+        settings.require_broker()  # without one every upload is refused 503: say it now
+    except (RuntimeError, SettingsError) as exc:
         print(f"mslnet api: {exc}", flush=True)
         return 2
     if why := cannot_listen(args.host, args.port):

@@ -175,6 +175,17 @@ def test_serve_and_worker_refuse_a_setting_they_cannot_take_in_one_line(tmp_path
     assert not (tmp_path / "data").exists()
 
 
+def test_the_api_alone_refuses_to_start_without_a_broker(tmp_path):
+    """``mslnet api`` without ``MSLNET_BROKER_URL`` listened, took every upload and answered it
+    503 ``queue_unavailable`` "retry in a few seconds" (never true), ``/readyz`` 500 ``internal``:
+    now it says so in one line, as ``mslnet worker`` does, and exits 2 before it listens."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MSLNET_")}
+    env["MSLNET_DATA_DIR"] = str(tmp_path / "data")
+    lines = _refused("service.api", "--port", str(free_port()), env=env)
+    assert len(lines) == 1 and "MSLNET_BROKER_URL is not set" in lines[0], lines
+    assert "mslnet serve" in lines[0] and not (tmp_path / "data").exists()
+
+
 @pytest.mark.parametrize(
     "argv", [["--port", "99999"], ["--port", "0"], ["--workers", "0"]], ids=["port", "0", "workers"]
 )
