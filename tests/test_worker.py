@@ -339,6 +339,51 @@ def test_readyz_waits_for_the_worker_warm_up(stack, tmp_path):
     assert "warmed up in" in (tmp_path / "worker.log").read_text()
 
 
+_FIRST_JOB_AFTER_WARM_UP = """
+import sys, numba
+from worker.warmup import warm_up
+warm_up()
+def compiled():
+    return {
+        f"{module.__name__}.{name}": len(kernel.signatures)
+        for module in list(sys.modules.values())
+        if (getattr(module, "__name__", None) or "").startswith("mslcore")
+        for name, kernel in list(vars(module).items())
+        if isinstance(kernel, numba.core.registry.CPUDispatcher)
+    }
+before = compiled()
+from mslcore.curves import trace_curves
+from mslcore.pipeline import detect_file
+detection = detect_file(sys.argv[1], sys.argv[2])  # as the worker runs a job with curves=true
+trace_curves(detection.points, detection)
+print(sorted(name for name, n in compiled().items() if n != before.get(name, 0)))
+"""
+
+
+def test_the_warm_up_compiles_every_kernel_of_the_readmes_first_job(tmp_path):
+    """``mslnet serve: ready`` came before the README's first job (examples/part.ply, 12,000
+    points, whole) could run without compiling: on a fresh install it took 17-21 s where the
+    next took 0.7 s, and the first ``curves=true`` job 13 s. The warm-up ran a 2,000-point
+    preview and a 1,000-point-tile detection only: the whole-cloud roughness (a view of the
+    neighbourhoods) and the Morton order's crowded-cell check (above 4,096 points) compiled
+    on the first job, and curve tracing was never warmed. Run in a fresh process: numba
+    loads kernels from its disk cache, but only those the process calls."""
+    import subprocess
+    import sys
+
+    from tests.service_fixtures import REPO
+
+    run = subprocess.run(
+        [sys.executable, "-c", _FIRST_JOB_AFTER_WARM_UP, "examples/part.ply", tmp_path / "o.ply"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip().splitlines()[-1] == "[]", run.stdout
+
+
 def test_a_pool_process_hands_back_the_heap_its_task_freed():
     """A task's smaller arrays live on the C heap, whose pages outlive them; the tasks hand them
     back after every job and tile (``release_freed_memory``). Freed blocks between blocks still

@@ -1,7 +1,7 @@
-"""Compile the detection kernels before the first job: one detection on a small generated cloud.
+"""Compile the detection kernels before the first job: detections on a small generated cloud.
 
-numba compiles each kernel on its first call (about 18 s for all of them on two cores; loading
-them from numba's on-disk cache takes a second or two). A worker process runs ``warm_up`` before
+numba compiles each kernel on its first call (68-165 s for all of them on two busy cores;
+loading them from numba's on-disk cache takes a few seconds). A worker process runs ``warm_up`` before
 it takes jobs, so no user's job pays for it, and ``/readyz`` answers not-ready until one has.
 ``python -m worker.warmup`` does the same once, e.g. while a container image is built, so the
 cache ships in the image.
@@ -15,9 +15,11 @@ import time
 import numpy as np
 
 #: points of the warm-up cloud, the preview target and the tile size below it: large enough that
-#: every stage runs (the preview's simplification, and the tiles, their survey and halo check of
-#: large clouds), small enough that the detections take about a second once compiled.
-WARM_UP_POINTS = 4000
+#: every stage runs (the preview's simplification; a whole cloud's, with the Morton order's check
+#: of crowded cells above ``mslcore.morton.CROWDED_CELL`` points; and the tiles, their survey and
+#: halo check of large clouds), small enough that the detections take a second or two once
+#: compiled.
+WARM_UP_POINTS = 5000
 WARM_UP_TARGET = 2000
 WARM_UP_TILE = 1000
 
@@ -33,8 +35,8 @@ def warm_up_cloud(n: int = WARM_UP_POINTS, seed: int = 0) -> np.ndarray:
 
 
 def warm_up(model_path: str | None = None, device: str = "cpu") -> float:
-    """Run the warm-up detections (a preview, and one in tiles) with the worker's model and
-    device; returns the seconds they took.
+    """Run the warm-up detections (a preview, one whole with its curves traced, and one in
+    tiles) with the worker's model and device; returns the seconds they took.
 
     model_path : the checkpoint jobs use (``MSLNET_MODEL_PATH``), None for the shipped one.
     device : the torch device jobs use (``MSLNET_DEVICE``).
@@ -43,12 +45,15 @@ def warm_up(model_path: str | None = None, device: str = "cpu") -> float:
     report it.
     """
     from mslcore.config import DetectConfig
+    from mslcore.curves import trace_curves
     from mslcore.pipeline import detect
 
     start = time.perf_counter()
-    config = DetectConfig(device=device, model_path=model_path, target_points=WARM_UP_TARGET)
-    detect(warm_up_cloud(), config=config)
-    detect(warm_up_cloud(), config=config.with_(target_points=None, tile_points=WARM_UP_TILE))
+    cloud = warm_up_cloud()
+    config = DetectConfig(device=device, model_path=model_path)
+    detect(cloud, config=config.with_(target_points=WARM_UP_TARGET))
+    trace_curves(cloud, detect(cloud, config=config))  # a job of curves=true traces them
+    detect(cloud, config=config.with_(tile_points=WARM_UP_TILE))
     return time.perf_counter() - start
 
 
