@@ -108,6 +108,26 @@ def test_eval_rejects_unknown_sets_and_methods(tmp_path, capsys):
     assert "unknown" in capsys.readouterr().err
 
 
+def test_eval_without_matplotlib_says_what_to_install_before_it_runs(tmp_path):
+    """On the README's install (``pip install -e .``, no matplotlib) ``mslnet eval`` scored
+    every set, wrote the tables, then ended 'unexpected ModuleNotFoundError: No module named
+    'matplotlib'', exit 1. matplotlib is made unimportable here as it is on that install."""
+    import subprocess
+    import sys
+
+    from tests.service_fixtures import REPO
+
+    script = "import sys; sys.modules['matplotlib'] = None; from mslcore.cli import main; "
+    script += "sys.exit(main(sys.argv[1:]))"
+    argv = ["eval", "--quick", "--sets", "clean", "--methods", "pca", "-o", str(tmp_path), "-q"]
+    run = subprocess.run(
+        [sys.executable, "-c", script, *argv], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
+    assert run.returncode == 2, run.stdout + run.stderr
+    assert "pip install -e '.[eval]', or pass --no-plots" in run.stderr, run.stderr
+    assert not (tmp_path / "results.md").exists()
+
+
 def _quick_eval(out, methods: str) -> dict:
     """``mslnet eval --quick`` of ``methods`` on the clean set into ``out``; its one table."""
     assert (

@@ -222,6 +222,15 @@ def run_eval(args) -> int:
     except argparse.ArgumentTypeError as exc:
         print(f"mslnet eval: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if not args.no_plots:  # said now, not after the run's minutes (matplotlib: the eval extra)
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            return fail(
+                "the ROC and reliability plots need matplotlib, which `pip install -e .` leaves "
+                "out: pip install -e '.[eval]', or pass --no-plots",
+                EXIT_BAD_INPUT,
+            )
     n_shapes = args.shapes or (QUICK_SHAPES if args.quick else None)
     n_points = QUICK_POINTS if args.quick else None
     n_cal = args.calibration_shapes or (QUICK_SHAPES if args.quick else 12)
