@@ -45,7 +45,13 @@ class ErrorCode(Code):
     NOT_FOUND = "not_found", "no file at the path given (in the API: no such job, or no such path)"
     TOO_FEW_POINTS = "too_few_points", "fewer points than the stage needs"
     TOO_LARGE = "too_large", "more points or bytes than are accepted, or than memory holds"
-    TOO_MANY_POINTS = "too_many_points", "more points than POST /v1/detect accepts"
+    TOO_MANY_POINTS = (
+        "too_many_points",
+        (
+            "more points than the endpoint accepts (MSLNET_MAX_POINTS; POST /v1/detect: "
+            "MSLNET_DETECT_MAX_POINTS)"
+        ),
+    )
     TRUNCATED = "truncated", "a file shorter than its header says"
     UNKNOWN_FORMAT = "unknown_format", "a format that neither the extension nor the content tells"
     UNREADABLE = "unreadable", "a file not valid in its format (a bad header, a corrupt record)"
