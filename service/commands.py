@@ -190,6 +190,13 @@ def run_serve(args: argparse.Namespace) -> int:
     except SettingsError as exc:  # before anything is started
         print(f"mslnet serve: {exc}", flush=True)
         return 2
+    if args.broker == "redis" and not settings.broker_url and not shutil.which("redis-server"):
+        print(
+            "mslnet serve: --broker redis: redis-server is not on PATH; install it "
+            "(apt-get install redis-server) or use --broker filesystem",
+            flush=True,
+        )
+        return 2
     # the worker refuses such a model, exit 2, and would be restarted for ever
     if why := model_refusal(settings.model_path, settings.device):
         print(f"mslnet serve: {why}", flush=True)

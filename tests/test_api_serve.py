@@ -175,6 +175,16 @@ def test_serve_and_worker_refuse_a_setting_they_cannot_take_in_one_line(tmp_path
     assert not (tmp_path / "data").exists()
 
 
+def test_serve_with_broker_redis_but_no_redis_server_says_what_to_do(tmp_path):
+    """``--broker redis`` with no redis-server on PATH printed only that, exit 1, after it had
+    made the data directory: now it names the way out and exits 2 before anything starts."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MSLNET_")}
+    env.update(MSLNET_DATA_DIR=str(tmp_path / "data"), PATH=str(tmp_path))  # no redis-server
+    lines = _refused("service", "--port", str(free_port()), "--broker", "redis", env=env)
+    assert len(lines) == 1 and "redis-server is not on PATH" in lines[0], lines
+    assert "--broker filesystem" in lines[0] and not (tmp_path / "data").exists()
+
+
 def test_the_api_alone_refuses_to_start_without_a_broker(tmp_path):
     """``mslnet api`` without ``MSLNET_BROKER_URL`` listened, took every upload and answered it
     503 ``queue_unavailable`` "retry in a few seconds" (never true), ``/readyz`` 500 ``internal``:
