@@ -10,23 +10,23 @@ the working directory). Lists are comma-separated. Durations are seconds.
 | `MSLNET_BROKER_URL` | *(unset)* | Celery broker, e.g. `redis://redis:6379/0`. Unset: `mslnet serve` starts its own `redis-server` (or falls back to kombu's filesystem transport); `mslnet worker` and the API then require it. |
 | `MSLNET_QUEUE` | `mslnet` | Name of the Celery queue the jobs go through. |
 | `MSLNET_API_KEYS` | *(empty)* | Accepted API keys (`Authorization: Bearer <key>` or `X-API-Key`). Empty = the API is open to anyone who can reach it. |
-| `MSLNET_ADMIN_KEYS` | *(empty)* | Operator keys: they see every tenant's jobs (each key of `MSLNET_API_KEYS` is a tenant and sees only its own). With keys set, only admin keys read `/metrics`. |
+| `MSLNET_ADMIN_KEYS` | *(empty)* | Operator keys: they see, download, cancel and delete every tenant's jobs. Each key of `MSLNET_API_KEYS` is a tenant: its jobs (and its `Idempotency-Key`s) are its own, and other keys get 404 for them and never see them listed. With keys set, only admin keys read `/metrics`. |
 | `MSLNET_MAX_UPLOAD_BYTES` | `536870912` (512 MiB) | Largest accepted upload; larger bodies are cut off with 413. |
 | `MSLNET_MAX_POINTS` | `20000000` | Largest accepted point count (422 above it). Above 100,000,000 it raises the readers' own limit too (memory: about 38 MB per million points past one tile with float32 coordinates, as PLY and LAS/LAZ are held, 50 with float64 ones, as E57 and text; 5.1 GB at 100M). |
 | `MSLNET_MAX_QUEUED` | `1000` | Jobs allowed in `queued` at once; more answer 429 with `Retry-After`. |
 | `MSLNET_DETECT_MAX_POINTS` | `200000` | Largest cloud `POST /v1/detect` accepts (bigger clouds: use `/v1/jobs`). |
 | `MSLNET_DETECT_WAIT` | `30` | How long `POST /v1/detect` waits for the result before answering 202 with the job. |
 | `MSLNET_RESULT_TTL` | `86400` | Seconds a finished job and its files are kept; then files are deleted and the job reads `expired` (410) for one more TTL, then it is gone (404). |
-| `MSLNET_CORS_ORIGINS` | *(empty)* | Origins allowed by CORS (e.g. `http://localhost:3000`); `*` allows all; empty = no CORS headers. |
+| `MSLNET_CORS_ORIGINS` | *(empty)* | Origins allowed by CORS (e.g. `http://localhost:3000`); `*` allows all; empty = no CORS headers. Their pages may read `Location`, `Retry-After`, `ETag`, `Link`, `X-Mslnet-Job`, `Content-Disposition`, `Content-Range` and `Accept-Ranges`. |
 | `MSLNET_CALLBACK_ALLOWED_HOSTS` | *(empty)* | Host names (or `host:port`) a job's `callback_url` may point to. Empty = callbacks refused (422). |
 | `MSLNET_CALLBACK_SECRET` | *(empty)* | HMAC-SHA256 key for the `X-Mslnet-Signature` header of callbacks (`sha256=<hex>` of `"<timestamp>.<body>"`). |
-| `MSLNET_CALLBACK_RETRIES` | `5` | Delivery attempts of a callback after the first; backoff doubles from 1 s. |
+| `MSLNET_CALLBACK_RETRIES` | `5` | Delivery attempts of a callback after the first, after a network error, a 5xx, 408, 425 or 429; backoff doubles from 1 s. Any other answer fails the callback at once: a redirect (never followed; `callback_state` says where it pointed), another 4xx. |
 | `MSLNET_CALLBACK_TIMEOUT` | `10` | Seconds a callback may wait for each read; an attempt not answered in full within this plus 5 s is stopped and counts as failed. |
 | `MSLNET_TASK_SOFT_TIME_LIMIT` | `3300` | Seconds after which a job is stopped and marked failed (`timeout`); 0 = none. |
 | `MSLNET_TASK_TIME_LIMIT` | `3600` | Hard limit: the worker process running the job is killed and the job marked failed (`timeout`). |
 | `MSLNET_VISIBILITY_TIMEOUT` | `7200` | Redis redelivers an unacknowledged job after this long; kept above the hard limit. |
 | `MSLNET_MAX_ATTEMPTS` | `2` | Runs of one job (after a worker crash) before it is marked failed (`worker_lost`). |
-| `MSLNET_STALE_AFTER` | `120` | A `running` job whose worker has not updated it for this long is queued again (while attempts remain, else failed `worker_lost`); a `queued` job this old whose message the broker lost is queued again. |
+| `MSLNET_STALE_AFTER` | `120` | A `running` job whose worker has not updated it for this long is queued again (while attempts remain, else failed `worker_lost`); a `queued` job this old whose message the broker lost is queued again, and so is the callback of a job that ended this long ago whose message the broker lost. |
 | `MSLNET_HEARTBEAT_INTERVAL` | `5` | Seconds between worker heartbeats (job records and `workers/`). |
 | `MSLNET_WORKER_CONCURRENCY` | `1` | Jobs one `mslnet worker` runs at once (prefork processes). |
 | `MSLNET_TORCH_THREADS` | `0` | torch threads per job; 0 = CPU cores ÷ concurrency. |
