@@ -253,3 +253,22 @@ def test_a_job_awaiting_its_assembly_is_cancelled_at_once_and_its_assembly_then_
     assembling = lifecycle.assemble(waiting, worker="host:2", now=now)
     flagged = lifecycle.cancel(assembling, now=now, settings=SETTINGS)
     assert flagged.state == "running" and flagged.cancel_requested
+
+
+def test_an_assembly_run_again_keeps_the_progress_its_tiles_made():
+    """Its assembler killed, a tiled job is run again (redelivered, or queued again by the
+    sweep) from its assembly: its progress stays where its tiles took it, not back to 0."""
+    now = time.time()
+    tiles = TileProgress(total=2, done=2, runs=[TileRun(state=TileState.DONE)] * 2)
+    assembling = running(stage="assembling", progress=0.95, tiles=tiles)
+    again = lifecycle.recover(assembling.model_copy(deep=True), now=now, settings=SETTINGS)
+    assert again.state == "queued" and again.progress == 0.95
+    taken = lifecycle.start(
+        assembling, worker="b:3", now=now, settings=SETTINGS, cancel_asked=False, replaces="host:1"
+    )
+    assert taken.worker == "b:3" and taken.progress == 0.95
+    # a job run whole starts from 0 again
+    whole = lifecycle.recover(
+        running(stage="descriptors", progress=0.5), now=now, settings=SETTINGS
+    )
+    assert whole.progress == 0.0

@@ -103,8 +103,16 @@ def start(
         return _ended(record, JobState.CANCELLED, now, settings)
     record.state, record.worker = JobState.RUNNING, worker
     record.started_at, record.heartbeat_at = now, now
-    record.stage, record.progress, record.error = None, 0.0, None
+    record.stage, record.progress, record.error = None, _restart_progress(record), None
     return record
+
+
+def _restart_progress(record: JobRecord) -> float:
+    """The progress of a job run again: 0, but a tiled job whose tiles are all done (its
+    assembly run again) keeps what its tiles made, so that its progress never goes back from
+    the 95 % they reached to 0 (its tiles are not run again, and its assembly starts from it)."""
+    tiles = record.tiles
+    return record.progress if tiles is not None and tiles.done == tiles.total else 0.0
 
 
 def end(
@@ -329,7 +337,11 @@ def recover(record: JobRecord, *, now: float, settings: Settings) -> JobRecord |
     if (record.heartbeat_at or started) - started >= limit:
         return timed_out(record, now=now, settings=settings)
     if record.attempts < settings.max_attempts and not record.cancel_requested:
-        record.state, record.stage, record.progress = JobState.QUEUED, None, 0.0
+        record.state, record.stage, record.progress = (
+            JobState.QUEUED,
+            None,
+            _restart_progress(record),
+        )
         return record
     if record.cancel_requested:
         return _ended(record, JobState.CANCELLED, now, settings)

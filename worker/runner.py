@@ -299,7 +299,9 @@ class JobRunner:
         from mslcore.pipeline import check_memory_for, detect
 
         assembling = record.tiles is not None and record.tiles.done == record.tiles.total
-        start = tile_progress(record.tiles.total, record.tiles.total) if assembling else 0.0
+        start = 0.0
+        if assembling:  # from the tiles' progress, or past it where an earlier assembly got
+            start = max(tile_progress(record.tiles.total, record.tiles.total), record.progress)
         progress = _Progress(self, record.id, me, start)
         if record.n_points is not None:  # the count the upload declared: refused before the read
             check_memory_for(record.n_points, self.config_for(record), float64=record.input_float64)
