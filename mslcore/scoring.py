@@ -222,13 +222,21 @@ def score_tile(
     ``points`` may be the cloud in another row order (e.g. tile by tile, so that a tile reads a
     contiguous part of a file): then ``keys`` (n,) gives each row's input index and ``plan`` is
     in that row order. The answers are the same either way: a region holds the same points in
-    the same order (core, then halo by input index). ``report(fraction)`` as the tile's rows
-    are classified.
+    the same order (core, then halo by input index). ``report(fraction)`` at each stage of
+    each description (fractions up to 0.3, a try's share each) and as the tile's rows are
+    classified: so a caller's cancel check raising from it stops the tile within a stage, not
+    only once its descriptions (most of its time on a dense scan, whose halo grows) are done.
     """
     config = scoring.config
     halo, m = plan.halo, len(plan.tiles.core(t))
     limit = HALO_LIMIT * plan.halo
-    stages = _Stages(None)  # a stage begun again adds to its time: every try counts
+    tries = 1
+
+    def described(_stage: str, _fraction: float) -> None:
+        report(0.3 * (tries - 1) / HALO_TRIES)
+
+    # a stage begun again adds to its time: every try counts
+    stages = _Stages(None if report is None else described)
     for tries in range(1, HALO_TRIES + 1):
         ids = tile_region(points, plan.tiles, t, halo, cells=plan.cells)
         if keys is not None:  # the halo in input order, as in the cloud's own row order

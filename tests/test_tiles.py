@@ -287,3 +287,29 @@ def test_a_float32_cloud_is_answered_as_its_float64_copy_bit_for_bit(tile_points
     curves = [trace_curves(d.points, d).curves for d in (single, double)]
     assert len(curves[0]) == len(curves[1]) > 0
     assert all(np.array_equal(a.points, b.points) for a, b in zip(*curves, strict=True))
+
+
+def test_a_tile_reports_during_its_descriptions_so_that_a_cancel_stops_it_there(nonuniform_part):
+    """A worker's cancel check raises from the tile's ``report``: it is called at every stage
+    of the tile's descriptions, in order, not first after them (a dense scan's tile spent
+    130 of its 170 s there, so a cancelled job's worker went on for minutes)."""
+    from mslcore.model import load_model
+    from mslcore.pipeline import Scoring, plan_cloud, score_tile
+
+    config = DetectConfig(tile_points=3_000)
+    points = nonuniform_part.points[::5]  # 12k points: a few tiles, fast
+    plan = plan_cloud(points, config=config)
+    scoring = Scoring(config, load_model(), ("standard",), 0.5)
+    calls = []
+    score_tile(points, None, plan, 0, scoring, report=calls.append)
+    assert calls[0] == 0.0 and calls == sorted(calls) and calls[-1] == 1.0
+    assert len([f for f in calls if f < 0.3]) >= 4  # graph, outliers, normals, ... reported
+
+    class Cancelled(Exception):
+        pass
+
+    def cancel(_fraction):
+        raise Cancelled
+
+    with pytest.raises(Cancelled):
+        score_tile(points, None, plan, 0, scoring, report=cancel)
