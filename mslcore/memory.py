@@ -82,10 +82,12 @@ def check_memory(
     resident: int | None = None,
     copies: bool = False,
     float64: bool = False,
+    what: str | None = None,
 ) -> None:
     """Raise ``InputError`` "too_large" when detecting ``n_points`` points would need more memory
     than is left: ``needed_bytes`` less what the process holds already (``resident`` bytes,
-    default its resident set), against ``available_bytes``."""
+    default its resident set), against ``available_bytes``. ``what``: how the message names
+    the points (default "<n_points> points")."""
     available = available_bytes()
     if available is None:
         return
@@ -96,7 +98,7 @@ def check_memory(
         told += ["some of them exact copies"] if copies else []
         some = f" ({', '.join(told)})" if told else ""
         raise InputError(
-            f"{n_points} points{some} need about {more / 2**30:.1f} GiB more memory than this "
+            f"{what or f'{n_points} points'}{some} need about {more / 2**30:.1f} GiB more memory than this "
             f"process holds, and {available / 2**30:.1f} GiB is left: free memory, run it on a "
             "larger machine, or split the scan",
             ErrorCode.TOO_LARGE,

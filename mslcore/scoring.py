@@ -38,6 +38,7 @@ from mslcore.features import (
     survey_scale,
 )
 from mslcore.flatness import flat_rows
+from mslcore.memory import check_memory
 from mslcore.outliers import OUTLIER_CONTEXT, flag_reach, outliers_from_knn
 from mslcore.tiles import (
     HALO_GROWTH,
@@ -239,6 +240,10 @@ def score_tile(
     stages = _Stages(None if report is None else described)
     for tries in range(1, HALO_TRIES + 1):
         ids = tile_region(points, plan.tiles, t, halo, cells=plan.cells)
+        # a halo grown wide (a noisy dense scan: up to HALO_LIMIT times the first) can need
+        # several times a tile's memory: refused as too large, not met by the OOM killer
+        n = len(ids)
+        check_memory(n, n, what=f"tile {t}'s {n} points ({m} its own, {n - m} of its halo)")
         if keys is not None:  # the halo in input order, as in the cloud's own row order
             ids[m:] = ids[m:][np.argsort(keys[ids[m:]], kind="stable")]
         names = ids if keys is None else keys[ids]

@@ -277,3 +277,18 @@ def test_an_upload_records_whether_its_coordinates_are_float64(stack, tmp_path):
         recorded[dtype] = open_storage(stack.settings).read(job_id).input_float64
         stack.client.delete(f"/v1/jobs/{job_id}")
     assert recorded == {np.float32: False, np.float64: True}
+
+
+def test_a_tile_whose_region_does_not_fit_is_refused_before_it_is_described(tmp_path, monkeypatch):
+    """Each tile checks its region (core and halo, a halo grown wide on a noisy scan) against the
+    memory left, so a worker short of it fails the job too_large rather than being killed."""
+    from mslcore import DetectConfig, detect
+
+    (tmp_path / "memory.max").write_text("1000")
+    (tmp_path / "memory.current").write_text("1000")  # a container with no room left
+    monkeypatch.setattr(memory, "_CGROUP", tmp_path)
+    monkeypatch.setattr(memory, "_resident_bytes", lambda: 0)
+    points = np.random.default_rng(5).random((6000, 3)) * [1.0, 1.0, 0.01]
+    assert detect(points).n_points == 6000  # described whole: no tile asks
+    with pytest.raises(InputError, match=r"tile 0's \d+ points \(\d+ its own, \d+ of its halo\)"):
+        detect(points, config=DetectConfig(tile_points=2000))
