@@ -20,15 +20,17 @@ import os
 import time
 import uuid
 from pathlib import Path
-
-import httpx
+from typing import TYPE_CHECKING
 
 from mslcore.cli.common import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, fail
-from mslcore.config import OUTPUT_FORMATS
+from mslcore.cli.detect import add_outputs, output_path, output_refusal
 from mslcore.curves_io import CURVE_FORMATS
 from mslcore.errors import ErrorCode
 from service.commands import within
 from worker.states import TERMINAL_STATES, JobState
+
+if TYPE_CHECKING:
+    import httpx  # imported when a command runs: every mslnet command loads this module
 
 __all__ = ["register", "submit"]
 
@@ -75,6 +77,8 @@ class _Session:
     worth a retry, or raises ``Refused`` once ``retries`` are spent."""
 
     def __init__(self, server: str, api_key: str | None, retries: int) -> None:
+        import httpx
+
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         timeout = httpx.Timeout(60.0, connect=10.0)
         self.http = httpx.Client(base_url=server, headers=headers, timeout=timeout)
@@ -82,6 +86,8 @@ class _Session:
         self.reached = False  # a server that never answered is not there: no retries for it
 
     def request(self, method: str, path: str, *, rewind=None, **options) -> httpx.Response:
+        import httpx
+
         for attempt in range(self.retries + 1):
             if rewind is not None:
                 rewind()
@@ -193,6 +199,8 @@ def _follow(session: _Session, job: dict, quiet: bool) -> dict:
 
 def _download(session: _Session, path: str, target: Path, quiet: bool) -> None:
     """``path``'s body into ``target``, whole or not at all; a cut goes on by ``Range``."""
+    import httpx
+
     from mslcore import io
 
     def write(stream) -> None:
@@ -231,7 +239,6 @@ def _download(session: _Session, path: str, target: Path, quiet: bool) -> None:
 def submit(args) -> int:
     """Run ``mslnet submit`` (its parsed ``args``); returns the exit status."""
     from mslcore import io
-    from mslcore.cli.detect import output_path, output_refusal
 
     if refusal := output_refusal(args):
         return fail(refusal, EXIT_BAD_INPUT)
@@ -299,17 +306,7 @@ def register(subparsers) -> None:
         "detect would. The server: --server or MSLNET_SERVER; its key: --api-key or "
         "MSLNET_API_KEY.",
     )
-    parser.add_argument("inputs", nargs="+", type=Path, metavar="IN")
-    where = parser.add_mutually_exclusive_group(required=True)
-    where.add_argument(
-        "-o", "--output", type=Path, help="output file (one input); its extension picks the format"
-    )
-    where.add_argument(
-        "--out-dir", type=Path, help="folder for one output per input, named IN.<format>"
-    )
-    parser.add_argument(
-        "--format", choices=OUTPUT_FORMATS, help="output format (default: from -o, else ply)"
-    )
+    add_outputs(parser)
     parser.add_argument(
         "--curves",
         choices=CURVE_FORMATS,

@@ -90,17 +90,7 @@ def add_detect(sub) -> None:
         description="Label every point of each input as sharp or not. Inputs: PLY, "
         "XYZ/TXT/CSV, NPY/NPZ, OBJ/OFF/STL meshes, LAS/LAZ, E57.",
     )
-    p.add_argument("inputs", nargs="+", type=Path, metavar="IN")
-    where = p.add_mutually_exclusive_group(required=True)
-    where.add_argument(
-        "-o", "--output", type=Path, help="output file (one input); its extension picks the format"
-    )
-    where.add_argument(
-        "--out-dir", type=Path, help="folder for one output per input, named IN.<format>"
-    )
-    p.add_argument(
-        "--format", choices=OUTPUT_FORMATS, help="output format (default: from -o, else ply)"
-    )
+    add_outputs(p)
     _add_config_options(p)
     p.add_argument(
         "--mesh-sampling",
@@ -128,6 +118,22 @@ def add_detect(sub) -> None:
         "per million points past one tile (PLY, LAS/LAZ; 50 MB for E57, text): 5.1 GiB at 100M",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+
+
+def add_outputs(parser) -> None:
+    """The inputs and where their outputs go (``-o`` or ``--out-dir``, ``--format``), as
+    ``mslnet detect`` and ``mslnet submit`` take them (``output_path``, ``output_refusal``)."""
+    parser.add_argument("inputs", nargs="+", type=Path, metavar="IN")
+    where = parser.add_mutually_exclusive_group(required=True)
+    where.add_argument(
+        "-o", "--output", type=Path, help="output file (one input); its extension picks the format"
+    )
+    where.add_argument(
+        "--out-dir", type=Path, help="folder for one output per input, named IN.<format>"
+    )
+    parser.add_argument(
+        "--format", choices=OUTPUT_FORMATS, help="output format (default: from -o, else ply)"
+    )
 
 
 def output_path(args, source: Path) -> Path:
