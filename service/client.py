@@ -242,7 +242,7 @@ def submit(args) -> int:
 
     if refusal := output_refusal(args):
         return fail(refusal, EXIT_BAD_INPUT)
-    session = _Session(args.server.rstrip("/"), args.api_key, args.retries)
+    session = _Session(args.server, args.api_key, args.retries)
     status = EXIT_OK
     for source in args.inputs:
         target = output_path(args, source)
@@ -290,6 +290,13 @@ def submit(args) -> int:
     return status
 
 
+def _server(text: str) -> str:
+    """argparse ``type``: the server's http(s) URL, without a trailing slash."""
+    if not text.startswith(("http://", "https://")):
+        raise argparse.ArgumentTypeError(f"expected an http:// or https:// URL, got {text!r}")
+    return text.rstrip("/")
+
+
 def _field(text: str) -> tuple[str, str]:
     name, equals, value = text.partition("=")
     if not equals or not name:
@@ -321,6 +328,7 @@ def register(subparsers) -> None:
     )
     parser.add_argument(
         "--server",
+        type=_server,
         default=os.environ.get("MSLNET_SERVER", "http://127.0.0.1:8000"),
         help="the server's URL (default: MSLNET_SERVER, else http://127.0.0.1:8000)",
     )

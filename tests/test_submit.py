@@ -146,6 +146,8 @@ def test_refusals_are_one_line_with_detects_exit_status(stack, part, tmp_path):
     nobody = submit(part, "-o", out, "--server", f"http://127.0.0.1:{free_port()}")
     assert nobody.returncode == 1 and "cannot reach" in nobody.stderr
     assert time.monotonic() - start < 30  # no retries for a server that never answered
+    bad_url = submit(part, "-o", out, "--server", "localhost:8000")
+    assert bad_url.returncode == 2 and "expected an http:// or https:// URL" in bad_url.stderr
     for run in (no_key, refused, nobody):
         assert run.stderr.count("\n") == 1 and "Traceback" not in run.stderr, run.stderr
     assert not out.exists()
