@@ -148,7 +148,7 @@ def _write_cloud(path, points: np.ndarray) -> None:
         header.scales = [0.001, 0.001, 0.001]
         header.offsets = [5.0e5, 4.0e6, 0.0]
         las = laspy.LasData(header)
-        las.x, las.y, las.z = (points * [1.0, 1.0, 1.0] + [5.0e5, 4.0e6, 0.0]).T
+        las.x, las.y, las.z = (points + [5.0e5, 4.0e6, 0.0]).T
         las.write(str(path))
     elif suffix == ".e57":
         with pye57.E57(str(path), mode="w") as image:

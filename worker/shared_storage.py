@@ -390,8 +390,8 @@ class SharedStorage(Storage):
         job with no record and a maker waits for the record, up to ``KEY_MAKER_WAIT`` (or not
         at all when that maker was a process of this host that is gone: ``dead_reservations``),
         then takes the key over; a maker slower than that then finds the key taken, drops what
-        it stored and answers the job of whoever took it (waiting twice as long for it). No maker: the job was deleted, the
-        key is free."""
+        it stored and answers the job of whoever took it (waiting twice as long for it). No
+        maker: the job was deleted, the key is free."""
         from redis.exceptions import WatchError
 
         name = self._idempotency_key(key)

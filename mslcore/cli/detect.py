@@ -156,7 +156,7 @@ def _same_file(output: Path, source: Path) -> bool:
         return False
 
 
-def written(args, source: Path) -> list[Path]:
+def _written(args, source: Path) -> list[Path]:
     """The files ``detect`` writes for ``source``: its output, and with ``--curves`` its curves
     file beside it."""
     target = output_path(args, source)
@@ -175,7 +175,7 @@ def _out_dir_clash(args) -> str:
     seen: dict[Path, Path] = {}
     inputs = {source.resolve() for source in args.inputs}
     for source in args.inputs:
-        for shown in written(args, source):
+        for shown in _written(args, source):
             target = shown.resolve()
             if target in inputs:
                 return f"{source}: its output {shown} is an input; pick another --out-dir"
@@ -196,7 +196,7 @@ def output_refusal(args) -> str:
     if args.output is not None and len(args.inputs) > 1:
         return "-o takes one input; use --out-dir for several"
     if args.output is not None:
-        for target in written(args, args.inputs[0]):
+        for target in _written(args, args.inputs[0]):
             if _same_file(target, args.inputs[0]):
                 what = "-o " if target == args.output else "the curves file "
                 return f"{what}{target} is the input itself; it would be replaced: pick another -o"

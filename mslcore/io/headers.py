@@ -252,9 +252,13 @@ class PlyElement(NamedTuple):
 
 
 class PlyHeader(NamedTuple):
+    """A PLY header: its format, elements and bytes; ``ascii``: whether every byte of it is ASCII
+    (plyfile decodes it as ASCII: ``mslcore.io.ply`` maps the others first)."""
+
     encoding: str
     elements: tuple[PlyElement, ...]
     header_bytes: int
+    ascii: bool
 
     def element(self, name: str) -> PlyElement | None:
         return next((element for element in self.elements if element.name == name), None)
@@ -325,6 +329,7 @@ def ply_header(path: Path) -> PlyHeader:
             for e, count, props, row, types in elements
         ),
         end,
+        head[:end].isascii(),
     )
 
 

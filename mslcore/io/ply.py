@@ -96,9 +96,7 @@ def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> Po
     _check_count(counts["vertex"], repr(path.name))
     if mesh_sampling == "surface" and counts.get("face", 0) > 0:
         return _read_mesh(path, "ply", mesh_sampling, mesh_points, seed)
-    with open(path, "rb") as stream:
-        plain = stream.read(header.header_bytes).isascii()
-    if plain:
+    if header.ascii:
         data = PlyData.read(str(path))
     else:
         with _AsciiHeader(path, header.header_bytes) as stream:
