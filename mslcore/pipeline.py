@@ -43,6 +43,7 @@ from mslcore.features import (
     survey_scale,
 )
 from mslcore.io import validate_points
+from mslcore.noise import NoiseScale, TooNoisy, check_noise, noise_scale
 from mslcore.outliers import OUTLIER_CONTEXT, find_outliers, outliers_from_knn
 from mslcore.result import Detection
 from mslcore.scoring import (
@@ -99,6 +100,7 @@ __all__ = [
 #: done / total.
 STAGE_SHARES = {
     "read": 0.02,
+    "noise": 0.01,  # only a cloud too noisy for its density (``mslcore.noise``)
     "outliers": 0.12,  # a whole cloud's includes the k-NN query its graph reuses
     "simplify": 0.03,
     "plan": 0.01,
@@ -324,6 +326,7 @@ def detect(
     model=None,
     *,
     in_place: bool = False,
+    noise: NoiseScale | None = None,
 ) -> Detection:
     """Probability and label of lying on a sharp edge, for every input point in input order.
 
@@ -339,6 +342,8 @@ def detect(
         cloud with exact copies is described from its distinct points gathered in ``points``
         itself, which holds every row again, bit for bit, when this returns or raises
         (``duplicates.first_rows``), rather than from a copy of them (12 bytes a float32 point).
+    noise : the ``NoiseScale`` of the cloud's distinct points, where the caller has found it
+        too noisy already (``worker.tiled``): it is seen that much coarser at once.
 
     At full resolution (``config.target_points`` None, the default) every point is answered
     where it lies (by the network, or 0 where its neighbourhood is flat: ``mslcore.flatness``);
@@ -346,7 +351,9 @@ def detect(
     preview) and each point takes its nearest kept point's answer. Exact copies of a point are
     described once and take its answer (``mslcore.duplicates``); a cloud found to hold some is
     refused ("too_large") where their maps leave it more memory than is left
-    (``mslcore.memory``).
+    (``mslcore.memory``). A cloud whose noise spans more than its density allows (its
+    roughness, ``mslcore.noise``) is seen as a preview as coarse as its noise needs, before the
+    network runs, unless ``config.coarsen_noisy`` is off; ``Detection.noise`` says so.
     """
     points, normals, config, model = prepare(points, normals, config, model)
     with distinct_points(points, normals, config, in_place=in_place) as found:
@@ -355,8 +362,22 @@ def detect(
             answer = detect(distinct, distinct_normals, config, progress, model)
     if copies is not None:
         return answer.for_copies(points, copies.firsts, copies.of)
-    scoring = scoring_for(config, model)
     stages = _Stages(progress)
+    if noise is None:
+        try:
+            return _detect_distinct(points, normals, config, model, stages)
+        except TooNoisy as noisy:
+            stages.begin("noise")
+            noise = noise_scale(points, roughness=noisy.roughness, seed=config.seed)
+    coarser = config.with_(target_points=noise.target_points)
+    detection = _detect_distinct(points, normals, coarser, model, stages)
+    detection.noise = noise
+    return detection
+
+
+def _detect_distinct(points, normals, config: DetectConfig, model, stages: _Stages) -> Detection:
+    """``detect`` of distinct points; raises ``TooNoisy`` (``noise.check_noise``)."""
+    scoring = scoring_for(config, model)
     full = _preview_free(len(points), config)
     if full and len(points) > config.tile_points:  # in tiles, each testing its own outliers
         outliers, frame = None, None
@@ -454,6 +475,15 @@ def detect_bands(
     with distinct_points(points, normals, config) as (distinct, distinct_normals, copies):
         if copies is not None:  # as in ``detect``: each copy read at its first copy's row
             return detect_bands(distinct, distinct_normals, config, model).for_copies(copies.of)
+    try:
+        return _band_scores(points, normals, config, model)
+    except TooNoisy as noisy:  # seen coarser, as ``detect`` sees it
+        noise = noise_scale(points, roughness=noisy.roughness, seed=config.seed)
+        return _band_scores(points, normals, config.with_(target_points=noise.target_points), model)
+
+
+def _band_scores(points, normals, config: DetectConfig, model) -> BandScores:
+    """``detect_bands`` of distinct points; raises ``TooNoisy`` (``noise.check_noise``)."""
     bands = ("standard", "thin") if model.has_thin else ("standard",)
     outliers, frame = screen_whole(points, config, whole=_preview_free(len(points), config))
     inliers = inliers_of(outliers)
@@ -461,6 +491,7 @@ def detect_bands(
     cloud, cloud_normals, kept = _preview(cloud, cloud_normals, config, _Stages(None))
     representative = np.arange(len(cloud)) if kept is None else kept.representative
     features = compute_features(cloud, cloud_normals, config=config, frame=frame)
+    check_noise(features.roughness, len(cloud), config)
     rows, _ = _score_rows(features, model, bands, lambda fraction: None)
     row = np.empty(len(cloud), dtype=np.int64)
     row[features.order] = np.arange(len(cloud))

@@ -31,6 +31,9 @@ class Detection:
         when none was looked for.
     n_copies : how many points repeat an earlier point exactly; each was answered as that
         point (``mslcore.duplicates``).
+    noise : the cloud's ``mslcore.noise.NoiseScale`` (its roughness, and how many times
+        coarser a copy the network saw for it), or None where it was not measured (a preview
+        asked for, or ``DetectConfig.coarsen_noisy`` off).
     origin : (3,) float64 where ``points`` are offsets (a LAS/LAZ cloud held on its grid,
         ``PointCloud.origin``): ``points + origin`` are the file's coordinates, and
         ``trace_curves`` answers in them. None where ``points`` are the coordinates; ``detect``
@@ -51,6 +54,7 @@ class Detection:
     spacing: float | None = None
     outliers: np.ndarray | None = None
     n_copies: int = 0
+    noise: tuple | None = None
     origin: np.ndarray | None = None
 
     @property

@@ -39,6 +39,7 @@ from mslcore.features import (
 )
 from mslcore.flatness import flat_rows
 from mslcore.memory import check_memory
+from mslcore.noise import check_noise
 from mslcore.outliers import OUTLIER_CONTEXT, flag_reach, outliers_from_knn
 from mslcore.tiles import (
     HALO_GROWTH,
@@ -191,7 +192,8 @@ def _score_rows(features: Features, model, bands, report):
 def plan_cloud(points: np.ndarray, *, config: DetectConfig, stages=None) -> CloudPlan:
     """Cut ``points`` into tiles of at most ``config.tile_points`` and freeze the cloud-level
     quantities every tile needs (``survey_scale``). Deterministic: any process that plans the
-    same cloud with the same config gets the same plan."""
+    same cloud with the same config gets the same plan. Raises ``noise.TooNoisy`` for a cloud
+    to be seen coarser (``noise.check_noise``), before any tile is described."""
     stages = stages or _Stages(None)
     stages.begin("plan")
     tiles = plan_tiles(points, tile_points=config.tile_points)
@@ -200,6 +202,7 @@ def plan_cloud(points: np.ndarray, *, config: DetectConfig, stages=None) -> Clou
     stages.begin("survey")
     scale = survey_scale(points, tiles, config=config, spacing=spacing, cells=cells.cells)
     stages.end()
+    check_noise(scale.roughness, len(points), config)
     return CloudPlan(tiles, scale, HALO_SPACINGS * spacing, cells)
 
 
@@ -424,6 +427,7 @@ def score_cloud(
     assembly = ScoreAssembly(len(points), scoring.bands)
     if len(points) <= config.tile_points:
         features = compute_features(points, normals, config=config, stages=stages, frame=frame)
+        check_noise(features.roughness, len(points), config)  # before the network's time
         stages.begin("descriptors")
         rows, spent = _score_rows(features, scoring.model, scoring.bands, stages.report)
         stages.end()

@@ -99,6 +99,11 @@ class Job(BaseModel):
     n_copies: int | None = Field(
         None, description="points repeating an earlier point exactly, each answered as it"
     )
+    noise_factor: int | None = Field(
+        None,
+        description="how many times coarser a copy the network saw, the cloud's noise spanning "
+        "more than its spacing allows (1: the cloud as it lies; parameter coarsen_noisy)",
+    )
     timings: dict[str, float] = Field(description="seconds per stage")
     error: ErrorDetail | None
     created_at: str | None

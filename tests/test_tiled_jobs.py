@@ -80,6 +80,27 @@ def test_tiles_spread_over_two_workers_and_the_labels_equal_mslnet_detect(tiled,
     assert np.array_equal(result["points"], points.astype(np.float64))
 
 
+def test_a_cloud_too_noisy_to_tile_as_it_lies_is_seen_coarser_as_mslnet_detect_sees_it(
+    tiled, model_path
+):
+    from mslcore import DetectConfig, detect
+    from tests.test_noise import noisy_cube
+
+    _, _, client = tiled
+    points = noisy_cube(40_000, noise=1.5)[0].astype(np.float32)  # a dense scan's noise
+    job = wait_for_job(client, submit(client, points), timeout=240)
+    assert job["state"] == "succeeded", job
+    assert job["tiles"] is None and job["noise_factor"] >= 2  # not tiled: seen coarser whole
+    result = np.load(io.BytesIO(client.get(job["links"]["result_npz"]).content))
+    alone = detect(
+        points.astype(np.float64), config=DetectConfig(tile_points=TILE, model_path=model_path)
+    )
+    assert alone.noise.factor == job["noise_factor"]
+    assert np.array_equal(result["sharp"].astype(bool), alone.labels)
+    summary = client.get(job["links"]["result_json"]).json()
+    assert summary["noise_factor"] == job["noise_factor"]
+
+
 def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(tiled):
     settings, workers, client = tiled
     storage = LocalStorage(settings.data_dir)

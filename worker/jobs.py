@@ -120,6 +120,7 @@ class JobRecord(BaseModel):
     n_sharp: int | None = None
     n_outliers: int | None = None
     n_copies: int | None = None
+    noise_factor: int | None = None  # how many times coarser the network saw it for its noise
     timings: dict[str, float] = Field(default_factory=dict)
     error: JobError | None = None
     created_at: float
@@ -218,6 +219,7 @@ def public_record(record: JobRecord) -> dict:
         "n_sharp": record.n_sharp,
         "n_outliers": record.n_outliers,
         "n_copies": record.n_copies,
+        "noise_factor": record.noise_factor,
         "timings": record.timings,
         "error": record.error.model_dump() if record.error else None,
         "created_at": iso_time(record.created_at),

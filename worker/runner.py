@@ -312,15 +312,19 @@ class JobRunner:
             start = time.perf_counter()
             cloud = io.read_cloud(self.storage.fetch(self.storage.input_key(record)))
             read_s = time.perf_counter() - start
-            if len(cloud.points) > self.settings.tile_points:
-                self.tiled.plan(record, cloud, me, progress, read_s)  # tile tasks take it on
-                return
+            config, noise = self.config_for(record), None
+            # tiled at full resolution; a preview is described here, as ``detect`` describes it
+            if len(cloud.points) > self.settings.tile_points and config.target_points is None:
+                noise = self.tiled.plan(record, cloud, me, progress, read_s)
+                if noise is None:
+                    return  # tile tasks take it on
             detection = detect(
                 cloud.points,
                 cloud.normals,
-                config=self.config_for(record),
+                config=config,
                 progress=progress,
                 in_place=True,  # the cloud is this task's own
+                noise=noise,  # the planner's, for a cloud too noisy to tile as it lies
             )
         detection.origin = cloud.origin  # its curves in the file's coordinates
         progress("write", 0.0)
@@ -351,6 +355,7 @@ class JobRunner:
             n_sharp=detection.n_sharp,
             n_outliers=detection.n_outliers,
             n_copies=detection.n_copies,
+            noise_factor=1 if detection.noise is None else detection.noise.factor,
             timings={k: round(v, 4) for k, v in timings.items()},
             results=formats,
         )

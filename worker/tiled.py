@@ -169,8 +169,11 @@ class TiledJobs:
 
         return scoring_for(*runtime(self.runner.config_for(record)))
 
-    def plan(self, record: JobRecord, cloud, me: str, progress, read_s: float) -> None:
-        """Step 1: plan the cloud, write ``work/``, queue its tiles."""
+    def plan(self, record: JobRecord, cloud, me: str, progress, read_s: float):
+        """Step 1: plan the cloud, write ``work/``, queue its tiles; None once queued. A cloud
+        too noisy for its density (``mslcore.noise``) is not tiled: its ``NoiseScale`` is
+        returned, for the caller to detect it that much coarser (``detect(noise=...)``)."""
+        from mslcore.noise import TooNoisy, noise_scale
         from mslcore.pipeline import distinct_points, plan_cloud, prepare
 
         config, model, *_ = self._scoring(record)
@@ -180,7 +183,10 @@ class TiledJobs:
         folder = self.storage.work_dir(record.id)
         with distinct_points(cloud.points, cloud.normals, config, in_place=True) as found:
             points, normals, _ = found
-            plan = plan_cloud(points, config=config)
+            try:
+                plan = plan_cloud(points, config=config)
+            except TooNoisy as noisy:  # of the distinct points, as ``detect`` measures it
+                return noise_scale(points, roughness=noisy.roughness, seed=config.seed)
             planned = time.perf_counter()
             normals = normals if config.normals in ("input", "auto") else None
             for name in write_plan(folder, points, normals, plan):
@@ -204,10 +210,11 @@ class TiledJobs:
             ),
         )
         if updated is None or updated.stage != "tiles":
-            return  # deleted, cancelled or taken over meanwhile: the runner tidies
+            return None  # deleted, cancelled or taken over meanwhile: the runner tidies
         log.info("job %s: %d points in %d tiles", record.id, len(cloud.points), total)
         for t in range(total):
             self._enqueue("tile", [record.id, t])
+        return None
 
     def _enqueue(self, kind: str, args: list) -> None:
         if self.enqueue is None:

@@ -278,10 +278,22 @@ def _run_detect(args) -> int:
                 + (f"and {result.n_outliers} outliers " if result.n_outliers else "")
                 + (f"({result.n_copies} exact copies, answered alike) " if result.n_copies else "")
                 + f"(threshold {result.threshold:.3f}, {total:.2f} s)"
+                + _coarsened(result)
                 + (f"; {curves_target}" if curves_target else ""),
                 file=sys.stderr,
             )
     return status
+
+
+def _coarsened(result) -> str:
+    """The note on a cloud seen coarser for its noise ("" for one seen as it is)."""
+    if result.noise is None or result.noise.factor == 1:
+        return ""
+    return (
+        f"; its noise spans more than half its spacing (roughness {result.noise.roughness:.2f}), "
+        f"so it was seen {result.noise.factor} times coarser, at {result.network_points} points "
+        "(--no-coarsen-noisy for every point as it lies)"
+    )
 
 
 class _CurvesNotWritten(Exception):

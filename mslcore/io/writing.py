@@ -61,7 +61,8 @@ def write_detection(
     then ``nx ny nz`` float32 (the detection's normals), ``sharp`` uchar 0/1, ``sharpness``
     float32 and ``outlier`` uchar 0/1. JSON: n_points, n_sharp, n_outliers, n_copies,
     threshold, band, min_feature_points, network_points (every point at full resolution, fewer
-    for a preview), tiles, sharp_indices, outlier_indices, sharpness, timings, model,
+    for a preview), tiles, roughness (``mslcore.noise``; null where not measured), noise_factor
+    (how many times coarser a copy the network saw for the noise: 1 none), sharp_indices, outlier_indices, sharpness, timings, model,
     mslnet_version. NPZ:
     points, normals, sharp (uint8), sharpness (float32), outlier (uint8). LAS/LAZ (LAS input
     only): the input's records, point format, scale and offset, extra-bytes dimensions
@@ -168,6 +169,8 @@ def _summary(detection: Detection, include_sharpness: bool) -> dict:
         "min_feature_points": detection.min_feature_points,
         "network_points": detection.network_points,
         "tiles": detection.tiles,
+        "roughness": None if detection.noise is None else round(detection.noise.roughness, 4),
+        "noise_factor": 1 if detection.noise is None else detection.noise.factor,
         "sharp_indices": _placeholder("sharp_indices"),
         "outlier_indices": _placeholder("outlier_indices"),
     }

@@ -194,7 +194,8 @@ function updateRow(row, job) {
   const band = job.parameters.band === 'thin' ? ' (thin)' : '';
   const sharp = job.n_sharp == null ? '' : `, ${job.n_sharp.toLocaleString()} sharp${band}`
     + (job.n_outliers ? `, ${job.n_outliers.toLocaleString()} outliers` : '')
-    + (job.n_copies ? `, ${job.n_copies.toLocaleString()} exact copies` : '');
+    + (job.n_copies ? `, ${job.n_copies.toLocaleString()} exact copies` : '')
+    + (job.noise_factor > 1 ? `, seen ${job.noise_factor}× coarser for its noise` : '');
   set('.points', job.n_points == null ? '' : `${job.n_points.toLocaleString()}${sharp}`);
   set('.state', job.state);
   set('.stage', ACTIVE.has(job.state) ? stageOf(job) : '');

@@ -1,0 +1,120 @@
+"""Clouds too noisy for their density, and the coarser copy the network should see instead.
+
+The network reads neighbourhoods of 40-96 points and was trained on clouds whose noise spans at
+most about half a point spacing. A dense scan's range noise can span several (a sensor's
+millimetres over sub-millimetre spacing): there every neighbourhood is a ball of noise and the
+network finds no edge. The cloud's roughness (``features.cloud_roughness``, which the pipeline
+measures anyway: 0.15 at noise of half a spacing, 0.27 at one, on generated parts) tells it.
+Above ROUGH_LIMIT, ``check_noise`` stops the description (``TooNoisy``) before the network
+runs, and ``noise_scale`` finds how much coarser the cloud must be to read within the limit:
+it measures the roughness of a few windows of the cloud thinned 2, 4, 8, ... times, until one
+reads within it. The cloud is then detected as a preview at that density
+(``DetectConfig.target_points``), every point taking its nearest kept point's answer.
+Generated 200k-point parts with noise of 2 spacings: F1 0.04-0.05 as they lie, 0.23-0.36 so
+(BENCHMARKS.md "Noise that spans spacings").
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from mslcore.config import DetectConfig
+from mslcore.features import cloud_roughness, rough_spacing
+
+#: roughness above which a cloud is seen coarser: noise of about 0.7 spacings (generated
+#: validation parts); the noisiest generated test clouds (0.3 % of the diagonal at 20k points)
+#: read at most 0.165
+ROUGH_LIMIT = 0.2
+PROBE_K = 40  # the network's smallest neighbourhood
+PROBE_WINDOWS = 8  # windows measured at each density
+PROBE_WINDOW = 2_048  # points of a flat window once thinned
+MIN_COARSE_POINTS = 10_000  # never coarser than this: the sparse validation clouds' size
+MAX_FACTOR = 1_024  # at most this many times thinner (spacing 32 times the cloud's)
+
+
+class NoiseScale(NamedTuple):
+    """A cloud seen coarser for its noise (``noise_scale``).
+
+    roughness : the cloud's roughness at its own density (above ROUGH_LIMIT).
+    factor : how many times thinner the copy the network saw is (2, 4, 8, ...).
+    target_points : that copy's point count, the ``DetectConfig.target_points`` it ran with.
+    """
+
+    roughness: float
+    factor: int
+    target_points: int
+
+
+class TooNoisy(Exception):
+    """Raised by ``check_noise``: the cloud is to be seen coarser (``noise_scale``)."""
+
+    def __init__(self, roughness: float) -> None:
+        super().__init__(f"roughness {roughness:.3f} is above {ROUGH_LIMIT}")
+        self.roughness = roughness
+
+
+def check_noise(roughness: float | None, n_points: int, config: DetectConfig) -> None:
+    """Raise ``TooNoisy`` where a cloud of ``n_points`` reading ``roughness`` (None: not
+    measured) is to be seen coarser: its roughness is above ROUGH_LIMIT, ``config`` asks for
+    full resolution with ``coarsen_noisy`` on, and a copy half as dense keeps at least
+    MIN_COARSE_POINTS points."""
+    if (
+        roughness is not None
+        and roughness > ROUGH_LIMIT
+        and config.coarsen_noisy
+        and config.target_points is None
+        and n_points // 2 >= MIN_COARSE_POINTS
+    ):
+        raise TooNoisy(roughness)
+
+
+def noise_scale(points: np.ndarray, *, roughness: float, seed: int = 0) -> NoiseScale:
+    """How much coarser ``points`` (n, 3), whose roughness ``check_noise`` found too high,
+    must be seen: the first of 2, 4, 8, ... times thinner at which the grid cells of
+    PROBE_WINDOWS points drawn at random (so dense parts weigh as they do in the cloud) read
+    within ROUGH_LIMIT, at most MAX_FACTOR and at least MIN_COARSE_POINTS points.
+    Deterministic for a given ``seed``; one pass over the cloud per factor tried."""
+    n = len(points)
+    spacing = rough_spacing(points, seed=seed)
+    picks = np.random.default_rng(seed).choice(n, min(n, PROBE_WINDOWS), replace=False)
+    lower = points.min(axis=0)
+    factor = 2
+    while (
+        factor < MAX_FACTOR
+        and n // (2 * factor) >= MIN_COARSE_POINTS
+        and _thinned_roughness(points, picks, lower, spacing, factor, seed) > ROUGH_LIMIT
+    ):
+        factor *= 2
+    return NoiseScale(float(roughness), factor, n // factor)
+
+
+def _thinned_roughness(points, picks, lower, spacing, factor, seed) -> float:
+    """The roughness of PROBE_K-point neighbourhoods in the grid cells of the points ``picks``,
+    each cell thinned ``factor`` times to about PROBE_WINDOW points of a flat surface (one point,
+    drawn at random, per voxel of ``sqrt(factor)`` spacings: what a preview's simplification
+    keeps, at a fraction of its cost)."""
+    keys = _voxel_keys(points, lower, np.sqrt(PROBE_WINDOW * factor) * spacing)
+    rng = np.random.default_rng(seed)
+    ratios = []
+    for key in np.unique(keys[picks]):
+        window = points[keys == key].astype(np.float64)
+        window = window[rng.permutation(len(window))]
+        thin = _voxel_keys(window, window.min(axis=0), np.sqrt(factor) * spacing)
+        local = window[np.unique(thin, return_index=True)[1]]
+        if len(local) <= PROBE_K:
+            continue
+        _, idx = cKDTree(local).query(local, k=PROBE_K)
+        hood = local[idx] - local[idx].mean(axis=1, keepdims=True)
+        eigen = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", hood, hood))
+        ratios.append(np.clip(eigen[:, 0], 0.0, None) / np.maximum(eigen.sum(axis=1), 1e-300))
+    return cloud_roughness(np.concatenate(ratios)) if ratios else 0.0
+
+
+def _voxel_keys(points: np.ndarray, lower: np.ndarray, side: float) -> np.ndarray:
+    """(n,) int64: which cube of edge ``side`` (cubes counted from ``lower``) each point is in."""
+    cells = np.floor((points - lower) / side).astype(np.int64)
+    width = cells.max(axis=0) + 1
+    return (cells[:, 0] * width[1] + cells[:, 1]) * width[2] + cells[:, 2]
