@@ -204,12 +204,13 @@ def _download(session: _Session, path: str, target: Path, quiet: bool) -> None:
     from mslcore import io
 
     def write(stream) -> None:
-        got = 0
+        got, version = 0, None
         with _bar(None, target.name, "B", quiet) as bar:
             for attempt in range(session.retries + 1):
                 headers = {"Accept-Encoding": "identity"}  # Range counts the file's bytes
-                if got:
-                    headers["Range"] = f"bytes={got}-"
+                if got and version:
+                    # the rest of the version begun, or (If-Range) the whole of another one
+                    headers.update({"Range": f"bytes={got}-", "If-Range": version})
                 try:
                     with session.http.stream("GET", path, headers=headers) as response:
                         if response.status_code >= 400:
@@ -219,6 +220,7 @@ def _download(session: _Session, path: str, target: Path, quiet: bool) -> None:
                             stream.seek(0)
                             stream.truncate()
                             got = 0
+                            version = response.headers.get("etag")
                             bar.reset(total=int(response.headers.get("content-length", 0)) or None)
                         for chunk in response.iter_bytes():  # as they come
                             stream.write(chunk)

@@ -2,27 +2,20 @@
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import logging
-import os
-from email.utils import parsedate_to_datetime
-from pathlib import Path
 from typing import Annotated, Literal
 from urllib.parse import urlencode
 
-import anyio
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.responses import (
     FileResponse,
     JSONResponse,
     PlainTextResponse,
     RedirectResponse,
-    StreamingResponse,
 )
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.concurrency import run_in_threadpool
-from starlette.datastructures import Headers
 
 import mslcore
 from mslcore import io
@@ -36,19 +29,12 @@ from service.deps import (
     SettingsDep,
     StorageDep,
 )
-from service.errors import (
-    ApiCode,
-    ApiError,
-    ProblemFileResponse,
-    failed_job_error,
-    problem,
-)
-from service.jobs import JobFile, query_values
+from service.downloads import download, none_match
+from service.errors import ApiCode, ApiError, failed_job_error, problem
+from service.jobs import query_values
 from service.schemas import Health, Info, Job, JobList, JobParametersIn, Problem, Readiness
-from worker.blobs import BlobNotFound, content_disposition
 from worker.jobs import OutputFormat, public_record
 from worker.states import JobState
-from worker.storage import Storage
 
 log = logging.getLogger("mslnet.service")
 
@@ -169,25 +155,6 @@ def entity_tag(body: bytes) -> str:
     return f'"{hashlib.sha256(body).hexdigest()[:32]}"'
 
 
-def none_match(if_none_match: str | None, etag: str) -> bool:
-    """Whether ``If-None-Match`` lists ``etag`` (weak comparison, RFC 9110) or is ``*``."""
-    tags = [t.strip().removeprefix("W/") for t in (if_none_match or "").split(",")]
-    return "*" in tags or etag in tags
-
-
-def not_modified(request: Headers, etag: str, last_modified: str) -> bool:
-    """Whether a GET with ``request``'s headers is answered 304 (RFC 9110, 13.2.2): its
-    ``If-None-Match`` lists ``etag``, or, without one, its ``If-Modified-Since`` is no earlier
-    than ``last_modified``. A date that cannot be read is no condition."""
-    if (if_none_match := request.get("if-none-match")) is not None:
-        return none_match(if_none_match, etag)
-    try:
-        since = parsedate_to_datetime(request.get("if-modified-since", ""))
-        return parsedate_to_datetime(last_modified) <= since
-    except (TypeError, ValueError):  # absent, malformed, or a date without a zone
-        return False
-
-
 @v1.get(
     "/jobs/{job_id}",
     response_model=Job,
@@ -246,73 +213,6 @@ def get_view(job_id: str, jobs: JobsDep, api_key: ApiKey):
     many of its points: every sharp one (up to half of them) and an even sample of the rest,
     each with its input row as the ``index`` property."""
     return download(jobs.storage, jobs.view(job_id, api_key))
-
-
-def download(storage: Storage, file: JobFile, headers: dict | None = None):
-    """A job's file as the answer: a local file, or the object store's bytes streamed through.
-
-    A file deleted after the route's checks found it (a DELETE, the expiry sweep) is answered
-    as the gone job it now is (``JobFile.gone``, 410), not with a 500. A stream says its
-    ``Content-Length`` (a HEAD too), where it was sent chunked, of no size: a client could
-    neither show how much was left nor tell a download cut short by the store from a whole one.
-    """
-    length = storage.size(file.key)
-    if length is None:
-        raise file.gone()
-    try:
-        source = storage.download(file.key)
-    except BlobNotFound:
-        raise file.gone() from None
-    # the name as ASCII ``filename`` and UTF-8 ``filename*`` (RFC 6266, 4.3), as a presigned URL
-    # names it: Starlette's named a file of a non-ASCII name, and a store's stream every file,
-    # by ``filename*`` alone, which ``curl -OJ`` does not read (it saved ``result``)
-    headers = {"Content-Disposition": content_disposition(file.filename), **(headers or {})}
-    if isinstance(source, Path):
-        return _JobFileResponse(source, file.gone(), media_type=file.media_type, headers=headers)
-    return StreamingResponse(
-        source, media_type=file.media_type, headers={**headers, "Content-Length": str(length)}
-    )
-
-
-class _JobFileResponse(ProblemFileResponse):
-    """A ``FileResponse`` of a job's file that answers ``gone`` (the app's handler renders it)
-    when the file is no longer there as it is opened, before any byte is sent; Starlette's own
-    raises ``RuntimeError`` there, a 500. Once open, the file is read whole whatever happens to
-    its path. A Range it cannot serve is answered as a problem document, as every error is."""
-
-    def __init__(self, path: Path, gone: ApiError, **options) -> None:
-        super().__init__(path, **options)
-        self.gone = gone
-
-    async def __call__(self, scope, receive, send) -> None:
-        """A conditional GET whose copy is current (``not_modified``: ``If-None-Match`` naming
-        the file's ETag, ``If-Modified-Since`` its date) is answered 304 with no body, before
-        the file is opened; Starlette's sent the whole file again whatever the request said,
-        though it answers the ETag and Last-Modified that a cache or a client checks with."""
-        with contextlib.suppress(OSError):  # a vanished file: answered below as ``gone``
-            self.stat_result = await anyio.to_thread.run_sync(os.stat, self.path)
-            self.set_stat_headers(self.stat_result)
-        etag, modified = self.headers.get("etag"), self.headers.get("last-modified")
-        read = scope["method"] in ("GET", "HEAD")  # not POST /v1/detect's answer
-        if read and etag and modified and not_modified(Headers(scope=scope), etag, modified):
-            # what a 200 would carry of the headers a 304 must repeat (RFC 9110, 15.4.5)
-            unchanged = {
-                k: v for k, v in self.headers.items() if k in ("etag", "last-modified", "vary")
-            }
-            return await Response(status_code=304, headers=unchanged)(scope, receive, send)
-        started = False
-
-        async def sending(message) -> None:
-            nonlocal started
-            started = True
-            await send(message)
-
-        try:
-            await super().__call__(scope, receive, sending)
-        except RuntimeError:
-            if started or Path(self.path).is_file():
-                raise
-            raise self.gone from None
 
 
 @v1.get(

@@ -330,6 +330,67 @@ def running(
             server.stop()
 
 
+class DroppingProxy:
+    """A TCP relay to ``port`` of one HTTP/1.1 request a connection (sent on with ``Connection:
+    close``), which hangs up on the client instead of relaying the answer of the first
+    ``POST`` (the server has made the job, the client never hears of it), and in the middle of
+    the body of the first result download (``mslnet submit``'s retries). ``heads`` and
+    ``answers``: the head of each request and of the server's answer, lowercased."""
+
+    def __init__(self, port: int) -> None:
+        self.target, self.dropped, self.cut, self.heads, self.answers = port, 0, 0, [], []
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self.listener.getsockname()[1]
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                client, _ = self.listener.accept()
+            except OSError:
+                return
+            threading.Thread(target=self._relay, args=(client,), daemon=True).start()
+
+    def _relay(self, client: socket.socket) -> None:
+        with client:
+            data = b""
+            while b"\r\n\r\n" not in data:
+                if not (chunk := client.recv(65536)):
+                    return
+                data += chunk
+            head, _, body = data.partition(b"\r\n\r\n")
+            self.heads.append(head.lower())
+            lines = [
+                line for line in head.split(b"\r\n") if not line.lower().startswith(b"connection:")
+            ]
+            length = next(
+                (
+                    int(line.split(b":")[1])
+                    for line in lines
+                    if line.lower().startswith(b"content-length:")
+                ),
+                0,
+            )
+            while len(body) < length:
+                body += client.recv(65536)
+            with socket.create_connection(("127.0.0.1", self.target)) as upstream:
+                upstream.sendall(b"\r\n".join([*lines, b"Connection: close"]) + b"\r\n\r\n" + body)
+                answer = b""
+                while chunk := upstream.recv(65536):
+                    answer += chunk
+            self.answers.append(answer.partition(b"\r\n\r\n")[0].lower())
+            if lines[0].startswith(b"POST") and not self.dropped:
+                self.dropped += 1
+                return  # the job is made; its answer never reaches the client
+            if b"/result" in lines[0] and not self.cut:
+                self.cut += 1
+                answer = answer[: len(answer) // 2]  # the headers and part of the body
+            client.sendall(answer)
+
+    def close(self) -> None:
+        self.listener.close()
+
+
 def submit(client: httpx.Client, points: np.ndarray, name: str = "scan.ply") -> str:
     """Upload ``points`` as a binary PLY job; its id (asserting the 202)."""
     response = client.post("/v1/jobs", files={"file": (name, ply_bytes(points))})

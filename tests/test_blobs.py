@@ -125,6 +125,38 @@ def test_iter_bytes(blobs, tmp_path):
     stream.close()
 
 
+def test_iter_bytes_of_a_span_reads_that_span_alone(blobs, tmp_path):
+    """A download's Range is read from the store as a range (an S3 ranged GET), never as the
+    whole blob: a 5 MiB result resumed at its last byte fetched all of it."""
+    data = random_file(tmp_path / "in.bin", 3 * MiB + 5)
+    blobs.put_file("jobs/j/result.ply", tmp_path / "in.bin")
+    asked = []
+    if isinstance(blobs, S3Blobs):
+        blobs.client.meta.events.register(
+            "before-send.s3.GetObject", lambda request, **_: asked.append(request.headers)
+        )
+    spans = [(0, 10), (MiB - 1, 2 * MiB + 1), (3 * MiB, None), (3 * MiB + 4, 9 * MiB)]
+    for start, stop in spans:
+        pieces = list(blobs.iter_bytes("jobs/j/result.ply", 1 << 18, start=start, stop=stop))
+        assert b"".join(pieces) == data[start:stop], (start, stop)
+        assert max(len(p) for p in pieces) <= 1 << 18
+    assert list(blobs.iter_bytes("jobs/j/result.ply", start=4 * MiB)) == []  # past the end
+    if asked:
+        ranges = [h.get("Range") for h in asked]
+        assert ranges[:2] == [b"bytes=0-9", f"bytes={MiB - 1}-{2 * MiB}".encode()], ranges
+        assert ranges[2] == f"bytes={3 * MiB}-".encode()
+    first = blobs.stat("jobs/j/result.ply")
+    assert first.size == len(data) and first.etag.startswith('"') and first.etag.endswith('"')
+    assert abs(first.modified - time.time()) < 120
+    assert blobs.stat("jobs/j/result.ply") == first  # the same bytes: the same tag
+    random_file(tmp_path / "other.bin", 3 * MiB + 5)
+    blobs.put_file("jobs/j/result.ply", tmp_path / "other.bin")
+    assert blobs.stat("jobs/j/result.ply").etag != first.etag  # other bytes: another tag
+    assert blobs.stat("jobs/none/x") is None
+    with pytest.raises(ValueError):
+        blobs.iter_bytes("jobs/j/result.ply", start=5, stop=5)
+
+
 def test_missing_key(blobs, tmp_path):
     assert blobs.size("jobs/none/x") is None
     assert not blobs.exists("jobs/none/x")

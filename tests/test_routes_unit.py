@@ -407,8 +407,8 @@ def test_a_result_deleted_after_its_check_is_410_not_a_500(app, client, storage)
     import asyncio
 
     from service.auth import Caller
+    from service.downloads import download
     from service.errors import ApiError
-    from service.routes import download
 
     job_id = submit(client)["id"]
     _succeed(storage, job_id)
@@ -474,11 +474,9 @@ def test_other_routes_refuse_a_query_they_do_not_take(client):
 
 def test_a_range_it_cannot_serve_is_a_problem_document(client, storage):
     """Starlette answers a bad Range with text/plain (416 with no body at all), where every
-    error of the API is a problem document."""
+    error of the API is a problem document; a store's stream was sent whole, Range or not."""
     job_id = submit(client)["id"]
-    key = _succeed(storage, job_id)
-    if not isinstance(storage.download(key), type(storage.local(key))):
-        pytest.skip("a store's stream is sent whole, Range or not")
+    _succeed(storage, job_id)
     result = f"/v1/jobs/{job_id}/result"
     beyond = client.get(result, headers={"Range": f"bytes={len(CLOUD) + 10}-"})
     assert_problem(beyond, 416, "range_not_satisfiable")

@@ -8,6 +8,8 @@ import contextlib
 import io
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import httpx
@@ -18,6 +20,7 @@ from redis.exceptions import RedisError
 
 from tests.service_fixtures import (
     ApiServer,
+    DroppingProxy,
     MotoServer,
     RedisServer,
     WorkerProcess,
@@ -157,6 +160,96 @@ def test_a_result_streamed_from_the_store_says_its_length(shared):
         assert "chunked" not in got.headers.get("transfer-encoding", "")
         assert int(got.headers["content-length"]) == len(got.content) > 0, fmt
         assert head.headers["content-length"] == got.headers["content-length"] and not head.content
+
+
+def test_a_download_from_the_store_takes_range_and_conditions_as_a_local_one(shared):
+    """A result, view or curves file streamed from the store was sent whole whatever the
+    request said (no 206, no 416, no If-Range), with no ETag or Last-Modified, never 304:
+    ``mslnet submit`` resuming a cut download by Range started over. Now the local store's
+    answers, the bytes of each range read from the store by a ranged GET."""
+    _, _, client, _, _ = shared
+    response = client.post(
+        "/v1/jobs",
+        files={"file": ("scan.ply", ply_bytes(generated_part(3_000, seed=4)))},
+        data={"curves": "true"},
+    )
+    job = wait_for_job(client, response.json()["id"], timeout=120)
+    assert job["state"] == "succeeded", job
+    for url in (
+        job["links"]["result_ply"],
+        job["links"]["result_json"],
+        job["links"]["view"],
+        f"/v1/jobs/{job['id']}/curves?format=json",
+    ):
+        whole = client.get(url)
+        size, body = len(whole.content), whole.content
+        assert size > 30, url  # the curves of few sharp points are a short JSON
+        assert whole.status_code == 200 and whole.headers["accept-ranges"] == "bytes", url
+        etag, modified = whole.headers["etag"], whole.headers["last-modified"]
+        part = client.get(url, headers={"Range": "bytes=3-12"})
+        assert part.status_code == 206 and part.content == body[3:13], url
+        assert part.headers["content-range"] == f"bytes 3-12/{size}"
+        assert part.headers["content-length"] == "10" and part.headers["etag"] == etag
+        assert client.get(url, headers={"Range": "bytes=-7"}).content == body[-7:]
+        assert client.get(url, headers={"Range": f"bytes={size - 5}-"}).content == body[-5:]
+        for current in (etag, modified):
+            resumed = client.get(url, headers={"Range": "bytes=13-", "If-Range": current})
+            assert resumed.status_code == 206 and resumed.content == body[13:], url
+        other = client.get(url, headers={"Range": "bytes=13-", "If-Range": '"other"'})
+        assert other.status_code == 200 and other.content == body  # another version: whole
+        several = client.get(url, headers={"Range": "bytes=0-4,20-29"})
+        assert several.status_code == 206
+        assert several.headers["content-type"].startswith("multipart/byteranges; boundary=")
+        assert int(several.headers["content-length"]) == len(several.content)
+        assert body[:5] in several.content and body[20:30] in several.content
+        assert f"bytes 20-29/{size}".encode() in several.content
+        beyond = client.get(url, headers={"Range": f"bytes={size}-"})
+        assert_problem(beyond, 416, "range_not_satisfiable")
+        assert beyond.headers["content-range"] == f"bytes */{size}"
+        assert_problem(client.get(url, headers={"Range": "bytes=abc"}), 400, "bad_request")
+        assert client.get(url, headers={"Range": "items=0-5"}).content == body  # unit ignored
+        for headers in ({"If-None-Match": etag}, {"If-Modified-Since": modified}):
+            for method in ("GET", "HEAD"):
+                unchanged = client.request(method, url, headers=headers)
+                assert unchanged.status_code == 304 and unchanged.content == b"", (url, headers)
+                assert unchanged.headers["etag"] == etag
+        assert client.get(url, headers={"If-None-Match": '"other"'}).content == body
+        head = client.head(url, headers={"Range": "bytes=0-9"})
+        assert head.status_code == 206 and head.headers["content-length"] == "10"
+
+
+def test_submit_resumes_a_cut_download_from_the_store(shared, tmp_path):
+    """``mslnet submit`` goes on with a cut download by Range: from the store the server
+    answered 200 and the whole file again, so it started over."""
+    _, _, client, _, _ = shared
+    api_port = int(str(client.base_url).rstrip("/").rsplit(":", 1)[1])
+    proxy = DroppingProxy(api_port)
+    source = tmp_path / "part.ply"
+    source.write_bytes(ply_bytes(generated_part(3_000, seed=7)))
+    out = tmp_path / "part.ply.npz"
+    try:
+        run = subprocess.run(
+            [sys.executable, "-m", "mslcore.cli", "submit", source, "-o", out]
+            + ["--server", f"http://127.0.0.1:{proxy.port}"],
+            capture_output=True,
+            text=True,
+            timeout=180,
+        )
+        assert run.returncode == 0, run.stderr
+        assert proxy.cut == 1
+        job_id = run.stdout.split("(job ")[1].split(")")[0]
+        whole = client.get(f"/v1/jobs/{job_id}/result", params={"format": "npz"})
+        assert out.read_bytes() == whole.content
+        results = [
+            (head, answer)
+            for head, answer in zip(proxy.heads, proxy.answers)
+            if b"/result" in head.split(b"\r\n")[0]
+        ]
+        assert len(results) == 2 and b"\r\nrange: bytes=" in results[1][0]
+        assert results[1][1].startswith(b"http/1.1 206"), results[1][1]  # not the whole again
+        assert f"\r\nif-range: {whole.headers['etag']}".encode() in results[1][0]
+    finally:
+        proxy.close()
 
 
 def test_a_worker_beats_again_once_redis_is_back(shared):

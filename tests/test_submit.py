@@ -5,17 +5,15 @@ is one line with the exit status ``mslnet detect`` would give."""
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
 import pytest
 
 from tests.conftest import TEST_API_KEY
-from tests.service_fixtures import free_port, generated_part, ply_bytes
+from tests.service_fixtures import DroppingProxy, free_port, generated_part, ply_bytes
 
 
 def submit(*args, timeout: float = 120):
@@ -36,65 +34,6 @@ def part(tmp_path_factory):
 
 def _total(stack) -> int:
     return stack.client.get("/v1/jobs", params={"limit": 1}).json()["total"]
-
-
-class DroppingProxy:
-    """A TCP relay to ``port`` of one HTTP/1.1 request a connection (sent on with ``Connection:
-    close``), which hangs up on the client instead of relaying the answer of the first
-    ``POST`` (the server has made the job, the client never hears of it), and in the middle of
-    the body of the first result download."""
-
-    def __init__(self, port: int) -> None:
-        self.target, self.dropped, self.cut, self.heads = port, 0, 0, []
-        self.listener = socket.create_server(("127.0.0.1", 0))
-        self.port = self.listener.getsockname()[1]
-        threading.Thread(target=self._serve, daemon=True).start()
-
-    def _serve(self) -> None:
-        while True:
-            try:
-                client, _ = self.listener.accept()
-            except OSError:
-                return
-            threading.Thread(target=self._relay, args=(client,), daemon=True).start()
-
-    def _relay(self, client: socket.socket) -> None:
-        with client:
-            data = b""
-            while b"\r\n\r\n" not in data:
-                if not (chunk := client.recv(65536)):
-                    return
-                data += chunk
-            head, _, body = data.partition(b"\r\n\r\n")
-            self.heads.append(head.lower())
-            lines = [
-                line for line in head.split(b"\r\n") if not line.lower().startswith(b"connection:")
-            ]
-            length = next(
-                (
-                    int(line.split(b":")[1])
-                    for line in lines
-                    if line.lower().startswith(b"content-length:")
-                ),
-                0,
-            )
-            while len(body) < length:
-                body += client.recv(65536)
-            with socket.create_connection(("127.0.0.1", self.target)) as upstream:
-                upstream.sendall(b"\r\n".join([*lines, b"Connection: close"]) + b"\r\n\r\n" + body)
-                answer = b""
-                while chunk := upstream.recv(65536):
-                    answer += chunk
-            if lines[0].startswith(b"POST") and not self.dropped:
-                self.dropped += 1
-                return  # the job is made; its answer never reaches the client
-            if b"/result" in lines[0] and not self.cut:
-                self.cut += 1
-                answer = answer[: len(answer) // 2]  # the headers and part of the body
-            client.sendall(answer)
-
-    def close(self) -> None:
-        self.listener.close()
 
 
 def test_submit_writes_the_jobs_result_and_its_curves(stack, part, tmp_path):
@@ -129,6 +68,7 @@ def test_a_retry_after_a_dropped_answer_names_the_same_job(stack, part, tmp_path
         assert out.read_bytes() == whole.content  # the cut download went on where it stopped
         results = [head for head in proxy.heads if b"/result" in head.split(b"\r\n")[0]]
         assert len(results) == 2 and b"\r\nrange: bytes=" in results[1]
+        assert f"\r\nif-range: {whole.headers['etag']}".encode() in results[1]  # this version
         assert len(np.load(out)["sharp"]) == 3000
     finally:
         proxy.close()

@@ -25,15 +25,19 @@ the S3 store is ``worker.s3_blobs.S3Blobs``, which ``open_blobs`` gives for an `
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import shutil
 import tempfile
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
+from typing import NamedTuple
 from urllib.parse import quote, urlsplit
 
 __all__ = [
+    "BlobFile",
+    "BlobInfo",
     "BlobNotFound",
     "BlobStoreError",
     "Blobs",
@@ -55,6 +59,28 @@ class BlobNotFound(KeyError):
 
     def __str__(self) -> str:  # KeyError's str is the repr of its argument
         return str(self.args[0]) if self.args else "blob not found"
+
+
+class BlobInfo(NamedTuple):
+    """What a download says of a blob before its bytes: its size, a strong entity tag (quoted,
+    as HTTP sends it; another tag means other bytes) and when it was written (POSIX seconds).
+    """
+
+    size: int
+    etag: str
+    modified: float
+
+
+class BlobFile(NamedTuple):
+    """A blob to send: what it is (``info``, read once) and its bytes, read when asked."""
+
+    blobs: Blobs
+    key: str
+    info: BlobInfo
+
+    def read(self, start: int = 0, stop: int | None = None) -> Iterator[bytes]:
+        """Its bytes ``[start, stop)`` (``Blobs.iter_bytes``): the whole blob by default."""
+        return self.blobs.iter_bytes(self.key, start=start, stop=stop)
 
 
 def check_key(key: str) -> str:
@@ -86,6 +112,11 @@ def _check_prefix(prefix: str) -> str:
 def _check_range(start: int, length: int) -> None:
     if start < 0 or length < 0:
         raise ValueError(f"invalid range: start {start}, length {length}")
+
+
+def _check_span(start: int, stop: int | None) -> None:
+    if start < 0 or (stop is not None and stop <= start):
+        raise ValueError(f"invalid span: start {start}, stop {stop}")
 
 
 def content_disposition(filename: str) -> str:
@@ -134,6 +165,11 @@ class Blobs:
         """The size of the blob ``key`` in bytes, or ``None`` when absent."""
         raise NotImplementedError
 
+    def stat(self, key: str) -> BlobInfo | None:
+        """The size, entity tag and date of the blob ``key`` (what a download answers with, so
+        a client can resume it or keep its copy), or ``None`` when absent."""
+        raise NotImplementedError
+
     def delete_prefix(self, prefix: str) -> None:
         """Delete every blob under the folder ``prefix`` (e.g. ``"jobs/<id>/"``).
 
@@ -142,11 +178,16 @@ class Blobs:
         """
         raise NotImplementedError
 
-    def iter_bytes(self, key: str, chunk: int = 1 << 20) -> Iterator[bytes]:
-        """Stream the blob ``key`` in pieces of at most ``chunk`` bytes (the API's download).
+    def iter_bytes(
+        self, key: str, chunk: int = 1 << 20, *, start: int = 0, stop: int | None = None
+    ) -> Iterator[bytes]:
+        """Stream the blob ``key``, or its bytes ``[start, stop)`` (a download's Range: read from
+        the store as a range, never the whole blob), in pieces of at most ``chunk`` bytes.
 
         Raises :class:`BlobNotFound` at the call, not at the first ``next``, so a caller can
-        answer 404 before it starts a response. Close the iterator to stop early.
+        answer 404 before it starts a response. Close the iterator to stop early. A span past
+        the end is cut there (empty from ``start >= size``); a negative ``start``, or ``stop <=
+        start``, is a ``ValueError``.
         """
         raise NotImplementedError
 
@@ -237,6 +278,18 @@ class LocalBlobs(Blobs):
         except OSError:
             return None
 
+    def stat(self, key: str) -> BlobInfo | None:
+        path = self.path(key)
+        try:
+            found = path.stat() if path.is_file() else None
+        except OSError:
+            found = None
+        if found is None:
+            return None
+        version = f"{found.st_mtime_ns}-{found.st_size}-{found.st_ino}".encode()
+        etag = f'"{hashlib.md5(version, usedforsecurity=False).hexdigest()}"'
+        return BlobInfo(found.st_size, etag, found.st_mtime)
+
     def delete_prefix(self, prefix: str) -> None:
         folder = self.root.joinpath(*_check_prefix(prefix).rstrip("/").split("/"))
         if folder.is_symlink() or folder.is_file():
@@ -244,12 +297,18 @@ class LocalBlobs(Blobs):
         elif folder.is_dir():
             shutil.rmtree(folder)
 
-    def iter_bytes(self, key: str, chunk: int = 1 << 20) -> Iterator[bytes]:
+    def iter_bytes(
+        self, key: str, chunk: int = 1 << 20, *, start: int = 0, stop: int | None = None
+    ) -> Iterator[bytes]:
+        _check_span(start, stop)
         handle = self._open(key)
+        handle.seek(start)
 
         def pieces() -> Iterator[bytes]:
+            left = float("inf") if stop is None else stop - start
             with handle:
-                while piece := handle.read(chunk):
+                while left > 0 and (piece := handle.read(int(min(chunk, left)))):
+                    left -= len(piece)
                     yield piece
 
         return pieces()

@@ -19,12 +19,14 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 from worker.blobs import (
+    BlobInfo,
     BlobNotFound,
     Blobs,
     BlobStoreError,
     MiB,
     _check_prefix,
     _check_range,
+    _check_span,
     check_key,
     content_disposition,
 )
@@ -253,15 +255,23 @@ class S3Blobs(Blobs):
                 return body.read()
 
     def size(self, key: str) -> int | None:
+        found = self.stat(key)
+        return None if found is None else found.size
+
+    def stat(self, key: str) -> BlobInfo | None:
         name = self._key(key)
         with self._calls("stat", key):
             try:
-                return int(self.client.head_object(Bucket=self.bucket, Key=name)["ContentLength"])
+                head = self.client.head_object(Bucket=self.bucket, Key=name)
             except Exception as exc:
                 if self._missing(exc):
                     self._check_bucket(name)
                     return None
                 raise
+        # the store's ETag is quoted already (S3 sends it as HTTP does); one that is not, is
+        etag = str(head.get("ETag") or "").strip()
+        etag = etag if etag.startswith('"') else f'"{etag}"'
+        return BlobInfo(int(head["ContentLength"]), etag, head["LastModified"].timestamp())
 
     def delete_prefix(self, prefix: str) -> None:
         folder = self.prefix + _check_prefix(prefix)
@@ -283,12 +293,25 @@ class S3Blobs(Blobs):
                             + ", ".join(codes)
                         )
 
-    def iter_bytes(self, key: str, chunk: int = 1 << 20) -> Iterator[bytes]:
+    def iter_bytes(
+        self, key: str, chunk: int = 1 << 20, *, start: int = 0, stop: int | None = None
+    ) -> Iterator[bytes]:
         name = self._key(key)
+        _check_span(start, stop)
+        span = {}
+        if start or stop is not None:  # a ranged GET: the store sends those bytes alone
+            span["Range"] = f"bytes={start}-{'' if stop is None else stop - 1}"
         with self._calls("read", key, missing=True):
-            body = self.client.get_object(Bucket=self.bucket, Key=name)["Body"]
+            try:
+                body = self.client.get_object(Bucket=self.bucket, Key=name, **span)["Body"]
+            except Exception as exc:
+                if self._code(exc) not in ("InvalidRange", "416"):
+                    raise
+                body = None  # start at or past the end: nothing to read
 
         def pieces() -> Iterator[bytes]:
+            if body is None:
+                return
             with contextlib.closing(body), self._calls("read", key):
                 yield from body.iter_chunks(chunk)
 

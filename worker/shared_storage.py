@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from worker.blobs import Blobs
+from worker.blobs import BlobFile, BlobNotFound, Blobs
 from worker.index import (
     RESERVATION_TTL,
     IndexRow,
@@ -526,9 +526,13 @@ class SharedStorage(Storage):
         """The bytes of the file ``key`` in the store, or None when it is not there."""
         return self.blobs.size(key)
 
-    def download(self, key: str) -> Iterator[bytes]:
-        """What the API sends for a file: its bytes, streamed from the store."""
-        return self.blobs.iter_bytes(key)
+    def download(self, key: str) -> BlobFile:
+        """What the API sends for a file: the store's blob (its size, tag and date now, its
+        bytes, or a range of them, streamed from the store when read)."""
+        info = self.blobs.stat(key)
+        if info is None:
+            raise BlobNotFound(key)
+        return BlobFile(self.blobs, key, info)
 
     def presigned_url(self, key: str, filename: str) -> str | None:
         return self.blobs.presigned_url(key, filename=filename)
