@@ -35,6 +35,16 @@ class OutputFormat(StrEnum):
 #: the registries' values as plain strings (argparse choices, pydantic literals)
 NORMALS_METHODS = tuple(m.value for m in NormalsMethod)
 OUTPUT_FORMATS = tuple(f.value for f in OutputFormat)
+#: the media type each output format is sent as (and asked for by ``Accept``). PLY and NPZ have
+#: no registered type: theirs are the ``x-`` names in use for them, not octet-stream, which
+#: tells a client nothing of the format it asked for
+OUTPUT_MEDIA_TYPES = {
+    OutputFormat.PLY.value: "application/x-ply",
+    OutputFormat.JSON.value: "application/json",
+    OutputFormat.NPZ.value: "application/x-npz",
+    OutputFormat.LAS.value: "application/vnd.las",
+    OutputFormat.LAZ.value: "application/vnd.laszip",
+}
 NEIGHBOURHOODS = ("din", "knn")
 SERIALIZATIONS = ("distance", "value")
 FEATURES = ("cnc", "distance", "level", "height", "cnc_smooth")

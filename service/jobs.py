@@ -21,6 +21,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from mslcore import io
+from mslcore.config import OUTPUT_MEDIA_TYPES
 from mslcore.errors import ErrorCode, InputError
 from service.auth import Caller
 from service.errors import ApiCode, ApiError, from_input_error
@@ -47,20 +48,10 @@ _ENDED_WITHOUT_RESULT = {
 #: sample at most (``io.inspect_cloud``), so its memory is a few MiB whatever the upload.
 INSPECT_CONCURRENCY = 4
 INSPECT_TIMEOUT = 10.0
+#: the ``Accept`` media types that choose a result's format: each format's own, and an alias
 ACCEPT_FORMATS = {
-    "application/json": "json",
-    "application/x-ply": "ply",
+    **{media: fmt for fmt, media in OUTPUT_MEDIA_TYPES.items()},
     "application/ply": "ply",
-    "application/x-npz": "npz",
-    "application/vnd.las": "las",
-    "application/vnd.laszip": "laz",
-}
-MEDIA_TYPES = {
-    "ply": "application/octet-stream",
-    "json": "application/json",
-    "npz": "application/octet-stream",
-    "las": "application/vnd.las",
-    "laz": "application/vnd.laszip",
 }
 
 
@@ -401,7 +392,7 @@ class JobService:
         key = self.storage.result_key(job_id, fmt)
         if not self.storage.has(key):
             raise _gone(job_id)
-        return JobFile(key, MEDIA_TYPES[fmt], f"{stem}.sharp.{fmt}", job_id)
+        return JobFile(key, OUTPUT_MEDIA_TYPES[fmt], f"{stem}.sharp.{fmt}", job_id)
 
     def view(self, job_id: str, caller: Caller) -> JobFile:
         """What the dashboard draws of a finished job: its view (``Settings.view_points``), or

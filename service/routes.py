@@ -19,6 +19,7 @@ from starlette.concurrency import run_in_threadpool
 
 import mslcore
 from mslcore import io
+from mslcore.config import OUTPUT_MEDIA_TYPES
 from service.deps import (
     AdminKey,
     ApiKey,
@@ -145,6 +146,8 @@ def list_jobs(
     }
 
 
+#: what a result is sent as, by its format (``OUTPUT_MEDIA_TYPES``), for ``/docs``
+RESULT_TYPES = {media: {} for media in OUTPUT_MEDIA_TYPES.values()}
 #: the headers of an answer whose format ``Accept`` may choose (a result): a cache must not give
 #: one client's PLY to another's ``Accept: application/json`` (RFC 9110, 12.5.5)
 NEGOTIATED = {"Vary": "Accept"}
@@ -184,7 +187,7 @@ def get_job(
     "/jobs/{job_id}/result",
     summary="Download a finished job's labeled cloud",
     response_class=FileResponse,
-    responses={200: {"content": {"application/octet-stream": {}}}},
+    responses={200: {"content": RESULT_TYPES}},
 )
 def get_result(
     job_id: str,
@@ -206,7 +209,7 @@ def get_result(
     "/jobs/{job_id}/view",
     summary="The points the dashboard draws of a finished job, as PLY",
     response_class=FileResponse,
-    responses={200: {"content": {"application/octet-stream": {}}}},
+    responses={200: {"content": {OUTPUT_MEDIA_TYPES["ply"]: {}}}},
 )
 def get_view(job_id: str, jobs: JobsDep, api_key: ApiKey):
     """The PLY result of a job of at most ``MSLNET_VIEW_POINTS`` points; of a larger job, that
@@ -245,7 +248,7 @@ def delete_job(job_id: str, jobs: JobsDep, api_key: ApiKey):
     "/detect",
     summary="Detect on a small cloud and answer the result directly",
     openapi_extra=UPLOAD_BODY,
-    responses={200: {"content": {"application/octet-stream": {}}}, 202: {"model": Job}},
+    responses={200: {"content": RESULT_TYPES}, 202: {"model": Job}},
 )
 async def detect_now(
     request: Request,

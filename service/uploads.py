@@ -28,6 +28,7 @@ from python_multipart.multipart import MultipartParser, MultipartState, parse_op
 from starlette.requests import ClientDisconnect
 
 from mslcore import io
+from mslcore.config import OUTPUT_MEDIA_TYPES
 from mslcore.errors import ErrorCode
 from service.errors import ApiCode, ApiError
 
@@ -41,7 +42,7 @@ DRAIN_BYTES = 8 * 1024 * 1024  # read (and drop) this much past the cap so clien
 # raw-body content types -> the file suffix that tells the reader the format ("" = sniff it)
 RAW_TYPES = {
     "application/octet-stream": "",
-    "application/x-ply": ".ply",
+    **{media: f".{fmt}" for fmt, media in OUTPUT_MEDIA_TYPES.items() if fmt in io.INPUT_FORMATS},
     "application/ply": ".ply",
     "model/ply": ".ply",
     "text/plain": "",
@@ -49,10 +50,7 @@ RAW_TYPES = {
     "application/x-xyz": ".xyz",
     "chemical/x-xyz": ".xyz",
     "application/x-npy": ".npy",
-    "application/x-npz": ".npz",
     "application/zip": ".npz",
-    "application/vnd.las": ".las",
-    "application/vnd.laszip": ".laz",
     "model/obj": ".obj",
     "model/stl": ".stl",
     "application/x-off": ".off",

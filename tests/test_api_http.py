@@ -119,6 +119,23 @@ def test_a_result_is_chosen_by_accept_weights_and_varies_on_accept(
     assert unchanged.status_code == 304 and "accept" in unchanged.headers["vary"].lower()
 
 
+def test_a_result_is_served_as_the_media_type_accept_names_it_by(client, finished):
+    """PLY and NPZ results were served as ``application/octet-stream``, though ``Accept``
+    names them ``application/x-ply`` and ``application/x-npz``: a client that asked for a PLY
+    was answered a type it had not asked for, and that type asked for chose nothing. Now one
+    media type per format, both ways."""
+    formats = [name.removeprefix("result_") for name in finished["links"] if "result_" in name]
+    assert {"ply", "json", "npz"} <= set(formats), formats
+    for fmt in formats:
+        by_format = client.get(finished["links"][f"result_{fmt}"])
+        media = by_format.headers["content-type"].partition(";")[0]
+        assert media != "application/octet-stream", fmt
+        by_accept = client.get(finished["links"]["result"], headers={"Accept": media})
+        assert by_accept.headers["content-type"] == by_format.headers["content-type"], fmt
+        assert by_accept.content == by_format.content, fmt
+    assert client.head(finished["links"]["view"]).headers["content-type"] == "application/x-ply"
+
+
 def test_a_page_of_another_origin_may_read_a_downloads_name_and_range(stack, finished):
     """With ``MSLNET_CORS_ORIGINS``, a page of that origin could not read a result's
     Content-Disposition (its file name) nor Content-Range / Accept-Ranges (to resume it): they
