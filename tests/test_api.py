@@ -424,3 +424,20 @@ def test_errors_name_the_clients_file_not_the_servers(client):
     job = wait_for_job(client, job["id"])
     assert job["state"] == "failed", job
     assert "scan-43.ply" in job["error"]["message"] and "input.ply" not in job["error"]["message"]
+
+
+def test_an_obj_uploads_vertex_colours_come_back_in_its_ply_result(client):
+    """An OBJ of ``v x y z r g b`` lines (MeshLab's 0-1 colours) came back with no colour:
+    its PLY result had x y z and the detection only, where a PLY's colours are kept."""
+    points = cube_points(2000, seed=6)
+    rgb = np.random.default_rng(6).integers(0, 256, size=(len(points), 3))
+    text = "".join(
+        "v {:.6f} {:.6f} {:.6f} {:.6g} {:.6g} {:.6g}\n".format(*p, *(c / 255))
+        for p, c in zip(points, rgb)
+    )
+    job = submit(client, text.encode(), filename="scan.obj").json()
+    job = wait_for_job(client, job["id"])
+    assert job["state"] == "succeeded", job
+    props, table = read_ply_table(client.get(job["links"]["result_ply"]).content)
+    assert ("red", "uchar") in props and ("blue", "uchar") in props, props
+    assert np.array_equal(np.stack([table["red"], table["green"], table["blue"]], 1), rgb)

@@ -427,6 +427,36 @@ def test_read_off_and_obj_vertices_in_file_order(tmp_path):
         np.testing.assert_array_equal(cloud.points, points)
 
 
+@pytest.mark.parametrize("scale", [1.0, 255.0])
+def test_an_objs_vertex_colours_are_kept_to_the_ply_output(tmp_path, scale):
+    """``v x y z r g b`` (MeshLab's 0-1 floats, or 0-255 as other tools write) lost its
+    colours: an OBJ's only properties are its colours, and none reached the output, where a
+    PLY's or an E57's red green blue are kept. Now uint8 red green blue, in vertex order."""
+    from plyfile import PlyData
+
+    points = box_points()
+    rgb = np.random.default_rng(5).integers(0, 256, size=(N, 3))
+    colours = rgb / 255 if scale == 1.0 else rgb
+    lines = [
+        f"v {row} " + " ".join(f"{c:.6g}" for c in colour)
+        for row, colour in zip(rows_text(points).split("\n"), colours)
+    ]
+    (tmp_path / "c.obj").write_text("# coloured\n" + "\n".join(lines) + "\nf 1 2 3\n")
+    cloud = io.read_cloud(tmp_path / "c.obj")
+    for i, name in enumerate(("red", "green", "blue")):
+        assert cloud.properties[name].dtype == np.uint8
+        np.testing.assert_array_equal(cloud.properties[name], rgb[:, i])
+    io.write_detection(tmp_path / "out.ply", cloud, make_detection(cloud.points))
+    vertex = PlyData.read(tmp_path / "out.ply")["vertex"]
+    np.testing.assert_array_equal(vertex["red"], rgb[:, 0])
+    assert vertex.data.dtype["blue"] == np.uint8
+    # a line without colours: none kept (not half a cloud's); nor for sampled points
+    (tmp_path / "part.obj").write_text("\n".join(lines[:-1] + [f"v {rows_text(points[-1:])}"]))
+    assert dict(io.read_cloud(tmp_path / "part.obj").properties) == {}
+    sampled = io.read_cloud(tmp_path / "c.obj", mesh_sampling="surface", mesh_points=100)
+    assert dict(sampled.properties) == {}
+
+
 def test_read_las_keeps_record_and_properties(tmp_path):
     points = geo_points()
     write_las_file(tmp_path / "c.las", points, point_format=3, version="1.2")

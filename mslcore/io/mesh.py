@@ -2,7 +2,7 @@
 their faces.
 
 Read through trimesh. "vertices" keeps the vertices in file order (OBJ without trimesh's
-reordering; STL's vertices merged); "surface" samples points uniformly by area, seeded, with the
+reordering, with its vertex colours; STL's vertices merged); "surface" samples points uniformly by area, seeded, with the
 normals of the faces they fall on.
 """
 
@@ -20,6 +20,34 @@ __all__ = ["MESH_SAMPLINGS"]
 
 #: ``read_cloud(mesh_sampling=)``: a mesh's vertices, or points sampled on its faces.
 MESH_SAMPLINGS = ("vertices", "surface")
+#: the properties an OBJ's vertex colours are kept as: PLY's names, as E57's and LAS's colours
+COLOUR_NAMES = ("red", "green", "blue")
+
+
+def _obj_colours(path: Path, vertices: np.ndarray) -> dict[str, np.ndarray]:
+    """The vertex colours of an OBJ whose every ``v`` line is ``v x y z r g b`` (MeshLab's and
+    CloudCompare's extension), as uint8 ``red`` ``green`` ``blue`` in vertex order; none where
+    a line has no colour, the values are no colours (negative, past 255, not numbers), or the
+    lines' coordinates are not ``vertices`` row for row (the order trimesh gave them in).
+
+    Values all within 0-1 are MeshLab's floats, scaled to 0-255; larger ones are 0-255 already
+    (trimesh clipped those to 255: every such vertex white).
+    """
+    with open(path, "rb") as handle:
+        lines = (line for line in handle if line[:2] in (b"v ", b"v\t"))
+        try:
+            table = np.loadtxt(lines, usecols=range(1, 7), ndmin=2, comments="#", encoding=None)
+        except (ValueError, IndexError):  # a line without colours (or with a 4th coordinate)
+            return {}
+    if table.shape != (len(vertices), 6) or not np.array_equal(table[:, :3], vertices):
+        return {}
+    values = table[:, 3:]
+    if not np.isfinite(values).all() or values.min() < 0 or values.max() > 255:
+        return {}
+    if values.max() <= 1:
+        values = values * 255
+    rgb = np.rint(values).astype(np.uint8)
+    return {name: np.ascontiguousarray(rgb[:, i]) for i, name in enumerate(COLOUR_NAMES)}
 
 
 def _read_mesh(
@@ -39,10 +67,9 @@ def _read_mesh(
     faces = getattr(loaded, "faces", None)
     has_faces = faces is not None and len(faces) > 0
     if mesh_sampling == "vertices":
-        vertices = np.asarray(loaded.vertices, dtype=np.float64)
-        return PointCloud(
-            vertices.reshape(-1, 3), None, {}, "mesh" if mesh_type != "ply" else "ply"
-        )
+        vertices = np.asarray(loaded.vertices, dtype=np.float64).reshape(-1, 3)
+        colours = _obj_colours(path, vertices) if mesh_type == "obj" else {}
+        return PointCloud(vertices, None, colours, "mesh" if mesh_type != "ply" else "ply")
     if not has_faces:
         raise InputError(
             f"{path.name!r} has no faces to sample; use mesh_sampling='vertices'",

@@ -44,7 +44,8 @@ def read_cloud(
     format : one of ``INPUT_FORMATS`` (or "txt", "csv", "pts", "obj", "off", "stl"); None
         detects it (``detect_format``).
     mesh_sampling : for meshes (and PLY files with faces), "vertices" takes the vertices in file
-        order without normals; "surface" samples ``mesh_points`` points uniformly on the faces,
+        order without normals (an OBJ's vertex colours, ``v x y z r g b``, as uint8 properties
+        ``red`` ``green`` ``blue``: ``mslcore.io.mesh``); "surface" samples ``mesh_points`` points uniformly on the faces,
         seeded by ``seed``, with the sampled faces' normals. A PLY file without faces is read as a
         cloud either way.
 
