@@ -55,6 +55,7 @@ def run_api(args: argparse.Namespace) -> int:
     import uvicorn
 
     from service.app import create_app
+    from service.framing import HTTP_PROTOCOL
 
     try:
         app = create_app(settings)
@@ -67,6 +68,7 @@ def run_api(args: argparse.Namespace) -> int:
         port=args.port,
         proxy_headers=args.proxy_headers,
         log_level=args.log_level,
+        http=HTTP_PROTOCOL,
     )
     return 0
 

@@ -224,12 +224,16 @@ def run_serve(args: argparse.Namespace) -> int:
                 )
         env["MSLNET_BROKER_URL"] = broker
         worker_argv = [sys.executable, "-m", "worker", "--concurrency", str(args.workers)]
+        from service.framing import HTTP_PROTOCOL  # uvicorn's world: here, not at every command
+
         api_argv = [
             sys.executable,
             "-m",
             "uvicorn",
             "service.app:create_app",
             "--factory",
+            "--http",
+            HTTP_PROTOCOL,
             "--host",
             args.host,
             "--port",

@@ -42,7 +42,11 @@ class ApiCode(Code):
         "bad_multipart",
         "a multipart body that cannot be parsed, is cut short or has two files",
     )
-    BAD_REQUEST = "bad_request", "a bad request refused by the HTTP framework itself"
+    BAD_REQUEST = (
+        "bad_request",
+        "a bad request refused by the HTTP framework or its parser (a broken Content-Length "
+        "or chunked body)",
+    )
     BUSY = "busy", "the server is inspecting as many uploads as it may at once; retry shortly"
     CALLBACK_NOT_ALLOWED = "callback_not_allowed", "a callback URL the server's policy refuses"
     CONFLICT = "conflict", "a conflict with the resource's state (the framework's 409)"

@@ -240,11 +240,17 @@ class ApiServer:
         import uvicorn
 
         from service.app import create_app
+        from service.framing import HTTP_PROTOCOL
 
         self.port = free_port()
         self.app = create_app(settings)
         config = uvicorn.Config(
-            self.app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on"
+            self.app,
+            host="127.0.0.1",
+            port=self.port,
+            log_level="warning",
+            lifespan="on",
+            http=HTTP_PROTOCOL,
         )
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, daemon=True)
@@ -389,6 +395,33 @@ class DroppingProxy:
 
     def close(self) -> None:
         self.listener.close()
+
+
+#: requests whose HTTP framing uvicorn's parser refuses before the app sees them
+BAD_FRAMING = {
+    "content_length": b"POST /v1/jobs HTTP/1.1\r\nHost: t\r\nContent-Length: 12x\r\n\r\n",
+    "two_lengths": b"POST /v1/jobs HTTP/1.1\r\nHost: t\r\nContent-Length: 3\r\n"
+    b"Content-Length: 5\r\n\r\nabc",
+    "chunked_body": b"POST /v1/jobs?filename=c.xyz HTTP/1.1\r\nHost: t\r\n"
+    b"Content-Type: application/octet-stream\r\nTransfer-Encoding: chunked\r\n\r\n"
+    b"5\r\n0 0 0\r\nzz\r\nabc\r\n0\r\n\r\n",
+    "header_line": b"GET /healthz HTTP/1.1\r\nHost: t\r\nno colon here\r\n\r\n",
+}
+
+
+def raw_answer(url: str, request: bytes) -> tuple[str, dict[str, str], bytes]:
+    """Send ``request`` as it is to the server at ``url``; its answer's status line, headers
+    (lowercased names) and body, read until the server closes the connection."""
+    host, port = url.removeprefix("http://").rsplit(":", 1)
+    with socket.create_connection((host, int(port)), timeout=10) as sock:
+        sock.sendall(request)
+        data = b""
+        while chunk := sock.recv(65536):
+            data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    status, *lines = head.decode("latin-1").split("\r\n")
+    headers = {k.strip().lower(): v.strip() for k, _, v in (x.partition(":") for x in lines)}
+    return status, headers, body
 
 
 def submit(client: httpx.Client, points: np.ndarray, name: str = "scan.ply") -> str:

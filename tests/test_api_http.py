@@ -5,13 +5,22 @@ read."""
 
 from __future__ import annotations
 
+import json
 import re
 from urllib.parse import unquote
 
 import httpx
 import pytest
 
-from tests.service_fixtures import ApiServer, assert_problem, cube_points, ply_bytes, wait_for_job
+from tests.service_fixtures import (
+    BAD_FRAMING,
+    ApiServer,
+    assert_problem,
+    cube_points,
+    ply_bytes,
+    raw_answer,
+    wait_for_job,
+)
 
 
 @pytest.fixture(scope="module")
@@ -211,3 +220,18 @@ def test_a_download_is_named_for_clients_that_read_filename_alone(client):
     utf8 = re.search(r"filename\*=UTF-8''(\S+)", disposition, re.IGNORECASE)
     assert plain and plain.group(1) == "W_lzlager _12.sharp.ply", disposition
     assert utf8 and unquote(utf8.group(1)) == "Wälzlager Ø12.sharp.ply", disposition
+
+
+@pytest.mark.parametrize("case", sorted(BAD_FRAMING))
+def test_a_request_of_broken_framing_is_answered_a_problem_document(stack, case):
+    """A Content-Length that is no number (or given twice), a broken chunked body, a header
+    line without a colon: uvicorn's parser refused them with a text/plain 400 ("Invalid HTTP
+    request received."), where every other error of the API is a problem document."""
+    status, headers, body = raw_answer(stack.api.url, BAD_FRAMING[case])
+    assert status == "HTTP/1.1 400 Bad Request", (status, body)
+    assert headers["content-type"] == "application/problem+json", headers
+    assert int(headers["content-length"]) == len(body) and headers["connection"] == "close"
+    problem = json.loads(body)
+    assert problem["status"] == 400 and problem["code"] == "bad_request", problem
+    assert "\n" not in problem["detail"] and "HTTP framing" in problem["detail"]
+    assert stack.client.get("/healthz").status_code == 200  # the server goes on

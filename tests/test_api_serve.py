@@ -11,7 +11,16 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.service_fixtures import REPO, cube_points, free_port, ply_bytes, wait_for_job, wait_until
+from tests.service_fixtures import (
+    BAD_FRAMING,
+    REPO,
+    cube_points,
+    free_port,
+    ply_bytes,
+    raw_answer,
+    wait_for_job,
+    wait_until,
+)
 
 
 def processes_with(marker: str) -> list[int]:
@@ -96,6 +105,8 @@ def test_serve_runs_a_job_and_stops_with_its_children(tmp_path, model_path, brok
             job = wait_for_job(client, response.json()["id"], timeout=90)
             assert job["state"] == "succeeded", job
             assert client.get(job["links"]["result_ply"]).content.startswith(b"ply")
+            framing = raw_answer(f"http://127.0.0.1:{port}", BAD_FRAMING["content_length"])
+            assert framing[1]["content-type"] == "application/problem+json", framing
             assert len(processes_with(marker)) >= 3  # supervisor, worker (+ its pool), API
             if broker == "auto":
                 # a worker that dies is started again, and the service goes on
@@ -277,6 +288,8 @@ def test_the_images_api_command_serves_and_takes_the_proxys_client_address(tmp_p
                 return None
 
         assert wait_until(healthy, 30, interval=0.2, what="the API to answer") == 200
+        framing = raw_answer(f"http://127.0.0.1:{port}", BAD_FRAMING["chunked_body"])
+        assert framing[1]["content-type"] == "application/problem+json", framing
     finally:
         stop_process(api, timeout=10)
         redis.stop()
