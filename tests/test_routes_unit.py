@@ -400,10 +400,12 @@ def _succeed(storage, job_id: str) -> str:
     return key
 
 
-def test_a_result_deleted_after_its_check_is_410_not_a_500(app, client, storage):
+@pytest.mark.parametrize("late", [False, True])
+def test_a_result_deleted_after_its_check_is_410_not_a_500(app, client, storage, late):
     """A DELETE (or the expiry sweep) landing between the route's check and the response's
     first read: the answer is the gone job's 410, where it was a 500 (``RuntimeError: File at
-    path ... does not exist``; 59 of 300 GETs racing a DELETE over a socket)."""
+    path ... does not exist``; 59 of 300 GETs racing a DELETE over a socket). ``late``: once
+    the response is made (a store's blob stat'ed), before it reads a byte."""
     import asyncio
 
     from service.auth import Caller
@@ -414,10 +416,13 @@ def test_a_result_deleted_after_its_check_is_410_not_a_500(app, client, storage)
     _succeed(storage, job_id)
     jobs = app.dependency_overrides[get_jobs]()
     file = jobs.result(job_id, None, None, Caller(None, True))  # the route's checks pass
-    storage.delete(job_id)  # then the DELETE lands
+    if not late:
+        storage.delete(job_id)  # then the DELETE lands
 
     async def respond():
         response = download(storage, file)
+        if late:
+            storage.delete(job_id)
         scope = {"type": "http", "method": "GET", "headers": [], "path": "/"}
 
         async def receive():
