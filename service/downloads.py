@@ -180,9 +180,12 @@ class _StoredFileResponse(FileResponse):
             raise self.gone from None
 
         async def rest() -> AsyncIterator[bytes]:
-            yield first
-            async for piece in body:
-                yield piece
+            try:
+                yield first
+                async for piece in body:
+                    yield piece
+            finally:  # a client gone mid-way: the store's stream closed now, not when collected
+                await body.aclose()
 
         await StreamingResponse(rest(), status_code=status, headers=headers)(scope, receive, send)
 
@@ -190,12 +193,12 @@ class _StoredFileResponse(FileResponse):
         """The bytes of ``spans``, each read from the store by its own ranged GET; with a
         ``boundary``, as the parts of a ``multipart/byteranges`` body."""
         for start, stop in spans:
-            if boundary is not None:
-                yield part_head(start, stop)
             whole = (start, stop) == (0, self.source.info.size)  # a plain GET: no Range
             span = () if whole else (start, stop)
-            reader = await run_in_threadpool(self.source.read, *span)
+            reader = await run_in_threadpool(self.source.read, *span)  # before a part's head
             with contextlib.closing(reader):
+                if boundary is not None:
+                    yield part_head(start, stop)
                 async for piece in iterate_in_threadpool(reader):
                     yield piece
             if boundary is not None:
