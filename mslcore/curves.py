@@ -37,6 +37,7 @@ nothing to stitch.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -66,6 +67,7 @@ __all__ = ["Curve", "Curves", "trace_curves"]
 
 SUPPORT = 0.5  # of the detection threshold: the sharpness of the points a free end is led on by
 MIN_CHAIN = 3  # nodes of a chain, at least
+TRACE_PARTS = 6  # the parts of a trace that report its progress
 BRIDGE_ANGLE = 30.0  # degrees: how far each end's way ahead may point beside the other
 
 
@@ -78,6 +80,7 @@ def trace_curves(
     gap: float = 10.0,
     min_length: float = 2.0,
     tolerance: float = 0.3,
+    progress: Callable[[float], None] | None = None,
 ) -> Curves:
     """Trace the sharp points of a detection into curves, split at corners and fitted.
 
@@ -108,6 +111,8 @@ def trace_curves(
     tolerance : float
         RMS deviation, in h, up to which a curve is fitted as a line or an arc (its largest
         deviation may be four times this).
+    progress : called with the fraction of the trace's steps done, after each of them (a
+        job's progress moves through a long trace: 75 s of a 10M-point scan's).
 
     Returns
     -------
@@ -165,6 +170,7 @@ def trace_curves(
         support=np.asarray(
             points[_at_least(sharpness, SUPPORT * detection.threshold)], dtype=np.float64
         ),
+        report=progress or (lambda _fraction: None),
     )
     curves = [c for c in curves if c.closed or c.length >= min_length * h or max(c.corners) >= 0]
     if copies is not None:
@@ -188,13 +194,15 @@ def _at_least(values: np.ndarray, floor: float) -> np.ndarray:
     return values >= low
 
 
-def _trace(P, weight, normals, sharp, *, h, cos_corner, gap, tolerance, support):
+def _trace(P, weight, normals, sharp, *, h, cos_corner, gap, tolerance, support, report):
     """Steps 1-5 on the sharp points ``P`` (m, 3) (input indices ``sharp``), their sharpness
-    ``weight`` and ``normals``: the curves (before the short ones are dropped) and corners."""
+    ``weight`` and ``normals``: the curves (before the short ones are dropped) and corners;
+    ``report(fraction)`` after each part of them."""
     fits = {"h": h, "tolerance": tolerance}
     if len(P) < 3:
         return [], np.zeros((0, 3))
     X = contract(P, weight, normals, h)
+    report(1 / TRACE_PARTS)
     nodes, owner = make_nodes(X, h)
     if len(nodes) < 2:
         return [], np.zeros((0, 3))
@@ -202,6 +210,7 @@ def _trace(P, weight, normals, sharp, *, h, cos_corner, gap, tolerance, support)
     tangent, linear = tangents(nodes, h)
     linear &= ~taken
     linked = links(nodes, tangent, linear, h, cos_corner)
+    report(2 / TRACE_PARTS)
     order, starts, closed = walk_chains(linked)
     # chains of one or two nodes are duplicates beside a chain or scraps where curves
     # meet: their nodes count with the tangent-less ones
@@ -213,6 +222,7 @@ def _trace(P, weight, normals, sharp, *, h, cos_corner, gap, tolerance, support)
     for t in np.flatnonzero(lengths >= MIN_CHAIN):
         chains += split_turns(nodes, order[starts[t] : starts[t + 1]], bool(closed[t]), cos_corner)
     curves, corners = assemble(nodes, chains, loose, h=h, cos_corner=cos_corner, gap=gap)
+    report(3 / TRACE_PARTS)
     curves += [(loop, True, (-1, -1)) for loop in loops]
     # each sharp point goes with its node's curve (a node where a curve turns into the
     # next ends both: it goes with the first)
@@ -226,6 +236,7 @@ def _trace(P, weight, normals, sharp, *, h, cos_corner, gap, tolerance, support)
     indices = [np.sort(sharp[by_curve[bounds[i] : bounds[i + 1]]]) for i in range(len(curves))]
     corners = np.asarray(corners, dtype=np.float64).reshape(-1, 3)
     out = [fit_curve(nodes, curve, corners, idx, **fits) for curve, idx in zip(curves, indices)]
+    report(4 / TRACE_PARTS)
     moved = refine_corners(out, corners, h)
     for i, curve in enumerate(curves):
         if np.isin(curve[2], moved).any():
@@ -234,6 +245,7 @@ def _trace(P, weight, normals, sharp, *, h, cos_corner, gap, tolerance, support)
     corners = bridge_free_ends(
         curves, out, corners, h=h, gap=gap, cos_gap=cos_gap, cos_corner=cos_corner
     )
+    report(5 / TRACE_PARTS)
     curves, out, corners, indices = merge_smooth(
         nodes, curves, out, corners, indices, cos_corner=cos_corner, **fits
     )

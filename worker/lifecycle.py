@@ -110,7 +110,7 @@ def start(
 def _restart_progress(record: JobRecord) -> float:
     """The progress of a job run again: 0, but a tiled job whose tiles are all done (its
     assembly run again) keeps what its tiles made, so that its progress never goes back from
-    the 95 % they reached to 0 (its tiles are not run again, and its assembly starts from it)."""
+    what they reached to 0 (its tiles are not run again, and its assembly starts from it)."""
     tiles = record.tiles
     return record.progress if tiles is not None and tiles.done == tiles.total else 0.0
 

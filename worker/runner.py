@@ -21,15 +21,18 @@ from mslcore.errors import InputError
 from worker import lifecycle
 from worker.jobs import FailureCode, JobError, JobRecord
 from worker.processes import pid_alive
+from worker.progress import JobProgress, tile_progress
 from worker.settings import Settings
 from worker.states import JobState
 from worker.storage import Storage
-from worker.tiled import TiledJobs, drop_work, tile_progress
+from worker.tiled import TiledJobs, drop_work
 
 log = logging.getLogger("mslnet.worker")
 
 RESULT_FORMATS_ALWAYS = ("json", "npz", "ply")
 DETECT_FIELDS = frozenset(field.name for field in dataclasses.fields(DetectConfig))
+#: the share of a job's curves step that tracing takes (the rest: writing its four formats)
+TRACED = 0.9
 
 
 class JobCancelled(Exception):
@@ -41,16 +44,16 @@ def worker_name() -> str:
 
 
 class _Progress:
-    """The progress callback: records stage and overall fraction, checks the cancel flag.
-    ``start``: the job's progress already made by other tasks (a tiled job's tiles, when this
-    task assembles them), so that its progress never goes back."""
+    """The progress callback: records stage and overall fraction (``worker.progress``), checks
+    the cancel flag. ``tiled``: this task assembles a tiled job (``start``: the progress its
+    tiles made, so that it never goes back)."""
 
-    def __init__(self, runner: JobRunner, job_id: str, me: str, start: float = 0.0) -> None:
-        self.runner, self.job_id, self.me, self.start = runner, job_id, me, start
-        from mslcore.pipeline import OverallProgress
-
+    def __init__(
+        self, runner: JobRunner, record: JobRecord, me: str, tiled: bool, start: float = 0.0
+    ) -> None:
+        self.runner, self.job_id, self.me = runner, record.id, me
         self.stage: str | None = None
-        self.overall = OverallProgress()
+        self.overall = JobProgress(tiled=tiled, curves=record.parameters.curves, start=start)
         self.last_write = 0.0
 
     def __call__(self, stage: str, fraction: float) -> None:
@@ -60,7 +63,7 @@ class _Progress:
         now = time.monotonic()
         changed = stage != self.stage
         self.stage = stage
-        overall = self.start + (1.0 - self.start) * self.overall(stage, fraction)
+        overall = self.overall(stage, fraction)
         if not changed and fraction < 1.0 and now - self.last_write < 0.25:
             return
         self.last_write = now
@@ -68,7 +71,7 @@ class _Progress:
         storage.update(
             self.job_id,
             lambda r: lifecycle.beat(
-                r, worker=self.me, now=time.time(), stage=stage, progress=round(overall, 4)
+                r, worker=self.me, now=time.time(), stage=stage, progress=overall
             ),
         )
 
@@ -281,17 +284,22 @@ class JobRunner:
         io.write_detection(self.storage.local(key), view, detection.take(rows), format="ply")
         self.storage.share(key)
 
-    def _write_curves(self, job_id: str, detection) -> float:
-        """Trace the detection's curves and write them in every curves format; the seconds."""
+    def _write_curves(self, job_id: str, detection, progress) -> float:
+        """Trace the detection's curves and write them in every curves format, reporting
+        ``progress("curves", fraction)`` on the way; the seconds."""
         from mslcore.curves import trace_curves
         from mslcore.curves_io import CURVE_FORMATS, write_curves
 
         start = time.perf_counter()
-        curves = trace_curves(detection.points, detection)
-        for fmt in CURVE_FORMATS:
+        progress("curves", 0.0)
+        curves = trace_curves(
+            detection.points, detection, progress=lambda f: progress("curves", TRACED * f)
+        )
+        for i, fmt in enumerate(CURVE_FORMATS, 1):
             key = self.storage.curves_key(job_id, fmt)
             write_curves(self.storage.local(key), curves, format=fmt)
             self.storage.share(key)
+            progress("curves", TRACED + (1 - TRACED) * i / len(CURVE_FORMATS))
         return time.perf_counter() - start
 
     def _run(self, record: JobRecord, me: str) -> None:
@@ -301,8 +309,9 @@ class JobRunner:
         assembling = record.tiles is not None and record.tiles.done == record.tiles.total
         start = 0.0
         if assembling:  # from the tiles' progress, or past it where an earlier assembly got
-            start = max(tile_progress(record.tiles.total, record.tiles.total), record.progress)
-        progress = _Progress(self, record.id, me, start)
+            done = tile_progress(record.tiles.total, record.tiles.total, record.parameters.curves)
+            start = max(done, record.progress)
+        progress = _Progress(self, record, me, assembling, start)
         if record.n_points is not None:  # the count the upload declared: refused before the read
             check_memory_for(record.n_points, self.config_for(record), float64=record.input_float64)
         if assembling:
@@ -334,17 +343,18 @@ class JobRunner:
             formats.append(record.parameters.output_format)
         timings = {"read": read_s, **detection.timings}
         detection.timings = timings
-        for fmt in formats:
+        view = detection.n_points > self.settings.view_points
+        for i, fmt in enumerate(formats):
             key = self.storage.result_key(record.id, fmt)
             self.storage.local(key).parent.mkdir(parents=True, exist_ok=True)
             io.write_detection(self.storage.local(key), cloud, detection, format=fmt)
             self.storage.share(key)
-        if detection.n_points > self.settings.view_points:
+            progress("write", (i + 1) / (len(formats) + view))
+        if view:
             self._write_view(record.id, cloud, detection)
         timings["write"] = time.perf_counter() - start
         if record.parameters.curves:
-            progress("curves", 0.0)
-            timings["curves"] = self._write_curves(record.id, detection)
+            timings["curves"] = self._write_curves(record.id, detection, progress)
         if self.storage.cancel_requested(record.id):
             raise JobCancelled()
         self._finish(

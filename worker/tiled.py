@@ -38,16 +38,14 @@ import numpy as np
 from worker import lifecycle
 from worker.jobs import FailureCode, JobError, JobRecord, TileProgress, TileRun
 from worker.processes import pid_alive
+from worker.progress import tile_progress
 from worker.states import JobState, TileState
 from worker.storage import Storage
 
 log = logging.getLogger("mslnet.worker")
-#: the overall progress at the end of planning, and the share the tiles take after it
-PLANNED, TILES_SHARE = 0.08, 0.87
-
-
-def tile_progress(done: int, total: int) -> float:
-    return round(PLANNED + TILES_SHARE * done / max(total, 1), 4)
+#: an assembly's fraction done once it has read the cloud, then once it has read every tile's
+#: answers (the rest: its specks over the whole cloud, and its copies' answers)
+ASSEMBLY_PARTS = (0.3, 0.7)
 
 
 # -- the work folder ------------------------------------------------------------------------------
@@ -205,7 +203,7 @@ class TiledJobs:
                 tiles,
                 worker=me,
                 now=time.time(),
-                progress=tile_progress(0, total),
+                progress=tile_progress(0, total, record.parameters.curves),
                 timings=timings,
             ),
         )
@@ -293,7 +291,9 @@ class TiledJobs:
                 worker=node,
                 pid=pid,
                 now=time.time(),
-                progress=tile_progress(r.tiles.done + 1 if r.tiles else 0, total),
+                progress=tile_progress(
+                    r.tiles.done + 1 if r.tiles else 0, total, r.parameters.curves
+                ),
             ),
         )
         if updated is not None and updated.stage == "assembling" and updated.worker is None:
@@ -370,6 +370,7 @@ class TiledJobs:
         start = time.perf_counter()
         cloud = io.read_cloud(self.storage.fetch(self.storage.input_key(record)))
         read_s = time.perf_counter() - start
+        progress("assembling", ASSEMBLY_PARTS[0])
         with np.load(self.storage.fetch(self.storage.key(record.id, "work/plan.npz"))) as saved:
             _check_plan(saved)
             unit, planned = float(saved["unit"]), len(saved["order"])
@@ -380,11 +381,13 @@ class TiledJobs:
             assembly.add(
                 read_tile(self.storage.fetch(self.storage.key(record.id, f"work/tile-{t}.npz")))
             )
-            progress("assembling", (t + 1) / total)
+            read, tiles = ASSEMBLY_PARTS
+            progress("assembling", read + (tiles - read) * (t + 1) / total)
         scores = assembly.result(unit=unit)
         with distinct_points(cloud.points, None, scoring.config, in_place=True) as found:
             points, _, copies = found  # as planned
             detection = finish_detection(points, scores, scoring)
+        progress("assembling", 1.0)
         if copies is not None:
             detection = detection.for_copies(cloud.points, copies.firsts, copies.of)
         planner = {f"planner_{stage}": s for stage, s in record.timings.items()}

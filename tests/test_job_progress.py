@@ -1,0 +1,88 @@
+"""A job's progress and stage move through its last steps (assembling its tiles, writing its
+results, tracing its curves) and never go back: in-process, a ``JobRunner`` on a
+``LocalStorage``, every record it writes seen as it is written."""
+
+from __future__ import annotations
+
+import time
+
+from tests.service_fixtures import cube_points, ply_bytes
+from worker.jobs import JobParameters, JobRecord, new_job_id
+from worker.runner import JobRunner
+from worker.settings import Settings
+from worker.states import JobState
+from worker.storage import LocalStorage
+
+TILE = 4_000
+
+
+def _job(storage: LocalStorage, tmp_path, n: int) -> JobRecord:
+    upload = tmp_path / "upload.ply"
+    upload.write_bytes(ply_bytes(cube_points(n, seed=5)))
+    record = JobRecord(
+        id=new_job_id(),
+        created_at=time.time(),
+        n_points=n,
+        parameters=JobParameters(curves=True),
+        input_format="ply",
+        input_filename="scan.ply",
+        input_file="input.ply",
+    )
+    storage.create(record, upload)
+    return record
+
+
+def _watched(tmp_path, model_path) -> tuple[LocalStorage, JobRunner, list]:
+    """A runner whose storage notes each record it writes: (stage, progress, state)."""
+    storage = LocalStorage(tmp_path / "data")
+    settings = Settings(data_dir=tmp_path / "data", model_path=model_path, tile_points=TILE)
+    seen, update = [], storage.update
+
+    def noted(job_id, change):
+        record = update(job_id, change)
+        if record is not None:
+            seen.append((record.stage, record.progress, record.state))
+        return record
+
+    storage.update = noted
+    queued = []
+    runner = JobRunner(settings, storage, enqueue=lambda kind, args: queued.append((kind, args)))
+    runner.queued = queued
+    return storage, runner, seen
+
+
+def _moves_through(seen: list, steps: tuple[str, ...]) -> None:
+    progress = [p for _, p, _ in seen]
+    assert progress == sorted(progress), seen  # never back
+    assert seen[-1][:3] == (None, 1.0, JobState.SUCCEEDED), seen[-1]
+    for step in steps:
+        values = [p for stage, p, _ in seen if stage == step]
+        assert len(set(values)) >= 2, (step, seen)  # it moves within the step
+    # and from step to step: each one starts past where the one before it ended
+    ends = [max(p for stage, p, _ in seen if stage == step) for step in steps]
+    starts = [min(p for stage, p, _ in seen if stage == step) for step in steps]
+    assert all(start >= end for start, end in zip(starts[1:], ends)), seen
+    assert ends[-1] > 0.98, seen
+
+
+def test_a_tiled_jobs_progress_moves_through_its_assembly_writing_and_curves(tmp_path, model_path):
+    storage, runner, seen = _watched(tmp_path, model_path)
+    record = _job(storage, tmp_path, 2 * TILE + 1_000)
+    runner.run(record.id)  # plans, queues the tiles
+    for _kind, args in list(runner.queued):
+        runner.tiled.run_tile(*args, "worker@a")
+    tiles_end = seen[-1][1]
+    assert runner.queued[-1] == ("detect", [record.id]) and seen[-1][0] == "assembling"
+    runner.run(record.id)  # assembles, writes, traces
+    _moves_through(seen, ("assembling", "write", "curves"))
+    # the last steps have a share of their own, not the 5 % the tiles left them
+    assert tiles_end < 0.6, seen
+
+
+def test_a_whole_jobs_progress_moves_through_writing_and_curves(tmp_path, model_path):
+    storage, runner, seen = _watched(tmp_path, model_path)
+    record = _job(storage, tmp_path, TILE - 1_000)
+    runner.run(record.id)
+    _moves_through(seen, ("write", "curves"))
+    detected = max(p for stage, p, _ in seen if stage not in ("write", "curves", None))
+    assert detected < 0.9, seen

@@ -1,0 +1,72 @@
+"""A job's overall progress through its steps, declared once: what ``progress`` and ``stage``
+read while it runs, for the dashboard and ``mslnet submit``'s bar.
+
+A job's steps and their shares of its progress:
+
+- a whole cloud: its detection (``detect``'s stages, ``mslcore.pipeline.STAGE_SHARES``), then
+  ``write`` (its results), then ``curves`` (when asked);
+- a cloud in tiles (``worker.tiled``): ``planning``, ``tiles`` (tiles done / total), then
+  ``assembling``, ``write``, ``curves``. Their shares come from a 10M-point scan on 2 cores,
+  where the last three took 62 s, 18 s and 75 s after about 25 s of planning and 90 s of
+  tiles: the tiles alone had carried it to 95 %, where it then sat for 155 s.
+
+A job without curves shares the same among the steps it runs. Each step's own fraction moves
+it within its share, and the progress never goes back (``JobProgress``).
+"""
+
+from __future__ import annotations
+
+#: the steps of a job described whole, after its detection's own stages
+WHOLE_SHARES = {"detect": 0.86, "write": 0.03, "curves": 0.11}
+#: the steps of a job split into tiles
+TILED_SHARES = {"planning": 0.09, "tiles": 0.33, "assembling": 0.23, "write": 0.07, "curves": 0.28}
+
+
+def shares(table: dict[str, float], curves: bool) -> dict[str, float]:
+    """``table``'s steps that a job runs (``curves`` only when asked), scaled to sum to 1."""
+    steps = {step: s for step, s in table.items() if curves or step != "curves"}
+    total = sum(steps.values())
+    return {step: s / total for step, s in steps.items()}
+
+
+def tile_progress(done: int, total: int, curves: bool) -> float:
+    """A tiled job's progress once it is planned and ``done`` of its ``total`` tiles are."""
+    tiled = shares(TILED_SHARES, curves)
+    return round(tiled["planning"] + tiled["tiles"] * done / max(total, 1), 4)
+
+
+class JobProgress:
+    """``(stage, fraction of that stage)`` reports of a job's task -> its overall progress.
+
+    ``tiled``: the task assembles a job's tiles (its steps start at ``assembling``); else it
+    detects a whole cloud (or plans one for tiles, which reports no progress of its own).
+    ``start``: the progress the job has made already (its tiles', an earlier attempt's).
+    A stage that is no step of the job's is one of ``detect``'s (its ``OverallProgress``).
+    """
+
+    def __init__(self, *, tiled: bool, curves: bool, start: float = 0.0) -> None:
+        from mslcore.pipeline import OverallProgress
+
+        self.detection = OverallProgress()
+        table = shares(TILED_SHARES if tiled else WHOLE_SHARES, curves)
+        steps = ["assembling", "write", "curves"] if tiled else ["detect", "write", "curves"]
+        steps = [step for step in steps if step in table]
+        left = sum(table[step] for step in steps)
+        self.spans, at = {}, 0.0  # each step's (start, width) in the job's overall progress
+        for step in steps:
+            width = table[step] / left * (1.0 - start) if left else 0.0
+            self.spans[step] = (start + at, width)
+            at += width
+        self.last = start
+
+    def __call__(self, stage: str, fraction: float) -> float:
+        fraction = max(0.0, min(1.0, fraction))
+        if stage in self.spans and stage != "detect":
+            begin, width = self.spans[stage]
+        elif "detect" in self.spans:
+            begin, width = self.spans["detect"]
+            fraction = self.detection(stage, fraction)
+        else:  # a planner's stages: its tiles' progress is recorded with them
+            return self.last
+        self.last = max(self.last, min(0.99, begin + width * fraction))
+        return round(self.last, 4)
