@@ -90,7 +90,8 @@ class Job(BaseModel):
     name: str | None
     state: JobState
     stage: str | None = Field(
-        description="the pipeline stage running now (read, simplify, graph, ...)"
+        description="the pipeline stage running now (read, simplify, graph, ...); null once the job"
+        " has ended, however it ended (its state says how)"
     )
     progress: float = Field(ge=0.0, le=1.0, description="overall fraction done")
     n_points: int | None

@@ -272,3 +272,40 @@ def test_an_assembly_run_again_keeps_the_progress_its_tiles_made():
         running(stage="descriptors", progress=0.5), now=now, settings=SETTINGS
     )
     assert whole.progress == 0.0
+
+
+def test_an_ended_job_has_no_stage_however_it_ended():
+    """A cancelled tiled job kept ``stage: "tiles"`` (a failed one the stage it failed in),
+    where a succeeded one has none: ``stage`` is the one running now, and its state says how
+    it ended (``mslnet submit``'s bar and the dashboard show the state when there is none)."""
+    now = time.time()
+    tiles = TileProgress(total=2, runs=[TileRun(state="running"), TileRun()])
+    in_tiles = dict(stage="tiles", tiles=tiles, progress=0.3)
+    ended = [
+        lifecycle.cancel(running(**in_tiles), now=now, settings=SETTINGS),
+        lifecycle.cancel(running(state="queued", stage="read"), now=now, settings=SETTINGS),
+        lifecycle.stop(running(**in_tiles), "cancelled", now=now, settings=SETTINGS, tile=0),
+        lifecycle.stop(
+            running(**in_tiles), "failed", now=now, settings=SETTINGS, tile=0, error=None
+        ),
+        lifecycle.end(
+            running(stage="descriptors"), "failed", worker="host:1", now=now, settings=SETTINGS
+        ),
+        lifecycle.end(
+            running(stage="write"), "succeeded", worker="host:1", now=now, settings=SETTINGS
+        ),
+        lifecycle.timed_out(running(**in_tiles), now=now, settings=SETTINGS, tile=1),
+        lifecycle.recover(running(stage="graph", attempts=2), now=now, settings=SETTINGS),
+    ]
+    assert [r.state for r in ended] == [
+        "cancelled",
+        "cancelled",
+        "cancelled",
+        "failed",
+        "failed",
+        "succeeded",
+        "failed",
+        "failed",
+    ]
+    assert [r.stage for r in ended] == [None] * len(ended)
+    assert [r.progress for r in ended[:3]] == [0.3, 0.0, 0.3]  # where it stopped

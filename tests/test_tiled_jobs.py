@@ -129,7 +129,7 @@ def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(til
     job_id = submit(client, generated_part(90_000, seed=5))
     wait_until(running_tile, 120, what="a tile to run")
     cancelled = client.post(f"/v1/jobs/{job_id}/cancel").json()
-    assert cancelled["state"] == "cancelled"
+    assert cancelled["state"] == "cancelled" and cancelled["stage"] is None, cancelled
     wait_until(
         lambda: not storage.work_dir(job_id).exists(), 60, what="the tiles' work to be dropped"
     )

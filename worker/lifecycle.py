@@ -39,9 +39,10 @@ def _ended(
 ) -> JobRecord:
     record.state, record.error = JobState(state), error
     record.finished_at, record.expires_at = now, now + settings.result_ttl
+    record.stage = None  # the stage running now: none, whichever way it ended (its state says)
     _settle_tiles(record)
     if state == JobState.SUCCEEDED:
-        record.progress, record.stage = 1.0, None
+        record.progress = 1.0
     if record.callback_url:
         record.callback_state = CallbackState.PENDING
     return record
