@@ -129,8 +129,10 @@ def _recover(
             elif lifecycle.awaits_assembly(record):  # since its last tile was done
                 publish = now - (record.heartbeat_at or now) > settings.stale_after
         if publish and queue is not None:
-            try:
-                queue.submit(record.id)  # a duplicate delivery is harmless: runs are idempotent
+            tiles = record.tiles
+            assembly = tiles is not None and tiles.done == tiles.total  # what is left of it
+            try:  # a duplicate delivery is harmless: runs are idempotent
+                (queue.submit_assembly if assembly else queue.submit)(record.id)
             except BrokerUnavailable as exc:
                 log.warning("could not requeue job %s: %s", record.id, exc)
                 continue

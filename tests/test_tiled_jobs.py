@@ -203,19 +203,56 @@ def test_a_worker_gone_with_its_pool_mid_tile_has_its_tile_requeued_by_the_sweep
         doomed.start()  # the module's other tests want two workers
 
 
-def test_a_job_waiting_for_its_assembly_is_cancelled_at_once(tmp_path, model_path):
-    """All its tiles done and its assembly's task queued behind another job's (one worker): the
-    cancel only flagged it (202, state running) and the job stayed running, its work files
-    kept, until the worker came to its assembly. Now it ends at once, as a queued job does, and
-    the assembly and tile tasks that arrive afterwards change nothing."""
-    from worker.lifecycle import awaits_assembly
-
+def test_a_jobs_assembly_goes_ahead_of_the_work_queued_before_it(tmp_path, model_path):
+    """Two tiled jobs on one worker process: the first one's assembly, queued by its last tile,
+    waited behind every tile of the second (its results with it). On Redis it is sent at a
+    higher priority than tiles and new jobs, so it runs next; and the sweep's view of the
+    queue (``held_jobs``) sees the messages of every priority."""
     tile = 20_000
     redis, settings = redis_settings(
-        tmp_path, model_path=model_path, queue="assembly", tile_points=tile, heartbeat_interval=0.5
+        tmp_path, model_path=model_path, queue="ahead", tile_points=tile, heartbeat_interval=0.5
+    )
+    idle = QueueClient(settings.model_copy(update={"queue": "nobody-takes"}))
+    idle.submit_assembly("a" * 32)
+    idle.submit_tile("b" * 32, 0)
+    idle.submit("c" * 32)
+    idle.submit_callback("d" * 32)
+    assert idle.held_jobs() == {"a" * 32, f"{'b' * 32}:0", "c" * 32, f"callback:{'d' * 32}"}
+    storage = LocalStorage(settings.data_dir)
+    with running(
+        ApiServer(settings), [WorkerProcess(settings, tmp_path / "worker.log")], [redis]
+    ) as client:
+        first = submit(client, generated_part(2 * tile + 5_000, seed=6))
+        second = submit(client, generated_part(2 * tile + 5_000, seed=7))
+        assert wait_for_job(client, first, timeout=240)["state"] == "succeeded"
+        assert wait_for_job(client, second, timeout=240)["state"] == "succeeded"
+        ended = storage.read(first).finished_at
+        runs = storage.read(second).tiles.runs
+        before = [run.heartbeat_at <= ended for run in runs]  # the time each was done
+        assert not all(before), (ended, [run.heartbeat_at for run in runs])
+
+
+def test_a_job_waiting_for_its_assembly_is_cancelled_at_once(tmp_path, model_path):
+    """All its tiles done and its assembly's task queued behind another job's (one worker, on
+    the filesystem broker, which has no priorities): the cancel only flagged it (202, state
+    running) and the job stayed running, its work files kept, until the worker came to its
+    assembly. Now it ends at once, as a queued job does, and the assembly and tile tasks that
+    arrive afterwards change nothing."""
+    from worker.lifecycle import awaits_assembly
+    from worker.settings import Settings
+
+    tile = 20_000
+    settings = Settings(
+        broker_url="filesystem://",
+        data_dir=tmp_path / "data",
+        torch_threads=1,
+        model_path=model_path,
+        queue="assembly",
+        tile_points=tile,
+        heartbeat_interval=0.5,
     )
     worker = WorkerProcess(settings, tmp_path / "worker.log")
-    with running(ApiServer(settings), [worker], [redis]) as client:
+    with running(ApiServer(settings), [worker]) as client:
         storage, queue = LocalStorage(settings.data_dir), QueueClient(settings)
         job_id = submit(client, generated_part(2 * tile + 5_000, seed=6))
         wait_until(

@@ -8,6 +8,13 @@
 - No result backend: our job record (``worker.jobs``) is the truth about a job.
 - ``worker_proc_alive_timeout`` of ``POOL_START_TIMEOUT``: a pool process warms up (compiles
   the kernels, ``worker.warmup``) before it reports up; Celery's default 4 s would kill it.
+- Redis' ``priority_steps`` (``PRIORITY_STEPS``): each queue is one Redis list per step, and a
+  worker takes from the highest (on Redis 0) first. What finishes a job (a tiled job's
+  assembly, a callback) is sent at ``FINISH_PRIORITY``, what starts work (a new job, a tile)
+  at ``WORK_PRIORITY``: a job whose last tile is done is assembled next, not after every tile
+  and job queued since (with two tiled jobs on one worker, the first one's results waited for
+  all of the second's tiles). The filesystem broker has no priorities: there its assembly waits
+  its turn. One queue, so kombu's ``queue_order_strategy`` (between queues) does not apply.
 """
 
 from __future__ import annotations
@@ -19,6 +26,11 @@ from worker.settings import Settings
 DETECT_TASK = "mslnet.detect"
 TILE_TASK = "mslnet.tile"  # one tile of a job split into tiles (``worker.tiled``)
 CALLBACK_TASK = "mslnet.callback"
+#: Redis' priority lists of a queue (kombu's default steps, named so that ``worker.client``
+#: counts every list); a message's priority goes to the step at or below it, and 0 goes first
+PRIORITY_STEPS = (0, 3, 6, 9)
+#: the priorities of what finishes a job, and of what starts work (``worker.app``'s docstring)
+FINISH_PRIORITY, WORK_PRIORITY = 0, 6
 #: seconds a new pool process may take to load the model and warm up before Celery kills it
 #: (a cold compilation takes about 18 s on two idle cores; several processes compile at once).
 POOL_START_TIMEOUT = 600.0
@@ -48,6 +60,7 @@ def create_celery(settings: Settings) -> Celery:
             "socket_connect_timeout": settings.publish_timeout,
             "socket_timeout": max(settings.publish_timeout, 10.0),
             "retry_on_timeout": True,
+            "priority_steps": list(PRIORITY_STEPS),
         }
     app.conf.update(
         task_default_queue=settings.queue,

@@ -21,7 +21,10 @@ from pathlib import Path
 from worker.app import (
     CALLBACK_TASK,
     DETECT_TASK,
+    FINISH_PRIORITY,
+    PRIORITY_STEPS,
     TILE_TASK,
+    WORK_PRIORITY,
     create_celery,
     filesystem_transport_options,
 )
@@ -29,10 +32,16 @@ from worker.settings import Settings
 
 log = logging.getLogger("mslnet.queue")
 REDIS_SCHEMES = ("redis://", "rediss://", "redis+socket://", "unix://")
-#: kombu's Redis transport: a queue's list per priority step, the hash of delivered, not yet
-#: acknowledged messages and the time each was delivered (its defaults, which ``worker.app`` keeps)
-_PRIORITY_SEPARATOR, _PRIORITY_STEPS = "\x06\x16", (3, 6, 9)
+#: kombu's Redis transport: a queue's list per priority step (the queue's own name for step 0,
+#: then the name, this separator and the step: ``worker.app.PRIORITY_STEPS``), the hash of
+#: delivered, not yet acknowledged messages and the time each was delivered (its defaults)
+_PRIORITY_SEPARATOR = "\x06\x16"
 _UNACKED_KEY, _UNACKED_INDEX_KEY = "unacked", "unacked_index"
+
+
+def _priority_list(queue: str, step: int) -> str:
+    """The Redis list of ``queue`` that holds its messages of priority step ``step``."""
+    return f"{queue}{_PRIORITY_SEPARATOR}{step}" if step else queue
 
 
 def callback_key(job_id: str) -> str:
@@ -80,13 +89,14 @@ class QueueClient:
                 self._app = create_celery(self.settings)
             return self._app
 
-    def _send(self, task: str, args: list, countdown: float | None = None) -> None:
+    def _send(self, task: str, args: list, priority: int, countdown: float | None = None) -> None:
         try:
             self.app.send_task(
                 task,
                 args=args,
                 queue=self.settings.queue,
                 countdown=countdown,
+                priority=priority,
                 retry=True,
                 retry_policy={
                     "max_retries": 2,
@@ -101,16 +111,21 @@ class QueueClient:
 
     def submit(self, job_id: str) -> None:
         """Queue the detection of a job whose record and input are already in storage."""
-        self._send(DETECT_TASK, [job_id])
+        self._send(DETECT_TASK, [job_id], WORK_PRIORITY)
+
+    def submit_assembly(self, job_id: str) -> None:
+        """Queue the assembly of a job whose tiles are all done again (the sweep's recovery),
+        ahead of new work as its last tile queues it."""
+        self._send(DETECT_TASK, [job_id], FINISH_PRIORITY)
 
     def submit_tile(self, job_id: str, tile: int) -> None:
         """Queue one tile of a job split into tiles again (the sweep's recovery)."""
-        self._send(TILE_TASK, [job_id, tile])
+        self._send(TILE_TASK, [job_id, tile], WORK_PRIORITY)
 
     def submit_callback(self, job_id: str, countdown: float | None = None) -> None:
         """Queue the delivery of an ended job's callback (the API's cancel, the sweep's
         recovery)."""
-        self._send(CALLBACK_TASK, [job_id], countdown)
+        self._send(CALLBACK_TASK, [job_id], FINISH_PRIORITY, countdown)
 
     def _redis(self, timeout: float):
         import redis
@@ -136,9 +151,7 @@ class QueueClient:
                 try:
                     pipe = client.pipeline(transaction=False)
                     queue = self.settings.queue
-                    for key in [queue] + [
-                        f"{queue}{_PRIORITY_SEPARATOR}{p}" for p in _PRIORITY_STEPS
-                    ]:
+                    for key in [_priority_list(queue, p) for p in PRIORITY_STEPS]:
                         pipe.lrange(key, 0, -1)
                     pipe.hgetall(_UNACKED_KEY)
                     pipe.zrange(_UNACKED_INDEX_KEY, 0, -1, withscores=True)

@@ -12,7 +12,13 @@ from celery import Celery, Task
 from celery.exceptions import SoftTimeLimitExceeded, TimeLimitExceeded
 
 from worker import callbacks
-from worker.app import CALLBACK_TASK, DETECT_TASK, TILE_TASK
+from worker.app import (
+    CALLBACK_TASK,
+    DETECT_TASK,
+    FINISH_PRIORITY,
+    TILE_TASK,
+    WORK_PRIORITY,
+)
 from worker.jobs import JobRecord
 from worker.processes import release_freed_memory
 from worker.runner import JobRunner, worker_name
@@ -27,12 +33,15 @@ CALLBACK_MARGIN = 5.0
 
 def register_tasks(app: Celery, settings: Settings, storage: Storage) -> JobRunner:
     def notify(job_id: str) -> None:
-        app.send_task(CALLBACK_TASK, args=[job_id], queue=settings.queue)
+        app.send_task(CALLBACK_TASK, args=[job_id], queue=settings.queue, priority=FINISH_PRIORITY)
 
     def enqueue(kind: str, args: list) -> None:
-        app.send_task(
-            {"detect": DETECT_TASK, "tile": TILE_TASK}[kind], args=args, queue=settings.queue
-        )
+        # a worker sends "detect" only for the assembly of a job whose tiles are all done
+        task, priority = {
+            "detect": (DETECT_TASK, FINISH_PRIORITY),
+            "tile": (TILE_TASK, WORK_PRIORITY),
+        }[kind]
+        app.send_task(task, args=args, queue=settings.queue, priority=priority)
 
     runner = JobRunner(
         settings,
@@ -73,6 +82,7 @@ def register_tasks(app: Celery, settings: Settings, storage: Storage) -> JobRunn
         name=CALLBACK_TASK,
         bind=True,
         acks_late=True,
+        priority=FINISH_PRIORITY,  # its retries too
         max_retries=settings.callback_retries,
         soft_time_limit=attempt_limit,
         time_limit=attempt_limit + CALLBACK_MARGIN,
