@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import httpx
@@ -205,6 +206,47 @@ def test_the_api_alone_refuses_to_start_without_a_broker(tmp_path):
     lines = _refused("service.api", "--port", str(free_port()), env=env)
     assert len(lines) == 1 and "MSLNET_BROKER_URL is not set" in lines[0], lines
     assert "mslnet serve" in lines[0] and not (tmp_path / "data").exists()
+
+
+def test_the_app_under_plain_uvicorn_without_a_broker_is_not_ready_and_says_why(tmp_path):
+    """``uvicorn service.app:create_app --factory`` (``service.app``'s way to run it) starts
+    without ``MSLNET_BROKER_URL``, where ``mslnet api`` refuses to: ``/readyz`` answered 500
+    (the broker check raised) and the sweep logged a traceback each second. Now ``/readyz``
+    is 503 ``not_ready`` naming the variable in one line, and an upload 503 saying the same."""
+    from tests.service_fixtures import stop_process
+
+    port, log = free_port(), tmp_path / "api.log"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MSLNET_")}
+    env.update(MSLNET_DATA_DIR=str(tmp_path / "data"), MSLNET_HOUSEKEEPING_INTERVAL="0.2")
+    argv = [sys.executable, "-m", "uvicorn", "service.app:create_app", "--factory"]
+    with open(log, "wb") as output:
+        api = subprocess.Popen(
+            [*argv, "--port", str(port)], env=env, cwd=REPO, stdout=output, stderr=output
+        )
+    url = f"http://127.0.0.1:{port}"
+    try:
+
+        def answers():
+            assert api.poll() is None, log.read_text()
+            try:
+                return httpx.get(f"{url}/readyz", timeout=5)
+            except httpx.HTTPError:
+                return None
+
+        ready = wait_until(answers, 30, interval=0.2, what="the API to answer")
+        assert ready.status_code == 503, ready.text
+        problem = ready.json()
+        assert problem["code"] == "not_ready" and "\n" not in problem["detail"], problem
+        assert "MSLNET_BROKER_URL is not set" in problem["detail"], problem
+        upload = httpx.post(
+            f"{url}/v1/jobs", files={"file": ("a.ply", ply_bytes(cube_points(500)))}, timeout=30
+        )
+        assert upload.status_code == 503 and upload.json()["code"] == "queue_unavailable"
+        assert "MSLNET_BROKER_URL is not set" in upload.json()["detail"], upload.text
+        time.sleep(1.0)  # a few sweeps
+    finally:
+        stop_process(api, timeout=10)
+    assert "Traceback" not in log.read_text(), log.read_text()
 
 
 @pytest.mark.parametrize(

@@ -107,6 +107,8 @@ class QueueClient:
             )
         except Exception as exc:  # kombu raises OperationalError, redis-py its own errors
             log.warning("sending %s %s failed: %s", task, args, exc)
+            if not self.settings.broker_url:  # ``Settings.require_broker`` says what to set
+                raise BrokerUnavailable(str(exc)) from exc
             raise BrokerUnavailable("the job queue is unreachable; retry in a few seconds") from exc
 
     def submit(self, job_id: str) -> None:
@@ -144,7 +146,9 @@ class QueueClient:
         shows queued went to a worker killed before it could (while its pool warmed up), and
         the broker would give it back only after the visibility timeout (two hours).
         """
-        url = self.settings.require_broker()
+        url = self.settings.broker_url
+        if not url:
+            return None  # no broker to ask (``broker_ok`` says so)
         try:
             if url.startswith(REDIS_SCHEMES):
                 client = self._redis(5.0)
@@ -181,8 +185,13 @@ class QueueClient:
         return {key for p in payloads if (key := _task_key(p)) is not None}
 
     def broker_ok(self) -> tuple[bool, str]:
-        """(reachable, detail) within about one second; the detail names no address."""
-        url = self.settings.require_broker()
+        """(reachable, detail) within about one second; the detail names no address. An API
+        started without a broker (plain ``uvicorn service.app:create_app --factory``, where
+        ``mslnet api`` refuses to start) is not ready, and says what to set."""
+        try:
+            url = self.settings.require_broker()
+        except RuntimeError as exc:
+            return False, str(exc)
         try:
             if url.startswith(REDIS_SCHEMES):
                 client = self._redis(1.0)
