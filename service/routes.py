@@ -331,16 +331,19 @@ async def readyz(
         log.warning("could not read the workers' heartbeats: %s", exc)
         workers = None
     ready = [w for w in workers or [] if w.get("ready") is True]
-    warming = len(workers or []) - len(ready)
+    failed = [w["warm_up_failed"] for w in workers or [] if w.get("warm_up_failed")]
+    warming = len(workers or []) - len(ready) - len(failed)
+    counted = f"{len(ready)} ready" + (f", {warming} warming up" if warming else "")
+    if failed:  # one line: the first one's reason
+        its = "its" if len(failed) == 1 else "their"
+        counted += f", {len(failed)} failed {its} warm-up ({str(failed[0])[:300]})"
     writable = storage.writable()
     checks = {
         "broker": {"ok": broker_ok, "detail": detail},
         "storage": {"ok": writable, "detail": "writable" if writable else "not writable"},
         "workers": {
             "ok": bool(ready),
-            "detail": "unknown: their heartbeats cannot be read"
-            if workers is None
-            else f"{len(ready)} ready" + (f", {warming} warming up" if warming else ""),
+            "detail": "unknown: their heartbeats cannot be read" if workers is None else counted,
         },
     }
     failing = [name for name, check in checks.items() if not check["ok"]]

@@ -4,7 +4,9 @@ and heartbeats (each one also drops the local copies of jobs that have ended:
 
 Each pool process loads the model and runs one warm-up detection (``worker.warmup``) before it
 takes a job, so numba's first-use compilation never lands on a user's job. The worker's heartbeat
-says ``ready`` once one of its pool processes has finished that; ``/readyz`` waits for it.
+says ``ready`` once one of its pool processes has finished that; ``/readyz`` waits for it. A
+warm-up that fails (the model, or anything else: the install, the device) makes no process
+ready, and the heartbeat says why (``warm_up_failed``), which ``/readyz`` shows.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ from worker.tasks import register_tasks
 from worker.warmup import warm_up
 
 log = logging.getLogger("mslnet.worker")
+#: the most bytes of a failed warm-up's reason that a worker's heartbeat carries
+FAILURE_BYTES = 300
 
 
 def torch_threads(settings: Settings, concurrency: int) -> int:
@@ -47,8 +51,10 @@ def run_worker(settings: Settings, concurrency: int | None = None, loglevel: str
     register_tasks(app, settings, storage)
     node = f"mslnet-{os.getpid()}@{socket.gethostname()}"
     stop = threading.Event()
-    # pool processes that finished their warm-up; shared memory the forked pool inherits
+    # pool processes that finished their warm-up, and why the last one that failed did; shared
+    # memory the forked pool inherits
     warmed = multiprocessing.Value("i", 0)
+    failed = multiprocessing.Array("c", FAILURE_BYTES)
 
     @signals.worker_process_init.connect(weak=False)
     def _child_init(**_):
@@ -63,8 +69,11 @@ def run_worker(settings: Settings, concurrency: int | None = None, loglevel: str
             load_model(settings.model_path, settings.device)
             seconds = warm_up(settings.model_path, settings.device)
             log.info("pool process %d warmed up in %.1f s", os.getpid(), seconds)
-        except Exception as exc:  # reported per job by the runner; the worker stays up
+        except Exception as exc:  # the worker stays up (each job reports its own failure), unready
             log.error("could not preload the model or warm up: %s", exc)
+            reason = f"{type(exc).__name__}: {exc}".splitlines()[0]
+            failed.value = reason.encode("utf-8", "replace")[: FAILURE_BYTES - 1]
+            return
         with warmed.get_lock():
             warmed.value += 1
 
@@ -72,8 +81,10 @@ def run_worker(settings: Settings, concurrency: int | None = None, loglevel: str
         info = {"pid": os.getpid(), "host": socket.gethostname(), "concurrency": concurrency}
         while True:
             ready = warmed.value > 0
+            why = "" if ready else failed.value.decode("utf-8", "replace")
+            beat = {**info, "ready": ready, **({"warm_up_failed": why} if why else {})}
             try:
-                storage.write_heartbeat(node, {**info, "ready": ready})
+                storage.write_heartbeat(node, beat)
             except Exception as exc:  # the disk, or Redis, away: the next beat tries again
                 log.warning("could not write the heartbeat: %s", exc)
             try:
@@ -81,7 +92,7 @@ def run_worker(settings: Settings, concurrency: int | None = None, loglevel: str
             except Exception as exc:  # the store or Redis away: next beat
                 log.warning("could not drop the local copies of ended jobs: %s", exc)
             # while the pool warms up, look again soon: readiness shows as soon as it holds
-            if stop.wait(settings.heartbeat_interval if ready else 0.5):
+            if stop.wait(settings.heartbeat_interval if ready or why else 0.5):
                 return
 
     @signals.worker_ready.connect(weak=False)
