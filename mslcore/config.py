@@ -11,6 +11,7 @@ from __future__ import annotations
 import typing
 from dataclasses import asdict, dataclass, field, fields, replace
 from enum import StrEnum
+from pathlib import Path
 
 
 class NormalsMethod(StrEnum):
@@ -53,6 +54,9 @@ SMOOTH_NORMAL_K = 32  # neighbours of the PCA normals behind "cnc_smooth"
 SPACING_K = 16  # neighbours of the local area estimate behind the spacing unit h
 ROUGHNESS_MIN_POINTS = 5_000  # sparser clouds read roughness 0: there curvature reads as noise
 FEATURE_VERSION = 3  # bumped whenever the same config would compute other descriptors
+#: the shipped checkpoint (``mslcore.model`` loads it; named here, torch-free, for the processes
+#: that read the file without loading it: a worker's main process keeps its bytes)
+DEFAULT_MODEL = Path(__file__).with_name("weights") / "mslnet-default.pt"
 BANDS = ("standard", "thin")
 EDGE_FIT_CAP = 4.0  # edge-fit distances (in h) beyond this read as this: far from any edge
 THIN_BAND = 0.5  # the "thin" output's band: within 0.5 h of a sharp curve (BENCHMARK's is 1.0 h)

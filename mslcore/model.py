@@ -8,6 +8,7 @@ pickled module.
 from __future__ import annotations
 
 import copy
+import io
 import json
 import os
 import warnings
@@ -25,10 +26,11 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
-from mslcore.config import FEATURE_VERSION, DetectConfig
+from mslcore.config import DEFAULT_MODEL, FEATURE_VERSION, DetectConfig
 
-WEIGHTS_DIR = Path(__file__).with_name("weights")
-DEFAULT_MODEL = WEIGHTS_DIR / "mslnet-default.pt"
+#: checkpoints' bytes by path (None: the shipped one) that ``read_checkpoint`` reads instead of
+#: the file (``pin_checkpoint``)
+_PINNED: dict[str | None, bytes] = {}
 
 
 def _mlp(sizes: list[int], dropout: float = 0.0) -> nn.Sequential:
@@ -254,15 +256,25 @@ def load_model(path: str | None = None, device: str = "cpu") -> LoadedModel:
     return LoadedModel(*read_checkpoint(path), device)
 
 
+def pin_checkpoint(path: str | None, data: bytes) -> None:
+    """Make ``read_checkpoint(path)`` (and so ``load_model``) read ``data``, the checkpoint's
+    bytes as read once, instead of the file: a worker keeps the model it started with,
+    whatever becomes of the file after (``worker.process``)."""
+    _PINNED[str(path) if path else None] = data
+    load_model.cache_clear()
+
+
 def read_checkpoint(path: str | Path | None = None) -> tuple[list[MSLNet], DetectConfig, dict]:
     """A checkpoint's networks (as trained, not folded), feature config and card."""
     file = Path(path) if path else DEFAULT_MODEL
-    if not file.is_file():
+    pinned = _PINNED.get(str(path) if path else None)
+    if pinned is None and not file.is_file():
         raise FileNotFoundError(f"model file not found: {file}")
     try:
         with warnings.catch_warnings():  # torch's note on a plain pickle's protocol: not ours
             warnings.simplefilter("ignore")
-            ckpt = torch.load(file, map_location="cpu", weights_only=True)
+            source = file if pinned is None else io.BytesIO(pinned)
+            ckpt = torch.load(source, map_location="cpu", weights_only=True)
         nets = [_network(member) for member in ckpt.get("members", [ckpt])]
     except Exception as exc:  # torch.load raises many types for a foreign file
         first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

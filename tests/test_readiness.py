@@ -1,11 +1,24 @@
-"""What a worker says of itself: one whose warm-up failed is not ready, and ``/readyz`` says
-why (a real Redis, worker process and API)."""
+"""What a worker says of itself and runs with: one whose warm-up failed is not ready, and
+``/readyz`` says why; one whose model file goes or changes after it started keeps the model it
+started with (a real Redis, worker process and API)."""
 
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
+
 import httpx
 
-from tests.service_fixtures import ApiServer, WorkerProcess, redis_settings, wait_until
+from tests.service_fixtures import (
+    ApiServer,
+    WorkerProcess,
+    cube_points,
+    redis_settings,
+    running,
+    submit,
+    wait_for_job,
+    wait_until,
+)
 from worker.storage import LocalStorage
 
 
@@ -44,3 +57,33 @@ def test_a_worker_whose_warm_up_fails_is_not_ready_and_readyz_says_why(tmp_path,
         api.stop()
         worker.stop()
         redis.stop()
+
+
+def test_a_model_file_removed_or_replaced_after_the_worker_started_changes_nothing(
+    tmp_path, model_path
+):
+    """Each pool process loaded the model from its file when it started: one started after the
+    file was removed (the worker recycles its processes: ``MSLNET_MAX_TASKS_PER_CHILD``,
+    ``MSLNET_MAX_MEMORY_PER_CHILD``) failed every job ``internal`` ("model file not found"),
+    and one started after it was replaced would have run another model beside the first.
+    The worker keeps the checkpoint it started with, and answers alike."""
+    from mslcore.model import DEFAULT_MODEL
+
+    model = tmp_path / "model.pt"
+    shutil.copyfile(model_path or DEFAULT_MODEL, model)
+    redis, settings = redis_settings(
+        tmp_path, model_path=str(model), max_tasks_per_child=1, heartbeat_interval=0.5
+    )
+    points = cube_points(3_000, seed=8)
+    with running(
+        ApiServer(settings), [WorkerProcess(settings, tmp_path / "worker.log")], [redis]
+    ) as client:
+        first = wait_for_job(client, submit(client, points), timeout=120)
+        assert first["state"] == "succeeded", first
+        model.unlink()  # the next job runs in a pool process started after this
+        gone = wait_for_job(client, submit(client, points), timeout=120)
+        Path(model).write_bytes(b"a half-copied checkpoint")
+        replaced = wait_for_job(client, submit(client, points), timeout=120)
+    for job in (gone, replaced):
+        assert job["state"] == "succeeded", job
+        assert job["n_sharp"] == first["n_sharp"], job

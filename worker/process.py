@@ -16,6 +16,7 @@ import multiprocessing
 import os
 import socket
 import threading
+from pathlib import Path
 
 from celery import signals
 
@@ -40,6 +41,23 @@ def torch_threads(settings: Settings, concurrency: int) -> int:
     return max(1, cores // max(1, concurrency))
 
 
+def _checkpoint_bytes(settings: Settings) -> bytes | None:
+    """The model's checkpoint as it is now, read once by the worker's main process (torch-free)
+    for every pool process it forks, then and later: a worker runs the model it started with
+    (the one ``model_refusal`` checked and the API's card names), so that a file removed or
+    replaced meanwhile neither fails the jobs of a pool process started after (``internal``:
+    the file is gone, or half-written) nor mixes two models in one service, or in the tiles
+    of one job. A new model takes a restart. None when it cannot be read: the pool processes
+    then read the file, and their warm-up says why it fails."""
+    from mslcore.config import DEFAULT_MODEL
+
+    try:
+        return Path(settings.model_path or DEFAULT_MODEL).read_bytes()
+    except OSError as exc:
+        log.error("could not read the model: %s", exc)
+        return None
+
+
 def run_worker(settings: Settings, concurrency: int | None = None, loglevel: str = "INFO") -> int:
     """Run a Celery worker for ``settings`` until it is stopped (SIGTERM: warm shutdown)."""
     concurrency = concurrency or settings.worker_concurrency
@@ -51,6 +69,7 @@ def run_worker(settings: Settings, concurrency: int | None = None, loglevel: str
     register_tasks(app, settings, storage)
     node = f"mslnet-{os.getpid()}@{socket.gethostname()}"
     stop = threading.Event()
+    checkpoint = _checkpoint_bytes(settings)
     # pool processes that finished their warm-up, and why the last one that failed did; shared
     # memory the forked pool inherits
     warmed = multiprocessing.Value("i", 0)
@@ -64,8 +83,10 @@ def run_worker(settings: Settings, concurrency: int | None = None, loglevel: str
 
         torch.set_num_threads(threads)
         try:
-            from mslcore.model import load_model
+            from mslcore.model import load_model, pin_checkpoint
 
+            if checkpoint is not None:
+                pin_checkpoint(settings.model_path, checkpoint)
             load_model(settings.model_path, settings.device)
             seconds = warm_up(settings.model_path, settings.device)
             log.info("pool process %d warmed up in %.1f s", os.getpid(), seconds)
