@@ -246,7 +246,7 @@ def test_the_sweep_leaves_an_assembly_waiting_in_the_queue_and_queues_it_again_i
         heartbeat_at=now - 10 * quiet.stale_after,  # its last tile was done long ago
         tiles=TileProgress(total=2, done=2, runs=[TileRun(state="done") for _ in range(2)]),
     )
-    queue.submit(record.id)  # as the task that did its last tile did
+    queue.submit_assembly(record.id)  # as the task that did its last tile did
     counts = housekeeping.sweep(quiet, storage, queue, now=now)
     assert counts == dict.fromkeys(counts, 0), counts
     assert storage.read(record.id) == record  # waiting: no worker of it is silent
@@ -254,6 +254,7 @@ def test_the_sweep_leaves_an_assembly_waiting_in_the_queue_and_queues_it_again_i
     broker.delete(quiet.queue)  # the broker lost it (a restart without persistence, a flush)
     assert housekeeping.sweep(quiet, storage, queue, now=now)["requeued"] == 1
     assert housekeeping.sweep(quiet, storage, queue, now=now)["requeued"] == 0
+    # queued again at the priority of what finishes a job (on Redis, the queue's own list)
     assert broker.llen(quiet.queue) == 1 and storage.read(record.id) == record
     broker.delete(quiet.queue)
 
