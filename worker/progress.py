@@ -7,8 +7,10 @@ A job's steps and their shares of its progress:
   ``write`` (its results), then ``curves`` (when asked);
 - a cloud in tiles (``worker.tiled``): ``planning``, ``tiles`` (tiles done / total), then
   ``assembling``, ``write``, ``curves``. Their shares come from a 10M-point scan on 2 cores,
-  where the last three took 62 s, 18 s and 75 s after about 25 s of planning and 90 s of
-  tiles: the tiles alone had carried it to 95 %, where it then sat for 155 s.
+  whose last three steps took 62 s, 18 s and 75 s (the tiles alone had carried it to 95 %,
+  where it sat for those 155 s), and from an estimate of its planning and tiles (about 25 s
+  and 90 s: BENCHMARKS.md's stages of `mslnet detect` at 10M points). On smaller clouds the
+  last steps take less of the time than of the bar (1M points in 4 tiles: 1.6 s of 27 s).
 
 A job without curves shares the same among the steps it runs. Each step's own fraction moves
 it within its share, and the progress never goes back (``JobProgress``).
