@@ -75,8 +75,8 @@ def test_a_tiled_jobs_progress_moves_through_its_assembly_writing_and_curves(tmp
     assert runner.queued[-1] == ("detect", [record.id]) and seen[-1][0] == "assembling"
     runner.run(record.id)  # assembles, writes, traces
     _moves_through(seen, ("assembling", "write", "curves"))
-    # the last steps have a share of their own, not the 5 % the tiles left them
-    assert tiles_end < 0.6, seen
+    # the last steps have a share of their own (11 % with curves), not the 5 % the tiles left
+    assert tiles_end < 0.92, seen
 
 
 def test_a_whole_jobs_progress_moves_through_writing_and_curves(tmp_path, model_path):

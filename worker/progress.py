@@ -6,11 +6,11 @@ A job's steps and their shares of its progress:
 - a whole cloud: its detection (``detect``'s stages, ``mslcore.pipeline.STAGE_SHARES``), then
   ``write`` (its results), then ``curves`` (when asked);
 - a cloud in tiles (``worker.tiled``): ``planning``, ``tiles`` (tiles done / total), then
-  ``assembling``, ``write``, ``curves``. Their shares come from a 10M-point scan on 2 cores,
-  whose last three steps took 62 s, 18 s and 75 s (the tiles alone had carried it to 95 %,
-  where it sat for those 155 s), and from an estimate of its planning and tiles (about 25 s
-  and 90 s: BENCHMARKS.md's stages of `mslnet detect` at 10M points). On smaller clouds the
-  last steps take less of the time than of the bar (1M points in 4 tiles: 1.6 s of 27 s).
+  ``assembling``, ``write``, ``curves``. Their shares are the steps' times measured on 10M-point
+  jobs on 2 cores (BENCHMARKS.md): a CAD part (planning 5.6 s, tiles 148 s, write 4.3 s,
+  curves about 1 s) and a noisy dense scan (planning 25 s, tiles 20 min, assembling 30 s, write
+  18 s, curves 75 s): the tiles are most of any large job's time, and the last steps a few
+  per cent each, which they are given so that the bar still moves through them.
 
 A job without curves shares the same among the steps it runs. Each step's own fraction moves
 it within its share, and the progress never goes back (``JobProgress``).
@@ -21,7 +21,7 @@ from __future__ import annotations
 #: the steps of a job described whole, after its detection's own stages
 WHOLE_SHARES = {"detect": 0.86, "write": 0.03, "curves": 0.11}
 #: the steps of a job split into tiles
-TILED_SHARES = {"planning": 0.09, "tiles": 0.33, "assembling": 0.23, "write": 0.07, "curves": 0.28}
+TILED_SHARES = {"planning": 0.04, "tiles": 0.85, "assembling": 0.04, "write": 0.03, "curves": 0.04}
 
 
 def shares(table: dict[str, float], curves: bool) -> dict[str, float]:
