@@ -16,6 +16,7 @@ from tests.service_fixtures import (
     ApiServer,
     WorkerProcess,
     generated_part,
+    ply_bytes,
     quick_recovery,
     redis_settings,
     running,
@@ -99,6 +100,27 @@ def test_a_cloud_too_noisy_to_tile_as_it_lies_is_seen_coarser_as_mslnet_detect_s
     assert np.array_equal(result["sharp"].astype(bool), alone.labels)
     summary = client.get(job["links"]["result_json"]).json()
     assert summary["noise_factor"] == job["noise_factor"]
+
+
+def test_a_preview_of_a_cloud_above_the_tile_size_is_a_preview_as_mslnet_detect_gives(
+    tiled, model_path
+):
+    from mslcore import DetectConfig, detect
+
+    _, _, client = tiled
+    points = generated_part(30_000, seed=4)
+    response = client.post(
+        "/v1/jobs", files={"file": ("part.ply", ply_bytes(points))}, data={"target_points": "5000"}
+    )
+    assert response.status_code == 202, response.text
+    job = wait_for_job(client, response.json()["id"], timeout=240)
+    assert job["state"] == "succeeded", job
+    assert job["tiles"] is None  # was tiled at full resolution, the preview ignored
+    summary = client.get(job["links"]["result_json"]).json()
+    config = DetectConfig(tile_points=TILE, target_points=5_000, model_path=model_path)
+    alone = detect(points.astype(np.float64), config=config)
+    assert summary["network_points"] == alone.network_points < 6_000
+    assert summary["sharp_indices"] == np.flatnonzero(alone.labels).tolist()
 
 
 def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(tiled):
