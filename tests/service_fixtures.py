@@ -480,6 +480,37 @@ def cube_points(n: int, seed: int = 0) -> np.ndarray:
     return points
 
 
+def new_job(storage, tmp_path, n: int, parameters=None, **fields):
+    """A queued job record of a ``cube_points`` cloud of ``n`` points, made in ``storage``
+    (``fields`` set on the record)."""
+    from worker.jobs import JobParameters, JobRecord, new_job_id
+
+    upload = tmp_path / "upload.ply"
+    upload.write_bytes(ply_bytes(cube_points(n, seed=5)))
+    record = JobRecord(
+        id=new_job_id(),
+        created_at=time.time(),
+        n_points=n,
+        parameters=parameters or JobParameters(),
+        input_format="ply",
+        input_filename="scan.ply",
+        input_file="input.ply",
+        **fields,
+    )
+    storage.create(record, upload)
+    return record
+
+
+def noisy_cube(n: int, noise: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``cube_points`` moved by Gaussian noise of ``noise`` spacings (h = sqrt(6 / n)) in every
+    axis, and their labels by the BENCHMARK rule (within h of an edge, clean positions)."""
+    clean = cube_points(n, seed)
+    spacing = np.sqrt(6 / n)
+    to_edge = np.sort(0.5 - np.abs(clean), axis=1)[:, 1]  # the second nearest face's distance
+    moved = clean + np.random.default_rng(seed + 1).normal(scale=noise * spacing, size=clean.shape)
+    return moved, to_edge <= spacing
+
+
 def ply_bytes(points: np.ndarray, *, ascii: bool = False, extra: dict | None = None) -> bytes:
     """A PLY file of ``points`` (float32 x y z, plus float32 ``extra`` properties)."""
     extra = extra or {}

@@ -17,36 +17,16 @@ from tests.service_fixtures import (
     REPO,
     MotoServer,
     RedisServer,
-    cube_points,
-    ply_bytes,
+    new_job,
     wait_until,
 )
 from worker import callbacks, lifecycle, tiled
-from worker.jobs import JobParameters, JobRecord, TileProgress, TileRun, new_job_id
+from worker.jobs import JobRecord, TileProgress, TileRun
 from worker.runner import JobRunner, worker_name
 from worker.settings import Settings
 from worker.shared_storage import SharedStorage
 from worker.states import JobState, TileState
 from worker.storage import LocalStorage, Storage, open_storage
-
-
-def new_job(
-    storage: Storage, tmp_path, n: int, parameters: JobParameters | None = None, **fields
-) -> JobRecord:
-    upload = tmp_path / "upload.ply"
-    upload.write_bytes(ply_bytes(cube_points(n, seed=5)))
-    record = JobRecord(
-        id=new_job_id(),
-        created_at=time.time(),
-        n_points=n,
-        parameters=parameters or JobParameters(),
-        input_format="ply",
-        input_filename="scan.ply",
-        input_file="input.ply",
-        **fields,
-    )
-    storage.create(record, upload)
-    return record
 
 
 def deleting_on_share(storage: Storage, api: Storage, job_id: str, name: str) -> None:

@@ -4,32 +4,14 @@ results, tracing its curves) and never go back: in-process, a ``JobRunner`` on a
 
 from __future__ import annotations
 
-import time
-
-from tests.service_fixtures import cube_points, ply_bytes
-from worker.jobs import JobParameters, JobRecord, new_job_id
+from tests.service_fixtures import new_job
+from worker.jobs import JobParameters
 from worker.runner import JobRunner
 from worker.settings import Settings
 from worker.states import JobState
 from worker.storage import LocalStorage
 
 TILE = 4_000
-
-
-def _job(storage: LocalStorage, tmp_path, n: int) -> JobRecord:
-    upload = tmp_path / "upload.ply"
-    upload.write_bytes(ply_bytes(cube_points(n, seed=5)))
-    record = JobRecord(
-        id=new_job_id(),
-        created_at=time.time(),
-        n_points=n,
-        parameters=JobParameters(curves=True),
-        input_format="ply",
-        input_filename="scan.ply",
-        input_file="input.ply",
-    )
-    storage.create(record, upload)
-    return record
 
 
 def _watched(tmp_path, model_path) -> tuple[LocalStorage, JobRunner, list]:
@@ -67,7 +49,7 @@ def _moves_through(seen: list, steps: tuple[str, ...]) -> None:
 
 def test_a_tiled_jobs_progress_moves_through_its_assembly_writing_and_curves(tmp_path, model_path):
     storage, runner, seen = _watched(tmp_path, model_path)
-    record = _job(storage, tmp_path, 2 * TILE + 1_000)
+    record = new_job(storage, tmp_path, 2 * TILE + 1_000, JobParameters(curves=True))
     runner.run(record.id)  # plans, queues the tiles
     for _kind, args in list(runner.queued):
         runner.tiled.run_tile(*args, "worker@a")
@@ -81,7 +63,7 @@ def test_a_tiled_jobs_progress_moves_through_its_assembly_writing_and_curves(tmp
 
 def test_a_whole_jobs_progress_moves_through_writing_and_curves(tmp_path, model_path):
     storage, runner, seen = _watched(tmp_path, model_path)
-    record = _job(storage, tmp_path, TILE - 1_000)
+    record = new_job(storage, tmp_path, TILE - 1_000, JobParameters(curves=True))
     runner.run(record.id)
     _moves_through(seen, ("write", "curves"))
     detected = max(p for stage, p, _ in seen if stage not in ("write", "curves", None))

@@ -12,18 +12,7 @@ import pytest
 
 from mslcore import DetectConfig, detect
 from mslcore.noise import MIN_COARSE_POINTS, ROUGH_LIMIT, TooNoisy, check_noise
-
-
-def noisy_cube(n: int, noise: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` points on a unit cube's faces moved by Gaussian noise of ``noise`` spacings, and
-    their labels by the BENCHMARK rule (within one spacing of an edge, clean positions)."""
-    rng = np.random.default_rng(seed)
-    points = rng.uniform(-0.5, 0.5, (n, 3))
-    points[np.arange(n), rng.integers(0, 3, n)] = rng.choice([-0.5, 0.5], n)
-    spacing = np.sqrt(6 / n)
-    to_edge = np.sort(0.5 - np.abs(points), axis=1)[:, 1]  # the second face's distance
-    moved = points + rng.normal(scale=noise * spacing, size=points.shape)
-    return moved, to_edge <= spacing
+from tests.service_fixtures import noisy_cube
 
 
 def f1(labels: np.ndarray, truth: np.ndarray) -> float:

@@ -16,6 +16,7 @@ from tests.service_fixtures import (
     ApiServer,
     WorkerProcess,
     generated_part,
+    noisy_cube,
     ply_bytes,
     quick_recovery,
     redis_settings,
@@ -85,7 +86,6 @@ def test_a_cloud_too_noisy_to_tile_as_it_lies_is_seen_coarser_as_mslnet_detect_s
     tiled, model_path
 ):
     from mslcore import DetectConfig, detect
-    from tests.test_noise import noisy_cube
 
     _, _, client = tiled
     points = noisy_cube(40_000, noise=1.5)[0].astype(np.float32)  # a dense scan's noise
