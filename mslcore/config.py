@@ -288,12 +288,12 @@ class DetectConfig:
         cli=("--skip-flat",),
         api=True,
     )
-    # ``mslcore.noise``: on, a cloud noisier than about half its spacing (a dense scan's range
-    # noise) is seen at the density where it is not (generated 200k-point parts with noise of
-    # 2 spacings: F1 0.04-0.05 -> 0.32-0.36, BENCHMARKS.md "Noise that spans spacings").
+    # ``mslcore.noise``: on, a cloud whose noise spans more than about 0.8 of its spacing (a
+    # dense scan's range noise) is seen at the density where it does not (BENCHMARKS.md, "Noise
+    # that spans spacings").
     coarsen_noisy: bool = option(
         True,
-        "detect a cloud whose noise spans more than about half its point spacing (a dense "
+        "detect a cloud whose noise spans more than about 0.8 of its point spacing (a dense "
         "scan) on a coarser copy, where the noise is what the network was trained on, and give "
         "every point its nearest kept point's answer",
         cli=("--coarsen-noisy",),

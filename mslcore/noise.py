@@ -8,10 +8,10 @@ measures anyway: 0.15 at noise of half a spacing, 0.27 at one, on generated part
 Above ROUGH_LIMIT, ``check_noise`` stops the description (``TooNoisy``) before the network
 runs, and ``noise_scale`` finds how much coarser the cloud must be to read within the limit:
 it measures the roughness of a few windows of the cloud thinned 2, 4, 8, ... times, until one
-reads within it. The cloud is then detected as a preview at that density
+reads within it (noise falls with thinning; where the roughness does not, it is the surface's
+own, and the cloud is described as it lies). The cloud is then detected as a preview at that density
 (``DetectConfig.target_points``), every point taking its nearest kept point's answer.
-Generated 200k-point parts with noise of 2 spacings: F1 0.04-0.05 as they lie, 0.23-0.36 so
-(BENCHMARKS.md "Noise that spans spacings").
+BENCHMARKS.md "Noise that spans spacings" measures it.
 """
 
 from __future__ import annotations
@@ -24,10 +24,12 @@ from scipy.spatial import cKDTree
 from mslcore.config import DetectConfig
 from mslcore.features import cloud_roughness, rough_spacing
 
-#: roughness above which a cloud is seen coarser: noise of about 0.7 spacings (generated
-#: validation parts); the noisiest generated test clouds (0.3 % of the diagonal at 20k points)
-#: read at most 0.165
-ROUGH_LIMIT = 0.2
+#: roughness above which a cloud is seen coarser, and within which the coarser copy must read:
+#: between noise of 0.75 spacings (0.21-0.22 on generated validation parts, where thinning gains
+#: MCC on some parts and loses on others at 50k points) and of 0.9 (0.245-0.26, where it gains on
+#: every part, 50k and 200k points, either band); the noisiest generated test clouds (0.3 % of the
+#: diagonal at 20k points) read at most 0.156
+ROUGH_LIMIT = 0.235
 PROBE_K = 40  # the network's smallest neighbourhood
 PROBE_WINDOWS = 8  # windows measured at each density
 PROBE_WINDOW = 2_048  # points of a flat window once thinned
@@ -71,23 +73,27 @@ def check_noise(roughness: float | None, n_points: int, config: DetectConfig) ->
         raise TooNoisy(roughness)
 
 
-def noise_scale(points: np.ndarray, *, roughness: float, seed: int = 0) -> NoiseScale:
+def noise_scale(points: np.ndarray, *, roughness: float, seed: int = 0) -> NoiseScale | None:
     """How much coarser ``points`` (n, 3), whose roughness ``check_noise`` found too high,
     must be seen: the first of 2, 4, 8, ... times thinner at which the grid cells of
     PROBE_WINDOWS points drawn at random (so dense parts weigh as they do in the cloud) read
-    within ROUGH_LIMIT, at most MAX_FACTOR and at least MIN_COARSE_POINTS points.
-    Deterministic for a given ``seed``; one pass over the cloud per factor tried."""
+    within ROUGH_LIMIT, at most MAX_FACTOR and at least MIN_COARSE_POINTS points. None where
+    thinning roughens the cloud (the coarsest allowed reads above the limit and no lower than
+    the cloud at its own density): noise stays or falls as the spacing grows past it, while a
+    surface's own roughness (tight curvature, thin walls) grows, so the cloud is seen as it
+    lies. Deterministic for a given ``seed``;
+    one pass over the cloud per factor tried."""
     n = len(points)
     spacing = rough_spacing(points, seed=seed)
     picks = np.random.default_rng(seed).choice(n, min(n, PROBE_WINDOWS), replace=False)
     lower = points.min(axis=0)
-    factor = 2
-    while (
-        factor < MAX_FACTOR
-        and n // (2 * factor) >= MIN_COARSE_POINTS
-        and _thinned_roughness(points, picks, lower, spacing, factor, seed) > ROUGH_LIMIT
-    ):
+    first = reading = _thinned_roughness(points, picks, lower, spacing, 1, seed)
+    factor = 1
+    while reading > ROUGH_LIMIT and factor < MAX_FACTOR and n // (2 * factor) >= MIN_COARSE_POINTS:
         factor *= 2
+        reading = _thinned_roughness(points, picks, lower, spacing, factor, seed)
+    if factor == 1 or (reading > ROUGH_LIMIT and reading >= first):
+        return None
     return NoiseScale(float(roughness), factor, n // factor)
 
 

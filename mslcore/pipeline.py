@@ -369,10 +369,17 @@ def detect(
         except TooNoisy as noisy:
             stages.begin("noise")
             noise = noise_scale(points, roughness=noisy.roughness, seed=config.seed)
-    coarser = config.with_(target_points=noise.target_points)
-    detection = _detect_distinct(points, normals, coarser, model, stages)
+    detection = _detect_distinct(points, normals, seen_for(config, noise), model, stages)
     detection.noise = noise
     return detection
+
+
+def seen_for(config: DetectConfig, noise: NoiseScale | None) -> DetectConfig:
+    """The config of a cloud ``check_noise`` found rough: a preview at ``noise.target_points``,
+    or with ``noise`` None (the roughness is the surface's: ``noise_scale``) as it lies."""
+    if noise is None:
+        return config.with_(coarsen_noisy=False)
+    return config.with_(target_points=noise.target_points)
 
 
 def _detect_distinct(points, normals, config: DetectConfig, model, stages: _Stages) -> Detection:
@@ -479,7 +486,7 @@ def detect_bands(
         return _band_scores(points, normals, config, model)
     except TooNoisy as noisy:  # seen coarser, as ``detect`` sees it
         noise = noise_scale(points, roughness=noisy.roughness, seed=config.seed)
-        return _band_scores(points, normals, config.with_(target_points=noise.target_points), model)
+        return _band_scores(points, normals, seen_for(config, noise), model)
 
 
 def _band_scores(points, normals, config: DetectConfig, model) -> BandScores:

@@ -172,7 +172,7 @@ class TiledJobs:
         too noisy for its density (``mslcore.noise``) is not tiled: its ``NoiseScale`` is
         returned, for the caller to detect it that much coarser (``detect(noise=...)``)."""
         from mslcore.noise import TooNoisy, noise_scale
-        from mslcore.pipeline import distinct_points, plan_cloud, prepare
+        from mslcore.pipeline import distinct_points, plan_cloud, prepare, seen_for
 
         config, model, *_ = self._scoring(record)
         prepare(cloud.points, cloud.normals, config, model)  # the input checks detect makes
@@ -184,7 +184,10 @@ class TiledJobs:
             try:
                 plan = plan_cloud(points, config=config)
             except TooNoisy as noisy:  # of the distinct points, as ``detect`` measures it
-                return noise_scale(points, roughness=noisy.roughness, seed=config.seed)
+                noise = noise_scale(points, roughness=noisy.roughness, seed=config.seed)
+                if noise is not None:
+                    return noise
+                plan = plan_cloud(points, config=seen_for(config, noise))  # rough, not noisy
             planned = time.perf_counter()
             normals = normals if config.normals in ("input", "auto") else None
             for name in write_plan(folder, points, normals, plan):

@@ -290,7 +290,7 @@ def _coarsened(result) -> str:
     if result.noise is None or result.noise.factor == 1:
         return ""
     return (
-        f"; its noise spans more than half its spacing (roughness {result.noise.roughness:.2f}), "
+        f"; it is noisier than its spacing allows (roughness {result.noise.roughness:.2f}), "
         f"so it was seen {result.noise.factor} times coarser, at {result.network_points} points "
         "(--no-coarsen-noisy for every point as it lies)"
     )
