@@ -33,6 +33,7 @@ ROUGH_LIMIT = 0.235
 PROBE_K = 40  # the network's smallest neighbourhood
 PROBE_WINDOWS = 8  # windows measured at each density
 PROBE_WINDOW = 2_048  # points of a flat window once thinned
+BLOCK_ROWS = 1 << 20  # rows read at a time when a window's points are sought
 MIN_COARSE_POINTS = 10_000  # never coarser than this: the sparse validation clouds' size
 MAX_FACTOR = 1_024  # at most this many times thinner (spacing 32 times the cloud's)
 
@@ -102,12 +103,10 @@ def _thinned_roughness(points, picks, lower, spacing, factor, seed) -> float:
     each cell thinned ``factor`` times to about PROBE_WINDOW points of a flat surface (one point,
     drawn at random, per voxel of ``sqrt(factor)`` spacings: what a preview's simplification
     keeps, at a fraction of its cost)."""
-    keys = _voxel_keys(points, lower, np.sqrt(PROBE_WINDOW * factor) * spacing)
     rng = np.random.default_rng(seed)
     ratios = []
-    for key in np.unique(keys[picks]):
-        window = points[keys == key].astype(np.float64)
-        window = window[rng.permutation(len(window))]
+    for window in _cells_of(points, picks, lower, np.sqrt(PROBE_WINDOW * factor) * spacing):
+        window = window[rng.permutation(len(window))].astype(np.float64)
         thin = _voxel_keys(window, window.min(axis=0), np.sqrt(factor) * spacing)
         local = window[np.unique(thin, return_index=True)[1]]
         if len(local) <= PROBE_K:
@@ -117,6 +116,22 @@ def _thinned_roughness(points, picks, lower, spacing, factor, seed) -> float:
         eigen = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", hood, hood))
         ratios.append(np.clip(eigen[:, 0], 0.0, None) / np.maximum(eigen.sum(axis=1), 1e-300))
     return cloud_roughness(np.concatenate(ratios)) if ratios else 0.0
+
+
+def _cells_of(points, picks, lower, side) -> list[np.ndarray]:
+    """The points of each grid cell of edge ``side`` (counted from ``lower``) that holds one of
+    the rows ``picks``, read BLOCK_ROWS rows at a time: a scan of any size costs a block's
+    temporaries, not a key per point."""
+    cells = np.unique(np.floor((points[picks] - lower) / side).astype(np.int64), axis=0)
+    found = [[] for _ in cells]
+    for start in range(0, len(points), BLOCK_ROWS):
+        block = points[start : start + BLOCK_ROWS]
+        at = np.floor((block - lower) / side).astype(np.int64)
+        for members, cell in zip(found, cells):
+            rows = np.flatnonzero((at == cell).all(axis=1))
+            if len(rows):
+                members.append(block[rows])
+    return [np.concatenate(members) for members in found if members]
 
 
 def _voxel_keys(points: np.ndarray, lower: np.ndarray, side: float) -> np.ndarray:
