@@ -16,7 +16,10 @@ cloud with exact copies (a LAS scan rounded onto its grid holds a few) needs
 copies; that is known only once it is read, so the pipeline asks again when it finds copies
 (``copies=True``). Coordinates held as float64 (E57, text, meshes, float64 arrays, PLY
 ``double``, LAS/LAZ too wide for float32 offsets on their grid) need ``FLOAT64_PER_POINT``
-bytes a point more (``float64=True``; a file's inspection says which it will be). What is
+bytes a point more (``float64=True``; a file's inspection says which it will be). A preview
+(``DetectConfig.target_points``, or a cloud too noisy for its density, ``mslcore.noise``)
+outlier-tests and simplifies the whole cloud: ``PREVIEW_PER_POINT`` bytes a point (``preview``;
+measured on a 10M and a 20M-point scan, BENCHMARKS.md "Noise that spans spacings"). What is
 left is the least of the system's available memory and, in a container, its cgroup's limit
 less what the cgroup holds that it cannot give back. So a refusal means the run would not fit.
 """
@@ -31,6 +34,7 @@ from mslcore.errors import ErrorCode, InputError
 __all__ = [
     "COPIES_PER_POINT",
     "FLOAT64_PER_POINT",
+    "PREVIEW_PER_POINT",
     "available_bytes",
     "check_memory",
     "needed_bytes",
@@ -44,6 +48,10 @@ COPIES_PER_POINT = 8  # bytes a point of a cloud with exact copies: two int32 ma
 #: bytes a point more when the coordinates are float64: the cloud's 12 (measured: 10M points
 #: as float64 NPY peak 127 MiB above the same points as float32 NPY)
 FLOAT64_PER_POINT = 12
+#: bytes a point of a cloud seen as a preview, beyond its simplified points described whole:
+#: the whole cloud's outlier test and simplification (measured: a float32 scan thinned 256
+#: times, 2,568-2,640 MiB at 10M points, 4,592 MiB at 20M)
+PREVIEW_PER_POINT = 200
 
 _CGROUP = Path("/sys/fs/cgroup")
 #: (limit, usage, statistics) files of cgroup v2, then v1
@@ -55,13 +63,20 @@ _RECLAIMABLE = ("inactive_file", "total_inactive_file")  # page cache the cgroup
 
 
 def needed_bytes(
-    n_points: int, tile_points: int, *, copies: bool = False, float64: bool = False
+    n_points: int,
+    tile_points: int,
+    *,
+    copies: bool = False,
+    float64: bool = False,
+    preview: bool = False,
 ) -> int:
     """A lower bound of the peak memory of detecting ``n_points`` points in tiles of at most
     ``tile_points`` (bytes, the process' baseline included); ``copies``: some of the points
-    are exact copies of others; ``float64``: the coordinates are held as float64."""
+    are exact copies of others; ``float64``: the coordinates are held as float64; ``preview``:
+    the cloud is simplified to ``tile_points`` points first, each described whole."""
     whole = min(n_points, tile_points)
-    tiled = CLOUD_PER_POINT * n_points if n_points > tile_points else 0
+    beyond = PREVIEW_PER_POINT if preview else CLOUD_PER_POINT
+    tiled = beyond * n_points if n_points > tile_points else 0
     maps = COPIES_PER_POINT * n_points if copies else 0
     wide = FLOAT64_PER_POINT * n_points if float64 else 0
     return WHOLE_BASE + WHOLE_PER_POINT * whole + tiled + maps + wide
@@ -82,25 +97,27 @@ def check_memory(
     resident: int | None = None,
     copies: bool = False,
     float64: bool = False,
+    preview: bool = False,
     what: str | None = None,
+    instead: str = "free memory, run it on a larger machine, or split the scan",
 ) -> None:
     """Raise ``InputError`` "too_large" when detecting ``n_points`` points would need more memory
     than is left: ``needed_bytes`` less what the process holds already (``resident`` bytes,
     default its resident set), against ``available_bytes``. ``what``: how the message names
-    the points (default "<n_points> points")."""
+    the points (default "<n_points> points"); ``instead``: what the message tells to do."""
     available = available_bytes()
     if available is None:
         return
     held = _resident_bytes() if resident is None else resident
-    more = needed_bytes(n_points, tile_points, copies=copies, float64=float64) - held
+    more = needed_bytes(n_points, tile_points, copies=copies, float64=float64, preview=preview)
+    more -= held
     if more > available:
         told = ["float64"] if float64 else []
         told += ["some of them exact copies"] if copies else []
         some = f" ({', '.join(told)})" if told else ""
         raise InputError(
             f"{what or f'{n_points} points'}{some} need about {more / 2**30:.1f} GiB more memory than this "
-            f"process holds, and {available / 2**30:.1f} GiB is left: free memory, run it on a "
-            "larger machine, or split the scan",
+            f"process holds, and {available / 2**30:.1f} GiB is left: {instead}",
             ErrorCode.TOO_LARGE,
         )
 

@@ -369,6 +369,8 @@ def detect(
         except TooNoisy as noisy:
             stages.begin("noise")
             noise = noise_scale(points, roughness=noisy.roughness, seed=config.seed)
+    if noise is not None:  # its preview holds more a point than the tiles it was checked for
+        check_memory_for(len(points), config, float64=points.dtype == np.float64, noise=noise)
     detection = _detect_distinct(points, normals, seen_for(config, noise), model, stages)
     detection.noise = noise
     return detection
@@ -539,18 +541,35 @@ def _min_points(config: DetectConfig, model) -> int:
 
 
 def check_memory_for(
-    n_points: int, config: DetectConfig, *, copies: bool = False, float64: bool = False
+    n_points: int,
+    config: DetectConfig,
+    *,
+    copies: bool = False,
+    float64: bool = False,
+    noise: NoiseScale | None = None,
 ) -> None:
     """Refuse ("too_large") a cloud of ``n_points`` that this machine has not the memory to
     detect with ``config`` (``mslcore.memory``), before it is read (``float64``: its
-    coordinates will be, ``io.inspect_cloud``) and again once it is found to hold ``copies``:
-    a preview describes its simplified cloud whole, a full-resolution run its tiles."""
+    coordinates will be, ``io.inspect_cloud``) and again once it is found to hold ``copies``,
+    or too noisy (``noise``: seen that much coarser): a preview simplifies the whole cloud and
+    describes its kept points whole, a full-resolution run describes its tiles."""
     from mslcore.memory import check_memory
 
-    whole = config.tile_points
-    if config.target_points is not None:
+    whole, preview = config.tile_points, config.target_points is not None
+    if preview:
         whole = min(whole, config.target_points)
-    check_memory(n_points, whole, copies=copies, float64=float64)
+    if noise is None:
+        check_memory(n_points, whole, copies=copies, float64=float64, preview=preview)
+        return
+    check_memory(
+        n_points,
+        min(whole, noise.target_points),
+        float64=float64,
+        preview=True,
+        what=f"seeing these {n_points} points {noise.factor} times coarser for their noise",
+        instead="--no-coarsen-noisy (coarsen_noisy=false) describes them as they lie, in less "
+        "memory but with their edges lost in the noise; or run it on a larger machine",
+    )
 
 
 def detect_file(

@@ -43,6 +43,16 @@ MEASURED_BY_WIDTH = [
 ]
 
 
+#: a noisy 10M-point scan seen 256 times coarser, and two of it side by side (float32 NPY,
+#: NPZ out; "Noise that spans spacings"): (points, preview points, peak RSS in MiB)
+MEASURED_PREVIEWS = [(10_000_000, 39_062, 2_568), (20_000_000, 78_125, 4_592)]
+
+
+@pytest.mark.parametrize("n, target, peak_mib", MEASURED_PREVIEWS)
+def test_the_need_of_a_preview_is_below_its_measured_peaks(n, target, peak_mib):
+    assert 0.75 * peak_mib < memory.needed_bytes(n, target, preview=True) / 2**20 < peak_mib
+
+
 @pytest.mark.parametrize("n, tile, peak_mib", MEASURED)
 def test_the_need_is_below_every_measured_peak(n, tile, peak_mib):
     assert 0.75 * peak_mib < memory.needed_bytes(n, tile) / 2**20 < peak_mib
@@ -292,3 +302,22 @@ def test_a_tile_whose_region_does_not_fit_is_refused_before_it_is_described(tmp_
     assert detect(points).n_points == 6000  # described whole: no tile asks
     with pytest.raises(InputError, match=r"tile 0's \d+ points \(\d+ its own, \d+ of its halo\)"):
         detect(points, config=DetectConfig(tile_points=2000))
+
+
+def test_a_noisy_cloud_whose_coarser_copy_does_not_fit_is_refused_naming_the_way_out(
+    tmp_path, monkeypatch
+):
+    """Seeing a noisy cloud coarser outlier-tests and simplifies it whole, more memory a point
+    than its tiles were checked for: asked again, and refused with what to do instead."""
+    from mslcore import DetectConfig, detect
+    from tests.service_fixtures import noisy_cube
+
+    (tmp_path / "memory.max").write_text("1000")
+    (tmp_path / "memory.current").write_text("1000")  # a container with no room left
+    monkeypatch.setattr(memory, "_CGROUP", tmp_path)
+    monkeypatch.setattr(memory, "_resident_bytes", lambda: 0)
+    points, _ = noisy_cube(40_000, noise=1.5)
+    with pytest.raises(InputError, match="times coarser for their noise") as refused:
+        detect(points)
+    assert refused.value.code == "too_large" and "--no-coarsen-noisy" in str(refused.value)
+    assert detect(points, config=DetectConfig(coarsen_noisy=False)).n_points == 40_000
