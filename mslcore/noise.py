@@ -8,10 +8,10 @@ measures anyway: 0.15 at noise of half a spacing, 0.27 at one, on generated part
 Above ROUGH_LIMIT, ``check_noise`` stops the description (``TooNoisy``) before the network
 runs, and ``noise_scale`` finds how much coarser the cloud must be to read within the limit:
 it measures the roughness of a few windows of the cloud thinned 2, 4, 8, ... times, until one
-reads within it (noise falls with thinning; where the roughness does not, it is the surface's
-own, and the cloud is described as it lies). The cloud is then detected as a preview at that density
-(``DetectConfig.target_points``), every point taking its nearest kept point's answer.
-BENCHMARKS.md "Noise that spans spacings" measures it.
+reads within it (noise stays or falls with thinning; where the roughness rises, it is the
+surface's own, and the cloud is described as it lies). The cloud is then detected as a preview
+at that density (``DetectConfig.target_points``), every point taking its nearest kept point's
+answer. BENCHMARKS.md "Noise that spans spacings" measures it.
 """
 
 from __future__ import annotations
@@ -25,10 +25,10 @@ from mslcore.config import DetectConfig
 from mslcore.features import cloud_roughness, rough_spacing
 
 #: roughness above which a cloud is seen coarser, and within which the coarser copy must read:
-#: between noise of 0.75 spacings (0.21-0.22 on generated validation parts, where thinning gains
-#: MCC on some parts and loses on others at 50k points) and of 0.9 (0.245-0.26, where it gains on
-#: every part, 50k and 200k points, either band); the noisiest generated test clouds (0.3 % of the
-#: diagonal at 20k points) read at most 0.156
+#: between noise of 0.75 spacings (0.21-0.22 on generated validation parts, where thinning
+#: gains MCC on some parts and loses on others at 50k points) and of 0.9 (0.245-0.26, where it
+#: gains MCC on every part, 50k and 200k points, either band); the noisiest generated test
+#: clouds (0.3 % of the diagonal at 20k points) read at most 0.156
 ROUGH_LIMIT = 0.235
 PROBE_K = 40  # the network's smallest neighbourhood
 PROBE_WINDOWS = 8  # windows measured at each density
@@ -82,8 +82,7 @@ def noise_scale(points: np.ndarray, *, roughness: float, seed: int = 0) -> Noise
     thinning roughens the cloud (the coarsest allowed reads above the limit and no lower than
     the cloud at its own density): noise stays or falls as the spacing grows past it, while a
     surface's own roughness (tight curvature, thin walls) grows, so the cloud is seen as it
-    lies. Deterministic for a given ``seed``;
-    one pass over the cloud per factor tried."""
+    lies. Deterministic for a given ``seed``; one pass over the cloud per factor tried."""
     n = len(points)
     spacing = rough_spacing(points, seed=seed)
     picks = np.random.default_rng(seed).choice(n, min(n, PROBE_WINDOWS), replace=False)

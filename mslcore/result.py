@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from mslcore.noise import NoiseScale
 
 
 @dataclass
@@ -31,9 +35,9 @@ class Detection:
         when none was looked for.
     n_copies : how many points repeat an earlier point exactly; each was answered as that
         point (``mslcore.duplicates``).
-    noise : the cloud's ``mslcore.noise.NoiseScale`` (its roughness, and how many times
-        coarser a copy the network saw for it), or None where it was not measured (a preview
-        asked for, or ``DetectConfig.coarsen_noisy`` off).
+    noise : the ``mslcore.noise.NoiseScale`` of a cloud seen coarser for its noise (its
+        roughness, and how many times coarser a copy the network saw); None for one seen as it
+        lies (or as the preview asked for).
     origin : (3,) float64 where ``points`` are offsets (a LAS/LAZ cloud held on its grid,
         ``PointCloud.origin``): ``points + origin`` are the file's coordinates, and
         ``trace_curves`` answers in them. None where ``points`` are the coordinates; ``detect``
@@ -54,7 +58,7 @@ class Detection:
     spacing: float | None = None
     outliers: np.ndarray | None = None
     n_copies: int = 0
-    noise: tuple | None = None
+    noise: NoiseScale | None = None
     origin: np.ndarray | None = None
 
     @property

@@ -287,7 +287,7 @@ def _run_detect(args) -> int:
 
 def _coarsened(result) -> str:
     """The note on a cloud seen coarser for its noise ("" for one seen as it is)."""
-    if result.noise is None or result.noise.factor == 1:
+    if result.noise is None:
         return ""
     return (
         f"; it is noisier than its spacing allows (roughness {result.noise.roughness:.2f}), "

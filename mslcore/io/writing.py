@@ -61,9 +61,9 @@ def write_detection(
     then ``nx ny nz`` float32 (the detection's normals), ``sharp`` uchar 0/1, ``sharpness``
     float32 and ``outlier`` uchar 0/1. JSON: n_points, n_sharp, n_outliers, n_copies,
     threshold, band, min_feature_points, network_points (every point at full resolution, fewer
-    for a preview), tiles, roughness (``mslcore.noise``; null where not measured), noise_factor
-    (how many times coarser a copy the network saw for the noise: 1 none), sharp_indices, outlier_indices, sharpness, timings, model,
-    mslnet_version. NPZ:
+    for a preview), tiles, roughness and noise_factor (a cloud seen coarser for its noise,
+    ``mslcore.noise``: its roughness, and how many times coarser; null and 1 for one seen as it
+    lies), sharp_indices, outlier_indices, sharpness, timings, model, mslnet_version. NPZ:
     points, normals, sharp (uint8), sharpness (float32), outlier (uint8). LAS/LAZ (LAS input
     only): the input's records, point format, scale and offset, extra-bytes dimensions
     ``sharpness`` (float32) and ``outlier`` (uint8), sharp points classified ``sharp_class``
