@@ -2,8 +2,8 @@
 their faces.
 
 Read through trimesh. "vertices" keeps the vertices in file order (OBJ without trimesh's
-reordering, with its vertex colours; STL's vertices merged); "surface" samples points uniformly by area, seeded, with the
-normals of the faces they fall on.
+reordering, with its vertex colours; STL's vertices merged); "surface" samples points uniformly
+by area, seeded, with the normals of the faces they fall on.
 """
 
 from __future__ import annotations

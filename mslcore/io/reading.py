@@ -45,9 +45,9 @@ def read_cloud(
         detects it (``detect_format``).
     mesh_sampling : for meshes (and PLY files with faces), "vertices" takes the vertices in file
         order without normals (an OBJ's vertex colours, ``v x y z r g b``, as uint8 properties
-        ``red`` ``green`` ``blue``: ``mslcore.io.mesh``); "surface" samples ``mesh_points`` points uniformly on the faces,
-        seeded by ``seed``, with the sampled faces' normals. A PLY file without faces is read as a
-        cloud either way.
+        ``red`` ``green`` ``blue``: ``mslcore.io.mesh``); "surface" samples ``mesh_points``
+        points uniformly on the faces, seeded by ``seed``, with the sampled faces' normals. A
+        PLY file without faces is read as a cloud either way.
 
     Text files hold 3 (x y z) or 6 (x y z nx ny nz) numbers a row, separated by blanks, commas or
     semicolons, after at most a few header lines; other column counts keep columns 3.. as
