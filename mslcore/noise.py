@@ -19,9 +19,10 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from mslcore.config import DetectConfig
+from mslcore.descriptors import neighbourhood_eigenvalues
+from mslcore.din import knn_neighbourhoods
 from mslcore.features import cloud_roughness, rough_spacing
 
 #: roughness above which a cloud is seen coarser, and within which the coarser copy must read:
@@ -110,10 +111,8 @@ def _thinned_roughness(points, picks, lower, spacing, factor, seed) -> float:
         local = window[np.unique(thin, return_index=True)[1]]
         if len(local) <= PROBE_K:
             continue
-        _, idx = cKDTree(local).query(local, k=PROBE_K)
-        hood = local[idx] - local[idx].mean(axis=1, keepdims=True)
-        eigen = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", hood, hood))
-        ratios.append(np.clip(eigen[:, 0], 0.0, None) / np.maximum(eigen.sum(axis=1), 1e-300))
+        hood = knn_neighbourhoods(local, (PROBE_K,))[0]  # as the survey's k-NN roughness
+        ratios.append(neighbourhood_eigenvalues(local, hood)[:, 0])
     return cloud_roughness(np.concatenate(ratios)) if ratios else 0.0
 
 
