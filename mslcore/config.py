@@ -60,6 +60,9 @@ DEFAULT_MODEL = Path(__file__).with_name("weights") / "mslnet-default.pt"
 BANDS = ("standard", "thin")
 EDGE_FIT_CAP = 4.0  # edge-fit distances (in h) beyond this read as this: far from any edge
 THIN_BAND = 0.5  # the "thin" output's band: within 0.5 h of a sharp curve (BENCHMARK's is 1.0 h)
+#: a preview of a cloud more than this many times its size is made of a copy by cubes, in a
+#: working set bounded by the tile size (``mslcore.thinning``; ``mslcore.memory`` counts it)
+PREVIEW_THIN_RATIO = 32
 # Fields that change what the network sees: they always come from the model's checkpoint.
 FEATURE_FIELDS = (
     "scales",

@@ -17,9 +17,12 @@ copies; that is known only once it is read, so the pipeline asks again when it f
 (``copies=True``). Coordinates held as float64 (E57, text, meshes, float64 arrays, PLY
 ``double``, LAS/LAZ too wide for float32 offsets on their grid) need ``FLOAT64_PER_POINT``
 bytes a point more (``float64=True``; a file's inspection says which it will be). A preview
-(``DetectConfig.target_points``, or a cloud too noisy for its density, ``mslcore.noise``)
-outlier-tests and simplifies the whole cloud: ``PREVIEW_PER_POINT`` bytes a point (``preview``;
-measured on a 10M and a 20M-point scan, BENCHMARKS.md "Noise that spans spacings"). What is
+(``DetectConfig.target_points``, or a cloud too noisy for its density, ``mslcore.noise``) of
+up to PREVIEW_THIN_RATIO times its own size outlier-tests and simplifies the whole cloud:
+``PREVIEW_PER_POINT`` bytes a point (``preview``: its size; measured on a 10M and a 20M-point
+scan, BENCHMARKS.md "Noise that spans spacings"); a larger cloud is outlier-tested tile by tile
+(whole up to a tile) and seen as a copy by cubes (``mslcore.thinning``): the larger of those two
+steps' needs and ``COPY_PER_POINT`` bytes a point. What is
 left is the least of the system's available memory and, in a container, its cgroup's limit
 less what the cgroup holds that it cannot give back. So a refusal means the run would not fit.
 """
@@ -29,10 +32,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from mslcore.config import PREVIEW_THIN_RATIO
 from mslcore.errors import ErrorCode, InputError
 
 __all__ = [
     "COPIES_PER_POINT",
+    "COPY_PER_POINT",
     "FLOAT64_PER_POINT",
     "PREVIEW_PER_POINT",
     "available_bytes",
@@ -48,10 +53,14 @@ COPIES_PER_POINT = 8  # bytes a point of a cloud with exact copies: two int32 ma
 #: bytes a point more when the coordinates are float64: the cloud's 12 (measured: 10M points
 #: as float64 NPY peak 127 MiB above the same points as float32 NPY)
 FLOAT64_PER_POINT = 12
-#: bytes a point of a cloud seen as a preview, beyond its simplified points described whole:
-#: the whole cloud's outlier test and simplification (measured: a float32 scan thinned 256
-#: times, 2,568-2,640 MiB at 10M points, 4,592 MiB at 20M)
+#: bytes a point of a cloud outlier-tested and simplified whole for a preview, before its kept
+#: points are described (measured: a float32 scan thinned 256 times, 2,568-2,640 MiB at 10M
+#: points, 4,592 MiB at 20M; 2,322 MiB at 10M for a preview of 1.5M points)
 PREVIEW_PER_POINT = 200
+#: bytes a point of a cloud seen as a preview of a copy by cubes (``mslcore.thinning``), beyond
+#: its tiles' outlier tests and the copy's preview: its answers (sharpness 4, label 1, normal 12,
+#: outlier flag 1; measured: 19 between a noisy scan of 10M and one of 20M points)
+COPY_PER_POINT = 18
 
 _CGROUP = Path("/sys/fs/cgroup")
 #: (limit, usage, statistics) files of cgroup v2, then v1
@@ -68,18 +77,31 @@ def needed_bytes(
     *,
     copies: bool = False,
     float64: bool = False,
-    preview: bool = False,
+    preview: int | None = None,
 ) -> int:
     """A lower bound of the peak memory of detecting ``n_points`` points in tiles of at most
     ``tile_points`` (bytes, the process' baseline included); ``copies``: some of the points
     are exact copies of others; ``float64``: the coordinates are held as float64; ``preview``:
-    the cloud is simplified to ``tile_points`` points first, each described whole."""
-    whole = min(n_points, tile_points)
-    beyond = PREVIEW_PER_POINT if preview else CLOUD_PER_POINT
-    tiled = beyond * n_points if n_points > tile_points else 0
+    the cloud is seen as a preview of that many points (described as a cloud of that size is),
+    its simplification (of the cloud or of a copy by cubes) before them."""
     maps = COPIES_PER_POINT * n_points if copies else 0
     wide = FLOAT64_PER_POINT * n_points if float64 else 0
-    return WHOLE_BASE + WHOLE_PER_POINT * whole + tiled + maps + wide
+    return WHOLE_BASE + _working_bytes(n_points, tile_points, preview) + maps + wide
+
+
+def _working_bytes(n: int, tile_points: int, preview: int | None) -> int:
+    """``needed_bytes`` less the baseline, the copies' maps and float64's share."""
+    if preview is None or n <= preview:  # every point where it lies
+        return WHOLE_PER_POINT * min(n, tile_points) + (
+            CLOUD_PER_POINT * n if n > tile_points else 0
+        )
+    seen = _working_bytes(preview, tile_points, None)  # its kept points, whole or in tiles
+    if n <= PREVIEW_THIN_RATIO * preview:  # the whole cloud outlier-tested and simplified first
+        return max(PREVIEW_PER_POINT * n, seen)
+    # its outliers tested whole or tile by tile, then the copy's preview, beside its answers
+    tested = PREVIEW_PER_POINT * n if n <= tile_points else WHOLE_PER_POINT * tile_points
+    copy = max(PREVIEW_PER_POINT * PREVIEW_THIN_RATIO * preview, seen)
+    return max(tested, copy) + COPY_PER_POINT * n
 
 
 def available_bytes() -> int | None:
@@ -97,7 +119,7 @@ def check_memory(
     resident: int | None = None,
     copies: bool = False,
     float64: bool = False,
-    preview: bool = False,
+    preview: int | None = None,
     what: str | None = None,
     instead: str = "free memory, run it on a larger machine, or split the scan",
 ) -> None:

@@ -53,11 +53,14 @@ class NoiseScale(NamedTuple):
 
 
 class TooNoisy(Exception):
-    """Raised by ``check_noise``: the cloud is to be seen coarser (``noise_scale``)."""
+    """Raised by ``check_noise``: the cloud is to be seen coarser (``noise_scale``). ``plan``:
+    the tiles and survey it was found by (``scoring.plan_cloud``), where it was planned; its
+    preview tests the cloud's outliers by them."""
 
     def __init__(self, roughness: float) -> None:
         super().__init__(f"roughness {roughness:.3f} is above {ROUGH_LIMIT}")
         self.roughness = roughness
+        self.plan = None
 
 
 def check_noise(roughness: float | None, n_points: int, config: DetectConfig) -> None:

@@ -7,7 +7,9 @@ with the same ``compute_features``, so training and inference cannot drift apart
 
 Stray points (``mslcore.outliers``) are flagged on the whole cloud first and left out of
 everything after: the network describes the other points, and the outliers are put back last,
-never sharp.
+never sharp. A preview of a cloud far larger than it tests them tile by tile and is made of a
+copy of the other points by cubes (``mslcore.thinning``), in a working set bounded as the
+tiles' is.
 
 A cloud of at most ``DetectConfig.tile_points`` points is described whole, a larger one in
 k-d tiles with checked halos (``mslcore.scoring``). A whole cloud's outlier test reads the
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -61,8 +64,10 @@ from mslcore.scoring import (
     score_cloud,
     score_tile,
     sharp_edges,
+    tile_outliers,
 )
 from mslcore.simplify import simplify
+from mslcore.thinning import THIN_RATIO, preview_copy, spread_nearest
 from mslcore.tiles import TilePlan, index_type, plan_tiles, tile_region
 
 __all__ = [
@@ -362,16 +367,18 @@ def detect(
             answer = detect(distinct, distinct_normals, config, progress, model)
     if copies is not None:
         return answer.for_copies(points, copies.firsts, copies.of)
-    stages = _Stages(progress)
+    stages, plan = _Stages(progress), None
     if noise is None:
         try:
             return _detect_distinct(points, normals, config, model, stages)
         except TooNoisy as noisy:
             stages.begin("noise")
             noise = noise_scale(points, roughness=noisy.roughness, seed=config.seed)
+            plan = noisy.plan
     if noise is not None:  # its preview holds more a point than the tiles it was checked for
         check_memory_for(len(points), config, float64=points.dtype == np.float64, noise=noise)
-    detection = _detect_distinct(points, normals, seen_for(config, noise), model, stages)
+    seen = seen_for(config, noise)
+    detection = _detect_distinct(points, normals, seen, model, stages, plan=plan)
     detection.noise = noise
     return detection
 
@@ -384,10 +391,15 @@ def seen_for(config: DetectConfig, noise: NoiseScale | None) -> DetectConfig:
     return config.with_(target_points=noise.target_points)
 
 
-def _detect_distinct(points, normals, config: DetectConfig, model, stages: _Stages) -> Detection:
-    """``detect`` of distinct points; raises ``TooNoisy`` (``noise.check_noise``)."""
-    scoring = scoring_for(config, model)
+def _detect_distinct(
+    points, normals, config: DetectConfig, model, stages: _Stages, *, plan: CloudPlan | None = None
+) -> Detection:
+    """``detect`` of distinct points; raises ``TooNoisy`` (``noise.check_noise``). ``plan``:
+    the cloud's tiles and survey where it has them, for a preview's outlier test."""
     full = _preview_free(len(points), config)
+    if not full and len(points) > THIN_RATIO * config.target_points:
+        return _preview_of_copy(points, normals, config, model, stages, plan)
+    scoring = scoring_for(config, model)
     if full and len(points) > config.tile_points:  # in tiles, each testing its own outliers
         outliers, frame = None, None
     else:
@@ -404,6 +416,8 @@ def _detect_distinct(points, normals, config: DetectConfig, model, stages: _Stag
             f"{len(seen)}{why}",
             ErrorCode.TOO_FEW_POINTS,
         )
+    if kept is not None and len(seen) > config.tile_points:  # tested whole already: not again
+        scoring = scoring._replace(config=config.with_(outlier_ratio=None))
     scores = score_cloud(seen, seen_normals, scoring, stages=stages, frame=frame)
     return finish_detection(points, scores, scoring, kept=kept, outliers=outliers, stages=stages)
 
@@ -453,6 +467,54 @@ def finish_detection(
         outliers=outliers,
         timings=stages.timings,
     )
+
+
+def _preview_of_copy(points, normals, config: DetectConfig, model, stages: _Stages, plan):
+    """The preview of a cloud far larger than it (``mslcore.thinning``), in a working set
+    bounded by the tile size: the cloud's outliers (whole up to ``config.tile_points`` points,
+    else tile by tile, ``scoring.tile_outliers``), a copy of the other points by cubes, the
+    copy's preview, and every point given its nearest kept point's answer, outliers 0."""
+    outliers = _outliers_of(points, config, stages, plan)
+    stages.begin("simplify")
+    rows = preview_copy(points, config.target_points, seed=config.seed, leave_out=outliers)
+    copy_normals = None if normals is None else normals[rows]
+    seen = _detect_distinct(
+        points[rows], copy_normals, config.with_(outlier_ratio=None), model, stages
+    )
+    stages.begin("map_back")
+    kept = np.arange(len(rows)) if seen.kept_indices is None else seen.kept_indices
+    sharpness, labels, out_normals = spread_nearest(
+        points, seen.points[kept], [seen.sharpness[kept], seen.labels[kept], seen.normals[kept]]
+    )
+    if outliers is not None:
+        sharpness[outliers], labels[outliers], out_normals[outliers] = 0.0, False, 0.0
+    stages.end()
+    return replace(
+        seen,
+        points=points,
+        normals=out_normals,
+        sharpness=sharpness,
+        labels=labels,
+        outliers=outliers,
+        kept_indices=rows[kept],
+        timings=stages.timings,
+    )
+
+
+def _outliers_of(points, config: DetectConfig, stages: _Stages, plan) -> np.ndarray | None:
+    """The (n,) outlier flags of ``points`` (None when not looked for): the whole cloud's test
+    up to ``config.tile_points`` points, else each tile's of ``plan`` (None: the cloud's
+    ``plan_cloud``)."""
+    if config.outlier_ratio is None or len(points) <= config.tile_points:
+        return screen_outliers(points, config, stages)
+    if plan is None:  # a preview: never TooNoisy
+        plan = plan_cloud(points, config=config, stages=stages)
+    stages.begin("outliers")
+    outliers = np.zeros(len(points), dtype=bool)
+    for t in range(plan.tiles.n_tiles):
+        outliers[tile_outliers(points, plan, t, config)] = True
+        stages.report((t + 1) / plan.tiles.n_tiles)
+    return outliers
 
 
 def _subset(points, normals, rows):
@@ -551,21 +613,19 @@ def check_memory_for(
     """Refuse ("too_large") a cloud of ``n_points`` that this machine has not the memory to
     detect with ``config`` (``mslcore.memory``), before it is read (``float64``: its
     coordinates will be, ``io.inspect_cloud``) and again once it is found to hold ``copies``,
-    or too noisy (``noise``: seen that much coarser): a preview simplifies the whole cloud and
-    describes its kept points whole, a full-resolution run describes its tiles."""
+    or too noisy (``noise``: seen that much coarser): a preview simplifies the cloud (or a copy
+    of it by cubes) and describes its kept points whole, a full-resolution run its tiles."""
     from mslcore.memory import check_memory
 
-    whole, preview = config.tile_points, config.target_points is not None
-    if preview:
-        whole = min(whole, config.target_points)
+    tile, preview = config.tile_points, config.target_points
     if noise is None:
-        check_memory(n_points, whole, copies=copies, float64=float64, preview=preview)
+        check_memory(n_points, tile, copies=copies, float64=float64, preview=preview)
         return
     check_memory(
         n_points,
-        min(whole, noise.target_points),
+        tile,
         float64=float64,
-        preview=True,
+        preview=noise.target_points,
         what=f"seeing these {n_points} points {noise.factor} times coarser for their noise",
         instead="--no-coarsen-noisy (coarsen_noisy=false) describes them as they lie, in less "
         "memory but with their edges lost in the noise; or run it on a larger machine",

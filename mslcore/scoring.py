@@ -39,7 +39,7 @@ from mslcore.features import (
 )
 from mslcore.flatness import flat_rows
 from mslcore.memory import check_memory
-from mslcore.noise import check_noise
+from mslcore.noise import TooNoisy, check_noise
 from mslcore.outliers import OUTLIER_CONTEXT, flag_reach, outliers_from_knn
 from mslcore.tiles import (
     HALO_GROWTH,
@@ -202,8 +202,13 @@ def plan_cloud(points: np.ndarray, *, config: DetectConfig, stages=None) -> Clou
     stages.begin("survey")
     scale = survey_scale(points, tiles, config=config, spacing=spacing, cells=cells.cells)
     stages.end()
-    check_noise(scale.roughness, len(points), config)
-    return CloudPlan(tiles, scale, HALO_SPACINGS * spacing, cells)
+    plan = CloudPlan(tiles, scale, HALO_SPACINGS * spacing, cells)
+    try:
+        check_noise(scale.roughness, len(points), config)
+    except TooNoisy as noisy:
+        noisy.plan = plan
+        raise
+    return plan
 
 
 def score_tile(
@@ -286,6 +291,24 @@ def score_tile(
         halo=halo,
         outliers=outliers,
     )
+
+
+def tile_outliers(points, plan: CloudPlan, t: int, config: DetectConfig) -> np.ndarray:
+    """The input rows of tile ``t``'s core that the outlier test flags, from the k-NN of its
+    region with ``plan.halo`` and the cloud's frozen ``plan.scale.outliers``: as ``score_tile``'s
+    first description flags them, without describing the tile (a preview's outliers,
+    ``pipeline``). Empty where ``config`` tests none."""
+    ids = tile_region(points, plan.tiles, t, plan.halo, cells=plan.cells)
+    ratio, levels, m = config.outlier_ratio, plan.scale.outliers, len(plan.tiles.core(t))
+    if ratio is None or levels is None or len(ids) <= OUTLIER_CONTEXT:
+        return ids[:0]
+    check_memory(len(ids), len(ids), what=f"tile {t}'s {len(ids)} points ({m} its own)")
+    frame = cloud_frame(
+        points[ids], config=config, n_core=m, scale=plan.scale, k=OUTLIER_CONTEXT + 1
+    )
+    flags = np.zeros(len(ids), dtype=bool)
+    flags[frame.order] = outliers_from_knn(frame.points, *frame.knn, ratio=ratio, levels=levels)
+    return ids[:m][flags[:m]]
 
 
 def _within(points: np.ndarray, tiles: TilePlan, t: int, margin: float) -> np.ndarray:

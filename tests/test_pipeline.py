@@ -5,7 +5,9 @@ import pytest
 
 from mslcore import DetectConfig, InputError, detect
 from mslcore.evaluation.metrics import f1_score
+from mslcore.outliers import find_outliers
 from mslcore.training.synthetic import TEST_SETS, make_cloud
+from tests.service_fixtures import generated_part, with_strays
 
 SEED = TEST_SETS["clean"]["seeds"][3]
 #: the stages of a detection, in the order they run (progress reports them so)
@@ -58,6 +60,17 @@ def test_simplified_clouds_map_back_to_every_input_point(cloud):
     kept = result.kept_indices
     _, nearest = cKDTree(cloud.points[kept]).query(cloud.points)
     np.testing.assert_array_equal(result.sharpness, result.sharpness[kept][nearest])
+
+
+def test_a_preview_larger_than_a_tile_is_answered_for_every_point_its_outliers_tested_once():
+    """The preview's kept points are described in tiles; its outliers were tested on the whole
+    cloud, and the tiles' own flags (of the kept points alone) replaced them: the result held
+    fewer outlier flags than points, and writing it failed."""
+    points, stray = with_strays(generated_part(30_000, seed=905_003), 60, seed=2)
+    seen = detect(points, config=DetectConfig(target_points=12_000, tile_points=5_000))
+    assert seen.tiles > 1 and seen.outliers.shape == (len(points),)
+    assert np.array_equal(seen.outliers, find_outliers(points, ratio=DetectConfig().outlier_ratio))
+    assert seen.outliers[stray].mean() > 0.9 and not seen.labels[seen.outliers].any()
 
 
 def test_threshold_and_normals_options(cloud):
