@@ -33,6 +33,15 @@ class OutputFormat(StrEnum):
     LAZ = "laz"
 
 
+class CurveFormat(StrEnum):
+    """Formats the traced curves are written in (``mslcore.curves_io``)."""
+
+    JSON = "json"  # {"curves": [...], "corners": [...]}
+    OBJ = "obj"  # v / l lines
+    DXF = "dxf"  # 3-D polylines, through ezdxf
+    GEOJSON = "geojson"  # LineString Z features
+
+
 #: the registries' values as plain strings (argparse choices, pydantic literals)
 NORMALS_METHODS = tuple(m.value for m in NormalsMethod)
 OUTPUT_FORMATS = tuple(f.value for f in OutputFormat)
@@ -45,6 +54,16 @@ OUTPUT_MEDIA_TYPES = {
     OutputFormat.NPZ.value: "application/x-npz",
     OutputFormat.LAS.value: "application/vnd.las",
     OutputFormat.LAZ.value: "application/vnd.laszip",
+}
+CURVE_FORMATS = tuple(f.value for f in CurveFormat)
+#: the media type each curves format is sent as (``GET /v1/jobs/{id}/curves``): the registered
+#: ones (IANA: ``model/obj``, ``image/vnd.dxf``, RFC 7946's ``application/geo+json``), so a
+#: browser or client knows an OBJ download for a model, not text to show
+CURVE_MEDIA_TYPES = {
+    CurveFormat.JSON.value: "application/json",
+    CurveFormat.OBJ.value: "model/obj",
+    CurveFormat.DXF.value: "image/vnd.dxf",
+    CurveFormat.GEOJSON.value: "application/geo+json",
 }
 NEIGHBOURHOODS = ("din", "knn")
 SERIALIZATIONS = ("distance", "value")

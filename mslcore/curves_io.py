@@ -16,37 +16,18 @@ from __future__ import annotations
 
 import io
 import json
-from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from mslcore.config import CURVE_FORMATS, CurveFormat
 from mslcore.errors import ErrorCode, InputError
 
 if TYPE_CHECKING:  # the API process reads the formats without the tracer's imports
     from mslcore.curves import Curves
 
 __all__ = ["CURVE_FORMATS", "CurveFormat", "curves_bytes", "curves_path", "write_curves"]
-
-
-class CurveFormat(StrEnum):
-    """Formats the traced curves are written in."""
-
-    JSON = "json"  # {"curves": [...], "corners": [...]}
-    OBJ = "obj"  # v / l lines
-    DXF = "dxf"  # 3-D polylines, through ezdxf
-    GEOJSON = "geojson"  # LineString Z features
-
-
-#: the registry's values as plain strings
-CURVE_FORMATS = tuple(f.value for f in CurveFormat)
-MEDIA_TYPES = {
-    "json": "application/json",
-    "obj": "text/plain",
-    "dxf": "application/dxf",
-    "geojson": "application/geo+json",
-}
 
 
 def curves_path(output: str | Path, fmt: str) -> Path:

@@ -21,7 +21,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from mslcore import io
-from mslcore.config import OUTPUT_MEDIA_TYPES
+from mslcore.config import CURVE_MEDIA_TYPES, OUTPUT_MEDIA_TYPES
 from mslcore.errors import ErrorCode, InputError
 from service.auth import Caller
 from service.errors import ApiCode, ApiError, from_input_error
@@ -406,8 +406,6 @@ class JobService:
 
     def curves(self, job_id: str, fmt: str, caller: Caller) -> JobFile:
         """The curves of a finished job run with curves."""
-        from mslcore.curves_io import MEDIA_TYPES as CURVE_MEDIA_TYPES
-
         name = self.result(job_id, "json", None, caller).filename  # same rules as a result
         record = self.get(job_id, caller)
         key = self.storage.curves_key(job_id, fmt)

@@ -19,7 +19,7 @@ from starlette.concurrency import run_in_threadpool
 
 import mslcore
 from mslcore import io
-from mslcore.config import OUTPUT_MEDIA_TYPES
+from mslcore.config import CURVE_MEDIA_TYPES, OUTPUT_MEDIA_TYPES
 from service.deps import (
     AdminKey,
     ApiKey,
@@ -222,7 +222,7 @@ def get_view(job_id: str, jobs: JobsDep, api_key: ApiKey):
     "/jobs/{job_id}/curves",
     summary="Download the curves traced for a job run with curves=true",
     response_class=FileResponse,
-    responses={200: {"content": {"application/json": {}, "application/dxf": {}}}},
+    responses={200: {"content": {media: {} for media in CURVE_MEDIA_TYPES.values()}}},
 )
 def get_curves(job_id: str, jobs: JobsDep, api_key: ApiKey, format: CurveFormat = "json"):
     return download(jobs.storage, jobs.curves(job_id, format, api_key))

@@ -82,3 +82,21 @@ def test_curves_follow_the_tenant_rules_of_results(stack, part_ply):
             json.dumps(a.get(f"/v1/jobs/{job}").json())
     finally:
         api.stop()
+
+
+def test_each_curves_format_is_sent_as_its_registered_media_type(client, part_ply):
+    """An OBJ was sent as text/plain and a DXF as application/dxf: each now goes as its
+    registered type (``mslcore.config.CURVE_MEDIA_TYPES``), also to HEAD."""
+    job = wait_for_job(client, submit(client, part_ply, curves="true").json()["id"])
+    assert job["state"] == "succeeded", job
+    expected = {
+        "json": "application/json",
+        "obj": "model/obj",
+        "dxf": "image/vnd.dxf",
+        "geojson": "application/geo+json",
+    }
+    for fmt, media in expected.items():
+        for method in ("GET", "HEAD"):
+            answer = client.request(method, job["links"]["curves"], params={"format": fmt})
+            assert answer.status_code == 200, (fmt, method, answer.text)
+            assert answer.headers["content-type"].split(";")[0] == media, (fmt, method)
