@@ -209,3 +209,38 @@ def test_fuzz_truncated_and_corrupted_files_raise_only_input_error(
     path = tmp_path / f"cut{source.suffix}"
     path.write_bytes(bytes(data))
     read_or_input_error(path)
+
+
+@pytest.mark.parametrize(
+    ("point_format", "version"), [(4, "1.3"), (5, "1.4"), (9, "1.4"), (10, "1.4")]
+)
+def test_laz_with_waveform_packets_reads_and_writes_back(tmp_path, point_format, version):
+    """Point formats 4, 5, 9 and 10 (wave packets: lazrs' Wavepacket13/14 items) were said to
+    fail inside lazrs: laspy 2.7 with lazrs 0.8 reads and writes them, and the labeled LAZ and
+    LAS keep every wave-packet field and the waveform EVLR of a LAS 1.4 file."""
+    from laspy.vlrs.vlrlist import VLRList
+
+    points = np.round(cube_points()[0], 3)
+    n = len(points)
+    header = laspy.LasHeader(point_format=point_format, version=version)
+    header.scales, header.offsets = np.full(3, 0.001), np.zeros(3)
+    if version == "1.4":
+        header.evlrs = VLRList([laspy.VLR("LASF_Spec", 65535, "waveforms", bytes(8 * n))])
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = points.T
+    las.wavepacket_index = np.ones(n, np.uint8)
+    las.wavepacket_offset = np.arange(n, dtype=np.uint64) * 8
+    las.wavepacket_size = np.full(n, 8, np.uint32)
+    las.return_point_wave_location = np.linspace(0, 1, n, dtype=np.float32)
+    las.write(str(tmp_path / "in.laz"), do_compress=True, laz_backend=laspy.LazBackend.Lazrs)
+    cloud = io.read_cloud(tmp_path / "in.laz")
+    assert cloud.n_points == n
+    detection = make_detection(cloud.points)
+    for target in ("laz", "las"):
+        io.write_detection(tmp_path / f"out.{target}", cloud, detection)
+        written = laspy.read(str(tmp_path / f"out.{target}"))
+        assert written.header.point_format.id == point_format
+        for name in ("wavepacket_offset", "wavepacket_size", "return_point_wave_location"):
+            np.testing.assert_array_equal(written[name], las[name])
+        np.testing.assert_array_equal(written["sharpness"], detection.sharpness)
+        assert len(written.header.evlrs or []) == (version == "1.4")
