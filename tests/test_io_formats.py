@@ -75,6 +75,36 @@ def test_stl_vertices_are_merged(samples):
     assert io.read_cloud(samples["files"]["stl"]).n_points == len(samples["sphere"].vertices)
 
 
+@pytest.mark.parametrize("binary", [True, False])
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+def test_an_stl_vertex_that_is_not_a_number_is_refused_not_dropped(tmp_path, binary, value):
+    """trimesh's processing of an STL drops every triangle with a NaN or infinite vertex, so
+    such a file read as the rest of its points (a 20-triangle sphere lost one without a word):
+    refused as ``non_finite``, as every other format is, for its vertices and its surface."""
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    triangles = sphere.vertices[sphere.faces]
+    triangles[3, 1, 0] = value
+    path = tmp_path / "hole.stl"
+    if binary:
+        records = np.zeros(
+            len(triangles), dtype=[("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")]
+        )
+        records["v"] = triangles
+        path.write_bytes(bytes(80) + np.uint32(len(triangles)).tobytes() + records.tobytes())
+    else:
+        facets = "".join(
+            "facet normal 0 0 1\nouter loop\n"
+            + "".join(f"vertex {x} {y} {z}\n" for x, y, z in triangle)
+            + "endloop\nendfacet\n"
+            for triangle in triangles
+        )
+        path.write_text(f"solid s\n{facets}endsolid s\n")
+    for sampling in io.MESH_SAMPLINGS:
+        with pytest.raises(InputError) as error:
+            io.read_cloud(path, mesh_sampling=sampling)
+        assert error.value.code == "non_finite", (sampling, str(error.value))
+
+
 @pytest.mark.parametrize("kind", ["obj", "off", "stl"])
 def test_mesh_surface_sampling_is_seeded(samples, kind):
     path = samples["files"][kind]

@@ -58,12 +58,18 @@ def _read_mesh(
     options = {"maintain_order": True} if mesh_type == "obj" else {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        loaded = trimesh.load(str(path), file_type=mesh_type, process=mesh_type == "stl", **options)
+        loaded = trimesh.load(str(path), file_type=mesh_type, process=False, **options)
     if isinstance(loaded, trimesh.Scene):
         parts = list(loaded.geometry.values())
         if not parts:
             raise InputError(f"{path.name!r} holds no geometry", ErrorCode.EMPTY)
         loaded = trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
+    finite = np.isfinite(np.asarray(loaded.vertices, dtype=np.float64)).all()
+    if mesh_type == "stl" and finite:
+        # STL's vertices merged (each triangle repeats its own); trimesh's processing also drops
+        # every triangle with a NaN or infinite vertex, so it runs on finite ones alone, and
+        # the others are refused (``validate_points``, below) instead of lost without a word
+        loaded.process()
     faces = getattr(loaded, "faces", None)
     has_faces = faces is not None and len(faces) > 0
     if mesh_sampling == "vertices":
@@ -74,6 +80,11 @@ def _read_mesh(
         raise InputError(
             f"{path.name!r} has no faces to sample; use mesh_sampling='vertices'",
             ErrorCode.NO_FACES,
+        )
+    if not finite:
+        raise InputError(
+            f"{path.name!r}: a vertex has a NaN or infinite coordinate; nothing to sample there",
+            ErrorCode.NON_FINITE,
         )
     if np.min(faces) < 0:  # numpy would take -1 as the last vertex: a triangle never drawn
         raise InputError(
