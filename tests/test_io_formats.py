@@ -156,6 +156,34 @@ def test_las_laz_conversions_keep_the_record(tmp_path, point_format, source, tar
     assert "sharpness" not in cloud.las.point_format.dimension_names  # the input is left alone
 
 
+@pytest.mark.parametrize(("version", "point_format"), [((1, 0), 0), ((1, 0), 1), ((1, 1), 3)])
+@pytest.mark.parametrize("target", ["las", "laz"])
+def test_a_las_of_a_version_laspy_does_not_write_is_labeled_in_one_it_does(
+    tmp_path, version, point_format, target
+):
+    """A LAS 1.0 file (or a point format its version does not define: format 3 in a 1.1
+    header) was read, then its LAS/LAZ output failed with laspy's FileVersionNotSupported
+    (``mslnet detect`` exit 1, a job ``internal``): it is written in the first version that
+    holds its point format, the records unchanged (1.0 and 1.1 headers are laid out as 1.2's)."""
+    points = np.round(cube_points()[0], 3)
+    path = las_file(tmp_path / "old.las", points, point_format)
+    data = bytearray(path.read_bytes())
+    data[24:26] = bytes(version)
+    path.write_bytes(bytes(data))
+    cloud = io.read_cloud(path)
+    detection = make_detection(cloud.points)
+    io.write_detection(tmp_path / f"out.{target}", cloud, detection)
+    written = laspy.read(str(tmp_path / f"out.{target}"))
+    assert written.header.point_format.id == point_format
+    assert (written.header.version.major, written.header.version.minor) == {
+        0: (1, 1),
+        1: (1, 1),
+        3: (1, 2),
+    }[point_format]
+    np.testing.assert_array_equal(written.X, np.asarray(laspy.read(str(path)).X))
+    np.testing.assert_array_equal(written["sharpness"], detection.sharpness)
+
+
 def test_las_rerun_overwrites_its_sharpness(tmp_path):
     cloud = io.read_cloud(las_file(tmp_path / "in.las", np.round(cube_points()[0], 3)))
     io.write_detection(tmp_path / "once.las", cloud, make_detection(cloud.points))

@@ -331,9 +331,21 @@ _LAS_OUTPUTS = {
 }
 
 
+#: the oldest LAS version laspy writes each point format in (LAS 1.1 defines 0-1, 1.2 2-3,
+#: 1.3 4-5, 1.4 6-10; laspy writes no LAS 1.0)
+_OLDEST_VERSION = {0: (1, 1), 1: (1, 1), 2: (1, 2), 3: (1, 2), 4: (1, 3), 5: (1, 3)}
+_OLDEST_VERSION |= dict.fromkeys(range(6, 11), (1, 4))
+
+
 def _labeled_header(header):
     """A copy of an input's header with the extra-bytes dimensions of ``_LAS_OUTPUTS``, less the
-    records of a Cloud Optimized Point Cloud.
+    records of a Cloud Optimized Point Cloud, in a version laspy writes.
+
+    A LAS 1.0 input (or one whose version predates its point format: format 3 in a 1.1 header)
+    was read, and its labeled file then failed in laspy's writer (FileVersionNotSupported,
+    ``mslnet detect`` exit 1, a job ``internal``): it is written in the oldest version that
+    holds its point format (``_OLDEST_VERSION``), whose header lays out the same fields (1.0's
+    and 1.1's are 1.2's), so every record goes as it came.
 
     An input's own dimension of one of these names is reused where it holds our values as they
     are (a file mslnet wrote: the same type, one element, no scale or offset), else replaced: a
@@ -348,6 +360,10 @@ def _labeled_header(header):
     import laspy
 
     header = copy.deepcopy(header)
+    version = (header.version.major, header.version.minor)
+    oldest = _OLDEST_VERSION[header.point_format.id]
+    if version < oldest:
+        header.version = laspy.header.Version(*oldest)
     for records in (header.vlrs, header.evlrs or []):
         records[:] = [record for record in records if record.user_id != _COPC_USER_ID]
     present = {dimension.name: dimension for dimension in header.point_format.extra_dimensions}
