@@ -17,7 +17,7 @@ from pathlib import Path
 class NormalsMethod(StrEnum):
     """Where a detection's normals come from (``DetectConfig.normals``)."""
 
-    AUTO = "auto"  # the input's normals when it has them, else robust
+    AUTO = "auto"  # the input's normals when it has them (none of zero length), else robust
     ROBUST = "robust"  # estimated from the points, robust to the edge itself
     PCA = "pca"  # plain PCA over the neighbourhood
     INPUT = "input"  # the input's normals; an error when it has none
@@ -206,8 +206,9 @@ class DetectConfig:
     )
     normals: str = option(
         "auto",
-        "normal estimation: auto (the input's normals when it has them, else robust), robust "
-        "(patch selection, edge-preserving), pca, or input: the input's own, which it must have",
+        "normal estimation: auto (the input's normals when it has them, none of zero length, else "
+        "robust), robust (patch selection, edge-preserving), pca, or input: the input's own, "
+        "which it must have",
         choices=NORMALS_METHODS,
         cli=("--normals",),
         api=True,

@@ -139,6 +139,20 @@ def _robust_frames(points, neighbours, scales, k, rounds, pca_k=None):
     return patches[centre, scale, 3:6], pca
 
 
+#: a normal this short has no direction: an exporter's 0 0 0 for a point without one
+ZERO_NORMAL = 1e-12
+
+
+def has_zero_normals(normals: np.ndarray, chunk: int = 1 << 20) -> bool:
+    """Whether any of ``normals`` (n, 3) is no longer than ``ZERO_NORMAL``, a million rows at
+    a time (no (n,) copy of the lengths of a large cloud)."""
+    for start in range(0, len(normals), chunk):
+        rows = np.asarray(normals[start : start + chunk], dtype=np.float64)
+        if (np.einsum("ij,ij->i", rows, rows) <= ZERO_NORMAL**2).any():
+            return True
+    return False
+
+
 def estimate_normals(
     points: np.ndarray,
     *,
@@ -195,9 +209,11 @@ def estimate_normals(
     if not np.isfinite(normals).all():
         raise InputError("normals contain NaN or infinite values", code=ErrorCode.BAD_NORMALS)
     length = np.linalg.norm(normals, axis=1)
-    if (length <= 1e-12).any():
+    if (length <= ZERO_NORMAL).any():
         raise InputError(
-            f"{int((length <= 1e-12).sum())} normals have zero length", code=ErrorCode.BAD_NORMALS
+            f"{int((length <= ZERO_NORMAL).sum())} of the input's normals have zero length; "
+            "use --normals robust or pca (API: normals=robust) to estimate them",
+            code=ErrorCode.BAD_NORMALS,
         )
     return (normals / length[:, None]).astype(np.float32)
 

@@ -47,6 +47,7 @@ from mslcore.features import (
 )
 from mslcore.io import validate_points
 from mslcore.noise import NoiseScale, TooNoisy, check_noise, noise_scale
+from mslcore.normals import has_zero_normals
 from mslcore.outliers import OUTLIER_CONTEXT, find_outliers, outliers_from_knn
 from mslcore.result import Detection
 from mslcore.scoring import (
@@ -214,7 +215,8 @@ class BandScores:
 
 def prepare(points, normals, config, model):
     """Validated inputs, the model, and the runtime config with the model's feature fields
-    (what ``detect`` starts with)."""
+    (what ``detect`` starts with); ``normals`` None where "auto" finds some of them of zero
+    length (``mslcore.normals.has_zero_normals``): they are estimated instead."""
     config = config or DetectConfig()
     points = validate_points(points)
     if normals is not None:
@@ -226,6 +228,11 @@ def prepare(points, normals, config, model):
                 f"normals must match points {points.shape}, got {normals.shape}",
                 ErrorCode.BAD_NORMALS,
             )
+    if normals is not None and config.normals == "auto" and has_zero_normals(normals):
+        # exporters write 0 0 0 where a point has no normal (a cloud that never had any):
+        # such normals are none to use, so "auto" estimates them, as for a cloud without
+        # normals, where it refused the file ("normals have zero length")
+        normals = None
     if config.normals == "input" and normals is None:
         raise InputError(
             "normals='input' needs normals in the input; use --normals robust or pca",

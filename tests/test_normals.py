@@ -206,3 +206,42 @@ def test_patch_frames_match_numpys_eigendecomposition():
         spread = values[:, 1] - values[:, 0] > 1e-6  # a well-defined smallest direction
         alignment = np.abs(np.einsum("ni,ni->n", found[:, 3:6], vectors[:, :, 0]))
         assert spread.mean() > 0.9 and np.allclose(alignment[spread], 1.0, atol=1e-6)
+
+
+def test_a_file_whose_normals_are_all_zero_is_detected_with_estimated_ones(tmp_path):
+    """Exporters write ``nx ny nz`` 0 0 0 for a point without a normal (a cloud that never had
+    any): ``normals=auto`` took them as the input's and refused the file ("400 normals have
+    zero length", ``mslnet detect`` exit 2, API 422 bad_normals). Auto now estimates them
+    (robust), as for a file without normals, and labels it as that file; asking for the
+    input's (``--normals input``) still refuses, one line saying what to use instead."""
+    import subprocess
+    import sys
+
+    from plyfile import PlyData, PlyElement
+
+    from worker.warmup import warm_up_cloud
+
+    points = warm_up_cloud(2000, seed=4)
+    names = ("x", "y", "z", "nx", "ny", "nz")
+    paths = {}
+    for kind, fields in (("zero", names), ("none", names[:3])):
+        vertex = np.zeros(len(points), dtype=[(name, "f4") for name in fields])
+        vertex["x"], vertex["y"], vertex["z"] = points.T
+        paths[kind] = tmp_path / f"{kind}.ply"
+        PlyData([PlyElement.describe(vertex, "vertex")]).write(str(paths[kind]))
+    runs = {}
+    for kind, extra in (("zero", []), ("none", []), ("input", ["--normals", "input"])):
+        source = paths["none" if kind == "none" else "zero"]
+        runs[kind] = subprocess.run(
+            [sys.executable, "-m", "mslcore.cli", "detect", str(source), "-q"]
+            + ["-o", str(tmp_path / f"{kind}.npz"), *extra],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    assert runs["zero"].returncode == 0, runs["zero"].stderr
+    labeled = {kind: np.load(tmp_path / f"{kind}.npz") for kind in ("zero", "none")}
+    np.testing.assert_array_equal(labeled["zero"]["sharp"], labeled["none"]["sharp"])
+    refused = runs["input"]
+    assert refused.returncode == 2 and refused.stderr.count("\n") == 1, refused.stderr
+    assert "zero length" in refused.stderr and "--normals robust" in refused.stderr

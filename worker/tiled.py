@@ -175,11 +175,13 @@ class TiledJobs:
         from mslcore.pipeline import distinct_points, plan_cloud, prepare, seen_for
 
         config, model, *_ = self._scoring(record)
-        prepare(cloud.points, cloud.normals, config, model)  # the input checks detect makes
+        # the input checks detect makes, and the normals it uses (none where "auto" finds
+        # some of zero length)
+        normals = prepare(cloud.points, cloud.normals, config, model)[1]
         progress("planning", 0.0)
         start = time.perf_counter()
         folder = self.storage.work_dir(record.id)
-        with distinct_points(cloud.points, cloud.normals, config, in_place=True) as found:
+        with distinct_points(cloud.points, normals, config, in_place=True) as found:
             points, normals, _ = found
             try:
                 plan = plan_cloud(points, config=config)
