@@ -184,6 +184,35 @@ def test_a_las_of_a_version_laspy_does_not_write_is_labeled_in_one_it_does(
     np.testing.assert_array_equal(written["sharpness"], detection.sharpness)
 
 
+@pytest.mark.parametrize("extra", [3, 14])
+@pytest.mark.parametrize("target", ["las", "laz"])
+def test_a_las_with_bytes_no_vlr_describes_is_labeled_readably(tmp_path, extra, target):
+    """Records longer than their point format with no Extra Bytes VLR to describe the rest
+    (legal LAS; laspy reads them as one "ExtraBytes" array): the labeled file described them
+    as an undocumented array whose byte count laspy reads back as option bits, so a file of
+    14 such bytes came out unreadable, laspy and mslnet alike ("len(scales) (3) is not the
+    same as the number of elements (14)"), after exit 0. Each byte is now its own uint8
+    dimension, ``ExtraBytes_<i>``, its values kept."""
+    points = np.round(cube_points()[0], 3)
+    path = las_file(tmp_path / "plain.las", points, 1)
+    data = path.read_bytes()
+    length, start = int.from_bytes(data[105:107], "little"), int.from_bytes(data[96:100], "little")
+    records = np.frombuffer(data[start : start + len(points) * length], np.uint8)
+    padding = np.arange(len(points) * extra, dtype=np.uint8).reshape(len(points), extra)
+    head = bytearray(data[:start])
+    head[105:107] = (length + extra).to_bytes(2, "little")
+    padded = np.hstack([records.reshape(len(points), length), padding])
+    (tmp_path / "in.las").write_bytes(bytes(head) + padded.tobytes())
+    cloud = io.read_cloud(tmp_path / "in.las")
+    detection = make_detection(cloud.points)
+    io.write_detection(tmp_path / f"out.{target}", cloud, detection)
+    written = laspy.read(str(tmp_path / f"out.{target}"))
+    for i in range(extra):
+        np.testing.assert_array_equal(written[f"ExtraBytes_{i}"], padding[:, i])
+    np.testing.assert_array_equal(written["sharpness"], detection.sharpness)
+    assert io.read_cloud(tmp_path / f"out.{target}").n_points == len(points)
+
+
 def test_las_rerun_overwrites_its_sharpness(tmp_path):
     cloud = io.read_cloud(las_file(tmp_path / "in.las", np.round(cube_points()[0], 3)))
     io.write_detection(tmp_path / "once.las", cloud, make_detection(cloud.points))

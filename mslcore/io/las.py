@@ -337,6 +337,26 @@ _OLDEST_VERSION = {0: (1, 1), 1: (1, 1), 2: (1, 2), 3: (1, 2), 4: (1, 3), 5: (1,
 _OLDEST_VERSION |= dict.fromkeys(range(6, 11), (1, 4))
 
 
+#: laspy's name for the bytes of a record past its point format that no Extra Bytes VLR
+#: describes (LAS allows them), read as one uint8 array
+_UNREGISTERED = "ExtraBytes"
+
+
+def _unregistered_bytes(header) -> dict[str, int]:
+    """The dimensions the bytes no Extra Bytes VLR describes are written as: one uint8 each,
+    ``ExtraBytes_<i>`` -> i (none where there are no such bytes).
+
+    laspy writes them back as one undocumented array (data type 0), whose byte count the
+    options field holds, and reads that count as option bits (scale, offset): a file with 14
+    of them came out unreadable by laspy, and by mslnet ("len(scales) (3) is not the same as
+    the number of elements (14)").
+    """
+    for dimension in header.point_format.extra_dimensions:
+        if dimension.name == _UNREGISTERED and dimension.description.startswith("Un-registered"):
+            return {f"{_UNREGISTERED}_{i}": i for i in range(dimension.num_elements)}
+    return {}
+
+
 def _labeled_header(header):
     """A copy of an input's header with the extra-bytes dimensions of ``_LAS_OUTPUTS``, less the
     records of a Cloud Optimized Point Cloud, in a version laspy writes.
@@ -366,8 +386,13 @@ def _labeled_header(header):
         header.version = laspy.header.Version(*oldest)
     for records in (header.vlrs, header.evlrs or []):
         records[:] = [record for record in records if record.user_id != _COPC_USER_ID]
+    add = [
+        laspy.ExtraBytesParams(name=name, type=np.uint8, description="undescribed byte")
+        for name in _unregistered_bytes(header)
+    ]
+    if add:
+        header.remove_extra_dim(_UNREGISTERED)
     present = {dimension.name: dimension for dimension in header.point_format.extra_dimensions}
-    add = []
     for name, (kind, description) in _LAS_OUTPUTS.items():
         own = present.get(name)
         if own is not None:
@@ -404,6 +429,7 @@ def write_labeled_las(
         )
     path = _unchanged(source)
     header = _labeled_header(source.header)
+    unregistered = _unregistered_bytes(source.header)  # split into bytes of their own
     sharpness = np.asarray(detection.sharpness, dtype=np.float32)
     outlier = detection.outlier_flags()
     labels = np.asarray(detection.labels, dtype=bool)
@@ -428,6 +454,9 @@ def write_labeled_las(
             for field in out.array.dtype.names:  # the raw records, bit fields packed
                 if field in chunk.array.dtype.names:
                     out.array[field] = chunk.array[field]
+            for field, element in unregistered.items():
+                column = chunk.array[_UNREGISTERED]
+                out.array[field] = column.reshape(len(column), -1)[:, element]
             out["sharpness"] = sharpness[rows]
             out["outlier"] = outlier[rows]
             classification = np.asarray(chunk.classification).copy()
