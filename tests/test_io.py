@@ -546,3 +546,31 @@ def test_non_finite_points_and_normals(tmp_path):
     normals[3] = np.nan
     np.savez(tmp_path / "n.npz", points=box_points(), normals=normals)
     assert code_of(lambda: io.read_cloud(tmp_path / "n.npz")) == "non_finite"
+
+
+@pytest.mark.parametrize(
+    ("separator", "header"), [(";", "X;Y;Z;Intensity\n"), (";", ""), ("\t", ""), (" ", "")]
+)
+def test_a_table_written_with_decimal_commas_is_read_as_its_numbers(tmp_path, separator, header):
+    """A European locale's export writes ``-0,8287;0,5000;0,1506``: the commas were read as
+    separators, every number split in two (x -0, y 8287, z 0, three more columns), and the
+    wrong cloud was labeled with exit 0. A row whose fields (split at semicolons, tabs or
+    blanks) are numbers with at most one comma each, some with one, is read with decimal
+    commas; the API's inspection counts it alike."""
+    points = np.round(box_points(), 4)
+    intensity = np.arange(N) % 7
+    rows = "".join(
+        separator.join([*(f"{value:.4f}".replace(".", ",") for value in row), str(level)]) + "\n"
+        for row, level in zip(points, intensity)
+    )
+    (tmp_path / "eu.csv").write_text(header + rows)
+    cloud = io.read_cloud(tmp_path / "eu.csv")
+    np.testing.assert_array_equal(cloud.points, points)
+    name = "Intensity" if header else "field_3"
+    np.testing.assert_array_equal(cloud.properties[name], intensity)
+    assert io.inspect_cloud(tmp_path / "eu.csv").n_points == N
+    # a comma-separated table is still one: 1,2,3 and "1.5, 2.5, 3.5" are three numbers
+    (tmp_path / "plain.csv").write_text("".join(f"{x},{y},{z}\n" for x, y, z in points))
+    (tmp_path / "spaced.csv").write_text("".join(f"{x}, {y}, {z}\n" for x, y, z in points))
+    for plain in ("plain.csv", "spaced.csv"):
+        np.testing.assert_array_equal(io.read_cloud(tmp_path / plain).points, points)

@@ -1,8 +1,9 @@
 """XYZ-like text in: rows of 3 or more numbers (.xyz .txt .csv .pts .asc), after at most a few
 header lines.
 
-Numbers may be separated by blanks, commas or semicolons, and ``#`` or ``//`` comments may follow
-the header; a header line names the columns (``_header_names``), and a Leica PTS of several scans
+Numbers may be separated by blanks, commas or semicolons (or written with decimal commas, then
+separated by semicolons, tabs or blanks: ``_decimal_commas``), and ``#`` or ``//`` comments may
+follow the header; a header line names the columns (``_header_names``), and a Leica PTS of several scans
 has each scan's point count on a line of its own (``_without_scan_counts``). The body is parsed
 in one ``np.fromstring`` call and its rows counted with numpy (``_row_lengths``), not line by
 line in Python.
@@ -33,8 +34,29 @@ _FILLED = np.ones(256, dtype=bool)  # byte -> not whitespace
 _FILLED[[ord(c) for c in " \t\r\n\v\f"]] = False
 
 
-def _numbers(line: str) -> list[float] | None:
-    tokens = line.replace(",", " ").replace(";", " ").split()
+#: one field of a row written with decimal commas (``-0,8287``, ``12``, ``1,5e3``)
+_COMMA_NUMBER = re.compile(rb"[+-]?(?:\d+(?:,\d+)?|,\d+)(?:[eE][+-]?\d+)?")
+
+
+def _decimal_commas(row: bytes) -> bool:
+    """Whether a row of numbers is written with decimal commas, as a European locale exports
+    a table (``-0,8287;0,5000;0,1506``, tabs or blanks between): its fields, split at
+    semicolons, tabs and blanks, are three or more, each a number with at most one comma,
+    some with one. Such commas were read as separators: every number split in two (x -0,
+    y 8287, z 0, three more columns), and the wrong cloud labeled without a word. A
+    comma-separated row (``1.5,2.5,3.5``, ``1, 2, 3``) is none: it splits into fewer fields,
+    or fields that end in their comma."""
+    fields = re.split(rb"[;\s]+", row.strip())
+    return (
+        len(fields) >= 3
+        and all(_COMMA_NUMBER.fullmatch(field) for field in fields)
+        and any(b"," in field for field in fields)
+    )
+
+
+def _numbers(line: str, decimal_commas: bool = False) -> list[float] | None:
+    line = line.replace(",", ".") if decimal_commas else line.replace(",", " ")
+    tokens = line.replace(";", " ").split()
     try:
         return [float(token) for token in tokens]
     except ValueError:
@@ -82,6 +104,9 @@ def _read_xyz(path: Path, data: bytes | None = None) -> PointCloud:
         raise InputError(
             f"{path.name!r}: no row of at least 3 numbers in its first lines", ErrorCode.UNREADABLE
         )
+    decimal_commas = _decimal_commas(line)
+    if decimal_commas:
+        numbers = _numbers(line.decode("ascii", "replace"), decimal_commas=True)
     columns = len(numbers)
     if columns > MAX_COLUMNS:
         raise InputError(
@@ -92,7 +117,7 @@ def _read_xyz(path: Path, data: bytes | None = None) -> PointCloud:
     body_start = 0
     for _ in range(header_lines):
         body_start = data.index(b"\n", body_start) + 1
-    body = data[body_start:].replace(b",", b" ").replace(b";", b" ")
+    body = data[body_start:].replace(b",", b"." if decimal_commas else b" ").replace(b";", b" ")
     if b"#" in body or b"//" in body:  # comment lines (or trailing comments) after the header
         body = re.sub(rb"(#|//)[^\n]*", b"", body)
     with warnings.catch_warnings():
