@@ -574,3 +574,23 @@ def test_a_table_written_with_decimal_commas_is_read_as_its_numbers(tmp_path, se
     (tmp_path / "spaced.csv").write_text("".join(f"{x}, {y}, {z}\n" for x, y, z in points))
     for plain in ("plain.csv", "spaced.csv"):
         np.testing.assert_array_equal(io.read_cloud(tmp_path / plain).points, points)
+
+
+def test_blank_and_comment_lines_before_the_rows_do_not_count_as_header_lines(tmp_path):
+    """A text cloud may follow at most a few header lines; blank lines and ``#`` or ``//``
+    comments counted among them, so a scanner's export opening with a block of 20 comment
+    lines (or 10 blank ones) was refused, "no row of at least 3 numbers in its first lines".
+    Only other lines count now; a file of words alone is still refused."""
+    points = np.round(box_points(), 4)
+    rows = "".join(f"{x} {y} {z}\n" for x, y, z in points)
+    opening = {
+        "comments.xyz": "".join(f"# scanner note {i}: 1 2 3 4\n" for i in range(20)),
+        "blank.xyz": "\n" * 10,
+        "both.xyz": "// exported\n\n" * 12 + "x y z\n",
+    }
+    for name, text in opening.items():
+        (tmp_path / name).write_text(text + rows)
+        np.testing.assert_array_equal(io.read_cloud(tmp_path / name).points, points)
+        assert io.inspect_cloud(tmp_path / name).n_points == N
+    (tmp_path / "words.xyz").write_text("".join(f"word {i}\n" for i in range(10)) + rows)
+    assert code_of(lambda: io.read_cloud(tmp_path / "words.xyz")) == "unreadable"

@@ -54,6 +54,11 @@ def _decimal_commas(row: bytes) -> bool:
     )
 
 
+#: the most lines before a text cloud's first row that are neither blank nor comments
+_HEADER_LINES = 8
+_BLANK_OR_COMMENT = re.compile(rb"\s*(?:$|#|//)")
+
+
 def _numbers(line: str, decimal_commas: bool = False) -> list[float] | None:
     line = line.replace(",", ".") if decimal_commas else line.replace(",", " ")
     tokens = line.replace(";", " ").split()
@@ -92,15 +97,22 @@ def _read_xyz(path: Path, data: bytes | None = None) -> PointCloud:
     sample = data is not None
     data = plain_text(path.read_bytes() if data is None else data)
     lines = data[: 1 << 16].splitlines()
-    header_lines, names = 0, None
-    for line in lines[:8]:
+    header_lines, names, counted = 0, None, 0
+    for line in lines:
         numbers = _numbers(line.decode("ascii", "replace"))
         if numbers is not None and len(numbers) >= 3:
             break
         header_lines += 1
         if line.strip():
             names = _header_names(line.decode("ascii", "replace"))
+        # blank lines and comments are no header lines: a scanner's export may open with a
+        # block of 20 comment lines, which was refused as holding no row of numbers
+        counted += not _BLANK_OR_COMMENT.match(line)
+        if counted == _HEADER_LINES:
+            break
     else:
+        counted = _HEADER_LINES
+    if counted == _HEADER_LINES:
         raise InputError(
             f"{path.name!r}: no row of at least 3 numbers in its first lines", ErrorCode.UNREADABLE
         )
