@@ -380,7 +380,7 @@ class JobService:
                 else _ENDED_WITHOUT_RESULT[record.state],
                 f"job {job_id} is {record.state}; results exist once it has succeeded",
             )
-        fmt = self.answer_format(fmt, accept) or record.parameters.output_format
+        fmt = self.answer_format(fmt, accept, record.results) or record.parameters.output_format
         if fmt not in record.results:
             # las/laz are written only when asked for: a LAS upload's job writes ply, json, npz
             hint = f" (submit with output_format={fmt} for one)" if fmt in io.LAS_FORMATS else ""
@@ -420,16 +420,19 @@ class JobService:
         return JobFile(key, CURVE_MEDIA_TYPES[fmt], f"{stem}.curves.{fmt}", job_id)
 
     @classmethod
-    def answer_format(cls, fmt: str | None, accept: str | None) -> str | None:
-        """The result format a request asks for by ``format`` or ``Accept``, if any."""
-        return fmt or cls._format_from_accept(accept)
+    def answer_format(cls, fmt: str | None, accept: str | None, available=None) -> str | None:
+        """The result format a request asks for by ``format`` or ``Accept``, if any; of
+        ``available`` (a job's results), Accept's best among them where it names one."""
+        return fmt or cls._format_from_accept(accept, available)
 
     @staticmethod
-    def _format_from_accept(accept: str | None) -> str | None:
+    def _format_from_accept(accept: str | None, available=None) -> str | None:
         """The format of the ``Accept`` media type of highest ``q`` that names one (the first
         listed among equals); one of ``q=0`` is one the client refuses (RFC 9110, 12.5.1). The
         first listed was taken whatever its ``q``: ``application/x-ply;q=0, application/json``
-        got the PLY."""
+        got the PLY. Where ``available`` is given, the best of those (a client that takes a
+        LAZ or else a JSON was answered 404 for a job that wrote no LAZ); where it names none
+        of them, its best still, which the caller refuses by name."""
         ranked = []
         for order, item in enumerate((accept or "").split(",")):
             media, *options = (part.strip().lower() for part in item.split(";"))
@@ -443,7 +446,9 @@ class JobService:
                         quality = 0.0  # a weight that cannot be read accepts nothing
             if media in ACCEPT_FORMATS and quality > 0:
                 ranked.append((-quality, order, ACCEPT_FORMATS[media]))
-        return min(ranked)[2] if ranked else None
+        ranked.sort()
+        offered = [fmt for _, _, fmt in ranked if available is None or fmt in available]
+        return (offered or [fmt for _, _, fmt in ranked] or [None])[0]
 
     async def wait(self, job_id: str, timeout: float, caller: Caller) -> JobRecord:
         """The record once the job has finished, or as it is after ``timeout`` seconds."""

@@ -109,6 +109,9 @@ def test_a_range_of_a_unit_it_does_not_know_is_ignored(client, finished):
         ("application/json, application/x-ply", "json"),  # equals: the first listed
         ("application/json;q=0", "ply"),  # refused: the job's own format
         ("image/png", "ply"),
+        # the job wrote no laz: the best of those it wrote (it answered 404 format_unavailable)
+        ("application/vnd.laszip, application/json;q=0.5", "json"),
+        ("application/vnd.las;q=0.9, application/x-npz;q=0.1", "npz"),
     ],
 )
 def test_a_result_is_chosen_by_accept_weights_and_varies_on_accept(
@@ -126,6 +129,12 @@ def test_a_result_is_chosen_by_accept_weights_and_varies_on_accept(
         finished["links"]["result"], headers={"Accept": accept, "If-None-Match": etag}
     )
     assert unchanged.status_code == 304 and "accept" in unchanged.headers["vary"].lower()
+
+
+def test_accept_naming_only_formats_the_job_did_not_write_is_a_404_naming_them(client, finished):
+    response = client.get(finished["links"]["result"], headers={"Accept": "application/vnd.las"})
+    assert_problem(response, 404, "format_unavailable")
+    assert "no las result" in response.json()["detail"]
 
 
 def test_a_result_is_served_as_the_media_type_accept_names_it_by(client, finished):
