@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
@@ -257,6 +258,57 @@ def test_the_sweep_leaves_an_assembly_waiting_in_the_queue_and_queues_it_again_i
     # queued again at the priority of what finishes a job (on Redis, the queue's own list)
     assert broker.llen(quiet.queue) == 1 and storage.read(record.id) == record
     broker.delete(quiet.queue)
+
+
+def test_a_killed_assembler_runs_again_however_long_the_tiles_took(recovery, tmp_path):
+    """The assembler of a tiled job killed with its worker (no redelivery: the sweep's case),
+    its tiles having taken longer in all than the soft time limit (a large scan's, behind other
+    jobs): the sweep measured the assembler's run from the planner's start, read it as stopped
+    by the hard limit and failed the job ``timeout``, where each task was well within it. The
+    record is made by the lifecycle's own transitions at the times a real run had them."""
+    from worker import lifecycle
+    from worker.processes import pid_alive
+
+    settings, _, _, _, _ = recovery
+    quiet = settings.model_copy(
+        update={"queue": "unconsumed-assembler", "task_soft_time_limit": 60, "task_time_limit": 70}
+    )
+    storage, queue = LocalStorage(tmp_path), QueueClient(quiet)
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])  # the killed assembler's pid
+    gone.wait()
+    assert not pid_alive(gone.pid)
+    now = time.time()
+    record = _stored(storage, created_at=now - 400)
+    planned = TileProgress(total=2, runs=[TileRun(), TileRun()])
+    steps = [  # (seconds ago, transition): planned, two tiles 3 min each, then the assembly
+        (
+            390,
+            lambda r, t: lifecycle.start(
+                r, worker="h:1", now=t, settings=quiet, cancel_asked=False
+            ),
+        ),
+        (
+            385,
+            lambda r, t: lifecycle.tiles_planned(
+                r, planned, worker="h:1", now=t, progress=0.1, timings={}
+            ),
+        ),
+        (200, lambda r, t: lifecycle.tile_done(r, 0, worker="a@h", pid=2, now=t, progress=0.5)),
+        (20, lambda r, t: lifecycle.tile_done(r, 1, worker="a@h", pid=2, now=t, progress=0.95)),
+        (
+            19,
+            lambda r, t: lifecycle.assemble(r, worker=f"{socket.gethostname()}:{gone.pid}", now=t),
+        ),
+        (10, lambda r, t: lifecycle.beat(r, worker=f"{socket.gethostname()}:{gone.pid}", now=t)),
+    ]
+    for ago, step in steps:
+        storage.update(record.id, lambda r, ago=ago, step=step: step(r, now - ago))
+    assert storage.read(record.id).stage == "assembling"
+    counts = housekeeping.sweep(quiet, storage, queue, now=now)
+    after = storage.read(record.id)
+    assert (after.state, after.error, counts["requeued"]) == ("queued", None, 1), after.error
+    assert queue.held_jobs() == {record.id}  # its assembly, queued again
+    redis_client.Redis.from_url(settings.broker_url).delete(quiet.queue)
 
 
 def test_slots_a_killed_api_held_go_at_the_next_reservation(tmp_path):

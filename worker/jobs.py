@@ -125,6 +125,9 @@ class JobRecord(BaseModel):
     error: JobError | None = None
     created_at: float
     started_at: float | None = None
+    #: when the task running the job now took it: its planner (or whole run) at ``started_at``,
+    #: else its assembler, taken once its tiles were done; what the time limits measure
+    run_started_at: float | None = None
     finished_at: float | None = None
     expires_at: float | None = None
     parameters: JobParameters = Field(default_factory=JobParameters)

@@ -103,7 +103,7 @@ def start(
     if cancel_asked:
         return _ended(record, JobState.CANCELLED, now, settings)
     record.state, record.worker = JobState.RUNNING, worker
-    record.started_at, record.heartbeat_at = now, now
+    record.started_at = record.run_started_at = record.heartbeat_at = now
     record.stage, record.progress, record.error = None, _restart_progress(record), None
     return record
 
@@ -267,7 +267,7 @@ def assemble(record: JobRecord, *, worker: str, now: float) -> JobRecord | None:
         or record.worker is not None
     ):
         return None
-    record.worker, record.heartbeat_at = worker, now
+    record.worker, record.run_started_at, record.heartbeat_at = worker, now, now
     return record
 
 
@@ -330,10 +330,14 @@ def recover(record: JobRecord, *, now: float, settings: Settings) -> JobRecord |
 
     It fails ``timeout`` when its worker was still beating past the soft time limit (then the
     hard limit killed it, and running it again would end the same way), else ``worker_lost``.
+    That limit is each task's own, so it counts from when the task running the job took it
+    (``run_started_at``): a tiled job's assembler from its assembly, not from its planner's
+    start (a killed assembler of a job whose tiles took longer than the limit, as a large
+    scan's may behind other jobs, failed ``timeout`` instead of being run again).
     """
     if not silent(record, now, settings):
         return None
-    started = record.started_at or now
+    started = record.run_started_at or record.started_at or now
     limit = settings.task_soft_time_limit or settings.task_time_limit
     if (record.heartbeat_at or started) - started >= limit:
         return timed_out(record, now=now, settings=settings)
