@@ -15,7 +15,8 @@
   once it ended ``MSLNET_STALE_AFTER`` ago: the process that ends a job queues its callback
   just after writing the record, so a younger one may still be on its way.
 - What a killed process left with no record to name it goes: an upload half-received an hour
-  ago, a job folder a DELETE renamed away and had not deleted yet (``Storage.drop_trash``).
+  ago, a job folder a DELETE renamed away and had not deleted yet (``Storage.drop_trash``), the
+  heartbeat of a worker not heard of for ``HEARTBEAT_TTL`` (``Storage.prune_heartbeats``).
 
 Every change goes through ``worker.lifecycle`` under the record's lock, so a job that finished
 while the sweep looked is left as it finished. Work is proportional to the unfinished and due
@@ -35,7 +36,7 @@ from worker.index import IndexRow
 from worker.jobs import index_row
 from worker.settings import Settings
 from worker.states import JobState, TileState
-from worker.storage import Storage
+from worker.storage import HEARTBEAT_TTL, Storage
 from worker.tiled import drop_work
 
 log = logging.getLogger("mslnet.service")
@@ -86,6 +87,7 @@ def sweep(
                 os.unlink(entry.path)
     storage.prune_keys(2 * settings.result_ttl)
     storage.drop_trash()
+    storage.prune_heartbeats(now - HEARTBEAT_TTL)
     if any(counts.values()):
         log.info("housekeeping: %s", counts)
     return counts

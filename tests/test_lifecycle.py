@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sqlite3
 import subprocess
 import sys
@@ -133,6 +134,29 @@ def test_a_delete_killed_midway_leaves_nothing_once_the_sweep_has_run(tmp_path):
     assert left() and storage.read(record.id) is None  # killed mid-way, the record gone
     housekeeping.sweep(SETTINGS, storage, None)
     assert left() == []
+
+
+def test_the_heartbeat_of_a_worker_gone_for_an_hour_goes_with_the_sweep(tmp_path):
+    """A worker beats under a name of its pid, so each start writes a new file in ``workers/``
+    (``mslnet serve`` killed and started again on one data directory: two files, one of them
+    dead), and nothing deleted a stopped or killed worker's: one more file at each restart, for
+    good, each read by every ``/readyz``. Here a process beats as a worker does and is killed -9,
+    then two hours pass (its file's time set back), and one live worker beats beside it."""
+    storage = LocalStorage(tmp_path)
+    script = (
+        "import os, signal, sys; from worker.storage import LocalStorage; "
+        "LocalStorage(sys.argv[1]).write_heartbeat(f'mslnet-{os.getpid()}@host', {'ready': True}); "
+        "os.kill(os.getpid(), signal.SIGKILL)"
+    )
+    killed = subprocess.run([sys.executable, "-c", script, str(tmp_path)], cwd=REPO)
+    assert killed.returncode == -9
+    (dead,) = storage.workers_dir.iterdir()
+    two_hours_ago = time.time() - 7200
+    os.utime(dead, (two_hours_ago, two_hours_ago))
+    storage.write_heartbeat("mslnet-1@host", {"ready": True})
+    housekeeping.sweep(SETTINGS, storage, None)
+    assert [p.name for p in storage.workers_dir.iterdir()] == ["mslnet-1@host.json"]
+    assert [w["worker"] for w in storage.live_workers(60)] == ["mslnet-1@host"]
 
 
 def test_the_index_pages_by_owner_and_state_and_rebuilds_from_the_records(tmp_path):

@@ -40,7 +40,7 @@ from worker.index import (
 )
 from worker.jobs import JobRecord, index_row, valid_job_id
 from worker.states import EXPIRABLE_STATES, JobState
-from worker.storage import Storage
+from worker.storage import HEARTBEAT_TTL, Storage
 
 #: seconds an Idempotency-Key's binding lives in Redis
 KEY_TTL = 2 * 86_400
@@ -457,7 +457,7 @@ class SharedStorage(Storage):
     # -- workers -------------------------------------------------------------------------------
     def write_heartbeat(self, worker: str, info: dict) -> None:
         body = json.dumps({**info, "worker": worker, "at": time.time()})
-        self.client.set(f"{self.p}worker:{worker}", body, ex=3600)
+        self.client.set(f"{self.p}worker:{worker}", body, ex=HEARTBEAT_TTL)
 
     def live_workers(self, max_age: float) -> list[dict]:
         now, alive = time.time(), []

@@ -20,7 +20,8 @@ every API and worker machine)::
     uploads/<random>.part     uploads being streamed in (moved into the job directory once valid)
     idempotency/<sha256>      the job id an ``Idempotency-Key`` created
     trash/<id>-<random>       a deleted job's folder, moved out of jobs/ until it is deleted
-    workers/<host>.json       worker heartbeats (``/readyz`` looks for a fresh one)
+    workers/<name>.json       worker heartbeats (``/readyz`` looks for a fresh one; the sweep
+                              deletes those an hour old: ``HEARTBEAT_TTL``)
 """
 
 from __future__ import annotations
@@ -45,6 +46,10 @@ from worker.jobs import JobRecord, index_row, valid_job_id
 
 #: what a writer killed mid-write leaves in a job's folder (``mslcore.io.write_atomically``)
 PARTIAL_WRITES = ".*.part"
+#: seconds a worker's heartbeat is kept after its last beat: a worker's beats go under a name of
+#: its pid (``mslnet-<pid>@<host>``), so each start (a restart after a kill, ``mslnet serve``'s
+#: included) writes a new one, and a stopped or killed worker's would stay for ever
+HEARTBEAT_TTL = 3600
 
 
 class Storage:
@@ -108,6 +113,10 @@ class Storage:
 
     def drop_trash(self) -> None:
         """Delete what a process killed mid-``delete`` left (the sweep calls it); nothing here."""
+
+    def prune_heartbeats(self, before: float) -> None:
+        """Forget the heartbeats of workers last heard of before ``before`` (the sweep calls
+        it, ``HEARTBEAT_TTL`` ago); nothing here: a store whose heartbeats expire by themselves."""
 
 
 class LocalStorage(Storage):
@@ -380,6 +389,15 @@ class LocalStorage(Storage):
                 if now - float(info.get("at", 0)) <= max_age:
                     alive.append(info)
         return alive
+
+    def prune_heartbeats(self, before: float) -> None:
+        """Delete the heartbeat files last written before ``before``: those of workers stopped
+        or killed (one a worker start: ``HEARTBEAT_TTL``), which ``live_workers`` reads on every
+        ``/readyz``."""
+        for entry in os.scandir(self.workers_dir):
+            with contextlib.suppress(FileNotFoundError):
+                if entry.stat().st_mtime < before:
+                    os.unlink(entry.path)
 
     def writable(self) -> bool:
         probe = self.root / f".probe.{os.getpid()}"
