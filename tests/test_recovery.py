@@ -123,10 +123,12 @@ class _Hook(BaseHTTPRequestHandler):
     """A callback receiver that answers 204 and counts the POSTs per path."""
 
     hits: dict = {}
+    delay = 0.0  # seconds it takes to answer, after counting the POST
 
     def do_POST(self):  # noqa: N802
         self.rfile.read(int(self.headers["Content-Length"]))
         type(self).hits[self.path] = type(self).hits.get(self.path, 0) + 1
+        time.sleep(self.delay)
         self.send_response(204)
         self.end_headers()
 
@@ -135,8 +137,8 @@ class _Hook(BaseHTTPRequestHandler):
 
 
 @contextlib.contextmanager
-def _receiver():
-    _Hook.hits = {}
+def _receiver(delay: float = 0.0):
+    _Hook.hits, _Hook.delay = {}, delay
     server = HTTPServer(("127.0.0.1", 0), _Hook)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
@@ -183,6 +185,41 @@ def test_a_job_that_ends_while_redis_is_down_calls_back_once_redis_is_back(recov
         time.sleep(1.5)  # one more sweep: the callback, delivered, is not queued again
     assert _Hook.hits == {"/ended": 1}
     assert storage.index.callbacks_due() == []
+
+
+def test_a_callback_in_flight_as_redis_restarts_reaches_its_receiver_once(recovery):
+    """Redis restarted empty while a callback's POST waits for its receiver's answer: the
+    message the worker holds is in no Redis now, so the sweep queues the callback again
+    (``MSLNET_STALE_AFTER`` after the job ended, as for a message the broker lost), and the
+    worker ran that second message once the first delivery had ended and recorded
+    ``delivered``: the receiver got two POSTs of one job. A callback no longer due is not sent
+    again. One worker, so the second message runs after the first delivery."""
+    settings, redis, _, client, root = recovery
+    storage, queue = LocalStorage(settings.data_dir), QueueClient(settings)
+    with _receiver(delay=5.0) as hook, _worker(settings, root / "w-restored.log"):
+        response = client.post(
+            "/v1/jobs",
+            files={"file": ("scan.ply", ply_bytes(cube_points(2_000, seed=34)))},
+            data={"callback_url": f"{hook}/slow"},
+        )
+        assert response.status_code == 202, response.text
+        job_id = response.json()["id"]
+        wait_until(lambda: _Hook.hits, 60, interval=0.01, what="the callback's POST")
+        redis.stop()
+        redis.start()
+        wait_until(
+            lambda: storage.read(job_id).callback_state == "delivered",
+            30,
+            interval=0.1,
+            what="the callback to be delivered",
+        )
+        wait_until(  # the message given back (or queued again by the sweep) is taken and run
+            lambda: queue.held_jobs() == set() and storage.index.callbacks_due() == [],
+            30,
+            interval=0.1,
+            what="no callback message left",
+        )
+    assert _Hook.hits == {"/slow": 1}
 
 
 def _stored(storage: LocalStorage, **fields) -> JobRecord:

@@ -23,7 +23,7 @@ from worker.jobs import JobRecord
 from worker.processes import release_freed_memory
 from worker.runner import JobRunner, worker_name
 from worker.settings import Settings
-from worker.states import CallbackState
+from worker.states import CallbackState, callback_due
 from worker.storage import Storage
 
 log = logging.getLogger("mslnet.worker")
@@ -89,7 +89,10 @@ def register_tasks(app: Celery, settings: Settings, storage: Storage) -> JobRunn
     )
     def deliver_callback(self, job_id: str) -> None:
         record = storage.read(job_id)
-        if record is None or not record.callback_url:
+        # a callback delivered (or failed for good) is not sent again by a second message of
+        # it: a worker whose broker connection drops mid-task (a Redis restart) gives back the
+        # messages it holds unacknowledged, this one's included, and the receiver got two POSTs
+        if record is None or not record.callback_url or not callback_due(record.callback_state):
             return
         try:
             try:
