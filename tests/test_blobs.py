@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import time
 import uuid
 from pathlib import Path
@@ -10,7 +12,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.service_fixtures import MotoServer, free_port
+from tests.service_fixtures import MotoServer, free_port, wait_until
 from worker.blobs import (
     BlobNotFound,
     Blobs,
@@ -185,6 +187,40 @@ def test_delete_prefix_deletes_only_that_folder(blobs, tmp_path):
     for bad in ("", "/", "jobs/../", "/jobs/"):
         with pytest.raises(ValueError):
             blobs.delete_prefix(bad)
+
+
+def test_delete_prefix_aborts_the_upload_of_a_writer_killed_mid_way(s3_env, tmp_path):
+    """A process killed -9 while it uploads a file above the multipart threshold (a worker
+    sharing a large result, a tiled cloud, the API storing an upload) left its parts in the
+    store: no object lists them, so deleting the job's folder (its end, expiry or DELETE)
+    kept them, and the store billed them, for good. Another folder's upload stays."""
+    blobs = s3_blobs()
+    data = tmp_path / "big.bin"
+    random_file(data, 40 * MiB)
+    upload = (
+        "import sys; from pathlib import Path; from worker.s3_blobs import S3Blobs; "
+        "S3Blobs(sys.argv[1], multipart_threshold=5 << 20, multipart_chunksize=5 << 20, "
+        "max_concurrency=1).put_file(sys.argv[2], Path(sys.argv[3]))"
+    )
+    client = blobs.client
+
+    def uploads() -> list[str]:
+        found = client.list_multipart_uploads(Bucket=BUCKET, Prefix=blobs.prefix)
+        return sorted(u["Key"].removeprefix(blobs.prefix) for u in found.get("Uploads", []))
+
+    for key in ("jobs/gone/result.ply", "jobs/other/input.ply"):
+        writer = subprocess.Popen(
+            [sys.executable, "-c", upload, blobs.url, key, str(data)], env=os.environ.copy()
+        )
+        try:
+            wait_until(lambda key=key: key in uploads(), 30, interval=0.01, what="the upload")
+        finally:
+            writer.kill()
+            writer.wait()
+    blobs.delete_prefix("jobs/gone/")
+    assert uploads() == ["jobs/other/input.ply"]
+    blobs.delete_prefix("jobs/other/")
+    assert uploads() == []
 
 
 def test_delete_prefix_of_more_than_a_batch(s3_env):

@@ -174,7 +174,9 @@ class Blobs:
         """Delete every blob under the folder ``prefix`` (e.g. ``"jobs/<id>/"``).
 
         ``prefix`` names a folder of keys: a trailing ``/`` is implied, so ``"jobs/ab"`` deletes
-        ``jobs/ab/...`` but never ``jobs/abc/...``. Nothing there is not an error.
+        ``jobs/ab/...`` but never ``jobs/abc/...``. Nothing there is not an error. What a
+        writer killed mid-upload left there (an object store's unfinished multipart upload)
+        goes too.
         """
         raise NotImplementedError
 

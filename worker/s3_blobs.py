@@ -292,6 +292,19 @@ class S3Blobs(Blobs):
                             f"{self.url}: cannot delete {len(errors)} blobs under {prefix!r}: "
                             + ", ".join(codes)
                         )
+            # a process killed mid-``put_file`` of a file above the multipart threshold (a
+            # worker sharing a large result or a tiled cloud, the API storing an upload) left
+            # its parts: no object lists them, and the store keeps (and bills) them until they
+            # are aborted
+            uploads = client.get_paginator("list_multipart_uploads").paginate(
+                Bucket=self.bucket, Prefix=folder
+            )
+            for page in uploads:
+                for upload in page.get("Uploads", []):
+                    with contextlib.suppress(client.exceptions.NoSuchUpload):  # ended meanwhile
+                        client.abort_multipart_upload(
+                            Bucket=self.bucket, Key=upload["Key"], UploadId=upload["UploadId"]
+                        )
 
     def iter_bytes(
         self, key: str, chunk: int = 1 << 20, *, start: int = 0, stop: int | None = None
