@@ -93,6 +93,40 @@ def test_worker_main_process_killed_mid_job_finishes_on_a_new_worker(recovery):
     assert job["attempts"] == 2 and job["n_points"] == 60_000
 
 
+def test_a_worker_frozen_past_the_stale_time_leaves_the_run_that_took_over_alone(recovery):
+    """A worker frozen (SIGSTOP: a paused container, a hung shared volume, a machine swapping)
+    for over ``MSLNET_STALE_AFTER`` mid-job: the sweep queued the job again and a second worker
+    ran it to its end. Thawed, the first went on and wrote every result file again over the
+    second's after the job had succeeded (with workers of two models, the PLY of one beside
+    the record of the other). It now stops at its next report, the job taken over."""
+    settings, _, _, client, root = recovery
+    storage = LocalStorage(settings.data_dir)
+    with _worker(settings, root / "w-frozen.log") as first:
+        job_id = submit(client, cube_points(60_000, seed=35))
+        wait_until(
+            lambda: (r := storage.read(job_id)) and r.state == "running" and r.stage != "read",
+            60,
+            what="the job to run",
+        )
+        with first.frozen(storage.job_dir(job_id) / "job.lock"):
+            wait_until(
+                lambda: storage.read(job_id).state == "queued", 30, what="the sweep to requeue it"
+            )
+            with _worker(settings, root / "w-took-over.log"):
+                job = wait_for_job(client, job_id, timeout=120)
+        assert job["state"] == "succeeded" and job["attempts"] == 2, job
+        results = sorted(storage.job_dir(job_id).glob("result.*"))
+        written = {path.name: path.stat().st_mtime_ns for path in results}
+        wait_until(  # thawed, the first worker's task runs on to its end
+            lambda: " succeeded in " in first.log_tail(100_000),
+            60,
+            interval=0.2,
+            what="the first worker's task to end",
+        )
+        assert {path.name: path.stat().st_mtime_ns for path in results} == written
+        assert client.get(f"/v1/jobs/{job_id}").json() == job
+
+
 def test_jobs_queued_when_redis_restarts_empty_all_finish(recovery):
     settings, redis, _, client, root = recovery
     ids = [submit(client, cube_points(800, seed=40 + i)) for i in range(3)]

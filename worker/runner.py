@@ -39,13 +39,20 @@ class JobCancelled(Exception):
     """Raised from the progress callback once a cancel was requested (aborts ``detect``)."""
 
 
+class JobTakenOver(Exception):
+    """Raised from the progress callback once the job no longer runs on this worker: the sweep
+    queued it again while this worker was silent for ``MSLNET_STALE_AFTER`` (frozen, cut off
+    from the storage) and another may have run it since. This run stops there, so that it
+    never writes its results over those of the run that took over."""
+
+
 def worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
 class _Progress:
     """The progress callback: records stage and overall fraction (``worker.progress``), checks
-    the cancel flag. ``tiled``: this task assembles a tiled job (``start``: the progress its
+    the cancel flag and, as it records, that the job still runs on this worker. ``tiled``: this task assembles a tiled job (``start``: the progress its
     tiles made, so that it never goes back)."""
 
     def __init__(
@@ -68,12 +75,14 @@ class _Progress:
             return
         self.last_write = now
 
-        storage.update(
+        updated = storage.update(
             self.job_id,
             lambda r: lifecycle.beat(
                 r, worker=self.me, now=time.time(), stage=stage, progress=overall
             ),
         )
+        if updated is None or updated.state != JobState.RUNNING or updated.worker != self.me:
+            raise JobTakenOver()
 
 
 class JobRunner:
@@ -228,6 +237,10 @@ class JobRunner:
             self._run(record, me)
         except JobCancelled:
             self._finish(job_id, me, JobState.CANCELLED)
+        except JobTakenOver:
+            log.warning(
+                "job %s no longer runs on %s (queued again meanwhile); stopping", job_id, me
+            )
         except InputError as error:
             error = error.renamed(record.input_file, record.input_filename)
             self._finish(job_id, me, JobState.FAILED, JobError(code=error.code, message=str(error)))
