@@ -164,6 +164,50 @@ def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(til
         assert not list(storage.work_dir(job_id).iterdir())
 
 
+def test_a_planner_frozen_past_the_stale_time_leaves_the_plan_of_the_one_that_took_over(tiled):
+    """The planner frozen (SIGSTOP) mid-plan past ``MSLNET_STALE_AFTER``: the sweep queued the
+    job again and the other worker planned it and queued its tiles. Thawed, the first planner
+    went on, deleted the work folder and wrote the cloud and plan again under the tiles
+    reading them (in blocks, not whole at once: a tile opening it meanwhile read a short
+    file). It now stops before it writes, the job taken over."""
+    settings, workers, client = tiled
+    storage = LocalStorage(settings.data_dir)
+    job_id = submit(client, generated_part(90_000, seed=10))
+    record = wait_until(
+        lambda: (r := storage.read(job_id)) and r.stage == "planning" and r,
+        120,
+        interval=0.01,
+        what="the job to be planned",
+    )
+    planner_pid = int(record.worker.rpartition(":")[2])
+    first, other = sorted(workers, key=lambda w: planner_pid not in w._tree())
+    ended = first.log_tail(1_000_000).count(" succeeded in ")
+    plan = storage.work_dir(job_id) / "plan.npz"
+    lock = storage.job_dir(job_id) / "job.lock"
+    with first.frozen(lock):
+        wait_until(
+            lambda: (r := storage.read(job_id)).stage == "tiles" and r.worker != record.worker,
+            60,
+            interval=0.02,
+            what="the other worker to plan it",
+        )
+        other_frozen = other.frozen(lock)
+        other_frozen.__enter__()  # its tiles wait, so the job cannot end meanwhile
+    try:
+        inode = plan.stat().st_ino
+        wait_until(  # thawed, the first planner's task runs on to its end
+            lambda: first.log_tail(1_000_000).count(" succeeded in ") > ended,
+            60,
+            interval=0.2,
+            what="the first planner's task to end",
+        )
+        assert plan.stat().st_ino == inode
+    finally:
+        other_frozen.__exit__(None, None, None)
+    job = wait_for_job(client, job_id, timeout=240)
+    assert job["state"] == "succeeded" and job["attempts"] == 2, job
+
+
 def test_a_tile_that_fails_on_its_data_fails_the_job_once_with_the_reason(tiled):
     settings, workers, client = tiled
     storage = LocalStorage(settings.data_dir)

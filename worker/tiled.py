@@ -191,6 +191,10 @@ class TiledJobs:
                     return noise
                 plan = plan_cloud(points, config=seen_for(config, noise))  # rough, not noisy
             planned = time.perf_counter()
+            # the job still runs on this worker (else ``JobTakenOver``): a planner silent past
+            # ``MSLNET_STALE_AFTER`` (frozen) whose job another planned since would otherwise
+            # rewrite the work files under that one's tiles
+            progress("planning", 1.0)
             normals = normals if config.normals in ("input", "auto") else None
             for name in write_plan(folder, points, normals, plan):
                 self.storage.share(self.storage.key(record.id, f"work/{name}"))
