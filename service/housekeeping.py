@@ -16,7 +16,9 @@
   just after writing the record, so a younger one may still be on its way.
 - What a killed process left with no record to name it goes: an upload half-received an hour
   ago, a job folder a DELETE renamed away and had not deleted yet (``Storage.drop_trash``), the
-  heartbeat of a worker not heard of for ``HEARTBEAT_TTL`` (``Storage.prune_heartbeats``).
+  heartbeat of a worker not heard of for ``HEARTBEAT_TTL`` (``Storage.prune_heartbeats``), the
+  files an API stored an hour ago for a job it was killed before recording
+  (``Storage.drop_unrecorded``: an upload on its way to an S3 store).
 
 Every change goes through ``worker.lifecycle`` under the record's lock, so a job that finished
 while the sweep looked is left as it finished. Work is proportional to the unfinished and due
@@ -88,6 +90,7 @@ def sweep(
     storage.prune_keys(2 * settings.result_ttl)
     storage.drop_trash()
     storage.prune_heartbeats(now - HEARTBEAT_TTL)
+    storage.drop_unrecorded(now - ABANDONED_UPLOAD_AGE)
     if any(counts.values()):
         log.info("housekeeping: %s", counts)
     return counts

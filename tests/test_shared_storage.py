@@ -437,3 +437,86 @@ def test_an_api_killed_after_binding_a_key_leaves_its_retry_one_job_at_once(tmp_
     assert retry.status_code == 202, retry.text
     assert [job["id"] for job in listed["jobs"]] == [retry.json()["id"]], listed
     assert seconds < 10, f"the retry waited {seconds:.1f} s for a maker that was gone"
+
+
+def test_an_upload_an_api_was_killed_storing_leaves_nothing_once_the_sweep_has_run(tmp_path):
+    """With an S3 store the API stores the upload, then records its job: killed -9 in between
+    (here while it sends a 74 MB upload to the store, in parts), it left the parts in the
+    store under a job that no record names, for good (and a whole input, killed between the
+    two). The sweep now deletes the files of a job whose making began an hour ago and that was
+    never recorded."""
+    from service import housekeeping
+    from tests.service_fixtures import api_process
+    from worker.settings import Settings
+
+    moto = MotoServer(tmp_path / "moto.log")
+    moto.start()
+    env = moto.create_bucket("orphans")
+    redis = RedisServer(tmp_path)
+    redis.start()
+    settings = Settings(
+        data_dir=tmp_path / "api",
+        broker_url=redis.url,
+        storage_url="s3://orphans/m",
+        queue="orphans",
+        housekeeping_interval=3600,
+    )
+    points = np.random.default_rng(0).random((6_200_000, 3), dtype=np.float32)
+    body = ply_bytes(points)  # above the store's multipart threshold (64 MiB)
+    with contextlib.ExitStack() as aws:
+        for name, value in env.items():
+            aws.enter_context(_env(name, value))
+        storage = open_storage(settings)
+        client = storage.blobs.client
+
+        def left() -> list[str]:
+            objects = client.list_objects_v2(Bucket="orphans", Prefix="m/").get("Contents", [])
+            parts = client.list_multipart_uploads(Bucket="orphans", Prefix="m/").get("Uploads", [])
+            return [item["Key"] for item in objects + parts]
+
+        try:
+            api, url = api_process(settings, tmp_path / "api.log", env)
+            poster = subprocess.Popen(  # the client: its answer never comes
+                [sys.executable, "-c", _POST, f"{url}/v1/jobs"], stdin=subprocess.PIPE
+            )
+            poster.stdin.write(body)
+            poster.stdin.close()
+            try:
+                wait_until(left, 60, interval=0.01, what="the API to store the upload")
+            finally:
+                api.kill()
+                api.wait(10)
+                poster.wait(30)
+            assert left() and list(storage.scan()) == []  # no record names them
+            housekeeping.sweep(settings, storage, None)
+            assert left()  # being stored, for all the sweep knows
+            housekeeping.sweep(settings, storage, None, now=time.time() + 3601)
+            assert left() == []
+        finally:
+            redis.stop()
+            moto.stop()
+
+
+#: a client process that posts its stdin as ``scan.ply`` to the URL it is given
+_POST = """
+import sys, httpx
+body = sys.stdin.buffer.read()
+try:
+    httpx.post(sys.argv[1], files={"file": ("scan.ply", body)}, timeout=60)
+except httpx.HTTPError:
+    pass
+"""
+
+
+@contextlib.contextmanager
+def _env(name: str, value: str):
+    """The environment variable ``name`` set to ``value`` for the block."""
+    old = os.environ.get(name)
+    os.environ[name] = value
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = old

@@ -269,7 +269,24 @@ class SharedStorage(Storage):
     def _job_key(self, job_id: str) -> str:
         return f"{self.p}job:{job_id}"
 
+    def _making(self, job_id: str) -> None:
+        """Note that the files of ``job_id`` are being stored before its record is written
+        (which drops the note, in its transaction): an API killed in between (the upload, up
+        to ``MSLNET_MAX_UPLOAD_BYTES``, still on its way to the store) left files that no
+        record names, which the sweep deletes (``drop_unrecorded``)."""
+        self.client.zadd(f"{self.p}making", {job_id: time.time()})
+
+    def drop_unrecorded(self, before: float) -> None:
+        """Delete the files of the jobs whose making began before ``before`` and that have no
+        record (``_making``)."""
+        for raw in self.client.zrangebyscore(f"{self.p}making", "-inf", before):
+            job_id = raw.decode()
+            if valid_job_id(job_id) and self.read(job_id) is None:
+                self.blobs.delete_prefix(self.key(job_id, ""))
+            self.client.zrem(f"{self.p}making", job_id)
+
     def create(self, record: JobRecord, input_file: Path, reservation: str | None = None) -> None:
+        self._making(record.id)
         self.blobs.put_file(self.input_key(record), input_file)
         input_file.unlink(missing_ok=True)
         with self.client.pipeline() as pipe:
@@ -277,6 +294,7 @@ class SharedStorage(Storage):
             self.index.stage(pipe, None, index_row(record))
             if reservation is not None:
                 pipe.zrem(f"{self.p}reservations", reservation)
+            pipe.zrem(f"{self.p}making", record.id)
             pipe.execute()
 
     def read(self, job_id: str) -> JobRecord | None:
@@ -400,6 +418,7 @@ class SharedStorage(Storage):
         while True:
             if (found := self._take_key(name, mine, patience)) is not None:
                 return found
+            self._making(record.id)
             self.blobs.put_file(self.input_key(record), input_file)
             with self.client.pipeline() as pipe:
                 try:
@@ -411,6 +430,7 @@ class SharedStorage(Storage):
                         if reservation is not None:
                             pipe.zrem(f"{self.p}reservations", reservation)
                         pipe.set(name, f"{record.id}\n{fingerprint}", ex=KEY_TTL)
+                        pipe.zrem(f"{self.p}making", record.id)
                         pipe.execute()
                         input_file.unlink(missing_ok=True)
                         return None
@@ -418,6 +438,7 @@ class SharedStorage(Storage):
                 except WatchError:
                     pass  # the key changed meanwhile: taken over, or recorded by its taker
             self.blobs.delete_prefix(self.key(record.id, ""))
+            self.client.zrem(f"{self.p}making", record.id)
             # taken over: wait longer for the taker than it waited for this request, so that
             # two slow uploads under one key do not take it from each other in turn
             patience *= 2

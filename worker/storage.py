@@ -118,6 +118,11 @@ class Storage:
         """Forget the heartbeats of workers last heard of before ``before`` (the sweep calls
         it, ``HEARTBEAT_TTL`` ago); nothing here: a store whose heartbeats expire by themselves."""
 
+    def drop_unrecorded(self, before: float) -> None:
+        """Delete the files of jobs whose making began before ``before`` and that were never
+        recorded (the sweep calls it, an hour ago); nothing here: ``LocalStorage.create``
+        moves the upload into place (a rename on one disk) just before it records the job."""
+
 
 class LocalStorage(Storage):
     """Job records and files in a directory (see the module docstring for the layout)."""
