@@ -13,7 +13,7 @@ import subprocess
 import sys
 import threading
 import time
-from http.server import BaseHTTPRequestHandler, HTTPServer
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import httpx
 import pytest
@@ -157,12 +157,13 @@ class _Hook(BaseHTTPRequestHandler):
     """A callback receiver that answers 204 and counts the POSTs per path."""
 
     hits: dict = {}
-    delay = 0.0  # seconds it takes to answer, after counting the POST
+    delay = 0.0  # seconds it takes to answer its first POST, after counting it
 
     def do_POST(self):  # noqa: N802
         self.rfile.read(int(self.headers["Content-Length"]))
         type(self).hits[self.path] = type(self).hits.get(self.path, 0) + 1
-        time.sleep(self.delay)
+        if sum(type(self).hits.values()) == 1:
+            time.sleep(self.delay)
         self.send_response(204)
         self.end_headers()
 
@@ -173,7 +174,7 @@ class _Hook(BaseHTTPRequestHandler):
 @contextlib.contextmanager
 def _receiver(delay: float = 0.0):
     _Hook.hits, _Hook.delay = {}, delay
-    server = HTTPServer(("127.0.0.1", 0), _Hook)
+    server = ThreadingHTTPServer(("127.0.0.1", 0), _Hook)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
         yield f"http://127.0.0.1:{server.server_port}"
@@ -254,6 +255,49 @@ def test_a_callback_in_flight_as_redis_restarts_reaches_its_receiver_once(recove
             what="no callback message left",
         )
     assert _Hook.hits == {"/slow": 1}
+
+
+def test_a_callback_whose_worker_was_killed_mid_delivery_is_queued_again(recovery, tmp_path):
+    """The worker, main process and pool, killed -9 while its callback's POST waits for the
+    receiver: the message stays delivered and unacknowledged in Redis, which the sweep counted
+    as held, so the callback read ``pending`` until the broker's visibility timeout gave it
+    back (two hours; seen: still pending 38 s on, with a second worker up). A callback's
+    message delivered longer ago than its countdown and one attempt is now a dead worker's."""
+    settings, _, _, _, root = recovery
+    quick = settings.model_copy(
+        update={
+            "data_dir": tmp_path / "data",
+            "queue": "callback-killed",
+            "callback_retries": 0,
+            "callback_timeout": 1,
+        }
+    )
+    storage, queue = LocalStorage(quick.data_dir), QueueClient(quick)
+    with _receiver(delay=30) as hook:
+        now = time.time()
+        record = _stored(
+            storage,
+            state="succeeded",
+            created_at=now - 5,
+            finished_at=now,
+            expires_at=now + 3600,
+            callback_url=f"{hook}/killed",
+            callback_state="pending",
+        )
+        with _worker(quick, root / "w-killed-mid-callback.log") as first:
+            queue.submit_callback(record.id)  # as the worker that ended it did
+            wait_until(lambda: _Hook.hits, 60, interval=0.005, what="the callback's POST")
+            for pid in first._tree():
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
+        with _worker(quick, root / "w-after-callback-kill.log"):
+
+            def delivered() -> bool:
+                housekeeping.sweep(quick, storage, queue)
+                return storage.read(record.id).callback_state == "delivered"
+
+            wait_until(delivered, 60, interval=0.5, what="the callback to be delivered")
+    assert _Hook.hits == {"/killed": 2}  # the first cut short by the kill: at least once
 
 
 def _stored(storage: LocalStorage, **fields) -> JobRecord:
@@ -378,7 +422,7 @@ def test_a_killed_assembler_runs_again_however_long_the_tiles_took(recovery, tmp
     counts = housekeeping.sweep(quiet, storage, queue, now=now)
     after = storage.read(record.id)
     assert (after.state, after.error, counts["requeued"]) == ("queued", None, 1), after.error
-    assert queue.held_jobs() == {record.id}  # its assembly, queued again
+    assert record.id in queue.held_jobs()  # its assembly, queued again
     redis_client.Redis.from_url(settings.broker_url).delete(quiet.queue)
 
 

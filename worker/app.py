@@ -31,6 +31,22 @@ CALLBACK_TASK = "mslnet.callback"
 PRIORITY_STEPS = (0, 3, 6, 9)
 #: the priorities of what finishes a job, and of what starts work (``worker.app``'s docstring)
 FINISH_PRIORITY, WORK_PRIORITY = 0, 6
+#: seconds a callback attempt may run past ``MSLNET_CALLBACK_TIMEOUT`` before it is stopped
+#: (then as much again before its hard limit kills it)
+CALLBACK_MARGIN = 5.0
+#: the longest countdown of a callback's retry (doubling from 1 s)
+CALLBACK_BACKOFF_MAX = 300.0
+
+
+def callback_hold(settings: Settings) -> float:
+    """The longest a live worker holds a callback's message it has taken: its countdown (a
+    retry's, up to ``CALLBACK_BACKOFF_MAX``), then one attempt up to its hard time limit. A
+    message unacknowledged longer is a dead worker's (``worker.client.QueueClient.held_jobs``)."""
+    retries = settings.callback_retries
+    backoff = min(2.0 ** (retries - 1), CALLBACK_BACKOFF_MAX) if retries else 0.0
+    return backoff + settings.callback_timeout + 2 * CALLBACK_MARGIN
+
+
 #: seconds a new pool process may take to load the model and warm up before Celery kills it
 #: (a cold compilation takes about 18 s on two idle cores; several processes compile at once).
 POOL_START_TIMEOUT = 600.0

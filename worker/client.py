@@ -25,6 +25,7 @@ from worker.app import (
     PRIORITY_STEPS,
     TILE_TASK,
     WORK_PRIORITY,
+    callback_hold,
     create_celery,
     filesystem_transport_options,
 )
@@ -144,7 +145,12 @@ class QueueClient:
         is not among them. A job's or tile's message delivered over ``MSLNET_STALE_AFTER`` ago
         is not counted: a worker claims a job as it takes it, so one that the record still
         shows queued went to a worker killed before it could (while its pool warmed up), and
-        the broker would give it back only after the visibility timeout (two hours).
+        the broker would give it back only after the visibility timeout (two hours). Nor is a
+        callback's message delivered over ``callback_hold`` (its countdown and one attempt)
+        more than that ago: its worker was killed, main process too, mid-delivery (its
+        callback stayed ``pending`` for the visibility timeout). One that instead waited
+        behind a job in its worker's pool finds the callback delivered by the copy queued
+        again meanwhile, and skips it.
         """
         url = self.settings.broker_url
         if not url:
@@ -164,12 +170,15 @@ class QueueClient:
                     client.close()
                 payloads = [m for messages in waiting for m in messages]
                 taken, long_ago = dict(taken), time.time() - self.settings.stale_after
+                callbacks_ago = long_ago - callback_hold(self.settings)
                 for tag, entry in delivered.items():
                     with contextlib.suppress(ValueError, IndexError):
                         payload = json.loads(entry)[0]
                         key = _task_key(payload) or ""
-                        if key.startswith("callback:") or taken.get(tag, long_ago) >= long_ago:
-                            payloads.append(payload)  # a callback's retry waits its countdown
+                        # a callback's retry waits its countdown in the worker that took it
+                        since = callbacks_ago if key.startswith("callback:") else long_ago
+                        if taken.get(tag, since) >= since:
+                            payloads.append(payload)
             elif url.startswith("filesystem"):
                 folder = filesystem_transport_options(self.settings)["data_folder_in"]
                 payloads = []

@@ -13,6 +13,8 @@ from celery.exceptions import SoftTimeLimitExceeded, TimeLimitExceeded
 
 from worker import callbacks
 from worker.app import (
+    CALLBACK_BACKOFF_MAX,
+    CALLBACK_MARGIN,
     CALLBACK_TASK,
     DETECT_TASK,
     FINISH_PRIORITY,
@@ -27,8 +29,6 @@ from worker.states import CallbackState, callback_due
 from worker.storage import Storage
 
 log = logging.getLogger("mslnet.worker")
-#: seconds a callback attempt may run past ``MSLNET_CALLBACK_TIMEOUT`` before it is stopped
-CALLBACK_MARGIN = 5.0
 
 
 def register_tasks(app: Celery, settings: Settings, storage: Storage) -> JobRunner:
@@ -110,7 +110,8 @@ def register_tasks(app: Celery, settings: Settings, storage: Storage) -> JobRunn
             _set_callback_state(
                 storage, job_id, f"{CallbackState.RETRYING} (attempt {attempt}: {exc})"
             )
-            raise self.retry(countdown=min(2.0**self.request.retries, 300.0), exc=exc) from exc
+            countdown = min(2.0**self.request.retries, CALLBACK_BACKOFF_MAX)
+            raise self.retry(countdown=countdown, exc=exc) from exc
         _set_callback_state(storage, job_id, CallbackState.DELIVERED)
 
     return runner
