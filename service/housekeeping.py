@@ -38,7 +38,7 @@ from worker.index import IndexRow
 from worker.jobs import index_row
 from worker.settings import Settings
 from worker.states import JobState, TileState
-from worker.storage import HEARTBEAT_TTL, Storage
+from worker.storage import HEARTBEAT_TTL, UNRECORDED_ROW_AGE, Storage
 from worker.tiled import drop_work
 
 log = logging.getLogger("mslnet.service")
@@ -108,7 +108,8 @@ def _recover(
     for row in rows:
         record = storage.read(row.id)
         if record is None:
-            storage.index.remove(row.id)
+            if now - row.created_at > UNRECORDED_ROW_AGE:  # else being made (``create``)
+                storage.index.remove(row.id)
             continue
         if index_row(record) != row:  # a process was killed between the record and its row
             storage.index.put(index_row(record))

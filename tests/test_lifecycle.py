@@ -15,7 +15,7 @@ import pytest
 from service import housekeeping
 from tests.service_fixtures import REPO, wait_until
 from worker import lifecycle
-from worker.jobs import JobRecord, TileProgress, TileRun, index_row
+from worker.jobs import JobRecord, TileProgress, TileRun, index_row, new_job_id
 from worker.settings import Settings
 from worker.states import TERMINAL_STATES, JobState, TileState
 from worker.storage import LocalStorage
@@ -157,6 +157,48 @@ def test_the_heartbeat_of_a_worker_gone_for_an_hour_goes_with_the_sweep(tmp_path
     housekeeping.sweep(SETTINGS, storage, None)
     assert [p.name for p in storage.workers_dir.iterdir()] == ["mslnet-1@host.json"]
     assert [w["worker"] for w in storage.live_workers(60)] == ["mslnet-1@host"]
+
+
+LISTER = """
+import sys
+from worker.storage import LocalStorage
+storage = LocalStorage(sys.argv[1])
+print("listing", flush=True)
+while True:
+    page = storage.index.page(owner=None, every_owner=True, state=None, limit=5)
+    storage.read_many(page.ids)
+"""
+
+
+def test_a_job_listed_while_it_is_made_keeps_its_index_row(tmp_path):
+    """``create`` indexes a job just before it writes its record; a listing (``GET /v1/jobs``:
+    ``read_many``) reading in between took the row for a killed process' and dropped it: the
+    job was then unlisted, uncounted by the queue cap and unseen by the sweep (2 of 200 uploads
+    over HTTP with one client polling the list; here 148 of 1,000 made beside a process that
+    lists without pause). Only a row whose job is ``UNRECORDED_ROW_AGE`` old goes now."""
+    storage = LocalStorage(tmp_path)
+    lister = subprocess.Popen(
+        [sys.executable, "-c", LISTER, str(tmp_path)], cwd=REPO, stdout=subprocess.PIPE
+    )
+    try:
+        assert lister.stdout.readline() == b"listing\n"
+        ids = []
+        for _ in range(300):
+            record = running(id=new_job_id(), state="queued", created_at=time.time())
+            store(storage, record)
+            ids.append(record.id)
+    finally:
+        lister.kill()
+        lister.wait()
+    listed = storage.index.page(owner=None, every_owner=True, state=None, limit=500)
+    assert sorted(listed.ids) == sorted(ids) and listed.total == 300
+    assert [row.id for row in storage.index.unfinished()] == ids  # the sweep sees each one
+    # a row left by a process killed before it wrote the record goes, once it is that old
+    (storage.job_dir(ids[0]) / "job.json").unlink()
+    storage.read_many([ids[0]])
+    assert storage.index.page(owner=None, every_owner=True, state=None, limit=500).total == 300
+    housekeeping.sweep(SETTINGS, storage, None, now=time.time() + 61)
+    assert storage.index.page(owner=None, every_owner=True, state=None, limit=500).total == 299
 
 
 def test_the_index_pages_by_owner_and_state_and_rebuilds_from_the_records(tmp_path):

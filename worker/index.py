@@ -184,9 +184,15 @@ class JobIndex:
             if reservation is not None:
                 db.execute("DELETE FROM reservations WHERE token = ?", (reservation,))
 
-    def remove(self, job_id: str) -> None:
+    def remove(self, job_id: str, *, created_before: float | None = None) -> None:
+        """Drop a job's row; with ``created_before``, only the row of a job created before then."""
         with self._write() as db:
-            db.execute("DELETE FROM jobs WHERE id = ?", (job_id,))
+            if created_before is None:
+                db.execute("DELETE FROM jobs WHERE id = ?", (job_id,))
+            else:
+                db.execute(
+                    "DELETE FROM jobs WHERE id = ? AND created_at < ?", (job_id, created_before)
+                )
 
     def rebuild(self, rows: Iterable[IndexRow]) -> None:
         """Replace every job row by ``rows`` (the records' own fields)."""

@@ -50,6 +50,11 @@ PARTIAL_WRITES = ".*.part"
 #: its pid (``mslnet-<pid>@<host>``), so each start (a restart after a kill, ``mslnet serve``'s
 #: included) writes a new one, and a stopped or killed worker's would stay for ever
 HEARTBEAT_TTL = 3600
+#: seconds a job's index row may name no record before it is taken for a killed process' and
+#: dropped: ``LocalStorage.create`` indexes a job just before it writes its record, so a listing
+#: or the sweep reading in between dropped the row of a job being made (2 of 200 uploads, with
+#: one client polling ``GET /v1/jobs``): unlisted, uncounted, never swept
+UNRECORDED_ROW_AGE = 60.0
 
 
 class Storage:
@@ -259,12 +264,13 @@ class LocalStorage(Storage):
             return None
 
     def read_many(self, job_ids: list[str]) -> list[JobRecord]:
-        """The records of ``job_ids`` in that order; ids whose record is gone leave the index."""
+        """The records of ``job_ids`` in that order; ids whose record is gone leave the index
+        (those of jobs made ``UNRECORDED_ROW_AGE`` ago or more: a younger one is being made)."""
         records = []
         for job_id in job_ids:
             record = self.read(job_id)
             if record is None:
-                self.index.remove(job_id)
+                self.index.remove(job_id, created_before=time.time() - UNRECORDED_ROW_AGE)
             else:
                 records.append(record)
         return records
