@@ -52,7 +52,8 @@ def worker_name() -> str:
 
 class _Progress:
     """The progress callback: records stage and overall fraction (``worker.progress``), checks
-    the cancel flag and, as it records, that the job still runs on this worker. ``tiled``: this task assembles a tiled job (``start``: the progress its
+    the cancel flag and, as it records, that the job still runs on this worker
+    (``JobTakenOver``). ``tiled``: this task assembles a tiled job (``start``: the progress its
     tiles made, so that it never goes back)."""
 
     def __init__(
