@@ -548,7 +548,9 @@ def detect_bands(
     it) from one pass, and their labels at any threshold: the heads share the descriptors and
     the network, so scoring both outputs (``mslnet eval``) costs one detection, not two. The
     cloud is described whole (evaluation clouds are small; labels at any threshold need the
-    whole graph) at full resolution unless ``config.target_points`` asks for a preview."""
+    whole graph) at full resolution unless ``config.target_points`` asks for a preview, which
+    simplifies the whole cloud (``detect`` makes a preview of a cloud more than THIN_RATIO
+    times its size of a copy by cubes instead, ``mslcore.thinning``: its labels may differ)."""
     points, normals, config, model = prepare(points, normals, config, model)
     with distinct_points(points, normals, config) as (distinct, distinct_normals, copies):
         if copies is not None:  # as in ``detect``: each copy read at its first copy's row
