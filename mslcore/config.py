@@ -82,6 +82,12 @@ THIN_BAND = 0.5  # the "thin" output's band: within 0.5 h of a sharp curve (BENC
 #: a preview of a cloud more than this many times its size is made of a copy by cubes, in a
 #: working set bounded by the tile size (``mslcore.thinning``; ``mslcore.memory`` counts it)
 PREVIEW_THIN_RATIO = 32
+#: the smallest preview (``DetectConfig.target_points``) that can be described: the shipped
+#: model's largest neighbourhood is 96 points and a preview needs more than that, while its
+#: simplification reaches its target only within about 10 % (``mslcore.simplify``; 110 kept
+#: 103 of a 10k-point part): a third over 96 leaves that margin. A smaller preview was allowed
+#: down to 16 and always refused later as too_few_points
+PREVIEW_MIN_POINTS = 128
 # Fields that change what the network sees: they always come from the model's checkpoint.
 FEATURE_FIELDS = (
     "scales",
@@ -185,7 +191,7 @@ class DetectConfig:
         "(isotropic, blue noise) and give every point its nearest kept point's label; the edge "
         "band widens with the coarser spacing",
         none="full resolution, every point answered where it lies",
-        ge=16,
+        ge=PREVIEW_MIN_POINTS,
         le=100_000_000,
         cli=("--preview", "--target-points"),
         metavar="N",

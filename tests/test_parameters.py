@@ -13,7 +13,7 @@ from pydantic import ValidationError
 
 from mslcore.cli import build_parser
 from mslcore.cli.detect import detect_config
-from mslcore.config import OPTIONS, DetectConfig, Option
+from mslcore.config import OPTIONS, PREVIEW_MIN_POINTS, DetectConfig, Option
 from service.jobs import _parameters
 from service.schemas import JobParametersIn
 from tests.service_fixtures import cube_points, ply_bytes, wait_for_job
@@ -188,6 +188,37 @@ def test_outlier_ratio_off_keeps_every_point():
 
 
 # -- end to end --------------------------------------------------------------------------------
+def test_the_smallest_preview_allowed_can_be_described(tmp_path, client):
+    """A preview's declared minimum is one the shipped model can describe (more points than its
+    largest neighbourhood, after the simplification's margin); a smaller one is refused at the
+    door naming it: 16 to 96 used to pass and always fail later, too_few_points."""
+    import subprocess
+    import sys
+
+    from mslcore.model import load_model
+
+    assert PREVIEW_MIN_POINTS > 1.1 * max(load_model().config.scales)
+    source = tmp_path / "part.ply"
+    source.write_bytes(ply_bytes(cube_points(3_000, seed=31)))
+
+    def preview(n):
+        command = [sys.executable, "-m", "mslcore.cli", "detect", source, "-o", tmp_path / "o.ply"]
+        return subprocess.run(
+            [*map(str, command), "--preview", str(n), "-q"],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+
+    assert preview(PREVIEW_MIN_POINTS).returncode == 0
+    small = preview(96)
+    assert small.returncode == 2 and f">= {PREVIEW_MIN_POINTS}" in small.stderr.splitlines()[-1]
+    answer = client.post(
+        "/v1/jobs", files={"file": ("p.ply", source.read_bytes())}, data={"target_points": "96"}
+    )
+    assert answer.status_code == 422 and str(PREVIEW_MIN_POINTS) in answer.text, answer.text
+
+
 def test_parameters_sent_over_http_shape_the_result(client):
     sent = {"threshold": "0.42", "band": "thin", "min_feature_points": "5", "target_points": "400"}
     body = ply_bytes(cube_points(900, seed=30))
