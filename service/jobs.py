@@ -89,6 +89,19 @@ def _parameters(values: dict[str, str], other_keys: tuple[str, ...] = ()) -> Job
         raise ApiError(ApiCode.INVALID_PARAMETER, "; ".join(parts)) from None
 
 
+def download_stem(*names: str | None) -> str:
+    """The stem a job's downloads are named by (``<stem>.sharp.ply``): that of the first of
+    ``names`` (its name, its upload's filename) with something left once what no file name
+    should hold (control characters, quotes, backslashes) and its leading and trailing dots
+    and blanks are dropped, else "cloud". A job named ``..`` was downloaded as
+    ``...sharp.ply``, one named ``\\x00`` as ``.sharp.ply``: a hidden file."""
+    for name in names:
+        stem = "".join(c for c in Path(name or "").stem if c.isprintable() and c not in '"\\')
+        if stem := stem.strip(". "):
+            return stem
+    return "cloud"
+
+
 class JobFile(NamedTuple):
     """A job's file to send: its storage key, media type, download name and job."""
 
@@ -388,7 +401,7 @@ class JobService:
                 ApiCode.FORMAT_UNAVAILABLE,
                 f"no {fmt} result for job {job_id}; available: {', '.join(record.results)}{hint}",
             )
-        stem = Path(record.name or record.input_filename or job_id).stem or job_id
+        stem = download_stem(record.name, record.input_filename)
         key = self.storage.result_key(job_id, fmt)
         if not self.storage.has(key):
             raise _gone(job_id)

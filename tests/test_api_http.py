@@ -231,6 +231,32 @@ def test_a_download_is_named_for_clients_that_read_filename_alone(client):
     assert utf8 and unquote(utf8.group(1)) == "Wälzlager Ø12.sharp.ply", disposition
 
 
+@pytest.mark.parametrize(
+    "name, filename, expected",
+    [
+        ("..", "c.ply", "c.sharp.ply"),
+        ("\x00", "c.ply", "c.sharp.ply"),
+        (" . ", "..ply", "cloud.sharp.ply"),
+    ],
+)
+def test_a_job_named_only_dots_or_control_characters_downloads_under_a_sensible_name(
+    client, name, filename, expected
+):
+    """A job named ``..`` was downloaded as ``...sharp.ply`` and one named ``\\x00`` as
+    ``.sharp.ply`` (a hidden file): a name with nothing left but dots and blanks gives way to
+    the upload's filename, and that to ``cloud``."""
+    response = client.post(
+        "/v1/jobs",
+        files={"file": (filename, ply_bytes(cube_points(1500, seed=4)))},
+        data={"name": name},
+    )
+    assert response.status_code == 202, response.text
+    job = wait_for_job(client, response.json()["id"])
+    assert job["state"] == "succeeded", job
+    disposition = client.head(job["links"]["result"]).headers["content-disposition"]
+    assert f'filename="{expected}"' in disposition, disposition
+
+
 @pytest.mark.parametrize("case", sorted(BAD_FRAMING))
 def test_a_request_of_broken_framing_is_answered_a_problem_document(stack, case):
     """A Content-Length that is no number (or given twice), a broken chunked body, a header
