@@ -48,6 +48,17 @@ def test_detect_writes_a_labeled_ply_that_matches_ground_truth(shape, tmp_path):
     assert f1_score(cloud.labels, vertex["sharp"] == 1) > 0.7
 
 
+@pytest.mark.parametrize("flag", ["-o", "--out-dir"])
+def test_an_empty_output_path_is_refused_as_empty(shape, tmp_path, flag):
+    """``-o ""`` was tried as a file named ``.`` (``Path("")``): "cannot write .: Device or
+    resource busy"; ``--out-dir ""`` wrote into the working folder."""
+    run = mslnet("detect", shape[1], flag, "", cwd=tmp_path)
+    assert run.returncode == 2
+    last = run.stderr.splitlines()[-1]
+    assert flag in last and last.endswith(": the path is empty"), run.stderr
+    assert not list(tmp_path.iterdir())
+
+
 def test_out_dir_takes_many_inputs_and_a_format(shape, tmp_path):
     cloud, source = shape
     second = tmp_path / "copy.npy"

@@ -120,16 +120,27 @@ def add_detect(sub) -> None:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
 
 
+def path_argument(text: str) -> Path:
+    """A path argument; an empty one is refused as such: ``Path("")`` is ``.``, so ``-o ""``
+    was tried as a file named ``.`` ("cannot write .: Device or resource busy")."""
+    if not text:
+        raise argparse.ArgumentTypeError("the path is empty")
+    return Path(text)
+
+
 def add_outputs(parser) -> None:
     """The inputs and where their outputs go (``-o`` or ``--out-dir``, ``--format``), as
     ``mslnet detect`` and ``mslnet submit`` take them (``output_path``, ``output_refusal``)."""
-    parser.add_argument("inputs", nargs="+", type=Path, metavar="IN")
+    parser.add_argument("inputs", nargs="+", type=path_argument, metavar="IN")
     where = parser.add_mutually_exclusive_group(required=True)
     where.add_argument(
-        "-o", "--output", type=Path, help="output file (one input); its extension picks the format"
+        "-o",
+        "--output",
+        type=path_argument,
+        help="output file (one input); its extension picks the format",
     )
     where.add_argument(
-        "--out-dir", type=Path, help="folder for one output per input, named IN.<format>"
+        "--out-dir", type=path_argument, help="folder for one output per input, named IN.<format>"
     )
     parser.add_argument(
         "--format", choices=OUTPUT_FORMATS, help="output format (default: from -o, else ply)"
