@@ -89,6 +89,15 @@ def _parameters(values: dict[str, str], other_keys: tuple[str, ...] = ()) -> Job
         raise ApiError(ApiCode.INVALID_PARAMETER, "; ".join(parts)) from None
 
 
+def _is_las(path: Path) -> bool:
+    """Whether an upload is a LAS/LAZ, by its name or first bytes; True when neither tells:
+    its inspection then refuses it with the reason."""
+    try:
+        return io.detect_format(path) in io.LAS_FORMATS
+    except InputError:
+        return True
+
+
 def download_stem(*names: str | None) -> str:
     """The stem a job's downloads are named by (``<stem>.sharp.ply``): that of the first of
     ``names`` (its name, its upload's filename) with something left once what no file name
@@ -262,13 +271,16 @@ class JobService:
         max_points: int | None = None,
         output_format: str | None = None,
         other_keys: tuple[str, ...] = (),
+        las_optional: bool = False,
     ) -> tuple[JobRecord, bool]:
         """Receive, validate, record and queue a job for ``caller``; returns (record, created).
 
         Idempotency keys are the caller's own (another tenant's same key is another job). A key
         sent again with the same upload and parameters returns its job; with another, 422.
         ``output_format``: the job's, where the request names none (``POST /v1/detect``'s
-        ``format``), checked against the upload as that parameter is. ``other_keys``: the
+        ``format``), checked against the upload as that parameter is; with ``las_optional``
+        (a las/laz that ``Accept`` prefers to another format it takes) left out for an upload
+        that is not LAS/LAZ, so the job writes what that upload can give. ``other_keys``: the
         route's own query parameters, not the job's.
         """
         key = f"{caller.owner or ''}\n{idempotency_key}" if idempotency_key else None
@@ -278,10 +290,12 @@ class JobService:
         if existing is None:
             await run_in_threadpool(self._check_room)
         return await self._submit(
-            request, key, existing, caller, max_points, output_format, other_keys
+            request, key, existing, caller, max_points, output_format, other_keys, las_optional
         )
 
-    async def _submit(self, request, key, existing, caller, max_points, output_format, other_keys):
+    async def _submit(
+        self, request, key, existing, caller, max_points, output_format, other_keys, las_optional
+    ):
         part = self.storage.new_upload_path()
         upload = await receive_upload(request, part, self.settings.max_upload_bytes)
         path = part.with_name(part.stem + upload.suffix)
@@ -295,6 +309,8 @@ class JobService:
                     "once",
                 )
             values = {**query, **upload.fields}
+            if las_optional and not _is_las(path):
+                output_format = None
             if output_format and not values.get("output_format"):
                 values["output_format"] = output_format
             params = _parameters(values, other_keys)

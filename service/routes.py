@@ -19,7 +19,7 @@ from starlette.concurrency import run_in_threadpool
 
 import mslcore
 from mslcore import io
-from mslcore.config import CURVE_MEDIA_TYPES, OUTPUT_MEDIA_TYPES
+from mslcore.config import CURVE_MEDIA_TYPES, OUTPUT_FORMATS, OUTPUT_MEDIA_TYPES
 from service.deps import (
     AdminKey,
     ApiKey,
@@ -151,6 +151,8 @@ RESULT_TYPES = {media: {} for media in OUTPUT_MEDIA_TYPES.values()}
 #: the headers of an answer whose format ``Accept`` may choose (a result): a cache must not give
 #: one client's PLY to another's ``Accept: application/json`` (RFC 9110, 12.5.5)
 NEGOTIATED = {"Vary": "Accept"}
+#: the results every job writes, whatever its upload (las/laz need a LAS/LAZ upload)
+UPLOAD_RESULTS = tuple(f for f in OUTPUT_FORMATS if f not in io.LAS_FORMATS)
 
 
 def entity_tag(body: bytes) -> str:
@@ -261,8 +263,10 @@ async def detect_now(
     """Like ``POST /v1/jobs`` for clouds up to ``MSLNET_DETECT_MAX_POINTS``; waits up to
     ``MSLNET_DETECT_WAIT`` s for the result, else answers 202 with the job (poll it)."""
     # a format the job writes only when asked (las, laz) is asked of the job, and refused
-    # from the upload's header (422 unsupported_output) where it cannot be written
+    # from the upload's header (422 unsupported_output) where it cannot be written, unless
+    # Accept takes another format too (at a lower q): then a non-LAS upload gets that one
     wanted = jobs.answer_format(format, accept)
+    also = format is None and jobs.answer_format(None, accept, UPLOAD_RESULTS) in UPLOAD_RESULTS
     record, _ = await jobs.submit(
         request,
         None,
@@ -270,6 +274,7 @@ async def detect_now(
         max_points=settings.detect_max_points,
         output_format=wanted if wanted in io.LAS_FORMATS else None,
         other_keys=("format",),
+        las_optional=also,
     )
     record = await jobs.wait(record.id, settings.detect_wait, api_key)
     if not record.finished:

@@ -137,6 +137,31 @@ def test_accept_naming_only_formats_the_job_did_not_write_is_a_404_naming_them(c
     assert "no las result" in response.json()["detail"]
 
 
+@pytest.mark.parametrize(
+    ("accept", "status", "answer"),
+    [
+        ("application/vnd.laszip, application/json;q=0.5", 200, "application/json"),
+        ("application/vnd.las;q=0.9, application/x-npz;q=0.1", 200, "application/x-npz"),
+        ("application/vnd.las, application/x-ply;q=0", 422, "unsupported_output"),
+    ],
+)
+def test_detect_answers_a_non_las_upload_in_the_best_format_accept_takes(
+    client, accept, status, answer
+):
+    """``POST /v1/detect`` asked the job for the LAZ that ``Accept`` prefers and refused a PLY
+    upload 422 ``unsupported_output``, though the client takes JSON at a lower q; where Accept
+    takes only LAS/LAZ the refusal stands."""
+    body = ply_bytes(cube_points(1500, seed=5))
+    response = client.post(
+        "/v1/detect", files={"file": ("c.ply", body)}, headers={"Accept": accept}, timeout=120
+    )
+    assert response.status_code == status, response.text
+    if status == 200:
+        assert response.headers["content-type"].startswith(answer)
+    else:
+        assert response.json()["code"] == answer
+
+
 def test_a_result_is_served_as_the_media_type_accept_names_it_by(client, finished):
     """PLY and NPZ results were served as ``application/octet-stream``, though ``Accept``
     names them ``application/x-ply`` and ``application/x-npz``: a client that asked for a PLY
