@@ -184,6 +184,24 @@ def test_a_las_of_a_version_laspy_does_not_write_is_labeled_in_one_it_does(
     np.testing.assert_array_equal(written["sharpness"], detection.sharpness)
 
 
+@pytest.mark.parametrize("minor", [0, 2, 3])
+def test_a_las_1_4_whose_version_bytes_say_older_is_unreadable_naming_its_count(tmp_path, minor):
+    """A LAS 1.4 file whose version bytes say 1.0 (1.2, 1.3) keeps its point count where those
+    versions have none, so its header read 0 points and it was refused too_few_points, as if
+    empty; it is unreadable, its count set against the records its bytes hold."""
+    path = las_file(tmp_path / "new.las", cube_points(500)[0], 6)
+    data = bytearray(path.read_bytes())
+    data[24:26] = bytes((1, minor))
+    path.write_bytes(bytes(data))
+    for call in (io.read_cloud, io.inspect_cloud):
+        with pytest.raises(InputError) as caught:
+            call(path)
+        assert caught.value.code == "unreadable", caught.value
+        message = str(caught.value)
+        assert f"LAS 1.{minor} header declares 0 points" in message and "500 records" in message
+        assert "a LAS 1.4 header's" in message and "\n" not in message
+
+
 @pytest.mark.parametrize("extra", [3, 14])
 @pytest.mark.parametrize("target", ["las", "laz"])
 def test_a_las_with_bytes_no_vlr_describes_is_labeled_readably(tmp_path, extra, target):

@@ -158,6 +158,11 @@ def las_header(path: Path) -> LasHeader:
                 f"{record_length} bytes, {body} bytes hold them",
                 ErrorCode.TRUNCATED,
             )
+        elif point_count == 0 and body >= record_length:
+            raise InputError(
+                _uncounted_records(name, version, header_size, body, record_length),
+                ErrorCode.UNREADABLE,
+            )
         if n_evlrs:
             if n_evlrs > min(MAX_VLRS, (size - start_evlr) // EVLR_HEADER_BYTES):
                 raise InputError(
@@ -179,6 +184,21 @@ def las_header(path: Path) -> LasHeader:
         start_evlr,
         tuple(extra),
         *_las_box(head),
+    )
+
+
+def _uncounted_records(name, version, header_size, body: int, record_length: int) -> str:
+    """Why a LAS header of 0 points over bytes of point records is refused: its count is not
+    the file's (a LAS 1.4 file whose version bytes say 1.0 keeps its count where 1.0 has
+    none, and read as 0 points, too_few_points). Names the later version whose header size
+    it has, where it has one."""
+    own = LAS_HEADER_SIZES[version[1]]
+    later = [m for m, size in LAS_HEADER_SIZES.items() if size == header_size != own]
+    hint = f"; its header is {header_size} bytes, a LAS 1.{later[0]} header's" if later else ""
+    return (
+        f"{name!r}: its LAS {version[0]}.{version[1]} header declares 0 points, but the {body} "
+        f"bytes after its offset hold {body // record_length} records of {record_length} "
+        f"bytes{hint}"
     )
 
 
