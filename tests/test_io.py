@@ -576,6 +576,34 @@ def test_a_table_written_with_decimal_commas_is_read_as_its_numbers(tmp_path, se
         np.testing.assert_array_equal(io.read_cloud(tmp_path / plain).points, points)
 
 
+@pytest.mark.parametrize(
+    ("separator", "decimal"), [(",", "."), (";", "."), (";", ","), (",", ","), ("\t", ".")]
+)
+def test_a_table_of_quoted_fields_is_read_as_its_numbers(tmp_path, separator, decimal):
+    """A spreadsheet's export quotes every field (``"1.5","2.5","3.5"``; a decimal comma
+    inside quotes, where no separator can stand): it was refused unreadable, "no row of at
+    least 3 numbers". A stray quote is refused, never read as other numbers."""
+    points = np.round(box_points(), 4)
+    intensity = np.arange(N) % 7
+    header = separator.join(f'"{name}"' for name in ("X", "Y", "Z", "Intensity")) + "\n"
+    rows = "".join(
+        separator.join(
+            f'"{field}"' for field in [*(f"{v:.4f}".replace(".", decimal) for v in row), level]
+        )
+        + "\n"
+        for row, level in zip(points, intensity)
+    )
+    path = tmp_path / "quoted.csv"
+    path.write_text(header + rows)
+    cloud = io.read_cloud(path)
+    np.testing.assert_array_equal(cloud.points, points)
+    np.testing.assert_array_equal(cloud.properties["Intensity"], intensity)
+    assert io.inspect_cloud(path).n_points == N
+    if separator == "," and decimal == ".":
+        path.write_text(header + rows.replace('"', "", 1))  # a quote missing: the parity flips
+        assert code_of(lambda: io.read_cloud(path)) in {"unreadable", "bad_shape"}
+
+
 def test_blank_and_comment_lines_before_the_rows_do_not_count_as_header_lines(tmp_path):
     """A text cloud may follow at most a few header lines; blank lines and ``#`` or ``//``
     comments counted among them, so a scanner's export opening with a block of 20 comment

@@ -2,7 +2,8 @@
 header lines.
 
 Numbers may be separated by blanks, commas or semicolons (or written with decimal commas, then
-separated by semicolons, tabs or blanks: ``_decimal_commas``), and ``#`` or ``//`` comments may
+separated by semicolons, tabs or blanks: ``_decimal_commas``), each in double quotes or not
+(``_unquoted``), and ``#`` or ``//`` comments may
 follow the header; a header line names the columns (``_header_names``), and a Leica PTS of several scans
 has each scan's point count on a line of its own (``_without_scan_counts``). The body is parsed
 in one ``np.fromstring`` call and its rows counted with numpy (``_row_lengths``), not line by
@@ -92,10 +93,28 @@ def plain_text(data: bytes) -> bytes:
     return data
 
 
+def _unquoted(data: bytes) -> bytes:
+    """A table as spreadsheets export it, each field in double quotes (``"1.5","2.5","3.5"``,
+    or ``"1,5";"2,5";"3,5"``), without its quotes: they are made blanks, and a comma inside
+    quotes, where no separator can stand, a decimal point. Such a table was refused, "no row
+    of at least 3 numbers". One pass of numpy over the bytes (a quote's parity tells inside
+    from outside), as the body's parse is; a stray quote leaves commas read as points after
+    it, which the parse then refuses (``1.5.2.5``), never a wrong number."""
+    text = np.frombuffer(data, dtype=np.uint8).copy()
+    quotes = text == ord('"')
+    inside = np.logical_xor.accumulate(quotes)
+    inside &= text == ord(",")
+    text[inside] = ord(".")
+    text[quotes] = ord(" ")
+    return text.tobytes()
+
+
 def _read_xyz(path: Path, data: bytes | None = None) -> PointCloud:
     """Parse a text table: the whole file, or ``data`` (the API inspects a sample that way)."""
     sample = data is not None
     data = plain_text(path.read_bytes() if data is None else data)
+    if b'"' in data:
+        data = _unquoted(data)
     lines = data[: 1 << 16].splitlines()
     header_lines, names, counted = 0, None, 0
     for line in lines:
