@@ -34,7 +34,7 @@ class ErrorCode(Code):
     BAD_SHAPE = "bad_shape", "points that are not an (n, 3) array of real numbers"
     DEGENERATE = (
         "degenerate",
-        "all points coincide, lie on one line or within 1e-6: no surface to find edges on",
+        "all points coincide, lie on one line (or are parts too far apart for their size) or within 1e-6: no surface to find edges on",
     )
     EMPTY = "empty", "a file with no points (or a mesh with no geometry)"
     MISSING_NORMALS = "missing_normals", "normals='input' asked for a cloud given without normals"

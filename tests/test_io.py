@@ -509,6 +509,22 @@ def test_validate_points_rejects(points, code):
     assert code_of(lambda: io.validate_points(points)) == code
 
 
+def test_copies_of_a_part_far_apart_are_refused_as_parts_not_as_a_line(tmp_path):
+    """Two copies of a part 1e7 apart spread under 1e-6 of their extent across the line
+    between them, so they were refused "all points lie on one line": true of neither copy.
+    The refusal stands (their detail is lost in that extent), saying what it is."""
+    points = box_points()
+    far = np.vstack([points, points + [1e7, 0.0, 0.0]])
+    write_ply_file(tmp_path / "far.ply", xyz_fields(far))
+    with pytest.raises(InputError) as caught:
+        io.read_cloud(tmp_path / "far.ply")
+    assert caught.value.code == "degenerate"
+    assert str(caught.value).startswith("the cloud is parts 1e+07 apart"), caught.value
+    line = np.outer(np.linspace(0, 1, N), [1.0, 2.0, 3.0]) + 5.0
+    with pytest.raises(InputError, match="^all points lie on one line"):
+        io.validate_points(line)
+
+
 def test_collinear_points_away_from_the_origin_are_degenerate():
     points = np.outer(np.linspace(0, 1, N), [1.0, 2.0, 3.0]) + 1e3
     assert code_of(lambda: io.validate_points(points)) == "degenerate"

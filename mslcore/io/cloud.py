@@ -160,10 +160,30 @@ def validate_points(points) -> np.ndarray:
         )
     variance = np.linalg.eigvalsh(_scatter_matrix(points, extent.max()))  # ascending
     if variance[1] <= 1e-12 * variance[2]:  # spread across the line below 1e-6 of its length
-        raise InputError(
-            "all points lie on one line; a cloud needs a surface", ErrorCode.DEGENERATE
-        )
+        raise InputError(_along_one_line(points, float(extent.max())), ErrorCode.DEGENERATE)
     return points
+
+
+def _along_one_line(points: np.ndarray, scale: float) -> str:
+    """Why a cloud whose spread across its main axis is under 1e-6 of its spread along it is
+    refused: a line, or parts of a cloud so far apart for their size (two copies of a part
+    1e7 apart) that their detail is lost in the extent between them, told apart by the widest
+    gap between the points along that axis (over half of it: parts). "All points lie on one
+    line" was said of both. On the refusal's path only: one sort of the points' positions."""
+    variance, axes = np.linalg.eigh(_scatter_matrix(points, scale))
+    across = float(np.sqrt(max(variance[1], 0.0))) * scale
+    along = np.sort(points @ axes[:, 2].astype(points.dtype))
+    gap, length = float(np.diff(along).max()), float(along[-1] - along[0])
+    if gap > 0.5 * length:
+        return (
+            f"the cloud is parts {gap:.3g} apart, spread {across:.3g} across the line between "
+            "them: too far apart for their size to be described together (their "
+            "detail under 1e-6 of the extent); detect on each part apart"
+        )
+    return (
+        f"all points lie on one line (they spread {across:.3g} across it, {length:.3g} along "
+        "it); a cloud needs a surface"
+    )
 
 
 def _scatter_matrix(points: np.ndarray, scale: float, chunk: int = 1 << 20) -> np.ndarray:
