@@ -58,6 +58,11 @@ class ErrorCode(Code):
     UNSUPPORTED_OUTPUT = "unsupported_output", "an output format that cannot be written here"
 
 
+class InputWarning(UserWarning):
+    """Something of an input that is read but not carried to the outputs; the message is one
+    line saying what (``mslnet detect`` prints it as ``mslnet: warning: ...``)."""
+
+
 class InputError(ValueError):
     """A point cloud or file that cannot be processed; the message is one line saying why.
 

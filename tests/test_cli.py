@@ -48,6 +48,37 @@ def test_detect_writes_a_labeled_ply_that_matches_ground_truth(shape, tmp_path):
     assert f1_score(cloud.labels, vertex["sharp"] == 1) > 0.7
 
 
+@pytest.mark.parametrize("fmt", ["ply", "json"])
+def test_a_ply_vertex_list_property_left_out_of_the_outputs_is_said_so(tmp_path, fmt):
+    """A PLY vertex element's list property (``property list uchar float tags``) was read and
+    left out of every output without a word, where each scalar property is written back: no
+    output holds a list a point. Now a warning line says so, and the output records it (PLY:
+    a header comment, JSON: ``left_out``); the scalar properties are kept as before."""
+    points = cube_points(3000, seed=32)[0]
+    vertex = np.empty(
+        len(points), [("x", "f4"), ("y", "f4"), ("z", "f4"), ("confidence", "f4"), ("tags", "O")]
+    )
+    for axis, name in enumerate("xyz"):
+        vertex[name] = points[:, axis]
+    vertex["confidence"] = 0.5
+    vertex["tags"] = [np.arange(i % 3, dtype=np.float32) for i in range(len(points))]
+    source = tmp_path / "tagged.ply"
+    PlyData([PlyElement.describe(vertex, "vertex")]).write(str(source))
+    target = tmp_path / f"out.{fmt}"
+    run = mslnet("detect", source, "-o", target, "-q")
+    assert run.returncode == 0, run.stderr
+    assert run.stderr.splitlines() == [
+        "mslnet: warning: 'tagged.ply': the vertex list properties 'tags' are not in the "
+        "outputs, which hold one value a point per property"
+    ], run.stderr
+    if fmt == "json":
+        assert json.loads(target.read_text())["left_out"] == ["tags"]
+    else:
+        written = PlyData.read(str(target))
+        assert "mslnet left out the vertex list property tags" in written.comments
+        assert (written["vertex"]["confidence"] == 0.5).all()
+
+
 @pytest.mark.parametrize("flag", ["-o", "--out-dir"])
 def test_an_empty_output_path_is_refused_as_empty(shape, tmp_path, flag):
     """``-o ""`` was tried as a file named ``.`` (``Path("")``): "cannot write .: Device or

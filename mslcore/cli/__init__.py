@@ -10,6 +10,7 @@ and ``mslnet detect`` never loads the training or evaluation harness.
 from __future__ import annotations
 
 import argparse
+import sys
 import warnings
 from contextlib import nullcontext
 
@@ -23,6 +24,7 @@ from mslcore.cli.common import (
 from mslcore.cli.detect import add_detect
 from mslcore.cli.eval import add_bench, add_eval
 from mslcore.cli.train import add_ensemble, add_threshold, add_train
+from mslcore.errors import InputWarning
 
 __all__ = ["build_parser", "exit_for_interruption", "main"]
 
@@ -57,12 +59,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """An ``InputWarning`` as one line, ``mslnet: warning: <what>``; any other as Python
+    shows it."""
+    if issubclass(category, InputWarning):
+        text = str(message).replace("\r", "\\r").replace("\n", "\\n")
+        try:
+            print(f"mslnet: warning: {text}", file=sys.stderr)
+        except OSError:
+            pass
+        return
+    _SHOW_WARNING(message, category, filename, lineno, file, line)
+
+
+_SHOW_WARNING = warnings.showwarning
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``mslnet``; returns the exit status (every failure is one line on stderr)."""
     args = build_parser().parse_args(argv)
     # numpy's floating-point warnings (an overflow on a hostile mesh, say) are not for the
     # user: what goes wrong is answered by the one-line error that follows, if any
     warnings.filterwarnings("ignore", category=RuntimeWarning)
+    warnings.showwarning = _show_warning
     own = getattr(args, "own_signals", False)
     try:
         with (

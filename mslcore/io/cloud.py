@@ -102,6 +102,10 @@ class PointCloud(NamedTuple):
         scanner's or a tool's: its name, a georeference offset), less an earlier mslnet run's
         comment, up to 16 KiB of them; a PLY output repeats them before its own. Empty
         otherwise.
+    left_out : the names of the file's per-point values that no output carries, said where
+        it is read (an ``InputWarning``) and written (JSON ``left_out``, a PLY header
+        comment): a PLY vertex element's list properties, a list a point where every output
+        holds one value a point. Empty otherwise.
     """
 
     points: np.ndarray
@@ -111,6 +115,7 @@ class PointCloud(NamedTuple):
     las: object | None = None
     frame: LocalFrame | None = None
     notes: tuple[str, ...] = ()
+    left_out: tuple[str, ...] = ()
 
     @property
     def n_points(self) -> int:

@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import io
 import re
+import warnings
 from pathlib import Path
 from typing import IO
 
 import numpy as np
 
 import mslcore
-from mslcore.errors import ErrorCode, InputError
+from mslcore.errors import ErrorCode, InputError, InputWarning
 from mslcore.io import headers
 from mslcore.io.cloud import _NORMAL_NAMES, PointCloud, _check_count
 from mslcore.io.mesh import _read_mesh
@@ -114,8 +115,22 @@ def _read_ply(path: Path, mesh_sampling: str, mesh_points: int, seed: int) -> Po
         for name in names
         if vertex.dtype[name].kind in "biuf"
     }
+    left_out = tuple(name for name in names if name not in table)
+    if left_out:
+        warnings.warn(InputWarning(left_out_text(path.name, left_out)), stacklevel=2)
     points, normals, properties = _split_normals(table)
-    return PointCloud(points, normals, properties, "ply", notes=notes)
+    return PointCloud(points, normals, properties, "ply", notes=notes, left_out=left_out)
+
+
+def left_out_text(name: str, left_out: tuple[str, ...]) -> str:
+    """What a PLY read leaves out, in one line: its vertex list properties (plyfile reads each
+    as an array a point), which no output holds, where every scalar property is written back.
+    They were left out without a word."""
+    listed = ", ".join(repr(property) for property in left_out)
+    return (
+        f"{name!r}: the vertex list properties {listed} are not in the outputs, which hold "
+        "one value a point per property"
+    )
 
 
 #: the most bytes of an input's header notes a PLY output repeats: the dashboard reads a
@@ -239,6 +254,7 @@ def _write_ply(
         f"comment mslnet {mslcore.__version__} {model} threshold={detection.threshold:g} band={detection.band} min_feature_points={detection.min_feature_points} network_points={detection.network_points} tiles={detection.tiles}".replace(
             "\n", " "
         ),
+        *(f"comment mslnet left out the vertex list property {name}" for name in cloud.left_out),
         f"element vertex {cloud.n_points}",
     ]
     lines += [

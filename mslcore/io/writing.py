@@ -93,7 +93,10 @@ def write_detection(
     if fmt == "ply":
         write_atomically(path, lambda stream: _write_ply(stream, cloud, detection, ascii, viewer))
     elif fmt == "json":
-        write_atomically(path, lambda stream: _write_json(stream, detection, include_sharpness))
+        write_atomically(
+            path,
+            lambda stream: _write_json(stream, detection, include_sharpness, cloud.left_out),
+        )
     elif fmt == "npz":
         write_atomically(path, lambda stream: _write_npz(stream, cloud, detection))
     else:
@@ -135,10 +138,16 @@ def _json_items(name: str, values: np.ndarray) -> list:
     return values.tolist()
 
 
-def _write_json(stream: IO[bytes], detection: Detection, include_sharpness: bool) -> None:
+def _write_json(
+    stream: IO[bytes], detection: Detection, include_sharpness: bool, left_out=()
+) -> None:
     """``detection_summary`` as ``json.dumps`` writes it, its per-point lists ``_JSON_CHUNK``
-    values at a time: a cloud of any size costs one chunk's Python objects, not every point's."""
+    values at a time: a cloud of any size costs one chunk's Python objects, not every point's.
+    ``left_out``: the input's values no output carries (``PointCloud.left_out``), listed as
+    ``left_out`` where there are any."""
     summary = _summary(detection, include_sharpness)
+    if left_out:
+        summary["left_out"] = list(left_out)
     text = json.dumps(summary, allow_nan=False, separators=_SEPARATORS)
     for name, values in _per_point_lists(detection).items():
         if name not in summary:
