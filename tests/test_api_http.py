@@ -282,6 +282,24 @@ def test_a_job_named_only_dots_or_control_characters_downloads_under_a_sensible_
     assert f'filename="{expected}"' in disposition, disposition
 
 
+def test_a_jobs_json_result_names_the_ply_list_properties_it_left_out(client, tmp_path):
+    """A PLY upload's vertex list property is in no output: its job's JSON says so
+    (``left_out``) where it said nothing."""
+    import numpy as np
+    from plyfile import PlyData, PlyElement
+
+    points = cube_points(1500, seed=6)
+    vertex = np.empty(len(points), [("x", "f4"), ("y", "f4"), ("z", "f4"), ("tags", "O")])
+    for axis, name in enumerate("xyz"):
+        vertex[name] = points[:, axis]
+    vertex["tags"] = [np.zeros(i % 2, dtype=np.int32) for i in range(len(points))]
+    PlyData([PlyElement.describe(vertex, "vertex")]).write(str(tmp_path / "t.ply"))
+    response = client.post("/v1/jobs", files={"file": ("t.ply", (tmp_path / "t.ply").read_bytes())})
+    job = wait_for_job(client, response.json()["id"])
+    assert job["state"] == "succeeded", job
+    assert client.get(job["links"]["result_json"]).json()["left_out"] == ["tags"]
+
+
 @pytest.mark.parametrize("case", sorted(BAD_FRAMING))
 def test_a_request_of_broken_framing_is_answered_a_problem_document(stack, case):
     """A Content-Length that is no number (or given twice), a broken chunked body, a header
