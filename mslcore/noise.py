@@ -127,9 +127,13 @@ def _cells_of(points, picks, lower, side) -> list[np.ndarray]:
     found = [[] for _ in cells]
     for start in range(0, len(points), BLOCK_ROWS):
         block = points[start : start + BLOCK_ROWS]
-        at = np.floor((block - lower) / side).astype(np.int64)
+        # the first axis' cell alone, then the other two of the few rows in a cell's slab: an
+        # (n, 3) comparison reduced along its rows costs numpy a loop of three per row
+        slab = np.floor((block[:, 0] - lower[0]) / side).astype(np.int64)
         for members, cell in zip(found, cells):
-            rows = np.flatnonzero((at == cell).all(axis=1))
+            rows = np.flatnonzero(slab == cell[0])
+            at = np.floor((block[rows, 1:] - lower[1:]) / side).astype(np.int64)
+            rows = rows[(at[:, 0] == cell[1]) & (at[:, 1] == cell[2])]
             if len(rows):
                 members.append(block[rows])
     return [np.concatenate(members) for members in found if members]

@@ -60,9 +60,8 @@ def preview_copy(
     side = rough_spacing(points, seed=seed) * np.sqrt(n / wanted)
     for _ in range(_TRIES):
         rows = thin_by_cubes(points, side=side, seed=seed, leave_out=leave_out)
-        if COPY_RATIO // 2 * target_points <= len(rows) <= THIN_RATIO * target_points or not len(
-            rows
-        ):
+        fits = COPY_RATIO // 2 * target_points <= len(rows) <= THIN_RATIO * target_points
+        if fits or len(rows) == 0:
             break
         side *= np.sqrt(len(rows) / wanted)  # a surface's cubes: as many as 1 / side^2
     return rows
