@@ -102,25 +102,29 @@ def test_a_cloud_too_noisy_to_tile_as_it_lies_is_seen_coarser_as_mslnet_detect_s
     assert summary["noise_factor"] == job["noise_factor"]
 
 
+@pytest.mark.parametrize("target", [5_000, 600])  # the cloud simplified, a copy of it by cubes
 def test_a_preview_of_a_cloud_above_the_tile_size_is_a_preview_as_mslnet_detect_gives(
-    tiled, model_path
+    tiled, model_path, target
 ):
     from mslcore import DetectConfig, detect
 
     _, _, client = tiled
-    points = generated_part(30_000, seed=4)
+    points = with_strays(generated_part(30_000, seed=4), 60, seed=3)[0]
     response = client.post(
-        "/v1/jobs", files={"file": ("part.ply", ply_bytes(points))}, data={"target_points": "5000"}
+        "/v1/jobs",
+        files={"file": ("part.ply", ply_bytes(points))},
+        data={"target_points": str(target)},
     )
     assert response.status_code == 202, response.text
     job = wait_for_job(client, response.json()["id"], timeout=240)
     assert job["state"] == "succeeded", job
     assert job["tiles"] is None  # was tiled at full resolution, the preview ignored
     summary = client.get(job["links"]["result_json"]).json()
-    config = DetectConfig(tile_points=TILE, target_points=5_000, model_path=model_path)
+    config = DetectConfig(tile_points=TILE, target_points=target, model_path=model_path)
     alone = detect(points.astype(np.float64), config=config)
-    assert summary["network_points"] == alone.network_points < 6_000
+    assert summary["network_points"] == alone.network_points < 1.2 * target
     assert summary["sharp_indices"] == np.flatnonzero(alone.labels).tolist()
+    assert summary["n_outliers"] == int(alone.outliers.sum()) >= 50
 
 
 def test_a_worker_killed_mid_tile_loses_nothing_and_a_cancel_stops_the_tiles(tiled):
