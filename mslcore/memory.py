@@ -58,9 +58,10 @@ FLOAT64_PER_POINT = 12
 #: points, 4,592 MiB at 20M; 2,322 MiB at 10M for a preview of 1.5M points)
 PREVIEW_PER_POINT = 200
 #: bytes a point of a cloud seen as a preview of a copy by cubes (``mslcore.thinning``), beyond
-#: its tiles' outlier tests and the copy's preview: its answers (sharpness 4, label 1, normal 12,
-#: outlier flag 1; measured: 19 between a noisy scan of 10M and one of 20M points)
-COPY_PER_POINT = 18
+#: its tiles' outlier tests and the copy's preview: the cloud, its plan, its answers and
+#: transients that grow with it (the most under every measured peak: 19 a point between noisy
+#: scans of 10M and 20M points, 63 between 20M and 100M)
+COPY_PER_POINT = 36
 
 _CGROUP = Path("/sys/fs/cgroup")
 #: (limit, usage, statistics) files of cgroup v2, then v1
