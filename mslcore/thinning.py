@@ -56,35 +56,25 @@ def preview_copy(
     never kept (the cloud's outliers: kept by cubes, strays would weigh as much as the
     surface)."""
     n = len(points)
-    wanted, most = COPY_RATIO * target_points, THIN_RATIO * target_points
+    wanted = COPY_RATIO * target_points
     side = rough_spacing(points, seed=seed) * np.sqrt(n / wanted)
     for _ in range(_TRIES):
-        rows = thin_by_cubes(points, side=side, seed=seed, leave_out=leave_out, most=most)
-        if rows is None:  # far too many cubes (a thick noisy sheet): stopped, four times fewer
-            side *= 2.0
-            continue
-        if COPY_RATIO // 2 * target_points <= len(rows) <= most or len(rows) == 0:
+        rows = thin_by_cubes(points, side=side, seed=seed, leave_out=leave_out)
+        fits = COPY_RATIO // 2 * target_points <= len(rows) <= THIN_RATIO * target_points
+        if fits or len(rows) == 0:
             break
         side *= np.sqrt(len(rows) / wanted)  # a surface's cubes: as many as 1 / side^2
-    if rows is None:  # still too many after every try: as many as there are
-        rows = thin_by_cubes(points, side=side, seed=seed, leave_out=leave_out)
     return rows
 
 
 def thin_by_cubes(
-    points: np.ndarray,
-    *,
-    side: float,
-    seed: int = 0,
-    leave_out: np.ndarray | None = None,
-    most: int | None = None,
-) -> np.ndarray | None:
+    points: np.ndarray, *, side: float, seed: int = 0, leave_out: np.ndarray | None = None
+) -> np.ndarray:
     """One point of ``points`` (n, 3) per occupied cube of edge ``side`` (cubes counted from
     the cloud's lower corner): the point of the cube whose coordinates hash lowest (with
     ``seed``), so the same points in any order give the same points kept. ``leave_out``: (n,)
-    bool, rows never kept. Returns the rows kept, (m,) int64 sorted; None once more than
-    ``most`` cubes are met (the table, about 80 bytes a cube, never grows past it). Reads
-    BLOCK_ROWS rows at a time into a table of the cubes met."""
+    bool, rows never kept. Returns the rows kept, (m,) int64 sorted. Reads BLOCK_ROWS rows at a
+    time into a table of the cubes met."""
     if not side > 0:
         raise ValueError(f"side must be > 0, got {side!r}")
     lower, _ = bounds(points)
@@ -96,8 +86,6 @@ def thin_by_cubes(
         block = np.asarray(points[rows])
         cells = np.minimum(np.floor((block - lower) / side), _MAX_CELL).astype(np.int64)
         table.add(cells, _coordinate_hash(block, seed), rows)
-        if most is not None and table.used > most:
-            return None
     return table.rows()
 
 

@@ -47,8 +47,6 @@ def test_rows_left_out_are_never_kept_and_bad_sides_are_refused():
     assert np.array_equal(
         kept, np.flatnonzero(~leave_out)[cube_reference(points[~leave_out], 0.1, 0)]
     )
-    assert thin_by_cubes(points, side=0.1, most=999) is None  # 1,000 cubes: stopped
-    assert len(thin_by_cubes(points, side=0.1, most=1_000)) == 1_000
     for side in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="side must be > 0"):
             thin_by_cubes(points, side=side)
