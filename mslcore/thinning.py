@@ -10,7 +10,7 @@ preview is made of that copy, and every point of the cloud takes the answer of i
 point (``spread_nearest``, a block at a time). The copy's points are drawn by a hash of their
 coordinates, so a cloud gives the same copy in any order. Sixteen candidates per kept point
 leave the simplification's choice about as even as from the whole cloud (BENCHMARKS.md "A
-preview made of a copy by cubes": four cost noisy parts up to 0.05 F1).
+preview made of a copy by cubes": four cost noisy parts up to 0.05 of their tolerant F1).
 """
 
 from __future__ import annotations
