@@ -3,9 +3,9 @@ header lines.
 
 Numbers may be separated by blanks, commas or semicolons (or written with decimal commas, then
 separated by semicolons, tabs or blanks: ``_decimal_commas``), each in double quotes or not
-(``_unquoted``), and ``#`` or ``//`` comments may
-follow the header; a header line names the columns (``_header_names``), and a Leica PTS of several scans
-has each scan's point count on a line of its own (``_without_scan_counts``). The body is parsed
+(``_unquoted``), and ``#`` or ``//`` comments may follow the header; a header line names the
+columns (``_header_names``), and a Leica PTS of several scans has each scan's point count on a
+line of its own (``_without_scan_counts``). The body is parsed
 in one ``np.fromstring`` call and its rows counted with numpy (``_row_lengths``), not line by
 line in Python.
 """
