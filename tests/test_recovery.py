@@ -71,16 +71,21 @@ def _worker(settings, log):
                 os.kill(pid, signal.SIGKILL)
 
 
+def _wait_running(storage, job_id: str) -> None:
+    """Until job ``job_id`` runs past reading its cloud (on a worker to kill or freeze)."""
+    wait_until(
+        lambda: (r := storage.read(job_id)) and r.state == "running" and r.stage != "read",
+        60,
+        what="the job to run",
+    )
+
+
 def test_worker_main_process_killed_mid_job_finishes_on_a_new_worker(recovery):
     settings, _, _, client, root = recovery
     storage = LocalStorage(settings.data_dir)
     with _worker(settings, root / "w1.log") as first:
         job_id = submit(client, cube_points(60_000, seed=31))
-        wait_until(
-            lambda: (r := storage.read(job_id)) and r.state == "running" and r.stage != "read",
-            60,
-            what="the job to run",
-        )
+        _wait_running(storage, job_id)
         pool = first._tree()[1:]
         os.kill(first.process.pid, signal.SIGKILL)  # the main process: no one acks or requeues
         first.process.wait(10)
@@ -103,11 +108,7 @@ def test_a_worker_frozen_past_the_stale_time_leaves_the_run_that_took_over_alone
     storage = LocalStorage(settings.data_dir)
     with _worker(settings, root / "w-frozen.log") as first:
         job_id = submit(client, cube_points(60_000, seed=35))
-        wait_until(
-            lambda: (r := storage.read(job_id)) and r.state == "running" and r.stage != "read",
-            60,
-            what="the job to run",
-        )
+        _wait_running(storage, job_id)
         with first.frozen(storage.job_dir(job_id) / "job.lock"):
             wait_until(
                 lambda: storage.read(job_id).state == "queued", 30, what="the sweep to requeue it"
@@ -193,11 +194,7 @@ def test_a_job_that_ends_while_redis_is_down_calls_back_once_redis_is_back(recov
         )
         assert response.status_code == 202, response.text
         job_id = response.json()["id"]
-        wait_until(
-            lambda: (r := storage.read(job_id)) and r.state == "running" and r.stage != "read",
-            60,
-            what="the job to run",
-        )
+        _wait_running(storage, job_id)
         with worker.frozen(storage.job_dir(job_id) / "job.lock"):
             redis.stop()  # the job ends while the broker is down: its callback is not queued
         ended = wait_until(

@@ -388,20 +388,8 @@ def test_an_api_killed_after_binding_a_key_leaves_its_retry_one_job_at_once(tmp_
     store frozen here, SIGSTOP) and is killed -9 there. The retry, on a new API process of the
     same host, finds the key's maker gone and takes the key over at once, one job."""
     from tests.service_fixtures import api_process, cube_points
-    from worker.settings import Settings
 
-    moto = MotoServer(tmp_path / "moto.log")
-    moto.start()
-    env = moto.create_bucket("keys")
-    redis = RedisServer(tmp_path)
-    redis.start()
-    settings = Settings(
-        data_dir=tmp_path / "api",
-        broker_url=redis.url,
-        storage_url="s3://keys/m",
-        queue="keys",
-        housekeeping_interval=3600,
-    )
+    moto, env, redis, settings = _s3_api_stack(tmp_path, "keys")
     body, key = ply_bytes(cube_points(2_000, seed=73)), "killed-while-storing"
 
     def post(url, timeout=60):
@@ -447,20 +435,8 @@ def test_an_upload_an_api_was_killed_storing_leaves_nothing_once_the_sweep_has_r
     never recorded."""
     from service import housekeeping
     from tests.service_fixtures import api_process
-    from worker.settings import Settings
 
-    moto = MotoServer(tmp_path / "moto.log")
-    moto.start()
-    env = moto.create_bucket("orphans")
-    redis = RedisServer(tmp_path)
-    redis.start()
-    settings = Settings(
-        data_dir=tmp_path / "api",
-        broker_url=redis.url,
-        storage_url="s3://orphans/m",
-        queue="orphans",
-        housekeeping_interval=3600,
-    )
+    moto, env, redis, settings = _s3_api_stack(tmp_path, "orphans")
     points = np.random.default_rng(0).random((6_200_000, 3), dtype=np.float32)
     body = ply_bytes(points)  # above the store's multipart threshold (64 MiB)
     with contextlib.ExitStack() as aws:
@@ -495,6 +471,27 @@ def test_an_upload_an_api_was_killed_storing_leaves_nothing_once_the_sweep_has_r
         finally:
             redis.stop()
             moto.stop()
+
+
+def _s3_api_stack(tmp_path, bucket: str):
+    """A moto server holding ``bucket``, a Redis, and the settings of an API over both (its
+    records in Redis, its files under ``s3://<bucket>/m``): (moto, its AWS environment, redis,
+    settings), both servers started."""
+    from worker.settings import Settings
+
+    moto = MotoServer(tmp_path / "moto.log")
+    moto.start()
+    env = moto.create_bucket(bucket)
+    redis = RedisServer(tmp_path)
+    redis.start()
+    settings = Settings(
+        data_dir=tmp_path / "api",
+        broker_url=redis.url,
+        storage_url=f"s3://{bucket}/m",
+        queue=bucket,
+        housekeeping_interval=3600,
+    )
+    return moto, env, redis, settings
 
 
 #: a client process that posts its stdin as ``scan.ply`` to the URL it is given
