@@ -20,6 +20,7 @@ import time
 import numpy as np
 
 from mslcore.config import DetectConfig
+from mslcore.evaluation.metrics import f1_score
 from mslcore.model import load_model
 from mslcore.pipeline import detect
 from mslcore.training.labels import sharp_labels
@@ -28,16 +29,10 @@ from mslcore.training.synthetic import VALIDATION_SEEDS, generate_clouds
 SEED_OFFSET = 5_000  # the validation seeds of bench/validation_conditions.py
 
 
-def f1(labels: np.ndarray, truth: np.ndarray) -> float:
-    hits = np.count_nonzero(labels & truth)
-    precision, recall = hits / max(labels.sum(), 1), hits / max(truth.sum(), 1)
-    return 2 * precision * recall / max(precision + recall, 1e-12)
-
-
 def score(detection, labels: np.ndarray, tolerant: np.ndarray, start: float) -> dict:
     return {
-        "f1": round(f1(detection.labels, labels), 4),
-        "f1_tolerant": round(f1(detection.labels, tolerant), 4),
+        "f1": round(f1_score(labels, detection.labels), 4),
+        "f1_tolerant": round(f1_score(tolerant, detection.labels), 4),
         "points_seen": detection.network_points,
         "s": round(time.perf_counter() - start, 2),
     }

@@ -23,15 +23,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mslcore import pipeline
+from mslcore.evaluation.metrics import f1_score
 from mslcore.model import load_model
 from mslcore.training.labels import sharp_labels
 from mslcore.training.scan import simulate_scan
 from mslcore.training.shapes import make_mesh
-
-
-def f1(labels: np.ndarray, truth: np.ndarray) -> float:
-    hits = np.count_nonzero(labels & truth)
-    return 2 * hits / max(labels.sum() + truth.sum(), 1)
 
 
 def yardstick(points: np.ndarray) -> float:
@@ -66,8 +62,8 @@ def main() -> None:
             scores[name] = {
                 "noise_factor": seen.noise.factor if seen.noise else 1,
                 "seen": seen.network_points,
-                "f1": round(f1(seen.labels, cloud.labels), 3),
-                **{f"f1_{b}h": round(f1(seen.labels, t), 3) for b, t in bands.items()},
+                "f1": round(f1_score(cloud.labels, seen.labels), 3),
+                **{f"f1_{b}h": round(f1_score(t, seen.labels), 3) for b, t in bands.items()},
                 "stray_recall": round(float(seen.outliers[cloud.stray].mean()), 3),
                 "surface_flagged": round(float(seen.outliers[~cloud.stray].mean()), 5),
                 "stages": {k: round(v, 1) for k, v in seen.timings.items()},

@@ -57,17 +57,17 @@ class TooNoisy(Exception):
     the tiles and survey it was found by (``scoring.plan_cloud``), where it was planned; its
     preview tests the cloud's outliers by them."""
 
-    def __init__(self, roughness: float) -> None:
+    def __init__(self, roughness: float, plan=None) -> None:
         super().__init__(f"roughness {roughness:.3f} is above {ROUGH_LIMIT}")
         self.roughness = roughness
-        self.plan = None
+        self.plan = plan
 
 
-def check_noise(roughness: float | None, n_points: int, config: DetectConfig) -> None:
-    """Raise ``TooNoisy`` where a cloud of ``n_points`` reading ``roughness`` (None: not
-    measured) is to be seen coarser: its roughness is above ROUGH_LIMIT, ``config`` asks for
-    full resolution with ``coarsen_noisy`` on, and a copy half as dense keeps at least
-    MIN_COARSE_POINTS points."""
+def check_noise(roughness: float | None, n_points: int, config: DetectConfig, plan=None) -> None:
+    """Raise ``TooNoisy`` (carrying ``plan``, the cloud's ``scoring.CloudPlan`` where it was
+    planned) where a cloud of ``n_points`` reading ``roughness`` (None: not measured) is to be
+    seen coarser: its roughness is above ROUGH_LIMIT, ``config`` asks for full resolution with
+    ``coarsen_noisy`` on, and a copy half as dense keeps at least MIN_COARSE_POINTS points."""
     if (
         roughness is not None
         and roughness > ROUGH_LIMIT
@@ -75,7 +75,7 @@ def check_noise(roughness: float | None, n_points: int, config: DetectConfig) ->
         and config.target_points is None
         and n_points // 2 >= MIN_COARSE_POINTS
     ):
-        raise TooNoisy(roughness)
+        raise TooNoisy(roughness, plan)
 
 
 def noise_scale(points: np.ndarray, *, roughness: float, seed: int = 0) -> NoiseScale | None:

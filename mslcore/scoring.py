@@ -39,7 +39,7 @@ from mslcore.features import (
 )
 from mslcore.flatness import flat_rows
 from mslcore.memory import check_memory
-from mslcore.noise import TooNoisy, check_noise
+from mslcore.noise import check_noise
 from mslcore.outliers import OUTLIER_CONTEXT, flag_reach, outliers_from_knn
 from mslcore.tiles import (
     HALO_GROWTH,
@@ -203,11 +203,7 @@ def plan_cloud(points: np.ndarray, *, config: DetectConfig, stages=None) -> Clou
     scale = survey_scale(points, tiles, config=config, spacing=spacing, cells=cells.cells)
     stages.end()
     plan = CloudPlan(tiles, scale, HALO_SPACINGS * spacing, cells)
-    try:
-        check_noise(scale.roughness, len(points), config)
-    except TooNoisy as noisy:
-        noisy.plan = plan
-        raise
+    check_noise(scale.roughness, len(points), config, plan)
     return plan
 
 

@@ -11,13 +11,9 @@ import numpy as np
 import pytest
 
 from mslcore import DetectConfig, detect
+from mslcore.evaluation.metrics import f1_score
 from mslcore.noise import MIN_COARSE_POINTS, ROUGH_LIMIT, TooNoisy, check_noise
 from tests.service_fixtures import noisy_cube
-
-
-def f1(labels: np.ndarray, truth: np.ndarray) -> float:
-    hits = np.count_nonzero(labels & truth)
-    return 2 * hits / max(labels.sum() + truth.sum(), 1)
 
 
 def test_a_cloud_noisier_than_its_spacing_is_seen_coarser_and_its_edges_found():
@@ -30,7 +26,7 @@ def test_a_cloud_noisier_than_its_spacing_is_seen_coarser_and_its_edges_found():
     # as it lies, every neighbourhood is a ball of noise: 0.12 measured, 0.45 seen coarser
     as_it_lies = detect(points, config=DetectConfig(coarsen_noisy=False))
     assert as_it_lies.noise is None and as_it_lies.network_points == len(points)
-    assert f1(seen.labels, truth) > f1(as_it_lies.labels, truth) + 0.2
+    assert f1_score(truth, seen.labels) > f1_score(truth, as_it_lies.labels) + 0.2
     # the preview it ran, bit for bit
     preview = detect(points, config=DetectConfig(target_points=seen.noise.target_points))
     assert np.array_equal(seen.labels, preview.labels) and preview.noise is None
@@ -41,7 +37,7 @@ def test_a_cloud_noisy_within_its_spacing_is_seen_as_it_lies():
     points, truth = noisy_cube(40_000, noise=0.4)
     seen = detect(points)
     assert seen.noise is None and seen.network_points == len(points)
-    assert f1(seen.labels, truth) > 0.7
+    assert f1_score(truth, seen.labels) > 0.7
 
 
 def test_the_same_answer_in_tiles_and_no_coarsening_below_its_floor():
